@@ -1,0 +1,45 @@
+"""Input checks shared by the modules: arrays of the right shape and dtype, or a ValueError naming
+the field."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+def float_array(name: str, value: Any, shape: tuple[int | None, ...]) -> NDArray[np.float64]:
+    """``value`` as a C-contiguous float64 array of ``shape`` (None = any length), finite.
+
+    Raises ValueError naming ``name`` for a wrong shape, a non-numeric dtype or NaN/inf.
+    """
+    try:
+        arr = np.asarray(value)
+    except Exception as err:  # ragged lists and the like
+        raise ValueError(f"{name}: not an array ({err})") from None
+    if arr.dtype == np.bool_ or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+        raise ValueError(f"{name}: expected real numbers, got dtype {arr.dtype}")
+    if arr.ndim != len(shape) or any(want is not None and got != want for got, want in zip(arr.shape, shape)):
+        want = "(" + ", ".join("n" if w is None else str(w) for w in shape) + ")"
+        raise ValueError(f"{name}: expected shape {want}, got {arr.shape}")
+    arr = np.ascontiguousarray(arr, dtype=np.float64)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: contains NaN or infinity")
+    return arr
+
+
+def index_array(name: str, value: Any, shape: tuple[int | None, ...]) -> NDArray[np.int64]:
+    """``value`` as a C-contiguous int64 array of ``shape``; float arrays must hold whole numbers."""
+    try:
+        arr = np.asarray(value)
+    except Exception as err:
+        raise ValueError(f"{name}: not an array ({err})") from None
+    if arr.size == 0 and arr.dtype == np.float64:
+        arr = arr.astype(np.int64)
+    if not np.issubdtype(arr.dtype, np.integer) or arr.dtype == np.bool_:
+        raise ValueError(f"{name}: expected integer indices, got dtype {arr.dtype}")
+    if arr.ndim != len(shape) or any(want is not None and got != want for got, want in zip(arr.shape, shape)):
+        want = "(" + ", ".join("n" if w is None else str(w) for w in shape) + ")"
+        raise ValueError(f"{name}: expected shape {want}, got {arr.shape}")
+    return np.ascontiguousarray(arr, dtype=np.int64)

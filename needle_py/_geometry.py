@@ -1,0 +1,190 @@
+"""Small numpy predicates on 2D polygons, used by the scene validator.
+
+A polygon is an array ``(n, 2)`` of vertices listed once each (no repeated closing vertex), in either
+orientation; edge ``i`` joins vertex ``i`` to vertex ``(i + 1) % n``. Segments are given as two arrays of
+end points, ``(m, 2)`` each. Predicates that decide "touching" use a tolerance relative to the size of the
+input, so that a vertex placed on an edge in decimal TOML counts as on it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+#: Relative tolerance for "on the line" decisions, as a fraction of the input's extent.
+REL_TOL = 1e-9
+
+
+def edges(polygon: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Start and end points of the polygon's edges.
+
+    Parameters
+    ----------
+    polygon : (n, 2)
+
+    Returns
+    -------
+    start, end : (n, 2) each; edge ``i`` runs from ``start[i]`` to ``end[i]``.
+    """
+    return polygon, np.roll(polygon, -1, axis=0)
+
+
+def extent(*arrays: FloatArray) -> float:
+    """Diagonal of the bounding box of all given points ``(k, 2)``; 1 if they are all one point."""
+    pts = np.concatenate([np.reshape(a, (-1, 2)) for a in arrays])
+    diag = float(np.hypot(*(pts.max(axis=0) - pts.min(axis=0))))
+    return diag if diag > 0 else 1.0
+
+
+def signed_area(polygon: FloatArray) -> float:
+    """Shoelace area of ``polygon (n, 2)``: positive when the vertices run counter-clockwise."""
+    x, y = polygon[:, 0], polygon[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
+
+
+def centroid(polygon: FloatArray) -> FloatArray:
+    """Area centroid ``(2,)`` of a simple polygon ``(n, 2)`` of non-zero area."""
+    # Shift to the first vertex first: the shoelace sums cancel badly far from the origin.
+    p = polygon - polygon[0]
+    q = np.roll(p, -1, axis=0)
+    cross = p[:, 0] * q[:, 1] - q[:, 0] * p[:, 1]
+    area = 0.5 * cross.sum()
+    return polygon[0] + ((p + q) * cross[:, None]).sum(axis=0) / (6.0 * area)
+
+
+def max_distance_from_line(points: FloatArray) -> float:
+    """Largest distance of ``points (k, 2)`` from their best-fitting line; 0 when they are collinear."""
+    centered = points - points.mean(axis=0)
+    normal = np.linalg.svd(centered, full_matrices=False)[2][-1]
+    return float(np.abs(centered @ normal).max())
+
+
+def _orientation_sign(a: FloatArray, b: FloatArray, c: FloatArray, tol: float) -> NDArray[np.int8]:
+    """Sign of cross(b - a, c - a), with |value| <= tol * |b - a| counted as 0 (c on the line ab)."""
+    ab = b - a
+    cross = ab[..., 0] * (c - a)[..., 1] - ab[..., 1] * (c - a)[..., 0]
+    return np.where(np.abs(cross) <= tol * np.hypot(ab[..., 0], ab[..., 1]), 0, np.sign(cross)).astype(
+        np.int8
+    )
+
+
+def segments_intersect(
+    a0: FloatArray, a1: FloatArray, b0: FloatArray, b1: FloatArray, *, proper: bool = False
+) -> NDArray[np.bool_]:
+    """Pairwise intersection of segments ``a0[i]a1[i]`` with ``b0[j]b1[j]``.
+
+    Parameters
+    ----------
+    a0, a1 : (m, 2)
+    b0, b1 : (k, 2)
+    proper : bool
+        If True, only crossings at a single point interior to both segments count; touching end points
+        and collinear overlaps do not. If False (default) the segments are closed: any common point counts.
+
+    Returns
+    -------
+    (m, k) bool
+    """
+    tol = REL_TOL * extent(a0, a1, b0, b1)
+    A0, A1 = a0[:, None, :], a1[:, None, :]
+    B0, B1 = b0[None, :, :], b1[None, :, :]
+    d1 = _orientation_sign(B0, B1, A0, tol)
+    d2 = _orientation_sign(B0, B1, A1, tol)
+    d3 = _orientation_sign(A0, A1, B0, tol)
+    d4 = _orientation_sign(A0, A1, B1, tol)
+    if proper:
+        return (d1 * d2 < 0) & (d3 * d4 < 0)
+    # Not collinear: the closed segments meet iff each one's end points are not strictly on one side of
+    # the other's line. Collinear: they meet iff their projections on the common line overlap.
+    general = (d1 * d2 <= 0) & (d3 * d4 <= 0)
+    collinear = (d1 == 0) & (d2 == 0) & (d3 == 0) & (d4 == 0)
+    direction = A1 - A0
+    length2 = np.maximum(np.sum(direction * direction, axis=-1), np.finfo(float).tiny)
+    t0 = np.sum((B0 - A0) * direction, axis=-1) / length2
+    t1 = np.sum((B1 - A0) * direction, axis=-1) / length2
+    slack = tol / np.sqrt(length2)
+    overlap = (np.maximum(t0, t1) >= -slack) & (np.minimum(t0, t1) <= 1 + slack)
+    return np.where(collinear, overlap, general)
+
+
+def self_intersection(polygon: FloatArray) -> tuple[int, int] | None:
+    """First pair of edges ``(i, j)``, ``i < j``, that make ``polygon (n, 2)`` non-simple, or None.
+
+    Non-adjacent edges must not share any point; adjacent edges must not overlap (fold back on each
+    other). Coincident consecutive vertices are not detected here.
+    """
+    n = len(polygon)
+    start, end = edges(polygon)
+    hits = segments_intersect(start, end, start, end)
+    i, j = np.triu_indices(n, k=2)
+    non_adjacent = ~((i == 0) & (j == n - 1))
+    bad = np.flatnonzero(hits[i, j] & non_adjacent)
+    if bad.size:
+        return int(i[bad[0]]), int(j[bad[0]])
+    # Adjacent edges meet at their shared vertex only, unless they are collinear and turn back.
+    d = end - start
+    d_next = np.roll(d, -1, axis=0)
+    cross = d[:, 0] * d_next[:, 1] - d[:, 1] * d_next[:, 0]
+    dot = np.sum(d * d_next, axis=1)
+    norms = np.hypot(d[:, 0], d[:, 1]) * np.hypot(d_next[:, 0], d_next[:, 1])
+    folds = np.flatnonzero((np.abs(cross) <= REL_TOL * norms) & (dot < 0))
+    if folds.size:
+        k = int(folds[0])
+        return tuple(sorted((k, (k + 1) % n)))  # type: ignore[return-value]
+    return None
+
+
+def points_in_polygon(points: FloatArray, polygon: FloatArray) -> NDArray[np.bool_]:
+    """Even-odd point-in-polygon test.
+
+    Parameters
+    ----------
+    points : (k, 2)
+    polygon : (n, 2)
+
+    Returns
+    -------
+    (k,) bool
+        True inside. Points on the boundary may go either way: combine with :func:`distance_to_boundary`
+        where it matters.
+    """
+    x, y = points[:, 0:1], points[:, 1:2]
+    start, end = edges(polygon)
+    x0, y0, x1, y1 = start[:, 0], start[:, 1], end[:, 0], end[:, 1]
+    straddles = (y0 > y) != (y1 > y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_cross = x0 + (y - y0) * (x1 - x0) / (y1 - y0)
+    return np.logical_xor.reduce(straddles & (x < x_cross), axis=1)
+
+
+def distance_to_boundary(points: FloatArray, polygon: FloatArray) -> FloatArray:
+    """Distance ``(k,)`` from each of ``points (k, 2)`` to the nearest edge of ``polygon (n, 2)``."""
+    start, end = edges(polygon)
+    d = end - start
+    rel = points[:, None, :] - start[None, :, :]
+    t = np.clip(np.sum(rel * d, axis=-1) / np.maximum(np.sum(d * d, axis=-1), np.finfo(float).tiny), 0.0, 1.0)
+    gap = rel - t[..., None] * d
+    return np.sqrt(np.sum(gap * gap, axis=-1)).min(axis=1)
+
+
+def polygons_intersect(p: FloatArray, q: FloatArray) -> bool:
+    """True if the closed regions of simple polygons ``p (n, 2)`` and ``q (m, 2)`` share any point."""
+    if segments_intersect(*edges(p), *edges(q)).any():
+        return True
+    # Boundaries disjoint: the regions meet only if one contains the other.
+    return bool(points_in_polygon(p[:1], q)[0] or points_in_polygon(q[:1], p)[0])
+
+
+def polygon_strictly_inside(inner: FloatArray, outer: FloatArray) -> str | None:
+    """Why simple polygon ``inner (n, 2)`` is not in the open region of ``outer (m, 2)``; None if it is."""
+    tol = REL_TOL * extent(outer)
+    inside = points_in_polygon(inner, outer) & (distance_to_boundary(inner, outer) > tol)
+    if not inside.all():
+        k = int(np.flatnonzero(~inside)[0])
+        return f"vertex {k} ({inner[k, 0]:g}, {inner[k, 1]:g}) is not strictly inside"
+    crossing = segments_intersect(*edges(inner), *edges(outer)).any(axis=1)
+    if crossing.any():
+        return f"edge {int(np.flatnonzero(crossing)[0])} touches or crosses the boundary"
+    return None

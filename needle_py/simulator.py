@@ -1,0 +1,186 @@
+"""The coupled tissue–needle simulator g(y, u, s) of DESIGN §4, driven from Python.
+
+The work happens in Rust (``needle_py._core``); this module converts scenes and arrays, checks
+inputs and names things. States are immutable, picklable Rust objects.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import _core
+from ._arrays import float_array
+from .scene import Scene
+
+State = _core.State
+
+#: Uncertain parameters s = (s_p, s_a) in array order (DESIGN §4).
+PARAMETER_NAMES: tuple[str, ...] = tuple(_core.PARAMETER_NAMES)
+
+Sensor = Literal["tissue", "world"]
+
+
+class Simulator:
+    """Finite-element tissue coupled with a bevel-tip needle, for one scene.
+
+    Parameters
+    ----------
+    scene : Scene
+        The problem; its tissue is meshed and, unless ``rigid``, the stiffness factorised once.
+    rigid : bool
+        Switch deformation off: the "plan ignoring deformation" baseline.
+
+    Examples
+    --------
+    >>> sim = Simulator(Scene.default())
+    >>> states = sim.rollout(sim.initial_state(), [[2.0, 0.5]] * 10)
+    >>> sim.reduced(states[-1])          # (x, y, heading, L) in the tissue frame
+    """
+
+    def __init__(self, scene: Scene, rigid: bool = False) -> None:
+        if not isinstance(scene, Scene):
+            raise ValueError(f"scene: expected a Scene, got {type(scene).__name__}")
+        self.scene = scene
+        t, nd = scene.tissue, scene.needle
+        target = scene.target
+        self._core = _core.Simulator(
+            tissue=t.polygon,
+            element_size=t.element_size,
+            fixed_edges=list(t.fixed_edges),
+            entry=[float(v) for v in nd.entry],
+            heading=nd.heading,
+            max_curvature=nd.max_curvature,
+            insertion_min=nd.insertion_min,
+            insertion_max=nd.insertion_max,
+            kernel_radius=nd.kernel_radius,
+            nominal=[t.youngs_modulus, t.poisson_ratio, nd.friction, nd.cutting_force, 0.0, 0.0],
+            obstacles=[np.ascontiguousarray(o.polygon) for o in scene.obstacles],
+            target_center=[float(v) for v in target.centroid],
+            target_radius=target.radius if target.is_disc else None,
+            target_polygon=None if target.is_disc else np.ascontiguousarray(target.polygon),
+            rigid=bool(rigid),
+        )
+
+    # -- the mesh and the parameters
+
+    @property
+    def rigid(self) -> bool:
+        return self._core.rigid
+
+    @property
+    def nodes(self) -> NDArray[np.float64]:
+        """Reference node positions, (n, 2), mm."""
+        return self._core.nodes
+
+    @property
+    def triangles(self) -> NDArray[np.int64]:
+        """Triangles, (m, 3), counter-clockwise."""
+        return self._core.triangles
+
+    @property
+    def fixed_nodes(self) -> NDArray[np.int64]:
+        """Indices of the Dirichlet nodes."""
+        return self._core.fixed_nodes
+
+    @property
+    def parameter_names(self) -> tuple[str, ...]:
+        return PARAMETER_NAMES
+
+    @property
+    def nominal_parameters(self) -> NDArray[np.float64]:
+        """The scene's nominal s, (6,), in :attr:`parameter_names` order (e_δ = e_κ = 0)."""
+        return self._core.nominal
+
+    def parameters(self, s: Mapping[str, float] | Sequence[float] | NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+        """s as a (6,) array: None → nominal; a dict overrides the named entries of the nominal."""
+        if s is None:
+            return self.nominal_parameters
+        if isinstance(s, Mapping):
+            out = self.nominal_parameters.copy()
+            for key, value in s.items():
+                if key not in PARAMETER_NAMES:
+                    raise ValueError(f"s.{key}: unknown parameter (have {', '.join(PARAMETER_NAMES)})")
+                out[PARAMETER_NAMES.index(key)] = float_array(f"s.{key}", value, ())
+            return out
+        return float_array("s", s, (len(PARAMETER_NAMES),))
+
+    # -- stepping
+
+    def initial_state(self) -> State:
+        """Tip at the entry, nothing inserted, no deformation."""
+        return self._core.initial_state()
+
+    def _check_state(self, state: Any) -> None:
+        if not isinstance(state, State):
+            raise ValueError(f"state: expected a needle_py State, got {type(state).__name__}")
+
+    def step(self, state: State, u: Any, s: Any = None) -> State:
+        """One stage y' = g(y, u, s).
+
+        Parameters
+        ----------
+        state : State
+        u : (2,)
+            (δ, c): insertion length (mm) and curvature command; clamped to [δ_min, δ_max] and
+            [-1, 1], which the new state reports as ``clamped`` (``control`` is what was applied).
+        s : dict, (6,) or None
+            Parameter values (not deviations); None for nominal.
+        """
+        self._check_state(state)
+        return self._core.step(state, float_array("u", u, (2,)), self.parameters(s))
+
+    def rollout(self, state: State, controls: Any, s: Any = None) -> list[State]:
+        """Run controls (T, 2) from ``state`` in one Rust call (GIL released).
+
+        ``s`` is None (nominal), a dict or (6,) for every stage, or (T, 6) per stage.
+        Returns the T + 1 states, ``state`` first.
+        """
+        self._check_state(state)
+        controls = float_array("controls", controls, (None, 2))
+        if s is None or isinstance(s, Mapping) or np.ndim(s) == 1:
+            per_stage = self.parameters(s)[None, :]
+        else:
+            per_stage = float_array("s", s, (controls.shape[0], len(PARAMETER_NAMES)))
+        return [state, *self._core.rollout(state, controls, per_stage)]
+
+    # -- what the rest of the pipeline reads
+
+    def reduced(self, state: State) -> NDArray[np.float64]:
+        """x = (P_tip, Θ, L): tip position and heading in the tissue frame, inserted length; (4,)."""
+        self._check_state(state)
+        return self._core.reduced(state)
+
+    def observe(self, state: State, sensor: Sensor = "tissue") -> NDArray[np.float64]:
+        """Noise-free observation h(y, 0).
+
+        ``"tissue"``: the tip in the tissue frame, (2,). ``"world"``: the tip's and the target
+        centre's world positions, (4,).
+        """
+        self._check_state(state)
+        if sensor not in ("tissue", "world"):
+            raise ValueError(f"sensor: expected 'tissue' or 'world', got {sensor!r}")
+        return self._core.observe(state, sensor == "world")
+
+    def deformed_nodes(self, state: State) -> NDArray[np.float64]:
+        """World node positions φ(X) = X + U(X), (n, 2)."""
+        self._check_state(state)
+        return self._core.deformed_nodes(state)
+
+    def world_points(self, state: State, points: Any) -> NDArray[np.float64]:
+        """World positions of material points (k, 2) (obstacle vertices, the target)."""
+        self._check_state(state)
+        return self._core.world_points(state, float_array("points", points, (None, 2)))
+
+    def needle_world_length(self, state: State) -> float:
+        """World length of the shaft under the state's deformation, mm."""
+        self._check_state(state)
+        return self._core.needle_world_length(state)
+
+    def target_displacement(self, state: State) -> float:
+        """How far the target centre has moved in the world, mm."""
+        c = np.asarray(self.scene.target.centroid)[None, :]
+        return float(np.hypot(*(self.world_points(state, c)[0] - c[0])))

@@ -1,0 +1,26 @@
+//! One error type for the core: bad input (names the field) or numerical failure.
+
+/// Errors of the core. The bindings map `InvalidInput` to `ValueError` and `Numerical` to
+/// `RuntimeError`.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum CoreError {
+    #[error("{field}: {message}")]
+    InvalidInput { field: String, message: String },
+    #[error("{0}")]
+    Numerical(String),
+}
+
+pub type Result<T> = std::result::Result<T, CoreError>;
+
+/// Shorthand for an `InvalidInput` error.
+pub fn invalid(field: impl Into<String>, message: impl Into<String>) -> CoreError {
+    CoreError::InvalidInput { field: field.into(), message: message.into() }
+}
+
+/// Rejects NaN and infinities in `values`, naming `field`.
+pub fn check_finite(field: &str, values: &[f64]) -> Result<()> {
+    match values.iter().position(|v| !v.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(invalid(field, format!("non-finite value at index {i}"))),
+    }
+}

@@ -1,0 +1,314 @@
+//! P1 plane-strain linear elasticity: assembly, Dirichlet elimination and a cached sparse
+//! Cholesky factorisation (faer).
+//!
+//! K(E, ν) = E · K̂(ν), so one numeric factorisation per ν serves every E (DESIGN §4): the
+//! solution for E is the unit-modulus solution divided by E. The symbolic analysis (AMD ordering,
+//! elimination tree) depends only on the mesh and the fixed nodes and is done once.
+
+use crate::error::{invalid, CoreError, Result};
+use crate::mesh::Mesh;
+use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::linalg::cholesky::llt::factor::LltRegularization;
+use faer::sparse::linalg::cholesky::{factorize_symbolic_cholesky, LltRef, SymbolicCholesky};
+use faer::sparse::{SparseColMat, Triplet};
+use faer::{Conj, MatMut, Par, Side};
+use std::sync::{Arc, Mutex};
+
+/// Element stiffness (6×6, dofs ordered x0 y0 x1 y1 x2 y2) of a P1 triangle in plane strain for
+/// unit Young's modulus: K_e = A Bᵀ D B.
+pub fn element_stiffness(p: [[f64; 2]; 3], area: f64, nu: f64) -> [[f64; 6]; 6] {
+    let s = 1.0 / ((1.0 + nu) * (1.0 - 2.0 * nu));
+    let d = [[s * (1.0 - nu), s * nu, 0.0], [s * nu, s * (1.0 - nu), 0.0], [0.0, 0.0, s * (1.0 - 2.0 * nu) / 2.0]];
+    let mut bm = [[0.0; 6]; 3];
+    for i in 0..3 {
+        let (j, k) = ((i + 1) % 3, (i + 2) % 3);
+        let b = (p[j][1] - p[k][1]) / (2.0 * area);
+        let c = (p[k][0] - p[j][0]) / (2.0 * area);
+        bm[0][2 * i] = b;
+        bm[1][2 * i + 1] = c;
+        bm[2][2 * i] = c;
+        bm[2][2 * i + 1] = b;
+    }
+    let mut db = [[0.0; 6]; 3];
+    for r in 0..3 {
+        for c in 0..6 {
+            db[r][c] = (0..3).map(|k| d[r][k] * bm[k][c]).sum();
+        }
+    }
+    let mut ke = [[0.0; 6]; 6];
+    for r in 0..6 {
+        for c in 0..6 {
+            ke[r][c] = area * (0..3).map(|k| bm[k][r] * db[k][c]).sum::<f64>();
+        }
+    }
+    ke
+}
+
+/// Displacement gradient ∇U (constant on a P1 triangle), `u` the 2n nodal displacements.
+pub fn displacement_gradient(mesh: &Mesh, t: usize, u: &[f64]) -> [[f64; 2]; 2] {
+    let tri = mesh.triangles[t];
+    let p = tri.map(|v| mesh.nodes[v]);
+    let area = mesh.areas[t];
+    let mut g = [[0.0; 2]; 2];
+    for i in 0..3 {
+        let (j, k) = ((i + 1) % 3, (i + 2) % 3);
+        let dx = (p[j][1] - p[k][1]) / (2.0 * area);
+        let dy = (p[k][0] - p[j][0]) / (2.0 * area);
+        for c in 0..2 {
+            let ui = u[2 * tri[i] + c];
+            g[c][0] += ui * dx;
+            g[c][1] += ui * dy;
+        }
+    }
+    g
+}
+
+/// A numeric sparse LLᵀ factor of K̂(ν) restricted to the free dofs.
+#[derive(Debug)]
+struct Factor {
+    values: Vec<f64>,
+}
+
+/// The elasticity operator of one mesh with fixed (Dirichlet) nodes.
+#[derive(Debug)]
+pub struct Elasticity {
+    mesh: Arc<Mesh>,
+    /// Global dof → index among the free dofs, `usize::MAX` for fixed ones.
+    free_index: Vec<usize>,
+    n_free: usize,
+    symbolic: SymbolicCholesky<usize>,
+    /// Numeric factors keyed by the bits of ν; small, since ν changes only in finite differences.
+    factors: Mutex<Vec<(u64, Arc<Factor>)>>,
+}
+
+const MAX_CACHED_FACTORS: usize = 8;
+
+impl Elasticity {
+    /// Sets up the operator. `fixed_nodes` are held at zero displacement (both components).
+    pub fn new(mesh: Arc<Mesh>, fixed_nodes: &[usize]) -> Result<Self> {
+        let n = mesh.nodes.len();
+        let mut fixed = vec![false; n];
+        for &i in fixed_nodes {
+            if i >= n {
+                return Err(invalid("fixed_nodes", format!("node {i} does not exist ({n} nodes)")));
+            }
+            fixed[i] = true;
+        }
+        if !fixed.iter().any(|&f| f) {
+            return Err(invalid("fixed_nodes", "no node is fixed: the stiffness matrix is singular"));
+        }
+        let mut free_index = vec![usize::MAX; 2 * n];
+        let mut n_free = 0;
+        for i in 0..n {
+            if !fixed[i] {
+                free_index[2 * i] = n_free;
+                free_index[2 * i + 1] = n_free + 1;
+                n_free += 2;
+            }
+        }
+        if n_free == 0 {
+            return Err(invalid("fixed_nodes", "every node is fixed"));
+        }
+        let k = assemble(&mesh, &free_index, n_free, 0.3)?;
+        let symbolic = factorize_symbolic_cholesky(k.symbolic(), Side::Lower, Default::default(), Default::default())
+            .map_err(|e| CoreError::Numerical(format!("symbolic Cholesky failed: {e:?}")))?;
+        Ok(Self { mesh, free_index, n_free, symbolic, factors: Mutex::new(Vec::new()) })
+    }
+
+    pub fn mesh(&self) -> &Arc<Mesh> {
+        &self.mesh
+    }
+
+    pub fn n_free(&self) -> usize {
+        self.n_free
+    }
+
+    /// Global dof → free index (`usize::MAX` for fixed dofs).
+    pub fn free_index(&self) -> &[usize] {
+        &self.free_index
+    }
+
+    fn factor(&self, nu: f64) -> Result<Arc<Factor>> {
+        if !(nu > -1.0 && nu < 0.5) {
+            return Err(invalid("poisson_ratio", format!("must be in (-1, 0.5), got {nu}")));
+        }
+        let key = nu.to_bits();
+        if let Some((_, f)) = self.factors.lock().unwrap().iter().find(|(k, _)| *k == key) {
+            return Ok(f.clone());
+        }
+        let k = assemble(&self.mesh, &self.free_index, self.n_free, nu)?;
+        let mut values = vec![0.0; self.symbolic.len_val()];
+        let mut buf = MemBuffer::new(self.symbolic.factorize_numeric_llt_scratch::<f64>(Par::Seq, Default::default()));
+        self.symbolic
+            .factorize_numeric_llt::<f64>(
+                &mut values,
+                k.as_ref(),
+                Side::Lower,
+                LltRegularization::default(),
+                Par::Seq,
+                MemStack::new(&mut buf),
+                Default::default(),
+            )
+            .map_err(|e| CoreError::Numerical(format!("stiffness matrix is not positive definite: {e:?}")))?;
+        let f = Arc::new(Factor { values });
+        let mut cache = self.factors.lock().unwrap();
+        if cache.len() >= MAX_CACHED_FACTORS {
+            cache.remove(0);
+        }
+        cache.push((key, f.clone()));
+        Ok(f)
+    }
+
+    /// Solves K̂(ν) x = rhs in place over the free dofs (length `n_free`). Sequential: callers
+    /// parallelise over runs, not inside one solve.
+    pub fn solve_free_in_place(&self, nu: f64, rhs: &mut [f64]) -> Result<()> {
+        assert_eq!(rhs.len(), self.n_free);
+        let f = self.factor(nu)?;
+        let llt = LltRef::<usize, f64>::new(&self.symbolic, &f.values);
+        let mut buf = MemBuffer::new(self.symbolic.solve_in_place_scratch::<f64>(1, Par::Seq));
+        let n = rhs.len();
+        llt.solve_in_place_with_conj(Conj::No, MatMut::from_column_major_slice_mut(rhs, n, 1), Par::Seq, MemStack::new(&mut buf));
+        Ok(())
+    }
+
+    /// Displacements (2n) for nodal forces (2n, N per mm of thickness) with Young's modulus `e`
+    /// (MPa), fixed dofs at zero.
+    pub fn solve(&self, e: f64, nu: f64, forces: &[f64]) -> Result<Vec<f64>> {
+        self.solve_with_prescribed(e, nu, forces, None)
+    }
+
+    /// Like [`solve`](Self::solve), with the fixed dofs held at `prescribed` (2n, only fixed
+    /// entries read): the known columns move to the right-hand side.
+    pub fn solve_with_prescribed(&self, e: f64, nu: f64, forces: &[f64], prescribed: Option<&[f64]>) -> Result<Vec<f64>> {
+        if !(e.is_finite() && e > 0.0) {
+            return Err(invalid("youngs_modulus", format!("must be positive, got {e}")));
+        }
+        let ndof = 2 * self.mesh.nodes.len();
+        if forces.len() != ndof {
+            return Err(invalid("nodal_forces", format!("expected {ndof} values, got {}", forces.len())));
+        }
+        let mut rhs = vec![0.0; self.n_free];
+        for (g, &fi) in self.free_index.iter().enumerate() {
+            if fi != usize::MAX {
+                rhs[fi] = forces[g] / e;
+            }
+        }
+        if let Some(u0) = prescribed {
+            if u0.len() != ndof {
+                return Err(invalid("fixed_values", format!("expected {ndof} values, got {}", u0.len())));
+            }
+            for (t, tri) in self.mesh.triangles.iter().enumerate() {
+                let ke = element_stiffness(tri.map(|v| self.mesh.nodes[v]), self.mesh.areas[t], nu);
+                for a in 0..6 {
+                    let fa = self.free_index[2 * tri[a / 2] + a % 2];
+                    if fa == usize::MAX {
+                        continue;
+                    }
+                    for b in 0..6 {
+                        let gb = 2 * tri[b / 2] + b % 2;
+                        if self.free_index[gb] == usize::MAX {
+                            rhs[fa] -= ke[a][b] * u0[gb];
+                        }
+                    }
+                }
+            }
+        }
+        self.solve_free_in_place(nu, &mut rhs)?;
+        let mut u = vec![0.0; ndof];
+        for (g, &fi) in self.free_index.iter().enumerate() {
+            u[g] = if fi != usize::MAX { rhs[fi] } else { prescribed.map_or(0.0, |p| p[g]) };
+        }
+        Ok(u)
+    }
+}
+
+/// Lower triangle of K̂(ν) over the free dofs.
+fn assemble(mesh: &Mesh, free_index: &[usize], n_free: usize, nu: f64) -> Result<SparseColMat<usize, f64>> {
+    let mut triplets = Vec::with_capacity(mesh.triangles.len() * 21);
+    for (t, tri) in mesh.triangles.iter().enumerate() {
+        let ke = element_stiffness(tri.map(|v| mesh.nodes[v]), mesh.areas[t], nu);
+        for a in 0..6 {
+            let ia = free_index[2 * tri[a / 2] + a % 2];
+            if ia == usize::MAX {
+                continue;
+            }
+            for b in 0..6 {
+                let ib = free_index[2 * tri[b / 2] + b % 2];
+                if ib != usize::MAX && ia >= ib {
+                    triplets.push(Triplet::new(ia, ib, ke[a][b]));
+                }
+            }
+        }
+    }
+    SparseColMat::try_new_from_triplets(n_free, n_free, &triplets)
+        .map_err(|e| CoreError::Numerical(format!("sparse assembly failed: {e:?}")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn element_stiffness_is_symmetric_with_rigid_modes_in_its_kernel() {
+        let p = [[0.0, 0.0], [2.0, 0.3], [0.5, 1.7]];
+        let area = 0.5 * ((p[1][0] - p[0][0]) * (p[2][1] - p[0][1]) - (p[2][0] - p[0][0]) * (p[1][1] - p[0][1]));
+        let ke = element_stiffness(p, area, 0.3);
+        let modes: [[f64; 6]; 3] = [
+            [1.0, 0.0, 1.0, 0.0, 1.0, 0.0],
+            [0.0, 1.0, 0.0, 1.0, 0.0, 1.0],
+            [-p[0][1], p[0][0], -p[1][1], p[1][0], -p[2][1], p[2][0]],
+        ];
+        for r in 0..6 {
+            for c in 0..6 {
+                assert!((ke[r][c] - ke[c][r]).abs() < 1e-12);
+            }
+            for m in &modes {
+                let v: f64 = (0..6).map(|c| ke[r][c] * m[c]).sum();
+                assert!(v.abs() < 1e-12);
+            }
+        }
+    }
+
+    #[test]
+    fn uniaxial_tension_matches_plane_strain_hookes_law() {
+        // Bar [0,4]×[0,1]; left edge fixed; traction σ on the right edge.  With the left edge
+        // clamped the field is not exactly uniaxial near it, so compare the far-end stretch of a
+        // roller-free solution through the prescribed-displacement path instead: impose the exact
+        // uniaxial plane-strain field on the whole boundary and check the interior.
+        let mesh = Arc::new(Mesh::from_polygon(&[[0.0, 0.0], [4.0, 0.0], [4.0, 1.0], [0.0, 1.0]], 0.3).unwrap());
+        let (e, nu, sigma) = (2.0, 0.3, 0.1);
+        // Plane strain, σ_yy = 0, σ_xx = σ: ε_xx = (1-ν²)σ/E, ε_yy = -ν(1+ν)σ/E.
+        let exx = (1.0 - nu * nu) * sigma / e;
+        let eyy = -nu * (1.0 + nu) * sigma / e;
+        let boundary: Vec<usize> = (0..mesh.nodes.len())
+            .filter(|&i| {
+                let p = mesh.nodes[i];
+                p[0].abs() < 1e-9 || (p[0] - 4.0).abs() < 1e-9 || p[1].abs() < 1e-9 || (p[1] - 1.0).abs() < 1e-9
+            })
+            .collect();
+        let op = Elasticity::new(mesh.clone(), &boundary).unwrap();
+        let exact: Vec<f64> = mesh.nodes.iter().flat_map(|p| [exx * p[0], eyy * p[1]]).collect();
+        let u = op.solve_with_prescribed(e, nu, &vec![0.0; exact.len()], Some(&exact)).unwrap();
+        for (a, b) in u.iter().zip(&exact) {
+            assert!((a - b).abs() < 1e-12, "{a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn solution_scales_as_one_over_e_and_factor_is_cached() {
+        let mesh = Arc::new(Mesh::from_polygon(&[[0.0, 0.0], [3.0, 0.0], [3.0, 2.0], [0.0, 2.0]], 0.4).unwrap());
+        let fixed = mesh.nodes_on_segment([3.0, 0.0], [3.0, 2.0], 1e-9);
+        let op = Elasticity::new(mesh.clone(), &fixed).unwrap();
+        let mut f = vec![0.0; 2 * mesh.nodes.len()];
+        f[0] = 0.01;
+        f[3] = -0.02;
+        let u1 = op.solve(1.0, 0.45, &f).unwrap();
+        let u4 = op.solve(4.0, 0.45, &f).unwrap();
+        for (a, b) in u1.iter().zip(&u4) {
+            assert!((a - 4.0 * b).abs() <= 1e-14 * a.abs().max(1e-30) * 10.0);
+        }
+        assert_eq!(op.factors.lock().unwrap().len(), 1);
+        assert!(op.solve(1.0, 0.5, &f).is_err());
+        assert!(op.solve(0.0, 0.3, &f).is_err());
+    }
+}

@@ -1,0 +1,89 @@
+mod common;
+use common::{prototype_scene, s_curve};
+use needle_core::needle::arc;
+use needle_core::Simulator;
+
+#[test]
+fn rigid_mode_tip_follows_the_analytic_arc() {
+    let sim = Simulator::new(prototype_scene(0.04, 4.0), true).unwrap();
+    let s = sim.config().nominal;
+    let mut y = sim.initial_state();
+    let (mut p, mut th): ([f64; 2], f64) = ([0.0, 40.0], 0.0);
+    for (t, u) in s_curve().iter().enumerate() {
+        y = sim.step(&y, *u, &s).unwrap().0;
+        let k = u[1] / 60.0;
+        // The analytic circle: centre at distance 1/κ left of the heading.
+        let c = [p[0] - th.sin() / k, p[1] + th.cos() / k];
+        let q = y.tip().pos;
+        assert!(((q[0] - c[0]).hypot(q[1] - c[1]) - 1.0 / k.abs()).abs() < 1e-9, "stage {t}");
+        (p, th) = arc(p, th, k, 2.0);
+        assert!((q[0] - p[0]).abs() < 1e-12 && (q[1] - p[1]).abs() < 1e-12);
+        assert!((y.heading - th).abs() < 1e-14);
+    }
+    assert!((y.inserted_length - 64.0).abs() < 1e-12);
+}
+
+#[test]
+fn a_cloned_state_steps_bit_identically() {
+    let sim = Simulator::new(prototype_scene(0.04, 3.0), false).unwrap();
+    let s = sim.config().nominal;
+    let (states, _) = sim.rollout(&sim.initial_state(), &s_curve()[..10], &s).unwrap();
+    let mid = states[4].clone();
+    let a = sim.rollout(&mid, &s_curve()[5..], &s).unwrap().0;
+    let b = sim.rollout(&states[4], &s_curve()[5..], &s).unwrap().0;
+    assert_eq!(a, b);
+    assert_eq!(a[4], states[9]);
+}
+
+#[test]
+fn needle_is_inextensible_and_straight_insertion_stays_on_axis() {
+    let sim = Simulator::new(prototype_scene(0.04, 2.0), false).unwrap();
+    let s = sim.config().nominal;
+    let mut y = sim.initial_state();
+    for _ in 0..30 {
+        let prev_world_len = sim.needle_world_length(&y);
+        let (next, _) = sim.step(&y, [2.0, 0.0], &s).unwrap();
+        // After the cut the needle's world length equals L up to what this step's ΔU did to it.
+        let after_cut = {
+            let mut z = next.clone();
+            z.displacements = y.displacements.clone();
+            sim.needle_world_length(&z)
+        };
+        // The cut's material length comes from the kernel-averaged stretch at the tip, which
+        // differs from the new segment's own stretch by a few percent of δ; the next cut takes
+        // the difference back, so it never accumulates.
+        let cut_error = after_cut - next.inserted_length;
+        let increment = sim.needle_world_length(&next) - after_cut;
+        let drift = sim.needle_world_length(&next) - next.inserted_length;
+        println!("stage {:2}: after cut {cut_error:+.4} mm, step increment {increment:+.4} mm, world − L {drift:+.4} mm", next.stage);
+        assert!(cut_error.abs() < 0.1 * 2.0, "cut error {cut_error}");
+        assert!((drift - increment).abs() <= cut_error.abs() + 1e-12);
+        assert!(drift.abs() < 0.5 && (prev_world_len - y.inserted_length).abs() < 0.5, "world length off by {drift}");
+        y = next;
+    }
+    // Mesh is not exactly symmetric, so the axis is kept to a small fraction of a mm.
+    assert!((y.tip().pos[1] - 40.0).abs() < 0.05, "tip y {}", y.tip().pos[1]);
+}
+
+#[test]
+fn bad_parameters_and_foreign_states_are_rejected() {
+    let sim = Simulator::new(prototype_scene(0.04, 4.0), false).unwrap();
+    let rigid = Simulator::new(prototype_scene(0.04, 4.0), true).unwrap();
+    let mut s = sim.config().nominal;
+    assert!(sim.step(&rigid.initial_state(), [2.0, 0.0], &s).is_err());
+    assert!(sim.step(&sim.initial_state(), [f64::NAN, 0.0], &s).is_err());
+    s.poisson_ratio = 0.5;
+    assert!(sim.step(&sim.initial_state(), [2.0, 0.0], &s).is_err());
+}
+
+#[test]
+fn states_round_trip_through_bytes() {
+    let sim = Simulator::new(prototype_scene(0.04, 4.0), false).unwrap();
+    let s = sim.config().nominal;
+    let (states, _) = sim.rollout(&sim.initial_state(), &s_curve()[..6], &s).unwrap();
+    let y = &states[5];
+    let back = needle_core::State::from_bytes(&y.to_bytes()).unwrap();
+    assert_eq!(&back, y);
+    assert_eq!(sim.step(&back, [2.0, 0.5], &s).unwrap(), sim.step(y, [2.0, 0.5], &s).unwrap());
+    assert!(needle_core::State::from_bytes(&y.to_bytes()[..40]).is_err());
+}
