@@ -30,7 +30,8 @@ def float_array(name: str, value: Any, shape: tuple[int | None, ...]) -> NDArray
 
 
 def index_array(name: str, value: Any, shape: tuple[int | None, ...]) -> NDArray[np.int64]:
-    """``value`` as a C-contiguous int64 array of ``shape``; float arrays must hold whole numbers."""
+    """``value`` as a C-contiguous int64 array of ``shape``; float dtypes are rejected (an empty
+    list, which numpy makes float, is taken as no indices)."""
     try:
         arr = np.asarray(value)
     except Exception as err:
@@ -43,3 +44,12 @@ def index_array(name: str, value: Any, shape: tuple[int | None, ...]) -> NDArray
         want = "(" + ", ".join("n" if w is None else str(w) for w in shape) + ")"
         raise ValueError(f"{name}: expected shape {want}, got {arr.shape}")
     return np.ascontiguousarray(arr, dtype=np.int64)
+
+
+def real_number(name: str, value: Any) -> float:
+    """``value`` as a finite float; bools, strings and None are rejected naming ``name``."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{name}: expected a finite number, got {value!r}")
+    if not np.isfinite(value):
+        raise ValueError(f"{name}: expected a finite number, got {value!r}")
+    return float(value)

@@ -9,7 +9,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import _core
-from ._arrays import float_array, index_array
+from ._arrays import float_array, index_array, real_number
 
 
 def solve_static(
@@ -51,10 +51,9 @@ def solve_static(
     fixed = index_array("fixed_nodes", fixed_nodes, (None,))
     forces = float_array("nodal_forces", nodal_forces, (n, 2))
     values = None if fixed_values is None else float_array("fixed_values", fixed_values, (n, 2))
-    for name, v in (("youngs_modulus", youngs_modulus), ("poisson_ratio", poisson_ratio)):
-        if not isinstance(v, (int, float, np.integer, np.floating)) or isinstance(v, bool) or not np.isfinite(v):
-            raise ValueError(f"{name}: expected a finite number, got {v!r}")
-    return _core.solve_static(nodes, triangles, float(youngs_modulus), float(poisson_ratio), fixed, forces, values)
+    e = real_number("youngs_modulus", youngs_modulus)
+    nu = real_number("poisson_ratio", poisson_ratio)
+    return _core.solve_static(nodes, triangles, e, nu, fixed, forces, values)
 
 
 def mesh_polygon(polygon: Any, element_size: float) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
@@ -73,4 +72,4 @@ def mesh_polygon(polygon: Any, element_size: float) -> tuple[NDArray[np.float64]
     triangles : (m, 3) int, counter-clockwise
     """
     polygon = float_array("polygon", polygon, (None, 2))
-    return _core.mesh_polygon(polygon, float(element_size))
+    return _core.mesh_polygon(polygon, real_number("element_size", element_size))

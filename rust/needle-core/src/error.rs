@@ -12,6 +12,16 @@ pub enum CoreError {
 
 pub type Result<T> = std::result::Result<T, CoreError>;
 
+impl CoreError {
+    /// The same error with its field put under `prefix` (e.g. "polygon" → "tissue.polygon").
+    pub fn under(self, prefix: &str) -> Self {
+        match self {
+            CoreError::InvalidInput { field, message } => CoreError::InvalidInput { field: format!("{prefix}.{field}"), message },
+            other => other,
+        }
+    }
+}
+
 /// Shorthand for an `InvalidInput` error.
 pub fn invalid(field: impl Into<String>, message: impl Into<String>) -> CoreError {
     CoreError::InvalidInput { field: field.into(), message: message.into() }

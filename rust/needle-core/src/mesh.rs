@@ -54,6 +54,17 @@ impl Mesh {
                 return Err(invalid("nodes", format!("non-finite coordinate at node {i}")));
             }
         }
+        let mut used = vec![false; nodes.len()];
+        for tri in &triangles {
+            for &v in tri {
+                if v < used.len() {
+                    used[v] = true;
+                }
+            }
+        }
+        if let Some(i) = used.iter().position(|&u| !u) {
+            return Err(invalid("nodes", format!("node {i} belongs to no triangle")));
+        }
         let mut areas = Vec::with_capacity(triangles.len());
         let mut centroids = Vec::with_capacity(triangles.len());
         for (t, tri) in triangles.iter().enumerate() {
@@ -84,11 +95,9 @@ impl Mesh {
     /// 30° minimum angle (Ruppert/Chew refinement in spade). Boundary edges are split evenly first
     /// so the boundary spacing matches the interior.
     pub fn from_polygon(polygon: &[Vec2], element_size: f64) -> Result<Self> {
-        if polygon.len() < 3 {
-            return Err(invalid("tissue.polygon", "needs at least 3 vertices"));
-        }
+        check_simple_polygon(polygon)?;
         if !(element_size.is_finite() && element_size > 0.0) {
-            return Err(invalid("tissue.element_size", "must be a positive number"));
+            return Err(invalid("element_size", format!("must be a positive number, got {element_size}")));
         }
         let mut boundary = Vec::new();
         let n = polygon.len();
@@ -103,7 +112,7 @@ impl Mesh {
         }
         let mut cdt = ConstrainedDelaunayTriangulation::<Point2<f64>>::new();
         cdt.add_constraint_edges(boundary, true)
-            .map_err(|e| invalid("tissue.polygon", format!("cannot be triangulated: {e:?}")))?;
+            .map_err(|e| invalid("polygon", format!("cannot be triangulated: {e:?}")))?;
         let area_target = 3f64.sqrt() / 4.0 * element_size * element_size;
         let poly_area: f64 = (0..n)
             .map(|i| {
@@ -121,7 +130,7 @@ impl Mesh {
                 .with_max_additional_vertices(4 * expected + 1000),
         );
         if !result.refinement_complete {
-            return Err(invalid("tissue.element_size", "mesh refinement did not complete"));
+            return Err(invalid("element_size", "mesh refinement did not complete"));
         }
         let excluded: std::collections::HashSet<_> = result.excluded_faces.iter().copied().collect();
         let nodes: Vec<Vec2> = cdt.vertices().map(|v| [v.position().x, v.position().y]).collect();
@@ -213,6 +222,41 @@ impl Mesh {
             })
             .collect()
     }
+}
+
+/// Rejects polygons spade cannot take as a closed constraint loop: fewer than 3 vertices,
+/// non-finite or repeated vertices, zero area, or edges that cross (spade would panic).
+pub fn check_simple_polygon(polygon: &[Vec2]) -> Result<()> {
+    use parry2d_f64::math::Vector2;
+    use parry2d_f64::utils::segments_intersection2d;
+    let n = polygon.len();
+    if n < 3 {
+        return Err(invalid("polygon", format!("needs at least 3 vertices, got {n}")));
+    }
+    if polygon.iter().any(|p| !p[0].is_finite() || !p[1].is_finite()) {
+        return Err(invalid("polygon", "non-finite vertex"));
+    }
+    let area: f64 = (0..n).map(|i| 0.5 * (polygon[i][0] * polygon[(i + 1) % n][1] - polygon[(i + 1) % n][0] * polygon[i][1])).sum();
+    let extent = polygon.iter().fold(0.0f64, |m, p| m.max(p[0].abs()).max(p[1].abs())).max(1e-300);
+    if area.abs() <= 1e-12 * extent * extent {
+        return Err(invalid("polygon", "has zero area"));
+    }
+    let v = |i: usize| Vector2::new(polygon[i % n][0], polygon[i % n][1]);
+    for i in 0..n {
+        if polygon[i] == polygon[(i + 1) % n] {
+            return Err(invalid("polygon", format!("vertex {i} repeats the next one")));
+        }
+        for j in i + 1..n {
+            let adjacent = j == i + 1 || (i == 0 && j == n - 1);
+            if adjacent {
+                continue;
+            }
+            if segments_intersection2d(v(i), v(i + 1), v(j), v(j + 1), 0.0).is_some() {
+                return Err(invalid("polygon", format!("is self-intersecting (edges {i} and {j} meet)")));
+            }
+        }
+    }
+    Ok(())
 }
 
 impl Grid {
@@ -334,12 +378,23 @@ mod tests {
     }
 
     #[test]
+    fn rejects_polygons_spade_cannot_take() {
+        assert!(Mesh::from_polygon(&[[0.0, 0.0], [1.0, 1.0], [1.0, 0.0], [0.0, 1.0]], 0.3).is_err());
+        assert!(Mesh::from_polygon(&[[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]], 0.3).is_err());
+        assert!(Mesh::from_polygon(&[[0.0, 0.0], [1.0, 0.0]], 0.3).is_err());
+        assert!(Mesh::from_polygon(&[[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]], f64::NAN).is_err());
+    }
+
+    #[test]
     fn rejects_bad_meshes() {
         let nodes = vec![[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]];
         assert!(Mesh::new(nodes.clone(), vec![[0, 2, 1]]).is_err());
         assert!(Mesh::new(nodes.clone(), vec![[0, 1, 3]]).is_err());
         assert!(Mesh::new(nodes.clone(), vec![]).is_err());
         assert!(Mesh::new(vec![[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]], vec![[0, 1, 2]]).is_err());
-        assert!(Mesh::new(nodes, vec![[0, 1, 2]]).is_ok());
+        assert!(Mesh::new(nodes.clone(), vec![[0, 1, 2]]).is_ok());
+        let mut extra = nodes;
+        extra.push([5.0, 5.0]);
+        assert!(Mesh::new(extra, vec![[0, 1, 2]]).is_err(), "a node in no triangle");
     }
 }

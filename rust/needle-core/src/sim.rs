@@ -249,7 +249,7 @@ impl Simulator {
         if !(nd.kernel_radius > 0.0) {
             return Err(invalid("needle.kernel_radius", "must be > 0"));
         }
-        let mesh = Arc::new(Mesh::from_polygon(&config.tissue, config.element_size)?);
+        let mesh = Arc::new(Mesh::from_polygon(&config.tissue, config.element_size).map_err(|e| e.under("tissue"))?);
         let n = config.tissue.len();
         let size = mesh.nodes.iter().fold(0.0f64, |m, p| m.max(p[0].abs()).max(p[1].abs())).max(1.0);
         let mut fixed_nodes = Vec::new();
@@ -514,6 +514,33 @@ impl Simulator {
         }
     }
 
+    /// Material length of the arc from `tip` (heading `theta`, curvature `kappa`) whose world
+    /// length under `u` (chord stretch times arc length, as in `needle_world_length`) is
+    /// `cut_world`, by fixed-point iteration from `guess`.
+    fn material_cut(&self, u: &[f64], tip: &MaterialPoint, theta: f64, kappa: f64, cut_world: f64, guess: f64) -> f64 {
+        if u.is_empty() || cut_world == 0.0 {
+            return guess;
+        }
+        let w_tip = self.world(u, tip);
+        let mut cut = guess;
+        for _ in 0..12 {
+            let (q, _) = arc(tip.pos, theta, kappa, cut);
+            let chord = norm(sub(q, tip.pos));
+            let q = self.material_point(q);
+            if chord == 0.0 || !q.inside() {
+                break;
+            }
+            let world_len = cut * norm(sub(self.world(u, &q), w_tip)) / chord;
+            let next = cut * cut_world / world_len;
+            let done = (next - cut).abs() <= 1e-14 * cut;
+            cut = next;
+            if done {
+                break;
+            }
+        }
+        cut
+    }
+
     /// Clamps a control to its bounds: δ ∈ [δ_min, δ_max], c ∈ [−1, 1].
     pub fn clamp_control(&self, u: [f64; 2]) -> ([f64; 2], bool) {
         let nd = &self.config.needle;
@@ -532,15 +559,19 @@ impl Simulator {
         let delta = u[0] * (1.0 + s.insertion_error);
         let kappa = u[1] * nd.max_curvature + s.curvature_error;
         let length = y.inserted_length + delta;
-        // 2. Inextensible needle: what the shaft does not already take up is cut, converted to
-        //    material length by the stretch |F̄τ| at the tip.
+        // 2. Inextensible needle: what the shaft does not already take up is cut. Its material
+        //    length is first estimated with the stretch |F̄τ| at the tip (DESIGN §4), then refined
+        //    until the new segment's own world length under U_t is exactly that: the kernel average
+        //    mixes the stretched tissue behind the tip with the compressed tissue ahead, and the
+        //    estimate alone left an error of ~5% of δ per stage that made the response less smooth
+        //    and less linear in the parameters.
         let disp = &y.displacements[..];
         let tip = *y.tip();
         let cut_world = (length - self.needle_world_length(y)).max(0.0);
         let f = self.mean_deformation_gradient(disp, &tip);
         let tau = [y.heading.cos(), y.heading.sin()];
         let stretch = norm([f[0][0] * tau[0] + f[0][1] * tau[1], f[1][0] * tau[0] + f[1][1] * tau[1]]);
-        let cut = cut_world / stretch;
+        let cut = self.material_cut(disp, &tip, y.heading, kappa, cut_world, cut_world / stretch);
         // 3. The bevel cuts a circular arc relative to the tissue.
         let (p_new, heading) = arc(tip.pos, y.heading, kappa, cut);
         let new_tip = self.material_point(p_new);

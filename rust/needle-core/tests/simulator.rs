@@ -41,7 +41,6 @@ fn needle_is_inextensible_and_straight_insertion_stays_on_axis() {
     let s = sim.config().nominal;
     let mut y = sim.initial_state();
     for _ in 0..30 {
-        let prev_world_len = sim.needle_world_length(&y);
         let (next, _) = sim.step(&y, [2.0, 0.0], &s).unwrap();
         // After the cut the needle's world length equals L up to what this step's ΔU did to it.
         let after_cut = {
@@ -49,16 +48,16 @@ fn needle_is_inextensible_and_straight_insertion_stays_on_axis() {
             z.displacements = y.displacements.clone();
             sim.needle_world_length(&z)
         };
-        // The cut's material length comes from the kernel-averaged stretch at the tip, which
-        // differs from the new segment's own stretch by a few percent of δ; the next cut takes
-        // the difference back, so it never accumulates.
+        // The cut is sized so that, before this step's ΔU, the needle's world length is L.
         let cut_error = after_cut - next.inserted_length;
         let increment = sim.needle_world_length(&next) - after_cut;
         let drift = sim.needle_world_length(&next) - next.inserted_length;
         println!("stage {:2}: after cut {cut_error:+.4} mm, step increment {increment:+.4} mm, world − L {drift:+.4} mm", next.stage);
-        assert!(cut_error.abs() < 0.1 * 2.0, "cut error {cut_error}");
-        assert!((drift - increment).abs() <= cut_error.abs() + 1e-12);
-        assert!(drift.abs() < 0.5 && (prev_world_len - y.inserted_length).abs() < 0.5, "world length off by {drift}");
+        assert!(cut_error.abs() < 1e-9, "cut error {cut_error}");
+        // So the needle's world length differs from L by this one step's deformation increment
+        // and nothing accumulates from earlier steps.
+        assert!((drift - increment).abs() < 1e-9, "drift {drift} vs increment {increment}");
+
         y = next;
     }
     // Mesh is not exactly symmetric, so the axis is kept to a small fraction of a mm.
