@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import _core
-from ._arrays import float_array
+from ._arrays import float_array, index_array, real_number
 from .scene import Scene
 
 State = _core.State
@@ -33,6 +33,10 @@ class Simulator:
         The problem; its tissue is meshed and, unless ``rigid``, the stiffness factorised once.
     rigid : bool
         Switch deformation off: the "plan ignoring deformation" baseline.
+    mesh : (nodes (n, 2), triangles (m, 3)), optional
+        Use this mesh of the tissue instead of meshing its polygon (an imported mesh, or a
+        mirror-symmetric one). It should cover the tissue polygon; the fixed nodes are those on
+        the scene's fixed edges.
 
     Examples
     --------
@@ -41,7 +45,7 @@ class Simulator:
     >>> sim.reduced(states[-1])          # (x, y, heading, L) in the tissue frame
     """
 
-    def __init__(self, scene: Scene, rigid: bool = False) -> None:
+    def __init__(self, scene: Scene, rigid: bool = False, mesh: tuple[Any, Any] | None = None) -> None:
         if not isinstance(scene, Scene):
             raise ValueError(f"scene: expected a Scene, got {type(scene).__name__}")
         self.scene = scene
@@ -63,7 +67,19 @@ class Simulator:
             target_radius=target.radius if target.is_disc else None,
             target_polygon=None if target.is_disc else np.ascontiguousarray(target.polygon),
             rigid=bool(rigid),
+            **self._mesh_arrays(mesh),
         )
+
+    @staticmethod
+    def _mesh_arrays(mesh: tuple[Any, Any] | None) -> dict[str, Any]:
+        if mesh is None:
+            return {}
+        if not isinstance(mesh, (tuple, list)) or len(mesh) != 2:
+            raise ValueError("mesh: expected (nodes, triangles)")
+        return {
+            "mesh_nodes": float_array("mesh.nodes", mesh[0], (None, 2)),
+            "mesh_triangles": index_array("mesh.triangles", mesh[1], (None, 3)),
+        }
 
     # -- the mesh and the parameters
 
@@ -104,7 +120,7 @@ class Simulator:
             for key, value in s.items():
                 if key not in PARAMETER_NAMES:
                     raise ValueError(f"s.{key}: unknown parameter (have {', '.join(PARAMETER_NAMES)})")
-                out[PARAMETER_NAMES.index(key)] = float_array(f"s.{key}", value, ())
+                out[PARAMETER_NAMES.index(key)] = real_number(f"s.{key}", value)
             return out
         return float_array("s", s, (len(PARAMETER_NAMES),))
 

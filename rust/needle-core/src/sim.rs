@@ -236,6 +236,13 @@ impl Simulator {
     /// Meshes the tissue, finds the fixed nodes and, unless `rigid`, sets up and factorises the
     /// stiffness for the nominal ν.
     pub fn new(config: SceneConfig, rigid: bool) -> Result<Self> {
+        Self::with_mesh(config, None, rigid)
+    }
+
+    /// Like [`new`](Self::new) with a given mesh of the tissue instead of meshing its polygon
+    /// (an imported mesh, or a mirror-symmetric one for symmetry checks). Fixed nodes are still
+    /// those on the fixed edges of the tissue polygon.
+    pub fn with_mesh(config: SceneConfig, mesh: Option<Mesh>, rigid: bool) -> Result<Self> {
         check_finite("tissue.polygon", &config.tissue.iter().flatten().copied().collect::<Vec<_>>())?;
         config.nominal.validate()?;
         let nd = &config.needle;
@@ -249,7 +256,10 @@ impl Simulator {
         if !(nd.kernel_radius > 0.0) {
             return Err(invalid("needle.kernel_radius", "must be > 0"));
         }
-        let mesh = Arc::new(Mesh::from_polygon(&config.tissue, config.element_size).map_err(|e| e.under("tissue"))?);
+        let mesh = Arc::new(match mesh {
+            Some(m) => m,
+            None => Mesh::from_polygon(&config.tissue, config.element_size).map_err(|e| e.under("tissue"))?,
+        });
         let n = config.tissue.len();
         let size = mesh.nodes.iter().fold(0.0f64, |m, p| m.max(p[0].abs()).max(p[1].abs())).max(1.0);
         let mut fixed_nodes = Vec::new();

@@ -34,6 +34,28 @@ fn array2<const N: usize>(field: &str, a: &[f64]) -> PyResult<[f64; N]> {
     a.try_into().map_err(|_| PyValueError::new_err(format!("{field}: expected {N} values, got {}", a.len())))
 }
 
+enum MeshInput {
+    Py(PyErr),
+    Core(CoreError),
+}
+
+/// A validated core mesh from node (n, 2) and triangle (m, 3) arrays.
+fn mesh_from_arrays(nodes: &PyReadonlyArray2<'_, f64>, triangles: &PyReadonlyArray2<'_, i64>) -> Result<Mesh, MeshInput> {
+    let nodes = points("nodes", nodes).map_err(MeshInput::Py)?;
+    let n = nodes.len() as i64;
+    if triangles.shape()[1] != 3 {
+        return Err(MeshInput::Py(PyValueError::new_err(format!("triangles: expected shape (m, 3), got {:?}", triangles.shape()))));
+    }
+    let mut tris = Vec::with_capacity(triangles.shape()[0]);
+    for r in triangles.as_array().rows() {
+        if r.iter().any(|&v| v < 0 || v >= n) {
+            return Err(MeshInput::Py(PyValueError::new_err("triangles: node index out of range")));
+        }
+        tris.push([r[0] as usize, r[1] as usize, r[2] as usize]);
+    }
+    Mesh::new(nodes, tris).map_err(MeshInput::Core)
+}
+
 /// Meshes a simple polygon: returns (nodes (n, 2), triangles (m, 3)).
 #[pyfunction]
 fn mesh_polygon<'py>(py: Python<'py>, polygon: PyReadonlyArray2<'py, f64>, element_size: f64) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<i64>>)> {
@@ -57,18 +79,7 @@ fn solve_static<'py>(
     nodal_forces: PyReadonlyArray2<'py, f64>,
     fixed_values: Option<PyReadonlyArray2<'py, f64>>,
 ) -> PyResult<Bound<'py, PyArray2<f64>>> {
-    let nodes = points("nodes", &nodes)?;
-    let n = nodes.len() as i64;
-    if triangles.shape()[1] != 3 {
-        return Err(PyValueError::new_err(format!("triangles: expected shape (m, 3), got {:?}", triangles.shape())));
-    }
-    let mut tris = Vec::with_capacity(triangles.shape()[0]);
-    for r in triangles.as_array().rows() {
-        if r.iter().any(|&v| v < 0 || v >= n) {
-            return Err(PyValueError::new_err("triangles: node index out of range"));
-        }
-        tris.push([r[0] as usize, r[1] as usize, r[2] as usize]);
-    }
+    let n = nodes.shape()[0] as i64;
     let fixed: Vec<usize> = fixed_nodes
         .as_array()
         .iter()
@@ -76,11 +87,12 @@ fn solve_static<'py>(
         .collect::<PyResult<_>>()?;
     let forces: Vec<f64> = points("nodal_forces", &nodal_forces)?.into_iter().flatten().collect();
     let prescribed: Option<Vec<f64>> = fixed_values.map(|a| points("fixed_values", &a).map(|p| p.into_iter().flatten().collect())).transpose()?;
+    let mesh = Arc::new(mesh_from_arrays(&nodes, &triangles).map_err(|e| match e {
+        MeshInput::Py(e) => e,
+        MeshInput::Core(e) => to_py(e),
+    })?);
     let u = py
-        .detach(|| {
-            let mesh = Arc::new(Mesh::new(nodes, tris)?);
-            Elasticity::new(mesh, &fixed)?.solve_with_prescribed(youngs_modulus, poisson_ratio, &forces, prescribed.as_deref())
-        })
+        .detach(|| Elasticity::new(mesh, &fixed)?.solve_with_prescribed(youngs_modulus, poisson_ratio, &forces, prescribed.as_deref()))
         .map_err(to_py)?;
     Ok(Array2::from_shape_fn((u.len() / 2, 2), |(i, j)| u[2 * i + j]).into_pyarray(py))
 }
@@ -147,6 +159,10 @@ impl State {
     /// Shaft points P_0 … P_k in material coordinates, (k+1, 2).
     fn shaft_material<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
         points_to_py(py, &self.inner.shaft.iter().map(|p| p.pos).collect::<Vec<_>>())
+    }
+    /// Material arc length of each cut (P_{i-1}, P_i), (k,), mm.
+    fn cut_lengths<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        PyArray1::from_slice(py, &self.inner.cuts)
     }
     /// Shaft points in the world, φ(P_0) … φ(P_k), (k+1, 2).
     fn shaft_world<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
@@ -259,7 +275,7 @@ impl Simulator {
 #[pymethods]
 impl Simulator {
     #[new]
-    #[pyo3(signature = (tissue, element_size, fixed_edges, entry, heading, max_curvature, insertion_min, insertion_max, kernel_radius, nominal, obstacles, target_center, target_radius=None, target_polygon=None, rigid=false))]
+    #[pyo3(signature = (tissue, element_size, fixed_edges, entry, heading, max_curvature, insertion_min, insertion_max, kernel_radius, nominal, obstacles, target_center, target_radius=None, target_polygon=None, rigid=false, mesh_nodes=None, mesh_triangles=None))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -278,7 +294,17 @@ impl Simulator {
         target_radius: Option<f64>,
         target_polygon: Option<PyReadonlyArray2<'_, f64>>,
         rigid: bool,
+        mesh_nodes: Option<PyReadonlyArray2<'_, f64>>,
+        mesh_triangles: Option<PyReadonlyArray2<'_, i64>>,
     ) -> PyResult<Self> {
+        let mesh = match (mesh_nodes, mesh_triangles) {
+            (Some(n), Some(t)) => Some(mesh_from_arrays(&n, &t).map_err(|e| match e {
+                MeshInput::Py(e) => e,
+                MeshInput::Core(e) => to_py(e.under("mesh")),
+            })?),
+            (None, None) => None,
+            _ => return Err(PyValueError::new_err("mesh: give both nodes and triangles")),
+        };
         let obstacles = obstacles
             .iter()
             .enumerate()
@@ -298,7 +324,7 @@ impl Simulator {
             obstacles,
             target,
         };
-        let inner = py.detach(|| needle_core::Simulator::new(config, rigid)).map_err(to_py)?;
+        let inner = py.detach(|| needle_core::Simulator::with_mesh(config, mesh, rigid)).map_err(to_py)?;
         Ok(Self { inner: Arc::new(inner) })
     }
 

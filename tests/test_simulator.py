@@ -1,0 +1,307 @@
+"""The coupled simulator (DESIGN §4) against analytic kinematics, its own invariants, mesh
+refinement and finite differences; bad input gives ValueError."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+
+from needle_py import Scene, Simulator
+from needle_py.fem import mesh_polygon
+from needle_py.simulator import PARAMETER_NAMES
+
+# A curved insertion of the default scene that passes below the vessel and reaches the target
+# (found by the kinematic search of tests/test_scene.py).
+CURVED = np.c_[np.full(34, 2.0), np.r_[[-1.0] * 8, [0.0] * 4, [1.0] * 22]]
+STRAIGHT = np.tile([2.0, 0.0], (34, 1))
+
+
+@pytest.fixture(scope="module")
+def scene() -> Scene:
+    return Scene.default()
+
+
+@pytest.fixture(scope="module")
+def sim(scene: Scene) -> Simulator:
+    return Simulator(scene)
+
+
+@pytest.fixture(scope="module")
+def rigid(scene: Scene) -> Simulator:
+    return Simulator(scene, rigid=True)
+
+
+def final_tip(sim: Simulator, controls: np.ndarray, s: np.ndarray | None = None) -> np.ndarray:
+    return sim.reduced(sim.rollout(sim.initial_state(), controls, s)[-1])
+
+
+def test_rigid_tip_follows_the_analytic_arc(rigid: Simulator, scene: Scene) -> None:
+    """In rigid tissue the tip moves on circles of radius 1/(c κ_max): checked in closed form."""
+    kappa_max = scene.needle.max_curvature
+    p, theta = np.array(scene.needle.entry, float), scene.needle.heading
+    for y, (delta, c) in zip(rigid.rollout(rigid.initial_state(), CURVED)[1:], CURVED):
+        k = c * kappa_max
+        if k == 0:
+            p = p + delta * np.array([np.cos(theta), np.sin(theta)])
+        else:
+            # Rotate p by the turned angle k δ about the centre of curvature, 1/k to the left.
+            centre = p + np.array([-np.sin(theta), np.cos(theta)]) / k
+            ang = k * delta
+            rot = np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]])
+            p = centre + rot @ (p - centre)
+        theta += k * delta
+        np.testing.assert_allclose(y.tip_material, p, atol=1e-9)
+        assert y.heading == pytest.approx(theta, abs=1e-12)
+        np.testing.assert_allclose(y.tip_pose, [*p, theta], atol=1e-9)  # world = material
+        assert np.all(y.displacements == 0)
+
+
+def test_restored_state_steps_bit_identically(sim: Simulator) -> None:
+    """A pickled and restored state continues exactly as the original."""
+    states = sim.rollout(sim.initial_state(), CURVED[:12])
+    restored = pickle.loads(pickle.dumps(states[-1]))
+    assert restored == states[-1]
+    np.testing.assert_array_equal(restored.displacements, states[-1].displacements)
+    np.testing.assert_array_equal(restored.tip_pose, states[-1].tip_pose)
+    a = sim.rollout(restored, CURVED[12:])
+    b = sim.rollout(states[-1], CURVED[12:])
+    np.testing.assert_array_equal(a[-1].displacements, b[-1].displacements)
+    np.testing.assert_array_equal(sim.reduced(a[-1]), sim.reduced(b[-1]))
+    # And a rollout equals the same steps taken one at a time.
+    y = sim.initial_state()
+    for u in CURVED[:12]:
+        y = sim.step(y, u)
+    assert y == states[-1]
+
+
+def test_needle_is_inextensible(sim: Simulator) -> None:
+    """After each step the shaft's world length is L up to that step's own deformation increment:
+    measured from the world points, independently of the simulator's own length routine."""
+    states = sim.rollout(sim.initial_state(), CURVED)
+    worst = 0.0
+    for prev, y in zip(states[:-1], states[1:]):
+        before = _world_length(sim, y, under=prev)  # the new shaft before this step's ΔU
+        after = _world_length(sim, y, under=y)
+        assert after == pytest.approx(sim.needle_world_length(y), abs=1e-9)
+        assert before == pytest.approx(y.inserted_length, abs=1e-9)
+        assert abs(after - y.inserted_length) <= abs(after - before) + 1e-9
+        worst = max(worst, abs(after - y.inserted_length))
+    print(f"largest |world length - L| over the insertion: {worst:.3f} mm (one step's increment)")
+
+
+def _world_length(sim: Simulator, y, under) -> float:
+    """Σ cut arc length × chord stretch of y's shaft, with the displacements of state ``under``."""
+    shaft = y.shaft_material()
+    world = sim.world_points(under, shaft)
+    chord_m = np.hypot(*np.diff(shaft, axis=0).T)
+    chord_w = np.hypot(*np.diff(world, axis=0).T)
+    return float(np.sum(y.cut_lengths() * chord_w / chord_m))
+
+
+def mirrored_mesh(half: np.ndarray, axis_y: float, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """A mesh of ``half`` (a polygon above y = axis_y) and its mirror image, sharing the axis nodes."""
+    nodes, tris = mesh_polygon(half, h)
+    on_axis = np.abs(nodes[:, 1] - axis_y) < 1e-9
+    off = np.flatnonzero(~on_axis)
+    image = np.arange(len(nodes))
+    image[off] = len(nodes) + np.arange(len(off))
+    all_nodes = np.vstack([nodes, nodes[off] * [1, -1] + [0, 2 * axis_y]])
+    return all_nodes, np.vstack([tris, image[tris][:, [0, 2, 1]]])
+
+
+def test_straight_insertion_of_a_symmetric_scene_deforms_symmetrically(scene: Scene) -> None:
+    """Tissue, mesh and insertion mirror-symmetric about y = 40, no obstacles: the displacement
+    field is mirror-symmetric and the tip stays on the axis, to round-off."""
+    nodes, tris = mirrored_mesh(np.array([[0, 40], [100, 40], [100, 80], [0, 80.0]]), 40.0, 2.0)
+    symmetric = scene.with_changes(obstacles=(), target={"center": [80.0, 40.0], "radius": 2.0})
+    sim = Simulator(symmetric, mesh=(nodes, tris))
+    y = sim.rollout(sim.initial_state(), STRAIGHT)[-1]
+    u = y.displacements
+    mirror_of = {tuple(np.round(p, 9)): i for i, p in enumerate(nodes)}  # pair nodes with images
+    image = np.array([mirror_of[tuple(np.round([p[0], 80.0 - p[1]], 9))] for p in nodes])
+    scale = np.abs(u).max()
+    asym = max(np.abs(u[image, 0] - u[:, 0]).max(), np.abs(u[image, 1] + u[:, 1]).max()) / scale
+    print(f"mirror asymmetry {asym:.1e} of max |U| = {scale:.2f} mm; tip at y = {y.tip_pose[1]:.2e} + 40")
+    assert asym < 1e-9
+    assert abs(y.tip_pose[1] - 40.0) < 1e-9 and abs(y.tip_pose[2]) < 1e-9
+
+
+def test_on_an_unstructured_mesh_the_asymmetry_is_the_meshes(scene: Scene) -> None:
+    """The mesher's own (unsymmetric) mesh breaks the symmetry only by a mesh-sized amount, which
+    shrinks under refinement: the tissue is a cantilever fixed at its far edge, so tiny lateral
+    load components move it sideways almost rigidly."""
+    symmetric = scene.with_changes(obstacles=(), target={"center": [80.0, 40.0], "radius": 2.0})
+    probes = np.array([[x, 40.0 + d] for x in (20.0, 40.0, 60.0, 75.0) for d in (3.0, 8.0, 15.0)])
+    mirror = probes * [1, -1] + [0, 80]
+    asym = []
+    for h in (2.0, 1.0):
+        sim = Simulator(symmetric.with_changes(tissue={"element_size": h}))
+        y = sim.rollout(sim.initial_state(), STRAIGHT)[-1]
+        up, down = sim.world_points(y, probes) - probes, sim.world_points(y, mirror) - mirror
+        asym.append(np.abs(up - down * [1, -1]).max() / np.abs(up).max())
+    print(f"mirror asymmetry at h = 2, 1 mm: {asym[0]:.1%}, {asym[1]:.1%}")
+    assert asym[1] < asym[0] and asym[1] < 0.05
+
+
+def test_deformation_moves_the_target_more_than_2mm(sim: Simulator) -> None:
+    """At nominal parameters a straight insertion as deep as the target drags it > 2 mm."""
+    moved = sim.target_displacement(sim.rollout(sim.initial_state(), STRAIGHT)[-1])
+    print(f"target moved {moved:.2f} mm on a straight {STRAIGHT[:, 0].sum():.0f} mm insertion")
+    assert moved > 2.0
+
+
+def test_mesh_converges_and_default_mesh_size_is_in_range(scene: Scene, sim: Simulator) -> None:
+    """Halving the element size changes the target displacement by < 5%; the default mesh has
+    1,500–5,000 nodes (and the scene's estimate of it is close)."""
+    n = len(sim.nodes)
+    assert 1_500 <= n <= 5_000
+    assert abs(scene.tissue.estimated_node_count - n) < 0.15 * n
+    fine = Simulator(scene.with_changes(tissue={"element_size": scene.tissue.element_size / 2}))
+    coarse_y = sim.rollout(sim.initial_state(), STRAIGHT)[-1]
+    fine_y = fine.rollout(fine.initial_state(), STRAIGHT)[-1]
+    c = np.array([scene.target.centroid])
+    d_coarse = sim.world_points(coarse_y, c)[0] - c[0]
+    d_fine = fine.world_points(fine_y, c)[0] - c[0]
+    change = np.hypot(*(d_fine - d_coarse)) / np.hypot(*d_fine)
+    tip_change = np.hypot(*(fine_y.tip_pose[:2] - coarse_y.tip_pose[:2]))
+    print(f"{n} -> {len(fine.nodes)} nodes: target displacement changes {change:.1%}, world tip {tip_change:.3f} mm")
+    assert change < 0.05
+
+
+@pytest.mark.parametrize("name", ["youngs_modulus", "poisson_ratio", "friction", "cutting_force"])
+def test_final_state_is_smooth_in_the_parameters(sim: Simulator, name: str) -> None:
+    """Central differences of the final tip w.r.t. each persistent parameter agree across three
+    step sizes a decade apart (relative steps 1e-2, 1e-3, 1e-4)."""
+    i = PARAMETER_NAMES.index(name)
+    nominal = sim.nominal_parameters
+    derivs = []
+    for eps in (1e-2, 1e-3, 1e-4):
+        h = eps * (nominal[i] if name != "poisson_ratio" else 0.05)
+        up, down = nominal.copy(), nominal.copy()
+        up[i] += h
+        down[i] -= h
+        derivs.append((final_tip(sim, CURVED, up)[:3] - final_tip(sim, CURVED, down)[:3]) / (2 * h))
+    derivs = np.array(derivs)
+    print(name, derivs)
+    scale = np.abs(derivs[-1]).max()
+    assert np.abs(derivs[0] - derivs[2]).max() < 1e-2 * scale
+    assert np.abs(derivs[1] - derivs[2]).max() < 1e-3 * scale
+
+
+def test_response_to_one_sigma_is_close_to_linear(sim: Simulator, scene: Scene) -> None:
+    """On the curved insertion, the final tip's response to ±1σ of each uncertain parameter is
+    within 20% of the central-difference prediction (log space for E, μ_f, F_c, DESIGN §4)."""
+    u = scene.uncertainty
+    spreads = {
+        "youngs_modulus": (u.log_sigma_youngs_modulus, True),
+        "friction": (u.log_sigma_friction, True),
+        "cutting_force": (u.log_sigma_cutting_force, True),
+        "insertion_error": (u.sigma_insertion, False),
+        "curvature_error": (u.sigma_curvature, False),
+    }
+    nominal = sim.nominal_parameters
+    x0 = final_tip(sim, CURVED)[:2]
+
+    def tip(i: int, z: float, log: bool) -> np.ndarray:
+        s = nominal.copy()
+        s[i] = s[i] * np.exp(z) if log else s[i] + z
+        return final_tip(sim, CURVED, s)[:2]
+
+    worst = 0.0
+    for name, (sigma, log) in spreads.items():
+        i = PARAMETER_NAMES.index(name)
+        h = 1e-3 * sigma
+        jac = (tip(i, h, log) - tip(i, -h, log)) / (2 * h)
+        for z in (sigma, -sigma):
+            response, predicted = tip(i, z, log) - x0, jac * z
+            ratio = np.hypot(*(response - predicted)) / np.hypot(*predicted)
+            print(f"{name:16s} {z:+.3f}: response {np.hypot(*response):.3f} mm, "
+                  f"off the linear prediction by {ratio:.1%}")
+            worst = max(worst, ratio)
+    assert worst < 0.20
+
+
+def test_clamping_is_reported(sim: Simulator, scene: Scene) -> None:
+    y = sim.step(sim.initial_state(), [10.0, 3.0])
+    assert y.clamped and y.control == (scene.needle.insertion_max, 1.0)
+    y = sim.step(sim.initial_state(), [2.0, 0.5])
+    assert not y.clamped and y.control == (2.0, 0.5)
+    assert y.inserted_length == pytest.approx(2.0)
+
+
+def test_flags_are_sticky_and_do_not_stop_the_simulation(sim: Simulator, scene: Scene) -> None:
+    """The straight insertion cuts through the vessel, then reaches the target and goes on."""
+    states = sim.rollout(sim.initial_state(), np.tile([2.0, 0.0], (60, 1)))
+    hit = next(i for i, y in enumerate(states) if y.collided)
+    assert all(y.collided for y in states[hit:])
+    assert scene.obstacles[states[-1].collision_obstacle].name == "vessel"
+    assert states[-1].collision_stage == hit - 1
+    assert states[-1].reached  # it passed through the target after the collision
+    assert states[-1].exited  # 120 mm leaves the 100 mm slice
+    assert states[-1].stage == 60
+
+
+def test_parameters_by_name_and_nominal(sim: Simulator) -> None:
+    base = sim.rollout(sim.initial_state(), CURVED[:8])[-1]
+    same = sim.rollout(sim.initial_state(), CURVED[:8], s={"friction": sim.nominal_parameters[2]})[-1]
+    assert base == same
+    stiffer = sim.rollout(sim.initial_state(), CURVED[:8], s={"youngs_modulus": 0.08})[-1]
+    # K is linear in E: doubling E halves the displacements of the first step exactly.
+    one = sim.step(sim.initial_state(), CURVED[0])
+    one_stiff = sim.step(sim.initial_state(), CURVED[0], {"youngs_modulus": 0.08})
+    np.testing.assert_allclose(one_stiff.displacements, one.displacements / 2, rtol=1e-12, atol=1e-15)
+    assert stiffer != base
+
+
+def test_state_size_is_about_16_bytes_per_node(sim: Simulator) -> None:
+    y = sim.rollout(sim.initial_state(), CURVED)[-1]
+    n, k = len(sim.nodes), len(y.shaft_material())
+    print(f"state: {y.nbytes} bytes for {n} nodes and {k} shaft points")
+    assert y.nbytes <= 20 * n + 80 * k + 256
+
+
+BAD_STEPS = {
+    "u shape": (lambda sim, y: sim.step(y, [1.0, 2.0, 3.0]), "u: expected shape"),
+    "u NaN": (lambda sim, y: sim.step(y, [np.nan, 0.0]), "u: contains NaN"),
+    "u strings": (lambda sim, y: sim.step(y, ["a", "b"]), "u: expected real numbers"),
+    "s length": (lambda sim, y: sim.step(y, [2.0, 0.0], [1.0, 2.0]), "s: expected shape"),
+    "s unknown": (lambda sim, y: sim.step(y, [2.0, 0.0], {"stiffness": 1.0}), "s.stiffness: unknown"),
+    "s nu": (lambda sim, y: sim.step(y, [2.0, 0.0], {"poisson_ratio": 0.5}), "s.poisson_ratio"),
+    "s E": (lambda sim, y: sim.step(y, [2.0, 0.0], {"youngs_modulus": -1.0}), "s.youngs_modulus"),
+    "s NaN": (lambda sim, y: sim.step(y, [2.0, 0.0], {"friction": np.nan}), "s.friction"),
+    "controls shape": (lambda sim, y: sim.rollout(y, np.zeros((3, 3))), "controls: expected shape"),
+    "controls NaN": (lambda sim, y: sim.rollout(y, [[2.0, 0.0], [np.nan, 0.0]]), "controls: contains NaN"),
+    "per-stage s rows": (lambda sim, y: sim.rollout(y, np.zeros((3, 2)) + 2, np.ones((2, 6))), "s: expected shape"),
+    "not a state": (lambda sim, y: sim.step("state", [2.0, 0.0]), "state: expected"),
+    "sensor": (lambda sim, y: sim.observe(y, "radar"), "sensor"),
+}
+
+
+@pytest.mark.parametrize("case", BAD_STEPS, ids=BAD_STEPS.keys())
+def test_bad_input_is_a_value_error_naming_the_field(sim: Simulator, case: str) -> None:
+    call, match = BAD_STEPS[case]
+    with pytest.raises(ValueError, match=match):
+        call(sim, sim.initial_state())
+
+
+def test_a_state_from_another_simulator_is_rejected(sim: Simulator, rigid: Simulator) -> None:
+    for call in (lambda: sim.step(rigid.initial_state(), [2.0, 0.0]), lambda: sim.reduced(rigid.initial_state())):
+        with pytest.raises(ValueError, match="different simulator"):
+            call()
+
+
+def test_a_scene_that_is_not_a_scene_is_rejected() -> None:
+    with pytest.raises(ValueError, match="scene"):
+        Simulator({"tissue": {}})  # type: ignore[arg-type]
+
+
+def test_observations(sim: Simulator, scene: Scene) -> None:
+    y = sim.rollout(sim.initial_state(), CURVED)[-1]
+    np.testing.assert_array_equal(sim.observe(y), y.tip_material)
+    world = sim.observe(y, "world")
+    np.testing.assert_allclose(world[:2], y.tip_pose[:2])
+    np.testing.assert_allclose(world[2:], sim.world_points(y, [scene.target.centroid])[0])
+    x = sim.reduced(y)
+    np.testing.assert_array_equal(x, [*y.tip_material, y.heading, y.inserted_length])
