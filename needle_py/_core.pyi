@@ -1,0 +1,109 @@
+"""Type stubs of the compiled core (rust/needle-py). Shapes in the docstrings."""
+
+import numpy as np
+from numpy.typing import NDArray
+
+PARAMETER_NAMES: list[str]
+
+def mesh_polygon(polygon: NDArray[np.float64], element_size: float) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """(p, 2) polygon -> nodes (n, 2), CCW triangles (m, 3)."""
+
+def solve_static(
+    nodes: NDArray[np.float64],
+    triangles: NDArray[np.int64],
+    youngs_modulus: float,
+    poisson_ratio: float,
+    fixed_nodes: NDArray[np.int64],
+    nodal_forces: NDArray[np.float64],
+    fixed_values: NDArray[np.float64] | None = None,
+) -> NDArray[np.float64]:
+    """Plane-strain P1 displacements (n, 2)."""
+
+class State:
+    """Full simulator state y (DESIGN §4); immutable, picklable."""
+
+    @property
+    def stage(self) -> int: ...
+    @property
+    def inserted_length(self) -> float: ...
+    @property
+    def heading(self) -> float: ...
+    @property
+    def tip_pose(self) -> NDArray[np.float64]:
+        """(3,): world tip position and heading."""
+    @property
+    def tip_material(self) -> NDArray[np.float64]:
+        """(2,): tip in the tissue frame."""
+    @property
+    def displacements(self) -> NDArray[np.float64]:
+        """(n_nodes, 2)."""
+    def shaft_material(self) -> NDArray[np.float64]:
+        """(k+1, 2)."""
+    def shaft_world(self) -> NDArray[np.float64]:
+        """(k+1, 2)."""
+    def cut_lengths(self) -> NDArray[np.float64]:
+        """(k,): material arc length of each cut."""
+    @property
+    def collided(self) -> bool: ...
+    @property
+    def collision_obstacle(self) -> int | None: ...
+    @property
+    def collision_stage(self) -> int | None: ...
+    @property
+    def exited(self) -> bool: ...
+    @property
+    def reached(self) -> bool: ...
+    @property
+    def control(self) -> tuple[float, float] | None: ...
+    @property
+    def clamped(self) -> bool: ...
+    @property
+    def nbytes(self) -> int: ...
+    @property
+    def simulator_id(self) -> int: ...
+    @staticmethod
+    def _from_bytes(data: bytes) -> State: ...
+
+class Simulator:
+    def __init__(
+        self,
+        tissue: NDArray[np.float64],
+        element_size: float,
+        fixed_edges: list[int],
+        entry: list[float],
+        heading: float,
+        max_curvature: float,
+        insertion_min: float,
+        insertion_max: float,
+        kernel_radius: float,
+        nominal: list[float],
+        obstacles: list[NDArray[np.float64]],
+        target_center: list[float],
+        target_radius: float | None = None,
+        target_polygon: NDArray[np.float64] | None = None,
+        rigid: bool = False,
+        mesh_nodes: NDArray[np.float64] | None = None,
+        mesh_triangles: NDArray[np.int64] | None = None,
+    ) -> None: ...
+    @property
+    def nodes(self) -> NDArray[np.float64]: ...
+    @property
+    def triangles(self) -> NDArray[np.int64]: ...
+    @property
+    def fixed_nodes(self) -> NDArray[np.int64]: ...
+    @property
+    def rigid(self) -> bool: ...
+    @property
+    def id(self) -> int: ...
+    @property
+    def parameter_names(self) -> list[str]: ...
+    @property
+    def nominal(self) -> NDArray[np.float64]: ...
+    def initial_state(self) -> State: ...
+    def step(self, state: State, u: NDArray[np.float64], s: NDArray[np.float64] | None = None) -> State: ...
+    def rollout(self, state: State, controls: NDArray[np.float64], s: NDArray[np.float64] | None = None) -> list[State]: ...
+    def reduced(self, state: State) -> NDArray[np.float64]: ...
+    def observe(self, state: State, world: bool) -> NDArray[np.float64]: ...
+    def deformed_nodes(self, state: State) -> NDArray[np.float64]: ...
+    def world_points(self, state: State, points_: NDArray[np.float64]) -> NDArray[np.float64]: ...
+    def needle_world_length(self, state: State) -> float: ...
