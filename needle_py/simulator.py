@@ -163,6 +163,18 @@ class Simulator:
             per_stage = float_array("s", s, (controls.shape[0], len(PARAMETER_NAMES)))
         return [state, *self._core.rollout(state, controls, per_stage)]
 
+    def static_displacements(self, forces: Any, s: Any = None) -> NDArray[np.float64]:
+        """Displacements (n, 2) of the tissue at rest under nodal forces (n, 2), N/mm, with the
+        simulator's cached factorisation (fixed nodes as in the scene)."""
+        n = len(self.nodes)
+        return self._core.static_displacements(float_array("forces", forces, (n, 2)), self.parameters(s))
+
+    def expand(self, state: State, controls: Any, s: Any = None) -> list[State]:
+        """One step from ``state`` for each of k candidate controls (k, 2): one Rust call, the
+        candidates stepped in parallel (results independent of the thread count)."""
+        self._check_state(state)
+        return self._core.expand(state, float_array("controls", controls, (None, 2)), self.parameters(s))
+
     # -- what the rest of the pipeline reads
 
     def reduced(self, state: State) -> NDArray[np.float64]:

@@ -645,6 +645,23 @@ impl Simulator {
         Ok((states, infos))
     }
 
+    /// Static displacements (2n) of the tissue under nodal forces (2n, N/mm) with the cached
+    /// factorisation: one pre-factored sparse solve, the floor a step is measured against.
+    pub fn static_displacements(&self, forces: &[f64], s: &Parameters) -> Result<Vec<f64>> {
+        match &self.elasticity {
+            Some(el) => el.solve(s.youngs_modulus, s.poisson_ratio, forces),
+            None => Err(invalid("simulator", "rigid mode has no elasticity")),
+        }
+    }
+
+    /// Batched expansion for planners: one step from `y` for each candidate control, in
+    /// parallel (rayon). Each candidate is computed exactly as `step` would, so the result does
+    /// not depend on the thread count.
+    pub fn expand(&self, y: &State, controls: &[[f64; 2]], s: &Parameters) -> Result<Vec<(State, StepInfo)>> {
+        use rayon::prelude::*;
+        controls.par_iter().map(|&u| self.step(y, u, s)).collect()
+    }
+
     /// Reduced state x = (P_tip, Θ, L) in the tissue frame (DESIGN §4).
     pub fn reduced(&self, y: &State) -> [f64; 4] {
         let p = y.tip().pos;

@@ -417,6 +417,26 @@ impl Simulator {
         Ok(out)
     }
 
+    /// Static displacements (n, 2) under nodal forces (n, 2) with the cached factorisation.
+    #[pyo3(signature = (forces, s=None))]
+    fn static_displacements<'py>(&self, py: Python<'py>, forces: PyReadonlyArray2<'py, f64>, s: Option<PyReadonlyArray1<'py, f64>>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let s = self.params(s)?;
+        let f: Vec<f64> = points("forces", &forces)?.into_iter().flatten().collect();
+        let sim = &self.inner;
+        let u = py.detach(|| sim.static_displacements(&f, &s)).map_err(to_py)?;
+        Ok(Array2::from_shape_fn((u.len() / 2, 2), |(i, j)| u[2 * i + j]).into_pyarray(py))
+    }
+
+    /// One step from `state` for each of k candidate controls (k, 2), in parallel; k states.
+    #[pyo3(signature = (state, controls, s=None))]
+    fn expand(&self, py: Python<'_>, state: &State, controls: PyReadonlyArray2<'_, f64>, s: Option<PyReadonlyArray1<'_, f64>>) -> PyResult<Vec<State>> {
+        let s = self.params(s)?;
+        let controls = points("controls", &controls)?;
+        let sim = &self.inner;
+        let children = py.detach(|| sim.expand(&state.inner, &controls, &s)).map_err(to_py)?;
+        Ok(children.into_iter().map(|(y, info)| State::new(sim, y, Some(info))).collect())
+    }
+
     /// Reduced tissue-frame state x = (P_tip, Θ, L), (4,).
     fn reduced<'py>(&self, py: Python<'py>, state: &State) -> PyResult<Bound<'py, PyArray1<f64>>> {
         self.inner.check_state(&state.inner).map_err(to_py)?;
