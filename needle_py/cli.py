@@ -81,6 +81,28 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_plan(args: argparse.Namespace) -> int:
+    from .planning import plan_candidates, save_plans
+
+    scene = _load_scene(args.scene)
+    out = Path(args.output)
+    if out.suffix != ".npz":
+        raise UserError(f"output: plans files end in .npz, got {out.name}")
+    if not out.parent.is_dir():
+        raise UserError(f"output directory does not exist: {out.parent}")
+    result = plan_candidates(scene, args.n_plans, args.budget, args.seed, rigid=args.rigid, progress=True)
+    print(f"{result.message} in {result.time_used:.1f} s ({result.iterations} expansions, {result.tree_size} nodes "
+          f"in {result.trees} trees{'; rigid tissue' if args.rigid else ''})")
+    if result.time_to_first is not None:
+        print(f"first plan after {result.time_to_first:.2f} s")
+    for i, p in enumerate(result.plans):
+        print(f"  plan {i}: {p.n_stages} stages, {p.length:.1f} mm, ends at ({p.path[-1, 0]:.2f}, {p.path[-1, 1]:.2f})")
+    if result.plans:
+        save_plans(out, result.plans, scene)
+        print(f"plans: {out}")
+    return 0 if result.plans else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="needle-plan", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -90,6 +112,14 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--rigid", action="store_true", help="switch tissue deformation off")
     sim.add_argument("--out", default="out/simulate", help="output directory (default: out/simulate)")
     sim.set_defaults(func=cmd_simulate)
+    plan = sub.add_parser("plan", help="plan candidate insertions with the RRT through the deforming tissue")
+    plan.add_argument("scene", nargs="?", help="scene TOML file or built-in scene name (default: the default scene)")
+    plan.add_argument("-o", "--output", default="plans.npz", help="plans file to write (.npz; default plans.npz)")
+    plan.add_argument("--n-plans", type=int, default=20, help="distinct plans wanted (default 20)")
+    plan.add_argument("--budget", type=float, default=60.0, help="time budget, s (default 60)")
+    plan.add_argument("--seed", type=int, default=0, help="sampler seed (default 0)")
+    plan.add_argument("--rigid", action="store_true", help="plan ignoring deformation (the baseline)")
+    plan.set_defaults(func=cmd_plan)
     return parser
 
 

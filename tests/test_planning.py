@@ -1,0 +1,136 @@
+"""The RRT planner (DESIGN §9): plans replay exactly, seeds reproduce, walled targets end in
+"no plan", rigid plans fail in deforming tissue in a stated fraction, plans files round-trip."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from needle_py import Scene, Simulator
+from needle_py.cli import main
+from needle_py.planning import load_plans, path_distance, plan_candidates, replay, save_plans, succeeded
+from needle_py.scene import Obstacle
+
+
+@pytest.fixture(scope="module")
+def scene() -> Scene:
+    return Scene.default()
+
+
+@pytest.fixture(scope="module")
+def sim(scene: Scene) -> Simulator:
+    return Simulator(scene)
+
+
+@pytest.fixture(scope="module")
+def result(scene: Scene, sim: Simulator):
+    return plan_candidates(scene, 3, 120.0, seed=0, simulator=sim)
+
+
+def test_plans_replay_bit_identically_and_reach_the_target(scene: Scene, result) -> None:
+    """Each plan, replayed in a fresh simulator, gives exactly its stored states and succeeds."""
+    assert result.status == "found" and len(result.plans) == 3
+    fresh = Simulator(scene)
+    for plan in result.plans:
+        states = replay(plan, fresh)
+        assert len(states) == plan.n_stages + 1 == len(plan.states)
+        assert all(a == b for a, b in zip(states, plan.states))
+        np.testing.assert_array_equal(np.array([fresh.reduced(s) for s in states]), plan.reduced)
+        assert succeeded(states[-1])
+        assert not any(s.collided or s.exited for s in states)
+    print(f"{len(result.plans)} plans in {result.time_used:.1f} s, first after {result.time_to_first:.2f} s, "
+          f"{result.tree_size} nodes in {result.trees} trees")
+
+
+def test_plans_are_distinct(result) -> None:
+    paths = [p.path for p in result.plans]
+    distances = [path_distance(a, b) for i, a in enumerate(paths) for b in paths[i + 1 :]]
+    print("pairwise path distances (mm):", np.round(distances, 2))
+    assert min(distances) >= 1.0
+
+
+def test_path_distance_is_a_metric_on_simple_cases() -> None:
+    line = np.c_[np.linspace(0, 10, 6), np.zeros(6)]
+    assert path_distance(line, line) == 0.0
+    assert path_distance(line, line + [0, 3]) == pytest.approx(3.0)
+    # Splitting the stages differently does not make paths different.
+    assert path_distance(line, np.c_[np.linspace(0, 10, 11), np.zeros(11)]) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_same_seed_same_plans(scene: Scene, sim: Simulator) -> None:
+    runs = [plan_candidates(scene, 2, 120.0, seed=7, simulator=sim) for _ in range(2)]
+    assert all(r.status == "found" for r in runs)
+    for a, b in zip(runs[0].plans, runs[1].plans):
+        np.testing.assert_array_equal(a.controls, b.controls)
+        np.testing.assert_array_equal(a.reduced, b.reduced)
+    other = plan_candidates(scene, 2, 120.0, seed=8, simulator=sim)
+    assert not np.array_equal(other.plans[0].controls, runs[0].plans[0].controls)
+
+
+def test_walled_target_ends_with_no_plan_as_a_result() -> None:
+    walled = Scene.builtin("walled")
+    result = plan_candidates(walled, 2, 3.0, seed=0, rigid=True)
+    assert result.status == "no_plan" and result.plans == []
+    assert "no plan" in result.message and result.time_used >= 3.0 and result.iterations > 0
+
+
+def test_rigid_plans_fail_in_deforming_tissue_in_a_stated_fraction(scene: Scene, sim: Simulator) -> None:
+    """Plans that ignore deformation, replayed in the deformable simulator, miss or collide."""
+    rigid = plan_candidates(scene, 20, 120.0, seed=0, rigid=True)
+    assert rigid.status == "found"
+    outcomes = [replay(p, sim)[-1] for p in rigid.plans]
+    failed = [not succeeded(y) for y in outcomes]
+    collided = sum(y.collided for y in outcomes)
+    missed = sum(not y.reached for y in outcomes)
+    print(f"rigid plans replayed in deforming tissue: {sum(failed)}/{len(failed)} fail "
+          f"({collided} collide, {missed} miss the target)")
+    assert 0 < sum(failed) < len(failed)
+
+
+def test_plans_file_round_trips(tmp_path, scene: Scene, sim: Simulator, result) -> None:
+    path = save_plans(tmp_path / "plans.npz", result.plans, scene)
+    assert [p.name for p in tmp_path.iterdir()] == ["plans.npz"]
+    loaded = load_plans(path, sim)
+    for a, b in zip(loaded, result.plans):
+        np.testing.assert_array_equal(a.controls, b.controls)
+        np.testing.assert_array_equal(a.reduced, b.reduced)
+        assert a.states[-1] == b.states[-1]
+    other = scene.with_changes(tissue={"youngs_modulus": 0.05})
+    with pytest.raises(ValueError, match="made for scene"):
+        load_plans(path, Simulator(other))
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="not a plans file"):
+        load_plans(junk, sim)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"n_plans": 0}, "n_plans"),
+        ({"n_plans": 1.5}, "n_plans"),
+        ({"time_budget_s": -1.0}, "time_budget_s"),
+        ({"time_budget_s": float("nan")}, "time_budget_s"),
+        ({"goal_bias": 2.0}, "goal_bias"),
+        ({"max_iterations": 0}, "max_iterations"),
+    ],
+)
+def test_bad_arguments_are_value_errors(scene: Scene, kwargs, match) -> None:
+    args = {"n_plans": 1, "time_budget_s": 1.0, "seed": 0, "rigid": True, **kwargs}
+    with pytest.raises(ValueError, match=match):
+        plan_candidates(scene, **args)
+
+
+def test_a_scene_without_a_reachable_entry_is_rejected(scene: Scene) -> None:
+    wall = Obstacle("wall", np.array([[0.5, 20.0], [4.0, 20.0], [4.0, 60.0], [0.5, 60.0]]))
+    blocked = scene.with_changes(obstacles=(wall,))
+    with pytest.raises(ValueError, match="needle.entry: no reachable entry"):
+        plan_candidates(blocked, 1, 1.0, seed=0, rigid=True)
+
+
+def test_plan_command_writes_a_plans_file(tmp_path, capsys) -> None:
+    out = tmp_path / "plans.npz"
+    assert main(["plan", "--rigid", "--n-plans", "2", "--budget", "30", "-o", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "found 2 distinct plans" in printed and out.is_file()
+    assert main(["plan", "-o", str(tmp_path / "plans.txt")]) == 2
