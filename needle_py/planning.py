@@ -188,7 +188,7 @@ def plan_candidates(
     *,
     simulator: Simulator | None = None,
     max_iterations: int | None = None,
-    n_controls: int = 4,
+    n_controls: int = 2,
     goal_bias: float = 0.15,
     n_candidates: int = 32,
     max_tree_iterations: int = 4000,
@@ -214,7 +214,8 @@ def plan_candidates(
     simulator : Simulator, optional
         Reuse a simulator of ``scene`` (its ``rigid`` must match).
     n_controls : int
-        Candidate controls tried per expansion (one batched Rust call).
+        Candidate controls tried per expansion (one batched Rust call): the control that steers
+        at the sample and ``n_controls - 1`` random ones.
     goal_bias : float
         Probability of sampling inside the target instead of anywhere in the tissue.
     n_candidates : int

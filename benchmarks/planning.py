@@ -1,0 +1,171 @@
+"""Planner speed on the default scene, side by side with OMPL's control-based RRT driving the same
+simulator as its state propagator, with the same budget.
+
+    python benchmarks/planning.py [--budget 30] [--plans 20] [--seed 0]
+
+Prints, for needle_py's reachability-guided RRT and for OMPL's ``oc.RRT``, in deformable and in
+rigid tissue: time to the first plan, time to N distinct plans (or how many the budget gave),
+simulator steps and tree nodes per second. OMPL (PyPI ``ompl``) is a benchmark-only dependency:
+``pip install ompl``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import numpy as np
+
+from needle_py import Scene, Simulator
+from needle_py.planning import path_distance, plan_candidates
+
+
+def ours(scene: Scene, sim: Simulator, n_plans: int, budget: float, seed: int) -> dict:
+    steps = 0
+    expand = sim.expand
+
+    def counting(state, controls, s=None):
+        nonlocal steps
+        steps += len(controls)
+        return expand(state, controls, s)
+
+    sim.expand = counting  # type: ignore[method-assign]
+    try:
+        r = plan_candidates(scene, n_plans, budget, seed, rigid=sim.rigid, simulator=sim)
+    finally:
+        del sim.expand
+    return {"first": r.time_to_first, "plans": len(r.plans), "time": r.time_used, "steps": steps, "nodes": r.tree_size}
+
+
+def ompl_rrt(scene: Scene, sim: Simulator, n_plans: int, budget: float, seed: int) -> dict:
+    from ompl import base as ob
+    from ompl import control as oc
+    from ompl import util as ou
+
+    ou.setLogLevel(ou.LOG_WARN)
+    ou.RNG.setSeed(seed + 1)
+    lo, hi = np.asarray(scene.tissue.polygon).min(0), np.asarray(scene.tissue.polygon).max(0)
+    space = ob.SE2StateSpace()
+    bounds = ob.RealVectorBounds(2)
+    for k in range(2):
+        bounds.setLow(k, float(lo[k]))
+        bounds.setHigh(k, float(hi[k]))
+    space.setBounds(bounds)
+    cspace = oc.RealVectorControlSpace(space, 2)
+    cb = ob.RealVectorBounds(2)
+    cb.setLow(0, scene.needle.insertion_min)
+    cb.setHigh(0, scene.needle.insertion_max)
+    cb.setLow(1, -1.0)
+    cb.setHigh(1, 1.0)
+    cspace.setBounds(cb)
+    si = oc.SpaceInformation(space, cspace)
+    # OMPL states are (x, y, yaw) of the tip in the tissue frame; the full simulator state of each
+    # lives in this store, keyed by the exact values the propagator wrote.
+    store: dict[tuple[float, float, float], object] = {}
+    steps = 0
+
+    def key(s) -> tuple[float, float, float]:
+        return (s.getX(), s.getY(), s.getYaw())
+
+    def valid(s) -> bool:
+        y = store.get(key(s))
+        return y is not None and not (y.collided or y.exited)
+
+    def propagate(start, control, duration, result) -> None:
+        nonlocal steps
+        steps += 1
+        child = sim.step(store[key(start)], [control[0], control[1]])
+        x = sim.reduced(child)
+        result.setX(float(x[0]))
+        result.setY(float(x[1]))
+        result.setYaw(math.atan2(math.sin(x[2]), math.cos(x[2])))
+        store[key(result)] = child
+
+    si.setStateValidityChecker(valid)
+    si.setStatePropagator(propagate)
+    si.setPropagationStepSize(1.0)
+    si.setMinMaxControlDuration(1, 1)
+    si.setup()
+    centre, radius = np.asarray(scene.target.centroid), scene.target.radius or 0.0
+
+    class TargetGoal(ob.GoalRegion):
+        """Satisfied when the simulator says the tip reached the (deformed) target."""
+
+        def __init__(self, si_) -> None:
+            super().__init__(si_)
+            self.setThreshold(0.0)
+
+        def distanceGoal(self, s) -> float:
+            y = store.get(key(s))
+            if y is not None and y.reached:
+                return 0.0
+            return max(0.0, math.hypot(s.getX() - centre[0], s.getY() - centre[1]) - radius) + 1e-6
+
+    paths: list[np.ndarray] = []
+    first = None
+    t0 = time.perf_counter()
+    nodes = 0
+    while len(paths) < n_plans and time.perf_counter() - t0 < budget:
+        pdef = ob.ProblemDefinition(si)
+        start = space.allocState()
+        start.setX(float(scene.needle.entry[0]))
+        start.setY(float(scene.needle.entry[1]))
+        start.setYaw(float(scene.needle.heading))
+        store[key(start)] = sim.initial_state()
+        pdef.addStartState(start)
+        pdef.setGoal(TargetGoal(si))
+        planner = oc.RRT(si)
+        planner.setGoalBias(0.15)
+        planner.setProblemDefinition(pdef)
+        planner.setup()
+        remaining = budget - (time.perf_counter() - t0)
+        planner.solve(ob.timedPlannerTerminationCondition(max(remaining, 1e-3)))
+        data = ob.PlannerData(si)
+        planner.getPlannerData(data)
+        nodes += data.numVertices()
+        if pdef.hasExactSolution():
+            path = pdef.getSolutionPath()
+            pts = np.array([[path.getState(i).getX(), path.getState(i).getY()] for i in range(path.getStateCount())])
+            if all(path_distance(pts, p) >= 1.0 for p in paths):
+                paths.append(pts)
+                first = first if first is not None else time.perf_counter() - t0
+    return {"first": first, "plans": len(paths), "time": time.perf_counter() - t0, "steps": steps, "nodes": nodes}
+
+
+def report(name: str, r: dict, n_plans: int) -> None:
+    first = f"{r['first']:.2f} s" if r["first"] is not None else "none"
+    done = f"{r['time']:.1f} s" if r["plans"] >= n_plans else f"only {r['plans']} in {r['time']:.1f} s"
+    print(f"{name:28s} first plan {first:>9s}; {n_plans} plans: {done:>16s}; "
+          f"{r['steps'] / r['time']:8.0f} steps/s, {r['nodes'] / r['time']:7.0f} nodes/s")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--budget", type=float, default=30.0)
+    parser.add_argument("--plans", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    scene = Scene.default()
+    try:
+        import ompl  # noqa: F401
+
+        have_ompl = True
+    except ImportError:
+        have_ompl = False
+        print("ompl not installed (pip install ompl): its rows are skipped")
+    for rigid in (False, True):
+        sim = Simulator(scene, rigid=rigid)
+        tissue = "rigid" if rigid else "deformable"
+        print(f"-- {tissue} tissue, budget {args.budget:g} s, {args.plans} distinct plans wanted")
+        a = ours(scene, sim, args.plans, args.budget, args.seed)
+        report(f"needle_py RRT ({tissue})", a, args.plans)
+        if have_ompl:
+            b = ompl_rrt(scene, sim, args.plans, args.budget, args.seed)
+            report(f"OMPL oc.RRT ({tissue})", b, args.plans)
+            if a["first"] and b["first"]:
+                print(f"time to first plan, OMPL / needle_py: {b['first'] / a['first']:.1f}x")
+
+
+if __name__ == "__main__":
+    main()
