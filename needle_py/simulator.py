@@ -175,6 +175,18 @@ class Simulator:
         self._check_state(state)
         return self._core.expand(state, float_array("controls", controls, (None, 2)), self.parameters(s))
 
+    def with_reduced(self, state: State, x: Any) -> State:
+        """``state`` with its reduced state replaced by x (4,): the tip's material point moves with
+        L held, Θ turns the channel's tangent, L changes only L (the perturbations of DESIGN §5)."""
+        self._check_state(state)
+        return self._core.with_reduced(state, float_array("x", x, (4,)))
+
+    def linearize(self, plan: Any, sensor: Sensor = "tissue") -> Any:
+        """The linear model around ``plan`` (see :func:`needle_py.linearization.linearize`)."""
+        from .linearization import linearize
+
+        return linearize(self, plan, sensor)
+
     # -- what the rest of the pipeline reads
 
     def reduced(self, state: State) -> NDArray[np.float64]:

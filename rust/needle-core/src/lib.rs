@@ -4,6 +4,7 @@
 pub mod collision;
 pub mod error;
 pub mod fem;
+pub mod linearize;
 pub mod mesh;
 pub mod needle;
 pub mod sim;

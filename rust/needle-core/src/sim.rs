@@ -558,12 +558,25 @@ impl Simulator {
         (c, c != u)
     }
 
-    /// One stage y_{t+1} = g[y_t, u_t, s] (DESIGN §4, steps 1–6).
+    /// One stage y_{t+1} = g[y_t, u_t, s] (DESIGN §4, steps 1–6); controls are clamped to their
+    /// bounds.
     pub fn step(&self, y: &State, u: [f64; 2], s: &Parameters) -> Result<(State, StepInfo)> {
+        self.step_with(y, u, s, true)
+    }
+
+    /// The step without clamping: finite differences need the model on both sides of a bound.
+    pub fn step_unclamped(&self, y: &State, u: [f64; 2], s: &Parameters) -> Result<(State, StepInfo)> {
+        self.step_with(y, u, s, false)
+    }
+
+    fn step_with(&self, y: &State, u: [f64; 2], s: &Parameters, clamp: bool) -> Result<(State, StepInfo)> {
         self.check_state(y)?;
         check_finite("u", &u)?;
         s.validate()?;
-        let (u, clamped) = self.clamp_control(u);
+        let (u, clamped) = if clamp { self.clamp_control(u) } else { (u, false) };
+        if !(u[0] > 0.0) {
+            return Err(invalid("u", format!("insertion length must be > 0, got {}", u[0])));
+        }
         let nd = &self.config.needle;
         // 1. Actual actuation.
         let delta = u[0] * (1.0 + s.insertion_error);
@@ -660,6 +673,67 @@ impl Simulator {
     pub fn expand(&self, y: &State, controls: &[[f64; 2]], s: &Parameters) -> Result<Vec<(State, StepInfo)>> {
         use rayon::prelude::*;
         controls.par_iter().map(|&u| self.step(y, u, s)).collect()
+    }
+
+    /// The state `y` with its reduced state replaced by `x` = (P_tip, Θ, L), the perturbations of
+    /// DESIGN §5: the tip's material point moves, Θ turns τ, L changes L.
+    ///
+    /// What the next cut sees is the slack W − L between the shaft's world length and L. A real
+    /// step leaves no slack in rigid tissue (W = L after each cut) and only the deformation
+    /// increment's in deforming tissue, so a perturbation keeps the slack as it was: moving the
+    /// tip re-scales the last cut so W is unchanged, and a change of L lengthens the last cut by
+    /// as much in the world. Perturbations then stay of the kind the dynamics produce, and the
+    /// product of one-step Jacobians follows the simulator (putting the tangential part of a tip
+    /// move into the slack instead is not preserved by the dynamics, because the tangent turns by
+    /// κℓ every stage: Π A then drifts by ~50% over 17 stages).
+    pub fn with_reduced(&self, y: &State, x: [f64; 4]) -> Result<State> {
+        self.with_reduced_at(y, x, &self.config.nominal)
+    }
+
+    /// [`with_reduced`](Self::with_reduced) in tissue with parameters `s`. In deforming tissue the
+    /// displacement field follows the tip: the loads of the moved tip replace the old ones (the
+    /// incremental solve of a step), so the tip does not sit off the dent its own cutting force
+    /// makes, a state no step produces.
+    pub fn with_reduced_at(&self, y: &State, x: [f64; 4], s: &Parameters) -> Result<State> {
+        self.check_state(y)?;
+        check_finite("x", &x)?;
+        s.validate()?;
+        let mut z = y.clone();
+        let k = z.shaft.len() - 1;
+        let moved = self.material_point([x[0], x[1]]);
+        let slack = self.needle_world_length(y) - y.inserted_length;
+        if let (Some(el), true) = (&self.elasticity, k > 0) {
+            let free = el.free_index();
+            let u = &y.displacements[..];
+            let mut rhs = vec![0.0; el.n_free()];
+            let scale = 1.0 / s.youngs_modulus;
+            let prev = y.shaft[k - 1];
+            self.add_friction_load(&mut rhs, free, u, &prev, &moved, s.friction, scale);
+            self.add_friction_load(&mut rhs, free, u, &prev, &y.shaft[k], s.friction, -scale);
+            self.add_cutting_load(&mut rhs, free, u, &moved, x[2], s.cutting_force, scale);
+            self.add_cutting_load(&mut rhs, free, u, &y.shaft[k], y.heading, s.cutting_force, -scale);
+            el.solve_free_in_place(s.poisson_ratio, &mut rhs)?;
+            let mut new_u = u.to_vec();
+            for (g, &i) in free.iter().enumerate() {
+                if i != usize::MAX {
+                    new_u[g] += rhs[i];
+                }
+            }
+            z.displacements = Arc::new(new_u);
+        }
+        z.shaft[k] = moved;
+        z.heading = x[2];
+        z.inserted_length = x[3];
+        if k > 0 {
+            // Re-scale the last cut so the slack W − L is what it was.
+            let u = &z.displacements[..];
+            let prev = z.shaft[k - 1];
+            let chord = norm(sub(moved.pos, prev.pos));
+            let others = self.needle_world_length(&z) - if chord > 0.0 { z.cuts[k - 1] * norm(sub(self.world(u, &moved), self.world(u, &prev))) / chord } else { 0.0 };
+            let stretch = if chord > 0.0 { norm(sub(self.world(u, &moved), self.world(u, &prev))) / chord } else { 1.0 };
+            z.cuts[k - 1] = (x[3] + slack - others) / stretch;
+        }
+        Ok(z)
     }
 
     /// Reduced state x = (P_tip, Θ, L) in the tissue frame (DESIGN §4).

@@ -437,6 +437,43 @@ impl Simulator {
         Ok(children.into_iter().map(|(y, info)| State::new(sim, y, Some(info))).collect())
     }
 
+    /// Linearisation around a plan (DESIGN §5): dict of A (T,4,4), B (T,4,2), V (T,4,2),
+    /// S (T,4,4), Phi (T+1,4,4), H (T+1,n_z,4), Hs (T+1,n_z,4). GIL released; parallel.
+    #[pyo3(signature = (states, controls, s=None, world_sensor=false))]
+    fn linearize<'py>(
+        &self,
+        py: Python<'py>,
+        states: Vec<PyRef<'py, State>>,
+        controls: PyReadonlyArray2<'py, f64>,
+        s: Option<PyReadonlyArray1<'py, f64>>,
+        world_sensor: bool,
+    ) -> PyResult<Bound<'py, pyo3::types::PyDict>> {
+        use needle_core::linearize::{linearize, Steps};
+        let s = self.params(s)?;
+        let controls = points("controls", &controls)?;
+        let states: Vec<needle_core::State> = states.iter().map(|st| st.inner.clone()).collect();
+        let sim = &self.inner;
+        let lin = py.detach(|| linearize(sim, &states, &controls, &s, world_sensor, &Steps::default())).map_err(to_py)?;
+        let t = lin.stages;
+        let arr3 = |v: &[f64], a: usize, b: usize, c: usize| numpy::ndarray::Array3::from_shape_vec((a, b, c), v.to_vec()).expect("shape");
+        let d = pyo3::types::PyDict::new(py);
+        d.set_item("A", arr3(&lin.a, t, 4, 4).into_pyarray(py))?;
+        d.set_item("B", arr3(&lin.b, t, 4, 2).into_pyarray(py))?;
+        d.set_item("V", arr3(&lin.v, t, 4, 2).into_pyarray(py))?;
+        d.set_item("S", arr3(&lin.s, t, 4, 4).into_pyarray(py))?;
+        d.set_item("Phi", arr3(&lin.phi, t + 1, 4, 4).into_pyarray(py))?;
+        d.set_item("H", arr3(&lin.h, t + 1, lin.n_z, 4).into_pyarray(py))?;
+        d.set_item("Hs", arr3(&lin.hs, t + 1, lin.n_z, 4).into_pyarray(py))?;
+        Ok(d)
+    }
+
+    /// The state with its reduced state replaced by x (4,) (DESIGN §5 perturbations).
+    fn with_reduced(&self, state: &State, x: PyReadonlyArray1<'_, f64>) -> PyResult<State> {
+        let x = array2::<4>("x", x.as_slice()?)?;
+        let y = self.inner.with_reduced(&state.inner, x).map_err(to_py)?;
+        Ok(State::new(&self.inner, y, None))
+    }
+
     /// Reduced tissue-frame state x = (P_tip, Θ, L), (4,).
     fn reduced<'py>(&self, py: Python<'py>, state: &State) -> PyResult<Bound<'py, PyArray1<f64>>> {
         self.inner.check_state(&state.inner).map_err(to_py)?;

@@ -1,0 +1,89 @@
+"""Linearisation of the simulator around a plan (DESIGN §5), computed in Rust in parallel.
+
+The linear model, in deviations x̄ = x − x*, ū = u − u* (stage t = 1 … T, stored at index t − 1):
+
+    x̄_t = A_t x̄_{t−1} + B_t ū_{t−1} + V_t s̄_a + S_t s̄_p,      z̄_t = H_t x̄_t + H^s_t s̄_p + W n_t
+
+with x = (tip x, tip y, heading Θ, inserted length L) in the tissue frame, u = (δ, c),
+s_a = (e_δ, e_κ) drawn each stage, and s_p = (ln E, ν, ln μ_f, ln F_c) persistent. S_t comes from
+whole-rollout sensitivities Φ_t = ∂x_t/∂s_p (S_t = Φ_t − A_t Φ_{t−1}), because a one-step
+derivative cannot see how s_p shaped the deformation already present.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    from .planning import Plan
+    from .simulator import Simulator
+
+Sensor = Literal["tissue", "world"]
+
+#: Columns of S and H^s, rows of Φ's parameter axis: the persistent parameters, log where marked.
+PERSISTENT_NAMES = ("ln_youngs_modulus", "poisson_ratio", "ln_friction", "ln_cutting_force")
+#: Columns of V: the per-stage actuation errors.
+ACTUATION_NAMES = ("insertion_error", "curvature_error")
+
+
+@dataclass(frozen=True)
+class Linearization:
+    """The linear model of one plan.
+
+    Attributes
+    ----------
+    A : (T, 4, 4)
+    B : (T, 4, 2)
+    V : (T, 4, 2)
+        Response to (e_δ, e_κ) of the stage.
+    S : (T, 4, 4)
+        Response to s_p = (ln E, ν, ln μ_f, ln F_c).
+    Phi : (T+1, 4, 4)
+        Whole-rollout sensitivities ∂x_t/∂s_p; Phi[0] = 0.
+    H : (T+1, n_z, 4)
+        Observation Jacobians (n_z = 2 tissue sensor, 4 world sensor).
+    Hs : (T+1, n_z, 4)
+        Direct dependence of the observation on s_p (zero for the tissue sensor).
+    W : (n_z, n_z)
+        Imaging noise input matrix (identity: the noise is per coordinate).
+    sensor : {"tissue", "world"}
+    x_nominal : (T+1, 4)
+    u_nominal : (T, 2)
+    """
+
+    A: NDArray[np.float64]
+    B: NDArray[np.float64]
+    V: NDArray[np.float64]
+    S: NDArray[np.float64]
+    Phi: NDArray[np.float64]
+    H: NDArray[np.float64]
+    Hs: NDArray[np.float64]
+    W: NDArray[np.float64]
+    sensor: Sensor
+    x_nominal: NDArray[np.float64]
+    u_nominal: NDArray[np.float64]
+
+    @property
+    def n_stages(self) -> int:
+        return len(self.A)
+
+
+def linearize(sim: Simulator, plan: Plan, sensor: Sensor = "tissue") -> Linearization:
+    """Linearise ``sim`` around ``plan`` by central finite differences (DESIGN §5).
+
+    Costs (2·4 + 2·2 + 2·2) steps per stage plus 2·4 whole rollouts, in parallel, GIL released.
+    """
+    if sensor not in ("tissue", "world"):
+        raise ValueError(f"sensor: expected 'tissue' or 'world', got {sensor!r}")
+    if len(plan.states) != plan.n_stages + 1:
+        raise ValueError("plan: needs its T+1 stored states (load plans with load_plans to re-simulate them)")
+    d = sim._core.linearize(plan.states, np.ascontiguousarray(plan.controls, dtype=np.float64), None, sensor == "world")
+    n_z = d["H"].shape[1]
+    return Linearization(
+        A=d["A"], B=d["B"], V=d["V"], S=d["S"], Phi=d["Phi"], H=d["H"], Hs=d["Hs"], W=np.eye(n_z),
+        sensor=sensor, x_nominal=np.asarray(plan.reduced, dtype=np.float64), u_nominal=np.asarray(plan.controls, dtype=np.float64),
+    )

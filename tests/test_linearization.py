@@ -1,0 +1,225 @@
+"""Finite-difference linearisation (DESIGN §5): against analytic rigid-mode derivatives, against
+the full simulator's response to perturbations, and its whole-rollout parameter sensitivities."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from needle_py import Scene, Simulator
+from needle_py.planning import Plan
+
+CURVED = np.c_[np.full(34, 2.0), np.r_[[-1.0] * 8, [0.0] * 4, [1.0] * 22]]
+
+
+def plan_of(sim: Simulator, controls: np.ndarray) -> Plan:
+    states = sim.rollout(sim.initial_state(), controls)
+    return Plan(controls, np.array([sim.reduced(s) for s in states]), states, sim.rigid)
+
+
+@pytest.fixture(scope="module")
+def scene() -> Scene:
+    return Scene.default()
+
+
+@pytest.fixture(scope="module")
+def sim(scene: Scene) -> Simulator:
+    return Simulator(scene)
+
+
+@pytest.fixture(scope="module")
+def plan(sim: Simulator) -> Plan:
+    return plan_of(sim, CURVED)
+
+
+@pytest.fixture(scope="module")
+def lin(sim: Simulator, plan: Plan):
+    return sim.linearize(plan)
+
+
+def rigid_step_jacobians(prev: np.ndarray, p: np.ndarray, theta: float, cut: float, u, kappa_max: float):
+    """Analytic A, B, V of one rigid-tissue stage from tip p (heading θ); nominal actuation errors
+    are zero.
+
+    The cut is ℓ = L + δ(1 + e_δ) − W. A perturbation keeps the slack W − L (zero in rigid
+    tissue) as the dynamics do, so neither a moved tip nor a changed L changes the next cut."""
+    delta, c = u
+    k = c * kappa_max
+    ell = delta
+    dW_dp = np.zeros(2)
+    del prev, cut
+    phi = theta + k * ell
+    g = np.array([np.sin(phi) - np.sin(theta), np.cos(theta) - np.cos(phi)]) / k
+    dg_dl = np.array([np.cos(phi), np.sin(phi)])
+    dg_dth = np.array([np.cos(phi) - np.cos(theta), np.sin(phi) - np.sin(theta)]) / k
+    dg_dk = ell * np.array([np.cos(phi), np.sin(phi)]) / k - g / k
+    # x' = (p + g, θ + κℓ, L + δ(1 + e_δ)); ℓ depends on p, L, δ, e_δ; κ on c, e_κ.
+    dl = {"p": -dW_dp, "L": 0.0, "delta": 1.0, "e_delta": delta}
+    A = np.zeros((4, 4))
+    A[:2, :2] = np.eye(2) + np.outer(dg_dl, dl["p"])
+    A[:2, 2] = dg_dth
+    A[:2, 3] = dg_dl * dl["L"]
+    A[2, :2] = k * dl["p"]
+    A[2, 2] = 1.0
+    A[2, 3] = k * dl["L"]
+    A[3, 3] = 1.0
+    B = np.zeros((4, 2))
+    B[:2, 0] = dg_dl * dl["delta"]
+    B[2, 0] = k * dl["delta"]
+    B[3, 0] = 1.0
+    B[:2, 1] = dg_dk * kappa_max
+    B[2, 1] = ell * kappa_max
+    V = np.zeros((4, 2))
+    V[:2, 0] = dg_dl * dl["e_delta"]
+    V[2, 0] = k * dl["e_delta"]
+    V[3, 0] = delta
+    V[:2, 1] = dg_dk
+    V[2, 1] = ell
+    return A, B, V
+
+
+def test_finite_differences_match_analytic_rigid_kinematics(scene: Scene) -> None:
+    rigid = Simulator(scene, rigid=True)
+    controls = np.c_[np.r_[np.full(6, 2.0), np.full(6, 2.5)], np.r_[np.full(6, 0.7), np.full(6, -0.4)]]
+    plan = plan_of(rigid, controls)
+    lin = rigid.linearize(plan)
+    worst = 0.0
+    for t in range(1, len(controls)):  # stage t + 1 starts from plan state t (which has a last cut)
+        y = plan.states[t]
+        shaft = y.shaft_material()
+        A, B, V = rigid_step_jacobians(shaft[-2], shaft[-1], y.heading, y.cut_lengths()[-1], controls[t], scene.needle.max_curvature)
+        for fd, exact in ((lin.A[t], A), (lin.B[t], B), (lin.V[t], V)):
+            err = np.abs(fd - exact).max() / np.abs(exact).max()
+            worst = max(worst, err)
+    print(f"largest relative error of A, B, V against the analytic rigid derivatives: {worst:.1e}")
+    assert worst < 1e-6
+
+
+def _pi_a_errors(sim, plan, lin, component: int, sizes=(0.1, 0.02)) -> list[float]:
+    """Perturb x[component] at the middle stage, roll the simulator on with the nominal controls
+    and compare the final deviation with Π A applied to the perturbation; relative to the
+    response."""
+    m = plan.n_stages // 2
+    prod = np.eye(4)
+    for k in range(m, plan.n_stages):
+        prod = lin.A[k] @ prod
+    errors = []
+    for size in sizes:
+        dx = np.zeros(4)
+        dx[component] = size * (0.1 if component == 2 else 1.0)
+        y = sim.with_reduced(plan.states[m], plan.reduced[m] + dx)
+        actual = sim.reduced(sim.rollout(y, plan.controls[m:])[-1]) - plan.reduced[-1]
+        predicted = prod @ dx
+        errors.append(float(np.abs(actual - predicted).max() / np.abs(actual).max()))
+    return errors
+
+
+@pytest.mark.parametrize("component", [0, 1, 2, 3])
+def test_product_of_a_follows_the_rigid_simulator_to_first_order(scene, component) -> None:
+    """In rigid tissue the reduced state is Markov: Π A predicts a perturbation's effect to second
+    order (a 5x smaller perturbation, a 5x smaller relative error)."""
+    rigid = Simulator(scene, rigid=True)
+    plan = plan_of(rigid, CURVED)
+    errors = _pi_a_errors(rigid, plan, rigid.linearize(plan), component)
+    print(f"rigid, x[{component}]: relative error of Π A {errors[0]:.1e} (large) / {errors[1]:.1e} (small)")
+    assert errors[1] < 2e-3
+    assert errors[1] < errors[0] / 4 or errors[1] < 1e-8
+
+
+@pytest.mark.parametrize("component", [0, 1, 2, 3])
+def test_product_of_a_follows_the_deforming_simulator_approximately(sim, plan, lin, component) -> None:
+    """In deforming tissue the displacement field is state the reduced model does not carry (the
+    shaft's friction and the tip's dent move with a perturbed path), so Π A misses the simulator by
+    a first-order fraction; the test states it for two perturbation sizes."""
+    errors = _pi_a_errors(sim, plan, lin, component)
+    print(f"deforming, x[{component}]: relative error of Π A {errors[0]:.1%} (large) / {errors[1]:.1%} (small)")
+    assert max(errors) < 0.35
+
+
+def test_parameter_sensitivities_sum_to_the_whole_rollout_ones(lin) -> None:
+    """Σ_t (Π_{k>t} A_k) S_t = Φ_T (by construction of S), and one-step S do not sum to zero."""
+    total = np.zeros((4, 4))
+    for t in range(lin.n_stages):
+        prod = np.eye(4)
+        for k in range(t + 1, lin.n_stages):
+            prod = lin.A[k] @ prod
+        total += prod @ lin.S[t]
+    np.testing.assert_allclose(total, lin.Phi[-1], atol=1e-10 * np.abs(lin.Phi[-1]).max())
+    assert np.all(lin.Phi[0] == 0)
+
+
+def test_whole_rollout_sensitivities_match_an_independent_difference(sim, plan, lin) -> None:
+    """Φ_T against a central difference of complete rollouts with a 10x larger step, per parameter."""
+    nominal = sim.nominal_parameters
+    for j, (index, log) in enumerate([(0, True), (1, False), (2, True), (3, True)]):
+        h = 1e-3
+        up, down = nominal.copy(), nominal.copy()
+        up[index] = up[index] * np.exp(h) if log else up[index] + h
+        down[index] = down[index] * np.exp(-h) if log else down[index] - h
+        fd = (sim.reduced(sim.rollout(sim.initial_state(), plan.controls, up)[-1])
+              - sim.reduced(sim.rollout(sim.initial_state(), plan.controls, down)[-1])) / (2 * h)
+        # ν enters through 1/(1 − 2ν): the larger step's truncation error is ~1e-3 of the value.
+        np.testing.assert_allclose(lin.Phi[-1][:, j], fd, atol=2e-3 * np.abs(fd).max() + 1e-9)
+    print("Φ_T (tip x, y, Θ per ln E, ν, ln μ_f, ln F_c):\n", np.round(lin.Phi[-1][:3], 3))
+
+
+def test_sensor_models(sim, plan, lin) -> None:
+    T = plan.n_stages
+    assert lin.H.shape == (T + 1, 2, 4)
+    np.testing.assert_array_equal(lin.H[5], [[1, 0, 0, 0], [0, 1, 0, 0]])
+    assert np.all(lin.Hs == 0)
+    world = sim.linearize(plan, sensor="world")
+    assert world.H.shape == (T + 1, 4, 4) and world.Hs.shape == (T + 1, 4, 4)
+    # The world tip moves with the tissue: the observation depends on s_p beyond x.
+    assert np.abs(world.Hs[-1]).max() > 0.1
+    np.testing.assert_array_equal(world.A, lin.A)
+
+
+def test_the_linear_model_is_close_to_stable(lin) -> None:
+    """Material-frame Jacobians have spectral radius about 1 and their product over the whole plan
+    stays of order 1 (DESIGN §4: the world-frame alternative grew to 1e4)."""
+    radius = max(np.abs(np.linalg.eigvals(a)).max() for a in lin.A)
+    prod = np.eye(4)
+    for a in lin.A:
+        prod = a @ prod
+    growth = np.abs(np.linalg.eigvals(prod)).max()
+    print(f"largest spectral radius of A_t: {radius:.3f}; of Π A over the plan: {growth:.3f}")
+    assert radius < 1.2 and growth < 2.0
+
+
+def test_equal_results_with_one_and_two_threads(tmp_path) -> None:
+    script = textwrap.dedent(
+        """
+        import sys, numpy as np
+        from needle_py import Scene, Simulator
+        from needle_py.planning import Plan
+        sim = Simulator(Scene.default())
+        u = np.c_[np.full(10, 2.0), np.linspace(-1, 1, 10)]
+        st = sim.rollout(sim.initial_state(), u)
+        lin = sim.linearize(Plan(u, np.array([sim.reduced(s) for s in st]), st))
+        np.savez(sys.argv[1], A=lin.A, B=lin.B, V=lin.V, S=lin.S, Phi=lin.Phi)
+        """
+    )
+    outs = []
+    for threads in ("1", "2"):
+        out = tmp_path / f"lin{threads}.npz"
+        env = {"RAYON_NUM_THREADS": threads, "PATH": "/usr/bin:/bin"}
+        subprocess.run([sys.executable, "-c", script, str(out)], check=True, env=env)
+        outs.append(np.load(out))
+    for key in ("A", "B", "V", "S", "Phi"):
+        np.testing.assert_array_equal(outs[0][key], outs[1][key])
+
+
+def test_bad_plans_are_rejected(sim, plan, scene) -> None:
+    broken = Plan(plan.controls, plan.reduced, plan.states[:-1])
+    with pytest.raises(ValueError, match="plan"):
+        sim.linearize(broken)
+    with pytest.raises(ValueError, match="sensor"):
+        sim.linearize(plan, sensor="radar")
+    other = Simulator(scene, rigid=True)
+    with pytest.raises(ValueError, match="different simulator"):
+        other.linearize(plan)
