@@ -1,0 +1,422 @@
+"""LQG-MP: the a-priori distributions of the true state and its estimate under LQG feedback
+(DESIGN §6; van den Berg, Abbeel & Goldberg, "LQG-MP", IJRR 2011), and the two noise models that
+turn a plan's linearisation into a :class:`~needle_py.lqg.LinearModel`.
+
+Index convention: that of :mod:`needle_py.lqg` — stage t = 1..T at array index t-1 for A, B, V,
+M, K, S (the s_p sensitivity) and the closed-loop F, G; observation quantities H, H^s, W, N at
+index t for t = 0..T; ``L[t]`` drives stage t+1. Stage t of the closed loop therefore uses
+
+    A_t = A[t-1], B_t = B[t-1], L_{t-1} = L[t-1], K_t = K[t-1], H_t = H[t], V_t = V[t-1], W_t = W[t],
+
+because the control applied during stage t was computed from the estimate at t-1, and the
+update that closes stage t observes x̄_t.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+from numpy.typing import NDArray
+
+from ._arrays import float_array
+from .lqg import (
+    LinearModel,
+    LqgController,
+    _observation_noise_map,
+    _per_stage,
+    _require_finite,
+    _stage_array,
+    _sym,
+    _symmetric_psd,
+    check_linear_model,
+)
+
+__all__ = [
+    "APriori",
+    "ClosedLoop",
+    "LinearModel",
+    "apriori",
+    "apriori_of",
+    "closed_loop",
+    "per_stage_model",
+    "persistent_model",
+]
+
+Array = NDArray[np.float64]
+
+
+# ---------------------------------------------------------------------------------------------
+# Closed loop
+
+
+@dataclass(frozen=True)
+class ClosedLoop:
+    """The joint (true state, estimate) dynamics under LQG feedback (DESIGN §6).
+
+    y_t = (x̄_t, x̂_t) evolves as y_t = F_t y_{t-1} + G_t (m_t, n_t) for t = 1..T.
+
+    Attributes
+    ----------
+    F : (T, 2n, 2n)
+        ``F[t-1] = F_t``.
+    G : (T, 2n, q+r)
+        ``G[t-1] = G_t``; columns: process noise m (q), then observation noise n (r).
+    n : int
+        State dimension (the joint state has 2n components, x̄ first).
+    q : int
+        Process-noise size (the first q columns of G); the remaining r columns are observation noise.
+    """
+
+    F: Array
+    G: Array
+    n: int
+    q: int
+
+    @property
+    def stages(self) -> int:
+        """T, the number of stages."""
+        return int(self.F.shape[0])
+
+
+def closed_loop(A: Any, B: Any, V: Any, H: Any, W: Any, L: Any, K: Any) -> ClosedLoop:
+    """Closed-loop matrices of the linear model under ū = L x̂ and the Kalman filter (DESIGN §6).
+
+        F_t = [[A_t,           B_t L_{t-1}                     ],
+               [K_t H_t A_t,   A_t + B_t L_{t-1} − K_t H_t A_t ]]
+        G_t = [[V_t,           0      ],
+               [K_t H_t V_t,   K_t W_t]]
+
+    which follows from x̄_t = A_t x̄_{t-1} + B_t L_{t-1} x̂_{t-1} + V_t m_t,
+    x̂⁻_t = (A_t + B_t L_{t-1}) x̂_{t-1} and x̂_t = x̂⁻_t + K_t (H_t x̄_t + W_t n_t − H_t x̂⁻_t).
+
+    Parameters
+    ----------
+    A : (T, n, n)
+        ``A[t-1] = A_t``.
+    B : (T, n, m)
+        ``B[t-1] = B_t``.
+    V : (T, n, q)
+        ``V[t-1] = V_t``.
+    H : (T+1, p, n)
+        ``H[t] = H_t`` (``H[0]`` unused).
+    W : (T+1, p, r), (p, r) or None
+        ``W[t] = W_t``; None for the identity.
+    L : (T, m, n)
+        LQR gains, ``L[t] = L_t``: stage t uses ``L[t-1]``.
+    K : (T, n, p)
+        Kalman gains, ``K[t-1] = K_t``.
+
+    Returns
+    -------
+    ClosedLoop
+        ``F`` (T, 2n, 2n), ``G`` (T, 2n, q+r).
+    """
+    A = float_array("A", A, (None, None, None))
+    T, n = A.shape[0], A.shape[1]
+    if T < 1:
+        raise ValueError("A: need at least one stage")
+    if A.shape[2] != n:
+        raise ValueError(f"A: expected square stage matrices (T, n, n), got shape {A.shape}")
+    B = _stage_array("B", B, T)
+    if B.shape[1] != n:
+        raise ValueError(f"B: expected shape ({T}, {n}, m), got {B.shape}")
+    m = B.shape[2]
+    V = _stage_array("V", V, T)
+    if V.shape[1] != n:
+        raise ValueError(f"V: expected shape ({T}, {n}, q), got {V.shape}")
+    H = _stage_array("H", H, T + 1)
+    if H.shape[2] != n:
+        raise ValueError(f"H: expected shape ({T + 1}, p, {n}), got {H.shape}")
+    p = H.shape[1]
+    W = _observation_noise_map(W, T, p)
+    L = float_array("L", L, (T, m, n))
+    K = float_array("K", K, (T, n, p))
+    q, r = V.shape[2], W.shape[2]
+
+    A_t, B_t, V_t, H_t, W_t = A, B, V, H[1:], W[1:]
+    BL = B_t @ L  # B_t L_{t-1}
+    KH = K @ H_t  # K_t H_t
+    KHA = KH @ A_t
+    F = np.zeros((T, 2 * n, 2 * n))
+    F[:, :n, :n] = A_t
+    F[:, :n, n:] = BL
+    F[:, n:, :n] = KHA
+    F[:, n:, n:] = A_t + BL - KHA
+    G = np.zeros((T, 2 * n, q + r))
+    G[:, :n, :q] = V_t
+    G[:, n:, :q] = KH @ V_t
+    G[:, n:, q:] = K @ W_t
+    return ClosedLoop(F=F, G=G, n=n, q=q)
+
+
+# ---------------------------------------------------------------------------------------------
+# A-priori distributions
+
+
+@dataclass(frozen=True)
+class APriori:
+    """A-priori (before execution) distributions of the closed loop, stages 0..T.
+
+    Attributes
+    ----------
+    mean : (T+1, n)
+        Mean of the true state deviation x̄_t, Λ ŷ_t (the state itself is x*_t + mean[t]).
+    cov : (T+1, n, n)
+        Covariance of x̄_t, Λ R_t Λᵀ.
+    joint_mean : (T+1, 2n)
+        ŷ_t, mean of (x̄_t, x̂_t).
+    joint_cov : (T+1, 2n, 2n)
+        R_t, covariance of (x̄_t, x̂_t).
+    """
+
+    mean: Array
+    cov: Array
+    joint_mean: Array
+    joint_cov: Array
+
+    @property
+    def estimate_mean(self) -> Array:
+        """(T+1, n) mean of the estimate x̂_t."""
+        n = self.mean.shape[1]
+        return self.joint_mean[:, n:]
+
+    @property
+    def estimate_cov(self) -> Array:
+        """(T+1, n, n) covariance of the estimate x̂_t."""
+        n = self.mean.shape[1]
+        return self.joint_cov[:, n:, n:]
+
+    @property
+    def error_cov(self) -> Array:
+        """(T+1, n, n) covariance of the estimation error x̄_t − x̂_t (the Kalman P_t when the
+        filter's model is the true one)."""
+        n = self.mean.shape[1]
+        R = self.joint_cov
+        return _sym(R[:, :n, :n] - R[:, :n, n:] - R[:, n:, :n] + R[:, n:, n:])
+
+
+def apriori(closed_loop: ClosedLoop, M: Any, N: Any, P0: Any, ybar0: Any = None) -> APriori:
+    """Propagate the joint distribution of (x̄, x̂) through the closed loop (DESIGN §6).
+
+        ŷ_t = F_t ŷ_{t-1},   R_t = F_t R_{t-1} F_tᵀ + G_t Q_t G_tᵀ,   Q_t = blockdiag(M_t, N_t),
+        R_0 = diag(P_0, 0),
+
+    and the marginal of the true state x̄_t ~ N(Λ ŷ_t, Λ R_t Λᵀ), Λ = [I 0].
+
+    Parameters
+    ----------
+    closed_loop : ClosedLoop
+        From :func:`closed_loop`, with q process-noise and r observation-noise columns in G.
+    M : (q, q) or (T, q, q)
+        Process-noise covariance, ``M[t-1] = M_t``.
+    N : (r, r) or (T+1, r, r)
+        Observation-noise covariance, ``N[t] = N_t`` (``N[0]`` unused).
+    P0 : (n, n)
+        Covariance of x̄_0; the estimate starts at the mean, x̂_0 = 0, so R_0 = diag(P_0, 0).
+    ybar0 : (2n,), optional
+        ŷ_0, the initial joint mean; default 0 (the plan starts where the nominal does).
+
+    Returns
+    -------
+    APriori
+    """
+    if not isinstance(closed_loop, ClosedLoop):
+        raise ValueError(f"closed_loop: expected a ClosedLoop, got {type(closed_loop).__name__}")
+    F, G, n, T = closed_loop.F, closed_loop.G, closed_loop.n, closed_loop.stages
+    q = closed_loop.q
+    r = G.shape[2] - q
+    M = _per_stage("M", M, T, q, q, psd="semi")
+    N = _per_stage("N", N, T + 1, r, r, psd="semi")
+    P0 = float_array("P0", P0, (n, n))
+    _symmetric_psd("P0", P0[None])
+    y = np.zeros(2 * n) if ybar0 is None else float_array("ybar0", ybar0, (2 * n,))
+
+    joint_mean = np.zeros((T + 1, 2 * n))
+    joint_cov = np.zeros((T + 1, 2 * n, 2 * n))
+    joint_mean[0] = y
+    joint_cov[0, :n, :n] = _sym(P0)
+    # Overflow (an unstable system over a long horizon) is reported below as a RuntimeError.
+    with np.errstate(over="ignore", invalid="ignore"):
+        for t in range(1, T + 1):
+            f, g = F[t - 1], G[t - 1]
+            Q = scipy.linalg.block_diag(M[t - 1], N[t])
+            joint_mean[t] = f @ joint_mean[t - 1]
+            # Symmetrise each step: rounding otherwise accumulates an antisymmetric part over stages.
+            joint_cov[t] = _sym(f @ joint_cov[t - 1] @ f.T + g @ Q @ g.T)
+            _require_finite("joint_mean", joint_mean[t])
+            _require_finite("joint_cov", joint_cov[t])
+    return APriori(
+        mean=joint_mean[:, :n].copy(),
+        cov=joint_cov[:, :n, :n].copy(),
+        joint_mean=joint_mean,
+        joint_cov=joint_cov,
+    )
+
+
+def apriori_of(controller: LqgController, ybar0: Any = None) -> APriori:
+    """A-priori distributions of an :class:`~needle_py.lqg.LqgController` on the model it was
+    designed for (:func:`closed_loop` then :func:`apriori`)."""
+    if not isinstance(controller, LqgController):
+        raise ValueError(f"controller: expected an LqgController, got {type(controller).__name__}")
+    c = controller
+    loop = closed_loop(c.A, c.B, c.V, c.H, c.W, c.L, c.K)
+    return apriori(loop, c.M, c.N, c.P0, ybar0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Noise models
+
+
+def _noise_model_inputs(A, B, S, V, H, Hs, W, cov_sp, cov_sa, cov_imaging, P0):
+    """Shared shape checks of the two noise models; returns the arrays (Hs zero-filled if None)."""
+    A = float_array("A", A, (None, None, None))
+    T, n = A.shape[0], A.shape[1]
+    if T < 1:
+        raise ValueError("A: need at least one stage")
+    if A.shape[2] != n:
+        raise ValueError(f"A: expected square stage matrices (T, n, n), got shape {A.shape}")
+    B = _stage_array("B", B, T)
+    if B.shape[1] != n:
+        raise ValueError(f"B: expected shape ({T}, {n}, m), got {B.shape}")
+    S = _stage_array("S", S, T)
+    if S.shape[1] != n:
+        raise ValueError(f"S: expected shape ({T}, {n}, n_p), got {S.shape}")
+    n_p = S.shape[2]
+    V = _stage_array("V", V, T)
+    if V.shape[1] != n:
+        raise ValueError(f"V: expected shape ({T}, {n}, n_a), got {V.shape}")
+    n_a = V.shape[2]
+    H = _stage_array("H", H, T + 1)
+    if H.shape[2] != n:
+        raise ValueError(f"H: expected shape ({T + 1}, p, {n}), got {H.shape}")
+    p = H.shape[1]
+    Hs = None if Hs is None else float_array("Hs", Hs, (T + 1, p, n_p))
+    W = _observation_noise_map(W, T, p)
+    r = W.shape[2]
+    cov_sp = float_array("cov_sp", cov_sp, (n_p, n_p))
+    cov_sa = float_array("cov_sa", cov_sa, (n_a, n_a))
+    cov_imaging = _per_stage("cov_imaging", cov_imaging, T + 1, r, r, psd="semi")
+    P0 = float_array("P0", P0, (n, n))
+    _symmetric_psd("P0", P0[None])
+    _symmetric_psd("cov_sp", cov_sp[None])
+    _symmetric_psd("cov_sa", cov_sa[None])
+    return A, B, S, V, H, Hs, W, cov_sp, cov_sa, cov_imaging, P0
+
+
+def per_stage_model(
+    A: Any,
+    B: Any,
+    S: Any,
+    V: Any,
+    H: Any,
+    Hs: Any,
+    W: Any,
+    cov_sp: Any,
+    cov_sa: Any,
+    cov_imaging: Any,
+    P0: Any,
+) -> LinearModel:
+    """The published noise model: s_p treated as noise redrawn at every stage (DESIGN §6).
+
+        V_t ← [S_t  V_t],  M = blockdiag(Cov s_p, Cov s_a),
+        W_t ← [W_t  H^s_t],  N ← blockdiag(N, Cov s_p),
+
+    so that W N Wᵀ = W N_img Wᵀ + H^s Cov(s_p) H^sᵀ: the DESIGN's N ← N + H^s Cov(s_p) H^sᵀ, written
+    so that it holds for any W. The s_p seen by the observation is independent of the one in the
+    process noise and of every other stage's (that is what "joins the imaging noise" means).
+
+    Parameters
+    ----------
+    A : (T, n, n)
+        ``A[t-1] = A_t``.
+    B : (T, n, m)
+        ``B[t-1] = B_t``.
+    S : (T, n, n_p)
+        Effect of the persistent-parameter deviation s̄_p on stage t, x̄_t = … + S_t s̄_p;
+        ``S[t-1] = S_t = Φ_t − A_t Φ_{t-1}`` with Φ_t = ∂x_t/∂s_p from whole rollouts (DESIGN §5,
+        which writes the same quantity with stage indices shifted by one).
+    V : (T, n, n_a)
+        Effect of the actuation noise s_a, ``V[t-1] = V_t``.
+    H : (T+1, p, n)
+        ``H[t] = H_t``.
+    Hs : (T+1, p, n_p) or None
+        Direct effect of s̄_p on the observation, z̄_t = H_t x̄_t + H^s_t s̄_p + …,
+        ``Hs[t] = Ψ_t − H_t Φ_t`` (DESIGN §5); None (the tissue sensor) for zero, which leaves W
+        and N as given.
+    W : (T+1, p, r), (p, r) or None
+        Imaging-noise map; None for the identity.
+    cov_sp : (n_p, n_p)
+        Covariance of s_p (log-space deviations, DESIGN §4).
+    cov_sa : (n_a, n_a)
+        Covariance of s_a.
+    cov_imaging : (r, r) or (T+1, r, r)
+        Imaging-noise covariance N.
+    P0 : (n, n)
+        Initial tip-pose (state) covariance.
+
+    Returns
+    -------
+    LinearModel
+        n = n_x (no augmentation), q = n_p + n_a, r += n_p if Hs is given.
+    """
+    A, B, S, V, H, Hs, W, cov_sp, cov_sa, cov_imaging, P0 = _noise_model_inputs(
+        A, B, S, V, H, Hs, W, cov_sp, cov_sa, cov_imaging, P0
+    )
+    T, n = A.shape[0], A.shape[1]
+    V_new = np.concatenate([S, V], axis=2)
+    M = scipy.linalg.block_diag(cov_sp, cov_sa)
+    if Hs is None:
+        W_new, N_new = W, cov_imaging
+    else:
+        W_new = np.concatenate([W, Hs], axis=2)
+        N_new = np.stack([scipy.linalg.block_diag(cov_imaging[t], cov_sp) for t in range(T + 1)])
+    return check_linear_model(A, B, V_new, H, W_new, M, N_new, P0, n_x=n)
+
+
+def persistent_model(
+    A: Any,
+    B: Any,
+    S: Any,
+    V: Any,
+    H: Any,
+    Hs: Any,
+    W: Any,
+    cov_sp: Any,
+    cov_sa: Any,
+    cov_imaging: Any,
+    P0: Any,
+) -> LinearModel:
+    """The physical noise model: s_p drawn once per insertion and estimated as part of the state
+    (DESIGN §6).
+
+        x ← [x; s̄_p],  A ← [[A, S], [0, I]],  B ← [B; 0],  V ← [V; 0],  H ← [H, H^s],
+        P_0 ← blockdiag(P_0, Cov s_p),  M = Cov s_a,  N = imaging noise.
+
+    Parameters
+    ----------
+    A, B, S, V, H, Hs, W, cov_sp, cov_sa, cov_imaging, P0
+        As in :func:`per_stage_model`.
+
+    Returns
+    -------
+    LinearModel
+        n = n_x + n_p (``n_x`` records the physical part), q = n_a, r as W.
+    """
+    A, B, S, V, H, Hs, W, cov_sp, cov_sa, cov_imaging, P0 = _noise_model_inputs(
+        A, B, S, V, H, Hs, W, cov_sp, cov_sa, cov_imaging, P0
+    )
+    T, n = A.shape[0], A.shape[1]
+    n_p, m, n_a, p = S.shape[2], B.shape[2], V.shape[2], H.shape[1]
+    A_aug = np.zeros((T, n + n_p, n + n_p))
+    A_aug[:, :n, :n] = A
+    A_aug[:, :n, n:] = S
+    A_aug[:, n:, n:] = np.eye(n_p)
+    B_aug = np.concatenate([B, np.zeros((T, n_p, m))], axis=1)
+    V_aug = np.concatenate([V, np.zeros((T, n_p, n_a))], axis=1)
+    Hs = np.zeros((T + 1, p, n_p)) if Hs is None else Hs
+    H_aug = np.concatenate([H, Hs], axis=2)
+    P0_aug = scipy.linalg.block_diag(P0, cov_sp)
+    return check_linear_model(A_aug, B_aug, V_aug, H_aug, W, cov_sa, cov_imaging, P0_aug, n_x=n)
