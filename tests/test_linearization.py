@@ -208,7 +208,7 @@ def test_equal_results_with_one_and_two_threads(tmp_path) -> None:
     for threads in ("1", "2"):
         out = tmp_path / f"lin{threads}.npz"
         env = {"RAYON_NUM_THREADS": threads, "PATH": "/usr/bin:/bin"}
-        subprocess.run([sys.executable, "-c", script, str(out)], check=True, env=env)
+        subprocess.run([sys.executable, "-c", script, str(out)], check=True, env=env, cwd=tmp_path)
         outs.append(np.load(out))
     for key in ("A", "B", "V", "S", "Phi"):
         np.testing.assert_array_equal(outs[0][key], outs[1][key])

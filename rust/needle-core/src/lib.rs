@@ -6,6 +6,7 @@ pub mod error;
 pub mod fem;
 pub mod linearize;
 pub mod mesh;
+pub mod montecarlo;
 pub mod needle;
 pub mod sim;
 

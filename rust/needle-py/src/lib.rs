@@ -467,6 +467,74 @@ impl Simulator {
         Ok(d)
     }
 
+    /// Closed-loop Monte Carlo (DESIGN §8): runs first_run .. first_run + n_runs of the streams
+    /// keyed by seed. Returns a dict of per-run arrays.
+    #[pyo3(signature = (start, x_nominal, z_nominal, controls, l, k, a, b, h, uncertainty, persistent, world_sensor, seed, first_run, n_runs, keep_trajectories))]
+    #[allow(clippy::too_many_arguments)]
+    fn monte_carlo<'py>(
+        &self,
+        py: Python<'py>,
+        start: &State,
+        x_nominal: PyReadonlyArray2<'py, f64>,
+        z_nominal: PyReadonlyArray2<'py, f64>,
+        controls: PyReadonlyArray2<'py, f64>,
+        l: numpy::PyReadonlyArray3<'py, f64>,
+        k: numpy::PyReadonlyArray3<'py, f64>,
+        a: numpy::PyReadonlyArray3<'py, f64>,
+        b: numpy::PyReadonlyArray3<'py, f64>,
+        h: numpy::PyReadonlyArray3<'py, f64>,
+        uncertainty: Vec<f64>,
+        persistent: bool,
+        world_sensor: bool,
+        seed: u64,
+        first_run: u64,
+        n_runs: usize,
+        keep_trajectories: usize,
+    ) -> PyResult<Bound<'py, pyo3::types::PyDict>> {
+        use needle_core::montecarlo::{monte_carlo, Controller, NoiseMode, Uncertainty};
+        let u = array2::<9>("uncertainty", &uncertainty)?;
+        let unc = Uncertainty {
+            log_sigma_youngs_modulus: u[0],
+            sigma_poisson_ratio: u[1],
+            log_sigma_friction: u[2],
+            log_sigma_cutting_force: u[3],
+            sigma_insertion: u[4],
+            sigma_curvature: u[5],
+            imaging_noise: u[6],
+            initial_position: u[7],
+            initial_heading: u[8],
+        };
+        if x_nominal.shape()[1] != 4 {
+            return Err(PyValueError::new_err("x_nominal: expected shape (T+1, 4)"));
+        }
+        let xs: Vec<[f64; 4]> = x_nominal.as_array().rows().into_iter().map(|r| [r[0], r[1], r[2], r[3]]).collect();
+        let zs: Vec<Vec<f64>> = z_nominal.as_array().rows().into_iter().map(|r| r.to_vec()).collect();
+        let controls = points("controls", &controls)?;
+        let flat = |x: &numpy::PyReadonlyArray3<'py, f64>| x.as_array().iter().copied().collect::<Vec<f64>>();
+        let ctrl = Controller { n: a.shape()[1], p: h.shape()[1], l: flat(&l), k: flat(&k), a: flat(&a), b: flat(&b), h: flat(&h) };
+        let mode = if persistent { NoiseMode::Persistent } else { NoiseMode::PerStage };
+        let sim = &self.inner;
+        let y0 = &start.inner;
+        let runs = py
+            .detach(|| monte_carlo(sim, y0, &xs, &zs, &controls, &ctrl, &unc, mode, world_sensor, seed, first_run, n_runs, keep_trajectories))
+            .map_err(to_py)?;
+        let d = pyo3::types::PyDict::new(py);
+        let n = runs.len();
+        let col = |f: &dyn Fn(&needle_core::montecarlo::RunOutcome) -> bool| runs.iter().map(f).collect::<Vec<bool>>();
+        d.set_item("success", PyArray1::from_vec(py, col(&|r| r.success)))?;
+        d.set_item("collided", PyArray1::from_vec(py, col(&|r| r.collided)))?;
+        d.set_item("exited", PyArray1::from_vec(py, col(&|r| r.exited)))?;
+        d.set_item("in_target", PyArray1::from_vec(py, col(&|r| r.in_target)))?;
+        d.set_item("collision_obstacle", PyArray1::from_vec(py, runs.iter().map(|r| r.collision.map_or(-1, |c| c.0 as i64)).collect()))?;
+        d.set_item("collision_stage", PyArray1::from_vec(py, runs.iter().map(|r| r.collision.map_or(-1, |c| c.1 as i64)).collect()))?;
+        d.set_item("final_deviation", Array2::from_shape_fn((n, 4), |(i, j)| runs[i].final_deviation[j]).into_pyarray(py))?;
+        let kept: Vec<&Vec<[f64; 4]>> = runs.iter().filter_map(|r| r.trajectory.as_ref()).collect();
+        let t1 = xs.len();
+        let traj = numpy::ndarray::Array3::from_shape_fn((kept.len(), t1, 4), |(i, t, j)| kept[i][t][j]);
+        d.set_item("trajectories", traj.into_pyarray(py))?;
+        Ok(d)
+    }
+
     /// The state with its reduced state replaced by x (4,) (DESIGN §5 perturbations).
     fn with_reduced(&self, state: &State, x: PyReadonlyArray1<'_, f64>) -> PyResult<State> {
         let x = array2::<4>("x", x.as_slice()?)?;

@@ -1,0 +1,115 @@
+"""The LQG controller of a plan and its a-priori distributions (DESIGN §6), from the plan's
+linearisation and the scene's uncertainty model.
+
+This is where the needle meets the generic linear-system modules :mod:`needle_py.lqg` and
+:mod:`needle_py.lqgmp`: it builds Cov(s_p), Cov(s_a), the imaging noise and P_0 from the scene,
+the per-stage or persistent (augmented) linear model, the tissue-frame cost, and the gains.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .linearization import Linearization
+from .lqg import LinearModel, LqgController, design_lqg_for, tissue_cost
+from .lqgmp import APriori, apriori_of, per_stage_model, persistent_model
+from .scene import Scene
+
+NoiseModel = Literal["persistent", "per_stage"]
+
+
+def plan_id(controls: NDArray[np.float64], reduced: NDArray[np.float64]) -> str:
+    """A short fingerprint of a plan's nominal controls and states."""
+    h = hashlib.sha256(np.ascontiguousarray(controls, dtype=np.float64).tobytes())
+    h.update(np.ascontiguousarray(reduced, dtype=np.float64).tobytes())
+    return h.hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class Covariances:
+    """The scene's uncertainty as covariances (DESIGN §3), in the linear model's variables.
+
+    sp : (4, 4), of s_p = (ln E, ν, ln μ_f, ln F_c); sa : (2, 2), of (e_δ, e_κ);
+    imaging : (n_z, n_z); P0 : (4, 4), of the initial reduced state (L is known exactly).
+    """
+
+    sp: NDArray[np.float64]
+    sa: NDArray[np.float64]
+    imaging: NDArray[np.float64]
+    P0: NDArray[np.float64]
+
+
+def covariances(scene: Scene, n_z: int = 2) -> Covariances:
+    u = scene.uncertainty
+    return Covariances(
+        sp=np.diag([u.log_sigma_youngs_modulus, u.sigma_poisson_ratio, u.log_sigma_friction, u.log_sigma_cutting_force]) ** 2,
+        sa=np.diag([u.sigma_insertion, u.sigma_curvature]) ** 2,
+        imaging=u.imaging_noise**2 * np.eye(n_z),
+        P0=np.diag([u.initial_position, u.initial_position, u.initial_heading, 0.0]) ** 2,
+    )
+
+
+def uncertainty_vector(scene: Scene) -> list[float]:
+    """The spreads in the order the Monte-Carlo core takes them."""
+    u = scene.uncertainty
+    return [u.log_sigma_youngs_modulus, u.sigma_poisson_ratio, u.log_sigma_friction, u.log_sigma_cutting_force,
+            u.sigma_insertion, u.sigma_curvature, u.imaging_noise, u.initial_position, u.initial_heading]
+
+
+@dataclass(frozen=True)
+class PlanController:
+    """A plan's LQG controller with the linear model it was designed on.
+
+    Attributes
+    ----------
+    model : LinearModel
+        n = 4 (per-stage) or 8 (persistent: x augmented with s_p).
+    controller : LqgController
+    noise_model : {"persistent", "per_stage"}
+    sensor : {"tissue", "world"}
+    plan_id : str
+        :func:`plan_id` of the plan it was designed for.
+    """
+
+    model: LinearModel
+    controller: LqgController
+    noise_model: NoiseModel
+    sensor: str
+    plan_id: str
+
+    @property
+    def n_stages(self) -> int:
+        return len(self.controller.L)
+
+    def apriori(self) -> APriori:
+        """A-priori distributions of (x̄, x̂) along the plan (LQG-MP)."""
+        return apriori_of(self.controller)
+
+
+def design_controller(
+    lin: Linearization,
+    scene: Scene,
+    noise_model: NoiseModel = "persistent",
+    cost: tuple[Any, Any] | None = None,
+) -> PlanController:
+    """LQR + Kalman gains for the plan ``lin`` was made from, on the chosen noise model.
+
+    ``cost`` is (C, D) on the (possibly augmented) state; default :func:`needle_py.lqg.tissue_cost`:
+    the tip's deviation in the tissue frame, L and the parameters unweighted.
+    """
+    if noise_model not in ("persistent", "per_stage"):
+        raise ValueError(f"noise_model: expected 'persistent' or 'per_stage', got {noise_model!r}")
+    n_z = lin.H.shape[1]
+    cov = covariances(scene, n_z)
+    hs = lin.Hs if lin.sensor == "world" else None
+    build = persistent_model if noise_model == "persistent" else per_stage_model
+    model = build(lin.A, lin.B, lin.S, lin.V, lin.H, hs, lin.W, cov.sp, cov.sa, cov.imaging, cov.P0)
+    n_p = model.A.shape[1] - 4
+    C, D = cost if cost is not None else tissue_cost(n_x=4, n_p=n_p)
+    pid = plan_id(lin.u_nominal, lin.x_nominal)
+    return PlanController(model, design_lqg_for(model, C, D, plan_id=pid), noise_model, lin.sensor, pid)

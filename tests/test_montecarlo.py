@@ -1,0 +1,186 @@
+"""Closed-loop Monte Carlo (DESIGN §8): reproducible at any thread count, exact without noise,
+its spread against the LQG-MP a-priori covariance, and against a slow Python loop over sim.step."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from needle_py import Scene, Simulator
+from needle_py.design import covariances, design_controller
+from needle_py.montecarlo import monte_carlo, wilson_interval
+from needle_py.planning import Plan
+
+# A plan that stays off the curvature bounds (a saturated plan loses half of every correction to
+# clamping, which the linear model does not see) and reaches the target.
+SMOOTH = np.c_[np.full(34, 2.0), np.r_[[-0.9] * 8, [0.0] * 4, [0.9] * 22]]
+
+
+def plan_of(sim: Simulator, controls: np.ndarray) -> Plan:
+    states = sim.rollout(sim.initial_state(), controls)
+    return Plan(controls, np.array([sim.reduced(s) for s in states]), states, sim.rigid)
+
+
+@pytest.fixture(scope="module")
+def scene() -> Scene:
+    return Scene.default()
+
+
+@pytest.fixture(scope="module")
+def sim(scene: Scene) -> Simulator:
+    return Simulator(scene)
+
+
+@pytest.fixture(scope="module")
+def plan(sim: Simulator) -> Plan:
+    return plan_of(sim, SMOOTH)
+
+
+@pytest.fixture(scope="module")
+def controller(sim: Simulator, plan: Plan, scene: Scene):
+    return design_controller(sim.linearize(plan), scene, "persistent")
+
+
+def test_wilson_interval_matches_the_closed_form() -> None:
+    lo, hi = wilson_interval(50, 100)
+    assert lo == pytest.approx(0.4038, abs=1e-4) and hi == pytest.approx(0.5962, abs=1e-4)
+    assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == pytest.approx(1.0)
+
+
+def test_same_seed_same_result_and_chunks_do_not_matter(sim, plan, controller) -> None:
+    a = monte_carlo(sim, plan, controller, 24, seed=5)
+    b = monte_carlo(sim, plan, controller, 24, seed=5, chunk=7)
+    np.testing.assert_array_equal(a.final_deviation, b.final_deviation)
+    c = monte_carlo(sim, plan, controller, 24, seed=6)
+    assert not np.array_equal(a.final_deviation, c.final_deviation)
+
+
+def test_identical_results_with_one_and_two_threads(tmp_path) -> None:
+    script = textwrap.dedent(
+        """
+        import sys, numpy as np
+        from needle_py import Scene, Simulator
+        from needle_py.design import design_controller
+        from needle_py.montecarlo import monte_carlo
+        from needle_py.planning import Plan
+        scene = Scene.default(); sim = Simulator(scene)
+        u = np.c_[np.full(12, 2.0), np.full(12, -0.5)]
+        st = sim.rollout(sim.initial_state(), u)
+        plan = Plan(u, np.array([sim.reduced(s) for s in st]), st)
+        pc = design_controller(sim.linearize(plan), scene)
+        r = monte_carlo(sim, plan, pc, 16, seed=3)
+        np.save(sys.argv[1], r.final_deviation)
+        """
+    )
+    outs = []
+    for threads in ("1", "2"):
+        out = tmp_path / f"mc{threads}.npy"
+        # cwd away from the source tree, which has no compiled core, so the installed package loads.
+        subprocess.run([sys.executable, "-c", script, str(out)], check=True, env={"RAYON_NUM_THREADS": threads, "PATH": "/usr/bin:/bin"}, cwd=tmp_path)
+        outs.append(np.load(out))
+    np.testing.assert_array_equal(outs[0], outs[1])
+
+
+def test_without_noise_every_run_is_the_nominal_replay(scene) -> None:
+    quiet = scene.with_changes(uncertainty={name: 0.0 for name in (
+        "log_sigma_youngs_modulus", "sigma_poisson_ratio", "log_sigma_friction", "log_sigma_cutting_force",
+        "sigma_insertion", "sigma_curvature", "imaging_noise", "initial_position", "initial_heading")})
+    sim = Simulator(quiet)
+    plan = plan_of(sim, SMOOTH)
+    pc = design_controller(sim.linearize(plan), quiet, "per_stage")
+    r = monte_carlo(sim, plan, pc, 6, seed=0, keep_trajectories=2)
+    assert np.all(r.final_deviation == 0.0)
+    np.testing.assert_array_equal(r.trajectories[0], plan.reduced)
+    assert r.success_rate == 1.0
+
+
+def test_final_spread_matches_lqgmp_without_obstacles(scene) -> None:
+    """Persistent tissue, tissue sensor, no obstacles: the final tip's spread over 1,000 runs is
+    within 15% of the LQG-MP a-priori covariance per axis (DESIGN §5: the check that matters)."""
+    open_scene = scene.with_changes(obstacles=())
+    sim = Simulator(open_scene)
+    # Gentle curvature commands leave the controller room on both sides of every command (at
+    # |c| = 0.9 clamping already cuts corrections, and the spread is 35% above LQG-MP's).
+    gentle = np.c_[np.full(34, 2.0), np.r_[[-0.3] * 10, [0.0] * 4, [0.3] * 20]]
+    plan = plan_of(sim, gentle)
+    pc = design_controller(sim.linearize(plan), open_scene, "persistent")
+    predicted = np.sqrt(np.diag(pc.apriori().cov[-1])[:2])
+    r = monte_carlo(sim, plan, pc, 1000, seed=11)
+    measured = r.final_std[:2]
+    print(f"final tip std: Monte Carlo {np.round(measured, 3)} mm, LQG-MP {np.round(predicted, 3)} mm, "
+          f"ratio {np.round(measured / predicted, 3)}")
+    assert np.all(np.abs(measured / predicted - 1) < 0.15)
+
+
+def test_collisions_are_counted_on_the_cut_segment(scene, sim, controller, plan) -> None:
+    """Collision counts by obstacle and stage add up to the collided runs."""
+    r = monte_carlo(sim, plan, controller, 200, seed=2)
+    assert r.collisions.sum() == r.counts["collided"]
+    assert sum(r.counts.values()) == 200
+    print(f"success {r.success_rate:.3f} [{r.interval[0]:.3f}, {r.interval[1]:.3f}], counts {r.counts}")
+
+
+def python_reference_rate(sim: Simulator, plan: Plan, pc, n: int, seed: int) -> float:
+    """The same closed loop written in Python over sim.step, with its own random numbers."""
+    rng = np.random.default_rng(seed)
+    u = sim.scene.uncertainty
+    c = pc.controller
+    nominal = sim.nominal_parameters
+    ok = 0
+    for _ in range(n):
+        s = nominal.copy()
+        s[0] *= math.exp(u.log_sigma_youngs_modulus * rng.standard_normal())
+        s[2] *= math.exp(u.log_sigma_friction * rng.standard_normal())
+        s[3] *= math.exp(u.log_sigma_cutting_force * rng.standard_normal())
+        x0 = plan.reduced[0] + np.r_[u.initial_position * rng.standard_normal(2), u.initial_heading * rng.standard_normal(), 0.0]
+        y = sim.with_reduced(plan.states[0], x0)
+        xhat = np.zeros(c.A.shape[1])
+        for t in range(plan.n_stages):
+            s[4] = u.sigma_insertion * rng.standard_normal()
+            s[5] = u.sigma_curvature * rng.standard_normal()
+            y = sim.step(y, plan.controls[t] + c.L[t] @ xhat, s)
+            du = np.asarray(y.control) - plan.controls[t]
+            prior = c.A[t] @ xhat + c.B[t] @ du
+            z = sim.observe(y) + u.imaging_noise * rng.standard_normal(2)
+            xhat = prior + c.K[t] @ (z - plan.reduced[t + 1][:2] - c.H[t + 1] @ prior)
+        final = sim.reduced(y)
+        ok += bool(sim.scene.target.contains(final[:2]) and not y.collided and not y.exited)
+    return ok / n
+
+
+def test_success_rate_agrees_with_a_python_reference_loop(sim, plan, controller) -> None:
+    n = 150
+    ref = python_reference_rate(sim, plan, controller, n, seed=4)
+    r = monte_carlo(sim, plan, controller, 600, seed=4)
+    # Two-proportion z-test at the 0.1% level.
+    pooled = (ref * n + r.success_rate * r.n_runs) / (n + r.n_runs)
+    z = abs(ref - r.success_rate) / math.sqrt(pooled * (1 - pooled) * (1 / n + 1 / r.n_runs) + 1e-12)
+    print(f"Rust {r.success_rate:.3f} (n={r.n_runs}) vs Python loop {ref:.3f} (n={n}): z = {z:.2f}")
+    assert z < 3.3
+
+
+def test_bad_input(sim, plan, controller, scene) -> None:
+    with pytest.raises(ValueError, match="n_runs"):
+        monte_carlo(sim, plan, controller, 0, seed=0)
+    other = plan_of(sim, SMOOTH[:20])
+    with pytest.raises(ValueError, match="another plan"):
+        monte_carlo(sim, other, controller, 4, seed=0)
+    import dataclasses
+
+    broken = dataclasses.replace(controller, controller=dataclasses.replace(controller.controller, L=controller.controller.L * np.nan))
+    with pytest.raises(ValueError, match="controller.L"):
+        monte_carlo(sim, plan, broken, 4, seed=0)
+    with pytest.raises(ValueError, match="mode"):
+        monte_carlo(sim, plan, controller, 4, seed=0, mode="sometimes")
+
+
+def test_covariances_follow_the_scene(scene) -> None:
+    cov = covariances(scene)
+    u = scene.uncertainty
+    assert cov.sp[0, 0] == pytest.approx(u.log_sigma_youngs_modulus**2)
+    assert cov.P0[3, 3] == 0.0 and cov.imaging.shape == (2, 2)
