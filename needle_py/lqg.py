@@ -112,6 +112,20 @@ def _observation_noise_map(W: Any, T: int, p: int) -> Array:
     return W
 
 
+def check_dynamics(A: Any, B: Any) -> tuple[Array, Array, int, int, int]:
+    """A (T, n, n) and B (T, n, m) of at least one stage, as float arrays, with T, n, m."""
+    A = float_array("A", A, (None, None, None))
+    T, n = A.shape[0], A.shape[1]
+    if T < 1:
+        raise ValueError("A: need at least one stage")
+    if A.shape[2] != n:
+        raise ValueError(f"A: expected square stage matrices (T, n, n), got shape {A.shape}")
+    B = _stage_array("B", B, T)
+    if B.shape[1] != n:
+        raise ValueError(f"B: expected shape ({T}, {n}, m), got {B.shape}")
+    return A, B, T, n, B.shape[2]
+
+
 def _sym(mat: Array) -> Array:
     return 0.5 * (mat + np.swapaxes(mat, -1, -2))
 
@@ -270,16 +284,7 @@ def lqr_gains(A: Any, B: Any, C: Any, D: Any) -> LqrGains:
         Wrong shapes, NaN/inf, C not symmetric PSD, D not symmetric PD (the message names the
         argument).
     """
-    A = float_array("A", A, (None, None, None))
-    T, n = A.shape[0], A.shape[1]
-    if T < 1:
-        raise ValueError("A: need at least one stage")
-    if A.shape[2] != n:
-        raise ValueError(f"A: expected square stage matrices (T, n, n), got shape {A.shape}")
-    B = _stage_array("B", B, T)
-    if B.shape[1] != n:
-        raise ValueError(f"B: expected shape ({T}, {n}, m), got {B.shape}")
-    m = B.shape[2]
+    A, B, T, n, m = check_dynamics(A, B)
     C = _per_stage("C", C, T + 1, n, n, psd="semi")
     D = _per_stage("D", D, T, m, m, psd="definite")
 

@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 from ._arrays import float_array
 from .lqg import (
     LinearModel,
+    check_dynamics,
     LqgController,
     _observation_noise_map,
     _per_stage,
@@ -114,16 +115,7 @@ def closed_loop(A: Any, B: Any, V: Any, H: Any, W: Any, L: Any, K: Any) -> Close
     ClosedLoop
         ``F`` (T, 2n, 2n), ``G`` (T, 2n, q+r).
     """
-    A = float_array("A", A, (None, None, None))
-    T, n = A.shape[0], A.shape[1]
-    if T < 1:
-        raise ValueError("A: need at least one stage")
-    if A.shape[2] != n:
-        raise ValueError(f"A: expected square stage matrices (T, n, n), got shape {A.shape}")
-    B = _stage_array("B", B, T)
-    if B.shape[1] != n:
-        raise ValueError(f"B: expected shape ({T}, {n}, m), got {B.shape}")
-    m = B.shape[2]
+    A, B, T, n, m = check_dynamics(A, B)
     V = _stage_array("V", V, T)
     if V.shape[1] != n:
         raise ValueError(f"V: expected shape ({T}, {n}, q), got {V.shape}")
@@ -272,15 +264,7 @@ def apriori_of(controller: LqgController, ybar0: Any = None) -> APriori:
 
 def _noise_model_inputs(A, B, S, V, H, Hs, W, cov_sp, cov_sa, cov_imaging, P0):
     """Shared shape checks of the two noise models; returns the arrays (Hs zero-filled if None)."""
-    A = float_array("A", A, (None, None, None))
-    T, n = A.shape[0], A.shape[1]
-    if T < 1:
-        raise ValueError("A: need at least one stage")
-    if A.shape[2] != n:
-        raise ValueError(f"A: expected square stage matrices (T, n, n), got shape {A.shape}")
-    B = _stage_array("B", B, T)
-    if B.shape[1] != n:
-        raise ValueError(f"B: expected shape ({T}, {n}, m), got {B.shape}")
+    A, B, T, n, _ = check_dynamics(A, B)
     S = _stage_array("S", S, T)
     if S.shape[1] != n:
         raise ValueError(f"S: expected shape ({T}, {n}, n_p), got {S.shape}")

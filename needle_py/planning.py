@@ -53,6 +53,12 @@ class Plan:
     states: list[State] = field(repr=False)
     rigid: bool = False
 
+    @classmethod
+    def from_controls(cls, sim: Simulator, controls: Any) -> Plan:
+        """The plan of running ``controls`` (T, 2) from the initial state of ``sim``."""
+        states = sim.rollout(sim.initial_state(), controls)
+        return cls(np.asarray(controls, dtype=np.float64), np.array([sim.reduced(s) for s in states]), states, sim.rigid)
+
     @property
     def n_stages(self) -> int:
         return len(self.controls)

@@ -16,24 +16,9 @@ from needle_py.planning import Plan
 CURVED = np.c_[np.full(34, 2.0), np.r_[[-1.0] * 8, [0.0] * 4, [1.0] * 22]]
 
 
-def plan_of(sim: Simulator, controls: np.ndarray) -> Plan:
-    states = sim.rollout(sim.initial_state(), controls)
-    return Plan(controls, np.array([sim.reduced(s) for s in states]), states, sim.rigid)
-
-
-@pytest.fixture(scope="module")
-def scene() -> Scene:
-    return Scene.default()
-
-
-@pytest.fixture(scope="module")
-def sim(scene: Scene) -> Simulator:
-    return Simulator(scene)
-
-
 @pytest.fixture(scope="module")
 def plan(sim: Simulator) -> Plan:
-    return plan_of(sim, CURVED)
+    return Plan.from_controls(sim, CURVED)
 
 
 @pytest.fixture(scope="module")
@@ -85,7 +70,7 @@ def rigid_step_jacobians(prev: np.ndarray, p: np.ndarray, theta: float, cut: flo
 def test_finite_differences_match_analytic_rigid_kinematics(scene: Scene) -> None:
     rigid = Simulator(scene, rigid=True)
     controls = np.c_[np.r_[np.full(6, 2.0), np.full(6, 2.5)], np.r_[np.full(6, 0.7), np.full(6, -0.4)]]
-    plan = plan_of(rigid, controls)
+    plan = Plan.from_controls(rigid, controls)
     lin = rigid.linearize(plan)
     worst = 0.0
     for t in range(1, len(controls)):  # stage t + 1 starts from plan state t (which has a last cut)
@@ -123,7 +108,7 @@ def test_product_of_a_follows_the_rigid_simulator_to_first_order(scene, componen
     """In rigid tissue the reduced state is Markov: Π A predicts a perturbation's effect to second
     order (a 5x smaller perturbation, a 5x smaller relative error)."""
     rigid = Simulator(scene, rigid=True)
-    plan = plan_of(rigid, CURVED)
+    plan = Plan.from_controls(rigid, CURVED)
     errors = _pi_a_errors(rigid, plan, rigid.linearize(plan), component)
     print(f"rigid, x[{component}]: relative error of Π A {errors[0]:.1e} (large) / {errors[1]:.1e} (small)")
     assert errors[1] < 2e-3

@@ -21,24 +21,9 @@ from needle_py.planning import Plan
 SMOOTH = np.c_[np.full(34, 2.0), np.r_[[-0.9] * 8, [0.0] * 4, [0.9] * 22]]
 
 
-def plan_of(sim: Simulator, controls: np.ndarray) -> Plan:
-    states = sim.rollout(sim.initial_state(), controls)
-    return Plan(controls, np.array([sim.reduced(s) for s in states]), states, sim.rigid)
-
-
-@pytest.fixture(scope="module")
-def scene() -> Scene:
-    return Scene.default()
-
-
-@pytest.fixture(scope="module")
-def sim(scene: Scene) -> Simulator:
-    return Simulator(scene)
-
-
 @pytest.fixture(scope="module")
 def plan(sim: Simulator) -> Plan:
-    return plan_of(sim, SMOOTH)
+    return Plan.from_controls(sim, SMOOTH)
 
 
 @pytest.fixture(scope="module")
@@ -91,7 +76,7 @@ def test_without_noise_every_run_is_the_nominal_replay(scene) -> None:
         "log_sigma_youngs_modulus", "sigma_poisson_ratio", "log_sigma_friction", "log_sigma_cutting_force",
         "sigma_insertion", "sigma_curvature", "imaging_noise", "initial_position", "initial_heading")})
     sim = Simulator(quiet)
-    plan = plan_of(sim, SMOOTH)
+    plan = Plan.from_controls(sim, SMOOTH)
     pc = design_controller(sim.linearize(plan), quiet, "per_stage")
     r = monte_carlo(sim, plan, pc, 6, seed=0, keep_trajectories=2)
     assert np.all(r.final_deviation == 0.0)
@@ -107,7 +92,7 @@ def test_final_spread_matches_lqgmp_without_obstacles(scene) -> None:
     # Gentle curvature commands leave the controller room on both sides of every command (at
     # |c| = 0.9 clamping already cuts corrections, and the spread is 35% above LQG-MP's).
     gentle = np.c_[np.full(34, 2.0), np.r_[[-0.3] * 10, [0.0] * 4, [0.3] * 20]]
-    plan = plan_of(sim, gentle)
+    plan = Plan.from_controls(sim, gentle)
     pc = design_controller(sim.linearize(plan), open_scene, "persistent")
     predicted = np.sqrt(np.diag(pc.apriori().cov[-1])[:2])
     r = monte_carlo(sim, plan, pc, 1000, seed=11)
@@ -167,7 +152,7 @@ def test_success_rate_agrees_with_a_python_reference_loop(sim, plan, controller)
 def test_bad_input(sim, plan, controller, scene) -> None:
     with pytest.raises(ValueError, match="n_runs"):
         monte_carlo(sim, plan, controller, 0, seed=0)
-    other = plan_of(sim, SMOOTH[:20])
+    other = Plan.from_controls(sim, SMOOTH[:20])
     with pytest.raises(ValueError, match="another plan"):
         monte_carlo(sim, other, controller, 4, seed=0)
     import dataclasses

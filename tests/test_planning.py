@@ -13,16 +13,6 @@ from needle_py.scene import Obstacle
 
 
 @pytest.fixture(scope="module")
-def scene() -> Scene:
-    return Scene.default()
-
-
-@pytest.fixture(scope="module")
-def sim(scene: Scene) -> Simulator:
-    return Simulator(scene)
-
-
-@pytest.fixture(scope="module")
 def result(scene: Scene, sim: Simulator):
     return plan_candidates(scene, 3, 120.0, seed=0, simulator=sim)
 

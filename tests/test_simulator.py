@@ -19,16 +19,6 @@ STRAIGHT = np.tile([2.0, 0.0], (34, 1))
 
 
 @pytest.fixture(scope="module")
-def scene() -> Scene:
-    return Scene.default()
-
-
-@pytest.fixture(scope="module")
-def sim(scene: Scene) -> Simulator:
-    return Simulator(scene)
-
-
-@pytest.fixture(scope="module")
 def rigid(scene: Scene) -> Simulator:
     return Simulator(scene, rigid=True)
 
