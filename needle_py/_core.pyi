@@ -109,3 +109,23 @@ class Simulator:
     def deformed_nodes(self, state: State) -> NDArray[np.float64]: ...
     def world_points(self, state: State, points_: NDArray[np.float64]) -> NDArray[np.float64]: ...
     def needle_world_length(self, state: State) -> float: ...
+
+class ObstacleGeometry:
+    """Obstacle polygons and the tissue outline for local convexification (DESIGN §7)."""
+    def __init__(self, obstacles: list[NDArray[np.float64]], tissue: NDArray[np.float64] | None = None) -> None: ...
+    @property
+    def n_obstacles(self) -> int: ...
+    def convexify(
+        self, mean: NDArray[np.float64], cov: NDArray[np.float64], max_sigma: float = 3.5, include_tissue: bool = True
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
+        """-> a (k,2) unit normals, b (k,), source (k,) obstacle index or -1 for tissue, sigmas (k,), fraction (k,)."""
+    def segment_constraints(
+        self,
+        start: NDArray[np.float64],
+        end: NDArray[np.float64],
+        deviation_mean: NDArray[np.float64],
+        cov: NDArray[np.float64],
+        points_per_segment: int = 4,
+        max_sigma: float = 3.5,
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
+        """Same tuple; a x̄ <= b on the stage-t tip deviation."""

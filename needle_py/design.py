@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 
 from .linearization import Linearization
 from .lqg import LinearModel, LqgController, design_lqg_for, tissue_cost
-from .lqgmp import APriori, apriori_of, per_stage_model, persistent_model
+from .lqgmp import APriori, ClosedLoop, apriori_of, closed_loop, per_stage_model, persistent_model
 from .scene import Scene
 
 NoiseModel = Literal["persistent", "per_stage"]
@@ -89,6 +89,23 @@ class PlanController:
     def apriori(self) -> APriori:
         """A-priori distributions of (x̄, x̂) along the plan (LQG-MP)."""
         return apriori_of(self.controller)
+
+    def closed_loop(self) -> tuple[ClosedLoop, NDArray[np.float64], NDArray[np.float64]]:
+        """The joint (x̄, x̂) dynamics with their noise covariance Q_t = blockdiag(M_t, N_t) and
+        R_0 = diag(P_0, 0), as the estimators take them: (loop, Q (T, q+r, q+r), R0 (2n, 2n))."""
+        c = self.controller
+        loop = closed_loop(c.A, c.B, c.V, c.H, c.W, c.L, c.K)
+        T, n = len(c.A), c.A.shape[1]
+        M = np.broadcast_to(c.M, (T, *c.M.shape[-2:])) if c.M.ndim == 2 else c.M
+        N = np.asarray(c.N)
+        N = np.broadcast_to(N, (T + 1, *N.shape[-2:])) if N.ndim == 2 else N
+        q, r = M.shape[-1], N.shape[-1]
+        Q = np.zeros((T, q + r, q + r))
+        Q[:, :q, :q] = M
+        Q[:, q:, q:] = N[1:]
+        R0 = np.zeros((2 * n, 2 * n))
+        R0[:n, :n] = c.P0
+        return loop, Q, R0
 
 
 def design_controller(

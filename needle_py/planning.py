@@ -198,6 +198,7 @@ def plan_candidates(
     goal_bias: float = 0.15,
     n_candidates: int = 32,
     max_tree_iterations: int = 4000,
+    max_command: float = 0.8,
     min_path_distance: float = 1.0,
     max_stages: int | None = None,
     progress: bool = False,
@@ -227,6 +228,10 @@ def plan_candidates(
     n_candidates : int
         Nodes nearest to a sample (KD-tree) among which the nearest one that can reach it with
         bounded curvature is expanded; samples no candidate can reach are dropped.
+    max_command : float
+        Largest |c| a plan may command, in (0, 1]: the rest is left to the feedback controller,
+        whose corrections the simulator would otherwise clamp (the linear model does not see
+        clamping; plans at |c| ≈ 1 spread ~35% wider in Monte Carlo than LQG-MP predicts).
     max_tree_iterations : int
         Expansions after which a tree that found nothing is abandoned for a fresh one.
     min_path_distance : float
@@ -246,6 +251,8 @@ def plan_candidates(
         raise ValueError(f"max_iterations: must be an integer >= 1, got {max_iterations!r}")
     if not 0.0 <= goal_bias <= 1.0:
         raise ValueError(f"goal_bias: must be in [0, 1], got {goal_bias!r}")
+    if not (isinstance(max_command, (int, float)) and 0.0 < max_command <= 1.0):
+        raise ValueError(f"max_command: must be in (0, 1], got {max_command!r}")
     if n_controls < 1:
         raise ValueError(f"n_controls: must be >= 1, got {n_controls!r}")
     sim = simulator if simulator is not None else Simulator(scene, rigid=rigid)
@@ -264,7 +271,7 @@ def plan_candidates(
     bbox_lo, bbox_hi = polygon.min(0), polygon.max(0)
     from ._geometry import points_in_polygon
 
-    kappa = needle.max_curvature
+    kappa = max_command * needle.max_curvature  # the curvature plans may use
     root_state = sim.initial_state()
     root_x = sim.reduced(root_state)
     _check_entry(sim, root_state, lo, hi)
@@ -300,7 +307,7 @@ def plan_candidates(
             # Extend towards the sample; towards the goal keep extending while it stays reachable
             # (the "connect" heuristic), so that a branch that gets close also gets in.
             for _ in range(max_stages if goal_sample else 1):
-                node, reached = self_extend(sim, tree, near, sample, dist, curv, kappa, lo, hi, n_controls, rng)
+                node, reached = self_extend(sim, tree, near, sample, dist, curv, needle.max_curvature, max_command, lo, hi, n_controls, rng)
                 if node is None:
                     break
                 if reached is not None:
@@ -333,17 +340,17 @@ def plan_candidates(
 
 
 def self_extend(
-    sim: Simulator, tree: _Tree, near: int, sample, dist: float, curvature: float, kappa: float,
-    lo: float, hi: float, n_controls: int, rng,
+    sim: Simulator, tree: _Tree, near: int, sample, dist: float, curvature: float, kappa_max: float,
+    max_command: float, lo: float, hi: float, n_controls: int, rng,
 ) -> tuple[int | None, Plan | None]:
     """One expansion of node ``near`` towards ``sample``: the steering control (the arc through the
     sample, its length clipped to [δ_min, δ_max]) and random ones, stepped in one batched call; the
     collision-free child closest to the sample joins the tree. Returns (new node or None, the plan
     if the child reached the target)."""
-    controls = np.c_[rng.uniform(lo, hi, n_controls), rng.uniform(-1.0, 1.0, n_controls)]
+    controls = np.c_[rng.uniform(lo, hi, n_controls), rng.uniform(-max_command, max_command, n_controls)]
     half_turn = 0.5 * curvature * dist  # = α, the bearing off the heading
     arc = dist if abs(half_turn) < 1e-9 else dist * half_turn / math.sin(half_turn)
-    controls[0] = [np.clip(arc, lo, hi), np.clip(curvature / kappa, -1.0, 1.0)]
+    controls[0] = [np.clip(arc, lo, hi), np.clip(curvature / kappa_max, -max_command, max_command)]
     children = sim.expand(tree.states[near], controls)
     free = [k for k, c in enumerate(children) if not (c.collided or c.exited)]
     if not free:

@@ -32,6 +32,11 @@ def test_plans_replay_bit_identically_and_reach_the_target(scene: Scene, result)
           f"{result.tree_size} nodes in {result.trees} trees")
 
 
+def test_plans_leave_the_controller_headroom(result) -> None:
+    """Plans command at most |c| = 0.8 by default, leaving the rest to feedback."""
+    assert all(np.abs(p.controls[:, 1]).max() <= 0.8 for p in result.plans)
+
+
 def test_plans_are_distinct(result) -> None:
     paths = [p.path for p in result.plans]
     distances = [path_distance(a, b) for i, a in enumerate(paths) for b in paths[i + 1 :]]
@@ -103,6 +108,7 @@ def test_plans_file_round_trips(tmp_path, scene: Scene, sim: Simulator, result) 
         ({"time_budget_s": float("nan")}, "time_budget_s"),
         ({"goal_bias": 2.0}, "goal_bias"),
         ({"max_iterations": 0}, "max_iterations"),
+        ({"max_command": 1.5}, "max_command"),
     ],
 )
 def test_bad_arguments_are_value_errors(scene: Scene, kwargs, match) -> None:

@@ -2,6 +2,7 @@
 //! Pure Rust; the Python bindings live in the `needle-py` crate. See DESIGN.md for the model.
 
 pub mod collision;
+pub mod convexify;
 pub mod error;
 pub mod fem;
 pub mod linearize;

@@ -12,6 +12,8 @@ use pyo3::prelude::*;
 use pyo3::types::PyBytes;
 use std::sync::Arc;
 
+mod geometry;
+
 fn to_py(e: CoreError) -> PyErr {
     match e {
         CoreError::InvalidInput { .. } => PyValueError::new_err(e.to_string()),
@@ -584,5 +586,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<State>()?;
     m.add_class::<Simulator>()?;
     m.add("PARAMETER_NAMES", PARAMETER_NAMES.to_vec())?;
+    geometry::register(m)?;
     Ok(())
 }
