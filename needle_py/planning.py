@@ -317,7 +317,9 @@ def plan_candidates(
                         if time_to_first is None:
                             time_to_first = time.perf_counter() - t0
                         bar.update(1)
-                    tree_iterations = max_tree_iterations  # the next plan grows from a fresh tree
+                        # The next plan grows from a fresh tree, so it is not this branch again; a
+                        # duplicate leaves the tree to find another way in.
+                        tree_iterations = max_tree_iterations
                     break
                 near = node
                 if tree.stage[near] >= max_stages:

@@ -70,16 +70,25 @@ def test_walled_target_ends_with_no_plan_as_a_result() -> None:
 
 
 def test_rigid_plans_fail_in_deforming_tissue_in_a_stated_fraction(scene: Scene, sim: Simulator) -> None:
-    """Plans that ignore deformation, replayed in the deformable simulator, miss or collide."""
-    rigid = plan_candidates(scene, 20, 120.0, seed=0, rigid=True)
-    assert rigid.status == "found"
-    outcomes = [replay(p, sim)[-1] for p in rigid.plans]
-    failed = [not succeeded(y) for y in outcomes]
-    collided = sum(y.collided for y in outcomes)
-    missed = sum(not y.reached for y in outcomes)
-    print(f"rigid plans replayed in deforming tissue: {sum(failed)}/{len(failed)} fail "
-          f"({collided} collide, {missed} miss the target)")
-    assert 0 < sum(failed) < len(failed)
+    """Plans that ignore deformation, replayed in the deformable simulator, end about 1 mm off in the
+    tissue frame (the tissue drags and stretches under the needle), and some of them miss or
+    collide: the test prints the fraction over three seeds (60 plans)."""
+    failed = collided = missed = total = 0
+    offsets = []
+    for seed in range(3):
+        rigid = plan_candidates(scene, 20, 120.0, seed=seed, rigid=True)
+        assert rigid.status == "found"
+        for plan in rigid.plans:
+            y = replay(plan, sim)[-1]
+            offsets.append(float(np.hypot(*(sim.reduced(y)[:2] - plan.reduced[-1, :2]))))
+            failed += not succeeded(y)
+            collided += y.collided
+            missed += not y.reached
+            total += 1
+    print(f"rigid plans replayed in deforming tissue: {failed}/{total} fail ({collided} collide, "
+          f"{missed} miss the target); final tip {np.mean(offsets):.2f} mm off on average")
+    assert min(offsets) > 0.5
+    assert 0 < failed < total
 
 
 def test_plans_file_round_trips(tmp_path, scene: Scene, sim: Simulator, result) -> None:
