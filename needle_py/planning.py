@@ -198,7 +198,7 @@ def plan_candidates(
     goal_bias: float = 0.15,
     n_candidates: int = 32,
     max_tree_iterations: int = 4000,
-    max_command: float = 0.8,
+    control_margin: float = 0.2,
     min_path_distance: float = 1.0,
     max_stages: int | None = None,
     progress: bool = False,
@@ -228,10 +228,12 @@ def plan_candidates(
     n_candidates : int
         Nodes nearest to a sample (KD-tree) among which the nearest one that can reach it with
         bounded curvature is expanded; samples no candidate can reach are dropped.
-    max_command : float
-        Largest |c| a plan may command, in (0, 1]: the rest is left to the feedback controller,
-        whose corrections the simulator would otherwise clamp (the linear model does not see
-        clamping; plans at |c| ≈ 1 spread ~35% wider in Monte Carlo than LQG-MP predicts).
+    control_margin : float
+        Fraction of each control's half-range, in [0, 1), that plans leave free at both bounds
+        for the feedback controller: with 0.2, |c| <= 0.8 and δ within the middle 80% of
+        [δ_min, δ_max]. The simulator clamps controls and the linear model does not see it: plans
+        at the bounds spread wider and drift in Monte Carlo (at δ = δ_max every stage the tip fell
+        1.9 mm short on average).
     max_tree_iterations : int
         Expansions after which a tree that found nothing is abandoned for a fresh one.
     min_path_distance : float
@@ -251,8 +253,8 @@ def plan_candidates(
         raise ValueError(f"max_iterations: must be an integer >= 1, got {max_iterations!r}")
     if not 0.0 <= goal_bias <= 1.0:
         raise ValueError(f"goal_bias: must be in [0, 1], got {goal_bias!r}")
-    if not (isinstance(max_command, (int, float)) and 0.0 < max_command <= 1.0):
-        raise ValueError(f"max_command: must be in (0, 1], got {max_command!r}")
+    if not (isinstance(control_margin, (int, float)) and 0.0 <= control_margin < 1.0):
+        raise ValueError(f"control_margin: must be in [0, 1), got {control_margin!r}")
     if n_controls < 1:
         raise ValueError(f"n_controls: must be >= 1, got {n_controls!r}")
     sim = simulator if simulator is not None else Simulator(scene, rigid=rigid)
@@ -262,7 +264,10 @@ def plan_candidates(
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     needle = scene.needle
-    lo, hi = needle.insertion_min, needle.insertion_max
+    half = 0.5 * (needle.insertion_max - needle.insertion_min) * (1.0 - control_margin)
+    mid = 0.5 * (needle.insertion_max + needle.insertion_min)
+    lo, hi = mid - half, mid + half
+    max_command = 1.0 - control_margin
     target = scene.target
     depth = float(np.hypot(*(target.centroid - needle.entry))) + (target.radius or 0.0)
     if max_stages is None:
@@ -274,7 +279,7 @@ def plan_candidates(
     kappa = max_command * needle.max_curvature  # the curvature plans may use
     root_state = sim.initial_state()
     root_x = sim.reduced(root_state)
-    _check_entry(sim, root_state, lo, hi)
+    _check_entry(sim, root_state, needle.insertion_min, needle.insertion_max)
 
     plans: list[Plan] = []
     time_to_first = None

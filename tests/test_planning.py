@@ -32,9 +32,11 @@ def test_plans_replay_bit_identically_and_reach_the_target(scene: Scene, result)
           f"{result.tree_size} nodes in {result.trees} trees")
 
 
-def test_plans_leave_the_controller_headroom(result) -> None:
-    """Plans command at most |c| = 0.8 by default, leaving the rest to feedback."""
-    assert all(np.abs(p.controls[:, 1]).max() <= 0.8 for p in result.plans)
+def test_plans_leave_the_controller_headroom(result, scene: Scene) -> None:
+    """Plans keep 20% of each control's half-range free at both bounds for the feedback."""
+    for p in result.plans:
+        assert np.abs(p.controls[:, 1]).max() <= 0.8 + 1e-12
+        assert p.controls[:, 0].min() >= 1.2 - 1e-12 and p.controls[:, 0].max() <= 2.8 + 1e-12
 
 
 def test_plans_are_distinct(result) -> None:
@@ -117,7 +119,7 @@ def test_plans_file_round_trips(tmp_path, scene: Scene, sim: Simulator, result) 
         ({"time_budget_s": float("nan")}, "time_budget_s"),
         ({"goal_bias": 2.0}, "goal_bias"),
         ({"max_iterations": 0}, "max_iterations"),
-        ({"max_command": 1.5}, "max_command"),
+        ({"control_margin": 1.0}, "control_margin"),
     ],
 )
 def test_bad_arguments_are_value_errors(scene: Scene, kwargs, match) -> None:
