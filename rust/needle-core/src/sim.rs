@@ -551,6 +551,18 @@ impl Simulator {
         cut
     }
 
+    /// U + K̂(ν)⁻¹ rhs, with `rhs` the load increment over the free dofs already scaled by 1/E.
+    fn add_increment(el: &Elasticity, u: &[f64], mut rhs: Vec<f64>, nu: f64) -> Result<Vec<f64>> {
+        el.solve_free_in_place(nu, &mut rhs)?;
+        let mut new_u = u.to_vec();
+        for (g, &i) in el.free_index().iter().enumerate() {
+            if i != usize::MAX {
+                new_u[g] += rhs[i];
+            }
+        }
+        Ok(new_u)
+    }
+
     /// Clamps a control to its bounds: δ ∈ [δ_min, δ_max], c ∈ [−1, 1].
     pub fn clamp_control(&self, u: [f64; 2]) -> ([f64; 2], bool) {
         let nd = &self.config.needle;
@@ -632,14 +644,7 @@ impl Simulator {
                 // The tip at the entry surface (nothing inserted yet) carries no cutting load.
                 self.add_cutting_load(&mut rhs, free, disp, &tip, y.heading, s.cutting_force, -scale);
             }
-            el.solve_free_in_place(s.poisson_ratio, &mut rhs)?;
-            let mut new_u = disp.to_vec();
-            for (g, &i) in free.iter().enumerate() {
-                if i != usize::MAX {
-                    new_u[g] += rhs[i];
-                }
-            }
-            next.displacements = Arc::new(new_u);
+            next.displacements = Arc::new(Self::add_increment(el, disp, rhs, s.poisson_ratio)?);
         }
         Ok((next, StepInfo { control: u, clamped }))
     }
@@ -712,14 +717,7 @@ impl Simulator {
             self.add_friction_load(&mut rhs, free, u, &prev, &y.shaft[k], s.friction, -scale);
             self.add_cutting_load(&mut rhs, free, u, &moved, x[2], s.cutting_force, scale);
             self.add_cutting_load(&mut rhs, free, u, &y.shaft[k], y.heading, s.cutting_force, -scale);
-            el.solve_free_in_place(s.poisson_ratio, &mut rhs)?;
-            let mut new_u = u.to_vec();
-            for (g, &i) in free.iter().enumerate() {
-                if i != usize::MAX {
-                    new_u[g] += rhs[i];
-                }
-            }
-            z.displacements = Arc::new(new_u);
+            z.displacements = Arc::new(Self::add_increment(el, u, rhs, s.poisson_ratio)?);
         }
         z.shaft[k] = moved;
         z.heading = x[2];
