@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from ._arrays import float_array
+from ._geometry import points_in_polygon
 from ._io import atomic_path
 from .scene import Scene
 from .simulator import Simulator, State
@@ -274,8 +275,6 @@ def plan_candidates(
         max_stages = 2 * math.ceil(depth / lo)
     polygon = np.asarray(scene.tissue.polygon)
     bbox_lo, bbox_hi = polygon.min(0), polygon.max(0)
-    from ._geometry import points_in_polygon
-
     kappa = max_command * needle.max_curvature  # the curvature plans may use
     root_state = sim.initial_state()
     root_x = sim.reduced(root_state)
@@ -300,7 +299,7 @@ def plan_candidates(
             iterations += 1
             tree_iterations += 1
             goal_sample = rng.random() < goal_bias
-            sample = _sample(rng, goal_sample, target, polygon, bbox_lo, bbox_hi, points_in_polygon)
+            sample = _sample(rng, goal_sample, target, polygon, bbox_lo, bbox_hi)
             # Nearest node from which the bevel tip can reach the sample (reachability-guided).
             idx = tree.candidates(sample, n_candidates)
             d, curvature = reachability(tree.pos[idx], tree.heading[idx], sample, kappa)
@@ -377,7 +376,7 @@ def self_extend(
     return near, plan
 
 
-def _sample(rng, goal: bool, target, polygon, lo, hi, points_in_polygon) -> NDArray[np.float64]:
+def _sample(rng, goal: bool, target, polygon, lo, hi) -> NDArray[np.float64]:
     if goal:
         if target.is_disc:
             r = target.radius * math.sqrt(rng.random())

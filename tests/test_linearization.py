@@ -26,32 +26,24 @@ def lin(sim: Simulator, plan: Plan):
     return sim.linearize(plan)
 
 
-def rigid_step_jacobians(prev: np.ndarray, p: np.ndarray, theta: float, cut: float, u, kappa_max: float):
-    """Analytic A, B, V of one rigid-tissue stage from tip p (heading θ); nominal actuation errors
-    are zero.
+def rigid_step_jacobians(theta: float, u, kappa_max: float):
+    """Analytic A, B, V of one rigid-tissue stage from a tip with heading θ; nominal actuation
+    errors are zero.
 
     The cut is ℓ = L + δ(1 + e_δ) − W. A perturbation keeps the slack W − L (zero in rigid
     tissue) as the dynamics do, so neither a moved tip nor a changed L changes the next cut."""
     delta, c = u
     k = c * kappa_max
     ell = delta
-    dW_dp = np.zeros(2)
-    del prev, cut
     phi = theta + k * ell
     g = np.array([np.sin(phi) - np.sin(theta), np.cos(theta) - np.cos(phi)]) / k
     dg_dl = np.array([np.cos(phi), np.sin(phi)])
     dg_dth = np.array([np.cos(phi) - np.cos(theta), np.sin(phi) - np.sin(theta)]) / k
     dg_dk = ell * np.array([np.cos(phi), np.sin(phi)]) / k - g / k
-    # x' = (p + g, θ + κℓ, L + δ(1 + e_δ)); ℓ depends on p, L, δ, e_δ; κ on c, e_κ.
-    dl = {"p": -dW_dp, "L": 0.0, "delta": 1.0, "e_delta": delta}
-    A = np.zeros((4, 4))
-    A[:2, :2] = np.eye(2) + np.outer(dg_dl, dl["p"])
+    # x' = (p + g, θ + κℓ, L + δ(1 + e_δ)); ℓ = δ(1 + e_δ) (the slack stays 0), κ = c κ_max + e_κ.
+    dl = {"delta": 1.0, "e_delta": delta}
+    A = np.eye(4)
     A[:2, 2] = dg_dth
-    A[:2, 3] = dg_dl * dl["L"]
-    A[2, :2] = k * dl["p"]
-    A[2, 2] = 1.0
-    A[2, 3] = k * dl["L"]
-    A[3, 3] = 1.0
     B = np.zeros((4, 2))
     B[:2, 0] = dg_dl * dl["delta"]
     B[2, 0] = k * dl["delta"]
@@ -74,9 +66,7 @@ def test_finite_differences_match_analytic_rigid_kinematics(scene: Scene) -> Non
     lin = rigid.linearize(plan)
     worst = 0.0
     for t in range(1, len(controls)):  # stage t + 1 starts from plan state t (which has a last cut)
-        y = plan.states[t]
-        shaft = y.shaft_material()
-        A, B, V = rigid_step_jacobians(shaft[-2], shaft[-1], y.heading, y.cut_lengths()[-1], controls[t], scene.needle.max_curvature)
+        A, B, V = rigid_step_jacobians(plan.states[t].heading, controls[t], scene.needle.max_curvature)
         for fd, exact in ((lin.A[t], A), (lin.B[t], B), (lin.V[t], V)):
             err = np.abs(fd - exact).max() / np.abs(exact).max()
             worst = max(worst, err)

@@ -91,10 +91,6 @@ fn perturb_persistent(s: &Parameters, j: usize, eps: f64) -> Parameters {
     p
 }
 
-fn observation(sim: &Simulator, y: &State, world: bool) -> Vec<f64> {
-    sim.observe(y, world)
-}
-
 /// Linearises `sim` around the plan with full states `states` (T+1, the first the initial state)
 /// and controls `controls` (T) at parameters `nominal` (s_a = 0 taken around its nominal value).
 pub fn linearize(sim: &Simulator, states: &[State], controls: &[[f64; 2]], nominal: &Parameters, world_sensor: bool, steps: &Steps) -> Result<Linearization> {
@@ -196,11 +192,11 @@ pub fn linearize(sim: &Simulator, states: &[State], controls: &[[f64; 2]], nomin
             let s = perturb_persistent(nominal, j, sign * hp[j]);
             let mut y = states[0].clone();
             let mut xs = vec![sim.reduced(&y)];
-            let mut zs = vec![observation(sim, &y, world_sensor)];
+            let mut zs = vec![sim.observe(&y, world_sensor)];
             for &u in controls {
                 y = sim.step_unclamped(&y, u, &s)?.0;
                 xs.push(sim.reduced(&y));
-                zs.push(observation(sim, &y, world_sensor));
+                zs.push(sim.observe(&y, world_sensor));
             }
             Ok((xs, zs))
         })
