@@ -16,7 +16,6 @@ import statistics
 import time
 
 from needle_py import Scene, Simulator
-from needle_py.constraints import needle_success_probability
 from needle_py.design import design_controller
 from needle_py.montecarlo import monte_carlo
 from needle_py.planning import plan_candidates
@@ -47,17 +46,17 @@ def main() -> None:
         lin = sim.linearize(plan)
         t_lin = time.perf_counter() - t0
         pc = design_controller(lin, scene, "persistent")
-        loop, Q, R0 = pc.closed_loop()
+        n_x = pc.model.A.shape[1]
 
         def estimate(method: str):
-            return needle_success_probability(loop.F, loop.G, Q, R0, scene, plan.reduced, n_x=loop.n, method=method)
+            return pc.success_probability(scene, method)
 
         times = {m: median_ms(lambda m=m: estimate(m)) for m in ("truncated", "boole", "lqgmp")}
         p = estimate("truncated").probability
         t0 = time.perf_counter()
         mc = monte_carlo(sim, plan, pc, args.runs, seed=1)
         t_run = (time.perf_counter() - t0) / args.runs
-        print(f"{i:4d} {loop.n:3d} {plan.n_stages:3d} {t_lin:9.2f}s {times['truncated']:8.2f}ms {times['boole']:6.2f}ms "
+        print(f"{i:4d} {n_x:3d} {plan.n_stages:3d} {t_lin:9.2f}s {times['truncated']:8.2f}ms {times['boole']:6.2f}ms "
               f"{times['lqgmp']:6.2f}ms {p:8.3f} {mc.success_rate:6.3f} {1e3 * t_run:9.2f}")
         # Runs for a Monte-Carlo standard error equal to 1 point: p(1-p)/0.01².
         n_equiv = mc.success_rate * (1 - mc.success_rate) / 1e-4

@@ -9,8 +9,8 @@ the per-stage or persistent (augmented) linear model, the tissue-frame cost, and
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass
-from typing import Any, Literal
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -19,6 +19,9 @@ from .linearization import Linearization
 from .lqg import LinearModel, LqgController, design_lqg_for, tissue_cost
 from .lqgmp import APriori, ClosedLoop, apriori_of, closed_loop, per_stage_model, persistent_model
 from .scene import Scene
+
+if TYPE_CHECKING:
+    from .probability import Method, ProbabilityResult
 
 NoiseModel = Literal["persistent", "per_stage"]
 
@@ -74,6 +77,8 @@ class PlanController:
     sensor : {"tissue", "world"}
     plan_id : str
         :func:`plan_id` of the plan it was designed for.
+    x_nominal : (T+1, 4)
+        The plan's nominal reduced states (the constraints are built around them).
     """
 
     model: LinearModel
@@ -81,6 +86,7 @@ class PlanController:
     noise_model: NoiseModel
     sensor: str
     plan_id: str
+    x_nominal: NDArray[np.float64] = field(repr=False)
 
     @property
     def n_stages(self) -> int:
@@ -107,6 +113,15 @@ class PlanController:
         R0[:n, :n] = c.P0
         return loop, Q, R0
 
+    def success_probability(self, scene: Scene, method: Method = "truncated", **options: Any) -> ProbabilityResult:
+        """Probability that this closed loop avoids the scene's obstacles, stays in the tissue and
+        ends in the target (DESIGN §7); ``options`` go to
+        :func:`~needle_py.constraints.needle_success_probability`."""
+        from .constraints import needle_success_probability
+
+        loop, Q, R0 = self.closed_loop()
+        return needle_success_probability(loop.F, loop.G, Q, R0, scene, self.x_nominal, n_x=loop.n, method=method, **options)
+
 
 def design_controller(
     lin: Linearization,
@@ -129,4 +144,4 @@ def design_controller(
     n_p = model.A.shape[1] - 4
     C, D = cost if cost is not None else tissue_cost(n_x=4, n_p=n_p)
     pid = plan_id(lin.u_nominal, lin.x_nominal)
-    return PlanController(model, design_lqg_for(model, C, D, plan_id=pid), noise_model, lin.sensor, pid)
+    return PlanController(model, design_lqg_for(model, C, D, plan_id=pid), noise_model, lin.sensor, pid, lin.x_nominal)
