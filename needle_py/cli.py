@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -48,17 +50,113 @@ def straight_insertion(scene: Scene, step: float = 2.0) -> np.ndarray:
     return np.tile([step, 0.0], (stages, 1))
 
 
+def _output_dir(arg: str) -> Path:
+    """Create the output directory and check it is writable, before any long work."""
+    out = Path(arg)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise UserError(f"cannot create output directory {out}: {err.strerror}") from None
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise UserError(f"output directory is not writable: {out}")
+    return out
+
+
+def _save(result: Any, out: Path) -> None:
+    try:
+        files = result.save(out)
+    except OSError as err:
+        raise UserError(f"cannot write into {out}: {err.strerror or err}") from None
+    print(f"report: {files['report']}")
+    print("files: " + ", ".join(sorted(p.name for p in files.values())))
+
+
+def _summary(result: Any) -> None:
+    best = result.best
+    print(f"{len(result.candidates)} candidates in {result.timings['total']:.1f} s "
+          f"(planning {result.timings['planning']:.1f} s, validation {result.timings['validation']:.1f} s)")
+    if best is None:
+        print("no plan reached the target")
+        return
+    v = best.validation
+    print(f"chosen plan #{best.index}: estimated probability of success {best.probability:.3f}"
+          + (f", Monte Carlo {v.success_rate:.3f} [{v.interval[0]:.3f}, {v.interval[1]:.3f}] over {v.n_runs} runs"
+             if v is not None else ""))
+    consistent, message = result.ranking()
+    print(("ranking: " if consistent else "WARNING: ") + message)
+
+
+def _run_pipeline(scene: Scene, args: argparse.Namespace) -> int:
+    from .pipeline import plan_under_uncertainty
+
+    out = _output_dir(args.out)
+    refine = None
+    if getattr(args, "refine", False):
+        from .refinement import refine as refine_plan
+
+        def refine(plan: Any, sim: Any) -> Any:
+            return refine_plan(plan, sim).plan
+
+    result = plan_under_uncertainty(
+        scene, args.n_plans, args.budget, args.seed, noise_model=args.noise_model, sensor=args.sensor,
+        mc_runs=args.runs, validate_top=args.top, mc_mode=args.mc_mode, rigid_planning=args.rigid,
+        progress=True, refine=refine)
+    _summary(result)
+    _save(result, out)
+    return 0 if result.candidates else 1
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    return _run_pipeline(Scene.default(), args)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    return _run_pipeline(_load_scene(args.scene), args)
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from .pipeline import evaluate_plans
+    from .planning import load_plans
+    from .simulator import Simulator
+
+    scene = _load_scene(args.scene)
+    if not Path(args.plans).is_file():
+        raise UserError(f"plans file not found: {args.plans}")
+    out = _output_dir(args.out)
+    sim = Simulator(scene)
+    try:
+        plans = load_plans(args.plans, sim)
+    except (OSError, KeyError) as err:
+        raise UserError(f"{args.plans}: cannot read plans ({err})") from None
+    result = evaluate_plans(sim, plans, noise_model=args.noise_model, sensor=args.sensor, mc_runs=args.runs,
+                            validate_top=args.top, mc_mode=args.mc_mode, seed=args.seed, progress=True)
+    _summary(result)
+    _save(result, out)
+    return 0
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from .experiments import EXPERIMENTS, run_experiment
+
+    if args.name not in EXPERIMENTS:
+        raise UserError(f"unknown experiment {args.name!r}; choose from {', '.join(EXPERIMENTS)}")
+    out = _output_dir(args.out or f"out/experiment-{args.name}")
+    options = {k: v for k, v in (("n_plans", args.n_plans), ("runs", args.runs), ("budget", args.budget)) if v is not None}
+    try:
+        report = run_experiment(args.name, out, seed=args.seed, progress=True, **options)
+    except OSError as err:
+        raise UserError(f"cannot write into {out}: {err.strerror or err}") from None
+    print(f"report: {report}")
+    return 0
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
     from .plots import save_simulation_figure
     from .simulator import Simulator
 
     scene = _load_scene(args.scene)
     controls = _load_controls(args.controls) if args.controls else straight_insertion(scene)
-    out = Path(args.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise UserError(f"cannot create output directory {out}: {err.strerror}") from None
+    out = _output_dir(args.out)
     sim = Simulator(scene, rigid=args.rigid)
     states = sim.rollout(sim.initial_state(), controls)
     final = states[-1]
@@ -103,34 +201,93 @@ def cmd_plan(args: argparse.Namespace) -> int:
     return 0 if result.plans else 1
 
 
+def _pipeline_options(p: argparse.ArgumentParser, runs: int = 2000, top: int | None = 3) -> None:
+    p.add_argument("--runs", type=int, default=runs, help=f"Monte-Carlo runs per validated plan (default {runs}; 0: none)")
+    p.add_argument("--top", type=int, default=top,
+                   help="validate the N best-estimated plans" + (f" (default {top})" if top else " (default all)"))
+    p.add_argument("--noise-model", choices=("persistent", "per_stage"), default="persistent",
+                   help="model of the controller and the estimate (default persistent)")
+    p.add_argument("--mc-mode", choices=("persistent", "per_stage"), default="persistent",
+                   help="how Monte Carlo draws the tissue parameters (default persistent)")
+    p.add_argument("--sensor", choices=("tissue", "world"), default="tissue", help="imaging model (default tissue)")
+
+
+def _planning_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--n-plans", type=int, default=20, help="candidate plans wanted (default 20)")
+    p.add_argument("--budget", type=float, default=60.0, help="planner time budget, s (default 60)")
+    p.add_argument("--rigid", action="store_true", help="plan and estimate ignoring deformation (the baseline)")
+    p.add_argument("--refine", action="store_true", help="refine every candidate by chance-constrained SCP (clarabel)")
+
+
 def build_parser() -> argparse.ArgumentParser:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    common.add_argument("--jobs", type=int, default=None, help="worker threads (default: all cores)")
     parser = argparse.ArgumentParser(prog="needle-plan", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
-    sim = sub.add_parser("simulate", help="run a straight insertion (or given controls) and draw the deformed tissue")
+
+    demo = sub.add_parser("demo", parents=[common], help="the whole pipeline on the default scene (a few minutes)")
+    _planning_options(demo)
+    _pipeline_options(demo)
+    demo.add_argument("--out", default="out/demo", help="output directory (default out/demo)")
+    demo.set_defaults(func=cmd_demo)
+
+    run = sub.add_parser("run", parents=[common], help="the whole pipeline on a scene")
+    run.add_argument("scene", help="scene TOML file or built-in scene name")
+    _planning_options(run)
+    _pipeline_options(run)
+    run.add_argument("--out", default="out/run", help="output directory (default out/run)")
+    run.set_defaults(func=cmd_run)
+
+    plan = sub.add_parser("plan", parents=[common], help="plan candidate insertions with the RRT through the deforming tissue")
+    plan.add_argument("scene", nargs="?", help="scene TOML file or built-in scene name (default: the default scene)")
+    plan.add_argument("-o", "--output", default="plans.npz", help="plans file to write (.npz; default plans.npz)")
+    plan.add_argument("--n-plans", type=int, default=20, help="distinct plans wanted (default 20)")
+    plan.add_argument("--budget", type=float, default=60.0, help="time budget, s (default 60)")
+    plan.add_argument("--rigid", action="store_true", help="plan ignoring deformation (the baseline)")
+    plan.set_defaults(func=cmd_plan)
+
+    ev = sub.add_parser("evaluate", parents=[common], help="estimate and validate the plans of a plans file")
+    ev.add_argument("plans", help="plans file (.npz, from `needle-plan plan`)")
+    ev.add_argument("--scene", help="scene the plans were made for (default: the default scene)")
+    _pipeline_options(ev, top=None)
+    ev.add_argument("--out", default="out/evaluate", help="output directory (default out/evaluate)")
+    ev.set_defaults(func=cmd_evaluate)
+
+    ex = sub.add_parser("experiment", parents=[common], help="one of the paper's experiments, with its own report")
+    ex.add_argument("name", help="accuracy, deformation, selection, noise-model, softness, sensor or refinement")
+    ex.add_argument("--n-plans", type=int, default=None, help="candidate plans (default: the experiment's)")
+    ex.add_argument("--runs", type=int, default=None, help="Monte-Carlo runs per plan (default: the experiment's)")
+    ex.add_argument("--budget", type=float, default=None, help="planner time budget, s (default: the experiment's)")
+    ex.add_argument("--out", default=None, help="output directory (default out/experiment-NAME)")
+    ex.set_defaults(func=cmd_experiment)
+
+    sim = sub.add_parser("simulate", parents=[common], help="run a straight insertion (or given controls) and draw the deformed tissue")
     sim.add_argument("scene", nargs="?", help="scene TOML file or built-in scene name (default: the default scene)")
     sim.add_argument("--controls", help="controls file: T rows of (insertion mm, curvature command in [-1, 1]); .npy, .csv or whitespace text")
     sim.add_argument("--rigid", action="store_true", help="switch tissue deformation off")
     sim.add_argument("--out", default="out/simulate", help="output directory (default: out/simulate)")
     sim.set_defaults(func=cmd_simulate)
-    plan = sub.add_parser("plan", help="plan candidate insertions with the RRT through the deforming tissue")
-    plan.add_argument("scene", nargs="?", help="scene TOML file or built-in scene name (default: the default scene)")
-    plan.add_argument("-o", "--output", default="plans.npz", help="plans file to write (.npz; default plans.npz)")
-    plan.add_argument("--n-plans", type=int, default=20, help="distinct plans wanted (default 20)")
-    plan.add_argument("--budget", type=float, default=60.0, help="time budget, s (default 60)")
-    plan.add_argument("--seed", type=int, default=0, help="sampler seed (default 0)")
-    plan.add_argument("--rigid", action="store_true", help="plan ignoring deformation (the baseline)")
-    plan.set_defaults(func=cmd_plan)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.jobs is not None:
+        if args.jobs < 1:
+            print("needle-plan: error: --jobs: must be >= 1", file=sys.stderr)
+            return 2
+        # Read by rayon when its pool starts, which is at the first parallel call below.
+        os.environ["RAYON_NUM_THREADS"] = str(args.jobs)
     try:
         return args.func(args)
     except (UserError, ValueError, FileNotFoundError) as err:
         print(f"needle-plan: error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("needle-plan: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -5,4 +5,4 @@ cd "$(dirname "$0")/.."
 python3 -m venv .venv
 .venv/bin/python -m pip install --quiet --upgrade pip
 .venv/bin/python -m pip install --quiet .
-.venv/bin/needle-plan simulate --out out/simulate
+.venv/bin/needle-plan demo --out out/demo

@@ -1,0 +1,344 @@
+"""The paper's experiments, each a function that writes ``report.md``, ``result.json`` and figures
+into a directory (``needle-plan experiment NAME``).
+
+- ``accuracy``: truncated / Boole / LQG-MP estimates against Monte Carlo on the default scene's
+  candidates, both noise models (like Table I of Patil et al., ICRA 2012).
+- ``deformation``: the best plan chosen with a rigid tissue model versus with the deformable one,
+  both validated in the deforming tissue.
+- ``selection``: the highest-estimate plan versus the shortest plan.
+- ``noise-model``: per-stage versus persistent estimates against persistent Monte Carlo.
+- ``softness``: the estimator's error as the tissue goes from stiff to soft.
+- ``sensor``: tissue versus world imaging: success and estimator error.
+- ``refinement``: candidates before and after chance-constrained refinement.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ._io import write_text
+from .design import NoiseModel
+from .linearization import Sensor
+from .montecarlo import monte_carlo
+from .pipeline import assess_plan, plan_under_uncertainty
+from .planning import Plan, plan_candidates
+from .report import validation_dict, write_json
+from .scene import Scene
+from .simulator import Simulator
+
+METHODS = ("truncated", "boole", "lqgmp")
+
+
+def _plans(scene: Scene, sim: Simulator, n_plans: int, budget: float, seed: int, progress: bool) -> list[Plan]:
+    plans = plan_candidates(scene, n_plans, budget, seed, simulator=sim, progress=progress).plans
+    if not plans:
+        raise ValueError(f"scene {scene.name!r}: the planner found no plan in {budget:.0f} s")
+    return plans
+
+
+def _bar(total: int, enabled: bool, desc: str) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="plan", disable=not enabled)
+
+
+def evaluate_row(
+    sim: Simulator,
+    plan: Plan,
+    noise_model: NoiseModel,
+    mc_modes: Sequence[NoiseModel],
+    runs: int,
+    seed: int,
+    sensor: Sensor = "tissue",
+) -> dict[str, Any]:
+    """One plan under one controller model: the three estimates (with their times) and Monte Carlo
+    in each of ``mc_modes``."""
+    pc, estimate, _, t_lin = assess_plan(sim, plan, noise_model, sensor, baselines=())
+    row: dict[str, Any] = {"noise_model": noise_model, "sensor": sensor, "stages": plan.n_stages,
+                           "linearisation_s": t_lin}
+    for m in METHODS:
+        # The time of one estimate: the best of three (the first call also warms caches up).
+        runs_of = [estimate if m == "truncated" else pc.success_probability(sim.scene, method=m)]
+        runs_of += [pc.success_probability(sim.scene, method=m) for _ in range(2)]
+        row[m] = runs_of[0].probability
+        row[f"{m}_ms"] = 1e3 * min(r.time_s for r in runs_of)
+    ap = pc.apriori()
+    row["predicted_final_std"] = np.sqrt(np.diag(ap.cov[-1])[:2]).tolist()
+    for mode in mc_modes:
+        mc = monte_carlo(sim, plan, pc, runs, seed, mode=mode)
+        row[f"mc_{mode}"] = validation_dict(mc)
+        row[f"mc_{mode}_final_std"] = mc.final_std[:2].tolist()
+    return row
+
+
+def error_stats(estimates: Sequence[float], truth: Sequence[float]) -> dict[str, float]:
+    """Mean absolute error, spread (standard deviation of the error), bias and largest error, in
+    probability units."""
+    e = np.asarray(estimates, dtype=float) - np.asarray(truth, dtype=float)
+    return {"mae": float(np.mean(np.abs(e))), "spread": float(np.std(e, ddof=1)) if len(e) > 1 else 0.0,
+            "bias": float(np.mean(e)), "max": float(np.max(np.abs(e))), "n": len(e)}
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[str]:
+    numeric = [all(isinstance(r[i], (int, float)) for r in rows) for i in range(len(header))]
+    out = ["| " + " | ".join(header) + " |", "|" + "|".join("---:" if n else "---" for n in numeric) + "|"]
+    for r in rows:
+        out.append("| " + " | ".join(f"{v:.3f}" if isinstance(v, float) else str(v) for v in r) + " |")
+    return out
+
+
+def _rate(v: dict[str, Any]) -> str:
+    return f"{v['success_rate']:.3f} [{v['interval'][0]:.3f}, {v['interval'][1]:.3f}]"
+
+
+def _write(out: Path, title: str, lines: list[str], data: dict[str, Any]) -> Path:
+    write_json(out / "result.json", data)
+    write_text(out / "report.md", "\n".join([f"# {title}", "", *lines]) + "\n")
+    return out / "report.md"
+
+
+def accuracy(out: Path, seed: int = 0, n_plans: int = 20, runs: int = 10_000, budget: float = 120.0,
+             progress: bool = False, scene: Scene | None = None, noise_models: Sequence[NoiseModel] = ("persistent", "per_stage"),
+             title: str = "Accuracy of the probability estimates against Monte Carlo") -> Path:
+    """Every estimator against Monte Carlo on the candidates, in both noise models."""
+    from . import plots
+
+    scene = scene or Scene.default()
+    sim = Simulator(scene)
+    t0 = time.perf_counter()
+    plans = _plans(scene, sim, n_plans, budget, seed, progress)
+    rows: list[dict[str, Any]] = []
+    bar = _bar(len(plans) * len(noise_models), progress, "estimate + Monte Carlo")
+    for i, plan in enumerate(plans):
+        for model in noise_models:
+            modes: tuple[NoiseModel, ...] = ("persistent",) if model == "persistent" else ("persistent", "per_stage")
+            row = evaluate_row(sim, plan, model, modes, runs, seed + 1)
+            row["plan"] = i
+            rows.append(row)
+            bar.update(1)
+    bar.close()
+    summary = []
+    for model in noise_models:
+        for mode in ("persistent", "per_stage"):
+            sel = [r for r in rows if r["noise_model"] == model and f"mc_{mode}" in r]
+            if not sel:
+                continue
+            truth = [r[f"mc_{mode}"]["success_rate"] for r in sel]
+            for m in METHODS:
+                s = error_stats([r[m] for r in sel], truth)
+                summary.append({"noise_model": model, "mc_mode": mode, "method": m,
+                                "ms": float(np.mean([r[f"{m}_ms"] for r in sel])), **s})
+    per = [r for r in rows if r["noise_model"] == "persistent"]
+    ratios = np.array([np.asarray(r["mc_persistent_final_std"]) / np.asarray(r["predicted_final_std"]) for r in per]) if per else np.zeros((0, 2))
+    lines = [f"{len(plans)} candidate plans of scene `{scene.name}` (RRT seed {seed}), {runs} closed-loop "
+             f"Monte-Carlo runs per plan and mode (seed {seed + 1}); {time.perf_counter() - t0:.0f} s in all.", "",
+             "Errors are in probability units (0.01 = 1 percentage point); spread is the standard deviation "
+             "of the error; ms is the mean time of one estimate.", "",
+             *_table(["controller / estimate model", "Monte Carlo", "method", "MAE", "spread", "bias", "max", "ms"],
+                     [[s["noise_model"], s["mc_mode"], s["method"], s["mae"], s["spread"], s["bias"], s["max"], s["ms"]]
+                      for s in summary]), ""]
+    if len(ratios):
+        lines += [f"Final tip spread, Monte Carlo ÷ LQG-MP a-priori (persistent): x {np.median(ratios[:, 0]):.2f}, "
+                  f"y {np.median(ratios[:, 1]):.2f} (median over plans; range {ratios.min():.2f}–{ratios.max():.2f}).", ""]
+    lines += ["## Per plan", "",
+              *_table(["plan", "model", "truncated", "boole", "lqgmp", "MC persistent", "MC per-stage"],
+                      [[r["plan"], r["noise_model"], r["truncated"], r["boole"], r["lqgmp"], _rate(r["mc_persistent"]),
+                        _rate(r["mc_per_stage"]) if "mc_per_stage" in r else "—"] for r in rows]),
+              "", "![estimate vs Monte Carlo](estimate_vs_mc.png)"]
+    main = [r for r in rows if r["noise_model"] == noise_models[0]]
+    plots.save_estimate_vs_mc_figure(
+        out / "estimate_vs_mc.png", [r["mc_persistent"]["success_rate"] for r in main],
+        [r["mc_persistent"]["interval"] for r in main], {m: [r[m] for r in main] for m in METHODS},
+        title=f"{noise_models[0]} model vs persistent Monte Carlo ({runs} runs)")
+    data = {"experiment": "accuracy", "scene": scene.name, "seed": seed, "runs": runs, "summary": summary, "rows": rows,
+            "controls": [p.controls.tolist() for p in plans]}
+    return _write(out, title, lines, data)
+
+
+def noise_model(out: Path, seed: int = 0, n_plans: int = 10, runs: int = 2000, budget: float = 90.0,
+                progress: bool = False) -> Path:
+    """Per-stage versus persistent estimates, both against persistent Monte Carlo."""
+    return accuracy(out, seed, n_plans, runs, budget, progress,
+                    title="Noise model: per-stage versus persistent estimates against persistent Monte Carlo")
+
+
+def _pipeline_rows(result: Any) -> list[dict[str, Any]]:
+    return [{"index": c.index, "estimate": c.probability, "stages": c.plan.n_stages,
+             "validation": validation_dict(c.validation)} for c in result.candidates]
+
+
+def deformation(out: Path, seed: int = 0, n_plans: int = 10, runs: int = 2000, budget: float = 90.0,
+                progress: bool = False, seeds: int = 2) -> Path:
+    """Choose the best plan with a rigid model and with the deformable one; validate both in the
+    deforming tissue (over ``seeds`` planner seeds)."""
+    scene = Scene.default()
+    sim = Simulator(scene)
+    records = []
+    for k in range(seeds):
+        for rigid in (False, True):
+            r = plan_under_uncertainty(scene, n_plans, budget, seed + k, mc_runs=runs, validate_top=1,
+                                       rigid_planning=rigid, simulator=sim, progress=progress)
+            b = r.best
+            records.append({"seed": seed + k, "model": "rigid" if rigid else "deformable",
+                            "estimate": b.probability if b else None,
+                            "validation": validation_dict(b.validation) if b else None,
+                            "candidates": len(r.candidates)})
+    rows = [[rec["seed"], rec["model"], rec["candidates"], rec["estimate"] if rec["estimate"] is not None else "—",
+             _rate(rec["validation"]) if rec["validation"] else "no plan"] for rec in records]
+    lines = [f"Scene `{scene.name}`; {n_plans} candidates per run, the highest-estimate one validated by {runs} "
+             "closed-loop runs in the deforming tissue. The rigid model plans, linearises and estimates without "
+             "deformation, and its controller tracks the path the rigid model predicts.", "",
+             *_table(["seed", "planning model", "candidates", "estimate (own model)", "validated in deforming tissue [95%]"], rows),
+             "", _verdict(records)]
+    return _write(out, "Deformation: planning with versus without the tissue model", lines,
+                  {"experiment": "deformation", "runs": runs, "records": records})
+
+
+def _verdict(records: list[dict[str, Any]]) -> str:
+    words = []
+    for s in sorted({r["seed"] for r in records}):
+        d = next(r for r in records if r["seed"] == s and r["model"] == "deformable")["validation"]
+        g = next(r for r in records if r["seed"] == s and r["model"] == "rigid")["validation"]
+        if d is None or g is None:
+            words.append(f"seed {s}: a planner found no plan")
+        elif d["interval"][0] > g["interval"][1]:
+            words.append(f"seed {s}: deformable planning is better ({d['success_rate']:.3f} vs {g['success_rate']:.3f}, intervals apart)")
+        elif g["interval"][0] > d["interval"][1]:
+            words.append(f"seed {s}: rigid planning is better ({g['success_rate']:.3f} vs {d['success_rate']:.3f}, intervals apart)")
+        else:
+            words.append(f"seed {s}: no significant difference ({d['success_rate']:.3f} vs {g['success_rate']:.3f})")
+    return "Result: " + "; ".join(words) + "."
+
+
+def selection(out: Path, seed: int = 0, n_plans: int = 10, runs: int = 2000, budget: float = 90.0,
+              progress: bool = False) -> Path:
+    """The highest-estimate candidate versus the shortest one (fewest mm inserted, first found on ties)."""
+    scene = Scene.default()
+    sim = Simulator(scene)
+    r = plan_under_uncertainty(scene, n_plans, budget, seed, mc_runs=0, validate_top=0, simulator=sim, progress=progress)
+    if not r.candidates:
+        raise ValueError("the planner found no plan")
+    best = r.best
+    shortest = min(r.candidates, key=lambda c: (c.plan.reduced[-1, 3], c.index))
+    picks = {"max-probability": best, "shortest": shortest}
+    records = {}
+    for name, c in picks.items():
+        mc = monte_carlo(sim, c.plan, c.controller, runs, seed + 1, progress=progress)
+        records[name] = {"index": c.index, "estimate": c.probability, "length_mm": float(c.plan.reduced[-1, 3]),
+                         "validation": validation_dict(mc)}
+    lines = [f"Scene `{scene.name}`, {len(r.candidates)} candidates (RRT seed {seed}); each pick validated by {runs} runs.", "",
+             *_table(["selection", "plan", "length mm", "estimate", "Monte Carlo [95%]"],
+                     [[k, v["index"], v["length_mm"], v["estimate"], _rate(v["validation"])] for k, v in records.items()])]
+    a, b = records["max-probability"]["validation"], records["shortest"]["validation"]
+    if records["max-probability"]["index"] == records["shortest"]["index"]:
+        lines += ["", "Result: the shortest plan is also the highest-estimate one."]
+    else:
+        better = a["interval"][0] > b["interval"][1]
+        lines += ["", f"Result: max-probability {a['success_rate']:.3f} vs shortest {b['success_rate']:.3f}"
+                  + (" (intervals apart)." if better else " (intervals overlap).")]
+    return _write(out, "Selection: highest estimated probability versus shortest plan", lines,
+                  {"experiment": "selection", "runs": runs, "records": records})
+
+
+def softness(out: Path, seed: int = 0, n_plans: int = 6, runs: int = 1000, budget: float = 60.0,
+             progress: bool = False, factors: Sequence[float] = (4.0, 2.0, 1.0, 0.5, 0.25)) -> Path:
+    """The estimator's error and the linear model's spread as Young's modulus goes stiff → soft."""
+    from . import plots
+
+    base = Scene.default()
+    e0 = base.tissue.youngs_modulus
+    records = []
+    for f in factors:
+        scene = base.replace_tissue(youngs_modulus=e0 * f)
+        sim = Simulator(scene)
+        plans = plan_candidates(scene, n_plans, budget, seed, simulator=sim, progress=progress).plans
+        rows = [evaluate_row(sim, p, "persistent", ("persistent",), runs, seed + 1) for p in plans]
+        truth = [r["mc_persistent"]["success_rate"] for r in rows]
+        ratio = [float(np.mean(np.asarray(r["mc_persistent_final_std"]) / np.asarray(r["predicted_final_std"]))) for r in rows]
+        records.append({"factor": f, "youngs_modulus": e0 * f, "plans": len(plans),
+                        **{m: error_stats([r[m] for r in rows], truth) if rows else None for m in METHODS},
+                        "spread_ratio": float(np.median(ratio)) if rows else None, "rows": rows})
+    ok = [r for r in records if r["plans"]]
+    table = [[r["youngs_modulus"], r["plans"], r["truncated"]["mae"], r["truncated"]["bias"], r["boole"]["mae"],
+              r["lqgmp"]["mae"], r["spread_ratio"]] for r in ok]
+    lines = [f"Default scene with Young's modulus scaled by {', '.join(f'{f:g}' for f in factors)} (E = {e0:g} N/mm² is 1); "
+             f"{n_plans} candidates each, {runs} persistent Monte-Carlo runs per plan.", "",
+             *_table(["E N/mm²", "plans", "truncated MAE", "truncated bias", "Boole MAE", "LQG-MP MAE",
+                      "MC ÷ LQG-MP final spread"], table), "", "![softness](softness.png)"]
+    if ok:
+        plots.save_series_figure(out / "softness.png", [r["youngs_modulus"] for r in ok],
+                                 {"truncated MAE": [r["truncated"]["mae"] for r in ok],
+                                  "Boole MAE": [r["boole"]["mae"] for r in ok],
+                                  "LQG-MP MAE": [r["lqgmp"]["mae"] for r in ok],
+                                  "spread ratio − 1": [abs(r["spread_ratio"] - 1) for r in ok]},
+                                 "Young's modulus (N/mm²)", "error", title="Estimator error versus tissue softness", logx=True)
+    return _write(out, "Softness: where the linear-Gaussian approximation stops holding", lines,
+                  {"experiment": "softness", "runs": runs, "records": records})
+
+
+def sensor(out: Path, seed: int = 0, n_plans: int = 8, runs: int = 2000, budget: float = 90.0,
+           progress: bool = False) -> Path:
+    """Tissue-frame versus world-frame imaging: validated success and estimator error."""
+    scene = Scene.default()
+    sim = Simulator(scene)
+    plans = _plans(scene, sim, n_plans, budget, seed, progress)
+    rows = []
+    for i, p in enumerate(plans):
+        for s in ("tissue", "world"):
+            row = evaluate_row(sim, p, "persistent", ("persistent",), runs, seed + 1, sensor=s)
+            row["plan"] = i
+            rows.append(row)
+    summary = {}
+    for s in ("tissue", "world"):
+        sel = [r for r in rows if r["sensor"] == s]
+        truth = [r["mc_persistent"]["success_rate"] for r in sel]
+        summary[s] = {"mean_success": float(np.mean(truth)), **error_stats([r["truncated"] for r in sel], truth)}
+    lines = [f"Scene `{scene.name}`, {len(plans)} candidates, persistent model, {runs} runs per plan and sensor.", "",
+             *_table(["sensor", "mean MC success", "truncated MAE", "bias", "max"],
+                     [[s, v["mean_success"], v["mae"], v["bias"], v["max"]] for s, v in summary.items()]), "",
+             *_table(["plan", "sensor", "estimate", "Monte Carlo [95%]"],
+                     [[r["plan"], r["sensor"], r["truncated"], _rate(r["mc_persistent"])] for r in rows])]
+    return _write(out, "Sensor: tissue-frame versus world-frame imaging", lines,
+                  {"experiment": "sensor", "runs": runs, "summary": summary, "rows": rows})
+
+
+def refinement(out: Path, seed: int = 0, n_plans: int = 8, runs: int = 1000, budget: float = 90.0,
+               progress: bool = False) -> Path:
+    """Candidates before and after chance-constrained refinement, validated by Monte Carlo."""
+    from .refinement import refinement_experiment
+
+    scene = Scene.default()
+    sim = Simulator(scene)
+    plans = _plans(scene, sim, n_plans, budget, seed, progress)
+    return refinement_experiment(sim, plans, runs, seed + 1, out=out, progress=progress)
+
+
+EXPERIMENTS: dict[str, Callable[..., Path]] = {
+    "accuracy": accuracy,
+    "deformation": deformation,
+    "selection": selection,
+    "noise-model": noise_model,
+    "softness": softness,
+    "sensor": sensor,
+    "refinement": refinement,
+}
+
+
+def run_experiment(name: str, out: Path, seed: int = 0, progress: bool = False, **options: Any) -> Path:
+    """Run experiment ``name`` (a key of :data:`EXPERIMENTS`) into ``out``; returns the report path.
+    ``options``: n_plans, runs, budget."""
+    if name not in EXPERIMENTS:
+        raise ValueError(f"name: unknown experiment {name!r}; choose from {', '.join(EXPERIMENTS)}")
+    for key, value in options.items():
+        if key not in ("n_plans", "runs", "budget"):
+            raise ValueError(f"{key}: not an experiment option")
+        if not value > 0:
+            raise ValueError(f"{key}: must be > 0, got {value!r}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    return EXPERIMENTS[name](out, seed=seed, progress=progress, **options)

@@ -1,0 +1,211 @@
+"""The end-to-end pipeline and its CLI: a whole run on the small scene, every output file and every
+documented field of result.json, the ranking check, and user errors (exit 2, nothing half-written)."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import matplotlib.image as mpimg
+import numpy as np
+import pytest
+
+from needle_py import Scene, Simulator
+from needle_py.cli import main
+from needle_py.pipeline import CANDIDATE_FIELDS, RESULT_FIELDS, evaluate_plans, plan_under_uncertainty
+from needle_py.planning import Plan
+from needle_py.report import FIGURES
+
+
+@pytest.fixture(scope="module")
+def small() -> Scene:
+    return Scene.builtin("small")
+
+
+@pytest.fixture(scope="module")
+def small_sim(small: Scene) -> Simulator:
+    return Simulator(small)
+
+
+@pytest.fixture(scope="module")
+def result(small, small_sim):
+    return plan_under_uncertainty(small, n_candidates=4, time_budget_s=30, seed=0, mc_runs=200, validate_top=2,
+                                  simulator=small_sim)
+
+
+def test_pipeline_chooses_the_highest_estimate_and_validates_the_top_candidates(result) -> None:
+    assert len(result.candidates) == 4
+    best = result.best
+    assert best.probability == max(c.probability for c in result.candidates)
+    validated = [c for c in result.candidates if c.validation is not None]
+    assert len(validated) == 2 and best in validated
+    assert best.validation.n_runs == 200 and len(best.validation.trajectories) == 50
+    for c in result.candidates:
+        assert 0.0 <= c.probability <= 1.0 and c.estimate.time_s > 0 and set(c.baselines) == {"boole", "lqgmp"}
+        assert c.controller.plan_id and c.controller.n_stages == c.plan.n_stages
+    assert set(result.timings) >= {"planning", "linearisation", "design", "estimation", "validation", "total"}
+    assert result.timings["total"] >= result.timings["planning"] + result.timings["validation"] - 1e-6
+    print("timings:", {k: round(v, 2) for k, v in result.timings.items()})
+    print("estimate vs Monte Carlo:", [(round(c.probability, 3), c.validation.success_rate) for c in validated])
+
+
+def test_ranking_flags_a_mis_ranked_choice(result) -> None:
+    consistent, message = result.ranking()
+    assert isinstance(consistent, bool) and message
+    # Make the chosen one validate far below another: the check must say the estimate mis-ranked them.
+    from dataclasses import replace
+
+    from needle_py.montecarlo import MonteCarloResult
+
+    def fake(rate: float, lo: float, hi: float) -> MonteCarloResult:
+        return replace(result.best.validation, success_rate=rate, interval=(lo, hi))
+
+    cands = list(result.candidates)
+    other = next(i for i, c in enumerate(cands) if c is not result.best and c.validation is not None)
+    cands[result.chosen] = replace(cands[result.chosen], validation=fake(0.2, 0.15, 0.25))
+    cands[other] = replace(cands[other], validation=fake(0.8, 0.75, 0.85))
+    bad = replace(result, candidates=cands)
+    consistent, message = bad.ranking()
+    assert not consistent and "mis-ranked" in message
+
+
+def test_same_seed_same_result(small, small_sim, result) -> None:
+    again = plan_under_uncertainty(small, n_candidates=4, time_budget_s=30, seed=0, mc_runs=200, validate_top=2,
+                                   simulator=small_sim)
+    assert [c.probability for c in again.candidates] == [c.probability for c in result.candidates]
+    assert [c.validation.success_rate if c.validation else None for c in again.candidates] == \
+           [c.validation.success_rate if c.validation else None for c in result.candidates]
+
+
+def test_evaluate_given_plans_validates_all_by_default(small_sim) -> None:
+    plan = Plan.from_controls(small_sim, np.c_[np.full(13, 2.6), np.r_[[0.6] * 6, [-0.2] * 7]])
+    r = evaluate_plans(small_sim, [plan], mc_runs=100, seed=3)
+    assert r.chosen == 0 and r.candidates[0].validation.n_runs == 100
+    assert r.planning.status == "found"
+
+
+@pytest.mark.parametrize("kwargs, field", [
+    ({"n_candidates": 0}, "n_candidates"),
+    ({"mc_runs": -1}, "mc_runs"),
+    ({"noise_model": "weekly"}, "noise_model"),
+    ({"sensor": "ultrasound"}, "sensor"),
+    ({"mc_runs": 10, "validate_top": 0}, "validate_top"),
+])
+def test_bad_pipeline_arguments_name_the_field(small, kwargs, field) -> None:
+    with pytest.raises(ValueError, match=field):
+        plan_under_uncertainty(small, **{"n_candidates": 2, "time_budget_s": 5, **kwargs})
+
+
+def test_saved_result_has_every_file_and_documented_field(result, tmp_path) -> None:
+    files = result.save(tmp_path)
+    names = {p.name for p in tmp_path.iterdir()}
+    assert {"report.md", "result.json", "plans.npz", *FIGURES.values()} <= names
+    assert not [n for n in names if n.startswith(".")]  # no temporaries left
+    for fig in FIGURES.values():
+        assert mpimg.imread(tmp_path / fig).ndim == 3
+    data = json.loads((tmp_path / "result.json").read_text())
+    assert set(RESULT_FIELDS) <= set(data)
+    assert data["chosen"] == result.chosen and len(data["candidates"]) == len(result.candidates)
+    for c in data["candidates"]:
+        assert set(CANDIDATE_FIELDS) <= set(c)
+        assert np.shape(c["controls"]) == (c["stages"], 2)
+    chosen = data["candidates"][data["chosen"]]
+    assert set(chosen["validation"]) == {"success_rate", "interval", "n_runs", "counts", "mode", "seed"}
+    assert data["ranking"]["message"] and isinstance(data["ranking"]["consistent"], bool)
+    report = (tmp_path / "report.md").read_text()
+    assert "(chosen)" in report and "## Timings" in report
+    for fig in FIGURES.values():
+        assert f"({fig})" in report
+    assert files["report"].name == "report.md"
+
+
+def test_cli_run_small_scene_end_to_end_in_under_a_minute(tmp_path, capsys) -> None:
+    out = tmp_path / "run"
+    t0 = time.perf_counter()
+    code = main(["run", "small", "--n-plans", "3", "--budget", "20", "--runs", "200", "--top", "2",
+                 "--out", str(out), "--seed", "1", "--jobs", "2"])
+    elapsed = time.perf_counter() - t0
+    assert code == 0
+    text = capsys.readouterr().out
+    assert "chosen plan #" in text and "report:" in text
+    data = json.loads((out / "result.json").read_text())
+    assert set(RESULT_FIELDS) <= set(data) and data["settings"]["seed"] == 1
+    assert all(set(CANDIDATE_FIELDS) <= set(c) for c in data["candidates"])
+    assert {"report.md", "result.json", "plans.npz", *FIGURES.values()} <= {p.name for p in out.iterdir()}
+    print(f"needle-plan run small: {elapsed:.1f} s")
+    assert elapsed < 60
+
+    # The plans file it wrote can be evaluated again.
+    assert main(["evaluate", str(out / "plans.npz"), "--scene", "small", "--runs", "50", "--out", str(tmp_path / "ev")]) == 0
+    again = json.loads((tmp_path / "ev" / "result.json").read_text())
+    assert [c["estimate"] for c in again["candidates"]] == pytest.approx([c["estimate"] for c in data["candidates"]])
+
+
+@pytest.mark.parametrize("args, message", [
+    (["run", "missing.toml"], "scene file not found"),
+    (["run", "nosuchscene"], "no built-in scene"),
+    (["evaluate", "nope.npz"], "plans file not found"),
+    (["experiment", "nosuch"], "unknown experiment"),
+    (["demo", "--n-plans", "0"], "n_candidates"),
+    (["demo", "--jobs", "0"], "--jobs"),
+])
+def test_cli_user_errors_exit_2_with_one_line(args, message, tmp_path, capsys, monkeypatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and "\n" not in err and err.startswith("needle-plan: error:")
+
+
+def test_cli_malformed_and_invalid_scenes_exit_2_and_write_nothing(tmp_path, capsys) -> None:
+    broken = tmp_path / "broken.toml"
+    broken.write_text("[tissue\n")
+    invalid = tmp_path / "invalid.toml"
+    invalid.write_text("[tissue]\npoisson_ratio = 0.7\n")
+    for scene_file in (broken, invalid):
+        out = tmp_path / f"out-{scene_file.stem}"
+        assert main(["run", str(scene_file), "--out", str(out)]) == 2
+        assert scene_file.name in capsys.readouterr().err
+        assert not out.exists() or not any(out.iterdir())
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root can write anywhere")
+def test_cli_unwritable_output_directory_exits_2_before_any_work(tmp_path, capsys) -> None:
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        t0 = time.perf_counter()
+        assert main(["run", "small", "--out", str(locked / "sub")]) == 2
+        assert main(["run", "small", "--out", str(locked)]) == 2
+        assert time.perf_counter() - t0 < 5
+        err = capsys.readouterr().err
+        assert "locked" in err
+        assert list(locked.iterdir()) == []
+    finally:
+        locked.chmod(0o700)
+
+
+def test_cli_output_path_under_a_file_exits_2_before_any_work(tmp_path, capsys) -> None:
+    blocker = tmp_path / "afile"
+    blocker.write_text("not a directory")
+    t0 = time.perf_counter()
+    assert main(["run", "small", "--out", str(blocker / "sub")]) == 2
+    assert main(["demo", "--out", str(blocker)]) == 2
+    assert time.perf_counter() - t0 < 5
+    err = capsys.readouterr().err
+    assert err.count("cannot create output directory") == 2 and "afile" in err
+    assert blocker.read_text() == "not a directory"
+
+
+def test_a_rigid_plan_rebased_into_deforming_tissue_keeps_its_predicted_path(scene, sim) -> None:
+    from needle_py.pipeline import rebase
+
+    rigid = Simulator(scene, rigid=True)
+    plan = Plan.from_controls(rigid, np.c_[np.full(20, 2.0), np.r_[[-0.6] * 8, [0.6] * 12]])
+    moved = rebase(plan, sim)
+    assert np.abs(np.array([sim.reduced(s) for s in moved.states]) - plan.reduced).max() < 1e-12
+    assert np.abs(np.array([sim.observe(s) for s in moved.states]) - plan.reduced[:, :2]).max() < 1e-12
+    # The deforming tissue does not follow the rigid prediction: executed open loop it ends elsewhere.
+    executed = sim.reduced(sim.rollout(sim.initial_state(), plan.controls)[-1])
+    assert np.hypot(*(executed[:2] - plan.reduced[-1, :2])) > 0.1
