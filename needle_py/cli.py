@@ -95,7 +95,7 @@ def _run_pipeline(scene: Scene, args: argparse.Namespace) -> int:
         from .refinement import refine as refine_plan
 
         def refine(plan: Any, sim: Any) -> Any:
-            return refine_plan(plan, sim).plan
+            return refine_plan(plan, sim, noise_model=args.noise_model).plan
 
     result = plan_under_uncertainty(
         scene, args.n_plans, args.budget, args.seed, noise_model=args.noise_model, sensor=args.sensor,

@@ -307,15 +307,31 @@ def sensor(out: Path, seed: int = 0, n_plans: int = 8, runs: int = 2000, budget:
                   {"experiment": "sensor", "runs": runs, "summary": summary, "rows": rows})
 
 
-def refinement(out: Path, seed: int = 0, n_plans: int = 8, runs: int = 1000, budget: float = 90.0,
+def refinement(out: Path, seed: int = 0, n_plans: int = 10, runs: int = 1000, budget: float = 90.0,
                progress: bool = False) -> Path:
-    """Candidates before and after chance-constrained refinement, validated by Monte Carlo."""
+    """Candidates before and after chance-constrained refinement, validated by Monte Carlo (the same
+    seed for both versions of a plan: common random numbers)."""
     from .refinement import refinement_experiment
 
     scene = Scene.default()
     sim = Simulator(scene)
     plans = _plans(scene, sim, n_plans, budget, seed, progress)
-    return refinement_experiment(sim, plans, runs, seed + 1, out=out, progress=progress)
+    rows = [r.as_dict() for r in refinement_experiment(sim, plans, runs, seed + 1, progress=progress)]
+    improved = sum(r["improved"] for r in rows)
+    apart = sum(r["interval_after_lo"] > r["interval_before_hi"] for r in rows)
+    worse = sum(r["interval_after_hi"] < r["interval_before_lo"] for r in rows)
+    lines = [f"Scene `{scene.name}`, {len(plans)} candidates (RRT seed {seed}), persistent model; each plan and "
+             f"its refined version validated by {runs} closed-loop runs.", "",
+             *_table(["plan", "stages", "estimate before", "after", "Monte Carlo before [95%]", "after [95%]",
+                      "steps accepted / tried", "ended by", "refine s"],
+                     [[r["plan"], r["stages"], r["estimate_before"], r["estimate_after"],
+                       f"{r['mc_before']:.3f} [{r['interval_before_lo']:.3f}, {r['interval_before_hi']:.3f}]",
+                       f"{r['mc_after']:.3f} [{r['interval_after_lo']:.3f}, {r['interval_after_hi']:.3f}]",
+                       f"{r['accepted']}/{r['iterations']}", r["status"], r["refine_s"]] for r in rows]), "",
+             f"Result: refinement raised the Monte-Carlo success rate on {improved} of {len(rows)} candidates "
+             f"({apart} with disjoint intervals); {worse} got significantly worse."]
+    return _write(out, "Refinement: candidates before and after chance-constrained SCP", lines,
+                  {"experiment": "refinement", "runs": runs, "rows": rows})
 
 
 EXPERIMENTS: dict[str, Callable[..., Path]] = {

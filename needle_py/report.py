@@ -124,7 +124,7 @@ def report_markdown(result: PipelineResult, files: dict[str, Path]) -> str:
                          f"collided, {k['exited']} left the tissue, {k['missed']} missed the target.")
         lines += ["", f"Ranking: {message}." if consistent else f"**Ranking: {message}.**"]
     if files:
-        lines += ["", "## Files", "", *[f"- `{p.name}`" for p in files.values()]]
+        lines += ["", "## Files", "", *[f"- `{p.name}`" for p in files.values()], "- `result.json`"]
     for key, title in (("scene", "Deformed tissue at the end of the chosen plan"),
                        ("candidates", "Candidates coloured by estimated probability"),
                        ("uncertainty", "Chosen plan: 2σ tip ellipses and Monte-Carlo trajectories"),
@@ -180,7 +180,7 @@ def save_pipeline_result(result: PipelineResult, out: Path, figures: bool = True
     data["files"]["report"] = "report.md"
     write_json(out / "result.json", data)
     files["result"] = out / "result.json"
-    write_text(out / "report.md", report_markdown(result, {k: v for k, v in files.items() if k in FIGURES}))
+    write_text(out / "report.md", report_markdown(result, {k: v for k, v in files.items() if k != "result"}))
     files["report"] = out / "report.md"
     return files
 

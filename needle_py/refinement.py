@@ -1,0 +1,927 @@
+"""Chance-constrained refinement of a plan's nominal controls by sequential convex programming
+(DESIGN §10), each sub-problem a second-order-cone programme solved by clarabel.
+
+One iteration, around the current plan (x*_t, u*_t) with its LQG controller:
+
+1. **Linear model of a control correction.** With the plan's linearisation (DESIGN §5) a
+   correction Δu of the nominal controls moves the nominal states by x̄_t ≈ G_t vec(Δu), where
+   G_0 = 0 and G_t = A_t G_{t−1} + B_t E_{t−1} (E_{t−1} picks the controls of stage t), i.e.
+   x̄_t = Σ_{k<t} (Π_{j=k+2}^{t} A_j) B_{k+1} Δu_k (:func:`control_sensitivities`).
+2. **Chance constraints.** The a-priori distribution x̄_t ~ N(μ_t, Σ_t) of the current closed loop
+   (LQG-MP, DESIGN §6) and the local convexification of the free space around the nominal cuts
+   (DESIGN §7 step 1, :class:`~needle_py.constraints.NeedleConstraints`) give half-planes
+   aᵀx̄ ≤ b on the tip deviation at a point a fraction s along the cut of stage t. The shift of
+   that point by the correction is interpolated along the cut, (1 − s) G_{t−1} + s G_t, and the
+   constraint asks for a margin of k standard deviations along its normal,
+   σ = √(aᵀ Σ_t a):
+
+       aᵀ(μ_t + ((1 − s) G_{t−1} + s G_t) Δu) + k σ ≤ b.
+
+   The target asks the same of the final tip: for a disc (centre c, radius r)
+   ‖x*_T + μ_T + G_T Δu − c‖ ≤ r − k σ_T with σ_T = √λ_max(Σ_T) (the spread along the worst
+   direction, since the direction to the centre changes with Δu), a second-order cone; a convex
+   polygon target gives one half-plane per edge, each with its own σ.
+3. **The programme.** Over (Δu, k): maximise the smallest margin k − (ε/2)‖D Δu‖² subject to the
+   constraints above, the control bounds u* + Δu ∈ [u_lo, u_hi] (the planner's control margin by
+   default, DESIGN §9), the trust region ‖D Δu‖₂ ≤ ρ (D scales δ and c by their half-ranges) and
+   k ≤ k_max. The covariances are those of the current controller, held fixed: the programme is
+   then convex, and Δu = 0 with k = the current margin is always feasible. ε is a small
+   regulariser that picks the least correction among near-equal margins.
+4. **Verification.** The corrected controls are rolled out in the full simulator; a rollout
+   that collides, leaves the tissue or ends outside the target is rejected. Otherwise it is
+   re-linearised, the controller re-designed and the truncated-Gaussian probability of success
+   (DESIGN §7) re-estimated; the step is accepted only if that estimate improves. A rejected step
+   shrinks the trust region; an accepted one grows it.
+
+The iteration stops on convergence (a step that improves the estimate by less than
+``tolerance``, or a correction of zero length), an exhausted trust region, the iteration budget,
+or a solver status other than solved (reported with clarabel's status; the plan is left as it
+was).
+
+The number of stages T is fixed: a plan that needs δ_max at every stage to reach the target can
+only be steered, not lengthened. The max-min objective only sees the smallest margin, so a step
+may lower other margins down to it; the acceptance test on the estimate is what guards against
+that.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, fields
+from typing import Any, Literal
+
+import clarabel
+import numpy as np
+import scipy.sparse as sparse
+from numpy.typing import NDArray
+
+from . import _geometry as geo
+from ._arrays import float_array, real_number
+from .constraints import NeedleConstraints
+from .design import NoiseModel, PlanController, design_controller
+from .lqgmp import APriori
+from .montecarlo import Mode, monte_carlo
+from .planning import Plan
+from .scene import Scene, Target
+from .simulator import Simulator
+
+__all__ = [
+    "ChanceConstraints",
+    "RefinementIteration",
+    "RefinementResult",
+    "RefinementRow",
+    "StepSolution",
+    "chance_constraints",
+    "control_bounds",
+    "control_scale",
+    "control_sensitivities",
+    "nominal_outcome",
+    "refine",
+    "refinement_experiment",
+    "solve_step",
+]
+
+Status = Literal["converged", "budget", "trust_region", "solver_failed"]
+
+#: clarabel statuses whose solution is used (AlmostSolved: reduced accuracy, and every step is
+#: checked in the full simulator anyway).
+USABLE_STATUSES = ("Solved", "AlmostSolved")
+
+
+# ---------------------------------------------------------------------------------------------
+# The linear model of a control correction
+
+
+def control_sensitivities(A: Any, B: Any) -> NDArray[np.float64]:
+    """Response of the states to a correction of all the controls.
+
+    Parameters
+    ----------
+    A : (T, n, n)
+        ``A[t-1]`` = A_t, stage t = 1 … T (the index convention of :mod:`needle_py.lqg`).
+    B : (T, n, m)
+
+    Returns
+    -------
+    G : (T+1, n, T·m)
+        x̄_t = G[t] @ Δu.ravel() for a correction Δu (T, m) of the nominal controls, with no
+        other deviation: G_0 = 0, G_t = A_t G_{t−1} + B_t E_{t−1}.
+    """
+    A = np.asarray(A, dtype=np.float64)
+    B = np.asarray(B, dtype=np.float64)
+    if A.ndim != 3 or A.shape[1] != A.shape[2]:
+        raise ValueError(f"A: expected shape (T, n, n), got {A.shape}")
+    T, n = A.shape[0], A.shape[1]
+    if B.ndim != 3 or B.shape[:2] != (T, n):
+        raise ValueError(f"B: expected shape ({T}, {n}, m), got {B.shape}")
+    if not (np.isfinite(A).all() and np.isfinite(B).all()):
+        raise ValueError("A, B: contain NaN or infinity")
+    m = B.shape[2]
+    G = np.zeros((T + 1, n, T * m))
+    for t in range(1, T + 1):
+        G[t] = A[t - 1] @ G[t - 1]
+        G[t][:, (t - 1) * m : t * m] += B[t - 1]
+    return G
+
+
+@dataclass(frozen=True)
+class ChanceConstraints:
+    """The linearised obstacle and tissue constraints of one refinement sub-problem.
+
+    Constraint i reads aᵢᵀ x̄ ≤ bᵢ on the tip-position deviation at the point a fraction sᵢ
+    along the cut of stage tᵢ, and is asked to hold with a margin of k σᵢ.
+
+    Attributes
+    ----------
+    stage : (k,) int
+        Stage tᵢ ≥ 1 of the cut.
+    fraction : (k,)
+        sᵢ ∈ (0, 1]: 0 is the tip of stage t−1, 1 that of stage t.
+    normal : (k, 2)
+        Unit normals aᵢ, pointing into the excluded region.
+    offset : (k,)
+        bᵢ, mm, on the deviation (as :meth:`NeedleConstraints.stage` returns it).
+    sigma : (k,)
+        σᵢ = √(aᵢᵀ Σ_t aᵢ), mm, the a-priori spread of the stage-t tip along aᵢ.
+    mean : (k,)
+        aᵢᵀ μ_t, mm, the a-priori mean deviation along aᵢ.
+    source : (k,) int
+        Index into ``scene.obstacles``, or −1 for the outside of the tissue.
+    """
+
+    stage: NDArray[np.int64]
+    fraction: NDArray[np.float64]
+    normal: NDArray[np.float64]
+    offset: NDArray[np.float64]
+    sigma: NDArray[np.float64]
+    mean: NDArray[np.float64]
+    source: NDArray[np.int64]
+
+    def __post_init__(self) -> None:
+        if np.ndim(self.offset) != 1:
+            raise ValueError(f"offset: expected shape (k,), got {np.shape(self.offset)}")
+        k = np.shape(self.offset)[0]
+        shapes = {
+            "stage": (k,), "fraction": (k,), "normal": (k, 2), "offset": (k,), "sigma": (k,), "mean": (k,),
+            "source": (k,),
+        }
+        for name, shape in shapes.items():
+            value = np.asarray(getattr(self, name))
+            if value.shape != shape:
+                raise ValueError(f"{name}: expected shape {shape}, got {value.shape}")
+            if not np.isfinite(value).all():
+                raise ValueError(f"{name}: contains NaN or infinity")
+        if k and (np.asarray(self.sigma).min() <= 0):
+            raise ValueError("sigma: must be > 0")
+        if k and (np.asarray(self.stage).min() < 1):
+            raise ValueError("stage: constraints start at stage 1")
+
+    @property
+    def size(self) -> int:
+        return int(np.shape(self.offset)[0])
+
+    def margins(self) -> NDArray[np.float64]:
+        """(b − aᵀμ)/σ of each constraint at Δu = 0, in standard deviations."""
+        return (np.asarray(self.offset) - np.asarray(self.mean)) / np.asarray(self.sigma)
+
+    @classmethod
+    def empty(cls) -> ChanceConstraints:
+        z = np.zeros(0)
+        zi = np.zeros(0, dtype=np.int64)
+        return cls(zi, z, np.zeros((0, 2)), z, z, z, zi)
+
+
+def chance_constraints(
+    scene: Scene,
+    plan_reduced: Any,
+    mean: Any,
+    cov: Any,
+    points_per_segment: int = 4,
+    reach_sigma: float = 10.0,
+) -> ChanceConstraints:
+    """The obstacle and tissue half-planes of every stage of a plan (DESIGN §7 step 1).
+
+    Parameters
+    ----------
+    scene : Scene
+    plan_reduced : (T+1, 4)
+        Nominal reduced states of the plan.
+    mean, cov : (T+1, n), (T+1, n, n)
+        A-priori distribution of the true-state deviation (``APriori.mean``, ``.cov``); the
+        first two entries are the tip position.
+    points_per_segment : int
+        As in :class:`~needle_py.constraints.NeedleConstraints`.
+    reach_sigma : float
+        Geometry farther than this many standard deviations is left out. Larger than the
+        estimator's 3.5σ because the correction moves the path: an obstacle out of the
+        estimator's reach now may be within it after the step.
+    """
+    nc = NeedleConstraints(scene, plan_reduced, points_per_segment, reach_sigma)
+    T = nc.n_stages
+    mean = float_array("mean", mean, (T + 1, None))
+    cov = float_array("cov", cov, (T + 1, mean.shape[1], mean.shape[1]))
+    names = ("stage", "fraction", "normal", "offset", "sigma", "mean", "source")
+    parts: dict[str, list[NDArray[Any]]] = {k: [] for k in names}
+    for t in range(1, T + 1):
+        planes = nc.stage(t, mean[t], cov[t])
+        if not planes.b.size:
+            continue
+        S = cov[t, :2, :2]
+        parts["stage"].append(np.full(planes.b.size, t, dtype=np.int64))
+        parts["fraction"].append(planes.fraction)
+        parts["normal"].append(planes.a)
+        parts["offset"].append(planes.b)
+        parts["sigma"].append(np.sqrt(np.einsum("ki,ij,kj->k", planes.a, S, planes.a)))
+        parts["mean"].append(planes.a @ mean[t, :2])
+        parts["source"].append(planes.source)
+    if not parts["stage"]:
+        return ChanceConstraints.empty()
+    return ChanceConstraints(**{k: np.concatenate(v) for k, v in parts.items()})  # type: ignore[arg-type]
+
+
+def control_bounds(
+    scene: Scene, controls: Any, control_margin: float = 0.2
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Bounds (T, 2), (T, 2) of the refined controls.
+
+    The planner's rule (DESIGN §9): ``control_margin`` of each control's half-range is left free
+    at both bounds for the feedback controller, so δ lies in the middle (1 − margin) of
+    [δ_min, δ_max] and |c| ≤ 1 − margin. A current control outside these bounds widens them to
+    itself, so that the current plan is always feasible.
+    """
+    u = float_array("controls", controls, (None, 2))
+    margin = real_number("control_margin", control_margin)
+    if not 0.0 <= margin < 1.0:
+        raise ValueError(f"control_margin: must be in [0, 1), got {margin:g}")
+    nd = scene.needle
+    mid = 0.5 * (nd.insertion_max + nd.insertion_min)
+    half = 0.5 * (nd.insertion_max - nd.insertion_min) * (1 - margin)
+    lo = np.broadcast_to([mid - half, -(1 - margin)], u.shape)
+    hi = np.broadcast_to([mid + half, 1 - margin], u.shape)
+    return np.minimum(lo, u), np.maximum(hi, u)
+
+
+def control_scale(scene: Scene) -> NDArray[np.float64]:
+    """(2,): the natural size of each control, by which the trust region scales it: the half-range
+    of [δ_min, δ_max] for δ (mm) and 1 for c."""
+    nd = scene.needle
+    return np.array([0.5 * (nd.insertion_max - nd.insertion_min), 1.0])
+
+
+# ---------------------------------------------------------------------------------------------
+# One second-order-cone programme
+
+
+@dataclass(frozen=True)
+class StepSolution:
+    """What one refinement sub-problem returned.
+
+    Attributes
+    ----------
+    status : str
+        clarabel's status (``"Solved"``, ``"AlmostSolved"``, ``"PrimalInfeasible"``,
+        ``"MaxIterations"``, ``"NumericalError"``, …).
+    delta_u : (T, m)
+        The control correction; zero unless the status is usable (:data:`USABLE_STATUSES`).
+    margin : float
+        The smallest margin k at the solution, in standard deviations (NaN if not usable).
+    current_margin : float
+        The smallest margin at Δu = 0 (obstacles, tissue and target), for comparison.
+    step_norm : float
+        ‖D Δu‖₂, in the units of the trust region.
+    objective : float
+        clarabel's primal objective, −k + (ε/2)‖D Δu‖².
+    solver_iterations : int
+    solve_time_s : float
+        clarabel's solve time.
+    n_constraints : int
+        Obstacle and tissue constraints in the programme (the target, bounds and trust region not
+        counted).
+    """
+
+    status: str
+    delta_u: NDArray[np.float64]
+    margin: float
+    current_margin: float
+    step_norm: float
+    objective: float
+    solver_iterations: int
+    solve_time_s: float
+    n_constraints: int
+
+    @property
+    def usable(self) -> bool:
+        return self.status in USABLE_STATUSES
+
+
+def _target_rows(
+    target: Target, tip: NDArray[np.float64], cov: NDArray[np.float64]
+) -> tuple[str, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """The target in the programme's terms for a final tip at ``tip`` (2,) with spread ``cov`` (2, 2).
+
+    Returns ("disc", c − tip (2,), [r], [σ_T]) or ("polygon", normals (k, 2), offsets − nᵀtip (k,),
+    σ (k,)): the final deviation d must satisfy ‖d − (c − tip)‖ ≤ r − kσ_T, or n_jᵀd + kσ_j ≤ e_j.
+    """
+    if target.is_disc:
+        sigma = math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (cov + cov.T))[-1]), 0.0))
+        centre = np.asarray(target.center, dtype=np.float64)
+        radius = float(target.radius)  # type: ignore[arg-type]
+        return "disc", centre - tip, np.array([radius]), np.array([sigma])
+    poly = np.asarray(target.polygon, dtype=np.float64)
+    if not _is_convex(poly):
+        raise ValueError("target.polygon: refinement needs a disc or a convex polygon target")
+    ccw = poly if geo.signed_area(poly) > 0 else poly[::-1]
+    edge = np.roll(ccw, -1, 0) - ccw
+    normal = np.c_[edge[:, 1], -edge[:, 0]] / np.hypot(edge[:, 0], edge[:, 1])[:, None]  # outward for CCW
+    offset = np.einsum("ij,ij->i", normal, ccw) - normal @ tip
+    sigma = np.sqrt(np.einsum("ki,ij,kj->k", normal, cov, normal))
+    return "polygon", normal, offset, sigma
+
+
+def _is_convex(poly: NDArray[np.float64]) -> bool:
+    e = np.roll(poly, -1, 0) - poly
+    turn = e[:, 0] * np.roll(e, -1, 0)[:, 1] - e[:, 1] * np.roll(e, -1, 0)[:, 0]
+    scale = float(np.abs(turn).max())
+    return bool((turn >= -1e-12 * scale).all() or (turn <= 1e-12 * scale).all())
+
+
+def solve_step(
+    G: Any,
+    constraints: ChanceConstraints,
+    target: Target,
+    final_tip: Any,
+    final_cov: Any,
+    controls: Any,
+    lower: Any,
+    upper: Any,
+    trust_radius: float,
+    scale: Any = (1.0, 1.0),
+    max_margin: float = 6.0,
+    regularization: float = 1e-3,
+    settings: dict[str, Any] | None = None,
+) -> StepSolution:
+    """Solve one chance-constrained sub-problem (module docs, step 3) with clarabel.
+
+    Parameters
+    ----------
+    G : (T+1, n, T·m), n ≥ 2
+        :func:`control_sensitivities`; rows 0, 1 are the tip position.
+    constraints : ChanceConstraints
+        Obstacle and tissue half-planes with their a-priori means and spreads.
+    target : Target
+        A disc or a convex polygon.
+    final_tip : (2,)
+        x*_T[:2] + μ_T[:2]: the a-priori mean of the final tip, mm.
+    final_cov : (2, 2)
+        Σ_T[:2, :2], its a-priori covariance.
+    controls, lower, upper : (T, m)
+        Current controls u* and the bounds of u* + Δu (``lower <= controls <= upper``).
+    trust_radius : float
+        ρ > 0 of ‖D Δu‖₂ ≤ ρ, D = diag(1/scale) per control.
+    scale : (m,)
+        Natural size of each control (the half-range of δ, 1 for c), > 0.
+    max_margin : float
+        Cap k_max on the margin, > 0, so that the programme stays bounded when nothing limits it.
+    regularization : float
+        ε ≥ 0 of the least-correction term.
+    settings : dict, optional
+        clarabel ``DefaultSettings`` attributes to override (e.g. ``{"max_iter": 50}``);
+        ``verbose`` is off unless asked.
+
+    Returns
+    -------
+    StepSolution
+    """
+    u = float_array("controls", controls, (None, None))
+    T, m = u.shape
+    n_u = T * m
+    G = float_array("G", G, (T + 1, None, n_u))
+    if G.shape[1] < 2:
+        raise ValueError(f"G: expected at least 2 state rows (the tip position), got {G.shape[1]}")
+    if not isinstance(constraints, ChanceConstraints):
+        got = type(constraints).__name__
+        raise ValueError(f"constraints: expected ChanceConstraints, got {got}")  # noqa: TRY004
+    if not isinstance(target, Target):
+        raise ValueError(f"target: expected a Target, got {type(target).__name__}")  # noqa: TRY004
+    tip = float_array("final_tip", final_tip, (2,))
+    cov_T = float_array("final_cov", final_cov, (2, 2))
+    lo = float_array("lower", lower, (T, m))
+    hi = float_array("upper", upper, (T, m))
+    if (lo > u + 1e-12).any() or (hi < u - 1e-12).any():
+        raise ValueError("lower, upper: must bracket the current controls")
+    rho = real_number("trust_radius", trust_radius)
+    if rho <= 0:
+        raise ValueError(f"trust_radius: must be > 0 (got {rho:g})")
+    sc = float_array("scale", scale, (m,))
+    if (sc <= 0).any():
+        raise ValueError("scale: must be > 0")
+    k_max = real_number("max_margin", max_margin)
+    if k_max <= 0:
+        raise ValueError(f"max_margin: must be > 0 (got {k_max:g})")
+    eps = real_number("regularization", regularization)
+    if eps < 0:
+        raise ValueError(f"regularization: must be >= 0 (got {eps:g})")
+    if constraints.size and int(np.max(constraints.stage)) > T:
+        raise ValueError(f"constraints.stage: stages go up to T = {T}")
+
+    # Variables z = (Δu (T·m), k); clarabel's form A z + s = b, s ∈ K.
+    n_z = n_u + 1
+    d = np.tile(1.0 / sc, T)  # D
+    rows: list[NDArray[np.float64]] = []
+    rhs: list[NDArray[np.float64]] = []
+    # Obstacles and tissue: aᵀ((1 − s) G_{t−1} + s G_t) Δu + σ k ≤ b − aᵀμ.
+    c = constraints
+    n_cc = c.size
+    if n_cc:
+        t = np.asarray(c.stage)
+        s = np.asarray(c.fraction)[:, None]
+        Gs = (1.0 - s)[:, :, None] * G[t - 1, :2, :] + s[:, :, None] * G[t, :2, :]  # (k, 2, n_u)
+        rows.append(np.c_[np.einsum("ki,kin->kn", np.asarray(c.normal), Gs), np.asarray(c.sigma)])
+        rhs.append(np.asarray(c.offset) - np.asarray(c.mean))
+    kind, t_a, t_b, t_sigma = _target_rows(target, tip, cov_T)
+    GT = G[T, :2, :]
+    if kind == "polygon":
+        rows.append(np.c_[t_a @ GT, t_sigma])
+        rhs.append(t_b)
+    # Bounds, and k ≤ k_max.
+    eye = np.eye(n_u, n_z)
+    rows += [eye, -eye, np.eye(1, n_z, n_u)]
+    rhs += [(hi - u).ravel(), (u - lo).ravel(), np.array([k_max])]
+    A_lin = np.vstack(rows)
+    b_lin = np.concatenate(rhs)
+    blocks = [A_lin]
+    b_parts = [b_lin]
+    cones: list[Any] = [clarabel.NonnegativeConeT(A_lin.shape[0])]
+    if kind == "disc":
+        # (r − σ_T k, GΔu − (c − tip)) ∈ SOC(3).
+        soc = np.zeros((3, n_z))
+        soc[0, n_u] = t_sigma[0]
+        soc[1:, :n_u] = -GT
+        blocks.append(soc)
+        b_parts.append(np.r_[t_b[0], -t_a])
+        cones.append(clarabel.SecondOrderConeT(3))
+    # Trust region (ρ, D Δu) ∈ SOC(T·m + 1).
+    trust = np.zeros((n_u + 1, n_z))
+    trust[1:, :n_u] = -np.diag(d)
+    blocks.append(trust)
+    b_parts.append(np.r_[rho, np.zeros(n_u)])
+    cones.append(clarabel.SecondOrderConeT(n_u + 1))
+    A = sparse.csc_matrix(np.vstack(blocks))
+    b = np.concatenate(b_parts)
+    P = sparse.diags(np.r_[eps * d * d, 0.0], format="csc")
+    q = np.zeros(n_z)
+    q[n_u] = -1.0
+
+    opts = clarabel.DefaultSettings()
+    opts.verbose = False
+    for key, value in (settings or {}).items():
+        if not hasattr(opts, key):
+            raise ValueError(f"settings.{key}: not a clarabel setting")
+        setattr(opts, key, value)
+    sol = clarabel.DefaultSolver(P, q, A, b, cones, opts).solve()
+    status = str(sol.status)
+
+    current = _current_margin(c, kind, t_a, t_b, t_sigma, k_max)
+    if status not in USABLE_STATUSES:
+        return StepSolution(status, np.zeros((T, m)), math.nan, current, 0.0, float(sol.obj_val),
+                            int(sol.iterations), float(sol.solve_time), n_cc)
+    z = np.asarray(sol.x, dtype=np.float64)
+    du = np.clip(u + z[:n_u].reshape(T, m), lo, hi) - u  # solver tolerance must not breach a bound
+    step_norm = float(np.linalg.norm(d * du.ravel()))
+    return StepSolution(status, du, float(z[n_u]), current, step_norm, float(sol.obj_val),
+                        int(sol.iterations), float(sol.solve_time), n_cc)
+
+
+def _current_margin(c: ChanceConstraints, kind: str, t_a: NDArray[np.float64], t_b: NDArray[np.float64],
+                    t_sigma: NDArray[np.float64], k_max: float) -> float:
+    """The programme's k at Δu = 0."""
+    margins = [k_max]
+    if c.size:
+        margins.append(float(c.margins().min()))
+    if kind == "disc":
+        margins.append((float(t_b[0]) - float(np.hypot(*t_a))) / max(float(t_sigma[0]), 1e-300))
+    else:
+        margins.append(float((t_b / np.maximum(t_sigma, 1e-300)).min()))
+    return min(margins)
+
+
+# ---------------------------------------------------------------------------------------------
+# The sequential convex programme
+
+
+@dataclass(frozen=True)
+class RefinementIteration:
+    """One iteration of :func:`refine`.
+
+    Attributes
+    ----------
+    index : int
+        0, 1, …
+    trust_radius : float
+        ρ the programme was solved with.
+    status : str
+        clarabel's status.
+    current_margin, predicted_margin : float
+        Smallest margin (σ) of the linearised constraints at the current plan and at the solution.
+    step_norm : float
+        ‖D Δu‖₂ of the solution.
+    n_constraints : int
+        Obstacle and tissue constraints in the programme.
+    rollout : str
+        Outcome of the corrected controls in the full simulator: ``"ok"``, ``"collided"``,
+        ``"exited"``, ``"missed"`` (final tip outside the target), or ``"skipped"`` (no usable
+        solution, or a zero step).
+    probability : float or None
+        Truncated-Gaussian estimate of the candidate (None if it was not estimated).
+    best_probability : float
+        Estimate of the plan kept after this iteration.
+    accepted : bool
+    linearize_s, solve_s, rollout_s, estimate_s : float
+        Wall times: the candidate's linearisation; building and solving the programme (including
+        the chance constraints of the current plan); the rollout; controller design, a-priori
+        distributions and the estimate.
+    controls : (T, 2) or None
+        The candidate's controls u* + Δu (None when nothing was rolled out).
+    clarabel_s : float
+        clarabel's own solve time (part of ``solve_s``).
+    """
+
+    index: int
+    trust_radius: float
+    status: str
+    current_margin: float
+    predicted_margin: float
+    step_norm: float
+    n_constraints: int
+    rollout: str
+    probability: float | None
+    best_probability: float
+    accepted: bool
+    linearize_s: float
+    solve_s: float
+    rollout_s: float
+    estimate_s: float
+    controls: NDArray[np.float64] | None = field(default=None, repr=False)
+    clarabel_s: float = 0.0
+
+    @property
+    def time_s(self) -> float:
+        return self.linearize_s + self.solve_s + self.rollout_s + self.estimate_s
+
+
+@dataclass(frozen=True)
+class RefinementResult:
+    """The refined plan and the history of the sequential convex programme.
+
+    Attributes
+    ----------
+    plan : Plan
+        The refined plan (the initial one if no step was accepted). Every accepted step is a real
+        simulator rollout that reaches the target without collision or exit, so the plan is one
+        whenever a step was accepted or the initial plan was one (an initial plan that fails
+        nominally, e.g. a rigid plan replayed in deforming tissue, can be repaired).
+    controller : PlanController
+        Its LQG controller.
+    probability : float
+        Its truncated-Gaussian probability of success.
+    initial_plan : Plan
+    initial_controller : PlanController
+    initial_probability : float
+    iterations : list of RefinementIteration
+    status : {"converged", "budget", "trust_region", "solver_failed"}
+        Converged (improvement below tolerance, or a zero step); iteration budget spent; trust
+        region shrunk below its minimum; a solve with an unusable clarabel status.
+    message : str
+    setup_s : float
+        Linearisation, design and estimate of the initial plan, s.
+    time_s : float
+        Wall time of the whole refinement, s.
+    """
+
+    plan: Plan
+    controller: PlanController = field(repr=False)
+    probability: float
+    initial_plan: Plan = field(repr=False)
+    initial_controller: PlanController = field(repr=False)
+    initial_probability: float
+    iterations: list[RefinementIteration]
+    status: Status
+    message: str
+    setup_s: float
+    time_s: float
+
+    @property
+    def accepted(self) -> int:
+        """Steps accepted."""
+        return sum(it.accepted for it in self.iterations)
+
+    @property
+    def improvement(self) -> float:
+        return self.probability - self.initial_probability
+
+    @property
+    def solver_statuses(self) -> list[str]:
+        return [it.status for it in self.iterations]
+
+    @property
+    def trust_radii(self) -> list[float]:
+        return [it.trust_radius for it in self.iterations]
+
+
+def nominal_outcome(sim: Simulator, plan: Plan) -> str:
+    """``"ok"`` if the plan's rollout never collides or leaves the tissue and its final tip is in
+    the target (the Monte-Carlo success rule applied to the nominal run), else ``"collided"``,
+    ``"exited"`` or ``"missed"``."""
+    final = plan.states[-1]
+    if final.collided:
+        return "collided"
+    if final.exited:
+        return "exited"
+    return "ok" if bool(sim.scene.target.contains(plan.reduced[-1, :2])) else "missed"
+
+
+def _estimate(
+    sim: Simulator, lin: Any, noise_model: NoiseModel, estimate_options: dict[str, Any]
+) -> tuple[PlanController, APriori, float]:
+    """Controller, a-priori distributions and truncated-Gaussian estimate of a linearised plan."""
+    pc = design_controller(lin, sim.scene, noise_model)
+    ap = pc.apriori()
+    p = pc.success_probability(sim.scene, "truncated", **estimate_options).probability
+    return pc, ap, float(p)
+
+
+def refine(
+    plan: Plan,
+    sim: Simulator,
+    *,
+    noise_model: NoiseModel = "persistent",
+    max_iterations: int = 8,
+    trust_radius: float = 0.5,
+    min_trust_radius: float = 0.02,
+    max_trust_radius: float = 2.0,
+    shrink: float = 0.5,
+    grow: float = 1.5,
+    tolerance: float = 1e-3,
+    control_margin: float = 0.2,
+    points_per_segment: int = 4,
+    reach_sigma: float = 10.0,
+    max_margin: float = 6.0,
+    regularization: float = 1e-3,
+    solver_settings: dict[str, Any] | None = None,
+    estimate_options: dict[str, Any] | None = None,
+) -> RefinementResult:
+    """Refine a plan's nominal controls for a higher probability of success (module docs).
+
+    Parameters
+    ----------
+    plan : Plan
+        With its T+1 stored states (as planned, or from :meth:`Plan.from_controls`).
+    sim : Simulator
+        The simulator of the scene the plan was made in.
+    noise_model : {"persistent", "per_stage"}
+        Of the controller that is designed (and re-designed) for each plan.
+    max_iterations : int
+        Iteration budget (programmes solved), ≥ 1.
+    trust_radius : float
+        Initial ρ of ‖D Δu‖₂ ≤ ρ, D scaling δ by the half-range of [δ_min, δ_max] and c by 1.
+    min_trust_radius, max_trust_radius : float
+        The refinement stops when ρ falls below the first; growth stops at the second.
+    shrink, grow : float
+        Factors of ρ after a rejected (0 < shrink < 1) and an accepted (grow ≥ 1) step.
+    tolerance : float
+        An accepted step that improves the estimate by less than this ends the refinement.
+    control_margin : float
+        Refined controls keep this fraction of each control's half-range free, as the planner does.
+    points_per_segment, reach_sigma
+        As in :func:`chance_constraints`.
+    max_margin, regularization, solver_settings
+        As in :func:`solve_step` (``solver_settings`` = its ``settings``).
+    estimate_options : dict, optional
+        Passed to :meth:`PlanController.success_probability`.
+
+    Returns
+    -------
+    RefinementResult
+    """
+    t_start = time.perf_counter()
+    if not isinstance(plan, Plan):
+        raise ValueError(f"plan: expected a Plan, got {type(plan).__name__}")  # noqa: TRY004
+    if not isinstance(sim, Simulator):
+        raise ValueError(f"sim: expected a Simulator, got {type(sim).__name__}")  # noqa: TRY004
+    if len(plan.states) != plan.n_stages + 1 or plan.n_stages < 1:
+        raise ValueError("plan: needs at least one stage and its T+1 stored states")
+    if noise_model not in ("persistent", "per_stage"):
+        raise ValueError(f"noise_model: expected 'persistent' or 'per_stage', got {noise_model!r}")
+    if (
+        isinstance(max_iterations, bool)
+        or not isinstance(max_iterations, (int, np.integer))
+        or max_iterations < 1
+    ):
+        raise ValueError(f"max_iterations: must be an integer >= 1, got {max_iterations!r}")
+    rho = real_number("trust_radius", trust_radius)
+    rho_min = real_number("min_trust_radius", min_trust_radius)
+    rho_max = real_number("max_trust_radius", max_trust_radius)
+    if not 0 < rho_min <= rho <= rho_max:
+        raise ValueError(
+            "trust_radius: need 0 < min_trust_radius <= trust_radius <= max_trust_radius, "
+            f"got {rho_min:g}, {rho:g}, {rho_max:g}"
+        )
+    shrink = real_number("shrink", shrink)
+    if not 0 < shrink < 1:
+        raise ValueError(f"shrink: must be in (0, 1), got {shrink:g}")
+    grow = real_number("grow", grow)
+    if grow < 1:
+        raise ValueError(f"grow: must be >= 1, got {grow:g}")
+    tolerance = real_number("tolerance", tolerance)
+    if tolerance < 0:
+        raise ValueError(f"tolerance: must be >= 0, got {tolerance:g}")
+    reach_sigma = real_number("reach_sigma", reach_sigma)
+    if reach_sigma <= 0:
+        raise ValueError(f"reach_sigma: must be > 0, got {reach_sigma:g}")
+    scene = sim.scene
+    est_opts = dict(estimate_options or {})
+    scale = control_scale(scene)
+
+    lin = sim.linearize(plan)
+    pc, ap, p = _estimate(sim, lin, noise_model, est_opts)
+    setup_s = time.perf_counter() - t_start
+    initial = (plan, pc, p)
+    history: list[RefinementIteration] = []
+
+    def result(status: Status, message: str) -> RefinementResult:
+        elapsed = time.perf_counter() - t_start
+        return RefinementResult(plan, pc, p, *initial, history, status, message, setup_s, elapsed)
+
+    lower, upper = control_bounds(scene, plan.controls, control_margin)
+    for index in range(max_iterations):
+        t0 = time.perf_counter()
+        G = control_sensitivities(lin.A, lin.B)
+        cc = chance_constraints(scene, plan.reduced, ap.mean, ap.cov, points_per_segment, reach_sigma)
+        step = solve_step(
+            G, cc, scene.target, plan.reduced[-1, :2] + ap.mean[-1, :2], ap.cov[-1, :2, :2], plan.controls,
+            lower, upper, rho, scale, max_margin, regularization, solver_settings,
+        )
+        t_solve = time.perf_counter() - t0
+
+        def record(rollout: str, prob: float | None, accepted: bool, t_lin: float = 0.0, t_roll: float = 0.0,
+                   t_est: float = 0.0, controls: NDArray[np.float64] | None = None) -> None:
+            history.append(RefinementIteration(
+                index, rho, step.status, step.current_margin, step.margin, step.step_norm, step.n_constraints,
+                rollout, prob, p, accepted, t_lin, t_solve, t_roll, t_est, controls, step.solve_time_s,
+            ))
+
+        if not step.usable:
+            record("skipped", None, False)
+            return result("solver_failed", f"iteration {index}: clarabel status {step.status}; plan kept")
+        if step.step_norm <= 1e-9 * max(rho, 1.0):
+            record("skipped", None, False)
+            return result("converged", f"converged after {index} iterations: zero step (linear optimum)")
+
+        t0 = time.perf_counter()
+        candidate = Plan.from_controls(sim, plan.controls + step.delta_u)
+        t_roll = time.perf_counter() - t0
+        outcome = nominal_outcome(sim, candidate)
+        if outcome != "ok":
+            record(outcome, None, False, t_roll=t_roll, controls=candidate.controls)
+        else:
+            t0 = time.perf_counter()
+            lin_c = sim.linearize(candidate)
+            t_lin = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            pc_c, ap_c, p_c = _estimate(sim, lin_c, noise_model, est_opts)
+            t_est = time.perf_counter() - t0
+            if p_c > p:
+                gain = p_c - p
+                plan, lin, pc, ap, p = candidate, lin_c, pc_c, ap_c, p_c
+                record("ok", p_c, True, t_lin, t_roll, t_est, candidate.controls)
+                if gain < tolerance:
+                    return result("converged", f"converged after {index + 1} iterations (gain {gain:.2g})")
+                rho = min(rho * grow, rho_max)
+                continue
+            record("ok", p_c, False, t_lin, t_roll, t_est, candidate.controls)
+        rho *= shrink
+        if rho < rho_min:
+            return result("trust_region", f"trust region below {rho_min:g} after {index + 1} iterations")
+    return result("budget", f"iteration budget of {max_iterations} spent")
+
+
+# ---------------------------------------------------------------------------------------------
+# Experiment: refined against original plans in closed-loop Monte Carlo
+
+
+@dataclass(frozen=True)
+class RefinementRow:
+    """One plan of :func:`refinement_experiment`.
+
+    Attributes
+    ----------
+    plan : int
+        Index in the list of plans.
+    stages : int
+    estimate_before, estimate_after : float
+        Truncated-Gaussian estimates of the original and the refined plan.
+    mc_before, mc_after : float
+        Closed-loop Monte-Carlo success rates (same seed for both: common random numbers).
+    interval_before, interval_after : (float, float)
+        Their 95% Wilson intervals.
+    accepted : int
+        Refinement steps accepted (0: the refined plan is the original).
+    iterations : int
+    status : str
+        How the refinement ended (:attr:`RefinementResult.status`).
+    max_control_change : float
+        max |Δδ| / half-range and |Δc| over the stages, in the trust region's units.
+    refine_s : float
+        Wall time of the refinement, s.
+    n_runs : int
+    """
+
+    plan: int
+    stages: int
+    estimate_before: float
+    estimate_after: float
+    mc_before: float
+    interval_before: tuple[float, float]
+    mc_after: float
+    interval_after: tuple[float, float]
+    accepted: int
+    iterations: int
+    status: str
+    max_control_change: float
+    refine_s: float
+    n_runs: int
+
+    @property
+    def improved(self) -> bool:
+        """The refined plan's Monte-Carlo rate is higher than the original's."""
+        return self.mc_after > self.mc_before
+
+    def as_dict(self) -> dict[str, Any]:
+        """Flat columns for a table (each interval as ``*_lo``, ``*_hi``)."""
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, tuple):
+                out[f"{f.name}_lo"], out[f"{f.name}_hi"] = value
+            else:
+                out[f.name] = value
+        out["improved"] = self.improved
+        return out
+
+
+def refinement_experiment(
+    sim: Simulator,
+    plans: list[Plan],
+    n_runs: int,
+    seed: int,
+    *,
+    noise_model: NoiseModel = "persistent",
+    mode: Mode = "persistent",
+    progress: bool = False,
+    **refine_options: Any,
+) -> list[RefinementRow]:
+    """Refine each plan and validate the original and the refined plan by closed-loop Monte Carlo.
+
+    Parameters
+    ----------
+    sim : Simulator
+    plans : list of Plan
+    n_runs : int
+        Monte-Carlo runs per plan and version, ≥ 1.
+    seed : int
+        Seed of both Monte-Carlo runs of each plan (the same for the original and the refined
+        plan, so that their difference is not drowned in sampling noise).
+    noise_model : {"persistent", "per_stage"}
+        Of the controllers (and of the refinement's estimates).
+    mode : {"persistent", "per_stage"}
+        How Monte Carlo draws the tissue parameters.
+    progress : bool
+        Show a progress bar (plans done) on stderr.
+    refine_options
+        Passed to :func:`refine`.
+
+    Returns
+    -------
+    list of RefinementRow
+        One per plan, in order.
+    """
+    if not isinstance(plans, (list, tuple)) or not all(isinstance(p, Plan) for p in plans):
+        raise ValueError("plans: expected a list of Plan")
+    if isinstance(n_runs, bool) or not isinstance(n_runs, (int, np.integer)) or n_runs < 1:
+        raise ValueError(f"n_runs: must be a positive integer, got {n_runs!r}")
+    from tqdm import tqdm
+
+    scale = control_scale(sim.scene)
+    rows = []
+    for i, plan in enumerate(tqdm(plans, desc="refine + Monte Carlo", unit="plan", disable=not progress)):
+        r = refine(plan, sim, noise_model=noise_model, **refine_options)
+        before = monte_carlo(sim, r.initial_plan, r.initial_controller, n_runs, seed, mode)
+        after = before if r.accepted == 0 else monte_carlo(sim, r.plan, r.controller, n_runs, seed, mode)
+        change = float(np.max(np.abs(r.plan.controls - r.initial_plan.controls) / scale))
+        rows.append(RefinementRow(
+            i, plan.n_stages, r.initial_probability, r.probability, before.success_rate, before.interval,
+            after.success_rate, after.interval, r.accepted, len(r.iterations), r.status, change, r.time_s,
+            int(n_runs),
+        ))
+    return rows
