@@ -140,10 +140,11 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
     if args.name not in EXPERIMENTS:
         raise UserError(f"unknown experiment {args.name!r}; choose from {', '.join(EXPERIMENTS)}")
+    scene = _load_scene(args.scene) if args.scene else None
     out = _output_dir(args.out or f"out/experiment-{args.name}")
     options = {k: v for k, v in (("n_plans", args.n_plans), ("runs", args.runs), ("budget", args.budget)) if v is not None}
     try:
-        report = run_experiment(args.name, out, seed=args.seed, progress=True, **options)
+        report = run_experiment(args.name, out, seed=args.seed, progress=True, scene=scene, **options)
     except OSError as err:
         raise UserError(f"cannot write into {out}: {err.strerror or err}") from None
     print(f"report: {report}")
@@ -256,6 +257,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ex = sub.add_parser("experiment", parents=[common], help="one of the paper's experiments, with its own report")
     ex.add_argument("name", help="accuracy, deformation, selection, noise-model, softness, sensor or refinement")
+    ex.add_argument("--scene", help="scene TOML file or built-in name (default: the default scene)")
     ex.add_argument("--n-plans", type=int, default=None, help="candidate plans (default: the experiment's)")
     ex.add_argument("--runs", type=int, default=None, help="Monte-Carlo runs per plan (default: the experiment's)")
     ex.add_argument("--budget", type=float, default=None, help="planner time budget, s (default: the experiment's)")

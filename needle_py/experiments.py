@@ -103,8 +103,8 @@ def _write(out: Path, title: str, lines: list[str], data: dict[str, Any]) -> Pat
 
 
 def accuracy(out: Path, seed: int = 0, n_plans: int = 20, runs: int = 10_000, budget: float = 120.0,
-             progress: bool = False, scene: Scene | None = None, noise_models: Sequence[NoiseModel] = ("persistent", "per_stage"),
-             title: str = "Accuracy of the probability estimates against Monte Carlo") -> Path:
+             progress: bool = False, scene: Scene | None = None, *, noise_models: Sequence[NoiseModel] = ("persistent", "per_stage"),
+             title: str = "Accuracy of the probability estimates against Monte Carlo", experiment: str = "accuracy") -> Path:
     """Every estimator against Monte Carlo on the candidates, in both noise models."""
     from . import plots
 
@@ -155,28 +155,23 @@ def accuracy(out: Path, seed: int = 0, n_plans: int = 20, runs: int = 10_000, bu
         out / "estimate_vs_mc.png", [r["mc_persistent"]["success_rate"] for r in main],
         [r["mc_persistent"]["interval"] for r in main], {m: [r[m] for r in main] for m in METHODS},
         title=f"{noise_models[0]} model vs persistent Monte Carlo ({runs} runs)")
-    data = {"experiment": "accuracy", "scene": scene.name, "seed": seed, "runs": runs, "summary": summary, "rows": rows,
+    data = {"experiment": experiment, "scene": scene.name, "seed": seed, "runs": runs, "summary": summary, "rows": rows,
             "controls": [p.controls.tolist() for p in plans]}
     return _write(out, title, lines, data)
 
 
-def noise_model(out: Path, seed: int = 0, n_plans: int = 10, runs: int = 2000, budget: float = 90.0,
+def noise_model(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 10, runs: int = 2000, budget: float = 90.0,
                 progress: bool = False) -> Path:
     """Per-stage versus persistent estimates, both against persistent Monte Carlo."""
-    return accuracy(out, seed, n_plans, runs, budget, progress,
+    return accuracy(out, seed, n_plans, runs, budget, progress, scene=scene, experiment="noise-model",
                     title="Noise model: per-stage versus persistent estimates against persistent Monte Carlo")
 
 
-def _pipeline_rows(result: Any) -> list[dict[str, Any]]:
-    return [{"index": c.index, "estimate": c.probability, "stages": c.plan.n_stages,
-             "validation": validation_dict(c.validation)} for c in result.candidates]
-
-
-def deformation(out: Path, seed: int = 0, n_plans: int = 10, runs: int = 2000, budget: float = 90.0,
+def deformation(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 10, runs: int = 2000, budget: float = 90.0,
                 progress: bool = False, seeds: int = 2) -> Path:
     """Choose the best plan with a rigid model and with the deformable one; validate both in the
     deforming tissue (over ``seeds`` planner seeds)."""
-    scene = Scene.default()
+    scene = scene or Scene.default()
     sim = Simulator(scene)
     records = []
     for k in range(seeds):
@@ -215,10 +210,10 @@ def _verdict(records: list[dict[str, Any]]) -> str:
     return "Result: " + "; ".join(words) + "."
 
 
-def selection(out: Path, seed: int = 0, n_plans: int = 10, runs: int = 2000, budget: float = 90.0,
+def selection(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 10, runs: int = 2000, budget: float = 90.0,
               progress: bool = False) -> Path:
     """The highest-estimate candidate versus the shortest one (fewest mm inserted, first found on ties)."""
-    scene = Scene.default()
+    scene = scene or Scene.default()
     sim = Simulator(scene)
     r = plan_under_uncertainty(scene, n_plans, budget, seed, mc_runs=0, validate_top=0, simulator=sim, progress=progress)
     if not r.candidates:
@@ -245,12 +240,12 @@ def selection(out: Path, seed: int = 0, n_plans: int = 10, runs: int = 2000, bud
                   {"experiment": "selection", "runs": runs, "records": records})
 
 
-def softness(out: Path, seed: int = 0, n_plans: int = 6, runs: int = 1000, budget: float = 60.0,
+def softness(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 6, runs: int = 1000, budget: float = 60.0,
              progress: bool = False, factors: Sequence[float] = (4.0, 2.0, 1.0, 0.5, 0.25)) -> Path:
     """The estimator's error and the linear model's spread as Young's modulus goes stiff → soft."""
     from . import plots
 
-    base = Scene.default()
+    base = scene or Scene.default()
     e0 = base.tissue.youngs_modulus
     records = []
     for f in factors:
@@ -281,10 +276,10 @@ def softness(out: Path, seed: int = 0, n_plans: int = 6, runs: int = 1000, budge
                   {"experiment": "softness", "runs": runs, "records": records})
 
 
-def sensor(out: Path, seed: int = 0, n_plans: int = 8, runs: int = 2000, budget: float = 90.0,
+def sensor(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 8, runs: int = 2000, budget: float = 90.0,
            progress: bool = False) -> Path:
     """Tissue-frame versus world-frame imaging: validated success and estimator error."""
-    scene = Scene.default()
+    scene = scene or Scene.default()
     sim = Simulator(scene)
     plans = _plans(scene, sim, n_plans, budget, seed, progress)
     rows = []
@@ -307,13 +302,13 @@ def sensor(out: Path, seed: int = 0, n_plans: int = 8, runs: int = 2000, budget:
                   {"experiment": "sensor", "runs": runs, "summary": summary, "rows": rows})
 
 
-def refinement(out: Path, seed: int = 0, n_plans: int = 10, runs: int = 1000, budget: float = 90.0,
+def refinement(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 10, runs: int = 1000, budget: float = 90.0,
                progress: bool = False) -> Path:
     """Candidates before and after chance-constrained refinement, validated by Monte Carlo (the same
     seed for both versions of a plan: common random numbers)."""
     from .refinement import refinement_experiment
 
-    scene = Scene.default()
+    scene = scene or Scene.default()
     sim = Simulator(scene)
     plans = _plans(scene, sim, n_plans, budget, seed, progress)
     rows = [r.as_dict() for r in refinement_experiment(sim, plans, runs, seed + 1, progress=progress)]
@@ -345,9 +340,10 @@ EXPERIMENTS: dict[str, Callable[..., Path]] = {
 }
 
 
-def run_experiment(name: str, out: Path, seed: int = 0, progress: bool = False, **options: Any) -> Path:
-    """Run experiment ``name`` (a key of :data:`EXPERIMENTS`) into ``out``; returns the report path.
-    ``options``: n_plans, runs, budget."""
+def run_experiment(name: str, out: Path, seed: int = 0, progress: bool = False, scene: Scene | None = None,
+                   **options: Any) -> Path:
+    """Run experiment ``name`` (a key of :data:`EXPERIMENTS`) into ``out`` on ``scene`` (default: the
+    default scene); returns the report path. ``options``: n_plans, runs, budget."""
     if name not in EXPERIMENTS:
         raise ValueError(f"name: unknown experiment {name!r}; choose from {', '.join(EXPERIMENTS)}")
     for key, value in options.items():
@@ -357,4 +353,4 @@ def run_experiment(name: str, out: Path, seed: int = 0, progress: bool = False, 
             raise ValueError(f"{key}: must be > 0, got {value!r}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    return EXPERIMENTS[name](out, seed=seed, progress=progress, **options)
+    return EXPERIMENTS[name](out, seed=seed, progress=progress, scene=scene, **options)

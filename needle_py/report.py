@@ -89,8 +89,8 @@ def report_markdown(result: PipelineResult, files: dict[str, Path]) -> str:
         "",
         f"1. RRT through the deforming tissue: {result.planning.message} "
         f"({result.planning.tree_size} nodes, {result.planning.iterations} expansions).",
-        f"2. Each candidate linearised by finite differences, given an LQG controller and its "
-        f"probability of success estimated with truncated Gaussians (Boole and LQG-MP as baselines).",
+        "2. Each candidate linearised by finite differences, given an LQG controller and its "
+        "probability of success estimated with truncated Gaussians (Boole and LQG-MP as baselines).",
         f"3. The {s['validate_top']} best-estimated candidates validated by {s['mc_runs']} closed-loop "
         f"Monte-Carlo runs each (`{s['mc_mode']}` tissue parameters)." if s["mc_runs"] else "3. No validation.",
         "",
