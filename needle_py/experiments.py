@@ -104,8 +104,13 @@ def _write(out: Path, title: str, lines: list[str], data: dict[str, Any]) -> Pat
 
 def accuracy(out: Path, seed: int = 0, n_plans: int = 20, runs: int = 10_000, budget: float = 120.0,
              progress: bool = False, scene: Scene | None = None, *, noise_models: Sequence[NoiseModel] = ("persistent", "per_stage"),
-             title: str = "Accuracy of the probability estimates against Monte Carlo", experiment: str = "accuracy") -> Path:
-    """Every estimator against Monte Carlo on the candidates, in both noise models."""
+             title: str = "Accuracy of the probability estimates against Monte Carlo", experiment: str = "accuracy",
+             per_stage_runs: int | None = None) -> Path:
+    """Every estimator against Monte Carlo on the candidates, in both noise models.
+
+    ``runs`` closed-loop runs per plan for the persistent controller; ``per_stage_runs`` (default
+    ``runs``) for each of the per-stage controller's two Monte Carlos.
+    """
     from . import plots
 
     scene = scene or Scene.default()
@@ -117,7 +122,8 @@ def accuracy(out: Path, seed: int = 0, n_plans: int = 20, runs: int = 10_000, bu
     for i, plan in enumerate(plans):
         for model in noise_models:
             modes: tuple[NoiseModel, ...] = ("persistent",) if model == "persistent" else ("persistent", "per_stage")
-            row = evaluate_row(sim, plan, model, modes, runs, seed + 1)
+            n = runs if model == "persistent" or per_stage_runs is None else per_stage_runs
+            row = evaluate_row(sim, plan, model, modes, n, seed + 1)
             row["plan"] = i
             rows.append(row)
             bar.update(1)
@@ -135,7 +141,8 @@ def accuracy(out: Path, seed: int = 0, n_plans: int = 20, runs: int = 10_000, bu
                                 "ms": float(np.mean([r[f"{m}_ms"] for r in sel])), **s})
     per = [r for r in rows if r["noise_model"] == "persistent"]
     ratios = np.array([np.asarray(r["mc_persistent_final_std"]) / np.asarray(r["predicted_final_std"]) for r in per]) if per else np.zeros((0, 2))
-    lines = [f"{len(plans)} candidate plans of scene `{scene.name}` (RRT seed {seed}), {runs} closed-loop "
+    runs_text = f"{runs}" if per_stage_runs in (None, runs) else f"{runs} (persistent controller) and {per_stage_runs} (per-stage controller)"
+    lines = [f"{len(plans)} candidate plans of scene `{scene.name}` (RRT seed {seed}), {runs_text} closed-loop "
              f"Monte-Carlo runs per plan and mode (seed {seed + 1}); {time.perf_counter() - t0:.0f} s in all.", "",
              "Errors are in probability units (0.01 = 1 percentage point); spread is the standard deviation "
              "of the error; ms is the mean time of one estimate.", "",
@@ -155,7 +162,8 @@ def accuracy(out: Path, seed: int = 0, n_plans: int = 20, runs: int = 10_000, bu
         out / "estimate_vs_mc.png", [r["mc_persistent"]["success_rate"] for r in main],
         [r["mc_persistent"]["interval"] for r in main], {m: [r[m] for r in main] for m in METHODS},
         title=f"{noise_models[0]} model vs persistent Monte Carlo ({runs} runs)")
-    data = {"experiment": experiment, "scene": scene.name, "seed": seed, "runs": runs, "summary": summary, "rows": rows,
+    data = {"experiment": experiment, "scene": scene.name, "seed": seed, "runs": runs,
+            "per_stage_runs": per_stage_runs or runs, "summary": summary, "rows": rows,
             "controls": [p.controls.tolist() for p in plans]}
     return _write(out, title, lines, data)
 

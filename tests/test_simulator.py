@@ -295,3 +295,16 @@ def test_observations(sim: Simulator, scene: Scene) -> None:
     np.testing.assert_allclose(world[2:], sim.world_points(y, [scene.target.centroid])[0])
     x = sim.reduced(y)
     np.testing.assert_array_equal(x, [*y.tip_material, y.heading, y.inserted_length])
+
+
+def test_a_tip_starting_just_outside_the_entry_moves_like_one_just_inside(sim) -> None:
+    """U is extended continuously outside the tissue: with U = 0 outside, a start 0.01 mm before the
+    surface made the first cut's world length include the tissue's whole translation and the tip
+    stalled 2.8 mm behind a start 0.01 mm inside (the Monte Carlo's initial pose error does this)."""
+    controls = np.c_[np.full(10, 2.8), np.zeros(10)]
+    final = {}
+    for dx in (-0.01, 0.01):
+        states = sim.rollout(sim.with_reduced(sim.initial_state(), [dx, 40.0, 0.0, 0.0]), controls)
+        final[dx] = sim.reduced(states[-1])[0]
+    print(f"final tip x: start 0.01 mm outside {final[-0.01]:.3f}, 0.01 mm inside {final[0.01]:.3f}")
+    assert abs(final[0.01] - final[-0.01]) < 0.05

@@ -28,6 +28,25 @@ struct Grid {
 }
 
 /// Barycentric coordinates of `p` in triangle (a, b, c).
+/// The point of triangle (a, b, c) closest to `p`.
+fn closest_on_triangle(a: Vec2, b: Vec2, c: Vec2, p: Vec2) -> Vec2 {
+    let w = barycentric(a, b, c, p);
+    if w.iter().all(|&x| x >= 0.0) {
+        return p;
+    }
+    let on_segment = |u: Vec2, v: Vec2| {
+        let e = [v[0] - u[0], v[1] - u[1]];
+        let len2 = e[0] * e[0] + e[1] * e[1];
+        let s = if len2 > 0.0 { (((p[0] - u[0]) * e[0] + (p[1] - u[1]) * e[1]) / len2).clamp(0.0, 1.0) } else { 0.0 };
+        [u[0] + s * e[0], u[1] + s * e[1]]
+    };
+    let dist2 = |q: Vec2| (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2);
+    [on_segment(a, b), on_segment(b, c), on_segment(c, a)]
+        .into_iter()
+        .min_by(|x, y| dist2(*x).total_cmp(&dist2(*y)))
+        .expect("three edges")
+}
+
 pub fn barycentric(a: Vec2, b: Vec2, c: Vec2, p: Vec2) -> [f64; 3] {
     let det = (b[0] - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (b[1] - a[1]);
     let l1 = ((p[0] - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (p[1] - a[1])) / det;
@@ -185,6 +204,49 @@ impl Mesh {
             let s = w[0] + w[1] + w[2];
             (t, w.map(|x| x / s))
         })
+    }
+
+    /// The point of the mesh closest to `p`, as (triangle, barycentric weights): `locate` for a
+    /// point inside, else the nearest point of the boundary, so that fields interpolated there
+    /// extend continuously outside the mesh.
+    pub fn nearest(&self, p: Vec2) -> (usize, [f64; 3]) {
+        if let Some(found) = self.locate(p) {
+            return found;
+        }
+        let g = &self.grid;
+        let (ci, cj) = g.cell_of(p);
+        let mut best: Option<(f64, usize, Vec2)> = None;
+        let rings = g.nx.max(g.ny);
+        for r in 0..=rings {
+            let (i0, i1) = (ci.saturating_sub(r), (ci + r).min(g.nx - 1));
+            let (j0, j1) = (cj.saturating_sub(r), (cj + r).min(g.ny - 1));
+            for j in j0..=j1 {
+                for i in i0..=i1 {
+                    if i != i0 && i != i1 && j != j0 && j != j1 {
+                        continue; // inner cells were searched in earlier rings
+                    }
+                    for &t in g.items_at(i, j) {
+                        let [a, b, c] = self.triangles[t].map(|v| self.nodes[v]);
+                        let q = closest_on_triangle(a, b, c, p);
+                        let d = (q[0] - p[0]).hypot(q[1] - p[1]);
+                        if best.map_or(true, |(bd, _, _)| d < bd) {
+                            best = Some((d, t, q));
+                        }
+                    }
+                }
+            }
+            // Cells beyond ring r are at least r cells away from p's cell.
+            if let Some((d, _, _)) = best {
+                if d <= r as f64 * g.cell {
+                    break;
+                }
+            }
+        }
+        let (_, t, q) = best.expect("a mesh has triangles");
+        let [a, b, c] = self.triangles[t].map(|v| self.nodes[v]);
+        let w = barycentric(a, b, c, q).map(|x| x.max(0.0));
+        let s = w[0] + w[1] + w[2];
+        (t, w.map(|x| x / s))
     }
 
     /// Triangles whose centroid lies within `radius` of `p`, each reported once.
@@ -375,6 +437,21 @@ mod tests {
         }
         assert!(mesh.locate([4.1, 1.0]).is_none());
         assert!(mesh.locate([-0.1, 1.0]).is_none());
+    }
+
+    #[test]
+    fn nearest_point_of_the_mesh_is_the_projection_onto_the_boundary() {
+        let poly = [[0.0, 0.0], [4.0, 0.0], [4.0, 3.0], [0.0, 3.0]];
+        let mesh = Mesh::from_polygon(&poly, 0.5).unwrap();
+        let f = |q: Vec2| 2.0 * q[0] - 3.0 * q[1] + 1.0;
+        // Outside points, their projections onto the square, and an inside point (itself).
+        for (p, q) in [([-0.3, 1.2], [0.0, 1.2]), ([4.5, -1.0], [4.0, 0.0]), ([2.2, 3.01], [2.2, 3.0]),
+                       ([-7.0, 1.5], [0.0, 1.5]), ([1.5, 1.5], [1.5, 1.5])] {
+            let (t, w) = mesh.nearest(p);
+            let tri = mesh.triangles[t];
+            let v: f64 = (0..3).map(|k| w[k] * f(mesh.nodes[tri[k]])).sum();
+            assert!((v - f(q)).abs() < 1e-9, "{p:?}: {v} vs {}", f(q));
+        }
     }
 
     #[test]

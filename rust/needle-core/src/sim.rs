@@ -362,16 +362,20 @@ impl Simulator {
         Ok(())
     }
 
-    /// U(P) at a material point (zero outside the tissue and in rigid mode).
+    /// U(P) at a material point (zero in rigid mode). Outside the tissue U is extended by its value
+    /// at the nearest point of the boundary: a tip that starts a little outside the entry must
+    /// see the same dragged tissue as one a little inside (with U = 0 outside, the first cut's
+    /// world length included the tissue's whole translation and the needle stalled a stage).
     pub fn displacement_at(&self, u: &[f64], p: &MaterialPoint) -> Vec2 {
-        if u.is_empty() || !p.inside() {
+        if u.is_empty() {
             return [0.0, 0.0];
         }
-        let tri = self.mesh.triangles[p.element as usize];
+        let (element, weights) = if p.inside() { (p.element as usize, p.weights) } else { self.mesh.nearest(p.pos) };
+        let tri = self.mesh.triangles[element];
         let mut d = [0.0, 0.0];
         for k in 0..3 {
-            d[0] += p.weights[k] * u[2 * tri[k]];
-            d[1] += p.weights[k] * u[2 * tri[k] + 1];
+            d[0] += weights[k] * u[2 * tri[k]];
+            d[1] += weights[k] * u[2 * tri[k] + 1];
         }
         d
     }
