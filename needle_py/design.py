@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
+import scipy.linalg
 from numpy.typing import NDArray
 
 from .linearization import Linearization
@@ -55,6 +56,54 @@ def covariances(scene: Scene, n_z: int = 2) -> Covariances:
         imaging=u.imaging_noise**2 * np.eye(n_z),
         P0=np.diag([u.initial_position, u.initial_position, u.initial_heading, 0.0]) ** 2,
     )
+
+
+@dataclass(frozen=True)
+class WorldObservation:
+    """The world sensor's observation model fitted to whole-rollout responses (see
+    :func:`world_observation`).
+
+    H : (T+1, n_z, 4); Hs : (T+1, n_z, 4); residual : (T+1, n_z, n_z), the covariance of the part of
+    z̄_t that neither x̄_t nor s̄_p explains (zero at t = 0).
+    """
+
+    H: NDArray[np.float64]
+    Hs: NDArray[np.float64]
+    residual: NDArray[np.float64]
+
+
+def world_observation(lin: Linearization, cov: Covariances) -> WorldObservation:
+    """H_t, H^s_t of the world sensor as the dynamics produce them (DESIGN §5, in the spirit of S_t).
+
+    φ(P_tip) depends on the deformation the whole shaft made, which x does not carry, so the
+    one-step H (the tip moved alone) mispredicts how z moves with a deviation the noise produced:
+    the shaft moved with it since the stage the noise acted. With Γ_t, Ω_t the whole-rollout
+    responses of x_t, z_t to the noise sources w (initial state ~ P_0, each stage's s_a ~ Cov s_a)
+    and C = Cov(w), the best linear predictor of z̄_t from x̄_t given s̄_p is
+
+        H_t = H¹_t + (Ω_tᵀ C Γ_t − H¹_t Γ_tᵀ C Γ_t) (Γ_tᵀ C Γ_t)⁺,   H^s_t = Ψ_t − H_t Φ_t,
+
+    (the one-step H¹ kept in directions the noise does not excite), and what it leaves,
+    (Ω_t − Γ_t H_tᵀ)ᵀ C (Ω_t − Γ_t H_tᵀ), joins the imaging noise. What stays unmodelled: H
+    depends on s_p (the heading column scales with F_c/E), which a linear model cannot carry.
+    """
+    if lin.Gamma is None or lin.Omega is None or lin.Psi is None:
+        raise ValueError("lin: has no whole-rollout noise responses (linearise with sensor='world')")
+    T = lin.n_stages
+    C = scipy.linalg.block_diag(cov.P0, *([cov.sa] * T))
+    if lin.Gamma.shape[1] != C.shape[0]:
+        raise ValueError(f"lin.Gamma: expected {C.shape[0]} noise sources, got {lin.Gamma.shape[1]}")
+    H = lin.H.copy()
+    residual = np.zeros((T + 1, H.shape[1], H.shape[1]))
+    for t in range(1, T + 1):
+        G, O = lin.Gamma[t], lin.Omega[t]
+        Cxx, Czx = G.T @ C @ G, O.T @ C @ G
+        H[t] = lin.H[t] + (Czx - lin.H[t] @ Cxx) @ np.linalg.pinv(Cxx, rcond=1e-10, hermitian=True)
+        E = O - G @ H[t].T
+        R = E.T @ C @ E
+        residual[t] = 0.5 * (R + R.T)
+    Hs = lin.Psi - H @ lin.Phi
+    return WorldObservation(H=H, Hs=Hs, residual=residual)
 
 
 def uncertainty_vector(scene: Scene) -> list[float]:
@@ -138,9 +187,12 @@ def design_controller(
         raise ValueError(f"noise_model: expected 'persistent' or 'per_stage', got {noise_model!r}")
     n_z = lin.H.shape[1]
     cov = covariances(scene, n_z)
-    hs = lin.Hs if lin.sensor == "world" else None
+    H, hs, imaging = lin.H, None, cov.imaging
+    if lin.sensor == "world":
+        obs = world_observation(lin, cov)
+        H, hs, imaging = obs.H, obs.Hs, cov.imaging + obs.residual
     build = persistent_model if noise_model == "persistent" else per_stage_model
-    model = build(lin.A, lin.B, lin.S, lin.V, lin.H, hs, lin.W, cov.sp, cov.sa, cov.imaging, cov.P0)
+    model = build(lin.A, lin.B, lin.S, lin.V, H, hs, lin.W, cov.sp, cov.sa, imaging, cov.P0)
     n_p = model.A.shape[1] - 4
     C, D = cost if cost is not None else tissue_cost(n_x=4, n_p=n_p)
     pid = plan_id(lin.u_nominal, lin.x_nominal)

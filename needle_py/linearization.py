@@ -8,6 +8,12 @@ with x = (tip x, tip y, heading Θ, inserted length L) in the tissue frame, u = 
 s_a = (e_δ, e_κ) drawn each stage, and s_p = (ln E, ν, ln μ_f, ln F_c) persistent. S_t comes from
 whole-rollout sensitivities Φ_t = ∂x_t/∂s_p (S_t = Φ_t − A_t Φ_{t−1}), because a one-step
 derivative cannot see how s_p shaped the deformation already present.
+
+For the world sensor the same holds for the observation: the image of the tip depends on the
+deformation the whole shaft made, so a deviation the dynamics produced changes z differently from
+the same deviation of the tip alone (the one-step H). The linearisation therefore also carries the
+whole-rollout responses Γ, Ω of x_t and z_t to every noise source, from which
+:func:`needle_py.design.world_observation` fits the observation model the noise produces.
 """
 
 from __future__ import annotations
@@ -45,14 +51,24 @@ class Linearization:
     Phi : (T+1, 4, 4)
         Whole-rollout sensitivities ∂x_t/∂s_p; Phi[0] = 0.
     H : (T+1, n_z, 4)
-        Observation Jacobians (n_z = 2 tissue sensor, 4 world sensor).
+        One-step observation Jacobians ∂h/∂x (n_z = 2 tissue sensor, exact; 4 world sensor, the
+        tip moved alone: the design fits the world sensor's H to Gamma, Omega instead).
     Hs : (T+1, n_z, 4)
-        Direct dependence of the observation on s_p (zero for the tissue sensor).
+        Direct dependence of the observation on s_p, Ψ − H Φ with this H (zero for the tissue
+        sensor).
     W : (n_z, n_z)
         Imaging noise input matrix (identity: the noise is per coordinate).
     sensor : {"tissue", "world"}
     x_nominal : (T+1, 4)
     u_nominal : (T, 2)
+    Psi : (T+1, n_z, 4) or None
+        Whole-rollout sensitivities ∂z_t/∂s_p.
+    Gamma : (T+1, k, 4) or None
+        World sensor: whole-rollout responses ∂x_t/∂w to the k = 4 + 2T noise sources w — the
+        initial reduced state (4), then (e_δ, e_κ) of stage 1 … T; zero where a source acts after
+        t. None for the tissue sensor, whose H is exact.
+    Omega : (T+1, k, n_z) or None
+        World sensor: ∂z_t/∂w from the same rollouts.
     """
 
     A: NDArray[np.float64]
@@ -66,6 +82,9 @@ class Linearization:
     sensor: Sensor
     x_nominal: NDArray[np.float64]
     u_nominal: NDArray[np.float64]
+    Psi: NDArray[np.float64] | None = None
+    Gamma: NDArray[np.float64] | None = None
+    Omega: NDArray[np.float64] | None = None
 
     @property
     def n_stages(self) -> int:
@@ -75,7 +94,9 @@ class Linearization:
 def linearize(sim: Simulator, plan: Plan, sensor: Sensor = "tissue") -> Linearization:
     """Linearise ``sim`` around ``plan`` by central finite differences (DESIGN §5).
 
-    Costs (2·4 + 2·2 + 2·2) steps per stage plus 2·4 whole rollouts, in parallel, GIL released.
+    Costs (2·4 + 2·2 + 2·2) steps per stage plus 2·4 whole rollouts, in parallel, GIL released;
+    the world sensor adds 2·4 rollouts and, per stage t, 2·2 rollouts from y*_{t−1} (about
+    2 T (T + 1) more steps).
     """
     if sensor not in ("tissue", "world"):
         raise ValueError(f"sensor: expected 'tissue' or 'world', got {sensor!r}")
@@ -86,4 +107,5 @@ def linearize(sim: Simulator, plan: Plan, sensor: Sensor = "tissue") -> Lineariz
     return Linearization(
         A=d["A"], B=d["B"], V=d["V"], S=d["S"], Phi=d["Phi"], H=d["H"], Hs=d["Hs"], W=np.eye(n_z),
         sensor=sensor, x_nominal=np.asarray(plan.reduced, dtype=np.float64), u_nominal=np.asarray(plan.controls, dtype=np.float64),
+        Psi=d["Psi"], Gamma=d["Gamma"] if sensor == "world" else None, Omega=d["Omega"] if sensor == "world" else None,
     )

@@ -9,6 +9,7 @@ import textwrap
 
 import numpy as np
 import pytest
+import scipy.linalg
 
 from needle_py import Scene, Simulator
 from needle_py.planning import Plan
@@ -198,3 +199,53 @@ def test_bad_plans_are_rejected(sim, plan, scene) -> None:
     other = Simulator(scene, rigid=True)
     with pytest.raises(ValueError, match="different simulator"):
         other.linearize(plan)
+
+
+@pytest.fixture(scope="module")
+def world(sim: Simulator, plan: Plan):
+    return sim.linearize(plan, sensor="world")
+
+
+def test_world_noise_responses_match_independent_rollouts(sim, plan, world) -> None:
+    """Γ, Ω (responses of x_t and z_t to one noise source) against central differences of
+    complete rollouts with a 10x larger step: the curvature error of stage 11 and the initial
+    lateral tip position."""
+    T = plan.n_stages
+    assert world.Gamma.shape == (T + 1, 4 + 2 * T, 4) and world.Omega.shape == (T + 1, 4 + 2 * T, 4)
+    k, h = 10, 1e-3 * sim.scene.needle.max_curvature
+    ends = []
+    for sign in (1, -1):
+        s = np.tile(sim.nominal_parameters, (T - k, 1))
+        s[0, 5] += sign * h
+        ends.append(sim.rollout(plan.states[k], plan.controls[k:], s))
+    src = 4 + 2 * k + 1
+    for j, t in enumerate(range(k, T + 1)):
+        dx = (sim.reduced(ends[0][j]) - sim.reduced(ends[1][j])) / (2 * h)
+        dz = (sim.observe(ends[0][j], "world") - sim.observe(ends[1][j], "world")) / (2 * h)
+        np.testing.assert_allclose(world.Gamma[t, src], dx, atol=2e-3 * np.abs(dx).max() + 1e-9)
+        np.testing.assert_allclose(world.Omega[t, src], dz, atol=2e-3 * np.abs(dz).max() + 1e-9)
+    assert np.all(world.Gamma[: k + 1, src] == 0)
+    x0 = plan.reduced[0]
+    ends = [sim.rollout(sim.with_reduced(plan.states[0], x0 + [0, sign * 1e-2, 0, 0]), plan.controls)[-1] for sign in (1, -1)]
+    dz = (sim.observe(ends[0], "world") - sim.observe(ends[1], "world")) / 2e-2
+    np.testing.assert_allclose(world.Omega[-1, 1], dz, atol=2e-3 * np.abs(dz).max())
+
+
+def test_world_observation_fitted_to_the_rollouts_leaves_little_unexplained(scene, world) -> None:
+    """The image of the tip depends on the deformation the whole shaft made (not in x): the
+    one-step H (tip moved alone) leaves a large part of how z̄_t moves with the noise unexplained,
+    the H fitted to the whole-rollout responses (design.world_observation) a small one."""
+    from needle_py.design import covariances, world_observation
+
+    cov = covariances(scene, 4)
+    obs = world_observation(world, cov)
+    T = world.n_stages
+    C = scipy.linalg.block_diag(cov.P0, *([cov.sa] * T))
+    one_step = np.array([np.diag((E := world.Omega[t] - world.Gamma[t] @ world.H[t].T).T @ C @ E) for t in range(1, T + 1)])
+    fitted = np.array([np.diag(obs.residual[t]) for t in range(1, T + 1)])
+    print("unexplained std of the world tip (x, y) at stages 5, 20, 34, mm: one-step H",
+          np.round(np.sqrt(one_step[[4, 19, 33], :2]), 3).tolist(), "fitted H", np.round(np.sqrt(fitted[[4, 19, 33], :2]), 3).tolist())
+    assert np.all(fitted <= one_step * (1 + 1e-9) + 1e-12)
+    assert fitted[:, 1].sum() < 0.2 * one_step[:, 1].sum()
+    # H^s keeps the whole-rollout sensitivity of z to s_p: Ψ = H Φ + H^s for either H.
+    np.testing.assert_allclose(obs.H @ world.Phi + obs.Hs, world.Psi, atol=1e-9)

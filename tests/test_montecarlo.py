@@ -102,6 +102,68 @@ def test_final_spread_matches_lqgmp_without_obstacles(scene) -> None:
     assert np.all(np.abs(measured / predicted - 1) < 0.15)
 
 
+# The gentle plan of the tissue-sensor spread test, shared by the world-sensor ones.
+GENTLE = np.c_[np.full(34, 2.0), np.r_[[-0.3] * 10, [0.0] * 4, [0.3] * 20]]
+PERSISTENT_SPREADS = ("log_sigma_youngs_modulus", "sigma_poisson_ratio", "log_sigma_friction", "log_sigma_cutting_force")
+
+
+def world_spread_ratio(scene: Scene, n_runs: int) -> tuple[np.ndarray, np.ndarray]:
+    sim = Simulator(scene)
+    plan = Plan.from_controls(sim, GENTLE)
+    pc = design_controller(sim.linearize(plan, sensor="world"), scene, "persistent")
+    predicted = np.sqrt(np.diag(pc.apriori().cov[-1])[:2])
+    r = monte_carlo(sim, plan, pc, n_runs, seed=11)
+    return r.final_std[:2], predicted
+
+
+def test_world_sensor_final_spread_against_lqgmp_without_obstacles(scene) -> None:
+    """The world sensor (tip and target centre in image coordinates) through the same pipeline:
+    persistent tissue, no obstacles, 1,000 runs.
+
+    Along the needle the spread is within 15% of LQG-MP's. Laterally it is not: the image of the
+    tip depends on the heading through the cutting force's direction (13 mm/rad at the entry,
+    2.4 mm/rad at the end), a sensitivity proportional to F_c/E, so the observation is bilinear in
+    the state and the tissue parameters, which the linear model cannot carry. In a Python replay of
+    this loop (400 runs) the fifth of the runs with ln(F_c/E) more than 0.3 above nominal had a
+    lateral spread of 0.50 mm, the rest 0.28 mm against 0.27 predicted. With the parameters known
+    the spread matches on both axes (next test); here the lateral ratio is about 1.3 (1.1 on the
+    interquartile range; 1.47 and 1.33 with the one-step H), bounded at 1.45."""
+    measured, predicted = world_spread_ratio(scene.with_changes(obstacles=()), 1000)
+    ratio = measured / predicted
+    print(f"world sensor, final tip std: Monte Carlo {np.round(measured, 3)} mm, LQG-MP {np.round(predicted, 3)} mm, "
+          f"ratio {np.round(ratio, 3)}")
+    assert abs(ratio[0] - 1) < 0.15
+    assert 0.85 < ratio[1] < 1.45
+
+
+def test_world_sensor_final_spread_matches_lqgmp_with_known_tissue(scene) -> None:
+    """With the persistent parameters known (their spreads 0) the world sensor's observation is
+    linear enough: the final spread is within 15% of LQG-MP's on both axes, so the gap above is the
+    parameters' and not the filter's or the observation model's."""
+    known = scene.with_changes(obstacles=(), uncertainty=dict.fromkeys(PERSISTENT_SPREADS, 0.0))
+    measured, predicted = world_spread_ratio(known, 600)
+    ratio = measured / predicted
+    print(f"world sensor, known tissue: Monte Carlo {np.round(measured, 3)} mm, LQG-MP {np.round(predicted, 3)} mm, "
+          f"ratio {np.round(ratio, 3)}")
+    assert np.all(np.abs(ratio - 1) < 0.15)
+
+
+def test_world_sensor_success_estimate_agrees_with_monte_carlo_with_obstacles(scene) -> None:
+    """The world-sensor controller's own success estimate (truncated Gaussians) against 1,000
+    closed-loop runs on a plan between the obstacles that ends at the target's edge: within 0.06
+    (the 95% interval is about ±0.03; the rest allows for the lateral spread the linear model
+    misses, see above). The tissue sensor on the same plan for comparison."""
+    sim = Simulator(scene)
+    plan = Plan.from_controls(sim, np.c_[np.full(34, 2.0), np.r_[[-0.8] * 8, [0.0] * 4, [0.8] * 22]])
+    for sensor in ("tissue", "world"):
+        pc = design_controller(sim.linearize(plan, sensor=sensor), scene, "persistent")
+        estimate = pc.success_probability(scene).probability
+        r = monte_carlo(sim, plan, pc, 1000, seed=3)
+        print(f"{sensor} sensor: estimate {estimate:.3f}, Monte Carlo {r.success_rate:.3f} "
+              f"[{r.interval[0]:.3f}, {r.interval[1]:.3f}], {r.counts}")
+        assert abs(estimate - r.success_rate) < 0.06
+
+
 def test_collisions_are_counted_on_the_cut_segment(scene, sim, controller, plan) -> None:
     """Collision counts by obstacle and stage add up to the collided runs."""
     r = monte_carlo(sim, plan, controller, 200, seed=2)

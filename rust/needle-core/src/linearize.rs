@@ -6,6 +6,14 @@
 //! whole insertion, so their sensitivities Φ_t = ∂x_t/∂s_p come from whole perturbed rollouts and
 //! S_t = Φ_t − A_t Φ_{t−1}. Stages and rollouts run in parallel (rayon); each is deterministic, so
 //! the result does not depend on the thread count.
+//!
+//! The world sensor's image of the tip, φ(P_tip) = P_tip + U(P_tip), depends on the deformation U,
+//! which the reduced state does not carry: U was shaped by the whole shaft, so a deviation the
+//! dynamics produced (the shaft moved since the stage the actuation error acted) changes z
+//! differently from the same deviation of the tip alone (the one-step H). For that sensor the
+//! linearisation also returns the whole-rollout responses Γ_t = ∂x_t/∂w and Ω_t = ∂z_t/∂w to every
+//! noise source w (the initial reduced state and each stage's actuation errors), from which the
+//! design fits the observation model the noise actually produces (needle_py.design).
 
 use crate::error::{invalid, Result};
 use crate::sim::{Parameters, Simulator, State};
@@ -77,6 +85,15 @@ pub struct Linearization {
     pub h: Vec<f64>,
     /// H^s (T+1, n_z, n_p) = Ψ − H Φ; zero for the tissue sensor.
     pub hs: Vec<f64>,
+    /// Ψ (T+1, n_z, n_p) = ∂z_t/∂s_p from whole rollouts (for the tissue sensor the rows of Φ it sees).
+    pub psi: Vec<f64>,
+    /// Number of noise sources in Γ and Ω: n_x (the initial reduced state) + n_a · T (the actuation
+    /// errors of stage 1 … T, in that order); 0 for the tissue sensor, whose H is exact.
+    pub n_sources: usize,
+    /// Γ (T+1, n_sources, n_x): ∂x_t/∂w from whole rollouts, zero for a source that acts after t.
+    pub gamma: Vec<f64>,
+    /// Ω (T+1, n_sources, n_z): ∂z_t/∂w from the same rollouts.
+    pub omega: Vec<f64>,
 }
 
 /// s with its persistent part moved by `eps` along column `j` (log space for E, μ_f, F_c).
@@ -172,6 +189,10 @@ pub fn linearize(sim: &Simulator, states: &[State], controls: &[[f64; 2]], nomin
         phi: vec![0.0; (t_len + 1) * N_X * N_P],
         h: Vec::with_capacity((t_len + 1) * n_z * N_X),
         hs: vec![0.0; (t_len + 1) * n_z * N_P],
+        psi: Vec::new(),
+        n_sources: 0,
+        gamma: Vec::new(),
+        omega: Vec::new(),
     };
     for r in per_stage {
         let (a, b, v, h) = r?;
@@ -241,7 +262,102 @@ pub fn linearize(sim: &Simulator, states: &[State], controls: &[[f64; 2]], nomin
             }
         }
     }
+    lin.psi = psi;
+    if world_sensor {
+        noise_responses(sim, states, controls, nominal, steps, &mut lin)?;
+    }
     Ok(lin)
+}
+
+/// The reduced states and observations of one rollout, from its first stage on.
+type Track = (Vec<[f64; 4]>, Vec<Vec<f64>>);
+
+/// Γ and Ω of [`Linearization`]: central differences of rollouts perturbed in one noise source,
+/// the initial reduced state from y*_0 (as [`Simulator::with_reduced`] perturbs it) and the
+/// actuation errors of stage k + 1 from y*_k (only that stage's s_a moved). The entry lies on the
+/// tissue boundary, so a tip-position component whose perturbation would leave the tissue is
+/// differenced one-sidedly into it (no stage ever starts from a tip outside).
+/// Cost: 2 · (n_x · T + n_a · T (T + 1) / 2) steps.
+fn noise_responses(sim: &Simulator, states: &[State], controls: &[[f64; 2]], nominal: &Parameters, steps: &Steps, lin: &mut Linearization) -> Result<()> {
+    let t_len = controls.len();
+    let n_z = lin.n_z;
+    let n_src = N_X + N_A * t_len;
+    let kmax = sim.config().needle.max_curvature;
+    let hx = [steps.position, steps.position, steps.heading, steps.length];
+    let ha = [steps.insertion_error, steps.curvature_error * kmax];
+    let x0 = sim.reduced(&states[0]);
+    // (x_t, z_t) for t = first … T of the rollout with source `src` moved by `eps`.
+    let perturbed = |src: usize, eps: f64| -> Result<Track> {
+        let (first, mut y, mut s0) = if src < N_X {
+            let mut x = x0;
+            x[src] += eps;
+            (0, sim.with_reduced(&states[0], x)?, *nominal)
+        } else {
+            let k = (src - N_X) / N_A;
+            let mut s = *nominal;
+            if (src - N_X).is_multiple_of(N_A) {
+                s.insertion_error += eps;
+            } else {
+                s.curvature_error += eps;
+            }
+            (k, states[k].clone(), s)
+        };
+        let mut xs = vec![sim.reduced(&y)];
+        let mut zs = vec![sim.observe(&y, true)];
+        for &u in &controls[first..] {
+            y = sim.step_unclamped(&y, u, &s0)?.0;
+            s0 = *nominal;
+            xs.push(sim.reduced(&y));
+            zs.push(sim.observe(&y, true));
+        }
+        Ok((xs, zs))
+    };
+    let inside = |src: usize, eps: f64| -> bool {
+        let mut p = [x0[0], x0[1]];
+        p[src] += eps;
+        sim.material_point(p).inside()
+    };
+    let step_of = |src: usize| if src < N_X { hx[src] } else { ha[(src - N_X) % N_A] };
+    let results: Vec<Result<(usize, f64, Track, Track)>> = (0..n_src)
+        .into_par_iter()
+        .map(|src| {
+            let h = step_of(src);
+            // Sides of the difference: (+h, −h), or one-sided into the tissue for a tip moved out.
+            let (hp, hm) = if src < 2 && !inside(src, -h) {
+                (h, 0.0)
+            } else if src < 2 && !inside(src, h) {
+                (0.0, -h)
+            } else {
+                (h, -h)
+            };
+            let first = if src < N_X { 0 } else { (src - N_X) / N_A };
+            Ok((first, hp - hm, perturbed(src, hp)?, perturbed(src, hm)?))
+        })
+        .collect();
+    lin.n_sources = n_src;
+    lin.gamma = vec![0.0; (t_len + 1) * n_src * N_X];
+    lin.omega = vec![0.0; (t_len + 1) * n_src * n_z];
+    for (src, r) in results.into_iter().enumerate() {
+        let (first, width, (xp, zp), (xm, zm)) = r?;
+        for (j, t) in (first..=t_len).enumerate() {
+            for i in 0..N_X {
+                lin.gamma[(t * n_src + src) * N_X + i] = (xp[j][i] - xm[j][i]) / width;
+            }
+            for i in 0..n_z {
+                lin.omega[(t * n_src + src) * n_z + i] = (zp[j][i] - zm[j][i]) / width;
+            }
+        }
+        // A stage's actuation error acts on the states after it, not on the one it starts from.
+        if src >= N_X {
+            for i in 0..N_X {
+                lin.gamma[(first * n_src + src) * N_X + i] = 0.0;
+            }
+            for i in 0..n_z {
+                lin.omega[(first * n_src + src) * n_z + i] = 0.0;
+            }
+        }
+    }
+    Ok(())
 }
 
 /// H_t = ∂h/∂x: exact for the tissue sensor ([I₂ 0 0]); central differences of the world

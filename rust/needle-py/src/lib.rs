@@ -466,6 +466,9 @@ impl Simulator {
         d.set_item("Phi", arr3(&lin.phi, t + 1, 4, 4).into_pyarray(py))?;
         d.set_item("H", arr3(&lin.h, t + 1, lin.n_z, 4).into_pyarray(py))?;
         d.set_item("Hs", arr3(&lin.hs, t + 1, lin.n_z, 4).into_pyarray(py))?;
+        d.set_item("Psi", arr3(&lin.psi, t + 1, lin.n_z, 4).into_pyarray(py))?;
+        d.set_item("Gamma", arr3(&lin.gamma, t + 1, lin.n_sources, 4).into_pyarray(py))?;
+        d.set_item("Omega", arr3(&lin.omega, t + 1, lin.n_sources, lin.n_z).into_pyarray(py))?;
         Ok(d)
     }
 
