@@ -1,5 +1,7 @@
 """Type stubs of the compiled core (rust/needle-py). Shapes in the docstrings."""
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -104,6 +106,18 @@ class Simulator:
     def rollout(self, state: State, controls: NDArray[np.float64], s: NDArray[np.float64] | None = None) -> list[State]: ...
     def static_displacements(self, forces: NDArray[np.float64], s: NDArray[np.float64] | None = None) -> NDArray[np.float64]: ...
     def expand(self, state: State, controls: NDArray[np.float64], s: NDArray[np.float64] | None = None) -> list[State]: ...
+    def with_reduced(self, state: State, x: NDArray[np.float64]) -> State: ...
+    def linearize(
+        self, states: list[State], controls: NDArray[np.float64], s: NDArray[np.float64] | None, world_sensor: bool
+    ) -> dict[str, NDArray[np.float64]]:
+        """A, B, V, S, Phi, H, Hs (and Gamma, Omega, Psi for the world sensor) as arrays."""
+    def monte_carlo(
+        self, start: State, x_nominal: NDArray[np.float64], z_nominal: NDArray[np.float64],
+        controls: NDArray[np.float64], l: NDArray[np.float64], k: NDArray[np.float64], a: NDArray[np.float64],
+        b: NDArray[np.float64], h: NDArray[np.float64], uncertainty: list[float], persistent: bool,
+        world_sensor: bool, seed: int, first_run: int, n_runs: int, keep_trajectories: int,
+    ) -> dict[str, NDArray[Any]]:
+        """Runs first_run … first_run + n_runs − 1: outcome arrays per run (success, collided, …)."""
     def reduced(self, state: State) -> NDArray[np.float64]: ...
     def observe(self, state: State, world: bool) -> NDArray[np.float64]: ...
     def deformed_nodes(self, state: State) -> NDArray[np.float64]: ...
