@@ -209,3 +209,16 @@ def test_a_rigid_plan_rebased_into_deforming_tissue_keeps_its_predicted_path(sce
     # The deforming tissue does not follow the rigid prediction: executed open loop it ends elsewhere.
     executed = sim.reduced(sim.rollout(sim.initial_state(), plan.controls)[-1])
     assert np.hypot(*(executed[:2] - plan.reduced[-1, :2])) > 0.1
+
+
+def test_cli_run_with_refinement(tmp_path, capsys) -> None:
+    out = tmp_path / "refined"
+    assert main(["run", "small", "--refine", "--n-plans", "2", "--budget", "20", "--runs", "50", "--top", "1",
+                 "--out", str(out)]) == 0
+    data = json.loads((out / "result.json").read_text())
+    assert data["settings"]["refined"] is True
+    plain = plan_under_uncertainty(Scene.builtin("small"), n_candidates=2, time_budget_s=20, seed=0, mc_runs=0,
+                                   validate_top=0)
+    # Refinement only accepts steps that raise the estimate.
+    for refined, original in zip(data["candidates"], plain.candidates):
+        assert refined["estimate"] >= original.probability - 1e-12
