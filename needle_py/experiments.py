@@ -97,6 +97,7 @@ def _rate(v: dict[str, Any]) -> str:
 
 
 def _write(out: Path, title: str, lines: list[str], data: dict[str, Any]) -> Path:
+    out.mkdir(parents=True, exist_ok=True)
     write_json(out / "result.json", data)
     write_text(out / "report.md", "\n".join([f"# {title}", "", *lines]) + "\n")
     return out / "report.md"
@@ -114,10 +115,12 @@ def accuracy(out: Path, seed: int = 0, n_plans: int = 20, runs: int = 10_000, bu
     from . import plots
 
     scene = scene or Scene.default()
+    out.mkdir(parents=True, exist_ok=True)
     sim = Simulator(scene)
     t0 = time.perf_counter()
     plans = _plans(scene, sim, n_plans, budget, seed, progress)
     rows: list[dict[str, Any]] = []
+    controls = [p.controls.tolist() for p in plans]
     bar = _bar(len(plans) * len(noise_models), progress, "estimate + Monte Carlo")
     for i, plan in enumerate(plans):
         for model in noise_models:
@@ -127,6 +130,8 @@ def accuracy(out: Path, seed: int = 0, n_plans: int = 20, runs: int = 10_000, bu
             row["plan"] = i
             rows.append(row)
             bar.update(1)
+        # Long runs keep what they measured: result.json holds the rows so far until the end.
+        write_json(out / "result.json", {"experiment": experiment, "complete": False, "rows": rows, "controls": controls})
     bar.close()
     summary = []
     for model in noise_models:
@@ -164,7 +169,7 @@ def accuracy(out: Path, seed: int = 0, n_plans: int = 20, runs: int = 10_000, bu
         title=f"{noise_models[0]} model vs persistent Monte Carlo ({runs} runs)")
     data = {"experiment": experiment, "scene": scene.name, "seed": seed, "runs": runs,
             "per_stage_runs": per_stage_runs or runs, "summary": summary, "rows": rows,
-            "controls": [p.controls.tolist() for p in plans]}
+            "controls": controls, "complete": True}
     return _write(out, title, lines, data)
 
 
