@@ -58,9 +58,9 @@ def evaluate_row(
 ) -> dict[str, Any]:
     """One plan under one controller model: the three estimates (with their times) and Monte Carlo
     in each of ``mc_modes``."""
-    pc, estimate, _, t_lin = assess_plan(sim, plan, noise_model, sensor, baselines=())
+    pc, estimate, _, times = assess_plan(sim, plan, noise_model, sensor, baselines=())
     row: dict[str, Any] = {"noise_model": noise_model, "sensor": sensor, "stages": plan.n_stages,
-                           "linearisation_s": t_lin}
+                           "linearisation_s": times["linearisation"]}
     for m in METHODS:
         # The time of one estimate: the best of three (the first call also warms caches up).
         runs_of = [estimate if m == "truncated" else pc.success_probability(sim.scene, method=m)]

@@ -30,7 +30,8 @@ RESULT_FIELDS: dict[str, str] = {
     "scene": "name and fingerprint of the scene (sha256 of its canonical form)",
     "settings": "the arguments of the run: n_candidates, time_budget_s, seed, noise_model, sensor, "
                 "mc_runs, validate_top, mc_mode, rigid_planning",
-    "timings_s": "wall time per phase: planning, linearisation, design, estimation, validation, total",
+    "timings_s": "wall time per phase: planning, linearisation, design, estimation (truncated), baselines "
+                 "(Boole and LQG-MP estimates), validation, total",
     "planning": "status (found / partial / no_plan), message, plans, tree_size, iterations, time_to_first_s",
     "candidates": "one entry per candidate plan, in the planner's order",
     "chosen": "index of the chosen plan (highest estimated probability), or null without plans",
@@ -133,21 +134,26 @@ def assess_plan(
     sensor: Sensor = "tissue",
     baselines: Sequence[str] = ("boole", "lqgmp"),
     scene: Scene | None = None,
-) -> tuple[PlanController, ProbabilityResult, dict[str, float], float]:
+) -> tuple[PlanController, ProbabilityResult, dict[str, float], dict[str, float]]:
     """Linearise ``plan``, design its controller and estimate its probability of success.
 
     ``scene`` (default ``sim.scene``) supplies the constraints and the uncertainty model; passing
     another one lets a plan made in one tissue model be judged in another.
-    Returns (controller, truncated estimate, {baseline: probability}, linearisation time s).
+    Returns (controller, truncated estimate, {baseline: probability}, wall times s of
+    "linearisation", "design" and "baselines").
     """
     scene = sim.scene if scene is None else scene
     t0 = time.perf_counter()
     lin = sim.linearize(plan, sensor=sensor)
     t_lin = time.perf_counter() - t0
+    t0 = time.perf_counter()
     pc = design_controller(lin, scene, noise_model)
+    t_design = time.perf_counter() - t0
     estimate = pc.success_probability(scene)
+    t0 = time.perf_counter()
     others = {m: pc.success_probability(scene, method=m).probability for m in baselines}
-    return pc, estimate, others, t_lin
+    times = {"linearisation": t_lin, "design": t_design, "baselines": time.perf_counter() - t0}
+    return pc, estimate, others, times
 
 
 def plan_under_uncertainty(
@@ -261,19 +267,15 @@ def evaluate_plans(
                 "rigid_planning": bool(rebased), "refined": False}
     timings: dict[str, float] = {"planning": 0.0}
     candidates: list[Candidate] = []
-    t_est = 0.0
-    t_lin_total = 0.0
-    t0 = time.perf_counter()
+    timings.update({"linearisation": 0.0, "design": 0.0, "estimation": 0.0, "baselines": 0.0})
     for i, plan in enumerate(_bar(plans, progress, "estimating")):
         # The rigid baseline also chooses with the rigid model; it is executed in the deforming tissue.
-        pc, estimate, others, t_lin = assess_plan(model_sim, plan, noise_model, sensor, scene=sim.scene)
-        t_lin_total += t_lin
-        t_est += estimate.time_s
-        candidates.append(Candidate(i, rebase(plan, sim) if rebased else plan, pc, estimate, others, t_lin))
-    t_assess = time.perf_counter() - t0
-    timings["linearisation"] = t_lin_total
-    timings["estimation"] = t_est
-    timings["design"] = max(0.0, t_assess - t_lin_total - t_est)
+        pc, estimate, others, times = assess_plan(model_sim, plan, noise_model, sensor, scene=sim.scene)
+        for key, value in times.items():
+            timings[key] += value
+        timings["estimation"] += estimate.time_s
+        candidates.append(Candidate(i, rebase(plan, sim) if rebased else plan, pc, estimate, others,
+                                    times["linearisation"]))
 
     chosen = None
     if candidates:
