@@ -52,8 +52,9 @@ def main() -> None:
         lin = sim.linearize(plan)
         t_lin = time.perf_counter() - t0
         pc = design_controller(lin, scene, "persistent")
-        n_x = pc.model.A.shape[1]
-        times = {m: median_ms(lambda m=m: pc.success_probability(scene, m)) for m in ("truncated", "boole", "lqgmp")}
+        n_x = pc.controller.model.n
+        times = {m: median_ms(lambda m=m: pc.success_probability(scene, m))
+                 for m in ("truncated", "boole", "lqgmp")}
         p = pc.success_probability(scene).probability
         t0 = time.perf_counter()
         mc = monte_carlo(sim, plan, pc, args.runs, seed=1)

@@ -3,7 +3,8 @@ linearisation and the scene's uncertainty model.
 
 This is where the needle meets the generic linear-system modules :mod:`needle_py.lqg` and
 :mod:`needle_py.lqgmp`: it builds Cov(s_p), Cov(s_a), the imaging noise and P_0 from the scene,
-the per-stage or persistent (augmented) linear model, the tissue-frame cost, and the gains.
+joins them to the linearisation (:func:`uncertain_linearization`), and from that the per-stage or
+persistent (augmented) linear model, the tissue-frame cost, and the gains.
 """
 
 from __future__ import annotations
@@ -17,8 +18,16 @@ import scipy.linalg
 from numpy.typing import NDArray
 
 from .linearization import Linearization
-from .lqg import LinearModel, LqgController, design_lqg_for, tissue_cost
-from .lqgmp import APriori, ClosedLoop, apriori_of, closed_loop, per_stage_model, persistent_model
+from .lqg import LqgController, design_lqg, tissue_cost
+from .lqgmp import (
+    APriori,
+    ClosedLoop,
+    UncertainLinearization,
+    apriori_of,
+    closed_loop_of,
+    per_stage_model,
+    persistent_model,
+)
 from .scene import Scene
 
 if TYPE_CHECKING:
@@ -113,15 +122,32 @@ def uncertainty_vector(scene: Scene) -> list[float]:
             u.sigma_insertion, u.sigma_curvature, u.imaging_noise, u.initial_position, u.initial_heading]
 
 
+def uncertain_linearization(lin: Linearization, scene: Scene) -> UncertainLinearization:
+    """``lin`` with the scene's covariances (:func:`covariances`), the input of both noise models.
+
+    With the world sensor, H and H^s are those fitted to the whole-rollout responses
+    (:func:`world_observation`) and what they leave unexplained joins the imaging noise; the
+    tissue sensor has no H^s.
+    """
+    cov = covariances(scene, lin.H.shape[1])
+    H, Hs, imaging = lin.H, None, cov.imaging
+    if lin.sensor == "world":
+        obs = world_observation(lin, cov)
+        H, Hs, imaging = obs.H, obs.Hs, cov.imaging + obs.residual
+    return UncertainLinearization(
+        A=lin.A, B=lin.B, S=lin.S, V=lin.V, H=H, Hs=Hs, W=lin.W,
+        cov_sp=cov.sp, cov_sa=cov.sa, cov_imaging=imaging, P0=cov.P0,
+    )
+
+
 @dataclass(frozen=True)
 class PlanController:
-    """A plan's LQG controller with the linear model it was designed on.
+    """A plan's LQG controller (which holds the linear model it was designed on).
 
     Attributes
     ----------
-    model : LinearModel
-        n = 4 (per-stage) or 8 (persistent: x augmented with s_p).
     controller : LqgController
+        Its model has n = 4 (per-stage) or 8 (persistent: x augmented with s_p).
     noise_model : {"persistent", "per_stage"}
     sensor : {"tissue", "world"}
     plan_id : str
@@ -130,7 +156,6 @@ class PlanController:
         The plan's nominal reduced states (the constraints are built around them).
     """
 
-    model: LinearModel
     controller: LqgController
     noise_model: NoiseModel
     sensor: str
@@ -147,19 +172,17 @@ class PlanController:
 
     def closed_loop(self) -> tuple[ClosedLoop, NDArray[np.float64], NDArray[np.float64]]:
         """The joint (x̄, x̂) dynamics with their noise covariance Q_t = blockdiag(M_t, N_t) and
-        R_0 = diag(P_0, 0), as the estimators take them: (loop, Q (T, q+r, q+r), R0 (2n, 2n))."""
-        c = self.controller
-        loop = closed_loop(c.A, c.B, c.V, c.H, c.W, c.L, c.K)
-        T, n = len(c.A), c.A.shape[1]
-        M = np.broadcast_to(c.M, (T, *c.M.shape[-2:])) if c.M.ndim == 2 else c.M
-        N = np.asarray(c.N)
-        N = np.broadcast_to(N, (T + 1, *N.shape[-2:])) if N.ndim == 2 else N
-        q, r = M.shape[-1], N.shape[-1]
+        R_0 = diag(P_0, 0) (DESIGN §6), as the estimators take them: (loop, Q (T, q+r, q+r),
+        R0 (2n, 2n))."""
+        loop = closed_loop_of(self.controller)
+        m = self.controller.model
+        # The model's M (T, q, q) and N (T+1, r, r) are per stage (check_linear_model).
+        T, n, q, r = m.stages, m.n, m.M.shape[-1], m.N.shape[-1]
         Q = np.zeros((T, q + r, q + r))
-        Q[:, :q, :q] = M
-        Q[:, q:, q:] = N[1:]
+        Q[:, :q, :q] = m.M
+        Q[:, q:, q:] = m.N[1:]
         R0 = np.zeros((2 * n, 2 * n))
-        R0[:n, :n] = c.P0
+        R0[:n, :n] = m.P0
         return loop, Q, R0
 
     def success_probability(self, scene: Scene, method: Method = "truncated", **options: Any) -> ProbabilityResult:
@@ -185,15 +208,8 @@ def design_controller(
     """
     if noise_model not in ("persistent", "per_stage"):
         raise ValueError(f"noise_model: expected 'persistent' or 'per_stage', got {noise_model!r}")
-    n_z = lin.H.shape[1]
-    cov = covariances(scene, n_z)
-    H, hs, imaging = lin.H, None, cov.imaging
-    if lin.sensor == "world":
-        obs = world_observation(lin, cov)
-        H, hs, imaging = obs.H, obs.Hs, cov.imaging + obs.residual
     build = persistent_model if noise_model == "persistent" else per_stage_model
-    model = build(lin.A, lin.B, lin.S, lin.V, H, hs, lin.W, cov.sp, cov.sa, imaging, cov.P0)
-    n_p = model.A.shape[1] - 4
-    C, D = cost if cost is not None else tissue_cost(n_x=4, n_p=n_p)
+    model = build(uncertain_linearization(lin, scene))
+    C, D = cost if cost is not None else tissue_cost(n_x=4, n_p=model.n - 4)
     pid = plan_id(lin.u_nominal, lin.x_nominal)
-    return PlanController(model, design_lqg_for(model, C, D, plan_id=pid), noise_model, lin.sensor, pid, lin.x_nominal)
+    return PlanController(design_lqg(model, C, D, plan_id=pid), noise_model, lin.sensor, pid, lin.x_nominal)

@@ -39,7 +39,6 @@ __all__ = [
     "QuadraticCost",
     "check_linear_model",
     "design_lqg",
-    "design_lqg_for",
     "kalman_gains",
     "lqr_gains",
     "tissue_cost",
@@ -147,8 +146,9 @@ def _require_finite(name: str, value: Array) -> Array:
 class LinearModel:
     """A time-varying linear(ised) model with Gaussian noise, in the layout of this module.
 
-    Built by :func:`needle_py.lqgmp.per_stage_model` or :func:`needle_py.lqgmp.persistent_model`
-    from a plan's linearisation; consumed by :func:`design_lqg_for` and the LQG-MP functions.
+    Built by :func:`check_linear_model` (which validates the arrays), e.g. through
+    :func:`needle_py.lqgmp.per_stage_model` or :func:`needle_py.lqgmp.persistent_model`; consumed
+    by :func:`design_lqg` and the LQG-MP functions.
 
     Attributes
     ----------
@@ -243,13 +243,14 @@ class LqrGains:
     ----------
     L : (T, m, n)
         Feedback gains, ū_t = L_t x̂_t, ``L[t] = L_t`` for t = 0..T-1 (designed with ``A[t], B[t]``).
-    S : (T+1, n, n)
-        Cost-to-go matrices, ``S[t] = S_t``; ``S[T] = C_T``. The optimal cost from a deviation x̄ at
-        t is x̄ᵀ S_t x̄.
+    cost_to_go : (T+1, n, n)
+        The Riccati cost-to-go matrices S_t of DESIGN §6 (not the sensitivity S of §5),
+        ``cost_to_go[t] = S_t``; ``cost_to_go[T] = C_T``. The optimal cost from a deviation x̄ at t
+        is x̄ᵀ S_t x̄.
     """
 
     L: Array
-    S: Array
+    cost_to_go: Array
 
 
 def lqr_gains(A: Any, B: Any, C: Any, D: Any) -> LqrGains:
@@ -276,7 +277,7 @@ def lqr_gains(A: Any, B: Any, C: Any, D: Any) -> LqrGains:
     Returns
     -------
     LqrGains
-        ``L`` (T, m, n) with ``L[t]`` designed from ``A[t], B[t]``, and ``S`` (T+1, n, n).
+        ``L`` (T, m, n) with ``L[t]`` designed from ``A[t], B[t]``, and ``cost_to_go`` (T+1, n, n).
 
     Raises
     ------
@@ -298,8 +299,8 @@ def lqr_gains(A: Any, B: Any, C: Any, D: Any) -> LqrGains:
             sb = s_next @ b
             # BᵀSB + D is symmetric PD because S is PSD and D is PD: a Cholesky solve, no inverse.
             L[t] = -scipy.linalg.solve(b.T @ sb + D[t], sb.T @ a, assume_a="pos")
-            S[t] = _require_finite("S", _sym(C[t] + a.T @ s_next @ a + a.T @ sb @ L[t]))
-    return LqrGains(L=_require_finite("L", L), S=S)
+            S[t] = _require_finite("cost_to_go", _sym(C[t] + a.T @ s_next @ a + a.T @ sb @ L[t]))
+    return LqrGains(L=_require_finite("L", L), cost_to_go=S)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -491,23 +492,21 @@ def tissue_cost(
 
 @dataclass(frozen=True)
 class LqgController:
-    """An LQG controller for one plan and the model it was designed for.
+    """An LQG controller for one plan: the model it was designed for and its gains.
 
     ū_t = L_t x̂_t, with x̂ from the Kalman filter x̂⁻_t = A_t x̂_{t-1} + B_t ū_{t-1},
     x̂_t = x̂⁻_t + K_t (z̄_t − H_t x̂⁻_t), x̂_0 = 0.
 
     Attributes
     ----------
+    model : LinearModel
+        The model the gains were designed for (A, B, V, H, W, M, N, P0, n_x).
     L : (T, m, n)
         LQR gains, ``L[t] = L_t`` for t = 0..T-1.
     K : (T, n, p)
         Kalman gains, ``K[t-1] = K_t`` for t = 1..T.
-    A, B, V, H, W, M, N, P0 :
-        The model, shapes as in :class:`LinearModel` (M, N per stage, W explicit).
-    n_x : int
-        Leading physical state components (the rest are augmented parameters).
-    S : (T+1, n, n)
-        LQR cost-to-go.
+    cost_to_go : (T+1, n, n)
+        LQR cost-to-go S_t (:attr:`LqrGains.cost_to_go`).
     P_post : (T+1, n, n)
         Kalman posterior error covariances, ``P_post[0] = P0``.
     plan_id : str or None
@@ -515,107 +514,38 @@ class LqgController:
         with the wrong plan.
     """
 
+    model: LinearModel
     L: Array
     K: Array
-    A: Array
-    B: Array
-    V: Array
-    H: Array
-    W: Array
-    M: Array
-    N: Array
-    P0: Array
-    n_x: int
-    S: Array
+    cost_to_go: Array
     P_post: Array
     plan_id: str | None = None
 
-    @property
-    def model(self) -> LinearModel:
-        """The model as a :class:`LinearModel`."""
-        return LinearModel(
-            A=self.A, B=self.B, V=self.V, H=self.H, W=self.W, M=self.M, N=self.N, P0=self.P0, n_x=self.n_x
-        )
 
-
-def design_lqg(
-    A: Any,
-    B: Any,
-    V: Any,
-    H: Any,
-    W: Any,
-    M: Any,
-    N: Any,
-    P0: Any,
-    C: Any,
-    D: Any,
-    plan_id: str | None = None,
-    n_x: int | None = None,
-) -> LqgController:
+def design_lqg(model: LinearModel, C: Any, D: Any, plan_id: str | None = None) -> LqgController:
     """Design the LQG controller of a linear model: LQR gains and Kalman gains (DESIGN §6).
 
     Parameters
     ----------
-    A : (T, n, n)
-    B : (T, n, m)
-    V : (T, n, q)
-    H : (T+1, p, n)
-    W : (T+1, p, r), (p, r) or None
-    M : (q, q) or (T, q, q)
-    N : (r, r) or (T+1, r, r)
-    P0 : (n, n)
-        The model, in the layout and index convention of this module (see :class:`LinearModel`).
+    model : LinearModel
+        From :func:`check_linear_model` or :mod:`needle_py.lqgmp`'s noise models.
     C : (n, n) or (T+1, n, n)
         LQR state weight, e.g. from :func:`tissue_cost`.
     D : (m, m) or (T, m, m)
         LQR control weight.
     plan_id : str, optional
         Identifier of the plan, stored on the controller.
-    n_x : int, optional
-        Leading physical state components; default n (no augmentation).
 
     Returns
     -------
     LqgController
     """
+    if not isinstance(model, LinearModel):
+        raise ValueError(f"model: expected a LinearModel, got {type(model).__name__}")
     if plan_id is not None and not isinstance(plan_id, str):
         raise ValueError(f"plan_id: expected a string or None, got {type(plan_id).__name__}")
-    model = check_linear_model(A, B, V, H, W, M, N, P0, n_x)
     lqr = lqr_gains(model.A, model.B, C, D)
     kf = kalman_gains(model.A, model.V, model.M, model.H, model.W, model.N, model.P0)
     return LqgController(
-        L=lqr.L,
-        K=kf.K,
-        A=model.A,
-        B=model.B,
-        V=model.V,
-        H=model.H,
-        W=model.W,
-        M=model.M,
-        N=model.N,
-        P0=model.P0,
-        n_x=model.n_x,
-        S=lqr.S,
-        P_post=kf.P_post,
-        plan_id=plan_id,
-    )
-
-
-def design_lqg_for(model: LinearModel, C: Any, D: Any, plan_id: str | None = None) -> LqgController:
-    """:func:`design_lqg` on a :class:`LinearModel` (from :mod:`needle_py.lqgmp`'s noise models)."""
-    if not isinstance(model, LinearModel):
-        raise ValueError(f"model: expected a LinearModel, got {type(model).__name__}")
-    return design_lqg(
-        model.A,
-        model.B,
-        model.V,
-        model.H,
-        model.W,
-        model.M,
-        model.N,
-        model.P0,
-        C,
-        D,
-        plan_id=plan_id,
-        n_x=model.n_x,
+        model=model, L=lqr.L, K=kf.K, cost_to_go=lqr.cost_to_go, P_post=kf.P_post, plan_id=plan_id
     )

@@ -1,6 +1,7 @@
 """LQG-MP: the a-priori distributions of the true state and its estimate under LQG feedback
 (DESIGN §6; van den Berg, Abbeel & Goldberg, "LQG-MP", IJRR 2011), and the two noise models that
-turn a plan's linearisation into a :class:`~needle_py.lqg.LinearModel`.
+turn a linearisation with its uncertainty (:class:`UncertainLinearization`) into a
+:class:`~needle_py.lqg.LinearModel`.
 
 Index convention: that of :mod:`needle_py.lqg` — stage t = 1..T at array index t-1 for A, B, V,
 M, K, S (the s_p sensitivity) and the closed-loop F, G; observation quantities H, H^s, W, N at
@@ -24,7 +25,6 @@ from numpy.typing import NDArray
 from ._arrays import float_array
 from .lqg import (
     LinearModel,
-    check_dynamics,
     LqgController,
     _observation_noise_map,
     _per_stage,
@@ -32,6 +32,7 @@ from .lqg import (
     _stage_array,
     _sym,
     _symmetric_psd,
+    check_dynamics,
     check_linear_model,
 )
 
@@ -39,9 +40,11 @@ __all__ = [
     "APriori",
     "ClosedLoop",
     "LinearModel",
+    "UncertainLinearization",
     "apriori",
     "apriori_of",
     "closed_loop",
+    "closed_loop_of",
     "per_stage_model",
     "persistent_model",
 ]
@@ -142,6 +145,15 @@ def closed_loop(A: Any, B: Any, V: Any, H: Any, W: Any, L: Any, K: Any) -> Close
     G[:, n:, :q] = KH @ V_t
     G[:, n:, q:] = K @ W_t
     return ClosedLoop(F=F, G=G, n=n, q=q)
+
+
+def closed_loop_of(controller: LqgController) -> ClosedLoop:
+    """:func:`closed_loop` of an :class:`~needle_py.lqg.LqgController` on the model it was designed
+    for."""
+    if not isinstance(controller, LqgController):
+        raise ValueError(f"controller: expected an LqgController, got {type(controller).__name__}")
+    m = controller.model
+    return closed_loop(m.A, m.B, m.V, m.H, m.W, controller.L, controller.K)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -250,69 +262,25 @@ def apriori(closed_loop: ClosedLoop, M: Any, N: Any, P0: Any, ybar0: Any = None)
 
 def apriori_of(controller: LqgController, ybar0: Any = None) -> APriori:
     """A-priori distributions of an :class:`~needle_py.lqg.LqgController` on the model it was
-    designed for (:func:`closed_loop` then :func:`apriori`)."""
-    if not isinstance(controller, LqgController):
-        raise ValueError(f"controller: expected an LqgController, got {type(controller).__name__}")
-    c = controller
-    loop = closed_loop(c.A, c.B, c.V, c.H, c.W, c.L, c.K)
-    return apriori(loop, c.M, c.N, c.P0, ybar0)
+    designed for (:func:`closed_loop_of` then :func:`apriori`)."""
+    loop = closed_loop_of(controller)  # checks that it is an LqgController
+    m = controller.model
+    return apriori(loop, m.M, m.N, m.P0, ybar0)
 
 
 # ---------------------------------------------------------------------------------------------
 # Noise models
 
 
-def _noise_model_inputs(A, B, S, V, H, Hs, W, cov_sp, cov_sa, cov_imaging, P0):
-    """Shared shape checks of the two noise models; returns the arrays (Hs zero-filled if None)."""
-    A, B, T, n, _ = check_dynamics(A, B)
-    S = _stage_array("S", S, T)
-    if S.shape[1] != n:
-        raise ValueError(f"S: expected shape ({T}, {n}, n_p), got {S.shape}")
-    n_p = S.shape[2]
-    V = _stage_array("V", V, T)
-    if V.shape[1] != n:
-        raise ValueError(f"V: expected shape ({T}, {n}, n_a), got {V.shape}")
-    n_a = V.shape[2]
-    H = _stage_array("H", H, T + 1)
-    if H.shape[2] != n:
-        raise ValueError(f"H: expected shape ({T + 1}, p, {n}), got {H.shape}")
-    p = H.shape[1]
-    Hs = None if Hs is None else float_array("Hs", Hs, (T + 1, p, n_p))
-    W = _observation_noise_map(W, T, p)
-    r = W.shape[2]
-    cov_sp = float_array("cov_sp", cov_sp, (n_p, n_p))
-    cov_sa = float_array("cov_sa", cov_sa, (n_a, n_a))
-    cov_imaging = _per_stage("cov_imaging", cov_imaging, T + 1, r, r, psd="semi")
-    P0 = float_array("P0", P0, (n, n))
-    _symmetric_psd("P0", P0[None])
-    _symmetric_psd("cov_sp", cov_sp[None])
-    _symmetric_psd("cov_sa", cov_sa[None])
-    return A, B, S, V, H, Hs, W, cov_sp, cov_sa, cov_imaging, P0
+@dataclass(frozen=True)
+class UncertainLinearization:
+    """A plan's linearisation with the covariances of its uncertainty: what both noise models are
+    built from (DESIGN §5, §6).
 
+    The constructor takes arrays, checks them and stores them in the layouts below (W and
+    ``cov_imaging`` per stage); a wrong shape or covariance raises ValueError naming the field.
 
-def per_stage_model(
-    A: Any,
-    B: Any,
-    S: Any,
-    V: Any,
-    H: Any,
-    Hs: Any,
-    W: Any,
-    cov_sp: Any,
-    cov_sa: Any,
-    cov_imaging: Any,
-    P0: Any,
-) -> LinearModel:
-    """The published noise model: s_p treated as noise redrawn at every stage (DESIGN §6).
-
-        V_t ← [S_t  V_t],  M = blockdiag(Cov s_p, Cov s_a),
-        W_t ← [W_t  H^s_t],  N ← blockdiag(N, Cov s_p),
-
-    so that W N Wᵀ = W N_img Wᵀ + H^s Cov(s_p) H^sᵀ: the DESIGN's N ← N + H^s Cov(s_p) H^sᵀ, written
-    so that it holds for any W. The s_p seen by the observation is independent of the one in the
-    process noise and of every other stage's (that is what "joins the imaging noise" means).
-
-    Parameters
+    Attributes
     ----------
     A : (T, n, n)
         ``A[t-1] = A_t``.
@@ -328,51 +296,109 @@ def per_stage_model(
         ``H[t] = H_t``.
     Hs : (T+1, p, n_p) or None
         Direct effect of s̄_p on the observation, z̄_t = H_t x̄_t + H^s_t s̄_p + …,
-        ``Hs[t] = Ψ_t − H_t Φ_t`` (DESIGN §5); None (the tissue sensor) for zero, which leaves W
-        and N as given.
-    W : (T+1, p, r), (p, r) or None
-        Imaging-noise map; None for the identity.
+        ``Hs[t] = Ψ_t − H_t Φ_t`` (DESIGN §5); None (the tissue sensor) for zero.
+    W : (T+1, p, r)
+        Imaging-noise map; given as (p, r) for every stage, or None for the identity.
     cov_sp : (n_p, n_p)
         Covariance of s_p (log-space deviations, DESIGN §4).
     cov_sa : (n_a, n_a)
         Covariance of s_a.
-    cov_imaging : (r, r) or (T+1, r, r)
-        Imaging-noise covariance N.
+    cov_imaging : (T+1, r, r)
+        Imaging-noise covariance N; given as (r, r) for every stage.
     P0 : (n, n)
         Initial tip-pose (state) covariance.
+    """
+
+    A: Array
+    B: Array
+    S: Array
+    V: Array
+    H: Array
+    Hs: Array | None
+    W: Array | None
+    cov_sp: Array
+    cov_sa: Array
+    cov_imaging: Array
+    P0: Array
+
+    def __post_init__(self) -> None:
+        A, B, T, n, _ = check_dynamics(self.A, self.B)
+        S = _stage_array("S", self.S, T)
+        if S.shape[1] != n:
+            raise ValueError(f"S: expected shape ({T}, {n}, n_p), got {S.shape}")
+        n_p = S.shape[2]
+        V = _stage_array("V", self.V, T)
+        if V.shape[1] != n:
+            raise ValueError(f"V: expected shape ({T}, {n}, n_a), got {V.shape}")
+        n_a = V.shape[2]
+        H = _stage_array("H", self.H, T + 1)
+        if H.shape[2] != n:
+            raise ValueError(f"H: expected shape ({T + 1}, p, {n}), got {H.shape}")
+        p = H.shape[1]
+        Hs = None if self.Hs is None else float_array("Hs", self.Hs, (T + 1, p, n_p))
+        W = _observation_noise_map(self.W, T, p)
+        r = W.shape[2]
+        cov_sp = float_array("cov_sp", self.cov_sp, (n_p, n_p))
+        cov_sa = float_array("cov_sa", self.cov_sa, (n_a, n_a))
+        cov_imaging = _per_stage("cov_imaging", self.cov_imaging, T + 1, r, r, psd="semi")
+        P0 = float_array("P0", self.P0, (n, n))
+        _symmetric_psd("P0", P0[None])
+        _symmetric_psd("cov_sp", cov_sp[None])
+        _symmetric_psd("cov_sa", cov_sa[None])
+        checked = {"A": A, "B": B, "S": S, "V": V, "H": H, "Hs": Hs, "W": W, "cov_sp": cov_sp,
+                   "cov_sa": cov_sa, "cov_imaging": cov_imaging, "P0": P0}
+        for name, value in checked.items():
+            object.__setattr__(self, name, value)
+
+    @property
+    def stages(self) -> int:
+        """T, the number of stages."""
+        return int(self.A.shape[0])
+
+    @property
+    def n(self) -> int:
+        """Physical state dimension."""
+        return int(self.A.shape[1])
+
+
+def _uncertain(lin: Any) -> UncertainLinearization:
+    if not isinstance(lin, UncertainLinearization):
+        raise ValueError(f"lin: expected an UncertainLinearization, got {type(lin).__name__}")
+    return lin
+
+
+def per_stage_model(lin: UncertainLinearization) -> LinearModel:
+    """The published noise model: s_p treated as noise redrawn at every stage (DESIGN §6).
+
+        V_t ← [S_t  V_t],  M = blockdiag(Cov s_p, Cov s_a),
+        W_t ← [W_t  H^s_t],  N ← blockdiag(N, Cov s_p),
+
+    so that W N Wᵀ = W N_img Wᵀ + H^s Cov(s_p) H^sᵀ: the DESIGN's N ← N + H^s Cov(s_p) H^sᵀ, written
+    so that it holds for any W. The s_p seen by the observation is independent of the one in the
+    process noise and of every other stage's (that is what "joins the imaging noise" means).
+    Without H^s (the tissue sensor) W and N stay as given.
+
+    Parameters
+    ----------
+    lin : UncertainLinearization
 
     Returns
     -------
     LinearModel
-        n = n_x (no augmentation), q = n_p + n_a, r += n_p if Hs is given.
+        n = n_x (no augmentation), q = n_p + n_a, r += n_p if ``lin.Hs`` is given.
     """
-    A, B, S, V, H, Hs, W, cov_sp, cov_sa, cov_imaging, P0 = _noise_model_inputs(
-        A, B, S, V, H, Hs, W, cov_sp, cov_sa, cov_imaging, P0
-    )
-    T, n = A.shape[0], A.shape[1]
-    V_new = np.concatenate([S, V], axis=2)
-    M = scipy.linalg.block_diag(cov_sp, cov_sa)
-    if Hs is None:
-        W_new, N_new = W, cov_imaging
+    lin = _uncertain(lin)
+    V = np.concatenate([lin.S, lin.V], axis=2)
+    M = scipy.linalg.block_diag(lin.cov_sp, lin.cov_sa)
+    if lin.Hs is None:
+        W, N = lin.W, lin.cov_imaging
     else:
-        W_new = np.concatenate([W, Hs], axis=2)
-        N_new = np.stack([scipy.linalg.block_diag(cov_imaging[t], cov_sp) for t in range(T + 1)])
-    return check_linear_model(A, B, V_new, H, W_new, M, N_new, P0, n_x=n)
+        W = np.concatenate([lin.W, lin.Hs], axis=2)
+        N = np.stack([scipy.linalg.block_diag(lin.cov_imaging[t], lin.cov_sp) for t in range(lin.stages + 1)])
+    return check_linear_model(lin.A, lin.B, V, lin.H, W, M, N, lin.P0, n_x=lin.n)
 
 
-def persistent_model(
-    A: Any,
-    B: Any,
-    S: Any,
-    V: Any,
-    H: Any,
-    Hs: Any,
-    W: Any,
-    cov_sp: Any,
-    cov_sa: Any,
-    cov_imaging: Any,
-    P0: Any,
-) -> LinearModel:
+def persistent_model(lin: UncertainLinearization) -> LinearModel:
     """The physical noise model: s_p drawn once per insertion and estimated as part of the state
     (DESIGN §6).
 
@@ -381,26 +407,24 @@ def persistent_model(
 
     Parameters
     ----------
-    A, B, S, V, H, Hs, W, cov_sp, cov_sa, cov_imaging, P0
-        As in :func:`per_stage_model`.
+    lin : UncertainLinearization
+        Without H^s (the tissue sensor) the parameters are not observed directly: H^s = 0.
 
     Returns
     -------
     LinearModel
         n = n_x + n_p (``n_x`` records the physical part), q = n_a, r as W.
     """
-    A, B, S, V, H, Hs, W, cov_sp, cov_sa, cov_imaging, P0 = _noise_model_inputs(
-        A, B, S, V, H, Hs, W, cov_sp, cov_sa, cov_imaging, P0
-    )
-    T, n = A.shape[0], A.shape[1]
-    n_p, m, n_a, p = S.shape[2], B.shape[2], V.shape[2], H.shape[1]
-    A_aug = np.zeros((T, n + n_p, n + n_p))
-    A_aug[:, :n, :n] = A
-    A_aug[:, :n, n:] = S
-    A_aug[:, n:, n:] = np.eye(n_p)
-    B_aug = np.concatenate([B, np.zeros((T, n_p, m))], axis=1)
-    V_aug = np.concatenate([V, np.zeros((T, n_p, n_a))], axis=1)
-    Hs = np.zeros((T + 1, p, n_p)) if Hs is None else Hs
-    H_aug = np.concatenate([H, Hs], axis=2)
-    P0_aug = scipy.linalg.block_diag(P0, cov_sp)
-    return check_linear_model(A_aug, B_aug, V_aug, H_aug, W, cov_sa, cov_imaging, P0_aug, n_x=n)
+    lin = _uncertain(lin)
+    T, n = lin.stages, lin.n
+    n_p, m, n_a, p = lin.S.shape[2], lin.B.shape[2], lin.V.shape[2], lin.H.shape[1]
+    A = np.zeros((T, n + n_p, n + n_p))
+    A[:, :n, :n] = lin.A
+    A[:, :n, n:] = lin.S
+    A[:, n:, n:] = np.eye(n_p)
+    B = np.concatenate([lin.B, np.zeros((T, n_p, m))], axis=1)
+    V = np.concatenate([lin.V, np.zeros((T, n_p, n_a))], axis=1)
+    Hs = np.zeros((T + 1, p, n_p)) if lin.Hs is None else lin.Hs
+    H = np.concatenate([lin.H, Hs], axis=2)
+    P0 = scipy.linalg.block_diag(lin.P0, lin.cov_sp)
+    return check_linear_model(A, B, V, H, lin.W, lin.cov_sa, lin.cov_imaging, P0, n_x=n)

@@ -98,14 +98,14 @@ def monte_carlo(
         raise ValueError(f"controller: expected a PlanController, got {type(controller).__name__}")
     if controller.plan_id != plan_id(plan.controls, plan.reduced) or controller.n_stages != plan.n_stages:
         raise ValueError("controller: was designed for another plan")
-    c = controller.controller
-    for name in ("L", "K", "A", "B", "H"):
-        if not np.all(np.isfinite(getattr(c, name))):
+    c, m = controller.controller, controller.controller.model
+    for name, value in (("L", c.L), ("K", c.K), ("A", m.A), ("B", m.B), ("H", m.H)):
+        if not np.all(np.isfinite(value)):
             raise ValueError(f"controller.{name}: contains NaN or infinity")
     world = controller.sensor == "world"
     z_nominal = np.array([sim.observe(y, "world" if world else "tissue") for y in plan.states])
-    H = np.broadcast_to(c.H, (plan.n_stages + 1, *c.H.shape[-2:])) if c.H.ndim == 2 else c.H
-    args = [np.ascontiguousarray(a, dtype=np.float64) for a in (c.L, c.K, c.A, c.B, H)]
+    H = np.broadcast_to(m.H, (plan.n_stages + 1, *m.H.shape[-2:])) if m.H.ndim == 2 else m.H
+    args = [np.ascontiguousarray(a, dtype=np.float64) for a in (c.L, c.K, m.A, m.B, H)]
     unc = uncertainty_vector(sim.scene)
     bar = None
     if progress:

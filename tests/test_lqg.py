@@ -11,7 +11,15 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from needle_py.lqg import LqgController, design_lqg, design_lqg_for, kalman_gains, lqr_gains, tissue_cost
+from needle_py.lqg import (
+    LinearModel,
+    LqgController,
+    check_linear_model,
+    design_lqg,
+    kalman_gains,
+    lqr_gains,
+    tissue_cost,
+)
 
 PHI = (1 + 5**0.5) / 2
 
@@ -38,11 +46,11 @@ def test_lqr_long_horizon_converges_to_dare_and_dlqr():
     gains = lqr_gains(np.repeat(A0[None], T, 0), np.repeat(B0[None], T, 0), C, D)
     X = scipy.linalg.solve_discrete_are(A0, B0, C, D)
     K_dlqr, S_dlqr, _ = control.dlqr(A0, B0, C, D)
-    np.testing.assert_allclose(gains.S[0], X, rtol=1e-9, atol=1e-9)
-    np.testing.assert_allclose(gains.S[0], S_dlqr, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(gains.cost_to_go[0], X, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(gains.cost_to_go[0], S_dlqr, rtol=1e-9, atol=1e-9)
     # dlqr's convention is u = −K x; ours is ū = L x̂.
     np.testing.assert_allclose(gains.L[0], -K_dlqr, rtol=1e-9, atol=1e-9)
-    np.testing.assert_array_equal(gains.S[-1], C)
+    np.testing.assert_array_equal(gains.cost_to_go[-1], C)
 
 
 def test_lqr_scalar_cost_to_go_is_fibonacci_ratio_and_tends_to_golden_ratio():
@@ -51,7 +59,7 @@ def test_lqr_scalar_cost_to_go_is_fibonacci_ratio_and_tends_to_golden_ratio():
     T = 60
     ones = np.ones((T, 1, 1))
     gains = lqr_gains(ones, ones, np.eye(1), np.eye(1))
-    S = gains.S[:, 0, 0]
+    S = gains.cost_to_go[:, 0, 0]
     L = gains.L[:, 0, 0]
     np.testing.assert_allclose(S[[-1, -2, -3, -4]], [1, 3 / 2, 8 / 5, 21 / 13], rtol=1e-15)
     np.testing.assert_allclose(L[[-1, -2, -3]], [-1 / 2, -3 / 5, -8 / 13], rtol=1e-15)
@@ -88,7 +96,7 @@ def test_lqr_time_varying_matches_batch_least_squares_over_the_horizon():
         u = gains.L[t] @ x
         np.testing.assert_allclose(u, u_opt[t * m : (t + 1) * m], rtol=1e-9, atol=1e-12)
         x = A[t] @ x + B[t] @ u
-    assert x0 @ gains.S[0] @ x0 == pytest.approx(cost_opt, rel=1e-10)
+    assert x0 @ gains.cost_to_go[0] @ x0 == pytest.approx(cost_opt, rel=1e-10)
 
 
 def test_lqr_rejects_bad_weights_and_shapes():
@@ -123,7 +131,7 @@ def test_lqr_single_stage_and_zero_state_weight():
     np.testing.assert_allclose(gains.L[0], -np.linalg.solve(b.T @ C @ b + D, b.T @ C @ a))
     zero = lqr_gains(A, B, np.zeros((2, 2)), D)
     np.testing.assert_array_equal(zero.L, 0.0)
-    assert np.all(np.isfinite(zero.S))
+    assert np.all(np.isfinite(zero.cost_to_go))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -298,18 +306,21 @@ def test_design_lqg_combines_lqr_and_kalman_gains_and_keeps_the_model():
     T, n, m, q, p = 5, 4, 2, 2, 2
     A, B, V, H = _time_varying_system(rng, T, n, m, q, p)
     C, D = tissue_cost(n)
-    ctrl = design_lqg(A, B, V, H, None, np.eye(q), 0.25 * np.eye(p), 0.1 * np.eye(n), C, D, plan_id="plan-7")
-    assert isinstance(ctrl, LqgController) and ctrl.plan_id == "plan-7" and ctrl.n_x == n
-    np.testing.assert_array_equal(ctrl.L, lqr_gains(A, B, C, D).L)
-    np.testing.assert_array_equal(
-        ctrl.K, kalman_gains(A, V, np.eye(q), H, None, 0.25 * np.eye(p), 0.1 * np.eye(n)).K
-    )
-    assert ctrl.W.shape == (T + 1, p, p) and ctrl.M.shape == (T, q, q) and ctrl.N.shape == (T + 1, p, p)
-    again = design_lqg_for(ctrl.model, C, D, plan_id="plan-7")
-    np.testing.assert_array_equal(again.L, ctrl.L)
-    np.testing.assert_array_equal(again.K, ctrl.K)
+    model = check_linear_model(A, B, V, H, None, np.eye(q), 0.25 * np.eye(p), 0.1 * np.eye(n))
+    ctrl = design_lqg(model, C, D, plan_id="plan-7")
+    assert isinstance(ctrl, LqgController) and ctrl.plan_id == "plan-7" and ctrl.model is model
+    assert isinstance(model, LinearModel) and model.n_x == n
+    lqr = lqr_gains(A, B, C, D)
+    np.testing.assert_array_equal(ctrl.L, lqr.L)
+    np.testing.assert_array_equal(ctrl.cost_to_go, lqr.cost_to_go)
+    kf = kalman_gains(A, V, np.eye(q), H, None, 0.25 * np.eye(p), 0.1 * np.eye(n))
+    np.testing.assert_array_equal(ctrl.K, kf.K)
+    np.testing.assert_array_equal(ctrl.P_post, kf.P_post)
+    assert model.W.shape == (T + 1, p, p) and model.M.shape == (T, q, q) and model.N.shape == (T + 1, p, p)
     with pytest.raises(ValueError, match="^plan_id"):
-        design_lqg(A, B, V, H, None, np.eye(q), np.eye(p), np.eye(n), C, D, plan_id=7)
+        design_lqg(model, C, D, plan_id=7)
+    with pytest.raises(ValueError, match="^model"):
+        design_lqg((A, B, V, H), C, D)
     with pytest.raises(dataclasses.FrozenInstanceError):
         ctrl.plan_id = "other"  # type: ignore[misc]
 
@@ -318,7 +329,7 @@ def test_overflow_of_an_unstable_system_is_a_clear_error_not_nan():
     T = 6
     A = np.repeat(np.array([[[1e80]]]), T, 0)
     ones = np.ones((T, 1, 1))
-    with pytest.raises(RuntimeError, match="^S"):
+    with pytest.raises(RuntimeError, match="^cost_to_go"):
         lqr_gains(A, ones, np.eye(1), np.eye(1))
     with pytest.raises(RuntimeError, match="^P_prior"):
         # Unobserved (H = 0), so nothing holds the covariance back.

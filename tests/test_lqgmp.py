@@ -17,13 +17,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from needle_py.lqg import design_lqg_for, kalman_gains, tissue_cost
+from needle_py.lqg import design_lqg, kalman_gains, tissue_cost
 from needle_py.lqgmp import (
     APriori,
     ClosedLoop,
+    UncertainLinearization,
     apriori,
     apriori_of,
     closed_loop,
+    closed_loop_of,
     per_stage_model,
     persistent_model,
 )
@@ -35,7 +37,8 @@ Z_TOL = 5.0
 def _needle_like_system(T=15, seed=0):
     """A time-varying 3-state (x, y, Θ) tip model linearised along a curving nominal path, with two
     controls (insertion δ, curvature c), two actuation noises, two persistent parameters and a
-    2-D tip observation; all matrices vary with the stage."""
+    2-D tip observation; all matrices vary with the stage. The fields of an
+    :class:`UncertainLinearization`, as a dict of arrays."""
     rng = np.random.default_rng(seed)
     theta = np.linspace(0.0, 0.8, T)
     c, s = np.cos(theta), np.sin(theta)
@@ -69,6 +72,11 @@ def _needle_like_system(T=15, seed=0):
     }
 
 
+def _lin(sys, **changes):
+    """The :class:`UncertainLinearization` of a system dict, with some fields replaced."""
+    return UncertainLinearization(**(sys | changes))
+
+
 MU0 = np.array([0.4, -0.3, 0.02])  # initial mean deviation of the true tip; the estimate starts at 0
 
 
@@ -82,7 +90,7 @@ def _monte_carlo(sys, ctrl, persistent, seed):
     rng = np.random.default_rng(seed)
     A, B, S, V, H, Hs, W = (sys[k] for k in ("A", "B", "S", "V", "H", "Hs", "W"))
     T, n_x = A.shape[0], A.shape[1]
-    n = ctrl.A.shape[1]  # estimator state (augmented when persistent)
+    n = ctrl.model.n  # estimator state (augmented when persistent)
     x = MU0 + _draw(rng, sys["P0"], RUNS)
     sp = _draw(rng, sys["cov_sp"], RUNS)
     xh = np.zeros((RUNS, n))
@@ -103,8 +111,8 @@ def _monte_carlo(sys, ctrl, persistent, seed):
         x = x @ A[t - 1].T + u @ B[t - 1].T + sp_proc @ S[t - 1].T + sa @ V[t - 1].T
         z = x @ H[t].T + sp_obs @ Hs[t].T + _draw(rng, sys["cov_imaging"], RUNS) @ W[t].T
         # The filter runs on the controller's own model (augmented when persistent).
-        xh_prior = xh @ ctrl.A[t - 1].T + u @ ctrl.B[t - 1].T
-        xh = xh_prior + (z - xh_prior @ ctrl.H[t].T) @ ctrl.K[t - 1].T
+        xh_prior = xh @ ctrl.model.A[t - 1].T + u @ ctrl.model.B[t - 1].T
+        xh = xh_prior + (z - xh_prior @ ctrl.model.H[t].T) @ ctrl.K[t - 1].T
         record()
     assert n_x == 3
     return np.stack(out, axis=1)
@@ -128,12 +136,12 @@ def _z_scores(samples, mean, cov):
 
 def _controller(model, n_p):
     C, D = tissue_cost(3, n_p=n_p)
-    return design_lqg_for(model, C, D, plan_id="test")
+    return design_lqg(model, C, D, plan_id="test")
 
 
 def test_persistent_apriori_matches_persistent_monte_carlo():
     sys = _needle_like_system()
-    model = persistent_model(**sys)
+    model = persistent_model(_lin(sys))
     ctrl = _controller(model, n_p=2)
     n = model.n
     ybar0 = np.concatenate([MU0, np.zeros(2), np.zeros(n)])
@@ -148,7 +156,7 @@ def test_persistent_apriori_matches_persistent_monte_carlo():
 
 def test_per_stage_apriori_matches_per_stage_monte_carlo():
     sys = _needle_like_system()
-    model = per_stage_model(**sys)
+    model = per_stage_model(_lin(sys))
     ctrl = _controller(model, n_p=0)
     ybar0 = np.concatenate([MU0, np.zeros(3)])
     pred = apriori_of(ctrl, ybar0)
@@ -162,10 +170,10 @@ def test_per_stage_model_does_not_describe_persistent_parameters():
     # Power of the Monte-Carlo comparison: the per-stage prediction is far outside the
     # persistent Monte Carlo's sampling error at the final stage (s_p acts coherently over stages).
     sys = _needle_like_system()
-    pers = persistent_model(**sys)
+    pers = persistent_model(_lin(sys))
     ctrl_pers = _controller(pers, n_p=2)
     final = _monte_carlo(sys, ctrl_pers, persistent=True, seed=13)[:, -1, :3]
-    wrong = apriori_of(_controller(per_stage_model(**sys), n_p=0)).cov[-1]
+    wrong = apriori_of(_controller(per_stage_model(_lin(sys)), n_p=0)).cov[-1]
     var = np.diag(wrong)
     se = np.sqrt((var[:, None] * var[None, :] + wrong**2) / RUNS)
     z = np.abs(np.cov(final.T) - wrong) / se
@@ -176,7 +184,7 @@ def test_estimation_error_covariance_is_the_kalman_posterior():
     # Separation: under the filter's own model, Cov(x̄_t − x̂_t) from the joint R_t is P_t,
     # whatever the control gains.
     sys = _needle_like_system(T=8, seed=3)
-    for model, n_p in ((per_stage_model(**sys), 0), (persistent_model(**sys), 2)):
+    for model, n_p in ((per_stage_model(_lin(sys)), 0), (persistent_model(_lin(sys)), 2)):
         ctrl = _controller(model, n_p)
         pred = apriori_of(ctrl)
         kf = kalman_gains(model.A, model.V, model.M, model.H, model.W, model.N, model.P0)
@@ -219,7 +227,7 @@ def test_noise_free_closed_loop_is_deterministic_and_finite():
         cov_imaging=np.zeros((2, 2)),
         P0=np.zeros((3, 3)),
     )
-    for model, n_p in ((per_stage_model(**zero), 0), (persistent_model(**zero), 2)):
+    for model, n_p in ((per_stage_model(_lin(zero)), 0), (persistent_model(_lin(zero)), 2)):
         ctrl = _controller(model, n_p)
         assert np.all(np.isfinite(ctrl.K)) and np.all(np.isfinite(ctrl.L))
         y0 = np.zeros(2 * model.n)
@@ -235,7 +243,7 @@ def test_noise_free_closed_loop_is_deterministic_and_finite():
 def test_noise_models_have_the_design_structure():
     sys = _needle_like_system(T=4)
     T = 4
-    pers = persistent_model(**sys)
+    pers = persistent_model(_lin(sys))
     assert pers.n == 5 and pers.n_x == 3 and pers.stages == T
     np.testing.assert_array_equal(pers.A[:, :3, 3:], sys["S"])
     np.testing.assert_array_equal(pers.A[:, 3:, 3:], np.broadcast_to(np.eye(2), (T, 2, 2)))
@@ -246,7 +254,7 @@ def test_noise_models_have_the_design_structure():
     np.testing.assert_array_equal(pers.P0[3:, 3:], sys["cov_sp"])
     np.testing.assert_array_equal(pers.M[0], sys["cov_sa"])
 
-    per = per_stage_model(**sys)
+    per = per_stage_model(_lin(sys))
     assert per.n == 3 and per.V.shape == (T, 3, 4)
     np.testing.assert_array_equal(per.V[:, :, :2], sys["S"])
     # The DESIGN's N ← N + H^s Cov(s_p) H^sᵀ, in observation space.
@@ -255,10 +263,10 @@ def test_noise_models_have_the_design_structure():
         want = w @ sys["cov_imaging"] @ w.T + sys["Hs"][t] @ sys["cov_sp"] @ sys["Hs"][t].T
         np.testing.assert_allclose(per.W[t] @ per.N[t] @ per.W[t].T, want, rtol=1e-12)
     # The tissue sensor (H^s = 0) leaves the imaging noise as given.
-    tissue = per_stage_model(**dict(sys, Hs=None, W=None))
+    tissue = per_stage_model(_lin(sys, Hs=None, W=None))
     assert tissue.W.shape == (T + 1, 2, 2)
     np.testing.assert_array_equal(tissue.N[1], sys["cov_imaging"])
-    assert np.all(persistent_model(**dict(sys, Hs=None)).H[:, :, 3:] == 0.0)
+    assert np.all(persistent_model(_lin(sys, Hs=None)).H[:, :, 3:] == 0.0)
 
 
 @pytest.mark.parametrize(
@@ -276,11 +284,14 @@ def test_noise_models_have_the_design_structure():
         ("H", np.ones((5, 2, 4))),
     ],
 )
-def test_noise_models_reject_mismatched_shapes(name, bad):
+def test_noise_model_inputs_reject_mismatched_shapes(name, bad):
+    # Both noise models take their inputs checked once, by the UncertainLinearization.
     sys = _needle_like_system(T=4)
+    with pytest.raises(ValueError, match=f"^{name}"):
+        _lin(sys, **{name: bad})
     for build in (per_stage_model, persistent_model):
-        with pytest.raises(ValueError, match=f"^{name}"):
-            build(**dict(sys, **{name: bad}))
+        with pytest.raises(ValueError, match="^lin"):
+            build(sys)
 
 
 def test_closed_loop_and_apriori_reject_mismatched_shapes():
@@ -322,6 +333,16 @@ def test_closed_loop_and_apriori_reject_mismatched_shapes():
         apriori(loop.F, np.eye(q), np.eye(p), np.eye(n))
 
 
+def test_closed_loop_of_a_controller_uses_its_model_and_gains():
+    ctrl = _controller(persistent_model(_lin(_needle_like_system(T=4))), n_p=2)
+    m = ctrl.model
+    loop, direct = closed_loop_of(ctrl), closed_loop(m.A, m.B, m.V, m.H, m.W, ctrl.L, ctrl.K)
+    np.testing.assert_array_equal(loop.F, direct.F)
+    np.testing.assert_array_equal(loop.G, direct.G)
+    with pytest.raises(ValueError, match="^controller"):
+        closed_loop_of(m)
+
+
 def test_apriori_overflow_is_a_clear_error_not_nan():
     T = 6
     A = np.repeat(np.array([[[1e80]]]), T, 0)
@@ -335,8 +356,8 @@ def test_constant_observation_noise_map_equals_the_per_stage_one():
     # The linearisation stores W as one (p, r) matrix; it must mean the same at every stage.
     sys = _needle_like_system(T=5)
     w = np.array([[1.0, 0.2], [0.0, 0.8]])
-    const = persistent_model(**dict(sys, W=w))
-    staged = persistent_model(**dict(sys, W=np.repeat(w[None], 6, 0)))
+    const = persistent_model(_lin(sys, W=w))
+    staged = persistent_model(_lin(sys, W=np.repeat(w[None], 6, 0)))
     np.testing.assert_array_equal(const.W, staged.W)
     np.testing.assert_array_equal(
         apriori_of(_controller(const, 2)).cov, apriori_of(_controller(staged, 2)).cov

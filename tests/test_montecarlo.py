@@ -177,6 +177,7 @@ def python_reference_rate(sim: Simulator, plan: Plan, pc, n: int, seed: int) -> 
     rng = np.random.default_rng(seed)
     u = sim.scene.uncertainty
     c = pc.controller
+    m = c.model
     nominal = sim.nominal_parameters
     ok = 0
     for _ in range(n):
@@ -186,15 +187,15 @@ def python_reference_rate(sim: Simulator, plan: Plan, pc, n: int, seed: int) -> 
         s[3] *= math.exp(u.log_sigma_cutting_force * rng.standard_normal())
         x0 = plan.reduced[0] + np.r_[u.initial_position * rng.standard_normal(2), u.initial_heading * rng.standard_normal(), 0.0]
         y = sim.with_reduced(plan.states[0], x0)
-        xhat = np.zeros(c.A.shape[1])
+        xhat = np.zeros(m.n)
         for t in range(plan.n_stages):
             s[4] = u.sigma_insertion * rng.standard_normal()
             s[5] = u.sigma_curvature * rng.standard_normal()
             y = sim.step(y, plan.controls[t] + c.L[t] @ xhat, s)
             du = np.asarray(y.control) - plan.controls[t]
-            prior = c.A[t] @ xhat + c.B[t] @ du
+            prior = m.A[t] @ xhat + m.B[t] @ du
             z = sim.observe(y) + u.imaging_noise * rng.standard_normal(2)
-            xhat = prior + c.K[t] @ (z - plan.reduced[t + 1][:2] - c.H[t + 1] @ prior)
+            xhat = prior + c.K[t] @ (z - plan.reduced[t + 1][:2] - m.H[t + 1] @ prior)
         final = sim.reduced(y)
         ok += bool(sim.scene.target.contains(final[:2]) and not y.collided and not y.exited)
     return ok / n
