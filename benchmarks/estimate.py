@@ -20,6 +20,7 @@ import statistics
 import time
 
 from needle_py import Scene, Simulator
+from needle_py.constraints import plan_success_probability
 from needle_py.design import design_controller
 from needle_py.montecarlo import monte_carlo
 from needle_py.planning import plan_candidates
@@ -53,9 +54,9 @@ def main() -> None:
         t_lin = time.perf_counter() - t0
         pc = design_controller(lin, scene, "persistent")
         n_x = pc.controller.model.n
-        times = {m: median_ms(lambda m=m: pc.success_probability(scene, m))
+        times = {m: median_ms(lambda m=m: plan_success_probability(pc, scene, m))
                  for m in ("truncated", "boole", "lqgmp")}
-        p = pc.success_probability(scene).probability
+        p = plan_success_probability(pc, scene).probability
         t0 = time.perf_counter()
         mc = monte_carlo(sim, plan, pc, args.runs, seed=1)
         t_run = (time.perf_counter() - t0) / args.runs

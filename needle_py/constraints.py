@@ -21,7 +21,7 @@ stage-t deviation are documented there:
 
 :func:`target_mass` integrates the Gaussian mass of the final tip inside the target disc or polygon
 (no bound, no sampling), and :func:`needle_success_probability` wires both into
-``success_probability_linear``.
+``success_probability_linear``; :func:`plan_success_probability` applies it to a plan's controller.
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ from scipy.special import ndtr, owens_t
 from . import _geometry as geo
 from ._arrays import float_array, real_number
 from ._core import ObstacleGeometry
+from .design import PlanController
 from .probability import Method, ProbabilityResult, TargetMass, success_probability_linear
 from .scene import Scene, Target
 
@@ -47,6 +48,7 @@ __all__ = [
     "gaussian_mass_in_disc",
     "gaussian_mass_in_polygon",
     "needle_success_probability",
+    "plan_success_probability",
     "target_mass",
 ]
 
@@ -348,4 +350,20 @@ def needle_success_probability(
     mass = target_mass(scene, constraints.path[-1]) if target else None
     return success_probability_linear(
         F, G, Q, R0, constraints, y0=y0, method=method, target=mass, n_x=n_x, boole=boole, dof=dof
+    )
+
+
+def plan_success_probability(
+    controller: PlanController, scene: Scene, method: Method = "truncated", **options: Any
+) -> ProbabilityResult:
+    """Probability that a plan's closed loop avoids the scene's obstacles, stays in the tissue and
+    ends in the target (DESIGN §7): :func:`needle_success_probability` on
+    :meth:`PlanController.closed_loop <needle_py.design.PlanController.closed_loop>` around the
+    plan's nominal states; ``options`` go to it.
+    """
+    if not isinstance(controller, PlanController):
+        raise ValueError(f"controller: expected a PlanController, got {type(controller).__name__}")
+    loop, Q, R0 = controller.closed_loop()
+    return needle_success_probability(
+        loop.F, loop.G, Q, R0, scene, controller.x_nominal, n_x=loop.n, method=method, **options
     )

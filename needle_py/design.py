@@ -4,14 +4,15 @@ linearisation and the scene's uncertainty model.
 This is where the needle meets the generic linear-system modules :mod:`needle_py.lqg` and
 :mod:`needle_py.lqgmp`: it builds Cov(s_p), Cov(s_a), the imaging noise and P_0 from the scene,
 joins them to the linearisation (:func:`uncertain_linearization`), and from that the per-stage or
-persistent (augmented) linear model, the tissue-frame cost, and the gains.
+persistent (augmented) linear model, the tissue-frame cost, and the gains. The probability of
+success of a :class:`PlanController` is :func:`needle_py.constraints.plan_success_probability`.
 """
 
 from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
 import numpy as np
 import scipy.linalg
@@ -29,9 +30,6 @@ from .lqgmp import (
     persistent_model,
 )
 from .scene import Scene
-
-if TYPE_CHECKING:
-    from .probability import Method, ProbabilityResult
 
 NoiseModel = Literal["persistent", "per_stage"]
 
@@ -184,15 +182,6 @@ class PlanController:
         R0 = np.zeros((2 * n, 2 * n))
         R0[:n, :n] = m.P0
         return loop, Q, R0
-
-    def success_probability(self, scene: Scene, method: Method = "truncated", **options: Any) -> ProbabilityResult:
-        """Probability that this closed loop avoids the scene's obstacles, stays in the tissue and
-        ends in the target (DESIGN §7); ``options`` go to
-        :func:`~needle_py.constraints.needle_success_probability`."""
-        from .constraints import needle_success_probability
-
-        loop, Q, R0 = self.closed_loop()
-        return needle_success_probability(loop.F, loop.G, Q, R0, scene, self.x_nominal, n_x=loop.n, method=method, **options)
 
 
 def design_controller(

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from ._io import write_text
+from .constraints import plan_success_probability
 from .design import NoiseModel
 from .linearization import Sensor
 from .montecarlo import monte_carlo
@@ -63,8 +64,8 @@ def evaluate_row(
                            "linearisation_s": times["linearisation"]}
     for m in METHODS:
         # The time of one estimate: the best of three (the first call also warms caches up).
-        runs_of = [estimate if m == "truncated" else pc.success_probability(sim.scene, method=m)]
-        runs_of += [pc.success_probability(sim.scene, method=m) for _ in range(2)]
+        runs_of = [estimate if m == "truncated" else plan_success_probability(pc, sim.scene, method=m)]
+        runs_of += [plan_success_probability(pc, sim.scene, method=m) for _ in range(2)]
         row[m] = runs_of[0].probability
         row[f"{m}_ms"] = 1e3 * min(r.time_s for r in runs_of)
     ap = pc.apriori()

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from .constraints import plan_success_probability
 from .design import NoiseModel, PlanController, design_controller
 from .linearization import Sensor
 from .montecarlo import MonteCarloResult, monte_carlo
@@ -149,9 +150,9 @@ def assess_plan(
     t0 = time.perf_counter()
     pc = design_controller(lin, scene, noise_model)
     t_design = time.perf_counter() - t0
-    estimate = pc.success_probability(scene)
+    estimate = plan_success_probability(pc, scene)
     t0 = time.perf_counter()
-    others = {m: pc.success_probability(scene, method=m).probability for m in baselines}
+    others = {m: plan_success_probability(pc, scene, method=m).probability for m in baselines}
     times = {"linearisation": t_lin, "design": t_design, "baselines": time.perf_counter() - t0}
     return pc, estimate, others, times
 

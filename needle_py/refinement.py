@@ -58,7 +58,7 @@ from numpy.typing import NDArray
 
 from . import _geometry as geo
 from ._arrays import float_array, real_number
-from .constraints import NeedleConstraints
+from .constraints import NeedleConstraints, plan_success_probability
 from .design import NoiseModel, PlanController, design_controller
 from .lqgmp import APriori
 from .montecarlo import Mode, monte_carlo
@@ -647,7 +647,7 @@ def _estimate(
     """Controller, a-priori distributions and truncated-Gaussian estimate of a linearised plan."""
     pc = design_controller(lin, sim.scene, noise_model)
     ap = pc.apriori()
-    p = pc.success_probability(sim.scene, "truncated", **estimate_options).probability
+    p = plan_success_probability(pc, sim.scene, "truncated", **estimate_options).probability
     return pc, ap, float(p)
 
 
@@ -698,7 +698,7 @@ def refine(
     max_margin, regularization, solver_settings
         As in :func:`solve_step` (``solver_settings`` = its ``settings``).
     estimate_options : dict, optional
-        Passed to :meth:`PlanController.success_probability`.
+        Passed to :func:`~needle_py.constraints.plan_success_probability`.
 
     Returns
     -------

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from needle_py import Scene, Simulator
+from needle_py.constraints import plan_success_probability
 from needle_py.design import covariances, design_controller
 from needle_py.montecarlo import monte_carlo, wilson_interval
 from needle_py.planning import Plan
@@ -157,7 +158,7 @@ def test_world_sensor_success_estimate_agrees_with_monte_carlo_with_obstacles(sc
     plan = Plan.from_controls(sim, np.c_[np.full(34, 2.0), np.r_[[-0.8] * 8, [0.0] * 4, [0.8] * 22]])
     for sensor in ("tissue", "world"):
         pc = design_controller(sim.linearize(plan, sensor=sensor), scene, "persistent")
-        estimate = pc.success_probability(scene).probability
+        estimate = plan_success_probability(pc, scene).probability
         r = monte_carlo(sim, plan, pc, 1000, seed=3)
         print(f"{sensor} sensor: estimate {estimate:.3f}, Monte Carlo {r.success_rate:.3f} "
               f"[{r.interval[0]:.3f}, {r.interval[1]:.3f}], {r.counts}")
