@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import clarabel
@@ -61,7 +61,6 @@ from ._arrays import float_array, real_number
 from .constraints import NeedleConstraints
 from .design import NoiseModel, PlanController, design_controller
 from .lqgmp import APriori
-from .montecarlo import Mode, monte_carlo
 from .planning import Plan
 from .scene import Scene, Target
 from .simulator import Simulator
@@ -70,7 +69,6 @@ __all__ = [
     "ChanceConstraints",
     "RefinementIteration",
     "RefinementResult",
-    "RefinementRow",
     "StepSolution",
     "chance_constraints",
     "control_bounds",
@@ -78,7 +76,6 @@ __all__ = [
     "control_sensitivities",
     "nominal_outcome",
     "refine",
-    "refinement_experiment",
     "solve_step",
 ]
 
@@ -804,124 +801,3 @@ def refine(
         if rho < rho_min:
             return result("trust_region", f"trust region below {rho_min:g} after {index + 1} iterations")
     return result("budget", f"iteration budget of {max_iterations} spent")
-
-
-# ---------------------------------------------------------------------------------------------
-# Experiment: refined against original plans in closed-loop Monte Carlo
-
-
-@dataclass(frozen=True)
-class RefinementRow:
-    """One plan of :func:`refinement_experiment`.
-
-    Attributes
-    ----------
-    plan : int
-        Index in the list of plans.
-    stages : int
-    estimate_before, estimate_after : float
-        Truncated-Gaussian estimates of the original and the refined plan.
-    mc_before, mc_after : float
-        Closed-loop Monte-Carlo success rates (same seed for both: common random numbers).
-    interval_before, interval_after : (float, float)
-        Their 95% Wilson intervals.
-    accepted : int
-        Refinement steps accepted (0: the refined plan is the original).
-    iterations : int
-    status : str
-        How the refinement ended (:attr:`RefinementResult.status`).
-    max_control_change : float
-        max |Δδ| / half-range and |Δc| over the stages, in the trust region's units.
-    refine_s : float
-        Wall time of the refinement, s.
-    n_runs : int
-    """
-
-    plan: int
-    stages: int
-    estimate_before: float
-    estimate_after: float
-    mc_before: float
-    interval_before: tuple[float, float]
-    mc_after: float
-    interval_after: tuple[float, float]
-    accepted: int
-    iterations: int
-    status: str
-    max_control_change: float
-    refine_s: float
-    n_runs: int
-
-    @property
-    def improved(self) -> bool:
-        """The refined plan's Monte-Carlo rate is higher than the original's."""
-        return self.mc_after > self.mc_before
-
-    def as_dict(self) -> dict[str, Any]:
-        """Flat columns for a table (each interval as ``*_lo``, ``*_hi``)."""
-        out: dict[str, Any] = {}
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if isinstance(value, tuple):
-                out[f"{f.name}_lo"], out[f"{f.name}_hi"] = value
-            else:
-                out[f.name] = value
-        out["improved"] = self.improved
-        return out
-
-
-def refinement_experiment(
-    sim: Simulator,
-    plans: list[Plan],
-    n_runs: int,
-    seed: int,
-    *,
-    noise_model: NoiseModel = "persistent",
-    mode: Mode = "persistent",
-    progress: bool = False,
-    **refine_options: Any,
-) -> list[RefinementRow]:
-    """Refine each plan and validate the original and the refined plan by closed-loop Monte Carlo.
-
-    Parameters
-    ----------
-    sim : Simulator
-    plans : list of Plan
-    n_runs : int
-        Monte-Carlo runs per plan and version, ≥ 1.
-    seed : int
-        Seed of both Monte-Carlo runs of each plan (the same for the original and the refined
-        plan, so that their difference is not drowned in sampling noise).
-    noise_model : {"persistent", "per_stage"}
-        Of the controllers (and of the refinement's estimates).
-    mode : {"persistent", "per_stage"}
-        How Monte Carlo draws the tissue parameters.
-    progress : bool
-        Show a progress bar (plans done) on stderr.
-    refine_options
-        Passed to :func:`refine`.
-
-    Returns
-    -------
-    list of RefinementRow
-        One per plan, in order.
-    """
-    if not isinstance(plans, (list, tuple)) or not all(isinstance(p, Plan) for p in plans):
-        raise ValueError("plans: expected a list of Plan")
-    if isinstance(n_runs, bool) or not isinstance(n_runs, (int, np.integer)) or n_runs < 1:
-        raise ValueError(f"n_runs: must be a positive integer, got {n_runs!r}")
-    from tqdm import tqdm
-
-    scale = control_scale(sim.scene)
-    rows = []
-    for i, plan in enumerate(tqdm(plans, desc="refine + Monte Carlo", unit="plan", disable=not progress)):
-        r = refine(plan, sim, noise_model=noise_model, **refine_options)
-        before = monte_carlo(sim, r.initial_plan, r.initial_controller, n_runs, seed, mode)
-        after = before if r.accepted == 0 else monte_carlo(sim, r.plan, r.controller, n_runs, seed, mode)
-        change = float(np.max(np.abs(r.plan.controls - r.initial_plan.controls) / scale))
-        rows.append(RefinementRow(
-            i, plan.n_stages, r.initial_probability, r.probability, before.success_rate, before.interval,
-            after.success_rate, after.interval, r.accepted, len(r.iterations), r.status, change, r.time_s,
-            int(n_runs),
-        ))
-    return rows

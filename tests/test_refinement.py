@@ -12,6 +12,7 @@ import pytest
 from scipy.optimize import minimize
 
 from needle_py import Scene, Simulator
+from needle_py.experiments import refinement_experiment
 from needle_py.montecarlo import monte_carlo
 from needle_py.planning import Plan, plan_candidates
 from needle_py.refinement import (
@@ -21,7 +22,6 @@ from needle_py.refinement import (
     control_sensitivities,
     nominal_outcome,
     refine,
-    refinement_experiment,
     solve_step,
 )
 from needle_py.scene import Target
