@@ -38,6 +38,13 @@ The iteration stops on convergence (a step that improves the estimate by less th
 or a solver status other than solved (reported with clarabel's status; the plan is left as it
 was).
 
+The code follows these steps: the linear model (:func:`control_sensitivities`,
+:func:`chance_constraints`, :func:`control_bounds`); the trust region and its shrink and grow rules
+(:class:`TrustRegion`); the proposal, one programme assembled from its pieces
+(:func:`step_programme`) and solved (:func:`solve_step`); the verification of a proposal in the
+full simulator (:func:`nominal_outcome`, then re-linearisation and the estimate); and the loop
+over them (:func:`refine`, its other settings in :class:`RefinementSettings`).
+
 The number of stages T is fixed: a plan that needs δ_max at every stage to reach the target can
 only be steered, not lengthened. The max-min objective only sees the smallest margin, so a step
 may lower other margins down to it; the acceptance test on the estimate is what guards against
@@ -67,9 +74,14 @@ from .simulator import Simulator
 
 __all__ = [
     "ChanceConstraints",
+    "DiscTarget",
+    "PolygonTarget",
     "RefinementIteration",
     "RefinementResult",
+    "RefinementSettings",
+    "StepProgramme",
     "StepSolution",
+    "TrustRegion",
     "chance_constraints",
     "control_bounds",
     "control_scale",
@@ -77,6 +89,8 @@ __all__ = [
     "nominal_outcome",
     "refine",
     "solve_step",
+    "step_programme",
+    "target_terms",
 ]
 
 Status = Literal["converged", "budget", "trust_region", "solver_failed"]
@@ -267,7 +281,76 @@ def control_scale(scene: Scene) -> NDArray[np.float64]:
 
 
 # ---------------------------------------------------------------------------------------------
-# One second-order-cone programme
+# The trust region
+
+
+@dataclass(frozen=True)
+class TrustRegion:
+    """The trust region ‖D Δu‖₂ ≤ ρ of the sub-problems and the rules by which ρ changes (module
+    docs, steps 3 and 4).
+
+    Attributes
+    ----------
+    radius : float
+        Initial ρ, ``min_radius <= radius <= max_radius``.
+    min_radius, max_radius : float
+        The refinement stops when ρ falls below the first; growth stops at the second.
+    shrink, grow : float
+        Factors of ρ after a rejected (0 < shrink < 1) and an accepted (grow ≥ 1) step.
+    scale : (m,)
+        Natural size of each control (:func:`control_scale`); D = diag(1/scale) at every stage.
+    """
+
+    radius: float
+    min_radius: float
+    max_radius: float
+    shrink: float
+    grow: float
+    scale: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        # Named after refine's keywords, which is where the numbers come from.
+        rho = real_number("trust_radius", self.radius)
+        rho_min = real_number("min_trust_radius", self.min_radius)
+        rho_max = real_number("max_trust_radius", self.max_radius)
+        if not 0 < rho_min <= rho <= rho_max:
+            raise ValueError(
+                "trust_radius: need 0 < min_trust_radius <= trust_radius <= max_trust_radius, "
+                f"got {rho_min:g}, {rho:g}, {rho_max:g}"
+            )
+        shrink = real_number("shrink", self.shrink)
+        if not 0 < shrink < 1:
+            raise ValueError(f"shrink: must be in (0, 1), got {shrink:g}")
+        grow = real_number("grow", self.grow)
+        if grow < 1:
+            raise ValueError(f"grow: must be >= 1, got {grow:g}")
+        scale = float_array("scale", self.scale, (None,))
+        if (scale <= 0).any():
+            raise ValueError("scale: must be > 0")
+        for name, value in (("radius", rho), ("min_radius", rho_min), ("max_radius", rho_max),
+                            ("shrink", shrink), ("grow", grow), ("scale", scale)):
+            object.__setattr__(self, name, value)
+
+    def grown(self, radius: float) -> float:
+        """ρ after an accepted step."""
+        return min(radius * self.grow, self.max_radius)
+
+    def shrunk(self, radius: float) -> float:
+        """ρ after a rejected step."""
+        return radius * self.shrink
+
+    def exhausted(self, radius: float) -> bool:
+        """ρ has fallen below its minimum: the refinement stops."""
+        return radius < self.min_radius
+
+    @staticmethod
+    def is_zero_step(step_norm: float, radius: float) -> bool:
+        """A step of no length at round-off level of ρ: the linear model's optimum is the plan."""
+        return step_norm <= 1e-9 * max(radius, 1.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# The proposal: one second-order-cone programme
 
 
 @dataclass(frozen=True)
@@ -312,19 +395,62 @@ class StepSolution:
         return self.status in USABLE_STATUSES
 
 
-def _target_rows(
-    target: Target, tip: NDArray[np.float64], cov: NDArray[np.float64]
-) -> tuple[str, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """The target in the programme's terms for a final tip at ``tip`` (2,) with spread ``cov`` (2, 2).
+@dataclass(frozen=True)
+class DiscTarget:
+    """A disc target in the programme's terms: ‖d − centre‖ ≤ radius − σ k on the final
+    deviation d, a second-order cone.
 
-    Returns ("disc", c − tip (2,), [r], [σ_T]) or ("polygon", normals (k, 2), offsets − nᵀtip (k,),
-    σ (k,)): the final deviation d must satisfy ‖d − (c − tip)‖ ≤ r − kσ_T, or n_jᵀd + kσ_j ≤ e_j.
+    Attributes
+    ----------
+    centre : (2,)
+        c − x̄: the disc's centre relative to the a-priori mean x̄ of the final tip, mm.
+    radius : float
+        r, mm.
+    sigma : float
+        σ_T = √λ_max(Σ_T), the final tip's spread along its worst direction, mm.
     """
+
+    centre: NDArray[np.float64]
+    radius: float
+    sigma: float
+
+    def margin(self) -> float:
+        """k at Δu = 0."""
+        return (self.radius - float(np.hypot(*self.centre))) / max(self.sigma, 1e-300)
+
+
+@dataclass(frozen=True)
+class PolygonTarget:
+    """A convex polygon target in the programme's terms: nᵢᵀd + σᵢ k ≤ eᵢ per edge on the final
+    deviation d.
+
+    Attributes
+    ----------
+    normal : (k, 2)
+        Outward unit normals nᵢ of the edges.
+    offset : (k,)
+        eᵢ, mm: the edges' offsets relative to the a-priori mean of the final tip.
+    sigma : (k,)
+        σᵢ = √(nᵢᵀ Σ_T nᵢ), mm.
+    """
+
+    normal: NDArray[np.float64]
+    offset: NDArray[np.float64]
+    sigma: NDArray[np.float64]
+
+    def margin(self) -> float:
+        """k at Δu = 0."""
+        return float((self.offset / np.maximum(self.sigma, 1e-300)).min())
+
+
+def target_terms(
+    target: Target, tip: NDArray[np.float64], cov: NDArray[np.float64]
+) -> DiscTarget | PolygonTarget:
+    """The target in the programme's terms for a final tip at ``tip`` (2,) with spread ``cov`` (2, 2)."""
     if target.is_disc:
         sigma = math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (cov + cov.T))[-1]), 0.0))
         centre = np.asarray(target.center, dtype=np.float64)
-        radius = float(target.radius)  # type: ignore[arg-type]
-        return "disc", centre - tip, np.array([radius]), np.array([sigma])
+        return DiscTarget(centre - tip, float(target.radius), sigma)  # type: ignore[arg-type]
     poly = np.asarray(target.polygon, dtype=np.float64)
     if not _is_convex(poly):
         raise ValueError("target.polygon: refinement needs a disc or a convex polygon target")
@@ -333,7 +459,7 @@ def _target_rows(
     normal = np.c_[edge[:, 1], -edge[:, 0]] / np.hypot(edge[:, 0], edge[:, 1])[:, None]  # outward for CCW
     offset = np.einsum("ij,ij->i", normal, ccw) - normal @ tip
     sigma = np.sqrt(np.einsum("ki,ij,kj->k", normal, cov, normal))
-    return "polygon", normal, offset, sigma
+    return PolygonTarget(normal, offset, sigma)
 
 
 def _is_convex(poly: NDArray[np.float64]) -> bool:
@@ -341,6 +467,142 @@ def _is_convex(poly: NDArray[np.float64]) -> bool:
     turn = e[:, 0] * np.roll(e, -1, 0)[:, 1] - e[:, 1] * np.roll(e, -1, 0)[:, 0]
     scale = float(np.abs(turn).max())
     return bool((turn >= -1e-12 * scale).all() or (turn <= 1e-12 * scale).all())
+
+
+@dataclass(frozen=True)
+class StepProgramme:
+    """One refinement sub-problem in clarabel's form: minimise ½zᵀPz + qᵀz subject to
+    Az + s = b, s ∈ cones, over z = (Δu (T·m), k) (module docs, step 3).
+
+    Attributes
+    ----------
+    P : (T·m + 1, T·m + 1) sparse
+        (ε/2)‖D Δu‖² as ½zᵀPz.
+    q : (T·m + 1,)
+        −k.
+    A : (rows, T·m + 1) sparse
+    b : (rows,)
+    cones : list of clarabel cones
+        In the order of A's rows: the linear rows (obstacles and tissue, a polygon target, control
+        bounds, k ≤ k_max), a disc target's cone, the trust region's cone.
+    current_margin : float
+        k at Δu = 0, which with Δu = 0 is always feasible.
+    n_constraints : int
+        Obstacle and tissue rows.
+    """
+
+    P: sparse.csc_matrix
+    q: NDArray[np.float64]
+    A: sparse.csc_matrix
+    b: NDArray[np.float64]
+    cones: list[Any]
+    current_margin: float
+    n_constraints: int
+
+
+def _chance_rows(
+    c: ChanceConstraints, G: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """aᵀ((1 − s) G_{t−1} + s G_t) Δu + σ k ≤ b − aᵀμ per obstacle and tissue constraint."""
+    t = np.asarray(c.stage)
+    s = np.asarray(c.fraction)[:, None]
+    Gs = (1.0 - s)[:, :, None] * G[t - 1, :2, :] + s[:, :, None] * G[t, :2, :]  # (k, 2, n_u)
+    rows = np.c_[np.einsum("ki,kin->kn", np.asarray(c.normal), Gs), np.asarray(c.sigma)]
+    return rows, np.asarray(c.offset) - np.asarray(c.mean)
+
+
+def _bound_rows(
+    u: NDArray[np.float64], lo: NDArray[np.float64], hi: NDArray[np.float64], k_max: float
+) -> tuple[list[NDArray[np.float64]], list[NDArray[np.float64]]]:
+    """lo ≤ u + Δu ≤ hi, and k ≤ k_max."""
+    n_u = u.size
+    eye = np.eye(n_u, n_u + 1)
+    return [eye, -eye, np.eye(1, n_u + 1, n_u)], [(hi - u).ravel(), (u - lo).ravel(), np.array([k_max])]
+
+
+def _disc_cone(disc: DiscTarget, GT: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(r − σ_T k, G_T Δu − (c − tip)) ∈ SOC(3)."""
+    n_u = GT.shape[1]
+    soc = np.zeros((3, n_u + 1))
+    soc[0, n_u] = disc.sigma
+    soc[1:, :n_u] = -GT
+    return soc, np.r_[disc.radius, -disc.centre]
+
+
+def _trust_region_cone(
+    d: NDArray[np.float64], radius: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(ρ, D Δu) ∈ SOC(T·m + 1), D = diag(d)."""
+    n_u = d.size
+    trust = np.zeros((n_u + 1, n_u + 1))
+    trust[1:, :n_u] = -np.diag(d)
+    return trust, np.r_[radius, np.zeros(n_u)]
+
+
+def step_programme(
+    G: NDArray[np.float64],
+    constraints: ChanceConstraints,
+    target: DiscTarget | PolygonTarget,
+    controls: NDArray[np.float64],
+    lower: NDArray[np.float64],
+    upper: NDArray[np.float64],
+    trust_radius: float,
+    weights: NDArray[np.float64],
+    max_margin: float,
+    regularization: float,
+) -> StepProgramme:
+    """Assemble the sub-problem from its constraints, target, bounds and trust region (inputs as
+    :func:`solve_step` checks them; ``weights`` (T·m,) is the diagonal of D)."""
+    n_u = controls.size
+    GT = G[-1, :2, :]
+    rows: list[NDArray[np.float64]] = []
+    rhs: list[NDArray[np.float64]] = []
+    if constraints.size:
+        r, h = _chance_rows(constraints, G)
+        rows.append(r)
+        rhs.append(h)
+    if isinstance(target, PolygonTarget):
+        rows.append(np.c_[target.normal @ GT, target.sigma])
+        rhs.append(target.offset)
+    bound_rows, bound_rhs = _bound_rows(controls, lower, upper, max_margin)
+    A_lin = np.vstack(rows + bound_rows)
+    blocks = [A_lin]
+    b_parts = [np.concatenate(rhs + bound_rhs)]
+    cones: list[Any] = [clarabel.NonnegativeConeT(A_lin.shape[0])]
+    if isinstance(target, DiscTarget):
+        soc, h = _disc_cone(target, GT)
+        blocks.append(soc)
+        b_parts.append(h)
+        cones.append(clarabel.SecondOrderConeT(3))
+    trust, h = _trust_region_cone(weights, trust_radius)
+    blocks.append(trust)
+    b_parts.append(h)
+    cones.append(clarabel.SecondOrderConeT(n_u + 1))
+    q = np.zeros(n_u + 1)
+    q[n_u] = -1.0
+    margins = [max_margin]
+    if constraints.size:
+        margins.append(float(constraints.margins().min()))
+    margins.append(target.margin())
+    return StepProgramme(
+        P=sparse.diags(np.r_[regularization * weights * weights, 0.0], format="csc"),
+        q=q,
+        A=sparse.csc_matrix(np.vstack(blocks)),
+        b=np.concatenate(b_parts),
+        cones=cones,
+        current_margin=min(margins),
+        n_constraints=constraints.size,
+    )
+
+
+def _clarabel_settings(settings: dict[str, Any] | None) -> Any:
+    opts = clarabel.DefaultSettings()
+    opts.verbose = False
+    for key, value in (settings or {}).items():
+        if not hasattr(opts, key):
+            raise ValueError(f"settings.{key}: not a clarabel setting")
+        setattr(opts, key, value)
+    return opts
 
 
 def solve_step(
@@ -421,90 +683,99 @@ def solve_step(
         raise ValueError(f"regularization: must be >= 0 (got {eps:g})")
     if constraints.size and int(np.max(constraints.stage)) > T:
         raise ValueError(f"constraints.stage: stages go up to T = {T}")
-
-    # Variables z = (Δu (T·m), k); clarabel's form A z + s = b, s ∈ K.
-    n_z = n_u + 1
+    terms = target_terms(target, tip, cov_T)
     d = np.tile(1.0 / sc, T)  # D
-    rows: list[NDArray[np.float64]] = []
-    rhs: list[NDArray[np.float64]] = []
-    # Obstacles and tissue: aᵀ((1 − s) G_{t−1} + s G_t) Δu + σ k ≤ b − aᵀμ.
-    c = constraints
-    n_cc = c.size
-    if n_cc:
-        t = np.asarray(c.stage)
-        s = np.asarray(c.fraction)[:, None]
-        Gs = (1.0 - s)[:, :, None] * G[t - 1, :2, :] + s[:, :, None] * G[t, :2, :]  # (k, 2, n_u)
-        rows.append(np.c_[np.einsum("ki,kin->kn", np.asarray(c.normal), Gs), np.asarray(c.sigma)])
-        rhs.append(np.asarray(c.offset) - np.asarray(c.mean))
-    kind, t_a, t_b, t_sigma = _target_rows(target, tip, cov_T)
-    GT = G[T, :2, :]
-    if kind == "polygon":
-        rows.append(np.c_[t_a @ GT, t_sigma])
-        rhs.append(t_b)
-    # Bounds, and k ≤ k_max.
-    eye = np.eye(n_u, n_z)
-    rows += [eye, -eye, np.eye(1, n_z, n_u)]
-    rhs += [(hi - u).ravel(), (u - lo).ravel(), np.array([k_max])]
-    A_lin = np.vstack(rows)
-    b_lin = np.concatenate(rhs)
-    blocks = [A_lin]
-    b_parts = [b_lin]
-    cones: list[Any] = [clarabel.NonnegativeConeT(A_lin.shape[0])]
-    if kind == "disc":
-        # (r − σ_T k, GΔu − (c − tip)) ∈ SOC(3).
-        soc = np.zeros((3, n_z))
-        soc[0, n_u] = t_sigma[0]
-        soc[1:, :n_u] = -GT
-        blocks.append(soc)
-        b_parts.append(np.r_[t_b[0], -t_a])
-        cones.append(clarabel.SecondOrderConeT(3))
-    # Trust region (ρ, D Δu) ∈ SOC(T·m + 1).
-    trust = np.zeros((n_u + 1, n_z))
-    trust[1:, :n_u] = -np.diag(d)
-    blocks.append(trust)
-    b_parts.append(np.r_[rho, np.zeros(n_u)])
-    cones.append(clarabel.SecondOrderConeT(n_u + 1))
-    A = sparse.csc_matrix(np.vstack(blocks))
-    b = np.concatenate(b_parts)
-    P = sparse.diags(np.r_[eps * d * d, 0.0], format="csc")
-    q = np.zeros(n_z)
-    q[n_u] = -1.0
+    prog = step_programme(G, constraints, terms, u, lo, hi, rho, d, k_max, eps)
+    opts = _clarabel_settings(settings)
 
-    opts = clarabel.DefaultSettings()
-    opts.verbose = False
-    for key, value in (settings or {}).items():
-        if not hasattr(opts, key):
-            raise ValueError(f"settings.{key}: not a clarabel setting")
-        setattr(opts, key, value)
-    sol = clarabel.DefaultSolver(P, q, A, b, cones, opts).solve()
+    sol = clarabel.DefaultSolver(prog.P, prog.q, prog.A, prog.b, prog.cones, opts).solve()
     status = str(sol.status)
-
-    current = _current_margin(c, kind, t_a, t_b, t_sigma, k_max)
     if status not in USABLE_STATUSES:
-        return StepSolution(status, np.zeros((T, m)), math.nan, current, 0.0, float(sol.obj_val),
-                            int(sol.iterations), float(sol.solve_time), n_cc)
+        return StepSolution(status, np.zeros((T, m)), math.nan, prog.current_margin, 0.0, float(sol.obj_val),
+                            int(sol.iterations), float(sol.solve_time), prog.n_constraints)
     z = np.asarray(sol.x, dtype=np.float64)
     du = np.clip(u + z[:n_u].reshape(T, m), lo, hi) - u  # solver tolerance must not breach a bound
     step_norm = float(np.linalg.norm(d * du.ravel()))
-    return StepSolution(status, du, float(z[n_u]), current, step_norm, float(sol.obj_val),
-                        int(sol.iterations), float(sol.solve_time), n_cc)
-
-
-def _current_margin(c: ChanceConstraints, kind: str, t_a: NDArray[np.float64], t_b: NDArray[np.float64],
-                    t_sigma: NDArray[np.float64], k_max: float) -> float:
-    """The programme's k at Δu = 0."""
-    margins = [k_max]
-    if c.size:
-        margins.append(float(c.margins().min()))
-    if kind == "disc":
-        margins.append((float(t_b[0]) - float(np.hypot(*t_a))) / max(float(t_sigma[0]), 1e-300))
-    else:
-        margins.append(float((t_b / np.maximum(t_sigma, 1e-300)).min()))
-    return min(margins)
+    return StepSolution(status, du, float(z[n_u]), prog.current_margin, step_norm, float(sol.obj_val),
+                        int(sol.iterations), float(sol.solve_time), prog.n_constraints)
 
 
 # ---------------------------------------------------------------------------------------------
-# The sequential convex programme
+# The verification
+
+
+def nominal_outcome(sim: Simulator, plan: Plan) -> str:
+    """``"ok"`` if the plan's rollout never collides or leaves the tissue and its final tip is in
+    the target (the Monte-Carlo success rule applied to the nominal run), else ``"collided"``,
+    ``"exited"`` or ``"missed"``."""
+    final = plan.states[-1]
+    if final.collided:
+        return "collided"
+    if final.exited:
+        return "exited"
+    return "ok" if bool(sim.scene.target.contains(plan.reduced[-1, :2])) else "missed"
+
+
+@dataclass(frozen=True)
+class _Iterate:
+    """A plan with what the refinement knows of it: linearisation, LQG controller, a-priori
+    distributions (DESIGN §6) and truncated-Gaussian estimate (DESIGN §7)."""
+
+    plan: Plan
+    linearization: Any
+    controller: PlanController
+    apriori: APriori
+    probability: float
+
+
+def _assess(sim: Simulator, plan: Plan, lin: Any, settings: RefinementSettings) -> _Iterate:
+    pc = design_controller(lin, sim.scene, settings.noise_model)
+    ap = pc.apriori()
+    p = pc.success_probability(sim.scene, "truncated", **settings.estimate_options).probability
+    return _Iterate(plan, lin, pc, ap, float(p))
+
+
+@dataclass(frozen=True)
+class _Verification:
+    """A proposed correction checked in the full simulator (module docs, step 4).
+
+    ``assessed`` is None unless the rollout's outcome is ``"ok"``; the step is accepted when its
+    estimate beats the current one.
+    """
+
+    candidate: Plan
+    outcome: str
+    assessed: _Iterate | None
+    rollout_s: float
+    linearize_s: float = 0.0
+    estimate_s: float = 0.0
+
+    @property
+    def probability(self) -> float | None:
+        return None if self.assessed is None else self.assessed.probability
+
+
+def _verify(
+    sim: Simulator, current: _Iterate, step: StepSolution, settings: RefinementSettings
+) -> _Verification:
+    """Roll the corrected controls out; if the nominal run succeeds, re-linearise and re-estimate."""
+    t0 = time.perf_counter()
+    candidate = Plan.from_controls(sim, current.plan.controls + step.delta_u)
+    t_roll = time.perf_counter() - t0
+    outcome = nominal_outcome(sim, candidate)
+    if outcome != "ok":
+        return _Verification(candidate, outcome, None, t_roll)
+    t0 = time.perf_counter()
+    lin = sim.linearize(candidate)
+    t_lin = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    assessed = _assess(sim, candidate, lin, settings)
+    t_est = time.perf_counter() - t0
+    return _Verification(candidate, outcome, assessed, t_roll, t_lin, t_est)
+
+
+# ---------------------------------------------------------------------------------------------
+# Results of the refinement
 
 
 @dataclass(frozen=True)
@@ -626,26 +897,75 @@ class RefinementResult:
         return [it.trust_radius for it in self.iterations]
 
 
-def nominal_outcome(sim: Simulator, plan: Plan) -> str:
-    """``"ok"`` if the plan's rollout never collides or leaves the tissue and its final tip is in
-    the target (the Monte-Carlo success rule applied to the nominal run), else ``"collided"``,
-    ``"exited"`` or ``"missed"``."""
-    final = plan.states[-1]
-    if final.collided:
-        return "collided"
-    if final.exited:
-        return "exited"
-    return "ok" if bool(sim.scene.target.contains(plan.reduced[-1, :2])) else "missed"
+# ---------------------------------------------------------------------------------------------
+# The sequential convex programme
 
 
-def _estimate(
-    sim: Simulator, lin: Any, noise_model: NoiseModel, estimate_options: dict[str, Any]
-) -> tuple[PlanController, APriori, float]:
-    """Controller, a-priori distributions and truncated-Gaussian estimate of a linearised plan."""
-    pc = design_controller(lin, sim.scene, noise_model)
-    ap = pc.apriori()
-    p = pc.success_probability(sim.scene, "truncated", **estimate_options).probability
-    return pc, ap, float(p)
+@dataclass(frozen=True)
+class RefinementSettings:
+    """What :func:`refine` does besides its trust region, checked (parameters as there).
+
+    Attributes
+    ----------
+    noise_model : {"persistent", "per_stage"}
+    max_iterations : int
+    tolerance : float
+    control_margin : float
+    points_per_segment : int
+    reach_sigma : float
+    max_margin, regularization : float
+    solver_settings : dict or None
+    estimate_options : dict
+    """
+
+    noise_model: NoiseModel = "persistent"
+    max_iterations: int = 8
+    tolerance: float = 1e-3
+    control_margin: float = 0.2
+    points_per_segment: int = 4
+    reach_sigma: float = 10.0
+    max_margin: float = 6.0
+    regularization: float = 1e-3
+    solver_settings: dict[str, Any] | None = None
+    estimate_options: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.noise_model not in ("persistent", "per_stage"):
+            raise ValueError(f"noise_model: expected 'persistent' or 'per_stage', got {self.noise_model!r}")
+        n = self.max_iterations
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"max_iterations: must be an integer >= 1, got {n!r}")
+        tolerance = real_number("tolerance", self.tolerance)
+        if tolerance < 0:
+            raise ValueError(f"tolerance: must be >= 0, got {tolerance:g}")
+        reach_sigma = real_number("reach_sigma", self.reach_sigma)
+        if reach_sigma <= 0:
+            raise ValueError(f"reach_sigma: must be > 0, got {reach_sigma:g}")
+        object.__setattr__(self, "tolerance", tolerance)
+        object.__setattr__(self, "reach_sigma", reach_sigma)
+        object.__setattr__(self, "estimate_options", dict(self.estimate_options or {}))
+
+
+def _propose(
+    scene: Scene,
+    current: _Iterate,
+    radius: float,
+    region: TrustRegion,
+    lower: NDArray[np.float64],
+    upper: NDArray[np.float64],
+    settings: RefinementSettings,
+) -> StepSolution:
+    """The sub-problem around the current plan with its controller's a-priori distributions, solved."""
+    plan, ap = current.plan, current.apriori
+    G = control_sensitivities(current.linearization.A, current.linearization.B)
+    cc = chance_constraints(
+        scene, plan.reduced, ap.mean, ap.cov, settings.points_per_segment, settings.reach_sigma
+    )
+    return solve_step(
+        G, cc, scene.target, plan.reduced[-1, :2] + ap.mean[-1, :2], ap.cov[-1, :2, :2], plan.controls,
+        lower, upper, radius, region.scale, settings.max_margin, settings.regularization,
+        settings.solver_settings,
+    )
 
 
 def refine(
@@ -708,96 +1028,62 @@ def refine(
         raise ValueError(f"sim: expected a Simulator, got {type(sim).__name__}")  # noqa: TRY004
     if len(plan.states) != plan.n_stages + 1 or plan.n_stages < 1:
         raise ValueError("plan: needs at least one stage and its T+1 stored states")
-    if noise_model not in ("persistent", "per_stage"):
-        raise ValueError(f"noise_model: expected 'persistent' or 'per_stage', got {noise_model!r}")
-    if (
-        isinstance(max_iterations, bool)
-        or not isinstance(max_iterations, (int, np.integer))
-        or max_iterations < 1
-    ):
-        raise ValueError(f"max_iterations: must be an integer >= 1, got {max_iterations!r}")
-    rho = real_number("trust_radius", trust_radius)
-    rho_min = real_number("min_trust_radius", min_trust_radius)
-    rho_max = real_number("max_trust_radius", max_trust_radius)
-    if not 0 < rho_min <= rho <= rho_max:
-        raise ValueError(
-            "trust_radius: need 0 < min_trust_radius <= trust_radius <= max_trust_radius, "
-            f"got {rho_min:g}, {rho:g}, {rho_max:g}"
-        )
-    shrink = real_number("shrink", shrink)
-    if not 0 < shrink < 1:
-        raise ValueError(f"shrink: must be in (0, 1), got {shrink:g}")
-    grow = real_number("grow", grow)
-    if grow < 1:
-        raise ValueError(f"grow: must be >= 1, got {grow:g}")
-    tolerance = real_number("tolerance", tolerance)
-    if tolerance < 0:
-        raise ValueError(f"tolerance: must be >= 0, got {tolerance:g}")
-    reach_sigma = real_number("reach_sigma", reach_sigma)
-    if reach_sigma <= 0:
-        raise ValueError(f"reach_sigma: must be > 0, got {reach_sigma:g}")
+    settings = RefinementSettings(
+        noise_model, max_iterations, tolerance, control_margin, points_per_segment, reach_sigma, max_margin,
+        regularization, solver_settings, estimate_options or {},
+    )
     scene = sim.scene
-    est_opts = dict(estimate_options or {})
-    scale = control_scale(scene)
+    region = TrustRegion(trust_radius, min_trust_radius, max_trust_radius, shrink, grow, control_scale(scene))
 
-    lin = sim.linearize(plan)
-    pc, ap, p = _estimate(sim, lin, noise_model, est_opts)
+    current = _assess(sim, plan, sim.linearize(plan), settings)
+    initial = current
     setup_s = time.perf_counter() - t_start
-    initial = (plan, pc, p)
     history: list[RefinementIteration] = []
 
     def result(status: Status, message: str) -> RefinementResult:
-        elapsed = time.perf_counter() - t_start
-        return RefinementResult(plan, pc, p, *initial, history, status, message, setup_s, elapsed)
-
-    lower, upper = control_bounds(scene, plan.controls, control_margin)
-    for index in range(max_iterations):
-        t0 = time.perf_counter()
-        G = control_sensitivities(lin.A, lin.B)
-        cc = chance_constraints(scene, plan.reduced, ap.mean, ap.cov, points_per_segment, reach_sigma)
-        step = solve_step(
-            G, cc, scene.target, plan.reduced[-1, :2] + ap.mean[-1, :2], ap.cov[-1, :2, :2], plan.controls,
-            lower, upper, rho, scale, max_margin, regularization, solver_settings,
+        return RefinementResult(
+            current.plan, current.controller, current.probability, initial.plan, initial.controller,
+            initial.probability, history, status, message, setup_s, time.perf_counter() - t_start,
         )
+
+    rho = region.radius
+    lower, upper = control_bounds(scene, plan.controls, settings.control_margin)
+    for index in range(settings.max_iterations):
+        t0 = time.perf_counter()
+        step = _propose(scene, current, rho, region, lower, upper, settings)
         t_solve = time.perf_counter() - t0
 
-        def record(rollout: str, prob: float | None, accepted: bool, t_lin: float = 0.0, t_roll: float = 0.0,
-                   t_est: float = 0.0, controls: NDArray[np.float64] | None = None) -> None:
+        def record(check: _Verification | None, accepted: bool = False) -> None:
             history.append(RefinementIteration(
                 index, rho, step.status, step.current_margin, step.margin, step.step_norm, step.n_constraints,
-                rollout, prob, p, accepted, t_lin, t_solve, t_roll, t_est, controls, step.solve_time_s,
+                "skipped" if check is None else check.outcome,
+                None if check is None else check.probability,
+                current.probability, accepted,
+                0.0 if check is None else check.linearize_s, t_solve,
+                0.0 if check is None else check.rollout_s,
+                0.0 if check is None else check.estimate_s,
+                None if check is None else check.candidate.controls, step.solve_time_s,
             ))
 
         if not step.usable:
-            record("skipped", None, False)
+            record(None)
             return result("solver_failed", f"iteration {index}: clarabel status {step.status}; plan kept")
-        if step.step_norm <= 1e-9 * max(rho, 1.0):
-            record("skipped", None, False)
+        if region.is_zero_step(step.step_norm, rho):
+            record(None)
             return result("converged", f"converged after {index} iterations: zero step (linear optimum)")
 
-        t0 = time.perf_counter()
-        candidate = Plan.from_controls(sim, plan.controls + step.delta_u)
-        t_roll = time.perf_counter() - t0
-        outcome = nominal_outcome(sim, candidate)
-        if outcome != "ok":
-            record(outcome, None, False, t_roll=t_roll, controls=candidate.controls)
-        else:
-            t0 = time.perf_counter()
-            lin_c = sim.linearize(candidate)
-            t_lin = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            pc_c, ap_c, p_c = _estimate(sim, lin_c, noise_model, est_opts)
-            t_est = time.perf_counter() - t0
-            if p_c > p:
-                gain = p_c - p
-                plan, lin, pc, ap, p = candidate, lin_c, pc_c, ap_c, p_c
-                record("ok", p_c, True, t_lin, t_roll, t_est, candidate.controls)
-                if gain < tolerance:
-                    return result("converged", f"converged after {index + 1} iterations (gain {gain:.2g})")
-                rho = min(rho * grow, rho_max)
-                continue
-            record("ok", p_c, False, t_lin, t_roll, t_est, candidate.controls)
-        rho *= shrink
-        if rho < rho_min:
-            return result("trust_region", f"trust region below {rho_min:g} after {index + 1} iterations")
-    return result("budget", f"iteration budget of {max_iterations} spent")
+        check = _verify(sim, current, step, settings)
+        if check.assessed is not None and check.assessed.probability > current.probability:
+            gain = check.assessed.probability - current.probability
+            current = check.assessed
+            record(check, accepted=True)
+            if gain < settings.tolerance:
+                return result("converged", f"converged after {index + 1} iterations (gain {gain:.2g})")
+            rho = region.grown(rho)
+            continue
+        record(check)
+        rho = region.shrunk(rho)
+        if region.exhausted(rho):
+            message = f"trust region below {region.min_radius:g} after {index + 1} iterations"
+            return result("trust_region", message)
+    return result("budget", f"iteration budget of {settings.max_iterations} spent")

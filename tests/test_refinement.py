@@ -23,6 +23,8 @@ from needle_py.refinement import (
     nominal_outcome,
     refine,
     solve_step,
+    step_programme,
+    target_terms,
 )
 from needle_py.scene import Target
 
@@ -130,6 +132,43 @@ def test_socp_agrees_with_slsqp_on_a_random_linear_system() -> None:
     assert ref.success, ref.message
     assert sol.margin == pytest.approx(ref.x[-1], abs=1e-7)
     np.testing.assert_allclose(sol.delta_u.ravel(), ref.x[:-1], atol=1e-5)
+
+
+@pytest.mark.parametrize("target", [Target(center=np.array([1.5, -0.5]), radius=0.8),
+                                    Target(polygon=np.array([[1.0, -1.0], [2.5, -1.0], [2.0, 0.5]]))])
+def test_no_correction_at_the_current_margin_is_feasible(target: Target) -> None:
+    # Module docs, step 3: Δu = 0 with k = the current margin satisfies every cone of the programme,
+    # with the margin active on at least one row.
+    rng = np.random.default_rng(8)
+    T, k = 3, 4
+    A, B = np.eye(2) + 0.1 * rng.standard_normal((T, 2, 2)), rng.standard_normal((T, 2, 2))
+    G = control_sensitivities(A, B)
+    angles = rng.uniform(0.0, 2.0 * np.pi, k)
+    cc = ChanceConstraints(
+        np.array([1, 2, 2, 3]), np.array([1.0, 0.5, 1.0, 0.25]), np.c_[np.cos(angles), np.sin(angles)],
+        rng.uniform(0.5, 1.5, k), rng.uniform(0.2, 0.5, k), rng.uniform(-0.1, 0.1, k),
+        np.zeros(k, dtype=np.int64),
+    )
+    u = np.zeros((T, 2))
+    terms = target_terms(target, np.zeros(2), np.array([[0.09, 0.02], [0.02, 0.04]]))
+    prog = step_programme(G, cc, terms, u, u - 0.6, u + 0.7, 0.9, np.ones(2 * T), 6.0, 1e-3)
+    assert prog.n_constraints == k
+    z = np.r_[np.zeros(2 * T), prog.current_margin]
+    slack = prog.b - prog.A @ z
+    start, tight = 0, []
+    for cone in prog.cones:
+        part = slack[start : start + cone.dim]
+        start += cone.dim
+        if cone.dim == 2 * T + 1:  # the trust region: (ρ, 0)
+            assert part[0] > 0 and np.all(part[1:] == 0.0)
+        elif "SecondOrder" in type(cone).__name__:
+            tight.append(part[0] - np.linalg.norm(part[1:]))
+            assert tight[-1] >= -1e-12
+        else:
+            assert part.min() >= -1e-12
+            tight.append(part.min())
+    assert start == slack.size
+    assert min(tight) == pytest.approx(0.0, abs=1e-12)
 
 
 def test_polygon_target_centres_the_tip_with_the_least_correction() -> None:
