@@ -25,6 +25,11 @@ Three estimates on the same inputs:
 The needle-specific constraint builder (obstacle polygons, local convexification in the frame of the
 tip-position Cholesky factor) passes a callable ``constraints(t, mean, cov)`` so that it can see the
 current conditional distribution of x̄_t.
+
+:func:`success_probability_linear` is the loop over the stages: propagate, ask for the stage's
+constraints, score them with the method's stage scorer (``_truncated_stage``, ``_boole_stage``,
+``_lqgmp_stage``). The scorers share one split of a stage's constraints into those the mean alone
+decides (no variance along ã) and the stochastic ones (``_split``).
 """
 
 from __future__ import annotations
@@ -33,7 +38,8 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from functools import partial
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -49,6 +55,8 @@ StageConstraints = tuple[Any, Any] | None
 ConstraintFn = Callable[[int, NDArray[np.float64], NDArray[np.float64]], StageConstraints]
 #: ``mass(mean (n_x,), cov (n_x, n_x)) -> float`` in [0, 1].
 TargetMass = Callable[[NDArray[np.float64], NDArray[np.float64]], float]
+#: A stage's checked ``(a (k, n_x), b (k,))``.
+_Constraints = tuple[NDArray[np.float64], NDArray[np.float64]]
 
 _METHODS = ("truncated", "boole", "lqgmp")
 # Relative tolerance for PSD-ness of the inputs and for "no variance along a" (round-off level).
@@ -168,91 +176,37 @@ def success_probability_linear(
     t_start = time.perf_counter()
     if method not in _METHODS:
         raise ValueError(f"method: expected one of {_METHODS}, got {method!r}")
-    R0 = _psd("R0", R0)
-    N = R0.shape[0]
-    F = float_array("F", F, (None, N, N))
-    T = F.shape[0]
-    G = float_array("G", G, (T, N, None))
-    q = G.shape[2]
-    try:
-        stacked = T if np.ndim(Q) == 3 else None
-    except ValueError:  # ragged; _psd names the argument
-        stacked = None
-    Q = _psd("Q", Q, stacked=stacked)
-    if Q.shape[-1] != q:
-        raise ValueError(f"Q: expected {q} x {q} to match G (T, N, {q}), got shape {Q.shape}")
-    y = np.zeros(N) if y0 is None else float_array("y0", y0, (N,)).copy()
-    if n_x is None:
-        if N % 2:
-            raise ValueError(f"n_x: the joint size N = {N} is odd, give the true-state size n_x")
-        n_x = N // 2
-    elif isinstance(n_x, bool) or not isinstance(n_x, (int, np.integer)) or not 1 <= n_x <= N:
-        raise ValueError(f"n_x: expected an integer in [1, {N}], got {n_x!r}")
-    n_x = int(n_x)
+    loop = _closed_loop(F, G, Q, R0, y0, n_x)
+    n_x, T = loop.n_x, loop.T
     if method == "lqgmp" and (isinstance(dof, bool) or not isinstance(dof, (int, np.integer)) or dof < 1):
         raise ValueError(f"dof: expected a positive integer, got {dof!r}")
     if target is not None and not callable(target):
         raise ValueError("target: expected a callable mass(mean, cov) or None")
-    if callable(constraints):
-        fixed = None
-        build = constraints
+    stage_constraints = _constraint_source(constraints, T, n_x)
+    score_stage: Callable[..., _StageScore]
+    if method == "truncated":
+        score_stage = partial(_truncated_stage, boole=boole)
+    elif method == "boole":
+        score_stage = _boole_stage
     else:
-        if isinstance(constraints, (str, bytes)) or not isinstance(constraints, Sequence):
-            # ValueError like every other bad argument here (STYLE: one error type per layer).
-            raise ValueError("constraints: expected a sequence of T+1 (a, b) pairs or a callable")  # noqa: TRY004
-        if len(constraints) != T + 1:
-            raise ValueError(f"constraints: expected T+1 = {T + 1} stages, got {len(constraints)}")
-        fixed = [_stage_constraints(f"constraints[{t}]", c, n_x) for t, c in enumerate(constraints)]
-        build = None
+        score_stage = partial(_lqgmp_stage, dof=dof)
 
-    # Noise enters the covariance only through G Q Gᵀ: form it for all stages at once.
-    GQG = G @ Q @ np.swapaxes(G, 1, 2) if T else np.zeros((0, N, N))
-    R = R0.copy()
+    y, R = loop.y0.copy(), loop.R0.copy()
     factors = np.ones(T + 1)
     means = np.empty((T + 1, n_x))
     covs = np.empty((T + 1, n_x, n_x))
     fail_sum = 0.0  # Σ_t Σ_i (1 − Φ(α_i)) for "boole"
     for t in range(T + 1):
-        if t:
-            y = F[t - 1] @ y
-            R = F[t - 1] @ R @ F[t - 1].T + GQG[t - 1]
+        if t:  # DESIGN §6: ŷ_t = F_t ŷ_{t−1}, R_t = F_t R_{t−1} F_tᵀ + G_t Q_t G_tᵀ
+            y = loop.F[t - 1] @ y
+            R = loop.F[t - 1] @ R @ loop.F[t - 1].T + loop.GQG[t - 1]
             R = 0.5 * (R + R.T)
-        if fixed is not None:
-            a, b = fixed[t]
-        else:
-            a, b = _stage_constraints(
-                f"constraints({t}, mean, cov)",
-                build(t, y[:n_x].copy(), R[:n_x, :n_x].copy()),
-                n_x,
-            )
+        a, b = stage_constraints(t, y, R)
         if a.shape[0]:
-            if method == "lqgmp":
-                factors[t] = _lqgmp_factor(a, b, y, R, n_x, dof)
-            else:
-                RA = R[:, :n_x] @ a.T  # R ã_i as columns, (N, k)
-                var = np.einsum("ij,ji->i", a, RA[:n_x])
-                slack = b - a @ y[:n_x]
-                stoch = var > _DETERMINISTIC_RTOL * (a * a).sum(axis=1) * max(float(R.diagonal().max()), 0.0)
-                all_stoch = bool(stoch.all())
-                if not all_stoch and bool((slack[~stoch] < 0.0).any()):
-                    factors[t] = 0.0
-                    fail_sum += 1.0
-                elif all_stoch or stoch.any():
-                    if not all_stoch:
-                        a, b, RA, var, slack = a[stoch], b[stoch], RA[:, stoch], var[stoch], slack[stoch]
-                    s0 = np.sqrt(var)
-                    alpha = slack / s0
-                    miss = ndtr(-alpha)  # 1 − Φ(α) without cancellation for large α
-                    if method == "boole":
-                        fail_sum += float(miss.sum())
-                        factors[t] = max(0.0, 1.0 - float(miss.sum()))
-                    else:
-                        factors[t] = (
-                            max(0.0, 1.0 - float(miss.sum()))
-                            if boole
-                            else float(np.exp(log_ndtr(alpha).sum()))
-                        )
-                        y, R = _truncate(y, R, a, b, RA, s0, alpha)
+            score = score_stage(a, b, y, R, n_x)
+            factors[t] = score.factor
+            fail_sum += score.miss
+            y, R = score.mean, score.cov
         means[t] = y[:n_x]
         covs[t] = R[:n_x, :n_x]
 
@@ -273,6 +227,167 @@ def success_probability_linear(
         conditional_covs=covs,
         target_factor=target_factor,
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# One stage scorer per method (DESIGN §7)
+
+
+class _StageScore(NamedTuple):
+    """What one stage contributes: its factor, for ``"boole"`` its summed miss probability
+    Σ_i (1 − Φ(α_i)) (1 for a certain failure), and the distribution N(mean, cov) of ŷ_t that
+    the next stage propagates (truncated for ``"truncated"``, unchanged otherwise)."""
+
+    factor: float
+    miss: float
+    mean: NDArray[np.float64]
+    cov: NDArray[np.float64]
+
+
+def _truncated_stage(
+    a: NDArray[np.float64],
+    b: NDArray[np.float64],
+    y: NDArray[np.float64],
+    R: NDArray[np.float64],
+    n_x: int,
+    boole: bool = False,
+) -> _StageScore:
+    """Truncated Gaussians (DESIGN §7 steps 2-3): factor Π_i Φ(α_i) (or 1 − Σ_i (1 − Φ(α_i)) with
+    ``boole``), and N(y, R) conditioned on the stage's constraints."""
+    tails = _tails(a, b, y, R, n_x)
+    if tails.split.violated:
+        return _StageScore(0.0, 1.0, y, R)
+    if tails.split.certain:
+        return _StageScore(1.0, 0.0, y, R)
+    miss = float(ndtr(-tails.alpha).sum())
+    factor = max(0.0, 1.0 - miss) if boole else float(np.exp(log_ndtr(tails.alpha).sum()))
+    y, R = _truncate(y, R, tails.a, tails.b, tails.RA, tails.s0, tails.alpha)
+    return _StageScore(factor, miss, y, R)
+
+
+def _boole_stage(
+    a: NDArray[np.float64], b: NDArray[np.float64], y: NDArray[np.float64], R: NDArray[np.float64], n_x: int
+) -> _StageScore:
+    """Unconditional Boole bound: the stage's miss probabilities Σ_i (1 − Φ(α_i)) on the a-priori
+    distribution, which is left as it is."""
+    tails = _tails(a, b, y, R, n_x)
+    if tails.split.violated:
+        return _StageScore(0.0, 1.0, y, R)
+    if tails.split.certain:
+        return _StageScore(1.0, 0.0, y, R)
+    miss = float(ndtr(-tails.alpha).sum())  # 1 − Φ(α) without cancellation for large α
+    return _StageScore(max(0.0, 1.0 - miss), miss, y, R)
+
+
+def _lqgmp_stage(
+    a: NDArray[np.float64],
+    b: NDArray[np.float64],
+    y: NDArray[np.float64],
+    R: NDArray[np.float64],
+    n_x: int,
+    dof: int = 2,
+) -> _StageScore:
+    """χ factor of LQG-MP: P(‖z‖ ≤ c) for z ~ N(0, I_dof), c = minᵢ (bᵢ − aᵢᵀμ)/√(aᵢᵀΣaᵢ)."""
+    var = np.einsum("ij,jk,ik->i", a, R[:n_x, :n_x], a)
+    slack = b - a @ y[:n_x]
+    split = _split(var, slack, (a * a).sum(axis=1), R)
+    if split.certain:
+        return _StageScore(0.0 if split.violated else 1.0, 0.0, y, R)
+    c = float(np.min(slack[split.stochastic] / np.sqrt(var[split.stochastic])))
+    if c <= 0.0:
+        return _StageScore(0.0, 0.0, y, R)
+    # Regularised lower incomplete gamma Γ(dof/2, c²/2) = chi2.cdf(c², dof), without the
+    # per-call overhead of scipy.stats.
+    return _StageScore(float(gammainc(0.5 * dof, 0.5 * c * c)), 0.0, y, R)
+
+
+# ---------------------------------------------------------------------------------------------
+# The deterministic/stochastic split of a stage's constraints
+
+
+def _has_variance(var: Any, norm2: Any, R: NDArray[np.float64]) -> Any:
+    """σ₀² = ãᵀRã above round-off, relative to |a|² and the largest variance in R: a constraint
+    without is decided by the mean alone (Notes of :func:`success_probability_linear`)."""
+    return var > _DETERMINISTIC_RTOL * norm2 * max(float(R.diagonal().max()), 0.0)
+
+
+class _Split(NamedTuple):
+    """A stage's constraints split by their variance along ã.
+
+    Attributes
+    ----------
+    stochastic : (k,) bool
+        σ₀ above round-off: scored by its Gaussian tail (and truncated).
+    all_stochastic : bool
+        ``stochastic.all()``, the common case.
+    violated : bool
+        A deterministic constraint (σ₀ at round-off level) fails at the mean: the stage fails for
+        sure. Deterministic constraints that hold at the mean hold for sure and drop out.
+    """
+
+    stochastic: NDArray[np.bool_]
+    all_stochastic: bool
+    violated: bool
+
+    @property
+    def certain(self) -> bool:
+        """Nothing left to score: the stage's factor is 0 (violated) or 1."""
+        return self.violated or (not self.all_stochastic and not bool(self.stochastic.any()))
+
+
+def _split(
+    var: NDArray[np.float64], slack: NDArray[np.float64], norm2: NDArray[np.float64], R: NDArray[np.float64]
+) -> _Split:
+    """Split constraints with σ₀² = ``var``, slack b − aᵀμ and |a|² = ``norm2`` (all (k,)) on N(·, R)."""
+    stochastic = _has_variance(var, norm2, R)
+    every = bool(stochastic.all())
+    return _Split(stochastic, every, not every and bool((slack[~stochastic] < 0.0).any()))
+
+
+class _Tails(NamedTuple):
+    """The stochastic constraints of a stage on N(ŷ, R) with what their Gaussian tails need
+    (DESIGN §7 step 2).
+
+    Attributes
+    ----------
+    split : _Split
+    a : (k, n_x), b : (k,)
+        The stochastic constraints (all of the stage's when ``split.certain``).
+    RA : (N, k)
+        R ã_i as columns.
+    s0 : (k,)
+        σ₀ᵢ = √(ãᵢᵀRãᵢ).
+    alpha : (k,)
+        αᵢ = (bᵢ − ãᵢᵀŷ)/σ₀ᵢ.
+    """
+
+    split: _Split
+    a: NDArray[np.float64]
+    b: NDArray[np.float64]
+    RA: NDArray[np.float64]
+    s0: NDArray[np.float64]
+    alpha: NDArray[np.float64]
+
+
+def _tails(
+    a: NDArray[np.float64], b: NDArray[np.float64], y: NDArray[np.float64], R: NDArray[np.float64], n_x: int
+) -> _Tails:
+    """σ₀ and α of a stage's constraints a x̄ ≤ b on N(y, R), split (``_split``)."""
+    RA = R[:, :n_x] @ a.T
+    var = np.einsum("ij,ji->i", a, RA[:n_x])
+    slack = b - a @ y[:n_x]
+    split = _split(var, slack, (a * a).sum(axis=1), R)
+    if split.certain:
+        return _Tails(split, a, b, RA, np.zeros(0), np.zeros(0))
+    if not split.all_stochastic:
+        keep = split.stochastic
+        a, b, RA, var, slack = a[keep], b[keep], RA[:, keep], var[keep], slack[keep]
+    s0 = np.sqrt(var)
+    return _Tails(split, a, b, RA, s0, slack / s0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Truncation (DESIGN §7 step 2)
 
 
 def truncated_moments(alpha: Any) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -358,7 +473,7 @@ def _truncate_sequential(
     for ai, bi in zip(a, b):
         ra = R[:, :n_x] @ ai
         var = float(ai @ ra[:n_x])
-        if not var > _DETERMINISTIC_RTOL * float(ai @ ai) * max(float(R.diagonal().max()), 0.0):
+        if not _has_variance(var, float(ai @ ai), R):
             continue
         s0 = math.sqrt(var)
         lam, w = truncated_moments(np.array([(bi - ai @ y[:n_x]) / s0]))
@@ -368,28 +483,83 @@ def _truncate_sequential(
     return y, R
 
 
-def _lqgmp_factor(
-    a: NDArray[np.float64],
-    b: NDArray[np.float64],
-    y: NDArray[np.float64],
-    R: NDArray[np.float64],
-    n_x: int,
-    dof: int,
-) -> float:
-    """χ factor of LQG-MP: P(‖z‖ ≤ c) for z ~ N(0, I_dof), c = minᵢ (bᵢ − aᵢᵀμ)/√(aᵢᵀΣaᵢ)."""
-    var = np.einsum("ij,jk,ik->i", a, R[:n_x, :n_x], a)
-    slack = b - a @ y[:n_x]
-    stoch = var > _DETERMINISTIC_RTOL * (a * a).sum(axis=1) * max(float(R.diagonal().max()), 0.0)
-    if np.any(slack[~stoch] < 0.0):
-        return 0.0
-    if not stoch.any():
-        return 1.0
-    c = float(np.min(slack[stoch] / np.sqrt(var[stoch])))
-    if c <= 0.0:
-        return 0.0
-    # Regularised lower incomplete gamma Γ(dof/2, c²/2) = chi2.cdf(c², dof), without the
-    # per-call overhead of scipy.stats.
-    return float(gammainc(0.5 * dof, 0.5 * c * c))
+# ---------------------------------------------------------------------------------------------
+# Inputs
+
+
+@dataclass(frozen=True)
+class _ClosedLoop:
+    """The checked closed loop ŷ_t = F_t ŷ_{t−1} + G_t w_t, its noise as G_t Q_t G_tᵀ.
+
+    Attributes
+    ----------
+    F : (T, N, N)
+    GQG : (T, N, N)
+    R0 : (N, N)
+        Symmetrised.
+    y0 : (N,)
+    n_x : int
+        Size of the true-state part x̄ = ŷ[:n_x].
+    """
+
+    F: NDArray[np.float64]
+    GQG: NDArray[np.float64]
+    R0: NDArray[np.float64]
+    y0: NDArray[np.float64]
+    n_x: int
+
+    @property
+    def T(self) -> int:
+        return int(self.F.shape[0])
+
+
+def _closed_loop(F: Any, G: Any, Q: Any, R0: Any, y0: Any, n_x: int | None) -> _ClosedLoop:
+    R0 = _psd("R0", R0)
+    N = R0.shape[0]
+    F = float_array("F", F, (None, N, N))
+    T = F.shape[0]
+    G = float_array("G", G, (T, N, None))
+    q = G.shape[2]
+    try:
+        stacked = T if np.ndim(Q) == 3 else None
+    except ValueError:  # ragged; _psd names the argument
+        stacked = None
+    Q = _psd("Q", Q, stacked=stacked)
+    if Q.shape[-1] != q:
+        raise ValueError(f"Q: expected {q} x {q} to match G (T, N, {q}), got shape {Q.shape}")
+    y = np.zeros(N) if y0 is None else float_array("y0", y0, (N,)).copy()
+    if n_x is None:
+        if N % 2:
+            raise ValueError(f"n_x: the joint size N = {N} is odd, give the true-state size n_x")
+        n_x = N // 2
+    elif isinstance(n_x, bool) or not isinstance(n_x, (int, np.integer)) or not 1 <= n_x <= N:
+        raise ValueError(f"n_x: expected an integer in [1, {N}], got {n_x!r}")
+    # Noise enters the covariance only through G Q Gᵀ: form it for all stages at once.
+    GQG = G @ Q @ np.swapaxes(G, 1, 2) if T else np.zeros((0, N, N))
+    return _ClosedLoop(F, GQG, R0, y, int(n_x))
+
+
+def _constraint_source(
+    constraints: Sequence[StageConstraints] | ConstraintFn, T: int, n_x: int
+) -> Callable[[int, NDArray[np.float64], NDArray[np.float64]], _Constraints]:
+    """``stage(t, ŷ, R) -> (a, b)``, checked: a fixed list is checked once, a callable's answer at
+    every stage (it sees the mean and covariance of x̄_t, copies)."""
+    if callable(constraints):
+        build = constraints
+
+        def from_callable(t: int, y: NDArray[np.float64], R: NDArray[np.float64]) -> _Constraints:
+            return _stage_constraints(
+                f"constraints({t}, mean, cov)", build(t, y[:n_x].copy(), R[:n_x, :n_x].copy()), n_x
+            )
+
+        return from_callable
+    if isinstance(constraints, (str, bytes)) or not isinstance(constraints, Sequence):
+        # ValueError like every other bad argument here (STYLE: one error type per layer).
+        raise ValueError("constraints: expected a sequence of T+1 (a, b) pairs or a callable")  # noqa: TRY004
+    if len(constraints) != T + 1:
+        raise ValueError(f"constraints: expected T+1 = {T + 1} stages, got {len(constraints)}")
+    fixed = [_stage_constraints(f"constraints[{t}]", c, n_x) for t, c in enumerate(constraints)]
+    return lambda t, y, R: fixed[t]
 
 
 def _stage_constraints(name: str, value: Any, n_x: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
