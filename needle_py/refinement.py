@@ -55,7 +55,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import clarabel
@@ -968,6 +968,31 @@ def _propose(
     )
 
 
+def _iteration(
+    index: int,
+    radius: float,
+    step: StepSolution,
+    solve_s: float,
+    check: _Verification | None,
+    best_probability: float,
+    accepted: bool = False,
+) -> RefinementIteration:
+    """The history record of one iteration; ``check`` is None when nothing was rolled out."""
+    skipped = RefinementIteration(
+        index=index, trust_radius=radius, status=step.status, current_margin=step.current_margin,
+        predicted_margin=step.margin, step_norm=step.step_norm, n_constraints=step.n_constraints,
+        rollout="skipped", probability=None, best_probability=best_probability, accepted=accepted,
+        linearize_s=0.0, solve_s=solve_s, rollout_s=0.0, estimate_s=0.0, controls=None,
+        clarabel_s=step.solve_time_s,
+    )
+    if check is None:
+        return skipped
+    return replace(
+        skipped, rollout=check.outcome, probability=check.probability, linearize_s=check.linearize_s,
+        rollout_s=check.rollout_s, estimate_s=check.estimate_s, controls=check.candidate.controls,
+    )
+
+
 def refine(
     plan: Plan,
     sim: Simulator,
@@ -1053,35 +1078,24 @@ def refine(
         step = _propose(scene, current, rho, region, lower, upper, settings)
         t_solve = time.perf_counter() - t0
 
-        def record(check: _Verification | None, accepted: bool = False) -> None:
-            history.append(RefinementIteration(
-                index, rho, step.status, step.current_margin, step.margin, step.step_norm, step.n_constraints,
-                "skipped" if check is None else check.outcome,
-                None if check is None else check.probability,
-                current.probability, accepted,
-                0.0 if check is None else check.linearize_s, t_solve,
-                0.0 if check is None else check.rollout_s,
-                0.0 if check is None else check.estimate_s,
-                None if check is None else check.candidate.controls, step.solve_time_s,
-            ))
-
         if not step.usable:
-            record(None)
+            history.append(_iteration(index, rho, step, t_solve, None, current.probability))
             return result("solver_failed", f"iteration {index}: clarabel status {step.status}; plan kept")
         if region.is_zero_step(step.step_norm, rho):
-            record(None)
+            history.append(_iteration(index, rho, step, t_solve, None, current.probability))
             return result("converged", f"converged after {index} iterations: zero step (linear optimum)")
 
         check = _verify(sim, current, step, settings)
+        # Acceptance (module docs, step 4): a successful rollout whose estimate improves.
         if check.assessed is not None and check.assessed.probability > current.probability:
             gain = check.assessed.probability - current.probability
             current = check.assessed
-            record(check, accepted=True)
+            history.append(_iteration(index, rho, step, t_solve, check, current.probability, accepted=True))
             if gain < settings.tolerance:
                 return result("converged", f"converged after {index + 1} iterations (gain {gain:.2g})")
             rho = region.grown(rho)
             continue
-        record(check)
+        history.append(_iteration(index, rho, step, t_solve, check, current.probability))
         rho = region.shrunk(rho)
         if region.exhausted(rho):
             message = f"trust region below {region.min_radius:g} after {index + 1} iterations"
