@@ -15,7 +15,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -121,54 +121,109 @@ def path_distance(a: NDArray[np.float64], b: NDArray[np.float64], samples: int =
     return float(np.hypot(*(resample(a) - resample(b)).T).max())
 
 
-class _Tree:
-    """RRT nodes with a KD-tree over tip positions, rebuilt as the tree grows; the nodes added
-    since the last rebuild are searched by a vectorised scan."""
+@dataclass(frozen=True, slots=True)
+class Motion:
+    """A tree node, OMPL's ``Motion``: a simulator state, the control that led to it and its parent.
 
-    def __init__(self, rigid: bool) -> None:
-        self.rigid = rigid
+    Attributes
+    ----------
+    state : State
+        The full simulator state y.
+    reduced : (4,)
+        Its reduced state x = (x, y, Θ, L), tissue frame.
+    control : (2,) or None
+        (δ mm, c) applied to the parent's state to reach this one; None at the root.
+    parent : Motion or None
+        None at the root.
+    """
+
+    state: State
+    reduced: NDArray[np.float64]
+    control: NDArray[np.float64] | None = None
+    parent: Motion | None = None
+
+    def chain(self) -> list[Motion]:
+        """The motions from the root to this one."""
+        chain = [self]
+        while chain[-1].parent is not None:
+            chain.append(chain[-1].parent)
+        chain.reverse()
+        return chain
+
+
+class TipNeighbours:
+    """Nearest-neighbour structure over tip positions (OMPL's ``NearestNeighbors``): a KD-tree
+    rebuilt as points are added, the points added since the last rebuild searched by a vectorised
+    scan. Each tip's heading and stage are kept alongside for the reachability query.
+
+    Attributes
+    ----------
+    positions : (n, 2)
+        Tip positions, tissue frame, mm.
+    headings : (n,)
+        Tip headings Θ, rad.
+    stages : (n,)
+        Stages inserted.
+    """
+
+    def __init__(self) -> None:
         self.n = 0
-        self.pos = np.empty((1024, 2))
-        self.heading = np.empty(1024)
-        self.stage = np.empty(1024, dtype=np.int64)
-        self.states: list[State] = []
-        self.parents: list[int] = []
-        self.controls: list[NDArray[np.float64]] = []
-        self.reduced: list[NDArray[np.float64]] = []
-        self.kd: cKDTree | None = None
-        self.indexed = 0
+        self._positions = np.empty((1024, 2))
+        self._headings = np.empty(1024)
+        self._stages = np.empty(1024, dtype=np.int64)
+        self._kd: cKDTree | None = None
+        self._indexed = 0
 
-    def add(self, state: State, x: NDArray[np.float64], parent: int, control: NDArray[np.float64]) -> int:
-        if self.n == len(self.pos):
-            self.pos = np.resize(self.pos, (2 * self.n, 2))
-            self.heading = np.resize(self.heading, 2 * self.n)
-            self.stage = np.resize(self.stage, 2 * self.n)
-        self.pos[self.n], self.heading[self.n], self.stage[self.n] = x[:2], x[2], state.stage
+    @property
+    def positions(self) -> NDArray[np.float64]:
+        return self._positions[: self.n]
+
+    @property
+    def headings(self) -> NDArray[np.float64]:
+        return self._headings[: self.n]
+
+    @property
+    def stages(self) -> NDArray[np.int64]:
+        return self._stages[: self.n]
+
+    def add(self, reduced: NDArray[np.float64], stage: int) -> None:
+        """Add the tip of reduced state ``reduced`` (4,) at ``stage``."""
+        if self.n == len(self._positions):
+            self._positions = np.resize(self._positions, (2 * self.n, 2))
+            self._headings = np.resize(self._headings, 2 * self.n)
+            self._stages = np.resize(self._stages, 2 * self.n)
+        self._positions[self.n], self._headings[self.n], self._stages[self.n] = reduced[:2], reduced[2], stage
         self.n += 1
-        self.states.append(state)
-        self.reduced.append(x)
-        self.parents.append(parent)
-        self.controls.append(control)
-        if self.n - self.indexed > max(32, self.n // 4):
-            self.kd = cKDTree(self.pos[: self.n])
-            self.indexed = self.n
-        return self.n - 1
+        if self.n - self._indexed > max(32, self.n // 4):
+            self._kd = cKDTree(self._positions[: self.n])
+            self._indexed = self.n
 
     def candidates(self, p: NDArray[np.float64], k: int) -> NDArray[np.int64]:
-        """Indices of about the k nodes nearest to p (the indexed ones by KD-tree, plus all recent)."""
+        """Indices of about the k tips nearest to p (2,): the indexed ones by KD-tree, plus all recent."""
         found = np.empty(0, dtype=np.int64)
-        if self.kd is not None:
-            _, idx = self.kd.query(p, k=min(k, self.indexed))
+        if self._kd is not None:
+            _, idx = self._kd.query(p, k=min(k, self._indexed))
             found = np.atleast_1d(idx).astype(np.int64)
-        return np.r_[found, np.arange(self.indexed, self.n)]
+        return np.r_[found, np.arange(self._indexed, self.n)]
 
-    def branch(self, node: int) -> tuple[list[int], NDArray[np.float64]]:
-        """Node indices root → node and the controls along them (T, 2)."""
-        chain = [node]
-        while self.parents[chain[-1]] >= 0:
-            chain.append(self.parents[chain[-1]])
-        chain.reverse()
-        return chain, np.array([self.controls[i] for i in chain[1:]]).reshape(-1, 2)
+
+class MotionTree:
+    """One RRT: its motions in the order added, the root first, and the neighbour structure over
+    their tips (index i there is ``motions[i]``)."""
+
+    def __init__(self, root: Motion) -> None:
+        self.motions: list[Motion] = []
+        self.neighbours = TipNeighbours()
+        self.add(root)
+
+    def __len__(self) -> int:
+        return len(self.motions)
+
+    def add(self, motion: Motion) -> int:
+        """Add ``motion``; returns its index."""
+        self.neighbours.add(motion.reduced, motion.state.stage)
+        self.motions.append(motion)
+        return len(self.motions) - 1
 
 
 def reachability(
@@ -184,6 +239,286 @@ def reachability(
     alpha = np.angle(np.exp(1j * (np.arctan2(delta[:, 1], delta[:, 0]) - headings)))
     curvature = np.where(np.abs(alpha) < math.pi / 2, 2.0 * np.sin(alpha) / np.maximum(d, 1e-12), np.inf)
     return d, curvature
+
+
+@dataclass(frozen=True)
+class PlannerSettings:
+    """What an RRT planning run is asked for, besides the scene and the simulator.
+
+    Attributes
+    ----------
+    n_plans : int
+        Plans wanted, >= 1.
+    time_budget_s : float
+        Wall-time budget, s, > 0. The run ends when ``n_plans`` are found, the budget or
+        ``max_iterations`` is spent.
+    max_iterations : int, optional
+        Expansions attempted at most, >= 1.
+    n_controls : int
+        Candidate controls tried per expansion (one batched Rust call): the control that steers
+        at the sample and ``n_controls - 1`` random ones.
+    goal_bias : float
+        Probability of sampling inside the target instead of anywhere in the tissue.
+    n_candidates : int
+        Nodes nearest to a sample (KD-tree) among which the nearest one that can reach it with
+        bounded curvature is expanded; samples no candidate can reach are dropped.
+    max_tree_iterations : int
+        Expansions after which a tree that found nothing is abandoned for a fresh one.
+    control_margin : float
+        Fraction of each control's half-range, in [0, 1), that plans leave free at both bounds
+        for the feedback controller: with 0.2, |c| <= 0.8 and δ within the middle 80% of
+        [δ_min, δ_max]. The simulator clamps controls and the linear model does not see it: plans
+        at the bounds spread wider and drift in Monte Carlo (at δ = δ_max every stage the tip fell
+        1.9 mm short on average).
+    min_path_distance : float
+        Two plans are distinct when :func:`path_distance` between their tip paths is at least this, mm.
+    max_stages : int, optional
+        Deepest tree node, in stages; default: twice the stages of δ_min needed to reach the target.
+    progress : bool
+        Show a progress bar (plans found) on stderr.
+    """
+
+    n_plans: int
+    time_budget_s: float
+    max_iterations: int | None = None
+    n_controls: int = 2
+    goal_bias: float = 0.15
+    n_candidates: int = 32
+    max_tree_iterations: int = 4000
+    control_margin: float = 0.2
+    min_path_distance: float = 1.0
+    max_stages: int | None = None
+    progress: bool = False
+
+    def __post_init__(self) -> None:
+        n_plans, time_budget_s, max_iterations = self.n_plans, self.time_budget_s, self.max_iterations
+        if isinstance(n_plans, bool) or not isinstance(n_plans, (int, np.integer)) or n_plans < 1:
+            raise ValueError(f"n_plans: must be an integer >= 1, got {n_plans!r}")
+        if not isinstance(time_budget_s, (int, float)) or not math.isfinite(time_budget_s) or time_budget_s <= 0:
+            raise ValueError(f"time_budget_s: must be a positive number of seconds, got {time_budget_s!r}")
+        if max_iterations is not None and (not isinstance(max_iterations, (int, np.integer)) or max_iterations < 1):
+            raise ValueError(f"max_iterations: must be an integer >= 1, got {max_iterations!r}")
+        if not 0.0 <= self.goal_bias <= 1.0:
+            raise ValueError(f"goal_bias: must be in [0, 1], got {self.goal_bias!r}")
+        if not (isinstance(self.control_margin, (int, float)) and 0.0 <= self.control_margin < 1.0):
+            raise ValueError(f"control_margin: must be in [0, 1), got {self.control_margin!r}")
+        if self.n_controls < 1:
+            raise ValueError(f"n_controls: must be >= 1, got {self.n_controls!r}")
+
+
+class TipSample(NamedTuple):
+    """A sampled tip position (2,), tissue frame, and whether it was drawn from the target."""
+
+    point: NDArray[np.float64]
+    in_target: bool
+
+
+class Reach(NamedTuple):
+    """A tree node that can reach a sample: its index, its tip's distance to the sample, mm, and
+    the curvature of the arc from the tip through the sample, 1/mm (:func:`reachability`)."""
+
+    node: int
+    distance: float
+    curvature: float
+
+
+class RrtPlanner:
+    """Reachability-guided RRT through the simulator (DESIGN §9), after OMPL's control-based
+    ``RRT``: a fresh :class:`MotionTree` per plan, grown by goal-biased tip samples, expanded from
+    the nearest node that can reach the sample with bounded curvature by a batch of sampled
+    controls, and read off as a :class:`Plan` when a child reaches the target.
+
+    Parameters
+    ----------
+    sim : Simulator
+        The forward model; plans are rigid iff ``sim.rigid``.
+    settings : PlannerSettings
+
+    Attributes
+    ----------
+    insertion_range : (float, float)
+        Insertion lengths plans use, mm: [δ_min, δ_max] less the control margin at both ends.
+    max_command : float
+        Largest |c| plans use.
+    curvature_limit : float
+        Largest curvature plans use, ``max_command`` κ_max, 1/mm.
+    max_stages : int
+        Deepest tree node, in stages.
+    """
+
+    def __init__(self, sim: Simulator, settings: PlannerSettings) -> None:
+        self.sim = sim
+        self.settings = settings
+        needle, target = sim.scene.needle, sim.scene.target
+        half = 0.5 * (needle.insertion_max - needle.insertion_min) * (1.0 - settings.control_margin)
+        mid = 0.5 * (needle.insertion_max + needle.insertion_min)
+        self.insertion_range = (mid - half, mid + half)
+        self.max_command = 1.0 - settings.control_margin
+        self.curvature_limit = self.max_command * needle.max_curvature
+        depth = float(np.hypot(*(target.centroid - needle.entry))) + (target.radius or 0.0)
+        self.max_stages = settings.max_stages if settings.max_stages is not None else 2 * math.ceil(depth / self.insertion_range[0])
+        self._polygon = np.asarray(sim.scene.tissue.polygon)
+        self._bbox = (self._polygon.min(0), self._polygon.max(0))
+
+    def solve(self, seed: int) -> PlanningResult:
+        """Plan up to ``settings.n_plans`` distinct plans; equal seeds give equal plans whenever the
+        run ends on the plan count or on ``max_iterations``."""
+        s = self.settings
+        t0 = time.perf_counter()
+        rng = np.random.default_rng(seed)
+        root_state = self.sim.initial_state()
+        root = Motion(root_state, self.sim.reduced(root_state))
+        self._check_entry(root_state)
+
+        plans: list[Plan] = []
+        time_to_first = None
+        iterations = nodes = trees = tree_iterations = 0
+        tree: MotionTree | None = None
+        bar = _progress_bar(s.n_plans, s.progress)
+        try:
+            while len(plans) < s.n_plans:
+                if time.perf_counter() - t0 > s.time_budget_s or (s.max_iterations is not None and iterations >= s.max_iterations):
+                    break
+                if tree is None or tree_iterations >= s.max_tree_iterations:
+                    # A fresh tree for each plan: later plans are not the first plan's branch again.
+                    nodes += 0 if tree is None else len(tree)
+                    trees += 1
+                    tree, tree_iterations = MotionTree(root), 0
+                iterations += 1
+                tree_iterations += 1
+                sample = self.sample_tip(rng)
+                reach = self.nearest_reachable(tree, sample.point)
+                if reach is None:
+                    continue
+                plan = self.connect(rng, tree, reach, sample)
+                if plan is not None and self.is_distinct(plan, plans):
+                    plans.append(plan)
+                    if time_to_first is None:
+                        time_to_first = time.perf_counter() - t0
+                    bar.update(1)
+                    # The next plan grows from a fresh tree, so it is not this branch again; a
+                    # duplicate leaves the tree to find another way in.
+                    tree_iterations = s.max_tree_iterations
+        finally:
+            bar.close()
+        nodes += 0 if tree is None else len(tree)
+        elapsed = time.perf_counter() - t0
+        if len(plans) >= s.n_plans:
+            status, message = "found", f"found {len(plans)} distinct plans"
+        elif plans:
+            status, message = "partial", f"budget spent: found {len(plans)} of {s.n_plans} distinct plans"
+        else:
+            status, message = "no_plan", "no plan found within the budget"
+        return PlanningResult(plans, status, nodes, trees, iterations, elapsed, time_to_first, message)
+
+    # -- the pieces of one iteration, in the order they run
+
+    def sample_tip(self, rng: np.random.Generator) -> TipSample:
+        """A tip position: with probability ``goal_bias`` uniform in the target, else uniform in the
+        tissue (rejection from the bounding box)."""
+        if rng.random() < self.settings.goal_bias:
+            return TipSample(self._sample_target(rng), True)
+        lo, hi = self._bbox
+        while True:
+            p = rng.uniform(lo, hi)
+            if points_in_polygon(p[None, :], self._polygon)[0]:
+                return TipSample(p, False)
+
+    def _sample_target(self, rng: np.random.Generator) -> NDArray[np.float64]:
+        target = self.sim.scene.target
+        if target.is_disc:
+            r = target.radius * math.sqrt(rng.random())
+            a = rng.uniform(0, 2 * math.pi)
+            return np.asarray(target.center) + r * np.array([math.cos(a), math.sin(a)])
+        lo, hi = np.asarray(target.polygon).min(0), np.asarray(target.polygon).max(0)
+        while True:
+            p = rng.uniform(lo, hi)
+            if target.contains(p):
+                return p
+
+    def nearest_reachable(self, tree: MotionTree, sample: NDArray[np.float64]) -> Reach | None:
+        """Among the ``n_candidates`` nodes nearest to ``sample`` (2,), the nearest one above
+        ``max_stages`` from which the bevel tip reaches it with curvature <= ``curvature_limit``;
+        None if there is none."""
+        nn = tree.neighbours
+        idx = nn.candidates(sample, self.settings.n_candidates)
+        d, curvature = reachability(nn.positions[idx], nn.headings[idx], sample, self.curvature_limit)
+        ok = (np.abs(curvature) <= self.curvature_limit) & (nn.stages[idx] < self.max_stages)
+        if not ok.any():
+            return None
+        j = int(np.argmin(np.where(ok, d, np.inf)))
+        return Reach(int(idx[j]), float(d[j]), float(curvature[j]))
+
+    def sample_controls(self, rng: np.random.Generator, reach: Reach) -> NDArray[np.float64]:
+        """``n_controls`` controls (n, 2) within the margins: first the one that steers along the arc
+        of ``reach`` (its length clipped to ``insertion_range``), then random ones."""
+        n, (lo, hi), m = self.settings.n_controls, self.insertion_range, self.max_command
+        controls = np.c_[rng.uniform(lo, hi, n), rng.uniform(-m, m, n)]
+        half_turn = 0.5 * reach.curvature * reach.distance  # = α, the bearing off the heading
+        arc = reach.distance if abs(half_turn) < 1e-9 else reach.distance * half_turn / math.sin(half_turn)
+        controls[0] = [np.clip(arc, lo, hi), np.clip(reach.curvature / self.sim.scene.needle.max_curvature, -m, m)]
+        return controls
+
+    def extend(self, rng: np.random.Generator, tree: MotionTree, reach: Reach, sample: NDArray[np.float64]) -> Motion | None:
+        """Step node ``reach.node`` by :meth:`sample_controls` in one batched call; the collision-free
+        child whose tip (material frame) is closest to ``sample``, not yet added to the tree, or None
+        if every child collides or leaves the tissue."""
+        controls = self.sample_controls(rng, reach)
+        parent = tree.motions[reach.node]
+        children = self.sim.expand(parent.state, controls)
+        free = [k for k, c in enumerate(children) if not (c.collided or c.exited)]
+        if not free:
+            return None
+        best = min(free, key=lambda k: float(np.hypot(*(children[k].tip_material - sample))))
+        return Motion(children[best], self.sim.reduced(children[best]), controls[best], parent)
+
+    def connect(self, rng: np.random.Generator, tree: MotionTree, reach: Reach, sample: TipSample) -> Plan | None:
+        """Extend towards a tissue sample once; towards a target sample keep extending while it stays
+        reachable and gets closer (the "connect" heuristic), so that a branch that gets close also
+        gets in. The plan if a child reached the target (that child is not added), else None."""
+        for _ in range(self.max_stages if sample.in_target else 1):
+            motion = self.extend(rng, tree, reach, sample.point)
+            if motion is None:
+                return None
+            if motion.state.reached:
+                return self.extract_plan(motion)
+            reach = self._reach_on(tree, tree.add(motion), sample.point, reach.distance)
+            if reach is None:
+                return None
+        return None
+
+    def _reach_on(self, tree: MotionTree, node: int, sample: NDArray[np.float64], distance: float) -> Reach | None:
+        """``node`` as the next to extend towards ``sample``: if above ``max_stages``, able to reach
+        it and closer than ``distance``."""
+        nn = tree.neighbours
+        if nn.stages[node] >= self.max_stages:
+            return None
+        d, curvature = reachability(nn.positions[node : node + 1], nn.headings[node : node + 1], sample, self.curvature_limit)
+        if not abs(curvature[0]) <= self.curvature_limit or d[0] >= distance:
+            return None
+        return Reach(node, float(d[0]), float(curvature[0]))
+
+    def extract_plan(self, motion: Motion) -> Plan:
+        """The plan along the motions from the root to ``motion``."""
+        chain = motion.chain()
+        return Plan(
+            np.array([m.control for m in chain[1:]]).reshape(-1, 2),
+            np.array([m.reduced for m in chain]),
+            [m.state for m in chain],
+            self.sim.rigid,
+        )
+
+    def is_distinct(self, plan: Plan, plans: list[Plan]) -> bool:
+        """Whether ``plan``'s tip path is at least ``min_path_distance`` from every one of ``plans``'."""
+        return all(path_distance(plan.path, q.path) >= self.settings.min_path_distance for q in plans)
+
+    def _check_entry(self, root: State) -> None:
+        """A scene whose entry admits no first stage (every control collides or leaves the tissue)."""
+        lo, hi = self.sim.scene.needle.insertion_min, self.sim.scene.needle.insertion_max
+        controls = np.c_[np.full(9, lo), np.linspace(-1, 1, 9)]
+        controls = np.vstack([controls, np.c_[np.full(9, hi), np.linspace(-1, 1, 9)]])
+        if all(c.collided or c.exited for c in self.sim.expand(root, controls)):
+            raise ValueError("needle.entry: no reachable entry, every first stage collides or leaves the tissue")
 
 
 def plan_candidates(
@@ -204,16 +539,12 @@ def plan_candidates(
     max_stages: int | None = None,
     progress: bool = False,
 ) -> PlanningResult:
-    """Plan up to ``n_plans`` distinct plans from the entry into the target.
+    """Plan up to ``n_plans`` distinct plans from the entry into the target: an :class:`RrtPlanner`
+    with these :class:`PlannerSettings` (where the other parameters are described), solved once.
 
     Parameters
     ----------
     scene : Scene
-    n_plans : int
-        Plans wanted, >= 1.
-    time_budget_s : float
-        Wall-time budget, s, > 0. The run ends when ``n_plans`` are found, the budget or
-        ``max_iterations`` is spent.
     seed : int
         Seed of the sampler. Equal seeds give equal plans whenever the run ends on the plan count or
         on ``max_iterations`` (a run cut by the wall clock ends at a machine-dependent point).
@@ -221,184 +552,18 @@ def plan_candidates(
         Plan in rigid tissue (the baseline that ignores deformation).
     simulator : Simulator, optional
         Reuse a simulator of ``scene`` (its ``rigid`` must match).
-    n_controls : int
-        Candidate controls tried per expansion (one batched Rust call): the control that steers
-        at the sample and ``n_controls - 1`` random ones.
-    goal_bias : float
-        Probability of sampling inside the target instead of anywhere in the tissue.
-    n_candidates : int
-        Nodes nearest to a sample (KD-tree) among which the nearest one that can reach it with
-        bounded curvature is expanded; samples no candidate can reach are dropped.
-    control_margin : float
-        Fraction of each control's half-range, in [0, 1), that plans leave free at both bounds
-        for the feedback controller: with 0.2, |c| <= 0.8 and δ within the middle 80% of
-        [δ_min, δ_max]. The simulator clamps controls and the linear model does not see it: plans
-        at the bounds spread wider and drift in Monte Carlo (at δ = δ_max every stage the tip fell
-        1.9 mm short on average).
-    max_tree_iterations : int
-        Expansions after which a tree that found nothing is abandoned for a fresh one.
-    min_path_distance : float
-        Two plans are distinct when :func:`path_distance` between their tip paths is at least this, mm.
-    max_stages : int, optional
-        Deepest tree node, in stages; default: twice the stages of δ_min needed to reach the target.
-    progress : bool
-        Show a progress bar (plans found) on stderr.
     """
     if not isinstance(scene, Scene):
         raise ValueError(f"scene: expected a Scene, got {type(scene).__name__}")
-    if isinstance(n_plans, bool) or not isinstance(n_plans, (int, np.integer)) or n_plans < 1:
-        raise ValueError(f"n_plans: must be an integer >= 1, got {n_plans!r}")
-    if not isinstance(time_budget_s, (int, float)) or not math.isfinite(time_budget_s) or time_budget_s <= 0:
-        raise ValueError(f"time_budget_s: must be a positive number of seconds, got {time_budget_s!r}")
-    if max_iterations is not None and (not isinstance(max_iterations, (int, np.integer)) or max_iterations < 1):
-        raise ValueError(f"max_iterations: must be an integer >= 1, got {max_iterations!r}")
-    if not 0.0 <= goal_bias <= 1.0:
-        raise ValueError(f"goal_bias: must be in [0, 1], got {goal_bias!r}")
-    if not (isinstance(control_margin, (int, float)) and 0.0 <= control_margin < 1.0):
-        raise ValueError(f"control_margin: must be in [0, 1), got {control_margin!r}")
-    if n_controls < 1:
-        raise ValueError(f"n_controls: must be >= 1, got {n_controls!r}")
+    settings = PlannerSettings(
+        n_plans, time_budget_s, max_iterations=max_iterations, n_controls=n_controls, goal_bias=goal_bias,
+        n_candidates=n_candidates, max_tree_iterations=max_tree_iterations, control_margin=control_margin,
+        min_path_distance=min_path_distance, max_stages=max_stages, progress=progress,
+    )
     sim = simulator if simulator is not None else Simulator(scene, rigid=rigid)
     if sim.scene.fingerprint() != scene.fingerprint() or sim.rigid != rigid:
         raise ValueError("simulator: was built for another scene or another rigid mode")
-
-    t0 = time.perf_counter()
-    rng = np.random.default_rng(seed)
-    needle = scene.needle
-    half = 0.5 * (needle.insertion_max - needle.insertion_min) * (1.0 - control_margin)
-    mid = 0.5 * (needle.insertion_max + needle.insertion_min)
-    lo, hi = mid - half, mid + half
-    max_command = 1.0 - control_margin
-    target = scene.target
-    depth = float(np.hypot(*(target.centroid - needle.entry))) + (target.radius or 0.0)
-    if max_stages is None:
-        max_stages = 2 * math.ceil(depth / lo)
-    polygon = np.asarray(scene.tissue.polygon)
-    bbox_lo, bbox_hi = polygon.min(0), polygon.max(0)
-    kappa = max_command * needle.max_curvature  # the curvature plans may use
-    root_state = sim.initial_state()
-    root_x = sim.reduced(root_state)
-    _check_entry(sim, root_state, needle.insertion_min, needle.insertion_max)
-
-    plans: list[Plan] = []
-    time_to_first = None
-    iterations = nodes = trees = 0
-    tree = _Tree(rigid)
-    tree_iterations = 0
-    bar = _progress_bar(n_plans, progress)
-    try:
-        while len(plans) < n_plans:
-            if time.perf_counter() - t0 > time_budget_s or (max_iterations is not None and iterations >= max_iterations):
-                break
-            if tree.n == 0 or tree_iterations >= max_tree_iterations:
-                # A fresh tree for each plan: later plans are not the first plan's branch again.
-                nodes += tree.n
-                trees += 1
-                tree, tree_iterations = _Tree(rigid), 0
-                tree.add(root_state, root_x, -1, np.zeros(2))
-            iterations += 1
-            tree_iterations += 1
-            goal_sample = rng.random() < goal_bias
-            sample = _sample(rng, goal_sample, target, polygon, bbox_lo, bbox_hi)
-            # Nearest node from which the bevel tip can reach the sample (reachability-guided).
-            idx = tree.candidates(sample, n_candidates)
-            d, curvature = reachability(tree.pos[idx], tree.heading[idx], sample, kappa)
-            ok = (np.abs(curvature) <= kappa) & (tree.stage[idx] < max_stages)
-            if not ok.any():
-                continue
-            j = int(np.argmin(np.where(ok, d, np.inf)))
-            near, dist, curv = int(idx[j]), float(d[j]), float(curvature[j])
-            # Extend towards the sample; towards the goal keep extending while it stays reachable
-            # (the "connect" heuristic), so that a branch that gets close also gets in.
-            for _ in range(max_stages if goal_sample else 1):
-                node, reached = self_extend(sim, tree, near, sample, dist, curv, needle.max_curvature, max_command, lo, hi, n_controls, rng)
-                if node is None:
-                    break
-                if reached is not None:
-                    plan = reached
-                    if all(path_distance(plan.path, q.path) >= min_path_distance for q in plans):
-                        plans.append(plan)
-                        if time_to_first is None:
-                            time_to_first = time.perf_counter() - t0
-                        bar.update(1)
-                        # The next plan grows from a fresh tree, so it is not this branch again; a
-                        # duplicate leaves the tree to find another way in.
-                        tree_iterations = max_tree_iterations
-                    break
-                near = node
-                if tree.stage[near] >= max_stages:
-                    break
-                d1, c1 = reachability(tree.pos[near : near + 1], tree.heading[near : near + 1], sample, kappa)
-                if not abs(c1[0]) <= kappa or d1[0] >= dist:
-                    break
-                dist, curv = float(d1[0]), float(c1[0])
-    finally:
-        bar.close()
-    nodes += tree.n
-    elapsed = time.perf_counter() - t0
-    if len(plans) >= n_plans:
-        status, message = "found", f"found {len(plans)} distinct plans"
-    elif plans:
-        status, message = "partial", f"budget spent: found {len(plans)} of {n_plans} distinct plans"
-    else:
-        status, message = "no_plan", "no plan found within the budget"
-    return PlanningResult(plans, status, nodes, trees, iterations, elapsed, time_to_first, message)
-
-
-def self_extend(
-    sim: Simulator, tree: _Tree, near: int, sample, dist: float, curvature: float, kappa_max: float,
-    max_command: float, lo: float, hi: float, n_controls: int, rng,
-) -> tuple[int | None, Plan | None]:
-    """One expansion of node ``near`` towards ``sample``: the steering control (the arc through the
-    sample, its length clipped to [δ_min, δ_max]) and random ones, stepped in one batched call; the
-    collision-free child closest to the sample joins the tree. Returns (new node or None, the plan
-    if the child reached the target)."""
-    controls = np.c_[rng.uniform(lo, hi, n_controls), rng.uniform(-max_command, max_command, n_controls)]
-    half_turn = 0.5 * curvature * dist  # = α, the bearing off the heading
-    arc = dist if abs(half_turn) < 1e-9 else dist * half_turn / math.sin(half_turn)
-    controls[0] = [np.clip(arc, lo, hi), np.clip(curvature / kappa_max, -max_command, max_command)]
-    children = sim.expand(tree.states[near], controls)
-    free = [k for k, c in enumerate(children) if not (c.collided or c.exited)]
-    if not free:
-        return None, None
-    best = min(free, key=lambda k: float(np.hypot(*(children[k].tip_material - sample))))
-    child = children[best]
-    x = sim.reduced(child)
-    if not child.reached:
-        return tree.add(child, x, near, controls[best]), None
-    chain, chain_controls = tree.branch(near)
-    plan = Plan(
-        np.vstack([chain_controls, controls[best]]),
-        np.array([tree.reduced[i] for i in chain] + [x]),
-        [tree.states[i] for i in chain] + [child],
-        tree.rigid,
-    )
-    return near, plan
-
-
-def _sample(rng, goal: bool, target, polygon, lo, hi) -> NDArray[np.float64]:
-    if goal:
-        if target.is_disc:
-            r = target.radius * math.sqrt(rng.random())
-            a = rng.uniform(0, 2 * math.pi)
-            return np.asarray(target.center) + r * np.array([math.cos(a), math.sin(a)])
-        tlo, thi = np.asarray(target.polygon).min(0), np.asarray(target.polygon).max(0)
-        while True:
-            p = rng.uniform(tlo, thi)
-            if target.contains(p):
-                return p
-    while True:
-        p = rng.uniform(lo, hi)
-        if points_in_polygon(p[None, :], polygon)[0]:
-            return p
-
-
-def _check_entry(sim: Simulator, root: State, lo: float, hi: float) -> None:
-    """A scene whose entry admits no first stage (every control collides or leaves the tissue)."""
-    controls = np.c_[np.full(9, lo), np.linspace(-1, 1, 9)]
-    controls = np.vstack([controls, np.c_[np.full(9, hi), np.linspace(-1, 1, 9)]])
-    if all(c.collided or c.exited for c in sim.expand(root, controls)):
-        raise ValueError("needle.entry: no reachable entry, every first stage collides or leaves the tissue")
+    return RrtPlanner(sim, settings).solve(seed)
 
 
 class _NoBar:
