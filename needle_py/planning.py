@@ -6,6 +6,11 @@ keeps the collision-free child closest to the sample. Plans are read off the tre
 reaches the (deformed) target, the simulator's ``reached`` flag, without having collided or left the
 tissue; only plans whose paths differ from those already found by at least ``min_path_distance`` are
 kept.
+
+:func:`plan_candidates` is the one-call entry point; it builds an :class:`RrtPlanner` from the
+simulator and :class:`PlannerSettings` and solves it. The planner follows OMPL's control-based
+``RRT``: tree nodes are :class:`Motion` records (state, reduced state, control, parent) in a
+:class:`MotionTree` whose :class:`TipNeighbours` answer nearest-tip queries.
 """
 
 from __future__ import annotations
@@ -121,7 +126,7 @@ def path_distance(a: NDArray[np.float64], b: NDArray[np.float64], samples: int =
     return float(np.hypot(*(resample(a) - resample(b)).T).max())
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)  # compared by identity, as OMPL's Motion pointers
 class Motion:
     """A tree node, OMPL's ``Motion``: a simulator state, the control that led to it and its parent.
 
@@ -291,13 +296,13 @@ class PlannerSettings:
     progress: bool = False
 
     def __post_init__(self) -> None:
-        n_plans, time_budget_s, max_iterations = self.n_plans, self.time_budget_s, self.max_iterations
-        if isinstance(n_plans, bool) or not isinstance(n_plans, (int, np.integer)) or n_plans < 1:
-            raise ValueError(f"n_plans: must be an integer >= 1, got {n_plans!r}")
-        if not isinstance(time_budget_s, (int, float)) or not math.isfinite(time_budget_s) or time_budget_s <= 0:
-            raise ValueError(f"time_budget_s: must be a positive number of seconds, got {time_budget_s!r}")
-        if max_iterations is not None and (not isinstance(max_iterations, (int, np.integer)) or max_iterations < 1):
-            raise ValueError(f"max_iterations: must be an integer >= 1, got {max_iterations!r}")
+        n, budget, limit = self.n_plans, self.time_budget_s, self.max_iterations
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"n_plans: must be an integer >= 1, got {n!r}")
+        if not isinstance(budget, (int, float)) or not math.isfinite(budget) or budget <= 0:
+            raise ValueError(f"time_budget_s: must be a positive number of seconds, got {budget!r}")
+        if limit is not None and (not isinstance(limit, (int, np.integer)) or limit < 1):
+            raise ValueError(f"max_iterations: must be an integer >= 1, got {limit!r}")
         if not 0.0 <= self.goal_bias <= 1.0:
             raise ValueError(f"goal_bias: must be in [0, 1], got {self.goal_bias!r}")
         if not (isinstance(self.control_margin, (int, float)) and 0.0 <= self.control_margin < 1.0):
@@ -356,7 +361,8 @@ class RrtPlanner:
         self.max_command = 1.0 - settings.control_margin
         self.curvature_limit = self.max_command * needle.max_curvature
         depth = float(np.hypot(*(target.centroid - needle.entry))) + (target.radius or 0.0)
-        self.max_stages = settings.max_stages if settings.max_stages is not None else 2 * math.ceil(depth / self.insertion_range[0])
+        default_stages = 2 * math.ceil(depth / self.insertion_range[0])
+        self.max_stages = settings.max_stages if settings.max_stages is not None else default_stages
         self._polygon = np.asarray(sim.scene.tissue.polygon)
         self._bbox = (self._polygon.min(0), self._polygon.max(0))
 
@@ -377,7 +383,7 @@ class RrtPlanner:
         bar = _progress_bar(s.n_plans, s.progress)
         try:
             while len(plans) < s.n_plans:
-                if time.perf_counter() - t0 > s.time_budget_s or (s.max_iterations is not None and iterations >= s.max_iterations):
+                if self._budget_spent(t0, iterations):
                     break
                 if tree is None or tree_iterations >= s.max_tree_iterations:
                     # A fresh tree for each plan: later plans are not the first plan's branch again.
@@ -411,6 +417,11 @@ class RrtPlanner:
             status, message = "no_plan", "no plan found within the budget"
         return PlanningResult(plans, status, nodes, trees, iterations, elapsed, time_to_first, message)
 
+    def _budget_spent(self, t0: float, iterations: int) -> bool:
+        s = self.settings
+        out_of_iterations = s.max_iterations is not None and iterations >= s.max_iterations
+        return time.perf_counter() - t0 > s.time_budget_s or out_of_iterations
+
     # -- the pieces of one iteration, in the order they run
 
     def sample_tip(self, rng: np.random.Generator) -> TipSample:
@@ -437,7 +448,7 @@ class RrtPlanner:
                 return p
 
     def nearest_reachable(self, tree: MotionTree, sample: NDArray[np.float64]) -> Reach | None:
-        """Among the ``n_candidates`` nodes nearest to ``sample`` (2,), the nearest one above
+        """Among the ``n_candidates`` nodes nearest to ``sample`` (2,), the nearest one shallower than
         ``max_stages`` from which the bevel tip reaches it with curvature <= ``curvature_limit``;
         None if there is none."""
         nn = tree.neighbours
@@ -456,10 +467,13 @@ class RrtPlanner:
         controls = np.c_[rng.uniform(lo, hi, n), rng.uniform(-m, m, n)]
         half_turn = 0.5 * reach.curvature * reach.distance  # = α, the bearing off the heading
         arc = reach.distance if abs(half_turn) < 1e-9 else reach.distance * half_turn / math.sin(half_turn)
-        controls[0] = [np.clip(arc, lo, hi), np.clip(reach.curvature / self.sim.scene.needle.max_curvature, -m, m)]
+        command = reach.curvature / self.sim.scene.needle.max_curvature
+        controls[0] = [np.clip(arc, lo, hi), np.clip(command, -m, m)]
         return controls
 
-    def extend(self, rng: np.random.Generator, tree: MotionTree, reach: Reach, sample: NDArray[np.float64]) -> Motion | None:
+    def extend(
+        self, rng: np.random.Generator, tree: MotionTree, reach: Reach, sample: NDArray[np.float64]
+    ) -> Motion | None:
         """Step node ``reach.node`` by :meth:`sample_controls` in one batched call; the collision-free
         child whose tip (material frame) is closest to ``sample``, not yet added to the tree, or None
         if every child collides or leaves the tissue."""
@@ -472,7 +486,9 @@ class RrtPlanner:
         best = min(free, key=lambda k: float(np.hypot(*(children[k].tip_material - sample))))
         return Motion(children[best], self.sim.reduced(children[best]), controls[best], parent)
 
-    def connect(self, rng: np.random.Generator, tree: MotionTree, reach: Reach, sample: TipSample) -> Plan | None:
+    def connect(
+        self, rng: np.random.Generator, tree: MotionTree, reach: Reach, sample: TipSample
+    ) -> Plan | None:
         """Extend towards a tissue sample once; towards a target sample keep extending while it stays
         reachable and gets closer (the "connect" heuristic), so that a branch that gets close also
         gets in. The plan if a child reached the target (that child is not added), else None."""
@@ -487,13 +503,16 @@ class RrtPlanner:
                 return None
         return None
 
-    def _reach_on(self, tree: MotionTree, node: int, sample: NDArray[np.float64], distance: float) -> Reach | None:
-        """``node`` as the next to extend towards ``sample``: if above ``max_stages``, able to reach
-        it and closer than ``distance``."""
+    def _reach_on(
+        self, tree: MotionTree, node: int, sample: NDArray[np.float64], distance: float
+    ) -> Reach | None:
+        """``node`` as the next to extend towards ``sample``: if shallower than ``max_stages``, able to
+        reach it and closer to it than ``distance``; else None."""
         nn = tree.neighbours
         if nn.stages[node] >= self.max_stages:
             return None
-        d, curvature = reachability(nn.positions[node : node + 1], nn.headings[node : node + 1], sample, self.curvature_limit)
+        tip = slice(node, node + 1)
+        d, curvature = reachability(nn.positions[tip], nn.headings[tip], sample, self.curvature_limit)
         if not abs(curvature[0]) <= self.curvature_limit or d[0] >= distance:
             return None
         return Reach(node, float(d[0]), float(curvature[0]))

@@ -1,5 +1,6 @@
 """The RRT planner (DESIGN §9): plans replay exactly, seeds reproduce, walled targets end in
-"no plan", rigid plans fail in deforming tissue in a stated fraction, plans files round-trip."""
+"no plan", rigid plans fail in deforming tissue in a stated fraction, plans files round-trip, the
+planner object is what the one-call function runs."""
 
 from __future__ import annotations
 
@@ -8,7 +9,17 @@ import pytest
 
 from needle_py import Scene, Simulator
 from needle_py.cli import main
-from needle_py.planning import load_plans, path_distance, plan_candidates, replay, save_plans, succeeded
+from needle_py.planning import (
+    PlannerSettings,
+    RrtPlanner,
+    TipNeighbours,
+    load_plans,
+    path_distance,
+    plan_candidates,
+    replay,
+    save_plans,
+    succeeded,
+)
 from needle_py.scene import Obstacle
 
 
@@ -62,6 +73,33 @@ def test_same_seed_same_plans(scene: Scene, sim: Simulator) -> None:
         np.testing.assert_array_equal(a.reduced, b.reduced)
     other = plan_candidates(scene, 2, 120.0, seed=8, simulator=sim)
     assert not np.array_equal(other.plans[0].controls, runs[0].plans[0].controls)
+
+
+def test_the_planner_object_is_what_plan_candidates_runs(scene: Scene, sim: Simulator) -> None:
+    """``RrtPlanner(sim, settings).solve(seed)`` gives the one-call function's plans, tree and counts."""
+    a = plan_candidates(scene, 2, 120.0, seed=7, simulator=sim, n_controls=3)
+    b = RrtPlanner(sim, PlannerSettings(2, 120.0, n_controls=3)).solve(7)
+    assert (a.status, a.tree_size, a.trees, a.iterations) == (b.status, b.tree_size, b.trees, b.iterations)
+    for p, q in zip(a.plans, b.plans, strict=True):
+        np.testing.assert_array_equal(p.controls, q.controls)
+        np.testing.assert_array_equal(p.reduced, q.reduced)
+
+
+def test_tip_neighbours_return_the_nearest_tips() -> None:
+    """The candidates of a query hold its k nearest tips by brute force, also past a KD-tree rebuild
+    and a buffer growth, with the tips added since the last rebuild."""
+    rng = np.random.default_rng(0)
+    tips = rng.uniform(0.0, 50.0, (3000, 2))
+    nn = TipNeighbours()
+    for k, p in enumerate(tips):
+        nn.add(np.r_[p, 0.1 * k, 0.0], k)
+        if k in (0, 40, 1500, 2999):
+            q = rng.uniform(0.0, 50.0, 2)
+            nearest = np.argsort(np.hypot(*(tips[: k + 1] - q).T))[:32]
+            assert set(nearest.tolist()) <= set(nn.candidates(q, 32).tolist())
+    np.testing.assert_array_equal(nn.positions, tips)
+    np.testing.assert_array_equal(nn.headings, 0.1 * np.arange(3000))
+    np.testing.assert_array_equal(nn.stages, np.arange(3000))
 
 
 def test_walled_target_ends_with_no_plan_as_a_result() -> None:
@@ -126,6 +164,8 @@ def test_bad_arguments_are_value_errors(scene: Scene, kwargs, match) -> None:
     args = {"n_plans": 1, "time_budget_s": 1.0, "seed": 0, "rigid": True, **kwargs}
     with pytest.raises(ValueError, match=match):
         plan_candidates(scene, **args)
+    with pytest.raises(ValueError, match=match):
+        PlannerSettings(**{"n_plans": 1, "time_budget_s": 1.0, **kwargs})
 
 
 def test_a_scene_without_a_reachable_entry_is_rejected(scene: Scene) -> None:
