@@ -548,15 +548,16 @@ def plan_candidates(
     rigid: bool = False,
     *,
     simulator: Simulator | None = None,
-    max_iterations: int | None = None,
-    n_controls: int = 2,
-    goal_bias: float = 0.15,
-    n_candidates: int = 32,
-    max_tree_iterations: int = 4000,
-    control_margin: float = 0.2,
-    min_path_distance: float = 1.0,
-    max_stages: int | None = None,
-    progress: bool = False,
+    # The defaults are the settings' own, so they live in one place.
+    max_iterations: int | None = PlannerSettings.max_iterations,
+    n_controls: int = PlannerSettings.n_controls,
+    goal_bias: float = PlannerSettings.goal_bias,
+    n_candidates: int = PlannerSettings.n_candidates,
+    max_tree_iterations: int = PlannerSettings.max_tree_iterations,
+    control_margin: float = PlannerSettings.control_margin,
+    min_path_distance: float = PlannerSettings.min_path_distance,
+    max_stages: int | None = PlannerSettings.max_stages,
+    progress: bool = PlannerSettings.progress,
 ) -> PlanningResult:
     """Plan up to ``n_plans`` distinct plans from the entry into the target: an :class:`RrtPlanner`
     with these :class:`PlannerSettings` (where the other parameters are described), solved once.
