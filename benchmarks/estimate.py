@@ -19,6 +19,7 @@ import math
 import statistics
 import time
 
+from needle_py.linearization import linearize
 from needle_py import Scene, Simulator
 from needle_py.constraints import plan_success_probability
 from needle_py.design import design_controller
@@ -50,7 +51,7 @@ def main() -> None:
     errors, variances, t_runs, t_estimates = [], [], [], []
     for i, plan in enumerate(plans):
         t0 = time.perf_counter()
-        lin = sim.linearize(plan)
+        lin = linearize(sim, plan)
         t_lin = time.perf_counter() - t0
         pc = design_controller(lin, scene, "persistent")
         n_x = pc.controller.model.n

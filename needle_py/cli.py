@@ -64,7 +64,9 @@ def _output_dir(arg: str) -> Path:
 
 def _save(result: Any, out: Path) -> None:
     try:
-        files = result.save(out)
+        from .report import save_pipeline_result
+
+        files = save_pipeline_result(result, out)
     except OSError as err:
         raise UserError(f"cannot write into {out}: {err.strerror or err}") from None
     print(f"report: {files['report']}")

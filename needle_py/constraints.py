@@ -39,7 +39,8 @@ from . import _geometry as geo
 from ._arrays import float_array, real_number
 from ._core import ObstacleGeometry
 from .design import PlanController
-from .probability import Method, ProbabilityResult, TargetMass, success_probability_linear
+from ._choices import Method
+from .probability import ProbabilityResult, TargetMass, success_probability_linear
 from .scene import Scene, Target
 
 __all__ = [

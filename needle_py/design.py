@@ -12,12 +12,13 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
+from ._choices import NOISE_MODELS, NoiseModel, check_choice
 from .linearization import Linearization
 from .lqg import LqgController, design_lqg, tissue_cost
 from .lqgmp import (
@@ -30,8 +31,6 @@ from .lqgmp import (
     persistent_model,
 )
 from .scene import Scene
-
-NoiseModel = Literal["persistent", "per_stage"]
 
 
 def plan_id(controls: NDArray[np.float64], reduced: NDArray[np.float64]) -> str:
@@ -113,13 +112,6 @@ def world_observation(lin: Linearization, cov: Covariances) -> WorldObservation:
     return WorldObservation(H=H, Hs=Hs, residual=residual)
 
 
-def uncertainty_vector(scene: Scene) -> list[float]:
-    """The spreads in the order the Monte-Carlo core takes them."""
-    u = scene.uncertainty
-    return [u.log_sigma_youngs_modulus, u.sigma_poisson_ratio, u.log_sigma_friction, u.log_sigma_cutting_force,
-            u.sigma_insertion, u.sigma_curvature, u.imaging_noise, u.initial_position, u.initial_heading]
-
-
 def uncertain_linearization(lin: Linearization, scene: Scene) -> UncertainLinearization:
     """``lin`` with the scene's covariances (:func:`covariances`), the input of both noise models.
 
@@ -195,8 +187,7 @@ def design_controller(
     ``cost`` is (C, D) on the (possibly augmented) state; default :func:`needle_py.lqg.tissue_cost`:
     the tip's deviation in the tissue frame, L and the parameters unweighted.
     """
-    if noise_model not in ("persistent", "per_stage"):
-        raise ValueError(f"noise_model: expected 'persistent' or 'per_stage', got {noise_model!r}")
+    check_choice("noise_model", noise_model, NOISE_MODELS)
     build = persistent_model if noise_model == "persistent" else per_stage_model
     model = build(uncertain_linearization(lin, scene))
     C, D = cost if cost is not None else tissue_cost(n_x=4, n_p=model.n - 4)

@@ -23,9 +23,9 @@ from typing import Any
 import numpy as np
 
 from ._io import write_text
+from ._progress import progress_bar
 from .constraints import plan_success_probability
-from .design import NoiseModel
-from .linearization import Sensor
+from ._choices import NoiseModel, Sensor
 from .montecarlo import Mode, monte_carlo
 from .pipeline import assess_plan, plan_under_uncertainty
 from .planning import Plan, plan_candidates
@@ -42,12 +42,6 @@ def _plans(scene: Scene, sim: Simulator, n_plans: int, budget: float, seed: int,
     if not plans:
         raise ValueError(f"scene {scene.name!r}: the planner found no plan in {budget:.0f} s")
     return plans
-
-
-def _bar(total: int, enabled: bool, desc: str) -> Any:
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit="plan", disable=not enabled)
 
 
 def evaluate_row(
@@ -124,7 +118,7 @@ def accuracy(out: Path, seed: int = 0, n_plans: int = 20, runs: int = 10_000, bu
     plans = _plans(scene, sim, n_plans, budget, seed, progress)
     rows: list[dict[str, Any]] = []
     controls = [p.controls.tolist() for p in plans]
-    bar = _bar(len(plans) * len(noise_models), progress, "estimate + Monte Carlo")
+    bar = progress_bar(len(plans) * len(noise_models), "estimate + Monte Carlo", "plan", progress)
     for i, plan in enumerate(plans):
         for model in noise_models:
             modes: tuple[NoiseModel, ...] = ("persistent",) if model == "persistent" else ("persistent", "per_stage")
@@ -420,7 +414,7 @@ def refinement_experiment(
         raise ValueError(f"n_runs: must be a positive integer, got {n_runs!r}")
     scale = control_scale(sim.scene)
     rows = []
-    bar = _bar(len(plans), progress, "refine + Monte Carlo")
+    bar = progress_bar(len(plans), "refine + Monte Carlo", "plan", progress)
     for i, plan in enumerate(plans):
         r = refine(plan, sim, noise_model=noise_model, **refine_options)
         before = monte_carlo(sim, r.initial_plan, r.initial_controller, n_runs, seed, mode)

@@ -19,21 +19,19 @@ whole-rollout responses Γ, Ω of x_t and z_t to every noise source, from which
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
-if TYPE_CHECKING:
-    from .planning import Plan
-    from .simulator import Simulator
-
-Sensor = Literal["tissue", "world"]
+from . import _core
+from ._choices import SENSORS, Sensor, check_choice
+from .planning import Plan
+from .simulator import Simulator
 
 #: Columns of S and H^s, rows of Φ's parameter axis: the persistent parameters, log where marked.
-PERSISTENT_NAMES = ("ln_youngs_modulus", "poisson_ratio", "ln_friction", "ln_cutting_force")
+PERSISTENT_NAMES: tuple[str, ...] = tuple(_core.PERSISTENT_NAMES)
 #: Columns of V: the per-stage actuation errors.
-ACTUATION_NAMES = ("insertion_error", "curvature_error")
+ACTUATION_NAMES: tuple[str, ...] = tuple(_core.ACTUATION_NAMES)
 
 
 @dataclass(frozen=True)
@@ -98,14 +96,13 @@ def linearize(sim: Simulator, plan: Plan, sensor: Sensor = "tissue") -> Lineariz
     the world sensor adds 2·4 rollouts and, per stage t, 2·2 rollouts from y*_{t−1} (about
     2 T (T + 1) more steps).
     """
-    if sensor not in ("tissue", "world"):
-        raise ValueError(f"sensor: expected 'tissue' or 'world', got {sensor!r}")
+    check_choice("sensor", sensor, SENSORS)
     if len(plan.states) != plan.n_stages + 1:
         raise ValueError("plan: needs its T+1 stored states (load plans with load_plans to re-simulate them)")
-    d = sim._core.linearize(plan.states, np.ascontiguousarray(plan.controls, dtype=np.float64), None, sensor == "world")
-    n_z = d["H"].shape[1]
+    core = sim._core.linearize(plan.states, np.ascontiguousarray(plan.controls, dtype=np.float64), sensor)
+    n_z = core.H.shape[1]
     return Linearization(
-        A=d["A"], B=d["B"], V=d["V"], S=d["S"], Phi=d["Phi"], H=d["H"], Hs=d["Hs"], W=np.eye(n_z),
-        sensor=sensor, x_nominal=np.asarray(plan.reduced, dtype=np.float64), u_nominal=np.asarray(plan.controls, dtype=np.float64),
-        Psi=d["Psi"], Gamma=d["Gamma"] if sensor == "world" else None, Omega=d["Omega"] if sensor == "world" else None,
+        A=core.A, B=core.B, V=core.V, S=core.S, Phi=core.Phi, H=core.H, Hs=core.Hs, W=np.eye(n_z),
+        sensor=sensor, x_nominal=np.asarray(plan.reduced, dtype=np.float64),
+        u_nominal=np.asarray(plan.controls, dtype=np.float64), Psi=core.Psi, Gamma=core.Gamma, Omega=core.Omega,
     )

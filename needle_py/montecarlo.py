@@ -12,16 +12,18 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
-from .design import PlanController, plan_id, uncertainty_vector
+from ._choices import NOISE_MODELS, NoiseModel, check_choice
+from ._progress import progress_bar
+from .design import PlanController, plan_id
 from .planning import Plan
 from .simulator import Simulator
 
-Mode = Literal["persistent", "per_stage"]
+#: How the runs draw the persistent parameters (DESIGN §8).
+Mode = NoiseModel
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -92,8 +94,9 @@ def monte_carlo(
     """
     if isinstance(n_runs, bool) or not isinstance(n_runs, (int, np.integer)) or n_runs <= 0:
         raise ValueError(f"n_runs: must be a positive integer, got {n_runs!r}")
-    if mode not in ("persistent", "per_stage"):
-        raise ValueError(f"mode: expected 'persistent' or 'per_stage', got {mode!r}")
+    check_choice("mode", mode, NOISE_MODELS)
+    if isinstance(keep_trajectories, bool) or not isinstance(keep_trajectories, (int, np.integer)) or keep_trajectories < 0:
+        raise ValueError(f"keep_trajectories: must be an integer >= 0, got {keep_trajectories!r}")
     if not isinstance(controller, PlanController):
         raise ValueError(f"controller: expected a PlanController, got {type(controller).__name__}")
     if controller.plan_id != plan_id(plan.controls, plan.reduced) or controller.n_stages != plan.n_stages:
@@ -102,30 +105,21 @@ def monte_carlo(
     for name, value in (("L", c.L), ("K", c.K), ("A", m.A), ("B", m.B), ("H", m.H)):
         if not np.all(np.isfinite(value)):
             raise ValueError(f"controller.{name}: contains NaN or infinity")
-    world = controller.sensor == "world"
-    z_nominal = np.array([sim.observe(y, "world" if world else "tissue") for y in plan.states])
-    H = np.broadcast_to(m.H, (plan.n_stages + 1, *m.H.shape[-2:])) if m.H.ndim == 2 else m.H
-    args = [np.ascontiguousarray(a, dtype=np.float64) for a in (c.L, c.K, m.A, m.B, H)]
-    unc = uncertainty_vector(sim.scene)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=n_runs, desc="Monte Carlo", unit="run")
+    z_nominal = np.array([sim.observe(y, controller.sensor) for y in plan.states])
+    gains = [np.ascontiguousarray(a, dtype=np.float64) for a in (c.L, c.K, m.A, m.B, m.H)]
     parts = []
-    try:
+    with progress_bar(n_runs, "Monte Carlo", "run", progress) as bar:
         for first in range(0, n_runs, chunk):
             count = min(chunk, n_runs - first)
             parts.append(sim._core.monte_carlo(
                 plan.states[0], np.ascontiguousarray(plan.reduced), z_nominal, np.ascontiguousarray(plan.controls),
-                *args, unc, mode == "persistent", world, int(seed), first, count, max(0, keep_trajectories - first),
+                *gains, mode=mode, sensor=controller.sensor, seed=int(seed), first_run=first, n_runs=count,
+                keep_trajectories=keep_trajectories,
             ))
-            if bar is not None:
-                bar.update(count)
-    finally:
-        if bar is not None:
-            bar.close()
-    runs = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+            bar.update(count)
+    runs = {k: np.concatenate([getattr(p, k) for p in parts])
+            for k in ("success", "collided", "exited", "in_target", "collision_obstacle", "collision_stage",
+                      "final_deviation", "trajectories")}
     success = runs["success"]
     n_ok = int(success.sum())
     collisions = np.zeros((len(sim.scene.obstacles), plan.n_stages), dtype=np.int64)

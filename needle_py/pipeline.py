@@ -1,132 +1,29 @@
 """The whole method in one call: plan candidates, linearise each, give it an LQG controller, estimate
 its probability of success without sampling, choose the best, validate by closed-loop Monte Carlo.
 
-``plan_under_uncertainty(scene, ...)`` returns a :class:`PipelineResult`; ``result.save(out_dir)``
-writes ``report.md``, ``result.json`` (fields in :data:`RESULT_FIELDS`), ``plans.npz`` and the
-figures. Every phase is timed; long phases show progress bars.
+``plan_under_uncertainty(scene, ...)`` returns a :class:`~needle_py.results.PipelineResult`;
+:func:`needle_py.report.save_pipeline_result` writes ``report.md``, ``result.json``, ``plans.npz`` and
+the figures. Every phase is timed; long phases show progress bars.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from .constraints import plan_success_probability
-from .design import NoiseModel, PlanController, design_controller
-from .linearization import Sensor
-from .montecarlo import MonteCarloResult, monte_carlo
+from ._progress import progress_iter
+from ._choices import NOISE_MODELS, SENSORS, NoiseModel, Sensor, check_choice
+from .design import PlanController, design_controller
+from .linearization import linearize
+from .montecarlo import monte_carlo
 from .planning import Plan, PlanningResult, plan_candidates
 from .probability import ProbabilityResult
+from .results import Candidate, PipelineResult
 from .scene import Scene
 from .simulator import Simulator
-
-#: Fields of ``result.json`` (``candidates[i]`` entries in :data:`CANDIDATE_FIELDS`).
-RESULT_FIELDS: dict[str, str] = {
-    "format": "\"needle_py.result\", version 1",
-    "scene": "name and fingerprint of the scene (sha256 of its canonical form)",
-    "settings": "the arguments of the run: n_candidates, time_budget_s, seed, noise_model, sensor, "
-                "mc_runs, validate_top, mc_mode, rigid_planning",
-    "timings_s": "wall time per phase: planning, linearisation, design, estimation (truncated), baselines "
-                 "(Boole and LQG-MP estimates), validation, total",
-    "planning": "status (found / partial / no_plan), message, plans, tree_size, iterations, time_to_first_s",
-    "candidates": "one entry per candidate plan, in the planner's order",
-    "chosen": "index of the chosen plan (highest estimated probability), or null without plans",
-    "ranking": "consistent (bool): the chosen plan's validated rate is at least every other validated "
-               "candidate's within the 95% intervals; message: the same in words",
-}
-CANDIDATE_FIELDS: dict[str, str] = {
-    "index": "position in the planner's list",
-    "stages": "T, number of stages",
-    "length_mm": "inserted length at the end, mm",
-    "controls": "(T, 2) nominal controls: insertion mm, curvature command in [-1, 1]",
-    "estimate": "truncated-Gaussian probability of success",
-    "estimate_ms": "wall time of that estimate, ms",
-    "target_factor": "Gaussian mass of the final tip inside the target",
-    "boole": "Boole-bound estimate (the baseline)",
-    "lqgmp": "LQG-MP chi-square estimate (the baseline)",
-    "linearisation_s": "wall time of the plan's linearisation, s",
-    "validation": "null, or success_rate, interval (95% Wilson), n_runs, counts (success, collided, "
-                  "exited, missed), mode, seed",
-}
-
-
-@dataclass(frozen=True)
-class Candidate:
-    """One candidate plan with its controller, estimates and (if validated) Monte-Carlo result."""
-
-    index: int
-    plan: Plan
-    controller: PlanController = field(repr=False)
-    estimate: ProbabilityResult = field(repr=False)
-    baselines: dict[str, float]
-    linearisation_s: float
-    validation: MonteCarloResult | None = field(default=None, repr=False)
-
-    @property
-    def probability(self) -> float:
-        return self.estimate.probability
-
-
-@dataclass(frozen=True)
-class PipelineResult:
-    """Everything a run produced, enough to inspect it or run it again.
-
-    Attributes
-    ----------
-    scene : Scene
-    candidates : list of Candidate
-    chosen : int or None
-        Index into ``candidates`` of the plan with the highest estimated probability.
-    planning : PlanningResult
-    timings : dict
-        Wall time per phase, s (keys as in :data:`RESULT_FIELDS`).
-    settings : dict
-        The arguments of the run.
-    """
-
-    scene: Scene
-    candidates: list[Candidate]
-    chosen: int | None
-    planning: PlanningResult = field(repr=False)
-    timings: dict[str, float]
-    settings: dict[str, Any]
-    simulator: Simulator = field(repr=False)
-
-    @property
-    def best(self) -> Candidate | None:
-        return None if self.chosen is None else self.candidates[self.chosen]
-
-    def ranking(self) -> tuple[bool, str]:
-        """Whether the estimate ranked the validated candidates right (within the intervals)."""
-        best = self.best
-        if best is None or best.validation is None:
-            return True, "no validated plan"
-        lo = best.validation.interval[0]
-        beaten = [c for c in self.candidates
-                  if c is not best and c.validation is not None and c.validation.interval[1] < lo]
-        others = [c for c in self.candidates if c is not best and c.validation is not None]
-        # Mis-ranked: another validated candidate's rate is above the chosen one's, beyond both intervals.
-        better = [c for c in others if c.validation.interval[0] > best.validation.interval[1]]
-        if better:
-            names = ", ".join(f"#{c.index} ({c.validation.success_rate:.3f})" for c in better)
-            return False, (f"the estimate mis-ranked the plans: {names} validated above the chosen "
-                           f"#{best.index} ({best.validation.success_rate:.3f}) beyond both intervals")
-        if not others:
-            return True, "only the chosen plan was validated"
-        return True, (f"the chosen plan #{best.index} validated at least as well as the {len(others)} other "
-                      f"validated candidates within the intervals ({len(beaten)} significantly worse)")
-
-    def save(self, out_dir: str | Path, figures: bool = True) -> dict[str, Path]:
-        """Write report.md, result.json, plans.npz and the figures into ``out_dir``."""
-        from .report import save_pipeline_result
-
-        return save_pipeline_result(self, Path(out_dir), figures=figures)
-
 
 def assess_plan(
     sim: Simulator,
@@ -145,7 +42,7 @@ def assess_plan(
     """
     scene = sim.scene if scene is None else scene
     t0 = time.perf_counter()
-    lin = sim.linearize(plan, sensor=sensor)
+    lin = linearize(sim, plan, sensor=sensor)
     t_lin = time.perf_counter() - t0
     t0 = time.perf_counter()
     pc = design_controller(lin, scene, noise_model)
@@ -206,11 +103,9 @@ def plan_under_uncertainty(
             raise ValueError(f"{name}: must be an integer >= {low}, got {value!r}")
     if mc_runs > 0 and validate_top < 1:
         raise ValueError("validate_top: must be >= 1 when mc_runs > 0")
-    for name, value in (("noise_model", noise_model), ("mc_mode", mc_mode)):
-        if value not in ("persistent", "per_stage"):
-            raise ValueError(f"{name}: expected 'persistent' or 'per_stage', got {value!r}")
-    if sensor not in ("tissue", "world"):
-        raise ValueError(f"sensor: expected 'tissue' or 'world', got {sensor!r}")
+    check_choice("noise_model", noise_model, NOISE_MODELS)
+    check_choice("mc_mode", mc_mode, NOISE_MODELS)
+    check_choice("sensor", sensor, SENSORS)
     settings = {"n_candidates": int(n_candidates), "time_budget_s": float(time_budget_s), "seed": int(seed),
                 "noise_model": noise_model, "sensor": sensor, "mc_runs": int(mc_runs),
                 "validate_top": int(validate_top), "mc_mode": mc_mode, "rigid_planning": bool(rigid_planning),
@@ -225,7 +120,7 @@ def plan_under_uncertainty(
                                simulator=planner_sim, progress=progress)
     plans = list(planning.plans)
     if refine is not None:
-        plans = [refine(p, planner_sim) for p in _bar(plans, progress, "refining")]
+        plans = [refine(p, planner_sim) for p in progress_iter(plans, "refining", "plan", progress)]
     t_planning = time.perf_counter() - t0
     result = evaluate_plans(sim, plans, noise_model=noise_model, sensor=sensor, mc_runs=mc_runs,
                             validate_top=validate_top, mc_mode=mc_mode, seed=seed + 1, model_simulator=planner_sim,
@@ -269,7 +164,7 @@ def evaluate_plans(
     timings: dict[str, float] = {"planning": 0.0}
     candidates: list[Candidate] = []
     timings.update({"linearisation": 0.0, "design": 0.0, "estimation": 0.0, "baselines": 0.0})
-    for i, plan in enumerate(_bar(plans, progress, "estimating")):
+    for i, plan in enumerate(progress_iter(plans, "estimating", "plan", progress)):
         # The rigid baseline also chooses with the rigid model; it is executed in the deforming tissue.
         pc, estimate, others, times = assess_plan(model_sim, plan, noise_model, sensor, scene=sim.scene)
         for key, value in times.items():
@@ -308,11 +203,3 @@ def rebase(plan: Plan, sim: Simulator) -> Plan:
     carriers = sim.rollout(sim.initial_state(), plan.controls)
     states = [carriers[0], *(sim.with_reduced(s, x) for s, x in zip(carriers[1:], plan.reduced[1:]))]
     return Plan(plan.controls, plan.reduced, states)
-
-
-def _bar(items: Sequence[Any], enabled: bool, desc: str) -> Any:
-    if not enabled:
-        return items
-    from tqdm import tqdm
-
-    return tqdm(items, desc=desc, unit="plan")

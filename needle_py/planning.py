@@ -29,6 +29,7 @@ from scipy.spatial import cKDTree
 from ._arrays import float_array
 from ._geometry import points_in_polygon
 from ._io import atomic_path
+from ._progress import progress_bar
 from .scene import Scene
 from .simulator import Simulator, State
 
@@ -380,7 +381,7 @@ class RrtPlanner:
         time_to_first = None
         iterations = nodes = trees = tree_iterations = 0
         tree: MotionTree | None = None
-        bar = _progress_bar(s.n_plans, s.progress)
+        bar = progress_bar(s.n_plans, "plans", "plan", s.progress)
         try:
             while len(plans) < s.n_plans:
                 if self._budget_spent(t0, iterations):
@@ -584,22 +585,6 @@ def plan_candidates(
     if sim.scene.fingerprint() != scene.fingerprint() or sim.rigid != rigid:
         raise ValueError("simulator: was built for another scene or another rigid mode")
     return RrtPlanner(sim, settings).solve(seed)
-
-
-class _NoBar:
-    def update(self, n: int) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-
-def _progress_bar(total: int, enabled: bool) -> Any:
-    if not enabled:
-        return _NoBar()
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc="plans", unit="plan")
 
 
 def replay(plan: Plan, sim: Simulator) -> list[State]:

@@ -39,15 +39,15 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import partial
-from typing import Any, Literal, NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.special import gammainc, log_ndtr, ndtr
 
 from ._arrays import float_array
+from ._choices import METHODS, Method, check_choice
 
-Method = Literal["truncated", "boole", "lqgmp"]
 
 #: ``(a (k, n_x), b (k,))`` or None for a stage without constraints.
 StageConstraints = tuple[Any, Any] | None
@@ -58,7 +58,6 @@ TargetMass = Callable[[NDArray[np.float64], NDArray[np.float64]], float]
 #: A stage's checked ``(a (k, n_x), b (k,))``.
 _Constraints = tuple[NDArray[np.float64], NDArray[np.float64]]
 
-_METHODS = ("truncated", "boole", "lqgmp")
 # Relative tolerance for PSD-ness of the inputs and for "no variance along a" (round-off level).
 _PSD_RTOL = 1e-9
 _DETERMINISTIC_RTOL = 1e-13
@@ -174,8 +173,7 @@ def success_probability_linear(
     untruncated propagation.
     """
     t_start = time.perf_counter()
-    if method not in _METHODS:
-        raise ValueError(f"method: expected one of {_METHODS}, got {method!r}")
+    check_choice("method", method, METHODS)
     loop = _closed_loop(F, G, Q, R0, y0, n_x)
     n_x, T = loop.n_x, loop.T
     if method == "lqgmp" and (isinstance(dof, bool) or not isinstance(dof, (int, np.integer)) or dof < 1):

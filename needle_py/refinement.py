@@ -65,8 +65,10 @@ from numpy.typing import NDArray
 
 from . import _geometry as geo
 from ._arrays import float_array, real_number
+from ._choices import NOISE_MODELS, NoiseModel, check_choice
 from .constraints import NeedleConstraints, plan_success_probability
-from .design import NoiseModel, PlanController, design_controller
+from .design import PlanController, design_controller
+from .linearization import linearize
 from .lqgmp import APriori
 from .planning import Plan
 from .scene import Scene, Target
@@ -766,7 +768,7 @@ def _verify(
     if outcome != "ok":
         return _Verification(candidate, outcome, None, t_roll)
     t0 = time.perf_counter()
-    lin = sim.linearize(candidate)
+    lin = linearize(sim, candidate)
     t_lin = time.perf_counter() - t0
     t0 = time.perf_counter()
     assessed = _assess(sim, candidate, lin, settings)
@@ -930,8 +932,7 @@ class RefinementSettings:
     estimate_options: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if self.noise_model not in ("persistent", "per_stage"):
-            raise ValueError(f"noise_model: expected 'persistent' or 'per_stage', got {self.noise_model!r}")
+        check_choice("noise_model", self.noise_model, NOISE_MODELS)
         n = self.max_iterations
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
             raise ValueError(f"max_iterations: must be an integer >= 1, got {n!r}")
@@ -1060,7 +1061,7 @@ def refine(
     scene = sim.scene
     region = TrustRegion(trust_radius, min_trust_radius, max_trust_radius, shrink, grow, control_scale(scene))
 
-    current = _assess(sim, plan, sim.linearize(plan), settings)
+    current = _assess(sim, plan, linearize(sim, plan), settings)
     initial = current
     setup_s = time.perf_counter() - t_start
     history: list[RefinementIteration] = []

@@ -6,16 +6,14 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from ._io import write_text
 from .montecarlo import MonteCarloResult
 from .planning import save_plans
-
-if TYPE_CHECKING:
-    from .pipeline import Candidate, PipelineResult
+from .results import Candidate, PipelineResult
 
 FIGURES = {
     "scene": "scene.png",
@@ -167,8 +165,9 @@ def save_figures(result: PipelineResult, out: Path) -> dict[str, Path]:
     return files
 
 
-def save_pipeline_result(result: PipelineResult, out: Path, figures: bool = True) -> dict[str, Path]:
+def save_pipeline_result(result: PipelineResult, out: str | Path, figures: bool = True) -> dict[str, Path]:
     """Write the run into ``out`` (created if needed); returns the files by role."""
+    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     files: dict[str, Path] = {}
     if result.candidates:

@@ -7,21 +7,20 @@ inputs and names things. States are immutable, picklable Rust objects.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from . import _core
 from ._arrays import float_array, index_array, real_number
+from ._choices import SENSORS, Sensor, check_choice
 from .scene import Scene
 
 State = _core.State
 
 #: Uncertain parameters s = (s_p, s_a) in array order (DESIGN §4).
 PARAMETER_NAMES: tuple[str, ...] = tuple(_core.PARAMETER_NAMES)
-
-Sensor = Literal["tissue", "world"]
 
 
 class Simulator:
@@ -49,37 +48,15 @@ class Simulator:
         if not isinstance(scene, Scene):
             raise ValueError(f"scene: expected a Scene, got {type(scene).__name__}")
         self.scene = scene
-        t, nd = scene.tissue, scene.needle
-        target = scene.target
-        self._core = _core.Simulator(
-            tissue=t.polygon,
-            element_size=t.element_size,
-            fixed_edges=list(t.fixed_edges),
-            entry=[float(v) for v in nd.entry],
-            heading=nd.heading,
-            max_curvature=nd.max_curvature,
-            insertion_min=nd.insertion_min,
-            insertion_max=nd.insertion_max,
-            kernel_radius=nd.kernel_radius,
-            nominal=[t.youngs_modulus, t.poisson_ratio, nd.friction, nd.cutting_force, 0.0, 0.0],
-            obstacles=[np.ascontiguousarray(o.polygon) for o in scene.obstacles],
-            target_center=[float(v) for v in target.centroid],
-            target_radius=target.radius if target.is_disc else None,
-            target_polygon=None if target.is_disc else np.ascontiguousarray(target.polygon),
-            rigid=bool(rigid),
-            **self._mesh_arrays(mesh),
-        )
+        self._core = _core.Simulator(scene, rigid=bool(rigid), mesh=self._mesh_arrays(mesh))
 
     @staticmethod
-    def _mesh_arrays(mesh: tuple[Any, Any] | None) -> dict[str, Any]:
+    def _mesh_arrays(mesh: tuple[Any, Any] | None) -> tuple[NDArray[np.float64], NDArray[np.int64]] | None:
         if mesh is None:
-            return {}
+            return None
         if not isinstance(mesh, (tuple, list)) or len(mesh) != 2:
             raise ValueError("mesh: expected (nodes, triangles)")
-        return {
-            "mesh_nodes": float_array("mesh.nodes", mesh[0], (None, 2)),
-            "mesh_triangles": index_array("mesh.triangles", mesh[1], (None, 3)),
-        }
+        return float_array("mesh.nodes", mesh[0], (None, 2)), index_array("mesh.triangles", mesh[1], (None, 3))
 
     # -- the mesh and the parameters
 
@@ -181,12 +158,6 @@ class Simulator:
         self._check_state(state)
         return self._core.with_reduced(state, float_array("x", x, (4,)))
 
-    def linearize(self, plan: Any, sensor: Sensor = "tissue") -> Any:
-        """The linear model around ``plan`` (see :func:`needle_py.linearization.linearize`)."""
-        from .linearization import linearize
-
-        return linearize(self, plan, sensor)
-
     # -- what the rest of the pipeline reads
 
     def reduced(self, state: State) -> NDArray[np.float64]:
@@ -201,9 +172,7 @@ class Simulator:
         centre's world positions, (4,).
         """
         self._check_state(state)
-        if sensor not in ("tissue", "world"):
-            raise ValueError(f"sensor: expected 'tissue' or 'world', got {sensor!r}")
-        return self._core.observe(state, sensor == "world")
+        return self._core.observe(state, check_choice("sensor", sensor, SENSORS))
 
     def deformed_nodes(self, state: State) -> NDArray[np.float64]:
         """World node positions φ(X) = X + U(X), (n, 2)."""

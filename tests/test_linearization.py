@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
+from needle_py.linearization import linearize
 from needle_py import Scene, Simulator
 from needle_py.planning import Plan
 
@@ -24,7 +25,7 @@ def plan(sim: Simulator) -> Plan:
 
 @pytest.fixture(scope="module")
 def lin(sim: Simulator, plan: Plan):
-    return sim.linearize(plan)
+    return linearize(sim, plan)
 
 
 def rigid_step_jacobians(theta: float, u, kappa_max: float):
@@ -64,7 +65,7 @@ def test_finite_differences_match_analytic_rigid_kinematics(scene: Scene) -> Non
     rigid = Simulator(scene, rigid=True)
     controls = np.c_[np.r_[np.full(6, 2.0), np.full(6, 2.5)], np.r_[np.full(6, 0.7), np.full(6, -0.4)]]
     plan = Plan.from_controls(rigid, controls)
-    lin = rigid.linearize(plan)
+    lin = linearize(rigid, plan)
     worst = 0.0
     for t in range(1, len(controls)):  # stage t + 1 starts from plan state t (which has a last cut)
         A, B, V = rigid_step_jacobians(plan.states[t].heading, controls[t], scene.needle.max_curvature)
@@ -100,7 +101,7 @@ def test_product_of_a_follows_the_rigid_simulator_to_first_order(scene, componen
     order (a 5x smaller perturbation, a 5x smaller relative error)."""
     rigid = Simulator(scene, rigid=True)
     plan = Plan.from_controls(rigid, CURVED)
-    errors = _pi_a_errors(rigid, plan, rigid.linearize(plan), component)
+    errors = _pi_a_errors(rigid, plan, linearize(rigid, plan), component)
     print(f"rigid, x[{component}]: relative error of Π A {errors[0]:.1e} (large) / {errors[1]:.1e} (small)")
     assert errors[1] < 2e-3
     assert errors[1] < errors[0] / 4 or errors[1] < 1e-8
@@ -148,7 +149,7 @@ def test_sensor_models(sim, plan, lin) -> None:
     assert lin.H.shape == (T + 1, 2, 4)
     np.testing.assert_array_equal(lin.H[5], [[1, 0, 0, 0], [0, 1, 0, 0]])
     assert np.all(lin.Hs == 0)
-    world = sim.linearize(plan, sensor="world")
+    world = linearize(sim, plan, sensor="world")
     assert world.H.shape == (T + 1, 4, 4) and world.Hs.shape == (T + 1, 4, 4)
     # The world tip moves with the tissue: the observation depends on s_p beyond x.
     assert np.abs(world.Hs[-1]).max() > 0.1
@@ -172,11 +173,12 @@ def test_equal_results_with_one_and_two_threads(tmp_path) -> None:
         """
         import sys, numpy as np
         from needle_py import Scene, Simulator
+        from needle_py.linearization import linearize
         from needle_py.planning import Plan
         sim = Simulator(Scene.default())
         u = np.c_[np.full(10, 2.0), np.linspace(-1, 1, 10)]
         st = sim.rollout(sim.initial_state(), u)
-        lin = sim.linearize(Plan(u, np.array([sim.reduced(s) for s in st]), st))
+        lin = linearize(sim, Plan(u, np.array([sim.reduced(s) for s in st]), st))
         np.savez(sys.argv[1], A=lin.A, B=lin.B, V=lin.V, S=lin.S, Phi=lin.Phi)
         """
     )
@@ -193,17 +195,17 @@ def test_equal_results_with_one_and_two_threads(tmp_path) -> None:
 def test_bad_plans_are_rejected(sim, plan, scene) -> None:
     broken = Plan(plan.controls, plan.reduced, plan.states[:-1])
     with pytest.raises(ValueError, match="plan"):
-        sim.linearize(broken)
+        linearize(sim, broken)
     with pytest.raises(ValueError, match="sensor"):
-        sim.linearize(plan, sensor="radar")
+        linearize(sim, plan, sensor="radar")
     other = Simulator(scene, rigid=True)
     with pytest.raises(ValueError, match="different simulator"):
-        other.linearize(plan)
+        linearize(other, plan)
 
 
 @pytest.fixture(scope="module")
 def world(sim: Simulator, plan: Plan):
-    return sim.linearize(plan, sensor="world")
+    return linearize(sim, plan, sensor="world")
 
 
 def test_world_noise_responses_match_independent_rollouts(sim, plan, world) -> None:

@@ -11,6 +11,7 @@ import textwrap
 import numpy as np
 import pytest
 
+from needle_py.linearization import linearize
 from needle_py import Scene, Simulator
 from needle_py.constraints import plan_success_probability
 from needle_py.design import covariances, design_controller
@@ -29,7 +30,7 @@ def plan(sim: Simulator) -> Plan:
 
 @pytest.fixture(scope="module")
 def controller(sim: Simulator, plan: Plan, scene: Scene):
-    return design_controller(sim.linearize(plan), scene, "persistent")
+    return design_controller(linearize(sim, plan), scene, "persistent")
 
 
 def test_wilson_interval_matches_the_closed_form() -> None:
@@ -52,13 +53,14 @@ def test_identical_results_with_one_and_two_threads(tmp_path) -> None:
         import sys, numpy as np
         from needle_py import Scene, Simulator
         from needle_py.design import design_controller
+        from needle_py.linearization import linearize
         from needle_py.montecarlo import monte_carlo
         from needle_py.planning import Plan
         scene = Scene.default(); sim = Simulator(scene)
         u = np.c_[np.full(12, 2.0), np.full(12, -0.5)]
         st = sim.rollout(sim.initial_state(), u)
         plan = Plan(u, np.array([sim.reduced(s) for s in st]), st)
-        pc = design_controller(sim.linearize(plan), scene)
+        pc = design_controller(linearize(sim, plan), scene)
         r = monte_carlo(sim, plan, pc, 16, seed=3)
         np.save(sys.argv[1], r.final_deviation)
         """
@@ -78,7 +80,7 @@ def test_without_noise_every_run_is_the_nominal_replay(scene) -> None:
         "sigma_insertion", "sigma_curvature", "imaging_noise", "initial_position", "initial_heading")})
     sim = Simulator(quiet)
     plan = Plan.from_controls(sim, SMOOTH)
-    pc = design_controller(sim.linearize(plan), quiet, "per_stage")
+    pc = design_controller(linearize(sim, plan), quiet, "per_stage")
     r = monte_carlo(sim, plan, pc, 6, seed=0, keep_trajectories=2)
     assert np.all(r.final_deviation == 0.0)
     np.testing.assert_array_equal(r.trajectories[0], plan.reduced)
@@ -94,7 +96,7 @@ def test_final_spread_matches_lqgmp_without_obstacles(scene) -> None:
     # |c| = 0.9 clamping already cuts corrections, and the spread is 35% above LQG-MP's).
     gentle = np.c_[np.full(34, 2.0), np.r_[[-0.3] * 10, [0.0] * 4, [0.3] * 20]]
     plan = Plan.from_controls(sim, gentle)
-    pc = design_controller(sim.linearize(plan), open_scene, "persistent")
+    pc = design_controller(linearize(sim, plan), open_scene, "persistent")
     predicted = np.sqrt(np.diag(pc.apriori().cov[-1])[:2])
     r = monte_carlo(sim, plan, pc, 1000, seed=11)
     measured = r.final_std[:2]
@@ -111,7 +113,7 @@ PERSISTENT_SPREADS = ("log_sigma_youngs_modulus", "sigma_poisson_ratio", "log_si
 def world_spread_ratio(scene: Scene, n_runs: int) -> tuple[np.ndarray, np.ndarray]:
     sim = Simulator(scene)
     plan = Plan.from_controls(sim, GENTLE)
-    pc = design_controller(sim.linearize(plan, sensor="world"), scene, "persistent")
+    pc = design_controller(linearize(sim, plan, sensor="world"), scene, "persistent")
     predicted = np.sqrt(np.diag(pc.apriori().cov[-1])[:2])
     r = monte_carlo(sim, plan, pc, n_runs, seed=11)
     return r.final_std[:2], predicted
@@ -157,7 +159,7 @@ def test_world_sensor_success_estimate_agrees_with_monte_carlo_with_obstacles(sc
     sim = Simulator(scene)
     plan = Plan.from_controls(sim, np.c_[np.full(34, 2.0), np.r_[[-0.8] * 8, [0.0] * 4, [0.8] * 22]])
     for sensor in ("tissue", "world"):
-        pc = design_controller(sim.linearize(plan, sensor=sensor), scene, "persistent")
+        pc = design_controller(linearize(sim, plan, sensor=sensor), scene, "persistent")
         estimate = plan_success_probability(pc, scene).probability
         r = monte_carlo(sim, plan, pc, 1000, seed=3)
         print(f"{sensor} sensor: estimate {estimate:.3f}, Monte Carlo {r.success_rate:.3f} "

@@ -13,7 +13,9 @@ import pytest
 
 from needle_py import Scene, Simulator
 from needle_py.cli import main
-from needle_py.pipeline import CANDIDATE_FIELDS, RESULT_FIELDS, evaluate_plans, plan_under_uncertainty
+from needle_py.pipeline import evaluate_plans, plan_under_uncertainty
+from needle_py.report import save_pipeline_result
+from needle_py.results import CANDIDATE_FIELDS, RESULT_FIELDS
 from needle_py.planning import Plan
 from needle_py.report import FIGURES
 
@@ -98,7 +100,7 @@ def test_bad_pipeline_arguments_name_the_field(small, kwargs, field) -> None:
 
 
 def test_saved_result_has_every_file_and_documented_field(result, tmp_path) -> None:
-    files = result.save(tmp_path)
+    files = save_pipeline_result(result, tmp_path)
     names = {p.name for p in tmp_path.iterdir()}
     assert {"report.md", "result.json", "plans.npz", *FIGURES.values()} <= names
     assert not [n for n in names if n.startswith(".")]  # no temporaries left

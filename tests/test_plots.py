@@ -10,6 +10,7 @@ import pytest
 from matplotlib.figure import Figure
 from matplotlib.image import imread
 
+from needle_py.linearization import linearize
 from needle_py import Simulator, plots
 from needle_py.design import design_controller
 from needle_py.montecarlo import monte_carlo
@@ -25,7 +26,7 @@ def plan(sim) -> Plan:
 
 @pytest.fixture(scope="module")
 def controller(sim, scene, plan):
-    return design_controller(sim.linearize(plan), scene, "persistent")
+    return design_controller(linearize(sim, plan), scene, "persistent")
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ fn main() {
         sc.nominal.cutting_force = fc;
         let sim = Simulator::new(sc, false).unwrap();
         let s = sim.config().nominal;
-        let (states, _) = sim.rollout(&sim.initial_state(), &vec![[2.0, 0.0]; 32], &s).unwrap();
+        let (states, _) = sim.rollout(&sim.initial_state(), &vec![[2.0, 0.0]; 32], &[s]).unwrap();
         let y = states.last().unwrap();
         let p = sim.material_point([70.0, 45.0]);
         let d = sim.displacement_at(&y.displacements, &p);

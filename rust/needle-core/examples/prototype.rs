@@ -12,9 +12,9 @@ fn main() {
         let setup = t0.elapsed();
         let s = sim.config().nominal;
         let t1 = std::time::Instant::now();
-        let (states, _) = sim.rollout(&sim.initial_state(), &s_curve(), &s).unwrap();
+        let (states, _) = sim.rollout(&sim.initial_state(), &s_curve(), &[s]).unwrap();
         let per_step = t1.elapsed() / 32;
-        let (rs, _) = rigid.rollout(&rigid.initial_state(), &s_curve(), &s).unwrap();
+        let (rs, _) = rigid.rollout(&rigid.initial_state(), &s_curve(), &[s]).unwrap();
         let y = states.last().unwrap();
         let r = rs.last().unwrap();
         let p = sim.material_point([60.0, 45.0]);

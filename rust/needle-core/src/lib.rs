@@ -1,15 +1,31 @@
 //! needle-core: a finite-element tissue simulator coupled with a steerable bevel-tip needle.
 //! Pure Rust; the Python bindings live in the `needle-py` crate. See DESIGN.md for the model.
+//!
+//! A file per concept: `mesh`, `fem` (tissue); `params`, `scene` (inputs); `state` (the full state,
+//! its outcome and codec); `sim` (the step), `kernel`, `loads`, `perturbation`, `observation`;
+//! `collision`, `convexify` (geometry); `linearize`, `montecarlo` (work along a plan).
 
 pub mod collision;
 pub mod convexify;
 pub mod error;
 pub mod fem;
+pub mod kernel;
 pub mod linearize;
+pub mod loads;
 pub mod mesh;
 pub mod montecarlo;
 pub mod needle;
+pub mod observation;
+pub mod params;
+pub mod perturbation;
+pub mod scene;
 pub mod sim;
+pub mod state;
 
 pub use error::{CoreError, Result};
-pub use sim::{MaterialPoint, NeedleConfig, Parameters, SceneConfig, Simulator, State, StepInfo, PARAMETER_NAMES};
+/// The matrix types of the core's results.
+pub use nalgebra;
+pub use params::{Parameters, Uncertainty, ACTUATION_NAMES, PARAMETER_NAMES, PERSISTENT_NAMES, UNCERTAINTY_NAMES};
+pub use scene::{NeedleConfig, SceneConfig};
+pub use sim::Simulator;
+pub use state::{MaterialPoint, Outcome, Snapshot, State, StepInfo};

@@ -16,16 +16,22 @@
 //! design fits the observation model the noise actually produces (needle_py.design).
 
 use crate::error::{invalid, Result};
-use crate::sim::{Parameters, Simulator, State};
+use crate::observation::Sensor;
+use crate::params::{Parameters, N_ACTUATION as N_A, N_PERSISTENT as N_P};
+use crate::sim::Simulator;
+use crate::state::State;
+use nalgebra::{DMatrix, SMatrix, SVector};
 use rayon::prelude::*;
 
 pub const N_X: usize = 4;
 pub const N_U: usize = 2;
-pub const N_A: usize = 2;
-pub const N_P: usize = 4;
 
-/// Names of the persistent parameters in the order of S's columns (log space where marked).
-pub const PERSISTENT_NAMES: [&str; N_P] = ["ln_youngs_modulus", "poisson_ratio", "ln_friction", "ln_cutting_force"];
+/// x = (P_tip, Θ, L).
+type StateVec = SVector<f64, N_X>;
+type MatXX = SMatrix<f64, N_X, N_X>;
+type MatXU = SMatrix<f64, N_X, N_U>;
+type MatXA = SMatrix<f64, N_X, N_A>;
+type MatXP = SMatrix<f64, N_X, N_P>;
 
 /// Central-difference step sizes, each relative to its quantity's scale.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -65,52 +71,74 @@ impl Default for Steps {
     }
 }
 
-/// The linear model of one plan; arrays row-major with the shapes given.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Linearization {
-    pub stages: usize,
-    /// Observation size: 2 (tissue sensor) or 4 (world sensor).
-    pub n_z: usize,
-    /// A (T, n_x, n_x).
-    pub a: Vec<f64>,
-    /// B (T, n_x, n_u).
-    pub b: Vec<f64>,
-    /// V (T, n_x, n_a): actuation noise (e_δ, e_κ) of the stage.
-    pub v: Vec<f64>,
-    /// S (T, n_x, n_p).
-    pub s: Vec<f64>,
-    /// Φ (T+1, n_x, n_p): whole-rollout sensitivities, Φ_0 = 0.
-    pub phi: Vec<f64>,
-    /// H (T+1, n_z, n_x).
-    pub h: Vec<f64>,
-    /// H^s (T+1, n_z, n_p) = Ψ − H Φ; zero for the tissue sensor.
-    pub hs: Vec<f64>,
-    /// Ψ (T+1, n_z, n_p) = ∂z_t/∂s_p from whole rollouts (for the tissue sensor the rows of Φ it sees).
-    pub psi: Vec<f64>,
-    /// Number of noise sources in Γ and Ω: n_x (the initial reduced state) + n_a · T (the actuation
-    /// errors of stage 1 … T, in that order); 0 for the tissue sensor, whose H is exact.
-    pub n_sources: usize,
-    /// Γ (T+1, n_sources, n_x): ∂x_t/∂w from whole rollouts, zero for a source that acts after t.
-    pub gamma: Vec<f64>,
-    /// Ω (T+1, n_sources, n_z): ∂z_t/∂w from the same rollouts.
-    pub omega: Vec<f64>,
+impl Steps {
+    /// Steps of the reduced state's coordinates (P_tip twice, Θ, L).
+    fn state(&self) -> [f64; N_X] {
+        [self.position, self.position, self.heading, self.length]
+    }
+
+    /// Steps of the actuation errors (e_δ; e_κ in 1/mm).
+    fn actuation(&self, max_curvature: f64) -> [f64; N_A] {
+        [self.insertion_error, self.curvature_error * max_curvature]
+    }
+
+    /// Steps of the persistent parameters in [`crate::params::PERSISTENT_NAMES`] order.
+    fn persistent(&self) -> [f64; N_P] {
+        [self.log_parameter, self.poisson_ratio, self.log_parameter, self.log_parameter]
+    }
 }
 
-/// s with its persistent part moved by `eps` along column `j` (log space for E, μ_f, F_c).
-fn perturb_persistent(s: &Parameters, j: usize, eps: f64) -> Parameters {
-    let mut p = *s;
-    match j {
-        0 => p.youngs_modulus *= eps.exp(),
-        1 => p.poisson_ratio += eps,
-        2 => p.friction *= eps.exp(),
-        _ => p.cutting_force *= eps.exp(),
+/// The linear model of one plan (stage t = 1 … T stored at index t − 1; per-time quantities at t).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Linearization {
+    pub sensor: Sensor,
+    /// A_t, B_t, V_t (the response to the stage's actuation errors s_a), S_t (to s_p); T each.
+    pub a: Vec<MatXX>,
+    pub b: Vec<MatXU>,
+    pub v: Vec<MatXA>,
+    pub s: Vec<MatXP>,
+    /// Φ_t = ∂x_t/∂s_p from whole rollouts, t = 0 … T (Φ_0 = 0).
+    pub phi: Vec<MatXP>,
+    /// H_t = ∂h/∂x (n_z × n_x), t = 0 … T.
+    pub h: Vec<DMatrix<f64>>,
+    /// H^s_t = Ψ_t − H_t Φ_t (n_z × n_p); zero for the tissue sensor.
+    pub hs: Vec<DMatrix<f64>>,
+    /// Ψ_t = ∂z_t/∂s_p from whole rollouts (n_z × n_p).
+    pub psi: Vec<DMatrix<f64>>,
+    /// World sensor: Γ_t = ∂x_t/∂w (n_sources × n_x) for the noise sources w — the initial reduced
+    /// state (n_x), then the actuation errors of stage 1 … T (n_a each) — zero for a source that
+    /// acts after t. Empty for the tissue sensor, whose H is exact.
+    pub gamma: Vec<DMatrix<f64>>,
+    /// World sensor: Ω_t = ∂z_t/∂w (n_sources × n_z) from the same rollouts.
+    pub omega: Vec<DMatrix<f64>>,
+}
+
+impl Linearization {
+    pub fn stages(&self) -> usize {
+        self.a.len()
     }
-    p
+
+    /// Number of noise sources of Γ and Ω (0 for the tissue sensor).
+    pub fn n_sources(&self) -> usize {
+        self.gamma.first().map_or(0, |g| g.nrows())
+    }
+}
+
+/// One stage's Jacobians.
+struct StageJacobians {
+    a: MatXX,
+    b: MatXU,
+    v: MatXA,
+}
+
+/// (f(+) − f(−)) / (h₊ + h₋) of a reduced-state response.
+fn difference(plus: [f64; N_X], minus: [f64; N_X], width: f64) -> StateVec {
+    (StateVec::from(plus) - StateVec::from(minus)) / width
 }
 
 /// Linearises `sim` around the plan with full states `states` (T+1, the first the initial state)
 /// and controls `controls` (T) at parameters `nominal` (s_a = 0 taken around its nominal value).
-pub fn linearize(sim: &Simulator, states: &[State], controls: &[[f64; 2]], nominal: &Parameters, world_sensor: bool, steps: &Steps) -> Result<Linearization> {
+pub fn linearize(sim: &Simulator, states: &[State], controls: &[[f64; 2]], nominal: &Parameters, sensor: Sensor, steps: &Steps) -> Result<Linearization> {
     let t_len = controls.len();
     if t_len == 0 {
         return Err(invalid("plan", "has no stages"));
@@ -122,155 +150,139 @@ pub fn linearize(sim: &Simulator, states: &[State], controls: &[[f64; 2]], nomin
         sim.check_state(y)?;
     }
     nominal.validate()?;
-    let kmax = sim.config().needle.max_curvature;
-    let n_z = if world_sensor { 4 } else { 2 };
+    let stages: Vec<StageJacobians> = (0..t_len).into_par_iter().map(|t| stage_jacobians(sim, &states[t], controls[t], nominal, steps)).collect::<Result<_>>()?;
+    let h: Vec<DMatrix<f64>> = states.par_iter().map(|y| observation_jacobian(sim, y, sensor, steps)).collect::<Result<_>>()?;
+    let (phi, psi) = persistent_sensitivities(sim, states, controls, nominal, sensor, steps)?;
+    let a: Vec<MatXX> = stages.iter().map(|j| j.a).collect();
+    let s = s_from_phi(&a, &phi);
+    let hs = if sensor == Sensor::World { hs_from_psi(&h, &phi, &psi) } else { vec![DMatrix::zeros(sensor.dimension(), N_P); t_len + 1] };
+    let (gamma, omega) = if sensor == Sensor::World { noise_responses(sim, states, controls, nominal, steps)? } else { (Vec::new(), Vec::new()) };
+    Ok(Linearization { sensor, b: stages.iter().map(|j| j.b).collect(), v: stages.iter().map(|j| j.v).collect(), a, s, phi, h, hs, psi, gamma, omega })
+}
 
-    // One-step Jacobians per stage.
-    let per_stage: Vec<Result<([f64; 16], [f64; 8], [f64; 8], Vec<f64>)>> = (0..t_len)
-        .into_par_iter()
-        .map(|t| {
-            let y = &states[t];
-            let u = controls[t];
-            let x = sim.reduced(y);
-            let f = |yy: &State, uu: [f64; 2], ss: &Parameters| -> Result<[f64; 4]> { Ok(sim.reduced(&sim.step_unclamped(yy, uu, ss)?.0)) };
-            let mut a = [0.0; 16];
-            let hx = [steps.position, steps.position, steps.heading, steps.length];
-            for j in 0..N_X {
-                let (mut xp, mut xm) = (x, x);
-                xp[j] += hx[j];
-                xm[j] -= hx[j];
-                let fp = f(&sim.with_reduced(y, xp)?, u, nominal)?;
-                let fm = f(&sim.with_reduced(y, xm)?, u, nominal)?;
-                for i in 0..N_X {
-                    a[i * N_X + j] = (fp[i] - fm[i]) / (2.0 * hx[j]);
-                }
-            }
-            let mut b = [0.0; 8];
-            let hu = [steps.insertion, steps.curvature];
-            for j in 0..N_U {
-                let (mut up, mut um) = (u, u);
-                up[j] += hu[j];
-                um[j] -= hu[j];
-                let fp = f(y, up, nominal)?;
-                let fm = f(y, um, nominal)?;
-                for i in 0..N_X {
-                    b[i * N_U + j] = (fp[i] - fm[i]) / (2.0 * hu[j]);
-                }
-            }
-            let mut v = [0.0; 8];
-            let ha = [steps.insertion_error, steps.curvature_error * kmax];
-            for j in 0..N_A {
-                let (mut sp, mut sm) = (*nominal, *nominal);
-                if j == 0 {
-                    sp.insertion_error += ha[0];
-                    sm.insertion_error -= ha[0];
-                } else {
-                    sp.curvature_error += ha[1];
-                    sm.curvature_error -= ha[1];
-                }
-                let fp = f(y, u, &sp)?;
-                let fm = f(y, u, &sm)?;
-                for i in 0..N_X {
-                    v[i * N_A + j] = (fp[i] - fm[i]) / (2.0 * ha[j]);
-                }
-            }
-            // H at this stage's start state (H_0 … H_{T−1}); H_T is added below.
-            let h = observation_jacobian(sim, y, world_sensor, &hx)?;
-            Ok((a, b, v, h))
-        })
-        .collect();
-    let mut lin = Linearization {
-        stages: t_len,
-        n_z,
-        a: Vec::with_capacity(t_len * 16),
-        b: Vec::with_capacity(t_len * 8),
-        v: Vec::with_capacity(t_len * 8),
-        s: vec![0.0; t_len * N_X * N_P],
-        phi: vec![0.0; (t_len + 1) * N_X * N_P],
-        h: Vec::with_capacity((t_len + 1) * n_z * N_X),
-        hs: vec![0.0; (t_len + 1) * n_z * N_P],
-        psi: Vec::new(),
-        n_sources: 0,
-        gamma: Vec::new(),
-        omega: Vec::new(),
-    };
-    for r in per_stage {
-        let (a, b, v, h) = r?;
-        lin.a.extend(a);
-        lin.b.extend(b);
-        lin.v.extend(v);
-        lin.h.extend(h);
+/// A_t, B_t, V_t by one-step central differences from the stored state y*_{t−1} (DESIGN §5); the
+/// step is unclamped so the model holds on both sides of a control bound.
+fn stage_jacobians(sim: &Simulator, y: &State, u: [f64; 2], nominal: &Parameters, steps: &Steps) -> Result<StageJacobians> {
+    let f = |yy: &State, uu: [f64; 2], ss: &Parameters| -> Result<[f64; N_X]> { Ok(sim.reduced(&sim.step_unclamped(yy, uu, ss)?.0)) };
+    let x = sim.reduced(y);
+    let mut jac = StageJacobians { a: MatXX::zeros(), b: MatXU::zeros(), v: MatXA::zeros() };
+    for (j, h) in steps.state().into_iter().enumerate() {
+        let (mut xp, mut xm) = (x, x);
+        xp[j] += h;
+        xm[j] -= h;
+        let col = difference(f(&sim.with_reduced(y, xp)?, u, nominal)?, f(&sim.with_reduced(y, xm)?, u, nominal)?, 2.0 * h);
+        jac.a.set_column(j, &col);
     }
-    let hx = [steps.position, steps.position, steps.heading, steps.length];
-    lin.h.extend(observation_jacobian(sim, &states[t_len], world_sensor, &hx)?);
+    for (j, h) in [steps.insertion, steps.curvature].into_iter().enumerate() {
+        let (mut up, mut um) = (u, u);
+        up[j] += h;
+        um[j] -= h;
+        jac.b.set_column(j, &difference(f(y, up, nominal)?, f(y, um, nominal)?, 2.0 * h));
+    }
+    for (j, h) in steps.actuation(sim.config().needle.max_curvature).into_iter().enumerate() {
+        let col = difference(f(y, u, &nominal.with_actuation_step(j, h))?, f(y, u, &nominal.with_actuation_step(j, -h))?, 2.0 * h);
+        jac.v.set_column(j, &col);
+    }
+    Ok(jac)
+}
 
-    // Whole-rollout sensitivities to the persistent parameters.
-    let hp = [steps.log_parameter, steps.poisson_ratio, steps.log_parameter, steps.log_parameter];
-    let rollouts: Vec<Result<(Vec<[f64; 4]>, Vec<Vec<f64>>)>> = (0..2 * N_P)
+/// H_t = ∂h/∂x: exact for the tissue sensor ([I₂ 0 0]); central differences of the world
+/// observation with the deformation held for the world sensor.
+fn observation_jacobian(sim: &Simulator, y: &State, sensor: Sensor, steps: &Steps) -> Result<DMatrix<f64>> {
+    if sensor == Sensor::Tissue {
+        return Ok(DMatrix::from_row_slice(2, N_X, &[1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0]));
+    }
+    let x = sim.reduced(y);
+    let mut h = DMatrix::zeros(sensor.dimension(), N_X);
+    for (j, step) in steps.state().into_iter().enumerate() {
+        let (mut xp, mut xm) = (x, x);
+        xp[j] += step;
+        xm[j] -= step;
+        let zp = sim.observe(&sim.with_reduced(y, xp)?, sensor);
+        let zm = sim.observe(&sim.with_reduced(y, xm)?, sensor);
+        for i in 0..zp.len() {
+            h[(i, j)] = (zp[i] - zm[i]) / (2.0 * step);
+        }
+    }
+    Ok(h)
+}
+
+/// The sides (h₊, h₋) of the difference in persistent parameter `j`: central where the admissible
+/// range allows it, shrunk towards a bound otherwise (ν < 0.5: a valid ν = 0.4999 must not be
+/// differenced at 0.5).
+fn persistent_sides(nominal: &Parameters, j: usize, h: f64) -> (f64, f64) {
+    if j != 1 {
+        return (h, h);
+    }
+    let nu = nominal.poisson_ratio;
+    (h.min(0.5 * (0.5 - nu)), h.min(0.5 * (nu + 1.0)))
+}
+
+/// Φ_t = ∂x_t/∂s_p and Ψ_t = ∂z_t/∂s_p from whole perturbed rollouts (DESIGN §5): s_p shapes the
+/// deformation already present at every stage, which a one-step derivative cannot see.
+fn persistent_sensitivities(sim: &Simulator, states: &[State], controls: &[[f64; 2]], nominal: &Parameters, sensor: Sensor, steps: &Steps) -> Result<(Vec<MatXP>, Vec<DMatrix<f64>>)> {
+    let t_len = controls.len();
+    let hp = steps.persistent();
+    let rollouts: Vec<Track> = (0..2 * N_P)
         .into_par_iter()
         .map(|k| {
-            let (j, sign) = (k / 2, if k % 2 == 0 { 1.0 } else { -1.0 });
-            let s = perturb_persistent(nominal, j, sign * hp[j]);
-            let mut y = states[0].clone();
-            let mut xs = vec![sim.reduced(&y)];
-            let mut zs = vec![sim.observe(&y, world_sensor)];
-            for &u in controls {
-                y = sim.step_unclamped(&y, u, &s)?.0;
-                xs.push(sim.reduced(&y));
-                zs.push(sim.observe(&y, world_sensor));
-            }
-            Ok((xs, zs))
+            let j = k / 2;
+            let (plus, minus) = persistent_sides(nominal, j, hp[j]);
+            let s = nominal.with_persistent_step(j, if k % 2 == 0 { plus } else { -minus });
+            track(sim, states[0].clone(), controls, &[s], sensor)
         })
-        .collect();
-    let rollouts: Vec<_> = rollouts.into_iter().collect::<Result<_>>()?;
-    let mut psi = vec![0.0; (t_len + 1) * n_z * N_P];
+        .collect::<Result<_>>()?;
+    let mut phi = vec![MatXP::zeros(); t_len + 1];
+    let mut psi = vec![DMatrix::zeros(sensor.dimension(), N_P); t_len + 1];
     for j in 0..N_P {
         let ((xp, zp), (xm, zm)) = (&rollouts[2 * j], &rollouts[2 * j + 1]);
+        let (plus, minus) = persistent_sides(nominal, j, hp[j]);
+        let width = plus + minus;
         for t in 0..=t_len {
-            for i in 0..N_X {
-                lin.phi[(t * N_X + i) * N_P + j] = (xp[t][i] - xm[t][i]) / (2.0 * hp[j]);
-            }
-            for i in 0..n_z {
-                psi[(t * n_z + i) * N_P + j] = (zp[t][i] - zm[t][i]) / (2.0 * hp[j]);
+            phi[t].set_column(j, &difference(xp[t], xm[t], width));
+            for i in 0..zp[t].len() {
+                psi[t][(i, j)] = (zp[t][i] - zm[t][i]) / width;
             }
         }
     }
-    // S_t = Φ_t − A_t Φ_{t−1} (stage t = 1 … T stored at t − 1).
-    for t in 1..=t_len {
-        for i in 0..N_X {
-            for j in 0..N_P {
-                let mut acc = lin.phi[(t * N_X + i) * N_P + j];
-                for k in 0..N_X {
-                    acc -= lin.a[((t - 1) * N_X + i) * N_X + k] * lin.phi[((t - 1) * N_X + k) * N_P + j];
-                }
-                lin.s[((t - 1) * N_X + i) * N_P + j] = acc;
-            }
-        }
-    }
-    // H^s_t = Ψ_t − H_t Φ_t: the observation's direct dependence on s_p (zero for the tissue sensor,
-    // whose observation is part of x).
-    if world_sensor {
-        for t in 0..=t_len {
-            for i in 0..n_z {
-                for j in 0..N_P {
-                    let mut acc = psi[(t * n_z + i) * N_P + j];
-                    for k in 0..N_X {
-                        acc -= lin.h[(t * n_z + i) * N_X + k] * lin.phi[(t * N_X + k) * N_P + j];
-                    }
-                    lin.hs[(t * n_z + i) * N_P + j] = acc;
-                }
-            }
-        }
-    }
-    lin.psi = psi;
-    if world_sensor {
-        noise_responses(sim, states, controls, nominal, steps, &mut lin)?;
-    }
-    Ok(lin)
+    Ok((phi, psi))
+}
+
+/// S_t = Φ_t − A_t Φ_{t−1}: the persistent parameters' effect on stage t that the propagated
+/// earlier effect does not explain (stage t = 1 … T stored at t − 1).
+fn s_from_phi(a: &[MatXX], phi: &[MatXP]) -> Vec<MatXP> {
+    a.iter().enumerate().map(|(t, a)| phi[t + 1] - a * phi[t]).collect()
+}
+
+/// H^s_t = Ψ_t − H_t Φ_t: the observation's direct dependence on s_p (the world sensor sees the
+/// deformation, which the reduced state does not carry).
+fn hs_from_psi(h: &[DMatrix<f64>], phi: &[MatXP], psi: &[DMatrix<f64>]) -> Vec<DMatrix<f64>> {
+    h.iter()
+        .zip(phi)
+        .zip(psi)
+        .map(|((h, phi), psi)| {
+            let h_phi = h * phi;
+            DMatrix::from_fn(psi.nrows(), N_P, |i, j| psi[(i, j)] - h_phi[(i, j)])
+        })
+        .collect()
 }
 
 /// The reduced states and observations of one rollout, from its first stage on.
-type Track = (Vec<[f64; 4]>, Vec<Vec<f64>>);
+type Track = (Vec<[f64; N_X]>, Vec<Vec<f64>>);
+
+/// Rolls `controls` on from `y` (unclamped) with parameters `s` for the first stage and then
+/// `s[1]` for the rest, if given (else `s[0]` throughout), recording x_t and z_t.
+fn track(sim: &Simulator, mut y: State, controls: &[[f64; 2]], s: &[Parameters], sensor: Sensor) -> Result<Track> {
+    let mut xs = vec![sim.reduced(&y)];
+    let mut zs = vec![sim.observe(&y, sensor)];
+    for (t, &u) in controls.iter().enumerate() {
+        let st = if t == 0 { &s[0] } else { s.get(1).unwrap_or(&s[0]) };
+        y = sim.step_unclamped(&y, u, st)?.0;
+        xs.push(sim.reduced(&y));
+        zs.push(sim.observe(&y, sensor));
+    }
+    Ok((xs, zs))
+}
 
 /// Γ and Ω of [`Linearization`]: central differences of rollouts perturbed in one noise source,
 /// the initial reduced state from y*_0 (as [`Simulator::with_reduced`] perturbs it) and the
@@ -278,39 +290,26 @@ type Track = (Vec<[f64; 4]>, Vec<Vec<f64>>);
 /// tissue boundary, so a tip-position component whose perturbation would leave the tissue is
 /// differenced one-sidedly into it (no stage ever starts from a tip outside).
 /// Cost: 2 · (n_x · T + n_a · T (T + 1) / 2) steps.
-fn noise_responses(sim: &Simulator, states: &[State], controls: &[[f64; 2]], nominal: &Parameters, steps: &Steps, lin: &mut Linearization) -> Result<()> {
+fn noise_responses(sim: &Simulator, states: &[State], controls: &[[f64; 2]], nominal: &Parameters, steps: &Steps) -> Result<(Vec<DMatrix<f64>>, Vec<DMatrix<f64>>)> {
     let t_len = controls.len();
-    let n_z = lin.n_z;
+    let sensor = Sensor::World;
+    let n_z = sensor.dimension();
     let n_src = N_X + N_A * t_len;
-    let kmax = sim.config().needle.max_curvature;
-    let hx = [steps.position, steps.position, steps.heading, steps.length];
-    let ha = [steps.insertion_error, steps.curvature_error * kmax];
+    let hx = steps.state();
+    let ha = steps.actuation(sim.config().needle.max_curvature);
     let x0 = sim.reduced(&states[0]);
-    // (x_t, z_t) for t = first … T of the rollout with source `src` moved by `eps`.
+    // The first stage a source acts on, and (x_t, z_t) for t = first … T with it moved by `eps`.
+    let first_of = |src: usize| if src < N_X { 0 } else { (src - N_X) / N_A };
     let perturbed = |src: usize, eps: f64| -> Result<Track> {
-        let (first, mut y, mut s0) = if src < N_X {
+        if src < N_X {
             let mut x = x0;
             x[src] += eps;
-            (0, sim.with_reduced(&states[0], x)?, *nominal)
+            track(sim, sim.with_reduced(&states[0], x)?, controls, &[*nominal], sensor)
         } else {
-            let k = (src - N_X) / N_A;
-            let mut s = *nominal;
-            if (src - N_X).is_multiple_of(N_A) {
-                s.insertion_error += eps;
-            } else {
-                s.curvature_error += eps;
-            }
-            (k, states[k].clone(), s)
-        };
-        let mut xs = vec![sim.reduced(&y)];
-        let mut zs = vec![sim.observe(&y, true)];
-        for &u in &controls[first..] {
-            y = sim.step_unclamped(&y, u, &s0)?.0;
-            s0 = *nominal;
-            xs.push(sim.reduced(&y));
-            zs.push(sim.observe(&y, true));
+            let k = first_of(src);
+            let s = nominal.with_actuation_step((src - N_X) % N_A, eps);
+            track(sim, states[k].clone(), &controls[k..], &[s, *nominal], sensor)
         }
-        Ok((xs, zs))
     };
     let inside = |src: usize, eps: f64| -> bool {
         let mut p = [x0[0], x0[1]];
@@ -318,7 +317,7 @@ fn noise_responses(sim: &Simulator, states: &[State], controls: &[[f64; 2]], nom
         sim.material_point(p).inside()
     };
     let step_of = |src: usize| if src < N_X { hx[src] } else { ha[(src - N_X) % N_A] };
-    let results: Vec<Result<(usize, f64, Track, Track)>> = (0..n_src)
+    let results: Vec<(f64, Track, Track)> = (0..n_src)
         .into_par_iter()
         .map(|src| {
             let h = step_of(src);
@@ -330,53 +329,23 @@ fn noise_responses(sim: &Simulator, states: &[State], controls: &[[f64; 2]], nom
             } else {
                 (h, -h)
             };
-            let first = if src < N_X { 0 } else { (src - N_X) / N_A };
-            Ok((first, hp - hm, perturbed(src, hp)?, perturbed(src, hm)?))
+            Ok((hp - hm, perturbed(src, hp)?, perturbed(src, hm)?))
         })
-        .collect();
-    lin.n_sources = n_src;
-    lin.gamma = vec![0.0; (t_len + 1) * n_src * N_X];
-    lin.omega = vec![0.0; (t_len + 1) * n_src * n_z];
-    for (src, r) in results.into_iter().enumerate() {
-        let (first, width, (xp, zp), (xm, zm)) = r?;
-        for (j, t) in (first..=t_len).enumerate() {
-            for i in 0..N_X {
-                lin.gamma[(t * n_src + src) * N_X + i] = (xp[j][i] - xm[j][i]) / width;
-            }
-            for i in 0..n_z {
-                lin.omega[(t * n_src + src) * n_z + i] = (zp[j][i] - zm[j][i]) / width;
-            }
-        }
+        .collect::<Result<_>>()?;
+    let mut gamma = vec![DMatrix::zeros(n_src, N_X); t_len + 1];
+    let mut omega = vec![DMatrix::zeros(n_src, n_z); t_len + 1];
+    for (src, (width, (xp, zp), (xm, zm))) in results.into_iter().enumerate() {
+        let first = first_of(src);
         // A stage's actuation error acts on the states after it, not on the one it starts from.
-        if src >= N_X {
+        let skip = usize::from(src >= N_X);
+        for (j, t) in (first..=t_len).enumerate().skip(skip) {
             for i in 0..N_X {
-                lin.gamma[(first * n_src + src) * N_X + i] = 0.0;
+                gamma[t][(src, i)] = (xp[j][i] - xm[j][i]) / width;
             }
             for i in 0..n_z {
-                lin.omega[(first * n_src + src) * n_z + i] = 0.0;
+                omega[t][(src, i)] = (zp[j][i] - zm[j][i]) / width;
             }
         }
     }
-    Ok(())
-}
-
-/// H_t = ∂h/∂x: exact for the tissue sensor ([I₂ 0 0]); central differences of the world
-/// observation with the deformation held for the world sensor.
-fn observation_jacobian(sim: &Simulator, y: &State, world: bool, hx: &[f64; 4]) -> Result<Vec<f64>> {
-    if !world {
-        return Ok(vec![1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0]);
-    }
-    let x = sim.reduced(y);
-    let mut h = vec![0.0; 4 * N_X];
-    for j in 0..N_X {
-        let (mut xp, mut xm) = (x, x);
-        xp[j] += hx[j];
-        xm[j] -= hx[j];
-        let zp = sim.observe(&sim.with_reduced(y, xp)?, true);
-        let zm = sim.observe(&sim.with_reduced(y, xm)?, true);
-        for i in 0..4 {
-            h[i * N_X + j] = (zp[i] - zm[i]) / (2.0 * hx[j]);
-        }
-    }
-    Ok(h)
+    Ok((gamma, omega))
 }

@@ -5,6 +5,16 @@ use spade::{ConstrainedDelaunayTriangulation, Point2, RefinementParameters, Tria
 
 pub type Vec2 = [f64; 2];
 
+/// a − b.
+pub fn sub(a: Vec2, b: Vec2) -> Vec2 {
+    [a[0] - b[0], a[1] - b[1]]
+}
+
+/// |a|.
+pub fn norm(a: Vec2) -> f64 {
+    a[0].hypot(a[1])
+}
+
 /// A triangle mesh with counter-clockwise triangles and a uniform-grid point locator.
 #[derive(Debug, Clone)]
 pub struct Mesh {

@@ -3,25 +3,14 @@
 //! rayon; each run is deterministic, so results do not depend on the thread count.
 
 use crate::error::{check_finite, invalid, Result};
-use crate::sim::{Parameters, Simulator, State};
+use crate::observation::Sensor;
+use crate::params::{Parameters, Uncertainty};
+use crate::sim::Simulator;
+use crate::state::{Outcome, State};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use rayon::prelude::*;
-
-/// Standard deviations of the uncertainty model (DESIGN §3); log-spreads for E, μ_f, F_c.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Uncertainty {
-    pub log_sigma_youngs_modulus: f64,
-    pub sigma_poisson_ratio: f64,
-    pub log_sigma_friction: f64,
-    pub log_sigma_cutting_force: f64,
-    pub sigma_insertion: f64,
-    pub sigma_curvature: f64,
-    pub imaging_noise: f64,
-    pub initial_position: f64,
-    pub initial_heading: f64,
-}
 
 /// How the persistent parameters are drawn.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -30,6 +19,16 @@ pub enum NoiseMode {
     Persistent,
     /// Anew every stage (the published model).
     PerStage,
+}
+
+impl NoiseMode {
+    pub fn from_name(name: &str) -> Result<Self> {
+        match name {
+            "persistent" => Ok(NoiseMode::Persistent),
+            "per_stage" => Ok(NoiseMode::PerStage),
+            other => Err(invalid("mode", format!("expected 'persistent' or 'per_stage', got {other:?}"))),
+        }
+    }
 }
 
 /// The time-varying LQG controller and the linear model its Kalman filter uses, row-major:
@@ -46,20 +45,73 @@ pub struct Controller {
     pub h: Vec<f64>,
 }
 
+/// The plan to validate and the controller that tracks it.
+#[derive(Debug, Clone, Copy)]
+pub struct ClosedLoopPlan<'a> {
+    /// y*_0, the full state the plan starts from.
+    pub start: &'a State,
+    /// x*_0 … x*_T.
+    pub x_nominal: &'a [[f64; 4]],
+    /// z*_0 … z*_T, noise-free observations along the plan.
+    pub z_nominal: &'a [Vec<f64>],
+    /// u*_0 … u*_{T−1}.
+    pub controls: &'a [[f64; 2]],
+    pub controller: &'a Controller,
+    pub sensor: Sensor,
+}
+
+/// Which runs of the stream keyed by `seed` to execute: `first .. first + count`, keeping the
+/// trajectories of runs with an index below `keep_trajectories` (absolute, so that splitting an
+/// evaluation into chunks keeps the same runs' trajectories).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RunRange {
+    pub seed: u64,
+    pub first: u64,
+    pub count: usize,
+    pub keep_trajectories: u64,
+}
+
 /// One run's outcome.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RunOutcome {
-    pub success: bool,
-    pub collided: bool,
-    /// (obstacle, stage) of the first collision.
-    pub collision: Option<(usize, usize)>,
-    pub exited: bool,
-    /// The final tip lies in the target.
-    pub in_target: bool,
+    pub outcome: Outcome,
     /// x_T − x*_T.
     pub final_deviation: [f64; 4],
     /// The reduced states x_0 … x_T, when kept.
     pub trajectory: Option<Vec<[f64; 4]>>,
+}
+
+/// The outcomes of a range of runs, a column each (what the bindings hand to numpy).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct RunTable {
+    pub success: Vec<bool>,
+    pub collided: Vec<bool>,
+    pub exited: Vec<bool>,
+    pub in_target: Vec<bool>,
+    /// Obstacle and stage of the first collision, −1 without one.
+    pub collision_obstacle: Vec<i64>,
+    pub collision_stage: Vec<i64>,
+    pub final_deviation: Vec<[f64; 4]>,
+    /// The kept trajectories, in run order.
+    pub trajectories: Vec<Vec<[f64; 4]>>,
+}
+
+impl RunTable {
+    fn from_runs(runs: Vec<RunOutcome>) -> Self {
+        let mut t = RunTable::default();
+        for r in runs {
+            let o = r.outcome;
+            t.success.push(o.success());
+            t.collided.push(o.collided);
+            t.exited.push(o.exited);
+            t.in_target.push(o.in_target);
+            t.collision_obstacle.push(o.collision.map_or(-1, |c| c.0 as i64));
+            t.collision_stage.push(o.collision.map_or(-1, |c| c.1 as i64));
+            t.final_deviation.push(r.final_deviation);
+            t.trajectories.extend(r.trajectory);
+        }
+        t
+    }
 }
 
 const N_U: usize = 2;
@@ -78,30 +130,16 @@ fn draw_persistent(nominal: &Parameters, u: &Uncertainty, rng: &mut ChaCha8Rng) 
     s
 }
 
-/// Runs `n_runs` closed-loop executions, runs `first_run .. first_run + n_runs` of the stream
-/// keyed by `seed` (so a long evaluation can be split into chunks with identical results).
-#[allow(clippy::too_many_arguments)]
-pub fn monte_carlo(
-    sim: &Simulator,
-    start: &State,
-    x_nominal: &[[f64; 4]],
-    z_nominal: &[Vec<f64>],
-    controls: &[[f64; 2]],
-    controller: &Controller,
-    uncertainty: &Uncertainty,
-    mode: NoiseMode,
-    world_sensor: bool,
-    seed: u64,
-    first_run: u64,
-    n_runs: usize,
-    keep_trajectories: usize,
-) -> Result<Vec<RunOutcome>> {
+/// Runs closed-loop executions of `plan` in `sim`, drawing from the scene's uncertainty model.
+pub fn monte_carlo(sim: &Simulator, plan: &ClosedLoopPlan<'_>, mode: NoiseMode, runs: &RunRange) -> Result<RunTable> {
+    let ClosedLoopPlan { start, x_nominal, z_nominal, controls, controller, sensor } = *plan;
+    let uncertainty = &sim.config().uncertainty;
     let t_len = controls.len();
     let (n, p) = (controller.n, controller.p);
     if x_nominal.len() != t_len + 1 || z_nominal.len() != t_len + 1 {
         return Err(invalid("plan", "nominal states and observations must have T+1 entries"));
     }
-    if p != if world_sensor { 4 } else { 2 } || z_nominal.iter().any(|z| z.len() != p) {
+    if p != sensor.dimension() || z_nominal.iter().any(|z| z.len() != p) {
         return Err(invalid("controller", format!("observation size {p} does not match the sensor")));
     }
     let sizes = [(&controller.l, t_len * N_U * n, "L"), (&controller.k, t_len * n * p, "K"), (&controller.a, t_len * n * n, "A"), (&controller.b, t_len * n * N_U, "B"), (&controller.h, (t_len + 1) * p * n, "H")];
@@ -116,11 +154,11 @@ pub fn monte_carlo(
     }
     sim.check_state(start)?;
     let nominal = sim.config().nominal;
-    (0..n_runs as u64)
+    let outcomes = (0..runs.count as u64)
         .into_par_iter()
         .map(|i| {
-            let run = first_run + i;
-            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let run = runs.first + i;
+            let mut rng = ChaCha8Rng::seed_from_u64(runs.seed);
             rng.set_stream(run);
             let mut s_p = draw_persistent(&nominal, uncertainty, &mut rng);
             // Initial tip-pose error.
@@ -133,7 +171,7 @@ pub fn monte_carlo(
             ];
             let mut y = sim.with_reduced_at(start, x_start, &s_p)?;
             let mut xhat = vec![0.0; n];
-            let keep = (run as usize) < keep_trajectories;
+            let keep = run < runs.keep_trajectories;
             let mut trajectory = keep.then(|| vec![sim.reduced(&y)]);
             for t in 0..t_len {
                 if mode == NoiseMode::PerStage && t > 0 {
@@ -156,7 +194,7 @@ pub fn monte_carlo(
                 let a = &controller.a[t * n * n..(t + 1) * n * n];
                 let b = &controller.b[t * n * N_U..(t + 1) * n * N_U];
                 let prior: Vec<f64> = (0..n).map(|r| (0..n).map(|c| a[r * n + c] * xhat[c]).sum::<f64>() + b[r * N_U] * du[0] + b[r * N_U + 1] * du[1]).collect();
-                let z = sim.observe(&y, world_sensor);
+                let z = sim.observe(&y, sensor);
                 let h = &controller.h[(t + 1) * p * n..(t + 2) * p * n];
                 let innovation: Vec<f64> = (0..p)
                     .map(|r| z[r] + uncertainty.imaging_noise * normal(&mut rng) - z_nominal[t + 1][r] - (0..n).map(|c| h[r * n + c] * prior[c]).sum::<f64>())
@@ -171,16 +209,8 @@ pub fn monte_carlo(
             }
             let x = sim.reduced(&y);
             let xt = x_nominal[t_len];
-            let in_target = sim.config().target.contains([x[0], x[1]]);
-            Ok(RunOutcome {
-                success: in_target && !y.collided && !y.exited,
-                collided: y.collided,
-                collision: y.collision,
-                exited: y.exited,
-                in_target,
-                final_deviation: [x[0] - xt[0], x[1] - xt[1], x[2] - xt[2], x[3] - xt[3]],
-                trajectory,
-            })
+            Ok(RunOutcome { outcome: sim.outcome(&y), final_deviation: [x[0] - xt[0], x[1] - xt[1], x[2] - xt[2], x[3] - xt[3]], trajectory })
         })
-        .collect()
+        .collect::<Result<Vec<_>>>()?;
+    Ok(RunTable::from_runs(outcomes))
 }

@@ -27,10 +27,10 @@ fn rigid_mode_tip_follows_the_analytic_arc() {
 fn a_cloned_state_steps_bit_identically() {
     let sim = Simulator::new(prototype_scene(0.04, 3.0), false).unwrap();
     let s = sim.config().nominal;
-    let (states, _) = sim.rollout(&sim.initial_state(), &s_curve()[..10], &s).unwrap();
+    let (states, _) = sim.rollout(&sim.initial_state(), &s_curve()[..10], &[s]).unwrap();
     let mid = states[4].clone();
-    let a = sim.rollout(&mid, &s_curve()[5..], &s).unwrap().0;
-    let b = sim.rollout(&states[4], &s_curve()[5..], &s).unwrap().0;
+    let a = sim.rollout(&mid, &s_curve()[5..], &[s]).unwrap().0;
+    let b = sim.rollout(&states[4], &s_curve()[5..], &[s]).unwrap().0;
     assert_eq!(a, b);
     assert_eq!(a[4], states[9]);
 }
@@ -76,13 +76,40 @@ fn bad_parameters_and_foreign_states_are_rejected() {
 }
 
 #[test]
-fn states_round_trip_through_bytes() {
+fn snapshots_round_trip_through_bytes() {
     let sim = Simulator::new(prototype_scene(0.04, 4.0), false).unwrap();
     let s = sim.config().nominal;
-    let (states, _) = sim.rollout(&sim.initial_state(), &s_curve()[..6], &s).unwrap();
-    let y = &states[5];
-    let back = needle_core::State::from_bytes(&y.to_bytes()).unwrap();
+    let snaps = sim.rollout_snapshots(&sim.initial_state(), &s_curve()[..6], &[s]).unwrap();
+    let y = &snaps[5];
+    let back = needle_core::Snapshot::decode(&y.encode()).unwrap();
     assert_eq!(&back, y);
-    assert_eq!(sim.step(&back, [2.0, 0.5], &s).unwrap(), sim.step(y, [2.0, 0.5], &s).unwrap());
-    assert!(needle_core::State::from_bytes(&y.to_bytes()[..40]).is_err());
+    assert_eq!(sim.step(&back.state, [2.0, 0.5], &s).unwrap(), sim.step(&y.state, [2.0, 0.5], &s).unwrap());
+    assert!(needle_core::Snapshot::decode(&y.encode()[..40]).is_err());
+}
+
+#[test]
+fn every_single_bit_flip_of_an_encoded_state_is_rejected() {
+    // A corrupted state must never load as a different one (the checksum covers every byte).
+    let sim = Simulator::new(prototype_scene(0.04, 8.0), false).unwrap();
+    let s = sim.config().nominal;
+    let y = sim.rollout_snapshots(&sim.initial_state(), &s_curve()[..3], &[s]).unwrap().pop().unwrap();
+    let bytes = y.encode();
+    for bit in 0..8 * bytes.len() {
+        let mut b = bytes.clone();
+        b[bit / 8] ^= 1 << (bit % 8);
+        assert!(needle_core::Snapshot::decode(&b).is_err(), "bit {bit} flipped and still decoded");
+    }
+    for cut in [0, 8, bytes.len() / 2, bytes.len() - 1] {
+        assert!(needle_core::Snapshot::decode(&bytes[..cut]).is_err());
+    }
+}
+
+#[test]
+fn a_state_of_a_simulator_with_another_target_is_rejected() {
+    let sim = Simulator::new(prototype_scene(0.04, 8.0), false).unwrap();
+    let mut other = prototype_scene(0.04, 8.0);
+    other.target = needle_core::collision::Target::Disc { center: [80.0, 40.0], radius: 3.0 };
+    let other = Simulator::new(other, false).unwrap();
+    let y = other.initial_state();
+    assert!(sim.step(&y, [2.0, 0.0], &sim.config().nominal).is_err());
 }

@@ -2,41 +2,27 @@
 
 use needle_core::convexify::{ConvexifyOptions, Geometry, Source};
 use needle_core::mesh::Vec2;
-use needle_core::CoreError;
+use crate::convert::points_of;
+use crate::errors::{to_py, value_error};
 use numpy::ndarray::Array2;
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
-use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 
 /// Half-planes as numpy arrays: a (k, 2) unit normals, b (k,), source (k,) (obstacle index, −1 for
 /// the tissue), sigmas (k,) standardized distances, fraction (k,) point along the cut.
 type Planes<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>);
 
-fn to_py(e: CoreError) -> PyErr {
-    match e {
-        CoreError::InvalidInput { .. } => PyValueError::new_err(e.to_string()),
-        CoreError::Numerical(_) => PyRuntimeError::new_err(e.to_string()),
-    }
-}
-
-fn polygon(field: &str, a: &PyReadonlyArray2<'_, f64>) -> PyResult<Vec<Vec2>> {
-    if a.shape()[1] != 2 {
-        return Err(PyValueError::new_err(format!("{field}: expected shape (n, 2), got {:?}", a.shape())));
-    }
-    Ok(a.as_array().rows().into_iter().map(|r| [r[0], r[1]]).collect())
-}
-
 fn point(field: &str, a: &PyReadonlyArray1<'_, f64>) -> PyResult<Vec2> {
     let a = a.as_array();
     if a.len() != 2 {
-        return Err(PyValueError::new_err(format!("{field}: expected shape (2,), got ({},)", a.len())));
+        return Err(value_error(field, format!("expected shape (2,), got ({},)", a.len())));
     }
     Ok([a[0], a[1]])
 }
 
 fn cov2(field: &str, a: &PyReadonlyArray2<'_, f64>) -> PyResult<[[f64; 2]; 2]> {
     if a.shape() != [2, 2] {
-        return Err(PyValueError::new_err(format!("{field}: expected shape (2, 2), got {:?}", a.shape())));
+        return Err(value_error(field, format!("expected shape (2, 2), got {:?}", a.shape())));
     }
     let a = a.as_array();
     Ok([[a[[0, 0]], a[[0, 1]]], [a[[1, 0]], a[[1, 1]]]])
@@ -70,8 +56,8 @@ impl ObstacleGeometry {
     #[new]
     #[pyo3(signature = (obstacles, tissue=None))]
     fn new(obstacles: Vec<PyReadonlyArray2<'_, f64>>, tissue: Option<PyReadonlyArray2<'_, f64>>) -> PyResult<Self> {
-        let obstacles = obstacles.iter().enumerate().map(|(i, o)| polygon(&format!("obstacles[{i}]"), o)).collect::<PyResult<Vec<_>>>()?;
-        let tissue = tissue.map(|t| polygon("tissue", &t)).transpose()?;
+        let obstacles = obstacles.iter().enumerate().map(|(i, o)| points_of(&format!("obstacles[{i}]"), o)).collect::<PyResult<Vec<_>>>()?;
+        let tissue = tissue.map(|t| points_of("tissue", &t)).transpose()?;
         Ok(Self { inner: Geometry::new(&obstacles, tissue.as_deref()).map_err(to_py)? })
     }
 

@@ -1,0 +1,31 @@
+"""The choices the pipeline offers by name, and the one validator for them.
+
+The names come from the compiled core where it defines them (the sensors), so the Python and Rust
+sides cannot disagree.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Literal
+
+#: Imaging model (DESIGN §4): the tip registered to the anatomy, or raw image coordinates.
+Sensor = Literal["tissue", "world"]
+SENSORS: tuple[str, ...] = ("tissue", "world")
+
+#: How the persistent parameters are modelled (DESIGN §6) or drawn by Monte Carlo (§8): once per
+#: insertion, or anew every stage (the published model).
+NoiseModel = Literal["persistent", "per_stage"]
+NOISE_MODELS: tuple[str, ...] = ("persistent", "per_stage")
+
+#: Probability-of-success estimators (DESIGN §7).
+Method = Literal["truncated", "boole", "lqgmp"]
+METHODS: tuple[str, ...] = ("truncated", "boole", "lqgmp")
+
+
+def check_choice(field: str, value: object, allowed: Sequence[str]) -> str:
+    """``value`` if it is one of ``allowed``, else a ``ValueError`` naming ``field``."""
+    if isinstance(value, str) and value in allowed:
+        return value
+    names = " or ".join(repr(a) for a in allowed) if len(allowed) <= 2 else f"one of {tuple(allowed)}"
+    raise ValueError(f"{field}: expected {names}, got {value!r}")

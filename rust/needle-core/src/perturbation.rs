@@ -1,0 +1,64 @@
+//! Perturbations of the reduced state inside a full state (DESIGN §5).
+
+use crate::error::{check_finite, Result};
+use crate::mesh::{norm, sub};
+use crate::params::Parameters;
+use crate::sim::Simulator;
+use crate::state::State;
+use std::sync::Arc;
+
+impl Simulator {
+    /// The state `y` with its reduced state replaced by `x` = (P_tip, Θ, L), the perturbations of
+    /// DESIGN §5: the tip's material point moves, Θ turns τ, L changes L.
+    ///
+    /// What the next cut sees is the slack W − L between the shaft's world length and L. A real
+    /// step leaves no slack in rigid tissue (W = L after each cut) and only the deformation
+    /// increment's in deforming tissue, so a perturbation keeps the slack as it was: moving the
+    /// tip re-scales the last cut so W is unchanged, and a change of L lengthens the last cut by
+    /// as much in the world. Perturbations then stay of the kind the dynamics produce, and the
+    /// product of one-step Jacobians follows the simulator (putting the tangential part of a tip
+    /// move into the slack instead is not preserved by the dynamics, because the tangent turns by
+    /// κℓ every stage: Π A then drifts by ~50% over 17 stages).
+    pub fn with_reduced(&self, y: &State, x: [f64; 4]) -> Result<State> {
+        self.with_reduced_at(y, x, &self.config.nominal)
+    }
+
+    /// [`with_reduced`](Self::with_reduced) in tissue with parameters `s`. In deforming tissue the
+    /// displacement field follows the tip: the loads of the moved tip replace the old ones (the
+    /// incremental solve of a step), so the tip does not sit off the dent its own cutting force
+    /// makes, a state no step produces.
+    pub fn with_reduced_at(&self, y: &State, x: [f64; 4], s: &Parameters) -> Result<State> {
+        self.check_state(y)?;
+        check_finite("x", &x)?;
+        s.validate()?;
+        let mut z = y.clone();
+        let k = z.shaft.len() - 1;
+        let moved = self.material_point([x[0], x[1]]);
+        let slack = self.needle_world_length(y) - y.inserted_length;
+        if let (Some(el), true) = (&self.elasticity, k > 0) {
+            let free = el.free_index();
+            let u = &y.displacements[..];
+            let mut rhs = vec![0.0; el.n_free()];
+            let scale = 1.0 / s.youngs_modulus;
+            let prev = y.shaft[k - 1];
+            self.add_friction_load(&mut rhs, free, u, &prev, &moved, s.friction, scale);
+            self.add_friction_load(&mut rhs, free, u, &prev, &y.shaft[k], s.friction, -scale);
+            self.add_cutting_load(&mut rhs, free, u, &moved, x[2], s.cutting_force, scale);
+            self.add_cutting_load(&mut rhs, free, u, &y.shaft[k], y.heading, s.cutting_force, -scale);
+            z.displacements = Arc::new(Self::add_increment(el, u, rhs, s.poisson_ratio)?);
+        }
+        z.shaft[k] = moved;
+        z.heading = x[2];
+        z.inserted_length = x[3];
+        if k > 0 {
+            // Re-scale the last cut so the slack W − L is what it was.
+            let u = &z.displacements[..];
+            let prev = z.shaft[k - 1];
+            let chord = norm(sub(moved.pos, prev.pos));
+            let others = self.needle_world_length(&z) - if chord > 0.0 { z.cuts[k - 1] * norm(sub(self.world(u, &moved), self.world(u, &prev))) / chord } else { 0.0 };
+            let stretch = if chord > 0.0 { norm(sub(self.world(u, &moved), self.world(u, &prev))) / chord } else { 1.0 };
+            z.cuts[k - 1] = (x[3] + slack - others) / stretch;
+        }
+        Ok(z)
+    }
+}

@@ -1,0 +1,218 @@
+//! `_core.Simulator`: the core simulator behind numpy arrays. Converts, releases the GIL, maps
+//! errors; the work is the core's.
+
+use crate::convert::{field_to_py, fixed, parameter_rows, points_of, points_to_py, Wrap};
+use crate::errors::to_py;
+use crate::results::{Linearization, MonteCarloRuns};
+use crate::state::State;
+use needle_core::linearize::{linearize, Steps};
+use needle_core::mesh::Mesh;
+use needle_core::montecarlo::{monte_carlo, ClosedLoopPlan, Controller, NoiseMode, RunRange};
+use needle_core::observation::Sensor;
+use needle_core::{Parameters, SceneConfig, PARAMETER_NAMES};
+use numpy::ndarray::Array2;
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3, PyUntypedArrayMethods};
+use pyo3::prelude::*;
+use std::sync::Arc;
+
+/// The coupled tissue–needle simulator of one scene.
+#[pyclass(module = "needle_py._core", frozen)]
+pub(crate) struct Simulator {
+    inner: Arc<needle_core::Simulator>,
+}
+
+impl Simulator {
+    fn params(&self, s: Option<PyReadonlyArray1<'_, f64>>) -> PyResult<Parameters> {
+        match s {
+            None => Ok(self.inner.config().nominal),
+            Some(a) => Parameters::from_slice(a.as_slice()?).map_err(to_py),
+        }
+    }
+
+    fn checked<'a>(&self, state: &'a State) -> PyResult<&'a needle_core::State> {
+        self.inner.check_state(state.core()).map_err(to_py)?;
+        Ok(state.core())
+    }
+}
+
+/// Row-major copy of a (T, r, c) array.
+fn flat(a: &PyReadonlyArray3<'_, f64>) -> Vec<f64> {
+    a.as_array().iter().copied().collect()
+}
+
+#[pymethods]
+impl Simulator {
+    /// `scene`: a `needle_py.Scene` or its `to_dict()`; `mesh`: (nodes, triangles) to use instead
+    /// of meshing the tissue polygon.
+    #[new]
+    #[pyo3(signature = (scene, *, rigid=false, mesh=None))]
+    fn new(py: Python<'_>, scene: Wrap<SceneConfig>, rigid: bool, mesh: Option<Wrap<Mesh>>) -> PyResult<Self> {
+        let inner = py.detach(|| needle_core::Simulator::with_mesh(scene.0, mesh.map(|m| m.0), rigid)).map_err(to_py)?;
+        Ok(Self { inner: Arc::new(inner) })
+    }
+
+    /// Reference node positions (n, 2), mm.
+    #[getter]
+    fn nodes<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+        points_to_py(py, &self.inner.mesh().nodes)
+    }
+    /// Triangles (m, 3), counter-clockwise node indices.
+    #[getter]
+    fn triangles<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<i64>> {
+        let t = &self.inner.mesh().triangles;
+        Array2::from_shape_fn((t.len(), 3), |(i, j)| t[i][j] as i64).into_pyarray(py)
+    }
+    /// Indices of the fixed (Dirichlet) nodes.
+    #[getter]
+    fn fixed_nodes<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<i64>> {
+        PyArray1::from_vec(py, self.inner.fixed_nodes().iter().map(|&i| i as i64).collect())
+    }
+    #[getter]
+    fn rigid(&self) -> bool {
+        self.inner.is_rigid()
+    }
+    /// Fingerprint of the whole scene, the mesh and the mode; states carry it.
+    #[getter]
+    fn id(&self) -> u64 {
+        self.inner.id()
+    }
+    #[getter]
+    fn parameter_names(&self) -> Vec<&'static str> {
+        PARAMETER_NAMES.to_vec()
+    }
+    #[getter]
+    fn nominal<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        PyArray1::from_slice(py, &self.inner.config().nominal.to_array())
+    }
+
+    fn initial_state(&self) -> State {
+        self.inner.snapshot(self.inner.initial_state(), None).into()
+    }
+
+    /// One stage from `state` with control u = (δ, c) and parameters s (6,), None for nominal.
+    #[pyo3(signature = (state, u, s=None))]
+    fn step(&self, py: Python<'_>, state: &State, u: PyReadonlyArray1<'_, f64>, s: Option<PyReadonlyArray1<'_, f64>>) -> PyResult<State> {
+        let s = self.params(s)?;
+        let u = fixed::<2>("u", u.as_slice()?)?;
+        let sim = &self.inner;
+        let (y, info) = py.detach(|| sim.step(state.core(), u, &s)).map_err(to_py)?;
+        Ok(sim.snapshot(y, Some(info)).into())
+    }
+
+    /// Runs controls (T, 2) from `state` with parameters (1, 6) for all stages or (T, 6) per stage;
+    /// returns the T states after each stage.
+    #[pyo3(signature = (state, controls, s=None))]
+    fn rollout(&self, py: Python<'_>, state: &State, controls: PyReadonlyArray2<'_, f64>, s: Option<PyReadonlyArray2<'_, f64>>) -> PyResult<Vec<State>> {
+        let controls = points_of("controls", &controls)?;
+        let schedule = match s {
+            None => vec![self.inner.config().nominal],
+            Some(a) => parameter_rows(&a)?,
+        };
+        let sim = &self.inner;
+        let snaps = py.detach(|| sim.rollout_snapshots(state.core(), &controls, &schedule)).map_err(to_py)?;
+        Ok(snaps.into_iter().map(State::from).collect())
+    }
+
+    /// Static displacements (n, 2) under nodal forces (n, 2) with the cached factorisation.
+    #[pyo3(signature = (forces, s=None))]
+    fn static_displacements<'py>(&self, py: Python<'py>, forces: PyReadonlyArray2<'py, f64>, s: Option<PyReadonlyArray1<'py, f64>>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let s = self.params(s)?;
+        let f: Vec<f64> = points_of("forces", &forces)?.into_iter().flatten().collect();
+        let sim = &self.inner;
+        let u = py.detach(|| sim.static_displacements(&f, &s)).map_err(to_py)?;
+        Ok(field_to_py(py, &u))
+    }
+
+    /// One step from `state` for each of k candidate controls (k, 2), in parallel; k states.
+    #[pyo3(signature = (state, controls, s=None))]
+    fn expand(&self, py: Python<'_>, state: &State, controls: PyReadonlyArray2<'_, f64>, s: Option<PyReadonlyArray1<'_, f64>>) -> PyResult<Vec<State>> {
+        let s = self.params(s)?;
+        let controls = points_of("controls", &controls)?;
+        let sim = &self.inner;
+        let children = py.detach(|| sim.expand(state.core(), &controls, &s)).map_err(to_py)?;
+        Ok(children.into_iter().map(State::from).collect())
+    }
+
+    /// Linearisation around a plan's T+1 states and T controls (DESIGN §5). GIL released; parallel.
+    #[pyo3(signature = (states, controls, sensor))]
+    fn linearize(&self, py: Python<'_>, states: Vec<PyRef<'_, State>>, controls: PyReadonlyArray2<'_, f64>, sensor: Wrap<Sensor>) -> PyResult<Linearization> {
+        let controls = points_of("controls", &controls)?;
+        let states: Vec<needle_core::State> = states.iter().map(|st| st.core().clone()).collect();
+        let sim = &self.inner;
+        let nominal = sim.config().nominal;
+        let lin = py.detach(|| linearize(sim, &states, &controls, &nominal, sensor.0, &Steps::default())).map_err(to_py)?;
+        Ok(Linearization::from(lin))
+    }
+
+    /// Closed-loop Monte Carlo (DESIGN §8) of a plan (start state, x* (T+1, 4), z* (T+1, n_z),
+    /// u* (T, 2)) with LQR gains L (T, 2, n), Kalman gains K (T, n, n_z) and the filter's model
+    /// A (T, n, n), B (T, n, 2), H (T+1, n_z, n): runs first_run .. first_run + n_runs of the
+    /// streams keyed by seed, drawing from the scene's uncertainty model.
+    #[pyo3(signature = (start, x_nominal, z_nominal, controls, L, K, A, B, H, *, mode, sensor, seed, first_run, n_runs, keep_trajectories))]
+    #[allow(clippy::too_many_arguments, non_snake_case)]
+    fn monte_carlo(
+        &self,
+        py: Python<'_>,
+        start: &State,
+        x_nominal: PyReadonlyArray2<'_, f64>,
+        z_nominal: PyReadonlyArray2<'_, f64>,
+        controls: PyReadonlyArray2<'_, f64>,
+        L: PyReadonlyArray3<'_, f64>,
+        K: PyReadonlyArray3<'_, f64>,
+        A: PyReadonlyArray3<'_, f64>,
+        B: PyReadonlyArray3<'_, f64>,
+        H: PyReadonlyArray3<'_, f64>,
+        mode: Wrap<NoiseMode>,
+        sensor: Wrap<Sensor>,
+        seed: u64,
+        first_run: u64,
+        n_runs: usize,
+        keep_trajectories: u64,
+    ) -> PyResult<MonteCarloRuns> {
+        if x_nominal.shape()[1] != 4 {
+            return Err(crate::errors::value_error("x_nominal", "expected shape (T+1, 4)"));
+        }
+        let xs: Vec<[f64; 4]> = x_nominal.as_array().rows().into_iter().map(|r| [r[0], r[1], r[2], r[3]]).collect();
+        let zs: Vec<Vec<f64>> = z_nominal.as_array().rows().into_iter().map(|r| r.to_vec()).collect();
+        let controls = points_of("controls", &controls)?;
+        let controller = Controller { n: A.shape()[1], p: H.shape()[1], l: flat(&L), k: flat(&K), a: flat(&A), b: flat(&B), h: flat(&H) };
+        let plan = ClosedLoopPlan { start: start.core(), x_nominal: &xs, z_nominal: &zs, controls: &controls, controller: &controller, sensor: sensor.0 };
+        let runs = RunRange { seed, first: first_run, count: n_runs, keep_trajectories };
+        let sim = &self.inner;
+        let table = py.detach(|| monte_carlo(sim, &plan, mode.0, &runs)).map_err(to_py)?;
+        Ok(MonteCarloRuns { table, stages: controls.len() })
+    }
+
+    /// The state with its reduced state replaced by x (4,) (DESIGN §5 perturbations).
+    fn with_reduced(&self, state: &State, x: PyReadonlyArray1<'_, f64>) -> PyResult<State> {
+        let x = fixed::<4>("x", x.as_slice()?)?;
+        let y = self.inner.with_reduced(state.core(), x).map_err(to_py)?;
+        Ok(self.inner.snapshot(y, None).into())
+    }
+
+    /// Reduced tissue-frame state x = (P_tip, Θ, L), (4,).
+    fn reduced<'py>(&self, py: Python<'py>, state: &State) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        Ok(PyArray1::from_slice(py, &self.inner.reduced(self.checked(state)?)))
+    }
+
+    /// Noise-free observation: tissue sensor (2,) or world sensor (4,).
+    fn observe<'py>(&self, py: Python<'py>, state: &State, sensor: Wrap<Sensor>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        Ok(PyArray1::from_vec(py, self.inner.observe(self.checked(state)?, sensor.0)))
+    }
+
+    /// World positions of the nodes under the state's displacements, (n, 2).
+    fn deformed_nodes<'py>(&self, py: Python<'py>, state: &State) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        Ok(points_to_py(py, &self.inner.deformed_nodes(self.checked(state)?)))
+    }
+
+    /// World positions of material points (k, 2) under the state's displacements.
+    fn world_points<'py>(&self, py: Python<'py>, state: &State, points: PyReadonlyArray2<'py, f64>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let p = points_of("points", &points)?;
+        Ok(points_to_py(py, &self.inner.world_points(self.checked(state)?, &p)))
+    }
+
+    /// World length of the shaft under the state's displacements, mm.
+    fn needle_world_length(&self, state: &State) -> PyResult<f64> {
+        Ok(self.inner.needle_world_length(self.checked(state)?))
+    }
+}
