@@ -3,8 +3,8 @@
 The forward model is the coupled simulator; every tree node keeps its reduced state x and its full
 simulator state y. Expansion tries several sampled controls from a node in one batched Rust call and
 keeps the collision-free child closest to the sample. Plans are read off the tree each time a child
-reaches the (deformed) target, the simulator's ``reached`` flag, without having collided or left the
-tissue; only plans whose paths differ from those already found by at least ``min_path_distance`` are
+succeeds by the core's one success rule (``State.success``: the tip in the target, never collided,
+never out of the tissue); only plans whose paths differ from those already found by at least ``min_path_distance`` are
 kept.
 
 :func:`plan_candidates` is the one-call entry point; it builds an :class:`RrtPlanner` from the
@@ -492,12 +492,13 @@ class RrtPlanner:
     ) -> Plan | None:
         """Extend towards a tissue sample once; towards a target sample keep extending while it stays
         reachable and gets closer (the "connect" heuristic), so that a branch that gets close also
-        gets in. The plan if a child reached the target (that child is not added), else None."""
+        gets in. The plan if a child succeeded (the core's success rule: in the target, no collision, never
+        out of the tissue; that child is not added), else None."""
         for _ in range(self.max_stages if sample.in_target else 1):
             motion = self.extend(rng, tree, reach, sample.point)
             if motion is None:
                 return None
-            if motion.state.reached:
+            if motion.state.success:
                 return self.extract_plan(motion)
             reach = self._reach_on(tree, tree.add(motion), sample.point, reach.distance)
             if reach is None:
@@ -591,11 +592,6 @@ def replay(plan: Plan, sim: Simulator) -> list[State]:
     """Run a plan's controls from the initial state of ``sim`` (e.g. a rigid plan in deformable
     tissue); T+1 states."""
     return sim.rollout(sim.initial_state(), plan.controls)
-
-
-def succeeded(state: State) -> bool:
-    """The nominal outcome the planner asks for: reached, never collided, never left the tissue."""
-    return bool(state.reached and not state.collided and not state.exited)
 
 
 # -- plans files ----------------------------------------------------------------------------------

@@ -715,7 +715,7 @@ def nominal_outcome(sim: Simulator, plan: Plan) -> str:
         return "collided"
     if final.exited:
         return "exited"
-    return "ok" if bool(sim.scene.target.contains(plan.reduced[-1, :2])) else "missed"
+    return "ok" if final.in_target else "missed"
 
 
 @dataclass(frozen=True)

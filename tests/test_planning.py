@@ -18,7 +18,6 @@ from needle_py.planning import (
     plan_candidates,
     replay,
     save_plans,
-    succeeded,
 )
 from needle_py.scene import Obstacle
 
@@ -37,7 +36,7 @@ def test_plans_replay_bit_identically_and_reach_the_target(scene: Scene, result)
         assert len(states) == plan.n_stages + 1 == len(plan.states)
         assert all(a == b for a, b in zip(states, plan.states))
         np.testing.assert_array_equal(np.array([fresh.reduced(s) for s in states]), plan.reduced)
-        assert succeeded(states[-1])
+        assert states[-1].success
         assert not any(s.collided or s.exited for s in states)
     print(f"{len(result.plans)} plans in {result.time_used:.1f} s, first after {result.time_to_first:.2f} s, "
           f"{result.tree_size} nodes in {result.trees} trees")
@@ -121,7 +120,7 @@ def test_rigid_plans_fail_in_deforming_tissue_in_a_stated_fraction(scene: Scene,
         for plan in rigid.plans:
             y = replay(plan, sim)[-1]
             offsets.append(float(np.hypot(*(sim.reduced(y)[:2] - plan.reduced[-1, :2]))))
-            failed += not succeeded(y)
+            failed += not y.success
             collided += y.collided
             missed += not y.reached
             total += 1

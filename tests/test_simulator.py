@@ -308,3 +308,65 @@ def test_a_tip_starting_just_outside_the_entry_moves_like_one_just_inside(sim) -
         final[dx] = sim.reduced(states[-1])[0]
     print(f"final tip x: start 0.01 mm outside {final[-0.01]:.3f}, 0.01 mm inside {final[0.01]:.3f}")
     assert abs(final[0.01] - final[-0.01]) < 0.05
+
+
+def test_a_state_from_a_simulator_with_another_target_is_rejected(rigid: Simulator, scene: Scene) -> None:
+    """The simulator's fingerprint covers the whole scene: the same tissue with another target (a
+    wider disc, or a polygon with the same centroid) makes states that this simulator refuses."""
+    c, r = scene.target.centroid, 2.0 * scene.target.radius
+    square = np.array([c + [-r, -r], c + [r, -r], c + [r, r], c + [-r, r]])
+    for target in ({"radius": scene.target.radius + 0.5}, {"center": None, "radius": None, "polygon": square}):
+        other = Simulator(scene.with_changes(target=target), rigid=True)
+        assert other.nodes.shape == rigid.nodes.shape
+        for call in (lambda: rigid.step(other.initial_state(), [2.0, 0.0]), lambda: rigid.reduced(other.initial_state())):
+            with pytest.raises(ValueError, match="different simulator"):
+                call()
+
+
+def test_the_core_reads_a_scene_and_its_dict_alike(scene: Scene) -> None:
+    from needle_py import _core
+
+    assert _core.Simulator(scene.to_dict(), rigid=True).id == _core.Simulator(scene, rigid=True).id
+    with pytest.raises(ValueError, match="needle.kernel_radius"):
+        d = scene.to_dict()
+        del d["needle"]["kernel_radius"]
+        _core.Simulator(d, rigid=True)
+
+
+def _fnv1a(data: bytes) -> int:
+    h = 0xCBF29CE484222325
+    for b in data:
+        h = ((h ^ b) * 0x100000001B3) & 0xFFFFFFFFFFFFFFFF
+    return h
+
+
+def test_corrupted_states_are_rejected_never_loaded_as_another(sim: Simulator) -> None:
+    """Every flipped bit of a pickled state is caught (checksum), and a payload whose checksum was
+    forged but whose lengths are absurd is a ValueError, not a panic or an allocation failure."""
+    from needle_py import _core
+
+    y = sim.rollout(sim.initial_state(), CURVED[:4])[-1]
+    restore, (payload,) = y.__reduce__()
+    assert restore(payload) == y
+    rng = np.random.default_rng(16)
+    for bit in rng.choice(8 * len(payload), size=800, replace=False):
+        corrupt = bytearray(payload)
+        corrupt[bit // 8] ^= 1 << (bit % 8)
+        with pytest.raises(ValueError, match="state"):
+            _core.State._from_bytes(bytes(corrupt))
+    body = bytearray(payload[:-8])
+    words = 8  # magic
+    for index, value in ((8, 10**9), (9, 2**62), (10, 2**61), (1, 0)):  # n_nodes, |U|, shaft points, sim id
+        forged = bytearray(body)
+        forged[words + 8 * index: words + 8 * index + 8] = value.to_bytes(8, "little")
+        forged += _fnv1a(bytes(forged)).to_bytes(8, "little")
+        try:
+            bad = _core.State._from_bytes(bytes(forged))
+        except ValueError:
+            continue
+        # Only the forged simulator id decodes (its lengths are consistent): the simulator refuses it.
+        with pytest.raises(ValueError, match="different simulator"):
+            sim.step(bad, [2.0, 0.0])
+    for cut in (0, 7, 8, len(payload) // 2, len(payload) - 1):
+        with pytest.raises(ValueError):
+            _core.State._from_bytes(payload[:cut])
