@@ -6,6 +6,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 PARAMETER_NAMES: list[str]
+"""s = (E, ν, μ_f, F_c, e_δ, e_κ), in array order."""
+PERSISTENT_NAMES: list[str]
+"""Columns of S and H^s: (ln E, ν, ln μ_f, ln F_c)."""
+ACTUATION_NAMES: list[str]
+"""Columns of V: (e_δ, e_κ)."""
+UNCERTAINTY_NAMES: list[str]
+"""Fields of the scene's [uncertainty] table the core reads."""
+SENSORS: list[str]
 
 def mesh_polygon(polygon: NDArray[np.float64], element_size: float) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """(p, 2) polygon -> nodes (n, 2), CCW triangles (m, 3)."""
@@ -54,7 +62,14 @@ class State:
     @property
     def exited(self) -> bool: ...
     @property
-    def reached(self) -> bool: ...
+    def reached(self) -> bool:
+        """The tip ended some stage in the target (sticky)."""
+    @property
+    def in_target(self) -> bool:
+        """The tip lies in the target now."""
+    @property
+    def success(self) -> bool:
+        """No collision, never out of the tissue, the tip in the target (DESIGN §7)."""
     @property
     def control(self) -> tuple[float, float] | None: ...
     @property
@@ -63,30 +78,78 @@ class State:
     def nbytes(self) -> int: ...
     @property
     def simulator_id(self) -> int: ...
+    def __reduce__(self) -> tuple[Any, tuple[bytes]]: ...
     @staticmethod
-    def _from_bytes(data: bytes) -> State: ...
+    def _from_bytes(data: bytes) -> State:
+        """Decodes a pickled state; ValueError if it is corrupted."""
+
+class Linearization:
+    """The linear model of one plan (DESIGN §5); stage t = 1 … T at index t − 1."""
+
+    @property
+    def sensor(self) -> str: ...
+    @property
+    def stages(self) -> int: ...
+    @property
+    def A(self) -> NDArray[np.float64]:
+        """(T, 4, 4)."""
+    @property
+    def B(self) -> NDArray[np.float64]:
+        """(T, 4, 2)."""
+    @property
+    def V(self) -> NDArray[np.float64]:
+        """(T, 4, 2): response to (e_δ, e_κ) of the stage."""
+    @property
+    def S(self) -> NDArray[np.float64]:
+        """(T, 4, 4): response to s_p."""
+    @property
+    def Phi(self) -> NDArray[np.float64]:
+        """(T+1, 4, 4): ∂x_t/∂s_p from whole rollouts."""
+    @property
+    def H(self) -> NDArray[np.float64]:
+        """(T+1, n_z, 4)."""
+    @property
+    def Hs(self) -> NDArray[np.float64]:
+        """(T+1, n_z, 4): Ψ − HΦ."""
+    @property
+    def Psi(self) -> NDArray[np.float64]:
+        """(T+1, n_z, 4): ∂z_t/∂s_p from whole rollouts."""
+    @property
+    def Gamma(self) -> NDArray[np.float64] | None:
+        """World sensor: (T+1, 4 + 2T, 4); None for the tissue sensor."""
+    @property
+    def Omega(self) -> NDArray[np.float64] | None:
+        """World sensor: (T+1, 4 + 2T, 4); None for the tissue sensor."""
+
+class MonteCarloRuns:
+    """Outcomes of a range of closed-loop runs, one entry per run."""
+
+    @property
+    def success(self) -> NDArray[np.bool_]: ...
+    @property
+    def collided(self) -> NDArray[np.bool_]: ...
+    @property
+    def exited(self) -> NDArray[np.bool_]: ...
+    @property
+    def in_target(self) -> NDArray[np.bool_]: ...
+    @property
+    def collision_obstacle(self) -> NDArray[np.int64]:
+        """(n,): first obstacle hit, -1 without a collision."""
+    @property
+    def collision_stage(self) -> NDArray[np.int64]:
+        """(n,): stage of the first collision, -1 without one."""
+    @property
+    def final_deviation(self) -> NDArray[np.float64]:
+        """(n, 4): x_T − x*_T."""
+    @property
+    def trajectories(self) -> NDArray[np.float64]:
+        """(k, T+1, 4): the kept runs' reduced states."""
 
 class Simulator:
     def __init__(
-        self,
-        tissue: NDArray[np.float64],
-        element_size: float,
-        fixed_edges: list[int],
-        entry: list[float],
-        heading: float,
-        max_curvature: float,
-        insertion_min: float,
-        insertion_max: float,
-        kernel_radius: float,
-        nominal: list[float],
-        obstacles: list[NDArray[np.float64]],
-        target_center: list[float],
-        target_radius: float | None = None,
-        target_polygon: NDArray[np.float64] | None = None,
-        rigid: bool = False,
-        mesh_nodes: NDArray[np.float64] | None = None,
-        mesh_triangles: NDArray[np.int64] | None = None,
-    ) -> None: ...
+        self, scene: Any, *, rigid: bool = False, mesh: tuple[NDArray[np.float64], NDArray[np.int64]] | None = None
+    ) -> None:
+        """``scene``: a needle_py Scene or its to_dict(); ``mesh``: (nodes (n, 2), triangles (m, 3))."""
     @property
     def nodes(self) -> NDArray[np.float64]: ...
     @property
@@ -107,21 +170,31 @@ class Simulator:
     def static_displacements(self, forces: NDArray[np.float64], s: NDArray[np.float64] | None = None) -> NDArray[np.float64]: ...
     def expand(self, state: State, controls: NDArray[np.float64], s: NDArray[np.float64] | None = None) -> list[State]: ...
     def with_reduced(self, state: State, x: NDArray[np.float64]) -> State: ...
-    def linearize(
-        self, states: list[State], controls: NDArray[np.float64], s: NDArray[np.float64] | None, world_sensor: bool
-    ) -> dict[str, NDArray[np.float64]]:
-        """A, B, V, S, Phi, H, Hs (and Gamma, Omega, Psi for the world sensor) as arrays."""
+    def linearize(self, states: list[State], controls: NDArray[np.float64], sensor: str) -> Linearization: ...
     def monte_carlo(
-        self, start: State, x_nominal: NDArray[np.float64], z_nominal: NDArray[np.float64],
-        controls: NDArray[np.float64], l: NDArray[np.float64], k: NDArray[np.float64], a: NDArray[np.float64],
-        b: NDArray[np.float64], h: NDArray[np.float64], uncertainty: list[float], persistent: bool,
-        world_sensor: bool, seed: int, first_run: int, n_runs: int, keep_trajectories: int,
-    ) -> dict[str, NDArray[Any]]:
-        """Runs first_run … first_run + n_runs − 1: outcome arrays per run (success, collided, …)."""
+        self,
+        start: State,
+        x_nominal: NDArray[np.float64],
+        z_nominal: NDArray[np.float64],
+        controls: NDArray[np.float64],
+        L: NDArray[np.float64],
+        K: NDArray[np.float64],
+        A: NDArray[np.float64],
+        B: NDArray[np.float64],
+        H: NDArray[np.float64],
+        *,
+        mode: str,
+        sensor: str,
+        seed: int,
+        first_run: int,
+        n_runs: int,
+        keep_trajectories: int,
+    ) -> MonteCarloRuns:
+        """Runs first_run … first_run + n_runs − 1; trajectories of runs with index < keep_trajectories."""
     def reduced(self, state: State) -> NDArray[np.float64]: ...
-    def observe(self, state: State, world: bool) -> NDArray[np.float64]: ...
+    def observe(self, state: State, sensor: str) -> NDArray[np.float64]: ...
     def deformed_nodes(self, state: State) -> NDArray[np.float64]: ...
-    def world_points(self, state: State, points_: NDArray[np.float64]) -> NDArray[np.float64]: ...
+    def world_points(self, state: State, points: NDArray[np.float64]) -> NDArray[np.float64]: ...
     def needle_world_length(self, state: State) -> float: ...
 
 class ObstacleGeometry:

@@ -63,3 +63,37 @@ def test_the_check_sees_backward_imports() -> None:
         "def f():\n    from . import experiments\n    from needle_py.pipeline import g\n"
     )
     assert imports_of(source) == {"cli", "report", "experiments", "pipeline"}
+
+
+def _stub_names() -> tuple[set[str], dict[str, set[str]]]:
+    tree = ast.parse((PACKAGE / "_core.pyi").read_text(encoding="utf-8"))
+    top: set[str] = set()
+    classes: dict[str, set[str]] = {}
+    for node in tree.body:
+        if isinstance(node, ast.ClassDef):
+            classes[node.name] = {n.name for n in node.body if isinstance(n, ast.FunctionDef) and not n.name.startswith("__")}
+        elif isinstance(node, ast.FunctionDef):
+            top.add(node.name)
+        elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            top.add(node.target.id)
+    return top, classes
+
+
+def test_the_core_stub_matches_the_compiled_module() -> None:
+    from needle_py import _core
+
+    top, classes = _stub_names()
+    runtime = {n for n in dir(_core) if not n.startswith("_")}
+    assert runtime == top | set(classes)
+    for name, members in classes.items():
+        have = {n for n in dir(getattr(_core, name)) if not n.startswith("__")}
+        assert have == members, f"{name}: stub lacks {sorted(have - members)}, has extra {sorted(members - have)}"
+
+
+def test_uncertainty_names_are_the_scenes() -> None:
+    import dataclasses
+
+    from needle_py import _core
+    from needle_py.scene import Uncertainty
+
+    assert [f.name for f in dataclasses.fields(Uncertainty)] == list(_core.UNCERTAINTY_NAMES)

@@ -93,12 +93,9 @@ def test_trust_region_limits_the_step_along_the_best_direction() -> None:
     assert sol.step_norm == pytest.approx(rho, abs=1e-7)
 
 
-def test_socp_agrees_with_slsqp_on_a_random_linear_system() -> None:
-    # Every constraint at once (half-planes mid-cut, disc target, bounds, trust region with scaled
-    # controls) on a random 2-D system, against scipy's SLSQP on the same programme written with
-    # explicit norms (convex, so a local optimum is the optimum).
-    rng = np.random.default_rng(5)
-    T, k = 3, 4
+def _random_step_problem(seed: int, T: int, k: int) -> tuple[np.ndarray, ChanceConstraints]:
+    """Control sensitivities of a random 2-D system and k chance constraints at stages 1 … T."""
+    rng = np.random.default_rng(seed)
     A, B = np.eye(2) + 0.1 * rng.standard_normal((T, 2, 2)), rng.standard_normal((T, 2, 2))
     G = control_sensitivities(A, B)
     angles = rng.uniform(0.0, 2.0 * np.pi, k)
@@ -107,6 +104,15 @@ def test_socp_agrees_with_slsqp_on_a_random_linear_system() -> None:
         rng.uniform(0.5, 1.5, k), rng.uniform(0.2, 0.5, k), rng.uniform(-0.1, 0.1, k),
         np.zeros(k, dtype=np.int64),
     )
+    return G, cc
+
+
+def test_socp_agrees_with_slsqp_on_a_random_linear_system() -> None:
+    # Every constraint at once (half-planes mid-cut, disc target, bounds, trust region with scaled
+    # controls) on a random 2-D system, against scipy's SLSQP on the same programme written with
+    # explicit norms (convex, so a local optimum is the optimum).
+    T, k = 3, 4
+    G, cc = _random_step_problem(5, T, k)
     target = Target(center=np.array([1.5, -0.5]), radius=0.8)
     cov = np.array([[0.09, 0.02], [0.02, 0.04]])
     lo, hi, rho, scale = -0.6 * np.ones((T, 2)), 0.7 * np.ones((T, 2)), 0.9, np.array([1.0, 0.5])
@@ -139,16 +145,8 @@ def test_socp_agrees_with_slsqp_on_a_random_linear_system() -> None:
 def test_no_correction_at_the_current_margin_is_feasible(target: Target) -> None:
     # Module docs, step 3: Δu = 0 with k = the current margin satisfies every cone of the programme,
     # with the margin active on at least one row.
-    rng = np.random.default_rng(8)
     T, k = 3, 4
-    A, B = np.eye(2) + 0.1 * rng.standard_normal((T, 2, 2)), rng.standard_normal((T, 2, 2))
-    G = control_sensitivities(A, B)
-    angles = rng.uniform(0.0, 2.0 * np.pi, k)
-    cc = ChanceConstraints(
-        np.array([1, 2, 2, 3]), np.array([1.0, 0.5, 1.0, 0.25]), np.c_[np.cos(angles), np.sin(angles)],
-        rng.uniform(0.5, 1.5, k), rng.uniform(0.2, 0.5, k), rng.uniform(-0.1, 0.1, k),
-        np.zeros(k, dtype=np.int64),
-    )
+    G, cc = _random_step_problem(8, T, k)
     u = np.zeros((T, 2))
     terms = target_terms(target, np.zeros(2), np.array([[0.09, 0.02], [0.02, 0.04]]))
     prog = step_programme(G, cc, terms, u, u - 0.6, u + 0.7, 0.9, np.ones(2 * T), 6.0, 1e-3)
