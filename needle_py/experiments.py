@@ -22,7 +22,6 @@ from typing import Any
 
 import numpy as np
 
-from ._io import write_text
 from ._progress import progress_bar
 from .constraints import plan_success_probability
 from ._choices import NoiseModel, Sensor
@@ -30,7 +29,7 @@ from .montecarlo import Mode, monte_carlo
 from .pipeline import assess_plan, plan_under_uncertainty
 from .planning import Plan, plan_candidates
 from .refinement import control_scale, refine
-from .report import validation_dict, write_json
+from .report import save_experiment_report, validation_dict, write_json
 from .scene import Scene
 from .simulator import Simulator
 
@@ -91,13 +90,6 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[str]:
 
 def _rate(v: dict[str, Any]) -> str:
     return f"{v['success_rate']:.3f} [{v['interval'][0]:.3f}, {v['interval'][1]:.3f}]"
-
-
-def _write(out: Path, title: str, lines: list[str], data: dict[str, Any]) -> Path:
-    out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "result.json", data)
-    write_text(out / "report.md", "\n".join([f"# {title}", "", *lines]) + "\n")
-    return out / "report.md"
 
 
 def accuracy(out: Path, seed: int = 0, n_plans: int = 20, runs: int = 10_000, budget: float = 120.0,
@@ -167,7 +159,7 @@ def accuracy(out: Path, seed: int = 0, n_plans: int = 20, runs: int = 10_000, bu
     data = {"experiment": experiment, "scene": scene.name, "seed": seed, "runs": runs,
             "per_stage_runs": per_stage_runs or runs, "summary": summary, "rows": rows,
             "controls": controls, "complete": True}
-    return _write(out, title, lines, data)
+    return save_experiment_report(out, title, lines, data)
 
 
 def noise_model(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 10, runs: int = 2000, budget: float = 90.0,
@@ -200,7 +192,7 @@ def deformation(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: i
              "deformation, and its controller tracks the path the rigid model predicts.", "",
              *_table(["seed", "planning model", "candidates", "estimate (own model)", "validated in deforming tissue [95%]"], rows),
              "", _verdict(records)]
-    return _write(out, "Deformation: planning with versus without the tissue model", lines,
+    return save_experiment_report(out, "Deformation: planning with versus without the tissue model", lines,
                   {"experiment": "deformation", "runs": runs, "records": records})
 
 
@@ -246,7 +238,7 @@ def selection(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int
         better = a["interval"][0] > b["interval"][1]
         lines += ["", f"Result: max-probability {a['success_rate']:.3f} vs shortest {b['success_rate']:.3f}"
                   + (" (intervals apart)." if better else " (intervals overlap).")]
-    return _write(out, "Selection: highest estimated probability versus shortest plan", lines,
+    return save_experiment_report(out, "Selection: highest estimated probability versus shortest plan", lines,
                   {"experiment": "selection", "runs": runs, "records": records})
 
 
@@ -282,7 +274,7 @@ def softness(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int 
                                   "LQG-MP MAE": [r["lqgmp"]["mae"] for r in ok],
                                   "spread ratio − 1": [abs(r["spread_ratio"] - 1) for r in ok]},
                                  "Young's modulus (N/mm²)", "error", title="Estimator error versus tissue softness", logx=True)
-    return _write(out, "Softness: where the linear-Gaussian approximation stops holding", lines,
+    return save_experiment_report(out, "Softness: where the linear-Gaussian approximation stops holding", lines,
                   {"experiment": "softness", "runs": runs, "records": records})
 
 
@@ -308,7 +300,7 @@ def sensor(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 
                      [[s, v["mean_success"], v["mae"], v["bias"], v["max"]] for s, v in summary.items()]), "",
              *_table(["plan", "sensor", "estimate", "Monte Carlo [95%]"],
                      [[r["plan"], r["sensor"], r["truncated"], _rate(r["mc_persistent"])] for r in rows])]
-    return _write(out, "Sensor: tissue-frame versus world-frame imaging", lines,
+    return save_experiment_report(out, "Sensor: tissue-frame versus world-frame imaging", lines,
                   {"experiment": "sensor", "runs": runs, "summary": summary, "rows": rows})
 
 
@@ -451,7 +443,7 @@ def refinement(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: in
                        f"{r['accepted']}/{r['iterations']}", r["status"], r["refine_s"]] for r in rows]), "",
              f"Result: refinement raised the Monte-Carlo success rate on {improved} of {len(rows)} candidates "
              f"({apart} with disjoint intervals); {worse} got significantly worse."]
-    return _write(out, "Refinement: candidates before and after chance-constrained SCP", lines,
+    return save_experiment_report(out, "Refinement: candidates before and after chance-constrained SCP", lines,
                   {"experiment": "refinement", "runs": runs, "rows": rows})
 
 

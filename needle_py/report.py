@@ -62,6 +62,14 @@ def result_dict(result: PipelineResult) -> dict[str, Any]:
     }
 
 
+def save_experiment_report(out: Path, title: str, lines: list[str], data: dict[str, Any]) -> Path:
+    """An experiment's ``result.json`` and ``report.md`` (a title and its lines) in ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "result.json", data)
+    write_text(out / "report.md", "\n".join([f"# {title}", "", *lines]) + "\n")
+    return out / "report.md"
+
+
 def write_json(path: Path, data: Any) -> None:
     write_text(path, json.dumps(data, indent=1, allow_nan=False) + "\n")
 

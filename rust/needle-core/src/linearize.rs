@@ -290,7 +290,10 @@ fn track(sim: &Simulator, mut y: State, controls: &[[f64; 2]], s: &[Parameters],
 /// tissue boundary, so a tip-position component whose perturbation would leave the tissue is
 /// differenced one-sidedly into it (no stage ever starts from a tip outside).
 /// Cost: 2 · (n_x · T + n_a · T (T + 1) / 2) steps.
-fn noise_responses(sim: &Simulator, states: &[State], controls: &[[f64; 2]], nominal: &Parameters, steps: &Steps) -> Result<(Vec<DMatrix<f64>>, Vec<DMatrix<f64>>)> {
+/// (Γ_t, Ω_t) for t = 0 … T.
+type NoiseResponses = (Vec<DMatrix<f64>>, Vec<DMatrix<f64>>);
+
+fn noise_responses(sim: &Simulator, states: &[State], controls: &[[f64; 2]], nominal: &Parameters, steps: &Steps) -> Result<NoiseResponses> {
     let t_len = controls.len();
     let sensor = Sensor::World;
     let n_z = sensor.dimension();

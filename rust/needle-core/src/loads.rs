@@ -9,6 +9,45 @@ use crate::state::MaterialPoint;
 
 const GAUSS_2: [(f64, f64); 2] = [(0.211_324_865_405_187_1, 0.5), (0.788_675_134_594_812_9, 0.5)];
 
+/// A load increment Δf over the free dofs, scaled by 1/E as the solve takes it (DESIGN §4 step 6:
+/// K is linear in E, so one factor of K̂(ν) serves every E). `sign` adds (+1) or removes (−1) a load.
+pub(crate) struct LoadIncrement<'a> {
+    sim: &'a Simulator,
+    el: &'a Elasticity,
+    /// The displacement field the loads are evaluated in (world directions, kernel).
+    u: &'a [f64],
+    rhs: Vec<f64>,
+    scale: f64,
+}
+
+impl<'a> LoadIncrement<'a> {
+    pub(crate) fn new(sim: &'a Simulator, el: &'a Elasticity, u: &'a [f64], youngs_modulus: f64) -> Self {
+        Self { sim, el, u, rhs: vec![0.0; el.n_free()], scale: 1.0 / youngs_modulus }
+    }
+
+    /// The friction μ_f of shaft segment (a, b).
+    pub(crate) fn friction(&mut self, a: &MaterialPoint, b: &MaterialPoint, mu: f64, sign: f64) {
+        self.sim.add_friction_load(&mut self.rhs, self.el.free_index(), self.u, a, b, mu, sign * self.scale);
+    }
+
+    /// The cutting force F_c at tip `p` with material heading `theta`.
+    pub(crate) fn cutting(&mut self, p: &MaterialPoint, theta: f64, fc: f64, sign: f64) {
+        self.sim.add_cutting_load(&mut self.rhs, self.el.free_index(), self.u, p, theta, fc, sign * self.scale);
+    }
+
+    /// U + K̂(ν)⁻¹ Δf.
+    pub(crate) fn solve_onto(mut self, nu: f64) -> Result<Vec<f64>> {
+        self.el.solve_free_in_place(nu, &mut self.rhs)?;
+        let mut new_u = self.u.to_vec();
+        for (g, &i) in self.el.free_index().iter().enumerate() {
+            if i != usize::MAX {
+                new_u[g] += self.rhs[i];
+            }
+        }
+        Ok(new_u)
+    }
+}
+
 impl Simulator {
     /// Adds a point force (N/mm) at a material point to the free-dof load vector (scaled by 1/E).
     fn add_point_load(&self, rhs: &mut [f64], free: &[usize], p: &MaterialPoint, force: Vec2, scale: f64) {
@@ -28,7 +67,8 @@ impl Simulator {
 
     /// Adds the cutting force F_c along the world heading at tip `p`, spread over the kernel as
     /// a consistent body load (nodal shares ∫ N_i k / ∫ k).
-    pub(crate) fn add_cutting_load(&self, rhs: &mut [f64], free: &[usize], u: &[f64], p: &MaterialPoint, theta: f64, fc: f64, scale: f64) {
+    #[allow(clippy::too_many_arguments)]
+    fn add_cutting_load(&self, rhs: &mut [f64], free: &[usize], u: &[f64], p: &MaterialPoint, theta: f64, fc: f64, scale: f64) {
         if !p.inside() || fc == 0.0 {
             return;
         }
@@ -50,7 +90,8 @@ impl Simulator {
 
     /// Adds the friction of shaft segment (a, b): μ_f per unit world length along the segment's
     /// world direction, a line load integrated with 2-point Gauss rules on sub-intervals.
-    pub(crate) fn add_friction_load(&self, rhs: &mut [f64], free: &[usize], u: &[f64], a: &MaterialPoint, b: &MaterialPoint, mu: f64, scale: f64) {
+    #[allow(clippy::too_many_arguments)]
+    fn add_friction_load(&self, rhs: &mut [f64], free: &[usize], u: &[f64], a: &MaterialPoint, b: &MaterialPoint, mu: f64, scale: f64) {
         let chord = sub(self.world(u, b), self.world(u, a));
         if mu == 0.0 || norm(chord) == 0.0 {
             return;
@@ -65,17 +106,5 @@ impl Simulator {
                 self.add_point_load(rhs, free, &q, [f * total[0], f * total[1]], scale);
             }
         }
-    }
-
-    /// U + K̂(ν)⁻¹ rhs, with `rhs` the load increment over the free dofs already scaled by 1/E.
-    pub(crate) fn add_increment(el: &Elasticity, u: &[f64], mut rhs: Vec<f64>, nu: f64) -> Result<Vec<f64>> {
-        el.solve_free_in_place(nu, &mut rhs)?;
-        let mut new_u = u.to_vec();
-        for (g, &i) in el.free_index().iter().enumerate() {
-            if i != usize::MAX {
-                new_u[g] += rhs[i];
-            }
-        }
-        Ok(new_u)
     }
 }

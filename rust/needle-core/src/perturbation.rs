@@ -1,6 +1,7 @@
 //! Perturbations of the reduced state inside a full state (DESIGN §5).
 
 use crate::error::{check_finite, Result};
+use crate::loads::LoadIncrement;
 use crate::mesh::{norm, sub};
 use crate::params::Parameters;
 use crate::sim::Simulator;
@@ -36,16 +37,13 @@ impl Simulator {
         let moved = self.material_point([x[0], x[1]]);
         let slack = self.needle_world_length(y) - y.inserted_length;
         if let (Some(el), true) = (&self.elasticity, k > 0) {
-            let free = el.free_index();
-            let u = &y.displacements[..];
-            let mut rhs = vec![0.0; el.n_free()];
-            let scale = 1.0 / s.youngs_modulus;
             let prev = y.shaft[k - 1];
-            self.add_friction_load(&mut rhs, free, u, &prev, &moved, s.friction, scale);
-            self.add_friction_load(&mut rhs, free, u, &prev, &y.shaft[k], s.friction, -scale);
-            self.add_cutting_load(&mut rhs, free, u, &moved, x[2], s.cutting_force, scale);
-            self.add_cutting_load(&mut rhs, free, u, &y.shaft[k], y.heading, s.cutting_force, -scale);
-            z.displacements = Arc::new(Self::add_increment(el, u, rhs, s.poisson_ratio)?);
+            let mut load = LoadIncrement::new(self, el, &y.displacements, s.youngs_modulus);
+            load.friction(&prev, &moved, s.friction, 1.0);
+            load.friction(&prev, &y.shaft[k], s.friction, -1.0);
+            load.cutting(&moved, x[2], s.cutting_force, 1.0);
+            load.cutting(&y.shaft[k], y.heading, s.cutting_force, -1.0);
+            z.displacements = Arc::new(load.solve_onto(s.poisson_ratio)?);
         }
         z.shaft[k] = moved;
         z.heading = x[2];

@@ -4,6 +4,7 @@
 
 use crate::error::{check_finite, invalid, Result};
 use crate::fem::Elasticity;
+use crate::loads::LoadIncrement;
 use crate::mesh::{norm, sub, Mesh, Vec2};
 use crate::needle::arc;
 use crate::params::Parameters;
@@ -293,16 +294,14 @@ impl Simulator {
         // 5–6. Incremental solve: only the new segment's friction and the moved cutting force
         //      differ between f(shaft_{t+1}, U_t) and f(shaft_t, U_t).
         if let Some(el) = &self.elasticity {
-            let free = el.free_index();
-            let mut rhs = vec![0.0; el.n_free()];
-            let scale = 1.0 / s.youngs_modulus;
-            self.add_friction_load(&mut rhs, free, disp, &tip, &new_tip, s.friction, scale);
-            self.add_cutting_load(&mut rhs, free, disp, &new_tip, heading, s.cutting_force, scale);
+            let mut load = LoadIncrement::new(self, el, disp, s.youngs_modulus);
+            load.friction(&tip, &new_tip, s.friction, 1.0);
+            load.cutting(&new_tip, heading, s.cutting_force, 1.0);
             if y.shaft.len() > 1 {
                 // The tip at the entry surface (nothing inserted yet) carries no cutting load.
-                self.add_cutting_load(&mut rhs, free, disp, &tip, y.heading, s.cutting_force, -scale);
+                load.cutting(&tip, y.heading, s.cutting_force, -1.0);
             }
-            next.displacements = Arc::new(Self::add_increment(el, disp, rhs, s.poisson_ratio)?);
+            next.displacements = Arc::new(load.solve_onto(s.poisson_ratio)?);
         }
         Ok((next, StepInfo { control: u, clamped }))
     }
