@@ -18,6 +18,11 @@ SENSORS: tuple[str, ...] = ("tissue", "world")
 NoiseModel = Literal["persistent", "per_stage"]
 NOISE_MODELS: tuple[str, ...] = ("persistent", "per_stage")
 
+#: How work along one plan solves the tissue (DESIGN §11): condensed on a band around the plan
+#: (exact there, full steps for a run that leaves it), or one full sparse solve per step.
+Solver = Literal["condensed", "full"]
+SOLVERS: tuple[str, ...] = ("condensed", "full")
+
 #: Probability-of-success estimators (DESIGN §7).
 Method = Literal["truncated", "boole", "lqgmp"]
 METHODS: tuple[str, ...] = ("truncated", "boole", "lqgmp")

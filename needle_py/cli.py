@@ -102,7 +102,7 @@ def _run_pipeline(scene: Scene, args: argparse.Namespace) -> int:
     result = plan_under_uncertainty(
         scene, args.n_plans, args.budget, args.seed, noise_model=args.noise_model, sensor=args.sensor,
         mc_runs=args.runs, validate_top=args.top, mc_mode=args.mc_mode, rigid_planning=args.rigid,
-        progress=True, refine=refine)
+        progress=True, refine=refine, solver=args.solver)
     _summary(result)
     _save(result, out)
     return 0 if result.candidates else 1
@@ -131,7 +131,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     except (OSError, KeyError) as err:
         raise UserError(f"{args.plans}: cannot read plans ({err})") from None
     result = evaluate_plans(sim, plans, noise_model=args.noise_model, sensor=args.sensor, mc_runs=args.runs,
-                            validate_top=args.top, mc_mode=args.mc_mode, seed=args.seed, progress=True)
+                            validate_top=args.top, mc_mode=args.mc_mode, seed=args.seed, progress=True,
+                            solver=args.solver)
     _summary(result)
     _save(result, out)
     return 0
@@ -213,6 +214,8 @@ def _pipeline_options(p: argparse.ArgumentParser, runs: int = 2000, top: int | N
     p.add_argument("--mc-mode", choices=("persistent", "per_stage"), default="persistent",
                    help="how Monte Carlo draws the tissue parameters (default persistent)")
     p.add_argument("--sensor", choices=("tissue", "world"), default="tissue", help="imaging model (default tissue)")
+    p.add_argument("--solver", choices=("condensed", "full"), default="condensed",
+                   help="Monte-Carlo tissue solve: condensed on a band around the plan (default) or full")
 
 
 def _planning_options(p: argparse.ArgumentParser) -> None:

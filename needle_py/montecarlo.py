@@ -16,11 +16,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from ._choices import NOISE_MODELS, NoiseModel, check_choice
+from ._choices import NOISE_MODELS, SOLVERS, NoiseModel, Solver, check_choice
 from ._progress import progress_bar
 from .design import PlanController, plan_id
 from .planning import Plan
-from .simulator import Simulator
+from .simulator import DEFAULT_BAND_WIDTH, Simulator
 
 #: How the runs draw the persistent parameters (DESIGN §8).
 Mode = NoiseModel
@@ -58,6 +58,13 @@ class MonteCarloResult:
         Reduced states of the first k runs.
     mode : {"persistent", "per_stage"}
     seed : int
+    success : (n_runs,) bool
+        Per-run success (the core's rule), in run order.
+    solver : {"condensed", "full"}
+    fallbacks : int
+        Condensed runs that left the band and finished with full steps (exact either way).
+    band : dict or None
+        The condensed band: ``dofs``, ``nodes``, ``nbytes``, ``margin`` and ``radius`` (mm).
     """
 
     success_rate: float
@@ -69,6 +76,10 @@ class MonteCarloResult:
     trajectories: NDArray[np.float64] = field(repr=False)
     mode: Mode = "persistent"
     seed: int = 0
+    success: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool), repr=False)
+    solver: Solver = "full"
+    fallbacks: int = 0
+    band: dict[str, float] | None = None
 
     @property
     def final_std(self) -> NDArray[np.float64]:
@@ -86,15 +97,23 @@ def monte_carlo(
     keep_trajectories: int = 0,
     chunk: int = 1024,
     progress: bool = False,
+    solver: Solver = "condensed",
+    band_width: float = DEFAULT_BAND_WIDTH,
 ) -> MonteCarloResult:
     """Validate ``plan`` with its ``controller`` by ``n_runs`` closed-loop runs in ``sim``.
 
     The controller's own noise model is independent of ``mode``: a per-stage controller can be run
     against persistent tissue, which is how the noise-model experiment compares them.
+
+    ``solver="condensed"`` (DESIGN §11) steps the tissue on a band of ``band_width`` mm around the
+    plan's nominal shaft, exactly (to round-off) as the full solve would; a run whose tip leaves the
+    band, or whose Poisson ratio differs from the nominal (σ_ν > 0), continues with full steps and is
+    counted in ``fallbacks``. ``solver="full"`` takes one sparse solve per step.
     """
     if isinstance(n_runs, bool) or not isinstance(n_runs, (int, np.integer)) or n_runs <= 0:
         raise ValueError(f"n_runs: must be a positive integer, got {n_runs!r}")
     check_choice("mode", mode, NOISE_MODELS)
+    check_choice("solver", solver, SOLVERS)
     if isinstance(keep_trajectories, bool) or not isinstance(keep_trajectories, (int, np.integer)) or keep_trajectories < 0:
         raise ValueError(f"keep_trajectories: must be an integer >= 0, got {keep_trajectories!r}")
     if not isinstance(controller, PlanController):
@@ -107,6 +126,7 @@ def monte_carlo(
             raise ValueError(f"controller.{name}: contains NaN or infinity")
     z_nominal = np.array([sim.observe(y, controller.sensor) for y in plan.states])
     gains = [np.ascontiguousarray(a, dtype=np.float64) for a in (c.L, c.K, m.A, m.B, m.H)]
+    band = None if solver == "full" else sim.condensed_band(plan.states[-1].shaft_material(), band_width)
     parts = []
     with progress_bar(n_runs, "Monte Carlo", "run", progress) as bar:
         for first in range(0, n_runs, chunk):
@@ -114,12 +134,12 @@ def monte_carlo(
             parts.append(sim._core.monte_carlo(
                 plan.states[0], np.ascontiguousarray(plan.reduced), z_nominal, np.ascontiguousarray(plan.controls),
                 *gains, mode=mode, sensor=controller.sensor, seed=int(seed), first_run=first, n_runs=count,
-                keep_trajectories=keep_trajectories,
+                keep_trajectories=keep_trajectories, band=band,
             ))
             bar.update(count)
     runs = {k: np.concatenate([getattr(p, k) for p in parts])
             for k in ("success", "collided", "exited", "in_target", "collision_obstacle", "collision_stage",
-                      "final_deviation", "trajectories")}
+                      "final_deviation", "trajectories", "fell_back")}
     success = runs["success"]
     n_ok = int(success.sum())
     collisions = np.zeros((len(sim.scene.obstacles), plan.n_stages), dtype=np.int64)
@@ -135,5 +155,8 @@ def monte_carlo(
     return MonteCarloResult(
         success_rate=n_ok / n_runs, interval=wilson_interval(n_ok, n_runs), n_runs=n_runs, counts=counts,
         collisions=collisions, final_deviation=runs["final_deviation"],
-        trajectories=runs["trajectories"], mode=mode, seed=int(seed),
+        trajectories=runs["trajectories"], mode=mode, seed=int(seed), success=success,
+        solver="full" if band is None else "condensed", fallbacks=int(runs["fell_back"].sum()),
+        band=None if band is None else {"dofs": band.dofs, "nodes": band.nodes, "nbytes": band.nbytes,
+                                        "margin": band.margin, "radius": band.radius},
     )

@@ -15,7 +15,7 @@ import numpy as np
 
 from .constraints import plan_success_probability
 from ._progress import progress_iter
-from ._choices import NOISE_MODELS, SENSORS, NoiseModel, Sensor, check_choice
+from ._choices import NOISE_MODELS, SENSORS, SOLVERS, NoiseModel, Sensor, Solver, check_choice
 from .design import PlanController, design_controller
 from .linearization import linearize
 from .montecarlo import monte_carlo
@@ -69,6 +69,7 @@ def plan_under_uncertainty(
     simulator: Simulator | None = None,
     progress: bool = False,
     refine: Callable[[Plan, Simulator], Plan] | None = None,
+    solver: Solver = "condensed",
 ) -> PipelineResult:
     """Plan, estimate, choose and validate (the published method, end to end).
 
@@ -97,6 +98,8 @@ def plan_under_uncertainty(
         A simulator of ``scene`` to reuse.
     refine : callable, optional
         ``refine(plan, sim) -> plan`` applied to every candidate before it is assessed.
+    solver : {"condensed", "full"}
+        How the validation's Monte Carlo solves the tissue (DESIGN §11; equal to round-off).
     """
     for name, value, low in (("n_candidates", n_candidates, 1), ("mc_runs", mc_runs, 0), ("validate_top", validate_top, 0)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
@@ -106,10 +109,11 @@ def plan_under_uncertainty(
     check_choice("noise_model", noise_model, NOISE_MODELS)
     check_choice("mc_mode", mc_mode, NOISE_MODELS)
     check_choice("sensor", sensor, SENSORS)
+    check_choice("solver", solver, SOLVERS)
     settings = {"n_candidates": int(n_candidates), "time_budget_s": float(time_budget_s), "seed": int(seed),
                 "noise_model": noise_model, "sensor": sensor, "mc_runs": int(mc_runs),
                 "validate_top": int(validate_top), "mc_mode": mc_mode, "rigid_planning": bool(rigid_planning),
-                "refined": refine is not None}
+                "refined": refine is not None, "solver": solver}
     t_start = time.perf_counter()
     sim = simulator if simulator is not None else Simulator(scene)
     if sim.rigid:
@@ -124,7 +128,7 @@ def plan_under_uncertainty(
     t_planning = time.perf_counter() - t0
     result = evaluate_plans(sim, plans, noise_model=noise_model, sensor=sensor, mc_runs=mc_runs,
                             validate_top=validate_top, mc_mode=mc_mode, seed=seed + 1, model_simulator=planner_sim,
-                            planning=planning, progress=progress)
+                            planning=planning, progress=progress, solver=solver)
     result.timings["planning"] = t_planning
     result.timings["total"] = time.perf_counter() - t_start
     result.settings.update(settings)
@@ -144,6 +148,7 @@ def evaluate_plans(
     model_simulator: Simulator | None = None,
     planning: PlanningResult | None = None,
     progress: bool = False,
+    solver: Solver = "condensed",
 ) -> PipelineResult:
     """Assess given plans, choose the best and validate the ``validate_top`` best-estimated ones
     (all by default) with ``mc_runs`` closed-loop runs seeded by ``seed``.
@@ -160,7 +165,7 @@ def evaluate_plans(
     validate_top = len(plans) if validate_top is None else validate_top
     settings = {"n_candidates": len(plans), "seed": int(seed), "noise_model": noise_model, "sensor": sensor,
                 "mc_runs": int(mc_runs), "validate_top": int(validate_top), "mc_mode": mc_mode,
-                "rigid_planning": bool(rebased), "refined": False}
+                "rigid_planning": bool(rebased), "refined": False, "solver": solver}
     timings: dict[str, float] = {"planning": 0.0}
     candidates: list[Candidate] = []
     timings.update({"linearisation": 0.0, "design": 0.0, "estimation": 0.0, "baselines": 0.0})
@@ -184,7 +189,7 @@ def evaluate_plans(
             if progress:
                 print(f"validating candidate #{i} ({rank + 1}/{len(order)}): estimate {c.probability:.3f}")
             mc = monte_carlo(sim, c.plan, c.controller, mc_runs, seed, mode=mc_mode,
-                             keep_trajectories=50 if i == chosen else 0, progress=progress)
+                             keep_trajectories=50 if i == chosen else 0, progress=progress, solver=solver)
             candidates[i] = Candidate(c.index, c.plan, c.controller, c.estimate, c.baselines, c.linearisation_s, mc)
     timings["validation"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start

@@ -27,7 +27,8 @@ def validation_dict(mc: MonteCarloResult | None) -> dict[str, Any] | None:
     if mc is None:
         return None
     return {"success_rate": mc.success_rate, "interval": list(mc.interval), "n_runs": mc.n_runs,
-            "counts": dict(mc.counts), "mode": mc.mode, "seed": mc.seed}
+            "counts": dict(mc.counts), "mode": mc.mode, "seed": mc.seed, "solver": mc.solver,
+            "fallbacks": mc.fallbacks, "band": mc.band}
 
 
 def candidate_dict(c: Candidate) -> dict[str, Any]:

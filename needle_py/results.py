@@ -20,7 +20,7 @@ RESULT_FIELDS: dict[str, str] = {
     "format": "\"needle_py.result\", version 1",
     "scene": "name and fingerprint of the scene (sha256 of its canonical form)",
     "settings": "the arguments of the run: n_candidates, time_budget_s, seed, noise_model, sensor, "
-                "mc_runs, validate_top, mc_mode, rigid_planning",
+                "mc_runs, validate_top, mc_mode, rigid_planning, refined, solver",
     "timings_s": "wall time per phase: planning, linearisation, design, estimation (truncated), baselines "
                  "(Boole and LQG-MP estimates), validation, total",
     "planning": "status (found / partial / no_plan), message, plans, tree_size, iterations, time_to_first_s",
@@ -41,7 +41,8 @@ CANDIDATE_FIELDS: dict[str, str] = {
     "lqgmp": "LQG-MP chi-square estimate (the baseline)",
     "linearisation_s": "wall time of the plan's linearisation, s",
     "validation": "null, or success_rate, interval (95% Wilson), n_runs, counts (success, collided, "
-                  "exited, missed), mode, seed",
+                  "exited, missed), mode, seed, solver (condensed / full), fallbacks (runs that left the "
+                  "condensed band and finished with full steps), band (dofs, nodes, nbytes, margin, radius)",
 }
 
 

@@ -6,6 +6,7 @@ inputs and names things. States are immutable, picklable Rust objects.
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -18,6 +19,12 @@ from ._choices import SENSORS, Sensor, check_choice
 from .scene import Scene
 
 State = _core.State
+
+#: How far (mm) a run's tip may stray from the nominal shaft before it leaves the condensed band
+#: and continues with full steps (DESIGN §11); see benchmarks/montecarlo.py for the measurement.
+DEFAULT_BAND_WIDTH = 4.0
+#: Bands kept per simulator (each a dense |S|² compliance, ~10–40 MB on the default scene).
+_MAX_BANDS = 4
 
 #: Uncertain parameters s = (s_p, s_a) in array order (DESIGN §4).
 PARAMETER_NAMES: tuple[str, ...] = tuple(_core.PARAMETER_NAMES)
@@ -49,6 +56,7 @@ class Simulator:
             raise ValueError(f"scene: expected a Scene, got {type(scene).__name__}")
         self.scene = scene
         self._core = _core.Simulator(scene, rigid=bool(rigid), mesh=self._mesh_arrays(mesh))
+        self._bands: dict[tuple[str, float], Any] = {}
 
     @staticmethod
     def _mesh_arrays(mesh: tuple[Any, Any] | None) -> tuple[NDArray[np.float64], NDArray[np.int64]] | None:
@@ -157,6 +165,25 @@ class Simulator:
         L held, Θ turns the channel's tangent, L changes only L (the perturbations of DESIGN §5)."""
         self._check_state(state)
         return self._core.with_reduced(state, float_array("x", x, (4,)))
+
+    def condensed_band(self, path: Any, width: float = DEFAULT_BAND_WIDTH) -> Any:
+        """The condensed tissue (DESIGN §11) around a nominal shaft ``path`` (k, 2), material frame:
+        the compliance between the dofs within reach of a tip that stays within ``width`` mm of the
+        path, and of the target centre (the world sensor reads it). Set up once (|S| solves,
+        parallel) and cached per (path, width) on this simulator; None in rigid tissue."""
+        if self.rigid:
+            return None
+        path = float_array("path", path, (None, 2))
+        width = real_number("band_width", width)
+        if not width > 0:
+            raise ValueError(f"band_width: must be > 0 mm, got {width:g}")
+        key = (hashlib.sha256(np.ascontiguousarray(path).tobytes()).hexdigest(), width)
+        if key not in self._bands:
+            if len(self._bands) >= _MAX_BANDS:
+                self._bands.pop(next(iter(self._bands)))
+            centre = np.asarray(self.scene.target.centroid, dtype=np.float64)[None, :]
+            self._bands[key] = self._core.condensed_band(path, centre, width)
+        return self._bands[key]
 
     # -- what the rest of the pipeline reads
 

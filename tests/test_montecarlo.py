@@ -81,10 +81,13 @@ def test_without_noise_every_run_is_the_nominal_replay(scene) -> None:
     sim = Simulator(quiet)
     plan = Plan.from_controls(sim, SMOOTH)
     pc = design_controller(linearize(sim, plan), quiet, "per_stage")
-    r = monte_carlo(sim, plan, pc, 6, seed=0, keep_trajectories=2)
+    r = monte_carlo(sim, plan, pc, 6, seed=0, keep_trajectories=2, solver="full")
     assert np.all(r.final_deviation == 0.0)
     np.testing.assert_array_equal(r.trajectories[0], plan.reduced)
     assert r.success_rate == 1.0
+    # The condensed solve (DESIGN §11) replays it to round-off, not to the bit.
+    c = monte_carlo(sim, plan, pc, 6, seed=0, keep_trajectories=2, solver="condensed")
+    assert np.abs(c.final_deviation).max() <= 1e-9 and c.success_rate == 1.0 and c.fallbacks == 0
 
 
 def test_final_spread_matches_lqgmp_without_obstacles(scene) -> None:

@@ -113,7 +113,9 @@ def test_saved_result_has_every_file_and_documented_field(result, tmp_path) -> N
         assert set(CANDIDATE_FIELDS) <= set(c)
         assert np.shape(c["controls"]) == (c["stages"], 2)
     chosen = data["candidates"][data["chosen"]]
-    assert set(chosen["validation"]) == {"success_rate", "interval", "n_runs", "counts", "mode", "seed"}
+    assert set(chosen["validation"]) == {"success_rate", "interval", "n_runs", "counts", "mode", "seed", "solver",
+                                         "fallbacks", "band"}
+    assert chosen["validation"]["solver"] == "condensed" and chosen["validation"]["band"]["dofs"] > 0
     assert data["ranking"]["message"] and isinstance(data["ranking"]["consistent"], bool)
     report = (tmp_path / "report.md").read_text()
     assert "(chosen)" in report and "## Timings" in report

@@ -171,6 +171,17 @@ impl Elasticity {
         Ok(())
     }
 
+    /// Solves K̂(ν) X = B in place for `k` right-hand sides stored column-major in `cols`
+    /// (n_free × k). Sequential, like [`solve_free_in_place`](Self::solve_free_in_place).
+    pub fn solve_free_columns_in_place(&self, nu: f64, cols: &mut [f64], k: usize) -> Result<()> {
+        assert_eq!(cols.len(), self.n_free * k);
+        let f = self.factor(nu)?;
+        let llt = LltRef::<usize, f64>::new(&self.symbolic, &f.values);
+        let mut buf = MemBuffer::new(self.symbolic.solve_in_place_scratch::<f64>(k, Par::Seq));
+        llt.solve_in_place_with_conj(Conj::No, MatMut::from_column_major_slice_mut(cols, self.n_free, k), Par::Seq, MemStack::new(&mut buf));
+        Ok(())
+    }
+
     /// Displacements (2n) for nodal forces (2n, N per mm of thickness) with Young's modulus `e`
     /// (MPa), fixed dofs at zero.
     pub fn solve(&self, e: f64, nu: f64, forces: &[f64]) -> Result<Vec<f64>> {

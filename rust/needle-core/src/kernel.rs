@@ -44,6 +44,40 @@ static KERNEL_RULE: std::sync::LazyLock<Vec<([f64; 3], f64)>> = std::sync::LazyL
     rule
 });
 
+/// The kernel around one material point: what its triangles contribute. Computed once per point
+/// and step, and read for both F̄ and the cutting load.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct Kernel {
+    pub(crate) entries: Vec<KernelEntry>,
+}
+
+impl Kernel {
+    /// F̄ = I + ∇U averaged over the kernel.
+    pub(crate) fn mean_deformation_gradient(&self, sim: &Simulator, u: &[f64]) -> [[f64; 2]; 2] {
+        let mut f = [[1.0, 0.0], [0.0, 1.0]];
+        if u.is_empty() {
+            return f;
+        }
+        for e in &self.entries {
+            let g = displacement_gradient(&sim.mesh, e.element, u);
+            for r in 0..2 {
+                for c in 0..2 {
+                    f[r][c] += e.weight * g[r][c];
+                }
+            }
+        }
+        f
+    }
+
+    /// The direction of F̄τ for material heading `theta`, unwrapped next to `theta`.
+    pub(crate) fn world_heading(&self, sim: &Simulator, u: &[f64], theta: f64) -> f64 {
+        let f = self.mean_deformation_gradient(sim, u);
+        let tau = [theta.cos(), theta.sin()];
+        let ft = [f[0][0] * tau[0] + f[0][1] * tau[1], f[1][0] * tau[0] + f[1][1] * tau[1]];
+        theta + (tau[0] * ft[1] - tau[1] * ft[0]).atan2(tau[0] * ft[0] + tau[1] * ft[1])
+    }
+}
+
 impl Simulator {
     /// The cutting kernel around `p`: for each triangle it meets, ∫_e k and ∫_e N_i k over the
     /// triangle, normalised by ∫ k (C² bump of radius r_c, integrated with a 28-point rule per
@@ -83,31 +117,26 @@ impl Simulator {
         }
     }
 
+    /// The kernel around `p` (empty in rigid tissue, where nothing reads it).
+    pub(crate) fn kernel_at(&self, p: &MaterialPoint) -> Kernel {
+        let mut k = Kernel::default();
+        if !self.is_rigid() {
+            self.kernel(p, &mut Vec::new(), &mut k.entries);
+        }
+        k
+    }
+
     /// F̄, the deformation gradient I + ∇U averaged over the kernel around `p`.
     pub fn mean_deformation_gradient(&self, u: &[f64], p: &MaterialPoint) -> [[f64; 2]; 2] {
-        let mut f = [[1.0, 0.0], [0.0, 1.0]];
         if u.is_empty() {
-            return f;
+            return [[1.0, 0.0], [0.0, 1.0]];
         }
-        let (mut near, mut ws) = (Vec::new(), Vec::new());
-        self.kernel(p, &mut near, &mut ws);
-        for e in &ws {
-            let g = displacement_gradient(&self.mesh, e.element, u);
-            for r in 0..2 {
-                for c in 0..2 {
-                    f[r][c] += e.weight * g[r][c];
-                }
-            }
-        }
-        f
+        self.kernel_at(p).mean_deformation_gradient(self, u)
     }
 
     /// World heading of the channel at material point `p` with material heading `theta`: the
     /// direction of F̄τ, unwrapped next to `theta`.
     pub fn world_heading(&self, u: &[f64], p: &MaterialPoint, theta: f64) -> f64 {
-        let f = self.mean_deformation_gradient(u, p);
-        let tau = [theta.cos(), theta.sin()];
-        let ft = [f[0][0] * tau[0] + f[0][1] * tau[1], f[1][0] * tau[0] + f[1][1] * tau[1]];
-        theta + (tau[0] * ft[1] - tau[1] * ft[0]).atan2(tau[0] * ft[0] + tau[1] * ft[1])
+        self.kernel_at(p).world_heading(self, u, theta)
     }
 }

@@ -6,6 +6,7 @@
 //! `collision`, `convexify` (geometry); `linearize`, `montecarlo` (work along a plan).
 
 pub mod collision;
+pub mod condensed;
 pub mod convexify;
 pub mod error;
 pub mod fem;

@@ -1,8 +1,8 @@
 //! Loads on the tissue (DESIGN §4 step 5) and the incremental solve (step 6): friction along the
 //! shaft as a line load, the cutting force spread over the kernel, and U + K̂(ν)⁻¹ Δf.
 
-use crate::error::Result;
 use crate::fem::Elasticity;
+use crate::kernel::Kernel;
 use crate::mesh::{norm, sub, Vec2};
 use crate::sim::Simulator;
 use crate::state::MaterialPoint;
@@ -30,21 +30,14 @@ impl<'a> LoadIncrement<'a> {
         self.sim.add_friction_load(&mut self.rhs, self.el.free_index(), self.u, a, b, mu, sign * self.scale);
     }
 
-    /// The cutting force F_c at tip `p` with material heading `theta`.
-    pub(crate) fn cutting(&mut self, p: &MaterialPoint, theta: f64, fc: f64, sign: f64) {
-        self.sim.add_cutting_load(&mut self.rhs, self.el.free_index(), self.u, p, theta, fc, sign * self.scale);
+    /// The cutting force F_c at tip `p` (its kernel `kernel`) with material heading `theta`.
+    pub(crate) fn cutting(&mut self, p: &MaterialPoint, kernel: &Kernel, theta: f64, fc: f64, sign: f64) {
+        self.sim.add_cutting_load(&mut self.rhs, self.el.free_index(), self.u, p, kernel, theta, fc, sign * self.scale);
     }
 
-    /// U + K̂(ν)⁻¹ Δf.
-    pub(crate) fn solve_onto(mut self, nu: f64) -> Result<Vec<f64>> {
-        self.el.solve_free_in_place(nu, &mut self.rhs)?;
-        let mut new_u = self.u.to_vec();
-        for (g, &i) in self.el.free_index().iter().enumerate() {
-            if i != usize::MAX {
-                new_u[g] += self.rhs[i];
-            }
-        }
-        Ok(new_u)
+    /// Δf over the free dofs, scaled by 1/E.
+    pub(crate) fn into_rhs(self) -> Vec<f64> {
+        self.rhs
     }
 }
 
@@ -68,15 +61,13 @@ impl Simulator {
     /// Adds the cutting force F_c along the world heading at tip `p`, spread over the kernel as
     /// a consistent body load (nodal shares ∫ N_i k / ∫ k).
     #[allow(clippy::too_many_arguments)]
-    fn add_cutting_load(&self, rhs: &mut [f64], free: &[usize], u: &[f64], p: &MaterialPoint, theta: f64, fc: f64, scale: f64) {
+    fn add_cutting_load(&self, rhs: &mut [f64], free: &[usize], u: &[f64], p: &MaterialPoint, kernel: &Kernel, theta: f64, fc: f64, scale: f64) {
         if !p.inside() || fc == 0.0 {
             return;
         }
-        let hw = self.world_heading(u, p, theta);
+        let hw = kernel.world_heading(self, u, theta);
         let force = [fc * hw.cos(), fc * hw.sin()];
-        let (mut near, mut ws) = (Vec::new(), Vec::new());
-        self.kernel(p, &mut near, &mut ws);
-        for e in &ws {
+        for e in &kernel.entries {
             for (k, &v) in self.mesh.triangles[e.element].iter().enumerate() {
                 for c in 0..2 {
                     let i = free[2 * v + c];

@@ -2,6 +2,7 @@
 //! (DESIGN §8). Runs are independent ChaCha streams keyed by (seed, run index), in parallel with
 //! rayon; each run is deterministic, so results do not depend on the thread count.
 
+use crate::condensed::{Band, TissueSolver};
 use crate::error::{check_finite, invalid, Result};
 use crate::observation::Sensor;
 use crate::params::{Parameters, Uncertainty};
@@ -58,6 +59,9 @@ pub struct ClosedLoopPlan<'a> {
     pub controls: &'a [[f64; 2]],
     pub controller: &'a Controller,
     pub sensor: Sensor,
+    /// Condensed tissue along the plan (DESIGN §11), or None for full steps. Runs whose ν differs
+    /// from the band's, or whose tip strays out of it, continue with full steps.
+    pub band: Option<&'a Band>,
 }
 
 /// Which runs of the stream keyed by `seed` to execute: `first .. first + count`, keeping the
@@ -79,6 +83,8 @@ pub struct RunOutcome {
     pub final_deviation: [f64; 4],
     /// The reduced states x_0 … x_T, when kept.
     pub trajectory: Option<Vec<[f64; 4]>>,
+    /// The run left the band and finished with full steps.
+    pub fell_back: bool,
 }
 
 /// The outcomes of a range of runs, a column each (what the bindings hand to numpy).
@@ -94,6 +100,8 @@ pub struct RunTable {
     pub final_deviation: Vec<[f64; 4]>,
     /// The kept trajectories, in run order.
     pub trajectories: Vec<Vec<[f64; 4]>>,
+    /// Runs that left the condensed band and finished with full steps.
+    pub fell_back: Vec<bool>,
 }
 
 impl RunTable {
@@ -109,6 +117,7 @@ impl RunTable {
             t.collision_stage.push(o.collision.map_or(-1, |c| c.1 as i64));
             t.final_deviation.push(r.final_deviation);
             t.trajectories.extend(r.trajectory);
+            t.fell_back.push(r.fell_back);
         }
         t
     }
@@ -132,7 +141,10 @@ fn draw_persistent(nominal: &Parameters, u: &Uncertainty, rng: &mut ChaCha8Rng) 
 
 /// Runs closed-loop executions of `plan` in `sim`, drawing from the scene's uncertainty model.
 pub fn monte_carlo(sim: &Simulator, plan: &ClosedLoopPlan<'_>, mode: NoiseMode, runs: &RunRange) -> Result<RunTable> {
-    let ClosedLoopPlan { start, x_nominal, z_nominal, controls, controller, sensor } = *plan;
+    let ClosedLoopPlan { start, x_nominal, z_nominal, controls, controller, sensor, band } = *plan;
+    if let Some(b) = band {
+        b.check_simulator(sim)?;
+    }
     let uncertainty = &sim.config().uncertainty;
     let t_len = controls.len();
     let (n, p) = (controller.n, controller.p);
@@ -169,7 +181,11 @@ pub fn monte_carlo(sim: &Simulator, plan: &ClosedLoopPlan<'_>, mode: NoiseMode, 
                 x0[2] + uncertainty.initial_heading * normal(&mut rng),
                 x0[3],
             ];
-            let mut y = sim.with_reduced_at(start, x_start, &s_p)?;
+            let mut tissue = match band {
+                Some(b) => TissueSolver::condensed(b, sim, start.displacements.clone())?,
+                None => TissueSolver::full(),
+            };
+            let mut y = sim.with_reduced_in(start, x_start, &s_p, &mut tissue)?;
             let mut xhat = vec![0.0; n];
             let keep = run < runs.keep_trajectories;
             let mut trajectory = keep.then(|| vec![sim.reduced(&y)]);
@@ -186,7 +202,7 @@ pub fn monte_carlo(sim: &Simulator, plan: &ClosedLoopPlan<'_>, mode: NoiseMode, 
                 for r in 0..N_U {
                     u[r] += (0..n).map(|c| l[r * n + c] * xhat[c]).sum::<f64>();
                 }
-                let (next, info) = sim.step(&y, u, &s)?;
+                let (next, info) = sim.step_in(&y, u, &s, &mut tissue)?;
                 y = next;
                 let du = [info.control[0] - controls[t][0], info.control[1] - controls[t][1]];
                 // Kalman filter on the deviation: predict with the applied control, update with
@@ -209,7 +225,12 @@ pub fn monte_carlo(sim: &Simulator, plan: &ClosedLoopPlan<'_>, mode: NoiseMode, 
             }
             let x = sim.reduced(&y);
             let xt = x_nominal[t_len];
-            Ok(RunOutcome { outcome: sim.outcome(&y), final_deviation: [x[0] - xt[0], x[1] - xt[1], x[2] - xt[2], x[3] - xt[3]], trajectory })
+            Ok(RunOutcome {
+                outcome: sim.outcome(&y),
+                final_deviation: [x[0] - xt[0], x[1] - xt[1], x[2] - xt[2], x[3] - xt[3]],
+                trajectory,
+                fell_back: tissue.fell_back(),
+            })
         })
         .collect::<Result<Vec<_>>>()?;
     Ok(RunTable::from_runs(outcomes))

@@ -1,6 +1,7 @@
 //! Perturbations of the reduced state inside a full state (DESIGN §5).
 
 use crate::error::{check_finite, Result};
+use crate::condensed::TissueSolver;
 use crate::loads::LoadIncrement;
 use crate::mesh::{norm, sub};
 use crate::params::Parameters;
@@ -29,6 +30,11 @@ impl Simulator {
     /// incremental solve of a step), so the tip does not sit off the dent its own cutting force
     /// makes, a state no step produces.
     pub fn with_reduced_at(&self, y: &State, x: [f64; 4], s: &Parameters) -> Result<State> {
+        self.with_reduced_in(y, x, s, &mut TissueSolver::full())
+    }
+
+    /// [`with_reduced_at`](Self::with_reduced_at) with the displacement change solved by `tissue`.
+    pub fn with_reduced_in(&self, y: &State, x: [f64; 4], s: &Parameters, tissue: &mut TissueSolver<'_>) -> Result<State> {
         self.check_state(y)?;
         check_finite("x", &x)?;
         s.validate()?;
@@ -38,12 +44,14 @@ impl Simulator {
         let slack = self.needle_world_length(y) - y.inserted_length;
         if let (Some(el), true) = (&self.elasticity, k > 0) {
             let prev = y.shaft[k - 1];
-            let mut load = LoadIncrement::new(self, el, &y.displacements, s.youngs_modulus);
+            let rebuilt = tissue.field_for(el, moved.pos, s.poisson_ratio)?;
+            let disp = rebuilt.as_deref().unwrap_or(&y.displacements);
+            let mut load = LoadIncrement::new(self, el, disp, s.youngs_modulus);
             load.friction(&prev, &moved, s.friction, 1.0);
             load.friction(&prev, &y.shaft[k], s.friction, -1.0);
-            load.cutting(&moved, x[2], s.cutting_force, 1.0);
-            load.cutting(&y.shaft[k], y.heading, s.cutting_force, -1.0);
-            z.displacements = Arc::new(load.solve_onto(s.poisson_ratio)?);
+            load.cutting(&moved, &self.kernel_at(&moved), x[2], s.cutting_force, 1.0);
+            load.cutting(&y.shaft[k], &self.kernel_at(&y.shaft[k]), y.heading, s.cutting_force, -1.0);
+            z.displacements = Arc::new(tissue.apply(el, disp, load.into_rhs(), s.poisson_ratio)?);
         }
         z.shaft[k] = moved;
         z.heading = x[2];

@@ -4,6 +4,7 @@
 
 use crate::error::{check_finite, invalid, Result};
 use crate::fem::Elasticity;
+use crate::condensed::TissueSolver;
 use crate::loads::LoadIncrement;
 use crate::mesh::{norm, sub, Mesh, Vec2};
 use crate::needle::arc;
@@ -232,15 +233,26 @@ impl Simulator {
     /// One stage y_{t+1} = g[y_t, u_t, s] (DESIGN §4, steps 1–6); controls are clamped to their
     /// bounds.
     pub fn step(&self, y: &State, u: [f64; 2], s: &Parameters) -> Result<(State, StepInfo)> {
-        self.step_with(y, u, s, true)
+        self.step_with(y, u, s, true, &mut TissueSolver::full())
+    }
+
+    /// [`step`](Self::step) with the displacement increment solved by `tissue` (full, or
+    /// condensed on a band around a plan: DESIGN §11).
+    pub fn step_in(&self, y: &State, u: [f64; 2], s: &Parameters, tissue: &mut TissueSolver<'_>) -> Result<(State, StepInfo)> {
+        self.step_with(y, u, s, true, tissue)
     }
 
     /// The step without clamping: finite differences need the model on both sides of a bound.
     pub fn step_unclamped(&self, y: &State, u: [f64; 2], s: &Parameters) -> Result<(State, StepInfo)> {
-        self.step_with(y, u, s, false)
+        self.step_with(y, u, s, false, &mut TissueSolver::full())
     }
 
-    fn step_with(&self, y: &State, u: [f64; 2], s: &Parameters, clamp: bool) -> Result<(State, StepInfo)> {
+    /// [`step_unclamped`](Self::step_unclamped) solved by `tissue`.
+    pub fn step_unclamped_in(&self, y: &State, u: [f64; 2], s: &Parameters, tissue: &mut TissueSolver<'_>) -> Result<(State, StepInfo)> {
+        self.step_with(y, u, s, false, tissue)
+    }
+
+    fn step_with(&self, y: &State, u: [f64; 2], s: &Parameters, clamp: bool, tissue: &mut TissueSolver<'_>) -> Result<(State, StepInfo)> {
         self.check_state(y)?;
         check_finite("u", &u)?;
         s.validate()?;
@@ -262,7 +274,9 @@ impl Simulator {
         let disp = &y.displacements[..];
         let tip = *y.tip();
         let cut_world = (length - self.needle_world_length(y)).max(0.0);
-        let f = self.mean_deformation_gradient(disp, &tip);
+        // The old tip's kernel serves its F̄ here and the removal of its cutting load below.
+        let tip_kernel = tissue.kernel_at(self, &tip);
+        let f = tip_kernel.mean_deformation_gradient(self, disp);
         let tau = [y.heading.cos(), y.heading.sin()];
         let stretch = norm([f[0][0] * tau[0] + f[0][1] * tau[1], f[1][0] * tau[0] + f[1][1] * tau[1]]);
         let cut = self.material_cut(disp, &tip, y.heading, kappa, cut_world, cut_world / stretch);
@@ -294,14 +308,19 @@ impl Simulator {
         // 5–6. Incremental solve: only the new segment's friction and the moved cutting force
         //      differ between f(shaft_{t+1}, U_t) and f(shaft_t, U_t).
         if let Some(el) = &self.elasticity {
+            // A condensed field is exact only near the plan: a tip outside the band needs the full one.
+            let rebuilt = tissue.field_for(el, p_new, s.poisson_ratio)?;
+            let disp = rebuilt.as_deref().unwrap_or(disp);
             let mut load = LoadIncrement::new(self, el, disp, s.youngs_modulus);
             load.friction(&tip, &new_tip, s.friction, 1.0);
-            load.cutting(&new_tip, heading, s.cutting_force, 1.0);
+            let new_kernel = self.kernel_at(&new_tip);
+            load.cutting(&new_tip, &new_kernel, heading, s.cutting_force, 1.0);
             if y.shaft.len() > 1 {
                 // The tip at the entry surface (nothing inserted yet) carries no cutting load.
-                load.cutting(&tip, y.heading, s.cutting_force, -1.0);
+                load.cutting(&tip, &tip_kernel, y.heading, s.cutting_force, -1.0);
             }
-            next.displacements = Arc::new(load.solve_onto(s.poisson_ratio)?);
+            next.displacements = Arc::new(tissue.apply(el, disp, load.into_rhs(), s.poisson_ratio)?);
+            tissue.remember_kernel(&new_tip, new_kernel);
         }
         Ok((next, StepInfo { control: u, clamped }))
     }

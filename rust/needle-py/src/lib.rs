@@ -5,6 +5,7 @@ use needle_core::observation::Sensor;
 use needle_core::{ACTUATION_NAMES, PARAMETER_NAMES, PERSISTENT_NAMES, UNCERTAINTY_NAMES};
 use pyo3::prelude::*;
 
+mod condensed;
 mod convert;
 mod errors;
 mod fem;
@@ -21,6 +22,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<simulator::Simulator>()?;
     m.add_class::<results::Linearization>()?;
     m.add_class::<results::MonteCarloRuns>()?;
+    m.add_class::<condensed::Band>()?;
     m.add("PARAMETER_NAMES", PARAMETER_NAMES.to_vec())?;
     m.add("PERSISTENT_NAMES", PERSISTENT_NAMES.to_vec())?;
     m.add("ACTUATION_NAMES", ACTUATION_NAMES.to_vec())?;

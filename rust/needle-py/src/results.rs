@@ -129,6 +129,11 @@ impl MonteCarloRuns {
         let d = &self.table.final_deviation;
         Array2::from_shape_fn((d.len(), 4), |(i, j)| d[i][j]).into_pyarray(py)
     }
+    /// Runs that left the condensed band and finished with full steps.
+    #[getter]
+    fn fell_back<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<bool>> {
+        PyArray1::from_slice(py, &self.table.fell_back)
+    }
     /// (k, T+1, 4): the kept runs' reduced states.
     #[getter]
     fn trajectories<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray3<f64>> {

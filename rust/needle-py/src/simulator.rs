@@ -1,6 +1,7 @@
 //! `_core.Simulator`: the core simulator behind numpy arrays. Converts, releases the GIL, maps
 //! errors; the work is the core's.
 
+use crate::condensed::Band;
 use crate::convert::{field_to_py, fixed, parameter_rows, points_of, points_to_py, Wrap};
 use crate::errors::to_py;
 use crate::results::{Linearization, MonteCarloRuns};
@@ -148,7 +149,7 @@ impl Simulator {
     /// u* (T, 2)) with LQR gains L (T, 2, n), Kalman gains K (T, n, n_z) and the filter's model
     /// A (T, n, n), B (T, n, 2), H (T+1, n_z, n): runs first_run .. first_run + n_runs of the
     /// streams keyed by seed, drawing from the scene's uncertainty model.
-    #[pyo3(signature = (start, x_nominal, z_nominal, controls, L, K, A, B, H, *, mode, sensor, seed, first_run, n_runs, keep_trajectories))]
+    #[pyo3(signature = (start, x_nominal, z_nominal, controls, L, K, A, B, H, *, mode, sensor, seed, first_run, n_runs, keep_trajectories, band=None))]
     #[allow(clippy::too_many_arguments, non_snake_case)]
     fn monte_carlo(
         &self,
@@ -168,6 +169,7 @@ impl Simulator {
         first_run: u64,
         n_runs: usize,
         keep_trajectories: u64,
+        band: Option<PyRef<'_, Band>>,
     ) -> PyResult<MonteCarloRuns> {
         if x_nominal.shape()[1] != 4 {
             return Err(crate::errors::value_error("x_nominal", "expected shape (T+1, 4)"));
@@ -176,11 +178,21 @@ impl Simulator {
         let zs: Vec<Vec<f64>> = z_nominal.as_array().rows().into_iter().map(|r| r.to_vec()).collect();
         let controls = points_of("controls", &controls)?;
         let controller = Controller { n: A.shape()[1], p: H.shape()[1], l: flat(&L), k: flat(&K), a: flat(&A), b: flat(&B), h: flat(&H) };
-        let plan = ClosedLoopPlan { start: start.core(), x_nominal: &xs, z_nominal: &zs, controls: &controls, controller: &controller, sensor: sensor.0 };
+        let plan = ClosedLoopPlan { start: start.core(), x_nominal: &xs, z_nominal: &zs, controls: &controls, controller: &controller, sensor: sensor.0, band: band.as_ref().map(|b| &b.inner) };
         let runs = RunRange { seed, first: first_run, count: n_runs, keep_trajectories };
         let sim = &self.inner;
         let table = py.detach(|| monte_carlo(sim, &plan, mode.0, &runs)).map_err(to_py)?;
         Ok(MonteCarloRuns { table, stages: controls.len() })
+    }
+
+    /// The condensed tissue around a nominal shaft `path` (k, 2) and the `extra` points (m, 2) an
+    /// observation reads, for tips within `width` mm of the path (DESIGN §11). GIL released.
+    fn condensed_band(&self, py: Python<'_>, path: PyReadonlyArray2<'_, f64>, extra: PyReadonlyArray2<'_, f64>, width: f64) -> PyResult<Band> {
+        let (path, extra) = (points_of("path", &path)?, points_of("extra", &extra)?);
+        let sim = &self.inner;
+        let nu = sim.config().nominal.poisson_ratio;
+        let inner = py.detach(|| needle_core::condensed::Band::new(sim, &path, &extra, width, nu)).map_err(to_py)?;
+        Ok(Band { inner })
     }
 
     /// The state with its reduced state replaced by x (4,) (DESIGN §5 perturbations).

@@ -1,0 +1,295 @@
+//! Condensed tissue along a plan (DESIGN §11): below the sparse-solve floor.
+//!
+//! K̂(ν) is fixed for a given ν and E only scales it; a step's load increment Δf is nonzero only
+//! near the tip, and a step reads U only near the shaft. So for work along one plan only the
+//! compliance between the dofs near the plan matters: with S the free dofs of the nodes within a
+//! band around the nominal shaft,
+//!
+//!     C_SS = (K̂(ν)⁻¹)[S, S],    ΔU_S = C_{S,J} Δf_J    (J ⊂ S, the dofs Δf touches),
+//!
+//! exactly the full step restricted to S (static condensation). A trajectory solved this way
+//! ([`TissueSolver::condensed`]) keeps the displacement field exact on S only, with the cumulative
+//! load since its start; when it would read outside the band (a tip further than the band's margin
+//! from the nominal shaft, another ν, a load outside S) it rebuilds the full field with one solve,
+//! U = U_0 + K̂⁻¹ F, and continues with full steps ([`TissueSolver::fell_back`]).
+
+use crate::error::{invalid, CoreError, Result};
+use crate::fem::Elasticity;
+use crate::kernel::Kernel;
+use crate::mesh::{norm, sub, Vec2};
+use crate::sim::Simulator;
+use crate::state::MaterialPoint;
+use rayon::prelude::*;
+use std::sync::Arc;
+
+/// Columns solved together when the compliance is set up.
+const BLOCK: usize = 32;
+
+/// The dofs near a plan and their compliance C_SS for one ν.
+#[derive(Debug)]
+pub struct Band {
+    sim_id: u64,
+    poisson_ratio: f64,
+    /// The nominal shaft (material frame) the band surrounds.
+    path: Vec<Vec2>,
+    /// How far a trajectory's tip may stray from `path` before it leaves the band, mm.
+    margin: f64,
+    /// Distance from `path` within which nodes belong to the band, mm.
+    radius: f64,
+    n_nodes: usize,
+    /// Global dof (2·node + component) and free-dof index of each band dof, in band order.
+    global: Vec<usize>,
+    /// Free-dof index → band index, `u32::MAX` outside the band.
+    position: Vec<u32>,
+    /// C_SS, column-major |S| × |S|.
+    compliance: Vec<f64>,
+}
+
+/// Distance from `p` to the polyline `path`.
+fn distance_to_path(path: &[Vec2], p: Vec2) -> f64 {
+    if path.len() == 1 {
+        return norm(sub(p, path[0]));
+    }
+    path.windows(2)
+        .map(|w| {
+            let (a, d) = (w[0], sub(w[1], w[0]));
+            let len2 = d[0] * d[0] + d[1] * d[1];
+            let t = if len2 > 0.0 { (((p[0] - a[0]) * d[0] + (p[1] - a[1]) * d[1]) / len2).clamp(0.0, 1.0) } else { 0.0 };
+            norm(sub(p, [a[0] + t * d[0], a[1] + t * d[1]]))
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
+impl Band {
+    /// The band of width `margin` around `path` (the nominal shaft, material frame) for Poisson
+    /// ratio `poisson_ratio`, plus the nodes near `extra` points an observation reads (the target
+    /// centre for the world sensor). Its node radius adds to `margin` what a step reads beyond its
+    /// tip: the kernel (r_c and two element sizes) and the cut's look-ahead (2 δ_max).
+    pub fn new(sim: &Simulator, path: &[Vec2], extra: &[Vec2], margin: f64, poisson_ratio: f64) -> Result<Self> {
+        let el = sim.elasticity().ok_or_else(|| invalid("band", "rigid tissue has no compliance to condense"))?;
+        if !(margin.is_finite() && margin > 0.0) {
+            return Err(invalid("band_width", format!("must be a finite number > 0 mm, got {margin}")));
+        }
+        if path.is_empty() || path.iter().flatten().any(|v| !v.is_finite()) {
+            return Err(invalid("band.path", "needs at least one finite point"));
+        }
+        let nd = &sim.config().needle;
+        let reach = nd.kernel_radius + 2.0 * sim.max_circumradius;
+        let radius = margin + reach + 2.0 * nd.insertion_max;
+        let mesh = sim.mesh();
+        let near = |q: Vec2| distance_to_path(path, q) <= radius || extra.iter().any(|e| norm(sub(q, *e)) <= reach);
+        let free = el.free_index();
+        let mut global = Vec::new();
+        for (i, &q) in mesh.nodes.iter().enumerate() {
+            if near(q) {
+                global.extend((2 * i..2 * i + 2).filter(|&g| free[g] != usize::MAX));
+            }
+        }
+        let mut position = vec![u32::MAX; el.n_free()];
+        for (b, &g) in global.iter().enumerate() {
+            position[free[g]] = b as u32;
+        }
+        let compliance = compliance(el, poisson_ratio, &global.iter().map(|&g| free[g]).collect::<Vec<_>>())?;
+        Ok(Self { sim_id: sim.id(), poisson_ratio, path: path.to_vec(), margin, radius, n_nodes: global.len().div_ceil(2), global, position, compliance })
+    }
+
+    /// The global dofs (2·node + component) of the band, in band order.
+    pub fn dofs(&self) -> &[usize] {
+        &self.global
+    }
+
+    /// Number of band dofs |S|.
+    pub fn len(&self) -> usize {
+        self.global.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.global.is_empty()
+    }
+
+    /// Approximate bytes of the compliance and the index maps.
+    pub fn nbytes(&self) -> usize {
+        8 * self.compliance.len() + 8 * self.global.len() + 4 * self.position.len()
+    }
+
+    pub fn margin(&self) -> f64 {
+        self.margin
+    }
+
+    pub fn radius(&self) -> f64 {
+        self.radius
+    }
+
+    pub fn poisson_ratio(&self) -> f64 {
+        self.poisson_ratio
+    }
+
+    /// Nodes (about) with a dof in the band.
+    pub fn n_nodes(&self) -> usize {
+        self.n_nodes
+    }
+
+    /// Rejects a band set up for another simulator.
+    pub fn check_simulator(&self, sim: &Simulator) -> Result<()> {
+        if self.sim_id != sim.id() {
+            return Err(invalid("band", "was set up for a different simulator"));
+        }
+        Ok(())
+    }
+
+    /// Whether a tip at `p` (material frame) reads only band dofs in its step.
+    pub fn covers(&self, p: Vec2) -> bool {
+        distance_to_path(&self.path, p) <= self.margin
+    }
+
+    /// ΔU_S = C_{S,J} Δf_J for a load increment over the free dofs; None if Δf touches a dof
+    /// outside the band.
+    fn increment(&self, rhs: &[f64]) -> Option<Vec<f64>> {
+        let n = self.len();
+        let mut du = vec![0.0; n];
+        for (j, &v) in rhs.iter().enumerate() {
+            if v == 0.0 {
+                continue;
+            }
+            let b = self.position[j];
+            if b == u32::MAX {
+                return None;
+            }
+            let col = &self.compliance[b as usize * n..(b as usize + 1) * n];
+            for (d, c) in du.iter_mut().zip(col) {
+                *d += v * c;
+            }
+        }
+        Some(du)
+    }
+}
+
+/// C_SS: the band rows of K̂(ν)⁻¹ e_j for every band column j, solved in blocks of columns in
+/// parallel (each solve sequential, as everywhere inside rayon loops).
+fn compliance(el: &Elasticity, nu: f64, band_free: &[usize]) -> Result<Vec<f64>> {
+    let (n, n_free) = (band_free.len(), el.n_free());
+    let blocks: Vec<Vec<f64>> = band_free
+        .par_chunks(BLOCK)
+        .map(|cols| {
+            let mut x = vec![0.0; n_free * cols.len()];
+            for (k, &j) in cols.iter().enumerate() {
+                x[k * n_free + j] = 1.0;
+            }
+            el.solve_free_columns_in_place(nu, &mut x, cols.len())?;
+            let mut out = Vec::with_capacity(n * cols.len());
+            for k in 0..cols.len() {
+                out.extend(band_free.iter().map(|&i| x[k * n_free + i]));
+            }
+            Ok(out)
+        })
+        .collect::<Result<_>>()?;
+    let c: Vec<f64> = blocks.into_iter().flatten().collect();
+    if c.iter().any(|v| !v.is_finite()) {
+        return Err(CoreError::Numerical("band compliance is not finite".into()));
+    }
+    Ok(c)
+}
+
+/// How one trajectory's steps solve for their displacement increments.
+#[derive(Debug)]
+pub struct TissueSolver<'a> {
+    mode: Mode<'a>,
+    fell_back: bool,
+    /// The kernel of the last new tip: the next step's old tip (one kernel per step, not two).
+    last_kernel: Option<(MaterialPoint, Kernel)>,
+}
+
+#[derive(Debug)]
+enum Mode<'a> {
+    /// One sparse solve per step.
+    Full,
+    /// U exact on the band: U = base + K̂⁻¹ load there; `load` the cumulative scaled load since
+    /// `base`, a full field valid everywhere.
+    Condensed { band: &'a Band, base: Arc<Vec<f64>>, load: Vec<f64> },
+}
+
+impl<'a> TissueSolver<'a> {
+    pub fn full() -> Self {
+        Self { mode: Mode::Full, fell_back: false, last_kernel: None }
+    }
+
+    /// Condensed steps from a state whose displacement field `base` is exact everywhere.
+    pub fn condensed(band: &'a Band, sim: &Simulator, base: Arc<Vec<f64>>) -> Result<Self> {
+        band.check_simulator(sim)?;
+        let n_free = sim.elasticity().map_or(0, Elasticity::n_free);
+        Ok(Self { mode: Mode::Condensed { band, base, load: vec![0.0; n_free] }, fell_back: false, last_kernel: None })
+    }
+
+    /// Whether this trajectory left its band and continued with full steps.
+    pub fn fell_back(&self) -> bool {
+        self.fell_back
+    }
+
+    pub fn is_condensed(&self) -> bool {
+        matches!(self.mode, Mode::Condensed { .. })
+    }
+
+    /// The kernel around `p`, reused when `p` was the previous step's new tip.
+    pub(crate) fn kernel_at(&mut self, sim: &Simulator, p: &MaterialPoint) -> Kernel {
+        match self.last_kernel.take() {
+            Some((q, k)) if q == *p => k,
+            _ => sim.kernel_at(p),
+        }
+    }
+
+    /// Keeps the kernel of a new tip for the next step.
+    pub(crate) fn remember_kernel(&mut self, p: &MaterialPoint, kernel: Kernel) {
+        self.last_kernel = Some((*p, kernel));
+    }
+
+    /// Before a step reads U around a tip at `tip` with Poisson ratio `nu`: None if the current
+    /// field serves, else the full field rebuilt (and the solver switched to full steps).
+    pub(crate) fn field_for(&mut self, el: &Elasticity, tip: Vec2, nu: f64) -> Result<Option<Vec<f64>>> {
+        match &self.mode {
+            Mode::Condensed { band, .. } if !(band.covers(tip) && nu == band.poisson_ratio) => self.fall_back(el).map(Some),
+            _ => Ok(None),
+        }
+    }
+
+    /// U + Δu for the load increment `rhs` (scaled by 1/E) over the free dofs.
+    pub(crate) fn apply(&mut self, el: &Elasticity, u: &[f64], mut rhs: Vec<f64>, nu: f64) -> Result<Vec<f64>> {
+        if let Mode::Condensed { band, load, .. } = &mut self.mode {
+            load.iter_mut().zip(&rhs).for_each(|(f, d)| *f += d);
+            if nu == band.poisson_ratio {
+                if let Some(du) = band.increment(&rhs) {
+                    let mut new_u = u.to_vec();
+                    for (&g, d) in band.global.iter().zip(du) {
+                        new_u[g] += d;
+                    }
+                    return Ok(new_u);
+                }
+            }
+            return self.fall_back(el);
+        }
+        el.solve_free_in_place(nu, &mut rhs)?;
+        let mut new_u = u.to_vec();
+        for (g, &i) in el.free_index().iter().enumerate() {
+            if i != usize::MAX {
+                new_u[g] += rhs[i];
+            }
+        }
+        Ok(new_u)
+    }
+
+    /// U = base + K̂(ν_band)⁻¹ load over the whole mesh; full steps from now on.
+    fn fall_back(&mut self, el: &Elasticity) -> Result<Vec<f64>> {
+        let Mode::Condensed { band, base, load } = std::mem::replace(&mut self.mode, Mode::Full) else {
+            return Err(CoreError::Numerical("no condensed field to rebuild".into()));
+        };
+        let mut x = load;
+        el.solve_free_in_place(band.poisson_ratio, &mut x)?;
+        let mut u = base.as_ref().clone();
+        for (g, &i) in el.free_index().iter().enumerate() {
+            if i != usize::MAX {
+                u[g] += x[i];
+            }
+        }
+        self.fell_back = true;
+        Ok(u)
+    }
+}

@@ -1,0 +1,95 @@
+"""Condensed tissue along a plan (DESIGN §11): the same runs as the full solver, to round-off."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from needle_py import Scene, Simulator
+from needle_py.design import design_controller
+from needle_py.linearization import linearize
+from needle_py.montecarlo import monte_carlo
+from needle_py.pipeline import plan_under_uncertainty
+from needle_py.planning import Plan, replay
+
+#: What "equal to the full solver" means here (issue 12): final states within 1e-9 mm and 1e-11 rad.
+POSITION_TOL, HEADING_TOL = 1e-9, 1e-11
+
+
+def _candidates(name: str, n: int, seed: int = 0):
+    scene = Scene.builtin(name)
+    sim = Simulator(scene)
+    result = plan_under_uncertainty(scene, n_candidates=n, time_budget_s=60, seed=seed, mc_runs=0, simulator=sim)
+    assert len(result.candidates) == n
+    return scene, sim, result.candidates
+
+
+def _assert_same_runs(full, cond) -> None:
+    np.testing.assert_array_equal(full.success, cond.success)
+    assert full.counts == cond.counts
+    np.testing.assert_array_equal(full.collisions, cond.collisions)
+    dev = np.abs(full.final_deviation - cond.final_deviation)
+    assert dev[:, [0, 1, 3]].max() <= POSITION_TOL and dev[:, 2].max() <= HEADING_TOL
+    np.testing.assert_allclose(full.trajectories, cond.trajectories, rtol=0, atol=POSITION_TOL)
+
+
+@pytest.mark.parametrize("name, n", [("default", 3), ("small", 2)])
+def test_condensed_monte_carlo_equals_the_full_solver_run_by_run(name: str, n: int) -> None:
+    _, sim, candidates = _candidates(name, n)
+    for c in candidates:
+        full = monte_carlo(sim, c.plan, c.controller, 200, seed=7, solver="full", keep_trajectories=200)
+        cond = monte_carlo(sim, c.plan, c.controller, 200, seed=7, solver="condensed", keep_trajectories=200)
+        assert (full.solver, cond.solver) == ("full", "condensed")
+        _assert_same_runs(full, cond)
+        assert cond.band is not None and 0 < cond.band["dofs"] < 2 * len(sim.nodes)
+
+
+def test_runs_that_leave_the_band_fall_back_exactly_and_are_counted() -> None:
+    # A narrow band and a wide initial pose error force runs out of it; they must still equal the
+    # full solver's (the fallback rebuilds U from the cumulative load with one solve).
+    scene, _, candidates = _candidates("small", 1)
+    wide = scene.with_changes(uncertainty={"initial_position": 1.5})
+    sim = Simulator(wide)
+    plan = candidates[0].plan
+    states = replay(plan, sim)
+    plan = Plan(plan.controls, np.array([sim.reduced(y) for y in states]), states)
+    pc = design_controller(linearize(sim, plan), wide)
+    full = monte_carlo(sim, plan, pc, 150, seed=3, solver="full", keep_trajectories=150)
+    cond = monte_carlo(sim, plan, pc, 150, seed=3, solver="condensed", band_width=0.5, keep_trajectories=150)
+    assert 0 < cond.fallbacks < 150
+    _assert_same_runs(full, cond)
+    assert full.fallbacks == 0
+
+
+def test_per_stage_poisson_ratio_takes_the_full_path() -> None:
+    scene, _, candidates = _candidates("small", 1)
+    soft = scene.with_changes(uncertainty={"sigma_poisson_ratio": 0.01})
+    sim = Simulator(soft)
+    states = replay(candidates[0].plan, sim)
+    plan = Plan(candidates[0].plan.controls, np.array([sim.reduced(y) for y in states]), states)
+    pc = design_controller(linearize(sim, plan), soft)
+    full = monte_carlo(sim, plan, pc, 60, seed=2, solver="full")
+    cond = monte_carlo(sim, plan, pc, 60, seed=2, solver="condensed")
+    assert cond.fallbacks == 60  # every run draws its own ν
+    _assert_same_runs(full, cond)
+
+
+def test_bad_band_input_is_a_value_error(sim: Simulator) -> None:
+    path = np.array([[0.0, 40.0], [30.0, 40.0]])
+    for width in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="band_width"):
+            sim.condensed_band(path, width)
+    # A band of the default scene's simulator handed to the small scene's Monte Carlo.
+    _, small_sim, candidates = _candidates("small", 1)
+    c = candidates[0]
+    band = sim.condensed_band(path, 2.0)
+    lqg = c.controller.controller
+    with pytest.raises(ValueError, match="different simulator"):
+        small_sim._core.monte_carlo(
+            c.plan.states[0], c.plan.reduced, np.array([small_sim.observe(y) for y in c.plan.states]), c.plan.controls,
+            lqg.L, lqg.K, lqg.model.A, lqg.model.B, lqg.model.H,
+            mode="persistent", sensor="tissue", seed=0, first_run=0, n_runs=2, keep_trajectories=0, band=band,
+        )
+    assert Simulator(Scene.builtin("small"), rigid=True).condensed_band(path, 1.0) is None
+    with pytest.raises(ValueError, match="solver"):
+        monte_carlo(small_sim, c.plan, c.controller, 2, seed=0, solver="sparse")
