@@ -1,5 +1,6 @@
-"""Closed-loop Monte-Carlo throughput on a default-scene plan, with 1 and 2 threads, against its
-floor (n_runs × stages × one step ÷ threads).
+"""Closed-loop Monte-Carlo throughput on a default-scene plan, with 1 and 2 threads: the condensed
+tissue (DESIGN §11) against the full sparse solve per step, both against the full solver's floor
+(n_runs × stages × one full step ÷ threads), and the band's set-up time and memory.
 
     python benchmarks/montecarlo.py [--runs 400]
 """
@@ -9,30 +10,34 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import subprocess
 import sys
-import time
 
 WORKER = r"""
 import json, sys, time, statistics
 import numpy as np
 from needle_py import Scene, Simulator
 from needle_py.design import design_controller
+from needle_py.linearization import linearize
 from needle_py.montecarlo import monte_carlo
 from needle_py.planning import Plan
 runs = int(sys.argv[1])
 scene = Scene.default(); sim = Simulator(scene)
 u = np.c_[np.full(34, 2.0), np.r_[[-0.9] * 8, [0.0] * 4, [0.9] * 22]]
 plan = Plan.from_controls(sim, u)
-pc = design_controller(sim.linearize(plan), scene)
-monte_carlo(sim, plan, pc, 8, seed=0)  # warm up
-t = time.perf_counter(); r = monte_carlo(sim, plan, pc, runs, seed=1); mc = time.perf_counter() - t
+pc = design_controller(linearize(sim, plan), scene)
+monte_carlo(sim, plan, pc, 8, seed=0, solver="full")  # warm up
+t = time.perf_counter(); band = sim.condensed_band(plan.states[-1].shaft_material()); setup = time.perf_counter() - t
+out = {"setup": setup, "dofs": band.dofs, "nbytes": band.nbytes, "stages": plan.n_stages}
+for solver in ("full", "condensed"):
+    t = time.perf_counter(); r = monte_carlo(sim, plan, pc, runs, seed=1, solver=solver); out[solver] = time.perf_counter() - t
+    out[solver + "_success"] = r.success.tolist(); out["fallbacks"] = r.fallbacks
 y = plan.states[17]
 steps = []
 for _ in range(200):
     t0 = time.perf_counter(); sim.step(y, u[17]); steps.append(time.perf_counter() - t0)
-print(json.dumps({"mc": mc, "step": statistics.median(steps), "stages": plan.n_stages, "rate": r.success_rate}))
+out["step"] = statistics.median(steps)
+print(json.dumps(out))
 """
 
 
@@ -49,10 +54,19 @@ def main() -> None:
     results = {t: run(t, args.runs) for t in (1, 2)}
     for t, r in results.items():
         floor = args.runs * r["stages"] * r["step"] / t
-        print(f"{t} thread(s): {args.runs / r['mc']:7.1f} runs/s ({r['mc']:.2f} s for {args.runs} runs of "
-              f"{r['stages']} stages); floor {floor:.2f} s; measured / floor {r['mc'] / floor:.2f}x (target <= 1.3x)")
-    print(f"scaling 1 -> 2 threads: {results[1]['mc'] / results[2]['mc']:.2f}x (target >= 1.8x)")
-    print(f"success rate {results[2]['rate']:.3f} (identical seeds in both runs: {results[1]['rate'] == results[2]['rate']})")
+        print(f"{t} thread(s): full {args.runs / r['full']:7.1f} runs/s ({r['full'] / floor:.2f}x its floor of "
+              f"{floor:.2f} s), condensed {args.runs / r['condensed']:7.1f} runs/s "
+              f"({r['full'] / r['condensed']:.1f}x the full solver, {floor / r['condensed']:.1f}x below the old floor); "
+              f"{r['fallbacks']} fallbacks")
+    r = results[2]
+    print(f"band: {r['dofs']} dofs, {r['nbytes'] / 2**20:.1f} MiB, set-up {r['setup']:.2f} s at 2 threads "
+          f"({results[1]['setup']:.2f} s at 1)")
+    for s in ("full", "condensed"):
+        print(f"scaling 1 -> 2 threads ({s}): {results[1][s] / results[2][s]:.2f}x")
+    same = all(results[t]["full_success"] == results[t]["condensed_success"] for t in (1, 2))
+    same_threads = results[1]["condensed_success"] == results[2]["condensed_success"]
+    print(f"per-run outcomes equal: condensed vs full {same}, 1 vs 2 threads {same_threads}")
+    print(f"10^4 condensed runs would take ~{1e4 / args.runs * r['condensed']:.1f} s at 2 threads")
 
 
 if __name__ == "__main__":

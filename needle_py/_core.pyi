@@ -121,6 +121,22 @@ class Linearization:
     def Omega(self) -> NDArray[np.float64] | None:
         """World sensor: (T+1, 4 + 2T, 4); None for the tissue sensor."""
 
+class Band:
+    """Condensed tissue along a plan (DESIGN §11)."""
+
+    @property
+    def dofs(self) -> int: ...
+    @property
+    def nodes(self) -> int: ...
+    @property
+    def nbytes(self) -> int: ...
+    @property
+    def margin(self) -> float: ...
+    @property
+    def radius(self) -> float: ...
+    @property
+    def poisson_ratio(self) -> float: ...
+
 class MonteCarloRuns:
     """Outcomes of a range of closed-loop runs, one entry per run."""
 
@@ -141,6 +157,9 @@ class MonteCarloRuns:
     @property
     def final_deviation(self) -> NDArray[np.float64]:
         """(n, 4): x_T − x*_T."""
+    @property
+    def fell_back(self) -> NDArray[np.bool_]:
+        """(n,): runs that left the condensed band and finished with full steps."""
     @property
     def trajectories(self) -> NDArray[np.float64]:
         """(k, T+1, 4): the kept runs' reduced states."""
@@ -170,7 +189,9 @@ class Simulator:
     def static_displacements(self, forces: NDArray[np.float64], s: NDArray[np.float64] | None = None) -> NDArray[np.float64]: ...
     def expand(self, state: State, controls: NDArray[np.float64], s: NDArray[np.float64] | None = None) -> list[State]: ...
     def with_reduced(self, state: State, x: NDArray[np.float64]) -> State: ...
-    def linearize(self, states: list[State], controls: NDArray[np.float64], sensor: str) -> Linearization: ...
+    def linearize(
+        self, states: list[State], controls: NDArray[np.float64], sensor: str, band: Band | None = None
+    ) -> Linearization: ...
     def monte_carlo(
         self,
         start: State,
@@ -189,8 +210,11 @@ class Simulator:
         first_run: int,
         n_runs: int,
         keep_trajectories: int,
+        band: Band | None = None,
     ) -> MonteCarloRuns:
         """Runs first_run … first_run + n_runs − 1; trajectories of runs with index < keep_trajectories."""
+    def condensed_band(self, path: NDArray[np.float64], extra: NDArray[np.float64], width: float) -> Band:
+        """Compliance C_SS of the dofs near a nominal shaft path (k, 2) and extra points (m, 2)."""
     def reduced(self, state: State) -> NDArray[np.float64]: ...
     def observe(self, state: State, sensor: str) -> NDArray[np.float64]: ...
     def deformed_nodes(self, state: State) -> NDArray[np.float64]: ...

@@ -24,9 +24,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import _core
-from ._choices import SENSORS, Sensor, check_choice
+from ._choices import SENSORS, SOLVERS, Sensor, Solver, check_choice
 from .planning import Plan
-from .simulator import Simulator
+from .simulator import DEFAULT_BAND_WIDTH, Simulator
 
 #: Columns of S and H^s, rows of Φ's parameter axis: the persistent parameters, log where marked.
 PERSISTENT_NAMES: tuple[str, ...] = tuple(_core.PERSISTENT_NAMES)
@@ -89,7 +89,10 @@ class Linearization:
         return len(self.A)
 
 
-def linearize(sim: Simulator, plan: Plan, sensor: Sensor = "tissue") -> Linearization:
+def linearize(
+    sim: Simulator, plan: Plan, sensor: Sensor = "tissue", solver: Solver = "full",
+    band_width: float = DEFAULT_BAND_WIDTH,
+) -> Linearization:
     """Linearise ``sim`` around ``plan`` by central finite differences (DESIGN §5).
 
     Costs (2·4 + 2·2 + 2·2) steps per stage plus 2·4 whole rollouts, in parallel, GIL released;
@@ -97,9 +100,11 @@ def linearize(sim: Simulator, plan: Plan, sensor: Sensor = "tissue") -> Lineariz
     2 T (T + 1) more steps).
     """
     check_choice("sensor", sensor, SENSORS)
+    check_choice("solver", solver, SOLVERS)
     if len(plan.states) != plan.n_stages + 1:
         raise ValueError("plan: needs its T+1 stored states (load plans with load_plans to re-simulate them)")
-    core = sim._core.linearize(plan.states, np.ascontiguousarray(plan.controls, dtype=np.float64), sensor)
+    band = None if solver == "full" else sim.condensed_band(plan.states[-1].shaft_material(), band_width)
+    core = sim._core.linearize(plan.states, np.ascontiguousarray(plan.controls, dtype=np.float64), sensor, band)
     n_z = core.H.shape[1]
     return Linearization(
         A=core.A, B=core.B, V=core.V, S=core.S, Phi=core.Phi, H=core.H, Hs=core.Hs, W=np.eye(n_z),

@@ -93,3 +93,19 @@ def test_bad_band_input_is_a_value_error(sim: Simulator) -> None:
     assert Simulator(Scene.builtin("small"), rigid=True).condensed_band(path, 1.0) is None
     with pytest.raises(ValueError, match="solver"):
         monte_carlo(small_sim, c.plan, c.controller, 2, seed=0, solver="sparse")
+
+
+@pytest.mark.parametrize("sensor", ["tissue", "world"])
+def test_condensed_linearisation_equals_the_full_one(sensor: str) -> None:
+    """Every array of the linear model to 1e-7 relative (issue 12), whole-rollout sensitivities and
+    the world sensor's noise responses included."""
+    _, sim, candidates = _candidates("default", 1)
+    plan = candidates[0].plan
+    full = linearize(sim, plan, sensor, solver="full")
+    cond = linearize(sim, plan, sensor, solver="condensed")
+    for name in ("A", "B", "V", "S", "Phi", "H", "Hs", "Psi", "Gamma", "Omega"):
+        a, b = getattr(full, name), getattr(cond, name)
+        if a is None:
+            assert b is None
+            continue
+        assert np.abs(a - b).max() <= 1e-7 * np.abs(a).max(), name

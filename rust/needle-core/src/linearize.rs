@@ -15,6 +15,7 @@
 //! noise source w (the initial reduced state and each stage's actuation errors), from which the
 //! design fits the observation model the noise actually produces (needle_py.design).
 
+use crate::condensed::{Band, TissueSolver};
 use crate::error::{invalid, Result};
 use crate::observation::Sensor;
 use crate::params::{Parameters, N_ACTUATION as N_A, N_PERSISTENT as N_P};
@@ -124,6 +125,36 @@ impl Linearization {
     }
 }
 
+/// How the perturbed steps solve the tissue: full, or condensed on a band around the plan.
+struct Solve<'a> {
+    sim: &'a Simulator,
+    band: Option<&'a Band>,
+}
+
+impl<'a> Solve<'a> {
+    /// A solver for steps from `y`, whose displacement field is exact everywhere.
+    fn from_state(&self, y: &State) -> Result<TissueSolver<'a>> {
+        match self.band {
+            Some(b) => TissueSolver::condensed(b, self.sim, y.displacements.clone()),
+            None => Ok(TissueSolver::full()),
+        }
+    }
+
+    /// x after one unclamped step from `y` (its reduced state moved to `x` first, if given).
+    fn step(&self, y: &State, x: Option<[f64; N_X]>, u: [f64; 2], s: &Parameters) -> Result<[f64; N_X]> {
+        let mut tissue = self.from_state(y)?;
+        let moved;
+        let start = match x {
+            Some(x) => {
+                moved = self.sim.with_reduced_in(y, x, s, &mut tissue)?;
+                &moved
+            }
+            None => y,
+        };
+        Ok(self.sim.reduced(&self.sim.step_unclamped_in(start, u, s, &mut tissue)?.0))
+    }
+}
+
 /// One stage's Jacobians.
 struct StageJacobians {
     a: MatXX,
@@ -138,7 +169,11 @@ fn difference(plus: [f64; N_X], minus: [f64; N_X], width: f64) -> StateVec {
 
 /// Linearises `sim` around the plan with full states `states` (T+1, the first the initial state)
 /// and controls `controls` (T) at parameters `nominal` (s_a = 0 taken around its nominal value).
-pub fn linearize(sim: &Simulator, states: &[State], controls: &[[f64; 2]], nominal: &Parameters, sensor: Sensor, steps: &Steps) -> Result<Linearization> {
+///
+/// With a `band` (DESIGN §11) every perturbed step and rollout solves the tissue condensed on it,
+/// exactly to round-off (a perturbation that leaves the band, or another ν, falls back to full
+/// steps); the plan's states must carry full displacement fields, as every state a user sees does.
+pub fn linearize(sim: &Simulator, states: &[State], controls: &[[f64; 2]], nominal: &Parameters, sensor: Sensor, steps: &Steps, band: Option<&Band>) -> Result<Linearization> {
     let t_len = controls.len();
     if t_len == 0 {
         return Err(invalid("plan", "has no stages"));
@@ -150,37 +185,45 @@ pub fn linearize(sim: &Simulator, states: &[State], controls: &[[f64; 2]], nomin
         sim.check_state(y)?;
     }
     nominal.validate()?;
-    let stages: Vec<StageJacobians> = (0..t_len).into_par_iter().map(|t| stage_jacobians(sim, &states[t], controls[t], nominal, steps)).collect::<Result<_>>()?;
-    let h: Vec<DMatrix<f64>> = states.par_iter().map(|y| observation_jacobian(sim, y, sensor, steps)).collect::<Result<_>>()?;
-    let (phi, psi) = persistent_sensitivities(sim, states, controls, nominal, sensor, steps)?;
+    if let Some(b) = band {
+        b.check_simulator(sim)?;
+    }
+    let solve = Solve { sim, band };
+    let stages: Vec<StageJacobians> = (0..t_len).into_par_iter().map(|t| stage_jacobians(&solve, &states[t], controls[t], nominal, steps)).collect::<Result<_>>()?;
+    let h: Vec<DMatrix<f64>> = states.par_iter().map(|y| observation_jacobian(&solve, y, sensor, steps)).collect::<Result<_>>()?;
+    let (phi, psi) = persistent_sensitivities(&solve, states, controls, nominal, sensor, steps)?;
     let a: Vec<MatXX> = stages.iter().map(|j| j.a).collect();
     let s = s_from_phi(&a, &phi);
     let hs = if sensor == Sensor::World { hs_from_psi(&h, &phi, &psi) } else { vec![DMatrix::zeros(sensor.dimension(), N_P); t_len + 1] };
-    let (gamma, omega) = if sensor == Sensor::World { noise_responses(sim, states, controls, nominal, steps)? } else { (Vec::new(), Vec::new()) };
+    let (gamma, omega) = if sensor == Sensor::World { noise_responses(&solve, states, controls, nominal, steps)? } else { (Vec::new(), Vec::new()) };
     Ok(Linearization { sensor, b: stages.iter().map(|j| j.b).collect(), v: stages.iter().map(|j| j.v).collect(), a, s, phi, h, hs, psi, gamma, omega })
 }
 
 /// A_t, B_t, V_t by one-step central differences from the stored state y*_{t−1} (DESIGN §5); the
 /// step is unclamped so the model holds on both sides of a control bound.
-fn stage_jacobians(sim: &Simulator, y: &State, u: [f64; 2], nominal: &Parameters, steps: &Steps) -> Result<StageJacobians> {
-    let f = |yy: &State, uu: [f64; 2], ss: &Parameters| -> Result<[f64; N_X]> { Ok(sim.reduced(&sim.step_unclamped(yy, uu, ss)?.0)) };
+fn stage_jacobians(solve: &Solve<'_>, y: &State, u: [f64; 2], nominal: &Parameters, steps: &Steps) -> Result<StageJacobians> {
+    let sim = solve.sim;
     let x = sim.reduced(y);
     let mut jac = StageJacobians { a: MatXX::zeros(), b: MatXU::zeros(), v: MatXA::zeros() };
     for (j, h) in steps.state().into_iter().enumerate() {
         let (mut xp, mut xm) = (x, x);
         xp[j] += h;
         xm[j] -= h;
-        let col = difference(f(&sim.with_reduced(y, xp)?, u, nominal)?, f(&sim.with_reduced(y, xm)?, u, nominal)?, 2.0 * h);
+        let col = difference(solve.step(y, Some(xp), u, nominal)?, solve.step(y, Some(xm), u, nominal)?, 2.0 * h);
         jac.a.set_column(j, &col);
     }
     for (j, h) in [steps.insertion, steps.curvature].into_iter().enumerate() {
         let (mut up, mut um) = (u, u);
         up[j] += h;
         um[j] -= h;
-        jac.b.set_column(j, &difference(f(y, up, nominal)?, f(y, um, nominal)?, 2.0 * h));
+        jac.b.set_column(j, &difference(solve.step(y, None, up, nominal)?, solve.step(y, None, um, nominal)?, 2.0 * h));
     }
     for (j, h) in steps.actuation(sim.config().needle.max_curvature).into_iter().enumerate() {
-        let col = difference(f(y, u, &nominal.with_actuation_step(j, h))?, f(y, u, &nominal.with_actuation_step(j, -h))?, 2.0 * h);
+        let col = difference(
+            solve.step(y, None, u, &nominal.with_actuation_step(j, h))?,
+            solve.step(y, None, u, &nominal.with_actuation_step(j, -h))?,
+            2.0 * h,
+        );
         jac.v.set_column(j, &col);
     }
     Ok(jac)
@@ -188,7 +231,8 @@ fn stage_jacobians(sim: &Simulator, y: &State, u: [f64; 2], nominal: &Parameters
 
 /// H_t = ∂h/∂x: exact for the tissue sensor ([I₂ 0 0]); central differences of the world
 /// observation with the deformation held for the world sensor.
-fn observation_jacobian(sim: &Simulator, y: &State, sensor: Sensor, steps: &Steps) -> Result<DMatrix<f64>> {
+fn observation_jacobian(solve: &Solve<'_>, y: &State, sensor: Sensor, steps: &Steps) -> Result<DMatrix<f64>> {
+    let sim = solve.sim;
     if sensor == Sensor::Tissue {
         return Ok(DMatrix::from_row_slice(2, N_X, &[1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0]));
     }
@@ -198,8 +242,9 @@ fn observation_jacobian(sim: &Simulator, y: &State, sensor: Sensor, steps: &Step
         let (mut xp, mut xm) = (x, x);
         xp[j] += step;
         xm[j] -= step;
-        let zp = sim.observe(&sim.with_reduced(y, xp)?, sensor);
-        let zm = sim.observe(&sim.with_reduced(y, xm)?, sensor);
+        let moved = |x: [f64; N_X]| -> Result<State> { sim.with_reduced_in(y, x, &sim.config().nominal, &mut solve.from_state(y)?) };
+        let zp = sim.observe(&moved(xp)?, sensor);
+        let zm = sim.observe(&moved(xm)?, sensor);
         for i in 0..zp.len() {
             h[(i, j)] = (zp[i] - zm[i]) / (2.0 * step);
         }
@@ -220,7 +265,7 @@ fn persistent_sides(nominal: &Parameters, j: usize, h: f64) -> (f64, f64) {
 
 /// Φ_t = ∂x_t/∂s_p and Ψ_t = ∂z_t/∂s_p from whole perturbed rollouts (DESIGN §5): s_p shapes the
 /// deformation already present at every stage, which a one-step derivative cannot see.
-fn persistent_sensitivities(sim: &Simulator, states: &[State], controls: &[[f64; 2]], nominal: &Parameters, sensor: Sensor, steps: &Steps) -> Result<(Vec<MatXP>, Vec<DMatrix<f64>>)> {
+fn persistent_sensitivities(solve: &Solve<'_>, states: &[State], controls: &[[f64; 2]], nominal: &Parameters, sensor: Sensor, steps: &Steps) -> Result<(Vec<MatXP>, Vec<DMatrix<f64>>)> {
     let t_len = controls.len();
     let hp = steps.persistent();
     let rollouts: Vec<Track> = (0..2 * N_P)
@@ -229,7 +274,7 @@ fn persistent_sensitivities(sim: &Simulator, states: &[State], controls: &[[f64;
             let j = k / 2;
             let (plus, minus) = persistent_sides(nominal, j, hp[j]);
             let s = nominal.with_persistent_step(j, if k % 2 == 0 { plus } else { -minus });
-            track(sim, states[0].clone(), controls, &[s], sensor)
+            track(solve, states[0].clone(), controls, &[s], sensor)
         })
         .collect::<Result<_>>()?;
     let mut phi = vec![MatXP::zeros(); t_len + 1];
@@ -272,12 +317,14 @@ type Track = (Vec<[f64; N_X]>, Vec<Vec<f64>>);
 
 /// Rolls `controls` on from `y` (unclamped) with parameters `s` for the first stage and then
 /// `s[1]` for the rest, if given (else `s[0]` throughout), recording x_t and z_t.
-fn track(sim: &Simulator, mut y: State, controls: &[[f64; 2]], s: &[Parameters], sensor: Sensor) -> Result<Track> {
+fn track(solve: &Solve<'_>, mut y: State, controls: &[[f64; 2]], s: &[Parameters], sensor: Sensor) -> Result<Track> {
+    let sim = solve.sim;
+    let mut tissue = solve.from_state(&y)?;
     let mut xs = vec![sim.reduced(&y)];
     let mut zs = vec![sim.observe(&y, sensor)];
     for (t, &u) in controls.iter().enumerate() {
         let st = if t == 0 { &s[0] } else { s.get(1).unwrap_or(&s[0]) };
-        y = sim.step_unclamped(&y, u, st)?.0;
+        y = sim.step_unclamped_in(&y, u, st, &mut tissue)?.0;
         xs.push(sim.reduced(&y));
         zs.push(sim.observe(&y, sensor));
     }
@@ -293,7 +340,8 @@ fn track(sim: &Simulator, mut y: State, controls: &[[f64; 2]], s: &[Parameters],
 /// (Γ_t, Ω_t) for t = 0 … T.
 type NoiseResponses = (Vec<DMatrix<f64>>, Vec<DMatrix<f64>>);
 
-fn noise_responses(sim: &Simulator, states: &[State], controls: &[[f64; 2]], nominal: &Parameters, steps: &Steps) -> Result<NoiseResponses> {
+fn noise_responses(solve: &Solve<'_>, states: &[State], controls: &[[f64; 2]], nominal: &Parameters, steps: &Steps) -> Result<NoiseResponses> {
+    let sim = solve.sim;
     let t_len = controls.len();
     let sensor = Sensor::World;
     let n_z = sensor.dimension();
@@ -307,11 +355,12 @@ fn noise_responses(sim: &Simulator, states: &[State], controls: &[[f64; 2]], nom
         if src < N_X {
             let mut x = x0;
             x[src] += eps;
-            track(sim, sim.with_reduced(&states[0], x)?, controls, &[*nominal], sensor)
+            // The perturbed start is made with full steps: `track` condenses from its exact field.
+            track(solve, sim.with_reduced(&states[0], x)?, controls, &[*nominal], sensor)
         } else {
             let k = first_of(src);
             let s = nominal.with_actuation_step((src - N_X) % N_A, eps);
-            track(sim, states[k].clone(), &controls[k..], &[s, *nominal], sensor)
+            track(solve, states[k].clone(), &controls[k..], &[s, *nominal], sensor)
         }
     };
     let inside = |src: usize, eps: f64| -> bool {

@@ -135,13 +135,14 @@ impl Simulator {
     }
 
     /// Linearisation around a plan's T+1 states and T controls (DESIGN §5). GIL released; parallel.
-    #[pyo3(signature = (states, controls, sensor))]
-    fn linearize(&self, py: Python<'_>, states: Vec<PyRef<'_, State>>, controls: PyReadonlyArray2<'_, f64>, sensor: Wrap<Sensor>) -> PyResult<Linearization> {
+    #[pyo3(signature = (states, controls, sensor, band=None))]
+    fn linearize(&self, py: Python<'_>, states: Vec<PyRef<'_, State>>, controls: PyReadonlyArray2<'_, f64>, sensor: Wrap<Sensor>, band: Option<PyRef<'_, Band>>) -> PyResult<Linearization> {
         let controls = points_of("controls", &controls)?;
         let states: Vec<needle_core::State> = states.iter().map(|st| st.core().clone()).collect();
         let sim = &self.inner;
         let nominal = sim.config().nominal;
-        let lin = py.detach(|| linearize(sim, &states, &controls, &nominal, sensor.0, &Steps::default())).map_err(to_py)?;
+        let band = band.as_ref().map(|b| &b.inner);
+        let lin = py.detach(|| linearize(sim, &states, &controls, &nominal, sensor.0, &Steps::default(), band)).map_err(to_py)?;
         Ok(Linearization::from(lin))
     }
 
