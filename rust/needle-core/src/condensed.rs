@@ -5,7 +5,9 @@
 //! compliance between the dofs near the plan matters: with S the free dofs of the nodes within a
 //! band around the nominal shaft,
 //!
-//!     C_SS = (K̂(ν)⁻¹)[S, S],    ΔU_S = C_{S,J} Δf_J    (J ⊂ S, the dofs Δf touches),
+//! ```text
+//! C_SS = (K̂(ν)⁻¹)[S, S],    ΔU_S = C_{S,J} Δf_J    (J ⊂ S, the dofs Δf touches),
+//! ```
 //!
 //! exactly the full step restricted to S (static condensation). A trajectory solved this way
 //! ([`TissueSolver::condensed`]) keeps the displacement field exact on S only, with the cumulative
