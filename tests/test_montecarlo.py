@@ -4,12 +4,17 @@ its spread against the LQG-MP a-priori covariance, and against a slow Python loo
 from __future__ import annotations
 
 import math
+import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
+
+import needle_py
+from mc_cases import assert_same, colliding_scene, core_runs, everything, gentle_plan, run_case
 
 from needle_py.linearization import linearize
 from needle_py import Scene, Simulator
@@ -39,39 +44,79 @@ def test_wilson_interval_matches_the_closed_form() -> None:
     assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == pytest.approx(1.0)
 
 
-def test_same_seed_same_result_and_chunks_do_not_matter(sim, plan, controller) -> None:
+def test_same_seed_same_result_other_seed_other_result(sim, plan, controller) -> None:
     a = monte_carlo(sim, plan, controller, 24, seed=5)
-    b = monte_carlo(sim, plan, controller, 24, seed=5, chunk=7)
-    np.testing.assert_array_equal(a.final_deviation, b.final_deviation)
+    b = monte_carlo(sim, plan, controller, 24, seed=5)
+    assert_same(everything(a), everything(b), "same seed")
     c = monte_carlo(sim, plan, controller, 24, seed=6)
     assert not np.array_equal(a.final_deviation, c.final_deviation)
 
 
-def test_identical_results_with_one_and_two_threads(tmp_path) -> None:
+# 40 runs of the two-cyst plan (about half collide, on both cysts) keeping 25 trajectories: with
+# chunk=7 the 25th run falls inside the fourth chunk (runs 21-27), where an offset applied twice
+# keeps none of runs 21-24.
+CHUNK_CASE = dict(n_runs=40, seed=7, keep=25)
+
+
+@pytest.fixture(scope="module")
+def chunk_reference():
+    return everything(run_case(chunk=1024, **CHUNK_CASE))
+
+
+def test_everything_a_monte_carlo_returns_is_independent_of_the_chunking(chunk_reference) -> None:
+    """Trajectories, counts, collisions by obstacle and stage, final deviations, rate and interval:
+    identical for chunk=7, 1 and 1024 (the regression test of the chunked-trajectory bug: 25 kept
+    trajectories, not 21)."""
+    ref = chunk_reference
+    assert ref["trajectories"].shape == (25, 35, 4)
+    assert ref["counts.collided"] > 0 and ref["counts.success"] > 0 and np.all(ref["collisions"].sum(axis=1) > 0)
+    for chunk in (7, 1):
+        assert_same(everything(run_case(chunk=chunk, **CHUNK_CASE)), ref, f"chunk={chunk}")
+
+
+def test_per_run_outcomes_of_the_core_do_not_depend_on_how_runs_are_split() -> None:
+    """The core's per-run arrays (success, collided, exited, in_target, first collision's obstacle and
+    stage, final deviation, trajectories) for runs 0-39 in one call equal those of calls for runs
+    0-6, 7-13, ..., each with the same absolute keep_trajectories."""
+    from needle_py.linearization import linearize
+
+    scene = colliding_scene("both")
+    sim = Simulator(scene)
+    plan = gentle_plan(sim)
+    pc = design_controller(linearize(sim, plan), scene, "persistent")
+    n, keep = CHUNK_CASE["n_runs"], CHUNK_CASE["keep"]
+    whole = core_runs(sim, plan, pc, 7, 0, n, keep)
+    parts = [core_runs(sim, plan, pc, 7, first, min(7, n - first), keep) for first in range(0, n, 7)]
+    joined = {k: np.concatenate([p[k] for p in parts]) for k in whole}
+    assert_same(joined, whole, "core chunks")
+    assert whole["trajectories"].shape[0] == keep and np.any(whole["collision_obstacle"] == 0) and np.any(whole["collision_obstacle"] == 1)
+
+
+def test_identical_results_with_one_and_two_threads(tmp_path, chunk_reference) -> None:
+    """Everything the Monte Carlo returns, in fresh processes with RAYON_NUM_THREADS=1 and 2 (the
+    thread pool is sized when a process first uses it, so only a subprocess can change it), equals
+    the in-process result, with chunk=7 in both."""
     script = textwrap.dedent(
         """
         import sys, numpy as np
-        from needle_py import Scene, Simulator
-        from needle_py.design import design_controller
-        from needle_py.linearization import linearize
-        from needle_py.montecarlo import monte_carlo
-        from needle_py.planning import Plan
-        scene = Scene.default(); sim = Simulator(scene)
-        u = np.c_[np.full(12, 2.0), np.full(12, -0.5)]
-        st = sim.rollout(sim.initial_state(), u)
-        plan = Plan(u, np.array([sim.reduced(s) for s in st]), st)
-        pc = design_controller(linearize(sim, plan), scene)
-        r = monte_carlo(sim, plan, pc, 16, seed=3)
-        np.save(sys.argv[1], r.final_deviation)
+        sys.path.insert(0, sys.argv[2])
+        from mc_cases import everything, run_case
+        import needle_py
+        r = run_case(chunk=7, n_runs=int(sys.argv[3]), seed=int(sys.argv[4]), keep=int(sys.argv[5]))
+        np.savez(sys.argv[1], origin=np.array(needle_py.__file__), **everything(r))
         """
     )
-    outs = []
+    tests_dir = str(Path(__file__).parent)
     for threads in ("1", "2"):
-        out = tmp_path / f"mc{threads}.npy"
-        # cwd away from the source tree, which has no compiled core, so the installed package loads.
-        subprocess.run([sys.executable, "-c", script, str(out)], check=True, env={"RAYON_NUM_THREADS": threads, "PATH": "/usr/bin:/bin"}, cwd=tmp_path)
-        outs.append(np.load(out))
-    np.testing.assert_array_equal(outs[0], outs[1])
+        out = tmp_path / f"mc{threads}.npz"
+        env = {**os.environ, "RAYON_NUM_THREADS": threads}
+        args = [str(CHUNK_CASE[k]) for k in ("n_runs", "seed", "keep")]
+        subprocess.run([sys.executable, "-c", script, str(out), tests_dir, *args], check=True, env=env, cwd=tmp_path)
+        with np.load(out) as data:
+            got = {k: data[k] for k in data.files}
+        # The subprocess imported the package under test, not another install.
+        assert Path(str(got.pop("origin"))).resolve().parent == Path(needle_py.__file__).resolve().parent
+        assert_same(got, chunk_reference, f"RAYON_NUM_THREADS={threads}")
 
 
 def test_without_noise_every_run_is_the_nominal_replay(scene) -> None:

@@ -1,0 +1,90 @@
+"""Plans chosen to collide often, and everything a Monte Carlo returns as plain arrays (shared by
+tests/test_montecarlo.py and the subprocesses it starts at other thread counts).
+
+The colliding scenes: the default tissue and uncertainty, the gentle plan below (curvature commands
+|c| <= 0.3, well inside the planner's 20% control headroom, where the final spread matches LQG-MP's),
+the target disc centred at the plan's nominal end, and one or two small discs ("cysts") whose edge
+passes ``gap`` mm from the nominal tip path (the a-priori lateral std along it is ~0.3 mm), below the
+path at x = 40 and/or above it at x = 56.6. Success 30-70%, most failures collisions.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from needle_py import Scene, Simulator
+from needle_py.montecarlo import MonteCarloResult, monte_carlo
+from needle_py.planning import Plan
+from needle_py.scene import Obstacle
+
+GENTLE = np.c_[np.full(34, 2.0), np.r_[[-0.3] * 10, [0.0] * 4, [0.3] * 20]]
+# Nominal tip of GENTLE in the default tissue at stages 20 and 28, and at the end (tissue frame, mm).
+BELOW_AT = (40.09, 37.37)
+ABOVE_AT = (56.58, 37.42)
+END = (68.88, 38.34)
+CYST_RADIUS = 2.5
+
+
+def disc(cx: float, cy: float, r: float, n: int = 16) -> np.ndarray:
+    a = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    return np.c_[cx + r * np.cos(a), cy + r * np.sin(a)]
+
+
+def colliding_scene(sides: str = "both", gap: float = 0.2) -> Scene:
+    """``sides``: "below", "above" or "both" cysts ``gap`` mm from the gentle plan's path."""
+    cysts = []
+    if sides in ("below", "both"):
+        cysts.append(Obstacle("cyst_below", disc(BELOW_AT[0], BELOW_AT[1] - gap - CYST_RADIUS, CYST_RADIUS)))
+    if sides in ("above", "both"):
+        cysts.append(Obstacle("cyst_above", disc(ABOVE_AT[0], ABOVE_AT[1] + gap + CYST_RADIUS, CYST_RADIUS)))
+    return Scene.default().with_changes(obstacles=tuple(cysts), target={"center": list(END), "radius": 2.0})
+
+
+def gentle_plan(sim: Simulator) -> Plan:
+    return Plan.from_controls(sim, GENTLE)
+
+
+def everything(r: MonteCarloResult) -> dict[str, Any]:
+    """Every field of a Monte-Carlo result, as arrays (the counts dict by key)."""
+    out: dict[str, Any] = {}
+    for name in MonteCarloResult.__dataclass_fields__:
+        value = getattr(r, name)
+        if isinstance(value, dict):
+            for k, v in value.items():
+                out[f"{name}.{k}"] = np.asarray(v)
+        else:
+            out[name] = np.asarray(value)
+    return out
+
+
+def core_runs(sim: Simulator, plan: Plan, pc: Any, seed: int, first: int, n: int, keep: int, mode: str = "persistent") -> dict[str, np.ndarray]:
+    """The core's per-run arrays (outcome flags, first collision's obstacle and stage, final deviation,
+    trajectories) for runs first … first + n − 1: what monte_carlo aggregates."""
+    c, m = pc.controller, pc.controller.model
+    z_nominal = np.array([sim.observe(y, pc.sensor) for y in plan.states])
+    gains = [np.ascontiguousarray(a, dtype=np.float64) for a in (c.L, c.K, m.A, m.B, m.H)]
+    raw = sim._core.monte_carlo(plan.states[0], np.ascontiguousarray(plan.reduced), z_nominal,
+                                np.ascontiguousarray(plan.controls), *gains, mode=mode, sensor=pc.sensor, seed=seed,
+                                first_run=first, n_runs=n, keep_trajectories=keep)
+    return {k: np.asarray(getattr(raw, k)) for k in ("success", "collided", "exited", "in_target", "collision_obstacle",
+                                                      "collision_stage", "final_deviation", "trajectories")}
+
+
+def run_case(n_runs: int, seed: int, keep: int, chunk: int, mode: str = "persistent") -> MonteCarloResult:
+    """The two-cyst case's Monte Carlo (tissue sensor, persistent controller)."""
+    from needle_py.design import design_controller
+    from needle_py.linearization import linearize
+
+    scene = colliding_scene("both")
+    sim = Simulator(scene)
+    plan = gentle_plan(sim)
+    pc = design_controller(linearize(sim, plan), scene, "persistent")
+    return monte_carlo(sim, plan, pc, n_runs, seed, mode=mode, keep_trajectories=keep, chunk=chunk)
+
+
+def assert_same(a: dict[str, Any], b: dict[str, Any], what: str) -> None:
+    assert a.keys() == b.keys(), what
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=f"{what}: {k}")
