@@ -88,3 +88,54 @@ def assert_same(a: dict[str, Any], b: dict[str, Any], what: str) -> None:
     assert a.keys() == b.keys(), what
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=f"{what}: {k}")
+
+
+def _segments_hit_convex(a: np.ndarray, b: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """Exact: does each segment a_i → b_i meet the closed convex polygon (Cyrus–Beck clipping)?"""
+    poly = np.asarray(polygon, dtype=float)
+    area = 0.5 * np.sum(poly[:, 0] * np.roll(poly[:, 1], -1) - np.roll(poly[:, 0], -1) * poly[:, 1])
+    d = b - a
+    t0, t1 = np.zeros(len(a)), np.ones(len(a))
+    ok = np.ones(len(a), dtype=bool)
+    for v, w in zip(poly, np.roll(poly, -1, axis=0)):
+        e = w - v
+        normal = np.array([e[1], -e[0]]) * (1.0 if area > 0 else -1.0)  # outward
+        num = normal @ v - a @ normal  # inside: normal·(a + t d) <= normal·v
+        den = d @ normal
+        parallel = den == 0
+        ok &= ~(parallel & (num < 0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = num / den
+        t1 = np.where(~parallel & (den > 0), np.minimum(t1, r), t1)
+        t0 = np.where(~parallel & (den < 0), np.maximum(t0, r), t0)
+    return ok & (t0 <= t1)
+
+
+def linear_loop_rate(pc: Any, scene: Scene, plan: Plan, n: int, seed: int) -> tuple[float, float]:
+    """Success rate of the controller's own linear closed loop (DESIGN §6: y_t = F_t y_{t−1} + G_t w_t,
+    y_0 ~ N(0, R_0)) sampled n times, with the scene's true (convex) obstacle polygons tested against
+    each straight cut between stage tips, the tissue rectangle and the target: what the truncated
+    estimate approximates without sampling. Returns (rate, standard error)."""
+    loop, Q, R0 = pc.closed_loop()
+    F, G = np.asarray(loop.F), np.asarray(loop.G)
+    rng = np.random.default_rng(seed)
+
+    def sqrt_psd(c: np.ndarray) -> np.ndarray:
+        w, v = np.linalg.eigh(0.5 * (c + c.T))
+        return v * np.sqrt(np.clip(w, 0.0, None))
+
+    y = rng.standard_normal((n, R0.shape[0])) @ sqrt_psd(R0).T
+    lo, hi = np.min(scene.tissue.polygon, axis=0), np.max(scene.tissue.polygon, axis=0)
+    ok = np.ones(n, dtype=bool)
+    prev = plan.reduced[0, :2] + y[:, :2]
+    for t in range(1, plan.n_stages + 1):
+        w = rng.standard_normal((n, Q.shape[-1])) @ sqrt_psd(Q[t - 1]).T
+        y = y @ F[t - 1].T + w @ G[t - 1].T
+        p = plan.reduced[t, :2] + y[:, :2]
+        for obstacle in scene.obstacles:
+            ok &= ~_segments_hit_convex(prev, p, obstacle.polygon)
+        ok &= ((p > lo) & (p < hi)).all(axis=1)
+        prev = p
+    ok &= scene.target.contains(prev)
+    rate = float(ok.mean())
+    return rate, float(np.sqrt(max(rate * (1 - rate), 1.0 / n) / n))

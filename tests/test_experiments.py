@@ -8,8 +8,16 @@ import json
 import numpy as np
 import pytest
 
-from needle_py import Scene
+from mc_cases import linear_loop_rate
+from stats import mae_bound, mean_error_bounds, rate_se
+
+from needle_py import Scene, Simulator
 from needle_py.cli import main
+from needle_py.constraints import plan_success_probability
+from needle_py.design import design_controller
+from needle_py.linearization import linearize
+from needle_py.montecarlo import monte_carlo
+from needle_py.planning import plan_candidates
 from needle_py.experiments import EXPERIMENTS, error_stats, run_experiment
 
 
@@ -41,7 +49,21 @@ def test_accuracy_table_has_every_method_and_noise_model(tmp_path) -> None:
     assert combos == {(m, mode, method) for m, mode in [("persistent", "persistent"), ("per_stage", "persistent"),
                                                          ("per_stage", "per_stage")]
                       for method in ("truncated", "boole", "lqgmp")}
-    assert all(0.0 <= r["mae"] <= 1.0 and r["ms"] > 0 for r in summary)
+    # Each summary line is the statistics of its rows, recomputed here from the per-plan records.
+    rows = json.loads((tmp_path / "result.json").read_text())["rows"]
+    for r in summary:
+        sel = [row for row in rows if row["noise_model"] == r["noise_model"] and f"mc_{r['mc_mode']}" in row]
+        truth = [row[f"mc_{r['mc_mode']}"]["success_rate"] for row in sel]
+        e = np.array([row[r["method"]] for row in sel]) - np.array(truth)
+        assert r["n"] == len(sel) == 2
+        assert r["mae"] == pytest.approx(np.mean(np.abs(e)), abs=1e-15) and r["bias"] == pytest.approx(np.mean(e), abs=1e-15)
+        assert r["max"] == pytest.approx(np.max(np.abs(e)), abs=1e-15)
+        assert r["ms"] == pytest.approx(np.mean([row[f"{r['method']}_ms"] for row in sel]))
+    for row in rows:
+        for mode in ("persistent", "per_stage"):
+            if f"mc_{mode}" in row:
+                v = row[f"mc_{mode}"]
+                assert v["n_runs"] == 30 and v["success_rate"] == v["counts"]["success"] / 30
 
 
 def test_bad_experiment_options_name_the_field(tmp_path) -> None:
@@ -50,3 +72,57 @@ def test_bad_experiment_options_name_the_field(tmp_path) -> None:
     with pytest.raises(ValueError, match="colour"):
         run_experiment("accuracy", tmp_path, colour=3)
     assert main(["experiment", "accuracy", "--runs", "0", "--out", str(tmp_path / "x")]) == 2
+
+
+# README, accuracy experiment: truncated MAE 2.1 points (spread 2.9) against the simulator over the
+# planner's candidates (seed 0), "about 1 point" of it the estimator against its own linear closed
+# loop. A per-plan allowance from an MAE m: the error of a Gaussian with mean |e| = m has sd
+# m·√(π/2), and 99% of plans lie within 2.58 of those.
+ACCURACY_MAE, ACCURACY_SPREAD = 0.021, 0.029
+LINEAR_MAE = 0.010
+LINEAR_PER_PLAN = 2.576 * LINEAR_MAE * np.sqrt(np.pi / 2)
+
+
+@pytest.mark.slow
+def test_accuracy_figure_on_a_fixed_set_of_candidates() -> None:
+    """The accuracy table's headline on a smaller fixed set: the planner's first 8 candidates of the
+    default scene (seed 0, as `needle-plan experiment accuracy`; 3 of them collide in 40-45% of the
+    runs), persistent controller and Monte Carlo, 1,000 runs each (seed 1).
+
+    - Against the simulator: the MAE over the 8 within the README's 2.1 points plus sampling
+      (stats.mae_bound, about 5.5 points here: the claim's plan-to-plan spread of 2.9 points over 8
+      plans, and the Monte-Carlo noise). Detectable: an MAE of about 6.5 points.
+    - Against the controller's own linear closed loop sampled 40,000 times with the true polygons
+      (se <= 0.25 points): per plan within 3.2 points (the README's "about 1 point" as above), the
+      MAE within 1 point plus sampling (about 2.1) and the mean error within ±1.5 points. A 3-point
+      bias added to the estimate fails all three (detectable bias with 90% power: 2.1 points).
+    """
+    scene = Scene.default()
+    sim = Simulator(scene)
+    plans = plan_candidates(scene, 8, 120.0, seed=0, simulator=sim).plans
+    assert len(plans) == 8
+    errors_mc, ses_mc, errors_lin, ses_lin = [], [], [], []
+    for i, plan in enumerate(plans):
+        pc = design_controller(linearize(sim, plan), scene, "persistent")
+        estimate = plan_success_probability(pc, scene).probability
+        linear, se_lin = linear_loop_rate(pc, scene, plan, 40_000, seed=i)
+        mc = monte_carlo(sim, plan, pc, 1000, seed=1)
+        print(f"plan {i}: estimate {estimate:.4f}, linear loop {linear:.4f} ± {se_lin:.4f}, Monte Carlo "
+              f"{mc.success_rate:.3f} [{mc.interval[0]:.3f}, {mc.interval[1]:.3f}] {mc.counts}")
+        errors_mc.append(estimate - mc.success_rate)
+        ses_mc.append(rate_se(mc.success_rate, mc.n_runs))
+        errors_lin.append(estimate - linear)
+        ses_lin.append(se_lin)
+    e_mc, e_lin = np.array(errors_mc), np.array(errors_lin)
+    mae_mc, mae_lin = float(np.mean(np.abs(e_mc))), float(np.mean(np.abs(e_lin)))
+    bound_mc = mae_bound(ACCURACY_MAE, ACCURACY_SPREAD, ses_mc)
+    bound_lin = mae_bound(LINEAR_MAE, LINEAR_MAE * np.sqrt(np.pi / 2), ses_lin)
+    lo, hi = mean_error_bounds(0.0, LINEAR_MAE * np.sqrt(np.pi / 2), ses_lin)
+    print(f"truncated vs simulator: MAE {100 * mae_mc:.2f} points (README 2.1; bound {100 * bound_mc:.2f}), "
+          f"bias {100 * e_mc.mean():+.2f}; vs linear loop: MAE {100 * mae_lin:.2f} (bound {100 * bound_lin:.2f}), "
+          f"bias {100 * e_lin.mean():+.2f} (allowed [{100 * lo:+.2f}, {100 * hi:+.2f}]), "
+          f"largest {100 * np.abs(e_lin).max():.2f}")
+    assert mae_mc <= bound_mc
+    assert np.all(np.abs(e_lin) <= LINEAR_PER_PLAN + 3.29 * np.array(ses_lin))
+    assert mae_lin <= bound_lin
+    assert lo <= e_lin.mean() <= hi

@@ -3,6 +3,7 @@ the full simulator's response to perturbations, and its whole-rollout parameter 
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import textwrap
@@ -111,21 +112,36 @@ def test_product_of_a_follows_the_rigid_simulator_to_first_order(scene, componen
 def test_product_of_a_follows_the_deforming_simulator_approximately(sim, plan, lin, component) -> None:
     """In deforming tissue the displacement field is state the reduced model does not carry (the
     shaft's friction and the tip's dent move with a perturbed path), so Π A misses the simulator by
-    a first-order fraction; the test states it for two perturbation sizes."""
+    a first-order fraction: within the README's and DESIGN §5's "~20%" (read as at most 25%), for
+    two perturbation sizes."""
     errors = _pi_a_errors(sim, plan, lin, component)
     print(f"deforming, x[{component}]: relative error of Π A {errors[0]:.1%} (large) / {errors[1]:.1%} (small)")
-    assert max(errors) < 0.35
+    assert max(errors) <= 0.25
 
 
-def test_parameter_sensitivities_sum_to_the_whole_rollout_ones(lin) -> None:
-    """Σ_t (Π_{k>t} A_k) S_t = Φ_T (by construction of S), and one-step S do not sum to zero."""
-    total = np.zeros((4, 4))
+def test_one_step_parameter_sensitivities_do_not_add_up_to_the_whole_rollout_ones(sim, plan, lin) -> None:
+    """Why S comes from whole rollouts (DESIGN §5): the one-step sensitivities of each stage to ln E
+    (central differences of sim.step from the nominal state, E changed in that step only), carried
+    to the end by Π A, miss Φ_T (checked against complete rollouts in the next test) by most of it:
+    a step cannot see how E shaped the deformation already present (in the prototype they summed to
+    0 while Φ_T was (0.16, 0.38) mm). Required: Φ_T's tip part > 0.05 mm and the one-step sum off by
+    more than half of it."""
+    nominal = sim.nominal_parameters
+    h = 1e-3
+    total = np.zeros(4)
     for t in range(lin.n_stages):
+        up, down = nominal.copy(), nominal.copy()
+        up[0], down[0] = nominal[0] * np.exp(h), nominal[0] * np.exp(-h)
+        s1 = (sim.reduced(sim.step(plan.states[t], plan.controls[t], up))
+              - sim.reduced(sim.step(plan.states[t], plan.controls[t], down))) / (2 * h)
         prod = np.eye(4)
         for k in range(t + 1, lin.n_stages):
             prod = lin.A[k] @ prod
-        total += prod @ lin.S[t]
-    np.testing.assert_allclose(total, lin.Phi[-1], atol=1e-10 * np.abs(lin.Phi[-1]).max())
+        total += prod @ s1
+    whole = lin.Phi[-1][:, 0]
+    print(f"final tip per ln E: whole rollout {np.round(whole[:2], 3)} mm, one-step sum {np.round(total[:2], 3)} mm")
+    assert np.hypot(*whole[:2]) > 0.05
+    assert np.hypot(*(total[:2] - whole[:2])) > 0.5 * np.hypot(*whole[:2])
     assert np.all(lin.Phi[0] == 0)
 
 
@@ -185,7 +201,7 @@ def test_equal_results_with_one_and_two_threads(tmp_path) -> None:
     outs = []
     for threads in ("1", "2"):
         out = tmp_path / f"lin{threads}.npz"
-        env = {"RAYON_NUM_THREADS": threads, "PATH": "/usr/bin:/bin"}
+        env = {**os.environ, "RAYON_NUM_THREADS": threads}  # inherits PYTHONPATH: the code under test
         subprocess.run([sys.executable, "-c", script, str(out)], check=True, env=env, cwd=tmp_path)
         outs.append(np.load(out))
     for key in ("A", "B", "V", "S", "Phi"):

@@ -14,7 +14,19 @@ import numpy as np
 import pytest
 
 import needle_py
-from mc_cases import assert_same, colliding_scene, core_runs, everything, gentle_plan, run_case
+from stats import (
+    Z_TEST,
+    assert_rate_agrees,
+    assert_spread_ratio,
+    mae_bound,
+    mean_error_bounds,
+    rate_se,
+    runs_for_spread,
+    runs_for_two_rates,
+    two_rate_z,
+    two_spread_ratio_interval,
+)
+from mc_cases import ABOVE_AT, BELOW_AT, CYST_RADIUS, GENTLE, assert_same, colliding_scene, core_runs, everything, gentle_plan, run_case
 
 from needle_py.linearization import linearize
 from needle_py import Scene, Simulator
@@ -132,26 +144,63 @@ def test_without_noise_every_run_is_the_nominal_replay(scene) -> None:
     assert r.success_rate == 1.0
 
 
-def test_final_spread_matches_lqgmp_without_obstacles(scene) -> None:
-    """Persistent tissue, tissue sensor, no obstacles: the final tip's spread over 1,000 runs is
-    within 15% of the LQG-MP a-priori covariance per axis (DESIGN §5: the check that matters)."""
+SPREAD_RUNS = 1500
+# README: "without obstacles its final tip spread is within 5% of the LQG-MP prediction with the
+# tissue sensor".
+SPREAD_CLAIM = 0.05
+
+
+@pytest.fixture(scope="module")
+def open_loop_spreads(scene):
+    """Tissue sensor, no obstacles, the gentle plan: per noise model, the controller designed on it,
+    1,500 Monte-Carlo runs in the same mode; the final std of x and LQG-MP's prediction of it."""
     open_scene = scene.with_changes(obstacles=())
     sim = Simulator(open_scene)
-    # Gentle curvature commands leave the controller room on both sides of every command (at
-    # |c| = 0.9 clamping already cuts corrections, and the spread is 35% above LQG-MP's).
-    gentle = np.c_[np.full(34, 2.0), np.r_[[-0.3] * 10, [0.0] * 4, [0.3] * 20]]
-    plan = Plan.from_controls(sim, gentle)
-    pc = design_controller(linearize(sim, plan), open_scene, "persistent")
-    predicted = np.sqrt(np.diag(pc.apriori().cov[-1])[:2])
-    r = monte_carlo(sim, plan, pc, 1000, seed=11)
-    measured = r.final_std[:2]
-    print(f"final tip std: Monte Carlo {np.round(measured, 3)} mm, LQG-MP {np.round(predicted, 3)} mm, "
-          f"ratio {np.round(measured / predicted, 3)}")
-    assert np.all(np.abs(measured / predicted - 1) < 0.15)
+    plan = Plan.from_controls(sim, GENTLE)
+    lin = linearize(sim, plan)
+    out = {}
+    for model in ("persistent", "per_stage"):
+        pc = design_controller(lin, open_scene, model)
+        predicted = np.sqrt(np.diag(pc.apriori().cov[-1])[:4])
+        r = monte_carlo(sim, plan, pc, SPREAD_RUNS, seed=11, mode=model)
+        out[model] = (r.final_std, predicted)
+    return out
 
 
-# The gentle plan of the tissue-sensor spread test, shared by the world-sensor ones.
-GENTLE = np.c_[np.full(34, 2.0), np.r_[[-0.3] * 10, [0.0] * 4, [0.3] * 20]]
+@pytest.mark.parametrize("model", ["persistent", "per_stage"])
+def test_final_spread_matches_lqgmp_without_obstacles(open_loop_spreads, model) -> None:
+    """Gentle curvature commands (|c| <= 0.3: at |c| = 0.9 clamping cuts corrections and the spread is
+    35% above LQG-MP's), tissue sensor, no obstacles, both noise models (controller and Monte Carlo
+    alike): the final std of the tip (x, y) over 1,500 runs is within the README's 5% of LQG-MP's
+    a-priori prediction plus the χ² interval (±6% at 0.1%): allowed ratio [0.89, 1.11]. Detectable
+    with 90% power: a ratio off by 15% (stats.runs_for_spread).
+
+    Not claimed, and printed only: the inserted length L, whose final std is 14% above LQG-MP's
+    (persistent) and 2.2x it (per-stage tissue): the per-stage model misses how a stage's own E,
+    μ_f, F_c stretch the shaft's cut."""
+    measured, predicted = open_loop_spreads[model]
+    print(f"{model}: final std (x, y, L): Monte Carlo {np.round(measured[[0, 1, 3]], 3)} mm, LQG-MP "
+          f"{np.round(predicted[[0, 1, 3]], 3)} mm, ratio {np.round(measured[[0, 1, 3]] / predicted[[0, 1, 3]], 3)}")
+    assert runs_for_spread(0.15, SPREAD_CLAIM) <= SPREAD_RUNS
+    assert_spread_ratio(measured[:2], predicted[:2], SPREAD_RUNS, SPREAD_CLAIM, what=f"{model} final tip spread")
+
+
+def test_per_stage_noise_changes_the_spread_measurably(open_loop_spreads) -> None:
+    """Per-stage tissue noise (E, μ_f, F_c drawn afresh every stage) is a promise of the simulator:
+    the two Monte Carlos of the gentle plan (1,500 runs each, independent streams) differ in the final
+    std of the inserted length L by far more than the F interval of two equal spreads (±9% at 0.1%):
+    a Monte Carlo that ignored the mode would fail. (LQG-MP predicts 0.78x for per-stage against
+    persistent; the simulator gives about 1.5x: see the L note above.) The tip's (x, y) spreads,
+    which the noise models predict within 5% of each other, are not a usable signal."""
+    (m_pers, p_pers), (m_ps, p_ps) = open_loop_spreads["persistent"], open_loop_spreads["per_stage"]
+    lo, hi = two_spread_ratio_interval(SPREAD_RUNS, SPREAD_RUNS)
+    predicted, measured = p_ps[3] / p_pers[3], m_ps[3] / m_pers[3]
+    print(f"std of final L, per-stage / persistent: LQG-MP {predicted:.3f}, Monte Carlo {measured:.3f} "
+          f"(equal-spread F interval [{lo:.3f}, {hi:.3f}])")
+    assert not lo <= predicted <= hi  # the noise models themselves differ measurably
+    assert not lo <= measured <= hi
+
+
 PERSISTENT_SPREADS = ("log_sigma_youngs_modulus", "sigma_poisson_ratio", "log_sigma_friction", "log_sigma_cutting_force")
 
 
@@ -162,6 +211,10 @@ def world_spread_ratio(scene: Scene, n_runs: int) -> tuple[np.ndarray, np.ndarra
     predicted = np.sqrt(np.diag(pc.apriori().cov[-1])[:2])
     r = monte_carlo(sim, plan, pc, n_runs, seed=11)
     return r.final_std[:2], predicted
+
+
+# README: "with the world sensor (0.97, 1.31)".
+WORLD_RATIO_CLAIM = (0.97, 1.31)
 
 
 def test_world_sensor_final_spread_against_lqgmp_without_obstacles(scene) -> None:
@@ -175,52 +228,150 @@ def test_world_sensor_final_spread_against_lqgmp_without_obstacles(scene) -> Non
     this loop (400 runs) the fifth of the runs with ln(F_c/E) more than 0.3 above nominal had a
     lateral spread of 0.50 mm, the rest 0.28 mm against 0.27 predicted. With the parameters known
     the spread matches on both axes (next test); here the lateral ratio is about 1.3 (1.1 on the
-    interquartile range; 1.47 and 1.33 with the one-step H), bounded at 1.45."""
+    interquartile range; 1.47 and 1.33 with the one-step H).
+
+    Checked against the README's figures (ratio 0.97 along, 1.31 across), each allowed 5% plus the χ²
+    interval of 1,000 runs (±7.4% at 0.1%): the lateral gap is a stated model error, not a free bound;
+    a lateral ratio of 1.0 or of 1.5 fails."""
     measured, predicted = world_spread_ratio(scene.with_changes(obstacles=()), 1000)
     ratio = measured / predicted
     print(f"world sensor, final tip std: Monte Carlo {np.round(measured, 3)} mm, LQG-MP {np.round(predicted, 3)} mm, "
           f"ratio {np.round(ratio, 3)}")
-    assert abs(ratio[0] - 1) < 0.15
-    assert 0.85 < ratio[1] < 1.45
+    assert_spread_ratio(measured, predicted * np.array(WORLD_RATIO_CLAIM), 1000, 0.05, what="world sensor spread vs README")
 
 
 def test_world_sensor_final_spread_matches_lqgmp_with_known_tissue(scene) -> None:
     """With the persistent parameters known (their spreads 0) the world sensor's observation is
-    linear enough: the final spread is within 15% of LQG-MP's on both axes, so the gap above is the
-    parameters' and not the filter's or the observation model's."""
+    linear enough: the final spread is within the README's 5% of LQG-MP's on both axes plus the χ²
+    interval of 600 runs (±9.6% at 0.1%), so the gap above is the parameters' and not the filter's or
+    the observation model's (the lateral 1.31 of the test above fails here)."""
     known = scene.with_changes(obstacles=(), uncertainty=dict.fromkeys(PERSISTENT_SPREADS, 0.0))
     measured, predicted = world_spread_ratio(known, 600)
     ratio = measured / predicted
     print(f"world sensor, known tissue: Monte Carlo {np.round(measured, 3)} mm, LQG-MP {np.round(predicted, 3)} mm, "
           f"ratio {np.round(ratio, 3)}")
-    assert np.all(np.abs(ratio - 1) < 0.15)
+    assert_spread_ratio(measured, predicted, 600, 0.05, what="world sensor spread, known tissue")
 
 
-def test_world_sensor_success_estimate_agrees_with_monte_carlo_with_obstacles(scene) -> None:
-    """The world-sensor controller's own success estimate (truncated Gaussians) against 1,000
-    closed-loop runs on a plan between the obstacles that ends at the target's edge: within 0.06
-    (the 95% interval is about ±0.03; the rest allows for the lateral spread the linear model
-    misses, see above). The tissue sensor on the same plan for comparison."""
+# The README's claims for the truncated estimate against Monte Carlo, in probability units: the
+# accuracy table (tissue sensor; MAE 2.1, spread 2.9, bias -0.4 persistent / +0.3 per-stage) and the
+# sensor experiment (world sensor: MAE 2.9; its spread taken as MAE·√(π/2), that of a Gaussian error).
+CLAIMS = {
+    ("tissue", "persistent"): dict(mae=0.021, spread=0.029, bias=-0.004),
+    ("tissue", "per_stage"): dict(mae=0.021, spread=0.029, bias=0.003),
+    ("world", "persistent"): dict(mae=0.029, spread=0.029 * math.sqrt(math.pi / 2), bias=0.0),
+    ("world", "per_stage"): dict(mae=0.029, spread=0.029 * math.sqrt(math.pi / 2), bias=0.0),
+}
+# Per plan, the claim allows |bias| + 2.58 spread (99% of plans, reading the claim as a Gaussian
+# error between plans: 7.9 points for the tissue sensor, close to the table's largest error 7.7).
+PER_PLAN_Z = 2.576
+COLLIDING_RUNS = 1000
+
+
+def colliding_rows(n_runs: int) -> list[dict]:
+    rows = []
+    for sides, gap in (("below", 0.0), ("above", 0.0), ("both", 0.2)):
+        scene = colliding_scene(sides, gap)
+        sim = Simulator(scene)
+        plan = gentle_plan(sim)
+        for sensor in ("tissue", "world"):
+            lin = linearize(sim, plan, sensor=sensor)
+            for model in ("persistent", "per_stage"):
+                pc = design_controller(lin, scene, model)
+                estimate = plan_success_probability(pc, scene).probability
+                r = monte_carlo(sim, plan, pc, n_runs, seed=3, mode=model)
+                rows.append(dict(sides=sides, sensor=sensor, model=model, estimate=estimate, mc=r))
+    return rows
+
+
+@pytest.mark.slow
+def test_estimate_agrees_with_monte_carlo_on_plans_that_collide_often() -> None:
+    """The truncated estimate against 1,000 closed-loop runs on 3 plans that collide 25-50% of the
+    time (one or two cysts 0.2 mm from the nominal path, tests/mc_cases.py), both sensors, both noise
+    models (controller and Monte Carlo alike): 12 comparisons, 12,000 runs.
+
+    Per plan: |estimate − rate| <= |bias| + 2.58 spread of the claim + 3.29 se (se <= 1.6 points).
+    Over the 12: the mean |error| within the claimed MAE plus sampling (stats.mae_bound: 6.2 points
+    here) and the mean signed error within the claimed bias ± 3.29 sd (stats.mean_error_bounds,
+    sd ≈ 1.05 points). Detectable with 90% power: a per-plan error of 15 points, an MAE of 6.6
+    points, a bias of 4.8 points. The claim's own plan-to-plan spread (2.9 points) is what limits
+    this: a 3-point bias is caught by the sharper comparison with the linear loop
+    (test_accuracy_figure_on_a_fixed_set_of_candidates). Measured (seed 3): MAE 3.9 points, mean
+    error −1.2: on these grazing plans the estimate is further off than on the planner's
+    candidates (2.1), within the claim's sampling allowance.
+    """
+    rows = colliding_rows(COLLIDING_RUNS)
+    for row in rows:
+        r = row["mc"]
+        print(f"{row['sides']:5s} {row['sensor']:6s} {row['model']:10s} estimate {row['estimate']:.3f}, Monte Carlo "
+              f"{r.success_rate:.3f} [{r.interval[0]:.3f}, {r.interval[1]:.3f}], {r.counts}")
+    errors, ses = [], []
+    for row in rows:
+        r, claim = row["mc"], CLAIMS[(row["sensor"], row["model"])]
+        assert 0.25 <= r.success_rate <= 0.75 and r.counts["collided"] >= 0.2 * r.n_runs
+        allowance = abs(claim["bias"]) + PER_PLAN_Z * claim["spread"]
+        assert_rate_agrees(row["estimate"], r.counts["success"], r.n_runs, allowance,
+                           what=f"{row['sides']}/{row['sensor']}/{row['model']}")
+        errors.append(row["estimate"] - r.success_rate)
+        ses.append(rate_se(r.success_rate, r.n_runs))
+    errors = np.array(errors)
+    mae = float(np.mean(np.abs(errors)))
+    claim_mae = float(np.mean([CLAIMS[(r["sensor"], r["model"])]["mae"] for r in rows]))
+    claim_spread = float(np.mean([CLAIMS[(r["sensor"], r["model"])]["spread"] for r in rows]))
+    claim_bias = float(np.mean([CLAIMS[(r["sensor"], r["model"])]["bias"] for r in rows]))
+    bound = mae_bound(claim_mae, claim_spread, ses)
+    lo, hi = mean_error_bounds(claim_bias, claim_spread, ses)
+    print(f"errors (points): {np.round(100 * errors, 1)}")
+    print(f"MAE {100 * mae:.2f} points (bound {100 * bound:.2f}), mean error {100 * errors.mean():+.2f} "
+          f"(allowed [{100 * lo:+.2f}, {100 * hi:+.2f}])")
+    assert mae <= bound
+    assert lo <= errors.mean() <= hi
+
+
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    d = b - a
+    t = float(np.clip(np.dot(p - a, d) / max(np.dot(d, d), 1e-300), 0.0, 1.0))
+    return float(np.hypot(*(a + t * d - p)))
+
+
+def test_collisions_are_counted_on_the_cut_segment() -> None:
+    """On the two-cyst plan (about half the runs collide): each run's first collision (obstacle,
+    stage) is where its own tissue-frame tip path first comes within the cyst's radius, checked from
+    the trajectory with the cyst geometry written here (a 16-gon inscribed in a circle of radius R:
+    entering it means a chord within R + the arc's sagitta, 0.01 mm; before that every chord stays
+    beyond R cos(π/16)); runs that did not collide never come that close; the aggregated counts and
+    collisions by obstacle and stage are the histogram of the per-run records."""
+    from needle_py.linearization import linearize
+
+    scene = colliding_scene("both")
     sim = Simulator(scene)
-    plan = Plan.from_controls(sim, np.c_[np.full(34, 2.0), np.r_[[-0.8] * 8, [0.0] * 4, [0.8] * 22]])
-    for sensor in ("tissue", "world"):
-        pc = design_controller(linearize(sim, plan, sensor=sensor), scene, "persistent")
-        estimate = plan_success_probability(pc, scene).probability
-        r = monte_carlo(sim, plan, pc, 1000, seed=3)
-        print(f"{sensor} sensor: estimate {estimate:.3f}, Monte Carlo {r.success_rate:.3f} "
-              f"[{r.interval[0]:.3f}, {r.interval[1]:.3f}], {r.counts}")
-        assert abs(estimate - r.success_rate) < 0.06
+    plan = gentle_plan(sim)
+    pc = design_controller(linearize(sim, plan), scene, "persistent")
+    n = 200
+    runs = core_runs(sim, plan, pc, 2, 0, n, n)
+    centres = [np.array([BELOW_AT[0], BELOW_AT[1] - 0.2 - CYST_RADIUS]), np.array([ABOVE_AT[0], ABOVE_AT[1] + 0.2 + CYST_RADIUS])]
+    inner = CYST_RADIUS * math.cos(math.pi / 16) - 0.01
+    for i in range(n):
+        path = runs["trajectories"][i][:, :2]
+        o, t = int(runs["collision_obstacle"][i]), int(runs["collision_stage"][i])
+        dist = np.array([[_segment_distance(c, path[k], path[k + 1]) for k in range(plan.n_stages)] for c in centres])
+        if runs["collided"][i]:
+            assert dist[o, t] <= CYST_RADIUS + 0.01, (i, o, t, dist[o, t])
+            assert np.all(dist[:, :t] > inner), (i, o, t)
+        else:
+            assert o < 0 and np.all(dist > inner), i
+    r = monte_carlo(sim, plan, pc, n, seed=2)
+    hist = np.zeros_like(r.collisions)
+    for o, t in zip(runs["collision_obstacle"], runs["collision_stage"]):
+        if o >= 0:
+            hist[o, t] += 1
+    np.testing.assert_array_equal(r.collisions, hist)
+    assert r.collisions.sum() == r.counts["collided"] == runs["collided"].sum() and np.all(r.collisions.sum(axis=1) > 0)
+    assert sum(r.counts.values()) == n and r.counts["success"] == runs["success"].sum()
+    print(f"success {r.success_rate:.3f}, counts {r.counts}, collisions by obstacle {r.collisions.sum(axis=1)}")
 
 
-def test_collisions_are_counted_on_the_cut_segment(scene, sim, controller, plan) -> None:
-    """Collision counts by obstacle and stage add up to the collided runs."""
-    r = monte_carlo(sim, plan, controller, 200, seed=2)
-    assert r.collisions.sum() == r.counts["collided"]
-    assert sum(r.counts.values()) == 200
-    print(f"success {r.success_rate:.3f} [{r.interval[0]:.3f}, {r.interval[1]:.3f}], counts {r.counts}")
-
-
-def python_reference_rate(sim: Simulator, plan: Plan, pc, n: int, seed: int) -> float:
+def python_reference_loop(sim: Simulator, plan: Plan, pc, n: int, seed: int) -> tuple[float, np.ndarray]:
     """The same closed loop written in Python over sim.step, with its own random numbers."""
     rng = np.random.default_rng(seed)
     u = sim.scene.uncertainty
@@ -228,6 +379,7 @@ def python_reference_rate(sim: Simulator, plan: Plan, pc, n: int, seed: int) -> 
     m = c.model
     nominal = sim.nominal_parameters
     ok = 0
+    deviations = []
     for _ in range(n):
         s = nominal.copy()
         s[0] *= math.exp(u.log_sigma_youngs_modulus * rng.standard_normal())
@@ -245,19 +397,27 @@ def python_reference_rate(sim: Simulator, plan: Plan, pc, n: int, seed: int) -> 
             z = sim.observe(y) + u.imaging_noise * rng.standard_normal(2)
             xhat = prior + c.K[t] @ (z - plan.reduced[t + 1][:2] - m.H[t + 1] @ prior)
         final = sim.reduced(y)
+        deviations.append(final - plan.reduced[-1])
         ok += bool(sim.scene.target.contains(final[:2]) and not y.collided and not y.exited)
-    return ok / n
+    return ok / n, np.array(deviations)
 
 
 def test_success_rate_agrees_with_a_python_reference_loop(sim, plan, controller) -> None:
-    n = 150
-    ref = python_reference_rate(sim, plan, controller, n, seed=4)
-    r = monte_carlo(sim, plan, controller, 600, seed=4)
-    # Two-proportion z-test at the 0.1% level.
-    pooled = (ref * n + r.success_rate * r.n_runs) / (n + r.n_runs)
-    z = abs(ref - r.success_rate) / math.sqrt(pooled * (1 - pooled) * (1 / n + 1 / r.n_runs) + 1e-12)
-    print(f"Rust {r.success_rate:.3f} (n={r.n_runs}) vs Python loop {ref:.3f} (n={n}): z = {z:.2f}")
-    assert z < 3.3
+    """The Rust Monte Carlo and an independent Python loop over sim.step (its own random numbers):
+    success rates by a two-proportion z test at 0.1% (210 against 2,000 runs; at p ≈ 0.9 a difference
+    of 10 points is detected with 90% power, stats.runs_for_two_rates), and the final std of x, y
+    and L by the F interval of the two samples (a ratio off by 27% is detected with 90% power)."""
+    n, n_rust = 210, 2000
+    assert runs_for_two_rates(0.10, p=0.9, ratio=n_rust / n) <= n
+    ref, ref_dev = python_reference_loop(sim, plan, controller, n, seed=4)
+    r = monte_carlo(sim, plan, controller, n_rust, seed=4)
+    z = two_rate_z(round(ref * n), n, r.counts["success"], n_rust)
+    ratio = ref_dev.std(axis=0, ddof=1)[[0, 1, 3]] / r.final_std[[0, 1, 3]]
+    lo, hi = two_spread_ratio_interval(n, n_rust)
+    print(f"Rust {r.success_rate:.3f} (n={n_rust}) vs Python loop {ref:.3f} (n={n}): z = {z:.2f}; "
+          f"final std ratio (x, y, L) {np.round(ratio, 3)} in [{lo:.3f}, {hi:.3f}]")
+    assert z < Z_TEST
+    assert np.all((lo <= ratio) & (ratio <= hi))
 
 
 def test_bad_input(sim, plan, controller, scene) -> None:

@@ -4,9 +4,17 @@ planner object is what the one-call function runs."""
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
 import numpy as np
 import pytest
 
+import needle_py
 from needle_py import Scene, Simulator
 from needle_py.cli import main
 from needle_py.planning import (
@@ -110,9 +118,10 @@ def test_walled_target_ends_with_no_plan_as_a_result() -> None:
 
 def test_rigid_plans_fail_in_deforming_tissue_in_a_stated_fraction(scene: Scene, sim: Simulator) -> None:
     """Plans that ignore deformation, replayed in the deformable simulator, end about 1 mm off in the
-    tissue frame (the tissue drags and stretches under the needle), and some of them miss or
-    collide: the test prints the fraction over three seeds (60 plans)."""
-    failed = collided = missed = total = 0
+    tissue frame (the tissue drags and stretches under the needle), and some of them fail: the
+    README's figures, exact because planning and replay are deterministic for fixed seeds (60 plans,
+    seeds 0-2): 19 of 60 fail, 1 collides, 18 end outside the target (8 of them never reach it)."""
+    counts = {"total": 0, "failed": 0, "collided": 0, "exited": 0, "outside": 0, "never_reached": 0}
     offsets = []
     for seed in range(3):
         rigid = plan_candidates(scene, 20, 120.0, seed=seed, rigid=True)
@@ -120,14 +129,16 @@ def test_rigid_plans_fail_in_deforming_tissue_in_a_stated_fraction(scene: Scene,
         for plan in rigid.plans:
             y = replay(plan, sim)[-1]
             offsets.append(float(np.hypot(*(sim.reduced(y)[:2] - plan.reduced[-1, :2]))))
-            failed += not y.success
-            collided += y.collided
-            missed += not y.reached
-            total += 1
-    print(f"rigid plans replayed in deforming tissue: {failed}/{total} fail ({collided} collide, "
-          f"{missed} miss the target); final tip {np.mean(offsets):.2f} mm off on average")
+            counts["total"] += 1
+            counts["failed"] += not y.success
+            counts["collided"] += y.collided
+            counts["exited"] += y.exited and not y.collided
+            counts["outside"] += not y.in_target and not y.collided and not y.exited
+            counts["never_reached"] += not y.reached and not y.collided
+    print(f"rigid plans replayed in deforming tissue: {counts}; final tip {np.mean(offsets):.2f} mm off on average")
     assert min(offsets) > 0.5
-    assert 0 < failed < total
+    assert counts == {"total": 60, "failed": 19, "collided": 1, "exited": 0, "outside": 18, "never_reached": 8}
+    assert round(float(np.mean(offsets)), 1) == 1.0
 
 
 def test_plans_file_round_trips(tmp_path, scene: Scene, sim: Simulator, result) -> None:
@@ -141,6 +152,24 @@ def test_plans_file_round_trips(tmp_path, scene: Scene, sim: Simulator, result) 
     other = scene.with_changes(tissue={"youngs_modulus": 0.05})
     with pytest.raises(ValueError, match="made for scene"):
         load_plans(path, Simulator(other))
+    # The replay check: a stored nominal state that the controls do not reproduce is refused.
+    with np.load(path) as data:
+        arrays = {k: data[k] for k in data.files}
+    tampered = dict(arrays, reduced_1=arrays["reduced_1"] + np.r_[0.0, 1e-9, 0.0, 0.0])
+    np.savez(tmp_path / "tampered.npz", **tampered)
+    with pytest.raises(ValueError, match="plan 1 does not replay"):
+        load_plans(tmp_path / "tampered.npz", sim)
+    # The format checks: another format version, a missing plan array, no meta.
+    meta = json.loads(str(arrays["meta"]))
+    np.savez(tmp_path / "v2.npz", **dict(arrays, meta=np.array(json.dumps({**meta, "format": 99}))))
+    with pytest.raises(ValueError, match="plans format 99"):
+        load_plans(tmp_path / "v2.npz", sim)
+    np.savez(tmp_path / "short.npz", **{k: v for k, v in arrays.items() if k != "controls_2"})
+    with pytest.raises(ValueError, match="not a plans file"):
+        load_plans(tmp_path / "short.npz", sim)
+    np.savez(tmp_path / "nometa.npz", **{k: v for k, v in arrays.items() if k != "meta"})
+    with pytest.raises(ValueError, match="not a plans file"):
+        load_plans(tmp_path / "nometa.npz", sim)
     junk = tmp_path / "junk.npz"
     junk.write_bytes(b"not a zip")
     with pytest.raises(ValueError, match="not a plans file"):
@@ -172,6 +201,37 @@ def test_a_scene_without_a_reachable_entry_is_rejected(scene: Scene) -> None:
     blocked = scene.with_changes(obstacles=(wall,))
     with pytest.raises(ValueError, match="needle.entry: no reachable entry"):
         plan_candidates(blocked, 1, 1.0, seed=0, rigid=True)
+
+
+def test_parallel_expansion_gives_identical_plans_at_one_and_two_threads(tmp_path) -> None:
+    """The planner expands each node's controls in parallel (Rust, rayon): fresh processes with
+    RAYON_NUM_THREADS=1 and 2 (the pool is sized once per process) give the same plans, tree and
+    iteration count for the same seed, on the small scene."""
+    script = textwrap.dedent(
+        """
+        import sys, numpy as np
+        import needle_py
+        from needle_py import Scene
+        from needle_py.planning import plan_candidates
+        r = plan_candidates(Scene.builtin("small"), 3, 120.0, seed=3)
+        arrays = {f"controls_{i}": p.controls for i, p in enumerate(r.plans)}
+        arrays.update({f"reduced_{i}": p.reduced for i, p in enumerate(r.plans)})
+        np.savez(sys.argv[1], origin=np.array(needle_py.__file__),
+                 counts=np.array([len(r.plans), r.tree_size, r.trees, r.iterations]), **arrays)
+        """
+    )
+    got = []
+    for threads in ("1", "2"):
+        out = tmp_path / f"plans{threads}.npz"
+        subprocess.run([sys.executable, "-c", script, str(out)], check=True, cwd=tmp_path,
+                       env={**os.environ, "RAYON_NUM_THREADS": threads})
+        with np.load(out) as data:
+            got.append({k: data[k] for k in data.files})
+    assert Path(str(got[0]["origin"])).resolve().parent == Path(needle_py.__file__).resolve().parent
+    assert got[0]["counts"][0] == 3
+    assert got[0].keys() == got[1].keys()
+    for k in got[0]:
+        np.testing.assert_array_equal(got[0][k], got[1][k], err_msg=k)
 
 
 def test_plan_command_writes_a_plans_file(tmp_path, capsys) -> None:

@@ -4,7 +4,6 @@ estimates against Monte-Carlo runs of the same linear systems; degenerate and ba
 
 from __future__ import annotations
 
-import time
 from decimal import Decimal, getcontext
 
 import numpy as np
@@ -12,6 +11,7 @@ import pytest
 from scipy.stats import norm, truncnorm
 
 from needle_py.probability import success_probability_linear, truncated_moments
+from stats import rate_tolerance
 
 METHODS = ("truncated", "boole", "lqgmp")
 MC_RUNS = 100_000
@@ -81,6 +81,17 @@ def monte_carlo(F, G, Q, R0, constraints, n_x, target=None, seed=0):
         ok &= target(y[:, :n_x])
     p = ok.mean()
     return p, 1.96 * np.sqrt(p * (1 - p) / MC_RUNS)
+
+
+# README: "within 0.1–0.8 points of a 10⁵-run Monte Carlo on 1D, 2D and cluttered toy systems": the
+# 0.8 points as the model allowance plus 3.29 standard errors of the 10⁵ runs (<= 0.16 points):
+# about 1.3 points; an estimate 1.5 points off fails with 90% power.
+TOY_CLAIM = 0.008
+TARGET_CLAIM = 0.015
+
+
+def toy_tolerance(p_mc: float) -> float:
+    return rate_tolerance(p_mc, MC_RUNS, allowance=TOY_CLAIM)
 
 
 def compare_with_monte_carlo(name, F, G, Q, R0, constraints, n_x, dof, **kw):
@@ -186,7 +197,7 @@ def test_truncated_matches_monte_carlo_in_a_1d_corridor() -> None:
     constraints = [(half_planes([1.0]), [b, b])] * (T + 1)
     p_mc, err = compare_with_monte_carlo("1D corridor", F, G, Q, R0, constraints, n_x=1, dof=1)
     assert 0.3 < p_mc < 0.9
-    assert abs(err["truncated"]) < 0.02
+    assert abs(err["truncated"]) <= toy_tolerance(p_mc)
     assert abs(err["truncated"]) < min(abs(err["boole"]), abs(err["lqgmp"]))
 
 
@@ -196,7 +207,7 @@ def test_truncated_matches_monte_carlo_in_a_2d_corridor() -> None:
     constraints = [(half_planes([-np.sin(th), np.cos(th)]), [0.6, 0.7])] * (T + 1)
     p_mc, err = compare_with_monte_carlo("2D corridor", F, G, Q, R0, constraints, n_x=2, dof=2)
     assert 0.3 < p_mc < 0.9
-    assert abs(err["truncated"]) < 0.02
+    assert abs(err["truncated"]) <= toy_tolerance(p_mc)
     assert abs(err["truncated"]) < min(abs(err["boole"]), abs(err["lqgmp"]))
 
 
@@ -220,7 +231,7 @@ def test_truncated_matches_monte_carlo_among_changing_half_planes() -> None:
     constraints = cluttered_constraints(T)
     p_mc, err = compare_with_monte_carlo("cluttered 2D", F, G, Q, R0, constraints, n_x=4, dof=2)
     assert 0.3 < p_mc < 0.9
-    assert abs(err["truncated"]) < 0.02
+    assert abs(err["truncated"]) <= toy_tolerance(p_mc)
     assert abs(err["truncated"]) < min(abs(err["boole"]), abs(err["lqgmp"]))
 
 
@@ -252,7 +263,9 @@ def test_target_mass_multiplies_the_estimate_and_matches_monte_carlo() -> None:
     assert with_target.target_factor == pytest.approx(final, rel=1e-12)
     assert with_target.probability == pytest.approx(without.probability * final, rel=1e-12)
     p_mc, _ = monte_carlo(F, G, Q, R0, constraints, 1, target=lambda x: np.abs(x[:, 0]) <= c)
-    assert abs(with_target.probability - p_mc) < 0.02
+    # README: with a target the estimate is within 1.5 points (the Gaussian re-approximation of the
+    # truncated final state before its target mass): the allowance, plus sampling.
+    assert abs(with_target.probability - p_mc) <= rate_tolerance(p_mc, MC_RUNS, allowance=TARGET_CLAIM)
 
 
 def test_callable_constraints_see_the_current_distribution_and_equal_the_list_form() -> None:
@@ -274,19 +287,22 @@ def test_callable_constraints_see_the_current_distribution_and_equal_the_list_fo
         assert seen == [(t, (4,), (4, 4)) for t in range(T + 1)]
 
 
-def test_estimate_takes_milliseconds_for_35_stages_of_an_8d_joint() -> None:
+def test_35_stages_of_an_8d_joint_are_estimated_reproducibly_and_boole_is_below_the_rest() -> None:
+    """The size of the needle's problem (T = 35, 2n = 8, k = 3 half-planes per stage): every method
+    returns the same probability on a repeat and records its time; Boole's bound 1 − Σ P(violation)
+    is a lower bound of the probability the truncated estimate approximates, so it is the smallest.
+    (The time per estimate is a benchmark's business: benchmarks/estimate.py.)"""
     T = 35
     F, G, Q, R0 = double_integrator(T)
     n = np.array([-np.sin(0.3), 0.0, np.cos(0.3), 0.0])
     constraints = [(np.array([n, -n, [1.0, 0.0, 0.0, 0.0]]), np.array([0.6, 0.6, 0.8]))] * (T + 1)
+    p = {}
     for method in METHODS:
-        reps = 100
-        start = time.perf_counter()
-        for _ in range(reps):
-            success_probability_linear(F, G, Q, R0, constraints, method=method)
-        print(
-            f"\n{method}: {(time.perf_counter() - start) / reps * 1e3:.2f} ms per estimate (T=35, 2n=8, k=3)"
-        )
+        first = success_probability_linear(F, G, Q, R0, constraints, method=method)
+        again = success_probability_linear(F, G, Q, R0, constraints, method=method)
+        assert first.probability == again.probability and first.time_s > 0
+        p[method] = first.probability
+    assert p["boole"] <= p["truncated"]
 
 
 # --- degenerate and bad input -----------------------------------------------------------------

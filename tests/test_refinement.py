@@ -5,6 +5,7 @@ rollouts into the target and a refined plan that does better in closed-loop Mont
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -288,3 +289,43 @@ def test_refine_rejects_bad_arguments(sim: Simulator, candidate: Plan) -> None:
         refine(candidate, sim, noise_model="gaussian")
     with pytest.raises(ValueError, match="plan"):
         refine(candidate.controls, sim)
+
+
+@pytest.mark.parametrize("fault", ["collided", "exited"])
+def test_a_step_that_collides_or_leaves_the_tissue_is_rejected_whatever_its_estimate(
+    sim: Simulator, monkeypatch, fault: str
+) -> None:
+    """The rollout check alone stands between a proposed step and acceptance: the programme is made to
+    propose a step whose nominal rollout goes straight through the vessel (curvature 0) or leaves the
+    tissue (δ = 3 mm and the tightest downward turn every stage: a 60 mm circle that
+    passes under the gland and out of the lower edge after ~75 mm), and the estimator is made to rate every
+    plan it is shown higher than the last. Every step is still rejected, by its rollout outcome, and
+    the plan is kept."""
+    import needle_py.refinement as refinement
+
+    # 34 stages of 2 mm below the vessel into the target (tests/test_simulator.py's CURVED).
+    candidate = Plan.from_controls(sim, np.c_[np.full(34, 2.0), np.r_[[-1.0] * 8, [0.0] * 4, [1.0] * 22]])
+    assert refinement.nominal_outcome(sim, candidate) == "ok"
+    target = candidate.controls.copy()
+    if fault == "collided":
+        target[:, 1] = 0.0
+    else:
+        target[:, 0] = sim.scene.needle.insertion_max
+        target[:, 1] = -1.0
+    bad = target - candidate.controls
+    assert refinement.nominal_outcome(sim, Plan.from_controls(sim, candidate.controls + bad)) == fault
+
+    def propose(*args, **kwargs):
+        return refinement.StepSolution("Solved", bad, 1.0, 0.0, 1.0, -1.0, 1, 0.0, 0)
+
+    calls = iter(range(1, 1000))
+    real = refinement.plan_success_probability
+
+    def flattering(*args, **kwargs):
+        return dataclasses.replace(real(*args, **kwargs), probability=0.001 * next(calls))
+
+    monkeypatch.setattr(refinement, "_propose", propose)
+    monkeypatch.setattr(refinement, "plan_success_probability", flattering)
+    r = refine(candidate, sim, max_iterations=3)
+    assert [it.rollout for it in r.iterations] == [fault] * 3
+    assert r.accepted == 0 and r.plan is candidate

@@ -135,29 +135,40 @@ def test_on_an_unstructured_mesh_the_asymmetry_is_the_meshes(scene: Scene) -> No
     assert asym[1] < asym[0] and asym[1] < 0.05
 
 
-def test_deformation_moves_the_target_more_than_2mm(sim: Simulator) -> None:
-    """At nominal parameters a straight insertion as deep as the target drags it > 2 mm."""
+def test_deformation_moves_the_target_as_the_readme_says(sim: Simulator) -> None:
+    """At nominal parameters a straight insertion as deep as the target drags it 2.18 mm: the figure
+    the README prints for `needle-plan simulate` (deterministic, so to its printed precision)."""
     moved = sim.target_displacement(sim.rollout(sim.initial_state(), STRAIGHT)[-1])
     print(f"target moved {moved:.2f} mm on a straight {STRAIGHT[:, 0].sum():.0f} mm insertion")
-    assert moved > 2.0
+    assert f"{moved:.2f}" == "2.18"
 
 
-def test_mesh_converges_and_default_mesh_size_is_in_range(scene: Scene, sim: Simulator) -> None:
-    """Halving the element size changes the target displacement by < 5%; the default mesh has
-    1,500–5,000 nodes (and the scene's estimate of it is close)."""
+def test_mesh_converges_at_an_observed_order_and_default_mesh_size_is_in_range(scene: Scene, sim: Simulator) -> None:
+    """The target's displacement after a straight insertion at element sizes 4, 2 (default) and 1 mm:
+    the successive changes shrink at an observed order p = log2(|d4 − d2| / |d2 − d1|) of at least 1
+    (P1 elements converge at order 2 in the displacement for smooth loads; the 2 mm cutting kernel
+    is resolved from h = 2 on), and the Richardson estimate of the default mesh's error,
+    |d2 − d1| / (2^p − 1), is below 5% of the displacement. The README states the one-halving
+    change (3,839 → 14,891 nodes). The default mesh has 1,500–5,000 nodes (and the scene's estimate
+    of it is close)."""
     n = len(sim.nodes)
     assert 1_500 <= n <= 5_000
     assert abs(scene.tissue.estimated_node_count - n) < 0.15 * n
-    fine = Simulator(scene.with_changes(tissue={"element_size": scene.tissue.element_size / 2}))
-    coarse_y = sim.rollout(sim.initial_state(), STRAIGHT)[-1]
-    fine_y = fine.rollout(fine.initial_state(), STRAIGHT)[-1]
     c = np.array([scene.target.centroid])
-    d_coarse = sim.world_points(coarse_y, c)[0] - c[0]
-    d_fine = fine.world_points(fine_y, c)[0] - c[0]
-    change = np.hypot(*(d_fine - d_coarse)) / np.hypot(*d_fine)
-    tip_change = np.hypot(*(fine_y.tip_pose[:2] - coarse_y.tip_pose[:2]))
-    print(f"{n} -> {len(fine.nodes)} nodes: target displacement changes {change:.1%}, world tip {tip_change:.3f} mm")
-    assert change < 0.05
+    d, nodes = {}, {}
+    for h in (4.0, 2.0, 1.0):
+        level = sim if h == scene.tissue.element_size else Simulator(scene.with_changes(tissue={"element_size": h}))
+        y = level.rollout(level.initial_state(), STRAIGHT)[-1]
+        d[h], nodes[h] = level.world_points(y, c)[0] - c[0], len(level.nodes)
+    e_coarse, e_fine = np.hypot(*(d[4.0] - d[2.0])), np.hypot(*(d[2.0] - d[1.0]))
+    order = np.log2(e_coarse / e_fine)
+    richardson = e_fine / (2**order - 1) / np.hypot(*d[1.0])
+    change = e_fine / np.hypot(*d[1.0])
+    print(f"nodes {nodes}: target displacement {np.round(np.hypot(*d[4.0]), 3)}, {np.round(np.hypot(*d[2.0]), 3)}, "
+          f"{np.round(np.hypot(*d[1.0]), 3)} mm; changes {e_coarse:.3f}, {e_fine:.3f} mm; observed order {order:.2f}; "
+          f"one-halving change {change:.1%}, Richardson error of h = 2 {richardson:.1%}")
+    assert order >= 1.0
+    assert richardson < 0.05
 
 
 @pytest.mark.parametrize("name", ["youngs_modulus", "poisson_ratio", "friction", "cutting_force"])
@@ -182,7 +193,8 @@ def test_final_state_is_smooth_in_the_parameters(sim: Simulator, name: str) -> N
 
 def test_response_to_one_sigma_is_close_to_linear(sim: Simulator, scene: Scene) -> None:
     """On the curved insertion, the final tip's response to ±1σ of each uncertain parameter is
-    within 20% of the central-difference prediction (log space for E, μ_f, F_c, DESIGN §4)."""
+    within the README's 17% of the central-difference prediction (log space for E, μ_f, F_c,
+    DESIGN §4; deterministic, so the README's figure is the bound)."""
     u = scene.uncertainty
     spreads = {
         "youngs_modulus": (u.log_sigma_youngs_modulus, True),
@@ -210,7 +222,7 @@ def test_response_to_one_sigma_is_close_to_linear(sim: Simulator, scene: Scene) 
             print(f"{name:16s} {z:+.3f}: response {np.hypot(*response):.3f} mm, "
                   f"off the linear prediction by {ratio:.1%}")
             worst = max(worst, ratio)
-    assert worst < 0.20
+    assert worst <= 0.17
 
 
 def test_clamping_is_reported(sim: Simulator, scene: Scene) -> None:
