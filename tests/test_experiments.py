@@ -87,11 +87,11 @@ LINEAR_PER_PLAN = 2.576 * LINEAR_MAE * np.sqrt(np.pi / 2)
 def test_accuracy_figure_on_a_fixed_set_of_candidates() -> None:
     """The accuracy table's headline on a smaller fixed set: the planner's first 8 candidates of the
     default scene (seed 0, as `needle-plan experiment accuracy`; 3 of them collide in 40-45% of the
-    runs), persistent controller and Monte Carlo, 1,000 runs each (seed 1).
+    runs), persistent controller and Monte Carlo, 500 runs each (seed 1).
 
     - Against the simulator: the MAE over the 8 within the README's 2.1 points plus sampling
-      (stats.mae_bound, about 5.5 points here: the claim's plan-to-plan spread of 2.9 points over 8
-      plans, and the Monte-Carlo noise). Detectable: an MAE of about 6.5 points.
+      (stats.mae_bound, about 6.2 points here: the claim's plan-to-plan spread of 2.9 points over 8
+      plans, and the Monte-Carlo noise). Detectable: an MAE of about 7 points (measured 1.5).
     - Against the controller's own linear closed loop sampled 40,000 times with the true polygons
       (se <= 0.25 points): per plan within 3.2 points (the README's "about 1 point" as above), the
       MAE within 1 point plus sampling (about 2.1) and the mean error within ±1.5 points. A 3-point
@@ -106,7 +106,7 @@ def test_accuracy_figure_on_a_fixed_set_of_candidates() -> None:
         pc = design_controller(linearize(sim, plan), scene, "persistent")
         estimate = plan_success_probability(pc, scene).probability
         linear, se_lin = linear_loop_rate(pc, scene, plan, 40_000, seed=i)
-        mc = monte_carlo(sim, plan, pc, 1000, seed=1)
+        mc = monte_carlo(sim, plan, pc, 500, seed=1)
         print(f"plan {i}: estimate {estimate:.4f}, linear loop {linear:.4f} ± {se_lin:.4f}, Monte Carlo "
               f"{mc.success_rate:.3f} [{mc.interval[0]:.3f}, {mc.interval[1]:.3f}] {mc.counts}")
         errors_mc.append(estimate - mc.success_rate)

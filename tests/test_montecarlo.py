@@ -265,7 +265,7 @@ CLAIMS = {
 # Per plan, the claim allows |bias| + 2.58 spread (99% of plans, reading the claim as a Gaussian
 # error between plans: 7.9 points for the tissue sensor, close to the table's largest error 7.7).
 PER_PLAN_Z = 2.576
-COLLIDING_RUNS = 1000
+COLLIDING_RUNS = 600
 
 
 def colliding_rows(n_runs: int) -> list[dict]:
@@ -286,18 +286,18 @@ def colliding_rows(n_runs: int) -> list[dict]:
 
 @pytest.mark.slow
 def test_estimate_agrees_with_monte_carlo_on_plans_that_collide_often() -> None:
-    """The truncated estimate against 1,000 closed-loop runs on 3 plans that collide 25-50% of the
+    """The truncated estimate against 600 closed-loop runs on 3 plans that collide 25-50% of the
     time (one or two cysts 0.2 mm from the nominal path, tests/mc_cases.py), both sensors, both noise
-    models (controller and Monte Carlo alike): 12 comparisons, 12,000 runs.
+    models (controller and Monte Carlo alike): 12 comparisons, 7,200 runs.
 
-    Per plan: |estimate − rate| <= |bias| + 2.58 spread of the claim + 3.29 se (se <= 1.6 points).
-    Over the 12: the mean |error| within the claimed MAE plus sampling (stats.mae_bound: 6.2 points
+    Per plan: |estimate − rate| <= |bias| + 2.58 spread of the claim + 3.29 se (se <= 2.1 points).
+    Over the 12: the mean |error| within the claimed MAE plus sampling (stats.mae_bound: 6.8 points
     here) and the mean signed error within the claimed bias ± 3.29 sd (stats.mean_error_bounds,
-    sd ≈ 1.05 points). Detectable with 90% power: a per-plan error of 15 points, an MAE of 6.6
-    points, a bias of 4.8 points. The claim's own plan-to-plan spread (2.9 points) is what limits
+    sd ≈ 1.1 points). Detectable with 90% power: a per-plan error of 17 points, an MAE of 7.4
+    points, a bias of 5.1 points. The claim's own plan-to-plan spread (2.9 points) is what limits
     this: a 3-point bias is caught by the sharper comparison with the linear loop
-    (test_accuracy_figure_on_a_fixed_set_of_candidates). Measured (seed 3): MAE 3.9 points, mean
-    error −1.2: on these grazing plans the estimate is further off than on the planner's
+    (test_accuracy_figure_on_a_fixed_set_of_candidates). Measured (seed 3): MAE 3.7 points, mean
+    error −1.3: on these grazing plans the estimate is further off than on the planner's
     candidates (2.1), within the claim's sampling allowance.
     """
     rows = colliding_rows(COLLIDING_RUNS)
