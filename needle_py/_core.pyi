@@ -14,6 +14,12 @@ ACTUATION_NAMES: list[str]
 UNCERTAINTY_NAMES: list[str]
 """Fields of the scene's [uncertainty] table the core reads."""
 SENSORS: list[str]
+MAX_NODES: int
+"""Largest mesh the core builds or accepts, in nodes."""
+MAX_TRIANGLES: int
+"""Largest mesh in triangles."""
+MAX_THREADS: int
+"""Most worker threads ``needle-plan --jobs`` accepts."""
 
 def mesh_polygon(polygon: NDArray[np.float64], element_size: float) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """(p, 2) polygon -> nodes (n, 2), CCW triangles (m, 3)."""

@@ -6,11 +6,13 @@ import argparse
 import math
 import os
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from . import _core
 from .scene import Scene
 
 
@@ -50,15 +52,59 @@ def straight_insertion(scene: Scene, step: float = 2.0) -> np.ndarray:
     return np.tile([step, 0.0], (stages, 1))
 
 
-def _output_dir(arg: str) -> Path:
-    """Create the output directory and check it is writable, before any long work."""
+#: Directories this run created, removed again (when still empty) if the command fails.
+_created_dirs: list[Path] = []
+
+
+def _probe_writable(directory: Path, shown: str, option: str) -> None:
+    """Create and delete a file in ``directory``: the only test that holds for root too (os.access
+    says yes on a read-only file system)."""
+    try:
+        with tempfile.TemporaryFile(dir=directory, prefix=".needle-probe-"):
+            pass
+    except OSError as err:
+        raise UserError(f"{option}: cannot write into {shown}: {err.strerror or err}") from None
+
+
+def _output_dir(arg: str, option: str = "--out") -> Path:
+    """Create the output directory and check it is writable, before any long work. Directories
+    created here are removed again if the command fails and leaves them empty."""
     out = Path(arg)
+    missing = [p for p in (out, *out.parents) if not p.exists()]
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
-        raise UserError(f"cannot create output directory {out}: {err.strerror}") from None
-    if not os.access(out, os.W_OK | os.X_OK):
-        raise UserError(f"output directory is not writable: {out}")
+        _created_dirs.extend(p for p in reversed(missing) if p.is_dir())
+        raise UserError(f"{option}: cannot create output directory {arg}: {err.strerror or err}") from None
+    _created_dirs.extend(reversed(missing))
+    if not out.is_dir():
+        raise UserError(f"{option}: not a directory: {arg}")
+    _probe_writable(out, arg, option)
+    return out
+
+
+def _remove_created_dirs() -> None:
+    """Remove the (still empty) directories this run created, deepest first."""
+    for d in reversed(_created_dirs):
+        try:
+            d.rmdir()
+        except OSError:
+            pass  # not empty, or already gone: leave it
+    _created_dirs.clear()
+
+
+def _output_file(arg: str, suffix: str, option: str) -> Path:
+    """Check an output file's name and that its directory exists and is writable, before any
+    long work."""
+    out = Path(arg)
+    if out.suffix != suffix:
+        raise UserError(f"{option}: expected a file name ending in {suffix}, got {arg}")
+    parent = out.parent
+    if not parent.is_dir():
+        raise UserError(f"{option}: directory of {arg} does not exist: {parent}")
+    if out.is_dir():
+        raise UserError(f"{option}: is a directory: {arg}")
+    _probe_writable(parent, f"{parent} (for {arg})", option)
     return out
 
 
@@ -186,11 +232,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
     from .planning import plan_candidates, save_plans
 
     scene = _load_scene(args.scene)
-    out = Path(args.output)
-    if out.suffix != ".npz":
-        raise UserError(f"output: plans files end in .npz, got {out.name}")
-    if not out.parent.is_dir():
-        raise UserError(f"output directory does not exist: {out.parent}")
+    out = _output_file(args.output, ".npz", "--output")
     result = plan_candidates(scene, args.n_plans, args.budget, args.seed, rigid=args.rigid, progress=True)
     print(f"{result.message} in {result.time_used:.1f} s ({result.iterations} expansions, {result.tree_size} nodes "
           f"in {result.trees} trees{'; rigid tissue' if args.rigid else ''})")
@@ -199,7 +241,10 @@ def cmd_plan(args: argparse.Namespace) -> int:
     for i, p in enumerate(result.plans):
         print(f"  plan {i}: {p.n_stages} stages, {p.length:.1f} mm, ends at ({p.path[-1, 0]:.2f}, {p.path[-1, 1]:.2f})")
     if result.plans:
-        save_plans(out, result.plans, scene)
+        try:
+            save_plans(out, result.plans, scene)
+        except OSError as err:
+            raise UserError(f"--output: cannot write {args.output}: {err.strerror or err}") from None
         print(f"plans: {out}")
     return 0 if result.plans else 1
 
@@ -275,23 +320,49 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: (option, attribute, smallest value) of the count options; an absent or None option is not checked.
+_COUNTS = (("--seed", "seed", 0), ("--n-plans", "n_plans", 1), ("--runs", "runs", 0), ("--top", "top", 1))
+
+
+def _check_options(args: argparse.Namespace) -> None:
+    """Every count and budget option of the command in range, before anything runs; the message
+    names the option."""
+    for option, name, low in _COUNTS:
+        value = getattr(args, name, None)
+        if value is not None and value < low:
+            raise UserError(f"{option}: must be >= {low}, got {value}")
+    if args.seed is not None and args.seed >= 2**64:
+        raise UserError(f"--seed: must be < 2**64, got {args.seed}")
+    budget = getattr(args, "budget", None)
+    if budget is not None and not (math.isfinite(budget) and budget > 0):
+        raise UserError(f"--budget: must be a positive number of seconds, got {budget:g}")
+    if args.jobs is not None and not 1 <= args.jobs <= _core.MAX_THREADS:
+        raise UserError(f"--jobs: must be in [1, {_core.MAX_THREADS}], got {args.jobs}")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.jobs is not None:
-        if args.jobs < 1:
-            print("needle-plan: error: --jobs: must be >= 1", file=sys.stderr)
-            return 2
-        # Read by rayon when its pool starts, which is at the first parallel call below.
-        os.environ["RAYON_NUM_THREADS"] = str(args.jobs)
+    rc = 1
     try:
-        return args.func(args)
+        _check_options(args)
+        if args.jobs is not None:
+            # Read by rayon when its pool starts, which is at the first parallel call below.
+            os.environ["RAYON_NUM_THREADS"] = str(args.jobs)
+        rc = args.func(args)
+        return rc
     except (UserError, ValueError, FileNotFoundError) as err:
         print(f"needle-plan: error: {err}", file=sys.stderr)
-        return 2
+        rc = 2
+        return rc
     except KeyboardInterrupt:
         print("needle-plan: interrupted", file=sys.stderr)
-        return 130
+        rc = 130
+        return rc
+    finally:
+        if rc != 0:
+            _remove_created_dirs()
+        _created_dirs.clear()
 
 
 if __name__ == "__main__":

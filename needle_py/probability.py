@@ -156,6 +156,8 @@ def success_probability_linear(
     ValueError
         Bad shapes, NaN/inf, a non-PSD covariance, an unknown method, or a constraint or target
         callable returning bad values; the message names the argument.
+    RuntimeError
+        Finite inputs whose propagated moments overflow (never a probability with NaN moments).
 
     Notes
     -----
@@ -196,15 +198,18 @@ def success_probability_linear(
     fail_sum = 0.0  # Σ_t Σ_i (1 − Φ(α_i)) for "boole"
     for t in range(T + 1):
         if t:  # DESIGN §6: ŷ_t = F_t ŷ_{t−1}, R_t = F_t R_{t−1} F_tᵀ + G_t Q_t G_tᵀ
-            y = loop.F[t - 1] @ y
-            R = loop.F[t - 1] @ R @ loop.F[t - 1].T + loop.GQG[t - 1]
+            with np.errstate(over="ignore", invalid="ignore"):  # checked just below
+                y = loop.F[t - 1] @ y
+                R = loop.F[t - 1] @ R @ loop.F[t - 1].T + loop.GQG[t - 1]
             R = 0.5 * (R + R.T)
+            _check_moments(t, "propagated", y, R)
         a, b = stage_constraints(t, y, R)
         if a.shape[0]:
             score = score_stage(a, b, y, R, n_x)
             factors[t] = score.factor
             fail_sum += score.miss
             y, R = score.mean, score.cov
+            _check_moments(t, "truncated", y, R)
         means[t] = y[:n_x]
         covs[t] = R[:n_x, :n_x]
 
@@ -225,6 +230,15 @@ def success_probability_linear(
         conditional_covs=covs,
         target_factor=target_factor,
     )
+
+
+def _check_moments(t: int, what: str, y: NDArray[np.float64], R: NDArray[np.float64]) -> None:
+    """A numerical failure, not a probability, when the moments overflow (finite inputs whose
+    products do not fit in a float, e.g. a transition with entries of 1e200)."""
+    if not (np.isfinite(y).all() and np.isfinite(R).all()):
+        raise RuntimeError(
+            f"stage {t}: the {what} mean or covariance is not finite (F, G Q Gᵀ or R0 overflow float64)"
+        )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -533,7 +547,11 @@ def _closed_loop(F: Any, G: Any, Q: Any, R0: Any, y0: Any, n_x: int | None) -> _
     elif isinstance(n_x, bool) or not isinstance(n_x, (int, np.integer)) or not 1 <= n_x <= N:
         raise ValueError(f"n_x: expected an integer in [1, {N}], got {n_x!r}")
     # Noise enters the covariance only through G Q Gᵀ: form it for all stages at once.
-    GQG = G @ Q @ np.swapaxes(G, 1, 2) if T else np.zeros((0, N, N))
+    with np.errstate(over="ignore", invalid="ignore"):  # checked just below
+        GQG = G @ Q @ np.swapaxes(G, 1, 2) if T else np.zeros((0, N, N))
+    if not np.isfinite(GQG).all():
+        t = int(np.flatnonzero(~np.isfinite(GQG).reshape(T, -1).all(axis=1))[0]) + 1
+        raise RuntimeError(f"stage {t}: the noise covariance G Q Gᵀ is not finite (G or Q overflow float64)")
     return _ClosedLoop(F, GQG, R0, y, int(n_x))
 
 

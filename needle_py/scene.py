@@ -27,12 +27,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from . import _core
 from . import _geometry as geo
 
 FloatArray = NDArray[np.float64]
 
-#: Largest mesh the validator lets through, in estimated nodes (see :attr:`Tissue.estimated_node_count`).
-MAX_MESH_NODES = 200_000
+#: Largest mesh the validator lets through, in estimated nodes (see :attr:`Tissue.estimated_node_count`):
+#: the core's limit, which its mesher and every mesh it accepts obey too.
+MAX_MESH_NODES: int = _core.MAX_NODES
 
 #: How close ``needle.entry`` must be to the tissue boundary, relative to the tissue's extent.
 ENTRY_TOL = 1e-6

@@ -5,7 +5,7 @@
 //! solution for E is the unit-modulus solution divided by E. The symbolic analysis (AMD ordering,
 //! elimination tree) depends only on the mesh and the fixed nodes and is done once.
 
-use crate::error::{invalid, CoreError, Result};
+use crate::error::{check_finite, invalid, CoreError, Result};
 use crate::mesh::Mesh;
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::linalg::cholesky::llt::factor::LltRegularization;
@@ -187,16 +187,23 @@ impl Elasticity {
         if forces.len() != ndof {
             return Err(invalid("nodal_forces", format!("expected {ndof} values, got {}", forces.len())));
         }
-        let mut rhs = vec![0.0; self.n_free];
-        for (g, &fi) in self.free_index.iter().enumerate() {
-            if fi != usize::MAX {
-                rhs[fi] = forces[g] / e;
-            }
-        }
+        check_finite("nodal_forces", forces)?;
         if let Some(u0) = prescribed {
             if u0.len() != ndof {
                 return Err(invalid("fixed_values", format!("expected {ndof} values, got {}", u0.len())));
             }
+            check_finite("fixed_values", u0)?;
+        }
+        let mut rhs = vec![0.0; self.n_free];
+        for (g, &fi) in self.free_index.iter().enumerate() {
+            if fi != usize::MAX {
+                rhs[fi] = forces[g] / e;
+                if !rhs[fi].is_finite() {
+                    return Err(invalid("youngs_modulus", format!("{e:e} is so small that nodal_forces / E overflows")));
+                }
+            }
+        }
+        if let Some(u0) = prescribed {
             for (t, tri) in self.mesh.triangles.iter().enumerate() {
                 let ke = element_stiffness(tri.map(|v| self.mesh.nodes[v]), self.mesh.areas[t], nu);
                 for a in 0..6 {
@@ -217,6 +224,10 @@ impl Elasticity {
         let mut u = vec![0.0; ndof];
         for (g, &fi) in self.free_index.iter().enumerate() {
             u[g] = if fi != usize::MAX { rhs[fi] } else { prescribed.map_or(0.0, |p| p[g]) };
+        }
+        if let Some(i) = u.iter().position(|x| !x.is_finite()) {
+            let what = if prescribed.is_some() { "nodal_forces or fixed_values" } else { "nodal_forces" };
+            return Err(invalid("nodal_forces", format!("{what} too large for this mesh and E: the displacement of node {} overflows", i / 2)));
         }
         Ok(u)
     }

@@ -23,6 +23,11 @@ pub mod sim;
 pub mod state;
 
 pub use error::{CoreError, Result};
+pub use mesh::{MAX_NODES, MAX_TRIANGLES};
+
+/// Most worker threads a caller may ask for (`needle-plan --jobs`): the work is CPU-bound, so
+/// more threads than cores only cost memory, and thousands make the machine unusable.
+pub const MAX_THREADS: usize = 256;
 /// The matrix types of the core's results.
 pub use nalgebra;
 pub use params::{Parameters, Uncertainty, ACTUATION_NAMES, PARAMETER_NAMES, PERSISTENT_NAMES, UNCERTAINTY_NAMES};

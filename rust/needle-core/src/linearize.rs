@@ -15,7 +15,7 @@
 //! noise source w (the initial reduced state and each stage's actuation errors), from which the
 //! design fits the observation model the noise actually produces (needle_py.design).
 
-use crate::error::{invalid, Result};
+use crate::error::{invalid, CoreError, Result};
 use crate::observation::Sensor;
 use crate::params::{Parameters, N_ACTUATION as N_A, N_PERSISTENT as N_P};
 use crate::sim::Simulator;
@@ -157,7 +157,36 @@ pub fn linearize(sim: &Simulator, states: &[State], controls: &[[f64; 2]], nomin
     let s = s_from_phi(&a, &phi);
     let hs = if sensor == Sensor::World { hs_from_psi(&h, &phi, &psi) } else { vec![DMatrix::zeros(sensor.dimension(), N_P); t_len + 1] };
     let (gamma, omega) = if sensor == Sensor::World { noise_responses(sim, states, controls, nominal, steps)? } else { (Vec::new(), Vec::new()) };
-    Ok(Linearization { sensor, b: stages.iter().map(|j| j.b).collect(), v: stages.iter().map(|j| j.v).collect(), a, s, phi, h, hs, psi, gamma, omega })
+    let lin = Linearization { sensor, b: stages.iter().map(|j| j.b).collect(), v: stages.iter().map(|j| j.v).collect(), a, s, phi, h, hs, psi, gamma, omega };
+    lin.check_finite()?;
+    Ok(lin)
+}
+
+impl Linearization {
+    /// Every matrix finite, else a numerical failure naming the first that is not.
+    fn check_finite(&self) -> Result<()> {
+        fn all<'a, R: nalgebra::Dim, C: nalgebra::Dim, S: nalgebra::RawStorage<f64, R, C> + 'a>(
+            name: &str,
+            ms: impl IntoIterator<Item = &'a nalgebra::Matrix<f64, R, C, S>>,
+        ) -> Result<()> {
+            for (t, m) in ms.into_iter().enumerate() {
+                if m.iter().any(|v| !v.is_finite()) {
+                    return Err(CoreError::Numerical(format!("linearize: {name}[{t}] is not finite")));
+                }
+            }
+            Ok(())
+        }
+        all("A", &self.a)?;
+        all("B", &self.b)?;
+        all("V", &self.v)?;
+        all("S", &self.s)?;
+        all("Phi", &self.phi)?;
+        all("H", &self.h)?;
+        all("Hs", &self.hs)?;
+        all("Psi", &self.psi)?;
+        all("Gamma", &self.gamma)?;
+        all("Omega", &self.omega)
+    }
 }
 
 /// A_t, B_t, V_t by one-step central differences from the stored state y*_{t−1} (DESIGN §5); the
@@ -207,15 +236,19 @@ fn observation_jacobian(sim: &Simulator, y: &State, sensor: Sensor, steps: &Step
     Ok(h)
 }
 
-/// The sides (h₊, h₋) of the difference in persistent parameter `j`: central where the admissible
-/// range allows it, shrunk towards a bound otherwise (ν < 0.5: a valid ν = 0.4999 must not be
-/// differenced at 0.5).
+/// The sides (h₊, h₋) of the difference in persistent parameter `j`: central, for ν shrunk to a
+/// tenth of the distance to the nearer bound of (-1, 0.5), so that a valid ν = 0.4999 is never
+/// differenced at or past 0.5. The stiffness goes as 1/(1 − 2ν), so the response's derivatives
+/// in ν grow like powers of 1/(0.5 − ν): a step that is a fixed fraction d/10 of that distance
+/// keeps the central difference's relative error near (h/d)² ≈ 1%, where the one-sided
+/// difference with the nominal step (h₊ = d/2, h₋ = 1e-4 at ν = 0.4999) was 9% off.
 fn persistent_sides(nominal: &Parameters, j: usize, h: f64) -> (f64, f64) {
     if j != 1 {
         return (h, h);
     }
     let nu = nominal.poisson_ratio;
-    (h.min(0.5 * (0.5 - nu)), h.min(0.5 * (nu + 1.0)))
+    let h = h.min(0.1 * (0.5 - nu)).min(0.1 * (nu + 1.0));
+    (h, h)
 }
 
 /// Φ_t = ∂x_t/∂s_p and Ψ_t = ∂z_t/∂s_p from whole perturbed rollouts (DESIGN §5): s_p shapes the

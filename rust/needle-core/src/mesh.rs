@@ -5,6 +5,32 @@ use spade::{ConstrainedDelaunayTriangulation, Point2, RefinementParameters, Tria
 
 pub type Vec2 = [f64; 2];
 
+/// Largest mesh the core builds or accepts, in nodes: every entry point (the mesher, user meshes,
+/// the simulator) goes through [`Mesh::new`] or [`Mesh::from_polygon`], which check it, the
+/// mesher before it allocates anything.
+pub const MAX_NODES: usize = 200_000;
+/// Largest mesh in triangles (a planar triangulation has fewer than two per node).
+pub const MAX_TRIANGLES: usize = 2 * MAX_NODES;
+/// Largest polygon coordinate, mm (1 km): far beyond any tissue, far inside spade's range.
+pub const MAX_COORDINATE: f64 = 1e6;
+/// Smallest non-zero polygon coordinate relative to the polygon's extent: spade cannot take
+/// subnormal-scale coordinates, and nothing physical is that close to, yet not at, the origin.
+pub const MIN_RELATIVE_COORDINATE: f64 = 1e-12;
+
+/// Nodes the mesher makes for `polygon` at `element_size`: about 1.9 A / h² inside (30°
+/// refinement with triangles at most the area of an equilateral one of side h) plus the boundary
+/// points, perimeter / h. Cheap, so that a too-fine mesh is refused before it is built.
+pub fn estimated_nodes(polygon: &[Vec2], element_size: f64) -> f64 {
+    let n = polygon.len();
+    let (mut area, mut perimeter) = (0.0, 0.0);
+    for i in 0..n {
+        let (a, b) = (polygon[i], polygon[(i + 1) % n]);
+        area += 0.5 * (a[0] * b[1] - b[0] * a[1]);
+        perimeter += (b[0] - a[0]).hypot(b[1] - a[1]);
+    }
+    1.9 * area.abs() / (element_size * element_size) + perimeter / element_size
+}
+
 /// a − b.
 pub fn sub(a: Vec2, b: Vec2) -> Vec2 {
     [a[0] - b[0], a[1] - b[1]]
@@ -78,6 +104,12 @@ impl Mesh {
         if triangles.is_empty() {
             return Err(invalid("triangles", "empty mesh"));
         }
+        if nodes.len() > MAX_NODES {
+            return Err(invalid("nodes", format!("{} nodes, more than the limit of {MAX_NODES}", nodes.len())));
+        }
+        if triangles.len() > MAX_TRIANGLES {
+            return Err(invalid("triangles", format!("{} triangles, more than the limit of {MAX_TRIANGLES}", triangles.len())));
+        }
         for (i, p) in nodes.iter().enumerate() {
             if !p[0].is_finite() || !p[1].is_finite() {
                 return Err(invalid("nodes", format!("non-finite coordinate at node {i}")));
@@ -116,6 +148,15 @@ impl Mesh {
             areas.push(area);
             centroids.push([(a[0] + b[0] + c[0]) / 3.0, (a[1] + b[1] + c[1]) / 3.0]);
         }
+        // The same triangle twice would double its stiffness (and halve the displacement) silently.
+        let mut seen = std::collections::HashMap::with_capacity(triangles.len());
+        for (t, tri) in triangles.iter().enumerate() {
+            let mut key = *tri;
+            key.sort_unstable();
+            if let Some(first) = seen.insert(key, t) {
+                return Err(invalid("triangles", format!("triangle {t} repeats triangle {first}")));
+            }
+        }
         let grid = Grid::build(&nodes, &triangles, &areas);
         Ok(Self { nodes, triangles, areas, centroids, grid })
     }
@@ -127,6 +168,13 @@ impl Mesh {
         check_simple_polygon(polygon)?;
         if !(element_size.is_finite() && element_size > 0.0) {
             return Err(invalid("element_size", format!("must be a positive number, got {element_size}")));
+        }
+        let estimate = estimated_nodes(polygon, element_size);
+        if !(estimate <= MAX_NODES as f64) {
+            return Err(invalid(
+                "element_size",
+                format!("too small: the mesh would have about {estimate:.3e} nodes, more than the limit of {MAX_NODES} (got {element_size})"),
+            ));
         }
         let mut boundary = Vec::new();
         let n = polygon.len();
@@ -141,7 +189,7 @@ impl Mesh {
         }
         let mut cdt = ConstrainedDelaunayTriangulation::<Point2<f64>>::new();
         cdt.add_constraint_edges(boundary, true)
-            .map_err(|e| invalid("polygon", format!("cannot be triangulated: {e:?}")))?;
+            .map_err(|e| invalid("polygon", format!("cannot be triangulated ({e:?}): coordinates must be 0 or within [{MIN_RELATIVE_COORDINATE:e} x extent, {MAX_COORDINATE:e}] mm")))?;
         let area_target = 3f64.sqrt() / 4.0 * element_size * element_size;
         let poly_area: f64 = (0..n)
             .map(|i| {
@@ -156,7 +204,7 @@ impl Mesh {
                 .exclude_outer_faces(true)
                 .with_angle_limit(AngleLimit::from_deg(30.0))
                 .with_max_allowed_area(area_target)
-                .with_max_additional_vertices(4 * expected + 1000),
+                .with_max_additional_vertices((4 * expected + 1000).min(MAX_NODES)),
         );
         if !result.refinement_complete {
             return Err(invalid("element_size", "mesh refinement did not complete"));
@@ -297,7 +345,8 @@ impl Mesh {
 }
 
 /// Rejects polygons spade cannot take as a closed constraint loop: fewer than 3 vertices,
-/// non-finite or repeated vertices, zero area, or edges that cross (spade would panic).
+/// non-finite, out-of-range or repeated vertices, edges that cross (spade would panic), or zero
+/// area. Crossing edges are looked for before the area, since a bow tie's signed area is zero.
 pub fn check_simple_polygon(polygon: &[Vec2]) -> Result<()> {
     use parry2d_f64::math::Vector2;
     use parry2d_f64::utils::segments_intersection2d;
@@ -305,19 +354,30 @@ pub fn check_simple_polygon(polygon: &[Vec2]) -> Result<()> {
     if n < 3 {
         return Err(invalid("polygon", format!("needs at least 3 vertices, got {n}")));
     }
-    if polygon.iter().any(|p| !p[0].is_finite() || !p[1].is_finite()) {
-        return Err(invalid("polygon", "non-finite vertex"));
+    if let Some(i) = polygon.iter().position(|p| !p[0].is_finite() || !p[1].is_finite()) {
+        return Err(invalid("polygon", format!("non-finite vertex {i}")));
     }
-    let area: f64 = (0..n).map(|i| 0.5 * (polygon[i][0] * polygon[(i + 1) % n][1] - polygon[(i + 1) % n][0] * polygon[i][1])).sum();
-    let extent = polygon.iter().fold(0.0f64, |m, p| m.max(p[0].abs()).max(p[1].abs())).max(1e-300);
-    if area.abs() <= 1e-12 * extent * extent {
-        return Err(invalid("polygon", "has zero area"));
+    let extent = polygon.iter().fold(0.0f64, |m, p| m.max(p[0].abs()).max(p[1].abs()));
+    if extent > MAX_COORDINATE {
+        return Err(invalid("polygon", format!("coordinate {extent:e} mm is beyond the limit of {MAX_COORDINATE:e} mm")));
+    }
+    for (i, p) in polygon.iter().enumerate() {
+        for &x in p {
+            if x != 0.0 && x.abs() < MIN_RELATIVE_COORDINATE * extent {
+                return Err(invalid(
+                    "polygon",
+                    format!("vertex {i} has coordinate {x:e}, not 0 but below {MIN_RELATIVE_COORDINATE:e} x the polygon's extent ({extent:e} mm): round it to 0"),
+                ));
+            }
+        }
     }
     let v = |i: usize| Vector2::new(polygon[i % n][0], polygon[i % n][1]);
     for i in 0..n {
         if polygon[i] == polygon[(i + 1) % n] {
             return Err(invalid("polygon", format!("vertex {i} repeats the next one")));
         }
+    }
+    for i in 0..n {
         for j in i + 1..n {
             let adjacent = j == i + 1 || (i == 0 && j == n - 1);
             if adjacent {
@@ -327,6 +387,10 @@ pub fn check_simple_polygon(polygon: &[Vec2]) -> Result<()> {
                 return Err(invalid("polygon", format!("is self-intersecting (edges {i} and {j} meet)")));
             }
         }
+    }
+    let area: f64 = (0..n).map(|i| 0.5 * (polygon[i][0] * polygon[(i + 1) % n][1] - polygon[(i + 1) % n][0] * polygon[i][1])).sum();
+    if area.abs() <= 1e-12 * extent.max(1e-300) * extent.max(1e-300) {
+        return Err(invalid("polygon", "has zero area"));
     }
     Ok(())
 }
@@ -483,5 +547,36 @@ mod tests {
         let mut extra = nodes;
         extra.push([5.0, 5.0]);
         assert!(Mesh::new(extra, vec![[0, 1, 2]]).is_err(), "a node in no triangle");
+    }
+
+    fn field_and_message(e: crate::CoreError) -> (String, String) {
+        match e {
+            crate::CoreError::InvalidInput { field, message } => (field, message),
+            other => panic!("expected invalid input, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn rejects_duplicate_triangles_and_meshes_beyond_the_limits() {
+        let nodes = vec![[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]];
+        let (f, m) = field_and_message(Mesh::new(nodes.clone(), vec![[0, 1, 2], [0, 2, 3], [2, 0, 1]]).unwrap_err());
+        assert_eq!((f.as_str(), m.as_str()), ("triangles", "triangle 2 repeats triangle 0"));
+        let (f, _) = field_and_message(Mesh::new(vec![[0.0, 0.0]; MAX_NODES + 1], vec![[0, 1, 2]]).unwrap_err());
+        assert_eq!(f, "nodes");
+        let (f, _) = field_and_message(Mesh::new(nodes, vec![[0, 1, 2]; MAX_TRIANGLES + 1]).unwrap_err());
+        assert_eq!(f, "triangles");
+        // 100 x 80 mm at 0.05 mm: ~6e6 nodes, refused from the estimate before anything is built.
+        let (f, m) = field_and_message(Mesh::from_polygon(&[[0.0, 0.0], [100.0, 0.0], [100.0, 80.0], [0.0, 80.0]], 0.05).unwrap_err());
+        assert!(f == "element_size" && m.starts_with("too small"), "{f}: {m}");
+    }
+
+    #[test]
+    fn polygon_messages_say_what_is_wrong() {
+        let (_, m) = field_and_message(Mesh::from_polygon(&[[0.0, 0.0], [1.0, 1.0], [1.0, 0.0], [0.0, 1.0]], 0.3).unwrap_err());
+        assert!(m.starts_with("is self-intersecting"), "{m}");
+        let (_, m) = field_and_message(Mesh::from_polygon(&[[0.0, 0.0], [10.0, 1e-269], [10.0, 10.0], [0.0, 10.0]], 1.0).unwrap_err());
+        assert!(m.contains("round it to 0"), "{m}");
+        let (_, m) = field_and_message(Mesh::from_polygon(&[[0.0, 0.0], [1e300, 0.0], [0.0, 1e300]], 1e299).unwrap_err());
+        assert!(m.contains("beyond the limit"), "{m}");
     }
 }

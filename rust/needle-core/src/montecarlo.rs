@@ -2,7 +2,7 @@
 //! (DESIGN §8). Runs are independent ChaCha streams keyed by (seed, run index), in parallel with
 //! rayon; each run is deterministic, so results do not depend on the thread count.
 
-use crate::error::{check_finite, invalid, Result};
+use crate::error::{check_finite, invalid, CoreError, Result};
 use crate::observation::Sensor;
 use crate::params::{Parameters, Uncertainty};
 use crate::sim::Simulator;
@@ -186,6 +186,9 @@ pub fn monte_carlo(sim: &Simulator, plan: &ClosedLoopPlan<'_>, mode: NoiseMode, 
                 for r in 0..N_U {
                     u[r] += (0..n).map(|c| l[r * n + c] * xhat[c]).sum::<f64>();
                 }
+                if !(u[0].is_finite() && u[1].is_finite()) {
+                    return Err(CoreError::Numerical(format!("monte_carlo: the feedback control of stage {} is not finite (controller gains overflow)", t + 1)));
+                }
                 let (next, info) = sim.step(&y, u, &s)?;
                 y = next;
                 let du = [info.control[0] - controls[t][0], info.control[1] - controls[t][1]];
@@ -208,6 +211,9 @@ pub fn monte_carlo(sim: &Simulator, plan: &ClosedLoopPlan<'_>, mode: NoiseMode, 
                 }
             }
             let x = sim.reduced(&y);
+            if xhat.iter().chain(&x).any(|v| !v.is_finite()) {
+                return Err(CoreError::Numerical("monte_carlo: the final state or its estimate is not finite (controller gains overflow)".into()));
+            }
             let xt = x_nominal[t_len];
             Ok(RunOutcome { outcome: sim.outcome(&y), final_deviation: [x[0] - xt[0], x[1] - xt[1], x[2] - xt[2], x[3] - xt[3]], trajectory })
         })

@@ -2,7 +2,7 @@
 //! reads the kernel (`kernel`), applies the loads (`loads`); perturbations of the reduced state are
 //! in `perturbation`, what is read of a state in `observation`.
 
-use crate::error::{check_finite, invalid, Result};
+use crate::error::{check_finite, invalid, CoreError, Result};
 use crate::fem::Elasticity;
 use crate::mesh::{norm, sub, Mesh, Vec2};
 use crate::needle::arc;
@@ -304,6 +304,7 @@ impl Simulator {
             }
             next.displacements = Arc::new(Self::add_increment(el, disp, rhs, s.poisson_ratio)?);
         }
+        check_step_finite(&next)?;
         Ok((next, StepInfo { control: u, clamped }))
     }
 
@@ -346,5 +347,21 @@ impl Simulator {
     pub fn expand(&self, y: &State, controls: &[[f64; 2]], s: &Parameters) -> Result<Vec<Snapshot>> {
         use rayon::prelude::*;
         controls.par_iter().map(|&u| self.step(y, u, s).map(|(y, info)| self.snapshot(y, Some(info)))).collect()
+    }
+}
+
+/// A step whose result is not finite (a parameter or control that overflows the model, e.g. an E
+/// so small that the loads over E overflow) is a numerical failure, never a state.
+fn check_step_finite(y: &State) -> Result<()> {
+    let tip = y.tip();
+    let finite = y.heading.is_finite()
+        && y.inserted_length.is_finite()
+        && tip.pos.iter().all(|v| v.is_finite())
+        && y.cuts.last().map_or(true, |c| c.is_finite())
+        && y.displacements.iter().all(|v| v.is_finite());
+    if finite {
+        Ok(())
+    } else {
+        Err(CoreError::Numerical(format!("step {}: the new state is not finite (the parameters or control overflow the model)", y.stage)))
     }
 }

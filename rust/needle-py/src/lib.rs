@@ -2,7 +2,7 @@
 //! No simulation logic lives here; a file per bound concept.
 
 use needle_core::observation::Sensor;
-use needle_core::{ACTUATION_NAMES, PARAMETER_NAMES, PERSISTENT_NAMES, UNCERTAINTY_NAMES};
+use needle_core::{ACTUATION_NAMES, MAX_NODES, MAX_THREADS, MAX_TRIANGLES, PARAMETER_NAMES, PERSISTENT_NAMES, UNCERTAINTY_NAMES};
 use pyo3::prelude::*;
 
 mod convert;
@@ -26,6 +26,9 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("ACTUATION_NAMES", ACTUATION_NAMES.to_vec())?;
     m.add("UNCERTAINTY_NAMES", UNCERTAINTY_NAMES.to_vec())?;
     m.add("SENSORS", Sensor::NAMES.to_vec())?;
+    m.add("MAX_NODES", MAX_NODES)?;
+    m.add("MAX_TRIANGLES", MAX_TRIANGLES)?;
+    m.add("MAX_THREADS", MAX_THREADS)?;
     geometry::register(m)?;
     Ok(())
 }
