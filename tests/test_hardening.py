@@ -250,3 +250,30 @@ def test_ctrl_c_exits_130_promptly_at_any_thread_count(tmp_path, jobs) -> None:
     assert p.returncode == 130, err
     assert "interrupted" in err
     assert not (tmp_path / "plans.npz").exists()
+
+
+# -- found by tests/test_fuzz.py -------------------------------------------------------------
+
+
+def test_a_reduced_state_far_outside_the_tissue_is_a_value_error_not_a_hang(sim: Simulator) -> None:
+    # Before: the friction quadrature along the moved segment had 1e300 / spacing pieces.
+    y = sim.rollout(sim.initial_state(), [[2.0, 0.0]] * 2)[-1]
+    x = sim.reduced(y)
+    with pytest.raises(ValueError, match=r"^x: tip position .* outside the tissue"):
+        sim.with_reduced(y, [1e300, x[1], x[2], x[3]])
+    with pytest.raises(ValueError, match=r"^x: inserted length"):
+        sim.with_reduced(y, [x[0], x[1], x[2], 1e300])
+    near = sim.with_reduced(y, x + [1e-3, 0, 0, 0])  # what the linearisation does still works
+    assert np.isfinite(near.displacements).all()
+
+
+def test_monte_carlo_refuses_more_runs_than_it_can_hold() -> None:
+    sim = Simulator(Scene.builtin("small"))
+    plan = Plan.from_controls(sim, [[2.0, 0.0]] * 3)
+    T, n, p = 3, 4, 2
+    z = np.array([sim.observe(y) for y in plan.states])
+    zeros = [np.zeros(s) for s in ((T, 2, n), (T, n, p), (T, n, n), (T, n, 2), (T + 1, p, n))]
+    with pytest.raises(ValueError, match=r"^n_runs: .* more than"):
+        sim._core.monte_carlo(plan.states[0], np.ascontiguousarray(plan.reduced), z, np.ascontiguousarray(plan.controls),
+                              *zeros, mode="persistent", sensor="tissue", seed=0, first_run=0, n_runs=2**40,
+                              keep_trajectories=0)

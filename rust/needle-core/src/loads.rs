@@ -7,6 +7,9 @@ use crate::mesh::{norm, sub, Vec2};
 use crate::sim::Simulator;
 use crate::state::MaterialPoint;
 
+/// Most quadrature pieces along one shaft segment.
+const MAX_QUADRATURE_PIECES: usize = 1 << 16;
+
 const GAUSS_2: [(f64, f64); 2] = [(0.211_324_865_405_187_1, 0.5), (0.788_675_134_594_812_9, 0.5)];
 
 impl Simulator {
@@ -56,7 +59,9 @@ impl Simulator {
             return;
         }
         let total = [mu * chord[0], mu * chord[1]];
-        let m = ((norm(sub(b.pos, a.pos)) / self.quad_spacing).ceil() as usize).max(1);
+        // Capped: a segment is at most a step (a few mm) long; the cap only keeps absurd input from
+        // looping for ever.
+        let m = ((norm(sub(b.pos, a.pos)) / self.quad_spacing).ceil() as usize).clamp(1, MAX_QUADRATURE_PIECES);
         for j in 0..m {
             for (x, w) in GAUSS_2 {
                 let s = (j as f64 + x) / m as f64;

@@ -130,6 +130,9 @@ fn draw_persistent(nominal: &Parameters, u: &Uncertainty, rng: &mut ChaCha8Rng) 
     s
 }
 
+/// Most runs one call takes (their outcomes are held in memory together).
+pub const MAX_RUNS_PER_CALL: usize = 1 << 20;
+
 /// Runs closed-loop executions of `plan` in `sim`, drawing from the scene's uncertainty model.
 pub fn monte_carlo(sim: &Simulator, plan: &ClosedLoopPlan<'_>, mode: NoiseMode, runs: &RunRange) -> Result<RunTable> {
     let ClosedLoopPlan { start, x_nominal, z_nominal, controls, controller, sensor } = *plan;
@@ -153,6 +156,9 @@ pub fn monte_carlo(sim: &Simulator, plan: &ClosedLoopPlan<'_>, mode: NoiseMode, 
         return Err(invalid("controller", format!("state size {n} is smaller than the reduced state (4)")));
     }
     sim.check_state(start)?;
+    if runs.count > MAX_RUNS_PER_CALL {
+        return Err(invalid("n_runs", format!("{} runs in one call, more than {MAX_RUNS_PER_CALL} (call in chunks)", runs.count)));
+    }
     let nominal = sim.config().nominal;
     let outcomes = (0..runs.count as u64)
         .into_par_iter()

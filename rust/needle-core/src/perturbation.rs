@@ -1,6 +1,6 @@
 //! Perturbations of the reduced state inside a full state (DESIGN §5).
 
-use crate::error::{check_finite, Result};
+use crate::error::{check_finite, invalid, Result};
 use crate::mesh::{norm, sub};
 use crate::params::Parameters;
 use crate::sim::Simulator;
@@ -30,6 +30,7 @@ impl Simulator {
     pub fn with_reduced_at(&self, y: &State, x: [f64; 4], s: &Parameters) -> Result<State> {
         self.check_state(y)?;
         check_finite("x", &x)?;
+        self.check_reduced_in_reach(x)?;
         s.validate()?;
         let mut z = y.clone();
         let k = z.shaft.len() - 1;
@@ -60,5 +61,28 @@ impl Simulator {
             z.cuts[k - 1] = (x[3] + slack - others) / stretch;
         }
         Ok(z)
+    }
+
+    /// A reduced state within reach of the tissue: the tip no further outside the mesh's bounding
+    /// box than its diagonal, |L| at most ten diagonals. Perturbations are tiny; a tip at 1e300 mm
+    /// would make the friction quadrature along the moved segment loop for ever.
+    fn check_reduced_in_reach(&self, x: [f64; 4]) -> Result<()> {
+        let nodes = &self.mesh().nodes;
+        let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+        for p in nodes {
+            for k in 0..2 {
+                lo[k] = lo[k].min(p[k]);
+                hi[k] = hi[k].max(p[k]);
+            }
+        }
+        let diag = (hi[0] - lo[0]).hypot(hi[1] - lo[1]);
+        let outside = (lo[0] - x[0]).max(x[0] - hi[0]).max(0.0).hypot((lo[1] - x[1]).max(x[1] - hi[1]).max(0.0));
+        if outside > diag {
+            return Err(invalid("x", format!("tip position ({}, {}) is {outside:.3e} mm outside the tissue, more than its size ({diag:.3e} mm)", x[0], x[1])));
+        }
+        if x[3].abs() > 10.0 * diag {
+            return Err(invalid("x", format!("inserted length {} is beyond ten times the tissue's size ({diag:.3e} mm)", x[3])));
+        }
+        Ok(())
     }
 }
