@@ -34,6 +34,9 @@ from needle_py.fem import mesh_polygon, solve_static  # noqa: E402
 from needle_py.planning import Plan  # noqa: E402
 from needle_py.probability import success_probability_linear  # noqa: E402
 
+# Overflow warnings are what hostile input gives numpy; the outcome is what is checked.
+pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")
+
 #: Cases run per surface in this session.
 CASES: Counter[str] = Counter()
 #: Examples per test; the sum over the tests below is the per-run total (>= 2,000).
@@ -381,25 +384,31 @@ def _small_enough(d: dict[str, Any]) -> bool:
 
 @st.composite
 def closed_loops(draw: Any) -> dict[str, Any]:
-    T = draw(st.integers(0, 4))
-    N = draw(st.sampled_from([2, 4, 4, 3]))
-    scale = draw(st.sampled_from([1e-300, 1e-3, 1.0, 1.0, 10.0, 1e100, 1e200]))
+    """A valid closed loop of random size and scale (finite scales up to 1e308, which overflow the
+    propagated covariance), then, in 40% of cases, one argument replaced by a bad one."""
+    T = draw(st.integers(1, 4))
+    N = draw(st.sampled_from([2, 4]))
+    n_x, q = N // 2, draw(st.integers(1, 3))
     elem = st.floats(-2, 2)
-    F = draw(st.one_of(hnp.arrays(np.float64, (T, N, N), elements=elem).map(lambda a: a * scale),
-                       st.just(np.tile(np.eye(N) * scale, (T, 1, 1))), arrays(shapes(3, 4))))
-    q = draw(st.integers(1, 3))
-    G = draw(st.one_of(hnp.arrays(np.float64, (T, N, q), elements=elem), arrays(shapes(3, 4))))
-    Q = draw(st.one_of(st.just(np.eye(q) * draw(st.sampled_from([0.0, 1.0, 1e300]))), arrays(shapes(3, 3)), junk()))
-    R0 = draw(st.one_of(st.just(np.eye(N) * draw(st.sampled_from([0.0, 1e-6, 1.0, 1e300]))), arrays(shapes(2, 4))))
-    n_x = N // 2 if N % 2 == 0 else draw(st.sampled_from([1, None, 0, 9]))
+    F = draw(st.one_of(st.integers(0, 308).map(lambda k: np.tile(np.eye(N) * 10.0**k, (T, 1, 1))),
+                       st.builds(lambda a, k: a * 10.0**k, hnp.arrays(np.float64, (T, N, N), elements=elem),
+                                 st.integers(-300, 300))))
+    G = draw(hnp.arrays(np.float64, (T, N, q), elements=elem)) * draw(st.sampled_from([0.0, 1.0, 1e-150, 1e150]))
+    Q = np.eye(q) * draw(st.sampled_from([0.0, 1e-6, 1.0, 1e300]))
+    R0 = np.eye(N) * draw(st.sampled_from([0.0, 1e-6, 1.0, 1e300]))
     k = draw(st.integers(0, 3))
-    a = draw(hnp.arrays(np.float64, (k, max(n_x or 1, 1)), elements=st.one_of(st.floats(-3, 3), EXTREME)))
-    b = draw(hnp.arrays(np.float64, (k,), elements=st.one_of(st.floats(-3, 3), EXTREME)))
-    constraints = draw(st.one_of(st.just([(a, b)] * (T + 1)), st.just([None] * (T + 1)), st.just([(a, b)] * T),
-                                 st.just(lambda t, m, c: (a, b)), junk()))
-    return {"F": F, "G": G, "Q": Q, "R0": R0, "constraints": constraints, "n_x": n_x,
-            "method": draw(st.sampled_from(["truncated", "boole", "lqgmp", "bogus"])),
-            "boole": draw(st.booleans()), "target": draw(st.sampled_from([None, lambda m, c: 0.5, lambda m, c: math.nan]))}
+    a = draw(hnp.arrays(np.float64, (k, n_x), elements=st.one_of(st.floats(-3, 3), st.sampled_from([1e-300, 1e300]))))
+    b = draw(hnp.arrays(np.float64, (k,), elements=st.one_of(st.floats(-3, 3), st.sampled_from([-1e300, 1e300]))))
+    constraints: Any = draw(st.sampled_from(["list", "callable", "none"]))
+    constraints = {"list": [(a, b)] * (T + 1), "callable": lambda t, m, c: (a, b), "none": [None] * (T + 1)}[constraints]
+    args = {"F": F, "G": G, "Q": Q, "R0": R0, "constraints": constraints, "n_x": n_x,
+            "method": draw(st.sampled_from(["truncated", "boole", "lqgmp"])), "boole": draw(st.booleans()),
+            "target": draw(st.sampled_from([None, lambda m, c: 0.5]))}
+    if draw(st.integers(0, 9)) < 4:
+        name = draw(st.sampled_from(sorted(args)))
+        args[name] = draw(st.one_of(arrays(shapes(3, 4)), junk(), st.just(lambda *x: math.nan), st.just("bogus"),
+                                    st.just([(a, b)] * T)))
+    return args
 
 
 @fuzz(EXAMPLES["estimator"])
