@@ -149,7 +149,7 @@ def test_cli_run_small_scene_end_to_end_in_under_a_minute(tmp_path, capsys) -> N
     (["run", "nosuchscene"], "no built-in scene"),
     (["evaluate", "nope.npz"], "plans file not found"),
     (["experiment", "nosuch"], "unknown experiment"),
-    (["demo", "--n-plans", "0"], "n_candidates"),
+    (["demo", "--n-plans", "0"], "--n-plans"),
     (["demo", "--jobs", "0"], "--jobs"),
 ])
 def test_cli_user_errors_exit_2_with_one_line(args, message, tmp_path, capsys, monkeypatch) -> None:
@@ -168,7 +168,7 @@ def test_cli_malformed_and_invalid_scenes_exit_2_and_write_nothing(tmp_path, cap
         out = tmp_path / f"out-{scene_file.stem}"
         assert main(["run", str(scene_file), "--out", str(out)]) == 2
         assert scene_file.name in capsys.readouterr().err
-        assert not out.exists() or not any(out.iterdir())
+        assert not out.exists()  # the directory it created is removed again
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root can write anywhere")
