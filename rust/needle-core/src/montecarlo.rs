@@ -3,7 +3,7 @@
 //! rayon; each run is deterministic, so results do not depend on the thread count.
 
 use crate::condensed::{Band, TissueSolver};
-use crate::error::{check_finite, invalid, Result};
+use crate::error::{check_finite, invalid, CoreError, Result};
 use crate::observation::Sensor;
 use crate::params::{Parameters, Uncertainty};
 use crate::sim::Simulator;
@@ -139,6 +139,9 @@ fn draw_persistent(nominal: &Parameters, u: &Uncertainty, rng: &mut ChaCha8Rng) 
     s
 }
 
+/// Most runs one call takes (their outcomes are held in memory together).
+pub const MAX_RUNS_PER_CALL: usize = 1 << 20;
+
 /// Runs closed-loop executions of `plan` in `sim`, drawing from the scene's uncertainty model.
 pub fn monte_carlo(sim: &Simulator, plan: &ClosedLoopPlan<'_>, mode: NoiseMode, runs: &RunRange) -> Result<RunTable> {
     let ClosedLoopPlan { start, x_nominal, z_nominal, controls, controller, sensor, band } = *plan;
@@ -165,6 +168,9 @@ pub fn monte_carlo(sim: &Simulator, plan: &ClosedLoopPlan<'_>, mode: NoiseMode, 
         return Err(invalid("controller", format!("state size {n} is smaller than the reduced state (4)")));
     }
     sim.check_state(start)?;
+    if runs.count > MAX_RUNS_PER_CALL {
+        return Err(invalid("n_runs", format!("{} runs in one call, more than {MAX_RUNS_PER_CALL} (call in chunks)", runs.count)));
+    }
     let nominal = sim.config().nominal;
     let outcomes = (0..runs.count as u64)
         .into_par_iter()
@@ -202,6 +208,9 @@ pub fn monte_carlo(sim: &Simulator, plan: &ClosedLoopPlan<'_>, mode: NoiseMode, 
                 for r in 0..N_U {
                     u[r] += (0..n).map(|c| l[r * n + c] * xhat[c]).sum::<f64>();
                 }
+                if !(u[0].is_finite() && u[1].is_finite()) {
+                    return Err(CoreError::Numerical(format!("monte_carlo: the feedback control of stage {} is not finite (controller gains overflow)", t + 1)));
+                }
                 let (next, info) = sim.step_in(&y, u, &s, &mut tissue)?;
                 y = next;
                 let du = [info.control[0] - controls[t][0], info.control[1] - controls[t][1]];
@@ -224,6 +233,9 @@ pub fn monte_carlo(sim: &Simulator, plan: &ClosedLoopPlan<'_>, mode: NoiseMode, 
                 }
             }
             let x = sim.reduced(&y);
+            if xhat.iter().chain(&x).any(|v| !v.is_finite()) {
+                return Err(CoreError::Numerical("monte_carlo: the final state or its estimate is not finite (controller gains overflow)".into()));
+            }
             let xt = x_nominal[t_len];
             Ok(RunOutcome {
                 outcome: sim.outcome(&y),

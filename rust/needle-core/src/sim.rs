@@ -2,7 +2,7 @@
 //! reads the kernel (`kernel`), applies the loads (`loads`); perturbations of the reduced state are
 //! in `perturbation`, what is read of a state in `observation`.
 
-use crate::error::{check_finite, invalid, Result};
+use crate::error::{check_finite, invalid, CoreError, Result};
 use crate::fem::Elasticity;
 use crate::condensed::TissueSolver;
 use crate::loads::LoadIncrement;
@@ -322,6 +322,7 @@ impl Simulator {
             next.displacements = Arc::new(tissue.apply(el, disp, load.into_rhs(), s.poisson_ratio)?);
             tissue.remember_kernel(&new_tip, new_kernel);
         }
+        check_step_finite(&next)?;
         Ok((next, StepInfo { control: u, clamped }))
     }
 
@@ -364,5 +365,21 @@ impl Simulator {
     pub fn expand(&self, y: &State, controls: &[[f64; 2]], s: &Parameters) -> Result<Vec<Snapshot>> {
         use rayon::prelude::*;
         controls.par_iter().map(|&u| self.step(y, u, s).map(|(y, info)| self.snapshot(y, Some(info)))).collect()
+    }
+}
+
+/// A step whose result is not finite (a parameter or control that overflows the model, e.g. an E
+/// so small that the loads over E overflow) is a numerical failure, never a state.
+fn check_step_finite(y: &State) -> Result<()> {
+    let tip = y.tip();
+    let finite = y.heading.is_finite()
+        && y.inserted_length.is_finite()
+        && tip.pos.iter().all(|v| v.is_finite())
+        && y.cuts.last().map_or(true, |c| c.is_finite())
+        && y.displacements.iter().all(|v| v.is_finite());
+    if finite {
+        Ok(())
+    } else {
+        Err(CoreError::Numerical(format!("step {}: the new state is not finite (the parameters or control overflow the model)", y.stage)))
     }
 }
