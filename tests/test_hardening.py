@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import needle_py
 from needle_py import Scene, Simulator, _core
 from needle_py.cli import main
 from needle_py.fem import mesh_polygon, solve_static
@@ -24,7 +25,6 @@ from needle_py.planning import Plan
 from needle_py.probability import success_probability_linear
 from needle_py.scene import MAX_MESH_NODES
 
-ROOT = Path(__file__).resolve().parents[1]
 SQUARE_NODES = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
 SQUARE_TRIS = np.array([[0, 1, 2], [0, 2, 3]])
 
@@ -222,15 +222,18 @@ def test_a_failed_run_leaves_no_empty_directories(tmp_path, capsys) -> None:
     assert sorted(p.name for p in tmp_path.iterdir()) == ["u.txt"]
 
 
-def _cli(*args: str, **kwargs) -> subprocess.Popen:
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+def _cli(*args: str, cwd: Path) -> subprocess.Popen:
+    """``needle-plan`` in a fresh process that imports the package under test (where this process
+    found it), run outside the source tree so that an uncompiled checkout cannot shadow it."""
+    here = str(Path(needle_py.__file__).resolve().parent.parent)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [here, os.environ.get("PYTHONPATH")]))}
     return subprocess.Popen([sys.executable, "-m", "needle_py.cli", *args], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, **kwargs)
+                            stderr=subprocess.PIPE, text=True, cwd=cwd)
 
 
 def test_jobs_above_the_limit_is_refused_in_a_fresh_process(tmp_path) -> None:
     # In a subprocess: this process's thread pool already exists and would ignore --jobs.
-    p = _cli("simulate", "--jobs", str(_core.MAX_THREADS + 1), "--out", str(tmp_path / "o"))
+    p = _cli("simulate", "--jobs", str(_core.MAX_THREADS + 1), "--out", str(tmp_path / "o"), cwd=tmp_path)
     out, err = p.communicate(timeout=60)
     assert p.returncode == 2 and "--jobs" in err and err.count("\n") == 1, err
     assert not (tmp_path / "o").exists()
