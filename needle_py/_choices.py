@@ -1,7 +1,7 @@
 """The choices the pipeline offers by name, and the one validator for them.
 
-The names come from the compiled core where it defines them (the sensors), so the Python and Rust
-sides cannot disagree.
+The compiled core validates the sensor and noise-mode names again; tests/test_architecture.py checks
+that both sides name the sensors alike.
 """
 
 from __future__ import annotations

@@ -15,8 +15,8 @@ def progress_bar(total: int, desc: str, unit: str, enabled: bool) -> Any:
     return tqdm(total=total, desc=desc, unit=unit, disable=not enabled)
 
 
-def progress_iter(items: Iterable[T], desc: str, unit: str, enabled: bool, total: int | None = None) -> Iterator[T]:
+def progress_iter(items: Iterable[T], desc: str, unit: str, enabled: bool) -> Iterator[T]:
     """``items`` with a bar that advances once per item."""
     from tqdm import tqdm
 
-    return iter(tqdm(items, desc=desc, unit=unit, total=total, disable=not enabled))
+    return iter(tqdm(items, desc=desc, unit=unit, disable=not enabled))

@@ -74,9 +74,9 @@ class MonteCarloResult:
     collisions: NDArray[np.int64]
     final_deviation: NDArray[np.float64]
     trajectories: NDArray[np.float64] = field(repr=False)
+    success: NDArray[np.bool_] = field(repr=False)
     mode: Mode = "persistent"
     seed: int = 0
-    success: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool), repr=False)
     solver: Solver = "full"
     fallbacks: int = 0
     band: dict[str, float] | None = None

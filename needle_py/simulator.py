@@ -21,7 +21,8 @@ from .scene import Scene
 State = _core.State
 
 #: How far (mm) a run's tip may stray from the nominal shaft before it leaves the condensed band
-#: and continues with full steps (DESIGN §11); see benchmarks/montecarlo.py for the measurement.
+#: and continues with full steps (DESIGN §11): about 9x the runs' final lateral spread on the default
+#: scene (0.35–0.45 mm); no run of the demo's validated plans leaves it (result.json: fallbacks 0).
 DEFAULT_BAND_WIDTH = 4.0
 #: Bands kept per simulator (each a dense |S|² compliance, ~10–40 MB on the default scene).
 _MAX_BANDS = 4

@@ -90,6 +90,13 @@ def test_the_core_stub_matches_the_compiled_module() -> None:
         assert have == members, f"{name}: stub lacks {sorted(have - members)}, has extra {sorted(members - have)}"
 
 
+def test_the_core_and_the_package_name_the_sensors_alike() -> None:
+    from needle_py import _core
+    from needle_py._choices import SENSORS
+
+    assert tuple(_core.SENSORS) == SENSORS
+
+
 def test_uncertainty_names_are_the_scenes() -> None:
     import dataclasses
 

@@ -38,7 +38,6 @@ pub struct Band {
     margin: f64,
     /// Distance from `path` within which nodes belong to the band, mm.
     radius: f64,
-    n_nodes: usize,
     /// Global dof (2·node + component) and free-dof index of each band dof, in band order.
     global: Vec<usize>,
     /// Free-dof index → band index, `u32::MAX` outside the band.
@@ -92,7 +91,7 @@ impl Band {
             position[free[g]] = b as u32;
         }
         let compliance = compliance(el, poisson_ratio, &global.iter().map(|&g| free[g]).collect::<Vec<_>>())?;
-        Ok(Self { sim_id: sim.id(), poisson_ratio, path: path.to_vec(), margin, radius, n_nodes: global.len().div_ceil(2), global, position, compliance })
+        Ok(Self { sim_id: sim.id(), poisson_ratio, path: path.to_vec(), margin, radius, global, position, compliance })
     }
 
     /// The global dofs (2·node + component) of the band, in band order.
@@ -126,9 +125,9 @@ impl Band {
         self.poisson_ratio
     }
 
-    /// Nodes (about) with a dof in the band.
+    /// Nodes in the band (a free node has both its dofs in it).
     pub fn n_nodes(&self) -> usize {
-        self.n_nodes
+        self.global.len() / 2
     }
 
     /// Rejects a band set up for another simulator.
@@ -227,10 +226,6 @@ impl<'a> TissueSolver<'a> {
         self.fell_back
     }
 
-    pub fn is_condensed(&self) -> bool {
-        matches!(self.mode, Mode::Condensed { .. })
-    }
-
     /// The kernel around `p`, reused when `p` was the previous step's new tip.
     pub(crate) fn kernel_at(&mut self, sim: &Simulator, p: &MaterialPoint) -> Kernel {
         match self.last_kernel.take() {
@@ -254,7 +249,7 @@ impl<'a> TissueSolver<'a> {
     }
 
     /// U + Δu for the load increment `rhs` (scaled by 1/E) over the free dofs.
-    pub(crate) fn apply(&mut self, el: &Elasticity, u: &[f64], mut rhs: Vec<f64>, nu: f64) -> Result<Vec<f64>> {
+    pub(crate) fn apply(&mut self, el: &Elasticity, u: &[f64], rhs: Vec<f64>, nu: f64) -> Result<Vec<f64>> {
         if let Mode::Condensed { band, load, .. } = &mut self.mode {
             load.iter_mut().zip(&rhs).for_each(|(f, d)| *f += d);
             if nu == band.poisson_ratio {
@@ -268,14 +263,7 @@ impl<'a> TissueSolver<'a> {
             }
             return self.fall_back(el);
         }
-        el.solve_free_in_place(nu, &mut rhs)?;
-        let mut new_u = u.to_vec();
-        for (g, &i) in el.free_index().iter().enumerate() {
-            if i != usize::MAX {
-                new_u[g] += rhs[i];
-            }
-        }
-        Ok(new_u)
+        el.add_solution(nu, rhs, u)
     }
 
     /// U = base + K̂(ν_band)⁻¹ load over the whole mesh; full steps from now on.
@@ -283,15 +271,7 @@ impl<'a> TissueSolver<'a> {
         let Mode::Condensed { band, base, load } = std::mem::replace(&mut self.mode, Mode::Full) else {
             return Err(CoreError::Numerical("no condensed field to rebuild".into()));
         };
-        let mut x = load;
-        el.solve_free_in_place(band.poisson_ratio, &mut x)?;
-        let mut u = base.as_ref().clone();
-        for (g, &i) in el.free_index().iter().enumerate() {
-            if i != usize::MAX {
-                u[g] += x[i];
-            }
-        }
         self.fell_back = true;
-        Ok(u)
+        el.add_solution(band.poisson_ratio, load, &base)
     }
 }

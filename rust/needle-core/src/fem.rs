@@ -171,6 +171,18 @@ impl Elasticity {
         Ok(())
     }
 
+    /// u + K̂(ν)⁻¹ rhs: the field `u` (2n) with the solution of the free-dof load `rhs` added.
+    pub fn add_solution(&self, nu: f64, mut rhs: Vec<f64>, u: &[f64]) -> Result<Vec<f64>> {
+        self.solve_free_in_place(nu, &mut rhs)?;
+        let mut new_u = u.to_vec();
+        for (g, &i) in self.free_index.iter().enumerate() {
+            if i != usize::MAX {
+                new_u[g] += rhs[i];
+            }
+        }
+        Ok(new_u)
+    }
+
     /// Solves K̂(ν) X = B in place for `k` right-hand sides stored column-major in `cols`
     /// (n_free × k). Sequential, like [`solve_free_in_place`](Self::solve_free_in_place).
     pub fn solve_free_columns_in_place(&self, nu: f64, cols: &mut [f64], k: usize) -> Result<()> {

@@ -133,7 +133,7 @@ struct Solve<'a> {
 
 impl<'a> Solve<'a> {
     /// A solver for steps from `y`, whose displacement field is exact everywhere.
-    fn from_state(&self, y: &State) -> Result<TissueSolver<'a>> {
+    fn solver_for(&self, y: &State) -> Result<TissueSolver<'a>> {
         match self.band {
             Some(b) => TissueSolver::condensed(b, self.sim, y.displacements.clone()),
             None => Ok(TissueSolver::full()),
@@ -142,7 +142,7 @@ impl<'a> Solve<'a> {
 
     /// x after one unclamped step from `y` (its reduced state moved to `x` first, if given).
     fn step(&self, y: &State, x: Option<[f64; N_X]>, u: [f64; 2], s: &Parameters) -> Result<[f64; N_X]> {
-        let mut tissue = self.from_state(y)?;
+        let mut tissue = self.solver_for(y)?;
         let moved;
         let start = match x {
             Some(x) => {
@@ -271,7 +271,7 @@ fn observation_jacobian(solve: &Solve<'_>, y: &State, sensor: Sensor, steps: &St
         let (mut xp, mut xm) = (x, x);
         xp[j] += step;
         xm[j] -= step;
-        let moved = |x: [f64; N_X]| -> Result<State> { sim.with_reduced_in(y, x, &sim.config().nominal, &mut solve.from_state(y)?) };
+        let moved = |x: [f64; N_X]| -> Result<State> { sim.with_reduced_in(y, x, &sim.config().nominal, &mut solve.solver_for(y)?) };
         let zp = sim.observe(&moved(xp)?, sensor);
         let zm = sim.observe(&moved(xm)?, sensor);
         for i in 0..zp.len() {
@@ -307,7 +307,7 @@ fn persistent_sensitivities(solve: &Solve<'_>, states: &[State], controls: &[[f6
             let j = k / 2;
             let (plus, minus) = persistent_sides(nominal, j, hp[j]);
             let s = nominal.with_persistent_step(j, if k % 2 == 0 { plus } else { -minus });
-            track(solve, states[0].clone(), controls, &[s], sensor)
+            track(solve, states[0].clone(), controls, &s, &s, sensor)
         })
         .collect::<Result<_>>()?;
     let mut phi = vec![MatXP::zeros(); t_len + 1];
@@ -348,16 +348,15 @@ fn hs_from_psi(h: &[DMatrix<f64>], phi: &[MatXP], psi: &[DMatrix<f64>]) -> Vec<D
 /// The reduced states and observations of one rollout, from its first stage on.
 type Track = (Vec<[f64; N_X]>, Vec<Vec<f64>>);
 
-/// Rolls `controls` on from `y` (unclamped) with parameters `s` for the first stage and then
-/// `s[1]` for the rest, if given (else `s[0]` throughout), recording x_t and z_t.
-fn track(solve: &Solve<'_>, mut y: State, controls: &[[f64; 2]], s: &[Parameters], sensor: Sensor) -> Result<Track> {
+/// Rolls `controls` on from `y` (unclamped) with parameters `first` for the first stage and `rest`
+/// after it, recording x_t and z_t.
+fn track(solve: &Solve<'_>, mut y: State, controls: &[[f64; 2]], first: &Parameters, rest: &Parameters, sensor: Sensor) -> Result<Track> {
     let sim = solve.sim;
-    let mut tissue = solve.from_state(&y)?;
+    let mut tissue = solve.solver_for(&y)?;
     let mut xs = vec![sim.reduced(&y)];
     let mut zs = vec![sim.observe(&y, sensor)];
     for (t, &u) in controls.iter().enumerate() {
-        let st = if t == 0 { &s[0] } else { s.get(1).unwrap_or(&s[0]) };
-        y = sim.step_unclamped_in(&y, u, st, &mut tissue)?.0;
+        y = sim.step_unclamped_in(&y, u, if t == 0 { first } else { rest }, &mut tissue)?.0;
         xs.push(sim.reduced(&y));
         zs.push(sim.observe(&y, sensor));
     }
@@ -389,11 +388,11 @@ fn noise_responses(solve: &Solve<'_>, states: &[State], controls: &[[f64; 2]], n
             let mut x = x0;
             x[src] += eps;
             // The perturbed start is made with full steps: `track` condenses from its exact field.
-            track(solve, sim.with_reduced(&states[0], x)?, controls, &[*nominal], sensor)
+            track(solve, sim.with_reduced(&states[0], x)?, controls, nominal, nominal, sensor)
         } else {
             let k = first_of(src);
             let s = nominal.with_actuation_step((src - N_X) % N_A, eps);
-            track(solve, states[k].clone(), &controls[k..], &[s, *nominal], sensor)
+            track(solve, states[k].clone(), &controls[k..], &s, nominal, sensor)
         }
     };
     let inside = |src: usize, eps: f64| -> bool {

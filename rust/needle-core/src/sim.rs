@@ -3,8 +3,8 @@
 //! in `perturbation`, what is read of a state in `observation`.
 
 use crate::error::{check_finite, invalid, CoreError, Result};
-use crate::fem::Elasticity;
 use crate::condensed::TissueSolver;
+use crate::fem::Elasticity;
 use crate::loads::LoadIncrement;
 use crate::mesh::{norm, sub, Mesh, Vec2};
 use crate::needle::arc;
@@ -60,14 +60,10 @@ impl Simulator {
             // Factorise the nominal ν now so the first step is not the slow one.
             el.solve_free_in_place(config.nominal.poisson_ratio, &mut vec![0.0; el.n_free()])?;
         }
-        let locate = |p: Vec2| match mesh.locate(p) {
-            Some((t, w)) => MaterialPoint { pos: p, element: t as u32, weights: w },
-            None => MaterialPoint { pos: p, element: u32::MAX, weights: [0.0; 3] },
-        };
-        if !locate(nd.entry).inside() {
+        if !MaterialPoint::locate(&mesh, nd.entry).inside() {
             return Err(invalid("needle.entry", "is not on the tissue mesh"));
         }
-        let target_center = locate(config.target.center());
+        let target_center = MaterialPoint::locate(&mesh, config.target.center());
         // The fingerprint covers the whole scene, the mesh and the mode: a state is accepted only
         // by the simulator that made it.
         let mut words: Vec<u64> = vec![rigid as u64, mesh.nodes.len() as u64, mesh.triangles.len() as u64];
@@ -112,10 +108,7 @@ impl Simulator {
 
     /// Locates a material point.
     pub fn material_point(&self, p: Vec2) -> MaterialPoint {
-        match self.mesh.locate(p) {
-            Some((t, w)) => MaterialPoint { pos: p, element: t as u32, weights: w },
-            None => MaterialPoint { pos: p, element: u32::MAX, weights: [0.0; 3] },
-        }
+        MaterialPoint::locate(&self.mesh, p)
     }
 
     /// The state before insertion: needle tip at the entry, no deformation.
@@ -375,7 +368,7 @@ fn check_step_finite(y: &State) -> Result<()> {
     let finite = y.heading.is_finite()
         && y.inserted_length.is_finite()
         && tip.pos.iter().all(|v| v.is_finite())
-        && y.cuts.last().map_or(true, |c| c.is_finite())
+        && y.cuts.last().is_none_or(|c| c.is_finite())
         && y.displacements.iter().all(|v| v.is_finite());
     if finite {
         Ok(())

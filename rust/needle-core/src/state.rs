@@ -1,7 +1,7 @@
 //! The full simulator state y (DESIGN §4), what a user reads of it, and its binary codec.
 
 use crate::error::{invalid, Result};
-use crate::mesh::Vec2;
+use crate::mesh::{Mesh, Vec2};
 use crate::scene::fnv_bytes;
 use std::sync::Arc;
 
@@ -16,6 +16,14 @@ pub struct MaterialPoint {
 }
 
 impl MaterialPoint {
+    /// `p` located in `mesh` (outside the tissue: no element).
+    pub fn locate(mesh: &Mesh, p: Vec2) -> Self {
+        match mesh.locate(p) {
+            Some((t, w)) => MaterialPoint { pos: p, element: t as u32, weights: w },
+            None => MaterialPoint { pos: p, element: u32::MAX, weights: [0.0; 3] },
+        }
+    }
+
     pub fn inside(&self) -> bool {
         self.element != u32::MAX
     }
@@ -149,7 +157,7 @@ impl Snapshot {
     /// anything is allocated, and the state's own invariants are checked after.
     pub fn decode(bytes: &[u8]) -> Result<Self> {
         let bad = |why: &str| invalid("state", format!("not a valid encoded needle state ({why})"));
-        if bytes.len() < MAGIC.len() + 8 * (HEADER_WORDS + 1) || &bytes[..MAGIC.len()] != MAGIC || bytes.len() % 8 != 0 {
+        if bytes.len() < MAGIC.len() + 8 * (HEADER_WORDS + 1) || &bytes[..MAGIC.len()] != MAGIC || !bytes.len().is_multiple_of(8) {
             return Err(bad("wrong length or magic"));
         }
         let (body, sum) = bytes.split_at(bytes.len() - 8);
@@ -163,7 +171,8 @@ impl Snapshot {
         let f = f64::from_bits;
         let (n_nodes, n_u, n_s) = (w[8], w[9], w[10]);
         // 6 words per shaft point, one cut per point after the first, 2 world coordinates each.
-        let expected = (n_s.checked_mul(9)).and_then(|s| s.checked_add(n_u)).and_then(|s| s.checked_add(HEADER_WORDS as u64 - 1));  // 6 + 1 + 2 per point, minus the first cut
+        // Per shaft point 6 words, a cut (none for the first) and 2 world coordinates.
+        let expected = (n_s.checked_mul(9)).and_then(|s| s.checked_add(n_u)).and_then(|s| s.checked_add(HEADER_WORDS as u64 - 1));
         if n_s == 0 || expected != Some(w.len() as u64) {
             return Err(bad("lengths do not match the data"));
         }
