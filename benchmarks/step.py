@@ -5,7 +5,9 @@
 Prints the median time of one Rust step from a mid-insertion state (stage 15), called one at a time
 through ``Simulator.step`` and amortised inside ``Simulator.rollout``; the rigid step (no loads, no
 solve); the floor, one pre-factored faer solve of the same stiffness (``Simulator.static_displacements``,
-the cached factor the step uses), and for comparison scipy's SuperLU solve of it; the numpy/scipy
+the cached factor the step uses), and for comparison scipy's SuperLU solve of it; the condensed step
+(DESIGN §11: the tissue on a band of the default width around the same insertion, amortised inside
+``Simulator.reduced_rollout``); the numpy/scipy
 reference step of ``tests/reference_step.py``; and what one state
 costs in memory. Ratios are printed against their targets.
 """
@@ -66,6 +68,13 @@ def main() -> None:
 
     t_step = median_time(lambda: sim.step(y, U_NEXT), repeats=400)
     t_roll = median_time(lambda: sim.rollout(y, tail), repeats=60) / len(tail)
+    full_path = sim.rollout(sim.initial_state(), np.vstack([CONTROLS[:MID], tail]))[-1].shaft_material()
+    t0 = time.perf_counter()
+    band = sim.condensed_band(full_path)
+    t_band = time.perf_counter() - t0
+    t_condensed = median_time(lambda: sim.reduced_rollout(y, tail, band=band), repeats=60) / len(tail)
+    _, fell_back = sim.reduced_rollout(y, tail, band=band)
+    assert not fell_back, "the benchmark's condensed rollout left its band"
     t_rigid = median_time(lambda: rigid.step(y_rigid, U_NEXT), repeats=400)
     t_rigid_roll = median_time(lambda: rigid.rollout(y_rigid, tail), repeats=60) / len(tail)
 
@@ -86,6 +95,10 @@ def main() -> None:
         f"rust rigid step (no loads, no solve):    {fmt(t_rigid)}   (in rollout {fmt(t_rigid_roll).strip()})"
     )
     print(f"  -> cut refinement + loads + solve + U update in rust: {fmt(t_roll - t_rigid_roll).strip()}")
+    print(
+        f"condensed step in reduced_rollout:       {fmt(t_condensed)}   (band of {band.dofs} dofs, "
+        f"{band.nbytes / 2**20:.0f} MiB, set up in {t_band:.2f} s)"
+    )
     print(f"faer solve, same K (the floor):          {fmt(t_faer)}   (Simulator.static_displacements)")
     print(f"scipy SuperLU solve, same reduced K:     {fmt(t_solve)}")
     print(
@@ -95,6 +108,8 @@ def main() -> None:
     print()
     print(f"rust step / faer solve: {t_step / t_faer:.2f}x (target <= 2x)")
     print(f"rust step in rollout / faer solve: {t_roll / t_faer:.2f}x (target <= 2x)")
+    print(f"condensed step / faer solve: {t_condensed / t_faer:.2f}x (target < 1x: below the solve floor)")
+    print(f"full step / condensed step, both in a rollout: {t_roll / t_condensed:.1f}x (target >= 10x, DESIGN §11)")
     print(f"numpy reference step / rust step: {t_ref / t_step:.1f}x (target >= 3x)")
     print(f"numpy reference step / rust step in rollout: {t_ref / t_roll:.1f}x (target >= 3x)")
     print()

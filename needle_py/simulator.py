@@ -143,11 +143,26 @@ class Simulator:
         """
         self._check_state(state)
         controls = float_array("controls", controls, (None, 2))
+        return [state, *self._core.rollout(state, controls, self._schedule(s, controls.shape[0]))]
+
+    def _schedule(self, s: Any, n_stages: int) -> NDArray[np.float64]:
+        """s as parameter rows: (1, 6) for every stage, or (T, 6) per stage."""
         if s is None or isinstance(s, Mapping) or np.ndim(s) == 1:
-            per_stage = self.parameters(s)[None, :]
-        else:
-            per_stage = float_array("s", s, (controls.shape[0], len(PARAMETER_NAMES)))
-        return [state, *self._core.rollout(state, controls, per_stage)]
+            return self.parameters(s)[None, :]
+        return float_array("s", s, (n_stages, len(PARAMETER_NAMES)))
+
+    def reduced_rollout(self, state: State, controls: Any, s: Any = None, band: Any = None) -> tuple[NDArray[np.float64], bool]:
+        """The reduced states (T+1, 4), ``state``'s first, of :meth:`rollout` with the tissue solved on
+        a condensed ``band`` (:meth:`condensed_band`; equal to the full rollout to round-off), and
+        whether the rollout left the band and finished with full steps. Only reduced states come
+        back, because a condensed field is exact on the band alone."""
+        self._check_state(state)
+        controls = float_array("controls", controls, (None, 2))
+        if band is None or not isinstance(band, _core.Band):
+            raise ValueError(f"band: expected a condensed band of this simulator, got {type(band).__name__}")
+        per_stage = self._schedule(s, controls.shape[0])
+        xs, fell_back = self._core.reduced_rollout(state, controls, band, per_stage)
+        return np.vstack([self.reduced(state)[None, :], xs]), bool(fell_back)
 
     def static_displacements(self, forces: Any, s: Any = None) -> NDArray[np.float64]:
         """Displacements (n, 2) of the tissue at rest under nodal forces (n, 2), N/mm, with the

@@ -112,3 +112,39 @@ def test_condensed_linearisation_equals_the_full_one(sensor: str) -> None:
             assert b is None
             continue
         assert np.abs(a - b).max() <= 1e-7 * np.abs(a).max(), name
+
+
+@pytest.mark.parametrize("name, n", [("default", 3), ("small", 2)])
+def test_condensed_rollout_with_drawn_parameters_equals_the_full_one(name: str, n: int) -> None:
+    """Open-loop rollouts of each candidate with drawn parameters (E, μ_f, F_c per rollout, actuation
+    errors per stage, ν nominal as the band needs): reduced states within 1e-9 mm / 1e-11 rad, on
+    the band or, for a rollout that drifts out of it without feedback, after the exact fallback."""
+    _, sim, candidates = _candidates(name, n)
+    rng = np.random.default_rng(11)
+    nominal = sim.nominal_parameters
+    for c in candidates:
+        band = sim.condensed_band(c.plan.states[-1].shaft_material())
+        stayed = 0
+        u = sim.scene.uncertainty
+        sigma_p = np.array([u.log_sigma_youngs_modulus, u.log_sigma_friction, u.log_sigma_cutting_force])
+        sigma_a = np.array([u.sigma_insertion, u.sigma_curvature])
+        for scale in (0.1, 0.5, 2.0):  # times the scene's own uncertainty, open loop
+            s = np.tile(nominal, (c.plan.n_stages, 1))
+            s[:, [0, 2, 3]] *= np.exp(scale * sigma_p * rng.standard_normal(3))
+            s[:, 4:] = rng.normal(0.0, scale * sigma_a, size=(c.plan.n_stages, 2))
+            full = np.array([sim.reduced(y) for y in sim.rollout(c.plan.states[0], c.plan.controls, s)])
+            cond, fell_back = sim.reduced_rollout(c.plan.states[0], c.plan.controls, s, band=band)
+            stayed += not fell_back
+            assert np.abs(full - cond)[:, [0, 1, 3]].max() <= POSITION_TOL
+            assert np.abs(full - cond)[:, 2].max() <= HEADING_TOL
+        assert stayed >= 1, "no rollout stayed on the band: the comparison never exercised condensed steps"
+
+
+def test_a_condensed_rollout_needs_a_band_of_its_simulator(sim: Simulator) -> None:
+    path = np.array([[0.0, 40.0], [30.0, 40.0]])
+    controls = np.array([[2.0, 0.0]] * 3)
+    with pytest.raises(ValueError, match="band"):
+        sim.reduced_rollout(sim.initial_state(), controls, band=None)
+    small = Simulator(Scene.builtin("small"))
+    with pytest.raises(ValueError, match="different simulator"):
+        small.reduced_rollout(small.initial_state(), controls, band=sim.condensed_band(path, 2.0))

@@ -337,6 +337,22 @@ impl Simulator {
         Ok((states, infos))
     }
 
+    /// The reduced states after each stage of a rollout whose steps solve the tissue with
+    /// `tissue` (condensed on a band, DESIGN §11), and whether it fell back to full steps. Only
+    /// reduced states leave: a condensed field is exact on the band alone.
+    pub fn reduced_rollout_in(&self, y: &State, controls: &[[f64; 2]], s: &[Parameters], tissue: &mut TissueSolver<'_>) -> Result<Vec<[f64; 4]>> {
+        if !(s.len() == 1 || s.len() == controls.len()) {
+            return Err(invalid("s", format!("expected 1 or {} parameter rows, got {}", controls.len(), s.len())));
+        }
+        let mut out = Vec::with_capacity(controls.len());
+        let mut cur = y.clone();
+        for (t, &u) in controls.iter().enumerate() {
+            cur = self.step_in(&cur, u, &s[if s.len() == 1 { 0 } else { t }], tissue)?.0;
+            out.push(self.reduced(&cur));
+        }
+        Ok(out)
+    }
+
     /// [`rollout`](Self::rollout) as snapshots, what a user reads.
     pub fn rollout_snapshots(&self, y: &State, controls: &[[f64; 2]], s: &[Parameters]) -> Result<Vec<Snapshot>> {
         let (states, infos) = self.rollout(y, controls, s)?;

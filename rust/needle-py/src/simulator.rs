@@ -6,6 +6,7 @@ use crate::convert::{field_to_py, fixed, parameter_rows, points_of, points_to_py
 use crate::errors::to_py;
 use crate::results::{Linearization, MonteCarloRuns};
 use crate::state::State;
+use needle_core::condensed::TissueSolver;
 use needle_core::linearize::{linearize, Steps};
 use needle_core::mesh::Mesh;
 use needle_core::montecarlo::{monte_carlo, ClosedLoopPlan, Controller, NoiseMode, RunRange};
@@ -112,6 +113,29 @@ impl Simulator {
         let sim = &self.inner;
         let snaps = py.detach(|| sim.rollout_snapshots(state.core(), &controls, &schedule)).map_err(to_py)?;
         Ok(snaps.into_iter().map(State::from).collect())
+    }
+
+    /// The reduced states (T, 4) after each stage of a rollout on a condensed band, and whether it
+    /// fell back to full steps. GIL released.
+    #[pyo3(signature = (state, controls, band, s=None))]
+    fn reduced_rollout<'py>(&self, py: Python<'py>, state: &State, controls: PyReadonlyArray2<'py, f64>, band: PyRef<'py, Band>, s: Option<PyReadonlyArray2<'py, f64>>) -> PyResult<(Bound<'py, PyArray2<f64>>, bool)> {
+        let controls = points_of("controls", &controls)?;
+        let schedule = match s {
+            None => vec![self.inner.config().nominal],
+            Some(a) => parameter_rows(&a)?,
+        };
+        let (sim, band) = (&self.inner, &band.inner);
+        let y = self.checked(state)?;
+        let (xs, fell_back) = py
+            .detach(|| -> needle_core::error::Result<_> {
+                let mut tissue = TissueSolver::condensed(band, sim, y.displacements.clone())?;
+                let xs = sim.reduced_rollout_in(y, &controls, &schedule, &mut tissue)?;
+                Ok((xs, tissue.fell_back()))
+            })
+            .map_err(to_py)?;
+        let flat: Vec<f64> = xs.iter().flatten().copied().collect();
+        let xs = Array2::from_shape_vec((xs.len(), 4), flat).expect("T rows of 4");
+        Ok((xs.into_pyarray(py), fell_back))
     }
 
     /// Static displacements (n, 2) under nodal forces (n, 2) with the cached factorisation.
