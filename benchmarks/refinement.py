@@ -4,7 +4,8 @@
 
 Per candidate plan: stages, iterations run and accepted, how the refinement ended, the estimate
 before and after, and the wall time per plan split into the set-up (linearise, design and estimate
-the initial plan), linearisation of the candidates (Rust, parallel), the second-order-cone
+the initial plan), linearisation of the candidates (Rust, parallel, on the starting plan's
+condensed band), the second-order-cone
 programmes (chance constraints by local convexification plus clarabel), the rollouts in the full
 simulator, and the estimates (controller design, LQG-MP, truncated Gaussians). Then the same per
 iteration, as medians over all iterations of all plans. Times are wall times on this machine with
@@ -37,11 +38,13 @@ def main() -> None:
           f"{'total':>7} {'setup':>7} {'linear.':>7} {'solve':>7} {'rollout':>7} {'estim.':>7}")
     iterations = []
     totals = []
+    statuses = []
     for i, plan in enumerate(plans):
         r = refine(plan, sim, max_iterations=args.iterations)
         its = r.iterations
         iterations += its
         totals.append(r.time_s)
+        statuses.append(r.status)
         parts = ("linearize_s", "solve_s", "rollout_s", "estimate_s")
         times = (r.time_s, r.setup_s, *(sum(getattr(t, k) for t in its) for k in parts))
         print(f"{i:4d} {plan.n_stages:3d} {len(its):4d} {r.accepted:3d} {r.status:>12} "
@@ -66,6 +69,11 @@ def main() -> None:
     size = med([t.n_constraints for t in iterations])
     print(f"programme size: median {size:.0f} obstacle/tissue constraints "
           f"(+ target, bounds, trust region), {2 * plans[0].n_stages} controls")
+    # The baseline in the same process: the same refinements with a full solve per step.
+    full = [refine(plan, sim, max_iterations=args.iterations, solver="full") for plan in plans]
+    same = all(f.status == c_status for f, c_status in zip(full, statuses))
+    print(f"full solves: median {med([f.time_s for f in full]):.2f} s per plan; condensed band "
+          f"{med([f.time_s for f in full]) / med(totals):.1f}x faster (same statuses: {same})")
 
 
 if __name__ == "__main__":

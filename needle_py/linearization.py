@@ -19,6 +19,7 @@ whole-rollout responses Γ, Ω of x_t and z_t to every noise source, from which
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -92,18 +93,28 @@ class Linearization:
 def linearize(
     sim: Simulator, plan: Plan, sensor: Sensor = "tissue", solver: Solver = "full",
     band_width: float = DEFAULT_BAND_WIDTH,
+    band: Any = None,
 ) -> Linearization:
     """Linearise ``sim`` around ``plan`` by central finite differences (DESIGN §5).
 
     Costs (2·4 + 2·2 + 2·2) steps per stage plus 2·4 whole rollouts, in parallel, GIL released;
     the world sensor adds 2·4 rollouts and, per stage t, 2·2 rollouts from y*_{t−1} (about
     2 T (T + 1) more steps).
+
+    ``solver="condensed"`` steps the tissue on ``band`` (:meth:`Simulator.condensed_band`; by default
+    the band of ``band_width`` mm around this plan's shaft): a refinement keeps the band of the plan
+    it started from across its iterations. Perturbed rollouts that leave it fall back exactly.
     """
     check_choice("sensor", sensor, SENSORS)
     check_choice("solver", solver, SOLVERS)
     if len(plan.states) != plan.n_stages + 1:
         raise ValueError("plan: needs its T+1 stored states (load plans with load_plans to re-simulate them)")
-    band = None if solver == "full" else sim.condensed_band(plan.states[-1].shaft_material(), band_width)
+    if solver == "full":
+        band = None
+    elif band is None:
+        band = sim.condensed_band(plan.states[-1].shaft_material(), band_width)
+    elif not isinstance(band, _core.Band):
+        raise ValueError(f"band: expected a condensed band of this simulator, got {type(band).__name__}")
     core = sim._core.linearize(plan.states, np.ascontiguousarray(plan.controls, dtype=np.float64), sensor, band)
     n_z = core.H.shape[1]
     return Linearization(

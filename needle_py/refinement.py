@@ -29,8 +29,8 @@ One iteration, around the current plan (x*_t, u*_t) with its LQG controller:
    regulariser that picks the least correction among near-equal margins.
 4. **Verification.** The corrected controls are rolled out in the full simulator; a rollout
    that collides, leaves the tissue or ends outside the target is rejected. Otherwise it is
-   re-linearised, the controller re-designed and the truncated-Gaussian probability of success
-   (DESIGN §7) re-estimated; the step is accepted only if that estimate improves. A rejected step
+   re-linearised (on the starting plan's condensed band, DESIGN §11), the controller re-designed
+   and the truncated-Gaussian probability of success (DESIGN §7) re-estimated; the step is accepted only if that estimate improves. A rejected step
    shrinks the trust region; an accepted one grows it.
 
 The iteration stops on convergence (a step that improves the estimate by less than
@@ -65,14 +65,14 @@ from numpy.typing import NDArray
 
 from . import _geometry as geo
 from ._arrays import float_array, real_number
-from ._choices import NOISE_MODELS, NoiseModel, check_choice
+from ._choices import NOISE_MODELS, SOLVERS, NoiseModel, Solver, check_choice
 from .constraints import NeedleConstraints, plan_success_probability
 from .design import PlanController, design_controller
 from .linearization import linearize
 from .lqgmp import APriori
 from .planning import Plan
 from .scene import Scene, Target
-from .simulator import Simulator
+from .simulator import DEFAULT_BAND_WIDTH, Simulator
 
 __all__ = [
     "ChanceConstraints",
@@ -758,7 +758,7 @@ class _Verification:
 
 
 def _verify(
-    sim: Simulator, current: _Iterate, step: StepSolution, settings: RefinementSettings
+    sim: Simulator, current: _Iterate, step: StepSolution, settings: RefinementSettings, band: Any
 ) -> _Verification:
     """Roll the corrected controls out; if the nominal run succeeds, re-linearise and re-estimate."""
     t0 = time.perf_counter()
@@ -768,7 +768,7 @@ def _verify(
     if outcome != "ok":
         return _Verification(candidate, outcome, None, t_roll)
     t0 = time.perf_counter()
-    lin = linearize(sim, candidate)
+    lin = linearize(sim, candidate, solver=settings.solver, band=band)
     t_lin = time.perf_counter() - t0
     t0 = time.perf_counter()
     assessed = _assess(sim, candidate, lin, settings)
@@ -918,6 +918,11 @@ class RefinementSettings:
     max_margin, regularization : float
     solver_settings : dict or None
     estimate_options : dict
+    solver : {"condensed", "full"}
+        How the (re-)linearisations solve the tissue: on the band of the starting plan, kept across
+        the iterations (DESIGN §11; perturbed runs that leave it fall back exactly), or full solves.
+    band_width : float
+        That band's width, mm.
     """
 
     noise_model: NoiseModel = "persistent"
@@ -930,9 +935,15 @@ class RefinementSettings:
     regularization: float = 1e-3
     solver_settings: dict[str, Any] | None = None
     estimate_options: dict[str, Any] = field(default_factory=dict)
+    solver: Solver = "condensed"
+    band_width: float = DEFAULT_BAND_WIDTH
 
     def __post_init__(self) -> None:
         check_choice("noise_model", self.noise_model, NOISE_MODELS)
+        check_choice("solver", self.solver, SOLVERS)
+        band_width = real_number("band_width", self.band_width)
+        if not band_width > 0:
+            raise ValueError(f"band_width: must be > 0 mm, got {band_width:g}")
         n = self.max_iterations
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
             raise ValueError(f"max_iterations: must be an integer >= 1, got {n!r}")
@@ -1013,6 +1024,8 @@ def refine(
     regularization: float = 1e-3,
     solver_settings: dict[str, Any] | None = None,
     estimate_options: dict[str, Any] | None = None,
+    solver: Solver = "condensed",
+    band_width: float = DEFAULT_BAND_WIDTH,
 ) -> RefinementResult:
     """Refine a plan's nominal controls for a higher probability of success (module docs).
 
@@ -1042,6 +1055,8 @@ def refine(
         As in :func:`solve_step` (``solver_settings`` = its ``settings``).
     estimate_options : dict, optional
         Passed to :func:`~needle_py.constraints.plan_success_probability`.
+    solver, band_width
+        How the linearisations solve the tissue (:class:`RefinementSettings`); equal to round-off.
 
     Returns
     -------
@@ -1056,12 +1071,13 @@ def refine(
         raise ValueError("plan: needs at least one stage and its T+1 stored states")
     settings = RefinementSettings(
         noise_model, max_iterations, tolerance, control_margin, points_per_segment, reach_sigma, max_margin,
-        regularization, solver_settings, estimate_options or {},
+        regularization, solver_settings, estimate_options or {}, solver, band_width,
     )
     scene = sim.scene
     region = TrustRegion(trust_radius, min_trust_radius, max_trust_radius, shrink, grow, control_scale(scene))
 
-    current = _assess(sim, plan, linearize(sim, plan), settings)
+    band = None if solver == "full" else sim.condensed_band(plan.states[-1].shaft_material(), band_width)
+    current = _assess(sim, plan, linearize(sim, plan, solver=settings.solver, band=band), settings)
     initial = current
     setup_s = time.perf_counter() - t_start
     history: list[RefinementIteration] = []
@@ -1086,7 +1102,7 @@ def refine(
             history.append(_iteration(index, rho, step, t_solve, None, current.probability))
             return result("converged", f"converged after {index} iterations: zero step (linear optimum)")
 
-        check = _verify(sim, current, step, settings)
+        check = _verify(sim, current, step, settings, band)
         # Acceptance (module docs, step 4): a successful rollout whose estimate improves.
         if check.assessed is not None and check.assessed.probability > current.probability:
             gain = check.assessed.probability - current.probability

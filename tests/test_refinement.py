@@ -289,6 +289,24 @@ def test_refine_rejects_bad_arguments(sim: Simulator, candidate: Plan) -> None:
         refine(candidate, sim, noise_model="gaussian")
     with pytest.raises(ValueError, match="plan"):
         refine(candidate.controls, sim)
+    with pytest.raises(ValueError, match="solver"):
+        refine(candidate, sim, solver="sparse")
+    with pytest.raises(ValueError, match="band_width"):
+        refine(candidate, sim, band_width=0.0)
+
+
+def test_refinement_on_the_condensed_band_takes_the_full_solvers_steps(
+    sim: Simulator, candidate: Plan, refined: RefinementResult
+) -> None:
+    """The default (condensed, the starting plan's band kept across iterations) against full solves:
+    the same iterations, statuses and decisions; controls and estimates equal to what the
+    linearisation's round-off (≤ 1e-9 relative, tests/test_condensed.py) can move them."""
+    full = refine(candidate, sim, max_iterations=6, solver="full")
+    assert [i.accepted for i in full.iterations] == [i.accepted for i in refined.iterations]
+    assert [i.rollout for i in full.iterations] == [i.rollout for i in refined.iterations]
+    assert full.status == refined.status
+    np.testing.assert_allclose(refined.plan.controls, full.plan.controls, rtol=0, atol=1e-6)
+    assert abs(refined.probability - full.probability) <= 1e-6
 
 
 @pytest.mark.parametrize("fault", ["collided", "exited"])
