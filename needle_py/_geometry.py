@@ -150,8 +150,13 @@ def points_in_polygon(points: FloatArray, polygon: FloatArray) -> NDArray[np.boo
         True inside. Points on the boundary may go either way: combine with :func:`distance_to_boundary`
         where it matters.
     """
+    return points_inside_edges(points, *edges(polygon))
+
+
+def points_inside_edges(points: FloatArray, start: FloatArray, end: FloatArray) -> NDArray[np.bool_]:
+    """:func:`points_in_polygon` with the polygon given by its :func:`edges`, for callers that test
+    the same polygon many times (the planner's rejection sampling)."""
     x, y = points[:, 0:1], points[:, 1:2]
-    start, end = edges(polygon)
     x0, y0, x1, y1 = start[:, 0], start[:, 1], end[:, 0], end[:, 1]
     straddles = (y0 > y) != (y1 > y)
     with np.errstate(divide="ignore", invalid="ignore"):

@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from ._arrays import float_array
-from ._geometry import points_in_polygon
+from ._geometry import edges, points_inside_edges
 from ._io import atomic_path
 from ._progress import progress_bar
 from .scene import Scene
@@ -210,7 +210,7 @@ class TipNeighbours:
         if self._kd is not None:
             _, idx = self._kd.query(p, k=min(k, self._indexed))
             found = np.atleast_1d(idx).astype(np.int64)
-        return np.r_[found, np.arange(self._indexed, self.n)]
+        return np.concatenate((found, np.arange(self._indexed, self.n)))
 
 
 class MotionTree:
@@ -364,8 +364,9 @@ class RrtPlanner:
         depth = float(np.hypot(*(target.centroid - needle.entry))) + (target.radius or 0.0)
         default_stages = 2 * math.ceil(depth / self.insertion_range[0])
         self.max_stages = settings.max_stages if settings.max_stages is not None else default_stages
-        self._polygon = np.asarray(sim.scene.tissue.polygon)
-        self._bbox = (self._polygon.min(0), self._polygon.max(0))
+        polygon = np.asarray(sim.scene.tissue.polygon)
+        self._edges = edges(polygon)
+        self._bbox = (polygon.min(0), polygon.max(0))
 
     def solve(self, seed: int) -> PlanningResult:
         """Plan up to ``settings.n_plans`` distinct plans; equal seeds give equal plans whenever the
@@ -433,7 +434,7 @@ class RrtPlanner:
         lo, hi = self._bbox
         while True:
             p = rng.uniform(lo, hi)
-            if points_in_polygon(p[None, :], self._polygon)[0]:
+            if points_inside_edges(p[None, :], *self._edges)[0]:
                 return TipSample(p, False)
 
     def _sample_target(self, rng: np.random.Generator) -> NDArray[np.float64]:
@@ -465,7 +466,7 @@ class RrtPlanner:
         """``n_controls`` controls (n, 2) within the margins: first the one that steers along the arc
         of ``reach`` (its length clipped to ``insertion_range``), then random ones."""
         n, (lo, hi), m = self.settings.n_controls, self.insertion_range, self.max_command
-        controls = np.c_[rng.uniform(lo, hi, n), rng.uniform(-m, m, n)]
+        controls = np.column_stack((rng.uniform(lo, hi, n), rng.uniform(-m, m, n)))
         half_turn = 0.5 * reach.curvature * reach.distance  # = α, the bearing off the heading
         arc = reach.distance if abs(half_turn) < 1e-9 else reach.distance * half_turn / math.sin(half_turn)
         command = reach.curvature / self.sim.scene.needle.max_curvature
