@@ -219,6 +219,11 @@ class Simulator:
         band: Band | None = None,
     ) -> MonteCarloRuns:
         """Runs first_run … first_run + n_runs − 1; trajectories of runs with index < keep_trajectories."""
+    def monte_carlo_draws(
+        self, *, seed: int, run: int, n_stages: int, mode: str, sensor: str
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """Run ``run``'s draws as monte_carlo makes them: s (T, 6) per stage, the initial tip-pose
+        error (3,), the imaging noise (T, n_z) added to each stage's observation."""
     def condensed_band(self, path: NDArray[np.float64], extra: NDArray[np.float64], width: float) -> Band:
         """Compliance C_SS of the dofs near a nominal shaft path (k, 2) and extra points (m, 2)."""
     def reduced(self, state: State) -> NDArray[np.float64]: ...

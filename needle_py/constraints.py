@@ -42,6 +42,7 @@ from .design import PlanController
 from ._choices import Method
 from .probability import ProbabilityResult, TargetMass, success_probability_linear
 from .scene import Scene, Target
+from .system import check_system
 
 __all__ = [
     "NeedleConstraints",
@@ -355,16 +356,27 @@ def needle_success_probability(
 
 
 def plan_success_probability(
-    controller: PlanController, scene: Scene, method: Method = "truncated", **options: Any
+    controller: PlanController, scene: Scene | Any, method: Method = "truncated", **options: Any
 ) -> ProbabilityResult:
     """Probability that a plan's closed loop avoids the scene's obstacles, stays in the tissue and
     ends in the target (DESIGN §7): :func:`needle_success_probability` on
     :meth:`PlanController.closed_loop <needle_py.design.PlanController.closed_loop>` around the
     plan's nominal states; ``options`` go to it.
+
+    ``scene`` may be a :class:`~needle_py.system.System`: its ``stage_constraints`` and
+    ``goal_mass`` around the nominal states are the constraints and the target mass
+    (``options``: those of :func:`~needle_py.probability.success_probability_linear`).
     """
     if not isinstance(controller, PlanController):
         raise ValueError(f"controller: expected a PlanController, got {type(controller).__name__}")
     loop, Q, R0 = controller.closed_loop()
+    if not isinstance(scene, Scene):
+        check_system(scene)
+        x = controller.x_nominal
+        return success_probability_linear(
+            loop.F, loop.G, Q, R0, scene.stage_constraints(x), method=method, target=scene.goal_mass(x[-1]),
+            n_x=loop.n, **options,
+        )
     return needle_success_probability(
         loop.F, loop.G, Q, R0, scene, controller.x_nominal, n_x=loop.n, method=method, **options
     )

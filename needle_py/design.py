@@ -6,6 +6,10 @@ This is where the needle meets the generic linear-system modules :mod:`needle_py
 joins them to the linearisation (:func:`uncertain_linearization`), and from that the per-stage or
 persistent (augmented) linear model, the tissue-frame cost, and the gains. The probability of
 success of a :class:`PlanController` is :func:`needle_py.constraints.plan_success_probability`.
+
+Given a :class:`~needle_py.system.System` instead of a scene, the covariances are the system's
+(:func:`system_covariances`: its :class:`~needle_py.system.ParameterModel` and
+:class:`~needle_py.system.Noise`) and the default cost its ``tracking_cost``.
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ from .lqgmp import (
     persistent_model,
 )
 from .scene import Scene
+from .system import check_system, observation_size
 
 
 def plan_id(controls: NDArray[np.float64], reduced: NDArray[np.float64]) -> str:
@@ -62,6 +67,27 @@ def covariances(scene: Scene, n_z: int = 2) -> Covariances:
         imaging=u.imaging_noise**2 * np.eye(n_z),
         P0=np.diag([u.initial_position, u.initial_position, u.initial_heading, 0.0]) ** 2,
     )
+
+
+def system_covariances(system: Any, sensor: str) -> Covariances:
+    """A system's uncertainty as :class:`Covariances`: Cov θ_p, Cov θ_a from its parameter model,
+    ``P0`` and the imaging noise of ``sensor`` from its noise."""
+    check_system(system)
+    n_z = observation_size(system, sensor)
+    pm, noise = system.parameter_model, system.noise
+    imaging = np.asarray(noise.imaging[sensor], dtype=np.float64)
+    if imaging.shape != (n_z, n_z):
+        raise ValueError(f"system.noise.imaging[{sensor!r}]: expected shape ({n_z}, {n_z}), got {imaging.shape}")
+    return Covariances(
+        sp=np.asarray(pm.cov_persistent, dtype=np.float64), sa=np.asarray(pm.cov_actuation, dtype=np.float64),
+        imaging=imaging, P0=np.asarray(noise.P0, dtype=np.float64),
+    )
+
+
+def _covariances_of(lin: Linearization, uncertainty: Any) -> Covariances:
+    if isinstance(uncertainty, Scene):
+        return covariances(uncertainty, lin.H.shape[1])
+    return system_covariances(uncertainty, lin.sensor)
 
 
 @dataclass(frozen=True)
@@ -112,18 +138,22 @@ def world_observation(lin: Linearization, cov: Covariances) -> WorldObservation:
     return WorldObservation(H=H, Hs=Hs, residual=residual)
 
 
-def uncertain_linearization(lin: Linearization, scene: Scene) -> UncertainLinearization:
-    """``lin`` with the scene's covariances (:func:`covariances`), the input of both noise models.
+def uncertain_linearization(lin: Linearization, scene: Scene | Any) -> UncertainLinearization:
+    """``lin`` with the covariances of ``scene`` (:func:`covariances`) or of a system
+    (:func:`system_covariances`), the input of both noise models.
 
-    With the world sensor, H and H^s are those fitted to the whole-rollout responses
-    (:func:`world_observation`) and what they leave unexplained joins the imaging noise; the
-    tissue sensor has no H^s.
+    With whole-rollout noise responses (the needle's world sensor, a system's history sensor), H
+    and H^s are those fitted to them (:func:`world_observation`) and what they leave unexplained
+    joins the imaging noise; otherwise H^s = Ψ − HΦ where it is not zero (the Rust core leaves it
+    zero for the tissue sensor, whose observation is x's).
     """
-    cov = covariances(scene, lin.H.shape[1])
+    cov = _covariances_of(lin, scene)
     H, Hs, imaging = lin.H, None, cov.imaging
-    if lin.sensor == "world":
+    if lin.Gamma is not None:
         obs = world_observation(lin, cov)
         H, Hs, imaging = obs.H, obs.Hs, cov.imaging + obs.residual
+    elif np.any(lin.Hs):
+        Hs = lin.Hs
     return UncertainLinearization(
         A=lin.A, B=lin.B, S=lin.S, V=lin.V, H=H, Hs=Hs, W=lin.W,
         cov_sp=cov.sp, cov_sa=cov.sa, cov_imaging=imaging, P0=cov.P0,
@@ -178,18 +208,29 @@ class PlanController:
 
 def design_controller(
     lin: Linearization,
-    scene: Scene,
+    scene: Scene | Any,
     noise_model: NoiseModel = "persistent",
     cost: tuple[Any, Any] | None = None,
 ) -> PlanController:
     """LQR + Kalman gains for the plan ``lin`` was made from, on the chosen noise model.
 
-    ``cost`` is (C, D) on the (possibly augmented) state; default :func:`needle_py.lqg.tissue_cost`:
-    the tip's deviation in the tissue frame, L and the parameters unweighted.
+    ``scene`` is the needle's scene, or a :class:`~needle_py.system.System` whose parameter model
+    and noise give the covariances. ``cost`` is (C, D) on the (possibly augmented) state; default
+    :func:`needle_py.lqg.tissue_cost` for a scene (the tip's deviation in the tissue frame, L and
+    the parameters unweighted), the system's ``tracking_cost`` for a system (the augmented
+    parameters unweighted).
     """
     check_choice("noise_model", noise_model, NOISE_MODELS)
     build = persistent_model if noise_model == "persistent" else per_stage_model
     model = build(uncertain_linearization(lin, scene))
-    C, D = cost if cost is not None else tissue_cost(n_x=4, n_p=model.n - 4)
+    n_x = lin.A.shape[1]
+    if cost is not None:
+        C, D = cost
+    elif isinstance(scene, Scene):
+        C, D = tissue_cost(n_x=4, n_p=model.n - 4)
+    else:
+        C_x, D = scene.tracking_cost()
+        C = np.zeros((model.n, model.n))
+        C[:n_x, :n_x] = C_x
     pid = plan_id(lin.u_nominal, lin.x_nominal)
     return PlanController(design_lqg(model, C, D, plan_id=pid), noise_model, lin.sensor, pid, lin.x_nominal)

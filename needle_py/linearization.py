@@ -14,18 +14,34 @@ deformation the whole shaft made, so a deviation the dynamics produced changes z
 the same deviation of the tip alone (the one-step H). The linearisation therefore also carries the
 whole-rollout responses Γ, Ω of x_t and z_t to every noise source, from which
 :func:`needle_py.design.world_observation` fits the observation model the noise produces.
+
+Any other :class:`~needle_py.system.System` (DESIGN §12) is linearised by the same scheme in
+Python (:func:`finite_differences`): the same one-step differences, whole-rollout Φ, Ψ, and Γ, Ω
+for the sensors the system lists in ``history_sensors``; the shapes are then the system's
+(n_x, n_u, n_a = actuation parameters, n_p = persistent ones, n_z of the sensor).
 """
 
 from __future__ import annotations
 
+from concurrent.futures import Executor
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from . import _core
 from ._choices import SENSORS, SOLVERS, Sensor, Solver, check_choice
+from ._parallel import run_tasks
 from .planning import Plan
+from .system import (
+    check_system,
+    checked_observation,
+    checked_reduced,
+    checked_step,
+    history_sensors,
+    observation_size,
+)
 from .simulator import DEFAULT_BAND_WIDTH, Simulator
 
 #: Columns of S and H^s, rows of Φ's parameter axis: the persistent parameters, log where marked.
@@ -90,15 +106,19 @@ class Linearization:
 
 
 def linearize(
-    sim: Simulator, plan: Plan, sensor: Sensor = "tissue", solver: Solver = "full",
-    band_width: float = DEFAULT_BAND_WIDTH,
+    sim: Simulator | Any, plan: Plan, sensor: Sensor | str = "tissue", solver: Solver = "full",
+    band_width: float = DEFAULT_BAND_WIDTH, executor: Executor | None = None,
 ) -> Linearization:
     """Linearise ``sim`` around ``plan`` by central finite differences (DESIGN §5).
 
-    Costs (2·4 + 2·2 + 2·2) steps per stage plus 2·4 whole rollouts, in parallel, GIL released;
-    the world sensor adds 2·4 rollouts and, per stage t, 2·2 rollouts from y*_{t−1} (about
-    2 T (T + 1) more steps).
+    A :class:`~needle_py.simulator.Simulator` is linearised in Rust: (2·4 + 2·2 + 2·2) steps per
+    stage plus 2·4 whole rollouts, in parallel, GIL released; the world sensor adds 2·4 rollouts
+    and, per stage t, 2·2 rollouts from y*_{t−1} (about 2 T (T + 1) more steps). Any other
+    :class:`~needle_py.system.System` goes through :func:`finite_differences` (``solver`` and
+    ``band_width`` are the needle's and do not apply), its tasks on ``executor`` if given.
     """
+    if not isinstance(sim, Simulator):
+        return finite_differences(sim, plan, sensor, executor)
     check_choice("sensor", sensor, SENSORS)
     check_choice("solver", solver, SOLVERS)
     if len(plan.states) != plan.n_stages + 1:
@@ -111,3 +131,175 @@ def linearize(
         sensor=sensor, x_nominal=np.asarray(plan.reduced, dtype=np.float64),
         u_nominal=np.asarray(plan.controls, dtype=np.float64), Psi=core.Psi, Gamma=core.Gamma, Omega=core.Omega,
     )
+
+
+# -- the same scheme in Python, for any system (DESIGN §5, §12) ---------------------------------
+
+
+def _difference(plus: NDArray[np.float64], minus: NDArray[np.float64], width: float) -> NDArray[np.float64]:
+    return (plus - minus) / width
+
+
+def _stage_jacobians(task: tuple[Any, Any, NDArray[np.float64]]) -> tuple[NDArray[np.float64], ...]:
+    """A_t, B_t, V_t by one-step central differences from y*_{t−1} (a task: it pickles)."""
+    system, y, u = task
+    pm, steps = system.parameter_model, system.fd_steps
+    s0 = np.asarray(pm.nominal, dtype=np.float64)
+    x = checked_reduced(system, y)
+    n_x, n_u, n_p = x.size, u.size, pm.n_persistent
+    A, B, V = np.zeros((n_x, n_x)), np.zeros((n_x, n_u)), np.zeros((n_x, pm.n_actuation))
+
+    def after(y0: Any, u0: NDArray[np.float64], s: NDArray[np.float64]) -> NDArray[np.float64]:
+        return checked_step(system, y0, u0, s)[1]
+
+    for j, h in enumerate(np.asarray(steps.x, dtype=np.float64)):
+        xp, xm = x.copy(), x.copy()
+        xp[j] += h
+        xm[j] -= h
+        A[:, j] = _difference(after(system.with_reduced(y, xp), u, s0), after(system.with_reduced(y, xm), u, s0), 2.0 * h)
+    for j, h in enumerate(np.asarray(steps.u, dtype=np.float64)):
+        up, um = u.copy(), u.copy()
+        up[j] += h
+        um[j] -= h
+        B[:, j] = _difference(after(y, up, s0), after(y, um, s0), 2.0 * h)
+    for j in range(pm.n_actuation):
+        h = float(pm.fd_steps[n_p + j])
+        V[:, j] = _difference(after(y, u, pm.shifted(s0, n_p + j, h)), after(y, u, pm.shifted(s0, n_p + j, -h)), 2.0 * h)
+    return A, B, V
+
+
+def _observation_jacobian(task: tuple[Any, Any, str, int]) -> NDArray[np.float64]:
+    """H_t = ∂h/∂x by central differences of the observation of the perturbed state."""
+    system, y, sensor, n_z = task
+    x = checked_reduced(system, y)
+    H = np.zeros((n_z, x.size))
+    for j, h in enumerate(np.asarray(system.fd_steps.x, dtype=np.float64)):
+        xp, xm = x.copy(), x.copy()
+        xp[j] += h
+        xm[j] -= h
+        H[:, j] = _difference(checked_observation(system, system.with_reduced(y, xp), sensor, n_z),
+                              checked_observation(system, system.with_reduced(y, xm), sensor, n_z), 2.0 * h)
+    return H
+
+
+def _track(task: tuple[Any, Any, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], str, int]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """x_t, z_t of a rollout of ``controls`` from y with parameters ``first`` in its first stage
+    and ``rest`` after it: (k+1, n_x), (k+1, n_z)."""
+    system, y, controls, first, rest, sensor, n_z = task
+    xs, zs = [checked_reduced(system, y)], [checked_observation(system, y, sensor, n_z)]
+    for t, u in enumerate(controls):
+        y, x = checked_step(system, y, u, first if t == 0 else rest)
+        xs.append(x)
+        zs.append(checked_observation(system, y, sensor, n_z))
+    return np.array(xs), np.array(zs)
+
+
+def finite_differences(system: Any, plan: Plan, sensor: str, executor: Executor | None = None) -> Linearization:
+    """Linearise any :class:`~needle_py.system.System` around ``plan`` by the scheme of DESIGN §5,
+    in Python.
+
+    One-step central differences from the stored states give A_t (x perturbed by
+    ``with_reduced``), B_t and V_t (the actuation parameters' coordinates); whole rollouts in
+    each persistent coordinate give Φ_t = ∂x_t/∂θ_p and Ψ_t = ∂z_t/∂θ_p, S_t = Φ_t − A_t Φ_{t−1}
+    and H^s_t = Ψ_t − H_t Φ_t. For a sensor in the system's ``history_sensors`` also Γ_t, Ω_t:
+    rollouts perturbed in each noise source (the initial x from y*_0, stage k's actuation from
+    y*_{k−1}); a perturbation of the initial x that ``with_reduced`` refuses (ValueError) is
+    differenced one-sidedly. Steps: the system's ``fd_steps`` and ``parameter_model.fd_steps``
+    (:meth:`~needle_py.system.ParameterModel.fd_half_widths` near a bound). Cost as the Rust
+    path's: (2 n_x + 2 n_u + 2 n_a) steps per stage plus 2 n_p rollouts, and 2 n_x H columns per
+    state. Steps go through ``system.step``, which clamps the controls: plans should keep their
+    controls further than the u steps from the bounds (the planners' control margin does).
+    """
+    check_system(system)
+    if not isinstance(plan, Plan):
+        raise ValueError(f"plan: expected a Plan, got {type(plan).__name__}")
+    n_z = observation_size(system, sensor)
+    T = plan.n_stages
+    if T < 1:
+        raise ValueError("plan: has no stages")
+    if len(plan.states) != T + 1:
+        raise ValueError("plan: needs its T+1 stored states")
+    n_u = len(system.control_names)
+    controls = np.asarray(plan.controls, dtype=np.float64)
+    if controls.shape != (T, n_u):
+        raise ValueError(f"plan.controls: expected shape ({T}, {n_u}), got {controls.shape}")
+    pm = system.parameter_model
+    s0 = np.asarray(pm.nominal, dtype=np.float64)
+    n_p, n_a = pm.n_persistent, pm.n_actuation
+    stages = run_tasks(_stage_jacobians, [(system, plan.states[t], controls[t]) for t in range(T)], executor)
+    A = np.array([j[0] for j in stages])
+    B = np.array([j[1] for j in stages])
+    V = np.array([j[2] for j in stages])
+    H = np.array(run_tasks(_observation_jacobian, [(system, y, sensor, n_z) for y in plan.states], executor))
+    sides = [pm.fd_half_widths(j) for j in range(n_p)]
+    shifted = [pm.shifted(s0, j, sign * h) for j, (hp, hm) in enumerate(sides) for sign, h in ((1, hp), (-1, hm))]
+    tracks = run_tasks(_track, [(system, plan.states[0], controls, s, s, sensor, n_z) for s in shifted], executor)
+    n_x = A.shape[1]
+    Phi, Psi = np.zeros((T + 1, n_x, n_p)), np.zeros((T + 1, n_z, n_p))
+    for j, (hp, hm) in enumerate(sides):
+        (xp, zp), (xm, zm) = tracks[2 * j], tracks[2 * j + 1]
+        Phi[:, :, j] = _difference(xp, xm, hp + hm)
+        Psi[:, :, j] = _difference(zp, zm, hp + hm)
+    S = Phi[1:] - A @ Phi[:-1]
+    Hs = Psi - H @ Phi
+    Gamma = Omega = None
+    if sensor in history_sensors(system):
+        Gamma, Omega = _noise_responses(system, plan, controls, sensor, n_z, executor)
+    lin = Linearization(
+        A=A, B=B, V=V, S=S, Phi=Phi, H=H, Hs=Hs, W=np.eye(n_z), sensor=sensor,  # type: ignore[arg-type]
+        x_nominal=np.asarray(plan.reduced, dtype=np.float64), u_nominal=controls, Psi=Psi, Gamma=Gamma, Omega=Omega,
+    )
+    for name in ("A", "B", "V", "S", "Phi", "H", "Hs", "Psi", "Gamma", "Omega"):
+        value = getattr(lin, name)
+        if value is not None and not np.all(np.isfinite(value)):
+            raise ValueError(f"linearize: {name} is not finite (system.step or system.observe returned a non-smooth response)")
+    return lin
+
+
+def _noise_responses(
+    system: Any, plan: Plan, controls: NDArray[np.float64], sensor: str, n_z: int, executor: Executor | None
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Γ_t = ∂x_t/∂w, Ω_t = ∂z_t/∂w (T+1, k, ·) for the k = n_x + n_a T noise sources w: the
+    initial reduced state, then the actuation errors of stage 1 … T (zero before a source acts)."""
+    pm = system.parameter_model
+    s0 = np.asarray(pm.nominal, dtype=np.float64)
+    n_p, n_a = pm.n_persistent, pm.n_actuation
+    T = len(controls)
+    y0 = plan.states[0]
+    x0 = checked_reduced(system, y0)
+    n_x = x0.size
+    hx = np.asarray(system.fd_steps.x, dtype=np.float64)
+    tasks, widths, firsts = [], [], []
+    for src in range(n_x):
+        h = float(hx[src])
+        moved = []
+        for eps in (h, -h):
+            x = x0.copy()
+            x[src] += eps
+            try:
+                moved.append((eps, system.with_reduced(y0, x)))
+            except ValueError:  # a start the system refuses: difference one-sidedly into it
+                moved.append((0.0, y0))
+        (hp, yp), (hm, ym) = moved
+        if hp == hm:
+            raise ValueError(f"system.with_reduced: refuses the initial state moved either way in {system.state_names[src]}")
+        widths.append(hp - hm)
+        firsts.append(0)
+        tasks += [(system, yp, controls, s0, s0, sensor, n_z), (system, ym, controls, s0, s0, sensor, n_z)]
+    for k in range(T):
+        for j in range(n_a):
+            h = float(pm.fd_steps[n_p + j])
+            widths.append(2.0 * h)
+            firsts.append(k)
+            tasks += [(system, plan.states[k], controls[k:], pm.shifted(s0, n_p + j, e), s0, sensor, n_z) for e in (h, -h)]
+    tracks = run_tasks(_track, tasks, executor)
+    n_src = n_x + n_a * T
+    Gamma, Omega = np.zeros((T + 1, n_src, n_x)), np.zeros((T + 1, n_src, n_z))
+    for src in range(n_src):
+        (xp, zp), (xm, zm) = tracks[2 * src], tracks[2 * src + 1]
+        first = firsts[src]
+        # A stage's actuation error acts on the states after it, not on the one it starts from.
+        skip = int(src >= n_x)
+        Gamma[first + skip:, src] = _difference(xp[skip:], xm[skip:], widths[src])
+        Omega[first + skip:, src] = _difference(zp[skip:], zm[skip:], widths[src])
+    return Gamma, Omega

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -24,22 +25,30 @@ from .probability import ProbabilityResult
 from .results import Candidate, PipelineResult
 from .scene import Scene
 from .simulator import Simulator
+from .system import check_system
 
 def assess_plan(
-    sim: Simulator,
+    sim: Simulator | Any,
     plan: Plan,
     noise_model: NoiseModel = "persistent",
-    sensor: Sensor = "tissue",
+    sensor: Sensor | str = "tissue",
     baselines: Sequence[str] = ("boole", "lqgmp"),
     scene: Scene | None = None,
 ) -> tuple[PlanController, ProbabilityResult, dict[str, float], dict[str, float]]:
     """Linearise ``plan``, design its controller and estimate its probability of success.
 
-    ``scene`` (default ``sim.scene``) supplies the constraints and the uncertainty model; passing
-    another one lets a plan made in one tissue model be judged in another.
+    ``sim`` is the needle simulator (the Rust paths) or any :class:`~needle_py.system.System`
+    (the generic paths: its finite differences, covariances, constraints and goal mass).
+    ``scene`` (needle only; default ``sim.scene``) supplies the constraints and the uncertainty
+    model; passing another one lets a plan made in one tissue model be judged in another.
     Returns (controller, truncated estimate, {baseline: probability}, wall times s of
     "linearisation", "design" and "baselines").
     """
+    if not isinstance(sim, Simulator):
+        if scene is not None:
+            raise ValueError("scene: only for the needle Simulator (a system carries its own task)")
+        check_system(sim)
+        scene = sim
     scene = sim.scene if scene is None else scene
     t0 = time.perf_counter()
     lin = linearize(sim, plan, sensor=sensor)

@@ -32,6 +32,7 @@ from ._io import atomic_path
 from ._progress import progress_bar
 from .scene import Scene
 from .simulator import Simulator, State
+from .system import check_system, checked_outcome, checked_reduced, checked_step, checked_vector
 
 Status = Literal["found", "partial", "no_plan"]
 
@@ -61,10 +62,26 @@ class Plan:
     rigid: bool = False
 
     @classmethod
-    def from_controls(cls, sim: Simulator, controls: Any) -> Plan:
-        """The plan of running ``controls`` (T, 2) from the initial state of ``sim``."""
+    def from_controls(cls, sim: Simulator | Any, controls: Any) -> Plan:
+        """The plan of running ``controls`` (T, 2) from the initial state of ``sim``, or (T, n_u)
+        from that of a :class:`~needle_py.system.System` at its nominal parameters."""
+        if not isinstance(sim, Simulator):
+            return cls._from_system(sim, controls)
         states = sim.rollout(sim.initial_state(), controls)
         return cls(np.asarray(controls, dtype=np.float64), np.array([sim.reduced(s) for s in states]), states, sim.rigid)
+
+    @classmethod
+    def _from_system(cls, system: Any, controls: Any) -> Plan:
+        check_system(system)
+        controls = float_array("controls", controls, (None, len(system.control_names)))
+        s0 = np.asarray(system.parameter_model.nominal, dtype=np.float64)
+        states, xs = [system.initial_state()], []
+        xs.append(checked_reduced(system, states[0]))
+        for u in controls:
+            y, x = checked_step(system, states[-1], u, s0)
+            states.append(y)
+            xs.append(x)
+        return cls(controls, np.array(xs), states)
 
     @property
     def n_stages(self) -> int:
@@ -656,3 +673,135 @@ def load_plans(path: str | Path, sim: Simulator) -> list[Plan]:
             raise ValueError(f"{path}: plan {i} does not replay to its stored states")
         plans.append(Plan(controls, replayed, states, bool(meta["rigid"])))
     return plans
+
+
+# -- a simple RRT over the system contract (DESIGN §9, §12) -------------------------------------
+
+
+@dataclass(frozen=True)
+class SystemPlannerSettings:
+    """What :func:`plan_system` is asked for.
+
+    Attributes
+    ----------
+    n_plans : int
+        Plans wanted, >= 1 (a fresh tree for each).
+    max_iterations : int
+        Expansions attempted at most, over all trees, >= 1.
+    max_stages : int
+        Deepest tree node, in stages, >= 1.
+    n_controls : int
+        Controls ``system.propose`` offers per expansion, >= 1.
+    min_final_distance : float
+        A plan is kept if ``system.distance`` from its final state to every earlier plan's is at
+        least this (0 keeps every plan found).
+    time_budget_s : float, optional
+        Wall-time budget, s (the plans then depend on the machine's speed; the iteration budget alone
+        keeps them reproducible).
+    """
+
+    n_plans: int = 1
+    max_iterations: int = 2000
+    max_stages: int = 50
+    n_controls: int = 4
+    min_final_distance: float = 0.0
+    time_budget_s: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("n_plans", "max_iterations", "max_stages", "n_controls"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"{name}: must be an integer >= 1, got {v!r}")
+        if not (isinstance(self.min_final_distance, (int, float)) and self.min_final_distance >= 0):
+            raise ValueError(f"min_final_distance: must be >= 0, got {self.min_final_distance!r}")
+        if self.time_budget_s is not None and not (isinstance(self.time_budget_s, (int, float)) and self.time_budget_s > 0):
+            raise ValueError(f"time_budget_s: must be > 0 s, got {self.time_budget_s!r}")
+
+
+def plan_system(system: Any, settings: SystemPlannerSettings, seed: int) -> PlanningResult:
+    """RRT in any :class:`~needle_py.system.System` (the needle keeps :class:`RrtPlanner`).
+
+    Each iteration draws a target x from ``system.sample``, takes the node nearest to it by
+    ``system.distance`` among those shallower than ``max_stages``, steps it by each of the
+    ``system.propose`` controls at the nominal parameters, and keeps the child nearest to the
+    target among those whose :class:`~needle_py.system.Outcome` neither collided nor exited. A child
+    that reached the goal ends the tree with a plan. Equal seeds give equal plans when the run ends
+    on the plan count or the iteration budget.
+    """
+    check_system(system)
+    if not isinstance(settings, SystemPlannerSettings):
+        raise ValueError(f"settings: expected SystemPlannerSettings, got {type(settings).__name__}")
+    rng = np.random.default_rng(seed)
+    n_x, n_u = len(system.state_names), len(system.control_names)
+    s0 = np.asarray(system.parameter_model.nominal, dtype=np.float64)
+    low, high = (np.asarray(b, dtype=np.float64) for b in system.control_bounds())
+    t0 = time.perf_counter()
+    plans: list[Plan] = []
+    iterations = nodes = trees = 0
+    time_to_first = None
+    root = system.initial_state()
+    x_root = checked_reduced(system, root)
+    while len(plans) < settings.n_plans and iterations < settings.max_iterations:
+        if settings.time_budget_s is not None and time.perf_counter() - t0 > settings.time_budget_s:
+            break
+        trees += 1
+        states, xs, controls, parents, depth = [root], [x_root], [np.zeros(n_u)], [-1], [0]
+        found = None
+        while found is None and iterations < settings.max_iterations:
+            if settings.time_budget_s is not None and time.perf_counter() - t0 > settings.time_budget_s:
+                break
+            iterations += 1
+            target = checked_vector("sample", system.sample(rng), n_x)
+            d = checked_vector("distance", system.distance(target, np.array(xs)), len(xs), "distances")
+            d = np.where(np.array(depth) < settings.max_stages, d, np.inf)
+            i = int(np.argmin(d))
+            if not np.isfinite(d[i]):
+                break
+            proposal = np.asarray(system.propose(states[i], target, rng, settings.n_controls))
+            if proposal.shape != (settings.n_controls, n_u) or not np.all(np.isfinite(proposal)):
+                raise ValueError(f"system.propose: returned controls of shape {proposal.shape}, expected finite ({settings.n_controls}, {n_u})")
+            best = None
+            for u in np.clip(proposal, low, high):
+                y, x = checked_step(system, states[i], u, s0)
+                o = checked_outcome(system, y)
+                if o.collided or o.exited:
+                    continue
+                dist = float(checked_vector("distance", system.distance(target, x[None, :]), 1, "distances")[0])
+                if best is None or dist < best[0] or o.reached:
+                    best = (dist, y, x, u, o.reached)
+                    if o.reached:
+                        break
+            if best is None:
+                continue
+            states.append(best[1])
+            xs.append(best[2])
+            controls.append(best[3])
+            parents.append(i)
+            depth.append(depth[i] + 1)
+            if best[4]:
+                found = len(states) - 1
+        nodes += len(states)
+        if found is None:
+            continue
+        chain = []
+        k = found
+        while k >= 0:
+            chain.append(k)
+            k = parents[k]
+        chain.reverse()
+        plan = Plan(np.array([controls[k] for k in chain[1:]]).reshape(-1, n_u), np.array([xs[k] for k in chain]),
+                    [states[k] for k in chain])
+        far = all(float(system.distance(plan.reduced[-1], q.reduced[-1][None, :])[0]) >= settings.min_final_distance for q in plans)
+        if far:
+            plans.append(plan)
+            if time_to_first is None:
+                time_to_first = time.perf_counter() - t0
+    elapsed = time.perf_counter() - t0
+    if len(plans) >= settings.n_plans:
+        status: Status = "found"
+        message = f"found {len(plans)} plans"
+    elif plans:
+        status, message = "partial", f"budget spent: found {len(plans)} of {settings.n_plans} plans"
+    else:
+        status, message = "no_plan", "no plan found within the budget"
+    return PlanningResult(plans, status, nodes, trees, iterations, elapsed, time_to_first, message)

@@ -19,7 +19,7 @@ PACKAGE = Path(needle_py.__file__).parent
 ORDER = [
     "_core", "_arrays", "_io", "_geometry", "_choices", "_progress", "_parallel", "system",
     "scene", "fem", "simulator", "planning", "linearization",
-    "lqg", "lqgmp", "design", "probability", "constraints", "montecarlo", "refinement",
+    "lqg", "lqgmp", "design", "probability", "constraints", "needle_system", "montecarlo", "refinement",
     "results", "pipeline", "plots", "report", "experiments", "cli",
 ]
 

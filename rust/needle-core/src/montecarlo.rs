@@ -139,6 +139,42 @@ fn draw_persistent(nominal: &Parameters, u: &Uncertainty, rng: &mut ChaCha8Rng) 
     s
 }
 
+/// Everything one run draws, in the order its ChaCha stream yields it: s_p (4 normals), the
+/// initial tip-pose error (3), then per stage s_p again under [`NoiseMode::PerStage`] (after the
+/// first stage), s_a (2) and the imaging noise of the stage's observation (n_z).
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunDraws {
+    /// The parameter values of stage t = 1 … T (index t − 1), s_a included.
+    pub parameters: Vec<Parameters>,
+    /// Initial tip-pose error (x, y, Θ); L is known exactly.
+    pub initial: [f64; 3],
+    /// Imaging noise added to the observation after stage t = 1 … T (index t − 1), n_z each.
+    pub imaging: Vec<Vec<f64>>,
+}
+
+/// The draws of run `run` of the stream keyed by `seed` (DESIGN §8): the one source of every
+/// random number a Monte-Carlo run uses, so that another executor of the same plan (the Python
+/// contract's generic Monte Carlo) reproduces the runs exactly.
+pub fn draw_run(nominal: &Parameters, uncertainty: &Uncertainty, seed: u64, run: u64, n_stages: usize, mode: NoiseMode, n_z: usize) -> RunDraws {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(run);
+    let mut s_p = draw_persistent(nominal, uncertainty, &mut rng);
+    let initial = [uncertainty.initial_position * normal(&mut rng), uncertainty.initial_position * normal(&mut rng), uncertainty.initial_heading * normal(&mut rng)];
+    let mut parameters = Vec::with_capacity(n_stages);
+    let mut imaging = Vec::with_capacity(n_stages);
+    for t in 0..n_stages {
+        if mode == NoiseMode::PerStage && t > 0 {
+            s_p = draw_persistent(nominal, uncertainty, &mut rng);
+        }
+        let mut s = s_p;
+        s.insertion_error = uncertainty.sigma_insertion * normal(&mut rng);
+        s.curvature_error = uncertainty.sigma_curvature * normal(&mut rng);
+        parameters.push(s);
+        imaging.push((0..n_z).map(|_| uncertainty.imaging_noise * normal(&mut rng)).collect());
+    }
+    RunDraws { parameters, initial, imaging }
+}
+
 /// Most runs one call takes (their outcomes are held in memory together).
 pub const MAX_RUNS_PER_CALL: usize = 1 << 20;
 
@@ -176,32 +212,24 @@ pub fn monte_carlo(sim: &Simulator, plan: &ClosedLoopPlan<'_>, mode: NoiseMode, 
         .into_par_iter()
         .map(|i| {
             let run = runs.first + i;
-            let mut rng = ChaCha8Rng::seed_from_u64(runs.seed);
-            rng.set_stream(run);
-            let mut s_p = draw_persistent(&nominal, uncertainty, &mut rng);
+            let draws = draw_run(&nominal, uncertainty, runs.seed, run, t_len, mode, p);
             // Initial tip-pose error.
             let x0 = x_nominal[0];
-            let x_start = [
-                x0[0] + uncertainty.initial_position * normal(&mut rng),
-                x0[1] + uncertainty.initial_position * normal(&mut rng),
-                x0[2] + uncertainty.initial_heading * normal(&mut rng),
-                x0[3],
-            ];
+            let x_start = [x0[0] + draws.initial[0], x0[1] + draws.initial[1], x0[2] + draws.initial[2], x0[3]];
             let mut tissue = match band {
                 Some(b) => TissueSolver::condensed(b, sim, start.displacements.clone())?,
                 None => TissueSolver::full(),
             };
-            let mut y = sim.with_reduced_in(start, x_start, &s_p, &mut tissue)?;
+            // The start is perturbed in the run's tissue (s_p), without actuation error.
+            let mut tissue_of_run = draws.parameters.first().copied().unwrap_or(nominal);
+            tissue_of_run.insertion_error = nominal.insertion_error;
+            tissue_of_run.curvature_error = nominal.curvature_error;
+            let mut y = sim.with_reduced_in(start, x_start, &tissue_of_run, &mut tissue)?;
             let mut xhat = vec![0.0; n];
             let keep = run < runs.keep_trajectories;
             let mut trajectory = keep.then(|| vec![sim.reduced(&y)]);
             for t in 0..t_len {
-                if mode == NoiseMode::PerStage && t > 0 {
-                    s_p = draw_persistent(&nominal, uncertainty, &mut rng);
-                }
-                let mut s = s_p;
-                s.insertion_error = uncertainty.sigma_insertion * normal(&mut rng);
-                s.curvature_error = uncertainty.sigma_curvature * normal(&mut rng);
+                let s = draws.parameters[t];
                 // ū_t = L_t x̂_t, clamped as the simulator clamps it.
                 let l = &controller.l[t * N_U * n..(t + 1) * N_U * n];
                 let mut u = controls[t];
@@ -222,7 +250,7 @@ pub fn monte_carlo(sim: &Simulator, plan: &ClosedLoopPlan<'_>, mode: NoiseMode, 
                 let z = sim.observe(&y, sensor);
                 let h = &controller.h[(t + 1) * p * n..(t + 2) * p * n];
                 let innovation: Vec<f64> = (0..p)
-                    .map(|r| z[r] + uncertainty.imaging_noise * normal(&mut rng) - z_nominal[t + 1][r] - (0..n).map(|c| h[r * n + c] * prior[c]).sum::<f64>())
+                    .map(|r| z[r] + draws.imaging[t][r] - z_nominal[t + 1][r] - (0..n).map(|c| h[r * n + c] * prior[c]).sum::<f64>())
                     .collect();
                 let k = &controller.k[t * n * p..(t + 1) * n * p];
                 for r in 0..n {

@@ -8,7 +8,7 @@ use crate::results::{Linearization, MonteCarloRuns};
 use crate::state::State;
 use needle_core::linearize::{linearize, Steps};
 use needle_core::mesh::Mesh;
-use needle_core::montecarlo::{monte_carlo, ClosedLoopPlan, Controller, NoiseMode, RunRange};
+use needle_core::montecarlo::{draw_run, monte_carlo, ClosedLoopPlan, Controller, NoiseMode, RunRange};
 use needle_core::observation::Sensor;
 use needle_core::{Parameters, SceneConfig, PARAMETER_NAMES};
 use numpy::ndarray::Array2;
@@ -184,6 +184,28 @@ impl Simulator {
         let sim = &self.inner;
         let table = py.detach(|| monte_carlo(sim, &plan, mode.0, &runs)).map_err(to_py)?;
         Ok(MonteCarloRuns { table, stages: controls.len() })
+    }
+
+    /// The random draws of Monte-Carlo run `run` of the stream keyed by `seed` over `n_stages`
+    /// stages, exactly as [`monte_carlo`] makes them: (s (T, 6) parameter values per stage,
+    /// initial (3,) tip-pose error, imaging (T, n_z) noise added to each stage's observation).
+    #[pyo3(signature = (*, seed, run, n_stages, mode, sensor))]
+    #[allow(clippy::type_complexity)]
+    fn monte_carlo_draws<'py>(
+        &self,
+        py: Python<'py>,
+        seed: u64,
+        run: u64,
+        n_stages: usize,
+        mode: Wrap<NoiseMode>,
+        sensor: Wrap<Sensor>,
+    ) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>, Bound<'py, PyArray2<f64>>)> {
+        let config = self.inner.config();
+        let n_z = sensor.0.dimension();
+        let d = draw_run(&config.nominal, &config.uncertainty, seed, run, n_stages, mode.0, n_z);
+        let s = Array2::from_shape_fn((n_stages, 6), |(t, j)| d.parameters[t].to_array()[j]);
+        let imaging = Array2::from_shape_fn((n_stages, n_z), |(t, j)| d.imaging[t][j]);
+        Ok((s.into_pyarray(py), PyArray1::from_slice(py, &d.initial), imaging.into_pyarray(py)))
     }
 
     /// The condensed tissue around a nominal shaft `path` (k, 2) and the `extra` points (m, 2) an
