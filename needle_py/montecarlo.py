@@ -5,22 +5,28 @@ Each run draws the tissue parameters (once per run, ``"persistent"``, or every s
 the plan in closed loop: u_t = clamp(u*_t + L_t x̂_t), a full simulator step, a noisy observation,
 and the Kalman update of the model the controller was designed on. Runs are independent streams
 keyed by (seed, run index): results do not depend on the thread count or on how the runs are split
-into chunks.
+into chunks. The chunks are tasks of :func:`needle_py._parallel.run_tasks`, so they can run on any
+``concurrent.futures.Executor`` (a process pool, a Dask cluster) with the same results, bit for bit.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
+from concurrent.futures import Executor
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from ._choices import NOISE_MODELS, SOLVERS, NoiseModel, Solver, check_choice
+from ._arrays import real_number
+from ._choices import NOISE_MODELS, SENSORS, SOLVERS, NoiseModel, Sensor, Solver, check_choice
+from ._parallel import run_tasks
 from ._progress import progress_bar
 from .design import PlanController, plan_id
 from .planning import Plan
-from .simulator import DEFAULT_BAND_WIDTH, Simulator
+from .simulator import DEFAULT_BAND_WIDTH, Simulator, State
 
 #: How the runs draw the persistent parameters (DESIGN §8).
 Mode = NoiseModel
@@ -87,6 +93,187 @@ class MonteCarloResult:
         return self.final_deviation.std(axis=0, ddof=1)
 
 
+@dataclass(frozen=True)
+class MonteCarloRequest:
+    """One plan's closed-loop validation, the arguments of :func:`monte_carlo`; a list of them runs
+    as one set of tasks in :func:`monte_carlo_many`."""
+
+    sim: Simulator
+    plan: Plan
+    controller: PlanController
+    n_runs: int
+    seed: int
+    mode: Mode = "persistent"
+    keep_trajectories: int = 0
+    chunk: int = 1024
+    solver: Solver = "condensed"
+    band_width: float = DEFAULT_BAND_WIDTH
+
+
+@dataclass(frozen=True)
+class RunChunk:
+    """Runs ``first_run .. first_run + n_runs`` of one plan's streams keyed by ``seed``: one task.
+
+    Everything a worker needs, and it pickles (the simulator as its scene, mode and mesh; the
+    condensed band as the path and width it is rebuilt from, once per worker process).
+
+    Attributes
+    ----------
+    sim : Simulator
+    start : State
+        The plan's first state.
+    reduced : (T+1, 4)
+        Nominal reduced states x*.
+    z_nominal : (T+1, n_z)
+        Nominal observations.
+    controls : (T, 2)
+        Nominal controls u*.
+    gains : (L (T, 2, n), K (T, n, n_z), A (T, n, n), B (T, n, 2), H (T+1, n_z, n))
+    seed, first_run, n_runs, keep_trajectories : int
+    mode : {"persistent", "per_stage"}
+    sensor : {"tissue", "world"}
+    band_path : (k, 2) or None
+        Nominal shaft (material frame) of the condensed band; None for full steps.
+    band_width : float
+    """
+
+    sim: Simulator
+    start: State
+    reduced: NDArray[np.float64]
+    z_nominal: NDArray[np.float64]
+    controls: NDArray[np.float64]
+    gains: tuple[NDArray[np.float64], ...]
+    seed: int
+    first_run: int
+    n_runs: int
+    mode: Mode
+    sensor: Sensor
+    keep_trajectories: int
+    band_path: NDArray[np.float64] | None
+    band_width: float
+
+
+#: The per-run columns of the core's run table, in run order.
+_RUN_COLUMNS = ("success", "collided", "exited", "in_target", "collision_obstacle", "collision_stage",
+                "final_deviation", "trajectories", "fell_back")
+
+
+@dataclass(frozen=True)
+class ChunkRuns:
+    """What one :class:`RunChunk` returns: the per-run ``columns`` (:data:`_RUN_COLUMNS`, each with
+    the chunk's runs first) and the condensed band's size (None for full steps)."""
+
+    columns: dict[str, NDArray[Any]]
+    band: dict[str, float] | None
+
+
+def run_chunk(chunk: RunChunk) -> ChunkRuns:
+    """Run one chunk in the core (its runs in parallel on the process's threads)."""
+    sim = chunk.sim
+    band = None if chunk.band_path is None else sim.condensed_band(chunk.band_path, chunk.band_width)
+    raw = sim._core.monte_carlo(
+        chunk.start, chunk.reduced, chunk.z_nominal, chunk.controls, *chunk.gains, mode=chunk.mode,
+        sensor=chunk.sensor, seed=chunk.seed, first_run=chunk.first_run, n_runs=chunk.n_runs,
+        keep_trajectories=chunk.keep_trajectories, band=band,
+    )
+    return ChunkRuns(
+        {k: getattr(raw, k) for k in _RUN_COLUMNS},
+        None if band is None else {"dofs": band.dofs, "nodes": band.nodes, "nbytes": band.nbytes,
+                                   "margin": band.margin, "radius": band.radius},
+    )
+
+
+def _count(name: str, value: Any, low: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+        raise ValueError(f"{name}: must be an integer >= {low}, got {value!r}")
+    return int(value)
+
+
+def run_chunks(r: MonteCarloRequest) -> list[RunChunk]:
+    """Check a request and split its runs into chunks of ``r.chunk`` (the last one shorter)."""
+    if isinstance(r.n_runs, bool) or not isinstance(r.n_runs, (int, np.integer)) or r.n_runs <= 0:
+        raise ValueError(f"n_runs: must be a positive integer, got {r.n_runs!r}")
+    check_choice("mode", r.mode, NOISE_MODELS)
+    check_choice("solver", r.solver, SOLVERS)
+    if isinstance(r.keep_trajectories, bool) or not isinstance(r.keep_trajectories, (int, np.integer)) or r.keep_trajectories < 0:
+        raise ValueError(f"keep_trajectories: must be an integer >= 0, got {r.keep_trajectories!r}")
+    chunk = _count("chunk", r.chunk, 1)
+    if not isinstance(r.sim, Simulator):
+        raise ValueError(f"sim: expected a Simulator, got {type(r.sim).__name__}")
+    sim, plan, controller = r.sim, r.plan, r.controller
+    if not isinstance(controller, PlanController):
+        raise ValueError(f"controller: expected a PlanController, got {type(controller).__name__}")
+    if controller.plan_id != plan_id(plan.controls, plan.reduced) or controller.n_stages != plan.n_stages:
+        raise ValueError("controller: was designed for another plan")
+    c, m = controller.controller, controller.controller.model
+    for name, value in (("L", c.L), ("K", c.K), ("A", m.A), ("B", m.B), ("H", m.H)):
+        if not np.all(np.isfinite(value)):
+            raise ValueError(f"controller.{name}: contains NaN or infinity")
+    check_choice("sensor", controller.sensor, SENSORS)
+    band_path, width = None, real_number("band_width", r.band_width)
+    if r.solver == "condensed" and not sim.rigid:
+        if not width > 0:
+            raise ValueError(f"band_width: must be > 0 mm, got {width:g}")
+        band_path = np.ascontiguousarray(plan.states[-1].shaft_material(), dtype=np.float64)
+    z_nominal = np.array([sim.observe(y, controller.sensor) for y in plan.states])
+    gains = tuple(np.ascontiguousarray(a, dtype=np.float64) for a in (c.L, c.K, m.A, m.B, m.H))
+    reduced, controls = np.ascontiguousarray(plan.reduced), np.ascontiguousarray(plan.controls)
+    return [RunChunk(sim, plan.states[0], reduced, z_nominal, controls, gains, int(r.seed), first,
+                     min(chunk, int(r.n_runs) - first), r.mode, controller.sensor, int(r.keep_trajectories),
+                     band_path, width)
+            for first in range(0, int(r.n_runs), chunk)]
+
+
+def combine_chunks(r: MonteCarloRequest, parts: Sequence[ChunkRuns]) -> MonteCarloResult:
+    """The result of a request from its chunks' runs, in run order."""
+    runs = {k: np.concatenate([p.columns[k] for p in parts]) for k in _RUN_COLUMNS}
+    n_runs = int(r.n_runs)
+    success = runs["success"]
+    n_ok = int(success.sum())
+    collisions = np.zeros((len(r.sim.scene.obstacles), r.plan.n_stages), dtype=np.int64)
+    for o, t in zip(runs["collision_obstacle"], runs["collision_stage"]):
+        if o >= 0 and t < r.plan.n_stages:
+            collisions[o, t] += 1
+    counts = {
+        "success": n_ok,
+        "collided": int(runs["collided"].sum()),
+        "exited": int((runs["exited"] & ~runs["collided"]).sum()),
+        "missed": int((~runs["in_target"] & ~runs["collided"] & ~runs["exited"]).sum()),
+    }
+    band = parts[0].band
+    return MonteCarloResult(
+        success_rate=n_ok / n_runs, interval=wilson_interval(n_ok, n_runs), n_runs=n_runs, counts=counts,
+        collisions=collisions, final_deviation=runs["final_deviation"],
+        trajectories=runs["trajectories"], mode=r.mode, seed=int(r.seed), success=success,
+        solver="full" if band is None else "condensed", fallbacks=int(runs["fell_back"].sum()), band=band,
+    )
+
+
+def monte_carlo_many(
+    requests: Sequence[MonteCarloRequest],
+    executor: Executor | None = None,
+    progress: bool = False,
+) -> list[MonteCarloResult]:
+    """Several validations as one set of tasks, one per (plan, run chunk), on ``executor`` (this
+    process when None); results in request order, equal bit for bit to running each here.
+
+    Every request is checked before any task starts. The progress bar counts runs as chunks finish.
+    """
+    requests = list(requests)
+    for r in requests:
+        if not isinstance(r, MonteCarloRequest):
+            raise ValueError(f"requests: expected MonteCarloRequest items, got {type(r).__name__}")
+    chunks = [run_chunks(r) for r in requests]
+    tasks = [c for cs in chunks for c in cs]
+    with progress_bar(sum(int(r.n_runs) for r in requests), "Monte Carlo", "run", progress) as bar:
+        parts = run_tasks(run_chunk, tasks, executor, on_done=lambda i, _: bar.update(tasks[i].n_runs))
+    out, at = [], 0
+    for r, cs in zip(requests, chunks):
+        out.append(combine_chunks(r, parts[at:at + len(cs)]))
+        at += len(cs)
+    return out
+
+
 def monte_carlo(
     sim: Simulator,
     plan: Plan,
@@ -99,6 +286,7 @@ def monte_carlo(
     progress: bool = False,
     solver: Solver = "condensed",
     band_width: float = DEFAULT_BAND_WIDTH,
+    executor: Executor | None = None,
 ) -> MonteCarloResult:
     """Validate ``plan`` with its ``controller`` by ``n_runs`` closed-loop runs in ``sim``.
 
@@ -109,54 +297,10 @@ def monte_carlo(
     plan's nominal shaft, exactly (to round-off) as the full solve would; a run whose tip leaves the
     band, or whose Poisson ratio differs from the nominal (σ_ν > 0), continues with full steps and is
     counted in ``fallbacks``. ``solver="full"`` takes one sparse solve per step.
+
+    The runs go in chunks of ``chunk``, one task each, to ``executor`` (any
+    ``concurrent.futures.Executor``; this process when None); the result does not depend on the
+    executor, the number of workers or ``chunk``.
     """
-    if isinstance(n_runs, bool) or not isinstance(n_runs, (int, np.integer)) or n_runs <= 0:
-        raise ValueError(f"n_runs: must be a positive integer, got {n_runs!r}")
-    check_choice("mode", mode, NOISE_MODELS)
-    check_choice("solver", solver, SOLVERS)
-    if isinstance(keep_trajectories, bool) or not isinstance(keep_trajectories, (int, np.integer)) or keep_trajectories < 0:
-        raise ValueError(f"keep_trajectories: must be an integer >= 0, got {keep_trajectories!r}")
-    if not isinstance(controller, PlanController):
-        raise ValueError(f"controller: expected a PlanController, got {type(controller).__name__}")
-    if controller.plan_id != plan_id(plan.controls, plan.reduced) or controller.n_stages != plan.n_stages:
-        raise ValueError("controller: was designed for another plan")
-    c, m = controller.controller, controller.controller.model
-    for name, value in (("L", c.L), ("K", c.K), ("A", m.A), ("B", m.B), ("H", m.H)):
-        if not np.all(np.isfinite(value)):
-            raise ValueError(f"controller.{name}: contains NaN or infinity")
-    z_nominal = np.array([sim.observe(y, controller.sensor) for y in plan.states])
-    gains = [np.ascontiguousarray(a, dtype=np.float64) for a in (c.L, c.K, m.A, m.B, m.H)]
-    band = None if solver == "full" else sim.condensed_band(plan.states[-1].shaft_material(), band_width)
-    parts = []
-    with progress_bar(n_runs, "Monte Carlo", "run", progress) as bar:
-        for first in range(0, n_runs, chunk):
-            count = min(chunk, n_runs - first)
-            parts.append(sim._core.monte_carlo(
-                plan.states[0], np.ascontiguousarray(plan.reduced), z_nominal, np.ascontiguousarray(plan.controls),
-                *gains, mode=mode, sensor=controller.sensor, seed=int(seed), first_run=first, n_runs=count,
-                keep_trajectories=keep_trajectories, band=band,
-            ))
-            bar.update(count)
-    runs = {k: np.concatenate([getattr(p, k) for p in parts])
-            for k in ("success", "collided", "exited", "in_target", "collision_obstacle", "collision_stage",
-                      "final_deviation", "trajectories", "fell_back")}
-    success = runs["success"]
-    n_ok = int(success.sum())
-    collisions = np.zeros((len(sim.scene.obstacles), plan.n_stages), dtype=np.int64)
-    for o, t in zip(runs["collision_obstacle"], runs["collision_stage"]):
-        if o >= 0 and t < plan.n_stages:
-            collisions[o, t] += 1
-    counts = {
-        "success": n_ok,
-        "collided": int(runs["collided"].sum()),
-        "exited": int((runs["exited"] & ~runs["collided"]).sum()),
-        "missed": int((~runs["in_target"] & ~runs["collided"] & ~runs["exited"]).sum()),
-    }
-    return MonteCarloResult(
-        success_rate=n_ok / n_runs, interval=wilson_interval(n_ok, n_runs), n_runs=n_runs, counts=counts,
-        collisions=collisions, final_deviation=runs["final_deviation"],
-        trajectories=runs["trajectories"], mode=mode, seed=int(seed), success=success,
-        solver="full" if band is None else "condensed", fallbacks=int(runs["fell_back"].sum()),
-        band=None if band is None else {"dofs": band.dofs, "nodes": band.nodes, "nbytes": band.nbytes,
-                                        "margin": band.margin, "radius": band.radius},
-    )
+    return monte_carlo_many([MonteCarloRequest(sim, plan, controller, n_runs, seed, mode, keep_trajectories, chunk,
+                                               solver, band_width)], executor, progress)[0]

@@ -7,6 +7,7 @@ inputs and names things. States are immutable, picklable Rust objects.
 from __future__ import annotations
 
 import hashlib
+import threading
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -58,6 +59,12 @@ class Simulator:
         self.scene = scene
         self._core = _core.Simulator(scene, rigid=bool(rigid), mesh=self._mesh_arrays(mesh))
         self._bands: dict[tuple[str, float], Any] = {}
+        self._given_mesh = mesh is not None
+
+    def __reduce__(self) -> tuple[Any, tuple[Scene, bool, tuple[NDArray[np.float64], NDArray[np.int64]] | None]]:
+        """Pickled as (scene, rigid, mesh): a worker process rebuilds it (once per process, see
+        :func:`restored_simulator`) and its states are accepted there, the fingerprint being equal."""
+        return restored_simulator, (self.scene, self.rigid, (self.nodes, self.triangles) if self._given_mesh else None)
 
     @staticmethod
     def _mesh_arrays(mesh: tuple[Any, Any] | None) -> tuple[NDArray[np.float64], NDArray[np.int64]] | None:
@@ -221,3 +228,27 @@ class Simulator:
         """How far the target centre has moved in the world, mm."""
         c = np.asarray(self.scene.target.centroid)[None, :]
         return float(np.hypot(*(self.world_points(state, c)[0] - c[0])))
+
+
+#: Simulators rebuilt from pickles in this process, by scene, mode and mesh: a worker that receives
+#: many tasks of one scene meshes and factorises it once (and keeps its condensed bands).
+_RESTORED: dict[tuple[str, str, bool, str], Simulator] = {}
+_RESTORED_LOCK = threading.Lock()
+#: Restored simulators kept per process (each holds a factorisation and up to _MAX_BANDS bands).
+_MAX_RESTORED = 4
+
+
+def restored_simulator(scene: Scene, rigid: bool, mesh: tuple[Any, Any] | None) -> Simulator:
+    """The simulator of (scene, rigid, mesh) in this process, built on first use: how a pickled
+    :class:`Simulator` is restored."""
+    digest = hashlib.sha256()
+    if mesh is not None:
+        for a in mesh:
+            digest.update(np.ascontiguousarray(a).tobytes())
+    key = (scene.fingerprint(), scene.name, bool(rigid), digest.hexdigest() if mesh is not None else "")
+    with _RESTORED_LOCK:
+        if key not in _RESTORED:
+            if len(_RESTORED) >= _MAX_RESTORED:
+                _RESTORED.pop(next(iter(_RESTORED)))
+            _RESTORED[key] = Simulator(scene, rigid=rigid, mesh=mesh)
+        return _RESTORED[key]
