@@ -5,7 +5,8 @@ Each run draws the tissue parameters (once per run, ``"persistent"``, or every s
 the plan in closed loop: u_t = clamp(u*_t + L_t x̂_t), a full simulator step, a noisy observation,
 and the Kalman update of the model the controller was designed on. Runs are independent streams
 keyed by (seed, run index): results do not depend on the thread count or on how the runs are split
-into chunks. The chunks are tasks of :func:`needle_py._parallel.run_tasks`, so they can run on any
+into chunks. Any other :class:`~needle_py.system.System` runs the same loop over its ``step`` in
+Python (:func:`run_system_chunk`), its draws from the system's ``draw_run``. The chunks are tasks of :func:`needle_py._parallel.run_tasks`, so they can run on any
 ``concurrent.futures.Executor`` (a process pool, a Dask cluster) with the same results, bit for bit.
 """
 
@@ -27,6 +28,7 @@ from ._progress import progress_bar
 from .design import PlanController, plan_id
 from .planning import Plan
 from .simulator import DEFAULT_BAND_WIDTH, Simulator, State
+from .system import check_system, checked_observation, checked_outcome, checked_reduced, checked_step, draw_run, observation_size
 
 #: How the runs draw the persistent parameters (DESIGN §8).
 Mode = NoiseModel
@@ -96,9 +98,11 @@ class MonteCarloResult:
 @dataclass(frozen=True)
 class MonteCarloRequest:
     """One plan's closed-loop validation, the arguments of :func:`monte_carlo`; a list of them runs
-    as one set of tasks in :func:`monte_carlo_many`."""
+    as one set of tasks in :func:`monte_carlo_many`. ``sim`` may be any
+    :class:`~needle_py.system.System` (runs over its ``step`` in Python, :class:`SystemRunChunk`;
+    ``solver`` and ``band_width`` are the needle core's and do not apply)."""
 
-    sim: Simulator
+    sim: Simulator | Any
     plan: Plan
     controller: PlanController
     n_runs: int
@@ -167,8 +171,11 @@ class ChunkRuns:
     band: dict[str, float] | None
 
 
-def run_chunk(chunk: RunChunk) -> ChunkRuns:
-    """Run one chunk in the core (its runs in parallel on the process's threads)."""
+def run_chunk(chunk: RunChunk | SystemRunChunk) -> ChunkRuns:
+    """Run one chunk in the core (its runs in parallel on the process's threads), or a
+    :class:`SystemRunChunk` over the system's ``step`` (:func:`run_system_chunk`)."""
+    if isinstance(chunk, SystemRunChunk):
+        return run_system_chunk(chunk)
     sim = chunk.sim
     band = None if chunk.band_path is None else sim.condensed_band(chunk.band_path, chunk.band_width)
     raw = sim._core.monte_carlo(
@@ -183,13 +190,117 @@ def run_chunk(chunk: RunChunk) -> ChunkRuns:
     )
 
 
+@dataclass(frozen=True)
+class SystemRunChunk:
+    """Runs ``first_run .. first_run + n_runs`` of a plan in a :class:`~needle_py.system.System`
+    (DESIGN §12), over its ``step`` in Python: one task. It pickles when the system does.
+
+    Attributes as :class:`RunChunk`, with the system's sizes: reduced (T+1, n_x), z_nominal
+    (T+1, n_z), controls (T, n_u), gains (L (T, n_u, n), K (T, n, n_z), A (T, n, n), B (T, n, n_u),
+    H (T+1, n_z, n)).
+    """
+
+    system: Any
+    start: Any
+    reduced: NDArray[np.float64]
+    z_nominal: NDArray[np.float64]
+    controls: NDArray[np.float64]
+    gains: tuple[NDArray[np.float64], ...]
+    seed: int
+    first_run: int
+    n_runs: int
+    mode: Mode
+    sensor: str
+    keep_trajectories: int
+
+
+def _system_chunks(r: MonteCarloRequest, chunk: int) -> list[RunChunk | SystemRunChunk]:
+    system, plan, controller = r.sim, r.plan, r.controller
+    check_system(system)
+    n_z = observation_size(system, controller.sensor)
+    c, m = controller.controller, controller.controller.model
+    z_nominal = np.array([checked_observation(system, y, controller.sensor, n_z) for y in plan.states])
+    gains = tuple(np.ascontiguousarray(a, dtype=np.float64) for a in (c.L, c.K, m.A, m.B, m.H))
+    n_x = len(system.state_names)
+    if m.n < n_x or np.shape(plan.reduced)[1] != n_x:
+        raise ValueError(f"controller: its state size {m.n} does not fit the system's reduced state ({n_x})")
+    reduced, controls = np.ascontiguousarray(plan.reduced), np.ascontiguousarray(plan.controls)
+    return [SystemRunChunk(system, plan.states[0], reduced, z_nominal, controls, gains, int(r.seed), first,
+                           min(chunk, int(r.n_runs) - first), r.mode, controller.sensor, int(r.keep_trajectories))
+            for first in range(0, int(r.n_runs), chunk)]
+
+
+def run_system_chunk(chunk: SystemRunChunk) -> ChunkRuns:
+    """The closed-loop runs of a chunk over the system's ``step`` (DESIGN §8, as the core runs
+    them): run i draws everything from :func:`~needle_py.system.draw_run` (seed, i), starts at
+    ``with_reduced(y*_0, x*_0 + initial)``, and per stage applies u = clip(u*_t + L_t x̂, bounds),
+    steps with that stage's parameters, observes with the stage's imaging noise and updates x̂
+    with the applied control. A run steps on to T after a collision or an exit (so that every run
+    has a final deviation) and fails by the first state that collided or exited; it succeeds when
+    no state did and the final one reached the goal."""
+    system, T = chunk.system, len(chunk.controls)
+    L, K, A, B, H = chunk.gains
+    n, n_z = A.shape[1], H.shape[1]
+    n_x = chunk.reduced.shape[1]
+    low, high = (np.asarray(b, dtype=np.float64) for b in system.control_bounds())
+    x_star_T = chunk.reduced[-1]
+    cols: dict[str, list[Any]] = {k: [] for k in _RUN_COLUMNS}
+    for run in range(chunk.first_run, chunk.first_run + chunk.n_runs):
+        d = draw_run(system, chunk.seed, run, T, chunk.mode, chunk.sensor)
+        y = system.with_reduced(chunk.start, chunk.reduced[0] + d.initial)
+        x = checked_reduced(system, y, "with_reduced")
+        xhat = np.zeros(n)
+        trajectory = [x] if run < chunk.keep_trajectories else None
+        collided = exited = False
+        obstacle = stage = -1
+        for t in range(T):
+            u = chunk.controls[t] + L[t] @ xhat
+            if not np.all(np.isfinite(u)):
+                raise ValueError(f"monte_carlo: the feedback control of stage {t + 1} is not finite (controller gains overflow)")
+            applied = np.clip(u, low, high)
+            y, x = checked_step(system, y, applied, d.parameters[t])
+            prior = A[t] @ xhat + B[t] @ (applied - chunk.controls[t])
+            z = checked_observation(system, y, chunk.sensor, n_z)
+            xhat = prior + K[t] @ (z + d.imaging[t] - chunk.z_nominal[t + 1] - H[t + 1] @ prior)
+            o = checked_outcome(system, y)
+            if o.collided and not collided:
+                collided, obstacle, stage = True, int(o.obstacle), t
+            exited = exited or o.exited
+            if trajectory is not None:
+                trajectory.append(x)
+        if not np.all(np.isfinite(xhat)):
+            raise ValueError("monte_carlo: the final estimate is not finite (controller gains overflow)")
+        reached = checked_outcome(system, y).reached
+        cols["success"].append(reached and not collided and not exited)
+        cols["collided"].append(collided)
+        cols["exited"].append(exited)
+        cols["in_target"].append(reached)
+        cols["collision_obstacle"].append(obstacle)
+        cols["collision_stage"].append(stage)
+        cols["final_deviation"].append(x - x_star_T)
+        cols["fell_back"].append(False)
+        if trajectory is not None:
+            cols["trajectories"].append(np.array(trajectory))
+    columns: dict[str, NDArray[Any]] = {}
+    for k, v in cols.items():
+        if k == "final_deviation":
+            columns[k] = np.array(v, dtype=np.float64).reshape(-1, n_x)
+        elif k == "trajectories":
+            columns[k] = np.array(v, dtype=np.float64).reshape(-1, T + 1, n_x)
+        elif k in ("collision_obstacle", "collision_stage"):
+            columns[k] = np.array(v, dtype=np.int64)
+        else:
+            columns[k] = np.array(v, dtype=bool)
+    return ChunkRuns(columns, None)
+
+
 def _count(name: str, value: Any, low: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
         raise ValueError(f"{name}: must be an integer >= {low}, got {value!r}")
     return int(value)
 
 
-def run_chunks(r: MonteCarloRequest) -> list[RunChunk]:
+def run_chunks(r: MonteCarloRequest) -> list[RunChunk | SystemRunChunk]:
     """Check a request and split its runs into chunks of ``r.chunk`` (the last one shorter)."""
     if isinstance(r.n_runs, bool) or not isinstance(r.n_runs, (int, np.integer)) or r.n_runs <= 0:
         raise ValueError(f"n_runs: must be a positive integer, got {r.n_runs!r}")
@@ -198,8 +309,6 @@ def run_chunks(r: MonteCarloRequest) -> list[RunChunk]:
     if isinstance(r.keep_trajectories, bool) or not isinstance(r.keep_trajectories, (int, np.integer)) or r.keep_trajectories < 0:
         raise ValueError(f"keep_trajectories: must be an integer >= 0, got {r.keep_trajectories!r}")
     chunk = _count("chunk", r.chunk, 1)
-    if not isinstance(r.sim, Simulator):
-        raise ValueError(f"sim: expected a Simulator, got {type(r.sim).__name__}")
     sim, plan, controller = r.sim, r.plan, r.controller
     if not isinstance(controller, PlanController):
         raise ValueError(f"controller: expected a PlanController, got {type(controller).__name__}")
@@ -209,6 +318,8 @@ def run_chunks(r: MonteCarloRequest) -> list[RunChunk]:
     for name, value in (("L", c.L), ("K", c.K), ("A", m.A), ("B", m.B), ("H", m.H)):
         if not np.all(np.isfinite(value)):
             raise ValueError(f"controller.{name}: contains NaN or infinity")
+    if not isinstance(sim, Simulator):
+        return _system_chunks(r, chunk)
     check_choice("sensor", controller.sensor, SENSORS)
     band_path, width = None, real_number("band_width", r.band_width)
     if r.solver == "condensed" and not sim.rigid:
@@ -230,7 +341,11 @@ def combine_chunks(r: MonteCarloRequest, parts: Sequence[ChunkRuns]) -> MonteCar
     n_runs = int(r.n_runs)
     success = runs["success"]
     n_ok = int(success.sum())
-    collisions = np.zeros((len(r.sim.scene.obstacles), r.plan.n_stages), dtype=np.int64)
+    if isinstance(r.sim, Simulator):
+        n_obstacles = len(r.sim.scene.obstacles)
+    else:  # a system names no obstacle count: as many as its runs hit
+        n_obstacles = int(runs["collision_obstacle"].max(initial=-1)) + 1
+    collisions = np.zeros((n_obstacles, r.plan.n_stages), dtype=np.int64)
     for o, t in zip(runs["collision_obstacle"], runs["collision_stage"]):
         if o >= 0 and t < r.plan.n_stages:
             collisions[o, t] += 1
@@ -275,7 +390,7 @@ def monte_carlo_many(
 
 
 def monte_carlo(
-    sim: Simulator,
+    sim: Simulator | Any,
     plan: Plan,
     controller: PlanController,
     n_runs: int,
@@ -288,7 +403,9 @@ def monte_carlo(
     band_width: float = DEFAULT_BAND_WIDTH,
     executor: Executor | None = None,
 ) -> MonteCarloResult:
-    """Validate ``plan`` with its ``controller`` by ``n_runs`` closed-loop runs in ``sim``.
+    """Validate ``plan`` with its ``controller`` by ``n_runs`` closed-loop runs in ``sim``: the
+    needle simulator (in Rust), or any :class:`~needle_py.system.System` (over its ``step``, with
+    the same seeding rule: run i draws from the stream keyed by (seed, i), :func:`run_system_chunk`).
 
     The controller's own noise model is independent of ``mode``: a per-stage controller can be run
     against persistent tissue, which is how the noise-model experiment compares them.
