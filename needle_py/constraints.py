@@ -374,9 +374,29 @@ def plan_success_probability(
         check_system(scene)
         x = controller.x_nominal
         return success_probability_linear(
-            loop.F, loop.G, Q, R0, scene.stage_constraints(x), method=method, target=scene.goal_mass(x[-1]),
-            n_x=loop.n, **options,
+            loop.F, loop.G, Q, R0, _on_reduced(scene.stage_constraints(x), x.shape[1], loop.n), method=method,
+            target=_mass_on_reduced(scene.goal_mass(x[-1]), x.shape[1]), n_x=loop.n, **options,
         )
     return needle_success_probability(
         loop.F, loop.G, Q, R0, scene, controller.x_nominal, n_x=loop.n, method=method, **options
     )
+
+
+def _on_reduced(constraints: Any, n_x: int, n: int) -> Any:
+    """A system's ``constraints(t, mean, cov)`` on x̄ (n_x,) as the estimator calls it on the
+    possibly augmented state (n,): the parameters get zero columns."""
+
+    def on_state(t: int, mean: NDArray[np.float64], cov: NDArray[np.float64]) -> Any:
+        rows = constraints(t, mean[:n_x], cov[:n_x, :n_x])
+        if rows is None:
+            return None
+        a = float_array(f"system.stage_constraints({t}) a", rows[0], (None, n_x))
+        padded = np.zeros((a.shape[0], n))
+        padded[:, :n_x] = a
+        return padded, rows[1]
+
+    return on_state
+
+
+def _mass_on_reduced(mass: Any, n_x: int) -> Any:
+    return lambda mean, cov: mass(mean[:n_x], cov[:n_x, :n_x])
