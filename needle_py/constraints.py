@@ -42,6 +42,7 @@ from .design import PlanController
 from ._choices import Method
 from .probability import ProbabilityResult, TargetMass, success_probability_linear
 from .scene import Scene, Target
+from .system import check_system
 
 __all__ = [
     "NeedleConstraints",
@@ -355,16 +356,47 @@ def needle_success_probability(
 
 
 def plan_success_probability(
-    controller: PlanController, scene: Scene, method: Method = "truncated", **options: Any
+    controller: PlanController, scene: Scene | Any, method: Method = "truncated", **options: Any
 ) -> ProbabilityResult:
     """Probability that a plan's closed loop avoids the scene's obstacles, stays in the tissue and
     ends in the target (DESIGN §7): :func:`needle_success_probability` on
     :meth:`PlanController.closed_loop <needle_py.design.PlanController.closed_loop>` around the
     plan's nominal states; ``options`` go to it.
+
+    ``scene`` may be a :class:`~needle_py.system.System`: its ``stage_constraints`` and
+    ``goal_mass`` around the nominal states are the constraints and the target mass
+    (``options``: those of :func:`~needle_py.probability.success_probability_linear`).
     """
     if not isinstance(controller, PlanController):
         raise ValueError(f"controller: expected a PlanController, got {type(controller).__name__}")
     loop, Q, R0 = controller.closed_loop()
+    if not isinstance(scene, Scene):
+        check_system(scene)
+        x = controller.x_nominal
+        return success_probability_linear(
+            loop.F, loop.G, Q, R0, _on_reduced(scene.stage_constraints(x), x.shape[1], loop.n), method=method,
+            target=_mass_on_reduced(scene.goal_mass(x[-1]), x.shape[1]), n_x=loop.n, **options,
+        )
     return needle_success_probability(
         loop.F, loop.G, Q, R0, scene, controller.x_nominal, n_x=loop.n, method=method, **options
     )
+
+
+def _on_reduced(constraints: Any, n_x: int, n: int) -> Any:
+    """A system's ``constraints(t, mean, cov)`` on x̄ (n_x,) as the estimator calls it on the
+    possibly augmented state (n,): the parameters get zero columns."""
+
+    def on_state(t: int, mean: NDArray[np.float64], cov: NDArray[np.float64]) -> Any:
+        rows = constraints(t, mean[:n_x], cov[:n_x, :n_x])
+        if rows is None:
+            return None
+        a = float_array(f"system.stage_constraints({t}) a", rows[0], (None, n_x))
+        padded = np.zeros((a.shape[0], n))
+        padded[:, :n_x] = a
+        return padded, rows[1]
+
+    return on_state
+
+
+def _mass_on_reduced(mass: Any, n_x: int) -> Any:
+    return lambda mean, cov: mass(mean[:n_x], cov[:n_x, :n_x])
