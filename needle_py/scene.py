@@ -17,6 +17,7 @@ import hashlib
 import json
 import math
 import operator
+import os
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -29,6 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from . import _core
 from . import _geometry as geo
+from ._io import write_text
 
 FloatArray = NDArray[np.float64]
 
@@ -208,6 +210,10 @@ class Tissue(_Value):
         Mean Young's modulus E, MPa, > 0.
     poisson_ratio : float
         Mean Poisson ratio ν in (-1, 0.5); plane strain.
+    mesh : str or None
+        A mesh file (gmsh ``.msh``, VTK, ... read by :func:`needle_py.anatomy.read_mesh`) the simulator
+        uses instead of meshing ``polygon``, which it should cover; None to mesh the polygon. A relative
+        path in a TOML file is relative to that file; a loaded scene holds it absolute.
     """
 
     polygon: FloatArray
@@ -215,6 +221,7 @@ class Tissue(_Value):
     fixed_edges: tuple[int, ...]
     youngs_modulus: float
     poisson_ratio: float
+    mesh: str | None = None
 
     def __post_init__(self) -> None:
         polygon = _polygon(self.polygon, "tissue.polygon")
@@ -235,6 +242,8 @@ class Tissue(_Value):
         _set(self, "fixed_edges", _edge_indices(self.fixed_edges, "tissue.fixed_edges", len(polygon)))
         _set(self, "youngs_modulus", _real(self.youngs_modulus, "tissue.youngs_modulus", gt=0))
         _set(self, "poisson_ratio", _real(self.poisson_ratio, "tissue.poisson_ratio", gt=-1, lt=0.5))
+        if self.mesh is not None:
+            _set(self, "mesh", _string(str(self.mesh) if isinstance(self.mesh, Path) else self.mesh, "tissue.mesh"))
 
     @property
     def area(self) -> float:
@@ -450,7 +459,7 @@ class Scene(_Value):
     # -- loading
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any], name: str = "scene") -> Scene:
+    def from_dict(cls, data: Mapping[str, Any], name: str = "scene", base: str | Path | None = None) -> Scene:
         """Build a scene from the parsed TOML document ``data``.
 
         Parameters
@@ -460,6 +469,9 @@ class Scene(_Value):
             ``uncertainty`` (optional), and an optional string ``name``.
         name : str
             Name used when ``data`` has none.
+        base : str or Path, optional
+            Directory a relative ``tissue.mesh`` is relative to (the TOML file's); the file must exist.
+            Without it the path is kept as given.
         """
         _check_keys(
             data,
@@ -467,7 +479,13 @@ class Scene(_Value):
             required=("tissue", "needle", "target"),
             allowed=("name", "tissue", "needle", "obstacles", "target", "uncertainty"),
         )
-        sections = {key: _build(sec, data.get(key, {}), key) for key, sec in _SECTIONS.items()}
+        tables = {key: data.get(key, {}) for key in _SECTIONS}
+        if base is not None and isinstance(tables["tissue"], Mapping) and isinstance(tables["tissue"].get("mesh"), str):
+            mesh = Path(os.path.abspath(Path(base) / tables["tissue"]["mesh"]))
+            if not mesh.is_file():
+                raise ValueError(f"tissue.mesh: no such file: {mesh}")
+            tables["tissue"] = {**tables["tissue"], "mesh": str(mesh)}
+        sections = {key: _build(sec, tables[key], key) for key, sec in _SECTIONS.items()}
         raw_obstacles = data.get("obstacles", [])
         if not isinstance(raw_obstacles, list):
             raise ValueError(f"obstacles: must be an array of tables (got {_describe(raw_obstacles)})")
@@ -496,7 +514,7 @@ class Scene(_Value):
             If the TOML is malformed or the scene invalid; the message starts with the file name.
         """
         path = Path(path)
-        return _from_toml_bytes(path.read_bytes(), str(path), path.stem)
+        return _from_toml_bytes(path.read_bytes(), str(path), path.stem, base=path.parent)
 
     @classmethod
     def builtin(cls, name: str) -> Scene:
@@ -523,6 +541,24 @@ class Scene(_Value):
             "target": _plain(self.target),
             "uncertainty": _plain(self.uncertainty),
         }
+
+    def to_toml(self, path: str | Path) -> Path:
+        """Write the scene as a TOML file that :meth:`from_toml` reads back equal (floats in their
+        shortest round-trip form), whole or not at all; ``tissue.mesh`` is written relative to the
+        file's directory. Returns the path."""
+        path = Path(path)
+        data = self.to_dict()
+        if "mesh" in data["tissue"]:
+            data["tissue"]["mesh"] = os.path.relpath(data["tissue"]["mesh"], os.path.abspath(path.parent))
+        lines = [f"name = {_toml_value(data['name'])}", ""]
+        for key in ("tissue", "needle"):
+            lines += [f"[{key}]", *(f"{k} = {_toml_value(v)}" for k, v in data[key].items()), ""]
+        for obstacle in data["obstacles"]:
+            lines += ["[[obstacles]]", *(f"{k} = {_toml_value(v)}" for k, v in obstacle.items()), ""]
+        for key in ("target", "uncertainty"):
+            lines += [f"[{key}]", *(f"{k} = {_toml_value(v)}" for k, v in data[key].items()), ""]
+        write_text(path, "\n".join(lines))
+        return path
 
     def fingerprint(self) -> str:
         """SHA-256 hex digest of the canonical JSON of :meth:`to_dict`, without the name.
@@ -588,15 +624,31 @@ def builtin_scene_names() -> list[str]:
 # --- helpers ------------------------------------------------------------------------------------------
 
 
-def _from_toml_bytes(data: bytes, label: str, stem: str) -> Scene:
+def _from_toml_bytes(data: bytes, label: str, stem: str, base: Path | None = None) -> Scene:
     try:
         document = tomllib.loads(data.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise ValueError(f"{label}: malformed TOML: {err}") from err
     try:
-        return Scene.from_dict(document, name=stem)
+        return Scene.from_dict(document, name=stem, base=base)
     except ValueError as err:
         raise ValueError(f"{label}: {err}") from err
+
+
+def _toml_value(value: Any) -> str:
+    """A TOML literal of the scene's plain data: strings, ints, finite floats and nested lists."""
+    if isinstance(value, str):
+        # JSON's escapes are TOML's, except that TOML also wants DEL escaped.
+        return json.dumps(value, ensure_ascii=False).replace("\x7f", "\\u007f")
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return repr(value)  # the shortest string that reads back as the same float; finite (validated)
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"no TOML form for {type(value).__name__}")
 
 
 def _check_keys(table: Any, path: str, *, required: Sequence[str], allowed: Sequence[str]) -> None:

@@ -1,0 +1,541 @@
+"""Anatomy in: scenes from a segmentation (a 2-D label image or a slice of a NIfTI label volume) and
+tissue meshes from files (gmsh, VTK, ... through meshio).
+
+Entry points: :func:`scene_from_labels` (also ``needle_py.scene_from_labels``), :func:`load_label_slice`,
+:func:`read_mesh`, :func:`scene_from_mesh` and :func:`orient_triangles`. The result of each is ordinary
+validated scene data (:class:`needle_py.scene.Scene`) or a mesh the simulator accepts.
+
+Image coordinates. A label image ``labels (nx, ny)`` has pixel ``[i, j]`` centred at the scene point
+``origin + (i * spacing[0], j * spacing[1])`` mm: array axis 0 is scene x, axis 1 is scene y (the
+convention of NIfTI voxel indices; show the image with ``imshow(labels.T, origin="lower")``).
+
+Outlines. Each region is traced by marching squares (scikit-image ``find_contours``) on its binary
+mask padded with one pixel of background, so that a region at the image border still has a closed
+outline; foreground is 4-connected and background 8-connected (``fully_connected="low"``), and
+connected components are counted the same way. The tissue's outline is traced at the pixel edges
+(level 1/2). Obstacles and the target are traced 1/8 pixel inside their pixel edges (level
+:data:`INNER_LEVEL`): two labels that share a border then get outlines 1/4 pixel apart, and a label on
+the tissue's edge lies 1/8 pixel inside it, as the scene validator requires (obstacles strictly inside
+the tissue, disjoint from each other and from the target). Outlines are simplified by Douglas–Peucker
+(``approximate_polygon``) in mm, so that anisotropic pixels are simplified by true distance; where
+simplified outlines cross each other or themselves, the tolerance of those outlines is halved until
+they do not (the traced outlines themselves never cross).
+
+Regions. The tissue is the largest connected component of the union of the tissue, obstacle and target
+labels, its holes filled: the scene's tissue is one polygon. A hole in it (pixels of no named label,
+enclosed by the tissue) becomes an obstacle named ``hole-1``, ``hole-2``, ... (largest first): the
+needle cannot pass through where there is no tissue. Obstacle labels may have several components,
+named ``name``, or ``name-1``, ``name-2``, ... when there are several (largest first); an obstacle's own
+holes are filled (the needle could not reach them). The target label must be one region. Regions with an
+area (pixel count x pixel area) below ``min_area`` are dropped with a warning naming the label and the
+area, as are components outside the tissue.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import _geometry as geo
+from .scene import Needle, Obstacle, Scene, Target, Tissue, Uncertainty
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+#: Marching-squares level of obstacle and target outlines on their 0/1 masks: 1/8 pixel inside the
+#: pixel edge (level 1/2), so that outlines of labels sharing a border stay apart.
+INNER_LEVEL = 0.625
+#: Halvings of the simplification tolerance tried before an outline is used as traced.
+_MAX_HALVINGS = 12
+
+
+def _require(module: str) -> Any:
+    """Import an optional dependency of the ``anatomy`` extra, or say how to install it."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        raise ImportError(
+            f"{module} is needed for anatomy input; install it with `pip install needle_py[anatomy]`"
+        ) from None
+
+
+# --- label images ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class LabelSlice:
+    """One 2-D slice of a label volume, placed in the scene plane.
+
+    Attributes
+    ----------
+    labels : (nx, ny) int64
+        Label of each pixel; ``labels[i, j]`` is centred at ``origin + (i, j) * spacing``.
+    spacing : (2,)
+        Pixel size along scene x and y, mm.
+    origin : (2,)
+        Scene position of pixel ``[0, 0]``'s centre, mm: its world coordinates along :attr:`axes`.
+    axes : (str, str)
+        The world (NIfTI RAS+) axes that scene x and y run along, e.g. ``("x", "y")`` for an axial slice.
+    axis, index : int
+        The voxel axis sliced and the index along it, as given.
+    """
+
+    labels: IntArray
+    spacing: FloatArray
+    origin: FloatArray
+    axes: tuple[str, str]
+    axis: int
+    index: int
+
+
+_VOXEL_AXES = {"i": 0, "j": 1, "k": 2, "0": 0, "1": 1, "2": 2}
+
+
+def _integral_labels(data: Any, name: str) -> IntArray:
+    arr = np.asarray(data)
+    if arr.dtype == np.bool_:
+        return arr.astype(np.int64)
+    if not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
+        raise ValueError(f"{name}: expected integer labels, got dtype {arr.dtype}")
+    if np.issubdtype(arr.dtype, np.floating):
+        if not np.isfinite(arr).all() or (arr != np.round(arr)).any():
+            raise ValueError(f"{name}: expected integer labels, found non-integer values")
+    return arr.astype(np.int64)
+
+
+def load_label_slice(path: str | Path, axis: int | str, index: int) -> LabelSlice:
+    """A slice of a NIfTI label volume (``.nii``, ``.nii.gz``), with spacing and orientation from its
+    header.
+
+    The slice keeps the voxel axes it has; each is flipped if needed so that it runs along +x, +y or +z of
+    the world (RAS+, the header's affine), and scene x is the one of lower world axis: an axial slice
+    (through k of an LAS volume, say) gives scene x = world x (right), scene y = world y (anterior). The
+    origin is the world position of the slice's first pixel along those axes, so scene coordinates are
+    world coordinates. An oblique affine (voxel axes not along world axes) is followed to the nearest
+    world axis, with a warning: scene coordinates are then distances along the voxel axes.
+
+    Parameters
+    ----------
+    path : str or Path
+    axis : int or str
+        Voxel axis to slice: 0, 1, 2 (or "i", "j", "k").
+    index : int
+        Voxel index along ``axis``, 0-based, as in the file.
+
+    Raises
+    ------
+    ValueError
+        ``slice: ...`` for an axis or index out of range; ``path: ...`` for a file that is not a 3-D
+        integer label volume.
+    """
+    nib = _require("nibabel")
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"label volume not found: {path}")
+    key = str(axis).lower()
+    if key not in _VOXEL_AXES:
+        raise ValueError(f"slice: axis must be 0, 1 or 2 (or i, j, k), got {axis!r}")
+    ax = _VOXEL_AXES[key]
+    try:
+        img = nib.load(str(path))
+    except Exception as err:
+        raise ValueError(f"{path}: cannot read a NIfTI image ({err})") from None
+    shape = img.shape
+    if len(shape) == 4 and shape[3] == 1:
+        shape = shape[:3]
+    if len(shape) != 3:
+        raise ValueError(f"{path}: expected a 3-D label volume, got shape {img.shape}")
+    if isinstance(index, bool) or not isinstance(index, (int, np.integer)):
+        raise ValueError(f"slice: index must be an integer, got {index!r}")
+    if not 0 <= index < shape[ax]:
+        raise ValueError(f"slice: index {index} out of range for axis {ax} (0..{shape[ax] - 1})")
+    volume = np.asanyarray(img.dataobj).reshape(shape)
+    plane = _integral_labels(np.take(volume, int(index), axis=ax), str(path))
+    affine = np.asarray(img.affine, dtype=np.float64)
+    in_plane = [a for a in range(3) if a != ax]
+    columns = [affine[:3, a] for a in in_plane]
+    world = [int(np.argmax(np.abs(c))) for c in columns]
+    if world[0] == world[1]:
+        raise ValueError(f"{path}: the slice's voxel axes both run along world axis {'xyz'[world[0]]}")
+    oblique = any(np.abs(np.delete(c, w)).max() > 1e-6 * np.linalg.norm(c) for c, w in zip(columns, world))
+    if oblique:
+        warnings.warn(f"{path}: the volume is oblique to the world axes; scene coordinates are distances "
+                      "along its voxel axes", stacklevel=2)
+    # First voxel of the slice after the flips, in voxel indices of the file.
+    first = np.zeros(3)
+    first[ax] = index
+    for a, c, w in zip(in_plane, columns, world):
+        if c[w] < 0:
+            plane = np.flip(plane, axis=in_plane.index(a))
+            first[a] = shape[a] - 1
+    spacing = np.array([np.linalg.norm(c) for c in columns])
+    if world[0] > world[1]:
+        plane, spacing, world = plane.T, spacing[::-1], world[::-1]
+    position = affine[:3, :3] @ first + affine[:3, 3]
+    return LabelSlice(
+        labels=np.ascontiguousarray(plane), spacing=spacing, origin=position[world],
+        axes=("xyz"[world[0]], "xyz"[world[1]]), axis=ax, index=int(index),
+    )
+
+
+def _components(mask: NDArray[np.bool_]) -> list[NDArray[np.bool_]]:
+    """4-connected components of ``mask``, largest first."""
+    measure = _require("skimage.measure")
+    lab, n = measure.label(mask, connectivity=1, return_num=True)
+    sizes = np.bincount(lab.ravel(), minlength=n + 1)[1:]
+    return [lab == k + 1 for k in np.argsort(-sizes, kind="stable")]
+
+
+def _holes(mask: NDArray[np.bool_]) -> list[NDArray[np.bool_]]:
+    """The 8-connected background components of ``mask`` that do not reach the image border, largest
+    first (background as marching squares with ``fully_connected="low"`` sees it)."""
+    measure = _require("skimage.measure")
+    lab = measure.label(np.pad(~mask, 1, constant_values=True), connectivity=2)
+    border = lab[0, 0]
+    lab = lab[1:-1, 1:-1]
+    sizes = np.bincount(lab.ravel())
+    found = [k for k in range(1, len(sizes)) if k != border and sizes[k]]
+    return [lab == k for k in sorted(found, key=lambda k: -sizes[k])]
+
+
+def _trace(mask: NDArray[np.bool_], level: float, spacing: FloatArray, origin: FloatArray,
+           fully_connected: str = "low") -> FloatArray:
+    """The outline ``(n, 2)`` of a connected mask without holes, counter-clockwise, in mm."""
+    measure = _require("skimage.measure")
+    padded = np.pad(mask.astype(np.float64), 1)
+    contours = measure.find_contours(padded, level, fully_connected=fully_connected)
+    if len(contours) != 1:  # a connected component with its holes filled has one outline
+        raise RuntimeError(f"marching squares found {len(contours)} outlines of one region")
+    ring = origin + (contours[0][:-1] - 1.0) * spacing  # the contour is closed: its last point repeats
+    keep = np.hypot(*(ring - np.roll(ring, 1, axis=0)).T) > 0
+    ring = ring[keep]
+    return ring if geo.signed_area(ring) > 0 else ring[::-1].copy()
+
+
+def _simplify(ring: FloatArray, tolerance: float) -> FloatArray:
+    """Douglas–Peucker simplification of a closed ring ``(n, 2)`` to ``tolerance`` mm (its first vertex
+    kept), or the ring itself when that leaves fewer than 4 vertices of a larger ring."""
+    if tolerance <= 0:
+        return ring
+    measure = _require("skimage.measure")
+    out = measure.approximate_polygon(np.vstack([ring, ring[:1]]), tolerance)[:-1]
+    return out if len(out) >= 3 else ring
+
+
+def _valid_polygon(poly: FloatArray) -> bool:
+    if len(poly) < 3:
+        return False
+    tol = geo.REL_TOL * geo.extent(poly)
+    if geo.max_distance_from_line(poly) <= tol:
+        return False
+    step = np.hypot(*(np.roll(poly, -1, axis=0) - poly).T)
+    return bool((step > tol).all()) and geo.self_intersection(poly) is None
+
+
+def _boxes_meet(p: FloatArray, q: FloatArray) -> bool:
+    return bool((p.min(axis=0) <= q.max(axis=0)).all() and (q.min(axis=0) <= p.max(axis=0)).all())
+
+
+@dataclass
+class _Outline:
+    """A traced outline and the tolerance it is simplified to."""
+
+    name: str
+    ring: FloatArray
+    tolerance: float
+    halvings: int = 0
+
+    @property
+    def polygon(self) -> FloatArray:
+        return _simplify(self.ring, self.tolerance)
+
+    def tighten(self) -> None:
+        self.halvings += 1
+        self.tolerance = 0.0 if self.halvings >= _MAX_HALVINGS else 0.5 * self.tolerance
+
+
+def _resolve(tissue: _Outline, inner: list[_Outline]) -> tuple[FloatArray, list[FloatArray]]:
+    """Simplified polygons of the tissue and of the regions inside it that the scene validator accepts:
+    each simple, the inner ones strictly inside the tissue and pairwise disjoint. Outlines in conflict
+    are simplified with half their tolerance until none is (the traced rings are never in conflict)."""
+    while True:
+        outer = tissue.polygon
+        polys = [o.polygon for o in inner]
+        bad = {i for i, p in enumerate(polys) if not _valid_polygon(p)}
+        tissue_bad = not _valid_polygon(outer)
+        for i, p in enumerate(polys):
+            if not tissue_bad and geo.polygon_strictly_inside(p, outer) is not None:
+                bad.add(i)
+                tissue_bad = True
+            for j in range(i):
+                if _boxes_meet(p, polys[j]) and geo.polygons_intersect(p, polys[j]):
+                    bad.update((i, j))
+        if not bad and not tissue_bad:
+            return outer, polys
+        loose = [o for o in ([tissue] if tissue_bad else []) + [inner[i] for i in sorted(bad)] if o.tolerance > 0]
+        if not loose:  # the traced rings never conflict: this is a bug here, not in the input
+            names = ", ".join([tissue.name] * tissue_bad + [inner[i].name for i in sorted(bad)])
+            raise RuntimeError(f"traced outlines in conflict: {names}")
+        for o in loose:
+            o.tighten()
+
+
+def _check_label(labels: IntArray, label: Any, field: str) -> int:
+    if isinstance(label, bool) or not isinstance(label, (int, np.integer)):
+        raise ValueError(f"{field}: a label must be an integer, got {label!r}")
+    if not (labels == label).any():
+        present = ", ".join(str(v) for v in np.unique(labels)[:20])
+        raise ValueError(f"{field}: label {label} is not in the image (labels present: {present})")
+    return int(label)
+
+
+def scene_from_labels(
+    labels: Any,
+    spacing: Any,
+    origin: Any = (0.0, 0.0),
+    *,
+    tissue: int,
+    obstacles: Mapping[int, str] | None = None,
+    target: int,
+    entry: Any,
+    heading: float,
+    tolerance: float | None = None,
+    min_area: float | None = None,
+    fixed_band: float | None = None,
+    name: str = "labels",
+    **options: Any,
+) -> Scene:
+    """A validated scene from a 2-D label image (see the module docstring for coordinates, outlines,
+    holes and touching labels).
+
+    Parameters
+    ----------
+    labels : (nx, ny) int
+        Label image; ``labels[i, j]`` is centred at ``origin + (i, j) * spacing`` mm.
+    spacing : float or (2,)
+        Pixel size along x and y, mm, > 0.
+    origin : (2,)
+        Centre of pixel ``[0, 0]``, mm.
+    tissue : int
+        Label of the tissue; the scene's tissue is the region of this label and the obstacle and target
+        labels together, its holes obstacles ``hole-N``.
+    obstacles : mapping of label to name, optional
+        Labels of the obstacles and their names.
+    target : int
+        Label of the target: one region, which becomes a polygon target.
+    entry : (2,)
+        Entry point, mm; moved to the nearest point of the tissue outline (which becomes a vertex), at
+        most one pixel diagonal plus ``tolerance`` away.
+    heading : float
+        Initial heading, rad from +x counter-clockwise.
+    tolerance : float, optional
+        Largest distance between a simplified outline and its traced one, mm, >= 0; default half the
+        smaller pixel size. Tightened where outlines would otherwise touch.
+    min_area : float, optional
+        Regions smaller than this (mm², counted in pixels) are dropped with a warning; default the area
+        of 4 pixels.
+    fixed_band : float, optional
+        The tissue is held (``tissue.fixed_edges``) along the edges whose ends both lie within this
+        depth, mm, of its far side as seen along ``heading``; default a tenth of its depth. If no edge
+        qualifies, the two edges at the farthest vertex.
+    name : str
+        Scene name.
+    **options
+        Other scene values: ``element_size``, ``youngs_modulus``, ``poisson_ratio`` (tissue),
+        ``max_curvature``, ``insertion_min``, ``insertion_max``, ``friction``, ``cutting_force``,
+        ``kernel_radius`` (needle), ``uncertainty`` (an :class:`Uncertainty` or a mapping of its fields);
+        each defaults to the default scene's.
+
+    Raises
+    ------
+    ValueError
+        Naming the field: a label not in the image, an empty tissue or target, a target of several
+        regions, an entry far from the outline, or whatever the scene validator rejects.
+    """
+    labels = _integral_labels(labels, "labels")
+    if labels.ndim != 2:
+        raise ValueError(f"labels: expected a 2-D label image, got shape {labels.shape}")
+    if min(labels.shape) < 2:
+        raise ValueError(f"labels: the image must be at least 2 x 2 pixels, got {labels.shape}")
+    sp = _spacing(spacing)
+    org = _pair(origin, "origin")
+    tol = 0.5 * float(sp.min()) if tolerance is None else _nonnegative(tolerance, "tolerance")
+    area_px = float(sp[0] * sp[1])
+    min_a = 4 * area_px if min_area is None else _nonnegative(min_area, "min_area")
+    obstacles = dict(obstacles or {})
+    t_label = _check_label(labels, tissue, "tissue")
+    named: dict[int, str] = {t_label: "tissue"}
+    for label, obstacle_name in obstacles.items():
+        _check_label(labels, label, f"obstacles[{label}]")
+        if not isinstance(obstacle_name, str) or not obstacle_name:
+            raise ValueError(f"obstacles[{label}]: the name must be a non-empty string, got {obstacle_name!r}")
+        if label in named:
+            raise ValueError(f"obstacles[{label}]: label {label} is already the {named[label]}")
+        named[int(label)] = f"obstacle {obstacle_name!r}"
+    g_label = _check_label(labels, target, "target")
+    if g_label in named:
+        raise ValueError(f"target: label {g_label} is already the {named[g_label]}")
+
+    def area(mask: NDArray[np.bool_]) -> float:
+        return float(mask.sum()) * area_px
+
+    body_parts = _components(np.isin(labels, list(named) + [g_label]))
+    body = body_parts[0]
+    if area(body) < min_a or not (body & (labels == t_label)).any():
+        raise ValueError(f"tissue: label {t_label} has no region of at least {min_a:g} mm² "
+                         f"(largest {area(body):g} mm²)")
+    for part in body_parts[1:]:
+        warnings.warn(f"tissue (label {t_label}): dropped a region of {area(part):g} mm² outside the "
+                      "largest one", stacklevel=2)
+    holes = _holes(body)
+    filled = np.logical_or.reduce([body, *holes])
+    inner: list[_Outline] = []
+    for k, hole in enumerate(holes):
+        if area(hole) < min_a:
+            warnings.warn(f"hole in the tissue (label {t_label}): filled a hole of {area(hole):g} mm² "
+                          f"(below min_area {min_a:g} mm²)", stacklevel=2)
+            continue
+        inner.append(_Outline(f"hole-{len(inner) + 1}", _trace(hole, INNER_LEVEL, sp, org, "high"), tol))
+
+    def regions(label: int, what: str) -> list[NDArray[np.bool_]]:
+        kept = []
+        for comp in _components(labels == label):
+            if not (comp & body).any():
+                warnings.warn(f"{what} (label {label}): dropped a region of {area(comp):g} mm² outside the "
+                              "tissue", stacklevel=3)
+            elif area(comp) < min_a:
+                warnings.warn(f"{what} (label {label}): dropped a region of {area(comp):g} mm² (below "
+                              f"min_area {min_a:g} mm²)", stacklevel=3)
+            else:
+                kept.append(np.logical_or.reduce([comp, *_holes(comp)]))
+        return kept
+
+    for label, obstacle_name in obstacles.items():
+        comps = regions(int(label), f"obstacle {obstacle_name!r}")
+        for k, comp in enumerate(comps):
+            shown = obstacle_name if len(comps) == 1 else f"{obstacle_name}-{k + 1}"
+            inner.append(_Outline(shown, _trace(comp, INNER_LEVEL, sp, org), tol))
+    targets = regions(g_label, "target")
+    if not targets:
+        raise ValueError(f"target: label {g_label} has no region of at least {min_a:g} mm² in the tissue")
+    if len(targets) > 1:
+        raise ValueError(f"target: label {g_label} has {len(targets)} separate regions "
+                         f"({', '.join(f'{area(t):g}' for t in targets)} mm²); the target must be one")
+    inner.append(_Outline("target", _trace(targets[0], INNER_LEVEL, sp, org), tol))
+    outline = _Outline("tissue", _trace(filled, 0.5, sp, org), tol)
+    tissue_poly, polys = _resolve(outline, inner)
+    obstacle_list = [Obstacle(o.name, p) for o, p in zip(inner[:-1], polys[:-1])]
+    snap = float(np.hypot(*sp)) + tol
+    return _assemble(tissue_poly, obstacle_list, Target(polygon=polys[-1]), entry, heading, snap,
+                     fixed_band, name, None, options)
+
+
+def _spacing(value: Any) -> FloatArray:
+    arr = np.asarray(value)
+    if arr.dtype.kind not in "iuf" or arr.shape not in ((), (2,)):
+        raise ValueError(f"spacing: expected a number or a pair of numbers (mm), got {value!r}")
+    arr = np.broadcast_to(arr.astype(np.float64), (2,)).copy()
+    if not (np.isfinite(arr).all() and (arr > 0).all()):
+        raise ValueError(f"spacing: must be positive finite mm, got {value!r}")
+    return arr
+
+
+def _pair(value: Any, field: str) -> FloatArray:
+    arr = np.asarray(value)
+    if arr.dtype.kind not in "iuf" or arr.shape != (2,) or not np.isfinite(arr).all():
+        raise ValueError(f"{field}: expected a finite pair of numbers (x, y), got {value!r}")
+    return arr.astype(np.float64)
+
+
+def _nonnegative(value: Any, field: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not (
+        math.isfinite(value) and value >= 0
+    ):
+        raise ValueError(f"{field}: must be a finite number >= 0, got {value!r}")
+    return float(value)
+
+
+# --- assembling a scene ------------------------------------------------------------------------------
+
+_TISSUE_OPTIONS = ("element_size", "youngs_modulus", "poisson_ratio")
+_NEEDLE_OPTIONS = ("max_curvature", "insertion_min", "insertion_max", "friction", "cutting_force",
+                   "kernel_radius")
+
+
+def _snap_entry(polygon: FloatArray, entry: FloatArray, snap: float) -> tuple[FloatArray, FloatArray]:
+    """The polygon with the point of its boundary nearest ``entry`` as a vertex, and that point."""
+    start, end = geo.edges(polygon)
+    d = end - start
+    t = np.clip(np.sum((entry - start) * d, axis=1) / np.sum(d * d, axis=1), 0.0, 1.0)
+    foot = start + t[:, None] * d
+    gap = np.hypot(*(foot - entry).T)
+    k = int(np.argmin(gap))
+    if gap[k] > snap:
+        raise ValueError(f"entry: ({entry[0]:g}, {entry[1]:g}) is {gap[k]:.3g} mm from the tissue outline "
+                         f"(at most {snap:.3g} mm)")
+    point = foot[k]
+    close = 1e-6 * geo.extent(polygon)
+    for v in (k, (k + 1) % len(polygon)):
+        if np.hypot(*(polygon[v] - point)) <= close:
+            return polygon, polygon[v].copy()
+    return np.insert(polygon, k + 1, point, axis=0), point
+
+
+def _far_edges(polygon: FloatArray, entry: FloatArray, heading: float, band: float | None) -> list[int]:
+    direction = np.array([math.cos(heading), math.sin(heading)])
+    depth = (polygon - entry) @ direction
+    width = 0.1 * float(depth.max() - depth.min()) if band is None else _nonnegative(band, "fixed_band")
+    far = depth >= depth.max() - width
+    fixed = [i for i in range(len(polygon)) if far[i] and far[(i + 1) % len(polygon)]]
+    if not fixed:
+        v = int(np.argmax(depth))
+        fixed = sorted({(v - 1) % len(polygon), v})
+    return fixed
+
+
+def _assemble(tissue_poly: FloatArray, obstacles: Sequence[Obstacle], target: Target, entry: Any,
+              heading: Any, snap: float, fixed_band: float | None, name: str, mesh: str | None,
+              options: Mapping[str, Any]) -> Scene:
+    """The scene of these polygons, with the entry on the outline, the far side held and the other
+    values from ``options`` or the default scene."""
+    allowed = (*_TISSUE_OPTIONS, *_NEEDLE_OPTIONS, "uncertainty")
+    for key in options:
+        if key not in allowed:
+            raise ValueError(f"{key}: unknown scene option (have {', '.join(allowed)})")
+    entry = _pair(entry, "entry")
+    if isinstance(heading, bool) or not isinstance(heading, (int, float, np.integer, np.floating)) or not (
+        math.isfinite(heading)
+    ):
+        raise ValueError(f"heading: must be a finite angle in rad, got {heading!r}")
+    polygon, entry = _snap_entry(tissue_poly, entry, snap)
+    default = Scene.default()
+    tissue_values = {k: options.get(k, getattr(default.tissue, k)) for k in _TISSUE_OPTIONS}
+    needle_values = {k: options.get(k, getattr(default.needle, k)) for k in _NEEDLE_OPTIONS}
+    uncertainty = options.get("uncertainty", default.uncertainty)
+    if isinstance(uncertainty, Mapping):
+        uncertainty = Uncertainty(**{**_fields(default.uncertainty), **uncertainty})
+    return Scene(
+        name=name,
+        tissue=Tissue(polygon=polygon, fixed_edges=tuple(_far_edges(polygon, entry, float(heading), fixed_band)),
+                      mesh=mesh, **tissue_values),
+        needle=Needle(entry=entry, heading=float(heading), **needle_values),
+        obstacles=tuple(obstacles),
+        target=target,
+        uncertainty=uncertainty,
+    )
+
+
+def _fields(section: Any) -> dict[str, Any]:
+    import dataclasses
+
+    return {f.name: getattr(section, f.name) for f in dataclasses.fields(section)}
