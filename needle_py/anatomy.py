@@ -539,3 +539,216 @@ def _fields(section: Any) -> dict[str, Any]:
     import dataclasses
 
     return {f.name: getattr(section, f.name) for f in dataclasses.fields(section)}
+
+
+# --- meshes ------------------------------------------------------------------------------------------
+
+
+def orient_triangles(nodes: Any, triangles: Any) -> tuple[IntArray, int]:
+    """Triangles made counter-clockwise: each clockwise one has two vertices swapped.
+
+    Parameters
+    ----------
+    nodes : (n, 2) float
+    triangles : (m, 3) int
+
+    Returns
+    -------
+    triangles : (m, 3) int64
+        The same triangles in the same order, counter-clockwise; degenerate (zero-area) ones are left as
+        they are, for the mesh check to reject.
+    reoriented : int
+        How many were clockwise.
+    """
+    nodes = np.asarray(nodes, dtype=np.float64)
+    tris = np.array(triangles, dtype=np.int64, copy=True)
+    if tris.size == 0 or tris.min() < 0 or tris.max() >= len(nodes):
+        return tris, 0  # the mesh check names what is wrong
+    a, b, c = nodes[tris[:, 0]], nodes[tris[:, 1]], nodes[tris[:, 2]]
+    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
+    clockwise = area < 0
+    tris[clockwise, 1], tris[clockwise, 2] = tris[clockwise, 2], tris[clockwise, 1].copy()
+    return tris, int(clockwise.sum())
+
+
+def _boundary_loops(nodes: FloatArray, triangles: IntArray, what: str) -> list[FloatArray]:
+    """The boundary of counter-clockwise ``triangles`` as closed loops of node positions, each
+    ``(k, 2)`` and counter-clockwise (outer boundaries) or clockwise (holes)."""
+    directed = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
+    inner = {(int(a), int(b)) for a, b in directed}
+    following: dict[int, int] = {}
+    for a, b in directed:
+        a, b = int(a), int(b)
+        if (b, a) not in inner:
+            if a in following:
+                raise ValueError(f"{what}: the boundary touches itself at node {a} (the region is pinched)")
+            following[a] = b
+    loops = []
+    while following:
+        start, loop = next(iter(following)), []
+        node = start
+        while True:
+            loop.append(node)
+            node = following.pop(node)
+            if node == start:
+                break
+        loops.append(nodes[loop])
+    return loops
+
+
+@dataclass(frozen=True)
+class TissueMesh:
+    """A triangle mesh read from a file, ready for :class:`needle_py.simulator.Simulator`.
+
+    Attributes
+    ----------
+    path : Path
+    nodes : (n, 2) float
+        Node positions, mm; nodes of no triangle dropped.
+    triangles : (m, 3) int64
+        Counter-clockwise.
+    boundary : (b, 2) float
+        The mesh's outer boundary, counter-clockwise: the scene's tissue polygon.
+    obstacles : tuple of Obstacle
+        The named cell groups asked for, then the mesh's holes (``hole-1``, ...), as polygons along
+        their boundary edges.
+    target : Target or None
+        The named target group, a polygon target.
+    reoriented : int
+        Clockwise triangles made counter-clockwise.
+    unused_nodes : int
+        Nodes of no triangle, dropped.
+    """
+
+    path: Path
+    nodes: FloatArray
+    triangles: IntArray
+    boundary: FloatArray
+    obstacles: tuple[Obstacle, ...]
+    target: Target | None
+    reoriented: int
+    unused_nodes: int
+
+    @property
+    def mean_edge(self) -> float:
+        """Mean length of the triangles' edges, mm."""
+        t = self.triangles
+        e = self.nodes[np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])]
+        return float(np.hypot(*(e[:, 1] - e[:, 0]).T).mean())
+
+
+#: Cell-data names meshio gives region tags, in the order they are looked for.
+_TAG_KEYS = ("gmsh:physical", "CellEntityIds", "medit:ref", "gmsh:geometrical")
+
+
+def read_mesh(path: str | Path, obstacles: Sequence[str | int] | None = None,
+              target: str | int | None = None) -> TissueMesh:
+    """Read a 2-D triangle mesh with meshio (gmsh ``.msh``, ``.vtk``, ``.vtu``, ...).
+
+    Triangles are kept and other cells of lower dimension (lines, vertices: gmsh's boundary groups)
+    ignored; clockwise triangles are reoriented, with a warning saying how many; nodes of no triangle are
+    dropped. Points may be 3-D if every z is 0.
+
+    Parameters
+    ----------
+    path : str or Path
+    obstacles : sequence of str or int, optional
+        Cell groups that are obstacles: gmsh physical-group names (``field_data``) or tag numbers of the
+        cell data (``gmsh:physical``, ``CellEntityIds``, ...). Each group must be one region without
+        holes; its boundary is the obstacle polygon, named after the group (``tag-N`` for a number).
+    target : str or int, optional
+        The cell group that is the target (a polygon target), the same way.
+
+    Raises
+    ------
+    ValueError
+        ``mesh: ...`` for a mesh without triangles, with cells of 2-D types other than triangles or 3-D
+        cells, with non-zero z, or a pinched boundary; ``obstacles: ...`` / ``target: ...`` for a group
+        that is not there or not one region.
+    """
+    meshio = _require("meshio")
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"mesh file not found: {path}")
+    try:
+        mesh = meshio.read(str(path))
+    except Exception as err:
+        raise ValueError(f"mesh: cannot read {path} ({err})") from None
+    blocks = []
+    for k, block in enumerate(mesh.cells):
+        if block.type == "triangle":
+            blocks.append(k)
+        elif block.type not in ("vertex", "line", "line3"):
+            raise ValueError(f"mesh: {path.name} has {block.type} cells; only linear triangles are read")
+    if not blocks or sum(len(mesh.cells[k].data) for k in blocks) == 0:
+        raise ValueError(f"mesh: {path.name} has no triangles")
+    points = np.asarray(mesh.points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] not in (2, 3):
+        raise ValueError(f"mesh: expected 2-D or 3-D points, got shape {points.shape}")
+    if points.shape[1] == 3:
+        size = geo.extent(points[:, :2])
+        z = np.abs(points[:, 2]).max()
+        if z > 1e-9 * size:
+            raise ValueError(f"mesh: points must lie in the plane z = 0 (|z| up to {z:g})")
+        points = points[:, :2]
+    triangles = np.concatenate([np.asarray(mesh.cells[k].data, dtype=np.int64) for k in blocks])
+    used = np.unique(triangles)
+    renumber = np.full(len(points), -1, dtype=np.int64)
+    renumber[used] = np.arange(len(used))
+    nodes = np.ascontiguousarray(points[used])
+    triangles, reoriented = orient_triangles(nodes, renumber[triangles])
+    if reoriented:
+        warnings.warn(f"mesh: reoriented {reoriented} clockwise triangles of {len(triangles)} in {path.name}",
+                      stacklevel=2)
+
+    def tags() -> NDArray[np.int64]:
+        for key in _TAG_KEYS:
+            if key in mesh.cell_data:
+                return np.concatenate([np.asarray(mesh.cell_data[key][k]).astype(np.int64).ravel() for k in blocks])
+        raise ValueError(f"mesh: {path.name} has no cell tags (looked for {', '.join(_TAG_KEYS)})")
+
+    def group(spec: str | int, field: str) -> tuple[str, FloatArray]:
+        if isinstance(spec, str):
+            entry = mesh.field_data.get(spec)
+            if entry is None or (len(entry) > 1 and int(entry[1]) != 2):
+                names = sorted(n for n, v in mesh.field_data.items() if len(v) < 2 or int(v[1]) == 2)
+                raise ValueError(f"{field}: no 2-D physical group {spec!r} in {path.name} (have: {', '.join(names) or 'none'})")
+            tag, shown = int(entry[0]), spec
+        elif isinstance(spec, (int, np.integer)) and not isinstance(spec, bool):
+            tag, shown = int(spec), f"tag-{spec}"
+        else:
+            raise ValueError(f"{field}: a group is a name or a tag number, got {spec!r}")
+        chosen = triangles[tags() == tag]
+        if len(chosen) == 0:
+            raise ValueError(f"{field}: group {shown!r} has no triangles")
+        loops = _boundary_loops(nodes, chosen, f"{field}: group {shown!r}")
+        if len(loops) != 1:
+            raise ValueError(f"{field}: group {shown!r} is not one region without holes ({len(loops)} boundary loops)")
+        return shown, loops[0]
+
+    loops = _boundary_loops(nodes, triangles, "mesh")
+    areas = [geo.signed_area(loop) for loop in loops]
+    outer = int(np.argmax(areas))
+    if sum(a > 0 for a in areas) != 1:
+        raise ValueError(f"mesh: {path.name} is {sum(a > 0 for a in areas)} separate regions; the tissue must be one")
+    found = [Obstacle(*group(spec, "obstacles")) for spec in (obstacles or ())]
+    holes = sorted((loop[::-1].copy() for k, loop in enumerate(loops) if k != outer), key=geo.signed_area, reverse=True)
+    found += [Obstacle(f"hole-{k + 1}", hole) for k, hole in enumerate(holes)]
+    goal = None if target is None else Target(polygon=group(target, "target")[1])
+    return TissueMesh(path=path, nodes=nodes, triangles=triangles, boundary=loops[outer], obstacles=tuple(found),
+                      target=goal, reoriented=reoriented, unused_nodes=len(points) - len(used))
+
+
+def scene_from_mesh(mesh: TissueMesh, *, entry: Any, heading: float, fixed_band: float | None = None,
+                    name: str | None = None, **options: Any) -> Scene:
+    """A validated scene on a mesh read by :func:`read_mesh`: its boundary is the tissue polygon, its
+    groups the obstacles and target, ``tissue.mesh`` its file, and ``element_size`` its mean edge.
+
+    ``entry`` is moved to the nearest point of the boundary, at most one mean edge away; ``heading``,
+    ``fixed_band`` and ``**options`` are as for :func:`scene_from_labels`.
+    """
+    if mesh.target is None:
+        raise ValueError("target: the mesh was read without a target group (read_mesh(..., target=NAME))")
+    options = {"element_size": min(mesh.mean_edge, 0.5 * geo.extent(mesh.boundary)), **options}
+    return _assemble(mesh.boundary, mesh.obstacles, mesh.target, entry, heading, mesh.mean_edge, fixed_band,
+                     name or mesh.path.stem, str(mesh.path.resolve()), options)

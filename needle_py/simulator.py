@@ -7,7 +7,9 @@ inputs and names things. States are immutable, picklable Rust objects.
 from __future__ import annotations
 
 import hashlib
+import warnings
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -16,6 +18,7 @@ from numpy.typing import NDArray
 from . import _core
 from ._arrays import float_array, index_array, real_number
 from ._choices import SENSORS, Sensor, check_choice
+from .anatomy import TissueMesh, orient_triangles, read_mesh
 from .scene import Scene
 
 State = _core.State
@@ -40,10 +43,12 @@ class Simulator:
         The problem; its tissue is meshed and, unless ``rigid``, the stiffness factorised once.
     rigid : bool
         Switch deformation off: the "plan ignoring deformation" baseline.
-    mesh : (nodes (n, 2), triangles (m, 3)), optional
+    mesh : (nodes (n, 2), triangles (m, 3)), path or TissueMesh, optional
         Use this mesh of the tissue instead of meshing its polygon (an imported mesh, or a
-        mirror-symmetric one). It should cover the tissue polygon; the fixed nodes are those on
-        the scene's fixed edges.
+        mirror-symmetric one): arrays, a mesh file (read by :func:`needle_py.anatomy.read_mesh`) or
+        what that returns; default the scene's ``tissue.mesh`` if it has one. It should cover the
+        tissue polygon; the fixed nodes are those on the scene's fixed edges. Clockwise triangles
+        are reoriented, with a warning saying how many.
 
     Examples
     --------
@@ -52,20 +57,30 @@ class Simulator:
     >>> sim.reduced(states[-1])          # (x, y, heading, L) in the tissue frame
     """
 
-    def __init__(self, scene: Scene, rigid: bool = False, mesh: tuple[Any, Any] | None = None) -> None:
+    def __init__(self, scene: Scene, rigid: bool = False, mesh: tuple[Any, Any] | str | Path | TissueMesh | None = None) -> None:
         if not isinstance(scene, Scene):
             raise ValueError(f"scene: expected a Scene, got {type(scene).__name__}")
         self.scene = scene
+        if mesh is None:
+            mesh = scene.tissue.mesh
         self._core = _core.Simulator(scene, rigid=bool(rigid), mesh=self._mesh_arrays(mesh))
         self._bands: dict[tuple[str, float], Any] = {}
 
     @staticmethod
-    def _mesh_arrays(mesh: tuple[Any, Any] | None) -> tuple[NDArray[np.float64], NDArray[np.int64]] | None:
+    def _mesh_arrays(mesh: Any) -> tuple[NDArray[np.float64], NDArray[np.int64]] | None:
         if mesh is None:
             return None
+        if isinstance(mesh, (str, Path)):
+            mesh = read_mesh(mesh)
+        if isinstance(mesh, TissueMesh):
+            return mesh.nodes, mesh.triangles
         if not isinstance(mesh, (tuple, list)) or len(mesh) != 2:
-            raise ValueError("mesh: expected (nodes, triangles)")
-        return float_array("mesh.nodes", mesh[0], (None, 2)), index_array("mesh.triangles", mesh[1], (None, 3))
+            raise ValueError("mesh: expected (nodes, triangles), a mesh file or a TissueMesh")
+        nodes = float_array("mesh.nodes", mesh[0], (None, 2))
+        triangles, reoriented = orient_triangles(nodes, index_array("mesh.triangles", mesh[1], (None, 3)))
+        if reoriented:
+            warnings.warn(f"mesh: reoriented {reoriented} clockwise triangles of {len(triangles)}", stacklevel=3)
+        return nodes, triangles
 
     # -- the mesh and the parameters
 
