@@ -250,6 +250,106 @@ def cmd_plan(args: argparse.Namespace) -> int:
     return 0 if result.plans else 1
 
 
+#: Fields of the anatomy functions' messages and the options that give them.
+_LABEL_FIELDS = {"tissue": "--tissue", "target": "--target", "obstacles": "--obstacle", "entry": "--entry",
+                 "heading": "--heading", "slice": "--slice", "tolerance": "--tolerance", "min_area": "--min-area",
+                 "spacing": "--spacing", "origin": "--origin", "fixed_band": "--fixed-band",
+                 "element_size": "--element-size"}
+
+
+def _numbers(text: str, option: str, count: int) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != count or not all(math.isfinite(v) for v in values):
+        want = "a number" if count == 1 else ",".join("XY"[:count])
+        raise UserError(f"{option}: expected {want} (mm), got {text!r}")
+    return values
+
+
+def _label_option(text: str, option: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise UserError(f"{option}: expected an integer label, got {text!r}") from None
+
+
+def cmd_scene_from_labels(args: argparse.Namespace) -> int:
+    import warnings
+
+    from .anatomy import load_label_slice, scene_from_labels
+    from .plots import save_labels_figure
+
+    source = Path(args.file)
+    name = source.name.lower()
+    kind = "nifti" if name.endswith((".nii", ".nii.gz")) else "npy" if name.endswith(".npy") else None
+    if kind is None:
+        raise UserError(f"FILE: expected a .nii, .nii.gz or .npy label image, got {args.file}")
+    if not source.is_file():
+        raise UserError(f"FILE: not found: {args.file}")
+    out = _output_file(args.output, ".toml", "-o")
+    figure = out.with_suffix(".png")
+    obstacles: dict[int, str] = {}
+    for item in args.obstacle:
+        label, sep, obstacle_name = item.partition("=")
+        if not sep or not obstacle_name:
+            raise UserError(f"--obstacle: expected LABEL=NAME, got {item!r}")
+        key = _label_option(label, "--obstacle")
+        if key in obstacles:
+            raise UserError(f"--obstacle: label {key} given twice")
+        obstacles[key] = obstacle_name
+    entry = _numbers(args.entry, "--entry", 2)
+    options = {} if args.element_size is None else {"element_size": args.element_size}
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            if kind == "nifti":
+                if args.slice is None:
+                    raise UserError("--slice: required for a NIfTI volume (AXIS:INDEX, e.g. k:12)")
+                if args.spacing is not None or args.origin is not None:
+                    raise UserError("--spacing: a NIfTI volume has its own spacing and origin")
+                axis, sep, index = args.slice.partition(":")
+                if not sep:
+                    raise UserError(f"--slice: expected AXIS:INDEX (e.g. k:12), got {args.slice!r}")
+                image = load_label_slice(source, axis, _label_option(index, "--slice"))
+                labels, spacing, origin = image.labels, image.spacing, image.origin
+            else:
+                if args.slice is not None:
+                    raise UserError("--slice: a .npy file is one 2-D label image")
+                if args.spacing is None:
+                    raise UserError("--spacing: required for a .npy label image (SX,SY mm)")
+                try:
+                    labels = np.load(source, allow_pickle=False)
+                except Exception as err:
+                    raise UserError(f"FILE: cannot read {args.file} ({err})") from None
+                spacing = _numbers(args.spacing, "--spacing", 2) if "," in args.spacing else _numbers(args.spacing, "--spacing", 1) * 2
+                origin = _numbers(args.origin, "--origin", 2) if args.origin is not None else (0.0, 0.0)
+            scene = scene_from_labels(
+                labels, spacing, origin, tissue=_label_option(args.tissue, "--tissue"), obstacles=obstacles,
+                target=_label_option(args.target, "--target"), entry=entry, heading=math.radians(args.heading),
+                tolerance=args.tolerance, min_area=args.min_area, name=args.name or out.stem, **options)
+    except ValueError as err:
+        message = str(err)
+        field = message.split(":", 1)[0].split("[", 1)[0].split(".", 1)[0]
+        raise UserError(_LABEL_FIELDS[field] + message[len(field):] if field in _LABEL_FIELDS else message) from None
+    for w in caught:
+        print(f"needle-plan: warning: {w.message}", file=sys.stderr)
+    try:
+        save_labels_figure(figure, labels, spacing, origin, scene)
+        scene.to_toml(out)
+    except OSError as err:
+        raise UserError(f"-o: cannot write {args.output}: {err.strerror or err}") from None
+    t = scene.tissue
+    print(f"scene {scene.name!r}: tissue {len(t.polygon)} vertices (fixed edges {', '.join(map(str, t.fixed_edges))}), "
+          f"{len(scene.obstacles)} obstacles ({', '.join(o.name for o in scene.obstacles) or 'none'}), "
+          f"target {len(scene.target.polygon)} vertices")
+    print(f"entry ({scene.needle.entry[0]:.2f}, {scene.needle.entry[1]:.2f}) mm, heading {args.heading:g} deg")
+    print(f"scene: {out}")
+    print(f"figure: {figure}")
+    return 0
+
+
 def _pipeline_options(p: argparse.ArgumentParser, runs: int = 2000, top: int | None = 3) -> None:
     p.add_argument("--runs", type=int, default=runs, help=f"Monte-Carlo runs per validated plan (default {runs}; 0: none)")
     p.add_argument("--top", type=int, default=top,
@@ -320,6 +420,25 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--rigid", action="store_true", help="switch tissue deformation off")
     sim.add_argument("--out", default="out/simulate", help="output directory (default: out/simulate)")
     sim.set_defaults(func=cmd_simulate)
+
+    scene_cmd = sub.add_parser("scene", help="make scenes")
+    scene_sub = scene_cmd.add_subparsers(dest="scene_command", required=True)
+    fl = scene_sub.add_parser("from-labels", help="a scene from a segmentation: a NIfTI label volume's slice or a .npy label image")
+    fl.add_argument("file", help="label image: .nii / .nii.gz (with --slice) or .npy, a 2-D array (with --spacing)")
+    fl.add_argument("--slice", help="AXIS:INDEX, the voxel axis (i, j, k or 0, 1, 2) and index of the NIfTI slice")
+    fl.add_argument("--spacing", help="pixel size of a .npy image, mm: S or SX,SY (axis 0 is x)")
+    fl.add_argument("--origin", help="centre of pixel [0, 0] of a .npy image, mm: X,Y (default 0,0)")
+    fl.add_argument("--tissue", required=True, help="label of the tissue")
+    fl.add_argument("--obstacle", action="append", default=[], metavar="L=NAME", help="an obstacle label and its name (repeat)")
+    fl.add_argument("--target", required=True, help="label of the target (one region)")
+    fl.add_argument("--entry", required=True, help="entry point X,Y, mm (moved onto the tissue outline)")
+    fl.add_argument("--heading", type=float, required=True, help="initial heading, degrees from +x counter-clockwise")
+    fl.add_argument("--tolerance", type=float, default=None, help="outline simplification tolerance, mm (default half a pixel)")
+    fl.add_argument("--min-area", type=float, default=None, help="regions smaller than this are dropped, mm² (default 4 pixels)")
+    fl.add_argument("--element-size", type=float, default=None, help="mesh edge length, mm (default the default scene's)")
+    fl.add_argument("--name", default=None, help="scene name (default: the output file's stem)")
+    fl.add_argument("-o", "--output", default="scene.toml", help="scene file to write (.toml; the figure goes beside it as .png)")
+    fl.set_defaults(func=cmd_scene_from_labels, seed=None, jobs=None)
     return parser
 
 

@@ -569,3 +569,53 @@ def save_series_figure(
         ax.legend(fontsize=8, framealpha=0.9)
 
     return _figure(path, (6.4, 4.4), draw)
+
+
+def save_labels_figure(
+    path: str | Path,
+    labels: Any,
+    spacing: Any,
+    origin: Any,
+    scene: Scene,
+    title: str = "",
+) -> Path:
+    """Write a PNG of a scene's outlines (:func:`draw_scene`) over the label image it was made from.
+
+    Parameters
+    ----------
+    path : str or Path
+    labels : (nx, ny) int
+        Label image; pixel ``[i, j]`` is centred at ``origin + (i, j) * spacing`` mm (as in
+        :func:`needle_py.anatomy.scene_from_labels`).
+    spacing : (2,)
+        Pixel size along x and y, mm.
+    origin : (2,)
+        Centre of pixel ``[0, 0]``, mm.
+    scene : Scene
+    """
+    image = np.asarray(labels)
+    if image.ndim != 2 or image.dtype.kind not in "iub":
+        raise ValueError(f"labels: expected a 2-D integer image, got shape {image.shape}, dtype {image.dtype}")
+    sp = float_array("spacing", spacing, (2,))
+    org = float_array("origin", origin, (2,))
+    values = np.unique(image)
+
+    def draw(fig: Figure, ax: Axes) -> None:
+        from matplotlib.colors import BoundaryNorm, ListedColormap
+
+        # One grey per label, light enough for the outlines drawn over it.
+        greys = ListedColormap(_cmap("Greys")(np.linspace(0.05, 0.5, max(len(values), 2))))
+        index = np.searchsorted(values, image)
+        lo, hi = org - 0.5 * sp, org + (np.array(image.shape) - 0.5) * sp
+        shown = ax.imshow(index.T, origin="lower", extent=(lo[0], hi[0], lo[1], hi[1]), cmap=greys,
+                          norm=BoundaryNorm(np.arange(len(values) + 1) - 0.5, greys.N), interpolation="nearest",
+                          zorder=0)
+        draw_scene(ax, scene)
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        bar = fig.colorbar(shown, ax=ax, shrink=0.8, ticks=np.arange(len(values)), label="label")
+        bar.ax.set_yticklabels([str(v) for v in values])
+        ax.set_title(title or f"{scene.name}: outlines over the labels", fontsize=10)
+        ax.legend(loc="upper left", fontsize=8, framealpha=0.9)
+
+    return _figure(path, (8, 6.6), draw)
