@@ -345,9 +345,10 @@ def scene_from_labels(
         Regions smaller than this (mm², counted in pixels) are dropped with a warning; default the area
         of 4 pixels.
     fixed_band : float, optional
-        The tissue is held (``tissue.fixed_edges``) along the edges whose ends both lie within this
-        depth, mm, of its far side as seen along ``heading``; default a tenth of its depth. If no edge
-        qualifies, the two edges at the farthest vertex.
+        The tissue is held (``tissue.fixed_edges``) along its far side as seen along ``heading``: the
+        edges whose ends both lie within this depth, mm, of its farthest point and whose outward normal
+        is within 60° of the heading; default a tenth of its depth. If no edge qualifies, the two edges
+        at the farthest vertex.
     name : str
         Scene name.
     **options
@@ -496,7 +497,11 @@ def _far_edges(polygon: FloatArray, entry: FloatArray, heading: float, band: flo
     depth = (polygon - entry) @ direction
     width = 0.1 * float(depth.max() - depth.min()) if band is None else _nonnegative(band, "fixed_band")
     far = depth >= depth.max() - width
-    fixed = [i for i in range(len(polygon)) if far[i] and far[(i + 1) % len(polygon)]]
+    # Facing away from the entry: outward normal (of a counter-clockwise polygon) within 60° of the heading.
+    start, end = geo.edges(polygon)
+    d = end - start
+    facing = (d[:, 1] * direction[0] - d[:, 0] * direction[1]) > 0.5 * np.hypot(d[:, 0], d[:, 1])
+    fixed = [i for i in range(len(polygon)) if far[i] and far[(i + 1) % len(polygon)] and facing[i]]
     if not fixed:
         v = int(np.argmax(depth))
         fixed = sorted({(v - 1) % len(polygon), v})
@@ -708,6 +713,7 @@ def read_mesh(path: str | Path, obstacles: Sequence[str | int] | None = None,
         raise ValueError(f"mesh: {path.name} has no cell tags (looked for {', '.join(_TAG_KEYS)})")
 
     def group(spec: str | int, field: str) -> tuple[str, FloatArray]:
+        cell_tags = tags()
         if isinstance(spec, str):
             entry = mesh.field_data.get(spec)
             if entry is None or (len(entry) > 1 and int(entry[1]) != 2):
@@ -718,7 +724,7 @@ def read_mesh(path: str | Path, obstacles: Sequence[str | int] | None = None,
             tag, shown = int(spec), f"tag-{spec}"
         else:
             raise ValueError(f"{field}: a group is a name or a tag number, got {spec!r}")
-        chosen = triangles[tags() == tag]
+        chosen = triangles[cell_tags == tag]
         if len(chosen) == 0:
             raise ValueError(f"{field}: group {shown!r} has no triangles")
         loops = _boundary_loops(nodes, chosen, f"{field}: group {shown!r}")

@@ -1,0 +1,486 @@
+"""Anatomy in: scenes from label images and NIfTI volumes, tissue meshes from files, the
+``scene from-labels`` command."""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import needle_py
+from needle_py import _geometry as geo
+from needle_py.anatomy import (
+    load_label_slice,
+    orient_triangles,
+    read_mesh,
+    scene_from_labels,
+    scene_from_mesh,
+)
+from needle_py.cli import main
+from needle_py.fem import solve_static
+from needle_py.scene import Scene
+from needle_py.simulator import Simulator
+
+nib = pytest.importorskip("nibabel")
+meshio = pytest.importorskip("meshio")
+pytest.importorskip("skimage")
+
+
+# --- a synthetic label image with analytic outlines -----------------------------------------------------
+
+#: Anisotropic pixels (aspect 1.25) and an origin off zero, so that axis order and offsets show.
+SPACING = np.array([0.5, 0.4])
+ORIGIN = np.array([10.0, -5.0])
+SHAPE = (120, 110)  # 60 x 44 mm
+TOLERANCE = 0.2
+DISCS = {"vessel": ((30.0, 20.0), 4.0), "bone": ((46.0, 28.0), 5.0)}
+HOLE = ((28.0, 30.0), 3.0)
+#: A quadrilateral target whose left edge touches the bone disc's label (labels sharing a border).
+TARGET = np.array([[50.0, 10.0], [60.0, 12.0], [58.0, 22.0], [49.0, 24.0]])
+
+
+def _pixel_centres() -> np.ndarray:
+    i, j = np.meshgrid(np.arange(SHAPE[0]), np.arange(SHAPE[1]), indexing="ij")
+    return ORIGIN + np.stack([i, j], axis=-1) * SPACING
+
+
+def _synthetic_labels() -> np.ndarray:
+    """Tissue 1 everywhere, obstacles 2 (vessel) and 3 (bone), target 4, a hole of label 0: each pixel
+    takes the label of the shape its centre lies in (the target drawn last, over the bone's edge)."""
+    p = _pixel_centres()
+    labels = np.ones(SHAPE, dtype=np.int32)
+    for value, (centre, radius) in zip((2, 3), DISCS.values()):
+        labels[np.hypot(*(p - centre).transpose(2, 0, 1)) < radius] = value
+    labels[np.hypot(*(p - HOLE[0]).transpose(2, 0, 1)) < HOLE[1]] = 0
+    inside = geo.points_in_polygon(p.reshape(-1, 2), TARGET).reshape(SHAPE)
+    labels[inside] = 4
+    return labels
+
+
+def _densify(polygon: np.ndarray, step: float = 0.01) -> np.ndarray:
+    ring = np.vstack([polygon, polygon[:1]])
+    parts = [a + np.linspace(0, 1, max(2, int(np.hypot(*(b - a)) / step)), endpoint=False)[:, None] * (b - a)
+             for a, b in zip(ring[:-1], ring[1:])]
+    return np.vstack(parts)
+
+
+def _hausdorff_to_disc(polygon: np.ndarray, centre, radius: float) -> float:
+    """Symmetric Hausdorff distance between a polygon's boundary and a circle."""
+    on_polygon = np.abs(np.hypot(*(_densify(polygon) - centre).T) - radius).max()
+    a = np.linspace(0, 2 * np.pi, 4000, endpoint=False)
+    circle = np.asarray(centre) + radius * np.c_[np.cos(a), np.sin(a)]
+    return max(on_polygon, geo.distance_to_boundary(circle, polygon).max())
+
+
+def _hausdorff_to_polygon(polygon: np.ndarray, truth: np.ndarray) -> float:
+    return max(geo.distance_to_boundary(_densify(polygon), truth).max(),
+               geo.distance_to_boundary(_densify(truth), polygon).max())
+
+
+@pytest.fixture(scope="module")
+def synthetic() -> Scene:
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # nothing here is a speck
+        return scene_from_labels(_synthetic_labels(), SPACING, ORIGIN, tissue=1, obstacles={2: "vessel", 3: "bone"},
+                                 target=4, entry=(9.7, 17.0), heading=0.0, tolerance=TOLERANCE)
+
+
+def test_outlines_are_within_the_tolerance_of_the_true_shapes(synthetic: Scene) -> None:
+    """Bound: tolerance + half a pixel diagonal. A traced vertex lies on the segment joining the centres
+    of a pixel inside and one outside (halfway for the tissue, 3/8 of the way from the inside one for the
+    others), which the true outline crosses, so it is within 5/8 of a pixel side of it; with these pixels
+    (aspect 1.25) that is at most half a pixel diagonal (0.320 mm), and between vertices both the traced
+    segment and the curve (radius >= 12 pixels) are nearly straight. Douglas–Peucker then moves the
+    outline by at most the tolerance, and tightening only lowers it."""
+    bound = TOLERANCE + 0.5 * float(np.hypot(*SPACING))
+    by_name = {o.name: o.polygon for o in synthetic.obstacles}
+    assert sorted(by_name) == ["bone", "hole-1", "vessel"]
+    measured = {name: _hausdorff_to_disc(by_name[name], *DISCS[name]) for name in DISCS}
+    measured["hole-1"] = _hausdorff_to_disc(by_name["hole-1"], *HOLE)
+    measured["target"] = _hausdorff_to_polygon(synthetic.target.polygon, TARGET)
+    lo, hi = ORIGIN, ORIGIN + (np.array(SHAPE) - 1) * SPACING
+    frame = np.array([lo, [hi[0], lo[1]], hi, [lo[0], hi[1]]]) + [[-1, -1], [1, -1], [1, 1], [-1, 1]] * SPACING / 2
+    measured["tissue"] = _hausdorff_to_polygon(synthetic.tissue.polygon, frame)
+    assert all(d <= bound for d in measured.values()), (measured, bound)
+    # Not trivially loose: the outlines are simplified (far fewer vertices than traced pixels).
+    assert len(by_name["bone"]) < 40
+
+
+def test_polygons_are_counter_clockwise_and_the_touching_labels_apart(synthetic: Scene) -> None:
+    for polygon in [synthetic.tissue.polygon, synthetic.target.polygon, *(o.polygon for o in synthetic.obstacles)]:
+        assert geo.signed_area(polygon) > 0
+    bone = next(o.polygon for o in synthetic.obstacles if o.name == "bone")
+    # The labels share a border; their outlines keep a gap (the scene validator demands one).
+    gap = geo.distance_to_boundary(_densify(bone, 0.05), synthetic.target.polygon).min()
+    assert 0 < gap < 2 * SPACING.max()
+    # The far side (x = 69.75) is held; the entry was moved onto the outline (x = 9.75).
+    held = synthetic.tissue.polygon[list(synthetic.tissue.fixed_edges)]
+    assert np.allclose(held[:, 0], ORIGIN[0] + (SHAPE[0] - 0.5) * SPACING[0], atol=SPACING.max() + TOLERANCE)
+    assert synthetic.needle.entry[0] == pytest.approx(ORIGIN[0] - 0.5 * SPACING[0], abs=TOLERANCE)
+
+
+def test_the_scene_writes_to_toml_and_reads_back_equal(synthetic: Scene, tmp_path) -> None:
+    path = synthetic.to_toml(tmp_path / "labels.toml")
+    assert Scene.from_toml(path) == synthetic
+    default = Scene.default()
+    assert Scene.from_toml(default.to_toml(tmp_path / "default.toml")) == default
+
+
+def test_specks_are_dropped_with_a_warning_naming_label_and_area() -> None:
+    labels = _synthetic_labels()
+    labels[100, 20] = 2  # one pixel of "vessel": 0.2 mm²
+    with pytest.warns(UserWarning, match=r"'vessel' \(label 2\): dropped a region of 0.2 mm²"):
+        scene = scene_from_labels(labels, SPACING, ORIGIN, tissue=1, obstacles={2: "vessel", 3: "bone"},
+                                  target=4, entry=(9.7, 17.0), heading=0.0, tolerance=TOLERANCE)
+    assert [o.name for o in scene.obstacles].count("vessel") == 1
+
+
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [
+        ({"tissue": 7}, "tissue: label 7 is not in the image"),
+        ({"target": 9}, "target: label 9 is not in the image"),
+        ({"obstacles": {8: "nerve"}}, "obstacles[8]: label 8 is not in the image"),
+        ({"obstacles": {4: "nerve"}}, "target: label 4 is already the obstacle 'nerve'"),
+        ({"entry": (30.0, 17.0)}, "entry: (30, 17) is"),
+        ({"tolerance": -1.0}, "tolerance: must be"),
+        ({"heading": math.pi}, "needle.heading: points out of the tissue"),
+    ],
+)
+def test_bad_label_input_is_a_value_error_naming_the_field(change, field) -> None:
+    args = dict(tissue=1, obstacles={2: "vessel"}, target=4, entry=(9.7, 17.0), heading=0.0, tolerance=TOLERANCE)
+    args.update(change)
+    with pytest.raises(ValueError) as err:
+        scene_from_labels(_synthetic_labels(), SPACING, ORIGIN, **args)
+    assert str(err.value).startswith(field)
+
+
+def test_an_empty_tissue_and_a_split_target_are_refused() -> None:
+    labels = np.zeros((30, 30), dtype=int)
+    labels[10, 10] = 1
+    labels[20, 20] = 2
+    with pytest.raises(ValueError, match=r"^tissue: label 1 has no region"):
+        scene_from_labels(labels, 1.0, tissue=1, target=2, entry=(0, 10), heading=0.0)
+    labels = np.ones((30, 30), dtype=int)
+    labels[5:9, 5:9] = labels[20:24, 20:24] = 2
+    with pytest.raises(ValueError, match=r"^target: label 2 has 2 separate regions"):
+        scene_from_labels(labels, 1.0, tissue=1, target=2, entry=(-0.5, 10), heading=0.0)
+
+
+# --- NIfTI ----------------------------------------------------------------------------------------------
+
+#: Voxel i runs along world +y (1.2 mm), j along world -x (0.8 mm), k along +z (2.5 mm).
+AFFINE = np.array([[0.0, -0.8, 0.0, 20.0], [1.2, 0.0, 0.0, -30.0], [0.0, 0.0, 2.5, 7.0], [0.0, 0.0, 0.0, 1.0]])
+
+
+def _volume() -> np.ndarray:
+    """Labels by world position: tissue 1, a disc 2 of radius 5 mm at world (0, -10), a disc 3 of radius
+    4 mm at (-10, -5), in every k slice."""
+    i, j, k = np.meshgrid(*(np.arange(n) for n in (40, 50, 6)), indexing="ij")
+    world = np.einsum("ab,b...->a...", AFFINE[:3, :3], np.stack([i, j, k]).astype(float)) + AFFINE[:3, 3, None, None, None]
+    labels = np.ones(i.shape, dtype=np.int16)
+    labels[np.hypot(world[0] - 0.0, world[1] + 10.0) < 5.0] = 2
+    labels[np.hypot(world[0] + 10.0, world[1] + 5.0) < 4.0] = 3
+    return labels
+
+
+def test_a_nifti_slice_keeps_its_spacing_and_orientation(tmp_path) -> None:
+    volume = _volume()
+    path = tmp_path / "labels.nii.gz"
+    nib.save(nib.Nifti1Image(volume, AFFINE), path)
+    s = load_label_slice(path, "k", 3)
+    assert s.axes == ("x", "y")
+    assert np.allclose(s.spacing, [0.8, 1.2], rtol=1e-7)
+    # Every voxel of the slice is where the header puts it: origin + index * spacing is its world (x, y),
+    # to the float32 precision the header stores the affine in (6e-8 relative, 3e-6 mm at 50 mm).
+    i, j = np.meshgrid(np.arange(40), np.arange(50), indexing="ij")
+    world = AFFINE[:2, 0, None, None] * i + AFFINE[:2, 1, None, None] * j + (AFFINE[:2, 2] * 3 + AFFINE[:2, 3])[:, None, None]
+    index = np.rint((world - s.origin[:, None, None]) / s.spacing[:, None, None]).astype(int)
+    assert np.allclose(s.origin[:, None, None] + index * s.spacing[:, None, None], world, rtol=0, atol=1e-5)
+    assert (s.labels[index[0], index[1]] == volume[:, :, 3]).all()
+    # And a scene made from it has the disc where the world has it.
+    scene = scene_from_labels(s.labels, s.spacing, s.origin, tissue=1, obstacles={2: "vessel"}, target=3,
+                              entry=(s.origin[0], 0.0), heading=0.0, tolerance=0.1)
+    vessel = scene.obstacles[0].polygon
+    assert np.allclose(geo.centroid(vessel), [0.0, -10.0], atol=0.2)
+    assert np.allclose(scene.target.centroid, [-10.0, -5.0], atol=0.2)
+    # A slice through i keeps j (world -x, flipped) and k (world z).
+    assert load_label_slice(path, 0, 0).axes == ("x", "z")
+
+
+def test_a_slice_out_of_range_names_the_slice(tmp_path) -> None:
+    path = tmp_path / "labels.nii"
+    nib.save(nib.Nifti1Image(_volume(), AFFINE), path)
+    with pytest.raises(ValueError, match=r"^slice: index 6 out of range for axis 2 \(0..5\)"):
+        load_label_slice(path, "k", 6)
+    with pytest.raises(ValueError, match=r"^slice: axis must be"):
+        load_label_slice(path, "w", 0)
+
+
+# --- a real image that ships with a dependency ------------------------------------------------------------
+
+ANATOMICAL = Path(nib.__file__).parent / "tests" / "data" / "anatomical.nii"
+
+
+def _anatomical_labels(tmp_path: Path) -> Path:
+    """nibabel's sample T1 MRI (33 x 41 x 25, 2 mm, LAS), slice k = 12 segmented by thresholds: the
+    ventricles (the dark component at voxel (16, 25)) an obstacle, a bright deep grey-matter component
+    (at voxel (8, 19)) the target, the rest tissue. Written back with the image's own affine."""
+    from skimage import measure
+
+    image = nib.load(ANATOMICAL)
+    intensity = np.asanyarray(image.dataobj).astype(float)[:, :, 12]
+    labels = np.ones(intensity.shape, dtype=np.int16)
+    dark = measure.label(intensity < 5000, connectivity=1)
+    labels[dark == dark[16, 25]] = 2
+    bright = measure.label(intensity > 10500, connectivity=1)
+    labels[bright == bright[8, 19]] = 3
+    volume = np.ones(image.shape, dtype=np.int16)
+    volume[:, :, 12] = labels
+    path = tmp_path / "anatomical_labels.nii.gz"
+    nib.save(nib.Nifti1Image(volume, image.affine), path)
+    return path
+
+
+@pytest.mark.skipif(not ANATOMICAL.is_file(), reason="nibabel's test data is not installed")
+def test_a_segmented_mri_slice_plans_end_to_end(tmp_path) -> None:
+    from needle_py.pipeline import plan_under_uncertainty
+
+    s = load_label_slice(_anatomical_labels(tmp_path), "k", 12)
+    assert s.axes == ("x", "y") and np.allclose(s.spacing, 2.0)
+    assert np.allclose(s.origin, [-32.0, -40.0])  # LAS: voxel i = 32 is the leftmost, world x = -32
+    scene = scene_from_labels(s.labels, s.spacing, s.origin, tissue=1, obstacles={2: "ventricles"}, target=3,
+                              entry=(-33.0, -2.0), heading=0.0, name="anatomical")
+    result = plan_under_uncertainty(scene, 3, 5.0, 0, mc_runs=50, validate_top=1)
+    assert result.best is not None and result.best.validation is not None
+    assert result.best.validation.n_runs == 50
+
+
+# --- meshes ------------------------------------------------------------------------------------------
+
+NX, NY, H = 25, 20, 2.0  # a 50 x 40 mm grid of squares, each two triangles
+
+
+def _grid_mesh() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Nodes (n, 2), counter-clockwise triangles (m, 3) and their tags: 2 in the vessel rectangle
+    [10, 16] x [14, 26], 3 in the tumour [34, 40] x [16, 24], 1 elsewhere."""
+    x, y = np.meshgrid(np.arange(NX + 1) * H, np.arange(NY + 1) * H, indexing="ij")
+    nodes = np.c_[x.ravel(), y.ravel()]
+    triangles, tags = [], []
+    for i in range(NX):
+        for j in range(NY):
+            a, b, c, d = i * (NY + 1) + j, (i + 1) * (NY + 1) + j, (i + 1) * (NY + 1) + j + 1, i * (NY + 1) + j + 1
+            cx, cy = (i + 0.5) * H, (j + 0.5) * H
+            tag = 2 if 10 < cx < 16 and 14 < cy < 26 else 3 if 34 < cx < 40 and 16 < cy < 24 else 1
+            triangles += [[a, b, c], [a, c, d]]
+            tags += [tag, tag]
+    return nodes, np.array(triangles), np.array(tags)
+
+
+def _mixed(triangles: np.ndarray) -> np.ndarray:
+    """Every third triangle listed backwards (clockwise), the others as they are."""
+    out = triangles.copy()
+    out[::3] = triangles[::3, ::-1]
+    return out
+
+
+def _grid_scene() -> Scene:
+    return Scene.builtin("small").with_changes(
+        tissue={"polygon": [[0, 0], [50, 0], [50, 40], [0, 40]], "fixed_edges": [1]})
+
+
+def test_mixed_orientation_gives_the_counter_clockwise_solution() -> None:
+    """Reoriented triangles are the same elements with their vertices in another cyclic order, so the
+    solution differs only by the order of floating-point sums (rtol 1e-10 is a thousand times that)."""
+    nodes, triangles, _ = _grid_mesh()
+    mixed = _mixed(triangles)
+    oriented, flipped = orient_triangles(nodes, mixed)
+    assert flipped == len(triangles[::3])
+    forces = np.zeros_like(nodes)
+    forces[np.argmin(np.hypot(*(nodes - [20, 20]).T))] = [0.01, 0.005]
+    fixed = np.flatnonzero(nodes[:, 0] == 50)
+    reference = solve_static(nodes, triangles, 0.04, 0.45, fixed, forces)
+    assert np.allclose(solve_static(nodes, oriented, 0.04, 0.45, fixed, forces), reference, rtol=1e-10, atol=1e-14)
+    scene = _grid_scene()
+    with pytest.warns(UserWarning, match=f"reoriented {flipped} clockwise triangles"):
+        sim_mixed = Simulator(scene, mesh=(nodes, mixed))
+    sim = Simulator(scene, mesh=(nodes, triangles))
+    assert np.allclose(sim_mixed.static_displacements(forces), sim.static_displacements(forces), rtol=1e-10, atol=1e-14)
+    assert np.abs(sim.static_displacements(forces)).max() > 0.01  # a solution, not zeros
+
+
+def test_degenerate_triangles_are_still_refused() -> None:
+    nodes, triangles, _ = _grid_mesh()
+    nodes = np.vstack([nodes, [[1.0, 0.0]]])  # on the edge from node 0 to its neighbour along x
+    triangles = np.vstack([triangles, [[0, len(nodes) - 1, NY + 1]]])
+    with pytest.raises(ValueError, match="degenerate"):
+        Simulator(_grid_scene(), mesh=(nodes, triangles))
+
+
+def _write_gmsh(path: Path, *, z: float = 0.0, extra_node: bool = True) -> int:
+    """The grid mesh, mixed orientation, 3-D points, tags as gmsh physical groups, and a node of no
+    triangle; returns how many triangles are clockwise."""
+    nodes, triangles, tags = _grid_mesh()
+    points = np.c_[nodes, np.full(len(nodes), z)]
+    if extra_node:
+        points = np.vstack([[[99.0, 99.0, z]], points])
+        triangles = triangles + 1
+    lines = np.array([[1, 2], [2, 3]]) if extra_node else np.array([[0, 1], [1, 2]])
+    mesh = meshio.Mesh(points, [("line", lines), ("triangle", _mixed(triangles))],
+                       cell_data={"gmsh:physical": [np.array([9, 9]), tags], "gmsh:geometrical": [np.array([1, 1]), tags]},
+                       field_data={"tissue": np.array([1, 2]), "vessel": np.array([2, 2]), "tumour": np.array([3, 2]),
+                                   "wall": np.array([9, 1])})
+    mesh.write(path, file_format="gmsh22", binary=False)
+    return len(triangles[::3])
+
+
+def test_a_gmsh_file_loads_with_its_groups(tmp_path) -> None:
+    path = tmp_path / "slab.msh"
+    flipped = _write_gmsh(path)
+    with pytest.warns(UserWarning, match=f"reoriented {flipped} clockwise triangles of 1000"):
+        mesh = read_mesh(path, obstacles=["vessel"], target="tumour")
+    nodes, triangles, _ = _grid_mesh()
+    assert mesh.unused_nodes == 1 and mesh.reoriented == flipped
+    assert np.array_equal(mesh.nodes, nodes)
+    assert (mesh.triangles.min(), mesh.triangles.max()) == (0, len(nodes) - 1)
+    assert [o.name for o in mesh.obstacles] == ["vessel"]
+    vessel = mesh.obstacles[0].polygon
+    assert geo.signed_area(vessel) == pytest.approx(6 * 12)
+    assert np.allclose([vessel.min(axis=0), vessel.max(axis=0)], [[10, 14], [16, 26]])
+    assert geo.signed_area(mesh.target.polygon) == pytest.approx(6 * 8)
+    assert geo.signed_area(mesh.boundary) == pytest.approx(50 * 40)
+    # A scene on it, through TOML with the mesh beside it, simulates on the file's mesh.
+    scene = scene_from_mesh(mesh, entry=(0.0, 20.0), heading=0.0)
+    copy = scene.to_toml(tmp_path / "slab.toml")
+    assert 'mesh = "slab.msh"' in copy.read_text()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sim = Simulator(Scene.from_toml(copy))
+        direct = Simulator(scene, mesh=str(path))
+    assert len(sim.nodes) == len(nodes) and np.array_equal(sim.triangles, direct.triangles)
+    assert np.allclose(sim.nodes[sim.fixed_nodes][:, 0], 50.0)
+
+
+@pytest.mark.parametrize(
+    ("kind", "message"),
+    [
+        ("z", "mesh: points must lie in the plane z = 0"),
+        ("lines only", "mesh: slab.msh has no triangles"),
+        ("quads", "mesh: slab.msh has quad cells"),
+        ("no group", "obstacles: no 2-D physical group 'nerve'"),
+        ("a 1-D group", "target: no 2-D physical group 'wall'"),
+        ("no tags", "mesh: slab.msh has no cell tags"),
+    ],
+)
+def test_bad_meshes_are_value_errors_naming_the_field(kind, message, tmp_path) -> None:
+    path = tmp_path / "slab.msh"
+    groups: dict = {}
+    if kind == "z":
+        _write_gmsh(path, z=0.5)
+    elif kind == "lines only":
+        meshio.Mesh(np.zeros((3, 3)), [("line", np.array([[0, 1], [1, 2]]))]).write(path, file_format="gmsh22", binary=False)
+    elif kind == "quads":
+        meshio.Mesh(np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0.0]]), [("quad", np.array([[0, 1, 2, 3]]))]).write(
+            path, file_format="gmsh22", binary=False)
+    elif kind == "no tags":
+        path = tmp_path / "slab.vtu"
+        nodes, triangles, _ = _grid_mesh()
+        meshio.Mesh(np.c_[nodes, np.zeros(len(nodes))], [("triangle", triangles)]).write(path)
+        message = "mesh: slab.vtu has no cell tags"
+        groups = {"obstacles": ["vessel"]}
+    else:
+        _write_gmsh(path)
+        groups = {"obstacles": ["nerve"]} if kind == "no group" else {"target": "wall"}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(ValueError) as err:
+            read_mesh(path, **groups)
+    assert str(err.value).startswith(message), str(err.value)
+
+
+# --- the command line -------------------------------------------------------------------------------------
+
+
+def _labels_file(tmp_path: Path) -> Path:
+    path = tmp_path / "labels.npy"
+    np.save(path, _synthetic_labels())
+    return path
+
+
+def _from_labels_args(source: Path, out: Path, *extra: str) -> list[str]:
+    spacing = ["--spacing", "0.5,0.4", "--origin", "10,-5"] if source.suffix == ".npy" else []
+    return ["scene", "from-labels", str(source), *spacing, "--tissue", "1", "--obstacle", "2=vessel",
+            "--obstacle", "3=bone", "--target", "4", "--entry", "9.7,17", "--heading", "0", "--tolerance", "0.2",
+            "-o", str(out), *extra]
+
+
+def test_from_labels_writes_the_scene_and_its_figure(tmp_path, capsys) -> None:
+    out = tmp_path / "out" / "knee.toml"
+    out.parent.mkdir()
+    assert main(_from_labels_args(_labels_file(tmp_path), out)) == 0
+    printed = capsys.readouterr().out
+    assert "3 obstacles (hole-1, vessel, bone)" in printed and f"figure: {out.with_suffix('.png')}" in printed
+    scene = Scene.from_toml(out)
+    assert scene.name == "knee" and len(scene.obstacles) == 3
+    assert out.with_suffix(".png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_from_labels_on_a_nifti_in_a_fresh_process(tmp_path) -> None:
+    """The installed command on a NIfTI slice, outside the source tree."""
+    path = tmp_path / "labels.nii.gz"
+    nib.save(nib.Nifti1Image(_volume(), AFFINE), path)
+    here = str(Path(needle_py.__file__).resolve().parent.parent)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [here, os.environ.get("PYTHONPATH")]))}
+    args = ["scene", "from-labels", str(path), "--slice", "k:3", "--tissue", "1", "--obstacle", "2=vessel",
+            "--target", "3", "--entry=-20.2,0", "--heading", "0", "-o", str(tmp_path / "s.toml")]
+    done = subprocess.run([sys.executable, "-m", "needle_py.cli", *args], env=env, cwd=tmp_path,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert Scene.from_toml(tmp_path / "s.toml").obstacles[0].name == "vessel"
+
+
+@pytest.mark.parametrize(
+    ("change", "option"),
+    [
+        (("--tissue", "7"), "--tissue: label 7 is not in the image"),
+        (("--target", "9"), "--target: label 9 is not in the image"),
+        (("--obstacle", "8=nerve"), "--obstacle[8]: label 8 is not in the image"),
+        (("--entry", "30,17"), "--entry: (30, 17) is"),
+        (("--entry", "30"), "--entry: expected X,Y"),
+        (("--slice", "k:99"), "--slice: index 99 out of range"),
+        (("--tissue", "5"), "--tissue: label 5 has no region"),
+        (("file", "labels.png"), "FILE: expected a .nii, .nii.gz or .npy"),
+        (("file", "missing.npy"), "FILE: not found"),
+    ],
+)
+def test_from_labels_bad_input_exits_2_naming_the_field_and_writes_nothing(change, option, tmp_path, capsys) -> None:
+    source = _labels_file(tmp_path)
+    if change[0] == "--slice":
+        source = tmp_path / "labels.nii"
+        nib.save(nib.Nifti1Image(_volume(), AFFINE), source)
+        args = ["scene", "from-labels", str(source), "--slice", change[1], "--tissue", "1", "--target", "3",
+                "--entry=-20,0", "--heading", "0", "-o", str(tmp_path / "s.toml")]
+    elif change[0] == "file":
+        (tmp_path / "labels.png").write_bytes(b"")
+        args = _from_labels_args(tmp_path / change[1], tmp_path / "s.toml")
+    else:
+        labels = _synthetic_labels()
+        labels[5, 5] = 5  # label 5: one pixel
+        np.save(source, labels)
+        args = _from_labels_args(source, tmp_path / "s.toml")
+        if change[0] == "--obstacle":
+            args[args.index("2=vessel")] = change[1]
+        else:
+            args[args.index(change[0]) + 1] = change[1]
+    before = sorted(p.name for p in tmp_path.iterdir())
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"needle-plan: error: {option}"), err
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+
