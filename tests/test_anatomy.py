@@ -88,7 +88,8 @@ def synthetic() -> Scene:
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # nothing here is a speck
         return scene_from_labels(_synthetic_labels(), SPACING, ORIGIN, tissue=1, obstacles={2: "vessel", 3: "bone"},
-                                 target=4, entry=(9.7, 17.0), heading=0.0, tolerance=TOLERANCE)
+                                 target=4, entry=(9.7, 17.0), heading=0.0, tolerance=TOLERANCE,
+                                 youngs_modulus=0.03, uncertainty={"imaging_noise": 0.25})
 
 
 def test_outlines_are_within_the_tolerance_of_the_true_shapes(synthetic: Scene) -> None:
@@ -123,6 +124,29 @@ def test_polygons_are_counter_clockwise_and_the_touching_labels_apart(synthetic:
     held = synthetic.tissue.polygon[list(synthetic.tissue.fixed_edges)]
     assert np.allclose(held[:, 0], ORIGIN[0] + (SHAPE[0] - 0.5) * SPACING[0], atol=SPACING.max() + TOLERANCE)
     assert synthetic.needle.entry[0] == pytest.approx(ORIGIN[0] - 0.5 * SPACING[0], abs=TOLERANCE)
+
+
+def test_labels_that_touch_each_other_or_the_tissue_edge_get_disjoint_outlines() -> None:
+    """Two obstacles sharing a border, the target sharing one with the second, a third obstacle on the
+    image's edge: the scene validates, each outline is within the bound of its pixel rectangle, and the
+    shared borders keep a gap."""
+    labels = np.ones((60, 50), dtype=int)
+    labels[10:20, 10:30] = 2
+    labels[20:30, 10:30] = 3
+    labels[30:35, 10:30] = 4
+    labels[40:50, 0:5] = 5
+    tol = 0.3
+    scene = scene_from_labels(labels, 1.0, tissue=1, obstacles={2: "a", 3: "b", 5: "edge"}, target=4,
+                              entry=(-0.5, 35.0), heading=0.0, tolerance=tol)
+    polygons = {o.name: o.polygon for o in scene.obstacles} | {"target": scene.target.polygon}
+    # Pixel centres i0..i1-1 cover [i0 - 1/2, i1 - 1/2]; the bound as in the test above (square pixels).
+    boxes = {"a": (10, 20, 10, 30), "b": (20, 30, 10, 30), "target": (30, 35, 10, 30), "edge": (40, 50, 0, 5)}
+    for name, (i0, i1, j0, j1) in boxes.items():
+        box = np.array([[i0, j0], [i1, j0], [i1, j1], [i0, j1]]) - 0.5
+        assert _hausdorff_to_polygon(polygons[name], box) <= tol + 0.5 * math.sqrt(2), name
+    for first, second in (("a", "b"), ("b", "target")):
+        gap = geo.distance_to_boundary(_densify(polygons[first], 0.05), polygons[second]).min()
+        assert gap > 0.1, (first, second, gap)  # 1/4 pixel traced, less after simplification
 
 
 def test_the_scene_writes_to_toml_and_reads_back_equal(synthetic: Scene, tmp_path) -> None:
