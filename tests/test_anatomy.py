@@ -149,6 +149,24 @@ def test_labels_that_touch_each_other_or_the_tissue_edge_get_disjoint_outlines()
         assert gap > 0.1, (first, second, gap)  # 1/4 pixel traced, less after simplification
 
 
+def test_outlines_that_simplification_would_make_cross_are_simplified_less() -> None:
+    """A disc hugged by a half ring, simplified to 1.5 pixels: alone, each outline's chords would cut
+    into the other; together, the scene validates and the disc keeps its bound."""
+    i, j = np.meshgrid(np.arange(60), np.arange(60), indexing="ij")
+    r = np.hypot(i - 30, j - 30)
+    labels = np.ones((60, 60), dtype=int)
+    labels[r < 10] = 2
+    labels[(r >= 10) & (r < 14) & (i > 30)] = 3
+    labels[(abs(i - 50) < 3) & (abs(j - 50) < 3)] = 4
+    args = dict(tissue=1, target=4, entry=(-0.5, 30.0), heading=0.0, tolerance=1.5)
+    alone = scene_from_labels(labels, 1.0, obstacles={2: "core"}, **args).obstacles[0].polygon
+    together = scene_from_labels(labels, 1.0, obstacles={2: "core", 3: "shell"}, **args)
+    core, shell = (o.polygon for o in together.obstacles)
+    assert geo.polygons_intersect(alone, shell)  # the conflict is real
+    assert not geo.polygons_intersect(core, shell)
+    assert _hausdorff_to_disc(core, (30.0, 30.0), 10.0) <= 1.5 + 0.5 * math.sqrt(2)
+
+
 def test_the_scene_writes_to_toml_and_reads_back_equal(synthetic: Scene, tmp_path) -> None:
     path = synthetic.to_toml(tmp_path / "labels.toml")
     assert Scene.from_toml(path) == synthetic
