@@ -339,8 +339,10 @@ def scene_from_labels(
     heading : float
         Initial heading, rad from +x counter-clockwise.
     tolerance : float, optional
-        Largest distance between a simplified outline and its traced one, mm, >= 0; default half the
-        smaller pixel size. Tightened where outlines would otherwise touch.
+        Largest distance between a simplified outline and its traced one, mm, >= 0; default a quarter
+        of the smaller pixel size, below the corner cut of marching squares (0.35 pixel), so that a
+        straight run of pixel edges stays a straight, unskewed edge. Tightened where outlines would
+        otherwise touch.
     min_area : float, optional
         Regions smaller than this (mm², counted in pixels) are dropped with a warning; default the area
         of 4 pixels.
@@ -370,7 +372,7 @@ def scene_from_labels(
         raise ValueError(f"labels: the image must be at least 2 x 2 pixels, got {labels.shape}")
     sp = _spacing(spacing)
     org = _pair(origin, "origin")
-    tol = 0.5 * float(sp.min()) if tolerance is None else _nonnegative(tolerance, "tolerance")
+    tol = 0.25 * float(sp.min()) if tolerance is None else _nonnegative(tolerance, "tolerance")
     area_px = float(sp[0] * sp[1])
     min_a = 4 * area_px if min_area is None else _nonnegative(min_area, "min_area")
     obstacles = dict(obstacles or {})

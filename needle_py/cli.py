@@ -433,7 +433,7 @@ def build_parser() -> argparse.ArgumentParser:
     fl.add_argument("--target", required=True, help="label of the target (one region)")
     fl.add_argument("--entry", required=True, help="entry point X,Y, mm (moved onto the tissue outline)")
     fl.add_argument("--heading", type=float, required=True, help="initial heading, degrees from +x counter-clockwise")
-    fl.add_argument("--tolerance", type=float, default=None, help="outline simplification tolerance, mm (default half a pixel)")
+    fl.add_argument("--tolerance", type=float, default=None, help="outline simplification tolerance, mm (default a quarter pixel)")
     fl.add_argument("--min-area", type=float, default=None, help="regions smaller than this are dropped, mm² (default 4 pixels)")
     fl.add_argument("--element-size", type=float, default=None, help="mesh edge length, mm (default the default scene's)")
     fl.add_argument("--name", default=None, help="scene name (default: the output file's stem)")
