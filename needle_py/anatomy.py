@@ -34,7 +34,6 @@ area, as are components outside the tissue.
 from __future__ import annotations
 
 import math
-import os
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass

@@ -342,7 +342,7 @@ def cmd_scene_from_labels(args: argparse.Namespace) -> int:
         raise UserError(f"-o: cannot write {args.output}: {err.strerror or err}") from None
     t = scene.tissue
     print(f"scene {scene.name!r}: tissue {len(t.polygon)} vertices (fixed edges {', '.join(map(str, t.fixed_edges))}), "
-          f"{len(scene.obstacles)} obstacles ({', '.join(o.name for o in scene.obstacles) or 'none'}), "
+          f"{len(scene.obstacles)} obstacle{'' if len(scene.obstacles) == 1 else 's'} ({', '.join(o.name for o in scene.obstacles) or 'none'}), "
           f"target {len(scene.target.polygon)} vertices")
     print(f"entry ({scene.needle.entry[0]:.2f}, {scene.needle.entry[1]:.2f}) mm, heading {args.heading:g} deg")
     print(f"scene: {out}")
