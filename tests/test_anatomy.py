@@ -526,3 +526,9 @@ def test_from_labels_bad_input_exits_2_naming_the_field_and_writes_nothing(chang
     assert len(err) == 1 and err[0].startswith(f"needle-plan: error: {option}"), err
     assert sorted(p.name for p in tmp_path.iterdir()) == before
 
+
+
+def test_a_scene_file_naming_a_missing_mesh_is_refused(tmp_path) -> None:
+    path = Scene.builtin("small").with_changes(tissue={"mesh": str(tmp_path / "slab.msh")}).to_toml(tmp_path / "s.toml")
+    with pytest.raises(ValueError, match=r"s.toml: tissue.mesh: no such file: .*slab.msh"):
+        Scene.from_toml(path)
