@@ -223,7 +223,7 @@ def _trace(mask: NDArray[np.bool_], level: float, spacing: FloatArray, origin: F
 
 def _simplify(ring: FloatArray, tolerance: float) -> FloatArray:
     """Douglas–Peucker simplification of a closed ring ``(n, 2)`` to ``tolerance`` mm (its first vertex
-    kept), or the ring itself when that leaves fewer than 4 vertices of a larger ring."""
+    kept), or the ring itself when that leaves fewer than 3 vertices."""
     if tolerance <= 0:
         return ring
     measure = _require("skimage.measure")

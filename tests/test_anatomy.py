@@ -203,6 +203,19 @@ def test_bad_label_input_is_a_value_error_naming_the_field(change, field) -> Non
     assert str(err.value).startswith(field)
 
 
+def test_a_tissue_island_in_a_hole_is_dropped_and_the_hole_kept_whole() -> None:
+    """The island is a region of its own, outside the tissue's largest: dropped with a warning, and the
+    hole, the tissue's background, includes it."""
+    labels = _synthetic_labels()
+    i, j = np.round((np.array(HOLE[0]) - ORIGIN) / SPACING).astype(int)
+    labels[i - 1:i + 2, j - 1:j + 2] = 1  # 3 x 3 pixels of tissue in the middle of the hole
+    with pytest.warns(UserWarning, match=r"tissue \(label 1\): dropped a region of 1.8 mm² outside the largest"):
+        scene = scene_from_labels(labels, SPACING, ORIGIN, tissue=1, obstacles={2: "vessel", 3: "bone"},
+                                  target=4, entry=(9.7, 17.0), heading=0.0, tolerance=TOLERANCE)
+    hole = next(o.polygon for o in scene.obstacles if o.name == "hole-1")
+    assert _hausdorff_to_disc(hole, *HOLE) <= TOLERANCE + 0.5 * float(np.hypot(*SPACING))
+
+
 def test_an_empty_tissue_and_a_split_target_are_refused() -> None:
     labels = np.zeros((30, 30), dtype=int)
     labels[10, 10] = 1
