@@ -16,6 +16,14 @@ T = TypeVar("T")
 R = TypeVar("R")
 
 
+def check_executor(executor: Any) -> None:
+    """ValueError naming ``executor`` unless it is None or has an executor's ``submit`` and
+    ``shutdown`` (a ``concurrent.futures.Executor``, a Dask ``Client.get_executor()``)."""
+    if executor is not None and not isinstance(executor, Executor) and not all(
+            callable(getattr(executor, m, None)) for m in ("submit", "shutdown")):
+        raise ValueError(f"executor: expected a concurrent.futures.Executor, got {type(executor).__name__}")
+
+
 def run_tasks(
     fn: Callable[[T], R],
     tasks: Sequence[T],
@@ -33,8 +41,7 @@ def run_tasks(
             if on_done is not None:
                 on_done(i, results[-1])
         return results
-    if not isinstance(executor, Executor) and not all(hasattr(executor, m) for m in ("submit", "shutdown")):
-        raise ValueError(f"executor: expected a concurrent.futures.Executor, got {type(executor).__name__}")
+    check_executor(executor)
     futures = {executor.submit(fn, task): i for i, task in enumerate(tasks)}
     out: list[Any] = [None] * len(futures)
     try:

@@ -7,6 +7,8 @@ import math
 import os
 import sys
 import tempfile
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -134,6 +136,26 @@ def _summary(result: Any) -> None:
     print(("ranking: " if consistent else "WARNING: ") + message)
 
 
+@contextmanager
+def _executor(args: argparse.Namespace) -> Iterator[Any]:
+    """The Dask executor of ``--scheduler`` / ``--workers`` for the ``with`` block (None: this
+    process); a scheduler that cannot be reached fails here, before any long work."""
+    from ._cluster import dask_executor
+
+    scheduler, workers = getattr(args, "scheduler", None), getattr(args, "workers", None)
+    option = "--scheduler" if scheduler is not None else "--workers"
+    stack = ExitStack()
+    try:
+        executor = stack.enter_context(dask_executor(scheduler, workers))
+    except ValueError as err:
+        field, _, message = str(err).partition(": ")
+        raise UserError(f"--{field}: {message}") from None
+    except ImportError as err:
+        raise UserError(f"{option}: {err}") from None
+    with stack:
+        yield executor
+
+
 def _run_pipeline(scene: Scene, args: argparse.Namespace) -> int:
     from .pipeline import plan_under_uncertainty
 
@@ -145,10 +167,11 @@ def _run_pipeline(scene: Scene, args: argparse.Namespace) -> int:
         def refine(plan: Any, sim: Any) -> Any:
             return refine_plan(plan, sim, noise_model=args.noise_model).plan
 
-    result = plan_under_uncertainty(
-        scene, args.n_plans, args.budget, args.seed, noise_model=args.noise_model, sensor=args.sensor,
-        mc_runs=args.runs, validate_top=args.top, mc_mode=args.mc_mode, rigid_planning=args.rigid,
-        progress=True, refine=refine, solver=args.solver)
+    with _executor(args) as executor:
+        result = plan_under_uncertainty(
+            scene, args.n_plans, args.budget, args.seed, noise_model=args.noise_model, sensor=args.sensor,
+            mc_runs=args.runs, validate_top=args.top, mc_mode=args.mc_mode, rigid_planning=args.rigid,
+            progress=True, refine=refine, solver=args.solver, executor=executor)
     _summary(result)
     _save(result, out)
     return 0 if result.candidates else 1
@@ -176,9 +199,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         plans = load_plans(args.plans, sim)
     except (OSError, KeyError) as err:
         raise UserError(f"{args.plans}: cannot read plans ({err})") from None
-    result = evaluate_plans(sim, plans, noise_model=args.noise_model, sensor=args.sensor, mc_runs=args.runs,
-                            validate_top=args.top, mc_mode=args.mc_mode, seed=args.seed, progress=True,
-                            solver=args.solver)
+    with _executor(args) as executor:
+        result = evaluate_plans(sim, plans, noise_model=args.noise_model, sensor=args.sensor, mc_runs=args.runs,
+                                validate_top=args.top, mc_mode=args.mc_mode, seed=args.seed, progress=True,
+                                solver=args.solver, executor=executor)
     _summary(result)
     _save(result, out)
     return 0
@@ -193,7 +217,9 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     out = _output_dir(args.out or f"out/experiment-{args.name}")
     options = {k: v for k, v in (("n_plans", args.n_plans), ("runs", args.runs), ("budget", args.budget)) if v is not None}
     try:
-        report = run_experiment(args.name, out, seed=args.seed, progress=True, scene=scene, **options)
+        with _executor(args) as executor:
+            report = run_experiment(args.name, out, seed=args.seed, progress=True, scene=scene, executor=executor,
+                                    **options)
     except OSError as err:
         raise UserError(f"cannot write into {out}: {err.strerror or err}") from None
     print(f"report: {report}")
@@ -263,6 +289,13 @@ def _pipeline_options(p: argparse.ArgumentParser, runs: int = 2000, top: int | N
                    help="Monte-Carlo tissue solve: condensed on a band around the plan (default) or full")
 
 
+def _cluster_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                   help="run the Monte Carlos on a Dask scheduler, e.g. tcp://host:8786 (pip install needle_py[distributed])")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="run the Monte Carlos on a local Dask cluster of N worker processes")
+
+
 def _planning_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--n-plans", type=int, default=20, help="candidate plans wanted (default 20)")
     p.add_argument("--budget", type=float, default=60.0, help="planner time budget, s (default 60)")
@@ -280,6 +313,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", parents=[common], help="the whole pipeline on the default scene (a few minutes)")
     _planning_options(demo)
     _pipeline_options(demo)
+    _cluster_options(demo)
     demo.add_argument("--out", default="out/demo", help="output directory (default out/demo)")
     demo.set_defaults(func=cmd_demo)
 
@@ -287,6 +321,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("scene", help="scene TOML file or built-in scene name")
     _planning_options(run)
     _pipeline_options(run)
+    _cluster_options(run)
     run.add_argument("--out", default="out/run", help="output directory (default out/run)")
     run.set_defaults(func=cmd_run)
 
@@ -302,6 +337,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("plans", help="plans file (.npz, from `needle-plan plan`)")
     ev.add_argument("--scene", help="scene the plans were made for (default: the default scene)")
     _pipeline_options(ev, top=None)
+    _cluster_options(ev)
     ev.add_argument("--out", default="out/evaluate", help="output directory (default out/evaluate)")
     ev.set_defaults(func=cmd_evaluate)
 
@@ -312,6 +348,7 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--runs", type=int, default=None, help="Monte-Carlo runs per plan (default: the experiment's)")
     ex.add_argument("--budget", type=float, default=None, help="planner time budget, s (default: the experiment's)")
     ex.add_argument("--out", default=None, help="output directory (default out/experiment-NAME)")
+    _cluster_options(ex)
     ex.set_defaults(func=cmd_experiment)
 
     sim = sub.add_parser("simulate", parents=[common], help="run a straight insertion (or given controls) and draw the deformed tissue")
@@ -323,6 +360,8 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: Most local Dask workers (--workers): one process each.
+_MAX_WORKERS = 256
 #: (option, attribute, smallest value) of the count options; an absent or None option is not checked.
 _COUNTS = (("--seed", "seed", 0), ("--n-plans", "n_plans", 1), ("--runs", "runs", 0), ("--top", "top", 1))
 
@@ -341,6 +380,18 @@ def _check_options(args: argparse.Namespace) -> None:
         raise UserError(f"--budget: must be a positive number of seconds, got {budget:g}")
     if args.jobs is not None and not 1 <= args.jobs <= _core.MAX_THREADS:
         raise UserError(f"--jobs: must be in [1, {_core.MAX_THREADS}], got {args.jobs}")
+    scheduler, workers = getattr(args, "scheduler", None), getattr(args, "workers", None)
+    if scheduler is not None and workers is not None:
+        raise UserError("--scheduler: give --scheduler or --workers, not both")
+    if workers is not None and not 1 <= workers <= _MAX_WORKERS:
+        raise UserError(f"--workers: must be in [1, {_MAX_WORKERS}], got {workers}")
+    if scheduler is not None:
+        from ._cluster import check_address
+
+        try:
+            check_address(scheduler)
+        except ValueError as err:
+            raise UserError(f"--{err}") from None
 
 
 def main(argv: list[str] | None = None) -> int:

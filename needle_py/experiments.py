@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import Executor
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -25,7 +26,8 @@ import numpy as np
 from ._progress import progress_bar
 from .constraints import plan_success_probability
 from ._choices import NoiseModel, Sensor
-from .montecarlo import Mode, monte_carlo
+from ._parallel import check_executor
+from .montecarlo import Mode, MonteCarloRequest, monte_carlo_many
 from .pipeline import assess_plan, plan_under_uncertainty
 from .planning import Plan, plan_candidates
 from .refinement import control_scale, refine
@@ -51,9 +53,10 @@ def evaluate_row(
     runs: int,
     seed: int,
     sensor: Sensor = "tissue",
+    executor: Executor | None = None,
 ) -> dict[str, Any]:
     """One plan under one controller model: the three estimates (with their times) and Monte Carlo
-    in each of ``mc_modes``."""
+    in each of ``mc_modes``, the Monte Carlos' chunks one set of tasks on ``executor``."""
     pc, estimate, _, times = assess_plan(sim, plan, noise_model, sensor, baselines=())
     row: dict[str, Any] = {"noise_model": noise_model, "sensor": sensor, "stages": plan.n_stages,
                            "linearisation_s": times["linearisation"]}
@@ -65,8 +68,8 @@ def evaluate_row(
         row[f"{m}_ms"] = 1e3 * min(r.time_s for r in runs_of)
     ap = pc.apriori()
     row["predicted_final_std"] = np.sqrt(np.diag(ap.cov[-1])[:2]).tolist()
-    for mode in mc_modes:
-        mc = monte_carlo(sim, plan, pc, runs, seed, mode=mode)
+    validations = monte_carlo_many([MonteCarloRequest(sim, plan, pc, runs, seed, mode) for mode in mc_modes], executor)
+    for mode, mc in zip(mc_modes, validations):
         row[f"mc_{mode}"] = validation_dict(mc)
         row[f"mc_{mode}_final_std"] = mc.final_std[:2].tolist()
     return row
@@ -95,14 +98,16 @@ def _rate(v: dict[str, Any]) -> str:
 def accuracy(out: Path, seed: int = 0, n_plans: int = 20, runs: int = 10_000, budget: float = 120.0,
              progress: bool = False, scene: Scene | None = None, *, noise_models: Sequence[NoiseModel] = ("persistent", "per_stage"),
              title: str = "Accuracy of the probability estimates against Monte Carlo", experiment: str = "accuracy",
-             per_stage_runs: int | None = None) -> Path:
+             per_stage_runs: int | None = None, executor: Executor | None = None) -> Path:
     """Every estimator against Monte Carlo on the candidates, in both noise models.
 
     ``runs`` closed-loop runs per plan for the persistent controller; ``per_stage_runs`` (default
-    ``runs``) for each of the per-stage controller's two Monte Carlos.
+    ``runs``) for each of the per-stage controller's two Monte Carlos. The Monte Carlos run on
+    ``executor`` (this process when None) with the same results.
     """
     from . import plots
 
+    check_executor(executor)
     scene = scene or Scene.default()
     out.mkdir(parents=True, exist_ok=True)
     sim = Simulator(scene)
@@ -115,7 +120,7 @@ def accuracy(out: Path, seed: int = 0, n_plans: int = 20, runs: int = 10_000, bu
         for model in noise_models:
             modes: tuple[NoiseModel, ...] = ("persistent",) if model == "persistent" else ("persistent", "per_stage")
             n = runs if model == "persistent" or per_stage_runs is None else per_stage_runs
-            row = evaluate_row(sim, plan, model, modes, n, seed + 1)
+            row = evaluate_row(sim, plan, model, modes, n, seed + 1, executor=executor)
             row["plan"] = i
             rows.append(row)
             bar.update(1)
@@ -163,14 +168,15 @@ def accuracy(out: Path, seed: int = 0, n_plans: int = 20, runs: int = 10_000, bu
 
 
 def noise_model(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 10, runs: int = 2000, budget: float = 90.0,
-                progress: bool = False) -> Path:
+                progress: bool = False, executor: Executor | None = None) -> Path:
     """Per-stage versus persistent estimates, both against persistent Monte Carlo."""
     return accuracy(out, seed, n_plans, runs, budget, progress, scene=scene, experiment="noise-model",
-                    title="Noise model: per-stage versus persistent estimates against persistent Monte Carlo")
+                    title="Noise model: per-stage versus persistent estimates against persistent Monte Carlo",
+                    executor=executor)
 
 
 def deformation(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 10, runs: int = 2000, budget: float = 90.0,
-                progress: bool = False, seeds: int = 2) -> Path:
+                progress: bool = False, seeds: int = 2, executor: Executor | None = None) -> Path:
     """Choose the best plan with a rigid model and with the deformable one; validate both in the
     deforming tissue (over ``seeds`` planner seeds)."""
     scene = scene or Scene.default()
@@ -179,7 +185,7 @@ def deformation(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: i
     for k in range(seeds):
         for rigid in (False, True):
             r = plan_under_uncertainty(scene, n_plans, budget, seed + k, mc_runs=runs, validate_top=1,
-                                       rigid_planning=rigid, simulator=sim, progress=progress)
+                                       rigid_planning=rigid, simulator=sim, progress=progress, executor=executor)
             b = r.best
             records.append({"seed": seed + k, "model": "rigid" if rigid else "deformable",
                             "estimate": b.probability if b else None,
@@ -213,7 +219,7 @@ def _verdict(records: list[dict[str, Any]]) -> str:
 
 
 def selection(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 10, runs: int = 2000, budget: float = 90.0,
-              progress: bool = False) -> Path:
+              progress: bool = False, executor: Executor | None = None) -> Path:
     """The highest-estimate candidate versus the shortest one (fewest mm inserted, first found on ties)."""
     scene = scene or Scene.default()
     sim = Simulator(scene)
@@ -224,8 +230,9 @@ def selection(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int
     shortest = min(r.candidates, key=lambda c: (c.plan.reduced[-1, 3], c.index))
     picks = {"max-probability": best, "shortest": shortest}
     records = {}
-    for name, c in picks.items():
-        mc = monte_carlo(sim, c.plan, c.controller, runs, seed + 1, progress=progress)
+    validations = monte_carlo_many([MonteCarloRequest(sim, c.plan, c.controller, runs, seed + 1) for c in picks.values()],
+                                   executor, progress)
+    for (name, c), mc in zip(picks.items(), validations):
         records[name] = {"index": c.index, "estimate": c.probability, "length_mm": float(c.plan.reduced[-1, 3]),
                          "validation": validation_dict(mc)}
     lines = [f"Scene `{scene.name}`, {len(r.candidates)} candidates (RRT seed {seed}); each pick validated by {runs} runs.", "",
@@ -243,7 +250,8 @@ def selection(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int
 
 
 def softness(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 6, runs: int = 1000, budget: float = 60.0,
-             progress: bool = False, factors: Sequence[float] = (4.0, 2.0, 1.0, 0.5, 0.25)) -> Path:
+             progress: bool = False, factors: Sequence[float] = (4.0, 2.0, 1.0, 0.5, 0.25),
+             executor: Executor | None = None) -> Path:
     """The estimator's error and the linear model's spread as Young's modulus goes stiff → soft."""
     from . import plots
 
@@ -254,7 +262,7 @@ def softness(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int 
         scene = base.replace_tissue(youngs_modulus=e0 * f)
         sim = Simulator(scene)
         plans = plan_candidates(scene, n_plans, budget, seed, simulator=sim, progress=progress).plans
-        rows = [evaluate_row(sim, p, "persistent", ("persistent",), runs, seed + 1) for p in plans]
+        rows = [evaluate_row(sim, p, "persistent", ("persistent",), runs, seed + 1, executor=executor) for p in plans]
         truth = [r["mc_persistent"]["success_rate"] for r in rows]
         ratio = [float(np.mean(np.asarray(r["mc_persistent_final_std"]) / np.asarray(r["predicted_final_std"]))) for r in rows]
         records.append({"factor": f, "youngs_modulus": e0 * f, "plans": len(plans),
@@ -279,7 +287,7 @@ def softness(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int 
 
 
 def sensor(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 8, runs: int = 2000, budget: float = 90.0,
-           progress: bool = False) -> Path:
+           progress: bool = False, executor: Executor | None = None) -> Path:
     """Tissue-frame versus world-frame imaging: validated success and estimator error."""
     scene = scene or Scene.default()
     sim = Simulator(scene)
@@ -287,7 +295,7 @@ def sensor(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 
     rows = []
     for i, p in enumerate(plans):
         for s in ("tissue", "world"):
-            row = evaluate_row(sim, p, "persistent", ("persistent",), runs, seed + 1, sensor=s)
+            row = evaluate_row(sim, p, "persistent", ("persistent",), runs, seed + 1, sensor=s, executor=executor)
             row["plan"] = i
             rows.append(row)
     summary = {}
@@ -373,6 +381,7 @@ def refinement_experiment(
     noise_model: NoiseModel = "persistent",
     mode: Mode = "persistent",
     progress: bool = False,
+    executor: Executor | None = None,
     **refine_options: Any,
 ) -> list[RefinementRow]:
     """Refine each plan and validate the original and the refined plan by closed-loop Monte Carlo.
@@ -392,6 +401,9 @@ def refinement_experiment(
         How Monte Carlo draws the tissue parameters.
     progress : bool
         Show a progress bar (plans done) on stderr.
+    executor : concurrent.futures.Executor, optional
+        Runs the Monte Carlos' chunks (both versions of a plan as one set of tasks); the same
+        results as this process.
     refine_options
         Passed to :func:`~needle_py.refinement.refine`.
 
@@ -404,13 +416,15 @@ def refinement_experiment(
         raise ValueError("plans: expected a list of Plan")
     if isinstance(n_runs, bool) or not isinstance(n_runs, (int, np.integer)) or n_runs < 1:
         raise ValueError(f"n_runs: must be a positive integer, got {n_runs!r}")
+    check_executor(executor)
     scale = control_scale(sim.scene)
     rows = []
     bar = progress_bar(len(plans), "refine + Monte Carlo", "plan", progress)
     for i, plan in enumerate(plans):
         r = refine(plan, sim, noise_model=noise_model, **refine_options)
-        before = monte_carlo(sim, r.initial_plan, r.initial_controller, n_runs, seed, mode)
-        after = before if r.accepted == 0 else monte_carlo(sim, r.plan, r.controller, n_runs, seed, mode)
+        versions = [(r.initial_plan, r.initial_controller)] + ([(r.plan, r.controller)] if r.accepted else [])
+        validations = monte_carlo_many([MonteCarloRequest(sim, p, c, n_runs, seed, mode) for p, c in versions], executor)
+        before, after = validations[0], validations[-1]
         change = float(np.max(np.abs(r.plan.controls - r.initial_plan.controls) / scale))
         rows.append(RefinementRow(
             i, plan.n_stages, r.initial_probability, r.probability, before.success_rate, before.interval,
@@ -423,13 +437,13 @@ def refinement_experiment(
 
 
 def refinement(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 10, runs: int = 1000, budget: float = 90.0,
-               progress: bool = False) -> Path:
+               progress: bool = False, executor: Executor | None = None) -> Path:
     """Candidates before and after chance-constrained refinement, validated by Monte Carlo (the same
     seed for both versions of a plan: common random numbers)."""
     scene = scene or Scene.default()
     sim = Simulator(scene)
     plans = _plans(scene, sim, n_plans, budget, seed, progress)
-    rows = [r.as_dict() for r in refinement_experiment(sim, plans, runs, seed + 1, progress=progress)]
+    rows = [r.as_dict() for r in refinement_experiment(sim, plans, runs, seed + 1, progress=progress, executor=executor)]
     improved = sum(r["improved"] for r in rows)
     apart = sum(r["interval_after_lo"] > r["interval_before_hi"] for r in rows)
     worse = sum(r["interval_after_hi"] < r["interval_before_lo"] for r in rows)
@@ -459,9 +473,11 @@ EXPERIMENTS: dict[str, Callable[..., Path]] = {
 
 
 def run_experiment(name: str, out: Path, seed: int = 0, progress: bool = False, scene: Scene | None = None,
-                   **options: Any) -> Path:
+                   executor: Executor | None = None, **options: Any) -> Path:
     """Run experiment ``name`` (a key of :data:`EXPERIMENTS`) into ``out`` on ``scene`` (default: the
-    default scene); returns the report path. ``options``: n_plans, runs, budget."""
+    default scene); returns the report path. ``options``: n_plans, runs, budget. The Monte Carlos
+    run on ``executor`` (any ``concurrent.futures.Executor``, e.g. a Dask cluster's; this process
+    when None), with the same numbers."""
     if name not in EXPERIMENTS:
         raise ValueError(f"name: unknown experiment {name!r}; choose from {', '.join(EXPERIMENTS)}")
     for key, value in options.items():
@@ -469,6 +485,7 @@ def run_experiment(name: str, out: Path, seed: int = 0, progress: bool = False, 
             raise ValueError(f"{key}: not an experiment option")
         if not value > 0:
             raise ValueError(f"{key}: must be > 0, got {value!r}")
+    check_executor(executor)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    return EXPERIMENTS[name](out, seed=seed, progress=progress, scene=scene, **options)
+    return EXPERIMENTS[name](out, seed=seed, progress=progress, scene=scene, executor=executor, **options)

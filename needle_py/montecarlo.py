@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 
 from ._arrays import real_number
 from ._choices import NOISE_MODELS, SENSORS, SOLVERS, NoiseModel, Sensor, Solver, check_choice
-from ._parallel import run_tasks
+from ._parallel import check_executor, run_tasks
 from ._progress import progress_bar
 from .design import PlanController, plan_id
 from .planning import Plan
@@ -259,6 +259,7 @@ def monte_carlo_many(
 
     Every request is checked before any task starts. The progress bar counts runs as chunks finish.
     """
+    check_executor(executor)
     requests = list(requests)
     for r in requests:
         if not isinstance(r, MonteCarloRequest):

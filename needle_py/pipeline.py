@@ -10,15 +10,17 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import Executor
 
 import numpy as np
 
 from .constraints import plan_success_probability
+from ._parallel import check_executor
 from ._progress import progress_iter
 from ._choices import NOISE_MODELS, SENSORS, SOLVERS, NoiseModel, Sensor, Solver, check_choice
 from .design import PlanController, design_controller
 from .linearization import linearize
-from .montecarlo import monte_carlo
+from .montecarlo import MonteCarloRequest, monte_carlo_many
 from .planning import Plan, PlanningResult, plan_candidates
 from .probability import ProbabilityResult
 from .results import Candidate, PipelineResult
@@ -70,6 +72,7 @@ def plan_under_uncertainty(
     progress: bool = False,
     refine: Callable[[Plan, Simulator], Plan] | None = None,
     solver: Solver = "condensed",
+    executor: Executor | None = None,
 ) -> PipelineResult:
     """Plan, estimate, choose and validate (the published method, end to end).
 
@@ -100,6 +103,9 @@ def plan_under_uncertainty(
         ``refine(plan, sim) -> plan`` applied to every candidate before it is assessed.
     solver : {"condensed", "full"}
         How the validation's Monte Carlo solves the tissue (DESIGN §11; equal to round-off).
+    executor : concurrent.futures.Executor, optional
+        Runs the validation's Monte-Carlo chunks (a process pool, a Dask cluster's
+        ``Client.get_executor()``); the results equal the local run's bit for bit.
     """
     for name, value, low in (("n_candidates", n_candidates, 1), ("mc_runs", mc_runs, 0), ("validate_top", validate_top, 0)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
@@ -110,6 +116,7 @@ def plan_under_uncertainty(
     check_choice("mc_mode", mc_mode, NOISE_MODELS)
     check_choice("sensor", sensor, SENSORS)
     check_choice("solver", solver, SOLVERS)
+    check_executor(executor)
     settings = {"n_candidates": int(n_candidates), "time_budget_s": float(time_budget_s), "seed": int(seed),
                 "noise_model": noise_model, "sensor": sensor, "mc_runs": int(mc_runs),
                 "validate_top": int(validate_top), "mc_mode": mc_mode, "rigid_planning": bool(rigid_planning),
@@ -128,7 +135,7 @@ def plan_under_uncertainty(
     t_planning = time.perf_counter() - t0
     result = evaluate_plans(sim, plans, noise_model=noise_model, sensor=sensor, mc_runs=mc_runs,
                             validate_top=validate_top, mc_mode=mc_mode, seed=seed + 1, model_simulator=planner_sim,
-                            planning=planning, progress=progress, solver=solver)
+                            planning=planning, progress=progress, solver=solver, executor=executor)
     result.timings["planning"] = t_planning
     result.timings["total"] = time.perf_counter() - t_start
     result.settings.update(settings)
@@ -149,13 +156,16 @@ def evaluate_plans(
     planning: PlanningResult | None = None,
     progress: bool = False,
     solver: Solver = "condensed",
+    executor: Executor | None = None,
 ) -> PipelineResult:
     """Assess given plans, choose the best and validate the ``validate_top`` best-estimated ones
     (all by default) with ``mc_runs`` closed-loop runs seeded by ``seed``.
 
     ``model_simulator`` (default ``sim``) is the tissue model the plans are linearised and estimated
-    in; the validation always runs in ``sim``.
+    in; the validation always runs in ``sim``. The validations' Monte-Carlo chunks go to
+    ``executor`` as one set of tasks (this process when None), with the same results either way.
     """
+    check_executor(executor)
     t_start = time.perf_counter()
     model_sim = sim if model_simulator is None else model_simulator
     rebased = model_sim is not sim and model_sim.rigid
@@ -184,12 +194,12 @@ def evaluate_plans(
     t0 = time.perf_counter()
     if mc_runs > 0 and candidates:
         order = sorted(range(len(candidates)), key=lambda i: (-candidates[i].probability, i))[:validate_top]
-        for rank, i in enumerate(order):
+        if progress:
+            print("validating " + ", ".join(f"candidate #{i} (estimate {candidates[i].probability:.3f})" for i in order))
+        requests = [MonteCarloRequest(sim, candidates[i].plan, candidates[i].controller, mc_runs, seed, mode=mc_mode,
+                                      keep_trajectories=50 if i == chosen else 0, solver=solver) for i in order]
+        for i, mc in zip(order, monte_carlo_many(requests, executor, progress)):
             c = candidates[i]
-            if progress:
-                print(f"validating candidate #{i} ({rank + 1}/{len(order)}): estimate {c.probability:.3f}")
-            mc = monte_carlo(sim, c.plan, c.controller, mc_runs, seed, mode=mc_mode,
-                             keep_trajectories=50 if i == chosen else 0, progress=progress, solver=solver)
             candidates[i] = Candidate(c.index, c.plan, c.controller, c.estimate, c.baselines, c.linearisation_s, mc)
     timings["validation"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start

@@ -17,7 +17,7 @@ PACKAGE = Path(needle_py.__file__).parent
 #: Every module of the package, earliest first. Private helpers come first; they know nothing of the
 #: pipeline.
 ORDER = [
-    "_core", "_arrays", "_io", "_geometry", "_choices", "_progress", "_parallel", "system",
+    "_core", "_arrays", "_io", "_geometry", "_choices", "_progress", "_parallel", "_cluster", "system",
     "scene", "fem", "simulator", "planning", "linearization",
     "lqg", "lqgmp", "design", "probability", "constraints", "montecarlo", "refinement",
     "results", "pipeline", "plots", "report", "experiments", "cli",
