@@ -39,7 +39,7 @@ def check_address(scheduler: Any) -> str:
 
 @contextmanager
 def dask_executor(scheduler: str | None = None, workers: int | None = None,
-                  timeout: float = CONNECT_TIMEOUT_S) -> Iterator[Executor | None]:
+                  timeout: float | None = None) -> Iterator[Executor | None]:
     """An executor on Dask for the ``with`` block, or None (this process) when neither is given.
 
     Parameters
@@ -50,8 +50,8 @@ def dask_executor(scheduler: str | None = None, workers: int | None = None,
     workers : int, optional
         Start a local cluster of this many single-threaded worker processes instead (each sized to
         an equal share of the cores for the core's own threads, unless RAYON_NUM_THREADS is set).
-    timeout : float
-        Connection timeout, s.
+    timeout : float, optional
+        Connection timeout, s (default :data:`CONNECT_TIMEOUT_S`).
 
     Examples
     --------
@@ -71,7 +71,8 @@ def dask_executor(scheduler: str | None = None, workers: int | None = None,
     with ExitStack() as opened:
         if scheduler is not None:
             try:
-                client = distributed.Client(scheduler, timeout=timeout, set_as_default=False)
+                client = distributed.Client(scheduler, timeout=CONNECT_TIMEOUT_S if timeout is None else timeout,
+                                            set_as_default=False)
             except (OSError, TimeoutError) as err:
                 raise ValueError(f"scheduler: cannot reach {scheduler} ({err})") from None
         else:

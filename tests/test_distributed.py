@@ -4,8 +4,11 @@ seeded by what they are, results are combined in run order)."""
 
 from __future__ import annotations
 
+import json
 import multiprocessing
 import pickle
+import socket
+import time
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 
 import numpy as np
@@ -13,10 +16,14 @@ import pytest
 
 from mc_cases import assert_same, colliding_scene, everything, gentle_plan
 
-from needle_py import Simulator
+from needle_py import Scene, Simulator
+from needle_py.cli import main
 from needle_py.design import design_controller
+from needle_py.experiments import run_experiment
 from needle_py.linearization import linearize
 from needle_py.montecarlo import MonteCarloRequest, monte_carlo, monte_carlo_many
+from needle_py.pipeline import evaluate_plans
+from needle_py.planning import plan_candidates
 from needle_py.simulator import restored_simulator
 
 #: Chunks of 7 over 40 runs: 6 tasks, the last one short; 3 trajectories kept from the first chunk.
@@ -73,3 +80,117 @@ def test_many_requests_as_one_set_of_tasks_equal_each_run_alone(case, local) -> 
                                  for s in ("full", "condensed")], threads)
     assert_same(everything(both[0]), local["full"], "first request")
     assert_same(everything(both[1]), local["condensed"], "second request")
+
+
+# -- on a Dask cluster (the distributed extra)
+
+def numbers(data):
+    """result.json without what is measured rather than computed (wall times)."""
+    if isinstance(data, dict):
+        return {k: numbers(v) for k, v in data.items() if not (k == "ms" or k.endswith("_ms") or k.endswith("_s"))}
+    if isinstance(data, list):
+        return [numbers(v) for v in data]
+    return data
+
+
+@pytest.fixture(scope="module")
+def dask_cluster():
+    """A local Dask cluster of 2 single-threaded worker processes, for the module."""
+    pytest.importorskip("distributed")
+    from needle_py._cluster import dask_executor
+
+    with dask_executor(workers=2) as executor:
+        yield executor
+
+
+@pytest.fixture(scope="module")
+def small_plans():
+    scene = Scene.builtin("small")
+    sim = Simulator(scene)
+    return sim, plan_candidates(scene, 2, 20, 0, simulator=sim).plans
+
+
+def test_an_experiment_on_dask_gives_the_local_numbers(dask_cluster, tmp_path) -> None:
+    """The accuracy experiment (2 plans of the small scene, 1100 runs: 2 chunks per Monte Carlo,
+    12 tasks) writes the same numbers locally and on 2 workers."""
+    written = {}
+    for name, executor in (("local", None), ("dask", dask_cluster)):
+        run_experiment("accuracy", tmp_path / name, seed=0, scene=Scene.builtin("small"), n_plans=2, runs=1100, budget=20,
+                       executor=executor)
+        written[name] = numbers(json.loads((tmp_path / name / "result.json").read_text()))
+    assert len(written["local"]["rows"]) == 4 and written["local"]["rows"][0]["mc_persistent"]["n_runs"] == 1100
+    assert written["dask"] == written["local"]
+
+
+def test_the_pipeline_validation_on_dask_equals_the_local_one(dask_cluster, small_plans) -> None:
+    sim, plans = small_plans
+    local = evaluate_plans(sim, plans, mc_runs=1500, seed=3)
+    remote = evaluate_plans(sim, plans, mc_runs=1500, seed=3, executor=dask_cluster)
+    assert remote.chosen == local.chosen
+    for a, b in zip(local.candidates, remote.candidates):
+        assert_same(everything(b.validation), everything(a.validation), f"candidate {a.index}")
+
+
+class _KillOnce:
+    """An executor that runs each task through a wrapper killing its worker process the first time
+    the chunk of ``first_run`` runs (a marker file says it happened)."""
+
+    def __init__(self, inner, marker, first_run: int) -> None:
+        self.inner, self.marker, self.first_run = inner, str(marker), first_run
+
+    def submit(self, fn, task):
+        marker, first_run = self.marker, self.first_run
+
+        def killing(chunk):  # pickled by value: the workers cannot import this test module
+            import os as _os
+            if chunk.first_run == first_run and not _os.path.exists(marker):
+                open(marker, "w").close()
+                _os._exit(1)
+            return fn(chunk)
+
+        return self.inner.submit(killing, task)
+
+    def shutdown(self, wait: bool = True) -> None:
+        pass
+
+
+def test_a_worker_killed_mid_run_is_replaced_and_the_result_is_unchanged(dask_cluster, case, local, tmp_path) -> None:
+    sim, plan, pc = case
+    marker = tmp_path / "killed"
+    r = monte_carlo(sim, plan, pc, RUNS, SEED, keep_trajectories=KEEP, chunk=CHUNK,
+                    executor=_KillOnce(dask_cluster, marker, first_run=2 * CHUNK))
+    assert marker.exists()  # a worker process did die with the third chunk in hand
+    assert_same(everything(r), local["condensed"], "after a worker was killed")
+
+
+def test_an_unreachable_scheduler_fails_fast_naming_it(tmp_path, capsys, monkeypatch) -> None:
+    from needle_py import _cluster
+    from needle_py._cluster import dask_executor
+
+    with socket.socket() as s:  # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        address = f"tcp://127.0.0.1:{s.getsockname()[1]}"
+    t0 = time.perf_counter()
+    with pytest.raises(ValueError, match=rf"^scheduler: cannot reach {address} \("):
+        with dask_executor(scheduler=address, timeout=1.0):
+            pass
+    assert time.perf_counter() - t0 < 1.0 + 3
+    monkeypatch.setattr(_cluster, "CONNECT_TIMEOUT_S", 1.0)
+    out = tmp_path / "never"
+    assert main(["experiment", "accuracy", "--scheduler", address, "--out", str(out), "--runs", "10"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"--scheduler: cannot reach {address}" in err[0]
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("argv, option", [
+    (["--scheduler", "localhost"], "--scheduler"),
+    (["--scheduler", "tcp://h:1", "--workers", "2"], "--scheduler"),
+    (["--workers", "0"], "--workers"),
+])
+def test_bad_cluster_options_exit_2_naming_the_option(argv, option, tmp_path, capsys) -> None:
+    out = tmp_path / "never"
+    assert main(["run", "small", "--out", str(out), *argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"needle-plan: error: {option}:")
+    assert not out.exists()
