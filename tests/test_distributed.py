@@ -6,16 +6,21 @@ from __future__ import annotations
 
 import json
 import multiprocessing
+import os
 import pickle
 import socket
+import subprocess
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from mc_cases import assert_same, colliding_scene, everything, gentle_plan
 
+import needle_py
 from needle_py import Scene, Simulator
 from needle_py.cli import main
 from needle_py.design import design_controller
@@ -194,3 +199,20 @@ def test_bad_cluster_options_exit_2_naming_the_option(argv, option, tmp_path, ca
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"needle-plan: error: {option}:")
     assert not out.exists()
+
+
+def test_the_command_line_on_local_workers_writes_the_local_numbers(tmp_path) -> None:
+    """``needle-plan experiment selection --workers 2`` in a fresh process (outside the source tree,
+    importing the package under test) writes the result.json of the run without workers."""
+    here = str(Path(needle_py.__file__).resolve().parent.parent)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [here, os.environ.get("PYTHONPATH")]))}
+    written = {}
+    for name, extra in (("local", []), ("dask", ["--workers", "2"])):
+        args = ["experiment", "selection", "--scene", "small", "--n-plans", "2", "--runs", "1100", "--budget", "20",
+                "--out", str(tmp_path / name), *extra]
+        p = subprocess.run([sys.executable, "-m", "needle_py.cli", *args], env=env, cwd=tmp_path, capture_output=True,
+                           text=True, timeout=120)
+        assert p.returncode == 0, p.stderr
+        written[name] = numbers(json.loads((tmp_path / name / "result.json").read_text()))
+    assert written["local"]["records"]["shortest"]["validation"]["n_runs"] == 1100
+    assert written["dask"] == written["local"]
