@@ -221,6 +221,7 @@ def _verdict(records: list[dict[str, Any]]) -> str:
 def selection(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 10, runs: int = 2000, budget: float = 90.0,
               progress: bool = False, executor: Executor | None = None) -> Path:
     """The highest-estimate candidate versus the shortest one (fewest mm inserted, first found on ties)."""
+    check_executor(executor)
     scene = scene or Scene.default()
     sim = Simulator(scene)
     r = plan_under_uncertainty(scene, n_plans, budget, seed, mc_runs=0, validate_top=0, simulator=sim, progress=progress)
@@ -253,6 +254,7 @@ def softness(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int 
              progress: bool = False, factors: Sequence[float] = (4.0, 2.0, 1.0, 0.5, 0.25),
              executor: Executor | None = None) -> Path:
     """The estimator's error and the linear model's spread as Young's modulus goes stiff → soft."""
+    check_executor(executor)
     from . import plots
 
     base = scene or Scene.default()
@@ -289,6 +291,7 @@ def softness(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int 
 def sensor(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 8, runs: int = 2000, budget: float = 90.0,
            progress: bool = False, executor: Executor | None = None) -> Path:
     """Tissue-frame versus world-frame imaging: validated success and estimator error."""
+    check_executor(executor)
     scene = scene or Scene.default()
     sim = Simulator(scene)
     plans = _plans(scene, sim, n_plans, budget, seed, progress)
@@ -440,6 +443,7 @@ def refinement(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: in
                progress: bool = False, executor: Executor | None = None) -> Path:
     """Candidates before and after chance-constrained refinement, validated by Monte Carlo (the same
     seed for both versions of a plan: common random numbers)."""
+    check_executor(executor)
     scene = scene or Scene.default()
     sim = Simulator(scene)
     plans = _plans(scene, sim, n_plans, budget, seed, progress)

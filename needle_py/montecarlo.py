@@ -183,13 +183,7 @@ def run_chunk(chunk: RunChunk) -> ChunkRuns:
     )
 
 
-def _count(name: str, value: Any, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-        raise ValueError(f"{name}: must be an integer >= {low}, got {value!r}")
-    return int(value)
-
-
-def run_chunks(r: MonteCarloRequest) -> list[RunChunk]:
+def chunks_of(r: MonteCarloRequest) -> list[RunChunk]:
     """Check a request and split its runs into chunks of ``r.chunk`` (the last one shorter)."""
     if isinstance(r.n_runs, bool) or not isinstance(r.n_runs, (int, np.integer)) or r.n_runs <= 0:
         raise ValueError(f"n_runs: must be a positive integer, got {r.n_runs!r}")
@@ -197,7 +191,9 @@ def run_chunks(r: MonteCarloRequest) -> list[RunChunk]:
     check_choice("solver", r.solver, SOLVERS)
     if isinstance(r.keep_trajectories, bool) or not isinstance(r.keep_trajectories, (int, np.integer)) or r.keep_trajectories < 0:
         raise ValueError(f"keep_trajectories: must be an integer >= 0, got {r.keep_trajectories!r}")
-    chunk = _count("chunk", r.chunk, 1)
+    if isinstance(r.chunk, bool) or not isinstance(r.chunk, (int, np.integer)) or r.chunk < 1:
+        raise ValueError(f"chunk: must be a positive integer, got {r.chunk!r}")
+    chunk = int(r.chunk)
     if not isinstance(r.sim, Simulator):
         raise ValueError(f"sim: expected a Simulator, got {type(r.sim).__name__}")
     sim, plan, controller = r.sim, r.plan, r.controller
@@ -264,7 +260,7 @@ def monte_carlo_many(
     for r in requests:
         if not isinstance(r, MonteCarloRequest):
             raise ValueError(f"requests: expected MonteCarloRequest items, got {type(r).__name__}")
-    chunks = [run_chunks(r) for r in requests]
+    chunks = [chunks_of(r) for r in requests]
     tasks = [c for cs in chunks for c in cs]
     with progress_bar(sum(int(r.n_runs) for r in requests), "Monte Carlo", "run", progress) as bar:
         parts = run_tasks(run_chunk, tasks, executor, on_done=lambda i, _: bar.update(tasks[i].n_runs))
