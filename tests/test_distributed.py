@@ -71,11 +71,12 @@ def test_chunks_on_a_process_pool_and_threads_equal_the_local_run(case, local) -
     assert local["condensed"]["counts.collided"] > 0 and local["condensed"]["counts.success"] > 0
     spawn = multiprocessing.get_context("spawn")  # forking a process whose rayon pool runs would hang
     with ProcessPoolExecutor(2, mp_context=spawn) as processes, ThreadPoolExecutor(3) as threads:
-        for name, executor in (("processes", processes), ("threads", threads)):
-            for solver in ("condensed", "full"):
-                r = monte_carlo(sim, plan, pc, RUNS, SEED, keep_trajectories=KEEP, chunk=CHUNK, solver=solver,
-                                executor=executor)
-                assert_same(everything(r), local[solver], f"{name}, {solver}")
+        # Worker processes rebuild the simulator and the band; full steps use neither band nor pickles.
+        for name, executor, solver in (("processes", processes, "condensed"), ("threads", threads, "condensed"),
+                                       ("threads", threads, "full")):
+            r = monte_carlo(sim, plan, pc, RUNS, SEED, keep_trajectories=KEEP, chunk=CHUNK, solver=solver,
+                            executor=executor)
+            assert_same(everything(r), local[solver], f"{name}, {solver}")
 
 
 def test_many_requests_as_one_set_of_tasks_equal_each_run_alone(case, local) -> None:
