@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 
 from ._arrays import real_number
 from ._choices import NOISE_MODELS, SENSORS, SOLVERS, NoiseModel, Sensor, Solver, check_choice
-from ._parallel import run_tasks
+from ._parallel import check_executor, run_tasks
 from ._progress import progress_bar
 from .design import PlanController, plan_id
 from .planning import Plan
@@ -300,7 +300,7 @@ def _count(name: str, value: Any, low: int) -> int:
     return int(value)
 
 
-def run_chunks(r: MonteCarloRequest) -> list[RunChunk | SystemRunChunk]:
+def chunks_of(r: MonteCarloRequest) -> list[RunChunk | SystemRunChunk]:
     """Check a request and split its runs into chunks of ``r.chunk`` (the last one shorter)."""
     if isinstance(r.n_runs, bool) or not isinstance(r.n_runs, (int, np.integer)) or r.n_runs <= 0:
         raise ValueError(f"n_runs: must be a positive integer, got {r.n_runs!r}")
@@ -374,11 +374,12 @@ def monte_carlo_many(
 
     Every request is checked before any task starts. The progress bar counts runs as chunks finish.
     """
+    check_executor(executor)
     requests = list(requests)
     for r in requests:
         if not isinstance(r, MonteCarloRequest):
             raise ValueError(f"requests: expected MonteCarloRequest items, got {type(r).__name__}")
-    chunks = [run_chunks(r) for r in requests]
+    chunks = [chunks_of(r) for r in requests]
     tasks = [c for cs in chunks for c in cs]
     with progress_bar(sum(int(r.n_runs) for r in requests), "Monte Carlo", "run", progress) as bar:
         parts = run_tasks(run_chunk, tasks, executor, on_done=lambda i, _: bar.update(tasks[i].n_runs))
