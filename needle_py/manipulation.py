@@ -415,7 +415,7 @@ class _Tissue:
         self.gripper_dofs = self.node_dofs[self.gripper_nodes]  # (k, 2)
         self.dirichlet = np.concatenate([self.fixed_dofs, self.gripper_dofs.ravel()])
         self.free = np.setdiff1d(np.arange(self.basis.N), self.dirichlet)
-        q = self.basis.global_coordinates().value  # (2, n_tri, n_qp)
+        q = np.asarray(self.basis.global_coordinates())  # (2, n_tri, n_qp)
         r2 = (q[0] - scene.lesion[0]) ** 2 + (q[1] - scene.lesion[1]) ** 2
         self.inclusion = (r2 <= scene.lesion_radius**2).astype(np.float64)  # (n_tri, n_qp)
         self.force_tolerance = scene.newton_tolerance * scene.youngs_modulus * scene.element_size

@@ -1,0 +1,294 @@
+"""The manipulation scenario's tissue (DESIGN §12): a neo-Hookean slice on scikit-fem that agrees with
+linear elasticity for small gripper motions and departs from it for large ones, whose Newton solve
+converges or says it did not, whose states restore exactly, and whose reduced state round-trips."""
+
+from __future__ import annotations
+
+import os
+import pickle
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+skfem = pytest.importorskip("skfem", reason="scikit-fem (the 'manipulation' extra) is not installed")
+
+from needle_py.manipulation import (  # noqa: E402
+    PARAMETER_NAMES,
+    ConvergenceError,
+    ManipulationScene,
+    ManipulationSimulator,
+    ManipulationState,
+)
+from needle_py.system import System  # noqa: E402
+
+PACKAGE_PARENT = str(Path(__file__).resolve().parents[1])
+
+
+@pytest.fixture(scope="module")
+def sim() -> ManipulationSimulator:
+    return ManipulationSimulator(ManipulationScene.default())
+
+
+@pytest.fixture(scope="module")
+def homogeneous() -> ManipulationSimulator:
+    """No inclusion, so scikit-fem's own linear elasticity with (E, ν) is the reference; controls unclamped."""
+    return ManipulationSimulator(ManipulationScene.default().with_changes(lesion_stiffness_ratio=1.0, control_max=20.0))
+
+
+def _nominal(sim: ManipulationSimulator) -> np.ndarray:
+    return sim.parameter_model.nominal.copy()
+
+
+# --- against linear elasticity -----------------------------------------------------------------------
+
+
+def _linear_reference(sim: ManipulationSimulator, gripper: np.ndarray) -> np.ndarray:
+    """scikit-fem's linear elasticity on the same mesh and boundary, with the scene's E and ν."""
+    from skfem.models.elasticity import lame_parameters, linear_elasticity
+
+    t, sc = sim.tissue, sim.scene
+    lam, mu = lame_parameters(sc.youngs_modulus, sc.poisson_ratio)
+    K = linear_elasticity(lam, mu).assemble(t.basis)
+    x = np.zeros(t.basis.N)
+    x[t.gripper_dofs[:, 0]], x[t.gripper_dofs[:, 1]] = gripper
+    return skfem.solve(*skfem.condense(K, np.zeros(t.basis.N), x=x, D=t.dirichlet))
+
+
+def _departure(sim: ManipulationSimulator, amplitude: float) -> tuple[float, float]:
+    """(‖u_neo-Hookean − u_linear‖ / ‖u_linear‖, the linear solution's largest displacement gradient)."""
+    g = amplitude * np.array([-0.6, 0.8])
+    y = sim.step(sim.initial_state(), g, _nominal(sim))
+    u_lin = _linear_reference(sim, g)
+    strain = np.abs(sim.tissue.basis.interpolate(u_lin).grad).max()
+    return float(np.linalg.norm(y.displacement - u_lin) / np.linalg.norm(u_lin)), float(strain)
+
+
+def test_small_gripper_motions_agree_with_linear_elasticity(homogeneous: ManipulationSimulator) -> None:
+    """The neo-Hookean response is the linear one plus terms quadratic in the displacement gradient ε,
+    so the relative difference is O(ε): bounded by ε_max (the largest gradient anywhere, an upper
+    bound of the typical one), and halving the amplitude halves it (ratio 2 within 5 %, the O(ε²)
+    remainder at ε ~ 1e-3)."""
+    rel_1, eps_1 = _departure(homogeneous, 0.05)
+    rel_2, eps_2 = _departure(homogeneous, 0.1)
+    print(f"\nrelative difference from linear elasticity: {rel_1:.3e} at 0.05 mm (ε_max {eps_1:.2e}), "
+          f"{rel_2:.3e} at 0.1 mm (ε_max {eps_2:.2e}); ratio {rel_2 / rel_1:.3f}")
+    assert rel_1 <= eps_1 and rel_2 <= eps_2
+    assert rel_2 / rel_1 == pytest.approx(2.0, rel=0.05)
+
+
+def test_large_gripper_motions_depart_from_linear_elasticity(homogeneous: ManipulationSimulator) -> None:
+    """The departure keeps growing like the strain: at 8 mm (a two-stage plan's gripper travel,
+    gradients ~0.3) it is at least half of the 0.1 mm one scaled by 80, and above 1 %."""
+    rel_small, _ = _departure(homogeneous, 0.1)
+    rel_large, eps = _departure(homogeneous, 8.0)
+    print(f"\n8 mm gripper motion: neo-Hookean departs from linear elasticity by {100 * rel_large:.2f} % "
+          f"(ε_max {eps:.2f}); 0.1 mm: {100 * rel_small:.4f} %")
+    assert rel_large > 0.5 * 80 * rel_small
+    assert rel_large > 0.01
+
+
+# --- Newton ------------------------------------------------------------------------------------------
+
+
+def test_newton_converges_to_the_stated_residual(sim: ManipulationSimulator) -> None:
+    y = sim.step(sim.initial_state(), [-3.0, 4.0], _nominal(sim))
+    ratio, nu = y.material
+    r = sim.tissue.residual_vector(np.array(y.displacement), ratio, nu)
+    worst = np.abs(r[sim.tissue.free]).max()
+    assert worst <= sim.tissue.force_tolerance
+    # The patch sits exactly where the gripper put it, the held edge exactly at rest.
+    nodal = sim.tissue.nodal(np.array(y.displacement))
+    assert np.array_equal(nodal[sim.tissue.gripper_nodes], np.broadcast_to(y.gripper, (sim.tissue.gripper_nodes.size, 2)))
+    assert np.array_equal(y.displacement[sim.tissue.fixed_dofs], np.zeros(sim.tissue.fixed_dofs.size))
+
+
+def test_a_step_too_large_raises_the_convergence_error() -> None:
+    """Dragging the patch past the held edge would invert elements: no equilibrium to find."""
+    sim = ManipulationSimulator(ManipulationScene.default().with_changes(control_max=200.0, max_load_bisections=2))
+    with pytest.raises(ConvergenceError, match="Newton did not reach"):
+        sim.step(sim.initial_state(), [-100.0, 0.0], _nominal(sim))
+    assert issubclass(ConvergenceError, ValueError)
+
+
+def test_controls_are_clamped_to_the_bounds(sim: ManipulationSimulator) -> None:
+    s = _nominal(sim)
+    m = sim.scene.control_max
+    assert sim.step(sim.initial_state(), [10 * m, -10 * m], s) == sim.step(sim.initial_state(), [m, -m], s)
+
+
+def test_actuation_error_and_slip_move_the_patch(sim: ManipulationSimulator) -> None:
+    s = _nominal(sim)
+    s[2:] = [0.5, -0.25, 0.2]
+    y = sim.step(sim.initial_state(), [2.0, 3.0], s)
+    assert np.allclose(y.gripper, 0.8 * np.array([2.0, 3.0]) + [0.5, -0.25], rtol=0, atol=1e-15)
+
+
+# --- states ------------------------------------------------------------------------------------------
+
+
+def test_states_restore_exactly(sim: ManipulationSimulator) -> None:
+    s = _nominal(sim)
+    y = sim.step(sim.step(sim.initial_state(), [-2.0, 3.0], s), [1.0, 2.0], s)
+    back = pickle.loads(pickle.dumps(y))
+    assert back == y and back.stage == 2
+    assert not back.displacement.flags.writeable
+    assert sim.step(back, [-1.0, 1.0], s) == sim.step(y, [-1.0, 1.0], s)
+    # The simulator pickles as its scene and steps identically after.
+    other = pickle.loads(pickle.dumps(sim))
+    assert other.step(back, [-1.0, 1.0], s) == sim.step(y, [-1.0, 1.0], s)
+
+
+def test_with_reduced_is_consistent_with_reduced(sim: ManipulationSimulator) -> None:
+    s = _nominal(sim)
+    y = sim.step(sim.initial_state(), [-2.0, 3.0], s)
+    x = sim.reduced(y)
+    rng = np.random.default_rng(3)
+    for perturb_gripper in (False, True):
+        dx = rng.normal(scale=0.3, size=x.size)
+        if not perturb_gripper:
+            dx[-2:] = 0.0
+        z = sim.with_reduced(y, x + dx)
+        assert np.allclose(sim.reduced(z), x + dx, rtol=0, atol=1e-12 * np.abs(x).max())
+    assert sim.with_reduced(y, x) .displacement is not None
+    with pytest.raises(ValueError, match="x: lesion world position"):
+        sim.with_reduced(y, np.concatenate([[-50.0, 10.0], x[2:]]))
+
+
+def test_unchanged_reduced_state_changes_nothing(sim: ManipulationSimulator) -> None:
+    y = sim.step(sim.initial_state(), [-2.0, 3.0], _nominal(sim))
+    z = sim.with_reduced(y, sim.reduced(y))
+    assert np.array_equal(z.displacement, y.displacement)
+    assert np.allclose(z.lesion, y.lesion, rtol=0, atol=1e-12)
+
+
+# --- the System contract -------------------------------------------------------------------------------
+
+
+def test_it_is_a_system(sim: ManipulationSimulator) -> None:
+    assert isinstance(sim, System)
+    n = len(sim.state_names)
+    assert sim.reduced(sim.initial_state()).shape == (n,)
+    assert sim.observe(sim.initial_state(), "image").shape == (n - 2,)
+    assert sim.parameter_model.names == PARAMETER_NAMES
+    assert sim.noise.P0.shape == (n, n)
+
+
+def test_the_contract_check_passes(sim: ManipulationSimulator) -> None:
+    check = None
+    for module in ("needle_py.system", "needle_py.generic", "needle_py.contract"):
+        try:
+            check = getattr(__import__(module, fromlist=["check_system"]), "check_system", None)
+        except ImportError:
+            continue
+        if check is not None:
+            break
+    if check is None:
+        pytest.skip("check_system is not on this branch yet")
+    check(sim)
+
+
+def test_outcome_goal_mass_and_constraints_agree(sim: ManipulationSimulator) -> None:
+    """The estimator's geometry says what outcome says: at zero deviation and zero covariance the goal
+    mass is 1 exactly when the state is reached, and the rows hold exactly when nothing collided
+    or exited."""
+    s = _nominal(sim)
+    n = len(sim.state_names)
+    zero, cov0 = np.zeros(n), np.zeros((n, n))
+    for plan in ([[-2.0, 4.0], [-1.0, 3.3]], [[0.0, 4.0], [0.0, 3.3]], [[4.0, -4.0]]):
+        ys = sim.rollout(sim.initial_state(), plan, s)
+        xs = np.array([sim.reduced(y) for y in ys])
+        rows = sim.stage_constraints(xs)
+        for t, y in enumerate(ys):
+            a, b = rows(t, zero, cov0)
+            o = sim.outcome(y)
+            assert bool(np.all(a @ zero <= b)) == (not o.collided and not o.exited)
+        assert sim.goal_mass(xs[-1])(zero, cov0) == float(sim.outcome(ys[-1]).reached)
+    # A landmark pushed across its nominal side's edge violates its row.
+    a, b = rows(0, zero, cov0)
+    dev = np.zeros(n)
+    offset = sim.scene.line_offsets(xs[0][2:4][None])[0]
+    dev[2:4] = -(offset - np.sign(offset) * 0.5 * sim.scene.corridor_half_width) * sim.scene.needle_normal
+    assert a[0] @ dev > b[0]
+    assert sim.outcome(sim.with_reduced(ys[0], xs[0] + dev)).collided
+
+
+def test_goal_mass_is_the_normal_mass_of_the_band(sim: ManipulationSimulator) -> None:
+    from scipy.stats import norm
+
+    n = len(sim.state_names)
+    x = sim.reduced(sim.initial_state())
+    d0 = sim.scene.line_offsets(x[:2][None])[0]
+    mean = np.zeros(n)
+    mean[:2] = -d0 * sim.scene.needle_normal  # onto the line
+    cov = np.diag(np.full(n, 0.7**2))
+    tol = sim.scene.goal_tolerance
+    assert sim.goal_mass(x)(mean, cov) == pytest.approx(norm.cdf(tol / 0.7) - norm.cdf(-tol / 0.7), rel=1e-12)
+
+
+# --- the scene -----------------------------------------------------------------------------------------
+
+
+def test_the_scene_round_trips_through_toml(tmp_path: Path) -> None:
+    scene = ManipulationScene.default().with_changes(lesion_stiffness_ratio=2.5, landmarks=((10.0, 10.0), (12.0, 11.0)))
+    path = tmp_path / "m.toml"
+    scene.write_toml(path)
+    assert ManipulationScene.from_toml(path) == scene
+
+
+@pytest.mark.parametrize(
+    "changes, field",
+    [
+        ({"width": -1.0}, "width"),
+        ({"poisson_ratio": 0.5}, "poisson_ratio"),
+        ({"sigma_poisson_ratio": 0.05}, "sigma_poisson_ratio"),
+        ({"lesion": (2.0, 25.0)}, "lesion"),
+        ({"landmarks": ((30.0, 33.0),)}, "landmarks"),
+        ({"landmarks": ((30.0,),)}, "landmarks"),
+        ({"needle_direction": (0.0, 0.0)}, "needle_direction"),
+        ({"gripper_patch": (60.0, 44.0)}, "gripper_patch"),
+        ({"workspace_high": (50.0, 60.0)}, "workspace_low"),
+        ({"sigma_slip": -0.1}, "sigma_slip"),
+        ({"max_newton_iterations": 0}, "max_newton_iterations"),
+        ({"goal_tolerance": float("nan")}, "goal_tolerance"),
+        ({"element_size": 40.0}, "element_size"),
+    ],
+)
+def test_bad_scene_input_names_the_field(changes: dict, field: str) -> None:
+    with pytest.raises(ValueError, match=f"^{field}:"):
+        ManipulationScene.default().with_changes(**changes)
+
+
+def test_unknown_toml_keys_are_named() -> None:
+    with pytest.raises(ValueError, match=r"^lesion\.stiffness: unknown key"):
+        ManipulationScene.from_dict({"lesion": {"stiffness": 2.0}})
+
+
+def test_bad_step_input_names_the_argument(sim: ManipulationSimulator) -> None:
+    y, s = sim.initial_state(), _nominal(sim)
+    with pytest.raises(ValueError, match="^u:"):
+        sim.step(y, [np.nan, 0.0], s)
+    with pytest.raises(ValueError, match="^s:"):
+        sim.step(y, [0.0, 0.0], s[:3])
+    bad = s.copy()
+    bad[1] = 0.5
+    with pytest.raises(ValueError, match="^s: poisson_ratio"):
+        sim.step(y, [0.0, 0.0], bad)
+    with pytest.raises(ValueError, match="^y:"):
+        sim.step("state", [0.0, 0.0], s)
+
+
+def test_the_core_install_does_not_import_scikit_fem() -> None:
+    code = "import sys, needle_py, needle_py.manipulation; print('skfem' in sys.modules)"
+    env = {**os.environ, "PYTHONPATH": PACKAGE_PARENT}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd="/", check=True)
+    assert out.stdout.strip() == "False"
+
+
+def test_the_state_is_read_only(sim: ManipulationSimulator) -> None:
+    y = sim.initial_state()
+    assert isinstance(y, ManipulationState)
+    with pytest.raises(ValueError):
+        y.displacement[0] = 1.0
