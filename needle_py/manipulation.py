@@ -728,6 +728,7 @@ class ManipulationSimulator:
             cov_persistent=np.diag([sc.sigma_log_stiffness_ratio**2, sc.sigma_poisson_ratio**2]),
             cov_actuation=np.diag([sc.sigma_actuation**2, sc.sigma_actuation**2, sc.sigma_slip**2]),
             fd_steps=np.array([1e-2, 1e-3, 1e-2, 1e-2, 1e-3]),
+            bounds=np.array([[0.0, np.inf], [-1.0, 0.5], [-np.inf, np.inf], [-np.inf, np.inf], [-np.inf, 1.0]]),
         )
 
     @property

@@ -569,3 +569,80 @@ def save_series_figure(
         ax.legend(fontsize=8, framealpha=0.9)
 
     return _figure(path, (6.4, 4.4), draw)
+
+
+def save_manipulation_figure(
+    path: str | Path, sim: Any, state: Any, title: str = "", path_states: Sequence[Any] = ()
+) -> Path:
+    """Write a PNG of the manipulation scene (:mod:`needle_py.manipulation`) at ``state``: the deformed
+    slice shaded by |U| (the undeformed outline dashed), the held edge, the grasped patch, the lesion
+    (with the stiffer disc's deformed outline), the vessel landmarks, the needle line with its corridor
+    and goal band, and the gripper's workspace box.
+
+    Parameters
+    ----------
+    path : str or Path
+    sim : ManipulationSimulator
+    state : ManipulationState
+        A state of ``sim``, e.g. ``plan.states[-1]``.
+    title : str
+        Default: scene name, stage and the lesion's distance from the needle line.
+    path_states : sequence of ManipulationState
+        States whose lesion and gripper positions are drawn as paths (e.g. ``plan.states``).
+    """
+    world = sim.deformed_nodes(state)  # checks that the state is one of sim's
+    scene, tissue = sim.scene, sim.tissue
+    magnitude = np.hypot(*(world - tissue.nodes).T)
+    x = sim.reduced(state)
+    lesion, landmarks, gripper = x[:2], x[2:-2].reshape(-1, 2), x[-2:]
+    trail = np.array([sim.reduced(y) for y in path_states]) if len(path_states) else np.zeros((0, x.size))
+    normal = scene.needle_normal
+    along = np.array([normal[1], -normal[0]])
+    p = np.asarray(scene.needle_point)
+    span = 1.5 * float(np.hypot(scene.width, scene.height))
+    ts = np.array([-span, span])
+    disc = np.c_[np.cos(np.linspace(0, 2 * np.pi, 97)), np.sin(np.linspace(0, 2 * np.pi, 97))]
+    disc = np.asarray(scene.lesion) + scene.lesion_radius * 0.999 * disc
+    disc_world = tissue.world(np.asarray(state.displacement), disc)
+
+    def band(ax: Axes, half: float, **kw: Any) -> None:
+        lo, hi = p + half * normal, p - half * normal
+        corners = np.array([lo + ts[0] * along, lo + ts[1] * along, hi + ts[1] * along, hi + ts[0] * along])
+        ax.fill(corners[:, 0], corners[:, 1], **kw)
+
+    def draw(fig: Figure, ax: Axes) -> None:
+        shade = ax.tripcolor(world[:, 0], world[:, 1], tissue.triangles, magnitude, shading="gouraud",
+                             cmap=_light_blues(), vmin=0.0, vmax=max(float(magnitude.max()), 1e-9), zorder=0)
+        ax.triplot(world[:, 0], world[:, 1], tissue.triangles, color="0.6", lw=0.3, zorder=1)
+        W, H = scene.width, scene.height
+        ax.plot([0, W, W, 0, 0], [0, 0, H, H, 0], ls="--", color=TISSUE_COLOR, lw=0.8, label="slice at rest")
+        ax.plot([0, 0], [0, H], color=TISSUE_COLOR, lw=4, solid_capstyle="butt", label="held edge")
+        patch = world[tissue.gripper_nodes]
+        patch = patch[np.argsort(patch[:, 0])]
+        ax.plot(patch[:, 0], patch[:, 1], color="tab:purple", lw=4, label="grasped patch")
+        lo, hi = scene.workspace_low, scene.workspace_high
+        ax.plot([lo[0], hi[0], hi[0], lo[0], lo[0]], [lo[1], lo[1], hi[1], hi[1], lo[1]], color="tab:purple",
+                lw=0.8, ls=":", label="gripper workspace")
+        band(ax, scene.corridor_half_width, color=OBSTACLE_COLOR, alpha=0.15, lw=0, label="needle corridor")
+        band(ax, scene.goal_tolerance, color=TARGET_COLOR, alpha=0.3, lw=0, label="goal band")
+        line = p + np.outer(ts, along)
+        ax.plot(line[:, 0], line[:, 1], color=NEEDLE_COLOR, lw=1.2, label="biopsy needle line")
+        ax.plot(disc_world[:, 0], disc_world[:, 1], color=TARGET_COLOR, lw=0.8)
+        ax.plot(*lesion, "o", color=TARGET_COLOR, ms=7, mec="k", label="lesion", zorder=5)
+        ax.plot(landmarks[:, 0], landmarks[:, 1], "-s", color=OBSTACLE_COLOR, ms=5, mec="k", label="vessel landmarks", zorder=5)
+        ax.plot(*gripper, "P", color="tab:purple", ms=9, mec="k", label="gripper", zorder=5)
+        if trail.shape[0]:
+            ax.plot(trail[:, 0], trail[:, 1], ".-", color=TARGET_COLOR, lw=0.8, ms=3, zorder=4)
+            ax.plot(trail[:, -2], trail[:, -1], ".-", color="tab:purple", lw=0.8, ms=3, zorder=4)
+        pts = np.vstack([world, [hi]])
+        ax.set_xlim(float(pts[:, 0].min()) - 3, float(pts[:, 0].max()) + 3)
+        ax.set_ylim(float(min(pts[:, 1].min(), lo[1])) - 3, float(pts[:, 1].max()) + 3)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (mm)")
+        ax.set_ylabel("y (mm)")
+        fig.colorbar(shade, ax=ax, shrink=0.8, label="tissue displacement |U| (mm)")
+        offset = float(scene.line_offsets(lesion[None])[0])
+        ax.set_title(title or f"{scene.name}: stage {state.stage}, lesion {offset:+.2f} mm from the needle line", fontsize=10)
+        ax.legend(loc="lower right", fontsize=7, framealpha=0.9)
+
+    return _figure(path, (9, 6.6), draw)

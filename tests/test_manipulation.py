@@ -292,3 +292,16 @@ def test_the_state_is_read_only(sim: ManipulationSimulator) -> None:
     assert isinstance(y, ManipulationState)
     with pytest.raises(ValueError):
         y.displacement[0] = 1.0
+
+
+def test_the_figure_is_written_and_reads_back(sim: ManipulationSimulator, tmp_path: Path) -> None:
+    from matplotlib.image import imread
+
+    from needle_py import plots
+
+    ys = sim.rollout(sim.initial_state(), [[-2.0, 4.0], [-1.0, 3.3]], _nominal(sim))
+    path = plots.save_manipulation_figure(tmp_path / "m.png", sim, ys[-1], path_states=ys)
+    assert imread(path).shape[2] in (3, 4)
+    with pytest.raises(ValueError, match="^y:"):
+        plots.save_manipulation_figure(tmp_path / "bad.png", sim, "state")
+    assert not (tmp_path / "bad.png").exists()
