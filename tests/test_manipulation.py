@@ -98,7 +98,8 @@ def test_newton_converges_to_the_stated_residual(sim: ManipulationSimulator) -> 
     ratio, nu = y.material
     r = sim.tissue.residual_vector(np.array(y.displacement), ratio, nu)
     worst = np.abs(r[sim.tissue.free]).max()
-    assert worst <= sim.tissue.force_tolerance
+    sc = sim.scene  # the tolerance the scene states: the nodal force of a strain of newton_tolerance
+    assert worst <= sc.newton_tolerance * sc.youngs_modulus * sc.element_size
     # The patch sits exactly where the gripper put it, the held edge exactly at rest.
     nodal = sim.tissue.nodal(np.array(y.displacement))
     assert np.array_equal(nodal[sim.tissue.gripper_nodes], np.broadcast_to(y.gripper, (sim.tissue.gripper_nodes.size, 2)))
