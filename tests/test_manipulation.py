@@ -114,6 +114,24 @@ def test_a_step_too_large_raises_the_convergence_error() -> None:
     assert issubclass(ConvergenceError, ValueError)
 
 
+def test_load_bisection_rescues_a_step_newton_alone_cannot_take() -> None:
+    """With 3 Newton iterations per load step, 12 mm in one go fails but halving the increment gets
+    there, to the equilibrium that 12 small steps reach (path-independent, to the Newton tolerance:
+    a residual of 1e-10 E h moves nodes by ~1e-10 of the slice, well below 1e-6 mm)."""
+    scene = ManipulationScene.default().with_changes(
+        control_max=20.0, max_newton_iterations=3, workspace_low=(0.0, 0.0), workspace_high=(100.0, 100.0)
+    )
+    sim = ManipulationSimulator(scene)
+    s = _nominal(sim)
+    u = np.array([-8.0, 9.0])
+    with pytest.raises(ConvergenceError):
+        ManipulationSimulator(scene.with_changes(max_load_bisections=1)).tissue.equilibrium(
+            np.zeros(sim.tissue.basis.N), np.zeros(2), u, s[0], s[1])
+    one = sim.step(sim.initial_state(), u, s)
+    many = sim.rollout(sim.initial_state(), np.tile(u / 12, (12, 1)), s)[-1]
+    assert np.abs(one.displacement - many.displacement).max() < 1e-6
+
+
 def test_controls_are_clamped_to_the_bounds(sim: ManipulationSimulator) -> None:
     s = _nominal(sim)
     m = sim.scene.control_max
