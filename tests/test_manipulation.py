@@ -90,6 +90,43 @@ def test_large_gripper_motions_depart_from_linear_elasticity(homogeneous: Manipu
     assert rel_large > 0.01
 
 
+def _deformed(sim: ManipulationSimulator) -> np.ndarray:
+    return np.array(sim.step(sim.initial_state(), [-3.0, 4.0], _nominal(sim)).displacement) + 0.05 * np.sin(
+        np.arange(sim.tissue.basis.N))
+
+
+def test_the_residual_is_scikit_fems_form_of_the_neo_hookean_stress(sim: ManipulationSimulator) -> None:
+    """The vectorised kernel against a scikit-fem LinearForm written from the formula with skfem's
+    helpers, at a deformed state with the inclusion (to round-off: 1e-12 of the largest entry)."""
+    from skfem.helpers import ddot, det, grad, identity, inv, transpose
+
+    t = sim.tissue
+    ratio, nu = 3.0, 0.4
+    mu, lam = t.lame_fields(ratio, nu)
+
+    @skfem.LinearForm
+    def residual(v, w):
+        F = identity(w["u0"]) + grad(w["u0"])
+        FiT = transpose(inv(F))
+        return ddot(w["mu"] * (F - FiT) + w["lam"] * np.log(det(F)) * FiT, grad(v))
+
+    u = _deformed(sim)
+    ref = residual.assemble(t.basis, u0=t.basis.interpolate(u), mu=mu, lam=lam)
+    assert np.abs(t.residual_vector(u, ratio, nu) - ref).max() <= 1e-12 * np.abs(ref).max()
+
+
+def test_the_tangent_is_the_derivative_of_the_residual(sim: ManipulationSimulator) -> None:
+    """K δ against the central difference of r along δ, step h = 1e-5 mm: truncation O(h²) and
+    round-off O(ε r / h) are both below 1e-7 of |K δ|."""
+    t = sim.tissue
+    u = _deformed(sim)
+    delta = np.cos(np.arange(t.basis.N) * 0.7)
+    h = 1e-5
+    fd = (t.residual_vector(u + h * delta, 3.0, 0.4) - t.residual_vector(u - h * delta, 3.0, 0.4)) / (2 * h)
+    Kd = t.tangent_matrix(u, 3.0, 0.4) @ delta
+    assert np.abs(Kd - fd).max() <= 1e-7 * np.abs(Kd).max()
+
+
 # --- Newton ------------------------------------------------------------------------------------------
 
 
