@@ -392,7 +392,6 @@ class _Tissue:
 
     def __init__(self, scene: ManipulationScene) -> None:
         skfem = _require_skfem()
-        from skfem.helpers import ddot, det, grad, identity, inv, transpose
 
         self.scene = scene
         nx = max(2, math.ceil(scene.width / scene.element_size))
@@ -422,33 +421,15 @@ class _Tissue:
         # Affine maps of the reference triangles, for locating material points.
         self._ref_inverse = _triangle_inverses(self.nodes, self.triangles)
 
-        def lame(w: Any) -> tuple[Any, Any]:
-            return w["mu"], w["lam"]
-
-        @skfem.BilinearForm
-        def tangent(du: Any, v: Any, w: Any) -> Any:
-            F = identity(w["u0"]) + grad(w["u0"])
-            Finv = inv(F)
-            FiT = transpose(Finv)
-            mu, lam = lame(w)
-            dF = grad(du)
-            # dP = μ dF + (μ − λ ln J) F⁻ᵀ dFᵀ F⁻ᵀ + λ (F⁻ᵀ : dF) F⁻ᵀ
-            A = (
-                mu * dF
-                + (mu - lam * np.log(det(F))) * _matmul(FiT, _matmul(transpose(dF), FiT))
-                + lam * ddot(FiT, dF) * FiT
-            )
-            return ddot(A, grad(v))
-
-        @skfem.LinearForm
-        def residual(v: Any, w: Any) -> Any:
-            F = identity(w["u0"]) + grad(w["u0"])
-            FiT = transpose(inv(F))
-            mu, lam = lame(w)
-            P = mu * (F - FiT) + lam * np.log(det(F)) * FiT
-            return ddot(P, grad(v))
-
-        self._tangent, self._residual = tangent, residual
+        # The weak forms are evaluated on scikit-fem's basis data (basis-function gradients, dx,
+        # element dofs) for all basis-function pairs at once: a BilinearForm calls Python once per
+        # pair (36 for vector P1), which made the tangent most of a step's time.
+        self._grad_phi = np.array([np.asarray(phi[0].grad) for phi in self.basis.basis])  # (6, 2, 2, n_tri, n_qp)
+        self._dx = np.asarray(self.basis.dx)  # (n_tri, n_qp)
+        dofs = self.basis.element_dofs  # (6, n_tri)
+        self._rows = np.broadcast_to(dofs[:, None, :], (dofs.shape[0],) * 2 + dofs.shape[1:]).ravel()
+        self._cols = np.broadcast_to(dofs[None, :, :], (dofs.shape[0],) * 2 + dofs.shape[1:]).ravel()
+        self._element_dofs = dofs
         self._condense, self._solve = skfem.condense, skfem.solve
 
     # -- material
@@ -469,35 +450,70 @@ class _Tissue:
         values[self.gripper_dofs[:, 1]] = gripper[1]
         return values[self.dirichlet]
 
-    def tangent_matrix(self, u: FloatArray, ratio: float, nu: float) -> Any:
+    def kinematics(self, u: FloatArray, ratio: float, nu: float) -> dict[str, FloatArray] | None:
+        """Quadrature-point fields at u: F⁻¹ "Fi" (2, 2, n_tri, n_qp), "c" = μ − λ ln J, "mu",
+        "lam" and the first Piola-Kirchhoff stress "P" = μ (F − F⁻ᵀ) + λ ln J F⁻ᵀ; None where an
+        element is inverted (J <= 0) or u is not finite."""
+        if not np.all(np.isfinite(u)):
+            return None
+        G = self.basis.interpolate(u).grad  # (2, 2, n_tri, n_qp)
+        F00, F01, F10, F11 = 1 + G[0, 0], G[0, 1], G[1, 0], 1 + G[1, 1]
+        J = F00 * F11 - F01 * F10
+        if J.min() <= 0.0:
+            return None
+        Fi = np.array([[F11, -F01], [-F10, F00]]) / J
+        FiT = Fi.transpose(1, 0, 2, 3)
         mu, lam = self.lame_fields(ratio, nu)
-        return self._tangent.assemble(self.basis, u0=self.basis.interpolate(u), mu=mu, lam=lam)
+        lnJ = np.log(J)
+        P = mu * (np.array([[F00, F01], [F10, F11]]) - FiT) + lam * lnJ * FiT
+        return {"Fi": Fi, "c": mu - lam * lnJ, "mu": mu, "lam": lam, "P": P}
+
+    def assemble_tangent(self, k: dict[str, FloatArray]) -> Any:
+        """K_ij = ∫ dP[∇φ_j] : ∇φ_i with dP[dF] : G = μ dF : G + (μ − λ ln J) tr(F⁻¹ dF F⁻¹ G)
+        + λ tr(F⁻¹ dF) tr(F⁻¹ G), the derivative of P."""
+        from scipy.sparse import csr_matrix
+
+        G = self._grad_phi
+        M = np.einsum("abeq,ibceq->iaceq", k["Fi"], G)  # F⁻¹ ∇φ_i
+        trM = M[:, 0, 0] + M[:, 1, 1]
+        GG = np.einsum("iabeq,jabeq->ijeq", G, G)
+        MM = np.einsum("iabeq,jbaeq->ijeq", M, M)
+        integrand = k["mu"] * GG + k["c"] * MM + k["lam"] * trM[:, None] * trM[None, :]
+        data = np.einsum("ijeq,eq->ije", integrand, self._dx)
+        n = self.basis.N
+        return csr_matrix((data.ravel(), (self._rows, self._cols)), shape=(n, n))
+
+    def assemble_residual(self, k: dict[str, FloatArray]) -> FloatArray:
+        """r_i = ∫ P : ∇φ_i."""
+        local = np.einsum("abeq,iabeq,eq->ie", k["P"], self._grad_phi, self._dx)
+        return np.bincount(self._element_dofs.ravel(), weights=local.ravel(), minlength=self.basis.N)
+
+    def tangent_matrix(self, u: FloatArray, ratio: float, nu: float) -> Any:
+        k = self.kinematics(u, ratio, nu)
+        if k is None:
+            raise ValueError("u: an element is inverted (J <= 0) or u is not finite")
+        return self.assemble_tangent(k)
 
     def residual_vector(self, u: FloatArray, ratio: float, nu: float) -> FloatArray:
-        mu, lam = self.lame_fields(ratio, nu)
-        return self._residual.assemble(self.basis, u0=self.basis.interpolate(u), mu=mu, lam=lam)
-
-    def min_jacobian(self, u: FloatArray) -> float:
-        G = self.basis.interpolate(u).grad  # (2, 2, n_tri, n_qp)
-        J = (1 + G[0, 0]) * (1 + G[1, 1]) - G[0, 1] * G[1, 0]
-        return float(J.min())
+        k = self.kinematics(u, ratio, nu)
+        if k is None:
+            raise ValueError("u: an element is inverted (J <= 0) or u is not finite")
+        return self.assemble_residual(k)
 
     def _newton(self, u: FloatArray, gripper: FloatArray, ratio: float, nu: float) -> FloatArray | None:
         """Newton from u to the equilibrium with the patch at ``gripper``; None if it fails."""
         target = self.dirichlet_values(gripper)
-        mu, lam = self.lame_fields(ratio, nu)
         for _ in range(self.scene.max_newton_iterations + 1):
-            if not np.all(np.isfinite(u)) or self.min_jacobian(u) <= 0.0:
+            k = self.kinematics(u, ratio, nu)
+            if k is None:
                 return None
-            u0 = self.basis.interpolate(u)
-            r = self._residual.assemble(self.basis, u0=u0, mu=mu, lam=lam)
+            r = self.assemble_residual(k)
             at_target = np.array_equal(u[self.dirichlet], target)
             if at_target and np.max(np.abs(r[self.free]), initial=0.0) <= self.force_tolerance:
                 return u
-            K = self._tangent.assemble(self.basis, u0=u0, mu=mu, lam=lam)
             du = np.zeros_like(u)
             du[self.dirichlet] = target - u[self.dirichlet]
-            du = self._solve(*self._condense(K, -r, x=du, D=self.dirichlet))
+            du = self._solve(*self._condense(self.assemble_tangent(k), -r, x=du, D=self.dirichlet))
             u = u + du
             u[self.dirichlet] = target  # exactly, so the test above can see it
         return None
@@ -552,10 +568,6 @@ class _Tissue:
         if np.any(tri < 0):
             raise ValueError(f"x: {name} world position {world[tri < 0][0]} lies outside the deformed slice")
         return np.einsum("kj,kjd->kd", bary, self.nodes[self.triangles[tri]])
-
-
-def _matmul(A: Any, B: Any) -> Any:
-    return np.einsum("ij...,jk...->ik...", A, B)
 
 
 def _triangle_inverses(nodes: FloatArray, triangles: NDArray[np.int64]) -> FloatArray:
