@@ -22,7 +22,7 @@ from needle_py.manipulation import (  # noqa: E402
     ManipulationSimulator,
     ManipulationState,
 )
-from needle_py.system import System  # noqa: E402
+from needle_py.system import System, check_system  # noqa: E402
 
 PACKAGE_PARENT = str(Path(__file__).resolve().parents[1])
 
@@ -233,17 +233,7 @@ def test_it_is_a_system(sim: ManipulationSimulator) -> None:
 
 
 def test_the_contract_check_passes(sim: ManipulationSimulator) -> None:
-    check = None
-    for module in ("needle_py.system", "needle_py.generic", "needle_py.contract"):
-        try:
-            check = getattr(__import__(module, fromlist=["check_system"]), "check_system", None)
-        except ImportError:
-            continue
-        if check is not None:
-            break
-    if check is None:
-        pytest.skip("check_system is not on this branch yet")
-    check(sim)
+    check_system(sim)
 
 
 def test_outcome_goal_mass_and_constraints_agree(sim: ManipulationSimulator) -> None:
