@@ -351,3 +351,37 @@ def test_the_figure_is_written_and_reads_back(sim: ManipulationSimulator, tmp_pa
     with pytest.raises(ValueError, match="^y:"):
         plots.save_manipulation_figure(tmp_path / "bad.png", sim, "state")
     assert not (tmp_path / "bad.png").exists()
+
+
+# --- through the generic pipeline ----------------------------------------------------------------------
+
+
+def test_the_generic_pipeline_estimates_a_plan_as_its_monte_carlo_says(sim: ManipulationSimulator) -> None:
+    """plan → linearise → LQG → estimate → Monte Carlo on the manipulation system. The issue's claim is
+    ≤ 3 points between the truncated estimate and Monte Carlo; with 240 runs the rate's standard error
+    is σ = √(p(1 − p)/240) (≤ 3.2 points), so the test allows 3 points + 3.3 σ: it catches an estimate
+    about 10 points off (the README's table: 1.4 points mean over 8 plans at 1,000 runs). The runs are
+    identical at 1 and 2 process workers."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from needle_py.constraints import plan_success_probability
+    from needle_py.design import design_controller
+    from needle_py.linearization import linearize
+    from needle_py.montecarlo import monte_carlo
+    from needle_py.planning import Plan
+
+    plan = Plan.from_controls(sim, [[-2.0, 4.0], [-1.0, 3.3]])
+    pc = design_controller(linearize(sim, plan, sensor="image"), sim, "persistent")
+    estimate = plan_success_probability(pc, sim).probability
+    n = 240
+    mc = monte_carlo(sim, plan, pc, n, seed=3, chunk=60)
+    sd = np.sqrt(max(mc.success_rate * (1 - mc.success_rate), 0.05) / n)
+    print(f"\nmanipulation plan: truncated estimate {100 * estimate:.1f} %, Monte Carlo {100 * mc.success_rate:.1f} % "
+          f"of {n} (σ {100 * sd:.1f} points)")
+    assert abs(estimate - mc.success_rate) <= 0.03 + 3.3 * sd
+    with ProcessPoolExecutor(2) as pool:
+        two = monte_carlo(sim, plan, pc, 8, seed=3, chunk=4, executor=pool)
+    one = monte_carlo(sim, plan, pc, 8, seed=3, chunk=8)
+    assert np.array_equal(one.success, two.success)
+    assert np.array_equal(one.final_deviation, two.final_deviation)
+    assert np.array_equal(one.success, mc.success[:8])
