@@ -851,8 +851,12 @@ class ManipulationSimulator:
 
     def propose(self, y: ManipulationState, target: Any, rng: np.random.Generator, k: int) -> FloatArray:
         """k controls (k, 2): the first aims the lesion at the target's through the linear-elastic
-        sensitivity of the lesion to the gripper, the rest are uniform in the bounds."""
+        sensitivity of the lesion to the gripper, the rest are uniform. All keep twice the
+        finite-difference step from the bounds, so that the central differences of B (DESIGN §5) are
+        not clamped to one side (which halves them)."""
         lo, hi = self.control_bounds()
+        margin = 2.0 * self.fd_steps.u
+        lo, hi = lo + margin, hi - margin
         out = rng.uniform(lo, hi, size=(int(k), 2))
         if k >= 1:
             target = _array(target, "target", (self.n_x,))

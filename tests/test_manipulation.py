@@ -261,6 +261,16 @@ def test_outcome_goal_mass_and_constraints_agree(sim: ManipulationSimulator) -> 
     assert sim.outcome(sim.with_reduced(ys[0], xs[0] + dev)).collided
 
 
+def test_proposals_keep_the_finite_difference_margin_from_the_bounds(sim: ManipulationSimulator) -> None:
+    """A control at a bound would clamp one side of B's central difference and halve it."""
+    lo, hi = sim.control_bounds()
+    far = sim.reduced(sim.initial_state()) + 100.0  # the aimed control saturates
+    u = sim.propose(sim.initial_state(), far, np.random.default_rng(0), 64)
+    margin = 2.0 * sim.fd_steps.u
+    assert np.all(u >= lo + margin) and np.all(u <= hi - margin)
+    assert np.allclose(u[0], hi - margin)
+
+
 def test_goal_mass_is_the_normal_mass_of_the_band(sim: ManipulationSimulator) -> None:
     from scipy.stats import norm
 
