@@ -17,9 +17,6 @@ _EXPORTS = {
     "Simulator": "needle_py.simulator",
     "State": "needle_py.simulator",
     "solve_static": "needle_py.fem",
-    # Scene cannot have a from_labels classmethod: anatomy comes after scene in the import order.
-    "scene_from_labels": "needle_py.anatomy",
-    "scene_from_mesh": "needle_py.anatomy",
     "load_label_slice": "needle_py.anatomy",
     "read_mesh": "needle_py.anatomy",
 }

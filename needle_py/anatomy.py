@@ -1,9 +1,10 @@
 """Anatomy in: scenes from a segmentation (a 2-D label image or a slice of a NIfTI label volume) and
 tissue meshes from files (gmsh, VTK, ... through meshio).
 
-Entry points: :func:`scene_from_labels` (also ``needle_py.scene_from_labels``), :func:`load_label_slice`,
-:func:`read_mesh`, :func:`scene_from_mesh` and :func:`orient_triangles`. The result of each is ordinary
-validated scene data (:class:`needle_py.scene.Scene`) or a mesh the simulator accepts.
+Entry points: :func:`outlines_from_labels` (the polygons of a label image; ``Scene.from_labels`` makes
+the scene of them), :func:`load_label_slice`, :func:`read_mesh` (``Scene.from_mesh`` makes the scene of
+its groups) and :func:`orient_triangles`. This module comes before :mod:`needle_py.scene` in the
+import order and knows nothing of scenes: it gives polygons and meshes.
 
 Image coordinates. A label image ``labels (nx, ny)`` has pixel ``[i, j]`` centred at the scene point
 ``origin + (i * spacing[0], j * spacing[1])`` mm: array axis 0 is scene x, axis 1 is scene y (the
@@ -38,13 +39,12 @@ import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
 from . import _geometry as geo
-from .scene import Needle, Obstacle, Scene, Target, Tissue, Uncertainty
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -298,7 +298,39 @@ def _check_label(labels: IntArray, label: Any, field: str) -> int:
     return int(label)
 
 
-def scene_from_labels(
+class Outline(NamedTuple):
+    """A named polygon (mm, counter-clockwise): an obstacle outline or a mesh group's boundary."""
+
+    name: str
+    polygon: FloatArray
+
+
+@dataclass(frozen=True)
+class LabelOutlines:
+    """The polygons a label image gives (:func:`outlines_from_labels`), what
+    :meth:`needle_py.scene.Scene.from_labels` makes a scene of.
+
+    Attributes
+    ----------
+    tissue : (k, 2)
+        The tissue outline, counter-clockwise, mm.
+    obstacles : tuple of Outline
+        Obstacles (named after their labels, ``name-N`` for a label of several regions) and the
+        tissue's holes (``hole-N``).
+    target : (m, 2)
+        The target's outline.
+    snap : float
+        How far the entry may lie from the tissue outline and still be moved onto it, mm: a pixel
+        diagonal plus the tolerance.
+    """
+
+    tissue: FloatArray
+    obstacles: tuple[Outline, ...]
+    target: FloatArray
+    snap: float
+
+
+def outlines_from_labels(
     labels: Any,
     spacing: Any,
     origin: Any = (0.0, 0.0),
@@ -306,16 +338,12 @@ def scene_from_labels(
     tissue: int,
     obstacles: Mapping[int, str] | None = None,
     target: int,
-    entry: Any,
-    heading: float,
     tolerance: float | None = None,
     min_area: float | None = None,
-    fixed_band: float | None = None,
-    name: str = "labels",
-    **options: Any,
-) -> Scene:
-    """A validated scene from a 2-D label image (see the module docstring for coordinates, outlines,
-    holes and touching labels).
+) -> LabelOutlines:
+    """The tissue, obstacle and target polygons of a 2-D label image (see the module docstring for
+    coordinates, outlines, holes and touching labels); :meth:`needle_py.scene.Scene.from_labels` makes
+    the scene.
 
     Parameters
     ----------
@@ -332,11 +360,6 @@ def scene_from_labels(
         Labels of the obstacles and their names.
     target : int
         Label of the target: one region, which becomes a polygon target.
-    entry : (2,)
-        Entry point, mm; moved to the nearest point of the tissue outline (which becomes a vertex), at
-        most one pixel diagonal plus ``tolerance`` away.
-    heading : float
-        Initial heading, rad from +x counter-clockwise.
     tolerance : float, optional
         Largest distance between a simplified outline and its traced one, mm, >= 0; default a quarter
         of the smaller pixel size, below the corner cut of marching squares (0.35 pixel), so that a
@@ -345,24 +368,11 @@ def scene_from_labels(
     min_area : float, optional
         Regions smaller than this (mm², counted in pixels) are dropped with a warning; default the area
         of 4 pixels.
-    fixed_band : float, optional
-        The tissue is held (``tissue.fixed_edges``) along its far side as seen along ``heading``: the
-        edges whose ends both lie within this depth, mm, of its farthest point and whose outward normal
-        is within 60° of the heading; default a tenth of its depth. If no edge qualifies, the two edges
-        at the farthest vertex.
-    name : str
-        Scene name.
-    **options
-        Other scene values: ``element_size``, ``youngs_modulus``, ``poisson_ratio`` (tissue),
-        ``max_curvature``, ``insertion_min``, ``insertion_max``, ``friction``, ``cutting_force``,
-        ``kernel_radius`` (needle), ``uncertainty`` (an :class:`Uncertainty` or a mapping of its fields);
-        each defaults to the default scene's.
-
     Raises
     ------
     ValueError
         Naming the field: a label not in the image, an empty tissue or target, a target of several
-        regions, an entry far from the outline, or whatever the scene validator rejects.
+        regions.
     """
     labels = _integral_labels(labels, "labels")
     if labels.ndim != 2:
@@ -436,10 +446,8 @@ def scene_from_labels(
     inner.append(_Outline("target", _trace(targets[0], INNER_LEVEL, sp, org), tol))
     outline = _Outline("tissue", _trace(filled, 0.5, sp, org), tol)
     tissue_poly, polys = _resolve(outline, inner)
-    obstacle_list = [Obstacle(o.name, p) for o, p in zip(inner[:-1], polys[:-1])]
-    snap = float(np.hypot(*sp)) + tol
-    return _assemble(tissue_poly, obstacle_list, Target(polygon=polys[-1]), entry, heading, snap,
-                     fixed_band, name, None, options)
+    return LabelOutlines(tissue_poly, tuple(Outline(o.name, p) for o, p in zip(inner[:-1], polys[:-1])),
+                         polys[-1], float(np.hypot(*sp)) + tol)
 
 
 def _spacing(value: Any) -> FloatArray:
@@ -465,86 +473,6 @@ def _nonnegative(value: Any, field: str) -> float:
     ):
         raise ValueError(f"{field}: must be a finite number >= 0, got {value!r}")
     return float(value)
-
-
-# --- assembling a scene ------------------------------------------------------------------------------
-
-_TISSUE_OPTIONS = ("element_size", "youngs_modulus", "poisson_ratio")
-_NEEDLE_OPTIONS = ("max_curvature", "insertion_min", "insertion_max", "friction", "cutting_force",
-                   "kernel_radius")
-
-
-def _snap_entry(polygon: FloatArray, entry: FloatArray, snap: float) -> tuple[FloatArray, FloatArray]:
-    """The polygon with the point of its boundary nearest ``entry`` as a vertex, and that point."""
-    start, end = geo.edges(polygon)
-    d = end - start
-    t = np.clip(np.sum((entry - start) * d, axis=1) / np.sum(d * d, axis=1), 0.0, 1.0)
-    foot = start + t[:, None] * d
-    gap = np.hypot(*(foot - entry).T)
-    k = int(np.argmin(gap))
-    if gap[k] > snap:
-        raise ValueError(f"entry: ({entry[0]:g}, {entry[1]:g}) is {gap[k]:.3g} mm from the tissue outline "
-                         f"(at most {snap:.3g} mm)")
-    point = foot[k]
-    close = 1e-6 * geo.extent(polygon)
-    for v in (k, (k + 1) % len(polygon)):
-        if np.hypot(*(polygon[v] - point)) <= close:
-            return polygon, polygon[v].copy()
-    return np.insert(polygon, k + 1, point, axis=0), point
-
-
-def _far_edges(polygon: FloatArray, entry: FloatArray, heading: float, band: float | None) -> list[int]:
-    direction = np.array([math.cos(heading), math.sin(heading)])
-    depth = (polygon - entry) @ direction
-    width = 0.1 * float(depth.max() - depth.min()) if band is None else _nonnegative(band, "fixed_band")
-    far = depth >= depth.max() - width
-    # Facing away from the entry: outward normal (of a counter-clockwise polygon) within 60° of the heading.
-    start, end = geo.edges(polygon)
-    d = end - start
-    facing = (d[:, 1] * direction[0] - d[:, 0] * direction[1]) > 0.5 * np.hypot(d[:, 0], d[:, 1])
-    fixed = [i for i in range(len(polygon)) if far[i] and far[(i + 1) % len(polygon)] and facing[i]]
-    if not fixed:
-        v = int(np.argmax(depth))
-        fixed = sorted({(v - 1) % len(polygon), v})
-    return fixed
-
-
-def _assemble(tissue_poly: FloatArray, obstacles: Sequence[Obstacle], target: Target, entry: Any,
-              heading: Any, snap: float, fixed_band: float | None, name: str, mesh: str | None,
-              options: Mapping[str, Any]) -> Scene:
-    """The scene of these polygons, with the entry on the outline, the far side held and the other
-    values from ``options`` or the default scene."""
-    allowed = (*_TISSUE_OPTIONS, *_NEEDLE_OPTIONS, "uncertainty")
-    for key in options:
-        if key not in allowed:
-            raise ValueError(f"{key}: unknown scene option (have {', '.join(allowed)})")
-    entry = _pair(entry, "entry")
-    if isinstance(heading, bool) or not isinstance(heading, (int, float, np.integer, np.floating)) or not (
-        math.isfinite(heading)
-    ):
-        raise ValueError(f"heading: must be a finite angle in rad, got {heading!r}")
-    polygon, entry = _snap_entry(tissue_poly, entry, snap)
-    default = Scene.default()
-    tissue_values = {k: options.get(k, getattr(default.tissue, k)) for k in _TISSUE_OPTIONS}
-    needle_values = {k: options.get(k, getattr(default.needle, k)) for k in _NEEDLE_OPTIONS}
-    uncertainty = options.get("uncertainty", default.uncertainty)
-    if isinstance(uncertainty, Mapping):
-        uncertainty = Uncertainty(**{**_fields(default.uncertainty), **uncertainty})
-    return Scene(
-        name=name,
-        tissue=Tissue(polygon=polygon, fixed_edges=tuple(_far_edges(polygon, entry, float(heading), fixed_band)),
-                      mesh=mesh, **tissue_values),
-        needle=Needle(entry=entry, heading=float(heading), **needle_values),
-        obstacles=tuple(obstacles),
-        target=target,
-        uncertainty=uncertainty,
-    )
-
-
-def _fields(section: Any) -> dict[str, Any]:
-    import dataclasses
-
-    return {f.name: getattr(section, f.name) for f in dataclasses.fields(section)}
 
 
 # --- meshes ------------------------------------------------------------------------------------------
@@ -615,11 +543,11 @@ class TissueMesh:
         Counter-clockwise.
     boundary : (b, 2) float
         The mesh's outer boundary, counter-clockwise: the scene's tissue polygon.
-    obstacles : tuple of Obstacle
+    obstacles : tuple of Outline
         The named cell groups asked for, then the mesh's holes (``hole-1``, ...), as polygons along
         their boundary edges.
-    target : Target or None
-        The named target group, a polygon target.
+    target : Outline or None
+        The named target group and its boundary (a polygon target).
     reoriented : int
         Clockwise triangles made counter-clockwise.
     unused_nodes : int
@@ -630,8 +558,8 @@ class TissueMesh:
     nodes: FloatArray
     triangles: IntArray
     boundary: FloatArray
-    obstacles: tuple[Obstacle, ...]
-    target: Target | None
+    obstacles: tuple[Outline, ...]
+    target: Outline | None
     reoriented: int
     unused_nodes: int
 
@@ -738,24 +666,9 @@ def read_mesh(path: str | Path, obstacles: Sequence[str | int] | None = None,
     outer = int(np.argmax(areas))
     if sum(a > 0 for a in areas) != 1:
         raise ValueError(f"mesh: {path.name} is {sum(a > 0 for a in areas)} separate regions; the tissue must be one")
-    found = [Obstacle(*group(spec, "obstacles")) for spec in (obstacles or ())]
+    found = [Outline(*group(spec, "obstacles")) for spec in (obstacles or ())]
     holes = sorted((loop[::-1].copy() for k, loop in enumerate(loops) if k != outer), key=geo.signed_area, reverse=True)
-    found += [Obstacle(f"hole-{k + 1}", hole) for k, hole in enumerate(holes)]
-    goal = None if target is None else Target(polygon=group(target, "target")[1])
+    found += [Outline(f"hole-{k + 1}", hole) for k, hole in enumerate(holes)]
+    goal = None if target is None else Outline(*group(target, "target"))
     return TissueMesh(path=path, nodes=nodes, triangles=triangles, boundary=loops[outer], obstacles=tuple(found),
                       target=goal, reoriented=reoriented, unused_nodes=len(points) - len(used))
-
-
-def scene_from_mesh(mesh: TissueMesh, *, entry: Any, heading: float, fixed_band: float | None = None,
-                    name: str | None = None, **options: Any) -> Scene:
-    """A validated scene on a mesh read by :func:`read_mesh`: its boundary is the tissue polygon, its
-    groups the obstacles and target, ``tissue.mesh`` its file, and ``element_size`` its mean edge.
-
-    ``entry`` is moved to the nearest point of the boundary, at most one mean edge away; ``heading``,
-    ``fixed_band`` and ``**options`` are as for :func:`scene_from_labels`.
-    """
-    if mesh.target is None:
-        raise ValueError("target: the mesh was read without a target group (read_mesh(..., target=NAME))")
-    options = {"element_size": min(mesh.mean_edge, 0.5 * geo.extent(mesh.boundary)), **options}
-    return _assemble(mesh.boundary, mesh.obstacles, mesh.target, entry, heading, mesh.mean_edge, fixed_band,
-                     name or mesh.path.stem, str(mesh.path.resolve()), options)

@@ -304,7 +304,7 @@ def _label_option(text: str, option: str) -> int:
 def cmd_scene_from_labels(args: argparse.Namespace) -> int:
     import warnings
 
-    from .anatomy import load_label_slice, scene_from_labels
+    from .anatomy import load_label_slice
     from .plots import save_labels_figure
 
     source = Path(args.file)
@@ -351,7 +351,7 @@ def cmd_scene_from_labels(args: argparse.Namespace) -> int:
                     raise UserError(f"FILE: cannot read {args.file} ({err})") from None
                 spacing = _numbers(args.spacing, "--spacing", 2) if "," in args.spacing else _numbers(args.spacing, "--spacing", 1) * 2
                 origin = _numbers(args.origin, "--origin", 2) if args.origin is not None else (0.0, 0.0)
-            scene = scene_from_labels(
+            scene = Scene.from_labels(
                 labels, spacing, origin, tissue=_label_option(args.tissue, "--tissue"), obstacles=obstacles,
                 target=_label_option(args.target, "--target"), entry=entry, heading=math.radians(args.heading),
                 tolerance=args.tolerance, min_area=args.min_area, name=args.name or out.stem, **options)

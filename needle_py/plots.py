@@ -586,7 +586,7 @@ def save_labels_figure(
     path : str or Path
     labels : (nx, ny) int
         Label image; pixel ``[i, j]`` is centred at ``origin + (i, j) * spacing`` mm (as in
-        :func:`needle_py.anatomy.scene_from_labels`).
+        :meth:`needle_py.scene.Scene.from_labels`).
     spacing : (2,)
         Pixel size along x and y, mm.
     origin : (2,)

@@ -30,6 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from . import _core
 from . import _geometry as geo
+from .anatomy import LabelOutlines, TissueMesh, outlines_from_labels
 from ._io import write_text
 
 FloatArray = NDArray[np.float64]
@@ -517,6 +518,59 @@ class Scene(_Value):
         return _from_toml_bytes(path.read_bytes(), str(path), path.stem, base=path.parent)
 
     @classmethod
+    def from_labels(
+        cls,
+        labels: Any,
+        spacing: Any,
+        origin: Any = (0.0, 0.0),
+        *,
+        tissue: int,
+        obstacles: Mapping[int, str] | None = None,
+        target: int,
+        entry: Any,
+        heading: float,
+        tolerance: float | None = None,
+        min_area: float | None = None,
+        fixed_band: float | None = None,
+        name: str = "labels",
+        **options: Any,
+    ) -> Scene:
+        """A validated scene from a 2-D label image: its outlines by
+        :func:`needle_py.anatomy.outlines_from_labels` (marching squares, simplified to ``tolerance``
+        mm, holes as obstacles ``hole-N``, specks below ``min_area`` mm² dropped with a warning).
+
+        ``labels[i, j]`` is centred at ``origin + (i, j) * spacing`` mm. ``entry`` (mm) is moved to
+        the nearest point of the tissue outline (at most a pixel diagonal plus the tolerance away);
+        ``heading`` is in rad. The tissue is held along its far side as seen along the heading: the
+        edges within ``fixed_band`` mm (default a tenth of its depth) of its farthest point whose
+        outward normal is within 60° of the heading. ``**options``: ``element_size``,
+        ``youngs_modulus``, ``poisson_ratio``, ``max_curvature``, ``insertion_min``,
+        ``insertion_max``, ``friction``, ``cutting_force``, ``kernel_radius``, ``uncertainty`` (an
+        :class:`Uncertainty` or a mapping of its fields), each defaulting to the default scene's.
+        """
+        o = outlines_from_labels(labels, spacing, origin, tissue=tissue, obstacles=obstacles, target=target,
+                                 tolerance=tolerance, min_area=min_area)
+        return _assemble(o, entry, heading, o.snap, fixed_band, name, None, options)
+
+    @classmethod
+    def from_mesh(
+        cls, mesh: TissueMesh, *, entry: Any, heading: float, fixed_band: float | None = None,
+        name: str | None = None, **options: Any,
+    ) -> Scene:
+        """A validated scene on a mesh read by :func:`needle_py.anatomy.read_mesh`: its boundary is
+        the tissue polygon, its groups the obstacles and target, ``tissue.mesh`` its file, and
+        ``element_size`` its mean edge. ``entry`` is moved to the nearest point of the boundary, at
+        most one mean edge away; the rest as for :meth:`from_labels`."""
+        if not isinstance(mesh, TissueMesh):
+            raise ValueError(f"mesh: expected a mesh from read_mesh, got {type(mesh).__name__}")
+        if mesh.target is None:
+            raise ValueError("target: the mesh was read without a target group (read_mesh(..., target=NAME))")
+        options = {"element_size": min(mesh.mean_edge, 0.5 * geo.extent(mesh.boundary)), **options}
+        outlines = LabelOutlines(mesh.boundary, mesh.obstacles, mesh.target.polygon, mesh.mean_edge)
+        return _assemble(outlines, entry, heading, mesh.mean_edge, fixed_band, name or mesh.path.stem,
+                         str(mesh.path.resolve()), options)
+
+    @classmethod
     def builtin(cls, name: str) -> Scene:
         """Load the scene ``needle_py/scenes/{name}.toml`` shipped with the package."""
         resource = resources.files("needle_py") / "scenes" / f"{name}.toml"
@@ -752,3 +806,77 @@ def _check_layout(scene: Scene) -> None:
             overlaps = geo.polygons_intersect(target.polygon, obstacle.polygon)  # type: ignore[arg-type]
         if overlaps:
             raise ValueError(f"target: overlaps obstacles[{i}] ({obstacle.name!r})")
+
+
+# --- a scene from outlines (Scene.from_labels, Scene.from_mesh) ----------------------------------------
+
+_TISSUE_OPTIONS = ("element_size", "youngs_modulus", "poisson_ratio")
+_NEEDLE_OPTIONS = ("max_curvature", "insertion_min", "insertion_max", "friction", "cutting_force",
+                   "kernel_radius")
+
+
+def _snap_entry(polygon: FloatArray, entry: FloatArray, snap: float) -> tuple[FloatArray, FloatArray]:
+    """The polygon with the point of its boundary nearest ``entry`` as a vertex, and that point."""
+    start, end = geo.edges(polygon)
+    d = end - start
+    t = np.clip(np.sum((entry - start) * d, axis=1) / np.sum(d * d, axis=1), 0.0, 1.0)
+    foot = start + t[:, None] * d
+    gap = np.hypot(*(foot - entry).T)
+    k = int(np.argmin(gap))
+    if gap[k] > snap:
+        raise ValueError(f"entry: ({entry[0]:g}, {entry[1]:g}) is {gap[k]:.3g} mm from the tissue outline "
+                         f"(at most {snap:.3g} mm)")
+    point = foot[k]
+    close = 1e-6 * geo.extent(polygon)
+    for v in (k, (k + 1) % len(polygon)):
+        if np.hypot(*(polygon[v] - point)) <= close:
+            return polygon, polygon[v].copy()
+    return np.insert(polygon, k + 1, point, axis=0), point
+
+
+def _far_edges(polygon: FloatArray, entry: FloatArray, heading: float, band: float | None) -> list[int]:
+    direction = np.array([math.cos(heading), math.sin(heading)])
+    depth = (polygon - entry) @ direction
+    width = 0.1 * float(depth.max() - depth.min()) if band is None else _real(band, "fixed_band", ge=0.0)
+    far = depth >= depth.max() - width
+    # Facing away from the entry: outward normal (of a counter-clockwise polygon) within 60° of the heading.
+    start, end = geo.edges(polygon)
+    d = end - start
+    facing = (d[:, 1] * direction[0] - d[:, 0] * direction[1]) > 0.5 * np.hypot(d[:, 0], d[:, 1])
+    fixed = [i for i in range(len(polygon)) if far[i] and far[(i + 1) % len(polygon)] and facing[i]]
+    if not fixed:
+        v = int(np.argmax(depth))
+        fixed = sorted({(v - 1) % len(polygon), v})
+    return fixed
+
+
+def _assemble(outlines: LabelOutlines, entry: Any, heading: Any, snap: float, fixed_band: float | None,
+              name: str, mesh: str | None, options: Mapping[str, Any]) -> Scene:
+    """The scene of these outlines, with the entry on the tissue outline, the far side held and the
+    other values from ``options`` or the default scene (:meth:`Scene.from_labels`, :meth:`Scene.from_mesh`)."""
+    allowed = (*_TISSUE_OPTIONS, *_NEEDLE_OPTIONS, "uncertainty")
+    for key in options:
+        if key not in allowed:
+            raise ValueError(f"{key}: unknown scene option (have {', '.join(allowed)})")
+    entry = np.array(_point(entry, "entry"))
+    heading = _real(heading, "heading")
+    polygon, entry = _snap_entry(outlines.tissue, entry, snap)
+    default = Scene.default()
+    tissue_values = {k: options.get(k, getattr(default.tissue, k)) for k in _TISSUE_OPTIONS}
+    needle_values = {k: options.get(k, getattr(default.needle, k)) for k in _NEEDLE_OPTIONS}
+    uncertainty = options.get("uncertainty", default.uncertainty)
+    if isinstance(uncertainty, Mapping):
+        uncertainty = Uncertainty(**{**_fields(default.uncertainty), **uncertainty})
+    return Scene(
+        name=name,
+        tissue=Tissue(polygon=polygon, fixed_edges=tuple(_far_edges(polygon, entry, float(heading), fixed_band)),
+                      mesh=mesh, **tissue_values),
+        needle=Needle(entry=entry, heading=float(heading), **needle_values),
+        obstacles=tuple(Obstacle(o.name, o.polygon) for o in outlines.obstacles),
+        target=Target(polygon=outlines.target),
+        uncertainty=uncertainty,
+    )
+
+
+def _fields(section: Any) -> dict[str, Any]:
+    return {f.name: getattr(section, f.name) for f in dataclasses.fields(section)}

@@ -19,8 +19,6 @@ from needle_py.anatomy import (
     load_label_slice,
     orient_triangles,
     read_mesh,
-    scene_from_labels,
-    scene_from_mesh,
 )
 from needle_py.cli import main
 from needle_py.fem import solve_static
@@ -87,7 +85,7 @@ def _hausdorff_to_polygon(polygon: np.ndarray, truth: np.ndarray) -> float:
 def synthetic() -> Scene:
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # nothing here is a speck
-        return scene_from_labels(_synthetic_labels(), SPACING, ORIGIN, tissue=1, obstacles={2: "vessel", 3: "bone"},
+        return Scene.from_labels(_synthetic_labels(), SPACING, ORIGIN, tissue=1, obstacles={2: "vessel", 3: "bone"},
                                  target=4, entry=(9.7, 17.0), heading=0.0, tolerance=TOLERANCE,
                                  youngs_modulus=0.03, uncertainty={"imaging_noise": 0.25})
 
@@ -136,7 +134,7 @@ def test_labels_that_touch_each_other_or_the_tissue_edge_get_disjoint_outlines()
     labels[30:35, 10:30] = 4
     labels[40:50, 0:5] = 5
     tol = 0.3
-    scene = scene_from_labels(labels, 1.0, tissue=1, obstacles={2: "a", 3: "b", 5: "edge"}, target=4,
+    scene = Scene.from_labels(labels, 1.0, tissue=1, obstacles={2: "a", 3: "b", 5: "edge"}, target=4,
                               entry=(-0.5, 35.0), heading=0.0, tolerance=tol)
     polygons = {o.name: o.polygon for o in scene.obstacles} | {"target": scene.target.polygon}
     # Pixel centres i0..i1-1 cover [i0 - 1/2, i1 - 1/2]; the bound as in the test above (square pixels).
@@ -159,8 +157,8 @@ def test_outlines_that_simplification_would_make_cross_are_simplified_less() -> 
     labels[(r >= 10) & (r < 14) & (i > 30)] = 3
     labels[(abs(i - 50) < 3) & (abs(j - 50) < 3)] = 4
     args = dict(tissue=1, target=4, entry=(-0.5, 30.0), heading=0.0, tolerance=1.5)
-    alone = scene_from_labels(labels, 1.0, obstacles={2: "core"}, **args).obstacles[0].polygon
-    together = scene_from_labels(labels, 1.0, obstacles={2: "core", 3: "shell"}, **args)
+    alone = Scene.from_labels(labels, 1.0, obstacles={2: "core"}, **args).obstacles[0].polygon
+    together = Scene.from_labels(labels, 1.0, obstacles={2: "core", 3: "shell"}, **args)
     core, shell = (o.polygon for o in together.obstacles)
     assert geo.polygons_intersect(alone, shell)  # the conflict is real
     assert not geo.polygons_intersect(core, shell)
@@ -178,7 +176,7 @@ def test_specks_are_dropped_with_a_warning_naming_label_and_area() -> None:
     labels = _synthetic_labels()
     labels[100, 20] = 2  # one pixel of "vessel": 0.2 mm²
     with pytest.warns(UserWarning, match=r"'vessel' \(label 2\): dropped a region of 0.2 mm²"):
-        scene = scene_from_labels(labels, SPACING, ORIGIN, tissue=1, obstacles={2: "vessel", 3: "bone"},
+        scene = Scene.from_labels(labels, SPACING, ORIGIN, tissue=1, obstacles={2: "vessel", 3: "bone"},
                                   target=4, entry=(9.7, 17.0), heading=0.0, tolerance=TOLERANCE)
     assert [o.name for o in scene.obstacles].count("vessel") == 1
 
@@ -199,7 +197,7 @@ def test_bad_label_input_is_a_value_error_naming_the_field(change, field) -> Non
     args = dict(tissue=1, obstacles={2: "vessel"}, target=4, entry=(9.7, 17.0), heading=0.0, tolerance=TOLERANCE)
     args.update(change)
     with pytest.raises(ValueError) as err:
-        scene_from_labels(_synthetic_labels(), SPACING, ORIGIN, **args)
+        Scene.from_labels(_synthetic_labels(), SPACING, ORIGIN, **args)
     assert str(err.value).startswith(field)
 
 
@@ -210,7 +208,7 @@ def test_a_tissue_island_in_a_hole_is_dropped_and_the_hole_kept_whole() -> None:
     i, j = np.round((np.array(HOLE[0]) - ORIGIN) / SPACING).astype(int)
     labels[i - 1:i + 2, j - 1:j + 2] = 1  # 3 x 3 pixels of tissue in the middle of the hole
     with pytest.warns(UserWarning, match=r"tissue \(label 1\): dropped a region of 1.8 mm² outside the largest"):
-        scene = scene_from_labels(labels, SPACING, ORIGIN, tissue=1, obstacles={2: "vessel", 3: "bone"},
+        scene = Scene.from_labels(labels, SPACING, ORIGIN, tissue=1, obstacles={2: "vessel", 3: "bone"},
                                   target=4, entry=(9.7, 17.0), heading=0.0, tolerance=TOLERANCE)
     hole = next(o.polygon for o in scene.obstacles if o.name == "hole-1")
     assert _hausdorff_to_disc(hole, *HOLE) <= TOLERANCE + 0.5 * float(np.hypot(*SPACING))
@@ -221,11 +219,11 @@ def test_an_empty_tissue_and_a_split_target_are_refused() -> None:
     labels[10, 10] = 1
     labels[20, 20] = 2
     with pytest.raises(ValueError, match=r"^tissue: label 1 has no region"):
-        scene_from_labels(labels, 1.0, tissue=1, target=2, entry=(0, 10), heading=0.0)
+        Scene.from_labels(labels, 1.0, tissue=1, target=2, entry=(0, 10), heading=0.0)
     labels = np.ones((30, 30), dtype=int)
     labels[5:9, 5:9] = labels[20:24, 20:24] = 2
     with pytest.raises(ValueError, match=r"^target: label 2 has 2 separate regions"):
-        scene_from_labels(labels, 1.0, tissue=1, target=2, entry=(-0.5, 10), heading=0.0)
+        Scene.from_labels(labels, 1.0, tissue=1, target=2, entry=(-0.5, 10), heading=0.0)
 
 
 # --- NIfTI ----------------------------------------------------------------------------------------------
@@ -260,7 +258,7 @@ def test_a_nifti_slice_keeps_its_spacing_and_orientation(tmp_path) -> None:
     assert np.allclose(s.origin[:, None, None] + index * s.spacing[:, None, None], world, rtol=0, atol=1e-5)
     assert (s.labels[index[0], index[1]] == volume[:, :, 3]).all()
     # And a scene made from it has the disc where the world has it.
-    scene = scene_from_labels(s.labels, s.spacing, s.origin, tissue=1, obstacles={2: "vessel"}, target=3,
+    scene = Scene.from_labels(s.labels, s.spacing, s.origin, tissue=1, obstacles={2: "vessel"}, target=3,
                               entry=(s.origin[0], 0.0), heading=0.0, tolerance=0.1)
     vessel = scene.obstacles[0].polygon
     assert np.allclose(geo.centroid(vessel), [0.0, -10.0], atol=0.2)
@@ -310,7 +308,7 @@ def test_a_segmented_mri_slice_plans_end_to_end(tmp_path) -> None:
     s = load_label_slice(_anatomical_labels(tmp_path), "k", 12)
     assert s.axes == ("x", "y") and np.allclose(s.spacing, 2.0)
     assert np.allclose(s.origin, [-32.0, -40.0])  # LAS: voxel i = 32 is the leftmost, world x = -32
-    scene = scene_from_labels(s.labels, s.spacing, s.origin, tissue=1, obstacles={2: "ventricles"}, target=3,
+    scene = Scene.from_labels(s.labels, s.spacing, s.origin, tissue=1, obstacles={2: "ventricles"}, target=3,
                               entry=(-33.0, -2.0), heading=0.0, name="anatomical")
     result = plan_under_uncertainty(scene, 3, 5.0, 0, mc_runs=50, validate_top=1)
     assert result.best is not None and result.best.validation is not None
@@ -411,7 +409,7 @@ def test_a_gmsh_file_loads_with_its_groups(tmp_path) -> None:
     assert geo.signed_area(mesh.target.polygon) == pytest.approx(6 * 8)
     assert geo.signed_area(mesh.boundary) == pytest.approx(50 * 40)
     # A scene on it, through TOML with the mesh beside it, simulates on the file's mesh.
-    scene = scene_from_mesh(mesh, entry=(0.0, 20.0), heading=0.0)
+    scene = Scene.from_mesh(mesh, entry=(0.0, 20.0), heading=0.0)
     copy = scene.to_toml(tmp_path / "slab.toml")
     assert 'mesh = "slab.msh"' in copy.read_text()
     with warnings.catch_warnings():

@@ -18,7 +18,7 @@ PACKAGE = Path(needle_py.__file__).parent
 #: pipeline.
 ORDER = [
     "_core", "_arrays", "_io", "_geometry", "_choices", "_progress", "_parallel", "_cluster", "system",
-    "manipulation", "scene", "anatomy", "fem", "simulator", "planning", "linearization",
+    "manipulation", "anatomy", "scene", "fem", "simulator", "planning", "linearization",
     "lqg", "lqgmp", "design", "probability", "constraints", "needle_system", "montecarlo", "refinement",
     "results", "pipeline", "plots", "report", "experiments", "cli",
 ]
