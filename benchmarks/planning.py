@@ -3,8 +3,8 @@ simulator as its state propagator, with the same budget.
 
     python benchmarks/planning.py [--budget 30] [--plans 20] [--seed 0]
 
-Prints, for needle_py's reachability-guided RRT and for OMPL's ``oc.RRT``, in deformable and in
-rigid tissue: time to the first plan, time to N distinct plans (or how many the budget gave),
+Prints, for needle_py's reachability-guided RRT (on its growing condensed band, DESIGN §11, and
+with full steps as the baseline) and for OMPL's ``oc.RRT``, in deformable and in rigid tissue: time to the first plan, time to N distinct plans (or how many the budget gave),
 simulator steps and tree nodes per second. OMPL (PyPI ``ompl``) is a benchmark-only dependency:
 ``pip install ompl``.
 """
@@ -21,21 +21,22 @@ from needle_py import Scene, Simulator
 from needle_py.planning import path_distance, plan_candidates
 
 
-def ours(scene: Scene, sim: Simulator, n_plans: int, budget: float, seed: int) -> dict:
+def ours(scene: Scene, sim: Simulator, n_plans: int, budget: float, seed: int, solver: str = "condensed") -> dict:
     steps = 0
     expand = sim.expand
 
-    def counting(state, controls, s=None):
+    def counting(state, controls, s=None, band=None):
         nonlocal steps
         steps += len(controls)
-        return expand(state, controls, s)
+        return expand(state, controls, s, band)
 
     sim.expand = counting  # type: ignore[method-assign]
     try:
-        r = plan_candidates(scene, n_plans, budget, seed, rigid=sim.rigid, simulator=sim)
+        r = plan_candidates(scene, n_plans, budget, seed, rigid=sim.rigid, simulator=sim, solver=solver)
     finally:
         del sim.expand
-    return {"first": r.time_to_first, "plans": len(r.plans), "time": r.time_used, "steps": steps, "nodes": r.tree_size}
+    return {"first": r.time_to_first, "plans": len(r.plans), "time": r.time_used, "steps": steps, "nodes": r.tree_size,
+            "controls": [p.controls for p in r.plans]}
 
 
 def ompl_rrt(scene: Scene, sim: Simulator, n_plans: int, budget: float, seed: int) -> dict:
@@ -160,6 +161,14 @@ def main() -> None:
         print(f"-- {tissue} tissue, budget {args.budget:g} s, {args.plans} distinct plans wanted")
         a = ours(scene, sim, args.plans, args.budget, args.seed)
         report(f"needle_py RRT ({tissue})", a, args.plans)
+        if not rigid:
+            # The baseline in the same process: the same planner with one full solve per step.
+            f = ours(scene, sim, args.plans, args.budget, args.seed, solver="full")
+            report("needle_py RRT, full steps", f, args.plans)
+            same = len(a["controls"]) == len(f["controls"]) and all(
+                np.allclose(p, q, rtol=0, atol=1e-9) for p, q in zip(a["controls"], f["controls"]))
+            print(f"growing band / full steps: {f['time'] / a['time']:.2f}x faster (aim >= 3x); "
+                  f"the same plans to 1e-9: {same}")
         if have_ompl:
             b = ompl_rrt(scene, sim, args.plans, args.budget, args.seed)
             report(f"OMPL oc.RRT ({tissue})", b, args.plans)

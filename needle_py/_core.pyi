@@ -48,6 +48,9 @@ class State:
     def tip_pose(self) -> NDArray[np.float64]:
         """(3,): world tip position and heading."""
     @property
+    def is_partial(self) -> bool:
+        """A planner's state on a growing band: its field is exact near the explored region only."""
+    @property
     def tip_material(self) -> NDArray[np.float64]:
         """(2,): tip in the tissue frame."""
     @property
@@ -143,6 +146,16 @@ class Band:
     @property
     def poisson_ratio(self) -> float: ...
 
+class PlannerBand:
+    """A planner's growing band (DESIGN §11)."""
+
+    @property
+    def dofs(self) -> int: ...
+    @property
+    def nbytes(self) -> int: ...
+    @property
+    def max_bytes(self) -> int: ...
+
 class MonteCarloRuns:
     """Outcomes of a range of closed-loop runs, one entry per run."""
 
@@ -195,7 +208,8 @@ class Simulator:
     def reduced_rollout(self, state: State, controls: NDArray[np.float64], band: Band, s: NDArray[np.float64] | None = None) -> tuple[NDArray[np.float64], bool]:
         """Reduced states (T, 4) of a rollout on a condensed band, and whether it fell back."""
     def static_displacements(self, forces: NDArray[np.float64], s: NDArray[np.float64] | None = None) -> NDArray[np.float64]: ...
-    def expand(self, state: State, controls: NDArray[np.float64], s: NDArray[np.float64] | None = None) -> list[State]: ...
+    def expand(self, state: State, controls: NDArray[np.float64], s: NDArray[np.float64] | None = None, band: PlannerBand | None = None) -> list[State]: ...
+    def planner_band(self, max_bytes: int) -> PlannerBand: ...
     def with_reduced(self, state: State, x: NDArray[np.float64]) -> State: ...
     def linearize(
         self, states: list[State], controls: NDArray[np.float64], sensor: str, band: Band | None = None

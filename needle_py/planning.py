@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from ._arrays import float_array
+from ._choices import SOLVERS, Solver, check_choice
 from ._geometry import edges, points_inside_edges
 from ._io import atomic_path
 from ._progress import progress_bar
@@ -299,6 +300,13 @@ class PlannerSettings:
         Deepest tree node, in stages; default: twice the stages of δ_min needed to reach the target.
     progress : bool
         Show a progress bar (plans found) on stderr.
+    solver : {"condensed", "full"}
+        How expansions solve the tissue: on a band that grows with the explored region (DESIGN
+        §11; each compliance column solved once and shared by every node), or one sparse solve per
+        step. The plans come out replayed with full steps either way.
+    band_bytes : int
+        Memory bound of the growing band's compliance, bytes; beyond it the band stops growing and
+        nodes it does not cover are expanded with full steps.
     """
 
     n_plans: int
@@ -312,6 +320,8 @@ class PlannerSettings:
     min_path_distance: float = 1.0
     max_stages: int | None = None
     progress: bool = False
+    solver: Solver = "condensed"
+    band_bytes: int = 256 * 2**20
 
     def __post_init__(self) -> None:
         n, budget, limit = self.n_plans, self.time_budget_s, self.max_iterations
@@ -327,6 +337,9 @@ class PlannerSettings:
             raise ValueError(f"control_margin: must be in [0, 1), got {self.control_margin!r}")
         if self.n_controls < 1:
             raise ValueError(f"n_controls: must be >= 1, got {self.n_controls!r}")
+        check_choice("solver", self.solver, SOLVERS)
+        if isinstance(self.band_bytes, bool) or not isinstance(self.band_bytes, (int, np.integer)) or self.band_bytes < 0:
+            raise ValueError(f"band_bytes: must be an integer >= 0, got {self.band_bytes!r}")
 
 
 class TipSample(NamedTuple):
@@ -383,6 +396,7 @@ class RrtPlanner:
         self.max_stages = settings.max_stages if settings.max_stages is not None else default_stages
         polygon = np.asarray(sim.scene.tissue.polygon)
         self._edges = edges(polygon)
+        self.band = sim.planner_band(settings.band_bytes) if settings.solver == "condensed" and not sim.rigid else None
         self._bbox = (polygon.min(0), polygon.max(0))
 
     def solve(self, seed: int) -> PlanningResult:
@@ -417,7 +431,7 @@ class RrtPlanner:
                     continue
                 plan = self.connect(rng, tree, reach, sample)
                 if plan is not None and self.is_distinct(plan, plans):
-                    plans.append(plan)
+                    plans.append(self.exact_plan(plan))
                     if time_to_first is None:
                         time_to_first = time.perf_counter() - t0
                     bar.update(1)
@@ -498,7 +512,7 @@ class RrtPlanner:
         if every child collides or leaves the tissue."""
         controls = self.sample_controls(rng, reach)
         parent = tree.motions[reach.node]
-        children = self.sim.expand(parent.state, controls)
+        children = self.sim.expand(parent.state, controls, band=self.band)
         free = [k for k, c in enumerate(children) if not (c.collided or c.exited)]
         if not free:
             return None
@@ -538,14 +552,16 @@ class RrtPlanner:
         return Reach(node, float(d[0]), float(curvature[0]))
 
     def extract_plan(self, motion: Motion) -> Plan:
-        """The plan along the motions from the root to ``motion``."""
+        """The plan along the motions from the root to ``motion`` (partial states if made on the
+        growing band: :meth:`exact_plan` replays a plan that is kept)."""
         chain = motion.chain()
-        return Plan(
-            np.array([m.control for m in chain[1:]]).reshape(-1, 2),
-            np.array([m.reduced for m in chain]),
-            [m.state for m in chain],
-            self.sim.rigid,
-        )
+        controls = np.array([m.control for m in chain[1:]]).reshape(-1, 2)
+        return Plan(controls, np.array([m.reduced for m in chain]), [m.state for m in chain], self.sim.rigid)
+
+    def exact_plan(self, plan: Plan) -> Plan:
+        """``plan`` as kept: made on the growing band, replayed with full steps (the states
+        linearisation and Monte Carlo start from); else as it is."""
+        return plan if self.band is None else Plan.from_controls(self.sim, plan.controls)
 
     def is_distinct(self, plan: Plan, plans: list[Plan]) -> bool:
         """Whether ``plan``'s tip path is at least ``min_path_distance`` from every one of ``plans``'."""
@@ -578,6 +594,8 @@ def plan_candidates(
     min_path_distance: float = PlannerSettings.min_path_distance,
     max_stages: int | None = PlannerSettings.max_stages,
     progress: bool = PlannerSettings.progress,
+    solver: Solver = PlannerSettings.solver,
+    band_bytes: int = PlannerSettings.band_bytes,
 ) -> PlanningResult:
     """Plan up to ``n_plans`` distinct plans from the entry into the target: an :class:`RrtPlanner`
     with these :class:`PlannerSettings` (where the other parameters are described), solved once.
@@ -598,7 +616,8 @@ def plan_candidates(
     settings = PlannerSettings(
         n_plans, time_budget_s, max_iterations=max_iterations, n_controls=n_controls, goal_bias=goal_bias,
         n_candidates=n_candidates, max_tree_iterations=max_tree_iterations, control_margin=control_margin,
-        min_path_distance=min_path_distance, max_stages=max_stages, progress=progress,
+        min_path_distance=min_path_distance, max_stages=max_stages, progress=progress, solver=solver,
+        band_bytes=band_bytes,
     )
     sim = simulator if simulator is not None else Simulator(scene, rigid=rigid)
     if sim.scene.fingerprint() != scene.fingerprint() or sim.rigid != rigid:

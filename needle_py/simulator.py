@@ -192,11 +192,28 @@ class Simulator:
         n = len(self.nodes)
         return self._core.static_displacements(float_array("forces", forces, (n, 2)), self.parameters(s))
 
-    def expand(self, state: State, controls: Any, s: Any = None) -> list[State]:
+    def expand(self, state: State, controls: Any, s: Any = None, band: Any = None) -> list[State]:
         """One step from ``state`` for each of k candidate controls (k, 2): one Rust call, the
-        candidates stepped in parallel (results independent of the thread count)."""
+        candidates stepped in parallel (results independent of the thread count).
+
+        With a planner ``band`` (:meth:`planner_band`) the band first takes in what a step from
+        ``state`` reads, then the children step on it (DESIGN §11, equal to full steps to round-off)
+        and come out *partial* states (``is_partial``): exact near the explored region, their whole
+        field rebuilt with one solve wherever the simulator reads it, refused by ``displacements``
+        and pickling."""
         self._check_state(state)
-        return self._core.expand(state, float_array("controls", controls, (None, 2)), self.parameters(s))
+        if band is not None and not isinstance(band, _core.PlannerBand):
+            raise ValueError(f"band: expected a planner band of this simulator, got {type(band).__name__}")
+        return self._core.expand(state, float_array("controls", controls, (None, 2)), self.parameters(s), band)
+
+    def planner_band(self, max_bytes: int = 256 * 2**20) -> Any:
+        """An empty band that grows with a planner's explored region (DESIGN §11): a node's
+        expansion first takes in the dofs within reach of its tip, each compliance column solved
+        once and shared by every node; at most ``max_bytes`` of compliance (then nodes it does not
+        cover are expanded with full steps). None in rigid tissue."""
+        if isinstance(max_bytes, bool) or not isinstance(max_bytes, (int, np.integer)) or max_bytes < 0:
+            raise ValueError(f"max_bytes: must be an integer >= 0, got {max_bytes!r}")
+        return None if self.rigid else self._core.planner_band(int(max_bytes))
 
     def with_reduced(self, state: State, x: Any) -> State:
         """``state`` with its reduced state replaced by x (4,): the tip's material point moves with

@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 import functools
+import os
+import pickle
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -148,3 +153,85 @@ def test_a_condensed_rollout_needs_a_band_of_its_simulator(sim: Simulator) -> No
     small = Simulator(Scene.builtin("small"))
     with pytest.raises(ValueError, match="different simulator"):
         small.reduced_rollout(small.initial_state(), controls, band=sim.condensed_band(path, 2.0))
+
+
+# --- the planner's growing band (DESIGN §11) -----------------------------------------------------------
+
+
+def _planned(name: str, n: int, solver: str, band_bytes: int = 256 * 2**20):
+    from needle_py.planning import PlannerSettings, RrtPlanner
+
+    sim = Simulator(Scene.builtin(name))
+    planner = RrtPlanner(sim, PlannerSettings(n_plans=n, time_budget_s=600, solver=solver, band_bytes=band_bytes))
+    return sim, planner, planner.solve(0)
+
+
+@pytest.mark.parametrize("name, n, band_bytes", [("small", 6, 256 * 2**20), ("default", 3, 256 * 2**20), ("small", 4, 2**20)])
+def test_the_planner_on_its_growing_band_makes_the_full_step_planners_plans(name: str, n: int, band_bytes: int) -> None:
+    """Same seed, same tree and the same plans to round-off (1e-9 in the controls: a decision that
+    round-off flipped would move a control by the scale of the controls, ~0.1, and grow another
+    tree); the kept plans are replayed with full steps. With a 1 MiB bound the band stops growing
+    early and the rest of the tree is expanded with full steps, still the same plans."""
+    _, _, full = _planned(name, n, "full")
+    sim, planner, cond = _planned(name, n, "condensed", band_bytes)
+    assert (cond.tree_size, cond.iterations, len(cond.plans)) == (full.tree_size, full.iterations, len(full.plans))
+    assert planner.band is not None and 0 < planner.band.nbytes <= max(band_bytes, 8 * planner.band.dofs**2)
+    if band_bytes < 2**21:
+        assert planner.band.nbytes <= band_bytes
+    for p, q in zip(cond.plans, full.plans):
+        np.testing.assert_allclose(p.controls, q.controls, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(p.reduced, q.reduced, rtol=0, atol=1e-9)
+        assert not any(y.is_partial for y in p.states)
+        replayed = sim.rollout(sim.initial_state(), p.controls)
+        np.testing.assert_array_equal(p.states[-1].displacements, replayed[-1].displacements)
+
+
+def test_partial_states_are_exact_where_read_and_refuse_what_they_cannot_do(sim: Simulator) -> None:
+    band = sim.planner_band()
+    controls = np.array([[2.0, 0.6], [2.4, -0.3]])
+    y_full, y_band = sim.initial_state(), sim.initial_state()
+    for _ in range(6):  # a branch: each stage expands two children and follows the first
+        kids_full = sim.expand(y_full, controls)
+        kids_band = sim.expand(y_band, controls, band=band)
+        assert all(k.is_partial for k in kids_band) and not any(k.is_partial for k in kids_full)
+        for a, b in zip(kids_full, kids_band):
+            np.testing.assert_allclose(sim.reduced(a), sim.reduced(b), rtol=0, atol=POSITION_TOL)
+            # Reading the whole field rebuilds it (one solve): observations, world points, the step.
+            np.testing.assert_allclose(sim.observe(a, "world"), sim.observe(b, "world"), rtol=0, atol=POSITION_TOL)
+            np.testing.assert_allclose(sim.deformed_nodes(a), sim.deformed_nodes(b), rtol=0, atol=POSITION_TOL)
+        y_full, y_band = kids_full[0], kids_band[0]
+    np.testing.assert_allclose(sim.reduced(sim.step(y_full, [2.0, 0.0])), sim.reduced(sim.step(y_band, [2.0, 0.0])),
+                               rtol=0, atol=POSITION_TOL)
+    with pytest.raises(ValueError, match="partial"):
+        y_band.displacements
+    with pytest.raises(ValueError, match="partial"):
+        pickle.dumps(y_band)
+    other = Simulator(Scene.builtin("small"))
+    with pytest.raises(ValueError, match="different simulator"):
+        other.expand(other.initial_state(), controls, band=band)
+    with pytest.raises(ValueError, match="band"):
+        sim.expand(y_full, controls, band="not a band")
+    with pytest.raises(ValueError, match="max_bytes"):
+        sim.planner_band(-1)
+    assert Simulator(Scene.builtin("small"), rigid=True).planner_band() is None
+
+
+def test_the_planners_band_gives_the_same_plans_at_any_thread_count(tmp_path) -> None:
+    script = (
+        "import sys, numpy as np\n"
+        "from needle_py import Scene, Simulator\n"
+        "from needle_py.planning import PlannerSettings, RrtPlanner\n"
+        "sim = Simulator(Scene.builtin('small'))\n"
+        "r = RrtPlanner(sim, PlannerSettings(n_plans=4, time_budget_s=600)).solve(3)\n"
+        "np.save(sys.argv[1], np.concatenate([p.controls for p in r.plans]))\n"
+    )
+    import needle_py
+
+    env = {**os.environ, "PYTHONPATH": str(Path(needle_py.__file__).parents[1])}
+    out = []
+    for threads in (1, 2):
+        path = tmp_path / f"c{threads}.npy"
+        subprocess.run([sys.executable, "-c", script, str(path)], env={**env, "RAYON_NUM_THREADS": str(threads)},
+                       cwd=tmp_path, check=True)
+        out.append(np.load(path))
+    np.testing.assert_array_equal(out[0], out[1])

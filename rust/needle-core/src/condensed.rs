@@ -17,6 +17,8 @@
 
 use crate::error::{invalid, CoreError, Result};
 use crate::fem::Elasticity;
+use crate::growing::{BandDofs, GrowingBand, Prepared};
+use crate::state::Partial;
 use crate::kernel::Kernel;
 use crate::mesh::{norm, sub, Vec2};
 use crate::sim::Simulator;
@@ -207,6 +209,9 @@ enum Mode<'a> {
     /// U exact on the band: U = base + K̂⁻¹ load there; `load` the cumulative scaled load since
     /// `base`, a full field valid everywhere.
     Condensed { band: &'a Band, base: Arc<Vec<f64>>, load: Vec<f64> },
+    /// One step of a planner's child on a growing band (U exact on the band's dofs), from a tip at
+    /// `tip`; `load` as in `Condensed`.
+    Growing { band: &'a GrowingBand, dofs: &'a BandDofs, base: Arc<Vec<f64>>, load: Vec<f64>, tip: Vec2, exact: usize, extra: Arc<Vec<u32>> },
 }
 
 impl<'a> TissueSolver<'a> {
@@ -219,6 +224,23 @@ impl<'a> TissueSolver<'a> {
         band.check_simulator(sim)?;
         let n_free = sim.elasticity().map_or(0, Elasticity::n_free);
         Ok(Self { mode: Mode::Condensed { band, base, load: vec![0.0; n_free] }, fell_back: false, last_kernel: None })
+    }
+
+    /// A planner child's step on a growing band from a parent prepared for it
+    /// ([`BandDofs::prepared`]): its base, cumulative load and the band prefix exact in the child.
+    pub fn growing(band: &'a GrowingBand, dofs: &'a BandDofs, prepared: &Prepared) -> Self {
+        let (base, load, exact, extra) = (prepared.base.clone(), prepared.load.clone(), prepared.exact, prepared.extra.clone());
+        let tip = prepared.parent.tip().pos;
+        Self { mode: Mode::Growing { band, dofs, base, load, tip, exact, extra }, fell_back: false, last_kernel: None }
+    }
+
+    /// The partial record of the state the last step made, on a growing band; None otherwise (a
+    /// full field, or a plan's band whose states never leave the core).
+    pub fn child_partial(&self) -> Option<Partial> {
+        match &self.mode {
+            Mode::Growing { band, dofs, base, load, exact, extra, .. } => Some(dofs.partial(band, base, load, *exact, extra)),
+            _ => None,
+        }
     }
 
     /// Whether this trajectory left its band and continued with full steps.
@@ -244,6 +266,9 @@ impl<'a> TissueSolver<'a> {
     pub(crate) fn field_for(&mut self, el: &Elasticity, tip: Vec2, nu: f64) -> Result<Option<Vec<f64>>> {
         match &self.mode {
             Mode::Condensed { band, .. } if !(band.covers(tip) && nu == band.poisson_ratio) => self.fall_back(el).map(Some),
+            Mode::Growing { band, tip: from, .. } if !(norm(sub(tip, *from)) <= band.max_move() && nu == band.poisson_ratio()) => {
+                self.fall_back(el).map(Some)
+            }
             _ => Ok(None),
         }
     }
@@ -263,15 +288,27 @@ impl<'a> TissueSolver<'a> {
             }
             return self.fall_back(el);
         }
+        if let Mode::Growing { band, dofs, load, exact, extra, .. } = &mut self.mode {
+            load.iter_mut().zip(&rhs).for_each(|(f, d)| *f += d);
+            if nu == band.poisson_ratio() {
+                let mut new_u = u.to_vec();
+                if dofs.add_increment(&mut new_u, &rhs, *exact, extra) {
+                    return Ok(new_u);
+                }
+            }
+            return self.fall_back(el);
+        }
         el.add_solution(nu, rhs, u)
     }
 
     /// U = base + K̂(ν_band)⁻¹ load over the whole mesh; full steps from now on.
     fn fall_back(&mut self, el: &Elasticity) -> Result<Vec<f64>> {
-        let Mode::Condensed { band, base, load } = std::mem::replace(&mut self.mode, Mode::Full) else {
-            return Err(CoreError::Numerical("no condensed field to rebuild".into()));
+        let (nu, base, load) = match std::mem::replace(&mut self.mode, Mode::Full) {
+            Mode::Condensed { band, base, load } => (band.poisson_ratio, base, load),
+            Mode::Growing { band, base, load, .. } => (band.poisson_ratio(), base, load),
+            Mode::Full => return Err(CoreError::Numerical("no condensed field to rebuild".into())),
         };
         self.fell_back = true;
-        el.add_solution(band.poisson_ratio, load, &base)
+        el.add_solution(nu, load, &base)
     }
 }

@@ -10,6 +10,7 @@ pub mod condensed;
 pub mod convexify;
 pub mod error;
 pub mod fem;
+pub mod growing;
 pub mod kernel;
 pub mod linearize;
 pub mod loads;

@@ -5,6 +5,7 @@
 use crate::error::{check_finite, invalid, CoreError, Result};
 use crate::condensed::TissueSolver;
 use crate::fem::Elasticity;
+use crate::growing::GrowingBand;
 use crate::loads::LoadIncrement;
 use crate::mesh::{norm, sub, Mesh, Vec2};
 use crate::needle::arc;
@@ -126,11 +127,23 @@ impl Simulator {
             collision: None,
             exited: false,
             reached: self.config.target.contains(entry.pos),
+            partial: None,
         }
     }
 
-    /// Rejects a state made by another simulator (another mesh, scene or mode).
+    /// Rejects a state made by another simulator (another mesh, scene or mode), and a planner's
+    /// partial state (whose field must be rebuilt first, [`exact_state`](Self::exact_state)).
     pub fn check_state(&self, y: &State) -> Result<()> {
+        self.check_fits(y)?;
+        if y.partial.is_some() {
+            return Err(invalid("state", "is a planner's partial state: rebuild its field first (Simulator::exact_state)"));
+        }
+        Ok(())
+    }
+
+    /// Rejects a state made by another simulator; a partial state passes (what only reads the
+    /// shaft, the flags or the reduced state may take it as it is).
+    pub fn check_fits(&self, y: &State) -> Result<()> {
         if y.sim_id != self.id {
             return Err(invalid("state", "was made by a different simulator (scene, mesh or rigid mode differ)"));
         }
@@ -144,6 +157,22 @@ impl Simulator {
             return Err(invalid("state", "names an obstacle this scene does not have"));
         }
         Ok(())
+    }
+
+    /// `y` with its field exact everywhere: a planner's partial state rebuilt with one solve,
+    /// U = base + K̂(ν)⁻¹ load (DESIGN §11); any other state as it is.
+    pub fn exact_state<'a>(&self, y: &'a State) -> Result<std::borrow::Cow<'a, State>> {
+        self.check_fits(y)?;
+        let Some(p) = &y.partial else { return Ok(std::borrow::Cow::Borrowed(y)) };
+        let el = self.elasticity.as_ref().ok_or_else(|| invalid("state", "a partial state of rigid tissue"))?;
+        let mut load = vec![0.0; el.n_free()];
+        for &(j, v) in &p.load {
+            load[j as usize] = v;
+        }
+        let mut full = y.clone();
+        full.displacements = Arc::new(el.add_solution(p.poisson_ratio, load, &p.base)?);
+        full.partial = None;
+        Ok(std::borrow::Cow::Owned(full))
     }
 
     /// U(P) at a material point (zero in rigid mode). Outside the tissue U is extended by its value
@@ -289,6 +318,7 @@ impl Simulator {
             collision: y.collision,
             exited: y.exited || !new_tip.inside(),
             reached: y.reached || self.config.target.contains(p_new),
+            partial: None,
         };
         next.shaft.extend_from_slice(&y.shaft);
         next.shaft.push(new_tip);
@@ -366,6 +396,31 @@ impl Simulator {
             Some(el) => el.solve(s.youngs_modulus, s.poisson_ratio, forces),
             None => Err(invalid("simulator", "rigid mode has no elasticity")),
         }
+    }
+
+    /// [`expand`](Self::expand) on a planner's growing band (DESIGN §11): the band first takes in
+    /// what a step from `y` reads (sequentially, so that the children do not depend on the thread
+    /// count), then the children step on it in parallel and come out partial states. A node the
+    /// band cannot cover (its memory bound) is expanded with full steps from its rebuilt field.
+    pub fn expand_growing(&self, y: &State, controls: &[[f64; 2]], s: &Parameters, band: &GrowingBand) -> Result<Vec<Snapshot>> {
+        use rayon::prelude::*;
+        band.check_simulator(self)?;
+        if !band.cover(self, y.tip().pos)? {
+            let exact = self.exact_state(y)?;
+            return self.expand(&exact, controls, s);
+        }
+        let dofs = band.read();
+        let prepared = dofs.prepared(band, self, y)?;
+        self.check_state(&prepared.parent)?;
+        controls
+            .par_iter()
+            .map(|&u| {
+                let mut tissue = TissueSolver::growing(band, &dofs, &prepared);
+                let (mut child, info) = self.step_in(&prepared.parent, u, s, &mut tissue)?;
+                child.partial = tissue.child_partial().map(Arc::new);
+                Ok(self.snapshot(child, Some(info)))
+            })
+            .collect()
     }
 
     /// Batched expansion for planners: one step from `y` for each candidate control, in

@@ -51,6 +51,27 @@ pub struct State {
     pub collision: Option<(usize, usize)>,
     pub exited: bool,
     pub reached: bool,
+    /// Set on a planner's state whose field is exact only on a growing band (DESIGN §11): the core
+    /// steps it only on that band and rebuilds the full field (one solve) for anything else.
+    pub partial: Option<Arc<Partial>>,
+}
+
+/// How a planner's state on a growing band ([`crate::growing::GrowingBand`]) holds its field:
+/// `displacements` is exact on the band's first `exact` dofs, and U = base + K̂(ν)⁻¹ load everywhere.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Partial {
+    /// The growing band the state was made on.
+    pub band: u64,
+    pub poisson_ratio: f64,
+    /// Band dofs `0 .. exact` are exact in the state's `displacements`, and so are those in
+    /// `extra` (band indices >= `exact`, sorted: dofs near its shaft that joined the band later).
+    pub exact: usize,
+    pub extra: Arc<Vec<u32>>,
+    /// A field exact everywhere that the trajectory started from.
+    pub base: Arc<Vec<f64>>,
+    /// The cumulative load since `base` over the free dofs (scaled by 1/E), as (free dof, value)
+    /// sorted by dof.
+    pub load: Vec<(u32, f64)>,
 }
 
 impl State {
@@ -125,6 +146,7 @@ impl Snapshot {
     /// Little-endian encoding with a magic, a version and an FNV-1a checksum over everything: a
     /// corrupted or truncated encoding is rejected, never decoded into another state.
     pub fn encode(&self) -> Vec<u8> {
+        debug_assert!(self.state.partial.is_none(), "a partial state's field is not all there to encode");
         let y = &self.state;
         let flags = y.collided as u64
             | (y.exited as u64) << 1
@@ -206,6 +228,7 @@ impl Snapshot {
             exited: flags & 2 != 0,
             reached: flags & 4 != 0,
             collision: (flags & 8 != 0).then_some((w[6] as usize, w[7] as usize)),
+            partial: None,
         };
         let n_nodes = usize::try_from(n_nodes).map_err(|_| bad("node count out of range"))?;
         if !(n_u == 0 || n_u == 2 * n_nodes) {

@@ -1,7 +1,8 @@
 //! `_core.Band`: the condensed tissue along a plan (DESIGN §11), set up once and shared by the
-//! runs and chunks that use it.
+//! runs and chunks that use it; `_core.PlannerBand`: the planner's growing band.
 
 use pyo3::prelude::*;
+use std::sync::Arc;
 
 #[pyclass(module = "needle_py._core", frozen)]
 pub(crate) struct Band {
@@ -38,5 +39,29 @@ impl Band {
     #[getter]
     fn poisson_ratio(&self) -> f64 {
         self.inner.poisson_ratio()
+    }
+}
+
+#[pyclass(module = "needle_py._core", frozen)]
+pub(crate) struct PlannerBand {
+    pub(crate) inner: Arc<needle_core::growing::GrowingBand>,
+}
+
+#[pymethods]
+impl PlannerBand {
+    /// |S| now, the band's free dofs.
+    #[getter]
+    fn dofs(&self) -> usize {
+        self.inner.len()
+    }
+    /// Bytes of its compliance now.
+    #[getter]
+    fn nbytes(&self) -> usize {
+        self.inner.nbytes()
+    }
+    /// The bound on `nbytes`: beyond it the band stops growing and uncovered nodes take full steps.
+    #[getter]
+    fn max_bytes(&self) -> usize {
+        self.inner.max_bytes()
     }
 }

@@ -23,6 +23,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<results::Linearization>()?;
     m.add_class::<results::MonteCarloRuns>()?;
     m.add_class::<condensed::Band>()?;
+    m.add_class::<condensed::PlannerBand>()?;
     m.add("PARAMETER_NAMES", PARAMETER_NAMES.to_vec())?;
     m.add("PERSISTENT_NAMES", PERSISTENT_NAMES.to_vec())?;
     m.add("ACTUATION_NAMES", ACTUATION_NAMES.to_vec())?;

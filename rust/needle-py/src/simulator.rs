@@ -1,7 +1,7 @@
 //! `_core.Simulator`: the core simulator behind numpy arrays. Converts, releases the GIL, maps
 //! errors; the work is the core's.
 
-use crate::condensed::Band;
+use crate::condensed::{Band, PlannerBand};
 use crate::convert::{field_to_py, fixed, parameter_rows, points_of, points_to_py, Wrap};
 use crate::errors::to_py;
 use crate::results::{Linearization, MonteCarloRuns};
@@ -15,6 +15,7 @@ use needle_core::{Parameters, SceneConfig, PARAMETER_NAMES};
 use numpy::ndarray::Array2;
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3, PyUntypedArrayMethods};
 use pyo3::prelude::*;
+use std::borrow::Cow;
 use std::sync::Arc;
 
 /// The coupled tissue–needle simulator of one scene.
@@ -31,9 +32,12 @@ impl Simulator {
         }
     }
 
-    fn checked<'a>(&self, state: &'a State) -> PyResult<&'a needle_core::State> {
-        self.inner.check_state(state.core()).map_err(to_py)?;
-        Ok(state.core())
+    /// The state with its field exact everywhere (a planner's partial state rebuilt with one
+    /// solve), checked against this simulator.
+    fn checked<'a>(&self, state: &'a State) -> PyResult<Cow<'a, needle_core::State>> {
+        let y = self.inner.exact_state(state.core()).map_err(to_py)?;
+        self.inner.check_state(&y).map_err(to_py)?;
+        Ok(y)
     }
 }
 
@@ -97,7 +101,8 @@ impl Simulator {
         let s = self.params(s)?;
         let u = fixed::<2>("u", u.as_slice()?)?;
         let sim = &self.inner;
-        let (y, info) = py.detach(|| sim.step(state.core(), u, &s)).map_err(to_py)?;
+        let y0 = self.checked(state)?;
+        let (y, info) = py.detach(|| sim.step(&y0, u, &s)).map_err(to_py)?;
         Ok(sim.snapshot(y, Some(info)).into())
     }
 
@@ -111,7 +116,8 @@ impl Simulator {
             Some(a) => parameter_rows(&a)?,
         };
         let sim = &self.inner;
-        let snaps = py.detach(|| sim.rollout_snapshots(state.core(), &controls, &schedule)).map_err(to_py)?;
+        let y0 = self.checked(state)?;
+        let snaps = py.detach(|| sim.rollout_snapshots(&y0, &controls, &schedule)).map_err(to_py)?;
         Ok(snaps.into_iter().map(State::from).collect())
     }
 
@@ -129,7 +135,7 @@ impl Simulator {
         let (xs, fell_back) = py
             .detach(|| -> needle_core::error::Result<_> {
                 let mut tissue = TissueSolver::condensed(band, sim, y.displacements.clone())?;
-                let xs = sim.reduced_rollout_in(y, &controls, &schedule, &mut tissue)?;
+                let xs = sim.reduced_rollout_in(&y, &controls, &schedule, &mut tissue)?;
                 Ok((xs, tissue.fell_back()))
             })
             .map_err(to_py)?;
@@ -149,12 +155,22 @@ impl Simulator {
     }
 
     /// One step from `state` for each of k candidate controls (k, 2), in parallel; k states.
-    #[pyo3(signature = (state, controls, s=None))]
-    fn expand(&self, py: Python<'_>, state: &State, controls: PyReadonlyArray2<'_, f64>, s: Option<PyReadonlyArray1<'_, f64>>) -> PyResult<Vec<State>> {
+    /// With a planner `band` the children step on it and come out partial states (DESIGN §11).
+    #[pyo3(signature = (state, controls, s=None, band=None))]
+    fn expand(&self, py: Python<'_>, state: &State, controls: PyReadonlyArray2<'_, f64>, s: Option<PyReadonlyArray1<'_, f64>>, band: Option<PyRef<'_, PlannerBand>>) -> PyResult<Vec<State>> {
         let s = self.params(s)?;
         let controls = points_of("controls", &controls)?;
         let sim = &self.inner;
-        let children = py.detach(|| sim.expand(state.core(), &controls, &s)).map_err(to_py)?;
+        let children = match band {
+            Some(b) => {
+                let band = b.inner.clone();
+                py.detach(|| sim.expand_growing(state.core(), &controls, &s, &band)).map_err(to_py)?
+            }
+            None => {
+                let y = self.checked(state)?;
+                py.detach(|| sim.expand(&y, &controls, &s)).map_err(to_py)?
+            }
+        };
         Ok(children.into_iter().map(State::from).collect())
     }
 
@@ -162,7 +178,7 @@ impl Simulator {
     #[pyo3(signature = (states, controls, sensor, band=None))]
     fn linearize(&self, py: Python<'_>, states: Vec<PyRef<'_, State>>, controls: PyReadonlyArray2<'_, f64>, sensor: Wrap<Sensor>, band: Option<PyRef<'_, Band>>) -> PyResult<Linearization> {
         let controls = points_of("controls", &controls)?;
-        let states: Vec<needle_core::State> = states.iter().map(|st| st.core().clone()).collect();
+        let states: Vec<needle_core::State> = states.iter().map(|st| self.checked(st).map(Cow::into_owned)).collect::<PyResult<_>>()?;
         let sim = &self.inner;
         let nominal = sim.config().nominal;
         let band = band.as_ref().map(|b| &b.inner);
@@ -203,7 +219,8 @@ impl Simulator {
         let zs: Vec<Vec<f64>> = z_nominal.as_array().rows().into_iter().map(|r| r.to_vec()).collect();
         let controls = points_of("controls", &controls)?;
         let controller = Controller { n: A.shape()[1], p: H.shape()[1], l: flat(&L), k: flat(&K), a: flat(&A), b: flat(&B), h: flat(&H) };
-        let plan = ClosedLoopPlan { start: start.core(), x_nominal: &xs, z_nominal: &zs, controls: &controls, controller: &controller, sensor: sensor.0, band: band.as_ref().map(|b| &b.inner) };
+        let start = self.checked(start)?;
+        let plan = ClosedLoopPlan { start: &start, x_nominal: &xs, z_nominal: &zs, controls: &controls, controller: &controller, sensor: sensor.0, band: band.as_ref().map(|b| &b.inner) };
         let runs = RunRange { seed, first: first_run, count: n_runs, keep_trajectories };
         let sim = &self.inner;
         let table = py.detach(|| monte_carlo(sim, &plan, mode.0, &runs)).map_err(to_py)?;
@@ -242,36 +259,44 @@ impl Simulator {
         Ok(Band { inner })
     }
 
+    /// An empty growing band for planning (DESIGN §11) with at most `max_bytes` of compliance.
+    fn planner_band(&self, max_bytes: usize) -> PyResult<PlannerBand> {
+        let inner = needle_core::growing::GrowingBand::new(&self.inner, max_bytes).map_err(to_py)?;
+        Ok(PlannerBand { inner: Arc::new(inner) })
+    }
+
     /// The state with its reduced state replaced by x (4,) (DESIGN §5 perturbations).
     fn with_reduced(&self, state: &State, x: PyReadonlyArray1<'_, f64>) -> PyResult<State> {
         let x = fixed::<4>("x", x.as_slice()?)?;
-        let y = self.inner.with_reduced(state.core(), x).map_err(to_py)?;
+        let y = self.inner.with_reduced(&*self.checked(state)?, x).map_err(to_py)?;
         Ok(self.inner.snapshot(y, None).into())
     }
 
     /// Reduced tissue-frame state x = (P_tip, Θ, L), (4,).
     fn reduced<'py>(&self, py: Python<'py>, state: &State) -> PyResult<Bound<'py, PyArray1<f64>>> {
-        Ok(PyArray1::from_slice(py, &self.inner.reduced(self.checked(state)?)))
+        // The reduced state reads the shaft only: a partial state serves as it is.
+        self.inner.check_fits(state.core()).map_err(to_py)?;
+        Ok(PyArray1::from_slice(py, &self.inner.reduced(state.core())))
     }
 
     /// Noise-free observation: tissue sensor (2,) or world sensor (4,).
     fn observe<'py>(&self, py: Python<'py>, state: &State, sensor: Wrap<Sensor>) -> PyResult<Bound<'py, PyArray1<f64>>> {
-        Ok(PyArray1::from_vec(py, self.inner.observe(self.checked(state)?, sensor.0)))
+        Ok(PyArray1::from_vec(py, self.inner.observe(&*self.checked(state)?, sensor.0)))
     }
 
     /// World positions of the nodes under the state's displacements, (n, 2).
     fn deformed_nodes<'py>(&self, py: Python<'py>, state: &State) -> PyResult<Bound<'py, PyArray2<f64>>> {
-        Ok(points_to_py(py, &self.inner.deformed_nodes(self.checked(state)?)))
+        Ok(points_to_py(py, &self.inner.deformed_nodes(&*self.checked(state)?)))
     }
 
     /// World positions of material points (k, 2) under the state's displacements.
     fn world_points<'py>(&self, py: Python<'py>, state: &State, points: PyReadonlyArray2<'py, f64>) -> PyResult<Bound<'py, PyArray2<f64>>> {
         let p = points_of("points", &points)?;
-        Ok(points_to_py(py, &self.inner.world_points(self.checked(state)?, &p)))
+        Ok(points_to_py(py, &self.inner.world_points(&*self.checked(state)?, &p)))
     }
 
     /// World length of the shaft under the state's displacements, mm.
     fn needle_world_length(&self, state: &State) -> PyResult<f64> {
-        Ok(self.inner.needle_world_length(self.checked(state)?))
+        Ok(self.inner.needle_world_length(&*self.checked(state)?))
     }
 }

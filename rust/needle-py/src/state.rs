@@ -18,6 +18,14 @@ impl State {
     pub(crate) fn core(&self) -> &needle_core::State {
         &self.inner.state
     }
+
+    /// A partial state's field is not all there: what reads it without the simulator refuses.
+    fn exact_field(&self) -> PyResult<()> {
+        if self.core().partial.is_some() {
+            return Err(crate::errors::value_error("state", "is a planner's partial state: replay its plan (Simulator.rollout) for the full field"));
+        }
+        Ok(())
+    }
 }
 
 impl From<Snapshot> for State {
@@ -55,12 +63,19 @@ impl State {
     }
     /// Nodal displacements U, (n_nodes, 2), mm (zeros in rigid mode).
     #[getter]
-    fn displacements<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+    fn displacements<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        self.exact_field()?;
         let u = &self.core().displacements;
         if u.is_empty() {
-            return field_to_py(py, &vec![0.0; 2 * self.inner.n_nodes]);
+            return Ok(field_to_py(py, &vec![0.0; 2 * self.inner.n_nodes]));
         }
-        field_to_py(py, u)
+        Ok(field_to_py(py, u))
+    }
+    /// Whether this is a planner's state on a growing band, whose field is exact only near the
+    /// explored region (the simulator rebuilds it, one solve, wherever the whole field is read).
+    #[getter]
+    fn is_partial(&self) -> bool {
+        self.core().partial.is_some()
     }
     /// Shaft points P_0 … P_k in material coordinates, (k+1, 2).
     fn shaft_material<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
@@ -139,6 +154,7 @@ impl State {
         )
     }
     fn __reduce__<'py>(&self, py: Python<'py>) -> PyResult<(Bound<'py, PyAny>, (Bound<'py, PyBytes>,))> {
+        self.exact_field()?;
         let restore = py.import("needle_py._core")?.getattr("State")?.getattr("_from_bytes")?;
         Ok((restore, (PyBytes::new(py, &self.inner.encode()),)))
     }

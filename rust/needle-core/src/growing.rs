@@ -1,0 +1,315 @@
+//! The planner's condensed tissue (DESIGN §11): a band that grows with the explored region.
+//!
+//! A planner's tree spans the tissue, so no band around one plan serves it. Instead the band S
+//! starts empty and, before a node is expanded, takes in the free dofs of the nodes within reach of
+//! that node's tip (what its step reads: the kernel and the cut's look-ahead), each with its
+//! compliance column K̂(ν)⁻¹ e_j solved once and shared by every node of every tree. A child's
+//! increment is then ΔU_S = C_{S,J} Δf_J, as on a plan's band, and a state made this way (a
+//! *partial* state) carries its cumulative load, so that the dofs the band took in after it was
+//! made are filled in exactly (U_d = base_d + Σ_j C_{d,j} F_j) before it is expanded, and its whole
+//! field can be rebuilt with one solve for anything else. The band grows only between expansions,
+//! never during the parallel stepping of one, so results do not depend on the thread count; and
+//! when it would exceed its memory bound it stops growing and the nodes it does not cover are
+//! expanded with full steps (exact either way).
+
+use crate::error::{invalid, CoreError, Result};
+use crate::mesh::{sub, Vec2};
+use crate::sim::Simulator;
+use crate::state::{Partial, State};
+use rayon::prelude::*;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, RwLock, RwLockReadGuard};
+
+static NEXT_ID: AtomicU64 = AtomicU64::new(1);
+
+/// Columns solved together when the band grows.
+const BLOCK: usize = 16;
+
+/// |q − p| <= r without a square root.
+fn within(q: Vec2, p: Vec2, r: f64) -> bool {
+    let d = sub(q, p);
+    d[0] * d[0] + d[1] * d[1] <= r * r
+}
+
+/// The growing band of one simulator for the nominal ν.
+#[derive(Debug)]
+pub struct GrowingBand {
+    id: u64,
+    sim_id: u64,
+    poisson_ratio: f64,
+    /// Nodes within this distance of a tip join the band before a step from it, mm.
+    radius: f64,
+    /// A step whose tip moves farther than this (material frame) could read beyond `radius`: it
+    /// is taken with a full solve instead, mm.
+    max_move: f64,
+    max_bytes: usize,
+    dofs: RwLock<BandDofs>,
+}
+
+/// The band's dofs in the order they joined, and their compliance.
+#[derive(Debug, Default)]
+pub struct BandDofs {
+    /// Band index → free dof.
+    free: Vec<usize>,
+    /// Band index → global dof (2·node + component).
+    global: Vec<usize>,
+    /// Free dof → band index, `u32::MAX` outside the band.
+    position: Vec<u32>,
+    /// `columns[b][a]` = C[S_a, S_b], each column as long as the band.
+    columns: Vec<Vec<f64>>,
+}
+
+impl GrowingBand {
+    /// An empty band for `sim`'s nominal ν, bounded to `max_bytes` of compliance.
+    pub fn new(sim: &Simulator, max_bytes: usize) -> Result<Self> {
+        let el = sim.elasticity().ok_or_else(|| invalid("band", "rigid tissue has no compliance to condense"))?;
+        let nd = &sim.config().needle;
+        let max_move = 2.0 * nd.insertion_max;
+        Ok(Self {
+            id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
+            sim_id: sim.id(),
+            poisson_ratio: sim.config().nominal.poisson_ratio,
+            // The kernel and two element sizes around the new tip (Band's reach), which lies within
+            // max_move of the old one, and a further insertion for the cut's fixed-point iterates.
+            radius: nd.kernel_radius + 2.0 * sim.max_circumradius + max_move + nd.insertion_max,
+            max_move,
+            max_bytes,
+            dofs: RwLock::new(BandDofs { position: vec![u32::MAX; el.n_free()], ..BandDofs::default() }),
+        })
+    }
+
+    pub fn id(&self) -> u64 {
+        self.id
+    }
+
+    pub fn poisson_ratio(&self) -> f64 {
+        self.poisson_ratio
+    }
+
+    pub fn max_move(&self) -> f64 {
+        self.max_move
+    }
+
+    pub fn max_bytes(&self) -> usize {
+        self.max_bytes
+    }
+
+    /// Band dofs |S| now.
+    pub fn len(&self) -> usize {
+        self.read().free.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Bytes of the compliance now.
+    pub fn nbytes(&self) -> usize {
+        8 * self.read().columns.iter().map(Vec::len).sum::<usize>()
+    }
+
+    /// The dofs and compliance, for stepping (no growth while it is held).
+    pub fn read(&self) -> RwLockReadGuard<'_, BandDofs> {
+        self.dofs.read().unwrap_or_else(|e| e.into_inner())
+    }
+
+    pub fn check_simulator(&self, sim: &Simulator) -> Result<()> {
+        if self.sim_id != sim.id() {
+            return Err(invalid("band", "was set up for a different simulator"));
+        }
+        Ok(())
+    }
+
+    /// Takes in the free dofs of the nodes within `radius` of `tip` (material frame), solving their
+    /// columns (in parallel, each solve sequential and so the same whichever thread runs it). False
+    /// when that would exceed the memory bound: the band is left as it was.
+    pub fn cover(&self, sim: &Simulator, tip: Vec2) -> Result<bool> {
+        self.check_simulator(sim)?;
+        let el = sim.elasticity().ok_or_else(|| invalid("band", "rigid tissue has no compliance to condense"))?;
+        let free_index = el.free_index();
+        let new: Vec<(usize, usize)> = {
+            let dofs = self.read();
+            let mut new = Vec::new();
+            for (i, &q) in sim.mesh().nodes.iter().enumerate() {
+                if within(q, tip, self.radius) {
+                    for g in 2 * i..2 * i + 2 {
+                        let f = free_index[g];
+                        if f != usize::MAX && dofs.position[f] == u32::MAX {
+                            new.push((f, g));
+                        }
+                    }
+                }
+            }
+            new
+        };
+        if new.is_empty() {
+            return Ok(true);
+        }
+        let n = self.len() + new.len();
+        if 8 * n * n > self.max_bytes {
+            return Ok(false);
+        }
+        let n_free = el.n_free();
+        // Blocks of the new dofs in their (deterministic) order: the same solves whatever the
+        // thread count.
+        let solved: Vec<Vec<f64>> = new
+            .par_chunks(BLOCK)
+            .map(|block| {
+                let mut x = vec![0.0; n_free * block.len()];
+                for (k, &(f, _)) in block.iter().enumerate() {
+                    x[k * n_free + f] = 1.0;
+                }
+                el.solve_free_columns_in_place(self.poisson_ratio, &mut x, block.len())?;
+                Ok(x.chunks_exact(n_free).map(<[f64]>::to_vec).collect::<Vec<_>>())
+            })
+            .collect::<Result<Vec<_>>>()?
+            .into_iter()
+            .flatten()
+            .collect();
+        if solved.iter().flatten().any(|v| !v.is_finite()) {
+            return Err(CoreError::Numerical("growing band compliance is not finite".into()));
+        }
+        let mut dofs = self.dofs.write().unwrap_or_else(|e| e.into_inner());
+        for &(f, g) in &new {
+            dofs.position[f] = dofs.free.len() as u32;
+            dofs.free.push(f);
+            dofs.global.push(g);
+        }
+        let BandDofs { free, columns, .. } = &mut *dofs;
+        // Old columns get the new rows C[S_new, S_b] = (K̂⁻¹ e_new)[S_b] (symmetry); the new columns
+        // are the solves read at every band dof.
+        let old = columns.len();
+        for (b, col) in columns.iter_mut().enumerate() {
+            let fb = free[b];
+            col.extend(solved.iter().map(|x| x[fb]));
+        }
+        for x in &solved {
+            columns.push(free.iter().map(|&fa| x[fa]).collect());
+        }
+        debug_assert_eq!(columns.len(), old + solved.len());
+        Ok(true)
+    }
+}
+
+/// A parent made ready for an expansion on the band ([`BandDofs::prepared`]).
+#[derive(Debug)]
+pub struct Prepared {
+    /// The parent with its field exact wherever the step reads (not itself partial).
+    pub parent: State,
+    pub base: Arc<Vec<f64>>,
+    /// Its cumulative load since `base`, over the free dofs.
+    pub load: Vec<f64>,
+    /// What its children keep exact: the band's first `exact` dofs and the `extra` ones.
+    pub exact: usize,
+    pub extra: Arc<Vec<u32>>,
+}
+
+impl BandDofs {
+    pub fn len(&self) -> usize {
+        self.free.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.free.is_empty()
+    }
+
+    /// Whether free dof `f` is in the band.
+    pub fn contains(&self, f: usize) -> bool {
+        self.position[f] != u32::MAX
+    }
+
+    /// The parent of an expansion with its field exact wherever its step reads, and what its
+    /// children start from. An exact state is that itself (its children exact on the whole band
+    /// as it is now). A partial state is exact on its prefix and extra dofs, which hold every node
+    /// within reach of its shaft's earlier points; the band dofs within reach of its tip that are
+    /// not yet exact are filled in from its load, U_d = base_d + Σ_j C_{d,j} F_j, and join its
+    /// children's extra dofs, so that a node near the shaft, once exact, stays exact down the branch.
+    pub fn prepared(&self, band: &GrowingBand, sim: &Simulator, y: &State) -> Result<Prepared> {
+        let n_free = sim.elasticity().map_or(0, |el| el.n_free());
+        let Some(p) = &y.partial else {
+            return Ok(Prepared { parent: y.clone(), base: y.displacements.clone(), load: vec![0.0; n_free],
+                                 exact: self.len(), extra: Arc::new(Vec::new()) });
+        };
+        if p.band != band.id {
+            return Err(invalid("state", "is a partial state of another planner band"));
+        }
+        let mut load = vec![0.0; n_free];
+        let mut at = Vec::with_capacity(p.load.len());
+        for &(j, v) in &p.load {
+            load[j as usize] = v;
+            at.push((self.position[j as usize] as usize, v));
+        }
+        let mut u = y.displacements.as_ref().clone();
+        let mut filled: Vec<u32> = self
+            .near(band, sim, y.tip().pos)
+            .filter(|&b| b >= p.exact && p.extra.binary_search(&(b as u32)).is_err())
+            .map(|b| b as u32)
+            .collect();
+        for &b in &filled {
+            let (col, g) = (&self.columns[b as usize], self.global[b as usize]);
+            u[g] = p.base[g] + at.iter().map(|&(a, v)| col[a] * v).sum::<f64>();
+        }
+        let extra = if filled.is_empty() {
+            p.extra.clone()
+        } else {
+            filled.extend(p.extra.iter());
+            filled.sort_unstable();
+            Arc::new(filled)
+        };
+        let mut parent = y.clone();
+        parent.displacements = Arc::new(u);
+        parent.partial = None;
+        Ok(Prepared { parent, base: p.base.clone(), load, exact: p.exact, extra })
+    }
+
+    /// Band indices of the dofs of the nodes within the band's radius of `tip`.
+    fn near<'s>(&'s self, band: &'s GrowingBand, sim: &'s Simulator, tip: Vec2) -> impl Iterator<Item = usize> + 's {
+        let free_index = sim.elasticity().map(|el| el.free_index()).unwrap_or(&[]);
+        sim.mesh().nodes.iter().enumerate().filter(move |(_, &q)| within(q, tip, band.radius)).flat_map(move |(i, _)| {
+            (2 * i..2 * i + 2).filter_map(move |g| {
+                let f = *free_index.get(g)?;
+                (f != usize::MAX && self.position[f] != u32::MAX).then(|| self.position[f] as usize)
+            })
+        })
+    }
+
+    /// ΔU on the dofs a child keeps exact (the band's first `exact` and the `extra` ones) for a
+    /// load increment over the free dofs, added into `u` (global dofs); false (u untouched) if the
+    /// increment touches a dof outside the band.
+    pub(crate) fn add_increment(&self, u: &mut [f64], rhs: &[f64], exact: usize, extra: &[u32]) -> bool {
+        let touched: Vec<(usize, f64)> = rhs.iter().enumerate().filter(|(_, &v)| v != 0.0).map(|(j, &v)| (j, v)).collect();
+        if touched.iter().any(|&(j, _)| !self.contains(j)) {
+            return false;
+        }
+        let mut du = vec![0.0; exact];
+        let mut du_extra = vec![0.0; extra.len()];
+        for (j, v) in touched {
+            let col = &self.columns[self.position[j] as usize];
+            for (d, c) in du.iter_mut().zip(&col[..exact]) {
+                *d += v * c;
+            }
+            for (d, &b) in du_extra.iter_mut().zip(extra) {
+                *d += v * col[b as usize];
+            }
+        }
+        for (&g, d) in self.global[..exact].iter().zip(du) {
+            u[g] += d;
+        }
+        for (&b, d) in extra.iter().zip(du_extra) {
+            u[self.global[b as usize]] += d;
+        }
+        true
+    }
+
+    /// The partial record of a child made on this band from `base` with cumulative `load`.
+    pub(crate) fn partial(&self, band: &GrowingBand, base: &Arc<Vec<f64>>, load: &[f64], exact: usize, extra: &Arc<Vec<u32>>) -> Partial {
+        Partial {
+            band: band.id,
+            poisson_ratio: band.poisson_ratio,
+            exact,
+            extra: extra.clone(),
+            base: base.clone(),
+            load: load.iter().enumerate().filter(|(_, &v)| v != 0.0).map(|(j, &v)| (j as u32, v)).collect(),
+        }
+    }
+}
