@@ -24,6 +24,8 @@ it is imported when a simulator is built, never by the core install.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import math
 import tomllib
 from collections.abc import Mapping
@@ -295,6 +297,14 @@ class ManipulationScene:
                     raise ValueError(f"{section}.{k}: unknown key (known: {', '.join(_SECTIONS[section])})")
                 kwargs[k] = v
         return cls(**kwargs)
+
+    def fingerprint(self) -> str:
+        """SHA-256 hex digest of the canonical JSON of :meth:`to_dict` without the name, as
+        :meth:`needle_py.scene.Scene.fingerprint` (the pipeline's ``result.json`` records it)."""
+        content = self.to_dict()
+        del content["name"]
+        canonical = json.dumps(content, sort_keys=True, separators=(",", ":"), allow_nan=False)
+        return hashlib.sha256(canonical.encode()).hexdigest()
 
     def to_toml(self) -> str:
         lines = [f'name = "{self.name}"']

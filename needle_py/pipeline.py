@@ -1,8 +1,8 @@
 """The whole method in one call: plan candidates, linearise each, give it an LQG controller, estimate
 its probability of success without sampling, choose the best, validate by closed-loop Monte Carlo.
 
-``plan_under_uncertainty(scene, ...)`` returns a :class:`~needle_py.results.PipelineResult`;
-:func:`needle_py.report.save_pipeline_result` writes ``report.md``, ``result.json``, ``plans.npz`` and
+``plan_under_uncertainty(scene_or_system, ...)`` (a needle Scene, or any System of DESIGN §12) returns a
+:class:`~needle_py.results.PipelineResult`; :func:`needle_py.report.save_pipeline_result` writes ``report.md``, ``result.json``, ``plans.npz`` and
 the figures. Every phase is timed; long phases show progress bars.
 """
 
@@ -11,6 +11,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Executor
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -22,12 +23,12 @@ from ._choices import NOISE_MODELS, SENSORS, SOLVERS, NoiseModel, Sensor, Solver
 from .design import PlanController, design_controller
 from .linearization import linearize
 from .montecarlo import MonteCarloRequest, monte_carlo_many
-from .planning import Plan, PlanningResult, plan_candidates
+from .planning import Plan, PlanningResult, SystemPlannerSettings, plan_candidates, plan_system
 from .probability import ProbabilityResult
 from .results import Candidate, PipelineResult
 from .scene import Scene
 from .simulator import Simulator
-from .system import check_system
+from .system import System, check_system
 
 def assess_plan(
     sim: Simulator | Any,
@@ -66,13 +67,13 @@ def assess_plan(
 
 
 def plan_under_uncertainty(
-    scene: Scene,
+    scene_or_system: Scene | System,
     n_candidates: int = 20,
     time_budget_s: float = 60.0,
     seed: int = 0,
     *,
     noise_model: NoiseModel = "persistent",
-    sensor: Sensor = "tissue",
+    sensor: Sensor | str | None = None,
     mc_runs: int = 2000,
     validate_top: int = 3,
     mc_mode: NoiseModel = "persistent",
@@ -80,14 +81,18 @@ def plan_under_uncertainty(
     simulator: Simulator | None = None,
     progress: bool = False,
     refine: Callable[[Plan, Simulator], Plan] | None = None,
-    solver: Solver = "condensed",
+    solver: Solver | None = None,
+    planner: SystemPlannerSettings | None = None,
     executor: Executor | None = None,
 ) -> PipelineResult:
     """Plan, estimate, choose and validate (the published method, end to end).
 
     Parameters
     ----------
-    scene : Scene
+    scene_or_system : Scene or System
+        A needle :class:`~needle_py.scene.Scene` (planned by :class:`~needle_py.planning.RrtPlanner`
+        through the Rust simulator), or any :class:`~needle_py.system.System` (planned by
+        :func:`~needle_py.planning.plan_system`, everything else on the generic paths, DESIGN §12).
     n_candidates : int
         Distinct candidate plans wanted from the RRT, >= 1.
     time_budget_s : float
@@ -96,25 +101,33 @@ def plan_under_uncertainty(
         Seeds the planner; the Monte-Carlo runs use ``seed + 1``.
     noise_model : {"persistent", "per_stage"}
         Model the controller and the estimate are built on.
-    sensor : {"tissue", "world"}
+    sensor : str, optional
+        The needle's "tissue" (default) or "world"; one of ``system.sensors`` for a System (default
+        the first).
     mc_runs : int
         Closed-loop runs per validated plan (0: no validation).
     validate_top : int
         How many of the best-estimated candidates to validate (>= 1 when mc_runs > 0).
     mc_mode : {"persistent", "per_stage"}
-        How the Monte Carlo draws the tissue parameters.
+        How the Monte Carlo draws the persistent parameters.
     rigid_planning : bool
-        Plan, linearise and estimate in rigid tissue (the baseline that ignores deformation); the
-        validation still runs in the deforming tissue.
+        Needle only. Plan, linearise and estimate in rigid tissue (the baseline that ignores
+        deformation); the validation still runs in the deforming tissue.
     simulator : Simulator, optional
-        A simulator of ``scene`` to reuse.
+        Needle only. A simulator of ``scene`` to reuse.
     refine : callable, optional
-        ``refine(plan, sim) -> plan`` applied to every candidate before it is assessed.
-    solver : {"condensed", "full"}
-        How the validation's Monte Carlo solves the tissue (DESIGN §11; equal to round-off).
+        Needle only. ``refine(plan, sim) -> plan`` applied to every candidate before it is assessed.
+    solver : {"condensed", "full"}, optional
+        Needle only (default "condensed"). How the validation's Monte Carlo solves the tissue
+        (DESIGN §11; equal to round-off).
+    planner : SystemPlannerSettings, optional
+        System only: the RRT's settings (default ``SystemPlannerSettings()``); its ``n_plans`` and
+        ``time_budget_s`` are replaced by ``n_candidates`` and ``time_budget_s``.
     executor : concurrent.futures.Executor, optional
         Runs the validation's Monte-Carlo chunks (a process pool, a Dask cluster's
         ``Client.get_executor()``); the results equal the local run's bit for bit.
+
+    A needle-only option given for a System, or ``planner`` for a Scene, is a ValueError naming it.
     """
     for name, value, low in (("n_candidates", n_candidates, 1), ("mc_runs", mc_runs, 0), ("validate_top", validate_top, 0)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
@@ -123,9 +136,20 @@ def plan_under_uncertainty(
         raise ValueError("validate_top: must be >= 1 when mc_runs > 0")
     check_choice("noise_model", noise_model, NOISE_MODELS)
     check_choice("mc_mode", mc_mode, NOISE_MODELS)
+    check_executor(executor)
+    if isinstance(scene_or_system, Simulator):
+        raise ValueError("scene_or_system: give the needle's Scene (and its Simulator as simulator=)")
+    if not isinstance(scene_or_system, Scene):
+        _refuse_needle_options(rigid_planning=rigid_planning, simulator=simulator, refine=refine, solver=solver)
+        return _plan_system_under_uncertainty(scene_or_system, n_candidates, time_budget_s, seed, noise_model, sensor,
+                                              mc_runs, validate_top, mc_mode, progress, planner, executor)
+    if planner is not None:
+        raise ValueError("planner: only for a System (a needle Scene is planned by RrtPlanner)")
+    scene = scene_or_system
+    sensor = "tissue" if sensor is None else sensor
+    solver = "condensed" if solver is None else solver
     check_choice("sensor", sensor, SENSORS)
     check_choice("solver", solver, SOLVERS)
-    check_executor(executor)
     settings = {"n_candidates": int(n_candidates), "time_budget_s": float(time_budget_s), "seed": int(seed),
                 "noise_model": noise_model, "sensor": sensor, "mc_runs": int(mc_runs),
                 "validate_top": int(validate_top), "mc_mode": mc_mode, "rigid_planning": bool(rigid_planning),
@@ -151,12 +175,61 @@ def plan_under_uncertainty(
     return result
 
 
+def _refuse_needle_options(**given: Any) -> None:
+    """A ValueError naming the first needle-only option given (not None / False) for a System."""
+    for name, value in given.items():
+        if value is not None and value is not False:
+            raise ValueError(f"{name}: only for the needle simulator (a System is planned, estimated and "
+                             f"validated on the generic paths, DESIGN §12)")
+
+
+def _plan_system_under_uncertainty(
+    system: Any, n_candidates: int, time_budget_s: float, seed: int, noise_model: NoiseModel, sensor: str | None,
+    mc_runs: int, validate_top: int, mc_mode: NoiseModel, progress: bool, planner: SystemPlannerSettings | None,
+    executor: Executor | None,
+) -> PipelineResult:
+    """:func:`plan_under_uncertainty` for a System: :func:`plan_system`, then :func:`evaluate_plans`."""
+    check_system(system)
+    sensor = _system_sensor(system, sensor)
+    if planner is not None and not isinstance(planner, SystemPlannerSettings):
+        raise ValueError(f"planner: expected SystemPlannerSettings, got {type(planner).__name__}")
+    settings_rrt = replace(SystemPlannerSettings() if planner is None else planner,
+                           n_plans=int(n_candidates), time_budget_s=time_budget_s)
+    t_start = time.perf_counter()
+    if progress:
+        print(f"planning {n_candidates} candidates in {type(system).__name__} (budget {time_budget_s:g} s)")
+    planning = plan_system(system, settings_rrt, seed)
+    t_planning = time.perf_counter() - t_start
+    result = evaluate_plans(system, planning.plans, noise_model=noise_model, sensor=sensor, mc_runs=mc_runs,
+                            validate_top=validate_top, mc_mode=mc_mode, seed=seed + 1, planning=planning,
+                            progress=progress, executor=executor)
+    result.timings["planning"] = t_planning
+    result.timings["total"] = time.perf_counter() - t_start
+    result.settings.update({"n_candidates": int(n_candidates), "time_budget_s": float(time_budget_s), "seed": int(seed),
+                            "planner": {k: getattr(settings_rrt, k) for k in
+                                        ("max_iterations", "max_stages", "n_controls", "min_final_distance")}})
+    return result
+
+
+def _system_sensor(system: Any, sensor: str | None) -> str:
+    """The sensor of a System: ``sensor`` if it is one of ``system.sensors``, the first by default."""
+    sensors = tuple(system.sensors)
+    if sensor is None:
+        return sensors[0]
+    return check_choice("sensor", sensor, sensors)
+
+
+#: Runs per Monte-Carlo task of a System: its runs step in Python (ms each), so short tasks keep the
+#: workers balanced and the progress bar moving; the results do not depend on it.
+SYSTEM_CHUNK = 64
+
+
 def evaluate_plans(
-    sim: Simulator,
+    sim: Simulator | System,
     plans: Sequence[Plan],
     *,
     noise_model: NoiseModel = "persistent",
-    sensor: Sensor = "tissue",
+    sensor: Sensor | str | None = None,
     mc_runs: int = 2000,
     validate_top: int | None = None,
     mc_mode: NoiseModel = "persistent",
@@ -164,33 +237,48 @@ def evaluate_plans(
     model_simulator: Simulator | None = None,
     planning: PlanningResult | None = None,
     progress: bool = False,
-    solver: Solver = "condensed",
+    solver: Solver | None = None,
     executor: Executor | None = None,
 ) -> PipelineResult:
     """Assess given plans, choose the best and validate the ``validate_top`` best-estimated ones
     (all by default) with ``mc_runs`` closed-loop runs seeded by ``seed``.
 
-    ``model_simulator`` (default ``sim``) is the tissue model the plans are linearised and estimated
-    in; the validation always runs in ``sim``. The validations' Monte-Carlo chunks go to
-    ``executor`` as one set of tasks (this process when None), with the same results either way.
+    ``sim`` is the needle simulator or any :class:`~needle_py.system.System` (plans of its reduced
+    state and controls, e.g. from :func:`~needle_py.planning.plan_system` or
+    :meth:`Plan.from_controls`). ``sensor`` defaults to the needle's "tissue", or the system's first.
+    Needle only: ``model_simulator`` (default ``sim``) is the tissue model the plans are linearised
+    and estimated in, the validation always running in ``sim``; ``solver`` (default "condensed").
+    The validations' Monte-Carlo chunks go to ``executor`` as one set of tasks (this process when
+    None), with the same results either way.
     """
     check_executor(executor)
+    needle = isinstance(sim, Simulator)
+    if needle:
+        sensor = "tissue" if sensor is None else sensor
+        solver = "condensed" if solver is None else solver
+    else:
+        _refuse_needle_options(model_simulator=model_simulator, solver=solver)
+        check_system(sim)
+        sensor = _system_sensor(sim, sensor)
+        _check_system_plans(sim, plans)
     t_start = time.perf_counter()
     model_sim = sim if model_simulator is None else model_simulator
-    rebased = model_sim is not sim and model_sim.rigid
+    rebased = needle and model_sim is not sim and model_sim.rigid
     if planning is None:
         planning = PlanningResult(list(plans), "found" if plans else "no_plan", 0, 0, 0, 0.0, None,
                                   f"{len(plans)} given plans")
     validate_top = len(plans) if validate_top is None else validate_top
     settings = {"n_candidates": len(plans), "seed": int(seed), "noise_model": noise_model, "sensor": sensor,
                 "mc_runs": int(mc_runs), "validate_top": int(validate_top), "mc_mode": mc_mode,
-                "rigid_planning": bool(rebased), "refined": False, "solver": solver}
+                "rigid_planning": bool(rebased) if needle else None, "refined": False if needle else None,
+                "solver": solver}
     timings: dict[str, float] = {"planning": 0.0}
     candidates: list[Candidate] = []
     timings.update({"linearisation": 0.0, "design": 0.0, "estimation": 0.0, "baselines": 0.0})
     for i, plan in enumerate(progress_iter(plans, "estimating", "plan", progress)):
         # The rigid baseline also chooses with the rigid model; it is executed in the deforming tissue.
-        pc, estimate, others, times = assess_plan(model_sim, plan, noise_model, sensor, scene=sim.scene)
+        pc, estimate, others, times = assess_plan(model_sim, plan, noise_model, sensor,
+                                                  scene=sim.scene if needle else None)
         for key, value in times.items():
             timings[key] += value
         timings["estimation"] += estimate.time_s
@@ -205,14 +293,28 @@ def evaluate_plans(
         order = sorted(range(len(candidates)), key=lambda i: (-candidates[i].probability, i))[:validate_top]
         if progress:
             print("validating " + ", ".join(f"candidate #{i} (estimate {candidates[i].probability:.3f})" for i in order))
+        backend = {"solver": solver} if needle else {"chunk": SYSTEM_CHUNK}
         requests = [MonteCarloRequest(sim, candidates[i].plan, candidates[i].controller, mc_runs, seed, mode=mc_mode,
-                                      keep_trajectories=50 if i == chosen else 0, solver=solver) for i in order]
+                                      keep_trajectories=50 if i == chosen else 0, **backend) for i in order]
         for i, mc in zip(order, monte_carlo_many(requests, executor, progress)):
             c = candidates[i]
             candidates[i] = Candidate(c.index, c.plan, c.controller, c.estimate, c.baselines, c.linearisation_s, mc)
     timings["validation"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
-    return PipelineResult(sim.scene, candidates, chosen, planning, timings, settings, sim)
+    scene = sim.scene if needle else getattr(sim, "scene", None)
+    return PipelineResult(scene, candidates, chosen, planning, timings, settings, sim)
+
+
+def _check_system_plans(system: Any, plans: Sequence[Plan]) -> None:
+    """Every plan a :class:`Plan` of the system's sizes: controls (T, n_u), reduced (T+1, n_x), T+1 states."""
+    n_x, n_u = len(system.state_names), len(system.control_names)
+    for i, p in enumerate(plans):
+        if not isinstance(p, Plan):
+            raise ValueError(f"plans[{i}]: expected a Plan, got {type(p).__name__}")
+        T = len(p.controls)
+        if np.shape(p.controls) != (T, n_u) or np.shape(p.reduced) != (T + 1, n_x) or len(p.states) != T + 1:
+            raise ValueError(f"plans[{i}]: expected controls ({T}, {n_u}), reduced ({T + 1}, {n_x}) and {T + 1} states, "
+                             f"got {np.shape(p.controls)}, {np.shape(p.reduced)} and {len(p.states)}")
 
 
 def rebase(plan: Plan, sim: Simulator) -> Plan:

@@ -1,6 +1,7 @@
 """What a run of the method produced: the candidates with their controllers, estimates and
 validations, the chosen plan, timings and settings (:func:`needle_py.pipeline.plan_under_uncertainty`
-makes it; :func:`needle_py.report.save_pipeline_result` writes it).
+makes it; :func:`needle_py.report.save_pipeline_result` writes it), for the needle or any
+:class:`~needle_py.system.System` (DESIGN §12). The needle-only fields are null for a System.
 """
 
 from __future__ import annotations
@@ -14,13 +15,19 @@ from .planning import Plan, PlanningResult
 from .probability import ProbabilityResult
 from .scene import Scene
 from .simulator import Simulator
+from .system import System
 
 #: Fields of ``result.json`` (``candidates[i]`` entries in :data:`CANDIDATE_FIELDS`).
 RESULT_FIELDS: dict[str, str] = {
     "format": "\"needle_py.result\", version 1",
-    "scene": "name and fingerprint of the scene (sha256 of its canonical form)",
+    "scene": "name and fingerprint of the scene (sha256 of its canonical form); for a System those of its "
+             "``scene`` attribute when it has a name and a fingerprint(), else the system's class name and a "
+             "null fingerprint",
+    "system": "class name of the simulator: Simulator (the needle) or the System's",
     "settings": "the arguments of the run: n_candidates, time_budget_s, seed, noise_model, sensor, "
-                "mc_runs, validate_top, mc_mode, rigid_planning, refined, solver",
+                "mc_runs, validate_top, mc_mode, rigid_planning, refined, solver (these three null for a "
+                "System); for a System also planner (max_iterations, max_stages, n_controls, "
+                "min_final_distance of plan_system)",
     "timings_s": "wall time per phase: planning, linearisation, design, estimation (truncated), baselines "
                  "(Boole and LQG-MP estimates), validation, total",
     "planning": "status (found / partial / no_plan), message, plans, tree_size, iterations, time_to_first_s",
@@ -32,8 +39,8 @@ RESULT_FIELDS: dict[str, str] = {
 CANDIDATE_FIELDS: dict[str, str] = {
     "index": "position in the planner's list",
     "stages": "T, number of stages",
-    "length_mm": "inserted length at the end, mm",
-    "controls": "(T, 2) nominal controls: insertion mm, curvature command in [-1, 1]",
+    "length_mm": "inserted length at the end, mm (null for a System)",
+    "controls": "(T, 2) nominal controls: insertion mm, curvature command in [-1, 1]; (T, n_u) for a System",
     "estimate": "truncated-Gaussian probability of success",
     "estimate_ms": "wall time of that estimate, ms",
     "target_factor": "Gaussian mass of the final tip inside the target",
@@ -42,7 +49,8 @@ CANDIDATE_FIELDS: dict[str, str] = {
     "linearisation_s": "wall time of the plan's linearisation, s",
     "validation": "null, or success_rate, interval (95% Wilson), n_runs, counts (success, collided, "
                   "exited, missed), mode, seed, solver (condensed / full), fallbacks (runs that left the "
-                  "condensed band and finished with full steps), band (dofs, nodes, nbytes, margin, radius)",
+                  "condensed band and finished with full steps), band (dofs, nodes, nbytes, margin, radius); "
+                  "solver, fallbacks and band are null for a System",
 }
 
 
@@ -69,7 +77,7 @@ class PipelineResult:
 
     Attributes
     ----------
-    scene : Scene
+    scene : Scene, or a System's ``scene`` attribute (None without one)
     candidates : list of Candidate
     chosen : int or None
         Index into ``candidates`` of the plan with the highest estimated probability.
@@ -78,15 +86,30 @@ class PipelineResult:
         Wall time per phase, s (keys as in :data:`RESULT_FIELDS`).
     settings : dict
         The arguments of the run.
+    simulator : Simulator or System
+        What the plans were made, estimated and validated in.
     """
 
-    scene: Scene
+    scene: Scene | Any | None
     candidates: list[Candidate]
     chosen: int | None
     planning: PlanningResult = field(repr=False)
     timings: dict[str, float]
     settings: dict[str, Any]
-    simulator: Simulator = field(repr=False)
+    simulator: Simulator | System = field(repr=False)
+
+    @property
+    def needle(self) -> bool:
+        """Whether this is a run of the needle simulator (else of a System on the generic paths)."""
+        return isinstance(self.simulator, Simulator)
+
+    def scene_identity(self) -> tuple[str, str | None]:
+        """(name, fingerprint) of the scene: the needle's; a System's ``scene`` attribute when it has
+        a ``name`` and a ``fingerprint()``; else the system's class name and None."""
+        scene = self.scene
+        if scene is not None and isinstance(getattr(scene, "name", None), str) and callable(getattr(scene, "fingerprint", None)):
+            return scene.name, str(scene.fingerprint())
+        return type(self.simulator).__name__, None
 
     @property
     def best(self) -> Candidate | None:
