@@ -182,7 +182,71 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    manipulation = _load_manipulation(args.scene)
+    if manipulation is not None:
+        return _run_manipulation(manipulation, args)
     return _run_pipeline(_load_scene(args.scene), args)
+
+
+#: The built-in name of the planar tissue manipulation scenario (``needle-plan run manipulation``).
+MANIPULATION = "manipulation"
+#: The manipulation's RRT (:func:`needle_py.planning.plan_system`; n_plans and the time budget come from
+#: --n-plans and --budget): short plans (at most 6 stages, each linearised in about 0.7 s), with final
+#: lesion positions at least 0.5 mm apart, the settings the README's estimate-against-Monte-Carlo table used.
+MANIPULATION_PLANNER_OPTIONS = {"max_iterations": 1000, "max_stages": 6, "n_controls": 4, "min_final_distance": 0.5}
+
+
+def _load_manipulation(arg: str) -> Any:
+    """The ManipulationScene ``run`` was given, or None for a needle scene: the built-in name
+    ``manipulation`` (when no such file exists), or a TOML file whose top-level ``kind`` is
+    ``"manipulation"`` (the rest of the file as ``ManipulationScene.write_toml`` writes it). A
+    needle scene file has no ``kind`` (or ``kind = "needle"``)."""
+    from .manipulation import ManipulationScene
+
+    path = Path(arg)
+    if arg == MANIPULATION and not path.exists():
+        return ManipulationScene.default()
+    if path.suffix != ".toml" or not path.is_file():
+        return None
+    try:
+        import tomllib
+
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None  # the needle loader reports it
+    kind = data.pop("kind", "needle")
+    if kind == "needle":
+        return None
+    if kind != MANIPULATION:
+        raise UserError(f"{arg}: kind: expected \"manipulation\" or \"needle\" (the default), got {kind!r}")
+    try:
+        return ManipulationScene.from_dict(data)
+    except ValueError as err:
+        raise UserError(f"{arg}: {err}") from None
+
+
+def _run_manipulation(scene: Any, args: argparse.Namespace) -> int:
+    """The pipeline on the manipulation scenario (a System, DESIGN §12)."""
+    from .manipulation import ManipulationSimulator
+    from .pipeline import plan_under_uncertainty
+    from .planning import SystemPlannerSettings
+
+    for option, given in (("--rigid", args.rigid), ("--refine", args.refine), ("--solver", args.solver is not None)):
+        if given:
+            raise UserError(f"{option}: only for needle scenes, not for the manipulation scenario")
+    try:
+        system = ManipulationSimulator(scene)
+    except ImportError as err:
+        raise UserError(str(err)) from None
+    out = _output_dir(args.out)
+    with _executor(args) as executor:
+        result = plan_under_uncertainty(
+            system, args.n_plans, args.budget, args.seed, noise_model=args.noise_model, sensor=args.sensor,
+            mc_runs=args.runs, validate_top=args.top, mc_mode=args.mc_mode, progress=True,
+            planner=SystemPlannerSettings(**MANIPULATION_PLANNER_OPTIONS), executor=executor)
+    _summary(result)
+    _save(result, out)
+    return 0 if result.candidates else 1
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -384,9 +448,10 @@ def _pipeline_options(p: argparse.ArgumentParser, runs: int = 2000, top: int | N
                    help="model of the controller and the estimate (default persistent)")
     p.add_argument("--mc-mode", choices=("persistent", "per_stage"), default="persistent",
                    help="how Monte Carlo draws the tissue parameters (default persistent)")
-    p.add_argument("--sensor", choices=("tissue", "world"), default="tissue", help="imaging model (default tissue)")
-    p.add_argument("--solver", choices=("condensed", "full"), default="condensed",
-                   help="Monte-Carlo tissue solve: condensed on a band around the plan (default) or full")
+    p.add_argument("--sensor", choices=("tissue", "world", "image"), default=None,
+                   help="imaging model: tissue (the needle's default) or world; image (the manipulation's, its default)")
+    p.add_argument("--solver", choices=("condensed", "full"), default=None,
+                   help="Monte-Carlo tissue solve: condensed on a band around the plan (default) or full (needle only)")
 
 
 def _cluster_options(p: argparse.ArgumentParser) -> None:
@@ -418,7 +483,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.set_defaults(func=cmd_demo)
 
     run = sub.add_parser("run", parents=[common], help="the whole pipeline on a scene")
-    run.add_argument("scene", help="scene TOML file or built-in scene name")
+    run.add_argument("scene", help="scene TOML file or built-in scene name; 'manipulation' (the planar tissue "
+                                   "manipulation scenario, pip install needle_py[manipulation]) or a TOML file "
+                                   "with kind = \"manipulation\"")
     _planning_options(run)
     _pipeline_options(run)
     _cluster_options(run)
