@@ -20,6 +20,7 @@ use crate::fem::Elasticity;
 use crate::growing::{BandDofs, GrowingBand, Prepared};
 use crate::state::Partial;
 use crate::kernel::Kernel;
+use crate::loads::Rhs;
 use crate::mesh::{norm, sub, Vec2};
 use crate::sim::Simulator;
 use crate::state::MaterialPoint;
@@ -147,13 +148,10 @@ impl Band {
 
     /// ΔU_S = C_{S,J} Δf_J for a load increment over the free dofs; None if Δf touches a dof
     /// outside the band.
-    fn increment(&self, rhs: &[f64]) -> Option<Vec<f64>> {
+    fn increment(&self, rhs: &Rhs) -> Option<Vec<f64>> {
         let n = self.len();
         let mut du = vec![0.0; n];
-        for (j, &v) in rhs.iter().enumerate() {
-            if v == 0.0 {
-                continue;
-            }
+        for (j, v) in rhs.entries() {
             let b = self.position[j];
             if b == u32::MAX {
                 return None;
@@ -274,9 +272,9 @@ impl<'a> TissueSolver<'a> {
     }
 
     /// U + Δu for the load increment `rhs` (scaled by 1/E) over the free dofs.
-    pub(crate) fn apply(&mut self, el: &Elasticity, u: &[f64], rhs: Vec<f64>, nu: f64) -> Result<Vec<f64>> {
+    pub(crate) fn apply(&mut self, el: &Elasticity, u: &[f64], rhs: Rhs, nu: f64) -> Result<Vec<f64>> {
         if let Mode::Condensed { band, load, .. } = &mut self.mode {
-            load.iter_mut().zip(&rhs).for_each(|(f, d)| *f += d);
+            rhs.touched.iter().for_each(|&j| load[j] += rhs.values[j]);
             if nu == band.poisson_ratio {
                 if let Some(du) = band.increment(&rhs) {
                     let mut new_u = u.to_vec();
@@ -289,7 +287,7 @@ impl<'a> TissueSolver<'a> {
             return self.fall_back(el);
         }
         if let Mode::Growing { band, dofs, load, exact, extra, .. } = &mut self.mode {
-            load.iter_mut().zip(&rhs).for_each(|(f, d)| *f += d);
+            rhs.touched.iter().for_each(|&j| load[j] += rhs.values[j]);
             if nu == band.poisson_ratio() {
                 let mut new_u = u.to_vec();
                 if dofs.add_increment(&mut new_u, &rhs, *exact, extra) {
@@ -298,7 +296,7 @@ impl<'a> TissueSolver<'a> {
             }
             return self.fall_back(el);
         }
-        el.add_solution(nu, rhs, u)
+        el.add_solution(nu, rhs.values, u)
     }
 
     /// U = base + K̂(ν_band)⁻¹ load over the whole mesh; full steps from now on.

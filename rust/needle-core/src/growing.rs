@@ -13,6 +13,7 @@
 //! expanded with full steps (exact either way).
 
 use crate::error::{invalid, CoreError, Result};
+use crate::loads::Rhs;
 use crate::mesh::{sub, Vec2};
 use crate::sim::Simulator;
 use crate::state::{Partial, State};
@@ -276,8 +277,8 @@ impl BandDofs {
     /// ΔU on the dofs a child keeps exact (the band's first `exact` and the `extra` ones) for a
     /// load increment over the free dofs, added into `u` (global dofs); false (u untouched) if the
     /// increment touches a dof outside the band.
-    pub(crate) fn add_increment(&self, u: &mut [f64], rhs: &[f64], exact: usize, extra: &[u32]) -> bool {
-        let touched: Vec<(usize, f64)> = rhs.iter().enumerate().filter(|(_, &v)| v != 0.0).map(|(j, &v)| (j, v)).collect();
+    pub(crate) fn add_increment(&self, u: &mut [f64], rhs: &Rhs, exact: usize, extra: &[u32]) -> bool {
+        let touched: Vec<(usize, f64)> = rhs.entries().collect();
         if touched.iter().any(|&(j, _)| !self.contains(j)) {
             return false;
         }

@@ -19,13 +19,33 @@ pub(crate) struct LoadIncrement<'a> {
     el: &'a Elasticity,
     /// The displacement field the loads are evaluated in (world directions, kernel).
     u: &'a [f64],
-    rhs: Vec<f64>,
+    rhs: Rhs,
     scale: f64,
+}
+
+/// Δf over the free dofs and the dofs it touches (sorted, each once): a condensed step reads only
+/// those, not all n_free entries.
+#[derive(Debug, Clone, Default)]
+pub struct Rhs {
+    pub values: Vec<f64>,
+    pub touched: Vec<usize>,
+}
+
+impl Rhs {
+    fn add(&mut self, i: usize, v: f64) {
+        self.values[i] += v;
+        self.touched.push(i);
+    }
+
+    /// The touched dofs with their values, ascending, zeros left out.
+    pub fn entries(&self) -> impl Iterator<Item = (usize, f64)> + '_ {
+        self.touched.iter().map(|&j| (j, self.values[j])).filter(|&(_, v)| v != 0.0)
+    }
 }
 
 impl<'a> LoadIncrement<'a> {
     pub(crate) fn new(sim: &'a Simulator, el: &'a Elasticity, u: &'a [f64], youngs_modulus: f64) -> Self {
-        Self { sim, el, u, rhs: vec![0.0; el.n_free()], scale: 1.0 / youngs_modulus }
+        Self { sim, el, u, rhs: Rhs { values: vec![0.0; el.n_free()], touched: Vec::with_capacity(128) }, scale: 1.0 / youngs_modulus }
     }
 
     /// The friction μ_f of shaft segment (a, b).
@@ -39,14 +59,16 @@ impl<'a> LoadIncrement<'a> {
     }
 
     /// Δf over the free dofs, scaled by 1/E.
-    pub(crate) fn into_rhs(self) -> Vec<f64> {
+    pub(crate) fn into_rhs(mut self) -> Rhs {
+        self.rhs.touched.sort_unstable();
+        self.rhs.touched.dedup();
         self.rhs
     }
 }
 
 impl Simulator {
     /// Adds a point force (N/mm) at a material point to the free-dof load vector (scaled by 1/E).
-    fn add_point_load(&self, rhs: &mut [f64], free: &[usize], p: &MaterialPoint, force: Vec2, scale: f64) {
+    fn add_point_load(&self, rhs: &mut Rhs, free: &[usize], p: &MaterialPoint, force: Vec2, scale: f64) {
         if !p.inside() {
             return;
         }
@@ -55,7 +77,7 @@ impl Simulator {
             for c in 0..2 {
                 let i = free[2 * tri[k] + c];
                 if i != usize::MAX {
-                    rhs[i] += scale * p.weights[k] * force[c];
+                    rhs.add(i, scale * p.weights[k] * force[c]);
                 }
             }
         }
@@ -64,7 +86,7 @@ impl Simulator {
     /// Adds the cutting force F_c along the world heading at tip `p`, spread over the kernel as
     /// a consistent body load (nodal shares ∫ N_i k / ∫ k).
     #[allow(clippy::too_many_arguments)]
-    fn add_cutting_load(&self, rhs: &mut [f64], free: &[usize], u: &[f64], p: &MaterialPoint, kernel: &Kernel, theta: f64, fc: f64, scale: f64) {
+    fn add_cutting_load(&self, rhs: &mut Rhs, free: &[usize], u: &[f64], p: &MaterialPoint, kernel: &Kernel, theta: f64, fc: f64, scale: f64) {
         if !p.inside() || fc == 0.0 {
             return;
         }
@@ -75,7 +97,7 @@ impl Simulator {
                 for c in 0..2 {
                     let i = free[2 * v + c];
                     if i != usize::MAX {
-                        rhs[i] += scale * e.nodal[k] * force[c];
+                        rhs.add(i, scale * e.nodal[k] * force[c]);
                     }
                 }
             }
@@ -85,7 +107,7 @@ impl Simulator {
     /// Adds the friction of shaft segment (a, b): μ_f per unit world length along the segment's
     /// world direction, a line load integrated with 2-point Gauss rules on sub-intervals.
     #[allow(clippy::too_many_arguments)]
-    fn add_friction_load(&self, rhs: &mut [f64], free: &[usize], u: &[f64], a: &MaterialPoint, b: &MaterialPoint, mu: f64, scale: f64) {
+    fn add_friction_load(&self, rhs: &mut Rhs, free: &[usize], u: &[f64], a: &MaterialPoint, b: &MaterialPoint, mu: f64, scale: f64) {
         let chord = sub(self.world(u, b), self.world(u, a));
         if mu == 0.0 || norm(chord) == 0.0 {
             return;
