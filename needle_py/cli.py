@@ -509,7 +509,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.set_defaults(func=cmd_evaluate)
 
     ex = sub.add_parser("experiment", parents=[common], help="one of the paper's experiments, with its own report")
-    ex.add_argument("name", help="accuracy, deformation, selection, noise-model, softness, sensor or refinement")
+    ex.add_argument("name", help="accuracy, deformation, selection, noise-model, softness, sensor, refinement or suite")
     ex.add_argument("--scene", help="scene TOML file or built-in name (default: the default scene)")
     ex.add_argument("--n-plans", type=int, default=None, help="candidate plans (default: the experiment's)")
     ex.add_argument("--runs", type=int, default=None, help="Monte-Carlo runs per plan (default: the experiment's)")

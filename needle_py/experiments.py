@@ -10,6 +10,8 @@ into a directory (``needle-plan experiment NAME``).
 - ``softness``: the estimator's error as the tissue goes from stiff to soft.
 - ``sensor``: tissue versus world imaging: success and estimator error.
 - ``refinement``: candidates before and after chance-constrained refinement.
+- ``suite``: ``deformation`` (both sensors) and the ``accuracy`` rows on each scene of the suite,
+  resumable scene by scene.
 """
 
 from __future__ import annotations
@@ -176,16 +178,17 @@ def noise_model(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: i
 
 
 def deformation(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 10, runs: int = 2000, budget: float = 90.0,
-                progress: bool = False, seeds: int = 2, executor: Executor | None = None) -> Path:
+                progress: bool = False, seeds: int = 2, executor: Executor | None = None, sensor: Sensor = "tissue") -> Path:
     """Choose the best plan with a rigid model and with the deformable one; validate both in the
-    deforming tissue (over ``seeds`` planner seeds)."""
+    deforming tissue (over ``seeds`` planner seeds), their controllers imaging with ``sensor``."""
     scene = scene or Scene.default()
     sim = Simulator(scene)
     records = []
     for k in range(seeds):
         for rigid in (False, True):
             r = plan_under_uncertainty(scene, n_plans, budget, seed + k, mc_runs=runs, validate_top=1,
-                                       rigid_planning=rigid, simulator=sim, progress=progress, executor=executor)
+                                       rigid_planning=rigid, simulator=sim, progress=progress, executor=executor,
+                                       sensor=sensor)
             b = r.best
             records.append({"seed": seed + k, "model": "rigid" if rigid else "deformable",
                             "estimate": b.probability if b else None,
@@ -194,12 +197,12 @@ def deformation(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: i
     rows = [[rec["seed"], rec["model"], rec["candidates"], rec["estimate"] if rec["estimate"] is not None else "—",
              _rate(rec["validation"]) if rec["validation"] else "no plan"] for rec in records]
     lines = [f"Scene `{scene.name}`; {n_plans} candidates per run, the highest-estimate one validated by {runs} "
-             "closed-loop runs in the deforming tissue. The rigid model plans, linearises and estimates without "
+             f"closed-loop runs in the deforming tissue ({sensor}-frame imaging). The rigid model plans, linearises and estimates without "
              "deformation, and its controller tracks the path the rigid model predicts.", "",
              *_table(["seed", "planning model", "candidates", "estimate (own model)", "validated in deforming tissue [95%]"], rows),
              "", _verdict(records)]
     return save_experiment_report(out, "Deformation: planning with versus without the tissue model", lines,
-                  {"experiment": "deformation", "runs": runs, "records": records})
+                  {"experiment": "deformation", "runs": runs, "sensor": sensor, "records": records})
 
 
 def _verdict(records: list[dict[str, Any]]) -> str:
@@ -465,6 +468,132 @@ def refinement(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: in
                   {"experiment": "refinement", "runs": runs, "rows": rows})
 
 
+SUITE_SENSORS: tuple[Sensor, ...] = ("tissue", "world")
+
+
+def _read_json(path: Path) -> Any:
+    import json
+
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def suite_scene(out: Path, scene: Scene, settings: dict[str, Any], progress: bool = False,
+                executor: Executor | None = None) -> dict[str, Any]:
+    """One scene of the suite: the :func:`deformation` experiment with each of :data:`SUITE_SENSORS` and
+    the persistent :func:`accuracy` rows, each in its own folder of ``out``; ``out/result.json`` (written
+    last, with ``"complete": true``) gathers them. ``settings``: seed, n_plans, runs, budget, seeds."""
+    s = settings
+    t0 = time.perf_counter()
+    sim = Simulator(scene)
+    data: dict[str, Any] = {"experiment": "suite-scene", "scene": scene.name, "fingerprint": scene.fingerprint(),
+                            "settings": s, "nodes": len(sim.nodes), "deformation": {}}
+    for sensor_name in SUITE_SENSORS:
+        deformation(out / f"deformation-{sensor_name}", s["seed"], scene, s["n_plans"], s["runs"], s["budget"],
+                    progress, seeds=s["seeds"], executor=executor, sensor=sensor_name)
+        data["deformation"][sensor_name] = _read_json(out / f"deformation-{sensor_name}" / "result.json")["records"]
+    try:
+        accuracy(out / "accuracy", s["seed"], s["n_plans"], s["runs"], s["budget"], progress, scene=scene,
+                 noise_models=("persistent",), executor=executor)
+        acc = _read_json(out / "accuracy" / "result.json")
+        data["accuracy"] = {"summary": acc["summary"], "rows": acc["rows"]}
+    except ValueError as err:
+        if "found no plan" not in str(err):
+            raise
+        data["accuracy"] = {"summary": [], "rows": [], "no_plan": str(err)}
+    data["time_s"] = time.perf_counter() - t0
+    data["complete"] = True
+    write_json(out / "result.json", data)
+    return data
+
+
+def suite(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 3, runs: int = 200, budget: float = 15.0,
+          progress: bool = False, seeds: int = 2, executor: Executor | None = None,
+          scenes: Sequence[Scene] | None = None) -> Path:
+    """The deformation experiment (both sensors) and the accuracy rows on every scene of the suite
+    (:func:`~needle_py.scene.suite_scene_names`; ``scene`` alone, or ``scenes``, instead), one folder
+    per scene. Resumable: a scene whose ``result.json`` is complete for these settings is kept, not
+    recomputed; the combined ``report.md``, ``result.json`` and ``suite.png`` are written at the end."""
+    from . import plots
+    from .scene import suite_scene_names
+
+    check_executor(executor)
+    if scenes is not None and scene is not None:
+        raise ValueError("scenes: give scene or scenes, not both")
+    todo = list(scenes) if scenes is not None else [scene] if scene is not None else [Scene.builtin(n) for n in suite_scene_names()]
+    if not todo or not all(isinstance(s, Scene) for s in todo):
+        raise ValueError("scenes: expected a non-empty sequence of Scene")
+    names = [s.name for s in todo]
+    if len(set(names)) != len(names):
+        raise ValueError(f"scenes: names must be distinct (they name the folders), got {names}")
+    if isinstance(seeds, bool) or not isinstance(seeds, (int, np.integer)) or seeds < 1:
+        raise ValueError(f"seeds: must be an integer >= 1, got {seeds!r}")
+    settings = {"seed": int(seed), "n_plans": int(n_plans), "runs": int(runs), "budget": float(budget), "seeds": int(seeds)}
+    out.mkdir(parents=True, exist_ok=True)
+    results = []
+    kept = []
+    bar = progress_bar(len(todo), "suite", "scene", progress)
+    for sc in todo:
+        folder = out / sc.name
+        old = _read_json(folder / "result.json")
+        if (isinstance(old, dict) and old.get("complete") is True and old.get("settings") == settings
+                and old.get("fingerprint") == sc.fingerprint()):
+            results.append(old)
+            kept.append(sc.name)
+        else:
+            if progress:
+                bar.write(f"suite: scene {sc.name}")
+            results.append(suite_scene(folder, sc, settings, progress, executor))
+        bar.update(1)
+    bar.close()
+
+    rows, acc_rows, series = [], [], {}
+    for sensor_name in SUITE_SENSORS:
+        for model in ("deformable", "rigid"):
+            for k in range(seeds):
+                series[f"{model}, {sensor_name} sensor, seed {seed + k}"] = []
+    all_truncated, all_truth = [], []
+    for r in results:
+        for sensor_name in SUITE_SENSORS:
+            records = r["deformation"][sensor_name]
+            for k in range(seeds):
+                pick = {rec["model"]: rec for rec in records if rec["seed"] == seed + k}
+                d, g = pick["deformable"]["validation"], pick["rigid"]["validation"]
+                for model, v in (("deformable", d), ("rigid", g)):
+                    series[f"{model}, {sensor_name} sensor, seed {seed + k}"].append(
+                        None if v is None else (v["success_rate"], *v["interval"]))
+                rows.append([r["scene"], r["nodes"], sensor_name, seed + k,
+                             _rate(d) if d else "no plan", _rate(g) if g else "no plan",
+                             _verdict([pick["deformable"], pick["rigid"]]).removeprefix("Result: ").split(": ", 1)[1].rstrip(".")])
+        acc = r["accuracy"]
+        truth = [row["mc_persistent"]["success_rate"] for row in acc["rows"]]
+        all_truth += truth
+        all_truncated += [row["truncated"] for row in acc["rows"]]
+        stats = {m: error_stats([row[m] for row in acc["rows"]], truth) if truth else None for m in METHODS}
+        acc_rows.append([r["scene"], len(truth)] + [stats[m]["mae"] if stats[m] else "—" for m in METHODS]
+                        + [stats["truncated"]["bias"] if stats["truncated"] else "—"])
+    overall = error_stats(all_truncated, all_truth) if all_truth else None
+    plots.save_success_by_scene_figure(out / "suite.png", names, series,
+                                       title=f"validated success by scene ({runs} runs per plan; x: no plan)")
+    lines = [f"{len(todo)} scenes; per scene and sensor, {seeds} planner seed(s) from {seed}, {n_plans} candidates per "
+             f"run with budget {budget:g} s, the highest-estimate plan of each model validated by {runs} closed-loop "
+             f"runs in the deforming tissue; the accuracy rows are {n_plans} candidates (planner seed {seed}), "
+             f"persistent model, {runs} Monte-Carlo runs each (seed {seed + 1}). Each scene's own reports are in its folder."
+             + (f" Kept from an earlier run: {', '.join(kept)}." if kept else ""), "",
+             "## Deformation: planned with versus without the tissue model", "",
+             *_table(["scene", "nodes", "sensor", "seed", "deformable [95%]", "rigid [95%]", "result"], rows), "",
+             "![success by scene](suite.png)", "",
+             "## Accuracy against Monte Carlo (MAE in probability units)", "",
+             *_table(["scene", "plans", "truncated MAE", "Boole MAE", "LQG-MP MAE", "truncated bias"], acc_rows), ""]
+    if overall:
+        lines.append(f"Over the suite: truncated MAE {overall['mae']:.3f}, bias {overall['bias']:+.3f}, "
+                     f"max {overall['max']:.3f} ({overall['n']} plans).")
+    data = {"experiment": "suite", "settings": settings, "scenes": names, "kept": kept,
+            "truncated_overall": overall, "results": results, "complete": True}
+    return save_experiment_report(out, "Scene suite: deformation and accuracy scene by scene", lines, data)
+
 EXPERIMENTS: dict[str, Callable[..., Path]] = {
     "accuracy": accuracy,
     "deformation": deformation,
@@ -473,6 +602,7 @@ EXPERIMENTS: dict[str, Callable[..., Path]] = {
     "softness": softness,
     "sensor": sensor,
     "refinement": refinement,
+    "suite": suite,
 }
 
 

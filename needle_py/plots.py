@@ -571,6 +571,63 @@ def save_series_figure(
     return _figure(path, (6.4, 4.4), draw)
 
 
+def save_success_by_scene_figure(
+    path: str | Path,
+    scenes: Sequence[str],
+    series: Mapping[str, Sequence[Any]],
+    title: str = "",
+) -> Path:
+    """Write a PNG of validated success rates scene by scene: for each scene (x, by name) one marker per
+    series with its 95% interval as a vertical error bar, the series side by side.
+
+    Parameters
+    ----------
+    path : str or Path
+    scenes : sequence of str
+        Scene names, in the order drawn; n >= 1.
+    series : mapping of str to sequence of (rate, lo, hi) or None
+        Each series by name (e.g. ``"deformable, world sensor"``), n entries: the success rate and
+        its 95% interval, in [0, 1] with lo <= rate <= hi, or None where the series has no value
+        (no plan found); drawn as a cross at 0.
+    """
+    names = [str(s) for s in scenes]
+    n = len(names)
+    if n == 0:
+        raise ValueError("scenes: empty")
+    if not isinstance(series, Mapping) or not series:
+        raise ValueError("series: expected a non-empty mapping of name to n (rate, lo, hi) or None")
+    values: dict[str, tuple[NDArray[np.float64], NDArray[np.bool_]]] = {}
+    for name, entries in series.items():
+        if len(entries) != n:
+            raise ValueError(f"series[{name!r}]: expected {n} entries (one per scene), got {len(entries)}")
+        missing = np.array([e is None for e in entries])
+        v = float_array(f"series[{name!r}]", [(0.0, 0.0, 0.0) if e is None else e for e in entries], (n, 3))
+        if ((v < 0) | (v > 1)).any() or (v[:, 1] > v[:, 0]).any() or (v[:, 0] > v[:, 2]).any():
+            raise ValueError(f"series[{name!r}]: each entry must be (rate, lo, hi) with 0 <= lo <= rate <= hi <= 1")
+        values[str(name)] = (v, missing)
+
+    def draw(fig: Figure, ax: Axes) -> None:
+        k = len(values)
+        width = 0.8 / k
+        markers = "osD^vP*X"
+        for j, (name, (v, missing)) in enumerate(values.items()):
+            x = np.arange(n) - 0.4 + width * (j + 0.5)
+            ok = ~missing
+            color = f"C{j}"
+            ax.errorbar(x[ok], v[ok, 0], yerr=np.c_[v[ok, 0] - v[ok, 1], v[ok, 2] - v[ok, 0]].T, fmt=markers[j % len(markers)],
+                        color=color, mec="k", mew=0.4, ms=5, capsize=2, elinewidth=0.9, label=name)
+            if missing.any():
+                ax.plot(x[missing], np.zeros(int(missing.sum())), ls="none", marker="x", color=color, ms=6)
+        ax.set_xticks(np.arange(n), names, rotation=30, ha="right", fontsize=8)
+        ax.set_xlim(-0.6, n - 0.4)
+        ax.set_ylim(-0.03, 1.03)
+        ax.set_ylabel("validated success rate (95% interval)")
+        ax.grid(True, axis="y", color="0.9", lw=0.6)
+        ax.set_title(title or "success by scene (x: no plan)", fontsize=10)
+        ax.legend(fontsize=7, framealpha=0.9, loc="lower left")
+
+    return _figure(path, (max(6.4, 1.1 * n + 2.0), 4.6), draw)
+
 def save_labels_figure(
     path: str | Path,
     labels: Any,

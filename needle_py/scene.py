@@ -675,15 +675,12 @@ def builtin_scene_names() -> list[str]:
     return sorted(p.name[: -len(".toml")] for p in folder.iterdir() if p.name.endswith(".toml"))
 
 
-#: The scene suite (issue 14), in the order experiments run and report it: scenes that differ in
-#: outline, fixed edges, stiffness, entry angle, passages, path shape and target.
-SUITE_SCENES = ("suite-hexagon", "suite-clamped", "suite-soft-edge", "suite-stiff-passage", "suite-s-bend",
-                "suite-angled")
-
-
 def suite_scene_names() -> list[str]:
-    """Names of the suite's built-in scenes (``needle_py/scenes/suite-*.toml``), in a fixed order."""
-    return list(SUITE_SCENES)
+    """Names of the scene suite's built-in scenes (``needle_py/scenes/suite-*.toml``, issue 14), in the
+    fixed order experiments run and report them."""
+    return ["suite-hexagon", "suite-clamped", "suite-soft-edge", "suite-stiff-passage", "suite-s-bend",
+            "suite-angled"]
+
 
 # --- helpers ------------------------------------------------------------------------------------------
 
