@@ -1,0 +1,126 @@
+"""The scene suite (issue 14): every suite scene loads, meshes within its bound, plans and runs the
+pipeline end to end (both sensors across the suite); `experiment suite` is resumable scene by scene."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from needle_py import Scene, Simulator
+from needle_py import experiments
+from needle_py.pipeline import plan_under_uncertainty
+from needle_py.scene import builtin_scene_names, suite_scene_names
+
+#: The bound the suite promises (issue 14: planning stays seconds).
+MAX_NODES = 4000
+
+
+def test_the_suite_is_the_shipped_suite_files_in_a_fixed_order() -> None:
+    names = suite_scene_names()
+    assert len(names) >= 6 and len(set(names)) == len(names)
+    assert sorted(names) == [n for n in builtin_scene_names() if n.startswith("suite-")]
+    assert suite_scene_names() == names
+
+
+def test_every_suite_scene_says_what_it_tests() -> None:
+    from importlib import resources
+
+    for name in suite_scene_names():
+        text = (resources.files("needle_py") / "scenes" / f"{name}.toml").read_text()
+        assert text.startswith("# Suite: ") and "Tests " in text.split("\n\n")[0], name
+
+
+# Alternating sensors: both are run end to end, each scene once.
+@pytest.mark.parametrize("name, sensor", [(n, ("tissue", "world")[i % 2]) for i, n in enumerate(suite_scene_names())])
+def test_each_suite_scene_meshes_plans_and_runs_the_pipeline(name: str, sensor: str) -> None:
+    scene = Scene.builtin(name)
+    assert scene.name == name
+    sim = Simulator(scene)
+    assert 0 < len(sim.nodes) <= MAX_NODES
+    # Ends on the plan count (deterministic for the seed) unless the scene is unreachable, then the
+    # budget; mc_runs=50 validates the best candidate (sampling error ~7 points: a smoke test).
+    r = plan_under_uncertainty(scene, n_candidates=2, time_budget_s=30.0, seed=0, mc_runs=50, validate_top=1,
+                               sensor=sensor, simulator=sim)
+    assert r.candidates, f"{name}: the planner found no plan ({r.planning.message})"
+    assert r.planning.status == "found", f"{name}: {r.planning.message}"
+    best = r.best
+    assert best is not None and 0.0 <= best.probability <= 1.0
+    assert best.validation is not None and best.validation.n_runs == 50
+    assert r.settings["sensor"] == sensor
+
+
+def test_an_unreachable_target_is_reported_not_hidden() -> None:
+    # The walled scene's target cannot be reached: the pipeline says so instead of failing.
+    r = plan_under_uncertainty(Scene.builtin("walled"), n_candidates=1, time_budget_s=2.0, seed=0, mc_runs=50)
+    assert not r.candidates and r.best is None and r.planning.status == "no_plan"
+
+
+def _two_small_scenes() -> list[Scene]:
+    small = Scene.builtin("small")
+    return [small, small.replace_tissue(youngs_modulus=0.02).with_changes(name="small-soft")]
+
+
+_OPTIONS = {"n_plans": 1, "runs": 20, "budget": 20.0, "seeds": 1}
+
+
+def _numbers(out: Path) -> list:
+    """The per-scene results of a suite report without what differs between runs (times, kept)."""
+    data = json.loads((out / "result.json").read_text())
+    results = data["results"]
+    for r in results:
+        r.pop("time_s")
+        for row in r["accuracy"]["rows"]:
+            for key in [k for k in row if k.endswith("_ms") or k.endswith("_s")]:
+                row.pop(key)
+        for s in r["accuracy"]["summary"]:
+            s.pop("ms")
+    return [results, data["truncated_overall"]]
+
+
+def test_suite_resumes_keeping_finished_scenes(tmp_path, monkeypatch) -> None:
+    scenes = _two_small_scenes()
+    whole = experiments.suite(tmp_path / "whole", scenes=scenes, **_OPTIONS)
+    assert whole.is_file() and (tmp_path / "whole" / "suite.png").is_file()
+
+    calls: list[str] = []
+    real_accuracy, real_scene = experiments.accuracy, experiments.suite_scene
+
+    def interrupted(out, seed, n_plans, runs, budget, progress, scene, **kwargs):
+        calls.append(scene.name)
+        if scene.name == "small-soft":
+            # In the middle of the second scene: its deformation experiments are done, this is not.
+            raise KeyboardInterrupt
+        return real_accuracy(out, seed, n_plans, runs, budget, progress, scene=scene, **kwargs)
+
+    out = tmp_path / "resumed"
+    monkeypatch.setattr(experiments, "accuracy", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        experiments.suite(out, scenes=scenes, **_OPTIONS)
+    monkeypatch.setattr(experiments, "accuracy", real_accuracy)
+    assert (out / "small-soft" / "deformation-world" / "result.json").is_file()
+    assert calls == ["small", "small-soft"]
+    assert json.loads((out / "small" / "result.json").read_text())["complete"] is True
+    assert not (out / "small-soft" / "result.json").exists() and not (out / "report.md").exists()
+
+    calls.clear()
+    monkeypatch.setattr(experiments, "suite_scene",
+                        lambda out, scene, *a, **k: calls.append(scene.name) or real_scene(out, scene, *a, **k))
+    experiments.suite(out, scenes=scenes, **_OPTIONS)
+    assert calls == ["small-soft"]  # the finished scene was kept, not recomputed
+    assert json.loads((out / "result.json").read_text())["kept"] == ["small"]
+    assert _numbers(out) == _numbers(tmp_path / "whole")
+
+    # Other settings are another experiment: nothing is kept.
+    calls.clear()
+    experiments.suite(out, scenes=scenes, **{**_OPTIONS, "runs": 21})
+    assert calls == ["small", "small-soft"]
+
+
+def test_suite_refuses_bad_scene_lists(tmp_path) -> None:
+    small = Scene.builtin("small")
+    with pytest.raises(ValueError, match="scenes: names must be distinct"):
+        experiments.suite(tmp_path, scenes=[small, small], **_OPTIONS)
+    with pytest.raises(ValueError, match="seeds"):
+        experiments.suite(tmp_path, scenes=[small], **{**_OPTIONS, "seeds": 0})
