@@ -124,3 +124,15 @@ def test_suite_refuses_bad_scene_lists(tmp_path) -> None:
         experiments.suite(tmp_path, scenes=[small, small], **_OPTIONS)
     with pytest.raises(ValueError, match="seeds"):
         experiments.suite(tmp_path, scenes=[small], **{**_OPTIONS, "seeds": 0})
+
+
+def test_success_by_scene_figure_checks_its_series(tmp_path) -> None:
+    from needle_py.plots import save_success_by_scene_figure
+
+    path = save_success_by_scene_figure(tmp_path / "s.png", ["a", "b"], {"x": [(0.9, 0.8, 0.95), None]})
+    assert path.is_file()
+    with pytest.raises(ValueError, match=r"series\['x'\]: expected 2 entries"):
+        save_success_by_scene_figure(tmp_path / "t.png", ["a", "b"], {"x": [(0.9, 0.8, 0.95)]})
+    with pytest.raises(ValueError, match="lo <= rate <= hi"):
+        save_success_by_scene_figure(tmp_path / "t.png", ["a"], {"x": [(0.7, 0.8, 0.95)]})
+    assert not (tmp_path / "t.png").exists()
