@@ -675,6 +675,13 @@ def builtin_scene_names() -> list[str]:
     return sorted(p.name[: -len(".toml")] for p in folder.iterdir() if p.name.endswith(".toml"))
 
 
+def suite_scene_names() -> list[str]:
+    """Names of the scene suite's built-in scenes (``needle_py/scenes/suite-*.toml``, issue 14), in the
+    fixed order experiments run and report them."""
+    return ["suite-hexagon", "suite-clamped", "suite-soft-edge", "suite-stiff-passage", "suite-s-bend",
+            "suite-angled"]
+
+
 # --- helpers ------------------------------------------------------------------------------------------
 
 
