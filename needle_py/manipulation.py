@@ -66,6 +66,9 @@ def _require_skfem() -> Any:
 # --- the scene ----------------------------------------------------------------------------------------
 
 #: TOML sections of the scene's fields, in the order they are written.
+#: The ``kind`` a manipulation scene file states.
+KIND = "manipulation"
+
 _SECTIONS: dict[str, tuple[str, ...]] = {
     "slice": ("width", "height", "element_size", "youngs_modulus", "poisson_ratio"),
     "lesion": ("lesion", "lesion_radius", "lesion_stiffness_ratio"),
@@ -288,6 +291,11 @@ class ManipulationScene:
             if section == "name":
                 kwargs["name"] = body
                 continue
+            if section == "kind":
+                # What a scene file says it is (`needle-plan run` reads it to tell the scenarios apart).
+                if body != KIND:
+                    raise ValueError(f"kind: expected {KIND!r}, got {body!r}")
+                continue
             if section not in _SECTIONS:
                 raise ValueError(f"{section}: unknown section (known: name, {', '.join(_SECTIONS)})")
             if not isinstance(body, Mapping):
@@ -307,7 +315,9 @@ class ManipulationScene:
         return hashlib.sha256(canonical.encode()).hexdigest()
 
     def to_toml(self) -> str:
-        lines = [f'name = "{self.name}"']
+        """The scene as a TOML file that says its kind (``kind = "manipulation"``), so that
+        ``needle-plan run FILE`` tells it from a needle scene."""
+        lines = [f'kind = "{KIND}"', f'name = "{self.name}"']
         for section, values in self.to_dict().items():
             if section == "name":
                 continue

@@ -292,6 +292,9 @@ def test_the_scene_round_trips_through_toml(tmp_path: Path) -> None:
     path = tmp_path / "m.toml"
     scene.write_toml(path)
     assert ManipulationScene.from_toml(path) == scene
+    assert path.read_text().startswith('kind = "manipulation"')
+    with pytest.raises(ValueError, match="kind"):
+        ManipulationScene.from_dict({**scene.to_dict(), "kind": "needle"})
 
 
 @pytest.mark.parametrize(

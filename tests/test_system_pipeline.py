@@ -214,12 +214,14 @@ def test_run_manipulation_without_scikit_fem_names_the_extra(tmp_path, monkeypat
 def test_a_manipulation_toml_says_its_kind(tmp_path, capsys) -> None:
     scene = ManipulationScene.default().with_changes(name="softer", lesion_stiffness_ratio=2.0)
     path = tmp_path / "m.toml"
-    path.write_text('kind = "manipulation"\n' + scene.to_toml())
+    scene.write_toml(path)  # says its kind
+    assert path.read_text().startswith('kind = "manipulation"\n')
     assert _load_manipulation(str(path)) == scene
+    body = scene.to_toml().split("\n", 1)[1]
     plain = tmp_path / "plain.toml"
-    plain.write_text(scene.to_toml())  # no kind: read as a needle scene, whose loader rejects it
+    plain.write_text(body)  # no kind: read as a needle scene, whose loader rejects it
     assert _load_manipulation(str(plain)) is None
-    path.write_text('kind = "sofa"\n' + scene.to_toml())
+    path.write_text('kind = "sofa"\n' + body)
     assert main(["run", str(path), "--out", str(tmp_path / "o")]) == 2
     assert "kind" in capsys.readouterr().err
     assert main(["run", "manipulation", "--rigid", "--out", str(tmp_path / "o")]) == 2
