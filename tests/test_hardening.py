@@ -280,3 +280,17 @@ def test_monte_carlo_refuses_more_runs_than_it_can_hold() -> None:
         sim._core.monte_carlo(plan.states[0], np.ascontiguousarray(plan.reduced), z, np.ascontiguousarray(plan.controls),
                               *zeros, mode="persistent", sensor="tissue", seed=0, first_run=0, n_runs=2**40,
                               keep_trajectories=0)
+
+
+def test_an_absurd_rayon_thread_count_is_refused_at_import(tmp_path: Path) -> None:
+    """RAYON_NUM_THREADS set by hand is not `--jobs`: the core refuses more than MAX_THREADS when it is
+    imported, naming the variable, before rayon would try to spawn them inside some later call."""
+    import needle_py
+
+    env = {**os.environ, "PYTHONPATH": str(Path(needle_py.__file__).parents[1]), "RAYON_NUM_THREADS": "100000"}
+    out = subprocess.run([sys.executable, "-c", "import needle_py._core"], env=env, capture_output=True, text=True,
+                         cwd=tmp_path)
+    assert out.returncode != 0
+    assert "RAYON_NUM_THREADS: must be at most 256 threads, got 100000" in out.stderr
+    env["RAYON_NUM_THREADS"] = "2"
+    assert subprocess.run([sys.executable, "-c", "import needle_py._core"], env=env, cwd=tmp_path).returncode == 0

@@ -14,8 +14,22 @@ mod results;
 mod simulator;
 mod state;
 
+/// rayon reads RAYON_NUM_THREADS when its pool first starts; an absurd count would try to spawn that
+/// many threads there, inside some later call. Refused here, at import, naming the variable.
+fn check_thread_count() -> PyResult<()> {
+    if let Ok(value) = std::env::var("RAYON_NUM_THREADS") {
+        if let Ok(n) = value.trim().parse::<u64>() {
+            if n > MAX_THREADS as u64 {
+                return Err(errors::value_error("RAYON_NUM_THREADS", &format!("must be at most {MAX_THREADS} threads, got {n}")));
+            }
+        }
+    }
+    Ok(())
+}
+
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    check_thread_count()?;
     m.add_function(wrap_pyfunction!(fem::mesh_polygon, m)?)?;
     m.add_function(wrap_pyfunction!(fem::solve_static, m)?)?;
     m.add_class::<state::State>()?;
