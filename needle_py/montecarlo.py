@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ._arrays import real_number
-from ._choices import NOISE_MODELS, SENSORS, SOLVERS, NoiseModel, Sensor, Solver, check_choice
+from ._choices import NOISE_MODELS, SENSORS, SOLVERS, NoiseModel, Solver, check_choice
 from ._parallel import check_executor, run_tasks
 from ._progress import progress_bar
 from .design import PlanController, plan_id
@@ -42,7 +42,8 @@ def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tup
     denom = 1 + z * z / n
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
+    # The interval always holds p; at p = 0 or 1 round-off can put its end an ulp short of it.
+    return max(0.0, min(p, centre - half)), min(1.0, max(p, centre + half))
 
 
 @dataclass(frozen=True)
@@ -99,7 +100,7 @@ class MonteCarloResult:
 class MonteCarloRequest:
     """One plan's closed-loop validation, the arguments of :func:`monte_carlo`; a list of them runs
     as one set of tasks in :func:`monte_carlo_many`. ``sim`` may be any
-    :class:`~needle_py.system.System` (runs over its ``step`` in Python, :class:`SystemRunChunk`;
+    :class:`~needle_py.system.System` (runs over its ``step`` in Python, :func:`run_system_chunk`;
     ``solver`` and ``band_width`` are the needle core's and do not apply)."""
 
     sim: Simulator | Any
@@ -119,30 +120,32 @@ class RunChunk:
     """Runs ``first_run .. first_run + n_runs`` of one plan's streams keyed by ``seed``: one task.
 
     Everything a worker needs, and it pickles (the simulator as its scene, mode and mesh; the
-    condensed band as the path and width it is rebuilt from, once per worker process).
+    condensed band as the path and width it is rebuilt from, once per worker process; a
+    :class:`~needle_py.system.System` when it pickles).
 
     Attributes
     ----------
-    sim : Simulator
+    sim : Simulator or System
+        The needle's runs go to the core; a System's run over its ``step`` (:func:`run_system_chunk`).
     start : State
         The plan's first state.
-    reduced : (T+1, 4)
+    reduced : (T+1, n_x)
         Nominal reduced states x*.
     z_nominal : (T+1, n_z)
         Nominal observations.
-    controls : (T, 2)
+    controls : (T, n_u)
         Nominal controls u*.
-    gains : (L (T, 2, n), K (T, n, n_z), A (T, n, n), B (T, n, 2), H (T+1, n_z, n))
+    gains : (L (T, n_u, n), K (T, n, n_z), A (T, n, n), B (T, n, n_u), H (T+1, n_z, n))
     seed, first_run, n_runs, keep_trajectories : int
     mode : {"persistent", "per_stage"}
-    sensor : {"tissue", "world"}
+    sensor : str
     band_path : (k, 2) or None
-        Nominal shaft (material frame) of the condensed band; None for full steps.
+        Nominal shaft (material frame) of the condensed band; None for full steps (and a System).
     band_width : float
     """
 
-    sim: Simulator
-    start: State
+    sim: Simulator | Any
+    start: State | Any
     reduced: NDArray[np.float64]
     z_nominal: NDArray[np.float64]
     controls: NDArray[np.float64]
@@ -151,10 +154,10 @@ class RunChunk:
     first_run: int
     n_runs: int
     mode: Mode
-    sensor: Sensor
+    sensor: str
     keep_trajectories: int
-    band_path: NDArray[np.float64] | None
-    band_width: float
+    band_path: NDArray[np.float64] | None = None
+    band_width: float = DEFAULT_BAND_WIDTH
 
 
 #: The per-run columns of the core's run table, in run order.
@@ -171,10 +174,10 @@ class ChunkRuns:
     band: dict[str, float] | None
 
 
-def run_chunk(chunk: RunChunk | SystemRunChunk) -> ChunkRuns:
-    """Run one chunk in the core (its runs in parallel on the process's threads), or a
-    :class:`SystemRunChunk` over the system's ``step`` (:func:`run_system_chunk`)."""
-    if isinstance(chunk, SystemRunChunk):
+def run_chunk(chunk: RunChunk) -> ChunkRuns:
+    """Run one chunk in the core (its runs in parallel on the process's threads), or, for a
+    System, over its ``step`` (:func:`run_system_chunk`)."""
+    if not isinstance(chunk.sim, Simulator):
         return run_system_chunk(chunk)
     sim = chunk.sim
     band = None if chunk.band_path is None else sim.condensed_band(chunk.band_path, chunk.band_width)
@@ -190,47 +193,7 @@ def run_chunk(chunk: RunChunk | SystemRunChunk) -> ChunkRuns:
     )
 
 
-@dataclass(frozen=True)
-class SystemRunChunk:
-    """Runs ``first_run .. first_run + n_runs`` of a plan in a :class:`~needle_py.system.System`
-    (DESIGN §12), over its ``step`` in Python: one task. It pickles when the system does.
-
-    Attributes as :class:`RunChunk`, with the system's sizes: reduced (T+1, n_x), z_nominal
-    (T+1, n_z), controls (T, n_u), gains (L (T, n_u, n), K (T, n, n_z), A (T, n, n), B (T, n, n_u),
-    H (T+1, n_z, n)).
-    """
-
-    system: Any
-    start: Any
-    reduced: NDArray[np.float64]
-    z_nominal: NDArray[np.float64]
-    controls: NDArray[np.float64]
-    gains: tuple[NDArray[np.float64], ...]
-    seed: int
-    first_run: int
-    n_runs: int
-    mode: Mode
-    sensor: str
-    keep_trajectories: int
-
-
-def _system_chunks(r: MonteCarloRequest, chunk: int) -> list[RunChunk | SystemRunChunk]:
-    system, plan, controller = r.sim, r.plan, r.controller
-    check_system(system)
-    n_z = observation_size(system, controller.sensor)
-    c, m = controller.controller, controller.controller.model
-    z_nominal = np.array([checked_observation(system, y, controller.sensor, n_z) for y in plan.states])
-    gains = tuple(np.ascontiguousarray(a, dtype=np.float64) for a in (c.L, c.K, m.A, m.B, m.H))
-    n_x = len(system.state_names)
-    if m.n < n_x or np.shape(plan.reduced)[1] != n_x:
-        raise ValueError(f"controller: its state size {m.n} does not fit the system's reduced state ({n_x})")
-    reduced, controls = np.ascontiguousarray(plan.reduced), np.ascontiguousarray(plan.controls)
-    return [SystemRunChunk(system, plan.states[0], reduced, z_nominal, controls, gains, int(r.seed), first,
-                           min(chunk, int(r.n_runs) - first), r.mode, controller.sensor, int(r.keep_trajectories))
-            for first in range(0, int(r.n_runs), chunk)]
-
-
-def run_system_chunk(chunk: SystemRunChunk) -> ChunkRuns:
+def run_system_chunk(chunk: RunChunk) -> ChunkRuns:
     """The closed-loop runs of a chunk over the system's ``step`` (DESIGN §8, as the core runs
     them): run i draws everything from :func:`~needle_py.system.draw_run` (seed, i), starts at
     ``with_reduced(y*_0, x*_0 + initial)``, and per stage applies u = clip(u*_t + L_t x̂, bounds),
@@ -238,7 +201,7 @@ def run_system_chunk(chunk: SystemRunChunk) -> ChunkRuns:
     with the applied control. A run steps on to T after a collision or an exit (so that every run
     has a final deviation) and fails by the first state that collided or exited; it succeeds when
     no state did and the final one reached the goal."""
-    system, T = chunk.system, len(chunk.controls)
+    system, T = chunk.sim, len(chunk.controls)
     L, K, A, B, H = chunk.gains
     n, n_z = A.shape[1], H.shape[1]
     n_x = chunk.reduced.shape[1]
@@ -300,14 +263,12 @@ def _count(name: str, value: Any, low: int) -> int:
     return int(value)
 
 
-def chunks_of(r: MonteCarloRequest) -> list[RunChunk | SystemRunChunk]:
+def chunks_of(r: MonteCarloRequest) -> list[RunChunk]:
     """Check a request and split its runs into chunks of ``r.chunk`` (the last one shorter)."""
-    if isinstance(r.n_runs, bool) or not isinstance(r.n_runs, (int, np.integer)) or r.n_runs <= 0:
-        raise ValueError(f"n_runs: must be a positive integer, got {r.n_runs!r}")
+    n_runs = _count("n_runs", r.n_runs, 1)
     check_choice("mode", r.mode, NOISE_MODELS)
     check_choice("solver", r.solver, SOLVERS)
-    if isinstance(r.keep_trajectories, bool) or not isinstance(r.keep_trajectories, (int, np.integer)) or r.keep_trajectories < 0:
-        raise ValueError(f"keep_trajectories: must be an integer >= 0, got {r.keep_trajectories!r}")
+    keep = _count("keep_trajectories", r.keep_trajectories, 0)
     chunk = _count("chunk", r.chunk, 1)
     sim, plan, controller = r.sim, r.plan, r.controller
     if not isinstance(controller, PlanController):
@@ -318,21 +279,26 @@ def chunks_of(r: MonteCarloRequest) -> list[RunChunk | SystemRunChunk]:
     for name, value in (("L", c.L), ("K", c.K), ("A", m.A), ("B", m.B), ("H", m.H)):
         if not np.all(np.isfinite(value)):
             raise ValueError(f"controller.{name}: contains NaN or infinity")
-    if not isinstance(sim, Simulator):
-        return _system_chunks(r, chunk)
-    check_choice("sensor", controller.sensor, SENSORS)
     band_path, width = None, real_number("band_width", r.band_width)
-    if r.solver == "condensed" and not sim.rigid:
-        if not width > 0:
-            raise ValueError(f"band_width: must be > 0 mm, got {width:g}")
-        band_path = np.ascontiguousarray(plan.states[-1].shaft_material(), dtype=np.float64)
-    z_nominal = np.array([sim.observe(y, controller.sensor) for y in plan.states])
+    if isinstance(sim, Simulator):
+        check_choice("sensor", controller.sensor, SENSORS)
+        if r.solver == "condensed" and not sim.rigid:
+            if not width > 0:
+                raise ValueError(f"band_width: must be > 0 mm, got {width:g}")
+            band_path = np.ascontiguousarray(plan.states[-1].shaft_material(), dtype=np.float64)
+        z_nominal = np.array([sim.observe(y, controller.sensor) for y in plan.states])
+    else:
+        check_system(sim)
+        n_z = observation_size(sim, controller.sensor)
+        z_nominal = np.array([checked_observation(sim, y, controller.sensor, n_z) for y in plan.states])
+        n_x = len(sim.state_names)
+        if m.n < n_x or np.shape(plan.reduced)[1] != n_x:
+            raise ValueError(f"controller: its state size {m.n} does not fit the system's reduced state ({n_x})")
     gains = tuple(np.ascontiguousarray(a, dtype=np.float64) for a in (c.L, c.K, m.A, m.B, m.H))
     reduced, controls = np.ascontiguousarray(plan.reduced), np.ascontiguousarray(plan.controls)
     return [RunChunk(sim, plan.states[0], reduced, z_nominal, controls, gains, int(r.seed), first,
-                     min(chunk, int(r.n_runs) - first), r.mode, controller.sensor, int(r.keep_trajectories),
-                     band_path, width)
-            for first in range(0, int(r.n_runs), chunk)]
+                     min(chunk, n_runs - first), r.mode, controller.sensor, keep, band_path, width)
+            for first in range(0, n_runs, chunk)]
 
 
 def combine_chunks(r: MonteCarloRequest, parts: Sequence[ChunkRuns]) -> MonteCarloResult:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
@@ -655,6 +656,12 @@ def save_plans(path: str | Path, plans: list[Plan], scene: Scene) -> Path:
         "rigid": bool(rigid.pop()) if rigid else False,
         "n_plans": len(plans),
     }
+    return write_plans(path, plans, meta)
+
+
+def write_plans(path: Path, plans: Sequence[Plan], meta: dict[str, Any]) -> Path:
+    """The plans file: ``meta`` as a JSON string, then ``controls_i`` and ``reduced_i`` of each plan,
+    written whole or not at all (the layout :func:`save_plans` documents)."""
     arrays: dict[str, Any] = {"meta": np.array(json.dumps(meta))}
     for i, p in enumerate(plans):
         arrays[f"controls_{i}"] = p.controls

@@ -602,13 +602,8 @@ def save_success_by_scene_figure(
             raise ValueError(f"series[{name!r}]: expected {n} entries (one per scene), got {len(entries)}")
         missing = np.array([e is None for e in entries])
         v = float_array(f"series[{name!r}]", [(0.0, 0.0, 0.0) if e is None else e for e in entries], (n, 3))
-        # Round-off tolerance: a Wilson interval's end at a rate of 0 or 1 can miss it by an ulp.
-        tol = 1e-9
-        if ((v < -tol) | (v > 1 + tol)).any() or (v[:, 1] > v[:, 0] + tol).any() or (v[:, 0] > v[:, 2] + tol).any():
+        if ((v < 0) | (v > 1)).any() or (v[:, 1] > v[:, 0]).any() or (v[:, 0] > v[:, 2]).any():
             raise ValueError(f"series[{name!r}]: each entry must be (rate, lo, hi) with 0 <= lo <= rate <= hi <= 1")
-        v = np.clip(v, 0.0, 1.0)
-        v[:, 1] = np.minimum(v[:, 1], v[:, 0])
-        v[:, 2] = np.maximum(v[:, 2], v[:, 0])
         values[str(name)] = (v, missing)
 
     def draw(fig: Figure, ax: Axes) -> None:

@@ -17,10 +17,10 @@ from typing import Any
 
 import numpy as np
 
-from ._io import atomic_path, write_text
+from ._io import write_text
 from .manipulation import ManipulationSimulator
 from .montecarlo import MonteCarloResult
-from .planning import PLANS_FORMAT, Plan, save_plans
+from .planning import PLANS_FORMAT, Plan, save_plans, write_plans
 from .results import Candidate, PipelineResult
 
 FIGURES = {
@@ -245,14 +245,7 @@ def save_system_plans(path: Path, plans: Sequence[Plan], result: PipelineResult)
     meta = {"format": PLANS_FORMAT, "scene_fingerprint": fingerprint, "scene_name": name, "rigid": False,
             "n_plans": len(plans), "system": type(system).__name__, "state_names": list(system.state_names),
             "control_names": list(system.control_names)}
-    arrays: dict[str, Any] = {"meta": np.array(json.dumps(meta))}
-    for i, p in enumerate(plans):
-        arrays[f"controls_{i}"] = p.controls
-        arrays[f"reduced_{i}"] = p.reduced
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
-    return path
+    return write_plans(path, plans, meta)
 
 
 def save_pipeline_result(result: PipelineResult, out: str | Path, figures: bool = True) -> dict[str, Path]:

@@ -272,25 +272,14 @@ OPTIONAL_MEMBERS: tuple[str, ...] = ("history_sensors", "draw_run")
 def checked_vector(method: str, value: Any, n: int, what: str = "x") -> NDArray[np.float64]:
     """What ``system.<method>`` returned, as a finite float64 vector (n,), else ValueError
     naming the method: "system.step: returned x of shape (3,), expected (4,)"."""
-    try:
-        arr = np.asarray(value)
-    except Exception as err:  # ragged lists and the like
-        raise ValueError(f"system.{method}: returned {what} that is not an array ({err})") from None
-    if arr.dtype == np.bool_ or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
-        raise ValueError(f"system.{method}: returned {what} of dtype {arr.dtype}, expected real numbers")
-    if arr.shape != (n,):
-        raise ValueError(f"system.{method}: returned {what} of shape {arr.shape}, expected ({n},)")
-    arr = np.array(arr, dtype=np.float64)
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"system.{method}: returned NaN or infinity in {what}")
-    return arr
+    return checked_matrix(method, value, (n,), what)
 
 
 def checked_matrix(method: str, value: Any, shape: tuple[int, ...], what: str) -> NDArray[np.float64]:
     """As :func:`checked_vector` for an array of a fixed ``shape``."""
     try:
         arr = np.asarray(value)
-    except Exception as err:
+    except Exception as err:  # ragged lists and the like
         raise ValueError(f"system.{method}: returned {what} that is not an array ({err})") from None
     if arr.dtype == np.bool_ or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
         raise ValueError(f"system.{method}: returned {what} of dtype {arr.dtype}, expected real numbers")

@@ -175,9 +175,8 @@ def test_the_planner_on_its_growing_band_makes_the_full_step_planners_plans(name
     _, _, full = _planned(name, n, "full")
     sim, planner, cond = _planned(name, n, "condensed", band_bytes)
     assert (cond.tree_size, cond.iterations, len(cond.plans)) == (full.tree_size, full.iterations, len(full.plans))
-    assert planner.band is not None and 0 < planner.band.nbytes <= max(band_bytes, 8 * planner.band.dofs**2)
-    if band_bytes < 2**21:
-        assert planner.band.nbytes <= band_bytes
+    # The bound is the claim: the band never holds more compliance than it was allowed.
+    assert planner.band is not None and 0 < planner.band.nbytes <= band_bytes
     for p, q in zip(cond.plans, full.plans):
         np.testing.assert_allclose(p.controls, q.controls, rtol=0, atol=1e-9)
         np.testing.assert_allclose(p.reduced, q.reduced, rtol=0, atol=1e-9)

@@ -56,6 +56,15 @@ def test_wilson_interval_matches_the_closed_form() -> None:
     assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == pytest.approx(1.0)
 
 
+def test_a_wilson_interval_holds_its_rate_at_the_ends() -> None:
+    """The score interval always contains the observed rate; at 0 or n successes round-off used to
+    put its end an ulp short of it (194 of 1,716 such cases up to n = 3,000 had hi < 1 at k = n)."""
+    for n in range(1, 3001, 7):
+        for k in {0, 1, n - 1, n}:
+            lo, hi = wilson_interval(k, n)
+            assert 0.0 <= lo <= k / n <= hi <= 1.0, (k, n, lo, hi)
+
+
 def test_same_seed_same_result_other_seed_other_result(sim, plan, controller) -> None:
     a = monte_carlo(sim, plan, controller, 24, seed=5)
     b = monte_carlo(sim, plan, controller, 24, seed=5)

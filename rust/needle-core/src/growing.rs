@@ -122,33 +122,33 @@ impl GrowingBand {
     }
 
     /// Takes in the free dofs of the nodes within `radius` of `tip` (material frame), solving their
-    /// columns (in parallel, each solve sequential and so the same whichever thread runs it). False
-    /// when that would exceed the memory bound: the band is left as it was.
-    pub fn cover(&self, sim: &Simulator, tip: Vec2) -> Result<bool> {
+    /// columns (in parallel, each solve sequential and so the same whichever thread runs it), and
+    /// returns the free dofs near `tip` (what a step from there reads and [`BandDofs::prepared`]
+    /// fills in). None when taking them in would exceed the memory bound: the band is left as it was.
+    pub fn cover(&self, sim: &Simulator, tip: Vec2) -> Result<Option<Vec<usize>>> {
         self.check_simulator(sim)?;
         let el = sim.elasticity().ok_or_else(|| invalid("band", "rigid tissue has no compliance to condense"))?;
         let free_index = el.free_index();
+        let near: Vec<(usize, usize)> = sim
+            .mesh()
+            .nodes
+            .iter()
+            .enumerate()
+            .filter(|(_, &q)| within(q, tip, self.radius))
+            .flat_map(|(i, _)| (2 * i..2 * i + 2).map(|g| (free_index[g], g)))
+            .filter(|&(f, _)| f != usize::MAX)
+            .collect();
         let new: Vec<(usize, usize)> = {
             let dofs = self.read();
-            let mut new = Vec::new();
-            for (i, &q) in sim.mesh().nodes.iter().enumerate() {
-                if within(q, tip, self.radius) {
-                    for g in 2 * i..2 * i + 2 {
-                        let f = free_index[g];
-                        if f != usize::MAX && dofs.position[f] == u32::MAX {
-                            new.push((f, g));
-                        }
-                    }
-                }
-            }
-            new
+            near.iter().copied().filter(|&(f, _)| dofs.position[f] == u32::MAX).collect()
         };
+        let near = near.into_iter().map(|(f, _)| f).collect();
         if new.is_empty() {
-            return Ok(true);
+            return Ok(Some(near));
         }
         let n = self.len() + new.len();
         if 8 * n * n > self.max_bytes {
-            return Ok(false);
+            return Ok(None);
         }
         let n_free = el.n_free();
         // Blocks of the new dofs in their (deterministic) order: the same solves whatever the
@@ -188,7 +188,7 @@ impl GrowingBand {
             columns.push(free.iter().map(|&fa| x[fa]).collect());
         }
         debug_assert_eq!(columns.len(), old + solved.len());
-        Ok(true)
+        Ok(Some(near))
     }
 }
 
@@ -225,7 +225,7 @@ impl BandDofs {
     /// within reach of its shaft's earlier points; the band dofs within reach of its tip that are
     /// not yet exact are filled in from its load, U_d = base_d + Σ_j C_{d,j} F_j, and join its
     /// children's extra dofs, so that a node near the shaft, once exact, stays exact down the branch.
-    pub fn prepared(&self, band: &GrowingBand, sim: &Simulator, y: &State) -> Result<Prepared> {
+    pub fn prepared(&self, band: &GrowingBand, sim: &Simulator, y: &State, near: &[usize]) -> Result<Prepared> {
         let n_free = sim.elasticity().map_or(0, |el| el.n_free());
         let Some(p) = &y.partial else {
             return Ok(Prepared { parent: y.clone(), base: y.displacements.clone(), load: vec![0.0; n_free],
@@ -241,10 +241,10 @@ impl BandDofs {
             at.push((self.position[j as usize] as usize, v));
         }
         let mut u = y.displacements.as_ref().clone();
-        let mut filled: Vec<u32> = self
-            .near(band, sim, y.tip().pos)
-            .filter(|&b| b >= p.exact && p.extra.binary_search(&(b as u32)).is_err())
-            .map(|b| b as u32)
+        let mut filled: Vec<u32> = near
+            .iter()
+            .map(|&f| self.position[f])
+            .filter(|&b| b as usize >= p.exact && p.extra.binary_search(&b).is_err())
             .collect();
         for &b in &filled {
             let (col, g) = (&self.columns[b as usize], self.global[b as usize]);
@@ -261,17 +261,6 @@ impl BandDofs {
         parent.displacements = Arc::new(u);
         parent.partial = None;
         Ok(Prepared { parent, base: p.base.clone(), load, exact: p.exact, extra })
-    }
-
-    /// Band indices of the dofs of the nodes within the band's radius of `tip`.
-    fn near<'s>(&'s self, band: &'s GrowingBand, sim: &'s Simulator, tip: Vec2) -> impl Iterator<Item = usize> + 's {
-        let free_index = sim.elasticity().map(|el| el.free_index()).unwrap_or(&[]);
-        sim.mesh().nodes.iter().enumerate().filter(move |(_, &q)| within(q, tip, band.radius)).flat_map(move |(i, _)| {
-            (2 * i..2 * i + 2).filter_map(move |g| {
-                let f = *free_index.get(g)?;
-                (f != usize::MAX && self.position[f] != u32::MAX).then(|| self.position[f] as usize)
-            })
-        })
     }
 
     /// ΔU on the dofs a child keeps exact (the band's first `exact` and the `extra` ones) for a

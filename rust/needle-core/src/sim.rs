@@ -405,12 +405,12 @@ impl Simulator {
     pub fn expand_growing(&self, y: &State, controls: &[[f64; 2]], s: &Parameters, band: &GrowingBand) -> Result<Vec<Snapshot>> {
         use rayon::prelude::*;
         band.check_simulator(self)?;
-        if !band.cover(self, y.tip().pos)? {
+        let Some(near) = band.cover(self, y.tip().pos)? else {
             let exact = self.exact_state(y)?;
             return self.expand(&exact, controls, s);
-        }
+        };
         let dofs = band.read();
-        let prepared = dofs.prepared(band, self, y)?;
+        let prepared = dofs.prepared(band, self, y, &near)?;
         self.check_state(&prepared.parent)?;
         controls
             .par_iter()
