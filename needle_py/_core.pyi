@@ -183,6 +183,38 @@ class MonteCarloRuns:
     def trajectories(self) -> NDArray[np.float64]:
         """(k, T+1, 4): the kept runs' reduced states."""
 
+class TreeSearch:
+    """The planner's search (needle-core ``planner``): a reachability-guided RRT, resumable."""
+
+    def __init__(
+        self,
+        simulator: Simulator,
+        seed: int,
+        *,
+        n_controls: int,
+        goal_bias: float,
+        n_candidates: int,
+        max_tree_iterations: int,
+        insertion_range: tuple[float, float],
+        max_command: float,
+        max_stages: int,
+        band: PlannerBand | None = None,
+    ) -> None: ...
+    def run(self, max_iterations: int, seconds: float) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        """Until a plan (controls (T, 2), tip path (T+1, 2)), ``max_iterations`` in all, or ``seconds``."""
+    def new_tree(self) -> None: ...
+    @property
+    def iterations(self) -> int: ...
+    @property
+    def trees(self) -> int: ...
+    @property
+    def tree_size(self) -> int: ...
+
+def reachability(
+    positions: NDArray[np.float64], headings: NDArray[np.float64], sample: tuple[float, float]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Distance to ``sample`` and curvature of the arc through it from each tip (k, 2) with heading (k,)."""
+
 class Simulator:
     def __init__(
         self, scene: Any, *, rigid: bool = False, mesh: tuple[NDArray[np.float64], NDArray[np.int64]] | None = None

@@ -22,11 +22,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from . import _core
 from ._choices import SENSORS, check_choice
 from ._geometry import points_in_polygon
 from .constraints import NeedleConstraints, target_mass
 from .lqg import tissue_cost
-from .planning import reachability
 from .scene import Scene
 from .simulator import PARAMETER_NAMES, Simulator, State
 from .system import FiniteDifferenceSteps, GoalMass, Noise, Outcome, ParameterModel, RunDraws, StageConstraints
@@ -184,14 +184,14 @@ class NeedleSystem:
     def propose(self, y: State, target: NDArray[np.float64], rng: np.random.Generator, k: int) -> NDArray[np.float64]:
         """k controls within the margins: the arc that leaves the tip tangentially through the
         target's tip (its curvature clipped, its length clipped to the insertion range), then
-        random ones (as :meth:`~needle_py.planning.RrtPlanner.sample_controls`)."""
+        random ones (as the needle planner's search does)."""
         needle = self.sim.scene.needle
         half = 0.5 * (needle.insertion_max - needle.insertion_min) * (1.0 - self.control_margin)
         mid = 0.5 * (needle.insertion_max + needle.insertion_min)
         lo, hi, m = mid - half, mid + half, 1.0 - self.control_margin
         controls = np.c_[rng.uniform(lo, hi, k), rng.uniform(-m, m, k)]
         x = self.reduced(y)
-        d, curvature = reachability(x[None, :2], x[None, 2], np.asarray(target[:2], dtype=np.float64), needle.max_curvature)
+        d, curvature = _core.reachability(x[None, :2], x[2:3], (float(target[0]), float(target[1])))
         c = float(np.clip(curvature[0], -m * needle.max_curvature, m * needle.max_curvature)) if np.isfinite(curvature[0]) else 0.0
         half_turn = 0.5 * c * float(d[0])
         arc = float(d[0]) if abs(half_turn) < 1e-9 else float(d[0]) * half_turn / math.sin(half_turn)

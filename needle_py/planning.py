@@ -1,16 +1,15 @@
 """Simulation-based RRT planner (DESIGN §9): candidate plans through deforming tissue.
 
-The forward model is the coupled simulator; every tree node keeps its reduced state x and its full
-simulator state y. Expansion tries several sampled controls from a node in one batched Rust call and
-keeps the collision-free child closest to the sample. Plans are read off the tree each time a child
-succeeds by the core's one success rule (``State.success``: the tip in the target, never collided,
-never out of the tissue); only plans whose paths differ from those already found by at least ``min_path_distance`` are
-kept.
+The search runs in the core (``_core.TreeSearch``, after OMPL's control-based ``RRT``): each tree
+node keeps its full simulator state; an expansion tries several sampled controls from the node
+nearest a goal-biased tip sample that can reach it with bounded curvature, in one batched step,
+and keeps the collision-free child closest to the sample. A child that meets the core's one success
+rule (``State.success``: the tip in the target, never collided, never out of the tissue) ends the
+search with a plan; this module replays it with full steps and keeps it if its path differs from
+those already kept by at least ``min_path_distance``.
 
 :func:`plan_candidates` is the one-call entry point; it builds an :class:`RrtPlanner` from the
-simulator and :class:`PlannerSettings` and solves it. The planner follows OMPL's control-based
-``RRT``: tree nodes are :class:`Motion` records (state, reduced state, control, parent) in a
-:class:`MotionTree` whose :class:`TipNeighbours` answer nearest-tip queries.
+simulator and :class:`PlannerSettings` and solves it.
 """
 
 from __future__ import annotations
@@ -21,15 +20,14 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, NamedTuple
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial import cKDTree
 
 from ._arrays import float_array
+from ._core import TreeSearch
 from ._choices import SOLVERS, Solver, check_choice
-from ._geometry import edges, points_inside_edges
 from ._io import atomic_path
 from ._progress import progress_bar
 from .scene import Scene
@@ -37,6 +35,9 @@ from .simulator import Simulator, State
 from .system import check_system, checked_outcome, checked_reduced, checked_step, checked_vector
 
 Status = Literal["found", "partial", "no_plan"]
+
+#: Longest the core's search runs between returns to Python, s.
+SEARCH_SLICE_S = 0.25
 
 #: Version of the plans file format (see :func:`save_plans`).
 PLANS_FORMAT = 1
@@ -146,126 +147,6 @@ def path_distance(a: NDArray[np.float64], b: NDArray[np.float64], samples: int =
     return float(np.hypot(*(resample(a) - resample(b)).T).max())
 
 
-@dataclass(frozen=True, slots=True, eq=False)  # compared by identity, as OMPL's Motion pointers
-class Motion:
-    """A tree node, OMPL's ``Motion``: a simulator state, the control that led to it and its parent.
-
-    Attributes
-    ----------
-    state : State
-        The full simulator state y.
-    reduced : (4,)
-        Its reduced state x = (x, y, Θ, L), tissue frame.
-    control : (2,) or None
-        (δ mm, c) applied to the parent's state to reach this one; None at the root.
-    parent : Motion or None
-        None at the root.
-    """
-
-    state: State
-    reduced: NDArray[np.float64]
-    control: NDArray[np.float64] | None = None
-    parent: Motion | None = None
-
-    def chain(self) -> list[Motion]:
-        """The motions from the root to this one."""
-        chain = [self]
-        while chain[-1].parent is not None:
-            chain.append(chain[-1].parent)
-        chain.reverse()
-        return chain
-
-
-class TipNeighbours:
-    """Nearest-neighbour structure over tip positions (OMPL's ``NearestNeighbors``): a KD-tree
-    rebuilt as points are added, the points added since the last rebuild searched by a vectorised
-    scan. Each tip's heading and stage are kept alongside for the reachability query.
-
-    Attributes
-    ----------
-    positions : (n, 2)
-        Tip positions, tissue frame, mm.
-    headings : (n,)
-        Tip headings Θ, rad.
-    stages : (n,)
-        Stages inserted.
-    """
-
-    def __init__(self) -> None:
-        self.n = 0
-        self._positions = np.empty((1024, 2))
-        self._headings = np.empty(1024)
-        self._stages = np.empty(1024, dtype=np.int64)
-        self._kd: cKDTree | None = None
-        self._indexed = 0
-
-    @property
-    def positions(self) -> NDArray[np.float64]:
-        return self._positions[: self.n]
-
-    @property
-    def headings(self) -> NDArray[np.float64]:
-        return self._headings[: self.n]
-
-    @property
-    def stages(self) -> NDArray[np.int64]:
-        return self._stages[: self.n]
-
-    def add(self, reduced: NDArray[np.float64], stage: int) -> None:
-        """Add the tip of reduced state ``reduced`` (4,) at ``stage``."""
-        if self.n == len(self._positions):
-            self._positions = np.resize(self._positions, (2 * self.n, 2))
-            self._headings = np.resize(self._headings, 2 * self.n)
-            self._stages = np.resize(self._stages, 2 * self.n)
-        self._positions[self.n], self._headings[self.n], self._stages[self.n] = reduced[:2], reduced[2], stage
-        self.n += 1
-        if self.n - self._indexed > max(32, self.n // 4):
-            self._kd = cKDTree(self._positions[: self.n])
-            self._indexed = self.n
-
-    def candidates(self, p: NDArray[np.float64], k: int) -> NDArray[np.int64]:
-        """Indices of about the k tips nearest to p (2,): the indexed ones by KD-tree, plus all recent."""
-        found = np.empty(0, dtype=np.int64)
-        if self._kd is not None:
-            _, idx = self._kd.query(p, k=min(k, self._indexed))
-            found = np.atleast_1d(idx).astype(np.int64)
-        return np.concatenate((found, np.arange(self._indexed, self.n)))
-
-
-class MotionTree:
-    """One RRT: its motions in the order added, the root first, and the neighbour structure over
-    their tips (index i there is ``motions[i]``)."""
-
-    def __init__(self, root: Motion) -> None:
-        self.motions: list[Motion] = []
-        self.neighbours = TipNeighbours()
-        self.add(root)
-
-    def __len__(self) -> int:
-        return len(self.motions)
-
-    def add(self, motion: Motion) -> int:
-        """Add ``motion``; returns its index."""
-        self.neighbours.add(motion.reduced, motion.state.stage)
-        self.motions.append(motion)
-        return len(self.motions) - 1
-
-
-def reachability(
-    positions: NDArray[np.float64], headings: NDArray[np.float64], sample: NDArray[np.float64], kappa_max: float
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """For tips at ``positions`` (k, 2) with ``headings`` (k,), the distance to ``sample`` and the
-    curvature of the arc that leaves each tip tangentially and passes through it, 2 sin α / d with α
-    the bearing off the heading; a sample behind a tip (|α| > π/2) gets infinite curvature. A
-    bevel tip reaches the sample iff |curvature| <= κ_max (the reachability-guided metric of needle
-    RRTs)."""
-    delta = sample - positions
-    d = np.hypot(delta[:, 0], delta[:, 1])
-    alpha = np.angle(np.exp(1j * (np.arctan2(delta[:, 1], delta[:, 0]) - headings)))
-    curvature = np.where(np.abs(alpha) < math.pi / 2, 2.0 * np.sin(alpha) / np.maximum(d, 1e-12), np.inf)
-    return d, curvature
-
-
 @dataclass(frozen=True)
 class PlannerSettings:
     """What an RRT planning run is asked for, besides the scene and the simulator.
@@ -343,27 +224,11 @@ class PlannerSettings:
             raise ValueError(f"band_bytes: must be an integer >= 0, got {self.band_bytes!r}")
 
 
-class TipSample(NamedTuple):
-    """A sampled tip position (2,), tissue frame, and whether it was drawn from the target."""
-
-    point: NDArray[np.float64]
-    in_target: bool
-
-
-class Reach(NamedTuple):
-    """A tree node that can reach a sample: its index, its tip's distance to the sample, mm, and
-    the curvature of the arc from the tip through the sample, 1/mm (:func:`reachability`)."""
-
-    node: int
-    distance: float
-    curvature: float
-
-
 class RrtPlanner:
     """Reachability-guided RRT through the simulator (DESIGN §9), after OMPL's control-based
-    ``RRT``: a fresh :class:`MotionTree` per plan, grown by goal-biased tip samples, expanded from
-    the nearest node that can reach the sample with bounded curvature by a batch of sampled
-    controls, and read off as a :class:`Plan` when a child reaches the target.
+    ``RRT``: the core's :meth:`search` grows a fresh tree per plan by goal-biased tip samples,
+    expanding the nearest node that can reach the sample with bounded curvature by a batch of
+    sampled controls; :meth:`solve` keeps the distinct plans it finds, replayed with full steps.
 
     Parameters
     ----------
@@ -395,53 +260,48 @@ class RrtPlanner:
         depth = float(np.hypot(*(target.centroid - needle.entry))) + (target.radius or 0.0)
         default_stages = 2 * math.ceil(depth / self.insertion_range[0])
         self.max_stages = settings.max_stages if settings.max_stages is not None else default_stages
-        polygon = np.asarray(sim.scene.tissue.polygon)
-        self._edges = edges(polygon)
         self.band = sim.planner_band(settings.band_bytes) if settings.solver == "condensed" and not sim.rigid else None
-        self._bbox = (polygon.min(0), polygon.max(0))
+
+    def search(self, seed: int) -> TreeSearch:
+        """The core's search for these settings, from the initial state, seeded by ``seed``."""
+        s = self.settings
+        return TreeSearch(self.sim._core, seed, n_controls=s.n_controls, goal_bias=s.goal_bias, n_candidates=s.n_candidates,
+                          max_tree_iterations=s.max_tree_iterations, insertion_range=self.insertion_range,
+                          max_command=self.max_command, max_stages=self.max_stages, band=self.band)
 
     def solve(self, seed: int) -> PlanningResult:
         """Plan up to ``settings.n_plans`` distinct plans; equal seeds give equal plans whenever the
         run ends on the plan count or on ``max_iterations``."""
         s = self.settings
         t0 = time.perf_counter()
-        rng = np.random.default_rng(seed)
-        root_state = self.sim.initial_state()
-        root = Motion(root_state, self.sim.reduced(root_state))
-        self._check_entry(root_state)
-
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"seed: must be an integer >= 0, got {seed!r}")
+        self._check_entry(self.sim.initial_state())
+        search = self.search(seed)
+        limit = s.max_iterations if s.max_iterations is not None else 2**63
         plans: list[Plan] = []
         time_to_first = None
-        iterations = nodes = trees = tree_iterations = 0
-        tree: MotionTree | None = None
         bar = progress_bar(s.n_plans, "plans", "plan", s.progress)
         try:
-            while len(plans) < s.n_plans:
-                if self._budget_spent(t0, iterations):
+            while len(plans) < s.n_plans and search.iterations < limit:
+                left = s.time_budget_s - (time.perf_counter() - t0)
+                if left <= 0:
                     break
-                if tree is None or tree_iterations >= s.max_tree_iterations:
-                    # A fresh tree for each plan: later plans are not the first plan's branch again.
-                    nodes += 0 if tree is None else len(tree)
-                    trees += 1
-                    tree, tree_iterations = MotionTree(root), 0
-                iterations += 1
-                tree_iterations += 1
-                sample = self.sample_tip(rng)
-                reach = self.nearest_reachable(tree, sample.point)
-                if reach is None:
+                # In slices: Ctrl-C and the progress bar are served between them.
+                found = search.run(limit, min(left, SEARCH_SLICE_S))
+                if found is None:
                     continue
-                plan = self.connect(rng, tree, reach, sample)
-                if plan is not None and self.is_distinct(plan, plans):
-                    plans.append(self.exact_plan(plan))
+                controls, path = found
+                if self.is_distinct(path, plans):
+                    plans.append(self.exact_plan(controls))
+                    # The next plan grows from a fresh tree, so it is not this branch again; a
+                    # duplicate leaves the tree to find another way in.
+                    search.new_tree()
                     if time_to_first is None:
                         time_to_first = time.perf_counter() - t0
                     bar.update(1)
-                    # The next plan grows from a fresh tree, so it is not this branch again; a
-                    # duplicate leaves the tree to find another way in.
-                    tree_iterations = s.max_tree_iterations
         finally:
             bar.close()
-        nodes += 0 if tree is None else len(tree)
         elapsed = time.perf_counter() - t0
         if len(plans) >= s.n_plans:
             status, message = "found", f"found {len(plans)} distinct plans"
@@ -449,124 +309,17 @@ class RrtPlanner:
             status, message = "partial", f"budget spent: found {len(plans)} of {s.n_plans} distinct plans"
         else:
             status, message = "no_plan", "no plan found within the budget"
-        return PlanningResult(plans, status, nodes, trees, iterations, elapsed, time_to_first, message)
+        return PlanningResult(plans, status, search.tree_size, search.trees, search.iterations, elapsed, time_to_first, message)
 
-    def _budget_spent(self, t0: float, iterations: int) -> bool:
-        s = self.settings
-        out_of_iterations = s.max_iterations is not None and iterations >= s.max_iterations
-        return time.perf_counter() - t0 > s.time_budget_s or out_of_iterations
+    def exact_plan(self, controls: NDArray[np.float64]) -> Plan:
+        """The plan of ``controls`` (T, 2) as kept: replayed with full steps (a plan found on the
+        growing band has partial states), the states linearisation and Monte Carlo start from."""
+        return Plan.from_controls(self.sim, controls)
 
-    # -- the pieces of one iteration, in the order they run
-
-    def sample_tip(self, rng: np.random.Generator) -> TipSample:
-        """A tip position: with probability ``goal_bias`` uniform in the target, else uniform in the
-        tissue (rejection from the bounding box)."""
-        if rng.random() < self.settings.goal_bias:
-            return TipSample(self._sample_target(rng), True)
-        lo, hi = self._bbox
-        while True:
-            p = rng.uniform(lo, hi)
-            if points_inside_edges(p[None, :], *self._edges)[0]:
-                return TipSample(p, False)
-
-    def _sample_target(self, rng: np.random.Generator) -> NDArray[np.float64]:
-        target = self.sim.scene.target
-        if target.is_disc:
-            r = target.radius * math.sqrt(rng.random())
-            a = rng.uniform(0, 2 * math.pi)
-            return np.asarray(target.center) + r * np.array([math.cos(a), math.sin(a)])
-        lo, hi = np.asarray(target.polygon).min(0), np.asarray(target.polygon).max(0)
-        while True:
-            p = rng.uniform(lo, hi)
-            if target.contains(p):
-                return p
-
-    def nearest_reachable(self, tree: MotionTree, sample: NDArray[np.float64]) -> Reach | None:
-        """Among the ``n_candidates`` nodes nearest to ``sample`` (2,), the nearest one shallower than
-        ``max_stages`` from which the bevel tip reaches it with curvature <= ``curvature_limit``;
-        None if there is none."""
-        nn = tree.neighbours
-        idx = nn.candidates(sample, self.settings.n_candidates)
-        d, curvature = reachability(nn.positions[idx], nn.headings[idx], sample, self.curvature_limit)
-        ok = (np.abs(curvature) <= self.curvature_limit) & (nn.stages[idx] < self.max_stages)
-        if not ok.any():
-            return None
-        j = int(np.argmin(np.where(ok, d, np.inf)))
-        return Reach(int(idx[j]), float(d[j]), float(curvature[j]))
-
-    def sample_controls(self, rng: np.random.Generator, reach: Reach) -> NDArray[np.float64]:
-        """``n_controls`` controls (n, 2) within the margins: first the one that steers along the arc
-        of ``reach`` (its length clipped to ``insertion_range``), then random ones."""
-        n, (lo, hi), m = self.settings.n_controls, self.insertion_range, self.max_command
-        controls = np.column_stack((rng.uniform(lo, hi, n), rng.uniform(-m, m, n)))
-        half_turn = 0.5 * reach.curvature * reach.distance  # = α, the bearing off the heading
-        arc = reach.distance if abs(half_turn) < 1e-9 else reach.distance * half_turn / math.sin(half_turn)
-        command = reach.curvature / self.sim.scene.needle.max_curvature
-        controls[0] = [np.clip(arc, lo, hi), np.clip(command, -m, m)]
-        return controls
-
-    def extend(
-        self, rng: np.random.Generator, tree: MotionTree, reach: Reach, sample: NDArray[np.float64]
-    ) -> Motion | None:
-        """Step node ``reach.node`` by :meth:`sample_controls` in one batched call; the collision-free
-        child whose tip (material frame) is closest to ``sample``, not yet added to the tree, or None
-        if every child collides or leaves the tissue."""
-        controls = self.sample_controls(rng, reach)
-        parent = tree.motions[reach.node]
-        children = self.sim.expand(parent.state, controls, band=self.band)
-        free = [k for k, c in enumerate(children) if not (c.collided or c.exited)]
-        if not free:
-            return None
-        best = min(free, key=lambda k: float(np.hypot(*(children[k].tip_material - sample))))
-        return Motion(children[best], self.sim.reduced(children[best]), controls[best], parent)
-
-    def connect(
-        self, rng: np.random.Generator, tree: MotionTree, reach: Reach, sample: TipSample
-    ) -> Plan | None:
-        """Extend towards a tissue sample once; towards a target sample keep extending while it stays
-        reachable and gets closer (the "connect" heuristic), so that a branch that gets close also
-        gets in. The plan if a child succeeded (the core's success rule: in the target, no collision, never
-        out of the tissue; that child is not added), else None."""
-        for _ in range(self.max_stages if sample.in_target else 1):
-            motion = self.extend(rng, tree, reach, sample.point)
-            if motion is None:
-                return None
-            if motion.state.success:
-                return self.extract_plan(motion)
-            reach = self._reach_on(tree, tree.add(motion), sample.point, reach.distance)
-            if reach is None:
-                return None
-        return None
-
-    def _reach_on(
-        self, tree: MotionTree, node: int, sample: NDArray[np.float64], distance: float
-    ) -> Reach | None:
-        """``node`` as the next to extend towards ``sample``: if shallower than ``max_stages``, able to
-        reach it and closer to it than ``distance``; else None."""
-        nn = tree.neighbours
-        if nn.stages[node] >= self.max_stages:
-            return None
-        tip = slice(node, node + 1)
-        d, curvature = reachability(nn.positions[tip], nn.headings[tip], sample, self.curvature_limit)
-        if not abs(curvature[0]) <= self.curvature_limit or d[0] >= distance:
-            return None
-        return Reach(node, float(d[0]), float(curvature[0]))
-
-    def extract_plan(self, motion: Motion) -> Plan:
-        """The plan along the motions from the root to ``motion`` (partial states if made on the
-        growing band: :meth:`exact_plan` replays a plan that is kept)."""
-        chain = motion.chain()
-        controls = np.array([m.control for m in chain[1:]]).reshape(-1, 2)
-        return Plan(controls, np.array([m.reduced for m in chain]), [m.state for m in chain], self.sim.rigid)
-
-    def exact_plan(self, plan: Plan) -> Plan:
-        """``plan`` as kept: made on the growing band, replayed with full steps (the states
-        linearisation and Monte Carlo start from); else as it is."""
-        return plan if self.band is None else Plan.from_controls(self.sim, plan.controls)
-
-    def is_distinct(self, plan: Plan, plans: list[Plan]) -> bool:
-        """Whether ``plan``'s tip path is at least ``min_path_distance`` from every one of ``plans``'."""
-        return all(path_distance(plan.path, q.path) >= self.settings.min_path_distance for q in plans)
+    def is_distinct(self, path: NDArray[np.float64], plans: list[Plan]) -> bool:
+        """Whether the tip path ``path`` (k, 2) is at least ``min_path_distance`` from every one of
+        ``plans``'."""
+        return all(path_distance(path, q.path) >= self.settings.min_path_distance for q in plans)
 
     def _check_entry(self, root: State) -> None:
         """A scene whose entry admits no first stage (every control collides or leaves the tissue)."""

@@ -20,7 +20,6 @@ from needle_py.cli import main
 from needle_py.planning import (
     PlannerSettings,
     RrtPlanner,
-    TipNeighbours,
     load_plans,
     path_distance,
     plan_candidates,
@@ -92,23 +91,6 @@ def test_the_planner_object_is_what_plan_candidates_runs(scene: Scene, sim: Simu
         np.testing.assert_array_equal(p.reduced, q.reduced)
 
 
-def test_tip_neighbours_return_the_nearest_tips() -> None:
-    """The candidates of a query hold its k nearest tips by brute force, also past a KD-tree rebuild
-    and a buffer growth, with the tips added since the last rebuild."""
-    rng = np.random.default_rng(0)
-    tips = rng.uniform(0.0, 50.0, (3000, 2))
-    nn = TipNeighbours()
-    for k, p in enumerate(tips):
-        nn.add(np.r_[p, 0.1 * k, 0.0], k)
-        if k in (0, 40, 1500, 2999):
-            q = rng.uniform(0.0, 50.0, 2)
-            nearest = np.argsort(np.hypot(*(tips[: k + 1] - q).T))[:32]
-            assert set(nearest.tolist()) <= set(nn.candidates(q, 32).tolist())
-    np.testing.assert_array_equal(nn.positions, tips)
-    np.testing.assert_array_equal(nn.headings, 0.1 * np.arange(3000))
-    np.testing.assert_array_equal(nn.stages, np.arange(3000))
-
-
 def test_walled_target_ends_with_no_plan_as_a_result() -> None:
     walled = Scene.builtin("walled")
     result = plan_candidates(walled, 2, 3.0, seed=0, rigid=True)
@@ -120,7 +102,7 @@ def test_rigid_plans_fail_in_deforming_tissue_in_a_stated_fraction(scene: Scene,
     """Plans that ignore deformation, replayed in the deformable simulator, end about 1 mm off in the
     tissue frame (the tissue drags and stretches under the needle), and some of them fail: the
     README's figures, exact because planning and replay are deterministic for fixed seeds (60 plans,
-    seeds 0-2): 19 of 60 fail, 1 collides, 18 end outside the target (8 of them never reach it)."""
+    seeds 0-2): 20 of 60 fail, 3 collide, 17 end outside the target (9 of them never reach it)."""
     counts = {"total": 0, "failed": 0, "collided": 0, "exited": 0, "outside": 0, "never_reached": 0}
     offsets = []
     for seed in range(3):
@@ -137,7 +119,7 @@ def test_rigid_plans_fail_in_deforming_tissue_in_a_stated_fraction(scene: Scene,
             counts["never_reached"] += not y.reached and not y.collided
     print(f"rigid plans replayed in deforming tissue: {counts}; final tip {np.mean(offsets):.2f} mm off on average")
     assert min(offsets) > 0.5
-    assert counts == {"total": 60, "failed": 19, "collided": 1, "exited": 0, "outside": 18, "never_reached": 8}
+    assert counts == {"total": 60, "failed": 20, "collided": 3, "exited": 0, "outside": 17, "never_reached": 9}
     assert round(float(np.mean(offsets)), 1) == 1.0
 
 
@@ -240,3 +222,23 @@ def test_plan_command_writes_a_plans_file(tmp_path, capsys) -> None:
     printed = capsys.readouterr().out
     assert "found 2 distinct plans" in printed and out.is_file()
     assert main(["plan", "-o", str(tmp_path / "plans.txt")]) == 2
+
+
+def test_the_core_search_refuses_bad_input_by_name(scene: Scene, sim: Simulator) -> None:
+    from needle_py._core import TreeSearch
+
+    planner = RrtPlanner(sim, PlannerSettings(n_plans=1, time_budget_s=1.0))
+    with pytest.raises(ValueError, match="seed"):
+        planner.solve(-1)
+    search = planner.search(0)
+    with pytest.raises(ValueError, match="seconds"):
+        search.run(10, float("nan"))
+    good = dict(n_controls=2, goal_bias=0.1, n_candidates=8, max_tree_iterations=10, insertion_range=(1.0, 2.0),
+                max_command=0.8, max_stages=5)
+    for field, bad in (("n_controls", 0), ("goal_bias", 1.5), ("insertion_range", (2.0, 1.0)), ("max_command", 0.0),
+                       ("max_stages", 0)):
+        with pytest.raises(ValueError, match=field):
+            TreeSearch(sim._core, 0, **{**good, field: bad})
+    other = Simulator(Scene.builtin("small"))
+    with pytest.raises(ValueError, match="different simulator"):
+        TreeSearch(sim._core, 0, **good, band=other.planner_band(2**20))

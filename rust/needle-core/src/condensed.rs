@@ -209,7 +209,7 @@ enum Mode<'a> {
     Condensed { band: &'a Band, base: Arc<Vec<f64>>, load: Vec<f64> },
     /// One step of a planner's child on a growing band (U exact on the band's dofs), from a tip at
     /// `tip`; `load` as in `Condensed`.
-    Growing { band: &'a GrowingBand, dofs: &'a BandDofs, base: Arc<Vec<f64>>, load: Vec<f64>, tip: Vec2, exact: usize, extra: Arc<Vec<u32>> },
+    Growing { band: &'a GrowingBand, dofs: &'a BandDofs, base: Arc<Vec<f64>>, load: Vec<f64>, tip: Vec2, exact: Arc<Vec<u32>> },
 }
 
 impl<'a> TissueSolver<'a> {
@@ -225,18 +225,18 @@ impl<'a> TissueSolver<'a> {
     }
 
     /// A planner child's step on a growing band from a parent prepared for it
-    /// ([`BandDofs::prepared`]): its base, cumulative load and the band prefix exact in the child.
+    /// ([`BandDofs::prepared`]): its base, cumulative load and the band dofs exact in the child.
     pub fn growing(band: &'a GrowingBand, dofs: &'a BandDofs, prepared: &Prepared) -> Self {
-        let (base, load, exact, extra) = (prepared.base.clone(), prepared.load.clone(), prepared.exact, prepared.extra.clone());
+        let (base, load, exact) = (prepared.base.clone(), prepared.load.clone(), prepared.exact.clone());
         let tip = prepared.parent.tip().pos;
-        Self { mode: Mode::Growing { band, dofs, base, load, tip, exact, extra }, fell_back: false, last_kernel: None }
+        Self { mode: Mode::Growing { band, dofs, base, load, tip, exact }, fell_back: false, last_kernel: None }
     }
 
     /// The partial record of the state the last step made, on a growing band; None otherwise (a
     /// full field, or a plan's band whose states never leave the core).
     pub fn child_partial(&self) -> Option<Partial> {
         match &self.mode {
-            Mode::Growing { band, dofs, base, load, exact, extra, .. } => Some(dofs.partial(band, base, load, *exact, extra)),
+            Mode::Growing { band, dofs, base, load, exact, .. } => Some(dofs.partial(band, base, load, exact)),
             _ => None,
         }
     }
@@ -286,11 +286,11 @@ impl<'a> TissueSolver<'a> {
             }
             return self.fall_back(el);
         }
-        if let Mode::Growing { band, dofs, load, exact, extra, .. } = &mut self.mode {
+        if let Mode::Growing { band, dofs, load, exact, .. } = &mut self.mode {
             rhs.touched.iter().for_each(|&j| load[j] += rhs.values[j]);
             if nu == band.poisson_ratio() {
                 let mut new_u = u.to_vec();
-                if dofs.add_increment(&mut new_u, &rhs, *exact, extra) {
+                if dofs.add_increment(&mut new_u, &rhs, exact) {
                     return Ok(new_u);
                 }
             }

@@ -200,9 +200,9 @@ pub struct Prepared {
     pub base: Arc<Vec<f64>>,
     /// Its cumulative load since `base`, over the free dofs.
     pub load: Vec<f64>,
-    /// What its children keep exact: the band's first `exact` dofs and the `extra` ones.
-    pub exact: usize,
-    pub extra: Arc<Vec<u32>>,
+    /// Band indices its children keep exact, sorted: the dofs near its tip and those of the
+    /// elements holding its shaft's points (all that a step from a child may read).
+    pub exact: Arc<Vec<u32>>,
 }
 
 impl BandDofs {
@@ -219,17 +219,36 @@ impl BandDofs {
         self.position[f] != u32::MAX
     }
 
+    /// Band indices of the dofs of the elements that hold `y`'s shaft points (what the shaft's
+    /// world length reads); every one was near a tip expanded before, so in the band.
+    fn shaft_positions(&self, sim: &Simulator, y: &State) -> Vec<u32> {
+        let free_index = sim.elasticity().map_or(&[][..], |el| el.free_index());
+        let mesh = sim.mesh();
+        y.shaft
+            .iter()
+            .filter(|p| p.inside())
+            .flat_map(|p| mesh.triangles[p.element as usize])
+            .flat_map(|n| [2 * n, 2 * n + 1])
+            .map(|g| free_index[g])
+            .filter(|&f| f != usize::MAX && self.contains(f))
+            .map(|f| self.position[f])
+            .collect()
+    }
+
     /// The parent of an expansion with its field exact wherever its step reads, and what its
-    /// children start from. An exact state is that itself (its children exact on the whole band
-    /// as it is now). A partial state is exact on its prefix and extra dofs, which hold every node
-    /// within reach of its shaft's earlier points; the band dofs within reach of its tip that are
-    /// not yet exact are filled in from its load, U_d = base_d + Σ_j C_{d,j} F_j, and join its
-    /// children's extra dofs, so that a node near the shaft, once exact, stays exact down the branch.
+    /// children keep exact. A child computes its increment only there (two children in three are
+    /// never expanded, so the rest of the band would be work thrown away); a partial parent's
+    /// dofs that are read but not yet exact are filled in from its load,
+    /// U_d = base_d + Σ_j C_{d,j} F_j.
     pub fn prepared(&self, band: &GrowingBand, sim: &Simulator, y: &State, near: &[usize]) -> Result<Prepared> {
         let n_free = sim.elasticity().map_or(0, |el| el.n_free());
+        let mut exact: Vec<u32> = near.iter().map(|&f| self.position[f]).collect();
+        exact.extend(self.shaft_positions(sim, y));
+        exact.sort_unstable();
+        exact.dedup();
+        let exact = Arc::new(exact);
         let Some(p) = &y.partial else {
-            return Ok(Prepared { parent: y.clone(), base: y.displacements.clone(), load: vec![0.0; n_free],
-                                 exact: self.len(), extra: Arc::new(Vec::new()) });
+            return Ok(Prepared { parent: y.clone(), base: y.displacements.clone(), load: vec![0.0; n_free], exact });
         };
         if p.band != band.id {
             return Err(invalid("state", "is a partial state of another planner band"));
@@ -241,63 +260,42 @@ impl BandDofs {
             at.push((self.position[j as usize] as usize, v));
         }
         let mut u = y.displacements.as_ref().clone();
-        let mut filled: Vec<u32> = near
-            .iter()
-            .map(|&f| self.position[f])
-            .filter(|&b| b as usize >= p.exact && p.extra.binary_search(&b).is_err())
-            .collect();
-        for &b in &filled {
+        for &b in exact.iter().filter(|b| p.exact.binary_search(b).is_err()) {
             let (col, g) = (&self.columns[b as usize], self.global[b as usize]);
             u[g] = p.base[g] + at.iter().map(|&(a, v)| col[a] * v).sum::<f64>();
         }
-        let extra = if filled.is_empty() {
-            p.extra.clone()
-        } else {
-            filled.extend(p.extra.iter());
-            filled.sort_unstable();
-            Arc::new(filled)
-        };
         let mut parent = y.clone();
         parent.displacements = Arc::new(u);
         parent.partial = None;
-        Ok(Prepared { parent, base: p.base.clone(), load, exact: p.exact, extra })
+        Ok(Prepared { parent, base: p.base.clone(), load, exact })
     }
 
-    /// ΔU on the dofs a child keeps exact (the band's first `exact` and the `extra` ones) for a
-    /// load increment over the free dofs, added into `u` (global dofs); false (u untouched) if the
-    /// increment touches a dof outside the band.
-    pub(crate) fn add_increment(&self, u: &mut [f64], rhs: &Rhs, exact: usize, extra: &[u32]) -> bool {
+    /// ΔU on the band dofs `exact` for a load increment over the free dofs, added into `u`
+    /// (global dofs); false (u untouched) if the increment touches a dof outside the band.
+    pub(crate) fn add_increment(&self, u: &mut [f64], rhs: &Rhs, exact: &[u32]) -> bool {
         let touched: Vec<(usize, f64)> = rhs.entries().collect();
         if touched.iter().any(|&(j, _)| !self.contains(j)) {
             return false;
         }
-        let mut du = vec![0.0; exact];
-        let mut du_extra = vec![0.0; extra.len()];
+        let mut du = vec![0.0; exact.len()];
         for (j, v) in touched {
             let col = &self.columns[self.position[j] as usize];
-            for (d, c) in du.iter_mut().zip(&col[..exact]) {
-                *d += v * c;
-            }
-            for (d, &b) in du_extra.iter_mut().zip(extra) {
+            for (d, &b) in du.iter_mut().zip(exact) {
                 *d += v * col[b as usize];
             }
         }
-        for (&g, d) in self.global[..exact].iter().zip(du) {
-            u[g] += d;
-        }
-        for (&b, d) in extra.iter().zip(du_extra) {
+        for (&b, d) in exact.iter().zip(du) {
             u[self.global[b as usize]] += d;
         }
         true
     }
 
     /// The partial record of a child made on this band from `base` with cumulative `load`.
-    pub(crate) fn partial(&self, band: &GrowingBand, base: &Arc<Vec<f64>>, load: &[f64], exact: usize, extra: &Arc<Vec<u32>>) -> Partial {
+    pub(crate) fn partial(&self, band: &GrowingBand, base: &Arc<Vec<f64>>, load: &[f64], exact: &Arc<Vec<u32>>) -> Partial {
         Partial {
             band: band.id,
             poisson_ratio: band.poisson_ratio,
-            exact,
-            extra: extra.clone(),
+            exact: exact.clone(),
             base: base.clone(),
             load: load.iter().enumerate().filter(|(_, &v)| v != 0.0).map(|(j, &v)| (j as u32, v)).collect(),
         }

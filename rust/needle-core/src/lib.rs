@@ -3,7 +3,8 @@
 //!
 //! A file per concept: `mesh`, `fem` (tissue); `params`, `scene` (inputs); `state` (the full state,
 //! its outcome and codec); `sim` (the step), `kernel`, `loads`, `perturbation`, `observation`;
-//! `collision`, `convexify` (geometry); `linearize`, `montecarlo` (work along a plan).
+//! `collision`, `convexify` (geometry); `linearize`, `montecarlo` (work along a plan); `growing`,
+//! `planner` (the planner's band and search).
 
 pub mod collision;
 pub mod condensed;
@@ -20,6 +21,7 @@ pub mod needle;
 pub mod observation;
 pub mod params;
 pub mod perturbation;
+pub mod planner;
 pub mod scene;
 pub mod sim;
 pub mod state;

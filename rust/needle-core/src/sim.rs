@@ -403,11 +403,32 @@ impl Simulator {
     /// count), then the children step on it in parallel and come out partial states. A node the
     /// band cannot cover (its memory bound) is expanded with full steps from its rebuilt field.
     pub fn expand_growing(&self, y: &State, controls: &[[f64; 2]], s: &Parameters, band: &GrowingBand) -> Result<Vec<Snapshot>> {
+        self.snapshots(self.expand_states(y, controls, s, Some(band))?)
+    }
+
+    /// Batched expansion for planners: one step from `y` for each candidate control, in
+    /// parallel (rayon). Each candidate is computed exactly as `step` would, so the result does
+    /// not depend on the thread count.
+    pub fn expand(&self, y: &State, controls: &[[f64; 2]], s: &Parameters) -> Result<Vec<Snapshot>> {
+        self.snapshots(self.expand_states(y, controls, s, None)?)
+    }
+
+    fn snapshots(&self, children: Vec<(State, StepInfo)>) -> Result<Vec<Snapshot>> {
+        Ok(children.into_iter().map(|(y, info)| self.snapshot(y, Some(info))).collect())
+    }
+
+    /// The children of [`expand`](Self::expand) (`band` None) or
+    /// [`expand_growing`](Self::expand_growing), without what a user reads of them.
+    pub fn expand_states(&self, y: &State, controls: &[[f64; 2]], s: &Parameters, band: Option<&GrowingBand>) -> Result<Vec<(State, StepInfo)>> {
         use rayon::prelude::*;
+        let Some(band) = band else {
+            self.check_state(y)?;
+            return controls.par_iter().map(|&u| self.step(y, u, s)).collect();
+        };
         band.check_simulator(self)?;
         let Some(near) = band.cover(self, y.tip().pos)? else {
             let exact = self.exact_state(y)?;
-            return self.expand(&exact, controls, s);
+            return controls.par_iter().map(|&u| self.step(&exact, u, s)).collect();
         };
         let dofs = band.read();
         let prepared = dofs.prepared(band, self, y, &near)?;
@@ -418,17 +439,9 @@ impl Simulator {
                 let mut tissue = TissueSolver::growing(band, &dofs, &prepared);
                 let (mut child, info) = self.step_in(&prepared.parent, u, s, &mut tissue)?;
                 child.partial = tissue.child_partial().map(Arc::new);
-                Ok(self.snapshot(child, Some(info)))
+                Ok((child, info))
             })
             .collect()
-    }
-
-    /// Batched expansion for planners: one step from `y` for each candidate control, in
-    /// parallel (rayon). Each candidate is computed exactly as `step` would, so the result does
-    /// not depend on the thread count.
-    pub fn expand(&self, y: &State, controls: &[[f64; 2]], s: &Parameters) -> Result<Vec<Snapshot>> {
-        use rayon::prelude::*;
-        controls.par_iter().map(|&u| self.step(y, u, s).map(|(y, info)| self.snapshot(y, Some(info)))).collect()
     }
 }
 

@@ -57,16 +57,15 @@ pub struct State {
 }
 
 /// How a planner's state on a growing band ([`crate::growing::GrowingBand`]) holds its field:
-/// `displacements` is exact on the band's first `exact` dofs, and U = base + K̂(ν)⁻¹ load everywhere.
+/// `displacements` is exact on the band dofs `exact`, and U = base + K̂(ν)⁻¹ load everywhere.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Partial {
     /// The growing band the state was made on.
     pub band: u64,
     pub poisson_ratio: f64,
-    /// Band dofs `0 .. exact` are exact in the state's `displacements`, and so are those in
-    /// `extra` (band indices >= `exact`, sorted: dofs near its shaft that joined the band later).
-    pub exact: usize,
-    pub extra: Arc<Vec<u32>>,
+    /// Band indices exact in the state's `displacements`, sorted: the dofs near its parent's tip
+    /// and those its shaft's points read.
+    pub exact: Arc<Vec<u32>>,
     /// A field exact everywhere that the trajectory started from.
     pub base: Arc<Vec<f64>>,
     /// The cumulative load since `base` over the free dofs (scaled by 1/E), as (free dof, value)

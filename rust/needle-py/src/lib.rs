@@ -10,6 +10,7 @@ mod convert;
 mod errors;
 mod fem;
 mod geometry;
+mod planner;
 mod results;
 mod simulator;
 mod state;
@@ -38,6 +39,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<results::MonteCarloRuns>()?;
     m.add_class::<condensed::Band>()?;
     m.add_class::<condensed::PlannerBand>()?;
+    m.add_class::<planner::TreeSearch>()?;
+    m.add_function(wrap_pyfunction!(planner::reachability, m)?)?;
     m.add("PARAMETER_NAMES", PARAMETER_NAMES.to_vec())?;
     m.add("PERSISTENT_NAMES", PERSISTENT_NAMES.to_vec())?;
     m.add("ACTUATION_NAMES", ACTUATION_NAMES.to_vec())?;

@@ -25,6 +25,10 @@ pub(crate) struct Simulator {
 }
 
 impl Simulator {
+    pub(crate) fn core(&self) -> &Arc<needle_core::Simulator> {
+        &self.inner
+    }
+
     fn params(&self, s: Option<PyReadonlyArray1<'_, f64>>) -> PyResult<Parameters> {
         match s {
             None => Ok(self.inner.config().nominal),

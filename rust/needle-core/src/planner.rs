@@ -1,0 +1,379 @@
+//! The planner's search (DESIGN §9): a reachability-guided RRT through the simulator, after
+//! OMPL's control-based `RRT`, run here so that an iteration costs its steps and little else.
+//!
+//! A fresh tree grows from the initial state for each plan (and when one stalls). Each iteration
+//! samples a tip position (in the target with probability `goal_bias`, else in the tissue), takes
+//! the nearest of the `n_candidates` nearest nodes that can reach it along an arc of bounded
+//! curvature and not deeper than `max_stages`, and steps it by `n_controls` controls in one
+//! batched expansion (the one that steers along that arc, and random ones), keeping the
+//! collision-free child whose tip is nearest the sample. Towards a target sample it keeps
+//! extending while the sample stays reachable and gets closer ("connect"). A child that meets the
+//! success rule ends the search with its plan. Equal seeds give equal trees at any thread count
+//! (expansions are deterministic, and a growing band grows only between them).
+
+use crate::collision::{Polygon, Target};
+use crate::error::{invalid, Result};
+use crate::growing::GrowingBand;
+use crate::mesh::Vec2;
+use crate::params::Parameters;
+use crate::sim::Simulator;
+use crate::state::State;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::f64::consts::{FRAC_PI_2, PI};
+use std::sync::Arc;
+use std::time::Instant;
+
+/// The planner's own ChaCha stream (Monte Carlo runs use streams 0, 1, …).
+const PLANNER_STREAM: u64 = 1 << 63;
+
+/// Distance from a tip at `tip` with heading `heading` to `sample`, and the curvature of the arc
+/// that leaves the tip tangentially and passes through it, 2 sin α / d with α the bearing off the
+/// heading; a sample behind the tip (|α| >= π/2) gets infinite curvature. A bevel tip reaches the
+/// sample iff |curvature| <= κ_max (the reachability-guided metric of needle RRTs).
+pub fn reachability(tip: Vec2, heading: f64, sample: Vec2) -> (f64, f64) {
+    let (dx, dy) = (sample[0] - tip[0], sample[1] - tip[1]);
+    let d = dx.hypot(dy);
+    let alpha = wrap_angle(dy.atan2(dx) - heading);
+    let curvature = if alpha.abs() < FRAC_PI_2 { 2.0 * alpha.sin() / d.max(1e-12) } else { f64::INFINITY };
+    (d, curvature)
+}
+
+/// An angle in (−π, π].
+fn wrap_angle(a: f64) -> f64 {
+    let r = (a + PI).rem_euclid(2.0 * PI) - PI;
+    if r == -PI { PI } else { r }
+}
+
+/// What a search is asked for, besides the simulator.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SearchSettings {
+    /// Controls tried per expansion, >= 1.
+    pub n_controls: usize,
+    /// Probability of sampling inside the target, in [0, 1].
+    pub goal_bias: f64,
+    /// Nodes nearest to a sample among which the nearest that can reach it is expanded, >= 1.
+    pub n_candidates: usize,
+    /// Iterations after which a tree that found nothing is abandoned for a fresh one, >= 1.
+    pub max_tree_iterations: u64,
+    /// Insertion lengths plans use, mm, [lo, hi] with 0 < lo <= hi.
+    pub insertion_range: [f64; 2],
+    /// Largest |c| plans use, in (0, 1].
+    pub max_command: f64,
+    /// Deepest tree node, in stages, >= 1.
+    pub max_stages: usize,
+}
+
+impl SearchSettings {
+    pub fn validate(&self) -> Result<()> {
+        let [lo, hi] = self.insertion_range;
+        if self.n_controls < 1 {
+            return Err(invalid("n_controls", "must be >= 1"));
+        }
+        if !(0.0..=1.0).contains(&self.goal_bias) {
+            return Err(invalid("goal_bias", format!("must be in [0, 1], got {}", self.goal_bias)));
+        }
+        if self.n_candidates < 1 {
+            return Err(invalid("n_candidates", "must be >= 1"));
+        }
+        if self.max_tree_iterations < 1 {
+            return Err(invalid("max_tree_iterations", "must be >= 1"));
+        }
+        if !(lo > 0.0 && lo <= hi && hi.is_finite()) {
+            return Err(invalid("insertion_range", format!("must satisfy 0 < lo <= hi, got [{lo}, {hi}]")));
+        }
+        if !(self.max_command > 0.0 && self.max_command <= 1.0) {
+            return Err(invalid("max_command", format!("must be in (0, 1], got {}", self.max_command)));
+        }
+        if self.max_stages < 1 {
+            return Err(invalid("max_stages", "must be >= 1"));
+        }
+        Ok(())
+    }
+}
+
+/// A tree node: a state, the control that made it from its parent, and that parent.
+#[derive(Debug)]
+struct Node {
+    state: State,
+    control: [f64; 2],
+    /// None at the root.
+    parent: Option<usize>,
+}
+
+/// The node to extend towards a sample: its index, its tip's distance to the sample and the
+/// curvature of the arc through it ([`reachability`]).
+#[derive(Debug, Clone, Copy)]
+struct Reach {
+    node: usize,
+    distance: f64,
+    curvature: f64,
+}
+
+/// One planning run's search, resumable: [`run`](Self::run) returns at a plan or at its budget and
+/// continues from there when called again.
+#[derive(Debug)]
+pub struct TreeSearch {
+    sim: Arc<Simulator>,
+    band: Option<Arc<GrowingBand>>,
+    settings: SearchSettings,
+    nominal: Parameters,
+    rng: ChaCha8Rng,
+    root: State,
+    tissue: Polygon,
+    bbox: [Vec2; 2],
+    tree: Vec<Node>,
+    tree_iterations: u64,
+    iterations: u64,
+    trees: u64,
+    /// Nodes of the trees already abandoned.
+    old_nodes: u64,
+    /// Scratch for the nearest-candidate query: (squared distance, node).
+    scratch: Vec<(f64, usize)>,
+}
+
+impl TreeSearch {
+    /// A search from `sim`'s initial state, expanding on `band` (a growing condensed band of `sim`)
+    /// or with full steps.
+    pub fn new(sim: Arc<Simulator>, band: Option<Arc<GrowingBand>>, settings: SearchSettings, seed: u64) -> Result<Self> {
+        settings.validate()?;
+        if let Some(b) = &band {
+            b.check_simulator(&sim)?;
+        }
+        let tissue = sim.config().tissue.clone();
+        let lo = tissue.iter().fold([f64::INFINITY; 2], |m, p| [m[0].min(p[0]), m[1].min(p[1])]);
+        let hi = tissue.iter().fold([f64::NEG_INFINITY; 2], |m, p| [m[0].max(p[0]), m[1].max(p[1])]);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        rng.set_stream(PLANNER_STREAM);
+        Ok(Self {
+            nominal: sim.config().nominal,
+            root: sim.initial_state(),
+            tissue: Polygon::new(&tissue),
+            bbox: [lo, hi],
+            sim,
+            band,
+            settings,
+            rng,
+            tree: Vec::new(),
+            tree_iterations: 0,
+            iterations: 0,
+            trees: 0,
+            old_nodes: 0,
+            scratch: Vec::new(),
+        })
+    }
+
+    /// Iterations attempted so far.
+    pub fn iterations(&self) -> u64 {
+        self.iterations
+    }
+
+    /// Trees grown so far.
+    pub fn trees(&self) -> u64 {
+        self.trees
+    }
+
+    /// Nodes in all trees grown so far.
+    pub fn tree_size(&self) -> u64 {
+        self.old_nodes + self.tree.len() as u64
+    }
+
+    /// Iterates until a child meets the success rule (its plan's controls, (T, 2), returned; the
+    /// tree goes on growing from there unless [`new_tree`](Self::new_tree) is called), until
+    /// `max_iterations` iterations in all, or until `deadline` (None).
+    pub fn run(&mut self, max_iterations: u64, deadline: Instant) -> Result<Option<FoundPlan>> {
+        while self.iterations < max_iterations && Instant::now() < deadline {
+            if self.tree.is_empty() || self.tree_iterations >= self.settings.max_tree_iterations {
+                self.old_nodes += self.tree.len() as u64;
+                self.trees += 1;
+                self.tree.clear();
+                self.tree.push(Node { state: self.root.clone(), control: [0.0; 2], parent: None });
+                self.tree_iterations = 0;
+            }
+            self.iterations += 1;
+            self.tree_iterations += 1;
+            let (sample, in_target) = self.sample_tip();
+            let Some(reach) = self.nearest_reachable(sample) else { continue };
+            if let Some(plan) = self.connect(reach, sample, in_target)? {
+                return Ok(Some(plan));
+            }
+        }
+        Ok(None)
+    }
+
+    /// The next iteration starts a fresh tree (after a plan is kept, so that the next one is not
+    /// its branch again).
+    pub fn new_tree(&mut self) {
+        self.tree_iterations = self.settings.max_tree_iterations;
+    }
+
+    /// A tip position: with probability `goal_bias` uniform in the target, else uniform in the
+    /// tissue (rejection from the bounding box); and whether it was drawn from the target.
+    fn sample_tip(&mut self) -> (Vec2, bool) {
+        if self.rng.random::<f64>() < self.settings.goal_bias {
+            return (self.sample_target(), true);
+        }
+        let [lo, hi] = self.bbox;
+        loop {
+            let p = [self.rng.random_range(lo[0]..=hi[0]), self.rng.random_range(lo[1]..=hi[1])];
+            if self.tissue.contains(p) {
+                return (p, false);
+            }
+        }
+    }
+
+    fn sample_target(&mut self) -> Vec2 {
+        match &self.sim.config().target {
+            Target::Disc { center, radius } => {
+                let r = radius * self.rng.random::<f64>().sqrt();
+                let a = self.rng.random_range(0.0..2.0 * PI);
+                [center[0] + r * a.cos(), center[1] + r * a.sin()]
+            }
+            Target::Polygon(poly) => {
+                let v = poly.vertices();
+                let lo = v.iter().fold([f64::INFINITY; 2], |m, p| [m[0].min(p[0]), m[1].min(p[1])]);
+                let hi = v.iter().fold([f64::NEG_INFINITY; 2], |m, p| [m[0].max(p[0]), m[1].max(p[1])]);
+                loop {
+                    let p = [self.rng.random_range(lo[0]..=hi[0]), self.rng.random_range(lo[1]..=hi[1])];
+                    if poly.contains(p) {
+                        return p;
+                    }
+                }
+            }
+        }
+    }
+
+    /// Among the `n_candidates` nodes nearest to `sample` and the tree's frontier (its newest
+    /// quarter, at least 32 nodes), the nearest one shallower than `max_stages` from which the tip
+    /// reaches it with curvature within the plans' limit. The frontier keeps the growth going
+    /// where it just went: without it, dead ends near the target (a branch against an obstacle)
+    /// stay the nearest nodes and the tree stalls (measured: 2-4x the iterations per plan).
+    fn nearest_reachable(&mut self, sample: Vec2) -> Option<Reach> {
+        let limit = self.curvature_limit();
+        let n = self.tree.len();
+        // The frontier: the newest quarter of the tree (at least 32 nodes), always candidates.
+        let newest = n.saturating_sub((n / 4).max(32));
+        self.scratch.clear();
+        self.scratch.extend(self.tree.iter().enumerate().map(|(i, node)| {
+            let p = node.state.tip().pos;
+            ((p[0] - sample[0]).powi(2) + (p[1] - sample[1]).powi(2), i)
+        }));
+        let by_distance = |a: &(f64, usize), b: &(f64, usize)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
+        let older = &mut self.scratch[..newest];
+        let k = self.settings.n_candidates.min(older.len());
+        if k > 0 && k < older.len() {
+            older.select_nth_unstable_by(k - 1, by_distance);
+        }
+        self.scratch.copy_within(newest..n, k);
+        let candidates = &mut self.scratch[..k + (n - newest)];
+        candidates.sort_unstable_by(by_distance);
+        candidates.iter().find_map(|&(_, i)| {
+            let y = &self.tree[i].state;
+            let (distance, curvature) = reachability(y.tip().pos, y.heading, sample);
+            (curvature.abs() <= limit && y.stage < self.settings.max_stages).then_some(Reach { node: i, distance, curvature })
+        })
+    }
+
+    fn curvature_limit(&self) -> f64 {
+        self.settings.max_command * self.sim.config().needle.max_curvature
+    }
+
+    /// `n_controls` controls within the plans' ranges: first the one that steers along the arc of
+    /// `reach` (its length clipped to the insertion range), then random ones.
+    fn sample_controls(&mut self, reach: Reach) -> Vec<[f64; 2]> {
+        let ([lo, hi], m) = (self.settings.insertion_range, self.settings.max_command);
+        let mut controls: Vec<[f64; 2]> =
+            (0..self.settings.n_controls).map(|_| [self.rng.random_range(lo..=hi), self.rng.random_range(-m..=m)]).collect();
+        let half_turn = 0.5 * reach.curvature * reach.distance; // = α, the bearing off the heading
+        let arc = if half_turn.abs() < 1e-9 { reach.distance } else { reach.distance * half_turn / half_turn.sin() };
+        let command = reach.curvature / self.sim.config().needle.max_curvature;
+        controls[0] = [arc.clamp(lo, hi), command.clamp(-m, m)];
+        controls
+    }
+
+    /// Steps node `reach.node` by [`sample_controls`](Self::sample_controls) in one batched
+    /// expansion; the collision-free child whose tip is nearest `sample` (not added), or None.
+    fn extend(&mut self, reach: Reach, sample: Vec2) -> Result<Option<Node>> {
+        let controls = self.sample_controls(reach);
+        let parent = &self.tree[reach.node].state;
+        let children = self.sim.expand_states(parent, &controls, &self.nominal, self.band.as_deref())?;
+        let gap = |y: &State| {
+            let p = y.tip().pos;
+            (p[0] - sample[0]).hypot(p[1] - sample[1])
+        };
+        let best = children
+            .into_iter()
+            .map(|(y, _)| y)
+            .zip(controls)
+            .filter(|(y, _)| !(y.collided || y.exited))
+            .min_by(|a, b| gap(&a.0).total_cmp(&gap(&b.0)));
+        Ok(best.map(|(state, control)| Node { state, control, parent: Some(reach.node) }))
+    }
+
+    /// Extends towards a tissue sample once; towards a target sample keeps extending while it stays
+    /// reachable and gets closer, so that a branch that gets close also gets in. A child that
+    /// succeeds (not added) ends it with its plan.
+    fn connect(&mut self, mut reach: Reach, sample: Vec2, in_target: bool) -> Result<Option<FoundPlan>> {
+        let limit = self.curvature_limit();
+        for _ in 0..if in_target { self.settings.max_stages } else { 1 } {
+            let Some(node) = self.extend(reach, sample)? else { return Ok(None) };
+            if self.sim.outcome(&node.state).success() {
+                return Ok(Some(self.plan_to(&node)));
+            }
+            let (stage, tip, heading) = (node.state.stage, node.state.tip().pos, node.state.heading);
+            self.tree.push(node);
+            if stage >= self.settings.max_stages {
+                return Ok(None);
+            }
+            let (distance, curvature) = reachability(tip, heading, sample);
+            if !(curvature.abs() <= limit) || distance >= reach.distance {
+                return Ok(None);
+            }
+            reach = Reach { node: self.tree.len() - 1, distance, curvature };
+        }
+        Ok(None)
+    }
+
+    /// The plan from the root to `node`.
+    fn plan_to(&self, node: &Node) -> FoundPlan {
+        let (mut controls, mut path) = (vec![node.control], vec![node.state.tip().pos]);
+        let mut at = node.parent;
+        while let Some(i) = at {
+            let n = &self.tree[i];
+            path.push(n.state.tip().pos);
+            if n.parent.is_some() {
+                controls.push(n.control);
+            }
+            at = n.parent;
+        }
+        controls.reverse();
+        path.reverse();
+        FoundPlan { controls, path }
+    }
+}
+
+/// A plan the search found: its controls (T) and its nominal tip path (T+1), tissue frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FoundPlan {
+    pub controls: Vec<[f64; 2]>,
+    pub path: Vec<Vec2>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reachability_matches_the_arc_through_the_sample() {
+        // A sample on the unit circle's arc from the origin heading +x: centre (0, 1), curvature 1.
+        let a: f64 = 0.7;
+        let sample = [a.sin(), 1.0 - a.cos()];
+        let (d, k) = reachability([0.0, 0.0], 0.0, sample);
+        assert!((d - sample[0].hypot(sample[1])).abs() < 1e-15);
+        assert!((k - 1.0).abs() < 1e-12, "curvature {k}");
+        // Mirrored: negative curvature; behind the tip: unreachable; the heading wraps.
+        assert!((reachability([0.0, 0.0], 0.0, [sample[0], -sample[1]]).1 + 1.0).abs() < 1e-12);
+        assert!(reachability([0.0, 0.0], 0.0, [-1.0, 0.1]).1.is_infinite());
+        assert!((reachability([0.0, 0.0], 2.0 * PI, sample).1 - 1.0).abs() < 1e-12);
+    }
+}
