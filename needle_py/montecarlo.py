@@ -1,4 +1,4 @@
-"""Closed-loop Monte-Carlo validation in the full simulator (DESIGN §8), run in Rust in parallel.
+"""Closed- and open-loop Monte-Carlo validation in the full simulator (DESIGN §8), run in Rust in parallel.
 
 Each run draws the tissue parameters (once per run, ``"persistent"``, or every stage,
 ``"per_stage"``), actuation and imaging noise every stage and the initial pose error, then executes
@@ -8,6 +8,13 @@ keyed by (seed, run index): results do not depend on the thread count or on how 
 into chunks. Any other :class:`~needle_py.system.System` runs the same loop over its ``step`` in
 Python (:func:`run_system_chunk`), its draws from the system's ``draw_run``. The chunks are tasks of :func:`needle_py._parallel.run_tasks`, so they can run on any
 ``concurrent.futures.Executor`` (a process pool, a Dask cluster) with the same results, bit for bit.
+
+Open loop (``loop="open"``) executes the nominal controls alone, u_t = ū_t, under the same draws: it
+is the closed loop with every gain zero (L = K = A = B = H = 0, so x̂ stays 0 and u_t = ū_t + 0 is ū_t
+exactly), which the same code runs on both solvers and any executor. It has no sensor; its runs draw
+as the default sensor's closed-loop runs do (the needle's "tissue", a System's first), their imaging
+noise unused, so run i of an open-loop validation meets the tissue, initial error and actuation
+noise of run i of that sensor's closed loop with the same seed (common random numbers).
 """
 
 from __future__ import annotations
@@ -16,7 +23,7 @@ import math
 from collections.abc import Sequence
 from concurrent.futures import Executor
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -33,6 +40,11 @@ from .system import check_system, checked_observation, checked_outcome, checked_
 #: How the runs draw the persistent parameters (DESIGN §8).
 Mode = NoiseModel
 
+#: How a validation executes the plan: LQG feedback on the controller's estimate, or the nominal
+#: controls alone.
+Loop = Literal["closed", "open"]
+LOOPS: tuple[str, ...] = ("closed", "open")
+
 
 def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
     """Wilson score interval of a binomial proportion (95% by default)."""
@@ -48,7 +60,7 @@ def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tup
 
 @dataclass(frozen=True)
 class MonteCarloResult:
-    """Outcomes of closed-loop runs of one plan.
+    """Outcomes of closed- or open-loop runs of one plan.
 
     Attributes
     ----------
@@ -74,6 +86,7 @@ class MonteCarloResult:
         Condensed runs that left the band and finished with full steps (exact either way).
     band : dict or None
         The condensed band: ``dofs``, ``nodes``, ``nbytes``, ``margin`` and ``radius`` (mm).
+    loop : {"closed", "open"}
     """
 
     success_rate: float
@@ -89,6 +102,7 @@ class MonteCarloResult:
     solver: Solver = "full"
     fallbacks: int = 0
     band: dict[str, float] | None = None
+    loop: Loop = "closed"
 
     @property
     def final_std(self) -> NDArray[np.float64]:
@@ -98,14 +112,15 @@ class MonteCarloResult:
 
 @dataclass(frozen=True)
 class MonteCarloRequest:
-    """One plan's closed-loop validation, the arguments of :func:`monte_carlo`; a list of them runs
-    as one set of tasks in :func:`monte_carlo_many`. ``sim`` may be any
-    :class:`~needle_py.system.System` (runs over its ``step`` in Python, :func:`run_system_chunk`;
-    ``solver`` and ``band_width`` are the needle core's and do not apply)."""
+    """One plan's validation, the arguments of :func:`monte_carlo`; a list of them runs as one set
+    of tasks in :func:`monte_carlo_many`. ``sim`` may be any :class:`~needle_py.system.System`
+    (runs over its ``step`` in Python, :func:`run_system_chunk`; ``solver`` and ``band_width`` are
+    the needle core's and do not apply). ``loop="open"`` runs the nominal controls alone and does
+    not read ``controller`` (None allowed)."""
 
     sim: Simulator | Any
     plan: Plan
-    controller: PlanController
+    controller: PlanController | None
     n_runs: int
     seed: int
     mode: Mode = "persistent"
@@ -113,6 +128,7 @@ class MonteCarloRequest:
     chunk: int = 1024
     solver: Solver = "condensed"
     band_width: float = DEFAULT_BAND_WIDTH
+    loop: Loop = "closed"
 
 
 @dataclass(frozen=True)
@@ -136,6 +152,7 @@ class RunChunk:
     controls : (T, n_u)
         Nominal controls u*.
     gains : (L (T, n_u, n), K (T, n, n_z), A (T, n, n), B (T, n, n_u), H (T+1, n_z, n))
+        All zero in open loop.
     seed, first_run, n_runs, keep_trajectories : int
     mode : {"persistent", "per_stage"}
     sensor : str
@@ -268,9 +285,40 @@ def chunks_of(r: MonteCarloRequest) -> list[RunChunk]:
     n_runs = _count("n_runs", r.n_runs, 1)
     check_choice("mode", r.mode, NOISE_MODELS)
     check_choice("solver", r.solver, SOLVERS)
+    check_choice("loop", r.loop, LOOPS)
     keep = _count("keep_trajectories", r.keep_trajectories, 0)
     chunk = _count("chunk", r.chunk, 1)
-    sim, plan, controller = r.sim, r.plan, r.controller
+    sim, plan = r.sim, r.plan
+    if not isinstance(plan, Plan):
+        raise ValueError(f"plan: expected a Plan, got {type(plan).__name__}")
+    needle = isinstance(sim, Simulator)
+    if not needle:
+        check_system(sim)
+    if r.loop == "closed":
+        sensor, gains = _closed_loop_gains(sim, plan, r.controller)
+    else:
+        sensor, gains = _open_loop_gains(sim, plan)
+    band_path, width = None, real_number("band_width", r.band_width)
+    if needle:
+        if r.solver == "condensed" and not sim.rigid:
+            if not width > 0:
+                raise ValueError(f"band_width: must be > 0 mm, got {width:g}")
+            band_path = np.ascontiguousarray(plan.states[-1].shaft_material(), dtype=np.float64)
+    if r.loop == "open":  # K = 0: the innovation, and so the nominal observations, are never read
+        z_nominal = np.zeros((plan.n_stages + 1, gains[1].shape[2]))
+    elif needle:
+        z_nominal = np.array([sim.observe(y, sensor) for y in plan.states])
+    else:
+        n_z = observation_size(sim, sensor)
+        z_nominal = np.array([checked_observation(sim, y, sensor, n_z) for y in plan.states])
+    reduced, controls = np.ascontiguousarray(plan.reduced), np.ascontiguousarray(plan.controls)
+    return [RunChunk(sim, plan.states[0], reduced, z_nominal, controls, gains, int(r.seed), first,
+                     min(chunk, n_runs - first), r.mode, sensor, keep, band_path, width)
+            for first in range(0, n_runs, chunk)]
+
+
+def _closed_loop_gains(sim: Simulator | Any, plan: Plan, controller: Any) -> tuple[str, tuple[NDArray[np.float64], ...]]:
+    """The sensor and (L, K, A, B, H) of a plan's controller, checked against the plan and ``sim``."""
     if not isinstance(controller, PlanController):
         raise ValueError(f"controller: expected a PlanController, got {type(controller).__name__}")
     if controller.plan_id != plan_id(plan.controls, plan.reduced) or controller.n_stages != plan.n_stages:
@@ -279,26 +327,30 @@ def chunks_of(r: MonteCarloRequest) -> list[RunChunk]:
     for name, value in (("L", c.L), ("K", c.K), ("A", m.A), ("B", m.B), ("H", m.H)):
         if not np.all(np.isfinite(value)):
             raise ValueError(f"controller.{name}: contains NaN or infinity")
-    band_path, width = None, real_number("band_width", r.band_width)
     if isinstance(sim, Simulator):
         check_choice("sensor", controller.sensor, SENSORS)
-        if r.solver == "condensed" and not sim.rigid:
-            if not width > 0:
-                raise ValueError(f"band_width: must be > 0 mm, got {width:g}")
-            band_path = np.ascontiguousarray(plan.states[-1].shaft_material(), dtype=np.float64)
-        z_nominal = np.array([sim.observe(y, controller.sensor) for y in plan.states])
     else:
-        check_system(sim)
-        n_z = observation_size(sim, controller.sensor)
-        z_nominal = np.array([checked_observation(sim, y, controller.sensor, n_z) for y in plan.states])
+        observation_size(sim, controller.sensor)
         n_x = len(sim.state_names)
         if m.n < n_x or np.shape(plan.reduced)[1] != n_x:
             raise ValueError(f"controller: its state size {m.n} does not fit the system's reduced state ({n_x})")
-    gains = tuple(np.ascontiguousarray(a, dtype=np.float64) for a in (c.L, c.K, m.A, m.B, m.H))
-    reduced, controls = np.ascontiguousarray(plan.reduced), np.ascontiguousarray(plan.controls)
-    return [RunChunk(sim, plan.states[0], reduced, z_nominal, controls, gains, int(r.seed), first,
-                     min(chunk, n_runs - first), r.mode, controller.sensor, keep, band_path, width)
-            for first in range(0, n_runs, chunk)]
+    return controller.sensor, tuple(np.ascontiguousarray(a, dtype=np.float64) for a in (c.L, c.K, m.A, m.B, m.H))
+
+
+def _open_loop_gains(sim: Simulator | Any, plan: Plan) -> tuple[str, tuple[NDArray[np.float64], ...]]:
+    """The draw layout's sensor (the needle's "tissue", a System's first) and all-zero (L, K, A, B,
+    H) on the reduced state: the closed loop with them applies u_t = ū_t (module docstring)."""
+    T, n_u = np.shape(plan.controls)
+    if isinstance(sim, Simulator):
+        sensor, n_x = SENSORS[0], 4
+        n_z = len(sim.observe(plan.states[0], sensor))
+    else:
+        sensor, n_x = str(tuple(sim.sensors)[0]), len(sim.state_names)
+        n_z = observation_size(sim, sensor)
+        if np.shape(plan.reduced)[1] != n_x:
+            raise ValueError(f"plan: its reduced state has {np.shape(plan.reduced)[1]} entries, the system's {n_x}")
+    shapes = ((T, n_u, n_x), (T, n_x, n_z), (T, n_x, n_x), (T, n_x, n_u), (T + 1, n_z, n_x))
+    return sensor, tuple(np.zeros(shape) for shape in shapes)
 
 
 def combine_chunks(r: MonteCarloRequest, parts: Sequence[ChunkRuns]) -> MonteCarloResult:
@@ -327,6 +379,7 @@ def combine_chunks(r: MonteCarloRequest, parts: Sequence[ChunkRuns]) -> MonteCar
         collisions=collisions, final_deviation=runs["final_deviation"],
         trajectories=runs["trajectories"], mode=r.mode, seed=int(r.seed), success=success,
         solver="full" if band is None else "condensed", fallbacks=int(runs["fell_back"].sum()), band=band,
+        loop=r.loop,
     )
 
 
@@ -359,7 +412,7 @@ def monte_carlo_many(
 def monte_carlo(
     sim: Simulator | Any,
     plan: Plan,
-    controller: PlanController,
+    controller: PlanController | None,
     n_runs: int,
     seed: int,
     mode: Mode = "persistent",
@@ -369,6 +422,7 @@ def monte_carlo(
     solver: Solver = "condensed",
     band_width: float = DEFAULT_BAND_WIDTH,
     executor: Executor | None = None,
+    loop: Loop = "closed",
 ) -> MonteCarloResult:
     """Validate ``plan`` with its ``controller`` by ``n_runs`` closed-loop runs in ``sim``: the
     needle simulator (in Rust), or any :class:`~needle_py.system.System` (over its ``step``, with
@@ -385,6 +439,9 @@ def monte_carlo(
     The runs go in chunks of ``chunk``, one task each, to ``executor`` (any
     ``concurrent.futures.Executor``; this process when None); the result does not depend on the
     executor, the number of workers or ``chunk``.
+
+    ``loop="open"`` executes the nominal controls alone (u_t = ū_t) under the same draws, on either
+    solver; ``controller`` is not read (module docstring).
     """
     return monte_carlo_many([MonteCarloRequest(sim, plan, controller, n_runs, seed, mode, keep_trajectories, chunk,
-                                               solver, band_width)], executor, progress)[0]
+                                               solver, band_width, loop)], executor, progress)[0]
