@@ -4,14 +4,14 @@ into a directory (``needle-plan experiment NAME``).
 - ``accuracy``: truncated / Boole / LQG-MP estimates against Monte Carlo on the default scene's
   candidates, both noise models (like Table I of Patil et al., ICRA 2012).
 - ``deformation``: the best plan chosen with a rigid tissue model versus with the deformable one,
-  both validated in the deforming tissue.
+  both validated in the deforming tissue, in closed and in open loop.
 - ``selection``: the highest-estimate plan versus the shortest plan.
 - ``noise-model``: per-stage versus persistent estimates against persistent Monte Carlo.
 - ``softness``: the estimator's error as the tissue goes from stiff to soft.
 - ``sensor``: tissue versus world imaging: success and estimator error.
 - ``refinement``: candidates before and after chance-constrained refinement.
-- ``suite``: ``deformation`` (both sensors) and the ``accuracy`` rows on each scene of the suite,
-  resumable scene by scene.
+- ``suite``: ``deformation`` (both sensors, closed and open loop) and the ``accuracy`` rows on each
+  scene of the suite, resumable scene by scene.
 """
 
 from __future__ import annotations
@@ -27,9 +27,10 @@ import numpy as np
 
 from ._progress import progress_bar
 from .constraints import plan_success_probability
-from ._choices import NoiseModel, Sensor
+from ._choices import NoiseModel, Sensor, check_choice
 from ._parallel import check_executor
-from .montecarlo import Mode, MonteCarloRequest, monte_carlo_many
+from .design import plan_id
+from .montecarlo import LOOPS, Loop, Mode, MonteCarloRequest, monte_carlo, monte_carlo_many
 from .pipeline import assess_plan, plan_under_uncertainty
 from .planning import Plan, plan_candidates
 from .refinement import control_scale, refine
@@ -177,48 +178,91 @@ def noise_model(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: i
                     executor=executor)
 
 
+def _check_loops(loops: Sequence[str]) -> tuple[Loop, ...]:
+    if isinstance(loops, str) or not loops:
+        raise ValueError(f"loops: expected a non-empty sequence of {LOOPS}, got {loops!r}")
+    out = tuple(check_choice("loops", x, LOOPS) for x in loops)
+    if len(set(out)) != len(out):
+        raise ValueError(f"loops: names must be distinct, got {list(loops)}")
+    return out  # type: ignore[return-value]
+
+
 def deformation(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 10, runs: int = 2000, budget: float = 90.0,
-                progress: bool = False, seeds: int = 2, executor: Executor | None = None, sensor: Sensor = "tissue") -> Path:
-    """Choose the best plan with a rigid model and with the deformable one; validate both in the
-    deforming tissue (over ``seeds`` planner seeds), their controllers imaging with ``sensor``."""
+                progress: bool = False, seeds: int = 2, executor: Executor | None = None, sensor: Sensor = "tissue",
+                loops: Sequence[Loop] = ("closed", "open"), open_loop_validations: dict[str, Any] | None = None) -> Path:
+    """Choose the best plan with a rigid model and with the deformable one (over ``seeds`` planner
+    seeds, their estimates with ``sensor``); validate both in the deforming tissue in each of
+    ``loops``: closed (their controllers imaging with ``sensor``) and open (the nominal controls
+    alone, :func:`~needle_py.montecarlo.monte_carlo` ``loop="open"``, the same Monte-Carlo seed).
+
+    One plan choice per model and seed; the open loop reuses it. ``open_loop_validations`` (filled
+    in) holds open-loop validations by plan and Monte-Carlo seed, so that another sensor's
+    experiment choosing the same plan reuses its open loop, which reads no sensor.
+    """
+    loops = _check_loops(loops)
     scene = scene or Scene.default()
     sim = Simulator(scene)
+    done = {} if open_loop_validations is None else open_loop_validations
     records = []
     for k in range(seeds):
         for rigid in (False, True):
-            r = plan_under_uncertainty(scene, n_plans, budget, seed + k, mc_runs=runs, validate_top=1,
-                                       rigid_planning=rigid, simulator=sim, progress=progress, executor=executor,
-                                       sensor=sensor)
+            closed = "closed" in loops
+            r = plan_under_uncertainty(scene, n_plans, budget, seed + k, mc_runs=runs if closed else 0,
+                                       validate_top=1 if closed else 0, rigid_planning=rigid, simulator=sim,
+                                       progress=progress, executor=executor, sensor=sensor)
             b = r.best
-            records.append({"seed": seed + k, "model": "rigid" if rigid else "deformable",
-                            "estimate": b.probability if b else None,
-                            "validation": validation_dict(b.validation) if b else None,
-                            "candidates": len(r.candidates)})
-    rows = [[rec["seed"], rec["model"], rec["candidates"], rec["estimate"] if rec["estimate"] is not None else "—",
-             _rate(rec["validation"]) if rec["validation"] else "no plan"] for rec in records]
-    lines = [f"Scene `{scene.name}`; {n_plans} candidates per run, the highest-estimate one validated by {runs} "
-             f"closed-loop runs in the deforming tissue ({sensor}-frame imaging). The rigid model plans, linearises and estimates without "
-             "deformation, and its controller tracks the path the rigid model predicts.", "",
-             *_table(["seed", "planning model", "candidates", "estimate (own model)", "validated in deforming tissue [95%]"], rows),
-             "", _verdict(records)]
+            mc_seed = seed + k + 1  # plan_under_uncertainty's Monte-Carlo seed
+            base = {"seed": seed + k, "model": "rigid" if rigid else "deformable", "sensor": sensor,
+                    "estimate": b.probability if b else None, "candidates": len(r.candidates),
+                    "plan_index": b.index if b else None,
+                    "plan": plan_id(b.plan.controls, b.plan.reduced) if b else None}
+            if closed:
+                records.append({**base, "loop": "closed", "validation": validation_dict(b.validation) if b else None})
+            if "open" in loops:
+                key = f"{base['plan']}/{mc_seed}"
+                shared = b is not None and key in done
+                if b is not None and not shared:
+                    done[key] = validation_dict(monte_carlo(sim, b.plan, None, runs, mc_seed, loop="open",
+                                                            progress=progress, executor=executor))
+                records.append({**base, "loop": "open", "validation": done[key] if b else None, "shared": shared})
+    lines = [f"Scene `{scene.name}`; {n_plans} candidates per run, the highest-estimate one (its estimate with "
+             f"{sensor}-frame imaging) validated by {runs} runs in the deforming tissue: closed loop (LQG feedback, "
+             f"{sensor}-frame imaging) and open loop (the nominal controls alone, no sensor; the same "
+             "Monte-Carlo seed). The rigid model plans, linearises and estimates without deformation, and its "
+             "controller tracks the path the rigid model predicts.", ""]
+    for loop in loops:
+        sel = [rec for rec in records if rec["loop"] == loop]
+        rows = [[rec["seed"], rec["model"], rec["candidates"], rec["estimate"] if rec["estimate"] is not None else "—",
+                 _rate(rec["validation"]) if rec["validation"] else "no plan"] for rec in sel]
+        lines += [f"## {'Closed loop' if loop == 'closed' else 'Open loop'}", "",
+                  *_table(["seed", "planning model", "candidates", "estimate (own model, closed loop)",
+                           "validated in deforming tissue [95%]"], rows), "", _verdict(sel), ""]
     return save_experiment_report(out, "Deformation: planning with versus without the tissue model", lines,
-                  {"experiment": "deformation", "runs": runs, "sensor": sensor, "records": records})
+                  {"experiment": "deformation", "runs": runs, "sensor": sensor, "loops": list(loops), "records": records})
+
+
+def _comparison(d: dict[str, Any] | None, g: dict[str, Any] | None) -> str:
+    """The deformable plan's validation ``d`` against the rigid one's ``g``, in words."""
+    if d is None or g is None:
+        return "a planner found no plan"
+    if d["interval"][0] > g["interval"][1]:
+        return f"deformable planning is better ({d['success_rate']:.3f} vs {g['success_rate']:.3f}, intervals apart)"
+    if g["interval"][0] > d["interval"][1]:
+        return f"rigid planning is better ({g['success_rate']:.3f} vs {d['success_rate']:.3f}, intervals apart)"
+    return f"no significant difference ({d['success_rate']:.3f} vs {g['success_rate']:.3f})"
 
 
 def _verdict(records: list[dict[str, Any]]) -> str:
+    """Seed by seed, deformable against rigid, of records of one loop."""
+    loops = {r["loop"] for r in records}
+    if len(loops) != 1:
+        raise ValueError(f"records: expected records of one loop, got {sorted(loops)}")
     words = []
     for s in sorted({r["seed"] for r in records}):
         d = next(r for r in records if r["seed"] == s and r["model"] == "deformable")["validation"]
         g = next(r for r in records if r["seed"] == s and r["model"] == "rigid")["validation"]
-        if d is None or g is None:
-            words.append(f"seed {s}: a planner found no plan")
-        elif d["interval"][0] > g["interval"][1]:
-            words.append(f"seed {s}: deformable planning is better ({d['success_rate']:.3f} vs {g['success_rate']:.3f}, intervals apart)")
-        elif g["interval"][0] > d["interval"][1]:
-            words.append(f"seed {s}: rigid planning is better ({g['success_rate']:.3f} vs {d['success_rate']:.3f}, intervals apart)")
-        else:
-            words.append(f"seed {s}: no significant difference ({d['success_rate']:.3f} vs {g['success_rate']:.3f})")
-    return "Result: " + "; ".join(words) + "."
+        words.append(f"seed {s}: {_comparison(d, g)}")
+    return f"Result ({loops.pop()} loop): " + "; ".join(words) + "."
 
 
 def selection(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 10, runs: int = 2000, budget: float = 90.0,
@@ -482,17 +526,22 @@ def _read_json(path: Path) -> Any:
 
 def suite_scene(out: Path, scene: Scene, settings: dict[str, Any], progress: bool = False,
                 executor: Executor | None = None) -> dict[str, Any]:
-    """One scene of the suite: the :func:`deformation` experiment with each of :data:`SUITE_SENSORS` and
-    the persistent :func:`accuracy` rows, each in its own folder of ``out``; ``out/result.json`` (written
-    last, with ``"complete": true``) gathers them. ``settings``: seed, n_plans, runs, budget, seeds."""
+    """One scene of the suite: the :func:`deformation` experiment with each of :data:`SUITE_SENSORS`
+    (in each of ``settings["loops"]``; a plan both sensors chose is validated in open loop once) and
+    the persistent :func:`accuracy` rows, each in its own folder of ``out``; ``out/result.json``
+    (written last, with ``"complete": true``) gathers them: ``deformation[sensor]`` the records of
+    that sensor's experiment (each with its ``loop``). ``settings``: seed, n_plans, runs, budget,
+    seeds, loops."""
     s = settings
     t0 = time.perf_counter()
     sim = Simulator(scene)
     data: dict[str, Any] = {"experiment": "suite-scene", "scene": scene.name, "fingerprint": scene.fingerprint(),
                             "settings": s, "nodes": len(sim.nodes), "deformation": {}}
+    open_loop: dict[str, Any] = {}
     for sensor_name in SUITE_SENSORS:
         deformation(out / f"deformation-{sensor_name}", s["seed"], scene, s["n_plans"], s["runs"], s["budget"],
-                    progress, seeds=s["seeds"], executor=executor, sensor=sensor_name)
+                    progress, seeds=s["seeds"], executor=executor, sensor=sensor_name, loops=s["loops"],
+                    open_loop_validations=open_loop)
         data["deformation"][sensor_name] = _read_json(out / f"deformation-{sensor_name}" / "result.json")["records"]
     try:
         accuracy(out / "accuracy", s["seed"], s["n_plans"], s["runs"], s["budget"], progress, scene=scene,
@@ -509,17 +558,23 @@ def suite_scene(out: Path, scene: Scene, settings: dict[str, Any], progress: boo
     return data
 
 
+def _point(v: dict[str, Any] | None) -> tuple[float, float, float] | None:
+    return None if v is None else (v["success_rate"], *v["interval"])
+
+
 def suite(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 3, runs: int = 200, budget: float = 15.0,
           progress: bool = False, seeds: int = 2, executor: Executor | None = None,
-          scenes: Sequence[Scene] | None = None) -> Path:
-    """The deformation experiment (both sensors) and the accuracy rows on every scene of the suite
-    (:func:`~needle_py.scene.suite_scene_names`; ``scene`` alone, or ``scenes``, instead), one folder
-    per scene. Resumable: a scene whose ``result.json`` is complete for these settings is kept, not
-    recomputed; the combined ``report.md``, ``result.json`` and ``suite.png`` are written at the end."""
+          scenes: Sequence[Scene] | None = None, loops: Sequence[Loop] = ("closed", "open")) -> Path:
+    """The deformation experiment (both sensors, in each of ``loops``) and the accuracy rows on every
+    scene of the suite (:func:`~needle_py.scene.suite_scene_names`; ``scene`` alone, or ``scenes``,
+    instead), one folder per scene. Resumable: a scene whose ``result.json`` is complete for these
+    settings is kept, not recomputed; the combined ``report.md``, ``result.json`` and ``suite.png``
+    (one panel per loop) are written at the end."""
     from . import plots
     from .scene import suite_scene_names
 
     check_executor(executor)
+    loops = _check_loops(loops)
     if scenes is not None and scene is not None:
         raise ValueError("scenes: give scene or scenes, not both")
     todo = list(scenes) if scenes is not None else [scene] if scene is not None else [Scene.builtin(n) for n in suite_scene_names()]
@@ -530,7 +585,8 @@ def suite(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 3
         raise ValueError(f"scenes: names must be distinct (they name the folders), got {names}")
     if isinstance(seeds, bool) or not isinstance(seeds, (int, np.integer)) or seeds < 1:
         raise ValueError(f"seeds: must be an integer >= 1, got {seeds!r}")
-    settings = {"seed": int(seed), "n_plans": int(n_plans), "runs": int(runs), "budget": float(budget), "seeds": int(seeds)}
+    settings = {"seed": int(seed), "n_plans": int(n_plans), "runs": int(runs), "budget": float(budget), "seeds": int(seeds),
+                "loops": list(loops)}
     out.mkdir(parents=True, exist_ok=True)
     results = []
     kept = []
@@ -549,24 +605,43 @@ def suite(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 3
         bar.update(1)
     bar.close()
 
-    rows, acc_rows, series = [], [], {}
-    for sensor_name in SUITE_SENSORS:
-        for model in ("deformable", "rigid"):
-            for k in range(seeds):
-                series[f"{model}, {sensor_name} sensor, seed {seed + k}"] = []
+    def pick(r: dict[str, Any], sensor_name: str, loop: str, s: int) -> dict[str, dict[str, Any]]:
+        return {rec["model"]: rec for rec in r["deformation"][sensor_name] if rec["seed"] == s and rec["loop"] == loop}
+
+    # The open loop reads no sensor: one row per seed where both sensors chose the same plans, else
+    # one per sensor's choice.
+    first, other = SUITE_SENSORS
+    rows, acc_rows = [], []
+    series: dict[str, list[Any]] = {}
+    panels: dict[str, list[str]] = {}
+    for loop in loops:
+        for sensor_name in SUITE_SENSORS:
+            for model in ("deformable", "rigid"):
+                for k in range(seeds):
+                    shared = loop == "open" and all(
+                        pick(r, first, loop, seed + k)[model]["plan"] == pick(r, other, loop, seed + k)[model]["plan"]
+                        for r in results)
+                    if shared and sensor_name == other:
+                        continue  # the first sensor's series holds these very validations
+                    name = (f"{model}, {sensor_name} sensor, seed {seed + k}" if loop == "closed" else
+                            f"{model}, both sensors' plan, seed {seed + k}" if shared else
+                            f"{model}, plan chosen with {sensor_name} sensor, seed {seed + k}")
+                    series[name] = [_point(pick(r, sensor_name, loop, seed + k)[model]["validation"]) for r in results]
+                    panels.setdefault("closed loop (LQG feedback)" if loop == "closed" else "open loop (nominal controls)",
+                                      []).append(name)
     all_truncated, all_truth = [], []
     for r in results:
-        for sensor_name in SUITE_SENSORS:
-            records = r["deformation"][sensor_name]
+        for loop in loops:
             for k in range(seeds):
-                pick = {rec["model"]: rec for rec in records if rec["seed"] == seed + k}
-                d, g = pick["deformable"]["validation"], pick["rigid"]["validation"]
-                for model, v in (("deformable", d), ("rigid", g)):
-                    series[f"{model}, {sensor_name} sensor, seed {seed + k}"].append(
-                        None if v is None else (v["success_rate"], *v["interval"]))
-                rows.append([r["scene"], r["nodes"], sensor_name, seed + k,
-                             _rate(d) if d else "no plan", _rate(g) if g else "no plan",
-                             _verdict([pick["deformable"], pick["rigid"]]).removeprefix("Result: ").split(": ", 1)[1].rstrip(".")])
+                same = all(pick(r, first, loop, seed + k)[m]["plan"] == pick(r, other, loop, seed + k)[m]["plan"]
+                           for m in ("deformable", "rigid"))
+                for sensor_name in SUITE_SENSORS if loop == "closed" or not same else (first,):
+                    p = pick(r, sensor_name, loop, seed + k)
+                    d, g = p["deformable"]["validation"], p["rigid"]["validation"]
+                    label = (f"closed, {sensor_name} imaging" if loop == "closed" else
+                             "open (both sensors' plan)" if same else f"open, plan chosen with {sensor_name}")
+                    rows.append([r["scene"], r["nodes"], label, seed + k, _rate(d) if d else "no plan",
+                                 _rate(g) if g else "no plan", _comparison(d, g)])
         acc = r["accuracy"]
         truth = [row["mc_persistent"]["success_rate"] for row in acc["rows"]]
         all_truth += truth
@@ -576,14 +651,16 @@ def suite(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 3
                         + [stats["truncated"]["bias"] if stats["truncated"] else "—"])
     overall = error_stats(all_truncated, all_truth) if all_truth else None
     plots.save_success_by_scene_figure(out / "suite.png", names, series,
-                                       title=f"validated success by scene ({runs} runs per plan; x: no plan)")
+                                       title=f"validated success by scene ({runs} runs per plan; x: no plan)", panels=panels)
     lines = [f"{len(todo)} scenes; per scene and sensor, {seeds} planner seed(s) from {seed}, {n_plans} candidates per "
-             f"run with budget {budget:g} s, the highest-estimate plan of each model validated by {runs} closed-loop "
-             f"runs in the deforming tissue; the accuracy rows are {n_plans} candidates (planner seed {seed}), "
-             f"persistent model, {runs} Monte-Carlo runs each (seed {seed + 1}). Each scene's own reports are in its folder."
+             f"run with budget {budget:g} s, the highest-estimate plan of each model validated by {runs} runs in the "
+             f"deforming tissue in {' and '.join(f'{x} loop' for x in loops)} (open loop: the nominal controls alone, "
+             "validated once for a plan both sensors chose); the accuracy rows are "
+             f"{n_plans} candidates (planner seed {seed}), persistent model, {runs} Monte-Carlo runs each (seed {seed + 1}). "
+             "Each scene's own reports are in its folder."
              + (f" Kept from an earlier run: {', '.join(kept)}." if kept else ""), "",
              "## Deformation: planned with versus without the tissue model", "",
-             *_table(["scene", "nodes", "sensor", "seed", "deformable [95%]", "rigid [95%]", "result"], rows), "",
+             *_table(["scene", "nodes", "loop", "seed", "deformable [95%]", "rigid [95%]", "result"], rows), "",
              "![success by scene](suite.png)", "",
              "## Accuracy against Monte Carlo (MAE in probability units)", "",
              *_table(["scene", "plans", "truncated MAE", "Boole MAE", "LQG-MP MAE", "truncated bias"], acc_rows), ""]

@@ -576,6 +576,7 @@ def save_success_by_scene_figure(
     scenes: Sequence[str],
     series: Mapping[str, Sequence[Any]],
     title: str = "",
+    panels: Mapping[str, Sequence[str]] | None = None,
 ) -> Path:
     """Write a PNG of validated success rates scene by scene: for each scene (x, by name) one marker per
     series with its 95% interval as a vertical error bar, the series side by side.
@@ -589,6 +590,10 @@ def save_success_by_scene_figure(
         Each series by name (e.g. ``"deformable, world sensor"``), n entries: the success rate and
         its 95% interval, in [0, 1] with lo <= rate <= hi, or None where the series has no value
         (no plan found); drawn as a cross at 0.
+    title : str
+    panels : mapping of str to sequence of str, optional
+        Panels side by side sharing the rate axis (e.g. closed and open loop), by title: the names
+        of the series each draws, every series in exactly one. Default: one panel of all.
     """
     names = [str(s) for s in scenes]
     n = len(names)
@@ -605,28 +610,38 @@ def save_success_by_scene_figure(
         if ((v < 0) | (v > 1)).any() or (v[:, 1] > v[:, 0]).any() or (v[:, 0] > v[:, 2]).any():
             raise ValueError(f"series[{name!r}]: each entry must be (rate, lo, hi) with 0 <= lo <= rate <= hi <= 1")
         values[str(name)] = (v, missing)
+    groups = {"": list(values)} if panels is None else {str(k): [str(x) for x in v] for k, v in panels.items()}
+    drawn = [x for v in groups.values() for x in v]
+    if not groups or any(not v for v in groups.values()) or sorted(drawn) != sorted(values):
+        raise ValueError("panels: each panel names some series, and every series is in exactly one panel")
 
-    def draw(fig: Figure, ax: Axes) -> None:
-        k = len(values)
-        width = 0.8 / k
-        markers = "osD^vP*X"
-        for j, (name, (v, missing)) in enumerate(values.items()):
-            x = np.arange(n) - 0.4 + width * (j + 0.5)
-            ok = ~missing
-            color = f"C{j}"
-            ax.errorbar(x[ok], v[ok, 0], yerr=np.c_[v[ok, 0] - v[ok, 1], v[ok, 2] - v[ok, 0]].T, fmt=markers[j % len(markers)],
-                        color=color, mec="k", mew=0.4, ms=5, capsize=2, elinewidth=0.9, label=name)
-            if missing.any():
-                ax.plot(x[missing], np.zeros(int(missing.sum())), ls="none", marker="x", color=color, ms=6)
-        ax.set_xticks(np.arange(n), names, rotation=30, ha="right", fontsize=8)
-        ax.set_xlim(-0.6, n - 0.4)
-        ax.set_ylim(-0.03, 1.03)
-        ax.set_ylabel("validated success rate (95% interval)")
-        ax.grid(True, axis="y", color="0.9", lw=0.6)
-        ax.set_title(title or "success by scene (x: no plan)", fontsize=10)
-        ax.legend(fontsize=7, framealpha=0.9, loc="lower left")
+    def draw(fig: Figure, axes: Any) -> None:
+        for ax, (panel, members) in zip(np.atleast_1d(axes), groups.items()):
+            k = len(members)
+            width = 0.8 / k
+            markers = "osD^vP*X"
+            for j, name in enumerate(members):
+                v, missing = values[name]
+                x = np.arange(n) - 0.4 + width * (j + 0.5)
+                ok = ~missing
+                color = f"C{j % 10}"
+                ax.errorbar(x[ok], v[ok, 0], yerr=np.c_[v[ok, 0] - v[ok, 1], v[ok, 2] - v[ok, 0]].T,
+                            fmt=markers[j % len(markers)], color=color, mec="k", mew=0.4, ms=5, capsize=2,
+                            elinewidth=0.9, label=name)
+                if missing.any():
+                    ax.plot(x[missing], np.zeros(int(missing.sum())), ls="none", marker="x", color=color, ms=6)
+            ax.set_xticks(np.arange(n), names, rotation=30, ha="right", fontsize=8)
+            ax.set_xlim(-0.6, n - 0.4)
+            ax.set_ylim(-0.03, 1.03)
+            ax.grid(True, axis="y", color="0.9", lw=0.6)
+            if panel:
+                ax.set_title(panel, fontsize=9)
+            ax.legend(fontsize=7, framealpha=0.9, loc="lower left")
+        np.atleast_1d(axes)[0].set_ylabel("validated success rate (95% interval)")
+        fig.suptitle(title or "success by scene (x: no plan)", fontsize=10)
 
-    return _figure(path, (max(6.4, 1.1 * n + 2.0), 4.6), draw)
+    k = len(groups)
+    return _figure(path, (k * max(6.4, 1.1 * n + 2.0), 4.6), draw, ncols=k, sharey=True)
 
 def save_labels_figure(
     path: str | Path,
