@@ -1,5 +1,6 @@
 """The scene suite (issue 14): every suite scene loads, meshes within its bound, plans and runs the
-pipeline end to end (both sensors across the suite); `experiment suite` is resumable scene by scene."""
+pipeline end to end (both sensors across the suite); `experiment suite` is resumable scene by scene
+and shows the deformation experiment in closed and open loop."""
 
 from __future__ import annotations
 
@@ -118,6 +119,57 @@ def test_suite_resumes_keeping_finished_scenes(tmp_path, monkeypatch) -> None:
     assert calls == ["small", "small-soft"]
 
 
+def test_suite_shows_both_loops_and_validates_a_plan_in_open_loop_once(tmp_path, monkeypatch) -> None:
+    opened: list[str] = []
+    real = experiments.monte_carlo
+
+    def counting(sim, plan, controller, *args, **kwargs):
+        from needle_py.design import plan_id
+
+        assert kwargs["loop"] == "open"
+        opened.append(plan_id(plan.controls, plan.reduced))
+        return real(sim, plan, controller, *args, **kwargs)
+
+    monkeypatch.setattr(experiments, "monte_carlo", counting)
+    out = tmp_path / "suite"
+    experiments.suite(out, scenes=_two_small_scenes()[:1], **_OPTIONS)
+    data = json.loads((out / "small" / "result.json").read_text())
+    assert data["settings"]["loops"] == ["closed", "open"]
+    by = {(rec["loop"], rec["model"], sensor): rec for sensor, records in data["deformation"].items() for rec in records}
+    assert sorted(by) == sorted((loop, model, sensor) for loop in ("closed", "open") for model in ("deformable", "rigid")
+                                for sensor in experiments.SUITE_SENSORS)
+    for model in ("deformable", "rigid"):
+        tissue, world = by[("open", model, "tissue")], by[("open", model, "world")]
+        # The open loop is of the plan the sensor's experiment chose, on the closed loop's seed.
+        assert tissue["plan"] == by[("closed", model, "tissue")]["plan"] and world["plan"] == by[("closed", model, "world")]["plan"]
+        assert tissue["validation"]["seed"] == by[("closed", model, "tissue")]["validation"]["seed"]
+        assert not tissue["shared"] and world["shared"] == (world["plan"] == tissue["plan"])
+        if world["shared"]:
+            assert world["validation"] == tissue["validation"]
+    # One open-loop validation per distinct plan, not one per sensor.
+    distinct = [p for m in ("deformable", "rigid") for p in {by[("open", m, s)]["plan"] for s in experiments.SUITE_SENSORS}]
+    assert sorted(opened) == sorted(distinct)
+    report = (out / "report.md").read_text()
+    assert "| small | 670 | closed, tissue imaging |" in report and "| small | 670 | closed, world imaging |" in report
+    assert "| small | 670 | open (" in report
+
+
+def test_deformation_closed_loop_records_do_not_depend_on_the_open_loop(tmp_path) -> None:
+    small = Scene.builtin("small")
+    options = {"seed": 0, "scene": small, "n_plans": 1, "runs": 20, "budget": 20.0, "seeds": 1, "sensor": "world"}
+    both = json.loads(experiments.deformation(tmp_path / "both", **options).with_name("result.json").read_text())
+    closed = json.loads(experiments.deformation(tmp_path / "closed", loops=("closed",), **options)
+                        .with_name("result.json").read_text())
+    assert [r for r in both["records"] if r["loop"] == "closed"] == closed["records"]
+    assert {r["loop"] for r in both["records"]} == {"closed", "open"}
+    report = (tmp_path / "both" / "report.md").read_text()
+    assert "Result (closed loop): seed 0:" in report and "Result (open loop): seed 0:" in report
+    with pytest.raises(ValueError, match="loops"):
+        experiments.deformation(tmp_path / "bad", loops=("closed", "half"), **options)
+    with pytest.raises(ValueError, match="loops"):
+        experiments.deformation(tmp_path / "bad", loops=(), **options)
+
+
 def test_suite_refuses_bad_scene_lists(tmp_path) -> None:
     small = Scene.builtin("small")
     with pytest.raises(ValueError, match="scenes: names must be distinct"):
@@ -135,4 +187,10 @@ def test_success_by_scene_figure_checks_its_series(tmp_path) -> None:
         save_success_by_scene_figure(tmp_path / "t.png", ["a", "b"], {"x": [(0.9, 0.8, 0.95)]})
     with pytest.raises(ValueError, match="lo <= rate <= hi"):
         save_success_by_scene_figure(tmp_path / "t.png", ["a"], {"x": [(0.7, 0.8, 0.95)]})
+    assert not (tmp_path / "t.png").exists()
+    two = {"x": [(0.9, 0.8, 0.95)], "y": [(0.5, 0.4, 0.6)]}
+    assert save_success_by_scene_figure(tmp_path / "p.png", ["a"], two, panels={"closed": ["x"], "open": ["y"]}).is_file()
+    for panels in ({"closed": ["x"]}, {"closed": ["x", "y"], "open": ["y"]}, {"closed": ["x", "y"], "open": []}):
+        with pytest.raises(ValueError, match="panels"):
+            save_success_by_scene_figure(tmp_path / "t.png", ["a"], two, panels=panels)
     assert not (tmp_path / "t.png").exists()
