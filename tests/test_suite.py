@@ -194,3 +194,17 @@ def test_success_by_scene_figure_checks_its_series(tmp_path) -> None:
         with pytest.raises(ValueError, match="panels"):
             save_success_by_scene_figure(tmp_path / "t.png", ["a"], two, panels=panels)
     assert not (tmp_path / "t.png").exists()
+
+
+def test_the_suite_command_writes_both_loops(tmp_path, capsys) -> None:
+    from needle_py.cli import main
+
+    out = tmp_path / "cli"
+    assert main(["experiment", "suite", "--scene", "small", "--n-plans", "1", "--runs", "20", "--budget", "20",
+                 "--out", str(out)]) == 0
+    assert "report:" in capsys.readouterr().out
+    data = json.loads((out / "result.json").read_text())
+    assert data["settings"]["loops"] == ["closed", "open"] and data["scenes"] == ["small"]
+    report = (out / "report.md").read_text()
+    assert report.count("| small | 670 | closed, ") == 4 and "| small | 670 | open (" in report  # 2 seeds
+    assert (out / "suite.png").is_file()
