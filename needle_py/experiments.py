@@ -224,7 +224,8 @@ def deformation(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: i
                 if b is not None and not shared:
                     done[key] = validation_dict(monte_carlo(sim, b.plan, None, runs, mc_seed, loop="open",
                                                             progress=progress, executor=executor))
-                records.append({**base, "loop": "open", "validation": done[key] if b else None, "shared": shared})
+                records.append({**base, "loop": "open", "validation": done[key] if b else None, "shared": shared,
+                                "nominal": _nominal_replay(sim, b.plan) if b else None})
     lines = [f"Scene `{scene.name}`; {n_plans} candidates per run, the highest-estimate one (its estimate with "
              f"{sensor}-frame imaging) validated by {runs} runs in the deforming tissue: closed loop (LQG feedback, "
              f"{sensor}-frame imaging) and open loop (the nominal controls alone, no sensor; the same "
@@ -234,11 +235,24 @@ def deformation(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: i
         sel = [rec for rec in records if rec["loop"] == loop]
         rows = [[rec["seed"], rec["model"], rec["candidates"], rec["estimate"] if rec["estimate"] is not None else "—",
                  _rate(rec["validation"]) if rec["validation"] else "no plan"] for rec in sel]
-        lines += [f"## {'Closed loop' if loop == 'closed' else 'Open loop'}", "",
-                  *_table(["seed", "planning model", "candidates", "estimate (own model, closed loop)",
-                           "validated in deforming tissue [95%]"], rows), "", _verdict(sel), ""]
+        header = ["seed", "planning model", "candidates", "estimate (own model, closed loop)", "validated in deforming tissue [95%]"]
+        if loop == "open":  # what the noise-free run of the controls does, and how far the planner's prediction was
+            header += ["noise-free run", "its tip from the predicted, mm"]
+            rows = [row + (["succeeds" if rec["nominal"]["success"] else "fails", rec["nominal"]["tip_offset_mm"]]
+                           if rec["nominal"] else ["—", "—"]) for row, rec in zip(rows, sel)]
+        lines += [f"## {'Closed loop' if loop == 'closed' else 'Open loop'}", "", *_table(header, rows), "", _verdict(sel), ""]
     return save_experiment_report(out, "Deformation: planning with versus without the tissue model", lines,
                   {"experiment": "deformation", "runs": runs, "sensor": sensor, "loops": list(loops), "records": records})
+
+
+def _nominal_replay(sim: Simulator, plan: Plan) -> dict[str, Any]:
+    """The plan's controls run once without noise in ``sim`` (the open loop's mean run): whether that
+    run succeeds and how far its final tip lands from the tip its planner predicted (mm; 0 for a plan
+    made in ``sim``'s own tissue model)."""
+    final = sim.rollout(sim.initial_state(), plan.controls)[-1]
+    tip = sim.reduced(final)[:2]
+    return {"success": bool(final.in_target and not final.collided and not final.exited),
+            "tip_offset_mm": float(np.hypot(*(tip - plan.reduced[-1, :2])))}
 
 
 def _comparison(d: dict[str, Any] | None, g: dict[str, Any] | None) -> str:

@@ -162,6 +162,10 @@ def test_deformation_closed_loop_records_do_not_depend_on_the_open_loop(tmp_path
                         .with_name("result.json").read_text())
     assert [r for r in both["records"] if r["loop"] == "closed"] == closed["records"]
     assert {r["loop"] for r in both["records"]} == {"closed", "open"}
+    # The noise-free run of a deformable plan is its own prediction (the planner steps equal full
+    # steps to round-off, issue 12); a rigid plan's lands elsewhere in the deforming tissue.
+    nominal = {r["model"]: r["nominal"] for r in both["records"] if r["loop"] == "open"}
+    assert nominal["deformable"]["tip_offset_mm"] < 1e-6 < nominal["rigid"]["tip_offset_mm"]
     report = (tmp_path / "both" / "report.md").read_text()
     assert "Result (closed loop): seed 0:" in report and "Result (open loop): seed 0:" in report
     with pytest.raises(ValueError, match="loops"):
