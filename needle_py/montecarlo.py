@@ -217,7 +217,7 @@ def run_system_chunk(chunk: RunChunk) -> ChunkRuns:
     steps with that stage's parameters, observes with the stage's imaging noise and updates x̂
     with the applied control. A run steps on to T after a collision or an exit (so that every run
     has a final deviation) and fails by the first state that collided or exited; it succeeds when
-    no state did and the final one reached the goal."""
+    no state did and the final one reached the goal. Open loop is this loop with all gains zero."""
     system, T = chunk.sim, len(chunk.controls)
     L, K, A, B, H = chunk.gains
     n, n_z = A.shape[1], H.shape[1]
