@@ -22,20 +22,8 @@ from needle_py.planning import path_distance, plan_candidates
 
 
 def ours(scene: Scene, sim: Simulator, n_plans: int, budget: float, seed: int, solver: str = "condensed") -> dict:
-    steps = 0
-    expand = sim.expand
-
-    def counting(state, controls, s=None, band=None):
-        nonlocal steps
-        steps += len(controls)
-        return expand(state, controls, s, band)
-
-    sim.expand = counting  # type: ignore[method-assign]
-    try:
-        r = plan_candidates(scene, n_plans, budget, seed, rigid=sim.rigid, simulator=sim, solver=solver)
-    finally:
-        del sim.expand
-    return {"first": r.time_to_first, "plans": len(r.plans), "time": r.time_used, "steps": steps, "nodes": r.tree_size,
+    r = plan_candidates(scene, n_plans, budget, seed, rigid=sim.rigid, simulator=sim, solver=solver)
+    return {"first": r.time_to_first, "plans": len(r.plans), "time": r.time_used, "steps": r.steps, "nodes": r.tree_size,
             "controls": [p.controls for p in r.plans]}
 
 

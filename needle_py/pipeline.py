@@ -266,7 +266,7 @@ def evaluate_plans(
     rebased = needle and model_sim is not sim and model_sim.rigid
     if planning is None:
         planning = PlanningResult(list(plans), "found" if plans else "no_plan", 0, 0, 0, 0.0, None,
-                                  f"{len(plans)} given plans")
+                                  f"{len(plans)} given plans", 0)
     validate_top = len(plans) if validate_top is None else validate_top
     settings = {"n_candidates": len(plans), "seed": int(seed), "noise_model": noise_model, "sensor": sensor,
                 "mc_runs": int(mc_runs), "validate_top": int(validate_top), "mc_mode": mc_mode,

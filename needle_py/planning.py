@@ -117,6 +117,8 @@ class PlanningResult:
         Trees grown (a fresh one for each plan, or when one stalls).
     iterations : int
         Expansions attempted.
+    steps : int
+        Simulator steps the search took (every child of every expansion).
     time_used : float
         Wall time, s.
     time_to_first : float or None
@@ -133,6 +135,7 @@ class PlanningResult:
     time_used: float
     time_to_first: float | None
     message: str
+    steps: int
 
 
 def path_distance(a: NDArray[np.float64], b: NDArray[np.float64], samples: int = 64) -> float:
@@ -309,7 +312,8 @@ class RrtPlanner:
             status, message = "partial", f"budget spent: found {len(plans)} of {s.n_plans} distinct plans"
         else:
             status, message = "no_plan", "no plan found within the budget"
-        return PlanningResult(plans, status, search.tree_size, search.trees, search.iterations, elapsed, time_to_first, message)
+        return PlanningResult(plans, status, search.tree_size, search.trees, search.iterations, elapsed, time_to_first, message,
+                              search.steps)
 
     def exact_plan(self, controls: NDArray[np.float64]) -> Plan:
         """The plan of ``controls`` (T, 2) as kept: replayed with full steps (a plan found on the
@@ -517,7 +521,7 @@ def plan_system(system: Any, settings: SystemPlannerSettings, seed: int) -> Plan
     low, high = (np.asarray(b, dtype=np.float64) for b in system.control_bounds())
     t0 = time.perf_counter()
     plans: list[Plan] = []
-    iterations = nodes = trees = 0
+    iterations = nodes = trees = steps = 0
     time_to_first = None
     root = system.initial_state()
     x_root = checked_reduced(system, root)
@@ -543,6 +547,7 @@ def plan_system(system: Any, settings: SystemPlannerSettings, seed: int) -> Plan
             best = None
             for u in np.clip(proposal, low, high):
                 y, x = checked_step(system, states[i], u, s0)
+                steps += 1
                 o = checked_outcome(system, y)
                 if o.collided or o.exited:
                     continue
@@ -584,4 +589,4 @@ def plan_system(system: Any, settings: SystemPlannerSettings, seed: int) -> Plan
         status, message = "partial", f"budget spent: found {len(plans)} of {settings.n_plans} plans"
     else:
         status, message = "no_plan", "no plan found within the budget"
-    return PlanningResult(plans, status, nodes, trees, iterations, elapsed, time_to_first, message)
+    return PlanningResult(plans, status, nodes, trees, iterations, elapsed, time_to_first, message, steps)

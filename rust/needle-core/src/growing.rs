@@ -4,13 +4,14 @@
 //! starts empty and, before a node is expanded, takes in the free dofs of the nodes within reach of
 //! that node's tip (what its step reads: the kernel and the cut's look-ahead), each with its
 //! compliance column K̂(ν)⁻¹ e_j solved once and shared by every node of every tree. A child's
-//! increment is then ΔU_S = C_{S,J} Δf_J, as on a plan's band, and a state made this way (a
-//! *partial* state) carries its cumulative load, so that the dofs the band took in after it was
-//! made are filled in exactly (U_d = base_d + Σ_j C_{d,j} F_j) before it is expanded, and its whole
-//! field can be rebuilt with one solve for anything else. The band grows only between expansions,
-//! never during the parallel stepping of one, so results do not depend on the thread count; and
-//! when it would exceed its memory bound it stops growing and the nodes it does not cover are
-//! expanded with full steps (exact either way).
+//! increment is then ΔU = C_{E,J} Δf_J on the dofs E it keeps exact: those near its parent's tip
+//! and those its shaft's points read, not the whole band (two children in three are never
+//! expanded). A state made this way (a *partial* state) carries its cumulative load, so that the
+//! dofs it reads but does not hold exactly are filled in (U_d = base_d + Σ_j C_{d,j} F_j) before
+//! it is expanded, and its whole field can be rebuilt with one solve for anything else. The band
+//! grows only between expansions, never during the parallel stepping of one, so results do not
+//! depend on the thread count; and when it would exceed its memory bound it stops growing and the
+//! nodes it does not cover are expanded with full steps (exact either way).
 
 use crate::error::{invalid, CoreError, Result};
 use crate::loads::Rhs;
@@ -259,6 +260,8 @@ impl BandDofs {
             load[j as usize] = v;
             at.push((self.position[j as usize] as usize, v));
         }
+        // In band order: each column below is then read front to back.
+        at.sort_unstable_by_key(|&(a, _)| a);
         let mut u = y.displacements.as_ref().clone();
         for &b in exact.iter().filter(|b| p.exact.binary_search(b).is_err()) {
             let (col, g) = (&self.columns[b as usize], self.global[b as usize]);

@@ -126,6 +126,8 @@ pub struct TreeSearch {
     tree_iterations: u64,
     iterations: u64,
     trees: u64,
+    /// Simulator steps taken (children of every expansion).
+    steps: u64,
     /// Nodes of the trees already abandoned.
     old_nodes: u64,
     /// Scratch for the nearest-candidate query: (squared distance, node).
@@ -158,6 +160,7 @@ impl TreeSearch {
             tree_iterations: 0,
             iterations: 0,
             trees: 0,
+            steps: 0,
             old_nodes: 0,
             scratch: Vec::new(),
         })
@@ -171,6 +174,11 @@ impl TreeSearch {
     /// Trees grown so far.
     pub fn trees(&self) -> u64 {
         self.trees
+    }
+
+    /// Simulator steps taken so far.
+    pub fn steps(&self) -> u64 {
+        self.steps
     }
 
     /// Nodes in all trees grown so far.
@@ -297,6 +305,7 @@ impl TreeSearch {
         let controls = self.sample_controls(reach);
         let parent = &self.tree[reach.node].state;
         let children = self.sim.expand_states(parent, &controls, &self.nominal, self.band.as_deref())?;
+        self.steps += controls.len() as u64;
         let gap = |y: &State| {
             let p = y.tip().pos;
             (p[0] - sample[0]).hypot(p[1] - sample[1])

@@ -56,6 +56,12 @@ impl TreeSearch {
         self.lock().trees()
     }
 
+    /// Simulator steps taken so far.
+    #[getter]
+    fn steps(&self) -> u64 {
+        self.lock().steps()
+    }
+
     /// Nodes in all trees grown so far.
     #[getter]
     fn tree_size(&self) -> u64 {
