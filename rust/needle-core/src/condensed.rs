@@ -207,9 +207,10 @@ enum Mode<'a> {
     /// U exact on the band: U = base + K̂⁻¹ load there; `load` the cumulative scaled load since
     /// `base`, a full field valid everywhere.
     Condensed { band: &'a Band, base: Arc<Vec<f64>>, load: Vec<f64> },
-    /// One step of a planner's child on a growing band (U exact on the band's dofs), from a tip at
-    /// `tip`; `load` as in `Condensed`.
-    Growing { band: &'a GrowingBand, dofs: &'a BandDofs, base: Arc<Vec<f64>>, load: Vec<f64>, tip: Vec2, exact: Arc<Vec<u32>> },
+    /// One step of a planner's child on a growing band from a tip at `tip`; `load` as in
+    /// `Condensed`; `pending` the step's increment (band index, value), added to U on `exact`
+    /// only when the child is expanded (most children never are).
+    Growing { band: &'a GrowingBand, dofs: &'a BandDofs, base: Arc<Vec<f64>>, load: Vec<f64>, tip: Vec2, exact: Arc<Vec<u32>>, pending: Vec<(u32, f64)> },
 }
 
 impl<'a> TissueSolver<'a> {
@@ -229,14 +230,14 @@ impl<'a> TissueSolver<'a> {
     pub fn growing(band: &'a GrowingBand, dofs: &'a BandDofs, prepared: &Prepared) -> Self {
         let (base, load, exact) = (prepared.base.clone(), prepared.load.clone(), prepared.exact.clone());
         let tip = prepared.parent.tip().pos;
-        Self { mode: Mode::Growing { band, dofs, base, load, tip, exact }, fell_back: false, last_kernel: None }
+        Self { mode: Mode::Growing { band, dofs, base, load, tip, exact, pending: Vec::new() }, fell_back: false, last_kernel: None }
     }
 
     /// The partial record of the state the last step made, on a growing band; None otherwise (a
     /// full field, or a plan's band whose states never leave the core).
     pub fn child_partial(&self) -> Option<Partial> {
         match &self.mode {
-            Mode::Growing { band, dofs, base, load, exact, .. } => Some(dofs.partial(band, base, load, exact)),
+            Mode::Growing { band, dofs, base, load, exact, pending, .. } => Some(dofs.partial(band, base, load, exact, pending)),
             _ => None,
         }
     }
@@ -271,8 +272,9 @@ impl<'a> TissueSolver<'a> {
         }
     }
 
-    /// U + Δu for the load increment `rhs` (scaled by 1/E) over the free dofs.
-    pub(crate) fn apply(&mut self, el: &Elasticity, u: &[f64], rhs: Rhs, nu: f64) -> Result<Vec<f64>> {
+    /// U + Δu for the load increment `rhs` (scaled by 1/E) over the free dofs; None on a growing
+    /// band, where U stays as it was and Δu is pending (the child's partial record holds it).
+    pub(crate) fn apply(&mut self, el: &Elasticity, u: &[f64], rhs: Rhs, nu: f64) -> Result<Option<Vec<f64>>> {
         if let Mode::Condensed { band, load, .. } = &mut self.mode {
             rhs.touched.iter().for_each(|&j| load[j] += rhs.values[j]);
             if nu == band.poisson_ratio {
@@ -281,22 +283,22 @@ impl<'a> TissueSolver<'a> {
                     for (&g, d) in band.global.iter().zip(du) {
                         new_u[g] += d;
                     }
-                    return Ok(new_u);
+                    return Ok(Some(new_u));
                 }
             }
-            return self.fall_back(el);
+            return self.fall_back(el).map(Some);
         }
-        if let Mode::Growing { band, dofs, load, exact, .. } = &mut self.mode {
+        if let Mode::Growing { band, dofs, load, pending, .. } = &mut self.mode {
             rhs.touched.iter().for_each(|&j| load[j] += rhs.values[j]);
             if nu == band.poisson_ratio() {
-                let mut new_u = u.to_vec();
-                if dofs.add_increment(&mut new_u, &rhs, exact) {
-                    return Ok(new_u);
+                if let Some(at) = dofs.band_entries(&rhs) {
+                    *pending = at;
+                    return Ok(None);
                 }
             }
-            return self.fall_back(el);
+            return self.fall_back(el).map(Some);
         }
-        el.add_solution(nu, rhs.values, u)
+        el.add_solution(nu, rhs.values, u).map(Some)
     }
 
     /// U = base + K̂(ν_band)⁻¹ load over the whole mesh; full steps from now on.

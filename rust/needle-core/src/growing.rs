@@ -263,6 +263,7 @@ impl BandDofs {
         // In band order: each column below is then read front to back.
         at.sort_unstable_by_key(|&(a, _)| a);
         let mut u = y.displacements.as_ref().clone();
+        self.add_increment(&mut u, &p.pending, &p.exact);
         for &b in exact.iter().filter(|b| p.exact.binary_search(b).is_err()) {
             let (col, g) = (&self.columns[b as usize], self.global[b as usize]);
             u[g] = p.base[g] + at.iter().map(|&(a, v)| col[a] * v).sum::<f64>();
@@ -273,16 +274,17 @@ impl BandDofs {
         Ok(Prepared { parent, base: p.base.clone(), load, exact })
     }
 
-    /// ΔU on the band dofs `exact` for a load increment over the free dofs, added into `u`
-    /// (global dofs); false (u untouched) if the increment touches a dof outside the band.
-    pub(crate) fn add_increment(&self, u: &mut [f64], rhs: &Rhs, exact: &[u32]) -> bool {
-        let touched: Vec<(usize, f64)> = rhs.entries().collect();
-        if touched.iter().any(|&(j, _)| !self.contains(j)) {
-            return false;
-        }
+    /// A load increment over the free dofs as (band index, value); None if it touches a dof
+    /// outside the band.
+    pub(crate) fn band_entries(&self, rhs: &Rhs) -> Option<Vec<(u32, f64)>> {
+        rhs.entries().map(|(j, v)| self.contains(j).then(|| (self.position[j], v))).collect()
+    }
+
+    /// ΔU = C_{exact,J} Δf_J added into `u` (global dofs) for the increment `at` (band index, value).
+    fn add_increment(&self, u: &mut [f64], at: &[(u32, f64)], exact: &[u32]) {
         let mut du = vec![0.0; exact.len()];
-        for (j, v) in touched {
-            let col = &self.columns[self.position[j] as usize];
+        for &(j, v) in at {
+            let col = &self.columns[j as usize];
             for (d, &b) in du.iter_mut().zip(exact) {
                 *d += v * col[b as usize];
             }
@@ -290,15 +292,29 @@ impl BandDofs {
         for (&b, d) in exact.iter().zip(du) {
             u[self.global[b as usize]] += d;
         }
-        true
+    }
+
+    /// A partial state of this band brought up to date: its pending increment added to its field.
+    pub fn settle(&self, y: &mut State) {
+        let Some(p) = &y.partial else { return };
+        if p.pending.is_empty() {
+            return;
+        }
+        let mut u = y.displacements.as_ref().clone();
+        self.add_increment(&mut u, &p.pending, &p.exact);
+        y.displacements = Arc::new(u);
+        let mut settled = p.as_ref().clone();
+        settled.pending.clear();
+        y.partial = Some(Arc::new(settled));
     }
 
     /// The partial record of a child made on this band from `base` with cumulative `load`.
-    pub(crate) fn partial(&self, band: &GrowingBand, base: &Arc<Vec<f64>>, load: &[f64], exact: &Arc<Vec<u32>>) -> Partial {
+    pub(crate) fn partial(&self, band: &GrowingBand, base: &Arc<Vec<f64>>, load: &[f64], exact: &Arc<Vec<u32>>, pending: &[(u32, f64)]) -> Partial {
         Partial {
             band: band.id,
             poisson_ratio: band.poisson_ratio,
             exact: exact.clone(),
+            pending: pending.to_vec(),
             base: base.clone(),
             load: load.iter().enumerate().filter(|(_, &v)| v != 0.0).map(|(j, &v)| (j as u32, v)).collect(),
         }

@@ -52,7 +52,10 @@ impl Simulator {
             load.friction(&prev, &y.shaft[k], s.friction, -1.0);
             load.cutting(&moved, &self.kernel_at(&moved), x[2], s.cutting_force, 1.0);
             load.cutting(&y.shaft[k], &self.kernel_at(&y.shaft[k]), y.heading, s.cutting_force, -1.0);
-            z.displacements = Arc::new(tissue.apply(el, disp, load.into_rhs(), s.poisson_ratio)?);
+            // A perturbation is never taken on a growing band, whose increments stay pending.
+            if let Some(u) = tissue.apply(el, disp, load.into_rhs(), s.poisson_ratio)? {
+                z.displacements = Arc::new(u);
+            }
         }
         z.shaft[k] = moved;
         z.heading = x[2];

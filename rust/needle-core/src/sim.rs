@@ -342,7 +342,9 @@ impl Simulator {
                 // The tip at the entry surface (nothing inserted yet) carries no cutting load.
                 load.cutting(&tip, &tip_kernel, y.heading, s.cutting_force, -1.0);
             }
-            next.displacements = Arc::new(tissue.apply(el, disp, load.into_rhs(), s.poisson_ratio)?);
+            if let Some(u) = tissue.apply(el, disp, load.into_rhs(), s.poisson_ratio)? {
+                next.displacements = Arc::new(u);
+            }
             tissue.remember_kernel(&new_tip, new_kernel);
         }
         check_step_finite(&next)?;
@@ -403,7 +405,11 @@ impl Simulator {
     /// count), then the children step on it in parallel and come out partial states. A node the
     /// band cannot cover (its memory bound) is expanded with full steps from its rebuilt field.
     pub fn expand_growing(&self, y: &State, controls: &[[f64; 2]], s: &Parameters, band: &GrowingBand) -> Result<Vec<Snapshot>> {
-        self.snapshots(self.expand_states(y, controls, s, Some(band))?)
+        let mut children = self.expand_states(y, controls, s, Some(band))?;
+        // What a user reads of a child (its world pose) needs its pending increment.
+        let dofs = band.read();
+        children.iter_mut().for_each(|(child, _)| dofs.settle(child));
+        self.snapshots(children)
     }
 
     /// Batched expansion for planners: one step from `y` for each candidate control, in

@@ -63,9 +63,12 @@ pub struct Partial {
     /// The growing band the state was made on.
     pub band: u64,
     pub poisson_ratio: f64,
-    /// Band indices exact in the state's `displacements`, sorted: the dofs near its parent's tip
-    /// and those its shaft's points read.
+    /// Band indices exact in the state's `displacements` once `pending` is added there, sorted:
+    /// the dofs near its parent's tip and those its shaft's points read.
     pub exact: Arc<Vec<u32>>,
+    /// The last step's load increment (band index, value) whose ΔU on `exact` is not yet in
+    /// `displacements`: a child is brought up to date only when it is expanded.
+    pub pending: Vec<(u32, f64)>,
     /// A field exact everywhere that the trajectory started from.
     pub base: Arc<Vec<f64>>,
     /// The cumulative load since `base` over the free dofs (scaled by 1/E), as (free dof, value)
