@@ -8,6 +8,8 @@ input, so that a vertex placed on an edge in decimal TOML counts as on it.
 
 from __future__ import annotations
 
+import heapq
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -193,3 +195,47 @@ def polygon_strictly_inside(inner: FloatArray, outer: FloatArray) -> str | None:
     if crossing.any():
         return f"edge {int(np.flatnonzero(crossing)[0])} touches or crosses the boundary"
     return None
+
+
+def signed_distance_inside(points: FloatArray, polygon: FloatArray) -> FloatArray:
+    """Signed distance ``(k,)`` of ``points (k, 2)`` to the boundary of ``polygon (n, 2)``: positive
+    inside, negative outside, 0 on the boundary."""
+    d = distance_to_boundary(points, polygon)
+    return np.where(points_in_polygon(points, polygon), d, -d)
+
+
+def pole_of_inaccessibility(polygon: FloatArray, tolerance: float | None = None) -> FloatArray:
+    """The point ``(2,)`` inside ``polygon (n, 2)`` farthest from its boundary, to within ``tolerance``
+    (default ``1e-3`` of the polygon's extent, a few µm on a target; a finer one only multiplies the cells
+    along a ridge of equal depth): the cell-subdivision search of Mapbox's polylabel
+    (Agafonkin 2016). A square cell of half-size h centred at c holds no point deeper than
+    d(c) + h√2, so cells that cannot beat the best found by more than the tolerance are dropped."""
+    lo, hi = polygon.min(axis=0), polygon.max(axis=0)
+    tol = 1e-3 * extent(polygon) if tolerance is None else tolerance
+    half = 0.5 * float(np.min(hi - lo))
+
+    def depth(points: FloatArray) -> FloatArray:
+        return signed_distance_inside(points, polygon)
+
+    xs = np.arange(lo[0] + half, hi[0] + half, 2 * half)
+    ys = np.arange(lo[1] + half, hi[1] + half, 2 * half)
+    centres = np.array([(x, y) for x in xs for y in ys])
+    start = np.vstack((centroid(polygon), 0.5 * (lo + hi)))
+    d_start = depth(start)
+    best, best_depth = start[int(np.argmax(d_start))], float(d_start.max())
+    heap: list[tuple[float, float, float, float, float]] = []  # (-bound, depth, x, y, half-size)
+
+    def push(cells: FloatArray, h: float) -> None:
+        for (x, y), d in zip(cells, depth(cells)):
+            heapq.heappush(heap, (-(d + h * np.sqrt(2.0)), float(d), float(x), float(y), h))
+
+    push(centres, half)
+    while heap:
+        neg_bound, d, x, y, h = heapq.heappop(heap)
+        if d > best_depth:
+            best, best_depth = np.array([x, y]), d
+        if -neg_bound - best_depth <= tol:
+            break  # the heap is ordered by bound: no cell left can beat the best by more than tol
+        h /= 2
+        push(np.array([(x - h, y - h), (x + h, y - h), (x - h, y + h), (x + h, y + h)]), h)
+    return np.asarray(best, dtype=np.float64)

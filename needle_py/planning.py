@@ -308,6 +308,14 @@ class PlannerSettings:
     band_bytes : int
         Memory bound of the growing band's compliance, bytes; beyond it the band stops growing and
         nodes it does not cover are expanded with full steps.
+    aim_inside : bool
+        Deepen each plan found into the target (:func:`aim_inside_target`) before it is compared with
+        the plans kept: up to its last ``AIM_TAIL_STAGES`` stages are regrown, and stages added,
+        towards the target's deepest point, within ``insertion_range``, ``max_command`` and
+        ``max_stages``, collision-free, so that the final tip's target margin — its signed distance
+        inside the target, tissue frame (:meth:`~needle_py.scene.Target.margin`) — is the largest
+        found and the plan still a success. False keeps plans that end where the tip first enters
+        the target (at its rim).
     """
 
     n_plans: int
@@ -323,6 +331,7 @@ class PlannerSettings:
     progress: bool = False
     solver: Solver = "condensed"
     band_bytes: int = 256 * 2**20
+    aim_inside: bool = True
 
     def __post_init__(self) -> None:
         n, budget, limit = self.n_plans, self.time_budget_s, self.max_iterations
@@ -341,6 +350,8 @@ class PlannerSettings:
         check_choice("solver", self.solver, SOLVERS)
         if isinstance(self.band_bytes, bool) or not isinstance(self.band_bytes, (int, np.integer)) or self.band_bytes < 0:
             raise ValueError(f"band_bytes: must be an integer >= 0, got {self.band_bytes!r}")
+        if not isinstance(self.aim_inside, (bool, np.bool_)):
+            raise ValueError(f"aim_inside: must be True or False, got {self.aim_inside!r}")
 
 
 class TipSample(NamedTuple):
@@ -431,8 +442,12 @@ class RrtPlanner:
                 if reach is None:
                     continue
                 plan = self.connect(rng, tree, reach, sample)
+                if plan is not None and s.aim_inside:
+                    # Deepened before the distinctness check: the kept plans are compared as kept.
+                    plan = aim_inside_target(self.sim, self.exact_plan(plan), self.insertion_range,
+                                             self.max_command, self.max_stages)
                 if plan is not None and self.is_distinct(plan, plans):
-                    plans.append(self.exact_plan(plan))
+                    plans.append(plan if s.aim_inside else self.exact_plan(plan))
                     if time_to_first is None:
                         time_to_first = time.perf_counter() - t0
                     bar.update(1)
@@ -597,6 +612,7 @@ def plan_candidates(
     progress: bool = PlannerSettings.progress,
     solver: Solver = PlannerSettings.solver,
     band_bytes: int = PlannerSettings.band_bytes,
+    aim_inside: bool = PlannerSettings.aim_inside,
 ) -> PlanningResult:
     """Plan up to ``n_plans`` distinct plans from the entry into the target: an :class:`RrtPlanner`
     with these :class:`PlannerSettings` (where the other parameters are described), solved once.
@@ -618,7 +634,7 @@ def plan_candidates(
         n_plans, time_budget_s, max_iterations=max_iterations, n_controls=n_controls, goal_bias=goal_bias,
         n_candidates=n_candidates, max_tree_iterations=max_tree_iterations, control_margin=control_margin,
         min_path_distance=min_path_distance, max_stages=max_stages, progress=progress, solver=solver,
-        band_bytes=band_bytes,
+        band_bytes=band_bytes, aim_inside=aim_inside,
     )
     sim = simulator if simulator is not None else Simulator(scene, rigid=rigid)
     if sim.scene.fingerprint() != scene.fingerprint() or sim.rigid != rigid:
@@ -630,6 +646,124 @@ def replay(plan: Plan, sim: Simulator) -> list[State]:
     """Run a plan's controls from the initial state of ``sim`` (e.g. a rigid plan in deformable
     tissue); T+1 states."""
     return sim.rollout(sim.initial_state(), plan.controls)
+
+
+# -- plans that aim inside the target (issue 14) -------------------------------------------------
+
+#: Stages at the end of a plan that :func:`aim_inside_target` may replace by ones of its own.
+AIM_TAIL_STAGES = 10
+
+
+def aim_inside_target(
+    sim: Simulator,
+    plan: Plan,
+    insertion_range: tuple[float, float],
+    max_command: float,
+    max_stages: int,
+    tail_stages: int = AIM_TAIL_STAGES,
+) -> Plan:
+    """``plan`` with its final tip moved deeper into the target, within the planner's control ranges.
+
+    The planner stops a branch the moment the tip enters the target, so plans end at its rim, where
+    a small error in closed loop misses it. This function keeps the plan's first T − k stages for
+    each k = 0 … ``tail_stages`` and grows the rest greedily, one batched step per stage: from the
+    current state it tries the controls that steer along the arc to the target's deepest point
+    (:attr:`~needle_py.scene.Target.deepest_point`) and a grid of lengths × commands, keeps the child
+    that neither collided nor left the tissue with the largest target margin
+    (:meth:`~needle_py.scene.Target.margin`: the tip's signed distance inside the target, tissue
+    frame), and stops when the margin no longer grows or ``max_stages`` is reached. Of every final
+    state met on the way that is a success (the core's rule: tip in the target, no collision, never
+    out of the tissue) the one with the largest margin is returned, ``plan`` itself unless one is
+    strictly deeper. No random draws: equal plans give equal results.
+
+    Parameters
+    ----------
+    sim : Simulator
+        The model ``plan`` was made in (rigid plans deepen in the rigid model).
+    plan : Plan
+        A plan whose final state is a success, with full (not growing-band) states.
+    insertion_range : (float, float)
+        Insertion lengths allowed, mm (:attr:`RrtPlanner.insertion_range`).
+    max_command : float
+        Largest |c| allowed (:attr:`RrtPlanner.max_command`).
+    max_stages : int
+        Stages the returned plan may have at most.
+    tail_stages : int
+        Final stages of ``plan`` that may be replaced, >= 0 (0 only adds stages after its end).
+
+    Returns
+    -------
+    Plan
+        Final margin >= ``plan``'s, a success, replayed with full steps; controls within the ranges.
+    """
+    needle, target = sim.scene.needle, sim.scene.target
+    lo, hi = (float(v) for v in insertion_range)
+    if not needle.insertion_min <= lo <= hi <= needle.insertion_max:
+        raise ValueError(f"insertion_range: must lie within [{needle.insertion_min:g}, {needle.insertion_max:g}] mm "
+                         f"and be ordered, got ({lo:g}, {hi:g})")
+    if not 0.0 <= max_command <= 1.0:
+        raise ValueError(f"max_command: must be in [0, 1], got {max_command!r}")
+    if isinstance(tail_stages, bool) or not isinstance(tail_stages, (int, np.integer)) or tail_stages < 0:
+        raise ValueError(f"tail_stages: must be an integer >= 0, got {tail_stages!r}")
+    final = plan.states[-1]
+    if plan.rigid != sim.rigid:
+        raise ValueError("plan: made in another rigid mode than sim")
+    if final.is_partial:
+        raise ValueError("plan: holds growing-band states; replay it with full steps first (RrtPlanner.exact_plan)")
+    if not final.success:
+        raise ValueError("plan: its final state is not a success (the tip is not in the target)")
+    if not plan.n_stages <= max_stages:
+        raise ValueError(f"max_stages: the plan already has {plan.n_stages} stages, more than {max_stages}")
+
+    aim = np.asarray(target.deepest_point, dtype=np.float64)
+    kappa = needle.max_curvature
+
+    def margin(state: State) -> float:
+        return float(target.margin(sim.reduced(state)[:2]))
+
+    def controls_from(state: State) -> NDArray[np.float64]:
+        """The arc to ``aim`` (its length and command clipped to the ranges) with a grid around it."""
+        x = sim.reduced(state)
+        delta = aim - x[:2]
+        d = float(np.hypot(*delta))
+        alpha = math.remainder(math.atan2(delta[1], delta[0]) - x[2], 2 * math.pi)
+        if abs(alpha) < math.pi / 2 and d > 0:
+            curvature = 2.0 * math.sin(alpha) / d  # the arc leaving the tip tangentially through aim
+            arc = d if abs(alpha) < 1e-9 else d * alpha / math.sin(alpha)
+        else:  # aim behind the tip: turn towards it as hard as allowed
+            curvature, arc = math.copysign(kappa, alpha), hi
+        command = float(np.clip(curvature / kappa, -max_command, max_command))
+        lengths = np.unique([lo, 0.5 * (lo + hi), hi, float(np.clip(arc, lo, hi))])
+        commands = np.unique([command, *np.linspace(-max_command, max_command, 5)])
+        return np.array([(length, c) for length in lengths for c in commands])
+
+    best_margin, best = margin(final), (plan.n_stages, [], [])
+    for k in range(min(tail_stages, plan.n_stages - 1) + 1):
+        keep = plan.n_stages - k
+        state, current = plan.states[keep], margin(plan.states[keep])
+        tail_controls: list[NDArray[np.float64]] = []
+        tail_states: list[State] = []
+        while keep + len(tail_controls) < max_stages:
+            controls = controls_from(state)
+            children = sim.expand(state, controls)
+            free = [j for j, c in enumerate(children) if not (c.collided or c.exited)]
+            if not free:
+                break
+            margins = [margin(children[j]) for j in free]
+            j = int(np.argmax(margins))
+            if not margins[j] > current:
+                break  # deeper stages only lose margin from here
+            state, current = children[free[j]], margins[j]
+            tail_controls.append(controls[free[j]])
+            tail_states.append(state)
+            if state.success and current > best_margin:
+                best_margin, best = current, (keep, list(tail_controls), list(tail_states))
+    keep, tail_controls, tail_states = best
+    if not tail_states:
+        return plan
+    controls = np.vstack([plan.controls[:keep], *tail_controls])
+    states = [*plan.states[: keep + 1], *tail_states]
+    return Plan(controls, np.array([sim.reduced(s) for s in states]), states, sim.rigid)
 
 
 # -- plans files ----------------------------------------------------------------------------------

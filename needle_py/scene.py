@@ -384,6 +384,35 @@ class Target(_Value):
             inside = geo.points_in_polygon(flat, self.polygon)
         return inside.reshape(pts.shape[:-1])
 
+    def margin(self, points: ArrayLike) -> NDArray[np.float64]:
+        """The target margin of points: their signed distance inside the target, mm — positive
+        inside, negative outside, 0 on the boundary (disc: radius − distance to the centre; polygon:
+        distance to the nearest edge, signed by :meth:`contains`).
+
+        Parameters
+        ----------
+        points : (k, 2) or (2,)
+
+        Returns
+        -------
+        (k,), or a 0-d array for a single point.
+        """
+        pts = np.asarray(points, dtype=np.float64)
+        flat = pts.reshape(-1, 2)
+        if self.polygon is None:
+            margin = self.radius - np.hypot(*(flat - self.center).T)
+        else:
+            margin = geo.signed_distance_inside(flat, self.polygon)
+        return margin.reshape(pts.shape[:-1])
+
+    @property
+    def deepest_point(self) -> FloatArray:
+        """The point of largest :meth:`margin`, ``(2,)``, mm: the disc centre, or the polygon's pole of
+        inaccessibility (which the centroid of a non-convex polygon need not be, nor even lie inside)."""
+        if self.polygon is None:
+            return self.center  # type: ignore[return-value]
+        return geo.pole_of_inaccessibility(self.polygon)
+
 
 @dataclass(frozen=True, eq=False)
 class Uncertainty(_Value):
