@@ -309,13 +309,17 @@ class PlannerSettings:
         Memory bound of the growing band's compliance, bytes; beyond it the band stops growing and
         nodes it does not cover are expanded with full steps.
     aim_inside : bool
-        Deepen each plan found into the target (:func:`aim_inside_target`) before it is compared with
-        the plans kept: up to its last ``AIM_TAIL_STAGES`` stages are regrown, and stages added,
-        towards the target's deepest point, within ``insertion_range``, ``max_command`` and
-        ``max_stages``, collision-free, so that the final tip's target margin — its signed distance
-        inside the target, tissue frame (:meth:`~needle_py.scene.Target.margin`) — is the largest
-        found and the plan still a success. False keeps plans that end where the tip first enters
-        the target (at its rim).
+        Deepen each plan kept into the target (:func:`aim_inside_target`): up to its last
+        ``AIM_TAIL_STAGES`` stages are regrown, and stages added, towards the target's deepest point,
+        within ``insertion_range``, ``max_command`` and ``max_stages``, collision-free, so that the
+        final tip's target margin — its signed distance inside the target, tissue frame
+        (:meth:`~needle_py.scene.Target.margin`) — is the largest found while the plan stays a
+        success and at least ``min_path_distance`` from the plans kept before it. A plan found is
+        compared with the plans kept before it is deepened: deepening steers every tail at one point,
+        so plans that differ only in where they cross the rim would merge, and a planner that
+        compared deepened plans spent its budget rejecting them (on the default scene, seed 0: 2 of
+        3 plans in 120 s, against 3 in about 2 s). False keeps plans that end where the tip first
+        enters the target, at its rim.
     """
 
     n_plans: int
@@ -442,12 +446,15 @@ class RrtPlanner:
                 if reach is None:
                     continue
                 plan = self.connect(rng, tree, reach, sample)
-                if plan is not None and s.aim_inside:
-                    # Deepened before the distinctness check: the kept plans are compared as kept.
-                    plan = aim_inside_target(self.sim, self.exact_plan(plan), self.insertion_range,
-                                             self.max_command, self.max_stages)
                 if plan is not None and self.is_distinct(plan, plans):
-                    plans.append(plan if s.aim_inside else self.exact_plan(plan))
+                    plan = self.exact_plan(plan)
+                    if s.aim_inside:
+                        # Deepened after the check, and kept distinct from the plans kept (see the
+                        # settings' aim_inside for why not before).
+                        plan = aim_inside_target(self.sim, plan, self.insertion_range, self.max_command,
+                                                 self.max_stages, distinct_from=plans,
+                                                 min_path_distance=s.min_path_distance)
+                    plans.append(plan)
                     if time_to_first is None:
                         time_to_first = time.perf_counter() - t0
                     bar.update(1)
@@ -661,6 +668,8 @@ def aim_inside_target(
     max_command: float,
     max_stages: int,
     tail_stages: int = AIM_TAIL_STAGES,
+    distinct_from: Sequence[Plan] = (),
+    min_path_distance: float = 0.0,
 ) -> Plan:
     """``plan`` with its final tip moved deeper into the target, within the planner's control ranges.
 
@@ -673,8 +682,9 @@ def aim_inside_target(
     (:meth:`~needle_py.scene.Target.margin`: the tip's signed distance inside the target, tissue
     frame), and stops when the margin no longer grows or ``max_stages`` is reached. Of every final
     state met on the way that is a success (the core's rule: tip in the target, no collision, never
-    out of the tissue) the one with the largest margin is returned, ``plan`` itself unless one is
-    strictly deeper. No random draws: equal plans give equal results.
+    out of the tissue) and at least ``min_path_distance`` from every plan of ``distinct_from``
+    (:func:`path_distance`), the one with the largest margin is returned, ``plan`` itself unless
+    one is strictly deeper. No random draws: equal plans give equal results.
 
     Parameters
     ----------
@@ -690,6 +700,10 @@ def aim_inside_target(
         Stages the returned plan may have at most.
     tail_stages : int
         Final stages of ``plan`` that may be replaced, >= 0 (0 only adds stages after its end).
+    distinct_from : sequence of Plan
+        Plans the result must stay ``min_path_distance`` from (the planner's plans kept so far).
+    min_path_distance : float
+        mm, >= 0.
 
     Returns
     -------
@@ -705,6 +719,8 @@ def aim_inside_target(
         raise ValueError(f"max_command: must be in [0, 1], got {max_command!r}")
     if isinstance(tail_stages, bool) or not isinstance(tail_stages, (int, np.integer)) or tail_stages < 0:
         raise ValueError(f"tail_stages: must be an integer >= 0, got {tail_stages!r}")
+    if not (isinstance(min_path_distance, (int, float)) and min_path_distance >= 0):
+        raise ValueError(f"min_path_distance: must be >= 0 mm, got {min_path_distance!r}")
     final = plan.states[-1]
     if plan.rigid != sim.rigid:
         raise ValueError("plan: made in another rigid mode than sim")
@@ -737,6 +753,10 @@ def aim_inside_target(
         commands = np.unique([command, *np.linspace(-max_command, max_command, 5)])
         return np.array([(length, c) for length in lengths for c in commands])
 
+    def distinct(keep: int, tail: list[State]) -> bool:
+        path = np.vstack([plan.path[: keep + 1], [sim.reduced(s)[:2] for s in tail]])
+        return all(path_distance(path, q.path) >= min_path_distance for q in distinct_from)
+
     best_margin, best = margin(final), (plan.n_stages, [], [])
     for k in range(min(tail_stages, plan.n_stages - 1) + 1):
         keep = plan.n_stages - k
@@ -756,7 +776,7 @@ def aim_inside_target(
             state, current = children[free[j]], margins[j]
             tail_controls.append(controls[free[j]])
             tail_states.append(state)
-            if state.success and current > best_margin:
+            if state.success and current > best_margin and distinct(keep, tail_states):
                 best_margin, best = current, (keep, list(tail_controls), list(tail_states))
     keep, tail_controls, tail_states = best
     if not tail_states:
