@@ -29,7 +29,7 @@ from scipy.spatial import cKDTree
 
 from ._arrays import float_array
 from ._choices import SOLVERS, Solver, check_choice
-from ._geometry import edges, points_inside_edges
+from ._geometry import distance_to_boundary, edges, points_inside_edges
 from ._io import atomic_path
 from ._progress import progress_bar
 from .scene import Scene
@@ -318,7 +318,8 @@ class PlannerSettings:
         compared with the plans kept before it is deepened: deepening steers every tail at one point,
         so plans that differ only in where they cross the rim would merge, and a planner that
         compared deepened plans spent its budget rejecting them (on the default scene, seed 0: 2 of
-        3 plans in 120 s, against 3 in about 2 s). False keeps plans that end where the tip first
+        3 plans in 120 s, against 3 in about 2 s). False (the default, so that plans, and the
+        figures measured from them, stay as they were) keeps plans that end where the tip first
         enters the target, at its rim.
     """
 
@@ -335,7 +336,7 @@ class PlannerSettings:
     progress: bool = False
     solver: Solver = "condensed"
     band_bytes: int = 256 * 2**20
-    aim_inside: bool = True
+    aim_inside: bool = False
 
     def __post_init__(self) -> None:
         n, budget, limit = self.n_plans, self.time_budget_s, self.max_iterations
@@ -682,7 +683,8 @@ def aim_inside_target(
     (:meth:`~needle_py.scene.Target.margin`: the tip's signed distance inside the target, tissue
     frame), and stops when the margin no longer grows or ``max_stages`` is reached. Of every final
     state met on the way that is a success (the core's rule: tip in the target, no collision, never
-    out of the tissue) and at least ``min_path_distance`` from every plan of ``distinct_from``
+    out of the tissue), comes no nearer an obstacle or the tissue boundary than the stages it
+    replaces did, and is at least ``min_path_distance`` from every plan of ``distinct_from``
     (:func:`path_distance`), the one with the largest margin is returned, ``plan`` itself unless
     one is strictly deeper. No random draws: equal plans give equal results.
 
@@ -753,8 +755,21 @@ def aim_inside_target(
         commands = np.unique([command, *np.linspace(-max_command, max_command, 5)])
         return np.array([(length, c) for length in lengths for c in commands])
 
-    def distinct(keep: int, tail: list[State]) -> bool:
+    walls = [np.asarray(o.polygon) for o in sim.scene.obstacles] + [np.asarray(sim.scene.tissue.polygon)]
+
+    def clearance(path: NDArray[np.float64]) -> float:
+        """Nearest approach of the tip path (k, 2), at stage ends and chord midpoints, to an obstacle or
+        the tissue boundary, mm."""
+        points = np.vstack([path, 0.5 * (path[1:] + path[:-1])])
+        return min(float(distance_to_boundary(points, w).min()) for w in walls)
+
+    def eligible(keep: int, tail: list[State]) -> bool:
+        """The tail keeps at least the clearance of the stages it replaces (a tail turned hard at
+        the target would otherwise cut past the obstacles the plan steered round: on the default
+        scene, deeper plans then collided more often) and the plan stays distinct."""
         path = np.vstack([plan.path[: keep + 1], [sim.reduced(s)[:2] for s in tail]])
+        if clearance(path[keep:]) < clearance(plan.path[keep:]):
+            return False
         return all(path_distance(path, q.path) >= min_path_distance for q in distinct_from)
 
     best_margin, best = margin(final), (plan.n_stages, [], [])
@@ -776,7 +791,7 @@ def aim_inside_target(
             state, current = children[free[j]], margins[j]
             tail_controls.append(controls[free[j]])
             tail_states.append(state)
-            if state.success and current > best_margin and distinct(keep, tail_states):
+            if state.success and current > best_margin and eligible(keep, tail_states):
                 best_margin, best = current, (keep, list(tail_controls), list(tail_states))
     keep, tail_controls, tail_states = best
     if not tail_states:

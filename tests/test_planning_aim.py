@@ -14,6 +14,7 @@ import pytest
 from needle_py import Scene, Simulator
 from needle_py import planning
 from needle_py.planning import Plan, PlannerSettings, RrtPlanner, aim_inside_target, plan_candidates
+from needle_py._geometry import distance_to_boundary
 from needle_py.scene import Target
 
 #: An L of arm width 1: its deepest point is (a, a) with a = √2 (1 − a), equally far from the two outer
@@ -57,7 +58,7 @@ def case(request):
     planner = RrtPlanner(sim, PlannerSettings(3, 120.0))
     rim = plan_candidates(scene, 3, 120.0, seed=0, simulator=sim, aim_inside=False).plans
     deep = [aim_inside_target(sim, p, planner.insertion_range, planner.max_command, planner.max_stages) for p in rim]
-    kept = plan_candidates(scene, 3, 120.0, seed=0, simulator=sim)
+    kept = plan_candidates(scene, 3, 120.0, seed=0, simulator=sim, aim_inside=True)
     return scene, sim, planner, rim, deep, kept
 
 
@@ -77,11 +78,28 @@ def test_deepened_plans_end_deeper_and_stay_successes_within_the_ranges(case) ->
     before = np.array([float(scene.target.margin(p.path[-1])) for p in rim])
     after = np.array([float(scene.target.margin(p.path[-1])) for p in deep])
     print(scene.name, "margins before", before.round(2), "after", after.round(2))
-    assert np.all(after >= before)
-    # The claim: plans that stopped at the rim end inside; halfway to the deepest point on average.
-    assert after.mean() >= 0.5 * float(scene.target.margin(scene.target.deepest_point)) > before.mean()
+    # The claim: never shallower, and plans that stopped at the rim end deeper inside.
+    assert np.all(after >= before) and after.mean() > before.mean()
+    assert np.all(after <= float(scene.target.margin(scene.target.deepest_point)))
     for p in deep:
         _check_within_ranges(sim, planner, p)
+
+
+def _clearance(scene: Scene, path: np.ndarray) -> float:
+    """Nearest approach of a tip path's stage ends and chord midpoints to an obstacle or the tissue
+    boundary, mm."""
+    points = np.vstack([path, 0.5 * (path[1:] + path[:-1])])
+    walls = [o.polygon for o in scene.obstacles] + [scene.tissue.polygon]
+    return min(float(distance_to_boundary(points, np.asarray(w)).min()) for w in walls)
+
+
+def test_deepened_tails_come_no_nearer_the_obstacles_than_what_they_replace(case) -> None:
+    scene, _, _, rim, deep, _ = case
+    for r, d in zip(rim, deep):
+        keep = next((i for i in range(r.n_stages) if not np.array_equal(r.controls[i], d.controls[i])), r.n_stages)
+        print(scene.name, f"kept {keep} of {r.n_stages} stages; clearance of the rest "
+              f"{_clearance(scene, r.path[keep:]):.2f} -> {_clearance(scene, d.path[keep:]):.2f} mm")
+        assert _clearance(scene, d.path[keep:]) >= _clearance(scene, r.path[keep:])
 
 
 def test_rim_plans_end_where_the_tip_first_enters_the_target(case) -> None:
@@ -111,7 +129,7 @@ def test_planner_deepens_the_plan_it_found_and_reproduces_by_seed(case) -> None:
     scene, sim, _, rim, deep, kept = case
     np.testing.assert_array_equal(kept.plans[0].controls, deep[0].controls)
     np.testing.assert_array_equal(kept.plans[0].reduced, deep[0].reduced)
-    again = plan_candidates(scene, 3, 120.0, seed=0, simulator=sim)
+    again = plan_candidates(scene, 3, 120.0, seed=0, simulator=sim, aim_inside=True)
     for p, q in zip(again.plans, kept.plans, strict=True):
         np.testing.assert_array_equal(p.controls, q.controls)
         np.testing.assert_array_equal(p.reduced, q.reduced)
@@ -136,8 +154,9 @@ def test_aim_inside_false_never_deepens(monkeypatch, case) -> None:
     monkeypatch.setattr(planning, "aim_inside_target", refuse)
     again = plan_candidates(scene, 1, 120.0, seed=0, simulator=sim, aim_inside=False).plans
     np.testing.assert_array_equal(again[0].controls, rim[0].controls)
+    assert PlannerSettings(1, 1.0).aim_inside is False  # the default keeps the plans as they were
     with pytest.raises(AssertionError, match="aim_inside=False"):
-        plan_candidates(scene, 1, 120.0, seed=0, simulator=sim)
+        plan_candidates(scene, 1, 120.0, seed=0, simulator=sim, aim_inside=True)
 
 
 def test_rigid_plans_deepen_in_the_rigid_model(scene: Scene) -> None:
