@@ -5,7 +5,8 @@ simulator state y. Expansion tries several sampled controls from a node in one b
 keeps the collision-free child closest to the sample. Plans are read off the tree each time a child
 succeeds by the core's one success rule (``State.success``: the tip in the target, never collided,
 never out of the tissue); only plans whose paths differ from those already found by at least ``min_path_distance`` are
-kept.
+kept. With ``PlannerSettings.aim_inside`` the plans found then end deeper inside the target
+(:func:`aim_inside_target`) instead of at its rim.
 
 :func:`plan_candidates` is the one-call entry point; it builds an :class:`RrtPlanner` from the
 simulator and :class:`PlannerSettings` and solves it. The planner follows OMPL's control-based
@@ -309,18 +310,20 @@ class PlannerSettings:
         Memory bound of the growing band's compliance, bytes; beyond it the band stops growing and
         nodes it does not cover are expanded with full steps.
     aim_inside : bool
-        Deepen each plan kept into the target (:func:`aim_inside_target`): up to its last
-        ``AIM_TAIL_STAGES`` stages are regrown, and stages added, towards the target's deepest point,
-        within ``insertion_range``, ``max_command`` and ``max_stages``, collision-free, so that the
-        final tip's target margin — its signed distance inside the target, tissue frame
+        Deepen the plans found into the target (:func:`aim_inside_target`), in the order found:
+        up to the last ``AIM_TAIL_STAGES`` stages of each are regrown, and stages added, towards the
+        target's deepest point, within ``insertion_range``, ``max_command`` and ``max_stages``,
+        collision-free and no nearer the obstacles than the stages replaced, so that the final tip's
+        target margin — its signed distance inside the target, tissue frame
         (:meth:`~needle_py.scene.Target.margin`) — is the largest found while the plan stays a
-        success and at least ``min_path_distance`` from the plans kept before it. A plan found is
-        compared with the plans kept before it is deepened: deepening steers every tail at one point,
-        so plans that differ only in where they cross the rim would merge, and a planner that
-        compared deepened plans spent its budget rejecting them (on the default scene, seed 0: 2 of
-        3 plans in 120 s, against 3 in about 2 s). False (the default, so that plans, and the
-        figures measured from them, stay as they were) keeps plans that end where the tip first
-        enters the target, at its rim.
+        success and at least ``min_path_distance`` from the plans deepened before it. The search
+        itself is the same as without (same plans found, iterations and status; ``time_used``
+        includes the deepening): deepening steers every tail at one point, so plans that differ only
+        where they cross the rim merge. Comparing deepened plans in the search rejected them (default
+        scene, seed 0: 2 of 3 plans in 120 s, against 3 in about 2 s), and comparing the plans found
+        with deepened ones changed which were kept (``suite-angled``: 6 of 8 plans in 300 s,
+        against 8 in 73 s). False (the default, so that plans and the figures measured from them stay
+        as they were) keeps plans that end where the tip first enters the target, at its rim.
     """
 
     n_plans: int
@@ -448,14 +451,7 @@ class RrtPlanner:
                     continue
                 plan = self.connect(rng, tree, reach, sample)
                 if plan is not None and self.is_distinct(plan, plans):
-                    plan = self.exact_plan(plan)
-                    if s.aim_inside:
-                        # Deepened after the check, and kept distinct from the plans kept (see the
-                        # settings' aim_inside for why not before).
-                        plan = aim_inside_target(self.sim, plan, self.insertion_range, self.max_command,
-                                                 self.max_stages, distinct_from=plans,
-                                                 min_path_distance=s.min_path_distance)
-                    plans.append(plan)
+                    plans.append(self.exact_plan(plan))
                     if time_to_first is None:
                         time_to_first = time.perf_counter() - t0
                     bar.update(1)
@@ -464,6 +460,14 @@ class RrtPlanner:
                     tree_iterations = s.max_tree_iterations
         finally:
             bar.close()
+        if s.aim_inside:
+            # After the search, not in it: see the settings' aim_inside.
+            deepened: list[Plan] = []
+            for plan in plans:
+                deepened.append(aim_inside_target(self.sim, plan, self.insertion_range, self.max_command,
+                                                  self.max_stages, distinct_from=deepened,
+                                                  min_path_distance=s.min_path_distance))
+            plans = deepened
         nodes += 0 if tree is None else len(tree)
         elapsed = time.perf_counter() - t0
         if len(plans) >= s.n_plans:

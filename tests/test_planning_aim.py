@@ -56,9 +56,11 @@ def case(request):
     scene = Scene.default() if request.param == "default" else Scene.builtin(request.param)
     sim = Simulator(scene)
     planner = RrtPlanner(sim, PlannerSettings(3, 120.0))
-    rim = plan_candidates(scene, 3, 120.0, seed=0, simulator=sim, aim_inside=False).plans
+    found = plan_candidates(scene, 3, 120.0, seed=0, simulator=sim, aim_inside=False)
+    rim = found.plans
     deep = [aim_inside_target(sim, p, planner.insertion_range, planner.max_command, planner.max_stages) for p in rim]
     kept = plan_candidates(scene, 3, 120.0, seed=0, simulator=sim, aim_inside=True)
+    assert (kept.status, kept.iterations, kept.tree_size) == (found.status, found.iterations, found.tree_size)
     return scene, sim, planner, rim, deep, kept
 
 
@@ -123,12 +125,19 @@ def test_planner_keeps_deepened_plans_that_stay_distinct(case) -> None:
         _check_within_ranges(sim, planner, p)
 
 
-def test_planner_deepens_the_plan_it_found_and_reproduces_by_seed(case) -> None:
-    """The first plan kept with aim_inside is the rim plan of the same seed deepened (deepening draws
-    nothing from the planner's random stream); equal seeds give equal plans."""
-    scene, sim, _, rim, deep, kept = case
+def test_planner_deepens_the_plans_it_found_and_reproduces_by_seed(case) -> None:
+    """With aim_inside the search is the one without (the fixture checks its iterations, tree and
+    status), and its plans are the rim plans of the same seed deepened in turn, each kept apart from
+    those before it; equal seeds give equal plans."""
+    scene, sim, planner, rim, deep, kept = case
     np.testing.assert_array_equal(kept.plans[0].controls, deep[0].controls)
-    np.testing.assert_array_equal(kept.plans[0].reduced, deep[0].reduced)
+    expected: list[Plan] = []
+    for p in rim:
+        expected.append(aim_inside_target(sim, p, planner.insertion_range, planner.max_command, planner.max_stages,
+                                          distinct_from=expected, min_path_distance=1.0))
+    for p, q in zip(kept.plans, expected, strict=True):
+        np.testing.assert_array_equal(p.controls, q.controls)
+        np.testing.assert_array_equal(p.reduced, q.reduced)
     again = plan_candidates(scene, 3, 120.0, seed=0, simulator=sim, aim_inside=True)
     for p, q in zip(again.plans, kept.plans, strict=True):
         np.testing.assert_array_equal(p.controls, q.controls)
