@@ -662,7 +662,10 @@ def replay(plan: Plan, sim: Simulator) -> list[State]:
 
 # -- plans that aim inside the target (issue 14) -------------------------------------------------
 
-#: Stages at the end of a plan that :func:`aim_inside_target` may replace by ones of its own.
+#: Stages at the end of a plan that :func:`aim_inside_target` may replace by ones of its own: 10
+#: stages of 2.8 mm (s = 28 mm) at |c| = 0.8 on the default needle make an S-turn that moves the tip
+#: κ (s/2)² ≈ 2.6 mm sideways, about a target radius; shorter tails left tips off-centre (default
+#: scene, seed 0, 6 plans: mean margin 1.31 mm with 4 stages, 1.64 with 6, 1.77 with 10, of 2 mm).
 AIM_TAIL_STAGES = 10
 
 
@@ -719,8 +722,8 @@ def aim_inside_target(
     needle, target = sim.scene.needle, sim.scene.target
     lo, hi = (float(v) for v in insertion_range)
     if not needle.insertion_min <= lo <= hi <= needle.insertion_max:
-        raise ValueError(f"insertion_range: must lie within [{needle.insertion_min:g}, {needle.insertion_max:g}] mm "
-                         f"and be ordered, got ({lo:g}, {hi:g})")
+        raise ValueError(f"insertion_range: must lie within [{needle.insertion_min:g}, "
+                         f"{needle.insertion_max:g}] mm and be ordered, got ({lo:g}, {hi:g})")
     if not 0.0 <= max_command <= 1.0:
         raise ValueError(f"max_command: must be in [0, 1], got {max_command!r}")
     if isinstance(tail_stages, bool) or not isinstance(tail_stages, (int, np.integer)) or tail_stages < 0:
@@ -731,7 +734,8 @@ def aim_inside_target(
     if plan.rigid != sim.rigid:
         raise ValueError("plan: made in another rigid mode than sim")
     if final.is_partial:
-        raise ValueError("plan: holds growing-band states; replay it with full steps first (RrtPlanner.exact_plan)")
+        raise ValueError("plan: holds growing-band states; replay it with full steps first "
+                         "(RrtPlanner.exact_plan)")
     if not final.success:
         raise ValueError("plan: its final state is not a success (the tip is not in the target)")
     if not plan.n_stages <= max_stages:
@@ -769,8 +773,8 @@ def aim_inside_target(
 
     def eligible(keep: int, tail: list[State]) -> bool:
         """The tail keeps at least the clearance of the stages it replaces (a tail turned hard at
-        the target would otherwise cut past the obstacles the plan steered round: on the default
-        scene, deeper plans then collided more often) and the plan stays distinct."""
+        the target could otherwise cut past an obstacle the plan steered round: collision-free in
+        the nominal run, likelier to collide in closed loop) and the plan stays distinct."""
         path = np.vstack([plan.path[: keep + 1], [sim.reduced(s)[:2] for s in tail]])
         if clearance(path[keep:]) < clearance(plan.path[keep:]):
             return False

@@ -58,7 +58,8 @@ def case(request):
     planner = RrtPlanner(sim, PlannerSettings(3, 120.0))
     found = plan_candidates(scene, 3, 120.0, seed=0, simulator=sim, aim_inside=False)
     rim = found.plans
-    deep = [aim_inside_target(sim, p, planner.insertion_range, planner.max_command, planner.max_stages) for p in rim]
+    ranges = (planner.insertion_range, planner.max_command, planner.max_stages)
+    deep = [aim_inside_target(sim, p, *ranges) for p in rim]
     kept = plan_candidates(scene, 3, 120.0, seed=0, simulator=sim, aim_inside=True)
     assert (kept.status, kept.iterations, kept.tree_size) == (found.status, found.iterations, found.tree_size)
     return scene, sim, planner, rim, deep, kept
@@ -98,7 +99,8 @@ def _clearance(scene: Scene, path: np.ndarray) -> float:
 def test_deepened_tails_come_no_nearer_the_obstacles_than_what_they_replace(case) -> None:
     scene, _, _, rim, deep, _ = case
     for r, d in zip(rim, deep):
-        keep = next((i for i in range(r.n_stages) if not np.array_equal(r.controls[i], d.controls[i])), r.n_stages)
+        same = [np.array_equal(a, b) for a, b in zip(r.controls, d.controls)]
+        keep = same.index(False) if False in same else min(r.n_stages, d.n_stages)
         print(scene.name, f"kept {keep} of {r.n_stages} stages; clearance of the rest "
               f"{_clearance(scene, r.path[keep:]):.2f} -> {_clearance(scene, d.path[keep:]):.2f} mm")
         assert _clearance(scene, d.path[keep:]) >= _clearance(scene, r.path[keep:])
@@ -133,8 +135,8 @@ def test_planner_deepens_the_plans_it_found_and_reproduces_by_seed(case) -> None
     np.testing.assert_array_equal(kept.plans[0].controls, deep[0].controls)
     expected: list[Plan] = []
     for p in rim:
-        expected.append(aim_inside_target(sim, p, planner.insertion_range, planner.max_command, planner.max_stages,
-                                          distinct_from=expected, min_path_distance=1.0))
+        expected.append(aim_inside_target(sim, p, planner.insertion_range, planner.max_command,
+                                          planner.max_stages, distinct_from=expected, min_path_distance=1.0))
     for p, q in zip(kept.plans, expected, strict=True):
         np.testing.assert_array_equal(p.controls, q.controls)
         np.testing.assert_array_equal(p.reduced, q.reduced)
