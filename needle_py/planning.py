@@ -382,7 +382,8 @@ class RrtPlanner:
     """Reachability-guided RRT through the simulator (DESIGN §9), after OMPL's control-based
     ``RRT``: a fresh :class:`MotionTree` per plan, grown by goal-biased tip samples, expanded from
     the nearest node that can reach the sample with bounded curvature by a batch of sampled
-    controls, and read off as a :class:`Plan` when a child reaches the target.
+    controls, and read off as a :class:`Plan` when a child reaches the target (with ``aim_inside``,
+    deepened into it after the search: :func:`aim_inside_target`).
 
     Parameters
     ----------
