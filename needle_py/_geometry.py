@@ -1,4 +1,4 @@
-"""Small numpy predicates on 2D polygons, used by the scene validator.
+"""Small numpy predicates on 2D polygons, used by the scene validator and the target margin.
 
 A polygon is an array ``(n, 2)`` of vertices listed once each (no repeated closing vertex), in either
 orientation; edge ``i`` joins vertex ``i`` to vertex ``(i + 1) % n``. Segments are given as two arrays of
@@ -212,6 +212,8 @@ def pole_of_inaccessibility(polygon: FloatArray, tolerance: float | None = None)
     d(c) + h√2, so cells that cannot beat the best found by more than the tolerance are dropped."""
     lo, hi = polygon.min(axis=0), polygon.max(axis=0)
     tol = 1e-3 * extent(polygon) if tolerance is None else tolerance
+    if not tol > 0:
+        raise ValueError(f"tolerance: must be > 0, got {tolerance!r}")
     half = 0.5 * float(np.min(hi - lo))
 
     def depth(points: FloatArray) -> FloatArray:

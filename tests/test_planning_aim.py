@@ -14,7 +14,7 @@ import pytest
 from needle_py import Scene, Simulator
 from needle_py import planning
 from needle_py.planning import Plan, PlannerSettings, RrtPlanner, aim_inside_target, plan_candidates
-from needle_py._geometry import distance_to_boundary
+from needle_py._geometry import distance_to_boundary, pole_of_inaccessibility
 from needle_py.scene import Target
 
 #: An L of arm width 1: its deepest point is (a, a) with a = √2 (1 − a), equally far from the two outer
@@ -37,6 +37,8 @@ def test_polygon_margin_is_the_signed_distance_to_the_boundary() -> None:
     # The deepest point to the pole search's tolerance, 1e-3 of the extent (√20 mm).
     assert rect.margin(rect.deepest_point) == pytest.approx(1.0, abs=1e-3 * math.sqrt(20))
     assert rect.deepest_point[1] == pytest.approx(1.0, abs=1e-3 * math.sqrt(20))
+    with pytest.raises(ValueError, match="tolerance"):
+        pole_of_inaccessibility(np.asarray(L_SHAPE, dtype=float), tolerance=0.0)
 
 
 def test_deepest_point_of_a_non_convex_target_is_its_pole_not_its_centroid() -> None:
