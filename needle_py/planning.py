@@ -207,8 +207,9 @@ class PlannerSettings:
         where they cross the rim merge. Comparing deepened plans in the search rejected them (default
         scene, seed 0: 2 of 3 plans in 120 s, against 3 in about 2 s), and comparing the plans found
         with deepened ones changed which were kept (``suite-angled``: 6 of 8 plans in 300 s,
-        against 8 in 73 s). False (the default, so that plans and the figures measured from them stay
-        as they were) keeps plans that end where the tip first enters the target, at its rim.
+        against 8 in 73 s). On by default: on the default scene and six suite scenes (8 plans each,
+        2,000 closed-loop runs) it raised the validated success by 7 points on average, paired
+        [+4.6, +9.5]; False keeps plans that end where the tip first enters the target, at its rim.
     """
 
     n_plans: int

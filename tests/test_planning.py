@@ -102,7 +102,8 @@ def test_rigid_plans_fail_in_deforming_tissue_in_a_stated_fraction(scene: Scene,
     """Plans that ignore deformation, replayed in the deformable simulator, end about 1 mm off in the
     tissue frame (the tissue drags and stretches under the needle), and some of them fail: the
     README's figures, exact because planning and replay are deterministic for fixed seeds (60 plans,
-    seeds 0-2): 20 of 60 fail, 3 collide, 17 end outside the target (9 of them never reach it)."""
+    seeds 0-2, aiming inside the target): 14 of 60 fail, 3 collide, 11 end outside the target (5 of
+    them never reach it)."""
     counts = {"total": 0, "failed": 0, "collided": 0, "exited": 0, "outside": 0, "never_reached": 0}
     offsets = []
     for seed in range(3):
@@ -119,7 +120,7 @@ def test_rigid_plans_fail_in_deforming_tissue_in_a_stated_fraction(scene: Scene,
             counts["never_reached"] += not y.reached and not y.collided
     print(f"rigid plans replayed in deforming tissue: {counts}; final tip {np.mean(offsets):.2f} mm off on average")
     assert min(offsets) > 0.5
-    assert counts == {"total": 60, "failed": 20, "collided": 3, "exited": 0, "outside": 17, "never_reached": 9}
+    assert counts == {"total": 60, "failed": 14, "collided": 3, "exited": 0, "outside": 11, "never_reached": 5}
     assert round(float(np.mean(offsets)), 1) == 1.0
 
 

@@ -134,11 +134,17 @@ def test_planner_deepens_the_plans_it_found_and_reproduces_by_seed(case) -> None
     status), and its plans are the rim plans of the same seed deepened in turn, each kept apart from
     those before it; equal seeds give equal plans."""
     scene, sim, planner, rim, deep, kept = case
-    np.testing.assert_array_equal(kept.plans[0].controls, deep[0].controls)
+    # The planner tries the tails on its growing band: the same choices as with full steps, the
+    # controls equal to round-off (they are steered from reduced states that carry it).
+    np.testing.assert_allclose(kept.plans[0].controls, deep[0].controls, rtol=0, atol=1e-9)
+    # The same search on a fresh band, then the deepening on that band as the planner does it: a band
+    # grown in another order carries other round-off, enough to flip a near-tie between two tails.
+    fresh = RrtPlanner(sim, PlannerSettings(3, 120.0, aim_inside=False))
+    assert all(np.array_equal(p.controls, q.controls) for p, q in zip(fresh.solve(0).plans, rim, strict=True))
     expected: list[Plan] = []
     for p in rim:
-        expected.append(aim_inside_target(sim, p, planner.insertion_range, planner.max_command,
-                                          planner.max_stages, distinct_from=expected, min_path_distance=1.0))
+        expected.append(aim_inside_target(sim, p, fresh.insertion_range, fresh.max_command, fresh.max_stages,
+                                          distinct_from=expected, min_path_distance=1.0, band=fresh.band))
     for p, q in zip(kept.plans, expected, strict=True):
         np.testing.assert_array_equal(p.controls, q.controls)
         np.testing.assert_array_equal(p.reduced, q.reduced)
@@ -167,7 +173,7 @@ def test_aim_inside_false_never_deepens(monkeypatch, case) -> None:
     monkeypatch.setattr(planning, "aim_inside_target", refuse)
     again = plan_candidates(scene, 1, 120.0, seed=0, simulator=sim, aim_inside=False).plans
     np.testing.assert_array_equal(again[0].controls, rim[0].controls)
-    assert PlannerSettings(1, 1.0).aim_inside is False  # the default keeps the plans as they were
+    assert PlannerSettings(1, 1.0).aim_inside is True  # on by default (issue 14)
     with pytest.raises(AssertionError, match="aim_inside=False"):
         plan_candidates(scene, 1, 120.0, seed=0, simulator=sim, aim_inside=True)
 
