@@ -3,7 +3,7 @@ simulator as its state propagator, with the same budget.
 
     python benchmarks/planning.py [--budget 30] [--plans 20] [--seed 0]
 
-Prints, for needle_py's reachability-guided RRT (on its growing condensed band, DESIGN §11, and
+Prints, for needle_py's reachability-guided RRT (the search alone, without deepening the plans into the target) (on its growing condensed band, DESIGN §11, and
 with full steps as the baseline) and for OMPL's ``oc.RRT``, in deformable and in rigid tissue: time to the first plan, time to N distinct plans (or how many the budget gave),
 simulator steps and tree nodes per second. OMPL (PyPI ``ompl``) is a benchmark-only dependency:
 ``pip install ompl``.
@@ -22,7 +22,8 @@ from needle_py.planning import path_distance, plan_candidates
 
 
 def ours(scene: Scene, sim: Simulator, n_plans: int, budget: float, seed: int, solver: str = "condensed") -> dict:
-    r = plan_candidates(scene, n_plans, budget, seed, rigid=sim.rigid, simulator=sim, solver=solver)
+    # The search alone: deepening the plans into the target (aim_inside) is timed apart.
+    r = plan_candidates(scene, n_plans, budget, seed, rigid=sim.rigid, simulator=sim, solver=solver, aim_inside=False)
     return {"first": r.time_to_first, "plans": len(r.plans), "time": r.time_used, "steps": r.steps, "nodes": r.tree_size,
             "controls": [p.controls for p in r.plans]}
 
