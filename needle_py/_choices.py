@@ -12,6 +12,9 @@ from typing import Literal
 #: Imaging model (DESIGN §4): the tip registered to the anatomy, or raw image coordinates.
 Sensor = Literal["tissue", "world"]
 SENSORS: tuple[str, ...] = ("tissue", "world")
+#: The needle's sensor when none is named: world-frame imaging, what an image gives without tracking
+#: anatomical landmarks (README, "Which sensor").
+DEFAULT_SENSOR: Sensor = "world"
 
 #: How the persistent parameters are modelled (DESIGN §6) or drawn by Monte Carlo (§8): once per
 #: insertion, or anew every stage (the published model).

@@ -19,7 +19,7 @@ import numpy as np
 from .constraints import plan_success_probability
 from ._parallel import check_executor
 from ._progress import progress_iter
-from ._choices import NOISE_MODELS, SENSORS, SOLVERS, NoiseModel, Sensor, Solver, check_choice
+from ._choices import DEFAULT_SENSOR, NOISE_MODELS, SENSORS, SOLVERS, NoiseModel, Sensor, Solver, check_choice
 from .design import PlanController, design_controller
 from .linearization import linearize
 from .montecarlo import MonteCarloRequest, monte_carlo_many
@@ -34,7 +34,7 @@ def assess_plan(
     sim: Simulator | Any,
     plan: Plan,
     noise_model: NoiseModel = "persistent",
-    sensor: Sensor | str = "tissue",
+    sensor: Sensor | str = DEFAULT_SENSOR,
     baselines: Sequence[str] = ("boole", "lqgmp"),
     scene: Scene | None = None,
 ) -> tuple[PlanController, ProbabilityResult, dict[str, float], dict[str, float]]:
@@ -102,7 +102,7 @@ def plan_under_uncertainty(
     noise_model : {"persistent", "per_stage"}
         Model the controller and the estimate are built on.
     sensor : str, optional
-        The needle's "tissue" (default) or "world"; one of ``system.sensors`` for a System (default
+        The needle's "world" (default, :data:`~needle_py._choices.DEFAULT_SENSOR`) or "tissue"; one of ``system.sensors`` for a System (default
         the first).
     mc_runs : int
         Closed-loop runs per validated plan (0: no validation).
@@ -146,7 +146,7 @@ def plan_under_uncertainty(
     if planner is not None:
         raise ValueError("planner: only for a System (a needle Scene is planned by RrtPlanner)")
     scene = scene_or_system
-    sensor = "tissue" if sensor is None else sensor
+    sensor = DEFAULT_SENSOR if sensor is None else sensor
     solver = "condensed" if solver is None else solver
     check_choice("sensor", sensor, SENSORS)
     check_choice("solver", solver, SOLVERS)
@@ -245,7 +245,7 @@ def evaluate_plans(
 
     ``sim`` is the needle simulator or any :class:`~needle_py.system.System` (plans of its reduced
     state and controls, e.g. from :func:`~needle_py.planning.plan_system` or
-    :meth:`Plan.from_controls`). ``sensor`` defaults to the needle's "tissue", or the system's first.
+    :meth:`Plan.from_controls`). ``sensor`` defaults to the needle's :data:`~needle_py._choices.DEFAULT_SENSOR`, or the system's first.
     Needle only: ``model_simulator`` (default ``sim``) is the tissue model the plans are linearised
     and estimated in, the validation always running in ``sim``; ``solver`` (default "condensed").
     The validations' Monte-Carlo chunks go to ``executor`` as one set of tasks (this process when
@@ -254,7 +254,7 @@ def evaluate_plans(
     check_executor(executor)
     needle = isinstance(sim, Simulator)
     if needle:
-        sensor = "tissue" if sensor is None else sensor
+        sensor = DEFAULT_SENSOR if sensor is None else sensor
         solver = "condensed" if solver is None else solver
     else:
         _refuse_needle_options(model_simulator=model_simulator, solver=solver)
