@@ -106,7 +106,7 @@ class Linearization:
 
 
 def linearize(
-    sim: Simulator | Any, plan: Plan, sensor: Sensor | str = "tissue", solver: Solver = "full",
+    sim: Simulator | Any, plan: Plan, sensor: Sensor | str = "tissue", solver: Solver | None = None,
     band_width: float = DEFAULT_BAND_WIDTH, executor: Executor | None = None, band: Any = None,
 ) -> Linearization:
     """Linearise ``sim`` around ``plan`` by central finite differences (DESIGN §5).
@@ -120,10 +120,15 @@ def linearize(
     ``solver="condensed"`` steps the needle's tissue on ``band`` (:meth:`Simulator.condensed_band`; by
     default the band of ``band_width`` mm around this plan's shaft): a refinement keeps the band of
     the plan it started from across its iterations. Perturbed rollouts that leave it fall back exactly.
+    By default (None) the world sensor's linearisation is condensed and the tissue sensor's full:
+    measured on the default scene, 0.08 s against 0.58 s per plan for the world sensor (its
+    whole-rollout sensitivities are ~2 T² steps), 0.23 s against 0.20 s for the tissue sensor (the
+    band's set-up costs more than its ~16 T steps save).
     """
     if not isinstance(sim, Simulator):
         return finite_differences(sim, plan, sensor, executor)
     check_choice("sensor", sensor, SENSORS)
+    solver = ("condensed" if sensor == "world" else "full") if solver is None else solver
     check_choice("solver", solver, SOLVERS)
     if len(plan.states) != plan.n_stages + 1:
         raise ValueError("plan: needs its T+1 stored states (load plans with load_plans to re-simulate them)")
