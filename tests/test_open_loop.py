@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from mc_cases import colliding_scene, core_runs, gentle_plan
+import needle_py
 from needle_py import Simulator
 from needle_py.design import design_controller
 from needle_py.linearization import linearize
@@ -119,7 +120,9 @@ def test_open_loop_is_the_same_with_one_and_two_threads(tmp_path) -> None:
     sim, plan, _ = _case()
     here = monte_carlo(sim, plan, None, 24, seed=SEED, loop="open")
     out = tmp_path / "open.npz"
-    env = {**os.environ, "RAYON_NUM_THREADS": "2", "PYTHONPATH": str(Path(__file__).parent.parent)}
+    # The package under test, where this process found it (a checkout without the compiled core must
+    # not shadow an installed one).
+    env = {**os.environ, "RAYON_NUM_THREADS": "2", "PYTHONPATH": str(Path(needle_py.__file__).resolve().parents[1])}
     subprocess.run([sys.executable, "-c", script, str(out), str(Path(__file__).parent), str(SEED)],
                    check=True, env=env, cwd=tmp_path)
     with np.load(out) as got:
