@@ -171,8 +171,9 @@ class PlannerSettings:
     goal_bias : float
         Probability of sampling inside the target instead of anywhere in the tissue.
     n_candidates : int
-        Nodes nearest to a sample (KD-tree) among which the nearest one that can reach it with
-        bounded curvature is expanded; samples no candidate can reach are dropped.
+        Nodes nearest to a sample that, with the tree's frontier (its newest quarter, at least 32
+        nodes), are the candidates: the nearest candidate that can reach the sample with bounded
+        curvature is expanded; samples no candidate can reach are dropped.
     max_tree_iterations : int
         Expansions after which a tree that found nothing is abandoned for a fresh one.
     control_margin : float
