@@ -9,6 +9,9 @@ Monte-Carlo rate. Then the speed-up of estimating over sampling: the number of c
 expected absolute error, sqrt(2/π)·sqrt(p(1−p)/n), equals the estimator's mean absolute error against
 Monte Carlo, and how long those runs take against one estimate. The error comes from the accuracy
 experiment's result.json when given (10⁴ runs per plan), else from this run's own Monte Carlo.
+Last, linearisation per sensor with the full solver, with the condensed one including its band's
+set-up (a fresh simulator: what the pipeline pays per candidate), and on a band already built (what
+refinement and a plan validated first pay); ``linearize(..., solver=None)`` picks per sensor.
 """
 
 from __future__ import annotations
@@ -79,6 +82,19 @@ def main() -> None:
     print(f"truncated estimate's mean absolute error {100 * mae:.1f} points (from {source}); mean p(1-p) {pq:.3f}")
     print(f"Monte Carlo with the same expected error needs {n_equiv:.0f} runs = {n_equiv * t_run:.2f} s "
           f"= {n_equiv * t_run / t_est:.0f}x one estimate ({1e3 * t_est:.2f} ms)")
+    for sensor in ("tissue", "world"):
+        full = statistics.fmean(_seconds(lambda p=p: linearize(sim, p, sensor, "full")) for p in plans)
+        fresh = statistics.fmean(_seconds(lambda p=p, f=Simulator(scene): linearize(f, p, sensor, "condensed"))
+                                 for p in plans)
+        cached = statistics.fmean(_seconds(lambda p=p: linearize(sim, p, sensor, "condensed")) for p in plans)
+        print(f"linearisation, {sensor} sensor: full {full:.3f} s; condensed {fresh:.3f} s with the band's set-up "
+              f"({full / fresh:.1f}x), {cached:.3f} s on a band already built ({full / cached:.1f}x) per plan")
+
+
+def _seconds(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
 
 
 if __name__ == "__main__":

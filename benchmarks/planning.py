@@ -21,9 +21,10 @@ from needle_py import Scene, Simulator
 from needle_py.planning import path_distance, plan_candidates
 
 
-def ours(scene: Scene, sim: Simulator, n_plans: int, budget: float, seed: int, solver: str = "condensed") -> dict:
-    # The search alone: deepening the plans into the target (aim_inside) is timed apart.
-    r = plan_candidates(scene, n_plans, budget, seed, rigid=sim.rigid, simulator=sim, solver=solver, aim_inside=False)
+def ours(scene: Scene, sim: Simulator, n_plans: int, budget: float, seed: int, solver: str = "condensed",
+         aim_inside: bool = False) -> dict:
+    # The search alone by default: deepening the plans into the target (aim_inside) is timed apart.
+    r = plan_candidates(scene, n_plans, budget, seed, rigid=sim.rigid, simulator=sim, solver=solver, aim_inside=aim_inside)
     return {"first": r.time_to_first, "plans": len(r.plans), "time": r.time_used, "steps": r.steps, "nodes": r.tree_size,
             "controls": [p.controls for p in r.plans]}
 
@@ -158,6 +159,9 @@ def main() -> None:
                 np.allclose(p, q, rtol=0, atol=1e-9) for p, q in zip(a["controls"], f["controls"]))
             print(f"growing band / full steps: {f['time'] / a['time']:.2f}x faster (aim >= 3x); "
                   f"the same plans to 1e-9: {same}")
+            d = ours(scene, sim, args.plans, args.budget, args.seed, aim_inside=True)
+            print(f"with the plans deepened into the target (aim_inside, on the band): {d['time']:.1f} s "
+                  f"(+{d['time'] - a['time']:.1f} s)")
         if have_ompl:
             b = ompl_rrt(scene, sim, args.plans, args.budget, args.seed)
             report(f"OMPL oc.RRT ({tissue})", b, args.plans)

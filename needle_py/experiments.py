@@ -251,7 +251,7 @@ def _nominal_replay(sim: Simulator, plan: Plan) -> dict[str, Any]:
     made in ``sim``'s own tissue model)."""
     final = sim.rollout(sim.initial_state(), plan.controls)[-1]
     tip = sim.reduced(final)[:2]
-    return {"success": bool(final.in_target and not final.collided and not final.exited),
+    return {"success": bool(final.success),
             "tip_offset_mm": float(np.hypot(*(tip - plan.reduced[-1, :2])))}
 
 

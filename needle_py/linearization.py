@@ -121,9 +121,9 @@ def linearize(
     default the band of ``band_width`` mm around this plan's shaft): a refinement keeps the band of
     the plan it started from across its iterations. Perturbed rollouts that leave it fall back exactly.
     By default (None) the world sensor's linearisation is condensed and the tissue sensor's full:
-    measured on the default scene, 0.08 s against 0.58 s per plan for the world sensor (its
-    whole-rollout sensitivities are ~2 T² steps), 0.23 s against 0.20 s for the tissue sensor (the
-    band's set-up costs more than its ~16 T steps save).
+    measured on the default scene with the band's set-up (``benchmarks/estimate.py``), 0.33 s against
+    0.69 s per plan for the world sensor (its whole-rollout sensitivities are ~2 T² steps), 0.29 s
+    against 0.26 s for the tissue sensor (the set-up costs more than its ~16 T steps save).
     """
     if not isinstance(sim, Simulator):
         return finite_differences(sim, plan, sensor, executor)

@@ -25,6 +25,9 @@ BELOW_AT = (40.09, 37.37)
 ABOVE_AT = (56.58, 37.42)
 END = (68.88, 38.34)
 CYST_RADIUS = 2.5
+#: Two solvers (or the core and the System path) agree on a run to round-off, what "equal to the full
+#: solver" means (issue 12): final states within 1e-9 mm and 1e-11 rad.
+POSITION_TOL, HEADING_TOL = 1e-9, 1e-11
 
 
 def disc(cx: float, cy: float, r: float, n: int = 16) -> np.ndarray:
@@ -82,6 +85,17 @@ def run_case(n_runs: int, seed: int, keep: int, chunk: int, mode: str = "persist
     plan = gentle_plan(sim)
     pc = design_controller(linearize(sim, plan), scene, "persistent")
     return monte_carlo(sim, plan, pc, n_runs, seed, mode=mode, keep_trajectories=keep, chunk=chunk)
+
+
+def assert_same_runs(a: MonteCarloResult, b: MonteCarloResult) -> None:
+    """Two Monte Carlos of the same runs (another solver, another path): the same outcomes run by
+    run, final deviations and kept trajectories to round-off."""
+    np.testing.assert_array_equal(a.success, b.success)
+    assert a.counts == b.counts
+    np.testing.assert_array_equal(a.collisions, b.collisions)
+    dev = np.abs(a.final_deviation - b.final_deviation)
+    assert dev[:, [0, 1, 3]].max() <= POSITION_TOL and dev[:, 2].max() <= HEADING_TOL
+    np.testing.assert_allclose(a.trajectories, b.trajectories, rtol=0, atol=POSITION_TOL)
 
 
 def assert_same(a: dict[str, Any], b: dict[str, Any], what: str) -> None:

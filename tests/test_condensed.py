@@ -12,15 +12,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mc_cases import HEADING_TOL, POSITION_TOL, assert_same_runs
 from needle_py import Scene, Simulator
 from needle_py.design import design_controller
 from needle_py.linearization import linearize
 from needle_py.montecarlo import monte_carlo
 from needle_py.pipeline import plan_under_uncertainty
 from needle_py.planning import Plan, replay
-
-#: What "equal to the full solver" means here (issue 12): final states within 1e-9 mm and 1e-11 rad.
-POSITION_TOL, HEADING_TOL = 1e-9, 1e-11
 
 
 @functools.lru_cache(maxsize=None)
@@ -33,15 +31,6 @@ def _candidates(name: str, n: int, seed: int = 0):
     return scene, sim, result.candidates
 
 
-def _assert_same_runs(full, cond) -> None:
-    np.testing.assert_array_equal(full.success, cond.success)
-    assert full.counts == cond.counts
-    np.testing.assert_array_equal(full.collisions, cond.collisions)
-    dev = np.abs(full.final_deviation - cond.final_deviation)
-    assert dev[:, [0, 1, 3]].max() <= POSITION_TOL and dev[:, 2].max() <= HEADING_TOL
-    np.testing.assert_allclose(full.trajectories, cond.trajectories, rtol=0, atol=POSITION_TOL)
-
-
 @pytest.mark.parametrize("name, n", [("default", 3), ("small", 2)])
 def test_condensed_monte_carlo_equals_the_full_solver_run_by_run(name: str, n: int) -> None:
     _, sim, candidates = _candidates(name, n)
@@ -49,7 +38,7 @@ def test_condensed_monte_carlo_equals_the_full_solver_run_by_run(name: str, n: i
         full = monte_carlo(sim, c.plan, c.controller, 200, seed=7, solver="full", keep_trajectories=200)
         cond = monte_carlo(sim, c.plan, c.controller, 200, seed=7, solver="condensed", keep_trajectories=200)
         assert (full.solver, cond.solver) == ("full", "condensed")
-        _assert_same_runs(full, cond)
+        assert_same_runs(full, cond)
         assert cond.band is not None and 0 < cond.band["dofs"] < 2 * len(sim.nodes)
 
 
@@ -66,7 +55,7 @@ def test_runs_that_leave_the_band_fall_back_exactly_and_are_counted() -> None:
     full = monte_carlo(sim, plan, pc, 150, seed=3, solver="full", keep_trajectories=150)
     cond = monte_carlo(sim, plan, pc, 150, seed=3, solver="condensed", band_width=0.5, keep_trajectories=150)
     assert 0 < cond.fallbacks < 150
-    _assert_same_runs(full, cond)
+    assert_same_runs(full, cond)
 
 
 def test_per_stage_poisson_ratio_takes_the_full_path() -> None:
@@ -79,7 +68,7 @@ def test_per_stage_poisson_ratio_takes_the_full_path() -> None:
     full = monte_carlo(sim, plan, pc, 60, seed=2, solver="full")
     cond = monte_carlo(sim, plan, pc, 60, seed=2, solver="condensed")
     assert cond.fallbacks == 60  # every run draws its own ν
-    _assert_same_runs(full, cond)
+    assert_same_runs(full, cond)
 
 
 def test_bad_band_input_is_a_value_error(sim: Simulator) -> None:

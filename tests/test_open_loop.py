@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mc_cases import colliding_scene, core_runs, gentle_plan
+from mc_cases import HEADING_TOL, POSITION_TOL, assert_same_runs, colliding_scene, core_runs, gentle_plan
 import needle_py
 from needle_py import Simulator
 from needle_py.design import design_controller
@@ -23,7 +23,6 @@ from needle_py.montecarlo import monte_carlo
 from needle_py.needle_system import NeedleSystem
 
 #: Equal to the full solver (issue 12, as tests/test_condensed.py): within 1e-9 mm and 1e-11 rad.
-POSITION_TOL, HEADING_TOL = 1e-9, 1e-11
 SEED = 5
 
 
@@ -50,14 +49,6 @@ def _hand_rolled(sim: Simulator, plan, seed: int, run: int) -> tuple[np.ndarray,
     return np.array(xs), bool(y.in_target and not y.collided and not y.exited)
 
 
-def _assert_same_runs(a, b) -> None:
-    np.testing.assert_array_equal(a.success, b.success)
-    assert a.counts == b.counts
-    np.testing.assert_array_equal(a.collisions, b.collisions)
-    dev = np.abs(a.final_deviation - b.final_deviation)
-    assert dev[:, [0, 1, 3]].max() <= POSITION_TOL and dev[:, 2].max() <= HEADING_TOL
-
-
 @pytest.mark.parametrize("solver", ["full", "condensed"])
 def test_open_loop_runs_are_the_nominal_controls_rolled_out_by_hand(solver: str) -> None:
     sim, plan, _ = _case()
@@ -75,7 +66,7 @@ def test_open_loop_is_the_same_on_both_solvers_and_any_chunking() -> None:
     sim, plan, pc = _case()
     full = monte_carlo(sim, plan, pc, 60, seed=SEED, loop="open", solver="full")
     cond = monte_carlo(sim, plan, None, 60, seed=SEED, loop="open", solver="condensed", chunk=7)
-    _assert_same_runs(full, cond)
+    assert_same_runs(full, cond)
     # The two-cyst plan's runs differ in outcome, so equal per-run outcomes say something.
     assert 0 < full.counts["success"] < 60 and full.counts["collided"] > 0
 
@@ -101,7 +92,7 @@ def test_open_loop_over_the_system_contract_equals_the_core_run_by_run() -> None
     n = 4
     core = monte_carlo(sim, plan, None, n, seed=SEED, loop="open", solver="full")
     generic = monte_carlo(NeedleSystem(sim), plan, None, n, seed=SEED, loop="open")
-    _assert_same_runs(core, generic)
+    assert_same_runs(core, generic)
 
 
 def test_open_loop_is_the_same_with_one_and_two_threads(tmp_path) -> None:

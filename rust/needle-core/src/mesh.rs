@@ -36,6 +36,18 @@ pub fn sub(a: Vec2, b: Vec2) -> Vec2 {
     [a[0] - b[0], a[1] - b[1]]
 }
 
+/// The corners [lo, hi] of the axis-aligned box around `points` (±∞ for none).
+pub fn bounding_box(points: &[Vec2]) -> [Vec2; 2] {
+    let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+    for p in points {
+        for k in 0..2 {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+        }
+    }
+    [lo, hi]
+}
+
 /// |a|.
 pub fn norm(a: Vec2) -> f64 {
     a[0].hypot(a[1])
@@ -397,13 +409,7 @@ pub fn check_simple_polygon(polygon: &[Vec2]) -> Result<()> {
 
 impl Grid {
     fn build(nodes: &[Vec2], triangles: &[[usize; 3]], areas: &[f64]) -> Self {
-        let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
-        for p in nodes {
-            for k in 0..2 {
-                lo[k] = lo[k].min(p[k]);
-                hi[k] = hi[k].max(p[k]);
-            }
-        }
+        let [lo, hi] = bounding_box(nodes);
         let mean_area = areas.iter().sum::<f64>() / areas.len() as f64;
         let span = (hi[0] - lo[0]).max(hi[1] - lo[1]).max(1e-12);
         let cell = (2.0 * mean_area).sqrt().max(span / 2048.0);

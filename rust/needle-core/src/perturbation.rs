@@ -3,7 +3,7 @@
 use crate::condensed::TissueSolver;
 use crate::error::{check_finite, invalid, Result};
 use crate::loads::LoadIncrement;
-use crate::mesh::{norm, sub};
+use crate::mesh::{bounding_box, norm, sub};
 use crate::params::Parameters;
 use crate::sim::Simulator;
 use crate::state::State;
@@ -76,14 +76,7 @@ impl Simulator {
     /// box than its diagonal, |L| at most ten diagonals. Perturbations are tiny; a tip at 1e300 mm
     /// would make the friction quadrature along the moved segment loop for ever.
     fn check_reduced_in_reach(&self, x: [f64; 4]) -> Result<()> {
-        let nodes = &self.mesh().nodes;
-        let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
-        for p in nodes {
-            for k in 0..2 {
-                lo[k] = lo[k].min(p[k]);
-                hi[k] = hi[k].max(p[k]);
-            }
-        }
+        let [lo, hi] = bounding_box(&self.mesh().nodes);
         let diag = (hi[0] - lo[0]).hypot(hi[1] - lo[1]);
         let outside = (lo[0] - x[0]).max(x[0] - hi[0]).max(0.0).hypot((lo[1] - x[1]).max(x[1] - hi[1]).max(0.0));
         if outside > diag {

@@ -14,7 +14,7 @@
 use crate::collision::{Polygon, Target};
 use crate::error::{invalid, Result};
 use crate::growing::GrowingBand;
-use crate::mesh::Vec2;
+use crate::mesh::{bounding_box, Vec2};
 use crate::params::Parameters;
 use crate::sim::Simulator;
 use crate::state::State;
@@ -122,6 +122,8 @@ pub struct TreeSearch {
     root: State,
     tissue: Polygon,
     bbox: [Vec2; 2],
+    /// The target polygon's box, sampled from by rejection (unused for a disc).
+    target_box: [Vec2; 2],
     tree: Vec<Node>,
     tree_iterations: u64,
     iterations: u64,
@@ -143,15 +145,18 @@ impl TreeSearch {
             b.check_simulator(&sim)?;
         }
         let tissue = sim.config().tissue.clone();
-        let lo = tissue.iter().fold([f64::INFINITY; 2], |m, p| [m[0].min(p[0]), m[1].min(p[1])]);
-        let hi = tissue.iter().fold([f64::NEG_INFINITY; 2], |m, p| [m[0].max(p[0]), m[1].max(p[1])]);
+        let target_box = match &sim.config().target {
+            Target::Disc { .. } => [[0.0; 2]; 2],
+            Target::Polygon(poly) => bounding_box(&poly.vertices()),
+        };
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(PLANNER_STREAM);
         Ok(Self {
             nominal: sim.config().nominal,
             root: sim.initial_state(),
+            bbox: bounding_box(&tissue),
             tissue: Polygon::new(&tissue),
-            bbox: [lo, hi],
+            target_box,
             sim,
             band,
             settings,
@@ -238,9 +243,7 @@ impl TreeSearch {
                 [center[0] + r * a.cos(), center[1] + r * a.sin()]
             }
             Target::Polygon(poly) => {
-                let v = poly.vertices();
-                let lo = v.iter().fold([f64::INFINITY; 2], |m, p| [m[0].min(p[0]), m[1].min(p[1])]);
-                let hi = v.iter().fold([f64::NEG_INFINITY; 2], |m, p| [m[0].max(p[0]), m[1].max(p[1])]);
+                let [lo, hi] = self.target_box;
                 loop {
                     let p = [self.rng.random_range(lo[0]..=hi[0]), self.rng.random_range(lo[1]..=hi[1])];
                     if poly.contains(p) {
