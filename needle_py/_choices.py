@@ -30,6 +30,11 @@ SOLVERS: tuple[str, ...] = ("condensed", "full")
 Method = Literal["truncated", "boole", "lqgmp"]
 METHODS: tuple[str, ...] = ("truncated", "boole", "lqgmp")
 
+#: How a plan is executed, estimated (DESIGN §6, §7) and validated (§8): LQG feedback on the
+#: controller's estimate, or the nominal controls alone.
+Loop = Literal["closed", "open"]
+LOOPS: tuple[str, ...] = ("closed", "open")
+
 
 def check_choice(field: str, value: object, allowed: Sequence[str]) -> str:
     """``value`` if it is one of ``allowed``, else a ``ValueError`` naming ``field``."""

@@ -39,7 +39,7 @@ from . import _geometry as geo
 from ._arrays import float_array, real_number
 from ._core import ObstacleGeometry
 from .design import PlanController
-from ._choices import Method
+from ._choices import Loop, Method
 from .probability import ProbabilityResult, TargetMass, success_probability_linear
 from .scene import Scene, Target
 from .system import check_system
@@ -356,12 +356,17 @@ def needle_success_probability(
 
 
 def plan_success_probability(
-    controller: PlanController, scene: Scene | Any, method: Method = "truncated", **options: Any
+    controller: PlanController, scene: Scene | Any, method: Method = "truncated", loop: Loop = "closed",
+    **options: Any,
 ) -> ProbabilityResult:
     """Probability that a plan's closed loop avoids the scene's obstacles, stays in the tissue and
     ends in the target (DESIGN §7): :func:`needle_success_probability` on
     :meth:`PlanController.closed_loop <needle_py.design.PlanController.closed_loop>` around the
     plan's nominal states; ``options`` go to it.
+
+    ``loop="open"``: the same estimate for the plan executed without feedback, the controller's
+    linear model with zero gains (:meth:`~needle_py.design.PlanController.closed_loop`), as
+    :func:`~needle_py.montecarlo.monte_carlo` ``loop="open"`` validates it.
 
     ``scene`` may be a :class:`~needle_py.system.System`: its ``stage_constraints`` and
     ``goal_mass`` around the nominal states are the constraints and the target mass
@@ -369,16 +374,16 @@ def plan_success_probability(
     """
     if not isinstance(controller, PlanController):
         raise ValueError(f"controller: expected a PlanController, got {type(controller).__name__}")
-    loop, Q, R0 = controller.closed_loop()
+    joint, Q, R0 = controller.closed_loop(loop)
     if not isinstance(scene, Scene):
         check_system(scene)
         x = controller.x_nominal
         return success_probability_linear(
-            loop.F, loop.G, Q, R0, _on_reduced(scene.stage_constraints(x), x.shape[1], loop.n), method=method,
-            target=_mass_on_reduced(scene.goal_mass(x[-1]), x.shape[1]), n_x=loop.n, **options,
+            joint.F, joint.G, Q, R0, _on_reduced(scene.stage_constraints(x), x.shape[1], joint.n), method=method,
+            target=_mass_on_reduced(scene.goal_mass(x[-1]), x.shape[1]), n_x=joint.n, **options,
         )
     return needle_success_probability(
-        loop.F, loop.G, Q, R0, scene, controller.x_nominal, n_x=loop.n, method=method, **options
+        joint.F, joint.G, Q, R0, scene, controller.x_nominal, n_x=joint.n, method=method, **options
     )
 
 

@@ -22,7 +22,7 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
-from ._choices import NOISE_MODELS, NoiseModel, check_choice
+from ._choices import LOOPS, NOISE_MODELS, Loop, NoiseModel, check_choice
 from .linearization import Linearization
 from .lqg import LqgController, design_lqg, tissue_cost
 from .lqgmp import (
@@ -30,7 +30,7 @@ from .lqgmp import (
     ClosedLoop,
     UncertainLinearization,
     apriori_of,
-    closed_loop_of,
+    closed_loop,
     per_stage_model,
     persistent_model,
 )
@@ -190,12 +190,20 @@ class PlanController:
         """A-priori distributions of (x̄, x̂) along the plan (LQG-MP)."""
         return apriori_of(self.controller)
 
-    def closed_loop(self) -> tuple[ClosedLoop, NDArray[np.float64], NDArray[np.float64]]:
+    def closed_loop(self, loop: Loop = "closed") -> tuple[ClosedLoop, NDArray[np.float64], NDArray[np.float64]]:
         """The joint (x̄, x̂) dynamics with their noise covariance Q_t = blockdiag(M_t, N_t) and
         R_0 = diag(P_0, 0) (DESIGN §6), as the estimators take them: (loop, Q (T, q+r, q+r),
-        R0 (2n, 2n))."""
-        loop = closed_loop_of(self.controller)
-        m = self.controller.model
+        R0 (2n, 2n)).
+
+        ``loop="open"``: the same LQG-MP dynamics with zero gains, L = K = 0, the plan executed
+        without feedback (as :func:`~needle_py.montecarlo.monte_carlo` ``loop="open"`` runs it):
+        F_t = blockdiag(A_t, A_t), so x̄_t = A_t x̄_{t−1} + V_t m_t from x̄_0 ~ N(0, P_0) and the
+        estimate stays 0, unused.
+        """
+        check_choice("loop", loop, LOOPS)
+        c, m = self.controller, self.controller.model
+        L, K = (c.L, c.K) if loop == "closed" else (np.zeros_like(c.L), np.zeros_like(c.K))
+        joint = closed_loop(m.A, m.B, m.V, m.H, m.W, L, K)
         # The model's M (T, q, q) and N (T+1, r, r) are per stage (check_linear_model).
         T, n, q, r = m.stages, m.n, m.M.shape[-1], m.N.shape[-1]
         Q = np.zeros((T, q + r, q + r))
@@ -203,7 +211,7 @@ class PlanController:
         Q[:, q:, q:] = m.N[1:]
         R0 = np.zeros((2 * n, 2 * n))
         R0[:n, :n] = m.P0
-        return loop, Q, R0
+        return joint, Q, R0
 
 
 def design_controller(

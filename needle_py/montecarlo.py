@@ -23,13 +23,13 @@ import math
 from collections.abc import Sequence
 from concurrent.futures import Executor
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from ._arrays import real_number
-from ._choices import NOISE_MODELS, SENSORS, SOLVERS, NoiseModel, Solver, check_choice
+from ._choices import LOOPS, NOISE_MODELS, SENSORS, SOLVERS, Loop, NoiseModel, Solver, check_choice
 from ._parallel import check_executor, run_tasks
 from ._progress import progress_bar
 from .design import PlanController, plan_id
@@ -39,11 +39,6 @@ from .system import check_system, checked_observation, checked_outcome, checked_
 
 #: How the runs draw the persistent parameters (DESIGN §8).
 Mode = NoiseModel
-
-#: How a validation executes the plan: LQG feedback on the controller's estimate, or the nominal
-#: controls alone.
-Loop = Literal["closed", "open"]
-LOOPS: tuple[str, ...] = ("closed", "open")
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
