@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from . import _core
+from ._choices import LOOPS
 from .scene import Scene
 
 
@@ -171,7 +172,7 @@ def _run_pipeline(scene: Scene, args: argparse.Namespace) -> int:
         result = plan_under_uncertainty(
             scene, args.n_plans, args.budget, args.seed, noise_model=args.noise_model, sensor=args.sensor,
             mc_runs=args.runs, validate_top=args.top, mc_mode=args.mc_mode, rigid_planning=args.rigid,
-            progress=True, refine=refine, solver=args.solver, executor=executor)
+            progress=True, refine=refine, solver=args.solver, executor=executor, aim_inside=args.aim_inside)
     _summary(result)
     _save(result, out)
     return 0 if result.candidates else 1
@@ -231,7 +232,9 @@ def _run_manipulation(scene: Any, args: argparse.Namespace) -> int:
     from .pipeline import plan_under_uncertainty
     from .planning import SystemPlannerSettings
 
-    for option, given in (("--rigid", args.rigid), ("--refine", args.refine), ("--solver", args.solver is not None)):
+    aim = "--aim-inside" if args.aim_inside else "--no-aim-inside"
+    for option, given in (("--rigid", args.rigid), ("--refine", args.refine), ("--solver", args.solver is not None),
+                          (aim, args.aim_inside is not None)):
         if given:
             raise UserError(f"{option}: only for needle scenes, not for the manipulation scenario")
     try:
@@ -279,7 +282,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         raise UserError(f"unknown experiment {args.name!r}; choose from {', '.join(EXPERIMENTS)}")
     scene = _load_scene(args.scene) if args.scene else None
     out = _output_dir(args.out or f"out/experiment-{args.name}")
-    options = {k: v for k, v in (("n_plans", args.n_plans), ("runs", args.runs), ("budget", args.budget)) if v is not None}
+    options = {k: v for k, v in (("n_plans", args.n_plans), ("runs", args.runs), ("budget", args.budget),
+                                 ("loops", args.loops)) if v is not None}
     try:
         with _executor(args) as executor:
             report = run_experiment(args.name, out, seed=args.seed, progress=True, scene=scene, executor=executor,
@@ -324,7 +328,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
     scene = _load_scene(args.scene)
     out = _output_file(args.output, ".npz", "--output")
-    result = plan_candidates(scene, args.n_plans, args.budget, args.seed, rigid=args.rigid, progress=True)
+    aim = {} if args.aim_inside is None else {"aim_inside": args.aim_inside}
+    result = plan_candidates(scene, args.n_plans, args.budget, args.seed, rigid=args.rigid, progress=True, **aim)
     print(f"{result.message} in {result.time_used:.1f} s ({result.iterations} expansions, {result.tree_size} nodes "
           f"in {result.trees} trees{'; rigid tissue' if args.rigid else ''})")
     if result.time_to_first is not None:
@@ -454,6 +459,22 @@ def _pipeline_options(p: argparse.ArgumentParser, runs: int = 2000, top: int | N
                    help="Monte-Carlo tissue solve: condensed on a band around the plan (default) or full (needle only)")
 
 
+def _loops(text: str, experiment: str) -> list[str]:
+    """``--loops``: comma-separated, distinct names of :data:`~needle_py._choices.LOOPS`, for an
+    experiment that takes them."""
+    from .experiments import EXPERIMENTS, LOOP_EXPERIMENTS
+
+    if experiment in EXPERIMENTS and experiment not in LOOP_EXPERIMENTS:  # an unknown one is named later
+        raise UserError(f"--loops: only for the {' and '.join(LOOP_EXPERIMENTS)} experiments, not {experiment!r}")
+    names = [x.strip() for x in text.split(",")]
+    for x in names:
+        if x not in LOOPS:
+            raise UserError(f"--loops: expected closed and/or open, comma-separated, got {x!r} in {text!r}")
+    if len(set(names)) != len(names):
+        raise UserError(f"--loops: a loop is named twice in {text!r}")
+    return names
+
+
 def _cluster_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scheduler", metavar="ADDRESS", default=None,
                    help="run the Monte Carlos on a Dask scheduler, e.g. tcp://host:8786 (pip install needle_py[distributed])")
@@ -466,6 +487,14 @@ def _planning_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--budget", type=float, default=60.0, help="planner time budget, s (default 60)")
     p.add_argument("--rigid", action="store_true", help="plan and estimate ignoring deformation (the baseline)")
     p.add_argument("--refine", action="store_true", help="refine every candidate by chance-constrained SCP (clarabel)")
+    _aim_option(p)
+
+
+def _aim_option(p: argparse.ArgumentParser) -> None:
+    # None when not given, so that a command without aiming (the manipulation) can refuse it.
+    p.add_argument("--aim-inside", action=argparse.BooleanOptionalAction, default=None,
+                   help="deepen the plans found into the target instead of stopping at its rim "
+                        "(PlannerSettings.aim_inside; default on, needle scenes only)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -498,6 +527,7 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--n-plans", type=int, default=20, help="distinct plans wanted (default 20)")
     plan.add_argument("--budget", type=float, default=60.0, help="time budget, s (default 60)")
     plan.add_argument("--rigid", action="store_true", help="plan ignoring deformation (the baseline)")
+    _aim_option(plan)
     plan.set_defaults(func=cmd_plan)
 
     ev = sub.add_parser("evaluate", parents=[common], help="estimate and validate the plans of a plans file")
@@ -514,6 +544,9 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--n-plans", type=int, default=None, help="candidate plans (default: the experiment's)")
     ex.add_argument("--runs", type=int, default=None, help="Monte-Carlo runs per plan (default: the experiment's)")
     ex.add_argument("--budget", type=float, default=None, help="planner time budget, s (default: the experiment's)")
+    ex.add_argument("--loops", default=None, metavar="LOOP[,LOOP]",
+                    help="deformation and suite only: closed (LQG feedback) and/or open (the nominal controls "
+                         "alone, plans chosen by the open-loop estimate), comma-separated (default closed,open)")
     ex.add_argument("--out", default=None, help="output directory (default out/experiment-NAME)")
     _cluster_options(ex)
     ex.set_defaults(func=cmd_experiment)
@@ -561,6 +594,8 @@ def _check_options(args: argparse.Namespace) -> None:
             raise UserError(f"{option}: must be >= {low}, got {value}")
     if args.seed is not None and args.seed >= 2**64:
         raise UserError(f"--seed: must be < 2**64, got {args.seed}")
+    if getattr(args, "loops", None) is not None:
+        args.loops = _loops(args.loops, args.name)
     budget = getattr(args, "budget", None)
     if budget is not None and not (math.isfinite(budget) and budget > 0):
         raise UserError(f"--budget: must be a positive number of seconds, got {budget:g}")

@@ -191,13 +191,18 @@ def deformation(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: i
                 progress: bool = False, seeds: int = 2, executor: Executor | None = None, sensor: Sensor = "tissue",
                 loops: Sequence[Loop] = ("closed", "open"), open_loop_validations: dict[str, Any] | None = None) -> Path:
     """Choose the best plan with a rigid model and with the deformable one (over ``seeds`` planner
-    seeds, their estimates with ``sensor``); validate both in the deforming tissue in each of
-    ``loops``: closed (their controllers imaging with ``sensor``) and open (the nominal controls
-    alone, :func:`~needle_py.montecarlo.monte_carlo` ``loop="open"``, the same Monte-Carlo seed).
+    seeds); validate both in the deforming tissue in each of ``loops``: closed (their controllers
+    imaging with ``sensor``) and open (the nominal controls alone,
+    :func:`~needle_py.montecarlo.monte_carlo` ``loop="open"``, the same Monte-Carlo seed).
 
-    One plan choice per model and seed; the open loop reuses it. ``open_loop_validations`` (filled
-    in) holds open-loop validations by plan and Monte-Carlo seed, so that another sensor's
-    experiment choosing the same plan reuses its open loop, which reads no sensor.
+    Each loop chooses among the same candidates by its own estimate, each model's estimate in its
+    own tissue model: closed by the closed-loop estimate with ``sensor``, open by the open-loop one
+    (:func:`~needle_py.constraints.plan_success_probability` ``loop="open"``, which reads no
+    sensor), so that neither loop is judged on a plan picked for the other. Each record says which
+    estimate chose its plan (``chosen_by``); an open-loop record also holds every candidate's
+    open-loop estimate and the closed loop's choice. ``open_loop_validations`` (filled in) holds
+    open-loop validations by plan and Monte-Carlo seed, so that another sensor's experiment choosing
+    the same plan reuses its open loop.
     """
     loops = _check_loops(loops)
     scene = scene or Scene.default()
@@ -213,36 +218,53 @@ def deformation(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: i
             b = r.best
             mc_seed = seed + k + 1  # plan_under_uncertainty's Monte-Carlo seed
             base = {"seed": seed + k, "model": "rigid" if rigid else "deformable", "sensor": sensor,
-                    "estimate": b.probability if b else None, "candidates": len(r.candidates),
-                    "plan_index": b.index if b else None,
-                    "plan": plan_id(b.plan.controls, b.plan.reduced) if b else None}
+                    "candidates": len(r.candidates)}
             if closed:
-                records.append({**base, "loop": "closed", "validation": validation_dict(b.validation) if b else None})
+                records.append({**base, **_chosen(b, b.probability if b else None, "closed-loop estimate"),
+                                "loop": "closed", "validation": validation_dict(b.validation) if b else None})
             if "open" in loops:
-                key = f"{base['plan']}/{mc_seed}"
-                shared = b is not None and key in done
-                if b is not None and not shared:
-                    done[key] = validation_dict(monte_carlo(sim, b.plan, None, runs, mc_seed, loop="open",
+                # The candidates' controllers are designed in their own model (rigid or deformable),
+                # the constraints are the scene's: as the closed-loop estimate (evaluate_plans).
+                open_estimates = [plan_success_probability(c.controller, scene, loop="open").probability
+                                  for c in r.candidates]
+                o = (r.candidates[max(range(len(r.candidates)), key=lambda i: (open_estimates[i], -i))]
+                     if r.candidates else None)
+                rec = {**base, **_chosen(o, open_estimates[o.index] if o else None, "open-loop estimate"),
+                       "candidate_estimates": open_estimates, "closed_loop_choice": b.index if b else None}
+                key = f"{rec['plan']}/{mc_seed}"
+                shared = o is not None and key in done
+                if o is not None and not shared:
+                    done[key] = validation_dict(monte_carlo(sim, o.plan, None, runs, mc_seed, loop="open",
                                                             progress=progress, executor=executor))
-                records.append({**base, "loop": "open", "validation": done[key] if b else None, "shared": shared,
-                                "nominal": _nominal_replay(sim, b.plan) if b else None})
-    lines = [f"Scene `{scene.name}`; {n_plans} candidates per run, the highest-estimate one (its estimate with "
-             f"{sensor}-frame imaging) validated by {runs} runs in the deforming tissue: closed loop (LQG feedback, "
-             f"{sensor}-frame imaging) and open loop (the nominal controls alone, no sensor; the same "
+                records.append({**rec, "loop": "open", "validation": done[key] if o else None, "shared": shared,
+                                "nominal": _nominal_replay(sim, o.plan) if o else None})
+    lines = [f"Scene `{scene.name}`; {n_plans} candidates per run, in each loop the one with the highest estimate "
+             f"of that loop (closed loop: with {sensor}-frame imaging; open loop: without feedback, no sensor), each "
+             f"model estimating in its own tissue model, validated by {runs} runs in the deforming tissue: closed "
+             f"loop (LQG feedback, {sensor}-frame imaging) and open loop (the nominal controls alone; the same "
              "Monte-Carlo seed). The rigid model plans, linearises and estimates without deformation, and its "
              "controller tracks the path the rigid model predicts.", ""]
     for loop in loops:
         sel = [rec for rec in records if rec["loop"] == loop]
         rows = [[rec["seed"], rec["model"], rec["candidates"], rec["estimate"] if rec["estimate"] is not None else "—",
                  _rate(rec["validation"]) if rec["validation"] else "no plan"] for rec in sel]
-        header = ["seed", "planning model", "candidates", "estimate (own model, closed loop)", "validated in deforming tissue [95%]"]
-        if loop == "open":  # what the noise-free run of the controls does, and how far the planner's prediction was
-            header += ["noise-free run", "its tip from the predicted, mm"]
-            rows = [row + (["succeeds" if rec["nominal"]["success"] else "fails", rec["nominal"]["tip_offset_mm"]]
-                           if rec["nominal"] else ["—", "—"]) for row, rec in zip(rows, sel)]
+        header = ["seed", "planning model", "candidates", f"estimate (own model, {loop} loop)",
+                  "validated in deforming tissue [95%]"]
+        if loop == "open":  # which plan, what its noise-free run does, and how far the planner's prediction was
+            header += ["plan (closed loop's)", "noise-free run", "its tip from the predicted, mm"]
+            rows = [row + ([f"#{rec['plan_index']} (#{rec['closed_loop_choice']})",
+                            "succeeds" if rec["nominal"]["success"] else "fails", rec["nominal"]["tip_offset_mm"]]
+                           if rec["nominal"] else ["—", "—", "—"]) for row, rec in zip(rows, sel)]
         lines += [f"## {'Closed loop' if loop == 'closed' else 'Open loop'}", "", *_table(header, rows), "", _verdict(sel), ""]
     return save_experiment_report(out, "Deformation: planning with versus without the tissue model", lines,
                   {"experiment": "deformation", "runs": runs, "sensor": sensor, "loops": list(loops), "records": records})
+
+
+def _chosen(c: Any, estimate: float | None, chosen_by: str) -> dict[str, Any]:
+    """A deformation record's plan fields: the candidate ``c`` (None: no plan), the estimate that
+    chose it and which estimate that was."""
+    return {"estimate": estimate, "chosen_by": chosen_by, "plan_index": c.index if c else None,
+            "plan": plan_id(c.plan.controls, c.plan.reduced) if c else None}
 
 
 def _nominal_replay(sim: Simulator, plan: Plan) -> dict[str, Any]:
@@ -545,7 +567,7 @@ def suite_scene(out: Path, scene: Scene, settings: dict[str, Any], progress: boo
     the persistent :func:`accuracy` rows, each in its own folder of ``out``; ``out/result.json``
     (written last, with ``"complete": true``) gathers them: ``deformation[sensor]`` the records of
     that sensor's experiment (each with its ``loop``). ``settings``: seed, n_plans, runs, budget,
-    seeds, loops."""
+    seeds, loops (and open_loop_choice, how the open loop chose its plans, recorded)."""
     s = settings
     t0 = time.perf_counter()
     sim = Simulator(scene)
@@ -599,8 +621,9 @@ def suite(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 3
         raise ValueError(f"scenes: names must be distinct (they name the folders), got {names}")
     if isinstance(seeds, bool) or not isinstance(seeds, (int, np.integer)) or seeds < 1:
         raise ValueError(f"seeds: must be an integer >= 1, got {seeds!r}")
+    # open_loop_choice: scenes run when the open loop reused the closed loop's plan are not kept.
     settings = {"seed": int(seed), "n_plans": int(n_plans), "runs": int(runs), "budget": float(budget), "seeds": int(seeds),
-                "loops": list(loops)}
+                "loops": list(loops), "open_loop_choice": "open-loop estimate"}
     out.mkdir(parents=True, exist_ok=True)
     results = []
     kept = []
@@ -668,8 +691,8 @@ def suite(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 3
                                        title=f"validated success by scene ({runs} runs per plan; x: no plan)", panels=panels)
     lines = [f"{len(todo)} scenes; per scene and sensor, {seeds} planner seed(s) from {seed}, {n_plans} candidates per "
              f"run with budget {budget:g} s, the highest-estimate plan of each model validated by {runs} runs in the "
-             f"deforming tissue in {' and '.join(f'{x} loop' for x in loops)} (open loop: the nominal controls alone, "
-             "validated once for a plan both sensors chose); the accuracy rows are "
+             f"deforming tissue in {' and '.join(f'{x} loop' for x in loops)} (open loop: the nominal controls alone of "
+             "the plan with the highest open-loop estimate, validated once for a plan both sensors chose); the accuracy rows are "
              f"{n_plans} candidates (planner seed {seed}), persistent model, {runs} Monte-Carlo runs each (seed {seed + 1}). "
              "Each scene's own reports are in its folder."
              + (f" Kept from an earlier run: {', '.join(kept)}." if kept else ""), "",
@@ -697,15 +720,25 @@ EXPERIMENTS: dict[str, Callable[..., Path]] = {
 }
 
 
+#: The experiments that take ``loops`` (closed and/or open loop).
+LOOP_EXPERIMENTS: tuple[str, ...] = ("deformation", "suite")
+
+
 def run_experiment(name: str, out: Path, seed: int = 0, progress: bool = False, scene: Scene | None = None,
                    executor: Executor | None = None, **options: Any) -> Path:
     """Run experiment ``name`` (a key of :data:`EXPERIMENTS`) into ``out`` on ``scene`` (default: the
-    default scene); returns the report path. ``options``: n_plans, runs, budget. The Monte Carlos
-    run on ``executor`` (any ``concurrent.futures.Executor``, e.g. a Dask cluster's; this process
-    when None), with the same numbers."""
+    default scene); returns the report path. ``options``: n_plans, runs, budget, and loops for
+    :data:`LOOP_EXPERIMENTS`. The Monte Carlos run on ``executor`` (any
+    ``concurrent.futures.Executor``, e.g. a Dask cluster's; this process when None), with the same
+    numbers."""
     if name not in EXPERIMENTS:
         raise ValueError(f"name: unknown experiment {name!r}; choose from {', '.join(EXPERIMENTS)}")
     for key, value in options.items():
+        if key == "loops":
+            if name not in LOOP_EXPERIMENTS:
+                raise ValueError(f"loops: only for the {' and '.join(LOOP_EXPERIMENTS)} experiments, not {name!r}")
+            _check_loops(value)
+            continue
         if key not in ("n_plans", "runs", "budget"):
             raise ValueError(f"{key}: not an experiment option")
         if not value > 0:

@@ -23,7 +23,7 @@ from ._choices import DEFAULT_SENSOR, NOISE_MODELS, SENSORS, SOLVERS, NoiseModel
 from .design import PlanController, design_controller
 from .linearization import linearize
 from .montecarlo import MonteCarloRequest, monte_carlo_many
-from .planning import Plan, PlanningResult, SystemPlannerSettings, plan_candidates, plan_system
+from .planning import Plan, PlannerSettings, PlanningResult, SystemPlannerSettings, plan_candidates, plan_system
 from .probability import ProbabilityResult
 from .results import Candidate, PipelineResult
 from .scene import Scene
@@ -84,6 +84,7 @@ def plan_under_uncertainty(
     solver: Solver | None = None,
     planner: SystemPlannerSettings | None = None,
     executor: Executor | None = None,
+    aim_inside: bool | None = None,
 ) -> PipelineResult:
     """Plan, estimate, choose and validate (the published method, end to end).
 
@@ -126,6 +127,9 @@ def plan_under_uncertainty(
     executor : concurrent.futures.Executor, optional
         Runs the validation's Monte-Carlo chunks (a process pool, a Dask cluster's
         ``Client.get_executor()``); the results equal the local run's bit for bit.
+    aim_inside : bool, optional
+        Needle only. Deepen the plans into the target (:attr:`~needle_py.planning.PlannerSettings.aim_inside`;
+        None: its default, on).
 
     A needle-only option given for a System, or ``planner`` for a Scene, is a ValueError naming it.
     """
@@ -140,7 +144,8 @@ def plan_under_uncertainty(
     if isinstance(scene_or_system, Simulator):
         raise ValueError("scene_or_system: give the needle's Scene (and its Simulator as simulator=)")
     if not isinstance(scene_or_system, Scene):
-        _refuse_needle_options(rigid_planning=rigid_planning, simulator=simulator, refine=refine, solver=solver)
+        _refuse_needle_options(rigid_planning=rigid_planning, simulator=simulator, refine=refine, solver=solver,
+                               aim_inside=aim_inside)
         return _plan_system_under_uncertainty(scene_or_system, n_candidates, time_budget_s, seed, noise_model, sensor,
                                               mc_runs, validate_top, mc_mode, progress, planner, executor)
     if planner is not None:
@@ -148,12 +153,13 @@ def plan_under_uncertainty(
     scene = scene_or_system
     sensor = DEFAULT_SENSOR if sensor is None else sensor
     solver = "condensed" if solver is None else solver
+    aim_inside = PlannerSettings.aim_inside if aim_inside is None else aim_inside
     check_choice("sensor", sensor, SENSORS)
     check_choice("solver", solver, SOLVERS)
     settings = {"n_candidates": int(n_candidates), "time_budget_s": float(time_budget_s), "seed": int(seed),
                 "noise_model": noise_model, "sensor": sensor, "mc_runs": int(mc_runs),
                 "validate_top": int(validate_top), "mc_mode": mc_mode, "rigid_planning": bool(rigid_planning),
-                "refined": refine is not None, "solver": solver}
+                "refined": refine is not None, "solver": solver, "aim_inside": aim_inside}
     t_start = time.perf_counter()
     sim = simulator if simulator is not None else Simulator(scene)
     if sim.rigid:
@@ -161,7 +167,7 @@ def plan_under_uncertainty(
     t0 = time.perf_counter()
     planner_sim = Simulator(scene, rigid=True) if rigid_planning else sim
     planning = plan_candidates(scene, n_candidates, time_budget_s, seed, rigid=rigid_planning,
-                               simulator=planner_sim, progress=progress)
+                               simulator=planner_sim, progress=progress, aim_inside=aim_inside)
     plans = list(planning.plans)
     if refine is not None:
         plans = [refine(p, planner_sim) for p in progress_iter(plans, "refining", "plan", progress)]

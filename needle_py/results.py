@@ -26,7 +26,7 @@ RESULT_FIELDS: dict[str, str] = {
     "system": "class name of the simulator: Simulator (the needle) or the System's",
     "settings": "the arguments of the run: n_candidates, time_budget_s, seed, noise_model, sensor, "
                 "mc_runs, validate_top, mc_mode, rigid_planning, refined, solver (these three null for a "
-                "System); for a System also planner (max_iterations, max_stages, n_controls, "
+                "System); aim_inside when the run planned a needle scene; for a System also planner (max_iterations, max_stages, n_controls, "
                 "min_final_distance of plan_system)",
     "timings_s": "wall time per phase: planning, linearisation, design, estimation (truncated), baselines "
                  "(Boole and LQG-MP estimates), validation, total",
