@@ -127,3 +127,66 @@ def test_bad_loop_input() -> None:
         monte_carlo(sim, plan, pc, 4, seed=0, loop="half")
     with pytest.raises(ValueError, match="controller"):
         monte_carlo(sim, plan, None, 4, seed=0)
+
+
+def test_the_deformation_experiments_open_loop_chooses_by_the_open_loop_estimate(tmp_path, monkeypatch) -> None:
+    """Each model's open-loop plan is the candidate with the highest open-loop estimate, validated in
+    open loop and recorded with every candidate's estimate; the closed loop keeps its own choice.
+    The open-loop estimates are replaced by 1 − the closed-loop one, so that the two choices differ
+    whatever the numbers (the open loop must then take the closed loop's worst candidate)."""
+    import dataclasses
+    import json
+
+    from needle_py import Scene, experiments
+    from needle_py.design import plan_id
+
+    real_estimate, real_mc = experiments.plan_success_probability, experiments.monte_carlo
+    closed_estimates: dict[str, list[float]] = {}
+    validated: list[str] = []
+
+    def reversed_open(pc, scene, method="truncated", loop="closed", **options):
+        r = real_estimate(pc, scene, method, **options)
+        return r if loop == "closed" else dataclasses.replace(r, probability=1.0 - r.probability)
+
+    def recording(sim, plan, controller, *args, **kwargs):
+        validated.append(plan_id(plan.controls, plan.reduced))
+        return real_mc(sim, plan, controller, *args, **kwargs)
+
+    monkeypatch.setattr(experiments, "plan_success_probability", reversed_open)
+    monkeypatch.setattr(experiments, "monte_carlo", recording)
+    small = Scene.builtin("small")
+    path = experiments.deformation(tmp_path, 0, small, n_plans=3, runs=10, budget=30.0, seeds=1, sensor="tissue")
+    records = json.loads(path.with_name("result.json").read_text())["records"]
+    for model in ("deformable", "rigid"):
+        closed = next(r for r in records if r["model"] == model and r["loop"] == "closed")
+        opened = next(r for r in records if r["model"] == model and r["loop"] == "open")
+        assert closed["chosen_by"] == "closed-loop estimate" and opened["chosen_by"] == "open-loop estimate"
+        est = opened["candidate_estimates"]
+        assert len(est) == opened["candidates"] == 3 and len(set(est)) == 3
+        assert opened["plan_index"] == int(np.argmax(est)) and opened["estimate"] == max(est)
+        # 1 − closed: the open loop took the closed loop's lowest-estimate candidate, not its choice.
+        assert opened["closed_loop_choice"] == closed["plan_index"] == int(np.argmin(est))
+        assert opened["plan"] != closed["plan"] and opened["plan"] in validated
+    assert "| plan (closed loop's) |" in path.read_text()
+
+
+def test_a_suite_scene_from_before_the_open_loop_choice_is_recomputed(tmp_path, monkeypatch) -> None:
+    """A finished scene whose open loop reused the closed loop's plans (no ``open_loop_choice`` in its
+    settings) is not kept."""
+    import json
+
+    from needle_py import Scene, experiments
+
+    small = Scene.builtin("small")
+    options = {"scenes": [small], "n_plans": 1, "runs": 10, "budget": 20.0, "seeds": 1}
+    experiments.suite(tmp_path, **options)
+    stored = tmp_path / "small" / "result.json"
+    data = json.loads(stored.read_text())
+    assert data["settings"]["open_loop_choice"] == "open-loop estimate"
+    del data["settings"]["open_loop_choice"]
+    stored.write_text(json.dumps(data))
+    calls: list[str] = []
+    real = experiments.suite_scene
+    monkeypatch.setattr(experiments, "suite_scene", lambda out, scene, *a, **k: calls.append(scene.name) or real(out, scene, *a, **k))
+    experiments.suite(tmp_path, **options)
+    assert calls == ["small"]
