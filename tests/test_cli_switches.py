@@ -1,0 +1,140 @@
+"""``needle-plan``'s switches of issue 14: ``--loops`` for the deformation and suite experiments and
+``--aim-inside/--no-aim-inside`` for the planning commands; bad values are one line naming the
+option, exit code 2, before any work (no output directory made)."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import pytest
+
+from test_hardening import _cli
+from needle_py import experiments, pipeline, planning
+from needle_py.cli import main
+
+
+class _Stop(Exception):
+    """Raised by a stand-in once it has seen its arguments: the command goes no further."""
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["experiment", "suite", "--loops", "closed,half"], "'half'"),
+        (["experiment", "deformation", "--loops", ""], "expected closed and/or open"),
+        (["experiment", "suite", "--loops", "open,open"], "named twice"),
+        (["experiment", "accuracy", "--loops", "open"], "only for the deformation and suite experiments"),
+    ],
+)
+def test_bad_loops_are_one_line_naming_the_option_before_any_work(args, needle, tmp_path) -> None:
+    out = tmp_path / "out"
+    t0 = time.perf_counter()
+    p = _cli(*args, "--out", str(out), cwd=tmp_path)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 2, err
+    assert err.startswith("needle-plan: error: --loops:") and err.count("\n") == 1 and needle in err, err
+    assert not out.exists()  # refused before the output directory, let alone planning
+    print(f"{args[-1]!r}: refused in {time.perf_counter() - t0:.1f} s")
+
+
+def test_aim_inside_takes_no_value(tmp_path) -> None:
+    p = _cli("plan", "--aim-inside=yes", "-o", str(tmp_path / "p.npz"), cwd=tmp_path)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 2 and "--aim-inside" in err, err
+    assert not (tmp_path / "p.npz").exists()
+
+
+def test_the_deformation_experiment_runs_the_loops_given(tmp_path) -> None:
+    out = tmp_path / "def"
+    p = _cli("experiment", "deformation", "--scene", "small", "--n-plans", "2", "--runs", "10", "--budget", "20",
+             "--loops", "open", "--out", str(out), cwd=tmp_path)
+    stdout, err = p.communicate(timeout=300)
+    assert p.returncode == 0, err
+    data = json.loads((out / "result.json").read_text())
+    assert data["loops"] == ["open"]
+    assert {r["loop"] for r in data["records"]} == {"open"}
+    assert {r["chosen_by"] for r in data["records"]} == {"open-loop estimate"}
+
+
+@pytest.mark.parametrize("given, expected", [([], None), (["--loops", "open"], ["open"]),
+                                             (["--loops", " open , closed "], ["open", "closed"])])
+def test_loops_reach_the_experiment(given, expected, tmp_path, monkeypatch) -> None:
+    seen = {}
+
+    def stand_in(name, out, **kwargs):
+        seen.update(kwargs, name=name)
+        raise _Stop
+
+    monkeypatch.setattr(experiments, "run_experiment", stand_in)
+    with pytest.raises(_Stop):
+        main(["experiment", "suite", *given, "--out", str(tmp_path / "o")])
+    assert seen["name"] == "suite" and seen.get("loops") == expected
+
+
+def test_run_experiment_refuses_loops_for_another_experiment(tmp_path) -> None:
+    with pytest.raises(ValueError, match="loops: only for"):
+        experiments.run_experiment("accuracy", tmp_path, loops=["open"])
+    with pytest.raises(ValueError, match="loops"):
+        experiments.run_experiment("suite", tmp_path, loops=["half"])
+
+
+@pytest.mark.parametrize("given, expected", [([], None), (["--aim-inside"], True), (["--no-aim-inside"], False)])
+@pytest.mark.parametrize("command", [["demo"], ["run", "small"]])
+def test_aim_inside_reaches_the_pipeline(command, given, expected, tmp_path, monkeypatch) -> None:
+    seen = {}
+
+    def stand_in(scene, *args, **kwargs):
+        seen.update(kwargs)
+        raise _Stop
+
+    monkeypatch.setattr(pipeline, "plan_under_uncertainty", stand_in)
+    with pytest.raises(_Stop):
+        main([*command, *given, "--out", str(tmp_path / "o")])
+    assert seen["aim_inside"] is expected  # None: PlannerSettings' default
+
+
+@pytest.mark.parametrize("given, expected", [([], {}), (["--aim-inside"], {"aim_inside": True}),
+                                             (["--no-aim-inside"], {"aim_inside": False})])
+def test_aim_inside_reaches_the_planner(given, expected, tmp_path, monkeypatch) -> None:
+    seen = {}
+
+    def stand_in(scene, *args, **kwargs):
+        seen.update(kwargs)
+        raise _Stop
+
+    monkeypatch.setattr(planning, "plan_candidates", stand_in)
+    with pytest.raises(_Stop):
+        main(["plan", "small", *given, "-o", str(tmp_path / "p.npz")])
+    assert {k: v for k, v in seen.items() if k == "aim_inside"} == expected
+
+
+def test_no_aim_inside_plans_stop_at_the_rim_and_are_recorded(tmp_path) -> None:
+    """The switch end to end: each run's plan is the planner's with that setting (small scene, seed
+    0, where deepening changes the plan) and its settings record it."""
+    import numpy as np
+
+    from needle_py import Scene, Simulator
+
+    small = Scene.builtin("small")
+    sim = Simulator(small)
+    for flag, aim in (("--no-aim-inside", False), ("--aim-inside", True)):
+        out = tmp_path / flag.strip("-")
+        p = _cli("run", "small", "--n-plans", "1", "--budget", "20", "--runs", "0", flag, "--out", str(out), cwd=tmp_path)
+        _, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err
+        data = json.loads((out / "result.json").read_text())
+        assert data["settings"]["aim_inside"] is aim
+        expected = planning.plan_candidates(small, 1, 20.0, 0, simulator=sim, aim_inside=aim).plans[0]
+        got = np.array(data["candidates"][0]["controls"])  # result.json keeps 11 significant digits
+        assert got.shape == expected.controls.shape and np.allclose(got, expected.controls, rtol=0, atol=1e-9), flag
+        other = planning.plan_candidates(small, 1, 20.0, 0, simulator=sim, aim_inside=not aim).plans[0]
+        assert got.shape != other.controls.shape or not np.allclose(got, other.controls, rtol=0, atol=1e-9), flag
+
+
+def test_aim_inside_is_refused_for_the_manipulation(tmp_path, capsys) -> None:
+    for flag in ("--aim-inside", "--no-aim-inside"):
+        assert main(["run", "manipulation", flag, "--out", str(tmp_path / "o")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err == f"needle-plan: error: {flag}: only for needle scenes, not for the manipulation scenario", err
+        assert not (tmp_path / "o").exists()
