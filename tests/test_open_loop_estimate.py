@@ -108,12 +108,13 @@ def test_the_open_loop_estimate_agrees_with_the_open_loop_monte_carlo(capsys) ->
     plans: the default scene's first three candidates, the first suite scene's (suite-hexagon) first
     two, and the two-cyst plan.
 
-    - Per plan: estimate − rate within the claim's bias ± 2.58 spread ± 3.29 se (se <= 2.0 points):
-      [−10.3, +5.1] points plus sampling.
+    - Per plan: estimate − rate within the claim's bias ± 2.58 spread ± 3.29 se (se <= 2.1 points):
+      [−10.3, +5.1] points plus sampling. Detectable with 90% power: one plan's error above about
+      +14 or below −20 points (± 4.57 se beyond the claim's range).
     - Over the six: the mean error within the claim's bias ± 3.29 sd (stats.mean_error_bounds, sd
-      about 1.4 points: ±4.7 points). Detectable with 90% power: a shift of the mean error by 6.4
-      points (4.57 sd), of one plan's error by 7.8 + 4.57 se ≈ 17 points. Taking the closed-loop
-      estimate for the open loop (the gains not zeroed) shifts it by about 39 points.
+      about 1.4 points: ±4.6 points). Detectable with 90% power: a shift of the mean error by 6.4
+      points (4.57 sd). Taking the closed-loop estimate for the open loop (the gains not zeroed)
+      shifts it by about 39 points; dropping P_0 from the open loop by about 10 (both caught).
     """
     cases = [(f"{name} #{i}", scene, sim, plan, pc) for name, n in (("default", 3), ("suite-hexagon", 2))
              for scene, sim, pairs in [_candidates(name, n)] for i, (plan, pc) in enumerate(pairs)]
