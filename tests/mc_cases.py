@@ -125,13 +125,12 @@ def _segments_hit_convex(a: np.ndarray, b: np.ndarray, polygon: np.ndarray) -> n
     return ok & (t0 <= t1)
 
 
-def linear_loop_rate(pc: Any, scene: Scene, plan: Plan, n: int, seed: int, loop: str = "closed") -> tuple[float, float]:
+def linear_loop_rate(pc: Any, scene: Scene, plan: Plan, n: int, seed: int) -> tuple[float, float]:
     """Success rate of the controller's own linear closed loop (DESIGN §6: y_t = F_t y_{t−1} + G_t w_t,
     y_0 ~ N(0, R_0)) sampled n times, with the scene's true (convex) obstacle polygons tested against
     each straight cut between stage tips, the tissue rectangle and the target: what the truncated
-    estimate approximates without sampling (``loop="open"``: the same with zero gains). Returns
-    (rate, standard error)."""
-    loop, Q, R0 = pc.closed_loop(loop)
+    estimate approximates without sampling. Returns (rate, standard error)."""
+    loop, Q, R0 = pc.closed_loop()
     F, G = np.asarray(loop.F), np.asarray(loop.G)
     rng = np.random.default_rng(seed)
 
