@@ -67,8 +67,10 @@ fn distance_to_path(path: &[Vec2], p: Vec2) -> f64 {
 impl Band {
     /// The band of width `margin` around `path` (the nominal shaft, material frame) for Poisson
     /// ratio `poisson_ratio`, plus the nodes near `extra` points an observation reads (the target
-    /// centre for the world sensor). Its node radius adds to `margin` what a step reads beyond its
-    /// tip: the kernel (r_c and two element sizes) and the cut's look-ahead (2 δ_max).
+    /// centre for the world sensor). Its node radius adds to `margin` the farther of what a step
+    /// reads beyond a covered tip: the kernel (r_c and two element sizes) around the new tip, or the
+    /// element around an iterate of the cut's fixed point, at most 2 δ_max ahead of the old tip
+    /// (both tips are covered, so the two never add up).
     pub fn new(sim: &Simulator, path: &[Vec2], extra: &[Vec2], margin: f64, poisson_ratio: f64) -> Result<Self> {
         let el = sim.elasticity().ok_or_else(|| invalid("band", "rigid tissue has no compliance to condense"))?;
         if !(margin.is_finite() && margin > 0.0) {
@@ -79,7 +81,7 @@ impl Band {
         }
         let nd = &sim.config().needle;
         let reach = nd.kernel_radius + 2.0 * sim.max_circumradius;
-        let radius = margin + reach + 2.0 * nd.insertion_max;
+        let radius = margin + reach.max(2.0 * nd.insertion_max + 2.0 * sim.max_circumradius);
         let mesh = sim.mesh();
         let near = |q: Vec2| distance_to_path(path, q) <= radius || extra.iter().any(|e| norm(sub(q, *e)) <= reach);
         let free = el.free_index();
