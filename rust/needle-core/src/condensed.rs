@@ -17,7 +17,7 @@
 
 use crate::error::{invalid, CoreError, Result};
 use crate::fem::Elasticity;
-use crate::growing::{BandDofs, GrowingBand, Prepared};
+use crate::growing::{BandDofs, ChildLoad, GrowingBand, Prepared};
 use crate::state::Partial;
 use crate::kernel::Kernel;
 use crate::loads::Rhs;
@@ -210,7 +210,7 @@ enum Mode<'a> {
     /// One step of a planner's child on a growing band from a tip at `tip`; `load` as in
     /// `Condensed`; `pending` the step's increment (band index, value), added to U on `exact`
     /// only when the child is expanded (most children never are).
-    Growing { band: &'a GrowingBand, dofs: &'a BandDofs, base: Arc<Vec<f64>>, load: Vec<f64>, tip: Vec2, exact: Arc<Vec<u32>>, pending: Vec<(u32, f64)> },
+    Growing { band: &'a GrowingBand, dofs: &'a BandDofs, base: Arc<Vec<f64>>, load: ChildLoad, tip: Vec2, exact: Arc<Vec<u32>>, pending: Vec<(u32, f64)> },
 }
 
 impl<'a> TissueSolver<'a> {
@@ -228,9 +228,10 @@ impl<'a> TissueSolver<'a> {
     /// A planner child's step on a growing band from a parent prepared for it
     /// ([`BandDofs::prepared`]): its base, cumulative load and the band dofs exact in the child.
     pub fn growing(band: &'a GrowingBand, dofs: &'a BandDofs, prepared: &Prepared) -> Self {
-        let (base, load, exact) = (prepared.base.clone(), prepared.load.clone(), prepared.exact.clone());
-        let tip = prepared.parent.tip().pos;
-        Self { mode: Mode::Growing { band, dofs, base, load, tip, exact, pending: Vec::new() }, fell_back: false, last_kernel: None }
+        let (base, load, exact) = (prepared.base.clone(), ChildLoad::new(prepared.load.clone()), prepared.exact.clone());
+        let tip = *prepared.parent.tip();
+        let last_kernel = Some((tip, prepared.tip_kernel.clone()));
+        Self { mode: Mode::Growing { band, dofs, base, load, tip: tip.pos, exact, pending: Vec::new() }, fell_back: false, last_kernel }
     }
 
     /// The partial record of the state the last step made, on a growing band; None otherwise (a
@@ -289,7 +290,7 @@ impl<'a> TissueSolver<'a> {
             return self.fall_back(el).map(Some);
         }
         if let Mode::Growing { band, dofs, load, pending, .. } = &mut self.mode {
-            rhs.touched.iter().for_each(|&j| load[j] += rhs.values[j]);
+            load.add(&rhs);
             if nu == band.poisson_ratio() {
                 if let Some(at) = dofs.band_entries(&rhs) {
                     *pending = at;
@@ -305,7 +306,7 @@ impl<'a> TissueSolver<'a> {
     fn fall_back(&mut self, el: &Elasticity) -> Result<Vec<f64>> {
         let (nu, base, load) = match std::mem::replace(&mut self.mode, Mode::Full) {
             Mode::Condensed { band, base, load } => (band.poisson_ratio, base, load),
-            Mode::Growing { band, base, load, .. } => (band.poisson_ratio(), base, load),
+            Mode::Growing { band, base, load, .. } => (band.poisson_ratio(), base, load.dense(el.n_free())),
             Mode::Full => return Err(CoreError::Numerical("no condensed field to rebuild".into())),
         };
         self.fell_back = true;

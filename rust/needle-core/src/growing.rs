@@ -14,6 +14,7 @@
 //! nodes it does not cover are expanded with full steps (exact either way).
 
 use crate::error::{invalid, CoreError, Result};
+use crate::kernel::Kernel;
 use crate::loads::Rhs;
 use crate::mesh::{sub, Vec2};
 use crate::sim::Simulator;
@@ -26,6 +27,9 @@ static NEXT_ID: AtomicU64 = AtomicU64::new(1);
 
 /// Columns solved together when the band grows.
 const BLOCK: usize = 16;
+
+/// Rows of one parallel task when a parent is prepared.
+const ROW_CHUNK: usize = 128;
 
 /// |q − p| <= r without a square root.
 fn within(q: Vec2, p: Vec2, r: f64) -> bool {
@@ -199,11 +203,79 @@ pub struct Prepared {
     /// The parent with its field exact wherever the step reads (not itself partial).
     pub parent: State,
     pub base: Arc<Vec<f64>>,
-    /// Its cumulative load since `base`, over the free dofs.
-    pub load: Vec<f64>,
+    /// Its cumulative load since `base` as (free dof, value), sorted by dof, shared by its children.
+    pub load: Arc<Vec<(u32, f64)>>,
     /// Band indices its children keep exact, sorted: the dofs near its tip and those of the
     /// elements holding its shaft's points (all that a step from a child may read).
     pub exact: Arc<Vec<u32>>,
+    /// The kernel around the parent's tip, which every child's step reads (computed once).
+    pub(crate) tip_kernel: Kernel,
+}
+
+/// A child's cumulative load since its base: its parent's (shared) and its own step's increment,
+/// merged only when the child is stored (no dense n_free vector per child).
+#[derive(Debug, Clone)]
+pub struct ChildLoad {
+    parent: Arc<Vec<(u32, f64)>>,
+    /// The step's increment as (free dof, value), ascending; empty before the step's load.
+    step: Vec<(u32, f64)>,
+}
+
+impl ChildLoad {
+    pub fn new(parent: Arc<Vec<(u32, f64)>>) -> Self {
+        Self { parent, step: Vec::new() }
+    }
+
+    /// Adds the step's load increment (its dofs ascending, as [`Rhs::entries`] gives them).
+    pub(crate) fn add(&mut self, rhs: &Rhs) {
+        self.step.extend(rhs.entries().map(|(j, v)| (j as u32, v)));
+    }
+
+    /// The cumulative load over all `n_free` free dofs (for a full field rebuilt from it).
+    pub fn dense(&self, n_free: usize) -> Vec<f64> {
+        let mut load = vec![0.0; n_free];
+        for &(j, v) in self.parent.iter() {
+            load[j as usize] = v;
+        }
+        for &(j, v) in &self.step {
+            load[j as usize] += v;
+        }
+        load
+    }
+
+    /// The cumulative load as (free dof, value), sorted by dof, zeros left out: the parent's
+    /// entries merged with the step's, each sum parent + step as [`dense`](Self::dense) forms it.
+    pub fn merged(&self) -> Vec<(u32, f64)> {
+        let (a, b) = (&self.parent[..], &self.step[..]);
+        let mut out = Vec::with_capacity(a.len() + b.len());
+        let (mut i, mut k) = (0, 0);
+        while i < a.len() || k < b.len() {
+            let e = match (a.get(i), b.get(k)) {
+                (Some(&(ja, va)), Some(&(jb, vb))) if ja == jb => {
+                    i += 1;
+                    k += 1;
+                    (ja, va + vb)
+                }
+                (Some(&x), Some(&(jb, _))) if x.0 < jb => {
+                    i += 1;
+                    x
+                }
+                (Some(_), Some(&y)) | (None, Some(&y)) => {
+                    k += 1;
+                    y
+                }
+                (Some(&x), None) => {
+                    i += 1;
+                    x
+                }
+                (None, None) => unreachable!(),
+            };
+            if e.1 != 0.0 {
+                out.push(e);
+            }
+        }
+        out
+    }
 }
 
 impl BandDofs {
@@ -239,39 +311,58 @@ impl BandDofs {
     /// The parent of an expansion with its field exact wherever its step reads, and what its
     /// children keep exact. A child computes its increment only there (two children in three are
     /// never expanded, so the rest of the band would be work thrown away); a partial parent's
-    /// dofs that are read but not yet exact are filled in from its load,
-    /// U_d = base_d + Σ_j C_{d,j} F_j.
+    /// pending increment is added where its children read it, and its dofs that are read but not
+    /// yet exact are filled in from its load, U_d = base_d + Σ_j C_{d,j} F_j. Both are split over
+    /// rows in fixed chunks, each row summed in one order, so the field does not depend on the
+    /// thread count.
     pub fn prepared(&self, band: &GrowingBand, sim: &Simulator, y: &State, near: &[usize]) -> Result<Prepared> {
-        let n_free = sim.elasticity().map_or(0, |el| el.n_free());
         let mut exact: Vec<u32> = near.iter().map(|&f| self.position[f]).collect();
         exact.extend(self.shaft_positions(sim, y));
         exact.sort_unstable();
         exact.dedup();
         let exact = Arc::new(exact);
+        let tip_kernel = sim.kernel_at(y.tip());
         let Some(p) = &y.partial else {
-            return Ok(Prepared { parent: y.clone(), base: y.displacements.clone(), load: vec![0.0; n_free], exact });
+            return Ok(Prepared { parent: y.clone(), base: y.displacements.clone(), load: Arc::new(Vec::new()), exact, tip_kernel });
         };
         if p.band != band.id {
             return Err(invalid("state", "is a partial state of another planner band"));
         }
-        let mut load = vec![0.0; n_free];
-        let mut at = Vec::with_capacity(p.load.len());
-        for &(j, v) in &p.load {
-            load[j as usize] = v;
-            at.push((self.position[j as usize] as usize, v));
+        // The rows the children read: exact already but for the pending increment, or to fill in.
+        let (mut settle, mut fill) = (Vec::with_capacity(exact.len()), Vec::new());
+        for &b in exact.iter() {
+            if p.exact.binary_search(&b).is_ok() { &mut settle } else { &mut fill }.push(b);
         }
-        // In band order: each column below is then read front to back.
-        at.sort_unstable_by_key(|&(a, _)| a);
+        let du = self.column_sums(&p.pending, &settle);
+        let at: Vec<(u32, f64)> = p.load.iter().map(|&(j, v)| (self.position[j as usize], v)).collect();
+        let filled = self.column_sums(&at, &fill);
         let mut u = y.displacements.as_ref().clone();
-        self.add_increment(&mut u, &p.pending, &p.exact);
-        for &b in exact.iter().filter(|b| p.exact.binary_search(b).is_err()) {
-            let (col, g) = (&self.columns[b as usize], self.global[b as usize]);
-            u[g] = p.base[g] + at.iter().map(|&(a, v)| col[a] * v).sum::<f64>();
+        for (&b, d) in settle.iter().zip(du) {
+            u[self.global[b as usize]] += d;
+        }
+        for (&b, f) in fill.iter().zip(filled) {
+            let g = self.global[b as usize];
+            u[g] = p.base[g] + f;
         }
         let mut parent = y.clone();
         parent.displacements = Arc::new(u);
         parent.partial = None;
-        Ok(Prepared { parent, base: p.base.clone(), load, exact })
+        Ok(Prepared { parent, base: p.base.clone(), load: Arc::new(p.load.clone()), exact, tip_kernel })
+    }
+
+    /// Σ_j C[r, j] v_j for each band row r of `rows` and the load `at` (band index, value), in
+    /// chunks of rows run in parallel; each row's sum runs over `at` in order, whatever the chunks.
+    fn column_sums(&self, at: &[(u32, f64)], rows: &[u32]) -> Vec<f64> {
+        let mut out = vec![0.0; rows.len()];
+        out.par_chunks_mut(ROW_CHUNK).zip(rows.par_chunks(ROW_CHUNK)).for_each(|(out, rows)| {
+            for &(j, v) in at {
+                let col = &self.columns[j as usize];
+                for (d, &r) in out.iter_mut().zip(rows) {
+                    *d += v * col[r as usize];
+                }
+            }
+        });
+        out
     }
 
     /// A load increment over the free dofs as (band index, value); None if it touches a dof
@@ -309,14 +400,14 @@ impl BandDofs {
     }
 
     /// The partial record of a child made on this band from `base` with cumulative `load`.
-    pub(crate) fn partial(&self, band: &GrowingBand, base: &Arc<Vec<f64>>, load: &[f64], exact: &Arc<Vec<u32>>, pending: &[(u32, f64)]) -> Partial {
+    pub(crate) fn partial(&self, band: &GrowingBand, base: &Arc<Vec<f64>>, load: &ChildLoad, exact: &Arc<Vec<u32>>, pending: &[(u32, f64)]) -> Partial {
         Partial {
             band: band.id,
             poisson_ratio: band.poisson_ratio,
             exact: exact.clone(),
             pending: pending.to_vec(),
             base: base.clone(),
-            load: load.iter().enumerate().filter(|(_, &v)| v != 0.0).map(|(j, &v)| (j as u32, v)).collect(),
+            load: load.merged(),
         }
     }
 }
