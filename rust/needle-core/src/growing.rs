@@ -17,8 +17,10 @@ use crate::error::{invalid, CoreError, Result};
 use crate::kernel::Kernel;
 use crate::loads::Rhs;
 use crate::mesh::{sub, Vec2};
+use crate::condensed::TissueSolver;
+use crate::params::Parameters;
 use crate::sim::Simulator;
-use crate::state::{Partial, State};
+use crate::state::{Partial, State, StepInfo};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, RwLock, RwLockReadGuard};
@@ -29,7 +31,7 @@ static NEXT_ID: AtomicU64 = AtomicU64::new(1);
 const BLOCK: usize = 16;
 
 /// Rows of one parallel task when a parent is prepared.
-const ROW_CHUNK: usize = 128;
+const ROW_CHUNK: usize = 32;
 
 /// |q − p| <= r without a square root.
 fn within(q: Vec2, p: Vec2, r: f64) -> bool {
@@ -194,6 +196,32 @@ impl GrowingBand {
         }
         debug_assert_eq!(columns.len(), old + solved.len());
         Ok(Some(near))
+    }
+
+    /// `y` made ready for an expansion on this band: the band grown to cover it
+    /// ([`cover`](Self::cover)) and the parent prepared ([`BandDofs::prepared`]). None when the
+    /// band cannot cover it (its memory bound): it is expanded with full steps instead. The same
+    /// node prepared again gives the same parent (the band only grows), so a planner may keep it.
+    pub fn prepare(&self, sim: &Simulator, y: &State) -> Result<Option<Prepared>> {
+        let Some(near) = self.cover(sim, y.tip().pos)? else { return Ok(None) };
+        self.read().prepared(self, sim, y, &near).map(Some)
+    }
+
+    /// One step from the prepared parent for each of `controls`, in parallel (each as
+    /// [`Simulator::step_in`] on this band, so the result does not depend on the thread count);
+    /// the children are partial states of this band.
+    pub fn expand_prepared(&self, sim: &Simulator, prepared: &Prepared, controls: &[[f64; 2]], s: &Parameters) -> Result<Vec<(State, StepInfo)>> {
+        self.check_simulator(sim)?;
+        let dofs = self.read();
+        controls
+            .par_iter()
+            .map(|&u| {
+                let mut tissue = TissueSolver::growing(self, &dofs, prepared);
+                let (mut child, info) = sim.step_in(&prepared.parent, u, s, &mut tissue)?;
+                child.partial = tissue.child_partial().map(Arc::new);
+                Ok((child, info))
+            })
+            .collect()
     }
 }
 

@@ -13,7 +13,7 @@
 
 use crate::collision::{Polygon, Target};
 use crate::error::{invalid, Result};
-use crate::growing::GrowingBand;
+use crate::growing::{GrowingBand, Prepared};
 use crate::mesh::{bounding_box, Vec2};
 use crate::params::Parameters;
 use crate::sim::Simulator;
@@ -99,6 +99,10 @@ struct Node {
     control: [f64; 2],
     /// None at the root.
     parent: Option<usize>,
+    /// The state made ready for expansions on the growing band, once it has been expanded there: a
+    /// node is often expanded again (towards other samples), and the band only grows, so the
+    /// same preparation serves every time.
+    prepared: Option<Arc<Prepared>>,
 }
 
 /// The node to extend towards a sample: its index, its tip's distance to the sample and the
@@ -200,7 +204,7 @@ impl TreeSearch {
                 self.old_nodes += self.tree.len() as u64;
                 self.trees += 1;
                 self.tree.clear();
-                self.tree.push(Node { state: self.root.clone(), control: [0.0; 2], parent: None });
+                self.tree.push(Node { state: self.root.clone(), control: [0.0; 2], parent: None, prepared: None });
                 self.tree_iterations = 0;
             }
             self.iterations += 1;
@@ -306,8 +310,14 @@ impl TreeSearch {
     /// expansion; the collision-free child whose tip is nearest `sample` (not added), or None.
     fn extend(&mut self, reach: Reach, sample: Vec2) -> Result<Option<Node>> {
         let controls = self.sample_controls(reach);
-        let parent = &self.tree[reach.node].state;
-        let children = self.sim.expand_states(parent, &controls, &self.nominal, self.band.as_deref())?;
+        let children = match self.prepared(reach.node)? {
+            Some(prepared) => self.band.as_ref().expect("prepared on the band").expand_prepared(&self.sim, &prepared, &controls, &self.nominal)?,
+            // Full steps: without a band, or from the rebuilt field where the band cannot cover.
+            None => {
+                let y = self.sim.exact_state(&self.tree[reach.node].state)?;
+                self.sim.expand_states(&y, &controls, &self.nominal, None)?
+            }
+        };
         self.steps += controls.len() as u64;
         let gap = |y: &State| {
             let p = y.tip().pos;
@@ -319,7 +329,18 @@ impl TreeSearch {
             .zip(controls)
             .filter(|(y, _)| !(y.collided || y.exited))
             .min_by(|a, b| gap(&a.0).total_cmp(&gap(&b.0)));
-        Ok(best.map(|(state, control)| Node { state, control, parent: Some(reach.node) }))
+        Ok(best.map(|(state, control)| Node { state, control, parent: Some(reach.node), prepared: None }))
+    }
+
+    /// Node `i` made ready for an expansion on the band (kept for the next time); None without a
+    /// band or where it cannot cover the node (tried again next time: other nodes may have
+    /// grown the band meanwhile).
+    fn prepared(&mut self, i: usize) -> Result<Option<Arc<Prepared>>> {
+        let Some(band) = &self.band else { return Ok(None) };
+        if self.tree[i].prepared.is_none() {
+            self.tree[i].prepared = band.prepare(&self.sim, &self.tree[i].state)?.map(Arc::new);
+        }
+        Ok(self.tree[i].prepared.clone())
     }
 
     /// Extends towards a tissue sample once; towards a target sample keeps extending while it stays

@@ -432,22 +432,13 @@ impl Simulator {
             return controls.par_iter().map(|&u| self.step(y, u, s)).collect();
         };
         band.check_simulator(self)?;
-        let Some(near) = band.cover(self, y.tip().pos)? else {
-            let exact = self.exact_state(y)?;
-            return controls.par_iter().map(|&u| self.step(&exact, u, s)).collect();
-        };
-        let dofs = band.read();
-        let prepared = dofs.prepared(band, self, y, &near)?;
-        self.check_state(&prepared.parent)?;
-        controls
-            .par_iter()
-            .map(|&u| {
-                let mut tissue = TissueSolver::growing(band, &dofs, &prepared);
-                let (mut child, info) = self.step_in(&prepared.parent, u, s, &mut tissue)?;
-                child.partial = tissue.child_partial().map(Arc::new);
-                Ok((child, info))
-            })
-            .collect()
+        match band.prepare(self, y)? {
+            Some(prepared) => band.expand_prepared(self, &prepared, controls, s),
+            None => {
+                let exact = self.exact_state(y)?;
+                controls.par_iter().map(|&u| self.step(&exact, u, s)).collect()
+            }
+        }
     }
 }
 
