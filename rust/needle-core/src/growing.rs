@@ -30,9 +30,6 @@ static NEXT_ID: AtomicU64 = AtomicU64::new(1);
 /// Columns solved together when the band grows.
 const BLOCK: usize = 16;
 
-/// Rows of one parallel task when a parent is prepared.
-const ROW_CHUNK: usize = 32;
-
 /// |q − p| <= r without a square root.
 fn within(q: Vec2, p: Vec2, r: f64) -> bool {
     let d = sub(q, p);
@@ -158,10 +155,12 @@ impl GrowingBand {
             return Ok(None);
         }
         let n_free = el.n_free();
-        // Blocks of the new dofs in their (deterministic) order: the same solves whatever the
-        // thread count.
+        // Blocks of the new dofs in their (deterministic) order, of near-equal sizes up to BLOCK
+        // (a growth takes in ~20 dofs: two blocks of ten, not 16 and 4): the same solves whatever
+        // the thread count.
+        let block = new.len().div_ceil(new.len().div_ceil(BLOCK));
         let solved: Vec<Vec<f64>> = new
-            .par_chunks(BLOCK)
+            .par_chunks(block)
             .map(|block| {
                 let mut x = vec![0.0; n_free * block.len()];
                 for (k, &(f, _)) in block.iter().enumerate() {
@@ -361,9 +360,9 @@ impl BandDofs {
         for &b in exact.iter() {
             if p.exact.binary_search(&b).is_ok() { &mut settle } else { &mut fill }.push(b);
         }
-        let du = self.column_sums(&p.pending, &settle);
         let at: Vec<(u32, f64)> = p.load.iter().map(|&(j, v)| (self.position[j as usize], v)).collect();
-        let filled = self.column_sums(&at, &fill);
+        // Two tasks of similar size (~|exact|·|pending| and ~|fill|·|load|): one join per prepare.
+        let (du, filled) = rayon::join(|| self.column_sums(&p.pending, &settle), || self.column_sums(&at, &fill));
         let mut u = y.displacements.as_ref().clone();
         for (&b, d) in settle.iter().zip(du) {
             u[self.global[b as usize]] += d;
@@ -378,18 +377,16 @@ impl BandDofs {
         Ok(Prepared { parent, base: p.base.clone(), load: Arc::new(p.load.clone()), exact, tip_kernel })
     }
 
-    /// Σ_j C[r, j] v_j for each band row r of `rows` and the load `at` (band index, value), in
-    /// chunks of rows run in parallel; each row's sum runs over `at` in order, whatever the chunks.
+    /// Σ_j C[r, j] v_j for each band row r of `rows` and the load `at` (band index, value): the
+    /// columns of `at` read at `rows` (C is symmetric), each row summed over `at` in order.
     fn column_sums(&self, at: &[(u32, f64)], rows: &[u32]) -> Vec<f64> {
         let mut out = vec![0.0; rows.len()];
-        out.par_chunks_mut(ROW_CHUNK).zip(rows.par_chunks(ROW_CHUNK)).for_each(|(out, rows)| {
-            for &(j, v) in at {
-                let col = &self.columns[j as usize];
-                for (d, &r) in out.iter_mut().zip(rows) {
-                    *d += v * col[r as usize];
-                }
+        for &(j, v) in at {
+            let col = &self.columns[j as usize];
+            for (d, &r) in out.iter_mut().zip(rows) {
+                *d += v * col[r as usize];
             }
-        });
+        }
         out
     }
 
