@@ -436,3 +436,25 @@ impl BandDofs {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_childs_merged_load_is_its_dense_load_without_zeros() {
+        // The parent's load and a step that cancels one entry, adds one and changes one.
+        let parent = Arc::new(vec![(1, 1.0), (3, 2.0), (5, -1.0), (7, 0.25)]);
+        let mut load = ChildLoad::new(parent);
+        let mut values = vec![0.0; 9];
+        let touched = vec![0, 3, 4, 5, 8];
+        for (j, v) in [(0, 0.0), (3, -2.0), (4, 0.5), (5, 1.5), (8, -3.0)] {
+            values[j] = v;
+        }
+        load.add(&Rhs { values, touched });
+        let dense = load.dense(9);
+        let expected: Vec<(u32, f64)> = dense.iter().enumerate().filter(|(_, &v)| v != 0.0).map(|(j, &v)| (j as u32, v)).collect();
+        assert_eq!(load.merged(), expected);
+        assert_eq!(expected, vec![(1, 1.0), (4, 0.5), (5, 0.5), (7, 0.25), (8, -3.0)]);
+    }
+}
