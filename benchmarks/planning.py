@@ -1,11 +1,13 @@
 """Planner speed on the default scene, side by side with OMPL's control-based RRT driving the same
 simulator as its state propagator, with the same budget.
 
-    python benchmarks/planning.py [--budget 30] [--plans 20] [--seed 0]
+    python benchmarks/planning.py [--budget 30] [--plans 20] [--seed 0] [--repeat 1]
 
 Prints, for needle_py's reachability-guided RRT (the search alone, without deepening the plans into the target) (on its growing condensed band, DESIGN §11, and
 with full steps as the baseline) and for OMPL's ``oc.RRT``, in deformable and in rigid tissue: time to the first plan, time to N distinct plans (or how many the budget gave),
-simulator steps and tree nodes per second. OMPL (PyPI ``ompl``) is a benchmark-only dependency:
+simulator steps and tree nodes per second. The band and the full steps are timed ``--repeat`` times,
+interleaved, with wall and CPU time (this process's threads: ``RAYON_NUM_THREADS`` sets their
+number), and compared by the medians. OMPL (PyPI ``ompl``) is a benchmark-only dependency:
 ``pip install ompl``.
 """
 
@@ -13,6 +15,8 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
+import statistics
 import time
 
 import numpy as np
@@ -24,9 +28,10 @@ from needle_py.planning import path_distance, plan_candidates
 def ours(scene: Scene, sim: Simulator, n_plans: int, budget: float, seed: int, solver: str = "condensed",
          aim_inside: bool = False) -> dict:
     # The search alone by default: deepening the plans into the target (aim_inside) is timed apart.
+    cpu = time.process_time()
     r = plan_candidates(scene, n_plans, budget, seed, rigid=sim.rigid, simulator=sim, solver=solver, aim_inside=aim_inside)
     return {"first": r.time_to_first, "plans": len(r.plans), "time": r.time_used, "steps": r.steps, "nodes": r.tree_size,
-            "controls": [p.controls for p in r.plans]}
+            "cpu": time.process_time() - cpu, "controls": [p.controls for p in r.plans]}
 
 
 def ompl_rrt(scene: Scene, sim: Simulator, n_plans: int, budget: float, seed: int) -> dict:
@@ -124,10 +129,16 @@ def ompl_rrt(scene: Scene, sim: Simulator, n_plans: int, budget: float, seed: in
     return {"first": first, "plans": len(paths), "time": time.perf_counter() - t0, "steps": steps, "nodes": nodes}
 
 
+def same_plans(a: list[np.ndarray], b: list[np.ndarray]) -> bool:
+    """The same plans, in order, their controls (T, 2) within 1e-9."""
+    return len(a) == len(b) and all(p.shape == q.shape and np.allclose(p, q, rtol=0, atol=1e-9) for p, q in zip(a, b))
+
+
 def report(name: str, r: dict, n_plans: int) -> None:
     first = f"{r['first']:.2f} s" if r["first"] is not None else "none"
     done = f"{r['time']:.1f} s" if r["plans"] >= n_plans else f"only {r['plans']} in {r['time']:.1f} s"
-    print(f"{name:28s} first plan {first:>9s}; {n_plans} plans: {done:>16s}; "
+    cpu = f", CPU {r['cpu']:.1f} s" if "cpu" in r else ""
+    print(f"{name:28s} first plan {first:>9s}; {n_plans} plans: {done:>16s}{cpu}; "
           f"{r['steps'] / r['time']:8.0f} steps/s, {r['nodes'] / r['time']:7.0f} nodes/s")
 
 
@@ -136,7 +147,11 @@ def main() -> None:
     parser.add_argument("--budget", type=float, default=30.0)
     parser.add_argument("--plans", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--repeat", type=int, default=1, help="timings of the band and of full steps, interleaved")
     args = parser.parse_args()
+    if args.repeat < 1:
+        parser.error("--repeat: must be >= 1")
+    print(f"RAYON_NUM_THREADS={os.environ.get('RAYON_NUM_THREADS', 'unset (one per core)')}, {os.cpu_count()} cores")
     scene = Scene.default()
     try:
         import ompl  # noqa: F401
@@ -152,13 +167,21 @@ def main() -> None:
         a = ours(scene, sim, args.plans, args.budget, args.seed)
         report(f"needle_py RRT ({tissue})", a, args.plans)
         if not rigid:
-            # The baseline in the same process: the same planner with one full solve per step.
-            f = ours(scene, sim, args.plans, args.budget, args.seed, solver="full")
-            report("needle_py RRT, full steps", f, args.plans)
-            same = len(a["controls"]) == len(f["controls"]) and all(
-                np.allclose(p, q, rtol=0, atol=1e-9) for p, q in zip(a["controls"], f["controls"]))
-            print(f"growing band / full steps: {f['time'] / a['time']:.2f}x faster (aim >= 3x); "
-                  f"the same plans to 1e-9: {same}")
+            # The baseline in the same process: the same planner with one full solve per step,
+            # interleaved with the band so that both see the same load on the machine.
+            bands, fulls = [a], []
+            for k in range(args.repeat):
+                fulls.append(ours(scene, sim, args.plans, args.budget, args.seed, solver="full"))
+                report("needle_py RRT, full steps", fulls[-1], args.plans)
+                if k + 1 < args.repeat:
+                    bands.append(ours(scene, sim, args.plans, args.budget, args.seed))
+                    report(f"needle_py RRT ({tissue})", bands[-1], args.plans)
+            f = fulls[0]
+            same = all(same_plans(b["controls"], f["controls"]) for b in bands)
+            wall, cpu = ({k: statistics.median(r[key] for r in runs) for k, runs in (("band", bands), ("full", fulls))}
+                         for key in ("time", "cpu"))
+            print(f"growing band / full steps (medians of {args.repeat}): {wall['full'] / wall['band']:.2f}x faster in wall "
+                  f"time, {cpu['full'] / cpu['band']:.2f}x in CPU time (aim >= 3x); the same plans to 1e-9: {same}")
             d = ours(scene, sim, args.plans, args.budget, args.seed, aim_inside=True)
             print(f"with the plans deepened into the target (aim_inside, on the band): {d['time']:.1f} s "
                   f"(+{d['time'] - a['time']:.1f} s)")
