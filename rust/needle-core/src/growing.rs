@@ -381,7 +381,17 @@ impl BandDofs {
     /// columns of `at` read at `rows` (C is symmetric), each row summed over `at` in order.
     fn column_sums(&self, at: &[(u32, f64)], rows: &[u32]) -> Vec<f64> {
         let mut out = vec![0.0; rows.len()];
-        for &(j, v) in at {
+        // Four columns per pass: four independent reads in flight per row (the reads miss the
+        // cache), the sums still in the order of `at`.
+        let mut quads = at.chunks_exact(4);
+        for q in &mut quads {
+            let c: [&[f64]; 4] = std::array::from_fn(|k| &self.columns[q[k].0 as usize][..]);
+            for (d, &r) in out.iter_mut().zip(rows) {
+                let r = r as usize;
+                *d = *d + q[0].1 * c[0][r] + q[1].1 * c[1][r] + q[2].1 * c[2][r] + q[3].1 * c[3][r];
+            }
+        }
+        for &(j, v) in quads.remainder() {
             let col = &self.columns[j as usize];
             for (d, &r) in out.iter_mut().zip(rows) {
                 *d += v * col[r as usize];
