@@ -8,7 +8,9 @@
 //! and those its shaft's points read, not the whole band (two children in three are never
 //! expanded). A state made this way (a *partial* state) carries its cumulative load, so that the
 //! dofs it reads but does not hold exactly are filled in (U_d = base_d + Σ_j C_{d,j} F_j) before
-//! it is expanded, and its whole field can be rebuilt with one solve for anything else. The band
+//! it is expanded (once: the planner keeps a node's preparation for its later expansions), and its
+//! whole field can be rebuilt with one solve for anything else. A child holds its cumulative load
+//! sparsely, its parent's shared and its own step's merged in. The band
 //! grows only between expansions, never during the parallel stepping of one, so results do not
 //! depend on the thread count; and when it would exceed its memory bound it stops growing and the
 //! nodes it does not cover are expanded with full steps (exact either way).
