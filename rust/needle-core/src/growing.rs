@@ -8,16 +8,21 @@
 //! and those its shaft's points read, not the whole band (two children in three are never
 //! expanded). A state made this way (a *partial* state) carries its cumulative load, so that the
 //! dofs it reads but does not hold exactly are filled in (U_d = base_d + Σ_j C_{d,j} F_j) before
-//! it is expanded, and its whole field can be rebuilt with one solve for anything else. The band
+//! it is expanded (once: the planner keeps a node's preparation for its later expansions), and its
+//! whole field can be rebuilt with one solve for anything else. A child holds its cumulative load
+//! sparsely, its parent's shared and its own step's merged in. The band
 //! grows only between expansions, never during the parallel stepping of one, so results do not
 //! depend on the thread count; and when it would exceed its memory bound it stops growing and the
 //! nodes it does not cover are expanded with full steps (exact either way).
 
 use crate::error::{invalid, CoreError, Result};
+use crate::kernel::Kernel;
 use crate::loads::Rhs;
 use crate::mesh::{sub, Vec2};
+use crate::condensed::TissueSolver;
+use crate::params::Parameters;
 use crate::sim::Simulator;
-use crate::state::{Partial, State};
+use crate::state::{Partial, State, StepInfo};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, RwLock, RwLockReadGuard};
@@ -152,10 +157,12 @@ impl GrowingBand {
             return Ok(None);
         }
         let n_free = el.n_free();
-        // Blocks of the new dofs in their (deterministic) order: the same solves whatever the
-        // thread count.
+        // Blocks of the new dofs in their (deterministic) order, of near-equal sizes up to BLOCK
+        // (a growth takes in ~20 dofs: two blocks of ten, not 16 and 4): the same solves whatever
+        // the thread count.
+        let block = new.len().div_ceil(new.len().div_ceil(BLOCK));
         let solved: Vec<Vec<f64>> = new
-            .par_chunks(BLOCK)
+            .par_chunks(block)
             .map(|block| {
                 let mut x = vec![0.0; n_free * block.len()];
                 for (k, &(f, _)) in block.iter().enumerate() {
@@ -191,6 +198,32 @@ impl GrowingBand {
         debug_assert_eq!(columns.len(), old + solved.len());
         Ok(Some(near))
     }
+
+    /// `y` made ready for an expansion on this band: the band grown to cover it
+    /// ([`cover`](Self::cover)) and the parent prepared ([`BandDofs::prepared`]). None when the
+    /// band cannot cover it (its memory bound): it is expanded with full steps instead. The same
+    /// node prepared again gives the same parent (the band only grows), so a planner may keep it.
+    pub fn prepare(&self, sim: &Simulator, y: &State) -> Result<Option<Prepared>> {
+        let Some(near) = self.cover(sim, y.tip().pos)? else { return Ok(None) };
+        self.read().prepared(self, sim, y, &near).map(Some)
+    }
+
+    /// One step from the prepared parent for each of `controls`, in parallel (each as
+    /// [`Simulator::step_in`] on this band, so the result does not depend on the thread count);
+    /// the children are partial states of this band.
+    pub fn expand_prepared(&self, sim: &Simulator, prepared: &Prepared, controls: &[[f64; 2]], s: &Parameters) -> Result<Vec<(State, StepInfo)>> {
+        self.check_simulator(sim)?;
+        let dofs = self.read();
+        controls
+            .par_iter()
+            .map(|&u| {
+                let mut tissue = TissueSolver::growing(self, &dofs, prepared);
+                let (mut child, info) = sim.step_in(&prepared.parent, u, s, &mut tissue)?;
+                child.partial = tissue.child_partial().map(Arc::new);
+                Ok((child, info))
+            })
+            .collect()
+    }
 }
 
 /// A parent made ready for an expansion on the band ([`BandDofs::prepared`]).
@@ -199,11 +232,79 @@ pub struct Prepared {
     /// The parent with its field exact wherever the step reads (not itself partial).
     pub parent: State,
     pub base: Arc<Vec<f64>>,
-    /// Its cumulative load since `base`, over the free dofs.
-    pub load: Vec<f64>,
+    /// Its cumulative load since `base` as (free dof, value), sorted by dof, shared by its children.
+    pub load: Arc<Vec<(u32, f64)>>,
     /// Band indices its children keep exact, sorted: the dofs near its tip and those of the
     /// elements holding its shaft's points (all that a step from a child may read).
     pub exact: Arc<Vec<u32>>,
+    /// The kernel around the parent's tip, which every child's step reads (computed once).
+    pub(crate) tip_kernel: Kernel,
+}
+
+/// A child's cumulative load since its base: its parent's (shared) and its own step's increment,
+/// merged only when the child is stored (no dense n_free vector per child).
+#[derive(Debug, Clone)]
+pub struct ChildLoad {
+    parent: Arc<Vec<(u32, f64)>>,
+    /// The step's increment as (free dof, value), ascending; empty before the step's load.
+    step: Vec<(u32, f64)>,
+}
+
+impl ChildLoad {
+    pub fn new(parent: Arc<Vec<(u32, f64)>>) -> Self {
+        Self { parent, step: Vec::new() }
+    }
+
+    /// Adds the step's load increment (its dofs ascending, as [`Rhs::entries`] gives them).
+    pub(crate) fn add(&mut self, rhs: &Rhs) {
+        self.step.extend(rhs.entries().map(|(j, v)| (j as u32, v)));
+    }
+
+    /// The cumulative load over all `n_free` free dofs (for a full field rebuilt from it).
+    pub fn dense(&self, n_free: usize) -> Vec<f64> {
+        let mut load = vec![0.0; n_free];
+        for &(j, v) in self.parent.iter() {
+            load[j as usize] = v;
+        }
+        for &(j, v) in &self.step {
+            load[j as usize] += v;
+        }
+        load
+    }
+
+    /// The cumulative load as (free dof, value), sorted by dof, zeros left out: the parent's
+    /// entries merged with the step's, each sum parent + step as [`dense`](Self::dense) forms it.
+    pub fn merged(&self) -> Vec<(u32, f64)> {
+        let (a, b) = (&self.parent[..], &self.step[..]);
+        let mut out = Vec::with_capacity(a.len() + b.len());
+        let (mut i, mut k) = (0, 0);
+        while i < a.len() || k < b.len() {
+            let e = match (a.get(i), b.get(k)) {
+                (Some(&(ja, va)), Some(&(jb, vb))) if ja == jb => {
+                    i += 1;
+                    k += 1;
+                    (ja, va + vb)
+                }
+                (Some(&x), Some(&(jb, _))) if x.0 < jb => {
+                    i += 1;
+                    x
+                }
+                (Some(_), Some(&y)) | (None, Some(&y)) => {
+                    k += 1;
+                    y
+                }
+                (Some(&x), None) => {
+                    i += 1;
+                    x
+                }
+                (None, None) => unreachable!(),
+            };
+            if e.1 != 0.0 {
+                out.push(e);
+            }
+        }
+        out
+    }
 }
 
 impl BandDofs {
@@ -239,39 +340,66 @@ impl BandDofs {
     /// The parent of an expansion with its field exact wherever its step reads, and what its
     /// children keep exact. A child computes its increment only there (two children in three are
     /// never expanded, so the rest of the band would be work thrown away); a partial parent's
-    /// dofs that are read but not yet exact are filled in from its load,
-    /// U_d = base_d + Σ_j C_{d,j} F_j.
+    /// pending increment is added where its children read it, and its dofs that are read but not
+    /// yet exact are filled in from its load, U_d = base_d + Σ_j C_{d,j} F_j. Both are split over
+    /// rows in fixed chunks, each row summed in one order, so the field does not depend on the
+    /// thread count.
     pub fn prepared(&self, band: &GrowingBand, sim: &Simulator, y: &State, near: &[usize]) -> Result<Prepared> {
-        let n_free = sim.elasticity().map_or(0, |el| el.n_free());
         let mut exact: Vec<u32> = near.iter().map(|&f| self.position[f]).collect();
         exact.extend(self.shaft_positions(sim, y));
         exact.sort_unstable();
         exact.dedup();
         let exact = Arc::new(exact);
+        let tip_kernel = sim.kernel_at(y.tip());
         let Some(p) = &y.partial else {
-            return Ok(Prepared { parent: y.clone(), base: y.displacements.clone(), load: vec![0.0; n_free], exact });
+            return Ok(Prepared { parent: y.clone(), base: y.displacements.clone(), load: Arc::new(Vec::new()), exact, tip_kernel });
         };
         if p.band != band.id {
             return Err(invalid("state", "is a partial state of another planner band"));
         }
-        let mut load = vec![0.0; n_free];
-        let mut at = Vec::with_capacity(p.load.len());
-        for &(j, v) in &p.load {
-            load[j as usize] = v;
-            at.push((self.position[j as usize] as usize, v));
+        // The rows the children read: exact already but for the pending increment, or to fill in.
+        let (mut settle, mut fill) = (Vec::with_capacity(exact.len()), Vec::new());
+        for &b in exact.iter() {
+            if p.exact.binary_search(&b).is_ok() { &mut settle } else { &mut fill }.push(b);
         }
-        // In band order: each column below is then read front to back.
-        at.sort_unstable_by_key(|&(a, _)| a);
+        let at: Vec<(u32, f64)> = p.load.iter().map(|&(j, v)| (self.position[j as usize], v)).collect();
+        // Two tasks of similar size (~|exact|·|pending| and ~|fill|·|load|): one join per prepare.
+        let (du, filled) = rayon::join(|| self.column_sums(&p.pending, &settle), || self.column_sums(&at, &fill));
         let mut u = y.displacements.as_ref().clone();
-        self.add_increment(&mut u, &p.pending, &p.exact);
-        for &b in exact.iter().filter(|b| p.exact.binary_search(b).is_err()) {
-            let (col, g) = (&self.columns[b as usize], self.global[b as usize]);
-            u[g] = p.base[g] + at.iter().map(|&(a, v)| col[a] * v).sum::<f64>();
+        for (&b, d) in settle.iter().zip(du) {
+            u[self.global[b as usize]] += d;
+        }
+        for (&b, f) in fill.iter().zip(filled) {
+            let g = self.global[b as usize];
+            u[g] = p.base[g] + f;
         }
         let mut parent = y.clone();
         parent.displacements = Arc::new(u);
         parent.partial = None;
-        Ok(Prepared { parent, base: p.base.clone(), load, exact })
+        Ok(Prepared { parent, base: p.base.clone(), load: Arc::new(p.load.clone()), exact, tip_kernel })
+    }
+
+    /// Σ_j C[r, j] v_j for each band row r of `rows` and the load `at` (band index, value): the
+    /// columns of `at` read at `rows` (C is symmetric), each row summed over `at` in order.
+    fn column_sums(&self, at: &[(u32, f64)], rows: &[u32]) -> Vec<f64> {
+        let mut out = vec![0.0; rows.len()];
+        // Four columns per pass: four independent reads in flight per row (the reads miss the
+        // cache), the sums still in the order of `at`.
+        let mut quads = at.chunks_exact(4);
+        for q in &mut quads {
+            let c: [&[f64]; 4] = std::array::from_fn(|k| &self.columns[q[k].0 as usize][..]);
+            for (d, &r) in out.iter_mut().zip(rows) {
+                let r = r as usize;
+                *d = *d + q[0].1 * c[0][r] + q[1].1 * c[1][r] + q[2].1 * c[2][r] + q[3].1 * c[3][r];
+            }
+        }
+        for &(j, v) in quads.remainder() {
+            let col = &self.columns[j as usize];
+            for (d, &r) in out.iter_mut().zip(rows) {
+                *d += v * col[r as usize];
+            }
+        }
+        out
     }
 
     /// A load increment over the free dofs as (band index, value); None if it touches a dof
@@ -309,14 +437,36 @@ impl BandDofs {
     }
 
     /// The partial record of a child made on this band from `base` with cumulative `load`.
-    pub(crate) fn partial(&self, band: &GrowingBand, base: &Arc<Vec<f64>>, load: &[f64], exact: &Arc<Vec<u32>>, pending: &[(u32, f64)]) -> Partial {
+    pub(crate) fn partial(&self, band: &GrowingBand, base: &Arc<Vec<f64>>, load: &ChildLoad, exact: &Arc<Vec<u32>>, pending: &[(u32, f64)]) -> Partial {
         Partial {
             band: band.id,
             poisson_ratio: band.poisson_ratio,
             exact: exact.clone(),
             pending: pending.to_vec(),
             base: base.clone(),
-            load: load.iter().enumerate().filter(|(_, &v)| v != 0.0).map(|(j, &v)| (j as u32, v)).collect(),
+            load: load.merged(),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_childs_merged_load_is_its_dense_load_without_zeros() {
+        // The parent's load and a step that cancels one entry, adds one and changes one.
+        let parent = Arc::new(vec![(1, 1.0), (3, 2.0), (5, -1.0), (7, 0.25)]);
+        let mut load = ChildLoad::new(parent);
+        let mut values = vec![0.0; 9];
+        let touched = vec![0, 3, 4, 5, 8];
+        for (j, v) in [(0, 0.0), (3, -2.0), (4, 0.5), (5, 1.5), (8, -3.0)] {
+            values[j] = v;
+        }
+        load.add(&Rhs { values, touched });
+        let dense = load.dense(9);
+        let expected: Vec<(u32, f64)> = dense.iter().enumerate().filter(|(_, &v)| v != 0.0).map(|(j, &v)| (j as u32, v)).collect();
+        assert_eq!(load.merged(), expected);
+        assert_eq!(expected, vec![(1, 1.0), (4, 0.5), (5, 0.5), (7, 0.25), (8, -3.0)]);
     }
 }
