@@ -11,7 +11,7 @@
 //! it is expanded (once: the planner keeps a node's preparation for its later expansions), and its
 //! whole field can be rebuilt with one solve for anything else. A child holds its cumulative load
 //! sparsely, its parent's shared and its own step's merged in. The band
-//! grows only between expansions, never during the parallel stepping of one, so results do not
+//! grows only between expansions, never during the stepping of one, so results do not
 //! depend on the thread count; and when it would exceed its memory bound it stops growing and the
 //! nodes it does not cover are expanded with full steps (exact either way).
 
@@ -208,14 +208,15 @@ impl GrowingBand {
         self.read().prepared(self, sim, y, &near).map(Some)
     }
 
-    /// One step from the prepared parent for each of `controls`, in parallel (each as
-    /// [`Simulator::step_in`] on this band, so the result does not depend on the thread count);
-    /// the children are partial states of this band.
+    /// One step from the prepared parent for each of `controls` (each as [`Simulator::step_in`] on
+    /// this band); the children are partial states of this band. In sequence: a child's step on the
+    /// band is tens of microseconds, and handing the children to a second thread cost more than it
+    /// saved (default scene, 20 plans at 2 threads: 4.6–5.4 s in parallel, 3.3–4.4 s in sequence).
     pub fn expand_prepared(&self, sim: &Simulator, prepared: &Prepared, controls: &[[f64; 2]], s: &Parameters) -> Result<Vec<(State, StepInfo)>> {
         self.check_simulator(sim)?;
         let dofs = self.read();
         controls
-            .par_iter()
+            .iter()
             .map(|&u| {
                 let mut tissue = TissueSolver::growing(self, &dofs, prepared);
                 let (mut child, info) = sim.step_in(&prepared.parent, u, s, &mut tissue)?;
@@ -363,8 +364,8 @@ impl BandDofs {
             if p.exact.binary_search(&b).is_ok() { &mut settle } else { &mut fill }.push(b);
         }
         let at: Vec<(u32, f64)> = p.load.iter().map(|&(j, v)| (self.position[j as usize], v)).collect();
-        // Two tasks of similar size (~|exact|·|pending| and ~|fill|·|load|): one join per prepare.
-        let (du, filled) = rayon::join(|| self.column_sums(&p.pending, &settle), || self.column_sums(&at, &fill));
+        // In sequence, like the children: a join of these two small sums cost more than it saved.
+        let (du, filled) = (self.column_sums(&p.pending, &settle), self.column_sums(&at, &fill));
         let mut u = y.displacements.as_ref().clone();
         for (&b, d) in settle.iter().zip(du) {
             u[self.global[b as usize]] += d;

@@ -402,7 +402,7 @@ impl Simulator {
 
     /// [`expand`](Self::expand) on a planner's growing band (DESIGN §11): the band first takes in
     /// what a step from `y` reads (sequentially, so that the children do not depend on the thread
-    /// count), then the children step on it in parallel and come out partial states. A node the
+    /// count), then the children step on it and come out partial states. A node the
     /// band cannot cover (its memory bound) is expanded with full steps from its rebuilt field.
     pub fn expand_growing(&self, y: &State, controls: &[[f64; 2]], s: &Parameters, band: &GrowingBand) -> Result<Vec<Snapshot>> {
         let mut children = self.expand_states(y, controls, s, Some(band))?;
