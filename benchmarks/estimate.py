@@ -86,7 +86,9 @@ def main() -> None:
         full = statistics.fmean(_seconds(lambda p=p: linearize(sim, p, sensor, "full")) for p in plans)
         fresh = statistics.fmean(_seconds(lambda p=p, f=Simulator(scene): linearize(f, p, sensor, "condensed"))
                                  for p in plans)
-        cached = statistics.fmean(_seconds(lambda p=p: linearize(sim, p, sensor, "condensed")) for p in plans)
+        # Each plan's band built just before (the simulator keeps only a few bands).
+        cached = statistics.fmean(_seconds(lambda p=p: linearize(sim, p, sensor, "condensed"))
+                                  for p in plans if sim.condensed_band(p.states[-1].shaft_material()) is not None)
         print(f"linearisation, {sensor} sensor: full {full:.3f} s; condensed {fresh:.3f} s with the band's set-up "
               f"({full / fresh:.1f}x), {cached:.3f} s on a band already built ({full / cached:.1f}x) per plan")
 
