@@ -190,6 +190,11 @@ impl GrowingBand {
         let old = columns.len();
         for (b, col) in columns.iter_mut().enumerate() {
             let fb = free[b];
+            // Spare room of a quarter, not the doubling `extend` would leave: the columns are
+            // the band's memory (measured: peak RSS 410 MB for a 191 MiB band with doubling).
+            if col.capacity() < col.len() + solved.len() {
+                col.reserve_exact(solved.len() + (col.len() + solved.len()) / 4);
+            }
             col.extend(solved.iter().map(|x| x[fb]));
         }
         for x in &solved {
