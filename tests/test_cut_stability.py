@@ -57,7 +57,7 @@ def test_default_scene_cuts_settle(softer: bool) -> None:
     _check_settled(_advances("default", softer))
 
 
-@pytest.mark.xfail(strict=True, reason="explicit cut (DESIGN §4 step 2) alternates and stalls for g >= 1; "
-                   "needs the implicit cut in rust/needle-core (lead)")
+@pytest.mark.xfail(strict=True, reason="explicit cut (DESIGN §4 step 2) alternates and stalls for g >= 1; an "
+                   "implicit cut passes this (branch implicit-cut) but made the reduced model less Markov, not merged")
 def test_soft_edge_cuts_settle_one_sigma_softer() -> None:
     _check_settled(_advances("suite-soft-edge", softer=True))
