@@ -10,6 +10,7 @@ path at x = 40 and/or above it at x = 56.6. Success 30-70%, most failures collis
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import numpy as np
@@ -47,6 +48,19 @@ def colliding_scene(sides: str = "both", gap: float = 0.2) -> Scene:
 
 def gentle_plan(sim: Simulator) -> Plan:
     return Plan.from_controls(sim, GENTLE)
+
+
+@functools.lru_cache(maxsize=None)
+def two_cysts_case() -> tuple[Scene, Simulator, Plan, Any]:
+    """The two-cyst scene, its gentle plan and the persistent-model controller: runs collide, reach
+    and miss, so outcomes differ run to run (closed loop; more collisions in open loop)."""
+    from needle_py.design import design_controller
+    from needle_py.linearization import linearize
+
+    scene = colliding_scene("both")
+    sim = Simulator(scene)
+    plan = gentle_plan(sim)
+    return scene, sim, plan, design_controller(linearize(sim, plan), scene, "persistent")
 
 
 def everything(r: MonteCarloResult) -> dict[str, Any]:

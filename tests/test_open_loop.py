@@ -4,7 +4,6 @@ was."""
 
 from __future__ import annotations
 
-import functools
 import os
 import subprocess
 import sys
@@ -14,11 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mc_cases import HEADING_TOL, POSITION_TOL, assert_same_runs, colliding_scene, core_runs, gentle_plan
+from mc_cases import HEADING_TOL, POSITION_TOL, assert_same_runs, core_runs, two_cysts_case
 import needle_py
 from needle_py import Simulator
-from needle_py.design import design_controller
-from needle_py.linearization import linearize
 from needle_py.montecarlo import monte_carlo
 from needle_py.needle_system import NeedleSystem
 
@@ -26,13 +23,9 @@ from needle_py.needle_system import NeedleSystem
 SEED = 5
 
 
-@functools.lru_cache(maxsize=None)
 def _case():
     """The two-cyst plan (tests/mc_cases.py): runs collide, reach and miss, so outcomes differ run to run."""
-    scene = colliding_scene("both")
-    sim = Simulator(scene)
-    plan = gentle_plan(sim)
-    return sim, plan, design_controller(linearize(sim, plan), scene, "persistent")
+    return two_cysts_case()[1:]
 
 
 def _hand_rolled(sim: Simulator, plan, seed: int, run: int) -> tuple[np.ndarray, bool]:

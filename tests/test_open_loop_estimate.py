@@ -16,7 +16,7 @@ import functools
 import numpy as np
 import pytest
 
-from mc_cases import colliding_scene, gentle_plan
+from mc_cases import colliding_scene, two_cysts_case
 from stats import Z_POWER, Z_TEST, mean_error_bounds, rate_se
 from needle_py import Scene, Simulator
 from needle_py.constraints import needle_success_probability, plan_success_probability
@@ -35,13 +35,9 @@ RUNS = 600
 MC_SEED = 7
 
 
-@functools.lru_cache(maxsize=None)
 def _two_cysts():
     """The two-cyst plan (tests/mc_cases.py): collides often in closed loop, more in open loop."""
-    scene = colliding_scene("both")
-    sim = Simulator(scene)
-    plan = gentle_plan(sim)
-    return scene, sim, plan, design_controller(linearize(sim, plan), scene, "persistent")
+    return two_cysts_case()
 
 
 @functools.lru_cache(maxsize=None)
