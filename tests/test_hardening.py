@@ -241,7 +241,8 @@ def test_jobs_above_the_limit_is_refused_in_a_fresh_process(tmp_path) -> None:
 
 @pytest.mark.parametrize("jobs", ["1", str(_core.MAX_THREADS)])
 def test_ctrl_c_exits_130_promptly_at_any_thread_count(tmp_path, jobs) -> None:
-    p = _cli("plan", "-o", str(tmp_path / "plans.npz"), "--budget", "120", "--jobs", jobs, cwd=tmp_path)
+    # More plans than the budget can find: 20 take ~5 s now, and the process must still be planning.
+    p = _cli("plan", "-o", str(tmp_path / "plans.npz"), "--n-plans", "1000", "--budget", "120", "--jobs", jobs, cwd=tmp_path)
     try:
         time.sleep(6)  # imported, meshed and planning
         assert p.poll() is None, p.communicate()
