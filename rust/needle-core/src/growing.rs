@@ -71,7 +71,9 @@ impl GrowingBand {
     pub fn new(sim: &Simulator, max_bytes: usize) -> Result<Self> {
         let el = sim.elasticity().ok_or_else(|| invalid("band", "rigid tissue has no compliance to condense"))?;
         let nd = &sim.config().needle;
-        let max_move = 2.0 * nd.insertion_max;
+        // A tip moves at most δ_max(1 + e_δ)/stretch: 1.06 δ_max measured on the default scene; a
+        // step beyond this bound is taken with a full solve (exact either way).
+        let max_move = 1.5 * nd.insertion_max;
         Ok(Self {
             id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
             sim_id: sim.id(),
