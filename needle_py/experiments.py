@@ -227,9 +227,9 @@ def deformation(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: i
                 # the constraints are the scene's: as the closed-loop estimate (evaluate_plans).
                 open_estimates = [plan_success_probability(c.controller, scene, loop="open").probability
                                   for c in r.candidates]
-                o = (r.candidates[max(range(len(r.candidates)), key=lambda i: (open_estimates[i], -i))]
-                     if r.candidates else None)
-                rec = {**base, **_chosen(o, open_estimates[o.index] if o else None, "open-loop estimate"),
+                best = max(range(len(open_estimates)), key=lambda i: (open_estimates[i], -i), default=None)
+                o = r.candidates[best] if best is not None else None
+                rec = {**base, **_chosen(o, open_estimates[best] if o else None, "open-loop estimate"),
                        "candidate_estimates": open_estimates, "closed_loop_choice": b.index if b else None}
                 key = f"{rec['plan']}/{mc_seed}"
                 shared = o is not None and key in done

@@ -349,9 +349,8 @@ impl BandDofs {
     /// children keep exact. A child computes its increment only there (two children in three are
     /// never expanded, so the rest of the band would be work thrown away); a partial parent's
     /// pending increment is added where its children read it, and its dofs that are read but not
-    /// yet exact are filled in from its load, U_d = base_d + Σ_j C_{d,j} F_j. Both are split over
-    /// rows in fixed chunks, each row summed in one order, so the field does not depend on the
-    /// thread count.
+    /// yet exact are filled in from its load, U_d = base_d + Σ_j C_{d,j} F_j, each row summed in
+    /// one order.
     pub fn prepared(&self, band: &GrowingBand, sim: &Simulator, y: &State, near: &[usize]) -> Result<Prepared> {
         let mut exact: Vec<u32> = near.iter().map(|&f| self.position[f]).collect();
         exact.extend(self.shaft_positions(sim, y));
