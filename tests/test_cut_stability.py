@@ -1,20 +1,21 @@
 """The cut of one stage is consistent with the deformation it causes (DESIGN §4 step 2).
 
 A quasi-static insertion at a constant δ into tissue of uniform properties cuts about the same material
-length every stage. The step computes the cut from the field *before* the stage's load increment, so a
-cut that stretches the shaft by g per unit cut makes the next one δ − g·(this one): the cuts alternate
+length every stage. An explicit cut, computed from the field *before* the stage's load increment (DESIGN §4 step 2 as
+written), makes a cut that stretches the shaft by g per unit cut make the next one δ − g·(this one): the cuts alternate
 with ratio −g, and with g ≥ 1 they diverge until a cut is floored at zero (the needle "stalls" on every
 other stage). Measured (issue 14, estimator helper): g ≈ 0.1–0.2 on the default scene and the stiffer
 suite scenes, 0.4–0.6 on suite-soft-edge at its nominal tissue and > 1 one standard deviation softer
 (E −1σ, F_c +1σ), where the straight insertion below cuts 2.66, 0.00, 3.25, 0.36 mm on stages 25–28.
-The estimator's reduced state (DESIGN §4) cannot carry that mode, so its error there is the step's, not
-the linearisation's.
+The estimator's reduced state (DESIGN §4) cannot carry that mode, so its error there was the step's,
+not the linearisation's. The step now cuts implicitly (`Simulator::implicit_cut_factor` in the core: one
+secant step through the probed increment).
 
 The claim tested: after the entry transient, no stage of a straight constant insertion cuts less than a
 quarter of δ, and successive cuts differ by less than half of δ. An implicit cut (the length whose own
 load increment leaves the shaft's world length equal to the inserted length) satisfies both for any g
 (its cut is (δ + slack)/(1 + g), constant along a uniform insertion); the explicit one fails them
-for g ≳ 0.6.
+for g ≳ 0.6 (planted: with the secant's factor forced to 1 the soft-edge case below fails).
 """
 
 from __future__ import annotations
@@ -57,7 +58,5 @@ def test_default_scene_cuts_settle(softer: bool) -> None:
     _check_settled(_advances("default", softer))
 
 
-@pytest.mark.xfail(strict=True, reason="explicit cut (DESIGN §4 step 2) alternates and stalls for g >= 1; "
-                   "needs the implicit cut in rust/needle-core (lead)")
 def test_soft_edge_cuts_settle_one_sigma_softer() -> None:
     _check_settled(_advances("suite-soft-edge", softer=True))

@@ -146,6 +146,27 @@ impl Band {
         distance_to_path(&self.path, p) <= self.margin
     }
 
+    /// A load increment as (band index, value); None if it touches a dof outside the band.
+    fn band_entries(&self, rhs: &Rhs) -> Option<Vec<(u32, f64)>> {
+        rhs.entries().map(|(j, v)| Some((self.position[j], v)).filter(|&(b, _)| b != u32::MAX)).collect()
+    }
+
+    /// Σ_j C[r, j] v_j for each band row `r` of `rows` (`u32::MAX`: a fixed dof, 0) and the
+    /// increment `at` (band index, value).
+    fn increment_at(&self, at: &[(u32, f64)], rows: &[u32]) -> Vec<f64> {
+        let n = self.len();
+        let mut du = vec![0.0; rows.len()];
+        for &(j, v) in at {
+            let col = &self.compliance[j as usize * n..(j as usize + 1) * n];
+            for (d, &r) in du.iter_mut().zip(rows) {
+                if r != u32::MAX {
+                    *d += v * col[r as usize];
+                }
+            }
+        }
+        du
+    }
+
     /// ΔU_S = C_{S,J} Δf_J for a load increment over the free dofs; None if Δf touches a dof
     /// outside the band.
     fn increment(&self, rhs: &Rhs) -> Option<Vec<f64>> {
@@ -270,6 +291,32 @@ impl<'a> TissueSolver<'a> {
             }
             _ => Ok(None),
         }
+    }
+
+    /// Δu of the load increment `rhs` at the global dofs `dofs` (0 at fixed ones), leaving the
+    /// trajectory as it was: the implicit cut's probe. On a band C_{dofs,J} Δf_J; otherwise (or
+    /// when a dof or the load is outside the band) one solve.
+    pub(crate) fn probe(&self, el: &Elasticity, rhs: &Rhs, nu: f64, dofs: &[usize]) -> Result<Vec<f64>> {
+        let free = el.free_index();
+        let on_band = |position: &[u32]| -> Option<Vec<u32>> {
+            dofs.iter().map(|&g| if free[g] == usize::MAX { Some(u32::MAX) } else { Some(position[free[g]]).filter(|&b| b != u32::MAX) }).collect()
+        };
+        match &self.mode {
+            Mode::Condensed { band, .. } if nu == band.poisson_ratio => {
+                if let (Some(rows), Some(at)) = (on_band(&band.position), band.band_entries(rhs)) {
+                    return Ok(band.increment_at(&at, &rows));
+                }
+            }
+            Mode::Growing { band, dofs: band_dofs, .. } if nu == band.poisson_ratio() => {
+                if let (Some(rows), Some(at)) = (on_band(&band_dofs.position_map()), band_dofs.band_entries(rhs)) {
+                    return Ok(band_dofs.increment_at(&at, &rows));
+                }
+            }
+            _ => {}
+        }
+        let mut x = rhs.values.clone();
+        el.solve_free_in_place(nu, &mut x)?;
+        Ok(dofs.iter().map(|&g| if free[g] == usize::MAX { 0.0 } else { x[free[g]] }).collect())
     }
 
     /// U + Δu for the load increment `rhs` (scaled by 1/E) over the free dofs; None on a growing

@@ -6,13 +6,19 @@ use crate::error::{check_finite, invalid, CoreError, Result};
 use crate::condensed::TissueSolver;
 use crate::fem::Elasticity;
 use crate::growing::GrowingBand;
-use crate::loads::LoadIncrement;
+use crate::kernel::Kernel;
+use crate::loads::{LoadIncrement, Rhs};
 use crate::mesh::{norm, sub, Mesh, Vec2};
 use crate::needle::arc;
 use crate::params::Parameters;
 use crate::scene::{fnv, SceneConfig};
 use crate::state::{MaterialPoint, Snapshot, State, StepInfo};
 use std::sync::Arc;
+
+/// Bounds of the implicit cut's correction factor: a gain g per unit cut scales the cut by 1/(1+g);
+/// the bounds only keep a degenerate probe (g ≤ −1/2 or g ≥ 9) from stopping or doubling a cut.
+const MIN_CUT_FACTOR: f64 = 0.1;
+const MAX_CUT_FACTOR: f64 = 2.0;
 
 /// The coupled simulator. Immutable after construction and `Sync`: callers may step many states
 /// in parallel.
@@ -205,17 +211,91 @@ impl Simulator {
     /// stretched one shortens it.
     pub fn needle_world_length(&self, y: &State) -> f64 {
         let u = &y.displacements[..];
-        let mut len = 0.0;
-        let mut prev = self.world(u, &y.shaft[0]);
-        for (i, p) in y.shaft[1..].iter().enumerate() {
-            let w = self.world(u, p);
-            let chord = norm(sub(p.pos, y.shaft[i].pos));
-            if chord > 0.0 {
-                len += y.cuts[i] * norm(sub(w, prev)) / chord;
-            }
-            prev = w;
+        let world: Vec<Vec2> = y.shaft.iter().map(|p| self.world(u, p)).collect();
+        stretched_length(&y.shaft, &y.cuts, &world)
+    }
+
+    /// The nodes and weights U is read with at each shaft point (as in `displacement_at`: outside
+    /// the tissue, the nearest boundary point's).
+    fn shaft_reads(&self, shaft: &[MaterialPoint]) -> Vec<([usize; 3], [f64; 3])> {
+        shaft
+            .iter()
+            .map(|p| {
+                let (element, weights) = if p.inside() { (p.element as usize, p.weights) } else { self.mesh.nearest(p.pos) };
+                (self.mesh.triangles[element], weights)
+            })
+            .collect()
+    }
+
+    /// The load increment of a stage from `tip` to `new_tip` (DESIGN §4 steps 5–6): only the new
+    /// segment's friction and the moved cutting force differ between f(shaft_{t+1}, U_t) and
+    /// f(shaft_t, U_t).
+    #[allow(clippy::too_many_arguments)]
+    fn stage_load(&self, el: &Elasticity, u: &[f64], s: &Parameters, y: &State, tip_kernel: &Kernel, new_tip: &MaterialPoint, new_kernel: &Kernel, heading: f64) -> Rhs {
+        let tip = y.tip();
+        let mut load = LoadIncrement::new(self, el, u, s.youngs_modulus);
+        load.friction(tip, new_tip, s.friction, 1.0);
+        load.cutting(new_tip, new_kernel, heading, s.cutting_force, 1.0);
+        if y.shaft.len() > 1 {
+            // The tip at the entry surface (nothing inserted yet) carries no cutting load.
+            load.cutting(tip, tip_kernel, y.heading, s.cutting_force, -1.0);
         }
-        len
+        load.into_rhs()
+    }
+
+    /// The implicit cut's correction (DESIGN §4 step 2 as built): the factor that scales the
+    /// explicit material cut `cut` so that the shaft's world length *after* the stage's own
+    /// increment is the inserted length. The increment of a cut of length `cut` is probed (its Δu
+    /// read only where the shaft is), and the world length gained is taken as linear in the cut
+    /// between 0 (no cut, no increment: the shaft keeps `shaft_length`) and the probe: one secant
+    /// step, exact where the tissue responds linearly; what remains the next stage takes up.
+    /// Computed from the field before the increment alone (the explicit cut), a shaft-stretch gain
+    /// g per unit cut makes the next cut δ − g·(this cut): the cuts alternate and, for g ≥ 1
+    /// (soft tissue near a free edge), the needle stalls every other stage.
+    #[allow(clippy::too_many_arguments)]
+    fn implicit_cut_factor(
+        &self,
+        el: &Elasticity,
+        u: &[f64],
+        s: &Parameters,
+        y: &State,
+        tip_kernel: &Kernel,
+        kappa: f64,
+        cut: f64,
+        cut_world: f64,
+        shaft_length: f64,
+        tissue: &mut TissueSolver<'_>,
+    ) -> Result<f64> {
+        let (p, heading) = arc(y.tip().pos, y.heading, kappa, cut);
+        let probe_tip = self.material_point(p);
+        if !probe_tip.inside() {
+            // The needle leaves the tissue: exited, and nothing beyond the boundary to load.
+            return Ok(1.0);
+        }
+        let rhs = self.stage_load(el, u, s, y, tip_kernel, &probe_tip, &self.kernel_at(&probe_tip), heading);
+        let mut shaft = Vec::with_capacity(y.shaft.len() + 1);
+        shaft.extend_from_slice(&y.shaft);
+        shaft.push(probe_tip);
+        let reads = self.shaft_reads(&shaft);
+        let dofs: Vec<usize> = reads.iter().flat_map(|(nodes, _)| nodes.iter().flat_map(|&n| [2 * n, 2 * n + 1])).collect();
+        let du = tissue.probe(el, &rhs, s.poisson_ratio, &dofs)?;
+        let world: Vec<Vec2> = shaft
+            .iter()
+            .zip(&reads)
+            .enumerate()
+            .map(|(i, (p, (nodes, w)))| {
+                let mut q = p.pos;
+                for k in 0..3 {
+                    q[0] += w[k] * (u[2 * nodes[k]] + du[6 * i + 2 * k]);
+                    q[1] += w[k] * (u[2 * nodes[k] + 1] + du[6 * i + 2 * k + 1]);
+                }
+                q
+            })
+            .collect();
+        let mut cuts = y.cuts.clone();
+        cuts.push(cut);
+        let gained = stretched_length(&shaft, &cuts, &world) - shaft_length;
+        Ok(if gained > 0.0 { (cut_world / gained).clamp(MIN_CUT_FACTOR, MAX_CUT_FACTOR) } else { 1.0 })
     }
 
     /// Material length of the arc from `tip` (heading `theta`, curvature `kappa`) whose world
@@ -295,13 +375,22 @@ impl Simulator {
         //    and less linear in the parameters.
         let disp = &y.displacements[..];
         let tip = *y.tip();
-        let cut_world = (length - self.needle_world_length(y)).max(0.0);
+        let shaft_length = self.needle_world_length(y);
+        let cut_world = (length - shaft_length).max(0.0);
         // The old tip's kernel serves its F̄ here and the removal of its cutting load below.
         let tip_kernel = tissue.kernel_at(self, &tip);
         let f = tip_kernel.mean_deformation_gradient(self, disp);
         let tau = [y.heading.cos(), y.heading.sin()];
         let stretch = norm([f[0][0] * tau[0] + f[0][1] * tau[1], f[1][0] * tau[0] + f[1][1] * tau[1]]);
-        let cut = self.material_cut(disp, &tip, y.heading, kappa, cut_world, cut_world / stretch);
+        let mut cut = self.material_cut(disp, &tip, y.heading, kappa, cut_world, cut_world / stretch);
+        // The full field, once a condensed trajectory has left its band.
+        let mut rebuilt: Option<Vec<f64>> = None;
+        if let Some(el) = self.elasticity.as_ref().filter(|_| cut > 0.0) {
+            let (probe, _) = arc(tip.pos, y.heading, kappa, cut);
+            rebuilt = tissue.field_for(el, probe, s.poisson_ratio)?;
+            let u = rebuilt.as_deref().unwrap_or(disp);
+            cut *= self.implicit_cut_factor(el, u, s, y, &tip_kernel, kappa, cut, cut_world, shaft_length, tissue)?;
+        }
         // 3. The bevel cuts a circular arc relative to the tissue.
         let (p_new, heading) = arc(tip.pos, y.heading, kappa, cut);
         let new_tip = self.material_point(p_new);
@@ -328,22 +417,19 @@ impl Simulator {
             next.collided = true;
             next.collision.get_or_insert((i, y.stage));
         }
-        // 5–6. Incremental solve: only the new segment's friction and the moved cutting force
-        //      differ between f(shaft_{t+1}, U_t) and f(shaft_t, U_t).
+        // 5–6. Incremental solve.
         if let Some(el) = &self.elasticity {
             // A condensed field is exact only near the plan: a tip outside the band needs the full one.
-            let rebuilt = tissue.field_for(el, p_new, s.poisson_ratio)?;
-            let disp = rebuilt.as_deref().unwrap_or(disp);
-            let mut load = LoadIncrement::new(self, el, disp, s.youngs_modulus);
-            load.friction(&tip, &new_tip, s.friction, 1.0);
-            let new_kernel = self.kernel_at(&new_tip);
-            load.cutting(&new_tip, &new_kernel, heading, s.cutting_force, 1.0);
-            if y.shaft.len() > 1 {
-                // The tip at the entry surface (nothing inserted yet) carries no cutting load.
-                load.cutting(&tip, &tip_kernel, y.heading, s.cutting_force, -1.0);
+            if let Some(u) = tissue.field_for(el, p_new, s.poisson_ratio)? {
+                rebuilt = Some(u);
             }
-            if let Some(u) = tissue.apply(el, disp, load.into_rhs(), s.poisson_ratio)? {
-                next.displacements = Arc::new(u);
+            let u = rebuilt.as_deref().unwrap_or(disp);
+            let new_kernel = self.kernel_at(&new_tip);
+            let rhs = self.stage_load(el, u, s, y, &tip_kernel, &new_tip, &new_kernel, heading);
+            match tissue.apply(el, u, rhs, s.poisson_ratio)? {
+                Some(u) => next.displacements = Arc::new(u),
+                // Pending on a growing band; a field rebuilt on the way is the child's.
+                None => debug_assert!(rebuilt.is_none()),
             }
             tissue.remember_kernel(&new_tip, new_kernel);
         }
@@ -453,6 +539,19 @@ impl Simulator {
 
 /// A step whose result is not finite (a parameter or control that overflows the model, e.g. an E
 /// so small that the loads over E overflow) is a numerical failure, never a state.
+/// Σ cut_i · |w_i − w_{i−1}| / |P_i − P_{i−1}|: the world length of a shaft whose points are at
+/// `world`, each cut's material arc length times the stretch of its chord.
+fn stretched_length(shaft: &[MaterialPoint], cuts: &[f64], world: &[Vec2]) -> f64 {
+    let mut len = 0.0;
+    for i in 1..shaft.len() {
+        let chord = norm(sub(shaft[i].pos, shaft[i - 1].pos));
+        if chord > 0.0 {
+            len += cuts[i - 1] * norm(sub(world[i], world[i - 1])) / chord;
+        }
+    }
+    len
+}
+
 fn check_step_finite(y: &State) -> Result<()> {
     let tip = y.tip();
     let finite = y.heading.is_finite()

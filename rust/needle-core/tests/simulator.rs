@@ -40,26 +40,28 @@ fn needle_is_inextensible_and_straight_insertion_stays_on_axis() {
     let sim = Simulator::new(prototype_scene(0.04, 2.0), false).unwrap();
     let s = sim.config().nominal;
     let mut y = sim.initial_state();
+    let (mut explicit_error, mut implicit_error) = (0.0, 0.0);
     for _ in 0..30 {
         let (next, _) = sim.step(&y, [2.0, 0.0], &s).unwrap();
-        // After the cut the needle's world length equals L up to what this step's ΔU did to it.
-        let after_cut = {
+        // The needle's world length against L before and after this step's own ΔU: an explicit
+        // cut (sized under U_t) leaves the whole increment; the implicit cut (DESIGN §4 step 2 as
+        // built) sizes the cut for the field after it and leaves only the secant's residual.
+        let before_increment = {
             let mut z = next.clone();
             z.displacements = y.displacements.clone();
             sim.needle_world_length(&z)
         };
-        // The cut is sized so that, before this step's ΔU, the needle's world length is L.
-        let cut_error = after_cut - next.inserted_length;
-        let increment = sim.needle_world_length(&next) - after_cut;
+        let increment = sim.needle_world_length(&next) - before_increment;
         let drift = sim.needle_world_length(&next) - next.inserted_length;
-        println!("stage {:2}: after cut {cut_error:+.4} mm, step increment {increment:+.4} mm, world − L {drift:+.4} mm", next.stage);
-        assert!(cut_error.abs() < 1e-9, "cut error {cut_error}");
-        // So the needle's world length differs from L by this one step's deformation increment
-        // and nothing accumulates from earlier steps.
-        assert!((drift - increment).abs() < 1e-9, "drift {drift} vs increment {increment}");
-
+        println!("stage {:2}: step increment {increment:+.4} mm, world − L {drift:+.4} mm", next.stage);
+        explicit_error += increment.abs();
+        implicit_error += drift.abs();
         y = next;
     }
+    // The secant is exact for a response linear in the cut: what is left is the kernel's
+    // nonlinearity, an order of magnitude below the increment the explicit cut leaves (and nothing
+    // accumulates: the next stage re-measures the shaft).
+    assert!(implicit_error < 0.1 * explicit_error, "world − L summed {implicit_error} mm vs increments {explicit_error} mm");
     // Mesh is not exactly symmetric, so the axis is kept to a small fraction of a mm.
     assert!((y.tip().pos[1] - 40.0).abs() < 0.05, "tip y {}", y.tip().pos[1]);
 }
