@@ -132,10 +132,14 @@ class ReferenceSimulator:
         |F̄τ| at the tip is refined by fixed-point iteration until the new segment's own world length
         under U_t (arc length × chord stretch, as in :meth:`world_length`) equals the world cut.
         False gives the DESIGN §4 text literally (cut = world cut / |F̄τ|).
+    implicit_cut : bool
+        The cut then scaled by :meth:`implicit_cut_factor`, as sim.rs does (the shaft's world length
+        after the stage's own increment is L); False gives the explicit cut.
     """
 
-    def __init__(self, sim, exact_cut: bool = True) -> None:
+    def __init__(self, sim, exact_cut: bool = True, implicit_cut: bool = True) -> None:
         self.exact_cut = bool(exact_cut)
+        self.implicit_cut = bool(implicit_cut)
         scene = sim.scene
         nd = scene.needle
         self.rigid = bool(sim.rigid)
@@ -410,6 +414,8 @@ class ReferenceSimulator:
         cut = cut_world / stretch
         if self.exact_cut:
             cut = self.material_cut(y, kappa, cut_world, cut)
+        if self.implicit_cut and not self.rigid and cut > 0.0:
+            cut *= self.implicit_cut_factor(y, kappa, cut, cut_world, s)
         # 3. Material arc.
         p_new, heading = arc(tip, y.heading, kappa, cut)
         el_new, w_new = self.locate(p_new[None, :])
@@ -426,8 +432,46 @@ class ReferenceSimulator:
         )
         if self.rigid:
             return nxt
-        # 5. Δf = f(shaft_{t+1}, U_t) − f(shaft_t, U_t): the new segment's friction, the cutting force at
-        #    the new tip minus the one at the old tip (none at the entry, before anything is inserted).
+        # 5–6. ΔU = K⁻¹ Δf with K = E K̂(ν); the factor of K̂(ν) is cached.
+        du = self.increment(y, p_new, el_new, w_new, heading, s)
+        if du is None:
+            return nxt
+        U = y.U.copy()
+        U[self.free_dofs] += du
+        return ReferenceState(**{**nxt.__dict__, "U": U})
+
+    def implicit_cut_factor(self, y: ReferenceState, kappa: float, cut: float, cut_world: float, s) -> float:
+        """The factor on the explicit cut that makes the shaft's world length after the stage's own
+        increment the inserted length, by one secant (as sim.rs ``implicit_cut_factor``): the world
+        length gained is taken as linear in the cut between no cut (gain 0) and a probe of the explicit
+        cut, whose increment is solved in full here; clamped to [0.1, 2]."""
+        k = len(y.shaft) - 1
+        p, heading = arc(y.shaft[k], y.heading, kappa, cut)
+        el, w = self.locate(p[None, :])
+        if el[0] < 0:
+            return 1.0
+        du = self.increment(y, p, el, w, heading, s)
+        U = y.U.copy()
+        if du is not None:
+            U[self.free_dofs] += du
+        probe = ReferenceState(
+            U=U, shaft=np.vstack([y.shaft, p]), elements=np.concatenate([y.elements, el]),
+            weights=np.vstack([y.weights, w]), cuts=np.append(y.cuts, cut), heading=heading, L=y.L,
+        )
+        gained = self.world_length(probe) - self.world_length(y)
+        return float(np.clip(cut_world / gained, 0.1, 2.0)) if gained > 0.0 else 1.0
+
+    def increment(self, y: ReferenceState, p_new: FloatArray, el_new, w_new, heading: float, s) -> FloatArray | None:
+        """ΔU on the free dofs of the stage from y's tip to ``p_new`` (DESIGN §4 steps 5–6), None if
+        nothing loads: Δf = f(shaft_{t+1}, U_t) − f(shaft_t, U_t), the new segment's friction and the
+        cutting force at the new tip minus the one at the old tip (none at the entry, before anything is
+        inserted)."""
+        e_mod, nu, mu, fc = (float(x) for x in s[:4])
+        k = len(y.shaft) - 1
+        tip, tip_el, tip_w = y.shaft[k], int(y.elements[k]), y.weights[k]
+        kern_tip = self.kernel(tip, tip_el, tip_w)
+        f_tip = self.mean_gradient(y.U, kern_tip)
+        p_new = np.asarray(p_new, dtype=float)
         ndof = 2 * self.n
         dofs, vals = [], []
         # Friction: μ_f per unit world length along the world chord, 2-point Gauss on m equal sub-intervals.
@@ -456,21 +500,15 @@ class ReferenceSimulator:
             dofs.append(self.elem_dofs[near].ravel())
             vals.append((sign * nodal[:, :, None] * force[None, None, :]).ravel())
 
-        kern_new = self.kernel(p_new, int(el_new[0]), w_new[0])
         if int(el_new[0]) >= 0 and fc != 0.0:
-            cutting(
-                p_new, int(el_new[0]), w_new[0], heading, kern_new, self.mean_gradient(y.U, kern_new), 1.0
-            )
+            kern_new = self.kernel(p_new, int(el_new[0]), w_new[0])
+            cutting(p_new, int(el_new[0]), w_new[0], heading, kern_new, self.mean_gradient(y.U, kern_new), 1.0)
         if k > 0:
             cutting(tip, tip_el, tip_w, y.heading, kern_tip, f_tip, -1.0)
         if not dofs:
-            return nxt
+            return None
         rhs = np.bincount(np.concatenate(dofs), weights=np.concatenate(vals), minlength=ndof) / e_mod
-        # 6. ΔU = K⁻¹ Δf with K = E K̂(ν); the factor of K̂(ν) is cached.
-        du = self.factor(nu).solve(rhs[self.free_dofs])
-        U = y.U.copy()
-        U[self.free_dofs] += du
-        return ReferenceState(**{**nxt.__dict__, "U": U})
+        return self.factor(nu).solve(rhs[self.free_dofs])
 
     def rollout(self, y: ReferenceState, controls, s=None) -> list[ReferenceState]:
         """States after each control, ``y`` first (T + 1)."""

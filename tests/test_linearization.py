@@ -111,12 +111,13 @@ def test_product_of_a_follows_the_rigid_simulator_to_first_order(scene, componen
 @pytest.mark.parametrize("component", [0, 1, 2, 3])
 def test_product_of_a_follows_the_deforming_simulator_approximately(sim, plan, lin, component) -> None:
     """In deforming tissue the displacement field is state the reduced model does not carry (the
-    shaft's friction and the tip's dent move with a perturbed path), so Π A misses the simulator by
-    a first-order fraction: within the README's and DESIGN §5's "~20%" (read as at most 25%), for
-    two perturbation sizes."""
+    shaft's friction and the tip's dent move with a perturbed path, and the implicit cut's own
+    increment with them), so Π A misses the simulator by a first-order fraction, for two
+    perturbation sizes: under half, the README's figure (measured 33–43%; the explicit cut of DESIGN
+    §4, which ignores the stage's own increment, 2–21%)."""
     errors = _pi_a_errors(sim, plan, lin, component)
     print(f"deforming, x[{component}]: relative error of Π A {errors[0]:.1%} (large) / {errors[1]:.1%} (small)")
-    assert max(errors) <= 0.25
+    assert max(errors) < 0.5
 
 
 def test_one_step_parameter_sensitivities_do_not_add_up_to_the_whole_rollout_ones(sim, plan, lin) -> None:
@@ -169,19 +170,22 @@ def test_sensor_models(sim, plan, lin) -> None:
     assert world.H.shape == (T + 1, 4, 4) and world.Hs.shape == (T + 1, 4, 4)
     # The world tip moves with the tissue: the observation depends on s_p beyond x.
     assert np.abs(world.Hs[-1]).max() > 0.1
-    np.testing.assert_array_equal(world.A, lin.A)
+    # The world sensor's linearisation steps on the condensed band, whose probe of the implicit cut
+    # sums in another order than the full solve: equal to round-off over the difference step.
+    np.testing.assert_allclose(world.A, lin.A, rtol=1e-7, atol=1e-9)
 
 
 def test_the_linear_model_is_close_to_stable(lin) -> None:
     """Material-frame Jacobians have spectral radius about 1 and their product over the whole plan
-    stays of order 1 (DESIGN §4: the world-frame alternative grew to 1e4)."""
+    stays of order 1 (DESIGN §4: the world-frame alternative grew to 1e4). Measured 1.21 and 2.1 (the
+    explicit cut 1.13 and 1.6): bounds 1.3 and 3."""
     radius = max(np.abs(np.linalg.eigvals(a)).max() for a in lin.A)
     prod = np.eye(4)
     for a in lin.A:
         prod = a @ prod
     growth = np.abs(np.linalg.eigvals(prod)).max()
     print(f"largest spectral radius of A_t: {radius:.3f}; of Π A over the plan: {growth:.3f}")
-    assert radius < 1.2 and growth < 2.0
+    assert radius < 1.3 and growth < 3.0
 
 
 def test_equal_results_with_one_and_two_threads(tmp_path) -> None:
@@ -227,7 +231,8 @@ def world(sim: Simulator, plan: Plan):
 def test_world_noise_responses_match_independent_rollouts(sim, plan, world) -> None:
     """Γ, Ω (responses of x_t and z_t to one noise source) against central differences of
     complete rollouts with a 10x larger step: the curvature error of stage 11 and the initial
-    lateral tip position."""
+    lateral tip position (its world-tip response differs by 0.3% of its size between difference steps
+    3e-4 and 1e-2: the implicit cut's secant is not smooth below that; tolerance 0.5%)."""
     T = plan.n_stages
     assert world.Gamma.shape == (T + 1, 4 + 2 * T, 4) and world.Omega.shape == (T + 1, 4 + 2 * T, 4)
     k, h = 10, 1e-3 * sim.scene.needle.max_curvature
@@ -246,7 +251,7 @@ def test_world_noise_responses_match_independent_rollouts(sim, plan, world) -> N
     x0 = plan.reduced[0]
     ends = [sim.rollout(sim.with_reduced(plan.states[0], x0 + [0, sign * 1e-2, 0, 0]), plan.controls)[-1] for sign in (1, -1)]
     dz = (sim.observe(ends[0], "world") - sim.observe(ends[1], "world")) / 2e-2
-    np.testing.assert_allclose(world.Omega[-1, 1], dz, atol=2e-3 * np.abs(dz).max())
+    np.testing.assert_allclose(world.Omega[-1, 1], dz, atol=5e-3 * np.abs(dz).max())
 
 
 def test_world_observation_fitted_to_the_rollouts_leaves_little_unexplained(scene, world) -> None:

@@ -99,10 +99,10 @@ def test_walled_target_ends_with_no_plan_as_a_result() -> None:
 
 
 def test_rigid_plans_fail_in_deforming_tissue_in_a_stated_fraction(scene: Scene, sim: Simulator) -> None:
-    """Plans that ignore deformation, replayed in the deformable simulator, end about 1 mm off in the
+    """Plans that ignore deformation, replayed in the deformable simulator, end about 0.8 mm off in the
     tissue frame (the tissue drags and stretches under the needle), and some of them fail: the
     README's figures, exact because planning and replay are deterministic for fixed seeds (60 plans,
-    seeds 0-2, aiming inside the target): 14 of 60 fail, 3 collide, 11 end outside the target (5 of
+    seeds 0-2, aiming inside the target): 10 of 60 fail, 4 collide, 6 end outside the target (2 of
     them never reach it)."""
     counts = {"total": 0, "failed": 0, "collided": 0, "exited": 0, "outside": 0, "never_reached": 0}
     offsets = []
@@ -120,8 +120,8 @@ def test_rigid_plans_fail_in_deforming_tissue_in_a_stated_fraction(scene: Scene,
             counts["never_reached"] += not y.reached and not y.collided
     print(f"rigid plans replayed in deforming tissue: {counts}; final tip {np.mean(offsets):.2f} mm off on average")
     assert min(offsets) > 0.5
-    assert counts == {"total": 60, "failed": 14, "collided": 3, "exited": 0, "outside": 11, "never_reached": 5}
-    assert round(float(np.mean(offsets)), 1) == 1.0
+    assert counts == {"total": 60, "failed": 10, "collided": 4, "exited": 0, "outside": 6, "never_reached": 2}
+    assert round(float(np.mean(offsets)), 1) == 0.8
 
 
 def test_plans_file_round_trips(tmp_path, scene: Scene, sim: Simulator, result) -> None:

@@ -8,7 +8,6 @@ quadrature, arc and shaft world length at once.
 
 from __future__ import annotations
 
-import itertools
 import sys
 from pathlib import Path
 
@@ -106,11 +105,13 @@ def test_rigid_step_agrees_with_the_reference(rigid):
     np.testing.assert_allclose(mine[-1].cuts, 2.0, rtol=0, atol=1e-12)
 
 
-def test_off_nominal_parameters_agree_including_a_stalling_needle():
-    """Per-stage actuation errors, another ν (a second factorisation), and soft tissue where the dragged
-    tissue takes up whole insertions (cuts floored at 0)."""
+def test_off_nominal_parameters_agree_including_where_the_explicit_cut_stalls():
+    """Per-stage actuation errors, another ν (a second factorisation), and soft tissue (E = 0.01) where the
+    dragged tissue takes up whole insertions under the explicit cut (cuts floored at 0): the implicit cut
+    still cuts every stage there."""
     sim = Simulator(Scene.default())
     ref = ReferenceSimulator(sim)
+    explicit = ReferenceSimulator(sim, implicit_cut=False)
     rng = np.random.default_rng(7)
     for e_mod in (0.03, 0.01):
         s = np.tile([e_mod, 0.42, 0.0025, 0.06, 0.0, 0.0], (len(CONTROLS), 1))
@@ -119,30 +120,33 @@ def test_off_nominal_parameters_agree_including_a_stalling_needle():
         rust, mine = run_both(sim, ref, s)
         assert_states_agree(sim, ref, rust, mine)
         if e_mod == 0.01:
-            assert np.min(mine[-1].cuts) == 0.0, "the soft case should stall at least once"
+            stalled = explicit.rollout(explicit.initial(), CONTROLS, s[0])
+            assert np.min(stalled[-1].cuts) == 0.0, "the explicit cut should stall at least once here"
+            assert np.min(mine[-1].cuts) > 0.25 * CONTROLS[0, 0]
 
 
-def test_rust_cut_makes_the_shaft_under_the_old_field_as_long_as_the_insertion(deformable):
-    """Step 2's inextensibility, checked on the Rust states alone: the new shaft, measured under U_t by the
-    reference's world length, is exactly L_{t+1} long (every stage cuts here, none stalls)."""
-    _, ref, rust, _ = deformable
+def test_rust_shaft_after_each_stage_is_as_long_as_the_insertion(deformable):
+    """Step 2's inextensibility, checked on the Rust states alone: the shaft after the stage, measured
+    under U_{t+1} by the reference's world length, is L_{t+1} long up to the secant's error, at most a
+    tenth of what the explicit cut leaves (one stage's increment: 0.52 mm here; the implicit cut 0.04)."""
+    sim, ref, rust, _ = deformable
     if not hasattr(rust[1], "cut_lengths"):
         pytest.skip("this build does not expose State.cut_lengths")
-    for y0, y1 in itertools.pairwise(rust):
-        shaft = y1.shaft_material()
+    explicit = ReferenceSimulator(sim, implicit_cut=False)
+    drift = max(abs(explicit.world_length(y) - y.L) for y in explicit.rollout(explicit.initial(), CONTROLS)[1:])
+    worst = 0.0
+    for y in rust[1:]:
+        shaft = y.shaft_material()
         el, w = ref.locate(shaft)
-        cuts = y1.cut_lengths()
+        cuts = y.cut_lengths()
         assert cuts[-1] > 0 and np.all(el >= 0)
-        old = ReferenceState(
-            U=y0.displacements.ravel(),
-            shaft=shaft,
-            elements=el,
-            weights=w,
-            cuts=cuts,
-            heading=y1.heading,
-            L=y1.inserted_length,
+        after = ReferenceState(
+            U=y.displacements.ravel(), shaft=shaft, elements=el, weights=w, cuts=cuts,
+            heading=y.heading, L=y.inserted_length,
         )
-        assert abs(ref.world_length(old) - y1.inserted_length) <= 1e-11 * y1.inserted_length
+        worst = max(worst, abs(ref.world_length(after) - y.inserted_length))
+    print(f"|world length - L| after a stage: implicit {worst:.3f} mm, explicit {drift:.3f} mm")
+    assert worst <= 0.1 * drift
 
 
 # --- the reference's own ingredients, against analytic values ------------------------------------------
