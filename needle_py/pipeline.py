@@ -9,6 +9,7 @@ the figures. Every phase is timed; long phases show progress bars.
 from __future__ import annotations
 
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from concurrent.futures import Executor
 from dataclasses import replace
@@ -27,7 +28,7 @@ from .planning import Plan, PlannerSettings, PlanningResult, SystemPlannerSettin
 from .probability import ProbabilityResult
 from .results import Candidate, PipelineResult
 from .scene import Scene
-from .simulator import Simulator
+from .simulator import SMALL_DISPLACEMENT_LIMIT, Simulator
 from .system import System, check_system
 
 def assess_plan(
@@ -178,7 +179,21 @@ def plan_under_uncertainty(
     result.timings["planning"] = t_planning
     result.timings["total"] = time.perf_counter() - t_start
     result.settings.update(settings)
+    if not rigid_planning:
+        warn_beyond_small_displacement(sim, plans)
     return result
+
+
+def warn_beyond_small_displacement(sim: Simulator, plans: Sequence[Plan]) -> None:
+    """A warning when a plan's tissue moves beyond the linear-elastic model's range
+    (:data:`~needle_py.simulator.SMALL_DISPLACEMENT_LIMIT`): its estimates are unreliable there."""
+    fractions = [sim.displacement_fraction(p.states[-1]) for p in plans if p.states]
+    if fractions and max(fractions) > SMALL_DISPLACEMENT_LIMIT:
+        k = int(np.argmax(fractions))
+        warnings.warn(f"scene {sim.scene.name!r}: the tissue's largest displacement along plan {k} is "
+                      f"{max(fractions):.0%} of its smaller side, beyond the small-strain model's range "
+                      f"({SMALL_DISPLACEMENT_LIMIT:.0%}); its estimates and plans are unreliable (hold the tissue "
+                      f"on more edges or make it stiffer)", stacklevel=2)
 
 
 def _refuse_needle_options(**given: Any) -> None:

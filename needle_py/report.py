@@ -22,6 +22,7 @@ from .manipulation import ManipulationSimulator
 from .montecarlo import MonteCarloResult
 from .planning import PLANS_FORMAT, Plan, save_plans, write_plans
 from .results import Candidate, PipelineResult
+from .simulator import SMALL_DISPLACEMENT_LIMIT
 
 FIGURES = {
     "scene": "scene.png",
@@ -178,6 +179,11 @@ def report_markdown(result: PipelineResult, files: dict[str, Path]) -> str:
             lines.append(f"Outcomes over {best.validation.n_runs} runs: {k['success']} success, {k['collided']} "
                          f"collided, {k['exited']} {'left the tissue' if needle else 'left the workspace'}, "
                          f"{k['missed']} missed the {'target' if needle else 'goal'}.")
+        if needle and not s["rigid_planning"] and best.plan.states:
+            moved = result.simulator.displacement_fraction(best.plan.states[-1])
+            lines.append(f"Largest tissue displacement at its end: {moved:.0%} of the tissue's smaller side "
+                         f"(the small-strain model's range ends near {SMALL_DISPLACEMENT_LIMIT:.0%})"
+                         f"{'.' if moved <= SMALL_DISPLACEMENT_LIMIT else ': **beyond it, the estimates are unreliable**.'}")
         if not needle:
             lines += ["", "Controls (" + ", ".join(result.simulator.control_names) + ") per stage: "
                       + "; ".join("(" + ", ".join(f"{v:.3f}" for v in u) + ")" for u in best.plan.controls) + "."]

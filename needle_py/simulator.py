@@ -30,6 +30,11 @@ State = _core.State
 DEFAULT_BAND_WIDTH = 4.0
 #: Bands kept per simulator (each a dense |S|² compliance, ~10–40 MB on the default scene).
 _MAX_BANDS = 4
+#: The largest nodal displacement, as a fraction of the tissue's smaller bounding-box side, within the
+#: small-strain model's range: DESIGN §4's prototype left the linear range when a point moved 24 mm in
+#: its 80 mm slice (0.30). The first `suite-soft-edge` (held at one edge, the path along its free
+#: side) reached 1.4 and its estimates missed Monte Carlo by 30 points.
+SMALL_DISPLACEMENT_LIMIT = 0.25
 
 #: Uncertain parameters s = (s_p, s_a) in array order (DESIGN §4).
 PARAMETER_NAMES: tuple[str, ...] = tuple(_core.PARAMETER_NAMES)
@@ -270,6 +275,13 @@ class Simulator:
         """World length of the shaft under the state's deformation, mm."""
         self._check_state(state)
         return self._core.needle_world_length(state)
+
+    def displacement_fraction(self, state: State) -> float:
+        """The largest nodal |U| over the smaller side of the tissue's bounding box: above
+        :data:`SMALL_DISPLACEMENT_LIMIT` the linear-elastic tissue is outside its range."""
+        self._check_state(state)
+        extent = np.ptp(self.nodes, axis=0).min()
+        return float(np.hypot(*state.displacements.T).max() / extent)
 
     def target_displacement(self, state: State) -> float:
         """How far the target centre has moved in the world, mm."""

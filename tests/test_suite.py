@@ -7,11 +7,14 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from needle_py import Scene, Simulator
 from needle_py import experiments
-from needle_py.pipeline import plan_under_uncertainty
+from needle_py.pipeline import plan_under_uncertainty, warn_beyond_small_displacement
+from needle_py.planning import Plan
+from needle_py.simulator import SMALL_DISPLACEMENT_LIMIT
 from needle_py.scene import builtin_scene_names, suite_scene_names
 
 #: The bound the suite promises (issue 14: planning stays seconds).
@@ -50,6 +53,24 @@ def test_each_suite_scene_meshes_plans_and_runs_the_pipeline(name: str, sensor: 
     assert best is not None and 0.0 <= best.probability <= 1.0
     assert best.validation is not None and best.validation.n_runs == 50
     assert r.settings["sensor"] == sensor
+    # Within the linear-elastic model's range, or the suite measures the model, not the method.
+    assert max(sim.displacement_fraction(c.plan.states[-1]) for c in r.candidates) <= SMALL_DISPLACEMENT_LIMIT
+
+
+def test_a_tissue_beyond_the_small_strain_range_is_warned_about() -> None:
+    """The first suite-soft-edge, held at its far edge alone, bent as a cantilever: a straight 84 mm
+    insertion moves its tissue by 0.98 of its height. Held on two edges (as shipped), 0.12."""
+    import warnings
+
+    shipped = Scene.builtin("suite-soft-edge")
+    straight = np.tile([2.8, 0.0], (30, 1))
+    for scene, warned in ((shipped.with_changes(tissue={"fixed_edges": [1]}), True), (shipped, False)):
+        sim = Simulator(scene)
+        plan = Plan.from_controls(sim, straight)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            warn_beyond_small_displacement(sim, [plan])
+        assert [("beyond the small-strain" in str(w.message)) for w in caught] == ([True] if warned else [])
 
 
 def test_an_unreachable_target_is_reported_not_hidden() -> None:
