@@ -27,7 +27,7 @@ import numpy as np
 
 from ._progress import progress_bar
 from .constraints import plan_success_probability
-from ._choices import NoiseModel, Sensor, check_choice
+from ._choices import SENSORS, NoiseModel, Sensor, check_choice
 from ._parallel import check_executor
 from .design import plan_id
 from .montecarlo import LOOPS, Loop, Mode, MonteCarloRequest, monte_carlo, monte_carlo_many
@@ -101,8 +101,10 @@ def _rate(v: dict[str, Any]) -> str:
 def accuracy(out: Path, seed: int = 0, n_plans: int = 20, runs: int = 10_000, budget: float = 120.0,
              progress: bool = False, scene: Scene | None = None, *, noise_models: Sequence[NoiseModel] = ("persistent", "per_stage"),
              title: str = "Accuracy of the probability estimates against Monte Carlo", experiment: str = "accuracy",
-             per_stage_runs: int | None = None, executor: Executor | None = None) -> Path:
-    """Every estimator against Monte Carlo on the candidates, in both noise models.
+             per_stage_runs: int | None = None, executor: Executor | None = None,
+             sensors: Sequence[Sensor] = ("tissue",)) -> Path:
+    """Every estimator against Monte Carlo on the candidates, in both noise models, for each of
+    ``sensors`` (the controller's imaging; its Monte Carlo closes the loop with that sensor).
 
     ``runs`` closed-loop runs per plan for the persistent controller; ``per_stage_runs`` (default
     ``runs``) for each of the per-stage controller's two Monte Carlos. The Monte Carlos run on
@@ -111,6 +113,11 @@ def accuracy(out: Path, seed: int = 0, n_plans: int = 20, runs: int = 10_000, bu
     from . import plots
 
     check_executor(executor)
+    sensors = tuple(sensors)
+    if not sensors or len(set(sensors)) != len(sensors):
+        raise ValueError(f"sensors: expected distinct sensors, got {sensors!r}")
+    for name in sensors:
+        check_choice("sensors", name, SENSORS)
     scene = scene or Scene.default()
     out.mkdir(parents=True, exist_ok=True)
     sim = Simulator(scene)
@@ -118,53 +125,55 @@ def accuracy(out: Path, seed: int = 0, n_plans: int = 20, runs: int = 10_000, bu
     plans = _plans(scene, sim, n_plans, budget, seed, progress)
     rows: list[dict[str, Any]] = []
     controls = [p.controls.tolist() for p in plans]
-    bar = progress_bar(len(plans) * len(noise_models), "estimate + Monte Carlo", "plan", progress)
+    bar = progress_bar(len(plans) * len(noise_models) * len(sensors), "estimate + Monte Carlo", "plan", progress)
     for i, plan in enumerate(plans):
-        for model in noise_models:
-            modes: tuple[NoiseModel, ...] = ("persistent",) if model == "persistent" else ("persistent", "per_stage")
-            n = runs if model == "persistent" or per_stage_runs is None else per_stage_runs
-            row = evaluate_row(sim, plan, model, modes, n, seed + 1, executor=executor)
-            row["plan"] = i
-            rows.append(row)
-            bar.update(1)
+        for sensor_name in sensors:
+            for model in noise_models:
+                modes: tuple[NoiseModel, ...] = ("persistent",) if model == "persistent" else ("persistent", "per_stage")
+                n = runs if model == "persistent" or per_stage_runs is None else per_stage_runs
+                row = evaluate_row(sim, plan, model, modes, n, seed + 1, sensor=sensor_name, executor=executor)
+                row["plan"] = i
+                rows.append(row)
+                bar.update(1)
         # Long runs keep what they measured: result.json holds the rows so far until the end.
         write_json(out / "result.json", {"experiment": experiment, "complete": False, "rows": rows, "controls": controls})
     bar.close()
     summary = []
-    for model in noise_models:
-        for mode in ("persistent", "per_stage"):
-            sel = [r for r in rows if r["noise_model"] == model and f"mc_{mode}" in r]
-            if not sel:
-                continue
-            truth = [r[f"mc_{mode}"]["success_rate"] for r in sel]
-            for m in METHODS:
-                s = error_stats([r[m] for r in sel], truth)
-                summary.append({"noise_model": model, "mc_mode": mode, "method": m,
-                                "ms": float(np.mean([r[f"{m}_ms"] for r in sel])), **s})
-    per = [r for r in rows if r["noise_model"] == "persistent"]
+    for sensor_name in sensors:
+        for model in noise_models:
+            for mode in ("persistent", "per_stage"):
+                sel = [r for r in rows if r["sensor"] == sensor_name and r["noise_model"] == model and f"mc_{mode}" in r]
+                if not sel:
+                    continue
+                truth = [r[f"mc_{mode}"]["success_rate"] for r in sel]
+                for m in METHODS:
+                    s = error_stats([r[m] for r in sel], truth)
+                    summary.append({"sensor": sensor_name, "noise_model": model, "mc_mode": mode, "method": m,
+                                    "ms": float(np.mean([r[f"{m}_ms"] for r in sel])), **s})
+    per = [r for r in rows if r["noise_model"] == "persistent" and r["sensor"] == sensors[0]]
     ratios = np.array([np.asarray(r["mc_persistent_final_std"]) / np.asarray(r["predicted_final_std"]) for r in per]) if per else np.zeros((0, 2))
     runs_text = f"{runs}" if per_stage_runs in (None, runs) else f"{runs} (persistent controller) and {per_stage_runs} (per-stage controller)"
     lines = [f"{len(plans)} candidate plans of scene `{scene.name}` (RRT seed {seed}), {runs_text} closed-loop "
              f"Monte-Carlo runs per plan and mode (seed {seed + 1}); {time.perf_counter() - t0:.0f} s in all.", "",
              "Errors are in probability units (0.01 = 1 percentage point); spread is the standard deviation "
              "of the error; ms is the mean time of one estimate.", "",
-             *_table(["controller / estimate model", "Monte Carlo", "method", "MAE", "spread", "bias", "max", "ms"],
-                     [[s["noise_model"], s["mc_mode"], s["method"], s["mae"], s["spread"], s["bias"], s["max"], s["ms"]]
-                      for s in summary]), ""]
+             *_table(["sensor", "controller / estimate model", "Monte Carlo", "method", "MAE", "spread", "bias", "max", "ms"],
+                     [[s["sensor"], s["noise_model"], s["mc_mode"], s["method"], s["mae"], s["spread"], s["bias"], s["max"],
+                       s["ms"]] for s in summary]), ""]
     if len(ratios):
-        lines += [f"Final tip spread, Monte Carlo ÷ LQG-MP a-priori (persistent): x {np.median(ratios[:, 0]):.2f}, "
+        lines += [f"Final tip spread, Monte Carlo ÷ LQG-MP a-priori (persistent, {sensors[0]} sensor): x {np.median(ratios[:, 0]):.2f}, "
                   f"y {np.median(ratios[:, 1]):.2f} (median over plans; range {ratios.min():.2f}–{ratios.max():.2f}).", ""]
     lines += ["## Per plan", "",
-              *_table(["plan", "model", "truncated", "boole", "lqgmp", "MC persistent", "MC per-stage"],
-                      [[r["plan"], r["noise_model"], r["truncated"], r["boole"], r["lqgmp"], _rate(r["mc_persistent"]),
+              *_table(["plan", "sensor", "model", "truncated", "boole", "lqgmp", "MC persistent", "MC per-stage"],
+                      [[r["plan"], r["sensor"], r["noise_model"], r["truncated"], r["boole"], r["lqgmp"], _rate(r["mc_persistent"]),
                         _rate(r["mc_per_stage"]) if "mc_per_stage" in r else "—"] for r in rows]),
               "", "![estimate vs Monte Carlo](estimate_vs_mc.png)"]
-    main = [r for r in rows if r["noise_model"] == noise_models[0]]
+    main = [r for r in rows if r["noise_model"] == noise_models[0] and r["sensor"] == sensors[0]]
     plots.save_estimate_vs_mc_figure(
         out / "estimate_vs_mc.png", [r["mc_persistent"]["success_rate"] for r in main],
         [r["mc_persistent"]["interval"] for r in main], {m: [r[m] for r in main] for m in METHODS},
-        title=f"{noise_models[0]} model vs persistent Monte Carlo ({runs} runs)")
-    data = {"experiment": experiment, "scene": scene.name, "seed": seed, "runs": runs,
+        title=f"{noise_models[0]} model vs persistent Monte Carlo ({runs} runs, {sensors[0]} sensor)")
+    data = {"experiment": experiment, "scene": scene.name, "seed": seed, "runs": runs, "sensors": list(sensors),
             "per_stage_runs": per_stage_runs or runs, "summary": summary, "rows": rows,
             "controls": controls, "complete": True}
     return save_experiment_report(out, title, lines, data)
@@ -564,10 +573,10 @@ def suite_scene(out: Path, scene: Scene, settings: dict[str, Any], progress: boo
                 executor: Executor | None = None) -> dict[str, Any]:
     """One scene of the suite: the :func:`deformation` experiment with each of :data:`SUITE_SENSORS`
     (in each of ``settings["loops"]``; a plan both sensors chose is validated in open loop once) and
-    the persistent :func:`accuracy` rows, each in its own folder of ``out``; ``out/result.json``
-    (written last, with ``"complete": true``) gathers them: ``deformation[sensor]`` the records of
+    the persistent :func:`accuracy` rows with each of ``settings["accuracy_sensors"]``, each in its own
+    folder of ``out``; ``out/result.json`` (written last, with ``"complete": true``) gathers them: ``deformation[sensor]`` the records of
     that sensor's experiment (each with its ``loop``). ``settings``: seed, n_plans, runs, budget,
-    seeds, loops (and open_loop_choice, how the open loop chose its plans, recorded)."""
+    seeds, loops, accuracy_sensors (and open_loop_choice, how the open loop chose its plans, recorded)."""
     s = settings
     t0 = time.perf_counter()
     sim = Simulator(scene)
@@ -581,7 +590,7 @@ def suite_scene(out: Path, scene: Scene, settings: dict[str, Any], progress: boo
         data["deformation"][sensor_name] = _read_json(out / f"deformation-{sensor_name}" / "result.json")["records"]
     try:
         accuracy(out / "accuracy", s["seed"], s["n_plans"], s["runs"], s["budget"], progress, scene=scene,
-                 noise_models=("persistent",), executor=executor)
+                 noise_models=("persistent",), executor=executor, sensors=s["accuracy_sensors"])
         acc = _read_json(out / "accuracy" / "result.json")
         data["accuracy"] = {"summary": acc["summary"], "rows": acc["rows"]}
     except ValueError as err:
@@ -623,7 +632,7 @@ def suite(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 3
         raise ValueError(f"seeds: must be an integer >= 1, got {seeds!r}")
     # open_loop_choice: scenes run when the open loop reused the closed loop's plan are not kept.
     settings = {"seed": int(seed), "n_plans": int(n_plans), "runs": int(runs), "budget": float(budget), "seeds": int(seeds),
-                "loops": list(loops), "open_loop_choice": "open-loop estimate"}
+                "loops": list(loops), "open_loop_choice": "open-loop estimate", "accuracy_sensors": list(SUITE_SENSORS)}
     out.mkdir(parents=True, exist_ok=True)
     results = []
     kept = []
@@ -666,7 +675,8 @@ def suite(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 3
                     series[name] = [_point(pick(r, sensor_name, loop, seed + k)[model]["validation"]) for r in results]
                     panels.setdefault("closed loop (LQG feedback)" if loop == "closed" else "open loop (nominal controls)",
                                       []).append(name)
-    all_truncated, all_truth = [], []
+    all_truncated: dict[str, list[float]] = {x: [] for x in SUITE_SENSORS}
+    all_truth: dict[str, list[float]] = {x: [] for x in SUITE_SENSORS}
     for r in results:
         for loop in loops:
             for k in range(seeds):
@@ -679,31 +689,33 @@ def suite(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 3
                              "open (both sensors' plan)" if same else f"open, plan chosen with {sensor_name}")
                     rows.append([r["scene"], r["nodes"], label, seed + k, _rate(d) if d else "no plan",
                                  _rate(g) if g else "no plan", _comparison(d, g)])
-        acc = r["accuracy"]
-        truth = [row["mc_persistent"]["success_rate"] for row in acc["rows"]]
-        all_truth += truth
-        all_truncated += [row["truncated"] for row in acc["rows"]]
-        stats = {m: error_stats([row[m] for row in acc["rows"]], truth) if truth else None for m in METHODS}
-        acc_rows.append([r["scene"], len(truth)] + [stats[m]["mae"] if stats[m] else "—" for m in METHODS]
-                        + [stats["truncated"]["bias"] if stats["truncated"] else "—"])
-    overall = error_stats(all_truncated, all_truth) if all_truth else None
+        for sensor_name in SUITE_SENSORS:
+            sel = [row for row in r["accuracy"]["rows"] if row["sensor"] == sensor_name]
+            truth = [row["mc_persistent"]["success_rate"] for row in sel]
+            all_truth[sensor_name] += truth
+            all_truncated[sensor_name] += [row["truncated"] for row in sel]
+            stats = {m: error_stats([row[m] for row in sel], truth) if truth else None for m in METHODS}
+            acc_rows.append([r["scene"], sensor_name, len(truth)] + [stats[m]["mae"] if stats[m] else "—" for m in METHODS]
+                            + [stats["truncated"]["bias"] if stats["truncated"] else "—"])
+    overall = {x: error_stats(all_truncated[x], all_truth[x]) for x in SUITE_SENSORS if all_truth[x]}
     plots.save_success_by_scene_figure(out / "suite.png", names, series,
                                        title=f"validated success by scene ({runs} runs per plan; x: no plan)", panels=panels)
     lines = [f"{len(todo)} scenes; per scene and sensor, {seeds} planner seed(s) from {seed}, {n_plans} candidates per "
              f"run with budget {budget:g} s, the highest-estimate plan of each model validated by {runs} runs in the "
              f"deforming tissue in {' and '.join(f'{x} loop' for x in loops)} (open loop: the nominal controls alone of "
              "the plan with the highest open-loop estimate, validated once for a plan both sensors chose); the accuracy rows are "
-             f"{n_plans} candidates (planner seed {seed}), persistent model, {runs} Monte-Carlo runs each (seed {seed + 1}). "
+             f"{n_plans} candidates (planner seed {seed}), persistent model, each sensor's controller, {runs} Monte-Carlo "
+             f"runs each (seed {seed + 1}). "
              "Each scene's own reports are in its folder."
              + (f" Kept from an earlier run: {', '.join(kept)}." if kept else ""), "",
              "## Deformation: planned with versus without the tissue model", "",
              *_table(["scene", "nodes", "loop", "seed", "deformable [95%]", "rigid [95%]", "result"], rows), "",
              "![success by scene](suite.png)", "",
              "## Accuracy against Monte Carlo (MAE in probability units)", "",
-             *_table(["scene", "plans", "truncated MAE", "Boole MAE", "LQG-MP MAE", "truncated bias"], acc_rows), ""]
-    if overall:
-        lines.append(f"Over the suite: truncated MAE {overall['mae']:.3f}, bias {overall['bias']:+.3f}, "
-                     f"max {overall['max']:.3f} ({overall['n']} plans).")
+             *_table(["scene", "sensor", "plans", "truncated MAE", "Boole MAE", "LQG-MP MAE", "truncated bias"], acc_rows), ""]
+    for sensor_name, o in overall.items():
+        lines.append(f"Over the suite, {sensor_name} sensor: truncated MAE {o['mae']:.3f}, bias {o['bias']:+.3f}, "
+                     f"max {o['max']:.3f} ({o['n']} plans).")
     data = {"experiment": "suite", "settings": settings, "scenes": names, "kept": kept,
             "truncated_overall": overall, "results": results, "complete": True}
     return save_experiment_report(out, "Scene suite: deformation and accuracy scene by scene", lines, data)

@@ -105,6 +105,11 @@ def test_suite_resumes_keeping_finished_scenes(tmp_path, monkeypatch) -> None:
     scenes = _two_small_scenes()
     whole = experiments.suite(tmp_path / "whole", scenes=scenes, **_OPTIONS)
     assert whole.is_file() and (tmp_path / "whole" / "suite.png").is_file()
+    # The accuracy rows with each sensor's controller, and the suite's MAE per sensor.
+    rows = json.loads((tmp_path / "whole" / "small" / "result.json").read_text())["accuracy"]["rows"]
+    assert sorted(r["sensor"] for r in rows) == sorted(experiments.SUITE_SENSORS)
+    text = whole.read_text()
+    assert all(f"Over the suite, {x} sensor: truncated MAE" in text for x in experiments.SUITE_SENSORS)
 
     calls: list[str] = []
     real_accuracy, real_scene = experiments.accuracy, experiments.suite_scene
