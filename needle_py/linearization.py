@@ -120,15 +120,16 @@ def linearize(
     ``solver="condensed"`` steps the needle's tissue on ``band`` (:meth:`Simulator.condensed_band`; by
     default the band of ``band_width`` mm around this plan's shaft): a refinement keeps the band of
     the plan it started from across its iterations. Perturbed rollouts that leave it fall back exactly.
-    By default (None) the world sensor's linearisation is condensed and the tissue sensor's full:
-    measured on the default scene with the band's set-up (``benchmarks/estimate.py``), 0.33 s against
-    0.69 s per plan for the world sensor (its whole-rollout sensitivities are ~2 T² steps), 0.29 s
-    against 0.26 s for the tissue sensor (the set-up costs more than its ~16 T steps save).
+    By default (None) condensed, for both sensors: measured on the default scene with the band's set-up
+    (``benchmarks/estimate.py``), 0.27 s against 1.06 s per plan for the world sensor (its
+    whole-rollout sensitivities are ~2 T² steps), 0.22 s against 0.34 s for the tissue sensor (the
+    implicit cut's probe is a second solve per full step; with the explicit cut the tissue sensor's
+    set-up cost more than its ~16 T steps saved, and it linearised full).
     """
     if not isinstance(sim, Simulator):
         return finite_differences(sim, plan, sensor, executor)
     check_choice("sensor", sensor, SENSORS)
-    solver = ("condensed" if sensor == "world" else "full") if solver is None else solver
+    solver = "condensed" if solver is None else solver
     check_choice("solver", solver, SOLVERS)
     if len(plan.states) != plan.n_stages + 1:
         raise ValueError("plan: needs its T+1 stored states (load plans with load_plans to re-simulate them)")
