@@ -119,6 +119,7 @@ def test_saved_result_has_every_file_and_documented_field(result, tmp_path) -> N
     assert data["ranking"]["message"] and isinstance(data["ranking"]["consistent"], bool)
     report = (tmp_path / "report.md").read_text()
     assert "(chosen)" in report and "## Timings" in report
+    assert "Largest tissue displacement at its end:" in report and "beyond it" not in report
     for fig in FIGURES.values():
         assert f"({fig})" in report
     assert files["report"].name == "report.md"
