@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from . import _core
-from ._choices import LOOPS
+from ._choices import LOOPS, SENSORS
 from .scene import Scene
 
 
@@ -283,7 +283,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     scene = _load_scene(args.scene) if args.scene else None
     out = _output_dir(args.out or f"out/experiment-{args.name}")
     options = {k: v for k, v in (("n_plans", args.n_plans), ("runs", args.runs), ("budget", args.budget),
-                                 ("loops", args.loops)) if v is not None}
+                                 ("loops", args.loops), ("sensors", args.sensors)) if v is not None}
     try:
         with _executor(args) as executor:
             report = run_experiment(args.name, out, seed=args.seed, progress=True, scene=scene, executor=executor,
@@ -459,19 +459,20 @@ def _pipeline_options(p: argparse.ArgumentParser, runs: int = 2000, top: int | N
                    help="Monte-Carlo tissue solve: condensed on a band around the plan (default) or full (needle only)")
 
 
-def _loops(text: str, experiment: str) -> list[str]:
-    """``--loops``: comma-separated, distinct names of :data:`~needle_py._choices.LOOPS`, for an
-    experiment that takes them."""
-    from .experiments import EXPERIMENTS, LOOP_EXPERIMENTS
+def _names(option: str, text: str, experiment: str, choices: tuple[str, ...], takers: tuple[str, ...]) -> list[str]:
+    """An experiment's list switch (``--loops``, ``--sensors``): comma-separated, distinct names of
+    ``choices``, for an experiment of ``takers``."""
+    from .experiments import EXPERIMENTS
 
-    if experiment in EXPERIMENTS and experiment not in LOOP_EXPERIMENTS:  # an unknown one is named later
-        raise UserError(f"--loops: only for the {' and '.join(LOOP_EXPERIMENTS)} experiments, not {experiment!r}")
+    if experiment in EXPERIMENTS and experiment not in takers:  # an unknown one is named later
+        raise UserError(f"{option}: only for the {' and '.join(takers)} experiment{'s' * (len(takers) > 1)}, "
+                        f"not {experiment!r}")
     names = [x.strip() for x in text.split(",")]
     for x in names:
-        if x not in LOOPS:
-            raise UserError(f"--loops: expected closed and/or open, comma-separated, got {x!r} in {text!r}")
+        if x not in choices:
+            raise UserError(f"{option}: expected {' and/or '.join(choices)}, comma-separated, got {x!r} in {text!r}")
     if len(set(names)) != len(names):
-        raise UserError(f"--loops: a loop is named twice in {text!r}")
+        raise UserError(f"{option}: a {option[2:-1]} is named twice in {text!r}")
     return names
 
 
@@ -547,6 +548,9 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--loops", default=None, metavar="LOOP[,LOOP]",
                     help="deformation and suite only: closed (LQG feedback) and/or open (the nominal controls "
                          "alone, plans chosen by the open-loop estimate), comma-separated (default closed,open)")
+    ex.add_argument("--sensors", default=None, metavar="SENSOR[,SENSOR]",
+                    help="accuracy only: the controllers' imaging, tissue and/or world, comma-separated, one table "
+                         "each (default tissue)")
     ex.add_argument("--out", default=None, help="output directory (default out/experiment-NAME)")
     _cluster_options(ex)
     ex.set_defaults(func=cmd_experiment)
@@ -595,7 +599,13 @@ def _check_options(args: argparse.Namespace) -> None:
     if args.seed is not None and args.seed >= 2**64:
         raise UserError(f"--seed: must be < 2**64, got {args.seed}")
     if getattr(args, "loops", None) is not None:
-        args.loops = _loops(args.loops, args.name)
+        from .experiments import LOOP_EXPERIMENTS
+
+        args.loops = _names("--loops", args.loops, args.name, LOOPS, LOOP_EXPERIMENTS)
+    if getattr(args, "sensors", None) is not None:
+        from .experiments import SENSOR_EXPERIMENTS
+
+        args.sensors = _names("--sensors", args.sensors, args.name, SENSORS, SENSOR_EXPERIMENTS)
     budget = getattr(args, "budget", None)
     if budget is not None and not (math.isfinite(budget) and budget > 0):
         raise UserError(f"--budget: must be a positive number of seconds, got {budget:g}")

@@ -734,6 +734,8 @@ EXPERIMENTS: dict[str, Callable[..., Path]] = {
 
 #: The experiments that take ``loops`` (closed and/or open loop).
 LOOP_EXPERIMENTS: tuple[str, ...] = ("deformation", "suite")
+#: The experiments that take ``sensors`` (the controllers' imaging, one table each).
+SENSOR_EXPERIMENTS: tuple[str, ...] = ("accuracy",)
 
 
 def run_experiment(name: str, out: Path, seed: int = 0, progress: bool = False, scene: Scene | None = None,
@@ -751,6 +753,10 @@ def run_experiment(name: str, out: Path, seed: int = 0, progress: bool = False, 
                 raise ValueError(f"loops: only for the {' and '.join(LOOP_EXPERIMENTS)} experiments, not {name!r}")
             _check_loops(value)
             continue
+        if key == "sensors":
+            if name not in SENSOR_EXPERIMENTS:
+                raise ValueError(f"sensors: only for the {' and '.join(SENSOR_EXPERIMENTS)} experiment, not {name!r}")
+            continue  # checked by the experiment before any work
         if key not in ("n_plans", "runs", "budget"):
             raise ValueError(f"{key}: not an experiment option")
         if not value > 0:

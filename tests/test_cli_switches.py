@@ -1,5 +1,5 @@
-"""``needle-plan``'s switches of issue 14: ``--loops`` for the deformation and suite experiments and
-``--aim-inside/--no-aim-inside`` for the planning commands; bad values are one line naming the
+"""``needle-plan``'s switches of issue 14: ``--loops`` for the deformation and suite experiments,
+``--sensors`` for the accuracy experiment and ``--aim-inside/--no-aim-inside`` for the planning commands; bad values are one line naming the
 option, exit code 2, before any work (no output directory made)."""
 
 from __future__ import annotations
@@ -23,19 +23,38 @@ class _Stop(Exception):
     [
         (["experiment", "suite", "--loops", "closed,half"], "'half'"),
         (["experiment", "deformation", "--loops", ""], "expected closed and/or open"),
-        (["experiment", "suite", "--loops", "open,open"], "named twice"),
+        (["experiment", "suite", "--loops", "open,open"], "a loop is named twice"),
         (["experiment", "accuracy", "--loops", "open"], "only for the deformation and suite experiments"),
+        (["experiment", "accuracy", "--sensors", "tissue,camera"], "'camera'"),
+        (["experiment", "accuracy", "--sensors", "world,world"], "a sensor is named twice"),
+        (["experiment", "suite", "--sensors", "world"], "only for the accuracy experiment"),
     ],
 )
-def test_bad_loops_are_one_line_naming_the_option_before_any_work(args, needle, tmp_path) -> None:
+def test_bad_list_switches_are_one_line_naming_the_option_before_any_work(args, needle, tmp_path) -> None:
     out = tmp_path / "out"
     t0 = time.perf_counter()
     p = _cli(*args, "--out", str(out), cwd=tmp_path)
     _, err = p.communicate(timeout=60)
     assert p.returncode == 2, err
-    assert err.startswith("needle-plan: error: --loops:") and err.count("\n") == 1 and needle in err, err
+    assert err.startswith(f"needle-plan: error: {args[2]}:") and err.count("\n") == 1 and needle in err, err
     assert not out.exists()  # refused before the output directory, let alone planning
     print(f"{args[-1]!r}: refused in {time.perf_counter() - t0:.1f} s")
+
+
+def _experiment_on_small(tmp_path, name: str, *options: str) -> dict:
+    """``needle-plan experiment NAME`` on the small scene (budget 20 s); its result.json."""
+    out = tmp_path / name
+    p = _cli("experiment", name, "--scene", "small", "--budget", "20", *options, "--out", str(out), cwd=tmp_path)
+    _, err = p.communicate(timeout=600)
+    assert p.returncode == 0, err
+    return json.loads((out / "result.json").read_text())
+
+
+def test_the_accuracy_experiment_tabulates_the_sensors_given(tmp_path) -> None:
+    data = _experiment_on_small(tmp_path, "accuracy", "--n-plans", "1", "--runs", "20", "--sensors", "world,tissue")
+    assert data["sensors"] == ["world", "tissue"]
+    assert [r["sensor"] for r in data["rows"] if r["noise_model"] == "persistent"] == ["world", "tissue"]
+    assert {s["sensor"] for s in data["summary"]} == {"world", "tissue"}
 
 
 def test_aim_inside_takes_no_value(tmp_path) -> None:
@@ -46,12 +65,7 @@ def test_aim_inside_takes_no_value(tmp_path) -> None:
 
 
 def test_the_deformation_experiment_runs_the_loops_given(tmp_path) -> None:
-    out = tmp_path / "def"
-    p = _cli("experiment", "deformation", "--scene", "small", "--n-plans", "2", "--runs", "10", "--budget", "20",
-             "--loops", "open", "--out", str(out), cwd=tmp_path)
-    stdout, err = p.communicate(timeout=300)
-    assert p.returncode == 0, err
-    data = json.loads((out / "result.json").read_text())
+    data = _experiment_on_small(tmp_path, "deformation", "--n-plans", "2", "--runs", "10", "--loops", "open")
     assert data["loops"] == ["open"]
     assert {r["loop"] for r in data["records"]} == {"open"}
     assert {r["chosen_by"] for r in data["records"]} == {"open-loop estimate"}
@@ -77,6 +91,10 @@ def test_run_experiment_refuses_loops_for_another_experiment(tmp_path) -> None:
         experiments.run_experiment("accuracy", tmp_path, loops=["open"])
     with pytest.raises(ValueError, match="loops"):
         experiments.run_experiment("suite", tmp_path, loops=["half"])
+    with pytest.raises(ValueError, match="sensors: only for the accuracy"):
+        experiments.run_experiment("suite", tmp_path, sensors=["world"])
+    with pytest.raises(ValueError, match="sensors"):
+        experiments.run_experiment("accuracy", tmp_path, sensors=["camera"], n_plans=1, budget=1)
 
 
 @pytest.mark.parametrize("given, expected", [([], None), (["--aim-inside"], True), (["--no-aim-inside"], False)])
