@@ -33,7 +33,7 @@ _MAX_BANDS = 4
 #: The largest nodal displacement, as a fraction of the tissue's smaller bounding-box side, within the
 #: small-strain model's range: DESIGN §4's prototype left the linear range when a point moved 24 mm in
 #: its 80 mm slice (0.30). The first `suite-soft-edge` (held at one edge, the path along its free
-#: side) reached 1.4 and its estimates missed Monte Carlo by 30 points.
+#: side) reached 0.98 on a straight insertion and its estimates missed Monte Carlo by 30 points.
 SMALL_DISPLACEMENT_LIMIT = 0.25
 
 #: Uncertain parameters s = (s_p, s_a) in array order (DESIGN §4).

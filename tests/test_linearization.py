@@ -170,9 +170,8 @@ def test_sensor_models(sim, plan, lin) -> None:
     assert world.H.shape == (T + 1, 4, 4) and world.Hs.shape == (T + 1, 4, 4)
     # The world tip moves with the tissue: the observation depends on s_p beyond x.
     assert np.abs(world.Hs[-1]).max() > 0.1
-    # The world sensor's linearisation steps on the condensed band, whose probe of the implicit cut
-    # sums in another order than the full solve: equal to round-off over the difference step.
-    np.testing.assert_allclose(world.A, lin.A, rtol=1e-7, atol=1e-9)
+    # Both linearisations step on the same condensed band: the same one-step differences.
+    np.testing.assert_array_equal(world.A, lin.A)
 
 
 def test_the_linear_model_is_close_to_stable(lin) -> None:

@@ -153,17 +153,14 @@ impl Band {
         rhs.entries().map(|(j, v)| Some((self.position[j], v)).filter(|&(b, _)| b != u32::MAX)).collect()
     }
 
-    /// Σ_j C[r, j] v_j for each band row `r` of `rows` (`u32::MAX`: a fixed dof, 0) and the
-    /// increment `at` (band index, value).
-    fn increment_at(&self, at: &[(u32, f64)], rows: &[u32]) -> Vec<f64> {
+    /// Σ_j C[r, j] v_j for each band row `r` of `rows` and the increment `at` (band index, value).
+    fn column_sums(&self, at: &[(u32, f64)], rows: &[u32]) -> Vec<f64> {
         let n = self.len();
         let mut du = vec![0.0; rows.len()];
         for &(j, v) in at {
             let col = &self.compliance[j as usize * n..(j as usize + 1) * n];
             for (d, &r) in du.iter_mut().zip(rows) {
-                if r != u32::MAX {
-                    *d += v * col[r as usize];
-                }
+                *d += v * col[r as usize];
             }
         }
         du
@@ -186,6 +183,14 @@ impl Band {
         }
         Some(du)
     }
+}
+
+/// Values at `rows` (band indices; `u32::MAX`, a fixed dof, reads 0) from `sums` of the band rows
+/// among them, in their order.
+fn at_rows(rows: &[u32], sums: impl FnOnce(&[u32]) -> Vec<f64>) -> Vec<f64> {
+    let on: Vec<u32> = rows.iter().copied().filter(|&r| r != u32::MAX).collect();
+    let mut values = sums(&on).into_iter();
+    rows.iter().map(|&r| if r == u32::MAX { 0.0 } else { values.next().unwrap_or(0.0) }).collect()
 }
 
 /// C_SS: the band rows of K̂(ν)⁻¹ e_j for every band column j, solved in blocks of columns in
@@ -307,12 +312,12 @@ impl<'a> TissueSolver<'a> {
         match &self.mode {
             Mode::Condensed { band, .. } if nu == band.poisson_ratio => {
                 if let (Some(rows), Some(at)) = (on_band(&band.position), band.band_entries(rhs)) {
-                    return Ok(band.increment_at(&at, &rows));
+                    return Ok(at_rows(&rows, |on| band.column_sums(&at, on)));
                 }
             }
             Mode::Growing { band, dofs: band_dofs, .. } if nu == band.poisson_ratio() => {
-                if let (Some(rows), Some(at)) = (on_band(&band_dofs.position_map()), band_dofs.band_entries(rhs)) {
-                    return Ok(band_dofs.increment_at(&at, &rows));
+                if let (Some(rows), Some(at)) = (on_band(band_dofs.position_map()), band_dofs.band_entries(rhs)) {
+                    return Ok(at_rows(&rows, |on| band_dofs.column_sums(&at, on)));
                 }
             }
             _ => {}

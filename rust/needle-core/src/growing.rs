@@ -388,7 +388,7 @@ impl BandDofs {
 
     /// Σ_j C[r, j] v_j for each band row r of `rows` and the load `at` (band index, value): the
     /// columns of `at` read at `rows` (C is symmetric), each row summed over `at` in order.
-    fn column_sums(&self, at: &[(u32, f64)], rows: &[u32]) -> Vec<f64> {
+    pub(crate) fn column_sums(&self, at: &[(u32, f64)], rows: &[u32]) -> Vec<f64> {
         let mut out = vec![0.0; rows.len()];
         // Four columns per pass: four independent reads in flight per row (the reads miss the
         // cache), the sums still in the order of `at`.
@@ -458,21 +458,6 @@ impl BandDofs {
     /// Free dof → band index (`u32::MAX` outside the band).
     pub(crate) fn position_map(&self) -> &[u32] {
         &self.position
-    }
-
-    /// Σ_j C[r, j] v_j for each band row `r` of `rows` (`u32::MAX`: a fixed dof, 0) and the
-    /// increment `at` (band index, value): the implicit cut's probe.
-    pub(crate) fn increment_at(&self, at: &[(u32, f64)], rows: &[u32]) -> Vec<f64> {
-        let mut du = vec![0.0; rows.len()];
-        for &(j, v) in at {
-            let col = &self.columns[j as usize];
-            for (d, &r) in du.iter_mut().zip(rows) {
-                if r != u32::MAX {
-                    *d += v * col[r as usize];
-                }
-            }
-        }
-        du
     }
 }
 

@@ -528,8 +528,6 @@ impl Simulator {
     }
 }
 
-/// A step whose result is not finite (a parameter or control that overflows the model, e.g. an E
-/// so small that the loads over E overflow) is a numerical failure, never a state.
 /// Σ cut_i · |w_i − w_{i−1}| / |P_i − P_{i−1}|: the world length of a shaft whose points are at
 /// `world`, each cut's material arc length times the stretch of its chord.
 fn stretched_length(shaft: &[MaterialPoint], cuts: &[f64], world: &[Vec2]) -> f64 {
@@ -543,6 +541,8 @@ fn stretched_length(shaft: &[MaterialPoint], cuts: &[f64], world: &[Vec2]) -> f6
     len
 }
 
+/// A step whose result is not finite (a parameter or control that overflows the model, e.g. an E
+/// so small that the loads over E overflow) is a numerical failure, never a state.
 fn check_step_finite(y: &State) -> Result<()> {
     let tip = y.tip();
     let finite = y.heading.is_finite()
