@@ -13,7 +13,7 @@ import pytest
 from needle_py import Scene, Simulator
 from needle_py import experiments
 from needle_py.pipeline import plan_under_uncertainty, warn_beyond_small_displacement
-from needle_py.planning import Plan
+from needle_py.planning import Plan, plan_candidates
 from needle_py.simulator import SMALL_DISPLACEMENT_LIMIT
 from needle_py.scene import builtin_scene_names, suite_scene_names
 
@@ -71,6 +71,23 @@ def test_a_tissue_beyond_the_small_strain_range_is_warned_about() -> None:
             warnings.simplefilter("always")
             warn_beyond_small_displacement(sim, [plan])
         assert [("beyond the small-strain" in str(w.message)) for w in caught] == ([True] if warned else [])
+
+
+def test_suite_hexagon_stays_in_the_linear_range_across_its_cutting_force() -> None:
+    """The first suite-hexagon, held at its 40 mm far edge alone, was compressed toward it by the
+    needle's friction: along its first planned path the tissue moved by 0.17 of its height, and at
+    F_c·e^{2σ} by 0.38 (2.3× for a 1.65× force), beyond the small-displacement limit; its
+    world-imaging estimate missed Monte Carlo by 10.6 points. Held along its far side (as shipped),
+    0.033 and 0.050."""
+    shipped = Scene.builtin("suite-hexagon")
+    factor = float(np.exp(2.0 * shipped.uncertainty.log_sigma_cutting_force))
+    for scene, beyond in ((shipped.with_changes(tissue={"fixed_edges": [2]}), True), (shipped, False)):
+        sim = Simulator(scene)
+        plan = plan_candidates(scene, 1, 30.0, seed=0, simulator=sim).plans[0]
+        s = sim.nominal_parameters.copy()
+        s[3] *= factor
+        largest = max(sim.displacement_fraction(y) for y in sim.rollout(plan.states[0], plan.controls, s))
+        assert (largest > SMALL_DISPLACEMENT_LIMIT) == beyond, (scene.tissue.fixed_edges, largest)
 
 
 def test_an_unreachable_target_is_reported_not_hidden() -> None:
