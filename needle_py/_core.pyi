@@ -299,5 +299,7 @@ class ObstacleGeometry:
         cov: NDArray[np.float64],
         points_per_segment: int = 4,
         max_sigma: float = 3.5,
+        sweep: bool = True,
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
-        """Same tuple; a x̄ <= b on the stage-t tip deviation."""
+        """Same tuple; a x̄ <= b on the stage-t tip deviation, the obstacles swept along the cut
+        (sweep=True) or convexified at points_per_segment points."""

@@ -6,17 +6,22 @@ the target mass.
 space locally (Patil, van den Berg, Alterovitz, ICRA 2012; DESIGN §7 step 1) around the nominal cut
 from the tip x*_{t−1}[:2] to x*_t[:2], shifted by the current mean of the tip-position deviation,
 in the frame of the Cholesky factor of its covariance. The geometry and the loop are in Rust
-(``needle_core::convexify``, bound as ``needle_py._core.ObstacleGeometry``); the points along the
-cut, the one-constraint-per-obstacle rule and the transfer of a constraint found mid-cut to the
-stage-t deviation are documented there:
+(``needle_core::convexify``, bound as ``needle_py._core.ObstacleGeometry``); the sweep, the points
+along the cut, the one-constraint-per-obstacle rule and the transfer of a constraint found mid-cut
+to the stage-t deviation are documented there:
 
-* obstacles are checked at ``points_per_segment`` points s_k = k/n of the cut (the end included),
-  because the simulator flags a collision anywhere on the cut; per obstacle the most constraining
-  (smallest standardized distance) half-plane is kept;
+* the simulator flags a collision anywhere on the cut, so each obstacle is swept along it: the
+  cut's span s ∈ [1/n, 1] shifted by the deviation meets obstacle O exactly when the stage-t tip
+  lies in O swept forward along that span, which is convexified once at the stage-t tip
+  (``sweep=True``, the default; the cut's first 1/n is left to the previous stage); or (``sweep=False``, DESIGN §7's rule) obstacles are checked at ``points_per_segment``
+  points s_k = k/n of the cut (the end included), per obstacle the most constraining (smallest
+  standardized distance) half-plane kept. One half-plane at the nearest point misses a cut
+  sweeping past a corner: on ``suite-angled`` the points rule's estimate was 3.8 points above
+  its own linear closed loop (4 plans, 40,000 samples), the swept one 0.6;
 * the tissue outline is checked at the end point only, because the simulator flags an exit when the
   stage-t tip is outside the tissue;
 * the deviation is taken to be the same all along the cut, so a half-plane aᵀp ≤ b found at the
-  nominal point p*_k constrains the deviation as aᵀx̄_t ≤ b − aᵀp*_k;
+  nominal point p*_k constrains the deviation as aᵀx̄_t ≤ b − aᵀp*_k (swept: p*_k = p*_t);
 * stage 0 (the entry point, on the tissue boundary, before any cut) has no constraint.
 
 :func:`target_mass` integrates the Gaussian mass of the final tip inside the target disc or polygon
@@ -96,9 +101,12 @@ class NeedleConstraints:
         Nominal reduced states x*_t = (tip x, tip y, Θ, L) of the plan (``Plan.reduced``).
     points_per_segment : int
         Points per cut at which the obstacles are convexified, ≥ 1, the end point included
-        (DESIGN §7: 1 point gave 0.702, 4 points 0.604 against a Monte-Carlo 0.598 ± 0.039).
+        (DESIGN §7: 1 point gave 0.702, 4 points 0.604 against a Monte-Carlo 0.598 ± 0.039): the
+        points rule, and the swept rule's stages whose mean-shifted cut crosses an obstacle.
     max_sigma : float
         Geometry farther than this many standard deviations is ignored, > 0.
+    sweep : bool
+        The obstacles swept along each cut (default) or convexified at points (module docs).
 
     Notes
     -----
@@ -113,6 +121,7 @@ class NeedleConstraints:
         plan_reduced: Any,
         points_per_segment: int = 4,
         max_sigma: float = 3.5,
+        sweep: bool = True,
     ) -> None:
         if not isinstance(scene, Scene):
             # ValueError like every other bad argument here (STYLE: one error type per layer).
@@ -132,6 +141,9 @@ class NeedleConstraints:
         self.path = np.ascontiguousarray(reduced[:, :2])
         self.points_per_segment = int(points_per_segment)
         self.max_sigma = max_sigma
+        if not isinstance(sweep, (bool, np.bool_)):
+            raise ValueError(f"sweep: expected True or False, got {sweep!r}")
+        self.sweep = bool(sweep)
         self.geometry = ObstacleGeometry(
             [np.ascontiguousarray(o.polygon, dtype=np.float64) for o in scene.obstacles],
             np.ascontiguousarray(scene.tissue.polygon, dtype=np.float64),
@@ -173,6 +185,7 @@ class NeedleConstraints:
             np.ascontiguousarray(0.5 * (cov[:2, :2] + cov[:2, :2].T)),
             self.points_per_segment,
             self.max_sigma,
+            self.sweep,
         )
         return StageHalfPlanes(a, b, source, sigmas, fraction)
 
@@ -317,6 +330,7 @@ def needle_success_probability(
     method: Method = "truncated",
     points_per_segment: int = 4,
     max_sigma: float = 3.5,
+    sweep: bool = True,
     y0: Any = None,
     target: bool = True,
     boole: bool = False,
@@ -334,7 +348,7 @@ def needle_success_probability(
         Obstacles, tissue and target.
     plan_reduced : (T+1, 4)
         Nominal reduced states of the plan, T = len(F).
-    points_per_segment, max_sigma
+    points_per_segment, max_sigma, sweep
         As in :class:`NeedleConstraints`.
     target : bool
         Whether the final target mass multiplies the probability.
@@ -343,7 +357,7 @@ def needle_success_probability(
     -------
     ProbabilityResult
     """
-    constraints = NeedleConstraints(scene, plan_reduced, points_per_segment, max_sigma)
+    constraints = NeedleConstraints(scene, plan_reduced, points_per_segment, max_sigma, sweep)
     T = np.shape(F)[0] if np.ndim(F) == 3 else None
     if T is not None and T != constraints.n_stages:
         raise ValueError(

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from matplotlib.path import Path
 
+from mc_cases import _segments_hit_convex
 from needle_py._core import ObstacleGeometry
 from needle_py.constraints import (
     NeedleConstraints,
@@ -134,16 +135,22 @@ def test_bad_covariance_is_a_value_error():
 
 
 def test_obstacle_grazed_mid_cut_is_constrained_though_the_end_point_is_clear():
+    # A box above x ∈ [4, 6] of the cut y = 0 from x = 0 to 10, 0.5 mm from it.
     g = ObstacleGeometry([square(4.0, 0.5, 2.0, 1.5)], None)
     start, end, cov = np.zeros(2), np.array([10.0, 0.0]), 0.25 * np.eye(2)
-    assert g.segment_constraints(start, end, np.zeros(2), cov, 1)[1].size == 0  # end point only
-    a, b, source, sigmas, fraction = g.segment_constraints(start, end, np.zeros(2), cov, 4)
-    assert source.tolist() == [0] and fraction[0] == pytest.approx(0.5)
-    np.testing.assert_allclose(a[0], [0.0, 1.0], atol=1e-12)
-    assert b[0] == pytest.approx(0.5)  # ȳ ≤ 0.5 on the deviation
+    assert g.segment_constraints(start, end, np.zeros(2), cov, 1, sweep=False)[1].size == 0  # end point only
+    points = g.segment_constraints(start, end, np.zeros(2), cov, 4, sweep=False)
+    swept = g.segment_constraints(start, end, np.zeros(2), cov)
+    assert points[2].tolist() == swept[2].tolist() == [0]
+    assert points[4][0] == pytest.approx(0.5)  # the point at s = 1/2
+    assert 0.4 - 1e-12 <= swept[4][0] <= 0.6 + 1e-12  # where the cut passes the box
+    for a, b, source, sigmas, fraction in (points, swept):
+        np.testing.assert_allclose(a[0], [0.0, 1.0], atol=1e-12)
+        assert b[0] == pytest.approx(0.5)  # ȳ ≤ 0.5 on the deviation
     # Shifted by the deviation mean: α = (0.5 − 0.2)/0.5.
-    a, b, _, sigmas, _ = g.segment_constraints(start, end, np.array([0.0, 0.2]), cov, 4)
-    assert sigmas[0] == pytest.approx(0.6) and b[0] == pytest.approx(0.5)
+    for sweep in (False, True):
+        a, b, _, sigmas, _ = g.segment_constraints(start, end, np.array([0.0, 0.2]), cov, 4, sweep=sweep)
+        assert sigmas[0] == pytest.approx(0.6) and b[0] == pytest.approx(0.5)
 
 
 def test_a_constraint_found_mid_cut_is_transferred_to_the_stage_deviation():
@@ -151,7 +158,7 @@ def test_a_constraint_found_mid_cut_is_transferred_to_the_stage_deviation():
     g = ObstacleGeometry([np.array([[4.0, 1.0], [6.0, 0.6], [6.0, 3.0]])], None)
     cov, m = np.array([[0.5, 0.1], [0.1, 0.3]]), np.array([0.1, -0.05])
     start, end = np.zeros(2), np.array([10.0, 0.0])
-    a, b, source, sigmas, fraction = g.segment_constraints(start, end, m, cov, 4)
+    a, b, source, sigmas, fraction = g.segment_constraints(start, end, m, cov, 4, sweep=False)
     assert source.tolist() == [0] and fraction[0] < 1.0
     p_k = start + fraction[0] * (end - start)
     a_abs, b_abs, *_ = g.convexify(p_k + m, cov)
@@ -277,10 +284,16 @@ def _segments_hit_box(a: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarr
     return ok & (t0 <= t1)
 
 
-def _monte_carlo(scene, plan, F, G, Q, R0, n, seed=0):
+def _monte_carlo(scene, plan, F, G, Q, R0, n, seed=0, convex=False):
+    """The toy's success rate sampled n times, its obstacle a box (or, ``convex``, any convex
+    polygon) tested on every cut."""
     rng = np.random.default_rng(seed)
     box = scene.obstacles[0].polygon
     lo, hi = box.min(axis=0), box.max(axis=0)
+
+    def hit(a, b):
+        return _segments_hit_convex(a, b, box) if convex else _segments_hit_box(a, b, lo, hi)
+
     tissue_lo, tissue_hi = scene.tissue.polygon.min(axis=0), scene.tissue.polygon.max(axis=0)
     y = np.zeros((n, R0.shape[0]))
     y[:, :2] = rng.multivariate_normal(np.zeros(2), R0[:2, :2], n)
@@ -290,7 +303,7 @@ def _monte_carlo(scene, plan, F, G, Q, R0, n, seed=0):
     for t in range(1, len(plan)):
         y = y @ F[t - 1].T + (rng.standard_normal((n, Q.shape[0])) @ Lq.T) @ G[t - 1].T
         p = plan[t, :2] + y[:, :2]
-        ok &= ~_segments_hit_box(prev, p, lo, hi)  # collision anywhere on the cut
+        ok &= ~hit(prev, p)  # collision anywhere on the cut
         ok &= ((p > tissue_lo) & (p < tissue_hi)).all(axis=1)  # exit: the tip outside the tissue
         prev = p
     ok &= scene.target.contains(prev)
@@ -303,14 +316,34 @@ def test_needle_probability_agrees_with_monte_carlo_on_a_linear_toy_needle():
     # the stage tips stay 4+ mm from it.
     scene, plan, F, G, Q, R0 = toy_system(square(34.0, 40.6, 2.0, 3.4))
     mc, se = _monte_carlo(scene, plan, F, G, Q, R0, 10**5)
-    four = needle_success_probability(F, G, Q, R0, scene, plan, n_x=2, points_per_segment=4)
-    one = needle_success_probability(F, G, Q, R0, scene, plan, n_x=2, points_per_segment=1)
+    swept = needle_success_probability(F, G, Q, R0, scene, plan, n_x=2)
+    four = needle_success_probability(F, G, Q, R0, scene, plan, n_x=2, points_per_segment=4, sweep=False)
+    one = needle_success_probability(F, G, Q, R0, scene, plan, n_x=2, points_per_segment=1, sweep=False)
     print(
-        f"\nMonte Carlo {mc:.4f} ± {se:.4f}; truncated, 4 points {four.probability:.4f}, 1 point {one.probability:.4f}"
+        f"\nMonte Carlo {mc:.4f} ± {se:.4f}; truncated, swept {swept.probability:.4f}, 4 points "
+        f"{four.probability:.4f}, 1 point {one.probability:.4f}"
     )
-    assert abs(four.probability - mc) < 0.02
-    assert abs(four.probability - mc) < abs(one.probability - mc)
+    for p in (swept, four):
+        assert abs(p.probability - mc) < 0.02
+        assert abs(p.probability - mc) < abs(one.probability - mc)
     assert 0.3 < mc < 0.9  # the obstacle and the target both matter
+
+
+def test_a_cut_passing_a_corner_between_the_points_is_covered_by_the_sweep():
+    """A diamond whose lowest corner the cut from x = 30 to x = 40 passes 0.6 mm below (about 1σ),
+    half-way between the points at s = 1/2 and 3/4. Each point sees the corner obliquely, so its
+    half-plane is tilted and the points rule misses most of the collisions (measured 0.781 against
+    Monte Carlo 0.656); the swept region's lowest edge is level and its half-plane excludes the
+    diamond's sloping sides as well: at or below Monte Carlo, by 1.9 points."""
+    h = 2.0
+    diamond = np.array([[36.25, 40.6], [36.25 + h, 40.6 + h], [36.25, 40.6 + 2 * h], [36.25 - h, 40.6 + h]])
+    scene, plan, F, G, Q, R0 = toy_system(diamond)
+    mc, se = _monte_carlo(scene, plan, F, G, Q, R0, 10**5, convex=True)
+    swept = needle_success_probability(F, G, Q, R0, scene, plan, n_x=2).probability
+    points = needle_success_probability(F, G, Q, R0, scene, plan, n_x=2, sweep=False).probability
+    print(f"\nMonte Carlo {mc:.4f} ± {se:.4f}; truncated, swept {swept:.4f}, points {points:.4f}")
+    assert -0.03 < swept - mc <= 3 * se
+    assert points - mc > 0.1
 
 
 def test_needle_constraints_callable_shapes_and_stage_zero():
@@ -325,5 +358,7 @@ def test_needle_constraints_callable_shapes_and_stage_zero():
     assert c(1, np.zeros(4), cov) is None  # nothing within 3.5σ of the first cut
     with pytest.raises(ValueError, match="plan_reduced"):
         NeedleConstraints(scene, plan[:, :3])
+    with pytest.raises(ValueError, match="sweep"):
+        NeedleConstraints(scene, plan, sweep="yes")
     with pytest.raises(ValueError, match="t:"):
         c(8, np.zeros(4), cov)

@@ -77,8 +77,9 @@ impl ObstacleGeometry {
     }
 
     /// Constraints a x̄ <= b on the stage-t tip deviation covering the cut start (2,) -> end (2,)
-    /// for x̄ ~ N(deviation_mean (2,), cov (2, 2)): (a, b, source, sigmas, fraction).
-    #[pyo3(signature = (start, end, deviation_mean, cov, points_per_segment=needle_core::convexify::DEFAULT_POINTS_PER_SEGMENT, max_sigma=needle_core::convexify::DEFAULT_MAX_SIGMA))]
+    /// for x̄ ~ N(deviation_mean (2,), cov (2, 2)), the obstacles swept along the cut or (sweep=False)
+    /// convexified at points_per_segment points: (a, b, source, sigmas, fraction).
+    #[pyo3(signature = (start, end, deviation_mean, cov, points_per_segment=needle_core::convexify::DEFAULT_POINTS_PER_SEGMENT, max_sigma=needle_core::convexify::DEFAULT_MAX_SIGMA, sweep=true))]
     #[allow(clippy::too_many_arguments)]
     fn segment_constraints<'py>(
         &self,
@@ -89,9 +90,10 @@ impl ObstacleGeometry {
         cov: PyReadonlyArray2<'py, f64>,
         points_per_segment: usize,
         max_sigma: f64,
+        sweep: bool,
     ) -> PyResult<Planes<'py>> {
         let (start, end, m, cov) = (point("start", &start)?, point("end", &end)?, point("deviation_mean", &deviation_mean)?, cov2("cov", &cov)?);
-        let options = ConvexifyOptions { max_sigma, points_per_segment };
+        let options = ConvexifyOptions { max_sigma, points_per_segment, sweep };
         let g = &self.inner;
         let c = py.detach(|| g.segment_constraints(start, end, m, &cov, &options)).map_err(to_py)?;
         Ok(planes_to_py(py, &c.iter().map(|c| (c.source, c.normal, c.offset, c.sigmas, c.fraction)).collect::<Vec<_>>()))
