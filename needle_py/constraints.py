@@ -13,8 +13,9 @@ to the stage-t deviation are documented there:
 * the simulator flags a collision anywhere on the cut, so each obstacle is swept along it: the
   cut's span s ∈ [1/n, 1] shifted by the deviation meets obstacle O exactly when the stage-t tip
   lies in O swept forward along that span, which is convexified once at the stage-t tip
-  (``sweep=True``, the default; the cut's first 1/n is left to the previous stage); or (``sweep=False``, DESIGN §7's rule) obstacles are checked at ``points_per_segment``
-  points s_k = k/n of the cut (the end included), per obstacle the most constraining (smallest
+  (``sweep=True``, the default; the cut's first 1/n is left to the previous stage); or
+  (``sweep=False``, DESIGN §7's rule) obstacles are checked at ``points_per_segment`` points
+  s_k = k/n of the cut (the end included), per obstacle the most constraining (smallest
   standardized distance) half-plane kept. One half-plane at the nearest point misses a cut
   sweeping past a corner: on ``suite-angled`` the points rule's estimate was 3.8 points above
   its own linear closed loop (4 plans, 40,000 samples), the swept one 0.6;

@@ -3,7 +3,8 @@ the planner's first N plans (seed 0) with one sensor's persistent-model controll
 2,000 closed-loop runs, (1) as the scene is and (2) with the tissue parameters E, μ_f, F_c known
 (their uncertainty zero): the MAE and the median Monte-Carlo ÷ LQG-MP final tip spread of each; and,
 with ``--linear-loop``, (3) the estimate against 40,000 samples of its own linear closed loop with the
-scene's true polygons (tests/mc_cases.linear_loop_rate: convex obstacles, a rectangular slice).
+scene's true polygons (tests/mc_cases.linear_loop_rate: convex obstacles, a rectangular slice), for the
+swept collision rule (the default) and DESIGN §7's points rule (``sweep=False``).
 
     .venv/bin/python scripts/estimator_diagnosis.py suite-hexagon --plans 4 --sensor world
     .venv/bin/python scripts/estimator_diagnosis.py suite-angled --plans 4 --linear-loop
@@ -51,11 +52,13 @@ for label, scene in (("as the scene is", base), ("E, mu_f, F_c known", known)):
             from mc_cases import linear_loop_rate
 
             rate, _ = linear_loop_rate(ctl, scene, plan, 40_000, seed=i)
-            linear.append((estimate - rate, rate - mc.success_rate))
+            points = plan_success_probability(ctl, scene, sweep=False).probability
+            linear.append((estimate - rate, rate - mc.success_rate, points - rate))
         print(f"  plan {i}: estimate {estimate:.3f}, Monte Carlo {mc.success_rate:.3f} {mc.counts}", flush=True)
     e = np.array(errors)
     print(f"{args.scene}, {args.sensor} sensor, {label}: MAE {100 * np.abs(e).mean():.1f} points, bias "
           f"{100 * e.mean():+.1f}, final spread Monte Carlo / prediction (x, y) {np.round(np.median(ratios, axis=0), 2)}")
     if linear:
         d = np.mean(linear, axis=0)
-        print(f"  estimate - its linear loop {100 * d[0]:+.1f} points, linear loop - Monte Carlo {100 * d[1]:+.1f}")
+        print(f"  estimate - its linear loop {100 * d[0]:+.1f} points (points rule {100 * d[2]:+.1f}), "
+              f"linear loop - Monte Carlo {100 * d[1]:+.1f}")

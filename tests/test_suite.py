@@ -75,10 +75,9 @@ def test_a_tissue_beyond_the_small_strain_range_is_warned_about() -> None:
 
 def test_suite_hexagon_stays_in_the_linear_range_across_its_cutting_force() -> None:
     """The first suite-hexagon, held at its 40 mm far edge alone, was compressed toward it by the
-    needle's friction: along its first planned path the tissue moved by 0.17 of its height, and at
-    F_c·e^{2σ} by 0.38 (2.3× for a 1.65× force), beyond the small-displacement limit; its
-    world-imaging estimate missed Monte Carlo by 10.6 points. Held along its far side (as shipped),
-    0.033 and 0.050."""
+    needle's friction: along its first planned path at F_c·e^{2σ} the tissue moved by 0.38 of its
+    height, beyond the small-displacement limit; its world-imaging estimate missed Monte Carlo by
+    10.6 points. Held along its far side (as shipped), 0.050."""
     shipped = Scene.builtin("suite-hexagon")
     factor = float(np.exp(2.0 * shipped.uncertainty.log_sigma_cutting_force))
     for scene, beyond in ((shipped.with_changes(tissue={"fixed_edges": [2]}), True), (shipped, False)):
@@ -87,6 +86,7 @@ def test_suite_hexagon_stays_in_the_linear_range_across_its_cutting_force() -> N
         s = sim.nominal_parameters.copy()
         s[3] *= factor
         largest = max(sim.displacement_fraction(y) for y in sim.rollout(plan.states[0], plan.controls, s))
+        print(f"\nfixed edges {scene.tissue.fixed_edges}: largest displacement {largest:.3f} of the smaller side at F_c e^2s")
         assert (largest > SMALL_DISPLACEMENT_LIMIT) == beyond, (scene.tissue.fixed_edges, largest)
 
 

@@ -328,9 +328,9 @@ impl Geometry {
                     pieces.push(piece(p, p + reach, [1.0, s0]));
                 }
             }
-            // The mean inside an obstacle, or outside the tissue, is in the excluded region (the
-            // swept rule has no obstacle region around the mean: its caller checked).
-            if (b.source == Source::Tissue) != b.polygon.contains(centre) && (sweep.is_none() || b.source == Source::Tissue) {
+            // The mean inside an obstacle, or outside the tissue, is in the excluded region (never
+            // an obstacle for the swept rule: its caller falls back to points then).
+            if (b.source == Source::Tissue) != b.polygon.contains(centre) {
                 inside.push((b.source, first..pieces.len()));
             }
         }
