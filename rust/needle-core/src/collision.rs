@@ -17,7 +17,9 @@ pub struct Polygon {
 
 impl Polygon {
     pub fn new(vertices: &[Vec2]) -> Self {
-        Self { vertices: vertices.iter().map(|&p| v(p)).collect() }
+        Self {
+            vertices: vertices.iter().map(|&p| v(p)).collect(),
+        }
     }
 
     pub fn vertices(&self) -> Vec<Vec2> {
@@ -34,7 +36,9 @@ impl Polygon {
             return true;
         }
         let n = self.vertices.len();
-        (0..n).any(|i| segments_intersection2d(v(a), v(b), self.vertices[i], self.vertices[(i + 1) % n], 1e-12).is_some())
+        (0..n).any(|i| {
+            segments_intersection2d(v(a), v(b), self.vertices[i], self.vertices[(i + 1) % n], 1e-12).is_some()
+        })
     }
 
     /// Area centroid.
@@ -82,7 +86,14 @@ mod tests {
     #[test]
     fn segment_queries_against_a_non_convex_polygon() {
         // An L shape.
-        let l = Polygon::new(&[[0.0, 0.0], [4.0, 0.0], [4.0, 1.0], [1.0, 1.0], [1.0, 4.0], [0.0, 4.0]]);
+        let l = Polygon::new(&[
+            [0.0, 0.0],
+            [4.0, 0.0],
+            [4.0, 1.0],
+            [1.0, 1.0],
+            [1.0, 4.0],
+            [0.0, 4.0],
+        ]);
         assert!(l.contains([0.5, 3.0]));
         assert!(!l.contains([2.0, 2.0]));
         assert!(!l.intersects_segment([2.0, 2.0], [3.0, 3.0]));

@@ -18,12 +18,12 @@
 use crate::error::{invalid, CoreError, Result};
 use crate::fem::Elasticity;
 use crate::growing::{BandDofs, ChildLoad, GrowingBand, Prepared};
-use crate::state::Partial;
 use crate::kernel::Kernel;
 use crate::loads::Rhs;
 use crate::mesh::{norm, sub, Vec2};
 use crate::sim::Simulator;
 use crate::state::MaterialPoint;
+use crate::state::Partial;
 use rayon::prelude::*;
 use std::sync::Arc;
 
@@ -58,7 +58,11 @@ fn distance_to_path(path: &[Vec2], p: Vec2) -> f64 {
         .map(|w| {
             let (a, d) = (w[0], sub(w[1], w[0]));
             let len2 = d[0] * d[0] + d[1] * d[1];
-            let t = if len2 > 0.0 { (((p[0] - a[0]) * d[0] + (p[1] - a[1]) * d[1]) / len2).clamp(0.0, 1.0) } else { 0.0 };
+            let t = if len2 > 0.0 {
+                (((p[0] - a[0]) * d[0] + (p[1] - a[1]) * d[1]) / len2).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
             norm(sub(p, [a[0] + t * d[0], a[1] + t * d[1]]))
         })
         .fold(f64::INFINITY, f64::min)
@@ -71,10 +75,21 @@ impl Band {
     /// reads beyond a covered tip: the kernel (r_c and two element sizes) around the new tip, or the
     /// element around an iterate of the cut's fixed point, at most 2 δ_max ahead of the old tip
     /// (both tips are covered, so the two never add up).
-    pub fn new(sim: &Simulator, path: &[Vec2], extra: &[Vec2], margin: f64, poisson_ratio: f64) -> Result<Self> {
-        let el = sim.elasticity().ok_or_else(|| invalid("band", "rigid tissue has no compliance to condense"))?;
+    pub fn new(
+        sim: &Simulator,
+        path: &[Vec2],
+        extra: &[Vec2],
+        margin: f64,
+        poisson_ratio: f64,
+    ) -> Result<Self> {
+        let el = sim
+            .elasticity()
+            .ok_or_else(|| invalid("band", "rigid tissue has no compliance to condense"))?;
         if !(margin.is_finite() && margin > 0.0) {
-            return Err(invalid("band_width", format!("must be a finite number > 0 mm, got {margin}")));
+            return Err(invalid(
+                "band_width",
+                format!("must be a finite number > 0 mm, got {margin}"),
+            ));
         }
         if path.is_empty() || path.iter().flatten().any(|v| !v.is_finite()) {
             return Err(invalid("band.path", "needs at least one finite point"));
@@ -83,7 +98,8 @@ impl Band {
         let reach = nd.kernel_radius + 2.0 * sim.max_circumradius;
         let radius = margin + reach.max(2.0 * nd.insertion_max + 2.0 * sim.max_circumradius);
         let mesh = sim.mesh();
-        let near = |q: Vec2| distance_to_path(path, q) <= radius || extra.iter().any(|e| norm(sub(q, *e)) <= reach);
+        let near =
+            |q: Vec2| distance_to_path(path, q) <= radius || extra.iter().any(|e| norm(sub(q, *e)) <= reach);
         let free = el.free_index();
         let mut global = Vec::new();
         for (i, &q) in mesh.nodes.iter().enumerate() {
@@ -95,8 +111,21 @@ impl Band {
         for (b, &g) in global.iter().enumerate() {
             position[free[g]] = b as u32;
         }
-        let compliance = compliance(el, poisson_ratio, &global.iter().map(|&g| free[g]).collect::<Vec<_>>())?;
-        Ok(Self { sim_id: sim.id(), poisson_ratio, path: path.to_vec(), margin, radius, global, position, compliance })
+        let compliance = compliance(
+            el,
+            poisson_ratio,
+            &global.iter().map(|&g| free[g]).collect::<Vec<_>>(),
+        )?;
+        Ok(Self {
+            sim_id: sim.id(),
+            poisson_ratio,
+            path: path.to_vec(),
+            margin,
+            radius,
+            global,
+            position,
+            compliance,
+        })
     }
 
     /// The global dofs (2·node + component) of the band, in band order.
@@ -150,7 +179,9 @@ impl Band {
 
     /// A load increment as (band index, value); None if it touches a dof outside the band.
     fn band_entries(&self, rhs: &Rhs) -> Option<Vec<(u32, f64)>> {
-        rhs.entries().map(|(j, v)| Some((self.position[j], v)).filter(|&(b, _)| b != u32::MAX)).collect()
+        rhs.entries()
+            .map(|(j, v)| Some((self.position[j], v)).filter(|&(b, _)| b != u32::MAX))
+            .collect()
     }
 
     /// Σ_j C[r, j] v_j for each band row `r` of `rows` and the increment `at` (band index, value).
@@ -190,7 +221,15 @@ impl Band {
 fn at_rows(rows: &[u32], sums: impl FnOnce(&[u32]) -> Vec<f64>) -> Vec<f64> {
     let on: Vec<u32> = rows.iter().copied().filter(|&r| r != u32::MAX).collect();
     let mut values = sums(&on).into_iter();
-    rows.iter().map(|&r| if r == u32::MAX { 0.0 } else { values.next().unwrap_or(0.0) }).collect()
+    rows.iter()
+        .map(|&r| {
+            if r == u32::MAX {
+                0.0
+            } else {
+                values.next().unwrap_or(0.0)
+            }
+        })
+        .collect()
 }
 
 /// C_SS: the band rows of K̂(ν)⁻¹ e_j for every band column j, solved in blocks of columns in
@@ -234,39 +273,87 @@ enum Mode<'a> {
     Full,
     /// U exact on the band: U = base + K̂⁻¹ load there; `load` the cumulative scaled load since
     /// `base`, a full field valid everywhere.
-    Condensed { band: &'a Band, base: Arc<Vec<f64>>, load: Vec<f64> },
+    Condensed {
+        band: &'a Band,
+        base: Arc<Vec<f64>>,
+        load: Vec<f64>,
+    },
     /// One step of a planner's child on a growing band from a tip at `tip`; `load` as in
     /// `Condensed`; `pending` the step's increment (band index, value), added to U on `exact`
     /// only when the child is expanded (most children never are).
-    Growing { band: &'a GrowingBand, dofs: &'a BandDofs, base: Arc<Vec<f64>>, load: ChildLoad, tip: Vec2, exact: Arc<Vec<u32>>, pending: Vec<(u32, f64)> },
+    Growing {
+        band: &'a GrowingBand,
+        dofs: &'a BandDofs,
+        base: Arc<Vec<f64>>,
+        load: ChildLoad,
+        tip: Vec2,
+        exact: Arc<Vec<u32>>,
+        pending: Vec<(u32, f64)>,
+    },
 }
 
 impl<'a> TissueSolver<'a> {
     pub fn full() -> Self {
-        Self { mode: Mode::Full, fell_back: false, last_kernel: None }
+        Self {
+            mode: Mode::Full,
+            fell_back: false,
+            last_kernel: None,
+        }
     }
 
     /// Condensed steps from a state whose displacement field `base` is exact everywhere.
     pub fn condensed(band: &'a Band, sim: &Simulator, base: Arc<Vec<f64>>) -> Result<Self> {
         band.check_simulator(sim)?;
         let n_free = sim.elasticity().map_or(0, Elasticity::n_free);
-        Ok(Self { mode: Mode::Condensed { band, base, load: vec![0.0; n_free] }, fell_back: false, last_kernel: None })
+        Ok(Self {
+            mode: Mode::Condensed {
+                band,
+                base,
+                load: vec![0.0; n_free],
+            },
+            fell_back: false,
+            last_kernel: None,
+        })
     }
 
     /// A planner child's step on a growing band from a parent prepared for it
     /// ([`BandDofs::prepared`]): its base, cumulative load and the band dofs exact in the child.
     pub fn growing(band: &'a GrowingBand, dofs: &'a BandDofs, prepared: &Prepared) -> Self {
-        let (base, load, exact) = (prepared.base.clone(), ChildLoad::new(prepared.load.clone()), prepared.exact.clone());
+        let (base, load, exact) = (
+            prepared.base.clone(),
+            ChildLoad::new(prepared.load.clone()),
+            prepared.exact.clone(),
+        );
         let tip = *prepared.parent.tip();
         let last_kernel = Some((tip, prepared.tip_kernel.clone()));
-        Self { mode: Mode::Growing { band, dofs, base, load, tip: tip.pos, exact, pending: Vec::new() }, fell_back: false, last_kernel }
+        Self {
+            mode: Mode::Growing {
+                band,
+                dofs,
+                base,
+                load,
+                tip: tip.pos,
+                exact,
+                pending: Vec::new(),
+            },
+            fell_back: false,
+            last_kernel,
+        }
     }
 
     /// The partial record of the state the last step made, on a growing band; None otherwise (a
     /// full field, or a plan's band whose states never leave the core).
     pub fn child_partial(&self) -> Option<Partial> {
         match &self.mode {
-            Mode::Growing { band, dofs, base, load, exact, pending, .. } => Some(dofs.partial(band, base, load, exact, pending)),
+            Mode::Growing {
+                band,
+                dofs,
+                base,
+                load,
+                exact,
+                pending,
+                ..
+            } => Some(dofs.partial(band, base, load, exact, pending)),
             _ => None,
         }
     }
@@ -293,8 +380,12 @@ impl<'a> TissueSolver<'a> {
     /// field serves, else the full field rebuilt (and the solver switched to full steps).
     pub(crate) fn field_for(&mut self, el: &Elasticity, tip: Vec2, nu: f64) -> Result<Option<Vec<f64>>> {
         match &self.mode {
-            Mode::Condensed { band, .. } if !(band.covers(tip) && nu == band.poisson_ratio) => self.fall_back(el).map(Some),
-            Mode::Growing { band, tip: from, .. } if !(norm(sub(tip, *from)) <= band.max_move() && nu == band.poisson_ratio()) => {
+            Mode::Condensed { band, .. } if !(band.covers(tip) && nu == band.poisson_ratio) => {
+                self.fall_back(el).map(Some)
+            }
+            Mode::Growing { band, tip: from, .. }
+                if !(norm(sub(tip, *from)) <= band.max_move() && nu == band.poisson_ratio()) =>
+            {
                 self.fall_back(el).map(Some)
             }
             _ => Ok(None),
@@ -307,7 +398,15 @@ impl<'a> TissueSolver<'a> {
     pub(crate) fn probe(&self, el: &Elasticity, rhs: &Rhs, nu: f64, dofs: &[usize]) -> Result<Vec<f64>> {
         let free = el.free_index();
         let on_band = |position: &[u32]| -> Option<Vec<u32>> {
-            dofs.iter().map(|&g| if free[g] == usize::MAX { Some(u32::MAX) } else { Some(position[free[g]]).filter(|&b| b != u32::MAX) }).collect()
+            dofs.iter()
+                .map(|&g| {
+                    if free[g] == usize::MAX {
+                        Some(u32::MAX)
+                    } else {
+                        Some(position[free[g]]).filter(|&b| b != u32::MAX)
+                    }
+                })
+                .collect()
         };
         match &self.mode {
             Mode::Condensed { band, .. } if nu == band.poisson_ratio => {
@@ -315,8 +414,14 @@ impl<'a> TissueSolver<'a> {
                     return Ok(at_rows(&rows, |on| band.column_sums(&at, on)));
                 }
             }
-            Mode::Growing { band, dofs: band_dofs, .. } if nu == band.poisson_ratio() => {
-                if let (Some(rows), Some(at)) = (on_band(band_dofs.position_map()), band_dofs.band_entries(rhs)) {
+            Mode::Growing {
+                band,
+                dofs: band_dofs,
+                ..
+            } if nu == band.poisson_ratio() => {
+                if let (Some(rows), Some(at)) =
+                    (on_band(band_dofs.position_map()), band_dofs.band_entries(rhs))
+                {
                     return Ok(at_rows(&rows, |on| band_dofs.column_sums(&at, on)));
                 }
             }
@@ -324,12 +429,21 @@ impl<'a> TissueSolver<'a> {
         }
         let mut x = rhs.values.clone();
         el.solve_free_in_place(nu, &mut x)?;
-        Ok(dofs.iter().map(|&g| if free[g] == usize::MAX { 0.0 } else { x[free[g]] }).collect())
+        Ok(dofs
+            .iter()
+            .map(|&g| if free[g] == usize::MAX { 0.0 } else { x[free[g]] })
+            .collect())
     }
 
     /// U + Δu for the load increment `rhs` (scaled by 1/E) over the free dofs; None on a growing
     /// band, where U stays as it was and Δu is pending (the child's partial record holds it).
-    pub(crate) fn apply(&mut self, el: &Elasticity, u: &[f64], rhs: Rhs, nu: f64) -> Result<Option<Vec<f64>>> {
+    pub(crate) fn apply(
+        &mut self,
+        el: &Elasticity,
+        u: &[f64],
+        rhs: Rhs,
+        nu: f64,
+    ) -> Result<Option<Vec<f64>>> {
         if let Mode::Condensed { band, load, .. } = &mut self.mode {
             rhs.touched.iter().for_each(|&j| load[j] += rhs.values[j]);
             if nu == band.poisson_ratio {
@@ -343,7 +457,14 @@ impl<'a> TissueSolver<'a> {
             }
             return self.fall_back(el).map(Some);
         }
-        if let Mode::Growing { band, dofs, load, pending, .. } = &mut self.mode {
+        if let Mode::Growing {
+            band,
+            dofs,
+            load,
+            pending,
+            ..
+        } = &mut self.mode
+        {
             load.add(&rhs);
             if nu == band.poisson_ratio() {
                 if let Some(at) = dofs.band_entries(&rhs) {

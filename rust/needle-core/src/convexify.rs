@@ -118,14 +118,21 @@ pub struct ConvexifyOptions {
 
 impl Default for ConvexifyOptions {
     fn default() -> Self {
-        Self { max_sigma: DEFAULT_MAX_SIGMA, points_per_segment: DEFAULT_POINTS_PER_SEGMENT, sweep: true }
+        Self {
+            max_sigma: DEFAULT_MAX_SIGMA,
+            points_per_segment: DEFAULT_POINTS_PER_SEGMENT,
+            sweep: true,
+        }
     }
 }
 
 impl ConvexifyOptions {
     fn check(&self) -> Result<()> {
         if !(self.max_sigma.is_finite() && self.max_sigma > 0.0) {
-            return Err(invalid("max_sigma", format!("must be a positive number (got {})", self.max_sigma)));
+            return Err(invalid(
+                "max_sigma",
+                format!("must be a positive number (got {})", self.max_sigma),
+            ));
         }
         if self.points_per_segment == 0 {
             return Err(invalid("points_per_segment", "must be >= 1"));
@@ -159,7 +166,11 @@ impl Whitening {
         if r <= 1e-14 * scale {
             return Err(invalid("cov", "not positive definite"));
         }
-        Ok(Self { l11, l21, l22: r.sqrt() })
+        Ok(Self {
+            l11,
+            l21,
+            l22: r.sqrt(),
+        })
     }
 
     /// z = L⁻¹ w.
@@ -205,20 +216,34 @@ impl Geometry {
     pub fn new(obstacles: &[Vec<Vec2>], tissue: Option<&[Vec2]>) -> Result<Self> {
         let mut boundaries = Vec::with_capacity(obstacles.len() + 1);
         for (i, poly) in obstacles.iter().enumerate() {
-            boundaries.push(Self::boundary(&format!("obstacles[{i}]"), Source::Obstacle(i), poly)?);
+            boundaries.push(Self::boundary(
+                &format!("obstacles[{i}]"),
+                Source::Obstacle(i),
+                poly,
+            )?);
         }
         if let Some(poly) = tissue {
             boundaries.push(Self::boundary("tissue", Source::Tissue, poly)?);
         }
-        Ok(Self { boundaries, n_obstacles: obstacles.len() })
+        Ok(Self {
+            boundaries,
+            n_obstacles: obstacles.len(),
+        })
     }
 
     fn boundary(field: &str, source: Source, poly: &[Vec2]) -> Result<Boundary> {
         if poly.len() < 3 {
-            return Err(invalid(field, format!("a polygon needs at least 3 vertices (got {})", poly.len())));
+            return Err(invalid(
+                field,
+                format!("a polygon needs at least 3 vertices (got {})", poly.len()),
+            ));
         }
         check_finite(field, &poly.iter().flatten().copied().collect::<Vec<_>>())?;
-        Ok(Boundary { source, polygon: Polygon::new(poly), vertices: poly.iter().map(|p| Vector2::new(p[0], p[1])).collect() })
+        Ok(Boundary {
+            source,
+            polygon: Polygon::new(poly),
+            vertices: poly.iter().map(|p| Vector2::new(p[0], p[1])).collect(),
+        })
     }
 
     pub fn n_obstacles(&self) -> usize {
@@ -227,9 +252,20 @@ impl Geometry {
 
     /// Local convexification around p ~ N(mean, cov): the half-planes in the order found (the
     /// inside-obstacle ones first). `include_tissue` chooses whether the tissue outline takes part.
-    pub fn convexify(&self, mean: Vec2, cov: &[[f64; 2]; 2], max_sigma: f64, include_tissue: bool) -> Result<Vec<HalfPlane>> {
+    pub fn convexify(
+        &self,
+        mean: Vec2,
+        cov: &[[f64; 2]; 2],
+        max_sigma: f64,
+        include_tissue: bool,
+    ) -> Result<Vec<HalfPlane>> {
         check_finite("mean", &mean)?;
-        ConvexifyOptions { max_sigma, points_per_segment: 1, sweep: false }.check()?;
+        ConvexifyOptions {
+            max_sigma,
+            points_per_segment: 1,
+            sweep: false,
+        }
+        .check()?;
         let w = Whitening::new(cov)?;
         let mut pieces = Vec::new();
         let mut out = Vec::new();
@@ -240,14 +276,28 @@ impl Geometry {
     /// The constraints on the stage-t tip deviation covering the cut from `start` = p*_{t−1} to
     /// `end` = p*_t, for x̄_t ~ N(`deviation_mean`, `cov`), by the swept or the points rule (module
     /// docs), plus the tissue half-planes at the end point.
-    pub fn segment_constraints(&self, start: Vec2, end: Vec2, deviation_mean: Vec2, cov: &[[f64; 2]; 2], options: &ConvexifyOptions) -> Result<Vec<SegmentConstraint>> {
+    pub fn segment_constraints(
+        &self,
+        start: Vec2,
+        end: Vec2,
+        deviation_mean: Vec2,
+        cov: &[[f64; 2]; 2],
+        options: &ConvexifyOptions,
+    ) -> Result<Vec<SegmentConstraint>> {
         check_finite("start", &start)?;
         check_finite("end", &end)?;
         check_finite("deviation_mean", &deviation_mean)?;
         options.check()?;
         let w = Whitening::new(cov)?;
         if options.sweep {
-            if let Some(out) = self.swept_constraints(start, end, deviation_mean, &w, options.max_sigma, options.points_per_segment) {
+            if let Some(out) = self.swept_constraints(
+                start,
+                end,
+                deviation_mean,
+                &w,
+                options.max_sigma,
+                options.points_per_segment,
+            ) {
                 return Ok(out);
             }
         }
@@ -255,23 +305,61 @@ impl Geometry {
     }
 
     /// The swept rule, or None when the mean-shifted cut crosses an obstacle (module docs).
-    fn swept_constraints(&self, start: Vec2, end: Vec2, m: Vec2, w: &Whitening, max_sigma: f64, points: usize) -> Option<Vec<SegmentConstraint>> {
+    fn swept_constraints(
+        &self,
+        start: Vec2,
+        end: Vec2,
+        m: Vec2,
+        w: &Whitening,
+        max_sigma: f64,
+        points: usize,
+    ) -> Option<Vec<SegmentConstraint>> {
         let s0 = 1.0 / points as f64;
         let reach = Vector2::new(end[0] - start[0], end[1] - start[1]) * (1.0 - s0);
         let centre = [end[0] + m[0], end[1] + m[1]];
         let tail = [centre[0] - reach.x, centre[1] - reach.y];
-        if self.boundaries.iter().any(|b| b.source != Source::Tissue && b.polygon.intersects_segment(tail, centre)) {
+        if self
+            .boundaries
+            .iter()
+            .any(|b| b.source != Source::Tissue && b.polygon.intersects_segment(tail, centre))
+        {
             return None;
         }
         let mut pieces = Vec::new();
         let mut planes = Vec::new();
-        self.convexify_into(centre, w, max_sigma, true, Some((reach, s0)), &mut pieces, &mut planes);
+        self.convexify_into(
+            centre,
+            w,
+            max_sigma,
+            true,
+            Some((reach, s0)),
+            &mut pieces,
+            &mut planes,
+        );
         let on_tip = |h: &HalfPlane| h.offset - (h.normal[0] * end[0] + h.normal[1] * end[1]);
-        Some(planes.iter().map(|(h, s)| SegmentConstraint { source: h.source, normal: h.normal, offset: on_tip(h), sigmas: h.sigmas, fraction: *s }).collect())
+        Some(
+            planes
+                .iter()
+                .map(|(h, s)| SegmentConstraint {
+                    source: h.source,
+                    normal: h.normal,
+                    offset: on_tip(h),
+                    sigmas: h.sigmas,
+                    fraction: *s,
+                })
+                .collect(),
+        )
     }
 
     /// The points rule (module docs).
-    fn point_constraints(&self, start: Vec2, end: Vec2, deviation_mean: Vec2, w: &Whitening, options: &ConvexifyOptions) -> Vec<SegmentConstraint> {
+    fn point_constraints(
+        &self,
+        start: Vec2,
+        end: Vec2,
+        deviation_mean: Vec2,
+        w: &Whitening,
+        options: &ConvexifyOptions,
+    ) -> Vec<SegmentConstraint> {
         let n = options.points_per_segment;
         let mut best: Vec<Option<SegmentConstraint>> = vec![None; self.n_obstacles];
         let mut tissue = Vec::new();
@@ -279,10 +367,21 @@ impl Geometry {
         let mut planes = Vec::new();
         for k in 1..=n {
             let s = k as f64 / n as f64;
-            let nominal = [start[0] + s * (end[0] - start[0]), start[1] + s * (end[1] - start[1])];
+            let nominal = [
+                start[0] + s * (end[0] - start[0]),
+                start[1] + s * (end[1] - start[1]),
+            ];
             let centre = [nominal[0] + deviation_mean[0], nominal[1] + deviation_mean[1]];
             planes.clear();
-            self.convexify_into(centre, w, options.max_sigma, k == n, None, &mut pieces, &mut planes);
+            self.convexify_into(
+                centre,
+                w,
+                options.max_sigma,
+                k == n,
+                None,
+                &mut pieces,
+                &mut planes,
+            );
             for (h, _) in &planes {
                 // aᵀ(p*_k + x̄) ≤ b  ⇔  aᵀx̄ ≤ b − aᵀp*_k (the deviation is the same along the cut).
                 let c = SegmentConstraint {
@@ -309,7 +408,16 @@ impl Geometry {
     /// given (module docs); `pieces` is scratch space, half-planes and the cut fraction of the point
     /// that gave each are appended to `out`.
     #[allow(clippy::too_many_arguments)]
-    fn convexify_into(&self, centre: Vec2, w: &Whitening, max_sigma: f64, include_tissue: bool, sweep: Option<(Vector2, f64)>, pieces: &mut Vec<Piece>, out: &mut Vec<(HalfPlane, f64)>) {
+    fn convexify_into(
+        &self,
+        centre: Vec2,
+        w: &Whitening,
+        max_sigma: f64,
+        include_tissue: bool,
+        sweep: Option<(Vector2, f64)>,
+        pieces: &mut Vec<Piece>,
+        out: &mut Vec<(HalfPlane, f64)>,
+    ) {
         let c = Vector2::new(centre[0], centre[1]);
         pieces.clear();
         let mut inside = Vec::new();
@@ -319,7 +427,11 @@ impl Geometry {
             }
             let n = b.vertices.len();
             let first = pieces.len();
-            let piece = |p: Vector2, q: Vector2, fraction: [f64; 2]| Piece { source: b.source, segment: Segment::new(w.whiten(p - c), w.whiten(q - c)), fraction };
+            let piece = |p: Vector2, q: Vector2, fraction: [f64; 2]| Piece {
+                source: b.source,
+                segment: Segment::new(w.whiten(p - c), w.whiten(q - c)),
+                fraction,
+            };
             for i in 0..n {
                 let (p, q) = (b.vertices[i], b.vertices[(i + 1) % n]);
                 pieces.push(piece(p, q, [1.0, 1.0]));
@@ -337,7 +449,10 @@ impl Geometry {
         let before = out.len();
         // Excluded regions that contain the mean: normal into the region through the nearest
         // boundary point, d = −|z₀| (module docs).
-        let inside: Vec<_> = inside.into_iter().filter_map(|(source, range)| closest(&pieces[range]).map(|(_, z0, r, s)| (source, z0, r, s))).collect();
+        let inside: Vec<_> = inside
+            .into_iter()
+            .filter_map(|(source, range)| closest(&pieces[range]).map(|(_, z0, r, s)| (source, z0, r, s)))
+            .collect();
         for (source, z0, r, s) in inside {
             if r <= 0.0 {
                 continue; // the mean on the boundary itself: no direction; the loop below drops it
@@ -347,7 +462,9 @@ impl Geometry {
             prune(pieces, n, -r);
         }
         while out.len() - before < MAX_HALF_PLANES {
-            let Some((i, z0, r, s)) = closest(pieces) else { break };
+            let Some((i, z0, r, s)) = closest(pieces) else {
+                break;
+            };
             if r > max_sigma {
                 break;
             }
@@ -374,9 +491,17 @@ fn closest(pieces: &[Piece]) -> Option<(usize, Vector2, f64, f64)> {
         }
     }
     best.map(|(i, p, d)| {
-        let Piece { segment: seg, fraction: [fa, fb], .. } = pieces[i];
+        let Piece {
+            segment: seg,
+            fraction: [fa, fb],
+            ..
+        } = pieces[i];
         let along = seg.b - seg.a;
-        let tau = if along.length_squared() > 0.0 { ((p - seg.a).dot(along) / along.length_squared()).clamp(0.0, 1.0) } else { 0.0 };
+        let tau = if along.length_squared() > 0.0 {
+            ((p - seg.a).dot(along) / along.length_squared()).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
         (i, p, d, fa + tau * (fb - fa))
     })
 }
@@ -386,32 +511,43 @@ fn half_plane(w: &Whitening, c: Vector2, source: Source, n: Vector2, d: f64) -> 
     let a = w.unwhiten_normal(n);
     let len = a.length();
     let a = a / len;
-    HalfPlane { source, normal: [a.x, a.y], offset: a.dot(c) + d / len, sigmas: d }
+    HalfPlane {
+        source,
+        normal: [a.x, a.y],
+        offset: a.dot(c) + d / len,
+        sigmas: d,
+    }
 }
 
 /// Clips every piece to its part strictly in front of nᵀz = d (nᵀz < d), dropping the rest; the
 /// cut fraction is interpolated with the clip.
 fn prune(pieces: &mut Vec<Piece>, n: Vector2, d: f64) {
     let limit = d - PRUNE_TOL * d.abs().max(1.0);
-    pieces.retain_mut(|Piece { segment: seg, fraction: f, .. }| {
-        let (fa, fb) = (n.dot(seg.a) - limit, n.dot(seg.b) - limit);
-        match (fa < 0.0, fb < 0.0) {
-            (true, true) => true,
-            (false, false) => false,
-            (true, false) => {
-                let tau = fa / (fa - fb);
-                seg.b = seg.a + (seg.b - seg.a) * tau;
-                f[1] = f[0] + (f[1] - f[0]) * tau;
-                true
+    pieces.retain_mut(
+        |Piece {
+             segment: seg,
+             fraction: f,
+             ..
+         }| {
+            let (fa, fb) = (n.dot(seg.a) - limit, n.dot(seg.b) - limit);
+            match (fa < 0.0, fb < 0.0) {
+                (true, true) => true,
+                (false, false) => false,
+                (true, false) => {
+                    let tau = fa / (fa - fb);
+                    seg.b = seg.a + (seg.b - seg.a) * tau;
+                    f[1] = f[0] + (f[1] - f[0]) * tau;
+                    true
+                }
+                (false, true) => {
+                    let tau = fa / (fa - fb);
+                    seg.a = seg.a + (seg.b - seg.a) * tau;
+                    f[0] = f[0] + (f[1] - f[0]) * tau;
+                    true
+                }
             }
-            (false, true) => {
-                let tau = fa / (fa - fb);
-                seg.a = seg.a + (seg.b - seg.a) * tau;
-                f[0] = f[0] + (f[1] - f[0]) * tau;
-                true
-            }
-        }
-    });
+        },
+    );
 }
 
 #[cfg(test)]
@@ -448,10 +584,14 @@ mod tests {
         let g = Geometry::new(&[square(4.0, 1.0, 1.0)], None).unwrap();
         let cov = [[0.5, 0.1], [0.1, 0.3]];
         let m = [0.1, -0.2];
-        let out = g.segment_constraints([0.0, 0.0], [10.0, 0.0], m, &cov, &ConvexifyOptions::default()).unwrap();
+        let out = g
+            .segment_constraints([0.0, 0.0], [10.0, 0.0], m, &cov, &ConvexifyOptions::default())
+            .unwrap();
         assert_eq!(out.len(), 1);
         let c = out[0];
-        let s = (c.normal[0] * (cov[0][0] * c.normal[0] + cov[0][1] * c.normal[1]) + c.normal[1] * (cov[1][0] * c.normal[0] + cov[1][1] * c.normal[1])).sqrt();
+        let s = (c.normal[0] * (cov[0][0] * c.normal[0] + cov[0][1] * c.normal[1])
+            + c.normal[1] * (cov[1][0] * c.normal[0] + cov[1][1] * c.normal[1]))
+            .sqrt();
         let alpha = (c.offset - c.normal[0] * m[0] - c.normal[1] * m[1]) / s;
         assert!((alpha - c.sigmas).abs() < 1e-10, "{alpha} vs {}", c.sigmas);
     }
@@ -473,15 +613,37 @@ mod tests {
         let obstacle = square(2.0, 1.0, 1.0);
         let g = Geometry::new(std::slice::from_ref(&obstacle), None).unwrap();
         let (start, end, cov) = ([0.0, 0.0], [3.5, 0.6], [[0.25, 0.0], [0.0, 0.25]]);
-        let swept = g.segment_constraints(start, end, [0.0, 0.0], &cov, &ConvexifyOptions::default()).unwrap();
-        let points = g.segment_constraints(start, end, [0.0, 0.0], &cov, &ConvexifyOptions { sweep: false, ..Default::default() }).unwrap();
+        let swept = g
+            .segment_constraints(start, end, [0.0, 0.0], &cov, &ConvexifyOptions::default())
+            .unwrap();
+        let points = g
+            .segment_constraints(
+                start,
+                end,
+                [0.0, 0.0],
+                &cov,
+                &ConvexifyOptions {
+                    sweep: false,
+                    ..Default::default()
+                },
+            )
+            .unwrap();
         assert_eq!((swept.len(), points.len()), (1, 1));
         // The span both rules cover: s ∈ [1/4, 1].
-        let first = [start[0] + 0.25 * (end[0] - start[0]), start[1] + 0.25 * (end[1] - start[1])];
+        let first = [
+            start[0] + 0.25 * (end[0] - start[0]),
+            start[1] + 0.25 * (end[1] - start[1]),
+        ];
         // Swept: the region's supporting line, touching it (margin 0) and excluding all of it.
-        assert!(cover_margin(&swept[0], &obstacle, first, end).abs() < 1e-12, "{swept:?}");
+        assert!(
+            cover_margin(&swept[0], &obstacle, first, end).abs() < 1e-12,
+            "{swept:?}"
+        );
         // Points: the line through the corner seen from one point lets another part of the cut clip it.
-        assert!(cover_margin(&points[0], &obstacle, first, end) < -0.1, "{points:?}");
+        assert!(
+            cover_margin(&points[0], &obstacle, first, end) < -0.1,
+            "{points:?}"
+        );
         assert!(swept[0].sigmas < points[0].sigmas);
         assert!((0.0..=1.0).contains(&swept[0].fraction));
     }
@@ -490,15 +652,30 @@ mod tests {
     fn a_cut_crossing_an_obstacle_at_the_mean_is_covered_by_points() {
         let g = Geometry::new(&[square(2.0, 1.0, 1.0)], None).unwrap();
         let (start, end, cov) = ([0.0, 0.0], [4.0, 1.5], [[0.25, 0.0], [0.0, 0.25]]);
-        let swept = g.segment_constraints(start, end, [0.0, 0.0], &cov, &ConvexifyOptions::default()).unwrap();
-        let points = g.segment_constraints(start, end, [0.0, 0.0], &cov, &ConvexifyOptions { sweep: false, ..Default::default() }).unwrap();
+        let swept = g
+            .segment_constraints(start, end, [0.0, 0.0], &cov, &ConvexifyOptions::default())
+            .unwrap();
+        let points = g
+            .segment_constraints(
+                start,
+                end,
+                [0.0, 0.0],
+                &cov,
+                &ConvexifyOptions {
+                    sweep: false,
+                    ..Default::default()
+                },
+            )
+            .unwrap();
         assert_eq!(swept, points);
     }
 
     #[test]
     fn bad_covariance_is_invalid_input() {
         let g = Geometry::new(&[square(4.0, 1.0, 1.0)], None).unwrap();
-        let e = g.convexify([0.0, 0.0], &[[1.0, 2.0], [2.0, 1.0]], 3.5, true).unwrap_err();
+        let e = g
+            .convexify([0.0, 0.0], &[[1.0, 2.0], [2.0, 1.0]], 3.5, true)
+            .unwrap_err();
         assert!(e.to_string().starts_with("cov:"));
     }
 }

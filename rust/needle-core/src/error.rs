@@ -16,7 +16,10 @@ impl CoreError {
     /// The same error with its field put under `prefix` (e.g. "polygon" → "tissue.polygon").
     pub fn under(self, prefix: &str) -> Self {
         match self {
-            CoreError::InvalidInput { field, message } => CoreError::InvalidInput { field: format!("{prefix}.{field}"), message },
+            CoreError::InvalidInput { field, message } => CoreError::InvalidInput {
+                field: format!("{prefix}.{field}"),
+                message,
+            },
             other => other,
         }
     }
@@ -24,7 +27,10 @@ impl CoreError {
 
 /// Shorthand for an `InvalidInput` error.
 pub fn invalid(field: impl Into<String>, message: impl Into<String>) -> CoreError {
-    CoreError::InvalidInput { field: field.into(), message: message.into() }
+    CoreError::InvalidInput {
+        field: field.into(),
+        message: message.into(),
+    }
 }
 
 /// Rejects NaN and infinities in `values`, naming `field`.

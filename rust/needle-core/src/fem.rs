@@ -18,7 +18,11 @@ use std::sync::{Arc, Mutex};
 /// unit Young's modulus: K_e = A Bᵀ D B.
 pub fn element_stiffness(p: [[f64; 2]; 3], area: f64, nu: f64) -> [[f64; 6]; 6] {
     let s = 1.0 / ((1.0 + nu) * (1.0 - 2.0 * nu));
-    let d = [[s * (1.0 - nu), s * nu, 0.0], [s * nu, s * (1.0 - nu), 0.0], [0.0, 0.0, s * (1.0 - 2.0 * nu) / 2.0]];
+    let d = [
+        [s * (1.0 - nu), s * nu, 0.0],
+        [s * nu, s * (1.0 - nu), 0.0],
+        [0.0, 0.0, s * (1.0 - 2.0 * nu) / 2.0],
+    ];
     let mut bm = [[0.0; 6]; 3];
     for i in 0..3 {
         let (j, k) = ((i + 1) % 3, (i + 2) % 3);
@@ -90,12 +94,18 @@ impl Elasticity {
         let mut fixed = vec![false; n];
         for &i in fixed_nodes {
             if i >= n {
-                return Err(invalid("fixed_nodes", format!("node {i} does not exist ({n} nodes)")));
+                return Err(invalid(
+                    "fixed_nodes",
+                    format!("node {i} does not exist ({n} nodes)"),
+                ));
             }
             fixed[i] = true;
         }
         if !fixed.iter().any(|&f| f) {
-            return Err(invalid("fixed_nodes", "no node is fixed: the stiffness matrix is singular"));
+            return Err(invalid(
+                "fixed_nodes",
+                "no node is fixed: the stiffness matrix is singular",
+            ));
         }
         let mut free_index = vec![usize::MAX; 2 * n];
         let mut n_free = 0;
@@ -110,9 +120,16 @@ impl Elasticity {
             return Err(invalid("fixed_nodes", "every node is fixed"));
         }
         let k = assemble(&mesh, &free_index, n_free, 0.3)?;
-        let symbolic = factorize_symbolic_cholesky(k.symbolic(), Side::Lower, Default::default(), Default::default())
-            .map_err(|e| CoreError::Numerical(format!("symbolic Cholesky failed: {e:?}")))?;
-        Ok(Self { mesh, free_index, n_free, symbolic, factors: Mutex::new(Vec::new()) })
+        let symbolic =
+            factorize_symbolic_cholesky(k.symbolic(), Side::Lower, Default::default(), Default::default())
+                .map_err(|e| CoreError::Numerical(format!("symbolic Cholesky failed: {e:?}")))?;
+        Ok(Self {
+            mesh,
+            free_index,
+            n_free,
+            symbolic,
+            factors: Mutex::new(Vec::new()),
+        })
     }
 
     pub fn mesh(&self) -> &Arc<Mesh> {
@@ -130,7 +147,10 @@ impl Elasticity {
 
     fn factor(&self, nu: f64) -> Result<Arc<Factor>> {
         if !(nu > -1.0 && nu < 0.5) {
-            return Err(invalid("poisson_ratio", format!("must be in (-1, 0.5), got {nu}")));
+            return Err(invalid(
+                "poisson_ratio",
+                format!("must be in (-1, 0.5), got {nu}"),
+            ));
         }
         let key = nu.to_bits();
         if let Some((_, f)) = self.factors.lock().unwrap().iter().find(|(k, _)| *k == key) {
@@ -138,7 +158,10 @@ impl Elasticity {
         }
         let k = assemble(&self.mesh, &self.free_index, self.n_free, nu)?;
         let mut values = vec![0.0; self.symbolic.len_val()];
-        let mut buf = MemBuffer::new(self.symbolic.factorize_numeric_llt_scratch::<f64>(Par::Seq, Default::default()));
+        let mut buf = MemBuffer::new(
+            self.symbolic
+                .factorize_numeric_llt_scratch::<f64>(Par::Seq, Default::default()),
+        );
         self.symbolic
             .factorize_numeric_llt::<f64>(
                 &mut values,
@@ -167,7 +190,12 @@ impl Elasticity {
         let llt = LltRef::<usize, f64>::new(&self.symbolic, &f.values);
         let mut buf = MemBuffer::new(self.symbolic.solve_in_place_scratch::<f64>(1, Par::Seq));
         let n = rhs.len();
-        llt.solve_in_place_with_conj(Conj::No, MatMut::from_column_major_slice_mut(rhs, n, 1), Par::Seq, MemStack::new(&mut buf));
+        llt.solve_in_place_with_conj(
+            Conj::No,
+            MatMut::from_column_major_slice_mut(rhs, n, 1),
+            Par::Seq,
+            MemStack::new(&mut buf),
+        );
         Ok(())
     }
 
@@ -190,7 +218,12 @@ impl Elasticity {
         let f = self.factor(nu)?;
         let llt = LltRef::<usize, f64>::new(&self.symbolic, &f.values);
         let mut buf = MemBuffer::new(self.symbolic.solve_in_place_scratch::<f64>(k, Par::Seq));
-        llt.solve_in_place_with_conj(Conj::No, MatMut::from_column_major_slice_mut(cols, self.n_free, k), Par::Seq, MemStack::new(&mut buf));
+        llt.solve_in_place_with_conj(
+            Conj::No,
+            MatMut::from_column_major_slice_mut(cols, self.n_free, k),
+            Par::Seq,
+            MemStack::new(&mut buf),
+        );
         Ok(())
     }
 
@@ -202,18 +235,30 @@ impl Elasticity {
 
     /// Like [`solve`](Self::solve), with the fixed dofs held at `prescribed` (2n, only fixed
     /// entries read): the known columns move to the right-hand side.
-    pub fn solve_with_prescribed(&self, e: f64, nu: f64, forces: &[f64], prescribed: Option<&[f64]>) -> Result<Vec<f64>> {
+    pub fn solve_with_prescribed(
+        &self,
+        e: f64,
+        nu: f64,
+        forces: &[f64],
+        prescribed: Option<&[f64]>,
+    ) -> Result<Vec<f64>> {
         if !(e.is_finite() && e > 0.0) {
             return Err(invalid("youngs_modulus", format!("must be positive, got {e}")));
         }
         let ndof = 2 * self.mesh.nodes.len();
         if forces.len() != ndof {
-            return Err(invalid("nodal_forces", format!("expected {ndof} values, got {}", forces.len())));
+            return Err(invalid(
+                "nodal_forces",
+                format!("expected {ndof} values, got {}", forces.len()),
+            ));
         }
         check_finite("nodal_forces", forces)?;
         if let Some(u0) = prescribed {
             if u0.len() != ndof {
-                return Err(invalid("fixed_values", format!("expected {ndof} values, got {}", u0.len())));
+                return Err(invalid(
+                    "fixed_values",
+                    format!("expected {ndof} values, got {}", u0.len()),
+                ));
             }
             check_finite("fixed_values", u0)?;
         }
@@ -222,7 +267,10 @@ impl Elasticity {
             if fi != usize::MAX {
                 rhs[fi] = forces[g] / e;
                 if !rhs[fi].is_finite() {
-                    return Err(invalid("youngs_modulus", format!("{e:e} is so small that nodal_forces / E overflows")));
+                    return Err(invalid(
+                        "youngs_modulus",
+                        format!("{e:e} is so small that nodal_forces / E overflows"),
+                    ));
                 }
             }
         }
@@ -246,11 +294,25 @@ impl Elasticity {
         self.solve_free_in_place(nu, &mut rhs)?;
         let mut u = vec![0.0; ndof];
         for (g, &fi) in self.free_index.iter().enumerate() {
-            u[g] = if fi != usize::MAX { rhs[fi] } else { prescribed.map_or(0.0, |p| p[g]) };
+            u[g] = if fi != usize::MAX {
+                rhs[fi]
+            } else {
+                prescribed.map_or(0.0, |p| p[g])
+            };
         }
         if let Some(i) = u.iter().position(|x| !x.is_finite()) {
-            let what = if prescribed.is_some() { "nodal_forces or fixed_values" } else { "nodal_forces" };
-            return Err(invalid("nodal_forces", format!("{what} too large for this mesh and E: the displacement of node {} overflows", i / 2)));
+            let what = if prescribed.is_some() {
+                "nodal_forces or fixed_values"
+            } else {
+                "nodal_forces"
+            };
+            return Err(invalid(
+                "nodal_forces",
+                format!(
+                    "{what} too large for this mesh and E: the displacement of node {} overflows",
+                    i / 2
+                ),
+            ));
         }
         Ok(u)
     }
@@ -285,7 +347,8 @@ mod tests {
     #[test]
     fn element_stiffness_is_symmetric_with_rigid_modes_in_its_kernel() {
         let p = [[0.0, 0.0], [2.0, 0.3], [0.5, 1.7]];
-        let area = 0.5 * ((p[1][0] - p[0][0]) * (p[2][1] - p[0][1]) - (p[2][0] - p[0][0]) * (p[1][1] - p[0][1]));
+        let area =
+            0.5 * ((p[1][0] - p[0][0]) * (p[2][1] - p[0][1]) - (p[2][0] - p[0][0]) * (p[1][1] - p[0][1]));
         let ke = element_stiffness(p, area, 0.3);
         let modes: [[f64; 6]; 3] = [
             [1.0, 0.0, 1.0, 0.0, 1.0, 0.0],
@@ -309,7 +372,8 @@ mod tests {
         // clamped the field is not exactly uniaxial near it, so compare the far-end stretch of a
         // roller-free solution through the prescribed-displacement path instead: impose the exact
         // uniaxial plane-strain field on the whole boundary and check the interior.
-        let mesh = Arc::new(Mesh::from_polygon(&[[0.0, 0.0], [4.0, 0.0], [4.0, 1.0], [0.0, 1.0]], 0.3).unwrap());
+        let mesh =
+            Arc::new(Mesh::from_polygon(&[[0.0, 0.0], [4.0, 0.0], [4.0, 1.0], [0.0, 1.0]], 0.3).unwrap());
         let (e, nu, sigma) = (2.0, 0.3, 0.1);
         // Plane strain, σ_yy = 0, σ_xx = σ: ε_xx = (1-ν²)σ/E, ε_yy = -ν(1+ν)σ/E.
         let exx = (1.0 - nu * nu) * sigma / e;
@@ -317,12 +381,17 @@ mod tests {
         let boundary: Vec<usize> = (0..mesh.nodes.len())
             .filter(|&i| {
                 let p = mesh.nodes[i];
-                p[0].abs() < 1e-9 || (p[0] - 4.0).abs() < 1e-9 || p[1].abs() < 1e-9 || (p[1] - 1.0).abs() < 1e-9
+                p[0].abs() < 1e-9
+                    || (p[0] - 4.0).abs() < 1e-9
+                    || p[1].abs() < 1e-9
+                    || (p[1] - 1.0).abs() < 1e-9
             })
             .collect();
         let op = Elasticity::new(mesh.clone(), &boundary).unwrap();
         let exact: Vec<f64> = mesh.nodes.iter().flat_map(|p| [exx * p[0], eyy * p[1]]).collect();
-        let u = op.solve_with_prescribed(e, nu, &vec![0.0; exact.len()], Some(&exact)).unwrap();
+        let u = op
+            .solve_with_prescribed(e, nu, &vec![0.0; exact.len()], Some(&exact))
+            .unwrap();
         for (a, b) in u.iter().zip(&exact) {
             assert!((a - b).abs() < 1e-12, "{a} vs {b}");
         }
@@ -330,7 +399,8 @@ mod tests {
 
     #[test]
     fn solution_scales_as_one_over_e_and_factor_is_cached() {
-        let mesh = Arc::new(Mesh::from_polygon(&[[0.0, 0.0], [3.0, 0.0], [3.0, 2.0], [0.0, 2.0]], 0.4).unwrap());
+        let mesh =
+            Arc::new(Mesh::from_polygon(&[[0.0, 0.0], [3.0, 0.0], [3.0, 2.0], [0.0, 2.0]], 0.4).unwrap());
         let fixed = mesh.nodes_on_segment([3.0, 0.0], [3.0, 2.0], 1e-9);
         let op = Elasticity::new(mesh.clone(), &fixed).unwrap();
         let mut f = vec![0.0; 2 * mesh.nodes.len()];

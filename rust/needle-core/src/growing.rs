@@ -15,11 +15,11 @@
 //! depend on the thread count; and when it would exceed its memory bound it stops growing and the
 //! nodes it does not cover are expanded with full steps (exact either way).
 
+use crate::condensed::TissueSolver;
 use crate::error::{invalid, CoreError, Result};
 use crate::kernel::Kernel;
 use crate::loads::Rhs;
 use crate::mesh::{sub, Vec2};
-use crate::condensed::TissueSolver;
 use crate::params::Parameters;
 use crate::sim::Simulator;
 use crate::state::{Partial, State, StepInfo};
@@ -69,7 +69,9 @@ pub struct BandDofs {
 impl GrowingBand {
     /// An empty band for `sim`'s nominal ν, bounded to `max_bytes` of compliance.
     pub fn new(sim: &Simulator, max_bytes: usize) -> Result<Self> {
-        let el = sim.elasticity().ok_or_else(|| invalid("band", "rigid tissue has no compliance to condense"))?;
+        let el = sim
+            .elasticity()
+            .ok_or_else(|| invalid("band", "rigid tissue has no compliance to condense"))?;
         let nd = &sim.config().needle;
         // A tip moves at most δ_max(1 + e_δ)/stretch: 1.06 δ_max measured on the default scene; a
         // step beyond this bound is taken with a full solve (exact either way).
@@ -83,7 +85,10 @@ impl GrowingBand {
             radius: nd.kernel_radius + 2.0 * sim.max_circumradius + max_move + nd.insertion_max,
             max_move,
             max_bytes,
-            dofs: RwLock::new(BandDofs { position: vec![u32::MAX; el.n_free()], ..BandDofs::default() }),
+            dofs: RwLock::new(BandDofs {
+                position: vec![u32::MAX; el.n_free()],
+                ..BandDofs::default()
+            }),
         })
     }
 
@@ -135,7 +140,9 @@ impl GrowingBand {
     /// fills in). None when taking them in would exceed the memory bound: the band is left as it was.
     pub fn cover(&self, sim: &Simulator, tip: Vec2) -> Result<Option<Vec<usize>>> {
         self.check_simulator(sim)?;
-        let el = sim.elasticity().ok_or_else(|| invalid("band", "rigid tissue has no compliance to condense"))?;
+        let el = sim
+            .elasticity()
+            .ok_or_else(|| invalid("band", "rigid tissue has no compliance to condense"))?;
         let free_index = el.free_index();
         let near: Vec<(usize, usize)> = sim
             .mesh()
@@ -148,7 +155,10 @@ impl GrowingBand {
             .collect();
         let new: Vec<(usize, usize)> = {
             let dofs = self.read();
-            near.iter().copied().filter(|&(f, _)| dofs.position[f] == u32::MAX).collect()
+            near.iter()
+                .copied()
+                .filter(|&(f, _)| dofs.position[f] == u32::MAX)
+                .collect()
         };
         let near = near.into_iter().map(|(f, _)| f).collect();
         if new.is_empty() {
@@ -178,7 +188,9 @@ impl GrowingBand {
             .flatten()
             .collect();
         if solved.iter().flatten().any(|v| !v.is_finite()) {
-            return Err(CoreError::Numerical("growing band compliance is not finite".into()));
+            return Err(CoreError::Numerical(
+                "growing band compliance is not finite".into(),
+            ));
         }
         let mut dofs = self.dofs.write().unwrap_or_else(|e| e.into_inner());
         for &(f, g) in &new {
@@ -211,7 +223,9 @@ impl GrowingBand {
     /// band cannot cover it (its memory bound): it is expanded with full steps instead. The same
     /// node prepared again gives the same parent (the band only grows), so a planner may keep it.
     pub fn prepare(&self, sim: &Simulator, y: &State) -> Result<Option<Prepared>> {
-        let Some(near) = self.cover(sim, y.tip().pos)? else { return Ok(None) };
+        let Some(near) = self.cover(sim, y.tip().pos)? else {
+            return Ok(None);
+        };
         self.read().prepared(self, sim, y, &near).map(Some)
     }
 
@@ -219,7 +233,13 @@ impl GrowingBand {
     /// this band); the children are partial states of this band. In sequence: a child's step on the
     /// band is tens of microseconds, and handing the children to a second thread cost more than it
     /// saved (default scene, 20 plans at 2 threads: 4.6–5.4 s in parallel, 3.3–4.4 s in sequence).
-    pub fn expand_prepared(&self, sim: &Simulator, prepared: &Prepared, controls: &[[f64; 2]], s: &Parameters) -> Result<Vec<(State, StepInfo)>> {
+    pub fn expand_prepared(
+        &self,
+        sim: &Simulator,
+        prepared: &Prepared,
+        controls: &[[f64; 2]],
+        s: &Parameters,
+    ) -> Result<Vec<(State, StepInfo)>> {
         self.check_simulator(sim)?;
         let dofs = self.read();
         controls
@@ -260,7 +280,10 @@ pub struct ChildLoad {
 
 impl ChildLoad {
     pub fn new(parent: Arc<Vec<(u32, f64)>>) -> Self {
-        Self { parent, step: Vec::new() }
+        Self {
+            parent,
+            step: Vec::new(),
+        }
     }
 
     /// Adds the step's load increment (its dofs ascending, as [`Rhs::entries`] gives them).
@@ -351,7 +374,13 @@ impl BandDofs {
     /// pending increment is added where its children read it, and its dofs that are read but not
     /// yet exact are filled in from its load, U_d = base_d + Σ_j C_{d,j} F_j, each row summed in
     /// one order.
-    pub fn prepared(&self, band: &GrowingBand, sim: &Simulator, y: &State, near: &[usize]) -> Result<Prepared> {
+    pub fn prepared(
+        &self,
+        band: &GrowingBand,
+        sim: &Simulator,
+        y: &State,
+        near: &[usize],
+    ) -> Result<Prepared> {
         let mut exact: Vec<u32> = near.iter().map(|&f| self.position[f]).collect();
         exact.extend(self.shaft_positions(sim, y));
         exact.sort_unstable();
@@ -359,7 +388,13 @@ impl BandDofs {
         let exact = Arc::new(exact);
         let tip_kernel = sim.kernel_at(y.tip());
         let Some(p) = &y.partial else {
-            return Ok(Prepared { parent: y.clone(), base: y.displacements.clone(), load: Arc::new(Vec::new()), exact, tip_kernel });
+            return Ok(Prepared {
+                parent: y.clone(),
+                base: y.displacements.clone(),
+                load: Arc::new(Vec::new()),
+                exact,
+                tip_kernel,
+            });
         };
         if p.band != band.id {
             return Err(invalid("state", "is a partial state of another planner band"));
@@ -367,11 +402,23 @@ impl BandDofs {
         // The rows the children read: exact already but for the pending increment, or to fill in.
         let (mut settle, mut fill) = (Vec::with_capacity(exact.len()), Vec::new());
         for &b in exact.iter() {
-            if p.exact.binary_search(&b).is_ok() { &mut settle } else { &mut fill }.push(b);
+            if p.exact.binary_search(&b).is_ok() {
+                &mut settle
+            } else {
+                &mut fill
+            }
+            .push(b);
         }
-        let at: Vec<(u32, f64)> = p.load.iter().map(|&(j, v)| (self.position[j as usize], v)).collect();
+        let at: Vec<(u32, f64)> = p
+            .load
+            .iter()
+            .map(|&(j, v)| (self.position[j as usize], v))
+            .collect();
         // In sequence, like the children: a join of these two small sums cost more than it saved.
-        let (du, filled) = (self.column_sums(&p.pending, &settle), self.column_sums(&at, &fill));
+        let (du, filled) = (
+            self.column_sums(&p.pending, &settle),
+            self.column_sums(&at, &fill),
+        );
         let mut u = y.displacements.as_ref().clone();
         for (&b, d) in settle.iter().zip(du) {
             u[self.global[b as usize]] += d;
@@ -383,7 +430,13 @@ impl BandDofs {
         let mut parent = y.clone();
         parent.displacements = Arc::new(u);
         parent.partial = None;
-        Ok(Prepared { parent, base: p.base.clone(), load: Arc::new(p.load.clone()), exact, tip_kernel })
+        Ok(Prepared {
+            parent,
+            base: p.base.clone(),
+            load: Arc::new(p.load.clone()),
+            exact,
+            tip_kernel,
+        })
     }
 
     /// Σ_j C[r, j] v_j for each band row r of `rows` and the load `at` (band index, value): the
@@ -412,7 +465,9 @@ impl BandDofs {
     /// A load increment over the free dofs as (band index, value); None if it touches a dof
     /// outside the band.
     pub(crate) fn band_entries(&self, rhs: &Rhs) -> Option<Vec<(u32, f64)>> {
-        rhs.entries().map(|(j, v)| self.contains(j).then(|| (self.position[j], v))).collect()
+        rhs.entries()
+            .map(|(j, v)| self.contains(j).then(|| (self.position[j], v)))
+            .collect()
     }
 
     /// ΔU = C_{exact,J} Δf_J added into `u` (global dofs) for the increment `at` (band index, value).
@@ -444,7 +499,14 @@ impl BandDofs {
     }
 
     /// The partial record of a child made on this band from `base` with cumulative `load`.
-    pub(crate) fn partial(&self, band: &GrowingBand, base: &Arc<Vec<f64>>, load: &ChildLoad, exact: &Arc<Vec<u32>>, pending: &[(u32, f64)]) -> Partial {
+    pub(crate) fn partial(
+        &self,
+        band: &GrowingBand,
+        base: &Arc<Vec<f64>>,
+        load: &ChildLoad,
+        exact: &Arc<Vec<u32>>,
+        pending: &[(u32, f64)],
+    ) -> Partial {
         Partial {
             band: band.id,
             poisson_ratio: band.poisson_ratio,
@@ -477,7 +539,12 @@ mod tests {
         }
         load.add(&Rhs { values, touched });
         let dense = load.dense(9);
-        let expected: Vec<(u32, f64)> = dense.iter().enumerate().filter(|(_, &v)| v != 0.0).map(|(j, &v)| (j as u32, v)).collect();
+        let expected: Vec<(u32, f64)> = dense
+            .iter()
+            .enumerate()
+            .filter(|(_, &v)| v != 0.0)
+            .map(|(j, &v)| (j as u32, v))
+            .collect();
         assert_eq!(load.merged(), expected);
         assert_eq!(expected, vec![(1, 1.0), (4, 0.5), (5, 0.5), (7, 0.25), (8, -3.0)]);
     }

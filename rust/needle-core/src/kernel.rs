@@ -9,7 +9,11 @@ use crate::state::MaterialPoint;
 fn bump(r2_over_rc2: f64) -> f64 {
     // C² compact bump (1 − r²/r_c²)³: loads and averages vary smoothly as the tip moves.
     let q = 1.0 - r2_over_rc2;
-    if q > 0.0 { q * q * q } else { 0.0 }
+    if q > 0.0 {
+        q * q * q
+    } else {
+        0.0
+    }
 }
 
 /// One triangle's share of the cutting kernel.
@@ -25,15 +29,28 @@ pub(crate) struct KernelEntry {
 /// Barycentric points and weights (summing to 1) of the 7-point degree-5 Dunavant rule applied
 /// on the four midpoint sub-triangles: 28 points.
 static KERNEL_RULE: std::sync::LazyLock<Vec<([f64; 3], f64)>> = std::sync::LazyLock::new(|| {
-    let (a1, b1, w1) = (0.059_715_871_789_770, 0.470_142_064_105_115, 0.132_394_152_788_506);
-    let (a2, b2, w2) = (0.797_426_985_353_087, 0.101_286_507_323_456, 0.125_939_180_544_827);
+    let (a1, b1, w1) = (
+        0.059_715_871_789_770,
+        0.470_142_064_105_115,
+        0.132_394_152_788_506,
+    );
+    let (a2, b2, w2) = (
+        0.797_426_985_353_087,
+        0.101_286_507_323_456,
+        0.125_939_180_544_827,
+    );
     let mut base = vec![([1.0 / 3.0; 3], 0.225)];
     for (a, b, w) in [(a1, b1, w1), (a2, b2, w2)] {
         base.extend([([a, b, b], w), ([b, a, b], w), ([b, b, a], w)]);
     }
     let m = |x: [f64; 3], y: [f64; 3]| [(x[0] + y[0]) / 2.0, (x[1] + y[1]) / 2.0, (x[2] + y[2]) / 2.0];
     let (v0, v1, v2) = ([1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]);
-    let subs = [[v0, m(v0, v1), m(v0, v2)], [m(v0, v1), v1, m(v1, v2)], [m(v0, v2), m(v1, v2), v2], [m(v1, v2), m(v0, v2), m(v0, v1)]];
+    let subs = [
+        [v0, m(v0, v1), m(v0, v2)],
+        [m(v0, v1), v1, m(v1, v2)],
+        [m(v0, v2), m(v1, v2), v2],
+        [m(v1, v2), m(v0, v2), m(v0, v1)],
+    ];
     let mut rule = Vec::with_capacity(28);
     for sub in subs {
         for &(l, w) in &base {
@@ -73,7 +90,10 @@ impl Kernel {
     pub(crate) fn world_heading(&self, sim: &Simulator, u: &[f64], theta: f64) -> f64 {
         let f = self.mean_deformation_gradient(sim, u);
         let tau = [theta.cos(), theta.sin()];
-        let ft = [f[0][0] * tau[0] + f[0][1] * tau[1], f[1][0] * tau[0] + f[1][1] * tau[1]];
+        let ft = [
+            f[0][0] * tau[0] + f[0][1] * tau[1],
+            f[1][0] * tau[0] + f[1][1] * tau[1],
+        ];
         theta + (tau[0] * ft[1] - tau[1] * ft[0]).atan2(tau[0] * ft[0] + tau[1] * ft[1])
     }
 }
@@ -89,9 +109,16 @@ impl Simulator {
         let mut total = 0.0;
         for &t in near.iter() {
             let v = self.mesh.triangles[t].map(|i| self.mesh.nodes[i]);
-            let mut e = KernelEntry { element: t, weight: 0.0, nodal: [0.0; 3] };
+            let mut e = KernelEntry {
+                element: t,
+                weight: 0.0,
+                nodal: [0.0; 3],
+            };
             for &(b, w) in KERNEL_RULE.iter() {
-                let x = [b[0] * v[0][0] + b[1] * v[1][0] + b[2] * v[2][0], b[0] * v[0][1] + b[1] * v[1][1] + b[2] * v[2][1]];
+                let x = [
+                    b[0] * v[0][0] + b[1] * v[1][0] + b[2] * v[2][0],
+                    b[0] * v[0][1] + b[1] * v[1][1] + b[2] * v[2][1],
+                ];
                 let k = w * bump(((x[0] - p.pos[0]).powi(2) + (x[1] - p.pos[1]).powi(2)) / (rc * rc));
                 e.weight += k;
                 for i in 0..3 {
@@ -107,7 +134,11 @@ impl Simulator {
         }
         if total == 0.0 {
             if p.inside() {
-                out.push(KernelEntry { element: p.element as usize, weight: 1.0, nodal: p.weights });
+                out.push(KernelEntry {
+                    element: p.element as usize,
+                    weight: 1.0,
+                    nodal: p.weights,
+                });
             }
             return;
         }

@@ -34,7 +34,9 @@ pub use mesh::{MAX_NODES, MAX_TRIANGLES};
 pub const MAX_THREADS: usize = 256;
 /// The matrix types of the core's results.
 pub use nalgebra;
-pub use params::{Parameters, Uncertainty, ACTUATION_NAMES, PARAMETER_NAMES, PERSISTENT_NAMES, UNCERTAINTY_NAMES};
+pub use params::{
+    Parameters, Uncertainty, ACTUATION_NAMES, PARAMETER_NAMES, PERSISTENT_NAMES, UNCERTAINTY_NAMES,
+};
 pub use scene::{NeedleConfig, SceneConfig};
 pub use sim::Simulator;
 pub use state::{MaterialPoint, Outcome, Snapshot, State, StepInfo};

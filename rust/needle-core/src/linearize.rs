@@ -85,7 +85,12 @@ impl Steps {
 
     /// Steps of the persistent parameters in [`crate::params::PERSISTENT_NAMES`] order.
     fn persistent(&self) -> [f64; N_P] {
-        [self.log_parameter, self.poisson_ratio, self.log_parameter, self.log_parameter]
+        [
+            self.log_parameter,
+            self.poisson_ratio,
+            self.log_parameter,
+            self.log_parameter,
+        ]
     }
 }
 
@@ -151,7 +156,9 @@ impl<'a> Solve<'a> {
             }
             None => y,
         };
-        Ok(self.sim.reduced(&self.sim.step_unclamped_in(start, u, s, &mut tissue)?.0))
+        Ok(self
+            .sim
+            .reduced(&self.sim.step_unclamped_in(start, u, s, &mut tissue)?.0))
     }
 }
 
@@ -173,13 +180,29 @@ fn difference(plus: [f64; N_X], minus: [f64; N_X], width: f64) -> StateVec {
 /// With a `band` (DESIGN §11) every perturbed step and rollout solves the tissue condensed on it,
 /// exactly to round-off (a perturbation that leaves the band, or another ν, falls back to full
 /// steps); the plan's states must carry full displacement fields, as every state a user sees does.
-pub fn linearize(sim: &Simulator, states: &[State], controls: &[[f64; 2]], nominal: &Parameters, sensor: Sensor, steps: &Steps, band: Option<&Band>) -> Result<Linearization> {
+pub fn linearize(
+    sim: &Simulator,
+    states: &[State],
+    controls: &[[f64; 2]],
+    nominal: &Parameters,
+    sensor: Sensor,
+    steps: &Steps,
+    band: Option<&Band>,
+) -> Result<Linearization> {
     let t_len = controls.len();
     if t_len == 0 {
         return Err(invalid("plan", "has no stages"));
     }
     if states.len() != t_len + 1 {
-        return Err(invalid("plan.states", format!("expected {} states for {} controls, got {}", t_len + 1, t_len, states.len())));
+        return Err(invalid(
+            "plan.states",
+            format!(
+                "expected {} states for {} controls, got {}",
+                t_len + 1,
+                t_len,
+                states.len()
+            ),
+        ));
     }
     for y in states {
         sim.check_state(y)?;
@@ -189,14 +212,40 @@ pub fn linearize(sim: &Simulator, states: &[State], controls: &[[f64; 2]], nomin
         b.check_simulator(sim)?;
     }
     let solve = Solve { sim, band };
-    let stages: Vec<StageJacobians> = (0..t_len).into_par_iter().map(|t| stage_jacobians(&solve, &states[t], controls[t], nominal, steps)).collect::<Result<_>>()?;
-    let h: Vec<DMatrix<f64>> = states.par_iter().map(|y| observation_jacobian(&solve, y, sensor, steps)).collect::<Result<_>>()?;
+    let stages: Vec<StageJacobians> = (0..t_len)
+        .into_par_iter()
+        .map(|t| stage_jacobians(&solve, &states[t], controls[t], nominal, steps))
+        .collect::<Result<_>>()?;
+    let h: Vec<DMatrix<f64>> = states
+        .par_iter()
+        .map(|y| observation_jacobian(&solve, y, sensor, steps))
+        .collect::<Result<_>>()?;
     let (phi, psi) = persistent_sensitivities(&solve, states, controls, nominal, sensor, steps)?;
     let a: Vec<MatXX> = stages.iter().map(|j| j.a).collect();
     let s = s_from_phi(&a, &phi);
-    let hs = if sensor == Sensor::World { hs_from_psi(&h, &phi, &psi) } else { vec![DMatrix::zeros(sensor.dimension(), N_P); t_len + 1] };
-    let (gamma, omega) = if sensor == Sensor::World { noise_responses(&solve, states, controls, nominal, steps)? } else { (Vec::new(), Vec::new()) };
-    let lin = Linearization { sensor, b: stages.iter().map(|j| j.b).collect(), v: stages.iter().map(|j| j.v).collect(), a, s, phi, h, hs, psi, gamma, omega };
+    let hs = if sensor == Sensor::World {
+        hs_from_psi(&h, &phi, &psi)
+    } else {
+        vec![DMatrix::zeros(sensor.dimension(), N_P); t_len + 1]
+    };
+    let (gamma, omega) = if sensor == Sensor::World {
+        noise_responses(&solve, states, controls, nominal, steps)?
+    } else {
+        (Vec::new(), Vec::new())
+    };
+    let lin = Linearization {
+        sensor,
+        b: stages.iter().map(|j| j.b).collect(),
+        v: stages.iter().map(|j| j.v).collect(),
+        a,
+        s,
+        phi,
+        h,
+        hs,
+        psi,
+        gamma,
+        omega,
+    };
     lin.check_finite()?;
     Ok(lin)
 }
@@ -210,7 +259,9 @@ impl Linearization {
         ) -> Result<()> {
             for (t, m) in ms.into_iter().enumerate() {
                 if m.iter().any(|v| !v.is_finite()) {
-                    return Err(CoreError::Numerical(format!("linearize: {name}[{t}] is not finite")));
+                    return Err(CoreError::Numerical(format!(
+                        "linearize: {name}[{t}] is not finite"
+                    )));
                 }
             }
             Ok(())
@@ -230,24 +281,49 @@ impl Linearization {
 
 /// A_t, B_t, V_t by one-step central differences from the stored state y*_{t−1} (DESIGN §5); the
 /// step is unclamped so the model holds on both sides of a control bound.
-fn stage_jacobians(solve: &Solve<'_>, y: &State, u: [f64; 2], nominal: &Parameters, steps: &Steps) -> Result<StageJacobians> {
+fn stage_jacobians(
+    solve: &Solve<'_>,
+    y: &State,
+    u: [f64; 2],
+    nominal: &Parameters,
+    steps: &Steps,
+) -> Result<StageJacobians> {
     let sim = solve.sim;
     let x = sim.reduced(y);
-    let mut jac = StageJacobians { a: MatXX::zeros(), b: MatXU::zeros(), v: MatXA::zeros() };
+    let mut jac = StageJacobians {
+        a: MatXX::zeros(),
+        b: MatXU::zeros(),
+        v: MatXA::zeros(),
+    };
     for (j, h) in steps.state().into_iter().enumerate() {
         let (mut xp, mut xm) = (x, x);
         xp[j] += h;
         xm[j] -= h;
-        let col = difference(solve.step(y, Some(xp), u, nominal)?, solve.step(y, Some(xm), u, nominal)?, 2.0 * h);
+        let col = difference(
+            solve.step(y, Some(xp), u, nominal)?,
+            solve.step(y, Some(xm), u, nominal)?,
+            2.0 * h,
+        );
         jac.a.set_column(j, &col);
     }
     for (j, h) in [steps.insertion, steps.curvature].into_iter().enumerate() {
         let (mut up, mut um) = (u, u);
         up[j] += h;
         um[j] -= h;
-        jac.b.set_column(j, &difference(solve.step(y, None, up, nominal)?, solve.step(y, None, um, nominal)?, 2.0 * h));
+        jac.b.set_column(
+            j,
+            &difference(
+                solve.step(y, None, up, nominal)?,
+                solve.step(y, None, um, nominal)?,
+                2.0 * h,
+            ),
+        );
     }
-    for (j, h) in steps.actuation(sim.config().needle.max_curvature).into_iter().enumerate() {
+    for (j, h) in steps
+        .actuation(sim.config().needle.max_curvature)
+        .into_iter()
+        .enumerate()
+    {
         let col = difference(
             solve.step(y, None, u, &nominal.with_actuation_step(j, h))?,
             solve.step(y, None, u, &nominal.with_actuation_step(j, -h))?,
@@ -263,7 +339,11 @@ fn stage_jacobians(solve: &Solve<'_>, y: &State, u: [f64; 2], nominal: &Paramete
 fn observation_jacobian(solve: &Solve<'_>, y: &State, sensor: Sensor, steps: &Steps) -> Result<DMatrix<f64>> {
     let sim = solve.sim;
     if sensor == Sensor::Tissue {
-        return Ok(DMatrix::from_row_slice(2, N_X, &[1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0]));
+        return Ok(DMatrix::from_row_slice(
+            2,
+            N_X,
+            &[1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0],
+        ));
     }
     let x = sim.reduced(y);
     let mut h = DMatrix::zeros(sensor.dimension(), N_X);
@@ -271,7 +351,9 @@ fn observation_jacobian(solve: &Solve<'_>, y: &State, sensor: Sensor, steps: &St
         let (mut xp, mut xm) = (x, x);
         xp[j] += step;
         xm[j] -= step;
-        let moved = |x: [f64; N_X]| -> Result<State> { sim.with_reduced_in(y, x, &sim.config().nominal, &mut solve.solver_for(y)?) };
+        let moved = |x: [f64; N_X]| -> Result<State> {
+            sim.with_reduced_in(y, x, &sim.config().nominal, &mut solve.solver_for(y)?)
+        };
         let zp = sim.observe(&moved(xp)?, sensor);
         let zm = sim.observe(&moved(xm)?, sensor);
         for i in 0..zp.len() {
@@ -298,7 +380,14 @@ fn persistent_sides(nominal: &Parameters, j: usize, h: f64) -> (f64, f64) {
 
 /// Φ_t = ∂x_t/∂s_p and Ψ_t = ∂z_t/∂s_p from whole perturbed rollouts (DESIGN §5): s_p shapes the
 /// deformation already present at every stage, which a one-step derivative cannot see.
-fn persistent_sensitivities(solve: &Solve<'_>, states: &[State], controls: &[[f64; 2]], nominal: &Parameters, sensor: Sensor, steps: &Steps) -> Result<(Vec<MatXP>, Vec<DMatrix<f64>>)> {
+fn persistent_sensitivities(
+    solve: &Solve<'_>,
+    states: &[State],
+    controls: &[[f64; 2]],
+    nominal: &Parameters,
+    sensor: Sensor,
+    steps: &Steps,
+) -> Result<(Vec<MatXP>, Vec<DMatrix<f64>>)> {
     let t_len = controls.len();
     let hp = steps.persistent();
     let rollouts: Vec<Track> = (0..2 * N_P)
@@ -329,7 +418,10 @@ fn persistent_sensitivities(solve: &Solve<'_>, states: &[State], controls: &[[f6
 /// S_t = Φ_t − A_t Φ_{t−1}: the persistent parameters' effect on stage t that the propagated
 /// earlier effect does not explain (stage t = 1 … T stored at t − 1).
 fn s_from_phi(a: &[MatXX], phi: &[MatXP]) -> Vec<MatXP> {
-    a.iter().enumerate().map(|(t, a)| phi[t + 1] - a * phi[t]).collect()
+    a.iter()
+        .enumerate()
+        .map(|(t, a)| phi[t + 1] - a * phi[t])
+        .collect()
 }
 
 /// H^s_t = Ψ_t − H_t Φ_t: the observation's direct dependence on s_p (the world sensor sees the
@@ -350,13 +442,22 @@ type Track = (Vec<[f64; N_X]>, Vec<Vec<f64>>);
 
 /// Rolls `controls` on from `y` (unclamped) with parameters `first` for the first stage and `rest`
 /// after it, recording x_t and z_t.
-fn track(solve: &Solve<'_>, mut y: State, controls: &[[f64; 2]], first: &Parameters, rest: &Parameters, sensor: Sensor) -> Result<Track> {
+fn track(
+    solve: &Solve<'_>,
+    mut y: State,
+    controls: &[[f64; 2]],
+    first: &Parameters,
+    rest: &Parameters,
+    sensor: Sensor,
+) -> Result<Track> {
     let sim = solve.sim;
     let mut tissue = solve.solver_for(&y)?;
     let mut xs = vec![sim.reduced(&y)];
     let mut zs = vec![sim.observe(&y, sensor)];
     for (t, &u) in controls.iter().enumerate() {
-        y = sim.step_unclamped_in(&y, u, if t == 0 { first } else { rest }, &mut tissue)?.0;
+        y = sim
+            .step_unclamped_in(&y, u, if t == 0 { first } else { rest }, &mut tissue)?
+            .0;
         xs.push(sim.reduced(&y));
         zs.push(sim.observe(&y, sensor));
     }
@@ -372,7 +473,13 @@ fn track(solve: &Solve<'_>, mut y: State, controls: &[[f64; 2]], first: &Paramet
 /// (Γ_t, Ω_t) for t = 0 … T.
 type NoiseResponses = (Vec<DMatrix<f64>>, Vec<DMatrix<f64>>);
 
-fn noise_responses(solve: &Solve<'_>, states: &[State], controls: &[[f64; 2]], nominal: &Parameters, steps: &Steps) -> Result<NoiseResponses> {
+fn noise_responses(
+    solve: &Solve<'_>,
+    states: &[State],
+    controls: &[[f64; 2]],
+    nominal: &Parameters,
+    steps: &Steps,
+) -> Result<NoiseResponses> {
     let sim = solve.sim;
     let t_len = controls.len();
     let sensor = Sensor::World;
@@ -388,7 +495,14 @@ fn noise_responses(solve: &Solve<'_>, states: &[State], controls: &[[f64; 2]], n
             let mut x = x0;
             x[src] += eps;
             // The perturbed start is made with full steps: `track` condenses from its exact field.
-            track(solve, sim.with_reduced(&states[0], x)?, controls, nominal, nominal, sensor)
+            track(
+                solve,
+                sim.with_reduced(&states[0], x)?,
+                controls,
+                nominal,
+                nominal,
+                sensor,
+            )
         } else {
             let k = first_of(src);
             let s = nominal.with_actuation_step((src - N_X) % N_A, eps);

@@ -39,23 +39,52 @@ impl Rhs {
 
     /// The touched dofs with their values, ascending, zeros left out.
     pub fn entries(&self) -> impl Iterator<Item = (usize, f64)> + '_ {
-        self.touched.iter().map(|&j| (j, self.values[j])).filter(|&(_, v)| v != 0.0)
+        self.touched
+            .iter()
+            .map(|&j| (j, self.values[j]))
+            .filter(|&(_, v)| v != 0.0)
     }
 }
 
 impl<'a> LoadIncrement<'a> {
     pub(crate) fn new(sim: &'a Simulator, el: &'a Elasticity, u: &'a [f64], youngs_modulus: f64) -> Self {
-        Self { sim, el, u, rhs: Rhs { values: vec![0.0; el.n_free()], touched: Vec::with_capacity(128) }, scale: 1.0 / youngs_modulus }
+        Self {
+            sim,
+            el,
+            u,
+            rhs: Rhs {
+                values: vec![0.0; el.n_free()],
+                touched: Vec::with_capacity(128),
+            },
+            scale: 1.0 / youngs_modulus,
+        }
     }
 
     /// The friction μ_f of shaft segment (a, b).
     pub(crate) fn friction(&mut self, a: &MaterialPoint, b: &MaterialPoint, mu: f64, sign: f64) {
-        self.sim.add_friction_load(&mut self.rhs, self.el.free_index(), self.u, a, b, mu, sign * self.scale);
+        self.sim.add_friction_load(
+            &mut self.rhs,
+            self.el.free_index(),
+            self.u,
+            a,
+            b,
+            mu,
+            sign * self.scale,
+        );
     }
 
     /// The cutting force F_c at tip `p` (its kernel `kernel`) with material heading `theta`.
     pub(crate) fn cutting(&mut self, p: &MaterialPoint, kernel: &Kernel, theta: f64, fc: f64, sign: f64) {
-        self.sim.add_cutting_load(&mut self.rhs, self.el.free_index(), self.u, p, kernel, theta, fc, sign * self.scale);
+        self.sim.add_cutting_load(
+            &mut self.rhs,
+            self.el.free_index(),
+            self.u,
+            p,
+            kernel,
+            theta,
+            fc,
+            sign * self.scale,
+        );
     }
 
     /// Δf over the free dofs, scaled by 1/E.
@@ -86,7 +115,17 @@ impl Simulator {
     /// Adds the cutting force F_c along the world heading at tip `p`, spread over the kernel as
     /// a consistent body load (nodal shares ∫ N_i k / ∫ k).
     #[allow(clippy::too_many_arguments)]
-    fn add_cutting_load(&self, rhs: &mut Rhs, free: &[usize], u: &[f64], p: &MaterialPoint, kernel: &Kernel, theta: f64, fc: f64, scale: f64) {
+    fn add_cutting_load(
+        &self,
+        rhs: &mut Rhs,
+        free: &[usize],
+        u: &[f64],
+        p: &MaterialPoint,
+        kernel: &Kernel,
+        theta: f64,
+        fc: f64,
+        scale: f64,
+    ) {
         if !p.inside() || fc == 0.0 {
             return;
         }
@@ -107,7 +146,16 @@ impl Simulator {
     /// Adds the friction of shaft segment (a, b): μ_f per unit world length along the segment's
     /// world direction, a line load integrated with 2-point Gauss rules on sub-intervals.
     #[allow(clippy::too_many_arguments)]
-    fn add_friction_load(&self, rhs: &mut Rhs, free: &[usize], u: &[f64], a: &MaterialPoint, b: &MaterialPoint, mu: f64, scale: f64) {
+    fn add_friction_load(
+        &self,
+        rhs: &mut Rhs,
+        free: &[usize],
+        u: &[f64],
+        a: &MaterialPoint,
+        b: &MaterialPoint,
+        mu: f64,
+        scale: f64,
+    ) {
         let chord = sub(self.world(u, b), self.world(u, a));
         if mu == 0.0 || norm(chord) == 0.0 {
             return;
@@ -115,11 +163,15 @@ impl Simulator {
         let total = [mu * chord[0], mu * chord[1]];
         // Capped: a segment is at most a step (a few mm) long; the cap only keeps absurd input from
         // looping for ever.
-        let m = ((norm(sub(b.pos, a.pos)) / self.quad_spacing).ceil() as usize).clamp(1, MAX_QUADRATURE_PIECES);
+        let m =
+            ((norm(sub(b.pos, a.pos)) / self.quad_spacing).ceil() as usize).clamp(1, MAX_QUADRATURE_PIECES);
         for j in 0..m {
             for (x, w) in GAUSS_2 {
                 let s = (j as f64 + x) / m as f64;
-                let q = self.material_point([a.pos[0] + s * (b.pos[0] - a.pos[0]), a.pos[1] + s * (b.pos[1] - a.pos[1])]);
+                let q = self.material_point([
+                    a.pos[0] + s * (b.pos[0] - a.pos[0]),
+                    a.pos[1] + s * (b.pos[1] - a.pos[1]),
+                ]);
                 let f = w / m as f64;
                 self.add_point_load(rhs, free, &q, [f * total[0], f * total[1]], scale);
             }

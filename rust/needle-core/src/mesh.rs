@@ -1,7 +1,7 @@
 //! P1 triangle meshes: generation by constrained Delaunay refinement (spade) and point location.
 
 use crate::error::{invalid, Result};
-use spade::{ConstrainedDelaunayTriangulation, Point2, RefinementParameters, Triangulation, AngleLimit};
+use spade::{AngleLimit, ConstrainedDelaunayTriangulation, Point2, RefinementParameters, Triangulation};
 
 pub type Vec2 = [f64; 2];
 
@@ -85,7 +85,11 @@ fn closest_on_triangle(a: Vec2, b: Vec2, c: Vec2, p: Vec2) -> Vec2 {
     let on_segment = |u: Vec2, v: Vec2| {
         let e = [v[0] - u[0], v[1] - u[1]];
         let len2 = e[0] * e[0] + e[1] * e[1];
-        let s = if len2 > 0.0 { (((p[0] - u[0]) * e[0] + (p[1] - u[1]) * e[1]) / len2).clamp(0.0, 1.0) } else { 0.0 };
+        let s = if len2 > 0.0 {
+            (((p[0] - u[0]) * e[0] + (p[1] - u[1]) * e[1]) / len2).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
         [u[0] + s * e[0], u[1] + s * e[1]]
     };
     let dist2 = |q: Vec2| (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2);
@@ -117,10 +121,19 @@ impl Mesh {
             return Err(invalid("triangles", "empty mesh"));
         }
         if nodes.len() > MAX_NODES {
-            return Err(invalid("nodes", format!("{} nodes, more than the limit of {MAX_NODES}", nodes.len())));
+            return Err(invalid(
+                "nodes",
+                format!("{} nodes, more than the limit of {MAX_NODES}", nodes.len()),
+            ));
         }
         if triangles.len() > MAX_TRIANGLES {
-            return Err(invalid("triangles", format!("{} triangles, more than the limit of {MAX_TRIANGLES}", triangles.len())));
+            return Err(invalid(
+                "triangles",
+                format!(
+                    "{} triangles, more than the limit of {MAX_TRIANGLES}",
+                    triangles.len()
+                ),
+            ));
         }
         for (i, p) in nodes.iter().enumerate() {
             if !p[0].is_finite() || !p[1].is_finite() {
@@ -142,7 +155,10 @@ impl Mesh {
         let mut centroids = Vec::with_capacity(triangles.len());
         for (t, tri) in triangles.iter().enumerate() {
             if tri.iter().any(|&v| v >= nodes.len()) {
-                return Err(invalid("triangles", format!("triangle {t} refers to a missing node")));
+                return Err(invalid(
+                    "triangles",
+                    format!("triangle {t} refers to a missing node"),
+                ));
             }
             let [a, b, c] = tri.map(|v| nodes[v]);
             let area = signed_area(a, b, c);
@@ -155,7 +171,10 @@ impl Mesh {
                 return Err(invalid("triangles", format!("triangle {t} is degenerate")));
             }
             if area < 0.0 {
-                return Err(invalid("triangles", format!("triangle {t} is inverted (clockwise)")));
+                return Err(invalid(
+                    "triangles",
+                    format!("triangle {t} is inverted (clockwise)"),
+                ));
             }
             areas.push(area);
             centroids.push([(a[0] + b[0] + c[0]) / 3.0, (a[1] + b[1] + c[1]) / 3.0]);
@@ -166,11 +185,20 @@ impl Mesh {
             let mut key = *tri;
             key.sort_unstable();
             if let Some(first) = seen.insert(key, t) {
-                return Err(invalid("triangles", format!("triangle {t} repeats triangle {first}")));
+                return Err(invalid(
+                    "triangles",
+                    format!("triangle {t} repeats triangle {first}"),
+                ));
             }
         }
         let grid = Grid::build(&nodes, &triangles, &areas);
-        Ok(Self { nodes, triangles, areas, centroids, grid })
+        Ok(Self {
+            nodes,
+            triangles,
+            areas,
+            centroids,
+            grid,
+        })
     }
 
     /// Meshes a simple polygon (mm) into triangles of edge length about `element_size` with a
@@ -179,7 +207,10 @@ impl Mesh {
     pub fn from_polygon(polygon: &[Vec2], element_size: f64) -> Result<Self> {
         check_simple_polygon(polygon)?;
         if !(element_size.is_finite() && element_size > 0.0) {
-            return Err(invalid("element_size", format!("must be a positive number, got {element_size}")));
+            return Err(invalid(
+                "element_size",
+                format!("must be a positive number, got {element_size}"),
+            ));
         }
         let estimate = estimated_nodes(polygon, element_size);
         if !(estimate <= MAX_NODES as f64) {
@@ -366,12 +397,20 @@ pub fn check_simple_polygon(polygon: &[Vec2]) -> Result<()> {
     if n < 3 {
         return Err(invalid("polygon", format!("needs at least 3 vertices, got {n}")));
     }
-    if let Some(i) = polygon.iter().position(|p| !p[0].is_finite() || !p[1].is_finite()) {
+    if let Some(i) = polygon
+        .iter()
+        .position(|p| !p[0].is_finite() || !p[1].is_finite())
+    {
         return Err(invalid("polygon", format!("non-finite vertex {i}")));
     }
-    let extent = polygon.iter().fold(0.0f64, |m, p| m.max(p[0].abs()).max(p[1].abs()));
+    let extent = polygon
+        .iter()
+        .fold(0.0f64, |m, p| m.max(p[0].abs()).max(p[1].abs()));
     if extent > MAX_COORDINATE {
-        return Err(invalid("polygon", format!("coordinate {extent:e} mm is beyond the limit of {MAX_COORDINATE:e} mm")));
+        return Err(invalid(
+            "polygon",
+            format!("coordinate {extent:e} mm is beyond the limit of {MAX_COORDINATE:e} mm"),
+        ));
     }
     for (i, p) in polygon.iter().enumerate() {
         for &x in p {
@@ -396,11 +435,16 @@ pub fn check_simple_polygon(polygon: &[Vec2]) -> Result<()> {
                 continue;
             }
             if segments_intersection2d(v(i), v(i + 1), v(j), v(j + 1), 0.0).is_some() {
-                return Err(invalid("polygon", format!("is self-intersecting (edges {i} and {j} meet)")));
+                return Err(invalid(
+                    "polygon",
+                    format!("is self-intersecting (edges {i} and {j} meet)"),
+                ));
             }
         }
     }
-    let area: f64 = (0..n).map(|i| 0.5 * (polygon[i][0] * polygon[(i + 1) % n][1] - polygon[(i + 1) % n][0] * polygon[i][1])).sum();
+    let area: f64 = (0..n)
+        .map(|i| 0.5 * (polygon[i][0] * polygon[(i + 1) % n][1] - polygon[(i + 1) % n][0] * polygon[i][1]))
+        .sum();
     if area.abs() <= 1e-12 * extent.max(1e-300) * extent.max(1e-300) {
         return Err(invalid("polygon", "has zero area"));
     }
@@ -415,13 +459,26 @@ impl Grid {
         let cell = (2.0 * mean_area).sqrt().max(span / 2048.0);
         let nx = (((hi[0] - lo[0]) / cell).floor() as usize + 1).max(1);
         let ny = (((hi[1] - lo[1]) / cell).floor() as usize + 1).max(1);
-        let mut grid = Grid { origin: lo, cell, nx, ny, start: vec![0; nx * ny + 1], items: Vec::new() };
+        let mut grid = Grid {
+            origin: lo,
+            cell,
+            nx,
+            ny,
+            start: vec![0; nx * ny + 1],
+            items: Vec::new(),
+        };
         let ranges: Vec<_> = triangles
             .iter()
             .map(|tri| {
                 let ps = tri.map(|v| nodes[v]);
-                let min = [ps.iter().map(|p| p[0]).fold(f64::INFINITY, f64::min), ps.iter().map(|p| p[1]).fold(f64::INFINITY, f64::min)];
-                let max = [ps.iter().map(|p| p[0]).fold(f64::NEG_INFINITY, f64::max), ps.iter().map(|p| p[1]).fold(f64::NEG_INFINITY, f64::max)];
+                let min = [
+                    ps.iter().map(|p| p[0]).fold(f64::INFINITY, f64::min),
+                    ps.iter().map(|p| p[1]).fold(f64::INFINITY, f64::min),
+                ];
+                let max = [
+                    ps.iter().map(|p| p[0]).fold(f64::NEG_INFINITY, f64::max),
+                    ps.iter().map(|p| p[1]).fold(f64::NEG_INFINITY, f64::max),
+                ];
                 (grid.cell_of(min), grid.cell_of(max))
             })
             .collect();
@@ -480,7 +537,11 @@ mod tests {
         let mesh = Mesh::from_polygon(&poly, 1.0).unwrap();
         let total: f64 = mesh.areas.iter().sum();
         assert!((total - 80.0).abs() < 1e-9, "area {total}");
-        assert!(mesh.nodes.len() > 80 && mesh.nodes.len() < 300, "{} nodes", mesh.nodes.len());
+        assert!(
+            mesh.nodes.len() > 80 && mesh.nodes.len() < 300,
+            "{} nodes",
+            mesh.nodes.len()
+        );
         for tri in &mesh.triangles {
             let p = tri.map(|v| mesh.nodes[v]);
             for k in 0..3 {
@@ -525,8 +586,13 @@ mod tests {
         let mesh = Mesh::from_polygon(&poly, 0.5).unwrap();
         let f = |q: Vec2| 2.0 * q[0] - 3.0 * q[1] + 1.0;
         // Outside points, their projections onto the square, and an inside point (itself).
-        for (p, q) in [([-0.3, 1.2], [0.0, 1.2]), ([4.5, -1.0], [4.0, 0.0]), ([2.2, 3.01], [2.2, 3.0]),
-                       ([-7.0, 1.5], [0.0, 1.5]), ([1.5, 1.5], [1.5, 1.5])] {
+        for (p, q) in [
+            ([-0.3, 1.2], [0.0, 1.2]),
+            ([4.5, -1.0], [4.0, 0.0]),
+            ([2.2, 3.01], [2.2, 3.0]),
+            ([-7.0, 1.5], [0.0, 1.5]),
+            ([1.5, 1.5], [1.5, 1.5]),
+        ] {
             let (t, w) = mesh.nearest(p);
             let tri = mesh.triangles[t];
             let v: f64 = (0..3).map(|k| w[k] * f(mesh.nodes[tri[k]])).sum();
@@ -552,7 +618,10 @@ mod tests {
         assert!(Mesh::new(nodes.clone(), vec![[0, 1, 2]]).is_ok());
         let mut extra = nodes;
         extra.push([5.0, 5.0]);
-        assert!(Mesh::new(extra, vec![[0, 1, 2]]).is_err(), "a node in no triangle");
+        assert!(
+            Mesh::new(extra, vec![[0, 1, 2]]).is_err(),
+            "a node in no triangle"
+        );
     }
 
     fn field_and_message(e: crate::CoreError) -> (String, String) {
@@ -565,24 +634,37 @@ mod tests {
     #[test]
     fn rejects_duplicate_triangles_and_meshes_beyond_the_limits() {
         let nodes = vec![[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]];
-        let (f, m) = field_and_message(Mesh::new(nodes.clone(), vec![[0, 1, 2], [0, 2, 3], [2, 0, 1]]).unwrap_err());
-        assert_eq!((f.as_str(), m.as_str()), ("triangles", "triangle 2 repeats triangle 0"));
-        let (f, _) = field_and_message(Mesh::new(vec![[0.0, 0.0]; MAX_NODES + 1], vec![[0, 1, 2]]).unwrap_err());
+        let (f, m) =
+            field_and_message(Mesh::new(nodes.clone(), vec![[0, 1, 2], [0, 2, 3], [2, 0, 1]]).unwrap_err());
+        assert_eq!(
+            (f.as_str(), m.as_str()),
+            ("triangles", "triangle 2 repeats triangle 0")
+        );
+        let (f, _) =
+            field_and_message(Mesh::new(vec![[0.0, 0.0]; MAX_NODES + 1], vec![[0, 1, 2]]).unwrap_err());
         assert_eq!(f, "nodes");
         let (f, _) = field_and_message(Mesh::new(nodes, vec![[0, 1, 2]; MAX_TRIANGLES + 1]).unwrap_err());
         assert_eq!(f, "triangles");
         // 100 x 80 mm at 0.05 mm: ~6e6 nodes, refused from the estimate before anything is built.
-        let (f, m) = field_and_message(Mesh::from_polygon(&[[0.0, 0.0], [100.0, 0.0], [100.0, 80.0], [0.0, 80.0]], 0.05).unwrap_err());
+        let (f, m) = field_and_message(
+            Mesh::from_polygon(&[[0.0, 0.0], [100.0, 0.0], [100.0, 80.0], [0.0, 80.0]], 0.05).unwrap_err(),
+        );
         assert!(f == "element_size" && m.starts_with("too small"), "{f}: {m}");
     }
 
     #[test]
     fn polygon_messages_say_what_is_wrong() {
-        let (_, m) = field_and_message(Mesh::from_polygon(&[[0.0, 0.0], [1.0, 1.0], [1.0, 0.0], [0.0, 1.0]], 0.3).unwrap_err());
+        let (_, m) = field_and_message(
+            Mesh::from_polygon(&[[0.0, 0.0], [1.0, 1.0], [1.0, 0.0], [0.0, 1.0]], 0.3).unwrap_err(),
+        );
         assert!(m.starts_with("is self-intersecting"), "{m}");
-        let (_, m) = field_and_message(Mesh::from_polygon(&[[0.0, 0.0], [10.0, 1e-269], [10.0, 10.0], [0.0, 10.0]], 1.0).unwrap_err());
+        let (_, m) = field_and_message(
+            Mesh::from_polygon(&[[0.0, 0.0], [10.0, 1e-269], [10.0, 10.0], [0.0, 10.0]], 1.0).unwrap_err(),
+        );
         assert!(m.contains("round it to 0"), "{m}");
-        let (_, m) = field_and_message(Mesh::from_polygon(&[[0.0, 0.0], [1e300, 0.0], [0.0, 1e300]], 1e299).unwrap_err());
+        let (_, m) = field_and_message(
+            Mesh::from_polygon(&[[0.0, 0.0], [1e300, 0.0], [0.0, 1e300]], 1e299).unwrap_err(),
+        );
         assert!(m.contains("beyond the limit"), "{m}");
     }
 }

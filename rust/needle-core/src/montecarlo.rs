@@ -27,7 +27,10 @@ impl NoiseMode {
         match name {
             "persistent" => Ok(NoiseMode::Persistent),
             "per_stage" => Ok(NoiseMode::PerStage),
-            other => Err(invalid("mode", format!("expected 'persistent' or 'per_stage', got {other:?}"))),
+            other => Err(invalid(
+                "mode",
+                format!("expected 'persistent' or 'per_stage', got {other:?}"),
+            )),
         }
     }
 }
@@ -155,11 +158,23 @@ pub struct RunDraws {
 /// The draws of run `run` of the stream keyed by `seed` (DESIGN §8): the one source of every
 /// random number a Monte-Carlo run uses, so that another executor of the same plan (the Python
 /// contract's generic Monte Carlo) reproduces the runs exactly.
-pub fn draw_run(nominal: &Parameters, uncertainty: &Uncertainty, seed: u64, run: u64, n_stages: usize, mode: NoiseMode, n_z: usize) -> RunDraws {
+pub fn draw_run(
+    nominal: &Parameters,
+    uncertainty: &Uncertainty,
+    seed: u64,
+    run: u64,
+    n_stages: usize,
+    mode: NoiseMode,
+    n_z: usize,
+) -> RunDraws {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     rng.set_stream(run);
     let mut s_p = draw_persistent(nominal, uncertainty, &mut rng);
-    let initial = [uncertainty.initial_position * normal(&mut rng), uncertainty.initial_position * normal(&mut rng), uncertainty.initial_heading * normal(&mut rng)];
+    let initial = [
+        uncertainty.initial_position * normal(&mut rng),
+        uncertainty.initial_position * normal(&mut rng),
+        uncertainty.initial_heading * normal(&mut rng),
+    ];
     let mut parameters = Vec::with_capacity(n_stages);
     let mut imaging = Vec::with_capacity(n_stages);
     for t in 0..n_stages {
@@ -170,17 +185,38 @@ pub fn draw_run(nominal: &Parameters, uncertainty: &Uncertainty, seed: u64, run:
         s.insertion_error = uncertainty.sigma_insertion * normal(&mut rng);
         s.curvature_error = uncertainty.sigma_curvature * normal(&mut rng);
         parameters.push(s);
-        imaging.push((0..n_z).map(|_| uncertainty.imaging_noise * normal(&mut rng)).collect());
+        imaging.push(
+            (0..n_z)
+                .map(|_| uncertainty.imaging_noise * normal(&mut rng))
+                .collect(),
+        );
     }
-    RunDraws { parameters, initial, imaging }
+    RunDraws {
+        parameters,
+        initial,
+        imaging,
+    }
 }
 
 /// Most runs one call takes (their outcomes are held in memory together).
 pub const MAX_RUNS_PER_CALL: usize = 1 << 20;
 
 /// Runs closed-loop executions of `plan` in `sim`, drawing from the scene's uncertainty model.
-pub fn monte_carlo(sim: &Simulator, plan: &ClosedLoopPlan<'_>, mode: NoiseMode, runs: &RunRange) -> Result<RunTable> {
-    let ClosedLoopPlan { start, x_nominal, z_nominal, controls, controller, sensor, band } = *plan;
+pub fn monte_carlo(
+    sim: &Simulator,
+    plan: &ClosedLoopPlan<'_>,
+    mode: NoiseMode,
+    runs: &RunRange,
+) -> Result<RunTable> {
+    let ClosedLoopPlan {
+        start,
+        x_nominal,
+        z_nominal,
+        controls,
+        controller,
+        sensor,
+        band,
+    } = *plan;
     if let Some(b) = band {
         b.check_simulator(sim)?;
     }
@@ -188,24 +224,51 @@ pub fn monte_carlo(sim: &Simulator, plan: &ClosedLoopPlan<'_>, mode: NoiseMode, 
     let t_len = controls.len();
     let (n, p) = (controller.n, controller.p);
     if x_nominal.len() != t_len + 1 || z_nominal.len() != t_len + 1 {
-        return Err(invalid("plan", "nominal states and observations must have T+1 entries"));
+        return Err(invalid(
+            "plan",
+            "nominal states and observations must have T+1 entries",
+        ));
     }
     if p != sensor.dimension() || z_nominal.iter().any(|z| z.len() != p) {
-        return Err(invalid("controller", format!("observation size {p} does not match the sensor")));
+        return Err(invalid(
+            "controller",
+            format!("observation size {p} does not match the sensor"),
+        ));
     }
-    let sizes = [(&controller.l, t_len * N_U * n, "L"), (&controller.k, t_len * n * p, "K"), (&controller.a, t_len * n * n, "A"), (&controller.b, t_len * n * N_U, "B"), (&controller.h, (t_len + 1) * p * n, "H")];
+    let sizes = [
+        (&controller.l, t_len * N_U * n, "L"),
+        (&controller.k, t_len * n * p, "K"),
+        (&controller.a, t_len * n * n, "A"),
+        (&controller.b, t_len * n * N_U, "B"),
+        (&controller.h, (t_len + 1) * p * n, "H"),
+    ];
     for (v, len, name) in sizes {
         if v.len() != len {
-            return Err(invalid(format!("controller.{name}"), format!("expected {len} values for {t_len} stages and state size {n}, got {}", v.len())));
+            return Err(invalid(
+                format!("controller.{name}"),
+                format!(
+                    "expected {len} values for {t_len} stages and state size {n}, got {}",
+                    v.len()
+                ),
+            ));
         }
         check_finite(&format!("controller.{name}"), v)?;
     }
     if n < 4 {
-        return Err(invalid("controller", format!("state size {n} is smaller than the reduced state (4)")));
+        return Err(invalid(
+            "controller",
+            format!("state size {n} is smaller than the reduced state (4)"),
+        ));
     }
     sim.check_state(start)?;
     if runs.count > MAX_RUNS_PER_CALL {
-        return Err(invalid("n_runs", format!("{} runs in one call, more than {MAX_RUNS_PER_CALL} (call in chunks)", runs.count)));
+        return Err(invalid(
+            "n_runs",
+            format!(
+                "{} runs in one call, more than {MAX_RUNS_PER_CALL} (call in chunks)",
+                runs.count
+            ),
+        ));
     }
     let nominal = sim.config().nominal;
     let outcomes = (0..runs.count as u64)

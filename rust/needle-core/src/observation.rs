@@ -31,7 +31,10 @@ impl Sensor {
         match name {
             "tissue" => Ok(Sensor::Tissue),
             "world" => Ok(Sensor::World),
-            other => Err(invalid("sensor", format!("expected 'tissue' or 'world', got {other:?}"))),
+            other => Err(invalid(
+                "sensor",
+                format!("expected 'tissue' or 'world', got {other:?}"),
+            )),
         }
     }
 }
@@ -69,18 +72,33 @@ impl Simulator {
             .nodes
             .iter()
             .enumerate()
-            .map(|(i, p)| if u.is_empty() { *p } else { [p[0] + u[2 * i], p[1] + u[2 * i + 1]] })
+            .map(|(i, p)| {
+                if u.is_empty() {
+                    *p
+                } else {
+                    [p[0] + u[2 * i], p[1] + u[2 * i + 1]]
+                }
+            })
             .collect()
     }
 
     /// World positions of material points (obstacle vertices, the target) under the state's U.
     pub fn world_points(&self, y: &State, points: &[Vec2]) -> Vec<Vec2> {
-        points.iter().map(|&q| self.world(&y.displacements, &self.material_point(q))).collect()
+        points
+            .iter()
+            .map(|&q| self.world(&y.displacements, &self.material_point(q)))
+            .collect()
     }
 
     /// How the state stands against the task (DESIGN §7): the project's one success rule.
     pub fn outcome(&self, y: &State) -> Outcome {
-        Outcome { collided: y.collided, collision: y.collision, exited: y.exited, in_target: self.config.target.contains(y.tip().pos), reached: y.reached }
+        Outcome {
+            collided: y.collided,
+            collision: y.collision,
+            exited: y.exited,
+            in_target: self.config.target.contains(y.tip().pos),
+            reached: y.reached,
+        }
     }
 
     /// The state with what a user reads of it (world pose, outcome, the step that made it).

@@ -3,8 +3,14 @@
 use crate::error::{invalid, Result};
 
 /// Names of the uncertain parameters s = (s_p, s_a), in array order.
-pub const PARAMETER_NAMES: [&str; 6] =
-    ["youngs_modulus", "poisson_ratio", "friction", "cutting_force", "insertion_error", "curvature_error"];
+pub const PARAMETER_NAMES: [&str; 6] = [
+    "youngs_modulus",
+    "poisson_ratio",
+    "friction",
+    "cutting_force",
+    "insertion_error",
+    "curvature_error",
+];
 
 /// Actual values of the uncertain parameters (not deviations).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -25,12 +31,22 @@ pub struct Parameters {
 
 impl Parameters {
     pub fn to_array(&self) -> [f64; 6] {
-        [self.youngs_modulus, self.poisson_ratio, self.friction, self.cutting_force, self.insertion_error, self.curvature_error]
+        [
+            self.youngs_modulus,
+            self.poisson_ratio,
+            self.friction,
+            self.cutting_force,
+            self.insertion_error,
+            self.curvature_error,
+        ]
     }
 
     pub fn from_slice(s: &[f64]) -> Result<Self> {
         if s.len() != 6 {
-            return Err(invalid("s", format!("expected {} parameters {:?}, got {}", 6, PARAMETER_NAMES, s.len())));
+            return Err(invalid(
+                "s",
+                format!("expected {} parameters {:?}, got {}", 6, PARAMETER_NAMES, s.len()),
+            ));
         }
         let p = Self {
             youngs_modulus: s[0],
@@ -51,12 +67,38 @@ impl Parameters {
                 return Err(invalid(format!("s.{name}"), format!("must be finite, got {v}")));
             }
         }
-        let check = |ok: bool, name: &str, what: &str, v: f64| if ok { Ok(()) } else { Err(invalid(format!("s.{name}"), format!("{what}, got {v}"))) };
-        check(self.youngs_modulus > 0.0, "youngs_modulus", "must be > 0", self.youngs_modulus)?;
-        check(self.poisson_ratio > -1.0 && self.poisson_ratio < 0.5, "poisson_ratio", "must be in (-1, 0.5)", self.poisson_ratio)?;
+        let check = |ok: bool, name: &str, what: &str, v: f64| {
+            if ok {
+                Ok(())
+            } else {
+                Err(invalid(format!("s.{name}"), format!("{what}, got {v}")))
+            }
+        };
+        check(
+            self.youngs_modulus > 0.0,
+            "youngs_modulus",
+            "must be > 0",
+            self.youngs_modulus,
+        )?;
+        check(
+            self.poisson_ratio > -1.0 && self.poisson_ratio < 0.5,
+            "poisson_ratio",
+            "must be in (-1, 0.5)",
+            self.poisson_ratio,
+        )?;
         check(self.friction >= 0.0, "friction", "must be >= 0", self.friction)?;
-        check(self.cutting_force >= 0.0, "cutting_force", "must be >= 0", self.cutting_force)?;
-        check(self.insertion_error > -1.0, "insertion_error", "must be > -1", self.insertion_error)
+        check(
+            self.cutting_force >= 0.0,
+            "cutting_force",
+            "must be >= 0",
+            self.cutting_force,
+        )?;
+        check(
+            self.insertion_error > -1.0,
+            "insertion_error",
+            "must be > -1",
+            self.insertion_error,
+        )
     }
 }
 
@@ -66,7 +108,12 @@ pub const N_ACTUATION: usize = 2;
 
 /// The persistent parameters as the linear model sees them (columns of S, H^s; rows of Φ's
 /// parameter axis): log space where marked, so their effects are closer to linear (DESIGN §4).
-pub const PERSISTENT_NAMES: [&str; N_PERSISTENT] = ["ln_youngs_modulus", "poisson_ratio", "ln_friction", "ln_cutting_force"];
+pub const PERSISTENT_NAMES: [&str; N_PERSISTENT] = [
+    "ln_youngs_modulus",
+    "poisson_ratio",
+    "ln_friction",
+    "ln_cutting_force",
+];
 
 /// The per-stage actuation errors (columns of V).
 pub const ACTUATION_NAMES: [&str; N_ACTUATION] = ["insertion_error", "curvature_error"];
@@ -148,7 +195,10 @@ impl Uncertainty {
     pub fn from_array(a: [f64; 9]) -> Result<Self> {
         for (name, v) in UNCERTAINTY_NAMES.iter().zip(a) {
             if !(v.is_finite() && v >= 0.0) {
-                return Err(invalid(format!("uncertainty.{name}"), format!("must be finite and >= 0, got {v}")));
+                return Err(invalid(
+                    format!("uncertainty.{name}"),
+                    format!("must be finite and >= 0, got {v}"),
+                ));
             }
         }
         Ok(Self {

@@ -34,7 +34,13 @@ impl Simulator {
     }
 
     /// [`with_reduced_at`](Self::with_reduced_at) with the displacement change solved by `tissue`.
-    pub fn with_reduced_in(&self, y: &State, x: [f64; 4], s: &Parameters, tissue: &mut TissueSolver<'_>) -> Result<State> {
+    pub fn with_reduced_in(
+        &self,
+        y: &State,
+        x: [f64; 4],
+        s: &Parameters,
+        tissue: &mut TissueSolver<'_>,
+    ) -> Result<State> {
         self.check_state(y)?;
         check_finite("x", &x)?;
         self.check_reduced_in_reach(x)?;
@@ -51,7 +57,13 @@ impl Simulator {
             load.friction(&prev, &moved, s.friction, 1.0);
             load.friction(&prev, &y.shaft[k], s.friction, -1.0);
             load.cutting(&moved, &self.kernel_at(&moved), x[2], s.cutting_force, 1.0);
-            load.cutting(&y.shaft[k], &self.kernel_at(&y.shaft[k]), y.heading, s.cutting_force, -1.0);
+            load.cutting(
+                &y.shaft[k],
+                &self.kernel_at(&y.shaft[k]),
+                y.heading,
+                s.cutting_force,
+                -1.0,
+            );
             // A perturbation is never taken on a growing band, whose increments stay pending.
             if let Some(u) = tissue.apply(el, disp, load.into_rhs(), s.poisson_ratio)? {
                 z.displacements = Arc::new(u);
@@ -65,8 +77,17 @@ impl Simulator {
             let u = &z.displacements[..];
             let prev = z.shaft[k - 1];
             let chord = norm(sub(moved.pos, prev.pos));
-            let others = self.needle_world_length(&z) - if chord > 0.0 { z.cuts[k - 1] * norm(sub(self.world(u, &moved), self.world(u, &prev))) / chord } else { 0.0 };
-            let stretch = if chord > 0.0 { norm(sub(self.world(u, &moved), self.world(u, &prev))) / chord } else { 1.0 };
+            let others = self.needle_world_length(&z)
+                - if chord > 0.0 {
+                    z.cuts[k - 1] * norm(sub(self.world(u, &moved), self.world(u, &prev))) / chord
+                } else {
+                    0.0
+                };
+            let stretch = if chord > 0.0 {
+                norm(sub(self.world(u, &moved), self.world(u, &prev))) / chord
+            } else {
+                1.0
+            };
             z.cuts[k - 1] = (x[3] + slack - others) / stretch;
         }
         Ok(z)
@@ -78,12 +99,21 @@ impl Simulator {
     fn check_reduced_in_reach(&self, x: [f64; 4]) -> Result<()> {
         let [lo, hi] = bounding_box(&self.mesh().nodes);
         let diag = (hi[0] - lo[0]).hypot(hi[1] - lo[1]);
-        let outside = (lo[0] - x[0]).max(x[0] - hi[0]).max(0.0).hypot((lo[1] - x[1]).max(x[1] - hi[1]).max(0.0));
+        let outside = (lo[0] - x[0])
+            .max(x[0] - hi[0])
+            .max(0.0)
+            .hypot((lo[1] - x[1]).max(x[1] - hi[1]).max(0.0));
         if outside > diag {
             return Err(invalid("x", format!("tip position ({}, {}) is {outside:.3e} mm outside the tissue, more than its size ({diag:.3e} mm)", x[0], x[1])));
         }
         if x[3].abs() > 10.0 * diag {
-            return Err(invalid("x", format!("inserted length {} is beyond ten times the tissue's size ({diag:.3e} mm)", x[3])));
+            return Err(invalid(
+                "x",
+                format!(
+                    "inserted length {} is beyond ten times the tissue's size ({diag:.3e} mm)",
+                    x[3]
+                ),
+            ));
         }
         Ok(())
     }

@@ -35,14 +35,22 @@ pub fn reachability(tip: Vec2, heading: f64, sample: Vec2) -> (f64, f64) {
     let (dx, dy) = (sample[0] - tip[0], sample[1] - tip[1]);
     let d = dx.hypot(dy);
     let alpha = wrap_angle(dy.atan2(dx) - heading);
-    let curvature = if alpha.abs() < FRAC_PI_2 { 2.0 * alpha.sin() / d.max(1e-12) } else { f64::INFINITY };
+    let curvature = if alpha.abs() < FRAC_PI_2 {
+        2.0 * alpha.sin() / d.max(1e-12)
+    } else {
+        f64::INFINITY
+    };
     (d, curvature)
 }
 
 /// An angle in (−π, π].
 fn wrap_angle(a: f64) -> f64 {
     let r = (a + PI).rem_euclid(2.0 * PI) - PI;
-    if r == -PI { PI } else { r }
+    if r == -PI {
+        PI
+    } else {
+        r
+    }
 }
 
 /// What a search is asked for, besides the simulator.
@@ -71,7 +79,10 @@ impl SearchSettings {
             return Err(invalid("n_controls", "must be >= 1"));
         }
         if !(0.0..=1.0).contains(&self.goal_bias) {
-            return Err(invalid("goal_bias", format!("must be in [0, 1], got {}", self.goal_bias)));
+            return Err(invalid(
+                "goal_bias",
+                format!("must be in [0, 1], got {}", self.goal_bias),
+            ));
         }
         if self.n_candidates < 1 {
             return Err(invalid("n_candidates", "must be >= 1"));
@@ -80,10 +91,16 @@ impl SearchSettings {
             return Err(invalid("max_tree_iterations", "must be >= 1"));
         }
         if !(lo > 0.0 && lo <= hi && hi.is_finite()) {
-            return Err(invalid("insertion_range", format!("must satisfy 0 < lo <= hi, got [{lo}, {hi}]")));
+            return Err(invalid(
+                "insertion_range",
+                format!("must satisfy 0 < lo <= hi, got [{lo}, {hi}]"),
+            ));
         }
         if !(self.max_command > 0.0 && self.max_command <= 1.0) {
-            return Err(invalid("max_command", format!("must be in (0, 1], got {}", self.max_command)));
+            return Err(invalid(
+                "max_command",
+                format!("must be in (0, 1], got {}", self.max_command),
+            ));
         }
         if self.max_stages < 1 {
             return Err(invalid("max_stages", "must be >= 1"));
@@ -143,7 +160,12 @@ pub struct TreeSearch {
 impl TreeSearch {
     /// A search from `sim`'s initial state, expanding on `band` (a growing condensed band of `sim`)
     /// or with full steps.
-    pub fn new(sim: Arc<Simulator>, band: Option<Arc<GrowingBand>>, settings: SearchSettings, seed: u64) -> Result<Self> {
+    pub fn new(
+        sim: Arc<Simulator>,
+        band: Option<Arc<GrowingBand>>,
+        settings: SearchSettings,
+        seed: u64,
+    ) -> Result<Self> {
         settings.validate()?;
         if let Some(b) = &band {
             b.check_simulator(&sim)?;
@@ -204,13 +226,20 @@ impl TreeSearch {
                 self.old_nodes += self.tree.len() as u64;
                 self.trees += 1;
                 self.tree.clear();
-                self.tree.push(Node { state: self.root.clone(), control: [0.0; 2], parent: None, prepared: None });
+                self.tree.push(Node {
+                    state: self.root.clone(),
+                    control: [0.0; 2],
+                    parent: None,
+                    prepared: None,
+                });
                 self.tree_iterations = 0;
             }
             self.iterations += 1;
             self.tree_iterations += 1;
             let (sample, in_target) = self.sample_tip();
-            let Some(reach) = self.nearest_reachable(sample) else { continue };
+            let Some(reach) = self.nearest_reachable(sample) else {
+                continue;
+            };
             if let Some(plan) = self.connect(reach, sample, in_target)? {
                 return Ok(Some(plan));
             }
@@ -232,7 +261,10 @@ impl TreeSearch {
         }
         let [lo, hi] = self.bbox;
         loop {
-            let p = [self.rng.random_range(lo[0]..=hi[0]), self.rng.random_range(lo[1]..=hi[1])];
+            let p = [
+                self.rng.random_range(lo[0]..=hi[0]),
+                self.rng.random_range(lo[1]..=hi[1]),
+            ];
             if self.tissue.contains(p) {
                 return (p, false);
             }
@@ -249,7 +281,10 @@ impl TreeSearch {
             Target::Polygon(poly) => {
                 let [lo, hi] = self.target_box;
                 loop {
-                    let p = [self.rng.random_range(lo[0]..=hi[0]), self.rng.random_range(lo[1]..=hi[1])];
+                    let p = [
+                        self.rng.random_range(lo[0]..=hi[0]),
+                        self.rng.random_range(lo[1]..=hi[1]),
+                    ];
                     if poly.contains(p) {
                         return p;
                     }
@@ -285,7 +320,11 @@ impl TreeSearch {
         candidates.iter().find_map(|&(_, i)| {
             let y = &self.tree[i].state;
             let (distance, curvature) = reachability(y.tip().pos, y.heading, sample);
-            (curvature.abs() <= limit && y.stage < self.settings.max_stages).then_some(Reach { node: i, distance, curvature })
+            (curvature.abs() <= limit && y.stage < self.settings.max_stages).then_some(Reach {
+                node: i,
+                distance,
+                curvature,
+            })
         })
     }
 
@@ -297,10 +336,15 @@ impl TreeSearch {
     /// `reach` (its length clipped to the insertion range), then random ones.
     fn sample_controls(&mut self, reach: Reach) -> Vec<[f64; 2]> {
         let ([lo, hi], m) = (self.settings.insertion_range, self.settings.max_command);
-        let mut controls: Vec<[f64; 2]> =
-            (0..self.settings.n_controls).map(|_| [self.rng.random_range(lo..=hi), self.rng.random_range(-m..=m)]).collect();
+        let mut controls: Vec<[f64; 2]> = (0..self.settings.n_controls)
+            .map(|_| [self.rng.random_range(lo..=hi), self.rng.random_range(-m..=m)])
+            .collect();
         let half_turn = 0.5 * reach.curvature * reach.distance; // = α, the bearing off the heading
-        let arc = if half_turn.abs() < 1e-9 { reach.distance } else { reach.distance * half_turn / half_turn.sin() };
+        let arc = if half_turn.abs() < 1e-9 {
+            reach.distance
+        } else {
+            reach.distance * half_turn / half_turn.sin()
+        };
         let command = reach.curvature / self.sim.config().needle.max_curvature;
         controls[0] = [arc.clamp(lo, hi), command.clamp(-m, m)];
         controls
@@ -311,7 +355,11 @@ impl TreeSearch {
     fn extend(&mut self, reach: Reach, sample: Vec2) -> Result<Option<Node>> {
         let controls = self.sample_controls(reach);
         let children = match self.prepared(reach.node)? {
-            Some(prepared) => self.band.as_ref().expect("prepared on the band").expand_prepared(&self.sim, &prepared, &controls, &self.nominal)?,
+            Some(prepared) => self
+                .band
+                .as_ref()
+                .expect("prepared on the band")
+                .expand_prepared(&self.sim, &prepared, &controls, &self.nominal)?,
             // Full steps: without a band, or from the rebuilt field where the band cannot cover.
             None => {
                 let y = self.sim.exact_state(&self.tree[reach.node].state)?;
@@ -329,7 +377,12 @@ impl TreeSearch {
             .zip(controls)
             .filter(|(y, _)| !(y.collided || y.exited))
             .min_by(|a, b| gap(&a.0).total_cmp(&gap(&b.0)));
-        Ok(best.map(|(state, control)| Node { state, control, parent: Some(reach.node), prepared: None }))
+        Ok(best.map(|(state, control)| Node {
+            state,
+            control,
+            parent: Some(reach.node),
+            prepared: None,
+        }))
     }
 
     /// Node `i` made ready for an expansion on the band (kept for the next time); None without a
@@ -349,7 +402,9 @@ impl TreeSearch {
     fn connect(&mut self, mut reach: Reach, sample: Vec2, in_target: bool) -> Result<Option<FoundPlan>> {
         let limit = self.curvature_limit();
         for _ in 0..if in_target { self.settings.max_stages } else { 1 } {
-            let Some(node) = self.extend(reach, sample)? else { return Ok(None) };
+            let Some(node) = self.extend(reach, sample)? else {
+                return Ok(None);
+            };
             if self.sim.outcome(&node.state).success() {
                 return Ok(Some(self.plan_to(&node)));
             }
@@ -362,7 +417,11 @@ impl TreeSearch {
             if !(curvature.abs() <= limit) || distance >= reach.distance {
                 return Ok(None);
             }
-            reach = Reach { node: self.tree.len() - 1, distance, curvature };
+            reach = Reach {
+                node: self.tree.len() - 1,
+                distance,
+                curvature,
+            };
         }
         Ok(None)
     }

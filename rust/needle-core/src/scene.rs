@@ -57,26 +57,49 @@ impl Default for Uncertainty {
 impl SceneConfig {
     /// Rejects what the simulator cannot run, naming the field.
     pub fn validate(&self) -> Result<()> {
-        check_finite("tissue.polygon", &self.tissue.iter().flatten().copied().collect::<Vec<_>>())?;
+        check_finite(
+            "tissue.polygon",
+            &self.tissue.iter().flatten().copied().collect::<Vec<_>>(),
+        )?;
         self.nominal.validate()?;
         Uncertainty::from_array(self.uncertainty.to_array())?;
         let nd = &self.needle;
-        check_finite("needle", &[nd.entry[0], nd.entry[1], nd.heading, nd.max_curvature, nd.insertion_min, nd.insertion_max, nd.kernel_radius])?;
+        check_finite(
+            "needle",
+            &[
+                nd.entry[0],
+                nd.entry[1],
+                nd.heading,
+                nd.max_curvature,
+                nd.insertion_min,
+                nd.insertion_max,
+                nd.kernel_radius,
+            ],
+        )?;
         if !(nd.max_curvature > 0.0) {
             return Err(invalid("needle.max_curvature", "must be > 0"));
         }
         if !(nd.insertion_min > 0.0 && nd.insertion_min <= nd.insertion_max) {
-            return Err(invalid("needle.insertion_min", "must be > 0 and <= needle.insertion_max"));
+            return Err(invalid(
+                "needle.insertion_min",
+                "must be > 0 and <= needle.insertion_max",
+            ));
         }
         if !(nd.kernel_radius > 0.0) {
             return Err(invalid("needle.kernel_radius", "must be > 0"));
         }
         let n = self.tissue.len();
         if let Some(&e) = self.fixed_edges.iter().find(|&&e| e >= n) {
-            return Err(invalid("tissue.fixed_edges", format!("edge {e} does not exist ({n} edges)")));
+            return Err(invalid(
+                "tissue.fixed_edges",
+                format!("edge {e} does not exist ({n} edges)"),
+            ));
         }
         for (i, o) in self.obstacles.iter().enumerate() {
-            check_finite(&format!("obstacles[{i}].polygon"), &o.vertices().iter().flatten().copied().collect::<Vec<_>>())?;
+            check_finite(
+                &format!("obstacles[{i}].polygon"),
+                &o.vertices().iter().flatten().copied().collect::<Vec<_>>(),
+            )?;
         }
         Ok(())
     }
@@ -94,14 +117,27 @@ impl SceneConfig {
         w.push(self.fixed_edges.len() as u64);
         w.extend(self.fixed_edges.iter().map(|&e| e as u64));
         let nd = &self.needle;
-        w.extend([nd.entry[0], nd.entry[1], nd.heading, nd.max_curvature, nd.insertion_min, nd.insertion_max, nd.kernel_radius].map(f64::to_bits));
+        w.extend(
+            [
+                nd.entry[0],
+                nd.entry[1],
+                nd.heading,
+                nd.max_curvature,
+                nd.insertion_min,
+                nd.insertion_max,
+                nd.kernel_radius,
+            ]
+            .map(f64::to_bits),
+        );
         w.extend(self.nominal.to_array().map(f64::to_bits));
         w.push(self.obstacles.len() as u64);
         for o in &self.obstacles {
             w.extend(points(&o.vertices()));
         }
         match &self.target {
-            Target::Disc { center, radius } => w.extend([0, center[0].to_bits(), center[1].to_bits(), radius.to_bits()]),
+            Target::Disc { center, radius } => {
+                w.extend([0, center[0].to_bits(), center[1].to_bits(), radius.to_bits()])
+            }
             Target::Polygon(p) => {
                 w.push(1);
                 w.extend(points(&p.vertices()));

@@ -2,8 +2,8 @@
 //! reads the kernel (`kernel`), applies the loads (`loads`); perturbations of the reduced state are
 //! in `perturbation`, what is read of a state in `observation`.
 
-use crate::error::{check_finite, invalid, CoreError, Result};
 use crate::condensed::TissueSolver;
+use crate::error::{check_finite, invalid, CoreError, Result};
 use crate::fem::Elasticity;
 use crate::growing::GrowingBand;
 use crate::kernel::Kernel;
@@ -55,14 +55,26 @@ impl Simulator {
             None => Mesh::from_polygon(&config.tissue, config.element_size).map_err(|e| e.under("tissue"))?,
         });
         let n = config.tissue.len();
-        let size = mesh.nodes.iter().fold(0.0f64, |m, p| m.max(p[0].abs()).max(p[1].abs())).max(1.0);
+        let size = mesh
+            .nodes
+            .iter()
+            .fold(0.0f64, |m, p| m.max(p[0].abs()).max(p[1].abs()))
+            .max(1.0);
         let mut fixed_nodes = Vec::new();
         for &e in &config.fixed_edges {
-            fixed_nodes.extend(mesh.nodes_on_segment(config.tissue[e], config.tissue[(e + 1) % n], 1e-9 * size));
+            fixed_nodes.extend(mesh.nodes_on_segment(
+                config.tissue[e],
+                config.tissue[(e + 1) % n],
+                1e-9 * size,
+            ));
         }
         fixed_nodes.sort_unstable();
         fixed_nodes.dedup();
-        let elasticity = if rigid { None } else { Some(Elasticity::new(mesh.clone(), &fixed_nodes)?) };
+        let elasticity = if rigid {
+            None
+        } else {
+            Some(Elasticity::new(mesh.clone(), &fixed_nodes)?)
+        };
         if let Some(el) = &elasticity {
             // Factorise the nominal ν now so the first step is not the slow one.
             el.solve_free_in_place(config.nominal.poisson_ratio, &mut vec![0.0; el.n_free()])?;
@@ -86,7 +98,16 @@ impl Simulator {
             .zip(&mesh.centroids)
             .flat_map(|(tri, c)| tri.map(|v| norm(sub(mesh.nodes[v], *c))))
             .fold(0.0, f64::max);
-        Ok(Self { config, mesh, elasticity, fixed_nodes, id, target_center, quad_spacing, max_circumradius })
+        Ok(Self {
+            config,
+            mesh,
+            elasticity,
+            fixed_nodes,
+            id,
+            target_center,
+            quad_spacing,
+            max_circumradius,
+        })
     }
 
     pub fn config(&self) -> &SceneConfig {
@@ -123,7 +144,11 @@ impl Simulator {
         let entry = self.material_point(self.config.needle.entry);
         State {
             sim_id: self.id,
-            displacements: Arc::new(if self.is_rigid() { Vec::new() } else { vec![0.0; 2 * self.mesh.nodes.len()] }),
+            displacements: Arc::new(if self.is_rigid() {
+                Vec::new()
+            } else {
+                vec![0.0; 2 * self.mesh.nodes.len()]
+            }),
             shaft: vec![entry],
             cuts: Vec::new(),
             heading: self.config.needle.heading,
@@ -142,7 +167,10 @@ impl Simulator {
     pub fn check_state(&self, y: &State) -> Result<()> {
         self.check_fits(y)?;
         if y.partial.is_some() {
-            return Err(invalid("state", "is a planner's partial state: rebuild its field first (Simulator::exact_state)"));
+            return Err(invalid(
+                "state",
+                "is a planner's partial state: rebuild its field first (Simulator::exact_state)",
+            ));
         }
         Ok(())
     }
@@ -151,12 +179,20 @@ impl Simulator {
     /// shaft, the flags or the reduced state may take it as it is).
     pub fn check_fits(&self, y: &State) -> Result<()> {
         if y.sim_id != self.id {
-            return Err(invalid("state", "was made by a different simulator (scene, mesh or rigid mode differ)"));
+            return Err(invalid(
+                "state",
+                "was made by a different simulator (scene, mesh or rigid mode differ)",
+            ));
         }
         // A decoded state passed its checksum; its indices are still checked before they are used.
         let n_tri = self.mesh.triangles.len();
-        let dofs = if self.is_rigid() { 0 } else { 2 * self.mesh.nodes.len() };
-        if y.displacements.len() != dofs || y.shaft.iter().any(|p| p.inside() && p.element as usize >= n_tri) {
+        let dofs = if self.is_rigid() {
+            0
+        } else {
+            2 * self.mesh.nodes.len()
+        };
+        if y.displacements.len() != dofs || y.shaft.iter().any(|p| p.inside() && p.element as usize >= n_tri)
+        {
             return Err(invalid("state", "does not fit this simulator's mesh"));
         }
         if y.collision.is_some_and(|(o, _)| o >= self.config.obstacles.len()) {
@@ -169,8 +205,13 @@ impl Simulator {
     /// U = base + K̂(ν)⁻¹ load (DESIGN §11); any other state as it is.
     pub fn exact_state<'a>(&self, y: &'a State) -> Result<std::borrow::Cow<'a, State>> {
         self.check_fits(y)?;
-        let Some(p) = &y.partial else { return Ok(std::borrow::Cow::Borrowed(y)) };
-        let el = self.elasticity.as_ref().ok_or_else(|| invalid("state", "a partial state of rigid tissue"))?;
+        let Some(p) = &y.partial else {
+            return Ok(std::borrow::Cow::Borrowed(y));
+        };
+        let el = self
+            .elasticity
+            .as_ref()
+            .ok_or_else(|| invalid("state", "a partial state of rigid tissue"))?;
         let mut load = vec![0.0; el.n_free()];
         for &(j, v) in &p.load {
             load[j as usize] = v;
@@ -189,7 +230,11 @@ impl Simulator {
         if u.is_empty() {
             return [0.0, 0.0];
         }
-        let (element, weights) = if p.inside() { (p.element as usize, p.weights) } else { self.mesh.nearest(p.pos) };
+        let (element, weights) = if p.inside() {
+            (p.element as usize, p.weights)
+        } else {
+            self.mesh.nearest(p.pos)
+        };
         let tri = self.mesh.triangles[element];
         let mut d = [0.0, 0.0];
         for k in 0..3 {
@@ -221,7 +266,11 @@ impl Simulator {
         shaft
             .iter()
             .map(|p| {
-                let (element, weights) = if p.inside() { (p.element as usize, p.weights) } else { self.mesh.nearest(p.pos) };
+                let (element, weights) = if p.inside() {
+                    (p.element as usize, p.weights)
+                } else {
+                    self.mesh.nearest(p.pos)
+                };
                 (self.mesh.triangles[element], weights)
             })
             .collect()
@@ -231,7 +280,17 @@ impl Simulator {
     /// segment's friction and the moved cutting force differ between f(shaft_{t+1}, U_t) and
     /// f(shaft_t, U_t).
     #[allow(clippy::too_many_arguments)]
-    fn stage_load(&self, el: &Elasticity, u: &[f64], s: &Parameters, y: &State, tip_kernel: &Kernel, new_tip: &MaterialPoint, new_kernel: &Kernel, heading: f64) -> Rhs {
+    fn stage_load(
+        &self,
+        el: &Elasticity,
+        u: &[f64],
+        s: &Parameters,
+        y: &State,
+        tip_kernel: &Kernel,
+        new_tip: &MaterialPoint,
+        new_kernel: &Kernel,
+        heading: f64,
+    ) -> Rhs {
         let tip = y.tip();
         let mut load = LoadIncrement::new(self, el, u, s.youngs_modulus);
         load.friction(tip, new_tip, s.friction, 1.0);
@@ -272,12 +331,24 @@ impl Simulator {
             // The needle leaves the tissue: exited, and nothing beyond the boundary to load.
             return Ok(1.0);
         }
-        let rhs = self.stage_load(el, u, s, y, tip_kernel, &probe_tip, &self.kernel_at(&probe_tip), heading);
+        let rhs = self.stage_load(
+            el,
+            u,
+            s,
+            y,
+            tip_kernel,
+            &probe_tip,
+            &self.kernel_at(&probe_tip),
+            heading,
+        );
         let mut shaft = Vec::with_capacity(y.shaft.len() + 1);
         shaft.extend_from_slice(&y.shaft);
         shaft.push(probe_tip);
         let reads = self.shaft_reads(&shaft);
-        let dofs: Vec<usize> = reads.iter().flat_map(|(nodes, _)| nodes.iter().flat_map(|&n| [2 * n, 2 * n + 1])).collect();
+        let dofs: Vec<usize> = reads
+            .iter()
+            .flat_map(|(nodes, _)| nodes.iter().flat_map(|&n| [2 * n, 2 * n + 1]))
+            .collect();
         let du = tissue.probe(el, &rhs, s.poisson_ratio, &dofs)?;
         let world: Vec<Vec2> = shaft
             .iter()
@@ -295,13 +366,25 @@ impl Simulator {
         let mut cuts = y.cuts.clone();
         cuts.push(cut);
         let gained = stretched_length(&shaft, &cuts, &world) - shaft_length;
-        Ok(if gained > 0.0 { (cut_world / gained).clamp(MIN_CUT_FACTOR, MAX_CUT_FACTOR) } else { 1.0 })
+        Ok(if gained > 0.0 {
+            (cut_world / gained).clamp(MIN_CUT_FACTOR, MAX_CUT_FACTOR)
+        } else {
+            1.0
+        })
     }
 
     /// Material length of the arc from `tip` (heading `theta`, curvature `kappa`) whose world
     /// length under `u` (chord stretch times arc length, as in `needle_world_length`) is
     /// `cut_world`, by fixed-point iteration from `guess`.
-    pub(crate) fn material_cut(&self, u: &[f64], tip: &MaterialPoint, theta: f64, kappa: f64, cut_world: f64, guess: f64) -> f64 {
+    pub(crate) fn material_cut(
+        &self,
+        u: &[f64],
+        tip: &MaterialPoint,
+        theta: f64,
+        kappa: f64,
+        cut_world: f64,
+        guess: f64,
+    ) -> f64 {
         if u.is_empty() || cut_world == 0.0 {
             return guess;
         }
@@ -328,7 +411,10 @@ impl Simulator {
     /// Clamps a control to its bounds: δ ∈ [δ_min, δ_max], c ∈ [−1, 1].
     pub fn clamp_control(&self, u: [f64; 2]) -> ([f64; 2], bool) {
         let nd = &self.config.needle;
-        let c = [u[0].clamp(nd.insertion_min, nd.insertion_max), u[1].clamp(-1.0, 1.0)];
+        let c = [
+            u[0].clamp(nd.insertion_min, nd.insertion_max),
+            u[1].clamp(-1.0, 1.0),
+        ];
         (c, c != u)
     }
 
@@ -340,7 +426,13 @@ impl Simulator {
 
     /// [`step`](Self::step) with the displacement increment solved by `tissue` (full, or
     /// condensed on a band around a plan: DESIGN §11).
-    pub fn step_in(&self, y: &State, u: [f64; 2], s: &Parameters, tissue: &mut TissueSolver<'_>) -> Result<(State, StepInfo)> {
+    pub fn step_in(
+        &self,
+        y: &State,
+        u: [f64; 2],
+        s: &Parameters,
+        tissue: &mut TissueSolver<'_>,
+    ) -> Result<(State, StepInfo)> {
         self.step_with(y, u, s, true, tissue)
     }
 
@@ -350,17 +442,33 @@ impl Simulator {
     }
 
     /// [`step_unclamped`](Self::step_unclamped) solved by `tissue`.
-    pub fn step_unclamped_in(&self, y: &State, u: [f64; 2], s: &Parameters, tissue: &mut TissueSolver<'_>) -> Result<(State, StepInfo)> {
+    pub fn step_unclamped_in(
+        &self,
+        y: &State,
+        u: [f64; 2],
+        s: &Parameters,
+        tissue: &mut TissueSolver<'_>,
+    ) -> Result<(State, StepInfo)> {
         self.step_with(y, u, s, false, tissue)
     }
 
-    fn step_with(&self, y: &State, u: [f64; 2], s: &Parameters, clamp: bool, tissue: &mut TissueSolver<'_>) -> Result<(State, StepInfo)> {
+    fn step_with(
+        &self,
+        y: &State,
+        u: [f64; 2],
+        s: &Parameters,
+        clamp: bool,
+        tissue: &mut TissueSolver<'_>,
+    ) -> Result<(State, StepInfo)> {
         self.check_state(y)?;
         check_finite("u", &u)?;
         s.validate()?;
         let (u, clamped) = if clamp { self.clamp_control(u) } else { (u, false) };
         if !(u[0] > 0.0) {
-            return Err(invalid("u", format!("insertion length must be > 0, got {}", u[0])));
+            return Err(invalid(
+                "u",
+                format!("insertion length must be > 0, got {}", u[0]),
+            ));
         }
         let nd = &self.config.needle;
         // 1. Actual actuation.
@@ -381,7 +489,10 @@ impl Simulator {
         let tip_kernel = tissue.kernel_at(self, &tip);
         let f = tip_kernel.mean_deformation_gradient(self, disp);
         let tau = [y.heading.cos(), y.heading.sin()];
-        let stretch = norm([f[0][0] * tau[0] + f[0][1] * tau[1], f[1][0] * tau[0] + f[1][1] * tau[1]]);
+        let stretch = norm([
+            f[0][0] * tau[0] + f[0][1] * tau[1],
+            f[1][0] * tau[0] + f[1][1] * tau[1],
+        ]);
         let mut cut = self.material_cut(disp, &tip, y.heading, kappa, cut_world, cut_world / stretch);
         // The full field, once a condensed trajectory has left its band.
         let mut rebuilt: Option<Vec<f64>> = None;
@@ -389,7 +500,18 @@ impl Simulator {
             let (probe, _) = arc(tip.pos, y.heading, kappa, cut);
             rebuilt = tissue.field_for(el, probe, s.poisson_ratio)?;
             let u = rebuilt.as_deref().unwrap_or(disp);
-            cut *= self.implicit_cut_factor(el, u, s, y, &tip_kernel, kappa, cut, cut_world, shaft_length, tissue)?;
+            cut *= self.implicit_cut_factor(
+                el,
+                u,
+                s,
+                y,
+                &tip_kernel,
+                kappa,
+                cut,
+                cut_world,
+                shaft_length,
+                tissue,
+            )?;
         }
         // 3. The bevel cuts a circular arc relative to the tissue.
         let (p_new, heading) = arc(tip.pos, y.heading, kappa, cut);
@@ -413,7 +535,12 @@ impl Simulator {
         next.shaft.push(new_tip);
         next.cuts.extend_from_slice(&y.cuts);
         next.cuts.push(cut);
-        if let Some(i) = self.config.obstacles.iter().position(|o| o.intersects_segment(tip.pos, p_new)) {
+        if let Some(i) = self
+            .config
+            .obstacles
+            .iter()
+            .position(|o| o.intersects_segment(tip.pos, p_new))
+        {
             next.collided = true;
             next.collision.get_or_insert((i, y.stage));
         }
@@ -439,9 +566,17 @@ impl Simulator {
 
     /// Runs a control sequence with parameters `s` (one for every stage, or one per stage);
     /// returns the states after each stage (not the start state).
-    pub fn rollout(&self, y: &State, controls: &[[f64; 2]], s: &[Parameters]) -> Result<(Vec<State>, Vec<StepInfo>)> {
+    pub fn rollout(
+        &self,
+        y: &State,
+        controls: &[[f64; 2]],
+        s: &[Parameters],
+    ) -> Result<(Vec<State>, Vec<StepInfo>)> {
         if !(s.len() == 1 || s.len() == controls.len()) {
-            return Err(invalid("s", format!("expected 1 or {} parameter rows, got {}", controls.len(), s.len())));
+            return Err(invalid(
+                "s",
+                format!("expected 1 or {} parameter rows, got {}", controls.len(), s.len()),
+            ));
         }
         let mut states = Vec::with_capacity(controls.len());
         let mut infos = Vec::with_capacity(controls.len());
@@ -458,23 +593,43 @@ impl Simulator {
     /// The reduced states after each stage of a rollout whose steps solve the tissue with
     /// `tissue` (condensed on a band, DESIGN §11), and whether it fell back to full steps. Only
     /// reduced states leave: a condensed field is exact on the band alone.
-    pub fn reduced_rollout_in(&self, y: &State, controls: &[[f64; 2]], s: &[Parameters], tissue: &mut TissueSolver<'_>) -> Result<Vec<[f64; 4]>> {
+    pub fn reduced_rollout_in(
+        &self,
+        y: &State,
+        controls: &[[f64; 2]],
+        s: &[Parameters],
+        tissue: &mut TissueSolver<'_>,
+    ) -> Result<Vec<[f64; 4]>> {
         if !(s.len() == 1 || s.len() == controls.len()) {
-            return Err(invalid("s", format!("expected 1 or {} parameter rows, got {}", controls.len(), s.len())));
+            return Err(invalid(
+                "s",
+                format!("expected 1 or {} parameter rows, got {}", controls.len(), s.len()),
+            ));
         }
         let mut out = Vec::with_capacity(controls.len());
         let mut cur = y.clone();
         for (t, &u) in controls.iter().enumerate() {
-            cur = self.step_in(&cur, u, &s[if s.len() == 1 { 0 } else { t }], tissue)?.0;
+            cur = self
+                .step_in(&cur, u, &s[if s.len() == 1 { 0 } else { t }], tissue)?
+                .0;
             out.push(self.reduced(&cur));
         }
         Ok(out)
     }
 
     /// [`rollout`](Self::rollout) as snapshots, what a user reads.
-    pub fn rollout_snapshots(&self, y: &State, controls: &[[f64; 2]], s: &[Parameters]) -> Result<Vec<Snapshot>> {
+    pub fn rollout_snapshots(
+        &self,
+        y: &State,
+        controls: &[[f64; 2]],
+        s: &[Parameters],
+    ) -> Result<Vec<Snapshot>> {
         let (states, infos) = self.rollout(y, controls, s)?;
-        Ok(states.into_iter().zip(infos).map(|(y, info)| self.snapshot(y, Some(info))).collect())
+        Ok(states
+            .into_iter()
+            .zip(infos)
+            .map(|(y, info)| self.snapshot(y, Some(info)))
+            .collect())
     }
 
     /// Static displacements (2n) of the tissue under nodal forces (2n, N/mm) with the cached
@@ -490,7 +645,13 @@ impl Simulator {
     /// what a step from `y` reads (sequentially, so that the children do not depend on the thread
     /// count), then the children step on it and come out partial states. A node the
     /// band cannot cover (its memory bound) is expanded with full steps from its rebuilt field.
-    pub fn expand_growing(&self, y: &State, controls: &[[f64; 2]], s: &Parameters, band: &GrowingBand) -> Result<Vec<Snapshot>> {
+    pub fn expand_growing(
+        &self,
+        y: &State,
+        controls: &[[f64; 2]],
+        s: &Parameters,
+        band: &GrowingBand,
+    ) -> Result<Vec<Snapshot>> {
         let mut children = self.expand_states(y, controls, s, Some(band))?;
         // What a user reads of a child (its world pose) needs its pending increment.
         let dofs = band.read();
@@ -506,12 +667,21 @@ impl Simulator {
     }
 
     fn snapshots(&self, children: Vec<(State, StepInfo)>) -> Result<Vec<Snapshot>> {
-        Ok(children.into_iter().map(|(y, info)| self.snapshot(y, Some(info))).collect())
+        Ok(children
+            .into_iter()
+            .map(|(y, info)| self.snapshot(y, Some(info)))
+            .collect())
     }
 
     /// The children of [`expand`](Self::expand) (`band` None) or
     /// [`expand_growing`](Self::expand_growing), without what a user reads of them.
-    pub fn expand_states(&self, y: &State, controls: &[[f64; 2]], s: &Parameters, band: Option<&GrowingBand>) -> Result<Vec<(State, StepInfo)>> {
+    pub fn expand_states(
+        &self,
+        y: &State,
+        controls: &[[f64; 2]],
+        s: &Parameters,
+        band: Option<&GrowingBand>,
+    ) -> Result<Vec<(State, StepInfo)>> {
         use rayon::prelude::*;
         let Some(band) = band else {
             self.check_state(y)?;
@@ -553,6 +723,9 @@ fn check_step_finite(y: &State) -> Result<()> {
     if finite {
         Ok(())
     } else {
-        Err(CoreError::Numerical(format!("step {}: the new state is not finite (the parameters or control overflow the model)", y.stage)))
+        Err(CoreError::Numerical(format!(
+            "step {}: the new state is not finite (the parameters or control overflow the model)",
+            y.stage
+        )))
     }
 }

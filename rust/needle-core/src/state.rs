@@ -19,8 +19,16 @@ impl MaterialPoint {
     /// `p` located in `mesh` (outside the tissue: no element).
     pub fn locate(mesh: &Mesh, p: Vec2) -> Self {
         match mesh.locate(p) {
-            Some((t, w)) => MaterialPoint { pos: p, element: t as u32, weights: w },
-            None => MaterialPoint { pos: p, element: u32::MAX, weights: [0.0; 3] },
+            Some((t, w)) => MaterialPoint {
+                pos: p,
+                element: t as u32,
+                weights: w,
+            },
+            None => MaterialPoint {
+                pos: p,
+                element: u32::MAX,
+                weights: [0.0; 3],
+            },
         }
     }
 
@@ -148,7 +156,10 @@ impl Snapshot {
     /// Little-endian encoding with a magic, a version and an FNV-1a checksum over everything: a
     /// corrupted or truncated encoding is rejected, never decoded into another state.
     pub fn encode(&self) -> Vec<u8> {
-        debug_assert!(self.state.partial.is_none(), "a partial state's field is not all there to encode");
+        debug_assert!(
+            self.state.partial.is_none(),
+            "a partial state's field is not all there to encode"
+        );
         let y = &self.state;
         let flags = y.collided as u64
             | (y.exited as u64) << 1
@@ -159,8 +170,23 @@ impl Snapshot {
             | (self.outcome.in_target as u64) << 6;
         let (ci, cs) = y.collision.unwrap_or((0, 0));
         let control = self.step.map_or([0.0; 2], |s| s.control);
-        let mut w: Vec<u64> = vec![VERSION, y.sim_id, y.stage as u64, y.heading.to_bits(), y.inserted_length.to_bits(), flags, ci as u64, cs as u64];
-        w.extend([self.n_nodes as u64, y.displacements.len() as u64, y.shaft.len() as u64, control[0].to_bits(), control[1].to_bits()]);
+        let mut w: Vec<u64> = vec![
+            VERSION,
+            y.sim_id,
+            y.stage as u64,
+            y.heading.to_bits(),
+            y.inserted_length.to_bits(),
+            flags,
+            ci as u64,
+            cs as u64,
+        ];
+        w.extend([
+            self.n_nodes as u64,
+            y.displacements.len() as u64,
+            y.shaft.len() as u64,
+            control[0].to_bits(),
+            control[1].to_bits(),
+        ]);
         w.extend(self.tip_pose.map(f64::to_bits));
         debug_assert_eq!(w.len(), HEADER_WORDS);
         w.extend(y.displacements.iter().map(|x| x.to_bits()));
@@ -169,7 +195,11 @@ impl Snapshot {
             w.extend(p.weights.map(f64::to_bits));
         }
         w.extend(y.cuts.iter().map(|x| x.to_bits()));
-        w.extend(self.shaft_world.iter().flat_map(|p| [p[0].to_bits(), p[1].to_bits()]));
+        w.extend(
+            self.shaft_world
+                .iter()
+                .flat_map(|p| [p[0].to_bits(), p[1].to_bits()]),
+        );
         let mut bytes = MAGIC.to_vec();
         bytes.extend(w.iter().flat_map(|x| x.to_le_bytes()));
         let sum = fnv_bytes(bytes.iter().copied());
@@ -181,14 +211,20 @@ impl Snapshot {
     /// anything is allocated, and the state's own invariants are checked after.
     pub fn decode(bytes: &[u8]) -> Result<Self> {
         let bad = |why: &str| invalid("state", format!("not a valid encoded needle state ({why})"));
-        if bytes.len() < MAGIC.len() + 8 * (HEADER_WORDS + 1) || &bytes[..MAGIC.len()] != MAGIC || !bytes.len().is_multiple_of(8) {
+        if bytes.len() < MAGIC.len() + 8 * (HEADER_WORDS + 1)
+            || &bytes[..MAGIC.len()] != MAGIC
+            || !bytes.len().is_multiple_of(8)
+        {
             return Err(bad("wrong length or magic"));
         }
         let (body, sum) = bytes.split_at(bytes.len() - 8);
         if fnv_bytes(body.iter().copied()) != u64::from_le_bytes(sum.try_into().expect("8 bytes")) {
             return Err(bad("checksum mismatch: the data is corrupted"));
         }
-        let w: Vec<u64> = body[MAGIC.len()..].chunks_exact(8).map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes"))).collect();
+        let w: Vec<u64> = body[MAGIC.len()..]
+            .chunks_exact(8)
+            .map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes")))
+            .collect();
         if w[0] != VERSION {
             return Err(bad(&format!("codec version {} is not {VERSION}", w[0])));
         }
@@ -196,7 +232,9 @@ impl Snapshot {
         let (n_nodes, n_u, n_s) = (w[8], w[9], w[10]);
         // 6 words per shaft point, one cut per point after the first, 2 world coordinates each.
         // Per shaft point 6 words, a cut (none for the first) and 2 world coordinates.
-        let expected = (n_s.checked_mul(9)).and_then(|s| s.checked_add(n_u)).and_then(|s| s.checked_add(HEADER_WORDS as u64 - 1));
+        let expected = (n_s.checked_mul(9))
+            .and_then(|s| s.checked_add(n_u))
+            .and_then(|s| s.checked_add(HEADER_WORDS as u64 - 1));
         if n_s == 0 || expected != Some(w.len() as u64) {
             return Err(bad("lengths do not match the data"));
         }
@@ -211,13 +249,20 @@ impl Snapshot {
         let mut shaft = Vec::with_capacity(n_s);
         for b in w[at..at + 6 * n_s].chunks_exact(6) {
             let element = u32::try_from(b[2]).map_err(|_| bad("element index out of range"))?;
-            shaft.push(MaterialPoint { pos: [f(b[0]), f(b[1])], element, weights: [f(b[3]), f(b[4]), f(b[5])] });
+            shaft.push(MaterialPoint {
+                pos: [f(b[0]), f(b[1])],
+                element,
+                weights: [f(b[3]), f(b[4]), f(b[5])],
+            });
         }
         at += 6 * n_s;
         let cuts: Vec<f64> = w[at..at + n_s - 1].iter().map(|&x| f(x)).collect();
         at += n_s - 1;
         let shaft_world: Vec<Vec2> = w[at..].chunks_exact(2).map(|c| [f(c[0]), f(c[1])]).collect();
-        let step = (flags & 16 != 0).then(|| StepInfo { control: [f(w[11]), f(w[12])], clamped: flags & 32 != 0 });
+        let step = (flags & 16 != 0).then(|| StepInfo {
+            control: [f(w[11]), f(w[12])],
+            clamped: flags & 32 != 0,
+        });
         let state = State {
             sim_id: w[1],
             displacements: Arc::new(displacements),
@@ -237,8 +282,21 @@ impl Snapshot {
             return Err(bad("displacement field does not match the node count"));
         }
         state.check_invariants()?;
-        let outcome = Outcome { collided: state.collided, collision: state.collision, exited: state.exited, in_target: flags & 64 != 0, reached: state.reached };
-        Ok(Self { state, step, n_nodes, tip_pose: [f(w[13]), f(w[14]), f(w[15])], shaft_world, outcome })
+        let outcome = Outcome {
+            collided: state.collided,
+            collision: state.collision,
+            exited: state.exited,
+            in_target: flags & 64 != 0,
+            reached: state.reached,
+        };
+        Ok(Self {
+            state,
+            step,
+            n_nodes,
+            tip_pose: [f(w[13]), f(w[14]), f(w[15])],
+            shaft_world,
+            outcome,
+        })
     }
 }
 
@@ -251,13 +309,17 @@ impl State {
             return bad("shaft, cuts and stage do not agree");
         }
         let finite = |v: f64| v.is_finite();
-        if !(finite(self.heading) && finite(self.inserted_length) ) {
+        if !(finite(self.heading) && finite(self.inserted_length)) {
             return bad("heading or inserted length not finite");
         }
         if !self.displacements.iter().all(|&v| finite(v)) || !self.cuts.iter().all(|&v| finite(v)) {
             return bad("non-finite displacement or cut");
         }
-        if !self.shaft.iter().all(|p| p.pos.iter().chain(&p.weights).all(|&v| finite(v))) {
+        if !self
+            .shaft
+            .iter()
+            .all(|p| p.pos.iter().chain(&p.weights).all(|&v| finite(v)))
+        {
             return bad("non-finite shaft point");
         }
         if self.collided != self.collision.is_some() {

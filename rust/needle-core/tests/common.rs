@@ -25,8 +25,16 @@ pub fn prototype_scene(e: f64, element_size: f64) -> SceneConfig {
             insertion_error: 0.0,
             curvature_error: 0.0,
         },
-        obstacles: vec![Polygon::new(&[[40.0, 60.0], [50.0, 60.0], [50.0, 70.0], [40.0, 70.0]])],
-        target: Target::Disc { center: [80.0, 40.0], radius: 2.0 },
+        obstacles: vec![Polygon::new(&[
+            [40.0, 60.0],
+            [50.0, 60.0],
+            [50.0, 70.0],
+            [40.0, 70.0],
+        ])],
+        target: Target::Disc {
+            center: [80.0, 40.0],
+            radius: 2.0,
+        },
         uncertainty: Default::default(),
     }
 }

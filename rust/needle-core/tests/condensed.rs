@@ -31,12 +31,18 @@ fn condensed_rollout_equals_the_full_one_on_the_band() {
     assert!(!tissue.fell_back());
     let scale = full.displacements.iter().fold(0.0f64, |m, v| m.max(v.abs()));
     for &g in band.dofs() {
-        assert!((full.displacements[g] - cond.displacements[g]).abs() <= 1e-12 * scale, "dof {g}");
+        assert!(
+            (full.displacements[g] - cond.displacements[g]).abs() <= 1e-12 * scale,
+            "dof {g}"
+        );
     }
     for (a, b) in full.shaft.iter().zip(&cond.shaft) {
         assert!((a.pos[0] - b.pos[0]).abs() < 1e-10 && (a.pos[1] - b.pos[1]).abs() < 1e-10);
     }
-    assert_eq!((full.collided, full.exited, full.reached), (cond.collided, cond.exited, cond.reached));
+    assert_eq!(
+        (full.collided, full.exited, full.reached),
+        (cond.collided, cond.exited, cond.reached)
+    );
 }
 
 #[test]

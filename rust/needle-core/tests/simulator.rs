@@ -15,7 +15,10 @@ fn rigid_mode_tip_follows_the_analytic_arc() {
         // The analytic circle: centre at distance 1/κ left of the heading.
         let c = [p[0] - th.sin() / k, p[1] + th.cos() / k];
         let q = y.tip().pos;
-        assert!(((q[0] - c[0]).hypot(q[1] - c[1]) - 1.0 / k.abs()).abs() < 1e-9, "stage {t}");
+        assert!(
+            ((q[0] - c[0]).hypot(q[1] - c[1]) - 1.0 / k.abs()).abs() < 1e-9,
+            "stage {t}"
+        );
         (p, th) = arc(p, th, k, 2.0);
         assert!((q[0] - p[0]).abs() < 1e-12 && (q[1] - p[1]).abs() < 1e-12);
         assert!((y.heading - th).abs() < 1e-14);
@@ -53,7 +56,10 @@ fn needle_is_inextensible_and_straight_insertion_stays_on_axis() {
         };
         let increment = sim.needle_world_length(&next) - before_increment;
         let drift = sim.needle_world_length(&next) - next.inserted_length;
-        println!("stage {:2}: step increment {increment:+.4} mm, world − L {drift:+.4} mm", next.stage);
+        println!(
+            "stage {:2}: step increment {increment:+.4} mm, world − L {drift:+.4} mm",
+            next.stage
+        );
         explicit_error += increment.abs();
         implicit_error += drift.abs();
         y = next;
@@ -61,7 +67,10 @@ fn needle_is_inextensible_and_straight_insertion_stays_on_axis() {
     // The secant is exact for a response linear in the cut: what is left is the kernel's
     // nonlinearity, an order of magnitude below the increment the explicit cut leaves (and nothing
     // accumulates: the next stage re-measures the shaft).
-    assert!(implicit_error < 0.1 * explicit_error, "world − L summed {implicit_error} mm vs increments {explicit_error} mm");
+    assert!(
+        implicit_error < 0.1 * explicit_error,
+        "world − L summed {implicit_error} mm vs increments {explicit_error} mm"
+    );
     // Mesh is not exactly symmetric, so the axis is kept to a small fraction of a mm.
     assert!((y.tip().pos[1] - 40.0).abs() < 0.05, "tip y {}", y.tip().pos[1]);
 }
@@ -81,11 +90,16 @@ fn bad_parameters_and_foreign_states_are_rejected() {
 fn snapshots_round_trip_through_bytes() {
     let sim = Simulator::new(prototype_scene(0.04, 4.0), false).unwrap();
     let s = sim.config().nominal;
-    let snaps = sim.rollout_snapshots(&sim.initial_state(), &s_curve()[..6], &[s]).unwrap();
+    let snaps = sim
+        .rollout_snapshots(&sim.initial_state(), &s_curve()[..6], &[s])
+        .unwrap();
     let y = &snaps[5];
     let back = needle_core::Snapshot::decode(&y.encode()).unwrap();
     assert_eq!(&back, y);
-    assert_eq!(sim.step(&back.state, [2.0, 0.5], &s).unwrap(), sim.step(&y.state, [2.0, 0.5], &s).unwrap());
+    assert_eq!(
+        sim.step(&back.state, [2.0, 0.5], &s).unwrap(),
+        sim.step(&y.state, [2.0, 0.5], &s).unwrap()
+    );
     assert!(needle_core::Snapshot::decode(&y.encode()[..40]).is_err());
 }
 
@@ -94,12 +108,19 @@ fn every_single_bit_flip_of_an_encoded_state_is_rejected() {
     // A corrupted state must never load as a different one (the checksum covers every byte).
     let sim = Simulator::new(prototype_scene(0.04, 8.0), false).unwrap();
     let s = sim.config().nominal;
-    let y = sim.rollout_snapshots(&sim.initial_state(), &s_curve()[..3], &[s]).unwrap().pop().unwrap();
+    let y = sim
+        .rollout_snapshots(&sim.initial_state(), &s_curve()[..3], &[s])
+        .unwrap()
+        .pop()
+        .unwrap();
     let bytes = y.encode();
     for bit in 0..8 * bytes.len() {
         let mut b = bytes.clone();
         b[bit / 8] ^= 1 << (bit % 8);
-        assert!(needle_core::Snapshot::decode(&b).is_err(), "bit {bit} flipped and still decoded");
+        assert!(
+            needle_core::Snapshot::decode(&b).is_err(),
+            "bit {bit} flipped and still decoded"
+        );
     }
     for cut in [0, 8, bytes.len() / 2, bytes.len() - 1] {
         assert!(needle_core::Snapshot::decode(&bytes[..cut]).is_err());
@@ -110,7 +131,10 @@ fn every_single_bit_flip_of_an_encoded_state_is_rejected() {
 fn a_state_of_a_simulator_with_another_target_is_rejected() {
     let sim = Simulator::new(prototype_scene(0.04, 8.0), false).unwrap();
     let mut other = prototype_scene(0.04, 8.0);
-    other.target = needle_core::collision::Target::Disc { center: [80.0, 40.0], radius: 3.0 };
+    other.target = needle_core::collision::Target::Disc {
+        center: [80.0, 40.0],
+        radius: 3.0,
+    };
     let other = Simulator::new(other, false).unwrap();
     let y = other.initial_state();
     assert!(sim.step(&y, [2.0, 0.0], &sim.config().nominal).is_err());

@@ -31,20 +31,32 @@ fn field<'py>(obj: &Bound<'py, PyAny>, name: &str, path: &str) -> PyResult<Bound
 }
 
 fn float(obj: &Bound<'_, PyAny>, name: &str, path: &str) -> PyResult<f64> {
-    field(obj, name, path)?.extract::<f64>().map_err(|_| value_error(&format!("{path}.{name}"), "expected a number"))
+    field(obj, name, path)?
+        .extract::<f64>()
+        .map_err(|_| value_error(&format!("{path}.{name}"), "expected a number"))
 }
 
 /// An (n, 2) float array, from a numpy array or nested sequences.
 pub(crate) fn points(field: &str, obj: &Bound<'_, PyAny>) -> PyResult<Vec<Vec2>> {
     let np = obj.py().import("numpy")?;
-    let a = np.call_method1("asarray", (obj, "float64")).map_err(|_| value_error(field, "expected an (n, 2) array of numbers"))?;
-    let a: PyReadonlyArray2<f64> = a.extract().map_err(|_| value_error(field, "expected an (n, 2) array of numbers"))?;
+    let a = np
+        .call_method1("asarray", (obj, "float64"))
+        .map_err(|_| value_error(field, "expected an (n, 2) array of numbers"))?;
+    let a: PyReadonlyArray2<f64> = a
+        .extract()
+        .map_err(|_| value_error(field, "expected an (n, 2) array of numbers"))?;
     points_of(field, &a)
 }
 
 /// A point (2,), from a numpy array or a sequence.
 pub(crate) fn point(field: &str, obj: &Bound<'_, PyAny>) -> PyResult<Vec2> {
-    let p = points(field, &obj.py().import("numpy")?.call_method1("reshape", (obj, (-1, 2))).map_err(|_| value_error(field, "expected 2 numbers"))?)?;
+    let p = points(
+        field,
+        &obj.py()
+            .import("numpy")?
+            .call_method1("reshape", (obj, (-1, 2)))
+            .map_err(|_| value_error(field, "expected 2 numbers"))?,
+    )?;
     match p[..] {
         [q] => Ok(q),
         _ => Err(value_error(field, "expected 2 numbers")),
@@ -53,13 +65,17 @@ pub(crate) fn point(field: &str, obj: &Bound<'_, PyAny>) -> PyResult<Vec2> {
 
 pub(crate) fn points_of(field: &str, a: &PyReadonlyArray2<'_, f64>) -> PyResult<Vec<Vec2>> {
     if a.shape()[1] != 2 {
-        return Err(value_error(field, format!("expected shape (n, 2), got {:?}", a.shape())));
+        return Err(value_error(
+            field,
+            format!("expected shape (n, 2), got {:?}", a.shape()),
+        ));
     }
     Ok(a.as_array().rows().into_iter().map(|r| [r[0], r[1]]).collect())
 }
 
 pub(crate) fn fixed<const N: usize>(field: &str, a: &[f64]) -> PyResult<[f64; N]> {
-    a.try_into().map_err(|_| value_error(field, format!("expected {N} values, got {}", a.len())))
+    a.try_into()
+        .map_err(|_| value_error(field, format!("expected {N} values, got {}", a.len())))
 }
 
 impl<'a, 'py> FromPyObject<'a, 'py> for Wrap<SceneConfig> {
@@ -72,19 +88,36 @@ impl<'a, 'py> FromPyObject<'a, 'py> for Wrap<SceneConfig> {
         let needle = field(&scene, "needle", "scene")?;
         let target = field(&scene, "target", "scene")?;
         let entry = point("needle.entry", &field(&needle, "entry", "needle")?)?;
-        let fixed_edges: Vec<usize> = field(&tissue, "fixed_edges", "tissue")?.extract().map_err(|_| value_error("tissue.fixed_edges", "expected edge indices >= 0"))?;
+        let fixed_edges: Vec<usize> = field(&tissue, "fixed_edges", "tissue")?
+            .extract()
+            .map_err(|_| value_error("tissue.fixed_edges", "expected edge indices >= 0"))?;
         let obstacles = field(&scene, "obstacles", "scene")?
             .try_iter()?
             .enumerate()
-            .map(|(i, o)| Ok(Polygon::new(&points(&format!("obstacles[{i}].polygon"), &field(&o?, "polygon", &format!("obstacles[{i}]"))?)?)))
+            .map(|(i, o)| {
+                Ok(Polygon::new(&points(
+                    &format!("obstacles[{i}].polygon"),
+                    &field(&o?, "polygon", &format!("obstacles[{i}]"))?,
+                )?))
+            })
             .collect::<PyResult<Vec<_>>>()?;
         let target = match (field_opt(&target, "polygon"), field_opt(&target, "radius")) {
             (Some(p), None) => Target::Polygon(Polygon::new(&points("target.polygon", &p)?)),
             (None, Some(r)) => {
                 let center = point("target.center", &field(&target, "center", "target")?)?;
-                Target::Disc { center, radius: r.extract().map_err(|_| value_error("target.radius", "expected a number"))? }
+                Target::Disc {
+                    center,
+                    radius: r
+                        .extract()
+                        .map_err(|_| value_error("target.radius", "expected a number"))?,
+                }
             }
-            _ => return Err(value_error("target", "give exactly one of a radius (disc) or a polygon")),
+            _ => {
+                return Err(value_error(
+                    "target",
+                    "give exactly one of a radius (disc) or a polygon",
+                ))
+            }
         };
         let uncertainty = match field_opt(&scene, "uncertainty") {
             None => Uncertainty::default(),
@@ -128,18 +161,25 @@ impl<'a, 'py> FromPyObject<'a, 'py> for Wrap<Mesh> {
     type Error = PyErr;
 
     fn extract(obj: Borrowed<'a, 'py, PyAny>) -> PyResult<Self> {
-        let (nodes, triangles): (PyReadonlyArray2<f64>, PyReadonlyArray2<i64>) =
-            obj.extract().map_err(|_| value_error("mesh", "expected (nodes (n, 2) float64, triangles (m, 3) int64)"))?;
+        let (nodes, triangles): (PyReadonlyArray2<f64>, PyReadonlyArray2<i64>) = obj
+            .extract()
+            .map_err(|_| value_error("mesh", "expected (nodes (n, 2) float64, triangles (m, 3) int64)"))?;
         mesh_from_arrays(&nodes, &triangles).map(Wrap)
     }
 }
 
 /// A validated core mesh from node (n, 2) and triangle (m, 3) arrays.
-pub(crate) fn mesh_from_arrays(nodes: &PyReadonlyArray2<'_, f64>, triangles: &PyReadonlyArray2<'_, i64>) -> PyResult<Mesh> {
+pub(crate) fn mesh_from_arrays(
+    nodes: &PyReadonlyArray2<'_, f64>,
+    triangles: &PyReadonlyArray2<'_, i64>,
+) -> PyResult<Mesh> {
     let nodes = points_of("mesh.nodes", nodes)?;
     let n = nodes.len() as i64;
     if triangles.shape()[1] != 3 {
-        return Err(value_error("mesh.triangles", format!("expected shape (m, 3), got {:?}", triangles.shape())));
+        return Err(value_error(
+            "mesh.triangles",
+            format!("expected shape (m, 3), got {:?}", triangles.shape()),
+        ));
     }
     let mut tris = Vec::with_capacity(triangles.shape()[0]);
     for r in triangles.as_array().rows() {
@@ -155,7 +195,9 @@ impl<'a, 'py> FromPyObject<'a, 'py> for Wrap<Sensor> {
     type Error = PyErr;
 
     fn extract(obj: Borrowed<'a, 'py, PyAny>) -> PyResult<Self> {
-        let s = obj.cast::<PyString>().map_err(|_| value_error("sensor", "expected 'tissue' or 'world'"))?;
+        let s = obj
+            .cast::<PyString>()
+            .map_err(|_| value_error("sensor", "expected 'tissue' or 'world'"))?;
         Sensor::from_name(&s.to_cow()?).map(Wrap).map_err(to_py)
     }
 }
@@ -164,7 +206,9 @@ impl<'a, 'py> FromPyObject<'a, 'py> for Wrap<NoiseMode> {
     type Error = PyErr;
 
     fn extract(obj: Borrowed<'a, 'py, PyAny>) -> PyResult<Self> {
-        let s = obj.cast::<PyString>().map_err(|_| value_error("mode", "expected 'persistent' or 'per_stage'"))?;
+        let s = obj
+            .cast::<PyString>()
+            .map_err(|_| value_error("mode", "expected 'persistent' or 'per_stage'"))?;
         NoiseMode::from_name(&s.to_cow()?).map(Wrap).map_err(to_py)
     }
 }
@@ -172,9 +216,20 @@ impl<'a, 'py> FromPyObject<'a, 'py> for Wrap<NoiseMode> {
 /// Parameter rows (k, 6) in [`PARAMETER_NAMES`] order, each validated.
 pub(crate) fn parameter_rows(a: &PyReadonlyArray2<'_, f64>) -> PyResult<Vec<Parameters>> {
     if a.shape()[1] != PARAMETER_NAMES.len() {
-        return Err(value_error("s", format!("expected shape (k, {}), got {:?}", PARAMETER_NAMES.len(), a.shape())));
+        return Err(value_error(
+            "s",
+            format!(
+                "expected shape (k, {}), got {:?}",
+                PARAMETER_NAMES.len(),
+                a.shape()
+            ),
+        ));
     }
-    a.as_array().rows().into_iter().map(|r| Parameters::from_slice(&r.to_vec()).map_err(to_py)).collect()
+    a.as_array()
+        .rows()
+        .into_iter()
+        .map(|r| Parameters::from_slice(&r.to_vec()).map_err(to_py))
+        .collect()
 }
 
 pub(crate) fn points_to_py<'py>(py: Python<'py>, p: &[Vec2]) -> Bound<'py, PyArray2<f64>> {
@@ -187,7 +242,12 @@ pub(crate) fn field_to_py<'py>(py: Python<'py>, u: &[f64]) -> Bound<'py, PyArray
 }
 
 /// A sequence of equally shaped nalgebra matrices as (T, rows, cols).
-pub(crate) fn matrices_to_py<'py, R, C, S>(py: Python<'py>, m: &[needle_core::nalgebra::Matrix<f64, R, C, S>], rows: usize, cols: usize) -> Bound<'py, PyArray3<f64>>
+pub(crate) fn matrices_to_py<'py, R, C, S>(
+    py: Python<'py>,
+    m: &[needle_core::nalgebra::Matrix<f64, R, C, S>],
+    rows: usize,
+    cols: usize,
+) -> Bound<'py, PyArray3<f64>>
 where
     R: needle_core::nalgebra::Dim,
     C: needle_core::nalgebra::Dim,
@@ -197,6 +257,10 @@ where
 }
 
 /// (k, T+1, 4) trajectories.
-pub(crate) fn trajectories_to_py<'py>(py: Python<'py>, tr: &[Vec<[f64; 4]>], t1: usize) -> Bound<'py, PyArray3<f64>> {
+pub(crate) fn trajectories_to_py<'py>(
+    py: Python<'py>,
+    tr: &[Vec<[f64; 4]>],
+    t1: usize,
+) -> Bound<'py, PyArray3<f64>> {
     Array3::from_shape_fn((tr.len(), t1, 4), |(i, t, j)| tr[i][t][j]).into_pyarray(py)
 }

@@ -11,9 +11,15 @@ use std::sync::Arc;
 
 /// Meshes a simple polygon: returns (nodes (n, 2), triangles (m, 3)).
 #[pyfunction]
-pub(crate) fn mesh_polygon<'py>(py: Python<'py>, polygon: PyReadonlyArray2<'py, f64>, element_size: f64) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<i64>>)> {
+pub(crate) fn mesh_polygon<'py>(
+    py: Python<'py>,
+    polygon: PyReadonlyArray2<'py, f64>,
+    element_size: f64,
+) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<i64>>)> {
     let poly = points_of("polygon", &polygon)?;
-    let mesh = py.detach(|| Mesh::from_polygon(&poly, element_size)).map_err(to_py)?;
+    let mesh = py
+        .detach(|| Mesh::from_polygon(&poly, element_size))
+        .map_err(to_py)?;
     let tris = Array2::from_shape_fn((mesh.triangles.len(), 3), |(i, j)| mesh.triangles[i][j] as i64);
     Ok((points_to_py(py, &mesh.nodes), tris.into_pyarray(py)))
 }
@@ -36,13 +42,31 @@ pub(crate) fn solve_static<'py>(
     let fixed: Vec<usize> = fixed_nodes
         .as_array()
         .iter()
-        .map(|&v| if v < 0 || v >= n { Err(value_error("fixed_nodes", format!("node {v} out of range"))) } else { Ok(v as usize) })
+        .map(|&v| {
+            if v < 0 || v >= n {
+                Err(value_error("fixed_nodes", format!("node {v} out of range")))
+            } else {
+                Ok(v as usize)
+            }
+        })
         .collect::<PyResult<_>>()?;
-    let forces: Vec<f64> = points_of("nodal_forces", &nodal_forces)?.into_iter().flatten().collect();
-    let prescribed: Option<Vec<f64>> = fixed_values.map(|a| points_of("fixed_values", &a).map(|p| p.into_iter().flatten().collect())).transpose()?;
+    let forces: Vec<f64> = points_of("nodal_forces", &nodal_forces)?
+        .into_iter()
+        .flatten()
+        .collect();
+    let prescribed: Option<Vec<f64>> = fixed_values
+        .map(|a| points_of("fixed_values", &a).map(|p| p.into_iter().flatten().collect()))
+        .transpose()?;
     let mesh = Arc::new(mesh_from_arrays(&nodes, &triangles)?);
     let u = py
-        .detach(|| Elasticity::new(mesh, &fixed)?.solve_with_prescribed(youngs_modulus, poisson_ratio, &forces, prescribed.as_deref()))
+        .detach(|| {
+            Elasticity::new(mesh, &fixed)?.solve_with_prescribed(
+                youngs_modulus,
+                poisson_ratio,
+                &forces,
+                prescribed.as_deref(),
+            )
+        })
         .map_err(to_py)?;
     Ok(field_to_py(py, &u))
 }

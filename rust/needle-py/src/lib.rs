@@ -2,7 +2,10 @@
 //! No simulation logic lives here; a file per bound concept.
 
 use needle_core::observation::Sensor;
-use needle_core::{ACTUATION_NAMES, MAX_NODES, MAX_THREADS, MAX_TRIANGLES, PARAMETER_NAMES, PERSISTENT_NAMES, UNCERTAINTY_NAMES};
+use needle_core::{
+    ACTUATION_NAMES, MAX_NODES, MAX_THREADS, MAX_TRIANGLES, PARAMETER_NAMES, PERSISTENT_NAMES,
+    UNCERTAINTY_NAMES,
+};
 use pyo3::prelude::*;
 
 mod condensed;
@@ -21,7 +24,10 @@ fn check_thread_count() -> PyResult<()> {
     if let Ok(value) = std::env::var("RAYON_NUM_THREADS") {
         if let Ok(n) = value.trim().parse::<u64>() {
             if n > MAX_THREADS as u64 {
-                return Err(errors::value_error("RAYON_NUM_THREADS", &format!("must be at most {MAX_THREADS} threads, got {n}")));
+                return Err(errors::value_error(
+                    "RAYON_NUM_THREADS",
+                    &format!("must be at most {MAX_THREADS} threads, got {n}"),
+                ));
             }
         }
     }

@@ -19,24 +19,60 @@ impl TreeSearch {
     #[new]
     #[pyo3(signature = (simulator, seed, *, n_controls, goal_bias, n_candidates, max_tree_iterations, insertion_range, max_command, max_stages, band=None))]
     #[allow(clippy::too_many_arguments)]
-    fn new(simulator: PyRef<'_, Simulator>, seed: u64, n_controls: usize, goal_bias: f64, n_candidates: usize, max_tree_iterations: u64,
-           insertion_range: [f64; 2], max_command: f64, max_stages: usize, band: Option<PyRef<'_, PlannerBand>>) -> PyResult<Self> {
-        let settings = SearchSettings { n_controls, goal_bias, n_candidates, max_tree_iterations, insertion_range, max_command, max_stages };
+    fn new(
+        simulator: PyRef<'_, Simulator>,
+        seed: u64,
+        n_controls: usize,
+        goal_bias: f64,
+        n_candidates: usize,
+        max_tree_iterations: u64,
+        insertion_range: [f64; 2],
+        max_command: f64,
+        max_stages: usize,
+        band: Option<PyRef<'_, PlannerBand>>,
+    ) -> PyResult<Self> {
+        let settings = SearchSettings {
+            n_controls,
+            goal_bias,
+            n_candidates,
+            max_tree_iterations,
+            insertion_range,
+            max_command,
+            max_stages,
+        };
         let band = band.map(|b| b.inner.clone());
-        let inner = needle_core::planner::TreeSearch::new(simulator.core().clone(), band, settings, seed).map_err(to_py)?;
-        Ok(Self { inner: Mutex::new(inner) })
+        let inner = needle_core::planner::TreeSearch::new(simulator.core().clone(), band, settings, seed)
+            .map_err(to_py)?;
+        Ok(Self {
+            inner: Mutex::new(inner),
+        })
     }
 
     /// Iterates until a plan (its controls (T, 2) and nominal tip path (T+1, 2)), `max_iterations`
     /// iterations in all, or `seconds` from now (None). GIL released.
     #[allow(clippy::type_complexity)]
-    fn run<'py>(&self, py: Python<'py>, max_iterations: u64, seconds: f64) -> PyResult<Option<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>)>> {
+    fn run<'py>(
+        &self,
+        py: Python<'py>,
+        max_iterations: u64,
+        seconds: f64,
+    ) -> PyResult<Option<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>)>> {
         if !(seconds >= 0.0 && seconds.is_finite()) {
-            return Err(crate::errors::value_error("seconds", format!("must be a finite number >= 0, got {seconds}")));
+            return Err(crate::errors::value_error(
+                "seconds",
+                format!("must be a finite number >= 0, got {seconds}"),
+            ));
         }
         let deadline = Instant::now() + Duration::from_secs_f64(seconds);
-        let found = py.detach(|| self.lock().run(max_iterations, deadline)).map_err(to_py)?;
-        Ok(found.map(|plan| (crate::convert::points_to_py(py, &plan.controls), crate::convert::points_to_py(py, &plan.path))))
+        let found = py
+            .detach(|| self.lock().run(max_iterations, deadline))
+            .map_err(to_py)?;
+        Ok(found.map(|plan| {
+            (
+                crate::convert::points_to_py(py, &plan.controls),
+                crate::convert::points_to_py(py, &plan.path),
+            )
+        }))
     }
 
     /// The next iteration starts a fresh tree.
@@ -78,13 +114,24 @@ impl TreeSearch {
 /// Distance and curvature of the arc from tips at `positions` (k, 2) with `headings` (k,) through
 /// `sample` (2,) (needle-core `planner::reachability`).
 #[pyfunction]
-pub(crate) fn reachability<'py>(py: Python<'py>, positions: numpy::PyReadonlyArray2<'py, f64>, headings: numpy::PyReadonlyArray1<'py, f64>,
-                                sample: [f64; 2]) -> PyResult<(Bound<'py, numpy::PyArray1<f64>>, Bound<'py, numpy::PyArray1<f64>>)> {
+pub(crate) fn reachability<'py>(
+    py: Python<'py>,
+    positions: numpy::PyReadonlyArray2<'py, f64>,
+    headings: numpy::PyReadonlyArray1<'py, f64>,
+    sample: [f64; 2],
+) -> PyResult<(Bound<'py, numpy::PyArray1<f64>>, Bound<'py, numpy::PyArray1<f64>>)> {
     let positions = crate::convert::points_of("positions", &positions)?;
     let headings = headings.as_slice()?;
     if headings.len() != positions.len() {
-        return Err(crate::errors::value_error("headings", format!("expected {} headings, got {}", positions.len(), headings.len())));
+        return Err(crate::errors::value_error(
+            "headings",
+            format!("expected {} headings, got {}", positions.len(), headings.len()),
+        ));
     }
-    let (d, k): (Vec<f64>, Vec<f64>) = positions.iter().zip(headings).map(|(&p, &h)| needle_core::planner::reachability(p, h, sample)).unzip();
+    let (d, k): (Vec<f64>, Vec<f64>) = positions
+        .iter()
+        .zip(headings)
+        .map(|(&p, &h)| needle_core::planner::reachability(p, h, sample))
+        .unzip();
     Ok((numpy::PyArray1::from_vec(py, d), numpy::PyArray1::from_vec(py, k)))
 }

@@ -79,12 +79,20 @@ impl Linearization {
     /// World sensor: (T+1, 4 + 2T, 4), ∂x_t/∂w for every noise source; None for the tissue sensor.
     #[getter]
     fn Gamma<'py>(&self, py: Python<'py>) -> Option<Bound<'py, PyArray3<f64>>> {
-        (!self.inner.gamma.is_empty()).then(|| matrices_to_py(py, &self.inner.gamma, self.inner.n_sources(), N_X))
+        (!self.inner.gamma.is_empty())
+            .then(|| matrices_to_py(py, &self.inner.gamma, self.inner.n_sources(), N_X))
     }
     /// World sensor: (T+1, 4 + 2T, n_z), ∂z_t/∂w; None for the tissue sensor.
     #[getter]
     fn Omega<'py>(&self, py: Python<'py>) -> Option<Bound<'py, PyArray3<f64>>> {
-        (!self.inner.omega.is_empty()).then(|| matrices_to_py(py, &self.inner.omega, self.inner.n_sources(), self.inner.sensor.dimension()))
+        (!self.inner.omega.is_empty()).then(|| {
+            matrices_to_py(
+                py,
+                &self.inner.omega,
+                self.inner.n_sources(),
+                self.inner.sensor.dimension(),
+            )
+        })
     }
 }
 

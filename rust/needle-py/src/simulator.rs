@@ -13,7 +13,10 @@ use needle_core::montecarlo::{draw_run, monte_carlo, ClosedLoopPlan, Controller,
 use needle_core::observation::Sensor;
 use needle_core::{Parameters, SceneConfig, PARAMETER_NAMES};
 use numpy::ndarray::Array2;
-use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3, PyUntypedArrayMethods};
+use numpy::{
+    IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3,
+    PyUntypedArrayMethods,
+};
 use pyo3::prelude::*;
 use std::borrow::Cow;
 use std::sync::Arc;
@@ -56,9 +59,18 @@ impl Simulator {
     /// of meshing the tissue polygon.
     #[new]
     #[pyo3(signature = (scene, *, rigid=false, mesh=None))]
-    fn new(py: Python<'_>, scene: Wrap<SceneConfig>, rigid: bool, mesh: Option<Wrap<Mesh>>) -> PyResult<Self> {
-        let inner = py.detach(|| needle_core::Simulator::with_mesh(scene.0, mesh.map(|m| m.0), rigid)).map_err(to_py)?;
-        Ok(Self { inner: Arc::new(inner) })
+    fn new(
+        py: Python<'_>,
+        scene: Wrap<SceneConfig>,
+        rigid: bool,
+        mesh: Option<Wrap<Mesh>>,
+    ) -> PyResult<Self> {
+        let inner = py
+            .detach(|| needle_core::Simulator::with_mesh(scene.0, mesh.map(|m| m.0), rigid))
+            .map_err(to_py)?;
+        Ok(Self {
+            inner: Arc::new(inner),
+        })
     }
 
     /// Reference node positions (n, 2), mm.
@@ -101,7 +113,13 @@ impl Simulator {
 
     /// One stage from `state` with control u = (δ, c) and parameters s (6,), None for nominal.
     #[pyo3(signature = (state, u, s=None))]
-    fn step(&self, py: Python<'_>, state: &State, u: PyReadonlyArray1<'_, f64>, s: Option<PyReadonlyArray1<'_, f64>>) -> PyResult<State> {
+    fn step(
+        &self,
+        py: Python<'_>,
+        state: &State,
+        u: PyReadonlyArray1<'_, f64>,
+        s: Option<PyReadonlyArray1<'_, f64>>,
+    ) -> PyResult<State> {
         let s = self.params(s)?;
         let u = fixed::<2>("u", u.as_slice()?)?;
         let sim = &self.inner;
@@ -113,7 +131,13 @@ impl Simulator {
     /// Runs controls (T, 2) from `state` with parameters (1, 6) for all stages or (T, 6) per stage;
     /// returns the T states after each stage.
     #[pyo3(signature = (state, controls, s=None))]
-    fn rollout(&self, py: Python<'_>, state: &State, controls: PyReadonlyArray2<'_, f64>, s: Option<PyReadonlyArray2<'_, f64>>) -> PyResult<Vec<State>> {
+    fn rollout(
+        &self,
+        py: Python<'_>,
+        state: &State,
+        controls: PyReadonlyArray2<'_, f64>,
+        s: Option<PyReadonlyArray2<'_, f64>>,
+    ) -> PyResult<Vec<State>> {
         let controls = points_of("controls", &controls)?;
         let schedule = match s {
             None => vec![self.inner.config().nominal],
@@ -121,14 +145,23 @@ impl Simulator {
         };
         let sim = &self.inner;
         let y0 = self.checked(state)?;
-        let snaps = py.detach(|| sim.rollout_snapshots(&y0, &controls, &schedule)).map_err(to_py)?;
+        let snaps = py
+            .detach(|| sim.rollout_snapshots(&y0, &controls, &schedule))
+            .map_err(to_py)?;
         Ok(snaps.into_iter().map(State::from).collect())
     }
 
     /// The reduced states (T, 4) after each stage of a rollout on a condensed band, and whether it
     /// fell back to full steps. GIL released.
     #[pyo3(signature = (state, controls, band, s=None))]
-    fn reduced_rollout<'py>(&self, py: Python<'py>, state: &State, controls: PyReadonlyArray2<'py, f64>, band: PyRef<'py, Band>, s: Option<PyReadonlyArray2<'py, f64>>) -> PyResult<(Bound<'py, PyArray2<f64>>, bool)> {
+    fn reduced_rollout<'py>(
+        &self,
+        py: Python<'py>,
+        state: &State,
+        controls: PyReadonlyArray2<'py, f64>,
+        band: PyRef<'py, Band>,
+        s: Option<PyReadonlyArray2<'py, f64>>,
+    ) -> PyResult<(Bound<'py, PyArray2<f64>>, bool)> {
         let controls = points_of("controls", &controls)?;
         let schedule = match s {
             None => vec![self.inner.config().nominal],
@@ -150,7 +183,12 @@ impl Simulator {
 
     /// Static displacements (n, 2) under nodal forces (n, 2) with the cached factorisation.
     #[pyo3(signature = (forces, s=None))]
-    fn static_displacements<'py>(&self, py: Python<'py>, forces: PyReadonlyArray2<'py, f64>, s: Option<PyReadonlyArray1<'py, f64>>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    fn static_displacements<'py>(
+        &self,
+        py: Python<'py>,
+        forces: PyReadonlyArray2<'py, f64>,
+        s: Option<PyReadonlyArray1<'py, f64>>,
+    ) -> PyResult<Bound<'py, PyArray2<f64>>> {
         let s = self.params(s)?;
         let f: Vec<f64> = points_of("forces", &forces)?.into_iter().flatten().collect();
         let sim = &self.inner;
@@ -161,14 +199,22 @@ impl Simulator {
     /// One step from `state` for each of k candidate controls (k, 2), in parallel; k states.
     /// With a planner `band` the children step on it and come out partial states (DESIGN §11).
     #[pyo3(signature = (state, controls, s=None, band=None))]
-    fn expand(&self, py: Python<'_>, state: &State, controls: PyReadonlyArray2<'_, f64>, s: Option<PyReadonlyArray1<'_, f64>>, band: Option<PyRef<'_, PlannerBand>>) -> PyResult<Vec<State>> {
+    fn expand(
+        &self,
+        py: Python<'_>,
+        state: &State,
+        controls: PyReadonlyArray2<'_, f64>,
+        s: Option<PyReadonlyArray1<'_, f64>>,
+        band: Option<PyRef<'_, PlannerBand>>,
+    ) -> PyResult<Vec<State>> {
         let s = self.params(s)?;
         let controls = points_of("controls", &controls)?;
         let sim = &self.inner;
         let children = match band {
             Some(b) => {
                 let band = b.inner.clone();
-                py.detach(|| sim.expand_growing(state.core(), &controls, &s, &band)).map_err(to_py)?
+                py.detach(|| sim.expand_growing(state.core(), &controls, &s, &band))
+                    .map_err(to_py)?
             }
             None => {
                 let y = self.checked(state)?;
@@ -180,13 +226,35 @@ impl Simulator {
 
     /// Linearisation around a plan's T+1 states and T controls (DESIGN §5). GIL released; parallel.
     #[pyo3(signature = (states, controls, sensor, band=None))]
-    fn linearize(&self, py: Python<'_>, states: Vec<PyRef<'_, State>>, controls: PyReadonlyArray2<'_, f64>, sensor: Wrap<Sensor>, band: Option<PyRef<'_, Band>>) -> PyResult<Linearization> {
+    fn linearize(
+        &self,
+        py: Python<'_>,
+        states: Vec<PyRef<'_, State>>,
+        controls: PyReadonlyArray2<'_, f64>,
+        sensor: Wrap<Sensor>,
+        band: Option<PyRef<'_, Band>>,
+    ) -> PyResult<Linearization> {
         let controls = points_of("controls", &controls)?;
-        let states: Vec<needle_core::State> = states.iter().map(|st| self.checked(st).map(Cow::into_owned)).collect::<PyResult<_>>()?;
+        let states: Vec<needle_core::State> = states
+            .iter()
+            .map(|st| self.checked(st).map(Cow::into_owned))
+            .collect::<PyResult<_>>()?;
         let sim = &self.inner;
         let nominal = sim.config().nominal;
         let band = band.as_ref().map(|b| &b.inner);
-        let lin = py.detach(|| linearize(sim, &states, &controls, &nominal, sensor.0, &Steps::default(), band)).map_err(to_py)?;
+        let lin = py
+            .detach(|| {
+                linearize(
+                    sim,
+                    &states,
+                    &controls,
+                    &nominal,
+                    sensor.0,
+                    &Steps::default(),
+                    band,
+                )
+            })
+            .map_err(to_py)?;
         Ok(Linearization::from(lin))
     }
 
@@ -219,16 +287,52 @@ impl Simulator {
         if x_nominal.shape()[1] != 4 {
             return Err(crate::errors::value_error("x_nominal", "expected shape (T+1, 4)"));
         }
-        let xs: Vec<[f64; 4]> = x_nominal.as_array().rows().into_iter().map(|r| [r[0], r[1], r[2], r[3]]).collect();
-        let zs: Vec<Vec<f64>> = z_nominal.as_array().rows().into_iter().map(|r| r.to_vec()).collect();
+        let xs: Vec<[f64; 4]> = x_nominal
+            .as_array()
+            .rows()
+            .into_iter()
+            .map(|r| [r[0], r[1], r[2], r[3]])
+            .collect();
+        let zs: Vec<Vec<f64>> = z_nominal
+            .as_array()
+            .rows()
+            .into_iter()
+            .map(|r| r.to_vec())
+            .collect();
         let controls = points_of("controls", &controls)?;
-        let controller = Controller { n: A.shape()[1], p: H.shape()[1], l: flat(&L), k: flat(&K), a: flat(&A), b: flat(&B), h: flat(&H) };
+        let controller = Controller {
+            n: A.shape()[1],
+            p: H.shape()[1],
+            l: flat(&L),
+            k: flat(&K),
+            a: flat(&A),
+            b: flat(&B),
+            h: flat(&H),
+        };
         let start = self.checked(start)?;
-        let plan = ClosedLoopPlan { start: &start, x_nominal: &xs, z_nominal: &zs, controls: &controls, controller: &controller, sensor: sensor.0, band: band.as_ref().map(|b| &b.inner) };
-        let runs = RunRange { seed, first: first_run, count: n_runs, keep_trajectories };
+        let plan = ClosedLoopPlan {
+            start: &start,
+            x_nominal: &xs,
+            z_nominal: &zs,
+            controls: &controls,
+            controller: &controller,
+            sensor: sensor.0,
+            band: band.as_ref().map(|b| &b.inner),
+        };
+        let runs = RunRange {
+            seed,
+            first: first_run,
+            count: n_runs,
+            keep_trajectories,
+        };
         let sim = &self.inner;
-        let table = py.detach(|| monte_carlo(sim, &plan, mode.0, &runs)).map_err(to_py)?;
-        Ok(MonteCarloRuns { table, stages: controls.len() })
+        let table = py
+            .detach(|| monte_carlo(sim, &plan, mode.0, &runs))
+            .map_err(to_py)?;
+        Ok(MonteCarloRuns {
+            table,
+            stages: controls.len(),
+        })
     }
 
     /// The random draws of Monte-Carlo run `run` of the stream keyed by `seed` over `n_stages`
@@ -244,35 +348,64 @@ impl Simulator {
         n_stages: usize,
         mode: Wrap<NoiseMode>,
         sensor: Wrap<Sensor>,
-    ) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>, Bound<'py, PyArray2<f64>>)> {
+    ) -> PyResult<(
+        Bound<'py, PyArray2<f64>>,
+        Bound<'py, PyArray1<f64>>,
+        Bound<'py, PyArray2<f64>>,
+    )> {
         let config = self.inner.config();
         let n_z = sensor.0.dimension();
-        let d = draw_run(&config.nominal, &config.uncertainty, seed, run, n_stages, mode.0, n_z);
+        let d = draw_run(
+            &config.nominal,
+            &config.uncertainty,
+            seed,
+            run,
+            n_stages,
+            mode.0,
+            n_z,
+        );
         let s = Array2::from_shape_fn((n_stages, 6), |(t, j)| d.parameters[t].to_array()[j]);
         let imaging = Array2::from_shape_fn((n_stages, n_z), |(t, j)| d.imaging[t][j]);
-        Ok((s.into_pyarray(py), PyArray1::from_slice(py, &d.initial), imaging.into_pyarray(py)))
+        Ok((
+            s.into_pyarray(py),
+            PyArray1::from_slice(py, &d.initial),
+            imaging.into_pyarray(py),
+        ))
     }
 
     /// The condensed tissue around a nominal shaft `path` (k, 2) and the `extra` points (m, 2) an
     /// observation reads, for tips within `width` mm of the path (DESIGN §11). GIL released.
-    fn condensed_band(&self, py: Python<'_>, path: PyReadonlyArray2<'_, f64>, extra: PyReadonlyArray2<'_, f64>, width: f64) -> PyResult<Band> {
+    fn condensed_band(
+        &self,
+        py: Python<'_>,
+        path: PyReadonlyArray2<'_, f64>,
+        extra: PyReadonlyArray2<'_, f64>,
+        width: f64,
+    ) -> PyResult<Band> {
         let (path, extra) = (points_of("path", &path)?, points_of("extra", &extra)?);
         let sim = &self.inner;
         let nu = sim.config().nominal.poisson_ratio;
-        let inner = py.detach(|| needle_core::condensed::Band::new(sim, &path, &extra, width, nu)).map_err(to_py)?;
+        let inner = py
+            .detach(|| needle_core::condensed::Band::new(sim, &path, &extra, width, nu))
+            .map_err(to_py)?;
         Ok(Band { inner })
     }
 
     /// An empty growing band for planning (DESIGN §11) with at most `max_bytes` of compliance.
     fn planner_band(&self, max_bytes: usize) -> PyResult<PlannerBand> {
         let inner = needle_core::growing::GrowingBand::new(&self.inner, max_bytes).map_err(to_py)?;
-        Ok(PlannerBand { inner: Arc::new(inner) })
+        Ok(PlannerBand {
+            inner: Arc::new(inner),
+        })
     }
 
     /// The state with its reduced state replaced by x (4,) (DESIGN §5 perturbations).
     fn with_reduced(&self, state: &State, x: PyReadonlyArray1<'_, f64>) -> PyResult<State> {
         let x = fixed::<4>("x", x.as_slice()?)?;
-        let y = self.inner.with_reduced(&*self.checked(state)?, x).map_err(to_py)?;
+        let y = self
+            .inner
+            .with_reduced(&*self.checked(state)?, x)
+            .map_err(to_py)?;
         Ok(self.inner.snapshot(y, None).into())
     }
 
@@ -284,19 +417,38 @@ impl Simulator {
     }
 
     /// Noise-free observation: tissue sensor (2,) or world sensor (4,).
-    fn observe<'py>(&self, py: Python<'py>, state: &State, sensor: Wrap<Sensor>) -> PyResult<Bound<'py, PyArray1<f64>>> {
-        Ok(PyArray1::from_vec(py, self.inner.observe(&*self.checked(state)?, sensor.0)))
+    fn observe<'py>(
+        &self,
+        py: Python<'py>,
+        state: &State,
+        sensor: Wrap<Sensor>,
+    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        Ok(PyArray1::from_vec(
+            py,
+            self.inner.observe(&*self.checked(state)?, sensor.0),
+        ))
     }
 
     /// World positions of the nodes under the state's displacements, (n, 2).
     fn deformed_nodes<'py>(&self, py: Python<'py>, state: &State) -> PyResult<Bound<'py, PyArray2<f64>>> {
-        Ok(points_to_py(py, &self.inner.deformed_nodes(&*self.checked(state)?)))
+        Ok(points_to_py(
+            py,
+            &self.inner.deformed_nodes(&*self.checked(state)?),
+        ))
     }
 
     /// World positions of material points (k, 2) under the state's displacements.
-    fn world_points<'py>(&self, py: Python<'py>, state: &State, points: PyReadonlyArray2<'py, f64>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    fn world_points<'py>(
+        &self,
+        py: Python<'py>,
+        state: &State,
+        points: PyReadonlyArray2<'py, f64>,
+    ) -> PyResult<Bound<'py, PyArray2<f64>>> {
         let p = points_of("points", &points)?;
-        Ok(points_to_py(py, &self.inner.world_points(&*self.checked(state)?, &p)))
+        Ok(points_to_py(
+            py,
+            &self.inner.world_points(&*self.checked(state)?, &p),
+        ))
     }
 
     /// World length of the shaft under the state's displacements, mm.

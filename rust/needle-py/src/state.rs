@@ -22,7 +22,10 @@ impl State {
     /// A partial state's field is not all there: what reads it without the simulator refuses.
     fn exact_field(&self) -> PyResult<()> {
         if self.core().partial.is_some() {
-            return Err(crate::errors::value_error("state", "is a planner's partial state: replay its plan (Simulator.rollout) for the full field"));
+            return Err(crate::errors::value_error(
+                "state",
+                "is a planner's partial state: replay its plan (Simulator.rollout) for the full field",
+            ));
         }
         Ok(())
     }
@@ -155,7 +158,10 @@ impl State {
     }
     fn __reduce__<'py>(&self, py: Python<'py>) -> PyResult<(Bound<'py, PyAny>, (Bound<'py, PyBytes>,))> {
         self.exact_field()?;
-        let restore = py.import("needle_py._core")?.getattr("State")?.getattr("_from_bytes")?;
+        let restore = py
+            .import("needle_py._core")?
+            .getattr("State")?
+            .getattr("_from_bytes")?;
         Ok((restore, (PyBytes::new(py, &self.inner.encode()),)))
     }
     /// Decodes a pickled state; a corrupted one is a `ValueError`.
