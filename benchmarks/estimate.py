@@ -22,12 +22,12 @@ import math
 import statistics
 import time
 
-from needle_py.linearization import linearize
+from needle_py.estimation.linearization import linearize
 from needle_py import Scene, Simulator
-from needle_py.constraints import plan_success_probability
-from needle_py.design import design_controller
-from needle_py.montecarlo import monte_carlo
-from needle_py.planning import plan_candidates
+from needle_py.estimation.constraints import plan_success_probability
+from needle_py.estimation.controller import design_controller
+from needle_py.validation.montecarlo import monte_carlo
+from needle_py.planning.planner import plan_candidates
 
 
 def median_ms(fn, repeats: int = 20) -> float:

@@ -19,12 +19,12 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
-from needle_py.constraints import plan_success_probability
-from needle_py.design import design_controller
-from needle_py.linearization import linearize
-from needle_py.manipulation import ManipulationScene, ManipulationSimulator
-from needle_py.montecarlo import MonteCarloRequest, monte_carlo_many
-from needle_py.planning import SystemPlannerSettings, plan_system
+from needle_py.estimation.constraints import plan_success_probability
+from needle_py.estimation.controller import design_controller
+from needle_py.estimation.linearization import linearize
+from needle_py.systems.manipulation import ManipulationScene, ManipulationSimulator
+from needle_py.validation.montecarlo import MonteCarloRequest, monte_carlo_many
+from needle_py.planning.planner import SystemPlannerSettings, plan_system
 
 
 def main() -> None:

@@ -17,10 +17,10 @@ WORKER = r"""
 import json, sys, time, statistics
 import numpy as np
 from needle_py import Scene, Simulator
-from needle_py.design import design_controller
-from needle_py.linearization import linearize
-from needle_py.montecarlo import monte_carlo
-from needle_py.planning import Plan
+from needle_py.estimation.controller import design_controller
+from needle_py.estimation.linearization import linearize
+from needle_py.validation.montecarlo import monte_carlo
+from needle_py.planning.planner import Plan
 runs = int(sys.argv[1])
 scene = Scene.default(); sim = Simulator(scene)
 u = np.c_[np.full(34, 2.0), np.r_[[-0.9] * 8, [0.0] * 4, [0.9] * 22]]

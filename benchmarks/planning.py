@@ -22,7 +22,7 @@ import time
 import numpy as np
 
 from needle_py import Scene, Simulator
-from needle_py.planning import path_distance, plan_candidates
+from needle_py.planning.planner import path_distance, plan_candidates
 
 
 def ours(scene: Scene, sim: Simulator, n_plans: int, budget: float, seed: int, solver: str = "condensed",

@@ -19,8 +19,8 @@ import statistics
 import time
 
 from needle_py import Scene, Simulator
-from needle_py.planning import plan_candidates
-from needle_py.refinement import refine
+from needle_py.planning.planner import plan_candidates
+from needle_py.refinement.sequential_convex import refine
 
 
 def main() -> None:

@@ -9,12 +9,12 @@ estimate's MAE before and after. About 5 minutes on 2 cores.
 """
 import numpy as np
 from needle_py import Scene, Simulator
-from needle_py.planning import plan_candidates
-from needle_py.linearization import linearize
-from needle_py.design import design_controller
-from needle_py.constraints import plan_success_probability
-from needle_py.montecarlo import monte_carlo
-from needle_py.scene import suite_scene_names
+from needle_py.planning.planner import plan_candidates
+from needle_py.estimation.linearization import linearize
+from needle_py.estimation.controller import design_controller
+from needle_py.estimation.constraints import plan_success_probability
+from needle_py.validation.montecarlo import monte_carlo
+from needle_py.tissue.scene import suite_scene_names
 diffs, ses, better, worse, m0s, m1s, e0, e1 = [], [], 0, 0, [], [], [], []
 N = 2000
 for name in ["default"] + suite_scene_names():

@@ -17,11 +17,11 @@ from pathlib import Path
 import numpy as np
 
 from needle_py import Scene, Simulator
-from needle_py.constraints import plan_success_probability
-from needle_py.design import design_controller
-from needle_py.linearization import linearize
-from needle_py.montecarlo import monte_carlo
-from needle_py.planning import Plan, plan_candidates
+from needle_py.estimation.constraints import plan_success_probability
+from needle_py.estimation.controller import design_controller
+from needle_py.estimation.linearization import linearize
+from needle_py.validation.montecarlo import monte_carlo
+from needle_py.planning.planner import Plan, plan_candidates
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 parser.add_argument("scene")

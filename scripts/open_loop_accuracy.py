@@ -8,12 +8,12 @@ closed-loop estimate taken for the open loop is off on average. About 3 minutes 
 """
 import numpy as np
 from needle_py import Scene, Simulator
-from needle_py.planning import plan_candidates
-from needle_py.linearization import linearize
-from needle_py.design import design_controller
-from needle_py.constraints import plan_success_probability
-from needle_py.montecarlo import monte_carlo
-from needle_py.scene import suite_scene_names
+from needle_py.planning.planner import plan_candidates
+from needle_py.estimation.linearization import linearize
+from needle_py.estimation.controller import design_controller
+from needle_py.estimation.constraints import plan_success_probability
+from needle_py.validation.montecarlo import monte_carlo
+from needle_py.tissue.scene import suite_scene_names
 errs = {m: [] for m in ("truncated", "boole", "lqgmp")}; closed_err = []; worst = (0, "")
 for name, n in [("default", 10)] + [(s, 3) for s in suite_scene_names()]:
     scene = Scene.builtin(name); sim = Simulator(scene)

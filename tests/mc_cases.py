@@ -16,9 +16,9 @@ from typing import Any
 import numpy as np
 
 from needle_py import Scene, Simulator
-from needle_py.montecarlo import MonteCarloResult, monte_carlo
-from needle_py.planning import Plan
-from needle_py.scene import Obstacle
+from needle_py.validation.montecarlo import MonteCarloResult, monte_carlo
+from needle_py.planning.planner import Plan
+from needle_py.tissue.scene import Obstacle
 
 GENTLE = np.c_[np.full(34, 2.0), np.r_[[-0.3] * 10, [0.0] * 4, [0.3] * 20]]
 # Nominal tip of GENTLE in the default tissue at stages 20 and 28, and at the end (tissue frame, mm).
@@ -54,8 +54,8 @@ def gentle_plan(sim: Simulator) -> Plan:
 def two_cysts_case() -> tuple[Scene, Simulator, Plan, Any]:
     """The two-cyst scene, its gentle plan and the persistent-model controller: runs collide, reach
     and miss, so outcomes differ run to run (closed loop; more collisions in open loop)."""
-    from needle_py.design import design_controller
-    from needle_py.linearization import linearize
+    from needle_py.estimation.controller import design_controller
+    from needle_py.estimation.linearization import linearize
 
     scene = colliding_scene("both")
     sim = Simulator(scene)
@@ -91,8 +91,8 @@ def core_runs(sim: Simulator, plan: Plan, pc: Any, seed: int, first: int, n: int
 
 def run_case(n_runs: int, seed: int, keep: int, chunk: int, mode: str = "persistent") -> MonteCarloResult:
     """The two-cyst case's Monte Carlo (tissue sensor, persistent controller)."""
-    from needle_py.design import design_controller
-    from needle_py.linearization import linearize
+    from needle_py.estimation.controller import design_controller
+    from needle_py.estimation.linearization import linearize
 
     scene = colliding_scene("both")
     sim = Simulator(scene)

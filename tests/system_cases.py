@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from needle_py.constraints import gaussian_mass_in_disc
-from needle_py.system import FiniteDifferenceSteps, Noise, Outcome, ParameterModel
+from needle_py.estimation.constraints import gaussian_mass_in_disc
+from needle_py.contract import FiniteDifferenceSteps, Noise, Outcome, ParameterModel
 
 DT = 1.0
 #: 20 stages at 0.5 per stage along y = 0, past the box, into the goal at (10, 0).

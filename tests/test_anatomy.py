@@ -14,16 +14,16 @@ import numpy as np
 import pytest
 
 import needle_py
-from needle_py import _geometry as geo
-from needle_py.anatomy import (
+from needle_py._util import geometry as geo
+from needle_py.tissue.anatomy import (
     load_label_slice,
     orient_triangles,
     read_mesh,
 )
-from needle_py.cli import main
-from needle_py.fem import solve_static
-from needle_py.scene import Scene
-from needle_py.simulator import Simulator
+from needle_py.apps.cli import main
+from needle_py.tissue.fem import solve_static
+from needle_py.tissue.scene import Scene
+from needle_py.tissue.simulator import Simulator
 
 nib = pytest.importorskip("nibabel")
 meshio = pytest.importorskip("meshio")
@@ -303,7 +303,7 @@ def _anatomical_labels(tmp_path: Path) -> Path:
 
 @pytest.mark.skipif(not ANATOMICAL.is_file(), reason="nibabel's test data is not installed")
 def test_a_segmented_mri_slice_plans_end_to_end(tmp_path) -> None:
-    from needle_py.pipeline import plan_under_uncertainty
+    from needle_py.pipeline.workflow import plan_under_uncertainty
 
     s = load_label_slice(_anatomical_labels(tmp_path), "k", 12)
     assert s.axes == ("x", "y") and np.allclose(s.spacing, 2.0)
@@ -492,7 +492,7 @@ def test_from_labels_on_a_nifti_in_a_fresh_process(tmp_path) -> None:
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [here, os.environ.get("PYTHONPATH")]))}
     args = ["scene", "from-labels", str(path), "--slice", "k:3", "--tissue", "1", "--obstacle", "2=vessel",
             "--target", "3", "--entry=-20.2,0", "--heading", "0", "-o", str(tmp_path / "s.toml")]
-    done = subprocess.run([sys.executable, "-m", "needle_py.cli", *args], env=env, cwd=tmp_path,
+    done = subprocess.run([sys.executable, "-m", "needle_py.apps.cli", *args], env=env, cwd=tmp_path,
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert Scene.from_toml(tmp_path / "s.toml").obstacles[0].name == "vessel"

@@ -1,7 +1,8 @@
-"""The package's imports run one way, in the pipeline order (scene → simulator → planning →
-linearisation → controller → estimate → Monte Carlo → refinement → results → report → experiments →
-CLI). Read from the source with ``ast``, lazy and type-checking imports included: a module may import
-only modules before it in :data:`ORDER`, so there is no cycle either."""
+"""The package's imports run one way, in the pipeline order. Each stage is a subpackage; a module may
+import only from stages before its own (:data:`LAYERS`) and, inside its stage, only from modules before
+it (:data:`MODULES`), so there is no cycle either. Read from the source with ``ast``, lazy and
+type-checking imports included. The top-level ``needle_py/__init__`` sits above everything: it
+re-exports the workflow."""
 
 from __future__ import annotations
 
@@ -14,55 +15,117 @@ import needle_py
 
 PACKAGE = Path(needle_py.__file__).parent
 
-#: Every module of the package, earliest first. Private helpers come first; they know nothing of the
-#: pipeline.
-ORDER = [
-    "_core", "_arrays", "_io", "_geometry", "_choices", "_progress", "_parallel", "_cluster", "system",
-    "manipulation", "anatomy", "scene", "fem", "simulator", "planning", "linearization",
-    "lqg", "lqgmp", "design", "probability", "constraints", "needle_system", "montecarlo", "refinement",
-    "results", "pipeline", "plots", "report", "experiments", "cli",
+#: The stages, earliest first: ``_util`` knows nothing of the pipeline; ``contract`` is the System
+#: contract every later stage speaks; ``apps`` (experiments, CLI) sits on top.
+LAYERS = [
+    "_core", "_util", "contract", "tissue", "planning", "estimation", "systems", "validation",
+    "refinement", "pipeline", "output", "apps", "__main__",
 ]
 
+#: Inside a stage, its modules earliest first (``__init__`` re-exports and may import them all).
+MODULES = {
+    "_util": ["arrays", "files", "geometry", "choices", "progress", "parallel", "cluster"],
+    "tissue": ["anatomy", "scene", "fem", "simulator"],
+    "planning": ["planner"],
+    "estimation": ["linearization", "lqg", "lqgmp", "controller", "probability", "constraints"],
+    "systems": ["manipulation", "needle"],
+    "validation": ["montecarlo"],
+    "refinement": ["sequential_convex"],
+    "pipeline": ["results", "workflow"],
+    "output": ["plots", "report"],
+    "apps": ["experiments", "cli"],
+}
 
-def imports_of(source: str) -> set[str]:
-    """The package modules a module's source imports (``from . import x``, ``from .x import y``,
-    ``import needle_py.x``), wherever the import statement stands."""
+
+def _dotted(path: Path) -> str:
+    """``tissue.scene`` for ``needle_py/tissue/scene.py``; ``tissue`` for its ``__init__``."""
+    parts = list(path.relative_to(PACKAGE).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def imports_of(source: str, module: str, is_package: bool = False) -> set[str]:
+    """The package modules (dotted, below ``needle_py``) that ``module``'s source imports, however
+    written: ``from . import x``, ``from ..tissue.scene import y``, ``import needle_py.x.y``, at any
+    depth (inside functions and ``if TYPE_CHECKING:`` too). A name imported from a package that is
+    itself a module of it (``from .._util import geometry``) counts as that module."""
+    here = module.split(".") if is_package else module.split(".")[:-1]
     found: set[str] = set()
+
+    def add(base: list[str], names: list[str]) -> None:
+        dotted = ".".join(base)
+        for name in names:
+            candidate = ".".join([*base, name])
+            found.add(candidate if _is_module(candidate) else dotted)
+
     for node in ast.walk(ast.parse(source)):
         if isinstance(node, ast.ImportFrom):
-            if node.level == 1 and node.module is None:
-                found.update(a.name for a in node.names)
-            elif node.level == 1:
-                found.add(node.module.split(".")[0])
-            elif node.level == 0 and node.module and node.module.startswith("needle_py."):
-                found.add(node.module.split(".")[1])
-            elif node.level == 0 and node.module == "needle_py":
-                found.update(a.name for a in node.names)
+            if node.level:
+                base = here[: len(here) - (node.level - 1)] if node.level > 1 else list(here)
+                if node.level - 1 > len(here):
+                    raise AssertionError(f"{module}: import beyond the package")
+                base = base + (node.module.split(".") if node.module else [])
+            elif node.module and (node.module == "needle_py" or node.module.startswith("needle_py.")):
+                base = node.module.split(".")[1:]
+            else:
+                continue
+            add(base, [a.name for a in node.names])
         elif isinstance(node, ast.Import):
-            found.update(a.name.split(".")[1] for a in node.names if a.name.startswith("needle_py."))
+            found.update(".".join(a.name.split(".")[1:]) for a in node.names if a.name.startswith("needle_py."))
+    found.discard("")
     return found
 
 
-def test_every_module_is_placed_in_the_order() -> None:
-    modules = {p.stem for p in PACKAGE.glob("*.py")} - {"__init__"}
-    assert modules <= set(ORDER), f"modules missing from ORDER: {sorted(modules - set(ORDER))}"
+def _is_module(dotted: str) -> bool:
+    path = PACKAGE.joinpath(*dotted.split("."))
+    return path.with_suffix(".py").is_file() or path.with_suffix(".pyi").is_file() or (path / "__init__.py").is_file()
 
 
-@pytest.mark.parametrize("module", [m for m in ORDER if m != "_core"])
-def test_a_module_imports_only_earlier_stages(module: str) -> None:
-    source = (PACKAGE / f"{module}.py").read_text(encoding="utf-8")
-    later = {m for m in imports_of(source) if m in ORDER and ORDER.index(m) >= ORDER.index(module)}
+def _rank(dotted: str) -> tuple[int, int]:
+    parts = dotted.split(".")
+    layer = LAYERS.index(parts[0])
+    inner = MODULES.get(parts[0], [])
+    return layer, (inner.index(parts[1]) if len(parts) > 1 and parts[1] in inner else -1)
+
+
+SOURCES = sorted(p for p in PACKAGE.rglob("*.py") if p != PACKAGE / "__init__.py")
+
+
+def test_every_module_is_placed_in_a_stage() -> None:
+    for path in SOURCES:
+        parts = _dotted(path).split(".")
+        assert parts[0] in LAYERS, f"{path}: its stage {parts[0]!r} is not in LAYERS"
+        if len(parts) > 1 and parts[0] != "__main__":
+            assert parts[1] in MODULES[parts[0]], f"{path}: not placed in MODULES[{parts[0]!r}]"
+    placed = {f"{stage}.{m}" for stage, mods in MODULES.items() for m in mods}
+    existing = {_dotted(p) for p in SOURCES}
+    assert placed <= existing, f"MODULES names modules that do not exist: {sorted(placed - existing)}"
+
+
+@pytest.mark.parametrize("path", SOURCES, ids=lambda p: _dotted(p) or "needle_py")
+def test_a_module_imports_only_earlier_stages(path: Path) -> None:
+    module = _dotted(path)
+    is_package = path.name == "__init__.py"
+    me = _rank(module)
+    imported = imports_of(path.read_text(encoding="utf-8"), module, is_package)
+    if is_package:  # a stage's __init__ re-exports its own modules
+        later = {m for m in imported if _rank(m)[0] >= me[0] and not m.startswith(module + ".")}
+    else:
+        later = {m for m in imported if _rank(m) >= me}
     assert not later, f"{module} imports {sorted(later)}, which come at or after it in the pipeline"
 
 
 def test_the_check_sees_backward_imports() -> None:
     """The reader is not blind: lazy, relative, absolute and type-checking imports are all seen."""
     source = (
-        "from __future__ import annotations\nfrom typing import TYPE_CHECKING\nimport needle_py.cli\n"
-        "if TYPE_CHECKING:\n    from .report import x\n"
-        "def f():\n    from . import experiments\n    from needle_py.pipeline import g\n"
+        "from __future__ import annotations\nfrom typing import TYPE_CHECKING\nimport needle_py.apps.cli\n"
+        "if TYPE_CHECKING:\n    from ..output.report import x\n"
+        "def f():\n    from ..apps import experiments\n    from needle_py.pipeline.workflow import g\n"
+        "    from . import lqg\n    from .._util import geometry as geo\n"
     )
-    assert imports_of(source) == {"cli", "report", "experiments", "pipeline"}
+    assert imports_of(source, "estimation.constraints") == {
+        "apps.cli", "output.report", "apps.experiments", "pipeline.workflow", "estimation.lqg", "_util.geometry",
+    }
+    assert _rank("output.report") > _rank("estimation.constraints") > _rank("estimation.lqg")
 
 
 def _stub_names() -> tuple[set[str], dict[str, set[str]]]:
@@ -92,7 +155,7 @@ def test_the_core_stub_matches_the_compiled_module() -> None:
 
 def test_the_core_and_the_package_name_the_sensors_alike() -> None:
     from needle_py import _core
-    from needle_py._choices import SENSORS
+    from needle_py._util.choices import SENSORS
 
     assert tuple(_core.SENSORS) == SENSORS
 
@@ -101,6 +164,6 @@ def test_uncertainty_names_are_the_scenes() -> None:
     import dataclasses
 
     from needle_py import _core
-    from needle_py.scene import Uncertainty
+    from needle_py.tissue.scene import Uncertainty
 
     assert [f.name for f in dataclasses.fields(Uncertainty)] == list(_core.UNCERTAINTY_NAMES)

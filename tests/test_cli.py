@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from needle_py.cli import main
+from needle_py.apps.cli import main
 
 
 def test_simulate_default_scene_writes_a_figure_and_reports_the_target(tmp_path, capsys) -> None:

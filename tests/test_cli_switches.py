@@ -10,8 +10,10 @@ import time
 import pytest
 
 from test_hardening import _cli
-from needle_py import experiments, pipeline, planning
-from needle_py.cli import main
+from needle_py.apps import experiments
+from needle_py.pipeline import workflow as pipeline
+from needle_py.planning import planner as planning
+from needle_py.apps.cli import main
 
 
 class _Stop(Exception):

@@ -14,11 +14,11 @@ import pytest
 
 from mc_cases import HEADING_TOL, POSITION_TOL, assert_same_runs
 from needle_py import Scene, Simulator
-from needle_py.design import design_controller
-from needle_py.linearization import linearize
-from needle_py.montecarlo import monte_carlo
-from needle_py.pipeline import plan_under_uncertainty
-from needle_py.planning import Plan, replay
+from needle_py.estimation.controller import design_controller
+from needle_py.estimation.linearization import linearize
+from needle_py.validation.montecarlo import monte_carlo
+from needle_py.pipeline.workflow import plan_under_uncertainty
+from needle_py.planning.planner import Plan, replay
 
 
 @functools.lru_cache(maxsize=None)
@@ -148,7 +148,7 @@ def test_a_condensed_rollout_needs_a_band_of_its_simulator(sim: Simulator) -> No
 
 
 def _planned(name: str, n: int, solver: str, band_bytes: int = 256 * 2**20):
-    from needle_py.planning import PlannerSettings, RrtPlanner
+    from needle_py.planning.planner import PlannerSettings, RrtPlanner
 
     sim = Simulator(Scene.builtin(name))
     planner = RrtPlanner(sim, PlannerSettings(n_plans=n, time_budget_s=600, solver=solver, band_bytes=band_bytes))
@@ -208,7 +208,7 @@ def test_the_planners_band_gives_the_same_plans_at_any_thread_count(tmp_path) ->
     script = (
         "import sys, numpy as np\n"
         "from needle_py import Scene, Simulator\n"
-        "from needle_py.planning import PlannerSettings, RrtPlanner\n"
+        "from needle_py.planning.planner import PlannerSettings, RrtPlanner\n"
         "sim = Simulator(Scene.builtin('small'))\n"
         "r = RrtPlanner(sim, PlannerSettings(n_plans=4, time_budget_s=600)).solve(3)\n"
         "np.save(sys.argv[1], np.concatenate([p.controls for p in r.plans]))\n"

@@ -11,14 +11,14 @@ from matplotlib.path import Path
 
 from mc_cases import _segments_hit_convex
 from needle_py._core import ObstacleGeometry
-from needle_py.constraints import (
+from needle_py.estimation.constraints import (
     NeedleConstraints,
     gaussian_mass_in_disc,
     gaussian_mass_in_polygon,
     needle_success_probability,
     target_mass,
 )
-from needle_py.scene import Scene
+from needle_py.tissue.scene import Scene
 
 
 def square(x0: float, y0: float, w: float, h: float | None = None) -> np.ndarray:

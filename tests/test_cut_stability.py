@@ -23,8 +23,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from needle_py.scene import Scene
-from needle_py.simulator import Simulator
+from needle_py.tissue.scene import Scene
+from needle_py.tissue.simulator import Simulator
 
 #: Stages of the straight insertion, its insertion per stage (mm) and the entry transient (stages)
 #: after which the cut should have settled.

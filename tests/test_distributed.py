@@ -22,14 +22,14 @@ from mc_cases import assert_same, colliding_scene, everything, gentle_plan
 
 import needle_py
 from needle_py import Scene, Simulator
-from needle_py.cli import main
-from needle_py.design import design_controller
-from needle_py.experiments import run_experiment
-from needle_py.linearization import linearize
-from needle_py.montecarlo import MonteCarloRequest, monte_carlo, monte_carlo_many
-from needle_py.pipeline import evaluate_plans
-from needle_py.planning import plan_candidates
-from needle_py.simulator import restored_simulator
+from needle_py.apps.cli import main
+from needle_py.estimation.controller import design_controller
+from needle_py.apps.experiments import run_experiment
+from needle_py.estimation.linearization import linearize
+from needle_py.validation.montecarlo import MonteCarloRequest, monte_carlo, monte_carlo_many
+from needle_py.pipeline.workflow import evaluate_plans
+from needle_py.planning.planner import plan_candidates
+from needle_py.tissue.simulator import restored_simulator
 
 #: Chunks of 7 over 40 runs: 6 tasks, the last one short; 3 trajectories kept from the first chunk.
 RUNS, CHUNK, KEEP, SEED = 40, 7, 3, 5
@@ -103,7 +103,7 @@ def numbers(data):
 def dask_cluster():
     """A local Dask cluster of 2 single-threaded worker processes, for the module."""
     pytest.importorskip("distributed")
-    from needle_py._cluster import dask_executor
+    from needle_py._util.cluster import dask_executor
 
     with dask_executor(workers=2) as executor:
         yield executor
@@ -170,8 +170,8 @@ def test_a_worker_killed_mid_run_is_replaced_and_the_result_is_unchanged(dask_cl
 
 
 def test_an_unreachable_scheduler_fails_fast_naming_it(tmp_path, capsys, monkeypatch) -> None:
-    from needle_py import _cluster
-    from needle_py._cluster import dask_executor
+    from needle_py._util import cluster as _cluster
+    from needle_py._util.cluster import dask_executor
 
     with socket.socket() as s:  # a port nothing listens on
         s.bind(("127.0.0.1", 0))
@@ -211,7 +211,7 @@ def test_the_command_line_on_local_workers_writes_the_local_numbers(tmp_path) ->
     for name, extra in (("local", []), ("dask", ["--workers", "2"])):
         args = ["experiment", "selection", "--scene", "small", "--n-plans", "2", "--runs", "1100", "--budget", "20",
                 "--out", str(tmp_path / name), *extra]
-        p = subprocess.run([sys.executable, "-m", "needle_py.cli", *args], env=env, cwd=tmp_path, capture_output=True,
+        p = subprocess.run([sys.executable, "-m", "needle_py.apps.cli", *args], env=env, cwd=tmp_path, capture_output=True,
                            text=True, timeout=120)
         assert p.returncode == 0, p.stderr
         written[name] = numbers(json.loads((tmp_path / name / "result.json").read_text()))

@@ -12,13 +12,13 @@ from mc_cases import linear_loop_rate
 from stats import mae_bound, mean_error_bounds, rate_se
 
 from needle_py import Scene, Simulator
-from needle_py.cli import main
-from needle_py.constraints import plan_success_probability
-from needle_py.design import design_controller
-from needle_py.linearization import linearize
-from needle_py.montecarlo import monte_carlo
-from needle_py.planning import plan_candidates
-from needle_py.experiments import EXPERIMENTS, error_stats, run_experiment
+from needle_py.apps.cli import main
+from needle_py.estimation.constraints import plan_success_probability
+from needle_py.estimation.controller import design_controller
+from needle_py.estimation.linearization import linearize
+from needle_py.validation.montecarlo import monte_carlo
+from needle_py.planning.planner import plan_candidates
+from needle_py.apps.experiments import EXPERIMENTS, error_stats, run_experiment
 
 
 def test_error_statistics() -> None:

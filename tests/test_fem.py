@@ -1,4 +1,4 @@
-"""Plane-strain P1 elasticity (`needle_py.fem`) against independent references: the patch test, an
+"""Plane-strain P1 elasticity (`needle_py.tissue.fem`) against independent references: the patch test, an
 analytic solution of Navier's equations, scikit-fem, exact scaling laws, mirror symmetry, input
 validation and the quality of `mesh_polygon`."""
 
@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from needle_py.fem import mesh_polygon, solve_static
+from needle_py.tissue.fem import mesh_polygon, solve_static
 
 # A simple, non-convex pentagon (reflex vertex at (2, 1.6)), all corner angles >= 30°.
 PENTAGON = np.array([[0.0, 0.0], [4.0, 0.5], [3.5, 3.0], [2.0, 1.6], [0.3, 2.8]])

@@ -30,9 +30,9 @@ from hypothesis import strategies as st  # noqa: E402
 from hypothesis.extra import numpy as hnp  # noqa: E402
 
 from needle_py import Scene, Simulator, _core  # noqa: E402
-from needle_py.fem import mesh_polygon, solve_static  # noqa: E402
-from needle_py.planning import Plan  # noqa: E402
-from needle_py.probability import success_probability_linear  # noqa: E402
+from needle_py.tissue.fem import mesh_polygon, solve_static  # noqa: E402
+from needle_py.planning.planner import Plan  # noqa: E402
+from needle_py.estimation.probability import success_probability_linear  # noqa: E402
 
 # Overflow warnings are what hostile input gives numpy; the outcome is what is checked.
 pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")

@@ -18,12 +18,12 @@ import pytest
 
 import needle_py
 from needle_py import Scene, Simulator, _core
-from needle_py.cli import main
-from needle_py.fem import mesh_polygon, solve_static
-from needle_py.linearization import linearize
-from needle_py.planning import Plan
-from needle_py.probability import success_probability_linear
-from needle_py.scene import MAX_MESH_NODES
+from needle_py.apps.cli import main
+from needle_py.tissue.fem import mesh_polygon, solve_static
+from needle_py.estimation.linearization import linearize
+from needle_py.planning.planner import Plan
+from needle_py.estimation.probability import success_probability_linear
+from needle_py.tissue.scene import MAX_MESH_NODES
 
 SQUARE_NODES = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
 SQUARE_TRIS = np.array([[0, 1, 2], [0, 2, 3]])
@@ -227,7 +227,7 @@ def _cli(*args: str, cwd: Path) -> subprocess.Popen:
     found it), run outside the source tree so that an uncompiled checkout cannot shadow it."""
     here = str(Path(needle_py.__file__).resolve().parent.parent)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [here, os.environ.get("PYTHONPATH")]))}
-    return subprocess.Popen([sys.executable, "-m", "needle_py.cli", *args], env=env, stdout=subprocess.PIPE,
+    return subprocess.Popen([sys.executable, "-m", "needle_py.apps.cli", *args], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, cwd=cwd)
 
 

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from needle_py.linearization import linearize
+from needle_py.estimation.linearization import linearize
 from needle_py import Scene, Simulator
-from needle_py.planning import Plan
+from needle_py.planning.planner import Plan
 
 CURVED = np.c_[np.full(34, 2.0), np.r_[[-1.0] * 8, [0.0] * 4, [1.0] * 22]]
 
@@ -192,8 +192,8 @@ def test_equal_results_with_one_and_two_threads(tmp_path) -> None:
         """
         import sys, numpy as np
         from needle_py import Scene, Simulator
-        from needle_py.linearization import linearize
-        from needle_py.planning import Plan
+        from needle_py.estimation.linearization import linearize
+        from needle_py.planning.planner import Plan
         sim = Simulator(Scene.default())
         u = np.c_[np.full(10, 2.0), np.linspace(-1, 1, 10)]
         st = sim.rollout(sim.initial_state(), u)
@@ -257,7 +257,7 @@ def test_world_observation_fitted_to_the_rollouts_leaves_little_unexplained(scen
     """The image of the tip depends on the deformation the whole shaft made (not in x): the
     one-step H (tip moved alone) leaves a large part of how z̄_t moves with the noise unexplained,
     the H fitted to the whole-rollout responses (design.world_observation) a small one."""
-    from needle_py.design import covariances, world_observation
+    from needle_py.estimation.controller import covariances, world_observation
 
     cov = covariances(scene, 4)
     obs = world_observation(world, cov)

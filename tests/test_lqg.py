@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from needle_py.lqg import (
+from needle_py.estimation.lqg import (
     LinearModel,
     LqgController,
     check_linear_model,

@@ -17,8 +17,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from needle_py.lqg import design_lqg, kalman_gains, tissue_cost
-from needle_py.lqgmp import (
+from needle_py.estimation.lqg import design_lqg, kalman_gains, tissue_cost
+from needle_py.estimation.lqgmp import (
     APriori,
     ClosedLoop,
     UncertainLinearization,

@@ -15,14 +15,14 @@ import pytest
 
 skfem = pytest.importorskip("skfem", reason="scikit-fem (the 'manipulation' extra) is not installed")
 
-from needle_py.manipulation import (  # noqa: E402
+from needle_py.systems.manipulation import (  # noqa: E402
     PARAMETER_NAMES,
     ConvergenceError,
     ManipulationScene,
     ManipulationSimulator,
     ManipulationState,
 )
-from needle_py.system import System, check_system  # noqa: E402
+from needle_py.contract import System, check_system  # noqa: E402
 
 PACKAGE_PARENT = str(Path(__file__).resolve().parents[1])
 
@@ -340,7 +340,7 @@ def test_bad_step_input_names_the_argument(sim: ManipulationSimulator) -> None:
 
 
 def test_the_core_install_does_not_import_scikit_fem() -> None:
-    code = "import sys, needle_py, needle_py.manipulation; print('skfem' in sys.modules)"
+    code = "import sys, needle_py, needle_py.systems.manipulation; print('skfem' in sys.modules)"
     env = {**os.environ, "PYTHONPATH": PACKAGE_PARENT}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd="/", check=True)
     assert out.stdout.strip() == "False"
@@ -356,7 +356,7 @@ def test_the_state_is_read_only(sim: ManipulationSimulator) -> None:
 def test_the_figure_is_written_and_reads_back(sim: ManipulationSimulator, tmp_path: Path) -> None:
     from matplotlib.image import imread
 
-    from needle_py import plots
+    from needle_py.output import plots
 
     ys = sim.rollout(sim.initial_state(), [[-2.0, 4.0], [-1.0, 3.3]], _nominal(sim))
     path = plots.save_manipulation_figure(tmp_path / "m.png", sim, ys[-1], path_states=ys)
@@ -377,11 +377,11 @@ def test_the_generic_pipeline_estimates_a_plan_as_its_monte_carlo_says(sim: Mani
     identical at 1 and 2 process workers."""
     from concurrent.futures import ProcessPoolExecutor
 
-    from needle_py.constraints import plan_success_probability
-    from needle_py.design import design_controller
-    from needle_py.linearization import linearize
-    from needle_py.montecarlo import monte_carlo
-    from needle_py.planning import Plan
+    from needle_py.estimation.constraints import plan_success_probability
+    from needle_py.estimation.controller import design_controller
+    from needle_py.estimation.linearization import linearize
+    from needle_py.validation.montecarlo import monte_carlo
+    from needle_py.planning.planner import Plan
 
     plan = Plan.from_controls(sim, [[-2.0, 4.0], [-1.0, 3.3]])
     pc = design_controller(linearize(sim, plan, sensor="image"), sim, "persistent")

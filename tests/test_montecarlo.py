@@ -28,12 +28,12 @@ from stats import (
 )
 from mc_cases import ABOVE_AT, BELOW_AT, CYST_RADIUS, GENTLE, assert_same, colliding_scene, core_runs, everything, gentle_plan, run_case
 
-from needle_py.linearization import linearize
+from needle_py.estimation.linearization import linearize
 from needle_py import Scene, Simulator
-from needle_py.constraints import plan_success_probability
-from needle_py.design import covariances, design_controller
-from needle_py.montecarlo import monte_carlo, wilson_interval
-from needle_py.planning import Plan
+from needle_py.estimation.constraints import plan_success_probability
+from needle_py.estimation.controller import covariances, design_controller
+from needle_py.validation.montecarlo import monte_carlo, wilson_interval
+from needle_py.planning.planner import Plan
 
 # A plan that stays off the curvature bounds (a saturated plan loses half of every correction to
 # clamping, which the linear model does not see) and reaches the target.
@@ -99,7 +99,7 @@ def test_per_run_outcomes_of_the_core_do_not_depend_on_how_runs_are_split() -> N
     """The core's per-run arrays (success, collided, exited, in_target, first collision's obstacle and
     stage, final deviation, trajectories) for runs 0-39 in one call equal those of calls for runs
     0-6, 7-13, ..., each with the same absolute keep_trajectories."""
-    from needle_py.linearization import linearize
+    from needle_py.estimation.linearization import linearize
 
     scene = colliding_scene("both")
     sim = Simulator(scene)
@@ -353,7 +353,7 @@ def test_collisions_are_counted_on_the_cut_segment() -> None:
     entering it means a chord within R + the arc's sagitta, 0.01 mm; before that every chord stays
     beyond R cos(π/16)); runs that did not collide never come that close; the aggregated counts and
     collisions by obstacle and stage are the histogram of the per-run records."""
-    from needle_py.linearization import linearize
+    from needle_py.estimation.linearization import linearize
 
     scene = colliding_scene("both")
     sim = Simulator(scene)

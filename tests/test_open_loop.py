@@ -16,8 +16,8 @@ import pytest
 from mc_cases import HEADING_TOL, POSITION_TOL, assert_same_runs, core_runs, two_cysts_case
 import needle_py
 from needle_py import Simulator
-from needle_py.montecarlo import monte_carlo
-from needle_py.needle_system import NeedleSystem
+from needle_py.validation.montecarlo import monte_carlo
+from needle_py.systems.needle import NeedleSystem
 
 #: Equal to the full solver (issue 12, as tests/test_condensed.py): within 1e-9 mm and 1e-11 rad.
 SEED = 5
@@ -95,7 +95,7 @@ def test_open_loop_is_the_same_with_one_and_two_threads(tmp_path) -> None:
         sys.path.insert(0, sys.argv[2])
         from mc_cases import colliding_scene, gentle_plan
         from needle_py import Simulator
-        from needle_py.montecarlo import monte_carlo
+        from needle_py.validation.montecarlo import monte_carlo
         sim = Simulator(colliding_scene("both"))
         r = monte_carlo(sim, gentle_plan(sim), None, 24, seed=int(sys.argv[3]), loop="open", chunk=5)
         np.savez(sys.argv[1], success=r.success, final_deviation=r.final_deviation)
@@ -130,8 +130,9 @@ def test_the_deformation_experiments_open_loop_chooses_by_the_open_loop_estimate
     import dataclasses
     import json
 
-    from needle_py import Scene, experiments
-    from needle_py.design import plan_id
+    from needle_py import Scene
+    from needle_py.apps import experiments
+    from needle_py.estimation.controller import plan_id
 
     real_estimate, real_mc = experiments.plan_success_probability, experiments.monte_carlo
     closed_estimates: dict[str, list[float]] = {}
@@ -168,7 +169,8 @@ def test_a_suite_scene_from_before_the_open_loop_choice_is_recomputed(tmp_path, 
     settings) is not kept."""
     import json
 
-    from needle_py import Scene, experiments
+    from needle_py import Scene
+    from needle_py.apps import experiments
 
     small = Scene.builtin("small")
     options = {"scenes": [small], "n_plans": 1, "runs": 10, "budget": 20.0, "seeds": 1}

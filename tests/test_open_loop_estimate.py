@@ -19,12 +19,12 @@ import pytest
 from mc_cases import colliding_scene, two_cysts_case
 from stats import Z_POWER, Z_TEST, mean_error_bounds, rate_se
 from needle_py import Scene, Simulator
-from needle_py.constraints import needle_success_probability, plan_success_probability
-from needle_py.design import design_controller
-from needle_py.linearization import linearize
-from needle_py.lqgmp import closed_loop_of
-from needle_py.montecarlo import monte_carlo
-from needle_py.planning import plan_candidates
+from needle_py.estimation.constraints import needle_success_probability, plan_success_probability
+from needle_py.estimation.controller import design_controller
+from needle_py.estimation.linearization import linearize
+from needle_py.estimation.lqgmp import closed_loop_of
+from needle_py.validation.montecarlo import monte_carlo
+from needle_py.planning.planner import plan_candidates
 
 METHODS = ("truncated", "boole", "lqgmp")
 #: The claim (module docstring): mean and between-plan standard deviation of estimate − Monte Carlo.

@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 
 from needle_py import Scene, Simulator
-from needle_py.cli import main
-from needle_py.pipeline import evaluate_plans, plan_under_uncertainty
-from needle_py.report import save_pipeline_result
-from needle_py.results import CANDIDATE_FIELDS, RESULT_FIELDS
-from needle_py.planning import Plan
-from needle_py.report import FIGURES
+from needle_py.apps.cli import main
+from needle_py.pipeline.workflow import evaluate_plans, plan_under_uncertainty
+from needle_py.output.report import save_pipeline_result
+from needle_py.pipeline.results import CANDIDATE_FIELDS, RESULT_FIELDS
+from needle_py.planning.planner import Plan
+from needle_py.output.report import FIGURES
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +58,7 @@ def test_ranking_flags_a_mis_ranked_choice(result) -> None:
     # Make the chosen one validate far below another: the check must say the estimate mis-ranked them.
     from dataclasses import replace
 
-    from needle_py.montecarlo import MonteCarloResult
+    from needle_py.validation.montecarlo import MonteCarloResult
 
     def fake(rate: float, lo: float, hi: float) -> MonteCarloResult:
         return replace(result.best.validation, success_rate=rate, interval=(lo, hi))
@@ -204,7 +204,7 @@ def test_cli_output_path_under_a_file_exits_2_before_any_work(tmp_path, capsys) 
 
 
 def test_a_rigid_plan_rebased_into_deforming_tissue_keeps_its_predicted_path(scene, sim) -> None:
-    from needle_py.pipeline import rebase
+    from needle_py.pipeline.workflow import rebase
 
     rigid = Simulator(scene, rigid=True)
     plan = Plan.from_controls(rigid, np.c_[np.full(20, 2.0), np.r_[[-0.6] * 8, [0.6] * 12]])

@@ -16,8 +16,8 @@ import pytest
 
 import needle_py
 from needle_py import Scene, Simulator
-from needle_py.cli import main
-from needle_py.planning import (
+from needle_py.apps.cli import main
+from needle_py.planning.planner import (
     PlannerSettings,
     RrtPlanner,
     load_plans,
@@ -26,7 +26,7 @@ from needle_py.planning import (
     replay,
     save_plans,
 )
-from needle_py.scene import Obstacle
+from needle_py.tissue.scene import Obstacle
 
 
 @pytest.fixture(scope="module")
@@ -195,7 +195,7 @@ def test_parallel_expansion_gives_identical_plans_at_one_and_two_threads(tmp_pat
         import sys, numpy as np
         import needle_py
         from needle_py import Scene
-        from needle_py.planning import plan_candidates
+        from needle_py.planning.planner import plan_candidates
         r = plan_candidates(Scene.builtin("small"), 3, 120.0, seed=3)
         arrays = {f"controls_{i}": p.controls for i, p in enumerate(r.plans)}
         arrays.update({f"reduced_{i}": p.reduced for i, p in enumerate(r.plans)})

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 from needle_py import Scene, Simulator
-from needle_py import planning
-from needle_py.planning import Plan, PlannerSettings, RrtPlanner, aim_inside_target, plan_candidates
-from needle_py._geometry import distance_to_boundary, pole_of_inaccessibility
-from needle_py.scene import Target
+from needle_py.planning import planner as planning
+from needle_py.planning.planner import Plan, PlannerSettings, RrtPlanner, aim_inside_target, plan_candidates
+from needle_py._util.geometry import distance_to_boundary, pole_of_inaccessibility
+from needle_py.tissue.scene import Target
 
 #: An L of arm width 1: its deepest point is (a, a) with a = √2 (1 − a), equally far from the two outer
 #: edges and the inner corner (1, 1); its centroid (2.87, 2.87) lies outside it.

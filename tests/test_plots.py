@@ -10,11 +10,12 @@ import pytest
 from matplotlib.figure import Figure
 from matplotlib.image import imread
 
-from needle_py.linearization import linearize
-from needle_py import Simulator, plots
-from needle_py.design import design_controller
-from needle_py.montecarlo import monte_carlo
-from needle_py.planning import Plan
+from needle_py.estimation.linearization import linearize
+from needle_py import Simulator
+from needle_py.output import plots
+from needle_py.estimation.controller import design_controller
+from needle_py.validation.montecarlo import monte_carlo
+from needle_py.planning.planner import Plan
 
 CONTROLS = np.c_[np.full(34, 2.0), np.r_[[-0.6] * 8, [0.0] * 4, [0.6] * 22]]
 

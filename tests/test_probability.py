@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.stats import norm, truncnorm
 
-from needle_py.probability import success_probability_linear, truncated_moments
+from needle_py.estimation.probability import success_probability_linear, truncated_moments
 from stats import rate_tolerance
 
 METHODS = ("truncated", "boole", "lqgmp")

@@ -13,10 +13,10 @@ import pytest
 from scipy.optimize import minimize
 
 from needle_py import Scene, Simulator
-from needle_py.experiments import refinement_experiment
-from needle_py.montecarlo import monte_carlo
-from needle_py.planning import Plan, plan_candidates
-from needle_py.refinement import (
+from needle_py.apps.experiments import refinement_experiment
+from needle_py.validation.montecarlo import monte_carlo
+from needle_py.planning.planner import Plan, plan_candidates
+from needle_py.refinement.sequential_convex import (
     ChanceConstraints,
     RefinementResult,
     control_bounds,
@@ -27,7 +27,7 @@ from needle_py.refinement import (
     step_programme,
     target_terms,
 )
-from needle_py.scene import Target
+from needle_py.tissue.scene import Target
 
 # --- the linear model of a correction -----------------------------------------------------------
 
@@ -319,7 +319,7 @@ def test_a_step_that_collides_or_leaves_the_tissue_is_rejected_whatever_its_esti
     passes under the gland and out of the lower edge after ~75 mm), and the estimator is made to rate every
     plan it is shown higher than the last. Every step is still rejected, by its rollout outcome, and
     the plan is kept."""
-    import needle_py.refinement as refinement
+    import needle_py.refinement.sequential_convex as refinement
 
     # 34 stages of 2 mm below the vessel into the target (tests/test_simulator.py's CURVED).
     candidate = Plan.from_controls(sim, np.c_[np.full(34, 2.0), np.r_[[-1.0] * 8, [0.0] * 4, [1.0] * 22]])

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from matplotlib.path import Path as MplPath
 
-from needle_py import _geometry as geo
-from needle_py.scene import MAX_MESH_NODES, Obstacle, Scene, Target, Uncertainty
+from needle_py._util import geometry as geo
+from needle_py.tissue.scene import MAX_MESH_NODES, Obstacle, Scene, Target, Uncertainty
 
 
 @pytest.fixture(scope="module")
@@ -84,7 +84,7 @@ def test_to_dict_round_trips(default: Scene) -> None:
 
 
 def test_from_toml_names_file_and_stem(tmp_path) -> None:
-    text = (resources.files("needle_py") / "scenes" / "default.toml").read_text()
+    text = (resources.files("needle_py.tissue") / "scenes" / "default.toml").read_text()
     unnamed = tmp_path / "copy.toml"
     unnamed.write_text(text.replace('name = "default"', ""))
     assert Scene.from_toml(unnamed).name == "copy"

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from needle_py import Scene, Simulator
-from needle_py.fem import mesh_polygon
-from needle_py.simulator import PARAMETER_NAMES
+from needle_py.tissue.fem import mesh_polygon
+from needle_py.tissue.simulator import PARAMETER_NAMES
 
 # A curved insertion of the default scene that passes below the vessel and reaches the target
 # (found by the kinematic search of tests/test_scene.py).

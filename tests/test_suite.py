@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 from needle_py import Scene, Simulator
-from needle_py import experiments
-from needle_py.pipeline import plan_under_uncertainty, warn_beyond_small_displacement
-from needle_py.planning import Plan, plan_candidates
-from needle_py.simulator import SMALL_DISPLACEMENT_LIMIT
-from needle_py.scene import builtin_scene_names, suite_scene_names
+from needle_py.apps import experiments
+from needle_py.pipeline.workflow import plan_under_uncertainty, warn_beyond_small_displacement
+from needle_py.planning.planner import Plan, plan_candidates
+from needle_py.tissue.simulator import SMALL_DISPLACEMENT_LIMIT
+from needle_py.tissue.scene import builtin_scene_names, suite_scene_names
 
 #: The bound the suite promises (issue 14: planning stays seconds).
 MAX_NODES = 4000
@@ -32,7 +32,7 @@ def test_every_suite_scene_says_what_it_tests() -> None:
     from importlib import resources
 
     for name in suite_scene_names():
-        text = (resources.files("needle_py") / "scenes" / f"{name}.toml").read_text()
+        text = (resources.files("needle_py.tissue") / "scenes" / f"{name}.toml").read_text()
         assert text.startswith("# Suite: ") and "Tests " in text.split("\n\n")[0], name
 
 
@@ -167,7 +167,7 @@ def test_suite_shows_both_loops_and_validates_a_plan_in_open_loop_once(tmp_path,
     real = experiments.monte_carlo
 
     def counting(sim, plan, controller, *args, **kwargs):
-        from needle_py.design import plan_id
+        from needle_py.estimation.controller import plan_id
 
         assert kwargs["loop"] == "open"
         opened.append(plan_id(plan.controls, plan.reduced))
@@ -226,7 +226,7 @@ def test_suite_refuses_bad_scene_lists(tmp_path) -> None:
 
 
 def test_success_by_scene_figure_checks_its_series(tmp_path) -> None:
-    from needle_py.plots import save_success_by_scene_figure
+    from needle_py.output.plots import save_success_by_scene_figure
 
     path = save_success_by_scene_figure(tmp_path / "s.png", ["a", "b"], {"x": [(0.9, 0.8, 0.95), None]})
     assert path.is_file()
@@ -244,7 +244,7 @@ def test_success_by_scene_figure_checks_its_series(tmp_path) -> None:
 
 
 def test_the_suite_command_writes_both_loops(tmp_path, capsys) -> None:
-    from needle_py.cli import main
+    from needle_py.apps.cli import main
 
     out = tmp_path / "cli"
     assert main(["experiment", "suite", "--scene", "small", "--n-plans", "1", "--runs", "20", "--budget", "20",

@@ -13,13 +13,13 @@ import pytest
 
 from mc_cases import GENTLE, colliding_scene, everything
 from needle_py import Simulator
-from needle_py.design import covariances, design_controller, system_covariances
-from needle_py.linearization import linearize
-from needle_py.montecarlo import monte_carlo
-from needle_py.needle_system import NeedleSystem
-from needle_py.pipeline import assess_plan
-from needle_py.planning import Plan, SystemPlannerSettings, plan_system
-from needle_py.system import RunDraws, System, check_system, default_draw_run, draw_run
+from needle_py.estimation.controller import covariances, design_controller, system_covariances
+from needle_py.estimation.linearization import linearize
+from needle_py.validation.montecarlo import monte_carlo
+from needle_py.systems.needle import NeedleSystem
+from needle_py.pipeline.workflow import assess_plan
+from needle_py.planning.planner import Plan, SystemPlannerSettings, plan_system
+from needle_py.contract import RunDraws, System, check_system, default_draw_run, draw_run
 from system_cases import STRAIGHT, PointRobot
 
 #: Runs of the estimate-against-Monte-Carlo check. At p ≈ 0.67 the standard error is

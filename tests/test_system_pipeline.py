@@ -18,13 +18,13 @@ import pytest
 
 import needle_py
 from needle_py import Scene
-from needle_py.cli import _load_manipulation, main
-from needle_py.manipulation import ManipulationScene
-from needle_py.montecarlo import monte_carlo
-from needle_py.pipeline import evaluate_plans, plan_under_uncertainty
-from needle_py.planning import Plan, SystemPlannerSettings
-from needle_py.report import register_system_figure, result_dict, save_pipeline_result
-from needle_py.results import CANDIDATE_FIELDS, RESULT_FIELDS
+from needle_py.apps.cli import _load_manipulation, main
+from needle_py.systems.manipulation import ManipulationScene
+from needle_py.validation.montecarlo import monte_carlo
+from needle_py.pipeline.workflow import evaluate_plans, plan_under_uncertainty
+from needle_py.planning.planner import Plan, SystemPlannerSettings
+from needle_py.output.report import register_system_figure, result_dict, save_pipeline_result
+from needle_py.pipeline.results import CANDIDATE_FIELDS, RESULT_FIELDS
 from system_cases import STRAIGHT, PointRobot
 
 #: The robot's RRT: 3000 iterations is far more than 3 plans need (about 70), so the run ends on the
@@ -182,7 +182,7 @@ def _cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     """``needle-plan`` in a fresh process importing the package under test, run outside the source tree."""
     here = str(Path(needle_py.__file__).resolve().parent.parent)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [here, os.environ.get("PYTHONPATH")]))}
-    return subprocess.run([sys.executable, "-m", "needle_py.cli", *args], env=env, capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "needle_py.apps.cli", *args], env=env, capture_output=True, text=True,
                           cwd=cwd, timeout=300)
 
 

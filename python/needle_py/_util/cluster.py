@@ -1,0 +1,88 @@
+"""Dask as an executor: a running scheduler by address, or a local cluster of worker processes.
+
+The package's tasks go through :func:`needle_py._util.parallel.run_tasks`, which takes any
+``concurrent.futures.Executor``; this module only opens one on Dask (``pip install
+needle_py[distributed]``) and closes what it opened. A worker that dies mid-task is replaced and its
+tasks rerun by Dask; a task's result depends only on the task, so the rerun changes nothing.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+from collections.abc import Iterator
+from concurrent.futures import Executor
+from contextlib import ExitStack, contextmanager
+from typing import Any
+
+#: Seconds to wait for a scheduler to answer before giving up (it answers in milliseconds when up).
+CONNECT_TIMEOUT_S = 5.0
+
+_ADDRESS = re.compile(r"^[a-z][a-z0-9+.-]*://[^\s:/]+:\d{1,5}$")
+
+
+def _distributed() -> Any:
+    try:
+        import distributed
+    except ImportError:
+        raise ImportError("a Dask cluster needs dask and distributed: pip install needle_py[distributed]") from None
+    return distributed
+
+
+def check_address(scheduler: Any) -> str:
+    """``scheduler`` if it reads as a Dask address (``tcp://host:port``), else ValueError naming it."""
+    if not isinstance(scheduler, str) or not _ADDRESS.match(scheduler):
+        raise ValueError(f"scheduler: expected an address like tcp://host:8786, got {scheduler!r}")
+    return scheduler
+
+
+@contextmanager
+def dask_executor(scheduler: str | None = None, workers: int | None = None,
+                  timeout: float | None = None) -> Iterator[Executor | None]:
+    """An executor on Dask for the ``with`` block, or None (this process) when neither is given.
+
+    Parameters
+    ----------
+    scheduler : str, optional
+        Address of a running Dask scheduler, ``tcp://host:port``. Unreachable within ``timeout``
+        seconds → ValueError naming ``scheduler``.
+    workers : int, optional
+        Start a local cluster of this many single-threaded worker processes instead (each sized to
+        an equal share of the cores for the core's own threads, unless RAYON_NUM_THREADS is set).
+    timeout : float, optional
+        Connection timeout, s (default :data:`CONNECT_TIMEOUT_S`).
+
+    Examples
+    --------
+    >>> with dask_executor(workers=4) as executor:
+    ...     run_experiment("accuracy", out, executor=executor)
+    """
+    if scheduler is not None and workers is not None:
+        raise ValueError("scheduler: give a scheduler address or a number of workers, not both")
+    if scheduler is not None:
+        check_address(scheduler)
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise ValueError(f"workers: must be an integer >= 1, got {workers!r}")
+    if scheduler is None and workers is None:
+        yield None
+        return
+    distributed = _distributed()
+    with ExitStack() as opened:
+        if scheduler is not None:
+            try:
+                client = distributed.Client(scheduler, timeout=CONNECT_TIMEOUT_S if timeout is None else timeout,
+                                            set_as_default=False)
+            except (OSError, TimeoutError) as err:
+                raise ValueError(f"scheduler: cannot reach {scheduler} ({err})") from None
+        else:
+            # The core parallelises each chunk's runs over its own threads: give each worker a
+            # share of the cores rather than all of them.
+            env = {} if "RAYON_NUM_THREADS" in os.environ else {
+                "RAYON_NUM_THREADS": str(max(1, (os.cpu_count() or 1) // workers))}
+            cluster = opened.enter_context(distributed.LocalCluster(
+                n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                silence_logs=logging.ERROR, env=env))
+            client = distributed.Client(cluster, set_as_default=False)
+        opened.callback(client.close)
+        yield client.get_executor(pure=False)

@@ -1,0 +1,654 @@
+"""``needle-plan``: the command line. User errors exit with code 2 and a one-line message."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import tempfile
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import _core
+from .._util.choices import LOOPS, SENSORS
+from ..tissue.scene import Scene
+
+
+class UserError(Exception):
+    """Bad input from the user: reported in one line, exit code 2."""
+
+
+def _load_scene(arg: str | None) -> Scene:
+    if arg is None:
+        return Scene.default()
+    path = Path(arg)
+    if path.suffix != ".toml" and not path.exists():
+        return Scene.builtin(arg)  # a built-in scene by name, e.g. "walled"
+    if not path.is_file():
+        raise UserError(f"scene file not found: {arg}")
+    return Scene.from_toml(path)
+
+
+def _load_controls(path_arg: str) -> np.ndarray:
+    path = Path(path_arg)
+    if not path.is_file():
+        raise UserError(f"controls file not found: {path_arg}")
+    try:
+        controls = np.load(path) if path.suffix == ".npy" else np.loadtxt(path, delimiter=None if path.suffix != ".csv" else ",", ndmin=2)
+    except Exception as err:
+        raise UserError(f"{path_arg}: cannot read controls ({err})") from None
+    if controls.ndim != 2 or controls.shape[1] != 2 or len(controls) == 0:
+        raise UserError(f"{path_arg}: controls must be T rows of (insertion mm, curvature command), got shape {controls.shape}")
+    return controls
+
+
+def straight_insertion(scene: Scene, step: float = 2.0) -> np.ndarray:
+    """Straight controls (c = 0) of ``step`` mm per stage, as deep as the target's far side."""
+    n = scene.needle
+    depth = float(np.dot(scene.target.centroid - n.entry, n.direction)) + (scene.target.radius or 0.0)
+    stages = max(1, math.ceil(depth / step))
+    return np.tile([step, 0.0], (stages, 1))
+
+
+#: Directories this run created, removed again (when still empty) if the command fails.
+_created_dirs: list[Path] = []
+
+
+def _probe_writable(directory: Path, shown: str, option: str) -> None:
+    """Create and delete a file in ``directory``: the only test that holds for root too (os.access
+    says yes on a read-only file system)."""
+    try:
+        with tempfile.TemporaryFile(dir=directory, prefix=".needle-probe-"):
+            pass
+    except OSError as err:
+        raise UserError(f"{option}: cannot write into {shown}: {err.strerror or err}") from None
+
+
+def _output_dir(arg: str, option: str = "--out") -> Path:
+    """Create the output directory and check it is writable, before any long work. Directories
+    created here are removed again if the command fails and leaves them empty."""
+    out = Path(arg)
+    missing = [p for p in (out, *out.parents) if not p.exists()]
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        _created_dirs.extend(p for p in reversed(missing) if p.is_dir())
+        raise UserError(f"{option}: cannot create output directory {arg}: {err.strerror or err}") from None
+    _created_dirs.extend(reversed(missing))
+    if not out.is_dir():
+        raise UserError(f"{option}: not a directory: {arg}")
+    _probe_writable(out, arg, option)
+    return out
+
+
+def _remove_created_dirs() -> None:
+    """Remove the (still empty) directories this run created, deepest first."""
+    for d in reversed(_created_dirs):
+        try:
+            d.rmdir()
+        except OSError:
+            pass  # not empty, or already gone: leave it
+    _created_dirs.clear()
+
+
+def _output_file(arg: str, suffix: str, option: str) -> Path:
+    """Check an output file's name and that its directory exists and is writable, before any
+    long work."""
+    out = Path(arg)
+    if out.suffix != suffix:
+        raise UserError(f"{option}: expected a file name ending in {suffix}, got {arg}")
+    parent = out.parent
+    if not parent.is_dir():
+        raise UserError(f"{option}: directory of {arg} does not exist: {parent}")
+    if out.is_dir():
+        raise UserError(f"{option}: is a directory: {arg}")
+    _probe_writable(parent, f"{parent} (for {arg})", option)
+    return out
+
+
+def _save(result: Any, out: Path) -> None:
+    try:
+        from ..output.report import save_pipeline_result
+
+        files = save_pipeline_result(result, out)
+    except OSError as err:
+        raise UserError(f"cannot write into {out}: {err.strerror or err}") from None
+    print(f"report: {files['report']}")
+    print("files: " + ", ".join(sorted(p.name for p in files.values())))
+
+
+def _summary(result: Any) -> None:
+    best = result.best
+    print(f"{len(result.candidates)} candidates in {result.timings['total']:.1f} s "
+          f"(planning {result.timings['planning']:.1f} s, validation {result.timings['validation']:.1f} s)")
+    if best is None:
+        print("no plan reached the target")
+        return
+    v = best.validation
+    print(f"chosen plan #{best.index}: estimated probability of success {best.probability:.3f}"
+          + (f", Monte Carlo {v.success_rate:.3f} [{v.interval[0]:.3f}, {v.interval[1]:.3f}] over {v.n_runs} runs"
+             if v is not None else ""))
+    consistent, message = result.ranking()
+    print(("ranking: " if consistent else "WARNING: ") + message)
+
+
+@contextmanager
+def _executor(args: argparse.Namespace) -> Iterator[Any]:
+    """The Dask executor of ``--scheduler`` / ``--workers`` for the ``with`` block (None: this
+    process); a scheduler that cannot be reached fails here, before any long work."""
+    from .._util.cluster import dask_executor
+
+    scheduler, workers = getattr(args, "scheduler", None), getattr(args, "workers", None)
+    option = "--scheduler" if scheduler is not None else "--workers"
+    stack = ExitStack()
+    try:
+        executor = stack.enter_context(dask_executor(scheduler, workers))
+    except ValueError as err:
+        field, _, message = str(err).partition(": ")
+        raise UserError(f"--{field}: {message}") from None
+    except ImportError as err:
+        raise UserError(f"{option}: {err}") from None
+    with stack:
+        yield executor
+
+
+def _run_pipeline(scene: Scene, args: argparse.Namespace) -> int:
+    from ..pipeline.workflow import plan_under_uncertainty
+
+    out = _output_dir(args.out)
+    refine = None
+    if getattr(args, "refine", False):
+        from ..refinement.sequential_convex import refine as refine_plan
+
+        def refine(plan: Any, sim: Any) -> Any:
+            return refine_plan(plan, sim, noise_model=args.noise_model).plan
+
+    with _executor(args) as executor:
+        result = plan_under_uncertainty(
+            scene, args.n_plans, args.budget, args.seed, noise_model=args.noise_model, sensor=args.sensor,
+            mc_runs=args.runs, validate_top=args.top, mc_mode=args.mc_mode, rigid_planning=args.rigid,
+            progress=True, refine=refine, solver=args.solver, executor=executor, aim_inside=args.aim_inside)
+    _summary(result)
+    _save(result, out)
+    return 0 if result.candidates else 1
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    return _run_pipeline(Scene.default(), args)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    manipulation = _load_manipulation(args.scene)
+    if manipulation is not None:
+        return _run_manipulation(manipulation, args)
+    return _run_pipeline(_load_scene(args.scene), args)
+
+
+#: The built-in name of the planar tissue manipulation scenario (``needle-plan run manipulation``).
+MANIPULATION = "manipulation"
+#: The manipulation's RRT (:func:`needle_py.planning.planner.plan_system`; n_plans and the time budget come from
+#: --n-plans and --budget): short plans (at most 6 stages, each linearised in about 0.7 s), with final
+#: lesion positions at least 0.5 mm apart, the settings the README's estimate-against-Monte-Carlo table used.
+MANIPULATION_PLANNER_OPTIONS = {"max_iterations": 1000, "max_stages": 6, "n_controls": 4, "min_final_distance": 0.5}
+
+
+def _load_manipulation(arg: str) -> Any:
+    """The ManipulationScene ``run`` was given, or None for a needle scene: the built-in name
+    ``manipulation`` (when no such file exists), or a TOML file whose top-level ``kind`` is
+    ``"manipulation"`` (the rest of the file as ``ManipulationScene.write_toml`` writes it). A
+    needle scene file has no ``kind`` (or ``kind = "needle"``)."""
+    from ..systems.manipulation import ManipulationScene
+
+    path = Path(arg)
+    if arg == MANIPULATION and not path.exists():
+        return ManipulationScene.default()
+    if path.suffix != ".toml" or not path.is_file():
+        return None
+    try:
+        import tomllib
+
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None  # the needle loader reports it
+    kind = data.pop("kind", "needle")
+    if kind == "needle":
+        return None
+    if kind != MANIPULATION:
+        raise UserError(f"{arg}: kind: expected \"manipulation\" or \"needle\" (the default), got {kind!r}")
+    try:
+        return ManipulationScene.from_dict(data)
+    except ValueError as err:
+        raise UserError(f"{arg}: {err}") from None
+
+
+def _run_manipulation(scene: Any, args: argparse.Namespace) -> int:
+    """The pipeline on the manipulation scenario (a System, DESIGN §12)."""
+    from ..systems.manipulation import ManipulationSimulator
+    from ..pipeline.workflow import plan_under_uncertainty
+    from ..planning.planner import SystemPlannerSettings
+
+    aim = "--aim-inside" if args.aim_inside else "--no-aim-inside"
+    for option, given in (("--rigid", args.rigid), ("--refine", args.refine), ("--solver", args.solver is not None),
+                          (aim, args.aim_inside is not None)):
+        if given:
+            raise UserError(f"{option}: only for needle scenes, not for the manipulation scenario")
+    try:
+        system = ManipulationSimulator(scene)
+    except ImportError as err:
+        raise UserError(str(err)) from None
+    out = _output_dir(args.out)
+    with _executor(args) as executor:
+        result = plan_under_uncertainty(
+            system, args.n_plans, args.budget, args.seed, noise_model=args.noise_model, sensor=args.sensor,
+            mc_runs=args.runs, validate_top=args.top, mc_mode=args.mc_mode, progress=True,
+            planner=SystemPlannerSettings(**MANIPULATION_PLANNER_OPTIONS), executor=executor)
+    _summary(result)
+    _save(result, out)
+    return 0 if result.candidates else 1
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from ..pipeline.workflow import evaluate_plans
+    from ..planning.planner import load_plans
+    from ..tissue.simulator import Simulator
+
+    scene = _load_scene(args.scene)
+    if not Path(args.plans).is_file():
+        raise UserError(f"plans file not found: {args.plans}")
+    out = _output_dir(args.out)
+    sim = Simulator(scene)
+    try:
+        plans = load_plans(args.plans, sim)
+    except (OSError, KeyError) as err:
+        raise UserError(f"{args.plans}: cannot read plans ({err})") from None
+    with _executor(args) as executor:
+        result = evaluate_plans(sim, plans, noise_model=args.noise_model, sensor=args.sensor, mc_runs=args.runs,
+                                validate_top=args.top, mc_mode=args.mc_mode, seed=args.seed, progress=True,
+                                solver=args.solver, executor=executor)
+    _summary(result)
+    _save(result, out)
+    return 0
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from .experiments import EXPERIMENTS, run_experiment
+
+    if args.name not in EXPERIMENTS:
+        raise UserError(f"unknown experiment {args.name!r}; choose from {', '.join(EXPERIMENTS)}")
+    scene = _load_scene(args.scene) if args.scene else None
+    out = _output_dir(args.out or f"out/experiment-{args.name}")
+    options = {k: v for k, v in (("n_plans", args.n_plans), ("runs", args.runs), ("budget", args.budget),
+                                 ("loops", args.loops), ("sensors", args.sensors)) if v is not None}
+    try:
+        with _executor(args) as executor:
+            report = run_experiment(args.name, out, seed=args.seed, progress=True, scene=scene, executor=executor,
+                                    **options)
+    except OSError as err:
+        raise UserError(f"cannot write into {out}: {err.strerror or err}") from None
+    print(f"report: {report}")
+    return 0
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from ..output.plots import save_simulation_figure
+    from ..tissue.simulator import Simulator
+
+    scene = _load_scene(args.scene)
+    controls = _load_controls(args.controls) if args.controls else straight_insertion(scene)
+    out = _output_dir(args.out)
+    sim = Simulator(scene, rigid=args.rigid)
+    states = sim.rollout(sim.initial_state(), controls)
+    final = states[-1]
+    moved = sim.target_displacement(final)
+    tip = final.tip_pose
+    print(f"scene {scene.name!r}: {len(sim.nodes)} nodes, {len(controls)} stages, inserted {final.inserted_length:.1f} mm"
+          f"{' (rigid tissue)' if sim.rigid else ''}")
+    print(f"target moved {moved:.2f} mm in the world")
+    print(f"tip: world ({tip[0]:.2f}, {tip[1]:.2f}) heading {math.degrees(tip[2]):.1f} deg; "
+          f"tissue frame ({final.tip_material[0]:.2f}, {final.tip_material[1]:.2f})")
+    flags = [name for name in ("collided", "exited", "reached") if getattr(final, name)]
+    if final.collided:
+        obstacle = scene.obstacles[final.collision_obstacle].name
+        flags[flags.index("collided")] = f"collided with {obstacle!r} in stage {final.collision_stage}"
+    clamped = sum(s.clamped for s in states[1:])
+    print("outcome: " + (", ".join(flags) if flags else "no collision, target not reached")
+          + (f"; {clamped} controls clamped to their bounds" if clamped else ""))
+    figure = save_simulation_figure(out / "simulation.png", sim, final)
+    print(f"figure: {figure}")
+    return 0
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    from ..planning.planner import plan_candidates, save_plans
+
+    scene = _load_scene(args.scene)
+    out = _output_file(args.output, ".npz", "--output")
+    aim = {} if args.aim_inside is None else {"aim_inside": args.aim_inside}
+    result = plan_candidates(scene, args.n_plans, args.budget, args.seed, rigid=args.rigid, progress=True, **aim)
+    print(f"{result.message} in {result.time_used:.1f} s ({result.iterations} expansions, {result.tree_size} nodes "
+          f"in {result.trees} trees{'; rigid tissue' if args.rigid else ''})")
+    if result.time_to_first is not None:
+        print(f"first plan after {result.time_to_first:.2f} s")
+    for i, p in enumerate(result.plans):
+        print(f"  plan {i}: {p.n_stages} stages, {p.length:.1f} mm, ends at ({p.path[-1, 0]:.2f}, {p.path[-1, 1]:.2f})")
+    if result.plans:
+        try:
+            save_plans(out, result.plans, scene)
+        except OSError as err:
+            raise UserError(f"--output: cannot write {args.output}: {err.strerror or err}") from None
+        print(f"plans: {out}")
+    return 0 if result.plans else 1
+
+
+#: Fields of the anatomy functions' messages and the options that give them.
+_LABEL_FIELDS = {"tissue": "--tissue", "target": "--target", "obstacles": "--obstacle", "entry": "--entry",
+                 "heading": "--heading", "slice": "--slice", "tolerance": "--tolerance", "min_area": "--min-area",
+                 "spacing": "--spacing", "origin": "--origin", "fixed_band": "--fixed-band",
+                 "element_size": "--element-size"}
+
+
+def _numbers(text: str, option: str, count: int) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != count or not all(math.isfinite(v) for v in values):
+        want = "a number" if count == 1 else ",".join("XY"[:count])
+        raise UserError(f"{option}: expected {want} (mm), got {text!r}")
+    return values
+
+
+def _label_option(text: str, option: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise UserError(f"{option}: expected an integer label, got {text!r}") from None
+
+
+def cmd_scene_from_labels(args: argparse.Namespace) -> int:
+    import warnings
+
+    from ..tissue.anatomy import load_label_slice
+    from ..output.plots import save_labels_figure
+
+    source = Path(args.file)
+    name = source.name.lower()
+    kind = "nifti" if name.endswith((".nii", ".nii.gz")) else "npy" if name.endswith(".npy") else None
+    if kind is None:
+        raise UserError(f"FILE: expected a .nii, .nii.gz or .npy label image, got {args.file}")
+    if not source.is_file():
+        raise UserError(f"FILE: not found: {args.file}")
+    out = _output_file(args.output, ".toml", "-o")
+    figure = out.with_suffix(".png")
+    obstacles: dict[int, str] = {}
+    for item in args.obstacle:
+        label, sep, obstacle_name = item.partition("=")
+        if not sep or not obstacle_name:
+            raise UserError(f"--obstacle: expected LABEL=NAME, got {item!r}")
+        key = _label_option(label, "--obstacle")
+        if key in obstacles:
+            raise UserError(f"--obstacle: label {key} given twice")
+        obstacles[key] = obstacle_name
+    entry = _numbers(args.entry, "--entry", 2)
+    options = {} if args.element_size is None else {"element_size": args.element_size}
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            if kind == "nifti":
+                if args.slice is None:
+                    raise UserError("--slice: required for a NIfTI volume (AXIS:INDEX, e.g. k:12)")
+                if args.spacing is not None or args.origin is not None:
+                    raise UserError("--spacing: a NIfTI volume has its own spacing and origin")
+                axis, sep, index = args.slice.partition(":")
+                if not sep:
+                    raise UserError(f"--slice: expected AXIS:INDEX (e.g. k:12), got {args.slice!r}")
+                image = load_label_slice(source, axis, _label_option(index, "--slice"))
+                labels, spacing, origin = image.labels, image.spacing, image.origin
+            else:
+                if args.slice is not None:
+                    raise UserError("--slice: a .npy file is one 2-D label image")
+                if args.spacing is None:
+                    raise UserError("--spacing: required for a .npy label image (SX,SY mm)")
+                try:
+                    labels = np.load(source, allow_pickle=False)
+                except Exception as err:
+                    raise UserError(f"FILE: cannot read {args.file} ({err})") from None
+                spacing = _numbers(args.spacing, "--spacing", 2) if "," in args.spacing else _numbers(args.spacing, "--spacing", 1) * 2
+                origin = _numbers(args.origin, "--origin", 2) if args.origin is not None else (0.0, 0.0)
+            scene = Scene.from_labels(
+                labels, spacing, origin, tissue=_label_option(args.tissue, "--tissue"), obstacles=obstacles,
+                target=_label_option(args.target, "--target"), entry=entry, heading=math.radians(args.heading),
+                tolerance=args.tolerance, min_area=args.min_area, name=args.name or out.stem, **options)
+    except ValueError as err:
+        message = str(err)
+        field = message.split(":", 1)[0].split("[", 1)[0].split(".", 1)[0]
+        raise UserError(_LABEL_FIELDS[field] + message[len(field):] if field in _LABEL_FIELDS else message) from None
+    for w in caught:
+        print(f"needle-plan: warning: {w.message}", file=sys.stderr)
+    try:
+        save_labels_figure(figure, labels, spacing, origin, scene)
+        scene.to_toml(out)
+    except OSError as err:
+        raise UserError(f"-o: cannot write {args.output}: {err.strerror or err}") from None
+    t = scene.tissue
+    print(f"scene {scene.name!r}: tissue {len(t.polygon)} vertices (fixed edges {', '.join(map(str, t.fixed_edges))}), "
+          f"{len(scene.obstacles)} obstacle{'' if len(scene.obstacles) == 1 else 's'} ({', '.join(o.name for o in scene.obstacles) or 'none'}), "
+          f"target {len(scene.target.polygon)} vertices")
+    print(f"entry ({scene.needle.entry[0]:.2f}, {scene.needle.entry[1]:.2f}) mm, heading {args.heading:g} deg")
+    print(f"scene: {out}")
+    print(f"figure: {figure}")
+    return 0
+
+
+def _pipeline_options(p: argparse.ArgumentParser, runs: int = 2000, top: int | None = 3) -> None:
+    p.add_argument("--runs", type=int, default=runs, help=f"Monte-Carlo runs per validated plan (default {runs}; 0: none)")
+    p.add_argument("--top", type=int, default=top,
+                   help="validate the N best-estimated plans" + (f" (default {top})" if top else " (default all)"))
+    p.add_argument("--noise-model", choices=("persistent", "per_stage"), default="persistent",
+                   help="model of the controller and the estimate (default persistent)")
+    p.add_argument("--mc-mode", choices=("persistent", "per_stage"), default="persistent",
+                   help="how Monte Carlo draws the tissue parameters (default persistent)")
+    p.add_argument("--sensor", choices=("tissue", "world", "image"), default=None,
+                   help="imaging model: tissue (the needle's default) or world; image (the manipulation's, its default)")
+    p.add_argument("--solver", choices=("condensed", "full"), default=None,
+                   help="Monte-Carlo tissue solve: condensed on a band around the plan (default) or full (needle only)")
+
+
+def _names(option: str, text: str, experiment: str, choices: tuple[str, ...], takers: tuple[str, ...]) -> list[str]:
+    """An experiment's list switch (``--loops``, ``--sensors``): comma-separated, distinct names of
+    ``choices``, for an experiment of ``takers``."""
+    from .experiments import EXPERIMENTS
+
+    if experiment in EXPERIMENTS and experiment not in takers:  # an unknown one is named later
+        raise UserError(f"{option}: only for the {' and '.join(takers)} experiment{'s' * (len(takers) > 1)}, "
+                        f"not {experiment!r}")
+    names = [x.strip() for x in text.split(",")]
+    for x in names:
+        if x not in choices:
+            raise UserError(f"{option}: expected {' and/or '.join(choices)}, comma-separated, got {x!r} in {text!r}")
+    if len(set(names)) != len(names):
+        raise UserError(f"{option}: a {option[2:-1]} is named twice in {text!r}")
+    return names
+
+
+def _cluster_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                   help="run the Monte Carlos on a Dask scheduler, e.g. tcp://host:8786 (pip install needle_py[distributed])")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="run the Monte Carlos on a local Dask cluster of N worker processes")
+
+
+def _planning_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--n-plans", type=int, default=20, help="candidate plans wanted (default 20)")
+    p.add_argument("--budget", type=float, default=60.0, help="planner time budget, s (default 60)")
+    p.add_argument("--rigid", action="store_true", help="plan and estimate ignoring deformation (the baseline)")
+    p.add_argument("--refine", action="store_true", help="refine every candidate by chance-constrained SCP (clarabel)")
+    _aim_option(p)
+
+
+def _aim_option(p: argparse.ArgumentParser) -> None:
+    # None when not given, so that a command without aiming (the manipulation) can refuse it.
+    p.add_argument("--aim-inside", action=argparse.BooleanOptionalAction, default=None,
+                   help="deepen the plans found into the target instead of stopping at its rim "
+                        "(PlannerSettings.aim_inside; default on, needle scenes only)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    common.add_argument("--jobs", type=int, default=None, help="worker threads (default: all cores)")
+    parser = argparse.ArgumentParser(prog="needle-plan", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    demo = sub.add_parser("demo", parents=[common], help="the whole pipeline on the default scene (a few minutes)")
+    _planning_options(demo)
+    _pipeline_options(demo)
+    _cluster_options(demo)
+    demo.add_argument("--out", default="out/demo", help="output directory (default out/demo)")
+    demo.set_defaults(func=cmd_demo)
+
+    run = sub.add_parser("run", parents=[common], help="the whole pipeline on a scene")
+    run.add_argument("scene", help="scene TOML file or built-in scene name; 'manipulation' (the planar tissue "
+                                   "manipulation scenario, pip install needle_py[manipulation]) or a TOML file "
+                                   "with kind = \"manipulation\"")
+    _planning_options(run)
+    _pipeline_options(run)
+    _cluster_options(run)
+    run.add_argument("--out", default="out/run", help="output directory (default out/run)")
+    run.set_defaults(func=cmd_run)
+
+    plan = sub.add_parser("plan", parents=[common], help="plan candidate insertions with the RRT through the deforming tissue")
+    plan.add_argument("scene", nargs="?", help="scene TOML file or built-in scene name (default: the default scene)")
+    plan.add_argument("-o", "--output", default="plans.npz", help="plans file to write (.npz; default plans.npz)")
+    plan.add_argument("--n-plans", type=int, default=20, help="distinct plans wanted (default 20)")
+    plan.add_argument("--budget", type=float, default=60.0, help="time budget, s (default 60)")
+    plan.add_argument("--rigid", action="store_true", help="plan ignoring deformation (the baseline)")
+    _aim_option(plan)
+    plan.set_defaults(func=cmd_plan)
+
+    ev = sub.add_parser("evaluate", parents=[common], help="estimate and validate the plans of a plans file")
+    ev.add_argument("plans", help="plans file (.npz, from `needle-plan plan`)")
+    ev.add_argument("--scene", help="scene the plans were made for (default: the default scene)")
+    _pipeline_options(ev, top=None)
+    _cluster_options(ev)
+    ev.add_argument("--out", default="out/evaluate", help="output directory (default out/evaluate)")
+    ev.set_defaults(func=cmd_evaluate)
+
+    ex = sub.add_parser("experiment", parents=[common], help="one of the paper's experiments, with its own report")
+    ex.add_argument("name", help="accuracy, deformation, selection, noise-model, softness, sensor, refinement or suite")
+    ex.add_argument("--scene", help="scene TOML file or built-in name (default: the default scene)")
+    ex.add_argument("--n-plans", type=int, default=None, help="candidate plans (default: the experiment's)")
+    ex.add_argument("--runs", type=int, default=None, help="Monte-Carlo runs per plan (default: the experiment's)")
+    ex.add_argument("--budget", type=float, default=None, help="planner time budget, s (default: the experiment's)")
+    ex.add_argument("--loops", default=None, metavar="LOOP[,LOOP]",
+                    help="deformation and suite only: closed (LQG feedback) and/or open (the nominal controls "
+                         "alone, plans chosen by the open-loop estimate), comma-separated (default closed,open)")
+    ex.add_argument("--sensors", default=None, metavar="SENSOR[,SENSOR]",
+                    help="accuracy only: the controllers' imaging, tissue and/or world, comma-separated, one table "
+                         "each (default tissue)")
+    ex.add_argument("--out", default=None, help="output directory (default out/experiment-NAME)")
+    _cluster_options(ex)
+    ex.set_defaults(func=cmd_experiment)
+
+    sim = sub.add_parser("simulate", parents=[common], help="run a straight insertion (or given controls) and draw the deformed tissue")
+    sim.add_argument("scene", nargs="?", help="scene TOML file or built-in scene name (default: the default scene)")
+    sim.add_argument("--controls", help="controls file: T rows of (insertion mm, curvature command in [-1, 1]); .npy, .csv or whitespace text")
+    sim.add_argument("--rigid", action="store_true", help="switch tissue deformation off")
+    sim.add_argument("--out", default="out/simulate", help="output directory (default: out/simulate)")
+    sim.set_defaults(func=cmd_simulate)
+
+    scene_cmd = sub.add_parser("scene", help="make scenes")
+    scene_sub = scene_cmd.add_subparsers(dest="scene_command", required=True)
+    fl = scene_sub.add_parser("from-labels", help="a scene from a segmentation: a NIfTI label volume's slice or a .npy label image")
+    fl.add_argument("file", help="label image: .nii / .nii.gz (with --slice) or .npy, a 2-D array (with --spacing)")
+    fl.add_argument("--slice", help="AXIS:INDEX, the voxel axis (i, j, k or 0, 1, 2) and index of the NIfTI slice")
+    fl.add_argument("--spacing", help="pixel size of a .npy image, mm: S or SX,SY (axis 0 is x)")
+    fl.add_argument("--origin", help="centre of pixel [0, 0] of a .npy image, mm: X,Y (default 0,0)")
+    fl.add_argument("--tissue", required=True, help="label of the tissue")
+    fl.add_argument("--obstacle", action="append", default=[], metavar="L=NAME", help="an obstacle label and its name (repeat)")
+    fl.add_argument("--target", required=True, help="label of the target (one region)")
+    fl.add_argument("--entry", required=True, help="entry point X,Y, mm (moved onto the tissue outline)")
+    fl.add_argument("--heading", type=float, required=True, help="initial heading, degrees from +x counter-clockwise")
+    fl.add_argument("--tolerance", type=float, default=None, help="outline simplification tolerance, mm (default a quarter pixel)")
+    fl.add_argument("--min-area", type=float, default=None, help="regions smaller than this are dropped, mm² (default 4 pixels)")
+    fl.add_argument("--element-size", type=float, default=None, help="mesh edge length, mm (default the default scene's)")
+    fl.add_argument("--name", default=None, help="scene name (default: the output file's stem)")
+    fl.add_argument("-o", "--output", default="scene.toml", help="scene file to write (.toml; the figure goes beside it as .png)")
+    fl.set_defaults(func=cmd_scene_from_labels, seed=None, jobs=None)
+    return parser
+
+
+#: Most local Dask workers (--workers): one process each.
+_MAX_WORKERS = 256
+#: (option, attribute, smallest value) of the count options; an absent or None option is not checked.
+_COUNTS = (("--seed", "seed", 0), ("--n-plans", "n_plans", 1), ("--runs", "runs", 0), ("--top", "top", 1))
+
+
+def _check_options(args: argparse.Namespace) -> None:
+    """Every count and budget option of the command in range, before anything runs; the message
+    names the option."""
+    for option, name, low in _COUNTS:
+        value = getattr(args, name, None)
+        if value is not None and value < low:
+            raise UserError(f"{option}: must be >= {low}, got {value}")
+    if args.seed is not None and args.seed >= 2**64:
+        raise UserError(f"--seed: must be < 2**64, got {args.seed}")
+    if getattr(args, "loops", None) is not None:
+        from .experiments import LOOP_EXPERIMENTS
+
+        args.loops = _names("--loops", args.loops, args.name, LOOPS, LOOP_EXPERIMENTS)
+    if getattr(args, "sensors", None) is not None:
+        from .experiments import SENSOR_EXPERIMENTS
+
+        args.sensors = _names("--sensors", args.sensors, args.name, SENSORS, SENSOR_EXPERIMENTS)
+    budget = getattr(args, "budget", None)
+    if budget is not None and not (math.isfinite(budget) and budget > 0):
+        raise UserError(f"--budget: must be a positive number of seconds, got {budget:g}")
+    if args.jobs is not None and not 1 <= args.jobs <= _core.MAX_THREADS:
+        raise UserError(f"--jobs: must be in [1, {_core.MAX_THREADS}], got {args.jobs}")
+    scheduler, workers = getattr(args, "scheduler", None), getattr(args, "workers", None)
+    if scheduler is not None and workers is not None:
+        raise UserError("--scheduler: give --scheduler or --workers, not both")
+    if workers is not None and not 1 <= workers <= _MAX_WORKERS:
+        raise UserError(f"--workers: must be in [1, {_MAX_WORKERS}], got {workers}")
+    if scheduler is not None:
+        from .._util.cluster import check_address
+
+        try:
+            check_address(scheduler)
+        except ValueError as err:
+            raise UserError(f"--{err}") from None
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    rc = 1
+    try:
+        _check_options(args)
+        if args.jobs is not None:
+            # Read by rayon when its pool starts, which is at the first parallel call below.
+            os.environ["RAYON_NUM_THREADS"] = str(args.jobs)
+        rc = args.func(args)
+        return rc
+    except (UserError, ValueError, FileNotFoundError) as err:
+        print(f"needle-plan: error: {err}", file=sys.stderr)
+        rc = 2
+        return rc
+    except KeyboardInterrupt:
+        print("needle-plan: interrupted", file=sys.stderr)
+        rc = 130
+        return rc
+    finally:
+        if rc != 0:
+            _remove_created_dirs()
+        _created_dirs.clear()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

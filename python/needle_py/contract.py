@@ -1,0 +1,482 @@
+"""The system contract (DESIGN §12): what the method needs from a simulator of a deformable system.
+
+The published method takes a simulator g, the uncertain parameters s and their distribution, a
+sensor model, a start state and a target region; nothing in linearisation, LQG, LQG-MP, the
+estimator, Monte Carlo or selection depends on the needle. :class:`System` is that input as a
+``typing.Protocol``: the needle :class:`~needle_py.tissue.simulator.Simulator` implements it with its Rust
+fast paths, and any object with these members (a SOFA wrapper, a learned model, the scikit-fem
+tissue of the manipulation scenario) runs through the same pipeline on the generic Python paths.
+
+Variables, as in DESIGN §5: y the full state (opaque to the method, immutable, picklable); x the
+reduced state (n_x,) the controller and the estimator work in; u the control (n_u,); s the
+parameters in the system's own values (n_s,), persistent ones first then the per-stage (actuation)
+ones; z an observation (n_z,). The linear model perturbs the parameters in their *coordinates*
+θ = log s where :attr:`ParameterModel.log` says so, else θ = s; the distribution of θ is Gaussian.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+from numpy.typing import NDArray
+
+#: Constraint rows of one stage on the deviation x̄_t ~ N(mean, cov): (a (k, n_x), b (k,)) meaning
+#: ``a @ x̄_t <= b`` is safe, or None when nothing is within reach.
+StageConstraints = Callable[[int, NDArray[np.float64], NDArray[np.float64]], "tuple[NDArray[np.float64], NDArray[np.float64]] | None"]
+#: Gaussian mass of the goal region for the final deviation: ``mass(mean, cov) -> float in [0, 1]``.
+GoalMass = Callable[[NDArray[np.float64], NDArray[np.float64]], float]
+
+
+@dataclass(frozen=True)
+class ParameterModel:
+    """The uncertain parameters s = (s_p, s_a) and their distribution.
+
+    Attributes
+    ----------
+    names : (n_s,) str
+        Persistent parameters first (drawn once per run, or every stage under the per-stage model),
+        then the actuation errors (drawn every stage).
+    nominal : (n_s,)
+        Nominal values (not coordinates); actuation errors are usually 0.
+    log : (n_s,) bool
+        Whether the linear model and the distribution use ln s (positive scale parameters).
+    n_persistent : int
+        How many of ``names`` are persistent.
+    cov_persistent : (n_p, n_p)
+        Covariance of θ_p around the nominal.
+    cov_actuation : (n_a, n_a)
+        Covariance of θ_a, each stage, around the nominal.
+    fd_steps : (n_s,)
+        Central finite-difference half-widths in θ (DESIGN §5).
+    bounds : (n_s, 2), optional
+        Open interval (low, high) of admissible values of each parameter that is not ``log``
+        (±inf where unbounded; ignored for ``log`` ones, whose coordinates are unbounded). A
+        central difference near a bound shrinks to a tenth of the distance to it
+        (:meth:`fd_half_widths`), as the needle core does for ν in (−1, 0.5).
+    """
+
+    names: tuple[str, ...]
+    nominal: NDArray[np.float64]
+    log: NDArray[np.bool_]
+    n_persistent: int
+    cov_persistent: NDArray[np.float64]
+    cov_actuation: NDArray[np.float64]
+    fd_steps: NDArray[np.float64]
+    bounds: NDArray[np.float64] | None = None
+
+    @property
+    def n_parameters(self) -> int:
+        return len(self.names)
+
+    @property
+    def n_actuation(self) -> int:
+        return len(self.names) - self.n_persistent
+
+    @property
+    def persistent_names(self) -> tuple[str, ...]:
+        return self.names[: self.n_persistent]
+
+    @property
+    def actuation_names(self) -> tuple[str, ...]:
+        return self.names[self.n_persistent :]
+
+    def coordinates(self, s: NDArray[np.float64]) -> NDArray[np.float64]:
+        """θ of values s (..., n_s)."""
+        s = np.asarray(s, dtype=np.float64)
+        return np.where(self.log, np.log(np.where(self.log, s, 1.0)), s)
+
+    def values(self, theta: NDArray[np.float64]) -> NDArray[np.float64]:
+        """s of coordinates θ (..., n_s)."""
+        theta = np.asarray(theta, dtype=np.float64)
+        return np.where(self.log, np.exp(theta), theta)
+
+    def shifted(self, s: NDArray[np.float64], j: int, eps: float) -> NDArray[np.float64]:
+        """s (n_s,) with coordinate θ_j moved by ``eps``: s_j e^eps for a log parameter (a relative
+        change, computed so as the needle core computes it), s_j + eps otherwise."""
+        out = np.array(s, dtype=np.float64)
+        out[j] = out[j] * np.exp(eps) if self.log[j] else out[j] + eps
+        return out
+
+    def fd_half_widths(self, j: int) -> tuple[float, float]:
+        """The sides (h₊, h₋) of the central difference in θ_j around the nominal: ``fd_steps[j]``,
+        for a bounded non-log parameter no more than a tenth of the distance from the nominal to
+        either bound (the response's derivatives grow near a bound, DESIGN §5)."""
+        h = float(self.fd_steps[j])
+        if self.bounds is not None and not self.log[j]:
+            low, high = (float(b) for b in self.bounds[j])
+            v = float(self.nominal[j])
+            h = min(h, 0.1 * (high - v), 0.1 * (v - low))
+        return h, h
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What a state says about the task: ``collided`` (with an obstacle, which one in
+    ``obstacle``, −1 if none), ``exited`` (left the workspace), ``reached`` (in the goal region).
+    A run succeeds when its final state is ``reached`` and no state on the way ``collided`` or
+    ``exited``; a run stops at the first state that collided or exited."""
+
+    collided: bool
+    exited: bool
+    reached: bool
+    obstacle: int = -1
+
+
+@dataclass(frozen=True)
+class FiniteDifferenceSteps:
+    """Central finite-difference half-widths of x (n_x,) and u (n_u,); those of s are in
+    :attr:`ParameterModel.fd_steps`."""
+
+    x: NDArray[np.float64]
+    u: NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Noise:
+    """The non-parametric uncertainty: the initial reduced state's covariance ``P0`` (n_x, n_x)
+    and the imaging noise of each sensor, ``imaging[sensor]`` (n_z, n_z)."""
+
+    P0: NDArray[np.float64]
+    imaging: dict[str, NDArray[np.float64]] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class RunDraws:
+    """Every random number one closed-loop Monte-Carlo run uses (DESIGN §8).
+
+    Attributes
+    ----------
+    parameters : (T, n_s)
+        Parameter values s of stage t = 1 … T (index t − 1): the persistent ones (equal across
+        stages in mode ``"persistent"``) and that stage's actuation errors.
+    initial : (n_x,)
+        Error of the initial reduced state, x_0 = x*_0 + initial.
+    imaging : (T, n_z)
+        Imaging noise added to the observation after stage t = 1 … T.
+    """
+
+    parameters: NDArray[np.float64]
+    initial: NDArray[np.float64]
+    imaging: NDArray[np.float64]
+
+
+@runtime_checkable
+class System(Protocol):
+    """A simulator of a deformable system as the method needs it (DESIGN §12).
+
+    Every method takes and returns numpy float64 arrays of the stated shapes; states are
+    immutable. A method that cannot do what is asked raises ``ValueError`` naming its argument.
+    :func:`check_system` checks an object against this before long work, and the generic paths
+    check what each method returns (:func:`checked_reduced`, :func:`checked_observation`, ...),
+    so a wrong shape or a NaN is a ``ValueError`` naming the method, never a wrong result.
+
+    Two members are optional (:data:`OPTIONAL_MEMBERS`), read through :func:`history_sensors`
+    and :func:`draw_run`:
+
+    ``history_sensors : tuple[str, ...]``
+        The sensors whose noise-free observation is *not* a function of x alone (the needle's
+        world sensor sees the deformation the whole shaft made). For these the linearisation adds
+        the whole-rollout noise responses Γ, Ω (DESIGN §5) and the design fits H to them. Default:
+        none (every sensor observes through x, and the one-step H is exact).
+    ``draw_run(seed, run, n_stages, mode, sensor) -> RunDraws``
+        The random draws of Monte-Carlo run ``run`` of the stream keyed by ``seed``. Default
+        (:func:`default_draw_run`): numpy's PCG64 keyed by (seed, run), θ Gaussian around the
+        nominal coordinates. The needle overrides it with the Rust core's ChaCha draws, so that the
+        generic Monte Carlo reproduces the Rust one run for run.
+    """
+
+    #: Names of the reduced-state coordinates, (n_x,), and of the controls, (n_u,).
+    state_names: tuple[str, ...]
+    control_names: tuple[str, ...]
+    #: Sensor names the system offers; :meth:`observe` takes one.
+    sensors: tuple[str, ...]
+
+    # -- dynamics
+
+    def initial_state(self) -> Any:
+        """y_0, the nominal start."""
+
+    def step(self, y: Any, u: NDArray[np.float64], s: NDArray[np.float64]) -> Any:
+        """y' = g(y, u, s); u is clamped to :meth:`control_bounds` by the system."""
+
+    def reduced(self, y: Any) -> NDArray[np.float64]:
+        """x of y, (n_x,)."""
+
+    def with_reduced(self, y: Any, x: NDArray[np.float64]) -> Any:
+        """y perturbed consistently so that ``reduced`` gives x (used by finite differences and to
+        draw the initial state)."""
+
+    def observe(self, y: Any, sensor: str) -> NDArray[np.float64]:
+        """The noise-free observation h(y, 0), (n_z,); the imaging noise adds to it."""
+
+    def outcome(self, y: Any) -> Outcome:
+        """Collision, exit and goal of a state."""
+
+    # -- uncertainty and limits
+
+    @property
+    def parameter_model(self) -> ParameterModel:
+        """The parameters s, their nominal values, coordinates and distribution."""
+
+    @property
+    def noise(self) -> Noise:
+        """P_0 and the imaging noise per sensor."""
+
+    def control_bounds(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(low (n_u,), high (n_u,)): the controls the system accepts."""
+
+    @property
+    def fd_steps(self) -> FiniteDifferenceSteps:
+        """Finite-difference half-widths of x and u."""
+
+    # -- the estimator's geometry in x-space (DESIGN §7)
+
+    def stage_constraints(self, x_nominal: NDArray[np.float64]) -> StageConstraints:
+        """Constraint rows per stage around the nominal reduced states (T+1, n_x)."""
+
+    def goal_mass(self, x_final_nominal: NDArray[np.float64]) -> GoalMass:
+        """Gaussian mass of the goal region for the final deviation around x*_T."""
+
+    def tracking_cost(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(C (n_x, n_x), D (n_u, n_u)): the LQR stage weights of the deviation."""
+
+    # -- what a planner needs
+
+    def sample(self, rng: np.random.Generator) -> NDArray[np.float64]:
+        """A random reduced state (n_x,) to grow the tree towards (goal-biased if it likes)."""
+
+    def distance(self, x: NDArray[np.float64], xs: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Distances from reduced states xs (k, n_x) to x (n_x,), (k,)."""
+
+    def propose(self, y: Any, target: NDArray[np.float64], rng: np.random.Generator, k: int) -> NDArray[np.float64]:
+        """k candidate controls (k, n_u) that steer y towards the reduced state ``target``."""
+
+
+# -- checking a system and what it returns ----------------------------------------------------
+
+#: Members every system has (attributes and properties first, then methods).
+REQUIRED_ATTRIBUTES: tuple[str, ...] = (
+    "state_names", "control_names", "sensors", "parameter_model", "noise", "fd_steps",
+)
+REQUIRED_METHODS: tuple[str, ...] = (
+    "initial_state", "step", "reduced", "with_reduced", "observe", "outcome", "control_bounds",
+    "stage_constraints", "goal_mass", "tracking_cost", "sample", "distance", "propose",
+)
+#: Members a system may have; see :class:`System`.
+OPTIONAL_MEMBERS: tuple[str, ...] = ("history_sensors", "draw_run")
+
+
+def checked_vector(method: str, value: Any, n: int, what: str = "x") -> NDArray[np.float64]:
+    """What ``system.<method>`` returned, as a finite float64 vector (n,), else ValueError
+    naming the method: "system.step: returned x of shape (3,), expected (4,)"."""
+    return checked_matrix(method, value, (n,), what)
+
+
+def checked_matrix(method: str, value: Any, shape: tuple[int, ...], what: str) -> NDArray[np.float64]:
+    """As :func:`checked_vector` for an array of a fixed ``shape``."""
+    try:
+        arr = np.asarray(value)
+    except Exception as err:  # ragged lists and the like
+        raise ValueError(f"system.{method}: returned {what} that is not an array ({err})") from None
+    if arr.dtype == np.bool_ or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+        raise ValueError(f"system.{method}: returned {what} of dtype {arr.dtype}, expected real numbers")
+    if arr.shape != shape:
+        raise ValueError(f"system.{method}: returned {what} of shape {arr.shape}, expected {shape}")
+    arr = np.array(arr, dtype=np.float64)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"system.{method}: returned NaN or infinity in {what}")
+    return arr
+
+
+def n_x_of(system: Any) -> int:
+    return len(system.state_names)
+
+
+def n_u_of(system: Any) -> int:
+    return len(system.control_names)
+
+
+def checked_reduced(system: Any, y: Any, method: str = "reduced") -> NDArray[np.float64]:
+    """x (n_x,) of y, checked; ``method`` names the call that made y (a wrong x after a step is
+    the step's fault once :func:`check_system` has checked ``reduced`` on the initial state)."""
+    return checked_vector(method, system.reduced(y), n_x_of(system))
+
+
+def checked_step(system: Any, y: Any, u: NDArray[np.float64], s: NDArray[np.float64]) -> tuple[Any, NDArray[np.float64]]:
+    """(y', x') of one step, x' checked."""
+    y1 = system.step(y, u, s)
+    return y1, checked_reduced(system, y1, "step")
+
+
+def checked_observation(system: Any, y: Any, sensor: str, n_z: int) -> NDArray[np.float64]:
+    return checked_vector("observe", system.observe(y, sensor), n_z, "z")
+
+
+def checked_outcome(system: Any, y: Any) -> Outcome:
+    o = system.outcome(y)
+    if not isinstance(o, Outcome):
+        raise ValueError(f"system.outcome: returned {type(o).__name__}, expected an Outcome")
+    return o
+
+
+def history_sensors(system: Any) -> tuple[str, ...]:
+    """The sensors of ``system`` whose observation is not a function of x alone (default none)."""
+    names = tuple(getattr(system, "history_sensors", ()))
+    unknown = [n for n in names if n not in system.sensors]
+    if unknown:
+        raise ValueError(f"system.history_sensors: {unknown} are not among system.sensors {tuple(system.sensors)}")
+    return names
+
+
+def _check_parameter_model(pm: Any, n_x: int) -> None:
+    if not isinstance(pm, ParameterModel):
+        raise ValueError(f"system.parameter_model: expected a ParameterModel, got {type(pm).__name__}")
+    n_s = len(pm.names)
+    if not 0 <= pm.n_persistent <= n_s:
+        raise ValueError(f"system.parameter_model.n_persistent: must be in [0, {n_s}], got {pm.n_persistent}")
+    n_p, n_a = pm.n_persistent, n_s - pm.n_persistent
+    for name, value, shape in (("nominal", pm.nominal, (n_s,)), ("fd_steps", pm.fd_steps, (n_s,)),
+                               ("cov_persistent", pm.cov_persistent, (n_p, n_p)),
+                               ("cov_actuation", pm.cov_actuation, (n_a, n_a))):
+        checked_matrix(f"parameter_model.{name}", value, shape, name)
+    if np.shape(pm.log) != (n_s,):
+        raise ValueError(f"system.parameter_model.log: expected shape ({n_s},), got {np.shape(pm.log)}")
+    if np.any(np.asarray(pm.log) & ~(np.asarray(pm.nominal) > 0)):
+        raise ValueError("system.parameter_model.nominal: a log parameter must be > 0")
+    if not np.all(np.asarray(pm.fd_steps) > 0):
+        raise ValueError("system.parameter_model.fd_steps: must be > 0")
+    if pm.bounds is not None:
+        b = np.asarray(pm.bounds, dtype=np.float64)
+        if b.shape != (n_s, 2) or np.isnan(b).any():
+            raise ValueError(f"system.parameter_model.bounds: expected (low, high) pairs of shape ({n_s}, 2)")
+        lin = ~np.asarray(pm.log)
+        if np.any(lin & ~((b[:, 0] < pm.nominal) & (pm.nominal < b[:, 1]))):
+            raise ValueError("system.parameter_model.bounds: the nominal must lie inside them")
+    for name in ("cov_persistent", "cov_actuation"):
+        c = np.asarray(getattr(pm, name), dtype=np.float64)
+        if c.size and (np.abs(c - c.T).max() > 1e-12 * max(np.abs(c).max(), 1e-300) or np.linalg.eigvalsh(c).min() < -1e-12 * np.abs(c).max()):
+            raise ValueError(f"system.parameter_model.{name}: not a symmetric positive semi-definite matrix")
+
+
+def check_system(system: Any) -> None:
+    """Check ``system`` against the contract before long work: every member present, the
+    parameter model, noise, bounds, finite-difference steps and tracking cost of consistent
+    shapes, and the initial state's x and observations finite. A ValueError names the first
+    member or method that fails ("system: has no method 'propose'")."""
+    for name in REQUIRED_ATTRIBUTES:
+        if not hasattr(system, name):
+            raise ValueError(f"system: has no attribute {name!r} (see needle_py.contract.System)")
+    for name in REQUIRED_METHODS:
+        if not callable(getattr(system, name, None)):
+            raise ValueError(f"system: has no method {name!r} (see needle_py.contract.System)")
+    if "draw_run" in dir(system) and not callable(system.draw_run):
+        raise ValueError("system.draw_run: must be a method")
+    for name in ("state_names", "control_names", "sensors"):
+        names = getattr(system, name)
+        if isinstance(names, str) or not all(isinstance(n, str) for n in names) or not len(names):
+            raise ValueError(f"system.{name}: expected a non-empty sequence of names")
+    n_x, n_u = n_x_of(system), n_u_of(system)
+    history_sensors(system)
+    _check_parameter_model(system.parameter_model, n_x)
+    noise = system.noise
+    if not isinstance(noise, Noise):
+        raise ValueError(f"system.noise: expected a Noise, got {type(noise).__name__}")
+    checked_matrix("noise.P0", noise.P0, (n_x, n_x), "P0")
+    steps = system.fd_steps
+    if not isinstance(steps, FiniteDifferenceSteps):
+        raise ValueError(f"system.fd_steps: expected FiniteDifferenceSteps, got {type(steps).__name__}")
+    for name, value, n in (("x", steps.x, n_x), ("u", steps.u, n_u)):
+        if not np.all(checked_vector(f"fd_steps.{name}", value, n, name) > 0):
+            raise ValueError(f"system.fd_steps.{name}: must be > 0")
+    bounds = system.control_bounds()
+    if not isinstance(bounds, tuple) or len(bounds) != 2:
+        raise ValueError("system.control_bounds: expected (low (n_u,), high (n_u,))")
+    low = checked_vector("control_bounds", bounds[0], n_u, "low")
+    high = checked_vector("control_bounds", bounds[1], n_u, "high")
+    if not np.all(low <= high):
+        raise ValueError("system.control_bounds: low must be <= high")
+    cost = system.tracking_cost()
+    if not isinstance(cost, tuple) or len(cost) != 2:
+        raise ValueError("system.tracking_cost: expected (C (n_x, n_x), D (n_u, n_u))")
+    checked_matrix("tracking_cost", cost[0], (n_x, n_x), "C")
+    checked_matrix("tracking_cost", cost[1], (n_u, n_u), "D")
+    y0 = system.initial_state()
+    checked_reduced(system, y0)
+    for sensor in system.sensors:
+        z = np.asarray(system.observe(y0, sensor))
+        checked_vector("observe", z, z.size if z.ndim == 1 else -1, "z")
+        if sensor not in noise.imaging:
+            raise ValueError(f"system.noise.imaging: has no covariance for sensor {sensor!r}")
+        checked_matrix(f"noise.imaging[{sensor!r}]", noise.imaging[sensor], (z.size, z.size), "N")
+    checked_outcome(system, y0)
+
+
+def observation_size(system: Any, sensor: str) -> int:
+    """n_z of ``sensor`` (its imaging-noise covariance is n_z × n_z)."""
+    if sensor not in system.sensors:
+        raise ValueError(f"sensor: {sensor!r} is not one of the system's sensors {tuple(system.sensors)}")
+    return int(np.shape(system.noise.imaging[sensor])[0])
+
+
+# -- the random draws of a Monte-Carlo run ------------------------------------------------------
+
+def default_draw_run(system: Any, seed: int, run: int, n_stages: int, mode: str, sensor: str) -> RunDraws:
+    """The draws of run ``run`` of the stream keyed by ``seed`` for a system without its own
+    ``draw_run``: numpy's PCG64 seeded by SeedSequence((seed, run)), so that runs are
+    independent and their draws do not depend on which worker runs them. In order: θ_p ~
+    N(θ*_p, cov_persistent) (again every stage after the first in mode ``"per_stage"``), the
+    initial error ~ N(0, P0), then per stage θ_a ~ N(θ*_a, cov_actuation) and the imaging noise
+    ~ N(0, N). Values of bounded parameters are clipped into their bounds' inner 99.8%."""
+    pm, noise = system.parameter_model, system.noise
+    n_p, n_a = pm.n_persistent, pm.n_actuation
+    rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence((int(seed), int(run)))))
+    theta0 = pm.coordinates(pm.nominal)
+    Lp = _cholesky(pm.cov_persistent)
+    La = _cholesky(pm.cov_actuation)
+    Lx = _cholesky(noise.P0)
+    N = np.asarray(noise.imaging[sensor], dtype=np.float64)
+    Lz = _cholesky(N)
+    theta_p = theta0[:n_p] + Lp @ rng.standard_normal(n_p)
+    initial = Lx @ rng.standard_normal(len(noise.P0))
+    theta = np.empty((n_stages, n_p + n_a))
+    imaging = np.empty((n_stages, N.shape[0]))
+    for t in range(n_stages):
+        if mode == "per_stage" and t > 0:
+            theta_p = theta0[:n_p] + Lp @ rng.standard_normal(n_p)
+        theta[t, :n_p] = theta_p
+        theta[t, n_p:] = theta0[n_p:] + La @ rng.standard_normal(n_a)
+        imaging[t] = Lz @ rng.standard_normal(N.shape[0])
+    s = pm.values(theta)
+    if pm.bounds is not None:
+        b = np.asarray(pm.bounds, dtype=np.float64)
+        finite = np.isfinite(b).all(axis=1) & ~np.asarray(pm.log)
+        margin = np.where(finite, 1e-3 * (b[:, 1] - b[:, 0]), 0.0)
+        s = np.clip(s, b[:, 0] + margin, b[:, 1] - margin)
+    return RunDraws(parameters=s, initial=initial, imaging=imaging)
+
+
+def _cholesky(c: Any) -> NDArray[np.float64]:
+    """A factor L with L Lᵀ = c for a PSD c (zero rows and columns allowed)."""
+    c = np.asarray(c, dtype=np.float64)
+    if not c.size:
+        return np.zeros((0, 0))
+    w, v = np.linalg.eigh(0.5 * (c + c.T))
+    return v * np.sqrt(np.clip(w, 0.0, None))
+
+
+def draw_run(system: Any, seed: int, run: int, n_stages: int, mode: str, sensor: str) -> RunDraws:
+    """The draws of one run: ``system.draw_run`` if it has one, else :func:`default_draw_run`;
+    checked (shapes, finite), a ValueError naming ``system.draw_run`` otherwise."""
+    own = getattr(system, "draw_run", None)
+    d = own(seed, run, n_stages, mode, sensor) if own is not None else default_draw_run(system, seed, run, n_stages, mode, sensor)
+    if not isinstance(d, RunDraws):
+        raise ValueError(f"system.draw_run: returned {type(d).__name__}, expected RunDraws")
+    n_s, n_x, n_z = len(system.parameter_model.names), n_x_of(system), observation_size(system, sensor)
+    return RunDraws(
+        parameters=checked_matrix("draw_run", d.parameters, (n_stages, n_s), "parameters"),
+        initial=checked_vector("draw_run", d.initial, n_x, "initial"),
+        imaging=checked_matrix("draw_run", d.imaging, (n_stages, n_z), "imaging"),
+    )

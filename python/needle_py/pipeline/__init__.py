@@ -1,0 +1,17 @@
+"""The whole method in one call: plan candidates, linearise each, give it an LQG controller,
+estimate its probability of success, choose the best and validate it by closed-loop Monte Carlo::
+
+    result = plan_under_uncertainty(Scene.default())      # PipelineResult
+    result.best.probability, result.best.validation
+
+:func:`evaluate_plans` runs the same stages on plans made elsewhere; :class:`PipelineResult` and its
+:class:`Candidate` rows are what a run produced (``results``).
+"""
+
+from .results import CANDIDATE_FIELDS, RESULT_FIELDS, Candidate, PipelineResult
+from .workflow import assess_plan, evaluate_plans, plan_under_uncertainty, rebase, warn_beyond_small_displacement
+
+__all__ = [
+    "CANDIDATE_FIELDS", "Candidate", "PipelineResult", "RESULT_FIELDS", "assess_plan", "evaluate_plans",
+    "plan_under_uncertainty", "rebase", "warn_beyond_small_displacement",
+]

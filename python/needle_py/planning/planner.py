@@ -1,0 +1,779 @@
+"""Simulation-based RRT planner (DESIGN §9): candidate plans through deforming tissue.
+
+The search runs in the core (``_core.TreeSearch``, after OMPL's control-based ``RRT``): each tree
+node keeps its full simulator state; an expansion tries several sampled controls from the node
+nearest a goal-biased tip sample that can reach it with bounded curvature, in one batched step,
+and keeps the collision-free child closest to the sample. A child that meets the core's one success
+rule (``State.success``: the tip in the target, never collided, never out of the tissue) ends the
+search with a plan; this module replays it with full steps and keeps it if its path differs from
+those already kept by at least ``min_path_distance``. With ``PlannerSettings.aim_inside`` the plans
+kept then end deeper inside the target (:func:`aim_inside_target`) instead of at its rim.
+
+:func:`plan_candidates` is the one-call entry point; it builds an :class:`RrtPlanner` from the
+simulator and :class:`PlannerSettings` and solves it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .._util.arrays import float_array
+from .._core import PlannerBand, TreeSearch
+from .._util.choices import SOLVERS, Solver, check_choice
+from .._util.geometry import distance_to_boundary
+from .._util.files import atomic_path
+from .._util.progress import progress_bar
+from ..tissue.scene import Scene
+from ..tissue.simulator import Simulator, State
+from ..contract import check_system, checked_outcome, checked_reduced, checked_step, checked_vector
+
+Status = Literal["found", "partial", "no_plan"]
+
+#: Longest the core's search runs between returns to Python, s.
+SEARCH_SLICE_S = 0.25
+
+#: Version of the plans file format (see :func:`save_plans`).
+PLANS_FORMAT = 1
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A nominal plan: controls and the states they produce from the initial state.
+
+    Attributes
+    ----------
+    controls : (T, 2)
+        (δ mm, c) per stage.
+    reduced : (T+1, 4)
+        Nominal reduced states x_t = (x, y, Θ, L), tissue frame, x_0 the initial state.
+    states : list of T+1 State
+        The stored full simulator states y_t.
+    rigid : bool
+        Planned with deformation switched off.
+    """
+
+    controls: NDArray[np.float64]
+    reduced: NDArray[np.float64]
+    states: list[State] = field(repr=False)
+    rigid: bool = False
+
+    @classmethod
+    def from_controls(cls, sim: Simulator | Any, controls: Any) -> Plan:
+        """The plan of running ``controls`` (T, 2) from the initial state of ``sim``, or (T, n_u)
+        from that of a :class:`~needle_py.contract.System` at its nominal parameters."""
+        if not isinstance(sim, Simulator):
+            return cls._from_system(sim, controls)
+        states = sim.rollout(sim.initial_state(), controls)
+        return cls(np.asarray(controls, dtype=np.float64), np.array([sim.reduced(s) for s in states]), states, sim.rigid)
+
+    @classmethod
+    def _from_system(cls, system: Any, controls: Any) -> Plan:
+        check_system(system)
+        controls = float_array("controls", controls, (None, len(system.control_names)))
+        s0 = np.asarray(system.parameter_model.nominal, dtype=np.float64)
+        states, xs = [system.initial_state()], []
+        xs.append(checked_reduced(system, states[0]))
+        for u in controls:
+            y, x = checked_step(system, states[-1], u, s0)
+            states.append(y)
+            xs.append(x)
+        return cls(controls, np.array(xs), states)
+
+    @property
+    def n_stages(self) -> int:
+        return len(self.controls)
+
+    @property
+    def path(self) -> NDArray[np.float64]:
+        """Tip positions in the tissue frame, (T+1, 2)."""
+        return self.reduced[:, :2]
+
+    @property
+    def length(self) -> float:
+        """Total inserted length, mm."""
+        return float(self.reduced[-1, 3])
+
+
+@dataclass(frozen=True)
+class PlanningResult:
+    """What a planning run produced and how it ended.
+
+    Attributes
+    ----------
+    plans : list of Plan
+        Distinct plans that reach the target, in the order found.
+    status : {"found", "partial", "no_plan"}
+        All requested plans found; some but fewer than requested when the budget ran out; none.
+    tree_size : int
+        Nodes in all trees grown.
+    trees : int
+        Trees grown (a fresh one for each plan, or when one stalls).
+    iterations : int
+        Expansions attempted.
+    steps : int
+        Simulator steps the search took (every child of every expansion).
+    time_used : float
+        Wall time, s.
+    time_to_first : float or None
+        Wall time until the first plan, s.
+    message : str
+        How it ended, in words.
+    """
+
+    plans: list[Plan]
+    status: Status
+    tree_size: int
+    trees: int
+    iterations: int
+    time_used: float
+    time_to_first: float | None
+    message: str
+    steps: int
+
+
+def path_distance(a: NDArray[np.float64], b: NDArray[np.float64], samples: int = 64) -> float:
+    """Distance between two tip paths (k, 2): the largest gap between points at equal fractions of
+    arc length (a discrete Fréchet-like distance that ignores how the stages are split), mm."""
+
+    def resample(p: NDArray[np.float64]) -> NDArray[np.float64]:
+        s = np.r_[0.0, np.cumsum(np.hypot(*np.diff(p, axis=0).T))]
+        t = np.linspace(0.0, s[-1], samples)
+        return np.c_[np.interp(t, s, p[:, 0]), np.interp(t, s, p[:, 1])]
+
+    return float(np.hypot(*(resample(a) - resample(b)).T).max())
+
+
+@dataclass(frozen=True)
+class PlannerSettings:
+    """What an RRT planning run is asked for, besides the scene and the simulator.
+
+    Attributes
+    ----------
+    n_plans : int
+        Plans wanted, >= 1.
+    time_budget_s : float
+        Wall-time budget, s, > 0. The run ends when ``n_plans`` are found, the budget or
+        ``max_iterations`` is spent.
+    max_iterations : int, optional
+        Expansions attempted at most, >= 1.
+    n_controls : int
+        Candidate controls tried per expansion (one batched Rust call): the control that steers
+        at the sample and ``n_controls - 1`` random ones.
+    goal_bias : float
+        Probability of sampling inside the target instead of anywhere in the tissue.
+    n_candidates : int
+        Nodes nearest to a sample that, with the tree's frontier (its newest quarter, at least 32
+        nodes), are the candidates: the nearest candidate that can reach the sample with bounded
+        curvature is expanded; samples no candidate can reach are dropped.
+    max_tree_iterations : int
+        Expansions after which a tree that found nothing is abandoned for a fresh one.
+    control_margin : float
+        Fraction of each control's half-range, in [0, 1), that plans leave free at both bounds
+        for the feedback controller: with 0.2, |c| <= 0.8 and δ within the middle 80% of
+        [δ_min, δ_max]. The simulator clamps controls and the linear model does not see it: plans
+        at the bounds spread wider and drift in Monte Carlo (at δ = δ_max every stage the tip fell
+        1.9 mm short on average).
+    min_path_distance : float
+        Two plans are distinct when :func:`path_distance` between their tip paths is at least this, mm.
+    max_stages : int, optional
+        Deepest tree node, in stages; default: twice the stages of δ_min needed to reach the target.
+    progress : bool
+        Show a progress bar (plans found) on stderr.
+    solver : {"condensed", "full"}
+        How expansions solve the tissue: on a band that grows with the explored region (DESIGN
+        §11; each compliance column solved once and shared by every node), or one sparse solve per
+        step. The plans come out replayed with full steps either way.
+    band_bytes : int
+        Memory bound of the growing band's compliance, bytes; beyond it the band stops growing and
+        nodes it does not cover are expanded with full steps.
+    aim_inside : bool
+        Deepen the plans found into the target (:func:`aim_inside_target`), in the order found:
+        up to the last ``AIM_TAIL_STAGES`` stages of each are regrown, and stages added, towards the
+        target's deepest point, within ``insertion_range``, ``max_command`` and ``max_stages``,
+        collision-free and no nearer the obstacles than the stages replaced, so that the final tip's
+        target margin — its signed distance inside the target, tissue frame
+        (:meth:`~needle_py.tissue.scene.Target.margin`) — is the largest found while the plan stays a
+        success and at least ``min_path_distance`` from the plans deepened before it. The search
+        itself is the same as without (same plans found, iterations and status; ``time_used``
+        includes the deepening): deepening steers every tail at one point, so plans that differ only
+        where they cross the rim merge. Comparing deepened plans in the search rejected them (default
+        scene, seed 0: 2 of 3 plans in 120 s, against 3 in about 2 s), and comparing the plans found
+        with deepened ones changed which were kept (``suite-angled``: 6 of 8 plans in 300 s,
+        against 8 in 73 s). On by default: on the default scene and six suite scenes (8 plans each,
+        2,000 closed-loop runs) it raised the validated success by 7 points on average, paired
+        [+4.6, +9.5]; False keeps plans that end where the tip first enters the target, at its rim.
+    """
+
+    n_plans: int
+    time_budget_s: float
+    max_iterations: int | None = None
+    n_controls: int = 2
+    goal_bias: float = 0.15
+    n_candidates: int = 32
+    max_tree_iterations: int = 4000
+    control_margin: float = 0.2
+    min_path_distance: float = 1.0
+    max_stages: int | None = None
+    progress: bool = False
+    solver: Solver = "condensed"
+    band_bytes: int = 256 * 2**20
+    aim_inside: bool = True
+
+    def __post_init__(self) -> None:
+        n, budget, limit = self.n_plans, self.time_budget_s, self.max_iterations
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"n_plans: must be an integer >= 1, got {n!r}")
+        if not isinstance(budget, (int, float)) or not math.isfinite(budget) or budget <= 0:
+            raise ValueError(f"time_budget_s: must be a positive number of seconds, got {budget!r}")
+        if limit is not None and (not isinstance(limit, (int, np.integer)) or limit < 1):
+            raise ValueError(f"max_iterations: must be an integer >= 1, got {limit!r}")
+        if not 0.0 <= self.goal_bias <= 1.0:
+            raise ValueError(f"goal_bias: must be in [0, 1], got {self.goal_bias!r}")
+        if not (isinstance(self.control_margin, (int, float)) and 0.0 <= self.control_margin < 1.0):
+            raise ValueError(f"control_margin: must be in [0, 1), got {self.control_margin!r}")
+        if self.n_controls < 1:
+            raise ValueError(f"n_controls: must be >= 1, got {self.n_controls!r}")
+        check_choice("solver", self.solver, SOLVERS)
+        if isinstance(self.band_bytes, bool) or not isinstance(self.band_bytes, (int, np.integer)) or self.band_bytes < 0:
+            raise ValueError(f"band_bytes: must be an integer >= 0, got {self.band_bytes!r}")
+        if not isinstance(self.aim_inside, (bool, np.bool_)):
+            raise ValueError(f"aim_inside: must be True or False, got {self.aim_inside!r}")
+
+
+class RrtPlanner:
+    """Reachability-guided RRT through the simulator (DESIGN §9), after OMPL's control-based
+    ``RRT``: the core's :meth:`search` grows a fresh tree per plan by goal-biased tip samples,
+    expanding the nearest node that can reach the sample with bounded curvature by a batch of
+    sampled controls; :meth:`solve` keeps the distinct plans it finds, replayed with full steps
+    (with ``aim_inside``, deepened into the target after the search: :func:`aim_inside_target`).
+
+    Parameters
+    ----------
+    sim : Simulator
+        The forward model; plans are rigid iff ``sim.rigid``.
+    settings : PlannerSettings
+
+    Attributes
+    ----------
+    insertion_range : (float, float)
+        Insertion lengths plans use, mm: [δ_min, δ_max] less the control margin at both ends.
+    max_command : float
+        Largest |c| plans use.
+    curvature_limit : float
+        Largest curvature plans use, ``max_command`` κ_max, 1/mm.
+    max_stages : int
+        Deepest tree node, in stages.
+    """
+
+    def __init__(self, sim: Simulator, settings: PlannerSettings) -> None:
+        self.sim = sim
+        self.settings = settings
+        needle, target = sim.scene.needle, sim.scene.target
+        half = 0.5 * (needle.insertion_max - needle.insertion_min) * (1.0 - settings.control_margin)
+        mid = 0.5 * (needle.insertion_max + needle.insertion_min)
+        self.insertion_range = (mid - half, mid + half)
+        self.max_command = 1.0 - settings.control_margin
+        self.curvature_limit = self.max_command * needle.max_curvature
+        depth = float(np.hypot(*(target.centroid - needle.entry))) + (target.radius or 0.0)
+        default_stages = 2 * math.ceil(depth / self.insertion_range[0])
+        self.max_stages = settings.max_stages if settings.max_stages is not None else default_stages
+        self.band = sim.planner_band(settings.band_bytes) if settings.solver == "condensed" and not sim.rigid else None
+
+    def search(self, seed: int) -> TreeSearch:
+        """The core's search for these settings, from the initial state, seeded by ``seed``."""
+        s = self.settings
+        return TreeSearch(self.sim._core, seed, n_controls=s.n_controls, goal_bias=s.goal_bias, n_candidates=s.n_candidates,
+                          max_tree_iterations=s.max_tree_iterations, insertion_range=self.insertion_range,
+                          max_command=self.max_command, max_stages=self.max_stages, band=self.band)
+
+    def solve(self, seed: int) -> PlanningResult:
+        """Plan up to ``settings.n_plans`` distinct plans; equal seeds give equal plans whenever the
+        run ends on the plan count or on ``max_iterations``."""
+        s = self.settings
+        t0 = time.perf_counter()
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"seed: must be an integer >= 0, got {seed!r}")
+        self._check_entry(self.sim.initial_state())
+        search = self.search(seed)
+        limit = s.max_iterations if s.max_iterations is not None else 2**63
+        plans: list[Plan] = []
+        time_to_first = None
+        bar = progress_bar(s.n_plans, "plans", "plan", s.progress)
+        try:
+            while len(plans) < s.n_plans and search.iterations < limit:
+                left = s.time_budget_s - (time.perf_counter() - t0)
+                if left <= 0:
+                    break
+                # In slices: Ctrl-C and the progress bar are served between them.
+                found = search.run(limit, min(left, SEARCH_SLICE_S))
+                if found is None:
+                    continue
+                controls, path = found
+                if self.is_distinct(path, plans):
+                    plans.append(self.exact_plan(controls))
+                    # The next plan grows from a fresh tree, so it is not this branch again; a
+                    # duplicate leaves the tree to find another way in.
+                    search.new_tree()
+                    if time_to_first is None:
+                        time_to_first = time.perf_counter() - t0
+                    bar.update(1)
+        finally:
+            bar.close()
+        if s.aim_inside:
+            # After the search, not in it: see the settings' aim_inside.
+            deepened: list[Plan] = []
+            for plan in plans:
+                deepened.append(aim_inside_target(self.sim, plan, self.insertion_range, self.max_command,
+                                                  self.max_stages, distinct_from=deepened,
+                                                  min_path_distance=s.min_path_distance, band=self.band))
+            plans = deepened
+        elapsed = time.perf_counter() - t0
+        if len(plans) >= s.n_plans:
+            status, message = "found", f"found {len(plans)} distinct plans"
+        elif plans:
+            status, message = "partial", f"budget spent: found {len(plans)} of {s.n_plans} distinct plans"
+        else:
+            status, message = "no_plan", "no plan found within the budget"
+        return PlanningResult(plans, status, search.tree_size, search.trees, search.iterations, elapsed, time_to_first, message,
+                              search.steps)
+
+    def exact_plan(self, controls: NDArray[np.float64]) -> Plan:
+        """The plan of ``controls`` (T, 2) as kept: replayed with full steps (a plan found on the
+        growing band has partial states), the states linearisation and Monte Carlo start from."""
+        return Plan.from_controls(self.sim, controls)
+
+    def is_distinct(self, path: NDArray[np.float64], plans: list[Plan]) -> bool:
+        """Whether the tip path ``path`` (k, 2) is at least ``min_path_distance`` from every one of
+        ``plans``'."""
+        return all(path_distance(path, q.path) >= self.settings.min_path_distance for q in plans)
+
+    def _check_entry(self, root: State) -> None:
+        """A scene whose entry admits no first stage (every control collides or leaves the tissue)."""
+        lo, hi = self.sim.scene.needle.insertion_min, self.sim.scene.needle.insertion_max
+        controls = np.c_[np.full(9, lo), np.linspace(-1, 1, 9)]
+        controls = np.vstack([controls, np.c_[np.full(9, hi), np.linspace(-1, 1, 9)]])
+        if all(c.collided or c.exited for c in self.sim.expand(root, controls)):
+            raise ValueError("needle.entry: no reachable entry, every first stage collides or leaves the tissue")
+
+
+def plan_candidates(
+    scene: Scene,
+    n_plans: int,
+    time_budget_s: float,
+    seed: int,
+    rigid: bool = False,
+    *,
+    simulator: Simulator | None = None,
+    # The defaults are the settings' own, so they live in one place.
+    max_iterations: int | None = PlannerSettings.max_iterations,
+    n_controls: int = PlannerSettings.n_controls,
+    goal_bias: float = PlannerSettings.goal_bias,
+    n_candidates: int = PlannerSettings.n_candidates,
+    max_tree_iterations: int = PlannerSettings.max_tree_iterations,
+    control_margin: float = PlannerSettings.control_margin,
+    min_path_distance: float = PlannerSettings.min_path_distance,
+    max_stages: int | None = PlannerSettings.max_stages,
+    progress: bool = PlannerSettings.progress,
+    solver: Solver = PlannerSettings.solver,
+    band_bytes: int = PlannerSettings.band_bytes,
+    aim_inside: bool = PlannerSettings.aim_inside,
+) -> PlanningResult:
+    """Plan up to ``n_plans`` distinct plans from the entry into the target: an :class:`RrtPlanner`
+    with these :class:`PlannerSettings` (where the other parameters are described), solved once.
+
+    Parameters
+    ----------
+    scene : Scene
+    seed : int
+        Seed of the sampler. Equal seeds give equal plans whenever the run ends on the plan count or
+        on ``max_iterations`` (a run cut by the wall clock ends at a machine-dependent point).
+    rigid : bool
+        Plan in rigid tissue (the baseline that ignores deformation).
+    simulator : Simulator, optional
+        Reuse a simulator of ``scene`` (its ``rigid`` must match).
+    """
+    if not isinstance(scene, Scene):
+        raise ValueError(f"scene: expected a Scene, got {type(scene).__name__}")
+    settings = PlannerSettings(
+        n_plans, time_budget_s, max_iterations=max_iterations, n_controls=n_controls, goal_bias=goal_bias,
+        n_candidates=n_candidates, max_tree_iterations=max_tree_iterations, control_margin=control_margin,
+        min_path_distance=min_path_distance, max_stages=max_stages, progress=progress, solver=solver,
+        band_bytes=band_bytes, aim_inside=aim_inside,
+    )
+    sim = simulator if simulator is not None else Simulator(scene, rigid=rigid)
+    if sim.scene.fingerprint() != scene.fingerprint() or sim.rigid != rigid:
+        raise ValueError("simulator: was built for another scene or another rigid mode")
+    return RrtPlanner(sim, settings).solve(seed)
+
+
+def replay(plan: Plan, sim: Simulator) -> list[State]:
+    """Run a plan's controls from the initial state of ``sim`` (e.g. a rigid plan in deformable
+    tissue); T+1 states."""
+    return sim.rollout(sim.initial_state(), plan.controls)
+
+
+# -- plans that aim inside the target (issue 14) -------------------------------------------------
+
+#: Stages at the end of a plan that :func:`aim_inside_target` may replace by ones of its own: 10
+#: stages of 2.8 mm (s = 28 mm) at |c| = 0.8 on the default needle make an S-turn that moves the tip
+#: κ (s/2)² ≈ 2.6 mm sideways, about a target radius; shorter tails left tips off-centre (default
+#: scene, seed 0, 6 plans: mean margin 1.31 mm with 4 stages, 1.64 with 6, 1.77 with 10, of 2 mm).
+AIM_TAIL_STAGES = 10
+
+
+def aim_inside_target(
+    sim: Simulator,
+    plan: Plan,
+    insertion_range: tuple[float, float],
+    max_command: float,
+    max_stages: int,
+    tail_stages: int = AIM_TAIL_STAGES,
+    distinct_from: Sequence[Plan] = (),
+    min_path_distance: float = 0.0,
+    band: PlannerBand | None = None,
+) -> Plan:
+    """``plan`` with its final tip moved deeper into the target, within the planner's control ranges.
+
+    The planner stops a branch the moment the tip enters the target, so plans end at its rim, where
+    a small error in closed loop misses it. This function keeps the plan's first T − k stages for
+    each k = 0 … ``tail_stages`` and grows the rest greedily, one batched step per stage: from the
+    current state it tries the controls that steer along the arc to the target's deepest point
+    (:attr:`~needle_py.tissue.scene.Target.deepest_point`) and a grid of lengths × commands, keeps the child
+    that neither collided nor left the tissue with the largest target margin
+    (:meth:`~needle_py.tissue.scene.Target.margin`: the tip's signed distance inside the target, tissue
+    frame), and stops when the margin no longer grows or ``max_stages`` is reached. Of every final
+    state met on the way that is a success (the core's rule: tip in the target, no collision, never
+    out of the tissue), comes no nearer an obstacle or the tissue boundary than the stages it
+    replaces did, and is at least ``min_path_distance`` from every plan of ``distinct_from``
+    (:func:`path_distance`), the one with the largest margin is returned, ``plan`` itself unless
+    one is strictly deeper. No random draws: equal plans give equal results.
+
+    Parameters
+    ----------
+    sim : Simulator
+        The model ``plan`` was made in (rigid plans deepen in the rigid model).
+    plan : Plan
+        A plan whose final state is a success, with full (not growing-band) states.
+    insertion_range : (float, float)
+        Insertion lengths allowed, mm (:attr:`RrtPlanner.insertion_range`).
+    max_command : float
+        Largest |c| allowed (:attr:`RrtPlanner.max_command`).
+    max_stages : int
+        Stages the returned plan may have at most.
+    tail_stages : int
+        Final stages of ``plan`` that may be replaced, >= 0 (0 only adds stages after its end).
+    distinct_from : sequence of Plan
+        Plans the result must stay ``min_path_distance`` from (the planner's plans kept so far).
+    min_path_distance : float
+        mm, >= 0.
+    band : PlannerBand, optional
+        Try the tails on this growing band (the planner's, :meth:`Simulator.planner_band`), the
+        chosen one replayed with full steps; else with full steps.
+
+    Returns
+    -------
+    Plan
+        Final margin >= ``plan``'s, a success, replayed with full steps; controls within the ranges.
+    """
+    needle, target = sim.scene.needle, sim.scene.target
+    lo, hi = (float(v) for v in insertion_range)
+    if not needle.insertion_min <= lo <= hi <= needle.insertion_max:
+        raise ValueError(f"insertion_range: must lie within [{needle.insertion_min:g}, "
+                         f"{needle.insertion_max:g}] mm and be ordered, got ({lo:g}, {hi:g})")
+    if not 0.0 <= max_command <= 1.0:
+        raise ValueError(f"max_command: must be in [0, 1], got {max_command!r}")
+    if isinstance(tail_stages, bool) or not isinstance(tail_stages, (int, np.integer)) or tail_stages < 0:
+        raise ValueError(f"tail_stages: must be an integer >= 0, got {tail_stages!r}")
+    if not (isinstance(min_path_distance, (int, float)) and min_path_distance >= 0):
+        raise ValueError(f"min_path_distance: must be >= 0 mm, got {min_path_distance!r}")
+    final = plan.states[-1]
+    if plan.rigid != sim.rigid:
+        raise ValueError("plan: made in another rigid mode than sim")
+    if final.is_partial:
+        raise ValueError("plan: holds growing-band states; replay it with full steps first "
+                         "(RrtPlanner.exact_plan)")
+    if not final.success:
+        raise ValueError("plan: its final state is not a success (the tip is not in the target)")
+    if not plan.n_stages <= max_stages:
+        raise ValueError(f"max_stages: the plan already has {plan.n_stages} stages, more than {max_stages}")
+
+    aim = np.asarray(target.deepest_point, dtype=np.float64)
+    kappa = needle.max_curvature
+
+    def margin(state: State) -> float:
+        return float(target.margin(sim.reduced(state)[:2]))
+
+    def controls_from(state: State) -> NDArray[np.float64]:
+        """The arc to ``aim`` (its length and command clipped to the ranges) with a grid around it."""
+        x = sim.reduced(state)
+        delta = aim - x[:2]
+        d = float(np.hypot(*delta))
+        alpha = math.remainder(math.atan2(delta[1], delta[0]) - x[2], 2 * math.pi)
+        if abs(alpha) < math.pi / 2 and d > 0:
+            curvature = 2.0 * math.sin(alpha) / d  # the arc leaving the tip tangentially through aim
+            arc = d if abs(alpha) < 1e-9 else d * alpha / math.sin(alpha)
+        else:  # aim behind the tip: turn towards it as hard as allowed
+            curvature, arc = math.copysign(kappa, alpha), hi
+        command = float(np.clip(curvature / kappa, -max_command, max_command))
+        lengths = np.unique([lo, 0.5 * (lo + hi), hi, float(np.clip(arc, lo, hi))])
+        commands = np.unique([command, *np.linspace(-max_command, max_command, 5)])
+        return np.array([(length, c) for length in lengths for c in commands])
+
+    walls = [np.asarray(o.polygon) for o in sim.scene.obstacles] + [np.asarray(sim.scene.tissue.polygon)]
+
+    def clearance(path: NDArray[np.float64]) -> float:
+        """Nearest approach of the tip path (k, 2), at stage ends and chord midpoints, to an obstacle or
+        the tissue boundary, mm."""
+        points = np.vstack([path, 0.5 * (path[1:] + path[:-1])])
+        return min(float(distance_to_boundary(points, w).min()) for w in walls)
+
+    def eligible(keep: int, tail: list[State]) -> bool:
+        """The tail keeps at least the clearance of the stages it replaces (a tail turned hard at
+        the target could otherwise cut past an obstacle the plan steered round: collision-free in
+        the nominal run, likelier to collide in closed loop) and the plan stays distinct."""
+        path = np.vstack([plan.path[: keep + 1], [sim.reduced(s)[:2] for s in tail]])
+        if clearance(path[keep:]) < clearance(plan.path[keep:]):
+            return False
+        return all(path_distance(path, q.path) >= min_path_distance for q in distinct_from)
+
+    best_margin, best = margin(final), (plan.n_stages, [], [])
+    for k in range(min(tail_stages, plan.n_stages - 1) + 1):
+        keep = plan.n_stages - k
+        state, current = plan.states[keep], margin(plan.states[keep])
+        tail_controls: list[NDArray[np.float64]] = []
+        tail_states: list[State] = []
+        while keep + len(tail_controls) < max_stages:
+            controls = controls_from(state)
+            children = sim.expand(state, controls, band=band)
+            free = [j for j, c in enumerate(children) if not (c.collided or c.exited)]
+            if not free:
+                break
+            margins = [margin(children[j]) for j in free]
+            j = int(np.argmax(margins))
+            if not margins[j] > current:
+                break  # deeper stages only lose margin from here
+            state, current = children[free[j]], margins[j]
+            tail_controls.append(controls[free[j]])
+            tail_states.append(state)
+            if state.success and current > best_margin and eligible(keep, tail_states):
+                best_margin, best = current, (keep, list(tail_controls), list(tail_states))
+    keep, tail_controls, tail_states = best
+    if not tail_states:
+        return plan
+    controls = np.vstack([plan.controls[:keep], *tail_controls])
+    if band is not None:
+        return Plan.from_controls(sim, controls)
+    states = [*plan.states[: keep + 1], *tail_states]
+    return Plan(controls, np.array([sim.reduced(s) for s in states]), states, sim.rigid)
+
+
+# -- plans files ----------------------------------------------------------------------------------
+
+
+def save_plans(path: str | Path, plans: list[Plan], scene: Scene) -> Path:
+    """Write plans to an ``.npz`` file (written whole or not at all).
+
+    Format (version 1): ``meta`` is a JSON string with ``format``, ``scene_fingerprint``,
+    ``scene_name``, ``rigid`` and ``n_plans``; for each plan i, ``controls_i`` (T, 2) and
+    ``reduced_i`` (T+1, 4). Full states are not stored: :func:`load_plans` re-simulates them, which
+    is exact (the simulator is deterministic) and checked against ``reduced_i``.
+    """
+    path = Path(path)
+    if path.suffix != ".npz":
+        raise ValueError(f"path: plans files end in .npz, got {path.name}")
+    rigid = {p.rigid for p in plans}
+    if len(rigid) > 1:
+        raise ValueError("plans: mixes rigid and deformable plans")
+    meta = {
+        "format": PLANS_FORMAT,
+        "scene_fingerprint": scene.fingerprint(),
+        "scene_name": scene.name,
+        "rigid": bool(rigid.pop()) if rigid else False,
+        "n_plans": len(plans),
+    }
+    return write_plans(path, plans, meta)
+
+
+def write_plans(path: Path, plans: Sequence[Plan], meta: dict[str, Any]) -> Path:
+    """The plans file: ``meta`` as a JSON string, then ``controls_i`` and ``reduced_i`` of each plan,
+    written whole or not at all (the layout :func:`save_plans` documents)."""
+    arrays: dict[str, Any] = {"meta": np.array(json.dumps(meta))}
+    for i, p in enumerate(plans):
+        arrays[f"controls_{i}"] = p.controls
+        arrays[f"reduced_{i}"] = p.reduced
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+    return path
+
+
+def load_plans(path: str | Path, sim: Simulator) -> list[Plan]:
+    """Read a plans file written by :func:`save_plans` for ``sim``'s scene and re-simulate each plan.
+
+    Raises ValueError if the file is not a plans file, belongs to another scene, or a replay does
+    not reproduce the stored nominal states.
+    """
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            meta = json.loads(str(data["meta"]))
+            stored = [(data[f"controls_{i}"], data[f"reduced_{i}"]) for i in range(int(meta["n_plans"]))]
+    except FileNotFoundError:
+        raise
+    except Exception as err:
+        raise ValueError(f"{path}: not a plans file ({err})") from None
+    if meta.get("format") != PLANS_FORMAT:
+        raise ValueError(f"{path}: plans format {meta.get('format')!r}, expected {PLANS_FORMAT}")
+    if meta["scene_fingerprint"] != sim.scene.fingerprint():
+        raise ValueError(f"{path}: plans were made for scene {meta['scene_name']!r}, not for this scene")
+    plans = []
+    for i, (controls, reduced) in enumerate(stored):
+        controls = float_array(f"controls_{i}", controls, (None, 2))
+        states = sim.rollout(sim.initial_state(), controls)
+        replayed = np.array([sim.reduced(s) for s in states])
+        if sim.rigid == meta["rigid"] and not np.array_equal(replayed, reduced):
+            raise ValueError(f"{path}: plan {i} does not replay to its stored states")
+        plans.append(Plan(controls, replayed, states, bool(meta["rigid"])))
+    return plans
+
+
+# -- a simple RRT over the system contract (DESIGN §9, §12) -------------------------------------
+
+
+@dataclass(frozen=True)
+class SystemPlannerSettings:
+    """What :func:`plan_system` is asked for.
+
+    Attributes
+    ----------
+    n_plans : int
+        Plans wanted, >= 1 (a fresh tree for each).
+    max_iterations : int
+        Expansions attempted at most, over all trees, >= 1.
+    max_stages : int
+        Deepest tree node, in stages, >= 1.
+    n_controls : int
+        Controls ``system.propose`` offers per expansion, >= 1.
+    min_final_distance : float
+        A plan is kept if ``system.distance`` from its final state to every earlier plan's is at
+        least this (0 keeps every plan found).
+    time_budget_s : float, optional
+        Wall-time budget, s (the plans then depend on the machine's speed; the iteration budget alone
+        keeps them reproducible).
+    """
+
+    n_plans: int = 1
+    max_iterations: int = 2000
+    max_stages: int = 50
+    n_controls: int = 4
+    min_final_distance: float = 0.0
+    time_budget_s: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("n_plans", "max_iterations", "max_stages", "n_controls"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"{name}: must be an integer >= 1, got {v!r}")
+        if not (isinstance(self.min_final_distance, (int, float)) and self.min_final_distance >= 0):
+            raise ValueError(f"min_final_distance: must be >= 0, got {self.min_final_distance!r}")
+        if self.time_budget_s is not None and not (isinstance(self.time_budget_s, (int, float)) and self.time_budget_s > 0):
+            raise ValueError(f"time_budget_s: must be > 0 s, got {self.time_budget_s!r}")
+
+
+def plan_system(system: Any, settings: SystemPlannerSettings, seed: int) -> PlanningResult:
+    """RRT in any :class:`~needle_py.contract.System` (the needle keeps :class:`RrtPlanner`).
+
+    Each iteration draws a target x from ``system.sample``, takes the node nearest to it by
+    ``system.distance`` among those shallower than ``max_stages``, steps it by each of the
+    ``system.propose`` controls at the nominal parameters, and keeps the child nearest to the
+    target among those whose :class:`~needle_py.contract.Outcome` neither collided nor exited. A child
+    that reached the goal ends the tree with a plan. Equal seeds give equal plans when the run ends
+    on the plan count or the iteration budget.
+    """
+    check_system(system)
+    if not isinstance(settings, SystemPlannerSettings):
+        raise ValueError(f"settings: expected SystemPlannerSettings, got {type(settings).__name__}")
+    rng = np.random.default_rng(seed)
+    n_x, n_u = len(system.state_names), len(system.control_names)
+    s0 = np.asarray(system.parameter_model.nominal, dtype=np.float64)
+    low, high = (np.asarray(b, dtype=np.float64) for b in system.control_bounds())
+    t0 = time.perf_counter()
+    plans: list[Plan] = []
+    iterations = nodes = trees = steps = 0
+    time_to_first = None
+    root = system.initial_state()
+    x_root = checked_reduced(system, root)
+    while len(plans) < settings.n_plans and iterations < settings.max_iterations:
+        if settings.time_budget_s is not None and time.perf_counter() - t0 > settings.time_budget_s:
+            break
+        trees += 1
+        states, xs, controls, parents, depth = [root], [x_root], [np.zeros(n_u)], [-1], [0]
+        found = None
+        while found is None and iterations < settings.max_iterations:
+            if settings.time_budget_s is not None and time.perf_counter() - t0 > settings.time_budget_s:
+                break
+            iterations += 1
+            target = checked_vector("sample", system.sample(rng), n_x)
+            d = checked_vector("distance", system.distance(target, np.array(xs)), len(xs), "distances")
+            d = np.where(np.array(depth) < settings.max_stages, d, np.inf)
+            i = int(np.argmin(d))
+            if not np.isfinite(d[i]):
+                break
+            proposal = np.asarray(system.propose(states[i], target, rng, settings.n_controls))
+            if proposal.shape != (settings.n_controls, n_u) or not np.all(np.isfinite(proposal)):
+                raise ValueError(f"system.propose: returned controls of shape {proposal.shape}, expected finite ({settings.n_controls}, {n_u})")
+            best = None
+            for u in np.clip(proposal, low, high):
+                y, x = checked_step(system, states[i], u, s0)
+                steps += 1
+                o = checked_outcome(system, y)
+                if o.collided or o.exited:
+                    continue
+                dist = float(checked_vector("distance", system.distance(target, x[None, :]), 1, "distances")[0])
+                if best is None or dist < best[0] or o.reached:
+                    best = (dist, y, x, u, o.reached)
+                    if o.reached:
+                        break
+            if best is None:
+                continue
+            states.append(best[1])
+            xs.append(best[2])
+            controls.append(best[3])
+            parents.append(i)
+            depth.append(depth[i] + 1)
+            if best[4]:
+                found = len(states) - 1
+        nodes += len(states)
+        if found is None:
+            continue
+        chain = []
+        k = found
+        while k >= 0:
+            chain.append(k)
+            k = parents[k]
+        chain.reverse()
+        plan = Plan(np.array([controls[k] for k in chain[1:]]).reshape(-1, n_u), np.array([xs[k] for k in chain]),
+                    [states[k] for k in chain])
+        far = all(float(system.distance(plan.reduced[-1], q.reduced[-1][None, :])[0]) >= settings.min_final_distance for q in plans)
+        if far:
+            plans.append(plan)
+            if time_to_first is None:
+                time_to_first = time.perf_counter() - t0
+    elapsed = time.perf_counter() - t0
+    if len(plans) >= settings.n_plans:
+        status: Status = "found"
+        message = f"found {len(plans)} plans"
+    elif plans:
+        status, message = "partial", f"budget spent: found {len(plans)} of {settings.n_plans} plans"
+    else:
+        status, message = "no_plan", "no plan found within the budget"
+    return PlanningResult(plans, status, nodes, trees, iterations, elapsed, time_to_first, message, steps)

@@ -1,0 +1,44 @@
+"""The tissue and its simulator: a scene, from TOML, label images or meshes, and the finite-element
+tissue coupled with the needle that steps it.
+
+>>> from needle_py.tissue import Scene, Simulator
+>>> scene = Scene.builtin("small")
+>>> sim = Simulator(scene)
+>>> y = sim.initial_state()
+>>> y.reduced.shape
+(4,)
+
+:class:`Scene` (``scene``) is plain validated data; :mod:`.anatomy` turns label images and mesh files
+into its polygons and meshes; :func:`solve_static` and :func:`mesh_polygon` (``fem``) are the
+finite-element solve on its own; :class:`Simulator` (``simulator``) is the Rust needle–tissue step
+behind one Python facade, the only module that talks to the compiled core's simulator.
+"""
+
+from .anatomy import LabelOutlines, LabelSlice, Outline, TissueMesh, load_label_slice, outlines_from_labels, read_mesh
+from .fem import mesh_polygon, solve_static
+from .scene import (
+    MAX_MESH_NODES,
+    Needle,
+    Obstacle,
+    Scene,
+    Target,
+    Tissue,
+    Uncertainty,
+    builtin_scene_names,
+    suite_scene_names,
+)
+from .simulator import (
+    DEFAULT_BAND_WIDTH,
+    PARAMETER_NAMES,
+    SMALL_DISPLACEMENT_LIMIT,
+    Simulator,
+    State,
+    restored_simulator,
+)
+
+__all__ = [
+    "DEFAULT_BAND_WIDTH", "LabelOutlines", "LabelSlice", "MAX_MESH_NODES", "Needle", "Obstacle", "Outline",
+    "PARAMETER_NAMES", "SMALL_DISPLACEMENT_LIMIT", "Scene", "Simulator", "State", "Target", "Tissue",
+    "TissueMesh", "Uncertainty", "builtin_scene_names", "load_label_slice", "mesh_polygon", "outlines_from_labels",
+    "read_mesh", "restored_simulator", "solve_static", "suite_scene_names",
+]

@@ -1,0 +1,674 @@
+"""Anatomy in: scenes from a segmentation (a 2-D label image or a slice of a NIfTI label volume) and
+tissue meshes from files (gmsh, VTK, ... through meshio).
+
+Entry points: :func:`outlines_from_labels` (the polygons of a label image; ``Scene.from_labels`` makes
+the scene of them), :func:`load_label_slice`, :func:`read_mesh` (``Scene.from_mesh`` makes the scene of
+its groups) and :func:`orient_triangles`. This module comes before :mod:`needle_py.tissue.scene` in the
+import order and knows nothing of scenes: it gives polygons and meshes.
+
+Image coordinates. A label image ``labels (nx, ny)`` has pixel ``[i, j]`` centred at the scene point
+``origin + (i * spacing[0], j * spacing[1])`` mm: array axis 0 is scene x, axis 1 is scene y (the
+convention of NIfTI voxel indices; show the image with ``imshow(labels.T, origin="lower")``).
+
+Outlines. Each region is traced by marching squares (scikit-image ``find_contours``) on its binary
+mask padded with one pixel of background, so that a region at the image border still has a closed
+outline; foreground is 4-connected and background 8-connected (``fully_connected="low"``), and
+connected components are counted the same way. The tissue's outline is traced at the pixel edges
+(level 1/2). Obstacles and the target are traced 1/8 pixel inside their pixel edges (level
+:data:`INNER_LEVEL`): two labels that share a border then get outlines 1/4 pixel apart, and a label on
+the tissue's edge lies 1/8 pixel inside it, as the scene validator requires (obstacles strictly inside
+the tissue, disjoint from each other and from the target). Outlines are simplified by Douglas–Peucker
+(``approximate_polygon``) in mm, so that anisotropic pixels are simplified by true distance; where
+simplified outlines cross each other or themselves, the tolerance of those outlines is halved until
+they do not (the traced outlines themselves never cross).
+
+Regions. The tissue is the largest connected component of the union of the tissue, obstacle and target
+labels, its holes filled: the scene's tissue is one polygon. A hole in it (pixels of no named label,
+enclosed by the tissue) becomes an obstacle named ``hole-1``, ``hole-2``, ... (largest first): the
+needle cannot pass through where there is no tissue. Obstacle labels may have several components,
+named ``name``, or ``name-1``, ``name-2``, ... when there are several (largest first); an obstacle's own
+holes are filled (the needle could not reach them). The target label must be one region. Regions with an
+area (pixel count x pixel area) below ``min_area`` are dropped with a warning naming the label and the
+area, as are components outside the tissue.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .._util import geometry as geo
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+#: Marching-squares level of obstacle and target outlines on their 0/1 masks: 1/8 pixel inside the
+#: pixel edge (level 1/2), so that outlines of labels sharing a border stay apart.
+INNER_LEVEL = 0.625
+#: Halvings of the simplification tolerance tried before an outline is used as traced.
+_MAX_HALVINGS = 12
+
+
+def _require(module: str) -> Any:
+    """Import an optional dependency of the ``anatomy`` extra, or say how to install it."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        raise ImportError(
+            f"{module} is needed for anatomy input; install it with `pip install needle_py[anatomy]`"
+        ) from None
+
+
+# --- label images ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class LabelSlice:
+    """One 2-D slice of a label volume, placed in the scene plane.
+
+    Attributes
+    ----------
+    labels : (nx, ny) int64
+        Label of each pixel; ``labels[i, j]`` is centred at ``origin + (i, j) * spacing``.
+    spacing : (2,)
+        Pixel size along scene x and y, mm.
+    origin : (2,)
+        Scene position of pixel ``[0, 0]``'s centre, mm: its world coordinates along :attr:`axes`.
+    axes : (str, str)
+        The world (NIfTI RAS+) axes that scene x and y run along, e.g. ``("x", "y")`` for an axial slice.
+    axis, index : int
+        The voxel axis sliced and the index along it, as given.
+    """
+
+    labels: IntArray
+    spacing: FloatArray
+    origin: FloatArray
+    axes: tuple[str, str]
+    axis: int
+    index: int
+
+
+_VOXEL_AXES = {"i": 0, "j": 1, "k": 2, "0": 0, "1": 1, "2": 2}
+
+
+def _integral_labels(data: Any, name: str) -> IntArray:
+    arr = np.asarray(data)
+    if arr.dtype == np.bool_:
+        return arr.astype(np.int64)
+    if not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
+        raise ValueError(f"{name}: expected integer labels, got dtype {arr.dtype}")
+    if np.issubdtype(arr.dtype, np.floating):
+        if not np.isfinite(arr).all() or (arr != np.round(arr)).any():
+            raise ValueError(f"{name}: expected integer labels, found non-integer values")
+    return arr.astype(np.int64)
+
+
+def load_label_slice(path: str | Path, axis: int | str, index: int) -> LabelSlice:
+    """A slice of a NIfTI label volume (``.nii``, ``.nii.gz``), with spacing and orientation from its
+    header.
+
+    The slice keeps the voxel axes it has; each is flipped if needed so that it runs along +x, +y or +z of
+    the world (RAS+, the header's affine), and scene x is the one of lower world axis: an axial slice
+    (through k of an LAS volume, say) gives scene x = world x (right), scene y = world y (anterior). The
+    origin is the world position of the slice's first pixel along those axes, so scene coordinates are
+    world coordinates. An oblique affine (voxel axes not along world axes) is followed to the nearest
+    world axis, with a warning: scene coordinates are then distances along the voxel axes.
+
+    Parameters
+    ----------
+    path : str or Path
+    axis : int or str
+        Voxel axis to slice: 0, 1, 2 (or "i", "j", "k").
+    index : int
+        Voxel index along ``axis``, 0-based, as in the file.
+
+    Raises
+    ------
+    ValueError
+        ``slice: ...`` for an axis or index out of range; ``path: ...`` for a file that is not a 3-D
+        integer label volume.
+    """
+    nib = _require("nibabel")
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"label volume not found: {path}")
+    key = str(axis).lower()
+    if key not in _VOXEL_AXES:
+        raise ValueError(f"slice: axis must be 0, 1 or 2 (or i, j, k), got {axis!r}")
+    ax = _VOXEL_AXES[key]
+    try:
+        img = nib.load(str(path))
+    except Exception as err:
+        raise ValueError(f"{path}: cannot read a NIfTI image ({err})") from None
+    shape = img.shape
+    if len(shape) == 4 and shape[3] == 1:
+        shape = shape[:3]
+    if len(shape) != 3:
+        raise ValueError(f"{path}: expected a 3-D label volume, got shape {img.shape}")
+    if isinstance(index, bool) or not isinstance(index, (int, np.integer)):
+        raise ValueError(f"slice: index must be an integer, got {index!r}")
+    if not 0 <= index < shape[ax]:
+        raise ValueError(f"slice: index {index} out of range for axis {ax} (0..{shape[ax] - 1})")
+    volume = np.asanyarray(img.dataobj).reshape(shape)
+    plane = _integral_labels(np.take(volume, int(index), axis=ax), str(path))
+    affine = np.asarray(img.affine, dtype=np.float64)
+    in_plane = [a for a in range(3) if a != ax]
+    columns = [affine[:3, a] for a in in_plane]
+    world = [int(np.argmax(np.abs(c))) for c in columns]
+    if world[0] == world[1]:
+        raise ValueError(f"{path}: the slice's voxel axes both run along world axis {'xyz'[world[0]]}")
+    oblique = any(np.abs(np.delete(c, w)).max() > 1e-6 * np.linalg.norm(c) for c, w in zip(columns, world))
+    if oblique:
+        warnings.warn(f"{path}: the volume is oblique to the world axes; scene coordinates are distances "
+                      "along its voxel axes", stacklevel=2)
+    # First voxel of the slice after the flips, in voxel indices of the file.
+    first = np.zeros(3)
+    first[ax] = index
+    for a, c, w in zip(in_plane, columns, world):
+        if c[w] < 0:
+            plane = np.flip(plane, axis=in_plane.index(a))
+            first[a] = shape[a] - 1
+    spacing = np.array([np.linalg.norm(c) for c in columns])
+    if world[0] > world[1]:
+        plane, spacing, world = plane.T, spacing[::-1], world[::-1]
+    position = affine[:3, :3] @ first + affine[:3, 3]
+    return LabelSlice(
+        labels=np.ascontiguousarray(plane), spacing=spacing, origin=position[world],
+        axes=("xyz"[world[0]], "xyz"[world[1]]), axis=ax, index=int(index),
+    )
+
+
+def _components(mask: NDArray[np.bool_]) -> list[NDArray[np.bool_]]:
+    """4-connected components of ``mask``, largest first."""
+    measure = _require("skimage.measure")
+    lab, n = measure.label(mask, connectivity=1, return_num=True)
+    sizes = np.bincount(lab.ravel(), minlength=n + 1)[1:]
+    return [lab == k + 1 for k in np.argsort(-sizes, kind="stable")]
+
+
+def _holes(mask: NDArray[np.bool_]) -> list[NDArray[np.bool_]]:
+    """The 8-connected background components of ``mask`` that do not reach the image border, largest
+    first (background as marching squares with ``fully_connected="low"`` sees it)."""
+    measure = _require("skimage.measure")
+    lab = measure.label(np.pad(~mask, 1, constant_values=True), connectivity=2)
+    border = lab[0, 0]
+    lab = lab[1:-1, 1:-1]
+    sizes = np.bincount(lab.ravel())
+    found = [k for k in range(1, len(sizes)) if k != border and sizes[k]]
+    return [lab == k for k in sorted(found, key=lambda k: -sizes[k])]
+
+
+def _trace(mask: NDArray[np.bool_], level: float, spacing: FloatArray, origin: FloatArray,
+           fully_connected: str = "low") -> FloatArray:
+    """The outline ``(n, 2)`` of a connected mask without holes, counter-clockwise, in mm."""
+    measure = _require("skimage.measure")
+    padded = np.pad(mask.astype(np.float64), 1)
+    contours = measure.find_contours(padded, level, fully_connected=fully_connected)
+    if len(contours) != 1:  # a connected component with its holes filled has one outline
+        raise RuntimeError(f"marching squares found {len(contours)} outlines of one region")
+    ring = origin + (contours[0][:-1] - 1.0) * spacing  # the contour is closed: its last point repeats
+    keep = np.hypot(*(ring - np.roll(ring, 1, axis=0)).T) > 0
+    ring = ring[keep]
+    return ring if geo.signed_area(ring) > 0 else ring[::-1].copy()
+
+
+def _simplify(ring: FloatArray, tolerance: float) -> FloatArray:
+    """Douglas–Peucker simplification of a closed ring ``(n, 2)`` to ``tolerance`` mm (its first vertex
+    kept), or the ring itself when that leaves fewer than 3 vertices."""
+    if tolerance <= 0:
+        return ring
+    measure = _require("skimage.measure")
+    out = measure.approximate_polygon(np.vstack([ring, ring[:1]]), tolerance)[:-1]
+    return out if len(out) >= 3 else ring
+
+
+def _valid_polygon(poly: FloatArray) -> bool:
+    if len(poly) < 3:
+        return False
+    tol = geo.REL_TOL * geo.extent(poly)
+    if geo.max_distance_from_line(poly) <= tol:
+        return False
+    step = np.hypot(*(np.roll(poly, -1, axis=0) - poly).T)
+    return bool((step > tol).all()) and geo.self_intersection(poly) is None
+
+
+def _boxes_meet(p: FloatArray, q: FloatArray) -> bool:
+    return bool((p.min(axis=0) <= q.max(axis=0)).all() and (q.min(axis=0) <= p.max(axis=0)).all())
+
+
+@dataclass
+class _Outline:
+    """A traced outline and the tolerance it is simplified to."""
+
+    name: str
+    ring: FloatArray
+    tolerance: float
+    halvings: int = 0
+
+    @property
+    def polygon(self) -> FloatArray:
+        return _simplify(self.ring, self.tolerance)
+
+    def tighten(self) -> None:
+        self.halvings += 1
+        self.tolerance = 0.0 if self.halvings >= _MAX_HALVINGS else 0.5 * self.tolerance
+
+
+def _resolve(tissue: _Outline, inner: list[_Outline]) -> tuple[FloatArray, list[FloatArray]]:
+    """Simplified polygons of the tissue and of the regions inside it that the scene validator accepts:
+    each simple, the inner ones strictly inside the tissue and pairwise disjoint. Outlines in conflict
+    are simplified with half their tolerance until none is (the traced rings are never in conflict)."""
+    while True:
+        outer = tissue.polygon
+        polys = [o.polygon for o in inner]
+        bad = {i for i, p in enumerate(polys) if not _valid_polygon(p)}
+        tissue_bad = not _valid_polygon(outer)
+        for i, p in enumerate(polys):
+            if not tissue_bad and geo.polygon_strictly_inside(p, outer) is not None:
+                bad.add(i)
+                tissue_bad = True
+            for j in range(i):
+                if _boxes_meet(p, polys[j]) and geo.polygons_intersect(p, polys[j]):
+                    bad.update((i, j))
+        if not bad and not tissue_bad:
+            return outer, polys
+        loose = [o for o in ([tissue] if tissue_bad else []) + [inner[i] for i in sorted(bad)] if o.tolerance > 0]
+        if not loose:  # the traced rings never conflict: this is a bug here, not in the input
+            names = ", ".join([tissue.name] * tissue_bad + [inner[i].name for i in sorted(bad)])
+            raise RuntimeError(f"traced outlines in conflict: {names}")
+        for o in loose:
+            o.tighten()
+
+
+def _check_label(labels: IntArray, label: Any, field: str) -> int:
+    if isinstance(label, bool) or not isinstance(label, (int, np.integer)):
+        raise ValueError(f"{field}: a label must be an integer, got {label!r}")
+    if not (labels == label).any():
+        present = ", ".join(str(v) for v in np.unique(labels)[:20])
+        raise ValueError(f"{field}: label {label} is not in the image (labels present: {present})")
+    return int(label)
+
+
+class Outline(NamedTuple):
+    """A named polygon (mm, counter-clockwise): an obstacle outline or a mesh group's boundary."""
+
+    name: str
+    polygon: FloatArray
+
+
+@dataclass(frozen=True)
+class LabelOutlines:
+    """The polygons a label image gives (:func:`outlines_from_labels`), what
+    :meth:`needle_py.tissue.scene.Scene.from_labels` makes a scene of.
+
+    Attributes
+    ----------
+    tissue : (k, 2)
+        The tissue outline, counter-clockwise, mm.
+    obstacles : tuple of Outline
+        Obstacles (named after their labels, ``name-N`` for a label of several regions) and the
+        tissue's holes (``hole-N``).
+    target : (m, 2)
+        The target's outline.
+    snap : float
+        How far the entry may lie from the tissue outline and still be moved onto it, mm: a pixel
+        diagonal plus the tolerance.
+    """
+
+    tissue: FloatArray
+    obstacles: tuple[Outline, ...]
+    target: FloatArray
+    snap: float
+
+
+def outlines_from_labels(
+    labels: Any,
+    spacing: Any,
+    origin: Any = (0.0, 0.0),
+    *,
+    tissue: int,
+    obstacles: Mapping[int, str] | None = None,
+    target: int,
+    tolerance: float | None = None,
+    min_area: float | None = None,
+) -> LabelOutlines:
+    """The tissue, obstacle and target polygons of a 2-D label image (see the module docstring for
+    coordinates, outlines, holes and touching labels); :meth:`needle_py.tissue.scene.Scene.from_labels` makes
+    the scene.
+
+    Parameters
+    ----------
+    labels : (nx, ny) int
+        Label image; ``labels[i, j]`` is centred at ``origin + (i, j) * spacing`` mm.
+    spacing : float or (2,)
+        Pixel size along x and y, mm, > 0.
+    origin : (2,)
+        Centre of pixel ``[0, 0]``, mm.
+    tissue : int
+        Label of the tissue; the scene's tissue is the region of this label and the obstacle and target
+        labels together, its holes obstacles ``hole-N``.
+    obstacles : mapping of label to name, optional
+        Labels of the obstacles and their names.
+    target : int
+        Label of the target: one region, which becomes a polygon target.
+    tolerance : float, optional
+        Largest distance between a simplified outline and its traced one, mm, >= 0; default a quarter
+        of the smaller pixel size, below the corner cut of marching squares (0.35 pixel), so that a
+        straight run of pixel edges stays a straight, unskewed edge. Tightened where outlines would
+        otherwise touch.
+    min_area : float, optional
+        Regions smaller than this (mm², counted in pixels) are dropped with a warning; default the area
+        of 4 pixels.
+    Raises
+    ------
+    ValueError
+        Naming the field: a label not in the image, an empty tissue or target, a target of several
+        regions.
+    """
+    labels = _integral_labels(labels, "labels")
+    if labels.ndim != 2:
+        raise ValueError(f"labels: expected a 2-D label image, got shape {labels.shape}")
+    if min(labels.shape) < 2:
+        raise ValueError(f"labels: the image must be at least 2 x 2 pixels, got {labels.shape}")
+    sp = _spacing(spacing)
+    org = _pair(origin, "origin")
+    tol = 0.25 * float(sp.min()) if tolerance is None else _nonnegative(tolerance, "tolerance")
+    area_px = float(sp[0] * sp[1])
+    min_a = 4 * area_px if min_area is None else _nonnegative(min_area, "min_area")
+    obstacles = dict(obstacles or {})
+    t_label = _check_label(labels, tissue, "tissue")
+    named: dict[int, str] = {t_label: "tissue"}
+    for label, obstacle_name in obstacles.items():
+        _check_label(labels, label, f"obstacles[{label}]")
+        if not isinstance(obstacle_name, str) or not obstacle_name:
+            raise ValueError(f"obstacles[{label}]: the name must be a non-empty string, got {obstacle_name!r}")
+        if label in named:
+            raise ValueError(f"obstacles[{label}]: label {label} is already the {named[label]}")
+        named[int(label)] = f"obstacle {obstacle_name!r}"
+    g_label = _check_label(labels, target, "target")
+    if g_label in named:
+        raise ValueError(f"target: label {g_label} is already the {named[g_label]}")
+
+    def area(mask: NDArray[np.bool_]) -> float:
+        return float(mask.sum()) * area_px
+
+    body_parts = _components(np.isin(labels, list(named) + [g_label]))
+    body = body_parts[0]
+    if area(body) < min_a or not (body & (labels == t_label)).any():
+        raise ValueError(f"tissue: label {t_label} has no region of at least {min_a:g} mm² "
+                         f"(largest {area(body):g} mm²)")
+    for part in body_parts[1:]:
+        warnings.warn(f"tissue (label {t_label}): dropped a region of {area(part):g} mm² outside the "
+                      "largest one", stacklevel=2)
+    holes = _holes(body)
+    filled = np.logical_or.reduce([body, *holes])
+    inner: list[_Outline] = []
+    for k, hole in enumerate(holes):
+        if area(hole) < min_a:
+            warnings.warn(f"hole in the tissue (label {t_label}): filled a hole of {area(hole):g} mm² "
+                          f"(below min_area {min_a:g} mm²)", stacklevel=2)
+            continue
+        inner.append(_Outline(f"hole-{len(inner) + 1}", _trace(hole, INNER_LEVEL, sp, org, "high"), tol))
+
+    def regions(label: int, what: str) -> list[NDArray[np.bool_]]:
+        kept = []
+        for comp in _components(labels == label):
+            if not (comp & body).any():
+                warnings.warn(f"{what} (label {label}): dropped a region of {area(comp):g} mm² outside the "
+                              "tissue", stacklevel=3)
+            elif area(comp) < min_a:
+                warnings.warn(f"{what} (label {label}): dropped a region of {area(comp):g} mm² (below "
+                              f"min_area {min_a:g} mm²)", stacklevel=3)
+            else:
+                kept.append(np.logical_or.reduce([comp, *_holes(comp)]))
+        return kept
+
+    for label, obstacle_name in obstacles.items():
+        comps = regions(int(label), f"obstacle {obstacle_name!r}")
+        for k, comp in enumerate(comps):
+            shown = obstacle_name if len(comps) == 1 else f"{obstacle_name}-{k + 1}"
+            inner.append(_Outline(shown, _trace(comp, INNER_LEVEL, sp, org), tol))
+    targets = regions(g_label, "target")
+    if not targets:
+        raise ValueError(f"target: label {g_label} has no region of at least {min_a:g} mm² in the tissue")
+    if len(targets) > 1:
+        raise ValueError(f"target: label {g_label} has {len(targets)} separate regions "
+                         f"({', '.join(f'{area(t):g}' for t in targets)} mm²); the target must be one")
+    inner.append(_Outline("target", _trace(targets[0], INNER_LEVEL, sp, org), tol))
+    outline = _Outline("tissue", _trace(filled, 0.5, sp, org), tol)
+    tissue_poly, polys = _resolve(outline, inner)
+    return LabelOutlines(tissue_poly, tuple(Outline(o.name, p) for o, p in zip(inner[:-1], polys[:-1])),
+                         polys[-1], float(np.hypot(*sp)) + tol)
+
+
+def _spacing(value: Any) -> FloatArray:
+    arr = np.asarray(value)
+    if arr.dtype.kind not in "iuf" or arr.shape not in ((), (2,)):
+        raise ValueError(f"spacing: expected a number or a pair of numbers (mm), got {value!r}")
+    arr = np.broadcast_to(arr.astype(np.float64), (2,)).copy()
+    if not (np.isfinite(arr).all() and (arr > 0).all()):
+        raise ValueError(f"spacing: must be positive finite mm, got {value!r}")
+    return arr
+
+
+def _pair(value: Any, field: str) -> FloatArray:
+    arr = np.asarray(value)
+    if arr.dtype.kind not in "iuf" or arr.shape != (2,) or not np.isfinite(arr).all():
+        raise ValueError(f"{field}: expected a finite pair of numbers (x, y), got {value!r}")
+    return arr.astype(np.float64)
+
+
+def _nonnegative(value: Any, field: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not (
+        math.isfinite(value) and value >= 0
+    ):
+        raise ValueError(f"{field}: must be a finite number >= 0, got {value!r}")
+    return float(value)
+
+
+# --- meshes ------------------------------------------------------------------------------------------
+
+
+def orient_triangles(nodes: Any, triangles: Any) -> tuple[IntArray, int]:
+    """Triangles made counter-clockwise: each clockwise one has two vertices swapped.
+
+    Parameters
+    ----------
+    nodes : (n, 2) float
+    triangles : (m, 3) int
+
+    Returns
+    -------
+    triangles : (m, 3) int64
+        The same triangles in the same order, counter-clockwise; degenerate (zero-area) ones are left as
+        they are, for the mesh check to reject.
+    reoriented : int
+        How many were clockwise.
+    """
+    nodes = np.asarray(nodes, dtype=np.float64)
+    tris = np.array(triangles, dtype=np.int64, copy=True)
+    if tris.size == 0 or tris.min() < 0 or tris.max() >= len(nodes):
+        return tris, 0  # the mesh check names what is wrong
+    a, b, c = nodes[tris[:, 0]], nodes[tris[:, 1]], nodes[tris[:, 2]]
+    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
+    clockwise = area < 0
+    tris[clockwise, 1], tris[clockwise, 2] = tris[clockwise, 2], tris[clockwise, 1].copy()
+    return tris, int(clockwise.sum())
+
+
+def _boundary_loops(nodes: FloatArray, triangles: IntArray, what: str) -> list[FloatArray]:
+    """The boundary of counter-clockwise ``triangles`` as closed loops of node positions, each
+    ``(k, 2)`` and counter-clockwise (outer boundaries) or clockwise (holes)."""
+    directed = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
+    inner = {(int(a), int(b)) for a, b in directed}
+    following: dict[int, int] = {}
+    for a, b in directed:
+        a, b = int(a), int(b)
+        if (b, a) not in inner:
+            if a in following:
+                raise ValueError(f"{what}: the boundary touches itself at node {a} (the region is pinched)")
+            following[a] = b
+    loops = []
+    while following:
+        start, loop = next(iter(following)), []
+        node = start
+        while True:
+            loop.append(node)
+            node = following.pop(node)
+            if node == start:
+                break
+        loops.append(nodes[loop])
+    return loops
+
+
+@dataclass(frozen=True)
+class TissueMesh:
+    """A triangle mesh read from a file, ready for :class:`needle_py.tissue.simulator.Simulator`.
+
+    Attributes
+    ----------
+    path : Path
+    nodes : (n, 2) float
+        Node positions, mm; nodes of no triangle dropped.
+    triangles : (m, 3) int64
+        Counter-clockwise.
+    boundary : (b, 2) float
+        The mesh's outer boundary, counter-clockwise: the scene's tissue polygon.
+    obstacles : tuple of Outline
+        The named cell groups asked for, then the mesh's holes (``hole-1``, ...), as polygons along
+        their boundary edges.
+    target : Outline or None
+        The named target group and its boundary (a polygon target).
+    reoriented : int
+        Clockwise triangles made counter-clockwise.
+    unused_nodes : int
+        Nodes of no triangle, dropped.
+    """
+
+    path: Path
+    nodes: FloatArray
+    triangles: IntArray
+    boundary: FloatArray
+    obstacles: tuple[Outline, ...]
+    target: Outline | None
+    reoriented: int
+    unused_nodes: int
+
+    @property
+    def mean_edge(self) -> float:
+        """Mean length of the triangles' edges, mm."""
+        t = self.triangles
+        e = self.nodes[np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])]
+        return float(np.hypot(*(e[:, 1] - e[:, 0]).T).mean())
+
+
+#: Cell-data names meshio gives region tags, in the order they are looked for.
+_TAG_KEYS = ("gmsh:physical", "CellEntityIds", "medit:ref", "gmsh:geometrical")
+
+
+def read_mesh(path: str | Path, obstacles: Sequence[str | int] | None = None,
+              target: str | int | None = None) -> TissueMesh:
+    """Read a 2-D triangle mesh with meshio (gmsh ``.msh``, ``.vtk``, ``.vtu``, ...).
+
+    Triangles are kept and other cells of lower dimension (lines, vertices: gmsh's boundary groups)
+    ignored; clockwise triangles are reoriented, with a warning saying how many; nodes of no triangle are
+    dropped. Points may be 3-D if every z is 0.
+
+    Parameters
+    ----------
+    path : str or Path
+    obstacles : sequence of str or int, optional
+        Cell groups that are obstacles: gmsh physical-group names (``field_data``) or tag numbers of the
+        cell data (``gmsh:physical``, ``CellEntityIds``, ...). Each group must be one region without
+        holes; its boundary is the obstacle polygon, named after the group (``tag-N`` for a number).
+    target : str or int, optional
+        The cell group that is the target (a polygon target), the same way.
+
+    Raises
+    ------
+    ValueError
+        ``mesh: ...`` for a mesh without triangles, with cells of 2-D types other than triangles or 3-D
+        cells, with non-zero z, or a pinched boundary; ``obstacles: ...`` / ``target: ...`` for a group
+        that is not there or not one region.
+    """
+    meshio = _require("meshio")
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"mesh file not found: {path}")
+    try:
+        mesh = meshio.read(str(path))
+    except Exception as err:
+        raise ValueError(f"mesh: cannot read {path} ({err})") from None
+    blocks = []
+    for k, block in enumerate(mesh.cells):
+        if block.type == "triangle":
+            blocks.append(k)
+        elif block.type not in ("vertex", "line", "line3"):
+            raise ValueError(f"mesh: {path.name} has {block.type} cells; only linear triangles are read")
+    if not blocks or sum(len(mesh.cells[k].data) for k in blocks) == 0:
+        raise ValueError(f"mesh: {path.name} has no triangles")
+    points = np.asarray(mesh.points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] not in (2, 3):
+        raise ValueError(f"mesh: expected 2-D or 3-D points, got shape {points.shape}")
+    if points.shape[1] == 3:
+        size = geo.extent(points[:, :2])
+        z = np.abs(points[:, 2]).max()
+        if z > 1e-9 * size:
+            raise ValueError(f"mesh: points must lie in the plane z = 0 (|z| up to {z:g})")
+        points = points[:, :2]
+    triangles = np.concatenate([np.asarray(mesh.cells[k].data, dtype=np.int64) for k in blocks])
+    used = np.unique(triangles)
+    renumber = np.full(len(points), -1, dtype=np.int64)
+    renumber[used] = np.arange(len(used))
+    nodes = np.ascontiguousarray(points[used])
+    triangles, reoriented = orient_triangles(nodes, renumber[triangles])
+    if reoriented:
+        warnings.warn(f"mesh: reoriented {reoriented} clockwise triangles of {len(triangles)} in {path.name}",
+                      stacklevel=2)
+
+    def tags() -> NDArray[np.int64]:
+        for key in _TAG_KEYS:
+            if key in mesh.cell_data:
+                return np.concatenate([np.asarray(mesh.cell_data[key][k]).astype(np.int64).ravel() for k in blocks])
+        raise ValueError(f"mesh: {path.name} has no cell tags (looked for {', '.join(_TAG_KEYS)})")
+
+    def group(spec: str | int, field: str) -> tuple[str, FloatArray]:
+        cell_tags = tags()
+        if isinstance(spec, str):
+            entry = mesh.field_data.get(spec)
+            if entry is None or (len(entry) > 1 and int(entry[1]) != 2):
+                names = sorted(n for n, v in mesh.field_data.items() if len(v) < 2 or int(v[1]) == 2)
+                raise ValueError(f"{field}: no 2-D physical group {spec!r} in {path.name} (have: {', '.join(names) or 'none'})")
+            tag, shown = int(entry[0]), spec
+        elif isinstance(spec, (int, np.integer)) and not isinstance(spec, bool):
+            tag, shown = int(spec), f"tag-{spec}"
+        else:
+            raise ValueError(f"{field}: a group is a name or a tag number, got {spec!r}")
+        chosen = triangles[cell_tags == tag]
+        if len(chosen) == 0:
+            raise ValueError(f"{field}: group {shown!r} has no triangles")
+        loops = _boundary_loops(nodes, chosen, f"{field}: group {shown!r}")
+        if len(loops) != 1:
+            raise ValueError(f"{field}: group {shown!r} is not one region without holes ({len(loops)} boundary loops)")
+        return shown, loops[0]
+
+    loops = _boundary_loops(nodes, triangles, "mesh")
+    areas = [geo.signed_area(loop) for loop in loops]
+    outer = int(np.argmax(areas))
+    if sum(a > 0 for a in areas) != 1:
+        raise ValueError(f"mesh: {path.name} is {sum(a > 0 for a in areas)} separate regions; the tissue must be one")
+    found = [Outline(*group(spec, "obstacles")) for spec in (obstacles or ())]
+    holes = sorted((loop[::-1].copy() for k, loop in enumerate(loops) if k != outer), key=geo.signed_area, reverse=True)
+    found += [Outline(f"hole-{k + 1}", hole) for k, hole in enumerate(holes)]
+    goal = None if target is None else Outline(*group(target, "target"))
+    return TissueMesh(path=path, nodes=nodes, triangles=triangles, boundary=loops[outer], obstacles=tuple(found),
+                      target=goal, reoriented=reoriented, unused_nodes=len(points) - len(used))

@@ -1,0 +1,313 @@
+"""The coupled tissue–needle simulator g(y, u, s) of DESIGN §4, driven from Python.
+
+The work happens in Rust (``needle_py._core``); this module converts scenes and arrays, checks
+inputs and names things. States are immutable, picklable Rust objects.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import threading
+import warnings
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .. import _core
+from .._util.arrays import float_array, index_array, real_number
+from .._util.choices import SENSORS, Sensor, check_choice
+from .anatomy import TissueMesh, orient_triangles, read_mesh
+from .scene import Scene
+
+State = _core.State
+
+#: How far (mm) a run's tip may stray from the nominal shaft before it leaves the condensed band
+#: and continues with full steps (DESIGN §11): about 9x the runs' final lateral spread on the default
+#: scene (0.35–0.45 mm); no run of the demo's validated plans leaves it (result.json: fallbacks 0).
+DEFAULT_BAND_WIDTH = 4.0
+#: Bands kept per simulator (each a dense |S|² compliance, ~10–40 MB on the default scene).
+_MAX_BANDS = 4
+#: The largest nodal displacement, as a fraction of the tissue's smaller bounding-box side, within the
+#: small-strain model's range: DESIGN §4's prototype left the linear range when a point moved 24 mm in
+#: its 80 mm slice (0.30). The first `suite-soft-edge` (held at one edge, the path along its free
+#: side) reached 0.98 on a straight insertion and its estimates missed Monte Carlo by 30 points.
+SMALL_DISPLACEMENT_LIMIT = 0.25
+
+#: Uncertain parameters s = (s_p, s_a) in array order (DESIGN §4).
+PARAMETER_NAMES: tuple[str, ...] = tuple(_core.PARAMETER_NAMES)
+
+
+class Simulator:
+    """Finite-element tissue coupled with a bevel-tip needle, for one scene.
+
+    Parameters
+    ----------
+    scene : Scene
+        The problem; its tissue is meshed and, unless ``rigid``, the stiffness factorised once.
+    rigid : bool
+        Switch deformation off: the "plan ignoring deformation" baseline.
+    mesh : (nodes (n, 2), triangles (m, 3)), path or TissueMesh, optional
+        Use this mesh of the tissue instead of meshing its polygon (an imported mesh, or a
+        mirror-symmetric one): arrays, a mesh file (read by :func:`needle_py.tissue.anatomy.read_mesh`) or
+        what that returns; default the scene's ``tissue.mesh`` if it has one. It should cover the
+        tissue polygon; the fixed nodes are those on the scene's fixed edges. Clockwise triangles
+        are reoriented, with a warning saying how many.
+
+    Examples
+    --------
+    >>> sim = Simulator(Scene.default())
+    >>> states = sim.rollout(sim.initial_state(), [[2.0, 0.5]] * 10)
+    >>> sim.reduced(states[-1])          # (x, y, heading, L) in the tissue frame
+    """
+
+    def __init__(self, scene: Scene, rigid: bool = False, mesh: tuple[Any, Any] | str | Path | TissueMesh | None = None) -> None:
+        if not isinstance(scene, Scene):
+            raise ValueError(f"scene: expected a Scene, got {type(scene).__name__}")
+        self.scene = scene
+        if mesh is None:
+            mesh = scene.tissue.mesh
+        self._core = _core.Simulator(scene, rigid=bool(rigid), mesh=self._mesh_arrays(mesh))
+        self._bands: dict[tuple[str, float], Any] = {}
+        self._given_mesh = mesh is not None
+
+    def __reduce__(self) -> tuple[Any, tuple[Scene, bool, tuple[NDArray[np.float64], NDArray[np.int64]] | None]]:
+        """Pickled as (scene, rigid, mesh): a worker process rebuilds it (once per process, see
+        :func:`restored_simulator`) and its states are accepted there, the fingerprint being equal."""
+        return restored_simulator, (self.scene, self.rigid, (self.nodes, self.triangles) if self._given_mesh else None)
+
+    @staticmethod
+    def _mesh_arrays(mesh: Any) -> tuple[NDArray[np.float64], NDArray[np.int64]] | None:
+        if mesh is None:
+            return None
+        if isinstance(mesh, (str, Path)):
+            mesh = read_mesh(mesh)
+        if isinstance(mesh, TissueMesh):
+            return mesh.nodes, mesh.triangles
+        if not isinstance(mesh, (tuple, list)) or len(mesh) != 2:
+            raise ValueError("mesh: expected (nodes, triangles), a mesh file or a TissueMesh")
+        nodes = float_array("mesh.nodes", mesh[0], (None, 2))
+        triangles, reoriented = orient_triangles(nodes, index_array("mesh.triangles", mesh[1], (None, 3)))
+        if reoriented:
+            warnings.warn(f"mesh: reoriented {reoriented} clockwise triangles of {len(triangles)}", stacklevel=3)
+        return nodes, triangles
+
+    # -- the mesh and the parameters
+
+    @property
+    def rigid(self) -> bool:
+        return self._core.rigid
+
+    @property
+    def nodes(self) -> NDArray[np.float64]:
+        """Reference node positions, (n, 2), mm."""
+        return self._core.nodes
+
+    @property
+    def triangles(self) -> NDArray[np.int64]:
+        """Triangles, (m, 3), counter-clockwise."""
+        return self._core.triangles
+
+    @property
+    def fixed_nodes(self) -> NDArray[np.int64]:
+        """Indices of the Dirichlet nodes."""
+        return self._core.fixed_nodes
+
+    @property
+    def parameter_names(self) -> tuple[str, ...]:
+        return PARAMETER_NAMES
+
+    @property
+    def nominal_parameters(self) -> NDArray[np.float64]:
+        """The scene's nominal s, (6,), in :attr:`parameter_names` order (e_δ = e_κ = 0)."""
+        return self._core.nominal
+
+    def parameters(self, s: Mapping[str, float] | Sequence[float] | NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+        """s as a (6,) array: None → nominal; a dict overrides the named entries of the nominal."""
+        if s is None:
+            return self.nominal_parameters
+        if isinstance(s, Mapping):
+            out = self.nominal_parameters.copy()
+            for key, value in s.items():
+                if key not in PARAMETER_NAMES:
+                    raise ValueError(f"s.{key}: unknown parameter (have {', '.join(PARAMETER_NAMES)})")
+                out[PARAMETER_NAMES.index(key)] = real_number(f"s.{key}", value)
+            return out
+        return float_array("s", s, (len(PARAMETER_NAMES),))
+
+    # -- stepping
+
+    def initial_state(self) -> State:
+        """Tip at the entry, nothing inserted, no deformation."""
+        return self._core.initial_state()
+
+    def _check_state(self, state: Any) -> None:
+        if not isinstance(state, State):
+            raise ValueError(f"state: expected a needle_py State, got {type(state).__name__}")
+
+    def step(self, state: State, u: Any, s: Any = None) -> State:
+        """One stage y' = g(y, u, s).
+
+        Parameters
+        ----------
+        state : State
+        u : (2,)
+            (δ, c): insertion length (mm) and curvature command; clamped to [δ_min, δ_max] and
+            [-1, 1], which the new state reports as ``clamped`` (``control`` is what was applied).
+        s : dict, (6,) or None
+            Parameter values (not deviations); None for nominal.
+        """
+        self._check_state(state)
+        return self._core.step(state, float_array("u", u, (2,)), self.parameters(s))
+
+    def rollout(self, state: State, controls: Any, s: Any = None) -> list[State]:
+        """Run controls (T, 2) from ``state`` in one Rust call (GIL released).
+
+        ``s`` is None (nominal), a dict or (6,) for every stage, or (T, 6) per stage.
+        Returns the T + 1 states, ``state`` first.
+        """
+        self._check_state(state)
+        controls = float_array("controls", controls, (None, 2))
+        return [state, *self._core.rollout(state, controls, self._schedule(s, controls.shape[0]))]
+
+    def _schedule(self, s: Any, n_stages: int) -> NDArray[np.float64]:
+        """s as parameter rows: (1, 6) for every stage, or (T, 6) per stage."""
+        if s is None or isinstance(s, Mapping) or np.ndim(s) == 1:
+            return self.parameters(s)[None, :]
+        return float_array("s", s, (n_stages, len(PARAMETER_NAMES)))
+
+    def reduced_rollout(self, state: State, controls: Any, s: Any = None, band: Any = None) -> tuple[NDArray[np.float64], bool]:
+        """The reduced states (T+1, 4), ``state``'s first, of :meth:`rollout` with the tissue solved on
+        a condensed ``band`` (:meth:`condensed_band`; equal to the full rollout to round-off), and
+        whether the rollout left the band and finished with full steps. Only reduced states come
+        back, because a condensed field is exact on the band alone."""
+        self._check_state(state)
+        controls = float_array("controls", controls, (None, 2))
+        if band is None or not isinstance(band, _core.Band):
+            raise ValueError(f"band: expected a condensed band of this simulator, got {type(band).__name__}")
+        per_stage = self._schedule(s, controls.shape[0])
+        xs, fell_back = self._core.reduced_rollout(state, controls, band, per_stage)
+        return np.vstack([self.reduced(state)[None, :], xs]), bool(fell_back)
+
+    def static_displacements(self, forces: Any, s: Any = None) -> NDArray[np.float64]:
+        """Displacements (n, 2) of the tissue at rest under nodal forces (n, 2), N/mm, with the
+        simulator's cached factorisation (fixed nodes as in the scene)."""
+        n = len(self.nodes)
+        return self._core.static_displacements(float_array("forces", forces, (n, 2)), self.parameters(s))
+
+    def expand(self, state: State, controls: Any, s: Any = None, band: Any = None) -> list[State]:
+        """One step from ``state`` for each of k candidate controls (k, 2): one Rust call, the
+        candidates stepped in parallel (results independent of the thread count).
+
+        With a planner ``band`` (:meth:`planner_band`) the band first takes in what a step from
+        ``state`` reads, then the children step on it (DESIGN §11, equal to full steps to round-off)
+        and come out *partial* states (``is_partial``): exact near the explored region, their whole
+        field rebuilt with one solve wherever the simulator reads it, refused by ``displacements``
+        and pickling."""
+        self._check_state(state)
+        if band is not None and not isinstance(band, _core.PlannerBand):
+            raise ValueError(f"band: expected a planner band of this simulator, got {type(band).__name__}")
+        return self._core.expand(state, float_array("controls", controls, (None, 2)), self.parameters(s), band)
+
+    def planner_band(self, max_bytes: int = 256 * 2**20) -> Any:
+        """An empty band that grows with a planner's explored region (DESIGN §11): a node's
+        expansion first takes in the dofs within reach of its tip, each compliance column solved
+        once and shared by every node; at most ``max_bytes`` of compliance (then nodes it does not
+        cover are expanded with full steps). None in rigid tissue."""
+        if isinstance(max_bytes, bool) or not isinstance(max_bytes, (int, np.integer)) or max_bytes < 0:
+            raise ValueError(f"max_bytes: must be an integer >= 0, got {max_bytes!r}")
+        return None if self.rigid else self._core.planner_band(int(max_bytes))
+
+    def with_reduced(self, state: State, x: Any) -> State:
+        """``state`` with its reduced state replaced by x (4,): the tip's material point moves with
+        L held, Θ turns the channel's tangent, L changes only L (the perturbations of DESIGN §5)."""
+        self._check_state(state)
+        return self._core.with_reduced(state, float_array("x", x, (4,)))
+
+    def condensed_band(self, path: Any, width: float = DEFAULT_BAND_WIDTH) -> Any:
+        """The condensed tissue (DESIGN §11) around a nominal shaft ``path`` (k, 2), material frame:
+        the compliance between the dofs within reach of a tip that stays within ``width`` mm of the
+        path, and of the target centre (the world sensor reads it). Set up once (|S| solves,
+        parallel) and cached per (path, width) on this simulator; None in rigid tissue."""
+        if self.rigid:
+            return None
+        path = float_array("path", path, (None, 2))
+        width = real_number("band_width", width)
+        if not width > 0:
+            raise ValueError(f"band_width: must be > 0 mm, got {width:g}")
+        key = (hashlib.sha256(np.ascontiguousarray(path).tobytes()).hexdigest(), width)
+        if key not in self._bands:
+            if len(self._bands) >= _MAX_BANDS:
+                self._bands.pop(next(iter(self._bands)))
+            centre = np.asarray(self.scene.target.centroid, dtype=np.float64)[None, :]
+            self._bands[key] = self._core.condensed_band(path, centre, width)
+        return self._bands[key]
+
+    # -- what the rest of the pipeline reads
+
+    def reduced(self, state: State) -> NDArray[np.float64]:
+        """x = (P_tip, Θ, L): tip position and heading in the tissue frame, inserted length; (4,)."""
+        self._check_state(state)
+        return self._core.reduced(state)
+
+    def observe(self, state: State, sensor: Sensor = "tissue") -> NDArray[np.float64]:
+        """Noise-free observation h(y, 0).
+
+        ``"tissue"``: the tip in the tissue frame, (2,). ``"world"``: the tip's and the target
+        centre's world positions, (4,).
+        """
+        self._check_state(state)
+        return self._core.observe(state, check_choice("sensor", sensor, SENSORS))
+
+    def deformed_nodes(self, state: State) -> NDArray[np.float64]:
+        """World node positions φ(X) = X + U(X), (n, 2)."""
+        self._check_state(state)
+        return self._core.deformed_nodes(state)
+
+    def world_points(self, state: State, points: Any) -> NDArray[np.float64]:
+        """World positions of material points (k, 2) (obstacle vertices, the target)."""
+        self._check_state(state)
+        return self._core.world_points(state, float_array("points", points, (None, 2)))
+
+    def needle_world_length(self, state: State) -> float:
+        """World length of the shaft under the state's deformation, mm."""
+        self._check_state(state)
+        return self._core.needle_world_length(state)
+
+    def displacement_fraction(self, state: State) -> float:
+        """The largest nodal |U| over the smaller side of the tissue's bounding box: above
+        :data:`SMALL_DISPLACEMENT_LIMIT` the linear-elastic tissue is outside its range."""
+        self._check_state(state)
+        extent = np.ptp(self.nodes, axis=0).min()
+        return float(np.hypot(*state.displacements.T).max() / extent)
+
+    def target_displacement(self, state: State) -> float:
+        """How far the target centre has moved in the world, mm."""
+        c = np.asarray(self.scene.target.centroid)[None, :]
+        return float(np.hypot(*(self.world_points(state, c)[0] - c[0])))
+
+
+#: Simulators rebuilt from pickles in this process, by scene, mode and mesh: a worker that receives
+#: many tasks of one scene meshes and factorises it once (and keeps its condensed bands).
+_RESTORED: dict[tuple[str, str, bool, str], Simulator] = {}
+_RESTORED_LOCK = threading.Lock()
+#: Restored simulators kept per process (each holds a factorisation and up to _MAX_BANDS bands).
+_MAX_RESTORED = 4
+
+
+def restored_simulator(scene: Scene, rigid: bool, mesh: tuple[Any, Any] | None) -> Simulator:
+    """The simulator of (scene, rigid, mesh) in this process, built on first use: how a pickled
+    :class:`Simulator` is restored."""
+    digest = hashlib.sha256()
+    if mesh is not None:
+        for a in mesh:
+            digest.update(np.ascontiguousarray(a).tobytes())
+    key = (scene.fingerprint(), scene.name, bool(rigid), digest.hexdigest() if mesh is not None else "")
+    with _RESTORED_LOCK:
+        if key not in _RESTORED:
+            if len(_RESTORED) >= _MAX_RESTORED:
+                _RESTORED.pop(next(iter(_RESTORED)))
+            _RESTORED[key] = Simulator(scene, rigid=rigid, mesh=mesh)
+        return _RESTORED[key]
