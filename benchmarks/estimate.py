@@ -22,12 +22,12 @@ import math
 import statistics
 import time
 
-from needle_py.estimation.linearization import linearize
 from needle_py import Scene, Simulator
 from needle_py.estimation.constraints import plan_success_probability
 from needle_py.estimation.controller import design_controller
-from needle_py.validation.montecarlo import monte_carlo
+from needle_py.estimation.linearization import linearize
 from needle_py.planning.planner import plan_candidates
+from needle_py.validation.montecarlo import monte_carlo
 
 
 def median_ms(fn, repeats: int = 20) -> float:
@@ -49,8 +49,10 @@ def main() -> None:
     scene = Scene.default()
     sim = Simulator(scene)
     plans = plan_candidates(scene, args.plans, 60.0, seed=0, simulator=sim).plans
-    print(f"{'plan':>4} {'n_x':>3} {'T':>3} {'linearise':>10} {'truncated':>10} {'boole':>8} {'lqgmp':>8} "
-          f"{'p_trunc':>8} {'MC':>6} {'MC ms/run':>10}")
+    print(
+        f"{'plan':>4} {'n_x':>3} {'T':>3} {'linearise':>10} {'truncated':>10} {'boole':>8} {'lqgmp':>8} "
+        f"{'p_trunc':>8} {'MC':>6} {'MC ms/run':>10}"
+    )
     errors, variances, t_runs, t_estimates = [], [], [], []
     for i, plan in enumerate(plans):
         t0 = time.perf_counter()
@@ -58,14 +60,18 @@ def main() -> None:
         t_lin = time.perf_counter() - t0
         pc = design_controller(lin, scene, "persistent")
         n_x = pc.controller.model.n
-        times = {m: median_ms(lambda m=m: plan_success_probability(pc, scene, m))
-                 for m in ("truncated", "boole", "lqgmp")}
+        times = {
+            m: median_ms(lambda m=m: plan_success_probability(pc, scene, m))
+            for m in ("truncated", "boole", "lqgmp")
+        }
         p = plan_success_probability(pc, scene).probability
         t0 = time.perf_counter()
         mc = monte_carlo(sim, plan, pc, args.runs, seed=1)
         t_run = (time.perf_counter() - t0) / args.runs
-        print(f"{i:4d} {n_x:3d} {plan.n_stages:3d} {t_lin:9.2f}s {times['truncated']:8.2f}ms {times['boole']:6.2f}ms "
-              f"{times['lqgmp']:6.2f}ms {p:8.3f} {mc.success_rate:6.3f} {1e3 * t_run:9.2f}")
+        print(
+            f"{i:4d} {n_x:3d} {plan.n_stages:3d} {t_lin:9.2f}s {times['truncated']:8.2f}ms {times['boole']:6.2f}ms "
+            f"{times['lqgmp']:6.2f}ms {p:8.3f} {mc.success_rate:6.3f} {1e3 * t_run:9.2f}"
+        )
         errors.append(abs(p - mc.success_rate))
         variances.append(mc.success_rate * (1 - mc.success_rate))
         t_runs.append(t_run)
@@ -74,23 +80,37 @@ def main() -> None:
     if args.accuracy:
         with open(args.accuracy) as f:
             table = json.load(f)["summary"]
-        row = next(r for r in table if (r["noise_model"], r["mc_mode"], r["method"]) == ("persistent", "persistent", "truncated"))
+        row = next(
+            r
+            for r in table
+            if (r["noise_model"], r["mc_mode"], r["method"]) == ("persistent", "persistent", "truncated")
+        )
         mae, source = row["mae"], f"the accuracy experiment ({row['n']} plans)"
     pq = statistics.fmean(variances)
     n_equiv = (2 / math.pi) * pq / mae**2
     t_run, t_est = statistics.fmean(t_runs), statistics.fmean(t_estimates)
-    print(f"truncated estimate's mean absolute error {100 * mae:.1f} points (from {source}); mean p(1-p) {pq:.3f}")
-    print(f"Monte Carlo with the same expected error needs {n_equiv:.0f} runs = {n_equiv * t_run:.2f} s "
-          f"= {n_equiv * t_run / t_est:.0f}x one estimate ({1e3 * t_est:.2f} ms)")
+    print(
+        f"truncated estimate's mean absolute error {100 * mae:.1f} points (from {source}); mean p(1-p) {pq:.3f}"
+    )
+    print(
+        f"Monte Carlo with the same expected error needs {n_equiv:.0f} runs = {n_equiv * t_run:.2f} s "
+        f"= {n_equiv * t_run / t_est:.0f}x one estimate ({1e3 * t_est:.2f} ms)"
+    )
     for sensor in ("tissue", "world"):
         full = statistics.fmean(_seconds(lambda p=p: linearize(sim, p, sensor, "full")) for p in plans)
-        fresh = statistics.fmean(_seconds(lambda p=p, f=Simulator(scene): linearize(f, p, sensor, "condensed"))
-                                 for p in plans)
+        fresh = statistics.fmean(
+            _seconds(lambda p=p, f=Simulator(scene): linearize(f, p, sensor, "condensed")) for p in plans
+        )
         # Each plan's band built just before (the simulator keeps only a few bands).
-        cached = statistics.fmean(_seconds(lambda p=p: linearize(sim, p, sensor, "condensed"))
-                                  for p in plans if sim.condensed_band(p.states[-1].shaft_material()) is not None)
-        print(f"linearisation, {sensor} sensor: full {full:.3f} s; condensed {fresh:.3f} s with the band's set-up "
-              f"({full / fresh:.1f}x), {cached:.3f} s on a band already built ({full / cached:.1f}x) per plan")
+        cached = statistics.fmean(
+            _seconds(lambda p=p: linearize(sim, p, sensor, "condensed"))
+            for p in plans
+            if sim.condensed_band(p.states[-1].shaft_material()) is not None
+        )
+        print(
+            f"linearisation, {sensor} sensor: full {full:.3f} s; condensed {fresh:.3f} s with the band's set-up "
+            f"({full / fresh:.1f}x), {cached:.3f} s on a band already built ({full / cached:.1f}x) per plan"
+        )
 
 
 def _seconds(fn) -> float:

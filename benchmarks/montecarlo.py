@@ -43,7 +43,14 @@ print(json.dumps(out))
 
 def run(threads: int, runs: int) -> dict:
     env = {**os.environ, "RAYON_NUM_THREADS": str(threads)}
-    out = subprocess.run([sys.executable, "-c", WORKER, str(runs)], env=env, capture_output=True, text=True, check=True, cwd="/")
+    out = subprocess.run(
+        [sys.executable, "-c", WORKER, str(runs)],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd="/",
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -54,13 +61,17 @@ def main() -> None:
     results = {t: run(t, args.runs) for t in (1, 2)}
     for t, r in results.items():
         floor = args.runs * r["stages"] * r["step"] / t
-        print(f"{t} thread(s): full {args.runs / r['full']:7.1f} runs/s ({r['full'] / floor:.2f}x its floor of "
-              f"{floor:.2f} s), condensed {args.runs / r['condensed']:7.1f} runs/s "
-              f"({r['full'] / r['condensed']:.1f}x the full solver, {floor / r['condensed']:.1f}x below the old floor); "
-              f"{r['fallbacks']} fallbacks")
+        print(
+            f"{t} thread(s): full {args.runs / r['full']:7.1f} runs/s ({r['full'] / floor:.2f}x its floor of "
+            f"{floor:.2f} s), condensed {args.runs / r['condensed']:7.1f} runs/s "
+            f"({r['full'] / r['condensed']:.1f}x the full solver, {floor / r['condensed']:.1f}x below the old floor); "
+            f"{r['fallbacks']} fallbacks"
+        )
     r = results[2]
-    print(f"band: {r['dofs']} dofs, {r['nbytes'] / 2**20:.1f} MiB, set-up {r['setup']:.2f} s at 2 threads "
-          f"({results[1]['setup']:.2f} s at 1)")
+    print(
+        f"band: {r['dofs']} dofs, {r['nbytes'] / 2**20:.1f} MiB, set-up {r['setup']:.2f} s at 2 threads "
+        f"({results[1]['setup']:.2f} s at 1)"
+    )
     for s in ("full", "condensed"):
         print(f"scaling 1 -> 2 threads ({s}): {results[1][s] / results[2][s]:.2f}x")
     same = all(results[t]["full_success"] == results[t]["condensed_success"] for t in (1, 2))

@@ -25,13 +25,29 @@ from needle_py import Scene, Simulator
 from needle_py.planning.planner import path_distance, plan_candidates
 
 
-def ours(scene: Scene, sim: Simulator, n_plans: int, budget: float, seed: int, solver: str = "condensed",
-         aim_inside: bool = False) -> dict:
+def ours(
+    scene: Scene,
+    sim: Simulator,
+    n_plans: int,
+    budget: float,
+    seed: int,
+    solver: str = "condensed",
+    aim_inside: bool = False,
+) -> dict:
     # The search alone by default: deepening the plans into the target (aim_inside) is timed apart.
     cpu = time.process_time()
-    r = plan_candidates(scene, n_plans, budget, seed, rigid=sim.rigid, simulator=sim, solver=solver, aim_inside=aim_inside)
-    return {"first": r.time_to_first, "plans": len(r.plans), "time": r.time_used, "steps": r.steps, "nodes": r.tree_size,
-            "cpu": time.process_time() - cpu, "controls": [p.controls for p in r.plans]}
+    r = plan_candidates(
+        scene, n_plans, budget, seed, rigid=sim.rigid, simulator=sim, solver=solver, aim_inside=aim_inside
+    )
+    return {
+        "first": r.time_to_first,
+        "plans": len(r.plans),
+        "time": r.time_used,
+        "steps": r.steps,
+        "nodes": r.tree_size,
+        "cpu": time.process_time() - cpu,
+        "controls": [p.controls for p in r.plans],
+    }
 
 
 def ompl_rrt(scene: Scene, sim: Simulator, n_plans: int, budget: float, seed: int) -> dict:
@@ -122,24 +138,36 @@ def ompl_rrt(scene: Scene, sim: Simulator, n_plans: int, budget: float, seed: in
         nodes += data.numVertices()
         if pdef.hasExactSolution():
             path = pdef.getSolutionPath()
-            pts = np.array([[path.getState(i).getX(), path.getState(i).getY()] for i in range(path.getStateCount())])
+            pts = np.array(
+                [[path.getState(i).getX(), path.getState(i).getY()] for i in range(path.getStateCount())]
+            )
             if all(path_distance(pts, p) >= 1.0 for p in paths):
                 paths.append(pts)
                 first = first if first is not None else time.perf_counter() - t0
-    return {"first": first, "plans": len(paths), "time": time.perf_counter() - t0, "steps": steps, "nodes": nodes}
+    return {
+        "first": first,
+        "plans": len(paths),
+        "time": time.perf_counter() - t0,
+        "steps": steps,
+        "nodes": nodes,
+    }
 
 
 def same_plans(a: list[np.ndarray], b: list[np.ndarray]) -> bool:
     """The same plans, in order, their controls (T, 2) within 1e-9."""
-    return len(a) == len(b) and all(p.shape == q.shape and np.allclose(p, q, rtol=0, atol=1e-9) for p, q in zip(a, b))
+    return len(a) == len(b) and all(
+        p.shape == q.shape and np.allclose(p, q, rtol=0, atol=1e-9) for p, q in zip(a, b)
+    )
 
 
 def report(name: str, r: dict, n_plans: int) -> None:
     first = f"{r['first']:.2f} s" if r["first"] is not None else "none"
     done = f"{r['time']:.1f} s" if r["plans"] >= n_plans else f"only {r['plans']} in {r['time']:.1f} s"
     cpu = f", CPU {r['cpu']:.1f} s" if "cpu" in r else ""
-    print(f"{name:28s} first plan {first:>9s}; {n_plans} plans: {done:>16s}{cpu}; "
-          f"{r['steps'] / r['time']:8.0f} steps/s, {r['nodes'] / r['time']:7.0f} nodes/s")
+    print(
+        f"{name:28s} first plan {first:>9s}; {n_plans} plans: {done:>16s}{cpu}; "
+        f"{r['steps'] / r['time']:8.0f} steps/s, {r['nodes'] / r['time']:7.0f} nodes/s"
+    )
 
 
 def main() -> None:
@@ -147,11 +175,15 @@ def main() -> None:
     parser.add_argument("--budget", type=float, default=30.0)
     parser.add_argument("--plans", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--repeat", type=int, default=1, help="timings of the band and of full steps, interleaved")
+    parser.add_argument(
+        "--repeat", type=int, default=1, help="timings of the band and of full steps, interleaved"
+    )
     args = parser.parse_args()
     if args.repeat < 1:
         parser.error("--repeat: must be >= 1")
-    print(f"RAYON_NUM_THREADS={os.environ.get('RAYON_NUM_THREADS', 'unset (one per core)')}, {os.cpu_count()} cores")
+    print(
+        f"RAYON_NUM_THREADS={os.environ.get('RAYON_NUM_THREADS', 'unset (one per core)')}, {os.cpu_count()} cores"
+    )
     scene = Scene.default()
     try:
         import ompl  # noqa: F401
@@ -178,13 +210,19 @@ def main() -> None:
                     report(f"needle_py RRT ({tissue})", bands[-1], args.plans)
             f = fulls[0]
             same = all(same_plans(b["controls"], f["controls"]) for b in bands)
-            wall, cpu = ({k: statistics.median(r[key] for r in runs) for k, runs in (("band", bands), ("full", fulls))}
-                         for key in ("time", "cpu"))
-            print(f"growing band / full steps (medians of {args.repeat}): {wall['full'] / wall['band']:.2f}x faster in wall "
-                  f"time, {cpu['full'] / cpu['band']:.2f}x in CPU time (aim >= 3x); the same plans to 1e-9: {same}")
+            wall, cpu = (
+                {k: statistics.median(r[key] for r in runs) for k, runs in (("band", bands), ("full", fulls))}
+                for key in ("time", "cpu")
+            )
+            print(
+                f"growing band / full steps (medians of {args.repeat}): {wall['full'] / wall['band']:.2f}x faster in wall "
+                f"time, {cpu['full'] / cpu['band']:.2f}x in CPU time (aim >= 3x); the same plans to 1e-9: {same}"
+            )
             d = ours(scene, sim, args.plans, args.budget, args.seed, aim_inside=True)
-            print(f"with the plans deepened into the target (aim_inside, on the band): {d['time']:.1f} s "
-                  f"(+{d['time'] - a['time']:.1f} s)")
+            print(
+                f"with the plans deepened into the target (aim_inside, on the band): {d['time']:.1f} s "
+                f"(+{d['time'] - a['time']:.1f} s)"
+            )
         if have_ompl:
             b = ompl_rrt(scene, sim, args.plans, args.budget, args.seed)
             report(f"OMPL oc.RRT ({tissue})", b, args.plans)

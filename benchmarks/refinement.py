@@ -34,8 +34,10 @@ def main() -> None:
     t0 = time.perf_counter()
     plans = plan_candidates(scene, args.plans, 300.0, seed=args.seed, simulator=sim).plans
     print(f"{len(plans)} candidate plans in {time.perf_counter() - t0:.1f} s")
-    print(f"{'plan':>4} {'T':>3} {'iter':>4} {'acc':>3} {'status':>12} {'p before':>8} {'p after':>8} "
-          f"{'total':>7} {'setup':>7} {'linear.':>7} {'solve':>7} {'rollout':>7} {'estim.':>7}")
+    print(
+        f"{'plan':>4} {'T':>3} {'iter':>4} {'acc':>3} {'status':>12} {'p before':>8} {'p after':>8} "
+        f"{'total':>7} {'setup':>7} {'linear.':>7} {'solve':>7} {'rollout':>7} {'estim.':>7}"
+    )
     iterations = []
     totals = []
     statuses = []
@@ -47,8 +49,10 @@ def main() -> None:
         statuses.append(r.status)
         parts = ("linearize_s", "solve_s", "rollout_s", "estimate_s")
         times = (r.time_s, r.setup_s, *(sum(getattr(t, k) for t in its) for k in parts))
-        print(f"{i:4d} {plan.n_stages:3d} {len(its):4d} {r.accepted:3d} {r.status:>12} "
-              f"{r.initial_probability:8.3f} {r.probability:8.3f} " + " ".join(f"{x:6.3f}s" for x in times))
+        print(
+            f"{i:4d} {plan.n_stages:3d} {len(its):4d} {r.accepted:3d} {r.status:>12} "
+            f"{r.initial_probability:8.3f} {r.probability:8.3f} " + " ".join(f"{x:6.3f}s" for x in times)
+        )
     if not iterations:
         return
     rolled = [t for t in iterations if t.rollout == "ok"]
@@ -63,17 +67,23 @@ def main() -> None:
     roll = 1e3 * med([t.rollout_s for t in rolled])
     est = 1e3 * med([t.estimate_s for t in rolled])
     total = med([t.time_s for t in iterations])
-    print(f"per iteration (median over {len(iterations)}): total {total:.3f} s = "
-          f"linearisation {lin:.3f} s + programme {prog:.1f} ms (clarabel {clar:.1f} ms) + "
-          f"rollout {roll:.1f} ms + estimate {est:.1f} ms")
+    print(
+        f"per iteration (median over {len(iterations)}): total {total:.3f} s = "
+        f"linearisation {lin:.3f} s + programme {prog:.1f} ms (clarabel {clar:.1f} ms) + "
+        f"rollout {roll:.1f} ms + estimate {est:.1f} ms"
+    )
     size = med([t.n_constraints for t in iterations])
-    print(f"programme size: median {size:.0f} obstacle/tissue constraints "
-          f"(+ target, bounds, trust region), {2 * plans[0].n_stages} controls")
+    print(
+        f"programme size: median {size:.0f} obstacle/tissue constraints "
+        f"(+ target, bounds, trust region), {2 * plans[0].n_stages} controls"
+    )
     # The baseline in the same process: the same refinements with a full solve per step.
     full = [refine(plan, sim, max_iterations=args.iterations, solver="full") for plan in plans]
     same = all(f.status == c_status for f, c_status in zip(full, statuses))
-    print(f"full solves: median {med([f.time_s for f in full]):.2f} s per plan; condensed band "
-          f"{med([f.time_s for f in full]) / med(totals):.1f}x faster (same statuses: {same})")
+    print(
+        f"full solves: median {med([f.time_s for f in full]):.2f} s per plan; condensed band "
+        f"{med([f.time_s for f in full]) / med(totals):.1f}x faster (same statuses: {same})"
+    )
 
 
 if __name__ == "__main__":

@@ -23,9 +23,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from reference_step import ReferenceSimulator
-
 from needle_py import Scene, Simulator
+from reference_step import ReferenceSimulator
 
 CONTROLS = np.array([[2.0, 1.0]] * 10 + [[2.0, -0.6]] * 15)
 MID = 15
@@ -109,7 +108,9 @@ def main() -> None:
     print(f"rust step / faer solve: {t_step / t_faer:.2f}x (target <= 2x)")
     print(f"rust step in rollout / faer solve: {t_roll / t_faer:.2f}x (target <= 2x)")
     print(f"condensed step / faer solve: {t_condensed / t_faer:.2f}x (target < 1x: below the solve floor)")
-    print(f"full step / condensed step, both in a rollout: {t_roll / t_condensed:.1f}x (target >= 10x, DESIGN §11)")
+    print(
+        f"full step / condensed step, both in a rollout: {t_roll / t_condensed:.1f}x (target >= 10x, DESIGN §11)"
+    )
     print(f"numpy reference step / rust step: {t_ref / t_step:.1f}x (target >= 3x)")
     print(f"numpy reference step / rust step in rollout: {t_ref / t_roll:.1f}x (target >= 3x)")
     print()

@@ -9,6 +9,7 @@ swept collision rule (the default) and DESIGN §7's points rule (``sweep=False``
     .venv/bin/python scripts/estimator_diagnosis.py suite-hexagon --plans 4 --sensor world
     .venv/bin/python scripts/estimator_diagnosis.py suite-angled --plans 4 --linear-loop
 """
+
 import argparse
 import dataclasses
 import sys
@@ -20,8 +21,8 @@ from needle_py import Scene, Simulator
 from needle_py.estimation.constraints import plan_success_probability
 from needle_py.estimation.controller import design_controller
 from needle_py.estimation.linearization import linearize
-from needle_py.validation.montecarlo import monte_carlo
 from needle_py.planning.planner import Plan, plan_candidates
+from needle_py.validation.montecarlo import monte_carlo
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 parser.add_argument("scene")
@@ -34,8 +35,12 @@ args = parser.parse_args()
 base = Scene.builtin(args.scene)
 plans = plan_candidates(base, args.plans, 60, seed=0, simulator=Simulator(base)).plans
 u = base.uncertainty
-known = dataclasses.replace(base, uncertainty=dataclasses.replace(
-    u, log_sigma_youngs_modulus=0.0, log_sigma_friction=0.0, log_sigma_cutting_force=0.0))
+known = dataclasses.replace(
+    base,
+    uncertainty=dataclasses.replace(
+        u, log_sigma_youngs_modulus=0.0, log_sigma_friction=0.0, log_sigma_cutting_force=0.0
+    ),
+)
 for label, scene in (("as the scene is", base), ("E, mu_f, F_c known", known)):
     sim = Simulator(scene)
     errors, ratios, linear = [], [], []
@@ -54,11 +59,17 @@ for label, scene in (("as the scene is", base), ("E, mu_f, F_c known", known)):
             rate, _ = linear_loop_rate(ctl, scene, plan, 40_000, seed=i)
             points = plan_success_probability(ctl, scene, sweep=False).probability
             linear.append((estimate - rate, rate - mc.success_rate, points - rate))
-        print(f"  plan {i}: estimate {estimate:.3f}, Monte Carlo {mc.success_rate:.3f} {mc.counts}", flush=True)
+        print(
+            f"  plan {i}: estimate {estimate:.3f}, Monte Carlo {mc.success_rate:.3f} {mc.counts}", flush=True
+        )
     e = np.array(errors)
-    print(f"{args.scene}, {args.sensor} sensor, {label}: MAE {100 * np.abs(e).mean():.1f} points, bias "
-          f"{100 * e.mean():+.1f}, final spread Monte Carlo / prediction (x, y) {np.round(np.median(ratios, axis=0), 2)}")
+    print(
+        f"{args.scene}, {args.sensor} sensor, {label}: MAE {100 * np.abs(e).mean():.1f} points, bias "
+        f"{100 * e.mean():+.1f}, final spread Monte Carlo / prediction (x, y) {np.round(np.median(ratios, axis=0), 2)}"
+    )
     if linear:
         d = np.mean(linear, axis=0)
-        print(f"  estimate - its linear loop {100 * d[0]:+.1f} points (points rule {100 * d[2]:+.1f}), "
-              f"linear loop - Monte Carlo {100 * d[1]:+.1f}")
+        print(
+            f"  estimate - its linear loop {100 * d[0]:+.1f} points (points rule {100 * d[2]:+.1f}), "
+            f"linear loop - Monte Carlo {100 * d[1]:+.1f}"
+        )

@@ -16,9 +16,9 @@ from typing import Any
 import numpy as np
 
 from needle_py import Scene, Simulator
-from needle_py.validation.montecarlo import MonteCarloResult, monte_carlo
 from needle_py.planning.planner import Plan
 from needle_py.tissue.scene import Obstacle
+from needle_py.validation.montecarlo import MonteCarloResult, monte_carlo
 
 GENTLE = np.c_[np.full(34, 2.0), np.r_[[-0.3] * 10, [0.0] * 4, [0.3] * 20]]
 # Nominal tip of GENTLE in the default tissue at stages 20 and 28, and at the end (tissue frame, mm).
@@ -76,17 +76,40 @@ def everything(r: MonteCarloResult) -> dict[str, Any]:
     return out
 
 
-def core_runs(sim: Simulator, plan: Plan, pc: Any, seed: int, first: int, n: int, keep: int, mode: str = "persistent") -> dict[str, np.ndarray]:
+def core_runs(
+    sim: Simulator, plan: Plan, pc: Any, seed: int, first: int, n: int, keep: int, mode: str = "persistent"
+) -> dict[str, np.ndarray]:
     """The core's per-run arrays (outcome flags, first collision's obstacle and stage, final deviation,
     trajectories) for runs first … first + n − 1: what monte_carlo aggregates."""
     c, m = pc.controller, pc.controller.model
     z_nominal = np.array([sim.observe(y, pc.sensor) for y in plan.states])
     gains = [np.ascontiguousarray(a, dtype=np.float64) for a in (c.L, c.K, m.A, m.B, m.H)]
-    raw = sim._core.monte_carlo(plan.states[0], np.ascontiguousarray(plan.reduced), z_nominal,
-                                np.ascontiguousarray(plan.controls), *gains, mode=mode, sensor=pc.sensor, seed=seed,
-                                first_run=first, n_runs=n, keep_trajectories=keep)
-    return {k: np.asarray(getattr(raw, k)) for k in ("success", "collided", "exited", "in_target", "collision_obstacle",
-                                                      "collision_stage", "final_deviation", "trajectories")}
+    raw = sim._core.monte_carlo(
+        plan.states[0],
+        np.ascontiguousarray(plan.reduced),
+        z_nominal,
+        np.ascontiguousarray(plan.controls),
+        *gains,
+        mode=mode,
+        sensor=pc.sensor,
+        seed=seed,
+        first_run=first,
+        n_runs=n,
+        keep_trajectories=keep,
+    )
+    return {
+        k: np.asarray(getattr(raw, k))
+        for k in (
+            "success",
+            "collided",
+            "exited",
+            "in_target",
+            "collision_obstacle",
+            "collision_stage",
+            "final_deviation",
+            "trajectories",
+        )
+    }
 
 
 def run_case(n_runs: int, seed: int, keep: int, chunk: int, mode: str = "persistent") -> MonteCarloResult:

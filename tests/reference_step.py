@@ -455,13 +455,20 @@ class ReferenceSimulator:
         if du is not None:
             U[self.free_dofs] += du
         probe = ReferenceState(
-            U=U, shaft=np.vstack([y.shaft, p]), elements=np.concatenate([y.elements, el]),
-            weights=np.vstack([y.weights, w]), cuts=np.append(y.cuts, cut), heading=heading, L=y.L,
+            U=U,
+            shaft=np.vstack([y.shaft, p]),
+            elements=np.concatenate([y.elements, el]),
+            weights=np.vstack([y.weights, w]),
+            cuts=np.append(y.cuts, cut),
+            heading=heading,
+            L=y.L,
         )
         gained = self.world_length(probe) - self.world_length(y)
         return float(np.clip(cut_world / gained, 0.1, 2.0)) if gained > 0.0 else 1.0
 
-    def increment(self, y: ReferenceState, p_new: FloatArray, el_new, w_new, heading: float, s) -> FloatArray | None:
+    def increment(
+        self, y: ReferenceState, p_new: FloatArray, el_new, w_new, heading: float, s
+    ) -> FloatArray | None:
         """ΔU on the free dofs of the stage from y's tip to ``p_new`` (DESIGN §4 steps 5–6), None if
         nothing loads: Δf = f(shaft_{t+1}, U_t) − f(shaft_t, U_t), the new segment's friction and the
         cutting force at the new tip minus the one at the old tip (none at the entry, before anything is
@@ -502,7 +509,9 @@ class ReferenceSimulator:
 
         if int(el_new[0]) >= 0 and fc != 0.0:
             kern_new = self.kernel(p_new, int(el_new[0]), w_new[0])
-            cutting(p_new, int(el_new[0]), w_new[0], heading, kern_new, self.mean_gradient(y.U, kern_new), 1.0)
+            cutting(
+                p_new, int(el_new[0]), w_new[0], heading, kern_new, self.mean_gradient(y.U, kern_new), 1.0
+            )
         if k > 0:
             cutting(tip, tip_el, tip_w, y.heading, kern_tip, f_tip, -1.0)
         if not dofs:

@@ -44,12 +44,16 @@ def rate_tolerance(p: float, n: int, allowance: float = 0.0, z: float = Z_TEST) 
     return allowance + z * rate_se(p, n)
 
 
-def detectable_rate_difference(p: float, n: int, allowance: float = 0.0, z: float = Z_TEST, power: float = POWER) -> float:
+def detectable_rate_difference(
+    p: float, n: int, allowance: float = 0.0, z: float = Z_TEST, power: float = POWER
+) -> float:
     """The true |estimate − rate| that fails the comparison with probability ``power``."""
     return allowance + (z + float(_st.norm.ppf(power))) * rate_se(p, n)
 
 
-def runs_for_rate(detectable: float, p: float = 0.5, allowance: float = 0.0, z: float = Z_TEST, power: float = POWER) -> int:
+def runs_for_rate(
+    detectable: float, p: float = 0.5, allowance: float = 0.0, z: float = Z_TEST, power: float = POWER
+) -> int:
     """Runs needed so that a true gap of ``detectable`` (probability units) fails the comparison
     ``|estimate − rate| <= allowance + z·se`` with probability ``power``."""
     margin = detectable - allowance
@@ -59,16 +63,19 @@ def runs_for_rate(detectable: float, p: float = 0.5, allowance: float = 0.0, z: 
     return int(math.ceil(p * (1 - p) * (zz / margin) ** 2))
 
 
-def assert_rate_agrees(estimate: float, successes: int, n: int, allowance: float = 0.0, z: float = Z_TEST,
-                       what: str = "estimate") -> float:
+def assert_rate_agrees(
+    estimate: float, successes: int, n: int, allowance: float = 0.0, z: float = Z_TEST, what: str = "estimate"
+) -> float:
     """Fail unless |estimate − successes/n| <= allowance + z·se; returns the gap in standard errors
     beyond the allowance (for printing)."""
     rate = successes / n
     se = rate_se(rate, n)
     gap = abs(estimate - rate)
     tol = allowance + z * se
-    assert gap <= tol, (f"{what} {estimate:.4f} vs Monte Carlo {rate:.4f} (n={n}): gap {gap:.4f} > allowance "
-                        f"{allowance:.4f} + {z:.2f} x se {se:.4f} = {tol:.4f}")
+    assert gap <= tol, (
+        f"{what} {estimate:.4f} vs Monte Carlo {rate:.4f} (n={n}): gap {gap:.4f} > allowance "
+        f"{allowance:.4f} + {z:.2f} x se {se:.4f} = {tol:.4f}"
+    )
     return (gap - allowance) / se
 
 
@@ -81,7 +88,9 @@ def two_rate_z(k1: int, n1: int, k2: int, n2: int) -> float:
     return abs(k1 / n1 - k2 / n2) / math.sqrt(var)
 
 
-def runs_for_two_rates(detectable: float, p: float = 0.5, ratio: float = 1.0, z: float = Z_TEST, power: float = POWER) -> int:
+def runs_for_two_rates(
+    detectable: float, p: float = 0.5, ratio: float = 1.0, z: float = Z_TEST, power: float = POWER
+) -> int:
     """Runs n1 of the first sample (the second has ratio·n1) so that two rates ``detectable`` apart
     give a two-proportion z above ``z`` with probability ``power``."""
     zz = z + float(_st.norm.ppf(power))
@@ -98,7 +107,9 @@ def spread_ratio_interval(n: int, z: float = Z_TEST) -> tuple[float, float]:
 def two_spread_ratio_interval(n1: int, n2: int, z: float = Z_TEST) -> tuple[float, float]:
     """Two-sided interval of s₁/s₂ for two independent Gaussian samples of equal σ (F(n₁−1, n₂−1))."""
     alpha = 2 * _st.norm.sf(z)
-    return math.sqrt(_st.f.ppf(alpha / 2, n1 - 1, n2 - 1)), math.sqrt(_st.f.ppf(1 - alpha / 2, n1 - 1, n2 - 1))
+    return math.sqrt(_st.f.ppf(alpha / 2, n1 - 1, n2 - 1)), math.sqrt(
+        _st.f.ppf(1 - alpha / 2, n1 - 1, n2 - 1)
+    )
 
 
 def spread_ratio_bounds(n: int, allowance: float = 0.0, z: float = Z_TEST) -> tuple[float, float]:
@@ -108,17 +119,26 @@ def spread_ratio_bounds(n: int, allowance: float = 0.0, z: float = Z_TEST) -> tu
     return (1 - allowance) * lo, (1 + allowance) * hi
 
 
-def assert_spread_ratio(measured: float | Sequence[float], predicted: float | Sequence[float], n: int,
-                        allowance: float = 0.0, z: float = Z_TEST, what: str = "spread") -> np.ndarray:
+def assert_spread_ratio(
+    measured: float | Sequence[float],
+    predicted: float | Sequence[float],
+    n: int,
+    allowance: float = 0.0,
+    z: float = Z_TEST,
+    what: str = "spread",
+) -> np.ndarray:
     """Fail unless every measured/predicted std ratio lies in :func:`spread_ratio_bounds`; returns the ratios."""
     ratio = np.atleast_1d(np.asarray(measured, dtype=float) / np.asarray(predicted, dtype=float))
     lo, hi = spread_ratio_bounds(n, allowance, z)
     assert np.all((ratio >= lo) & (ratio <= hi)), (
-        f"{what}: std ratio {np.round(ratio, 4)} outside [{lo:.4f}, {hi:.4f}] (n={n}, allowance {allowance:.0%})")
+        f"{what}: std ratio {np.round(ratio, 4)} outside [{lo:.4f}, {hi:.4f}] (n={n}, allowance {allowance:.0%})"
+    )
     return ratio
 
 
-def runs_for_spread(detectable: float, allowance: float = 0.0, z: float = Z_TEST, power: float = POWER) -> int:
+def runs_for_spread(
+    detectable: float, allowance: float = 0.0, z: float = Z_TEST, power: float = POWER
+) -> int:
     """Runs n so that a true std ratio 1 + ``detectable`` (or 1 − it) fails :func:`assert_spread_ratio`
     with probability ``power`` (the sd of s/σ is about 1/√(2(n−1)))."""
     margin = math.log1p(detectable) - math.log1p(allowance)
@@ -129,7 +149,9 @@ def runs_for_spread(detectable: float, allowance: float = 0.0, z: float = Z_TEST
     return int(math.ceil((zz / margin) ** 2 / 2 + 1))
 
 
-def mean_error_bounds(claim_mean: float, claim_spread: float, ses: Sequence[float], z: float = Z_TEST) -> tuple[float, float]:
+def mean_error_bounds(
+    claim_mean: float, claim_spread: float, ses: Sequence[float], z: float = Z_TEST
+) -> tuple[float, float]:
     """Allowed range of the mean signed error (estimate − Monte-Carlo rate) over k plans, when the claim
     is that per-plan errors have mean ``claim_mean`` and standard deviation ``claim_spread`` between
     plans, and each Monte-Carlo rate has standard error ``ses[i]``."""

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from needle_py.estimation.constraints import gaussian_mass_in_disc
 from needle_py.contract import FiniteDifferenceSteps, Noise, Outcome, ParameterModel
+from needle_py.estimation.constraints import gaussian_mass_in_disc
 
 DT = 1.0
 #: 20 stages at 0.5 per stage along y = 0, past the box, into the goal at (10, 0).
@@ -36,15 +36,28 @@ class PointRobot:
     control_names = ("vx", "vy")
     sensors = ("position",)
 
-    def __init__(self, box=((3.25, -2.0), (6.75, -0.08)), goal=((10.0, 0.0), 0.4), workspace=((-1.0, -3.0), (12.0, 3.0)),
-                 sigma_gain=0.05, sigma_velocity=0.04, imaging=0.05, initial=0.03, v_max=1.5):
+    def __init__(
+        self,
+        box=((3.25, -2.0), (6.75, -0.08)),
+        goal=((10.0, 0.0), 0.4),
+        workspace=((-1.0, -3.0), (12.0, 3.0)),
+        sigma_gain=0.05,
+        sigma_velocity=0.04,
+        imaging=0.05,
+        initial=0.03,
+        v_max=1.5,
+    ):
         self.box = np.asarray(box, dtype=float)
         self.goal_center, self.goal_radius = np.asarray(goal[0], dtype=float), float(goal[1])
         self.workspace = np.asarray(workspace, dtype=float)
         self.v_max = v_max
         self.parameter_model = ParameterModel(
-            names=("gain", "e_vx", "e_vy"), nominal=np.array([1.0, 0.0, 0.0]), log=np.array([True, False, False]),
-            n_persistent=1, cov_persistent=np.array([[sigma_gain**2]]), cov_actuation=sigma_velocity**2 * np.eye(2),
+            names=("gain", "e_vx", "e_vy"),
+            nominal=np.array([1.0, 0.0, 0.0]),
+            log=np.array([True, False, False]),
+            n_persistent=1,
+            cov_persistent=np.array([[sigma_gain**2]]),
+            cov_actuation=sigma_velocity**2 * np.eye(2),
             fd_steps=np.array([1e-5, 1e-5, 1e-5]),
         )
         self.noise = Noise(P0=initial**2 * np.eye(2), imaging={"position": imaging**2 * np.eye(2)})
@@ -94,10 +107,20 @@ class PointRobot:
                 return None
             p = x_nominal[t] + mean
             # Separating face: the one with the largest outside distance.
-            faces = [(np.array([-1.0, 0.0]), -x0), (np.array([1.0, 0.0]), x1), (np.array([0.0, -1.0]), -y0), (np.array([0.0, 1.0]), y1)]
+            faces = [
+                (np.array([-1.0, 0.0]), -x0),
+                (np.array([1.0, 0.0]), x1),
+                (np.array([0.0, -1.0]), -y0),
+                (np.array([0.0, 1.0]), y1),
+            ]
             n, c = max(faces, key=lambda f: f[0] @ p - f[1])
             rows = [(-n, -c)]  # safe: n·p >= c  <=>  -n·p <= -c
-            rows += [(np.array([1.0, 0.0]), wx1), (np.array([-1.0, 0.0]), -wx0), (np.array([0.0, 1.0]), wy1), (np.array([0.0, -1.0]), -wy0)]
+            rows += [
+                (np.array([1.0, 0.0]), wx1),
+                (np.array([-1.0, 0.0]), -wx0),
+                (np.array([0.0, 1.0]), wy1),
+                (np.array([0.0, -1.0]), -wy0),
+            ]
             a = np.array([r[0] for r in rows])
             b = np.array([r[1] for r in rows]) - a @ x_nominal[t]
             return a, b

@@ -15,12 +15,12 @@ import pytest
 
 import needle_py
 from needle_py._util import geometry as geo
+from needle_py.apps.cli import main
 from needle_py.tissue.anatomy import (
     load_label_slice,
     orient_triangles,
     read_mesh,
 )
-from needle_py.apps.cli import main
 from needle_py.tissue.fem import solve_static
 from needle_py.tissue.scene import Scene
 from needle_py.tissue.simulator import Simulator
@@ -63,8 +63,10 @@ def _synthetic_labels() -> np.ndarray:
 
 def _densify(polygon: np.ndarray, step: float = 0.01) -> np.ndarray:
     ring = np.vstack([polygon, polygon[:1]])
-    parts = [a + np.linspace(0, 1, max(2, int(np.hypot(*(b - a)) / step)), endpoint=False)[:, None] * (b - a)
-             for a, b in zip(ring[:-1], ring[1:])]
+    parts = [
+        a + np.linspace(0, 1, max(2, int(np.hypot(*(b - a)) / step)), endpoint=False)[:, None] * (b - a)
+        for a, b in zip(ring[:-1], ring[1:])
+    ]
     return np.vstack(parts)
 
 
@@ -77,17 +79,29 @@ def _hausdorff_to_disc(polygon: np.ndarray, centre, radius: float) -> float:
 
 
 def _hausdorff_to_polygon(polygon: np.ndarray, truth: np.ndarray) -> float:
-    return max(geo.distance_to_boundary(_densify(polygon), truth).max(),
-               geo.distance_to_boundary(_densify(truth), polygon).max())
+    return max(
+        geo.distance_to_boundary(_densify(polygon), truth).max(),
+        geo.distance_to_boundary(_densify(truth), polygon).max(),
+    )
 
 
 @pytest.fixture(scope="module")
 def synthetic() -> Scene:
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # nothing here is a speck
-        return Scene.from_labels(_synthetic_labels(), SPACING, ORIGIN, tissue=1, obstacles={2: "vessel", 3: "bone"},
-                                 target=4, entry=(9.7, 17.0), heading=0.0, tolerance=TOLERANCE,
-                                 youngs_modulus=0.03, uncertainty={"imaging_noise": 0.25})
+        return Scene.from_labels(
+            _synthetic_labels(),
+            SPACING,
+            ORIGIN,
+            tissue=1,
+            obstacles={2: "vessel", 3: "bone"},
+            target=4,
+            entry=(9.7, 17.0),
+            heading=0.0,
+            tolerance=TOLERANCE,
+            youngs_modulus=0.03,
+            uncertainty={"imaging_noise": 0.25},
+        )
 
 
 def test_outlines_are_within_the_tolerance_of_the_true_shapes(synthetic: Scene) -> None:
@@ -104,7 +118,10 @@ def test_outlines_are_within_the_tolerance_of_the_true_shapes(synthetic: Scene) 
     measured["hole-1"] = _hausdorff_to_disc(by_name["hole-1"], *HOLE)
     measured["target"] = _hausdorff_to_polygon(synthetic.target.polygon, TARGET)
     lo, hi = ORIGIN, ORIGIN + (np.array(SHAPE) - 1) * SPACING
-    frame = np.array([lo, [hi[0], lo[1]], hi, [lo[0], hi[1]]]) + [[-1, -1], [1, -1], [1, 1], [-1, 1]] * SPACING / 2
+    frame = (
+        np.array([lo, [hi[0], lo[1]], hi, [lo[0], hi[1]]])
+        + [[-1, -1], [1, -1], [1, 1], [-1, 1]] * SPACING / 2
+    )
     measured["tissue"] = _hausdorff_to_polygon(synthetic.tissue.polygon, frame)
     assert all(d <= bound for d in measured.values()), (measured, bound)
     # Not trivially loose: the outlines are simplified (far fewer vertices than traced pixels).
@@ -112,7 +129,11 @@ def test_outlines_are_within_the_tolerance_of_the_true_shapes(synthetic: Scene) 
 
 
 def test_polygons_are_counter_clockwise_and_the_touching_labels_apart(synthetic: Scene) -> None:
-    for polygon in [synthetic.tissue.polygon, synthetic.target.polygon, *(o.polygon for o in synthetic.obstacles)]:
+    for polygon in [
+        synthetic.tissue.polygon,
+        synthetic.target.polygon,
+        *(o.polygon for o in synthetic.obstacles),
+    ]:
         assert geo.signed_area(polygon) > 0
     bone = next(o.polygon for o in synthetic.obstacles if o.name == "bone")
     # The labels share a border; their outlines keep a gap (the scene validator demands one).
@@ -134,8 +155,16 @@ def test_labels_that_touch_each_other_or_the_tissue_edge_get_disjoint_outlines()
     labels[30:35, 10:30] = 4
     labels[40:50, 0:5] = 5
     tol = 0.3
-    scene = Scene.from_labels(labels, 1.0, tissue=1, obstacles={2: "a", 3: "b", 5: "edge"}, target=4,
-                              entry=(-0.5, 35.0), heading=0.0, tolerance=tol)
+    scene = Scene.from_labels(
+        labels,
+        1.0,
+        tissue=1,
+        obstacles={2: "a", 3: "b", 5: "edge"},
+        target=4,
+        entry=(-0.5, 35.0),
+        heading=0.0,
+        tolerance=tol,
+    )
     polygons = {o.name: o.polygon for o in scene.obstacles} | {"target": scene.target.polygon}
     # Pixel centres i0..i1-1 cover [i0 - 1/2, i1 - 1/2]; the bound as in the test above (square pixels).
     boxes = {"a": (10, 20, 10, 30), "b": (20, 30, 10, 30), "target": (30, 35, 10, 30), "edge": (40, 50, 0, 5)}
@@ -176,8 +205,17 @@ def test_specks_are_dropped_with_a_warning_naming_label_and_area() -> None:
     labels = _synthetic_labels()
     labels[100, 20] = 2  # one pixel of "vessel": 0.2 mm²
     with pytest.warns(UserWarning, match=r"'vessel' \(label 2\): dropped a region of 0.2 mm²"):
-        scene = Scene.from_labels(labels, SPACING, ORIGIN, tissue=1, obstacles={2: "vessel", 3: "bone"},
-                                  target=4, entry=(9.7, 17.0), heading=0.0, tolerance=TOLERANCE)
+        scene = Scene.from_labels(
+            labels,
+            SPACING,
+            ORIGIN,
+            tissue=1,
+            obstacles={2: "vessel", 3: "bone"},
+            target=4,
+            entry=(9.7, 17.0),
+            heading=0.0,
+            tolerance=TOLERANCE,
+        )
     assert [o.name for o in scene.obstacles].count("vessel") == 1
 
 
@@ -194,7 +232,9 @@ def test_specks_are_dropped_with_a_warning_naming_label_and_area() -> None:
     ],
 )
 def test_bad_label_input_is_a_value_error_naming_the_field(change, field) -> None:
-    args = dict(tissue=1, obstacles={2: "vessel"}, target=4, entry=(9.7, 17.0), heading=0.0, tolerance=TOLERANCE)
+    args = dict(
+        tissue=1, obstacles={2: "vessel"}, target=4, entry=(9.7, 17.0), heading=0.0, tolerance=TOLERANCE
+    )
     args.update(change)
     with pytest.raises(ValueError) as err:
         Scene.from_labels(_synthetic_labels(), SPACING, ORIGIN, **args)
@@ -206,10 +246,21 @@ def test_a_tissue_island_in_a_hole_is_dropped_and_the_hole_kept_whole() -> None:
     hole, the tissue's background, includes it."""
     labels = _synthetic_labels()
     i, j = np.round((np.array(HOLE[0]) - ORIGIN) / SPACING).astype(int)
-    labels[i - 1:i + 2, j - 1:j + 2] = 1  # 3 x 3 pixels of tissue in the middle of the hole
-    with pytest.warns(UserWarning, match=r"tissue \(label 1\): dropped a region of 1.8 mm² outside the largest"):
-        scene = Scene.from_labels(labels, SPACING, ORIGIN, tissue=1, obstacles={2: "vessel", 3: "bone"},
-                                  target=4, entry=(9.7, 17.0), heading=0.0, tolerance=TOLERANCE)
+    labels[i - 1 : i + 2, j - 1 : j + 2] = 1  # 3 x 3 pixels of tissue in the middle of the hole
+    with pytest.warns(
+        UserWarning, match=r"tissue \(label 1\): dropped a region of 1.8 mm² outside the largest"
+    ):
+        scene = Scene.from_labels(
+            labels,
+            SPACING,
+            ORIGIN,
+            tissue=1,
+            obstacles={2: "vessel", 3: "bone"},
+            target=4,
+            entry=(9.7, 17.0),
+            heading=0.0,
+            tolerance=TOLERANCE,
+        )
     hole = next(o.polygon for o in scene.obstacles if o.name == "hole-1")
     assert _hausdorff_to_disc(hole, *HOLE) <= TOLERANCE + 0.5 * float(np.hypot(*SPACING))
 
@@ -229,14 +280,19 @@ def test_an_empty_tissue_and_a_split_target_are_refused() -> None:
 # --- NIfTI ----------------------------------------------------------------------------------------------
 
 #: Voxel i runs along world +y (1.2 mm), j along world -x (0.8 mm), k along +z (2.5 mm).
-AFFINE = np.array([[0.0, -0.8, 0.0, 20.0], [1.2, 0.0, 0.0, -30.0], [0.0, 0.0, 2.5, 7.0], [0.0, 0.0, 0.0, 1.0]])
+AFFINE = np.array(
+    [[0.0, -0.8, 0.0, 20.0], [1.2, 0.0, 0.0, -30.0], [0.0, 0.0, 2.5, 7.0], [0.0, 0.0, 0.0, 1.0]]
+)
 
 
 def _volume() -> np.ndarray:
     """Labels by world position: tissue 1, a disc 2 of radius 5 mm at world (0, -10), a disc 3 of radius
     4 mm at (-10, -5), in every k slice."""
     i, j, k = np.meshgrid(*(np.arange(n) for n in (40, 50, 6)), indexing="ij")
-    world = np.einsum("ab,b...->a...", AFFINE[:3, :3], np.stack([i, j, k]).astype(float)) + AFFINE[:3, 3, None, None, None]
+    world = (
+        np.einsum("ab,b...->a...", AFFINE[:3, :3], np.stack([i, j, k]).astype(float))
+        + AFFINE[:3, 3, None, None, None]
+    )
     labels = np.ones(i.shape, dtype=np.int16)
     labels[np.hypot(world[0] - 0.0, world[1] + 10.0) < 5.0] = 2
     labels[np.hypot(world[0] + 10.0, world[1] + 5.0) < 4.0] = 3
@@ -253,13 +309,26 @@ def test_a_nifti_slice_keeps_its_spacing_and_orientation(tmp_path) -> None:
     # Every voxel of the slice is where the header puts it: origin + index * spacing is its world (x, y),
     # to the float32 precision the header stores the affine in (6e-8 relative, 3e-6 mm at 50 mm).
     i, j = np.meshgrid(np.arange(40), np.arange(50), indexing="ij")
-    world = AFFINE[:2, 0, None, None] * i + AFFINE[:2, 1, None, None] * j + (AFFINE[:2, 2] * 3 + AFFINE[:2, 3])[:, None, None]
+    world = (
+        AFFINE[:2, 0, None, None] * i
+        + AFFINE[:2, 1, None, None] * j
+        + (AFFINE[:2, 2] * 3 + AFFINE[:2, 3])[:, None, None]
+    )
     index = np.rint((world - s.origin[:, None, None]) / s.spacing[:, None, None]).astype(int)
     assert np.allclose(s.origin[:, None, None] + index * s.spacing[:, None, None], world, rtol=0, atol=1e-5)
     assert (s.labels[index[0], index[1]] == volume[:, :, 3]).all()
     # And a scene made from it has the disc where the world has it.
-    scene = Scene.from_labels(s.labels, s.spacing, s.origin, tissue=1, obstacles={2: "vessel"}, target=3,
-                              entry=(s.origin[0], 0.0), heading=0.0, tolerance=0.1)
+    scene = Scene.from_labels(
+        s.labels,
+        s.spacing,
+        s.origin,
+        tissue=1,
+        obstacles={2: "vessel"},
+        target=3,
+        entry=(s.origin[0], 0.0),
+        heading=0.0,
+        tolerance=0.1,
+    )
     vessel = scene.obstacles[0].polygon
     assert np.allclose(geo.centroid(vessel), [0.0, -10.0], atol=0.2)
     assert np.allclose(scene.target.centroid, [-10.0, -5.0], atol=0.2)
@@ -308,8 +377,17 @@ def test_a_segmented_mri_slice_plans_end_to_end(tmp_path) -> None:
     s = load_label_slice(_anatomical_labels(tmp_path), "k", 12)
     assert s.axes == ("x", "y") and np.allclose(s.spacing, 2.0)
     assert np.allclose(s.origin, [-32.0, -40.0])  # LAS: voxel i = 32 is the leftmost, world x = -32
-    scene = Scene.from_labels(s.labels, s.spacing, s.origin, tissue=1, obstacles={2: "ventricles"}, target=3,
-                              entry=(-33.0, -2.0), heading=0.0, name="anatomical")
+    scene = Scene.from_labels(
+        s.labels,
+        s.spacing,
+        s.origin,
+        tissue=1,
+        obstacles={2: "ventricles"},
+        target=3,
+        entry=(-33.0, -2.0),
+        heading=0.0,
+        name="anatomical",
+    )
     result = plan_under_uncertainty(scene, 3, 5.0, 0, mc_runs=50, validate_top=1)
     assert result.best is not None and result.best.validation is not None
     assert result.best.validation.n_runs == 50
@@ -328,7 +406,12 @@ def _grid_mesh() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     triangles, tags = [], []
     for i in range(NX):
         for j in range(NY):
-            a, b, c, d = i * (NY + 1) + j, (i + 1) * (NY + 1) + j, (i + 1) * (NY + 1) + j + 1, i * (NY + 1) + j + 1
+            a, b, c, d = (
+                i * (NY + 1) + j,
+                (i + 1) * (NY + 1) + j,
+                (i + 1) * (NY + 1) + j + 1,
+                i * (NY + 1) + j + 1,
+            )
             cx, cy = (i + 0.5) * H, (j + 0.5) * H
             tag = 2 if 10 < cx < 16 and 14 < cy < 26 else 3 if 34 < cx < 40 and 16 < cy < 24 else 1
             triangles += [[a, b, c], [a, c, d]]
@@ -345,7 +428,8 @@ def _mixed(triangles: np.ndarray) -> np.ndarray:
 
 def _grid_scene() -> Scene:
     return Scene.builtin("small").with_changes(
-        tissue={"polygon": [[0, 0], [50, 0], [50, 40], [0, 40]], "fixed_edges": [1]})
+        tissue={"polygon": [[0, 0], [50, 0], [50, 40], [0, 40]], "fixed_edges": [1]}
+    )
 
 
 def test_mixed_orientation_gives_the_counter_clockwise_solution() -> None:
@@ -359,12 +443,16 @@ def test_mixed_orientation_gives_the_counter_clockwise_solution() -> None:
     forces[np.argmin(np.hypot(*(nodes - [20, 20]).T))] = [0.01, 0.005]
     fixed = np.flatnonzero(nodes[:, 0] == 50)
     reference = solve_static(nodes, triangles, 0.04, 0.45, fixed, forces)
-    assert np.allclose(solve_static(nodes, oriented, 0.04, 0.45, fixed, forces), reference, rtol=1e-10, atol=1e-14)
+    assert np.allclose(
+        solve_static(nodes, oriented, 0.04, 0.45, fixed, forces), reference, rtol=1e-10, atol=1e-14
+    )
     scene = _grid_scene()
     with pytest.warns(UserWarning, match=f"reoriented {flipped} clockwise triangles"):
         sim_mixed = Simulator(scene, mesh=(nodes, mixed))
     sim = Simulator(scene, mesh=(nodes, triangles))
-    assert np.allclose(sim_mixed.static_displacements(forces), sim.static_displacements(forces), rtol=1e-10, atol=1e-14)
+    assert np.allclose(
+        sim_mixed.static_displacements(forces), sim.static_displacements(forces), rtol=1e-10, atol=1e-14
+    )
     assert np.abs(sim.static_displacements(forces)).max() > 0.01  # a solution, not zeros
 
 
@@ -385,10 +473,17 @@ def _write_gmsh(path: Path, *, z: float = 0.0, extra_node: bool = True) -> int:
         points = np.vstack([[[99.0, 99.0, z]], points])
         triangles = triangles + 1
     lines = np.array([[1, 2], [2, 3]]) if extra_node else np.array([[0, 1], [1, 2]])
-    mesh = meshio.Mesh(points, [("line", lines), ("triangle", _mixed(triangles))],
-                       cell_data={"gmsh:physical": [np.array([9, 9]), tags], "gmsh:geometrical": [np.array([1, 1]), tags]},
-                       field_data={"tissue": np.array([1, 2]), "vessel": np.array([2, 2]), "tumour": np.array([3, 2]),
-                                   "wall": np.array([9, 1])})
+    mesh = meshio.Mesh(
+        points,
+        [("line", lines), ("triangle", _mixed(triangles))],
+        cell_data={"gmsh:physical": [np.array([9, 9]), tags], "gmsh:geometrical": [np.array([1, 1]), tags]},
+        field_data={
+            "tissue": np.array([1, 2]),
+            "vessel": np.array([2, 2]),
+            "tumour": np.array([3, 2]),
+            "wall": np.array([9, 1]),
+        },
+    )
     mesh.write(path, file_format="gmsh22", binary=False)
     return len(triangles[::3])
 
@@ -437,10 +532,13 @@ def test_bad_meshes_are_value_errors_naming_the_field(kind, message, tmp_path) -
     if kind == "z":
         _write_gmsh(path, z=0.5)
     elif kind == "lines only":
-        meshio.Mesh(np.zeros((3, 3)), [("line", np.array([[0, 1], [1, 2]]))]).write(path, file_format="gmsh22", binary=False)
+        meshio.Mesh(np.zeros((3, 3)), [("line", np.array([[0, 1], [1, 2]]))]).write(
+            path, file_format="gmsh22", binary=False
+        )
     elif kind == "quads":
-        meshio.Mesh(np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0.0]]), [("quad", np.array([[0, 1, 2, 3]]))]).write(
-            path, file_format="gmsh22", binary=False)
+        meshio.Mesh(
+            np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0.0]]), [("quad", np.array([[0, 1, 2, 3]]))]
+        ).write(path, file_format="gmsh22", binary=False)
     elif kind == "no tags":
         path = tmp_path / "slab.vtu"
         nodes, triangles, _ = _grid_mesh()
@@ -468,9 +566,29 @@ def _labels_file(tmp_path: Path) -> Path:
 
 def _from_labels_args(source: Path, out: Path, *extra: str) -> list[str]:
     spacing = ["--spacing", "0.5,0.4", "--origin", "10,-5"] if source.suffix == ".npy" else []
-    return ["scene", "from-labels", str(source), *spacing, "--tissue", "1", "--obstacle", "2=vessel",
-            "--obstacle", "3=bone", "--target", "4", "--entry", "9.7,17", "--heading", "0", "--tolerance", "0.2",
-            "-o", str(out), *extra]
+    return [
+        "scene",
+        "from-labels",
+        str(source),
+        *spacing,
+        "--tissue",
+        "1",
+        "--obstacle",
+        "2=vessel",
+        "--obstacle",
+        "3=bone",
+        "--target",
+        "4",
+        "--entry",
+        "9.7,17",
+        "--heading",
+        "0",
+        "--tolerance",
+        "0.2",
+        "-o",
+        str(out),
+        *extra,
+    ]
 
 
 def test_from_labels_writes_the_scene_and_its_figure(tmp_path, capsys) -> None:
@@ -490,10 +608,32 @@ def test_from_labels_on_a_nifti_in_a_fresh_process(tmp_path) -> None:
     nib.save(nib.Nifti1Image(_volume(), AFFINE), path)
     here = str(Path(needle_py.__file__).resolve().parent.parent)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [here, os.environ.get("PYTHONPATH")]))}
-    args = ["scene", "from-labels", str(path), "--slice", "k:3", "--tissue", "1", "--obstacle", "2=vessel",
-            "--target", "3", "--entry=-20.2,0", "--heading", "0", "-o", str(tmp_path / "s.toml")]
-    done = subprocess.run([sys.executable, "-m", "needle_py.apps.cli", *args], env=env, cwd=tmp_path,
-                          capture_output=True, text=True, timeout=120)
+    args = [
+        "scene",
+        "from-labels",
+        str(path),
+        "--slice",
+        "k:3",
+        "--tissue",
+        "1",
+        "--obstacle",
+        "2=vessel",
+        "--target",
+        "3",
+        "--entry=-20.2,0",
+        "--heading",
+        "0",
+        "-o",
+        str(tmp_path / "s.toml"),
+    ]
+    done = subprocess.run(
+        [sys.executable, "-m", "needle_py.apps.cli", *args],
+        env=env,
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert done.returncode == 0, done.stderr
     assert Scene.from_toml(tmp_path / "s.toml").obstacles[0].name == "vessel"
 
@@ -512,13 +652,29 @@ def test_from_labels_on_a_nifti_in_a_fresh_process(tmp_path) -> None:
         (("file", "missing.npy"), "FILE: not found"),
     ],
 )
-def test_from_labels_bad_input_exits_2_naming_the_field_and_writes_nothing(change, option, tmp_path, capsys) -> None:
+def test_from_labels_bad_input_exits_2_naming_the_field_and_writes_nothing(
+    change, option, tmp_path, capsys
+) -> None:
     source = _labels_file(tmp_path)
     if change[0] == "--slice":
         source = tmp_path / "labels.nii"
         nib.save(nib.Nifti1Image(_volume(), AFFINE), source)
-        args = ["scene", "from-labels", str(source), "--slice", change[1], "--tissue", "1", "--target", "3",
-                "--entry=-20,0", "--heading", "0", "-o", str(tmp_path / "s.toml")]
+        args = [
+            "scene",
+            "from-labels",
+            str(source),
+            "--slice",
+            change[1],
+            "--tissue",
+            "1",
+            "--target",
+            "3",
+            "--entry=-20,0",
+            "--heading",
+            "0",
+            "-o",
+            str(tmp_path / "s.toml"),
+        ]
     elif change[0] == "file":
         (tmp_path / "labels.png").write_bytes(b"")
         args = _from_labels_args(tmp_path / change[1], tmp_path / "s.toml")
@@ -538,8 +694,11 @@ def test_from_labels_bad_input_exits_2_naming_the_field_and_writes_nothing(chang
     assert sorted(p.name for p in tmp_path.iterdir()) == before
 
 
-
 def test_a_scene_file_naming_a_missing_mesh_is_refused(tmp_path) -> None:
-    path = Scene.builtin("small").with_changes(tissue={"mesh": str(tmp_path / "slab.msh")}).to_toml(tmp_path / "s.toml")
+    path = (
+        Scene.builtin("small")
+        .with_changes(tissue={"mesh": str(tmp_path / "slab.msh")})
+        .to_toml(tmp_path / "s.toml")
+    )
     with pytest.raises(ValueError, match=r"s.toml: tissue.mesh: no such file: .*slab.msh"):
         Scene.from_toml(path)

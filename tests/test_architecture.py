@@ -18,8 +18,19 @@ PACKAGE = Path(needle_py.__file__).parent
 #: The stages, earliest first: ``_util`` knows nothing of the pipeline; ``contract`` is the System
 #: contract every later stage speaks; ``apps`` (experiments, CLI) sits on top.
 LAYERS = [
-    "_core", "_util", "contract", "tissue", "planning", "estimation", "systems", "validation",
-    "refinement", "pipeline", "output", "apps", "__main__",
+    "_core",
+    "_util",
+    "contract",
+    "tissue",
+    "planning",
+    "estimation",
+    "systems",
+    "validation",
+    "refinement",
+    "pipeline",
+    "output",
+    "apps",
+    "__main__",
 ]
 
 #: Inside a stage, its modules earliest first (``__init__`` re-exports and may import them all).
@@ -70,14 +81,20 @@ def imports_of(source: str, module: str, is_package: bool = False) -> set[str]:
                 continue
             add(base, [a.name for a in node.names])
         elif isinstance(node, ast.Import):
-            found.update(".".join(a.name.split(".")[1:]) for a in node.names if a.name.startswith("needle_py."))
+            found.update(
+                ".".join(a.name.split(".")[1:]) for a in node.names if a.name.startswith("needle_py.")
+            )
     found.discard("")
     return found
 
 
 def _is_module(dotted: str) -> bool:
     path = PACKAGE.joinpath(*dotted.split("."))
-    return path.with_suffix(".py").is_file() or path.with_suffix(".pyi").is_file() or (path / "__init__.py").is_file()
+    return (
+        path.with_suffix(".py").is_file()
+        or path.with_suffix(".pyi").is_file()
+        or (path / "__init__.py").is_file()
+    )
 
 
 def _rank(dotted: str) -> tuple[int, int]:
@@ -123,7 +140,12 @@ def test_the_check_sees_backward_imports() -> None:
         "    from . import lqg\n    from .._util import geometry as geo\n"
     )
     assert imports_of(source, "estimation.constraints") == {
-        "apps.cli", "output.report", "apps.experiments", "pipeline.workflow", "estimation.lqg", "_util.geometry",
+        "apps.cli",
+        "output.report",
+        "apps.experiments",
+        "pipeline.workflow",
+        "estimation.lqg",
+        "_util.geometry",
     }
     assert _rank("output.report") > _rank("estimation.constraints") > _rank("estimation.lqg")
 
@@ -134,7 +156,9 @@ def _stub_names() -> tuple[set[str], dict[str, set[str]]]:
     classes: dict[str, set[str]] = {}
     for node in tree.body:
         if isinstance(node, ast.ClassDef):
-            classes[node.name] = {n.name for n in node.body if isinstance(n, ast.FunctionDef) and not n.name.startswith("__")}
+            classes[node.name] = {
+                n.name for n in node.body if isinstance(n, ast.FunctionDef) and not n.name.startswith("__")
+            }
         elif isinstance(node, ast.FunctionDef):
             top.add(node.name)
         elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
@@ -150,7 +174,9 @@ def test_the_core_stub_matches_the_compiled_module() -> None:
     assert runtime == top | set(classes)
     for name, members in classes.items():
         have = {n for n in dir(getattr(_core, name)) if not n.startswith("__")}
-        assert have == members, f"{name}: stub lacks {sorted(have - members)}, has extra {sorted(members - have)}"
+        assert have == members, (
+            f"{name}: stub lacks {sorted(have - members)}, has extra {sorted(members - have)}"
+        )
 
 
 def test_the_core_and_the_package_name_the_sensors_alike() -> None:

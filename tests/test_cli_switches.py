@@ -9,11 +9,11 @@ import time
 
 import pytest
 
-from test_hardening import _cli
 from needle_py.apps import experiments
+from needle_py.apps.cli import main
 from needle_py.pipeline import workflow as pipeline
 from needle_py.planning import planner as planning
-from needle_py.apps.cli import main
+from test_hardening import _cli
 
 
 class _Stop(Exception):
@@ -46,14 +46,18 @@ def test_bad_list_switches_are_one_line_naming_the_option_before_any_work(args, 
 def _experiment_on_small(tmp_path, name: str, *options: str) -> dict:
     """``needle-plan experiment NAME`` on the small scene (budget 20 s); its result.json."""
     out = tmp_path / name
-    p = _cli("experiment", name, "--scene", "small", "--budget", "20", *options, "--out", str(out), cwd=tmp_path)
+    p = _cli(
+        "experiment", name, "--scene", "small", "--budget", "20", *options, "--out", str(out), cwd=tmp_path
+    )
     _, err = p.communicate(timeout=600)
     assert p.returncode == 0, err
     return json.loads((out / "result.json").read_text())
 
 
 def test_the_accuracy_experiment_tabulates_the_sensors_given(tmp_path) -> None:
-    data = _experiment_on_small(tmp_path, "accuracy", "--n-plans", "1", "--runs", "20", "--sensors", "world,tissue")
+    data = _experiment_on_small(
+        tmp_path, "accuracy", "--n-plans", "1", "--runs", "20", "--sensors", "world,tissue"
+    )
     assert data["sensors"] == ["world", "tissue"]
     assert [r["sensor"] for r in data["rows"] if r["noise_model"] == "persistent"] == ["world", "tissue"]
     assert {s["sensor"] for s in data["summary"]} == {"world", "tissue"}
@@ -73,8 +77,10 @@ def test_the_deformation_experiment_runs_the_loops_given(tmp_path) -> None:
     assert {r["chosen_by"] for r in data["records"]} == {"open-loop estimate"}
 
 
-@pytest.mark.parametrize("given, expected", [([], None), (["--loops", "open"], ["open"]),
-                                             (["--loops", " open , closed "], ["open", "closed"])])
+@pytest.mark.parametrize(
+    "given, expected",
+    [([], None), (["--loops", "open"], ["open"]), (["--loops", " open , closed "], ["open", "closed"])],
+)
 def test_loops_reach_the_experiment(given, expected, tmp_path, monkeypatch) -> None:
     seen = {}
 
@@ -99,7 +105,9 @@ def test_run_experiment_refuses_loops_for_another_experiment(tmp_path) -> None:
         experiments.run_experiment("accuracy", tmp_path, sensors=["camera"], n_plans=1, budget=1)
 
 
-@pytest.mark.parametrize("given, expected", [([], None), (["--aim-inside"], True), (["--no-aim-inside"], False)])
+@pytest.mark.parametrize(
+    "given, expected", [([], None), (["--aim-inside"], True), (["--no-aim-inside"], False)]
+)
 @pytest.mark.parametrize("command", [["demo"], ["run", "small"]])
 def test_aim_inside_reaches_the_pipeline(command, given, expected, tmp_path, monkeypatch) -> None:
     seen = {}
@@ -114,8 +122,10 @@ def test_aim_inside_reaches_the_pipeline(command, given, expected, tmp_path, mon
     assert seen["aim_inside"] is expected  # None: PlannerSettings' default
 
 
-@pytest.mark.parametrize("given, expected", [([], {}), (["--aim-inside"], {"aim_inside": True}),
-                                             (["--no-aim-inside"], {"aim_inside": False})])
+@pytest.mark.parametrize(
+    "given, expected",
+    [([], {}), (["--aim-inside"], {"aim_inside": True}), (["--no-aim-inside"], {"aim_inside": False})],
+)
 def test_aim_inside_reaches_the_planner(given, expected, tmp_path, monkeypatch) -> None:
     seen = {}
 
@@ -140,21 +150,40 @@ def test_no_aim_inside_plans_stop_at_the_rim_and_are_recorded(tmp_path) -> None:
     sim = Simulator(small)
     for flag, aim in (("--no-aim-inside", False), ("--aim-inside", True)):
         out = tmp_path / flag.strip("-")
-        p = _cli("run", "small", "--n-plans", "1", "--budget", "20", "--runs", "0", flag, "--out", str(out), cwd=tmp_path)
+        p = _cli(
+            "run",
+            "small",
+            "--n-plans",
+            "1",
+            "--budget",
+            "20",
+            "--runs",
+            "0",
+            flag,
+            "--out",
+            str(out),
+            cwd=tmp_path,
+        )
         _, err = p.communicate(timeout=300)
         assert p.returncode == 0, err
         data = json.loads((out / "result.json").read_text())
         assert data["settings"]["aim_inside"] is aim
         expected = planning.plan_candidates(small, 1, 20.0, 0, simulator=sim, aim_inside=aim).plans[0]
         got = np.array(data["candidates"][0]["controls"])  # result.json keeps 11 significant digits
-        assert got.shape == expected.controls.shape and np.allclose(got, expected.controls, rtol=0, atol=1e-9), flag
+        assert got.shape == expected.controls.shape and np.allclose(
+            got, expected.controls, rtol=0, atol=1e-9
+        ), flag
         other = planning.plan_candidates(small, 1, 20.0, 0, simulator=sim, aim_inside=not aim).plans[0]
-        assert got.shape != other.controls.shape or not np.allclose(got, other.controls, rtol=0, atol=1e-9), flag
+        assert got.shape != other.controls.shape or not np.allclose(got, other.controls, rtol=0, atol=1e-9), (
+            flag
+        )
 
 
 def test_aim_inside_is_refused_for_the_manipulation(tmp_path, capsys) -> None:
     for flag in ("--aim-inside", "--no-aim-inside"):
         assert main(["run", "manipulation", flag, "--out", str(tmp_path / "o")]) == 2
         err = capsys.readouterr().err.strip()
-        assert err == f"needle-plan: error: {flag}: only for needle scenes, not for the manipulation scenario", err
+        assert (
+            err == f"needle-plan: error: {flag}: only for needle scenes, not for the manipulation scenario"
+        ), err
         assert not (tmp_path / "o").exists()

@@ -16,9 +16,9 @@ from mc_cases import HEADING_TOL, POSITION_TOL, assert_same_runs
 from needle_py import Scene, Simulator
 from needle_py.estimation.controller import design_controller
 from needle_py.estimation.linearization import linearize
-from needle_py.validation.montecarlo import monte_carlo
 from needle_py.pipeline.workflow import plan_under_uncertainty
 from needle_py.planning.planner import Plan, replay
+from needle_py.validation.montecarlo import monte_carlo
 
 
 @functools.lru_cache(maxsize=None)
@@ -26,7 +26,9 @@ def _candidates(name: str, n: int, seed: int = 0):
     """Planned once per module (planning is deterministic for a seed)."""
     scene = Scene.builtin(name)
     sim = Simulator(scene)
-    result = plan_under_uncertainty(scene, n_candidates=n, time_budget_s=60, seed=seed, mc_runs=0, simulator=sim)
+    result = plan_under_uncertainty(
+        scene, n_candidates=n, time_budget_s=60, seed=seed, mc_runs=0, simulator=sim
+    )
     assert len(result.candidates) == n
     return scene, sim, result.candidates
 
@@ -83,9 +85,22 @@ def test_bad_band_input_is_a_value_error(sim: Simulator) -> None:
     lqg = c.controller.controller
     with pytest.raises(ValueError, match="different simulator"):
         small_sim._core.monte_carlo(
-            c.plan.states[0], c.plan.reduced, np.array([small_sim.observe(y) for y in c.plan.states]), c.plan.controls,
-            lqg.L, lqg.K, lqg.model.A, lqg.model.B, lqg.model.H,
-            mode="persistent", sensor="tissue", seed=0, first_run=0, n_runs=2, keep_trajectories=0, band=band,
+            c.plan.states[0],
+            c.plan.reduced,
+            np.array([small_sim.observe(y) for y in c.plan.states]),
+            c.plan.controls,
+            lqg.L,
+            lqg.K,
+            lqg.model.A,
+            lqg.model.B,
+            lqg.model.H,
+            mode="persistent",
+            sensor="tissue",
+            seed=0,
+            first_run=0,
+            n_runs=2,
+            keep_trajectories=0,
+            band=band,
         )
     assert Simulator(Scene.builtin("small"), rigid=True).condensed_band(path, 1.0) is None
     with pytest.raises(ValueError, match="solver"):
@@ -151,19 +166,29 @@ def _planned(name: str, n: int, solver: str, band_bytes: int = 256 * 2**20):
     from needle_py.planning.planner import PlannerSettings, RrtPlanner
 
     sim = Simulator(Scene.builtin(name))
-    planner = RrtPlanner(sim, PlannerSettings(n_plans=n, time_budget_s=600, solver=solver, band_bytes=band_bytes))
+    planner = RrtPlanner(
+        sim, PlannerSettings(n_plans=n, time_budget_s=600, solver=solver, band_bytes=band_bytes)
+    )
     return sim, planner, planner.solve(0)
 
 
-@pytest.mark.parametrize("name, n, band_bytes", [("small", 6, 256 * 2**20), ("default", 3, 256 * 2**20), ("small", 4, 2**20)])
-def test_the_planner_on_its_growing_band_makes_the_full_step_planners_plans(name: str, n: int, band_bytes: int) -> None:
+@pytest.mark.parametrize(
+    "name, n, band_bytes", [("small", 6, 256 * 2**20), ("default", 3, 256 * 2**20), ("small", 4, 2**20)]
+)
+def test_the_planner_on_its_growing_band_makes_the_full_step_planners_plans(
+    name: str, n: int, band_bytes: int
+) -> None:
     """Same seed, same tree and the same plans to round-off (1e-9 in the controls: a decision that
     round-off flipped would move a control by the scale of the controls, ~0.1, and grow another
     tree); the kept plans are replayed with full steps. With a 1 MiB bound the band stops growing
     early and the rest of the tree is expanded with full steps, still the same plans."""
     _, _, full = _planned(name, n, "full")
     sim, planner, cond = _planned(name, n, "condensed", band_bytes)
-    assert (cond.tree_size, cond.iterations, len(cond.plans)) == (full.tree_size, full.iterations, len(full.plans))
+    assert (cond.tree_size, cond.iterations, len(cond.plans)) == (
+        full.tree_size,
+        full.iterations,
+        len(full.plans),
+    )
     # The bound is the claim: the band never holds more compliance than it was allowed.
     assert planner.band is not None and 0 < planner.band.nbytes <= band_bytes
     for p, q in zip(cond.plans, full.plans):
@@ -185,11 +210,19 @@ def test_partial_states_are_exact_where_read_and_refuse_what_they_cannot_do(sim:
         for a, b in zip(kids_full, kids_band):
             np.testing.assert_allclose(sim.reduced(a), sim.reduced(b), rtol=0, atol=POSITION_TOL)
             # Reading the whole field rebuilds it (one solve): observations, world points, the step.
-            np.testing.assert_allclose(sim.observe(a, "world"), sim.observe(b, "world"), rtol=0, atol=POSITION_TOL)
-            np.testing.assert_allclose(sim.deformed_nodes(a), sim.deformed_nodes(b), rtol=0, atol=POSITION_TOL)
+            np.testing.assert_allclose(
+                sim.observe(a, "world"), sim.observe(b, "world"), rtol=0, atol=POSITION_TOL
+            )
+            np.testing.assert_allclose(
+                sim.deformed_nodes(a), sim.deformed_nodes(b), rtol=0, atol=POSITION_TOL
+            )
         y_full, y_band = kids_full[0], kids_band[0]
-    np.testing.assert_allclose(sim.reduced(sim.step(y_full, [2.0, 0.0])), sim.reduced(sim.step(y_band, [2.0, 0.0])),
-                               rtol=0, atol=POSITION_TOL)
+    np.testing.assert_allclose(
+        sim.reduced(sim.step(y_full, [2.0, 0.0])),
+        sim.reduced(sim.step(y_band, [2.0, 0.0])),
+        rtol=0,
+        atol=POSITION_TOL,
+    )
     with pytest.raises(ValueError, match="partial"):
         y_band.displacements
     with pytest.raises(ValueError, match="partial"):
@@ -219,7 +252,11 @@ def test_the_planners_band_gives_the_same_plans_at_any_thread_count(tmp_path) ->
     out = []
     for threads in (1, 2):
         path = tmp_path / f"c{threads}.npy"
-        subprocess.run([sys.executable, "-c", script, str(path)], env={**env, "RAYON_NUM_THREADS": str(threads)},
-                       cwd=tmp_path, check=True)
+        subprocess.run(
+            [sys.executable, "-c", script, str(path)],
+            env={**env, "RAYON_NUM_THREADS": str(threads)},
+            cwd=tmp_path,
+            check=True,
+        )
         out.append(np.load(path))
     np.testing.assert_array_equal(out[0], out[1])

@@ -18,18 +18,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mc_cases import assert_same, colliding_scene, everything, gentle_plan
-
 import needle_py
+from mc_cases import assert_same, colliding_scene, everything, gentle_plan
 from needle_py import Scene, Simulator
 from needle_py.apps.cli import main
-from needle_py.estimation.controller import design_controller
 from needle_py.apps.experiments import run_experiment
+from needle_py.estimation.controller import design_controller
 from needle_py.estimation.linearization import linearize
-from needle_py.validation.montecarlo import MonteCarloRequest, monte_carlo, monte_carlo_many
 from needle_py.pipeline.workflow import evaluate_plans
 from needle_py.planning.planner import plan_candidates
 from needle_py.tissue.simulator import restored_simulator
+from needle_py.validation.montecarlo import MonteCarloRequest, monte_carlo, monte_carlo_many
 
 #: Chunks of 7 over 40 runs: 6 tasks, the last one short; 3 trajectories kept from the first chunk.
 RUNS, CHUNK, KEEP, SEED = 40, 7, 3, 5
@@ -48,8 +47,12 @@ def case():
 @pytest.fixture(scope="module")
 def local(case):
     sim, plan, pc = case
-    return {solver: everything(monte_carlo(sim, plan, pc, RUNS, SEED, keep_trajectories=KEEP, chunk=CHUNK, solver=solver))
-            for solver in ("condensed", "full")}
+    return {
+        solver: everything(
+            monte_carlo(sim, plan, pc, RUNS, SEED, keep_trajectories=KEEP, chunk=CHUNK, solver=solver)
+        )
+        for solver in ("condensed", "full")
+    }
 
 
 def test_a_pickled_simulator_is_rebuilt_once_per_process_and_accepts_the_states(case) -> None:
@@ -72,28 +75,48 @@ def test_chunks_on_a_process_pool_and_threads_equal_the_local_run(case, local) -
     spawn = multiprocessing.get_context("spawn")  # forking a process whose rayon pool runs would hang
     with ProcessPoolExecutor(2, mp_context=spawn) as processes, ThreadPoolExecutor(3) as threads:
         # Worker processes rebuild the simulator and the band; full steps use neither band nor pickles.
-        for name, executor, solver in (("processes", processes, "condensed"), ("threads", threads, "condensed"),
-                                       ("threads", threads, "full")):
-            r = monte_carlo(sim, plan, pc, RUNS, SEED, keep_trajectories=KEEP, chunk=CHUNK, solver=solver,
-                            executor=executor)
+        for name, executor, solver in (
+            ("processes", processes, "condensed"),
+            ("threads", threads, "condensed"),
+            ("threads", threads, "full"),
+        ):
+            r = monte_carlo(
+                sim,
+                plan,
+                pc,
+                RUNS,
+                SEED,
+                keep_trajectories=KEEP,
+                chunk=CHUNK,
+                solver=solver,
+                executor=executor,
+            )
             assert_same(everything(r), local[solver], f"{name}, {solver}")
 
 
 def test_many_requests_as_one_set_of_tasks_equal_each_run_alone(case, local) -> None:
     sim, plan, pc = case
     with ThreadPoolExecutor(2) as threads:
-        both = monte_carlo_many([MonteCarloRequest(sim, plan, pc, RUNS, SEED, keep_trajectories=KEEP, chunk=CHUNK, solver=s)
-                                 for s in ("full", "condensed")], threads)
+        both = monte_carlo_many(
+            [
+                MonteCarloRequest(sim, plan, pc, RUNS, SEED, keep_trajectories=KEEP, chunk=CHUNK, solver=s)
+                for s in ("full", "condensed")
+            ],
+            threads,
+        )
     assert_same(everything(both[0]), local["full"], "first request")
     assert_same(everything(both[1]), local["condensed"], "second request")
 
 
 # -- on a Dask cluster (the distributed extra)
 
+
 def numbers(data):
     """result.json without what is measured rather than computed (wall times)."""
     if isinstance(data, dict):
-        return {k: numbers(v) for k, v in data.items() if not (k == "ms" or k.endswith("_ms") or k.endswith("_s"))}
+        return {
+            k: numbers(v) for k, v in data.items() if not (k == "ms" or k.endswith("_ms") or k.endswith("_s"))
+        }
     if isinstance(data, list):
         return [numbers(v) for v in data]
     return data
@@ -121,10 +144,20 @@ def test_an_experiment_on_dask_gives_the_local_numbers(dask_cluster, tmp_path) -
     12 tasks) writes the same numbers locally and on 2 workers."""
     written = {}
     for name, executor in (("local", None), ("dask", dask_cluster)):
-        run_experiment("accuracy", tmp_path / name, seed=0, scene=Scene.builtin("small"), n_plans=2, runs=1100, budget=20,
-                       executor=executor)
+        run_experiment(
+            "accuracy",
+            tmp_path / name,
+            seed=0,
+            scene=Scene.builtin("small"),
+            n_plans=2,
+            runs=1100,
+            budget=20,
+            executor=executor,
+        )
         written[name] = numbers(json.loads((tmp_path / name / "result.json").read_text()))
-    assert len(written["local"]["rows"]) == 4 and written["local"]["rows"][0]["mc_persistent"]["n_runs"] == 1100
+    assert (
+        len(written["local"]["rows"]) == 4 and written["local"]["rows"][0]["mc_persistent"]["n_runs"] == 1100
+    )
     assert written["dask"] == written["local"]
 
 
@@ -149,6 +182,7 @@ class _KillOnce:
 
         def killing(chunk):  # pickled by value: the workers cannot import this test module
             import os as _os
+
             if chunk.first_run == first_run and not _os.path.exists(marker):
                 open(marker, "w").close()
                 _os._exit(1)
@@ -160,11 +194,21 @@ class _KillOnce:
         pass
 
 
-def test_a_worker_killed_mid_run_is_replaced_and_the_result_is_unchanged(dask_cluster, case, local, tmp_path) -> None:
+def test_a_worker_killed_mid_run_is_replaced_and_the_result_is_unchanged(
+    dask_cluster, case, local, tmp_path
+) -> None:
     sim, plan, pc = case
     marker = tmp_path / "killed"
-    r = monte_carlo(sim, plan, pc, RUNS, SEED, keep_trajectories=KEEP, chunk=CHUNK,
-                    executor=_KillOnce(dask_cluster, marker, first_run=2 * CHUNK))
+    r = monte_carlo(
+        sim,
+        plan,
+        pc,
+        RUNS,
+        SEED,
+        keep_trajectories=KEEP,
+        chunk=CHUNK,
+        executor=_KillOnce(dask_cluster, marker, first_run=2 * CHUNK),
+    )
     assert marker.exists()  # a worker process did die with the third chunk in hand
     assert_same(everything(r), local["condensed"], "after a worker was killed")
 
@@ -189,11 +233,14 @@ def test_an_unreachable_scheduler_fails_fast_naming_it(tmp_path, capsys, monkeyp
     assert not out.exists()
 
 
-@pytest.mark.parametrize("argv, option", [
-    (["--scheduler", "localhost"], "--scheduler"),
-    (["--scheduler", "tcp://h:1", "--workers", "2"], "--scheduler"),
-    (["--workers", "0"], "--workers"),
-])
+@pytest.mark.parametrize(
+    "argv, option",
+    [
+        (["--scheduler", "localhost"], "--scheduler"),
+        (["--scheduler", "tcp://h:1", "--workers", "2"], "--scheduler"),
+        (["--workers", "0"], "--workers"),
+    ],
+)
 def test_bad_cluster_options_exit_2_naming_the_option(argv, option, tmp_path, capsys) -> None:
     out = tmp_path / "never"
     assert main(["run", "small", "--out", str(out), *argv]) == 2
@@ -209,10 +256,29 @@ def test_the_command_line_on_local_workers_writes_the_local_numbers(tmp_path) ->
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [here, os.environ.get("PYTHONPATH")]))}
     written = {}
     for name, extra in (("local", []), ("dask", ["--workers", "2"])):
-        args = ["experiment", "selection", "--scene", "small", "--n-plans", "2", "--runs", "1100", "--budget", "20",
-                "--out", str(tmp_path / name), *extra]
-        p = subprocess.run([sys.executable, "-m", "needle_py.apps.cli", *args], env=env, cwd=tmp_path, capture_output=True,
-                           text=True, timeout=120)
+        args = [
+            "experiment",
+            "selection",
+            "--scene",
+            "small",
+            "--n-plans",
+            "2",
+            "--runs",
+            "1100",
+            "--budget",
+            "20",
+            "--out",
+            str(tmp_path / name),
+            *extra,
+        ]
+        p = subprocess.run(
+            [sys.executable, "-m", "needle_py.apps.cli", *args],
+            env=env,
+            cwd=tmp_path,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert p.returncode == 0, p.stderr
         written[name] = numbers(json.loads((tmp_path / name / "result.json").read_text()))
     assert written["local"]["records"]["shortest"]["validation"]["n_runs"] == 1100

@@ -9,16 +9,15 @@ import numpy as np
 import pytest
 
 from mc_cases import linear_loop_rate
-from stats import mae_bound, mean_error_bounds, rate_se
-
 from needle_py import Scene, Simulator
 from needle_py.apps.cli import main
+from needle_py.apps.experiments import EXPERIMENTS, error_stats, run_experiment
 from needle_py.estimation.constraints import plan_success_probability
 from needle_py.estimation.controller import design_controller
 from needle_py.estimation.linearization import linearize
-from needle_py.validation.montecarlo import monte_carlo
 from needle_py.planning.planner import plan_candidates
-from needle_py.apps.experiments import EXPERIMENTS, error_stats, run_experiment
+from needle_py.validation.montecarlo import monte_carlo
+from stats import mae_bound, mean_error_bounds, rate_se
 
 
 def test_error_statistics() -> None:
@@ -31,7 +30,9 @@ def test_error_statistics() -> None:
 
 @pytest.mark.parametrize("name", sorted(EXPERIMENTS))
 def test_each_experiment_writes_its_report(name, tmp_path) -> None:
-    report = run_experiment(name, tmp_path, seed=0, scene=Scene.builtin("small"), n_plans=2, runs=30, budget=20)
+    report = run_experiment(
+        name, tmp_path, seed=0, scene=Scene.builtin("small"), n_plans=2, runs=30, budget=20
+    )
     text = report.read_text()
     assert text.startswith("# ") and "|" in text
     data = json.loads((tmp_path / "result.json").read_text())
@@ -46,9 +47,11 @@ def test_accuracy_table_has_every_method_and_noise_model(tmp_path) -> None:
     run_experiment("accuracy", tmp_path, scene=Scene.builtin("small"), n_plans=2, runs=30, budget=20)
     summary = json.loads((tmp_path / "result.json").read_text())["summary"]
     combos = {(r["noise_model"], r["mc_mode"], r["method"]) for r in summary}
-    assert combos == {(m, mode, method) for m, mode in [("persistent", "persistent"), ("per_stage", "persistent"),
-                                                         ("per_stage", "per_stage")]
-                      for method in ("truncated", "boole", "lqgmp")}
+    assert combos == {
+        (m, mode, method)
+        for m, mode in [("persistent", "persistent"), ("per_stage", "persistent"), ("per_stage", "per_stage")]
+        for method in ("truncated", "boole", "lqgmp")
+    }
     # Each summary line is the statistics of its rows, recomputed here from the per-plan records.
     rows = json.loads((tmp_path / "result.json").read_text())["rows"]
     for r in summary:
@@ -56,7 +59,9 @@ def test_accuracy_table_has_every_method_and_noise_model(tmp_path) -> None:
         truth = [row[f"mc_{r['mc_mode']}"]["success_rate"] for row in sel]
         e = np.array([row[r["method"]] for row in sel]) - np.array(truth)
         assert r["n"] == len(sel) == 2
-        assert r["mae"] == pytest.approx(np.mean(np.abs(e)), abs=1e-15) and r["bias"] == pytest.approx(np.mean(e), abs=1e-15)
+        assert r["mae"] == pytest.approx(np.mean(np.abs(e)), abs=1e-15) and r["bias"] == pytest.approx(
+            np.mean(e), abs=1e-15
+        )
         assert r["max"] == pytest.approx(np.max(np.abs(e)), abs=1e-15)
         assert r["ms"] == pytest.approx(np.mean([row[f"{r['method']}_ms"] for row in sel]))
     for row in rows:
@@ -107,8 +112,10 @@ def test_accuracy_figure_on_a_fixed_set_of_candidates() -> None:
         estimate = plan_success_probability(pc, scene).probability
         linear, se_lin = linear_loop_rate(pc, scene, plan, 40_000, seed=i)
         mc = monte_carlo(sim, plan, pc, 500, seed=1)
-        print(f"plan {i}: estimate {estimate:.4f}, linear loop {linear:.4f} ± {se_lin:.4f}, Monte Carlo "
-              f"{mc.success_rate:.3f} [{mc.interval[0]:.3f}, {mc.interval[1]:.3f}] {mc.counts}")
+        print(
+            f"plan {i}: estimate {estimate:.4f}, linear loop {linear:.4f} ± {se_lin:.4f}, Monte Carlo "
+            f"{mc.success_rate:.3f} [{mc.interval[0]:.3f}, {mc.interval[1]:.3f}] {mc.counts}"
+        )
         errors_mc.append(estimate - mc.success_rate)
         ses_mc.append(rate_se(mc.success_rate, mc.n_runs))
         errors_lin.append(estimate - linear)
@@ -118,10 +125,12 @@ def test_accuracy_figure_on_a_fixed_set_of_candidates() -> None:
     bound_mc = mae_bound(ACCURACY_MAE, ACCURACY_SPREAD, ses_mc)
     bound_lin = mae_bound(LINEAR_MAE, LINEAR_MAE * np.sqrt(np.pi / 2), ses_lin)
     lo, hi = mean_error_bounds(0.0, LINEAR_MAE * np.sqrt(np.pi / 2), ses_lin)
-    print(f"truncated vs simulator: MAE {100 * mae_mc:.2f} points (README 2.1; bound {100 * bound_mc:.2f}), "
-          f"bias {100 * e_mc.mean():+.2f}; vs linear loop: MAE {100 * mae_lin:.2f} (bound {100 * bound_lin:.2f}), "
-          f"bias {100 * e_lin.mean():+.2f} (allowed [{100 * lo:+.2f}, {100 * hi:+.2f}]), "
-          f"largest {100 * np.abs(e_lin).max():.2f}")
+    print(
+        f"truncated vs simulator: MAE {100 * mae_mc:.2f} points (README 2.1; bound {100 * bound_mc:.2f}), "
+        f"bias {100 * e_mc.mean():+.2f}; vs linear loop: MAE {100 * mae_lin:.2f} (bound {100 * bound_lin:.2f}), "
+        f"bias {100 * e_lin.mean():+.2f} (allowed [{100 * lo:+.2f}, {100 * hi:+.2f}]), "
+        f"largest {100 * np.abs(e_lin).max():.2f}"
+    )
     assert mae_mc <= bound_mc
     assert np.all(np.abs(e_lin) <= LINEAR_PER_PLAN + 3.29 * np.array(ses_lin))
     assert mae_lin <= bound_lin

@@ -17,12 +17,12 @@ from __future__ import annotations
 
 import math
 import pickle
-import tomllib
 from collections import Counter
 from typing import Any
 
 import numpy as np
 import pytest
+import tomllib
 
 hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
@@ -30,9 +30,9 @@ from hypothesis import strategies as st  # noqa: E402
 from hypothesis.extra import numpy as hnp  # noqa: E402
 
 from needle_py import Scene, Simulator, _core  # noqa: E402
-from needle_py.tissue.fem import mesh_polygon, solve_static  # noqa: E402
-from needle_py.planning.planner import Plan  # noqa: E402
 from needle_py.estimation.probability import success_probability_linear  # noqa: E402
+from needle_py.planning.planner import Plan  # noqa: E402
+from needle_py.tissue.fem import mesh_polygon, solve_static  # noqa: E402
 
 # Overflow warnings are what hostile input gives numpy; the outcome is what is checked.
 pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")
@@ -40,12 +40,26 @@ pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")
 #: Cases run per surface in this session.
 CASES: Counter[str] = Counter()
 #: Examples per test; the sum over the tests below is the per-run total (>= 2,000).
-EXAMPLES = {"fem": 500, "mesh": 300, "sim": 500, "sim_core": 150, "scene": 400, "estimator": 400, "state": 400}
+EXAMPLES = {
+    "fem": 500,
+    "mesh": 300,
+    "sim": 500,
+    "sim_core": 150,
+    "scene": 400,
+    "estimator": 400,
+    "state": 400,
+}
 
 
 def fuzz(examples: int) -> Any:
-    return settings(max_examples=examples, derandomize=True, database=None, deadline=None, print_blob=False,
-                    suppress_health_check=list(HealthCheck))
+    return settings(
+        max_examples=examples,
+        derandomize=True,
+        database=None,
+        deadline=None,
+        print_blob=False,
+        suppress_health_check=list(HealthCheck),
+    )
 
 
 def outcome(surface: str, call: Any) -> Any:
@@ -78,17 +92,50 @@ def assert_finite(surface: str, value: Any) -> None:
 
 # -- building blocks -------------------------------------------------------------------------
 
-EXTREME = st.sampled_from([0.0, -0.0, 1e-324, 5e-324, 1e-300, 1e-269, 1e-30, 1e-12, 1e-3, 0.5, 1.0, 2.0, 10.0,
-                           1e6, 1e12, 1e150, 1e300, 1.7e308, -1.0, -1e300, math.nan, math.inf, -math.inf])
-NUMBER = st.one_of(EXTREME, st.floats(allow_nan=True, allow_infinity=True, width=64),
-                   st.floats(-200, 200), st.integers(-5, 5))
-DTYPES = st.sampled_from([np.float64, np.float32, np.int64, np.int32, np.uint8, np.bool_, np.complex128, object, "U3"])
+EXTREME = st.sampled_from(
+    [
+        0.0,
+        -0.0,
+        1e-324,
+        5e-324,
+        1e-300,
+        1e-269,
+        1e-30,
+        1e-12,
+        1e-3,
+        0.5,
+        1.0,
+        2.0,
+        10.0,
+        1e6,
+        1e12,
+        1e150,
+        1e300,
+        1.7e308,
+        -1.0,
+        -1e300,
+        math.nan,
+        math.inf,
+        -math.inf,
+    ]
+)
+NUMBER = st.one_of(
+    EXTREME,
+    st.floats(allow_nan=True, allow_infinity=True, width=64),
+    st.floats(-200, 200),
+    st.integers(-5, 5),
+)
+DTYPES = st.sampled_from(
+    [np.float64, np.float32, np.int64, np.int32, np.uint8, np.bool_, np.complex128, object, "U3"]
+)
 
 
 def arrays(shape: Any, elements: Any = None) -> Any:
     """Arrays of the given shape (or of a random one), mostly float64, sometimes another dtype."""
     floats = hnp.arrays(np.float64, shape, elements=elements if elements is not None else NUMBER)
-    other = st.builds(lambda a, dt: _cast(a, dt), hnp.arrays(np.float64, shape, elements=st.floats(-50, 50)), DTYPES)
+    other = st.builds(
+        lambda a, dt: _cast(a, dt), hnp.arrays(np.float64, shape, elements=st.floats(-50, 50)), DTYPES
+    )
     return st.one_of(floats, floats, floats, other)
 
 
@@ -105,8 +152,14 @@ def shapes(ndim_max: int = 3, side_max: int = 6) -> Any:
 
 def junk() -> Any:
     """A value of the wrong kind altogether."""
-    return st.one_of(st.none(), st.text(max_size=4), st.booleans(), st.just([[1, 2], [3]]), st.just({"a": 1}),
-                     st.builds(object))
+    return st.one_of(
+        st.none(),
+        st.text(max_size=4),
+        st.booleans(),
+        st.just([[1, 2], [3]]),
+        st.just({"a": 1}),
+        st.builds(object),
+    )
 
 
 # -- FEM -------------------------------------------------------------------------------------
@@ -121,19 +174,40 @@ def fem_inputs(draw: Any) -> dict[str, Any]:
         tris = np.array([[0, 1, 2], [0, 2, 3]])
         n = 4
         if draw(st.booleans()):
-            tris = draw(st.one_of(hnp.arrays(np.int64, st.tuples(st.integers(0, 5), st.just(3)), elements=st.integers(-2, 5)),
-                                  st.just(np.array([[0, 1, 2], [0, 2, 3], [1, 2, 0]]))))
+            tris = draw(
+                st.one_of(
+                    hnp.arrays(
+                        np.int64, st.tuples(st.integers(0, 5), st.just(3)), elements=st.integers(-2, 5)
+                    ),
+                    st.just(np.array([[0, 1, 2], [0, 2, 3], [1, 2, 0]])),
+                )
+            )
     else:
         n = draw(st.integers(0, 6))
         nodes = draw(arrays(st.tuples(st.just(n), st.sampled_from([2, 2, 3]))))
-        tris = draw(st.one_of(hnp.arrays(np.int64, st.tuples(st.integers(0, 4), st.sampled_from([3, 3, 2])),
-                                         elements=st.integers(-1, 7)), arrays(shapes(2, 4)), junk()))
+        tris = draw(
+            st.one_of(
+                hnp.arrays(
+                    np.int64,
+                    st.tuples(st.integers(0, 4), st.sampled_from([3, 3, 2])),
+                    elements=st.integers(-1, 7),
+                ),
+                arrays(shapes(2, 4)),
+                junk(),
+            )
+        )
     forces = draw(st.one_of(arrays(st.just((n, 2))), arrays(shapes(2, 5)), junk()))
     fixed = draw(st.one_of(st.lists(st.integers(-2, 7), max_size=4), arrays(shapes(1, 3)), junk()))
     values = draw(st.one_of(st.none(), arrays(st.just((n, 2)))))
-    return {"nodes": nodes, "triangles": tris, "youngs_modulus": draw(st.one_of(NUMBER, junk())),
-            "poisson_ratio": draw(st.one_of(st.floats(-1.2, 0.7), NUMBER, junk())), "fixed_nodes": fixed,
-            "nodal_forces": forces, "fixed_values": values}
+    return {
+        "nodes": nodes,
+        "triangles": tris,
+        "youngs_modulus": draw(st.one_of(NUMBER, junk())),
+        "poisson_ratio": draw(st.one_of(st.floats(-1.2, 0.7), NUMBER, junk())),
+        "fixed_nodes": fixed,
+        "nodal_forces": forces,
+        "fixed_values": values,
+    }
 
 
 @fuzz(EXAMPLES["fem"])
@@ -146,7 +220,9 @@ def test_solve_static_outcomes(args: dict[str, Any]) -> None:
 def polygons(draw: Any) -> Any:
     kind = draw(st.integers(0, 3))
     if kind == 0:  # random small polygons, often self-intersecting
-        return draw(arrays(st.tuples(st.integers(0, 7), st.just(2)), elements=st.one_of(st.floats(-20, 20), EXTREME)))
+        return draw(
+            arrays(st.tuples(st.integers(0, 7), st.just(2)), elements=st.one_of(st.floats(-20, 20), EXTREME))
+        )
     if kind == 1:  # a valid rectangle with one coordinate replaced
         poly = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 8.0], [0.0, 8.0]])
         poly[draw(st.integers(0, 3)), draw(st.integers(0, 1))] = draw(NUMBER)
@@ -178,8 +254,20 @@ def small() -> tuple[Simulator, list[Any], Plan]:
     return sim, plan.states, plan
 
 
-METHODS = ["step", "rollout", "static_displacements", "expand", "with_reduced", "reduced", "observe",
-           "deformed_nodes", "world_points", "needle_world_length", "target_displacement", "parameters"]
+METHODS = [
+    "step",
+    "rollout",
+    "static_displacements",
+    "expand",
+    "with_reduced",
+    "reduced",
+    "observe",
+    "deformed_nodes",
+    "world_points",
+    "needle_world_length",
+    "target_displacement",
+    "parameters",
+]
 
 
 @st.composite
@@ -205,15 +293,43 @@ def test_every_simulator_method(small: Any, data: Any) -> None:
     state = data.draw(st.one_of(st.sampled_from(states), st.sampled_from(states), junk()))
     n = len(sim.nodes)
     arg = {
-        "step": lambda: data.draw(st.one_of(arrays(st.just((2,)), st.one_of(st.floats(-5, 5), NUMBER)), arrays(shapes(2, 3)), junk())),
-        "rollout": lambda: data.draw(st.one_of(arrays(st.tuples(st.integers(0, 4), st.just(2)), st.floats(-3, 5)), arrays(shapes(3, 4)), junk())),
-        "static_displacements": lambda: data.draw(st.one_of(st.just(np.full((n, 2), data.draw(NUMBER))), arrays(shapes(2, 4)), junk())),
-        "expand": lambda: data.draw(st.one_of(arrays(st.tuples(st.integers(0, 5), st.just(2)), st.floats(-3, 5)), arrays(shapes(2, 3)), junk())),
-        "with_reduced": lambda: data.draw(st.one_of(arrays(st.just((4,)), st.one_of(st.floats(-100, 200), NUMBER)), arrays(shapes(2, 5)), junk())),
+        "step": lambda: data.draw(
+            st.one_of(
+                arrays(st.just((2,)), st.one_of(st.floats(-5, 5), NUMBER)), arrays(shapes(2, 3)), junk()
+            )
+        ),
+        "rollout": lambda: data.draw(
+            st.one_of(
+                arrays(st.tuples(st.integers(0, 4), st.just(2)), st.floats(-3, 5)),
+                arrays(shapes(3, 4)),
+                junk(),
+            )
+        ),
+        "static_displacements": lambda: data.draw(
+            st.one_of(st.just(np.full((n, 2), data.draw(NUMBER))), arrays(shapes(2, 4)), junk())
+        ),
+        "expand": lambda: data.draw(
+            st.one_of(
+                arrays(st.tuples(st.integers(0, 5), st.just(2)), st.floats(-3, 5)),
+                arrays(shapes(2, 3)),
+                junk(),
+            )
+        ),
+        "with_reduced": lambda: data.draw(
+            st.one_of(
+                arrays(st.just((4,)), st.one_of(st.floats(-100, 200), NUMBER)), arrays(shapes(2, 5)), junk()
+            )
+        ),
         "observe": lambda: data.draw(st.sampled_from(["tissue", "world", "bogus", None, 3])),
-        "world_points": lambda: data.draw(st.one_of(arrays(st.tuples(st.integers(0, 4), st.just(2))), arrays(shapes(3, 3)), junk())),
+        "world_points": lambda: data.draw(
+            st.one_of(arrays(st.tuples(st.integers(0, 4), st.just(2))), arrays(shapes(3, 3)), junk())
+        ),
     }.get(method)
-    s = data.draw(parameters(sim)) if method in ("step", "rollout", "static_displacements", "expand") else None
+    s = (
+        data.draw(parameters(sim))
+        if method in ("step", "rollout", "static_displacements", "expand")
+        else None
+    )
     fn = getattr(sim, method)
     if method == "parameters":
         call = lambda: fn(data.draw(parameters(sim)))  # noqa: E731
@@ -242,8 +358,12 @@ def test_core_linearize_and_monte_carlo(small: Any, data: Any) -> None:
     if data.draw(st.booleans()):
         controls = plan.controls + data.draw(hnp.arrays(np.float64, (T, 2), elements=st.floats(-1, 1)))
         sts = data.draw(st.sampled_from([states, states[:-1], states[::-1], []]))
-        outcome("core.linearize", lambda: core.linearize(sts, np.ascontiguousarray(controls),
-                                                            data.draw(st.sampled_from(["tissue", "world", "x"]))))
+        outcome(
+            "core.linearize",
+            lambda: core.linearize(
+                sts, np.ascontiguousarray(controls), data.draw(st.sampled_from(["tissue", "world", "x"]))
+            ),
+        )
         return
     n = data.draw(st.sampled_from([4, 4, 4, 3, 5]))
     sensor = data.draw(st.sampled_from(["tissue", "world"]))
@@ -258,11 +378,26 @@ def test_core_linearize_and_monte_carlo(small: Any, data: Any) -> None:
     z_nom = np.array([sim.observe(y, sensor) for y in states])
     if data.draw(st.booleans()):
         z_nom[data.draw(st.integers(0, T)), 0] = data.draw(NUMBER)
-    outcome("core.monte_carlo", lambda: core.monte_carlo(
-        states[0], x_nom, z_nom, np.ascontiguousarray(plan.controls), gain(Tg, 2, n), gain(Tg, n, p), gain(Tg, n, n),
-        gain(Tg, n, 2), gain(Tg + 1, p, n), mode=data.draw(st.sampled_from(["persistent", "per_stage"])), sensor=sensor,
-        seed=data.draw(st.integers(0, 2**64 - 1)), first_run=data.draw(st.integers(0, 2**40)),
-        n_runs=data.draw(st.integers(0, 4)), keep_trajectories=data.draw(st.integers(0, 3))))
+    outcome(
+        "core.monte_carlo",
+        lambda: core.monte_carlo(
+            states[0],
+            x_nom,
+            z_nom,
+            np.ascontiguousarray(plan.controls),
+            gain(Tg, 2, n),
+            gain(Tg, n, p),
+            gain(Tg, n, n),
+            gain(Tg, n, 2),
+            gain(Tg + 1, p, n),
+            mode=data.draw(st.sampled_from(["persistent", "per_stage"])),
+            sensor=sensor,
+            seed=data.draw(st.integers(0, 2**64 - 1)),
+            first_run=data.draw(st.integers(0, 2**40)),
+            n_runs=data.draw(st.integers(0, 4)),
+            keep_trajectories=data.draw(st.integers(0, 3)),
+        ),
+    )
 
 
 # -- scenes ----------------------------------------------------------------------------------
@@ -299,12 +434,18 @@ def mutated_scenes(draw: Any) -> dict[str, Any]:
     d = pickle.loads(pickle.dumps(DEFAULT))
     for _ in range(draw(st.integers(1, 3))):
         path = draw(st.sampled_from(LEAVES))
-        value = draw(st.one_of(
-            NUMBER, junk(), st.just(_DELETE), st.lists(NUMBER, max_size=3),
-            st.lists(st.lists(st.floats(-150, 150), min_size=2, max_size=3), max_size=6),
-            st.lists(st.integers(-3, 8), max_size=4), st.just([[0, 0], [100, 80], [100, 0], [0, 80]]),
-            st.just([[0, 0], [100, 1e-269], [100, 80], [0, 80]]),
-        ))
+        value = draw(
+            st.one_of(
+                NUMBER,
+                junk(),
+                st.just(_DELETE),
+                st.lists(NUMBER, max_size=3),
+                st.lists(st.lists(st.floats(-150, 150), min_size=2, max_size=3), max_size=6),
+                st.lists(st.integers(-3, 8), max_size=4),
+                st.just([[0, 0], [100, 80], [100, 0], [0, 80]]),
+                st.just([[0, 0], [100, 1e-269], [100, 80], [0, 80]]),
+            )
+        )
         _set(d, path, value)
     return d
 
@@ -315,7 +456,11 @@ def _toml(value: Any) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, (int, float)):
-        return "nan" if value != value else ("inf" if value == math.inf else "-inf" if value == -math.inf else repr(value))
+        return (
+            "nan"
+            if value != value
+            else ("inf" if value == math.inf else "-inf" if value == -math.inf else repr(value))
+        )
     if isinstance(value, str):
         return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(value, (list, tuple)):
@@ -330,11 +475,15 @@ def to_toml(d: dict[str, Any]) -> str:
     top, tables = [], []
     for k, v in d.items():
         if isinstance(v, dict):
-            body = [f"{kk} = {_toml(vv)}" for kk, vv in v.items() if vv is not None and not isinstance(vv, dict)]
+            body = [
+                f"{kk} = {_toml(vv)}" for kk, vv in v.items() if vv is not None and not isinstance(vv, dict)
+            ]
             tables.append(f"[{k}]\n" + "\n".join(body))
         elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
             for x in v:
-                tables.append(f"[[{k}]]\n" + "\n".join(f"{kk} = {_toml(vv)}" for kk, vv in x.items() if vv is not None))
+                tables.append(
+                    f"[[{k}]]\n" + "\n".join(f"{kk} = {_toml(vv)}" for kk, vv in x.items() if vv is not None)
+                )
         elif v is not None:
             try:
                 top.append(f"{k} = {_toml(v)}")
@@ -361,7 +510,9 @@ def test_mutated_scenes(tmp_path_factory: Any, d: dict[str, Any], via_toml: bool
     if scene is not None and scene.tissue.estimated_node_count <= 8_000:
         sim = outcome("Simulator(scene)", lambda: Simulator(scene))
         if sim is not None:
-            y = outcome("Simulator(scene).rollout", lambda: sim.rollout(sim.initial_state(), [[2.0, 0.0]] * 3))
+            y = outcome(
+                "Simulator(scene).rollout", lambda: sim.rollout(sim.initial_state(), [[2.0, 0.0]] * 3)
+            )
             if y is not None:
                 assert_finite("rollout", [s.tip_pose for s in y])
     # The compiled core reads the dict itself (no Scene validation in front of it).
@@ -373,7 +524,10 @@ def _small_enough(d: dict[str, Any]) -> bool:
     try:
         h = float(d["tissue"]["element_size"])
         poly = np.asarray(d["tissue"]["polygon"], dtype=float)
-        area = abs(float(np.sum(poly[:, 0] * np.roll(poly[:, 1], -1) - np.roll(poly[:, 0], -1) * poly[:, 1]))) / 2
+        area = (
+            abs(float(np.sum(poly[:, 0] * np.roll(poly[:, 1], -1) - np.roll(poly[:, 0], -1) * poly[:, 1])))
+            / 2
+        )
         return not (1.9 * area / h**2 > 8_000)
     except Exception:  # noqa: BLE001 - malformed: let the core say so
         return True
@@ -390,24 +544,56 @@ def closed_loops(draw: Any) -> dict[str, Any]:
     N = draw(st.sampled_from([2, 4]))
     n_x, q = N // 2, draw(st.integers(1, 3))
     elem = st.floats(-2, 2)
-    F = draw(st.one_of(st.integers(0, 308).map(lambda k: np.tile(np.eye(N) * 10.0**k, (T, 1, 1))),
-                       st.builds(lambda a, k: a * 10.0**k, hnp.arrays(np.float64, (T, N, N), elements=elem),
-                                 st.integers(-300, 300))))
-    G = draw(hnp.arrays(np.float64, (T, N, q), elements=elem)) * draw(st.sampled_from([0.0, 1.0, 1e-150, 1e150]))
+    F = draw(
+        st.one_of(
+            st.integers(0, 308).map(lambda k: np.tile(np.eye(N) * 10.0**k, (T, 1, 1))),
+            st.builds(
+                lambda a, k: a * 10.0**k,
+                hnp.arrays(np.float64, (T, N, N), elements=elem),
+                st.integers(-300, 300),
+            ),
+        )
+    )
+    G = draw(hnp.arrays(np.float64, (T, N, q), elements=elem)) * draw(
+        st.sampled_from([0.0, 1.0, 1e-150, 1e150])
+    )
     Q = np.eye(q) * draw(st.sampled_from([0.0, 1e-6, 1.0, 1e300]))
     R0 = np.eye(N) * draw(st.sampled_from([0.0, 1e-6, 1.0, 1e300]))
     k = draw(st.integers(0, 3))
-    a = draw(hnp.arrays(np.float64, (k, n_x), elements=st.one_of(st.floats(-3, 3), st.sampled_from([1e-300, 1e300]))))
-    b = draw(hnp.arrays(np.float64, (k,), elements=st.one_of(st.floats(-3, 3), st.sampled_from([-1e300, 1e300]))))
+    a = draw(
+        hnp.arrays(
+            np.float64, (k, n_x), elements=st.one_of(st.floats(-3, 3), st.sampled_from([1e-300, 1e300]))
+        )
+    )
+    b = draw(
+        hnp.arrays(np.float64, (k,), elements=st.one_of(st.floats(-3, 3), st.sampled_from([-1e300, 1e300])))
+    )
     constraints: Any = draw(st.sampled_from(["list", "callable", "none"]))
-    constraints = {"list": [(a, b)] * (T + 1), "callable": lambda t, m, c: (a, b), "none": [None] * (T + 1)}[constraints]
-    args = {"F": F, "G": G, "Q": Q, "R0": R0, "constraints": constraints, "n_x": n_x,
-            "method": draw(st.sampled_from(["truncated", "boole", "lqgmp"])), "boole": draw(st.booleans()),
-            "target": draw(st.sampled_from([None, lambda m, c: 0.5]))}
+    constraints = {"list": [(a, b)] * (T + 1), "callable": lambda t, m, c: (a, b), "none": [None] * (T + 1)}[
+        constraints
+    ]
+    args = {
+        "F": F,
+        "G": G,
+        "Q": Q,
+        "R0": R0,
+        "constraints": constraints,
+        "n_x": n_x,
+        "method": draw(st.sampled_from(["truncated", "boole", "lqgmp"])),
+        "boole": draw(st.booleans()),
+        "target": draw(st.sampled_from([None, lambda m, c: 0.5])),
+    }
     if draw(st.integers(0, 9)) < 4:
         name = draw(st.sampled_from(sorted(args)))
-        args[name] = draw(st.one_of(arrays(shapes(3, 4)), junk(), st.just(lambda *x: math.nan), st.just("bogus"),
-                                    st.just([(a, b)] * T)))
+        args[name] = draw(
+            st.one_of(
+                arrays(shapes(3, 4)),
+                junk(),
+                st.just(lambda *x: math.nan),
+                st.just("bogus"),
+                st.just([(a, b)] * T),
+            )
+        )
     return args
 
 
@@ -417,8 +603,10 @@ def test_generic_estimator(args: dict[str, Any]) -> None:
     result = outcome("success_probability_linear", lambda: success_probability_linear(**args))
     if result is not None:
         assert 0.0 <= result.probability <= 1.0
-        assert_finite("success_probability_linear", [result.stage_factors, result.conditional_means,
-                                                     result.conditional_covs, result.target_factor])
+        assert_finite(
+            "success_probability_linear",
+            [result.stage_factors, result.conditional_means, result.conditional_covs, result.target_factor],
+        )
 
 
 # -- encoded states --------------------------------------------------------------------------
@@ -433,7 +621,9 @@ def test_encoded_states_with_flipped_bits(small: Any, data: Any) -> None:
     corrupt = bytearray(payload)
     kind = data.draw(st.integers(0, 3))
     if kind <= 1:  # 1-3 flipped bits
-        for bit in data.draw(st.lists(st.integers(0, 8 * len(payload) - 1), min_size=1, max_size=3, unique=True)):
+        for bit in data.draw(
+            st.lists(st.integers(0, 8 * len(payload) - 1), min_size=1, max_size=3, unique=True)
+        ):
             corrupt[bit // 8] ^= 1 << (bit % 8)
     elif kind == 2:  # truncated or extended
         corrupt = corrupt[: data.draw(st.integers(0, len(payload) - 1))] + data.draw(st.binary(max_size=16))

@@ -19,10 +19,10 @@ import pytest
 import needle_py
 from needle_py import Scene, Simulator, _core
 from needle_py.apps.cli import main
-from needle_py.tissue.fem import mesh_polygon, solve_static
 from needle_py.estimation.linearization import linearize
-from needle_py.planning.planner import Plan
 from needle_py.estimation.probability import success_probability_linear
+from needle_py.planning.planner import Plan
+from needle_py.tissue.fem import mesh_polygon, solve_static
 from needle_py.tissue.scene import MAX_MESH_NODES
 
 SQUARE_NODES = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
@@ -30,8 +30,14 @@ SQUARE_TRIS = np.array([[0, 1, 2], [0, 2, 3]])
 
 
 def _square_solve(**overrides):
-    args = {"nodes": SQUARE_NODES, "triangles": SQUARE_TRIS, "youngs_modulus": 1.0, "poisson_ratio": 0.3,
-            "fixed_nodes": [0, 3], "nodal_forces": np.array([[0, 0], [0.1, 0], [0.1, 0], [0, 0]], float)}
+    args = {
+        "nodes": SQUARE_NODES,
+        "triangles": SQUARE_TRIS,
+        "youngs_modulus": 1.0,
+        "poisson_ratio": 0.3,
+        "fixed_nodes": [0, 3],
+        "nodal_forces": np.array([[0, 0], [0.1, 0], [0.1, 0], [0, 0]], float),
+    }
     args.update(overrides)
     return solve_static(**args)
 
@@ -103,7 +109,9 @@ def test_estimator_overflow_is_a_runtime_error_not_a_probability_with_nan_moment
         with pytest.raises(RuntimeError, match=r"stage 1: .*not finite"):
             success_probability_linear(F, G, np.eye(N), np.eye(N), constraints, method=method)
     with pytest.raises(RuntimeError, match=r"G Q Gᵀ is not finite"):
-        success_probability_linear(np.tile(np.eye(N), (T, 1, 1)), 1e200 * G, np.eye(N), np.eye(N), constraints)
+        success_probability_linear(
+            np.tile(np.eye(N), (T, 1, 1)), 1e200 * G, np.eye(N), np.eye(N), constraints
+        )
 
 
 # -- polygons --------------------------------------------------------------------------------
@@ -227,8 +235,14 @@ def _cli(*args: str, cwd: Path) -> subprocess.Popen:
     found it), run outside the source tree so that an uncompiled checkout cannot shadow it."""
     here = str(Path(needle_py.__file__).resolve().parent.parent)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [here, os.environ.get("PYTHONPATH")]))}
-    return subprocess.Popen([sys.executable, "-m", "needle_py.apps.cli", *args], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, cwd=cwd)
+    return subprocess.Popen(
+        [sys.executable, "-m", "needle_py.apps.cli", *args],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=cwd,
+    )
 
 
 def test_jobs_above_the_limit_is_refused_in_a_fresh_process(tmp_path) -> None:
@@ -242,7 +256,18 @@ def test_jobs_above_the_limit_is_refused_in_a_fresh_process(tmp_path) -> None:
 @pytest.mark.parametrize("jobs", ["1", str(_core.MAX_THREADS)])
 def test_ctrl_c_exits_130_promptly_at_any_thread_count(tmp_path, jobs) -> None:
     # More plans than the budget can find: 20 take ~5 s now, and the process must still be planning.
-    p = _cli("plan", "-o", str(tmp_path / "plans.npz"), "--n-plans", "1000", "--budget", "120", "--jobs", jobs, cwd=tmp_path)
+    p = _cli(
+        "plan",
+        "-o",
+        str(tmp_path / "plans.npz"),
+        "--n-plans",
+        "1000",
+        "--budget",
+        "120",
+        "--jobs",
+        jobs,
+        cwd=tmp_path,
+    )
     try:
         time.sleep(6)  # imported, meshed and planning
         assert p.poll() is None, p.communicate()
@@ -278,9 +303,19 @@ def test_monte_carlo_refuses_more_runs_than_it_can_hold() -> None:
     z = np.array([sim.observe(y) for y in plan.states])
     zeros = [np.zeros(s) for s in ((T, 2, n), (T, n, p), (T, n, n), (T, n, 2), (T + 1, p, n))]
     with pytest.raises(ValueError, match=r"^n_runs: .* more than"):
-        sim._core.monte_carlo(plan.states[0], np.ascontiguousarray(plan.reduced), z, np.ascontiguousarray(plan.controls),
-                              *zeros, mode="persistent", sensor="tissue", seed=0, first_run=0, n_runs=2**40,
-                              keep_trajectories=0)
+        sim._core.monte_carlo(
+            plan.states[0],
+            np.ascontiguousarray(plan.reduced),
+            z,
+            np.ascontiguousarray(plan.controls),
+            *zeros,
+            mode="persistent",
+            sensor="tissue",
+            seed=0,
+            first_run=0,
+            n_runs=2**40,
+            keep_trajectories=0,
+        )
 
 
 def test_an_absurd_rayon_thread_count_is_refused_at_import(tmp_path: Path) -> None:
@@ -288,10 +323,22 @@ def test_an_absurd_rayon_thread_count_is_refused_at_import(tmp_path: Path) -> No
     imported, naming the variable, before rayon would try to spawn them inside some later call."""
     import needle_py
 
-    env = {**os.environ, "PYTHONPATH": str(Path(needle_py.__file__).parents[1]), "RAYON_NUM_THREADS": "100000"}
-    out = subprocess.run([sys.executable, "-c", "import needle_py._core"], env=env, capture_output=True, text=True,
-                         cwd=tmp_path)
+    env = {
+        **os.environ,
+        "PYTHONPATH": str(Path(needle_py.__file__).parents[1]),
+        "RAYON_NUM_THREADS": "100000",
+    }
+    out = subprocess.run(
+        [sys.executable, "-c", "import needle_py._core"],
+        env=env,
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+    )
     assert out.returncode != 0
     assert "RAYON_NUM_THREADS: must be at most 256 threads, got 100000" in out.stderr
     env["RAYON_NUM_THREADS"] = "2"
-    assert subprocess.run([sys.executable, "-c", "import needle_py._core"], env=env, cwd=tmp_path).returncode == 0
+    assert (
+        subprocess.run([sys.executable, "-c", "import needle_py._core"], env=env, cwd=tmp_path).returncode
+        == 0
+    )

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from needle_py.estimation.linearization import linearize
 from needle_py import Scene, Simulator
+from needle_py.estimation.linearization import linearize
 from needle_py.planning.planner import Plan
 
 CURVED = np.c_[np.full(34, 2.0), np.r_[[-1.0] * 8, [0.0] * 4, [1.0] * 22]]
@@ -116,7 +116,9 @@ def test_product_of_a_follows_the_deforming_simulator_approximately(sim, plan, l
     perturbation sizes: under half, the README's figure (measured 33–43%; the explicit cut of DESIGN
     §4, which ignores the stage's own increment, 2–21%)."""
     errors = _pi_a_errors(sim, plan, lin, component)
-    print(f"deforming, x[{component}]: relative error of Π A {errors[0]:.1%} (large) / {errors[1]:.1%} (small)")
+    print(
+        f"deforming, x[{component}]: relative error of Π A {errors[0]:.1%} (large) / {errors[1]:.1%} (small)"
+    )
     assert max(errors) < 0.5
 
 
@@ -133,14 +135,18 @@ def test_one_step_parameter_sensitivities_do_not_add_up_to_the_whole_rollout_one
     for t in range(lin.n_stages):
         up, down = nominal.copy(), nominal.copy()
         up[0], down[0] = nominal[0] * np.exp(h), nominal[0] * np.exp(-h)
-        s1 = (sim.reduced(sim.step(plan.states[t], plan.controls[t], up))
-              - sim.reduced(sim.step(plan.states[t], plan.controls[t], down))) / (2 * h)
+        s1 = (
+            sim.reduced(sim.step(plan.states[t], plan.controls[t], up))
+            - sim.reduced(sim.step(plan.states[t], plan.controls[t], down))
+        ) / (2 * h)
         prod = np.eye(4)
         for k in range(t + 1, lin.n_stages):
             prod = lin.A[k] @ prod
         total += prod @ s1
     whole = lin.Phi[-1][:, 0]
-    print(f"final tip per ln E: whole rollout {np.round(whole[:2], 3)} mm, one-step sum {np.round(total[:2], 3)} mm")
+    print(
+        f"final tip per ln E: whole rollout {np.round(whole[:2], 3)} mm, one-step sum {np.round(total[:2], 3)} mm"
+    )
     assert np.hypot(*whole[:2]) > 0.05
     assert np.hypot(*(total[:2] - whole[:2])) > 0.5 * np.hypot(*whole[:2])
     assert np.all(lin.Phi[0] == 0)
@@ -154,8 +160,10 @@ def test_whole_rollout_sensitivities_match_an_independent_difference(sim, plan, 
         up, down = nominal.copy(), nominal.copy()
         up[index] = up[index] * np.exp(h) if log else up[index] + h
         down[index] = down[index] * np.exp(-h) if log else down[index] - h
-        fd = (sim.reduced(sim.rollout(sim.initial_state(), plan.controls, up)[-1])
-              - sim.reduced(sim.rollout(sim.initial_state(), plan.controls, down)[-1])) / (2 * h)
+        fd = (
+            sim.reduced(sim.rollout(sim.initial_state(), plan.controls, up)[-1])
+            - sim.reduced(sim.rollout(sim.initial_state(), plan.controls, down)[-1])
+        ) / (2 * h)
         # ν enters through 1/(1 − 2ν): the larger step's truncation error is ~1e-3 of the value.
         np.testing.assert_allclose(lin.Phi[-1][:, j], fd, atol=2e-3 * np.abs(fd).max() + 1e-9)
     print("Φ_T (tip x, y, Θ per ln E, ν, ln μ_f, ln F_c):\n", np.round(lin.Phi[-1][:3], 3))
@@ -248,7 +256,10 @@ def test_world_noise_responses_match_independent_rollouts(sim, plan, world) -> N
         np.testing.assert_allclose(world.Omega[t, src], dz, atol=2e-3 * np.abs(dz).max() + 1e-9)
     assert np.all(world.Gamma[: k + 1, src] == 0)
     x0 = plan.reduced[0]
-    ends = [sim.rollout(sim.with_reduced(plan.states[0], x0 + [0, sign * 1e-2, 0, 0]), plan.controls)[-1] for sign in (1, -1)]
+    ends = [
+        sim.rollout(sim.with_reduced(plan.states[0], x0 + [0, sign * 1e-2, 0, 0]), plan.controls)[-1]
+        for sign in (1, -1)
+    ]
     dz = (sim.observe(ends[0], "world") - sim.observe(ends[1], "world")) / 2e-2
     np.testing.assert_allclose(world.Omega[-1, 1], dz, atol=5e-3 * np.abs(dz).max())
 
@@ -263,10 +274,16 @@ def test_world_observation_fitted_to_the_rollouts_leaves_little_unexplained(scen
     obs = world_observation(world, cov)
     T = world.n_stages
     C = scipy.linalg.block_diag(cov.P0, *([cov.sa] * T))
-    one_step = np.array([np.diag((E := world.Omega[t] - world.Gamma[t] @ world.H[t].T).T @ C @ E) for t in range(1, T + 1)])
+    one_step = np.array(
+        [np.diag((E := world.Omega[t] - world.Gamma[t] @ world.H[t].T).T @ C @ E) for t in range(1, T + 1)]
+    )
     fitted = np.array([np.diag(obs.residual[t]) for t in range(1, T + 1)])
-    print("unexplained std of the world tip (x, y) at stages 5, 20, 34, mm: one-step H",
-          np.round(np.sqrt(one_step[[4, 19, 33], :2]), 3).tolist(), "fitted H", np.round(np.sqrt(fitted[[4, 19, 33], :2]), 3).tolist())
+    print(
+        "unexplained std of the world tip (x, y) at stages 5, 20, 34, mm: one-step H",
+        np.round(np.sqrt(one_step[[4, 19, 33], :2]), 3).tolist(),
+        "fitted H",
+        np.round(np.sqrt(fitted[[4, 19, 33], :2]), 3).tolist(),
+    )
     assert np.all(fitted <= one_step * (1 + 1e-9) + 1e-12)
     assert fitted[:, 1].sum() < 0.2 * one_step[:, 1].sum()
     # H^s keeps the whole-rollout sensitivity of z to s_p: Ψ = H Φ + H^s for either H.

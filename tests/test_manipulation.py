@@ -15,6 +15,7 @@ import pytest
 
 skfem = pytest.importorskip("skfem", reason="scikit-fem (the 'manipulation' extra) is not installed")
 
+from needle_py.contract import System, check_system  # noqa: E402
 from needle_py.systems.manipulation import (  # noqa: E402
     PARAMETER_NAMES,
     ConvergenceError,
@@ -22,7 +23,6 @@ from needle_py.systems.manipulation import (  # noqa: E402
     ManipulationSimulator,
     ManipulationState,
 )
-from needle_py.contract import System, check_system  # noqa: E402
 
 PACKAGE_PARENT = str(Path(__file__).resolve().parents[1])
 
@@ -35,7 +35,9 @@ def sim() -> ManipulationSimulator:
 @pytest.fixture(scope="module")
 def homogeneous() -> ManipulationSimulator:
     """No inclusion, so scikit-fem's own linear elasticity with (E, ν) is the reference; controls unclamped."""
-    return ManipulationSimulator(ManipulationScene.default().with_changes(lesion_stiffness_ratio=1.0, control_max=20.0))
+    return ManipulationSimulator(
+        ManipulationScene.default().with_changes(lesion_stiffness_ratio=1.0, control_max=20.0)
+    )
 
 
 def _nominal(sim: ManipulationSimulator) -> np.ndarray:
@@ -73,8 +75,10 @@ def test_small_gripper_motions_agree_with_linear_elasticity(homogeneous: Manipul
     remainder at ε ~ 1e-3)."""
     rel_1, eps_1 = _departure(homogeneous, 0.05)
     rel_2, eps_2 = _departure(homogeneous, 0.1)
-    print(f"\nrelative difference from linear elasticity: {rel_1:.3e} at 0.05 mm (ε_max {eps_1:.2e}), "
-          f"{rel_2:.3e} at 0.1 mm (ε_max {eps_2:.2e}); ratio {rel_2 / rel_1:.3f}")
+    print(
+        f"\nrelative difference from linear elasticity: {rel_1:.3e} at 0.05 mm (ε_max {eps_1:.2e}), "
+        f"{rel_2:.3e} at 0.1 mm (ε_max {eps_2:.2e}); ratio {rel_2 / rel_1:.3f}"
+    )
     assert rel_1 <= eps_1 and rel_2 <= eps_2
     assert rel_2 / rel_1 == pytest.approx(2.0, rel=0.05)
 
@@ -84,15 +88,18 @@ def test_large_gripper_motions_depart_from_linear_elasticity(homogeneous: Manipu
     gradients ~0.3) it is at least half of the 0.1 mm one scaled by 80, and above 1 %."""
     rel_small, _ = _departure(homogeneous, 0.1)
     rel_large, eps = _departure(homogeneous, 8.0)
-    print(f"\n8 mm gripper motion: neo-Hookean departs from linear elasticity by {100 * rel_large:.2f} % "
-          f"(ε_max {eps:.2f}); 0.1 mm: {100 * rel_small:.4f} %")
+    print(
+        f"\n8 mm gripper motion: neo-Hookean departs from linear elasticity by {100 * rel_large:.2f} % "
+        f"(ε_max {eps:.2f}); 0.1 mm: {100 * rel_small:.4f} %"
+    )
     assert rel_large > 0.5 * 80 * rel_small
     assert rel_large > 0.01
 
 
 def _deformed(sim: ManipulationSimulator) -> np.ndarray:
     return np.array(sim.step(sim.initial_state(), [-3.0, 4.0], _nominal(sim)).displacement) + 0.05 * np.sin(
-        np.arange(sim.tissue.basis.N))
+        np.arange(sim.tissue.basis.N)
+    )
 
 
 def test_the_residual_is_scikit_fems_form_of_the_neo_hookean_stress(sim: ManipulationSimulator) -> None:
@@ -139,13 +146,17 @@ def test_newton_converges_to_the_stated_residual(sim: ManipulationSimulator) -> 
     assert worst <= sc.newton_tolerance * sc.youngs_modulus * sc.element_size
     # The patch sits exactly where the gripper put it, the held edge exactly at rest.
     nodal = sim.tissue.nodal(np.array(y.displacement))
-    assert np.array_equal(nodal[sim.tissue.gripper_nodes], np.broadcast_to(y.gripper, (sim.tissue.gripper_nodes.size, 2)))
+    assert np.array_equal(
+        nodal[sim.tissue.gripper_nodes], np.broadcast_to(y.gripper, (sim.tissue.gripper_nodes.size, 2))
+    )
     assert np.array_equal(y.displacement[sim.tissue.fixed_dofs], np.zeros(sim.tissue.fixed_dofs.size))
 
 
 def test_a_step_too_large_raises_the_convergence_error() -> None:
     """Dragging the patch past the held edge would invert elements: no equilibrium to find."""
-    sim = ManipulationSimulator(ManipulationScene.default().with_changes(control_max=200.0, max_load_bisections=2))
+    sim = ManipulationSimulator(
+        ManipulationScene.default().with_changes(control_max=200.0, max_load_bisections=2)
+    )
     with pytest.raises(ConvergenceError, match="Newton did not reach"):
         sim.step(sim.initial_state(), [-100.0, 0.0], _nominal(sim))
     assert issubclass(ConvergenceError, ValueError)
@@ -163,7 +174,8 @@ def test_load_bisection_rescues_a_step_newton_alone_cannot_take() -> None:
     u = np.array([-8.0, 9.0])
     with pytest.raises(ConvergenceError):
         ManipulationSimulator(scene.with_changes(max_load_bisections=1)).tissue.equilibrium(
-            np.zeros(sim.tissue.basis.N), np.zeros(2), u, s[0], s[1])
+            np.zeros(sim.tissue.basis.N), np.zeros(2), u, s[0], s[1]
+        )
     one = sim.step(sim.initial_state(), u, s)
     many = sim.rollout(sim.initial_state(), np.tile(u / 12, (12, 1)), s)[-1]
     assert np.abs(one.displacement - many.displacement).max() < 1e-6
@@ -208,7 +220,7 @@ def test_with_reduced_is_consistent_with_reduced(sim: ManipulationSimulator) -> 
             dx[-2:] = 0.0
         z = sim.with_reduced(y, x + dx)
         assert np.allclose(sim.reduced(z), x + dx, rtol=0, atol=1e-12 * np.abs(x).max())
-    assert sim.with_reduced(y, x) .displacement is not None
+    assert sim.with_reduced(y, x).displacement is not None
     with pytest.raises(ValueError, match="x: lesion world position"):
         sim.with_reduced(y, np.concatenate([[-50.0, 10.0], x[2:]]))
 
@@ -288,7 +300,9 @@ def test_goal_mass_is_the_normal_mass_of_the_band(sim: ManipulationSimulator) ->
 
 
 def test_the_scene_round_trips_through_toml(tmp_path: Path) -> None:
-    scene = ManipulationScene.default().with_changes(lesion_stiffness_ratio=2.5, landmarks=((10.0, 10.0), (12.0, 11.0)))
+    scene = ManipulationScene.default().with_changes(
+        lesion_stiffness_ratio=2.5, landmarks=((10.0, 10.0), (12.0, 11.0))
+    )
     path = tmp_path / "m.toml"
     scene.write_toml(path)
     assert ManipulationScene.from_toml(path) == scene
@@ -342,7 +356,9 @@ def test_bad_step_input_names_the_argument(sim: ManipulationSimulator) -> None:
 def test_the_core_install_does_not_import_scikit_fem() -> None:
     code = "import sys, needle_py, needle_py.systems.manipulation; print('skfem' in sys.modules)"
     env = {**os.environ, "PYTHONPATH": PACKAGE_PARENT}
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd="/", check=True)
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd="/", check=True
+    )
     assert out.stdout.strip() == "False"
 
 
@@ -380,8 +396,8 @@ def test_the_generic_pipeline_estimates_a_plan_as_its_monte_carlo_says(sim: Mani
     from needle_py.estimation.constraints import plan_success_probability
     from needle_py.estimation.controller import design_controller
     from needle_py.estimation.linearization import linearize
-    from needle_py.validation.montecarlo import monte_carlo
     from needle_py.planning.planner import Plan
+    from needle_py.validation.montecarlo import monte_carlo
 
     plan = Plan.from_controls(sim, [[-2.0, 4.0], [-1.0, 3.3]])
     pc = design_controller(linearize(sim, plan, sensor="image"), sim, "persistent")
@@ -389,8 +405,10 @@ def test_the_generic_pipeline_estimates_a_plan_as_its_monte_carlo_says(sim: Mani
     n = 240
     mc = monte_carlo(sim, plan, pc, n, seed=3, chunk=60)
     sd = np.sqrt(max(mc.success_rate * (1 - mc.success_rate), 0.05) / n)
-    print(f"\nmanipulation plan: truncated estimate {100 * estimate:.1f} %, Monte Carlo {100 * mc.success_rate:.1f} % "
-          f"of {n} (σ {100 * sd:.1f} points)")
+    print(
+        f"\nmanipulation plan: truncated estimate {100 * estimate:.1f} %, Monte Carlo {100 * mc.success_rate:.1f} % "
+        f"of {n} (σ {100 * sd:.1f} points)"
+    )
     assert abs(estimate - mc.success_rate) <= 0.03 + 3.3 * sd
     with ProcessPoolExecutor(2) as pool:
         two = monte_carlo(sim, plan, pc, 8, seed=3, chunk=4, executor=pool)

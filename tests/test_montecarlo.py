@@ -14,6 +14,24 @@ import numpy as np
 import pytest
 
 import needle_py
+from mc_cases import (
+    ABOVE_AT,
+    BELOW_AT,
+    CYST_RADIUS,
+    GENTLE,
+    assert_same,
+    colliding_scene,
+    core_runs,
+    everything,
+    gentle_plan,
+    run_case,
+)
+from needle_py import Scene, Simulator
+from needle_py.estimation.constraints import plan_success_probability
+from needle_py.estimation.controller import covariances, design_controller
+from needle_py.estimation.linearization import linearize
+from needle_py.planning.planner import Plan
+from needle_py.validation.montecarlo import monte_carlo, wilson_interval
 from stats import (
     Z_TEST,
     assert_rate_agrees,
@@ -26,14 +44,6 @@ from stats import (
     two_rate_z,
     two_spread_ratio_interval,
 )
-from mc_cases import ABOVE_AT, BELOW_AT, CYST_RADIUS, GENTLE, assert_same, colliding_scene, core_runs, everything, gentle_plan, run_case
-
-from needle_py.estimation.linearization import linearize
-from needle_py import Scene, Simulator
-from needle_py.estimation.constraints import plan_success_probability
-from needle_py.estimation.controller import covariances, design_controller
-from needle_py.validation.montecarlo import monte_carlo, wilson_interval
-from needle_py.planning.planner import Plan
 
 # A plan that stays off the curvature bounds (a saturated plan loses half of every correction to
 # clamping, which the linear model does not see) and reaches the target.
@@ -90,7 +100,9 @@ def test_everything_a_monte_carlo_returns_is_independent_of_the_chunking(chunk_r
     trajectories, not 21)."""
     ref = chunk_reference
     assert ref["trajectories"].shape == (25, 35, 4)
-    assert ref["counts.collided"] > 0 and ref["counts.success"] > 0 and np.all(ref["collisions"].sum(axis=1) > 0)
+    assert (
+        ref["counts.collided"] > 0 and ref["counts.success"] > 0 and np.all(ref["collisions"].sum(axis=1) > 0)
+    )
     for chunk in (7, 1):
         assert_same(everything(run_case(chunk=chunk, **CHUNK_CASE)), ref, f"chunk={chunk}")
 
@@ -110,7 +122,11 @@ def test_per_run_outcomes_of_the_core_do_not_depend_on_how_runs_are_split() -> N
     parts = [core_runs(sim, plan, pc, 7, first, min(7, n - first), keep) for first in range(0, n, 7)]
     joined = {k: np.concatenate([p[k] for p in parts]) for k in whole}
     assert_same(joined, whole, "core chunks")
-    assert whole["trajectories"].shape[0] == keep and np.any(whole["collision_obstacle"] == 0) and np.any(whole["collision_obstacle"] == 1)
+    assert (
+        whole["trajectories"].shape[0] == keep
+        and np.any(whole["collision_obstacle"] == 0)
+        and np.any(whole["collision_obstacle"] == 1)
+    )
 
 
 def test_identical_results_with_one_and_two_threads(tmp_path, chunk_reference) -> None:
@@ -132,7 +148,9 @@ def test_identical_results_with_one_and_two_threads(tmp_path, chunk_reference) -
         out = tmp_path / f"mc{threads}.npz"
         env = {**os.environ, "RAYON_NUM_THREADS": threads}
         args = [str(CHUNK_CASE[k]) for k in ("n_runs", "seed", "keep")]
-        subprocess.run([sys.executable, "-c", script, str(out), tests_dir, *args], check=True, env=env, cwd=tmp_path)
+        subprocess.run(
+            [sys.executable, "-c", script, str(out), tests_dir, *args], check=True, env=env, cwd=tmp_path
+        )
         with np.load(out) as data:
             got = {k: data[k] for k in data.files}
         # The subprocess imported the package under test, not another install.
@@ -141,9 +159,22 @@ def test_identical_results_with_one_and_two_threads(tmp_path, chunk_reference) -
 
 
 def test_without_noise_every_run_is_the_nominal_replay(scene) -> None:
-    quiet = scene.with_changes(uncertainty={name: 0.0 for name in (
-        "log_sigma_youngs_modulus", "sigma_poisson_ratio", "log_sigma_friction", "log_sigma_cutting_force",
-        "sigma_insertion", "sigma_curvature", "imaging_noise", "initial_position", "initial_heading")})
+    quiet = scene.with_changes(
+        uncertainty={
+            name: 0.0
+            for name in (
+                "log_sigma_youngs_modulus",
+                "sigma_poisson_ratio",
+                "log_sigma_friction",
+                "log_sigma_cutting_force",
+                "sigma_insertion",
+                "sigma_curvature",
+                "imaging_noise",
+                "initial_position",
+                "initial_heading",
+            )
+        }
+    )
     sim = Simulator(quiet)
     plan = Plan.from_controls(sim, SMOOTH)
     pc = design_controller(linearize(sim, plan), quiet, "per_stage")
@@ -191,10 +222,14 @@ def test_final_spread_matches_lqgmp_without_obstacles(open_loop_spreads, model) 
     (persistent) and 2.2x it (per-stage tissue): the per-stage model misses how a stage's own E,
     μ_f, F_c stretch the shaft's cut."""
     measured, predicted = open_loop_spreads[model]
-    print(f"{model}: final std (x, y, L): Monte Carlo {np.round(measured[[0, 1, 3]], 3)} mm, LQG-MP "
-          f"{np.round(predicted[[0, 1, 3]], 3)} mm, ratio {np.round(measured[[0, 1, 3]] / predicted[[0, 1, 3]], 3)}")
+    print(
+        f"{model}: final std (x, y, L): Monte Carlo {np.round(measured[[0, 1, 3]], 3)} mm, LQG-MP "
+        f"{np.round(predicted[[0, 1, 3]], 3)} mm, ratio {np.round(measured[[0, 1, 3]] / predicted[[0, 1, 3]], 3)}"
+    )
     assert runs_for_spread(0.15, SPREAD_CLAIM) <= SPREAD_RUNS
-    assert_spread_ratio(measured[:2], predicted[:2], SPREAD_RUNS, SPREAD_CLAIM, what=f"{model} final tip spread")
+    assert_spread_ratio(
+        measured[:2], predicted[:2], SPREAD_RUNS, SPREAD_CLAIM, what=f"{model} final tip spread"
+    )
 
 
 def test_per_stage_noise_changes_the_spread_measurably(open_loop_spreads) -> None:
@@ -207,13 +242,20 @@ def test_per_stage_noise_changes_the_spread_measurably(open_loop_spreads) -> Non
     (m_pers, p_pers), (m_ps, p_ps) = open_loop_spreads["persistent"], open_loop_spreads["per_stage"]
     lo, hi = two_spread_ratio_interval(SPREAD_RUNS, SPREAD_RUNS)
     predicted, measured = p_ps[3] / p_pers[3], m_ps[3] / m_pers[3]
-    print(f"std of final L, per-stage / persistent: LQG-MP {predicted:.3f}, Monte Carlo {measured:.3f} "
-          f"(equal-spread F interval [{lo:.3f}, {hi:.3f}])")
+    print(
+        f"std of final L, per-stage / persistent: LQG-MP {predicted:.3f}, Monte Carlo {measured:.3f} "
+        f"(equal-spread F interval [{lo:.3f}, {hi:.3f}])"
+    )
     assert not lo <= predicted <= hi  # the noise models themselves differ measurably
     assert not lo <= measured <= hi
 
 
-PERSISTENT_SPREADS = ("log_sigma_youngs_modulus", "sigma_poisson_ratio", "log_sigma_friction", "log_sigma_cutting_force")
+PERSISTENT_SPREADS = (
+    "log_sigma_youngs_modulus",
+    "sigma_poisson_ratio",
+    "log_sigma_friction",
+    "log_sigma_cutting_force",
+)
 
 
 def world_spread_ratio(scene: Scene, n_runs: int) -> tuple[np.ndarray, np.ndarray]:
@@ -247,9 +289,13 @@ def test_world_sensor_final_spread_against_lqgmp_without_obstacles(scene) -> Non
     a lateral ratio of 1.0 or of 1.5 fails."""
     measured, predicted = world_spread_ratio(scene.with_changes(obstacles=()), 1000)
     ratio = measured / predicted
-    print(f"world sensor, final tip std: Monte Carlo {np.round(measured, 3)} mm, LQG-MP {np.round(predicted, 3)} mm, "
-          f"ratio {np.round(ratio, 3)}")
-    assert_spread_ratio(measured, predicted * np.array(WORLD_RATIO_CLAIM), 1000, 0.05, what="world sensor spread vs README")
+    print(
+        f"world sensor, final tip std: Monte Carlo {np.round(measured, 3)} mm, LQG-MP {np.round(predicted, 3)} mm, "
+        f"ratio {np.round(ratio, 3)}"
+    )
+    assert_spread_ratio(
+        measured, predicted * np.array(WORLD_RATIO_CLAIM), 1000, 0.05, what="world sensor spread vs README"
+    )
 
 
 def test_world_sensor_final_spread_matches_lqgmp_with_known_tissue(scene) -> None:
@@ -260,8 +306,10 @@ def test_world_sensor_final_spread_matches_lqgmp_with_known_tissue(scene) -> Non
     known = scene.with_changes(obstacles=(), uncertainty=dict.fromkeys(PERSISTENT_SPREADS, 0.0))
     measured, predicted = world_spread_ratio(known, 600)
     ratio = measured / predicted
-    print(f"world sensor, known tissue: Monte Carlo {np.round(measured, 3)} mm, LQG-MP {np.round(predicted, 3)} mm, "
-          f"ratio {np.round(ratio, 3)}")
+    print(
+        f"world sensor, known tissue: Monte Carlo {np.round(measured, 3)} mm, LQG-MP {np.round(predicted, 3)} mm, "
+        f"ratio {np.round(ratio, 3)}"
+    )
     assert_spread_ratio(measured, predicted, 600, 0.05, what="world sensor spread, known tissue")
 
 
@@ -315,15 +363,22 @@ def test_estimate_agrees_with_monte_carlo_on_plans_that_collide_often() -> None:
     rows = colliding_rows(COLLIDING_RUNS)
     for row in rows:
         r = row["mc"]
-        print(f"{row['sides']:5s} {row['sensor']:6s} {row['model']:10s} estimate {row['estimate']:.3f}, Monte Carlo "
-              f"{r.success_rate:.3f} [{r.interval[0]:.3f}, {r.interval[1]:.3f}], {r.counts}")
+        print(
+            f"{row['sides']:5s} {row['sensor']:6s} {row['model']:10s} estimate {row['estimate']:.3f}, Monte Carlo "
+            f"{r.success_rate:.3f} [{r.interval[0]:.3f}, {r.interval[1]:.3f}], {r.counts}"
+        )
     errors, ses = [], []
     for row in rows:
         r, claim = row["mc"], CLAIMS[(row["sensor"], row["model"])]
         assert 0.25 <= r.success_rate <= 0.75 and r.counts["collided"] >= 0.2 * r.n_runs
         allowance = abs(claim["bias"]) + PER_PLAN_Z * claim["spread"]
-        assert_rate_agrees(row["estimate"], r.counts["success"], r.n_runs, allowance,
-                           what=f"{row['sides']}/{row['sensor']}/{row['model']}")
+        assert_rate_agrees(
+            row["estimate"],
+            r.counts["success"],
+            r.n_runs,
+            allowance,
+            what=f"{row['sides']}/{row['sensor']}/{row['model']}",
+        )
         errors.append(row["estimate"] - r.success_rate)
         ses.append(rate_se(r.success_rate, r.n_runs))
     errors = np.array(errors)
@@ -334,8 +389,10 @@ def test_estimate_agrees_with_monte_carlo_on_plans_that_collide_often() -> None:
     bound = mae_bound(claim_mae, claim_spread, ses)
     lo, hi = mean_error_bounds(claim_bias, claim_spread, ses)
     print(f"errors (points): {np.round(100 * errors, 1)}")
-    print(f"MAE {100 * mae:.2f} points (bound {100 * bound:.2f}), mean error {100 * errors.mean():+.2f} "
-          f"(allowed [{100 * lo:+.2f}, {100 * hi:+.2f}])")
+    print(
+        f"MAE {100 * mae:.2f} points (bound {100 * bound:.2f}), mean error {100 * errors.mean():+.2f} "
+        f"(allowed [{100 * lo:+.2f}, {100 * hi:+.2f}])"
+    )
     assert mae <= bound
     assert lo <= errors.mean() <= hi
 
@@ -361,12 +418,17 @@ def test_collisions_are_counted_on_the_cut_segment() -> None:
     pc = design_controller(linearize(sim, plan), scene, "persistent")
     n = 200
     runs = core_runs(sim, plan, pc, 2, 0, n, n)
-    centres = [np.array([BELOW_AT[0], BELOW_AT[1] - 0.2 - CYST_RADIUS]), np.array([ABOVE_AT[0], ABOVE_AT[1] + 0.2 + CYST_RADIUS])]
+    centres = [
+        np.array([BELOW_AT[0], BELOW_AT[1] - 0.2 - CYST_RADIUS]),
+        np.array([ABOVE_AT[0], ABOVE_AT[1] + 0.2 + CYST_RADIUS]),
+    ]
     inner = CYST_RADIUS * math.cos(math.pi / 16) - 0.01
     for i in range(n):
         path = runs["trajectories"][i][:, :2]
         o, t = int(runs["collision_obstacle"][i]), int(runs["collision_stage"][i])
-        dist = np.array([[_segment_distance(c, path[k], path[k + 1]) for k in range(plan.n_stages)] for c in centres])
+        dist = np.array(
+            [[_segment_distance(c, path[k], path[k + 1]) for k in range(plan.n_stages)] for c in centres]
+        )
         if runs["collided"][i]:
             assert dist[o, t] <= CYST_RADIUS + 0.01, (i, o, t, dist[o, t])
             assert np.all(dist[:, :t] > inner), (i, o, t)
@@ -378,9 +440,13 @@ def test_collisions_are_counted_on_the_cut_segment() -> None:
         if o >= 0:
             hist[o, t] += 1
     np.testing.assert_array_equal(r.collisions, hist)
-    assert r.collisions.sum() == r.counts["collided"] == runs["collided"].sum() and np.all(r.collisions.sum(axis=1) > 0)
+    assert r.collisions.sum() == r.counts["collided"] == runs["collided"].sum() and np.all(
+        r.collisions.sum(axis=1) > 0
+    )
     assert sum(r.counts.values()) == n and r.counts["success"] == runs["success"].sum()
-    print(f"success {r.success_rate:.3f}, counts {r.counts}, collisions by obstacle {r.collisions.sum(axis=1)}")
+    print(
+        f"success {r.success_rate:.3f}, counts {r.counts}, collisions by obstacle {r.collisions.sum(axis=1)}"
+    )
 
 
 def python_reference_loop(sim: Simulator, plan: Plan, pc, n: int, seed: int) -> tuple[float, np.ndarray]:
@@ -397,7 +463,12 @@ def python_reference_loop(sim: Simulator, plan: Plan, pc, n: int, seed: int) -> 
         s[0] *= math.exp(u.log_sigma_youngs_modulus * rng.standard_normal())
         s[2] *= math.exp(u.log_sigma_friction * rng.standard_normal())
         s[3] *= math.exp(u.log_sigma_cutting_force * rng.standard_normal())
-        x0 = plan.reduced[0] + np.r_[u.initial_position * rng.standard_normal(2), u.initial_heading * rng.standard_normal(), 0.0]
+        x0 = (
+            plan.reduced[0]
+            + np.r_[
+                u.initial_position * rng.standard_normal(2), u.initial_heading * rng.standard_normal(), 0.0
+            ]
+        )
         y = sim.with_reduced(plan.states[0], x0)
         xhat = np.zeros(m.n)
         for t in range(plan.n_stages):
@@ -426,8 +497,10 @@ def test_success_rate_agrees_with_a_python_reference_loop(sim, plan, controller)
     z = two_rate_z(round(ref * n), n, r.counts["success"], n_rust)
     ratio = ref_dev.std(axis=0, ddof=1)[[0, 1, 3]] / r.final_std[[0, 1, 3]]
     lo, hi = two_spread_ratio_interval(n, n_rust)
-    print(f"Rust {r.success_rate:.3f} (n={n_rust}) vs Python loop {ref:.3f} (n={n}): z = {z:.2f}; "
-          f"final std ratio (x, y, L) {np.round(ratio, 3)} in [{lo:.3f}, {hi:.3f}]")
+    print(
+        f"Rust {r.success_rate:.3f} (n={n_rust}) vs Python loop {ref:.3f} (n={n}): z = {z:.2f}; "
+        f"final std ratio (x, y, L) {np.round(ratio, 3)} in [{lo:.3f}, {hi:.3f}]"
+    )
     assert z < Z_TEST
     assert np.all((lo <= ratio) & (ratio <= hi))
 
@@ -440,7 +513,9 @@ def test_bad_input(sim, plan, controller, scene) -> None:
         monte_carlo(sim, other, controller, 4, seed=0)
     import dataclasses
 
-    broken = dataclasses.replace(controller, controller=dataclasses.replace(controller.controller, L=controller.controller.L * np.nan))
+    broken = dataclasses.replace(
+        controller, controller=dataclasses.replace(controller.controller, L=controller.controller.L * np.nan)
+    )
     with pytest.raises(ValueError, match="controller.L"):
         monte_carlo(sim, plan, broken, 4, seed=0)
     with pytest.raises(ValueError, match="mode"):

@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mc_cases import HEADING_TOL, POSITION_TOL, assert_same_runs, core_runs, two_cysts_case
 import needle_py
+from mc_cases import HEADING_TOL, POSITION_TOL, assert_same_runs, core_runs, two_cysts_case
 from needle_py import Simulator
-from needle_py.validation.montecarlo import monte_carlo
 from needle_py.systems.needle import NeedleSystem
+from needle_py.validation.montecarlo import monte_carlo
 
 #: Equal to the full solver (issue 12, as tests/test_condensed.py): within 1e-9 mm and 1e-11 rad.
 SEED = 5
@@ -33,7 +33,9 @@ def _hand_rolled(sim: Simulator, plan, seed: int, run: int) -> tuple[np.ndarray,
     (``monte_carlo_draws``, the tissue sensor's layout), the start perturbed by the initial error,
     then ``sim.step`` with the nominal controls and each stage's parameters. Returns the reduced
     trajectory (T+1, 4) and success (in the target at the end, never collided or exited)."""
-    s, initial, _ = sim._core.monte_carlo_draws(seed=seed, run=run, n_stages=plan.n_stages, mode="persistent", sensor="tissue")
+    s, initial, _ = sim._core.monte_carlo_draws(
+        seed=seed, run=run, n_stages=plan.n_stages, mode="persistent", sensor="tissue"
+    )
     y = sim.with_reduced(plan.states[0], plan.reduced[0] + np.r_[initial, 0.0])
     xs = [sim.reduced(y)]
     for t in range(plan.n_stages):
@@ -50,7 +52,9 @@ def test_open_loop_runs_are_the_nominal_controls_rolled_out_by_hand(solver: str)
     assert r.loop == "open" and r.solver == solver
     for i in range(n):
         xs, ok = _hand_rolled(sim, plan, SEED, i)
-        np.testing.assert_allclose(r.trajectories[i][:, [0, 1, 3]], xs[:, [0, 1, 3]], rtol=0, atol=POSITION_TOL)
+        np.testing.assert_allclose(
+            r.trajectories[i][:, [0, 1, 3]], xs[:, [0, 1, 3]], rtol=0, atol=POSITION_TOL
+        )
         np.testing.assert_allclose(r.trajectories[i][:, 2], xs[:, 2], rtol=0, atol=HEADING_TOL)
         assert r.success[i] == ok, i
 
@@ -106,9 +110,17 @@ def test_open_loop_is_the_same_with_one_and_two_threads(tmp_path) -> None:
     out = tmp_path / "open.npz"
     # The package under test, where this process found it (a checkout without the compiled core must
     # not shadow an installed one).
-    env = {**os.environ, "RAYON_NUM_THREADS": "2", "PYTHONPATH": str(Path(needle_py.__file__).resolve().parents[1])}
-    subprocess.run([sys.executable, "-c", script, str(out), str(Path(__file__).parent), str(SEED)],
-                   check=True, env=env, cwd=tmp_path)
+    env = {
+        **os.environ,
+        "RAYON_NUM_THREADS": "2",
+        "PYTHONPATH": str(Path(needle_py.__file__).resolve().parents[1]),
+    }
+    subprocess.run(
+        [sys.executable, "-c", script, str(out), str(Path(__file__).parent), str(SEED)],
+        check=True,
+        env=env,
+        cwd=tmp_path,
+    )
     with np.load(out) as got:
         np.testing.assert_array_equal(got["success"], here.success)
         np.testing.assert_array_equal(got["final_deviation"], here.final_deviation)
@@ -122,7 +134,9 @@ def test_bad_loop_input() -> None:
         monte_carlo(sim, plan, None, 4, seed=0)
 
 
-def test_the_deformation_experiments_open_loop_chooses_by_the_open_loop_estimate(tmp_path, monkeypatch) -> None:
+def test_the_deformation_experiments_open_loop_chooses_by_the_open_loop_estimate(
+    tmp_path, monkeypatch
+) -> None:
     """Each model's open-loop plan is the candidate with the highest open-loop estimate, validated in
     open loop and recorded with every candidate's estimate; the closed loop keeps its own choice.
     The open-loop estimates are replaced by 1 − the closed-loop one, so that the two choices differ
@@ -149,7 +163,9 @@ def test_the_deformation_experiments_open_loop_chooses_by_the_open_loop_estimate
     monkeypatch.setattr(experiments, "plan_success_probability", reversed_open)
     monkeypatch.setattr(experiments, "monte_carlo", recording)
     small = Scene.builtin("small")
-    path = experiments.deformation(tmp_path, 0, small, n_plans=3, runs=10, budget=30.0, seeds=1, sensor="tissue")
+    path = experiments.deformation(
+        tmp_path, 0, small, n_plans=3, runs=10, budget=30.0, seeds=1, sensor="tissue"
+    )
     records = json.loads(path.with_name("result.json").read_text())["records"]
     for model in ("deformable", "rigid"):
         closed = next(r for r in records if r["model"] == model and r["loop"] == "closed")
@@ -182,6 +198,10 @@ def test_a_suite_scene_from_before_the_open_loop_choice_is_recomputed(tmp_path, 
     stored.write_text(json.dumps(data))
     calls: list[str] = []
     real = experiments.suite_scene
-    monkeypatch.setattr(experiments, "suite_scene", lambda out, scene, *a, **k: calls.append(scene.name) or real(out, scene, *a, **k))
+    monkeypatch.setattr(
+        experiments,
+        "suite_scene",
+        lambda out, scene, *a, **k: calls.append(scene.name) or real(out, scene, *a, **k),
+    )
     experiments.suite(tmp_path, **options)
     assert calls == ["small"]

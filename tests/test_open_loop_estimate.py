@@ -17,14 +17,14 @@ import numpy as np
 import pytest
 
 from mc_cases import colliding_scene, two_cysts_case
-from stats import Z_POWER, Z_TEST, mean_error_bounds, rate_se
 from needle_py import Scene, Simulator
 from needle_py.estimation.constraints import needle_success_probability, plan_success_probability
 from needle_py.estimation.controller import design_controller
 from needle_py.estimation.linearization import linearize
 from needle_py.estimation.lqgmp import closed_loop_of
-from needle_py.validation.montecarlo import monte_carlo
 from needle_py.planning.planner import plan_candidates
+from needle_py.validation.montecarlo import monte_carlo
+from stats import Z_POWER, Z_TEST, mean_error_bounds, rate_se
 
 METHODS = ("truncated", "boole", "lqgmp")
 #: The claim (module docstring): mean and between-plan standard deviation of estimate − Monte Carlo.
@@ -61,8 +61,13 @@ def test_the_closed_loop_estimate_is_unchanged() -> None:
         np.testing.assert_array_equal(loop[0].G, before.G)
     _, Q, R0 = pc.closed_loop()
     for m in METHODS:
-        old = needle_success_probability(before.F, before.G, Q, R0, scene, pc.x_nominal, n_x=before.n, method=m)
-        for new in (plan_success_probability(pc, scene, m), plan_success_probability(pc, scene, m, loop="closed")):
+        old = needle_success_probability(
+            before.F, before.G, Q, R0, scene, pc.x_nominal, n_x=before.n, method=m
+        )
+        for new in (
+            plan_success_probability(pc, scene, m),
+            plan_success_probability(pc, scene, m, loop="closed"),
+        ):
             assert new.probability == old.probability, m
             np.testing.assert_array_equal(new.stage_factors, old.stage_factors)
 
@@ -112,8 +117,12 @@ def test_the_open_loop_estimate_agrees_with_the_open_loop_monte_carlo(capsys) ->
       points (4.57 sd). Taking the closed-loop estimate for the open loop (the gains not zeroed)
       shifts it by about 39 points; dropping P_0 from the open loop by about 10 (both caught).
     """
-    cases = [(f"{name} #{i}", scene, sim, plan, pc) for name, n in (("default", 3), ("suite-hexagon", 2))
-             for scene, sim, pairs in [_candidates(name, n)] for i, (plan, pc) in enumerate(pairs)]
+    cases = [
+        (f"{name} #{i}", scene, sim, plan, pc)
+        for name, n in (("default", 3), ("suite-hexagon", 2))
+        for scene, sim, pairs in [_candidates(name, n)]
+        for i, (plan, pc) in enumerate(pairs)
+    ]
     cases.append(("two cysts", *_two_cysts()))
     errors, ses = [], []
     for label, scene, sim, plan, pc in cases:
@@ -124,8 +133,10 @@ def test_the_open_loop_estimate_agrees_with_the_open_loop_monte_carlo(capsys) ->
         low = CLAIM_BIAS - PER_PLAN_Z * CLAIM_SPREAD - Z_TEST * se
         high = CLAIM_BIAS + PER_PLAN_Z * CLAIM_SPREAD + Z_TEST * se
         with capsys.disabled():
-            print(f"{label}: open-loop estimate {estimate:.3f}, Monte Carlo {mc.success_rate:.3f} {mc.counts}, "
-                  f"error {100 * e:+.1f} points (allowed [{100 * low:+.1f}, {100 * high:+.1f}])")
+            print(
+                f"{label}: open-loop estimate {estimate:.3f}, Monte Carlo {mc.success_rate:.3f} {mc.counts}, "
+                f"error {100 * e:+.1f} points (allowed [{100 * low:+.1f}, {100 * high:+.1f}])"
+            )
         assert low <= e <= high, (label, estimate, mc.success_rate)
         errors.append(e)
         ses.append(se)
@@ -133,6 +144,8 @@ def test_the_open_loop_estimate_agrees_with_the_open_loop_monte_carlo(capsys) ->
     mean = float(np.mean(errors))
     detectable = (Z_TEST + Z_POWER) * (hi - lo) / (2 * Z_TEST)
     with capsys.disabled():
-        print(f"mean error {100 * mean:+.2f} points, allowed [{100 * lo:+.2f}, {100 * hi:+.2f}]; "
-              f"detectable shift {100 * detectable:.1f} points")
+        print(
+            f"mean error {100 * mean:+.2f} points, allowed [{100 * lo:+.2f}, {100 * hi:+.2f}]; "
+            f"detectable shift {100 * detectable:.1f} points"
+        )
     assert lo <= mean <= hi

@@ -13,11 +13,10 @@ import pytest
 
 from needle_py import Scene, Simulator
 from needle_py.apps.cli import main
-from needle_py.pipeline.workflow import evaluate_plans, plan_under_uncertainty
-from needle_py.output.report import save_pipeline_result
+from needle_py.output.report import FIGURES, save_pipeline_result
 from needle_py.pipeline.results import CANDIDATE_FIELDS, RESULT_FIELDS
+from needle_py.pipeline.workflow import evaluate_plans, plan_under_uncertainty
 from needle_py.planning.planner import Plan
-from needle_py.output.report import FIGURES
 
 
 @pytest.fixture(scope="module")
@@ -32,8 +31,9 @@ def small_sim(small: Scene) -> Simulator:
 
 @pytest.fixture(scope="module")
 def result(small, small_sim):
-    return plan_under_uncertainty(small, n_candidates=4, time_budget_s=30, seed=0, mc_runs=200, validate_top=2,
-                                  simulator=small_sim)
+    return plan_under_uncertainty(
+        small, n_candidates=4, time_budget_s=30, seed=0, mc_runs=200, validate_top=2, simulator=small_sim
+    )
 
 
 def test_pipeline_chooses_the_highest_estimate_and_validates_the_top_candidates(result) -> None:
@@ -44,12 +44,16 @@ def test_pipeline_chooses_the_highest_estimate_and_validates_the_top_candidates(
     assert len(validated) == 2 and best in validated
     assert best.validation.n_runs == 200 and len(best.validation.trajectories) == 50
     for c in result.candidates:
-        assert 0.0 <= c.probability <= 1.0 and c.estimate.time_s > 0 and set(c.baselines) == {"boole", "lqgmp"}
+        assert (
+            0.0 <= c.probability <= 1.0 and c.estimate.time_s > 0 and set(c.baselines) == {"boole", "lqgmp"}
+        )
         assert c.controller.plan_id and c.controller.n_stages == c.plan.n_stages
     assert set(result.timings) >= {"planning", "linearisation", "design", "estimation", "validation", "total"}
     assert result.timings["total"] >= result.timings["planning"] + result.timings["validation"] - 1e-6
     print("timings:", {k: round(v, 2) for k, v in result.timings.items()})
-    print("estimate vs Monte Carlo:", [(round(c.probability, 3), c.validation.success_rate) for c in validated])
+    print(
+        "estimate vs Monte Carlo:", [(round(c.probability, 3), c.validation.success_rate) for c in validated]
+    )
 
 
 def test_ranking_flags_a_mis_ranked_choice(result) -> None:
@@ -73,11 +77,13 @@ def test_ranking_flags_a_mis_ranked_choice(result) -> None:
 
 
 def test_same_seed_same_result(small, small_sim, result) -> None:
-    again = plan_under_uncertainty(small, n_candidates=4, time_budget_s=30, seed=0, mc_runs=200, validate_top=2,
-                                   simulator=small_sim)
+    again = plan_under_uncertainty(
+        small, n_candidates=4, time_budget_s=30, seed=0, mc_runs=200, validate_top=2, simulator=small_sim
+    )
     assert [c.probability for c in again.candidates] == [c.probability for c in result.candidates]
-    assert [c.validation.success_rate if c.validation else None for c in again.candidates] == \
-           [c.validation.success_rate if c.validation else None for c in result.candidates]
+    assert [c.validation.success_rate if c.validation else None for c in again.candidates] == [
+        c.validation.success_rate if c.validation else None for c in result.candidates
+    ]
 
 
 def test_evaluate_given_plans_validates_all_by_default(small_sim) -> None:
@@ -87,13 +93,16 @@ def test_evaluate_given_plans_validates_all_by_default(small_sim) -> None:
     assert r.planning.status == "found"
 
 
-@pytest.mark.parametrize("kwargs, field", [
-    ({"n_candidates": 0}, "n_candidates"),
-    ({"mc_runs": -1}, "mc_runs"),
-    ({"noise_model": "weekly"}, "noise_model"),
-    ({"sensor": "ultrasound"}, "sensor"),
-    ({"mc_runs": 10, "validate_top": 0}, "validate_top"),
-])
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        ({"n_candidates": 0}, "n_candidates"),
+        ({"mc_runs": -1}, "mc_runs"),
+        ({"noise_model": "weekly"}, "noise_model"),
+        ({"sensor": "ultrasound"}, "sensor"),
+        ({"mc_runs": 10, "validate_top": 0}, "validate_top"),
+    ],
+)
 def test_bad_pipeline_arguments_name_the_field(small, kwargs, field) -> None:
     with pytest.raises(ValueError, match=field):
         plan_under_uncertainty(small, **{"n_candidates": 2, "time_budget_s": 5, **kwargs})
@@ -113,8 +122,17 @@ def test_saved_result_has_every_file_and_documented_field(result, tmp_path) -> N
         assert set(CANDIDATE_FIELDS) <= set(c)
         assert np.shape(c["controls"]) == (c["stages"], 2)
     chosen = data["candidates"][data["chosen"]]
-    assert set(chosen["validation"]) == {"success_rate", "interval", "n_runs", "counts", "mode", "seed", "solver",
-                                         "fallbacks", "band"}
+    assert set(chosen["validation"]) == {
+        "success_rate",
+        "interval",
+        "n_runs",
+        "counts",
+        "mode",
+        "seed",
+        "solver",
+        "fallbacks",
+        "band",
+    }
     assert chosen["validation"]["solver"] == "condensed" and chosen["validation"]["band"]["dofs"] > 0
     assert data["ranking"]["message"] and isinstance(data["ranking"]["consistent"], bool)
     report = (tmp_path / "report.md").read_text()
@@ -128,8 +146,26 @@ def test_saved_result_has_every_file_and_documented_field(result, tmp_path) -> N
 def test_cli_run_small_scene_end_to_end_in_under_a_minute(tmp_path, capsys) -> None:
     out = tmp_path / "run"
     t0 = time.perf_counter()
-    code = main(["run", "small", "--n-plans", "3", "--budget", "20", "--runs", "200", "--top", "2",
-                 "--out", str(out), "--seed", "1", "--jobs", "2"])
+    code = main(
+        [
+            "run",
+            "small",
+            "--n-plans",
+            "3",
+            "--budget",
+            "20",
+            "--runs",
+            "200",
+            "--top",
+            "2",
+            "--out",
+            str(out),
+            "--seed",
+            "1",
+            "--jobs",
+            "2",
+        ]
+    )
     elapsed = time.perf_counter() - t0
     assert code == 0
     text = capsys.readouterr().out
@@ -142,19 +178,38 @@ def test_cli_run_small_scene_end_to_end_in_under_a_minute(tmp_path, capsys) -> N
     assert elapsed < 60
 
     # The plans file it wrote can be evaluated again.
-    assert main(["evaluate", str(out / "plans.npz"), "--scene", "small", "--runs", "50", "--out", str(tmp_path / "ev")]) == 0
+    assert (
+        main(
+            [
+                "evaluate",
+                str(out / "plans.npz"),
+                "--scene",
+                "small",
+                "--runs",
+                "50",
+                "--out",
+                str(tmp_path / "ev"),
+            ]
+        )
+        == 0
+    )
     again = json.loads((tmp_path / "ev" / "result.json").read_text())
-    assert [c["estimate"] for c in again["candidates"]] == pytest.approx([c["estimate"] for c in data["candidates"]])
+    assert [c["estimate"] for c in again["candidates"]] == pytest.approx(
+        [c["estimate"] for c in data["candidates"]]
+    )
 
 
-@pytest.mark.parametrize("args, message", [
-    (["run", "missing.toml"], "scene file not found"),
-    (["run", "nosuchscene"], "no built-in scene"),
-    (["evaluate", "nope.npz"], "plans file not found"),
-    (["experiment", "nosuch"], "unknown experiment"),
-    (["demo", "--n-plans", "0"], "--n-plans"),
-    (["demo", "--jobs", "0"], "--jobs"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["run", "missing.toml"], "scene file not found"),
+        (["run", "nosuchscene"], "no built-in scene"),
+        (["evaluate", "nope.npz"], "plans file not found"),
+        (["experiment", "nosuch"], "unknown experiment"),
+        (["demo", "--n-plans", "0"], "--n-plans"),
+        (["demo", "--jobs", "0"], "--jobs"),
+    ],
+)
 def test_cli_user_errors_exit_2_with_one_line(args, message, tmp_path, capsys, monkeypatch) -> None:
     monkeypatch.chdir(tmp_path)
     assert main(args) == 2
@@ -218,12 +273,31 @@ def test_a_rigid_plan_rebased_into_deforming_tissue_keeps_its_predicted_path(sce
 
 def test_cli_run_with_refinement(tmp_path, capsys) -> None:
     out = tmp_path / "refined"
-    assert main(["run", "small", "--refine", "--n-plans", "2", "--budget", "20", "--runs", "50", "--top", "1",
-                 "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "small",
+                "--refine",
+                "--n-plans",
+                "2",
+                "--budget",
+                "20",
+                "--runs",
+                "50",
+                "--top",
+                "1",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     data = json.loads((out / "result.json").read_text())
     assert data["settings"]["refined"] is True
-    plain = plan_under_uncertainty(Scene.builtin("small"), n_candidates=2, time_budget_s=20, seed=0, mc_runs=0,
-                                   validate_top=0)
+    plain = plan_under_uncertainty(
+        Scene.builtin("small"), n_candidates=2, time_budget_s=20, seed=0, mc_runs=0, validate_top=0
+    )
     # Refinement only accepts steps that raise the estimate.
     for refined, original in zip(data["candidates"], plain.candidates):
         assert refined["estimate"] >= original.probability - 1e-12

@@ -45,8 +45,10 @@ def test_plans_replay_bit_identically_and_reach_the_target(scene: Scene, result)
         np.testing.assert_array_equal(np.array([fresh.reduced(s) for s in states]), plan.reduced)
         assert states[-1].success
         assert not any(s.collided or s.exited for s in states)
-    print(f"{len(result.plans)} plans in {result.time_used:.1f} s, first after {result.time_to_first:.2f} s, "
-          f"{result.tree_size} nodes in {result.trees} trees")
+    print(
+        f"{len(result.plans)} plans in {result.time_used:.1f} s, first after {result.time_to_first:.2f} s, "
+        f"{result.tree_size} nodes in {result.trees} trees"
+    )
 
 
 def test_plans_leave_the_controller_headroom(result, scene: Scene) -> None:
@@ -118,7 +120,9 @@ def test_rigid_plans_fail_in_deforming_tissue_in_a_stated_fraction(scene: Scene,
             counts["exited"] += y.exited and not y.collided
             counts["outside"] += not y.in_target and not y.collided and not y.exited
             counts["never_reached"] += not y.reached and not y.collided
-    print(f"rigid plans replayed in deforming tissue: {counts}; final tip {np.mean(offsets):.2f} mm off on average")
+    print(
+        f"rigid plans replayed in deforming tissue: {counts}; final tip {np.mean(offsets):.2f} mm off on average"
+    )
     assert min(offsets) > 0.5
     assert counts == {"total": 60, "failed": 10, "collided": 4, "exited": 0, "outside": 6, "never_reached": 2}
     assert round(float(np.mean(offsets)), 1) == 0.8
@@ -206,8 +210,12 @@ def test_parallel_expansion_gives_identical_plans_at_one_and_two_threads(tmp_pat
     got = []
     for threads in ("1", "2"):
         out = tmp_path / f"plans{threads}.npz"
-        subprocess.run([sys.executable, "-c", script, str(out)], check=True, cwd=tmp_path,
-                       env={**os.environ, "RAYON_NUM_THREADS": threads})
+        subprocess.run(
+            [sys.executable, "-c", script, str(out)],
+            check=True,
+            cwd=tmp_path,
+            env={**os.environ, "RAYON_NUM_THREADS": threads},
+        )
         with np.load(out) as data:
             got.append({k: data[k] for k in data.files})
     assert Path(str(got[0]["origin"])).resolve().parent == Path(needle_py.__file__).resolve().parent
@@ -234,10 +242,22 @@ def test_the_core_search_refuses_bad_input_by_name(scene: Scene, sim: Simulator)
     search = planner.search(0)
     with pytest.raises(ValueError, match="seconds"):
         search.run(10, float("nan"))
-    good = dict(n_controls=2, goal_bias=0.1, n_candidates=8, max_tree_iterations=10, insertion_range=(1.0, 2.0),
-                max_command=0.8, max_stages=5)
-    for field, bad in (("n_controls", 0), ("goal_bias", 1.5), ("insertion_range", (2.0, 1.0)), ("max_command", 0.0),
-                       ("max_stages", 0)):
+    good = dict(
+        n_controls=2,
+        goal_bias=0.1,
+        n_candidates=8,
+        max_tree_iterations=10,
+        insertion_range=(1.0, 2.0),
+        max_command=0.8,
+        max_stages=5,
+    )
+    for field, bad in (
+        ("n_controls", 0),
+        ("goal_bias", 1.5),
+        ("insertion_range", (2.0, 1.0)),
+        ("max_command", 0.0),
+        ("max_stages", 0),
+    ):
         with pytest.raises(ValueError, match=field):
             TreeSearch(sim._core, 0, **{**good, field: bad})
     other = Simulator(Scene.builtin("small"))

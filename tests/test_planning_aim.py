@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from needle_py import Scene, Simulator
+from needle_py._util.geometry import distance_to_boundary, pole_of_inaccessibility
 from needle_py.planning import planner as planning
 from needle_py.planning.planner import Plan, PlannerSettings, RrtPlanner, aim_inside_target, plan_candidates
-from needle_py._util.geometry import distance_to_boundary, pole_of_inaccessibility
 from needle_py.tissue.scene import Target
 
 #: An L of arm width 1: its deepest point is (a, a) with a = √2 (1 − a), equally far from the two outer
@@ -103,8 +103,11 @@ def test_deepened_tails_come_no_nearer_the_obstacles_than_what_they_replace(case
     for r, d in zip(rim, deep):
         same = [np.array_equal(a, b) for a, b in zip(r.controls, d.controls)]
         keep = same.index(False) if False in same else min(r.n_stages, d.n_stages)
-        print(scene.name, f"kept {keep} of {r.n_stages} stages; clearance of the rest "
-              f"{_clearance(scene, r.path[keep:]):.2f} -> {_clearance(scene, d.path[keep:]):.2f} mm")
+        print(
+            scene.name,
+            f"kept {keep} of {r.n_stages} stages; clearance of the rest "
+            f"{_clearance(scene, r.path[keep:]):.2f} -> {_clearance(scene, d.path[keep:]):.2f} mm",
+        )
         assert _clearance(scene, d.path[keep:]) >= _clearance(scene, r.path[keep:])
 
 
@@ -122,8 +125,13 @@ def test_planner_keeps_deepened_plans_that_stay_distinct(case) -> None:
     assert kept.status == "found" and len(kept.plans) == 3
     paths = [p.path for p in kept.plans]
     distances = [planning.path_distance(a, b) for i, a in enumerate(paths) for b in paths[i + 1 :]]
-    print(scene.name, "kept margins", [round(float(scene.target.margin(p.path[-1])), 2) for p in kept.plans],
-          "pairwise path distances", np.round(distances, 2))
+    print(
+        scene.name,
+        "kept margins",
+        [round(float(scene.target.margin(p.path[-1])), 2) for p in kept.plans],
+        "pairwise path distances",
+        np.round(distances, 2),
+    )
     assert min(distances) >= 1.0
     for p in kept.plans:
         _check_within_ranges(sim, planner, p)
@@ -143,8 +151,18 @@ def test_planner_deepens_the_plans_it_found_and_reproduces_by_seed(case) -> None
     assert all(np.array_equal(p.controls, q.controls) for p, q in zip(fresh.solve(0).plans, rim, strict=True))
     expected: list[Plan] = []
     for p in rim:
-        expected.append(aim_inside_target(sim, p, fresh.insertion_range, fresh.max_command, fresh.max_stages,
-                                          distinct_from=expected, min_path_distance=1.0, band=fresh.band))
+        expected.append(
+            aim_inside_target(
+                sim,
+                p,
+                fresh.insertion_range,
+                fresh.max_command,
+                fresh.max_stages,
+                distinct_from=expected,
+                min_path_distance=1.0,
+                band=fresh.band,
+            )
+        )
     for p, q in zip(kept.plans, expected, strict=True):
         np.testing.assert_array_equal(p.controls, q.controls)
         np.testing.assert_array_equal(p.reduced, q.reduced)
@@ -158,8 +176,15 @@ def test_deepening_keeps_away_from_the_plans_given(case) -> None:
     """A plan deepened next to its own deepened self ends elsewhere, at least min_path_distance from
     it, or comes back unchanged."""
     _, sim, planner, rim, deep, _ = case
-    again = aim_inside_target(sim, rim[0], planner.insertion_range, planner.max_command, planner.max_stages,
-                              distinct_from=[deep[0]], min_path_distance=1.0)
+    again = aim_inside_target(
+        sim,
+        rim[0],
+        planner.insertion_range,
+        planner.max_command,
+        planner.max_stages,
+        distinct_from=[deep[0]],
+        min_path_distance=1.0,
+    )
     assert again is rim[0] or planning.path_distance(again.path, deep[0].path) >= 1.0
     assert again.n_stages != deep[0].n_stages or not np.array_equal(again.controls, deep[0].controls)
 
@@ -209,8 +234,13 @@ def test_a_plan_at_max_stages_only_changes_within_them(case) -> None:
 )
 def test_bad_arguments_are_value_errors(case, change, match) -> None:
     _, sim, planner, rim, _, _ = case
-    args = {"insertion_range": planner.insertion_range, "max_command": planner.max_command,
-            "max_stages": planner.max_stages, "tail_stages": 2, **change}
+    args = {
+        "insertion_range": planner.insertion_range,
+        "max_command": planner.max_command,
+        "max_stages": planner.max_stages,
+        "tail_stages": 2,
+        **change,
+    }
     with pytest.raises(ValueError, match=match):
         aim_inside_target(sim, rim[0], **args)
 

@@ -10,12 +10,12 @@ import pytest
 from matplotlib.figure import Figure
 from matplotlib.image import imread
 
-from needle_py.estimation.linearization import linearize
 from needle_py import Simulator
-from needle_py.output import plots
 from needle_py.estimation.controller import design_controller
-from needle_py.validation.montecarlo import monte_carlo
+from needle_py.estimation.linearization import linearize
+from needle_py.output import plots
 from needle_py.planning.planner import Plan
+from needle_py.validation.montecarlo import monte_carlo
 
 CONTROLS = np.c_[np.full(34, 2.0), np.r_[[-0.6] * 8, [0.0] * 4, [0.6] * 22]]
 
@@ -97,8 +97,12 @@ def test_uncertainty_figure_reads_back(sim, plan, tip_covs, trajectories, tmp_pa
     assert trajectories.shape == (10, plan.n_stages + 1, 4)
     assert_png(plots.save_uncertainty_figure(out, sim, plan.path, tip_covs, trajectories), out)
     two_columns = tmp_path / "u2.png"
-    assert_png(plots.save_uncertainty_figure(two_columns, sim, plan.reduced, tip_covs, trajectories[:, :, :2],
-                                             k_sigma=3), two_columns)
+    assert_png(
+        plots.save_uncertainty_figure(
+            two_columns, sim, plan.reduced, tip_covs, trajectories[:, :, :2], k_sigma=3
+        ),
+        two_columns,
+    )
 
 
 def test_uncertainty_figure_survives_zero_and_singular_covariances(sim, plan, tip_covs, tmp_path) -> None:
@@ -128,8 +132,11 @@ def test_series_figure_with_bands_and_log_axis(tmp_path) -> None:
     y = np.array([0.5, 0.6, 0.62, 0.63, 0.63])
     series = {"estimate": y, "Monte Carlo": (y - 0.02, y - 0.1, y + 0.06)}
     out = tmp_path / "series.png"
-    assert_png(plots.save_series_figure(out, x, series, "runs", "probability", title="sweep", logx=True), out,
-               min_size=200)
+    assert_png(
+        plots.save_series_figure(out, x, series, "runs", "probability", title="sweep", logx=True),
+        out,
+        min_size=200,
+    )
 
 
 def test_figures_leave_no_pyplot_figure_open(sim, plan, tmp_path) -> None:
@@ -147,12 +154,14 @@ def test_figures_leave_no_pyplot_figure_open(sim, plan, tmp_path) -> None:
 def test_ellipse_axes_of_known_covariances() -> None:
     c, s = np.cos(np.pi / 6), np.sin(np.pi / 6)
     rotation = np.array([[c, -s], [s, c]])
-    covs = np.array([
-        np.diag([4.0, 1.0]),  # major axis along x: 2 * k * 2 by 2 * k * 1
-        rotation @ np.diag([9.0, 0.25]) @ rotation.T,  # major axis at 30 degrees
-        np.zeros((2, 2)),
-        [[0.0, 0.0], [0.0, 1.0]],  # a segment along y
-    ])
+    covs = np.array(
+        [
+            np.diag([4.0, 1.0]),  # major axis along x: 2 * k * 2 by 2 * k * 1
+            rotation @ np.diag([9.0, 0.25]) @ rotation.T,  # major axis at 30 degrees
+            np.zeros((2, 2)),
+            [[0.0, 0.0], [0.0, 1.0]],  # a segment along y
+        ]
+    )
     widths, heights, angles = plots._ellipse_axes(covs, 2.0)
     np.testing.assert_allclose(widths, [8.0, 12.0, 0.0, 4.0], atol=1e-12)
     np.testing.assert_allclose(heights, [4.0, 2.0, 0.0, 0.0], atol=1e-12)

@@ -16,9 +16,8 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from reference_step import ReferenceSimulator, ReferenceState, arc, dunavant5, kernel_rule
-
 from needle_py import Scene, Simulator
+from reference_step import ReferenceSimulator, ReferenceState, arc, dunavant5, kernel_rule
 
 #: The S-shaped control sequence: 25 stages of δ = 2 mm, curving left then right.
 CONTROLS = np.array([[2.0, 1.0]] * 10 + [[2.0, -0.6]] * 15)
@@ -133,7 +132,9 @@ def test_rust_shaft_after_each_stage_is_as_long_as_the_insertion(deformable):
     if not hasattr(rust[1], "cut_lengths"):
         pytest.skip("this build does not expose State.cut_lengths")
     explicit = ReferenceSimulator(sim, implicit_cut=False)
-    drift = max(abs(explicit.world_length(y) - y.L) for y in explicit.rollout(explicit.initial(), CONTROLS)[1:])
+    drift = max(
+        abs(explicit.world_length(y) - y.L) for y in explicit.rollout(explicit.initial(), CONTROLS)[1:]
+    )
     worst = 0.0
     for y in rust[1:]:
         shaft = y.shaft_material()
@@ -141,8 +142,13 @@ def test_rust_shaft_after_each_stage_is_as_long_as_the_insertion(deformable):
         cuts = y.cut_lengths()
         assert cuts[-1] > 0 and np.all(el >= 0)
         after = ReferenceState(
-            U=y.displacements.ravel(), shaft=shaft, elements=el, weights=w, cuts=cuts,
-            heading=y.heading, L=y.inserted_length,
+            U=y.displacements.ravel(),
+            shaft=shaft,
+            elements=el,
+            weights=w,
+            cuts=cuts,
+            heading=y.heading,
+            L=y.inserted_length,
         )
         worst = max(worst, abs(ref.world_length(after) - y.inserted_length))
     print(f"|world length - L| after a stage: implicit {worst:.3f} mm, explicit {drift:.3f} mm")

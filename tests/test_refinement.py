@@ -14,7 +14,6 @@ from scipy.optimize import minimize
 
 from needle_py import Scene, Simulator
 from needle_py.apps.experiments import refinement_experiment
-from needle_py.validation.montecarlo import monte_carlo
 from needle_py.planning.planner import Plan, plan_candidates
 from needle_py.refinement.sequential_convex import (
     ChanceConstraints,
@@ -28,6 +27,7 @@ from needle_py.refinement.sequential_convex import (
     target_terms,
 )
 from needle_py.tissue.scene import Target
+from needle_py.validation.montecarlo import monte_carlo
 
 # --- the linear model of a correction -----------------------------------------------------------
 
@@ -55,16 +55,29 @@ TOY_G = control_sensitivities(np.tile(np.eye(2), (2, 1, 1)), np.tile(np.eye(2), 
 
 def one_halfplane(normal, offset, sigma, stage=1, fraction=1.0) -> ChanceConstraints:
     return ChanceConstraints(
-        np.array([stage]), np.array([fraction]), np.array([normal], dtype=float),
-        np.array([offset], dtype=float), np.array([sigma], dtype=float), np.zeros(1),
+        np.array([stage]),
+        np.array([fraction]),
+        np.array([normal], dtype=float),
+        np.array([offset], dtype=float),
+        np.array([sigma], dtype=float),
+        np.zeros(1),
         np.zeros(1, dtype=np.int64),
     )
 
 
 def toy_step(constraints, target, trust_radius=10.0, bound=1.0, regularization=0.0, **kw):
     return solve_step(
-        TOY_G, constraints, target, np.zeros(2), 0.25 * np.eye(2), np.zeros((2, 2)),
-        -bound * np.ones((2, 2)), bound * np.ones((2, 2)), trust_radius, regularization=regularization, **kw,
+        TOY_G,
+        constraints,
+        target,
+        np.zeros(2),
+        0.25 * np.eye(2),
+        np.zeros((2, 2)),
+        -bound * np.ones((2, 2)),
+        bound * np.ones((2, 2)),
+        trust_radius,
+        regularization=regularization,
+        **kw,
     )
 
 
@@ -101,8 +114,12 @@ def _random_step_problem(seed: int, T: int, k: int) -> tuple[np.ndarray, ChanceC
     G = control_sensitivities(A, B)
     angles = rng.uniform(0.0, 2.0 * np.pi, k)
     cc = ChanceConstraints(
-        np.array([1, 2, 2, 3]), np.array([1.0, 0.5, 1.0, 0.25]), np.c_[np.cos(angles), np.sin(angles)],
-        rng.uniform(0.5, 1.5, k), rng.uniform(0.2, 0.5, k), rng.uniform(-0.1, 0.1, k),
+        np.array([1, 2, 2, 3]),
+        np.array([1.0, 0.5, 1.0, 0.25]),
+        np.c_[np.cos(angles), np.sin(angles)],
+        rng.uniform(0.5, 1.5, k),
+        rng.uniform(0.2, 0.5, k),
+        rng.uniform(-0.1, 0.1, k),
         np.zeros(k, dtype=np.int64),
     )
     return G, cc
@@ -117,14 +134,16 @@ def test_socp_agrees_with_slsqp_on_a_random_linear_system() -> None:
     target = Target(center=np.array([1.5, -0.5]), radius=0.8)
     cov = np.array([[0.09, 0.02], [0.02, 0.04]])
     lo, hi, rho, scale = -0.6 * np.ones((T, 2)), 0.7 * np.ones((T, 2)), 0.9, np.array([1.0, 0.5])
-    sol = solve_step(G, cc, target, np.zeros(2), cov, np.zeros((T, 2)), lo, hi, rho, scale,
-                     regularization=0.0)
+    sol = solve_step(
+        G, cc, target, np.zeros(2), cov, np.zeros((T, 2)), lo, hi, rho, scale, regularization=0.0
+    )
     assert sol.status == "Solved"
 
     sigma_T = math.sqrt(np.linalg.eigvalsh(cov)[-1])
     d = np.tile(1.0 / scale, T)
     Gs = np.array([(1 - s) * G[t - 1, :2] + s * G[t, :2] for t, s in zip(cc.stage, cc.fraction)])
     a_G = np.einsum("ki,kin->kn", cc.normal, Gs)
+
     def target_margin(z: np.ndarray) -> float:
         return target.radius - sigma_T * z[-1] - float(np.linalg.norm(G[T, :2] @ z[:-1] - target.center))
 
@@ -134,15 +153,26 @@ def test_socp_agrees_with_slsqp_on_a_random_linear_system() -> None:
         {"type": "ineq", "fun": lambda z: rho**2 - np.sum((d * z[:-1]) ** 2)},
     ]
     bounds = [*zip(lo.ravel(), hi.ravel()), (None, 6.0)]
-    ref = minimize(lambda z: -z[-1], np.r_[np.zeros(2 * T), -5.0], method="SLSQP", constraints=constraints,
-                   bounds=bounds, options={"ftol": 1e-12, "maxiter": 500})
+    ref = minimize(
+        lambda z: -z[-1],
+        np.r_[np.zeros(2 * T), -5.0],
+        method="SLSQP",
+        constraints=constraints,
+        bounds=bounds,
+        options={"ftol": 1e-12, "maxiter": 500},
+    )
     assert ref.success, ref.message
     assert sol.margin == pytest.approx(ref.x[-1], abs=1e-7)
     np.testing.assert_allclose(sol.delta_u.ravel(), ref.x[:-1], atol=1e-5)
 
 
-@pytest.mark.parametrize("target", [Target(center=np.array([1.5, -0.5]), radius=0.8),
-                                    Target(polygon=np.array([[1.0, -1.0], [2.5, -1.0], [2.0, 0.5]]))])
+@pytest.mark.parametrize(
+    "target",
+    [
+        Target(center=np.array([1.5, -0.5]), radius=0.8),
+        Target(polygon=np.array([[1.0, -1.0], [2.5, -1.0], [2.0, 0.5]])),
+    ],
+)
 def test_no_correction_at_the_current_margin_is_feasible(target: Target) -> None:
     # Module docs, step 3: Δu = 0 with k = the current margin satisfies every cone of the programme,
     # with the margin active on at least one row.
@@ -190,8 +220,11 @@ def test_margin_cap_and_zero_step_when_nothing_needs_changing() -> None:
 
 
 def test_failed_solve_is_reported_with_clarabels_status() -> None:
-    sol = toy_step(one_halfplane([0.0, 1.0], 0.5, 0.5), Target(center=np.array([2.0, 1.0]), radius=1.0),
-                   settings={"max_iter": 1})
+    sol = toy_step(
+        one_halfplane([0.0, 1.0], 0.5, 0.5),
+        Target(center=np.array([2.0, 1.0]), radius=1.0),
+        settings={"max_iter": 1},
+    )
     assert sol.status == "MaxIterations" and not sol.usable
     np.testing.assert_array_equal(sol.delta_u, 0.0)
 
@@ -201,8 +234,17 @@ def test_bad_inputs_name_the_field() -> None:
     with pytest.raises(ValueError, match="trust_radius"):
         toy_step(ChanceConstraints.empty(), target, trust_radius=0.0)
     with pytest.raises(ValueError, match="lower, upper"):
-        solve_step(TOY_G, ChanceConstraints.empty(), target, np.zeros(2), np.eye(2), np.full((2, 2), 2.0),
-                   -np.ones((2, 2)), np.ones((2, 2)), 1.0)
+        solve_step(
+            TOY_G,
+            ChanceConstraints.empty(),
+            target,
+            np.zeros(2),
+            np.eye(2),
+            np.full((2, 2), 2.0),
+            -np.ones((2, 2)),
+            np.ones((2, 2)),
+            1.0,
+        )
     with pytest.raises(ValueError, match="settings.no_such_option"):
         toy_step(ChanceConstraints.empty(), target, settings={"no_such_option": 1})
     with pytest.raises(ValueError, match="sigma"):

@@ -146,7 +146,9 @@ def test_deformation_moves_the_target_as_the_readme_says(sim: Simulator) -> None
     assert f"{moved:.2f}" == "2.19"
 
 
-def test_mesh_converges_at_an_observed_order_and_default_mesh_size_is_in_range(scene: Scene, sim: Simulator) -> None:
+def test_mesh_converges_at_an_observed_order_and_default_mesh_size_is_in_range(
+    scene: Scene, sim: Simulator
+) -> None:
     """The target's displacement after a straight insertion at element sizes 4, 2 (default) and 1 mm:
     the successive changes shrink at an observed order p = log2(|d4 − d2| / |d2 − d1|) of at least 1
     (P1 elements converge at order 2 in the displacement for smooth loads; the 2 mm cutting kernel
@@ -160,16 +162,22 @@ def test_mesh_converges_at_an_observed_order_and_default_mesh_size_is_in_range(s
     c = np.array([scene.target.centroid])
     d, nodes = {}, {}
     for h in (4.0, 2.0, 1.0):
-        level = sim if h == scene.tissue.element_size else Simulator(scene.with_changes(tissue={"element_size": h}))
+        level = (
+            sim
+            if h == scene.tissue.element_size
+            else Simulator(scene.with_changes(tissue={"element_size": h}))
+        )
         y = level.rollout(level.initial_state(), STRAIGHT)[-1]
         d[h], nodes[h] = level.world_points(y, c)[0] - c[0], len(level.nodes)
     e_coarse, e_fine = np.hypot(*(d[4.0] - d[2.0])), np.hypot(*(d[2.0] - d[1.0]))
     order = np.log2(e_coarse / e_fine)
     richardson = e_fine / (2**order - 1) / np.hypot(*d[1.0])
     change = e_fine / np.hypot(*d[1.0])
-    print(f"nodes {nodes}: target displacement {np.round(np.hypot(*d[4.0]), 3)}, {np.round(np.hypot(*d[2.0]), 3)}, "
-          f"{np.round(np.hypot(*d[1.0]), 3)} mm; changes {e_coarse:.3f}, {e_fine:.3f} mm; observed order {order:.2f}; "
-          f"one-halving change {change:.1%}, Richardson error of h = 2 {richardson:.1%}")
+    print(
+        f"nodes {nodes}: target displacement {np.round(np.hypot(*d[4.0]), 3)}, {np.round(np.hypot(*d[2.0]), 3)}, "
+        f"{np.round(np.hypot(*d[1.0]), 3)} mm; changes {e_coarse:.3f}, {e_fine:.3f} mm; observed order {order:.2f}; "
+        f"one-halving change {change:.1%}, Richardson error of h = 2 {richardson:.1%}"
+    )
     assert order >= 1.0
     assert richardson < 0.05
 
@@ -222,8 +230,10 @@ def test_response_to_one_sigma_is_close_to_linear(sim: Simulator, scene: Scene) 
         for z in (sigma, -sigma):
             response, predicted = tip(i, z, log) - x0, jac * z
             ratio = np.hypot(*(response - predicted)) / np.hypot(*predicted)
-            print(f"{name:16s} {z:+.3f}: response {np.hypot(*response):.3f} mm, "
-                  f"off the linear prediction by {ratio:.1%}")
+            print(
+                f"{name:16s} {z:+.3f}: response {np.hypot(*response):.3f} mm, "
+                f"off the linear prediction by {ratio:.1%}"
+            )
             worst = max(worst, ratio)
     assert worst <= 0.20
 
@@ -282,7 +292,10 @@ BAD_STEPS = {
     "s NaN": (lambda sim, y: sim.step(y, [2.0, 0.0], {"friction": np.nan}), "s.friction"),
     "controls shape": (lambda sim, y: sim.rollout(y, np.zeros((3, 3))), "controls: expected shape"),
     "controls NaN": (lambda sim, y: sim.rollout(y, [[2.0, 0.0], [np.nan, 0.0]]), "controls: contains NaN"),
-    "per-stage s rows": (lambda sim, y: sim.rollout(y, np.zeros((3, 2)) + 2, np.ones((2, 6))), "s: expected shape"),
+    "per-stage s rows": (
+        lambda sim, y: sim.rollout(y, np.zeros((3, 2)) + 2, np.ones((2, 6))),
+        "s: expected shape",
+    ),
     "not a state": (lambda sim, y: sim.step("state", [2.0, 0.0]), "state: expected"),
     "sensor": (lambda sim, y: sim.observe(y, "radar"), "sensor"),
 }
@@ -296,7 +309,10 @@ def test_bad_input_is_a_value_error_naming_the_field(sim: Simulator, case: str) 
 
 
 def test_a_state_from_another_simulator_is_rejected(sim: Simulator, rigid: Simulator) -> None:
-    for call in (lambda: sim.step(rigid.initial_state(), [2.0, 0.0]), lambda: sim.reduced(rigid.initial_state())):
+    for call in (
+        lambda: sim.step(rigid.initial_state(), [2.0, 0.0]),
+        lambda: sim.reduced(rigid.initial_state()),
+    ):
         with pytest.raises(ValueError, match="different simulator"):
             call()
 
@@ -334,10 +350,16 @@ def test_a_state_from_a_simulator_with_another_target_is_rejected(rigid: Simulat
     wider disc, or a polygon with the same centroid) makes states that this simulator refuses."""
     c, r = scene.target.centroid, 2.0 * scene.target.radius
     square = np.array([c + [-r, -r], c + [r, -r], c + [r, r], c + [-r, r]])
-    for target in ({"radius": scene.target.radius + 0.5}, {"center": None, "radius": None, "polygon": square}):
+    for target in (
+        {"radius": scene.target.radius + 0.5},
+        {"center": None, "radius": None, "polygon": square},
+    ):
         other = Simulator(scene.with_changes(target=target), rigid=True)
         assert other.nodes.shape == rigid.nodes.shape
-        for call in (lambda: rigid.step(other.initial_state(), [2.0, 0.0]), lambda: rigid.reduced(other.initial_state())):
+        for call in (
+            lambda: rigid.step(other.initial_state(), [2.0, 0.0]),
+            lambda: rigid.reduced(other.initial_state()),
+        ):
             with pytest.raises(ValueError, match="different simulator"):
                 call()
 
@@ -377,7 +399,7 @@ def test_corrupted_states_are_rejected_never_loaded_as_another(sim: Simulator) -
     words = 8  # magic
     for index, value in ((8, 10**9), (9, 2**62), (10, 2**61), (1, 0)):  # n_nodes, |U|, shaft points, sim id
         forged = bytearray(body)
-        forged[words + 8 * index: words + 8 * index + 8] = value.to_bytes(8, "little")
+        forged[words + 8 * index : words + 8 * index + 8] = value.to_bytes(8, "little")
         forged += _fnv1a(bytes(forged)).to_bytes(8, "little")
         try:
             bad = _core.State._from_bytes(bytes(forged))

@@ -14,8 +14,8 @@ from needle_py import Scene, Simulator
 from needle_py.apps import experiments
 from needle_py.pipeline.workflow import plan_under_uncertainty, warn_beyond_small_displacement
 from needle_py.planning.planner import Plan, plan_candidates
-from needle_py.tissue.simulator import SMALL_DISPLACEMENT_LIMIT
 from needle_py.tissue.scene import builtin_scene_names, suite_scene_names
+from needle_py.tissue.simulator import SMALL_DISPLACEMENT_LIMIT
 
 #: The bound the suite promises (issue 14: planning stays seconds).
 MAX_NODES = 4000
@@ -37,7 +37,9 @@ def test_every_suite_scene_says_what_it_tests() -> None:
 
 
 # Alternating sensors: both are run end to end, each scene once.
-@pytest.mark.parametrize("name, sensor", [(n, ("tissue", "world")[i % 2]) for i, n in enumerate(suite_scene_names())])
+@pytest.mark.parametrize(
+    "name, sensor", [(n, ("tissue", "world")[i % 2]) for i, n in enumerate(suite_scene_names())]
+)
 def test_each_suite_scene_meshes_plans_and_runs_the_pipeline(name: str, sensor: str) -> None:
     scene = Scene.builtin(name)
     assert scene.name == name
@@ -45,8 +47,16 @@ def test_each_suite_scene_meshes_plans_and_runs_the_pipeline(name: str, sensor: 
     assert 0 < len(sim.nodes) <= MAX_NODES
     # Ends on the plan count (deterministic for the seed) unless the scene is unreachable, then the
     # budget; mc_runs=50 validates the best candidate (sampling error ~7 points: a smoke test).
-    r = plan_under_uncertainty(scene, n_candidates=2, time_budget_s=30.0, seed=0, mc_runs=50, validate_top=1,
-                               sensor=sensor, simulator=sim)
+    r = plan_under_uncertainty(
+        scene,
+        n_candidates=2,
+        time_budget_s=30.0,
+        seed=0,
+        mc_runs=50,
+        validate_top=1,
+        sensor=sensor,
+        simulator=sim,
+    )
     assert r.candidates, f"{name}: the planner found no plan ({r.planning.message})"
     assert r.planning.status == "found", f"{name}: {r.planning.message}"
     best = r.best
@@ -86,7 +96,9 @@ def test_suite_hexagon_stays_in_the_linear_range_across_its_cutting_force() -> N
         s = sim.nominal_parameters.copy()
         s[3] *= factor
         largest = max(sim.displacement_fraction(y) for y in sim.rollout(plan.states[0], plan.controls, s))
-        print(f"\nfixed edges {scene.tissue.fixed_edges}: largest displacement {largest:.3f} of the smaller side at F_c e^2s")
+        print(
+            f"\nfixed edges {scene.tissue.fixed_edges}: largest displacement {largest:.3f} of the smaller side at F_c e^2s"
+        )
         assert (largest > SMALL_DISPLACEMENT_LIMIT) == beyond, (scene.tissue.fixed_edges, largest)
 
 
@@ -149,8 +161,11 @@ def test_suite_resumes_keeping_finished_scenes(tmp_path, monkeypatch) -> None:
     assert not (out / "small-soft" / "result.json").exists() and not (out / "report.md").exists()
 
     calls.clear()
-    monkeypatch.setattr(experiments, "suite_scene",
-                        lambda out, scene, *a, **k: calls.append(scene.name) or real_scene(out, scene, *a, **k))
+    monkeypatch.setattr(
+        experiments,
+        "suite_scene",
+        lambda out, scene, *a, **k: calls.append(scene.name) or real_scene(out, scene, *a, **k),
+    )
     experiments.suite(out, scenes=scenes, **_OPTIONS)
     assert calls == ["small-soft"]  # the finished scene was kept, not recomputed
     assert json.loads((out / "result.json").read_text())["kept"] == ["small"]
@@ -178,31 +193,62 @@ def test_suite_shows_both_loops_and_validates_a_plan_in_open_loop_once(tmp_path,
     experiments.suite(out, scenes=_two_small_scenes()[:1], **_OPTIONS)
     data = json.loads((out / "small" / "result.json").read_text())
     assert data["settings"]["loops"] == ["closed", "open"]
-    by = {(rec["loop"], rec["model"], sensor): rec for sensor, records in data["deformation"].items() for rec in records}
-    assert sorted(by) == sorted((loop, model, sensor) for loop in ("closed", "open") for model in ("deformable", "rigid")
-                                for sensor in experiments.SUITE_SENSORS)
+    by = {
+        (rec["loop"], rec["model"], sensor): rec
+        for sensor, records in data["deformation"].items()
+        for rec in records
+    }
+    assert sorted(by) == sorted(
+        (loop, model, sensor)
+        for loop in ("closed", "open")
+        for model in ("deformable", "rigid")
+        for sensor in experiments.SUITE_SENSORS
+    )
     for model in ("deformable", "rigid"):
         tissue, world = by[("open", model, "tissue")], by[("open", model, "world")]
         # The open loop is of the plan the sensor's experiment chose, on the closed loop's seed.
-        assert tissue["plan"] == by[("closed", model, "tissue")]["plan"] and world["plan"] == by[("closed", model, "world")]["plan"]
+        assert (
+            tissue["plan"] == by[("closed", model, "tissue")]["plan"]
+            and world["plan"] == by[("closed", model, "world")]["plan"]
+        )
         assert tissue["validation"]["seed"] == by[("closed", model, "tissue")]["validation"]["seed"]
         assert not tissue["shared"] and world["shared"] == (world["plan"] == tissue["plan"])
         if world["shared"]:
             assert world["validation"] == tissue["validation"]
     # One open-loop validation per distinct plan, not one per sensor.
-    distinct = [p for m in ("deformable", "rigid") for p in {by[("open", m, s)]["plan"] for s in experiments.SUITE_SENSORS}]
+    distinct = [
+        p
+        for m in ("deformable", "rigid")
+        for p in {by[("open", m, s)]["plan"] for s in experiments.SUITE_SENSORS}
+    ]
     assert sorted(opened) == sorted(distinct)
     report = (out / "report.md").read_text()
-    assert "| small | 670 | closed, tissue imaging |" in report and "| small | 670 | closed, world imaging |" in report
+    assert (
+        "| small | 670 | closed, tissue imaging |" in report
+        and "| small | 670 | closed, world imaging |" in report
+    )
     assert "| small | 670 | open (" in report
 
 
 def test_deformation_closed_loop_records_do_not_depend_on_the_open_loop(tmp_path) -> None:
     small = Scene.builtin("small")
-    options = {"seed": 0, "scene": small, "n_plans": 1, "runs": 20, "budget": 20.0, "seeds": 1, "sensor": "world"}
-    both = json.loads(experiments.deformation(tmp_path / "both", **options).with_name("result.json").read_text())
-    closed = json.loads(experiments.deformation(tmp_path / "closed", loops=("closed",), **options)
-                        .with_name("result.json").read_text())
+    options = {
+        "seed": 0,
+        "scene": small,
+        "n_plans": 1,
+        "runs": 20,
+        "budget": 20.0,
+        "seeds": 1,
+        "sensor": "world",
+    }
+    both = json.loads(
+        experiments.deformation(tmp_path / "both", **options).with_name("result.json").read_text()
+    )
+    closed = json.loads(
+        experiments.deformation(tmp_path / "closed", loops=("closed",), **options)
+        .with_name("result.json")
+        .read_text()
+    )
     assert [r for r in both["records"] if r["loop"] == "closed"] == closed["records"]
     assert {r["loop"] for r in both["records"]} == {"closed", "open"}
     # The noise-free run of a deformable plan is its own prediction (the planner steps equal full
@@ -236,8 +282,14 @@ def test_success_by_scene_figure_checks_its_series(tmp_path) -> None:
         save_success_by_scene_figure(tmp_path / "t.png", ["a"], {"x": [(0.7, 0.8, 0.95)]})
     assert not (tmp_path / "t.png").exists()
     two = {"x": [(0.9, 0.8, 0.95)], "y": [(0.5, 0.4, 0.6)]}
-    assert save_success_by_scene_figure(tmp_path / "p.png", ["a"], two, panels={"closed": ["x"], "open": ["y"]}).is_file()
-    for panels in ({"closed": ["x"]}, {"closed": ["x", "y"], "open": ["y"]}, {"closed": ["x", "y"], "open": []}):
+    assert save_success_by_scene_figure(
+        tmp_path / "p.png", ["a"], two, panels={"closed": ["x"], "open": ["y"]}
+    ).is_file()
+    for panels in (
+        {"closed": ["x"]},
+        {"closed": ["x", "y"], "open": ["y"]},
+        {"closed": ["x", "y"], "open": []},
+    ):
         with pytest.raises(ValueError, match="panels"):
             save_success_by_scene_figure(tmp_path / "t.png", ["a"], two, panels=panels)
     assert not (tmp_path / "t.png").exists()
@@ -247,8 +299,25 @@ def test_the_suite_command_writes_both_loops(tmp_path, capsys) -> None:
     from needle_py.apps.cli import main
 
     out = tmp_path / "cli"
-    assert main(["experiment", "suite", "--scene", "small", "--n-plans", "1", "--runs", "20", "--budget", "20",
-                 "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "experiment",
+                "suite",
+                "--scene",
+                "small",
+                "--n-plans",
+                "1",
+                "--runs",
+                "20",
+                "--budget",
+                "20",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     assert "report:" in capsys.readouterr().out
     data = json.loads((out / "result.json").read_text())
     assert data["settings"]["loops"] == ["closed", "open"] and data["scenes"] == ["small"]

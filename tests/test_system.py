@@ -13,13 +13,13 @@ import pytest
 
 from mc_cases import GENTLE, colliding_scene, everything
 from needle_py import Simulator
+from needle_py.contract import RunDraws, System, check_system, default_draw_run, draw_run
 from needle_py.estimation.controller import covariances, design_controller, system_covariances
 from needle_py.estimation.linearization import linearize
-from needle_py.validation.montecarlo import monte_carlo
-from needle_py.systems.needle import NeedleSystem
 from needle_py.pipeline.workflow import assess_plan
 from needle_py.planning.planner import Plan, SystemPlannerSettings, plan_system
-from needle_py.contract import RunDraws, System, check_system, default_draw_run, draw_run
+from needle_py.systems.needle import NeedleSystem
+from needle_py.validation.montecarlo import monte_carlo
 from system_cases import STRAIGHT, PointRobot
 
 #: Runs of the estimate-against-Monte-Carlo check. At p ≈ 0.67 the standard error is
@@ -39,11 +39,15 @@ def robot() -> PointRobot:
 def test_a_python_system_runs_through_the_whole_method(robot: PointRobot) -> None:
     check_system(robot)
     assert isinstance(robot, System)
-    planning = plan_system(robot, SystemPlannerSettings(n_plans=3, max_iterations=3000, max_stages=30), seed=1)
+    planning = plan_system(
+        robot, SystemPlannerSettings(n_plans=3, max_iterations=3000, max_stages=30), seed=1
+    )
     assert planning.status == "found"
     for p in planning.plans:  # every plan reaches the goal without collision at the nominal parameters
         final = robot.outcome(p.states[-1])
-        assert final.reached and not any(robot.outcome(y).collided or robot.outcome(y).exited for y in p.states)
+        assert final.reached and not any(
+            robot.outcome(y).collided or robot.outcome(y).exited for y in p.states
+        )
     candidates = [Plan.from_controls(robot, STRAIGHT), *planning.plans]
     assessed = [assess_plan(robot, p, sensor="position") for p in candidates]
     estimates = [a[1].probability for a in assessed]
@@ -51,8 +55,10 @@ def test_a_python_system_runs_through_the_whole_method(robot: PointRobot) -> Non
     pc, estimate, baselines, _ = assessed[0]
     mc = monte_carlo(robot, candidates[0], pc, AGREEMENT_RUNS, seed=5)
     se = math.sqrt(mc.success_rate * (1 - mc.success_rate) / mc.n_runs)
-    print(f"straight plan: estimate {estimate.probability:.4f}, Boole {baselines['boole']:.4f}, "
-          f"LQG-MP {baselines['lqgmp']:.4f}, Monte Carlo {mc.success_rate:.4f} ± {se:.4f} (SE)")
+    print(
+        f"straight plan: estimate {estimate.probability:.4f}, Boole {baselines['boole']:.4f}, "
+        f"LQG-MP {baselines['lqgmp']:.4f}, Monte Carlo {mc.success_rate:.4f} ± {se:.4f} (SE)"
+    )
     assert 0.3 < mc.success_rate < 0.9  # the check has something to see
     assert 2 * 0.01 >= 3 * se
     assert abs(estimate.probability - mc.success_rate) <= 0.02
@@ -83,7 +89,9 @@ def short_plan(sim: Simulator) -> Plan:
 
 
 @pytest.mark.parametrize("sensor", ["tissue", "world"])
-def test_generic_finite_differences_reproduce_the_rust_linearisation(sim: Simulator, short_plan: Plan, sensor: str) -> None:
+def test_generic_finite_differences_reproduce_the_rust_linearisation(
+    sim: Simulator, short_plan: Plan, sensor: str
+) -> None:
     """A, B, V, S, Φ, H, Ψ to 1e-6 relative (of each array's largest entry, so round-off on entries
     near zero does not count); the generic scheme takes the same steps from the same states."""
     rust = linearize(sim, short_plan, sensor)
@@ -98,7 +106,9 @@ def test_generic_finite_differences_reproduce_the_rust_linearisation(sim: Simula
         # at the entry (its inside test is the mesh's; the contract's rule is a ValueError).
         for name in ("Gamma", "Omega"):
             r, g = getattr(rust, name), getattr(generic, name)
-            np.testing.assert_allclose(g[:, 1:], r[:, 1:], rtol=1e-6, atol=1e-6 * np.abs(r).max(), err_msg=name)
+            np.testing.assert_allclose(
+                g[:, 1:], r[:, 1:], rtol=1e-6, atol=1e-6 * np.abs(r).max(), err_msg=name
+            )
     else:
         assert generic.Gamma is None and np.abs(generic.Hs).max() < 1e-9
 
@@ -153,7 +163,9 @@ def test_one_and_two_process_workers_give_identical_results(robot: PointRobot) -
     here = everything(monte_carlo(robot, plan, pc, 300, seed=9, keep_trajectories=5))
     for workers in (1, 2):
         with ProcessPoolExecutor(max_workers=workers) as pool:
-            there = everything(monte_carlo(robot, plan, pc, 300, seed=9, keep_trajectories=5, chunk=70, executor=pool))
+            there = everything(
+                monte_carlo(robot, plan, pc, 300, seed=9, keep_trajectories=5, chunk=70, executor=pool)
+            )
         assert there.keys() == here.keys()
         for key in here:
             np.testing.assert_array_equal(there[key], here[key], err_msg=f"{workers} workers: {key}")
@@ -161,12 +173,16 @@ def test_one_and_two_process_workers_give_identical_results(robot: PointRobot) -
 
 def test_default_draws_are_keyed_by_seed_and_run(robot: PointRobot) -> None:
     a = default_draw_run(robot, 3, 10, 4, "persistent", "position")
-    np.testing.assert_array_equal(a.imaging, default_draw_run(robot, 3, 10, 4, "persistent", "position").imaging)
+    np.testing.assert_array_equal(
+        a.imaging, default_draw_run(robot, 3, 10, 4, "persistent", "position").imaging
+    )
     assert not np.array_equal(a.imaging, default_draw_run(robot, 3, 11, 4, "persistent", "position").imaging)
     assert not np.array_equal(a.imaging, default_draw_run(robot, 4, 10, 4, "persistent", "position").imaging)
     assert np.all(a.parameters[:, 0] == a.parameters[0, 0]) and np.all(a.parameters[:, 0] > 0)
     # Their spread is the system's: ln g ~ N(0, 0.05²) over many runs.
-    gains = np.log([default_draw_run(robot, 3, i, 1, "persistent", "position").parameters[0, 0] for i in range(2000)])
+    gains = np.log(
+        [default_draw_run(robot, 3, i, 1, "persistent", "position").parameters[0, 0] for i in range(2000)]
+    )
     assert abs(gains.std() - 0.05) < 0.05 * 4 / math.sqrt(2 * 2000)  # 4 SE of a std estimate
 
 
@@ -206,12 +222,18 @@ class _NoNoise(PointRobot):
         return super().__getattribute__(name)
 
 
-@pytest.mark.parametrize(("system", "message"), [
-    (_NoPropose(), "system: has no method 'propose'"),
-    (_NoNoise(), "system: has no attribute 'noise'"),
-    (_BadOutcome(), "system.outcome: returned tuple"),
-    (_BadParameters(), "system.parameter_model.cov_actuation: returned cov_actuation of shape (3, 3), expected (2, 2)"),
-])
+@pytest.mark.parametrize(
+    ("system", "message"),
+    [
+        (_NoPropose(), "system: has no method 'propose'"),
+        (_NoNoise(), "system: has no attribute 'noise'"),
+        (_BadOutcome(), "system.outcome: returned tuple"),
+        (
+            _BadParameters(),
+            "system.parameter_model.cov_actuation: returned cov_actuation of shape (3, 3), expected (2, 2)",
+        ),
+    ],
+)
 def test_check_system_names_the_member(system, message: str) -> None:
     with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
         check_system(system)
@@ -236,7 +258,9 @@ def test_a_bad_draw_names_draw_run(robot: PointRobot) -> None:
 
     plan = Plan.from_controls(robot, STRAIGHT)
     pc = assess_plan(robot, plan, sensor="position")[0]
-    with pytest.raises(ValueError, match=r"system\.draw_run: returned parameters of shape \(20, 2\), expected \(20, 3\)"):
+    with pytest.raises(
+        ValueError, match=r"system\.draw_run: returned parameters of shape \(20, 2\), expected \(20, 3\)"
+    ):
         monte_carlo(BadDraws(), plan, pc, 4, seed=1)
 
 

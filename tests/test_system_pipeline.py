@@ -19,12 +19,12 @@ import pytest
 import needle_py
 from needle_py import Scene
 from needle_py.apps.cli import _load_manipulation, main
-from needle_py.systems.manipulation import ManipulationScene
-from needle_py.validation.montecarlo import monte_carlo
-from needle_py.pipeline.workflow import evaluate_plans, plan_under_uncertainty
-from needle_py.planning.planner import Plan, SystemPlannerSettings
 from needle_py.output.report import register_system_figure, result_dict, save_pipeline_result
 from needle_py.pipeline.results import CANDIDATE_FIELDS, RESULT_FIELDS
+from needle_py.pipeline.workflow import evaluate_plans, plan_under_uncertainty
+from needle_py.planning.planner import Plan, SystemPlannerSettings
+from needle_py.systems.manipulation import ManipulationScene
+from needle_py.validation.montecarlo import monte_carlo
 from system_cases import STRAIGHT, PointRobot
 
 #: The robot's RRT: 3000 iterations is far more than 3 plans need (about 70), so the run ends on the
@@ -34,8 +34,9 @@ RUNS = 300
 
 
 def _run(executor=None):
-    return plan_under_uncertainty(PointRobot(), 3, 60.0, 1, mc_runs=RUNS, validate_top=2, planner=PLANNER,
-                                  executor=executor)
+    return plan_under_uncertainty(
+        PointRobot(), 3, 60.0, 1, mc_runs=RUNS, validate_top=2, planner=PLANNER, executor=executor
+    )
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +54,15 @@ def test_a_system_run_chooses_the_highest_estimate_and_validates_the_top_ones(ro
     assert r.best.validation.n_runs == RUNS and len(r.best.validation.trajectories) == 50
     assert r.settings["sensor"] == "position" and r.settings["solver"] is None
     assert r.settings["planner"]["max_iterations"] == PLANNER.max_iterations
-    assert set(r.timings) >= {"planning", "linearisation", "design", "estimation", "baselines", "validation", "total"}
+    assert set(r.timings) >= {
+        "planning",
+        "linearisation",
+        "design",
+        "estimation",
+        "baselines",
+        "validation",
+        "total",
+    }
     # The validation is the Monte Carlo of that plan with its controller, seeded by seed + 1, run for run.
     for c in r.candidates:
         if c.validation is not None:
@@ -94,7 +103,9 @@ def test_a_system_run_writes_its_report(robot_result, tmp_path) -> None:
     assert chosen["solver"] is None and chosen["band"] is None and chosen["fallbacks"] is None
     with np.load(tmp_path / "plans.npz") as npz:
         meta = json.loads(str(npz["meta"]))
-        assert meta["n_plans"] == 3 and meta["system"] == "PointRobot" and meta["control_names"] == ["vx", "vy"]
+        assert (
+            meta["n_plans"] == 3 and meta["system"] == "PointRobot" and meta["control_names"] == ["vx", "vy"]
+        )
         for i, c in enumerate(r.candidates):
             np.testing.assert_array_equal(npz[f"controls_{i}"], c.plan.controls)
             np.testing.assert_array_equal(npz[f"reduced_{i}"], c.plan.reduced)
@@ -149,9 +160,15 @@ def test_equal_seeds_give_equal_results_at_1_and_2_worker_processes(robot_result
             np.testing.assert_array_equal(a.validation.final_deviation, b.validation.final_deviation)
 
 
-@pytest.mark.parametrize("option, value", [
-    ("rigid_planning", True), ("refine", lambda plan, sim: plan), ("solver", "full"), ("simulator", object()),
-])
+@pytest.mark.parametrize(
+    "option, value",
+    [
+        ("rigid_planning", True),
+        ("refine", lambda plan, sim: plan),
+        ("solver", "full"),
+        ("simulator", object()),
+    ],
+)
 def test_needle_only_options_for_a_system_name_the_option(option, value) -> None:
     with pytest.raises(ValueError, match=f"^{option}: only for the needle"):
         plan_under_uncertainty(PointRobot(), 2, 5.0, 0, **{option: value})
@@ -182,17 +199,40 @@ def _cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     """``needle-plan`` in a fresh process importing the package under test, run outside the source tree."""
     here = str(Path(needle_py.__file__).resolve().parent.parent)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [here, os.environ.get("PYTHONPATH")]))}
-    return subprocess.run([sys.executable, "-m", "needle_py.apps.cli", *args], env=env, capture_output=True, text=True,
-                          cwd=cwd, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "needle_py.apps.cli", *args],
+        env=env,
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        timeout=300,
+    )
 
 
 def test_cli_runs_the_manipulation_scenario_end_to_end(tmp_path) -> None:
     out = tmp_path / "manip"
-    p = _cli("run", "manipulation", "--n-plans", "2", "--budget", "60", "--runs", "20", "--top", "1",
-             "--seed", "0", "--out", str(out), cwd=tmp_path)
+    p = _cli(
+        "run",
+        "manipulation",
+        "--n-plans",
+        "2",
+        "--budget",
+        "60",
+        "--runs",
+        "20",
+        "--top",
+        "1",
+        "--seed",
+        "0",
+        "--out",
+        str(out),
+        cwd=tmp_path,
+    )
     assert p.returncode == 0, p.stderr
     assert "2 candidates" in p.stdout and "chosen plan #" in p.stdout and "report:" in p.stdout
-    assert {"report.md", "result.json", "plans.npz", "scene.png", "estimate_vs_mc.png"} <= {q.name for q in out.iterdir()}
+    assert {"report.md", "result.json", "plans.npz", "scene.png", "estimate_vs_mc.png"} <= {
+        q.name for q in out.iterdir()
+    }
     data = json.loads((out / "result.json").read_text())
     scene = ManipulationScene.default()
     assert data["scene"] == {"name": scene.name, "fingerprint": scene.fingerprint()}

@@ -18,7 +18,6 @@ The whole method, on the default scene::
 from __future__ import annotations
 
 from .contract import Outcome, System, check_system
-from .output import save_pipeline_result
 from .estimation import (
     Linearization,
     PlanController,
@@ -27,8 +26,16 @@ from .estimation import (
     linearize,
     plan_success_probability,
 )
+from .output import save_pipeline_result
 from .pipeline import PipelineResult, evaluate_plans, plan_under_uncertainty
-from .planning import Plan, PlannerSettings, PlanningResult, SystemPlannerSettings, plan_candidates, plan_system
+from .planning import (
+    Plan,
+    PlannerSettings,
+    PlanningResult,
+    SystemPlannerSettings,
+    plan_candidates,
+    plan_system,
+)
 from .refinement import RefinementResult, RefinementSettings, refine
 from .systems import NeedleSystem
 from .tissue import Scene, Simulator, State, load_label_slice, read_mesh, solve_static
@@ -38,9 +45,35 @@ __version__ = "0.1.0"
 
 
 __all__ = [
-    "Linearization", "MonteCarloResult", "NeedleSystem", "Outcome", "PipelineResult", "Plan", "PlanController",
-    "PlannerSettings", "PlanningResult", "ProbabilityResult", "RefinementResult", "RefinementSettings", "Scene",
-    "Simulator", "State", "System", "SystemPlannerSettings", "check_system", "design_controller", "evaluate_plans",
-    "linearize", "load_label_slice", "monte_carlo", "plan_candidates", "plan_success_probability", "plan_system",
-    "plan_under_uncertainty", "read_mesh", "refine", "save_pipeline_result", "solve_static",
+    "Linearization",
+    "MonteCarloResult",
+    "NeedleSystem",
+    "Outcome",
+    "PipelineResult",
+    "Plan",
+    "PlanController",
+    "PlannerSettings",
+    "PlanningResult",
+    "ProbabilityResult",
+    "RefinementResult",
+    "RefinementSettings",
+    "Scene",
+    "Simulator",
+    "State",
+    "System",
+    "SystemPlannerSettings",
+    "check_system",
+    "design_controller",
+    "evaluate_plans",
+    "linearize",
+    "load_label_slice",
+    "monte_carlo",
+    "plan_candidates",
+    "plan_success_probability",
+    "plan_system",
+    "plan_under_uncertainty",
+    "read_mesh",
+    "refine",
+    "save_pipeline_result",
+    "solve_static",
 ]

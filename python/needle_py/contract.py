@@ -25,7 +25,9 @@ from numpy.typing import NDArray
 
 #: Constraint rows of one stage on the deviation x̄_t ~ N(mean, cov): (a (k, n_x), b (k,)) meaning
 #: ``a @ x̄_t <= b`` is safe, or None when nothing is within reach.
-StageConstraints = Callable[[int, NDArray[np.float64], NDArray[np.float64]], "tuple[NDArray[np.float64], NDArray[np.float64]] | None"]
+StageConstraints = Callable[
+    [int, NDArray[np.float64], NDArray[np.float64]], "tuple[NDArray[np.float64], NDArray[np.float64]] | None"
+]
 #: Gaussian mass of the goal region for the final deviation: ``mass(mean, cov) -> float in [0, 1]``.
 GoalMass = Callable[[NDArray[np.float64], NDArray[np.float64]], float]
 
@@ -251,7 +253,9 @@ class System(Protocol):
     def distance(self, x: NDArray[np.float64], xs: NDArray[np.float64]) -> NDArray[np.float64]:
         """Distances from reduced states xs (k, n_x) to x (n_x,), (k,)."""
 
-    def propose(self, y: Any, target: NDArray[np.float64], rng: np.random.Generator, k: int) -> NDArray[np.float64]:
+    def propose(
+        self, y: Any, target: NDArray[np.float64], rng: np.random.Generator, k: int
+    ) -> NDArray[np.float64]:
         """k candidate controls (k, n_u) that steer y towards the reduced state ``target``."""
 
 
@@ -259,11 +263,27 @@ class System(Protocol):
 
 #: Members every system has (attributes and properties first, then methods).
 REQUIRED_ATTRIBUTES: tuple[str, ...] = (
-    "state_names", "control_names", "sensors", "parameter_model", "noise", "fd_steps",
+    "state_names",
+    "control_names",
+    "sensors",
+    "parameter_model",
+    "noise",
+    "fd_steps",
 )
 REQUIRED_METHODS: tuple[str, ...] = (
-    "initial_state", "step", "reduced", "with_reduced", "observe", "outcome", "control_bounds",
-    "stage_constraints", "goal_mass", "tracking_cost", "sample", "distance", "propose",
+    "initial_state",
+    "step",
+    "reduced",
+    "with_reduced",
+    "observe",
+    "outcome",
+    "control_bounds",
+    "stage_constraints",
+    "goal_mass",
+    "tracking_cost",
+    "sample",
+    "distance",
+    "propose",
 )
 #: Members a system may have; see :class:`System`.
 OPTIONAL_MEMBERS: tuple[str, ...] = ("history_sensors", "draw_run")
@@ -281,7 +301,9 @@ def checked_matrix(method: str, value: Any, shape: tuple[int, ...], what: str) -
         arr = np.asarray(value)
     except Exception as err:  # ragged lists and the like
         raise ValueError(f"system.{method}: returned {what} that is not an array ({err})") from None
-    if arr.dtype == np.bool_ or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+    if arr.dtype == np.bool_ or not (
+        np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)
+    ):
         raise ValueError(f"system.{method}: returned {what} of dtype {arr.dtype}, expected real numbers")
     if arr.shape != shape:
         raise ValueError(f"system.{method}: returned {what} of shape {arr.shape}, expected {shape}")
@@ -305,7 +327,9 @@ def checked_reduced(system: Any, y: Any, method: str = "reduced") -> NDArray[np.
     return checked_vector(method, system.reduced(y), n_x_of(system))
 
 
-def checked_step(system: Any, y: Any, u: NDArray[np.float64], s: NDArray[np.float64]) -> tuple[Any, NDArray[np.float64]]:
+def checked_step(
+    system: Any, y: Any, u: NDArray[np.float64], s: NDArray[np.float64]
+) -> tuple[Any, NDArray[np.float64]]:
     """(y', x') of one step, x' checked."""
     y1 = system.step(y, u, s)
     return y1, checked_reduced(system, y1, "step")
@@ -327,7 +351,9 @@ def history_sensors(system: Any) -> tuple[str, ...]:
     names = tuple(getattr(system, "history_sensors", ()))
     unknown = [n for n in names if n not in system.sensors]
     if unknown:
-        raise ValueError(f"system.history_sensors: {unknown} are not among system.sensors {tuple(system.sensors)}")
+        raise ValueError(
+            f"system.history_sensors: {unknown} are not among system.sensors {tuple(system.sensors)}"
+        )
     return names
 
 
@@ -338,9 +364,12 @@ def _check_parameter_model(pm: Any, n_x: int) -> None:
     if not 0 <= pm.n_persistent <= n_s:
         raise ValueError(f"system.parameter_model.n_persistent: must be in [0, {n_s}], got {pm.n_persistent}")
     n_p, n_a = pm.n_persistent, n_s - pm.n_persistent
-    for name, value, shape in (("nominal", pm.nominal, (n_s,)), ("fd_steps", pm.fd_steps, (n_s,)),
-                               ("cov_persistent", pm.cov_persistent, (n_p, n_p)),
-                               ("cov_actuation", pm.cov_actuation, (n_a, n_a))):
+    for name, value, shape in (
+        ("nominal", pm.nominal, (n_s,)),
+        ("fd_steps", pm.fd_steps, (n_s,)),
+        ("cov_persistent", pm.cov_persistent, (n_p, n_p)),
+        ("cov_actuation", pm.cov_actuation, (n_a, n_a)),
+    ):
         checked_matrix(f"parameter_model.{name}", value, shape, name)
     if np.shape(pm.log) != (n_s,):
         raise ValueError(f"system.parameter_model.log: expected shape ({n_s},), got {np.shape(pm.log)}")
@@ -357,7 +386,10 @@ def _check_parameter_model(pm: Any, n_x: int) -> None:
             raise ValueError("system.parameter_model.bounds: the nominal must lie inside them")
     for name in ("cov_persistent", "cov_actuation"):
         c = np.asarray(getattr(pm, name), dtype=np.float64)
-        if c.size and (np.abs(c - c.T).max() > 1e-12 * max(np.abs(c).max(), 1e-300) or np.linalg.eigvalsh(c).min() < -1e-12 * np.abs(c).max()):
+        if c.size and (
+            np.abs(c - c.T).max() > 1e-12 * max(np.abs(c).max(), 1e-300)
+            or np.linalg.eigvalsh(c).min() < -1e-12 * np.abs(c).max()
+        ):
             raise ValueError(f"system.parameter_model.{name}: not a symmetric positive semi-definite matrix")
 
 
@@ -423,6 +455,7 @@ def observation_size(system: Any, sensor: str) -> int:
 
 # -- the random draws of a Monte-Carlo run ------------------------------------------------------
 
+
 def default_draw_run(system: Any, seed: int, run: int, n_stages: int, mode: str, sensor: str) -> RunDraws:
     """The draws of run ``run`` of the stream keyed by ``seed`` for a system without its own
     ``draw_run``: numpy's PCG64 seeded by SeedSequence((seed, run)), so that runs are
@@ -471,7 +504,11 @@ def draw_run(system: Any, seed: int, run: int, n_stages: int, mode: str, sensor:
     """The draws of one run: ``system.draw_run`` if it has one, else :func:`default_draw_run`;
     checked (shapes, finite), a ValueError naming ``system.draw_run`` otherwise."""
     own = getattr(system, "draw_run", None)
-    d = own(seed, run, n_stages, mode, sensor) if own is not None else default_draw_run(system, seed, run, n_stages, mode, sensor)
+    d = (
+        own(seed, run, n_stages, mode, sensor)
+        if own is not None
+        else default_draw_run(system, seed, run, n_stages, mode, sensor)
+    )
     if not isinstance(d, RunDraws):
         raise ValueError(f"system.draw_run: returned {type(d).__name__}, expected RunDraws")
     n_s, n_x, n_z = len(system.parameter_model.names), n_x_of(system), observation_size(system, sensor)

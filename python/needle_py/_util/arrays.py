@@ -18,7 +18,9 @@ def float_array(name: str, value: Any, shape: tuple[int | None, ...]) -> NDArray
         arr = np.asarray(value)
     except Exception as err:  # ragged lists and the like
         raise ValueError(f"{name}: not an array ({err})") from None
-    if arr.dtype == np.bool_ or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+    if arr.dtype == np.bool_ or not (
+        np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)
+    ):
         raise ValueError(f"{name}: expected real numbers, got dtype {arr.dtype}")
     if arr.ndim != len(shape) or any(want is not None and got != want for got, want in zip(arr.shape, shape)):
         want = "(" + ", ".join("n" if w is None else str(w) for w in shape) + ")"

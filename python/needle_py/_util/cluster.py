@@ -26,7 +26,9 @@ def _distributed() -> Any:
     try:
         import distributed
     except ImportError:
-        raise ImportError("a Dask cluster needs dask and distributed: pip install needle_py[distributed]") from None
+        raise ImportError(
+            "a Dask cluster needs dask and distributed: pip install needle_py[distributed]"
+        ) from None
     return distributed
 
 
@@ -38,8 +40,9 @@ def check_address(scheduler: Any) -> str:
 
 
 @contextmanager
-def dask_executor(scheduler: str | None = None, workers: int | None = None,
-                  timeout: float | None = None) -> Iterator[Executor | None]:
+def dask_executor(
+    scheduler: str | None = None, workers: int | None = None, timeout: float | None = None
+) -> Iterator[Executor | None]:
     """An executor on Dask for the ``with`` block, or None (this process) when neither is given.
 
     Parameters
@@ -71,18 +74,29 @@ def dask_executor(scheduler: str | None = None, workers: int | None = None,
     with ExitStack() as opened:
         if scheduler is not None:
             try:
-                client = distributed.Client(scheduler, timeout=CONNECT_TIMEOUT_S if timeout is None else timeout,
-                                            set_as_default=False)
+                client = distributed.Client(
+                    scheduler, timeout=CONNECT_TIMEOUT_S if timeout is None else timeout, set_as_default=False
+                )
             except (OSError, TimeoutError) as err:
                 raise ValueError(f"scheduler: cannot reach {scheduler} ({err})") from None
         else:
             # The core parallelises each chunk's runs over its own threads: give each worker a
             # share of the cores rather than all of them.
-            env = {} if "RAYON_NUM_THREADS" in os.environ else {
-                "RAYON_NUM_THREADS": str(max(1, (os.cpu_count() or 1) // workers))}
-            cluster = opened.enter_context(distributed.LocalCluster(
-                n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                silence_logs=logging.ERROR, env=env))
+            env = (
+                {}
+                if "RAYON_NUM_THREADS" in os.environ
+                else {"RAYON_NUM_THREADS": str(max(1, (os.cpu_count() or 1) // workers))}
+            )
+            cluster = opened.enter_context(
+                distributed.LocalCluster(
+                    n_workers=workers,
+                    threads_per_worker=1,
+                    processes=True,
+                    dashboard_address=None,
+                    silence_logs=logging.ERROR,
+                    env=env,
+                )
+            )
             client = distributed.Client(cluster, set_as_default=False)
         opened.callback(client.close)
         yield client.get_executor(pure=False)

@@ -19,8 +19,11 @@ R = TypeVar("R")
 def check_executor(executor: Any) -> None:
     """ValueError naming ``executor`` unless it is None or has an executor's ``submit`` and
     ``shutdown`` (a ``concurrent.futures.Executor``, a Dask ``Client.get_executor()``)."""
-    if executor is not None and not isinstance(executor, Executor) and not all(
-            callable(getattr(executor, m, None)) for m in ("submit", "shutdown")):
+    if (
+        executor is not None
+        and not isinstance(executor, Executor)
+        and not all(callable(getattr(executor, m, None)) for m in ("submit", "shutdown"))
+    ):
         raise ValueError(f"executor: expected a concurrent.futures.Executor, got {type(executor).__name__}")
 
 

@@ -39,11 +39,17 @@ def _load_controls(path_arg: str) -> np.ndarray:
     if not path.is_file():
         raise UserError(f"controls file not found: {path_arg}")
     try:
-        controls = np.load(path) if path.suffix == ".npy" else np.loadtxt(path, delimiter=None if path.suffix != ".csv" else ",", ndmin=2)
+        controls = (
+            np.load(path)
+            if path.suffix == ".npy"
+            else np.loadtxt(path, delimiter=None if path.suffix != ".csv" else ",", ndmin=2)
+        )
     except Exception as err:
         raise UserError(f"{path_arg}: cannot read controls ({err})") from None
     if controls.ndim != 2 or controls.shape[1] != 2 or len(controls) == 0:
-        raise UserError(f"{path_arg}: controls must be T rows of (insertion mm, curvature command), got shape {controls.shape}")
+        raise UserError(
+            f"{path_arg}: controls must be T rows of (insertion mm, curvature command), got shape {controls.shape}"
+        )
     return controls
 
 
@@ -124,15 +130,22 @@ def _save(result: Any, out: Path) -> None:
 
 def _summary(result: Any) -> None:
     best = result.best
-    print(f"{len(result.candidates)} candidates in {result.timings['total']:.1f} s "
-          f"(planning {result.timings['planning']:.1f} s, validation {result.timings['validation']:.1f} s)")
+    print(
+        f"{len(result.candidates)} candidates in {result.timings['total']:.1f} s "
+        f"(planning {result.timings['planning']:.1f} s, validation {result.timings['validation']:.1f} s)"
+    )
     if best is None:
         print("no plan reached the target")
         return
     v = best.validation
-    print(f"chosen plan #{best.index}: estimated probability of success {best.probability:.3f}"
-          + (f", Monte Carlo {v.success_rate:.3f} [{v.interval[0]:.3f}, {v.interval[1]:.3f}] over {v.n_runs} runs"
-             if v is not None else ""))
+    print(
+        f"chosen plan #{best.index}: estimated probability of success {best.probability:.3f}"
+        + (
+            f", Monte Carlo {v.success_rate:.3f} [{v.interval[0]:.3f}, {v.interval[1]:.3f}] over {v.n_runs} runs"
+            if v is not None
+            else ""
+        )
+    )
     consistent, message = result.ranking()
     print(("ranking: " if consistent else "WARNING: ") + message)
 
@@ -170,9 +183,22 @@ def _run_pipeline(scene: Scene, args: argparse.Namespace) -> int:
 
     with _executor(args) as executor:
         result = plan_under_uncertainty(
-            scene, args.n_plans, args.budget, args.seed, noise_model=args.noise_model, sensor=args.sensor,
-            mc_runs=args.runs, validate_top=args.top, mc_mode=args.mc_mode, rigid_planning=args.rigid,
-            progress=True, refine=refine, solver=args.solver, executor=executor, aim_inside=args.aim_inside)
+            scene,
+            args.n_plans,
+            args.budget,
+            args.seed,
+            noise_model=args.noise_model,
+            sensor=args.sensor,
+            mc_runs=args.runs,
+            validate_top=args.top,
+            mc_mode=args.mc_mode,
+            rigid_planning=args.rigid,
+            progress=True,
+            refine=refine,
+            solver=args.solver,
+            executor=executor,
+            aim_inside=args.aim_inside,
+        )
     _summary(result)
     _save(result, out)
     return 0 if result.candidates else 1
@@ -194,7 +220,12 @@ MANIPULATION = "manipulation"
 #: The manipulation's RRT (:func:`needle_py.planning.planner.plan_system`; n_plans and the time budget come from
 #: --n-plans and --budget): short plans (at most 6 stages, each linearised in about 0.7 s), with final
 #: lesion positions at least 0.5 mm apart, the settings the README's estimate-against-Monte-Carlo table used.
-MANIPULATION_PLANNER_OPTIONS = {"max_iterations": 1000, "max_stages": 6, "n_controls": 4, "min_final_distance": 0.5}
+MANIPULATION_PLANNER_OPTIONS = {
+    "max_iterations": 1000,
+    "max_stages": 6,
+    "n_controls": 4,
+    "min_final_distance": 0.5,
+}
 
 
 def _load_manipulation(arg: str) -> Any:
@@ -219,7 +250,7 @@ def _load_manipulation(arg: str) -> Any:
     if kind == "needle":
         return None
     if kind != MANIPULATION:
-        raise UserError(f"{arg}: kind: expected \"manipulation\" or \"needle\" (the default), got {kind!r}")
+        raise UserError(f'{arg}: kind: expected "manipulation" or "needle" (the default), got {kind!r}')
     try:
         return ManipulationScene.from_dict(data)
     except ValueError as err:
@@ -228,13 +259,17 @@ def _load_manipulation(arg: str) -> Any:
 
 def _run_manipulation(scene: Any, args: argparse.Namespace) -> int:
     """The pipeline on the manipulation scenario (a System, DESIGN §12)."""
-    from ..systems.manipulation import ManipulationSimulator
     from ..pipeline.workflow import plan_under_uncertainty
     from ..planning.planner import SystemPlannerSettings
+    from ..systems.manipulation import ManipulationSimulator
 
     aim = "--aim-inside" if args.aim_inside else "--no-aim-inside"
-    for option, given in (("--rigid", args.rigid), ("--refine", args.refine), ("--solver", args.solver is not None),
-                          (aim, args.aim_inside is not None)):
+    for option, given in (
+        ("--rigid", args.rigid),
+        ("--refine", args.refine),
+        ("--solver", args.solver is not None),
+        (aim, args.aim_inside is not None),
+    ):
         if given:
             raise UserError(f"{option}: only for needle scenes, not for the manipulation scenario")
     try:
@@ -244,9 +279,19 @@ def _run_manipulation(scene: Any, args: argparse.Namespace) -> int:
     out = _output_dir(args.out)
     with _executor(args) as executor:
         result = plan_under_uncertainty(
-            system, args.n_plans, args.budget, args.seed, noise_model=args.noise_model, sensor=args.sensor,
-            mc_runs=args.runs, validate_top=args.top, mc_mode=args.mc_mode, progress=True,
-            planner=SystemPlannerSettings(**MANIPULATION_PLANNER_OPTIONS), executor=executor)
+            system,
+            args.n_plans,
+            args.budget,
+            args.seed,
+            noise_model=args.noise_model,
+            sensor=args.sensor,
+            mc_runs=args.runs,
+            validate_top=args.top,
+            mc_mode=args.mc_mode,
+            progress=True,
+            planner=SystemPlannerSettings(**MANIPULATION_PLANNER_OPTIONS),
+            executor=executor,
+        )
     _summary(result)
     _save(result, out)
     return 0 if result.candidates else 1
@@ -267,9 +312,19 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     except (OSError, KeyError) as err:
         raise UserError(f"{args.plans}: cannot read plans ({err})") from None
     with _executor(args) as executor:
-        result = evaluate_plans(sim, plans, noise_model=args.noise_model, sensor=args.sensor, mc_runs=args.runs,
-                                validate_top=args.top, mc_mode=args.mc_mode, seed=args.seed, progress=True,
-                                solver=args.solver, executor=executor)
+        result = evaluate_plans(
+            sim,
+            plans,
+            noise_model=args.noise_model,
+            sensor=args.sensor,
+            mc_runs=args.runs,
+            validate_top=args.top,
+            mc_mode=args.mc_mode,
+            seed=args.seed,
+            progress=True,
+            solver=args.solver,
+            executor=executor,
+        )
     _summary(result)
     _save(result, out)
     return 0
@@ -282,12 +337,22 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         raise UserError(f"unknown experiment {args.name!r}; choose from {', '.join(EXPERIMENTS)}")
     scene = _load_scene(args.scene) if args.scene else None
     out = _output_dir(args.out or f"out/experiment-{args.name}")
-    options = {k: v for k, v in (("n_plans", args.n_plans), ("runs", args.runs), ("budget", args.budget),
-                                 ("loops", args.loops), ("sensors", args.sensors)) if v is not None}
+    options = {
+        k: v
+        for k, v in (
+            ("n_plans", args.n_plans),
+            ("runs", args.runs),
+            ("budget", args.budget),
+            ("loops", args.loops),
+            ("sensors", args.sensors),
+        )
+        if v is not None
+    }
     try:
         with _executor(args) as executor:
-            report = run_experiment(args.name, out, seed=args.seed, progress=True, scene=scene, executor=executor,
-                                    **options)
+            report = run_experiment(
+                args.name, out, seed=args.seed, progress=True, scene=scene, executor=executor, **options
+            )
     except OSError as err:
         raise UserError(f"cannot write into {out}: {err.strerror or err}") from None
     print(f"report: {report}")
@@ -306,18 +371,25 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     final = states[-1]
     moved = sim.target_displacement(final)
     tip = final.tip_pose
-    print(f"scene {scene.name!r}: {len(sim.nodes)} nodes, {len(controls)} stages, inserted {final.inserted_length:.1f} mm"
-          f"{' (rigid tissue)' if sim.rigid else ''}")
+    print(
+        f"scene {scene.name!r}: {len(sim.nodes)} nodes, {len(controls)} stages, inserted {final.inserted_length:.1f} mm"
+        f"{' (rigid tissue)' if sim.rigid else ''}"
+    )
     print(f"target moved {moved:.2f} mm in the world")
-    print(f"tip: world ({tip[0]:.2f}, {tip[1]:.2f}) heading {math.degrees(tip[2]):.1f} deg; "
-          f"tissue frame ({final.tip_material[0]:.2f}, {final.tip_material[1]:.2f})")
+    print(
+        f"tip: world ({tip[0]:.2f}, {tip[1]:.2f}) heading {math.degrees(tip[2]):.1f} deg; "
+        f"tissue frame ({final.tip_material[0]:.2f}, {final.tip_material[1]:.2f})"
+    )
     flags = [name for name in ("collided", "exited", "reached") if getattr(final, name)]
     if final.collided:
         obstacle = scene.obstacles[final.collision_obstacle].name
         flags[flags.index("collided")] = f"collided with {obstacle!r} in stage {final.collision_stage}"
     clamped = sum(s.clamped for s in states[1:])
-    print("outcome: " + (", ".join(flags) if flags else "no collision, target not reached")
-          + (f"; {clamped} controls clamped to their bounds" if clamped else ""))
+    print(
+        "outcome: "
+        + (", ".join(flags) if flags else "no collision, target not reached")
+        + (f"; {clamped} controls clamped to their bounds" if clamped else "")
+    )
     figure = save_simulation_figure(out / "simulation.png", sim, final)
     print(f"figure: {figure}")
     return 0
@@ -329,13 +401,19 @@ def cmd_plan(args: argparse.Namespace) -> int:
     scene = _load_scene(args.scene)
     out = _output_file(args.output, ".npz", "--output")
     aim = {} if args.aim_inside is None else {"aim_inside": args.aim_inside}
-    result = plan_candidates(scene, args.n_plans, args.budget, args.seed, rigid=args.rigid, progress=True, **aim)
-    print(f"{result.message} in {result.time_used:.1f} s ({result.iterations} expansions, {result.tree_size} nodes "
-          f"in {result.trees} trees{'; rigid tissue' if args.rigid else ''})")
+    result = plan_candidates(
+        scene, args.n_plans, args.budget, args.seed, rigid=args.rigid, progress=True, **aim
+    )
+    print(
+        f"{result.message} in {result.time_used:.1f} s ({result.iterations} expansions, {result.tree_size} nodes "
+        f"in {result.trees} trees{'; rigid tissue' if args.rigid else ''})"
+    )
     if result.time_to_first is not None:
         print(f"first plan after {result.time_to_first:.2f} s")
     for i, p in enumerate(result.plans):
-        print(f"  plan {i}: {p.n_stages} stages, {p.length:.1f} mm, ends at ({p.path[-1, 0]:.2f}, {p.path[-1, 1]:.2f})")
+        print(
+            f"  plan {i}: {p.n_stages} stages, {p.length:.1f} mm, ends at ({p.path[-1, 0]:.2f}, {p.path[-1, 1]:.2f})"
+        )
     if result.plans:
         try:
             save_plans(out, result.plans, scene)
@@ -346,10 +424,20 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 
 #: Fields of the anatomy functions' messages and the options that give them.
-_LABEL_FIELDS = {"tissue": "--tissue", "target": "--target", "obstacles": "--obstacle", "entry": "--entry",
-                 "heading": "--heading", "slice": "--slice", "tolerance": "--tolerance", "min_area": "--min-area",
-                 "spacing": "--spacing", "origin": "--origin", "fixed_band": "--fixed-band",
-                 "element_size": "--element-size"}
+_LABEL_FIELDS = {
+    "tissue": "--tissue",
+    "target": "--target",
+    "obstacles": "--obstacle",
+    "entry": "--entry",
+    "heading": "--heading",
+    "slice": "--slice",
+    "tolerance": "--tolerance",
+    "min_area": "--min-area",
+    "spacing": "--spacing",
+    "origin": "--origin",
+    "fixed_band": "--fixed-band",
+    "element_size": "--element-size",
+}
 
 
 def _numbers(text: str, option: str, count: int) -> list[float]:
@@ -373,8 +461,8 @@ def _label_option(text: str, option: str) -> int:
 def cmd_scene_from_labels(args: argparse.Namespace) -> int:
     import warnings
 
-    from ..tissue.anatomy import load_label_slice
     from ..output.plots import save_labels_figure
+    from ..tissue.anatomy import load_label_slice
 
     source = Path(args.file)
     name = source.name.lower()
@@ -418,16 +506,32 @@ def cmd_scene_from_labels(args: argparse.Namespace) -> int:
                     labels = np.load(source, allow_pickle=False)
                 except Exception as err:
                     raise UserError(f"FILE: cannot read {args.file} ({err})") from None
-                spacing = _numbers(args.spacing, "--spacing", 2) if "," in args.spacing else _numbers(args.spacing, "--spacing", 1) * 2
+                spacing = (
+                    _numbers(args.spacing, "--spacing", 2)
+                    if "," in args.spacing
+                    else _numbers(args.spacing, "--spacing", 1) * 2
+                )
                 origin = _numbers(args.origin, "--origin", 2) if args.origin is not None else (0.0, 0.0)
             scene = Scene.from_labels(
-                labels, spacing, origin, tissue=_label_option(args.tissue, "--tissue"), obstacles=obstacles,
-                target=_label_option(args.target, "--target"), entry=entry, heading=math.radians(args.heading),
-                tolerance=args.tolerance, min_area=args.min_area, name=args.name or out.stem, **options)
+                labels,
+                spacing,
+                origin,
+                tissue=_label_option(args.tissue, "--tissue"),
+                obstacles=obstacles,
+                target=_label_option(args.target, "--target"),
+                entry=entry,
+                heading=math.radians(args.heading),
+                tolerance=args.tolerance,
+                min_area=args.min_area,
+                name=args.name or out.stem,
+                **options,
+            )
     except ValueError as err:
         message = str(err)
         field = message.split(":", 1)[0].split("[", 1)[0].split(".", 1)[0]
-        raise UserError(_LABEL_FIELDS[field] + message[len(field):] if field in _LABEL_FIELDS else message) from None
+        raise UserError(
+            _LABEL_FIELDS[field] + message[len(field) :] if field in _LABEL_FIELDS else message
+        ) from None
     for w in caught:
         print(f"needle-plan: warning: {w.message}", file=sys.stderr)
     try:
@@ -436,66 +540,118 @@ def cmd_scene_from_labels(args: argparse.Namespace) -> int:
     except OSError as err:
         raise UserError(f"-o: cannot write {args.output}: {err.strerror or err}") from None
     t = scene.tissue
-    print(f"scene {scene.name!r}: tissue {len(t.polygon)} vertices (fixed edges {', '.join(map(str, t.fixed_edges))}), "
-          f"{len(scene.obstacles)} obstacle{'' if len(scene.obstacles) == 1 else 's'} ({', '.join(o.name for o in scene.obstacles) or 'none'}), "
-          f"target {len(scene.target.polygon)} vertices")
-    print(f"entry ({scene.needle.entry[0]:.2f}, {scene.needle.entry[1]:.2f}) mm, heading {args.heading:g} deg")
+    print(
+        f"scene {scene.name!r}: tissue {len(t.polygon)} vertices (fixed edges {', '.join(map(str, t.fixed_edges))}), "
+        f"{len(scene.obstacles)} obstacle{'' if len(scene.obstacles) == 1 else 's'} ({', '.join(o.name for o in scene.obstacles) or 'none'}), "
+        f"target {len(scene.target.polygon)} vertices"
+    )
+    print(
+        f"entry ({scene.needle.entry[0]:.2f}, {scene.needle.entry[1]:.2f}) mm, heading {args.heading:g} deg"
+    )
     print(f"scene: {out}")
     print(f"figure: {figure}")
     return 0
 
 
 def _pipeline_options(p: argparse.ArgumentParser, runs: int = 2000, top: int | None = 3) -> None:
-    p.add_argument("--runs", type=int, default=runs, help=f"Monte-Carlo runs per validated plan (default {runs}; 0: none)")
-    p.add_argument("--top", type=int, default=top,
-                   help="validate the N best-estimated plans" + (f" (default {top})" if top else " (default all)"))
-    p.add_argument("--noise-model", choices=("persistent", "per_stage"), default="persistent",
-                   help="model of the controller and the estimate (default persistent)")
-    p.add_argument("--mc-mode", choices=("persistent", "per_stage"), default="persistent",
-                   help="how Monte Carlo draws the tissue parameters (default persistent)")
-    p.add_argument("--sensor", choices=("tissue", "world", "image"), default=None,
-                   help="imaging model: tissue (the needle's default) or world; image (the manipulation's, its default)")
-    p.add_argument("--solver", choices=("condensed", "full"), default=None,
-                   help="Monte-Carlo tissue solve: condensed on a band around the plan (default) or full (needle only)")
+    p.add_argument(
+        "--runs",
+        type=int,
+        default=runs,
+        help=f"Monte-Carlo runs per validated plan (default {runs}; 0: none)",
+    )
+    p.add_argument(
+        "--top",
+        type=int,
+        default=top,
+        help="validate the N best-estimated plans" + (f" (default {top})" if top else " (default all)"),
+    )
+    p.add_argument(
+        "--noise-model",
+        choices=("persistent", "per_stage"),
+        default="persistent",
+        help="model of the controller and the estimate (default persistent)",
+    )
+    p.add_argument(
+        "--mc-mode",
+        choices=("persistent", "per_stage"),
+        default="persistent",
+        help="how Monte Carlo draws the tissue parameters (default persistent)",
+    )
+    p.add_argument(
+        "--sensor",
+        choices=("tissue", "world", "image"),
+        default=None,
+        help="imaging model: tissue (the needle's default) or world; image (the manipulation's, its default)",
+    )
+    p.add_argument(
+        "--solver",
+        choices=("condensed", "full"),
+        default=None,
+        help="Monte-Carlo tissue solve: condensed on a band around the plan (default) or full (needle only)",
+    )
 
 
-def _names(option: str, text: str, experiment: str, choices: tuple[str, ...], takers: tuple[str, ...]) -> list[str]:
+def _names(
+    option: str, text: str, experiment: str, choices: tuple[str, ...], takers: tuple[str, ...]
+) -> list[str]:
     """An experiment's list switch (``--loops``, ``--sensors``): comma-separated, distinct names of
     ``choices``, for an experiment of ``takers``."""
     from .experiments import EXPERIMENTS
 
     if experiment in EXPERIMENTS and experiment not in takers:  # an unknown one is named later
-        raise UserError(f"{option}: only for the {' and '.join(takers)} experiment{'s' * (len(takers) > 1)}, "
-                        f"not {experiment!r}")
+        raise UserError(
+            f"{option}: only for the {' and '.join(takers)} experiment{'s' * (len(takers) > 1)}, "
+            f"not {experiment!r}"
+        )
     names = [x.strip() for x in text.split(",")]
     for x in names:
         if x not in choices:
-            raise UserError(f"{option}: expected {' and/or '.join(choices)}, comma-separated, got {x!r} in {text!r}")
+            raise UserError(
+                f"{option}: expected {' and/or '.join(choices)}, comma-separated, got {x!r} in {text!r}"
+            )
     if len(set(names)) != len(names):
         raise UserError(f"{option}: a {option[2:-1]} is named twice in {text!r}")
     return names
 
 
 def _cluster_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scheduler", metavar="ADDRESS", default=None,
-                   help="run the Monte Carlos on a Dask scheduler, e.g. tcp://host:8786 (pip install needle_py[distributed])")
-    p.add_argument("--workers", type=int, default=None, metavar="N",
-                   help="run the Monte Carlos on a local Dask cluster of N worker processes")
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        default=None,
+        help="run the Monte Carlos on a Dask scheduler, e.g. tcp://host:8786 (pip install needle_py[distributed])",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="run the Monte Carlos on a local Dask cluster of N worker processes",
+    )
 
 
 def _planning_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--n-plans", type=int, default=20, help="candidate plans wanted (default 20)")
     p.add_argument("--budget", type=float, default=60.0, help="planner time budget, s (default 60)")
-    p.add_argument("--rigid", action="store_true", help="plan and estimate ignoring deformation (the baseline)")
-    p.add_argument("--refine", action="store_true", help="refine every candidate by chance-constrained SCP (clarabel)")
+    p.add_argument(
+        "--rigid", action="store_true", help="plan and estimate ignoring deformation (the baseline)"
+    )
+    p.add_argument(
+        "--refine", action="store_true", help="refine every candidate by chance-constrained SCP (clarabel)"
+    )
     _aim_option(p)
 
 
 def _aim_option(p: argparse.ArgumentParser) -> None:
     # None when not given, so that a command without aiming (the manipulation) can refuse it.
-    p.add_argument("--aim-inside", action=argparse.BooleanOptionalAction, default=None,
-                   help="deepen the plans found into the target instead of stopping at its rim "
-                        "(PlannerSettings.aim_inside; default on, needle scenes only)")
+    p.add_argument(
+        "--aim-inside",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="deepen the plans found into the target instead of stopping at its rim "
+        "(PlannerSettings.aim_inside; default on, needle scenes only)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -505,7 +661,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="needle-plan", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
-    demo = sub.add_parser("demo", parents=[common], help="the whole pipeline on the default scene (a few minutes)")
+    demo = sub.add_parser(
+        "demo", parents=[common], help="the whole pipeline on the default scene (a few minutes)"
+    )
     _planning_options(demo)
     _pipeline_options(demo)
     _cluster_options(demo)
@@ -513,18 +671,27 @@ def build_parser() -> argparse.ArgumentParser:
     demo.set_defaults(func=cmd_demo)
 
     run = sub.add_parser("run", parents=[common], help="the whole pipeline on a scene")
-    run.add_argument("scene", help="scene TOML file or built-in scene name; 'manipulation' (the planar tissue "
-                                   "manipulation scenario, pip install needle_py[manipulation]) or a TOML file "
-                                   "with kind = \"manipulation\"")
+    run.add_argument(
+        "scene",
+        help="scene TOML file or built-in scene name; 'manipulation' (the planar tissue "
+        "manipulation scenario, pip install needle_py[manipulation]) or a TOML file "
+        'with kind = "manipulation"',
+    )
     _planning_options(run)
     _pipeline_options(run)
     _cluster_options(run)
     run.add_argument("--out", default="out/run", help="output directory (default out/run)")
     run.set_defaults(func=cmd_run)
 
-    plan = sub.add_parser("plan", parents=[common], help="plan candidate insertions with the RRT through the deforming tissue")
-    plan.add_argument("scene", nargs="?", help="scene TOML file or built-in scene name (default: the default scene)")
-    plan.add_argument("-o", "--output", default="plans.npz", help="plans file to write (.npz; default plans.npz)")
+    plan = sub.add_parser(
+        "plan", parents=[common], help="plan candidate insertions with the RRT through the deforming tissue"
+    )
+    plan.add_argument(
+        "scene", nargs="?", help="scene TOML file or built-in scene name (default: the default scene)"
+    )
+    plan.add_argument(
+        "-o", "--output", default="plans.npz", help="plans file to write (.npz; default plans.npz)"
+    )
     plan.add_argument("--n-plans", type=int, default=20, help="distinct plans wanted (default 20)")
     plan.add_argument("--budget", type=float, default=60.0, help="time budget, s (default 60)")
     plan.add_argument("--rigid", action="store_true", help="plan ignoring deformation (the baseline)")
@@ -539,46 +706,102 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--out", default="out/evaluate", help="output directory (default out/evaluate)")
     ev.set_defaults(func=cmd_evaluate)
 
-    ex = sub.add_parser("experiment", parents=[common], help="one of the paper's experiments, with its own report")
-    ex.add_argument("name", help="accuracy, deformation, selection, noise-model, softness, sensor, refinement or suite")
+    ex = sub.add_parser(
+        "experiment", parents=[common], help="one of the paper's experiments, with its own report"
+    )
+    ex.add_argument(
+        "name", help="accuracy, deformation, selection, noise-model, softness, sensor, refinement or suite"
+    )
     ex.add_argument("--scene", help="scene TOML file or built-in name (default: the default scene)")
     ex.add_argument("--n-plans", type=int, default=None, help="candidate plans (default: the experiment's)")
-    ex.add_argument("--runs", type=int, default=None, help="Monte-Carlo runs per plan (default: the experiment's)")
-    ex.add_argument("--budget", type=float, default=None, help="planner time budget, s (default: the experiment's)")
-    ex.add_argument("--loops", default=None, metavar="LOOP[,LOOP]",
-                    help="deformation and suite only: closed (LQG feedback) and/or open (the nominal controls "
-                         "alone, plans chosen by the open-loop estimate), comma-separated (default closed,open)")
-    ex.add_argument("--sensors", default=None, metavar="SENSOR[,SENSOR]",
-                    help="accuracy only: the controllers' imaging, tissue and/or world, comma-separated, one table "
-                         "each (default tissue)")
+    ex.add_argument(
+        "--runs", type=int, default=None, help="Monte-Carlo runs per plan (default: the experiment's)"
+    )
+    ex.add_argument(
+        "--budget", type=float, default=None, help="planner time budget, s (default: the experiment's)"
+    )
+    ex.add_argument(
+        "--loops",
+        default=None,
+        metavar="LOOP[,LOOP]",
+        help="deformation and suite only: closed (LQG feedback) and/or open (the nominal controls "
+        "alone, plans chosen by the open-loop estimate), comma-separated (default closed,open)",
+    )
+    ex.add_argument(
+        "--sensors",
+        default=None,
+        metavar="SENSOR[,SENSOR]",
+        help="accuracy only: the controllers' imaging, tissue and/or world, comma-separated, one table "
+        "each (default tissue)",
+    )
     ex.add_argument("--out", default=None, help="output directory (default out/experiment-NAME)")
     _cluster_options(ex)
     ex.set_defaults(func=cmd_experiment)
 
-    sim = sub.add_parser("simulate", parents=[common], help="run a straight insertion (or given controls) and draw the deformed tissue")
-    sim.add_argument("scene", nargs="?", help="scene TOML file or built-in scene name (default: the default scene)")
-    sim.add_argument("--controls", help="controls file: T rows of (insertion mm, curvature command in [-1, 1]); .npy, .csv or whitespace text")
+    sim = sub.add_parser(
+        "simulate",
+        parents=[common],
+        help="run a straight insertion (or given controls) and draw the deformed tissue",
+    )
+    sim.add_argument(
+        "scene", nargs="?", help="scene TOML file or built-in scene name (default: the default scene)"
+    )
+    sim.add_argument(
+        "--controls",
+        help="controls file: T rows of (insertion mm, curvature command in [-1, 1]); .npy, .csv or whitespace text",
+    )
     sim.add_argument("--rigid", action="store_true", help="switch tissue deformation off")
     sim.add_argument("--out", default="out/simulate", help="output directory (default: out/simulate)")
     sim.set_defaults(func=cmd_simulate)
 
     scene_cmd = sub.add_parser("scene", help="make scenes")
     scene_sub = scene_cmd.add_subparsers(dest="scene_command", required=True)
-    fl = scene_sub.add_parser("from-labels", help="a scene from a segmentation: a NIfTI label volume's slice or a .npy label image")
-    fl.add_argument("file", help="label image: .nii / .nii.gz (with --slice) or .npy, a 2-D array (with --spacing)")
-    fl.add_argument("--slice", help="AXIS:INDEX, the voxel axis (i, j, k or 0, 1, 2) and index of the NIfTI slice")
+    fl = scene_sub.add_parser(
+        "from-labels", help="a scene from a segmentation: a NIfTI label volume's slice or a .npy label image"
+    )
+    fl.add_argument(
+        "file", help="label image: .nii / .nii.gz (with --slice) or .npy, a 2-D array (with --spacing)"
+    )
+    fl.add_argument(
+        "--slice", help="AXIS:INDEX, the voxel axis (i, j, k or 0, 1, 2) and index of the NIfTI slice"
+    )
     fl.add_argument("--spacing", help="pixel size of a .npy image, mm: S or SX,SY (axis 0 is x)")
     fl.add_argument("--origin", help="centre of pixel [0, 0] of a .npy image, mm: X,Y (default 0,0)")
     fl.add_argument("--tissue", required=True, help="label of the tissue")
-    fl.add_argument("--obstacle", action="append", default=[], metavar="L=NAME", help="an obstacle label and its name (repeat)")
+    fl.add_argument(
+        "--obstacle",
+        action="append",
+        default=[],
+        metavar="L=NAME",
+        help="an obstacle label and its name (repeat)",
+    )
     fl.add_argument("--target", required=True, help="label of the target (one region)")
     fl.add_argument("--entry", required=True, help="entry point X,Y, mm (moved onto the tissue outline)")
-    fl.add_argument("--heading", type=float, required=True, help="initial heading, degrees from +x counter-clockwise")
-    fl.add_argument("--tolerance", type=float, default=None, help="outline simplification tolerance, mm (default a quarter pixel)")
-    fl.add_argument("--min-area", type=float, default=None, help="regions smaller than this are dropped, mm² (default 4 pixels)")
-    fl.add_argument("--element-size", type=float, default=None, help="mesh edge length, mm (default the default scene's)")
+    fl.add_argument(
+        "--heading", type=float, required=True, help="initial heading, degrees from +x counter-clockwise"
+    )
+    fl.add_argument(
+        "--tolerance",
+        type=float,
+        default=None,
+        help="outline simplification tolerance, mm (default a quarter pixel)",
+    )
+    fl.add_argument(
+        "--min-area",
+        type=float,
+        default=None,
+        help="regions smaller than this are dropped, mm² (default 4 pixels)",
+    )
+    fl.add_argument(
+        "--element-size", type=float, default=None, help="mesh edge length, mm (default the default scene's)"
+    )
     fl.add_argument("--name", default=None, help="scene name (default: the output file's stem)")
-    fl.add_argument("-o", "--output", default="scene.toml", help="scene file to write (.toml; the figure goes beside it as .png)")
+    fl.add_argument(
+        "-o",
+        "--output",
+        default="scene.toml",
+        help="scene file to write (.toml; the figure goes beside it as .png)",
+    )
     fl.set_defaults(func=cmd_scene_from_labels, seed=None, jobs=None)
     return parser
 

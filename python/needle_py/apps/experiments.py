@@ -25,23 +25,25 @@ from typing import Any
 
 import numpy as np
 
-from .._util.progress import progress_bar
-from ..estimation.constraints import plan_success_probability
 from .._util.choices import SENSORS, NoiseModel, Sensor, check_choice
 from .._util.parallel import check_executor
+from .._util.progress import progress_bar
+from ..estimation.constraints import plan_success_probability
 from ..estimation.controller import plan_id
-from ..validation.montecarlo import LOOPS, Loop, Mode, MonteCarloRequest, monte_carlo, monte_carlo_many
+from ..output.report import save_experiment_report, validation_dict, write_json
 from ..pipeline.workflow import assess_plan, plan_under_uncertainty
 from ..planning.planner import Plan, plan_candidates
 from ..refinement.sequential_convex import control_scale, refine
-from ..output.report import save_experiment_report, validation_dict, write_json
 from ..tissue.scene import Scene
 from ..tissue.simulator import Simulator
+from ..validation.montecarlo import LOOPS, Loop, Mode, MonteCarloRequest, monte_carlo, monte_carlo_many
 
 METHODS = ("truncated", "boole", "lqgmp")
 
 
-def _plans(scene: Scene, sim: Simulator, n_plans: int, budget: float, seed: int, progress: bool) -> list[Plan]:
+def _plans(
+    scene: Scene, sim: Simulator, n_plans: int, budget: float, seed: int, progress: bool
+) -> list[Plan]:
     plans = plan_candidates(scene, n_plans, budget, seed, simulator=sim, progress=progress).plans
     if not plans:
         raise ValueError(f"scene {scene.name!r}: the planner found no plan in {budget:.0f} s")
@@ -61,8 +63,12 @@ def evaluate_row(
     """One plan under one controller model: the three estimates (with their times) and Monte Carlo
     in each of ``mc_modes``, the Monte Carlos' chunks one set of tasks on ``executor``."""
     pc, estimate, _, times = assess_plan(sim, plan, noise_model, sensor, baselines=())
-    row: dict[str, Any] = {"noise_model": noise_model, "sensor": sensor, "stages": plan.n_stages,
-                           "linearisation_s": times["linearisation"]}
+    row: dict[str, Any] = {
+        "noise_model": noise_model,
+        "sensor": sensor,
+        "stages": plan.n_stages,
+        "linearisation_s": times["linearisation"],
+    }
     for m in METHODS:
         # The time of one estimate: the best of three (the first call also warms caches up).
         runs_of = [estimate if m == "truncated" else plan_success_probability(pc, sim.scene, method=m)]
@@ -71,7 +77,9 @@ def evaluate_row(
         row[f"{m}_ms"] = 1e3 * min(r.time_s for r in runs_of)
     ap = pc.apriori()
     row["predicted_final_std"] = np.sqrt(np.diag(ap.cov[-1])[:2]).tolist()
-    validations = monte_carlo_many([MonteCarloRequest(sim, plan, pc, runs, seed, mode) for mode in mc_modes], executor)
+    validations = monte_carlo_many(
+        [MonteCarloRequest(sim, plan, pc, runs, seed, mode) for mode in mc_modes], executor
+    )
     for mode, mc in zip(mc_modes, validations):
         row[f"mc_{mode}"] = validation_dict(mc)
         row[f"mc_{mode}_final_std"] = mc.final_std[:2].tolist()
@@ -82,8 +90,13 @@ def error_stats(estimates: Sequence[float], truth: Sequence[float]) -> dict[str,
     """Mean absolute error, spread (standard deviation of the error), bias and largest error, in
     probability units."""
     e = np.asarray(estimates, dtype=float) - np.asarray(truth, dtype=float)
-    return {"mae": float(np.mean(np.abs(e))), "spread": float(np.std(e, ddof=1)) if len(e) > 1 else 0.0,
-            "bias": float(np.mean(e)), "max": float(np.max(np.abs(e))), "n": len(e)}
+    return {
+        "mae": float(np.mean(np.abs(e))),
+        "spread": float(np.std(e, ddof=1)) if len(e) > 1 else 0.0,
+        "bias": float(np.mean(e)),
+        "max": float(np.max(np.abs(e))),
+        "n": len(e),
+    }
 
 
 def _table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[str]:
@@ -98,11 +111,22 @@ def _rate(v: dict[str, Any]) -> str:
     return f"{v['success_rate']:.3f} [{v['interval'][0]:.3f}, {v['interval'][1]:.3f}]"
 
 
-def accuracy(out: Path, seed: int = 0, n_plans: int = 20, runs: int = 10_000, budget: float = 120.0,
-             progress: bool = False, scene: Scene | None = None, *, noise_models: Sequence[NoiseModel] = ("persistent", "per_stage"),
-             title: str = "Accuracy of the probability estimates against Monte Carlo", experiment: str = "accuracy",
-             per_stage_runs: int | None = None, executor: Executor | None = None,
-             sensors: Sequence[Sensor] = ("tissue",)) -> Path:
+def accuracy(
+    out: Path,
+    seed: int = 0,
+    n_plans: int = 20,
+    runs: int = 10_000,
+    budget: float = 120.0,
+    progress: bool = False,
+    scene: Scene | None = None,
+    *,
+    noise_models: Sequence[NoiseModel] = ("persistent", "per_stage"),
+    title: str = "Accuracy of the probability estimates against Monte Carlo",
+    experiment: str = "accuracy",
+    per_stage_runs: int | None = None,
+    executor: Executor | None = None,
+    sensors: Sequence[Sensor] = ("tissue",),
+) -> Path:
     """Every estimator against Monte Carlo on the candidates, in both noise models, for each of
     ``sensors`` (the controller's imaging; its Monte Carlo closes the loop with that sensor).
 
@@ -125,66 +149,175 @@ def accuracy(out: Path, seed: int = 0, n_plans: int = 20, runs: int = 10_000, bu
     plans = _plans(scene, sim, n_plans, budget, seed, progress)
     rows: list[dict[str, Any]] = []
     controls = [p.controls.tolist() for p in plans]
-    bar = progress_bar(len(plans) * len(noise_models) * len(sensors), "estimate + Monte Carlo", "plan", progress)
+    bar = progress_bar(
+        len(plans) * len(noise_models) * len(sensors), "estimate + Monte Carlo", "plan", progress
+    )
     for i, plan in enumerate(plans):
         for sensor_name in sensors:
             for model in noise_models:
-                modes: tuple[NoiseModel, ...] = ("persistent",) if model == "persistent" else ("persistent", "per_stage")
+                modes: tuple[NoiseModel, ...] = (
+                    ("persistent",) if model == "persistent" else ("persistent", "per_stage")
+                )
                 n = runs if model == "persistent" or per_stage_runs is None else per_stage_runs
-                row = evaluate_row(sim, plan, model, modes, n, seed + 1, sensor=sensor_name, executor=executor)
+                row = evaluate_row(
+                    sim, plan, model, modes, n, seed + 1, sensor=sensor_name, executor=executor
+                )
                 row["plan"] = i
                 rows.append(row)
                 bar.update(1)
         # Long runs keep what they measured: result.json holds the rows so far until the end.
-        write_json(out / "result.json", {"experiment": experiment, "complete": False, "rows": rows, "controls": controls})
+        write_json(
+            out / "result.json",
+            {"experiment": experiment, "complete": False, "rows": rows, "controls": controls},
+        )
     bar.close()
     summary = []
     for sensor_name in sensors:
         for model in noise_models:
             for mode in ("persistent", "per_stage"):
-                sel = [r for r in rows if r["sensor"] == sensor_name and r["noise_model"] == model and f"mc_{mode}" in r]
+                sel = [
+                    r
+                    for r in rows
+                    if r["sensor"] == sensor_name and r["noise_model"] == model and f"mc_{mode}" in r
+                ]
                 if not sel:
                     continue
                 truth = [r[f"mc_{mode}"]["success_rate"] for r in sel]
                 for m in METHODS:
                     s = error_stats([r[m] for r in sel], truth)
-                    summary.append({"sensor": sensor_name, "noise_model": model, "mc_mode": mode, "method": m,
-                                    "ms": float(np.mean([r[f"{m}_ms"] for r in sel])), **s})
+                    summary.append(
+                        {
+                            "sensor": sensor_name,
+                            "noise_model": model,
+                            "mc_mode": mode,
+                            "method": m,
+                            "ms": float(np.mean([r[f"{m}_ms"] for r in sel])),
+                            **s,
+                        }
+                    )
     per = [r for r in rows if r["noise_model"] == "persistent" and r["sensor"] == sensors[0]]
-    ratios = np.array([np.asarray(r["mc_persistent_final_std"]) / np.asarray(r["predicted_final_std"]) for r in per]) if per else np.zeros((0, 2))
-    runs_text = f"{runs}" if per_stage_runs in (None, runs) else f"{runs} (persistent controller) and {per_stage_runs} (per-stage controller)"
-    lines = [f"{len(plans)} candidate plans of scene `{scene.name}` (RRT seed {seed}), {runs_text} closed-loop "
-             f"Monte-Carlo runs per plan and mode (seed {seed + 1}); {time.perf_counter() - t0:.0f} s in all.", "",
-             "Errors are in probability units (0.01 = 1 percentage point); spread is the standard deviation "
-             "of the error; ms is the mean time of one estimate.", "",
-             *_table(["sensor", "controller / estimate model", "Monte Carlo", "method", "MAE", "spread", "bias", "max", "ms"],
-                     [[s["sensor"], s["noise_model"], s["mc_mode"], s["method"], s["mae"], s["spread"], s["bias"], s["max"],
-                       s["ms"]] for s in summary]), ""]
+    ratios = (
+        np.array(
+            [np.asarray(r["mc_persistent_final_std"]) / np.asarray(r["predicted_final_std"]) for r in per]
+        )
+        if per
+        else np.zeros((0, 2))
+    )
+    runs_text = (
+        f"{runs}"
+        if per_stage_runs in (None, runs)
+        else f"{runs} (persistent controller) and {per_stage_runs} (per-stage controller)"
+    )
+    lines = [
+        f"{len(plans)} candidate plans of scene `{scene.name}` (RRT seed {seed}), {runs_text} closed-loop "
+        f"Monte-Carlo runs per plan and mode (seed {seed + 1}); {time.perf_counter() - t0:.0f} s in all.",
+        "",
+        "Errors are in probability units (0.01 = 1 percentage point); spread is the standard deviation "
+        "of the error; ms is the mean time of one estimate.",
+        "",
+        *_table(
+            [
+                "sensor",
+                "controller / estimate model",
+                "Monte Carlo",
+                "method",
+                "MAE",
+                "spread",
+                "bias",
+                "max",
+                "ms",
+            ],
+            [
+                [
+                    s["sensor"],
+                    s["noise_model"],
+                    s["mc_mode"],
+                    s["method"],
+                    s["mae"],
+                    s["spread"],
+                    s["bias"],
+                    s["max"],
+                    s["ms"],
+                ]
+                for s in summary
+            ],
+        ),
+        "",
+    ]
     if len(ratios):
-        lines += [f"Final tip spread, Monte Carlo ÷ LQG-MP a-priori (persistent, {sensors[0]} sensor): x {np.median(ratios[:, 0]):.2f}, "
-                  f"y {np.median(ratios[:, 1]):.2f} (median over plans; range {ratios.min():.2f}–{ratios.max():.2f}).", ""]
-    lines += ["## Per plan", "",
-              *_table(["plan", "sensor", "model", "truncated", "boole", "lqgmp", "MC persistent", "MC per-stage"],
-                      [[r["plan"], r["sensor"], r["noise_model"], r["truncated"], r["boole"], r["lqgmp"], _rate(r["mc_persistent"]),
-                        _rate(r["mc_per_stage"]) if "mc_per_stage" in r else "—"] for r in rows]),
-              "", "![estimate vs Monte Carlo](estimate_vs_mc.png)"]
+        lines += [
+            f"Final tip spread, Monte Carlo ÷ LQG-MP a-priori (persistent, {sensors[0]} sensor): x {np.median(ratios[:, 0]):.2f}, "
+            f"y {np.median(ratios[:, 1]):.2f} (median over plans; range {ratios.min():.2f}–{ratios.max():.2f}).",
+            "",
+        ]
+    lines += [
+        "## Per plan",
+        "",
+        *_table(
+            ["plan", "sensor", "model", "truncated", "boole", "lqgmp", "MC persistent", "MC per-stage"],
+            [
+                [
+                    r["plan"],
+                    r["sensor"],
+                    r["noise_model"],
+                    r["truncated"],
+                    r["boole"],
+                    r["lqgmp"],
+                    _rate(r["mc_persistent"]),
+                    _rate(r["mc_per_stage"]) if "mc_per_stage" in r else "—",
+                ]
+                for r in rows
+            ],
+        ),
+        "",
+        "![estimate vs Monte Carlo](estimate_vs_mc.png)",
+    ]
     main = [r for r in rows if r["noise_model"] == noise_models[0] and r["sensor"] == sensors[0]]
     plots.save_estimate_vs_mc_figure(
-        out / "estimate_vs_mc.png", [r["mc_persistent"]["success_rate"] for r in main],
-        [r["mc_persistent"]["interval"] for r in main], {m: [r[m] for r in main] for m in METHODS},
-        title=f"{noise_models[0]} model vs persistent Monte Carlo ({runs} runs, {sensors[0]} sensor)")
-    data = {"experiment": experiment, "scene": scene.name, "seed": seed, "runs": runs, "sensors": list(sensors),
-            "per_stage_runs": per_stage_runs or runs, "summary": summary, "rows": rows,
-            "controls": controls, "complete": True}
+        out / "estimate_vs_mc.png",
+        [r["mc_persistent"]["success_rate"] for r in main],
+        [r["mc_persistent"]["interval"] for r in main],
+        {m: [r[m] for r in main] for m in METHODS},
+        title=f"{noise_models[0]} model vs persistent Monte Carlo ({runs} runs, {sensors[0]} sensor)",
+    )
+    data = {
+        "experiment": experiment,
+        "scene": scene.name,
+        "seed": seed,
+        "runs": runs,
+        "sensors": list(sensors),
+        "per_stage_runs": per_stage_runs or runs,
+        "summary": summary,
+        "rows": rows,
+        "controls": controls,
+        "complete": True,
+    }
     return save_experiment_report(out, title, lines, data)
 
 
-def noise_model(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 10, runs: int = 2000, budget: float = 90.0,
-                progress: bool = False, executor: Executor | None = None) -> Path:
+def noise_model(
+    out: Path,
+    seed: int = 0,
+    scene: Scene | None = None,
+    n_plans: int = 10,
+    runs: int = 2000,
+    budget: float = 90.0,
+    progress: bool = False,
+    executor: Executor | None = None,
+) -> Path:
     """Per-stage versus persistent estimates, both against persistent Monte Carlo."""
-    return accuracy(out, seed, n_plans, runs, budget, progress, scene=scene, experiment="noise-model",
-                    title="Noise model: per-stage versus persistent estimates against persistent Monte Carlo",
-                    executor=executor)
+    return accuracy(
+        out,
+        seed,
+        n_plans,
+        runs,
+        budget,
+        progress,
+        scene=scene,
+        experiment="noise-model",
+        title="Noise model: per-stage versus persistent estimates against persistent Monte Carlo",
+        executor=executor,
+    )
 
 
 def _check_loops(loops: Sequence[str]) -> tuple[Loop, ...]:
@@ -196,9 +329,20 @@ def _check_loops(loops: Sequence[str]) -> tuple[Loop, ...]:
     return out  # type: ignore[return-value]
 
 
-def deformation(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 10, runs: int = 2000, budget: float = 90.0,
-                progress: bool = False, seeds: int = 2, executor: Executor | None = None, sensor: Sensor = "tissue",
-                loops: Sequence[Loop] = ("closed", "open"), open_loop_validations: dict[str, Any] | None = None) -> Path:
+def deformation(
+    out: Path,
+    seed: int = 0,
+    scene: Scene | None = None,
+    n_plans: int = 10,
+    runs: int = 2000,
+    budget: float = 90.0,
+    progress: bool = False,
+    seeds: int = 2,
+    executor: Executor | None = None,
+    sensor: Sensor = "tissue",
+    loops: Sequence[Loop] = ("closed", "open"),
+    open_loop_validations: dict[str, Any] | None = None,
+) -> Path:
     """Choose the best plan with a rigid model and with the deformable one (over ``seeds`` planner
     seeds); validate both in the deforming tissue in each of ``loops``: closed (their controllers
     imaging with ``sensor``) and open (the nominal controls alone,
@@ -221,59 +365,151 @@ def deformation(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: i
     for k in range(seeds):
         for rigid in (False, True):
             closed = "closed" in loops
-            r = plan_under_uncertainty(scene, n_plans, budget, seed + k, mc_runs=runs if closed else 0,
-                                       validate_top=1 if closed else 0, rigid_planning=rigid, simulator=sim,
-                                       progress=progress, executor=executor, sensor=sensor)
+            r = plan_under_uncertainty(
+                scene,
+                n_plans,
+                budget,
+                seed + k,
+                mc_runs=runs if closed else 0,
+                validate_top=1 if closed else 0,
+                rigid_planning=rigid,
+                simulator=sim,
+                progress=progress,
+                executor=executor,
+                sensor=sensor,
+            )
             b = r.best
             mc_seed = seed + k + 1  # plan_under_uncertainty's Monte-Carlo seed
-            base = {"seed": seed + k, "model": "rigid" if rigid else "deformable", "sensor": sensor,
-                    "candidates": len(r.candidates)}
+            base = {
+                "seed": seed + k,
+                "model": "rigid" if rigid else "deformable",
+                "sensor": sensor,
+                "candidates": len(r.candidates),
+            }
             if closed:
-                records.append({**base, **_chosen(b, b.probability if b else None, "closed-loop estimate"),
-                                "loop": "closed", "validation": validation_dict(b.validation) if b else None})
+                records.append(
+                    {
+                        **base,
+                        **_chosen(b, b.probability if b else None, "closed-loop estimate"),
+                        "loop": "closed",
+                        "validation": validation_dict(b.validation) if b else None,
+                    }
+                )
             if "open" in loops:
                 # The candidates' controllers are designed in their own model (rigid or deformable),
                 # the constraints are the scene's: as the closed-loop estimate (evaluate_plans).
-                open_estimates = [plan_success_probability(c.controller, scene, loop="open").probability
-                                  for c in r.candidates]
+                open_estimates = [
+                    plan_success_probability(c.controller, scene, loop="open").probability
+                    for c in r.candidates
+                ]
                 best = max(range(len(open_estimates)), key=lambda i: (open_estimates[i], -i), default=None)
                 o = r.candidates[best] if best is not None else None
-                rec = {**base, **_chosen(o, open_estimates[best] if o else None, "open-loop estimate"),
-                       "candidate_estimates": open_estimates, "closed_loop_choice": b.index if b else None}
+                rec = {
+                    **base,
+                    **_chosen(o, open_estimates[best] if o else None, "open-loop estimate"),
+                    "candidate_estimates": open_estimates,
+                    "closed_loop_choice": b.index if b else None,
+                }
                 key = f"{rec['plan']}/{mc_seed}"
                 shared = o is not None and key in done
                 if o is not None and not shared:
-                    done[key] = validation_dict(monte_carlo(sim, o.plan, None, runs, mc_seed, loop="open",
-                                                            progress=progress, executor=executor))
-                records.append({**rec, "loop": "open", "validation": done[key] if o else None, "shared": shared,
-                                "nominal": _nominal_replay(sim, o.plan) if o else None})
-    lines = [f"Scene `{scene.name}`; {n_plans} candidates per run, in each loop the one with the highest estimate "
-             f"of that loop (closed loop: with {sensor}-frame imaging; open loop: without feedback, no sensor), each "
-             f"model estimating in its own tissue model, validated by {runs} runs in the deforming tissue: closed "
-             f"loop (LQG feedback, {sensor}-frame imaging) and open loop (the nominal controls alone; the same "
-             "Monte-Carlo seed). The rigid model plans, linearises and estimates without deformation, and its "
-             "controller tracks the path the rigid model predicts.", ""]
+                    done[key] = validation_dict(
+                        monte_carlo(
+                            sim,
+                            o.plan,
+                            None,
+                            runs,
+                            mc_seed,
+                            loop="open",
+                            progress=progress,
+                            executor=executor,
+                        )
+                    )
+                records.append(
+                    {
+                        **rec,
+                        "loop": "open",
+                        "validation": done[key] if o else None,
+                        "shared": shared,
+                        "nominal": _nominal_replay(sim, o.plan) if o else None,
+                    }
+                )
+    lines = [
+        f"Scene `{scene.name}`; {n_plans} candidates per run, in each loop the one with the highest estimate "
+        f"of that loop (closed loop: with {sensor}-frame imaging; open loop: without feedback, no sensor), each "
+        f"model estimating in its own tissue model, validated by {runs} runs in the deforming tissue: closed "
+        f"loop (LQG feedback, {sensor}-frame imaging) and open loop (the nominal controls alone; the same "
+        "Monte-Carlo seed). The rigid model plans, linearises and estimates without deformation, and its "
+        "controller tracks the path the rigid model predicts.",
+        "",
+    ]
     for loop in loops:
         sel = [rec for rec in records if rec["loop"] == loop]
-        rows = [[rec["seed"], rec["model"], rec["candidates"], rec["estimate"] if rec["estimate"] is not None else "—",
-                 _rate(rec["validation"]) if rec["validation"] else "no plan"] for rec in sel]
-        header = ["seed", "planning model", "candidates", f"estimate (own model, {loop} loop)",
-                  "validated in deforming tissue [95%]"]
-        if loop == "open":  # which plan, what its noise-free run does, and how far the planner's prediction was
+        rows = [
+            [
+                rec["seed"],
+                rec["model"],
+                rec["candidates"],
+                rec["estimate"] if rec["estimate"] is not None else "—",
+                _rate(rec["validation"]) if rec["validation"] else "no plan",
+            ]
+            for rec in sel
+        ]
+        header = [
+            "seed",
+            "planning model",
+            "candidates",
+            f"estimate (own model, {loop} loop)",
+            "validated in deforming tissue [95%]",
+        ]
+        if (
+            loop == "open"
+        ):  # which plan, what its noise-free run does, and how far the planner's prediction was
             header += ["plan (closed loop's)", "noise-free run", "its tip from the predicted, mm"]
-            rows = [row + ([f"#{rec['plan_index']} (#{rec['closed_loop_choice']})",
-                            "succeeds" if rec["nominal"]["success"] else "fails", rec["nominal"]["tip_offset_mm"]]
-                           if rec["nominal"] else ["—", "—", "—"]) for row, rec in zip(rows, sel)]
-        lines += [f"## {'Closed loop' if loop == 'closed' else 'Open loop'}", "", *_table(header, rows), "", _verdict(sel), ""]
-    return save_experiment_report(out, "Deformation: planning with versus without the tissue model", lines,
-                  {"experiment": "deformation", "runs": runs, "sensor": sensor, "loops": list(loops), "records": records})
+            rows = [
+                row
+                + (
+                    [
+                        f"#{rec['plan_index']} (#{rec['closed_loop_choice']})",
+                        "succeeds" if rec["nominal"]["success"] else "fails",
+                        rec["nominal"]["tip_offset_mm"],
+                    ]
+                    if rec["nominal"]
+                    else ["—", "—", "—"]
+                )
+                for row, rec in zip(rows, sel)
+            ]
+        lines += [
+            f"## {'Closed loop' if loop == 'closed' else 'Open loop'}",
+            "",
+            *_table(header, rows),
+            "",
+            _verdict(sel),
+            "",
+        ]
+    return save_experiment_report(
+        out,
+        "Deformation: planning with versus without the tissue model",
+        lines,
+        {
+            "experiment": "deformation",
+            "runs": runs,
+            "sensor": sensor,
+            "loops": list(loops),
+            "records": records,
+        },
+    )
 
 
 def _chosen(c: Any, estimate: float | None, chosen_by: str) -> dict[str, Any]:
     """A deformation record's plan fields: the candidate ``c`` (None: no plan), the estimate that
     chose it and which estimate that was."""
-    return {"estimate": estimate, "chosen_by": chosen_by, "plan_index": c.index if c else None,
-            "plan": plan_id(c.plan.controls, c.plan.reduced) if c else None}
+    return {
+        "estimate": estimate,
+        "chosen_by": chosen_by,
+        "plan_index": c.index if c else None,
+        "plan": plan_id(c.plan.controls, c.plan.reduced) if c else None,
+    }
 
 
 def _nominal_replay(sim: Simulator, plan: Plan) -> dict[str, Any]:
@@ -282,8 +518,7 @@ def _nominal_replay(sim: Simulator, plan: Plan) -> dict[str, Any]:
     made in ``sim``'s own tissue model)."""
     final = sim.rollout(sim.initial_state(), plan.controls)[-1]
     tip = sim.reduced(final)[:2]
-    return {"success": bool(final.success),
-            "tip_offset_mm": float(np.hypot(*(tip - plan.reduced[-1, :2])))}
+    return {"success": bool(final.success), "tip_offset_mm": float(np.hypot(*(tip - plan.reduced[-1, :2])))}
 
 
 def _comparison(d: dict[str, Any] | None, g: dict[str, Any] | None) -> str:
@@ -293,7 +528,9 @@ def _comparison(d: dict[str, Any] | None, g: dict[str, Any] | None) -> str:
     if d["interval"][0] > g["interval"][1]:
         return f"deformable planning is better ({d['success_rate']:.3f} vs {g['success_rate']:.3f}, intervals apart)"
     if g["interval"][0] > d["interval"][1]:
-        return f"rigid planning is better ({g['success_rate']:.3f} vs {d['success_rate']:.3f}, intervals apart)"
+        return (
+            f"rigid planning is better ({g['success_rate']:.3f} vs {d['success_rate']:.3f}, intervals apart)"
+        )
     return f"no significant difference ({d['success_rate']:.3f} vs {g['success_rate']:.3f})"
 
 
@@ -310,41 +547,81 @@ def _verdict(records: list[dict[str, Any]]) -> str:
     return f"Result ({loops.pop()} loop): " + "; ".join(words) + "."
 
 
-def selection(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 10, runs: int = 2000, budget: float = 90.0,
-              progress: bool = False, executor: Executor | None = None) -> Path:
+def selection(
+    out: Path,
+    seed: int = 0,
+    scene: Scene | None = None,
+    n_plans: int = 10,
+    runs: int = 2000,
+    budget: float = 90.0,
+    progress: bool = False,
+    executor: Executor | None = None,
+) -> Path:
     """The highest-estimate candidate versus the shortest one (fewest mm inserted, first found on ties)."""
     check_executor(executor)
     scene = scene or Scene.default()
     sim = Simulator(scene)
-    r = plan_under_uncertainty(scene, n_plans, budget, seed, mc_runs=0, validate_top=0, simulator=sim, progress=progress)
+    r = plan_under_uncertainty(
+        scene, n_plans, budget, seed, mc_runs=0, validate_top=0, simulator=sim, progress=progress
+    )
     if not r.candidates:
         raise ValueError("the planner found no plan")
     best = r.best
     shortest = min(r.candidates, key=lambda c: (c.plan.reduced[-1, 3], c.index))
     picks = {"max-probability": best, "shortest": shortest}
     records = {}
-    validations = monte_carlo_many([MonteCarloRequest(sim, c.plan, c.controller, runs, seed + 1) for c in picks.values()],
-                                   executor, progress)
+    validations = monte_carlo_many(
+        [MonteCarloRequest(sim, c.plan, c.controller, runs, seed + 1) for c in picks.values()],
+        executor,
+        progress,
+    )
     for (name, c), mc in zip(picks.items(), validations):
-        records[name] = {"index": c.index, "estimate": c.probability, "length_mm": float(c.plan.reduced[-1, 3]),
-                         "validation": validation_dict(mc)}
-    lines = [f"Scene `{scene.name}`, {len(r.candidates)} candidates (RRT seed {seed}); each pick validated by {runs} runs.", "",
-             *_table(["selection", "plan", "length mm", "estimate", "Monte Carlo [95%]"],
-                     [[k, v["index"], v["length_mm"], v["estimate"], _rate(v["validation"])] for k, v in records.items()])]
+        records[name] = {
+            "index": c.index,
+            "estimate": c.probability,
+            "length_mm": float(c.plan.reduced[-1, 3]),
+            "validation": validation_dict(mc),
+        }
+    lines = [
+        f"Scene `{scene.name}`, {len(r.candidates)} candidates (RRT seed {seed}); each pick validated by {runs} runs.",
+        "",
+        *_table(
+            ["selection", "plan", "length mm", "estimate", "Monte Carlo [95%]"],
+            [
+                [k, v["index"], v["length_mm"], v["estimate"], _rate(v["validation"])]
+                for k, v in records.items()
+            ],
+        ),
+    ]
     a, b = records["max-probability"]["validation"], records["shortest"]["validation"]
     if records["max-probability"]["index"] == records["shortest"]["index"]:
         lines += ["", "Result: the shortest plan is also the highest-estimate one."]
     else:
         better = a["interval"][0] > b["interval"][1]
-        lines += ["", f"Result: max-probability {a['success_rate']:.3f} vs shortest {b['success_rate']:.3f}"
-                  + (" (intervals apart)." if better else " (intervals overlap).")]
-    return save_experiment_report(out, "Selection: highest estimated probability versus shortest plan", lines,
-                  {"experiment": "selection", "runs": runs, "records": records})
+        lines += [
+            "",
+            f"Result: max-probability {a['success_rate']:.3f} vs shortest {b['success_rate']:.3f}"
+            + (" (intervals apart)." if better else " (intervals overlap)."),
+        ]
+    return save_experiment_report(
+        out,
+        "Selection: highest estimated probability versus shortest plan",
+        lines,
+        {"experiment": "selection", "runs": runs, "records": records},
+    )
 
 
-def softness(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 6, runs: int = 1000, budget: float = 60.0,
-             progress: bool = False, factors: Sequence[float] = (4.0, 2.0, 1.0, 0.5, 0.25),
-             executor: Executor | None = None) -> Path:
+def softness(
+    out: Path,
+    seed: int = 0,
+    scene: Scene | None = None,
+    n_plans: int = 6,
+    runs: int = 1000,
+    budget: float = 60.0,
+    progress: bool = False,
+    factors: Sequence[float] = (4.0, 2.0, 1.0, 0.5, 0.25),
+    executor: Executor | None = None,
+) -> Path:
     """The estimator's error and the linear model's spread as Young's modulus goes stiff → soft."""
     check_executor(executor)
     from ..output import plots
@@ -356,32 +633,90 @@ def softness(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int 
         scene = base.replace_tissue(youngs_modulus=e0 * f)
         sim = Simulator(scene)
         plans = plan_candidates(scene, n_plans, budget, seed, simulator=sim, progress=progress).plans
-        rows = [evaluate_row(sim, p, "persistent", ("persistent",), runs, seed + 1, executor=executor) for p in plans]
+        rows = [
+            evaluate_row(sim, p, "persistent", ("persistent",), runs, seed + 1, executor=executor)
+            for p in plans
+        ]
         truth = [r["mc_persistent"]["success_rate"] for r in rows]
-        ratio = [float(np.mean(np.asarray(r["mc_persistent_final_std"]) / np.asarray(r["predicted_final_std"]))) for r in rows]
-        records.append({"factor": f, "youngs_modulus": e0 * f, "plans": len(plans),
-                        **{m: error_stats([r[m] for r in rows], truth) if rows else None for m in METHODS},
-                        "spread_ratio": float(np.median(ratio)) if rows else None, "rows": rows})
+        ratio = [
+            float(np.mean(np.asarray(r["mc_persistent_final_std"]) / np.asarray(r["predicted_final_std"])))
+            for r in rows
+        ]
+        records.append(
+            {
+                "factor": f,
+                "youngs_modulus": e0 * f,
+                "plans": len(plans),
+                **{m: error_stats([r[m] for r in rows], truth) if rows else None for m in METHODS},
+                "spread_ratio": float(np.median(ratio)) if rows else None,
+                "rows": rows,
+            }
+        )
     ok = [r for r in records if r["plans"]]
-    table = [[r["youngs_modulus"], r["plans"], r["truncated"]["mae"], r["truncated"]["bias"], r["boole"]["mae"],
-              r["lqgmp"]["mae"], r["spread_ratio"]] for r in ok]
-    lines = [f"Default scene with Young's modulus scaled by {', '.join(f'{f:g}' for f in factors)} (E = {e0:g} N/mm² is 1); "
-             f"{n_plans} candidates each, {runs} persistent Monte-Carlo runs per plan.", "",
-             *_table(["E N/mm²", "plans", "truncated MAE", "truncated bias", "Boole MAE", "LQG-MP MAE",
-                      "MC ÷ LQG-MP final spread"], table), "", "![softness](softness.png)"]
+    table = [
+        [
+            r["youngs_modulus"],
+            r["plans"],
+            r["truncated"]["mae"],
+            r["truncated"]["bias"],
+            r["boole"]["mae"],
+            r["lqgmp"]["mae"],
+            r["spread_ratio"],
+        ]
+        for r in ok
+    ]
+    lines = [
+        f"Default scene with Young's modulus scaled by {', '.join(f'{f:g}' for f in factors)} (E = {e0:g} N/mm² is 1); "
+        f"{n_plans} candidates each, {runs} persistent Monte-Carlo runs per plan.",
+        "",
+        *_table(
+            [
+                "E N/mm²",
+                "plans",
+                "truncated MAE",
+                "truncated bias",
+                "Boole MAE",
+                "LQG-MP MAE",
+                "MC ÷ LQG-MP final spread",
+            ],
+            table,
+        ),
+        "",
+        "![softness](softness.png)",
+    ]
     if ok:
-        plots.save_series_figure(out / "softness.png", [r["youngs_modulus"] for r in ok],
-                                 {"truncated MAE": [r["truncated"]["mae"] for r in ok],
-                                  "Boole MAE": [r["boole"]["mae"] for r in ok],
-                                  "LQG-MP MAE": [r["lqgmp"]["mae"] for r in ok],
-                                  "spread ratio − 1": [abs(r["spread_ratio"] - 1) for r in ok]},
-                                 "Young's modulus (N/mm²)", "error", title="Estimator error versus tissue softness", logx=True)
-    return save_experiment_report(out, "Softness: where the linear-Gaussian approximation stops holding", lines,
-                  {"experiment": "softness", "runs": runs, "records": records})
+        plots.save_series_figure(
+            out / "softness.png",
+            [r["youngs_modulus"] for r in ok],
+            {
+                "truncated MAE": [r["truncated"]["mae"] for r in ok],
+                "Boole MAE": [r["boole"]["mae"] for r in ok],
+                "LQG-MP MAE": [r["lqgmp"]["mae"] for r in ok],
+                "spread ratio − 1": [abs(r["spread_ratio"] - 1) for r in ok],
+            },
+            "Young's modulus (N/mm²)",
+            "error",
+            title="Estimator error versus tissue softness",
+            logx=True,
+        )
+    return save_experiment_report(
+        out,
+        "Softness: where the linear-Gaussian approximation stops holding",
+        lines,
+        {"experiment": "softness", "runs": runs, "records": records},
+    )
 
 
-def sensor(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 8, runs: int = 2000, budget: float = 90.0,
-           progress: bool = False, executor: Executor | None = None) -> Path:
+def sensor(
+    out: Path,
+    seed: int = 0,
+    scene: Scene | None = None,
+    n_plans: int = 8,
+    runs: int = 2000,
+    budget: float = 90.0,
+    progress: bool = False,
+    executor: Executor | None = None,
+) -> Path:
     """Tissue-frame versus world-frame imaging: validated success and estimator error."""
     check_executor(executor)
     scene = scene or Scene.default()
@@ -390,21 +725,38 @@ def sensor(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 
     rows = []
     for i, p in enumerate(plans):
         for s in ("tissue", "world"):
-            row = evaluate_row(sim, p, "persistent", ("persistent",), runs, seed + 1, sensor=s, executor=executor)
+            row = evaluate_row(
+                sim, p, "persistent", ("persistent",), runs, seed + 1, sensor=s, executor=executor
+            )
             row["plan"] = i
             rows.append(row)
     summary = {}
     for s in ("tissue", "world"):
         sel = [r for r in rows if r["sensor"] == s]
         truth = [r["mc_persistent"]["success_rate"] for r in sel]
-        summary[s] = {"mean_success": float(np.mean(truth)), **error_stats([r["truncated"] for r in sel], truth)}
-    lines = [f"Scene `{scene.name}`, {len(plans)} candidates, persistent model, {runs} runs per plan and sensor.", "",
-             *_table(["sensor", "mean MC success", "truncated MAE", "bias", "max"],
-                     [[s, v["mean_success"], v["mae"], v["bias"], v["max"]] for s, v in summary.items()]), "",
-             *_table(["plan", "sensor", "estimate", "Monte Carlo [95%]"],
-                     [[r["plan"], r["sensor"], r["truncated"], _rate(r["mc_persistent"])] for r in rows])]
-    return save_experiment_report(out, "Sensor: tissue-frame versus world-frame imaging", lines,
-                  {"experiment": "sensor", "runs": runs, "summary": summary, "rows": rows})
+        summary[s] = {
+            "mean_success": float(np.mean(truth)),
+            **error_stats([r["truncated"] for r in sel], truth),
+        }
+    lines = [
+        f"Scene `{scene.name}`, {len(plans)} candidates, persistent model, {runs} runs per plan and sensor.",
+        "",
+        *_table(
+            ["sensor", "mean MC success", "truncated MAE", "bias", "max"],
+            [[s, v["mean_success"], v["mae"], v["bias"], v["max"]] for s, v in summary.items()],
+        ),
+        "",
+        *_table(
+            ["plan", "sensor", "estimate", "Monte Carlo [95%]"],
+            [[r["plan"], r["sensor"], r["truncated"], _rate(r["mc_persistent"])] for r in rows],
+        ),
+    ]
+    return save_experiment_report(
+        out,
+        "Sensor: tissue-frame versus world-frame imaging",
+        lines,
+        {"experiment": "sensor", "runs": runs, "summary": summary, "rows": rows},
+    )
 
 
 @dataclass(frozen=True)
@@ -518,43 +870,98 @@ def refinement_experiment(
     for i, plan in enumerate(plans):
         r = refine(plan, sim, noise_model=noise_model, **refine_options)
         versions = [(r.initial_plan, r.initial_controller)] + ([(r.plan, r.controller)] if r.accepted else [])
-        validations = monte_carlo_many([MonteCarloRequest(sim, p, c, n_runs, seed, mode) for p, c in versions], executor)
+        validations = monte_carlo_many(
+            [MonteCarloRequest(sim, p, c, n_runs, seed, mode) for p, c in versions], executor
+        )
         before, after = validations[0], validations[-1]
         change = float(np.max(np.abs(r.plan.controls - r.initial_plan.controls) / scale))
-        rows.append(RefinementRow(
-            i, plan.n_stages, r.initial_probability, r.probability, before.success_rate, before.interval,
-            after.success_rate, after.interval, r.accepted, len(r.iterations), r.status, change, r.time_s,
-            int(n_runs),
-        ))
+        rows.append(
+            RefinementRow(
+                i,
+                plan.n_stages,
+                r.initial_probability,
+                r.probability,
+                before.success_rate,
+                before.interval,
+                after.success_rate,
+                after.interval,
+                r.accepted,
+                len(r.iterations),
+                r.status,
+                change,
+                r.time_s,
+                int(n_runs),
+            )
+        )
         bar.update(1)
     bar.close()
     return rows
 
 
-def refinement(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 10, runs: int = 1000, budget: float = 90.0,
-               progress: bool = False, executor: Executor | None = None) -> Path:
+def refinement(
+    out: Path,
+    seed: int = 0,
+    scene: Scene | None = None,
+    n_plans: int = 10,
+    runs: int = 1000,
+    budget: float = 90.0,
+    progress: bool = False,
+    executor: Executor | None = None,
+) -> Path:
     """Candidates before and after chance-constrained refinement, validated by Monte Carlo (the same
     seed for both versions of a plan: common random numbers)."""
     check_executor(executor)
     scene = scene or Scene.default()
     sim = Simulator(scene)
     plans = _plans(scene, sim, n_plans, budget, seed, progress)
-    rows = [r.as_dict() for r in refinement_experiment(sim, plans, runs, seed + 1, progress=progress, executor=executor)]
+    rows = [
+        r.as_dict()
+        for r in refinement_experiment(sim, plans, runs, seed + 1, progress=progress, executor=executor)
+    ]
     improved = sum(r["improved"] for r in rows)
     apart = sum(r["interval_after_lo"] > r["interval_before_hi"] for r in rows)
     worse = sum(r["interval_after_hi"] < r["interval_before_lo"] for r in rows)
-    lines = [f"Scene `{scene.name}`, {len(plans)} candidates (RRT seed {seed}), persistent model; each plan and "
-             f"its refined version validated by {runs} closed-loop runs.", "",
-             *_table(["plan", "stages", "estimate before", "after", "Monte Carlo before [95%]", "after [95%]",
-                      "steps accepted / tried", "ended by", "refine s"],
-                     [[r["plan"], r["stages"], r["estimate_before"], r["estimate_after"],
-                       f"{r['mc_before']:.3f} [{r['interval_before_lo']:.3f}, {r['interval_before_hi']:.3f}]",
-                       f"{r['mc_after']:.3f} [{r['interval_after_lo']:.3f}, {r['interval_after_hi']:.3f}]",
-                       f"{r['accepted']}/{r['iterations']}", r["status"], r["refine_s"]] for r in rows]), "",
-             f"Result: refinement raised the Monte-Carlo success rate on {improved} of {len(rows)} candidates "
-             f"({apart} with disjoint intervals); {worse} got significantly worse."]
-    return save_experiment_report(out, "Refinement: candidates before and after chance-constrained SCP", lines,
-                  {"experiment": "refinement", "runs": runs, "rows": rows})
+    lines = [
+        f"Scene `{scene.name}`, {len(plans)} candidates (RRT seed {seed}), persistent model; each plan and "
+        f"its refined version validated by {runs} closed-loop runs.",
+        "",
+        *_table(
+            [
+                "plan",
+                "stages",
+                "estimate before",
+                "after",
+                "Monte Carlo before [95%]",
+                "after [95%]",
+                "steps accepted / tried",
+                "ended by",
+                "refine s",
+            ],
+            [
+                [
+                    r["plan"],
+                    r["stages"],
+                    r["estimate_before"],
+                    r["estimate_after"],
+                    f"{r['mc_before']:.3f} [{r['interval_before_lo']:.3f}, {r['interval_before_hi']:.3f}]",
+                    f"{r['mc_after']:.3f} [{r['interval_after_lo']:.3f}, {r['interval_after_hi']:.3f}]",
+                    f"{r['accepted']}/{r['iterations']}",
+                    r["status"],
+                    r["refine_s"],
+                ]
+                for r in rows
+            ],
+        ),
+        "",
+        f"Result: refinement raised the Monte-Carlo success rate on {improved} of {len(rows)} candidates "
+        f"({apart} with disjoint intervals); {worse} got significantly worse.",
+    ]
+    return save_experiment_report(
+        out,
+        "Refinement: candidates before and after chance-constrained SCP",
+        lines,
+        {"experiment": "refinement", "runs": runs, "rows": rows},
+    )
 
 
 SUITE_SENSORS: tuple[Sensor, ...] = ("tissue", "world")
@@ -569,8 +976,13 @@ def _read_json(path: Path) -> Any:
         return None
 
 
-def suite_scene(out: Path, scene: Scene, settings: dict[str, Any], progress: bool = False,
-                executor: Executor | None = None) -> dict[str, Any]:
+def suite_scene(
+    out: Path,
+    scene: Scene,
+    settings: dict[str, Any],
+    progress: bool = False,
+    executor: Executor | None = None,
+) -> dict[str, Any]:
     """One scene of the suite: the :func:`deformation` experiment with each of :data:`SUITE_SENSORS`
     (in each of ``settings["loops"]``; a plan both sensors chose is validated in open loop once) and
     the persistent :func:`accuracy` rows with each of ``settings["accuracy_sensors"]``, each in its own
@@ -580,17 +992,46 @@ def suite_scene(out: Path, scene: Scene, settings: dict[str, Any], progress: boo
     s = settings
     t0 = time.perf_counter()
     sim = Simulator(scene)
-    data: dict[str, Any] = {"experiment": "suite-scene", "scene": scene.name, "fingerprint": scene.fingerprint(),
-                            "settings": s, "nodes": len(sim.nodes), "deformation": {}}
+    data: dict[str, Any] = {
+        "experiment": "suite-scene",
+        "scene": scene.name,
+        "fingerprint": scene.fingerprint(),
+        "settings": s,
+        "nodes": len(sim.nodes),
+        "deformation": {},
+    }
     open_loop: dict[str, Any] = {}
     for sensor_name in SUITE_SENSORS:
-        deformation(out / f"deformation-{sensor_name}", s["seed"], scene, s["n_plans"], s["runs"], s["budget"],
-                    progress, seeds=s["seeds"], executor=executor, sensor=sensor_name, loops=s["loops"],
-                    open_loop_validations=open_loop)
-        data["deformation"][sensor_name] = _read_json(out / f"deformation-{sensor_name}" / "result.json")["records"]
+        deformation(
+            out / f"deformation-{sensor_name}",
+            s["seed"],
+            scene,
+            s["n_plans"],
+            s["runs"],
+            s["budget"],
+            progress,
+            seeds=s["seeds"],
+            executor=executor,
+            sensor=sensor_name,
+            loops=s["loops"],
+            open_loop_validations=open_loop,
+        )
+        data["deformation"][sensor_name] = _read_json(out / f"deformation-{sensor_name}" / "result.json")[
+            "records"
+        ]
     try:
-        accuracy(out / "accuracy", s["seed"], s["n_plans"], s["runs"], s["budget"], progress, scene=scene,
-                 noise_models=("persistent",), executor=executor, sensors=s["accuracy_sensors"])
+        accuracy(
+            out / "accuracy",
+            s["seed"],
+            s["n_plans"],
+            s["runs"],
+            s["budget"],
+            progress,
+            scene=scene,
+            noise_models=("persistent",),
+            executor=executor,
+            sensors=s["accuracy_sensors"],
+        )
         acc = _read_json(out / "accuracy" / "result.json")
         data["accuracy"] = {"summary": acc["summary"], "rows": acc["rows"]}
     except ValueError as err:
@@ -607,9 +1048,19 @@ def _point(v: dict[str, Any] | None) -> tuple[float, float, float] | None:
     return None if v is None else (v["success_rate"], *v["interval"])
 
 
-def suite(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 3, runs: int = 200, budget: float = 15.0,
-          progress: bool = False, seeds: int = 2, executor: Executor | None = None,
-          scenes: Sequence[Scene] | None = None, loops: Sequence[Loop] = ("closed", "open")) -> Path:
+def suite(
+    out: Path,
+    seed: int = 0,
+    scene: Scene | None = None,
+    n_plans: int = 3,
+    runs: int = 200,
+    budget: float = 15.0,
+    progress: bool = False,
+    seeds: int = 2,
+    executor: Executor | None = None,
+    scenes: Sequence[Scene] | None = None,
+    loops: Sequence[Loop] = ("closed", "open"),
+) -> Path:
     """The deformation experiment (both sensors, in each of ``loops``) and the accuracy rows on every
     scene of the suite (:func:`~needle_py.tissue.scene.suite_scene_names`; ``scene`` alone, or ``scenes``,
     instead), one folder per scene. Resumable: a scene whose ``result.json`` is complete for these
@@ -622,7 +1073,13 @@ def suite(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 3
     loops = _check_loops(loops)
     if scenes is not None and scene is not None:
         raise ValueError("scenes: give scene or scenes, not both")
-    todo = list(scenes) if scenes is not None else [scene] if scene is not None else [Scene.builtin(n) for n in suite_scene_names()]
+    todo = (
+        list(scenes)
+        if scenes is not None
+        else [scene]
+        if scene is not None
+        else [Scene.builtin(n) for n in suite_scene_names()]
+    )
     if not todo or not all(isinstance(s, Scene) for s in todo):
         raise ValueError("scenes: expected a non-empty sequence of Scene")
     names = [s.name for s in todo]
@@ -631,8 +1088,16 @@ def suite(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 3
     if isinstance(seeds, bool) or not isinstance(seeds, (int, np.integer)) or seeds < 1:
         raise ValueError(f"seeds: must be an integer >= 1, got {seeds!r}")
     # open_loop_choice: scenes run when the open loop reused the closed loop's plan are not kept.
-    settings = {"seed": int(seed), "n_plans": int(n_plans), "runs": int(runs), "budget": float(budget), "seeds": int(seeds),
-                "loops": list(loops), "open_loop_choice": "open-loop estimate", "accuracy_sensors": list(SUITE_SENSORS)}
+    settings = {
+        "seed": int(seed),
+        "n_plans": int(n_plans),
+        "runs": int(runs),
+        "budget": float(budget),
+        "seeds": int(seeds),
+        "loops": list(loops),
+        "open_loop_choice": "open-loop estimate",
+        "accuracy_sensors": list(SUITE_SENSORS),
+    }
     out.mkdir(parents=True, exist_ok=True)
     results = []
     kept = []
@@ -640,8 +1105,12 @@ def suite(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 3
     for sc in todo:
         folder = out / sc.name
         old = _read_json(folder / "result.json")
-        if (isinstance(old, dict) and old.get("complete") is True and old.get("settings") == settings
-                and old.get("fingerprint") == sc.fingerprint()):
+        if (
+            isinstance(old, dict)
+            and old.get("complete") is True
+            and old.get("settings") == settings
+            and old.get("fingerprint") == sc.fingerprint()
+        ):
             results.append(old)
             kept.append(sc.name)
         else:
@@ -652,7 +1121,11 @@ def suite(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 3
     bar.close()
 
     def pick(r: dict[str, Any], sensor_name: str, loop: str, s: int) -> dict[str, dict[str, Any]]:
-        return {rec["model"]: rec for rec in r["deformation"][sensor_name] if rec["seed"] == s and rec["loop"] == loop}
+        return {
+            rec["model"]: rec
+            for rec in r["deformation"][sensor_name]
+            if rec["seed"] == s and rec["loop"] == loop
+        }
 
     # The open loop reads no sensor: one row per seed where both sensors chose the same plans, else
     # one per sensor's choice.
@@ -665,60 +1138,115 @@ def suite(out: Path, seed: int = 0, scene: Scene | None = None, n_plans: int = 3
             for model in ("deformable", "rigid"):
                 for k in range(seeds):
                     shared = loop == "open" and all(
-                        pick(r, first, loop, seed + k)[model]["plan"] == pick(r, other, loop, seed + k)[model]["plan"]
-                        for r in results)
+                        pick(r, first, loop, seed + k)[model]["plan"]
+                        == pick(r, other, loop, seed + k)[model]["plan"]
+                        for r in results
+                    )
                     if shared and sensor_name == other:
                         continue  # the first sensor's series holds these very validations
-                    name = (f"{model}, {sensor_name} sensor, seed {seed + k}" if loop == "closed" else
-                            f"{model}, both sensors' plan, seed {seed + k}" if shared else
-                            f"{model}, plan chosen with {sensor_name} sensor, seed {seed + k}")
-                    series[name] = [_point(pick(r, sensor_name, loop, seed + k)[model]["validation"]) for r in results]
-                    panels.setdefault("closed loop (LQG feedback)" if loop == "closed" else "open loop (nominal controls)",
-                                      []).append(name)
+                    name = (
+                        f"{model}, {sensor_name} sensor, seed {seed + k}"
+                        if loop == "closed"
+                        else f"{model}, both sensors' plan, seed {seed + k}"
+                        if shared
+                        else f"{model}, plan chosen with {sensor_name} sensor, seed {seed + k}"
+                    )
+                    series[name] = [
+                        _point(pick(r, sensor_name, loop, seed + k)[model]["validation"]) for r in results
+                    ]
+                    panels.setdefault(
+                        "closed loop (LQG feedback)" if loop == "closed" else "open loop (nominal controls)",
+                        [],
+                    ).append(name)
     all_truncated: dict[str, list[float]] = {x: [] for x in SUITE_SENSORS}
     all_truth: dict[str, list[float]] = {x: [] for x in SUITE_SENSORS}
     for r in results:
         for loop in loops:
             for k in range(seeds):
-                same = all(pick(r, first, loop, seed + k)[m]["plan"] == pick(r, other, loop, seed + k)[m]["plan"]
-                           for m in ("deformable", "rigid"))
+                same = all(
+                    pick(r, first, loop, seed + k)[m]["plan"] == pick(r, other, loop, seed + k)[m]["plan"]
+                    for m in ("deformable", "rigid")
+                )
                 for sensor_name in SUITE_SENSORS if loop == "closed" or not same else (first,):
                     p = pick(r, sensor_name, loop, seed + k)
                     d, g = p["deformable"]["validation"], p["rigid"]["validation"]
-                    label = (f"closed, {sensor_name} imaging" if loop == "closed" else
-                             "open (both sensors' plan)" if same else f"open, plan chosen with {sensor_name}")
-                    rows.append([r["scene"], r["nodes"], label, seed + k, _rate(d) if d else "no plan",
-                                 _rate(g) if g else "no plan", _comparison(d, g)])
+                    label = (
+                        f"closed, {sensor_name} imaging"
+                        if loop == "closed"
+                        else "open (both sensors' plan)"
+                        if same
+                        else f"open, plan chosen with {sensor_name}"
+                    )
+                    rows.append(
+                        [
+                            r["scene"],
+                            r["nodes"],
+                            label,
+                            seed + k,
+                            _rate(d) if d else "no plan",
+                            _rate(g) if g else "no plan",
+                            _comparison(d, g),
+                        ]
+                    )
         for sensor_name in SUITE_SENSORS:
             sel = [row for row in r["accuracy"]["rows"] if row["sensor"] == sensor_name]
             truth = [row["mc_persistent"]["success_rate"] for row in sel]
             all_truth[sensor_name] += truth
             all_truncated[sensor_name] += [row["truncated"] for row in sel]
             stats = {m: error_stats([row[m] for row in sel], truth) if truth else None for m in METHODS}
-            acc_rows.append([r["scene"], sensor_name, len(truth)] + [stats[m]["mae"] if stats[m] else "—" for m in METHODS]
-                            + [stats["truncated"]["bias"] if stats["truncated"] else "—"])
+            acc_rows.append(
+                [r["scene"], sensor_name, len(truth)]
+                + [stats[m]["mae"] if stats[m] else "—" for m in METHODS]
+                + [stats["truncated"]["bias"] if stats["truncated"] else "—"]
+            )
     overall = {x: error_stats(all_truncated[x], all_truth[x]) for x in SUITE_SENSORS if all_truth[x]}
-    plots.save_success_by_scene_figure(out / "suite.png", names, series,
-                                       title=f"validated success by scene ({runs} runs per plan; x: no plan)", panels=panels)
-    lines = [f"{len(todo)} scenes; per scene and sensor, {seeds} planner seed(s) from {seed}, {n_plans} candidates per "
-             f"run with budget {budget:g} s, the highest-estimate plan of each model validated by {runs} runs in the "
-             f"deforming tissue in {' and '.join(f'{x} loop' for x in loops)} (open loop: the nominal controls alone of "
-             "the plan with the highest open-loop estimate, validated once for a plan both sensors chose); the accuracy rows are "
-             f"{n_plans} candidates (planner seed {seed}), persistent model, each sensor's controller, {runs} Monte-Carlo "
-             f"runs each (seed {seed + 1}). "
-             "Each scene's own reports are in its folder."
-             + (f" Kept from an earlier run: {', '.join(kept)}." if kept else ""), "",
-             "## Deformation: planned with versus without the tissue model", "",
-             *_table(["scene", "nodes", "loop", "seed", "deformable [95%]", "rigid [95%]", "result"], rows), "",
-             "![success by scene](suite.png)", "",
-             "## Accuracy against Monte Carlo (MAE in probability units)", "",
-             *_table(["scene", "sensor", "plans", "truncated MAE", "Boole MAE", "LQG-MP MAE", "truncated bias"], acc_rows), ""]
+    plots.save_success_by_scene_figure(
+        out / "suite.png",
+        names,
+        series,
+        title=f"validated success by scene ({runs} runs per plan; x: no plan)",
+        panels=panels,
+    )
+    lines = [
+        f"{len(todo)} scenes; per scene and sensor, {seeds} planner seed(s) from {seed}, {n_plans} candidates per "
+        f"run with budget {budget:g} s, the highest-estimate plan of each model validated by {runs} runs in the "
+        f"deforming tissue in {' and '.join(f'{x} loop' for x in loops)} (open loop: the nominal controls alone of "
+        "the plan with the highest open-loop estimate, validated once for a plan both sensors chose); the accuracy rows are "
+        f"{n_plans} candidates (planner seed {seed}), persistent model, each sensor's controller, {runs} Monte-Carlo "
+        f"runs each (seed {seed + 1}). "
+        "Each scene's own reports are in its folder."
+        + (f" Kept from an earlier run: {', '.join(kept)}." if kept else ""),
+        "",
+        "## Deformation: planned with versus without the tissue model",
+        "",
+        *_table(["scene", "nodes", "loop", "seed", "deformable [95%]", "rigid [95%]", "result"], rows),
+        "",
+        "![success by scene](suite.png)",
+        "",
+        "## Accuracy against Monte Carlo (MAE in probability units)",
+        "",
+        *_table(
+            ["scene", "sensor", "plans", "truncated MAE", "Boole MAE", "LQG-MP MAE", "truncated bias"],
+            acc_rows,
+        ),
+        "",
+    ]
     for sensor_name, o in overall.items():
-        lines.append(f"Over the suite, {sensor_name} sensor: truncated MAE {o['mae']:.3f}, bias {o['bias']:+.3f}, "
-                     f"max {o['max']:.3f} ({o['n']} plans).")
-    data = {"experiment": "suite", "settings": settings, "scenes": names, "kept": kept,
-            "truncated_overall": overall, "results": results, "complete": True}
+        lines.append(
+            f"Over the suite, {sensor_name} sensor: truncated MAE {o['mae']:.3f}, bias {o['bias']:+.3f}, "
+            f"max {o['max']:.3f} ({o['n']} plans)."
+        )
+    data = {
+        "experiment": "suite",
+        "settings": settings,
+        "scenes": names,
+        "kept": kept,
+        "truncated_overall": overall,
+        "results": results,
+        "complete": True,
+    }
     return save_experiment_report(out, "Scene suite: deformation and accuracy scene by scene", lines, data)
+
 
 EXPERIMENTS: dict[str, Callable[..., Path]] = {
     "accuracy": accuracy,
@@ -738,8 +1266,15 @@ LOOP_EXPERIMENTS: tuple[str, ...] = ("deformation", "suite")
 SENSOR_EXPERIMENTS: tuple[str, ...] = ("accuracy",)
 
 
-def run_experiment(name: str, out: Path, seed: int = 0, progress: bool = False, scene: Scene | None = None,
-                   executor: Executor | None = None, **options: Any) -> Path:
+def run_experiment(
+    name: str,
+    out: Path,
+    seed: int = 0,
+    progress: bool = False,
+    scene: Scene | None = None,
+    executor: Executor | None = None,
+    **options: Any,
+) -> Path:
     """Run experiment ``name`` (a key of :data:`EXPERIMENTS`) into ``out`` on ``scene`` (default: the
     default scene); returns the report path. ``options``: n_plans, runs, budget, and loops for
     :data:`LOOP_EXPERIMENTS`. The Monte Carlos run on ``executor`` (any
@@ -750,12 +1285,16 @@ def run_experiment(name: str, out: Path, seed: int = 0, progress: bool = False, 
     for key, value in options.items():
         if key == "loops":
             if name not in LOOP_EXPERIMENTS:
-                raise ValueError(f"loops: only for the {' and '.join(LOOP_EXPERIMENTS)} experiments, not {name!r}")
+                raise ValueError(
+                    f"loops: only for the {' and '.join(LOOP_EXPERIMENTS)} experiments, not {name!r}"
+                )
             _check_loops(value)
             continue
         if key == "sensors":
             if name not in SENSOR_EXPERIMENTS:
-                raise ValueError(f"sensors: only for the {' and '.join(SENSOR_EXPERIMENTS)} experiment, not {name!r}")
+                raise ValueError(
+                    f"sensors: only for the {' and '.join(SENSOR_EXPERIMENTS)} experiment, not {name!r}"
+                )
             continue  # checked by the experiment before any work
         if key not in ("n_plans", "runs", "budget"):
             raise ValueError(f"{key}: not an experiment option")

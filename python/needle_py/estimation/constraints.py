@@ -41,14 +41,14 @@ from numpy.typing import NDArray
 from scipy.integrate import quad
 from scipy.special import ndtr, owens_t
 
+from .._core import ObstacleGeometry
 from .._util import geometry as geo
 from .._util.arrays import float_array, real_number
-from .._core import ObstacleGeometry
-from .controller import PlanController
 from .._util.choices import Loop, Method
-from .probability import ProbabilityResult, TargetMass, success_probability_linear
-from ..tissue.scene import Scene, Target
 from ..contract import check_system
+from ..tissue.scene import Scene, Target
+from .controller import PlanController
+from .probability import ProbabilityResult, TargetMass, success_probability_linear
 
 __all__ = [
     "NeedleConstraints",
@@ -371,7 +371,10 @@ def needle_success_probability(
 
 
 def plan_success_probability(
-    controller: PlanController, scene: Scene | Any, method: Method = "truncated", loop: Loop = "closed",
+    controller: PlanController,
+    scene: Scene | Any,
+    method: Method = "truncated",
+    loop: Loop = "closed",
     **options: Any,
 ) -> ProbabilityResult:
     """Probability that a plan's closed loop avoids the scene's obstacles, stays in the tissue and
@@ -394,8 +397,15 @@ def plan_success_probability(
         check_system(scene)
         x = controller.x_nominal
         return success_probability_linear(
-            joint.F, joint.G, Q, R0, _on_reduced(scene.stage_constraints(x), x.shape[1], joint.n), method=method,
-            target=_mass_on_reduced(scene.goal_mass(x[-1]), x.shape[1]), n_x=joint.n, **options,
+            joint.F,
+            joint.G,
+            Q,
+            R0,
+            _on_reduced(scene.stage_constraints(x), x.shape[1], joint.n),
+            method=method,
+            target=_mass_on_reduced(scene.goal_mass(x[-1]), x.shape[1]),
+            n_x=joint.n,
+            **options,
         )
     return needle_success_probability(
         joint.F, joint.G, Q, R0, scene, controller.x_nominal, n_x=joint.n, method=method, **options

@@ -23,6 +23,8 @@ import scipy.linalg
 from numpy.typing import NDArray
 
 from .._util.choices import LOOPS, NOISE_MODELS, Loop, NoiseModel, check_choice
+from ..contract import check_system, observation_size
+from ..tissue.scene import Scene
 from .linearization import Linearization
 from .lqg import LqgController, design_lqg, tissue_cost
 from .lqgmp import (
@@ -34,8 +36,6 @@ from .lqgmp import (
     per_stage_model,
     persistent_model,
 )
-from ..tissue.scene import Scene
-from ..contract import check_system, observation_size
 
 
 def plan_id(controls: NDArray[np.float64], reduced: NDArray[np.float64]) -> str:
@@ -62,7 +62,15 @@ class Covariances:
 def covariances(scene: Scene, n_z: int = 2) -> Covariances:
     u = scene.uncertainty
     return Covariances(
-        sp=np.diag([u.log_sigma_youngs_modulus, u.sigma_poisson_ratio, u.log_sigma_friction, u.log_sigma_cutting_force]) ** 2,
+        sp=np.diag(
+            [
+                u.log_sigma_youngs_modulus,
+                u.sigma_poisson_ratio,
+                u.log_sigma_friction,
+                u.log_sigma_cutting_force,
+            ]
+        )
+        ** 2,
         sa=np.diag([u.sigma_insertion, u.sigma_curvature]) ** 2,
         imaging=u.imaging_noise**2 * np.eye(n_z),
         P0=np.diag([u.initial_position, u.initial_position, u.initial_heading, 0.0]) ** 2,
@@ -77,10 +85,14 @@ def system_covariances(system: Any, sensor: str) -> Covariances:
     pm, noise = system.parameter_model, system.noise
     imaging = np.asarray(noise.imaging[sensor], dtype=np.float64)
     if imaging.shape != (n_z, n_z):
-        raise ValueError(f"system.noise.imaging[{sensor!r}]: expected shape ({n_z}, {n_z}), got {imaging.shape}")
+        raise ValueError(
+            f"system.noise.imaging[{sensor!r}]: expected shape ({n_z}, {n_z}), got {imaging.shape}"
+        )
     return Covariances(
-        sp=np.asarray(pm.cov_persistent, dtype=np.float64), sa=np.asarray(pm.cov_actuation, dtype=np.float64),
-        imaging=imaging, P0=np.asarray(noise.P0, dtype=np.float64),
+        sp=np.asarray(pm.cov_persistent, dtype=np.float64),
+        sa=np.asarray(pm.cov_actuation, dtype=np.float64),
+        imaging=imaging,
+        P0=np.asarray(noise.P0, dtype=np.float64),
     )
 
 
@@ -155,8 +167,17 @@ def uncertain_linearization(lin: Linearization, scene: Scene | Any) -> Uncertain
     elif np.any(lin.Hs):
         Hs = lin.Hs
     return UncertainLinearization(
-        A=lin.A, B=lin.B, S=lin.S, V=lin.V, H=H, Hs=Hs, W=lin.W,
-        cov_sp=cov.sp, cov_sa=cov.sa, cov_imaging=imaging, P0=cov.P0,
+        A=lin.A,
+        B=lin.B,
+        S=lin.S,
+        V=lin.V,
+        H=H,
+        Hs=Hs,
+        W=lin.W,
+        cov_sp=cov.sp,
+        cov_sa=cov.sa,
+        cov_imaging=imaging,
+        P0=cov.P0,
     )
 
 
@@ -190,7 +211,9 @@ class PlanController:
         """A-priori distributions of (x̄, x̂) along the plan (LQG-MP)."""
         return apriori_of(self.controller)
 
-    def closed_loop(self, loop: Loop = "closed") -> tuple[ClosedLoop, NDArray[np.float64], NDArray[np.float64]]:
+    def closed_loop(
+        self, loop: Loop = "closed"
+    ) -> tuple[ClosedLoop, NDArray[np.float64], NDArray[np.float64]]:
         """The joint (x̄, x̂) dynamics with their noise covariance Q_t = blockdiag(M_t, N_t) and
         R_0 = diag(P_0, 0) (DESIGN §6), as the estimators take them: (loop, Q (T, q+r, q+r),
         R0 (2n, 2n)).

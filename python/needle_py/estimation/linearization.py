@@ -33,7 +33,6 @@ from numpy.typing import NDArray
 from .. import _core
 from .._util.choices import SENSORS, SOLVERS, Sensor, Solver, check_choice
 from .._util.parallel import run_tasks
-from ..planning.planner import Plan
 from ..contract import (
     check_system,
     checked_observation,
@@ -42,6 +41,7 @@ from ..contract import (
     history_sensors,
     observation_size,
 )
+from ..planning.planner import Plan
 from ..tissue.simulator import DEFAULT_BAND_WIDTH, Simulator
 
 #: Columns of S and H^s, rows of Φ's parameter axis: the persistent parameters, log where marked.
@@ -106,8 +106,13 @@ class Linearization:
 
 
 def linearize(
-    sim: Simulator | Any, plan: Plan, sensor: Sensor | str = "tissue", solver: Solver | None = None,
-    band_width: float = DEFAULT_BAND_WIDTH, executor: Executor | None = None, band: Any = None,
+    sim: Simulator | Any,
+    plan: Plan,
+    sensor: Sensor | str = "tissue",
+    solver: Solver | None = None,
+    band_width: float = DEFAULT_BAND_WIDTH,
+    executor: Executor | None = None,
+    band: Any = None,
 ) -> Linearization:
     """Linearise ``sim`` around ``plan`` by central finite differences (DESIGN §5).
 
@@ -139,12 +144,25 @@ def linearize(
         band = sim.condensed_band(plan.states[-1].shaft_material(), band_width)
     elif not isinstance(band, _core.Band):
         raise ValueError(f"band: expected a condensed band of this simulator, got {type(band).__name__}")
-    core = sim._core.linearize(plan.states, np.ascontiguousarray(plan.controls, dtype=np.float64), sensor, band)
+    core = sim._core.linearize(
+        plan.states, np.ascontiguousarray(plan.controls, dtype=np.float64), sensor, band
+    )
     n_z = core.H.shape[1]
     return Linearization(
-        A=core.A, B=core.B, V=core.V, S=core.S, Phi=core.Phi, H=core.H, Hs=core.Hs, W=np.eye(n_z),
-        sensor=sensor, x_nominal=np.asarray(plan.reduced, dtype=np.float64),
-        u_nominal=np.asarray(plan.controls, dtype=np.float64), Psi=core.Psi, Gamma=core.Gamma, Omega=core.Omega,
+        A=core.A,
+        B=core.B,
+        V=core.V,
+        S=core.S,
+        Phi=core.Phi,
+        H=core.H,
+        Hs=core.Hs,
+        W=np.eye(n_z),
+        sensor=sensor,
+        x_nominal=np.asarray(plan.reduced, dtype=np.float64),
+        u_nominal=np.asarray(plan.controls, dtype=np.float64),
+        Psi=core.Psi,
+        Gamma=core.Gamma,
+        Omega=core.Omega,
     )
 
 
@@ -171,7 +189,9 @@ def _stage_jacobians(task: tuple[Any, Any, NDArray[np.float64]]) -> tuple[NDArra
         xp, xm = x.copy(), x.copy()
         xp[j] += h
         xm[j] -= h
-        A[:, j] = _difference(after(system.with_reduced(y, xp), u, s0), after(system.with_reduced(y, xm), u, s0), 2.0 * h)
+        A[:, j] = _difference(
+            after(system.with_reduced(y, xp), u, s0), after(system.with_reduced(y, xm), u, s0), 2.0 * h
+        )
     for j, h in enumerate(np.asarray(steps.u, dtype=np.float64)):
         up, um = u.copy(), u.copy()
         up[j] += h
@@ -179,7 +199,9 @@ def _stage_jacobians(task: tuple[Any, Any, NDArray[np.float64]]) -> tuple[NDArra
         B[:, j] = _difference(after(y, up, s0), after(y, um, s0), 2.0 * h)
     for j in range(pm.n_actuation):
         h = float(pm.fd_steps[n_p + j])
-        V[:, j] = _difference(after(y, u, pm.shifted(s0, n_p + j, h)), after(y, u, pm.shifted(s0, n_p + j, -h)), 2.0 * h)
+        V[:, j] = _difference(
+            after(y, u, pm.shifted(s0, n_p + j, h)), after(y, u, pm.shifted(s0, n_p + j, -h)), 2.0 * h
+        )
     return A, B, V
 
 
@@ -192,12 +214,17 @@ def _observation_jacobian(task: tuple[Any, Any, str, int]) -> NDArray[np.float64
         xp, xm = x.copy(), x.copy()
         xp[j] += h
         xm[j] -= h
-        H[:, j] = _difference(checked_observation(system, system.with_reduced(y, xp), sensor, n_z),
-                              checked_observation(system, system.with_reduced(y, xm), sensor, n_z), 2.0 * h)
+        H[:, j] = _difference(
+            checked_observation(system, system.with_reduced(y, xp), sensor, n_z),
+            checked_observation(system, system.with_reduced(y, xm), sensor, n_z),
+            2.0 * h,
+        )
     return H
 
 
-def _track(task: tuple[Any, Any, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], str, int]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def _track(
+    task: tuple[Any, Any, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], str, int],
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """x_t, z_t of a rollout of ``controls`` from y with parameters ``first`` in its first stage
     and ``rest`` after it: (k+1, n_x), (k+1, n_z)."""
     system, y, controls, first, rest, sensor, n_z = task
@@ -209,7 +236,9 @@ def _track(task: tuple[Any, Any, NDArray[np.float64], NDArray[np.float64], NDArr
     return np.array(xs), np.array(zs)
 
 
-def finite_differences(system: Any, plan: Plan, sensor: str, executor: Executor | None = None) -> Linearization:
+def finite_differences(
+    system: Any, plan: Plan, sensor: str, executor: Executor | None = None
+) -> Linearization:
     """Linearise any :class:`~needle_py.contract.System` around ``plan`` by the scheme of DESIGN §5,
     in Python.
 
@@ -247,8 +276,12 @@ def finite_differences(system: Any, plan: Plan, sensor: str, executor: Executor 
     V = np.array([j[2] for j in stages])
     H = np.array(run_tasks(_observation_jacobian, [(system, y, sensor, n_z) for y in plan.states], executor))
     sides = [pm.fd_half_widths(j) for j in range(n_p)]
-    shifted = [pm.shifted(s0, j, sign * h) for j, (hp, hm) in enumerate(sides) for sign, h in ((1, hp), (-1, hm))]
-    tracks = run_tasks(_track, [(system, plan.states[0], controls, s, s, sensor, n_z) for s in shifted], executor)
+    shifted = [
+        pm.shifted(s0, j, sign * h) for j, (hp, hm) in enumerate(sides) for sign, h in ((1, hp), (-1, hm))
+    ]
+    tracks = run_tasks(
+        _track, [(system, plan.states[0], controls, s, s, sensor, n_z) for s in shifted], executor
+    )
     n_x = A.shape[1]
     Phi, Psi = np.zeros((T + 1, n_x, n_p)), np.zeros((T + 1, n_z, n_p))
     for j, (hp, hm) in enumerate(sides):
@@ -261,13 +294,27 @@ def finite_differences(system: Any, plan: Plan, sensor: str, executor: Executor 
     if sensor in history_sensors(system):
         Gamma, Omega = _noise_responses(system, plan, controls, sensor, n_z, executor)
     lin = Linearization(
-        A=A, B=B, V=V, S=S, Phi=Phi, H=H, Hs=Hs, W=np.eye(n_z), sensor=sensor,  # type: ignore[arg-type]
-        x_nominal=np.asarray(plan.reduced, dtype=np.float64), u_nominal=controls, Psi=Psi, Gamma=Gamma, Omega=Omega,
+        A=A,
+        B=B,
+        V=V,
+        S=S,
+        Phi=Phi,
+        H=H,
+        Hs=Hs,
+        W=np.eye(n_z),
+        sensor=sensor,  # type: ignore[arg-type]
+        x_nominal=np.asarray(plan.reduced, dtype=np.float64),
+        u_nominal=controls,
+        Psi=Psi,
+        Gamma=Gamma,
+        Omega=Omega,
     )
     for name in ("A", "B", "V", "S", "Phi", "H", "Hs", "Psi", "Gamma", "Omega"):
         value = getattr(lin, name)
         if value is not None and not np.all(np.isfinite(value)):
-            raise ValueError(f"linearize: {name} is not finite (system.step or system.observe returned a non-smooth response)")
+            raise ValueError(
+                f"linearize: {name} is not finite (system.step or system.observe returned a non-smooth response)"
+            )
     return lin
 
 
@@ -297,7 +344,9 @@ def _noise_responses(
                 moved.append((0.0, y0))
         (hp, yp), (hm, ym) = moved
         if hp == hm:
-            raise ValueError(f"system.with_reduced: refuses the initial state moved either way in {system.state_names[src]}")
+            raise ValueError(
+                f"system.with_reduced: refuses the initial state moved either way in {system.state_names[src]}"
+            )
         widths.append(hp - hm)
         firsts.append(0)
         tasks += [(system, yp, controls, s0, s0, sensor, n_z), (system, ym, controls, s0, s0, sensor, n_z)]
@@ -306,7 +355,10 @@ def _noise_responses(
             h = float(pm.fd_steps[n_p + j])
             widths.append(2.0 * h)
             firsts.append(k)
-            tasks += [(system, plan.states[k], controls[k:], pm.shifted(s0, n_p + j, e), s0, sensor, n_z) for e in (h, -h)]
+            tasks += [
+                (system, plan.states[k], controls[k:], pm.shifted(s0, n_p + j, e), s0, sensor, n_z)
+                for e in (h, -h)
+            ]
     tracks = run_tasks(_track, tasks, executor)
     n_src = n_x + n_a * T
     Gamma, Omega = np.zeros((T + 1, n_src, n_x)), np.zeros((T + 1, n_src, n_z))
@@ -315,6 +367,6 @@ def _noise_responses(
         first = firsts[src]
         # A stage's actuation error acts on the states after it, not on the one it starts from.
         skip = int(src >= n_x)
-        Gamma[first + skip:, src] = _difference(xp[skip:], xm[skip:], widths[src])
-        Omega[first + skip:, src] = _difference(zp[skip:], zm[skip:], widths[src])
+        Gamma[first + skip :, src] = _difference(xp[skip:], xm[skip:], widths[src])
+        Omega[first + skip :, src] = _difference(zp[skip:], zm[skip:], widths[src])
     return Gamma, Omega

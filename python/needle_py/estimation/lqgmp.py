@@ -345,8 +345,19 @@ class UncertainLinearization:
         _symmetric_psd("P0", P0[None])
         _symmetric_psd("cov_sp", cov_sp[None])
         _symmetric_psd("cov_sa", cov_sa[None])
-        checked = {"A": A, "B": B, "S": S, "V": V, "H": H, "Hs": Hs, "W": W, "cov_sp": cov_sp,
-                   "cov_sa": cov_sa, "cov_imaging": cov_imaging, "P0": P0}
+        checked = {
+            "A": A,
+            "B": B,
+            "S": S,
+            "V": V,
+            "H": H,
+            "Hs": Hs,
+            "W": W,
+            "cov_sp": cov_sp,
+            "cov_sa": cov_sa,
+            "cov_imaging": cov_imaging,
+            "P0": P0,
+        }
         for name, value in checked.items():
             object.__setattr__(self, name, value)
 

@@ -48,7 +48,6 @@ from scipy.special import gammainc, log_ndtr, ndtr
 from .._util.arrays import float_array
 from .._util.choices import METHODS, Method, check_choice
 
-
 #: ``(a (k, n_x), b (k,))`` or None for a stage without constraints.
 StageConstraints = tuple[Any, Any] | None
 #: ``constraints(t, mean (n_x,), cov (n_x, n_x)) -> (a, b) or None``.

@@ -6,4 +6,10 @@ report with its files (:mod:`.report`: ``report.md``, ``result.json``, ``plans.n
 
 from .report import FIGURES, register_system_figure, result_dict, save_experiment_report, save_pipeline_result
 
-__all__ = ["FIGURES", "register_system_figure", "result_dict", "save_experiment_report", "save_pipeline_result"]
+__all__ = [
+    "FIGURES",
+    "register_system_figure",
+    "result_dict",
+    "save_experiment_report",
+    "save_pipeline_result",
+]

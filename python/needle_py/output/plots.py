@@ -162,20 +162,43 @@ def draw_scene(ax: Axes, scene: Scene, *, names: bool = True, alpha: float = 0.3
     ring = np.vstack([poly, poly[:1]])
     ax.plot(*ring.T, color=TISSUE_COLOR, lw=1.0, zorder=2)
     for k, e in enumerate(scene.tissue.fixed_edges):
-        ax.plot(*ring[[e, e + 1]].T, color=TISSUE_COLOR, lw=3.0, solid_capstyle="butt", zorder=2,
-                label="fixed boundary" if k == 0 else None)
+        ax.plot(
+            *ring[[e, e + 1]].T,
+            color=TISSUE_COLOR,
+            lw=3.0,
+            solid_capstyle="butt",
+            zorder=2,
+            label="fixed boundary" if k == 0 else None,
+        )
     for i, obstacle in enumerate(scene.obstacles):
         p = np.asarray(obstacle.polygon)
-        ax.fill(*p.T, color=OBSTACLE_COLOR, alpha=alpha, lw=0, zorder=3,
-                label="obstacles" if i == 0 else None)
+        ax.fill(
+            *p.T, color=OBSTACLE_COLOR, alpha=alpha, lw=0, zorder=3, label="obstacles" if i == 0 else None
+        )
         ax.plot(*np.vstack([p, p[:1]]).T, color=OBSTACLE_COLOR, lw=0.8, zorder=3)
         if names:
             # Below the polygon, so that paths crossing the middle do not hide the name.
-            ax.annotate(_obstacle_label(obstacle), (p[:, 0].mean(), p[:, 1].min()), xytext=(0, -2),
-                        textcoords="offset points", ha="center", va="top", fontsize=8, color="darkred",
-                        zorder=3.5, bbox=_LABEL_BOX)
-    ax.fill(*_target_outline(scene).T, color=TARGET_COLOR, alpha=0.6, lw=0.8, ec=TARGET_COLOR, zorder=3,
-            label="target")
+            ax.annotate(
+                _obstacle_label(obstacle),
+                (p[:, 0].mean(), p[:, 1].min()),
+                xytext=(0, -2),
+                textcoords="offset points",
+                ha="center",
+                va="top",
+                fontsize=8,
+                color="darkred",
+                zorder=3.5,
+                bbox=_LABEL_BOX,
+            )
+    ax.fill(
+        *_target_outline(scene).T,
+        color=TARGET_COLOR,
+        alpha=0.6,
+        lw=0.8,
+        ec=TARGET_COLOR,
+        zorder=3,
+        label="target",
+    )
     needle = scene.needle
     ax.plot(*needle.entry, marker="o", ms=4, color=NEEDLE_COLOR, ls="none", zorder=5, label="entry")
     ax.set_aspect("equal")
@@ -198,8 +221,13 @@ def draw_world(ax: Axes, sim: Simulator, state: State, *, show_reference: bool =
         ring = _densify(np.asarray(obstacle.polygon))
         if show_reference:
             ax.plot(*ring.T, color=OBSTACLE_COLOR, lw=0.8, ls="--", alpha=0.6, zorder=3)
-        ax.fill(*sim.world_points(state, ring).T, color=OBSTACLE_COLOR, alpha=0.45, zorder=3,
-                label="obstacles" if i == 0 else None)
+        ax.fill(
+            *sim.world_points(state, ring).T,
+            color=OBSTACLE_COLOR,
+            alpha=0.45,
+            zorder=3,
+            label="obstacles" if i == 0 else None,
+        )
     ring = _target_outline(scene)
     if show_reference:
         ax.plot(*ring.T, color=TARGET_COLOR, lw=0.8, ls="--", alpha=0.7, zorder=3, label="at rest")
@@ -207,8 +235,13 @@ def draw_world(ax: Axes, sim: Simulator, state: State, *, show_reference: bool =
     shaft = state.shaft_world()
     ax.plot(*shaft.T, color=NEEDLE_COLOR, lw=1.8, zorder=4, label="needle")
     pose = state.tip_pose
-    ax.annotate("", xy=pose[:2] + 3 * np.array([np.cos(pose[2]), np.sin(pose[2])]), xytext=pose[:2],
-                arrowprops={"arrowstyle": "->", "color": NEEDLE_COLOR}, zorder=5)
+    ax.annotate(
+        "",
+        xy=pose[:2] + 3 * np.array([np.cos(pose[2]), np.sin(pose[2])]),
+        xytext=pose[:2],
+        arrowprops={"arrowstyle": "->", "color": NEEDLE_COLOR},
+        zorder=5,
+    )
     ax.set_aspect("equal")
     ax.set_xlabel("x (mm)")
     ax.set_ylabel("y (mm)")
@@ -246,13 +279,27 @@ def save_deformed_figure(path: str | Path, sim: Simulator, state: State, title: 
     magnitude = np.hypot(*(world - sim.nodes).T)
 
     def draw(fig: Figure, ax: Axes) -> None:
-        shade = ax.tripcolor(world[:, 0], world[:, 1], sim.triangles, magnitude, shading="gouraud",
-                             cmap=_light_blues(), vmin=0.0, vmax=max(float(magnitude.max()), 1e-9), zorder=0)
+        shade = ax.tripcolor(
+            world[:, 0],
+            world[:, 1],
+            sim.triangles,
+            magnitude,
+            shading="gouraud",
+            cmap=_light_blues(),
+            vmin=0.0,
+            vmax=max(float(magnitude.max()), 1e-9),
+            zorder=0,
+        )
         draw_world(ax, sim, state)
         fig.colorbar(shade, ax=ax, shrink=0.8, label="tissue displacement |U| (mm)")
-        ax.set_title(title or (
-            f"{sim.scene.name}: deformed tissue at stage {state.stage}, L = {state.inserted_length:.1f} mm, "
-            f"target moved {sim.target_displacement(state):.2f} mm"), fontsize=10)
+        ax.set_title(
+            title
+            or (
+                f"{sim.scene.name}: deformed tissue at stage {state.stage}, L = {state.inserted_length:.1f} mm, "
+                f"target moved {sim.target_displacement(state):.2f} mm"
+            ),
+            fontsize=10,
+        )
         ax.legend(loc="upper left", fontsize=8, framealpha=0.9)
 
     return _figure(path, (9, 6.6), draw)
@@ -281,8 +328,10 @@ def save_candidates_figure(
         Index of the chosen candidate.
     """
     if isinstance(paths, np.ndarray) and paths.ndim == 2:
-        raise ValueError("paths: expected a sequence of (T_i+1, 2) tip paths, got one array of shape "
-                         f"{paths.shape}; wrap a single path in a list")
+        raise ValueError(
+            "paths: expected a sequence of (T_i+1, 2) tip paths, got one array of shape "
+            f"{paths.shape}; wrap a single path in a list"
+        )
     tips = [_tip_path(f"paths[{i}]", p) for i, p in enumerate(paths)]
     if not tips:
         raise ValueError("paths: no candidate paths")
@@ -301,14 +350,27 @@ def save_candidates_figure(
                 ax.plot(*tips[i].T, color=cmap(norm(prob[i])), lw=1.2, alpha=0.9, zorder=4)
         if best is not None:
             p = tips[best]
-            ax.plot(*p.T, color=cmap(norm(prob[best])), lw=3.2, zorder=5,
-                    path_effects=[Stroke(linewidth=5.0, foreground="k"), Normal()],
-                    label=f"chosen: candidate {best}, P = {prob[best]:.2f}")
-            ax.annotate(f"#{best}", p[-1], xytext=(6, 4), textcoords="offset points", fontsize=9,
-                        fontweight="bold", zorder=6)
+            ax.plot(
+                *p.T,
+                color=cmap(norm(prob[best])),
+                lw=3.2,
+                zorder=5,
+                path_effects=[Stroke(linewidth=5.0, foreground="k"), Normal()],
+                label=f"chosen: candidate {best}, P = {prob[best]:.2f}",
+            )
+            ax.annotate(
+                f"#{best}",
+                p[-1],
+                xytext=(6, 4),
+                textcoords="offset points",
+                fontsize=9,
+                fontweight="bold",
+                zorder=6,
+            )
         fig.colorbar(ScalarMappable(norm, cmap), ax=ax, shrink=0.8, label="estimated probability of success")
-        ax.set_title(title or f"{sim.scene.name}: {len(tips)} candidate plans (tip paths, tissue frame)",
-                     fontsize=10)
+        ax.set_title(
+            title or f"{sim.scene.name}: {len(tips)} candidate plans (tip paths, tissue frame)", fontsize=10
+        )
         ax.legend(loc="upper left", fontsize=8, framealpha=0.9)
 
     return _figure(path, (9, 6.2), draw)
@@ -394,11 +456,29 @@ def save_uncertainty_figure(
 
         if runs is not None:
             for i, run in enumerate(runs):
-                ax.plot(*run.T, color="tab:blue", lw=0.6, alpha=0.4, zorder=4,
-                        label=f"Monte Carlo ({len(runs)} runs)" if i == 0 else None)
-        ax.add_collection(EllipseCollection(
-            widths, heights, angles, units="xy", offsets=nominal, offset_transform=ax.transData,
-            facecolors="tab:orange", edgecolors="darkorange", alpha=0.3, lw=0.6, zorder=5))
+                ax.plot(
+                    *run.T,
+                    color="tab:blue",
+                    lw=0.6,
+                    alpha=0.4,
+                    zorder=4,
+                    label=f"Monte Carlo ({len(runs)} runs)" if i == 0 else None,
+                )
+        ax.add_collection(
+            EllipseCollection(
+                widths,
+                heights,
+                angles,
+                units="xy",
+                offsets=nominal,
+                offset_transform=ax.transData,
+                facecolors="tab:orange",
+                edgecolors="darkorange",
+                alpha=0.3,
+                lw=0.6,
+                zorder=5,
+            )
+        )
         ax.plot([], [], color="tab:orange", lw=6, alpha=0.5, label=f"{k_sigma:g}σ tip ellipses (a priori)")
         ax.plot(*nominal.T, color=NEEDLE_COLOR, lw=1.2, marker=".", ms=3, zorder=6, label="nominal tip path")
 
@@ -420,19 +500,33 @@ def save_uncertainty_figure(
         zoom.set_title(f"near the end (dotted square), {k_sigma:g}σ ellipses", fontsize=10)
 
         band = k_sigma * sigma_across
-        side.fill_between(stages, -band, band, color="tab:orange", alpha=0.25, lw=0,
-                          label=f"±{k_sigma:g}σ (a priori)")
+        side.fill_between(
+            stages, -band, band, color="tab:orange", alpha=0.25, lw=0, label=f"±{k_sigma:g}σ (a priori)"
+        )
         side.axhline(0.0, color=NEEDLE_COLOR, lw=1.2, label="nominal")
         if runs is not None:
             across = np.einsum("kti,ti->kt", runs - nominal, normal)
             for i, a in enumerate(across):
-                side.plot(stages, a, color="tab:blue", lw=0.8, alpha=0.7,
-                          label="Monte-Carlo runs" if i == 0 else None)
+                side.plot(
+                    stages,
+                    a,
+                    color="tab:blue",
+                    lw=0.8,
+                    alpha=0.7,
+                    label="Monte-Carlo runs" if i == 0 else None,
+                )
             spread = band > 0
             if spread.any():
                 outside = np.abs(across[:, spread]) > band[spread]
-                side.text(0.98, 0.02, f"{100 * outside.mean():.0f}% of run-stages outside ±{k_sigma:g}σ",
-                          transform=side.transAxes, ha="right", va="bottom", fontsize=8)
+                side.text(
+                    0.98,
+                    0.02,
+                    f"{100 * outside.mean():.0f}% of run-stages outside ±{k_sigma:g}σ",
+                    transform=side.transAxes,
+                    ha="right",
+                    va="bottom",
+                    fontsize=8,
+                )
         side.set_xlabel("stage t")
         side.set_ylabel("deviation across the nominal path (mm, + = left)")
         side.set_xlim(0, max(1, n - 1))
@@ -491,14 +585,43 @@ def save_estimate_vs_mc_figure(
         markers = "osD^vP*X"
         for j, (name, est) in enumerate(series.items()):
             color = f"C{j}"
-            ax.errorbar(rates, est, xerr=xerr, fmt="none",
-                        ecolor=color, elinewidth=0.8, capsize=2, alpha=0.45, zorder=2)
+            ax.errorbar(
+                rates,
+                est,
+                xerr=xerr,
+                fmt="none",
+                ecolor=color,
+                elinewidth=0.8,
+                capsize=2,
+                alpha=0.45,
+                zorder=2,
+            )
             mae = float(np.abs(est - rates).mean())
-            ax.plot(rates, est, ls="none", marker=markers[j % len(markers)], ms=5, color=color, mec="k",
-                    mew=0.4, zorder=3, label=f"{name} (mean |error| {mae:.3f})")
+            ax.plot(
+                rates,
+                est,
+                ls="none",
+                marker=markers[j % len(markers)],
+                ms=5,
+                color=color,
+                mec="k",
+                mew=0.4,
+                zorder=3,
+                label=f"{name} (mean |error| {mae:.3f})",
+            )
             if best is not None:
-                ax.plot(rates[best], est[best], ls="none", marker="o", ms=15, mfc="none", mec="k", mew=1.4,
-                        zorder=4, label="chosen plan" if j == 0 else None)
+                ax.plot(
+                    rates[best],
+                    est[best],
+                    ls="none",
+                    marker="o",
+                    ms=15,
+                    mfc="none",
+                    mec="k",
+                    mew=1.4,
+                    zorder=4,
+                    label="chosen plan" if j == 0 else None,
+                )
         ax.set_xlim(-0.02, 1.02)
         ax.set_ylim(-0.02, 1.02)
         ax.set_aspect("equal")
@@ -608,9 +731,13 @@ def save_success_by_scene_figure(
         missing = np.array([e is None for e in entries])
         v = float_array(f"series[{name!r}]", [(0.0, 0.0, 0.0) if e is None else e for e in entries], (n, 3))
         if ((v < 0) | (v > 1)).any() or (v[:, 1] > v[:, 0]).any() or (v[:, 0] > v[:, 2]).any():
-            raise ValueError(f"series[{name!r}]: each entry must be (rate, lo, hi) with 0 <= lo <= rate <= hi <= 1")
+            raise ValueError(
+                f"series[{name!r}]: each entry must be (rate, lo, hi) with 0 <= lo <= rate <= hi <= 1"
+            )
         values[str(name)] = (v, missing)
-    groups = {"": list(values)} if panels is None else {str(k): [str(x) for x in v] for k, v in panels.items()}
+    groups = (
+        {"": list(values)} if panels is None else {str(k): [str(x) for x in v] for k, v in panels.items()}
+    )
     drawn = [x for v in groups.values() for x in v]
     if not groups or any(not v for v in groups.values()) or sorted(drawn) != sorted(values):
         raise ValueError("panels: each panel names some series, and every series is in exactly one panel")
@@ -625,11 +752,23 @@ def save_success_by_scene_figure(
                 x = np.arange(n) - 0.4 + width * (j + 0.5)
                 ok = ~missing
                 color = f"C{j % 10}"
-                ax.errorbar(x[ok], v[ok, 0], yerr=np.c_[v[ok, 0] - v[ok, 1], v[ok, 2] - v[ok, 0]].T,
-                            fmt=markers[j % len(markers)], color=color, mec="k", mew=0.4, ms=5, capsize=2,
-                            elinewidth=0.9, label=name)
+                ax.errorbar(
+                    x[ok],
+                    v[ok, 0],
+                    yerr=np.c_[v[ok, 0] - v[ok, 1], v[ok, 2] - v[ok, 0]].T,
+                    fmt=markers[j % len(markers)],
+                    color=color,
+                    mec="k",
+                    mew=0.4,
+                    ms=5,
+                    capsize=2,
+                    elinewidth=0.9,
+                    label=name,
+                )
                 if missing.any():
-                    ax.plot(x[missing], np.zeros(int(missing.sum())), ls="none", marker="x", color=color, ms=6)
+                    ax.plot(
+                        x[missing], np.zeros(int(missing.sum())), ls="none", marker="x", color=color, ms=6
+                    )
             ax.set_xticks(np.arange(n), names, rotation=30, ha="right", fontsize=8)
             ax.set_xlim(-0.6, n - 0.4)
             ax.set_ylim(-0.03, 1.03)
@@ -642,6 +781,7 @@ def save_success_by_scene_figure(
 
     k = len(groups)
     return _figure(path, (k * max(6.4, 1.1 * n + 2.0), 4.6), draw, ncols=k, sharey=True)
+
 
 def save_labels_figure(
     path: str | Path,
@@ -667,7 +807,9 @@ def save_labels_figure(
     """
     image = np.asarray(labels)
     if image.ndim != 2 or image.dtype.kind not in "iub":
-        raise ValueError(f"labels: expected a 2-D integer image, got shape {image.shape}, dtype {image.dtype}")
+        raise ValueError(
+            f"labels: expected a 2-D integer image, got shape {image.shape}, dtype {image.dtype}"
+        )
     sp = float_array("spacing", spacing, (2,))
     org = float_array("origin", origin, (2,))
     values = np.unique(image)
@@ -679,9 +821,15 @@ def save_labels_figure(
         greys = ListedColormap(_cmap("Greys")(np.linspace(0.05, 0.5, max(len(values), 2))))
         index = np.searchsorted(values, image)
         lo, hi = org - 0.5 * sp, org + (np.array(image.shape) - 0.5) * sp
-        shown = ax.imshow(index.T, origin="lower", extent=(lo[0], hi[0], lo[1], hi[1]), cmap=greys,
-                          norm=BoundaryNorm(np.arange(len(values) + 1) - 0.5, greys.N), interpolation="nearest",
-                          zorder=0)
+        shown = ax.imshow(
+            index.T,
+            origin="lower",
+            extent=(lo[0], hi[0], lo[1], hi[1]),
+            cmap=greys,
+            norm=BoundaryNorm(np.arange(len(values) + 1) - 0.5, greys.N),
+            interpolation="nearest",
+            zorder=0,
+        )
         draw_scene(ax, scene)
         ax.set_xlim(lo[0], hi[0])
         ax.set_ylim(lo[1], hi[1])
@@ -733,8 +881,17 @@ def save_manipulation_figure(
         ax.fill(corners[:, 0], corners[:, 1], **kw)
 
     def draw(fig: Figure, ax: Axes) -> None:
-        shade = ax.tripcolor(world[:, 0], world[:, 1], tissue.triangles, magnitude, shading="gouraud",
-                             cmap=_light_blues(), vmin=0.0, vmax=max(float(magnitude.max()), 1e-9), zorder=0)
+        shade = ax.tripcolor(
+            world[:, 0],
+            world[:, 1],
+            tissue.triangles,
+            magnitude,
+            shading="gouraud",
+            cmap=_light_blues(),
+            vmin=0.0,
+            vmax=max(float(magnitude.max()), 1e-9),
+            zorder=0,
+        )
         ax.triplot(world[:, 0], world[:, 1], tissue.triangles, color="0.6", lw=0.3, zorder=1)
         W, H = scene.width, scene.height
         ax.plot([0, W, W, 0, 0], [0, 0, H, H, 0], ls="--", color=TISSUE_COLOR, lw=0.8, label="slice at rest")
@@ -743,15 +900,30 @@ def save_manipulation_figure(
         patch = patch[np.argsort(patch[:, 0])]
         ax.plot(patch[:, 0], patch[:, 1], color="tab:purple", lw=4, label="grasped patch")
         lo, hi = scene.workspace_low, scene.workspace_high
-        ax.plot([lo[0], hi[0], hi[0], lo[0], lo[0]], [lo[1], lo[1], hi[1], hi[1], lo[1]], color="tab:purple",
-                lw=0.8, ls=":", label="gripper workspace")
+        ax.plot(
+            [lo[0], hi[0], hi[0], lo[0], lo[0]],
+            [lo[1], lo[1], hi[1], hi[1], lo[1]],
+            color="tab:purple",
+            lw=0.8,
+            ls=":",
+            label="gripper workspace",
+        )
         band(ax, scene.corridor_half_width, color=OBSTACLE_COLOR, alpha=0.15, lw=0, label="needle corridor")
         band(ax, scene.goal_tolerance, color=TARGET_COLOR, alpha=0.3, lw=0, label="goal band")
         line = p + np.outer(ts, along)
         ax.plot(line[:, 0], line[:, 1], color=NEEDLE_COLOR, lw=1.2, label="biopsy needle line")
         ax.plot(disc_world[:, 0], disc_world[:, 1], color=TARGET_COLOR, lw=0.8)
         ax.plot(*lesion, "o", color=TARGET_COLOR, ms=7, mec="k", label="lesion", zorder=5)
-        ax.plot(landmarks[:, 0], landmarks[:, 1], "-s", color=OBSTACLE_COLOR, ms=5, mec="k", label="vessel landmarks", zorder=5)
+        ax.plot(
+            landmarks[:, 0],
+            landmarks[:, 1],
+            "-s",
+            color=OBSTACLE_COLOR,
+            ms=5,
+            mec="k",
+            label="vessel landmarks",
+            zorder=5,
+        )
         ax.plot(*gripper, "P", color="tab:purple", ms=9, mec="k", label="gripper", zorder=5)
         if trail.shape[0]:
             ax.plot(trail[:, 0], trail[:, 1], ".-", color=TARGET_COLOR, lw=0.8, ms=3, zorder=4)
@@ -764,7 +936,10 @@ def save_manipulation_figure(
         ax.set_ylabel("y (mm)")
         fig.colorbar(shade, ax=ax, shrink=0.8, label="tissue displacement |U| (mm)")
         offset = float(scene.line_offsets(lesion[None])[0])
-        ax.set_title(title or f"{scene.name}: stage {state.stage}, lesion {offset:+.2f} mm from the needle line", fontsize=10)
+        ax.set_title(
+            title or f"{scene.name}: stage {state.stage}, lesion {offset:+.2f} mm from the needle line",
+            fontsize=10,
+        )
         ax.legend(loc="lower right", fontsize=7, framealpha=0.9)
 
     return _figure(path, (9, 6.6), draw)

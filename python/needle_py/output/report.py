@@ -11,18 +11,18 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from .._util.files import write_text
-from ..systems.manipulation import ManipulationSimulator
-from ..validation.montecarlo import MonteCarloResult
-from ..planning.planner import PLANS_FORMAT, Plan, save_plans, write_plans
 from ..pipeline.results import Candidate, PipelineResult
+from ..planning.planner import PLANS_FORMAT, Plan, save_plans, write_plans
+from ..systems.manipulation import ManipulationSimulator
 from ..tissue.simulator import SMALL_DISPLACEMENT_LIMIT
+from ..validation.montecarlo import MonteCarloResult
 
 FIGURES = {
     "scene": "scene.png",
@@ -57,9 +57,17 @@ def system_figure(system: Any) -> SystemFigure | None:
 def validation_dict(mc: MonteCarloResult | None, needle: bool = True) -> dict[str, Any] | None:
     if mc is None:
         return None
-    return {"success_rate": mc.success_rate, "interval": list(mc.interval), "n_runs": mc.n_runs,
-            "counts": dict(mc.counts), "mode": mc.mode, "seed": mc.seed, "solver": mc.solver if needle else None,
-            "fallbacks": mc.fallbacks if needle else None, "band": mc.band if needle else None}
+    return {
+        "success_rate": mc.success_rate,
+        "interval": list(mc.interval),
+        "n_runs": mc.n_runs,
+        "counts": dict(mc.counts),
+        "mode": mc.mode,
+        "seed": mc.seed,
+        "solver": mc.solver if needle else None,
+        "fallbacks": mc.fallbacks if needle else None,
+        "band": mc.band if needle else None,
+    }
 
 
 def candidate_dict(c: Candidate, needle: bool = True) -> dict[str, Any]:
@@ -88,8 +96,14 @@ def result_dict(result: PipelineResult) -> dict[str, Any]:
         "system": type(result.simulator).__name__,
         "settings": dict(result.settings),
         "timings_s": dict(result.timings),
-        "planning": {"status": p.status, "message": p.message, "plans": len(p.plans), "tree_size": p.tree_size,
-                     "iterations": p.iterations, "time_to_first_s": p.time_to_first},
+        "planning": {
+            "status": p.status,
+            "message": p.message,
+            "plans": len(p.plans),
+            "tree_size": p.tree_size,
+            "iterations": p.iterations,
+            "time_to_first_s": p.time_to_first,
+        },
         "candidates": [candidate_dict(c, result.needle) for c in result.candidates],
         "chosen": result.chosen,
         "ranking": {"consistent": consistent, "message": message},
@@ -120,20 +134,28 @@ def report_markdown(result: PipelineResult, files: dict[str, Path]) -> str:
     needle = result.needle
     name, fingerprint = result.scene_identity()
     if needle:
-        intro = (f"Scene fingerprint `{fingerprint[:16]}`; {len(result.simulator.nodes)} mesh nodes. "
-                 f"Seed {s['seed']}; noise model `{s['noise_model']}`, `{s['sensor']}` sensor"
-                 f"{'; planned in rigid tissue (baseline)' if s['rigid_planning'] else ''}"
-                 f"{'; candidates refined' if s.get('refined') else ''}.")
-        planned = (f"1. RRT through the deforming tissue: {result.planning.message} "
-                   f"({result.planning.tree_size} nodes, {result.planning.iterations} expansions).")
+        intro = (
+            f"Scene fingerprint `{fingerprint[:16]}`; {len(result.simulator.nodes)} mesh nodes. "
+            f"Seed {s['seed']}; noise model `{s['noise_model']}`, `{s['sensor']}` sensor"
+            f"{'; planned in rigid tissue (baseline)' if s['rigid_planning'] else ''}"
+            f"{'; candidates refined' if s.get('refined') else ''}."
+        )
+        planned = (
+            f"1. RRT through the deforming tissue: {result.planning.message} "
+            f"({result.planning.tree_size} nodes, {result.planning.iterations} expansions)."
+        )
     else:
         system = result.simulator
-        intro = (f"System `{type(system).__name__}`"
-                 f"{f', scene fingerprint `{fingerprint[:16]}`' if fingerprint else ''}: "
-                 f"{len(system.state_names)} reduced states, {len(system.control_names)} controls. "
-                 f"Seed {s['seed']}; noise model `{s['noise_model']}`, `{s['sensor']}` sensor.")
-        planned = (f"1. RRT over the system contract (`plan_system`): {result.planning.message} "
-                   f"({result.planning.tree_size} nodes, {result.planning.iterations} expansions).")
+        intro = (
+            f"System `{type(system).__name__}`"
+            f"{f', scene fingerprint `{fingerprint[:16]}`' if fingerprint else ''}: "
+            f"{len(system.state_names)} reduced states, {len(system.control_names)} controls. "
+            f"Seed {s['seed']}; noise model `{s['noise_model']}`, `{s['sensor']}` sensor."
+        )
+        planned = (
+            f"1. RRT over the system contract (`plan_system`): {result.planning.message} "
+            f"({result.planning.tree_size} nodes, {result.planning.iterations} expansions)."
+        )
     lines = [
         f"# needle_py: plan under uncertainty on {'scene' if needle else 'system'} `{name}`",
         "",
@@ -145,7 +167,8 @@ def report_markdown(result: PipelineResult, files: dict[str, Path]) -> str:
         "2. Each candidate linearised by finite differences, given an LQG controller and its "
         "probability of success estimated with truncated Gaussians (Boole and LQG-MP as baselines).",
         f"3. The {s['validate_top']} best-estimated candidates validated by {s['mc_runs']} closed-loop "
-        f"Monte-Carlo runs each (`{s['mc_mode']}` {'tissue ' if needle else ''}parameters)." if s["mc_runs"]
+        f"Monte-Carlo runs each (`{s['mc_mode']}` {'tissue ' if needle else ''}parameters)."
+        if s["mc_runs"]
         else "3. No validation.",
         "",
         "## Timings",
@@ -156,8 +179,9 @@ def report_markdown(result: PipelineResult, files: dict[str, Path]) -> str:
         "",
         "## Candidates",
         "",
-        "| # | stages | length mm | estimate | ms | Boole | LQG-MP | Monte Carlo [95%] |" if needle else
-        "| # | stages | estimate | ms | Boole | LQG-MP | Monte Carlo [95%] |",
+        "| # | stages | length mm | estimate | ms | Boole | LQG-MP | Monte Carlo [95%] |"
+        if needle
+        else "| # | stages | estimate | ms | Boole | LQG-MP | Monte Carlo [95%] |",
         "|---:|---:|---:|---:|---:|---:|---:|---|" if needle else "|---:|---:|---:|---:|---:|---:|---|",
     ]
     for c in sorted(result.candidates, key=lambda c: -c.probability):
@@ -166,34 +190,49 @@ def report_markdown(result: PipelineResult, files: dict[str, Path]) -> str:
         lines.append(
             f"| {c.index}{mark} | {c.plan.n_stages} |{length} {c.probability:.3f} | "
             f"{1e3 * c.estimate.time_s:.1f} | {c.baselines.get('boole', math.nan):.3f} | "
-            f"{c.baselines.get('lqgmp', math.nan):.3f} | {_fmt_interval(c.validation)} |")
+            f"{c.baselines.get('lqgmp', math.nan):.3f} | {_fmt_interval(c.validation)} |"
+        )
     lines += ["", "## Chosen plan", ""]
     best = result.best
     if best is None:
         lines.append("No plan reached the target." if needle else "No plan reached the goal.")
     else:
-        lines.append(f"Candidate #{best.index}: {best.plan.n_stages} stages, estimated probability of success "
-                     f"{best.probability:.3f}, validated {_fmt_interval(best.validation)}.")
+        lines.append(
+            f"Candidate #{best.index}: {best.plan.n_stages} stages, estimated probability of success "
+            f"{best.probability:.3f}, validated {_fmt_interval(best.validation)}."
+        )
         if best.validation is not None:
             k = best.validation.counts
-            lines.append(f"Outcomes over {best.validation.n_runs} runs: {k['success']} success, {k['collided']} "
-                         f"collided, {k['exited']} {'left the tissue' if needle else 'left the workspace'}, "
-                         f"{k['missed']} missed the {'target' if needle else 'goal'}.")
+            lines.append(
+                f"Outcomes over {best.validation.n_runs} runs: {k['success']} success, {k['collided']} "
+                f"collided, {k['exited']} {'left the tissue' if needle else 'left the workspace'}, "
+                f"{k['missed']} missed the {'target' if needle else 'goal'}."
+            )
         if needle and not s["rigid_planning"] and best.plan.states:
             moved = result.simulator.displacement_fraction(best.plan.states[-1])
-            lines.append(f"Largest tissue displacement at its end: {moved:.0%} of the tissue's smaller side "
-                         f"(the small-strain model's range ends near {SMALL_DISPLACEMENT_LIMIT:.0%})"
-                         f"{'.' if moved <= SMALL_DISPLACEMENT_LIMIT else ': **beyond it, the estimates are unreliable**.'}")
+            lines.append(
+                f"Largest tissue displacement at its end: {moved:.0%} of the tissue's smaller side "
+                f"(the small-strain model's range ends near {SMALL_DISPLACEMENT_LIMIT:.0%})"
+                f"{'.' if moved <= SMALL_DISPLACEMENT_LIMIT else ': **beyond it, the estimates are unreliable**.'}"
+            )
         if not needle:
-            lines += ["", "Controls (" + ", ".join(result.simulator.control_names) + ") per stage: "
-                      + "; ".join("(" + ", ".join(f"{v:.3f}" for v in u) + ")" for u in best.plan.controls) + "."]
+            lines += [
+                "",
+                "Controls ("
+                + ", ".join(result.simulator.control_names)
+                + ") per stage: "
+                + "; ".join("(" + ", ".join(f"{v:.3f}" for v in u) + ")" for u in best.plan.controls)
+                + ".",
+            ]
         lines += ["", f"Ranking: {message}." if consistent else f"**Ranking: {message}.**"]
     if files:
         lines += ["", "## Files", "", *[f"- `{p.name}`" for p in files.values()], "- `result.json`"]
-    for key, title in (("scene", "Deformed tissue at the end of the chosen plan" if needle else "End of the chosen plan"),
-                       ("candidates", "Candidates coloured by estimated probability"),
-                       ("uncertainty", "Chosen plan: 2σ tip ellipses and Monte-Carlo trajectories"),
-                       ("estimate_vs_mc", "Estimate versus Monte Carlo")):
+    for key, title in (
+        ("scene", "Deformed tissue at the end of the chosen plan" if needle else "End of the chosen plan"),
+        ("candidates", "Candidates coloured by estimated probability"),
+        ("uncertainty", "Chosen plan: 2σ tip ellipses and Monte-Carlo trajectories"),
+        ("estimate_vs_mc", "Estimate versus Monte Carlo"),
+    ):
         if key in files:
             lines += ["", f"### {title}", "", f"![{title}]({files[key].name})"]
     return "\n".join(lines) + "\n"
@@ -208,35 +247,52 @@ def save_figures(result: PipelineResult, out: Path) -> dict[str, Path]:
         return files
     if result.needle:
         final = sim.rollout(sim.initial_state(), best.plan.controls)[-1]
-        files["scene"] = plots.save_deformed_figure(out / FIGURES["scene"], sim, final,
-                                                    title=f"{result.scene.name}: end of plan #{best.index}")
+        files["scene"] = plots.save_deformed_figure(
+            out / FIGURES["scene"], sim, final, title=f"{result.scene.name}: end of plan #{best.index}"
+        )
         files["candidates"] = plots.save_candidates_figure(
-            out / FIGURES["candidates"], sim, [c.plan.path for c in result.candidates],
-            [c.probability for c in result.candidates], chosen=result.chosen)
+            out / FIGURES["candidates"],
+            sim,
+            [c.plan.path for c in result.candidates],
+            [c.probability for c in result.candidates],
+            chosen=result.chosen,
+        )
         tip_covs = best.controller.apriori().cov[:, :2, :2]
         traj = best.validation.trajectories if best.validation is not None else None
         files["uncertainty"] = plots.save_uncertainty_figure(
-            out / FIGURES["uncertainty"], sim, best.plan.path, tip_covs,
+            out / FIGURES["uncertainty"],
+            sim,
+            best.plan.path,
+            tip_covs,
             trajectories=traj if traj is not None and len(traj) else None,
-            title=f"plan #{best.index}: estimate {best.probability:.3f}")
+            title=f"plan #{best.index}: estimate {best.probability:.3f}",
+        )
     else:
         save = system_figure(sim)
         if save is not None:
-            files["scene"] = save(out / FIGURES["scene"], sim, best.plan.states[-1],
-                                  title=f"{result.scene_identity()[0]}: end of plan #{best.index} "
-                                        f"(estimate {best.probability:.3f})",
-                                  path_states=best.plan.states)
+            files["scene"] = save(
+                out / FIGURES["scene"],
+                sim,
+                best.plan.states[-1],
+                title=f"{result.scene_identity()[0]}: end of plan #{best.index} "
+                f"(estimate {best.probability:.3f})",
+                path_states=best.plan.states,
+            )
     validated = [c for c in result.candidates if c.validation is not None]
     if validated:
         files["estimate_vs_mc"] = plots.save_estimate_vs_mc_figure(
             out / FIGURES["estimate_vs_mc"],
             [c.validation.success_rate for c in validated],
             [c.validation.interval for c in validated],
-            {"truncated": [c.probability for c in validated],
-             "boole": [c.baselines["boole"] for c in validated],
-             "lqgmp": [c.baselines["lqgmp"] for c in validated]},
+            {
+                "truncated": [c.probability for c in validated],
+                "boole": [c.baselines["boole"] for c in validated],
+                "lqgmp": [c.baselines["lqgmp"] for c in validated],
+            },
             chosen=next(i for i, c in enumerate(validated) if c.index == result.chosen)
-            if any(c.index == result.chosen for c in validated) else None)
+            if any(c.index == result.chosen for c in validated)
+            else None,
+        )
     return files
 
 
@@ -248,9 +304,16 @@ def save_system_plans(path: Path, plans: Sequence[Plan], result: PipelineResult)
     controls from the system's initial state at its nominal parameters: ``Plan.from_controls``)."""
     name, fingerprint = result.scene_identity()
     system = result.simulator
-    meta = {"format": PLANS_FORMAT, "scene_fingerprint": fingerprint, "scene_name": name, "rigid": False,
-            "n_plans": len(plans), "system": type(system).__name__, "state_names": list(system.state_names),
-            "control_names": list(system.control_names)}
+    meta = {
+        "format": PLANS_FORMAT,
+        "scene_fingerprint": fingerprint,
+        "scene_name": name,
+        "rigid": False,
+        "n_plans": len(plans),
+        "system": type(system).__name__,
+        "state_names": list(system.state_names),
+        "control_names": list(system.control_names),
+    }
     return write_plans(path, plans, meta)
 
 
@@ -261,8 +324,11 @@ def save_pipeline_result(result: PipelineResult, out: str | Path, figures: bool 
     files: dict[str, Path] = {}
     if result.candidates:
         plans = [c.plan for c in result.candidates]
-        files["plans"] = (save_plans(out / "plans.npz", plans, result.scene) if result.needle
-                          else save_system_plans(out / "plans.npz", plans, result))
+        files["plans"] = (
+            save_plans(out / "plans.npz", plans, result.scene)
+            if result.needle
+            else save_system_plans(out / "plans.npz", plans, result)
+        )
     if figures:
         files.update(save_figures(result, out))
     data = result_dict(result)
@@ -273,5 +339,3 @@ def save_pipeline_result(result: PipelineResult, out: str | Path, figures: bool 
     write_text(out / "report.md", report_markdown(result, {k: v for k, v in files.items() if k != "result"}))
     files["report"] = out / "report.md"
     return files
-
-

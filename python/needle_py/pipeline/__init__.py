@@ -9,9 +9,22 @@ estimate its probability of success, choose the best and validate it by closed-l
 """
 
 from .results import CANDIDATE_FIELDS, RESULT_FIELDS, Candidate, PipelineResult
-from .workflow import assess_plan, evaluate_plans, plan_under_uncertainty, rebase, warn_beyond_small_displacement
+from .workflow import (
+    assess_plan,
+    evaluate_plans,
+    plan_under_uncertainty,
+    rebase,
+    warn_beyond_small_displacement,
+)
 
 __all__ = [
-    "CANDIDATE_FIELDS", "Candidate", "PipelineResult", "RESULT_FIELDS", "assess_plan", "evaluate_plans",
-    "plan_under_uncertainty", "rebase", "warn_beyond_small_displacement",
+    "CANDIDATE_FIELDS",
+    "Candidate",
+    "PipelineResult",
+    "RESULT_FIELDS",
+    "assess_plan",
+    "evaluate_plans",
+    "plan_under_uncertainty",
+    "rebase",
+    "warn_beyond_small_displacement",
 ]

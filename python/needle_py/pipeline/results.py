@@ -9,32 +9,32 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from ..contract import System
 from ..estimation.controller import PlanController
-from ..validation.montecarlo import MonteCarloResult
-from ..planning.planner import Plan, PlanningResult
 from ..estimation.probability import ProbabilityResult
+from ..planning.planner import Plan, PlanningResult
 from ..tissue.scene import Scene
 from ..tissue.simulator import Simulator
-from ..contract import System
+from ..validation.montecarlo import MonteCarloResult
 
 #: Fields of ``result.json`` (``candidates[i]`` entries in :data:`CANDIDATE_FIELDS`).
 RESULT_FIELDS: dict[str, str] = {
-    "format": "\"needle_py.result\", version 1",
+    "format": '"needle_py.result", version 1',
     "scene": "name and fingerprint of the scene (sha256 of its canonical form); for a System those of its "
-             "``scene`` attribute when it has a name and a fingerprint(), else the system's class name and a "
-             "null fingerprint",
+    "``scene`` attribute when it has a name and a fingerprint(), else the system's class name and a "
+    "null fingerprint",
     "system": "class name of the simulator: Simulator (the needle) or the System's",
     "settings": "the arguments of the run: n_candidates, time_budget_s, seed, noise_model, sensor, "
-                "mc_runs, validate_top, mc_mode, rigid_planning, refined, solver (these three null for a "
-                "System); aim_inside when the run planned a needle scene; for a System also planner (max_iterations, max_stages, n_controls, "
-                "min_final_distance of plan_system)",
+    "mc_runs, validate_top, mc_mode, rigid_planning, refined, solver (these three null for a "
+    "System); aim_inside when the run planned a needle scene; for a System also planner (max_iterations, max_stages, n_controls, "
+    "min_final_distance of plan_system)",
     "timings_s": "wall time per phase: planning, linearisation, design, estimation (truncated), baselines "
-                 "(Boole and LQG-MP estimates), validation, total",
+    "(Boole and LQG-MP estimates), validation, total",
     "planning": "status (found / partial / no_plan), message, plans, tree_size, iterations, time_to_first_s",
     "candidates": "one entry per candidate plan, in the planner's order",
     "chosen": "index of the chosen plan (highest estimated probability), or null without plans",
     "ranking": "consistent (bool): the chosen plan's validated rate is at least every other validated "
-               "candidate's within the 95% intervals; message: the same in words",
+    "candidate's within the 95% intervals; message: the same in words",
 }
 CANDIDATE_FIELDS: dict[str, str] = {
     "index": "position in the planner's list",
@@ -48,9 +48,9 @@ CANDIDATE_FIELDS: dict[str, str] = {
     "lqgmp": "LQG-MP chi-square estimate (the baseline)",
     "linearisation_s": "wall time of the plan's linearisation, s",
     "validation": "null, or success_rate, interval (95% Wilson), n_runs, counts (success, collided, "
-                  "exited, missed), mode, seed, solver (condensed / full), fallbacks (runs that left the "
-                  "condensed band and finished with full steps), band (dofs, nodes, nbytes, margin, radius); "
-                  "solver, fallbacks and band are null for a System",
+    "exited, missed), mode, seed, solver (condensed / full), fallbacks (runs that left the "
+    "condensed band and finished with full steps), band (dofs, nodes, nbytes, margin, radius); "
+    "solver, fallbacks and band are null for a System",
 }
 
 
@@ -107,7 +107,11 @@ class PipelineResult:
         """(name, fingerprint) of the scene: the needle's; a System's ``scene`` attribute when it has
         a ``name`` and a ``fingerprint()``; else the system's class name and None."""
         scene = self.scene
-        if scene is not None and isinstance(getattr(scene, "name", None), str) and callable(getattr(scene, "fingerprint", None)):
+        if (
+            scene is not None
+            and isinstance(getattr(scene, "name", None), str)
+            and callable(getattr(scene, "fingerprint", None))
+        ):
             return scene.name, str(scene.fingerprint())
         return type(self.simulator).__name__, None
 
@@ -121,16 +125,23 @@ class PipelineResult:
         if best is None or best.validation is None:
             return True, "no validated plan"
         lo = best.validation.interval[0]
-        beaten = [c for c in self.candidates
-                  if c is not best and c.validation is not None and c.validation.interval[1] < lo]
+        beaten = [
+            c
+            for c in self.candidates
+            if c is not best and c.validation is not None and c.validation.interval[1] < lo
+        ]
         others = [c for c in self.candidates if c is not best and c.validation is not None]
         # Mis-ranked: another validated candidate's rate is above the chosen one's, beyond both intervals.
         better = [c for c in others if c.validation.interval[0] > best.validation.interval[1]]
         if better:
             names = ", ".join(f"#{c.index} ({c.validation.success_rate:.3f})" for c in better)
-            return False, (f"the estimate mis-ranked the plans: {names} validated above the chosen "
-                           f"#{best.index} ({best.validation.success_rate:.3f}) beyond both intervals")
+            return False, (
+                f"the estimate mis-ranked the plans: {names} validated above the chosen "
+                f"#{best.index} ({best.validation.success_rate:.3f}) beyond both intervals"
+            )
         if not others:
             return True, "only the chosen plan was validated"
-        return True, (f"the chosen plan #{best.index} validated at least as well as the {len(others)} other "
-                      f"validated candidates within the intervals ({len(beaten)} significantly worse)")
+        return True, (
+            f"the chosen plan #{best.index} validated at least as well as the {len(others)} other "
+            f"validated candidates within the intervals ({len(beaten)} significantly worse)"
+        )

@@ -17,19 +17,36 @@ from typing import Any
 
 import numpy as np
 
-from ..estimation.constraints import plan_success_probability
+from .._util.choices import (
+    DEFAULT_SENSOR,
+    NOISE_MODELS,
+    SENSORS,
+    SOLVERS,
+    NoiseModel,
+    Sensor,
+    Solver,
+    check_choice,
+)
 from .._util.parallel import check_executor
 from .._util.progress import progress_iter
-from .._util.choices import DEFAULT_SENSOR, NOISE_MODELS, SENSORS, SOLVERS, NoiseModel, Sensor, Solver, check_choice
+from ..contract import System, check_system
+from ..estimation.constraints import plan_success_probability
 from ..estimation.controller import PlanController, design_controller
 from ..estimation.linearization import linearize
-from ..validation.montecarlo import MonteCarloRequest, monte_carlo_many
-from ..planning.planner import Plan, PlannerSettings, PlanningResult, SystemPlannerSettings, plan_candidates, plan_system
 from ..estimation.probability import ProbabilityResult
-from .results import Candidate, PipelineResult
+from ..planning.planner import (
+    Plan,
+    PlannerSettings,
+    PlanningResult,
+    SystemPlannerSettings,
+    plan_candidates,
+    plan_system,
+)
 from ..tissue.scene import Scene
 from ..tissue.simulator import SMALL_DISPLACEMENT_LIMIT, Simulator
-from ..contract import System, check_system
+from ..validation.montecarlo import MonteCarloRequest, monte_carlo_many
+from .results import Candidate, PipelineResult
+
 
 def assess_plan(
     sim: Simulator | Any,
@@ -134,7 +151,11 @@ def plan_under_uncertainty(
 
     A needle-only option given for a System, or ``planner`` for a Scene, is a ValueError naming it.
     """
-    for name, value, low in (("n_candidates", n_candidates, 1), ("mc_runs", mc_runs, 0), ("validate_top", validate_top, 0)):
+    for name, value, low in (
+        ("n_candidates", n_candidates, 1),
+        ("mc_runs", mc_runs, 0),
+        ("validate_top", validate_top, 0),
+    ):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
             raise ValueError(f"{name}: must be an integer >= {low}, got {value!r}")
     if mc_runs > 0 and validate_top < 1:
@@ -145,10 +166,27 @@ def plan_under_uncertainty(
     if isinstance(scene_or_system, Simulator):
         raise ValueError("scene_or_system: give the needle's Scene (and its Simulator as simulator=)")
     if not isinstance(scene_or_system, Scene):
-        _refuse_needle_options(rigid_planning=rigid_planning, simulator=simulator, refine=refine, solver=solver,
-                               aim_inside=aim_inside)
-        return _plan_system_under_uncertainty(scene_or_system, n_candidates, time_budget_s, seed, noise_model, sensor,
-                                              mc_runs, validate_top, mc_mode, progress, planner, executor)
+        _refuse_needle_options(
+            rigid_planning=rigid_planning,
+            simulator=simulator,
+            refine=refine,
+            solver=solver,
+            aim_inside=aim_inside,
+        )
+        return _plan_system_under_uncertainty(
+            scene_or_system,
+            n_candidates,
+            time_budget_s,
+            seed,
+            noise_model,
+            sensor,
+            mc_runs,
+            validate_top,
+            mc_mode,
+            progress,
+            planner,
+            executor,
+        )
     if planner is not None:
         raise ValueError("planner: only for a System (a needle Scene is planned by RrtPlanner)")
     scene = scene_or_system
@@ -157,25 +195,55 @@ def plan_under_uncertainty(
     aim_inside = PlannerSettings.aim_inside if aim_inside is None else aim_inside
     check_choice("sensor", sensor, SENSORS)
     check_choice("solver", solver, SOLVERS)
-    settings = {"n_candidates": int(n_candidates), "time_budget_s": float(time_budget_s), "seed": int(seed),
-                "noise_model": noise_model, "sensor": sensor, "mc_runs": int(mc_runs),
-                "validate_top": int(validate_top), "mc_mode": mc_mode, "rigid_planning": bool(rigid_planning),
-                "refined": refine is not None, "solver": solver, "aim_inside": aim_inside}
+    settings = {
+        "n_candidates": int(n_candidates),
+        "time_budget_s": float(time_budget_s),
+        "seed": int(seed),
+        "noise_model": noise_model,
+        "sensor": sensor,
+        "mc_runs": int(mc_runs),
+        "validate_top": int(validate_top),
+        "mc_mode": mc_mode,
+        "rigid_planning": bool(rigid_planning),
+        "refined": refine is not None,
+        "solver": solver,
+        "aim_inside": aim_inside,
+    }
     t_start = time.perf_counter()
     sim = simulator if simulator is not None else Simulator(scene)
     if sim.rigid:
         raise ValueError("simulator: must model deformation (rigid_planning=True plans without it)")
     t0 = time.perf_counter()
     planner_sim = Simulator(scene, rigid=True) if rigid_planning else sim
-    planning = plan_candidates(scene, n_candidates, time_budget_s, seed, rigid=rigid_planning,
-                               simulator=planner_sim, progress=progress, aim_inside=aim_inside)
+    planning = plan_candidates(
+        scene,
+        n_candidates,
+        time_budget_s,
+        seed,
+        rigid=rigid_planning,
+        simulator=planner_sim,
+        progress=progress,
+        aim_inside=aim_inside,
+    )
     plans = list(planning.plans)
     if refine is not None:
         plans = [refine(p, planner_sim) for p in progress_iter(plans, "refining", "plan", progress)]
     t_planning = time.perf_counter() - t0
-    result = evaluate_plans(sim, plans, noise_model=noise_model, sensor=sensor, mc_runs=mc_runs,
-                            validate_top=validate_top, mc_mode=mc_mode, seed=seed + 1, model_simulator=planner_sim,
-                            planning=planning, progress=progress, solver=solver, executor=executor)
+    result = evaluate_plans(
+        sim,
+        plans,
+        noise_model=noise_model,
+        sensor=sensor,
+        mc_runs=mc_runs,
+        validate_top=validate_top,
+        mc_mode=mc_mode,
+        seed=seed + 1,
+        model_simulator=planner_sim,
+        planning=planning,
+        progress=progress,
+        solver=solver,
+        executor=executor,
+    )
     result.timings["planning"] = t_planning
     result.timings["total"] = time.perf_counter() - t_start
     result.settings.update(settings)
@@ -190,23 +258,37 @@ def warn_beyond_small_displacement(sim: Simulator, plans: Sequence[Plan]) -> Non
     fractions = [sim.displacement_fraction(p.states[-1]) for p in plans if p.states]
     if fractions and max(fractions) > SMALL_DISPLACEMENT_LIMIT:
         k = int(np.argmax(fractions))
-        warnings.warn(f"scene {sim.scene.name!r}: the tissue's largest displacement along plan {k} is "
-                      f"{max(fractions):.0%} of its smaller side, beyond the small-strain model's range "
-                      f"({SMALL_DISPLACEMENT_LIMIT:.0%}); its estimates and plans are unreliable (hold the tissue "
-                      f"on more edges or make it stiffer)", stacklevel=2)
+        warnings.warn(
+            f"scene {sim.scene.name!r}: the tissue's largest displacement along plan {k} is "
+            f"{max(fractions):.0%} of its smaller side, beyond the small-strain model's range "
+            f"({SMALL_DISPLACEMENT_LIMIT:.0%}); its estimates and plans are unreliable (hold the tissue "
+            f"on more edges or make it stiffer)",
+            stacklevel=2,
+        )
 
 
 def _refuse_needle_options(**given: Any) -> None:
     """A ValueError naming the first needle-only option given (not None / False) for a System."""
     for name, value in given.items():
         if value is not None and value is not False:
-            raise ValueError(f"{name}: only for the needle simulator (a System is planned, estimated and "
-                             f"validated on the generic paths, DESIGN §12)")
+            raise ValueError(
+                f"{name}: only for the needle simulator (a System is planned, estimated and "
+                f"validated on the generic paths, DESIGN §12)"
+            )
 
 
 def _plan_system_under_uncertainty(
-    system: Any, n_candidates: int, time_budget_s: float, seed: int, noise_model: NoiseModel, sensor: str | None,
-    mc_runs: int, validate_top: int, mc_mode: NoiseModel, progress: bool, planner: SystemPlannerSettings | None,
+    system: Any,
+    n_candidates: int,
+    time_budget_s: float,
+    seed: int,
+    noise_model: NoiseModel,
+    sensor: str | None,
+    mc_runs: int,
+    validate_top: int,
+    mc_mode: NoiseModel,
+    progress: bool,
+    planner: SystemPlannerSettings | None,
     executor: Executor | None,
 ) -> PipelineResult:
     """:func:`plan_under_uncertainty` for a System: :func:`plan_system`, then :func:`evaluate_plans`."""
@@ -214,21 +296,42 @@ def _plan_system_under_uncertainty(
     sensor = _system_sensor(system, sensor)
     if planner is not None and not isinstance(planner, SystemPlannerSettings):
         raise ValueError(f"planner: expected SystemPlannerSettings, got {type(planner).__name__}")
-    settings_rrt = replace(SystemPlannerSettings() if planner is None else planner,
-                           n_plans=int(n_candidates), time_budget_s=time_budget_s)
+    settings_rrt = replace(
+        SystemPlannerSettings() if planner is None else planner,
+        n_plans=int(n_candidates),
+        time_budget_s=time_budget_s,
+    )
     t_start = time.perf_counter()
     if progress:
         print(f"planning {n_candidates} candidates in {type(system).__name__} (budget {time_budget_s:g} s)")
     planning = plan_system(system, settings_rrt, seed)
     t_planning = time.perf_counter() - t_start
-    result = evaluate_plans(system, planning.plans, noise_model=noise_model, sensor=sensor, mc_runs=mc_runs,
-                            validate_top=validate_top, mc_mode=mc_mode, seed=seed + 1, planning=planning,
-                            progress=progress, executor=executor)
+    result = evaluate_plans(
+        system,
+        planning.plans,
+        noise_model=noise_model,
+        sensor=sensor,
+        mc_runs=mc_runs,
+        validate_top=validate_top,
+        mc_mode=mc_mode,
+        seed=seed + 1,
+        planning=planning,
+        progress=progress,
+        executor=executor,
+    )
     result.timings["planning"] = t_planning
     result.timings["total"] = time.perf_counter() - t_start
-    result.settings.update({"n_candidates": int(n_candidates), "time_budget_s": float(time_budget_s), "seed": int(seed),
-                            "planner": {k: getattr(settings_rrt, k) for k in
-                                        ("max_iterations", "max_stages", "n_controls", "min_final_distance")}})
+    result.settings.update(
+        {
+            "n_candidates": int(n_candidates),
+            "time_budget_s": float(time_budget_s),
+            "seed": int(seed),
+            "planner": {
+                k: getattr(settings_rrt, k)
+                for k in ("max_iterations", "max_stages", "n_controls", "min_final_distance")
+            },
+        }
+    )
     return result
 
 
@@ -286,25 +389,36 @@ def evaluate_plans(
     model_sim = sim if model_simulator is None else model_simulator
     rebased = needle and model_sim is not sim and model_sim.rigid
     if planning is None:
-        planning = PlanningResult(list(plans), "found" if plans else "no_plan", 0, 0, 0, 0.0, None,
-                                  f"{len(plans)} given plans", 0)
+        planning = PlanningResult(
+            list(plans), "found" if plans else "no_plan", 0, 0, 0, 0.0, None, f"{len(plans)} given plans", 0
+        )
     validate_top = len(plans) if validate_top is None else validate_top
-    settings = {"n_candidates": len(plans), "seed": int(seed), "noise_model": noise_model, "sensor": sensor,
-                "mc_runs": int(mc_runs), "validate_top": int(validate_top), "mc_mode": mc_mode,
-                "rigid_planning": bool(rebased) if needle else None, "refined": False if needle else None,
-                "solver": solver}
+    settings = {
+        "n_candidates": len(plans),
+        "seed": int(seed),
+        "noise_model": noise_model,
+        "sensor": sensor,
+        "mc_runs": int(mc_runs),
+        "validate_top": int(validate_top),
+        "mc_mode": mc_mode,
+        "rigid_planning": bool(rebased) if needle else None,
+        "refined": False if needle else None,
+        "solver": solver,
+    }
     timings: dict[str, float] = {"planning": 0.0}
     candidates: list[Candidate] = []
     timings.update({"linearisation": 0.0, "design": 0.0, "estimation": 0.0, "baselines": 0.0})
     for i, plan in enumerate(progress_iter(plans, "estimating", "plan", progress)):
         # The rigid baseline also chooses with the rigid model; it is executed in the deforming tissue.
-        pc, estimate, others, times = assess_plan(model_sim, plan, noise_model, sensor,
-                                                  scene=sim.scene if needle else None)
+        pc, estimate, others, times = assess_plan(
+            model_sim, plan, noise_model, sensor, scene=sim.scene if needle else None
+        )
         for key, value in times.items():
             timings[key] += value
         timings["estimation"] += estimate.time_s
-        candidates.append(Candidate(i, rebase(plan, sim) if rebased else plan, pc, estimate, others,
-                                    times["linearisation"]))
+        candidates.append(
+            Candidate(i, rebase(plan, sim) if rebased else plan, pc, estimate, others, times["linearisation"])
+        )
 
     chosen = None
     if candidates:
@@ -313,13 +427,29 @@ def evaluate_plans(
     if mc_runs > 0 and candidates:
         order = sorted(range(len(candidates)), key=lambda i: (-candidates[i].probability, i))[:validate_top]
         if progress:
-            print("validating " + ", ".join(f"candidate #{i} (estimate {candidates[i].probability:.3f})" for i in order))
+            print(
+                "validating "
+                + ", ".join(f"candidate #{i} (estimate {candidates[i].probability:.3f})" for i in order)
+            )
         backend = {"solver": solver} if needle else {"chunk": SYSTEM_CHUNK}
-        requests = [MonteCarloRequest(sim, candidates[i].plan, candidates[i].controller, mc_runs, seed, mode=mc_mode,
-                                      keep_trajectories=50 if i == chosen else 0, **backend) for i in order]
+        requests = [
+            MonteCarloRequest(
+                sim,
+                candidates[i].plan,
+                candidates[i].controller,
+                mc_runs,
+                seed,
+                mode=mc_mode,
+                keep_trajectories=50 if i == chosen else 0,
+                **backend,
+            )
+            for i in order
+        ]
         for i, mc in zip(order, monte_carlo_many(requests, executor, progress)):
             c = candidates[i]
-            candidates[i] = Candidate(c.index, c.plan, c.controller, c.estimate, c.baselines, c.linearisation_s, mc)
+            candidates[i] = Candidate(
+                c.index, c.plan, c.controller, c.estimate, c.baselines, c.linearisation_s, mc
+            )
     timings["validation"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
     scene = sim.scene if needle else getattr(sim, "scene", None)
@@ -334,8 +464,10 @@ def _check_system_plans(system: Any, plans: Sequence[Plan]) -> None:
             raise ValueError(f"plans[{i}]: expected a Plan, got {type(p).__name__}")
         T = len(p.controls)
         if np.shape(p.controls) != (T, n_u) or np.shape(p.reduced) != (T + 1, n_x) or len(p.states) != T + 1:
-            raise ValueError(f"plans[{i}]: expected controls ({T}, {n_u}), reduced ({T + 1}, {n_x}) and {T + 1} states, "
-                             f"got {np.shape(p.controls)}, {np.shape(p.reduced)} and {len(p.states)}")
+            raise ValueError(
+                f"plans[{i}]: expected controls ({T}, {n_u}), reduced ({T + 1}, {n_x}) and {T + 1} states, "
+                f"got {np.shape(p.controls)}, {np.shape(p.reduced)} and {len(p.states)}"
+            )
 
 
 def rebase(plan: Plan, sim: Simulator) -> Plan:

@@ -33,7 +33,20 @@ from .planner import (
 )
 
 __all__ = [
-    "AIM_TAIL_STAGES", "PLANS_FORMAT", "Plan", "PlannerSettings", "PlanningResult", "RrtPlanner", "Status",
-    "SystemPlannerSettings", "aim_inside_target", "load_plans", "path_distance", "plan_candidates", "plan_system",
-    "replay", "save_plans", "write_plans",
+    "AIM_TAIL_STAGES",
+    "PLANS_FORMAT",
+    "Plan",
+    "PlannerSettings",
+    "PlanningResult",
+    "RrtPlanner",
+    "Status",
+    "SystemPlannerSettings",
+    "aim_inside_target",
+    "load_plans",
+    "path_distance",
+    "plan_candidates",
+    "plan_system",
+    "replay",
+    "save_plans",
+    "write_plans",
 ]

@@ -26,15 +26,15 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from .._util.arrays import float_array
 from .._core import PlannerBand, TreeSearch
+from .._util.arrays import float_array
 from .._util.choices import SOLVERS, Solver, check_choice
-from .._util.geometry import distance_to_boundary
 from .._util.files import atomic_path
+from .._util.geometry import distance_to_boundary
 from .._util.progress import progress_bar
+from ..contract import check_system, checked_outcome, checked_reduced, checked_step, checked_vector
 from ..tissue.scene import Scene
 from ..tissue.simulator import Simulator, State
-from ..contract import check_system, checked_outcome, checked_reduced, checked_step, checked_vector
 
 Status = Literal["found", "partial", "no_plan"]
 
@@ -73,7 +73,12 @@ class Plan:
         if not isinstance(sim, Simulator):
             return cls._from_system(sim, controls)
         states = sim.rollout(sim.initial_state(), controls)
-        return cls(np.asarray(controls, dtype=np.float64), np.array([sim.reduced(s) for s in states]), states, sim.rigid)
+        return cls(
+            np.asarray(controls, dtype=np.float64),
+            np.array([sim.reduced(s) for s in states]),
+            states,
+            sim.rigid,
+        )
 
     @classmethod
     def _from_system(cls, system: Any, controls: Any) -> Plan:
@@ -243,7 +248,11 @@ class PlannerSettings:
         if self.n_controls < 1:
             raise ValueError(f"n_controls: must be >= 1, got {self.n_controls!r}")
         check_choice("solver", self.solver, SOLVERS)
-        if isinstance(self.band_bytes, bool) or not isinstance(self.band_bytes, (int, np.integer)) or self.band_bytes < 0:
+        if (
+            isinstance(self.band_bytes, bool)
+            or not isinstance(self.band_bytes, (int, np.integer))
+            or self.band_bytes < 0
+        ):
             raise ValueError(f"band_bytes: must be an integer >= 0, got {self.band_bytes!r}")
         if not isinstance(self.aim_inside, (bool, np.bool_)):
             raise ValueError(f"aim_inside: must be True or False, got {self.aim_inside!r}")
@@ -286,14 +295,27 @@ class RrtPlanner:
         depth = float(np.hypot(*(target.centroid - needle.entry))) + (target.radius or 0.0)
         default_stages = 2 * math.ceil(depth / self.insertion_range[0])
         self.max_stages = settings.max_stages if settings.max_stages is not None else default_stages
-        self.band = sim.planner_band(settings.band_bytes) if settings.solver == "condensed" and not sim.rigid else None
+        self.band = (
+            sim.planner_band(settings.band_bytes)
+            if settings.solver == "condensed" and not sim.rigid
+            else None
+        )
 
     def search(self, seed: int) -> TreeSearch:
         """The core's search for these settings, from the initial state, seeded by ``seed``."""
         s = self.settings
-        return TreeSearch(self.sim._core, seed, n_controls=s.n_controls, goal_bias=s.goal_bias, n_candidates=s.n_candidates,
-                          max_tree_iterations=s.max_tree_iterations, insertion_range=self.insertion_range,
-                          max_command=self.max_command, max_stages=self.max_stages, band=self.band)
+        return TreeSearch(
+            self.sim._core,
+            seed,
+            n_controls=s.n_controls,
+            goal_bias=s.goal_bias,
+            n_candidates=s.n_candidates,
+            max_tree_iterations=s.max_tree_iterations,
+            insertion_range=self.insertion_range,
+            max_command=self.max_command,
+            max_stages=self.max_stages,
+            band=self.band,
+        )
 
     def solve(self, seed: int) -> PlanningResult:
         """Plan up to ``settings.n_plans`` distinct plans; equal seeds give equal plans whenever the
@@ -332,9 +354,18 @@ class RrtPlanner:
             # After the search, not in it: see the settings' aim_inside.
             deepened: list[Plan] = []
             for plan in plans:
-                deepened.append(aim_inside_target(self.sim, plan, self.insertion_range, self.max_command,
-                                                  self.max_stages, distinct_from=deepened,
-                                                  min_path_distance=s.min_path_distance, band=self.band))
+                deepened.append(
+                    aim_inside_target(
+                        self.sim,
+                        plan,
+                        self.insertion_range,
+                        self.max_command,
+                        self.max_stages,
+                        distinct_from=deepened,
+                        min_path_distance=s.min_path_distance,
+                        band=self.band,
+                    )
+                )
             plans = deepened
         elapsed = time.perf_counter() - t0
         if len(plans) >= s.n_plans:
@@ -343,8 +374,17 @@ class RrtPlanner:
             status, message = "partial", f"budget spent: found {len(plans)} of {s.n_plans} distinct plans"
         else:
             status, message = "no_plan", "no plan found within the budget"
-        return PlanningResult(plans, status, search.tree_size, search.trees, search.iterations, elapsed, time_to_first, message,
-                              search.steps)
+        return PlanningResult(
+            plans,
+            status,
+            search.tree_size,
+            search.trees,
+            search.iterations,
+            elapsed,
+            time_to_first,
+            message,
+            search.steps,
+        )
 
     def exact_plan(self, controls: NDArray[np.float64]) -> Plan:
         """The plan of ``controls`` (T, 2) as kept: replayed with full steps (a plan found on the
@@ -362,7 +402,9 @@ class RrtPlanner:
         controls = np.c_[np.full(9, lo), np.linspace(-1, 1, 9)]
         controls = np.vstack([controls, np.c_[np.full(9, hi), np.linspace(-1, 1, 9)]])
         if all(c.collided or c.exited for c in self.sim.expand(root, controls)):
-            raise ValueError("needle.entry: no reachable entry, every first stage collides or leaves the tissue")
+            raise ValueError(
+                "needle.entry: no reachable entry, every first stage collides or leaves the tissue"
+            )
 
 
 def plan_candidates(
@@ -404,10 +446,20 @@ def plan_candidates(
     if not isinstance(scene, Scene):
         raise ValueError(f"scene: expected a Scene, got {type(scene).__name__}")
     settings = PlannerSettings(
-        n_plans, time_budget_s, max_iterations=max_iterations, n_controls=n_controls, goal_bias=goal_bias,
-        n_candidates=n_candidates, max_tree_iterations=max_tree_iterations, control_margin=control_margin,
-        min_path_distance=min_path_distance, max_stages=max_stages, progress=progress, solver=solver,
-        band_bytes=band_bytes, aim_inside=aim_inside,
+        n_plans,
+        time_budget_s,
+        max_iterations=max_iterations,
+        n_controls=n_controls,
+        goal_bias=goal_bias,
+        n_candidates=n_candidates,
+        max_tree_iterations=max_tree_iterations,
+        control_margin=control_margin,
+        min_path_distance=min_path_distance,
+        max_stages=max_stages,
+        progress=progress,
+        solver=solver,
+        band_bytes=band_bytes,
+        aim_inside=aim_inside,
     )
     sim = simulator if simulator is not None else Simulator(scene, rigid=rigid)
     if sim.scene.fingerprint() != scene.fingerprint() or sim.rigid != rigid:
@@ -487,8 +539,10 @@ def aim_inside_target(
     needle, target = sim.scene.needle, sim.scene.target
     lo, hi = (float(v) for v in insertion_range)
     if not needle.insertion_min <= lo <= hi <= needle.insertion_max:
-        raise ValueError(f"insertion_range: must lie within [{needle.insertion_min:g}, "
-                         f"{needle.insertion_max:g}] mm and be ordered, got ({lo:g}, {hi:g})")
+        raise ValueError(
+            f"insertion_range: must lie within [{needle.insertion_min:g}, "
+            f"{needle.insertion_max:g}] mm and be ordered, got ({lo:g}, {hi:g})"
+        )
     if not 0.0 <= max_command <= 1.0:
         raise ValueError(f"max_command: must be in [0, 1], got {max_command!r}")
     if isinstance(tail_stages, bool) or not isinstance(tail_stages, (int, np.integer)) or tail_stages < 0:
@@ -499,8 +553,9 @@ def aim_inside_target(
     if plan.rigid != sim.rigid:
         raise ValueError("plan: made in another rigid mode than sim")
     if final.is_partial:
-        raise ValueError("plan: holds growing-band states; replay it with full steps first "
-                         "(RrtPlanner.exact_plan)")
+        raise ValueError(
+            "plan: holds growing-band states; replay it with full steps first (RrtPlanner.exact_plan)"
+        )
     if not final.success:
         raise ValueError("plan: its final state is not a success (the tip is not in the target)")
     if not plan.n_stages <= max_stages:
@@ -685,7 +740,9 @@ class SystemPlannerSettings:
                 raise ValueError(f"{name}: must be an integer >= 1, got {v!r}")
         if not (isinstance(self.min_final_distance, (int, float)) and self.min_final_distance >= 0):
             raise ValueError(f"min_final_distance: must be >= 0, got {self.min_final_distance!r}")
-        if self.time_budget_s is not None and not (isinstance(self.time_budget_s, (int, float)) and self.time_budget_s > 0):
+        if self.time_budget_s is not None and not (
+            isinstance(self.time_budget_s, (int, float)) and self.time_budget_s > 0
+        ):
             raise ValueError(f"time_budget_s: must be > 0 s, got {self.time_budget_s!r}")
 
 
@@ -730,7 +787,9 @@ def plan_system(system: Any, settings: SystemPlannerSettings, seed: int) -> Plan
                 break
             proposal = np.asarray(system.propose(states[i], target, rng, settings.n_controls))
             if proposal.shape != (settings.n_controls, n_u) or not np.all(np.isfinite(proposal)):
-                raise ValueError(f"system.propose: returned controls of shape {proposal.shape}, expected finite ({settings.n_controls}, {n_u})")
+                raise ValueError(
+                    f"system.propose: returned controls of shape {proposal.shape}, expected finite ({settings.n_controls}, {n_u})"
+                )
             best = None
             for u in np.clip(proposal, low, high):
                 y, x = checked_step(system, states[i], u, s0)
@@ -738,7 +797,9 @@ def plan_system(system: Any, settings: SystemPlannerSettings, seed: int) -> Plan
                 o = checked_outcome(system, y)
                 if o.collided or o.exited:
                     continue
-                dist = float(checked_vector("distance", system.distance(target, x[None, :]), 1, "distances")[0])
+                dist = float(
+                    checked_vector("distance", system.distance(target, x[None, :]), 1, "distances")[0]
+                )
                 if best is None or dist < best[0] or o.reached:
                     best = (dist, y, x, u, o.reached)
                     if o.reached:
@@ -761,9 +822,15 @@ def plan_system(system: Any, settings: SystemPlannerSettings, seed: int) -> Plan
             chain.append(k)
             k = parents[k]
         chain.reverse()
-        plan = Plan(np.array([controls[k] for k in chain[1:]]).reshape(-1, n_u), np.array([xs[k] for k in chain]),
-                    [states[k] for k in chain])
-        far = all(float(system.distance(plan.reduced[-1], q.reduced[-1][None, :])[0]) >= settings.min_final_distance for q in plans)
+        plan = Plan(
+            np.array([controls[k] for k in chain[1:]]).reshape(-1, n_u),
+            np.array([xs[k] for k in chain]),
+            [states[k] for k in chain],
+        )
+        far = all(
+            float(system.distance(plan.reduced[-1], q.reduced[-1][None, :])[0]) >= settings.min_final_distance
+            for q in plans
+        )
         if far:
             plans.append(plan)
             if time_to_first is None:

@@ -29,8 +29,22 @@ from .sequential_convex import (
 )
 
 __all__ = [
-    "ChanceConstraints", "DiscTarget", "PolygonTarget", "RefinementIteration", "RefinementResult",
-    "RefinementSettings", "StepProgramme", "StepSolution", "TrustRegion", "chance_constraints", "control_bounds",
-    "control_scale", "control_sensitivities", "nominal_outcome", "refine", "solve_step", "step_programme",
+    "ChanceConstraints",
+    "DiscTarget",
+    "PolygonTarget",
+    "RefinementIteration",
+    "RefinementResult",
+    "RefinementSettings",
+    "StepProgramme",
+    "StepSolution",
+    "TrustRegion",
+    "chance_constraints",
+    "control_bounds",
+    "control_scale",
+    "control_sensitivities",
+    "nominal_outcome",
+    "refine",
+    "solve_step",
+    "step_programme",
     "target_terms",
 ]

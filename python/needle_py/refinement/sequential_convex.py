@@ -176,7 +176,12 @@ class ChanceConstraints:
             raise ValueError(f"offset: expected shape (k,), got {np.shape(self.offset)}")
         k = np.shape(self.offset)[0]
         shapes = {
-            "stage": (k,), "fraction": (k,), "normal": (k, 2), "offset": (k,), "sigma": (k,), "mean": (k,),
+            "stage": (k,),
+            "fraction": (k,),
+            "normal": (k, 2),
+            "offset": (k,),
+            "sigma": (k,),
+            "mean": (k,),
             "source": (k,),
         }
         for name, shape in shapes.items():
@@ -329,8 +334,14 @@ class TrustRegion:
         scale = float_array("scale", self.scale, (None,))
         if (scale <= 0).any():
             raise ValueError("scale: must be > 0")
-        for name, value in (("radius", rho), ("min_radius", rho_min), ("max_radius", rho_max),
-                            ("shrink", shrink), ("grow", grow), ("scale", scale)):
+        for name, value in (
+            ("radius", rho),
+            ("min_radius", rho_min),
+            ("max_radius", rho_max),
+            ("shrink", shrink),
+            ("grow", grow),
+            ("scale", scale),
+        ):
             object.__setattr__(self, name, value)
 
     def grown(self, radius: float) -> float:
@@ -693,13 +704,31 @@ def solve_step(
     sol = clarabel.DefaultSolver(prog.P, prog.q, prog.A, prog.b, prog.cones, opts).solve()
     status = str(sol.status)
     if status not in USABLE_STATUSES:
-        return StepSolution(status, np.zeros((T, m)), math.nan, prog.current_margin, 0.0, float(sol.obj_val),
-                            int(sol.iterations), float(sol.solve_time), prog.n_constraints)
+        return StepSolution(
+            status,
+            np.zeros((T, m)),
+            math.nan,
+            prog.current_margin,
+            0.0,
+            float(sol.obj_val),
+            int(sol.iterations),
+            float(sol.solve_time),
+            prog.n_constraints,
+        )
     z = np.asarray(sol.x, dtype=np.float64)
     du = np.clip(u + z[:n_u].reshape(T, m), lo, hi) - u  # solver tolerance must not breach a bound
     step_norm = float(np.linalg.norm(d * du.ravel()))
-    return StepSolution(status, du, float(z[n_u]), prog.current_margin, step_norm, float(sol.obj_val),
-                        int(sol.iterations), float(sol.solve_time), prog.n_constraints)
+    return StepSolution(
+        status,
+        du,
+        float(z[n_u]),
+        prog.current_margin,
+        step_norm,
+        float(sol.obj_val),
+        int(sol.iterations),
+        float(sol.solve_time),
+        prog.n_constraints,
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -974,8 +1003,18 @@ def _propose(
         scene, plan.reduced, ap.mean, ap.cov, settings.points_per_segment, settings.reach_sigma
     )
     return solve_step(
-        G, cc, scene.target, plan.reduced[-1, :2] + ap.mean[-1, :2], ap.cov[-1, :2, :2], plan.controls,
-        lower, upper, radius, region.scale, settings.max_margin, settings.regularization,
+        G,
+        cc,
+        scene.target,
+        plan.reduced[-1, :2] + ap.mean[-1, :2],
+        ap.cov[-1, :2, :2],
+        plan.controls,
+        lower,
+        upper,
+        radius,
+        region.scale,
+        settings.max_margin,
+        settings.regularization,
         settings.solver_settings,
     )
 
@@ -991,17 +1030,34 @@ def _iteration(
 ) -> RefinementIteration:
     """The history record of one iteration; ``check`` is None when nothing was rolled out."""
     skipped = RefinementIteration(
-        index=index, trust_radius=radius, status=step.status, current_margin=step.current_margin,
-        predicted_margin=step.margin, step_norm=step.step_norm, n_constraints=step.n_constraints,
-        rollout="skipped", probability=None, best_probability=best_probability, accepted=accepted,
-        linearize_s=0.0, solve_s=solve_s, rollout_s=0.0, estimate_s=0.0, controls=None,
+        index=index,
+        trust_radius=radius,
+        status=step.status,
+        current_margin=step.current_margin,
+        predicted_margin=step.margin,
+        step_norm=step.step_norm,
+        n_constraints=step.n_constraints,
+        rollout="skipped",
+        probability=None,
+        best_probability=best_probability,
+        accepted=accepted,
+        linearize_s=0.0,
+        solve_s=solve_s,
+        rollout_s=0.0,
+        estimate_s=0.0,
+        controls=None,
         clarabel_s=step.solve_time_s,
     )
     if check is None:
         return skipped
     return replace(
-        skipped, rollout=check.outcome, probability=check.probability, linearize_s=check.linearize_s,
-        rollout_s=check.rollout_s, estimate_s=check.estimate_s, controls=check.candidate.controls,
+        skipped,
+        rollout=check.outcome,
+        probability=check.probability,
+        linearize_s=check.linearize_s,
+        rollout_s=check.rollout_s,
+        estimate_s=check.estimate_s,
+        controls=check.candidate.controls,
     )
 
 
@@ -1070,8 +1126,18 @@ def refine(
     if len(plan.states) != plan.n_stages + 1 or plan.n_stages < 1:
         raise ValueError("plan: needs at least one stage and its T+1 stored states")
     settings = RefinementSettings(
-        noise_model, max_iterations, tolerance, control_margin, points_per_segment, reach_sigma, max_margin,
-        regularization, solver_settings, estimate_options or {}, solver, band_width,
+        noise_model,
+        max_iterations,
+        tolerance,
+        control_margin,
+        points_per_segment,
+        reach_sigma,
+        max_margin,
+        regularization,
+        solver_settings,
+        estimate_options or {},
+        solver,
+        band_width,
     )
     scene = sim.scene
     region = TrustRegion(trust_radius, min_trust_radius, max_trust_radius, shrink, grow, control_scale(scene))
@@ -1084,8 +1150,17 @@ def refine(
 
     def result(status: Status, message: str) -> RefinementResult:
         return RefinementResult(
-            current.plan, current.controller, current.probability, initial.plan, initial.controller,
-            initial.probability, history, status, message, setup_s, time.perf_counter() - t_start,
+            current.plan,
+            current.controller,
+            current.probability,
+            initial.plan,
+            initial.controller,
+            initial.probability,
+            history,
+            status,
+            message,
+            setup_s,
+            time.perf_counter() - t_start,
         )
 
     rho = region.radius

@@ -10,4 +10,10 @@ a planar tissue slice pushed so that a lesion meets a biopsy needle, from a
 from .manipulation import ConvergenceError, ManipulationScene, ManipulationSimulator, ManipulationState
 from .needle import NeedleSystem
 
-__all__ = ["ConvergenceError", "ManipulationScene", "ManipulationSimulator", "ManipulationState", "NeedleSystem"]
+__all__ = [
+    "ConvergenceError",
+    "ManipulationScene",
+    "ManipulationSimulator",
+    "ManipulationState",
+    "NeedleSystem",
+]

@@ -27,13 +27,13 @@ import dataclasses
 import hashlib
 import json
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import tomllib
 from numpy.typing import NDArray
 from scipy.special import ndtr
 
@@ -76,8 +76,14 @@ _SECTIONS: dict[str, tuple[str, ...]] = {
     "needle": ("needle_point", "needle_direction", "corridor_half_width", "goal_tolerance"),
     "gripper": ("gripper_patch", "workspace_low", "workspace_high", "control_max"),
     "uncertainty": (
-        "sigma_log_stiffness_ratio", "sigma_poisson_ratio", "sigma_actuation", "sigma_slip",
-        "sigma_lesion_position", "sigma_landmark_position", "sigma_gripper_position", "sigma_imaging",
+        "sigma_log_stiffness_ratio",
+        "sigma_poisson_ratio",
+        "sigma_actuation",
+        "sigma_slip",
+        "sigma_lesion_position",
+        "sigma_landmark_position",
+        "sigma_gripper_position",
+        "sigma_imaging",
     ),
     "solver": ("newton_tolerance", "max_newton_iterations", "max_load_bisections"),
 }
@@ -185,9 +191,18 @@ class ManipulationScene:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
         if not isinstance(self.name, str) or not self.name:
             raise ValueError(f"name: must be a non-empty string (got {self.name!r})")
-        for k in ("width", "height", "element_size", "youngs_modulus", "lesion_radius",
-                  "lesion_stiffness_ratio", "corridor_half_width", "goal_tolerance", "control_max",
-                  "newton_tolerance"):
+        for k in (
+            "width",
+            "height",
+            "element_size",
+            "youngs_modulus",
+            "lesion_radius",
+            "lesion_stiffness_ratio",
+            "corridor_half_width",
+            "goal_tolerance",
+            "control_max",
+            "newton_tolerance",
+        ):
             v = _number(getattr(self, k), k)
             if v <= 0:
                 raise ValueError(f"{k}: must be > 0 (got {v:g})")
@@ -212,13 +227,24 @@ class ManipulationScene:
             )
         set_("poisson_ratio", nu)
         if self.element_size > min(self.width, self.height) / 2:
-            raise ValueError(f"element_size: must be at most half the slice's smaller side (got {self.element_size:g})")
-        for k in ("lesion", "needle_point", "needle_direction", "gripper_patch", "workspace_low", "workspace_high"):
+            raise ValueError(
+                f"element_size: must be at most half the slice's smaller side (got {self.element_size:g})"
+            )
+        for k in (
+            "lesion",
+            "needle_point",
+            "needle_direction",
+            "gripper_patch",
+            "workspace_low",
+            "workspace_high",
+        ):
             set_(k, _vector(getattr(self, k), k, 2))
         try:
             lm = np.asarray(self.landmarks, dtype=np.float64)
         except (TypeError, ValueError):
-            raise ValueError(f"landmarks: must be an (L, 2) array of numbers (got {self.landmarks!r})") from None
+            raise ValueError(
+                f"landmarks: must be an (L, 2) array of numbers (got {self.landmarks!r})"
+            ) from None
         if lm.ndim != 2 or lm.shape[1] != 2 or lm.shape[0] < 1 or not np.all(np.isfinite(lm)):
             raise ValueError(f"landmarks: must be a finite (L, 2) array with L >= 1 (got shape {lm.shape})")
         set_("landmarks", tuple((float(a), float(b)) for a, b in lm))
@@ -227,7 +253,9 @@ class ManipulationScene:
             return margin <= p[0] <= self.width - margin and margin <= p[1] <= self.height - margin
 
         if not inside(self.lesion, self.lesion_radius):
-            raise ValueError(f"lesion: the disc of lesion_radius must lie inside the slice (got {self.lesion})")
+            raise ValueError(
+                f"lesion: the disc of lesion_radius must lie inside the slice (got {self.lesion})"
+            )
         for i, p in enumerate(self.landmarks):
             if not inside(p):
                 raise ValueError(f"landmarks: landmark {i} {p} lies outside the slice")
@@ -240,13 +268,17 @@ class ManipulationScene:
             )
         lo, hi = np.array(self.workspace_low), np.array(self.workspace_high)
         if not np.all(lo < hi):
-            raise ValueError(f"workspace_high: must exceed workspace_low in both axes (got {self.workspace_low}, {self.workspace_high})")
+            raise ValueError(
+                f"workspace_high: must exceed workspace_low in both axes (got {self.workspace_low}, {self.workspace_high})"
+            )
         g0 = self.gripper_start
         if not np.all((lo < g0) & (g0 < hi)):
             raise ValueError(f"workspace_low: the workspace box must contain the gripper's start {tuple(g0)}")
         for i, d in enumerate(self.line_offsets(np.array(self.landmarks))):
             if abs(d) < self.corridor_half_width:
-                raise ValueError(f"landmarks: landmark {i} starts inside the needle corridor (offset {d:g} mm)")
+                raise ValueError(
+                    f"landmarks: landmark {i} starts inside the needle corridor (offset {d:g} mm)"
+                )
 
     # -- geometry
 
@@ -391,7 +423,10 @@ class ManipulationState:
 
     def __reduce__(self) -> tuple[Any, ...]:
         # Through the constructor, so an unpickled state is read-only too.
-        return (ManipulationState, (self.displacement, self.gripper, self.lesion, self.landmarks, self.material, self.stage))
+        return (
+            ManipulationState,
+            (self.displacement, self.gripper, self.lesion, self.landmarks, self.material, self.stage),
+        )
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, ManipulationState):
@@ -429,7 +464,9 @@ class _Tissue:
         tol = 1e-9 * max(scene.width, scene.height)
         fixed_nodes = np.flatnonzero(p[0] < tol)
         x0, x1 = scene.gripper_patch
-        self.gripper_nodes = np.flatnonzero((p[1] > scene.height - tol) & (p[0] > x0 - tol) & (p[0] < x1 + tol))
+        self.gripper_nodes = np.flatnonzero(
+            (p[1] > scene.height - tol) & (p[0] > x0 - tol) & (p[0] < x1 + tol)
+        )
         self.fixed_dofs = self.node_dofs[fixed_nodes].ravel()
         self.gripper_dofs = self.node_dofs[self.gripper_nodes]  # (k, 2)
         self.dirichlet = np.concatenate([self.fixed_dofs, self.gripper_dofs.ravel()])
@@ -444,7 +481,9 @@ class _Tissue:
         # The weak forms are evaluated on scikit-fem's basis data (basis-function gradients, dx,
         # element dofs) for all basis-function pairs at once: a BilinearForm calls Python once per
         # pair (36 for vector P1), which made the tangent most of a step's time.
-        self._grad_phi = np.array([np.asarray(phi[0].grad) for phi in self.basis.basis])  # (6, 2, 2, n_tri, n_qp)
+        self._grad_phi = np.array(
+            [np.asarray(phi[0].grad) for phi in self.basis.basis]
+        )  # (6, 2, 2, n_tri, n_qp)
         self._dx = np.asarray(self.basis.dx)  # (n_tri, n_qp)
         dofs = self.basis.element_dofs  # (6, n_tri)
         self._rows = np.broadcast_to(dofs[:, None, :], (dofs.shape[0],) * 2 + dofs.shape[1:]).ravel()
@@ -538,7 +577,9 @@ class _Tissue:
             u[self.dirichlet] = target  # exactly, so the test above can see it
         return None
 
-    def equilibrium(self, u: FloatArray, g_from: FloatArray, g_to: FloatArray, ratio: float, nu: float) -> FloatArray:
+    def equilibrium(
+        self, u: FloatArray, g_from: FloatArray, g_to: FloatArray, ratio: float, nu: float
+    ) -> FloatArray:
         """The equilibrium displacement with the patch at ``g_to``, reached from the equilibrium u at
         ``g_from`` by load steps on the gripper increment, halving a failing one."""
         g_now = np.array(g_from, dtype=np.float64)
@@ -597,7 +638,9 @@ def _triangle_inverses(nodes: FloatArray, triangles: NDArray[np.int64]) -> Float
     return np.linalg.inv(M)
 
 
-def _locate(inverses: FloatArray, nodes: FloatArray, triangles: NDArray[np.int64], points: FloatArray) -> tuple[NDArray[np.int64], FloatArray]:
+def _locate(
+    inverses: FloatArray, nodes: FloatArray, triangles: NDArray[np.int64], points: FloatArray
+) -> tuple[NDArray[np.int64], FloatArray]:
     """Containing triangle (k,) (−1 if none) and barycentric coordinates (k, 3) of points (k, 2):
     the triangle whose smallest barycentric coordinate is largest."""
     v0 = nodes[triangles[:, 0]]
@@ -760,18 +803,22 @@ class ManipulationSimulator:
             cov_persistent=np.diag([sc.sigma_log_stiffness_ratio**2, sc.sigma_poisson_ratio**2]),
             cov_actuation=np.diag([sc.sigma_actuation**2, sc.sigma_actuation**2, sc.sigma_slip**2]),
             fd_steps=np.array([1e-2, 1e-3, 1e-2, 1e-2, 1e-3]),
-            bounds=np.array([[0.0, np.inf], [-1.0, 0.5], [-np.inf, np.inf], [-np.inf, np.inf], [-np.inf, 1.0]]),
+            bounds=np.array(
+                [[0.0, np.inf], [-1.0, 0.5], [-np.inf, np.inf], [-np.inf, np.inf], [-np.inf, 1.0]]
+            ),
         )
 
     @property
     def noise(self) -> Noise:
         sc = self.scene
         L = self.n_landmarks
-        p0 = np.concatenate([
-            np.full(2, sc.sigma_lesion_position**2),
-            np.full(2 * L, sc.sigma_landmark_position**2),
-            np.full(2, sc.sigma_gripper_position**2),
-        ])
+        p0 = np.concatenate(
+            [
+                np.full(2, sc.sigma_lesion_position**2),
+                np.full(2 * L, sc.sigma_landmark_position**2),
+                np.full(2, sc.sigma_gripper_position**2),
+            ]
+        )
         return Noise(P0=np.diag(p0), imaging={"image": sc.sigma_imaging**2 * np.eye(2 + 2 * L)})
 
     def control_bounds(self) -> tuple[FloatArray, FloatArray]:

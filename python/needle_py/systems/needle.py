@@ -25,11 +25,19 @@ from numpy.typing import NDArray
 from .. import _core
 from .._util.choices import SENSORS, check_choice
 from .._util.geometry import points_in_polygon
+from ..contract import (
+    FiniteDifferenceSteps,
+    GoalMass,
+    Noise,
+    Outcome,
+    ParameterModel,
+    RunDraws,
+    StageConstraints,
+)
 from ..estimation.constraints import NeedleConstraints, target_mass
 from ..estimation.lqg import tissue_cost
 from ..tissue.scene import Scene
 from ..tissue.simulator import PARAMETER_NAMES, Simulator, State
-from ..contract import FiniteDifferenceSteps, GoalMass, Noise, Outcome, ParameterModel, RunDraws, StageConstraints
 
 #: Reduced state and controls of the needle (DESIGN §4).
 STATE_NAMES = ("tip_x", "tip_y", "heading", "inserted_length")
@@ -61,7 +69,9 @@ class NeedleSystem:
     sensors = SENSORS
     history_sensors = ("world",)
 
-    def __init__(self, sim: Simulator, scene: Scene | None = None, goal_bias: float = 0.15, control_margin: float = 0.2) -> None:
+    def __init__(
+        self, sim: Simulator, scene: Scene | None = None, goal_bias: float = 0.15, control_margin: float = 0.2
+    ) -> None:
         if not isinstance(sim, Simulator):
             raise ValueError(f"sim: expected a Simulator, got {type(sim).__name__}")
         scene = sim.scene if scene is None else scene
@@ -80,10 +90,20 @@ class NeedleSystem:
             nominal=nominal,
             log=np.array([True, False, True, True, False, False]),
             n_persistent=4,
-            cov_persistent=np.diag([u.log_sigma_youngs_modulus, u.sigma_poisson_ratio, u.log_sigma_friction, u.log_sigma_cutting_force]) ** 2,
+            cov_persistent=np.diag(
+                [
+                    u.log_sigma_youngs_modulus,
+                    u.sigma_poisson_ratio,
+                    u.log_sigma_friction,
+                    u.log_sigma_cutting_force,
+                ]
+            )
+            ** 2,
             cov_actuation=np.diag([u.sigma_insertion, u.sigma_curvature]) ** 2,
             fd_steps=np.array([_PARAMETER_STEP] * 5 + [_PARAMETER_STEP * needle.max_curvature]),
-            bounds=np.array([[0.0, np.inf], [-1.0, 0.5], [0.0, np.inf], [0.0, np.inf], [-1.0, np.inf], [-np.inf, np.inf]]),
+            bounds=np.array(
+                [[0.0, np.inf], [-1.0, 0.5], [0.0, np.inf], [0.0, np.inf], [-1.0, np.inf], [-np.inf, np.inf]]
+            ),
         )
         self._noise = Noise(
             P0=np.diag([u.initial_position, u.initial_position, u.initial_heading, 0.0]) ** 2,
@@ -112,7 +132,9 @@ class NeedleSystem:
     def outcome(self, y: State) -> Outcome:
         """The core's rule: collided and exited are sticky, reached is "in the target now"."""
         o = y.collision_obstacle
-        return Outcome(collided=y.collided, exited=y.exited, reached=y.in_target, obstacle=-1 if o is None else int(o))
+        return Outcome(
+            collided=y.collided, exited=y.exited, reached=y.in_target, obstacle=-1 if o is None else int(o)
+        )
 
     # -- uncertainty and limits
 
@@ -136,8 +158,12 @@ class NeedleSystem:
         """The core's ChaCha draws of run ``run`` (``needle_core::montecarlo::draw_run``) of the
         scene the simulator was built with."""
         if self.scene is not self.sim.scene and self.scene.uncertainty != self.sim.scene.uncertainty:
-            raise ValueError("scene: the core draws from the simulator's uncertainty; use a NeedleSystem of that scene")
-        s, initial, imaging = self.sim._core.monte_carlo_draws(seed=int(seed), run=int(run), n_stages=int(n_stages), mode=mode, sensor=sensor)
+            raise ValueError(
+                "scene: the core draws from the simulator's uncertainty; use a NeedleSystem of that scene"
+            )
+        s, initial, imaging = self.sim._core.monte_carlo_draws(
+            seed=int(seed), run=int(run), n_stages=int(n_stages), mode=mode, sensor=sensor
+        )
         return RunDraws(parameters=s, initial=np.r_[initial, 0.0], imaging=imaging)
 
     # -- the estimator's geometry (DESIGN §7)
@@ -159,7 +185,11 @@ class NeedleSystem:
         as x = (tip, 0, 0): :meth:`distance` reads only the tip."""
         target = self.scene.target
         if rng.random() < self.goal_bias:
-            lo, hi = (np.asarray(target.polygon).min(0), np.asarray(target.polygon).max(0)) if not target.is_disc else (None, None)
+            lo, hi = (
+                (np.asarray(target.polygon).min(0), np.asarray(target.polygon).max(0))
+                if not target.is_disc
+                else (None, None)
+            )
             while True:
                 if target.is_disc:
                     r, a = target.radius * math.sqrt(rng.random()), rng.uniform(0, 2 * math.pi)
@@ -181,7 +211,9 @@ class NeedleSystem:
         xs = np.asarray(xs, dtype=np.float64).reshape(-1, 4)
         return np.hypot(xs[:, 0] - x[0], xs[:, 1] - x[1])
 
-    def propose(self, y: State, target: NDArray[np.float64], rng: np.random.Generator, k: int) -> NDArray[np.float64]:
+    def propose(
+        self, y: State, target: NDArray[np.float64], rng: np.random.Generator, k: int
+    ) -> NDArray[np.float64]:
         """k controls within the margins: the arc that leaves the tip tangentially through the
         target's tip (its curvature clipped, its length clipped to the insertion range), then
         random ones (as the needle planner's search does)."""
@@ -192,7 +224,11 @@ class NeedleSystem:
         controls = np.c_[rng.uniform(lo, hi, k), rng.uniform(-m, m, k)]
         x = self.reduced(y)
         d, curvature = _core.reachability(x[None, :2], x[2:3], (float(target[0]), float(target[1])))
-        c = float(np.clip(curvature[0], -m * needle.max_curvature, m * needle.max_curvature)) if np.isfinite(curvature[0]) else 0.0
+        c = (
+            float(np.clip(curvature[0], -m * needle.max_curvature, m * needle.max_curvature))
+            if np.isfinite(curvature[0])
+            else 0.0
+        )
         half_turn = 0.5 * c * float(d[0])
         arc = float(d[0]) if abs(half_turn) < 1e-9 else float(d[0]) * half_turn / math.sin(half_turn)
         controls[0] = [np.clip(arc, lo, hi), c / needle.max_curvature]

@@ -14,7 +14,15 @@ finite-element solve on its own; :class:`Simulator` (``simulator``) is the Rust 
 behind one Python facade, the only module that talks to the compiled core's simulator.
 """
 
-from .anatomy import LabelOutlines, LabelSlice, Outline, TissueMesh, load_label_slice, outlines_from_labels, read_mesh
+from .anatomy import (
+    LabelOutlines,
+    LabelSlice,
+    Outline,
+    TissueMesh,
+    load_label_slice,
+    outlines_from_labels,
+    read_mesh,
+)
 from .fem import mesh_polygon, solve_static
 from .scene import (
     MAX_MESH_NODES,
@@ -37,8 +45,28 @@ from .simulator import (
 )
 
 __all__ = [
-    "DEFAULT_BAND_WIDTH", "LabelOutlines", "LabelSlice", "MAX_MESH_NODES", "Needle", "Obstacle", "Outline",
-    "PARAMETER_NAMES", "SMALL_DISPLACEMENT_LIMIT", "Scene", "Simulator", "State", "Target", "Tissue",
-    "TissueMesh", "Uncertainty", "builtin_scene_names", "load_label_slice", "mesh_polygon", "outlines_from_labels",
-    "read_mesh", "restored_simulator", "solve_static", "suite_scene_names",
+    "DEFAULT_BAND_WIDTH",
+    "LabelOutlines",
+    "LabelSlice",
+    "MAX_MESH_NODES",
+    "Needle",
+    "Obstacle",
+    "Outline",
+    "PARAMETER_NAMES",
+    "SMALL_DISPLACEMENT_LIMIT",
+    "Scene",
+    "Simulator",
+    "State",
+    "Target",
+    "Tissue",
+    "TissueMesh",
+    "Uncertainty",
+    "builtin_scene_names",
+    "load_label_slice",
+    "mesh_polygon",
+    "outlines_from_labels",
+    "read_mesh",
+    "restored_simulator",
+    "solve_static",
+    "suite_scene_names",
 ]

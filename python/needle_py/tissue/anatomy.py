@@ -168,8 +168,11 @@ def load_label_slice(path: str | Path, axis: int | str, index: int) -> LabelSlic
         raise ValueError(f"{path}: the slice's voxel axes both run along world axis {'xyz'[world[0]]}")
     oblique = any(np.abs(np.delete(c, w)).max() > 1e-6 * np.linalg.norm(c) for c, w in zip(columns, world))
     if oblique:
-        warnings.warn(f"{path}: the volume is oblique to the world axes; scene coordinates are distances "
-                      "along its voxel axes", stacklevel=2)
+        warnings.warn(
+            f"{path}: the volume is oblique to the world axes; scene coordinates are distances "
+            "along its voxel axes",
+            stacklevel=2,
+        )
     # First voxel of the slice after the flips, in voxel indices of the file.
     first = np.zeros(3)
     first[ax] = index
@@ -182,8 +185,12 @@ def load_label_slice(path: str | Path, axis: int | str, index: int) -> LabelSlic
         plane, spacing, world = plane.T, spacing[::-1], world[::-1]
     position = affine[:3, :3] @ first + affine[:3, 3]
     return LabelSlice(
-        labels=np.ascontiguousarray(plane), spacing=spacing, origin=position[world],
-        axes=("xyz"[world[0]], "xyz"[world[1]]), axis=ax, index=int(index),
+        labels=np.ascontiguousarray(plane),
+        spacing=spacing,
+        origin=position[world],
+        axes=("xyz"[world[0]], "xyz"[world[1]]),
+        axis=ax,
+        index=int(index),
     )
 
 
@@ -207,8 +214,13 @@ def _holes(mask: NDArray[np.bool_]) -> list[NDArray[np.bool_]]:
     return [lab == k for k in sorted(found, key=lambda k: -sizes[k])]
 
 
-def _trace(mask: NDArray[np.bool_], level: float, spacing: FloatArray, origin: FloatArray,
-           fully_connected: str = "low") -> FloatArray:
+def _trace(
+    mask: NDArray[np.bool_],
+    level: float,
+    spacing: FloatArray,
+    origin: FloatArray,
+    fully_connected: str = "low",
+) -> FloatArray:
     """The outline ``(n, 2)`` of a connected mask without holes, counter-clockwise, in mm."""
     measure = _require("skimage.measure")
     padded = np.pad(mask.astype(np.float64), 1)
@@ -281,7 +293,9 @@ def _resolve(tissue: _Outline, inner: list[_Outline]) -> tuple[FloatArray, list[
                     bad.update((i, j))
         if not bad and not tissue_bad:
             return outer, polys
-        loose = [o for o in ([tissue] if tissue_bad else []) + [inner[i] for i in sorted(bad)] if o.tolerance > 0]
+        loose = [
+            o for o in ([tissue] if tissue_bad else []) + [inner[i] for i in sorted(bad)] if o.tolerance > 0
+        ]
         if not loose:  # the traced rings never conflict: this is a bug here, not in the input
             names = ", ".join([tissue.name] * tissue_bad + [inner[i].name for i in sorted(bad)])
             raise RuntimeError(f"traced outlines in conflict: {names}")
@@ -390,7 +404,9 @@ def outlines_from_labels(
     for label, obstacle_name in obstacles.items():
         _check_label(labels, label, f"obstacles[{label}]")
         if not isinstance(obstacle_name, str) or not obstacle_name:
-            raise ValueError(f"obstacles[{label}]: the name must be a non-empty string, got {obstacle_name!r}")
+            raise ValueError(
+                f"obstacles[{label}]: the name must be a non-empty string, got {obstacle_name!r}"
+            )
         if label in named:
             raise ValueError(f"obstacles[{label}]: label {label} is already the {named[label]}")
         named[int(label)] = f"obstacle {obstacle_name!r}"
@@ -404,18 +420,24 @@ def outlines_from_labels(
     body_parts = _components(np.isin(labels, list(named) + [g_label]))
     body = body_parts[0]
     if area(body) < min_a or not (body & (labels == t_label)).any():
-        raise ValueError(f"tissue: label {t_label} has no region of at least {min_a:g} mm² "
-                         f"(largest {area(body):g} mm²)")
+        raise ValueError(
+            f"tissue: label {t_label} has no region of at least {min_a:g} mm² (largest {area(body):g} mm²)"
+        )
     for part in body_parts[1:]:
-        warnings.warn(f"tissue (label {t_label}): dropped a region of {area(part):g} mm² outside the "
-                      "largest one", stacklevel=2)
+        warnings.warn(
+            f"tissue (label {t_label}): dropped a region of {area(part):g} mm² outside the largest one",
+            stacklevel=2,
+        )
     holes = _holes(body)
     filled = np.logical_or.reduce([body, *holes])
     inner: list[_Outline] = []
     for k, hole in enumerate(holes):
         if area(hole) < min_a:
-            warnings.warn(f"hole in the tissue (label {t_label}): filled a hole of {area(hole):g} mm² "
-                          f"(below min_area {min_a:g} mm²)", stacklevel=2)
+            warnings.warn(
+                f"hole in the tissue (label {t_label}): filled a hole of {area(hole):g} mm² "
+                f"(below min_area {min_a:g} mm²)",
+                stacklevel=2,
+            )
             continue
         inner.append(_Outline(f"hole-{len(inner) + 1}", _trace(hole, INNER_LEVEL, sp, org, "high"), tol))
 
@@ -423,11 +445,16 @@ def outlines_from_labels(
         kept = []
         for comp in _components(labels == label):
             if not (comp & body).any():
-                warnings.warn(f"{what} (label {label}): dropped a region of {area(comp):g} mm² outside the "
-                              "tissue", stacklevel=3)
+                warnings.warn(
+                    f"{what} (label {label}): dropped a region of {area(comp):g} mm² outside the tissue",
+                    stacklevel=3,
+                )
             elif area(comp) < min_a:
-                warnings.warn(f"{what} (label {label}): dropped a region of {area(comp):g} mm² (below "
-                              f"min_area {min_a:g} mm²)", stacklevel=3)
+                warnings.warn(
+                    f"{what} (label {label}): dropped a region of {area(comp):g} mm² (below "
+                    f"min_area {min_a:g} mm²)",
+                    stacklevel=3,
+                )
             else:
                 kept.append(np.logical_or.reduce([comp, *_holes(comp)]))
         return kept
@@ -441,13 +468,19 @@ def outlines_from_labels(
     if not targets:
         raise ValueError(f"target: label {g_label} has no region of at least {min_a:g} mm² in the tissue")
     if len(targets) > 1:
-        raise ValueError(f"target: label {g_label} has {len(targets)} separate regions "
-                         f"({', '.join(f'{area(t):g}' for t in targets)} mm²); the target must be one")
+        raise ValueError(
+            f"target: label {g_label} has {len(targets)} separate regions "
+            f"({', '.join(f'{area(t):g}' for t in targets)} mm²); the target must be one"
+        )
     inner.append(_Outline("target", _trace(targets[0], INNER_LEVEL, sp, org), tol))
     outline = _Outline("tissue", _trace(filled, 0.5, sp, org), tol)
     tissue_poly, polys = _resolve(outline, inner)
-    return LabelOutlines(tissue_poly, tuple(Outline(o.name, p) for o, p in zip(inner[:-1], polys[:-1])),
-                         polys[-1], float(np.hypot(*sp)) + tol)
+    return LabelOutlines(
+        tissue_poly,
+        tuple(Outline(o.name, p) for o, p in zip(inner[:-1], polys[:-1])),
+        polys[-1],
+        float(np.hypot(*sp)) + tol,
+    )
 
 
 def _spacing(value: Any) -> FloatArray:
@@ -468,8 +501,10 @@ def _pair(value: Any, field: str) -> FloatArray:
 
 
 def _nonnegative(value: Any, field: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not (
-        math.isfinite(value) and value >= 0
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, (int, float, np.integer, np.floating))
+        or not (math.isfinite(value) and value >= 0)
     ):
         raise ValueError(f"{field}: must be a finite number >= 0, got {value!r}")
     return float(value)
@@ -575,8 +610,9 @@ class TissueMesh:
 _TAG_KEYS = ("gmsh:physical", "CellEntityIds", "medit:ref", "gmsh:geometrical")
 
 
-def read_mesh(path: str | Path, obstacles: Sequence[str | int] | None = None,
-              target: str | int | None = None) -> TissueMesh:
+def read_mesh(
+    path: str | Path, obstacles: Sequence[str | int] | None = None, target: str | int | None = None
+) -> TissueMesh:
     """Read a 2-D triangle mesh with meshio (gmsh ``.msh``, ``.vtk``, ``.vtu``, ...).
 
     Triangles are kept and other cells of lower dimension (lines, vertices: gmsh's boundary groups)
@@ -632,13 +668,17 @@ def read_mesh(path: str | Path, obstacles: Sequence[str | int] | None = None,
     nodes = np.ascontiguousarray(points[used])
     triangles, reoriented = orient_triangles(nodes, renumber[triangles])
     if reoriented:
-        warnings.warn(f"mesh: reoriented {reoriented} clockwise triangles of {len(triangles)} in {path.name}",
-                      stacklevel=2)
+        warnings.warn(
+            f"mesh: reoriented {reoriented} clockwise triangles of {len(triangles)} in {path.name}",
+            stacklevel=2,
+        )
 
     def tags() -> NDArray[np.int64]:
         for key in _TAG_KEYS:
             if key in mesh.cell_data:
-                return np.concatenate([np.asarray(mesh.cell_data[key][k]).astype(np.int64).ravel() for k in blocks])
+                return np.concatenate(
+                    [np.asarray(mesh.cell_data[key][k]).astype(np.int64).ravel() for k in blocks]
+                )
         raise ValueError(f"mesh: {path.name} has no cell tags (looked for {', '.join(_TAG_KEYS)})")
 
     def group(spec: str | int, field: str) -> tuple[str, FloatArray]:
@@ -647,7 +687,9 @@ def read_mesh(path: str | Path, obstacles: Sequence[str | int] | None = None,
             entry = mesh.field_data.get(spec)
             if entry is None or (len(entry) > 1 and int(entry[1]) != 2):
                 names = sorted(n for n, v in mesh.field_data.items() if len(v) < 2 or int(v[1]) == 2)
-                raise ValueError(f"{field}: no 2-D physical group {spec!r} in {path.name} (have: {', '.join(names) or 'none'})")
+                raise ValueError(
+                    f"{field}: no 2-D physical group {spec!r} in {path.name} (have: {', '.join(names) or 'none'})"
+                )
             tag, shown = int(entry[0]), spec
         elif isinstance(spec, (int, np.integer)) and not isinstance(spec, bool):
             tag, shown = int(spec), f"tag-{spec}"
@@ -658,17 +700,31 @@ def read_mesh(path: str | Path, obstacles: Sequence[str | int] | None = None,
             raise ValueError(f"{field}: group {shown!r} has no triangles")
         loops = _boundary_loops(nodes, chosen, f"{field}: group {shown!r}")
         if len(loops) != 1:
-            raise ValueError(f"{field}: group {shown!r} is not one region without holes ({len(loops)} boundary loops)")
+            raise ValueError(
+                f"{field}: group {shown!r} is not one region without holes ({len(loops)} boundary loops)"
+            )
         return shown, loops[0]
 
     loops = _boundary_loops(nodes, triangles, "mesh")
     areas = [geo.signed_area(loop) for loop in loops]
     outer = int(np.argmax(areas))
     if sum(a > 0 for a in areas) != 1:
-        raise ValueError(f"mesh: {path.name} is {sum(a > 0 for a in areas)} separate regions; the tissue must be one")
+        raise ValueError(
+            f"mesh: {path.name} is {sum(a > 0 for a in areas)} separate regions; the tissue must be one"
+        )
     found = [Outline(*group(spec, "obstacles")) for spec in (obstacles or ())]
-    holes = sorted((loop[::-1].copy() for k, loop in enumerate(loops) if k != outer), key=geo.signed_area, reverse=True)
+    holes = sorted(
+        (loop[::-1].copy() for k, loop in enumerate(loops) if k != outer), key=geo.signed_area, reverse=True
+    )
     found += [Outline(f"hole-{k + 1}", hole) for k, hole in enumerate(holes)]
     goal = None if target is None else Outline(*group(target, "target"))
-    return TissueMesh(path=path, nodes=nodes, triangles=triangles, boundary=loops[outer], obstacles=tuple(found),
-                      target=goal, reoriented=reoriented, unused_nodes=len(points) - len(used))
+    return TissueMesh(
+        path=path,
+        nodes=nodes,
+        triangles=triangles,
+        boundary=loops[outer],
+        obstacles=tuple(found),
+        target=goal,
+        reoriented=reoriented,
+        unused_nodes=len(points) - len(used),
+    )

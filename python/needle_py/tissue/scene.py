@@ -18,7 +18,6 @@ import json
 import math
 import operator
 import os
-import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from importlib import resources
@@ -26,12 +25,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import tomllib
 from numpy.typing import ArrayLike, NDArray
 
 from .. import _core
 from .._util import geometry as geo
-from .anatomy import LabelOutlines, TissueMesh, outlines_from_labels
 from .._util.files import write_text
+from .anatomy import LabelOutlines, TissueMesh, outlines_from_labels
 
 FloatArray = NDArray[np.float64]
 
@@ -244,7 +244,11 @@ class Tissue(_Value):
         _set(self, "youngs_modulus", _real(self.youngs_modulus, "tissue.youngs_modulus", gt=0))
         _set(self, "poisson_ratio", _real(self.poisson_ratio, "tissue.poisson_ratio", gt=-1, lt=0.5))
         if self.mesh is not None:
-            _set(self, "mesh", _string(str(self.mesh) if isinstance(self.mesh, Path) else self.mesh, "tissue.mesh"))
+            _set(
+                self,
+                "mesh",
+                _string(str(self.mesh) if isinstance(self.mesh, Path) else self.mesh, "tissue.mesh"),
+            )
 
     @property
     def area(self) -> float:
@@ -510,7 +514,11 @@ class Scene(_Value):
             allowed=("name", "tissue", "needle", "obstacles", "target", "uncertainty"),
         )
         tables = {key: data.get(key, {}) for key in _SECTIONS}
-        if base is not None and isinstance(tables["tissue"], Mapping) and isinstance(tables["tissue"].get("mesh"), str):
+        if (
+            base is not None
+            and isinstance(tables["tissue"], Mapping)
+            and isinstance(tables["tissue"].get("mesh"), str)
+        ):
             mesh = Path(os.path.abspath(Path(base) / tables["tissue"]["mesh"]))
             if not mesh.is_file():
                 raise ValueError(f"tissue.mesh: no such file: {mesh}")
@@ -577,14 +585,28 @@ class Scene(_Value):
         ``insertion_max``, ``friction``, ``cutting_force``, ``kernel_radius``, ``uncertainty`` (an
         :class:`Uncertainty` or a mapping of its fields), each defaulting to the default scene's.
         """
-        o = outlines_from_labels(labels, spacing, origin, tissue=tissue, obstacles=obstacles, target=target,
-                                 tolerance=tolerance, min_area=min_area)
+        o = outlines_from_labels(
+            labels,
+            spacing,
+            origin,
+            tissue=tissue,
+            obstacles=obstacles,
+            target=target,
+            tolerance=tolerance,
+            min_area=min_area,
+        )
         return _assemble(o, entry, heading, o.snap, fixed_band, name, None, options)
 
     @classmethod
     def from_mesh(
-        cls, mesh: TissueMesh, *, entry: Any, heading: float, fixed_band: float | None = None,
-        name: str | None = None, **options: Any,
+        cls,
+        mesh: TissueMesh,
+        *,
+        entry: Any,
+        heading: float,
+        fixed_band: float | None = None,
+        name: str | None = None,
+        **options: Any,
     ) -> Scene:
         """A validated scene on a mesh read by :func:`needle_py.tissue.anatomy.read_mesh`: its boundary is
         the tissue polygon, its groups the obstacles and target, ``tissue.mesh`` its file, and
@@ -596,8 +618,16 @@ class Scene(_Value):
             raise ValueError("target: the mesh was read without a target group (read_mesh(..., target=NAME))")
         options = {"element_size": min(mesh.mean_edge, 0.5 * geo.extent(mesh.boundary)), **options}
         outlines = LabelOutlines(mesh.boundary, mesh.obstacles, mesh.target.polygon, mesh.mean_edge)
-        return _assemble(outlines, entry, heading, mesh.mean_edge, fixed_band, name or mesh.path.stem,
-                         str(mesh.path.resolve()), options)
+        return _assemble(
+            outlines,
+            entry,
+            heading,
+            mesh.mean_edge,
+            fixed_band,
+            name or mesh.path.stem,
+            str(mesh.path.resolve()),
+            options,
+        )
 
     @classmethod
     def builtin(cls, name: str) -> Scene:
@@ -707,8 +737,14 @@ def builtin_scene_names() -> list[str]:
 def suite_scene_names() -> list[str]:
     """Names of the scene suite's built-in scenes (``needle_py/tissue/scenes/suite-*.toml``, issue 14), in the
     fixed order experiments run and report them."""
-    return ["suite-hexagon", "suite-clamped", "suite-soft-edge", "suite-stiff-passage", "suite-s-bend",
-            "suite-angled"]
+    return [
+        "suite-hexagon",
+        "suite-clamped",
+        "suite-soft-edge",
+        "suite-stiff-passage",
+        "suite-s-bend",
+        "suite-angled",
+    ]
 
 
 # --- helpers ------------------------------------------------------------------------------------------
@@ -847,8 +883,14 @@ def _check_layout(scene: Scene) -> None:
 # --- a scene from outlines (Scene.from_labels, Scene.from_mesh) ----------------------------------------
 
 _TISSUE_OPTIONS = ("element_size", "youngs_modulus", "poisson_ratio")
-_NEEDLE_OPTIONS = ("max_curvature", "insertion_min", "insertion_max", "friction", "cutting_force",
-                   "kernel_radius")
+_NEEDLE_OPTIONS = (
+    "max_curvature",
+    "insertion_min",
+    "insertion_max",
+    "friction",
+    "cutting_force",
+    "kernel_radius",
+)
 
 
 def _snap_entry(polygon: FloatArray, entry: FloatArray, snap: float) -> tuple[FloatArray, FloatArray]:
@@ -860,8 +902,10 @@ def _snap_entry(polygon: FloatArray, entry: FloatArray, snap: float) -> tuple[Fl
     gap = np.hypot(*(foot - entry).T)
     k = int(np.argmin(gap))
     if gap[k] > snap:
-        raise ValueError(f"entry: ({entry[0]:g}, {entry[1]:g}) is {gap[k]:.3g} mm from the tissue outline "
-                         f"(at most {snap:.3g} mm)")
+        raise ValueError(
+            f"entry: ({entry[0]:g}, {entry[1]:g}) is {gap[k]:.3g} mm from the tissue outline "
+            f"(at most {snap:.3g} mm)"
+        )
     point = foot[k]
     close = 1e-6 * geo.extent(polygon)
     for v in (k, (k + 1) % len(polygon)):
@@ -886,8 +930,16 @@ def _far_edges(polygon: FloatArray, entry: FloatArray, heading: float, band: flo
     return fixed
 
 
-def _assemble(outlines: LabelOutlines, entry: Any, heading: Any, snap: float, fixed_band: float | None,
-              name: str, mesh: str | None, options: Mapping[str, Any]) -> Scene:
+def _assemble(
+    outlines: LabelOutlines,
+    entry: Any,
+    heading: Any,
+    snap: float,
+    fixed_band: float | None,
+    name: str,
+    mesh: str | None,
+    options: Mapping[str, Any],
+) -> Scene:
     """The scene of these outlines, with the entry on the tissue outline, the far side held and the
     other values from ``options`` or the default scene (:meth:`Scene.from_labels`, :meth:`Scene.from_mesh`)."""
     allowed = (*_TISSUE_OPTIONS, *_NEEDLE_OPTIONS, "uncertainty")
@@ -905,8 +957,12 @@ def _assemble(outlines: LabelOutlines, entry: Any, heading: Any, snap: float, fi
         uncertainty = Uncertainty(**{**_fields(default.uncertainty), **uncertainty})
     return Scene(
         name=name,
-        tissue=Tissue(polygon=polygon, fixed_edges=tuple(_far_edges(polygon, entry, float(heading), fixed_band)),
-                      mesh=mesh, **tissue_values),
+        tissue=Tissue(
+            polygon=polygon,
+            fixed_edges=tuple(_far_edges(polygon, entry, float(heading), fixed_band)),
+            mesh=mesh,
+            **tissue_values,
+        ),
         needle=Needle(entry=entry, heading=float(heading), **needle_values),
         obstacles=tuple(Obstacle(o.name, o.polygon) for o in outlines.obstacles),
         target=Target(polygon=outlines.target),

@@ -63,7 +63,9 @@ class Simulator:
     >>> sim.reduced(states[-1])          # (x, y, heading, L) in the tissue frame
     """
 
-    def __init__(self, scene: Scene, rigid: bool = False, mesh: tuple[Any, Any] | str | Path | TissueMesh | None = None) -> None:
+    def __init__(
+        self, scene: Scene, rigid: bool = False, mesh: tuple[Any, Any] | str | Path | TissueMesh | None = None
+    ) -> None:
         if not isinstance(scene, Scene):
             raise ValueError(f"scene: expected a Scene, got {type(scene).__name__}")
         self.scene = scene
@@ -73,10 +75,16 @@ class Simulator:
         self._bands: dict[tuple[str, float], Any] = {}
         self._given_mesh = mesh is not None
 
-    def __reduce__(self) -> tuple[Any, tuple[Scene, bool, tuple[NDArray[np.float64], NDArray[np.int64]] | None]]:
+    def __reduce__(
+        self,
+    ) -> tuple[Any, tuple[Scene, bool, tuple[NDArray[np.float64], NDArray[np.int64]] | None]]:
         """Pickled as (scene, rigid, mesh): a worker process rebuilds it (once per process, see
         :func:`restored_simulator`) and its states are accepted there, the fingerprint being equal."""
-        return restored_simulator, (self.scene, self.rigid, (self.nodes, self.triangles) if self._given_mesh else None)
+        return restored_simulator, (
+            self.scene,
+            self.rigid,
+            (self.nodes, self.triangles) if self._given_mesh else None,
+        )
 
     @staticmethod
     def _mesh_arrays(mesh: Any) -> tuple[NDArray[np.float64], NDArray[np.int64]] | None:
@@ -91,7 +99,9 @@ class Simulator:
         nodes = float_array("mesh.nodes", mesh[0], (None, 2))
         triangles, reoriented = orient_triangles(nodes, index_array("mesh.triangles", mesh[1], (None, 3)))
         if reoriented:
-            warnings.warn(f"mesh: reoriented {reoriented} clockwise triangles of {len(triangles)}", stacklevel=3)
+            warnings.warn(
+                f"mesh: reoriented {reoriented} clockwise triangles of {len(triangles)}", stacklevel=3
+            )
         return nodes, triangles
 
     # -- the mesh and the parameters
@@ -124,7 +134,9 @@ class Simulator:
         """The scene's nominal s, (6,), in :attr:`parameter_names` order (e_δ = e_κ = 0)."""
         return self._core.nominal
 
-    def parameters(self, s: Mapping[str, float] | Sequence[float] | NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+    def parameters(
+        self, s: Mapping[str, float] | Sequence[float] | NDArray[np.float64] | None = None
+    ) -> NDArray[np.float64]:
         """s as a (6,) array: None → nominal; a dict overrides the named entries of the nominal."""
         if s is None:
             return self.nominal_parameters
@@ -178,7 +190,9 @@ class Simulator:
             return self.parameters(s)[None, :]
         return float_array("s", s, (n_stages, len(PARAMETER_NAMES)))
 
-    def reduced_rollout(self, state: State, controls: Any, s: Any = None, band: Any = None) -> tuple[NDArray[np.float64], bool]:
+    def reduced_rollout(
+        self, state: State, controls: Any, s: Any = None, band: Any = None
+    ) -> tuple[NDArray[np.float64], bool]:
         """The reduced states (T+1, 4), ``state``'s first, of :meth:`rollout` with the tissue solved on
         a condensed ``band`` (:meth:`condensed_band`; equal to the full rollout to round-off), and
         whether the rollout left the band and finished with full steps. Only reduced states come
@@ -209,7 +223,9 @@ class Simulator:
         self._check_state(state)
         if band is not None and not isinstance(band, _core.PlannerBand):
             raise ValueError(f"band: expected a planner band of this simulator, got {type(band).__name__}")
-        return self._core.expand(state, float_array("controls", controls, (None, 2)), self.parameters(s), band)
+        return self._core.expand(
+            state, float_array("controls", controls, (None, 2)), self.parameters(s), band
+        )
 
     def planner_band(self, max_bytes: int = 256 * 2**20) -> Any:
         """An empty band that grows with a planner's explored region (DESIGN §11): a node's

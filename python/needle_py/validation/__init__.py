@@ -14,4 +14,11 @@ Dask cluster's executor for it.
 from .._util.cluster import dask_executor
 from .montecarlo import MonteCarloRequest, MonteCarloResult, monte_carlo, monte_carlo_many, wilson_interval
 
-__all__ = ["MonteCarloRequest", "dask_executor", "MonteCarloResult", "monte_carlo", "monte_carlo_many", "wilson_interval"]
+__all__ = [
+    "MonteCarloRequest",
+    "dask_executor",
+    "MonteCarloResult",
+    "monte_carlo",
+    "monte_carlo_many",
+    "wilson_interval",
+]

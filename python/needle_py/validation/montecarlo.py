@@ -32,10 +32,18 @@ from .._util.arrays import real_number
 from .._util.choices import LOOPS, NOISE_MODELS, SENSORS, SOLVERS, Loop, NoiseModel, Solver, check_choice
 from .._util.parallel import check_executor, run_tasks
 from .._util.progress import progress_bar
+from ..contract import (
+    check_system,
+    checked_observation,
+    checked_outcome,
+    checked_reduced,
+    checked_step,
+    draw_run,
+    observation_size,
+)
 from ..estimation.controller import PlanController, plan_id
 from ..planning.planner import Plan
 from ..tissue.simulator import DEFAULT_BAND_WIDTH, Simulator, State
-from ..contract import check_system, checked_observation, checked_outcome, checked_reduced, checked_step, draw_run, observation_size
 
 #: How the runs draw the persistent parameters (DESIGN §8).
 Mode = NoiseModel
@@ -173,8 +181,17 @@ class RunChunk:
 
 
 #: The per-run columns of the core's run table, in run order.
-_RUN_COLUMNS = ("success", "collided", "exited", "in_target", "collision_obstacle", "collision_stage",
-                "final_deviation", "trajectories", "fell_back")
+_RUN_COLUMNS = (
+    "success",
+    "collided",
+    "exited",
+    "in_target",
+    "collision_obstacle",
+    "collision_stage",
+    "final_deviation",
+    "trajectories",
+    "fell_back",
+)
 
 
 @dataclass(frozen=True)
@@ -194,14 +211,30 @@ def run_chunk(chunk: RunChunk) -> ChunkRuns:
     sim = chunk.sim
     band = None if chunk.band_path is None else sim.condensed_band(chunk.band_path, chunk.band_width)
     raw = sim._core.monte_carlo(
-        chunk.start, chunk.reduced, chunk.z_nominal, chunk.controls, *chunk.gains, mode=chunk.mode,
-        sensor=chunk.sensor, seed=chunk.seed, first_run=chunk.first_run, n_runs=chunk.n_runs,
-        keep_trajectories=chunk.keep_trajectories, band=band,
+        chunk.start,
+        chunk.reduced,
+        chunk.z_nominal,
+        chunk.controls,
+        *chunk.gains,
+        mode=chunk.mode,
+        sensor=chunk.sensor,
+        seed=chunk.seed,
+        first_run=chunk.first_run,
+        n_runs=chunk.n_runs,
+        keep_trajectories=chunk.keep_trajectories,
+        band=band,
     )
     return ChunkRuns(
         {k: getattr(raw, k) for k in _RUN_COLUMNS},
-        None if band is None else {"dofs": band.dofs, "nodes": band.nodes, "nbytes": band.nbytes,
-                                   "margin": band.margin, "radius": band.radius},
+        None
+        if band is None
+        else {
+            "dofs": band.dofs,
+            "nodes": band.nodes,
+            "nbytes": band.nbytes,
+            "margin": band.margin,
+            "radius": band.radius,
+        },
     )
 
 
@@ -231,7 +264,9 @@ def run_system_chunk(chunk: RunChunk) -> ChunkRuns:
         for t in range(T):
             u = chunk.controls[t] + L[t] @ xhat
             if not np.all(np.isfinite(u)):
-                raise ValueError(f"monte_carlo: the feedback control of stage {t + 1} is not finite (controller gains overflow)")
+                raise ValueError(
+                    f"monte_carlo: the feedback control of stage {t + 1} is not finite (controller gains overflow)"
+                )
             applied = np.clip(u, low, high)
             y, x = checked_step(system, y, applied, d.parameters[t])
             prior = A[t] @ xhat + B[t] @ (applied - chunk.controls[t])
@@ -307,12 +342,30 @@ def chunks_of(r: MonteCarloRequest) -> list[RunChunk]:
         n_z = observation_size(sim, sensor)
         z_nominal = np.array([checked_observation(sim, y, sensor, n_z) for y in plan.states])
     reduced, controls = np.ascontiguousarray(plan.reduced), np.ascontiguousarray(plan.controls)
-    return [RunChunk(sim, plan.states[0], reduced, z_nominal, controls, gains, int(r.seed), first,
-                     min(chunk, n_runs - first), r.mode, sensor, keep, band_path, width)
-            for first in range(0, n_runs, chunk)]
+    return [
+        RunChunk(
+            sim,
+            plan.states[0],
+            reduced,
+            z_nominal,
+            controls,
+            gains,
+            int(r.seed),
+            first,
+            min(chunk, n_runs - first),
+            r.mode,
+            sensor,
+            keep,
+            band_path,
+            width,
+        )
+        for first in range(0, n_runs, chunk)
+    ]
 
 
-def _closed_loop_gains(sim: Simulator | Any, plan: Plan, controller: Any) -> tuple[str, tuple[NDArray[np.float64], ...]]:
+def _closed_loop_gains(
+    sim: Simulator | Any, plan: Plan, controller: Any
+) -> tuple[str, tuple[NDArray[np.float64], ...]]:
     """The sensor and (L, K, A, B, H) of a plan's controller, checked against the plan and ``sim``."""
     if not isinstance(controller, PlanController):
         raise ValueError(f"controller: expected a PlanController, got {type(controller).__name__}")
@@ -328,8 +381,12 @@ def _closed_loop_gains(sim: Simulator | Any, plan: Plan, controller: Any) -> tup
         observation_size(sim, controller.sensor)
         n_x = len(sim.state_names)
         if m.n < n_x or np.shape(plan.reduced)[1] != n_x:
-            raise ValueError(f"controller: its state size {m.n} does not fit the system's reduced state ({n_x})")
-    return controller.sensor, tuple(np.ascontiguousarray(a, dtype=np.float64) for a in (c.L, c.K, m.A, m.B, m.H))
+            raise ValueError(
+                f"controller: its state size {m.n} does not fit the system's reduced state ({n_x})"
+            )
+    return controller.sensor, tuple(
+        np.ascontiguousarray(a, dtype=np.float64) for a in (c.L, c.K, m.A, m.B, m.H)
+    )
 
 
 def _open_loop_gains(sim: Simulator | Any, plan: Plan) -> tuple[str, tuple[NDArray[np.float64], ...]]:
@@ -343,7 +400,9 @@ def _open_loop_gains(sim: Simulator | Any, plan: Plan) -> tuple[str, tuple[NDArr
         sensor, n_x = str(tuple(sim.sensors)[0]), len(sim.state_names)
         n_z = observation_size(sim, sensor)
         if np.shape(plan.reduced)[1] != n_x:
-            raise ValueError(f"plan: its reduced state has {np.shape(plan.reduced)[1]} entries, the system's {n_x}")
+            raise ValueError(
+                f"plan: its reduced state has {np.shape(plan.reduced)[1]} entries, the system's {n_x}"
+            )
     shapes = ((T, n_u, n_x), (T, n_x, n_z), (T, n_x, n_x), (T, n_x, n_u), (T + 1, n_z, n_x))
     return sensor, tuple(np.zeros(shape) for shape in shapes)
 
@@ -370,10 +429,19 @@ def combine_chunks(r: MonteCarloRequest, parts: Sequence[ChunkRuns]) -> MonteCar
     }
     band = parts[0].band
     return MonteCarloResult(
-        success_rate=n_ok / n_runs, interval=wilson_interval(n_ok, n_runs), n_runs=n_runs, counts=counts,
-        collisions=collisions, final_deviation=runs["final_deviation"],
-        trajectories=runs["trajectories"], mode=r.mode, seed=int(r.seed), success=success,
-        solver="full" if band is None else "condensed", fallbacks=int(runs["fell_back"].sum()), band=band,
+        success_rate=n_ok / n_runs,
+        interval=wilson_interval(n_ok, n_runs),
+        n_runs=n_runs,
+        counts=counts,
+        collisions=collisions,
+        final_deviation=runs["final_deviation"],
+        trajectories=runs["trajectories"],
+        mode=r.mode,
+        seed=int(r.seed),
+        success=success,
+        solver="full" if band is None else "condensed",
+        fallbacks=int(runs["fell_back"].sum()),
+        band=band,
         loop=r.loop,
     )
 
@@ -399,7 +467,7 @@ def monte_carlo_many(
         parts = run_tasks(run_chunk, tasks, executor, on_done=lambda i, _: bar.update(tasks[i].n_runs))
     out, at = [], 0
     for r, cs in zip(requests, chunks):
-        out.append(combine_chunks(r, parts[at:at + len(cs)]))
+        out.append(combine_chunks(r, parts[at : at + len(cs)]))
         at += len(cs)
     return out
 
@@ -438,5 +506,12 @@ def monte_carlo(
     ``loop="open"`` executes the nominal controls alone (u_t = ū_t) under the same draws, on either
     solver; ``controller`` is not read (module docstring).
     """
-    return monte_carlo_many([MonteCarloRequest(sim, plan, controller, n_runs, seed, mode, keep_trajectories, chunk,
-                                               solver, band_width, loop)], executor, progress)[0]
+    return monte_carlo_many(
+        [
+            MonteCarloRequest(
+                sim, plan, controller, n_runs, seed, mode, keep_trajectories, chunk, solver, band_width, loop
+            )
+        ],
+        executor,
+        progress,
+    )[0]
