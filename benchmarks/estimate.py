@@ -21,6 +21,7 @@ import json
 import math
 import statistics
 import time
+from functools import partial
 
 from needle_py import Scene, Simulator
 from needle_py.estimation.constraints import plan_success_probability
@@ -61,7 +62,7 @@ def main() -> None:
         pc = design_controller(lin, scene, "persistent")
         n_x = pc.controller.model.n
         times = {
-            m: median_ms(lambda m=m: plan_success_probability(pc, scene, m))
+            m: median_ms(partial(plan_success_probability, pc, scene, m))
             for m in ("truncated", "boole", "lqgmp")
         }
         p = plan_success_probability(pc, scene).probability
@@ -97,13 +98,14 @@ def main() -> None:
         f"= {n_equiv * t_run / t_est:.0f}x one estimate ({1e3 * t_est:.2f} ms)"
     )
     for sensor in ("tissue", "world"):
-        full = statistics.fmean(_seconds(lambda p=p: linearize(sim, p, sensor, "full")) for p in plans)
+        full = statistics.fmean(_seconds(partial(linearize, sim, p, sensor, "full")) for p in plans)
+        # A fresh simulator per plan, built before the clock starts.
         fresh = statistics.fmean(
-            _seconds(lambda p=p, f=Simulator(scene): linearize(f, p, sensor, "condensed")) for p in plans
+            _seconds(partial(linearize, Simulator(scene), p, sensor, "condensed")) for p in plans
         )
         # Each plan's band built just before (the simulator keeps only a few bands).
         cached = statistics.fmean(
-            _seconds(lambda p=p: linearize(sim, p, sensor, "condensed"))
+            _seconds(partial(linearize, sim, p, sensor, "condensed"))
             for p in plans
             if sim.condensed_band(p.states[-1].shaft_material()) is not None
         )

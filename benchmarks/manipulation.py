@@ -83,7 +83,7 @@ def main() -> None:
         print(f"Monte Carlo, {workers} worker process(es): {rates[workers]:.1f} runs/s")
     same = all(
         np.array_equal(a.success, b.success) and np.array_equal(a.final_deviation, b.final_deviation)
-        for a, b in zip(results[1], results[2])
+        for a, b in zip(results[1], results[2], strict=True)
     )
     print(f"2 workers / 1 worker: {rates[2] / rates[1]:.2f}x (aim >= 1.8x); identical runs: {same}")
 
@@ -91,7 +91,7 @@ def main() -> None:
         print(f"\n| plan | stages | Monte Carlo ({args.runs} runs) | truncated | Boole | LQG-MP |")
         print("|---|---|---|---|---|---|")
         errors = {m: [] for m in ("truncated", "boole", "lqgmp")}
-        for r, mc in zip(rows, results[2]):
+        for r, mc in zip(rows, results[2], strict=True):
             for m in errors:
                 errors[m].append(abs(r[m] - mc.success_rate))
             print(

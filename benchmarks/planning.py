@@ -156,7 +156,7 @@ def ompl_rrt(scene: Scene, sim: Simulator, n_plans: int, budget: float, seed: in
 def same_plans(a: list[np.ndarray], b: list[np.ndarray]) -> bool:
     """The same plans, in order, their controls (T, 2) within 1e-9."""
     return len(a) == len(b) and all(
-        p.shape == q.shape and np.allclose(p, q, rtol=0, atol=1e-9) for p, q in zip(a, b)
+        p.shape == q.shape and np.allclose(p, q, rtol=0, atol=1e-9) for p, q in zip(a, b, strict=True)
     )
 
 

@@ -79,7 +79,7 @@ def main() -> None:
     )
     # The baseline in the same process: the same refinements with a full solve per step.
     full = [refine(plan, sim, max_iterations=args.iterations, solver="full") for plan in plans]
-    same = all(f.status == c_status for f, c_status in zip(full, statuses))
+    same = all(f.status == c_status for f, c_status in zip(full, statuses, strict=True))
     print(
         f"full solves: median {med([f.time_s for f in full]):.2f} s per plan; condensed band "
         f"{med([f.time_s for f in full]) / med(totals):.1f}x faster (same statuses: {same})"

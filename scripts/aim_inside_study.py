@@ -26,7 +26,8 @@ for name in ["default"] + suite_scene_names():
     rim = plan_candidates(scene, 8, 60, seed=0, simulator=sim, aim_inside=False).plans
     deep = plan_candidates(scene, 8, 60, seed=0, simulator=sim, aim_inside=True).plans
     d_scene = []
-    for a, b in zip(rim, deep):
+    # Same seed, same tree: a wall-clock budget may stop one planning earlier, leaving a prefix.
+    for a, b in zip(rim, deep, strict=False):
         r = []
         for plan in (a, b):
             ctl = design_controller(linearize(sim, plan), scene)

@@ -148,7 +148,7 @@ def _segments_hit_convex(a: np.ndarray, b: np.ndarray, polygon: np.ndarray) -> n
     d = b - a
     t0, t1 = np.zeros(len(a)), np.ones(len(a))
     ok = np.ones(len(a), dtype=bool)
-    for v, w in zip(poly, np.roll(poly, -1, axis=0)):
+    for v, w in zip(poly, np.roll(poly, -1, axis=0), strict=True):
         e = w - v
         normal = np.array([e[1], -e[0]]) * (1.0 if area > 0 else -1.0)  # outward
         num = normal @ v - a @ normal  # inside: normal·(a + t d) <= normal·v

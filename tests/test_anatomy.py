@@ -53,7 +53,7 @@ def _synthetic_labels() -> np.ndarray:
     takes the label of the shape its centre lies in (the target drawn last, over the bone's edge)."""
     p = _pixel_centres()
     labels = np.ones(SHAPE, dtype=np.int32)
-    for value, (centre, radius) in zip((2, 3), DISCS.values()):
+    for value, (centre, radius) in zip((2, 3), DISCS.values(), strict=True):
         labels[np.hypot(*(p - centre).transpose(2, 0, 1)) < radius] = value
     labels[np.hypot(*(p - HOLE[0]).transpose(2, 0, 1)) < HOLE[1]] = 0
     inside = geo.points_in_polygon(p.reshape(-1, 2), TARGET).reshape(SHAPE)
@@ -65,7 +65,7 @@ def _densify(polygon: np.ndarray, step: float = 0.01) -> np.ndarray:
     ring = np.vstack([polygon, polygon[:1]])
     parts = [
         a + np.linspace(0, 1, max(2, int(np.hypot(*(b - a)) / step)), endpoint=False)[:, None] * (b - a)
-        for a, b in zip(ring[:-1], ring[1:])
+        for a, b in zip(ring[:-1], ring[1:], strict=True)
     ]
     return np.vstack(parts)
 

@@ -191,7 +191,7 @@ def test_the_planner_on_its_growing_band_makes_the_full_step_planners_plans(
     )
     # The bound is the claim: the band never holds more compliance than it was allowed.
     assert planner.band is not None and 0 < planner.band.nbytes <= band_bytes
-    for p, q in zip(cond.plans, full.plans):
+    for p, q in zip(cond.plans, full.plans, strict=True):
         np.testing.assert_allclose(p.controls, q.controls, rtol=0, atol=1e-9)
         np.testing.assert_allclose(p.reduced, q.reduced, rtol=0, atol=1e-9)
         assert not any(y.is_partial for y in p.states)
@@ -207,7 +207,7 @@ def test_partial_states_are_exact_where_read_and_refuse_what_they_cannot_do(sim:
         kids_full = sim.expand(y_full, controls)
         kids_band = sim.expand(y_band, controls, band=band)
         assert all(k.is_partial for k in kids_band) and not any(k.is_partial for k in kids_full)
-        for a, b in zip(kids_full, kids_band):
+        for a, b in zip(kids_full, kids_band, strict=True):
             np.testing.assert_allclose(sim.reduced(a), sim.reduced(b), rtol=0, atol=POSITION_TOL)
             # Reading the whole field rebuilds it (one solve): observations, world points, the step.
             np.testing.assert_allclose(
@@ -224,7 +224,7 @@ def test_partial_states_are_exact_where_read_and_refuse_what_they_cannot_do(sim:
         atol=POSITION_TOL,
     )
     with pytest.raises(ValueError, match="partial"):
-        y_band.displacements
+        _ = y_band.displacements
     with pytest.raises(ValueError, match="partial"):
         pickle.dumps(y_band)
     other = Simulator(Scene.builtin("small"))

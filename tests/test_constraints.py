@@ -45,7 +45,7 @@ def _whitened_boundary(
     poly: np.ndarray, mean: np.ndarray, L: np.ndarray, per_edge: int = 20_000
 ) -> np.ndarray:
     s = np.linspace(0.0, 1.0, per_edge, endpoint=False)[:, None]
-    pts = np.concatenate([p + s * (q - p) for p, q in zip(poly, np.roll(poly, -1, axis=0))])
+    pts = np.concatenate([p + s * (q - p) for p, q in zip(poly, np.roll(poly, -1, axis=0), strict=True)])
     return np.linalg.solve(L, (pts - mean).T).T
 
 
@@ -144,7 +144,7 @@ def test_obstacle_grazed_mid_cut_is_constrained_though_the_end_point_is_clear():
     assert points[2].tolist() == swept[2].tolist() == [0]
     assert points[4][0] == pytest.approx(0.5)  # the point at s = 1/2
     assert 0.4 - 1e-12 <= swept[4][0] <= 0.6 + 1e-12  # where the cut passes the box
-    for a, b, source, sigmas, fraction in (points, swept):
+    for a, b, _, _, _ in (points, swept):
         np.testing.assert_allclose(a[0], [0.0, 1.0], atol=1e-12)
         assert b[0] == pytest.approx(0.5)  # ȳ ≤ 0.5 on the deviation
     # Shifted by the deviation mean: α = (0.5 − 0.2)/0.5.
@@ -254,17 +254,17 @@ def toy_system(
     )
     t = np.arange(T + 1)
     plan = np.column_stack([v * t, np.full(T + 1, 40.0), np.zeros(T + 1), v * t])
-    I, Z = np.eye(2), np.zeros((2, 2))
-    M, Nv, P = sw**2 * I, sv**2 * I, p0**2 * I
+    Id, Z = np.eye(2), np.zeros((2, 2))
+    M, Nv, P = sw**2 * Id, sv**2 * Id, p0**2 * Id
     F, G = [], []
     for _ in range(T):
         Pp = P + M
         K = Pp @ np.linalg.inv(Pp + Nv)
-        P = (I - K) @ Pp
-        F.append(np.block([[I, -gain * I], [K, (1 - gain) * I - K]]))
-        G.append(np.block([[I, Z], [K, K]]))
+        P = (Id - K) @ Pp
+        F.append(np.block([[Id, -gain * Id], [K, (1 - gain) * Id - K]]))
+        G.append(np.block([[Id, Z], [K, K]]))
     Q = np.block([[M, Z], [Z, Nv]])
-    R0 = np.block([[p0**2 * I, Z], [Z, Z]])
+    R0 = np.block([[p0**2 * Id, Z], [Z, Z]])
     return scene, plan, np.array(F), np.array(G), Q, R0
 
 

@@ -166,7 +166,7 @@ def test_the_pipeline_validation_on_dask_equals_the_local_one(dask_cluster, smal
     local = evaluate_plans(sim, plans, mc_runs=1500, seed=3)
     remote = evaluate_plans(sim, plans, mc_runs=1500, seed=3, executor=dask_cluster)
     assert remote.chosen == local.chosen
-    for a, b in zip(local.candidates, remote.candidates):
+    for a, b in zip(local.candidates, remote.candidates, strict=True):
         assert_same(everything(b.validation), everything(a.validation), f"candidate {a.index}")
 
 

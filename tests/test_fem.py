@@ -30,7 +30,7 @@ def polygon_area(poly: np.ndarray) -> float:
 def nodes_on_polygon(nodes: np.ndarray, poly: np.ndarray, tol: float = 1e-9) -> np.ndarray:
     """Indices of nodes within `tol` of any polygon edge, found geometrically."""
     dist = np.full(len(nodes), np.inf)
-    for a, b in zip(poly, np.roll(poly, -1, axis=0)):
+    for a, b in zip(poly, np.roll(poly, -1, axis=0), strict=True):
         d = b - a
         s = np.clip((nodes - a) @ d / (d @ d), 0.0, 1.0)
         dist = np.minimum(dist, np.linalg.norm(a + s[:, None] * d - nodes, axis=1))
@@ -258,7 +258,10 @@ def test_prescribed_displacements_without_loads_do_not_depend_on_youngs_modulus(
 def test_displacements_are_linear_in_the_forces(clamped_pentagon) -> None:
     """u(2 f1 - 3 f2) = 2 u(f1) - 3 u(f2)."""
     nodes, tris, fixed, f1, f2 = clamped_pentagon
-    solve = lambda f: solve_static(nodes, tris, 2.0, 0.3, fixed, f)
+
+    def solve(f):
+        return solve_static(nodes, tris, 2.0, 0.3, fixed, f)
+
     assert rel_diff(solve(2 * f1 - 3 * f2), 2 * solve(f1) - 3 * solve(f2)) < 1e-11
 
 

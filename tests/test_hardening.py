@@ -156,7 +156,7 @@ def test_linearisation_at_the_edge_of_the_poisson_ratio_range(scene: Scene, nu: 
     d = 1e-6
     plus = sim.rollout(sim.initial_state(), CONTROLS, {"poisson_ratio": nu + d})
     minus = sim.rollout(sim.initial_state(), CONTROLS, {"poisson_ratio": nu - d})
-    ref = np.array([(sim.reduced(p) - sim.reduced(m)) / (2 * d) for p, m in zip(plus, minus)])
+    ref = np.array([(sim.reduced(p) - sim.reduced(m)) / (2 * d) for p, m in zip(plus, minus, strict=True)])
     scale = np.abs(ref).max()
     assert scale > 0
     err = np.abs(phi_nu - ref).max()

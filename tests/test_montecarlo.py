@@ -436,7 +436,7 @@ def test_collisions_are_counted_on_the_cut_segment() -> None:
             assert o < 0 and np.all(dist > inner), i
     r = monte_carlo(sim, plan, pc, n, seed=2)
     hist = np.zeros_like(r.collisions)
-    for o, t in zip(runs["collision_obstacle"], runs["collision_stage"]):
+    for o, t in zip(runs["collision_obstacle"], runs["collision_stage"], strict=True):
         if o >= 0:
             hist[o, t] += 1
     np.testing.assert_array_equal(r.collisions, hist)

@@ -149,7 +149,6 @@ def test_the_deformation_experiments_open_loop_chooses_by_the_open_loop_estimate
     from needle_py.estimation.controller import plan_id
 
     real_estimate, real_mc = experiments.plan_success_probability, experiments.monte_carlo
-    closed_estimates: dict[str, list[float]] = {}
     validated: list[str] = []
 
     def reversed_open(pc, scene, method="truncated", loop="closed", **options):

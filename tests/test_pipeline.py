@@ -299,5 +299,6 @@ def test_cli_run_with_refinement(tmp_path, capsys) -> None:
         Scene.builtin("small"), n_candidates=2, time_budget_s=20, seed=0, mc_runs=0, validate_top=0
     )
     # Refinement only accepts steps that raise the estimate.
-    for refined, original in zip(data["candidates"], plain.candidates):
+    # Same seed, same tree: the wall-clock budget may stop one planning earlier, leaving a prefix.
+    for refined, original in zip(data["candidates"], plain.candidates, strict=False):
         assert refined["estimate"] >= original.probability - 1e-12

@@ -41,7 +41,7 @@ def test_plans_replay_bit_identically_and_reach_the_target(scene: Scene, result)
     for plan in result.plans:
         states = replay(plan, fresh)
         assert len(states) == plan.n_stages + 1 == len(plan.states)
-        assert all(a == b for a, b in zip(states, plan.states))
+        assert all(a == b for a, b in zip(states, plan.states, strict=True))
         np.testing.assert_array_equal(np.array([fresh.reduced(s) for s in states]), plan.reduced)
         assert states[-1].success
         assert not any(s.collided or s.exited for s in states)
@@ -76,7 +76,7 @@ def test_path_distance_is_a_metric_on_simple_cases() -> None:
 def test_same_seed_same_plans(scene: Scene, sim: Simulator) -> None:
     runs = [plan_candidates(scene, 2, 120.0, seed=7, simulator=sim) for _ in range(2)]
     assert all(r.status == "found" for r in runs)
-    for a, b in zip(runs[0].plans, runs[1].plans):
+    for a, b in zip(runs[0].plans, runs[1].plans, strict=True):
         np.testing.assert_array_equal(a.controls, b.controls)
         np.testing.assert_array_equal(a.reduced, b.reduced)
     other = plan_candidates(scene, 2, 120.0, seed=8, simulator=sim)
@@ -132,7 +132,7 @@ def test_plans_file_round_trips(tmp_path, scene: Scene, sim: Simulator, result) 
     path = save_plans(tmp_path / "plans.npz", result.plans, scene)
     assert [p.name for p in tmp_path.iterdir()] == ["plans.npz"]
     loaded = load_plans(path, sim)
-    for a, b in zip(loaded, result.plans):
+    for a, b in zip(loaded, result.plans, strict=True):
         np.testing.assert_array_equal(a.controls, b.controls)
         np.testing.assert_array_equal(a.reduced, b.reduced)
         assert a.states[-1] == b.states[-1]

@@ -100,8 +100,9 @@ def _clearance(scene: Scene, path: np.ndarray) -> float:
 
 def test_deepened_tails_come_no_nearer_the_obstacles_than_what_they_replace(case) -> None:
     scene, _, _, rim, deep, _ = case
-    for r, d in zip(rim, deep):
-        same = [np.array_equal(a, b) for a, b in zip(r.controls, d.controls)]
+    for r, d in zip(rim, deep, strict=True):
+        # The two may differ in length: compare the stages they share.
+        same = [np.array_equal(a, b) for a, b in zip(r.controls, d.controls, strict=False)]
         keep = same.index(False) if False in same else min(r.n_stages, d.n_stages)
         print(
             scene.name,

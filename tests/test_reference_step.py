@@ -35,7 +35,7 @@ def run_both(sim: Simulator, ref: ReferenceSimulator, s=None):
         sim.parameters(None) if s is None else np.asarray(s, float), (len(CONTROLS), 6)
     )
     mine = [ref.initial()]
-    for u, si in zip(CONTROLS, per_stage):
+    for u, si in zip(CONTROLS, per_stage, strict=True):
         mine.append(ref.step(mine[-1], u, si))
     return rust, mine
 
@@ -56,7 +56,7 @@ def rigid():
 
 def assert_states_agree(sim, ref, rust, mine):
     assert len(rust) == len(mine) == len(CONTROLS) + 1
-    for t, (a, b) in enumerate(zip(rust, mine)):
+    for t, (a, b) in enumerate(zip(rust, mine, strict=True)):
         u_rust = a.displacements.ravel()
         scale = np.abs(u_rust).max()
         err = np.abs(u_rust - b.U).max()

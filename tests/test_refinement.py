@@ -141,7 +141,7 @@ def test_socp_agrees_with_slsqp_on_a_random_linear_system() -> None:
 
     sigma_T = math.sqrt(np.linalg.eigvalsh(cov)[-1])
     d = np.tile(1.0 / scale, T)
-    Gs = np.array([(1 - s) * G[t - 1, :2] + s * G[t, :2] for t, s in zip(cc.stage, cc.fraction)])
+    Gs = np.array([(1 - s) * G[t - 1, :2] + s * G[t, :2] for t, s in zip(cc.stage, cc.fraction, strict=True)])
     a_G = np.einsum("ki,kin->kn", cc.normal, Gs)
 
     def target_margin(z: np.ndarray) -> float:
@@ -152,7 +152,7 @@ def test_socp_agrees_with_slsqp_on_a_random_linear_system() -> None:
         {"type": "ineq", "fun": target_margin},
         {"type": "ineq", "fun": lambda z: rho**2 - np.sum((d * z[:-1]) ** 2)},
     ]
-    bounds = [*zip(lo.ravel(), hi.ravel()), (None, 6.0)]
+    bounds = [*zip(lo.ravel(), hi.ravel(), strict=True), (None, 6.0)]
     ref = minimize(
         lambda z: -z[-1],
         np.r_[np.zeros(2 * T), -5.0],

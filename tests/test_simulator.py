@@ -31,7 +31,7 @@ def test_rigid_tip_follows_the_analytic_arc(rigid: Simulator, scene: Scene) -> N
     """In rigid tissue the tip moves on circles of radius 1/(c κ_max): checked in closed form."""
     kappa_max = scene.needle.max_curvature
     p, theta = np.array(scene.needle.entry, float), scene.needle.heading
-    for y, (delta, c) in zip(rigid.rollout(rigid.initial_state(), CURVED)[1:], CURVED):
+    for y, (delta, c) in zip(rigid.rollout(rigid.initial_state(), CURVED)[1:], CURVED, strict=True):
         k = c * kappa_max
         if k == 0:
             p = p + delta * np.array([np.cos(theta), np.sin(theta)])
@@ -357,8 +357,8 @@ def test_a_state_from_a_simulator_with_another_target_is_rejected(rigid: Simulat
         other = Simulator(scene.with_changes(target=target), rigid=True)
         assert other.nodes.shape == rigid.nodes.shape
         for call in (
-            lambda: rigid.step(other.initial_state(), [2.0, 0.0]),
-            lambda: rigid.reduced(other.initial_state()),
+            lambda other=other: rigid.step(other.initial_state(), [2.0, 0.0]),
+            lambda other=other: rigid.reduced(other.initial_state()),
         ):
             with pytest.raises(ValueError, match="different simulator"):
                 call()

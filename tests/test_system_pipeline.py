@@ -95,7 +95,7 @@ def test_a_system_run_writes_its_report(robot_result, tmp_path) -> None:
     assert set(RESULT_FIELDS) <= set(data)
     assert data["scene"] == {"name": "PointRobot", "fingerprint": None} and data["system"] == "PointRobot"
     assert data["chosen"] == r.chosen and data["settings"]["rigid_planning"] is None
-    for c, cand in zip(data["candidates"], r.candidates):
+    for c, cand in zip(data["candidates"], r.candidates, strict=True):
         assert set(CANDIDATE_FIELDS) <= set(c) and c["length_mm"] is None
         assert np.shape(c["controls"]) == (c["stages"], 2) and c["estimate"] == cand.probability
     chosen = data["candidates"][r.chosen]["validation"]
@@ -155,7 +155,7 @@ def test_equal_seeds_give_equal_results_at_1_and_2_worker_processes(robot_result
     local = _numbers(result_dict(robot_result))
     assert _numbers(result_dict(r1)) == local
     assert _numbers(result_dict(r2)) == local
-    for a, b in zip(robot_result.candidates, r2.candidates):
+    for a, b in zip(robot_result.candidates, r2.candidates, strict=True):
         if a.validation is not None:
             np.testing.assert_array_equal(a.validation.final_deviation, b.validation.final_deviation)
 

@@ -228,7 +228,7 @@ def pole_of_inaccessibility(polygon: FloatArray, tolerance: float | None = None)
     heap: list[tuple[float, float, float, float, float]] = []  # (-bound, depth, x, y, half-size)
 
     def push(cells: FloatArray, h: float) -> None:
-        for (x, y), d in zip(cells, depth(cells)):
+        for (x, y), d in zip(cells, depth(cells), strict=True):
             heapq.heappush(heap, (-(d + h * np.sqrt(2.0)), float(d), float(x), float(y), h))
 
     push(centres, half)

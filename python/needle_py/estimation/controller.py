@@ -140,10 +140,10 @@ def world_observation(lin: Linearization, cov: Covariances) -> WorldObservation:
     H = lin.H.copy()
     residual = np.zeros((T + 1, H.shape[1], H.shape[1]))
     for t in range(1, T + 1):
-        G, O = lin.Gamma[t], lin.Omega[t]
-        Cxx, Czx = G.T @ C @ G, O.T @ C @ G
+        G, Om = lin.Gamma[t], lin.Omega[t]
+        Cxx, Czx = G.T @ C @ G, Om.T @ C @ G
         H[t] = lin.H[t] + (Czx - lin.H[t] @ Cxx) @ np.linalg.pinv(Cxx, rcond=1e-10, hermitian=True)
-        E = O - G @ H[t].T
+        E = Om - G @ H[t].T
         R = E.T @ C @ E
         residual[t] = 0.5 * (R + R.T)
     Hs = lin.Psi - H @ lin.Phi

@@ -269,7 +269,7 @@ def finite_differences(
         raise ValueError(f"plan.controls: expected shape ({T}, {n_u}), got {controls.shape}")
     pm = system.parameter_model
     s0 = np.asarray(pm.nominal, dtype=np.float64)
-    n_p, n_a = pm.n_persistent, pm.n_actuation
+    n_p = pm.n_persistent
     stages = run_tasks(_stage_jacobians, [(system, plan.states[t], controls[t]) for t in range(T)], executor)
     A = np.array([j[0] for j in stages])
     B = np.array([j[1] for j in stages])

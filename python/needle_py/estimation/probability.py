@@ -481,7 +481,7 @@ def _truncate_sequential(
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """The constraints of one stage applied one after another, each on the already truncated R."""
     n_x = a.shape[1]
-    for ai, bi in zip(a, b):
+    for ai, bi in zip(a, b, strict=True):
         ra = R[:, :n_x] @ ai
         var = float(ai @ ra[:n_x])
         if not _has_variance(var, float(ai @ ai), R):

@@ -58,7 +58,7 @@ def _densify(polygon: NDArray[np.float64], step: float = 0.5) -> NDArray[np.floa
     shows the curvature the deformation gives it."""
     closed = np.vstack([polygon, polygon[:1]])
     out = []
-    for a, b in zip(closed[:-1], closed[1:]):
+    for a, b in zip(closed[:-1], closed[1:], strict=True):
         n = max(1, int(np.ceil(np.hypot(*(b - a)) / step)))
         out.append(a + np.linspace(0, 1, n, endpoint=False)[:, None] * (b - a))
     out.append(closed[-1:])
@@ -743,7 +743,7 @@ def save_success_by_scene_figure(
         raise ValueError("panels: each panel names some series, and every series is in exactly one panel")
 
     def draw(fig: Figure, axes: Any) -> None:
-        for ax, (panel, members) in zip(np.atleast_1d(axes), groups.items()):
+        for ax, (panel, members) in zip(np.atleast_1d(axes), groups.items(), strict=True):
             k = len(members)
             width = 0.8 / k
             markers = "osD^vP*X"

@@ -17,7 +17,6 @@ generic Monte Carlo reproduces the Rust one run for run.
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray

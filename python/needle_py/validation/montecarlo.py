@@ -418,7 +418,7 @@ def combine_chunks(r: MonteCarloRequest, parts: Sequence[ChunkRuns]) -> MonteCar
     else:  # a system names no obstacle count: as many as its runs hit
         n_obstacles = int(runs["collision_obstacle"].max(initial=-1)) + 1
     collisions = np.zeros((n_obstacles, r.plan.n_stages), dtype=np.int64)
-    for o, t in zip(runs["collision_obstacle"], runs["collision_stage"]):
+    for o, t in zip(runs["collision_obstacle"], runs["collision_stage"], strict=True):
         if o >= 0 and t < r.plan.n_stages:
             collisions[o, t] += 1
     counts = {
@@ -466,7 +466,7 @@ def monte_carlo_many(
     with progress_bar(sum(int(r.n_runs) for r in requests), "Monte Carlo", "run", progress) as bar:
         parts = run_tasks(run_chunk, tasks, executor, on_done=lambda i, _: bar.update(tasks[i].n_runs))
     out, at = [], 0
-    for r, cs in zip(requests, chunks):
+    for r, cs in zip(requests, chunks, strict=True):
         out.append(combine_chunks(r, parts[at : at + len(cs)]))
         at += len(cs)
     return out
