@@ -398,6 +398,21 @@ def check_system(system: Any) -> None:
     parameter model, noise, bounds, finite-difference steps and tracking cost of consistent
     shapes, and the initial state's x and observations finite. A ValueError names the first
     member or method that fails ("system: has no method 'propose'")."""
+    _check_members(system)
+    n_x, n_u = n_x_of(system), n_u_of(system)
+    history_sensors(system)
+    _check_parameter_model(system.parameter_model, n_x)
+    noise = _checked_noise(system, n_x)
+    _check_fd_steps(system, n_x, n_u)
+    _check_bounds_and_cost(system, n_x, n_u)
+    y0 = system.initial_state()
+    checked_reduced(system, y0)
+    _check_observations(system, noise, y0)
+    checked_outcome(system, y0)
+
+
+def _check_members(system: Any) -> None:
+    """The contract's attributes and methods present, and its name lists non-empty sequences of str."""
     for name in REQUIRED_ATTRIBUTES:
         if not hasattr(system, name):
             raise ValueError(f"system: has no attribute {name!r} (see needle_py.contract.System)")
@@ -410,19 +425,26 @@ def check_system(system: Any) -> None:
         names = getattr(system, name)
         if isinstance(names, str) or not all(isinstance(n, str) for n in names) or not len(names):
             raise ValueError(f"system.{name}: expected a non-empty sequence of names")
-    n_x, n_u = n_x_of(system), n_u_of(system)
-    history_sensors(system)
-    _check_parameter_model(system.parameter_model, n_x)
+
+
+def _checked_noise(system: Any, n_x: int) -> Noise:
     noise = system.noise
     if not isinstance(noise, Noise):
         raise ValueError(f"system.noise: expected a Noise, got {type(noise).__name__}")
     checked_matrix("noise.P0", noise.P0, (n_x, n_x), "P0")
+    return noise
+
+
+def _check_fd_steps(system: Any, n_x: int, n_u: int) -> None:
     steps = system.fd_steps
     if not isinstance(steps, FiniteDifferenceSteps):
         raise ValueError(f"system.fd_steps: expected FiniteDifferenceSteps, got {type(steps).__name__}")
     for name, value, n in (("x", steps.x, n_x), ("u", steps.u, n_u)):
         if not np.all(checked_vector(f"fd_steps.{name}", value, n, name) > 0):
             raise ValueError(f"system.fd_steps.{name}: must be > 0")
+
+
+def _check_bounds_and_cost(system: Any, n_x: int, n_u: int) -> None:
     bounds = system.control_bounds()
     if not isinstance(bounds, tuple) or len(bounds) != 2:
         raise ValueError("system.control_bounds: expected (low (n_u,), high (n_u,))")
@@ -435,15 +457,16 @@ def check_system(system: Any) -> None:
         raise ValueError("system.tracking_cost: expected (C (n_x, n_x), D (n_u, n_u))")
     checked_matrix("tracking_cost", cost[0], (n_x, n_x), "C")
     checked_matrix("tracking_cost", cost[1], (n_u, n_u), "D")
-    y0 = system.initial_state()
-    checked_reduced(system, y0)
+
+
+def _check_observations(system: Any, noise: Noise, y0: Any) -> None:
+    """Each sensor's observation of ``y0`` a finite vector with an imaging covariance of its size."""
     for sensor in system.sensors:
         z = np.asarray(system.observe(y0, sensor))
         checked_vector("observe", z, z.size if z.ndim == 1 else -1, "z")
         if sensor not in noise.imaging:
             raise ValueError(f"system.noise.imaging: has no covariance for sensor {sensor!r}")
         checked_matrix(f"noise.imaging[{sensor!r}]", noise.imaging[sensor], (z.size, z.size), "N")
-    checked_outcome(system, y0)
 
 
 def observation_size(system: Any, sensor: str) -> int:
