@@ -166,7 +166,9 @@ def load_label_slice(path: str | Path, axis: int | str, index: int) -> LabelSlic
     world = [int(np.argmax(np.abs(c))) for c in columns]
     if world[0] == world[1]:
         raise ValueError(f"{path}: the slice's voxel axes both run along world axis {'xyz'[world[0]]}")
-    oblique = any(np.abs(np.delete(c, w)).max() > 1e-6 * np.linalg.norm(c) for c, w in zip(columns, world))
+    oblique = any(
+        np.abs(np.delete(c, w)).max() > 1e-6 * np.linalg.norm(c) for c, w in zip(columns, world, strict=True)
+    )
     if oblique:
         warnings.warn(
             f"{path}: the volume is oblique to the world axes; scene coordinates are distances "
@@ -176,7 +178,7 @@ def load_label_slice(path: str | Path, axis: int | str, index: int) -> LabelSlic
     # First voxel of the slice after the flips, in voxel indices of the file.
     first = np.zeros(3)
     first[ax] = index
-    for a, c, w in zip(in_plane, columns, world):
+    for a, c, w in zip(in_plane, columns, world, strict=True):
         if c[w] < 0:
             plane = np.flip(plane, axis=in_plane.index(a))
             first[a] = shape[a] - 1
@@ -399,6 +401,55 @@ def outlines_from_labels(
     area_px = float(sp[0] * sp[1])
     min_a = 4 * area_px if min_area is None else _nonnegative(min_area, "min_area")
     obstacles = dict(obstacles or {})
+    t_label, g_label, named = _check_labels(labels, tissue, obstacles, target)
+    body = _tissue_body(labels, list(named) + [g_label], t_label, min_a, area_px)
+    holes = _holes(body)
+    filled = np.logical_or.reduce([body, *holes])
+    inner: list[_Outline] = []
+    for hole in holes:
+        if _area(hole, area_px) < min_a:
+            warnings.warn(
+                f"hole in the tissue (label {t_label}): filled a hole of {_area(hole, area_px):g} mm² "
+                f"(below min_area {min_a:g} mm²)",
+                stacklevel=2,
+            )
+            continue
+        inner.append(_Outline(f"hole-{len(inner) + 1}", _trace(hole, INNER_LEVEL, sp, org, "high"), tol))
+    for label, obstacle_name in obstacles.items():
+        comps = _regions(labels, int(label), f"obstacle {obstacle_name!r}", body, min_a, area_px)
+        for k, comp in enumerate(comps):
+            shown = obstacle_name if len(comps) == 1 else f"{obstacle_name}-{k + 1}"
+            inner.append(_Outline(shown, _trace(comp, INNER_LEVEL, sp, org), tol))
+    targets = _regions(labels, g_label, "target", body, min_a, area_px)
+    if not targets:
+        raise ValueError(f"target: label {g_label} has no region of at least {min_a:g} mm² in the tissue")
+    if len(targets) > 1:
+        raise ValueError(
+            f"target: label {g_label} has {len(targets)} separate regions "
+            f"({', '.join(f'{_area(t, area_px):g}' for t in targets)} mm²); the target must be one"
+        )
+    inner.append(_Outline("target", _trace(targets[0], INNER_LEVEL, sp, org), tol))
+    outline = _Outline("tissue", _trace(filled, 0.5, sp, org), tol)
+    tissue_poly, polys = _resolve(outline, inner)
+    return LabelOutlines(
+        tissue_poly,
+        tuple(Outline(o.name, p) for o, p in zip(inner[:-1], polys[:-1], strict=True)),
+        polys[-1],
+        float(np.hypot(*sp)) + tol,
+    )
+
+
+def _area(mask: NDArray[np.bool_], area_px: float) -> float:
+    """A region's area, mm²: its pixel count times the pixel area."""
+    return float(mask.sum()) * area_px
+
+
+def _check_labels(
+    labels: IntArray, tissue: Any, obstacles: dict[Any, Any], target: Any
+) -> tuple[int, int, dict[int, str]]:
+    """The tissue and target labels and what each label of the tissue's region is (for
+    :func:`outlines_from_labels`): every label in the image, obstacle names non-empty strings, no
+    label given twice."""
     t_label = _check_label(labels, tissue, "tissue")
     named: dict[int, str] = {t_label: "tissue"}
     for label, obstacle_name in obstacles.items():
@@ -413,74 +464,53 @@ def outlines_from_labels(
     g_label = _check_label(labels, target, "target")
     if g_label in named:
         raise ValueError(f"target: label {g_label} is already the {named[g_label]}")
+    return t_label, g_label, named
 
-    def area(mask: NDArray[np.bool_]) -> float:
-        return float(mask.sum()) * area_px
 
-    body_parts = _components(np.isin(labels, list(named) + [g_label]))
+def _tissue_body(
+    labels: IntArray, body_labels: list[int], t_label: int, min_a: float, area_px: float
+) -> NDArray[np.bool_]:
+    """The largest component of the tissue, obstacle and target labels together, which must hold
+    tissue and be at least ``min_a`` mm²; the others are dropped with a warning to the caller of
+    :func:`outlines_from_labels`."""
+    body_parts = _components(np.isin(labels, body_labels))
     body = body_parts[0]
-    if area(body) < min_a or not (body & (labels == t_label)).any():
+    if _area(body, area_px) < min_a or not (body & (labels == t_label)).any():
         raise ValueError(
-            f"tissue: label {t_label} has no region of at least {min_a:g} mm² (largest {area(body):g} mm²)"
+            f"tissue: label {t_label} has no region of at least {min_a:g} mm² "
+            f"(largest {_area(body, area_px):g} mm²)"
         )
     for part in body_parts[1:]:
         warnings.warn(
-            f"tissue (label {t_label}): dropped a region of {area(part):g} mm² outside the largest one",
-            stacklevel=2,
+            f"tissue (label {t_label}): dropped a region of {_area(part, area_px):g} mm² "
+            "outside the largest one",
+            stacklevel=3,
         )
-    holes = _holes(body)
-    filled = np.logical_or.reduce([body, *holes])
-    inner: list[_Outline] = []
-    for k, hole in enumerate(holes):
-        if area(hole) < min_a:
+    return body
+
+
+def _regions(
+    labels: IntArray, label: int, what: str, body: NDArray[np.bool_], min_a: float, area_px: float
+) -> list[NDArray[np.bool_]]:
+    """The components of ``label`` inside ``body`` of at least ``min_a`` mm², their holes filled; the
+    others are dropped with a warning to the caller of :func:`outlines_from_labels`."""
+    kept = []
+    for comp in _components(labels == label):
+        if not (comp & body).any():
             warnings.warn(
-                f"hole in the tissue (label {t_label}): filled a hole of {area(hole):g} mm² "
-                f"(below min_area {min_a:g} mm²)",
-                stacklevel=2,
+                f"{what} (label {label}): dropped a region of {_area(comp, area_px):g} mm² "
+                "outside the tissue",
+                stacklevel=3,
             )
-            continue
-        inner.append(_Outline(f"hole-{len(inner) + 1}", _trace(hole, INNER_LEVEL, sp, org, "high"), tol))
-
-    def regions(label: int, what: str) -> list[NDArray[np.bool_]]:
-        kept = []
-        for comp in _components(labels == label):
-            if not (comp & body).any():
-                warnings.warn(
-                    f"{what} (label {label}): dropped a region of {area(comp):g} mm² outside the tissue",
-                    stacklevel=3,
-                )
-            elif area(comp) < min_a:
-                warnings.warn(
-                    f"{what} (label {label}): dropped a region of {area(comp):g} mm² (below "
-                    f"min_area {min_a:g} mm²)",
-                    stacklevel=3,
-                )
-            else:
-                kept.append(np.logical_or.reduce([comp, *_holes(comp)]))
-        return kept
-
-    for label, obstacle_name in obstacles.items():
-        comps = regions(int(label), f"obstacle {obstacle_name!r}")
-        for k, comp in enumerate(comps):
-            shown = obstacle_name if len(comps) == 1 else f"{obstacle_name}-{k + 1}"
-            inner.append(_Outline(shown, _trace(comp, INNER_LEVEL, sp, org), tol))
-    targets = regions(g_label, "target")
-    if not targets:
-        raise ValueError(f"target: label {g_label} has no region of at least {min_a:g} mm² in the tissue")
-    if len(targets) > 1:
-        raise ValueError(
-            f"target: label {g_label} has {len(targets)} separate regions "
-            f"({', '.join(f'{area(t):g}' for t in targets)} mm²); the target must be one"
-        )
-    inner.append(_Outline("target", _trace(targets[0], INNER_LEVEL, sp, org), tol))
-    outline = _Outline("tissue", _trace(filled, 0.5, sp, org), tol)
-    tissue_poly, polys = _resolve(outline, inner)
-    return LabelOutlines(
-        tissue_poly,
-        tuple(Outline(o.name, p) for o, p in zip(inner[:-1], polys[:-1])),
-        polys[-1],
-        float(np.hypot(*sp)) + tol,
-    )
+        elif _area(comp, area_px) < min_a:
+            warnings.warn(
+                f"{what} (label {label}): dropped a region of {_area(comp, area_px):g} mm² (below "
+                f"min_area {min_a:g} mm²)",
+                stacklevel=3,
+            )
+        else:
+            kept.append(np.logical_or.reduce([comp, *_holes(comp)]))
+    return kept
 
 
 def _spacing(value: Any) -> FloatArray:
@@ -638,29 +668,9 @@ def read_mesh(
     """
     meshio = _require("meshio")
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"mesh file not found: {path}")
-    try:
-        mesh = meshio.read(str(path))
-    except Exception as err:
-        raise ValueError(f"mesh: cannot read {path} ({err})") from None
-    blocks = []
-    for k, block in enumerate(mesh.cells):
-        if block.type == "triangle":
-            blocks.append(k)
-        elif block.type not in ("vertex", "line", "line3"):
-            raise ValueError(f"mesh: {path.name} has {block.type} cells; only linear triangles are read")
-    if not blocks or sum(len(mesh.cells[k].data) for k in blocks) == 0:
-        raise ValueError(f"mesh: {path.name} has no triangles")
-    points = np.asarray(mesh.points, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] not in (2, 3):
-        raise ValueError(f"mesh: expected 2-D or 3-D points, got shape {points.shape}")
-    if points.shape[1] == 3:
-        size = geo.extent(points[:, :2])
-        z = np.abs(points[:, 2]).max()
-        if z > 1e-9 * size:
-            raise ValueError(f"mesh: points must lie in the plane z = 0 (|z| up to {z:g})")
-        points = points[:, :2]
+    mesh = _read_meshio(meshio, path)
+    blocks = _triangle_blocks(mesh, path.name)
+    points = _planar_points(mesh)
     triangles = np.concatenate([np.asarray(mesh.cells[k].data, dtype=np.int64) for k in blocks])
     used = np.unique(triangles)
     renumber = np.full(len(points), -1, dtype=np.int64)
@@ -673,37 +683,8 @@ def read_mesh(
             stacklevel=2,
         )
 
-    def tags() -> NDArray[np.int64]:
-        for key in _TAG_KEYS:
-            if key in mesh.cell_data:
-                return np.concatenate(
-                    [np.asarray(mesh.cell_data[key][k]).astype(np.int64).ravel() for k in blocks]
-                )
-        raise ValueError(f"mesh: {path.name} has no cell tags (looked for {', '.join(_TAG_KEYS)})")
-
     def group(spec: str | int, field: str) -> tuple[str, FloatArray]:
-        cell_tags = tags()
-        if isinstance(spec, str):
-            entry = mesh.field_data.get(spec)
-            if entry is None or (len(entry) > 1 and int(entry[1]) != 2):
-                names = sorted(n for n, v in mesh.field_data.items() if len(v) < 2 or int(v[1]) == 2)
-                raise ValueError(
-                    f"{field}: no 2-D physical group {spec!r} in {path.name} (have: {', '.join(names) or 'none'})"
-                )
-            tag, shown = int(entry[0]), spec
-        elif isinstance(spec, (int, np.integer)) and not isinstance(spec, bool):
-            tag, shown = int(spec), f"tag-{spec}"
-        else:
-            raise ValueError(f"{field}: a group is a name or a tag number, got {spec!r}")
-        chosen = triangles[cell_tags == tag]
-        if len(chosen) == 0:
-            raise ValueError(f"{field}: group {shown!r} has no triangles")
-        loops = _boundary_loops(nodes, chosen, f"{field}: group {shown!r}")
-        if len(loops) != 1:
-            raise ValueError(
-                f"{field}: group {shown!r} is not one region without holes ({len(loops)} boundary loops)"
-            )
-        return shown, loops[0]
+        return _mesh_group(mesh, blocks, nodes, triangles, path.name, spec, field)
 
     loops = _boundary_loops(nodes, triangles, "mesh")
     areas = [geo.signed_area(loop) for loop in loops]
@@ -728,3 +709,88 @@ def read_mesh(
         reoriented=reoriented,
         unused_nodes=len(points) - len(used),
     )
+
+
+def _read_meshio(meshio: Any, path: Path) -> Any:
+    """The mesh ``meshio`` reads from ``path``; FileNotFoundError if there is no such file, ValueError
+    if meshio cannot read it."""
+    if not path.is_file():
+        raise FileNotFoundError(f"mesh file not found: {path}")
+    try:
+        return meshio.read(str(path))
+    except Exception as err:
+        raise ValueError(f"mesh: cannot read {path} ({err})") from None
+
+
+def _triangle_blocks(mesh: Any, name: str) -> list[int]:
+    """Indices of the mesh's triangle cell blocks; lower-dimensional cells are ignored, any other
+    cell type is refused, and so is a mesh without triangles."""
+    blocks = []
+    for k, block in enumerate(mesh.cells):
+        if block.type == "triangle":
+            blocks.append(k)
+        elif block.type not in ("vertex", "line", "line3"):
+            raise ValueError(f"mesh: {name} has {block.type} cells; only linear triangles are read")
+    if not blocks or sum(len(mesh.cells[k].data) for k in blocks) == 0:
+        raise ValueError(f"mesh: {name} has no triangles")
+    return blocks
+
+
+def _planar_points(mesh: Any) -> FloatArray:
+    """The mesh's points as (n, 2): 3-D points must have z = 0 (to 1e-9 of the mesh's extent)."""
+    points = np.asarray(mesh.points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] not in (2, 3):
+        raise ValueError(f"mesh: expected 2-D or 3-D points, got shape {points.shape}")
+    if points.shape[1] == 3:
+        size = geo.extent(points[:, :2])
+        z = np.abs(points[:, 2]).max()
+        if z > 1e-9 * size:
+            raise ValueError(f"mesh: points must lie in the plane z = 0 (|z| up to {z:g})")
+        points = points[:, :2]
+    return points
+
+
+def _mesh_tags(mesh: Any, blocks: list[int], name: str) -> NDArray[np.int64]:
+    """The region tag of each triangle of ``blocks``, from the first cell-data key of :data:`_TAG_KEYS`
+    the mesh has."""
+    for key in _TAG_KEYS:
+        if key in mesh.cell_data:
+            return np.concatenate(
+                [np.asarray(mesh.cell_data[key][k]).astype(np.int64).ravel() for k in blocks]
+            )
+    raise ValueError(f"mesh: {name} has no cell tags (looked for {', '.join(_TAG_KEYS)})")
+
+
+def _mesh_group(
+    mesh: Any,
+    blocks: list[int],
+    nodes: FloatArray,
+    triangles: IntArray,
+    name: str,
+    spec: str | int,
+    field: str,
+) -> tuple[str, FloatArray]:
+    """The name and boundary polygon of the cell group ``spec`` (a 2-D physical-group name or a tag
+    number) of the mesh ``name``, which must be one region without holes; errors name ``field``."""
+    cell_tags = _mesh_tags(mesh, blocks, name)
+    if isinstance(spec, str):
+        entry = mesh.field_data.get(spec)
+        if entry is None or (len(entry) > 1 and int(entry[1]) != 2):
+            names = sorted(n for n, v in mesh.field_data.items() if len(v) < 2 or int(v[1]) == 2)
+            raise ValueError(
+                f"{field}: no 2-D physical group {spec!r} in {name} (have: {', '.join(names) or 'none'})"
+            )
+        tag, shown = int(entry[0]), spec
+    elif isinstance(spec, (int, np.integer)) and not isinstance(spec, bool):
+        tag, shown = int(spec), f"tag-{spec}"
+    else:
+        raise ValueError(f"{field}: a group is a name or a tag number, got {spec!r}")
+    chosen = triangles[cell_tags == tag]
+    if len(chosen) == 0:
+        raise ValueError(f"{field}: group {shown!r} has no triangles")
+    loops = _boundary_loops(nodes, chosen, f"{field}: group {shown!r}")
+    if len(loops) != 1:
+        raise ValueError(
+            f"{field}: group {shown!r} is not one region without holes ({len(loops)} boundary loops)"
+        )
+    return shown, loops[0]
