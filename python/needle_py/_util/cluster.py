@@ -80,6 +80,7 @@ def dask_executor(
             except (OSError, TimeoutError) as err:
                 raise ValueError(f"scheduler: cannot reach {scheduler} ({err})") from None
         else:
+            assert workers is not None  # neither given returned above
             # The core parallelises each chunk's runs over its own threads: give each worker a
             # share of the cores rather than all of them.
             env = (

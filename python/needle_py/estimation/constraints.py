@@ -230,7 +230,7 @@ def target_mass(scene: Scene | Target, x_final_nominal: Any) -> TargetMass:
         sigma = np.asarray(cov, dtype=np.float64)[:2, :2]
         if target.is_disc:
             return gaussian_mass_in_disc(mu, sigma, target.center, target.radius)  # type: ignore[arg-type]
-        return gaussian_mass_in_polygon(mu, sigma, target.polygon)  # type: ignore[arg-type]
+        return gaussian_mass_in_polygon(mu, sigma, target.polygon)
 
     return mass
 

@@ -133,7 +133,7 @@ def linearize(
     """
     if not isinstance(sim, Simulator):
         return finite_differences(sim, plan, sensor, executor)
-    check_choice("sensor", sensor, SENSORS)
+    sensor = check_choice("sensor", sensor, SENSORS)
     solver = "condensed" if solver is None else solver
     check_choice("solver", solver, SOLVERS)
     if len(plan.states) != plan.n_stages + 1:

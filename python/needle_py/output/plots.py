@@ -238,7 +238,7 @@ def draw_world(ax: Axes, sim: Simulator, state: State, *, show_reference: bool =
     ax.annotate(
         "",
         xy=pose[:2] + 3 * np.array([np.cos(pose[2]), np.sin(pose[2])]),
-        xytext=pose[:2],
+        xytext=(float(pose[0]), float(pose[1])),
         arrowprops={"arrowstyle": "->", "color": NEEDLE_COLOR},
         zorder=5,
     )
@@ -282,8 +282,8 @@ def save_deformed_figure(path: str | Path, sim: Simulator, state: State, title: 
         shade = ax.tripcolor(
             world[:, 0],
             world[:, 1],
-            sim.triangles,
             magnitude,
+            triangles=sim.triangles,
             shading="gouraud",
             cmap=_light_blues(),
             vmin=0.0,
@@ -679,7 +679,7 @@ def save_series_figure(
         order = np.argsort(xs, kind="stable")
         for j, (name, (y, lo, hi)) in enumerate(lines.items()):
             color = f"C{j}"
-            if lo is not None:
+            if lo is not None and hi is not None:
                 ax.fill_between(xs[order], lo[order], hi[order], color=color, alpha=0.2, lw=0)
             ax.plot(xs[order], y[order], color=color, marker="o", ms=4, lw=1.4, label=name)
         if logx:
@@ -884,8 +884,8 @@ def save_manipulation_figure(
         shade = ax.tripcolor(
             world[:, 0],
             world[:, 1],
-            tissue.triangles,
             magnitude,
+            triangles=tissue.triangles,
             shading="gouraud",
             cmap=_light_blues(),
             vmin=0.0,

@@ -184,19 +184,15 @@ class NeedleSystem:
         as x = (tip, 0, 0): :meth:`distance` reads only the tip."""
         target = self.scene.target
         if rng.random() < self.goal_bias:
-            lo, hi = (
-                (np.asarray(target.polygon).min(0), np.asarray(target.polygon).max(0))
-                if not target.is_disc
-                else (None, None)
-            )
-            while True:
-                if target.is_disc:
-                    r, a = target.radius * math.sqrt(rng.random()), rng.uniform(0, 2 * math.pi)
-                    p = np.asarray(target.center) + r * np.array([math.cos(a), math.sin(a)])
-                    break
-                p = rng.uniform(lo, hi)
-                if target.contains(p):
-                    break
+            if target.center is not None and target.radius is not None:  # a disc (else a polygon)
+                r, a = target.radius * math.sqrt(rng.random()), rng.uniform(0, 2 * math.pi)
+                p = np.asarray(target.center) + r * np.array([math.cos(a), math.sin(a)])
+            else:
+                lo, hi = np.asarray(target.polygon).min(0), np.asarray(target.polygon).max(0)
+                while True:
+                    p = rng.uniform(lo, hi)
+                    if target.contains(p):
+                        break
         else:
             lo, hi = self._polygon.min(0), self._polygon.max(0)
             while True:

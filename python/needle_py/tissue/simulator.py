@@ -268,7 +268,7 @@ class Simulator:
         self._check_state(state)
         return self._core.reduced(state)
 
-    def observe(self, state: State, sensor: Sensor = "tissue") -> NDArray[np.float64]:
+    def observe(self, state: State, sensor: Sensor | str = "tissue") -> NDArray[np.float64]:
         """Noise-free observation h(y, 0).
 
         ``"tissue"``: the tip in the tissue frame, (2,). ``"world"``: the tip's and the target

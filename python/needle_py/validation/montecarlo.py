@@ -246,7 +246,8 @@ def run_system_chunk(chunk: RunChunk) -> ChunkRuns:
     with the applied control. A run steps on to T after a collision or an exit (so that every run
     has a final deviation) and fails by the first state that collided or exited; it succeeds when
     no state did and the final one reached the goal. Open loop is this loop with all gains zero."""
-    system, T = chunk.sim, len(chunk.controls)
+    system: Any = chunk.sim  # a System: run_chunk sends the needle's chunks to the core
+    T = len(chunk.controls)
     L, K, A, B, H = chunk.gains
     n, n_z = A.shape[1], H.shape[1]
     n_x = chunk.reduced.shape[1]
@@ -393,6 +394,7 @@ def _open_loop_gains(sim: Simulator | Any, plan: Plan) -> tuple[str, tuple[NDArr
     """The draw layout's sensor (the needle's "tissue", a System's first) and all-zero (L, K, A, B,
     H) on the reduced state: the closed loop with them applies u_t = ū_t (module docstring)."""
     T, n_u = np.shape(plan.controls)
+    sensor: str
     if isinstance(sim, Simulator):
         sensor, n_x = SENSORS[0], 4
         n_z = len(sim.observe(plan.states[0], sensor))
