@@ -1,9 +1,31 @@
 """Type stubs of the compiled core (rust/needle-py). Shapes in the docstrings."""
 
-from typing import Any
+from typing import Any, final
 
 import numpy as np
 from numpy.typing import NDArray
+
+__all__ = [
+    "mesh_polygon",
+    "solve_static",
+    "State",
+    "Simulator",
+    "Linearization",
+    "MonteCarloRuns",
+    "Band",
+    "PlannerBand",
+    "TreeSearch",
+    "reachability",
+    "PARAMETER_NAMES",
+    "PERSISTENT_NAMES",
+    "ACTUATION_NAMES",
+    "UNCERTAINTY_NAMES",
+    "SENSORS",
+    "MAX_NODES",
+    "MAX_TRIANGLES",
+    "MAX_THREADS",
+    "ObstacleGeometry",
+]
 
 PARAMETER_NAMES: list[str]
 """s = (E, ν, μ_f, F_c, e_δ, e_κ), in array order."""
@@ -35,6 +57,7 @@ def solve_static(
 ) -> NDArray[np.float64]:
     """Plane-strain P1 displacements (n, 2)."""
 
+@final
 class State:
     """Full simulator state y (DESIGN §4); immutable, picklable."""
 
@@ -92,6 +115,7 @@ class State:
     def _from_bytes(data: bytes) -> State:
         """Decodes a pickled state; ValueError if it is corrupted."""
 
+@final
 class Linearization:
     """The linear model of one plan (DESIGN §5); stage t = 1 … T at index t − 1."""
 
@@ -130,6 +154,7 @@ class Linearization:
     def Omega(self) -> NDArray[np.float64] | None:
         """World sensor: (T+1, 4 + 2T, 4); None for the tissue sensor."""
 
+@final
 class Band:
     """Condensed tissue along a plan (DESIGN §11)."""
 
@@ -146,6 +171,7 @@ class Band:
     @property
     def poisson_ratio(self) -> float: ...
 
+@final
 class PlannerBand:
     """A planner's growing band (DESIGN §11)."""
 
@@ -156,6 +182,7 @@ class PlannerBand:
     @property
     def max_bytes(self) -> int: ...
 
+@final
 class MonteCarloRuns:
     """Outcomes of a range of closed-loop runs, one entry per run."""
 
@@ -183,11 +210,12 @@ class MonteCarloRuns:
     def trajectories(self) -> NDArray[np.float64]:
         """(k, T+1, 4): the kept runs' reduced states."""
 
+@final
 class TreeSearch:
     """The planner's search (needle-core ``planner``): a reachability-guided RRT, resumable."""
 
-    def __init__(
-        self,
+    def __new__(
+        cls,
         simulator: Simulator,
         seed: int,
         *,
@@ -199,7 +227,7 @@ class TreeSearch:
         max_command: float,
         max_stages: int,
         band: PlannerBand | None = None,
-    ) -> None: ...
+    ) -> TreeSearch: ...
     def run(self, max_iterations: int, seconds: float) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
         """Until a plan (controls (T, 2), tip path (T+1, 2)), ``max_iterations`` in all, or ``seconds``."""
     def new_tree(self) -> None: ...
@@ -217,10 +245,11 @@ def reachability(
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Distance to ``sample`` and curvature of the arc through it from each tip (k, 2) with heading (k,)."""
 
+@final
 class Simulator:
-    def __init__(
-        self, scene: Any, *, rigid: bool = False, mesh: tuple[NDArray[np.float64], NDArray[np.int64]] | None = None
-    ) -> None:
+    def __new__(
+        cls, scene: Any, *, rigid: bool = False, mesh: tuple[NDArray[np.float64], NDArray[np.int64]] | None = None
+    ) -> Simulator:
         """``scene``: a needle_py Scene or its to_dict(); ``mesh``: (nodes (n, 2), triangles (m, 3))."""
     @property
     def nodes(self) -> NDArray[np.float64]: ...
@@ -282,24 +311,27 @@ class Simulator:
     def world_points(self, state: State, points: NDArray[np.float64]) -> NDArray[np.float64]: ...
     def needle_world_length(self, state: State) -> float: ...
 
+@final
 class ObstacleGeometry:
     """Obstacle polygons and the tissue outline for local convexification (DESIGN §7)."""
-    def __init__(self, obstacles: list[NDArray[np.float64]], tissue: NDArray[np.float64] | None = None) -> None: ...
+    def __new__(cls, obstacles: list[NDArray[np.float64]], tissue: NDArray[np.float64] | None = None) -> ObstacleGeometry: ...
     @property
     def n_obstacles(self) -> int: ...
     def convexify(
-        self, mean: NDArray[np.float64], cov: NDArray[np.float64], max_sigma: float = 3.5, include_tissue: bool = True
+        self, mean: NDArray[np.float64], cov: NDArray[np.float64], max_sigma: float = ..., include_tissue: bool = True
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
-        """-> a (k,2) unit normals, b (k,), source (k,) obstacle index or -1 for tissue, sigmas (k,), fraction (k,)."""
+        """-> a (k,2) unit normals, b (k,), source (k,) obstacle index or -1 for tissue, sigmas (k,), fraction (k,).
+        max_sigma defaults to the core's DEFAULT_MAX_SIGMA (3.5)."""
     def segment_constraints(
         self,
         start: NDArray[np.float64],
         end: NDArray[np.float64],
         deviation_mean: NDArray[np.float64],
         cov: NDArray[np.float64],
-        points_per_segment: int = 4,
-        max_sigma: float = 3.5,
+        points_per_segment: int = ...,
+        max_sigma: float = ...,
         sweep: bool = True,
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
         """Same tuple; a x̄ <= b on the stage-t tip deviation, the obstacles swept along the cut
-        (sweep=True) or convexified at points_per_segment points."""
+        (sweep=True) or convexified at points_per_segment points. Defaults: the core's
+        DEFAULT_POINTS_PER_SEGMENT (4) and DEFAULT_MAX_SIGMA (3.5)."""
