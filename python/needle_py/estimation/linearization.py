@@ -133,7 +133,7 @@ def linearize(
     """
     if not isinstance(sim, Simulator):
         return finite_differences(sim, plan, sensor, executor)
-    check_choice("sensor", sensor, SENSORS)
+    sensor = check_choice("sensor", sensor, SENSORS)
     solver = "condensed" if solver is None else solver
     check_choice("solver", solver, SOLVERS)
     if len(plan.states) != plan.n_stages + 1:
@@ -269,7 +269,7 @@ def finite_differences(
         raise ValueError(f"plan.controls: expected shape ({T}, {n_u}), got {controls.shape}")
     pm = system.parameter_model
     s0 = np.asarray(pm.nominal, dtype=np.float64)
-    n_p, n_a = pm.n_persistent, pm.n_actuation
+    n_p = pm.n_persistent
     stages = run_tasks(_stage_jacobians, [(system, plan.states[t], controls[t]) for t in range(T)], executor)
     A = np.array([j[0] for j in stages])
     B = np.array([j[1] for j in stages])
