@@ -355,12 +355,12 @@ mod tests {
             [0.0, 1.0, 0.0, 1.0, 0.0, 1.0],
             [-p[0][1], p[0][0], -p[1][1], p[1][0], -p[2][1], p[2][0]],
         ];
-        for r in 0..6 {
-            for c in 0..6 {
-                assert!((ke[r][c] - ke[c][r]).abs() < 1e-12);
+        for (r, row) in ke.iter().enumerate() {
+            for (c, &k) in row.iter().enumerate() {
+                assert!((k - ke[c][r]).abs() < 1e-12);
             }
             for m in &modes {
-                let v: f64 = (0..6).map(|c| ke[r][c] * m[c]).sum();
+                let v: f64 = row.iter().zip(m).map(|(k, m)| k * m).sum();
                 assert!(v.abs() < 1e-12);
             }
         }

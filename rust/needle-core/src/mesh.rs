@@ -213,7 +213,7 @@ impl Mesh {
             ));
         }
         let estimate = estimated_nodes(polygon, element_size);
-        if !(estimate <= MAX_NODES as f64) {
+        if estimate.is_nan() || estimate > MAX_NODES as f64 {
             return Err(invalid(
                 "element_size",
                 format!("too small: the mesh would have about {estimate:.3e} nodes, more than the limit of {MAX_NODES} (got {element_size})"),
@@ -296,7 +296,7 @@ impl Mesh {
             let [a, b, c] = self.triangles[t].map(|v| self.nodes[v]);
             let w = barycentric(a, b, c, p);
             let m = w[0].min(w[1]).min(w[2]);
-            if m >= -tol && best.map_or(true, |(_, _, bm)| m > bm) {
+            if m >= -tol && best.is_none_or(|(_, _, bm)| m > bm) {
                 best = Some((t, w, m));
             }
         }
@@ -330,7 +330,7 @@ impl Mesh {
                         let [a, b, c] = self.triangles[t].map(|v| self.nodes[v]);
                         let q = closest_on_triangle(a, b, c, p);
                         let d = (q[0] - p[0]).hypot(q[1] - p[1]);
-                        if best.map_or(true, |(bd, _, _)| d < bd) {
+                        if best.is_none_or(|(bd, _, _)| d < bd) {
                             best = Some((d, t, q));
                         }
                     }
@@ -490,8 +490,8 @@ impl Grid {
                 }
             }
         }
-        for c in 0..nx * ny {
-            grid.start[c + 1] = grid.start[c] + counts[c];
+        for (c, &count) in counts.iter().enumerate() {
+            grid.start[c + 1] = grid.start[c] + count;
         }
         let mut fill = grid.start.clone();
         grid.items = vec![0; grid.start[nx * ny]];

@@ -414,7 +414,7 @@ impl TreeSearch {
                 return Ok(None);
             }
             let (distance, curvature) = reachability(tip, heading, sample);
-            if !(curvature.abs() <= limit) || distance >= reach.distance {
+            if curvature.is_nan() || curvature.abs() > limit || distance >= reach.distance {
                 return Ok(None);
             }
             reach = Reach {

@@ -76,7 +76,8 @@ impl SceneConfig {
                 nd.kernel_radius,
             ],
         )?;
-        if !(nd.max_curvature > 0.0) {
+        // Finite (checked above): `<=` rejects what `!(>)` would.
+        if nd.max_curvature <= 0.0 {
             return Err(invalid("needle.max_curvature", "must be > 0"));
         }
         if !(nd.insertion_min > 0.0 && nd.insertion_min <= nd.insertion_max) {
@@ -85,7 +86,7 @@ impl SceneConfig {
                 "must be > 0 and <= needle.insertion_max",
             ));
         }
-        if !(nd.kernel_radius > 0.0) {
+        if nd.kernel_radius <= 0.0 {
             return Err(invalid("needle.kernel_radius", "must be > 0"));
         }
         let n = self.tissue.len();

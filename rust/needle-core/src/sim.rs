@@ -464,7 +464,8 @@ impl Simulator {
         check_finite("u", &u)?;
         s.validate()?;
         let (u, clamped) = if clamp { self.clamp_control(u) } else { (u, false) };
-        if !(u[0] > 0.0) {
+        // `u` is finite (checked above).
+        if u[0] <= 0.0 {
             return Err(invalid(
                 "u",
                 format!("insertion length must be > 0, got {}", u[0]),

@@ -9,13 +9,16 @@ use numpy::{IntoPyArray, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyUntyped
 use pyo3::prelude::*;
 use std::sync::Arc;
 
+/// Nodes (n, 2) and triangles (m, 3) of a mesh, as numpy arrays.
+type MeshArrays<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<i64>>);
+
 /// Meshes a simple polygon: returns (nodes (n, 2), triangles (m, 3)).
 #[pyfunction]
 pub(crate) fn mesh_polygon<'py>(
     py: Python<'py>,
     polygon: PyReadonlyArray2<'py, f64>,
     element_size: f64,
-) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<i64>>)> {
+) -> PyResult<MeshArrays<'py>> {
     let poly = points_of("polygon", &polygon)?;
     let mesh = py
         .detach(|| Mesh::from_polygon(&poly, element_size))

@@ -26,7 +26,7 @@ fn check_thread_count() -> PyResult<()> {
             if n > MAX_THREADS as u64 {
                 return Err(errors::value_error(
                     "RAYON_NUM_THREADS",
-                    &format!("must be at most {MAX_THREADS} threads, got {n}"),
+                    format!("must be at most {MAX_THREADS} threads, got {n}"),
                 ));
             }
         }

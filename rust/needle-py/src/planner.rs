@@ -111,6 +111,9 @@ impl TreeSearch {
     }
 }
 
+/// Distances (k,) and curvatures (k,), as numpy arrays.
+type ReachArrays<'py> = (Bound<'py, numpy::PyArray1<f64>>, Bound<'py, numpy::PyArray1<f64>>);
+
 /// Distance and curvature of the arc from tips at `positions` (k, 2) with `headings` (k,) through
 /// `sample` (2,) (needle-core `planner::reachability`).
 #[pyfunction]
@@ -119,7 +122,7 @@ pub(crate) fn reachability<'py>(
     positions: numpy::PyReadonlyArray2<'py, f64>,
     headings: numpy::PyReadonlyArray1<'py, f64>,
     sample: [f64; 2],
-) -> PyResult<(Bound<'py, numpy::PyArray1<f64>>, Bound<'py, numpy::PyArray1<f64>>)> {
+) -> PyResult<ReachArrays<'py>> {
     let positions = crate::convert::points_of("positions", &positions)?;
     let headings = headings.as_slice()?;
     if headings.len() != positions.len() {
