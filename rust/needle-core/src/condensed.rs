@@ -10,20 +10,17 @@
 //! ```
 //!
 //! exactly the full step restricted to S (static condensation). A trajectory solved this way
-//! ([`TissueSolver::condensed`]) keeps the displacement field exact on S only, with the cumulative
-//! load since its start; when it would read outside the band (a tip further than the band's margin
-//! from the nominal shaft, another ν, a load outside S) it rebuilds the full field with one solve,
+//! ([`CondensedSolver`]) keeps the displacement field exact on S only, with the cumulative load
+//! since its start; when it would read outside the band (a tip further than the band's margin from
+//! the nominal shaft, another ν, a load outside S) it rebuilds the full field with one solve,
 //! U = U_0 + K̂⁻¹ F, and continues with full steps ([`TissueSolver::fell_back`]).
 
 use crate::error::{invalid, CoreError, Result};
 use crate::fem::Elasticity;
-use crate::growing::{BandDofs, ChildLoad, GrowingBand, Prepared};
-use crate::kernel::Kernel;
 use crate::loads::Rhs;
 use crate::mesh::{norm, sub, Vec2};
 use crate::sim::Simulator;
-use crate::state::MaterialPoint;
-use crate::state::Partial;
+use crate::solver::{probe_on_band, FullSolver, OnBandOrFull, TissueSolver};
 use rayon::prelude::*;
 use std::sync::Arc;
 
@@ -95,8 +92,9 @@ impl Band {
             return Err(invalid("band.path", "needs at least one finite point"));
         }
         let nd = &sim.config().needle;
-        let reach = nd.kernel_radius + 2.0 * sim.max_circumradius;
-        let radius = margin + reach.max(2.0 * nd.insertion_max + 2.0 * sim.max_circumradius);
+        let circumradius = sim.tissue().max_circumradius();
+        let reach = nd.kernel_radius + 2.0 * circumradius;
+        let radius = margin + reach.max(2.0 * nd.insertion_max + 2.0 * circumradius);
         let mesh = sim.mesh();
         let near =
             |q: Vec2| distance_to_path(path, q) <= radius || extra.iter().any(|e| norm(sub(q, *e)) <= reach);
@@ -216,22 +214,6 @@ impl Band {
     }
 }
 
-/// Values at `rows` (band indices; `u32::MAX`, a fixed dof, reads 0) from `sums` of the band rows
-/// among them, in their order.
-fn at_rows(rows: &[u32], sums: impl FnOnce(&[u32]) -> Vec<f64>) -> Vec<f64> {
-    let on: Vec<u32> = rows.iter().copied().filter(|&r| r != u32::MAX).collect();
-    let mut values = sums(&on).into_iter();
-    rows.iter()
-        .map(|&r| {
-            if r == u32::MAX {
-                0.0
-            } else {
-                values.next().unwrap_or(0.0)
-            }
-        })
-        .collect()
-}
-
 /// C_SS: the band rows of K̂(ν)⁻¹ e_j for every band column j, solved in blocks of columns in
 /// parallel (each solve sequential, as everywhere inside rayon loops).
 fn compliance(el: &Elasticity, nu: f64, band_free: &[usize]) -> Result<Vec<f64>> {
@@ -258,233 +240,87 @@ fn compliance(el: &Elasticity, nu: f64, band_free: &[usize]) -> Result<Vec<f64>>
     Ok(c)
 }
 
-/// How one trajectory's steps solve for their displacement increments.
+/// A trajectory's solver on a plan's band (DESIGN §11): condensed while its tip stays within the
+/// band's margin at the band's ν, full solves once it leaves (or throughout, without a band).
 #[derive(Debug)]
-pub struct TissueSolver<'a> {
-    mode: Mode<'a>,
-    fell_back: bool,
-    /// The kernel of the last new tip: the next step's old tip (one kernel per step, not two).
-    last_kernel: Option<(MaterialPoint, Kernel)>,
+pub struct CondensedSolver<'a>(OnBandOrFull<'a, OnBand<'a>>);
+
+/// U exact on the band: U = base + K̂⁻¹ load there; `load` the cumulative scaled load since
+/// `base`, a full field valid everywhere.
+#[derive(Debug)]
+struct OnBand<'a> {
+    band: &'a Band,
+    base: Arc<Vec<f64>>,
+    load: Vec<f64>,
 }
 
-#[derive(Debug)]
-enum Mode<'a> {
-    /// One sparse solve per step.
-    Full,
-    /// U exact on the band: U = base + K̂⁻¹ load there; `load` the cumulative scaled load since
-    /// `base`, a full field valid everywhere.
-    Condensed {
-        band: &'a Band,
-        base: Arc<Vec<f64>>,
-        load: Vec<f64>,
-    },
-    /// One step of a planner's child on a growing band from a tip at `tip`; `load` as in
-    /// `Condensed`; `pending` the step's increment (band index, value), added to U on `exact`
-    /// only when the child is expanded (most children never are).
-    Growing {
-        band: &'a GrowingBand,
-        dofs: &'a BandDofs,
-        base: Arc<Vec<f64>>,
-        load: ChildLoad,
-        tip: Vec2,
-        exact: Arc<Vec<u32>>,
-        pending: Vec<(u32, f64)>,
-    },
+impl<'a> CondensedSolver<'a> {
+    /// Steps condensed on `band` (full ones without a band) from a state whose displacement field
+    /// `base` is exact everywhere.
+    pub fn new(band: Option<&'a Band>, sim: &'a Simulator, base: Arc<Vec<f64>>) -> Result<Self> {
+        let full = FullSolver::new(sim.tissue());
+        let on_band = match band {
+            Some(band) => {
+                band.check_simulator(sim)?;
+                Some(OnBand {
+                    band,
+                    base,
+                    load: vec![0.0; full.n_free()],
+                })
+            }
+            None => None,
+        };
+        Ok(Self(OnBandOrFull::new(full, on_band)))
+    }
+
+    /// U = base + K̂(ν_band)⁻¹ load over the whole mesh; full steps from now on.
+    fn fall_back(&mut self) -> Result<Vec<f64>> {
+        let OnBand { band, base, load } = self.0.leave()?;
+        self.0.full.rebuild(band.poisson_ratio, load, &base)
+    }
 }
 
-impl<'a> TissueSolver<'a> {
-    pub fn full() -> Self {
-        Self {
-            mode: Mode::Full,
-            fell_back: false,
-            last_kernel: None,
-        }
-    }
-
-    /// Condensed steps from a state whose displacement field `base` is exact everywhere.
-    pub fn condensed(band: &'a Band, sim: &Simulator, base: Arc<Vec<f64>>) -> Result<Self> {
-        band.check_simulator(sim)?;
-        let n_free = sim.elasticity().map_or(0, Elasticity::n_free);
-        Ok(Self {
-            mode: Mode::Condensed {
-                band,
-                base,
-                load: vec![0.0; n_free],
-            },
-            fell_back: false,
-            last_kernel: None,
-        })
-    }
-
-    /// A planner child's step on a growing band from a parent prepared for it
-    /// ([`BandDofs::prepared`]): its base, cumulative load and the band dofs exact in the child.
-    pub fn growing(band: &'a GrowingBand, dofs: &'a BandDofs, prepared: &Prepared) -> Self {
-        let (base, load, exact) = (
-            prepared.base.clone(),
-            ChildLoad::new(prepared.load.clone()),
-            prepared.exact.clone(),
-        );
-        let tip = *prepared.parent.tip();
-        let last_kernel = Some((tip, prepared.tip_kernel.clone()));
-        Self {
-            mode: Mode::Growing {
-                band,
-                dofs,
-                base,
-                load,
-                tip: tip.pos,
-                exact,
-                pending: Vec::new(),
-            },
-            fell_back: false,
-            last_kernel,
-        }
-    }
-
-    /// The partial record of the state the last step made, on a growing band; None otherwise (a
-    /// full field, or a plan's band whose states never leave the core).
-    pub fn child_partial(&self) -> Option<Partial> {
-        match &self.mode {
-            Mode::Growing {
-                band,
-                dofs,
-                base,
-                load,
-                exact,
-                pending,
-                ..
-            } => Some(dofs.partial(band, base, load, exact, pending)),
-            _ => None,
-        }
-    }
-
-    /// Whether this trajectory left its band and continued with full steps.
-    pub fn fell_back(&self) -> bool {
-        self.fell_back
-    }
-
-    /// The kernel around `p`, reused when `p` was the previous step's new tip.
-    pub(crate) fn kernel_at(&mut self, sim: &Simulator, p: &MaterialPoint) -> Kernel {
-        match self.last_kernel.take() {
-            Some((q, k)) if q == *p => k,
-            _ => sim.kernel_at(p),
-        }
-    }
-
-    /// Keeps the kernel of a new tip for the next step.
-    pub(crate) fn remember_kernel(&mut self, p: &MaterialPoint, kernel: Kernel) {
-        self.last_kernel = Some((*p, kernel));
-    }
-
-    /// Before a step reads U around a tip at `tip` with Poisson ratio `nu`: None if the current
-    /// field serves, else the full field rebuilt (and the solver switched to full steps).
-    pub(crate) fn field_for(&mut self, el: &Elasticity, tip: Vec2, nu: f64) -> Result<Option<Vec<f64>>> {
-        match &self.mode {
-            Mode::Condensed { band, .. } if !(band.covers(tip) && nu == band.poisson_ratio) => {
-                self.fall_back(el).map(Some)
-            }
-            Mode::Growing { band, tip: from, .. }
-                if !(norm(sub(tip, *from)) <= band.max_move() && nu == band.poisson_ratio()) =>
-            {
-                self.fall_back(el).map(Some)
-            }
+impl TissueSolver for CondensedSolver<'_> {
+    fn field_for(&mut self, tip: Vec2, nu: f64) -> Result<Option<Vec<f64>>> {
+        match &self.0.on_band {
+            Some(b) if !(b.band.covers(tip) && nu == b.band.poisson_ratio) => self.fall_back().map(Some),
             _ => Ok(None),
         }
     }
 
-    /// Δu of the load increment `rhs` at the global dofs `dofs` (0 at fixed ones), leaving the
-    /// trajectory as it was: the implicit cut's probe. On a band C_{dofs,J} Δf_J; otherwise (or
-    /// when a dof or the load is outside the band) one solve.
-    pub(crate) fn probe(&self, el: &Elasticity, rhs: &Rhs, nu: f64, dofs: &[usize]) -> Result<Vec<f64>> {
-        let free = el.free_index();
-        let on_band = |position: &[u32]| -> Option<Vec<u32>> {
-            dofs.iter()
-                .map(|&g| {
-                    if free[g] == usize::MAX {
-                        Some(u32::MAX)
-                    } else {
-                        Some(position[free[g]]).filter(|&b| b != u32::MAX)
-                    }
-                })
-                .collect()
-        };
-        match &self.mode {
-            Mode::Condensed { band, .. } if nu == band.poisson_ratio => {
-                if let (Some(rows), Some(at)) = (on_band(&band.position), band.band_entries(rhs)) {
-                    return Ok(at_rows(&rows, |on| band.column_sums(&at, on)));
-                }
-            }
-            Mode::Growing {
-                band,
-                dofs: band_dofs,
-                ..
-            } if nu == band.poisson_ratio() => {
-                if let (Some(rows), Some(at)) =
-                    (on_band(band_dofs.position_map()), band_dofs.band_entries(rhs))
-                {
-                    return Ok(at_rows(&rows, |on| band_dofs.column_sums(&at, on)));
-                }
-            }
-            _ => {}
-        }
-        let mut x = rhs.values.clone();
-        el.solve_free_in_place(nu, &mut x)?;
-        Ok(dofs
-            .iter()
-            .map(|&g| if free[g] == usize::MAX { 0.0 } else { x[free[g]] })
-            .collect())
-    }
-
-    /// U + Δu for the load increment `rhs` (scaled by 1/E) over the free dofs; None on a growing
-    /// band, where U stays as it was and Δu is pending (the child's partial record holds it).
-    pub(crate) fn apply(
-        &mut self,
-        el: &Elasticity,
-        u: &[f64],
-        rhs: Rhs,
-        nu: f64,
-    ) -> Result<Option<Vec<f64>>> {
-        if let Mode::Condensed { band, load, .. } = &mut self.mode {
-            rhs.touched.iter().for_each(|&j| load[j] += rhs.values[j]);
+    /// On the band C_{dofs,J} Δf_J; one solve when a dof or the load is outside it.
+    fn probe(&self, rhs: &Rhs, nu: f64, dofs: &[usize]) -> Result<Vec<f64>> {
+        if let Some(OnBand { band, .. }) = &self.0.on_band {
             if nu == band.poisson_ratio {
-                if let Some(du) = band.increment(&rhs) {
-                    let mut new_u = u.to_vec();
-                    for (&g, d) in band.global.iter().zip(du) {
-                        new_u[g] += d;
+                if let Some(at) = band.band_entries(rhs) {
+                    let sums = |on: &[u32]| band.column_sums(&at, on);
+                    if let Some(du) = probe_on_band(self.0.full.free_index(), &band.position, dofs, sums) {
+                        return Ok(du);
                     }
-                    return Ok(Some(new_u));
                 }
             }
-            return self.fall_back(el).map(Some);
         }
-        if let Mode::Growing {
-            band,
-            dofs,
-            load,
-            pending,
-            ..
-        } = &mut self.mode
-        {
-            load.add(&rhs);
-            if nu == band.poisson_ratio() {
-                if let Some(at) = dofs.band_entries(&rhs) {
-                    *pending = at;
-                    return Ok(None);
-                }
-            }
-            return self.fall_back(el).map(Some);
-        }
-        el.add_solution(nu, rhs.values, u).map(Some)
+        self.0.full.solve_at(rhs, nu, dofs)
     }
 
-    /// U = base + K̂(ν_band)⁻¹ load over the whole mesh; full steps from now on.
-    fn fall_back(&mut self, el: &Elasticity) -> Result<Vec<f64>> {
-        let (nu, base, load) = match std::mem::replace(&mut self.mode, Mode::Full) {
-            Mode::Condensed { band, base, load } => (band.poisson_ratio, base, load),
-            Mode::Growing { band, base, load, .. } => (band.poisson_ratio(), base, load.dense(el.n_free())),
-            Mode::Full => return Err(CoreError::Numerical("no condensed field to rebuild".into())),
+    fn apply(&mut self, u: &[f64], rhs: Rhs, nu: f64) -> Result<Option<Vec<f64>>> {
+        let Some(OnBand { band, load, .. }) = &mut self.0.on_band else {
+            return self.0.full.rebuild(nu, rhs.values, u).map(Some);
         };
-        self.fell_back = true;
-        el.add_solution(nu, load, &base)
+        rhs.touched.iter().for_each(|&j| load[j] += rhs.values[j]);
+        if nu == band.poisson_ratio {
+            if let Some(du) = band.increment(&rhs) {
+                let mut new_u = u.to_vec();
+                for (&g, d) in band.global.iter().zip(du) {
+                    new_u[g] += d;
+                }
+                return Ok(Some(new_u));
+            }
+        }
+        self.fall_back().map(Some)
+    }
+
+    fn fell_back(&self) -> bool {
+        self.0.fell_back()
     }
 }

@@ -14,15 +14,19 @@
 //! grows only between expansions, never during the stepping of one, so results do not
 //! depend on the thread count; and when it would exceed its memory bound it stops growing and the
 //! nodes it does not cover are expanded with full steps (exact either way).
+//!
+//! Entry points: [`GrowingBand::expand`] (a node's children as snapshots), or
+//! [`GrowingBand::prepare`] then [`GrowingBand::expand_prepared`] for a planner that keeps the
+//! preparation; a child's step is solved by a [`GrowingSolver`].
 
-use crate::condensed::TissueSolver;
 use crate::error::{invalid, CoreError, Result};
 use crate::kernel::Kernel;
 use crate::loads::Rhs;
-use crate::mesh::{sub, Vec2};
+use crate::mesh::{norm, sub, Vec2};
 use crate::params::Parameters;
-use crate::sim::Simulator;
-use crate::state::{Partial, State, StepInfo};
+use crate::sim::{Simulator, Trajectory};
+use crate::solver::{probe_on_band, FullSolver, OnBandOrFull, TissueSolver};
+use crate::state::{Partial, Snapshot, State, StepInfo};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, RwLock, RwLockReadGuard};
@@ -82,7 +86,7 @@ impl GrowingBand {
             poisson_ratio: sim.config().nominal.poisson_ratio,
             // The kernel and two element sizes around the new tip (Band's reach), which lies within
             // max_move of the old one, and a further insertion for the cut's fixed-point iterates.
-            radius: nd.kernel_radius + 2.0 * sim.max_circumradius + max_move + nd.insertion_max,
+            radius: nd.kernel_radius + 2.0 * sim.tissue().max_circumradius() + max_move + nd.insertion_max,
             max_move,
             max_bytes,
             dofs: RwLock::new(BandDofs {
@@ -229,6 +233,40 @@ impl GrowingBand {
         self.read().prepared(self, sim, y, &near).map(Some)
     }
 
+    /// [`Simulator::expand`] on this band (DESIGN §11): the band first takes in what a step from `y`
+    /// reads (sequentially, so that the children do not depend on the thread count), then the
+    /// children step on it and come out partial states, their pending increments added to what a
+    /// user reads. A node the band cannot cover (its memory bound) is expanded with full steps
+    /// from its rebuilt field.
+    pub fn expand(
+        &self,
+        sim: &Simulator,
+        y: &State,
+        controls: &[[f64; 2]],
+        s: &Parameters,
+    ) -> Result<Vec<Snapshot>> {
+        let mut children = self.expand_states(sim, y, controls, s)?;
+        // What a user reads of a child (its world pose) needs its pending increment.
+        let dofs = self.read();
+        children.iter_mut().for_each(|(child, _)| dofs.settle(child));
+        sim.snapshots(children)
+    }
+
+    /// The children of [`expand`](Self::expand), without what a user reads of them.
+    pub fn expand_states(
+        &self,
+        sim: &Simulator,
+        y: &State,
+        controls: &[[f64; 2]],
+        s: &Parameters,
+    ) -> Result<Vec<(State, StepInfo)>> {
+        self.check_simulator(sim)?;
+        match self.prepare(sim, y)? {
+            Some(prepared) => self.expand_prepared(sim, &prepared, controls, s),
+            None => sim.expand_states(&*sim.exact_state(y)?, controls, s),
+        }
+    }
+
     /// One step from the prepared parent for each of `controls` (each as [`Simulator::step_in`] on
     /// this band); the children are partial states of this band. In sequence: a child's step on the
     /// band is tens of microseconds, and handing the children to a second thread cost more than it
@@ -245,9 +283,11 @@ impl GrowingBand {
         controls
             .iter()
             .map(|&u| {
-                let mut tissue = TissueSolver::growing(self, &dofs, prepared);
+                let solver = GrowingSolver::new(self, &dofs, prepared, sim);
+                let tip = *prepared.parent.tip();
+                let mut tissue = Trajectory::starting_at(solver, tip, prepared.tip_kernel.clone());
                 let (mut child, info) = sim.step_in(&prepared.parent, u, s, &mut tissue)?;
-                child.partial = tissue.child_partial().map(Arc::new);
+                child.partial = tissue.solver().partial().map(Arc::new);
                 Ok((child, info))
             })
             .collect()
@@ -287,7 +327,7 @@ impl ChildLoad {
     }
 
     /// Adds the step's load increment (its dofs ascending, as [`Rhs::entries`] gives them).
-    pub(crate) fn add(&mut self, rhs: &Rhs) {
+    fn add(&mut self, rhs: &Rhs) {
         self.step.extend(rhs.entries().map(|(j, v)| (j as u32, v)));
     }
 
@@ -386,7 +426,7 @@ impl BandDofs {
         exact.sort_unstable();
         exact.dedup();
         let exact = Arc::new(exact);
-        let tip_kernel = sim.kernel_at(y.tip());
+        let tip_kernel = Kernel::around(sim.tissue(), y.tip());
         let Some(p) = &y.partial else {
             return Ok(Prepared {
                 parent: y.clone(),
@@ -441,7 +481,7 @@ impl BandDofs {
 
     /// Σ_j C[r, j] v_j for each band row r of `rows` and the load `at` (band index, value): the
     /// columns of `at` read at `rows` (C is symmetric), each row summed over `at` in order.
-    pub(crate) fn column_sums(&self, at: &[(u32, f64)], rows: &[u32]) -> Vec<f64> {
+    fn column_sums(&self, at: &[(u32, f64)], rows: &[u32]) -> Vec<f64> {
         let mut out = vec![0.0; rows.len()];
         // Four columns per pass: four independent reads in flight per row (the reads miss the
         // cache), the sums still in the order of `at`.
@@ -464,7 +504,7 @@ impl BandDofs {
 
     /// A load increment over the free dofs as (band index, value); None if it touches a dof
     /// outside the band.
-    pub(crate) fn band_entries(&self, rhs: &Rhs) -> Option<Vec<(u32, f64)>> {
+    fn band_entries(&self, rhs: &Rhs) -> Option<Vec<(u32, f64)>> {
         rhs.entries()
             .map(|(j, v)| self.contains(j).then(|| (self.position[j], v)))
             .collect()
@@ -499,7 +539,7 @@ impl BandDofs {
     }
 
     /// The partial record of a child made on this band from `base` with cumulative `load`.
-    pub(crate) fn partial(
+    fn partial(
         &self,
         band: &GrowingBand,
         base: &Arc<Vec<f64>>,
@@ -516,10 +556,98 @@ impl BandDofs {
             load: load.merged(),
         }
     }
+}
 
-    /// Free dof → band index (`u32::MAX` outside the band).
-    pub(crate) fn position_map(&self) -> &[u32] {
-        &self.position
+/// The solver of one planner child's step on a growing band from a parent prepared for it: the
+/// increment on the dofs the child keeps exact is pending (added on [`BandDofs::settle`], when the
+/// child is expanded; most never are); a tip that moves too far, another ν or a load off the band
+/// rebuilds the full field and solves in full.
+#[derive(Debug)]
+pub struct GrowingSolver<'a>(OnBandOrFull<'a, ChildStep<'a>>);
+
+/// A child's step on the band from a tip at `tip`: `load` its cumulative load since `base`,
+/// `pending` the step's increment (band index, value) on `exact`.
+#[derive(Debug)]
+struct ChildStep<'a> {
+    band: &'a GrowingBand,
+    dofs: &'a BandDofs,
+    base: Arc<Vec<f64>>,
+    load: ChildLoad,
+    tip: Vec2,
+    exact: Arc<Vec<u32>>,
+    pending: Vec<(u32, f64)>,
+}
+
+impl<'a> GrowingSolver<'a> {
+    /// A child's step from `prepared` ([`BandDofs::prepared`]) on `band`, whose dofs `dofs` are
+    /// held for the step.
+    pub fn new(band: &'a GrowingBand, dofs: &'a BandDofs, prepared: &Prepared, sim: &'a Simulator) -> Self {
+        let child = ChildStep {
+            band,
+            dofs,
+            base: prepared.base.clone(),
+            load: ChildLoad::new(prepared.load.clone()),
+            tip: prepared.parent.tip().pos,
+            exact: prepared.exact.clone(),
+            pending: Vec::new(),
+        };
+        Self(OnBandOrFull::new(FullSolver::new(sim.tissue()), Some(child)))
+    }
+
+    /// The partial record of the state the step made; `None` when it solved in full.
+    pub fn partial(&self) -> Option<Partial> {
+        let c = self.0.on_band.as_ref()?;
+        Some(c.dofs.partial(c.band, &c.base, &c.load, &c.exact, &c.pending))
+    }
+
+    /// U = base + K̂(ν_band)⁻¹ load over the whole mesh; full solves from now on.
+    fn fall_back(&mut self) -> Result<Vec<f64>> {
+        let c = self.0.leave()?;
+        let load = c.load.dense(self.0.full.n_free());
+        self.0.full.rebuild(c.band.poisson_ratio(), load, &c.base)
+    }
+}
+
+impl TissueSolver for GrowingSolver<'_> {
+    fn field_for(&mut self, tip: Vec2, nu: f64) -> Result<Option<Vec<f64>>> {
+        match &self.0.on_band {
+            Some(c) if !(norm(sub(tip, c.tip)) <= c.band.max_move() && nu == c.band.poisson_ratio()) => {
+                self.fall_back().map(Some)
+            }
+            _ => Ok(None),
+        }
+    }
+
+    /// On the band C_{dofs,J} Δf_J; one solve when a dof or the load is outside it.
+    fn probe(&self, rhs: &Rhs, nu: f64, dofs: &[usize]) -> Result<Vec<f64>> {
+        if let Some(c) = self.0.on_band.as_ref().filter(|c| nu == c.band.poisson_ratio()) {
+            if let Some(at) = c.dofs.band_entries(rhs) {
+                let sums = |on: &[u32]| c.dofs.column_sums(&at, on);
+                if let Some(du) = probe_on_band(self.0.full.free_index(), &c.dofs.position, dofs, sums) {
+                    return Ok(du);
+                }
+            }
+        }
+        self.0.full.solve_at(rhs, nu, dofs)
+    }
+
+    /// Keeps the increment pending (U unchanged: `None`) while on the band.
+    fn apply(&mut self, u: &[f64], rhs: Rhs, nu: f64) -> Result<Option<Vec<f64>>> {
+        let Some(c) = &mut self.0.on_band else {
+            return self.0.full.rebuild(nu, rhs.values, u).map(Some);
+        };
+        c.load.add(&rhs);
+        if nu == c.band.poisson_ratio() {
+            if let Some(at) = c.dofs.band_entries(&rhs) {
+                c.pending = at;
+                return Ok(None);
+            }
+        }
+        self.fall_back().map(Some)
+    }
+
+    fn fell_back(&self) -> bool {
+        self.0.fell_back()
     }
 }
 

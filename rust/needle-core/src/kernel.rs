@@ -3,8 +3,8 @@
 //! the mesh (a point load is singular in 2D).
 
 use crate::fem::displacement_gradient;
-use crate::sim::Simulator;
 use crate::state::MaterialPoint;
+use crate::tissue::Tissue;
 
 fn bump(r2_over_rc2: f64) -> f64 {
     // C² compact bump (1 − r²/r_c²)³: loads and averages vary smoothly as the tip moves.
@@ -69,14 +69,14 @@ pub(crate) struct Kernel {
 }
 
 impl Kernel {
-    /// F̄ = I + ∇U averaged over the kernel.
-    pub(crate) fn mean_deformation_gradient(&self, sim: &Simulator, u: &[f64]) -> [[f64; 2]; 2] {
+    /// F̄ = I + ∇U averaged over the kernel (dimensionless).
+    pub(crate) fn mean_deformation_gradient(&self, tissue: &Tissue, u: &[f64]) -> [[f64; 2]; 2] {
         let mut f = [[1.0, 0.0], [0.0, 1.0]];
         if u.is_empty() {
             return f;
         }
         for e in &self.entries {
-            let g = displacement_gradient(&sim.mesh, e.element, u);
+            let g = displacement_gradient(tissue.mesh(), e.element, u);
             for r in 0..2 {
                 for c in 0..2 {
                     f[r][c] += e.weight * g[r][c];
@@ -87,8 +87,8 @@ impl Kernel {
     }
 
     /// The direction of F̄τ for material heading `theta`, unwrapped next to `theta`.
-    pub(crate) fn world_heading(&self, sim: &Simulator, u: &[f64], theta: f64) -> f64 {
-        let f = self.mean_deformation_gradient(sim, u);
+    pub(crate) fn world_heading(&self, tissue: &Tissue, u: &[f64], theta: f64) -> f64 {
+        let f = self.mean_deformation_gradient(tissue, u);
         let tau = [theta.cos(), theta.sin()];
         let ft = [
             f[0][0] * tau[0] + f[0][1] * tau[1],
@@ -96,19 +96,17 @@ impl Kernel {
         ];
         theta + (tau[0] * ft[1] - tau[1] * ft[0]).atan2(tau[0] * ft[0] + tau[1] * ft[1])
     }
-}
 
-impl Simulator {
     /// The cutting kernel around `p`: for each triangle it meets, ∫_e k and ∫_e N_i k over the
     /// triangle, normalised by ∫ k (C² bump of radius r_c, integrated with a 28-point rule per
     /// triangle so the kernel's load and averages hardly depend on the mesh).
-    pub(crate) fn kernel(&self, p: &MaterialPoint, near: &mut Vec<usize>, out: &mut Vec<KernelEntry>) {
+    fn compute(tissue: &Tissue, p: &MaterialPoint, near: &mut Vec<usize>, out: &mut Vec<KernelEntry>) {
         out.clear();
-        let rc = self.config.needle.kernel_radius;
-        self.mesh.triangles_near(p.pos, rc + self.max_circumradius, near);
+        let (mesh, rc) = (tissue.mesh(), tissue.kernel_radius());
+        mesh.triangles_near(p.pos, rc + tissue.max_circumradius(), near);
         let mut total = 0.0;
         for &t in near.iter() {
-            let v = self.mesh.triangles[t].map(|i| self.mesh.nodes[i]);
+            let v = mesh.triangles[t].map(|i| mesh.nodes[i]);
             let mut e = KernelEntry {
                 element: t,
                 weight: 0.0,
@@ -121,12 +119,12 @@ impl Simulator {
                 ];
                 let k = w * bump(((x[0] - p.pos[0]).powi(2) + (x[1] - p.pos[1]).powi(2)) / (rc * rc));
                 e.weight += k;
-                for i in 0..3 {
-                    e.nodal[i] += k * b[i];
+                for (n, bi) in e.nodal.iter_mut().zip(b) {
+                    *n += k * bi;
                 }
             }
-            e.weight *= self.mesh.areas[t];
-            e.nodal.iter_mut().for_each(|x| *x *= self.mesh.areas[t]);
+            e.weight *= mesh.areas[t];
+            e.nodal.iter_mut().for_each(|x| *x *= mesh.areas[t]);
             if e.weight > 0.0 {
                 total += e.weight;
                 out.push(e);
@@ -149,25 +147,11 @@ impl Simulator {
     }
 
     /// The kernel around `p` (empty in rigid tissue, where nothing reads it).
-    pub(crate) fn kernel_at(&self, p: &MaterialPoint) -> Kernel {
+    pub(crate) fn around(tissue: &Tissue, p: &MaterialPoint) -> Kernel {
         let mut k = Kernel::default();
-        if !self.is_rigid() {
-            self.kernel(p, &mut Vec::new(), &mut k.entries);
+        if !tissue.is_rigid() {
+            Self::compute(tissue, p, &mut Vec::new(), &mut k.entries);
         }
         k
-    }
-
-    /// F̄, the deformation gradient I + ∇U averaged over the kernel around `p`.
-    pub fn mean_deformation_gradient(&self, u: &[f64], p: &MaterialPoint) -> [[f64; 2]; 2] {
-        if u.is_empty() {
-            return [[1.0, 0.0], [0.0, 1.0]];
-        }
-        self.kernel_at(p).mean_deformation_gradient(self, u)
-    }
-
-    /// World heading of the channel at material point `p` with material heading `theta`: the
-    /// direction of F̄τ, unwrapped next to `theta`.
-    pub fn world_heading(&self, u: &[f64], p: &MaterialPoint, theta: f64) -> f64 {
-        self.kernel_at(p).world_heading(self, u, theta)
     }
 }

@@ -1,10 +1,20 @@
 //! needle-core: a finite-element tissue simulator coupled with a steerable bevel-tip needle.
 //! Pure Rust; the Python bindings live in the `needle-py` crate. See DESIGN.md for the model.
 //!
-//! A file per concept: `mesh`, `fem` (tissue); `params`, `scene` (inputs); `state` (the full state,
-//! its outcome and codec); `sim` (the step), `kernel`, `loads`, `perturbation`, `observation`;
-//! `collision`, `convexify` (geometry); `linearize`, `montecarlo` (work along a plan); `growing`,
-//! `planner` (the planner's band and search).
+//! A file per concept, and the modules import in one direction only:
+//!
+//! ```text
+//! mesh, fem → tissue, kernel, loads → solver (the TissueSolver trait) → sim → condensed, growing
+//!   → linearize, montecarlo, planner
+//! ```
+//!
+//! `mesh`, `fem` (the triangulation and its plane-strain elasticity); `tissue` (the two together,
+//! and what is read of a displacement field), `kernel` and `loads` (functions of the tissue);
+//! `solver` (how a trajectory solves for its increments, and the full solve); `sim` (the step),
+//! with `perturbation` and `observation`; `condensed` (a plan's band) and `growing` (the planner's
+//! band), the condensed solvers; `linearize`, `montecarlo` (work along a plan) and `planner` (the
+//! search). Beside them: `params`, `scene` (inputs), `state` (the full state, its outcome and
+//! codec), `needle` (the arc), `collision`, `convexify` (geometry).
 
 pub mod collision;
 pub mod condensed;
@@ -24,7 +34,9 @@ pub mod perturbation;
 pub mod planner;
 pub mod scene;
 pub mod sim;
+pub mod solver;
 pub mod state;
+pub mod tissue;
 
 pub use error::{CoreError, Result};
 pub use mesh::{MAX_NODES, MAX_TRIANGLES};
@@ -38,5 +50,6 @@ pub use params::{
     Parameters, Uncertainty, ACTUATION_NAMES, PARAMETER_NAMES, PERSISTENT_NAMES, UNCERTAINTY_NAMES,
 };
 pub use scene::{NeedleConfig, SceneConfig};
-pub use sim::Simulator;
+pub use sim::{Simulator, Trajectory};
+pub use solver::{FullSolver, TissueSolver};
 pub use state::{MaterialPoint, Outcome, Snapshot, State, StepInfo};

@@ -15,11 +15,11 @@
 //! noise source w (the initial reduced state and each stage's actuation errors), from which the
 //! design fits the observation model the noise actually produces (needle_py.design).
 
-use crate::condensed::{Band, TissueSolver};
+use crate::condensed::{Band, CondensedSolver};
 use crate::error::{invalid, CoreError, Result};
 use crate::observation::Sensor;
 use crate::params::{Parameters, N_ACTUATION as N_A, N_PERSISTENT as N_P};
-use crate::sim::Simulator;
+use crate::sim::{Simulator, Trajectory};
 use crate::state::State;
 use nalgebra::{DMatrix, SMatrix, SVector};
 use rayon::prelude::*;
@@ -138,11 +138,8 @@ struct Solve<'a> {
 
 impl<'a> Solve<'a> {
     /// A solver for steps from `y`, whose displacement field is exact everywhere.
-    fn solver_for(&self, y: &State) -> Result<TissueSolver<'a>> {
-        match self.band {
-            Some(b) => TissueSolver::condensed(b, self.sim, y.displacements.clone()),
-            None => Ok(TissueSolver::full()),
-        }
+    fn solver_for(&self, y: &State) -> Result<Trajectory<CondensedSolver<'a>>> {
+        CondensedSolver::new(self.band, self.sim, y.displacements.clone()).map(Trajectory::new)
     }
 
     /// x after one unclamped step from `y` (its reduced state moved to `x` first, if given).

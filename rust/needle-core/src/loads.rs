@@ -4,8 +4,8 @@
 use crate::fem::Elasticity;
 use crate::kernel::Kernel;
 use crate::mesh::{norm, sub, Vec2};
-use crate::sim::Simulator;
 use crate::state::MaterialPoint;
+use crate::tissue::Tissue;
 
 /// Most quadrature pieces along one shaft segment.
 const MAX_QUADRATURE_PIECES: usize = 1 << 16;
@@ -15,7 +15,7 @@ const GAUSS_2: [(f64, f64); 2] = [(0.211_324_865_405_187_1, 0.5), (0.788_675_134
 /// A load increment Δf over the free dofs, scaled by 1/E as the solve takes it (DESIGN §4 step 6:
 /// K is linear in E, so one factor of K̂(ν) serves every E). `sign` adds (+1) or removes (−1) a load.
 pub(crate) struct LoadIncrement<'a> {
-    sim: &'a Simulator,
+    tissue: &'a Tissue,
     el: &'a Elasticity,
     /// The displacement field the loads are evaluated in (world directions, kernel).
     u: &'a [f64],
@@ -47,9 +47,9 @@ impl Rhs {
 }
 
 impl<'a> LoadIncrement<'a> {
-    pub(crate) fn new(sim: &'a Simulator, el: &'a Elasticity, u: &'a [f64], youngs_modulus: f64) -> Self {
+    pub(crate) fn new(tissue: &'a Tissue, el: &'a Elasticity, u: &'a [f64], youngs_modulus: f64) -> Self {
         Self {
-            sim,
+            tissue,
             el,
             u,
             rhs: Rhs {
@@ -60,31 +60,71 @@ impl<'a> LoadIncrement<'a> {
         }
     }
 
-    /// The friction μ_f of shaft segment (a, b).
+    /// Adds (`sign` +1) or removes (−1) the friction μ_f (N/mm per mm of world length) of shaft
+    /// segment (a, b) along its world direction: a line load integrated with 2-point Gauss rules on
+    /// sub-intervals.
     pub(crate) fn friction(&mut self, a: &MaterialPoint, b: &MaterialPoint, mu: f64, sign: f64) {
-        self.sim.add_friction_load(
-            &mut self.rhs,
-            self.el.free_index(),
-            self.u,
-            a,
-            b,
-            mu,
-            sign * self.scale,
-        );
+        let scale = sign * self.scale;
+        let chord = sub(self.tissue.world(self.u, b), self.tissue.world(self.u, a));
+        if mu == 0.0 || norm(chord) == 0.0 {
+            return;
+        }
+        let total = [mu * chord[0], mu * chord[1]];
+        // Capped: a segment is at most a step (a few mm) long; the cap only keeps absurd input from
+        // looping for ever.
+        let m = ((norm(sub(b.pos, a.pos)) / self.tissue.quad_spacing()).ceil() as usize)
+            .clamp(1, MAX_QUADRATURE_PIECES);
+        for j in 0..m {
+            for (x, w) in GAUSS_2 {
+                let s = (j as f64 + x) / m as f64;
+                let q = self.tissue.material_point([
+                    a.pos[0] + s * (b.pos[0] - a.pos[0]),
+                    a.pos[1] + s * (b.pos[1] - a.pos[1]),
+                ]);
+                let f = w / m as f64;
+                self.point(&q, [f * total[0], f * total[1]], scale);
+            }
+        }
     }
 
-    /// The cutting force F_c at tip `p` (its kernel `kernel`) with material heading `theta`.
+    /// Adds (`sign` +1) or removes (−1) the cutting force F_c (N/mm) at tip `p` along the world
+    /// heading of material heading `theta`, spread over the tip's kernel `kernel` as a consistent
+    /// body load (nodal shares ∫ N_i k / ∫ k).
     pub(crate) fn cutting(&mut self, p: &MaterialPoint, kernel: &Kernel, theta: f64, fc: f64, sign: f64) {
-        self.sim.add_cutting_load(
-            &mut self.rhs,
-            self.el.free_index(),
-            self.u,
-            p,
-            kernel,
-            theta,
-            fc,
-            sign * self.scale,
-        );
+        let scale = sign * self.scale;
+        if !p.inside() || fc == 0.0 {
+            return;
+        }
+        let hw = kernel.world_heading(self.tissue, self.u, theta);
+        let force = [fc * hw.cos(), fc * hw.sin()];
+        let (mesh, free) = (self.tissue.mesh(), self.el.free_index());
+        for e in &kernel.entries {
+            for (k, &v) in mesh.triangles[e.element].iter().enumerate() {
+                for c in 0..2 {
+                    let i = free[2 * v + c];
+                    if i != usize::MAX {
+                        self.rhs.add(i, scale * e.nodal[k] * force[c]);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Adds a point force (N/mm) at a material point, times `scale`.
+    fn point(&mut self, p: &MaterialPoint, force: Vec2, scale: f64) {
+        if !p.inside() {
+            return;
+        }
+        let tri = self.tissue.mesh().triangles[p.element as usize];
+        let free = self.el.free_index();
+        for k in 0..3 {
+            for c in 0..2 {
+                let i = free[2 * tri[k] + c];
+                if i != usize::MAX {
+                    self.rhs.add(i, scale * p.weights[k] * force[c]);
+                }
+            }
+        }
     }
 
     /// Δf over the free dofs, scaled by 1/E.
@@ -92,89 +132,5 @@ impl<'a> LoadIncrement<'a> {
         self.rhs.touched.sort_unstable();
         self.rhs.touched.dedup();
         self.rhs
-    }
-}
-
-impl Simulator {
-    /// Adds a point force (N/mm) at a material point to the free-dof load vector (scaled by 1/E).
-    fn add_point_load(&self, rhs: &mut Rhs, free: &[usize], p: &MaterialPoint, force: Vec2, scale: f64) {
-        if !p.inside() {
-            return;
-        }
-        let tri = self.mesh.triangles[p.element as usize];
-        for k in 0..3 {
-            for c in 0..2 {
-                let i = free[2 * tri[k] + c];
-                if i != usize::MAX {
-                    rhs.add(i, scale * p.weights[k] * force[c]);
-                }
-            }
-        }
-    }
-
-    /// Adds the cutting force F_c along the world heading at tip `p`, spread over the kernel as
-    /// a consistent body load (nodal shares ∫ N_i k / ∫ k).
-    #[allow(clippy::too_many_arguments)]
-    fn add_cutting_load(
-        &self,
-        rhs: &mut Rhs,
-        free: &[usize],
-        u: &[f64],
-        p: &MaterialPoint,
-        kernel: &Kernel,
-        theta: f64,
-        fc: f64,
-        scale: f64,
-    ) {
-        if !p.inside() || fc == 0.0 {
-            return;
-        }
-        let hw = kernel.world_heading(self, u, theta);
-        let force = [fc * hw.cos(), fc * hw.sin()];
-        for e in &kernel.entries {
-            for (k, &v) in self.mesh.triangles[e.element].iter().enumerate() {
-                for c in 0..2 {
-                    let i = free[2 * v + c];
-                    if i != usize::MAX {
-                        rhs.add(i, scale * e.nodal[k] * force[c]);
-                    }
-                }
-            }
-        }
-    }
-
-    /// Adds the friction of shaft segment (a, b): μ_f per unit world length along the segment's
-    /// world direction, a line load integrated with 2-point Gauss rules on sub-intervals.
-    #[allow(clippy::too_many_arguments)]
-    fn add_friction_load(
-        &self,
-        rhs: &mut Rhs,
-        free: &[usize],
-        u: &[f64],
-        a: &MaterialPoint,
-        b: &MaterialPoint,
-        mu: f64,
-        scale: f64,
-    ) {
-        let chord = sub(self.world(u, b), self.world(u, a));
-        if mu == 0.0 || norm(chord) == 0.0 {
-            return;
-        }
-        let total = [mu * chord[0], mu * chord[1]];
-        // Capped: a segment is at most a step (a few mm) long; the cap only keeps absurd input from
-        // looping for ever.
-        let m =
-            ((norm(sub(b.pos, a.pos)) / self.quad_spacing).ceil() as usize).clamp(1, MAX_QUADRATURE_PIECES);
-        for j in 0..m {
-            for (x, w) in GAUSS_2 {
-                let s = (j as f64 + x) / m as f64;
-                let q = self.material_point([
-                    a.pos[0] + s * (b.pos[0] - a.pos[0]),
-                    a.pos[1] + s * (b.pos[1] - a.pos[1]),
-                ]);
-                let f = w / m as f64;
-                self.add_point_load(rhs, free, &q, [f * total[0], f * total[1]], scale);
-            }
-        }
     }
 }

@@ -2,11 +2,11 @@
 //! (DESIGN §8). Runs are independent ChaCha streams keyed by (seed, run index), in parallel with
 //! rayon; each run is deterministic, so results do not depend on the thread count.
 
-use crate::condensed::{Band, TissueSolver};
+use crate::condensed::{Band, CondensedSolver};
 use crate::error::{check_finite, invalid, CoreError, Result};
 use crate::observation::Sensor;
 use crate::params::{Parameters, Uncertainty};
-use crate::sim::Simulator;
+use crate::sim::{Simulator, Trajectory};
 use crate::state::{Outcome, State};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -279,10 +279,7 @@ pub fn monte_carlo(
             // Initial tip-pose error.
             let x0 = x_nominal[0];
             let x_start = [x0[0] + draws.initial[0], x0[1] + draws.initial[1], x0[2] + draws.initial[2], x0[3]];
-            let mut tissue = match band {
-                Some(b) => TissueSolver::condensed(b, sim, start.displacements.clone())?,
-                None => TissueSolver::full(),
-            };
+            let mut tissue = Trajectory::new(CondensedSolver::new(band, sim, start.displacements.clone())?);
             // The start is perturbed in the run's tissue (s_p), without actuation error.
             let mut tissue_of_run = draws.parameters.first().copied().unwrap_or(nominal);
             tissue_of_run.insertion_error = nominal.insertion_error;

@@ -68,7 +68,7 @@ impl Simulator {
     /// World positions of all nodes.
     pub fn deformed_nodes(&self, y: &State) -> Vec<Vec2> {
         let u = &y.displacements;
-        self.mesh
+        self.mesh()
             .nodes
             .iter()
             .enumerate()
@@ -105,7 +105,7 @@ impl Simulator {
     pub fn snapshot(&self, y: State, step: Option<StepInfo>) -> Snapshot {
         let u = &y.displacements;
         Snapshot {
-            n_nodes: self.mesh.nodes.len(),
+            n_nodes: self.mesh().nodes.len(),
             tip_pose: self.tip_pose(&y),
             shaft_world: y.shaft.iter().map(|p| self.world(u, p)).collect(),
             outcome: self.outcome(&y),

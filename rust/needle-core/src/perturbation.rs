@@ -1,11 +1,12 @@
 //! Perturbations of the reduced state inside a full state (DESIGN §5).
 
-use crate::condensed::TissueSolver;
 use crate::error::{check_finite, invalid, Result};
+use crate::kernel::Kernel;
 use crate::loads::LoadIncrement;
 use crate::mesh::{bounding_box, norm, sub};
 use crate::params::Parameters;
-use crate::sim::Simulator;
+use crate::sim::{Simulator, Trajectory};
+use crate::solver::TissueSolver;
 use crate::state::State;
 use std::sync::Arc;
 
@@ -30,16 +31,17 @@ impl Simulator {
     /// incremental solve of a step), so the tip does not sit off the dent its own cutting force
     /// makes, a state no step produces.
     pub fn with_reduced_at(&self, y: &State, x: [f64; 4], s: &Parameters) -> Result<State> {
-        self.with_reduced_in(y, x, s, &mut TissueSolver::full())
+        self.with_reduced_in(y, x, s, &mut self.full_trajectory())
     }
 
-    /// [`with_reduced_at`](Self::with_reduced_at) with the displacement change solved by `tissue`.
-    pub fn with_reduced_in(
+    /// [`with_reduced_at`](Self::with_reduced_at) with the displacement change solved by the
+    /// trajectory's solver.
+    pub fn with_reduced_in<S: TissueSolver>(
         &self,
         y: &State,
         x: [f64; 4],
         s: &Parameters,
-        tissue: &mut TissueSolver<'_>,
+        tissue: &mut Trajectory<S>,
     ) -> Result<State> {
         self.check_state(y)?;
         check_finite("x", &x)?;
@@ -49,23 +51,25 @@ impl Simulator {
         let k = z.shaft.len() - 1;
         let moved = self.material_point([x[0], x[1]]);
         let slack = self.needle_world_length(y) - y.inserted_length;
-        if let (Some(el), true) = (&self.elasticity, k > 0) {
+        if let (Some(el), true) = (self.elasticity(), k > 0) {
             let prev = y.shaft[k - 1];
-            let rebuilt = tissue.field_for(el, moved.pos, s.poisson_ratio)?;
+            let solver = tissue.solver_mut();
+            let rebuilt = solver.field_for(moved.pos, s.poisson_ratio)?;
             let disp = rebuilt.as_deref().unwrap_or(&y.displacements);
-            let mut load = LoadIncrement::new(self, el, disp, s.youngs_modulus);
+            let mut load = LoadIncrement::new(&self.tissue, el, disp, s.youngs_modulus);
             load.friction(&prev, &moved, s.friction, 1.0);
             load.friction(&prev, &y.shaft[k], s.friction, -1.0);
-            load.cutting(&moved, &self.kernel_at(&moved), x[2], s.cutting_force, 1.0);
+            let kernel = |p| Kernel::around(&self.tissue, p);
+            load.cutting(&moved, &kernel(&moved), x[2], s.cutting_force, 1.0);
             load.cutting(
                 &y.shaft[k],
-                &self.kernel_at(&y.shaft[k]),
+                &kernel(&y.shaft[k]),
                 y.heading,
                 s.cutting_force,
                 -1.0,
             );
             // A perturbation is never taken on a growing band, whose increments stay pending.
-            if let Some(u) = tissue.apply(el, disp, load.into_rhs(), s.poisson_ratio)? {
+            if let Some(u) = solver.apply(disp, load.into_rhs(), s.poisson_ratio)? {
                 z.displacements = Arc::new(u);
             }
         }

@@ -363,7 +363,7 @@ impl TreeSearch {
             // Full steps: without a band, or from the rebuilt field where the band cannot cover.
             None => {
                 let y = self.sim.exact_state(&self.tree[reach.node].state)?;
-                self.sim.expand_states(&y, &controls, &self.nominal, None)?
+                self.sim.expand_states(&y, &controls, &self.nominal)?
             }
         };
         self.steps += controls.len() as u64;

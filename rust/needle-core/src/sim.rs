@@ -1,18 +1,19 @@
 //! The coupled tissue–needle simulator and its step y_{t+1} = g[y_t, u_t, s] (DESIGN §4). The step
-//! reads the kernel (`kernel`), applies the loads (`loads`); perturbations of the reduced state are
-//! in `perturbation`, what is read of a state in `observation`.
+//! reads the tissue (`tissue`, `kernel`), applies the loads (`loads`) and solves for the increment
+//! with whichever [`TissueSolver`] its trajectory carries; perturbations of the reduced state are in
+//! `perturbation`, what is read of a state in `observation`.
 
-use crate::condensed::TissueSolver;
 use crate::error::{check_finite, invalid, CoreError, Result};
 use crate::fem::Elasticity;
-use crate::growing::GrowingBand;
 use crate::kernel::Kernel;
 use crate::loads::{LoadIncrement, Rhs};
 use crate::mesh::{norm, sub, Mesh, Vec2};
 use crate::needle::arc;
 use crate::params::Parameters;
 use crate::scene::{fnv, SceneConfig};
+use crate::solver::{FullSolver, TissueSolver};
 use crate::state::{MaterialPoint, Snapshot, State, StepInfo};
+use crate::tissue::Tissue;
 use std::sync::Arc;
 
 /// Bounds of the implicit cut's correction factor: a gain g per unit cut scales the cut by 1/(1+g);
@@ -25,16 +26,71 @@ const MAX_CUT_FACTOR: f64 = 2.0;
 #[derive(Debug)]
 pub struct Simulator {
     pub(crate) config: SceneConfig,
-    pub(crate) mesh: Arc<Mesh>,
-    /// `None` in rigid mode.
-    pub(crate) elasticity: Option<Elasticity>,
-    fixed_nodes: Vec<usize>,
+    pub(crate) tissue: Tissue,
     id: u64,
     pub(crate) target_center: MaterialPoint,
-    /// Quadrature spacing for line loads along the shaft, mm.
-    pub(crate) quad_spacing: f64,
-    /// Largest centroid-to-vertex distance: how far a triangle can reach beyond its centroid.
-    pub(crate) max_circumradius: f64,
+}
+
+/// The tissue solver of one trajectory and the kernel its last step computed around its new tip,
+/// which is the next step's old tip (one kernel per step, not two).
+#[derive(Debug)]
+pub struct Trajectory<S> {
+    solver: S,
+    last_kernel: Option<(MaterialPoint, Kernel)>,
+}
+
+impl<S> Trajectory<S> {
+    pub fn new(solver: S) -> Self {
+        Self {
+            solver,
+            last_kernel: None,
+        }
+    }
+
+    /// A trajectory whose first step starts from tip `tip` with its kernel already computed.
+    pub(crate) fn starting_at(solver: S, tip: MaterialPoint, kernel: Kernel) -> Self {
+        Self {
+            solver,
+            last_kernel: Some((tip, kernel)),
+        }
+    }
+
+    pub fn solver(&self) -> &S {
+        &self.solver
+    }
+
+    pub(crate) fn solver_mut(&mut self) -> &mut S {
+        &mut self.solver
+    }
+
+    /// The kernel around `p`, reused when `p` was the previous step's new tip.
+    fn kernel_at(&mut self, tissue: &Tissue, p: &MaterialPoint) -> Kernel {
+        match self.last_kernel.take() {
+            Some((q, k)) if q == *p => k,
+            _ => Kernel::around(tissue, p),
+        }
+    }
+}
+
+impl<S: TissueSolver> Trajectory<S> {
+    /// Whether the trajectory left its band and continued with full solves.
+    pub fn fell_back(&self) -> bool {
+        self.solver.fell_back()
+    }
+}
+
+/// What the load increments of one stage share: its start `y`, its parameters `s`, the actual
+/// curvature κ (1/mm), the old tip's kernel and the world lengths of DESIGN §4 step 2 (mm).
+struct StageStart<'a> {
+    el: &'a Elasticity,
+    s: &'a Parameters,
+    y: &'a State,
+    tip_kernel: &'a Kernel,
+    kappa: f64,
+    /// The world length the new cut must take up.
+    cut_world: f64,
+    /// The shaft's world length under U_t.
+    shaft_length: f64,
 }
 
 impl Simulator {
@@ -70,12 +126,8 @@ impl Simulator {
         }
         fixed_nodes.sort_unstable();
         fixed_nodes.dedup();
-        let elasticity = if rigid {
-            None
-        } else {
-            Some(Elasticity::new(mesh.clone(), &fixed_nodes)?)
-        };
-        if let Some(el) = &elasticity {
+        let tissue = Tissue::new(mesh.clone(), fixed_nodes, rigid, nd.kernel_radius)?;
+        if let Some(el) = tissue.elasticity() {
             // Factorise the nominal ν now so the first step is not the slow one.
             el.solve_free_in_place(config.nominal.poisson_ratio, &mut vec![0.0; el.n_free()])?;
         }
@@ -88,25 +140,14 @@ impl Simulator {
         let mut words: Vec<u64> = vec![rigid as u64, mesh.nodes.len() as u64, mesh.triangles.len() as u64];
         words.extend(mesh.nodes.iter().flat_map(|p| [p[0].to_bits(), p[1].to_bits()]));
         words.extend(mesh.triangles.iter().flat_map(|t| t.map(|v| v as u64)));
-        words.extend(fixed_nodes.iter().map(|&i| i as u64));
+        words.extend(tissue.fixed_nodes().iter().map(|&i| i as u64));
         words.extend(config.fingerprint_words());
         let id = fnv(words);
-        let quad_spacing = 0.5 * mesh.mean_edge();
-        let max_circumradius = mesh
-            .triangles
-            .iter()
-            .zip(&mesh.centroids)
-            .flat_map(|(tri, c)| tri.map(|v| norm(sub(mesh.nodes[v], *c))))
-            .fold(0.0, f64::max);
         Ok(Self {
             config,
-            mesh,
-            elasticity,
-            fixed_nodes,
+            tissue,
             id,
             target_center,
-            quad_spacing,
-            max_circumradius,
         })
     }
 
@@ -114,16 +155,20 @@ impl Simulator {
         &self.config
     }
 
+    pub fn tissue(&self) -> &Tissue {
+        &self.tissue
+    }
+
     pub fn mesh(&self) -> &Arc<Mesh> {
-        &self.mesh
+        self.tissue.mesh()
     }
 
     pub fn fixed_nodes(&self) -> &[usize] {
-        &self.fixed_nodes
+        self.tissue.fixed_nodes()
     }
 
     pub fn is_rigid(&self) -> bool {
-        self.elasticity.is_none()
+        self.tissue.is_rigid()
     }
 
     pub fn id(&self) -> u64 {
@@ -131,12 +176,12 @@ impl Simulator {
     }
 
     pub fn elasticity(&self) -> Option<&Elasticity> {
-        self.elasticity.as_ref()
+        self.tissue.elasticity()
     }
 
     /// Locates a material point.
     pub fn material_point(&self, p: Vec2) -> MaterialPoint {
-        MaterialPoint::locate(&self.mesh, p)
+        self.tissue.material_point(p)
     }
 
     /// The state before insertion: needle tip at the entry, no deformation.
@@ -144,11 +189,7 @@ impl Simulator {
         let entry = self.material_point(self.config.needle.entry);
         State {
             sim_id: self.id,
-            displacements: Arc::new(if self.is_rigid() {
-                Vec::new()
-            } else {
-                vec![0.0; 2 * self.mesh.nodes.len()]
-            }),
+            displacements: Arc::new(vec![0.0; self.tissue.n_dofs()]),
             shaft: vec![entry],
             cuts: Vec::new(),
             heading: self.config.needle.heading,
@@ -185,13 +226,9 @@ impl Simulator {
             ));
         }
         // A decoded state passed its checksum; its indices are still checked before they are used.
-        let n_tri = self.mesh.triangles.len();
-        let dofs = if self.is_rigid() {
-            0
-        } else {
-            2 * self.mesh.nodes.len()
-        };
-        if y.displacements.len() != dofs || y.shaft.iter().any(|p| p.inside() && p.element as usize >= n_tri)
+        let n_tri = self.mesh().triangles.len();
+        if y.displacements.len() != self.tissue.n_dofs()
+            || y.shaft.iter().any(|p| p.inside() && p.element as usize >= n_tri)
         {
             return Err(invalid("state", "does not fit this simulator's mesh"));
         }
@@ -209,8 +246,7 @@ impl Simulator {
             return Ok(std::borrow::Cow::Borrowed(y));
         };
         let el = self
-            .elasticity
-            .as_ref()
+            .elasticity()
             .ok_or_else(|| invalid("state", "a partial state of rigid tissue"))?;
         let mut load = vec![0.0; el.n_free()];
         for &(j, v) in &p.load {
@@ -222,32 +258,28 @@ impl Simulator {
         Ok(std::borrow::Cow::Owned(full))
     }
 
-    /// U(P) at a material point (zero in rigid mode). Outside the tissue U is extended by its value
-    /// at the nearest point of the boundary: a tip that starts a little outside the entry must
-    /// see the same dragged tissue as one a little inside (with U = 0 outside, the first cut's
-    /// world length included the tissue's whole translation and the needle stalled a stage).
+    /// U(P) at a material point, mm ([`Tissue::displacement_at`]).
     pub fn displacement_at(&self, u: &[f64], p: &MaterialPoint) -> Vec2 {
-        if u.is_empty() {
-            return [0.0, 0.0];
-        }
-        let (element, weights) = if p.inside() {
-            (p.element as usize, p.weights)
-        } else {
-            self.mesh.nearest(p.pos)
-        };
-        let tri = self.mesh.triangles[element];
-        let mut d = [0.0, 0.0];
-        for k in 0..3 {
-            d[0] += weights[k] * u[2 * tri[k]];
-            d[1] += weights[k] * u[2 * tri[k] + 1];
-        }
-        d
+        self.tissue.displacement_at(u, p)
     }
 
-    /// φ(P) = P + U(P), the world position of a material point.
+    /// φ(P) = P + U(P), the world position of a material point, mm.
     pub fn world(&self, u: &[f64], p: &MaterialPoint) -> Vec2 {
-        let d = self.displacement_at(u, p);
-        [p.pos[0] + d[0], p.pos[1] + d[1]]
+        self.tissue.world(u, p)
+    }
+
+    /// F̄, the deformation gradient I + ∇U averaged over the kernel around `p`.
+    pub fn mean_deformation_gradient(&self, u: &[f64], p: &MaterialPoint) -> [[f64; 2]; 2] {
+        if u.is_empty() {
+            return [[1.0, 0.0], [0.0, 1.0]];
+        }
+        Kernel::around(&self.tissue, p).mean_deformation_gradient(&self.tissue, u)
+    }
+
+    /// World heading of the channel at material point `p` with material heading `theta` (rad):
+    /// the direction of F̄τ, unwrapped next to `theta`.
+    pub fn world_heading(&self, u: &[f64], p: &MaterialPoint, theta: f64) -> f64 {
+        Kernel::around(&self.tissue, p).world_heading(&self.tissue, u, theta)
     }
 
     /// World length of the shaft φ(P_0) … φ(P_k) under the state's U (DESIGN §4 step 2): each
@@ -260,44 +292,25 @@ impl Simulator {
         stretched_length(&y.shaft, &y.cuts, &world)
     }
 
-    /// The nodes and weights U is read with at each shaft point (as in `displacement_at`: outside
-    /// the tissue, the nearest boundary point's).
-    fn shaft_reads(&self, shaft: &[MaterialPoint]) -> Vec<([usize; 3], [f64; 3])> {
-        shaft
-            .iter()
-            .map(|p| {
-                let (element, weights) = if p.inside() {
-                    (p.element as usize, p.weights)
-                } else {
-                    self.mesh.nearest(p.pos)
-                };
-                (self.mesh.triangles[element], weights)
-            })
-            .collect()
-    }
-
     /// The load increment of a stage from `tip` to `new_tip` (DESIGN §4 steps 5–6): only the new
     /// segment's friction and the moved cutting force differ between f(shaft_{t+1}, U_t) and
     /// f(shaft_t, U_t).
-    #[allow(clippy::too_many_arguments)]
     fn stage_load(
         &self,
-        el: &Elasticity,
+        st: &StageStart<'_>,
         u: &[f64],
-        s: &Parameters,
-        y: &State,
-        tip_kernel: &Kernel,
         new_tip: &MaterialPoint,
         new_kernel: &Kernel,
         heading: f64,
     ) -> Rhs {
+        let (s, y) = (st.s, st.y);
         let tip = y.tip();
-        let mut load = LoadIncrement::new(self, el, u, s.youngs_modulus);
+        let mut load = LoadIncrement::new(&self.tissue, st.el, u, s.youngs_modulus);
         load.friction(tip, new_tip, s.friction, 1.0);
         load.cutting(new_tip, new_kernel, heading, s.cutting_force, 1.0);
         if y.shaft.len() > 1 {
             // The tip at the entry surface (nothing inserted yet) carries no cutting load.
-            load.cutting(tip, tip_kernel, y.heading, s.cutting_force, -1.0);
+            load.cutting(tip, st.tip_kernel, y.heading, s.cutting_force, -1.0);
         }
         load.into_rhs()
     }
@@ -311,45 +324,31 @@ impl Simulator {
     /// Computed from the field before the increment alone (the explicit cut), a shaft-stretch gain
     /// g per unit cut makes the next cut δ − g·(this cut): the cuts alternate and, for g ≥ 1
     /// (soft tissue near a free edge), the needle stalls every other stage.
-    #[allow(clippy::too_many_arguments)]
     fn implicit_cut_factor(
         &self,
-        el: &Elasticity,
+        st: &StageStart<'_>,
         u: &[f64],
-        s: &Parameters,
-        y: &State,
-        tip_kernel: &Kernel,
-        kappa: f64,
         cut: f64,
-        cut_world: f64,
-        shaft_length: f64,
-        tissue: &mut TissueSolver<'_>,
+        tissue: &impl TissueSolver,
     ) -> Result<f64> {
-        let (p, heading) = arc(y.tip().pos, y.heading, kappa, cut);
+        let y = st.y;
+        let (p, heading) = arc(y.tip().pos, y.heading, st.kappa, cut);
         let probe_tip = self.material_point(p);
         if !probe_tip.inside() {
             // The needle leaves the tissue: exited, and nothing beyond the boundary to load.
             return Ok(1.0);
         }
-        let rhs = self.stage_load(
-            el,
-            u,
-            s,
-            y,
-            tip_kernel,
-            &probe_tip,
-            &self.kernel_at(&probe_tip),
-            heading,
-        );
+        let probe_kernel = Kernel::around(&self.tissue, &probe_tip);
+        let rhs = self.stage_load(st, u, &probe_tip, &probe_kernel, heading);
         let mut shaft = Vec::with_capacity(y.shaft.len() + 1);
         shaft.extend_from_slice(&y.shaft);
         shaft.push(probe_tip);
-        let reads = self.shaft_reads(&shaft);
+        let reads: Vec<_> = shaft.iter().map(|p| self.tissue.reads_at(p)).collect();
         let dofs: Vec<usize> = reads
             .iter()
             .flat_map(|(nodes, _)| nodes.iter().flat_map(|&n| [2 * n, 2 * n + 1]))
             .collect();
-        let du = tissue.probe(el, &rhs, s.poisson_ratio, &dofs)?;
+        let du = tissue.probe(&rhs, st.s.poisson_ratio, &dofs)?;
         let world: Vec<Vec2> = shaft
             .iter()
             .zip(&reads)
@@ -365,9 +364,9 @@ impl Simulator {
             .collect();
         let mut cuts = y.cuts.clone();
         cuts.push(cut);
-        let gained = stretched_length(&shaft, &cuts, &world) - shaft_length;
+        let gained = stretched_length(&shaft, &cuts, &world) - st.shaft_length;
         Ok(if gained > 0.0 {
-            (cut_world / gained).clamp(MIN_CUT_FACTOR, MAX_CUT_FACTOR)
+            (st.cut_world / gained).clamp(MIN_CUT_FACTOR, MAX_CUT_FACTOR)
         } else {
             1.0
         })
@@ -421,44 +420,49 @@ impl Simulator {
     /// One stage y_{t+1} = g[y_t, u_t, s] (DESIGN §4, steps 1–6); controls are clamped to their
     /// bounds.
     pub fn step(&self, y: &State, u: [f64; 2], s: &Parameters) -> Result<(State, StepInfo)> {
-        self.step_with(y, u, s, true, &mut TissueSolver::full())
+        self.step_in(y, u, s, &mut self.full_trajectory())
     }
 
-    /// [`step`](Self::step) with the displacement increment solved by `tissue` (full, or
-    /// condensed on a band around a plan: DESIGN §11).
-    pub fn step_in(
+    /// A trajectory of full solves.
+    pub fn full_trajectory(&self) -> Trajectory<FullSolver<'_>> {
+        Trajectory::new(FullSolver::new(&self.tissue))
+    }
+
+    /// [`step`](Self::step) with the displacement increment solved by the trajectory's solver
+    /// (full, or condensed on a band: DESIGN §11).
+    pub fn step_in<S: TissueSolver>(
         &self,
         y: &State,
         u: [f64; 2],
         s: &Parameters,
-        tissue: &mut TissueSolver<'_>,
+        tissue: &mut Trajectory<S>,
     ) -> Result<(State, StepInfo)> {
         self.step_with(y, u, s, true, tissue)
     }
 
     /// The step without clamping: finite differences need the model on both sides of a bound.
     pub fn step_unclamped(&self, y: &State, u: [f64; 2], s: &Parameters) -> Result<(State, StepInfo)> {
-        self.step_with(y, u, s, false, &mut TissueSolver::full())
+        self.step_unclamped_in(y, u, s, &mut self.full_trajectory())
     }
 
-    /// [`step_unclamped`](Self::step_unclamped) solved by `tissue`.
-    pub fn step_unclamped_in(
+    /// [`step_unclamped`](Self::step_unclamped) solved by the trajectory's solver.
+    pub fn step_unclamped_in<S: TissueSolver>(
         &self,
         y: &State,
         u: [f64; 2],
         s: &Parameters,
-        tissue: &mut TissueSolver<'_>,
+        tissue: &mut Trajectory<S>,
     ) -> Result<(State, StepInfo)> {
         self.step_with(y, u, s, false, tissue)
     }
 
-    fn step_with(
+    fn step_with<S: TissueSolver>(
         &self,
         y: &State,
         u: [f64; 2],
         s: &Parameters,
         clamp: bool,
-        tissue: &mut TissueSolver<'_>,
+        tissue: &mut Trajectory<S>,
     ) -> Result<(State, StepInfo)> {
         self.check_state(y)?;
         check_finite("u", &u)?;
@@ -487,8 +491,8 @@ impl Simulator {
         let shaft_length = self.needle_world_length(y);
         let cut_world = (length - shaft_length).max(0.0);
         // The old tip's kernel serves its F̄ here and the removal of its cutting load below.
-        let tip_kernel = tissue.kernel_at(self, &tip);
-        let f = tip_kernel.mean_deformation_gradient(self, disp);
+        let tip_kernel = tissue.kernel_at(&self.tissue, &tip);
+        let f = tip_kernel.mean_deformation_gradient(&self.tissue, disp);
         let tau = [y.heading.cos(), y.heading.sin()];
         let stretch = norm([
             f[0][0] * tau[0] + f[0][1] * tau[1],
@@ -497,22 +501,20 @@ impl Simulator {
         let mut cut = self.material_cut(disp, &tip, y.heading, kappa, cut_world, cut_world / stretch);
         // The full field, once a condensed trajectory has left its band.
         let mut rebuilt: Option<Vec<f64>> = None;
-        if let Some(el) = self.elasticity.as_ref().filter(|_| cut > 0.0) {
+        let start = self.tissue.elasticity().map(|el| StageStart {
+            el,
+            s,
+            y,
+            tip_kernel: &tip_kernel,
+            kappa,
+            cut_world,
+            shaft_length,
+        });
+        if let Some(st) = start.as_ref().filter(|_| cut > 0.0) {
             let (probe, _) = arc(tip.pos, y.heading, kappa, cut);
-            rebuilt = tissue.field_for(el, probe, s.poisson_ratio)?;
+            rebuilt = tissue.solver.field_for(probe, s.poisson_ratio)?;
             let u = rebuilt.as_deref().unwrap_or(disp);
-            cut *= self.implicit_cut_factor(
-                el,
-                u,
-                s,
-                y,
-                &tip_kernel,
-                kappa,
-                cut,
-                cut_world,
-                shaft_length,
-                tissue,
-            )?;
+            cut *= self.implicit_cut_factor(st, u, cut, &tissue.solver)?;
         }
         // 3. The bevel cuts a circular arc relative to the tissue.
         let (p_new, heading) = arc(tip.pos, y.heading, kappa, cut);
@@ -546,20 +548,20 @@ impl Simulator {
             next.collision.get_or_insert((i, y.stage));
         }
         // 5–6. Incremental solve.
-        if let Some(el) = &self.elasticity {
+        if let Some(st) = &start {
             // A condensed field is exact only near the plan: a tip outside the band needs the full one.
-            if let Some(u) = tissue.field_for(el, p_new, s.poisson_ratio)? {
+            if let Some(u) = tissue.solver.field_for(p_new, s.poisson_ratio)? {
                 rebuilt = Some(u);
             }
             let u = rebuilt.as_deref().unwrap_or(disp);
-            let new_kernel = self.kernel_at(&new_tip);
-            let rhs = self.stage_load(el, u, s, y, &tip_kernel, &new_tip, &new_kernel, heading);
-            match tissue.apply(el, u, rhs, s.poisson_ratio)? {
+            let new_kernel = Kernel::around(&self.tissue, &new_tip);
+            let rhs = self.stage_load(st, u, &new_tip, &new_kernel, heading);
+            match tissue.solver.apply(u, rhs, s.poisson_ratio)? {
                 Some(u) => next.displacements = Arc::new(u),
                 // Pending on a growing band; a field rebuilt on the way is the child's.
                 None => debug_assert!(rebuilt.is_none()),
             }
-            tissue.remember_kernel(&new_tip, new_kernel);
+            tissue.last_kernel = Some((new_tip, new_kernel));
         }
         check_step_finite(&next)?;
         Ok((next, StepInfo { control: u, clamped }))
@@ -594,12 +596,12 @@ impl Simulator {
     /// The reduced states after each stage of a rollout whose steps solve the tissue with
     /// `tissue` (condensed on a band, DESIGN §11), and whether it fell back to full steps. Only
     /// reduced states leave: a condensed field is exact on the band alone.
-    pub fn reduced_rollout_in(
+    pub fn reduced_rollout_in<S: TissueSolver>(
         &self,
         y: &State,
         controls: &[[f64; 2]],
         s: &[Parameters],
-        tissue: &mut TissueSolver<'_>,
+        tissue: &mut Trajectory<S>,
     ) -> Result<Vec<[f64; 4]>> {
         if !(s.len() == 1 || s.len() == controls.len()) {
             return Err(invalid(
@@ -636,66 +638,37 @@ impl Simulator {
     /// Static displacements (2n) of the tissue under nodal forces (2n, N/mm) with the cached
     /// factorisation: one pre-factored sparse solve, the floor a step is measured against.
     pub fn static_displacements(&self, forces: &[f64], s: &Parameters) -> Result<Vec<f64>> {
-        match &self.elasticity {
+        match self.elasticity() {
             Some(el) => el.solve(s.youngs_modulus, s.poisson_ratio, forces),
             None => Err(invalid("simulator", "rigid mode has no elasticity")),
         }
-    }
-
-    /// [`expand`](Self::expand) on a planner's growing band (DESIGN §11): the band first takes in
-    /// what a step from `y` reads (sequentially, so that the children do not depend on the thread
-    /// count), then the children step on it and come out partial states. A node the
-    /// band cannot cover (its memory bound) is expanded with full steps from its rebuilt field.
-    pub fn expand_growing(
-        &self,
-        y: &State,
-        controls: &[[f64; 2]],
-        s: &Parameters,
-        band: &GrowingBand,
-    ) -> Result<Vec<Snapshot>> {
-        let mut children = self.expand_states(y, controls, s, Some(band))?;
-        // What a user reads of a child (its world pose) needs its pending increment.
-        let dofs = band.read();
-        children.iter_mut().for_each(|(child, _)| dofs.settle(child));
-        self.snapshots(children)
     }
 
     /// Batched expansion for planners: one step from `y` for each candidate control, in
     /// parallel (rayon). Each candidate is computed exactly as `step` would, so the result does
     /// not depend on the thread count.
     pub fn expand(&self, y: &State, controls: &[[f64; 2]], s: &Parameters) -> Result<Vec<Snapshot>> {
-        self.snapshots(self.expand_states(y, controls, s, None)?)
+        self.snapshots(self.expand_states(y, controls, s)?)
     }
 
-    fn snapshots(&self, children: Vec<(State, StepInfo)>) -> Result<Vec<Snapshot>> {
+    /// What a user reads of each child.
+    pub(crate) fn snapshots(&self, children: Vec<(State, StepInfo)>) -> Result<Vec<Snapshot>> {
         Ok(children
             .into_iter()
             .map(|(y, info)| self.snapshot(y, Some(info)))
             .collect())
     }
 
-    /// The children of [`expand`](Self::expand) (`band` None) or
-    /// [`expand_growing`](Self::expand_growing), without what a user reads of them.
+    /// The children of [`expand`](Self::expand), without what a user reads of them.
     pub fn expand_states(
         &self,
         y: &State,
         controls: &[[f64; 2]],
         s: &Parameters,
-        band: Option<&GrowingBand>,
     ) -> Result<Vec<(State, StepInfo)>> {
         use rayon::prelude::*;
-        let Some(band) = band else {
-            self.check_state(y)?;
-            return controls.par_iter().map(|&u| self.step(y, u, s)).collect();
-        };
-        band.check_simulator(self)?;
-        match band.prepare(self, y)? {
-            Some(prepared) => band.expand_prepared(self, &prepared, controls, s),
-            None => {
-                let exact = self.exact_state(y)?;
-                controls.par_iter().map(|&u| self.step(&exact, u, s)).collect()
-            }
-        }
+        self.check_state(y)?;
+        controls.par_iter().map(|&u| self.step(y, u, s)).collect()
     }
 }
 

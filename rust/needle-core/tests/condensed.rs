@@ -4,8 +4,8 @@
 mod common;
 
 use common::{prototype_scene, s_curve};
-use needle_core::condensed::{Band, TissueSolver};
-use needle_core::Simulator;
+use needle_core::condensed::{Band, CondensedSolver};
+use needle_core::{Simulator, Trajectory};
 
 #[test]
 fn condensed_rollout_equals_the_full_one_on_the_band() {
@@ -21,7 +21,8 @@ fn condensed_rollout_equals_the_full_one_on_the_band() {
     s.friction *= 0.8;
     s.curvature_error = 3e-4;
     let start = sim.initial_state();
-    let mut tissue = TissueSolver::condensed(&band, &sim, start.displacements.clone()).unwrap();
+    let mut tissue =
+        Trajectory::new(CondensedSolver::new(Some(&band), &sim, start.displacements.clone()).unwrap());
     let (mut full, mut cond) = (start.clone(), start);
     for u in &plan {
         let u = [u[0] * 1.02, u[1] * 0.97];
@@ -53,5 +54,5 @@ fn a_band_of_width_zero_or_of_another_simulator_is_rejected() {
     assert!(Band::new(&sim, &[[0.0, 40.0]], &[], f64::NAN, nu).is_err());
     let other = Simulator::new(prototype_scene(0.05, 8.0), false).unwrap();
     let band = Band::new(&other, &[[0.0, 40.0], [50.0, 40.0]], &[], 2.0, nu).unwrap();
-    assert!(TissueSolver::condensed(&band, &sim, sim.initial_state().displacements.clone()).is_err());
+    assert!(CondensedSolver::new(Some(&band), &sim, sim.initial_state().displacements.clone()).is_err());
 }

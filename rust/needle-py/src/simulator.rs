@@ -6,12 +6,12 @@ use crate::convert::{field_to_py, fixed, parameter_rows, points_of, points_to_py
 use crate::errors::to_py;
 use crate::results::{Linearization, MonteCarloRuns};
 use crate::state::State;
-use needle_core::condensed::TissueSolver;
+use needle_core::condensed::CondensedSolver;
 use needle_core::linearize::{linearize, Steps};
 use needle_core::mesh::Mesh;
 use needle_core::montecarlo::{draw_run, monte_carlo, ClosedLoopPlan, Controller, NoiseMode, RunRange};
 use needle_core::observation::Sensor;
-use needle_core::{Parameters, SceneConfig, PARAMETER_NAMES};
+use needle_core::{Parameters, SceneConfig, Trajectory, PARAMETER_NAMES};
 use numpy::ndarray::Array2;
 use numpy::{
     IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3,
@@ -171,7 +171,8 @@ impl Simulator {
         let y = self.checked(state)?;
         let (xs, fell_back) = py
             .detach(|| -> needle_core::error::Result<_> {
-                let mut tissue = TissueSolver::condensed(band, sim, y.displacements.clone())?;
+                let mut tissue =
+                    Trajectory::new(CondensedSolver::new(Some(band), sim, y.displacements.clone())?);
                 let xs = sim.reduced_rollout_in(&y, &controls, &schedule, &mut tissue)?;
                 Ok((xs, tissue.fell_back()))
             })
@@ -213,7 +214,7 @@ impl Simulator {
         let children = match band {
             Some(b) => {
                 let band = b.inner.clone();
-                py.detach(|| sim.expand_growing(state.core(), &controls, &s, &band))
+                py.detach(|| band.expand(sim, state.core(), &controls, &s))
                     .map_err(to_py)?
             }
             None => {
