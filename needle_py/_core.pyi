@@ -20,6 +20,10 @@ MAX_TRIANGLES: int
 """Largest mesh in triangles."""
 MAX_THREADS: int
 """Most worker threads ``needle-plan --jobs`` accepts."""
+FD_STEPS: dict[str, float]
+"""The core's finite-difference steps (``needle_core::linearize::FD_STEPS``), by field: position, heading,
+length (x: mm, rad, mm), insertion, curvature (u: mm, command), insertion_error, curvature_error (e_κ as a
+fraction of κ_max), log_parameter (ln E, ln μ_f, ln F_c), poisson_ratio (ν, shrunk near its bounds)."""
 
 def mesh_polygon(polygon: NDArray[np.float64], element_size: float) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """(p, 2) polygon -> nodes (n, 2), CCW triangles (m, 3)."""

@@ -44,6 +44,7 @@ pub use mesh::{MAX_NODES, MAX_TRIANGLES};
 /// Most worker threads a caller may ask for (`needle-plan --jobs`): the work is CPU-bound, so
 /// more threads than cores only cost memory, and thousands make the machine unusable.
 pub const MAX_THREADS: usize = 256;
+pub use linearize::FD_STEPS;
 /// The matrix types of the core's results.
 pub use nalgebra;
 pub use params::{

@@ -56,23 +56,42 @@ pub struct Steps {
     pub poisson_ratio: f64,
 }
 
+/// The core's finite-difference steps, the one copy every linearisation (here and in the Python
+/// contract, `needle_py._core.FD_STEPS`) differences with.
+pub const FD_STEPS: Steps = Steps {
+    position: 1e-3,
+    heading: 1e-4,
+    length: 1e-3,
+    insertion: 1e-3,
+    curvature: 1e-4,
+    insertion_error: 1e-4,
+    curvature_error: 1e-4,
+    log_parameter: 1e-4,
+    poisson_ratio: 1e-4,
+};
+
 impl Default for Steps {
     fn default() -> Self {
-        Self {
-            position: 1e-3,
-            heading: 1e-4,
-            length: 1e-3,
-            insertion: 1e-3,
-            curvature: 1e-4,
-            insertion_error: 1e-4,
-            curvature_error: 1e-4,
-            log_parameter: 1e-4,
-            poisson_ratio: 1e-4,
-        }
+        FD_STEPS
     }
 }
 
 impl Steps {
+    /// The steps by field name, in declaration order.
+    pub fn named(&self) -> [(&'static str, f64); 9] {
+        [
+            ("position", self.position),
+            ("heading", self.heading),
+            ("length", self.length),
+            ("insertion", self.insertion),
+            ("curvature", self.curvature),
+            ("insertion_error", self.insertion_error),
+            ("curvature_error", self.curvature_error),
+            ("log_parameter", self.log_parameter),
+            ("poisson_ratio", self.poisson_ratio),
+        ]
+    }
+
     /// Steps of the reduced state's coordinates (P_tip twice, Θ, L).
     fn state(&self) -> [f64; N_X] {
         [self.position, self.position, self.heading, self.length]

@@ -3,10 +3,11 @@
 
 use needle_core::observation::Sensor;
 use needle_core::{
-    ACTUATION_NAMES, MAX_NODES, MAX_THREADS, MAX_TRIANGLES, PARAMETER_NAMES, PERSISTENT_NAMES,
+    ACTUATION_NAMES, FD_STEPS, MAX_NODES, MAX_THREADS, MAX_TRIANGLES, PARAMETER_NAMES, PERSISTENT_NAMES,
     UNCERTAINTY_NAMES,
 };
 use pyo3::prelude::*;
+use pyo3::types::PyDict;
 
 mod condensed;
 mod convert;
@@ -55,6 +56,11 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("MAX_NODES", MAX_NODES)?;
     m.add("MAX_TRIANGLES", MAX_TRIANGLES)?;
     m.add("MAX_THREADS", MAX_THREADS)?;
+    let fd_steps = PyDict::new(m.py());
+    for (name, step) in FD_STEPS.named() {
+        fd_steps.set_item(name, step)?;
+    }
+    m.add("FD_STEPS", fd_steps)?;
     geometry::register(m)?;
     Ok(())
 }
