@@ -139,3 +139,24 @@ fn a_state_of_a_simulator_with_another_target_is_rejected() {
     let y = other.initial_state();
     assert!(sim.step(&y, [2.0, 0.0], &sim.config().nominal).is_err());
 }
+
+#[test]
+fn a_trajectory_steps_as_fresh_full_steps_do_after_a_perturbation() {
+    // One trajectory carries its last new tip's kernel into the next step; a perturbation between
+    // the two moves the tip, and the step must then use the moved tip's kernel, bit for bit.
+    let sim = Simulator::new(prototype_scene(0.04, 4.0), false).unwrap();
+    let s = sim.config().nominal;
+    let mut tissue = sim.full_trajectory();
+    let (mut carried, mut fresh) = (sim.initial_state(), sim.initial_state());
+    for (t, &u) in s_curve()[..8].iter().enumerate() {
+        carried = sim.step_in(&carried, u, &s, &mut tissue).unwrap().0;
+        fresh = sim.step(&fresh, u, &s).unwrap().0;
+        assert_eq!(carried, fresh, "stage {t}");
+        let mut x = sim.reduced(&fresh);
+        x[0] += 0.3;
+        x[2] += 0.02;
+        carried = sim.with_reduced_in(&carried, x, &s, &mut tissue).unwrap();
+        fresh = sim.with_reduced_at(&fresh, x, &s).unwrap();
+        assert_eq!(carried, fresh, "perturbed at stage {t}");
+    }
+}
