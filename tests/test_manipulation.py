@@ -334,6 +334,16 @@ def test_bad_scene_input_names_the_field(changes: dict, field: str) -> None:
         ManipulationScene.default().with_changes(**changes)
 
 
+def test_a_name_with_quotes_and_backslashes_round_trips_through_toml(tmp_path: Path) -> None:
+    """The name is written as an escaped TOML string (it was written raw, which broke the file)."""
+    scene = ManipulationScene.default().with_changes(name='a "quoted" \\ name\tand a tab')
+    path = tmp_path / "m.toml"
+    scene.write_toml(path)
+    back = ManipulationScene.from_toml(path)
+    assert back.name == scene.name and back == scene
+    assert back.fingerprint() == scene.fingerprint()
+
+
 def test_unknown_toml_keys_are_named() -> None:
     with pytest.raises(ValueError, match=r"^lesion\.stiffness: unknown key"):
         ManipulationScene.from_dict({"lesion": {"stiffness": 2.0}})

@@ -16,6 +16,8 @@ from concurrent.futures import Executor
 from contextlib import ExitStack, contextmanager
 from typing import Any
 
+from .arrays import integer
+
 #: Seconds to wait for a scheduler to answer before giving up (it answers in milliseconds when up).
 CONNECT_TIMEOUT_S = 5.0
 
@@ -65,8 +67,8 @@ def dask_executor(
         raise ValueError("scheduler: give a scheduler address or a number of workers, not both")
     if scheduler is not None:
         check_address(scheduler)
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
-        raise ValueError(f"workers: must be an integer >= 1, got {workers!r}")
+    if workers is not None:
+        integer("workers", workers, minimum=1)
     if scheduler is None and workers is None:
         yield None
         return

@@ -43,7 +43,7 @@ from scipy.special import ndtr, owens_t
 
 from .._core import ObstacleGeometry
 from .._util import geometry as geo
-from .._util.arrays import float_array, real_number
+from .._util.arrays import float_array, integer, real_number
 from .._util.choices import Loop, Method
 from ..contract import check_system
 from ..tissue.scene import Scene, Target
@@ -130,12 +130,7 @@ class NeedleConstraints:
         reduced = float_array("plan_reduced", plan_reduced, (None, 4))
         if reduced.shape[0] < 1:
             raise ValueError("plan_reduced: expected at least one state")
-        if (
-            isinstance(points_per_segment, bool)
-            or not isinstance(points_per_segment, (int, np.integer))
-            or points_per_segment < 1
-        ):
-            raise ValueError(f"points_per_segment: expected an integer >= 1, got {points_per_segment!r}")
+        integer("points_per_segment", points_per_segment, minimum=1)
         max_sigma = real_number("max_sigma", max_sigma)
         if max_sigma <= 0:
             raise ValueError(f"max_sigma: must be > 0 (got {max_sigma:g})")
@@ -168,8 +163,7 @@ class NeedleConstraints:
             Its covariance (only ``cov[:2, :2]`` is used); the position block must be positive
             definite.
         """
-        if isinstance(t, bool) or not isinstance(t, (int, np.integer)) or not 0 <= t <= self.n_stages:
-            raise ValueError(f"t: expected a stage in [0, {self.n_stages}], got {t!r}")
+        integer("t", t, minimum=0, maximum=self.n_stages)
         mean = np.asarray(mean, dtype=np.float64)
         cov = np.asarray(cov, dtype=np.float64)
         if mean.ndim != 1 or mean.shape[0] < 2 or cov.shape != (mean.shape[0], mean.shape[0]):

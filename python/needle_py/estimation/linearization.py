@@ -31,7 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .. import _core
-from .._util.choices import SENSORS, SOLVERS, Sensor, Solver, check_choice
+from .._util.choices import SOLVERS, Sensor, Solver, check_choice
 from .._util.parallel import run_tasks
 from ..contract import (
     check_system,
@@ -133,7 +133,6 @@ def linearize(
     """
     if not isinstance(sim, Simulator):
         return finite_differences(sim, plan, sensor, executor)
-    check_choice("sensor", sensor, SENSORS)
     solver = "condensed" if solver is None else solver
     check_choice("solver", solver, SOLVERS)
     if len(plan.states) != plan.n_stages + 1:
@@ -142,11 +141,7 @@ def linearize(
         band = None
     elif band is None:
         band = sim.condensed_band(plan.states[-1].shaft_material(), band_width)
-    elif not isinstance(band, _core.Band):
-        raise ValueError(f"band: expected a condensed band of this simulator, got {type(band).__name__}")
-    core = sim._core.linearize(
-        plan.states, np.ascontiguousarray(plan.controls, dtype=np.float64), sensor, band
-    )
+    core = sim.linearize(plan.states, plan.controls, sensor, band)
     n_z = core.H.shape[1]
     return Linearization(
         A=core.A,

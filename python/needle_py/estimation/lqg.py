@@ -29,7 +29,7 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
-from .._util.arrays import float_array, real_number
+from .._util.arrays import float_array, integer, real_number
 
 __all__ = [
     "KalmanGains",
@@ -226,8 +226,7 @@ def check_linear_model(
     _symmetric_psd("P0", P0[None])
     if n_x is None:
         n_x = n
-    if isinstance(n_x, bool) or not isinstance(n_x, (int, np.integer)) or not 0 < n_x <= n:
-        raise ValueError(f"n_x: expected an integer in 1..{n}, got {n_x!r}")
+    integer("n_x", n_x, minimum=1, maximum=n)
     return LinearModel(A=A, B=B, V=V, H=H, W=W, M=M, N=N, P0=P0, n_x=int(n_x))
 
 
@@ -469,9 +468,8 @@ def tissue_cost(
     QuadraticCost
         ``C`` (n_x + n_p, n_x + n_p) diagonal PSD, ``D`` (m, m) diagonal PD; unpacks as (C, D).
     """
-    for name, value, low in (("n_x", n_x, 3), ("n_p", n_p, 0)):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-            raise ValueError(f"{name}: expected an integer ≥ {low}, got {value!r}")
+    integer("n_x", n_x, minimum=3)
+    integer("n_p", n_p, minimum=0)
     pw = real_number("position_weight", position_weight)
     hw = real_number("heading_weight", heading_weight)
     if pw < 0:

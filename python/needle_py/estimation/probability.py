@@ -45,7 +45,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.special import gammainc, log_ndtr, ndtr
 
-from .._util.arrays import float_array
+from .._util.arrays import float_array, integer
 from .._util.choices import METHODS, Method, check_choice
 
 #: ``(a (k, n_x), b (k,))`` or None for a stage without constraints.
@@ -177,8 +177,8 @@ def success_probability_linear(
     check_choice("method", method, METHODS)
     loop = _closed_loop(F, G, Q, R0, y0, n_x)
     n_x, T = loop.n_x, loop.T
-    if method == "lqgmp" and (isinstance(dof, bool) or not isinstance(dof, (int, np.integer)) or dof < 1):
-        raise ValueError(f"dof: expected a positive integer, got {dof!r}")
+    if method == "lqgmp":
+        integer("dof", dof, minimum=1)
     if target is not None and not callable(target):
         raise ValueError("target: expected a callable mass(mean, cov) or None")
     stage_constraints = _constraint_source(constraints, T, n_x)
@@ -543,8 +543,8 @@ def _closed_loop(F: Any, G: Any, Q: Any, R0: Any, y0: Any, n_x: int | None) -> _
         if N % 2:
             raise ValueError(f"n_x: the joint size N = {N} is odd, give the true-state size n_x")
         n_x = N // 2
-    elif isinstance(n_x, bool) or not isinstance(n_x, (int, np.integer)) or not 1 <= n_x <= N:
-        raise ValueError(f"n_x: expected an integer in [1, {N}], got {n_x!r}")
+    else:
+        integer("n_x", n_x, minimum=1, maximum=N)
     # Noise enters the covariance only through G Q Gᵀ: form it for all stages at once.
     with np.errstate(over="ignore", invalid="ignore"):  # checked just below
         GQG = G @ Q @ np.swapaxes(G, 1, 2) if T else np.zeros((0, N, N))

@@ -24,8 +24,6 @@ it is imported when a simulator is built, never by the core install.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -37,6 +35,8 @@ import tomllib
 from numpy.typing import NDArray
 from scipy.special import ndtr
 
+from .._util import toml
+from .._util.arrays import integer
 from .._util.files import write_text
 from ..contract import FiniteDifferenceSteps, GoalMass, Noise, Outcome, ParameterModel, StageConstraints
 
@@ -188,9 +188,15 @@ class ManipulationScene:
     max_load_bisections: int = 6
 
     def __post_init__(self) -> None:
-        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
         if not isinstance(self.name, str) or not self.name:
             raise ValueError(f"name: must be a non-empty string (got {self.name!r})")
+        self._check_numbers()
+        self._check_arrays()
+        self._check_layout()
+
+    def _check_numbers(self) -> None:
+        """The scalar fields, checked and stored as float / int."""
+        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
         for k in (
             "width",
             "height",
@@ -213,10 +219,7 @@ class ManipulationScene:
                 raise ValueError(f"{k}: must be >= 0 (got {v:g})")
             set_(k, v)
         for k in ("max_newton_iterations", "max_load_bisections"):
-            v = getattr(self, k)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-                raise ValueError(f"{k}: must be an integer >= 1 (got {v!r})")
-            set_(k, int(v))
+            set_(k, integer(k, getattr(self, k), minimum=1))
         nu = _number(self.poisson_ratio, "poisson_ratio")
         if not -1.0 < nu < 0.5:
             raise ValueError(f"poisson_ratio: must be in (-1, 0.5) (got {nu:g})")
@@ -230,6 +233,10 @@ class ManipulationScene:
             raise ValueError(
                 f"element_size: must be at most half the slice's smaller side (got {self.element_size:g})"
             )
+
+    def _check_arrays(self) -> None:
+        """The points and landmarks, checked and stored as tuples of floats."""
+        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
         for k in (
             "lesion",
             "needle_point",
@@ -248,6 +255,10 @@ class ManipulationScene:
         if lm.ndim != 2 or lm.shape[1] != 2 or lm.shape[0] < 1 or not np.all(np.isfinite(lm)):
             raise ValueError(f"landmarks: must be a finite (L, 2) array with L >= 1 (got shape {lm.shape})")
         set_("landmarks", tuple((float(a), float(b)) for a, b in lm))
+
+    def _check_layout(self) -> None:
+        """Where things lie: lesion and landmarks in the slice, the gripper patch on the top edge, the
+        workspace round the gripper, the landmarks off the needle corridor."""
 
         def inside(p: tuple[float, ...], margin: float = 0.0) -> bool:
             return margin <= p[0] <= self.width - margin and margin <= p[1] <= self.height - margin
@@ -311,7 +322,7 @@ class ManipulationScene:
         """Sections of plain values, as :meth:`from_dict` reads them."""
         out: dict[str, Any] = {"name": self.name}
         for section, keys in _SECTIONS.items():
-            out[section] = {k: _plain(getattr(self, k)) for k in keys}
+            out[section] = {k: toml.plain(getattr(self, k)) for k in keys}
         return out
 
     @classmethod
@@ -341,19 +352,16 @@ class ManipulationScene:
     def fingerprint(self) -> str:
         """SHA-256 hex digest of the canonical JSON of :meth:`to_dict` without the name, as
         :meth:`needle_py.tissue.scene.Scene.fingerprint` (the pipeline's ``result.json`` records it)."""
-        content = self.to_dict()
-        del content["name"]
-        canonical = json.dumps(content, sort_keys=True, separators=(",", ":"), allow_nan=False)
-        return hashlib.sha256(canonical.encode()).hexdigest()
+        return toml.fingerprint(self.to_dict())
 
     def to_toml(self) -> str:
         """The scene as a TOML file that says its kind (``kind = "manipulation"``), so that
         ``needle-plan run FILE`` tells it from a needle scene."""
-        lines = [f'kind = "{KIND}"', f'name = "{self.name}"']
+        lines = [f"kind = {toml.toml_value(KIND)}", f"name = {toml.toml_value(self.name)}"]
         for section, values in self.to_dict().items():
             if section == "name":
                 continue
-            lines += ["", f"[{section}]"] + [f"{k} = {_toml_value(v)}" for k, v in values.items()]
+            lines += ["", f"[{section}]"] + [f"{k} = {toml.toml_value(v)}" for k, v in values.items()]
         return "\n".join(lines) + "\n"
 
     def write_toml(self, path: str | Path) -> None:
@@ -367,20 +375,6 @@ class ManipulationScene:
         except tomllib.TOMLDecodeError as e:
             raise ValueError(f"{path}: not valid TOML ({e})") from None
         return cls.from_dict(data)
-
-
-def _plain(v: Any) -> Any:
-    if isinstance(v, tuple):
-        return [_plain(a) for a in v]
-    return v
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(a) for a in v) + "]"
-    if isinstance(v, float):
-        return repr(v)
-    return str(v)
 
 
 # --- the state ----------------------------------------------------------------------------------------

@@ -10,7 +10,7 @@ The parameters are s = (E, ν, μ_f, F_c, e_δ, e_κ) with coordinates (ln E, ν
 e_κ) and the finite-difference steps of the core (``rust/needle-core/src/linearize.rs``,
 ``Steps::default``): 1e-4 in every parameter coordinate, e_κ's as a fraction 1e-4 of κ_max,
 ν's shrunk near its bounds (−1, 0.5); x steps (1e-3, 1e-3, 1e-4, 1e-3), u steps (1e-3, 1e-4).
-Its Monte-Carlo draws are the core's ChaCha draws (``_core.Simulator.monte_carlo_draws``), so the
+Its Monte-Carlo draws are the core's ChaCha draws (:meth:`~needle_py.tissue.simulator.Simulator.monte_carlo_draws`), so the
 generic Monte Carlo reproduces the Rust one run for run.
 """
 
@@ -161,9 +161,7 @@ class NeedleSystem:
             raise ValueError(
                 "scene: the core draws from the simulator's uncertainty; use a NeedleSystem of that scene"
             )
-        s, initial, imaging = self.sim._core.monte_carlo_draws(
-            seed=int(seed), run=int(run), n_stages=int(n_stages), mode=mode, sensor=sensor
-        )
+        s, initial, imaging = self.sim.monte_carlo_draws(seed, run, n_stages, mode, sensor)
         return RunDraws(parameters=s, initial=np.r_[initial, 0.0], imaging=imaging)
 
     # -- the estimator's geometry (DESIGN §7)

@@ -45,6 +45,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .._util import geometry as geo
+from .._util.arrays import integer
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -154,8 +155,7 @@ def load_label_slice(path: str | Path, axis: int | str, index: int) -> LabelSlic
         shape = shape[:3]
     if len(shape) != 3:
         raise ValueError(f"{path}: expected a 3-D label volume, got shape {img.shape}")
-    if isinstance(index, bool) or not isinstance(index, (int, np.integer)):
-        raise ValueError(f"slice: index must be an integer, got {index!r}")
+    integer("slice: index", index)
     if not 0 <= index < shape[ax]:
         raise ValueError(f"slice: index {index} out of range for axis {ax} (0..{shape[ax] - 1})")
     volume = np.asanyarray(img.dataobj).reshape(shape)
@@ -304,8 +304,7 @@ def _resolve(tissue: _Outline, inner: list[_Outline]) -> tuple[FloatArray, list[
 
 
 def _check_label(labels: IntArray, label: Any, field: str) -> int:
-    if isinstance(label, bool) or not isinstance(label, (int, np.integer)):
-        raise ValueError(f"{field}: a label must be an integer, got {label!r}")
+    integer(f"{field}: a label", label)
     if not (labels == label).any():
         present = ", ".join(str(v) for v in np.unique(labels)[:20])
         raise ValueError(f"{field}: label {label} is not in the image (labels present: {present})")

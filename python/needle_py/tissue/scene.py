@@ -13,8 +13,6 @@ listed once each in either orientation; edge ``i`` joins vertex ``i`` to vertex 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import math
 import operator
 import os
@@ -30,6 +28,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .. import _core
 from .._util import geometry as geo
+from .._util import toml
 from .._util.files import write_text
 from .anatomy import LabelOutlines, TissueMesh, outlines_from_labels
 
@@ -663,13 +662,13 @@ class Scene(_Value):
         data = self.to_dict()
         if "mesh" in data["tissue"]:
             data["tissue"]["mesh"] = os.path.relpath(data["tissue"]["mesh"], os.path.abspath(path.parent))
-        lines = [f"name = {_toml_value(data['name'])}", ""]
+        lines = [f"name = {toml.toml_value(data['name'])}", ""]
         for key in ("tissue", "needle"):
-            lines += [f"[{key}]", *(f"{k} = {_toml_value(v)}" for k, v in data[key].items()), ""]
+            lines += [f"[{key}]", *(f"{k} = {toml.toml_value(v)}" for k, v in data[key].items()), ""]
         for obstacle in data["obstacles"]:
-            lines += ["[[obstacles]]", *(f"{k} = {_toml_value(v)}" for k, v in obstacle.items()), ""]
+            lines += ["[[obstacles]]", *(f"{k} = {toml.toml_value(v)}" for k, v in obstacle.items()), ""]
         for key in ("target", "uncertainty"):
-            lines += [f"[{key}]", *(f"{k} = {_toml_value(v)}" for k, v in data[key].items()), ""]
+            lines += [f"[{key}]", *(f"{k} = {toml.toml_value(v)}" for k, v in data[key].items()), ""]
         write_text(path, "\n".join(lines))
         return path
 
@@ -679,10 +678,7 @@ class Scene(_Value):
         Scenes that describe the same problem have the same fingerprint whatever they are called, so it
         can key caches and results.
         """
-        content = self.to_dict()
-        del content["name"]
-        canonical = json.dumps(content, sort_keys=True, separators=(",", ":"), allow_nan=False)
-        return hashlib.sha256(canonical.encode()).hexdigest()
+        return toml.fingerprint(self.to_dict())
 
     # -- variants
 
@@ -761,22 +757,6 @@ def _from_toml_bytes(data: bytes, label: str, stem: str, base: Path | None = Non
         raise ValueError(f"{label}: {err}") from err
 
 
-def _toml_value(value: Any) -> str:
-    """A TOML literal of the scene's plain data: strings, ints, finite floats and nested lists."""
-    if isinstance(value, str):
-        # JSON's escapes are TOML's, except that TOML also wants DEL escaped.
-        return json.dumps(value, ensure_ascii=False).replace("\x7f", "\\u007f")
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        return repr(value)  # the shortest string that reads back as the same float; finite (validated)
-    if isinstance(value, list):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    raise TypeError(f"no TOML form for {type(value).__name__}")
-
-
 def _check_keys(table: Any, path: str, *, required: Sequence[str], allowed: Sequence[str]) -> None:
     prefix = f"{path}." if path else ""
     if not isinstance(table, Mapping):
@@ -804,25 +784,22 @@ def _build(cls: type, table: Any, path: str, defaults: Mapping[str, Any] | None 
 
 
 def _plain(section: _Value) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for f in dataclasses.fields(section):  # type: ignore[arg-type]
-        value = getattr(section, f.name)
-        if value is None:
-            continue  # the unused half of a Target
-        if isinstance(value, np.ndarray):
-            value = value.tolist()
-        elif isinstance(value, tuple):
-            value = list(value)
-        out[f.name] = value
-    return out
+    """A section's fields as plain data; None fields (the unused half of a Target) left out."""
+    fields = ((f.name, getattr(section, f.name)) for f in dataclasses.fields(section))  # type: ignore[arg-type]
+    return {name: toml.plain(value) for name, value in fields if value is not None}
 
 
 def _check_layout(scene: Scene) -> None:
     """The checks that involve more than one section."""
-    tissue, needle, target = scene.tissue.polygon, scene.needle, scene.target
-    size = geo.extent(tissue)
-    tol = geo.REL_TOL * size
+    _check_entry(scene)
+    _check_obstacles(scene)
+    _check_target(scene)
 
+
+def _check_entry(scene: Scene) -> None:
+    """The needle enters on the tissue boundary, heading into the tissue."""
+    tissue, needle = scene.tissue.polygon, scene.needle
+    size = geo.extent(tissue)
     gap = geo.distance_to_boundary(needle.entry[None], tissue)[0]
     if gap > ENTRY_TOL * size:
         raise ValueError(f"needle.entry: must lie on the tissue boundary (it is {gap:g} mm away)")
@@ -830,12 +807,16 @@ def _check_layout(scene: Scene) -> None:
     probe = needle.entry + 1e-3 * size * needle.direction
     if not (
         geo.points_in_polygon(probe[None], tissue)[0]
-        and geo.distance_to_boundary(probe[None], tissue)[0] > tol
+        and geo.distance_to_boundary(probe[None], tissue)[0] > geo.REL_TOL * size
     ):
         raise ValueError(
             f"needle.heading: points out of the tissue at needle.entry (got {needle.heading:g} rad)"
         )
 
+
+def _check_obstacles(scene: Scene) -> None:
+    """Obstacles have distinct names, lie strictly inside the tissue, apart, and not on the entry."""
+    tissue, needle = scene.tissue.polygon, scene.needle
     names: dict[str, int] = {}
     for i, obstacle in enumerate(scene.obstacles):
         path = f"obstacles[{i}]"
@@ -854,6 +835,10 @@ def _check_layout(scene: Scene) -> None:
         if geo.points_in_polygon(needle.entry[None], obstacle.polygon)[0]:
             raise ValueError(f"needle.entry: inside {path} ({obstacle.name!r})")
 
+
+def _check_target(scene: Scene) -> None:
+    """The target lies strictly inside the tissue and overlaps no obstacle."""
+    tissue, target = scene.tissue.polygon, scene.target
     if target.is_disc:
         center, radius = target.center[None], target.radius  # type: ignore[index]
         if not geo.points_in_polygon(center, tissue)[0]:

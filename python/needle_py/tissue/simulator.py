@@ -17,8 +17,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .. import _core
-from .._util.arrays import float_array, index_array, real_number
-from .._util.choices import SENSORS, Sensor, check_choice
+from .._util.arrays import float_array, index_array, integer, real_number
+from .._util.choices import NOISE_MODELS, SENSORS, Sensor, check_choice
 from .anatomy import TissueMesh, orient_triangles, read_mesh
 from .scene import Scene
 
@@ -232,9 +232,63 @@ class Simulator:
         expansion first takes in the dofs within reach of its tip, each compliance column solved
         once and shared by every node; at most ``max_bytes`` of compliance (then nodes it does not
         cover are expanded with full steps). None in rigid tissue."""
-        if isinstance(max_bytes, bool) or not isinstance(max_bytes, (int, np.integer)) or max_bytes < 0:
-            raise ValueError(f"max_bytes: must be an integer >= 0, got {max_bytes!r}")
-        return None if self.rigid else self._core.planner_band(int(max_bytes))
+        max_bytes = integer("max_bytes", max_bytes, minimum=0)
+        return None if self.rigid else self._core.planner_band(max_bytes)
+
+    def tree_search(self, seed: int, band: Any = None, **options: Any) -> _core.TreeSearch:
+        """The core's RRT search from the initial state (``_core.TreeSearch``, DESIGN §9), seeded by
+        ``seed`` (an integer >= 0), expanding on a planner ``band`` (:meth:`planner_band`) or with full
+        steps (None). ``options`` are the search's keywords (n_controls, goal_bias, n_candidates,
+        max_tree_iterations, insertion_range, max_command, max_stages), as
+        :class:`~needle_py.planning.planner.RrtPlanner` derives and checks them from its settings."""
+        seed = integer("seed", seed, minimum=0)
+        if band is not None and not isinstance(band, _core.PlannerBand):
+            raise ValueError(f"band: expected a planner band of this simulator, got {type(band).__name__}")
+        return _core.TreeSearch(self._core, seed, band=band, **options)
+
+    def linearize(self, states: Sequence[State], controls: Any, sensor: Sensor, band: Any = None) -> Any:
+        """The core's linearisation (DESIGN §5) along a nominal run: ``states`` its T+1 states,
+        ``controls`` (T, 2), observed by ``sensor``; the tissue solved on a condensed ``band``
+        (:meth:`condensed_band`) or with full steps (None). Returns the core's matrices (A, B, V, S,
+        Phi, H, Hs, Psi, Gamma, Omega); :func:`~needle_py.estimation.linearization.linearize` is the
+        function to call."""
+        check_choice("sensor", sensor, SENSORS)
+        if band is not None and not isinstance(band, _core.Band):
+            raise ValueError(f"band: expected a condensed band of this simulator, got {type(band).__name__}")
+        controls = float_array("controls", controls, (len(states) - 1, 2))
+        return self._core.linearize(list(states), controls, sensor, band)
+
+    def monte_carlo(
+        self, start: State, nominal: Sequence[Any], gains: Sequence[Any], band: Any = None, **runs: Any
+    ) -> Any:
+        """The core's closed-loop runs (DESIGN §8), in parallel on this process's threads.
+
+        ``start`` is the nominal initial state, ``nominal`` the plan's (reduced (T+1, 4), nominal
+        observations z*, controls (T, 2)), ``gains`` its controller's (L, K, A, B, H); the tissue is
+        solved on a condensed ``band`` (:meth:`condensed_band`) or with full steps (None). ``runs``
+        are the core's keywords (mode, sensor, seed, first_run, n_runs, keep_trajectories), checked
+        by :class:`~needle_py.validation.montecarlo.MonteCarloRequest`. Returns the core's run table.
+        """
+        self._check_state(start)
+        if band is not None and not isinstance(band, _core.Band):
+            raise ValueError(f"band: expected a condensed band of this simulator, got {type(band).__name__}")
+        return self._core.monte_carlo(start, *nominal, *gains, band=band, **runs)
+
+    def monte_carlo_draws(
+        self, seed: int, run: int, n_stages: int, mode: str, sensor: Sensor
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """The core's ChaCha draws of Monte-Carlo run ``run`` of ``seed`` (``needle_core::montecarlo::
+        draw_run``) for ``n_stages`` stages: the parameters, the initial-state deviation and the
+        imaging noise, as :meth:`monte_carlo` draws them."""
+        check_choice("mode", mode, NOISE_MODELS)
+        check_choice("sensor", sensor, SENSORS)
+        return self._core.monte_carlo_draws(
+            seed=integer("seed", seed, minimum=0),
+            run=integer("run", run, minimum=0),
+            n_stages=integer("n_stages", n_stages, minimum=0),
+            mode=mode,
+            sensor=sensor,
+        )
 
     def with_reduced(self, state: State, x: Any) -> State:
         """``state`` with its reduced state replaced by x (4,): the tip's material point moves with

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .._util.arrays import real_number
+from .._util.arrays import integer, real_number
 from .._util.choices import LOOPS, NOISE_MODELS, SENSORS, SOLVERS, Loop, NoiseModel, Solver, check_choice
 from .._util.parallel import check_executor, run_tasks
 from .._util.progress import progress_bar
@@ -210,19 +210,17 @@ def run_chunk(chunk: RunChunk) -> ChunkRuns:
         return run_system_chunk(chunk)
     sim = chunk.sim
     band = None if chunk.band_path is None else sim.condensed_band(chunk.band_path, chunk.band_width)
-    raw = sim._core.monte_carlo(
+    raw = sim.monte_carlo(
         chunk.start,
-        chunk.reduced,
-        chunk.z_nominal,
-        chunk.controls,
-        *chunk.gains,
+        (chunk.reduced, chunk.z_nominal, chunk.controls),
+        chunk.gains,
+        band,
         mode=chunk.mode,
         sensor=chunk.sensor,
         seed=chunk.seed,
         first_run=chunk.first_run,
         n_runs=chunk.n_runs,
         keep_trajectories=chunk.keep_trajectories,
-        band=band,
     )
     return ChunkRuns(
         {k: getattr(raw, k) for k in _RUN_COLUMNS},
@@ -304,20 +302,14 @@ def run_system_chunk(chunk: RunChunk) -> ChunkRuns:
     return ChunkRuns(columns, None)
 
 
-def _count(name: str, value: Any, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-        raise ValueError(f"{name}: must be an integer >= {low}, got {value!r}")
-    return int(value)
-
-
 def chunks_of(r: MonteCarloRequest) -> list[RunChunk]:
     """Check a request and split its runs into chunks of ``r.chunk`` (the last one shorter)."""
-    n_runs = _count("n_runs", r.n_runs, 1)
+    n_runs = integer("n_runs", r.n_runs, minimum=1)
     check_choice("mode", r.mode, NOISE_MODELS)
     check_choice("solver", r.solver, SOLVERS)
     check_choice("loop", r.loop, LOOPS)
-    keep = _count("keep_trajectories", r.keep_trajectories, 0)
-    chunk = _count("chunk", r.chunk, 1)
+    keep = integer("keep_trajectories", r.keep_trajectories, minimum=0)
+    chunk = integer("chunk", r.chunk, minimum=1)
     sim, plan = r.sim, r.plan
     if not isinstance(plan, Plan):
         raise ValueError(f"plan: expected a Plan, got {type(plan).__name__}")
