@@ -26,7 +26,7 @@ from needle_py import Scene, Simulator
 from needle_py.estimation.constraints import plan_success_probability
 from needle_py.estimation.controller import design_controller
 from needle_py.estimation.linearization import linearize
-from needle_py.planning.planner import plan_candidates
+from needle_py.planning.planner import PlannerSettings, plan_candidates
 from needle_py.validation.montecarlo import monte_carlo
 
 
@@ -48,7 +48,7 @@ def main() -> None:
     args = parser.parse_args()
     scene = Scene.default()
     sim = Simulator(scene)
-    plans = plan_candidates(scene, args.plans, 60.0, seed=0, simulator=sim).plans
+    plans = plan_candidates(scene, PlannerSettings(args.plans, 60.0), seed=0, simulator=sim).plans
     print(
         f"{'plan':>4} {'n_x':>3} {'T':>3} {'linearise':>10} {'truncated':>10} {'boole':>8} {'lqgmp':>8} "
         f"{'p_trunc':>8} {'MC':>6} {'MC ms/run':>10}"

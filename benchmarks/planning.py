@@ -22,7 +22,7 @@ import time
 import numpy as np
 
 from needle_py import Scene, Simulator
-from needle_py.planning.planner import path_distance, plan_candidates
+from needle_py.planning.planner import PlannerSettings, path_distance, plan_candidates
 
 
 def ours(
@@ -36,9 +36,8 @@ def ours(
 ) -> dict:
     # The search alone by default: deepening the plans into the target (aim_inside) is timed apart.
     cpu = time.process_time()
-    r = plan_candidates(
-        scene, n_plans, budget, seed, rigid=sim.rigid, simulator=sim, solver=solver, aim_inside=aim_inside
-    )
+    settings = PlannerSettings(n_plans, budget, solver=solver, aim_inside=aim_inside)
+    r = plan_candidates(scene, settings, seed=seed, rigid=sim.rigid, simulator=sim)
     return {
         "first": r.time_to_first,
         "plans": len(r.plans),

@@ -19,8 +19,8 @@ import statistics
 import time
 
 from needle_py import Scene, Simulator
-from needle_py.planning.planner import plan_candidates
-from needle_py.refinement.sequential_convex import refine
+from needle_py.planning.planner import PlannerSettings, plan_candidates
+from needle_py.refinement.sequential_convex import RefinementSettings, refine
 
 
 def main() -> None:
@@ -32,7 +32,7 @@ def main() -> None:
     scene = Scene.default()
     sim = Simulator(scene)
     t0 = time.perf_counter()
-    plans = plan_candidates(scene, args.plans, 300.0, seed=args.seed, simulator=sim).plans
+    plans = plan_candidates(scene, PlannerSettings(args.plans, 300.0), seed=args.seed, simulator=sim).plans
     print(f"{len(plans)} candidate plans in {time.perf_counter() - t0:.1f} s")
     print(
         f"{'plan':>4} {'T':>3} {'iter':>4} {'acc':>3} {'status':>12} {'p before':>8} {'p after':>8} "
@@ -42,7 +42,7 @@ def main() -> None:
     totals = []
     statuses = []
     for i, plan in enumerate(plans):
-        r = refine(plan, sim, max_iterations=args.iterations)
+        r = refine(plan, sim, RefinementSettings(max_iterations=args.iterations))
         its = r.iterations
         iterations += its
         totals.append(r.time_s)
@@ -78,7 +78,9 @@ def main() -> None:
         f"(+ target, bounds, trust region), {2 * plans[0].n_stages} controls"
     )
     # The baseline in the same process: the same refinements with a full solve per step.
-    full = [refine(plan, sim, max_iterations=args.iterations, solver="full") for plan in plans]
+    full = [
+        refine(plan, sim, RefinementSettings(max_iterations=args.iterations, solver="full")) for plan in plans
+    ]
     same = all(f.status == c_status for f, c_status in zip(full, statuses))
     print(
         f"full solves: median {med([f.time_s for f in full]):.2f} s per plan; condensed band "

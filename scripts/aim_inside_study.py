@@ -14,7 +14,7 @@ from needle_py import Scene, Simulator
 from needle_py.estimation.constraints import plan_success_probability
 from needle_py.estimation.controller import design_controller
 from needle_py.estimation.linearization import linearize
-from needle_py.planning.planner import plan_candidates
+from needle_py.planning.planner import PlannerSettings, plan_candidates
 from needle_py.tissue.scene import suite_scene_names
 from needle_py.validation.montecarlo import monte_carlo
 
@@ -23,8 +23,8 @@ N = 2000
 for name in ["default"] + suite_scene_names():
     scene = Scene.builtin(name)
     sim = Simulator(scene)
-    rim = plan_candidates(scene, 8, 60, seed=0, simulator=sim, aim_inside=False).plans
-    deep = plan_candidates(scene, 8, 60, seed=0, simulator=sim, aim_inside=True).plans
+    rim = plan_candidates(scene, PlannerSettings(8, 60, aim_inside=False), seed=0, simulator=sim).plans
+    deep = plan_candidates(scene, PlannerSettings(8, 60, aim_inside=True), seed=0, simulator=sim).plans
     d_scene = []
     for a, b in zip(rim, deep):
         r = []

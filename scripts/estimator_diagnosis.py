@@ -21,7 +21,7 @@ from needle_py import Scene, Simulator
 from needle_py.estimation.constraints import plan_success_probability
 from needle_py.estimation.controller import design_controller
 from needle_py.estimation.linearization import linearize
-from needle_py.planning.planner import Plan, plan_candidates
+from needle_py.planning.planner import Plan, PlannerSettings, plan_candidates
 from needle_py.validation.montecarlo import monte_carlo
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -33,7 +33,7 @@ parser.add_argument("--linear-loop", action="store_true")
 args = parser.parse_args()
 
 base = Scene.builtin(args.scene)
-plans = plan_candidates(base, args.plans, 60, seed=0, simulator=Simulator(base)).plans
+plans = plan_candidates(base, PlannerSettings(args.plans, 60), seed=0, simulator=Simulator(base)).plans
 u = base.uncertainty
 known = dataclasses.replace(
     base,

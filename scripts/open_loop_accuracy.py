@@ -13,7 +13,7 @@ from needle_py import Scene, Simulator
 from needle_py.estimation.constraints import plan_success_probability
 from needle_py.estimation.controller import design_controller
 from needle_py.estimation.linearization import linearize
-from needle_py.planning.planner import plan_candidates
+from needle_py.planning.planner import PlannerSettings, plan_candidates
 from needle_py.tissue.scene import suite_scene_names
 from needle_py.validation.montecarlo import monte_carlo
 
@@ -23,7 +23,7 @@ worst = (0, "")
 for name, n in [("default", 10)] + [(s, 3) for s in suite_scene_names()]:
     scene = Scene.builtin(name)
     sim = Simulator(scene)
-    plans = plan_candidates(scene, n, 60, seed=0, simulator=sim).plans
+    plans = plan_candidates(scene, PlannerSettings(n, 60), seed=0, simulator=sim).plans
     for plan in plans:
         ctl = design_controller(linearize(sim, plan), scene)
         mc = monte_carlo(sim, plan, ctl, 1000, seed=1, loop="open").success_rate

@@ -372,6 +372,7 @@ def _anatomical_labels(tmp_path: Path) -> Path:
 
 @pytest.mark.skipif(not ANATOMICAL.is_file(), reason="nibabel's test data is not installed")
 def test_a_segmented_mri_slice_plans_end_to_end(tmp_path) -> None:
+    from needle_py.pipeline import PipelineSettings
     from needle_py.pipeline.workflow import plan_under_uncertainty
 
     s = load_label_slice(_anatomical_labels(tmp_path), "k", 12)
@@ -388,7 +389,9 @@ def test_a_segmented_mri_slice_plans_end_to_end(tmp_path) -> None:
         heading=0.0,
         name="anatomical",
     )
-    result = plan_under_uncertainty(scene, 3, 5.0, 0, mc_runs=50, validate_top=1)
+    result = plan_under_uncertainty(
+        scene, PipelineSettings(n_candidates=3, time_budget_s=5.0, seed=0, mc_runs=50, validate_top=1)
+    )
     assert result.best is not None and result.best.validation is not None
     assert result.best.validation.n_runs == 50
 

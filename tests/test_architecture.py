@@ -42,7 +42,7 @@ MODULES = {
     "systems": ["manipulation", "needle"],
     "validation": ["montecarlo"],
     "refinement": ["sequential_convex"],
-    "pipeline": ["results", "workflow"],
+    "pipeline": ["results", "settings", "workflow"],
     "output": ["plots", "report"],
     "apps": ["experiments", "cli"],
 }
@@ -129,6 +129,21 @@ def test_a_module_imports_only_earlier_stages(path: Path) -> None:
     else:
         later = {m for m in imported if _rank(m) >= me}
     assert not later, f"{module} imports {sorted(later)}, which come at or after it in the pipeline"
+
+
+def test_only_the_simulator_facade_reaches_into_its_core() -> None:
+    """``x._core`` (the compiled simulator behind a :class:`~needle_py.tissue.simulator.Simulator`) is
+    read in ``tissue/simulator.py`` alone; every other module calls the facade's methods, which check
+    their arguments. (The module ``needle_py._core`` itself, imported by name, is not this.)"""
+    offenders = []
+    for path in SOURCES:
+        if _dotted(path) == "tissue.simulator":
+            continue
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            module_itself = isinstance(node, ast.Attribute) and ast.unparse(node.value) == "needle_py"
+            if isinstance(node, ast.Attribute) and node.attr == "_core" and not module_itself:
+                offenders.append(f"{_dotted(path)}:{node.lineno}")
+    assert not offenders, f"reach into a simulator's _core: {offenders}"
 
 
 def test_the_check_sees_backward_imports() -> None:

@@ -112,14 +112,15 @@ def test_run_experiment_refuses_loops_for_another_experiment(tmp_path) -> None:
 def test_aim_inside_reaches_the_pipeline(command, given, expected, tmp_path, monkeypatch) -> None:
     seen = {}
 
-    def stand_in(scene, *args, **kwargs):
-        seen.update(kwargs)
+    def stand_in(scene, settings, **kwargs):
+        seen["aim_inside"] = settings.aim_inside
         raise _Stop
 
     monkeypatch.setattr(pipeline, "plan_under_uncertainty", stand_in)
     with pytest.raises(_Stop):
         main([*command, *given, "--out", str(tmp_path / "o")])
-    assert seen["aim_inside"] is expected  # None: PlannerSettings' default
+    # None: PlannerSettings' default
+    assert seen["aim_inside"] is (planning.PlannerSettings.aim_inside if expected is None else expected)
 
 
 @pytest.mark.parametrize(
@@ -129,14 +130,15 @@ def test_aim_inside_reaches_the_pipeline(command, given, expected, tmp_path, mon
 def test_aim_inside_reaches_the_planner(given, expected, tmp_path, monkeypatch) -> None:
     seen = {}
 
-    def stand_in(scene, *args, **kwargs):
-        seen.update(kwargs)
+    def stand_in(scene, settings, **kwargs):
+        seen["aim_inside"] = settings.aim_inside
         raise _Stop
 
     monkeypatch.setattr(planning, "plan_candidates", stand_in)
     with pytest.raises(_Stop):
         main(["plan", "small", *given, "-o", str(tmp_path / "p.npz")])
-    assert {k: v for k, v in seen.items() if k == "aim_inside"} == expected
+    # {}: PlannerSettings' default
+    assert seen["aim_inside"] is expected.get("aim_inside", planning.PlannerSettings.aim_inside)
 
 
 def test_no_aim_inside_plans_stop_at_the_rim_and_are_recorded(tmp_path) -> None:
@@ -168,12 +170,16 @@ def test_no_aim_inside_plans_stop_at_the_rim_and_are_recorded(tmp_path) -> None:
         assert p.returncode == 0, err
         data = json.loads((out / "result.json").read_text())
         assert data["settings"]["aim_inside"] is aim
-        expected = planning.plan_candidates(small, 1, 20.0, 0, simulator=sim, aim_inside=aim).plans[0]
+        expected = planning.plan_candidates(
+            small, planning.PlannerSettings(1, 20.0, aim_inside=aim), seed=0, simulator=sim
+        ).plans[0]
         got = np.array(data["candidates"][0]["controls"])  # result.json keeps 11 significant digits
         assert got.shape == expected.controls.shape and np.allclose(
             got, expected.controls, rtol=0, atol=1e-9
         ), flag
-        other = planning.plan_candidates(small, 1, 20.0, 0, simulator=sim, aim_inside=not aim).plans[0]
+        other = planning.plan_candidates(
+            small, planning.PlannerSettings(1, 20.0, aim_inside=not aim), seed=0, simulator=sim
+        ).plans[0]
         assert got.shape != other.controls.shape or not np.allclose(got, other.controls, rtol=0, atol=1e-9), (
             flag
         )

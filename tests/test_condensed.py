@@ -16,6 +16,7 @@ from mc_cases import HEADING_TOL, POSITION_TOL, assert_same_runs
 from needle_py import Scene, Simulator
 from needle_py.estimation.controller import design_controller
 from needle_py.estimation.linearization import linearize
+from needle_py.pipeline import PipelineSettings
 from needle_py.pipeline.workflow import plan_under_uncertainty
 from needle_py.planning.planner import Plan, replay
 from needle_py.validation.montecarlo import monte_carlo
@@ -27,7 +28,7 @@ def _candidates(name: str, n: int, seed: int = 0):
     scene = Scene.builtin(name)
     sim = Simulator(scene)
     result = plan_under_uncertainty(
-        scene, n_candidates=n, time_budget_s=60, seed=seed, mc_runs=0, simulator=sim
+        scene, PipelineSettings(n_candidates=n, time_budget_s=60, seed=seed, mc_runs=0), simulator=sim
     )
     assert len(result.candidates) == n
     return scene, sim, result.candidates

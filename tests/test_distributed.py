@@ -25,8 +25,9 @@ from needle_py.apps.cli import main
 from needle_py.apps.experiments import run_experiment
 from needle_py.estimation.controller import design_controller
 from needle_py.estimation.linearization import linearize
+from needle_py.pipeline import EvaluationSettings
 from needle_py.pipeline.workflow import evaluate_plans
-from needle_py.planning.planner import plan_candidates
+from needle_py.planning.planner import PlannerSettings, plan_candidates
 from needle_py.tissue.simulator import restored_simulator
 from needle_py.validation.montecarlo import MonteCarloRequest, monte_carlo, monte_carlo_many
 
@@ -136,7 +137,7 @@ def dask_cluster():
 def small_plans():
     scene = Scene.builtin("small")
     sim = Simulator(scene)
-    return sim, plan_candidates(scene, 2, 20, 0, simulator=sim).plans
+    return sim, plan_candidates(scene, PlannerSettings(2, 20), seed=0, simulator=sim).plans
 
 
 def test_an_experiment_on_dask_gives_the_local_numbers(dask_cluster, tmp_path) -> None:
@@ -163,8 +164,8 @@ def test_an_experiment_on_dask_gives_the_local_numbers(dask_cluster, tmp_path) -
 
 def test_the_pipeline_validation_on_dask_equals_the_local_one(dask_cluster, small_plans) -> None:
     sim, plans = small_plans
-    local = evaluate_plans(sim, plans, mc_runs=1500, seed=3)
-    remote = evaluate_plans(sim, plans, mc_runs=1500, seed=3, executor=dask_cluster)
+    local = evaluate_plans(sim, plans, EvaluationSettings(mc_runs=1500, seed=3))
+    remote = evaluate_plans(sim, plans, EvaluationSettings(mc_runs=1500, seed=3), executor=dask_cluster)
     assert remote.chosen == local.chosen
     for a, b in zip(local.candidates, remote.candidates):
         assert_same(everything(b.validation), everything(a.validation), f"candidate {a.index}")

@@ -15,7 +15,7 @@ from needle_py.apps.experiments import EXPERIMENTS, error_stats, run_experiment
 from needle_py.estimation.constraints import plan_success_probability
 from needle_py.estimation.controller import design_controller
 from needle_py.estimation.linearization import linearize
-from needle_py.planning.planner import plan_candidates
+from needle_py.planning.planner import PlannerSettings, plan_candidates
 from needle_py.validation.montecarlo import monte_carlo
 from stats import mae_bound, mean_error_bounds, rate_se
 
@@ -104,7 +104,7 @@ def test_accuracy_figure_on_a_fixed_set_of_candidates() -> None:
     """
     scene = Scene.default()
     sim = Simulator(scene)
-    plans = plan_candidates(scene, 8, 120.0, seed=0, simulator=sim).plans
+    plans = plan_candidates(scene, PlannerSettings(8, 120.0), seed=0, simulator=sim).plans
     assert len(plans) == 8
     errors_mc, ses_mc, errors_lin, ses_lin = [], [], [], []
     for i, plan in enumerate(plans):

@@ -22,7 +22,7 @@ from needle_py.estimation.constraints import needle_success_probability, plan_su
 from needle_py.estimation.controller import design_controller
 from needle_py.estimation.linearization import linearize
 from needle_py.estimation.lqgmp import closed_loop_of
-from needle_py.planning.planner import plan_candidates
+from needle_py.planning.planner import PlannerSettings, plan_candidates
 from needle_py.validation.montecarlo import monte_carlo
 from stats import Z_POWER, Z_TEST, mean_error_bounds, rate_se
 
@@ -46,7 +46,7 @@ def _candidates(name: str, n: int):
     its persistent controller (tissue sensor)."""
     scene = Scene.default() if name == "default" else Scene.builtin(name)
     sim = Simulator(scene)
-    plans = plan_candidates(scene, n, 120.0, seed=0, simulator=sim).plans
+    plans = plan_candidates(scene, PlannerSettings(n, 120.0), seed=0, simulator=sim).plans
     assert len(plans) == n
     return scene, sim, [(p, design_controller(linearize(sim, p), scene, "persistent")) for p in plans]
 

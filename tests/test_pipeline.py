@@ -15,6 +15,7 @@ from needle_py import Scene, Simulator
 from needle_py.apps.cli import main
 from needle_py.output.report import FIGURES, save_pipeline_result
 from needle_py.pipeline.results import CANDIDATE_FIELDS, RESULT_FIELDS
+from needle_py.pipeline import EvaluationSettings, PipelineSettings
 from needle_py.pipeline.workflow import evaluate_plans, plan_under_uncertainty
 from needle_py.planning.planner import Plan
 
@@ -32,7 +33,9 @@ def small_sim(small: Scene) -> Simulator:
 @pytest.fixture(scope="module")
 def result(small, small_sim):
     return plan_under_uncertainty(
-        small, n_candidates=4, time_budget_s=30, seed=0, mc_runs=200, validate_top=2, simulator=small_sim
+        small,
+        PipelineSettings(n_candidates=4, time_budget_s=30, seed=0, mc_runs=200, validate_top=2),
+        simulator=small_sim,
     )
 
 
@@ -78,7 +81,9 @@ def test_ranking_flags_a_mis_ranked_choice(result) -> None:
 
 def test_same_seed_same_result(small, small_sim, result) -> None:
     again = plan_under_uncertainty(
-        small, n_candidates=4, time_budget_s=30, seed=0, mc_runs=200, validate_top=2, simulator=small_sim
+        small,
+        PipelineSettings(n_candidates=4, time_budget_s=30, seed=0, mc_runs=200, validate_top=2),
+        simulator=small_sim,
     )
     assert [c.probability for c in again.candidates] == [c.probability for c in result.candidates]
     assert [c.validation.success_rate if c.validation else None for c in again.candidates] == [
@@ -88,7 +93,7 @@ def test_same_seed_same_result(small, small_sim, result) -> None:
 
 def test_evaluate_given_plans_validates_all_by_default(small_sim) -> None:
     plan = Plan.from_controls(small_sim, np.c_[np.full(13, 2.6), np.r_[[0.6] * 6, [-0.2] * 7]])
-    r = evaluate_plans(small_sim, [plan], mc_runs=100, seed=3)
+    r = evaluate_plans(small_sim, [plan], EvaluationSettings(mc_runs=100, seed=3))
     assert r.chosen == 0 and r.candidates[0].validation.n_runs == 100
     assert r.planning.status == "found"
 
@@ -105,7 +110,7 @@ def test_evaluate_given_plans_validates_all_by_default(small_sim) -> None:
 )
 def test_bad_pipeline_arguments_name_the_field(small, kwargs, field) -> None:
     with pytest.raises(ValueError, match=field):
-        plan_under_uncertainty(small, **{"n_candidates": 2, "time_budget_s": 5, **kwargs})
+        plan_under_uncertainty(small, PipelineSettings(**{"n_candidates": 2, "time_budget_s": 5, **kwargs}))
 
 
 def test_saved_result_has_every_file_and_documented_field(result, tmp_path) -> None:
@@ -296,7 +301,8 @@ def test_cli_run_with_refinement(tmp_path, capsys) -> None:
     data = json.loads((out / "result.json").read_text())
     assert data["settings"]["refined"] is True
     plain = plan_under_uncertainty(
-        Scene.builtin("small"), n_candidates=2, time_budget_s=20, seed=0, mc_runs=0, validate_top=0
+        Scene.builtin("small"),
+        PipelineSettings(n_candidates=2, time_budget_s=20, seed=0, mc_runs=0, validate_top=0),
     )
     # Refinement only accepts steps that raise the estimate.
     for refined, original in zip(data["candidates"], plain.candidates):

@@ -31,7 +31,7 @@ from needle_py.tissue.scene import Obstacle
 
 @pytest.fixture(scope="module")
 def result(scene: Scene, sim: Simulator):
-    return plan_candidates(scene, 3, 120.0, seed=0, simulator=sim)
+    return plan_candidates(scene, PlannerSettings(3, 120.0), seed=0, simulator=sim)
 
 
 def test_plans_replay_bit_identically_and_reach_the_target(scene: Scene, result) -> None:
@@ -74,18 +74,18 @@ def test_path_distance_is_a_metric_on_simple_cases() -> None:
 
 
 def test_same_seed_same_plans(scene: Scene, sim: Simulator) -> None:
-    runs = [plan_candidates(scene, 2, 120.0, seed=7, simulator=sim) for _ in range(2)]
+    runs = [plan_candidates(scene, PlannerSettings(2, 120.0), seed=7, simulator=sim) for _ in range(2)]
     assert all(r.status == "found" for r in runs)
     for a, b in zip(runs[0].plans, runs[1].plans):
         np.testing.assert_array_equal(a.controls, b.controls)
         np.testing.assert_array_equal(a.reduced, b.reduced)
-    other = plan_candidates(scene, 2, 120.0, seed=8, simulator=sim)
+    other = plan_candidates(scene, PlannerSettings(2, 120.0), seed=8, simulator=sim)
     assert not np.array_equal(other.plans[0].controls, runs[0].plans[0].controls)
 
 
 def test_the_planner_object_is_what_plan_candidates_runs(scene: Scene, sim: Simulator) -> None:
     """``RrtPlanner(sim, settings).solve(seed)`` gives the one-call function's plans, tree and counts."""
-    a = plan_candidates(scene, 2, 120.0, seed=7, simulator=sim, n_controls=3)
+    a = plan_candidates(scene, PlannerSettings(2, 120.0, n_controls=3), seed=7, simulator=sim)
     b = RrtPlanner(sim, PlannerSettings(2, 120.0, n_controls=3)).solve(7)
     assert (a.status, a.tree_size, a.trees, a.iterations) == (b.status, b.tree_size, b.trees, b.iterations)
     for p, q in zip(a.plans, b.plans, strict=True):
@@ -95,7 +95,7 @@ def test_the_planner_object_is_what_plan_candidates_runs(scene: Scene, sim: Simu
 
 def test_walled_target_ends_with_no_plan_as_a_result() -> None:
     walled = Scene.builtin("walled")
-    result = plan_candidates(walled, 2, 3.0, seed=0, rigid=True)
+    result = plan_candidates(walled, PlannerSettings(2, 3.0), seed=0, rigid=True)
     assert result.status == "no_plan" and result.plans == []
     assert "no plan" in result.message and result.time_used >= 3.0 and result.iterations > 0
 
@@ -109,7 +109,7 @@ def test_rigid_plans_fail_in_deforming_tissue_in_a_stated_fraction(scene: Scene,
     counts = {"total": 0, "failed": 0, "collided": 0, "exited": 0, "outside": 0, "never_reached": 0}
     offsets = []
     for seed in range(3):
-        rigid = plan_candidates(scene, 20, 120.0, seed=seed, rigid=True)
+        rigid = plan_candidates(scene, PlannerSettings(20, 120.0), seed=seed, rigid=True)
         assert rigid.status == "found"
         for plan in rigid.plans:
             y = replay(plan, sim)[-1]
@@ -176,9 +176,9 @@ def test_plans_file_round_trips(tmp_path, scene: Scene, sim: Simulator, result) 
     ],
 )
 def test_bad_arguments_are_value_errors(scene: Scene, kwargs, match) -> None:
-    args = {"n_plans": 1, "time_budget_s": 1.0, "seed": 0, "rigid": True, **kwargs}
+    args = {"n_plans": 1, "time_budget_s": 1.0, **kwargs}
     with pytest.raises(ValueError, match=match):
-        plan_candidates(scene, **args)
+        plan_candidates(scene, PlannerSettings(**args), seed=0, rigid=True)
     with pytest.raises(ValueError, match=match):
         PlannerSettings(**{"n_plans": 1, "time_budget_s": 1.0, **kwargs})
 
@@ -187,7 +187,7 @@ def test_a_scene_without_a_reachable_entry_is_rejected(scene: Scene) -> None:
     wall = Obstacle("wall", np.array([[0.5, 20.0], [4.0, 20.0], [4.0, 60.0], [0.5, 60.0]]))
     blocked = scene.with_changes(obstacles=(wall,))
     with pytest.raises(ValueError, match="needle.entry: no reachable entry"):
-        plan_candidates(blocked, 1, 1.0, seed=0, rigid=True)
+        plan_candidates(blocked, PlannerSettings(1, 1.0), seed=0, rigid=True)
 
 
 def test_parallel_expansion_gives_identical_plans_at_one_and_two_threads(tmp_path) -> None:
@@ -199,8 +199,8 @@ def test_parallel_expansion_gives_identical_plans_at_one_and_two_threads(tmp_pat
         import sys, numpy as np
         import needle_py
         from needle_py import Scene
-        from needle_py.planning.planner import plan_candidates
-        r = plan_candidates(Scene.builtin("small"), 3, 120.0, seed=3)
+        from needle_py.planning.planner import PlannerSettings, plan_candidates
+        r = plan_candidates(Scene.builtin("small"), PlannerSettings(3, 120.0), seed=3)
         arrays = {f"controls_{i}": p.controls for i, p in enumerate(r.plans)}
         arrays.update({f"reduced_{i}": p.reduced for i, p in enumerate(r.plans)})
         np.savez(sys.argv[1], origin=np.array(needle_py.__file__),

@@ -58,11 +58,11 @@ def case(request):
     scene = Scene.default() if request.param == "default" else Scene.builtin(request.param)
     sim = Simulator(scene)
     planner = RrtPlanner(sim, PlannerSettings(3, 120.0))
-    found = plan_candidates(scene, 3, 120.0, seed=0, simulator=sim, aim_inside=False)
+    found = plan_candidates(scene, PlannerSettings(3, 120.0, aim_inside=False), seed=0, simulator=sim)
     rim = found.plans
     ranges = (planner.insertion_range, planner.max_command, planner.max_stages)
     deep = [aim_inside_target(sim, p, *ranges) for p in rim]
-    kept = plan_candidates(scene, 3, 120.0, seed=0, simulator=sim, aim_inside=True)
+    kept = plan_candidates(scene, PlannerSettings(3, 120.0, aim_inside=True), seed=0, simulator=sim)
     assert (kept.status, kept.iterations, kept.tree_size) == (found.status, found.iterations, found.tree_size)
     return scene, sim, planner, rim, deep, kept
 
@@ -166,7 +166,7 @@ def test_planner_deepens_the_plans_it_found_and_reproduces_by_seed(case) -> None
     for p, q in zip(kept.plans, expected, strict=True):
         np.testing.assert_array_equal(p.controls, q.controls)
         np.testing.assert_array_equal(p.reduced, q.reduced)
-    again = plan_candidates(scene, 3, 120.0, seed=0, simulator=sim, aim_inside=True)
+    again = plan_candidates(scene, PlannerSettings(3, 120.0, aim_inside=True), seed=0, simulator=sim)
     for p, q in zip(again.plans, kept.plans, strict=True):
         np.testing.assert_array_equal(p.controls, q.controls)
         np.testing.assert_array_equal(p.reduced, q.reduced)
@@ -196,17 +196,19 @@ def test_aim_inside_false_never_deepens(monkeypatch, case) -> None:
         raise AssertionError("aim_inside_target called with aim_inside=False")
 
     monkeypatch.setattr(planning, "aim_inside_target", refuse)
-    again = plan_candidates(scene, 1, 120.0, seed=0, simulator=sim, aim_inside=False).plans
+    again = plan_candidates(scene, PlannerSettings(1, 120.0, aim_inside=False), seed=0, simulator=sim).plans
     np.testing.assert_array_equal(again[0].controls, rim[0].controls)
     assert PlannerSettings(1, 1.0).aim_inside is True  # on by default (issue 14)
     with pytest.raises(AssertionError, match="aim_inside=False"):
-        plan_candidates(scene, 1, 120.0, seed=0, simulator=sim, aim_inside=True)
+        plan_candidates(scene, PlannerSettings(1, 120.0, aim_inside=True), seed=0, simulator=sim)
 
 
 def test_rigid_plans_deepen_in_the_rigid_model(scene: Scene) -> None:
     rigid = Simulator(scene, rigid=True)
     planner = RrtPlanner(rigid, PlannerSettings(1, 120.0))
-    rim = plan_candidates(scene, 1, 120.0, seed=1, simulator=rigid, rigid=True, aim_inside=False).plans[0]
+    rim = plan_candidates(
+        scene, PlannerSettings(1, 120.0, aim_inside=False), seed=1, simulator=rigid, rigid=True
+    ).plans[0]
     deep = aim_inside_target(rigid, rim, planner.insertion_range, planner.max_command, planner.max_stages)
     assert deep.rigid and deep.states[-1].success
     assert float(scene.target.margin(deep.path[-1])) > float(scene.target.margin(rim.path[-1]))

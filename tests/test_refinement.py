@@ -14,10 +14,11 @@ from scipy.optimize import minimize
 
 from needle_py import Scene, Simulator
 from needle_py.apps.experiments import refinement_experiment
-from needle_py.planning.planner import Plan, plan_candidates
+from needle_py.planning.planner import Plan, PlannerSettings, plan_candidates
 from needle_py.refinement.sequential_convex import (
     ChanceConstraints,
     RefinementResult,
+    RefinementSettings,
     control_bounds,
     control_sensitivities,
     nominal_outcome,
@@ -268,12 +269,12 @@ def test_control_bounds_keep_the_planners_margin_and_the_current_controls(scene:
 @pytest.fixture(scope="module")
 def candidate(scene: Scene, sim: Simulator) -> Plan:
     # Ends on the plan count, so the plan is the same on every machine.
-    return plan_candidates(scene, 1, 300.0, seed=0, simulator=sim).plans[0]
+    return plan_candidates(scene, PlannerSettings(1, 300.0), seed=0, simulator=sim).plans[0]
 
 
 @pytest.fixture(scope="module")
 def refined(sim: Simulator, candidate: Plan) -> RefinementResult:
-    return refine(candidate, sim, max_iterations=6)
+    return refine(candidate, sim, RefinementSettings(max_iterations=6))
 
 
 def test_every_accepted_iterate_is_a_collision_free_rollout_into_the_target(
@@ -306,14 +307,16 @@ def test_refined_plan_succeeds_more_often_in_monte_carlo(sim: Simulator, refined
 
 
 def test_failed_solve_leaves_the_plan_as_it_was(sim: Simulator, candidate: Plan) -> None:
-    r = refine(candidate, sim, solver_settings={"max_iter": 1})
+    r = refine(candidate, sim, RefinementSettings(solver_settings={"max_iter": 1}))
     assert r.status == "solver_failed" and "MaxIterations" in r.message
     assert r.solver_statuses == ["MaxIterations"] and r.accepted == 0
     assert r.plan is candidate and r.probability == r.initial_probability
 
 
 def test_experiment_rows_without_accepted_steps_reuse_the_original(sim: Simulator, candidate: Plan) -> None:
-    rows = refinement_experiment(sim, [candidate], 8, seed=2, solver_settings={"max_iter": 1})
+    rows = refinement_experiment(
+        sim, [candidate], 8, seed=2, settings=RefinementSettings(solver_settings={"max_iter": 1})
+    )
     (row,) = rows
     assert row.accepted == 0 and row.status == "solver_failed"
     assert row.mc_after == row.mc_before and row.interval_after == row.interval_before
@@ -324,17 +327,17 @@ def test_experiment_rows_without_accepted_steps_reuse_the_original(sim: Simulato
 
 def test_refine_rejects_bad_arguments(sim: Simulator, candidate: Plan) -> None:
     with pytest.raises(ValueError, match="max_iterations"):
-        refine(candidate, sim, max_iterations=0)
+        refine(candidate, sim, RefinementSettings(max_iterations=0))
     with pytest.raises(ValueError, match="trust_radius"):
-        refine(candidate, sim, trust_radius=5.0, max_trust_radius=2.0)
+        refine(candidate, sim, RefinementSettings(trust_radius=5.0, max_trust_radius=2.0))
     with pytest.raises(ValueError, match="noise_model"):
-        refine(candidate, sim, noise_model="gaussian")
+        refine(candidate, sim, RefinementSettings(noise_model="gaussian"))
     with pytest.raises(ValueError, match="plan"):
         refine(candidate.controls, sim)
     with pytest.raises(ValueError, match="solver"):
-        refine(candidate, sim, solver="sparse")
+        refine(candidate, sim, RefinementSettings(solver="sparse"))
     with pytest.raises(ValueError, match="band_width"):
-        refine(candidate, sim, band_width=0.0)
+        refine(candidate, sim, RefinementSettings(band_width=0.0))
 
 
 def test_refinement_on_the_condensed_band_takes_the_full_solvers_steps(
@@ -343,7 +346,7 @@ def test_refinement_on_the_condensed_band_takes_the_full_solvers_steps(
     """The default (condensed, the starting plan's band kept across iterations) against full solves:
     the same iterations, statuses and decisions; controls and estimates equal to what the
     linearisation's round-off (≤ 1e-9 relative, tests/test_condensed.py) can move them."""
-    full = refine(candidate, sim, max_iterations=6, solver="full")
+    full = refine(candidate, sim, RefinementSettings(max_iterations=6, solver="full"))
     assert [i.accepted for i in full.iterations] == [i.accepted for i in refined.iterations]
     assert [i.rollout for i in full.iterations] == [i.rollout for i in refined.iterations]
     assert full.status == refined.status
@@ -386,6 +389,6 @@ def test_a_step_that_collides_or_leaves_the_tissue_is_rejected_whatever_its_esti
 
     monkeypatch.setattr(refinement, "_propose", propose)
     monkeypatch.setattr(refinement, "plan_success_probability", flattering)
-    r = refine(candidate, sim, max_iterations=3)
+    r = refine(candidate, sim, RefinementSettings(max_iterations=3))
     assert [it.rollout for it in r.iterations] == [fault] * 3
     assert r.accepted == 0 and r.plan is candidate

@@ -12,8 +12,9 @@ import pytest
 
 from needle_py import Scene, Simulator
 from needle_py.apps import experiments
+from needle_py.pipeline import PipelineSettings
 from needle_py.pipeline.workflow import plan_under_uncertainty, warn_beyond_small_displacement
-from needle_py.planning.planner import Plan, plan_candidates
+from needle_py.planning.planner import Plan, PlannerSettings, plan_candidates
 from needle_py.tissue.scene import builtin_scene_names, suite_scene_names
 from needle_py.tissue.simulator import SMALL_DISPLACEMENT_LIMIT
 
@@ -49,12 +50,9 @@ def test_each_suite_scene_meshes_plans_and_runs_the_pipeline(name: str, sensor: 
     # budget; mc_runs=50 validates the best candidate (sampling error ~7 points: a smoke test).
     r = plan_under_uncertainty(
         scene,
-        n_candidates=2,
-        time_budget_s=30.0,
-        seed=0,
-        mc_runs=50,
-        validate_top=1,
-        sensor=sensor,
+        PipelineSettings(
+            n_candidates=2, time_budget_s=30.0, seed=0, mc_runs=50, validate_top=1, sensor=sensor
+        ),
         simulator=sim,
     )
     assert r.candidates, f"{name}: the planner found no plan ({r.planning.message})"
@@ -92,7 +90,7 @@ def test_suite_hexagon_stays_in_the_linear_range_across_its_cutting_force() -> N
     factor = float(np.exp(2.0 * shipped.uncertainty.log_sigma_cutting_force))
     for scene, beyond in ((shipped.with_changes(tissue={"fixed_edges": [2]}), True), (shipped, False)):
         sim = Simulator(scene)
-        plan = plan_candidates(scene, 1, 30.0, seed=0, simulator=sim).plans[0]
+        plan = plan_candidates(scene, PlannerSettings(1, 30.0), seed=0, simulator=sim).plans[0]
         s = sim.nominal_parameters.copy()
         s[3] *= factor
         largest = max(sim.displacement_fraction(y) for y in sim.rollout(plan.states[0], plan.controls, s))
@@ -104,7 +102,9 @@ def test_suite_hexagon_stays_in_the_linear_range_across_its_cutting_force() -> N
 
 def test_an_unreachable_target_is_reported_not_hidden() -> None:
     # The walled scene's target cannot be reached: the pipeline says so instead of failing.
-    r = plan_under_uncertainty(Scene.builtin("walled"), n_candidates=1, time_budget_s=2.0, seed=0, mc_runs=50)
+    r = plan_under_uncertainty(
+        Scene.builtin("walled"), PipelineSettings(n_candidates=1, time_budget_s=2.0, seed=0, mc_runs=50)
+    )
     assert not r.candidates and r.best is None and r.planning.status == "no_plan"
 
 

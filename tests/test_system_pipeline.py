@@ -21,8 +21,10 @@ from needle_py import Scene
 from needle_py.apps.cli import _load_manipulation, main
 from needle_py.output.report import register_system_figure, result_dict, save_pipeline_result
 from needle_py.pipeline.results import CANDIDATE_FIELDS, RESULT_FIELDS
+from needle_py.pipeline import EvaluationSettings, PipelineSettings, SystemPipelineSettings
 from needle_py.pipeline.workflow import evaluate_plans, plan_under_uncertainty
 from needle_py.planning.planner import Plan, SystemPlannerSettings
+from needle_py.refinement import RefinementSettings
 from needle_py.systems.manipulation import ManipulationScene
 from needle_py.validation.montecarlo import monte_carlo
 from system_cases import STRAIGHT, PointRobot
@@ -35,7 +37,11 @@ RUNS = 300
 
 def _run(executor=None):
     return plan_under_uncertainty(
-        PointRobot(), 3, 60.0, 1, mc_runs=RUNS, validate_top=2, planner=PLANNER, executor=executor
+        PointRobot(),
+        SystemPipelineSettings(
+            n_candidates=3, time_budget_s=60.0, seed=1, mc_runs=RUNS, validate_top=2, planner=PLANNER
+        ),
+        executor=executor,
     )
 
 
@@ -75,14 +81,16 @@ def test_evaluate_plans_on_a_system_validates_all_and_chooses_the_best(robot_res
     robot = robot_result.simulator
     # The straight plan passes 0.08 above the box (estimate ~0.67); the planned ones ~1.
     plans = [Plan.from_controls(robot, STRAIGHT), *robot_result.planning.plans]
-    r = evaluate_plans(robot, plans, mc_runs=200, seed=4)
+    r = evaluate_plans(robot, plans, EvaluationSettings(mc_runs=200, seed=4))
     estimates = [c.probability for c in r.candidates]
     assert min(estimates) < 0.9 < max(estimates)
     assert r.chosen == int(np.argmax(estimates)) and r.chosen != 0
     assert all(c.validation is not None and c.validation.seed == 4 for c in r.candidates)
     assert r.candidates[r.chosen].validation.success_rate > r.candidates[0].validation.success_rate
     with pytest.raises(ValueError, match=r"plans\[0\]"):
-        evaluate_plans(robot, [Plan(np.zeros((2, 3)), np.zeros((3, 2)), [None] * 3)], mc_runs=0)
+        evaluate_plans(
+            robot, [Plan(np.zeros((2, 3)), np.zeros((3, 2)), [None] * 3)], EvaluationSettings(mc_runs=0)
+        )
 
 
 def test_a_system_run_writes_its_report(robot_result, tmp_path) -> None:
@@ -129,7 +137,7 @@ def test_a_registered_system_figure_draws_the_chosen_plans_end(robot_result, tmp
 
     register_system_figure(FiguredRobot, figure)
     robot = FiguredRobot()
-    r = evaluate_plans(robot, robot_result.planning.plans, mc_runs=0)
+    r = evaluate_plans(robot, robot_result.planning.plans, EvaluationSettings(mc_runs=0))
     files = save_pipeline_result(r, tmp_path)
     assert files["scene"].name == "scene.png" and (tmp_path / "scene.png").read_bytes() == b"png"
     [(system, state, states, title)] = calls
@@ -164,32 +172,47 @@ def test_equal_seeds_give_equal_results_at_1_and_2_worker_processes(robot_result
     "option, value",
     [
         ("rigid_planning", True),
-        ("refine", lambda plan, sim: plan),
+        ("refinement", RefinementSettings()),
         ("solver", "full"),
         ("simulator", object()),
     ],
 )
 def test_needle_only_options_for_a_system_name_the_option(option, value) -> None:
     with pytest.raises(ValueError, match=f"^{option}: only for the needle"):
-        plan_under_uncertainty(PointRobot(), 2, 5.0, 0, **{option: value})
+        if option == "simulator":
+            plan_under_uncertainty(
+                PointRobot(), SystemPipelineSettings(n_candidates=2, time_budget_s=5.0), simulator=value
+            )
+        plan_under_uncertainty(
+            PointRobot(), PipelineSettings(n_candidates=2, time_budget_s=5.0, **{option: value})
+        )
 
 
 def test_evaluate_plans_refuses_needle_options_and_foreign_sensors(robot_result) -> None:
     robot, plans = robot_result.simulator, robot_result.planning.plans
     for option, value in (("model_simulator", robot), ("solver", "condensed")):
         with pytest.raises(ValueError, match=f"^{option}: only for the needle"):
-            evaluate_plans(robot, plans, mc_runs=0, **{option: value})
+            if option == "model_simulator":
+                evaluate_plans(robot, plans, EvaluationSettings(mc_runs=0), model_simulator=value)
+            evaluate_plans(robot, plans, EvaluationSettings(mc_runs=0, **{option: value}))
     with pytest.raises(ValueError, match="^sensor"):
-        evaluate_plans(robot, plans, sensor="tissue", mc_runs=0)
+        evaluate_plans(robot, plans, EvaluationSettings(sensor="tissue", mc_runs=0))
     with pytest.raises(ValueError, match="^sensor"):
-        plan_under_uncertainty(robot, 2, 5.0, 0, sensor="world")
+        plan_under_uncertainty(
+            robot, SystemPipelineSettings(n_candidates=2, time_budget_s=5.0, seed=0, sensor="world")
+        )
 
 
 def test_the_planner_option_is_for_systems_only() -> None:
     with pytest.raises(ValueError, match="^planner"):
-        plan_under_uncertainty(Scene.builtin("small"), 2, 5.0, 0, planner=PLANNER)
+        plan_under_uncertainty(
+            Scene.builtin("small"), SystemPipelineSettings(n_candidates=2, time_budget_s=5.0, planner=PLANNER)
+        )
     with pytest.raises(ValueError, match="^planner"):
-        plan_under_uncertainty(PointRobot(), 2, 5.0, 0, planner={"max_stages": 3})
+        plan_under_uncertainty(
+            PointRobot(),
+            SystemPipelineSettings(n_candidates=2, time_budget_s=5.0, seed=0, planner={"max_stages": 3}),
+        )
 
 
 # -- needle-plan run manipulation ------------------------------------------------------------------

@@ -10,8 +10,8 @@ one call) → ``output`` (figures, report) → ``apps`` (experiments, CLI). ``co
 
 The whole method, on the default scene::
 
-    from needle_py import Scene, plan_under_uncertainty
-    result = plan_under_uncertainty(Scene.default(), seed=0)
+    from needle_py import PipelineSettings, Scene, plan_under_uncertainty
+    result = plan_under_uncertainty(Scene.default(), PipelineSettings(seed=0))
     print(result.best.probability, result.best.validation)
 """
 
@@ -27,7 +27,14 @@ from .estimation import (
     plan_success_probability,
 )
 from .output import save_pipeline_result
-from .pipeline import PipelineResult, evaluate_plans, plan_under_uncertainty
+from .pipeline import (
+    EvaluationSettings,
+    PipelineResult,
+    PipelineSettings,
+    SystemPipelineSettings,
+    evaluate_plans,
+    plan_under_uncertainty,
+)
 from .planning import (
     Plan,
     PlannerSettings,
@@ -45,11 +52,13 @@ __version__ = "0.1.0"
 
 
 __all__ = [
+    "EvaluationSettings",
     "Linearization",
     "MonteCarloResult",
     "NeedleSystem",
     "Outcome",
     "PipelineResult",
+    "PipelineSettings",
     "Plan",
     "PlanController",
     "PlannerSettings",
@@ -61,6 +70,7 @@ __all__ = [
     "Simulator",
     "State",
     "System",
+    "SystemPipelineSettings",
     "SystemPlannerSettings",
     "check_system",
     "design_controller",

@@ -174,34 +174,36 @@ def _run_pipeline(scene: Scene, args: argparse.Namespace) -> int:
     from ..pipeline.workflow import plan_under_uncertainty
 
     out = _output_dir(args.out)
-    refine = None
-    if getattr(args, "refine", False):
-        from ..refinement.sequential_convex import refine as refine_plan
-
-        def refine(plan: Any, sim: Any) -> Any:
-            return refine_plan(plan, sim, noise_model=args.noise_model).plan
-
+    settings = _pipeline_settings(args)
     with _executor(args) as executor:
-        result = plan_under_uncertainty(
-            scene,
-            args.n_plans,
-            args.budget,
-            args.seed,
-            noise_model=args.noise_model,
-            sensor=args.sensor,
-            mc_runs=args.runs,
-            validate_top=args.top,
-            mc_mode=args.mc_mode,
-            rigid_planning=args.rigid,
-            progress=True,
-            refine=refine,
-            solver=args.solver,
-            executor=executor,
-            aim_inside=args.aim_inside,
-        )
+        result = plan_under_uncertainty(scene, settings, executor=executor)
     _summary(result)
     _save(result, out)
     return 0 if result.candidates else 1
+
+
+def _pipeline_settings(args: argparse.Namespace) -> Any:
+    """The :class:`~needle_py.pipeline.settings.PipelineSettings` of the switches; those not given
+    (None) keep the settings' defaults."""
+    from ..pipeline.settings import PipelineSettings
+    from ..refinement.sequential_convex import RefinementSettings
+
+    given = {"sensor": args.sensor, "solver": args.solver, "aim_inside": args.aim_inside}
+    return PipelineSettings(
+        n_candidates=args.n_plans,
+        time_budget_s=args.budget,
+        seed=args.seed,
+        noise_model=args.noise_model,
+        mc_runs=args.runs,
+        validate_top=args.top,
+        mc_mode=args.mc_mode,
+        rigid_planning=args.rigid,
+        refinement=RefinementSettings(noise_model=args.noise_model)
+        if getattr(args, "refine", False)
+        else None,
+        progress=True,
+        **{k: v for k, v in given.items() if v is not None},
+    )
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -259,6 +261,7 @@ def _load_manipulation(arg: str) -> Any:
 
 def _run_manipulation(scene: Any, args: argparse.Namespace) -> int:
     """The pipeline on the manipulation scenario (a System, DESIGN §12)."""
+    from ..pipeline.settings import SystemPipelineSettings
     from ..pipeline.workflow import plan_under_uncertainty
     from ..planning.planner import SystemPlannerSettings
     from ..systems.manipulation import ManipulationSimulator
@@ -278,11 +281,10 @@ def _run_manipulation(scene: Any, args: argparse.Namespace) -> int:
         raise UserError(str(err)) from None
     out = _output_dir(args.out)
     with _executor(args) as executor:
-        result = plan_under_uncertainty(
-            system,
-            args.n_plans,
-            args.budget,
-            args.seed,
+        settings = SystemPipelineSettings(
+            n_candidates=args.n_plans,
+            time_budget_s=args.budget,
+            seed=args.seed,
             noise_model=args.noise_model,
             sensor=args.sensor,
             mc_runs=args.runs,
@@ -290,14 +292,15 @@ def _run_manipulation(scene: Any, args: argparse.Namespace) -> int:
             mc_mode=args.mc_mode,
             progress=True,
             planner=SystemPlannerSettings(**MANIPULATION_PLANNER_OPTIONS),
-            executor=executor,
         )
+        result = plan_under_uncertainty(system, settings, executor=executor)
     _summary(result)
     _save(result, out)
     return 0 if result.candidates else 1
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    from ..pipeline.settings import EvaluationSettings
     from ..pipeline.workflow import evaluate_plans
     from ..planning.planner import load_plans
     from ..tissue.simulator import Simulator
@@ -312,19 +315,17 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     except (OSError, KeyError) as err:
         raise UserError(f"{args.plans}: cannot read plans ({err})") from None
     with _executor(args) as executor:
-        result = evaluate_plans(
-            sim,
-            plans,
+        settings = EvaluationSettings(
             noise_model=args.noise_model,
             sensor=args.sensor,
             mc_runs=args.runs,
             validate_top=args.top,
             mc_mode=args.mc_mode,
             seed=args.seed,
-            progress=True,
             solver=args.solver,
-            executor=executor,
+            progress=True,
         )
+        result = evaluate_plans(sim, plans, settings, executor=executor)
     _summary(result)
     _save(result, out)
     return 0
@@ -396,14 +397,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
-    from ..planning.planner import plan_candidates, save_plans
+    from ..planning.planner import PlannerSettings, plan_candidates, save_plans
 
     scene = _load_scene(args.scene)
     out = _output_file(args.output, ".npz", "--output")
     aim = {} if args.aim_inside is None else {"aim_inside": args.aim_inside}
-    result = plan_candidates(
-        scene, args.n_plans, args.budget, args.seed, rigid=args.rigid, progress=True, **aim
-    )
+    settings = PlannerSettings(args.n_plans, args.budget, progress=True, **aim)
+    result = plan_candidates(scene, settings, seed=args.seed, rigid=args.rigid)
     print(
         f"{result.message} in {result.time_used:.1f} s ({result.iterations} expansions, {result.tree_size} nodes "
         f"in {result.trees} trees{'; rigid tissue' if args.rigid else ''})"
@@ -458,11 +458,58 @@ def _label_option(text: str, option: str) -> int:
         raise UserError(f"{option}: expected an integer label, got {text!r}") from None
 
 
+def _obstacle_labels(items: list[str]) -> dict[int, str]:
+    """``--obstacle LABEL=NAME`` switches as {label: name}."""
+    obstacles: dict[int, str] = {}
+    for item in items:
+        label, sep, obstacle_name = item.partition("=")
+        if not sep or not obstacle_name:
+            raise UserError(f"--obstacle: expected LABEL=NAME, got {item!r}")
+        key = _label_option(label, "--obstacle")
+        if key in obstacles:
+            raise UserError(f"--obstacle: label {key} given twice")
+        obstacles[key] = obstacle_name
+    return obstacles
+
+
+def _nifti_labels(source: Path, args: argparse.Namespace) -> tuple[Any, Any, Any]:
+    """The labels, spacing and origin of ``--slice AXIS:INDEX`` of a NIfTI volume."""
+    from ..tissue.anatomy import load_label_slice
+
+    if args.slice is None:
+        raise UserError("--slice: required for a NIfTI volume (AXIS:INDEX, e.g. k:12)")
+    if args.spacing is not None or args.origin is not None:
+        raise UserError("--spacing: a NIfTI volume has its own spacing and origin")
+    axis, sep, index = args.slice.partition(":")
+    if not sep:
+        raise UserError(f"--slice: expected AXIS:INDEX (e.g. k:12), got {args.slice!r}")
+    image = load_label_slice(source, axis, _label_option(index, "--slice"))
+    return image.labels, image.spacing, image.origin
+
+
+def _npy_labels(source: Path, args: argparse.Namespace) -> tuple[Any, Any, Any]:
+    """The labels of a 2-D ``.npy`` label image, with ``--spacing`` and ``--origin``."""
+    if args.slice is not None:
+        raise UserError("--slice: a .npy file is one 2-D label image")
+    if args.spacing is None:
+        raise UserError("--spacing: required for a .npy label image (SX,SY mm)")
+    try:
+        labels = np.load(source, allow_pickle=False)
+    except Exception as err:
+        raise UserError(f"FILE: cannot read {args.file} ({err})") from None
+    spacing = (
+        _numbers(args.spacing, "--spacing", 2)
+        if "," in args.spacing
+        else _numbers(args.spacing, "--spacing", 1) * 2
+    )
+    origin = _numbers(args.origin, "--origin", 2) if args.origin is not None else (0.0, 0.0)
+    return labels, spacing, origin
+
+
 def cmd_scene_from_labels(args: argparse.Namespace) -> int:
     import warnings
 
     from ..output.plots import save_labels_figure
-    from ..tissue.anatomy import load_label_slice
 
     source = Path(args.file)
     name = source.name.lower()
@@ -473,45 +520,14 @@ def cmd_scene_from_labels(args: argparse.Namespace) -> int:
         raise UserError(f"FILE: not found: {args.file}")
     out = _output_file(args.output, ".toml", "-o")
     figure = out.with_suffix(".png")
-    obstacles: dict[int, str] = {}
-    for item in args.obstacle:
-        label, sep, obstacle_name = item.partition("=")
-        if not sep or not obstacle_name:
-            raise UserError(f"--obstacle: expected LABEL=NAME, got {item!r}")
-        key = _label_option(label, "--obstacle")
-        if key in obstacles:
-            raise UserError(f"--obstacle: label {key} given twice")
-        obstacles[key] = obstacle_name
+    obstacles = _obstacle_labels(args.obstacle)
     entry = _numbers(args.entry, "--entry", 2)
     options = {} if args.element_size is None else {"element_size": args.element_size}
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            if kind == "nifti":
-                if args.slice is None:
-                    raise UserError("--slice: required for a NIfTI volume (AXIS:INDEX, e.g. k:12)")
-                if args.spacing is not None or args.origin is not None:
-                    raise UserError("--spacing: a NIfTI volume has its own spacing and origin")
-                axis, sep, index = args.slice.partition(":")
-                if not sep:
-                    raise UserError(f"--slice: expected AXIS:INDEX (e.g. k:12), got {args.slice!r}")
-                image = load_label_slice(source, axis, _label_option(index, "--slice"))
-                labels, spacing, origin = image.labels, image.spacing, image.origin
-            else:
-                if args.slice is not None:
-                    raise UserError("--slice: a .npy file is one 2-D label image")
-                if args.spacing is None:
-                    raise UserError("--spacing: required for a .npy label image (SX,SY mm)")
-                try:
-                    labels = np.load(source, allow_pickle=False)
-                except Exception as err:
-                    raise UserError(f"FILE: cannot read {args.file} ({err})") from None
-                spacing = (
-                    _numbers(args.spacing, "--spacing", 2)
-                    if "," in args.spacing
-                    else _numbers(args.spacing, "--spacing", 1) * 2
-                )
-                origin = _numbers(args.origin, "--origin", 2) if args.origin is not None else (0.0, 0.0)
+            reader = _nifti_labels if kind == "nifti" else _npy_labels
+            labels, spacing, origin = reader(source, args)
             scene = Scene.from_labels(
                 labels,
                 spacing,

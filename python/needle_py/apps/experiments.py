@@ -25,15 +25,17 @@ from typing import Any
 
 import numpy as np
 
+from .._util.arrays import integer
 from .._util.choices import SENSORS, NoiseModel, Sensor, check_choice
 from .._util.parallel import check_executor
 from .._util.progress import progress_bar
 from ..estimation.constraints import plan_success_probability
 from ..estimation.controller import plan_id
 from ..output.report import save_experiment_report, validation_dict, write_json
+from ..pipeline.settings import PipelineSettings
 from ..pipeline.workflow import assess_plan, plan_under_uncertainty
-from ..planning.planner import Plan, plan_candidates
-from ..refinement.sequential_convex import control_scale, refine
+from ..planning.planner import Plan, PlannerSettings, plan_candidates
+from ..refinement.sequential_convex import RefinementSettings, control_scale, refine
 from ..tissue.scene import Scene
 from ..tissue.simulator import Simulator
 from ..validation.montecarlo import LOOPS, Loop, Mode, MonteCarloRequest, monte_carlo, monte_carlo_many
@@ -44,7 +46,8 @@ METHODS = ("truncated", "boole", "lqgmp")
 def _plans(
     scene: Scene, sim: Simulator, n_plans: int, budget: float, seed: int, progress: bool
 ) -> list[Plan]:
-    plans = plan_candidates(scene, n_plans, budget, seed, simulator=sim, progress=progress).plans
+    settings = PlannerSettings(n_plans, budget, progress=progress)
+    plans = plan_candidates(scene, settings, seed=seed, simulator=sim).plans
     if not plans:
         raise ValueError(f"scene {scene.name!r}: the planner found no plan in {budget:.0f} s")
     return plans
@@ -365,19 +368,17 @@ def deformation(
     for k in range(seeds):
         for rigid in (False, True):
             closed = "closed" in loops
-            r = plan_under_uncertainty(
-                scene,
-                n_plans,
-                budget,
-                seed + k,
+            settings = PipelineSettings(
+                n_candidates=n_plans,
+                time_budget_s=budget,
+                seed=seed + k,
                 mc_runs=runs if closed else 0,
                 validate_top=1 if closed else 0,
                 rigid_planning=rigid,
-                simulator=sim,
                 progress=progress,
-                executor=executor,
-                sensor=sensor,
+                **({} if sensor is None else {"sensor": sensor}),
             )
+            r = plan_under_uncertainty(scene, settings, simulator=sim, executor=executor)
             b = r.best
             mc_seed = seed + k + 1  # plan_under_uncertainty's Monte-Carlo seed
             base = {
@@ -561,9 +562,10 @@ def selection(
     check_executor(executor)
     scene = scene or Scene.default()
     sim = Simulator(scene)
-    r = plan_under_uncertainty(
-        scene, n_plans, budget, seed, mc_runs=0, validate_top=0, simulator=sim, progress=progress
+    settings = PipelineSettings(
+        n_candidates=n_plans, time_budget_s=budget, seed=seed, mc_runs=0, validate_top=0, progress=progress
     )
+    r = plan_under_uncertainty(scene, settings, simulator=sim)
     if not r.candidates:
         raise ValueError("the planner found no plan")
     best = r.best
@@ -575,7 +577,7 @@ def selection(
         executor,
         progress,
     )
-    for (name, c), mc in zip(picks.items(), validations):
+    for (name, c), mc in zip(picks.items(), validations, strict=True):
         records[name] = {
             "index": c.index,
             "estimate": c.probability,
@@ -632,7 +634,8 @@ def softness(
     for f in factors:
         scene = base.replace_tissue(youngs_modulus=e0 * f)
         sim = Simulator(scene)
-        plans = plan_candidates(scene, n_plans, budget, seed, simulator=sim, progress=progress).plans
+        settings = PlannerSettings(n_plans, budget, progress=progress)
+        plans = plan_candidates(scene, settings, seed=seed, simulator=sim).plans
         rows = [
             evaluate_row(sim, p, "persistent", ("persistent",), runs, seed + 1, executor=executor)
             for p in plans
@@ -825,11 +828,10 @@ def refinement_experiment(
     n_runs: int,
     seed: int,
     *,
-    noise_model: NoiseModel = "persistent",
+    settings: RefinementSettings | None = None,
     mode: Mode = "persistent",
     progress: bool = False,
     executor: Executor | None = None,
-    **refine_options: Any,
 ) -> list[RefinementRow]:
     """Refine each plan and validate the original and the refined plan by closed-loop Monte Carlo.
 
@@ -842,8 +844,9 @@ def refinement_experiment(
     seed : int
         Seed of both Monte-Carlo runs of each plan (the same for the original and the refined
         plan, so that their difference is not drowned in sampling noise).
-    noise_model : {"persistent", "per_stage"}
-        Of the controllers (and of the refinement's estimates).
+    settings : RefinementSettings, optional
+        Of :func:`~needle_py.refinement.sequential_convex.refine` (None: its defaults); its
+        ``noise_model`` is that of the controllers (and of the refinement's estimates).
     mode : {"persistent", "per_stage"}
         How Monte Carlo draws the tissue parameters.
     progress : bool
@@ -851,9 +854,6 @@ def refinement_experiment(
     executor : concurrent.futures.Executor, optional
         Runs the Monte Carlos' chunks (both versions of a plan as one set of tasks); the same
         results as this process.
-    refine_options
-        Passed to :func:`~needle_py.refinement.sequential_convex.refine`.
-
     Returns
     -------
     list of RefinementRow
@@ -861,14 +861,13 @@ def refinement_experiment(
     """
     if not isinstance(plans, (list, tuple)) or not all(isinstance(p, Plan) for p in plans):
         raise ValueError("plans: expected a list of Plan")
-    if isinstance(n_runs, bool) or not isinstance(n_runs, (int, np.integer)) or n_runs < 1:
-        raise ValueError(f"n_runs: must be a positive integer, got {n_runs!r}")
+    integer("n_runs", n_runs, minimum=1)
     check_executor(executor)
     scale = control_scale(sim.scene)
     rows = []
     bar = progress_bar(len(plans), "refine + Monte Carlo", "plan", progress)
     for i, plan in enumerate(plans):
-        r = refine(plan, sim, noise_model=noise_model, **refine_options)
+        r = refine(plan, sim, settings)
         versions = [(r.initial_plan, r.initial_controller)] + ([(r.plan, r.controller)] if r.accepted else [])
         validations = monte_carlo_many(
             [MonteCarloRequest(sim, p, c, n_runs, seed, mode) for p, c in versions], executor
@@ -1048,6 +1047,129 @@ def _point(v: dict[str, Any] | None) -> tuple[float, float, float] | None:
     return None if v is None else (v["success_rate"], *v["interval"])
 
 
+def _suite_scenes(
+    out: Path, todo: list[Scene], settings: dict[str, Any], progress: bool, executor: Executor | None
+) -> tuple[list[dict[str, Any]], list[str]]:
+    """Each scene's results (kept from ``out``'s folder when complete for these settings, else
+    computed) and the names of those kept."""
+    results = []
+    kept = []
+    bar = progress_bar(len(todo), "suite", "scene", progress)
+    for sc in todo:
+        folder = out / sc.name
+        old = _read_json(folder / "result.json")
+        if (
+            isinstance(old, dict)
+            and old.get("complete") is True
+            and old.get("settings") == settings
+            and old.get("fingerprint") == sc.fingerprint()
+        ):
+            results.append(old)
+            kept.append(sc.name)
+        else:
+            if progress:
+                bar.write(f"suite: scene {sc.name}")
+            results.append(suite_scene(folder, sc, settings, progress, executor))
+        bar.update(1)
+    bar.close()
+    return results, kept
+
+
+def _pick(r: dict[str, Any], sensor_name: str, loop: str, s: int) -> dict[str, dict[str, Any]]:
+    """A scene result's deformation records of one sensor, loop and seed, by model."""
+    return {
+        rec["model"]: rec for rec in r["deformation"][sensor_name] if rec["seed"] == s and rec["loop"] == loop
+    }
+
+
+def _suite_series(
+    results: list[dict[str, Any]], loops: Sequence[Loop], runs_of: list[int]
+) -> tuple[dict[str, list[Any]], dict[str, list[str]]]:
+    """The suite figure's series (validated success per scene) and its panels (one per loop)."""
+    # The open loop reads no sensor: one row per seed where both sensors chose the same plans, else
+    # one per sensor's choice.
+    first, other = SUITE_SENSORS
+    series: dict[str, list[Any]] = {}
+    panels: dict[str, list[str]] = {}
+    for loop in loops:
+        for sensor_name in SUITE_SENSORS:
+            for model in ("deformable", "rigid"):
+                for run_seed in runs_of:
+                    shared = loop == "open" and all(
+                        _pick(r, first, loop, run_seed)[model]["plan"]
+                        == _pick(r, other, loop, run_seed)[model]["plan"]
+                        for r in results
+                    )
+                    if shared and sensor_name == other:
+                        continue  # the first sensor's series holds these very validations
+                    name = (
+                        f"{model}, {sensor_name} sensor, seed {run_seed}"
+                        if loop == "closed"
+                        else f"{model}, both sensors' plan, seed {run_seed}"
+                        if shared
+                        else f"{model}, plan chosen with {sensor_name} sensor, seed {run_seed}"
+                    )
+                    series[name] = [
+                        _point(_pick(r, sensor_name, loop, run_seed)[model]["validation"]) for r in results
+                    ]
+                    panels.setdefault(
+                        "closed loop (LQG feedback)" if loop == "closed" else "open loop (nominal controls)",
+                        [],
+                    ).append(name)
+    return series, panels
+
+
+def _suite_rows(
+    results: list[dict[str, Any]], loops: Sequence[Loop], runs_of: list[int]
+) -> tuple[list[list[Any]], list[list[Any]], dict[str, Any]]:
+    """The report's deformation rows, accuracy rows and the truncated estimate's error over the suite."""
+    first, other = SUITE_SENSORS
+    rows, acc_rows = [], []
+    all_truncated: dict[str, list[float]] = {x: [] for x in SUITE_SENSORS}
+    all_truth: dict[str, list[float]] = {x: [] for x in SUITE_SENSORS}
+    for r in results:
+        for loop in loops:
+            for run_seed in runs_of:
+                same = all(
+                    _pick(r, first, loop, run_seed)[m]["plan"] == _pick(r, other, loop, run_seed)[m]["plan"]
+                    for m in ("deformable", "rigid")
+                )
+                for sensor_name in SUITE_SENSORS if loop == "closed" or not same else (first,):
+                    p = _pick(r, sensor_name, loop, run_seed)
+                    d, g = p["deformable"]["validation"], p["rigid"]["validation"]
+                    label = (
+                        f"closed, {sensor_name} imaging"
+                        if loop == "closed"
+                        else "open (both sensors' plan)"
+                        if same
+                        else f"open, plan chosen with {sensor_name}"
+                    )
+                    rows.append(
+                        [
+                            r["scene"],
+                            r["nodes"],
+                            label,
+                            run_seed,
+                            _rate(d) if d else "no plan",
+                            _rate(g) if g else "no plan",
+                            _comparison(d, g),
+                        ]
+                    )
+        for sensor_name in SUITE_SENSORS:
+            sel = [row for row in r["accuracy"]["rows"] if row["sensor"] == sensor_name]
+            truth = [row["mc_persistent"]["success_rate"] for row in sel]
+            all_truth[sensor_name] += truth
+            all_truncated[sensor_name] += [row["truncated"] for row in sel]
+            stats = {m: error_stats([row[m] for row in sel], truth) if truth else None for m in METHODS}
+            acc_rows.append(
+                [r["scene"], sensor_name, len(truth)]
+                + [stats[m]["mae"] if stats[m] else "—" for m in METHODS]
+                + [stats["truncated"]["bias"] if stats["truncated"] else "—"]
+            )
+    overall = {x: error_stats(all_truncated[x], all_truth[x]) for x in SUITE_SENSORS if all_truth[x]}
+    return rows, acc_rows, overall
+
+
 def suite(
     out: Path,
     seed: int = 0,
@@ -1085,8 +1207,7 @@ def suite(
     names = [s.name for s in todo]
     if len(set(names)) != len(names):
         raise ValueError(f"scenes: names must be distinct (they name the folders), got {names}")
-    if isinstance(seeds, bool) or not isinstance(seeds, (int, np.integer)) or seeds < 1:
-        raise ValueError(f"seeds: must be an integer >= 1, got {seeds!r}")
+    integer("seeds", seeds, minimum=1)
     # open_loop_choice: scenes run when the open loop reused the closed loop's plan are not kept.
     settings = {
         "seed": int(seed),
@@ -1099,107 +1220,10 @@ def suite(
         "accuracy_sensors": list(SUITE_SENSORS),
     }
     out.mkdir(parents=True, exist_ok=True)
-    results = []
-    kept = []
-    bar = progress_bar(len(todo), "suite", "scene", progress)
-    for sc in todo:
-        folder = out / sc.name
-        old = _read_json(folder / "result.json")
-        if (
-            isinstance(old, dict)
-            and old.get("complete") is True
-            and old.get("settings") == settings
-            and old.get("fingerprint") == sc.fingerprint()
-        ):
-            results.append(old)
-            kept.append(sc.name)
-        else:
-            if progress:
-                bar.write(f"suite: scene {sc.name}")
-            results.append(suite_scene(folder, sc, settings, progress, executor))
-        bar.update(1)
-    bar.close()
-
-    def pick(r: dict[str, Any], sensor_name: str, loop: str, s: int) -> dict[str, dict[str, Any]]:
-        return {
-            rec["model"]: rec
-            for rec in r["deformation"][sensor_name]
-            if rec["seed"] == s and rec["loop"] == loop
-        }
-
-    # The open loop reads no sensor: one row per seed where both sensors chose the same plans, else
-    # one per sensor's choice.
-    first, other = SUITE_SENSORS
-    rows, acc_rows = [], []
-    series: dict[str, list[Any]] = {}
-    panels: dict[str, list[str]] = {}
-    for loop in loops:
-        for sensor_name in SUITE_SENSORS:
-            for model in ("deformable", "rigid"):
-                for k in range(seeds):
-                    shared = loop == "open" and all(
-                        pick(r, first, loop, seed + k)[model]["plan"]
-                        == pick(r, other, loop, seed + k)[model]["plan"]
-                        for r in results
-                    )
-                    if shared and sensor_name == other:
-                        continue  # the first sensor's series holds these very validations
-                    name = (
-                        f"{model}, {sensor_name} sensor, seed {seed + k}"
-                        if loop == "closed"
-                        else f"{model}, both sensors' plan, seed {seed + k}"
-                        if shared
-                        else f"{model}, plan chosen with {sensor_name} sensor, seed {seed + k}"
-                    )
-                    series[name] = [
-                        _point(pick(r, sensor_name, loop, seed + k)[model]["validation"]) for r in results
-                    ]
-                    panels.setdefault(
-                        "closed loop (LQG feedback)" if loop == "closed" else "open loop (nominal controls)",
-                        [],
-                    ).append(name)
-    all_truncated: dict[str, list[float]] = {x: [] for x in SUITE_SENSORS}
-    all_truth: dict[str, list[float]] = {x: [] for x in SUITE_SENSORS}
-    for r in results:
-        for loop in loops:
-            for k in range(seeds):
-                same = all(
-                    pick(r, first, loop, seed + k)[m]["plan"] == pick(r, other, loop, seed + k)[m]["plan"]
-                    for m in ("deformable", "rigid")
-                )
-                for sensor_name in SUITE_SENSORS if loop == "closed" or not same else (first,):
-                    p = pick(r, sensor_name, loop, seed + k)
-                    d, g = p["deformable"]["validation"], p["rigid"]["validation"]
-                    label = (
-                        f"closed, {sensor_name} imaging"
-                        if loop == "closed"
-                        else "open (both sensors' plan)"
-                        if same
-                        else f"open, plan chosen with {sensor_name}"
-                    )
-                    rows.append(
-                        [
-                            r["scene"],
-                            r["nodes"],
-                            label,
-                            seed + k,
-                            _rate(d) if d else "no plan",
-                            _rate(g) if g else "no plan",
-                            _comparison(d, g),
-                        ]
-                    )
-        for sensor_name in SUITE_SENSORS:
-            sel = [row for row in r["accuracy"]["rows"] if row["sensor"] == sensor_name]
-            truth = [row["mc_persistent"]["success_rate"] for row in sel]
-            all_truth[sensor_name] += truth
-            all_truncated[sensor_name] += [row["truncated"] for row in sel]
-            stats = {m: error_stats([row[m] for row in sel], truth) if truth else None for m in METHODS}
-            acc_rows.append(
-                [r["scene"], sensor_name, len(truth)]
-                + [stats[m]["mae"] if stats[m] else "—" for m in METHODS]
-                + [stats["truncated"]["bias"] if stats["truncated"] else "—"]
-            )
-    overall = {x: error_stats(all_truncated[x], all_truth[x]) for x in SUITE_SENSORS if all_truth[x]}
+    results, kept = _suite_scenes(out, todo, settings, progress, executor)
+    runs_of = [seed + k for k in range(seeds)]
+    series, panels = _suite_series(results, loops, runs_of)
+    rows, acc_rows, overall = _suite_rows(results, loops, runs_of)
     plots.save_success_by_scene_figure(
         out / "suite.png",
         names,

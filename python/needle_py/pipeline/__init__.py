@@ -1,7 +1,7 @@
 """The whole method in one call: plan candidates, linearise each, give it an LQG controller,
 estimate its probability of success, choose the best and validate it by closed-loop Monte Carlo::
 
-    result = plan_under_uncertainty(Scene.default())      # PipelineResult
+    result = plan_under_uncertainty(Scene.default(), PipelineSettings(seed=0))   # PipelineResult
     result.best.probability, result.best.validation
 
 :func:`evaluate_plans` runs the same stages on plans made elsewhere; :class:`PipelineResult` and its
@@ -9,6 +9,7 @@ estimate its probability of success, choose the best and validate it by closed-l
 """
 
 from .results import CANDIDATE_FIELDS, RESULT_FIELDS, Candidate, PipelineResult
+from .settings import EvaluationSettings, PipelineSettings, SystemPipelineSettings
 from .workflow import (
     assess_plan,
     evaluate_plans,
@@ -20,8 +21,11 @@ from .workflow import (
 __all__ = [
     "CANDIDATE_FIELDS",
     "Candidate",
+    "EvaluationSettings",
     "PipelineResult",
+    "PipelineSettings",
     "RESULT_FIELDS",
+    "SystemPipelineSettings",
     "assess_plan",
     "evaluate_plans",
     "plan_under_uncertainty",

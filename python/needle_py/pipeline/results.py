@@ -24,10 +24,12 @@ RESULT_FIELDS: dict[str, str] = {
     "``scene`` attribute when it has a name and a fingerprint(), else the system's class name and a "
     "null fingerprint",
     "system": "class name of the simulator: Simulator (the needle) or the System's",
-    "settings": "the arguments of the run: n_candidates, time_budget_s, seed, noise_model, sensor, "
-    "mc_runs, validate_top, mc_mode, rigid_planning, refined, solver (these three null for a "
-    "System); aim_inside when the run planned a needle scene; for a System also planner (max_iterations, max_stages, n_controls, "
-    "min_final_distance of plan_system)",
+    "settings": "what the run was asked for: dataclasses.asdict of its PipelineSettings / "
+    "SystemPipelineSettings (EvaluationSettings for evaluate_plans), planner (the RRT's settings as run) "
+    "and refinement nested, the sensor and validate_top as resolved, plus refined; the keys readers use: "
+    "n_candidates, time_budget_s, seed, noise_model, sensor, mc_runs, validate_top, mc_mode, "
+    "rigid_planning, refined, solver (these three null for a System), aim_inside for a needle scene, "
+    "planner (max_iterations, max_stages, n_controls, min_final_distance, ... of the search)",
     "timings_s": "wall time per phase: planning, linearisation, design, estimation (truncated), baselines "
     "(Boole and LQG-MP estimates), validation, total",
     "planning": "status (found / partial / no_plan), message, plans, tree_size, iterations, time_to_first_s",

@@ -10,23 +10,14 @@ from __future__ import annotations
 
 import time
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from concurrent.futures import Executor
-from dataclasses import replace
+from dataclasses import asdict
 from typing import Any
 
 import numpy as np
 
-from .._util.choices import (
-    DEFAULT_SENSOR,
-    NOISE_MODELS,
-    SENSORS,
-    SOLVERS,
-    NoiseModel,
-    Sensor,
-    Solver,
-    check_choice,
-)
+from .._util.choices import DEFAULT_SENSOR, SENSORS, NoiseModel, Sensor, check_choice
 from .._util.parallel import check_executor
 from .._util.progress import progress_iter
 from ..contract import System, check_system
@@ -34,18 +25,13 @@ from ..estimation.constraints import plan_success_probability
 from ..estimation.controller import PlanController, design_controller
 from ..estimation.linearization import linearize
 from ..estimation.probability import ProbabilityResult
-from ..planning.planner import (
-    Plan,
-    PlannerSettings,
-    PlanningResult,
-    SystemPlannerSettings,
-    plan_candidates,
-    plan_system,
-)
+from ..planning.planner import Plan, PlanningResult, plan_candidates, plan_system
+from ..refinement.sequential_convex import refine
 from ..tissue.scene import Scene
 from ..tissue.simulator import SMALL_DISPLACEMENT_LIMIT, Simulator
 from ..validation.montecarlo import MonteCarloRequest, monte_carlo_many
 from .results import Candidate, PipelineResult
+from .settings import EvaluationSettings, PipelineSettings, SystemPipelineSettings, foreign_field
 
 
 def assess_plan(
@@ -86,23 +72,10 @@ def assess_plan(
 
 def plan_under_uncertainty(
     scene_or_system: Scene | System,
-    n_candidates: int = 20,
-    time_budget_s: float = 60.0,
-    seed: int = 0,
+    settings: PipelineSettings | SystemPipelineSettings | None = None,
     *,
-    noise_model: NoiseModel = "persistent",
-    sensor: Sensor | str | None = None,
-    mc_runs: int = 2000,
-    validate_top: int = 3,
-    mc_mode: NoiseModel = "persistent",
-    rigid_planning: bool = False,
     simulator: Simulator | None = None,
-    progress: bool = False,
-    refine: Callable[[Plan, Simulator], Plan] | None = None,
-    solver: Solver | None = None,
-    planner: SystemPlannerSettings | None = None,
     executor: Executor | None = None,
-    aim_inside: bool | None = None,
 ) -> PipelineResult:
     """Plan, estimate, choose and validate (the published method, end to end).
 
@@ -112,142 +85,81 @@ def plan_under_uncertainty(
         A needle :class:`~needle_py.tissue.scene.Scene` (planned by :class:`~needle_py.planning.planner.RrtPlanner`
         through the Rust simulator), or any :class:`~needle_py.contract.System` (planned by
         :func:`~needle_py.planning.planner.plan_system`, everything else on the generic paths, DESIGN §12).
-    n_candidates : int
-        Distinct candidate plans wanted from the RRT, >= 1.
-    time_budget_s : float
-        Planner's wall-time budget, s.
-    seed : int
-        Seeds the planner; the Monte-Carlo runs use ``seed + 1``.
-    noise_model : {"persistent", "per_stage"}
-        Model the controller and the estimate are built on.
-    sensor : str, optional
-        The needle's "world" (default, :data:`~needle_py._util.choices.DEFAULT_SENSOR`) or "tissue"; one of ``system.sensors`` for a System (default
-        the first).
-    mc_runs : int
-        Closed-loop runs per validated plan (0: no validation).
-    validate_top : int
-        How many of the best-estimated candidates to validate (>= 1 when mc_runs > 0).
-    mc_mode : {"persistent", "per_stage"}
-        How the Monte Carlo draws the persistent parameters.
-    rigid_planning : bool
-        Needle only. Plan, linearise and estimate in rigid tissue (the baseline that ignores
-        deformation); the validation still runs in the deforming tissue.
+    settings : PipelineSettings or SystemPipelineSettings, optional
+        What the run is asked for (where every option is described): :class:`PipelineSettings` for a
+        Scene, :class:`SystemPipelineSettings` for a System; None: that class's defaults. The other
+        class is a ValueError naming its first option the problem does not take (or "settings").
     simulator : Simulator, optional
-        Needle only. A simulator of ``scene`` to reuse.
-    refine : callable, optional
-        Needle only. ``refine(plan, sim) -> plan`` applied to every candidate before it is assessed.
-    solver : {"condensed", "full"}, optional
-        Needle only (default "condensed"). How the validation's Monte Carlo solves the tissue
-        (DESIGN §11; equal to round-off).
-    planner : SystemPlannerSettings, optional
-        System only: the RRT's settings (default ``SystemPlannerSettings()``); its ``n_plans`` and
-        ``time_budget_s`` are replaced by ``n_candidates`` and ``time_budget_s``.
+        Needle only. A simulator of the scene to reuse (deforming).
     executor : concurrent.futures.Executor, optional
         Runs the validation's Monte-Carlo chunks (a process pool, a Dask cluster's
         ``Client.get_executor()``); the results equal the local run's bit for bit.
-    aim_inside : bool, optional
-        Needle only. Deepen the plans into the target (:attr:`~needle_py.planning.planner.PlannerSettings.aim_inside`;
-        None: its default, on).
-
-    A needle-only option given for a System, or ``planner`` for a Scene, is a ValueError naming it.
     """
-    for name, value, low in (
-        ("n_candidates", n_candidates, 1),
-        ("mc_runs", mc_runs, 0),
-        ("validate_top", validate_top, 0),
-    ):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-            raise ValueError(f"{name}: must be an integer >= {low}, got {value!r}")
-    if mc_runs > 0 and validate_top < 1:
-        raise ValueError("validate_top: must be >= 1 when mc_runs > 0")
-    check_choice("noise_model", noise_model, NOISE_MODELS)
-    check_choice("mc_mode", mc_mode, NOISE_MODELS)
     check_executor(executor)
     if isinstance(scene_or_system, Simulator):
         raise ValueError("scene_or_system: give the needle's Scene (and its Simulator as simulator=)")
-    if not isinstance(scene_or_system, Scene):
-        _refuse_needle_options(
-            rigid_planning=rigid_planning,
-            simulator=simulator,
-            refine=refine,
-            solver=solver,
-            aim_inside=aim_inside,
+    needle = isinstance(scene_or_system, Scene)
+    expected = PipelineSettings if needle else SystemPipelineSettings
+    settings = expected() if settings is None else settings
+    if not isinstance(settings, expected):
+        if not isinstance(settings, (PipelineSettings, SystemPipelineSettings)):
+            raise ValueError(f"settings: expected {expected.__name__}, got {type(settings).__name__}")
+        name = foreign_field(settings, expected)
+        if name == "settings":
+            raise ValueError(f"settings: expected {expected.__name__}, got {type(settings).__name__}")
+        raise ValueError(
+            f"{name}: only for the needle simulator (a System is planned, estimated and validated on the "
+            "generic paths, DESIGN §12)"
+            if needle is False
+            else f"{name}: only for a System (a needle Scene is planned by RrtPlanner)"
         )
-        return _plan_system_under_uncertainty(
-            scene_or_system,
-            n_candidates,
-            time_budget_s,
-            seed,
-            noise_model,
-            sensor,
-            mc_runs,
-            validate_top,
-            mc_mode,
-            progress,
-            planner,
-            executor,
-        )
-    if planner is not None:
-        raise ValueError("planner: only for a System (a needle Scene is planned by RrtPlanner)")
-    scene = scene_or_system
-    sensor = DEFAULT_SENSOR if sensor is None else sensor
-    solver = "condensed" if solver is None else solver
-    aim_inside = PlannerSettings.aim_inside if aim_inside is None else aim_inside
-    check_choice("sensor", sensor, SENSORS)
-    check_choice("solver", solver, SOLVERS)
-    settings = {
-        "n_candidates": int(n_candidates),
-        "time_budget_s": float(time_budget_s),
-        "seed": int(seed),
-        "noise_model": noise_model,
-        "sensor": sensor,
-        "mc_runs": int(mc_runs),
-        "validate_top": int(validate_top),
-        "mc_mode": mc_mode,
-        "rigid_planning": bool(rigid_planning),
-        "refined": refine is not None,
-        "solver": solver,
-        "aim_inside": aim_inside,
-    }
+    if not needle:
+        if simulator is not None:
+            raise ValueError(_NEEDLE_ONLY.format(name="simulator"))
+        return _plan_system_under_uncertainty(scene_or_system, settings, executor)
+    return _plan_needle_under_uncertainty(scene_or_system, settings, simulator, executor)
+
+
+#: What a needle-only option given for a System says.
+_NEEDLE_ONLY = (
+    "{name}: only for the needle simulator (a System is planned, estimated and validated on the "
+    "generic paths, DESIGN §12)"
+)
+
+
+def _plan_needle_under_uncertainty(
+    scene: Scene, settings: PipelineSettings, simulator: Simulator | None, executor: Executor | None
+) -> PipelineResult:
+    """:func:`plan_under_uncertainty` for a needle Scene: :func:`plan_candidates` (refined with
+    ``settings.refinement``), then :func:`evaluate_plans`."""
+    s = settings
     t_start = time.perf_counter()
     sim = simulator if simulator is not None else Simulator(scene)
     if sim.rigid:
         raise ValueError("simulator: must model deformation (rigid_planning=True plans without it)")
     t0 = time.perf_counter()
-    planner_sim = Simulator(scene, rigid=True) if rigid_planning else sim
-    planning = plan_candidates(
-        scene,
-        n_candidates,
-        time_budget_s,
-        seed,
-        rigid=rigid_planning,
-        simulator=planner_sim,
-        progress=progress,
-        aim_inside=aim_inside,
-    )
+    planner_sim = Simulator(scene, rigid=True) if s.rigid_planning else sim
+    assert s.planner is not None  # resolved by PipelineSettings
+    planning = plan_candidates(scene, s.planner, seed=s.seed, rigid=s.rigid_planning, simulator=planner_sim)
     plans = list(planning.plans)
-    if refine is not None:
-        plans = [refine(p, planner_sim) for p in progress_iter(plans, "refining", "plan", progress)]
+    if s.refinement is not None:
+        plans = [
+            refine(p, planner_sim, s.refinement).plan
+            for p in progress_iter(plans, "refining", "plan", s.progress)
+        ]
     t_planning = time.perf_counter() - t0
     result = evaluate_plans(
         sim,
         plans,
-        noise_model=noise_model,
-        sensor=sensor,
-        mc_runs=mc_runs,
-        validate_top=validate_top,
-        mc_mode=mc_mode,
-        seed=seed + 1,
+        s.evaluation(s.sensor, s.solver),
         model_simulator=planner_sim,
         planning=planning,
-        progress=progress,
-        solver=solver,
         executor=executor,
     )
     result.timings["planning"] = t_planning
     result.timings["total"] = time.perf_counter() - t_start
-    result.settings.update(settings)
-    if not rigid_planning:
+    result.settings.update({**asdict(s), "refined": s.refinement is not None})
+    if not s.rigid_planning:
         warn_beyond_small_displacement(sim, plans)
     return result
 
@@ -267,71 +179,27 @@ def warn_beyond_small_displacement(sim: Simulator, plans: Sequence[Plan]) -> Non
         )
 
 
-def _refuse_needle_options(**given: Any) -> None:
-    """A ValueError naming the first needle-only option given (not None / False) for a System."""
-    for name, value in given.items():
-        if value is not None and value is not False:
-            raise ValueError(
-                f"{name}: only for the needle simulator (a System is planned, estimated and "
-                f"validated on the generic paths, DESIGN §12)"
-            )
-
-
 def _plan_system_under_uncertainty(
-    system: Any,
-    n_candidates: int,
-    time_budget_s: float,
-    seed: int,
-    noise_model: NoiseModel,
-    sensor: str | None,
-    mc_runs: int,
-    validate_top: int,
-    mc_mode: NoiseModel,
-    progress: bool,
-    planner: SystemPlannerSettings | None,
-    executor: Executor | None,
+    system: Any, settings: SystemPipelineSettings, executor: Executor | None
 ) -> PipelineResult:
     """:func:`plan_under_uncertainty` for a System: :func:`plan_system`, then :func:`evaluate_plans`."""
     check_system(system)
-    sensor = _system_sensor(system, sensor)
-    if planner is not None and not isinstance(planner, SystemPlannerSettings):
-        raise ValueError(f"planner: expected SystemPlannerSettings, got {type(planner).__name__}")
-    settings_rrt = replace(
-        SystemPlannerSettings() if planner is None else planner,
-        n_plans=int(n_candidates),
-        time_budget_s=time_budget_s,
-    )
+    s = settings
+    sensor = _system_sensor(system, s.sensor)
     t_start = time.perf_counter()
-    if progress:
-        print(f"planning {n_candidates} candidates in {type(system).__name__} (budget {time_budget_s:g} s)")
-    planning = plan_system(system, settings_rrt, seed)
+    if s.progress:
+        print(
+            f"planning {s.n_candidates} candidates in {type(system).__name__} (budget {s.time_budget_s:g} s)"
+        )
+    assert s.planner is not None  # resolved by SystemPipelineSettings
+    planning = plan_system(system, s.planner, s.seed)
     t_planning = time.perf_counter() - t_start
     result = evaluate_plans(
-        system,
-        planning.plans,
-        noise_model=noise_model,
-        sensor=sensor,
-        mc_runs=mc_runs,
-        validate_top=validate_top,
-        mc_mode=mc_mode,
-        seed=seed + 1,
-        planning=planning,
-        progress=progress,
-        executor=executor,
+        system, planning.plans, s.evaluation(sensor), planning=planning, executor=executor
     )
     result.timings["planning"] = t_planning
     result.timings["total"] = time.perf_counter() - t_start
-    result.settings.update(
-        {
-            "n_candidates": int(n_candidates),
-            "time_budget_s": float(time_budget_s),
-            "seed": int(seed),
-            "planner": {
-                k: getattr(settings_rrt, k)
-                for k in ("max_iterations", "max_stages", "n_controls", "min_final_distance")
-            },
-        }
-    )
+    result.settings.update({**asdict(s), "sensor": sensor})
     return result
 
 
@@ -351,39 +219,41 @@ SYSTEM_CHUNK = 64
 def evaluate_plans(
     sim: Simulator | System,
     plans: Sequence[Plan],
+    settings: EvaluationSettings | None = None,
     *,
-    noise_model: NoiseModel = "persistent",
-    sensor: Sensor | str | None = None,
-    mc_runs: int = 2000,
-    validate_top: int | None = None,
-    mc_mode: NoiseModel = "persistent",
-    seed: int = 1,
     model_simulator: Simulator | None = None,
     planning: PlanningResult | None = None,
-    progress: bool = False,
-    solver: Solver | None = None,
     executor: Executor | None = None,
 ) -> PipelineResult:
-    """Assess given plans, choose the best and validate the ``validate_top`` best-estimated ones
-    (all by default) with ``mc_runs`` closed-loop runs seeded by ``seed``.
+    """Assess given plans, choose the best and validate the ``settings.validate_top`` best-estimated
+    ones (all by default) with ``settings.mc_runs`` closed-loop runs seeded by ``settings.seed``.
 
     ``sim`` is the needle simulator or any :class:`~needle_py.contract.System` (plans of its reduced
     state and controls, e.g. from :func:`~needle_py.planning.planner.plan_system` or
-    :meth:`Plan.from_controls`). ``sensor`` defaults to the needle's :data:`~needle_py._util.choices.DEFAULT_SENSOR`, or the system's first.
-    Needle only: ``model_simulator`` (default ``sim``) is the tissue model the plans are linearised
-    and estimated in, the validation always running in ``sim``; ``solver`` (default "condensed").
-    The validations' Monte-Carlo chunks go to ``executor`` as one set of tasks (this process when
-    None), with the same results either way.
+    :meth:`Plan.from_controls`). ``settings`` (:class:`EvaluationSettings`, where the options are
+    described; None: its defaults). Needle only: ``model_simulator`` (default ``sim``) is the tissue
+    model the plans are linearised and estimated in, the validation always running in ``sim``.
+    ``planning`` is recorded in the result (default: the plans, as given). The validations'
+    Monte-Carlo chunks go to ``executor`` as one set of tasks (this process when None), with the same
+    results either way.
     """
     check_executor(executor)
+    settings = EvaluationSettings() if settings is None else settings
+    if not isinstance(settings, EvaluationSettings):
+        raise ValueError(f"settings: expected EvaluationSettings, got {type(settings).__name__}")
     needle = isinstance(sim, Simulator)
     if needle:
-        sensor = DEFAULT_SENSOR if sensor is None else sensor
-        solver = "condensed" if solver is None else solver
+        sensor = check_choice(
+            "sensor", DEFAULT_SENSOR if settings.sensor is None else settings.sensor, SENSORS
+        )
+        solver = "condensed" if settings.solver is None else settings.solver
     else:
-        _refuse_needle_options(model_simulator=model_simulator, solver=solver)
+        for name, value in (("model_simulator", model_simulator), ("solver", settings.solver)):
+            if value is not None:
+                raise ValueError(_NEEDLE_ONLY.format(name=name))
         check_system(sim)
-        sensor = _system_sensor(sim, sensor)
+        sensor = _system_sensor(sim, settings.sensor)
+        solver = None
         _check_system_plans(sim, plans)
     t_start = time.perf_counter()
     model_sim = sim if model_simulator is None else model_simulator
@@ -392,15 +262,12 @@ def evaluate_plans(
         planning = PlanningResult(
             list(plans), "found" if plans else "no_plan", 0, 0, 0, 0.0, None, f"{len(plans)} given plans", 0
         )
-    validate_top = len(plans) if validate_top is None else validate_top
-    settings = {
+    validate_top = len(plans) if settings.validate_top is None else settings.validate_top
+    recorded = {
+        **asdict(settings),
         "n_candidates": len(plans),
-        "seed": int(seed),
-        "noise_model": noise_model,
         "sensor": sensor,
-        "mc_runs": int(mc_runs),
-        "validate_top": int(validate_top),
-        "mc_mode": mc_mode,
+        "validate_top": validate_top,
         "rigid_planning": bool(rebased) if needle else None,
         "refined": False if needle else None,
         "solver": solver,
@@ -408,6 +275,12 @@ def evaluate_plans(
     timings: dict[str, float] = {"planning": 0.0}
     candidates: list[Candidate] = []
     timings.update({"linearisation": 0.0, "design": 0.0, "estimation": 0.0, "baselines": 0.0})
+    noise_model, mc_runs, seed, progress = (
+        settings.noise_model,
+        settings.mc_runs,
+        settings.seed,
+        settings.progress,
+    )
     for i, plan in enumerate(progress_iter(plans, "estimating", "plan", progress)):
         # The rigid baseline also chooses with the rigid model; it is executed in the deforming tissue.
         pc, estimate, others, times = assess_plan(
@@ -439,13 +312,13 @@ def evaluate_plans(
                 candidates[i].controller,
                 mc_runs,
                 seed,
-                mode=mc_mode,
+                mode=settings.mc_mode,
                 keep_trajectories=50 if i == chosen else 0,
                 **backend,
             )
             for i in order
         ]
-        for i, mc in zip(order, monte_carlo_many(requests, executor, progress)):
+        for i, mc in zip(order, monte_carlo_many(requests, executor, progress), strict=True):
             c = candidates[i]
             candidates[i] = Candidate(
                 c.index, c.plan, c.controller, c.estimate, c.baselines, c.linearisation_s, mc
@@ -453,7 +326,7 @@ def evaluate_plans(
     timings["validation"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
     scene = sim.scene if needle else getattr(sim, "scene", None)
-    return PipelineResult(scene, candidates, chosen, planning, timings, settings, sim)
+    return PipelineResult(scene, candidates, chosen, planning, timings, recorded, sim)
 
 
 def _check_system_plans(system: Any, plans: Sequence[Plan]) -> None:

@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .._core import PlannerBand, TreeSearch
-from .._util.arrays import float_array
+from .._util.arrays import float_array, integer
 from .._util.choices import SOLVERS, Solver, check_choice
 from .._util.files import atomic_path
 from .._util.geometry import distance_to_boundary
@@ -234,26 +234,23 @@ class PlannerSettings:
     aim_inside: bool = True
 
     def __post_init__(self) -> None:
-        n, budget, limit = self.n_plans, self.time_budget_s, self.max_iterations
-        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-            raise ValueError(f"n_plans: must be an integer >= 1, got {n!r}")
+        integer("n_plans", self.n_plans, minimum=1)
+        budget = self.time_budget_s
         if not isinstance(budget, (int, float)) or not math.isfinite(budget) or budget <= 0:
             raise ValueError(f"time_budget_s: must be a positive number of seconds, got {budget!r}")
-        if limit is not None and (not isinstance(limit, (int, np.integer)) or limit < 1):
-            raise ValueError(f"max_iterations: must be an integer >= 1, got {limit!r}")
+        for name in ("max_iterations", "max_stages"):
+            if getattr(self, name) is not None:
+                integer(name, getattr(self, name), minimum=1)
         if not 0.0 <= self.goal_bias <= 1.0:
             raise ValueError(f"goal_bias: must be in [0, 1], got {self.goal_bias!r}")
         if not (isinstance(self.control_margin, (int, float)) and 0.0 <= self.control_margin < 1.0):
             raise ValueError(f"control_margin: must be in [0, 1), got {self.control_margin!r}")
-        if self.n_controls < 1:
-            raise ValueError(f"n_controls: must be >= 1, got {self.n_controls!r}")
+        for name in ("n_controls", "n_candidates", "max_tree_iterations"):
+            integer(name, getattr(self, name), minimum=1)
         check_choice("solver", self.solver, SOLVERS)
-        if (
-            isinstance(self.band_bytes, bool)
-            or not isinstance(self.band_bytes, (int, np.integer))
-            or self.band_bytes < 0
-        ):
-            raise ValueError(f"band_bytes: must be an integer >= 0, got {self.band_bytes!r}")
+        integer("band_bytes", self.band_bytes, minimum=0)
+        if not isinstance(self.progress, (bool, np.bool_)):
+            raise ValueError(f"progress: must be True or False, got {self.progress!r}")
         if not isinstance(self.aim_inside, (bool, np.bool_)):
             raise ValueError(f"aim_inside: must be True or False, got {self.aim_inside!r}")
 
@@ -304,9 +301,9 @@ class RrtPlanner:
     def search(self, seed: int) -> TreeSearch:
         """The core's search for these settings, from the initial state, seeded by ``seed``."""
         s = self.settings
-        return TreeSearch(
-            self.sim._core,
+        return self.sim.tree_search(
             seed,
+            self.band,
             n_controls=s.n_controls,
             goal_bias=s.goal_bias,
             n_candidates=s.n_candidates,
@@ -314,7 +311,6 @@ class RrtPlanner:
             insertion_range=self.insertion_range,
             max_command=self.max_command,
             max_stages=self.max_stages,
-            band=self.band,
         )
 
     def solve(self, seed: int) -> PlanningResult:
@@ -322,8 +318,7 @@ class RrtPlanner:
         run ends on the plan count or on ``max_iterations``."""
         s = self.settings
         t0 = time.perf_counter()
-        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise ValueError(f"seed: must be an integer >= 0, got {seed!r}")
+        integer("seed", seed, minimum=0)
         self._check_entry(self.sim.initial_state())
         search = self.search(seed)
         limit = s.max_iterations if s.max_iterations is not None else 2**63
@@ -409,58 +404,34 @@ class RrtPlanner:
 
 def plan_candidates(
     scene: Scene,
-    n_plans: int,
-    time_budget_s: float,
-    seed: int,
-    rigid: bool = False,
+    settings: PlannerSettings,
     *,
+    seed: int,
     simulator: Simulator | None = None,
-    # The defaults are the settings' own, so they live in one place.
-    max_iterations: int | None = PlannerSettings.max_iterations,
-    n_controls: int = PlannerSettings.n_controls,
-    goal_bias: float = PlannerSettings.goal_bias,
-    n_candidates: int = PlannerSettings.n_candidates,
-    max_tree_iterations: int = PlannerSettings.max_tree_iterations,
-    control_margin: float = PlannerSettings.control_margin,
-    min_path_distance: float = PlannerSettings.min_path_distance,
-    max_stages: int | None = PlannerSettings.max_stages,
-    progress: bool = PlannerSettings.progress,
-    solver: Solver = PlannerSettings.solver,
-    band_bytes: int = PlannerSettings.band_bytes,
-    aim_inside: bool = PlannerSettings.aim_inside,
+    rigid: bool = False,
 ) -> PlanningResult:
-    """Plan up to ``n_plans`` distinct plans from the entry into the target: an :class:`RrtPlanner`
-    with these :class:`PlannerSettings` (where the other parameters are described), solved once.
+    """Plan up to ``settings.n_plans`` distinct plans from the entry into the target: an
+    :class:`RrtPlanner` with ``settings`` (where every option is described), solved once.
 
     Parameters
     ----------
     scene : Scene
+    settings : PlannerSettings
+        What the search is asked for.
     seed : int
-        Seed of the sampler. Equal seeds give equal plans whenever the run ends on the plan count or
-        on ``max_iterations`` (a run cut by the wall clock ends at a machine-dependent point).
-    rigid : bool
-        Plan in rigid tissue (the baseline that ignores deformation).
+        Seed of the sampler, >= 0. Equal seeds give equal plans whenever the run ends on the plan
+        count or on ``max_iterations`` (a run cut by the wall clock ends at a machine-dependent point).
     simulator : Simulator, optional
         Reuse a simulator of ``scene`` (its ``rigid`` must match).
+    rigid : bool
+        Plan in rigid tissue (the baseline that ignores deformation). A keyword, not a setting: it
+        chooses the tissue model the search runs in (the simulator built, or checked against the one
+        given), not how it searches; :class:`RrtPlanner` takes it from its simulator.
     """
     if not isinstance(scene, Scene):
         raise ValueError(f"scene: expected a Scene, got {type(scene).__name__}")
-    settings = PlannerSettings(
-        n_plans,
-        time_budget_s,
-        max_iterations=max_iterations,
-        n_controls=n_controls,
-        goal_bias=goal_bias,
-        n_candidates=n_candidates,
-        max_tree_iterations=max_tree_iterations,
-        control_margin=control_margin,
-        min_path_distance=min_path_distance,
-        max_stages=max_stages,
-        progress=progress,
-        solver=solver,
-        band_bytes=band_bytes,
-        aim_inside=aim_inside,
-    )
+    if not isinstance(settings, PlannerSettings):
+        raise ValueError(f"settings: expected PlannerSettings, got {type(settings).__name__}")
     sim = simulator if simulator is not None else Simulator(scene, rigid=rigid)
     if sim.scene.fingerprint() != scene.fingerprint() or sim.rigid != rigid:
         raise ValueError("simulator: was built for another scene or another rigid mode")
@@ -536,7 +507,32 @@ def aim_inside_target(
     Plan
         Final margin >= ``plan``'s, a success, replayed with full steps; controls within the ranges.
     """
-    needle, target = sim.scene.needle, sim.scene.target
+    lo, hi = _check_aim(sim, plan, insertion_range, max_command, max_stages, tail_stages, min_path_distance)
+    deepening = _Deepening(sim, plan, (lo, hi), max_command, distinct_from, min_path_distance, band)
+    best_margin, best = deepening.margin(plan.states[-1]), (plan.n_stages, [], [])
+    for k in range(min(tail_stages, plan.n_stages - 1) + 1):
+        best_margin, best = deepening.grow(plan.n_stages - k, max_stages, best_margin, best)
+    keep, tail_controls, tail_states = best
+    if not tail_states:
+        return plan
+    controls = np.vstack([plan.controls[:keep], *tail_controls])
+    if band is not None:
+        return Plan.from_controls(sim, controls)
+    states = [*plan.states[: keep + 1], *tail_states]
+    return Plan(controls, np.array([sim.reduced(s) for s in states]), states, sim.rigid)
+
+
+def _check_aim(
+    sim: Simulator,
+    plan: Plan,
+    insertion_range: tuple[float, float],
+    max_command: float,
+    max_stages: int,
+    tail_stages: int,
+    min_path_distance: float,
+) -> tuple[float, float]:
+    """:func:`aim_inside_target`'s arguments checked; the insertion range as floats."""
+    needle = sim.scene.needle
     lo, hi = (float(v) for v in insertion_range)
     if not needle.insertion_min <= lo <= hi <= needle.insertion_max:
         raise ValueError(
@@ -545,8 +541,7 @@ def aim_inside_target(
         )
     if not 0.0 <= max_command <= 1.0:
         raise ValueError(f"max_command: must be in [0, 1], got {max_command!r}")
-    if isinstance(tail_stages, bool) or not isinstance(tail_stages, (int, np.integer)) or tail_stages < 0:
-        raise ValueError(f"tail_stages: must be an integer >= 0, got {tail_stages!r}")
+    integer("tail_stages", tail_stages, minimum=0)
     if not (isinstance(min_path_distance, (int, float)) and min_path_distance >= 0):
         raise ValueError(f"min_path_distance: must be >= 0 mm, got {min_path_distance!r}")
     final = plan.states[-1]
@@ -560,17 +555,45 @@ def aim_inside_target(
         raise ValueError("plan: its final state is not a success (the tip is not in the target)")
     if not plan.n_stages <= max_stages:
         raise ValueError(f"max_stages: the plan already has {plan.n_stages} stages, more than {max_stages}")
+    return lo, hi
 
-    aim = np.asarray(target.deepest_point, dtype=np.float64)
-    kappa = needle.max_curvature
 
-    def margin(state: State) -> float:
-        return float(target.margin(sim.reduced(state)[:2]))
+#: The best deepening found so far: (stages of the plan kept, tail controls, tail states).
+_Tail = tuple[int, list[NDArray[np.float64]], list[State]]
 
-    def controls_from(state: State) -> NDArray[np.float64]:
+
+class _Deepening:
+    """What :func:`aim_inside_target` measures and tries along one plan (its arguments checked)."""
+
+    def __init__(
+        self,
+        sim: Simulator,
+        plan: Plan,
+        insertion_range: tuple[float, float],
+        max_command: float,
+        distinct_from: Sequence[Plan],
+        min_path_distance: float,
+        band: PlannerBand | None,
+    ) -> None:
+        self.sim, self.plan, self.band = sim, plan, band
+        self.lo, self.hi = insertion_range
+        self.max_command = max_command
+        self.distinct_from, self.min_path_distance = distinct_from, min_path_distance
+        self.target = sim.scene.target
+        self.aim = np.asarray(self.target.deepest_point, dtype=np.float64)
+        self.kappa = sim.scene.needle.max_curvature
+        self.walls = [np.asarray(o.polygon) for o in sim.scene.obstacles] + [
+            np.asarray(sim.scene.tissue.polygon)
+        ]
+
+    def margin(self, state: State) -> float:
+        return float(self.target.margin(self.sim.reduced(state)[:2]))
+
+    def controls_from(self, state: State) -> NDArray[np.float64]:
         """The arc to ``aim`` (its length and command clipped to the ranges) with a grid around it."""
-        x = sim.reduced(state)
-        delta = aim - x[:2]
+        lo, hi, max_command, kappa = self.lo, self.hi, self.max_command, self.kappa
+        x = self.sim.reduced(state)
+        delta = self.aim - x[:2]
         d = float(np.hypot(*delta))
         alpha = math.remainder(math.atan2(delta[1], delta[0]) - x[2], 2 * math.pi)
         if abs(alpha) < math.pi / 2 and d > 0:
@@ -583,52 +606,45 @@ def aim_inside_target(
         commands = np.unique([command, *np.linspace(-max_command, max_command, 5)])
         return np.array([(length, c) for length in lengths for c in commands])
 
-    walls = [np.asarray(o.polygon) for o in sim.scene.obstacles] + [np.asarray(sim.scene.tissue.polygon)]
-
-    def clearance(path: NDArray[np.float64]) -> float:
+    def clearance(self, path: NDArray[np.float64]) -> float:
         """Nearest approach of the tip path (k, 2), at stage ends and chord midpoints, to an obstacle or
         the tissue boundary, mm."""
         points = np.vstack([path, 0.5 * (path[1:] + path[:-1])])
-        return min(float(distance_to_boundary(points, w).min()) for w in walls)
+        return min(float(distance_to_boundary(points, w).min()) for w in self.walls)
 
-    def eligible(keep: int, tail: list[State]) -> bool:
+    def eligible(self, keep: int, tail: list[State]) -> bool:
         """The tail keeps at least the clearance of the stages it replaces (a tail turned hard at
         the target could otherwise cut past an obstacle the plan steered round: collision-free in
         the nominal run, likelier to collide in closed loop) and the plan stays distinct."""
-        path = np.vstack([plan.path[: keep + 1], [sim.reduced(s)[:2] for s in tail]])
-        if clearance(path[keep:]) < clearance(plan.path[keep:]):
+        plan = self.plan
+        path = np.vstack([plan.path[: keep + 1], [self.sim.reduced(s)[:2] for s in tail]])
+        if self.clearance(path[keep:]) < self.clearance(plan.path[keep:]):
             return False
-        return all(path_distance(path, q.path) >= min_path_distance for q in distinct_from)
+        return all(path_distance(path, q.path) >= self.min_path_distance for q in self.distinct_from)
 
-    best_margin, best = margin(final), (plan.n_stages, [], [])
-    for k in range(min(tail_stages, plan.n_stages - 1) + 1):
-        keep = plan.n_stages - k
-        state, current = plan.states[keep], margin(plan.states[keep])
+    def grow(self, keep: int, max_stages: int, best_margin: float, best: _Tail) -> tuple[float, _Tail]:
+        """Regrow the plan after its first ``keep`` stages greedily (the docs of
+        :func:`aim_inside_target`); the best (margin, tail) of those met and ``best``."""
+        state = self.plan.states[keep]
+        current = self.margin(state)
         tail_controls: list[NDArray[np.float64]] = []
         tail_states: list[State] = []
         while keep + len(tail_controls) < max_stages:
-            controls = controls_from(state)
-            children = sim.expand(state, controls, band=band)
+            controls = self.controls_from(state)
+            children = self.sim.expand(state, controls, band=self.band)
             free = [j for j, c in enumerate(children) if not (c.collided or c.exited)]
             if not free:
                 break
-            margins = [margin(children[j]) for j in free]
+            margins = [self.margin(children[j]) for j in free]
             j = int(np.argmax(margins))
             if not margins[j] > current:
                 break  # deeper stages only lose margin from here
             state, current = children[free[j]], margins[j]
             tail_controls.append(controls[free[j]])
             tail_states.append(state)
-            if state.success and current > best_margin and eligible(keep, tail_states):
+            if state.success and current > best_margin and self.eligible(keep, tail_states):
                 best_margin, best = current, (keep, list(tail_controls), list(tail_states))
-    keep, tail_controls, tail_states = best
-    if not tail_states:
-        return plan
-    controls = np.vstack([plan.controls[:keep], *tail_controls])
-    if band is not None:
-        return Plan.from_controls(sim, controls)
-    states = [*plan.states[: keep + 1], *tail_states]
-    return Plan(controls, np.array([sim.reduced(s) for s in states]), states, sim.rigid)
+        return best_margin, best
 
 
 # -- plans files ----------------------------------------------------------------------------------
@@ -735,9 +751,7 @@ class SystemPlannerSettings:
 
     def __post_init__(self) -> None:
         for name in ("n_plans", "max_iterations", "max_stages", "n_controls"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-                raise ValueError(f"{name}: must be an integer >= 1, got {v!r}")
+            integer(name, getattr(self, name), minimum=1)
         if not (isinstance(self.min_final_distance, (int, float)) and self.min_final_distance >= 0):
             raise ValueError(f"min_final_distance: must be >= 0, got {self.min_final_distance!r}")
         if self.time_budget_s is not None and not (
@@ -762,7 +776,7 @@ def plan_system(system: Any, settings: SystemPlannerSettings, seed: int) -> Plan
     rng = np.random.default_rng(seed)
     n_x, n_u = len(system.state_names), len(system.control_names)
     s0 = np.asarray(system.parameter_model.nominal, dtype=np.float64)
-    low, high = (np.asarray(b, dtype=np.float64) for b in system.control_bounds())
+    bounds = tuple(np.asarray(b, dtype=np.float64) for b in system.control_bounds())
     t0 = time.perf_counter()
     plans: list[Plan] = []
     iterations = nodes = trees = steps = 0
@@ -785,25 +799,8 @@ def plan_system(system: Any, settings: SystemPlannerSettings, seed: int) -> Plan
             i = int(np.argmin(d))
             if not np.isfinite(d[i]):
                 break
-            proposal = np.asarray(system.propose(states[i], target, rng, settings.n_controls))
-            if proposal.shape != (settings.n_controls, n_u) or not np.all(np.isfinite(proposal)):
-                raise ValueError(
-                    f"system.propose: returned controls of shape {proposal.shape}, expected finite ({settings.n_controls}, {n_u})"
-                )
-            best = None
-            for u in np.clip(proposal, low, high):
-                y, x = checked_step(system, states[i], u, s0)
-                steps += 1
-                o = checked_outcome(system, y)
-                if o.collided or o.exited:
-                    continue
-                dist = float(
-                    checked_vector("distance", system.distance(target, x[None, :]), 1, "distances")[0]
-                )
-                if best is None or dist < best[0] or o.reached:
-                    best = (dist, y, x, u, o.reached)
-                    if o.reached:
-                        break
+            best, tried = _expand_system_node(system, states[i], target, rng, settings.n_controls, s0, bounds)
+            steps += tried
             if best is None:
                 continue
             states.append(best[1])
@@ -816,12 +813,7 @@ def plan_system(system: Any, settings: SystemPlannerSettings, seed: int) -> Plan
         nodes += len(states)
         if found is None:
             continue
-        chain = []
-        k = found
-        while k >= 0:
-            chain.append(k)
-            k = parents[k]
-        chain.reverse()
+        chain = _chain(found, parents)
         plan = Plan(
             np.array([controls[k] for k in chain[1:]]).reshape(-1, n_u),
             np.array([xs[k] for k in chain]),
@@ -836,11 +828,57 @@ def plan_system(system: Any, settings: SystemPlannerSettings, seed: int) -> Plan
             if time_to_first is None:
                 time_to_first = time.perf_counter() - t0
     elapsed = time.perf_counter() - t0
-    if len(plans) >= settings.n_plans:
-        status: Status = "found"
-        message = f"found {len(plans)} plans"
-    elif plans:
-        status, message = "partial", f"budget spent: found {len(plans)} of {settings.n_plans} plans"
-    else:
-        status, message = "no_plan", "no plan found within the budget"
+    status, message = _system_status(len(plans), settings.n_plans)
     return PlanningResult(plans, status, nodes, trees, iterations, elapsed, time_to_first, message, steps)
+
+
+def _expand_system_node(
+    system: Any,
+    state: Any,
+    target: NDArray[np.float64],
+    rng: np.random.Generator,
+    n_controls: int,
+    s0: Any,
+    bounds: tuple[NDArray[np.float64], ...],
+) -> tuple[tuple[float, Any, NDArray[np.float64], NDArray[np.float64], bool] | None, int]:
+    """One expansion of :func:`plan_system`: the ``system.propose`` controls (clipped to the bounds)
+    stepped from ``state`` at the nominal parameters ``s0``; the child nearest ``target`` that neither collided nor exited, as
+    (distance, state, x, u, reached), the first that reached the goal winning; and the steps taken."""
+    n_u = len(system.control_names)
+    low, high = bounds
+    proposal = np.asarray(system.propose(state, target, rng, n_controls))
+    if proposal.shape != (n_controls, n_u) or not np.all(np.isfinite(proposal)):
+        raise ValueError(
+            f"system.propose: returned controls of shape {proposal.shape}, expected finite ({n_controls}, {n_u})"
+        )
+    best = None
+    steps = 0
+    for u in np.clip(proposal, low, high):
+        y, x = checked_step(system, state, u, s0)
+        steps += 1
+        o = checked_outcome(system, y)
+        if o.collided or o.exited:
+            continue
+        dist = float(checked_vector("distance", system.distance(target, x[None, :]), 1, "distances")[0])
+        if best is None or dist < best[0] or o.reached:
+            best = (dist, y, x, u, o.reached)
+            if o.reached:
+                break
+    return best, steps
+
+
+def _chain(node: int, parents: list[int]) -> list[int]:
+    """The tree's nodes from the root to ``node``."""
+    chain = []
+    while node >= 0:
+        chain.append(node)
+        node = parents[node]
+    return chain[::-1]
+
+
+def _system_status(found: int, wanted: int) -> tuple[Status, str]:
+    if found >= wanted:
+        return "found", f"found {found} plans"
+    if found:
+        return "partial", f"budget spent: found {found} of {wanted} plans"
+    return "no_plan", "no plan found within the budget"

@@ -64,7 +64,7 @@ import scipy.sparse as sparse
 from numpy.typing import NDArray
 
 from .._util import geometry as geo
-from .._util.arrays import float_array, real_number
+from .._util.arrays import float_array, integer, real_number
 from .._util.choices import NOISE_MODELS, SOLVERS, NoiseModel, Solver, check_choice
 from ..estimation.constraints import NeedleConstraints, plan_success_probability
 from ..estimation.controller import PlanController, design_controller
@@ -291,6 +291,28 @@ def control_scale(scene: Scene) -> NDArray[np.float64]:
 # The trust region
 
 
+def trust_region_numbers(
+    radius: Any, min_radius: Any, max_radius: Any, shrink: Any, grow: Any
+) -> tuple[float, float, float, float, float]:
+    """The trust region's numbers as floats, checked; a ValueError names the field as
+    :class:`RefinementSettings` calls it (trust_radius, min_trust_radius, ...)."""
+    rho = real_number("trust_radius", radius)
+    rho_min = real_number("min_trust_radius", min_radius)
+    rho_max = real_number("max_trust_radius", max_radius)
+    if not 0 < rho_min <= rho <= rho_max:
+        raise ValueError(
+            "trust_radius: need 0 < min_trust_radius <= trust_radius <= max_trust_radius, "
+            f"got {rho_min:g}, {rho:g}, {rho_max:g}"
+        )
+    shrink = real_number("shrink", shrink)
+    if not 0 < shrink < 1:
+        raise ValueError(f"shrink: must be in (0, 1), got {shrink:g}")
+    grow = real_number("grow", grow)
+    if grow < 1:
+        raise ValueError(f"grow: must be >= 1, got {grow:g}")
+    return rho, rho_min, rho_max, shrink, grow
+
+
 @dataclass(frozen=True)
 class TrustRegion:
     """The trust region ‖D Δu‖₂ ≤ ρ of the sub-problems and the rules by which ρ changes (module
@@ -316,21 +338,9 @@ class TrustRegion:
     scale: NDArray[np.float64]
 
     def __post_init__(self) -> None:
-        # Named after refine's keywords, which is where the numbers come from.
-        rho = real_number("trust_radius", self.radius)
-        rho_min = real_number("min_trust_radius", self.min_radius)
-        rho_max = real_number("max_trust_radius", self.max_radius)
-        if not 0 < rho_min <= rho <= rho_max:
-            raise ValueError(
-                "trust_radius: need 0 < min_trust_radius <= trust_radius <= max_trust_radius, "
-                f"got {rho_min:g}, {rho:g}, {rho_max:g}"
-            )
-        shrink = real_number("shrink", self.shrink)
-        if not 0 < shrink < 1:
-            raise ValueError(f"shrink: must be in (0, 1), got {shrink:g}")
-        grow = real_number("grow", self.grow)
-        if grow < 1:
-            raise ValueError(f"grow: must be >= 1, got {grow:g}")
+        rho, rho_min, rho_max, shrink, grow = trust_region_numbers(
+            self.radius, self.min_radius, self.max_radius, self.shrink, self.grow
+        )
         scale = float_array("scale", self.scale, (None,))
         if (scale <= 0).any():
             raise ValueError("scale: must be > 0")
@@ -343,6 +353,14 @@ class TrustRegion:
             ("scale", scale),
         ):
             object.__setattr__(self, name, value)
+
+    @classmethod
+    def of(cls, settings: RefinementSettings, scene: Scene) -> TrustRegion:
+        """The trust region of :func:`refine`'s ``settings`` in ``scene`` (:func:`control_scale`)."""
+        s = settings
+        return cls(
+            s.trust_radius, s.min_trust_radius, s.max_trust_radius, s.shrink, s.grow, control_scale(scene)
+        )
 
     def grown(self, radius: float) -> float:
         """ρ after an accepted step."""
@@ -932,30 +950,53 @@ class RefinementResult:
 # The sequential convex programme
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class RefinementSettings:
-    """What :func:`refine` does besides its trust region, checked (parameters as there).
+    """What :func:`refine` is asked for (every option has its default here), checked.
 
     Attributes
     ----------
     noise_model : {"persistent", "per_stage"}
+        Of the controller that is designed (and re-designed) for each plan.
     max_iterations : int
+        Iteration budget (programmes solved), >= 1.
+    trust_radius : float
+        Initial ρ of ‖D Δu‖₂ ≤ ρ, D scaling δ by the half-range of [δ_min, δ_max] and c by 1
+        (dimensionless).
+    min_trust_radius, max_trust_radius : float
+        The refinement stops when ρ falls below the first; growth stops at the second
+        (0 < min <= trust_radius <= max).
+    shrink, grow : float
+        Factors of ρ after a rejected (0 < shrink < 1) and an accepted (grow >= 1) step.
     tolerance : float
+        An accepted step that improves the estimate by less than this ends the refinement, >= 0.
     control_margin : float
+        Refined controls keep this fraction of each control's half-range free, as the planner does.
     points_per_segment : int
+        As in :func:`chance_constraints`.
     reach_sigma : float
+        As in :func:`chance_constraints`, > 0.
     max_margin, regularization : float
+        As in :func:`solve_step` (mm, and the weight of the step's norm).
     solver_settings : dict or None
+        Clarabel's settings, :func:`solve_step`'s ``settings``.
     estimate_options : dict
+        Passed to :func:`~needle_py.estimation.constraints.plan_success_probability`.
     solver : {"condensed", "full"}
         How the (re-)linearisations solve the tissue: on the band of the starting plan, kept across
-        the iterations (DESIGN §11; perturbed runs that leave it fall back exactly), or full solves.
+        the iterations (DESIGN §11; perturbed runs that leave it fall back exactly), or full solves;
+        equal to round-off.
     band_width : float
-        That band's width, mm.
+        That band's width, mm, > 0.
     """
 
     noise_model: NoiseModel = "persistent"
     max_iterations: int = 8
+    trust_radius: float = 0.5
+    min_trust_radius: float = 0.02
+    max_trust_radius: float = 2.0
+    shrink: float = 0.5
+    grow: float = 1.5
     tolerance: float = 1e-3
     control_margin: float = 0.2
     points_per_segment: int = 4
@@ -973,9 +1014,10 @@ class RefinementSettings:
         band_width = real_number("band_width", self.band_width)
         if not band_width > 0:
             raise ValueError(f"band_width: must be > 0 mm, got {band_width:g}")
-        n = self.max_iterations
-        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-            raise ValueError(f"max_iterations: must be an integer >= 1, got {n!r}")
+        integer("max_iterations", self.max_iterations, minimum=1)
+        trust_region_numbers(
+            self.trust_radius, self.min_trust_radius, self.max_trust_radius, self.shrink, self.grow
+        )
         tolerance = real_number("tolerance", self.tolerance)
         if tolerance < 0:
             raise ValueError(f"tolerance: must be >= 0, got {tolerance:g}")
@@ -1061,28 +1103,7 @@ def _iteration(
     )
 
 
-def refine(
-    plan: Plan,
-    sim: Simulator,
-    *,
-    noise_model: NoiseModel = "persistent",
-    max_iterations: int = 8,
-    trust_radius: float = 0.5,
-    min_trust_radius: float = 0.02,
-    max_trust_radius: float = 2.0,
-    shrink: float = 0.5,
-    grow: float = 1.5,
-    tolerance: float = 1e-3,
-    control_margin: float = 0.2,
-    points_per_segment: int = 4,
-    reach_sigma: float = 10.0,
-    max_margin: float = 6.0,
-    regularization: float = 1e-3,
-    solver_settings: dict[str, Any] | None = None,
-    estimate_options: dict[str, Any] | None = None,
-    solver: Solver = "condensed",
-    band_width: float = DEFAULT_BAND_WIDTH,
-) -> RefinementResult:
+def refine(plan: Plan, sim: Simulator, settings: RefinementSettings | None = None) -> RefinementResult:
     """Refine a plan's nominal controls for a higher probability of success (module docs).
 
     Parameters
@@ -1091,28 +1112,8 @@ def refine(
         With its T+1 stored states (as planned, or from :meth:`Plan.from_controls`).
     sim : Simulator
         The simulator of the scene the plan was made in.
-    noise_model : {"persistent", "per_stage"}
-        Of the controller that is designed (and re-designed) for each plan.
-    max_iterations : int
-        Iteration budget (programmes solved), ≥ 1.
-    trust_radius : float
-        Initial ρ of ‖D Δu‖₂ ≤ ρ, D scaling δ by the half-range of [δ_min, δ_max] and c by 1.
-    min_trust_radius, max_trust_radius : float
-        The refinement stops when ρ falls below the first; growth stops at the second.
-    shrink, grow : float
-        Factors of ρ after a rejected (0 < shrink < 1) and an accepted (grow ≥ 1) step.
-    tolerance : float
-        An accepted step that improves the estimate by less than this ends the refinement.
-    control_margin : float
-        Refined controls keep this fraction of each control's half-range free, as the planner does.
-    points_per_segment, reach_sigma
-        As in :func:`chance_constraints`.
-    max_margin, regularization, solver_settings
-        As in :func:`solve_step` (``solver_settings`` = its ``settings``).
-    estimate_options : dict, optional
-        Passed to :func:`~needle_py.estimation.constraints.plan_success_probability`.
-    solver, band_width
-        How the linearisations solve the tissue (:class:`RefinementSettings`); equal to round-off.
+    settings : RefinementSettings, optional
+        What the refinement is asked for (its attributes); None: ``RefinementSettings()``.
 
     Returns
     -------
@@ -1125,24 +1126,17 @@ def refine(
         raise ValueError(f"sim: expected a Simulator, got {type(sim).__name__}")  # noqa: TRY004
     if len(plan.states) != plan.n_stages + 1 or plan.n_stages < 1:
         raise ValueError("plan: needs at least one stage and its T+1 stored states")
-    settings = RefinementSettings(
-        noise_model,
-        max_iterations,
-        tolerance,
-        control_margin,
-        points_per_segment,
-        reach_sigma,
-        max_margin,
-        regularization,
-        solver_settings,
-        estimate_options or {},
-        solver,
-        band_width,
-    )
+    settings = RefinementSettings() if settings is None else settings
+    if not isinstance(settings, RefinementSettings):
+        raise ValueError(f"settings: expected RefinementSettings, got {type(settings).__name__}")
     scene = sim.scene
-    region = TrustRegion(trust_radius, min_trust_radius, max_trust_radius, shrink, grow, control_scale(scene))
+    region = TrustRegion.of(settings, scene)
 
-    band = None if solver == "full" else sim.condensed_band(plan.states[-1].shaft_material(), band_width)
+    band = (
+        None
+        if settings.solver == "full"
+        else sim.condensed_band(plan.states[-1].shaft_material(), settings.band_width)
+    )
     current = _assess(sim, plan, linearize(sim, plan, solver=settings.solver, band=band), settings)
     initial = current
     setup_s = time.perf_counter() - t_start
