@@ -14,8 +14,8 @@ import pytest
 from needle_py import Scene, Simulator
 from needle_py.apps.cli import main
 from needle_py.output.report import FIGURES, save_pipeline_result
-from needle_py.pipeline.results import CANDIDATE_FIELDS, RESULT_FIELDS
 from needle_py.pipeline import EvaluationSettings, PipelineSettings
+from needle_py.pipeline.results import CANDIDATE_FIELDS, RESULT_FIELDS
 from needle_py.pipeline.workflow import evaluate_plans, plan_under_uncertainty
 from needle_py.planning.planner import Plan
 

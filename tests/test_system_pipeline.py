@@ -20,8 +20,8 @@ import needle_py
 from needle_py import Scene
 from needle_py.apps.cli import _load_manipulation, main
 from needle_py.output.report import register_system_figure, result_dict, save_pipeline_result
-from needle_py.pipeline.results import CANDIDATE_FIELDS, RESULT_FIELDS
 from needle_py.pipeline import EvaluationSettings, PipelineSettings, SystemPipelineSettings
+from needle_py.pipeline.results import CANDIDATE_FIELDS, RESULT_FIELDS
 from needle_py.pipeline.workflow import evaluate_plans, plan_under_uncertainty
 from needle_py.planning.planner import Plan, SystemPlannerSettings
 from needle_py.refinement import RefinementSettings

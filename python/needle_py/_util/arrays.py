@@ -22,7 +22,9 @@ def float_array(name: str, value: Any, shape: tuple[int | None, ...]) -> NDArray
         np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)
     ):
         raise ValueError(f"{name}: expected real numbers, got dtype {arr.dtype}")
-    if arr.ndim != len(shape) or any(want is not None and got != want for got, want in zip(arr.shape, shape)):
+    if arr.ndim != len(shape) or any(
+        want is not None and got != want for got, want in zip(arr.shape, shape, strict=True)
+    ):
         want = "(" + ", ".join("n" if w is None else str(w) for w in shape) + ")"
         raise ValueError(f"{name}: expected shape {want}, got {arr.shape}")
     arr = np.ascontiguousarray(arr, dtype=np.float64)
@@ -42,7 +44,9 @@ def index_array(name: str, value: Any, shape: tuple[int | None, ...]) -> NDArray
         arr = arr.astype(np.int64)
     if not np.issubdtype(arr.dtype, np.integer) or arr.dtype == np.bool_:
         raise ValueError(f"{name}: expected integer indices, got dtype {arr.dtype}")
-    if arr.ndim != len(shape) or any(want is not None and got != want for got, want in zip(arr.shape, shape)):
+    if arr.ndim != len(shape) or any(
+        want is not None and got != want for got, want in zip(arr.shape, shape, strict=True)
+    ):
         want = "(" + ", ".join("n" if w is None else str(w) for w in shape) + ")"
         raise ValueError(f"{name}: expected shape {want}, got {arr.shape}")
     return np.ascontiguousarray(arr, dtype=np.int64)

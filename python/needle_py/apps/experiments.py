@@ -83,7 +83,7 @@ def evaluate_row(
     validations = monte_carlo_many(
         [MonteCarloRequest(sim, plan, pc, runs, seed, mode) for mode in mc_modes], executor
     )
-    for mode, mc in zip(mc_modes, validations):
+    for mode, mc in zip(mc_modes, validations, strict=True):
         row[f"mc_{mode}"] = validation_dict(mc)
         row[f"mc_{mode}_final_std"] = mc.final_std[:2].tolist()
     return row
@@ -478,7 +478,7 @@ def deformation(
                     if rec["nominal"]
                     else ["—", "—", "—"]
                 )
-                for row, rec in zip(rows, sel)
+                for row, rec in zip(rows, sel, strict=True)
             ]
         lines += [
             f"## {'Closed loop' if loop == 'closed' else 'Open loop'}",

@@ -353,5 +353,8 @@ def rebase(plan: Plan, sim: Simulator) -> Plan:
     planned without deformation would do.
     """
     carriers = sim.rollout(sim.initial_state(), plan.controls)
-    states = [carriers[0], *(sim.with_reduced(s, x) for s, x in zip(carriers[1:], plan.reduced[1:]))]
+    states = [
+        carriers[0],
+        *(sim.with_reduced(s, x) for s, x in zip(carriers[1:], plan.reduced[1:], strict=True)),
+    ]
     return Plan(plan.controls, plan.reduced, states)
