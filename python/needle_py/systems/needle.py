@@ -7,9 +7,9 @@ RRT — can be checked against the Rust fast paths on the same simulator, and as
 of the contract; the pipeline keeps running a bare ``Simulator`` on the Rust paths.
 
 The parameters are s = (E, ν, μ_f, F_c, e_δ, e_κ) with coordinates (ln E, ν, ln μ_f, ln F_c, e_δ,
-e_κ) and the finite-difference steps of the core (``rust/needle-core/src/linearize.rs``,
-``Steps::default``): 1e-4 in every parameter coordinate, e_κ's as a fraction 1e-4 of κ_max,
-ν's shrunk near its bounds (−1, 0.5); x steps (1e-3, 1e-3, 1e-4, 1e-3), u steps (1e-3, 1e-4).
+e_κ) and the finite-difference steps the core exports (``needle_py._core.FD_STEPS``, the core's
+``linearize::FD_STEPS``): one step per parameter coordinate, e_κ's as a fraction of κ_max, ν's
+shrunk near its bounds (−1, 0.5) by the generic differencer; one per x and u component.
 Its Monte-Carlo draws are the core's ChaCha draws (:meth:`~needle_py.tissue.simulator.Simulator.monte_carlo_draws`), so the
 generic Monte Carlo reproduces the Rust one run for run.
 """
@@ -42,9 +42,9 @@ from ..tissue.simulator import PARAMETER_NAMES, Simulator, State
 STATE_NAMES = ("tip_x", "tip_y", "heading", "inserted_length")
 CONTROL_NAMES = ("insertion", "curvature")
 #: Half-widths of the core's central differences (linearize.rs ``Steps::default``).
-_X_STEPS = (1e-3, 1e-3, 1e-4, 1e-3)
-_U_STEPS = (1e-3, 1e-4)
-_PARAMETER_STEP = 1e-4
+_FD = _core.FD_STEPS
+_X_STEPS = (_FD["position"], _FD["position"], _FD["heading"], _FD["length"])
+_U_STEPS = (_FD["insertion"], _FD["curvature"])
 
 
 class NeedleSystem:
@@ -99,7 +99,10 @@ class NeedleSystem:
             )
             ** 2,
             cov_actuation=np.diag([u.sigma_insertion, u.sigma_curvature]) ** 2,
-            fd_steps=np.array([_PARAMETER_STEP] * 5 + [_PARAMETER_STEP * needle.max_curvature]),
+            fd_steps=np.array(
+                [_FD["log_parameter"], _FD["poisson_ratio"], _FD["log_parameter"], _FD["log_parameter"]]
+                + [_FD["insertion_error"], _FD["curvature_error"] * needle.max_curvature]
+            ),
             bounds=np.array(
                 [[0.0, np.inf], [-1.0, 0.5], [0.0, np.inf], [0.0, np.inf], [-1.0, np.inf], [-np.inf, np.inf]]
             ),
