@@ -780,7 +780,7 @@ class RefinementRow:
     status : str
         How the refinement ended (:attr:`~needle_py.refinement.sequential_convex.RefinementResult.status`).
     max_control_change : float
-        max |Δδ| / half-range and |Δc| over the stages, in the trust region's units.
+        max ``|Δδ|`` / half-range and ``|Δc|`` over the stages, in the trust region's units.
     refine_s : float
         Wall time of the refinement, s.
     n_runs : int

@@ -449,7 +449,7 @@ def tissue_cost(
       a lever arm ℓ of inserted length; the default 100 = (10 mm)² · 1/mm² uses ℓ = 10 mm, about
       five 2 mm stages, the distance over which a heading error is still correctable.
     - ``control_weights`` (δ [1/mm²], c [1]): a millimetre of extra insertion costs like a
-      millimetre of tip error; a full-range curvature swing (|c̄| = 1) costs like a 0.3 mm tip
+      millimetre of tip error; a full-range curvature swing (``|c̄|`` = 1) costs like a 0.3 mm tip
       error, about the imaging noise, so the controller uses the curvature range on real
       deviations without chasing noise.
 

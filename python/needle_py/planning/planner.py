@@ -183,7 +183,7 @@ class PlannerSettings:
         Expansions after which a tree that found nothing is abandoned for a fresh one.
     control_margin : float
         Fraction of each control's half-range, in [0, 1), that plans leave free at both bounds
-        for the feedback controller: with 0.2, |c| <= 0.8 and δ within the middle 80% of
+        for the feedback controller: with 0.2, ``|c|`` <= 0.8 and δ within the middle 80% of
         [δ_min, δ_max]. The simulator clamps controls and the linear model does not see it: plans
         at the bounds spread wider and drift in Monte Carlo (at δ = δ_max every stage the tip fell
         1.9 mm short on average).
@@ -276,7 +276,7 @@ class RrtPlanner:
     insertion_range : (float, float)
         Insertion lengths plans use, mm: [δ_min, δ_max] less the control margin at both ends.
     max_command : float
-        Largest |c| plans use.
+        Largest ``|c|`` plans use.
     curvature_limit : float
         Largest curvature plans use, ``max_command`` κ_max, 1/mm.
     max_stages : int
@@ -476,7 +476,7 @@ def replay(plan: Plan, sim: Simulator) -> list[State]:
 # -- plans that aim inside the target (issue 14) -------------------------------------------------
 
 #: Stages at the end of a plan that :func:`aim_inside_target` may replace by ones of its own: 10
-#: stages of 2.8 mm (s = 28 mm) at |c| = 0.8 on the default needle make an S-turn that moves the tip
+#: stages of 2.8 mm (s = 28 mm) at ``|c|`` = 0.8 on the default needle make an S-turn that moves the tip
 #: κ (s/2)² ≈ 2.6 mm sideways, about a target radius; shorter tails left tips off-centre (default
 #: scene, seed 0, 6 plans: mean margin 1.31 mm with 4 stages, 1.64 with 6, 1.77 with 10, of 2 mm).
 AIM_TAIL_STAGES = 10
@@ -518,7 +518,7 @@ def aim_inside_target(
     insertion_range : (float, float)
         Insertion lengths allowed, mm (:attr:`RrtPlanner.insertion_range`).
     max_command : float
-        Largest |c| allowed (:attr:`RrtPlanner.max_command`).
+        Largest ``|c|`` allowed (:attr:`RrtPlanner.max_command`).
     max_stages : int
         Stages the returned plan may have at most.
     tail_stages : int

@@ -265,7 +265,7 @@ def control_bounds(
 
     The planner's rule (DESIGN §9): ``control_margin`` of each control's half-range is left free
     at both bounds for the feedback controller, so δ lies in the middle (1 − margin) of
-    [δ_min, δ_max] and |c| ≤ 1 − margin. A current control outside these bounds widens them to
+    [δ_min, δ_max] and ``|c|`` ≤ 1 − margin. A current control outside these bounds widens them to
     itself, so that the current plan is always feasible.
     """
     u = float_array("controls", controls, (None, 2))

@@ -861,7 +861,7 @@ class ManipulationSimulator:
         return rows
 
     def goal_mass(self, x_final_nominal: Any) -> GoalMass:
-        """Gaussian mass of |lesion offset from the needle line| <= goal_tolerance: the 1-D normal
+        """Gaussian mass of ``|lesion offset from the needle line|`` <= goal_tolerance: the 1-D normal
         CDF of the projected mean and variance."""
         x_final_nominal = _array(x_final_nominal, "x_final_nominal", (self.n_x,))
         sc = self.scene
@@ -909,7 +909,7 @@ class ManipulationSimulator:
         return np.concatenate([np.array(sc.lesion), np.array(sc.landmarks).ravel(), sc.gripper_start])
 
     def distance(self, x: Any, xs: Any) -> FloatArray:
-        """sqrt(|Δ lesion|² + (|Δ gripper| / 2)²) from xs (k, n_x) to x (n_x,): the lesion moves about
+        """``sqrt(|Δ lesion|² + (|Δ gripper| / 2)²)`` from xs (k, n_x) to x (n_x,): the lesion moves about
         half as far as the gripper; the landmarks follow and are not counted."""
         x = np.asarray(x, dtype=np.float64)
         xs = np.atleast_2d(np.asarray(xs, dtype=np.float64))

@@ -28,7 +28,7 @@ State = _core.State
 #: and continues with full steps (DESIGN §11): about 9x the runs' final lateral spread on the default
 #: scene (0.35–0.45 mm); no run of the demo's validated plans leaves it (result.json: fallbacks 0).
 DEFAULT_BAND_WIDTH = 4.0
-#: Bands kept per simulator (each a dense |S|² compliance, ~10–40 MB on the default scene).
+#: Bands kept per simulator (each a dense ``|S|``² compliance, ~10–40 MB on the default scene).
 _MAX_BANDS = 4
 #: The largest nodal displacement, as a fraction of the tissue's smaller bounding-box side, within the
 #: small-strain model's range: DESIGN §4's prototype left the linear range when a point moved 24 mm in
@@ -245,7 +245,7 @@ class Simulator:
     def condensed_band(self, path: Any, width: float = DEFAULT_BAND_WIDTH) -> Any:
         """The condensed tissue (DESIGN §11) around a nominal shaft ``path`` (k, 2), material frame:
         the compliance between the dofs within reach of a tip that stays within ``width`` mm of the
-        path, and of the target centre (the world sensor reads it). Set up once (|S| solves,
+        path, and of the target centre (the world sensor reads it). Set up once (``|S|`` solves,
         parallel) and cached per (path, width) on this simulator; None in rigid tissue."""
         if self.rigid:
             return None
@@ -293,7 +293,7 @@ class Simulator:
         return self._core.needle_world_length(state)
 
     def displacement_fraction(self, state: State) -> float:
-        """The largest nodal |U| over the smaller side of the tissue's bounding box: above
+        """The largest nodal ``|U|`` over the smaller side of the tissue's bounding box: above
         :data:`SMALL_DISPLACEMENT_LIMIT` the linear-elastic tissue is outside its range."""
         self._check_state(state)
         extent = np.ptp(self.nodes, axis=0).min()
