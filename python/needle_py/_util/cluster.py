@@ -58,7 +58,8 @@ def dask_executor(
 
     Examples
     --------
-    >>> with dask_executor(workers=4) as executor:
+    >>> with dask_executor(workers=4) as executor:  # doctest: +SKIP
+    ...     # (not run as a doctest: 4 worker processes and a 10-minute experiment)
     ...     run_experiment("accuracy", out, executor=executor)
     """
     if scheduler is not None and workers is not None:

@@ -5,7 +5,7 @@ tissue coupled with the needle that steps it.
 >>> scene = Scene.builtin("small")
 >>> sim = Simulator(scene)
 >>> y = sim.initial_state()
->>> y.reduced.shape
+>>> sim.reduced(y).shape  # (x, y, heading, L) in the tissue frame
 (4,)
 
 :class:`Scene` (``scene``) is plain validated data; :mod:`.anatomy` turns label images and mesh files

@@ -60,7 +60,8 @@ class Simulator:
     --------
     >>> sim = Simulator(Scene.default())
     >>> states = sim.rollout(sim.initial_state(), [[2.0, 0.5]] * 10)
-    >>> sim.reduced(states[-1])          # (x, y, heading, L) in the tissue frame
+    >>> sim.reduced(states[-1]).round(1)  # (x, y, heading, L) in the tissue frame
+    array([19.6, 41.6,  0.2, 20. ])
     """
 
     def __init__(
