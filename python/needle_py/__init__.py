@@ -41,7 +41,7 @@ from .systems import NeedleSystem
 from .tissue import Scene, Simulator, State, load_label_slice, read_mesh, solve_static
 from .validation import MonteCarloResult, monte_carlo
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 
 __all__ = [
