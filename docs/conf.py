@@ -42,11 +42,18 @@ numpydoc_xref_param_type = False
 # A dataclass's fields appear as attributes: numpydoc reads them from the docstring's sections.
 numpydoc_attributes_as_param_list = False
 
-# MathJax: a local copy when NEEDLE_DOCS_MATHJAX names one (offline screenshots); else the default CDN.
+# MathJax: the default (version 3 from its CDN), or a local MathJax 2 when NEEDLE_DOCS_MATHJAX names
+# its MathJax.js, e.g. Debian's libjs-mathjax for an offline look at the pages:
+# NEEDLE_DOCS_MATHJAX="file:///usr/share/javascript/mathjax/MathJax.js?config=TeX-AMS-MML_HTMLorMML"
+# (view with `chromium --allow-file-access-from-files`).
 if os.environ.get("NEEDLE_DOCS_MATHJAX"):
     mathjax_path = os.environ["NEEDLE_DOCS_MATHJAX"]
+    myst_update_mathjax = False
+    mathjax2_config = {"tex2jax": {"processClass": "math|output_area", "ignoreClass": "tex2jax_ignore|mathjax_ignore"}}
 
-# The gallery runs in this process: keep the FEM library's and Dask's INFO logging out of its output.
+# The gallery runs in this process: keep the FEM library's and Dask's INFO logging out of its output
+# and the build's log (Dask reads its level from the environment when it is first imported).
+os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")
 for _name in ("skfem", "distributed"):
     logging.getLogger(_name).setLevel(logging.WARNING)
 
@@ -97,6 +104,34 @@ def _public_names(module_name: str) -> list[str]:
     return sorted(names)
 
 
+def _constant_home(module_name: str, name: str) -> str:
+    """The submodule that documents constant ``name`` with a ``#:`` comment (else ``module_name``)."""
+    import importlib
+    import pkgutil
+
+    from sphinx.pycode import ModuleAnalyzer
+
+    module = importlib.import_module(module_name)
+    homes = [module_name]
+    if hasattr(module, "__path__"):
+        homes += [info.name for info in pkgutil.iter_modules(module.__path__, module_name + ".")]
+    for home in homes:
+        try:
+            if ("", name) in ModuleAnalyzer.for_module(home).find_attr_docs():
+                return home
+        except Exception:  # no source to read
+            continue
+    return module_name
+
+
+def _is_constant(module_name: str, name: str) -> bool:
+    import importlib
+    import inspect
+
+    obj = getattr(importlib.import_module(module_name), name)
+    return not (inspect.isclass(obj) or callable(obj))
+
+
 def _directive(module_name: str, name: str) -> str:
     import importlib
     import inspect
@@ -106,7 +141,7 @@ def _directive(module_name: str, name: str) -> str:
         return f".. autoclass:: {name}\n   :members:\n"
     if callable(obj):
         return f".. autofunction:: {name}\n"
-    return f".. autodata:: {name}\n   :no-value:\n"
+    return f".. autodata:: {_constant_home(module_name, name)}.{name}\n"
 
 
 def _write_api_pages() -> None:
@@ -119,8 +154,11 @@ def _write_api_pages() -> None:
         names = _public_names(name)
         lines = [name, "=" * len(name), "", f".. automodule:: {name}", "   :no-members:", ""]
         lines += [f".. currentmodule:: {name}", "", ".. autosummary::", ""]
-        lines += [f"   {n}" for n in names] + [""]
-        lines += [_directive(name, n) for n in names]
+        lines += [f"   {n}" for n in names if not _is_constant(name, n)] + [""]
+        constants = [n for n in names if _is_constant(name, n)]
+        lines += [_directive(name, n) for n in names if n not in constants]
+        if constants:
+            lines += ["Constants", "---------", ""] + [_directive(name, n) for n in constants]
         text = "\n".join(lines) + "\n"
         page = root / f"{name}.rst"
         if not page.exists() or page.read_text() != text:

@@ -23,16 +23,21 @@ result = plan_under_uncertainty(scene, n_candidates=4, seed=0, mc_runs=300, vali
 # Wilson interval. ``ranking()`` says whether the estimate ranked the validated ones right.
 for c in result.candidates:
     mc = c.validation
-    shown = f"Monte Carlo {mc.success_rate:.3f} [{mc.interval[0]:.3f}, {mc.interval[1]:.3f}]" if mc else ""
-    print(f"candidate #{c.index}: {c.plan.n_stages} stages, estimate {c.probability:.3f} {shown}")
-print("chosen:", result.best.index, "|", result.ranking()[1])
+    line = f"#{c.index}: {c.plan.n_stages} stages, estimate {c.probability:.3f}"
+    if mc is not None:
+        line += f", Monte Carlo {mc.success_rate:.3f} [{mc.interval[0]:.3f}, {mc.interval[1]:.3f}]"
+    print(line)
+consistent, message = result.ranking()
+print("chosen:", result.best.index)
+print(message)
 
 # %%
 # ``save_pipeline_result`` writes the report, ``result.json``, the plans and the figures; here the
 # chosen plan's uncertainty figure: 2σ a-priori tip ellipses and Monte-Carlo trajectories.
 out = Path(tempfile.mkdtemp())
 files = save_pipeline_result(result, out)
-print(sorted(p.name for p in out.iterdir()))
-fig, ax = plt.subplots(figsize=(10, 5))
+print("\n".join(sorted(p.name for p in out.iterdir())))
+fig = plt.figure(figsize=(12, 4))
+ax = fig.add_axes((0, 0, 1, 1))
 ax.imshow(plt.imread(files["uncertainty"]))
 ax.set_axis_off()

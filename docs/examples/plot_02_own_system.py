@@ -86,11 +86,9 @@ fig, ax = plt.subplots(figsize=(8, 3.5))
 for k, plan in enumerate(planning.plans):
     controller, estimate, baselines, _ = assess_plan(system, plan, sensor="camera")
     mc = monte_carlo(system, plan, controller, 500, seed=1)
-    print(
-        f"plan {k}: {plan.n_stages} stages, estimate {estimate.probability:.3f}, "
-        f"Boole {baselines['boole']:.3f}, Monte Carlo {mc.success_rate:.3f} "
-        f"[{mc.interval[0]:.3f}, {mc.interval[1]:.3f}]"
-    )
+    lo, hi = mc.interval
+    print(f"plan {k}: {plan.n_stages} stages, estimate {estimate.probability:.3f}, Boole {baselines['boole']:.3f}")
+    print(f"        Monte Carlo {mc.success_rate:.3f} [{lo:.3f}, {hi:.3f}]")
     ax.plot(*plan.reduced.T, marker=".", label=f"plan {k}: estimate {estimate.probability:.2f}")
 ax.axhline(-0.3, color="k", lw=3, label="wall")
 ax.add_patch(plt.Circle((5, 0), 0.4, color="tab:green", alpha=0.4, label="goal"))

@@ -21,19 +21,24 @@ from needle_py.systems import ManipulationSimulator
 from needle_py.validation import monte_carlo
 
 sim = ManipulationSimulator()  # ManipulationScene.default()
-print("state:", sim.state_names)
+print("reduced state:", ", ".join(sim.state_names))
 settings = SystemPlannerSettings(n_plans=1, max_iterations=200, max_stages=4, n_controls=4)
 plan = plan_system(sim, settings, seed=1).plans[0]
-print(f"plan: {plan.n_stages} stages, gripper moves {plan.controls.round(2).tolist()} mm")
+print(f"plan: {plan.n_stages} stages; gripper moves (mm):")
+print(plan.controls.round(2))
 
 # %%
 # Estimate and validate the plan (a small Monte Carlo: a manipulation step is a Newton solve).
 controller, estimate, baselines, _ = assess_plan(sim, plan, sensor="image")
 mc = monte_carlo(sim, plan, controller, 40, seed=7)
-print(f"estimate {estimate.probability:.3f} (Boole {baselines['boole']:.3f}, LQG-MP {baselines['lqgmp']:.3f})")
-print(f"Monte Carlo {mc.success_rate:.3f} [{mc.interval[0]:.3f}, {mc.interval[1]:.3f}] over {mc.n_runs} runs")
+print(f"estimate {estimate.probability:.3f}", f"(Boole {baselines['boole']:.3f}, LQG-MP {baselines['lqgmp']:.3f})")
+lo, hi = mc.interval
+print(f"Monte Carlo {mc.success_rate:.3f} [{lo:.3f}, {hi:.3f}] over {mc.n_runs} runs")
 
-path = save_manipulation_figure(Path(tempfile.mkdtemp()) / "slice.png", sim, plan.states[-1], path_states=plan.states)
-fig, ax = plt.subplots(figsize=(9, 6))
-ax.imshow(plt.imread(path))
+out = Path(tempfile.mkdtemp()) / "slice.png"
+path = save_manipulation_figure(out, sim, plan.states[-1], path_states=plan.states)
+image = plt.imread(path)
+fig = plt.figure(figsize=(9, 9 * image.shape[0] / image.shape[1]))
+ax = fig.add_axes((0, 0, 1, 1))
+ax.imshow(image)
 ax.set_axis_off()

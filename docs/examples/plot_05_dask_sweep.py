@@ -32,7 +32,8 @@ with LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_
             mc = monte_carlo(sim, plan, controller, 300, seed=1, executor=executor)
             rows.append((E, estimate.probability, mc.success_rate, mc.interval))
             lo, hi = mc.interval
-            print(f"E = {E:.3f} MPa: estimate {estimate.probability:.3f}, Monte Carlo {mc.success_rate:.3f} [{lo:.3f}, {hi:.3f}]")
+            print(f"E = {E:.3f} MPa: estimate {estimate.probability:.3f},", end=" ")
+            print(f"Monte Carlo {mc.success_rate:.3f} [{lo:.3f}, {hi:.3f}]")
 
 # %%
 # The estimate against the Monte Carlo, with the 95 % Wilson intervals.

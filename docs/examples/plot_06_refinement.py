@@ -25,7 +25,8 @@ plan = plans[min(range(len(plans)), key=estimates.__getitem__)]  # the weakest c
 
 refined = refine(plan, sim, max_iterations=4)
 print(f"{refined.status}: {refined.message}")
-print(f"estimate {refined.initial_probability:.3f} -> {refined.probability:.3f} in {len(refined.iterations)} iterations")
+n = len(refined.iterations)
+print(f"estimate {refined.initial_probability:.3f} -> {refined.probability:.3f} in {n} iterations")
 
 # %%
 # The same 300 runs (same seed: common random numbers) for both plans.
