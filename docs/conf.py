@@ -49,7 +49,9 @@ numpydoc_attributes_as_param_list = False
 if os.environ.get("NEEDLE_DOCS_MATHJAX"):
     mathjax_path = os.environ["NEEDLE_DOCS_MATHJAX"]
     myst_update_mathjax = False
-    mathjax2_config = {"tex2jax": {"processClass": "math|output_area", "ignoreClass": "tex2jax_ignore|mathjax_ignore"}}
+    mathjax2_config = {
+        "tex2jax": {"processClass": "math|output_area", "ignoreClass": "tex2jax_ignore|mathjax_ignore"}
+    }
 
 # The gallery runs in this process: keep the FEM library's and Dask's INFO logging out of its output
 # and the build's log (Dask reads its level from the environment when it is first imported).

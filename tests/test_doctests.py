@@ -46,4 +46,6 @@ def test_docstring_examples(name: str, monkeypatch: pytest.MonkeyPatch, tmp_path
         report=True,
         verbose=False,
     )
-    assert result.failed == 0, f"{name}: {result.failed} of {result.attempted} examples failed (printed above)"
+    assert result.failed == 0, (
+        f"{name}: {result.failed} of {result.attempted} examples failed (printed above)"
+    )

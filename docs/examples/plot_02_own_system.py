@@ -8,9 +8,15 @@ linearisation, LQG, truncated-Gaussian estimate and Monte Carlo as the needle. `
 pushed by a velocity command with an uncertain gain, a wall at y = −0.3 and a disc goal at (5, 0).
 """
 
+import matplotlib.pyplot as plt
 import numpy as np
-from needle_py.estimation import gaussian_mass_in_disc
+
+from needle_py import check_system
 from needle_py.contract import FiniteDifferenceSteps, Noise, Outcome, ParameterModel
+from needle_py.estimation import gaussian_mass_in_disc
+from needle_py.pipeline import assess_plan
+from needle_py.planning import SystemPlannerSettings, plan_system
+from needle_py.validation import monte_carlo
 
 
 class Drift:
@@ -72,13 +78,6 @@ class Drift:
 # %%
 # Check the object against the contract, plan with the generic RRT (a fixed iteration budget, so the
 # result does not depend on the machine's speed), then estimate and validate every plan.
-import matplotlib.pyplot as plt
-
-from needle_py import check_system
-from needle_py.pipeline import assess_plan
-from needle_py.planning import SystemPlannerSettings, plan_system
-from needle_py.validation import monte_carlo
-
 system = Drift()
 check_system(system)
 planning = plan_system(system, SystemPlannerSettings(n_plans=3, max_iterations=2000), seed=0)
@@ -87,7 +86,9 @@ for k, plan in enumerate(planning.plans):
     controller, estimate, baselines, _ = assess_plan(system, plan, sensor="camera")
     mc = monte_carlo(system, plan, controller, 500, seed=1)
     lo, hi = mc.interval
-    print(f"plan {k}: {plan.n_stages} stages, estimate {estimate.probability:.3f}, Boole {baselines['boole']:.3f}")
+    print(
+        f"plan {k}: {plan.n_stages} stages, estimate {estimate.probability:.3f}, Boole {baselines['boole']:.3f}"
+    )
     print(f"        Monte Carlo {mc.success_rate:.3f} [{lo:.3f}, {hi:.3f}]")
     ax.plot(*plan.reduced.T, marker=".", label=f"plan {k}: estimate {estimate.probability:.2f}")
 ax.axhline(-0.3, color="k", lw=3, label="wall")

@@ -22,7 +22,14 @@ labels[np.hypot(x - 28, y - 23) < 3.0] = 2  # a vessel across the straight path
 labels[np.hypot(x - 46, y - 20) < 3.0] = 3  # the lesion, the target
 
 scene = Scene.from_labels(
-    labels, spacing, (0.0, 0.0), tissue=1, obstacles={2: "vessel"}, target=3, entry=(0.0, 20.0), heading=0.0,
+    labels,
+    spacing,
+    (0.0, 0.0),
+    tissue=1,
+    obstacles={2: "vessel"},
+    target=3,
+    entry=(0.0, 20.0),
+    heading=0.0,
     element_size=2.0,  # mm; the default follows the pixels, finer and slower
 )
 print(f"about {scene.tissue.estimated_node_count} nodes; tissue {len(scene.tissue.polygon)} vertices")
@@ -40,4 +47,6 @@ right.set_title("traced scene (tissue frame, mm)")
 # for ``needle-plan run``).
 result = plan_under_uncertainty(scene, n_candidates=3, seed=0, mc_runs=200, validate_top=1)
 best = result.best
-print(f"chosen #{best.index}: estimate {best.probability:.3f}, Monte Carlo {best.validation.success_rate:.3f}")
+print(
+    f"chosen #{best.index}: estimate {best.probability:.3f}, Monte Carlo {best.validation.success_rate:.3f}"
+)

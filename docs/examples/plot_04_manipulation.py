@@ -21,7 +21,7 @@ from needle_py.systems import ManipulationSimulator
 from needle_py.validation import monte_carlo
 
 sim = ManipulationSimulator()  # ManipulationScene.default()
-print("reduced state:", ", ".join(sim.state_names))
+print("reduced state:", *sim.state_names[:4], "...", *sim.state_names[-2:])
 settings = SystemPlannerSettings(n_plans=1, max_iterations=200, max_stages=4, n_controls=4)
 plan = plan_system(sim, settings, seed=1).plans[0]
 print(f"plan: {plan.n_stages} stages; gripper moves (mm):")
@@ -31,7 +31,8 @@ print(plan.controls.round(2))
 # Estimate and validate the plan (a small Monte Carlo: a manipulation step is a Newton solve).
 controller, estimate, baselines, _ = assess_plan(sim, plan, sensor="image")
 mc = monte_carlo(sim, plan, controller, 40, seed=7)
-print(f"estimate {estimate.probability:.3f}", f"(Boole {baselines['boole']:.3f}, LQG-MP {baselines['lqgmp']:.3f})")
+print(f"estimate {estimate.probability:.3f}")
+print(f"baselines: Boole {baselines['boole']:.3f}, LQG-MP {baselines['lqgmp']:.3f}")
 lo, hi = mc.interval
 print(f"Monte Carlo {mc.success_rate:.3f} [{lo:.3f}, {hi:.3f}] over {mc.n_runs} runs")
 

@@ -40,8 +40,14 @@ with LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_
 fig, ax = plt.subplots(figsize=(6, 4))
 Es = [r[0] for r in rows]
 ax.plot(Es, [r[1] for r in rows], "o-", label="truncated estimate")
-ax.errorbar(Es, [r[2] for r in rows], yerr=[[r[2] - r[3][0] for r in rows], [r[3][1] - r[2] for r in rows]],
-            fmt="s", capsize=4, label="Monte Carlo (300 runs)")
+ax.errorbar(
+    Es,
+    [r[2] for r in rows],
+    yerr=[[r[2] - r[3][0] for r in rows], [r[3][1] - r[2] for r in rows]],
+    fmt="s",
+    capsize=4,
+    label="Monte Carlo (300 runs)",
+)
 ax.set_xscale("log")
 ax.set_xlabel("Young's modulus E (MPa)")
 ax.set_ylabel("probability of success")
