@@ -246,7 +246,8 @@ def run_system_chunk(chunk: RunChunk) -> ChunkRuns:
     with the applied control. A run steps on to T after a collision or an exit (so that every run
     has a final deviation) and fails by the first state that collided or exited; it succeeds when
     no state did and the final one reached the goal. Open loop is this loop with all gains zero."""
-    system, T = chunk.sim, len(chunk.controls)
+    system: Any = chunk.sim  # a System: run_chunk sends the needle's chunks to the core
+    T = len(chunk.controls)
     L, K, A, B, H = chunk.gains
     n, n_z = A.shape[1], H.shape[1]
     n_x = chunk.reduced.shape[1]
@@ -393,6 +394,7 @@ def _open_loop_gains(sim: Simulator | Any, plan: Plan) -> tuple[str, tuple[NDArr
     """The draw layout's sensor (the needle's "tissue", a System's first) and all-zero (L, K, A, B,
     H) on the reduced state: the closed loop with them applies u_t = ū_t (module docstring)."""
     T, n_u = np.shape(plan.controls)
+    sensor: str
     if isinstance(sim, Simulator):
         sensor, n_x = SENSORS[0], 4
         n_z = len(sim.observe(plan.states[0], sensor))
@@ -418,7 +420,7 @@ def combine_chunks(r: MonteCarloRequest, parts: Sequence[ChunkRuns]) -> MonteCar
     else:  # a system names no obstacle count: as many as its runs hit
         n_obstacles = int(runs["collision_obstacle"].max(initial=-1)) + 1
     collisions = np.zeros((n_obstacles, r.plan.n_stages), dtype=np.int64)
-    for o, t in zip(runs["collision_obstacle"], runs["collision_stage"]):
+    for o, t in zip(runs["collision_obstacle"], runs["collision_stage"], strict=True):
         if o >= 0 and t < r.plan.n_stages:
             collisions[o, t] += 1
     counts = {
@@ -466,7 +468,7 @@ def monte_carlo_many(
     with progress_bar(sum(int(r.n_runs) for r in requests), "Monte Carlo", "run", progress) as bar:
         parts = run_tasks(run_chunk, tasks, executor, on_done=lambda i, _: bar.update(tasks[i].n_runs))
     out, at = [], 0
-    for r, cs in zip(requests, chunks):
+    for r, cs in zip(requests, chunks, strict=True):
         out.append(combine_chunks(r, parts[at : at + len(cs)]))
         at += len(cs)
     return out
