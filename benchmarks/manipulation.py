@@ -1,4 +1,4 @@
-"""The manipulation scenario (DESIGN §12, scikit-fem neo-Hookean tissue) through the generic paths:
+"""The manipulation scenario (model §12, scikit-fem neo-Hookean tissue) through the generic paths:
 steps per second, linearisation time per plan, Monte-Carlo runs per second with 1 and 2 worker
 processes (the same runs either way: checked), and optionally the estimators against Monte Carlo.
 

@@ -1,5 +1,5 @@
 """Closed-loop Monte-Carlo throughput on a default-scene plan, with 1 and 2 threads: the condensed
-tissue (DESIGN §11) against the full sparse solve per step, both against the full solver's floor
+tissue (model §11) against the full sparse solve per step, both against the full solver's floor
 (n_runs × stages × one full step ÷ threads), and the band's set-up time and memory.
 
     python benchmarks/montecarlo.py [--runs 400]

@@ -3,7 +3,7 @@ simulator as its state propagator, with the same budget.
 
     python benchmarks/planning.py [--budget 30] [--plans 20] [--seed 0] [--repeat 1]
 
-Prints, for needle_py's reachability-guided RRT (the search alone, without deepening the plans into the target) (on its growing condensed band, DESIGN §11, and
+Prints, for needle_py's reachability-guided RRT (the search alone, without deepening the plans into the target) (on its growing condensed band, model §11, and
 with full steps as the baseline) and for OMPL's ``oc.RRT``, in deformable and in rigid tissue: time to the first plan, time to N distinct plans (or how many the budget gave),
 simulator steps and tree nodes per second. The band and the full steps are timed ``--repeat`` times,
 interleaved, with wall and CPU time (this process's threads: ``RAYON_NUM_THREADS`` sets their

@@ -1,4 +1,4 @@
-"""Cost of chance-constrained plan refinement on the default scene (DESIGN §10).
+"""Cost of chance-constrained plan refinement on the default scene (model §10).
 
     python benchmarks/refinement.py [--plans 6] [--iterations 8]
 

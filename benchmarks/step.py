@@ -1,4 +1,4 @@
-"""Cost of one simulator step (DESIGN §4) on the default scene, side by side with its floors and a baseline.
+"""Cost of one simulator step (model §4) on the default scene, side by side with its floors and a baseline.
 
     python benchmarks/step.py
 
@@ -6,7 +6,7 @@ Prints the median time of one Rust step from a mid-insertion state (stage 15), c
 through ``Simulator.step`` and amortised inside ``Simulator.rollout``; the rigid step (no loads, no
 solve); the floor, one pre-factored faer solve of the same stiffness (``Simulator.static_displacements``,
 the cached factor the step uses), and for comparison scipy's SuperLU solve of it; the condensed step
-(DESIGN §11: the tissue on a band of the default width around the same insertion, amortised inside
+(model §11: the tissue on a band of the default width around the same insertion, amortised inside
 ``Simulator.reduced_rollout``); the numpy/scipy
 reference step of ``tests/reference_step.py``; and what one state
 costs in memory. Ratios are printed against their targets.
@@ -109,7 +109,7 @@ def main() -> None:
     print(f"rust step in rollout / faer solve: {t_roll / t_faer:.2f}x (target <= 2x)")
     print(f"condensed step / faer solve: {t_condensed / t_faer:.2f}x (target < 1x: below the solve floor)")
     print(
-        f"full step / condensed step, both in a rollout: {t_roll / t_condensed:.1f}x (target >= 10x, DESIGN §11)"
+        f"full step / condensed step, both in a rollout: {t_roll / t_condensed:.1f}x (target >= 10x, model §11)"
     )
     print(f"numpy reference step / rust step: {t_ref / t_step:.1f}x (target >= 3x)")
     print(f"numpy reference step / rust step in rollout: {t_ref / t_roll:.1f}x (target >= 3x)")

@@ -4,7 +4,7 @@ the planner's first N plans (seed 0) with one sensor's persistent-model controll
 (their uncertainty zero): the MAE and the median Monte-Carlo ÷ LQG-MP final tip spread of each; and,
 with ``--linear-loop``, (3) the estimate against 40,000 samples of its own linear closed loop with the
 scene's true polygons (tests/mc_cases.linear_loop_rate: convex obstacles, a rectangular slice), for the
-swept collision rule (the default) and DESIGN §7's points rule (``sweep=False``).
+swept collision rule (the default) and model §7's points rule (``sweep=False``).
 
     .venv/bin/python scripts/estimator_diagnosis.py suite-hexagon --plans 4 --sensor world
     .venv/bin/python scripts/estimator_diagnosis.py suite-angled --plans 4 --linear-loop

@@ -163,7 +163,7 @@ def _segments_hit_convex(a: np.ndarray, b: np.ndarray, polygon: np.ndarray) -> n
 
 
 def linear_loop_rate(pc: Any, scene: Scene, plan: Plan, n: int, seed: int) -> tuple[float, float]:
-    """Success rate of the controller's own linear closed loop (DESIGN §6: y_t = F_t y_{t−1} + G_t w_t,
+    """Success rate of the controller's own linear closed loop (model §6: y_t = F_t y_{t−1} + G_t w_t,
     y_0 ~ N(0, R_0)) sampled n times, with the scene's true (convex) obstacle polygons tested against
     each straight cut between stage tips, the tissue rectangle and the target: what the truncated
     estimate approximates without sampling. Returns (rate, standard error)."""

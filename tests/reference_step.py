@@ -1,4 +1,4 @@
-"""An independent numpy/scipy implementation of the simulator step g(y, u, s) (DESIGN §4, steps 1–6).
+"""An independent numpy/scipy implementation of the simulator step g(y, u, s) (model §4, steps 1–6).
 
 It shares nothing with the Rust core but the mesh (nodes, triangles and Dirichlet nodes are read from a
 :class:`needle_py.Simulator`, so both discretise the same problem) and the scene's numbers. Everything
@@ -18,8 +18,8 @@ cross-check the Rust step and ``benchmarks/step.py`` can use it as a fair baseli
 - The 28 quadrature points of the kernel rule are precomputed for every triangle; a step touches only
   the triangles near the old and the new tip and the new segment's Gauss points.
 
-Step 2 follows sim.rs, which refines DESIGN §4's cut length (world cut / |F̄τ|) by a fixed point on the
-new segment's own stretch; ``exact_cut=False`` gives the DESIGN text literally.
+Step 2 follows sim.rs, which refines model §4's cut length (world cut / |F̄τ|) by a fixed point on the
+new segment's own stretch; ``exact_cut=False`` gives model §4's explicit cut literally.
 
 Sticky flags (collided, exited, reached) are not reproduced: they do not feed back into the step.
 """
@@ -89,7 +89,7 @@ def arc(p: FloatArray, theta: float, kappa: float, length: float) -> tuple[Float
 
 @dataclass(frozen=True)
 class ReferenceState:
-    """y = (U, shaft, τ, L) of DESIGN §4 (flags left out).
+    """y = (U, shaft, τ, L) of model §4 (flags left out).
 
     Attributes
     ----------
@@ -121,7 +121,7 @@ class ReferenceState:
 
 
 class ReferenceSimulator:
-    """The step of DESIGN §4 in numpy/scipy, on the mesh of a Rust :class:`needle_py.Simulator`.
+    """The step of model §4 in numpy/scipy, on the mesh of a Rust :class:`needle_py.Simulator`.
 
     Parameters
     ----------
@@ -131,7 +131,7 @@ class ReferenceSimulator:
         Step 2 as sim.rs does it since 78cfa4d: the material cut length estimated with the stretch
         |F̄τ| at the tip is refined by fixed-point iteration until the new segment's own world length
         under U_t (arc length × chord stretch, as in :meth:`world_length`) equals the world cut.
-        False gives the DESIGN §4 text literally (cut = world cut / |F̄τ|).
+        False gives the model §4 text literally (cut = world cut / |F̄τ|).
     implicit_cut : bool
         The cut then scaled by :meth:`implicit_cut_factor`, as sim.rs does (the shaft's world length
         after the stage's own increment is L); False gives the explicit cut.
@@ -282,7 +282,7 @@ class ReferenceSimulator:
         return points + np.where(inside[:, None], np.einsum("pk,pkc->pc", weights, u), 0.0)
 
     def world_length(self, y: ReferenceState) -> float:
-        """World length of the shaft (DESIGN §4 step 2): Σ cut_i · |φ(P_i) − φ(P_{i-1})| / |P_i − P_{i-1}|."""
+        """World length of the shaft (model §4 step 2): Σ cut_i · |φ(P_i) − φ(P_{i-1})| / |P_i − P_{i-1}|."""
         if len(y.cuts) == 0:
             return 0.0
         w = self.world(y.U, y.elements, y.weights, y.shaft)
@@ -384,7 +384,7 @@ class ReferenceSimulator:
         )
 
     def step(self, y: ReferenceState, u, s=None) -> ReferenceState:
-        """y_{t+1} = g[y_t, u, s] (DESIGN §4 steps 1–6).
+        """y_{t+1} = g[y_t, u, s] (model §4 steps 1–6).
 
         Parameters
         ----------
@@ -469,7 +469,7 @@ class ReferenceSimulator:
     def increment(
         self, y: ReferenceState, p_new: FloatArray, el_new, w_new, heading: float, s
     ) -> FloatArray | None:
-        """ΔU on the free dofs of the stage from y's tip to ``p_new`` (DESIGN §4 steps 5–6), None if
+        """ΔU on the free dofs of the stage from y's tip to ``p_new`` (model §4 steps 5–6), None if
         nothing loads: Δf = f(shaft_{t+1}, U_t) − f(shaft_t, U_t), the new segment's friction and the
         cutting force at the new tip minus the one at the old tip (none at the entry, before anything is
         inserted)."""

@@ -2,7 +2,7 @@
 Monte Carlo goes through here, so that each states the error it allows and the error it can detect.
 
 Conventions. A test compares a quantity with a Monte-Carlo measurement of it. The allowed gap is a
-*stated bias allowance* (a model error the claim under test permits, from the README or DESIGN, or
+*stated bias allowance* (a model error the claim under test permits, from the README or the model (docs/model.md), or
 zero where the two sides compute the same thing) plus ``z`` standard errors of the measurement. With
 ``z = Z_TEST`` (two-sided 0.1%) and the seeds fixed, a correct implementation fails with probability
 below 0.1% per comparison when the seeds are changed; the *detectable difference* is the true gap that

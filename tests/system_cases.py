@@ -1,4 +1,4 @@
-"""A point robot in the plane written against the system contract (DESIGN §12): the pure-Python
+"""A point robot in the plane written against the system contract (model §12): the pure-Python
 system of tests/test_system.py, in a module of its own so that worker processes can import it.
 
 The default box ends between stage points of :data:`STRAIGHT` (x = 3.25 … 6.75, its top 0.08 below

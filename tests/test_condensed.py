@@ -1,4 +1,4 @@
-"""Condensed tissue along a plan (DESIGN §11): the same runs as the full solver, to round-off."""
+"""Condensed tissue along a plan (model §11): the same runs as the full solver, to round-off."""
 
 from __future__ import annotations
 
@@ -159,7 +159,7 @@ def test_a_condensed_rollout_needs_a_band_of_its_simulator(sim: Simulator) -> No
         small.reduced_rollout(small.initial_state(), controls, band=sim.condensed_band(path, 2.0))
 
 
-# --- the planner's growing band (DESIGN §11) -----------------------------------------------------------
+# --- the planner's growing band (model §11) -----------------------------------------------------------
 
 
 def _planned(name: str, n: int, solver: str, band_bytes: int = 256 * 2**20):

@@ -1,4 +1,4 @@
-"""Obstacle constraints and target mass of the success probability (DESIGN §7): local
+"""Obstacle constraints and target mass of the success probability (model §7): local
 convexification against hand-checkable geometry and brute force, segment coverage, the target
 mass against closed forms and Monte Carlo, and the whole estimate against a Monte Carlo of the
 same linear system with exact segment–polygon collision checks."""
@@ -227,7 +227,7 @@ def toy_system(
 ):
     """A point moving at v mm per stage along +x from the entry (0, 40), past one obstacle, with an
     LQG-like closed loop on its position deviation: x̄_t = x̄_{t−1} − gain x̂_{t−1} + w_t,
-    z_t = x̄_t + v_t, x̂ a Kalman filter; the joint ŷ = (x̄, x̂) gives F_t, G_t (DESIGN §6)."""
+    z_t = x̄_t + v_t, x̂ a Kalman filter; the joint ŷ = (x̄, x̂) gives F_t, G_t (model §6)."""
     scene = Scene.from_dict(
         {
             "name": "toy",

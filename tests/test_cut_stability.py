@@ -1,13 +1,13 @@
-"""The cut of one stage is consistent with the deformation it causes (DESIGN §4 step 2).
+"""The cut of one stage is consistent with the deformation it causes (model §4 step 2).
 
 A quasi-static insertion at a constant δ into tissue of uniform properties cuts about the same material
-length every stage. An explicit cut, computed from the field *before* the stage's load increment (DESIGN §4 step 2 as
+length every stage. An explicit cut, computed from the field *before* the stage's load increment (model §4 step 2 as
 written), makes a cut that stretches the shaft by g per unit cut make the next one δ − g·(this one): the cuts alternate
 with ratio −g, and with g ≥ 1 they diverge until a cut is floored at zero (the needle "stalls" on every
 other stage). Measured (issue 14, estimator helper): g ≈ 0.1–0.2 on the default scene and the stiffer
 suite scenes, 0.4–0.6 on suite-soft-edge at its nominal tissue and > 1 one standard deviation softer
 (E −1σ, F_c +1σ), where the straight insertion below cuts 2.66, 0.00, 3.25, 0.36 mm on stages 25–28.
-The estimator's reduced state (DESIGN §4) cannot carry that mode, so its error there was the step's,
+The estimator's reduced state (model §4) cannot carry that mode, so its error there was the step's,
 not the linearisation's. The step now cuts implicitly (`Simulator::implicit_cut_factor` in the core: one
 secant step through the probed increment).
 

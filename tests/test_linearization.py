@@ -1,4 +1,4 @@
-"""Finite-difference linearisation (DESIGN §5): against analytic rigid-mode derivatives, against
+"""Finite-difference linearisation (model §5): against analytic rigid-mode derivatives, against
 the full simulator's response to perturbations, and its whole-rollout parameter sensitivities."""
 
 from __future__ import annotations
@@ -113,7 +113,7 @@ def test_product_of_a_follows_the_deforming_simulator_approximately(sim, plan, l
     """In deforming tissue the displacement field is state the reduced model does not carry (the
     shaft's friction and the tip's dent move with a perturbed path, and the implicit cut's own
     increment with them), so Π A misses the simulator by a first-order fraction, for two
-    perturbation sizes: under half, the README's figure (measured 33–43%; the explicit cut of DESIGN
+    perturbation sizes: under half, the README's figure (measured 33–43%; the explicit cut of model
     §4, which ignores the stage's own increment, 2–21%)."""
     errors = _pi_a_errors(sim, plan, lin, component)
     print(
@@ -123,7 +123,7 @@ def test_product_of_a_follows_the_deforming_simulator_approximately(sim, plan, l
 
 
 def test_one_step_parameter_sensitivities_do_not_add_up_to_the_whole_rollout_ones(sim, plan, lin) -> None:
-    """Why S comes from whole rollouts (DESIGN §5): the one-step sensitivities of each stage to ln E
+    """Why S comes from whole rollouts (model §5): the one-step sensitivities of each stage to ln E
     (central differences of sim.step from the nominal state, E changed in that step only), carried
     to the end by Π A, miss Φ_T (checked against complete rollouts in the next test) by most of it:
     a step cannot see how E shaped the deformation already present (in the prototype they summed to
@@ -184,7 +184,7 @@ def test_sensor_models(sim, plan, lin) -> None:
 
 def test_the_linear_model_is_close_to_stable(lin) -> None:
     """Material-frame Jacobians have spectral radius about 1 and their product over the whole plan
-    stays of order 1 (DESIGN §4: the world-frame alternative grew to 1e4). Measured 1.21 and 2.1 (the
+    stays of order 1 (model §4: the world-frame alternative grew to 1e4). Measured 1.21 and 2.1 (the
     explicit cut 1.13 and 1.6): bounds 1.3 and 3."""
     radius = max(np.abs(np.linalg.eigvals(a)).max() for a in lin.A)
     prod = np.eye(4)

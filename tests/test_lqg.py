@@ -1,4 +1,4 @@
-"""LQR and Kalman gains (DESIGN §6) against independent references: the algebraic Riccati solutions
+"""LQR and Kalman gains (model §6) against independent references: the algebraic Riccati solutions
 (scipy, python-control), hand-solved scalar cases, and batch least squares / Gaussian conditioning
 over the whole horizon for time-varying systems."""
 

@@ -1,4 +1,4 @@
-"""LQG-MP a-priori distributions (DESIGN §6) against a direct numpy Monte Carlo of the same linear
+"""LQG-MP a-priori distributions (model §6) against a direct numpy Monte Carlo of the same linear
 closed loop, for both noise models, plus hand-checked and degenerate cases.
 
 The Monte Carlo never touches F, G or the noise-model builders: it simulates the physical system
@@ -257,7 +257,7 @@ def test_noise_models_have_the_design_structure():
     per = per_stage_model(_lin(sys))
     assert per.n == 3 and per.V.shape == (T, 3, 4)
     np.testing.assert_array_equal(per.V[:, :, :2], sys["S"])
-    # The DESIGN's N ← N + H^s Cov(s_p) H^sᵀ, in observation space.
+    # Model §6's N ← N + H^s Cov(s_p) H^sᵀ, in observation space.
     for t in range(T + 1):
         w = sys["W"][t]
         want = w @ sys["cov_imaging"] @ w.T + sys["Hs"][t] @ sys["cov_sp"] @ sys["Hs"][t].T

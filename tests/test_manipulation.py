@@ -1,4 +1,4 @@
-"""The manipulation scenario's tissue (DESIGN §12): a neo-Hookean slice on scikit-fem that agrees with
+"""The manipulation scenario's tissue (model §12): a neo-Hookean slice on scikit-fem that agrees with
 linear elasticity for small gripper motions and departs from it for large ones, whose Newton solve
 converges or says it did not, whose states restore exactly, and whose reduced state round-trips."""
 

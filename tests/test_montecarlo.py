@@ -1,4 +1,4 @@
-"""Closed-loop Monte Carlo (DESIGN §8): reproducible at any thread count, exact without noise,
+"""Closed-loop Monte Carlo (model §8): reproducible at any thread count, exact without noise,
 its spread against the LQG-MP a-priori covariance, and against a slow Python loop over sim.step."""
 
 from __future__ import annotations
@@ -182,7 +182,7 @@ def test_without_noise_every_run_is_the_nominal_replay(scene) -> None:
     assert np.all(r.final_deviation == 0.0)
     np.testing.assert_array_equal(r.trajectories[0], plan.reduced)
     assert r.success_rate == 1.0
-    # The condensed solve (DESIGN §11) replays it to round-off, not to the bit.
+    # The condensed solve (model §11) replays it to round-off, not to the bit.
     c = monte_carlo(sim, plan, pc, 6, seed=0, keep_trajectories=2, solver="condensed")
     assert np.abs(c.final_deviation).max() <= 1e-9 and c.success_rate == 1.0 and c.fallbacks == 0
 

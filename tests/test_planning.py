@@ -1,4 +1,4 @@
-"""The RRT planner (DESIGN §9): plans replay exactly, seeds reproduce, walled targets end in
+"""The RRT planner (model §9): plans replay exactly, seeds reproduce, walled targets end in
 "no plan", rigid plans fail in deforming tissue in a stated fraction, plans files round-trip, the
 planner object is what the one-call function runs."""
 

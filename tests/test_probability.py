@@ -1,4 +1,4 @@
-"""Success probability of a linear-Gaussian closed loop (DESIGN §7): the truncated-Gaussian update
+"""Success probability of a linear-Gaussian closed loop (model §7): the truncated-Gaussian update
 against scipy.stats.truncnorm, rejection sampling and a high-precision reference; the three
 estimates against Monte-Carlo runs of the same linear systems; degenerate and bad input."""
 
@@ -22,7 +22,7 @@ MC_RUNS = 100_000
 
 def lqg_joint(A, B, H, M, N, P0, C, D, T):
     """F (T, 2n, 2n), G (T, 2n, q), Q, R0 of LQR + Kalman on a time-invariant system, V = W = I
-    (DESIGN §6: F = [[A, BL], [KHA, A + BL − KHA]], G = [[V, 0], [KHV, KW]], R0 = diag(P0, 0))."""
+    (model §6: F = [[A, BL], [KHA, A + BL − KHA]], G = [[V, 0], [KHV, KW]], R0 = diag(P0, 0))."""
     n, m = A.shape[0], N.shape[0]
     S, gains = C.copy(), []
     for _ in range(T):

@@ -1,4 +1,4 @@
-"""The Rust step agrees with an independent numpy/scipy implementation of DESIGN §4 (tests/reference_step.py).
+"""The Rust step agrees with an independent numpy/scipy implementation of model §4 (tests/reference_step.py).
 
 Both run the same S-shaped insertion (c = +1 for 10 stages, then −0.6; δ = 2 mm) on the same mesh; every
 stage is compared. The two share only the mesh and the scene, so agreement to round-off checks the Rust

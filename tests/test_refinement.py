@@ -1,4 +1,4 @@
-"""Chance-constrained plan refinement (DESIGN §10): the control-correction model against the linear
+"""Chance-constrained plan refinement (model §10): the control-correction model against the linear
 recursion, the second-order-cone programme against toy problems with known optima, failed solves
 that leave the plan alone, and on the default scene accepted iterates that are real collision-free
 rollouts into the target and a refined plan that does better in closed-loop Monte Carlo."""

@@ -409,7 +409,7 @@ def test_distance_and_centroid_of_a_square() -> None:
 #
 # Plans: stages of 2 mm with curvature c * kappa_max, c in {-1, 0, 1}, switching at most twice, as a brute
 # force over the switch stages. The needle is the chain of chords between stage end points, as in the
-# simulator (DESIGN §4, steps 3-4); both shipped tissues are convex rectangles, so a chord stays inside
+# simulator (model §4, steps 3-4); both shipped tissues are convex rectangles, so a chord stays inside
 # exactly when its end points do.
 
 STAGE = 2.0

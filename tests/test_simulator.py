@@ -1,4 +1,4 @@
-"""The coupled simulator (DESIGN §4) against analytic kinematics, its own invariants, mesh
+"""The coupled simulator (model §4) against analytic kinematics, its own invariants, mesh
 refinement and finite differences; bad input gives ValueError."""
 
 from __future__ import annotations
@@ -75,7 +75,7 @@ def test_needle_is_inextensible(sim: Simulator) -> None:
         after = _world_length(sim, y, under=y)
         assert after == pytest.approx(sim.needle_world_length(y), abs=1e-9)
         worst = max(worst, abs(after - y.inserted_length))
-    # The explicit cut (DESIGN §4 step 2: the shaft is L long under the field *before* the stage's own
+    # The explicit cut (model §4 step 2: the shaft is L long under the field *before* the stage's own
     # increment) leaves that increment, 0.52 mm at stage 2 near the free surface (the first release's
     # figure); the secant through the probed increment takes it back to a tenth of that or less.
     assert worst <= 0.052
@@ -205,7 +205,7 @@ def test_final_state_is_smooth_in_the_parameters(sim: Simulator, name: str) -> N
 def test_response_to_one_sigma_is_close_to_linear(sim: Simulator, scene: Scene) -> None:
     """On the curved insertion, the final tip's response to ±1σ of each uncertain parameter is
     within the README's 20% of the central-difference prediction (log space for E, μ_f, F_c,
-    DESIGN §4; deterministic, so the README's figure is the bound)."""
+    model §4; deterministic, so the README's figure is the bound)."""
     u = scene.uncertainty
     spreads = {
         "youngs_modulus": (u.log_sigma_youngs_modulus, True),

@@ -1,4 +1,4 @@
-"""The system contract (DESIGN §12): a pure-Python system through the whole method, the generic
+"""The system contract (model §12): a pure-Python system through the whole method, the generic
 paths against the Rust ones on the needle, worker-count independence, and bad systems rejected
 naming the method."""
 

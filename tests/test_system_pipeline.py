@@ -1,4 +1,4 @@
-"""The front door for any System (DESIGN §12): plan_under_uncertainty / evaluate_plans on the point
+"""The front door for any System (model §12): plan_under_uncertainty / evaluate_plans on the point
 robot of tests/system_cases.py choose the highest estimate and validate it with the Monte Carlo
 the pipeline claims, the report files of a System, equal results at 1 and 2 worker processes,
 needle-only options refused by name, and ``needle-plan run manipulation`` end to end."""

@@ -59,7 +59,7 @@ def solve_static(
 
 @final
 class State:
-    """Full simulator state y (DESIGN §4); immutable, picklable."""
+    """Full simulator state y (model §4); immutable, picklable."""
 
     @property
     def stage(self) -> int: ...
@@ -101,7 +101,7 @@ class State:
         """The tip lies in the target now."""
     @property
     def success(self) -> bool:
-        """No collision, never out of the tissue, the tip in the target (DESIGN §7)."""
+        """No collision, never out of the tissue, the tip in the target (model §7)."""
     @property
     def control(self) -> tuple[float, float] | None: ...
     @property
@@ -117,7 +117,7 @@ class State:
 
 @final
 class Linearization:
-    """The linear model of one plan (DESIGN §5); stage t = 1 … T at index t − 1."""
+    """The linear model of one plan (model §5); stage t = 1 … T at index t − 1."""
 
     @property
     def sensor(self) -> str: ...
@@ -156,7 +156,7 @@ class Linearization:
 
 @final
 class Band:
-    """Condensed tissue along a plan (DESIGN §11)."""
+    """Condensed tissue along a plan (model §11)."""
 
     @property
     def dofs(self) -> int: ...
@@ -173,7 +173,7 @@ class Band:
 
 @final
 class PlannerBand:
-    """A planner's growing band (DESIGN §11)."""
+    """A planner's growing band (model §11)."""
 
     @property
     def dofs(self) -> int: ...
@@ -313,7 +313,7 @@ class Simulator:
 
 @final
 class ObstacleGeometry:
-    """Obstacle polygons and the tissue outline for local convexification (DESIGN §7)."""
+    """Obstacle polygons and the tissue outline for local convexification (model §7)."""
     def __new__(cls, obstacles: list[NDArray[np.float64]], tissue: NDArray[np.float64] | None = None) -> ObstacleGeometry: ...
     @property
     def n_obstacles(self) -> int: ...

@@ -1,4 +1,4 @@
-"""The system contract (DESIGN §12): what the method needs from a simulator of a deformable system.
+"""The system contract (model §12): what the method needs from a simulator of a deformable system.
 
 The published method takes a simulator g, the uncertain parameters s and their distribution, a
 sensor model, a start state and a target region; nothing in linearisation, LQG, LQG-MP, the
@@ -7,7 +7,7 @@ estimator, Monte Carlo or selection depends on the needle. :class:`System` is th
 fast paths, and any object with these members (a SOFA wrapper, a learned model, the scikit-fem
 tissue of the manipulation scenario) runs through the same pipeline on the generic Python paths.
 
-Variables, as in DESIGN §5: y the full state (opaque to the method, immutable, picklable); x the
+Variables, as in model §5: y the full state (opaque to the method, immutable, picklable); x the
 reduced state (n_x,) the controller and the estimator work in; u the control (n_u,); s the
 parameters in the system's own values (n_s,), persistent ones first then the per-stage (actuation)
 ones; z an observation (n_z,). The linear model perturbs the parameters in their *coordinates*
@@ -52,7 +52,7 @@ class ParameterModel:
     cov_actuation : (n_a, n_a)
         Covariance of θ_a, each stage, around the nominal.
     fd_steps : (n_s,)
-        Central finite-difference half-widths in θ (DESIGN §5).
+        Central finite-difference half-widths in θ (model §5).
     bounds : (n_s, 2), optional
         Open interval (low, high) of admissible values of each parameter that is not ``log``
         (±inf where unbounded; ignored for ``log`` ones, whose coordinates are unbounded). A
@@ -105,7 +105,7 @@ class ParameterModel:
     def fd_half_widths(self, j: int) -> tuple[float, float]:
         """The sides (h₊, h₋) of the central difference in θ_j around the nominal: ``fd_steps[j]``,
         for a bounded non-log parameter no more than a tenth of the distance from the nominal to
-        either bound (the response's derivatives grow near a bound, DESIGN §5)."""
+        either bound (the response's derivatives grow near a bound, model §5)."""
         h = float(self.fd_steps[j])
         if self.bounds is not None and not self.log[j]:
             low, high = (float(b) for b in self.bounds[j])
@@ -147,7 +147,7 @@ class Noise:
 
 @dataclass(frozen=True)
 class RunDraws:
-    """Every random number one closed-loop Monte-Carlo run uses (DESIGN §8).
+    """Every random number one closed-loop Monte-Carlo run uses (model §8).
 
     Attributes
     ----------
@@ -167,7 +167,7 @@ class RunDraws:
 
 @runtime_checkable
 class System(Protocol):
-    """A simulator of a deformable system as the method needs it (DESIGN §12).
+    """A simulator of a deformable system as the method needs it (model §12).
 
     Every method takes and returns numpy float64 arrays of the stated shapes; states are
     immutable. A method that cannot do what is asked raises ``ValueError`` naming its argument.
@@ -181,7 +181,7 @@ class System(Protocol):
     ``history_sensors : tuple[str, ...]``
         The sensors whose noise-free observation is *not* a function of x alone (the needle's
         world sensor sees the deformation the whole shaft made). For these the linearisation adds
-        the whole-rollout noise responses Γ, Ω (DESIGN §5) and the design fits H to them. Default:
+        the whole-rollout noise responses Γ, Ω (model §5) and the design fits H to them. Default:
         none (every sensor observes through x, and the one-step H is exact).
     ``draw_run(seed, run, n_stages, mode, sensor) -> RunDraws``
         The random draws of Monte-Carlo run ``run`` of the stream keyed by ``seed``. Default
@@ -234,7 +234,7 @@ class System(Protocol):
     def fd_steps(self) -> FiniteDifferenceSteps:
         """Finite-difference half-widths of x and u."""
 
-    # -- the estimator's geometry in x-space (DESIGN §7)
+    # -- the estimator's geometry in x-space (model §7)
 
     def stage_constraints(self, x_nominal: NDArray[np.float64]) -> StageConstraints:
         """Constraint rows per stage around the nominal reduced states (T+1, n_x)."""

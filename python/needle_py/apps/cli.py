@@ -258,7 +258,7 @@ def _load_manipulation(arg: str) -> Any:
 
 
 def _run_manipulation(scene: Any, args: argparse.Namespace) -> int:
-    """The pipeline on the manipulation scenario (a System, DESIGN §12)."""
+    """The pipeline on the manipulation scenario (a System, model §12)."""
     from ..pipeline.workflow import plan_under_uncertainty
     from ..planning.planner import SystemPlannerSettings
     from ..systems.manipulation import ManipulationSimulator

@@ -1,9 +1,9 @@
-"""Needle-specific inputs of the success probability (DESIGN §7): per-stage obstacle constraints and
+"""Needle-specific inputs of the success probability (model §7): per-stage obstacle constraints and
 the target mass.
 
 :class:`NeedleConstraints` is the ``constraints(t, mean, cov)`` callable of
 :func:`needle_py.estimation.probability.success_probability_linear`. At stage t ≥ 1 it convexifies the free
-space locally (Patil, van den Berg, Alterovitz, ICRA 2012; DESIGN §7 step 1) around the nominal cut
+space locally (Patil, van den Berg, Alterovitz, ICRA 2012; model §7 step 1) around the nominal cut
 from the tip x*_{t−1}[:2] to x*_t[:2], shifted by the current mean of the tip-position deviation,
 in the frame of the Cholesky factor of its covariance. The geometry and the loop are in Rust
 (``needle_core::convexify``, bound as ``needle_py._core.ObstacleGeometry``); the sweep, the points
@@ -14,7 +14,7 @@ to the stage-t deviation are documented there:
   cut's span s ∈ [1/n, 1] shifted by the deviation meets obstacle O exactly when the stage-t tip
   lies in O swept forward along that span, which is convexified once at the stage-t tip
   (``sweep=True``, the default; the cut's first 1/n is left to the previous stage); or
-  (``sweep=False``, DESIGN §7's rule) obstacles are checked at ``points_per_segment`` points
+  (``sweep=False``, the points rule of model §7) obstacles are checked at ``points_per_segment`` points
   s_k = k/n of the cut (the end included), per obstacle the most constraining (smallest
   standardized distance) half-plane kept. One half-plane at the nearest point misses a cut
   sweeping past a corner: on ``suite-angled`` the points rule's estimate was 3.8 points above
@@ -102,7 +102,7 @@ class NeedleConstraints:
         Nominal reduced states x*_t = (tip x, tip y, Θ, L) of the plan (``Plan.reduced``).
     points_per_segment : int
         Points per cut at which the obstacles are convexified, ≥ 1, the end point included
-        (DESIGN §7: 1 point gave 0.702, 4 points 0.604 against a Monte-Carlo 0.598 ± 0.039): the
+        (model §7: 1 point gave 0.702, 4 points 0.604 against a Monte-Carlo 0.598 ± 0.039): the
         points rule, and the swept rule's stages whose mean-shifted cut crosses an obstacle.
     max_sigma : float
         Geometry farther than this many standard deviations is ignored, > 0.
@@ -215,7 +215,7 @@ def target_mass(scene: Scene | Target, x_final_nominal: Any) -> TargetMass:
     -------
     callable
         ``mass(mean (n_x,), cov (n_x, n_x)) -> float``: the mass of N(x*_T[:2] + mean[:2],
-        cov[:2, :2]) in the target (DESIGN §7, final stage), integrated to about 1e-10.
+        cov[:2, :2]) in the target (model §7, final stage), integrated to about 1e-10.
     """
     target = scene.target if isinstance(scene, Scene) else scene
     if not isinstance(target, Target):
@@ -338,7 +338,7 @@ def needle_success_probability(
     dof: int = 2,
 ) -> ProbabilityResult:
     """Probability that the closed loop around a plan avoids the obstacles, stays in the tissue and
-    ends in the target (DESIGN §7).
+    ends in the target (model §7).
 
     Parameters
     ----------
@@ -378,7 +378,7 @@ def plan_success_probability(
     **options: Any,
 ) -> ProbabilityResult:
     """Probability that a plan's closed loop avoids the scene's obstacles, stays in the tissue and
-    ends in the target (DESIGN §7): :func:`needle_success_probability` on
+    ends in the target (model §7): :func:`needle_success_probability` on
     :meth:`PlanController.closed_loop <needle_py.estimation.controller.PlanController.closed_loop>` around the
     plan's nominal states; ``options`` go to it.
 

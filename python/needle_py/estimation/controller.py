@@ -1,4 +1,4 @@
-"""The LQG controller of a plan and its a-priori distributions (DESIGN §6), from the plan's
+"""The LQG controller of a plan and its a-priori distributions (model §6), from the plan's
 linearisation and the scene's uncertainty model.
 
 This is where the needle meets the generic linear-system modules :mod:`needle_py.estimation.lqg` and
@@ -47,7 +47,7 @@ def plan_id(controls: NDArray[np.float64], reduced: NDArray[np.float64]) -> str:
 
 @dataclass(frozen=True)
 class Covariances:
-    """The scene's uncertainty as covariances (DESIGN §3), in the linear model's variables.
+    """The scene's uncertainty as covariances (model §3), in the linear model's variables.
 
     sp : (4, 4), of s_p = (ln E, ν, ln μ_f, ln F_c); sa : (2, 2), of (e_δ, e_κ);
     imaging : (n_z, n_z); P0 : (4, 4), of the initial reduced state (L is known exactly).
@@ -117,7 +117,7 @@ class WorldObservation:
 
 
 def world_observation(lin: Linearization, cov: Covariances) -> WorldObservation:
-    """H_t, H^s_t of the world sensor as the dynamics produce them (DESIGN §5, in the spirit of S_t).
+    """H_t, H^s_t of the world sensor as the dynamics produce them (model §5, in the spirit of S_t).
 
     φ(P_tip) depends on the deformation the whole shaft made, which x does not carry, so the
     one-step H (the tip moved alone) mispredicts how z moves with a deviation the noise produced:
@@ -215,7 +215,7 @@ class PlanController:
         self, loop: Loop = "closed"
     ) -> tuple[ClosedLoop, NDArray[np.float64], NDArray[np.float64]]:
         """The joint (x̄, x̂) dynamics with their noise covariance Q_t = blockdiag(M_t, N_t) and
-        R_0 = diag(P_0, 0) (DESIGN §6), as the estimators take them: (loop, Q (T, q+r, q+r),
+        R_0 = diag(P_0, 0) (model §6), as the estimators take them: (loop, Q (T, q+r, q+r),
         R0 (2n, 2n)).
 
         ``loop="open"``: the same LQG-MP dynamics with zero gains, L = K = 0, the plan executed

@@ -1,4 +1,4 @@
-"""Linearisation of the simulator around a plan (DESIGN §5), computed in Rust in parallel.
+"""Linearisation of the simulator around a plan (model §5), computed in Rust in parallel.
 
 The linear model, in deviations x̄ = x − x*, ū = u − u* (stage t = 1 … T, stored at index t − 1):
 
@@ -15,7 +15,7 @@ the same deviation of the tip alone (the one-step H). The linearisation therefor
 whole-rollout responses Γ, Ω of x_t and z_t to every noise source, from which
 :func:`needle_py.estimation.controller.world_observation` fits the observation model the noise produces.
 
-Any other :class:`~needle_py.contract.System` (DESIGN §12) is linearised by the same scheme in
+Any other :class:`~needle_py.contract.System` (model §12) is linearised by the same scheme in
 Python (:func:`finite_differences`): the same one-step differences, whole-rollout Φ, Ψ, and Γ, Ω
 for the sensors the system lists in ``history_sensors``; the shapes are then the system's
 (n_x, n_u, n_a = actuation parameters, n_p = persistent ones, n_z of the sensor).
@@ -114,7 +114,7 @@ def linearize(
     executor: Executor | None = None,
     band: Any = None,
 ) -> Linearization:
-    """Linearise ``sim`` around ``plan`` by central finite differences (DESIGN §5).
+    """Linearise ``sim`` around ``plan`` by central finite differences (model §5).
 
     A :class:`~needle_py.tissue.simulator.Simulator` is linearised in Rust: (2·4 + 2·2 + 2·2) steps per
     stage plus 2·4 whole rollouts, in parallel, GIL released; the world sensor adds 2·4 rollouts
@@ -166,7 +166,7 @@ def linearize(
     )
 
 
-# -- the same scheme in Python, for any system (DESIGN §5, §12) ---------------------------------
+# -- the same scheme in Python, for any system (model §5, §12) ---------------------------------
 
 
 def _difference(plus: NDArray[np.float64], minus: NDArray[np.float64], width: float) -> NDArray[np.float64]:
@@ -239,7 +239,7 @@ def _track(
 def finite_differences(
     system: Any, plan: Plan, sensor: str, executor: Executor | None = None
 ) -> Linearization:
-    """Linearise any :class:`~needle_py.contract.System` around ``plan`` by the scheme of DESIGN §5,
+    """Linearise any :class:`~needle_py.contract.System` around ``plan`` by the scheme of model §5,
     in Python.
 
     One-step central differences from the stored states give A_t (x perturbed by

@@ -1,4 +1,4 @@
-"""LQG design for a linearised plan: finite-horizon LQR gains and Kalman gains (DESIGN §6).
+"""LQG design for a linearised plan: finite-horizon LQR gains and Kalman gains (model §6).
 
 Everything here takes plain numpy arrays, so it works for any time-varying linear system
 
@@ -16,7 +16,7 @@ Observations exist at t = 0..T and are stored at index t: ``H[t] = H_t``, ``W[t]
 moves the state to t+1 through A_{t+1}, B_{t+1}; it is stored at ``L[t]``, so ``L[t]`` is
 designed with ``A[t], B[t]`` — the same array index as the dynamics it drives. The Kalman gain
 K_t (t = 1..T) is stored at ``K[t-1]``. There is no measurement update at t = 0: the estimate
-starts at the mean, x̂_0 = 0 with error covariance P_0 (DESIGN §6, R_0 = diag(P_0, 0)), so H_0,
+starts at the mean, x̂_0 = 0 with error covariance P_0 (model §6, R_0 = diag(P_0, 0)), so H_0,
 W_0 and N_0 are accepted, for a uniform per-stage layout, but not used.
 """
 
@@ -244,7 +244,7 @@ class LqrGains:
     L : (T, m, n)
         Feedback gains, ū_t = L_t x̂_t, ``L[t] = L_t`` for t = 0..T-1 (designed with ``A[t], B[t]``).
     cost_to_go : (T+1, n, n)
-        The Riccati cost-to-go matrices S_t of DESIGN §6 (not the sensitivity S of §5),
+        The Riccati cost-to-go matrices S_t of model §6 (not the sensitivity S of §5),
         ``cost_to_go[t] = S_t``; ``cost_to_go[T] = C_T``. The optimal cost from a deviation x̄ at t
         is x̄ᵀ S_t x̄.
     """
@@ -254,7 +254,7 @@ class LqrGains:
 
 
 def lqr_gains(A: Any, B: Any, C: Any, D: Any) -> LqrGains:
-    """Time-varying finite-horizon LQR gains by the backward Riccati recursion (DESIGN §6).
+    """Time-varying finite-horizon LQR gains by the backward Riccati recursion (model §6).
 
     Minimises Σ_{t=0}^{T} x̄_tᵀ C_t x̄_t + Σ_{t=0}^{T-1} ū_tᵀ D_t ū_t subject to
     x̄_{t+1} = A_{t+1} x̄_t + B_{t+1} ū_t:
@@ -346,7 +346,7 @@ def _innovation_solve(S_inn: Array, rhs: Array) -> Array:
 
 
 def kalman_gains(A: Any, V: Any, M: Any, H: Any, W: Any, N: Any, P0: Any) -> KalmanGains:
-    """Time-varying Kalman gains of the linear model (DESIGN §6).
+    """Time-varying Kalman gains of the linear model (model §6).
 
     For t = 1..T:
 
@@ -356,7 +356,7 @@ def kalman_gains(A: Any, V: Any, M: Any, H: Any, W: Any, N: Any, P0: Any) -> Kal
 
     The Joseph form equals (I − K H) P⁻ for the optimal gain but stays symmetric PSD in floating
     point, which the a-priori distributions downstream need. There is no update at t = 0: the
-    estimate starts at the mean with covariance P_0 (DESIGN §6, R_0 = diag(P_0, 0)).
+    estimate starts at the mean with covariance P_0 (model §6, R_0 = diag(P_0, 0)).
 
     A singular innovation covariance is handled with its pseudo-inverse (see below), so zero
     measurement noise and singular P_0 give finite, correct gains.
@@ -436,9 +436,9 @@ def tissue_cost(
     heading_weight: float = 100.0,
     control_weights: Any = (1.0, 0.1),
 ) -> QuadraticCost:
-    """LQR weights that make the needle follow its plan in the tissue frame (DESIGN §6).
+    """LQR weights that make the needle follow its plan in the tissue frame (model §6).
 
-    The reduced state is x = (P_tip (2), Θ, L, …) in the tissue's material frame (DESIGN §4);
+    The reduced state is x = (P_tip (2), Θ, L, …) in the tissue's material frame (model §4);
     C weighs the tip position and heading deviations, and gives no weight to the inserted length
     L, to any further physical components, or to the n_p augmented parameters of the persistent
     model (they cannot be steered; the controller reacts to them only through the tip). The cost
@@ -523,7 +523,7 @@ class LqgController:
 
 
 def design_lqg(model: LinearModel, C: Any, D: Any, plan_id: str | None = None) -> LqgController:
-    """Design the LQG controller of a linear model: LQR gains and Kalman gains (DESIGN §6).
+    """Design the LQG controller of a linear model: LQR gains and Kalman gains (model §6).
 
     Parameters
     ----------

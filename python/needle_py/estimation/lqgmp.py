@@ -1,5 +1,5 @@
 """LQG-MP: the a-priori distributions of the true state and its estimate under LQG feedback
-(DESIGN §6; van den Berg, Abbeel & Goldberg, "LQG-MP", IJRR 2011), and the two noise models that
+(model §6; van den Berg, Abbeel & Goldberg, "LQG-MP", IJRR 2011), and the two noise models that
 turn a linearisation with its uncertainty (:class:`UncertainLinearization`) into a
 :class:`~needle_py.estimation.lqg.LinearModel`.
 
@@ -58,7 +58,7 @@ Array = NDArray[np.float64]
 
 @dataclass(frozen=True)
 class ClosedLoop:
-    """The joint (true state, estimate) dynamics under LQG feedback (DESIGN §6).
+    """The joint (true state, estimate) dynamics under LQG feedback (model §6).
 
     y_t = (x̄_t, x̂_t) evolves as y_t = F_t y_{t-1} + G_t (m_t, n_t) for t = 1..T.
 
@@ -86,7 +86,7 @@ class ClosedLoop:
 
 
 def closed_loop(A: Any, B: Any, V: Any, H: Any, W: Any, L: Any, K: Any) -> ClosedLoop:
-    """Closed-loop matrices of the linear model under ū = L x̂ and the Kalman filter (DESIGN §6).
+    """Closed-loop matrices of the linear model under ū = L x̂ and the Kalman filter (model §6).
 
         F_t = [[A_t,           B_t L_{t-1}                     ],
                [K_t H_t A_t,   A_t + B_t L_{t-1} − K_t H_t A_t ]]
@@ -203,7 +203,7 @@ class APriori:
 
 
 def apriori(closed_loop: ClosedLoop, M: Any, N: Any, P0: Any, ybar0: Any = None) -> APriori:
-    """Propagate the joint distribution of (x̄, x̂) through the closed loop (DESIGN §6).
+    """Propagate the joint distribution of (x̄, x̂) through the closed loop (model §6).
 
         ŷ_t = F_t ŷ_{t-1},   R_t = F_t R_{t-1} F_tᵀ + G_t Q_t G_tᵀ,   Q_t = blockdiag(M_t, N_t),
         R_0 = diag(P_0, 0),
@@ -275,7 +275,7 @@ def apriori_of(controller: LqgController, ybar0: Any = None) -> APriori:
 @dataclass(frozen=True)
 class UncertainLinearization:
     """A plan's linearisation with the covariances of its uncertainty: what both noise models are
-    built from (DESIGN §5, §6).
+    built from (model §5, §6).
 
     The constructor takes arrays, checks them and stores them in the layouts below (W and
     ``cov_imaging`` per stage); a wrong shape or covariance raises ValueError naming the field.
@@ -288,7 +288,7 @@ class UncertainLinearization:
         ``B[t-1] = B_t``.
     S : (T, n, n_p)
         Effect of the persistent-parameter deviation s̄_p on stage t, x̄_t = … + S_t s̄_p;
-        ``S[t-1] = S_t = Φ_t − A_t Φ_{t-1}`` with Φ_t = ∂x_t/∂s_p from whole rollouts (DESIGN §5,
+        ``S[t-1] = S_t = Φ_t − A_t Φ_{t-1}`` with Φ_t = ∂x_t/∂s_p from whole rollouts (model §5,
         which writes the same quantity with stage indices shifted by one).
     V : (T, n, n_a)
         Effect of the actuation noise s_a, ``V[t-1] = V_t``.
@@ -296,11 +296,11 @@ class UncertainLinearization:
         ``H[t] = H_t``.
     Hs : (T+1, p, n_p) or None
         Direct effect of s̄_p on the observation, z̄_t = H_t x̄_t + H^s_t s̄_p + …,
-        ``Hs[t] = Ψ_t − H_t Φ_t`` (DESIGN §5); None (the tissue sensor) for zero.
+        ``Hs[t] = Ψ_t − H_t Φ_t`` (model §5); None (the tissue sensor) for zero.
     W : (T+1, p, r)
         Imaging-noise map; given as (p, r) for every stage, or None for the identity.
     cov_sp : (n_p, n_p)
-        Covariance of s_p (log-space deviations, DESIGN §4).
+        Covariance of s_p (log-space deviations, model §4).
     cov_sa : (n_a, n_a)
         Covariance of s_a.
     cov_imaging : (T+1, r, r)
@@ -379,12 +379,12 @@ def _uncertain(lin: Any) -> UncertainLinearization:
 
 
 def per_stage_model(lin: UncertainLinearization) -> LinearModel:
-    """The published noise model: s_p treated as noise redrawn at every stage (DESIGN §6).
+    """The published noise model: s_p treated as noise redrawn at every stage (model §6).
 
         V_t ← [S_t  V_t],  M = blockdiag(Cov s_p, Cov s_a),
         W_t ← [W_t  H^s_t],  N ← blockdiag(N, Cov s_p),
 
-    so that W N Wᵀ = W N_img Wᵀ + H^s Cov(s_p) H^sᵀ: the DESIGN's N ← N + H^s Cov(s_p) H^sᵀ, written
+    so that W N Wᵀ = W N_img Wᵀ + H^s Cov(s_p) H^sᵀ: model §6's N ← N + H^s Cov(s_p) H^sᵀ, written
     so that it holds for any W. The s_p seen by the observation is independent of the one in the
     process noise and of every other stage's (that is what "joins the imaging noise" means).
     Without H^s (the tissue sensor) W and N stay as given.
@@ -411,7 +411,7 @@ def per_stage_model(lin: UncertainLinearization) -> LinearModel:
 
 def persistent_model(lin: UncertainLinearization) -> LinearModel:
     """The physical noise model: s_p drawn once per insertion and estimated as part of the state
-    (DESIGN §6).
+    (model §6).
 
         x ← [x; s̄_p],  A ← [[A, S], [0, I]],  B ← [B; 0],  V ← [V; 0],  H ← [H, H^s],
         P_0 ← blockdiag(P_0, Cov s_p),  M = Cov s_a,  N = imaging noise.

@@ -1,6 +1,6 @@
-"""Probability of success of a closed-loop plan (DESIGN §7), generic part.
+"""Probability of success of a closed-loop plan (model §7), generic part.
 
-The closed loop is given as plain arrays, as LQG-MP produces them (DESIGN §6): the joint vector
+The closed loop is given as plain arrays, as LQG-MP produces them (model §6): the joint vector
 ŷ = (x̄, x̂) of the true-state deviation and its estimate, of size N = 2n,
 
     ŷ_t = F_t ŷ_{t−1} + G_t w_t,   w_t ~ N(0, Q_t),   ŷ_0 ~ N(y0, R0),
@@ -14,7 +14,7 @@ Three estimates on the same inputs:
 ``"truncated"``
     Patil, van den Berg, Alterovitz, "Estimating probability of collision for safe motion planning
     under Gaussian motion and sensing uncertainty", ICRA 2012: the joint distribution is propagated
-    conditioned on no collision so far, each stage truncated by its constraints (DESIGN §7 step 2,
+    conditioned on no collision so far, each stage truncated by its constraints (model §7 step 2,
     with the paper's two sign typos corrected) and the stage factors multiplied.
 ``"boole"``
     Unconditional Boole bound 1 − Σ_t Σ_i P(a_iᵀx̄_t > b_i) on the a-priori distributions.
@@ -118,11 +118,11 @@ def success_probability_linear(
     Parameters
     ----------
     F : (T, N, N)
-        Joint transition, ŷ_t = F_t ŷ_{t−1} + G_t w_t (DESIGN §6), N = 2n for ŷ = (x̄, x̂).
+        Joint transition, ŷ_t = F_t ŷ_{t−1} + G_t w_t (model §6), N = 2n for ŷ = (x̄, x̂).
     G : (T, N, q)
         Joint noise input.
     Q : (q, q) or (T, q, q)
-        Noise covariance, symmetric PSD (DESIGN §6: Q = diag(M, N)).
+        Noise covariance, symmetric PSD (model §6: Q = diag(M, N)).
     R0 : (N, N)
         Initial joint covariance, symmetric PSD, typically diag(P_0, 0).
     constraints : sequence of T+1 ``(a (k_t, n_x), b (k_t,))`` or None, or a callable
@@ -160,7 +160,7 @@ def success_probability_linear(
 
     Notes
     -----
-    Per stage and constraint (DESIGN §7 step 2): σ₀² = ãᵀRã, α = (b − ãᵀŷ)/σ₀, λ = φ(α)/Φ(α),
+    Per stage and constraint (model §7 step 2): σ₀² = ãᵀRã, α = (b − ãᵀŷ)/σ₀, λ = φ(α)/Φ(α),
     μ = ãᵀŷ − λσ₀, σ² = σ₀²(1 − αλ − λ²); with L = Rã/σ₀², Δŷ = L(ãᵀŷ − μ) and
     ΔR = L(σ₀² − σ²)Lᵀ are summed over the stage's constraints and subtracted. The update is exact
     for a single constraint; for several it is the paper's order-independent approximation. If the
@@ -196,7 +196,7 @@ def success_probability_linear(
     covs = np.empty((T + 1, n_x, n_x))
     fail_sum = 0.0  # Σ_t Σ_i (1 − Φ(α_i)) for "boole"
     for t in range(T + 1):
-        if t:  # DESIGN §6: ŷ_t = F_t ŷ_{t−1}, R_t = F_t R_{t−1} F_tᵀ + G_t Q_t G_tᵀ
+        if t:  # model §6: ŷ_t = F_t ŷ_{t−1}, R_t = F_t R_{t−1} F_tᵀ + G_t Q_t G_tᵀ
             with np.errstate(over="ignore", invalid="ignore"):  # checked just below
                 y = loop.F[t - 1] @ y
                 R = loop.F[t - 1] @ R @ loop.F[t - 1].T + loop.GQG[t - 1]
@@ -241,7 +241,7 @@ def _check_moments(t: int, what: str, y: NDArray[np.float64], R: NDArray[np.floa
 
 
 # ---------------------------------------------------------------------------------------------
-# One stage scorer per method (DESIGN §7)
+# One stage scorer per method (model §7)
 
 
 class _StageScore(NamedTuple):
@@ -263,7 +263,7 @@ def _truncated_stage(
     n_x: int,
     boole: bool = False,
 ) -> _StageScore:
-    """Truncated Gaussians (DESIGN §7 steps 2-3): factor Π_i Φ(α_i) (or 1 − Σ_i (1 − Φ(α_i)) with
+    """Truncated Gaussians (model §7 steps 2-3): factor Π_i Φ(α_i) (or 1 − Σ_i (1 − Φ(α_i)) with
     ``boole``), and N(y, R) conditioned on the stage's constraints."""
     tails = _tails(a, b, y, R, n_x)
     if tails.split.violated:
@@ -357,7 +357,7 @@ def _split(
 
 class _Tails(NamedTuple):
     """The stochastic constraints of a stage on N(ŷ, R) with what their Gaussian tails need
-    (DESIGN §7 step 2).
+    (model §7 step 2).
 
     Attributes
     ----------
@@ -398,14 +398,14 @@ def _tails(
 
 
 # ---------------------------------------------------------------------------------------------
-# Truncation (DESIGN §7 step 2)
+# Truncation (model §7 step 2)
 
 
 def truncated_moments(alpha: Any) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Mean and variance reduction of a standard normal truncated from above at α.
 
     For s ~ N(0, 1) conditioned on s ≤ α: E[s] = −λ and Var[s] = 1 − w with λ = φ(α)/Φ(α) and
-    w = λ(λ + α) = αλ + λ² (DESIGN §7 step 2, Patil et al. ICRA 2012, typos corrected).
+    w = λ(λ + α) = αλ + λ² (model §7 step 2, Patil et al. ICRA 2012, typos corrected).
 
     Parameters
     ----------
@@ -457,7 +457,7 @@ def _truncate(
     s0: NDArray[np.float64],
     alpha: NDArray[np.float64],
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Condition N(y, R) on aᵢᵀx̄ ≤ bᵢ, given RA = R ãᵢ (columns), σ₀ᵢ and αᵢ (DESIGN §7 step 2).
+    """Condition N(y, R) on aᵢᵀx̄ ≤ bᵢ, given RA = R ãᵢ (columns), σ₀ᵢ and αᵢ (model §7 step 2).
 
     Δŷ = Σ L_i(ãᵀŷ − μ_i) = Σ R ã_i λ_i/σ₀ᵢ and ΔR = Σ L_i(σ₀ᵢ² − σᵢ²)L_iᵀ = Σ R ã_i w_i ã_iᵀR/σ₀ᵢ².
     """

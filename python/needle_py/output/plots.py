@@ -1,4 +1,4 @@
-"""Figures of the pipeline (DESIGN §1): the scene in the world at the end of a plan, the candidate plans
+"""Figures of the pipeline (model §1): the scene in the world at the end of a plan, the candidate plans
 coloured by their estimated probability of success, the chosen plan's tip uncertainty, the estimates
 against Monte Carlo, and a generic line figure for the experiments.
 

@@ -1,7 +1,7 @@
 """Writing a pipeline run to a directory: ``report.md``, ``result.json``, ``plans.npz`` and figures,
 each written whole (temporary name, then rename).
 
-A run of a :class:`~needle_py.contract.System` (DESIGN §12) writes the same files without the needle's
+A run of a :class:`~needle_py.contract.System` (model §12) writes the same files without the needle's
 fields and figures: ``estimate_vs_mc.png``, and ``scene.png`` when the system's class has a figure
 registered with :func:`register_system_figure` (the manipulation scenario's is
 :func:`needle_py.output.plots.save_manipulation_figure`): the final state of the chosen plan with its path.

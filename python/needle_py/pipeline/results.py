@@ -1,7 +1,7 @@
 """What a run of the method produced: the candidates with their controllers, estimates and
 validations, the chosen plan, timings and settings (:func:`needle_py.pipeline.workflow.plan_under_uncertainty`
 makes it; :func:`needle_py.output.report.save_pipeline_result` writes it), for the needle or any
-:class:`~needle_py.contract.System` (DESIGN §12). The needle-only fields are null for a System.
+:class:`~needle_py.contract.System` (model §12). The needle-only fields are null for a System.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The whole method in one call: plan candidates, linearise each, give it an LQG controller, estimate
 its probability of success without sampling, choose the best, validate by closed-loop Monte Carlo.
 
-``plan_under_uncertainty(scene_or_system, ...)`` (a needle Scene, or any System of DESIGN §12) returns a
+``plan_under_uncertainty(scene_or_system, ...)`` (a needle Scene, or any System of model §12) returns a
 :class:`~needle_py.pipeline.results.PipelineResult`; :func:`needle_py.output.report.save_pipeline_result` writes ``report.md``, ``result.json``, ``plans.npz`` and
 the figures. Every phase is timed; long phases show progress bars.
 """
@@ -111,7 +111,7 @@ def plan_under_uncertainty(
     scene_or_system : Scene or System
         A needle :class:`~needle_py.tissue.scene.Scene` (planned by :class:`~needle_py.planning.planner.RrtPlanner`
         through the Rust simulator), or any :class:`~needle_py.contract.System` (planned by
-        :func:`~needle_py.planning.planner.plan_system`, everything else on the generic paths, DESIGN §12).
+        :func:`~needle_py.planning.planner.plan_system`, everything else on the generic paths, model §12).
     n_candidates : int
         Distinct candidate plans wanted from the RRT, >= 1.
     time_budget_s : float
@@ -138,7 +138,7 @@ def plan_under_uncertainty(
         Needle only. ``refine(plan, sim) -> plan`` applied to every candidate before it is assessed.
     solver : {"condensed", "full"}, optional
         Needle only (default "condensed"). How the validation's Monte Carlo solves the tissue
-        (DESIGN §11; equal to round-off).
+        (model §11; equal to round-off).
     planner : SystemPlannerSettings, optional
         System only: the RRT's settings (default ``SystemPlannerSettings()``); its ``n_plans`` and
         ``time_budget_s`` are replaced by ``n_candidates`` and ``time_budget_s``.
@@ -273,7 +273,7 @@ def _refuse_needle_options(**given: Any) -> None:
         if value is not None and value is not False:
             raise ValueError(
                 f"{name}: only for the needle simulator (a System is planned, estimated and "
-                f"validated on the generic paths, DESIGN §12)"
+                f"validated on the generic paths, model §12)"
             )
 
 

@@ -1,4 +1,4 @@
-"""Simulation-based RRT planner (DESIGN §9): candidate plans through deforming tissue.
+"""Simulation-based RRT planner (model §9): candidate plans through deforming tissue.
 
 The search runs in the core (``_core.TreeSearch``, after OMPL's control-based ``RRT``): each tree
 node keeps its full simulator state; an expansion tries several sampled controls from the node
@@ -194,7 +194,7 @@ class PlannerSettings:
     progress : bool
         Show a progress bar (plans found) on stderr.
     solver : {"condensed", "full"}
-        How expansions solve the tissue: on a band that grows with the explored region (DESIGN
+        How expansions solve the tissue: on a band that grows with the explored region (model
         §11; each compliance column solved once and shared by every node), or one sparse solve per
         step. The plans come out replayed with full steps either way.
     band_bytes : int
@@ -259,7 +259,7 @@ class PlannerSettings:
 
 
 class RrtPlanner:
-    """Reachability-guided RRT through the simulator (DESIGN §9), after OMPL's control-based
+    """Reachability-guided RRT through the simulator (model §9), after OMPL's control-based
     ``RRT``: the core's :meth:`search` grows a fresh tree per plan by goal-biased tip samples,
     expanding the nearest node that can reach the sample with bounded curvature by a batch of
     sampled controls; :meth:`solve` keeps the distinct plans it finds, replayed with full steps
@@ -701,7 +701,7 @@ def load_plans(path: str | Path, sim: Simulator) -> list[Plan]:
     return plans
 
 
-# -- a simple RRT over the system contract (DESIGN §9, §12) -------------------------------------
+# -- a simple RRT over the system contract (model §9, §12) -------------------------------------
 
 
 @dataclass(frozen=True)

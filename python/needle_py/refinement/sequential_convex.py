@@ -1,15 +1,15 @@
 """Chance-constrained refinement of a plan's nominal controls by sequential convex programming
-(DESIGN §10), each sub-problem a second-order-cone programme solved by clarabel.
+(model §10), each sub-problem a second-order-cone programme solved by clarabel.
 
 One iteration, around the current plan (x*_t, u*_t) with its LQG controller:
 
-1. **Linear model of a control correction.** With the plan's linearisation (DESIGN §5) a
+1. **Linear model of a control correction.** With the plan's linearisation (model §5) a
    correction Δu of the nominal controls moves the nominal states by x̄_t ≈ G_t vec(Δu), where
    G_0 = 0 and G_t = A_t G_{t−1} + B_t E_{t−1} (E_{t−1} picks the controls of stage t), i.e.
    x̄_t = Σ_{k<t} (Π_{j=k+2}^{t} A_j) B_{k+1} Δu_k (:func:`control_sensitivities`).
 2. **Chance constraints.** The a-priori distribution x̄_t ~ N(μ_t, Σ_t) of the current closed loop
-   (LQG-MP, DESIGN §6) and the local convexification of the free space around the nominal cuts
-   (DESIGN §7 step 1, :class:`~needle_py.estimation.constraints.NeedleConstraints`) give half-planes
+   (LQG-MP, model §6) and the local convexification of the free space around the nominal cuts
+   (model §7 step 1, :class:`~needle_py.estimation.constraints.NeedleConstraints`) give half-planes
    aᵀx̄ ≤ b on the tip deviation at a point a fraction s along the cut of stage t. The shift of
    that point by the correction is interpolated along the cut, (1 − s) G_{t−1} + s G_t, and the
    constraint asks for a margin of k standard deviations along its normal,
@@ -23,14 +23,14 @@ One iteration, around the current plan (x*_t, u*_t) with its LQG controller:
    polygon target gives one half-plane per edge, each with its own σ.
 3. **The programme.** Over (Δu, k): maximise the smallest margin k − (ε/2)‖D Δu‖² subject to the
    constraints above, the control bounds u* + Δu ∈ [u_lo, u_hi] (the planner's control margin by
-   default, DESIGN §9), the trust region ‖D Δu‖₂ ≤ ρ (D scales δ and c by their half-ranges) and
+   default, model §9), the trust region ‖D Δu‖₂ ≤ ρ (D scales δ and c by their half-ranges) and
    k ≤ k_max. The covariances are those of the current controller, held fixed: the programme is
    then convex, and Δu = 0 with k = the current margin is always feasible. ε is a small
    regulariser that picks the least correction among near-equal margins.
 4. **Verification.** The corrected controls are rolled out in the full simulator; a rollout
    that collides, leaves the tissue or ends outside the target is rejected. Otherwise it is
-   re-linearised (on the starting plan's condensed band, DESIGN §11), the controller re-designed
-   and the truncated-Gaussian probability of success (DESIGN §7) re-estimated; the step is accepted only if that estimate improves. A rejected step
+   re-linearised (on the starting plan's condensed band, model §11), the controller re-designed
+   and the truncated-Gaussian probability of success (model §7) re-estimated; the step is accepted only if that estimate improves. A rejected step
    shrinks the trust region; an accepted one grows it.
 
 The iteration stops on convergence (a step that improves the estimate by less than
@@ -218,7 +218,7 @@ def chance_constraints(
     points_per_segment: int = 4,
     reach_sigma: float = 10.0,
 ) -> ChanceConstraints:
-    """The obstacle and tissue half-planes of every stage of a plan (DESIGN §7 step 1).
+    """The obstacle and tissue half-planes of every stage of a plan (model §7 step 1).
 
     Parameters
     ----------
@@ -263,7 +263,7 @@ def control_bounds(
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Bounds (T, 2), (T, 2) of the refined controls.
 
-    The planner's rule (DESIGN §9): ``control_margin`` of each control's half-range is left free
+    The planner's rule (model §9): ``control_margin`` of each control's half-range is left free
     at both bounds for the feedback controller, so δ lies in the middle (1 − margin) of
     [δ_min, δ_max] and ``|c|`` ≤ 1 − margin. A current control outside these bounds widens them to
     itself, so that the current plan is always feasible.
@@ -750,7 +750,7 @@ def nominal_outcome(sim: Simulator, plan: Plan) -> str:
 @dataclass(frozen=True)
 class _Iterate:
     """A plan with what the refinement knows of it: linearisation, LQG controller, a-priori
-    distributions (DESIGN §6) and truncated-Gaussian estimate (DESIGN §7)."""
+    distributions (model §6) and truncated-Gaussian estimate (model §7)."""
 
     plan: Plan
     linearization: Any
@@ -949,7 +949,7 @@ class RefinementSettings:
     estimate_options : dict
     solver : {"condensed", "full"}
         How the (re-)linearisations solve the tissue: on the band of the starting plan, kept across
-        the iterations (DESIGN §11; perturbed runs that leave it fall back exactly), or full solves.
+        the iterations (model §11; perturbed runs that leave it fall back exactly), or full solves.
     band_width : float
         That band's width, mm.
     """

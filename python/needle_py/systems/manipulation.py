@@ -1,4 +1,4 @@
-"""Planar tissue manipulation, the RSS 2011 paper's second scenario, on scikit-fem (DESIGN §12).
+"""Planar tissue manipulation, the RSS 2011 paper's second scenario, on scikit-fem (model §12).
 
 A plane-strain neo-Hookean slice ``[0, width] x [0, height]`` is held along its left edge (x = 0, the
 chest wall) and grasped by a gripper over a patch of its top edge (y = height). Each stage the gripper
@@ -42,7 +42,7 @@ from ..contract import FiniteDifferenceSteps, GoalMass, Noise, Outcome, Paramete
 
 FloatArray = NDArray[np.float64]
 
-#: Parameter names of s, persistent first (DESIGN §12).
+#: Parameter names of s, persistent first (model §12).
 PARAMETER_NAMES = ("lesion_stiffness_ratio", "poisson_ratio", "actuation_x", "actuation_y", "slip")
 CONTROL_NAMES = ("gripper_dx", "gripper_dy")
 SENSORS = ("image",)
@@ -658,7 +658,7 @@ def _locate(
 
 
 class ManipulationSimulator:
-    """The manipulation scene as a :class:`~needle_py.contract.System` (DESIGN §12).
+    """The manipulation scene as a :class:`~needle_py.contract.System` (model §12).
 
     Reduced state x (n_x = 4 + 2L,): world positions of the lesion (2), the L landmarks (2L, in
     order) and the gripper (2). Control u (2,): the gripper's displacement in the stage, each
@@ -829,7 +829,7 @@ class ManipulationSimulator:
     def fd_steps(self) -> FiniteDifferenceSteps:
         return FiniteDifferenceSteps(x=np.full(self.n_x, 1e-2), u=np.full(2, 1e-2))
 
-    # -- the estimator's geometry in x-space (DESIGN §7)
+    # -- the estimator's geometry in x-space (model §7)
 
     def stage_constraints(self, x_nominal: Any) -> StageConstraints:
         """Per stage: for each landmark the half-plane on its nominal side of the corridor, and the
@@ -919,7 +919,7 @@ class ManipulationSimulator:
     def propose(self, y: ManipulationState, target: Any, rng: np.random.Generator, k: int) -> FloatArray:
         """k controls (k, 2): the first aims the lesion at the target's through the linear-elastic
         sensitivity of the lesion to the gripper, the rest are uniform. All keep twice the
-        finite-difference step from the bounds, so that the central differences of B (DESIGN §5) are
+        finite-difference step from the bounds, so that the central differences of B (model §5) are
         not clamped to one side (which halves them)."""
         lo, hi = self.control_bounds()
         margin = 2.0 * self.fd_steps.u

@@ -1,4 +1,4 @@
-"""The needle as a :class:`~needle_py.contract.System` (DESIGN §12), through the Python API.
+"""The needle as a :class:`~needle_py.contract.System` (model §12), through the Python API.
 
 :class:`NeedleSystem` wraps a :class:`~needle_py.tissue.simulator.Simulator` and a scene (whose
 obstacles, target and uncertainty the estimator reads; the simulator's own by default). It exists
@@ -38,7 +38,7 @@ from ..estimation.lqg import tissue_cost
 from ..tissue.scene import Scene
 from ..tissue.simulator import PARAMETER_NAMES, Simulator, State
 
-#: Reduced state and controls of the needle (DESIGN §4).
+#: Reduced state and controls of the needle (model §4).
 STATE_NAMES = ("tip_x", "tip_y", "heading", "inserted_length")
 CONTROL_NAMES = ("insertion", "curvature")
 #: Half-widths of the core's central differences (linearize.rs ``Steps::default``).
@@ -165,7 +165,7 @@ class NeedleSystem:
         )
         return RunDraws(parameters=s, initial=np.r_[initial, 0.0], imaging=imaging)
 
-    # -- the estimator's geometry (DESIGN §7)
+    # -- the estimator's geometry (model §7)
 
     def stage_constraints(self, x_nominal: NDArray[np.float64]) -> StageConstraints:
         return NeedleConstraints(self.scene, x_nominal)

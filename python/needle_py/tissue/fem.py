@@ -1,5 +1,5 @@
 """Plane-strain P1 finite elements, exposed for verification against analytic solutions and other
-FEM libraries. The simulator uses the same Rust code (DESIGN §4)."""
+FEM libraries. The simulator uses the same Rust code (model §4)."""
 
 from __future__ import annotations
 

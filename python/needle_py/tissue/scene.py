@@ -1,11 +1,11 @@
-"""The scene: tissue, needle, obstacles, target and uncertainty of one steering problem (DESIGN §3).
+"""The scene: tissue, needle, obstacles, target and uncertainty of one steering problem (model §3).
 
 A scene is plain, immutable data. It is written as TOML (the default scene ships in
 ``needle_py/tissue/scenes/default.toml``) and validated once, at construction: every bad value raises
 ``ValueError`` with a message that starts with the value's TOML path, e.g.
 ``"tissue.poisson_ratio: must be < 0.5 (got 0.5)"``.
 
-Units (DESIGN §2): lengths mm, forces N per mm of slice thickness, stresses MPa, angles rad, heading from
+Units (model §2): lengths mm, forces N per mm of slice thickness, stresses MPa, angles rad, heading from
 +x counter-clockwise. Polygons are ``(n, 2)`` float64 arrays in reference (material) coordinates, vertices
 listed once each in either orientation; edge ``i`` joins vertex ``i`` to vertex ``(i + 1) % n``.
 """
@@ -264,7 +264,7 @@ class Tissue(_Value):
 
 @dataclass(frozen=True, eq=False)
 class Needle(_Value):
-    """The bevel-tip needle and its actuation (DESIGN §4).
+    """The bevel-tip needle and its actuation (model §4).
 
     Parameters
     ----------
@@ -420,7 +420,7 @@ class Target(_Value):
 
 @dataclass(frozen=True, eq=False)
 class Uncertainty(_Value):
-    """Spread of the uncertain parameters S around their nominal values (DESIGN §3); all >= 0.
+    """Spread of the uncertain parameters S around their nominal values (model §3); all >= 0.
 
     Parameters
     ----------

@@ -1,4 +1,4 @@
-"""The coupled tissue–needle simulator g(y, u, s) of DESIGN §4, driven from Python.
+"""The coupled tissue–needle simulator g(y, u, s) of model §4, driven from Python.
 
 The work happens in Rust (``needle_py._core``); this module converts scenes and arrays, checks
 inputs and names things. States are immutable, picklable Rust objects.
@@ -25,18 +25,18 @@ from .scene import Scene
 State = _core.State
 
 #: How far (mm) a run's tip may stray from the nominal shaft before it leaves the condensed band
-#: and continues with full steps (DESIGN §11): about 9x the runs' final lateral spread on the default
+#: and continues with full steps (model §11): about 9x the runs' final lateral spread on the default
 #: scene (0.35–0.45 mm); no run of the demo's validated plans leaves it (result.json: fallbacks 0).
 DEFAULT_BAND_WIDTH = 4.0
 #: Bands kept per simulator (each a dense ``|S|``² compliance, ~10–40 MB on the default scene).
 _MAX_BANDS = 4
 #: The largest nodal displacement, as a fraction of the tissue's smaller bounding-box side, within the
-#: small-strain model's range: DESIGN §4's prototype left the linear range when a point moved 24 mm in
+#: small-strain model's range: model §4's prototype left the linear range when a point moved 24 mm in
 #: its 80 mm slice (0.30). The first `suite-soft-edge` (held at one edge, the path along its free
 #: side) reached 0.98 on a straight insertion and its estimates missed Monte Carlo by 30 points.
 SMALL_DISPLACEMENT_LIMIT = 0.25
 
-#: Uncertain parameters s = (s_p, s_a) in array order (DESIGN §4).
+#: Uncertain parameters s = (s_p, s_a) in array order (model §4).
 PARAMETER_NAMES: tuple[str, ...] = tuple(_core.PARAMETER_NAMES)
 
 
@@ -217,7 +217,7 @@ class Simulator:
         candidates stepped in parallel (results independent of the thread count).
 
         With a planner ``band`` (:meth:`planner_band`) the band first takes in what a step from
-        ``state`` reads, then the children step on it (DESIGN §11, equal to full steps to round-off)
+        ``state`` reads, then the children step on it (model §11, equal to full steps to round-off)
         and come out *partial* states (``is_partial``): exact near the explored region, their whole
         field rebuilt with one solve wherever the simulator reads it, refused by ``displacements``
         and pickling."""
@@ -229,7 +229,7 @@ class Simulator:
         )
 
     def planner_band(self, max_bytes: int = 256 * 2**20) -> Any:
-        """An empty band that grows with a planner's explored region (DESIGN §11): a node's
+        """An empty band that grows with a planner's explored region (model §11): a node's
         expansion first takes in the dofs within reach of its tip, each compliance column solved
         once and shared by every node; at most ``max_bytes`` of compliance (then nodes it does not
         cover are expanded with full steps). None in rigid tissue."""
@@ -239,12 +239,12 @@ class Simulator:
 
     def with_reduced(self, state: State, x: Any) -> State:
         """``state`` with its reduced state replaced by x (4,): the tip's material point moves with
-        L held, Θ turns the channel's tangent, L changes only L (the perturbations of DESIGN §5)."""
+        L held, Θ turns the channel's tangent, L changes only L (the perturbations of model §5)."""
         self._check_state(state)
         return self._core.with_reduced(state, float_array("x", x, (4,)))
 
     def condensed_band(self, path: Any, width: float = DEFAULT_BAND_WIDTH) -> Any:
-        """The condensed tissue (DESIGN §11) around a nominal shaft ``path`` (k, 2), material frame:
+        """The condensed tissue (model §11) around a nominal shaft ``path`` (k, 2), material frame:
         the compliance between the dofs within reach of a tip that stays within ``width`` mm of the
         path, and of the target centre (the world sensor reads it). Set up once (``|S|`` solves,
         parallel) and cached per (path, width) on this simulator; None in rigid tissue."""

@@ -1,4 +1,4 @@
-"""Closed- and open-loop Monte-Carlo validation in the full simulator (DESIGN §8), run in Rust in parallel.
+"""Closed- and open-loop Monte-Carlo validation in the full simulator (model §8), run in Rust in parallel.
 
 Each run draws the tissue parameters (once per run, ``"persistent"``, or every stage,
 ``"per_stage"``), actuation and imaging noise every stage and the initial pose error, then executes
@@ -45,7 +45,7 @@ from ..estimation.controller import PlanController, plan_id
 from ..planning.planner import Plan
 from ..tissue.simulator import DEFAULT_BAND_WIDTH, Simulator, State
 
-#: How the runs draw the persistent parameters (DESIGN §8).
+#: How the runs draw the persistent parameters (model §8).
 Mode = NoiseModel
 
 
@@ -239,7 +239,7 @@ def run_chunk(chunk: RunChunk) -> ChunkRuns:
 
 
 def run_system_chunk(chunk: RunChunk) -> ChunkRuns:
-    """The closed-loop runs of a chunk over the system's ``step`` (DESIGN §8, as the core runs
+    """The closed-loop runs of a chunk over the system's ``step`` (model §8, as the core runs
     them): run i draws everything from :func:`~needle_py.contract.draw_run` (seed, i), starts at
     ``with_reduced(y*_0, x*_0 + initial)``, and per stage applies u = clip(u*_t + L_t x̂, bounds),
     steps with that stage's parameters, observes with the stage's imaging noise and updates x̂
@@ -496,7 +496,7 @@ def monte_carlo(
     The controller's own noise model is independent of ``mode``: a per-stage controller can be run
     against persistent tissue, which is how the noise-model experiment compares them.
 
-    ``solver="condensed"`` (DESIGN §11) steps the tissue on a band of ``band_width`` mm around the
+    ``solver="condensed"`` (model §11) steps the tissue on a band of ``band_width`` mm around the
     plan's nominal shaft, exactly (to round-off) as the full solve would; a run whose tip leaves the
     band, or whose Poisson ratio differs from the nominal (σ_ν > 0), continues with full steps and is
     counted in ``fallbacks``. ``solver="full"`` takes one sparse solve per step.

@@ -1,4 +1,4 @@
-//! Cross-check against the prototype figures of DESIGN §4; prints them.
+//! Cross-check against the prototype figures of model §4; prints them.
 #[path = "../tests/common.rs"]
 mod common;
 use common::{prototype_scene, s_curve};

@@ -1,4 +1,4 @@
-//! Condensed tissue along a plan (DESIGN §11): below the sparse-solve floor.
+//! Condensed tissue along a plan (model §11): below the sparse-solve floor.
 //!
 //! K̂(ν) is fixed for a given ν and E only scales it; a step's load increment Δf is nonzero only
 //! near the tip, and a step reads U only near the shaft. So for work along one plan only the

@@ -1,4 +1,4 @@
-//! Local convexification of the free space around a Gaussian tip position (DESIGN §7 step 1;
+//! Local convexification of the free space around a Gaussian tip position (model §7 step 1;
 //! Patil, van den Berg, Alterovitz, ICRA 2012, §IV-B), and its coverage of a cut segment.
 //!
 //! Given static obstacle polygons and the tissue outline (the region *outside* the tissue is an
@@ -19,7 +19,7 @@
 //! half-plane through the nearest boundary point z₀ with its normal pointing into the obstacle,
 //! n = −z₀/|z₀|, d = −|z₀| < 0, so Φ(d) < ½ and the truncation moves the mean out through z₀.
 //!
-//! Segment coverage (DESIGN §7 step 1): the simulator flags a collision anywhere on the straight
+//! Segment coverage (model §7 step 1): the simulator flags a collision anywhere on the straight
 //! cut between the tips of stages t−1 and t, and an exit when the stage-t tip is outside the
 //! tissue. The deviation x̄ = p − p* of the tip is taken to be the same all along the cut (the cut
 //! is rigidly shifted by x̄_t). [`Geometry::segment_constraints`] covers the cut in one of two ways:
@@ -40,7 +40,7 @@
 //!   stages are at most `insertion_max`, 3 mm in the shipped scenes). When the mean-shifted cut
 //!   itself crosses an obstacle, the region contains the mean and its exit direction needs the true
 //!   boundary, which the pieces over-cover: that stage is covered by points.
-//! * **Points** (DESIGN §7's rule): the convexification at the points p*_k = p*_{t−1} + s_k c,
+//! * **Points** (the points rule of model §7): the convexification at the points p*_k = p*_{t−1} + s_k c,
 //!   s_k = k/n, k = 1 … n (the end included, the start — the previous stage's end, already
 //!   constrained there — not), each shifted by m, with the obstacles only, and at the end point alone
 //!   for the tissue; per obstacle the half-plane with the smallest standardized distance over the
@@ -58,9 +58,9 @@ use parry2d_f64::math::Vector2;
 use parry2d_f64::query::PointQuery;
 use parry2d_f64::shape::Segment;
 
-/// Default number of standard deviations beyond which geometry is ignored (DESIGN §7: ~3.5σ).
+/// Default number of standard deviations beyond which geometry is ignored (model §7: ~3.5σ).
 pub const DEFAULT_MAX_SIGMA: f64 = 3.5;
-/// Default number of points per cut segment (DESIGN §7: four gave 0.604 against MC 0.598).
+/// Default number of points per cut segment (model §7: four gave 0.604 against MC 0.598).
 pub const DEFAULT_POINTS_PER_SEGMENT: usize = 4;
 /// Upper bound on the half-planes of one convexification (a safeguard for very ragged polygons).
 const MAX_HALF_PLANES: usize = 64;

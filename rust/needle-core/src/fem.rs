@@ -1,7 +1,7 @@
 //! P1 plane-strain linear elasticity: assembly, Dirichlet elimination and a cached sparse
 //! Cholesky factorisation (faer).
 //!
-//! K(E, ν) = E · K̂(ν), so one numeric factorisation per ν serves every E (DESIGN §4): the
+//! K(E, ν) = E · K̂(ν), so one numeric factorisation per ν serves every E (model §4): the
 //! solution for E is the unit-modulus solution divided by E. The symbolic analysis (AMD ordering,
 //! elimination tree) depends only on the mesh and the fixed nodes and is done once.
 

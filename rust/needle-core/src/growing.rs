@@ -1,4 +1,4 @@
-//! The planner's condensed tissue (DESIGN §11): a band that grows with the explored region.
+//! The planner's condensed tissue (model §11): a band that grows with the explored region.
 //!
 //! A planner's tree spans the tissue, so no band around one plan serves it. Instead the band S
 //! starts empty and, before a node is expanded, takes in the free dofs of the nodes within reach of

@@ -1,4 +1,4 @@
-//! The smooth kernel around the tip (DESIGN §4 steps 5 and 7): it spreads the cutting force over
+//! The smooth kernel around the tip (model §4 steps 5 and 7): it spreads the cutting force over
 //! the triangles near the tip and averages the deformation gradient F̄ there, so neither depends on
 //! the mesh (a point load is singular in 2D).
 

@@ -1,5 +1,5 @@
 //! needle-core: a finite-element tissue simulator coupled with a steerable bevel-tip needle.
-//! Pure Rust; the Python bindings live in the `needle-py` crate. See DESIGN.md for the model.
+//! Pure Rust; the Python bindings live in the `needle-py` crate. See docs/model.md for the model (cited as "model §N").
 //!
 //! A file per concept: `mesh`, `fem` (tissue); `params`, `scene` (inputs); `state` (the full state,
 //! its outcome and codec); `sim` (the step), `kernel`, `loads`, `perturbation`, `observation`;

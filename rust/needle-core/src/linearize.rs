@@ -1,4 +1,4 @@
-//! Finite-difference linearisation of the simulator around a plan (DESIGN §5).
+//! Finite-difference linearisation of the simulator around a plan (model §5).
 //!
 //! Stage t = 1 … T maps x_{t−1} to x_t = f(x_{t−1}, u_{t−1}, s). One-step central differences give
 //! A_t = ∂f/∂x, B_t = ∂f/∂u and V_t = ∂f/∂s_a from the stored state y*_{t−1}; the persistent
@@ -177,7 +177,7 @@ fn difference(plus: [f64; N_X], minus: [f64; N_X], width: f64) -> StateVec {
 /// Linearises `sim` around the plan with full states `states` (T+1, the first the initial state)
 /// and controls `controls` (T) at parameters `nominal` (s_a = 0 taken around its nominal value).
 ///
-/// With a `band` (DESIGN §11) every perturbed step and rollout solves the tissue condensed on it,
+/// With a `band` (model §11) every perturbed step and rollout solves the tissue condensed on it,
 /// exactly to round-off (a perturbation that leaves the band, or another ν, falls back to full
 /// steps); the plan's states must carry full displacement fields, as every state a user sees does.
 pub fn linearize(
@@ -279,7 +279,7 @@ impl Linearization {
     }
 }
 
-/// A_t, B_t, V_t by one-step central differences from the stored state y*_{t−1} (DESIGN §5); the
+/// A_t, B_t, V_t by one-step central differences from the stored state y*_{t−1} (model §5); the
 /// step is unclamped so the model holds on both sides of a control bound.
 fn stage_jacobians(
     solve: &Solve<'_>,
@@ -378,7 +378,7 @@ fn persistent_sides(nominal: &Parameters, j: usize, h: f64) -> (f64, f64) {
     (h, h)
 }
 
-/// Φ_t = ∂x_t/∂s_p and Ψ_t = ∂z_t/∂s_p from whole perturbed rollouts (DESIGN §5): s_p shapes the
+/// Φ_t = ∂x_t/∂s_p and Ψ_t = ∂z_t/∂s_p from whole perturbed rollouts (model §5): s_p shapes the
 /// deformation already present at every stage, which a one-step derivative cannot see.
 fn persistent_sensitivities(
     solve: &Solve<'_>,

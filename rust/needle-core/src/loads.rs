@@ -1,4 +1,4 @@
-//! Loads on the tissue (DESIGN §4 step 5) and the incremental solve (step 6): friction along the
+//! Loads on the tissue (model §4 step 5) and the incremental solve (step 6): friction along the
 //! shaft as a line load, the cutting force spread over the kernel, and U + K̂(ν)⁻¹ Δf.
 
 use crate::fem::Elasticity;
@@ -12,7 +12,7 @@ const MAX_QUADRATURE_PIECES: usize = 1 << 16;
 
 const GAUSS_2: [(f64, f64); 2] = [(0.211_324_865_405_187_1, 0.5), (0.788_675_134_594_812_9, 0.5)];
 
-/// A load increment Δf over the free dofs, scaled by 1/E as the solve takes it (DESIGN §4 step 6:
+/// A load increment Δf over the free dofs, scaled by 1/E as the solve takes it (model §4 step 6:
 /// K is linear in E, so one factor of K̂(ν) serves every E). `sign` adds (+1) or removes (−1) a load.
 pub(crate) struct LoadIncrement<'a> {
     sim: &'a Simulator,

@@ -1,5 +1,5 @@
 //! Closed-loop Monte-Carlo validation of a plan and its LQG controller in the full simulator
-//! (DESIGN §8). Runs are independent ChaCha streams keyed by (seed, run index), in parallel with
+//! (model §8). Runs are independent ChaCha streams keyed by (seed, run index), in parallel with
 //! rayon; each run is deterministic, so results do not depend on the thread count.
 
 use crate::condensed::{Band, TissueSolver};
@@ -62,7 +62,7 @@ pub struct ClosedLoopPlan<'a> {
     pub controls: &'a [[f64; 2]],
     pub controller: &'a Controller,
     pub sensor: Sensor,
-    /// Condensed tissue along the plan (DESIGN §11), or None for full steps. Runs whose ν differs
+    /// Condensed tissue along the plan (model §11), or None for full steps. Runs whose ν differs
     /// from the band's, or whose tip strays out of it, continue with full steps.
     pub band: Option<&'a Band>,
 }
@@ -155,7 +155,7 @@ pub struct RunDraws {
     pub imaging: Vec<Vec<f64>>,
 }
 
-/// The draws of run `run` of the stream keyed by `seed` (DESIGN §8): the one source of every
+/// The draws of run `run` of the stream keyed by `seed` (model §8): the one source of every
 /// random number a Monte-Carlo run uses, so that another executor of the same plan (the Python
 /// contract's generic Monte Carlo) reproduces the runs exactly.
 pub fn draw_run(

@@ -1,5 +1,5 @@
 //! What the rest of the pipeline reads of a state: the reduced state, the world pose, the
-//! observation of each sensor (DESIGN §4).
+//! observation of each sensor (model §4).
 
 use crate::mesh::Vec2;
 use crate::sim::Simulator;
@@ -7,7 +7,7 @@ use crate::state::{Outcome, Snapshot, State, StepInfo};
 
 use crate::error::{invalid, Result};
 
-/// The two sensor models (DESIGN §4).
+/// The two sensor models (model §4).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Sensor {
     /// The tip registered to the surrounding anatomy: z = P_tip, H = [I₂ 0 0].
@@ -40,7 +40,7 @@ impl Sensor {
 }
 
 impl Simulator {
-    /// Reduced state x = (P_tip, Θ, L) in the tissue frame (DESIGN §4).
+    /// Reduced state x = (P_tip, Θ, L) in the tissue frame (model §4).
     pub fn reduced(&self, y: &State) -> [f64; 4] {
         let p = y.tip().pos;
         [p[0], p[1], y.heading, y.inserted_length]
@@ -90,7 +90,7 @@ impl Simulator {
             .collect()
     }
 
-    /// How the state stands against the task (DESIGN §7): the project's one success rule.
+    /// How the state stands against the task (model §7): the project's one success rule.
     pub fn outcome(&self, y: &State) -> Outcome {
         Outcome {
             collided: y.collided,

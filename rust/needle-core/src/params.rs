@@ -1,4 +1,4 @@
-//! The uncertain parameters s = (s_p, s_a) and their distribution (DESIGN §3, §4).
+//! The uncertain parameters s = (s_p, s_a) and their distribution (model §3, §4).
 
 use crate::error::{invalid, Result};
 
@@ -107,7 +107,7 @@ pub const N_PERSISTENT: usize = 4;
 pub const N_ACTUATION: usize = 2;
 
 /// The persistent parameters as the linear model sees them (columns of S, H^s; rows of Φ's
-/// parameter axis): log space where marked, so their effects are closer to linear (DESIGN §4).
+/// parameter axis): log space where marked, so their effects are closer to linear (model §4).
 pub const PERSISTENT_NAMES: [&str; N_PERSISTENT] = [
     "ln_youngs_modulus",
     "poisson_ratio",
@@ -157,7 +157,7 @@ pub const UNCERTAINTY_NAMES: [&str; 9] = [
     "initial_heading",
 ];
 
-/// Standard deviations of the uncertainty model (DESIGN §3); log-spreads for E, μ_f, F_c.
+/// Standard deviations of the uncertainty model (model §3); log-spreads for E, μ_f, F_c.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Uncertainty {
     pub log_sigma_youngs_modulus: f64,

@@ -1,4 +1,4 @@
-//! Perturbations of the reduced state inside a full state (DESIGN §5).
+//! Perturbations of the reduced state inside a full state (model §5).
 
 use crate::condensed::TissueSolver;
 use crate::error::{check_finite, invalid, Result};
@@ -11,7 +11,7 @@ use std::sync::Arc;
 
 impl Simulator {
     /// The state `y` with its reduced state replaced by `x` = (P_tip, Θ, L), the perturbations of
-    /// DESIGN §5: the tip's material point moves, Θ turns τ, L changes L.
+    /// model §5: the tip's material point moves, Θ turns τ, L changes L.
     ///
     /// What the next cut sees is the slack W − L between the shaft's world length and L. A real
     /// step leaves no slack in rigid tissue (W = L after each cut) and only the deformation

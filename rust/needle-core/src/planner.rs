@@ -1,4 +1,4 @@
-//! The planner's search (DESIGN §9): a reachability-guided RRT through the simulator, after
+//! The planner's search (model §9): a reachability-guided RRT through the simulator, after
 //! OMPL's control-based `RRT`, run here so that an iteration costs its steps and little else.
 //!
 //! A fresh tree grows from the initial state for each plan (and when one stalls). Each iteration

@@ -1,4 +1,4 @@
-//! The scene as the simulator takes it (DESIGN §3): tissue, needle, nominal parameters, obstacles,
+//! The scene as the simulator takes it (model §3): tissue, needle, nominal parameters, obstacles,
 //! target and uncertainty, and the fingerprint that ties states to the simulator that made them.
 
 use crate::collision::{Polygon, Target};
@@ -38,7 +38,7 @@ pub struct SceneConfig {
 }
 
 impl Default for Uncertainty {
-    /// The prototype's spreads (DESIGN §3).
+    /// The prototype's spreads (model §3).
     fn default() -> Self {
         Self {
             log_sigma_youngs_modulus: 0.2,

@@ -1,4 +1,4 @@
-//! The coupled tissue–needle simulator and its step y_{t+1} = g[y_t, u_t, s] (DESIGN §4). The step
+//! The coupled tissue–needle simulator and its step y_{t+1} = g[y_t, u_t, s] (model §4). The step
 //! reads the kernel (`kernel`), applies the loads (`loads`); perturbations of the reduced state are
 //! in `perturbation`, what is read of a state in `observation`.
 
@@ -202,7 +202,7 @@ impl Simulator {
     }
 
     /// `y` with its field exact everywhere: a planner's partial state rebuilt with one solve,
-    /// U = base + K̂(ν)⁻¹ load (DESIGN §11); any other state as it is.
+    /// U = base + K̂(ν)⁻¹ load (model §11); any other state as it is.
     pub fn exact_state<'a>(&self, y: &'a State) -> Result<std::borrow::Cow<'a, State>> {
         self.check_fits(y)?;
         let Some(p) = &y.partial else {
@@ -250,7 +250,7 @@ impl Simulator {
         [p.pos[0] + d[0], p.pos[1] + d[1]]
     }
 
-    /// World length of the shaft φ(P_0) … φ(P_k) under the state's U (DESIGN §4 step 2): each
+    /// World length of the shaft φ(P_0) … φ(P_k) under the state's U (model §4 step 2): each
     /// cut's material arc length times the stretch of its chord. The needle outside the tissue is
     /// not counted: a tissue translated along the shaft leaves the next cut unchanged, a
     /// stretched one shortens it.
@@ -276,7 +276,7 @@ impl Simulator {
             .collect()
     }
 
-    /// The load increment of a stage from `tip` to `new_tip` (DESIGN §4 steps 5–6): only the new
+    /// The load increment of a stage from `tip` to `new_tip` (model §4 steps 5–6): only the new
     /// segment's friction and the moved cutting force differ between f(shaft_{t+1}, U_t) and
     /// f(shaft_t, U_t).
     #[allow(clippy::too_many_arguments)]
@@ -302,7 +302,7 @@ impl Simulator {
         load.into_rhs()
     }
 
-    /// The implicit cut's correction (DESIGN §4 step 2 as built): the factor that scales the
+    /// The implicit cut's correction (model §4 step 2 as built): the factor that scales the
     /// explicit material cut `cut` so that the shaft's world length *after* the stage's own
     /// increment is the inserted length. The increment of a cut of length `cut` is probed (its Δu
     /// read only where the shaft is), and the world length gained is taken as linear in the cut
@@ -418,14 +418,14 @@ impl Simulator {
         (c, c != u)
     }
 
-    /// One stage y_{t+1} = g[y_t, u_t, s] (DESIGN §4, steps 1–6); controls are clamped to their
+    /// One stage y_{t+1} = g[y_t, u_t, s] (model §4, steps 1–6); controls are clamped to their
     /// bounds.
     pub fn step(&self, y: &State, u: [f64; 2], s: &Parameters) -> Result<(State, StepInfo)> {
         self.step_with(y, u, s, true, &mut TissueSolver::full())
     }
 
     /// [`step`](Self::step) with the displacement increment solved by `tissue` (full, or
-    /// condensed on a band around a plan: DESIGN §11).
+    /// condensed on a band around a plan: model §11).
     pub fn step_in(
         &self,
         y: &State,
@@ -476,7 +476,7 @@ impl Simulator {
         let kappa = u[1] * nd.max_curvature + s.curvature_error;
         let length = y.inserted_length + delta;
         // 2. Inextensible needle: what the shaft does not already take up is cut. Its material
-        //    length is first estimated with the stretch |F̄τ| at the tip (DESIGN §4), then refined
+        //    length is first estimated with the stretch |F̄τ| at the tip (model §4), then refined
         //    until the new segment's own world length under U_t is exactly that: the kernel average
         //    mixes the stretched tissue behind the tip with the compressed tissue ahead, and the
         //    estimate alone left an error of ~5% of δ per stage that made the response less smooth
@@ -591,7 +591,7 @@ impl Simulator {
     }
 
     /// The reduced states after each stage of a rollout whose steps solve the tissue with
-    /// `tissue` (condensed on a band, DESIGN §11), and whether it fell back to full steps. Only
+    /// `tissue` (condensed on a band, model §11), and whether it fell back to full steps. Only
     /// reduced states leave: a condensed field is exact on the band alone.
     pub fn reduced_rollout_in(
         &self,
@@ -641,7 +641,7 @@ impl Simulator {
         }
     }
 
-    /// [`expand`](Self::expand) on a planner's growing band (DESIGN §11): the band first takes in
+    /// [`expand`](Self::expand) on a planner's growing band (model §11): the band first takes in
     /// what a step from `y` reads (sequentially, so that the children do not depend on the thread
     /// count), then the children step on it and come out partial states. A node the
     /// band cannot cover (its memory bound) is expanded with full steps from its rebuilt field.

@@ -1,4 +1,4 @@
-//! The full simulator state y (DESIGN §4), what a user reads of it, and its binary codec.
+//! The full simulator state y (model §4), what a user reads of it, and its binary codec.
 
 use crate::error::{invalid, Result};
 use crate::mesh::{Mesh, Vec2};
@@ -37,7 +37,7 @@ impl MaterialPoint {
     }
 }
 
-/// Full simulator state y (DESIGN §4). Cheap to clone: the displacement field is shared.
+/// Full simulator state y (model §4). Cheap to clone: the displacement field is shared.
 #[derive(Debug, Clone, PartialEq)]
 pub struct State {
     /// Fingerprint of the simulator that made it.
@@ -59,7 +59,7 @@ pub struct State {
     pub collision: Option<(usize, usize)>,
     pub exited: bool,
     pub reached: bool,
-    /// Set on a planner's state whose field is exact only on a growing band (DESIGN §11): the core
+    /// Set on a planner's state whose field is exact only on a growing band (model §11): the core
     /// steps it only on that band and rebuilds the full field (one solve) for anything else.
     pub partial: Option<Arc<Partial>>,
 }
@@ -105,7 +105,7 @@ pub struct StepInfo {
     pub clamped: bool,
 }
 
-/// How a state stands against the task (DESIGN §7). The one success rule of the project: planner,
+/// How a state stands against the task (model §7). The one success rule of the project: planner,
 /// refinement and Monte Carlo all read it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Outcome {

@@ -2,7 +2,7 @@
 use needle_core::collision::{Polygon, Target};
 use needle_core::{NeedleConfig, Parameters, SceneConfig};
 
-/// The steering-side prototype's scene (DESIGN §4): 100 × 80 mm, far edge fixed, entry at the
+/// The steering-side prototype's scene (model §4): 100 × 80 mm, far edge fixed, entry at the
 /// middle of the near edge heading +x.
 pub fn prototype_scene(e: f64, element_size: f64) -> SceneConfig {
     SceneConfig {

@@ -1,4 +1,4 @@
-//! The condensed step (DESIGN §11) against the full step: the displacement field on the band, the
+//! The condensed step (model §11) against the full step: the displacement field on the band, the
 //! shaft and the flags after a rollout with other parameters and controls than the plan's.
 
 mod common;

@@ -47,7 +47,7 @@ fn needle_is_inextensible_and_straight_insertion_stays_on_axis() {
     for _ in 0..30 {
         let (next, _) = sim.step(&y, [2.0, 0.0], &s).unwrap();
         // The needle's world length against L before and after this step's own ΔU: an explicit
-        // cut (sized under U_t) leaves the whole increment; the implicit cut (DESIGN §4 step 2 as
+        // cut (sized under U_t) leaves the whole increment; the implicit cut (model §4 step 2 as
         // built) sizes the cut for the field after it and leaves only the secant's residual.
         let before_increment = {
             let mut z = next.clone();

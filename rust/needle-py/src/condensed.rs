@@ -1,4 +1,4 @@
-//! `_core.Band`: the condensed tissue along a plan (DESIGN §11), set up once and shared by the
+//! `_core.Band`: the condensed tissue along a plan (model §11), set up once and shared by the
 //! runs and chunks that use it; `_core.PlannerBand`: the planner's growing band.
 
 use pyo3::prelude::*;

@@ -57,7 +57,7 @@ fn planes_to_py<'py>(py: Python<'py>, rows: &[(Source, Vec2, f64, f64, f64)]) ->
     )
 }
 
-/// Static obstacle polygons and the tissue outline, for local convexification (DESIGN §7 step 1).
+/// Static obstacle polygons and the tissue outline, for local convexification (model §7 step 1).
 #[pyclass(module = "needle_py._core", frozen)]
 struct ObstacleGeometry {
     inner: Geometry,

@@ -9,7 +9,7 @@ use numpy::ndarray::Array2;
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyArray3};
 use pyo3::prelude::*;
 
-/// The linear model of one plan (DESIGN §5); stage t = 1 … T at index t − 1, times t at t.
+/// The linear model of one plan (model §5); stage t = 1 … T at index t − 1, times t at t.
 #[pyclass(module = "needle_py._core", frozen)]
 pub(crate) struct Linearization {
     inner: CoreLinearization,

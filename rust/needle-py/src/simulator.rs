@@ -197,7 +197,7 @@ impl Simulator {
     }
 
     /// One step from `state` for each of k candidate controls (k, 2), in parallel; k states.
-    /// With a planner `band` the children step on it and come out partial states (DESIGN §11).
+    /// With a planner `band` the children step on it and come out partial states (model §11).
     #[pyo3(signature = (state, controls, s=None, band=None))]
     fn expand(
         &self,
@@ -224,7 +224,7 @@ impl Simulator {
         Ok(children.into_iter().map(State::from).collect())
     }
 
-    /// Linearisation around a plan's T+1 states and T controls (DESIGN §5). GIL released; parallel.
+    /// Linearisation around a plan's T+1 states and T controls (model §5). GIL released; parallel.
     #[pyo3(signature = (states, controls, sensor, band=None))]
     fn linearize(
         &self,
@@ -258,7 +258,7 @@ impl Simulator {
         Ok(Linearization::from(lin))
     }
 
-    /// Closed-loop Monte Carlo (DESIGN §8) of a plan (start state, x* (T+1, 4), z* (T+1, n_z),
+    /// Closed-loop Monte Carlo (model §8) of a plan (start state, x* (T+1, 4), z* (T+1, n_z),
     /// u* (T, 2)) with LQR gains L (T, 2, n), Kalman gains K (T, n, n_z) and the filter's model
     /// A (T, n, n), B (T, n, 2), H (T+1, n_z, n): runs first_run .. first_run + n_runs of the
     /// streams keyed by seed, drawing from the scene's uncertainty model.
@@ -374,7 +374,7 @@ impl Simulator {
     }
 
     /// The condensed tissue around a nominal shaft `path` (k, 2) and the `extra` points (m, 2) an
-    /// observation reads, for tips within `width` mm of the path (DESIGN §11). GIL released.
+    /// observation reads, for tips within `width` mm of the path (model §11). GIL released.
     fn condensed_band(
         &self,
         py: Python<'_>,
@@ -391,7 +391,7 @@ impl Simulator {
         Ok(Band { inner })
     }
 
-    /// An empty growing band for planning (DESIGN §11) with at most `max_bytes` of compliance.
+    /// An empty growing band for planning (model §11) with at most `max_bytes` of compliance.
     fn planner_band(&self, max_bytes: usize) -> PyResult<PlannerBand> {
         let inner = needle_core::growing::GrowingBand::new(&self.inner, max_bytes).map_err(to_py)?;
         Ok(PlannerBand {
@@ -399,7 +399,7 @@ impl Simulator {
         })
     }
 
-    /// The state with its reduced state replaced by x (4,) (DESIGN §5 perturbations).
+    /// The state with its reduced state replaced by x (4,) (model §5 perturbations).
     fn with_reduced(&self, state: &State, x: PyReadonlyArray1<'_, f64>) -> PyResult<State> {
         let x = fixed::<4>("x", x.as_slice()?)?;
         let y = self

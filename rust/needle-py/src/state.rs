@@ -120,7 +120,7 @@ impl State {
     fn in_target(&self) -> bool {
         self.inner.outcome.in_target
     }
-    /// The success rule (DESIGN §7): no collision, never out of the tissue, the tip in the target.
+    /// The success rule (model §7): no collision, never out of the tissue, the tip in the target.
     #[getter]
     fn success(&self) -> bool {
         self.inner.outcome.success()
