@@ -12,6 +12,9 @@ MODEL = ROOT / "docs" / "model.md"
 SUFFIXES = {".py", ".pyi", ".rs", ".md", ".toml", ".cff", ".txt", ".rst", ".sh", ""}
 SKIP_DIRS = {".git", ".venv", "target", "_build", "auto_examples", "api", "__pycache__", "out"}
 # "model §4", "model §4 step 2", "model §5–§8", "model §§5-8", "model §4, §11"
+# The specification outside the repository, by its folder or its name (spelled so that this file does
+# not match a grep for it).
+OUTSIDE = re.compile(r"shared/" + "DESIGN|\\b" + "DESIGN\\b")
 CITATION = re.compile(r"model\s+§+\s?(\d+(?:\s?(?:[–-]|,| and | or )\s?§?\d+)*)")
 
 
@@ -70,6 +73,6 @@ def test_nothing_cites_the_specification_outside_the_repository() -> None:
         except UnicodeDecodeError:
             continue
         for i, line in enumerate(text.splitlines(), 1):
-            if "shared/DESIGN" in line or re.search(r"\bDESIGN\b", line):
+            if re.search(OUTSIDE, line):
                 offending.append(f"{path.relative_to(ROOT)}:{i}: {line.strip()[:100]}")
     assert not offending, "\n".join(offending[:30])
