@@ -13,10 +13,10 @@ from pathlib import Path
 
 import matplotlib.pyplot as plt
 
-from needle_py import Scene, plan_under_uncertainty, save_pipeline_result
+from needle_py import PipelineSettings, Scene, plan_under_uncertainty, save_pipeline_result
 
 scene = Scene.builtin("small")
-result = plan_under_uncertainty(scene, n_candidates=4, seed=0, mc_runs=300, validate_top=2)
+result = plan_under_uncertainty(scene, PipelineSettings(n_candidates=4, seed=0, mc_runs=300, validate_top=2))
 
 # %%
 # Every candidate has an estimate; the validated ones also have a Monte-Carlo rate with its 95 %

@@ -12,7 +12,7 @@ the same way through ``load_label_slice`` (see the scenes page).
 import matplotlib.pyplot as plt
 import numpy as np
 
-from needle_py import Scene, plan_under_uncertainty
+from needle_py import PipelineSettings, Scene, plan_under_uncertainty
 from needle_py.output.plots import draw_scene
 
 spacing = (0.5, 0.5)  # mm per pixel along x (axis 0) and y (axis 1)
@@ -45,7 +45,7 @@ right.set_title("traced scene (tissue frame, mm)")
 # %%
 # The scene is an ordinary one: it runs through the whole method (``scene.to_toml(path)`` writes it
 # for ``needle-plan run``).
-result = plan_under_uncertainty(scene, n_candidates=3, seed=0, mc_runs=200, validate_top=1)
+result = plan_under_uncertainty(scene, PipelineSettings(n_candidates=3, seed=0, mc_runs=200, validate_top=1))
 best = result.best
 print(
     f"chosen #{best.index}: estimate {best.probability:.3f}, Monte Carlo {best.validation.success_rate:.3f}"

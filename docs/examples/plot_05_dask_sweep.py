@@ -13,12 +13,12 @@ against a Monte Carlo on a local cluster of two in-process workers. For a real c
 import matplotlib.pyplot as plt
 from distributed import Client, LocalCluster
 
-from needle_py import Plan, Scene, Simulator, plan_candidates
+from needle_py import Plan, PlannerSettings, Scene, Simulator, plan_candidates
 from needle_py.pipeline import assess_plan
 from needle_py.validation import monte_carlo
 
 scene = Scene.builtin("small")
-nominal = plan_candidates(scene, n_plans=1, time_budget_s=60, seed=0).plans[0]
+nominal = plan_candidates(scene, PlannerSettings(n_plans=1, time_budget_s=60), seed=0).plans[0]
 
 rows = []
 with LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:

@@ -12,18 +12,18 @@ Monte-Carlo runs.
 
 import matplotlib.pyplot as plt
 
-from needle_py import Scene, Simulator, plan_candidates, refine
+from needle_py import PlannerSettings, RefinementSettings, Scene, Simulator, plan_candidates, refine
 from needle_py.output.plots import draw_scene
 from needle_py.pipeline import assess_plan
 from needle_py.validation import monte_carlo
 
 scene = Scene.builtin("small")
 sim = Simulator(scene)
-plans = plan_candidates(scene, n_plans=3, time_budget_s=60, seed=0, simulator=sim).plans
+plans = plan_candidates(scene, PlannerSettings(n_plans=3, time_budget_s=60), seed=0, simulator=sim).plans
 estimates = [assess_plan(sim, p, sensor="tissue")[1].probability for p in plans]
 plan = plans[min(range(len(plans)), key=estimates.__getitem__)]  # the weakest candidate
 
-refined = refine(plan, sim, max_iterations=4)
+refined = refine(plan, sim, RefinementSettings(max_iterations=4))
 print(f"{refined.status}: {refined.message}")
 n = len(refined.iterations)
 print(f"estimate {refined.initial_probability:.3f} -> {refined.probability:.3f} in {n} iterations")

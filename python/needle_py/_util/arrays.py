@@ -22,7 +22,9 @@ def float_array(name: str, value: Any, shape: tuple[int | None, ...]) -> NDArray
         np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)
     ):
         raise ValueError(f"{name}: expected real numbers, got dtype {arr.dtype}")
-    if arr.ndim != len(shape) or any(want is not None and got != want for got, want in zip(arr.shape, shape)):
+    if arr.ndim != len(shape) or any(
+        want is not None and got != want for got, want in zip(arr.shape, shape, strict=True)
+    ):
         want = "(" + ", ".join("n" if w is None else str(w) for w in shape) + ")"
         raise ValueError(f"{name}: expected shape {want}, got {arr.shape}")
     arr = np.ascontiguousarray(arr, dtype=np.float64)
@@ -42,7 +44,9 @@ def index_array(name: str, value: Any, shape: tuple[int | None, ...]) -> NDArray
         arr = arr.astype(np.int64)
     if not np.issubdtype(arr.dtype, np.integer) or arr.dtype == np.bool_:
         raise ValueError(f"{name}: expected integer indices, got dtype {arr.dtype}")
-    if arr.ndim != len(shape) or any(want is not None and got != want for got, want in zip(arr.shape, shape)):
+    if arr.ndim != len(shape) or any(
+        want is not None and got != want for got, want in zip(arr.shape, shape, strict=True)
+    ):
         want = "(" + ", ".join("n" if w is None else str(w) for w in shape) + ")"
         raise ValueError(f"{name}: expected shape {want}, got {arr.shape}")
     return np.ascontiguousarray(arr, dtype=np.int64)
@@ -55,3 +59,24 @@ def real_number(name: str, value: Any) -> float:
     if not np.isfinite(value):
         raise ValueError(f"{name}: expected a finite number, got {value!r}")
     return float(value)
+
+
+def integer(name: str, value: Any, minimum: int | None = None, maximum: int | None = None) -> int:
+    """``value`` as an int within [``minimum``, ``maximum``] (either bound optional).
+
+    Python and numpy integers are accepted; bools, floats (even 2.0, and NaN), strings and None are
+    rejected. Raises ValueError naming ``name``: "``name``: must be an integer >= 1, got 0".
+    """
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"{name}: must be an integer{_bounds(minimum, maximum)}, got {value!r}")
+    if (minimum is not None and value < minimum) or (maximum is not None and value > maximum):
+        raise ValueError(f"{name}: must be an integer{_bounds(minimum, maximum)}, got {value!r}")
+    return int(value)
+
+
+def _bounds(minimum: int | None, maximum: int | None) -> str:
+    if minimum is not None and maximum is not None:
+        return f" in [{minimum}, {maximum}]"
+    if minimum is not None:
+        return f" >= {minimum}"
+    return "" if maximum is None else f" <= {maximum}"

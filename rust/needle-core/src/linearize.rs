@@ -15,11 +15,11 @@
 //! noise source w (the initial reduced state and each stage's actuation errors), from which the
 //! design fits the observation model the noise actually produces (needle_py.design).
 
-use crate::condensed::{Band, TissueSolver};
+use crate::condensed::{Band, CondensedSolver};
 use crate::error::{invalid, CoreError, Result};
 use crate::observation::Sensor;
 use crate::params::{Parameters, N_ACTUATION as N_A, N_PERSISTENT as N_P};
-use crate::sim::Simulator;
+use crate::sim::{Simulator, Trajectory};
 use crate::state::State;
 use nalgebra::{DMatrix, SMatrix, SVector};
 use rayon::prelude::*;
@@ -56,23 +56,42 @@ pub struct Steps {
     pub poisson_ratio: f64,
 }
 
+/// The core's finite-difference steps, the one copy every linearisation (here and in the Python
+/// contract, `needle_py._core.FD_STEPS`) differences with.
+pub const FD_STEPS: Steps = Steps {
+    position: 1e-3,
+    heading: 1e-4,
+    length: 1e-3,
+    insertion: 1e-3,
+    curvature: 1e-4,
+    insertion_error: 1e-4,
+    curvature_error: 1e-4,
+    log_parameter: 1e-4,
+    poisson_ratio: 1e-4,
+};
+
 impl Default for Steps {
     fn default() -> Self {
-        Self {
-            position: 1e-3,
-            heading: 1e-4,
-            length: 1e-3,
-            insertion: 1e-3,
-            curvature: 1e-4,
-            insertion_error: 1e-4,
-            curvature_error: 1e-4,
-            log_parameter: 1e-4,
-            poisson_ratio: 1e-4,
-        }
+        FD_STEPS
     }
 }
 
 impl Steps {
+    /// The steps by field name, in declaration order.
+    pub fn named(&self) -> [(&'static str, f64); 9] {
+        [
+            ("position", self.position),
+            ("heading", self.heading),
+            ("length", self.length),
+            ("insertion", self.insertion),
+            ("curvature", self.curvature),
+            ("insertion_error", self.insertion_error),
+            ("curvature_error", self.curvature_error),
+            ("log_parameter", self.log_parameter),
+            ("poisson_ratio", self.poisson_ratio),
+        ]
+    }
+
     /// Steps of the reduced state's coordinates (P_tip twice, Θ, L).
     fn state(&self) -> [f64; N_X] {
         [self.position, self.position, self.heading, self.length]
@@ -138,11 +157,8 @@ struct Solve<'a> {
 
 impl<'a> Solve<'a> {
     /// A solver for steps from `y`, whose displacement field is exact everywhere.
-    fn solver_for(&self, y: &State) -> Result<TissueSolver<'a>> {
-        match self.band {
-            Some(b) => TissueSolver::condensed(b, self.sim, y.displacements.clone()),
-            None => Ok(TissueSolver::full()),
-        }
+    fn solver_for(&self, y: &State) -> Result<Trajectory<CondensedSolver<'a>>> {
+        CondensedSolver::new(self.band, self.sim, y.displacements.clone()).map(Trajectory::new)
     }
 
     /// x after one unclamped step from `y` (its reduced state moved to `x` first, if given).

@@ -363,7 +363,7 @@ impl TreeSearch {
             // Full steps: without a band, or from the rebuilt field where the band cannot cover.
             None => {
                 let y = self.sim.exact_state(&self.tree[reach.node].state)?;
-                self.sim.expand_states(&y, &controls, &self.nominal, None)?
+                self.sim.expand_states(&y, &controls, &self.nominal)?
             }
         };
         self.steps += controls.len() as u64;
@@ -414,7 +414,7 @@ impl TreeSearch {
                 return Ok(None);
             }
             let (distance, curvature) = reachability(tip, heading, sample);
-            if !(curvature.abs() <= limit) || distance >= reach.distance {
+            if curvature.is_nan() || curvature.abs() > limit || distance >= reach.distance {
                 return Ok(None);
             }
             reach = Reach {
