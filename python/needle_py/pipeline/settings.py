@@ -76,7 +76,7 @@ class EvaluationSettings(_Estimation):
         Seed of the Monte-Carlo runs, >= 0.
     solver : {"condensed", "full"}, optional
         Needle only (None: "condensed"). How the validation's Monte Carlo solves the tissue
-        (DESIGN §11; equal to round-off); given for a System, a ValueError.
+        (model §11; equal to round-off); given for a System, a ValueError.
     progress : bool
         Show progress bars on stderr.
     """
@@ -157,7 +157,7 @@ class PipelineSettings(_Pipeline):
         Plan, linearise and estimate in rigid tissue (the baseline that ignores deformation); the
         validation still runs in the deforming tissue.
     solver : {"condensed", "full"}
-        How the validation's Monte Carlo solves the tissue (DESIGN §11; equal to round-off). The
+        How the validation's Monte Carlo solves the tissue (model §11; equal to round-off). The
         search's own is ``planner.solver``.
     aim_inside : bool
         Deepen the plans into the target (:attr:`~needle_py.planning.planner.PlannerSettings.aim_inside`,
@@ -211,7 +211,7 @@ class PipelineSettings(_Pipeline):
 @dataclass(frozen=True, kw_only=True)
 class SystemPipelineSettings(_Pipeline):
     """What :func:`~needle_py.pipeline.workflow.plan_under_uncertainty` is asked for on a System
-    (DESIGN §12): the needle's options are not here.
+    (model §12): the needle's options are not here.
 
     Attributes
     ----------

@@ -1,7 +1,7 @@
 """The whole method in one call: plan candidates, linearise each, give it an LQG controller, estimate
 its probability of success without sampling, choose the best, validate by closed-loop Monte Carlo.
 
-``plan_under_uncertainty(scene_or_system, ...)`` (a needle Scene, or any System of DESIGN §12) returns a
+``plan_under_uncertainty(scene_or_system, ...)`` (a needle Scene, or any System of model §12) returns a
 :class:`~needle_py.pipeline.results.PipelineResult`; :func:`needle_py.output.report.save_pipeline_result` writes ``report.md``, ``result.json``, ``plans.npz`` and
 the figures. Every phase is timed; long phases show progress bars.
 """
@@ -84,7 +84,7 @@ def plan_under_uncertainty(
     scene_or_system : Scene or System
         A needle :class:`~needle_py.tissue.scene.Scene` (planned by :class:`~needle_py.planning.planner.RrtPlanner`
         through the Rust simulator), or any :class:`~needle_py.contract.System` (planned by
-        :func:`~needle_py.planning.planner.plan_system`, everything else on the generic paths, DESIGN §12).
+        :func:`~needle_py.planning.planner.plan_system`, everything else on the generic paths, model §12).
     settings : PipelineSettings or SystemPipelineSettings, optional
         What the run is asked for (where every option is described): :class:`PipelineSettings` for a
         Scene, :class:`SystemPipelineSettings` for a System; None: that class's defaults. The other
@@ -109,7 +109,7 @@ def plan_under_uncertainty(
             raise ValueError(f"settings: expected {expected.__name__}, got {type(settings).__name__}")
         raise ValueError(
             f"{name}: only for the needle simulator (a System is planned, estimated and validated on the "
-            "generic paths, DESIGN §12)"
+            "generic paths, model §12)"
             if needle is False
             else f"{name}: only for a System (a needle Scene is planned by RrtPlanner)"
         )
@@ -123,7 +123,7 @@ def plan_under_uncertainty(
 #: What a needle-only option given for a System says.
 _NEEDLE_ONLY = (
     "{name}: only for the needle simulator (a System is planned, estimated and validated on the "
-    "generic paths, DESIGN §12)"
+    "generic paths, model §12)"
 )
 
 

@@ -1,4 +1,4 @@
-//! Condensed tissue along a plan (DESIGN §11): below the sparse-solve floor.
+//! Condensed tissue along a plan (model §11): below the sparse-solve floor.
 //!
 //! K̂(ν) is fixed for a given ν and E only scales it; a step's load increment Δf is nonzero only
 //! near the tip, and a step reads U only near the shaft. So for work along one plan only the
@@ -240,7 +240,7 @@ fn compliance(el: &Elasticity, nu: f64, band_free: &[usize]) -> Result<Vec<f64>>
     Ok(c)
 }
 
-/// A trajectory's solver on a plan's band (DESIGN §11): condensed while its tip stays within the
+/// A trajectory's solver on a plan's band (model §11): condensed while its tip stays within the
 /// band's margin at the band's ν, full solves once it leaves (or throughout, without a band).
 #[derive(Debug)]
 pub struct CondensedSolver<'a>(OnBandOrFull<'a, OnBand<'a>>);

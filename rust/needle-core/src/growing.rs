@@ -1,4 +1,4 @@
-//! The planner's condensed tissue (DESIGN §11): a band that grows with the explored region.
+//! The planner's condensed tissue (model §11): a band that grows with the explored region.
 //!
 //! A planner's tree spans the tissue, so no band around one plan serves it. Instead the band S
 //! starts empty and, before a node is expanded, takes in the free dofs of the nodes within reach of
@@ -233,7 +233,7 @@ impl GrowingBand {
         self.read().prepared(self, sim, y, &near).map(Some)
     }
 
-    /// [`Simulator::expand`] on this band (DESIGN §11): the band first takes in what a step from `y`
+    /// [`Simulator::expand`] on this band (model §11): the band first takes in what a step from `y`
     /// reads (sequentially, so that the children do not depend on the thread count), then the
     /// children step on it and come out partial states, their pending increments added to what a
     /// user reads. A node the band cannot cover (its memory bound) is expanded with full steps

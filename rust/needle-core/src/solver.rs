@@ -1,4 +1,4 @@
-//! How a trajectory's steps solve the tissue for their displacement increments (DESIGN §4 step 6,
+//! How a trajectory's steps solve the tissue for their displacement increments (model §4 step 6,
 //! §11): the seam between the needle's step and the tissue's linear elasticity.
 //!
 //! A step evaluates a load increment Δf (scaled by 1/E) over the free dofs and needs

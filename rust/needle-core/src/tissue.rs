@@ -1,5 +1,5 @@
 //! The tissue: its mesh, its elasticity (none when rigid) and what is read of a displacement field
-//! U over it (DESIGN §4). It knows nothing of the needle or the simulator; the kernel (`kernel`)
+//! U over it (model §4). It knows nothing of the needle or the simulator; the kernel (`kernel`)
 //! and the loads (`loads`) are functions of it.
 
 use crate::error::Result;

@@ -1,4 +1,4 @@
-//! The linearisation's one-step Jacobians (DESIGN §5) against central differences of the step
+//! The linearisation's one-step Jacobians (model §5) against central differences of the step
 //! taken by hand here, with the core's steps.
 
 mod common;

@@ -1,4 +1,4 @@
-//! Closed-loop Monte Carlo (DESIGN §8): the same runs whatever the thread count, and a range of
+//! Closed-loop Monte Carlo (model §8): the same runs whatever the thread count, and a range of
 //! runs equal to its runs taken one at a time.
 
 mod common;
