@@ -222,7 +222,7 @@ MANIPULATION = "manipulation"
 #: The manipulation's RRT (:func:`needle_py.planning.planner.plan_system`; n_plans and the time budget come from
 #: --n-plans and --budget): short plans (at most 6 stages, each linearised in about 0.7 s), with final
 #: lesion positions at least 0.5 mm apart, the settings the README's estimate-against-Monte-Carlo table used.
-MANIPULATION_PLANNER_OPTIONS = {
+MANIPULATION_PLANNER_OPTIONS: dict[str, Any] = {
     "max_iterations": 1000,
     "max_stages": 6,
     "n_controls": 4,
@@ -383,6 +383,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     )
     flags = [name for name in ("collided", "exited", "reached") if getattr(final, name)]
     if final.collided:
+        assert final.collision_obstacle is not None  # the core sets it with collided
         obstacle = scene.obstacles[final.collision_obstacle].name
         flags[flags.index("collided")] = f"collided with {obstacle!r} in stage {final.collision_stage}"
     clamped = sum(s.clamped for s in states[1:])
@@ -556,6 +557,7 @@ def cmd_scene_from_labels(args: argparse.Namespace) -> int:
     except OSError as err:
         raise UserError(f"-o: cannot write {args.output}: {err.strerror or err}") from None
     t = scene.tissue
+    assert scene.target.polygon is not None  # Scene.from_labels builds a polygon target
     print(
         f"scene {scene.name!r}: tissue {len(t.polygon)} vertices (fixed edges {', '.join(map(str, t.fixed_edges))}), "
         f"{len(scene.obstacles)} obstacle{'' if len(scene.obstacles) == 1 else 's'} ({', '.join(o.name for o in scene.obstacles) or 'none'}), "

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from .._util.arrays import integer
-from .._util.choices import SENSORS, NoiseModel, Sensor, check_choice
+from .._util.choices import DEFAULT_SENSOR, METHODS, SENSORS, NoiseModel, Sensor, check_choice
 from .._util.parallel import check_executor
 from .._util.progress import progress_bar
 from ..estimation.constraints import plan_success_probability
@@ -39,8 +39,6 @@ from ..refinement.sequential_convex import RefinementSettings, control_scale, re
 from ..tissue.scene import Scene
 from ..tissue.simulator import Simulator
 from ..validation.montecarlo import LOOPS, Loop, Mode, MonteCarloRequest, monte_carlo, monte_carlo_many
-
-METHODS = ("truncated", "boole", "lqgmp")
 
 
 def _plans(
@@ -329,7 +327,7 @@ def _check_loops(loops: Sequence[str]) -> tuple[Loop, ...]:
     out = tuple(check_choice("loops", x, LOOPS) for x in loops)
     if len(set(out)) != len(out):
         raise ValueError(f"loops: names must be distinct, got {list(loops)}")
-    return out  # type: ignore[return-value]
+    return out
 
 
 def deformation(
@@ -376,7 +374,7 @@ def deformation(
                 validate_top=1 if closed else 0,
                 rigid_planning=rigid,
                 progress=progress,
-                **({} if sensor is None else {"sensor": sensor}),
+                sensor=DEFAULT_SENSOR if sensor is None else sensor,
             )
             r = plan_under_uncertainty(scene, settings, simulator=sim, executor=executor)
             b = r.best
@@ -407,7 +405,7 @@ def deformation(
                 o = r.candidates[best] if best is not None else None
                 rec = {
                     **base,
-                    **_chosen(o, open_estimates[best] if o else None, "open-loop estimate"),
+                    **_chosen(o, open_estimates[best] if best is not None else None, "open-loop estimate"),
                     "candidate_estimates": open_estimates,
                     "closed_loop_choice": b.index if b else None,
                 }
@@ -569,9 +567,10 @@ def selection(
     if not r.candidates:
         raise ValueError("the planner found no plan")
     best = r.best
+    assert best is not None  # the pipeline chooses a plan whenever it has candidates
     shortest = min(r.candidates, key=lambda c: (c.plan.reduced[-1, 3], c.index))
     picks = {"max-probability": best, "shortest": shortest}
-    records = {}
+    records: dict[str, dict[str, Any]] = {}
     validations = monte_carlo_many(
         [MonteCarloRequest(sim, c.plan, c.controller, runs, seed + 1) for c in picks.values()],
         executor,
@@ -630,7 +629,7 @@ def softness(
 
     base = scene or Scene.default()
     e0 = base.tissue.youngs_modulus
-    records = []
+    records: list[dict[str, Any]] = []
     for f in factors:
         scene = base.replace_tissue(youngs_modulus=e0 * f)
         sim = Simulator(scene)
@@ -1163,10 +1162,12 @@ def _suite_rows(
             stats = {m: error_stats([row[m] for row in sel], truth) if truth else None for m in METHODS}
             acc_rows.append(
                 [r["scene"], sensor_name, len(truth)]
-                + [stats[m]["mae"] if stats[m] else "—" for m in METHODS]
+                + [s["mae"] if s else "—" for s in stats.values()]  # in the order of METHODS
                 + [stats["truncated"]["bias"] if stats["truncated"] else "—"]
             )
-    overall = {x: error_stats(all_truncated[x], all_truth[x]) for x in SUITE_SENSORS if all_truth[x]}
+    overall: dict[str, Any] = {
+        x: error_stats(all_truncated[x], all_truth[x]) for x in SUITE_SENSORS if all_truth[x]
+    }
     return rows, acc_rows, overall
 
 

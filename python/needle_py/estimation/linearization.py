@@ -31,7 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .. import _core
-from .._util.choices import SOLVERS, Sensor, Solver, check_choice
+from .._util.choices import SENSORS, SOLVERS, Sensor, Solver, check_choice
 from .._util.parallel import run_tasks
 from ..contract import (
     check_system,
@@ -141,6 +141,7 @@ def linearize(
         band = None
     elif band is None:
         band = sim.condensed_band(plan.states[-1].shaft_material(), band_width)
+    sensor = check_choice("sensor", sensor, SENSORS)  # as sim.linearize would, typed for Linearization
     core = sim.linearize(plan.states, plan.controls, sensor, band)
     n_z = core.H.shape[1]
     return Linearization(

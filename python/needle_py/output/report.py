@@ -21,7 +21,8 @@ from .._util.files import write_text
 from ..pipeline.results import Candidate, PipelineResult
 from ..planning.planner import PLANS_FORMAT, Plan, save_plans, write_plans
 from ..systems.manipulation import ManipulationSimulator
-from ..tissue.simulator import SMALL_DISPLACEMENT_LIMIT
+from ..tissue.scene import Scene
+from ..tissue.simulator import SMALL_DISPLACEMENT_LIMIT, Simulator
 from ..validation.montecarlo import MonteCarloResult
 
 FIGURES = {
@@ -128,14 +129,24 @@ def _fmt_interval(mc: MonteCarloResult | None) -> str:
     return f"{mc.success_rate:.3f} [{mc.interval[0]:.3f}, {mc.interval[1]:.3f}]"
 
 
+def _needle_scene(result: PipelineResult) -> Scene:
+    """The Scene of a needle run."""
+    if not isinstance(result.scene, Scene):
+        raise ValueError(f"result.scene: a needle run's is its Scene, got {type(result.scene).__name__}")
+    return result.scene
+
+
 def report_markdown(result: PipelineResult, files: dict[str, Path]) -> str:
     s, t = result.settings, result.timings
     consistent, message = result.ranking()
+    sim = result.simulator
     needle = result.needle
     name, fingerprint = result.scene_identity()
-    if needle:
+    if isinstance(sim, Simulator):
+        if fingerprint is None:
+            raise ValueError("result.scene: a needle run's Scene is missing")
         intro = (
-            f"Scene fingerprint `{fingerprint[:16]}`; {len(result.simulator.nodes)} mesh nodes. "
+            f"Scene fingerprint `{fingerprint[:16]}`; {len(sim.nodes)} mesh nodes. "
             f"Seed {s['seed']}; noise model `{s['noise_model']}`, `{s['sensor']}` sensor"
             f"{'; planned in rigid tissue (baseline)' if s['rigid_planning'] else ''}"
             f"{'; candidates refined' if s.get('refined') else ''}."
@@ -145,7 +156,7 @@ def report_markdown(result: PipelineResult, files: dict[str, Path]) -> str:
             f"({result.planning.tree_size} nodes, {result.planning.iterations} expansions)."
         )
     else:
-        system = result.simulator
+        system = sim
         intro = (
             f"System `{type(system).__name__}`"
             f"{f', scene fingerprint `{fingerprint[:16]}`' if fingerprint else ''}: "
@@ -208,18 +219,18 @@ def report_markdown(result: PipelineResult, files: dict[str, Path]) -> str:
                 f"collided, {k['exited']} {'left the tissue' if needle else 'left the workspace'}, "
                 f"{k['missed']} missed the {'target' if needle else 'goal'}."
             )
-        if needle and not s["rigid_planning"] and best.plan.states:
-            moved = result.simulator.displacement_fraction(best.plan.states[-1])
+        if isinstance(sim, Simulator) and not s["rigid_planning"] and best.plan.states:
+            moved = sim.displacement_fraction(best.plan.states[-1])
             lines.append(
                 f"Largest tissue displacement at its end: {moved:.0%} of the tissue's smaller side "
                 f"(the small-strain model's range ends near {SMALL_DISPLACEMENT_LIMIT:.0%})"
                 f"{'.' if moved <= SMALL_DISPLACEMENT_LIMIT else ': **beyond it, the estimates are unreliable**.'}"
             )
-        if not needle:
+        if not isinstance(sim, Simulator):
             lines += [
                 "",
                 "Controls ("
-                + ", ".join(result.simulator.control_names)
+                + ", ".join(sim.control_names)
                 + ") per stage: "
                 + "; ".join("(" + ", ".join(f"{v:.3f}" for v in u) + ")" for u in best.plan.controls)
                 + ".",
@@ -245,10 +256,13 @@ def save_figures(result: PipelineResult, out: Path) -> dict[str, Path]:
     files: dict[str, Path] = {}
     if best is None:
         return files
-    if result.needle:
+    if isinstance(sim, Simulator):
         final = sim.rollout(sim.initial_state(), best.plan.controls)[-1]
         files["scene"] = plots.save_deformed_figure(
-            out / FIGURES["scene"], sim, final, title=f"{result.scene.name}: end of plan #{best.index}"
+            out / FIGURES["scene"],
+            sim,
+            final,
+            title=f"{_needle_scene(result).name}: end of plan #{best.index}",
         )
         files["candidates"] = plots.save_candidates_figure(
             out / FIGURES["candidates"],
@@ -278,12 +292,13 @@ def save_figures(result: PipelineResult, out: Path) -> dict[str, Path]:
                 f"(estimate {best.probability:.3f})",
                 path_states=best.plan.states,
             )
-    validated = [c for c in result.candidates if c.validation is not None]
+    validations = [(c, c.validation) for c in result.candidates if c.validation is not None]
+    validated = [c for c, _ in validations]
     if validated:
         files["estimate_vs_mc"] = plots.save_estimate_vs_mc_figure(
             out / FIGURES["estimate_vs_mc"],
-            [c.validation.success_rate for c in validated],
-            [c.validation.interval for c in validated],
+            [mc.success_rate for _, mc in validations],
+            [mc.interval for _, mc in validations],
             {
                 "truncated": [c.probability for c in validated],
                 "boole": [c.baselines["boole"] for c in validated],
@@ -304,6 +319,8 @@ def save_system_plans(path: Path, plans: Sequence[Plan], result: PipelineResult)
     controls from the system's initial state at its nominal parameters: ``Plan.from_controls``)."""
     name, fingerprint = result.scene_identity()
     system = result.simulator
+    if isinstance(system, Simulator):
+        raise ValueError("result: a needle run (save its plans with save_plans)")
     meta = {
         "format": PLANS_FORMAT,
         "scene_fingerprint": fingerprint,
@@ -325,7 +342,7 @@ def save_pipeline_result(result: PipelineResult, out: str | Path, figures: bool 
     if result.candidates:
         plans = [c.plan for c in result.candidates]
         files["plans"] = (
-            save_plans(out / "plans.npz", plans, result.scene)
+            save_plans(out / "plans.npz", plans, _needle_scene(result))
             if result.needle
             else save_system_plans(out / "plans.npz", plans, result)
         )

@@ -132,11 +132,11 @@ class PipelineResult:
             for c in self.candidates
             if c is not best and c.validation is not None and c.validation.interval[1] < lo
         ]
-        others = [c for c in self.candidates if c is not best and c.validation is not None]
+        others = [(c, c.validation) for c in self.candidates if c is not best and c.validation is not None]
         # Mis-ranked: another validated candidate's rate is above the chosen one's, beyond both intervals.
-        better = [c for c in others if c.validation.interval[0] > best.validation.interval[1]]
+        better = [(c, v) for c, v in others if v.interval[0] > best.validation.interval[1]]
         if better:
-            names = ", ".join(f"#{c.index} ({c.validation.success_rate:.3f})" for c in better)
+            names = ", ".join(f"#{c.index} ({v.success_rate:.3f})" for c, v in better)
             return False, (
                 f"the estimate mis-ranked the plans: {names} validated above the chosen "
                 f"#{best.index} ({best.validation.success_rate:.3f}) beyond both intervals"

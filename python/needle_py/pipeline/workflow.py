@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from .._util.choices import DEFAULT_SENSOR, SENSORS, NoiseModel, Sensor, check_choice
+from .._util.choices import DEFAULT_SENSOR, SENSORS, Method, NoiseModel, Sensor, check_choice
 from .._util.parallel import check_executor
 from .._util.progress import progress_iter
 from ..contract import System, check_system
@@ -39,7 +39,7 @@ def assess_plan(
     plan: Plan,
     noise_model: NoiseModel = "persistent",
     sensor: Sensor | str = DEFAULT_SENSOR,
-    baselines: Sequence[str] = ("boole", "lqgmp"),
+    baselines: Sequence[Method] = ("boole", "lqgmp"),
     scene: Scene | None = None,
 ) -> tuple[PlanController, ProbabilityResult, dict[str, float], dict[str, float]]:
     """Linearise ``plan``, design its controller and estimate its probability of success.
@@ -65,7 +65,9 @@ def assess_plan(
     t_design = time.perf_counter() - t0
     estimate = plan_success_probability(pc, scene)
     t0 = time.perf_counter()
-    others = {m: plan_success_probability(pc, scene, method=m).probability for m in baselines}
+    others: dict[str, float] = {
+        m: plan_success_probability(pc, scene, method=m).probability for m in baselines
+    }
     times = {"linearisation": t_lin, "design": t_design, "baselines": time.perf_counter() - t0}
     return pc, estimate, others, times
 
@@ -113,10 +115,12 @@ def plan_under_uncertainty(
             if needle is False
             else f"{name}: only for a System (a needle Scene is planned by RrtPlanner)"
         )
-    if not needle:
+    if not isinstance(scene_or_system, Scene):
         if simulator is not None:
             raise ValueError(_NEEDLE_ONLY.format(name="simulator"))
+        assert isinstance(settings, SystemPipelineSettings)  # settings is an `expected` (checked above)
         return _plan_system_under_uncertainty(scene_or_system, settings, executor)
+    assert isinstance(settings, PipelineSettings)  # settings is an `expected` (checked above)
     return _plan_needle_under_uncertainty(scene_or_system, settings, simulator, executor)
 
 
@@ -243,13 +247,13 @@ def evaluate_plans(
         raise ValueError(f"settings: expected EvaluationSettings, got {type(settings).__name__}")
     needle = isinstance(sim, Simulator)
     if needle:
-        sensor = check_choice(
+        sensor: str = check_choice(
             "sensor", DEFAULT_SENSOR if settings.sensor is None else settings.sensor, SENSORS
         )
         solver = "condensed" if settings.solver is None else settings.solver
     else:
-        for name, value in (("model_simulator", model_simulator), ("solver", settings.solver)):
-            if value is not None:
+        for name, given in (("model_simulator", model_simulator), ("solver", settings.solver)):
+            if given is not None:
                 raise ValueError(_NEEDLE_ONLY.format(name=name))
         check_system(sim)
         sensor = _system_sensor(sim, settings.sensor)
@@ -257,7 +261,16 @@ def evaluate_plans(
         _check_system_plans(sim, plans)
     t_start = time.perf_counter()
     model_sim = sim if model_simulator is None else model_simulator
-    rebased = needle and model_sim is not sim and model_sim.rigid
+    # Plans made in a rigid model of the deforming needle simulator are rebased onto it.
+    rebase_onto = (
+        sim
+        if isinstance(sim, Simulator)
+        and model_simulator is not None
+        and model_simulator is not sim
+        and model_simulator.rigid
+        else None
+    )
+    rebased = rebase_onto is not None
     if planning is None:
         planning = PlanningResult(
             list(plans), "found" if plans else "no_plan", 0, 0, 0, 0.0, None, f"{len(plans)} given plans", 0
@@ -284,13 +297,20 @@ def evaluate_plans(
     for i, plan in enumerate(progress_iter(plans, "estimating", "plan", progress)):
         # The rigid baseline also chooses with the rigid model; it is executed in the deforming tissue.
         pc, estimate, others, times = assess_plan(
-            model_sim, plan, noise_model, sensor, scene=sim.scene if needle else None
+            model_sim, plan, noise_model, sensor, scene=sim.scene if isinstance(sim, Simulator) else None
         )
         for key, value in times.items():
             timings[key] += value
         timings["estimation"] += estimate.time_s
         candidates.append(
-            Candidate(i, rebase(plan, sim) if rebased else plan, pc, estimate, others, times["linearisation"])
+            Candidate(
+                i,
+                plan if rebase_onto is None else rebase(plan, rebase_onto),
+                pc,
+                estimate,
+                others,
+                times["linearisation"],
+            )
         )
 
     chosen = None
@@ -325,7 +345,7 @@ def evaluate_plans(
             )
     timings["validation"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
-    scene = sim.scene if needle else getattr(sim, "scene", None)
+    scene = sim.scene if isinstance(sim, Simulator) else getattr(sim, "scene", None)
     return PipelineResult(scene, candidates, chosen, planning, timings, recorded, sim)
 
 

@@ -363,6 +363,7 @@ class RrtPlanner:
                 )
             plans = deepened
         elapsed = time.perf_counter() - t0
+        status: Status
         if len(plans) >= s.n_plans:
             status, message = "found", f"found {len(plans)} distinct plans"
         elif plans:
@@ -509,7 +510,8 @@ def aim_inside_target(
     """
     lo, hi = _check_aim(sim, plan, insertion_range, max_command, max_stages, tail_stages, min_path_distance)
     deepening = _Deepening(sim, plan, (lo, hi), max_command, distinct_from, min_path_distance, band)
-    best_margin, best = deepening.margin(plan.states[-1]), (plan.n_stages, [], [])
+    best: _Tail = (plan.n_stages, [], [])
+    best_margin = deepening.margin(plan.states[-1])
     for k in range(min(tail_stages, plan.n_stages - 1) + 1):
         best_margin, best = deepening.grow(plan.n_stages - k, max_stages, best_margin, best)
     keep, tail_controls, tail_states = best

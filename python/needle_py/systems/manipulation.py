@@ -539,7 +539,8 @@ class _Tissue:
     def assemble_residual(self, k: dict[str, FloatArray]) -> FloatArray:
         """r_i = ∫ P : ∇φ_i."""
         local = np.einsum("abeq,iabeq,eq->ie", k["P"], self._grad_phi, self._dx)
-        return np.bincount(self._element_dofs.ravel(), weights=local.ravel(), minlength=self.basis.N)
+        r = np.bincount(self._element_dofs.ravel(), weights=local.ravel(), minlength=self.basis.N)
+        return r.astype(np.float64, copy=False)  # float64 with weights (numpy's stubs say intp)
 
     def tangent_matrix(self, u: FloatArray, ratio: float, nu: float) -> Any:
         k = self.kinematics(u, ratio, nu)
@@ -629,7 +630,7 @@ def _triangle_inverses(nodes: FloatArray, triangles: NDArray[np.int64]) -> Float
     """Inverse edge matrices (n_tri, 2, 2) of the triangles' affine maps."""
     v = nodes[triangles]
     M = np.stack([v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]], axis=2)  # columns are edges
-    return np.linalg.inv(M)
+    return np.linalg.inv(M).astype(np.float64, copy=False)  # float64 already (stubs: floating)
 
 
 def _locate(

@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .. import _core
-from .._util.choices import SENSORS, check_choice
+from .._util.choices import NOISE_MODELS, SENSORS, check_choice
 from .._util.geometry import points_in_polygon
 from ..contract import (
     FiniteDifferenceSteps,
@@ -160,7 +160,10 @@ class NeedleSystem:
             raise ValueError(
                 "scene: the core draws from the simulator's uncertainty; use a NeedleSystem of that scene"
             )
-        s, initial, imaging = self.sim.monte_carlo_draws(seed, run, n_stages, mode, sensor)
+        check_choice("mode", mode, NOISE_MODELS)  # before the sensor, as monte_carlo_draws checks them
+        s, initial, imaging = self.sim.monte_carlo_draws(
+            seed, run, n_stages, mode, check_choice("sensor", sensor, SENSORS)
+        )
         return RunDraws(parameters=s, initial=np.r_[initial, 0.0], imaging=imaging)
 
     # -- the estimator's geometry (DESIGN §7)

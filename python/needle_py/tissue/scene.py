@@ -187,7 +187,7 @@ class _Value:
         return tuple(_key(getattr(self, f.name)) for f in dataclasses.fields(self))  # type: ignore[arg-type]
 
     def __eq__(self, other: object) -> bool:
-        return type(self) is type(other) and self._key() == other._key()  # type: ignore[attr-defined]
+        return type(self) is type(other) and self._key() == other._key()
 
     def __hash__(self) -> int:
         return hash(self._key())
@@ -382,6 +382,7 @@ class Target(_Value):
         pts = np.asarray(points, dtype=np.float64)
         flat = pts.reshape(-1, 2)
         if self.polygon is None:
+            assert self.center is not None and self.radius is not None  # a disc (__post_init__)
             inside = np.hypot(*(flat - self.center).T) <= self.radius
         else:
             inside = geo.points_in_polygon(flat, self.polygon)
@@ -403,6 +404,7 @@ class Target(_Value):
         pts = np.asarray(points, dtype=np.float64)
         flat = pts.reshape(-1, 2)
         if self.polygon is None:
+            assert self.center is not None and self.radius is not None  # a disc (__post_init__)
             margin = self.radius - np.hypot(*(flat - self.center).T)
         else:
             margin = geo.signed_distance_inside(flat, self.polygon)
