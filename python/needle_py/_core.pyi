@@ -24,6 +24,7 @@ __all__ = [
     "MAX_NODES",
     "MAX_TRIANGLES",
     "MAX_THREADS",
+    "FD_STEPS",
     "ObstacleGeometry",
 ]
 
