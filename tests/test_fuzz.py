@@ -17,12 +17,12 @@ from __future__ import annotations
 
 import math
 import pickle
+import tomllib
 from collections import Counter
 from typing import Any
 
 import numpy as np
 import pytest
-import tomllib
 
 hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
