@@ -270,7 +270,7 @@ def test_run_manipulation_without_scikit_fem_names_the_extra(tmp_path, monkeypat
     out = tmp_path / "o"
     assert main(["run", "manipulation", "--out", str(out)]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "pip install needle_py[manipulation]" in err
+    assert err.count("\n") == 1 and "pip install scikit-fem" in err and ".[manipulation]" in err
     assert not out.exists()
 
 

@@ -6,7 +6,7 @@ The RSS 2011 paper's second scenario (model §12), built on scikit-fem: a grippe
 neo-Hookean tissue slice so that a stiff lesion comes onto a fixed biopsy needle's line while a
 vessel's landmarks stay out of the needle's corridor. It runs through the generic planner,
 linearisation, LQG, estimator and Monte Carlo by the ``System`` contract alone. Needs the
-``manipulation`` extra (``pip install needle_py[manipulation]``).
+``manipulation`` extra (``pip install ".[manipulation]"`` in a clone).
 """
 
 import tempfile

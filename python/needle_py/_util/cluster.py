@@ -2,7 +2,7 @@
 
 The package's tasks go through :func:`needle_py._util.parallel.run_tasks`, which takes any
 ``concurrent.futures.Executor``; this module only opens one on Dask (``pip install
-needle_py[distributed]``) and closes what it opened. A worker that dies mid-task is replaced and its
+".[distributed]"`` in a clone) and closes what it opened. A worker that dies mid-task is replaced and its
 tasks rerun by Dask; a task's result depends only on the task, so the rerun changes nothing.
 """
 
@@ -17,6 +17,7 @@ from contextlib import ExitStack, contextmanager
 from typing import Any
 
 from .arrays import integer
+from .extras import require
 
 #: Seconds to wait for a scheduler to answer before giving up (it answers in milliseconds when up).
 CONNECT_TIMEOUT_S = 5.0
@@ -25,13 +26,7 @@ _ADDRESS = re.compile(r"^[a-z][a-z0-9+.-]*://[^\s:/]+:\d{1,5}$")
 
 
 def _distributed() -> Any:
-    try:
-        import distributed
-    except ImportError:
-        raise ImportError(
-            "a Dask cluster needs dask and distributed: pip install needle_py[distributed]"
-        ) from None
-    return distributed
+    return require("distributed", "distributed", "a Dask cluster")
 
 
 def check_address(scheduler: Any) -> str:

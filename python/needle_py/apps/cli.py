@@ -638,7 +638,7 @@ def _cluster_options(p: argparse.ArgumentParser) -> None:
         "--scheduler",
         metavar="ADDRESS",
         default=None,
-        help="run the Monte Carlos on a Dask scheduler, e.g. tcp://host:8786 (pip install needle_py[distributed])",
+        help="run the Monte Carlos on a Dask scheduler, e.g. tcp://host:8786 (the distributed extra)",
     )
     p.add_argument(
         "--workers",
@@ -692,7 +692,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "scene",
         help="scene TOML file or built-in scene name; 'manipulation' (the planar tissue "
-        "manipulation scenario, pip install needle_py[manipulation]) or a TOML file "
+        "manipulation scenario, the manipulation extra) or a TOML file "
         'with kind = "manipulation"',
     )
     _planning_options(run)

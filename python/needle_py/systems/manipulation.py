@@ -37,6 +37,7 @@ from scipy.special import ndtr
 
 from .._util import toml
 from .._util.arrays import integer
+from .._util.extras import require
 from .._util.files import write_text
 from ..contract import FiniteDifferenceSteps, GoalMass, Noise, Outcome, ParameterModel, StageConstraints
 
@@ -54,13 +55,7 @@ class ConvergenceError(ValueError):
 
 
 def _require_skfem() -> Any:
-    try:
-        import skfem
-    except ImportError as e:  # pragma: no cover - the test extra installs it
-        raise ImportError(
-            "the manipulation scenario needs scikit-fem: pip install needle_py[manipulation]"
-        ) from e
-    return skfem
+    return require("skfem", "manipulation", "the manipulation scenario")
 
 
 # --- the scene ----------------------------------------------------------------------------------------

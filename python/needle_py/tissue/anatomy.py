@@ -46,6 +46,7 @@ from numpy.typing import NDArray
 
 from .._util import geometry as geo
 from .._util.arrays import integer
+from .._util.extras import require
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -58,15 +59,7 @@ _MAX_HALVINGS = 12
 
 
 def _require(module: str) -> Any:
-    """Import an optional dependency of the ``anatomy`` extra, or say how to install it."""
-    import importlib
-
-    try:
-        return importlib.import_module(module)
-    except ImportError:
-        raise ImportError(
-            f"{module} is needed for anatomy input; install it with `pip install needle_py[anatomy]`"
-        ) from None
+    return require(module, "anatomy", "anatomy input")
 
 
 # --- label images ------------------------------------------------------------------------------------
