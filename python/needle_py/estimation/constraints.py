@@ -50,16 +50,6 @@ from ..tissue.scene import Scene, Target
 from .controller import PlanController
 from .probability import ProbabilityResult, TargetMass, success_probability_linear
 
-__all__ = [
-    "NeedleConstraints",
-    "StageHalfPlanes",
-    "gaussian_mass_in_disc",
-    "gaussian_mass_in_polygon",
-    "needle_success_probability",
-    "plan_success_probability",
-    "target_mass",
-]
-
 #: Tails beyond this many standard deviations are left out of the disc integral (mass < 1e-32).
 _TAIL_SIGMAS = 12.0
 #: Absolute accuracy asked of the disc quadrature.

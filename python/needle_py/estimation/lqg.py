@@ -31,19 +31,6 @@ from numpy.typing import NDArray
 
 from .._util.arrays import float_array, integer, real_number
 
-__all__ = [
-    "KalmanGains",
-    "LinearModel",
-    "LqgController",
-    "LqrGains",
-    "QuadraticCost",
-    "check_linear_model",
-    "design_lqg",
-    "kalman_gains",
-    "lqr_gains",
-    "tissue_cost",
-]
-
 Array = NDArray[np.float64]
 
 

@@ -36,19 +36,6 @@ from .lqg import (
     check_linear_model,
 )
 
-__all__ = [
-    "APriori",
-    "ClosedLoop",
-    "LinearModel",
-    "UncertainLinearization",
-    "apriori",
-    "apriori_of",
-    "closed_loop",
-    "closed_loop_of",
-    "per_stage_model",
-    "persistent_model",
-]
-
 Array = NDArray[np.float64]
 
 

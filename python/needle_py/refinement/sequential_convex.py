@@ -74,27 +74,6 @@ from ..planning.planner import Plan
 from ..tissue.scene import Scene, Target
 from ..tissue.simulator import DEFAULT_BAND_WIDTH, Simulator
 
-__all__ = [
-    "ChanceConstraints",
-    "DiscTarget",
-    "PolygonTarget",
-    "RefinementIteration",
-    "RefinementResult",
-    "RefinementSettings",
-    "StepProgramme",
-    "StepSolution",
-    "TrustRegion",
-    "chance_constraints",
-    "control_bounds",
-    "control_scale",
-    "control_sensitivities",
-    "nominal_outcome",
-    "refine",
-    "solve_step",
-    "step_programme",
-    "target_terms",
-]
-
 Status = Literal["converged", "budget", "trust_region", "solver_failed"]
 
 #: clarabel statuses whose solution is used (AlmostSolved: reduced accuracy, and every step is
