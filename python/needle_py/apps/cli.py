@@ -182,6 +182,19 @@ def _run_pipeline(scene: Scene, args: argparse.Namespace) -> int:
     return 0 if result.candidates else 1
 
 
+def _shared_switches(args: argparse.Namespace) -> dict[str, Any]:
+    """The settings every run command takes from the same switches (the options of
+    :class:`~needle_py.pipeline.settings.EvaluationSettings` and both pipelines' settings)."""
+    return {
+        "noise_model": args.noise_model,
+        "mc_runs": args.runs,
+        "validate_top": args.top,
+        "mc_mode": args.mc_mode,
+        "seed": args.seed,
+        "progress": True,
+    }
+
+
 def _pipeline_settings(args: argparse.Namespace) -> Any:
     """The :class:`~needle_py.pipeline.settings.PipelineSettings` of the switches; those not given
     (None) keep the settings' defaults."""
@@ -192,16 +205,11 @@ def _pipeline_settings(args: argparse.Namespace) -> Any:
     return PipelineSettings(
         n_candidates=args.n_plans,
         time_budget_s=args.budget,
-        seed=args.seed,
-        noise_model=args.noise_model,
-        mc_runs=args.runs,
-        validate_top=args.top,
-        mc_mode=args.mc_mode,
         rigid_planning=args.rigid,
         refinement=RefinementSettings(noise_model=args.noise_model)
         if getattr(args, "refine", False)
         else None,
-        progress=True,
+        **_shared_switches(args),
         **{k: v for k, v in given.items() if v is not None},
     )
 
@@ -284,14 +292,9 @@ def _run_manipulation(scene: Any, args: argparse.Namespace) -> int:
         settings = SystemPipelineSettings(
             n_candidates=args.n_plans,
             time_budget_s=args.budget,
-            seed=args.seed,
-            noise_model=args.noise_model,
             sensor=args.sensor,
-            mc_runs=args.runs,
-            validate_top=args.top,
-            mc_mode=args.mc_mode,
-            progress=True,
             planner=SystemPlannerSettings(**MANIPULATION_PLANNER_OPTIONS),
+            **_shared_switches(args),
         )
         result = plan_under_uncertainty(system, settings, executor=executor)
     _summary(result)
@@ -315,16 +318,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     except (OSError, KeyError) as err:
         raise UserError(f"{args.plans}: cannot read plans ({err})") from None
     with _executor(args) as executor:
-        settings = EvaluationSettings(
-            noise_model=args.noise_model,
-            sensor=args.sensor,
-            mc_runs=args.runs,
-            validate_top=args.top,
-            mc_mode=args.mc_mode,
-            seed=args.seed,
-            solver=args.solver,
-            progress=True,
-        )
+        settings = EvaluationSettings(sensor=args.sensor, solver=args.solver, **_shared_switches(args))
         result = evaluate_plans(sim, plans, settings, executor=executor)
     _summary(result)
     _save(result, out)
