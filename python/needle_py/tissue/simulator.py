@@ -183,7 +183,7 @@ class Simulator:
         """
         self._check_state(state)
         controls = float_array("controls", controls, (None, 2))
-        return [state, *self._core.rollout(state, controls, self._schedule(s, controls.shape[0]))]
+        return self._core.rollout(state, controls, self._schedule(s, controls.shape[0]))
 
     def _schedule(self, s: Any, n_stages: int) -> NDArray[np.float64]:
         """s as parameter rows: (1, 6) for every stage, or (T, 6) per stage."""
@@ -204,7 +204,7 @@ class Simulator:
             raise ValueError(f"band: expected a condensed band of this simulator, got {type(band).__name__}")
         per_stage = self._schedule(s, controls.shape[0])
         xs, fell_back = self._core.reduced_rollout(state, controls, band, per_stage)
-        return np.vstack([self.reduced(state)[None, :], xs]), bool(fell_back)
+        return xs, bool(fell_back)
 
     def static_displacements(self, forces: Any, s: Any = None) -> NDArray[np.float64]:
         """Displacements (n, 2) of the tissue at rest under nodal forces (n, 2), N/mm, with the

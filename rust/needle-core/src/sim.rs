@@ -568,7 +568,7 @@ impl Simulator {
     }
 
     /// Runs a control sequence with parameters `s` (one for every stage, or one per stage);
-    /// returns the states after each stage (not the start state).
+    /// returns the T + 1 states x_0 … x_T, the start first, and the T steps' infos.
     pub fn rollout(
         &self,
         y: &State,
@@ -581,19 +581,18 @@ impl Simulator {
                 format!("expected 1 or {} parameter rows, got {}", controls.len(), s.len()),
             ));
         }
-        let mut states = Vec::with_capacity(controls.len());
+        let mut states = Vec::with_capacity(controls.len() + 1);
         let mut infos = Vec::with_capacity(controls.len());
-        let mut cur = y.clone();
+        states.push(y.clone());
         for (t, &u) in controls.iter().enumerate() {
-            let (next, info) = self.step(&cur, u, &s[if s.len() == 1 { 0 } else { t }])?;
-            states.push(next.clone());
+            let (next, info) = self.step(&states[t], u, &s[if s.len() == 1 { 0 } else { t }])?;
+            states.push(next);
             infos.push(info);
-            cur = next;
         }
         Ok((states, infos))
     }
 
-    /// The reduced states after each stage of a rollout whose steps solve the tissue with
+    /// The T + 1 reduced states, the start's first, of a rollout whose steps solve the tissue with
     /// `tissue` (condensed on a band, model §11), and whether it fell back to full steps. Only
     /// reduced states leave: a condensed field is exact on the band alone.
     pub fn reduced_rollout_in<S: TissueSolver>(
@@ -609,7 +608,8 @@ impl Simulator {
                 format!("expected 1 or {} parameter rows, got {}", controls.len(), s.len()),
             ));
         }
-        let mut out = Vec::with_capacity(controls.len());
+        let mut out = Vec::with_capacity(controls.len() + 1);
+        out.push(self.reduced(y));
         let mut cur = y.clone();
         for (t, &u) in controls.iter().enumerate() {
             cur = self
@@ -628,10 +628,11 @@ impl Simulator {
         s: &[Parameters],
     ) -> Result<Vec<Snapshot>> {
         let (states, infos) = self.rollout(y, controls, s)?;
+        let steps = std::iter::once(None).chain(infos.into_iter().map(Some));
         Ok(states
             .into_iter()
-            .zip(infos)
-            .map(|(y, info)| self.snapshot(y, Some(info)))
+            .zip(steps)
+            .map(|(y, info)| self.snapshot(y, info))
             .collect())
     }
 

@@ -7,7 +7,7 @@ use common::{prototype_scene, s_curve};
 use needle_core::condensed::{Band, CondensedSolver};
 use needle_core::{Simulator, State, Trajectory};
 
-/// The S-curve's nominal states (after each stage) and the band of 5 mm around its shaft.
+/// The S-curve's nominal states (the start and after each stage) and the band of 5 mm around its shaft.
 fn s_curve_band(sim: &Simulator) -> (Vec<State>, Band) {
     let nominal = sim.config().nominal;
     let (states, _) = sim.rollout(&sim.initial_state(), &s_curve(), &[nominal]).unwrap();
@@ -83,7 +83,7 @@ fn condensed_steps_equal_full_steps_at_every_stage_of_a_plan() {
     let mut s = nominal;
     s.cutting_force *= 1.3;
     s.insertion_error = 0.02;
-    let start = states[3].clone();
+    let start = states[4].clone();
     let mut x = sim.reduced(&start);
     x[1] += 0.2;
     x[2] -= 0.01;
@@ -132,7 +132,7 @@ fn growing_band_children_equal_full_children() {
     let root = sim
         .rollout(&sim.initial_state(), &s_curve()[..3], &[s])
         .unwrap()
-        .0[2]
+        .0[3]
         .clone();
     let on_band = band.expand(&sim, &root, &controls, &s).unwrap();
     let full = sim.expand(&root, &controls, &s).unwrap();

@@ -31,8 +31,7 @@ fn stage_jacobians_are_central_differences_of_the_step() {
     let sim = Simulator::new(prototype_scene(0.04, 6.0), false).unwrap();
     let s = sim.config().nominal;
     let controls = [[2.0, 0.5], [3.0, 0.5], [2.5, -0.8], [2.0, 1.0]];
-    let (mut states, _) = sim.rollout(&sim.initial_state(), &controls, &[s]).unwrap();
-    states.insert(0, sim.initial_state());
+    let (states, _) = sim.rollout(&sim.initial_state(), &controls, &[s]).unwrap();
     let lin = linearize(&sim, &states, &controls, &s, Sensor::Tissue, &FD_STEPS, None).unwrap();
     assert_eq!(lin.stages(), controls.len());
     let hx = [

@@ -16,14 +16,8 @@ fn run(sim: &Simulator, runs: &RunRange) -> RunTable {
     let start = sim.initial_state();
     let controls = vec![[2.0, 0.0]; T];
     let (states, _) = sim.rollout(&start, &controls, &[s]).unwrap();
-    let x_nominal: Vec<[f64; 4]> = std::iter::once(&start)
-        .chain(&states)
-        .map(|y| sim.reduced(y))
-        .collect();
-    let z_nominal: Vec<Vec<f64>> = std::iter::once(&start)
-        .chain(&states)
-        .map(|y| sim.observe(y, Sensor::Tissue))
-        .collect();
+    let x_nominal: Vec<[f64; 4]> = states.iter().map(|y| sim.reduced(y)).collect();
+    let z_nominal: Vec<Vec<f64>> = states.iter().map(|y| sim.observe(y, Sensor::Tissue)).collect();
     let (n, p) = (4, 2);
     let mut l = vec![0.0; T * 2 * n];
     let mut k = vec![0.0; T * n * p];

@@ -31,11 +31,12 @@ fn a_cloned_state_steps_bit_identically() {
     let sim = Simulator::new(prototype_scene(0.04, 3.0), false).unwrap();
     let s = sim.config().nominal;
     let (states, _) = sim.rollout(&sim.initial_state(), &s_curve()[..10], &[s]).unwrap();
-    let mid = states[4].clone();
+    let mid = states[5].clone();
     let a = sim.rollout(&mid, &s_curve()[5..], &[s]).unwrap().0;
-    let b = sim.rollout(&states[4], &s_curve()[5..], &[s]).unwrap().0;
+    let b = sim.rollout(&states[5], &s_curve()[5..], &[s]).unwrap().0;
     assert_eq!(a, b);
-    assert_eq!(a[4], states[9]);
+    assert_eq!(a[0], states[5]);
+    assert_eq!(a[5], states[10]);
 }
 
 #[test]
@@ -93,7 +94,9 @@ fn snapshots_round_trip_through_bytes() {
     let snaps = sim
         .rollout_snapshots(&sim.initial_state(), &s_curve()[..6], &[s])
         .unwrap();
-    let y = &snaps[5];
+    assert_eq!(snaps.len(), 7);
+    assert!(snaps[0].step.is_none());
+    let y = &snaps[6];
     let back = needle_core::Snapshot::decode(&y.encode()).unwrap();
     assert_eq!(&back, y);
     assert_eq!(

@@ -129,7 +129,7 @@ impl Simulator {
     }
 
     /// Runs controls (T, 2) from `state` with parameters (1, 6) for all stages or (T, 6) per stage;
-    /// returns the T states after each stage.
+    /// returns the T + 1 states, `state` itself first.
     #[pyo3(signature = (state, controls, s=None))]
     fn rollout(
         &self,
@@ -148,11 +148,13 @@ impl Simulator {
         let snaps = py
             .detach(|| sim.rollout_snapshots(&y0, &controls, &schedule))
             .map_err(to_py)?;
-        Ok(snaps.into_iter().map(State::from).collect())
+        // The start as given (with the step that made it), not rebuilt from its core state.
+        let after = snaps.into_iter().skip(1).map(State::from);
+        Ok(std::iter::once(state.clone()).chain(after).collect())
     }
 
-    /// The reduced states (T, 4) after each stage of a rollout on a condensed band, and whether it
-    /// fell back to full steps. GIL released.
+    /// The reduced states (T + 1, 4), the start's first, of a rollout on a condensed band, and
+    /// whether it fell back to full steps. GIL released.
     #[pyo3(signature = (state, controls, band, s=None))]
     fn reduced_rollout<'py>(
         &self,
@@ -178,7 +180,7 @@ impl Simulator {
             })
             .map_err(to_py)?;
         let flat: Vec<f64> = xs.iter().flatten().copied().collect();
-        let xs = Array2::from_shape_vec((xs.len(), 4), flat).expect("T rows of 4");
+        let xs = Array2::from_shape_vec((xs.len(), 4), flat).expect("T + 1 rows of 4");
         Ok((xs.into_pyarray(py), fell_back))
     }
 
