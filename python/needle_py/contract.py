@@ -16,6 +16,7 @@ ones; z an observation (n_z,). The linear model perturbs the parameters in their
 
 from __future__ import annotations
 
+import pickle
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
@@ -340,10 +341,26 @@ def checked_observation(system: Any, y: Any, sensor: str, n_z: int) -> NDArray[n
 
 
 def checked_outcome(system: Any, y: Any) -> Outcome:
+    """``system.outcome(y)`` with every field checked: ``collided``, ``exited`` and ``reached``
+    bools (Python or numpy), ``obstacle`` an int >= -1; a ValueError naming the field otherwise
+    (a string "False" is truthy, and would make every run a collision)."""
     o = system.outcome(y)
     if not isinstance(o, Outcome):
         raise ValueError(f"system.outcome: returned {type(o).__name__}, expected an Outcome")
-    return o
+    flags = {}
+    for name in ("collided", "exited", "reached"):
+        value = getattr(o, name)
+        if not isinstance(value, (bool, np.bool_)):
+            raise ValueError(
+                f"system.outcome: returned {name} = {value!r} ({type(value).__name__}), expected a bool"
+            )
+        flags[name] = bool(value)
+    obstacle = o.obstacle
+    if isinstance(obstacle, (bool, np.bool_)) or not isinstance(obstacle, (int, np.integer)) or obstacle < -1:
+        raise ValueError(
+            f"system.outcome: returned obstacle = {obstacle!r}, expected an int >= -1 (-1 for none)"
+        )
+    return Outcome(flags["collided"], flags["exited"], flags["reached"], int(obstacle))
 
 
 def history_sensors(system: Any) -> tuple[str, ...]:
@@ -396,19 +413,67 @@ def _check_parameter_model(pm: Any, n_x: int) -> None:
 def check_system(system: Any) -> None:
     """Check ``system`` against the contract before long work: every member present, the
     parameter model, noise, bounds, finite-difference steps and tracking cost of consistent
-    shapes, and the initial state's x and observations finite. A ValueError names the first
-    member or method that fails ("system: has no method 'propose'")."""
+    shapes, the initial state's x and observations finite, and three cheap probes of the
+    behaviour the method relies on (:func:`_probe_behaviour`): the state picklable,
+    ``reduced(with_reduced(y, x)) == x``, and one step deterministic. A ValueError names the
+    first member or method that fails ("system: has no method 'propose'").
+
+    What no probe can show, the system must guarantee: ``step`` is a deterministic function of
+    (y, u, s) everywhere, not only at the probed point, and ``outcome`` says what the task means."""
     _check_members(system)
     n_x, n_u = n_x_of(system), n_u_of(system)
     history_sensors(system)
     _check_parameter_model(system.parameter_model, n_x)
     noise = _checked_noise(system, n_x)
-    _check_fd_steps(system, n_x, n_u)
-    _check_bounds_and_cost(system, n_x, n_u)
+    steps = _check_fd_steps(system, n_x, n_u)
+    low, high = _check_bounds_and_cost(system, n_x, n_u)
     y0 = system.initial_state()
-    checked_reduced(system, y0)
+    x0 = checked_reduced(system, y0)
     _check_observations(system, noise, y0)
     checked_outcome(system, y0)
+    _probe_behaviour(system, y0, x0, steps, 0.5 * (low + high))
+
+
+#: The round trip ``reduced(with_reduced(y, x))`` may miss x by this fraction of the probe's offset
+#: (a system that solves for x iteratively meets it to its solver's tolerance, one that ignores x
+#: misses it by the whole offset).
+ROUND_TRIP_TOLERANCE = 1e-3
+#: The probe's offset from x_0, in finite-difference steps of x.
+ROUND_TRIP_OFFSET_STEPS = 100.0
+#: Two steps from the same (y, u, s) may differ by this, relative to the size of x.
+DETERMINISM_TOLERANCE = 1e-9
+
+
+def _probe_behaviour(
+    system: Any, y0: Any, x0: NDArray[np.float64], steps: FiniteDifferenceSteps, u: Any
+) -> None:
+    """The probes of :func:`check_system`: y_0 picklable (the workers receive states), x_0 +
+    offset survives ``with_reduced`` then ``reduced``, and two steps from y_0 at the middle control
+    and the nominal parameters give the same x and an Outcome of the right types."""
+    try:
+        pickle.dumps(y0)
+    except Exception as err:
+        raise ValueError(
+            f"system.initial_state: the state must be picklable (workers receive states): {err}"
+        ) from None
+    offset = ROUND_TRIP_OFFSET_STEPS * np.asarray(steps.x, dtype=np.float64)
+    x = x0 + offset
+    back = checked_reduced(system, system.with_reduced(y0, x), "with_reduced")
+    if np.any(np.abs(back - x) > ROUND_TRIP_TOLERANCE * offset):
+        j = int(np.argmax(np.abs(back - x) / offset))
+        raise ValueError(
+            f"system.with_reduced: reduced(with_reduced(y, x)) is not x (coordinate {j}: "
+            f"{back[j]:.6g} for {x[j]:.6g}); with_reduced must set x"
+        )
+    s = np.asarray(system.parameter_model.nominal, dtype=np.float64)
+    y1, x1 = checked_step(system, y0, u, s)
+    _, x2 = checked_step(system, y0, u, s)
+    if np.any(np.abs(x1 - x2) > DETERMINISM_TOLERANCE * np.maximum(1.0, np.abs(x1))):
+        raise ValueError(
+            "system.step: two steps from the same state, control and parameters differ; step must be "
+            "deterministic (draw randomness from the parameters s, not inside step)"
+        )
+    checked_outcome(system, y1)
 
 
 def _check_members(system: Any) -> None:
@@ -435,16 +500,19 @@ def _checked_noise(system: Any, n_x: int) -> Noise:
     return noise
 
 
-def _check_fd_steps(system: Any, n_x: int, n_u: int) -> None:
+def _check_fd_steps(system: Any, n_x: int, n_u: int) -> FiniteDifferenceSteps:
     steps = system.fd_steps
     if not isinstance(steps, FiniteDifferenceSteps):
         raise ValueError(f"system.fd_steps: expected FiniteDifferenceSteps, got {type(steps).__name__}")
     for name, value, n in (("x", steps.x, n_x), ("u", steps.u, n_u)):
         if not np.all(checked_vector(f"fd_steps.{name}", value, n, name) > 0):
             raise ValueError(f"system.fd_steps.{name}: must be > 0")
+    return steps
 
 
-def _check_bounds_and_cost(system: Any, n_x: int, n_u: int) -> None:
+def _check_bounds_and_cost(
+    system: Any, n_x: int, n_u: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     bounds = system.control_bounds()
     if not isinstance(bounds, tuple) or len(bounds) != 2:
         raise ValueError("system.control_bounds: expected (low (n_u,), high (n_u,))")
@@ -457,6 +525,7 @@ def _check_bounds_and_cost(system: Any, n_x: int, n_u: int) -> None:
         raise ValueError("system.tracking_cost: expected (C (n_x, n_x), D (n_u, n_u))")
     checked_matrix("tracking_cost", cost[0], (n_x, n_x), "C")
     checked_matrix("tracking_cost", cost[1], (n_u, n_u), "D")
+    return low, high
 
 
 def _check_observations(system: Any, noise: Noise, y0: Any) -> None:

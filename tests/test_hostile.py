@@ -1,0 +1,98 @@
+"""Hostile input, round two (issue 32): malformed user Systems, pickles, schedulers, mesh files,
+label images and NIfTI, sizes and messages — each a one-line ValueError naming the field before
+any long work, never a silent wrong number. Every test here is fast (well under a second or two)."""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from needle_py.contract import Outcome, check_system
+from needle_py.validation.montecarlo import monte_carlo
+from system_cases import STRAIGHT, PointRobot
+
+# -- 1. a malformed System: Outcome fields, with_reduced, determinism, picklable states
+
+
+class _OutcomeOf(PointRobot):
+    """A point robot whose outcome fields are replaced by ``fields`` (a function of the good one)."""
+
+    def __init__(self, fields) -> None:
+        super().__init__()
+        self._fields = fields
+
+    def outcome(self, y):
+        return Outcome(*self._fields(super().outcome(y)))
+
+
+@pytest.mark.parametrize(
+    ("fields", "message"),
+    [
+        (lambda o: (str(o.collided), "False", str(o.reached), o.obstacle), "collided = 'False'"),
+        (lambda o: (None, o.exited, o.reached, o.obstacle), "collided = None"),
+        (lambda o: (o.collided, float("nan"), o.reached, o.obstacle), "exited = nan"),
+        (lambda o: (o.collided, o.exited, 0.7, o.obstacle), "reached = 0.7"),
+        (lambda o: (o.collided, o.exited, o.reached, float("nan")), "obstacle = nan"),
+        (lambda o: (o.collided, o.exited, o.reached, -2), "obstacle = -2"),
+    ],
+)
+def test_outcome_fields_of_the_wrong_type_are_named(fields, message: str) -> None:
+    with pytest.raises(ValueError, match=f"system.outcome: returned {message}"):
+        check_system(_OutcomeOf(fields))
+
+
+def test_numpy_bools_are_accepted_as_outcome_fields() -> None:
+    check_system(
+        _OutcomeOf(lambda o: (np.bool_(o.collided), np.bool_(o.exited), np.bool_(o.reached), np.int64(-1)))
+    )
+
+
+def test_a_bad_outcome_after_the_first_step_fails_monte_carlo() -> None:
+    """Monte Carlo checks every outcome it reads, not only check_system's probes."""
+    from needle_py.pipeline.workflow import assess_plan
+    from needle_py.planning.planner import Plan
+
+    robot = PointRobot()
+    plan = Plan.from_controls(robot, STRAIGHT)
+    pc = assess_plan(robot, plan, sensor="position")[0]
+    late = _OutcomeOf(lambda o: (o.collided, o.exited, "yes" if o.reached else False, o.obstacle))
+    with pytest.raises(ValueError, match="system.outcome: returned reached = 'yes'"):
+        monte_carlo(late, plan, pc, 8, seed=1)
+
+
+class _IgnoresX(PointRobot):
+    def with_reduced(self, y, x):
+        return y
+
+
+class _Noisy(PointRobot):
+    def __init__(self) -> None:
+        super().__init__()
+        self._rng = np.random.default_rng(0)
+
+    def step(self, y, u, s):
+        y1 = super().step(y, u, s)
+        return replace(y1, p=tuple(float(v) for v in np.asarray(y1.p) + 1e-3 * self._rng.standard_normal(2)))
+
+
+class _LockedState(PointRobot):
+    def initial_state(self):
+        y = super().initial_state()
+        object.__setattr__(y, "lock", threading.Lock())  # a frozen dataclass, still a RobotState
+        return y
+
+
+@pytest.mark.parametrize(
+    ("system", "message"),
+    [
+        (_IgnoresX(), r"system\.with_reduced: reduced\(with_reduced\(y, x\)\) is not x"),
+        (_Noisy(), "system.step: two steps from the same state, control and parameters differ"),
+        (_LockedState(), "system.initial_state: the state must be picklable"),
+    ],
+)
+def test_check_system_probes_the_behaviour(system, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        check_system(system)
