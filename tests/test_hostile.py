@@ -96,3 +96,71 @@ class _LockedState(PointRobot):
 def test_check_system_probes_the_behaviour(system, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         check_system(system)
+
+
+# -- 2. pickles with integrity: Plan, Scene, ManipulationState
+
+
+def _edited(data: bytes, old: bytes, new: bytes) -> bytes:
+    assert data.count(old) >= 1, "the bytes to edit are not in the pickle"
+    return data.replace(old, new, 1)
+
+
+def test_a_pickled_plan_with_an_edited_control_is_refused(sim) -> None:
+    import pickle
+    import struct
+
+    from needle_py.planning.planner import Plan
+
+    plan = Plan.from_controls(sim, [[2.8, 0.1]] * 3)
+    data = pickle.dumps(plan)
+    assert pickle.loads(data).controls.tolist() == plan.controls.tolist()
+    with pytest.raises(ValueError, match="plan: the pickle is corrupted or was edited"):
+        pickle.loads(_edited(data, struct.pack("<d", 2.8), struct.pack("<d", 3.8)))
+
+
+def test_a_plan_with_swapped_states_is_refused_on_load(sim) -> None:
+    import pickle
+
+    from needle_py.planning.planner import Plan
+
+    plan = Plan.from_controls(sim, [[2.0, 0.1]] * 3)
+    swapped = Plan(
+        plan.controls, plan.reduced, [plan.states[0], plan.states[2], plan.states[1], plan.states[3]]
+    )
+    with pytest.raises(ValueError, match="plan.states: not the states of stages 0 … T in order"):
+        pickle.loads(pickle.dumps(swapped))
+
+
+def test_a_pickled_scene_is_validated_again(scene) -> None:
+    import pickle
+
+    from needle_py._util import toml
+
+    assert pickle.loads(pickle.dumps(scene)).fingerprint() == scene.fingerprint()
+    reduce, (data, fingerprint) = scene.__reduce__()
+    data["obstacles"][0]["polygon"] = [[x + 1000.0, y] for x, y in data["obstacles"][0]["polygon"]]
+    with pytest.raises(ValueError, match="scene: the pickle is corrupted or was edited"):
+        reduce(data, fingerprint)
+    with pytest.raises(ValueError, match=r"^obstacles\[0\]"):  # re-sealed by hand: still validated
+        reduce(data, toml.fingerprint(data))
+    del data["uncertainty"]
+    with pytest.raises(ValueError, match="scene: the pickle is corrupted or was edited"):
+        reduce(data, fingerprint)
+
+
+def test_a_pickled_manipulation_state_with_a_flipped_bit_is_refused() -> None:
+    import pickle
+
+    from needle_py.systems.manipulation import ManipulationState
+
+    y = ManipulationState(
+        np.linspace(0.0, 1.0, 50), np.zeros(2), np.ones(2), np.ones((3, 2)), np.array([2.0, 0.4]), 1
+    )
+    data = bytearray(pickle.dumps(y))
+    assert pickle.loads(bytes(data)) == y
+    data[len(data) // 2] ^= 0x40
+    with pytest.raises(ValueError, match="ManipulationState: the pickle is corrupted or was edited"):
+        pickle.loads(bytes(data))
+    with pytest.raises(ValueError, match="state.displacement: contains NaN"):
+        ManipulationState(np.full(4, np.nan), np.zeros(2), np.ones(2), np.ones((3, 2)), np.ones(2))

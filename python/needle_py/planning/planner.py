@@ -32,6 +32,7 @@ from .._util.choices import SOLVERS, Solver, check_choice
 from .._util.files import atomic_path
 from .._util.geometry import distance_to_boundary
 from .._util.progress import progress_bar
+from .._util.sealed import sealed, unsealed
 from ..contract import check_system, checked_outcome, checked_reduced, checked_step, checked_vector
 from ..tissue.scene import Scene
 from ..tissue.simulator import Simulator, State
@@ -93,6 +94,11 @@ class Plan:
             xs.append(x)
         return cls(controls, np.array(xs), states)
 
+    def __reduce__(self) -> tuple[Any, tuple[bytes, str]]:
+        """Pickled sealed (:mod:`needle_py._util.sealed`): an edited control or a swapped state is
+        a ValueError on load (:func:`restored_plan`), not a plan whose states disagree with it."""
+        return restored_plan, sealed((self.controls, self.reduced, list(self.states), self.rigid))
+
     @property
     def n_stages(self) -> int:
         return len(self.controls)
@@ -106,6 +112,21 @@ class Plan:
     def length(self) -> float:
         """Total inserted length, mm."""
         return float(self.reduced[-1, 3])
+
+
+def restored_plan(data: bytes, digest: str) -> Plan:
+    """A pickled :class:`Plan`, its checksum and its shapes checked: controls (T, n_u) and reduced
+    (T+1, n_x) finite, T+1 states, a needle plan's states at stages 0 … T."""
+    controls, reduced, states, rigid = unsealed("plan", data, digest)
+    controls = float_array("plan.controls", controls, (None, None))
+    T = len(controls)
+    reduced = float_array("plan.reduced", reduced, (T + 1, None))
+    if not isinstance(states, list) or len(states) != T + 1:
+        raise ValueError(f"plan.states: expected {T + 1} states for {T} controls")
+    stages = [s.stage for s in states if isinstance(s, State)]
+    if stages and stages != list(range(T + 1)):
+        raise ValueError("plan.states: not the states of stages 0 … T in order")
+    return Plan(controls, reduced, states, bool(rigid))
 
 
 @dataclass(frozen=True)

@@ -36,8 +36,9 @@ from numpy.typing import NDArray
 from scipy.special import ndtr
 
 from .._util import toml
-from .._util.arrays import integer
+from .._util.arrays import float_array, integer
 from .._util.files import write_text
+from .._util.sealed import sealed, unsealed
 from ..contract import FiniteDifferenceSteps, GoalMass, Noise, Outcome, ParameterModel, StageConstraints
 
 FloatArray = NDArray[np.float64]
@@ -409,17 +410,23 @@ class ManipulationState:
     stage: int = 0
 
     def __post_init__(self) -> None:
-        for k in ("displacement", "gripper", "lesion", "landmarks", "material"):
-            a = np.array(getattr(self, k), dtype=np.float64)
+        for k, shape in _STATE_SHAPES.items():
+            value = getattr(self, k)
+            if k == "landmarks" and np.size(value) == 0:
+                value = np.zeros((0, 2))
+            a = float_array(f"state.{k}", value, shape).copy()
             a.flags.writeable = False
             object.__setattr__(self, k, a)
-        object.__setattr__(self, "stage", int(self.stage))
+        stage = self.stage
+        if isinstance(stage, (bool, np.bool_)) or not isinstance(stage, (int, np.integer)) or stage < 0:
+            raise ValueError(f"state.stage: must be an int >= 0 (got {stage!r})")
+        object.__setattr__(self, "stage", int(stage))
 
     def __reduce__(self) -> tuple[Any, ...]:
-        # Through the constructor, so an unpickled state is read-only too.
-        return (
-            ManipulationState,
-            (self.displacement, self.gripper, self.lesion, self.landmarks, self.material, self.stage),
+        # Sealed (a flipped bit is a ValueError on load, as for the needle state), and through the
+        # constructor, so an unpickled state is checked and read-only too.
+        return restored_manipulation_state, sealed(
+            (self.displacement, self.gripper, self.lesion, self.landmarks, self.material, self.stage)
         )
 
     def __eq__(self, other: object) -> bool:
@@ -431,6 +438,21 @@ class ManipulationState:
         )
 
     __hash__ = None  # type: ignore[assignment]
+
+
+#: Shapes of the state's arrays (None: any length).
+_STATE_SHAPES: dict[str, tuple[int | None, ...]] = {
+    "displacement": (None,),
+    "gripper": (2,),
+    "lesion": (2,),
+    "landmarks": (None, 2),
+    "material": (2,),
+}
+
+
+def restored_manipulation_state(data: bytes, digest: str) -> ManipulationState:
+    """A pickled :class:`ManipulationState`, its checksum checked."""
+    return ManipulationState(*unsealed("ManipulationState", data, digest))
 
 
 # --- the tissue on scikit-fem ---------------------------------------------------------------------------

@@ -491,6 +491,13 @@ class Scene(_Value):
                 raise ValueError(f"obstacles[{i}]: must be an Obstacle (got {type(obstacle).__name__})")
         _check_layout(self)
 
+    def __reduce__(self) -> tuple[Any, tuple[dict[str, Any], str]]:
+        """Pickled as its :meth:`to_dict` and fingerprint: on load (:func:`restored_scene`) the
+        fingerprint is checked and the scene validated again, so an edited pickle is a ValueError,
+        never a scene the constructor would refuse."""
+        data = self.to_dict()
+        return restored_scene, (data, toml.fingerprint(data))
+
     # -- loading
 
     @classmethod
@@ -959,3 +966,16 @@ def _assemble(
 
 def _fields(section: Any) -> dict[str, Any]:
     return {f.name: getattr(section, f.name) for f in dataclasses.fields(section)}
+
+
+def restored_scene(data: Any, fingerprint: Any) -> Scene:
+    """A pickled :class:`Scene`: its fingerprint checked, then validated as :meth:`Scene.from_dict` does."""
+    if not isinstance(data, dict) or not isinstance(data.get("name"), str):
+        raise ValueError("scene: the pickle is corrupted or was edited (not a scene's data)")
+    try:
+        intact = toml.fingerprint(data) == fingerprint
+    except (TypeError, ValueError):
+        intact = False
+    if not intact:
+        raise ValueError("scene: the pickle is corrupted or was edited (its fingerprint does not match)")
+    return Scene.from_dict(data, name=data["name"])
