@@ -164,3 +164,65 @@ def test_a_pickled_manipulation_state_with_a_flipped_bit_is_refused() -> None:
         pickle.loads(bytes(data))
     with pytest.raises(ValueError, match="state.displacement: contains NaN"):
         ManipulationState(np.full(4, np.nan), np.zeros(2), np.ones(2), np.ones((3, 2)), np.ones(2))
+
+
+# -- 3. --scheduler at a service that is not Dask
+
+
+@pytest.fixture
+def fake_service():
+    """A TCP server on a free port that, per connection, sends ``banner`` (b"" = nothing, as an
+    HTTP server waiting for a request) and keeps the connection open for 3 s."""
+    import socket
+
+    servers = []
+
+    def start(banner: bytes) -> str:
+        server = socket.socket()
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+        server.settimeout(5.0)
+        servers.append(server)
+
+        def serve() -> None:
+            try:
+                while True:
+                    conn, _ = server.accept()
+                    conn.sendall(banner)
+                    threading.Timer(3.0, conn.close).start()
+            except OSError:
+                return
+
+        threading.Thread(target=serve, daemon=True).start()
+        return f"tcp://127.0.0.1:{server.getsockname()[1]}"
+
+    yield start
+    for server in servers:
+        server.close()
+
+
+@pytest.mark.parametrize("banner", [b"", b"SSH-2.0-OpenSSH_9.6\r\n"])
+def test_a_scheduler_that_is_not_dask_is_named_within_the_timeout(fake_service, banner: bytes) -> None:
+    import time
+
+    from needle_py._util.cluster import dask_executor
+
+    address = fake_service(banner)
+    t0 = time.perf_counter()
+    with pytest.raises(ValueError, match=f"^scheduler: no Dask scheduler at {address}"):
+        with dask_executor(scheduler=address, timeout=0.5):
+            pass
+    assert time.perf_counter() - t0 < 2.0
+
+
+def test_run_names_a_scheduler_that_is_not_dask(fake_service, tmp_path, capsys, monkeypatch) -> None:
+    from needle_py._util import cluster
+    from needle_py.apps.cli import main
+
+    monkeypatch.setattr(cluster, "CONNECT_TIMEOUT_S", 0.5)
+    address = fake_service(b"HTTP/1.1 400 Bad Request\r\n\r\n")
+    out = tmp_path / "never"
+    assert main(["run", "default", "--scheduler", address, "--out", str(out), "--runs", "10"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"--scheduler: no Dask scheduler at {address}" in err[0]
+    assert not out.exists()

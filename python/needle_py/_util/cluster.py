@@ -11,6 +11,9 @@ from __future__ import annotations
 import logging
 import os
 import re
+import socket
+import struct
+import time
 from collections.abc import Iterator
 from concurrent.futures import Executor
 from contextlib import ExitStack, contextmanager
@@ -22,6 +25,10 @@ from .arrays import integer
 CONNECT_TIMEOUT_S = 5.0
 
 _ADDRESS = re.compile(r"^[a-z][a-z0-9+.-]*://[^\s:/]+:\d{1,5}$")
+
+#: Most frames a Dask scheduler's first message (its handshake) can have; a service that is not
+#: Dask sends text or nothing, whose first 8 bytes read as a frame count far above this.
+MAX_HANDSHAKE_FRAMES = 64
 
 
 def _distributed() -> Any:
@@ -39,6 +46,39 @@ def check_address(scheduler: Any) -> str:
     if not isinstance(scheduler, str) or not _ADDRESS.match(scheduler):
         raise ValueError(f"scheduler: expected an address like tcp://host:8786, got {scheduler!r}")
     return scheduler
+
+
+def probe_scheduler(scheduler: str, timeout: float) -> None:
+    """Check that a Dask scheduler listens at ``tcp://host:port`` before distributed connects to it:
+    connect within ``timeout`` s and read the frame count of the handshake a scheduler sends at once
+    (Dask's framing: a little-endian u64 count of frames, then their lengths). A service that sends
+    nothing (an HTTP server waits for a request) or text (a banner) is a ValueError naming
+    ``scheduler`` within ``timeout``, where distributed would hang or try to allocate exabytes.
+    Other schemes (tls://, ...) are left to distributed."""
+    scheme, _, rest = scheduler.partition("://")
+    if scheme != "tcp":
+        return
+    host, _, port = rest.rpartition(":")
+    deadline = time.monotonic() + timeout
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout) as sock:
+            header = b""
+            while len(header) < 8:
+                sock.settimeout(max(deadline - time.monotonic(), 1e-3))
+                chunk = sock.recv(8 - len(header))
+                if not chunk:
+                    break
+                header += chunk
+    except TimeoutError:
+        raise ValueError(
+            f"scheduler: no Dask scheduler at {scheduler} (it sent no handshake within {timeout:g} s)"
+        ) from None
+    except OSError as err:
+        raise ValueError(f"scheduler: cannot reach {scheduler} ({err})") from None
+    if len(header) < 8 or not 1 <= struct.unpack("<Q", header)[0] <= MAX_HANDSHAKE_FRAMES:
+        raise ValueError(
+            f"scheduler: no Dask scheduler at {scheduler} (the service there does not speak Dask)"
+        )
 
 
 @contextmanager
@@ -73,13 +113,14 @@ def dask_executor(
     if scheduler is None and workers is None:
         yield None
         return
+    wait = CONNECT_TIMEOUT_S if timeout is None else timeout
+    if scheduler is not None:
+        probe_scheduler(scheduler, wait)
     distributed = _distributed()
     with ExitStack() as opened:
         if scheduler is not None:
             try:
-                client = distributed.Client(
-                    scheduler, timeout=CONNECT_TIMEOUT_S if timeout is None else timeout, set_as_default=False
-                )
+                client = distributed.Client(scheduler, timeout=wait, set_as_default=False)
             except (OSError, TimeoutError) as err:
                 raise ValueError(f"scheduler: cannot reach {scheduler} ({err})") from None
         else:
