@@ -226,3 +226,19 @@ def test_run_names_a_scheduler_that_is_not_dask(fake_service, tmp_path, capsys, 
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"--scheduler: no Dask scheduler at {address}" in err[0]
     assert not out.exists()
+
+
+# -- 7. documented: a needle scene may say kind = "needle"
+
+
+def test_a_needle_scene_may_say_its_kind(scene, tmp_path) -> None:
+    from needle_py import Scene
+
+    data = {"kind": "needle", **scene.to_dict()}
+    assert Scene.from_dict(data).fingerprint() == scene.fingerprint()
+    with pytest.raises(ValueError, match="^kind: a needle scene has kind = 'needle' or none"):
+        Scene.from_dict({**data, "kind": "kettle"})
+    path = tmp_path / "needle.toml"
+    scene.to_toml(path)
+    path.write_text('kind = "needle"\n' + path.read_text())
+    assert Scene.from_toml(path).fingerprint() == scene.fingerprint()

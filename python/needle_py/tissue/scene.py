@@ -459,6 +459,10 @@ class Uncertainty(_Value):
 _SECTIONS = {"tissue": Tissue, "needle": Needle, "target": Target, "uncertainty": Uncertainty}
 
 
+#: The ``kind`` a needle scene file may state (it is the default; see ``needle-plan run``).
+NEEDLE_KIND = "needle"
+
+
 # --- the scene ----------------------------------------------------------------------------------------
 
 
@@ -519,8 +523,12 @@ class Scene(_Value):
             data,
             "",
             required=("tissue", "needle", "target"),
-            allowed=("name", "tissue", "needle", "obstacles", "target", "uncertainty"),
+            allowed=("kind", "name", "tissue", "needle", "obstacles", "target", "uncertainty"),
         )
+        if data.get("kind", NEEDLE_KIND) != NEEDLE_KIND:
+            raise ValueError(
+                f"kind: a needle scene has kind = {NEEDLE_KIND!r} or none (got {data['kind']!r})"
+            )
         tables = {key: data.get(key, {}) for key in _SECTIONS}
         if (
             base is not None
