@@ -242,3 +242,97 @@ def test_a_needle_scene_may_say_its_kind(scene, tmp_path) -> None:
     scene.to_toml(path)
     path.write_text('kind = "needle"\n' + path.read_text())
     assert Scene.from_toml(path).fingerprint() == scene.fingerprint()
+
+
+# -- 4. corrupt and hostile mesh files
+
+meshio = pytest.importorskip("meshio")
+
+
+def _square_mesh(n: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """An n x n grid of unit squares, two counter-clockwise triangles each."""
+    x, y = np.meshgrid(np.arange(n + 1.0), np.arange(n + 1.0), indexing="ij")
+    nodes = np.c_[x.ravel(), y.ravel()]
+    tris = []
+    for i in range(n):
+        for j in range(n):
+            a, b, c, d = (
+                i * (n + 1) + j,
+                (i + 1) * (n + 1) + j,
+                (i + 1) * (n + 1) + j + 1,
+                i * (n + 1) + j + 1,
+            )
+            tris += [[a, b, c], [a, c, d]]
+    return nodes, np.array(tris)
+
+
+@pytest.mark.parametrize("suffix", [".msh", ".vtu", ".vtk"])
+def test_a_corrupt_mesh_file_is_a_value_error_not_an_exit(tmp_path, suffix: str) -> None:
+    from needle_py.tissue.anatomy import read_mesh
+
+    path = tmp_path / f"bad{suffix}"
+    path.write_text("hello\n")
+    with pytest.raises(ValueError, match=f"^mesh: cannot read {path}"):
+        read_mesh(path)
+
+
+def test_a_scene_on_a_corrupt_mesh_file_exits_2_with_one_line(scene, tmp_path, capsys) -> None:
+    from needle_py.apps.cli import main
+
+    (tmp_path / "bad.msh").write_text("hello\n")
+    path = tmp_path / "s.toml"
+    text = (
+        scene.to_toml(tmp_path / "plain.toml")
+        .read_text()
+        .replace("[tissue]\n", '[tissue]\nmesh = "bad.msh"\n')
+    )
+    path.write_text(text)
+    assert main(["simulate", str(path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "mesh: cannot read" in err[0], err
+
+
+def _write(path, nodes, triangles) -> None:
+    meshio.Mesh(np.c_[nodes, np.zeros(len(nodes))], [("triangle", triangles)]).write(path)
+
+
+def test_a_zero_area_triangle_is_named(tmp_path) -> None:
+    from needle_py.tissue.anatomy import read_mesh
+
+    nodes, tris = _square_mesh()
+    tris = np.vstack([tris, [[0, 1, 2]]])  # three nodes on the grid edge x = 0
+    _write(tmp_path / "flat.vtu", nodes, tris)
+    with pytest.raises(ValueError, match="^mesh: triangle 32 of flat.vtu has zero area"):
+        read_mesh(tmp_path / "flat.vtu")
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda p: p.__setitem__((3, 0), np.nan), "mesh: point 3 of m.vtu is NaN or infinite"),
+        (lambda p: p.__setitem__((3, 2), np.nan), "mesh: point 3 of m.vtu is NaN or infinite"),
+        (lambda p: p.__setitem__(slice(None), p * 1e7), "mesh: m.vtu has a coordinate of 4e+07 mm, beyond"),
+    ],
+)
+def test_bad_mesh_coordinates_are_named(tmp_path, change, message: str) -> None:
+    from needle_py.tissue.anatomy import read_mesh
+
+    nodes, tris = _square_mesh()
+    points = np.c_[nodes, np.zeros(len(nodes))]
+    change(points)
+    meshio.Mesh(points, [("triangle", tris)]).write(tmp_path / "m.vtu")
+    with pytest.raises(ValueError, match="^" + message.replace("(", r"\(").replace("+", r"\+")):
+        read_mesh(tmp_path / "m.vtu")
+
+
+def test_too_many_triangles_are_refused_from_the_count(tmp_path, monkeypatch) -> None:
+    from needle_py import _core
+    from needle_py.tissue import anatomy
+
+    nodes, tris = _square_mesh()
+    _write(tmp_path / "m.vtu", nodes, tris)
+    monkeypatch.setattr(
+        anatomy, "_core", type("core", (), {"MAX_TRIANGLES": 10, "MAX_NODES": _core.MAX_NODES})
+    )
+    with pytest.raises(ValueError, match=r"^mesh: m.vtu has 32 triangles \(limit 10, _core.MAX_TRIANGLES\)"):
+        anatomy.read_mesh(tmp_path / "m.vtu")

@@ -34,6 +34,8 @@ area, as are components outside the tissue.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import math
 import warnings
 from collections.abc import Mapping, Sequence
@@ -44,6 +46,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from .. import _core
 from .._util import geometry as geo
 from .._util.arrays import integer
 
@@ -53,6 +56,12 @@ IntArray = NDArray[np.int64]
 #: Marching-squares level of obstacle and target outlines on their 0/1 masks: 1/8 pixel inside the
 #: pixel edge (level 1/2), so that outlines of labels sharing a border stay apart.
 INNER_LEVEL = 0.625
+#: Largest |coordinate| of a mesh file's points, mm: the core's limit on polygon coordinates
+#: (``MAX_COORDINATE`` in rust/needle-core/src/mesh.rs).
+MAX_COORDINATE = 1e6
+#: Largest label image (a 2-D array or a NIfTI slice), in pixels: 2048 x 2048. Tracing is about
+#: 10 s per million pixels; a larger image is refused from its shape (a NIfTI's from its header).
+MAX_LABEL_PIXELS = 2048 * 2048
 #: Halvings of the simplification tolerance tried before an outline is used as traced.
 _MAX_HALVINGS = 12
 
@@ -587,6 +596,10 @@ def _boundary_loops(nodes: FloatArray, triangles: IntArray, what: str) -> list[F
         node = start
         while True:
             loop.append(node)
+            if node not in following:
+                raise ValueError(
+                    f"{what}: the boundary is not closed at node {node} (inconsistent triangles)"
+                )
             node = following.pop(node)
             if node == start:
                 break
@@ -665,21 +678,44 @@ def read_mesh(
         cells, with non-zero z, or a pinched boundary; ``obstacles: ...`` / ``target: ...`` for a group
         that is not there or not one region.
     """
+    if obstacles is not None and (isinstance(obstacles, (str, bytes)) or not isinstance(obstacles, Sequence)):
+        raise ValueError(f"obstacles: must be a sequence of group names or tags (got {obstacles!r})")
     meshio = _require("meshio")
     path = Path(path)
     mesh = _read_meshio(meshio, path)
     blocks = _triangle_blocks(mesh, path.name)
-    points = _planar_points(mesh)
+    n_triangles = sum(len(mesh.cells[k].data) for k in blocks)
+    if n_triangles > _core.MAX_TRIANGLES:
+        raise ValueError(
+            f"mesh: {path.name} has {n_triangles:,} triangles (limit {_core.MAX_TRIANGLES:,}, _core.MAX_TRIANGLES)"
+        )
+    points = _planar_points(mesh, path.name)
     triangles = np.concatenate([np.asarray(mesh.cells[k].data, dtype=np.int64) for k in blocks])
+    if triangles.min() < 0 or triangles.max() >= len(points):
+        raise ValueError(
+            f"mesh: {path.name} has triangles with node indices outside its {len(points)} points"
+        )
     used = np.unique(triangles)
     renumber = np.full(len(points), -1, dtype=np.int64)
     renumber[used] = np.arange(len(used))
     nodes = np.ascontiguousarray(points[used])
+    if len(nodes) > _core.MAX_NODES:
+        raise ValueError(
+            f"mesh: {path.name} has {len(nodes):,} nodes (limit {_core.MAX_NODES:,}, _core.MAX_NODES)"
+        )
     triangles, reoriented = orient_triangles(nodes, renumber[triangles])
     if reoriented:
         warnings.warn(
             f"mesh: reoriented {reoriented} clockwise triangles of {len(triangles)} in {path.name}",
             stacklevel=2,
+        )
+    a, b, c = nodes[triangles[:, 0]], nodes[triangles[:, 1]], nodes[triangles[:, 2]]
+    flat = np.flatnonzero(
+        (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) == (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
+    )
+    if flat.size:
+        raise ValueError(
+            f"mesh: triangle {int(flat[0])} of {path.name} has zero area ({flat.size} such triangles)"
         )
 
     def group(spec: str | int, field: str) -> tuple[str, FloatArray]:
@@ -715,10 +751,18 @@ def _read_meshio(meshio: Any, path: Path) -> Any:
     if meshio cannot read it."""
     if not path.is_file():
         raise FileNotFoundError(f"mesh file not found: {path}")
+    said = io.StringIO()
     try:
-        return meshio.read(str(path))
-    except Exception as err:
-        raise ValueError(f"mesh: cannot read {path} ({err})") from None
+        # meshio prints to the terminal and ends the process (sys.exit) on some corrupt files: what it
+        # says goes into the message, and ending the process is the caller's to decide.
+        with contextlib.redirect_stderr(said), contextlib.redirect_stdout(said):
+            return meshio.read(str(path))
+    except (Exception, SystemExit) as err:
+        text = " ".join(said.getvalue().split())
+        detail = (
+            (text or f"meshio exited with status {err.code}") if isinstance(err, SystemExit) else str(err)
+        )
+        raise ValueError(f"mesh: cannot read {path} ({detail})") from None
 
 
 def _triangle_blocks(mesh: Any, name: str) -> list[int]:
@@ -735,15 +779,24 @@ def _triangle_blocks(mesh: Any, name: str) -> list[int]:
     return blocks
 
 
-def _planar_points(mesh: Any) -> FloatArray:
-    """The mesh's points as (n, 2): 3-D points must have z = 0 (to 1e-9 of the mesh's extent)."""
+def _planar_points(mesh: Any, name: str) -> FloatArray:
+    """The mesh's points as (n, 2), finite and within ±:data:`MAX_COORDINATE` mm: 3-D points must have
+    z = 0 (to 1e-9 of the mesh's extent)."""
     points = np.asarray(mesh.points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] not in (2, 3):
         raise ValueError(f"mesh: expected 2-D or 3-D points, got shape {points.shape}")
+    bad = np.flatnonzero(~np.isfinite(points).all(axis=1))
+    if bad.size:
+        raise ValueError(f"mesh: point {int(bad[0])} of {name} is NaN or infinite ({bad.size} such points)")
+    far = np.abs(points).max(initial=0.0)
+    if far > MAX_COORDINATE:
+        raise ValueError(
+            f"mesh: {name} has a coordinate of {far:g} mm, beyond the limit of ±{MAX_COORDINATE:g} mm"
+        )
     if points.shape[1] == 3:
         size = geo.extent(points[:, :2])
-        z = np.abs(points[:, 2]).max()
-        if z > 1e-9 * size:
+        z = np.abs(points[:, 2]).max(initial=0.0)
+        if not z <= 1e-9 * size:
             raise ValueError(f"mesh: points must lie in the plane z = 0 (|z| up to {z:g})")
         points = points[:, :2]
     return points

@@ -234,7 +234,8 @@ class Tissue(_Value):
                 f"({half_diagonal:g} mm) (got {h:g})"
             )
         _set(self, "element_size", h)
-        if self.estimated_node_count > MAX_MESH_NODES:
+        # A mesh file is not meshed: its own node and triangle counts are checked (read_mesh, the core).
+        if self.mesh is None and self.estimated_node_count > MAX_MESH_NODES:
             raise ValueError(
                 f"tissue.element_size: too small, the mesh would have about {self.estimated_node_count:,} "
                 f"nodes (limit {MAX_MESH_NODES:,}) (got {h:g})"
