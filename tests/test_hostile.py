@@ -336,3 +336,92 @@ def test_too_many_triangles_are_refused_from_the_count(tmp_path, monkeypatch) ->
     )
     with pytest.raises(ValueError, match=r"^mesh: m.vtu has 32 triangles \(limit 10, _core.MAX_TRIANGLES\)"):
         anatomy.read_mesh(tmp_path / "m.vtu")
+
+
+# -- 5. sizes bounded before the work
+
+
+def test_self_intersection_is_linear_in_memory_on_a_ragged_outline() -> None:
+    """12,000 vertices of a star-shaped ragged ring: the pairwise test would need 12,000² booleans
+    several times over (GBs); the sweep tests only edges whose boxes overlap."""
+    import time
+
+    from needle_py._util.geometry import self_intersection
+
+    n = 12_000
+    angle = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+    radius = 100.0 + 0.3 * (np.arange(n) % 2)
+    ring = np.c_[radius * np.cos(angle), radius * np.sin(angle)]
+    t0 = time.perf_counter()
+    assert self_intersection(ring) is None
+    crossed = ring.copy()
+    crossed[[100, 5000]] = crossed[[5000, 100]]
+    assert self_intersection(crossed) is not None
+    assert time.perf_counter() - t0 < 5.0
+
+
+@pytest.mark.parametrize(
+    "polygon",
+    [
+        [[0, 0], [2, 0], [0, 2], [2, 2]],  # a bow tie
+        [[0, 0], [4, 0], [4, 4], [2, 0], [0, 4]],  # a vertex on an edge
+        [[0, 0], [2, 0], [1, 0], [1, 1]],  # folds back
+        [[0, 0], [1, 0], [1, 1], [0, 1]],  # simple
+    ],
+)
+def test_the_sweep_finds_the_pairs_the_pairwise_test_finds(polygon) -> None:
+    from needle_py._util import geometry as geo
+
+    p = np.asarray(polygon, dtype=float)
+    start, end = geo.edges(p)
+    hits = geo.segments_intersect(start, end, start, end)
+    n = len(p)
+    i, j = np.triu_indices(n, k=2)
+    pairs = [
+        (int(a), int(b)) for a, b in zip(i, j, strict=True) if hits[a, b] and not (a == 0 and b == n - 1)
+    ]
+    found = geo.self_intersection(p)
+    if pairs:
+        assert found == pairs[0]
+    else:
+        assert found is None or found[1] == (found[0] + 1) % n or found == (0, n - 1)
+
+
+def test_absurd_run_counts_are_refused_before_any_chunk(sim, capsys, tmp_path) -> None:
+    from needle_py.apps.cli import main
+    from needle_py.planning.planner import Plan
+    from needle_py.validation.montecarlo import MAX_RUNS
+
+    plan = Plan.from_controls(sim, [[2.0, 0.0]] * 3)
+    with pytest.raises(ValueError, match=f"^n_runs: must be an integer in \\[1, {MAX_RUNS}\\]"):
+        monte_carlo(sim, plan, None, 10**12, seed=0)
+    assert main(["run", "default", "--runs", str(10**12), "--out", str(tmp_path / "o")]) == 2
+    assert "--runs: must be <=" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("seed", [-1, 1.5, 2**64])
+def test_bad_seeds_are_named(sim, seed) -> None:
+    from needle_py.planning.planner import Plan, SystemPlannerSettings, plan_system
+
+    plan = Plan.from_controls(sim, [[2.0, 0.0]] * 3)
+    with pytest.raises(ValueError, match="^seed: must be an integer in"):
+        monte_carlo(sim, plan, None, 10, seed=seed)
+    with pytest.raises(ValueError, match="^seed: must be an integer in"):
+        plan_system(PointRobot(), SystemPlannerSettings(max_iterations=1), seed=seed)
+
+
+def test_a_manipulation_scene_bounds_its_mesh_and_its_solver() -> None:
+    from needle_py.systems.manipulation import ManipulationScene
+
+    base = ManipulationScene.default()
+    with pytest.raises(
+        ValueError, match=r"^element_size: too small, the mesh would have about .* nodes \(limit"
+    ):
+        base.with_changes(element_size=0.02)
+    with pytest.raises(ValueError, match=r"^max_newton_iterations: must be an integer in \[1, 200\]"):
+        base.with_changes(max_newton_iterations=10**9)
+    with pytest.raises(ValueError, match=r"^newton_tolerance: must be in \[1e-14, 0.01\]"):
+        base.with_changes(newton_tolerance=1e-300)
+    with pytest.raises(ValueError, match=r"^max_load_bisections: must be an integer in \[1, 30\]"):
+        base.with_changes(max_load_bisections=10**6)

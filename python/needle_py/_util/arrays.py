@@ -74,6 +74,16 @@ def integer(name: str, value: Any, minimum: int | None = None, maximum: int | No
     return int(value)
 
 
+#: Largest seed: seeds key the core's u64 random streams.
+MAX_SEED = 2**64 - 1
+
+
+def seed_of(value: Any, name: str = "seed") -> int:
+    """``value`` as a seed, an integer in [0, :data:`MAX_SEED`] (a float like 1.5 is refused, not
+    truncated); ValueError naming ``name`` otherwise."""
+    return integer(name, value, minimum=0, maximum=MAX_SEED)
+
+
 def _bounds(minimum: int | None, maximum: int | None) -> str:
     if minimum is not None and maximum is not None:
         return f" in [{minimum}, {maximum}]"

@@ -90,8 +90,13 @@ def segments_intersect(
     (m, k) bool
     """
     tol = REL_TOL * extent(a0, a1, b0, b1)
-    A0, A1 = a0[:, None, :], a1[:, None, :]
-    B0, B1 = b0[None, :, :], b1[None, :, :]
+    return _segments_meet(a0[:, None, :], a1[:, None, :], b0[None, :, :], b1[None, :, :], tol, proper)
+
+
+def _segments_meet(
+    A0: FloatArray, A1: FloatArray, B0: FloatArray, B1: FloatArray, tol: float, proper: bool
+) -> NDArray[np.bool_]:
+    """:func:`segments_intersect` on segments that broadcast against each other, at tolerance ``tol``."""
     d1 = _orientation_sign(B0, B1, A0, tol)
     d2 = _orientation_sign(B0, B1, A1, tol)
     d3 = _orientation_sign(A0, A1, B0, tol)
@@ -111,20 +116,64 @@ def segments_intersect(
     return np.where(collinear, overlap, general)
 
 
+#: Candidate edge pairs :func:`self_intersection` tests at once: its memory is O(this), not O(n²).
+PAIR_CHUNK = 1 << 20
+
+
+def _box_overlapping_pairs(
+    start: FloatArray, end: FloatArray, slack: float
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Pairs (i, j), i < j, of edges whose bounding boxes, grown by ``slack``, overlap: a sweep over x
+    (edges sorted by their left end, each paired with those starting before its right end), then a y
+    test, in chunks of :data:`PAIR_CHUNK` pairs. A simple polygon's edges overlap few others, so
+    this is about O(n log n) in time and O(n) in memory."""
+    lo = np.minimum(start, end) - slack
+    hi = np.maximum(start, end) + slack
+    order = np.argsort(lo[:, 0], kind="stable")
+    n = len(order)
+    stop = np.searchsorted(lo[order, 0], hi[order, 0], side="right")
+    counts = np.maximum(stop - np.arange(n) - 1, 0)
+    ends = np.cumsum(counts)
+    found_i, found_j = [], []
+    first = 0
+    while first < n:
+        last = int(np.searchsorted(ends, ends[first] - counts[first] + PAIR_CHUNK, side="right"))
+        last = max(last, first + 1)
+        p = np.repeat(np.arange(first, last), counts[first:last])
+        offsets = np.arange(len(p)) - np.repeat(
+            ends[first:last] - counts[first:last] - (ends[first] - counts[first]), counts[first:last]
+        )
+        q = p + 1 + offsets
+        i, j = order[p], order[q]
+        keep = (lo[i, 1] <= hi[j, 1]) & (lo[j, 1] <= hi[i, 1])
+        found_i.append(np.minimum(i, j)[keep])
+        found_j.append(np.maximum(i, j)[keep])
+        first = last
+    if not found_i:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    return np.concatenate(found_i).astype(np.int64), np.concatenate(found_j).astype(np.int64)
+
+
 def self_intersection(polygon: FloatArray) -> tuple[int, int] | None:
     """First pair of edges ``(i, j)``, ``i < j``, that make ``polygon (n, 2)`` non-simple, or None.
 
     Non-adjacent edges must not share any point; adjacent edges must not overlap (fold back on each
-    other). Coincident consecutive vertices are not detected here.
+    other). Coincident consecutive vertices are not detected here. Only edges whose bounding boxes
+    overlap are tested (:func:`_box_overlapping_pairs`), so memory stays O(n).
     """
     n = len(polygon)
     start, end = edges(polygon)
-    hits = segments_intersect(start, end, start, end)
-    i, j = np.triu_indices(n, k=2)
-    non_adjacent = ~((i == 0) & (j == n - 1))
-    bad = np.flatnonzero(hits[i, j] & non_adjacent)
-    if bad.size:
-        return int(i[bad[0]]), int(j[bad[0]])
+    tol = REL_TOL * extent(start, end)
+    i, j = _box_overlapping_pairs(start, end, 2 * tol)
+    candidate = (j - i >= 2) & ~((i == 0) & (j == n - 1))
+    i, j = i[candidate], j[candidate]
+    hits = np.zeros(len(i), dtype=bool)
+    for k in range(0, len(i), PAIR_CHUNK):
+        sl = slice(k, k + PAIR_CHUNK)
+        hits[sl] = _segments_meet(start[i[sl]], end[i[sl]], start[j[sl]], end[j[sl]], tol, False)
+    if hits.any():
+        bad = np.lexsort((j[hits], i[hits]))[0]
+        return int(i[hits][bad]), int(j[hits][bad])
     # Adjacent edges meet at their shared vertex only, unless they are collinear and turn back.
     d = end - start
     d_next = np.roll(d, -1, axis=0)

@@ -837,8 +837,13 @@ def _check_options(args: argparse.Namespace) -> None:
         value = getattr(args, name, None)
         if value is not None and value < low:
             raise UserError(f"{option}: must be >= {low}, got {value}")
-    if args.seed is not None and args.seed >= 2**64:
+    from .._util.arrays import MAX_SEED
+    from ..validation.montecarlo import MAX_RUNS
+
+    if args.seed is not None and args.seed > MAX_SEED:
         raise UserError(f"--seed: must be < 2**64, got {args.seed}")
+    if getattr(args, "runs", None) is not None and args.runs > MAX_RUNS:
+        raise UserError(f"--runs: must be <= {MAX_RUNS:,} (Monte-Carlo runs per plan), got {args.runs}")
     if getattr(args, "loops", None) is not None:
         from .experiments import LOOP_EXPERIMENTS
 

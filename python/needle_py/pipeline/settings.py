@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from .._util.arrays import integer, real_number
+from .._util.arrays import integer, real_number, seed_of
 from .._util.choices import (
     DEFAULT_SENSOR,
     NOISE_MODELS,
@@ -32,6 +32,7 @@ from .._util.choices import (
 )
 from ..planning.planner import PlannerSettings, SystemPlannerSettings
 from ..refinement.sequential_convex import RefinementSettings
+from ..validation.montecarlo import MAX_RUNS
 
 
 def _flag(name: str, value: Any) -> None:
@@ -51,7 +52,7 @@ class _Estimation:
     def __post_init__(self) -> None:
         check_choice("noise_model", self.noise_model, NOISE_MODELS)
         check_choice("mc_mode", self.mc_mode, NOISE_MODELS)
-        integer("mc_runs", self.mc_runs, minimum=0)
+        integer("mc_runs", self.mc_runs, minimum=0, maximum=MAX_RUNS)
         _flag("progress", self.progress)
 
 
@@ -90,7 +91,7 @@ class EvaluationSettings(_Estimation):
         super().__post_init__()
         if self.validate_top is not None:
             integer("validate_top", self.validate_top, minimum=0)
-        integer("seed", self.seed, minimum=0)
+        seed_of(self.seed)
         if self.solver is not None:
             check_choice("solver", self.solver, SOLVERS)
 
@@ -111,7 +112,7 @@ class _Pipeline(_Estimation):
         if not budget > 0:
             raise ValueError(f"time_budget_s: must be a positive number of seconds, got {budget:g}")
         object.__setattr__(self, "time_budget_s", budget)  # recorded as a float, as before
-        integer("seed", self.seed, minimum=0)
+        seed_of(self.seed)
         integer("validate_top", self.validate_top, minimum=0)
         if self.mc_runs > 0 and self.validate_top < 1:
             raise ValueError("validate_top: must be >= 1 when mc_runs > 0")

@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .._core import PlannerBand, TreeSearch
-from .._util.arrays import float_array, integer
+from .._util.arrays import float_array, integer, seed_of
 from .._util.choices import SOLVERS, Solver, check_choice
 from .._util.files import atomic_path
 from .._util.geometry import distance_to_boundary
@@ -339,7 +339,7 @@ class RrtPlanner:
         run ends on the plan count or on ``max_iterations``."""
         s = self.settings
         t0 = time.perf_counter()
-        integer("seed", seed, minimum=0)
+        seed_of(seed)
         self._check_entry(self.sim.initial_state())
         search = self.search(seed)
         limit = s.max_iterations if s.max_iterations is not None else 2**63
@@ -796,7 +796,7 @@ def plan_system(system: Any, settings: SystemPlannerSettings, seed: int) -> Plan
     check_system(system)
     if not isinstance(settings, SystemPlannerSettings):
         raise ValueError(f"settings: expected SystemPlannerSettings, got {type(settings).__name__}")
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(seed_of(seed))
     n_x, n_u = len(system.state_names), len(system.control_names)
     s0 = np.asarray(system.parameter_model.nominal, dtype=np.float64)
     bounds = tuple(np.asarray(b, dtype=np.float64) for b in system.control_bounds())

@@ -70,6 +70,16 @@ def _require_skfem() -> Any:
 #: The ``kind`` a manipulation scene file states.
 KIND = "manipulation"
 
+#: Most nodes of a manipulation slice's mesh (each Newton iteration factorises 2 x nodes dofs).
+MAX_MANIPULATION_NODES = 20_000
+#: Bounds of the solver settings: at most this many Newton iterations per load step and halvings of
+#: a failing increment, and a relative residual tolerance in [MIN, MAX] (below MIN it is below
+#: rounding error, so that Newton never stops before its iteration limit).
+MAX_NEWTON_ITERATIONS = 200
+MAX_LOAD_BISECTIONS = 30
+MIN_NEWTON_TOLERANCE = 1e-14
+MAX_NEWTON_TOLERANCE = 1e-2
+
 _SECTIONS: dict[str, tuple[str, ...]] = {
     "slice": ("width", "height", "element_size", "youngs_modulus", "poisson_ratio"),
     "lesion": ("lesion", "lesion_radius", "lesion_stiffness_ratio"),
@@ -219,8 +229,19 @@ class ManipulationScene:
             if v < 0:
                 raise ValueError(f"{k}: must be >= 0 (got {v:g})")
             set_(k, v)
-        for k in ("max_newton_iterations", "max_load_bisections"):
-            set_(k, integer(k, getattr(self, k), minimum=1))
+        set_(
+            "max_newton_iterations",
+            integer("max_newton_iterations", self.max_newton_iterations, 1, MAX_NEWTON_ITERATIONS),
+        )
+        set_(
+            "max_load_bisections",
+            integer("max_load_bisections", self.max_load_bisections, 1, MAX_LOAD_BISECTIONS),
+        )
+        if not MIN_NEWTON_TOLERANCE <= self.newton_tolerance <= MAX_NEWTON_TOLERANCE:
+            raise ValueError(
+                f"newton_tolerance: must be in [{MIN_NEWTON_TOLERANCE:g}, {MAX_NEWTON_TOLERANCE:g}] (got "
+                f"{self.newton_tolerance:g}; below {MIN_NEWTON_TOLERANCE:g} rounding error never lets Newton stop)"
+            )
         nu = _number(self.poisson_ratio, "poisson_ratio")
         if not -1.0 < nu < 0.5:
             raise ValueError(f"poisson_ratio: must be in (-1, 0.5) (got {nu:g})")
@@ -234,6 +255,18 @@ class ManipulationScene:
             raise ValueError(
                 f"element_size: must be at most half the slice's smaller side (got {self.element_size:g})"
             )
+        if self.estimated_node_count > MAX_MANIPULATION_NODES:
+            raise ValueError(
+                f"element_size: too small, the mesh would have about {self.estimated_node_count:,} nodes "
+                f"(limit {MAX_MANIPULATION_NODES:,}, MAX_MANIPULATION_NODES) (got {self.element_size:g})"
+            )
+
+    @property
+    def estimated_node_count(self) -> int:
+        """Nodes of the slice's grid, (⌈w / h⌉ + 1)(⌈h / h⌉ + 1) before the patch's ends are added."""
+        nx = max(2, math.ceil(self.width / self.element_size))
+        ny = max(2, math.ceil(self.height / self.element_size))
+        return (nx + 1) * (ny + 1)
 
     def _check_arrays(self) -> None:
         """The points and landmarks, checked and stored as tuples of floats."""

@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .. import _core
-from .._util.arrays import float_array, index_array, integer, real_number
+from .._util.arrays import float_array, index_array, integer, real_number, seed_of
 from .._util.choices import NOISE_MODELS, SENSORS, Sensor, check_choice
 from .anatomy import TissueMesh, orient_triangles, read_mesh
 from .scene import Scene
@@ -242,7 +242,7 @@ class Simulator:
         steps (None). ``options`` are the search's keywords (n_controls, goal_bias, n_candidates,
         max_tree_iterations, insertion_range, max_command, max_stages), as
         :class:`~needle_py.planning.planner.RrtPlanner` derives and checks them from its settings."""
-        seed = integer("seed", seed, minimum=0)
+        seed = seed_of(seed)
         if band is not None and not isinstance(band, _core.PlannerBand):
             raise ValueError(f"band: expected a planner band of this simulator, got {type(band).__name__}")
         return _core.TreeSearch(self._core, seed, band=band, **options)
@@ -284,7 +284,7 @@ class Simulator:
         check_choice("mode", mode, NOISE_MODELS)
         check_choice("sensor", sensor, SENSORS)
         return self._core.monte_carlo_draws(
-            seed=integer("seed", seed, minimum=0),
+            seed=seed_of(seed),
             run=integer("run", run, minimum=0),
             n_stages=integer("n_stages", n_stages, minimum=0),
             mode=mode,

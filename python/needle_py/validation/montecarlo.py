@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .._util.arrays import integer, real_number
+from .._util.arrays import integer, real_number, seed_of
 from .._util.choices import LOOPS, NOISE_MODELS, SENSORS, SOLVERS, Loop, NoiseModel, Solver, check_choice
 from .._util.parallel import check_executor, run_tasks
 from .._util.progress import progress_bar
@@ -303,9 +303,15 @@ def run_system_chunk(chunk: RunChunk) -> ChunkRuns:
     return ChunkRuns(columns, None)
 
 
+#: Most Monte-Carlo runs of one plan (``n_runs``, ``--runs``): checked before any chunk is built
+#: (10⁸ runs of a plan are days of computing; a standard error of 5e-5 needs fewer).
+MAX_RUNS = 10**8
+
+
 def chunks_of(r: MonteCarloRequest) -> list[RunChunk]:
     """Check a request and split its runs into chunks of ``r.chunk`` (the last one shorter)."""
-    n_runs = integer("n_runs", r.n_runs, minimum=1)
+    n_runs = integer("n_runs", r.n_runs, minimum=1, maximum=MAX_RUNS)
+    seed = seed_of(r.seed)
     check_choice("mode", r.mode, NOISE_MODELS)
     check_choice("solver", r.solver, SOLVERS)
     check_choice("loop", r.loop, LOOPS)
@@ -343,7 +349,7 @@ def chunks_of(r: MonteCarloRequest) -> list[RunChunk]:
             z_nominal,
             controls,
             gains,
-            int(r.seed),
+            seed,
             first,
             min(chunk, n_runs - first),
             r.mode,
