@@ -425,3 +425,126 @@ def test_a_manipulation_scene_bounds_its_mesh_and_its_solver() -> None:
         base.with_changes(newton_tolerance=1e-300)
     with pytest.raises(ValueError, match=r"^max_load_bisections: must be an integer in \[1, 30\]"):
         base.with_changes(max_load_bisections=10**6)
+
+
+# -- label images and NIfTI: sizes from the header, truncated files, labels, affines
+
+nib = pytest.importorskip("nibabel")
+pytest.importorskip("skimage")
+
+
+def _nifti(path, data, affine=None) -> None:
+    nib.save(nib.Nifti1Image(data, np.diag([1.0, 1.0, 1.0, 1.0]) if affine is None else affine), path)
+
+
+def test_a_nifti_whose_header_claims_a_huge_slice_is_refused_before_reading(tmp_path) -> None:
+    from needle_py.tissue.anatomy import MAX_LABEL_PIXELS, load_label_slice
+
+    path = tmp_path / "huge.nii.gz"
+    _nifti(path, np.ones((4, 4, 4), dtype=np.uint8))
+    img = nib.load(path)
+    img.header.set_data_shape((4000, 4000, 400))
+    raw = img.header.binaryblock + b"\0" * 4  # a 352-byte header and no data at all
+    import gzip
+
+    path.write_bytes(gzip.compress(raw))
+    with pytest.raises(
+        ValueError, match=f"a slice of 4000 x 4000 voxels is above the limit of {MAX_LABEL_PIXELS:,}"
+    ):
+        load_label_slice(path, 2, 0)
+    assert load_label_slice.__module__  # (the header alone was read)
+
+
+@pytest.mark.parametrize("name", ["cut.nii", "cut.nii.gz"])
+def test_a_truncated_nifti_is_a_one_line_value_error(tmp_path, name: str) -> None:
+    from needle_py.tissue.anatomy import load_label_slice
+
+    path = tmp_path / name
+    _nifti(path, np.random.default_rng(0).integers(0, 50, (30, 30, 4)).astype(np.int16))  # incompressible
+    path.write_bytes(path.read_bytes()[: len(path.read_bytes()) // 2])
+    with pytest.raises(ValueError, match=f"^{path}: cannot "):
+        load_label_slice(path, 2, 3)
+
+
+@pytest.mark.parametrize(
+    ("affine", "message"),
+    [
+        (np.diag([1.0, 0.0, 1.0, 1.0]), "the header's affine is singular"),
+        (
+            np.array([[1.0, 1.0, 0, 0], [1.0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]]),
+            "the header's affine is singular",
+        ),
+        (np.diag([np.nan, 1.0, 1.0, 1.0]), "the header's affine has NaN or infinity"),
+    ],
+)
+def test_bad_affines_are_named_as_such(tmp_path, affine, message: str) -> None:
+    from needle_py.tissue.anatomy import load_label_slice
+
+    path = tmp_path / "a.nii"
+    img = nib.Nifti1Image(np.ones((6, 6, 2), dtype=np.int16), affine=None)
+    img.header.set_qform(None, code=0)
+    img.header.set_sform(affine, code=1)
+    nib.save(img, path)
+    with pytest.raises(ValueError, match=message):
+        load_label_slice(path, 2, 0)
+
+
+def test_a_45_degree_affine_slices_with_the_oblique_warning(tmp_path) -> None:
+    from needle_py.tissue.anatomy import load_label_slice
+
+    c = np.cos(np.pi / 4)
+    affine = np.array([[c, -c, 0, 0], [c, c, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]])
+    path = tmp_path / "r.nii"
+    _nifti(path, np.ones((6, 5, 2), dtype=np.int16), affine)
+    with pytest.warns(UserWarning, match="oblique"):
+        s = load_label_slice(path, 2, 0)
+    assert s.axes == ("x", "y") and s.labels.shape in ((6, 5), (5, 6))
+
+
+def test_uint64_labels_beyond_int64_are_named_not_negative() -> None:
+    from needle_py.tissue.anatomy import outlines_from_labels
+
+    labels = np.ones((8, 8), dtype=np.uint64)
+    labels[2:4, 2:4] = 2**63 + 5
+    with pytest.raises(ValueError, match=r"^labels: labels must be below 2\*\*63, found 9223372036854775813"):
+        outlines_from_labels(labels, 1.0, tissue=1, target=2**63 + 5)
+
+
+def test_a_label_image_above_the_limit_is_refused_from_its_shape(monkeypatch) -> None:
+    from needle_py.tissue import anatomy
+
+    monkeypatch.setattr(anatomy, "MAX_LABEL_PIXELS", 100)
+    with pytest.raises(ValueError, match=r"^labels: 121 pixels is above the limit of 100"):
+        anatomy.outlines_from_labels(np.ones((11, 11), dtype=np.int16), 1.0, tissue=1, target=1)
+
+
+def test_a_target_inside_an_obstacle_ring_is_named() -> None:
+    from needle_py.tissue.anatomy import outlines_from_labels
+
+    labels = np.ones((40, 40), dtype=np.int16)
+    labels[10:30, 10:30] = 2  # a ring of obstacle ...
+    labels[14:26, 14:26] = 1
+    labels[18:22, 18:22] = 3  # ... around the target
+    with pytest.raises(
+        ValueError, match=r"^target: the target \(label 3\) lies inside the ring of obstacle 'ring'"
+    ):
+        outlines_from_labels(labels, 1.0, tissue=1, obstacles={2: "ring"}, target=3)
+
+
+def test_bad_obstacles_and_uncertainty_arguments_are_value_errors() -> None:
+    from needle_py import Scene
+    from needle_py.tissue.anatomy import outlines_from_labels
+
+    labels = np.ones((20, 20), dtype=np.int16)
+    labels[5:9, 5:9] = 2
+    labels[12:16, 12:16] = 3
+    with pytest.raises(ValueError, match="^obstacles: must be a mapping of label to name"):
+        outlines_from_labels(labels, 1.0, tissue=1, obstacles=[2], target=3)
+    for bad, message in (
+        ({"imaging": 1.0}, "^uncertainty.imaging: unknown key"),
+        (5, "^uncertainty: must be"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            Scene.from_labels(
+                labels, 1.0, tissue=1, target=3, entry=(-0.5, 10.0), heading=0.0, uncertainty=bad
+            )

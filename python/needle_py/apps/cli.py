@@ -494,8 +494,17 @@ def _npy_labels(source: Path, args: argparse.Namespace) -> tuple[Any, Any, Any]:
         raise UserError("--slice: a .npy file is one 2-D label image")
     if args.spacing is None:
         raise UserError("--spacing: required for a .npy label image (SX,SY mm)")
+    from ..tissue.anatomy import MAX_LABEL_PIXELS
+
     try:
-        labels = np.load(source, allow_pickle=False)
+        labels = np.load(source, mmap_mode="r", allow_pickle=False)  # the shape first, from the header
+        if labels.size > MAX_LABEL_PIXELS:
+            raise UserError(
+                f"FILE: {args.file} has {labels.size:,} pixels, above the limit of {MAX_LABEL_PIXELS:,} (MAX_LABEL_PIXELS)"
+            )
+        labels = np.array(labels)
+    except UserError:
+        raise
     except Exception as err:
         raise UserError(f"FILE: cannot read {args.file} ({err})") from None
     spacing = (

@@ -112,6 +112,10 @@ _VOXEL_AXES = {"i": 0, "j": 1, "k": 2, "0": 0, "1": 1, "2": 2}
 
 def _integral_labels(data: Any, name: str) -> IntArray:
     arr = np.asarray(data)
+    if arr.size > MAX_LABEL_PIXELS:
+        raise ValueError(
+            f"{name}: {arr.size:,} pixels is above the limit of {MAX_LABEL_PIXELS:,} (MAX_LABEL_PIXELS)"
+        )
     if arr.dtype == np.bool_:
         return arr.astype(np.int64)
     if not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
@@ -119,6 +123,10 @@ def _integral_labels(data: Any, name: str) -> IntArray:
     if np.issubdtype(arr.dtype, np.floating):
         if not np.isfinite(arr).all() or (arr != np.round(arr)).any():
             raise ValueError(f"{name}: expected integer labels, found non-integer values")
+        if arr.size and np.abs(arr).max() > 2**53:
+            raise ValueError(f"{name}: labels must be within ±2**53 (exact in floating point)")
+    elif arr.dtype == np.uint64 and arr.size and int(arr.max()) > np.iinfo(np.int64).max:
+        raise ValueError(f"{name}: labels must be below 2**63, found {int(arr.max())}")
     return arr.astype(np.int64)
 
 
@@ -159,7 +167,7 @@ def load_label_slice(path: str | Path, axis: int | str, index: int) -> LabelSlic
         img = nib.load(str(path))
     except Exception as err:
         raise ValueError(f"{path}: cannot read a NIfTI image ({err})") from None
-    shape = img.shape
+    shape = tuple(int(n) for n in img.shape)  # from the header: nothing is read yet
     if len(shape) == 4 and shape[3] == 1:
         shape = shape[:3]
     if len(shape) != 3:
@@ -167,14 +175,19 @@ def load_label_slice(path: str | Path, axis: int | str, index: int) -> LabelSlic
     integer("slice: index", index)
     if not 0 <= index < shape[ax]:
         raise ValueError(f"slice: index {index} out of range for axis {ax} (0..{shape[ax] - 1})")
-    volume = np.asanyarray(img.dataobj).reshape(shape)
-    plane = _integral_labels(np.take(volume, int(index), axis=ax), str(path))
-    affine = np.asarray(img.affine, dtype=np.float64)
     in_plane = [a for a in range(3) if a != ax]
+    pixels = shape[in_plane[0]] * shape[in_plane[1]]
+    if pixels > MAX_LABEL_PIXELS:
+        raise ValueError(
+            f"{path}: a slice of {shape[in_plane[0]]} x {shape[in_plane[1]]} voxels is above the limit of "
+            f"{MAX_LABEL_PIXELS:,} pixels (MAX_LABEL_PIXELS)"
+        )
+    affine = np.asarray(img.affine, dtype=np.float64)
+    if not np.all(np.isfinite(affine)):
+        raise ValueError(f"{path}: the header's affine has NaN or infinity")
     columns = [affine[:3, a] for a in in_plane]
-    world = [int(np.argmax(np.abs(c))) for c in columns]
-    if world[0] == world[1]:
-        raise ValueError(f"{path}: the slice's voxel axes both run along world axis {'xyz'[world[0]]}")
+    world = _world_axes(columns, path)
+    plane = _read_slice(img, ax, int(index), (shape[in_plane[0]], shape[in_plane[1]]), path)
     oblique = any(
         np.abs(np.delete(c, w)).max() > 1e-6 * np.linalg.norm(c) for c, w in zip(columns, world, strict=True)
     )
@@ -203,6 +216,38 @@ def load_label_slice(path: str | Path, axis: int | str, index: int) -> LabelSlic
         axis=ax,
         index=int(index),
     )
+
+
+def _read_slice(img: Any, ax: int, index: int, shape: tuple[int, int], path: Path) -> IntArray:
+    """Slice ``index`` along voxel axis ``ax`` of a NIfTI image, (shape) integer labels: only the slice
+    is read (nibabel's array proxy), never the whole volume; a truncated or corrupt file is a ValueError."""
+    index_of: list[Any] = [slice(None)] * len(img.shape)
+    index_of[ax] = index
+    if len(img.shape) == 4:
+        index_of[3] = 0
+    try:
+        data = np.asarray(img.dataobj[tuple(index_of)]).reshape(shape)
+    except Exception as err:  # truncated .nii (OSError) or .nii.gz (EOFError), zlib errors
+        raise ValueError(
+            f"{path}: cannot read the voxel data, the file is truncated or corrupt ({err})"
+        ) from None
+    return _integral_labels(data, str(path))
+
+
+def _world_axes(columns: list[FloatArray], path: Path) -> list[int]:
+    """The world axes (0, 1, 2 for x, y, z) the slice's two voxel-axis columns of the affine run
+    nearest to, different from each other: the pair with the largest summed |component| (a 45°
+    rotation in the plane gives x and y, with the oblique warning). A column of zero length or two
+    parallel ones (a singular affine) is a ValueError."""
+    c0, c1 = columns
+    n0, n1 = float(np.linalg.norm(c0)), float(np.linalg.norm(c1))
+    if not (n0 > 0 and n1 > 0) or np.linalg.norm(np.cross(c0, c1)) <= 1e-9 * n0 * n1:
+        raise ValueError(
+            f"{path}: the header's affine is singular (the slice's voxel axes are zero or parallel)"
+        )
+    pairs = [(w0, w1) for w0 in range(3) for w1 in range(3) if w0 != w1]
+    best = max(pairs, key=lambda w: (abs(c0[w[0]]) / n0 + abs(c1[w[1]]) / n1, -w[0], -w[1]))
+    return [best[0], best[1]]
 
 
 def _components(mask: NDArray[np.bool_]) -> list[NDArray[np.bool_]]:
@@ -408,6 +453,10 @@ def outlines_from_labels(
     tol = 0.25 * float(sp.min()) if tolerance is None else _nonnegative(tolerance, "tolerance")
     area_px = float(sp[0] * sp[1])
     min_a = 4 * area_px if min_area is None else _nonnegative(min_area, "min_area")
+    if obstacles is not None and not isinstance(obstacles, Mapping):
+        raise ValueError(
+            f"obstacles: must be a mapping of label to name, e.g. {{2: 'vessel'}} (got {type(obstacles).__name__})"
+        )
     obstacles = dict(obstacles or {})
     t_label, g_label, named = _check_labels(labels, tissue, obstacles, target)
     body = _tissue_body(labels, list(named) + [g_label], t_label, min_a, area_px)
@@ -423,10 +472,12 @@ def outlines_from_labels(
             )
             continue
         inner.append(_Outline(f"hole-{len(inner) + 1}", _trace(hole, INNER_LEVEL, sp, org, "high"), tol))
+    filled_regions: list[tuple[str, str, NDArray[np.bool_]]] = []  # (field, name, mask, holes filled)
     for label, obstacle_name in obstacles.items():
         comps = _regions(labels, int(label), f"obstacle {obstacle_name!r}", body, min_a, area_px)
         for k, comp in enumerate(comps):
             shown = obstacle_name if len(comps) == 1 else f"{obstacle_name}-{k + 1}"
+            filled_regions.append((f"obstacles[{label}]", f"obstacle {shown!r}", comp))
             inner.append(_Outline(shown, _trace(comp, INNER_LEVEL, sp, org), tol))
     targets = _regions(labels, g_label, "target", body, min_a, area_px)
     if not targets:
@@ -436,6 +487,7 @@ def outlines_from_labels(
             f"target: label {g_label} has {len(targets)} separate regions "
             f"({', '.join(f'{_area(t, area_px):g}' for t in targets)} mm²); the target must be one"
         )
+    _check_not_enclosed([*filled_regions, ("target", f"the target (label {g_label})", targets[0])])
     inner.append(_Outline("target", _trace(targets[0], INNER_LEVEL, sp, org), tol))
     outline = _Outline("tissue", _trace(filled, 0.5, sp, org), tol)
     tissue_poly, polys = _resolve(outline, inner)
@@ -445,6 +497,18 @@ def outlines_from_labels(
         polys[-1],
         float(np.hypot(*sp)) + tol,
     )
+
+
+def _check_not_enclosed(regions: list[tuple[str, str, NDArray[np.bool_]]]) -> None:
+    """No two of the obstacle and target regions (their holes filled) overlap: a region inside
+    another's ring would be inside that obstacle (or target) polygon. ValueError naming the inner one."""
+    for i, (field, name, mask) in enumerate(regions):
+        for other_field, other, other_mask in regions[:i] + regions[i + 1 :]:
+            if (mask & other_mask).any() and mask.sum() <= other_mask.sum():
+                raise ValueError(
+                    f"{field}: {name} lies inside the ring of {other} ({other_field}); its outline would "
+                    "enclose it (give the ring's inside its own label, or remove the ring)"
+                )
 
 
 def _area(mask: NDArray[np.bool_], area_px: float) -> float:

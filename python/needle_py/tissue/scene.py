@@ -957,7 +957,15 @@ def _assemble(
     needle_values = {k: options.get(k, getattr(default.needle, k)) for k in _NEEDLE_OPTIONS}
     uncertainty = options.get("uncertainty", default.uncertainty)
     if isinstance(uncertainty, Mapping):
-        uncertainty = Uncertainty(**{**_fields(default.uncertainty), **uncertainty})
+        known = _fields(default.uncertainty)
+        for key in uncertainty:
+            if key not in known:
+                raise ValueError(f"uncertainty.{key}: unknown key")
+        uncertainty = Uncertainty(**{**known, **uncertainty})
+    elif not isinstance(uncertainty, Uncertainty):
+        raise ValueError(
+            f"uncertainty: must be an Uncertainty or a mapping of its fields (got {_describe(uncertainty)})"
+        )
     return Scene(
         name=name,
         tissue=Tissue(
