@@ -35,7 +35,18 @@ LAYERS = [
 
 #: Inside a stage, its modules earliest first (``__init__`` re-exports and may import them all).
 MODULES = {
-    "_util": ["arrays", "files", "sealed", "toml", "geometry", "choices", "progress", "parallel", "cluster"],
+    "_util": [
+        "arrays",
+        "files",
+        "sealed",
+        "toml",
+        "geometry",
+        "choices",
+        "progress",
+        "parallel",
+        "cluster",
+        "startup",
+    ],
     "tissue": ["anatomy", "scene", "fem", "simulator"],
     "planning": ["planner"],
     "estimation": ["linearization", "lqg", "lqgmp", "controller", "probability", "constraints"],

@@ -548,3 +548,65 @@ def test_bad_obstacles_and_uncertainty_arguments_are_value_errors() -> None:
             Scene.from_labels(
                 labels, 1.0, tissue=1, target=3, entry=(-0.5, 10.0), heading=0.0, uncertainty=bad
             )
+
+
+# -- one-line errors where a traceback was
+
+
+def test_deeply_nested_toml_is_a_one_line_error(tmp_path) -> None:
+    from needle_py import Scene
+
+    path = tmp_path / "deep.toml"
+    path.write_text("x = " + "[" * 50_000 + "]" * 50_000 + "\n")
+    with pytest.raises(ValueError, match="nested too deeply"):
+        Scene.from_toml(path)
+
+
+def test_a_huge_rayon_thread_count_is_one_line_from_the_command(tmp_path) -> None:
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(sys.executable).parent / "needle-plan"
+    if not script.exists():
+        pytest.skip("the needle-plan console script is not installed beside this Python")
+    env = {**os.environ, "RAYON_NUM_THREADS": "100000"}
+    r = subprocess.run(
+        [str(script), "simulate", "default", "--out", str(tmp_path / "o")],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == [r.stderr.strip()] and "RAYON_NUM_THREADS" in r.stderr
+
+
+def test_a_300_character_out_name_is_one_line(tmp_path, capsys) -> None:
+    from needle_py.apps.cli import main
+
+    assert main(["simulate", "default", "--out", str(tmp_path / ("o" * 300))]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("needle-plan: error: --out: cannot create output directory"), (
+        err
+    )
+
+
+def test_a_long_file_name_still_gets_a_temporary_name(tmp_path) -> None:
+    from needle_py._util.files import write_text
+
+    path = tmp_path / ("n" * 250 + ".md")
+    write_text(path, "whole")
+    assert path.read_text() == "whole" and len(list(tmp_path.iterdir())) == 1
+
+
+def test_an_output_name_that_is_a_directory_is_found_before_any_file(tmp_path, capsys) -> None:
+    from needle_py.apps.cli import main
+
+    out = tmp_path / "out"
+    (out / "report.md").mkdir(parents=True)
+    assert main(["run", "default", "--out", str(out), "--runs", "0", "--n-plans", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "report.md: is a directory" in err[0], err
+    assert sorted(p.name for p in out.iterdir()) == ["report.md"]

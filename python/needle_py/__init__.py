@@ -17,6 +17,7 @@ The whole method, on the default scene::
 
 from __future__ import annotations
 
+from ._util import startup  # noqa: F401  (first: the core's import-time check, see there)
 from .contract import Outcome, System, check_system
 from .estimation import (
     Linearization,

@@ -9,12 +9,19 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
+#: Characters of the target's stem (and suffix) kept in the temporary name.
+_TEMP_STEM = 64
+
 
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success rename it onto ``path``, else delete it."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
+    # The temporary name is longer than the target's: cut it so that a target name near the file
+    # system's limit (255 bytes) still gets a temporary name.
+    fd, tmp = tempfile.mkstemp(
+        prefix=f".{path.stem[:_TEMP_STEM]}.", suffix=path.suffix[:_TEMP_STEM], dir=path.parent
+    )
     os.close(fd)
     umask = os.umask(0)
     os.umask(umask)

@@ -6,10 +6,21 @@ from __future__ import annotations
 
 import hashlib
 import json
+import tomllib
 from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
+
+
+def loads(text: str) -> dict[str, Any]:
+    """Parse a TOML document; malformed TOML and arrays or tables nested too deeply for the parser
+    (it recurses: 50,000 levels of ``[[[...`` exhaust Python's stack) are a ``tomllib.TOMLDecodeError``
+    (a ValueError) with a one-line message."""
+    try:
+        return tomllib.loads(text)
+    except RecursionError:
+        raise tomllib.TOMLDecodeError("arrays or tables nested too deeply") from None
 
 
 def plain(value: Any) -> Any:

@@ -75,11 +75,16 @@ def _probe_writable(directory: Path, shown: str, option: str) -> None:
         raise UserError(f"{option}: cannot write into {shown}: {err.strerror or err}") from None
 
 
-def _output_dir(arg: str, option: str = "--out") -> Path:
-    """Create the output directory and check it is writable, before any long work. Directories
+def _output_dir(arg: str, option: str = "--out", pipeline: bool = False) -> Path:
+    """Create the output directory and check it is writable, before any long work; with
+    ``pipeline``, also that no file a pipeline run writes there exists as a directory. Directories
     created here are removed again if the command fails and leaves them empty."""
     out = Path(arg)
-    missing = [p for p in (out, *out.parents) if not p.exists()]
+    try:
+        # Path.exists raises for a name too long (ENAMETOOLONG), like mkdir.
+        missing = [p for p in (out, *out.parents) if not p.exists()]
+    except OSError as err:
+        raise UserError(f"{option}: cannot create output directory {arg}: {err.strerror or err}") from None
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -89,6 +94,13 @@ def _output_dir(arg: str, option: str = "--out") -> Path:
     if not out.is_dir():
         raise UserError(f"{option}: not a directory: {arg}")
     _probe_writable(out, arg, option)
+    if pipeline:
+        from ..output.report import check_output_names
+
+        try:
+            check_output_names(out)
+        except ValueError as err:
+            raise UserError(f"{option}: {err}") from None
     return out
 
 
@@ -173,7 +185,7 @@ def _executor(args: argparse.Namespace) -> Iterator[Any]:
 def _run_pipeline(scene: Scene, args: argparse.Namespace) -> int:
     from ..pipeline.workflow import plan_under_uncertainty
 
-    out = _output_dir(args.out)
+    out = _output_dir(args.out, pipeline=True)
     settings = _pipeline_settings(args)
     with _executor(args) as executor:
         result = plan_under_uncertainty(scene, settings, executor=executor)
@@ -243,9 +255,9 @@ def _load_manipulation(arg: str) -> Any:
     if path.suffix != ".toml" or not path.is_file():
         return None
     try:
-        import tomllib
+        from .._util import toml
 
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        data = toml.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, ValueError):
         return None  # the needle loader reports it
     kind = data.pop("kind", "needle")
@@ -279,7 +291,7 @@ def _run_manipulation(scene: Any, args: argparse.Namespace) -> int:
         system = ManipulationSimulator(scene)
     except ImportError as err:
         raise UserError(str(err)) from None
-    out = _output_dir(args.out)
+    out = _output_dir(args.out, pipeline=True)
     with _executor(args) as executor:
         settings = SystemPipelineSettings(
             n_candidates=args.n_plans,
@@ -308,7 +320,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     scene = _load_scene(args.scene)
     if not Path(args.plans).is_file():
         raise UserError(f"plans file not found: {args.plans}")
-    out = _output_dir(args.out)
+    out = _output_dir(args.out, pipeline=True)
     sim = Simulator(scene)
     try:
         plans = load_plans(args.plans, sim)

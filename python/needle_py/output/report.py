@@ -32,6 +32,17 @@ FIGURES = {
     "estimate_vs_mc": "estimate_vs_mc.png",
 }
 
+#: Every file :func:`save_pipeline_result` may write into its directory.
+PIPELINE_FILES = ("plans.npz", *FIGURES.values(), "result.json", "report.md")
+
+
+def check_output_names(out: str | Path, names: Sequence[str] = PIPELINE_FILES) -> None:
+    """No file a run writes into ``out`` exists there as a directory: checked before the first file is
+    written (a run found it at the end, after six of seven files). ValueError naming the path."""
+    for name in names:
+        if (Path(out) / name).is_dir():
+            raise ValueError(f"{Path(out) / name}: is a directory where the run writes a file; move it away")
+
 
 #: ``save(path, system, state, title=..., path_states=...) -> Path``: a figure of a system's state.
 SystemFigure = Callable[..., Path]
@@ -338,6 +349,7 @@ def save_pipeline_result(result: PipelineResult, out: str | Path, figures: bool 
     """Write the run into ``out`` (created if needed); returns the files by role."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    check_output_names(out)
     files: dict[str, Path] = {}
     if result.candidates:
         plans = [c.plan for c in result.candidates]

@@ -405,7 +405,7 @@ class ManipulationScene:
     def from_toml(cls, path: str | Path) -> ManipulationScene:
         path = Path(path)
         try:
-            data = tomllib.loads(path.read_text(encoding="utf-8"))
+            data = toml.loads(path.read_text(encoding="utf-8"))
         except tomllib.TOMLDecodeError as e:
             raise ValueError(f"{path}: not valid TOML ({e})") from None
         return cls.from_dict(data)

@@ -766,7 +766,7 @@ def suite_scene_names() -> list[str]:
 
 def _from_toml_bytes(data: bytes, label: str, stem: str, base: Path | None = None) -> Scene:
     try:
-        document = tomllib.loads(data.decode("utf-8"))
+        document = toml.loads(data.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise ValueError(f"{label}: malformed TOML: {err}") from err
     try:
