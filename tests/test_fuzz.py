@@ -2,8 +2,9 @@
 
 Every surface a user reaches: the FEM functions (``solve_static``, ``mesh_polygon``), every
 ``Simulator`` method (and the compiled core's ``linearize`` and ``monte_carlo``) with random,
-NaN, wrongly shaped and wrongly typed arrays, mutated TOML scenes, the generic estimator and
-encoded states with flipped bits. The property is the promise of the README's "Reliability"
+NaN, wrongly shaped and wrongly typed arrays, mutated TOML scenes, the generic estimator,
+encoded states with flipped bits, and (issue 32) a System's Outcome fields of every type, the
+sealed pickles of Plan, Scene and ManipulationState corrupted, and small random label images. The property is the promise of the README's "Reliability"
 section: every outcome is a result whose numbers are finite, or a ValueError (bad input, naming
 it) or a RuntimeError (numerical failure); never another exception, never a Rust panic
 (``pyo3_runtime.PanicException`` derives from BaseException, so it is caught and failed on here).
@@ -48,6 +49,9 @@ EXAMPLES = {
     "scene": 400,
     "estimator": 400,
     "state": 400,
+    "outcome": 200,
+    "sealed": 150,
+    "labels": 60,
 }
 
 
@@ -640,6 +644,106 @@ def test_encoded_states_with_flipped_bits(small: Any, data: Any) -> None:
         pytest.fail(f"decoding a corrupt state: {type(err).__name__}: {err}")
     else:
         pytest.fail(f"a corrupt state decoded (stage {bad.stage})")
+
+
+# -- issue 32: malformed Outcomes, sealed pickles, label images ----------------------------------
+
+OUTCOME_FIELD = st.one_of(
+    st.booleans(),
+    st.sampled_from([np.bool_(True), np.bool_(False), np.int64(-1), np.int64(3)]),
+    st.integers(-3, 5),
+    NUMBER,
+    junk(),
+)
+
+
+@fuzz(EXAMPLES["outcome"])
+@given(st.tuples(OUTCOME_FIELD, OUTCOME_FIELD, OUTCOME_FIELD, OUTCOME_FIELD))
+def test_malformed_outcomes_are_refused_or_read_as_bools(fields: tuple[Any, ...]) -> None:
+    """Whatever a system's outcome holds, ``checked_outcome`` gives bools and an int >= -1, or a
+    ValueError; a value that is not a bool is never read by its truth."""
+    from needle_py.contract import Outcome, checked_outcome
+
+    class One:
+        def outcome(self, y: Any) -> Any:
+            return Outcome(*fields)
+
+    o = outcome("Outcome fields", lambda: checked_outcome(One(), None))
+    if o is not None:
+        assert all(type(v) is bool for v in (o.collided, o.exited, o.reached))
+        assert type(o.obstacle) is int and o.obstacle >= -1
+        assert all(isinstance(v, (bool, np.bool_)) for v in fields[:3])
+
+
+@fuzz(EXAMPLES["sealed"])
+@given(st.data())
+def test_sealed_pickles_with_flipped_bits_are_refused(small: Any, data: Any) -> None:
+    """A Plan's, a Scene's and a ManipulationState's pickle with 1-3 flipped bits, truncated or
+    extended, in the sealed payload: a ValueError on load, never a different object."""
+    from needle_py.systems.manipulation import ManipulationState
+
+    sim, states, _ = small
+    kind = data.draw(st.sampled_from(["plan", "state", "scene"]))
+    if kind == "plan":
+        obj: Any = Plan.from_controls(sim, [[1.5, 0.2]] * 2)
+    elif kind == "state":
+        obj = ManipulationState(np.linspace(0, 1, 6), np.zeros(2), np.ones(2), np.ones((1, 2)), np.ones(2), 2)
+    else:
+        obj = sim.scene
+    restore, (payload, check) = obj.__reduce__()
+    if kind == "scene":  # the payload is the scene's data: change one number in it
+        payload = pickle.loads(pickle.dumps(payload))
+        payload["needle"]["friction"] = data.draw(NUMBER)
+        if payload["needle"]["friction"] == obj.needle.friction:
+            return
+        corrupt: Any = payload
+    else:
+        corrupt = bytearray(payload)
+        if data.draw(st.booleans()):
+            for bit in data.draw(
+                st.lists(st.integers(0, 8 * len(payload) - 1), min_size=1, max_size=3, unique=True)
+            ):
+                corrupt[bit // 8] ^= 1 << (bit % 8)
+        else:
+            corrupt = corrupt[: data.draw(st.integers(0, len(payload) - 1))] + data.draw(
+                st.binary(max_size=8)
+            )
+        corrupt = bytes(corrupt)
+        if corrupt == payload:
+            return
+    CASES["sealed pickles"] += 1
+    try:
+        restore(corrupt, check)
+    except ValueError:
+        pass
+    except BaseException as err:  # noqa: BLE001
+        pytest.fail(f"a corrupt {kind} pickle: {type(err).__name__}: {err}")
+    else:
+        pytest.fail(f"a corrupt {kind} pickle loaded")
+
+
+@fuzz(EXAMPLES["labels"])
+@given(
+    hnp.arrays(
+        st.sampled_from([np.int16, np.uint8, np.int64, np.uint64, np.float64]),
+        st.tuples(st.integers(0, 14), st.integers(0, 14)),
+        elements=st.integers(0, 4),
+    ),
+    st.one_of(st.floats(0.1, 3.0), NUMBER),
+)
+def test_label_images(labels: Any, spacing: Any) -> None:
+    """Small random label images (tissue 1, obstacle 2, target 3) and spacings: outlines or a ValueError."""
+    pytest.importorskip("skimage")
+    import warnings
+
+    from needle_py.tissue.anatomy import outlines_from_labels
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        outcome(
+            "label images",
+            lambda: outlines_from_labels(labels, spacing, tissue=1, obstacles={2: "o"}, target=3).tissue,
+        )
 
 
 def test_zz_case_counts() -> None:
