@@ -98,6 +98,26 @@ def test_check_system_probes_the_behaviour(system, message: str) -> None:
         check_system(system)
 
 
+def test_the_behaviour_is_probed_once_per_system() -> None:
+    """The probes take steps; a pipeline checks its system once per stage and plan."""
+
+    class Counting(PointRobot):
+        steps = 0
+
+        def step(self, y, u, s):
+            Counting.steps += 1
+            return super().step(y, u, s)
+
+    robot = Counting()
+    check_system(robot)
+    assert Counting.steps == 2
+    check_system(robot)
+    check_system(robot)
+    assert Counting.steps == 2
+    check_system(Counting())
+    assert Counting.steps == 4
+
+
 # -- 2. pickles with integrity: Plan, Scene, ManipulationState
 
 

@@ -17,6 +17,7 @@ ones; z an observation (n_z,). The linear model perturbs the parameters in their
 from __future__ import annotations
 
 import pickle
+import weakref
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
@@ -431,7 +432,28 @@ def check_system(system: Any) -> None:
     x0 = checked_reduced(system, y0)
     _check_observations(system, noise, y0)
     checked_outcome(system, y0)
-    _probe_behaviour(system, y0, x0, steps, 0.5 * (low + high))
+    if not _was_probed(system):
+        _probe_behaviour(system, y0, x0, steps, 0.5 * (low + high))
+        _remember_probed(system)
+
+
+#: Systems whose behaviour :func:`_probe_behaviour` has checked, by id (weak references: a system
+#: that cannot be weakly referenced is probed every time). The probes take steps, and a pipeline
+#: checks its system once per stage and plan.
+_PROBED: dict[int, weakref.ref[Any]] = {}
+
+
+def _was_probed(system: Any) -> bool:
+    ref = _PROBED.get(id(system))
+    return ref is not None and ref() is system
+
+
+def _remember_probed(system: Any) -> None:
+    key = id(system)
+    try:
+        _PROBED[key] = weakref.ref(system, lambda _: _PROBED.pop(key, None))
+    except TypeError:  # not weakly referenceable
+        pass
 
 
 #: The round trip ``reduced(with_reduced(y, x))`` may miss x by this fraction of the probe's offset
