@@ -589,18 +589,18 @@ def test_a_huge_rayon_thread_count_is_one_line_from_the_command(tmp_path) -> Non
     from pathlib import Path
 
     script = Path(sys.executable).parent / "needle-plan"
-    if not script.exists():
-        pytest.skip("the needle-plan console script is not installed beside this Python")
+    commands = [[sys.executable, "-m", "needle_py"]] + ([[str(script)]] if script.exists() else [])
     env = {**os.environ, "RAYON_NUM_THREADS": "100000"}
-    r = subprocess.run(
-        [str(script), "simulate", "default", "--out", str(tmp_path / "o")],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert r.returncode == 2
-    assert r.stderr.strip().splitlines() == [r.stderr.strip()] and "RAYON_NUM_THREADS" in r.stderr
+    for command in commands:
+        r = subprocess.run(
+            [*command, "simulate", "default", "--out", str(tmp_path / "o")],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert r.returncode == 2, r.stderr
+        assert r.stderr.strip().splitlines() == [r.stderr.strip()] and "RAYON_NUM_THREADS" in r.stderr
 
 
 def test_a_300_character_out_name_is_one_line(tmp_path, capsys) -> None:

@@ -8,8 +8,9 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-#: The names the command runs under (the console script, ``python -m needle_py``).
-COMMAND_NAMES = ("needle-plan", "__main__.py")
+#: The names the command runs under: the console script, and ``python -m needle_py`` (sys.argv[0]
+#: is "-m" while runpy imports the package to find its ``__main__``).
+COMMAND_NAMES = ("needle-plan", "-m")
 
 try:
     from .. import _core  # noqa: F401
