@@ -75,11 +75,16 @@ def _probe_writable(directory: Path, shown: str, option: str) -> None:
         raise UserError(f"{option}: cannot write into {shown}: {err.strerror or err}") from None
 
 
-def _output_dir(arg: str, option: str = "--out") -> Path:
-    """Create the output directory and check it is writable, before any long work. Directories
+def _output_dir(arg: str, option: str = "--out", pipeline: bool = False) -> Path:
+    """Create the output directory and check it is writable, before any long work; with
+    ``pipeline``, also that no file a pipeline run writes there exists as a directory. Directories
     created here are removed again if the command fails and leaves them empty."""
     out = Path(arg)
-    missing = [p for p in (out, *out.parents) if not p.exists()]
+    try:
+        # Path.exists raises for a name too long (ENAMETOOLONG), like mkdir.
+        missing = [p for p in (out, *out.parents) if not p.exists()]
+    except OSError as err:
+        raise UserError(f"{option}: cannot create output directory {arg}: {err.strerror or err}") from None
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -89,6 +94,13 @@ def _output_dir(arg: str, option: str = "--out") -> Path:
     if not out.is_dir():
         raise UserError(f"{option}: not a directory: {arg}")
     _probe_writable(out, arg, option)
+    if pipeline:
+        from ..output.report import check_output_names
+
+        try:
+            check_output_names(out)
+        except ValueError as err:
+            raise UserError(f"{option}: {err}") from None
     return out
 
 
@@ -173,7 +185,7 @@ def _executor(args: argparse.Namespace) -> Iterator[Any]:
 def _run_pipeline(scene: Scene, args: argparse.Namespace) -> int:
     from ..pipeline.workflow import plan_under_uncertainty
 
-    out = _output_dir(args.out)
+    out = _output_dir(args.out, pipeline=True)
     settings = _pipeline_settings(args)
     with _executor(args) as executor:
         result = plan_under_uncertainty(scene, settings, executor=executor)
@@ -251,9 +263,9 @@ def _load_manipulation(arg: str) -> Any:
     if path.suffix != ".toml" or not path.is_file():
         return None
     try:
-        import tomllib
+        from .._util import toml
 
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        data = toml.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, ValueError):
         return None  # the needle loader reports it
     kind = data.pop("kind", "needle")
@@ -287,7 +299,7 @@ def _run_manipulation(scene: Any, args: argparse.Namespace) -> int:
         system = ManipulationSimulator(scene)
     except ImportError as err:
         raise UserError(str(err)) from None
-    out = _output_dir(args.out)
+    out = _output_dir(args.out, pipeline=True)
     with _executor(args) as executor:
         settings = SystemPipelineSettings(
             n_candidates=args.n_plans,
@@ -311,7 +323,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     scene = _load_scene(args.scene)
     if not Path(args.plans).is_file():
         raise UserError(f"plans file not found: {args.plans}")
-    out = _output_dir(args.out)
+    out = _output_dir(args.out, pipeline=True)
     sim = Simulator(scene)
     try:
         plans = load_plans(args.plans, sim)
@@ -488,8 +500,17 @@ def _npy_labels(source: Path, args: argparse.Namespace) -> tuple[Any, Any, Any]:
         raise UserError("--slice: a .npy file is one 2-D label image")
     if args.spacing is None:
         raise UserError("--spacing: required for a .npy label image (SX,SY mm)")
+    from ..tissue.anatomy import MAX_LABEL_PIXELS
+
     try:
-        labels = np.load(source, allow_pickle=False)
+        labels = np.load(source, mmap_mode="r", allow_pickle=False)  # the shape first, from the header
+        if labels.size > MAX_LABEL_PIXELS:
+            raise UserError(
+                f"FILE: {args.file} has {labels.size:,} pixels, above the limit of {MAX_LABEL_PIXELS:,} (MAX_LABEL_PIXELS)"
+            )
+        labels = np.array(labels)
+    except UserError:
+        raise
     except Exception as err:
         raise UserError(f"FILE: cannot read {args.file} ({err})") from None
     spacing = (
@@ -831,8 +852,13 @@ def _check_options(args: argparse.Namespace) -> None:
         value = getattr(args, name, None)
         if value is not None and value < low:
             raise UserError(f"{option}: must be >= {low}, got {value}")
-    if args.seed is not None and args.seed >= 2**64:
+    from .._util.arrays import MAX_SEED
+    from ..validation.montecarlo import MAX_RUNS
+
+    if args.seed is not None and args.seed > MAX_SEED:
         raise UserError(f"--seed: must be < 2**64, got {args.seed}")
+    if getattr(args, "runs", None) is not None and args.runs > MAX_RUNS:
+        raise UserError(f"--runs: must be <= {MAX_RUNS:,} (Monte-Carlo runs per plan), got {args.runs}")
     if getattr(args, "loops", None) is not None:
         from .experiments import LOOP_EXPERIMENTS
 

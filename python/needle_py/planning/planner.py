@@ -27,11 +27,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .._core import PlannerBand, TreeSearch
-from .._util.arrays import float_array, integer
+from .._util.arrays import float_array, integer, seed_of
 from .._util.choices import SOLVERS, Solver, check_choice
 from .._util.files import atomic_path
 from .._util.geometry import distance_to_boundary
 from .._util.progress import progress_bar
+from .._util.sealed import sealed, unsealed
 from ..contract import check_system, checked_outcome, checked_reduced, checked_step, checked_vector
 from ..tissue.scene import Scene
 from ..tissue.simulator import Simulator, State
@@ -93,6 +94,11 @@ class Plan:
             xs.append(x)
         return cls(controls, np.array(xs), states)
 
+    def __reduce__(self) -> tuple[Any, tuple[bytes, str]]:
+        """Pickled sealed (:mod:`needle_py._util.sealed`): an edited control or a swapped state is
+        a ValueError on load (:func:`restored_plan`), not a plan whose states disagree with it."""
+        return restored_plan, sealed((self.controls, self.reduced, list(self.states), self.rigid))
+
     @property
     def n_stages(self) -> int:
         return len(self.controls)
@@ -106,6 +112,21 @@ class Plan:
     def length(self) -> float:
         """Total inserted length, mm."""
         return float(self.reduced[-1, 3])
+
+
+def restored_plan(data: bytes, digest: str) -> Plan:
+    """A pickled :class:`Plan`, its checksum and its shapes checked: controls (T, n_u) and reduced
+    (T+1, n_x) finite, T+1 states, a needle plan's states at stages 0 … T."""
+    controls, reduced, states, rigid = unsealed("plan", data, digest)
+    controls = float_array("plan.controls", controls, (None, None))
+    T = len(controls)
+    reduced = float_array("plan.reduced", reduced, (T + 1, None))
+    if not isinstance(states, list) or len(states) != T + 1:
+        raise ValueError(f"plan.states: expected {T + 1} states for {T} controls")
+    stages = [s.stage for s in states if isinstance(s, State)]
+    if stages and stages != list(range(T + 1)):
+        raise ValueError("plan.states: not the states of stages 0 … T in order")
+    return Plan(controls, reduced, states, bool(rigid))
 
 
 @dataclass(frozen=True)
@@ -318,7 +339,7 @@ class RrtPlanner:
         run ends on the plan count or on ``max_iterations``."""
         s = self.settings
         t0 = time.perf_counter()
-        integer("seed", seed, minimum=0)
+        seed_of(seed)
         self._check_entry(self.sim.initial_state())
         search = self.search(seed)
         limit = s.max_iterations if s.max_iterations is not None else 2**63
@@ -775,7 +796,7 @@ def plan_system(system: Any, settings: SystemPlannerSettings, seed: int) -> Plan
     check_system(system)
     if not isinstance(settings, SystemPlannerSettings):
         raise ValueError(f"settings: expected SystemPlannerSettings, got {type(settings).__name__}")
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(seed_of(seed))
     n_x, n_u = len(system.state_names), len(system.control_names)
     s0 = np.asarray(system.parameter_model.nominal, dtype=np.float64)
     bounds = tuple(np.asarray(b, dtype=np.float64) for b in system.control_bounds())

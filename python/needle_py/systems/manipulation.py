@@ -36,9 +36,10 @@ from numpy.typing import NDArray
 from scipy.special import ndtr
 
 from .._util import toml
-from .._util.arrays import integer
+from .._util.arrays import float_array, integer
 from .._util.extras import require
 from .._util.files import write_text
+from .._util.sealed import sealed, unsealed
 from ..contract import FiniteDifferenceSteps, GoalMass, Noise, Outcome, ParameterModel, StageConstraints
 
 FloatArray = NDArray[np.float64]
@@ -60,10 +61,20 @@ def _require_skfem() -> Any:
 
 # --- the scene ----------------------------------------------------------------------------------------
 
-#: TOML sections of the scene's fields, in the order they are written.
 #: The ``kind`` a manipulation scene file states.
 KIND = "manipulation"
 
+#: Most nodes of a manipulation slice's mesh (each Newton iteration factorises 2 x nodes dofs).
+MAX_MANIPULATION_NODES = 20_000
+#: Bounds of the solver settings: at most this many Newton iterations per load step and halvings of
+#: a failing increment, and a relative residual tolerance in [MIN, MAX] (below MIN it is below
+#: rounding error, so that Newton never stops before its iteration limit).
+MAX_NEWTON_ITERATIONS = 200
+MAX_LOAD_BISECTIONS = 30
+MIN_NEWTON_TOLERANCE = 1e-14
+MAX_NEWTON_TOLERANCE = 1e-2
+
+#: TOML sections of the scene's fields, in the order they are written.
 _SECTIONS: dict[str, tuple[str, ...]] = {
     "slice": ("width", "height", "element_size", "youngs_modulus", "poisson_ratio"),
     "lesion": ("lesion", "lesion_radius", "lesion_stiffness_ratio"),
@@ -213,8 +224,19 @@ class ManipulationScene:
             if v < 0:
                 raise ValueError(f"{k}: must be >= 0 (got {v:g})")
             set_(k, v)
-        for k in ("max_newton_iterations", "max_load_bisections"):
-            set_(k, integer(k, getattr(self, k), minimum=1))
+        set_(
+            "max_newton_iterations",
+            integer("max_newton_iterations", self.max_newton_iterations, 1, MAX_NEWTON_ITERATIONS),
+        )
+        set_(
+            "max_load_bisections",
+            integer("max_load_bisections", self.max_load_bisections, 1, MAX_LOAD_BISECTIONS),
+        )
+        if not MIN_NEWTON_TOLERANCE <= self.newton_tolerance <= MAX_NEWTON_TOLERANCE:
+            raise ValueError(
+                f"newton_tolerance: must be in [{MIN_NEWTON_TOLERANCE:g}, {MAX_NEWTON_TOLERANCE:g}] (got "
+                f"{self.newton_tolerance:g}; below {MIN_NEWTON_TOLERANCE:g} rounding error never lets Newton stop)"
+            )
         nu = _number(self.poisson_ratio, "poisson_ratio")
         if not -1.0 < nu < 0.5:
             raise ValueError(f"poisson_ratio: must be in (-1, 0.5) (got {nu:g})")
@@ -228,6 +250,18 @@ class ManipulationScene:
             raise ValueError(
                 f"element_size: must be at most half the slice's smaller side (got {self.element_size:g})"
             )
+        if self.estimated_node_count > MAX_MANIPULATION_NODES:
+            raise ValueError(
+                f"element_size: too small, the mesh would have about {self.estimated_node_count:,} nodes "
+                f"(limit {MAX_MANIPULATION_NODES:,}, MAX_MANIPULATION_NODES) (got {self.element_size:g})"
+            )
+
+    @property
+    def estimated_node_count(self) -> int:
+        """Nodes of the slice's grid, (⌈w / h⌉ + 1)(⌈h / h⌉ + 1) before the patch's ends are added."""
+        nx = max(2, math.ceil(self.width / self.element_size))
+        ny = max(2, math.ceil(self.height / self.element_size))
+        return (nx + 1) * (ny + 1)
 
     def _check_arrays(self) -> None:
         """The points and landmarks, checked and stored as tuples of floats."""
@@ -366,7 +400,7 @@ class ManipulationScene:
     def from_toml(cls, path: str | Path) -> ManipulationScene:
         path = Path(path)
         try:
-            data = tomllib.loads(path.read_text(encoding="utf-8"))
+            data = toml.loads(path.read_text(encoding="utf-8"))
         except tomllib.TOMLDecodeError as e:
             raise ValueError(f"{path}: not valid TOML ({e})") from None
         return cls.from_dict(data)
@@ -404,17 +438,23 @@ class ManipulationState:
     stage: int = 0
 
     def __post_init__(self) -> None:
-        for k in ("displacement", "gripper", "lesion", "landmarks", "material"):
-            a = np.array(getattr(self, k), dtype=np.float64)
+        for k, shape in _STATE_SHAPES.items():
+            value = getattr(self, k)
+            if k == "landmarks" and np.size(value) == 0:
+                value = np.zeros((0, 2))
+            a = float_array(f"state.{k}", value, shape).copy()
             a.flags.writeable = False
             object.__setattr__(self, k, a)
-        object.__setattr__(self, "stage", int(self.stage))
+        stage = self.stage
+        if isinstance(stage, (bool, np.bool_)) or not isinstance(stage, (int, np.integer)) or stage < 0:
+            raise ValueError(f"state.stage: must be an int >= 0 (got {stage!r})")
+        object.__setattr__(self, "stage", int(stage))
 
     def __reduce__(self) -> tuple[Any, ...]:
-        # Through the constructor, so an unpickled state is read-only too.
-        return (
-            ManipulationState,
-            (self.displacement, self.gripper, self.lesion, self.landmarks, self.material, self.stage),
+        # Sealed (a flipped bit is a ValueError on load, as for the needle state), and through the
+        # constructor, so an unpickled state is checked and read-only too.
+        return restored_manipulation_state, sealed(
+            (self.displacement, self.gripper, self.lesion, self.landmarks, self.material, self.stage)
         )
 
     def __eq__(self, other: object) -> bool:
@@ -426,6 +466,21 @@ class ManipulationState:
         )
 
     __hash__ = None  # type: ignore[assignment]
+
+
+#: Shapes of the state's arrays (None: any length).
+_STATE_SHAPES: dict[str, tuple[int | None, ...]] = {
+    "displacement": (None,),
+    "gripper": (2,),
+    "lesion": (2,),
+    "landmarks": (None, 2),
+    "material": (2,),
+}
+
+
+def restored_manipulation_state(data: bytes, digest: str) -> ManipulationState:
+    """A pickled :class:`ManipulationState`, its checksum checked."""
+    return ManipulationState(*unsealed("ManipulationState", data, digest))
 
 
 # --- the tissue on scikit-fem ---------------------------------------------------------------------------

@@ -234,7 +234,8 @@ class Tissue(_Value):
                 f"({half_diagonal:g} mm) (got {h:g})"
             )
         _set(self, "element_size", h)
-        if self.estimated_node_count > MAX_MESH_NODES:
+        # A mesh file is not meshed: its own node and triangle counts are checked (read_mesh, the core).
+        if self.mesh is None and self.estimated_node_count > MAX_MESH_NODES:
             raise ValueError(
                 f"tissue.element_size: too small, the mesh would have about {self.estimated_node_count:,} "
                 f"nodes (limit {MAX_MESH_NODES:,}) (got {h:g})"
@@ -459,6 +460,10 @@ class Uncertainty(_Value):
 _SECTIONS = {"tissue": Tissue, "needle": Needle, "target": Target, "uncertainty": Uncertainty}
 
 
+#: The ``kind`` a needle scene file may state (it is the default; see ``needle-plan run``).
+NEEDLE_KIND = "needle"
+
+
 # --- the scene ----------------------------------------------------------------------------------------
 
 
@@ -491,6 +496,13 @@ class Scene(_Value):
                 raise ValueError(f"obstacles[{i}]: must be an Obstacle (got {type(obstacle).__name__})")
         _check_layout(self)
 
+    def __reduce__(self) -> tuple[Any, tuple[dict[str, Any], str]]:
+        """Pickled as its :meth:`to_dict` and fingerprint: on load (:func:`restored_scene`) the
+        fingerprint is checked and the scene validated again, so an edited pickle is a ValueError,
+        never a scene the constructor would refuse."""
+        data = self.to_dict()
+        return restored_scene, (data, toml.fingerprint(data))
+
     # -- loading
 
     @classmethod
@@ -512,8 +524,12 @@ class Scene(_Value):
             data,
             "",
             required=("tissue", "needle", "target"),
-            allowed=("name", "tissue", "needle", "obstacles", "target", "uncertainty"),
+            allowed=("kind", "name", "tissue", "needle", "obstacles", "target", "uncertainty"),
         )
+        if data.get("kind", NEEDLE_KIND) != NEEDLE_KIND:
+            raise ValueError(
+                f"kind: a needle scene has kind = {NEEDLE_KIND!r} or none (got {data['kind']!r})"
+            )
         tables = {key: data.get(key, {}) for key in _SECTIONS}
         if (
             base is not None
@@ -750,7 +766,7 @@ def suite_scene_names() -> list[str]:
 
 def _from_toml_bytes(data: bytes, label: str, stem: str, base: Path | None = None) -> Scene:
     try:
-        document = tomllib.loads(data.decode("utf-8"))
+        document = toml.loads(data.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise ValueError(f"{label}: malformed TOML: {err}") from err
     try:
@@ -941,7 +957,15 @@ def _assemble(
     needle_values = {k: options.get(k, getattr(default.needle, k)) for k in _NEEDLE_OPTIONS}
     uncertainty = options.get("uncertainty", default.uncertainty)
     if isinstance(uncertainty, Mapping):
-        uncertainty = Uncertainty(**{**_fields(default.uncertainty), **uncertainty})
+        known = _fields(default.uncertainty)
+        for key in uncertainty:
+            if key not in known:
+                raise ValueError(f"uncertainty.{key}: unknown key")
+        uncertainty = Uncertainty(**{**known, **uncertainty})
+    elif not isinstance(uncertainty, Uncertainty):
+        raise ValueError(
+            f"uncertainty: must be an Uncertainty or a mapping of its fields (got {_describe(uncertainty)})"
+        )
     return Scene(
         name=name,
         tissue=Tissue(
@@ -959,3 +983,16 @@ def _assemble(
 
 def _fields(section: Any) -> dict[str, Any]:
     return {f.name: getattr(section, f.name) for f in dataclasses.fields(section)}
+
+
+def restored_scene(data: Any, fingerprint: Any) -> Scene:
+    """A pickled :class:`Scene`: its fingerprint checked, then validated as :meth:`Scene.from_dict` does."""
+    if not isinstance(data, dict) or not isinstance(data.get("name"), str):
+        raise ValueError("scene: the pickle is corrupted or was edited (not a scene's data)")
+    try:
+        intact = toml.fingerprint(data) == fingerprint
+    except (TypeError, ValueError):
+        intact = False
+    if not intact:
+        raise ValueError("scene: the pickle is corrupted or was edited (its fingerprint does not match)")
+    return Scene.from_dict(data, name=data["name"])
