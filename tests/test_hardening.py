@@ -10,6 +10,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -268,14 +269,31 @@ def test_ctrl_c_exits_130_promptly_at_any_thread_count(tmp_path, jobs) -> None:
         jobs,
         cwd=tmp_path,
     )
+    # Wait for the planner's progress bar (imported, meshed and planning) rather than a fixed time,
+    # which a loaded machine can overrun.
+    seen: list[str] = []
+    planning = threading.Event()
+
+    def read_stderr() -> None:
+        assert p.stderr is not None
+        while ch := p.stderr.read(1):
+            seen.append(ch)
+            if not planning.is_set() and "plans:" in "".join(seen[-64:]):
+                planning.set()
+
+    reader = threading.Thread(target=read_stderr, daemon=True)
+    reader.start()
     try:
-        time.sleep(6)  # imported, meshed and planning
-        assert p.poll() is None, p.communicate()
+        assert planning.wait(timeout=120), "".join(seen)
+        time.sleep(0.5)  # inside the search
+        assert p.poll() is None, "".join(seen)
         p.send_signal(signal.SIGINT)
-        _, err = p.communicate(timeout=20)
+        p.wait(timeout=20)
     finally:
         if p.poll() is None:
             p.kill()
+    reader.join(timeout=10)
+    err = "".join(seen)
     assert p.returncode == 130, err
     assert "interrupted" in err
     assert not (tmp_path / "plans.npz").exists()
