@@ -13,7 +13,6 @@ from needle_py.apps import experiments
 from needle_py.apps.cli import main
 from needle_py.pipeline import workflow as pipeline
 from needle_py.planning import planner as planning
-from test_hardening import _cli
 
 
 class _Stop(Exception):
@@ -32,25 +31,25 @@ class _Stop(Exception):
         (["experiment", "suite", "--sensors", "world"], "only for the accuracy experiment"),
     ],
 )
-def test_bad_list_switches_are_one_line_naming_the_option_before_any_work(args, needle, tmp_path) -> None:
+def test_bad_list_switches_are_one_line_naming_the_option_before_any_work(
+    args, needle, tmp_path, capsys
+) -> None:
+    # In this process (main is what the needle-plan script runs; test_hardening runs the script
+    # itself in a fresh process): a refusal before any work takes milliseconds.
     out = tmp_path / "out"
     t0 = time.perf_counter()
-    p = _cli(*args, "--out", str(out), cwd=tmp_path)
-    _, err = p.communicate(timeout=60)
-    assert p.returncode == 2, err
+    rc = main([*args, "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2, err
     assert err.startswith(f"needle-plan: error: {args[2]}:") and err.count("\n") == 1 and needle in err, err
     assert not out.exists()  # refused before the output directory, let alone planning
-    print(f"{args[-1]!r}: refused in {time.perf_counter() - t0:.1f} s")
+    assert time.perf_counter() - t0 < 5.0, "refused only after some work"
 
 
 def _experiment_on_small(tmp_path, name: str, *options: str) -> dict:
     """``needle-plan experiment NAME`` on the small scene (budget 20 s); its result.json."""
     out = tmp_path / name
-    p = _cli(
-        "experiment", name, "--scene", "small", "--budget", "20", *options, "--out", str(out), cwd=tmp_path
-    )
-    _, err = p.communicate(timeout=600)
-    assert p.returncode == 0, err
+    assert main(["experiment", name, "--scene", "small", "--budget", "20", *options, "--out", str(out)]) == 0
     return json.loads((out / "result.json").read_text())
 
 
@@ -63,10 +62,11 @@ def test_the_accuracy_experiment_tabulates_the_sensors_given(tmp_path) -> None:
     assert {s["sensor"] for s in data["summary"]} == {"world", "tissue"}
 
 
-def test_aim_inside_takes_no_value(tmp_path) -> None:
-    p = _cli("plan", "--aim-inside=yes", "-o", str(tmp_path / "p.npz"), cwd=tmp_path)
-    _, err = p.communicate(timeout=60)
-    assert p.returncode == 2 and "--aim-inside" in err, err
+def test_aim_inside_takes_no_value(tmp_path, capsys) -> None:
+    with pytest.raises(SystemExit) as stop:  # argparse's refusal
+        main(["plan", "--aim-inside=yes", "-o", str(tmp_path / "p.npz")])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and "--aim-inside" in err, err
     assert not (tmp_path / "p.npz").exists()
 
 
@@ -152,22 +152,10 @@ def test_no_aim_inside_plans_stop_at_the_rim_and_are_recorded(tmp_path) -> None:
     sim = Simulator(small)
     for flag, aim in (("--no-aim-inside", False), ("--aim-inside", True)):
         out = tmp_path / flag.strip("-")
-        p = _cli(
-            "run",
-            "small",
-            "--n-plans",
-            "1",
-            "--budget",
-            "20",
-            "--runs",
-            "0",
-            flag,
-            "--out",
-            str(out),
-            cwd=tmp_path,
+        assert (
+            main(["run", "small", "--n-plans", "1", "--budget", "20", "--runs", "0", flag, "--out", str(out)])
+            == 0
         )
-        _, err = p.communicate(timeout=300)
-        assert p.returncode == 0, err
         data = json.loads((out / "result.json").read_text())
         assert data["settings"]["aim_inside"] is aim
         expected = planning.plan_candidates(
