@@ -303,6 +303,33 @@ class Simulator:
         band: Band | None = None,
     ) -> MonteCarloRuns:
         """Runs first_run … first_run + n_runs − 1; trajectories of runs with index < keep_trajectories."""
+    def monte_carlo_on_normals(
+        self,
+        start: State,
+        x_nominal: NDArray[np.float64],
+        z_nominal: NDArray[np.float64],
+        controls: NDArray[np.float64],
+        L: NDArray[np.float64],
+        K: NDArray[np.float64],
+        A: NDArray[np.float64],
+        B: NDArray[np.float64],
+        H: NDArray[np.float64],
+        *,
+        mode: str,
+        sensor: str,
+        normals: NDArray[np.float64],
+        keep_trajectories: int,
+        band: Band | None = None,
+    ) -> MonteCarloRuns:
+        """monte_carlo's runs on chosen standard normals (n_runs, d), a row per run (the layout of
+        monte_carlo_normals); trajectories of the first keep_trajectories rows."""
+    def monte_carlo_normals(
+        self, *, seed: int, first_run: int, n_runs: int, n_stages: int, mode: str, sensor: str
+    ) -> NDArray[np.float64]:
+        """The standard normals (n_runs, d) monte_carlo maps to the draws of runs first_run … first_run + n_runs − 1."""
+    @staticmethod
+    def monte_carlo_draw_size(n_stages: int, mode: str, sensor: str) -> int:
+        """d, the standard normals one run consumes: 4 + 3 + T (2 + n_z), plus 4 (T − 1) per stage."""
     def monte_carlo_draws(
         self, *, seed: int, run: int, n_stages: int, mode: str, sensor: str
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:

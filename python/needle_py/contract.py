@@ -482,29 +482,56 @@ def observation_size(system: Any, sensor: str) -> int:
 def default_draw_run(system: Any, seed: int, run: int, n_stages: int, mode: str, sensor: str) -> RunDraws:
     """The draws of run ``run`` of the stream keyed by ``seed`` for a system without its own
     ``draw_run``: numpy's PCG64 seeded by SeedSequence((seed, run)), so that runs are
-    independent and their draws do not depend on which worker runs them. In order: θ_p ~
-    N(θ*_p, cov_persistent) (again every stage after the first in mode ``"per_stage"``), the
-    initial error ~ N(0, P0), then per stage θ_a ~ N(θ*_a, cov_actuation) and the imaging noise
-    ~ N(0, N). Values of bounded parameters are clipped into their bounds' inner 99.8%."""
+    independent and their draws do not depend on which worker runs them; its first
+    :func:`draw_size` standard normals mapped by :func:`draws_from_normals`."""
+    rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence((int(seed), int(run)))))
+    normals = rng.standard_normal(draw_size(system, n_stages, mode, sensor))
+    return draws_from_normals(system, normals, n_stages, mode, sensor)
+
+
+def draw_size(system: Any, n_stages: int, mode: str, sensor: str) -> int:
+    """How many standard normals one run of the default draws consumes: n_p + n_x + T (n_a + n_z),
+    plus n_p (T − 1) in mode ``"per_stage"``."""
+    pm = system.parameter_model
+    n_p, n_a, n_z = pm.n_persistent, pm.n_actuation, observation_size(system, sensor)
+    redraws = n_p * max(n_stages - 1, 0) if mode == "per_stage" else 0
+    return n_p + len(system.noise.P0) + n_stages * (n_a + n_z) + redraws
+
+
+def draws_from_normals(system: Any, normals: Any, n_stages: int, mode: str, sensor: str) -> RunDraws:
+    """The default draws of a run from its standard normals ξ (:func:`draw_size` of them), in order:
+    θ_p = θ*_p + L_p ξ (again every stage after the first in mode ``"per_stage"``), the initial
+    error L_0 ξ (L_0 L_0ᵀ = P0), then per stage θ_a = θ*_a + L_a ξ and the imaging noise L_N ξ.
+    Values of bounded parameters are clipped into their bounds' inner 99.8%."""
     pm, noise = system.parameter_model, system.noise
     n_p, n_a = pm.n_persistent, pm.n_actuation
-    rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence((int(seed), int(run)))))
+    xi = np.asarray(normals, dtype=np.float64)
+    size = draw_size(system, n_stages, mode, sensor)
+    if xi.shape != (size,) or not np.all(np.isfinite(xi)):
+        raise ValueError(f"normals: expected {size} finite standard normals per run, got shape {xi.shape}")
     theta0 = pm.coordinates(pm.nominal)
     Lp = _cholesky(pm.cov_persistent)
     La = _cholesky(pm.cov_actuation)
     Lx = _cholesky(noise.P0)
     N = np.asarray(noise.imaging[sensor], dtype=np.float64)
     Lz = _cholesky(N)
-    theta_p = theta0[:n_p] + Lp @ rng.standard_normal(n_p)
-    initial = Lx @ rng.standard_normal(len(noise.P0))
+    at = 0
+
+    def take(k: int) -> NDArray[np.float64]:
+        nonlocal at
+        at += k
+        return xi[at - k : at]
+
+    theta_p = theta0[:n_p] + Lp @ take(n_p)
+    initial = Lx @ take(len(noise.P0))
     theta = np.empty((n_stages, n_p + n_a))
     imaging = np.empty((n_stages, N.shape[0]))
     for t in range(n_stages):
         if mode == "per_stage" and t > 0:
-            theta_p = theta0[:n_p] + Lp @ rng.standard_normal(n_p)
+            theta_p = theta0[:n_p] + Lp @ take(n_p)
         theta[t, :n_p] = theta_p
-        theta[t, n_p:] = theta0[n_p:] + La @ rng.standard_normal(n_a)
-        imaging[t] = Lz @ rng.standard_normal(N.shape[0])
+        theta[t, n_p:] = theta0[n_p:] + La @ take(n_a)
+        imaging[t] = Lz @ take(N.shape[0])
     s = pm.values(theta)
     if pm.bounds is not None:
         b = np.asarray(pm.bounds, dtype=np.float64)

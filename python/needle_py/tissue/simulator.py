@@ -275,6 +275,48 @@ class Simulator:
             raise ValueError(f"band: expected a condensed band of this simulator, got {type(band).__name__}")
         return self._core.monte_carlo(start, *nominal, *gains, band=band, **runs)
 
+    def monte_carlo_on_normals(
+        self, start: State, nominal: Sequence[Any], gains: Sequence[Any], band: Any = None, **runs: Any
+    ) -> Any:
+        """:meth:`monte_carlo`'s closed-loop runs driven by chosen standard normals: ``runs`` are
+        the core's keywords (mode, sensor, ``normals`` (n_runs, d) a row per run in the layout of
+        :meth:`monte_carlo_normals`, keep_trajectories). Row i gives the run :meth:`monte_carlo`
+        makes from a stream whose normals are that row, exactly; importance sampling and control
+        variates choose the rows."""
+        self._check_state(start)
+        if band is not None and not isinstance(band, _core.Band):
+            raise ValueError(f"band: expected a condensed band of this simulator, got {type(band).__name__}")
+        return self._core.monte_carlo_on_normals(start, *nominal, *gains, band=band, **runs)
+
+    def monte_carlo_normals(
+        self, seed: int, first_run: int, n_runs: int, n_stages: int, mode: str, sensor: Sensor
+    ) -> NDArray[np.float64]:
+        """The standard normals (n_runs, d) of runs ``first_run …`` of the streams keyed by
+        ``seed``: what :meth:`monte_carlo` maps to those runs' draws (d of
+        :meth:`monte_carlo_draw_size`)."""
+        check_choice("mode", mode, NOISE_MODELS)
+        check_choice("sensor", sensor, SENSORS)
+        return self._core.monte_carlo_normals(
+            seed=integer("seed", seed, minimum=0),
+            first_run=integer("first_run", first_run, minimum=0),
+            n_runs=integer("n_runs", n_runs, minimum=0),
+            n_stages=integer("n_stages", n_stages, minimum=0),
+            mode=mode,
+            sensor=sensor,
+        )
+
+    @staticmethod
+    def monte_carlo_draw_size(n_stages: int, mode: str, sensor: Sensor) -> int:
+        """d, how many standard normals one run of ``n_stages`` stages consumes, in the order the
+        core reads them: s_p (ln E, ν, ln μ_f, ln F_c), the initial (x, y, Θ) error, then per stage
+        s_p again (mode ``"per_stage"``, after the first stage), s_a (e_δ, e_κ) and the imaging
+        noise (n_z)."""
+        check_choice("mode", mode, NOISE_MODELS)
+        check_choice("sensor", sensor, SENSORS)
+        return int(
+            _core.Simulator.monte_carlo_draw_size(integer("n_stages", n_stages, minimum=0), mode, sensor)
+        )
+
     def monte_carlo_draws(
         self, seed: int, run: int, n_stages: int, mode: str, sensor: Sensor
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:

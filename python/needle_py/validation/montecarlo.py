@@ -39,6 +39,7 @@ from ..contract import (
     checked_reduced,
     checked_step,
     draw_run,
+    draws_from_normals,
     observation_size,
 )
 from ..estimation.controller import PlanController, plan_id
@@ -162,6 +163,11 @@ class RunChunk:
     band_path : (k, 2) or None
         Nominal shaft (material frame) of the condensed band; None for full steps (and a System).
     band_width : float
+    normals : (n_runs, d) or None
+        Chosen standard normals, a row per run, instead of the streams keyed by ``seed``
+        (``first_run`` then only numbers the rows; ``keep_trajectories`` keeps the first rows): the
+        runs of importance sampling and control variates (:mod:`needle_py.certification`). Row i
+        gives exactly the run the streams make from the same normals.
     """
 
     sim: Simulator | Any
@@ -178,6 +184,7 @@ class RunChunk:
     keep_trajectories: int
     band_path: NDArray[np.float64] | None = None
     band_width: float = DEFAULT_BAND_WIDTH
+    normals: NDArray[np.float64] | None = field(default=None, repr=False)
 
 
 #: The per-run columns of the core's run table, in run order.
@@ -210,18 +217,19 @@ def run_chunk(chunk: RunChunk) -> ChunkRuns:
         return run_system_chunk(chunk)
     sim = chunk.sim
     band = None if chunk.band_path is None else sim.condensed_band(chunk.band_path, chunk.band_width)
-    raw = sim.monte_carlo(
-        chunk.start,
-        (chunk.reduced, chunk.z_nominal, chunk.controls),
-        chunk.gains,
-        band,
-        mode=chunk.mode,
-        sensor=chunk.sensor,
-        seed=chunk.seed,
-        first_run=chunk.first_run,
-        n_runs=chunk.n_runs,
-        keep_trajectories=chunk.keep_trajectories,
-    )
+    args = (chunk.start, (chunk.reduced, chunk.z_nominal, chunk.controls), chunk.gains, band)
+    common: dict[str, Any] = {
+        "mode": chunk.mode,
+        "sensor": chunk.sensor,
+        "keep_trajectories": chunk.keep_trajectories,
+    }
+    if chunk.normals is not None:
+        normals = np.ascontiguousarray(chunk.normals, dtype=np.float64)
+        raw = sim.monte_carlo_on_normals(*args, normals=normals, **common)
+    else:
+        raw = sim.monte_carlo(
+            *args, seed=chunk.seed, first_run=chunk.first_run, n_runs=chunk.n_runs, **common
+        )
     return ChunkRuns(
         {k: getattr(raw, k) for k in _RUN_COLUMNS},
         None
@@ -243,7 +251,9 @@ def run_system_chunk(chunk: RunChunk) -> ChunkRuns:
     steps with that stage's parameters, observes with the stage's imaging noise and updates x̂
     with the applied control. A run steps on to T after a collision or an exit (so that every run
     has a final deviation) and fails by the first state that collided or exited; it succeeds when
-    no state did and the final one reached the goal. Open loop is this loop with all gains zero."""
+    no state did and the final one reached the goal. Open loop is this loop with all gains zero.
+    With ``chunk.normals``, row i's draws are :func:`~needle_py.contract.draws_from_normals` of it
+    (the system's default draws; a system with its own ``draw_run`` cannot be driven so)."""
     system: Any = chunk.sim  # a System: run_chunk sends the needle's chunks to the core
     T = len(chunk.controls)
     L, K, A, B, H = chunk.gains
@@ -252,12 +262,15 @@ def run_system_chunk(chunk: RunChunk) -> ChunkRuns:
     low, high = (np.asarray(b, dtype=np.float64) for b in system.control_bounds())
     x_star_T = chunk.reduced[-1]
     cols: dict[str, list[Any]] = {k: [] for k in _RUN_COLUMNS}
-    for run in range(chunk.first_run, chunk.first_run + chunk.n_runs):
-        d = draw_run(system, chunk.seed, run, T, chunk.mode, chunk.sensor)
+    if chunk.normals is not None and getattr(system, "draw_run", None) is not None:
+        raise ValueError("system.draw_run: a system with its own draws cannot run on chosen normals")
+    for i, run in enumerate(range(chunk.first_run, chunk.first_run + chunk.n_runs)):
+        d = _draws_of_run(system, chunk, i, T)
         y = system.with_reduced(chunk.start, chunk.reduced[0] + d.initial)
         x = checked_reduced(system, y, "with_reduced")
         xhat = np.zeros(n)
-        trajectory = [x] if run < chunk.keep_trajectories else None
+        kept = i if chunk.normals is not None else run
+        trajectory = [x] if kept < chunk.keep_trajectories else None
         collided = exited = False
         obstacle = stage = -1
         for t in range(T):
@@ -301,6 +314,13 @@ def run_system_chunk(chunk: RunChunk) -> ChunkRuns:
         else:
             columns[k] = np.array(v, dtype=bool)
     return ChunkRuns(columns, None)
+
+
+def _draws_of_run(system: Any, chunk: RunChunk, i: int, T: int) -> Any:
+    """The draws of the chunk's i-th run: its stream's, or its row of chosen normals."""
+    if chunk.normals is None:
+        return draw_run(system, chunk.seed, chunk.first_run + i, T, chunk.mode, chunk.sensor)
+    return draws_from_normals(system, chunk.normals[i], T, chunk.mode, chunk.sensor)
 
 
 def chunks_of(r: MonteCarloRequest) -> list[RunChunk]:

@@ -4,7 +4,10 @@
 mod common;
 
 use common::prototype_scene;
-use needle_core::montecarlo::{monte_carlo, ClosedLoopPlan, Controller, NoiseMode, RunRange, RunTable};
+use needle_core::montecarlo::{
+    draw_run, draw_size, draws_from_normals, monte_carlo, monte_carlo_on_normals, normals_of_runs,
+    run_normals, ClosedLoopPlan, Controller, NoiseMode, RunRange, RunTable,
+};
 use needle_core::observation::Sensor;
 use needle_core::{Simulator, Uncertainty};
 
@@ -12,6 +15,13 @@ const T: usize = 40;
 
 /// A straight plan to the target with a small tracking controller on the tissue sensor.
 fn run(sim: &Simulator, runs: &RunRange) -> RunTable {
+    with_plan(sim, |plan| {
+        monte_carlo(sim, plan, NoiseMode::Persistent, runs).unwrap()
+    })
+}
+
+/// `f` on the straight plan of [`run`] and its controller.
+fn with_plan<R>(sim: &Simulator, f: impl FnOnce(&ClosedLoopPlan<'_>) -> R) -> R {
     let s = sim.config().nominal;
     let start = sim.initial_state();
     let controls = vec![[2.0, 0.0]; T];
@@ -59,7 +69,7 @@ fn run(sim: &Simulator, runs: &RunRange) -> RunTable {
         sensor: Sensor::Tissue,
         band: None,
     };
-    monte_carlo(sim, &plan, NoiseMode::Persistent, runs).unwrap()
+    f(&plan)
 }
 
 fn simulator() -> Simulator {
@@ -117,4 +127,45 @@ fn a_seed_gives_the_same_runs_at_one_and_two_threads_and_run_by_run() {
         runs.count
     );
     assert_eq!(one.trajectories.len(), 2);
+}
+
+#[test]
+fn runs_on_the_streams_normals_are_the_streams_runs() {
+    let sim = simulator();
+    let runs = RunRange {
+        seed: 11,
+        first: 0,
+        count: 8,
+        keep_trajectories: 3,
+    };
+    let reference = run(&sim, &runs);
+    let xi = normals_of_runs(runs.seed, runs.first, runs.count, T, NoiseMode::Persistent, 2);
+    assert_eq!(xi.len(), runs.count * draw_size(T, NoiseMode::Persistent, 2));
+    for threads in [1, 2] {
+        let on_normals = in_pool(threads, || {
+            with_plan(&sim, |plan| {
+                monte_carlo_on_normals(&sim, plan, NoiseMode::Persistent, &xi, 3).unwrap()
+            })
+        });
+        assert_eq!(on_normals, reference);
+    }
+    // A row of the wrong length is refused, naming the field.
+    let err = with_plan(&sim, |plan| {
+        monte_carlo_on_normals(&sim, plan, NoiseMode::Persistent, &xi[1..], 0).unwrap_err()
+    });
+    assert!(err.to_string().contains("normals"), "{err}");
+}
+
+#[test]
+fn draws_from_a_runs_normals_are_its_draws_in_both_modes() {
+    let sim = simulator();
+    let (nominal, u) = (sim.config().nominal, sim.config().uncertainty);
+    for mode in [NoiseMode::Persistent, NoiseMode::PerStage] {
+        for run in [0, 5] {
+            let xi = run_normals(3, run, 6, mode, 2);
+            assert_eq!(xi.len(), draw_size(6, mode, 2));
+            let d = draws_from_normals(&nominal, &u, &xi, 6, mode, 2).unwrap();
+            assert_eq!(d, draw_run(&nominal, &u, 3, run, 6, mode, 2));
+        }
+    }
 }

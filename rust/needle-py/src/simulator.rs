@@ -9,7 +9,10 @@ use crate::state::State;
 use needle_core::condensed::CondensedSolver;
 use needle_core::linearize::{linearize, Steps};
 use needle_core::mesh::Mesh;
-use needle_core::montecarlo::{draw_run, monte_carlo, ClosedLoopPlan, Controller, NoiseMode, RunRange};
+use needle_core::montecarlo::{
+    draw_run, draw_size, monte_carlo, monte_carlo_on_normals, normals_of_runs, ClosedLoopPlan, Controller,
+    NoiseMode, RunRange,
+};
 use needle_core::observation::Sensor;
 use needle_core::{Parameters, SceneConfig, Trajectory, PARAMETER_NAMES};
 use numpy::ndarray::Array2;
@@ -45,6 +48,69 @@ impl Simulator {
         let y = self.inner.exact_state(state.core()).map_err(to_py)?;
         self.inner.check_state(&y).map_err(to_py)?;
         Ok(y)
+    }
+}
+
+/// A closed-loop plan's arrays, converted once: x* (T+1, 4), z* (T+1, n_z), u* (T, 2) and the
+/// controller (L, K, A, B, H).
+struct PlanInputs {
+    x_nominal: Vec<[f64; 4]>,
+    z_nominal: Vec<Vec<f64>>,
+    controls: Vec<[f64; 2]>,
+    controller: Controller,
+}
+
+impl PlanInputs {
+    fn new(
+        x_nominal: &PyReadonlyArray2<'_, f64>,
+        z_nominal: &PyReadonlyArray2<'_, f64>,
+        controls: &PyReadonlyArray2<'_, f64>,
+        [l, k, a, b, h]: [&PyReadonlyArray3<'_, f64>; 5],
+    ) -> PyResult<Self> {
+        if x_nominal.shape()[1] != 4 {
+            return Err(crate::errors::value_error("x_nominal", "expected shape (T+1, 4)"));
+        }
+        Ok(PlanInputs {
+            x_nominal: x_nominal
+                .as_array()
+                .rows()
+                .into_iter()
+                .map(|r| [r[0], r[1], r[2], r[3]])
+                .collect(),
+            z_nominal: z_nominal
+                .as_array()
+                .rows()
+                .into_iter()
+                .map(|r| r.to_vec())
+                .collect(),
+            controls: points_of("controls", controls)?,
+            controller: Controller {
+                n: a.shape()[1],
+                p: h.shape()[1],
+                l: flat(l),
+                k: flat(k),
+                a: flat(a),
+                b: flat(b),
+                h: flat(h),
+            },
+        })
+    }
+
+    fn plan<'a>(
+        &'a self,
+        start: &'a needle_core::State,
+        sensor: Sensor,
+        band: Option<&'a needle_core::condensed::Band>,
+    ) -> ClosedLoopPlan<'a> {
+        ClosedLoopPlan {
+            start,
+            x_nominal: &self.x_nominal,
+            z_nominal: &self.z_nominal,
+            controls: &self.controls,
+            controller: &self.controller,
+            sensor,
+            band,
+        }
     }
 }
 
@@ -285,41 +351,9 @@ impl Simulator {
         keep_trajectories: u64,
         band: Option<PyRef<'_, Band>>,
     ) -> PyResult<MonteCarloRuns> {
-        if x_nominal.shape()[1] != 4 {
-            return Err(crate::errors::value_error("x_nominal", "expected shape (T+1, 4)"));
-        }
-        let xs: Vec<[f64; 4]> = x_nominal
-            .as_array()
-            .rows()
-            .into_iter()
-            .map(|r| [r[0], r[1], r[2], r[3]])
-            .collect();
-        let zs: Vec<Vec<f64>> = z_nominal
-            .as_array()
-            .rows()
-            .into_iter()
-            .map(|r| r.to_vec())
-            .collect();
-        let controls = points_of("controls", &controls)?;
-        let controller = Controller {
-            n: A.shape()[1],
-            p: H.shape()[1],
-            l: flat(&L),
-            k: flat(&K),
-            a: flat(&A),
-            b: flat(&B),
-            h: flat(&H),
-        };
+        let inputs = PlanInputs::new(&x_nominal, &z_nominal, &controls, [&L, &K, &A, &B, &H])?;
         let start = self.checked(start)?;
-        let plan = ClosedLoopPlan {
-            start: &start,
-            x_nominal: &xs,
-            z_nominal: &zs,
-            controls: &controls,
-            controller: &controller,
-            sensor: sensor.0,
-            band: band.as_ref().map(|b| &b.inner),
-        };
+        let plan = inputs.plan(&start, sensor.0, band.as_ref().map(|b| &b.inner));
         let runs = RunRange {
             seed,
             first: first_run,
@@ -332,8 +366,82 @@ impl Simulator {
             .map_err(to_py)?;
         Ok(MonteCarloRuns {
             table,
-            stages: controls.len(),
+            stages: inputs.controls.len(),
         })
+    }
+
+    /// The closed-loop runs of [`monte_carlo`](Self::monte_carlo) driven by chosen standard
+    /// normals (n_runs, d), a row per run in the layout of `monte_carlo_normals` (d of
+    /// `monte_carlo_draw_size`): row i gives the run `monte_carlo` makes from a stream whose
+    /// normals are that row. Keeps the trajectories of the first `keep_trajectories` rows.
+    #[pyo3(signature = (start, x_nominal, z_nominal, controls, L, K, A, B, H, *, mode, sensor, normals, keep_trajectories, band=None))]
+    #[allow(clippy::too_many_arguments, non_snake_case)]
+    fn monte_carlo_on_normals(
+        &self,
+        py: Python<'_>,
+        start: &State,
+        x_nominal: PyReadonlyArray2<'_, f64>,
+        z_nominal: PyReadonlyArray2<'_, f64>,
+        controls: PyReadonlyArray2<'_, f64>,
+        L: PyReadonlyArray3<'_, f64>,
+        K: PyReadonlyArray3<'_, f64>,
+        A: PyReadonlyArray3<'_, f64>,
+        B: PyReadonlyArray3<'_, f64>,
+        H: PyReadonlyArray3<'_, f64>,
+        mode: Wrap<NoiseMode>,
+        sensor: Wrap<Sensor>,
+        normals: PyReadonlyArray2<'_, f64>,
+        keep_trajectories: usize,
+        band: Option<PyRef<'_, Band>>,
+    ) -> PyResult<MonteCarloRuns> {
+        let inputs = PlanInputs::new(&x_nominal, &z_nominal, &controls, [&L, &K, &A, &B, &H])?;
+        let size = draw_size(inputs.controls.len(), mode.0, sensor.0.dimension());
+        if normals.shape()[1] != size {
+            return Err(crate::errors::value_error(
+                "normals",
+                format!("expected shape (n_runs, {size}), got {:?}", normals.shape()),
+            ));
+        }
+        let xi: Vec<f64> = normals.as_array().iter().copied().collect();
+        let start = self.checked(start)?;
+        let plan = inputs.plan(&start, sensor.0, band.as_ref().map(|b| &b.inner));
+        let sim = &self.inner;
+        let table = py
+            .detach(|| monte_carlo_on_normals(sim, &plan, mode.0, &xi, keep_trajectories))
+            .map_err(to_py)?;
+        Ok(MonteCarloRuns {
+            table,
+            stages: inputs.controls.len(),
+        })
+    }
+
+    /// The standard normals of runs first_run .. first_run + n_runs of the streams keyed by
+    /// `seed`, (n_runs, d): the rows `monte_carlo` maps to its runs' draws. GIL released.
+    #[pyo3(signature = (*, seed, first_run, n_runs, n_stages, mode, sensor))]
+    #[allow(clippy::too_many_arguments)]
+    fn monte_carlo_normals<'py>(
+        &self,
+        py: Python<'py>,
+        seed: u64,
+        first_run: u64,
+        n_runs: usize,
+        n_stages: usize,
+        mode: Wrap<NoiseMode>,
+        sensor: Wrap<Sensor>,
+    ) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let n_z = sensor.0.dimension();
+        let size = draw_size(n_stages, mode.0, n_z);
+        let flat = py.detach(|| normals_of_runs(seed, first_run, n_runs, n_stages, mode.0, n_z));
+        let rows = Array2::from_shape_vec((n_runs, size), flat)
+            .map_err(|e| crate::errors::value_error("n_runs", e))?;
+        Ok(rows.into_pyarray(py))
+    }
+
+    /// How many standard normals one run of `n_stages` stages consumes (the `d` of
+    /// `monte_carlo_normals`): 4 + 3 + T (2 + n_z), plus 4 (T − 1) per stage.
+    #[staticmethod]
+    fn monte_carlo_draw_size(n_stages: usize, mode: Wrap<NoiseMode>, sensor: Wrap<Sensor>) -> usize {
+        draw_size(n_stages, mode.0, sensor.0.dimension())
     }
 
     /// The random draws of Monte-Carlo run `run` of the stream keyed by `seed` over `n_stages`
