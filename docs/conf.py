@@ -81,6 +81,7 @@ STAGES = [
     "needle_py.estimation",
     "needle_py.systems",
     "needle_py.validation",
+    "needle_py.certification",
     "needle_py.refinement",
     "needle_py.pipeline",
     "needle_py.output",

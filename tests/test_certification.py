@@ -1,17 +1,39 @@
-"""Certified probabilities: simulator runs on chosen draws equal the streams' runs exactly."""
+"""Certified probabilities: simulator runs on chosen draws equal the streams' runs exactly, the linear
+closed loop on the same draws has the controller's a-priori spread, the certified estimate is
+unbiased against plain Monte Carlo with its interval and covers it, the result does not depend on
+threads or chunking, and bad requests are refused."""
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import math
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
+import needle_py
 from mc_cases import two_cysts_case
 from needle_py import Simulator
+from needle_py.certification import (
+    CertificationSettings,
+    MixtureProposal,
+    certify,
+    linear_closed_loop,
+)
 from needle_py.contract import draw_size
+from needle_py.estimation.constraints import plan_success_probability
+from needle_py.estimation.controller import design_controller
+from needle_py.estimation.linearization import linearize
 from needle_py.planning.planner import Plan
-from needle_py.validation.montecarlo import MonteCarloRequest, chunks_of, run_chunk
+from needle_py.validation.montecarlo import MonteCarloRequest, chunks_of, monte_carlo, run_chunk
+from stats import Z_TEST, spread_ratio_interval
 from system_cases import STRAIGHT, PointRobot
 
 # -- runs on chosen draws
@@ -60,3 +82,168 @@ def test_a_system_runs_on_its_default_draws_normals_as_on_its_streams() -> None:
     chosen = run_chunk(dataclasses.replace(chunk, normals=xi)).columns
     for key in streams:
         np.testing.assert_array_equal(chosen[key], streams[key], err_msg=key)
+
+
+# -- the linear closed loop on the same draws
+
+
+@functools.lru_cache(maxsize=None)
+def tissue_linearization() -> tuple[Any, Simulator, Plan, Any]:
+    """The two-cyst scene and gentle plan linearised for the tissue sensor: its linear model has no
+    fitted residual noise, so the linear loop on the runs' normals has exactly its a-priori spread."""
+    scene, sim, plan, _ = two_cysts_case()
+    return scene, sim, plan, linearize(sim, plan, sensor="tissue")
+
+
+@pytest.mark.parametrize("noise_model", ["persistent", "per_stage"])
+def test_the_linear_loop_on_the_runs_normals_has_the_controllers_apriori_spread(noise_model: str) -> None:
+    """The map ξ → (x̄_0, m_t, n_t) against the controller's a-priori covariance (LQG-MP, model §6),
+    runs drawn as the noise model says; 20,000 samples detect a 3% error in a standard deviation."""
+    scene, sim, plan, lin = tissue_linearization()
+    pc = design_controller(lin, scene, noise_model)  # type: ignore[arg-type]
+    linear = linear_closed_loop(sim, plan, pc, noise_model)  # type: ignore[arg-type]
+    n = 20000
+    xi = np.random.default_rng(1).standard_normal((n, linear.size))
+    tips = linear.tip_deviations(xi)
+    cov = pc.apriori().cov
+    lo, hi = spread_ratio_interval(n)
+    for t in (5, plan.n_stages // 2, plan.n_stages):
+        for axis in (0, 1):
+            ratio = tips[:, t - 1, axis].std(ddof=1) / math.sqrt(cov[t, axis, axis])
+            assert lo <= ratio <= hi, (t, axis, ratio)
+
+
+# -- certify
+
+#: Plain Monte-Carlo runs of the truth (its own seed): at p ≈ 0.48 its standard error is 2.0 points.
+TRUTH_RUNS = 600
+#: Simulator runs of each certified estimate (two batches, so that β is fitted on the first).
+CERTIFIED_RUNS = 300
+
+
+@functools.lru_cache(maxsize=None)
+def truth() -> float:
+    _, sim, plan, pc = two_cysts_case()
+    return monte_carlo(sim, plan, pc, TRUTH_RUNS, seed=1234).success_rate
+
+
+def _settings(**changes: Any) -> CertificationSettings:
+    base = CertificationSettings(
+        half_width=0.001,
+        batch_size=CERTIFIED_RUNS // 2,
+        max_runs=CERTIFIED_RUNS,
+        seed=3,
+        linear_samples=20_000,
+    )
+    return dataclasses.replace(base, **changes)
+
+
+@functools.lru_cache(maxsize=None)
+def certified(method: str) -> Any:
+    _, sim, plan, pc = two_cysts_case()
+    return certify(sim, plan, pc, _settings(method=method))
+
+
+@pytest.mark.parametrize("method", ["importance", "importance_control_variate"])
+def test_certified_estimate_agrees_with_plain_monte_carlo(method: str) -> None:
+    """Unbiased: the certified estimate against an independent plain Monte Carlo, within Z_TEST
+    standard errors of their difference. With se ≈ 1.5 (certified, control variate) and 2.0 points
+    (truth) the tolerance is 8 points and a bias of 11 points fails with 90% probability: an
+    importance sample without its weights (the mixture puts half its runs at the cysts' design
+    points, where half of them fail) is off by more."""
+    c = certified(method)
+    p_mc = truth()
+    se_mc = math.sqrt(p_mc * (1 - p_mc) / TRUTH_RUNS)
+    assert c.ended == "budget" and c.runs == CERTIFIED_RUNS
+    assert abs(c.estimate - p_mc) <= Z_TEST * math.hypot(c.standard_error, se_mc), (c, p_mc)
+    lo, hi = c.interval
+    assert lo <= c.estimate <= hi and c.effective_sample_size <= c.runs
+
+
+def test_the_control_variates_mean_is_the_linear_loops_not_the_estimators() -> None:
+    """μ̂_g must be the linear loop's own success rate: 20,000 linear samples here and there give a
+    tolerance of 1.6 points; the truncated estimate is 7 points from it."""
+    _, sim, plan, pc = two_cysts_case()
+    c = certify(sim, plan, pc, _settings(method="control_variate", batch_size=50, max_runs=50))
+    linear = linear_closed_loop(sim, plan, pc)
+    n = 20_000
+    g = linear.success(np.random.default_rng(77).standard_normal((n, linear.size)))
+    se = math.hypot(math.sqrt(g.mean() * (1 - g.mean()) / n), c.control_mean_se)
+    assert c.control_mean is not None
+    assert abs(c.control_mean - g.mean()) <= Z_TEST * se
+    # The check has teeth: the truncated estimate is outside that tolerance.
+    assert abs(plan_success_probability(pc, sim.scene).probability - g.mean()) > 2 * Z_TEST * se
+
+
+def test_every_batch_draws_anew() -> None:
+    c = certified("importance_control_variate")
+    w = c.log_weights.reshape(2, -1)
+    assert not np.array_equal(w[0], w[1])
+    assert len(np.unique(c.log_weights)) == c.runs  # every run its own draws
+    assert c.batches == 2 and len(c.coefficients) == 2 and c.coefficients[0] == 1.0
+
+
+def _fields(c: Any) -> dict[str, Any]:
+    return {k: np.asarray(getattr(c, k)) for k in c.__dataclass_fields__ if k not in ("proposal", "settings")}
+
+
+def test_same_result_at_any_chunking_and_thread_count(tmp_path: Path) -> None:
+    _, sim, plan, pc = two_cysts_case()
+    settings = _settings(method="importance_control_variate", batch_size=30, max_runs=60, linear_samples=5000)
+    here = _fields(certify(sim, plan, pc, settings))
+    chunked = _fields(certify(sim, plan, pc, dataclasses.replace(settings, chunk=7)))
+    for key in here:
+        np.testing.assert_array_equal(chunked[key], here[key], err_msg=key)
+    script = textwrap.dedent(
+        """
+        import sys, numpy as np
+        sys.path.insert(0, sys.argv[2])
+        import needle_py
+        from mc_cases import two_cysts_case
+        from needle_py.certification import CertificationSettings, certify
+        _, sim, plan, pc = two_cysts_case()
+        s = CertificationSettings(half_width=0.001, batch_size=30, max_runs=60, seed=3, linear_samples=5000,
+                                  method="importance_control_variate", chunk=25)
+        c = certify(sim, plan, pc, s)
+        np.savez(sys.argv[1], origin=np.array(needle_py.__file__), **{
+            k: np.asarray(getattr(c, k)) for k in c.__dataclass_fields__ if k not in ("proposal", "settings")})
+        """
+    )
+    out = tmp_path / "one_thread.npz"
+    env = {**os.environ, "RAYON_NUM_THREADS": "1"}
+    subprocess.run([sys.executable, "-c", script, str(out), str(Path(__file__).parent)], check=True, env=env)
+    with np.load(out) as data:
+        there = {k: data[k] for k in data.files}
+    assert Path(str(there.pop("origin"))).resolve().parent == Path(needle_py.__file__).resolve().parent
+    for key in here:
+        np.testing.assert_array_equal(there[key], here[key], err_msg=f"one thread: {key}")
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"half_width": 0.0}, "half_width: must be > 0"),
+        ({"half_width": -0.01}, "half_width: must be > 0"),
+        ({"half_width": None, "relative_width": 0.0}, "relative_width: must be > 0"),
+        ({"half_width": None}, "give exactly one"),
+        ({"max_runs": 100}, "less than one batch"),
+        ({"defensive": 0.0}, "defensive"),
+        ({"method": "magic"}, "method"),
+        ({"confidence": 1.0}, "confidence"),
+    ],
+)
+def test_bad_requests_are_refused(changes: dict[str, Any], message: str) -> None:
+    _, sim, plan, pc = two_cysts_case()
+    with pytest.raises(ValueError, match=message):
+        certify(sim, plan, pc, _settings(**changes))
+
+
+def test_weights_that_overflow_are_refused_not_returned() -> None:
+    d = 3
+    proposal = MixtureProposal(np.array([[1e200, 0.0, 0.0]]), np.array([0.0, 1.0]))
+    with pytest.raises(ValueError, match="weights"):
+        proposal.log_weights(np.array([[-1e200, 0.0, 0.0], [0.0, 0.0, 0.0]]))
+    # A defensive mixture keeps every weight ≤ 1/α₀ however far its shifts.
+    safe = MixtureProposal(np.array([[50.0, 0.0, 0.0]]), np.array([0.25, 0.75]))
+    xi = np.random.default_rng(0).standard_normal((1000, d)) * 10
+    assert np.all(safe.log_weights(xi) <= math.log(4) + 1e-12)

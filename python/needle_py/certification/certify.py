@@ -1,0 +1,454 @@
+"""Certified success probabilities: simulator runs on chosen draws, with the linear closed loop as a
+control variate and importance sampling toward its failure regions, in batches until the interval
+is as narrow as asked.
+
+Estimator. Run i of the simulator is driven by standard normals ξ_i (the core's layout, model §8)
+drawn from a proposal q; f_i is its success, g_i the success of the linear closed loop on the same
+ξ_i (:mod:`needle_py.certification.linear`) and w_i = φ(ξ_i)/q(ξ_i) its likelihood ratio. Batch k's
+runs give h_i = w_i f_i − β_k (w_i g_i − μ̂_g) and the estimate is the mean of all h:
+
+* μ̂_g = E_φ[g] from ``linear_samples`` cheap linear runs on their own draws (from the same
+  proposal, weighted), independent of the simulator runs; its variance joins the interval's;
+* β_k = Cov(wf, wg)/Var(wg) over the batches before k (β_0 = 1, the linear loop taken at its
+  word), so that β_k is independent of batch k's runs and the estimate is exactly unbiased: no
+  in-sample fit;
+* the proposal is φ itself (``"plain"``, ``"control_variate"``) or the defensive mixture
+  q = α₀ φ + Σ_k α_k φ(· − ξ*_k) around the linear model's design points ξ*_k of its stage
+  constraints and target (``"importance"``, ``"importance_control_variate"``), so that
+  w = 1/(α₀ + Σ α_k exp(ξ*_kᵀξ − |ξ*_k|²/2)) ≤ 1/α₀: bounded.
+
+The variance of the estimate is Σ_k n_k s²_k / N² + β̄² Var(μ̂_g) (s²_k the sample variance of h in
+batch k, β̄ the run-weighted mean of β_k) and the interval estimate ± z·se (the central limit; a
+certificate also waits for ``min_failures`` failing simulator runs, so that se is measured on
+failures, not assumed from their absence); ``"plain"`` reports the Wilson interval.
+
+Reproducibility. Batch k draws from numpy's PCG64 seeded by SeedSequence((seed, k)), the linear
+samples from SeedSequence((seed, ``_LINEAR_STREAM``)); the simulator runs each row in parallel, each
+deterministic, in chunks that are tasks of :func:`needle_py._util.parallel.run_tasks`: the result
+is the same at any thread count, chunking or executor.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from concurrent.futures import Executor
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.special import logsumexp, ndtri
+
+from .._util.arrays import integer, real_number
+from .._util.choices import NOISE_MODELS, SOLVERS, NoiseModel, Solver, check_choice
+from .._util.parallel import check_executor, run_tasks
+from ..estimation.controller import PlanController
+from ..planning.planner import Plan
+from ..tissue.simulator import Simulator
+from ..validation.montecarlo import MonteCarloRequest, chunks_of, run_chunk, wilson_interval
+from .linear import DesignPoint, LinearClosedLoop, linear_closed_loop
+
+__all__ = [
+    "CERTIFICATION_METHODS",
+    "CertificationResult",
+    "CertificationSettings",
+    "MixtureProposal",
+    "certify",
+    "mixture_proposal",
+]
+
+CertificationMethod = Literal["plain", "control_variate", "importance", "importance_control_variate"]
+CERTIFICATION_METHODS: tuple[CertificationMethod, ...] = (
+    "plain",
+    "control_variate",
+    "importance",
+    "importance_control_variate",
+)
+#: The linear samples' stream (no batch index reaches it).
+_LINEAR_STREAM = 2**62
+#: Linear samples drawn at once.
+_LINEAR_CHUNK = 16384
+
+
+@dataclass(frozen=True)
+class CertificationSettings:
+    """What :func:`certify` is asked for.
+
+    Attributes
+    ----------
+    half_width : float or None
+        Stop when the interval's half-width on the success probability is at most this (0.01 = ±1
+        point), > 0.
+    relative_width : float or None
+        Or stop when the half-width is at most this fraction of the failure probability 1 − p
+        (rare failures), > 0. Exactly one of the two.
+    batch_size : int
+        Simulator runs per batch, ≥ 2.
+    max_runs : int
+        Run budget, ≥ batch_size.
+    confidence : float
+        Of the interval, in (0, 1).
+    method : {"plain", "control_variate", "importance", "importance_control_variate"}
+    seed : int
+    linear_samples : int
+        Linear runs for the control variate's mean, ≥ 1000.
+    defensive : float
+        α₀, the nominal density's share of the mixture, in (0, 1].
+    max_components : int
+        Design points in the mixture, ≥ 1.
+    min_failures : int
+        Failing simulator runs a certificate needs, ≥ 0.
+    mode : {"persistent", "per_stage"}
+        How the runs draw s_p.
+    solver : {"condensed", "full"}
+    chunk : int
+        Runs per task.
+    """
+
+    half_width: float | None = 0.01
+    relative_width: float | None = None
+    batch_size: int = 250
+    max_runs: int = 20000
+    confidence: float = 0.95
+    method: CertificationMethod = "importance_control_variate"
+    seed: int = 0
+    linear_samples: int = 200_000
+    defensive: float = 0.5
+    max_components: int = 6
+    min_failures: int = 10
+    mode: NoiseModel = "persistent"
+    solver: Solver = "condensed"
+    chunk: int = 1024
+
+    def checked(self) -> CertificationSettings:
+        """These settings, checked: a ValueError naming the first bad field."""
+        if (self.half_width is None) == (self.relative_width is None):
+            raise ValueError("half_width, relative_width: give exactly one")
+        for name in ("half_width", "relative_width"):
+            value = getattr(self, name)
+            if value is not None and not real_number(name, value) > 0:
+                raise ValueError(f"{name}: must be > 0, got {value:g}")
+        batch = integer("batch_size", self.batch_size, minimum=2)
+        runs = integer("max_runs", self.max_runs, minimum=1)
+        if runs < batch:
+            raise ValueError(f"max_runs: the budget ({runs}) is less than one batch ({batch})")
+        confidence = real_number("confidence", self.confidence)
+        if not 0 < confidence < 1:
+            raise ValueError(f"confidence: must be in (0, 1), got {confidence:g}")
+        check_choice("method", self.method, CERTIFICATION_METHODS)
+        check_choice("mode", self.mode, NOISE_MODELS)
+        check_choice("solver", self.solver, SOLVERS)
+        integer("seed", self.seed, minimum=0)
+        integer("linear_samples", self.linear_samples, minimum=1000)
+        defensive = real_number("defensive", self.defensive)
+        if not 0 < defensive <= 1:
+            raise ValueError(f"defensive: must be in (0, 1], got {defensive:g}")
+        integer("max_components", self.max_components, minimum=1)
+        integer("min_failures", self.min_failures, minimum=0)
+        integer("chunk", self.chunk, minimum=1)
+        return self
+
+    @property
+    def z(self) -> float:
+        return float(ndtri(0.5 + 0.5 * self.confidence))
+
+    @property
+    def uses_control_variate(self) -> bool:
+        return self.method in ("control_variate", "importance_control_variate")
+
+    @property
+    def uses_importance(self) -> bool:
+        return self.method in ("importance", "importance_control_variate")
+
+
+@dataclass(frozen=True)
+class MixtureProposal:
+    """q = α₀ φ + Σ_k α_k φ(· − ξ*_k) on R^d (φ the standard normal density).
+
+    Attributes
+    ----------
+    shifts : (K, d)
+    alphas : (K + 1,)
+        α₀ first; they sum to 1.
+    sources : tuple of str
+        What each shift is the design point of.
+    """
+
+    shifts: NDArray[np.float64] = field(repr=False)
+    alphas: NDArray[np.float64]
+    sources: tuple[str, ...] = ()
+
+    def sample(self, rng: np.random.Generator, n: int) -> NDArray[np.float64]:
+        """n draws (n, d): a component by α, then a standard normal shifted by its ξ*."""
+        d = self.shifts.shape[1]
+        component = rng.choice(len(self.alphas), size=n, p=self.alphas)
+        xi = rng.standard_normal((n, d))
+        shifted = component > 0
+        xi[shifted] += self.shifts[component[shifted] - 1]
+        return xi
+
+    def log_weights(self, xi: NDArray[np.float64]) -> NDArray[np.float64]:
+        """ln φ(ξ)/q(ξ), (n,): −ln(α₀ + Σ α_k exp(ξ*_kᵀξ − |ξ*_k|²/2)); a ValueError if any
+        overflows (never a silent number)."""
+        # Overflow is reported below as a ValueError, not as a warning and a number.
+        with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+            log_alpha = np.log(self.alphas)
+            terms = np.empty((xi.shape[0], len(self.alphas)))
+            terms[:, 0] = log_alpha[0]
+            if len(self.shifts):
+                terms[:, 1:] = log_alpha[1:] + xi @ self.shifts.T - 0.5 * np.sum(self.shifts**2, axis=1)
+            out = -logsumexp(terms, axis=1)
+        if not np.all(np.isfinite(out)):
+            raise ValueError(
+                "weights: the importance weights overflow (the proposal leaves the nominal density)"
+            )
+        return np.asarray(out, dtype=np.float64)
+
+
+def nominal_proposal(d: int) -> MixtureProposal:
+    """q = φ: every weight 1."""
+    return MixtureProposal(np.zeros((0, d)), np.ones(1), ())
+
+
+def mixture_proposal(
+    points: list[DesignPoint], d: int, defensive: float, max_components: int
+) -> MixtureProposal:
+    """The defensive mixture around the ``max_components`` most likely design points whose nominal
+    run passes (β > 0), near-duplicates (cosine > 0.99) merged; α_k ∝ Φ(−β_k) on the 1 − α₀ left.
+    Just φ when no design point qualifies."""
+    chosen: list[DesignPoint] = []
+    for p in sorted(points, key=lambda p: p.beta):
+        if not p.beta > 0 or len(chosen) >= max_components:
+            continue
+        u = p.xi / p.beta
+        if any(float(u @ (c.xi / c.beta)) > 0.99 for c in chosen):
+            continue
+        chosen.append(p)
+    if not chosen or defensive >= 1:
+        return nominal_proposal(d)
+    mass = np.array([p.probability for p in chosen])
+    alphas = np.r_[defensive, (1 - defensive) * mass / mass.sum()]
+    return MixtureProposal(np.array([p.xi for p in chosen]), alphas, tuple(p.source for p in chosen))
+
+
+@dataclass(frozen=True)
+class CertificationResult:
+    """A certified success probability.
+
+    Attributes
+    ----------
+    estimate : float
+        Unbiased estimate of the success probability.
+    interval : (float, float)
+        Its interval at ``confidence`` (clipped to [0, 1]).
+    standard_error : float
+    runs : int
+        Simulator runs used.
+    batches : int
+    method : str
+    ended : {"reached", "budget"}
+        The interval reached the request, or the run budget ran out first.
+    variance_reduction : float
+        Plain Monte Carlo's variance on as many runs, p̂(1 − p̂)/N, over the estimate's.
+    effective_sample_size : float
+        (Σw)²/Σw² of the importance weights (N without importance sampling).
+    control_mean : float or None
+        μ̂_g, the linear loop's success probability from the linear samples.
+    control_mean_se : float
+    coefficients : (batches,)
+        β_k of each batch.
+    success, linear_success : (runs,) bool
+        f and g of every run, in run order.
+    log_weights : (runs,)
+        ln w of every run.
+    proposal : MixtureProposal
+    confidence : float
+    settings : CertificationSettings
+    """
+
+    estimate: float
+    interval: tuple[float, float]
+    standard_error: float
+    runs: int
+    batches: int
+    method: str
+    ended: str
+    variance_reduction: float
+    effective_sample_size: float
+    control_mean: float | None
+    control_mean_se: float
+    coefficients: NDArray[np.float64] = field(repr=False)
+    success: NDArray[np.bool_] = field(repr=False)
+    linear_success: NDArray[np.bool_] = field(repr=False)
+    log_weights: NDArray[np.float64] = field(repr=False)
+    proposal: MixtureProposal = field(repr=False)
+    confidence: float = 0.95
+    settings: CertificationSettings = field(default_factory=CertificationSettings, repr=False)
+
+    @property
+    def half_width(self) -> float:
+        lo, hi = self.interval
+        return 0.5 * (hi - lo)
+
+    @property
+    def lower(self) -> float:
+        return self.interval[0]
+
+    def statement(self) -> str:
+        """``"success ≥ 0.873 at 95%"``: the interval's lower end."""
+        return f"success ≥ {self.lower:.3f} at {100 * self.confidence:g}%"
+
+
+@dataclass
+class _Tally:
+    """The runs so far, batch by batch."""
+
+    f: list[NDArray[np.float64]] = field(default_factory=list)
+    g: list[NDArray[np.float64]] = field(default_factory=list)
+    logw: list[NDArray[np.float64]] = field(default_factory=list)
+    beta: list[float] = field(default_factory=list)
+
+    def coefficient(self) -> float:
+        """β for the next batch, from the runs before it (1 before any)."""
+        if not self.f:
+            return 1.0
+        w = np.exp(np.concatenate(self.logw))
+        wf, wg = w * np.concatenate(self.f), w * np.concatenate(self.g)
+        var = float(np.var(wg))
+        return float(np.cov(wf, wg, bias=True)[0, 1] / var) if var > 0 else 0.0
+
+
+def certify(
+    sim: Simulator,
+    plan: Plan,
+    controller: PlanController,
+    settings: CertificationSettings | None = None,
+    executor: Executor | None = None,
+) -> CertificationResult:
+    """Certify ``plan``'s success probability under ``controller`` in ``sim`` (module docstring):
+    batches of simulator runs on chosen draws until the interval meets ``settings`` or the budget
+    runs out; the result says which."""
+    s = (settings if settings is not None else CertificationSettings()).checked()
+    check_executor(executor)
+    linear = linear_closed_loop(sim, plan, controller, s.mode)
+    d = linear.size
+    proposal = (
+        mixture_proposal(linear.design_points(), d, s.defensive, s.max_components)
+        if s.uses_importance
+        else nominal_proposal(d)
+    )
+    mu_g, mu_g_var = control_mean(linear, proposal, s) if s.uses_control_variate else (0.0, 0.0)
+    request = MonteCarloRequest(sim, plan, controller, s.batch_size, s.seed, s.mode, 0, s.chunk, s.solver)
+    tally = _Tally()
+    z = s.z
+    while True:
+        k = len(tally.f)
+        rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence((s.seed, k))))
+        n = min(s.batch_size, s.max_runs - k * s.batch_size)
+        xi = proposal.sample(rng, n)
+        logw = proposal.log_weights(xi)
+        tally.beta.append(tally.coefficient() if s.uses_control_variate else 0.0)
+        tally.f.append(simulator_success(request, xi, executor).astype(np.float64))
+        tally.g.append(linear.success(xi).astype(np.float64))
+        tally.logw.append(logw)
+        estimate, se = _estimate(tally, mu_g, mu_g_var)
+        runs = sum(len(f) for f in tally.f)
+        failures = runs - int(sum(f.sum() for f in tally.f))
+        half = z * se
+        wanted = s.half_width if s.half_width is not None else (s.relative_width or 0.0) * (1 - estimate)
+        if k >= 1 and failures >= s.min_failures and half <= wanted:
+            ended = "reached"
+            break
+        if runs >= s.max_runs:
+            ended = "budget"
+            break
+    return _result(tally, estimate, se, mu_g, mu_g_var, proposal, s, ended)
+
+
+def simulator_success(
+    request: MonteCarloRequest, xi: NDArray[np.float64], executor: Executor | None
+) -> NDArray[np.bool_]:
+    """The simulator's success on each row of ``xi`` (n, d): the request's runs on chosen normals,
+    in chunks of ``request.chunk``, one task each."""
+    request = dataclasses.replace(request, n_runs=len(xi))
+    tasks = [
+        dataclasses.replace(c, normals=xi[c.first_run : c.first_run + c.n_runs]) for c in chunks_of(request)
+    ]
+    parts = run_tasks(run_chunk, tasks, executor)
+    return np.concatenate([p.columns["success"] for p in parts]).astype(bool)
+
+
+def control_mean(
+    linear: LinearClosedLoop, proposal: MixtureProposal, s: CertificationSettings
+) -> tuple[float, float]:
+    """μ̂_g = mean of w g over ``s.linear_samples`` linear runs drawn from ``proposal`` on the linear
+    stream, and its variance."""
+    rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence((s.seed, _LINEAR_STREAM))))
+    total = total2 = 0.0
+    left = s.linear_samples
+    while left > 0:
+        n = min(left, _LINEAR_CHUNK)
+        xi = proposal.sample(rng, n)
+        wg = np.exp(proposal.log_weights(xi)) * linear.success(xi)
+        total += float(wg.sum())
+        total2 += float((wg**2).sum())
+        left -= n
+    m = s.linear_samples
+    mean = total / m
+    return mean, max(total2 / m - mean * mean, 0.0) / m
+
+
+def _estimate(tally: _Tally, mu_g: float, mu_g_var: float) -> tuple[float, float]:
+    """The estimate and its standard error (module docstring)."""
+    N = sum(len(f) for f in tally.f)
+    total, var = 0.0, 0.0
+    for f, g, logw, beta in zip(tally.f, tally.g, tally.logw, tally.beta, strict=True):
+        w = np.exp(logw)
+        h = w * f - beta * (w * g - mu_g)
+        total += float(h.sum())
+        var += len(h) * float(np.var(h, ddof=1))
+    beta_bar = sum(len(f) * b for f, b in zip(tally.f, tally.beta, strict=True)) / N
+    return total / N, math.sqrt(var / N**2 + beta_bar**2 * mu_g_var)
+
+
+def _result(
+    tally: _Tally,
+    estimate: float,
+    se: float,
+    mu_g: float,
+    mu_g_var: float,
+    proposal: MixtureProposal,
+    s: CertificationSettings,
+    ended: str,
+) -> CertificationResult:
+    f = np.concatenate(tally.f)
+    logw = np.concatenate(tally.logw)
+    N = len(f)
+    w = np.exp(logw)
+    if s.method == "plain":
+        interval = wilson_interval(int(f.sum()), N, s.z)
+    else:
+        interval = (max(0.0, estimate - s.z * se), min(1.0, estimate + s.z * se))
+    p = min(max(estimate, 0.0), 1.0)
+    plain_var = p * (1 - p) / N
+    return CertificationResult(
+        estimate=estimate,
+        interval=interval,
+        standard_error=se,
+        runs=N,
+        batches=len(tally.f),
+        method=s.method,
+        ended=ended,
+        variance_reduction=plain_var / se**2 if se > 0 else math.inf,
+        effective_sample_size=float(w.sum() ** 2 / (w**2).sum()),
+        control_mean=mu_g if s.uses_control_variate else None,
+        control_mean_se=math.sqrt(mu_g_var),
+        coefficients=np.array(tally.beta),
+        success=f.astype(bool),
+        linear_success=np.concatenate(tally.g).astype(bool),
+        log_weights=logw,
+        proposal=proposal,
+        confidence=s.confidence,
+        settings=s,
+    )
