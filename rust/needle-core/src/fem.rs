@@ -1,9 +1,10 @@
-//! P1 plane-strain linear elasticity: assembly, Dirichlet elimination and a cached sparse
-//! Cholesky factorisation (faer).
+//! P1 linear elasticity: assembly, Dirichlet elimination and a cached sparse Cholesky
+//! factorisation (faer), for any mesh that gives its element stiffness ([`ElasticMesh`]): the
+//! plane-strain triangles of `mesh` here, the tetrahedra of `tet` in `fem3`.
 //!
 //! K(E, ν) = E · K̂(ν), so one numeric factorisation per ν serves every E (model §4): the
 //! solution for E is the unit-modulus solution divided by E. The symbolic analysis (AMD ordering,
-//! elimination tree) depends only on the mesh and the fixed nodes and is done once.
+//! elimination tree) depends only on the mesh and the fixed dofs and is done once.
 
 use crate::error::{check_finite, invalid, CoreError, Result};
 use crate::mesh::Mesh;
@@ -33,16 +34,26 @@ pub fn element_stiffness(p: [[f64; 2]; 3], area: f64, nu: f64) -> [[f64; 6]; 6] 
         bm[2][2 * i] = c;
         bm[2][2 * i + 1] = b;
     }
-    let mut db = [[0.0; 6]; 3];
-    for r in 0..3 {
-        for c in 0..6 {
-            db[r][c] = (0..3).map(|k| d[r][k] * bm[k][c]).sum();
+    bt_d_b(&bm, &d, area)
+}
+
+/// `measure` · Bᵀ D B for a strain–displacement matrix B (S strains × C dofs) and a constitutive
+/// matrix D (S × S): the stiffness of an element on which B is constant.
+pub(crate) fn bt_d_b<const S: usize, const C: usize>(
+    b: &[[f64; C]; S],
+    d: &[[f64; S]; S],
+    measure: f64,
+) -> [[f64; C]; C] {
+    let mut db = [[0.0; C]; S];
+    for r in 0..S {
+        for c in 0..C {
+            db[r][c] = (0..S).map(|k| d[r][k] * b[k][c]).sum();
         }
     }
-    let mut ke = [[0.0; 6]; 6];
-    for r in 0..6 {
-        for c in 0..6 {
-            ke[r][c] = area * (0..3).map(|k| bm[k][r] * db[k][c]).sum::<f64>();
+    let mut ke = [[0.0; C]; C];
+    for r in 0..C {
+        for c in 0..C {
+            ke[r][c] = measure * (0..S).map(|k| b[k][r] * db[k][c]).sum::<f64>();
         }
     }
     ke
@@ -67,16 +78,55 @@ pub fn displacement_gradient(mesh: &Mesh, t: usize, u: &[f64]) -> [[f64; 2]; 2] 
     g
 }
 
+/// What the elasticity operator needs of a mesh: `DIM` displacement components per node (dofs
+/// ordered node-major, x0 y0 [z0] x1 …), elements of `ELEMENT_NODES` nodes and each element's
+/// stiffness for unit Young's modulus.
+pub trait ElasticMesh: std::fmt::Debug + Send + Sync {
+    /// Displacement components per node.
+    const DIM: usize;
+    /// Nodes per element.
+    const ELEMENT_NODES: usize;
+    fn node_count(&self) -> usize;
+    fn element_count(&self) -> usize;
+    /// The nodes of element `e`.
+    fn element_nodes(&self, e: usize) -> &[usize];
+    /// K̂_e(ν), row-major into `ke` ((DIM · ELEMENT_NODES)² values), rows and columns ordered
+    /// node-major like the global dofs.
+    fn element_stiffness_into(&self, e: usize, nu: f64, ke: &mut [f64]);
+}
+
+impl ElasticMesh for Mesh {
+    const DIM: usize = 2;
+    const ELEMENT_NODES: usize = 3;
+
+    fn node_count(&self) -> usize {
+        self.nodes.len()
+    }
+
+    fn element_count(&self) -> usize {
+        self.triangles.len()
+    }
+
+    fn element_nodes(&self, e: usize) -> &[usize] {
+        &self.triangles[e]
+    }
+
+    fn element_stiffness_into(&self, e: usize, nu: f64, ke: &mut [f64]) {
+        let k = element_stiffness(self.triangles[e].map(|v| self.nodes[v]), self.areas[e], nu);
+        ke.copy_from_slice(k.as_flattened());
+    }
+}
+
 /// A numeric sparse LLᵀ factor of K̂(ν) restricted to the free dofs.
 #[derive(Debug)]
 struct Factor {
     values: Vec<f64>,
 }
 
-/// The elasticity operator of one mesh with fixed (Dirichlet) nodes.
+/// The elasticity operator of one mesh with fixed (Dirichlet) dofs.
 #[derive(Debug)]
-pub struct Elasticity {
-    mesh: Arc<Mesh>,
+pub struct Elasticity<M: ElasticMesh = Mesh> {
+    mesh: Arc<M>,
     /// Global dof → index among the free dofs, `usize::MAX` for fixed ones.
     free_index: Vec<usize>,
     n_free: usize,
@@ -87,39 +137,66 @@ pub struct Elasticity {
 
 const MAX_CACHED_FACTORS: usize = 8;
 
-impl Elasticity {
-    /// Sets up the operator. `fixed_nodes` are held at zero displacement (both components).
-    pub fn new(mesh: Arc<Mesh>, fixed_nodes: &[usize]) -> Result<Self> {
-        let n = mesh.nodes.len();
-        let mut fixed = vec![false; n];
-        for &i in fixed_nodes {
-            if i >= n {
-                return Err(invalid(
-                    "fixed_nodes",
-                    format!("node {i} does not exist ({n} nodes)"),
-                ));
-            }
-            fixed[i] = true;
+impl<M: ElasticMesh> Elasticity<M> {
+    /// Sets up the operator. `fixed_nodes` are held at zero displacement (every component).
+    pub fn new(mesh: Arc<M>, fixed_nodes: &[usize]) -> Result<Self> {
+        let n = mesh.node_count();
+        if let Some(&i) = fixed_nodes.iter().find(|&&i| i >= n) {
+            return Err(invalid(
+                "fixed_nodes",
+                format!("node {i} does not exist ({n} nodes)"),
+            ));
         }
-        if !fixed.iter().any(|&f| f) {
+        if fixed_nodes.is_empty() {
             return Err(invalid(
                 "fixed_nodes",
                 "no node is fixed: the stiffness matrix is singular",
             ));
         }
-        let mut free_index = vec![usize::MAX; 2 * n];
+        let mut held = vec![false; n];
+        fixed_nodes.iter().for_each(|&i| held[i] = true);
+        if held.iter().all(|&h| h) {
+            return Err(invalid("fixed_nodes", "every node is fixed"));
+        }
+        let dofs: Vec<usize> = fixed_nodes
+            .iter()
+            .flat_map(|&i| (0..M::DIM).map(move |c| M::DIM * i + c))
+            .collect();
+        Self::with_fixed_dofs(mesh, &dofs)
+    }
+
+    /// Sets up the operator with the global dofs `fixed_dofs` (node · DIM + component) held: a
+    /// node may be held in some components only (a roller).
+    pub fn with_fixed_dofs(mesh: Arc<M>, fixed_dofs: &[usize]) -> Result<Self> {
+        let ndof = M::DIM * mesh.node_count();
+        let mut fixed = vec![false; ndof];
+        for &g in fixed_dofs {
+            if g >= ndof {
+                return Err(invalid(
+                    "fixed_dofs",
+                    format!("dof {g} does not exist ({ndof} dofs)"),
+                ));
+            }
+            fixed[g] = true;
+        }
+        if !fixed.iter().any(|&f| f) {
+            return Err(invalid(
+                "fixed_dofs",
+                "no dof is fixed: the stiffness matrix is singular",
+            ));
+        }
+        let mut free_index = vec![usize::MAX; ndof];
         let mut n_free = 0;
-        for i in 0..n {
-            if !fixed[i] {
-                free_index[2 * i] = n_free;
-                free_index[2 * i + 1] = n_free + 1;
-                n_free += 2;
+        for (g, &f) in fixed.iter().enumerate() {
+            if !f {
+                free_index[g] = n_free;
+                n_free += 1;
             }
         }
         if n_free == 0 {
-            return Err(invalid("fixed_nodes", "every node is fixed"));
+            return Err(invalid("fixed_dofs", "every dof is fixed"));
         }
-        let k = assemble(&mesh, &free_index, n_free, 0.3)?;
+        let k = assemble(&*mesh, &free_index, n_free, 0.3)?;
         let symbolic =
             factorize_symbolic_cholesky(k.symbolic(), Side::Lower, Default::default(), Default::default())
                 .map_err(|e| CoreError::Numerical(format!("symbolic Cholesky failed: {e:?}")))?;
@@ -132,7 +209,7 @@ impl Elasticity {
         })
     }
 
-    pub fn mesh(&self) -> &Arc<Mesh> {
+    pub fn mesh(&self) -> &Arc<M> {
         &self.mesh
     }
 
@@ -156,7 +233,7 @@ impl Elasticity {
         if let Some((_, f)) = self.factors.lock().unwrap().iter().find(|(k, _)| *k == key) {
             return Ok(f.clone());
         }
-        let k = assemble(&self.mesh, &self.free_index, self.n_free, nu)?;
+        let k = assemble(&*self.mesh, &self.free_index, self.n_free, nu)?;
         let mut values = vec![0.0; self.symbolic.len_val()];
         let mut buf = MemBuffer::new(
             self.symbolic
@@ -227,13 +304,13 @@ impl Elasticity {
         Ok(())
     }
 
-    /// Displacements (2n) for nodal forces (2n, N per mm of thickness) with Young's modulus `e`
-    /// (MPa), fixed dofs at zero.
+    /// Displacements (DIM · n) for nodal forces (DIM · n; N, or N per mm of thickness in plane
+    /// strain) with Young's modulus `e` (MPa), fixed dofs at zero.
     pub fn solve(&self, e: f64, nu: f64, forces: &[f64]) -> Result<Vec<f64>> {
         self.solve_with_prescribed(e, nu, forces, None)
     }
 
-    /// Like [`solve`](Self::solve), with the fixed dofs held at `prescribed` (2n, only fixed
+    /// Like [`solve`](Self::solve), with the fixed dofs held at `prescribed` (DIM · n, only fixed
     /// entries read): the known columns move to the right-hand side.
     pub fn solve_with_prescribed(
         &self,
@@ -245,7 +322,7 @@ impl Elasticity {
         if !(e.is_finite() && e > 0.0) {
             return Err(invalid("youngs_modulus", format!("must be positive, got {e}")));
         }
-        let ndof = 2 * self.mesh.nodes.len();
+        let ndof = M::DIM * self.mesh.node_count();
         if forces.len() != ndof {
             return Err(invalid(
                 "nodal_forces",
@@ -275,17 +352,20 @@ impl Elasticity {
             }
         }
         if let Some(u0) = prescribed {
-            for (t, tri) in self.mesh.triangles.iter().enumerate() {
-                let ke = element_stiffness(tri.map(|v| self.mesh.nodes[v]), self.mesh.areas[t], nu);
-                for a in 0..6 {
-                    let fa = self.free_index[2 * tri[a / 2] + a % 2];
+            let size = M::DIM * M::ELEMENT_NODES;
+            let mut ke = vec![0.0; size * size];
+            for t in 0..self.mesh.element_count() {
+                let nodes = self.mesh.element_nodes(t);
+                self.mesh.element_stiffness_into(t, nu, &mut ke);
+                for a in 0..size {
+                    let fa = self.free_index[M::DIM * nodes[a / M::DIM] + a % M::DIM];
                     if fa == usize::MAX {
                         continue;
                     }
-                    for b in 0..6 {
-                        let gb = 2 * tri[b / 2] + b % 2;
+                    for b in 0..size {
+                        let gb = M::DIM * nodes[b / M::DIM] + b % M::DIM;
                         if self.free_index[gb] == usize::MAX {
-                            rhs[fa] -= ke[a][b] * u0[gb];
+                            rhs[fa] -= ke[a * size + b] * u0[gb];
                         }
                     }
                 }
@@ -310,7 +390,7 @@ impl Elasticity {
                 "nodal_forces",
                 format!(
                     "{what} too large for this mesh and E: the displacement of node {} overflows",
-                    i / 2
+                    i / M::DIM
                 ),
             ));
         }
@@ -319,19 +399,27 @@ impl Elasticity {
 }
 
 /// Lower triangle of K̂(ν) over the free dofs.
-fn assemble(mesh: &Mesh, free_index: &[usize], n_free: usize, nu: f64) -> Result<SparseColMat<usize, f64>> {
-    let mut triplets = Vec::with_capacity(mesh.triangles.len() * 21);
-    for (t, tri) in mesh.triangles.iter().enumerate() {
-        let ke = element_stiffness(tri.map(|v| mesh.nodes[v]), mesh.areas[t], nu);
-        for a in 0..6 {
-            let ia = free_index[2 * tri[a / 2] + a % 2];
+fn assemble<M: ElasticMesh>(
+    mesh: &M,
+    free_index: &[usize],
+    n_free: usize,
+    nu: f64,
+) -> Result<SparseColMat<usize, f64>> {
+    let size = M::DIM * M::ELEMENT_NODES;
+    let mut triplets = Vec::with_capacity(mesh.element_count() * size * (size + 1) / 2);
+    let mut ke = vec![0.0; size * size];
+    for t in 0..mesh.element_count() {
+        let nodes = mesh.element_nodes(t);
+        mesh.element_stiffness_into(t, nu, &mut ke);
+        for a in 0..size {
+            let ia = free_index[M::DIM * nodes[a / M::DIM] + a % M::DIM];
             if ia == usize::MAX {
                 continue;
             }
-            for b in 0..6 {
-                let ib = free_index[2 * tri[b / 2] + b % 2];
+            for b in 0..size {
+                let ib = free_index[M::DIM * nodes[b / M::DIM] + b % M::DIM];
                 if ib != usize::MAX && ia >= ib {
-                    triplets.push(Triplet::new(ia, ib, ke[a][b]));
+                    triplets.push(Triplet::new(ia, ib, ke[a * size + b]));
                 }
             }
         }

@@ -4,11 +4,12 @@
 //! A file per concept, and the modules import in one direction only:
 //!
 //! ```text
-//! mesh, fem → tissue, kernel, loads → solver (the TissueSolver trait) → sim → condensed, growing
+//! mesh, tet, fem → fem3 → tissue, kernel, loads → solver (the TissueSolver trait) → sim → condensed, growing
 //!   → linearize, montecarlo, planner
 //! ```
 //!
-//! `mesh`, `fem` (the triangulation and its plane-strain elasticity); `tissue` (the two together,
+//! `mesh`, `fem` (the triangulation, and the elasticity operator of any P1 mesh: plane strain for
+//! triangles); `tet`, `fem3` (the tetrahedral mesh and its 3-D elasticity, model §13); `tissue` (the two together,
 //! and what is read of a displacement field), `kernel` and `loads` (functions of the tissue);
 //! `solver` (how a trajectory solves for its increments, and the full solve); `sim` (the step),
 //! with `perturbation` and `observation`; `condensed` (a plan's band) and `growing` (the planner's
@@ -21,6 +22,7 @@ pub mod condensed;
 pub mod convexify;
 pub mod error;
 pub mod fem;
+pub mod fem3;
 pub mod growing;
 pub mod kernel;
 pub mod linearize;
@@ -36,10 +38,12 @@ pub mod scene;
 pub mod sim;
 pub mod solver;
 pub mod state;
+pub mod tet;
 pub mod tissue;
 
 pub use error::{CoreError, Result};
 pub use mesh::{MAX_NODES, MAX_TRIANGLES};
+pub use tet::MAX_TETRAHEDRA;
 
 /// Most worker threads a caller may ask for (`needle-plan --jobs`): the work is CPU-bound, so
 /// more threads than cores only cost memory, and thousands make the machine unusable.

@@ -110,31 +110,48 @@ fn signed_area(a: Vec2, b: Vec2, c: Vec2) -> f64 {
     0.5 * ((b[0] - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (b[1] - a[1]))
 }
 
+/// The size guard of every mesh, named by its `elements` ("triangles", "tetrahedra"): refuses an
+/// empty mesh and one beyond [`MAX_NODES`] or `max_elements`.
+pub(crate) fn check_mesh_size(nodes: usize, elements: usize, name: &str, max_elements: usize) -> Result<()> {
+    if nodes == 0 {
+        return Err(invalid("nodes", "empty mesh"));
+    }
+    if elements == 0 {
+        return Err(invalid(name, "empty mesh"));
+    }
+    if nodes > MAX_NODES {
+        return Err(invalid(
+            "nodes",
+            format!("{nodes} nodes, more than the limit of {MAX_NODES}"),
+        ));
+    }
+    if elements > max_elements {
+        return Err(invalid(
+            name,
+            format!("{elements} {name}, more than the limit of {max_elements}"),
+        ));
+    }
+    Ok(())
+}
+
+/// The first element that has the same nodes as an earlier one, in any order: (it, the earlier).
+pub(crate) fn first_repeat<const K: usize>(elements: &[[usize; K]]) -> Option<(usize, usize)> {
+    let mut seen = std::collections::HashMap::with_capacity(elements.len());
+    for (t, element) in elements.iter().enumerate() {
+        let mut key = *element;
+        key.sort_unstable();
+        if let Some(first) = seen.insert(key, t) {
+            return Some((t, first));
+        }
+    }
+    None
+}
+
 impl Mesh {
     /// Builds a mesh from nodes (mm) and triangles; rejects empty, out-of-range, degenerate or
     /// clockwise (inverted) triangles.
     pub fn new(nodes: Vec<Vec2>, triangles: Vec<[usize; 3]>) -> Result<Self> {
-        if nodes.is_empty() {
-            return Err(invalid("nodes", "empty mesh"));
-        }
-        if triangles.is_empty() {
-            return Err(invalid("triangles", "empty mesh"));
-        }
-        if nodes.len() > MAX_NODES {
-            return Err(invalid(
-                "nodes",
-                format!("{} nodes, more than the limit of {MAX_NODES}", nodes.len()),
-            ));
-        }
-        if triangles.len() > MAX_TRIANGLES {
-            return Err(invalid(
-                "triangles",
-                format!(
-                    "{} triangles, more than the limit of {MAX_TRIANGLES}",
-                    triangles.len()
-                ),
-            ));
-        }
+        check_mesh_size(nodes.len(), triangles.len(), "triangles", MAX_TRIANGLES)?;
         for (i, p) in nodes.iter().enumerate() {
             if !p[0].is_finite() || !p[1].is_finite() {
                 return Err(invalid("nodes", format!("non-finite coordinate at node {i}")));
@@ -180,16 +197,11 @@ impl Mesh {
             centroids.push([(a[0] + b[0] + c[0]) / 3.0, (a[1] + b[1] + c[1]) / 3.0]);
         }
         // The same triangle twice would double its stiffness (and halve the displacement) silently.
-        let mut seen = std::collections::HashMap::with_capacity(triangles.len());
-        for (t, tri) in triangles.iter().enumerate() {
-            let mut key = *tri;
-            key.sort_unstable();
-            if let Some(first) = seen.insert(key, t) {
-                return Err(invalid(
-                    "triangles",
-                    format!("triangle {t} repeats triangle {first}"),
-                ));
-            }
+        if let Some((t, first)) = first_repeat(&triangles) {
+            return Err(invalid(
+                "triangles",
+                format!("triangle {t} repeats triangle {first}"),
+            ));
         }
         let grid = Grid::build(&nodes, &triangles, &areas);
         Ok(Self {
