@@ -8,6 +8,7 @@ from numpy.typing import NDArray
 __all__ = [
     "mesh_polygon",
     "solve_static",
+    "solve_static_tetrahedra",
     "State",
     "Simulator",
     "Linearization",
@@ -23,6 +24,7 @@ __all__ = [
     "SENSORS",
     "MAX_NODES",
     "MAX_TRIANGLES",
+    "MAX_TETRAHEDRA",
     "MAX_THREADS",
     "FD_STEPS",
     "ObstacleGeometry",
@@ -41,6 +43,8 @@ MAX_NODES: int
 """Largest mesh the core builds or accepts, in nodes."""
 MAX_TRIANGLES: int
 """Largest mesh in triangles."""
+MAX_TETRAHEDRA: int
+"""Largest tetrahedral mesh, in tetrahedra."""
 MAX_THREADS: int
 """Most worker threads ``needle-plan --jobs`` accepts."""
 FD_STEPS: dict[str, float]
@@ -61,6 +65,18 @@ def solve_static(
     fixed_values: NDArray[np.float64] | None = None,
 ) -> NDArray[np.float64]:
     """Plane-strain P1 displacements (n, 2)."""
+
+def solve_static_tetrahedra(
+    nodes: NDArray[np.float64],
+    tetrahedra: NDArray[np.int64],
+    youngs_modulus: float,
+    poisson_ratio: float,
+    fixed_dofs: NDArray[np.int64],
+    nodal_forces: NDArray[np.float64],
+    fixed_values: NDArray[np.float64] | None = None,
+) -> tuple[NDArray[np.float64], int]:
+    """3-D P1 tetrahedra: displacements (n, 3) with the dofs node * 3 + component in fixed_dofs held,
+    and how many inverted tetrahedra were reoriented."""
 
 @final
 class State:

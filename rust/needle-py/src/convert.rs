@@ -64,13 +64,44 @@ pub(crate) fn point(field: &str, obj: &Bound<'_, PyAny>) -> PyResult<Vec2> {
 }
 
 pub(crate) fn points_of(field: &str, a: &PyReadonlyArray2<'_, f64>) -> PyResult<Vec<Vec2>> {
-    if a.shape()[1] != 2 {
+    rows_of(field, a)
+}
+
+/// The rows of an (n, N) float array.
+pub(crate) fn rows_of<const N: usize>(field: &str, a: &PyReadonlyArray2<'_, f64>) -> PyResult<Vec<[f64; N]>> {
+    if a.shape()[1] != N {
         return Err(value_error(
             field,
-            format!("expected shape (n, 2), got {:?}", a.shape()),
+            format!("expected shape (n, {N}), got {:?}", a.shape()),
         ));
     }
-    Ok(a.as_array().rows().into_iter().map(|r| [r[0], r[1]]).collect())
+    Ok(a.as_array()
+        .rows()
+        .into_iter()
+        .map(|r| std::array::from_fn(|k| r[k]))
+        .collect())
+}
+
+/// The rows of an (m, N) index array, each index in [0, `n`).
+pub(crate) fn index_rows_of<const N: usize>(
+    field: &str,
+    a: &PyReadonlyArray2<'_, i64>,
+    n: usize,
+) -> PyResult<Vec<[usize; N]>> {
+    if a.shape()[1] != N {
+        return Err(value_error(
+            field,
+            format!("expected shape (m, {N}), got {:?}", a.shape()),
+        ));
+    }
+    let mut rows = Vec::with_capacity(a.shape()[0]);
+    for r in a.as_array().rows() {
+        if r.iter().any(|&v| v < 0 || v >= n as i64) {
+            return Err(value_error(field, "node index out of range"));
+        }
+        rows.push(std::array::from_fn(|k| r[k] as usize));
+    }
+    Ok(rows)
 }
 
 pub(crate) fn fixed<const N: usize>(field: &str, a: &[f64]) -> PyResult<[f64; N]> {
@@ -174,20 +205,7 @@ pub(crate) fn mesh_from_arrays(
     triangles: &PyReadonlyArray2<'_, i64>,
 ) -> PyResult<Mesh> {
     let nodes = points_of("mesh.nodes", nodes)?;
-    let n = nodes.len() as i64;
-    if triangles.shape()[1] != 3 {
-        return Err(value_error(
-            "mesh.triangles",
-            format!("expected shape (m, 3), got {:?}", triangles.shape()),
-        ));
-    }
-    let mut tris = Vec::with_capacity(triangles.shape()[0]);
-    for r in triangles.as_array().rows() {
-        if r.iter().any(|&v| v < 0 || v >= n) {
-            return Err(value_error("mesh.triangles", "node index out of range"));
-        }
-        tris.push([r[0] as usize, r[1] as usize, r[2] as usize]);
-    }
+    let tris = index_rows_of::<3>("mesh.triangles", triangles, nodes.len())?;
     Mesh::new(nodes, tris).map_err(|e| to_py(e.under("mesh")))
 }
 
@@ -238,7 +256,12 @@ pub(crate) fn points_to_py<'py>(py: Python<'py>, p: &[Vec2]) -> Bound<'py, PyArr
 
 /// A flat interleaved field (x0, y0, x1, …) as (n, 2).
 pub(crate) fn field_to_py<'py>(py: Python<'py>, u: &[f64]) -> Bound<'py, PyArray2<f64>> {
-    Array2::from_shape_fn((u.len() / 2, 2), |(i, j)| u[2 * i + j]).into_pyarray(py)
+    field_rows_to_py(py, u, 2)
+}
+
+/// A flat interleaved field of `dim` components per node as (n, dim).
+pub(crate) fn field_rows_to_py<'py>(py: Python<'py>, u: &[f64], dim: usize) -> Bound<'py, PyArray2<f64>> {
+    Array2::from_shape_fn((u.len() / dim, dim), |(i, j)| u[dim * i + j]).into_pyarray(py)
 }
 
 /// A sequence of equally shaped nalgebra matrices as (T, rows, cols).

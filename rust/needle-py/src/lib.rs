@@ -3,8 +3,8 @@
 
 use needle_core::observation::Sensor;
 use needle_core::{
-    ACTUATION_NAMES, FD_STEPS, MAX_NODES, MAX_THREADS, MAX_TRIANGLES, PARAMETER_NAMES, PERSISTENT_NAMES,
-    UNCERTAINTY_NAMES,
+    ACTUATION_NAMES, FD_STEPS, MAX_NODES, MAX_TETRAHEDRA, MAX_THREADS, MAX_TRIANGLES, PARAMETER_NAMES,
+    PERSISTENT_NAMES, UNCERTAINTY_NAMES,
 };
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -40,6 +40,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     check_thread_count()?;
     m.add_function(wrap_pyfunction!(fem::mesh_polygon, m)?)?;
     m.add_function(wrap_pyfunction!(fem::solve_static, m)?)?;
+    m.add_function(wrap_pyfunction!(fem::solve_static_tetrahedra, m)?)?;
     m.add_class::<state::State>()?;
     m.add_class::<simulator::Simulator>()?;
     m.add_class::<results::Linearization>()?;
@@ -55,6 +56,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("SENSORS", Sensor::NAMES.to_vec())?;
     m.add("MAX_NODES", MAX_NODES)?;
     m.add("MAX_TRIANGLES", MAX_TRIANGLES)?;
+    m.add("MAX_TETRAHEDRA", MAX_TETRAHEDRA)?;
     m.add("MAX_THREADS", MAX_THREADS)?;
     let fd_steps = PyDict::new(m.py());
     for (name, step) in FD_STEPS.named() {
