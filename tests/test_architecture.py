@@ -36,7 +36,7 @@ LAYERS = [
 #: Inside a stage, its modules earliest first (``__init__`` re-exports and may import them all).
 MODULES = {
     "_util": ["arrays", "files", "toml", "geometry", "choices", "progress", "parallel", "cluster"],
-    "tissue": ["anatomy", "scene", "fem", "simulator"],
+    "tissue": ["anatomy", "mesh3d", "scene", "fem", "simulator"],
     "planning": ["planner"],
     "estimation": ["linearization", "lqg", "lqgmp", "controller", "probability", "constraints"],
     "systems": ["manipulation", "needle"],

@@ -9,7 +9,8 @@ tissue coupled with the needle that steps it.
 (4,)
 
 :class:`Scene` (``scene``) is plain validated data; :mod:`.anatomy` turns label images and mesh files
-into its polygons and meshes; :func:`solve_static` and :func:`mesh_polygon` (``fem``) are the
+into its polygons and meshes; :mod:`.mesh3d` makes the tetrahedral meshes of a 3-D tissue (a box, label
+volumes, tetra files) and the closed surfaces of masks; :func:`solve_static` and :func:`mesh_polygon` (``fem``) are the
 finite-element solve on its own; :class:`Simulator` (``simulator``) is the Rust needle–tissue step
 behind one Python facade, the only module that talks to the compiled core's simulator.
 """
@@ -24,6 +25,16 @@ from .anatomy import (
     read_mesh,
 )
 from .fem import mesh_polygon, solve_static
+from .mesh3d import (
+    LabelVolume,
+    Surface,
+    TetraMesh,
+    box_mesh,
+    load_mask,
+    mask_surface,
+    mesh_from_masks,
+    read_tetra_mesh,
+)
 from .scene import (
     MAX_MESH_NODES,
     Needle,
@@ -48,6 +59,7 @@ __all__ = [
     "DEFAULT_BAND_WIDTH",
     "LabelOutlines",
     "LabelSlice",
+    "LabelVolume",
     "MAX_MESH_NODES",
     "Needle",
     "Obstacle",
@@ -57,15 +69,22 @@ __all__ = [
     "Scene",
     "Simulator",
     "State",
+    "Surface",
     "Target",
+    "TetraMesh",
     "Tissue",
     "TissueMesh",
     "Uncertainty",
+    "box_mesh",
     "builtin_scene_names",
     "load_label_slice",
+    "load_mask",
+    "mask_surface",
+    "mesh_from_masks",
     "mesh_polygon",
     "outlines_from_labels",
     "read_mesh",
+    "read_tetra_mesh",
     "restored_simulator",
     "solve_static",
     "suite_scene_names",
