@@ -49,7 +49,7 @@ MODULES = {
         "cluster",
         "startup",
     ],
-    "tissue": ["anatomy", "scene", "fem", "simulator"],
+    "tissue": ["anatomy", "mesh3d", "scene", "fem", "simulator"],
     "planning": ["planner"],
     "estimation": ["linearization", "lqg", "lqgmp", "controller", "probability", "constraints"],
     "systems": ["manipulation", "needle"],
