@@ -15,7 +15,7 @@ runs give h_i = w_i f_i − β_k (w_i g_i − μ̂_g) and the estimate is the me
 * the proposal is φ itself (``"plain"``, ``"control_variate"``) or the defensive mixture
   q = α₀ φ + Σ_k α_k φ(· − ξ*_k) around the linear model's design points ξ*_k of its stage
   constraints and target (``"importance"``, ``"importance_control_variate"``), so that
-  w = 1/(α₀ + Σ α_k exp(ξ*_kᵀξ − |ξ*_k|²/2)) ≤ 1/α₀: bounded.
+  w = 1/(α₀ + Σ α_k exp(ξ*_kᵀξ − ‖ξ*_k‖²/2)) ≤ 1/α₀: bounded.
 
 The variance of the estimate is Σ_k n_k s²_k / N² + β̄² Var(μ̂_g) (s²_k the sample variance of h in
 batch k, β̄ the run-weighted mean of β_k) and the interval estimate ± z·se (the central limit; a
@@ -189,7 +189,7 @@ class MixtureProposal:
         return xi
 
     def log_weights(self, xi: NDArray[np.float64]) -> NDArray[np.float64]:
-        """ln φ(ξ)/q(ξ), (n,): −ln(α₀ + Σ α_k exp(ξ*_kᵀξ − |ξ*_k|²/2)); a ValueError if any
+        """ln φ(ξ)/q(ξ), (n,): −ln(α₀ + Σ α_k exp(ξ*_kᵀξ − ‖ξ*_k‖²/2)); a ValueError if any
         overflows (never a silent number)."""
         # Overflow is reported below as a ValueError, not as a warning and a number.
         with np.errstate(divide="ignore", over="ignore", invalid="ignore"):

@@ -25,7 +25,7 @@ The estimator's half-planes (model §7) give the failure regions' design points:
 t = 1 … T the half-planes aᵀx̄_t[:2] ≤ b that :class:`~needle_py.estimation.constraints.NeedleConstraints`
 builds around the a-priori distribution of x̄_t (obstacles swept along the cut, the tissue
 outline). Since x̄_t = C_t ξ is linear in ξ, each half-plane fails on {ξ : (C_tᵀa)ᵀξ > b}, whose
-design point (the most likely failing ξ) is ξ* = β c/|c|, c = C_tᵀa, β = b/|c|, with probability
+design point (the most likely failing ξ) is ξ* = β c/‖c‖, c = C_tᵀa, β = b/‖c‖, with probability
 Φ(−β) (first-order reliability, exact for a half-plane); the target's are those of its tangent
 half-planes at the directions where β is locally smallest.
 """
@@ -65,9 +65,9 @@ class DesignPoint:
     Attributes
     ----------
     xi : (d,)
-        ξ* = β c/|c|.
+        ξ* = β c/‖c‖.
     beta : float
-        Reliability index |ξ*| (signed: < 0 when the nominal run already fails it).
+        Reliability index ‖ξ*‖ (signed: < 0 when the nominal run already fails it).
     probability : float
         Φ(−β), the half-plane's failure probability under the nominal density.
     source : str
