@@ -145,6 +145,20 @@ def test_a_module_imports_only_earlier_stages(path: Path) -> None:
     assert not later, f"{module} imports {sorted(later)}, which come at or after it in the pipeline"
 
 
+def test_a_stage_lists_its_public_names_once() -> None:
+    """A stage's public names are its ``__init__``'s ``__all__`` (what the API reference reads); a
+    module inside a stage does not list them again, so that the two lists cannot drift apart."""
+    copies = []
+    for path in SOURCES:
+        if path.name == "__init__.py" or path.parent == PACKAGE:
+            continue  # a stage's own list, or a stage that is one module
+        for node in ast.parse(path.read_text(encoding="utf-8")).body:
+            targets = node.targets if isinstance(node, ast.Assign) else []
+            if any(isinstance(t, ast.Name) and t.id == "__all__" for t in targets):
+                copies.append(_dotted(path))
+    assert not copies, f"modules listing __all__ beside their stage's: {copies}"
+
+
 def test_only_the_simulator_facade_reaches_into_its_core() -> None:
     """``x._core`` (the compiled simulator behind a :class:`~needle_py.tissue.simulator.Simulator`) is
     read in ``tissue/simulator.py`` alone; every other module calls the facade's methods, which check

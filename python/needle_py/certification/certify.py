@@ -49,15 +49,6 @@ from ..tissue.simulator import Simulator
 from ..validation.montecarlo import MonteCarloRequest, chunks_of, run_chunk, wilson_interval
 from .linear import DesignPoint, LinearClosedLoop, linear_closed_loop
 
-__all__ = [
-    "CERTIFICATION_METHODS",
-    "CertificationResult",
-    "CertificationSettings",
-    "MixtureProposal",
-    "certify",
-    "mixture_proposal",
-]
-
 CertificationMethod = Literal["plain", "control_variate", "importance", "importance_control_variate"]
 CERTIFICATION_METHODS: tuple[CertificationMethod, ...] = (
     "plain",

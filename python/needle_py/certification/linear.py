@@ -47,8 +47,6 @@ from ..planning.planner import Plan
 from ..tissue.scene import Scene
 from ..tissue.simulator import Simulator
 
-__all__ = ["DesignPoint", "LinearClosedLoop", "linear_closed_loop"]
-
 #: Directions of the target's tangent half-planes searched for design points.
 _TARGET_DIRECTIONS = 32
 #: Rows of ξ propagated at once: small enough that numpy's matrix products stay single-threaded
