@@ -318,7 +318,6 @@ fn check_plan(sim: &Simulator, plan: &ClosedLoopPlan<'_>) -> Result<()> {
             format!("state size {n} is smaller than the reduced state (4)"),
         ));
     }
-    sim.check_state(start)?;
     sim.check_state(start)
 }
 
