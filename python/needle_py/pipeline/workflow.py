@@ -191,11 +191,13 @@ def _plan_system_under_uncertainty(
     s = settings
     sensor = _system_sensor(system, s.sensor)
     t_start = time.perf_counter()
-    if s.progress:
-        print(
-            f"planning {s.n_candidates} candidates in {type(system).__name__} (budget {s.time_budget_s:g} s)"
-        )
     assert s.planner is not None  # resolved by SystemPipelineSettings
+    if s.progress:
+        wall = "" if s.time_budget_s is None else f", {s.time_budget_s:g} s"
+        print(
+            f"planning {s.n_candidates} candidates in {type(system).__name__} "
+            f"(budget {s.planner.max_iterations} expansions{wall})"
+        )
     planning = plan_system(system, s.planner, s.seed)
     t_planning = time.perf_counter() - t_start
     result = evaluate_plans(

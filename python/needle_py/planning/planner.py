@@ -186,9 +186,10 @@ class PlannerSettings:
     ----------
     n_plans : int
         Plans wanted, >= 1.
-    time_budget_s : float
+    time_budget_s : float, optional
         Wall-time budget, s, > 0. The run ends when ``n_plans`` are found, the budget or
-        ``max_iterations`` is spent.
+        ``max_iterations`` is spent. None: no wall-clock limit (then ``max_iterations`` is
+        required): the run does the same work on any machine, so a seed gives the same plans.
     max_iterations : int, optional
         Expansions attempted at most, >= 1.
     n_controls : int
@@ -240,7 +241,7 @@ class PlannerSettings:
     """
 
     n_plans: int
-    time_budget_s: float
+    time_budget_s: float | None
     max_iterations: int | None = None
     n_controls: int = 2
     goal_bias: float = 0.15
@@ -257,11 +258,15 @@ class PlannerSettings:
     def __post_init__(self) -> None:
         integer("n_plans", self.n_plans, minimum=1)
         budget = self.time_budget_s
-        if not isinstance(budget, (int, float)) or not math.isfinite(budget) or budget <= 0:
+        if budget is not None and (
+            not isinstance(budget, (int, float)) or not math.isfinite(budget) or budget <= 0
+        ):
             raise ValueError(f"time_budget_s: must be a positive number of seconds, got {budget!r}")
         for name in ("max_iterations", "max_stages"):
             if getattr(self, name) is not None:
                 integer(name, getattr(self, name), minimum=1)
+        if budget is None and self.max_iterations is None:
+            raise ValueError("time_budget_s: None (no wall-clock limit) needs max_iterations")
         if not 0.0 <= self.goal_bias <= 1.0:
             raise ValueError(f"goal_bias: must be in [0, 1], got {self.goal_bias!r}")
         if not (isinstance(self.control_margin, (int, float)) and 0.0 <= self.control_margin < 1.0):
@@ -348,7 +353,8 @@ class RrtPlanner:
         bar = progress_bar(s.n_plans, "plans", "plan", s.progress)
         try:
             while len(plans) < s.n_plans and search.iterations < limit:
-                left = s.time_budget_s - (time.perf_counter() - t0)
+                budget = math.inf if s.time_budget_s is None else s.time_budget_s
+                left = budget - (time.perf_counter() - t0)
                 if left <= 0:
                     break
                 # In slices: Ctrl-C and the progress bar are served between them.
@@ -677,7 +683,8 @@ def save_plans(path: str | Path, plans: list[Plan], scene: Scene) -> Path:
     """Write plans to an ``.npz`` file (written whole or not at all).
 
     Format (version 1): ``meta`` is a JSON string with ``format``, ``scene_fingerprint``,
-    ``scene_name``, ``rigid`` and ``n_plans``; for each plan i, ``controls_i`` (T, 2) and
+    ``scene_name``, ``scene`` (:meth:`Scene.to_dict`, which :func:`plans_scene` rebuilds; files
+    written before it lack it), ``rigid`` and ``n_plans``; for each plan i, ``controls_i`` (T, 2) and
     ``reduced_i`` (T+1, 4). Full states are not stored: :func:`load_plans` re-simulates them, which
     is exact (the simulator is deterministic) and checked against ``reduced_i``.
     """
@@ -691,6 +698,7 @@ def save_plans(path: str | Path, plans: list[Plan], scene: Scene) -> Path:
         "format": PLANS_FORMAT,
         "scene_fingerprint": scene.fingerprint(),
         "scene_name": scene.name,
+        "scene": scene.to_dict(),
         "rigid": bool(rigid.pop()) if rigid else False,
         "n_plans": len(plans),
     }
@@ -710,13 +718,8 @@ def write_plans(path: Path, plans: Sequence[Plan], meta: dict[str, Any]) -> Path
     return path
 
 
-def load_plans(path: str | Path, sim: Simulator) -> list[Plan]:
-    """Read a plans file written by :func:`save_plans` for ``sim``'s scene and re-simulate each plan.
-
-    Raises ValueError if the file is not a plans file, belongs to another scene, or a replay does
-    not reproduce the stored nominal states.
-    """
-    path = Path(path)
+def _read_plans(path: Path) -> tuple[dict[str, Any], list[tuple[Any, Any]]]:
+    """A plans file's meta and its (controls, reduced) arrays, the format checked."""
     try:
         with np.load(path, allow_pickle=False) as data:
             meta = json.loads(str(data["meta"]))
@@ -727,6 +730,37 @@ def load_plans(path: str | Path, sim: Simulator) -> list[Plan]:
         raise ValueError(f"{path}: not a plans file ({err})") from None
     if meta.get("format") != PLANS_FORMAT:
         raise ValueError(f"{path}: plans format {meta.get('format')!r}, expected {PLANS_FORMAT}")
+    return meta, stored
+
+
+def plans_scene(path: str | Path) -> Scene:
+    """The scene a plans file was made for, rebuilt from the definition :func:`save_plans` records
+    and checked against its fingerprint; a ValueError naming ``scene`` when the file records only
+    the fingerprint (written before the definition was) and the scene is not the built-in one of
+    its name."""
+    path = Path(path)
+    meta, _ = _read_plans(path)
+    name, fingerprint = meta.get("scene_name"), meta.get("scene_fingerprint")
+    try:
+        if "scene" in meta:
+            scene = Scene.from_dict(meta["scene"], name=str(name))
+        else:
+            scene = Scene.builtin(str(name))
+    except ValueError:
+        scene = None
+    if scene is None or scene.fingerprint() != fingerprint:
+        raise ValueError(f"scene: {path} records scene {name!r} only by its fingerprint; give the scene file")
+    return scene
+
+
+def load_plans(path: str | Path, sim: Simulator) -> list[Plan]:
+    """Read a plans file written by :func:`save_plans` for ``sim``'s scene and re-simulate each plan.
+
+    Raises ValueError if the file is not a plans file, belongs to another scene, or a replay does
+    not reproduce the stored nominal states.
+    """
+    path = Path(path)
+    meta, stored = _read_plans(path)
     if meta["scene_fingerprint"] != sim.scene.fingerprint():
         raise ValueError(f"{path}: plans were made for scene {meta['scene_name']!r}, not for this scene")
     plans = []
