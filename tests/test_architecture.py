@@ -48,6 +48,7 @@ MODULES = {
         "parallel",
         "cluster",
         "startup",
+        "provenance",
     ],
     "tissue": ["anatomy", "mesh3d", "scene", "fem", "simulator"],
     "planning": ["planner"],

@@ -18,6 +18,7 @@ The whole method, on the default scene::
 from __future__ import annotations
 
 from ._util import startup  # noqa: F401  (first: the core's import-time check, see there)
+from ._util.provenance import VERSION
 from .contract import Outcome, System, check_system
 from .estimation import (
     Linearization,
@@ -49,7 +50,7 @@ from .systems import NeedleSystem
 from .tissue import Scene, Simulator, State, load_label_slice, read_mesh, solve_static
 from .validation import MonteCarloResult, monte_carlo
 
-__version__ = "0.2.0"
+__version__ = VERSION
 
 
 __all__ = [

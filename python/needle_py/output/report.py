@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import shlex
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -102,10 +103,14 @@ def result_dict(result: PipelineResult) -> dict[str, Any]:
     consistent, message = result.ranking()
     p = result.planning
     name, fingerprint = result.scene_identity()
+    scene: dict[str, Any] = {"name": name, "fingerprint": fingerprint}
+    if result.needle:
+        scene["definition"] = _needle_scene(result).to_dict()
     return {
         "format": {"name": "needle_py.result", "version": 1},
-        "scene": {"name": name, "fingerprint": fingerprint},
+        "scene": scene,
         "system": type(result.simulator).__name__,
+        "provenance": dict(result.provenance),
         "settings": dict(result.settings),
         "timings_s": dict(result.timings),
         "planning": {
@@ -145,6 +150,31 @@ def _needle_scene(result: PipelineResult) -> Scene:
     if not isinstance(result.scene, Scene):
         raise ValueError(f"result.scene: a needle run's is its Scene, got {type(result.scene).__name__}")
     return result.scene
+
+
+def _provenance_lines(result: PipelineResult) -> list[str]:
+    """The report's provenance section: version, commit, command line and the complete settings."""
+    p = result.provenance
+    command = p.get("command")
+    return [
+        "## Provenance",
+        "",
+        f"needle_py {p.get('version')}, "
+        + (f"commit `{p['commit']}`" if p.get("commit") else "not from a git checkout")
+        + f", Python {p.get('python')}.",
+        f"Command: `{shlex.join(command)}`." if command else "Run from Python (no command line).",
+        *(
+            ["Repeat it: `needle-plan run --config DIR/result.json` (the result.json beside this report)."]
+            if result.needle
+            else []
+        ),
+        "",
+        "Settings (as in `result.json`):",
+        "",
+        "```json",
+        json.dumps(result.settings, indent=1, allow_nan=False),
+        "```",
+    ]
 
 
 def report_markdown(result: PipelineResult, files: dict[str, Path]) -> str:
@@ -247,6 +277,7 @@ def report_markdown(result: PipelineResult, files: dict[str, Path]) -> str:
                 + ".",
             ]
         lines += ["", f"Ranking: {message}." if consistent else f"**Ranking: {message}.**"]
+    lines += ["", *_provenance_lines(result)]
     if files:
         lines += ["", "## Files", "", *[f"- `{p.name}`" for p in files.values()], "- `result.json`"]
     for key, title in (

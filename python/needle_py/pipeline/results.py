@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from .._util.provenance import provenance
 from ..contract import System
 from ..estimation.controller import PlanController
 from ..estimation.probability import ProbabilityResult
@@ -20,9 +21,12 @@ from ..validation.montecarlo import MonteCarloResult
 #: Fields of ``result.json`` (``candidates[i]`` entries in :data:`CANDIDATE_FIELDS`).
 RESULT_FIELDS: dict[str, str] = {
     "format": '"needle_py.result", version 1',
-    "scene": "name and fingerprint of the scene (sha256 of its canonical form); for a System those of its "
-    "``scene`` attribute when it has a name and a fingerprint(), else the system's class name and a "
-    "null fingerprint",
+    "scene": "name and fingerprint of the scene (sha256 of its canonical form) and, for a needle scene, "
+    "its definition (Scene.to_dict, what `needle-plan run --config` rebuilds it from); for a System "
+    "the name and fingerprint of its ``scene`` attribute when it has them, else the system's class "
+    "name and a null fingerprint",
+    "provenance": "version (of needle_py), commit (of its git checkout, null when installed), python, "
+    "command (the needle-plan command line as a list of words, null for a run from Python)",
     "system": "class name of the simulator: Simulator (the needle) or the System's",
     "settings": "what the run was asked for: dataclasses.asdict of its PipelineSettings / "
     "SystemPipelineSettings (EvaluationSettings for evaluate_plans), planner (the RRT's settings as run) "
@@ -90,6 +94,9 @@ class PipelineResult:
         The arguments of the run.
     simulator : Simulator or System
         What the plans were made, estimated and validated in.
+    provenance : dict
+        Where the run came from (:func:`~needle_py._util.provenance.provenance`; keys as in
+        :data:`RESULT_FIELDS`).
     """
 
     scene: Scene | Any | None
@@ -99,6 +106,7 @@ class PipelineResult:
     timings: dict[str, float]
     settings: dict[str, Any]
     simulator: Simulator | System = field(repr=False)
+    provenance: dict[str, Any] = field(default_factory=provenance, repr=False)
 
     @property
     def needle(self) -> bool:

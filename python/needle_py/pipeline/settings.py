@@ -14,6 +14,7 @@ here once and checked on construction (a ValueError naming the field):
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -101,17 +102,18 @@ class _Pipeline(_Estimation):
     """The options both pipelines share (documented by each subclass)."""
 
     n_candidates: int = 20
-    time_budget_s: float = 60.0
+    time_budget_s: float | None = 60.0
     seed: int = 0
     validate_top: int = 3
 
     def __post_init__(self) -> None:
         super().__post_init__()
         integer("n_candidates", self.n_candidates, minimum=1)
-        budget = real_number("time_budget_s", self.time_budget_s)
-        if not budget > 0:
-            raise ValueError(f"time_budget_s: must be a positive number of seconds, got {budget:g}")
-        object.__setattr__(self, "time_budget_s", budget)  # recorded as a float, as before
+        if self.time_budget_s is not None:  # None: the planner's max_iterations alone (checked there)
+            budget = real_number("time_budget_s", self.time_budget_s)
+            if not budget > 0:
+                raise ValueError(f"time_budget_s: must be a positive number of seconds, got {budget:g}")
+            object.__setattr__(self, "time_budget_s", budget)  # recorded as a float, as before
         seed_of(self.seed)
         integer("validate_top", self.validate_top, minimum=0)
         if self.mc_runs > 0 and self.validate_top < 1:
@@ -140,8 +142,9 @@ class PipelineSettings(_Pipeline):
     ----------
     n_candidates : int
         Distinct candidate plans wanted from the RRT, >= 1 (the planner's ``n_plans``).
-    time_budget_s : float
-        Planner's wall-time budget, s, > 0.
+    time_budget_s : float, optional
+        Planner's wall-time budget, s, > 0; None: no wall-clock limit, the search ends on
+        ``planner.max_iterations`` (required then), the same work on any machine.
     seed : int
         Seeds the planner, >= 0; the Monte-Carlo runs use ``seed + 1``.
     noise_model : {"persistent", "per_stage"}
@@ -207,6 +210,39 @@ class PipelineSettings(_Pipeline):
             progress=self.progress,
         )
         object.__setattr__(self, "planner", resolved)
+
+    @classmethod
+    def from_record(cls, record: Mapping[str, Any]) -> PipelineSettings:
+        """The settings a needle run's ``result.json`` records under ``settings``
+        (:func:`dataclasses.asdict` of these, plus ``refined``, which ``refinement`` says again):
+        what ``needle-plan run --config`` repeats. A key that is not a field is a ValueError naming it."""
+        if not isinstance(record, Mapping):
+            raise ValueError(f"settings: expected a table of settings, got {type(record).__name__}")
+        fields = {f.name for f in dataclasses.fields(cls)}
+        for key in record:
+            if key not in fields | {"refined"}:
+                raise ValueError(f"settings.{key}: not a setting of {cls.__name__}")
+        given = {k: v for k, v in record.items() if k in fields}
+        for key, kind in (("planner", PlannerSettings), ("refinement", RefinementSettings)):
+            table = given.get(key)
+            if table is not None:
+                if not isinstance(table, Mapping):
+                    raise ValueError(f"settings.{key}: expected a table, got {type(table).__name__}")
+                known = {f.name for f in dataclasses.fields(kind)}
+                unknown = sorted(set(table) - known)
+                if unknown:
+                    raise ValueError(f"settings.{key}.{unknown[0]}: not a setting of {kind.__name__}")
+                missing = [
+                    f.name
+                    for f in dataclasses.fields(kind)
+                    if f.name not in table
+                    and f.default is dataclasses.MISSING
+                    and f.default_factory is dataclasses.MISSING
+                ]
+                if missing:
+                    raise ValueError(f"settings.{key}.{missing[0]}: missing")
+                given[key] = kind(**table)
+        return cls(**given)
 
 
 @dataclass(frozen=True, kw_only=True)
