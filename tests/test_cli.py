@@ -65,3 +65,47 @@ def test_unusable_output_directory_exits_2(tmp_path, capsys) -> None:
     blocker.write_text("not a directory")
     assert main(["simulate", "--out", str(blocker / "sub")]) == 2
     assert "cannot create output directory" in capsys.readouterr().err
+
+
+def test_the_commit_is_read_from_the_checkout_without_running_git(tmp_path) -> None:
+    """``result.json``'s provenance.commit: HEAD through a branch, packed refs, a worktree's
+    ``.git`` file, a detached HEAD; None for an installed package (no pyproject.toml and python/
+    beside it) even inside another repository, and for a checkout without git files."""
+    import shutil
+    import subprocess
+    from pathlib import Path
+
+    from needle_py._util import provenance
+
+    a, b, c = "a" * 40, "b" * 40, "c" * 40
+    root = tmp_path / "repo"
+    (root / "python" / "needle_py").mkdir(parents=True)
+    (root / "pyproject.toml").write_text("")
+    assert provenance.git_commit(root) is None
+    git = root / ".git"
+    (git / "refs" / "heads").mkdir(parents=True)
+    (git / "HEAD").write_text("ref: refs/heads/main\n")
+    (git / "packed-refs").write_text(f"# pack-refs with: peeled\n{a} refs/heads/main\n")
+    assert provenance.git_commit(root) == a
+    (git / "refs" / "heads" / "main").write_text(b + "\n")
+    assert provenance.git_commit(root) == b
+    worktree = tmp_path / "wt"
+    shutil.copytree(root / "python", worktree / "python")
+    (worktree / "pyproject.toml").write_text("")
+    meta = git / "worktrees" / "wt"
+    meta.mkdir(parents=True)
+    (meta / "HEAD").write_text("ref: refs/heads/topic\n")
+    (meta / "commondir").write_text("../..\n")
+    (git / "refs" / "heads" / "topic").write_text(c + "\n")
+    (worktree / ".git").write_text(f"gitdir: {meta}\n")
+    assert provenance.git_commit(worktree) == c
+    (meta / "HEAD").write_text(a + "\n")
+    assert provenance.git_commit(worktree) == a
+    installed = root / "venv" / "site-packages"
+    installed.mkdir(parents=True)
+    assert provenance.git_commit(installed) is None
+    # this package's own checkout, against git itself
+    here = Path(provenance.__file__).resolve().parents[3]
+    if shutil.which("git") and (here / ".git").exists():
+        head = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True)
+        assert provenance.git_commit() == head.stdout.strip()

@@ -181,3 +181,170 @@ def test_aim_inside_is_refused_for_the_manipulation(tmp_path, capsys) -> None:
             err == f"needle-plan: error: {flag}: only for needle scenes, not for the manipulation scenario"
         ), err
         assert not (tmp_path / "o").exists()
+
+
+# -- one set of conventions (issue 31): misspellings, --version, the sensor's default ----------------
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["rnu", "small"], "invalid choice: 'rnu' (did you mean 'run'?)"),
+        (["plan", "small", "--n-plan", "2"], "unrecognized option --n-plan (did you mean '--n-plans'?)"),
+        # an abbreviation is not taken for the option it abbreviates (it was: --n-plan 2 ran 20 plans)
+        (["plan", "small", "--budg", "1"], "unrecognized option --budg (did you mean '--budget'?)"),
+        (["scene", "from-label", "x.npy"], "invalid choice: 'from-label' (did you mean 'from-labels'?)"),
+        (["run", "small", "--noise-model", "persistant"], "(did you mean 'persistent'?)"),
+    ],
+)
+def test_misspellings_are_one_line_with_a_suggestion_before_any_work(
+    args, needle, tmp_path, capsys, monkeypatch
+):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as stop:
+        main(args)
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and err.count("\n") == 1 and needle in err, err
+    assert not list(tmp_path.iterdir())  # nothing planned, nothing written
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["simulate", "smal"], "no built-in scene 'smal' (did you mean 'small'?)"),
+        (["experiment", "acuracy"], "unknown experiment 'acuracy' (did you mean 'accuracy'?)"),
+    ],
+)
+def test_misspelt_scene_and_experiment_names_get_a_suggestion(args, needle, tmp_path, capsys) -> None:
+    assert main([*args, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and needle in err, err
+
+
+def test_version_is_the_package_version(capsys) -> None:
+    import tomllib
+    from pathlib import Path
+
+    import needle_py
+
+    with pytest.raises(SystemExit) as stop:
+        main(["--version"])
+    assert stop.value.code == 0
+    pyproject = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())
+    assert capsys.readouterr().out == f"needle-plan {pyproject['project']['version']}\n"
+    assert needle_py.__version__ == pyproject["project"]["version"]
+
+
+@pytest.mark.parametrize("command", ["demo", "run", "evaluate"])
+def test_the_sensor_help_names_the_real_default(command, capsys) -> None:
+    from needle_py._util.choices import DEFAULT_SENSOR
+    from needle_py.pipeline.settings import PipelineSettings
+
+    with pytest.raises(SystemExit):
+        main([command, "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert PipelineSettings().sensor == DEFAULT_SENSOR
+    assert f"{DEFAULT_SENSOR} (the default for needle scenes)" in text, text
+
+
+# -- an iteration budget: the same plans on any machine ----------------------------------------------
+
+
+def _controls(path) -> list:
+    import numpy as np
+
+    with np.load(path) as data:
+        return [data[k] for k in sorted(data.files) if k.startswith("controls_")]
+
+
+def test_max_iterations_alone_gives_the_same_plans_on_a_slow_machine(tmp_path, capsys, monkeypatch) -> None:
+    """Small scene, seed 3: 250 expansions find 1 of 3 plans (0.8 s). With --max-iterations and no
+    --budget there is no wall-time limit, so a machine 10,000 times slower (a clock that runs that
+    fast) does the same search; two wall budgets that both suffice change nothing either."""
+    import numpy as np
+
+    args = ["plan", "small", "--n-plans", "3", "--max-iterations", "250", "--seed", "3"]
+
+    def plan(name: str, *extra: str) -> tuple[list, str]:
+        assert main([*args, *extra, "-o", str(tmp_path / name)]) == 0
+        out = capsys.readouterr().out
+        return _controls(tmp_path / name), out.split(" expansions")[0].rsplit("(", 1)[1]
+
+    reference, expansions = plan("a.npz")
+    assert expansions == "250" and len(reference) == 1
+    runs = [plan("b.npz", "--budget", "100"), plan("c.npz", "--budget", "1000")]
+    real = planning.time.perf_counter
+    monkeypatch.setattr(planning.time, "perf_counter", lambda: 1e4 * real())
+    runs.append(plan("slow.npz"))
+    monkeypatch.undo()
+    for controls, done in runs:
+        assert done == "250" and len(controls) == len(reference)
+        assert all(np.array_equal(x, y) for x, y in zip(controls, reference, strict=True))
+
+
+# -- evaluate's scene; provenance and repeating a run from its result.json ---------------------------
+
+
+@pytest.fixture
+def no_figures(monkeypatch) -> None:
+    """The pipeline commands without their figures (seconds of matplotlib the tests here need not)."""
+    from needle_py.output import report
+
+    monkeypatch.setattr(report, "save_figures", lambda result, out: {})
+
+
+def test_evaluate_uses_the_scene_its_plans_file_records(tmp_path, capsys, no_figures) -> None:
+    plans = tmp_path / "p.npz"
+    assert main(["plan", "small", "--n-plans", "1", "--max-iterations", "300", "-o", str(plans)]) == 0
+    assert main(["evaluate", str(plans), "--runs", "0", "--out", str(tmp_path / "e")]) == 0
+    assert json.loads((tmp_path / "e" / "result.json").read_text())["scene"]["name"] == "small"
+    capsys.readouterr()
+    # the old spelling still works, with a warning; a scene the plans were not made for is refused
+    assert (
+        main(["evaluate", str(plans), "--scene", "small", "--runs", "0", "--out", str(tmp_path / "f")]) == 0
+    )
+    assert "--scene is deprecated" in capsys.readouterr().err
+    assert main(["evaluate", str(plans), "default", "--out", str(tmp_path / "g")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "plans were made for scene 'small'" in err, err
+
+
+def test_a_run_records_its_provenance_and_repeats_from_its_result_json(tmp_path, capsys, no_figures) -> None:
+    import numpy as np
+
+    import needle_py
+
+    first, again, changed = tmp_path / "first", tmp_path / "again", tmp_path / "changed"
+    command = ["run", "small", "--n-plans", "2", "--max-iterations", "300", "--runs", "0", "--seed", "4"]
+    assert main([*command, "--out", str(first)]) == 0
+    data = json.loads((first / "result.json").read_text())
+    assert data["provenance"]["version"] == needle_py.__version__
+    assert data["provenance"]["command"] == ["needle-plan", *command, "--out", str(first)]
+    report_md = (first / "report.md").read_text()
+    assert "## Provenance" in report_md and "--max-iterations 300" in report_md
+    assert f'"n_controls": {data["settings"]["planner"]["n_controls"]}' in report_md
+    assert main(["run", "--config", str(first / "result.json"), "--out", str(again)]) == 0
+    repeated = json.loads((again / "result.json").read_text())
+    assert repeated["settings"] == data["settings"] and repeated["scene"] == data["scene"]
+    plans = _controls(first / "plans.npz")
+    assert plans  # seed 4: one plan in the 300 expansions
+    assert all(np.array_equal(x, y) for x, y in zip(plans, _controls(again / "plans.npz"), strict=True))
+    # a setting no switch sets comes from the file, a switch given replaces the recorded value
+    data["settings"]["planner"]["n_controls"] = 3
+    (first / "result.json").write_text(json.dumps(data))
+    # (exit 1 if these settings find no plan: result.json records them either way)
+    assert main(["run", "--config", str(first / "result.json"), "--seed", "5", "--out", str(changed)]) in (
+        0,
+        1,
+    )
+    settings = json.loads((changed / "result.json").read_text())["settings"]
+    assert settings["planner"]["n_controls"] == 3 and settings["seed"] == 5
+    assert {k: v for k, v in settings.items() if k not in ("planner", "seed")} == {
+        k: v for k, v in data["settings"].items() if k not in ("planner", "seed")
+    }
+    capsys.readouterr()
+    data["settings"]["bogus"] = 1
+    (first / "result.json").write_text(json.dumps(data))
+    assert main(["run", "--config", str(first / "result.json"), "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "settings.bogus: not a setting of PipelineSettings" in err, err

@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import difflib
+import json
 import math
 import os
 import sys
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -23,15 +26,77 @@ class UserError(Exception):
     """Bad input from the user: reported in one line, exit code 2."""
 
 
+def did_you_mean(word: str, choices: Iterable[str]) -> str:
+    """ " (did you mean 'x'?)" for the choice nearest a misspelt ``word``, or "" when none is near."""
+    near = difflib.get_close_matches(word, list(choices), n=1, cutoff=0.6)
+    return f" (did you mean {near[0]!r}?)" if near else ""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with abbreviated options refused (``--n-plan 2`` is not ``--n-plans 2``), a "did you
+    mean" for a misspelt subcommand, choice or option, and its errors in one line, exit code 2."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
+
+    def _check_value(self, action: argparse.Action, value: Any) -> None:
+        if action.choices is not None and value not in action.choices:
+            choices = ", ".join(map(str, action.choices))
+            raise argparse.ArgumentError(
+                action,
+                f"invalid choice: {value!r}{did_you_mean(str(value), action.choices)}; choose from {choices}",
+            )
+
+    def parse_known_args(self, args: Any = None, namespace: Any = None) -> Any:
+        # Every parser of the command line refuses what it does not know, a subcommand's parser
+        # too: only it knows its options, so only it can suggest one.
+        parsed, extras = super().parse_known_args(args, namespace)
+        if extras:
+            options = [o for a in self._actions for o in a.option_strings]
+            word = extras[0]
+            if word.startswith("-"):
+                self.error(f"unrecognized option {word}{did_you_mean(word.split('=')[0], options)}")
+            self.error(f"unrecognized argument {word!r}")
+        return parsed, extras
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message}; see {self.prog} --help\n")
+
+
 def _load_scene(arg: str | None) -> Scene:
     if arg is None:
         return Scene.default()
     path = Path(arg)
     if path.suffix != ".toml" and not path.exists():
+        from ..tissue.scene import builtin_scene_names
+
+        names = builtin_scene_names()
+        if arg not in names:
+            raise UserError(
+                f"no built-in scene {arg!r}{did_you_mean(arg, names)}; built-in: {', '.join(names)}, "
+                "or give a .toml file"
+            )
         return Scene.builtin(arg)  # a built-in scene by name, e.g. "walled"
     if not path.is_file():
         raise UserError(f"scene file not found: {arg}")
     return Scene.from_toml(path)
+
+
+def _scene_argument(args: argparse.Namespace) -> str | None:
+    """The scene of ``evaluate`` and ``experiment``: their positional SCENE, or the ``--scene`` they
+    took before it (still accepted, with a deprecation warning)."""
+    old = getattr(args, "scene_option", None)
+    if old is None:
+        return args.scene
+    if args.scene is not None:
+        raise UserError("--scene: give the scene once, as the positional argument")
+    print(
+        f"needle-plan: warning: --scene is deprecated; give the scene as the positional argument "
+        f"(needle-plan {args.command} ... {old})",
+        file=sys.stderr,
+    )
+    return str(old)
 
 
 def _load_controls(path_arg: str) -> np.ndarray:
@@ -190,8 +255,25 @@ def _run_pipeline(scene: Scene, args: argparse.Namespace) -> int:
     with _executor(args) as executor:
         result = plan_under_uncertainty(scene, settings, executor=executor)
     _summary(result)
-    _save(result, out)
+    _save(_with_command(result, args), out)
     return 0 if result.candidates else 1
+
+
+def _with_command(result: Any, args: argparse.Namespace) -> Any:
+    """``result`` with the command line in its provenance."""
+    return dataclasses.replace(result, provenance={**result.provenance, "command": args.command_line})
+
+
+#: The planner's wall-time budget when neither --budget nor --max-iterations is given, s.
+DEFAULT_BUDGET_S = 60.0
+
+
+def _time_budget(args: argparse.Namespace) -> float | None:
+    """The planner's wall-time budget: --budget; without it, none when --max-iterations is given
+    (the search then does the same work on any machine), else DEFAULT_BUDGET_S."""
+    if args.budget is not None:
+        return float(args.budget)
+    return None if args.max_iterations is not None else DEFAULT_BUDGET_S
 
 
 def _shared_switches(args: argparse.Namespace) -> dict[str, Any]:
@@ -211,16 +293,32 @@ def _pipeline_settings(args: argparse.Namespace) -> Any:
     """The :class:`~needle_py.pipeline.settings.PipelineSettings` of the switches; those not given
     (None) keep the settings' defaults."""
     from ..pipeline.settings import PipelineSettings
+    from ..planning.planner import PlannerSettings
     from ..refinement.sequential_convex import RefinementSettings
 
+    # With --config, the recorded settings, the switches given replacing theirs (see _config_defaults).
+    base: PipelineSettings | None = getattr(args, "config_settings", None)
+    budget = _time_budget(args)
+    limits = {"n_plans": args.n_plans, "time_budget_s": budget, "max_iterations": args.max_iterations}
+    planner = (
+        PlannerSettings(**limits)
+        if base is None or base.planner is None
+        else dataclasses.replace(base.planner, **limits)
+    )
+    refinement = None
+    if args.refine:
+        refinement = (
+            base.refinement
+            if base is not None and base.refinement is not None
+            else RefinementSettings(noise_model=args.noise_model)
+        )
     given = {"sensor": args.sensor, "solver": args.solver, "aim_inside": args.aim_inside}
     return PipelineSettings(
         n_candidates=args.n_plans,
-        time_budget_s=args.budget,
+        time_budget_s=budget,
         rigid_planning=args.rigid,
-        refinement=RefinementSettings(noise_model=args.noise_model)
-        if getattr(args, "refine", False)
-        else None,
+        planner=planner,
+        refinement=refinement,
         **_shared_switches(args),
         **{k: v for k, v in given.items() if v is not None},
     )
@@ -231,10 +329,72 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    config_scene = getattr(args, "config_scene", None)
+    if args.scene is None:
+        if config_scene is None:
+            raise UserError("SCENE: give a scene (a TOML file or a built-in name) or --config RESULT_JSON")
+        return _run_pipeline(config_scene, args)
     manipulation = _load_manipulation(args.scene)
     if manipulation is not None:
+        if config_scene is not None:
+            raise UserError("--config: only for needle scenes, not for the manipulation scenario")
         return _run_manipulation(manipulation, args)
     return _run_pipeline(_load_scene(args.scene), args)
+
+
+#: ``run``'s switches and the recorded settings (``result.json``'s ``settings``) they set.
+_CONFIG_SWITCHES = {
+    "n_plans": "n_candidates",
+    "budget": "time_budget_s",
+    "seed": "seed",
+    "runs": "mc_runs",
+    "top": "validate_top",
+    "noise_model": "noise_model",
+    "mc_mode": "mc_mode",
+    "sensor": "sensor",
+    "solver": "solver",
+    "aim_inside": "aim_inside",
+    "rigid": "rigid_planning",
+}
+
+
+def _config_defaults(arg: str) -> dict[str, Any]:
+    """``run --config RESULT_JSON``: the defaults of ``run``'s switches from the settings a needle
+    run recorded, the complete settings (``config_settings``, for those no switch sets) and the
+    scene rebuilt from its definition (``config_scene``); switches given replace them."""
+    from ..pipeline.settings import PipelineSettings
+
+    path = Path(arg)
+    if not path.is_file():
+        raise UserError(f"--config: file not found: {arg}")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        raise UserError(f"--config: cannot read {arg} ({err})") from None
+    if not isinstance(data, dict) or data.get("format", {}).get("name") != "needle_py.result":
+        raise UserError(f"--config: {arg} is not a needle_py result.json")
+    if data.get("system") != "Simulator":
+        raise UserError(f"--config: {arg} is a run of {data.get('system')}, not of a needle scene")
+    scene_record = data.get("scene", {})
+    if "definition" not in scene_record:
+        raise UserError(
+            f"--config: {arg} does not record its scene's definition (written by an older version)"
+        )
+    try:
+        settings = PipelineSettings.from_record(data.get("settings", {}))
+        scene = Scene.from_dict(scene_record["definition"], name=str(scene_record.get("name", "scene")))
+    except ValueError as err:
+        raise UserError(f"--config: {arg}: {err}") from None
+    if scene.fingerprint() != scene_record.get("fingerprint"):
+        raise UserError(f"--config: {arg}: scene.definition does not match scene.fingerprint")
+    assert settings.planner is not None  # resolved by PipelineSettings
+    return {
+        **{switch: getattr(settings, name) for switch, name in _CONFIG_SWITCHES.items()},
+        "max_iterations": settings.planner.max_iterations,
+        "refine": settings.refinement is not None,
+        "config_settings": settings,
+        "config_scene": scene,
+    }
 
 
 #: The built-in name of the planar tissue manipulation scenario (``needle-plan run manipulation``).
@@ -301,16 +461,19 @@ def _run_manipulation(scene: Any, args: argparse.Namespace) -> int:
         raise UserError(str(err)) from None
     out = _output_dir(args.out, pipeline=True)
     with _executor(args) as executor:
+        options = dict(MANIPULATION_PLANNER_OPTIONS)
+        if args.max_iterations is not None:
+            options["max_iterations"] = args.max_iterations
         settings = SystemPipelineSettings(
             n_candidates=args.n_plans,
-            time_budget_s=args.budget,
+            time_budget_s=_time_budget(args),
             sensor=args.sensor,
-            planner=SystemPlannerSettings(**MANIPULATION_PLANNER_OPTIONS),
+            planner=SystemPlannerSettings(**options),
             **_shared_switches(args),
         )
         result = plan_under_uncertainty(system, settings, executor=executor)
     _summary(result)
-    _save(result, out)
+    _save(_with_command(result, args), out)
     return 0 if result.candidates else 1
 
 
@@ -320,9 +483,18 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from ..planning.planner import load_plans
     from ..tissue.simulator import Simulator
 
-    scene = _load_scene(args.scene)
+    scene_arg = _scene_argument(args)
     if not Path(args.plans).is_file():
         raise UserError(f"plans file not found: {args.plans}")
+    if scene_arg is not None:
+        scene = _load_scene(scene_arg)
+    else:  # the scene the plans file records
+        from ..planning.planner import plans_scene
+
+        try:
+            scene = plans_scene(args.plans)
+        except ValueError as err:
+            raise UserError(f"SCENE: {err}") from None
     out = _output_dir(args.out, pipeline=True)
     sim = Simulator(scene)
     try:
@@ -333,7 +505,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         settings = EvaluationSettings(sensor=args.sensor, solver=args.solver, **_shared_switches(args))
         result = evaluate_plans(sim, plans, settings, executor=executor)
     _summary(result)
-    _save(result, out)
+    _save(_with_command(result, args), out)
     return 0
 
 
@@ -341,8 +513,12 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     from .experiments import EXPERIMENTS, run_experiment
 
     if args.name not in EXPERIMENTS:
-        raise UserError(f"unknown experiment {args.name!r}; choose from {', '.join(EXPERIMENTS)}")
-    scene = _load_scene(args.scene) if args.scene else None
+        raise UserError(
+            f"unknown experiment {args.name!r}{did_you_mean(args.name, EXPERIMENTS)}; "
+            f"choose from {', '.join(EXPERIMENTS)}"
+        )
+    scene_arg = _scene_argument(args)
+    scene = _load_scene(scene_arg) if scene_arg else None
     out = _output_dir(args.out or f"out/experiment-{args.name}")
     options = {
         k: v
@@ -409,7 +585,9 @@ def cmd_plan(args: argparse.Namespace) -> int:
     scene = _load_scene(args.scene)
     out = _output_file(args.output, ".npz", "--output")
     aim = {} if args.aim_inside is None else {"aim_inside": args.aim_inside}
-    settings = PlannerSettings(args.n_plans, args.budget, progress=True, **aim)
+    settings = PlannerSettings(
+        args.n_plans, _time_budget(args), max_iterations=args.max_iterations, progress=True, **aim
+    )
     result = plan_candidates(scene, settings, seed=args.seed, rigid=args.rigid)
     print(
         f"{result.message} in {result.time_used:.1f} s ({result.iterations} expansions, {result.tree_size} nodes "
@@ -534,7 +712,7 @@ def cmd_scene_from_labels(args: argparse.Namespace) -> int:
         raise UserError(f"FILE: expected a .nii, .nii.gz or .npy label image, got {args.file}")
     if not source.is_file():
         raise UserError(f"FILE: not found: {args.file}")
-    out = _output_file(args.output, ".toml", "-o")
+    out = _output_file(args.output, ".toml", "--output")
     figure = out.with_suffix(".png")
     obstacles = _obstacle_labels(args.obstacle)
     entry = _numbers(args.entry, "--entry", 2)
@@ -570,7 +748,7 @@ def cmd_scene_from_labels(args: argparse.Namespace) -> int:
         save_labels_figure(figure, labels, spacing, origin, scene)
         scene.to_toml(out)
     except OSError as err:
-        raise UserError(f"-o: cannot write {args.output}: {err.strerror or err}") from None
+        raise UserError(f"--output: cannot write {args.output}: {err.strerror or err}") from None
     t = scene.tissue
     assert scene.target.polygon is not None  # Scene.from_labels builds a polygon target
     print(
@@ -615,7 +793,8 @@ def _pipeline_options(p: argparse.ArgumentParser, runs: int = 2000, top: int | N
         "--sensor",
         choices=("tissue", "world", "image"),
         default=None,
-        help="imaging model: tissue (the needle's default) or world; image (the manipulation's, its default)",
+        help="imaging model: world (the default for needle scenes) or tissue; image for the "
+        "manipulation scenario (its default)",
     )
     p.add_argument(
         "--solver",
@@ -664,9 +843,26 @@ def _cluster_options(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _budget_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--budget",
+        type=float,
+        default=None,
+        help=f"planner wall-time budget, s (default {DEFAULT_BUDGET_S:g}; none with --max-iterations alone)",
+    )
+    p.add_argument(
+        "--max-iterations",
+        type=int,
+        default=None,
+        metavar="N",
+        help="planner expansions at most; without --budget the search has no wall-time limit, so the "
+        "same seed gives the same plans on any machine",
+    )
+
+
 def _planning_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--n-plans", type=int, default=20, help="candidate plans wanted (default 20)")
-    p.add_argument("--budget", type=float, default=60.0, help="planner time budget, s (default 60)")
+    _budget_options(p)
     p.add_argument(
         "--rigid", action="store_true", help="plan and estimate ignoring deformation (the baseline)"
     )
@@ -687,12 +883,36 @@ def _aim_option(p: argparse.ArgumentParser) -> None:
     )
 
 
-def build_parser() -> argparse.ArgumentParser:
-    common = argparse.ArgumentParser(add_help=False)
+#: The top-level help's account of the conventions every command follows.
+CONVENTIONS = """\
+conventions:
+  SCENE      a positional argument of every command that takes a scene (run SCENE, plan [SCENE],
+             simulate [SCENE], evaluate PLANS [SCENE], experiment NAME [SCENE]): a TOML file or
+             a built-in name; evaluate defaults to the scene its plans file records
+  -o/--output FILE   the one file a command writes (plan, scene from-labels)
+  --out DIR          the directory of a command that writes several (demo, run, evaluate,
+                     experiment, simulate)
+  --seed N --max-iterations N   reproducible plans: an iteration budget without --budget
+                     does the same work on any machine
+  run --config DIR/result.json  repeats a run (switches given replace the recorded ones)
+"""
+
+
+def build_parser(run_defaults: dict[str, Any] | None = None) -> argparse.ArgumentParser:
+    """The command line's parser; ``run_defaults`` replace ``run``'s defaults (``--config``)."""
+    from .. import __version__
+
+    common = _Parser(add_help=False)
     common.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     common.add_argument("--jobs", type=int, default=None, help="worker threads (default: all cores)")
-    parser = argparse.ArgumentParser(prog="needle-plan", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = _Parser(
+        prog="needle-plan",
+        description=__doc__,
+        epilog=CONVENTIONS,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
 
     demo = sub.add_parser(
         "demo", parents=[common], help="the whole pipeline on the default scene (a few minutes)"
@@ -706,15 +926,23 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", parents=[common], help="the whole pipeline on a scene")
     run.add_argument(
         "scene",
+        nargs="?",
         help="scene TOML file or built-in scene name; 'manipulation' (the planar tissue "
         "manipulation scenario, the manipulation extra) or a TOML file "
-        'with kind = "manipulation"',
+        'with kind = "manipulation" (default with --config: the recorded scene)',
+    )
+    run.add_argument(
+        "--config",
+        metavar="RESULT_JSON",
+        default=None,
+        help="repeat a needle run: its result.json's scene and complete settings (the switches "
+        "given replace the recorded ones)",
     )
     _planning_options(run)
     _pipeline_options(run)
     _cluster_options(run)
     run.add_argument("--out", default="out/run", help="output directory (default out/run)")
-    run.set_defaults(func=cmd_run)
+    run.set_defaults(func=cmd_run, **(run_defaults or {}))
 
     plan = sub.add_parser(
         "plan", parents=[common], help="plan candidate insertions with the RRT through the deforming tissue"
@@ -726,14 +954,20 @@ def build_parser() -> argparse.ArgumentParser:
         "-o", "--output", default="plans.npz", help="plans file to write (.npz; default plans.npz)"
     )
     plan.add_argument("--n-plans", type=int, default=20, help="distinct plans wanted (default 20)")
-    plan.add_argument("--budget", type=float, default=60.0, help="time budget, s (default 60)")
+    _budget_options(plan)
     plan.add_argument("--rigid", action="store_true", help="plan ignoring deformation (the baseline)")
     _aim_option(plan)
     plan.set_defaults(func=cmd_plan)
 
     ev = sub.add_parser("evaluate", parents=[common], help="estimate and validate the plans of a plans file")
-    ev.add_argument("plans", help="plans file (.npz, from `needle-plan plan`)")
-    ev.add_argument("--scene", help="scene the plans were made for (default: the default scene)")
+    ev.add_argument("plans", help="plans file (.npz, from `needle-plan plan` or `run`)")
+    ev.add_argument(
+        "scene",
+        nargs="?",
+        help="scene TOML file or built-in name the plans were made for (default: the one the plans "
+        "file records)",
+    )
+    ev.add_argument("--scene", dest="scene_option", help=argparse.SUPPRESS)  # before the positional
     _pipeline_options(ev, top=None)
     _cluster_options(ev)
     ev.add_argument("--out", default="out/evaluate", help="output directory (default out/evaluate)")
@@ -745,7 +979,8 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument(
         "name", help="accuracy, deformation, selection, noise-model, softness, sensor, refinement or suite"
     )
-    ex.add_argument("--scene", help="scene TOML file or built-in name (default: the default scene)")
+    ex.add_argument("scene", nargs="?", help="scene TOML file or built-in name (default: the default scene)")
+    ex.add_argument("--scene", dest="scene_option", help=argparse.SUPPRESS)  # before the positional
     ex.add_argument("--n-plans", type=int, default=None, help="candidate plans (default: the experiment's)")
     ex.add_argument(
         "--runs", type=int, default=None, help="Monte-Carlo runs per plan (default: the experiment's)"
@@ -765,7 +1000,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="SENSOR[,SENSOR]",
         help="accuracy only: the controllers' imaging, tissue and/or world, comma-separated, one table "
-        "each (default tissue)",
+        "each (default tissue, the paper's tables; the run commands' --sensor defaults to world)",
     )
     ex.add_argument("--out", default=None, help="output directory (default out/experiment-NAME)")
     _cluster_options(ex)
@@ -788,7 +1023,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.set_defaults(func=cmd_simulate)
 
     scene_cmd = sub.add_parser("scene", help="make scenes")
-    scene_sub = scene_cmd.add_subparsers(dest="scene_command", required=True)
+    scene_sub = scene_cmd.add_subparsers(dest="scene_command", required=True, parser_class=_Parser)
     fl = scene_sub.add_parser(
         "from-labels", help="a scene from a segmentation: a NIfTI label volume's slice or a .npy label image"
     )
@@ -842,7 +1077,13 @@ def build_parser() -> argparse.ArgumentParser:
 #: Most local Dask workers (--workers): one process each.
 _MAX_WORKERS = 256
 #: (option, attribute, smallest value) of the count options; an absent or None option is not checked.
-_COUNTS = (("--seed", "seed", 0), ("--n-plans", "n_plans", 1), ("--runs", "runs", 0), ("--top", "top", 1))
+_COUNTS = (
+    ("--seed", "seed", 0),
+    ("--n-plans", "n_plans", 1),
+    ("--runs", "runs", 0),
+    ("--top", "top", 1),
+    ("--max-iterations", "max_iterations", 1),
+)
 
 
 def _check_options(args: argparse.Namespace) -> None:
@@ -886,11 +1127,15 @@ def _check_options(args: argparse.Namespace) -> None:
             raise UserError(f"--{err}") from None
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+def main(argv: Sequence[str] | None = None) -> int:
+    words = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(words)
     rc = 1
     try:
+        if getattr(args, "config", None) is not None:
+            # Again, the recorded settings as run's defaults: the switches given replace them.
+            args = build_parser(_config_defaults(args.config)).parse_args(words)
+        args.command_line = ["needle-plan", *words]
         _check_options(args)
         if args.jobs is not None:
             # Read by rayon when its pool starts, which is at the first parallel call below.
