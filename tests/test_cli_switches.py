@@ -49,7 +49,7 @@ def test_bad_list_switches_are_one_line_naming_the_option_before_any_work(
 def _experiment_on_small(tmp_path, name: str, *options: str) -> dict:
     """``needle-plan experiment NAME`` on the small scene (budget 20 s); its result.json."""
     out = tmp_path / name
-    assert main(["experiment", name, "--scene", "small", "--budget", "20", *options, "--out", str(out)]) == 0
+    assert main(["experiment", name, "small", "--budget", "20", *options, "--out", str(out)]) == 0
     return json.loads((out / "result.json").read_text())
 
 

@@ -260,7 +260,6 @@ def test_the_command_line_on_local_workers_writes_the_local_numbers(tmp_path) ->
         args = [
             "experiment",
             "selection",
-            "--scene",
             "small",
             "--n-plans",
             "2",

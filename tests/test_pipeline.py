@@ -188,7 +188,6 @@ def test_cli_run_small_scene_end_to_end_in_under_a_minute(tmp_path, capsys) -> N
             [
                 "evaluate",
                 str(out / "plans.npz"),
-                "--scene",
                 "small",
                 "--runs",
                 "50",

@@ -101,3 +101,24 @@ def test_settings_serialise_as_json() -> None:
     s = PipelineSettings(refinement=RefinementSettings(solver_settings={"max_iter": 3}))
     data = json.loads(json.dumps(dataclasses.asdict(s)))
     assert data["planner"]["n_plans"] == 20 and data["refinement"]["solver_settings"] == {"max_iter": 3}
+
+
+def test_no_wall_budget_needs_an_iteration_budget_and_recorded_settings_rebuild() -> None:
+    """time_budget_s=None (no wall-clock limit) only with max_iterations; a run's recorded settings
+    (asdict plus ``refined``) rebuild equal settings, a key that is no field named."""
+    with pytest.raises(ValueError, match="^time_budget_s: None .* needs max_iterations$"):
+        PlannerSettings(2, None)
+    with pytest.raises(ValueError, match="^time_budget_s: None"):
+        PipelineSettings(time_budget_s=None)
+    s = PipelineSettings(
+        time_budget_s=None,
+        planner=PlannerSettings(1, None, max_iterations=50, n_controls=3),
+        refinement=RefinementSettings(max_iterations=2),
+    )
+    assert s.planner is not None and s.planner.time_budget_s is None and s.planner.max_iterations == 50
+    record = json.loads(json.dumps({**dataclasses.asdict(s), "refined": True}))  # as result.json holds it
+    assert PipelineSettings.from_record(record) == s
+    with pytest.raises(ValueError, match=r"^settings\.planner\.bogus: not a setting of PlannerSettings$"):
+        PipelineSettings.from_record({**record, "planner": {**record["planner"], "bogus": 1}})
+    with pytest.raises(ValueError, match=r"^settings\.planner\.n_plans: missing$"):
+        PipelineSettings.from_record({"planner": {"time_budget_s": 1.0}})

@@ -304,7 +304,6 @@ def test_the_suite_command_writes_both_loops(tmp_path, capsys) -> None:
             [
                 "experiment",
                 "suite",
-                "--scene",
                 "small",
                 "--n-plans",
                 "1",
