@@ -348,3 +348,44 @@ def test_a_run_records_its_provenance_and_repeats_from_its_result_json(tmp_path,
     assert main(["run", "--config", str(first / "result.json"), "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "settings.bogus: not a setting of PipelineSettings" in err, err
+
+
+@pytest.mark.parametrize(
+    "given, budget, iterations",
+    [
+        ([], 60.0, None),
+        (["--max-iterations", "7"], None, 7),
+        (["--max-iterations", "7", "--budget", "5"], 5.0, 7),
+    ],
+)
+@pytest.mark.parametrize("command", [["demo"], ["run", "small"], ["run", "manipulation"]])
+def test_the_budgets_reach_the_planner(command, given, budget, iterations, tmp_path, monkeypatch) -> None:
+    if command[-1] == "manipulation":
+        pytest.importorskip("skfem")
+    seen = {}
+
+    def stand_in(scene, settings, **kwargs):
+        seen.update(budget=settings.planner.time_budget_s, iterations=settings.planner.max_iterations)
+        raise _Stop
+
+    monkeypatch.setattr(pipeline, "plan_under_uncertainty", stand_in)
+    with pytest.raises(_Stop):
+        main([*command, *given, "--out", str(tmp_path / "o")])
+    if command[-1] == "manipulation" and iterations is None:
+        iterations = 1000  # MANIPULATION_PLANNER_OPTIONS
+    assert seen == {"budget": budget, "iterations": iterations}
+
+
+def test_run_needs_a_scene_or_a_readable_config(tmp_path, capsys) -> None:
+    out = tmp_path / "o"
+    not_a_result = tmp_path / "x.json"
+    not_a_result.write_text('{"format": {"name": "something else"}}')
+    for args, needle in (
+        ([], "SCENE: give a scene (a TOML file or a built-in name) or --config RESULT_JSON"),
+        (["--config", str(tmp_path / "none.json")], "--config: file not found"),
+        (["--config", str(not_a_result)], "is not a needle_py result.json"),
+    ):
+        assert main(["run", *args, "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and needle in err, err
+        assert not out.exists()
