@@ -380,10 +380,12 @@ def test_run_needs_a_scene_or_a_readable_config(tmp_path, capsys) -> None:
     out = tmp_path / "o"
     not_a_result = tmp_path / "x.json"
     not_a_result.write_text('{"format": {"name": "something else"}}')
+    (tmp_path / "list.json").write_text('[{"format": "needle_py.result"}]')
     for args, needle in (
         ([], "SCENE: give a scene (a TOML file or a built-in name) or --config RESULT_JSON"),
         (["--config", str(tmp_path / "none.json")], "--config: file not found"),
         (["--config", str(not_a_result)], "is not a needle_py result.json"),
+        (["--config", str(tmp_path / "list.json")], "is not a needle_py result.json"),
     ):
         assert main(["run", *args, "--out", str(out)]) == 2
         err = capsys.readouterr().err

@@ -371,12 +371,13 @@ def _config_defaults(arg: str) -> dict[str, Any]:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, ValueError) as err:
         raise UserError(f"--config: cannot read {arg} ({err})") from None
-    if not isinstance(data, dict) or data.get("format", {}).get("name") != "needle_py.result":
+    fmt = data.get("format") if isinstance(data, dict) else None
+    if not isinstance(fmt, dict) or fmt.get("name") != "needle_py.result":
         raise UserError(f"--config: {arg} is not a needle_py result.json")
     if data.get("system") != "Simulator":
         raise UserError(f"--config: {arg} is a run of {data.get('system')}, not of a needle scene")
-    scene_record = data.get("scene", {})
-    if "definition" not in scene_record:
+    scene_record = data.get("scene")
+    if not isinstance(scene_record, dict) or "definition" not in scene_record:
         raise UserError(
             f"--config: {arg} does not record its scene's definition (written by an older version)"
         )
