@@ -901,7 +901,7 @@ conventions:
 
 def build_parser(run_defaults: dict[str, Any] | None = None) -> argparse.ArgumentParser:
     """The command line's parser; ``run_defaults`` replace ``run``'s defaults (``--config``)."""
-    from .. import __version__
+    from .._util.provenance import VERSION
 
     common = _Parser(add_help=False)
     common.add_argument("--seed", type=int, default=0, help="seed (default 0)")
@@ -912,7 +912,7 @@ def build_parser(run_defaults: dict[str, Any] | None = None) -> argparse.Argumen
         epilog=CONVENTIONS,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {VERSION}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
 
     demo = sub.add_parser(
