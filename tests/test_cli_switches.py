@@ -141,7 +141,7 @@ def test_aim_inside_reaches_the_planner(given, expected, tmp_path, monkeypatch) 
     assert seen["aim_inside"] is expected.get("aim_inside", planning.PlannerSettings.aim_inside)
 
 
-def test_no_aim_inside_plans_stop_at_the_rim_and_are_recorded(tmp_path) -> None:
+def test_no_aim_inside_plans_stop_at_the_rim_and_are_recorded(tmp_path, no_figures) -> None:
     """The switch end to end: each run's plan is the planner's with that setting (small scene, seed
     0, where deepening changes the plan) and its settings record it."""
     import numpy as np
