@@ -162,9 +162,8 @@ def test_the_deformation_experiments_open_loop_chooses_by_the_open_loop_estimate
     monkeypatch.setattr(experiments, "plan_success_probability", reversed_open)
     monkeypatch.setattr(experiments, "monte_carlo", recording)
     small = Scene.builtin("small")
-    path = experiments.deformation(
-        tmp_path, 0, small, n_plans=3, runs=10, budget=30.0, seeds=1, sensor="tissue"
-    )
+    settings = experiments.ExperimentSettings(0, small, n_plans=3, runs=10, budget=30.0)
+    path = experiments.deformation(tmp_path, settings, seeds=1, sensor="tissue")
     records = json.loads(path.with_name("result.json").read_text())["records"]
     for model in ("deformable", "rigid"):
         closed = next(r for r in records if r["model"] == model and r["loop"] == "closed")
@@ -188,8 +187,9 @@ def test_a_suite_scene_from_before_the_open_loop_choice_is_recomputed(tmp_path, 
     from needle_py.apps import experiments
 
     small = Scene.builtin("small")
-    options = {"scenes": [small], "n_plans": 1, "runs": 10, "budget": 20.0, "seeds": 1}
-    experiments.suite(tmp_path, **options)
+    settings = experiments.ExperimentSettings(n_plans=1, runs=10, budget=20.0)
+    options = {"scenes": [small], "seeds": 1}
+    experiments.suite(tmp_path, settings, **options)
     stored = tmp_path / "small" / "result.json"
     data = json.loads(stored.read_text())
     assert data["settings"]["open_loop_choice"] == "open-loop estimate"
@@ -202,5 +202,5 @@ def test_a_suite_scene_from_before_the_open_loop_choice_is_recomputed(tmp_path, 
         "suite_scene",
         lambda out, scene, *a, **k: calls.append(scene.name) or real(out, scene, *a, **k),
     )
-    experiments.suite(tmp_path, **options)
+    experiments.suite(tmp_path, settings, **options)
     assert calls == ["small"]

@@ -4,6 +4,7 @@ and shows the deformation experiment in closed and open loop."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -113,7 +114,7 @@ def _two_small_scenes() -> list[Scene]:
     return [small, small.replace_tissue(youngs_modulus=0.02).with_changes(name="small-soft")]
 
 
-_OPTIONS = {"n_plans": 1, "runs": 20, "budget": 20.0, "seeds": 1}
+_SETTINGS = experiments.ExperimentSettings(n_plans=1, runs=20, budget=20.0)
 
 
 def _numbers(out: Path) -> list:
@@ -132,7 +133,7 @@ def _numbers(out: Path) -> list:
 
 def test_suite_resumes_keeping_finished_scenes(tmp_path, monkeypatch) -> None:
     scenes = _two_small_scenes()
-    whole = experiments.suite(tmp_path / "whole", scenes=scenes, **_OPTIONS)
+    whole = experiments.suite(tmp_path / "whole", _SETTINGS, scenes=scenes, seeds=1)
     assert whole.is_file() and (tmp_path / "whole" / "suite.png").is_file()
     # The accuracy rows with each sensor's controller, and the suite's MAE per sensor.
     rows = json.loads((tmp_path / "whole" / "small" / "result.json").read_text())["accuracy"]["rows"]
@@ -143,17 +144,17 @@ def test_suite_resumes_keeping_finished_scenes(tmp_path, monkeypatch) -> None:
     calls: list[str] = []
     real_accuracy, real_scene = experiments.accuracy, experiments.suite_scene
 
-    def interrupted(out, seed, n_plans, runs, budget, progress, scene, **kwargs):
-        calls.append(scene.name)
-        if scene.name == "small-soft":
+    def interrupted(out, settings, **kwargs):
+        calls.append(settings.scene.name)
+        if settings.scene.name == "small-soft":
             # In the middle of the second scene: its deformation experiments are done, this is not.
             raise KeyboardInterrupt
-        return real_accuracy(out, seed, n_plans, runs, budget, progress, scene=scene, **kwargs)
+        return real_accuracy(out, settings, **kwargs)
 
     out = tmp_path / "resumed"
     monkeypatch.setattr(experiments, "accuracy", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        experiments.suite(out, scenes=scenes, **_OPTIONS)
+        experiments.suite(out, _SETTINGS, scenes=scenes, seeds=1)
     monkeypatch.setattr(experiments, "accuracy", real_accuracy)
     assert (out / "small-soft" / "deformation-world" / "result.json").is_file()
     assert calls == ["small", "small-soft"]
@@ -166,14 +167,14 @@ def test_suite_resumes_keeping_finished_scenes(tmp_path, monkeypatch) -> None:
         "suite_scene",
         lambda out, scene, *a, **k: calls.append(scene.name) or real_scene(out, scene, *a, **k),
     )
-    experiments.suite(out, scenes=scenes, **_OPTIONS)
+    experiments.suite(out, _SETTINGS, scenes=scenes, seeds=1)
     assert calls == ["small-soft"]  # the finished scene was kept, not recomputed
     assert json.loads((out / "result.json").read_text())["kept"] == ["small"]
     assert _numbers(out) == _numbers(tmp_path / "whole")
 
     # Other settings are another experiment: nothing is kept.
     calls.clear()
-    experiments.suite(out, scenes=scenes, **{**_OPTIONS, "runs": 21})
+    experiments.suite(out, dataclasses.replace(_SETTINGS, runs=21), scenes=scenes, seeds=1)
     assert calls == ["small", "small-soft"]
 
 
@@ -190,7 +191,7 @@ def test_suite_shows_both_loops_and_validates_a_plan_in_open_loop_once(tmp_path,
 
     monkeypatch.setattr(experiments, "monte_carlo", counting)
     out = tmp_path / "suite"
-    experiments.suite(out, scenes=_two_small_scenes()[:1], **_OPTIONS)
+    experiments.suite(out, _SETTINGS, scenes=_two_small_scenes()[:1], seeds=1)
     data = json.loads((out / "small" / "result.json").read_text())
     assert data["settings"]["loops"] == ["closed", "open"]
     by = {
@@ -232,20 +233,13 @@ def test_suite_shows_both_loops_and_validates_a_plan_in_open_loop_once(tmp_path,
 
 def test_deformation_closed_loop_records_do_not_depend_on_the_open_loop(tmp_path) -> None:
     small = Scene.builtin("small")
-    options = {
-        "seed": 0,
-        "scene": small,
-        "n_plans": 1,
-        "runs": 20,
-        "budget": 20.0,
-        "seeds": 1,
-        "sensor": "world",
-    }
+    settings = experiments.ExperimentSettings(0, small, n_plans=1, runs=20, budget=20.0)
+    options = {"seeds": 1, "sensor": "world"}
     both = json.loads(
-        experiments.deformation(tmp_path / "both", **options).with_name("result.json").read_text()
+        experiments.deformation(tmp_path / "both", settings, **options).with_name("result.json").read_text()
     )
     closed = json.loads(
-        experiments.deformation(tmp_path / "closed", loops=("closed",), **options)
+        experiments.deformation(tmp_path / "closed", settings, loops=("closed",), **options)
         .with_name("result.json")
         .read_text()
     )
@@ -258,17 +252,17 @@ def test_deformation_closed_loop_records_do_not_depend_on_the_open_loop(tmp_path
     report = (tmp_path / "both" / "report.md").read_text()
     assert "Result (closed loop): seed 0:" in report and "Result (open loop): seed 0:" in report
     with pytest.raises(ValueError, match="loops"):
-        experiments.deformation(tmp_path / "bad", loops=("closed", "half"), **options)
+        experiments.deformation(tmp_path / "bad", settings, loops=("closed", "half"), **options)
     with pytest.raises(ValueError, match="loops"):
-        experiments.deformation(tmp_path / "bad", loops=(), **options)
+        experiments.deformation(tmp_path / "bad", settings, loops=(), **options)
 
 
 def test_suite_refuses_bad_scene_lists(tmp_path) -> None:
     small = Scene.builtin("small")
     with pytest.raises(ValueError, match="scenes: names must be distinct"):
-        experiments.suite(tmp_path, scenes=[small, small], **_OPTIONS)
+        experiments.suite(tmp_path, _SETTINGS, scenes=[small, small], seeds=1)
     with pytest.raises(ValueError, match="seeds"):
-        experiments.suite(tmp_path, scenes=[small], **{**_OPTIONS, "seeds": 0})
+        experiments.suite(tmp_path, _SETTINGS, scenes=[small], seeds=0)
 
 
 def test_success_by_scene_figure_checks_its_series(tmp_path) -> None:

@@ -21,11 +21,11 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import Executor
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
-from .._util.arrays import integer
+from .._util.arrays import integer, real_number, seed_of
 from .._util.choices import DEFAULT_SENSOR, METHODS, SENSORS, NoiseModel, Sensor, check_choice
 from .._util.parallel import check_executor
 from .._util.progress import progress_bar
@@ -39,6 +39,76 @@ from ..refinement.sequential_convex import RefinementSettings, control_scale, re
 from ..tissue.scene import Scene
 from ..tissue.simulator import Simulator
 from ..validation.montecarlo import LOOPS, Loop, Mode, MonteCarloRequest, monte_carlo, monte_carlo_many
+
+
+class Run(NamedTuple):
+    """An experiment's settings with its own defaults filled in (:data:`DEFAULT_SIZES`)."""
+
+    seed: int
+    scene: Scene | None
+    n_plans: int
+    runs: int
+    budget: float
+    progress: bool
+    executor: Executor | None
+
+
+@dataclass(frozen=True)
+class ExperimentSettings:
+    """What every experiment takes: the planner and Monte-Carlo seed (``seed`` plans, ``seed + 1``
+    validates), the scene (None: the experiment's default, the default scene for most), the number of
+    candidate plans, Monte-Carlo runs per plan and the planner's wall-time budget in seconds per run
+    (None: the experiment's own default, :data:`DEFAULT_SIZES`), a progress bar, and the executor its
+    Monte Carlos run on (this process when None; any ``concurrent.futures.Executor``, the same numbers).
+    """
+
+    seed: int = 0
+    scene: Scene | None = None
+    n_plans: int | None = None
+    runs: int | None = None
+    budget: float | None = None
+    progress: bool = False
+    executor: Executor | None = None
+
+    def __post_init__(self) -> None:
+        seed_of(self.seed)
+        for name in ("n_plans", "runs"):
+            if getattr(self, name) is not None:
+                integer(name, getattr(self, name), minimum=1)
+        if self.budget is not None and not real_number("budget", self.budget) > 0:
+            raise ValueError(f"budget: must be a number of seconds > 0, got {self.budget!r}")
+        if self.scene is not None and not isinstance(self.scene, Scene):
+            raise ValueError(f"scene: expected a Scene, got {type(self.scene).__name__}")
+        check_executor(self.executor)
+
+
+#: Each experiment's defaults (candidate plans, Monte-Carlo runs per plan, planner budget in s), for
+#: what its :class:`ExperimentSettings` leaves None.
+DEFAULT_SIZES: dict[str, tuple[int, int, float]] = {
+    "accuracy": (20, 10_000, 120.0),
+    "deformation": (10, 2000, 90.0),
+    "selection": (10, 2000, 90.0),
+    "noise-model": (10, 2000, 90.0),
+    "softness": (6, 1000, 60.0),
+    "sensor": (8, 2000, 90.0),
+    "refinement": (10, 1000, 90.0),
+    "suite": (3, 200, 15.0),
+}
+
+
+def _resolve(settings: ExperimentSettings | None, experiment: str) -> Run:
+    """``settings`` (default: all defaults) with ``experiment``'s defaults for what was left None."""
+    s = settings or ExperimentSettings()
+    n_plans, runs, budget = DEFAULT_SIZES[experiment]
+    return Run(
+        int(s.seed),
+        s.scene,
+        n_plans if s.n_plans is None else int(s.n_plans),
+        runs if s.runs is None else int(s.runs),
+        budget if s.budget is None else float(s.budget),
+        bool(s.progress),
+        s.executor,
+    )
 
 
 def _plans(
@@ -114,18 +184,12 @@ def _rate(v: dict[str, Any]) -> str:
 
 def accuracy(
     out: Path,
-    seed: int = 0,
-    n_plans: int = 20,
-    runs: int = 10_000,
-    budget: float = 120.0,
-    progress: bool = False,
-    scene: Scene | None = None,
+    settings: ExperimentSettings | None = None,
     *,
     noise_models: Sequence[NoiseModel] = ("persistent", "per_stage"),
     title: str = "Accuracy of the probability estimates against Monte Carlo",
     experiment: str = "accuracy",
     per_stage_runs: int | None = None,
-    executor: Executor | None = None,
     sensors: Sequence[Sensor] = ("tissue",),
 ) -> Path:
     """Every estimator against Monte Carlo on the candidates, in both noise models, for each of
@@ -135,9 +199,9 @@ def accuracy(
     ``runs``) for each of the per-stage controller's two Monte Carlos. The Monte Carlos run on
     ``executor`` (this process when None) with the same results.
     """
+    seed, scene, n_plans, runs, budget, progress, executor = _resolve(settings, "accuracy")
     from ..output import plots
 
-    check_executor(executor)
     sensors = tuple(sensors)
     if not sensors or len(set(sensors)) != len(sensors):
         raise ValueError(f"sensors: expected distinct sensors, got {sensors!r}")
@@ -298,26 +362,14 @@ def accuracy(
 
 def noise_model(
     out: Path,
-    seed: int = 0,
-    scene: Scene | None = None,
-    n_plans: int = 10,
-    runs: int = 2000,
-    budget: float = 90.0,
-    progress: bool = False,
-    executor: Executor | None = None,
+    settings: ExperimentSettings | None = None,
 ) -> Path:
     """Per-stage versus persistent estimates, both against persistent Monte Carlo."""
     return accuracy(
         out,
-        seed,
-        n_plans,
-        runs,
-        budget,
-        progress,
-        scene=scene,
+        ExperimentSettings(*_resolve(settings, "noise-model")),
         experiment="noise-model",
         title="Noise model: per-stage versus persistent estimates against persistent Monte Carlo",
-        executor=executor,
     )
 
 
@@ -332,14 +384,9 @@ def _check_loops(loops: Sequence[str]) -> tuple[Loop, ...]:
 
 def deformation(
     out: Path,
-    seed: int = 0,
-    scene: Scene | None = None,
-    n_plans: int = 10,
-    runs: int = 2000,
-    budget: float = 90.0,
-    progress: bool = False,
+    settings: ExperimentSettings | None = None,
+    *,
     seeds: int = 2,
-    executor: Executor | None = None,
     sensor: Sensor = "tissue",
     loops: Sequence[Loop] = ("closed", "open"),
     open_loop_validations: dict[str, Any] | None = None,
@@ -358,6 +405,7 @@ def deformation(
     open-loop validations by plan and Monte-Carlo seed, so that another sensor's experiment choosing
     the same plan reuses its open loop.
     """
+    seed, scene, n_plans, runs, budget, progress, executor = _resolve(settings, "deformation")
     loops = _check_loops(loops)
     scene = scene or Scene.default()
     sim = Simulator(scene)
@@ -366,7 +414,7 @@ def deformation(
     for k in range(seeds):
         for rigid in (False, True):
             closed = "closed" in loops
-            settings = PipelineSettings(
+            pipeline = PipelineSettings(
                 n_candidates=n_plans,
                 time_budget_s=budget,
                 seed=seed + k,
@@ -376,7 +424,7 @@ def deformation(
                 progress=progress,
                 sensor=DEFAULT_SENSOR if sensor is None else sensor,
             )
-            r = plan_under_uncertainty(scene, settings, simulator=sim, executor=executor)
+            r = plan_under_uncertainty(scene, pipeline, simulator=sim, executor=executor)
             b = r.best
             mc_seed = seed + k + 1  # plan_under_uncertainty's Monte-Carlo seed
             base = {
@@ -548,22 +596,16 @@ def _verdict(records: list[dict[str, Any]]) -> str:
 
 def selection(
     out: Path,
-    seed: int = 0,
-    scene: Scene | None = None,
-    n_plans: int = 10,
-    runs: int = 2000,
-    budget: float = 90.0,
-    progress: bool = False,
-    executor: Executor | None = None,
+    settings: ExperimentSettings | None = None,
 ) -> Path:
     """The highest-estimate candidate versus the shortest one (fewest mm inserted, first found on ties)."""
-    check_executor(executor)
+    seed, scene, n_plans, runs, budget, progress, executor = _resolve(settings, "selection")
     scene = scene or Scene.default()
     sim = Simulator(scene)
-    settings = PipelineSettings(
+    pipeline = PipelineSettings(
         n_candidates=n_plans, time_budget_s=budget, seed=seed, mc_runs=0, validate_top=0, progress=progress
     )
-    r = plan_under_uncertainty(scene, settings, simulator=sim)
+    r = plan_under_uncertainty(scene, pipeline, simulator=sim)
     if not r.candidates:
         raise ValueError("the planner found no plan")
     best = r.best
@@ -614,17 +656,12 @@ def selection(
 
 def softness(
     out: Path,
-    seed: int = 0,
-    scene: Scene | None = None,
-    n_plans: int = 6,
-    runs: int = 1000,
-    budget: float = 60.0,
-    progress: bool = False,
+    settings: ExperimentSettings | None = None,
+    *,
     factors: Sequence[float] = (4.0, 2.0, 1.0, 0.5, 0.25),
-    executor: Executor | None = None,
 ) -> Path:
     """The estimator's error and the linear model's spread as Young's modulus goes stiff → soft."""
-    check_executor(executor)
+    seed, scene, n_plans, runs, budget, progress, executor = _resolve(settings, "softness")
     from ..output import plots
 
     base = scene or Scene.default()
@@ -633,8 +670,8 @@ def softness(
     for f in factors:
         scene = base.replace_tissue(youngs_modulus=e0 * f)
         sim = Simulator(scene)
-        settings = PlannerSettings(n_plans, budget, progress=progress)
-        plans = plan_candidates(scene, settings, seed=seed, simulator=sim).plans
+        planner = PlannerSettings(n_plans, budget, progress=progress)
+        plans = plan_candidates(scene, planner, seed=seed, simulator=sim).plans
         rows = [
             evaluate_row(sim, p, "persistent", ("persistent",), runs, seed + 1, executor=executor)
             for p in plans
@@ -711,16 +748,10 @@ def softness(
 
 def sensor(
     out: Path,
-    seed: int = 0,
-    scene: Scene | None = None,
-    n_plans: int = 8,
-    runs: int = 2000,
-    budget: float = 90.0,
-    progress: bool = False,
-    executor: Executor | None = None,
+    settings: ExperimentSettings | None = None,
 ) -> Path:
     """Tissue-frame versus world-frame imaging: validated success and estimator error."""
-    check_executor(executor)
+    seed, scene, n_plans, runs, budget, progress, executor = _resolve(settings, "sensor")
     scene = scene or Scene.default()
     sim = Simulator(scene)
     plans = _plans(scene, sim, n_plans, budget, seed, progress)
@@ -898,17 +929,11 @@ def refinement_experiment(
 
 def refinement(
     out: Path,
-    seed: int = 0,
-    scene: Scene | None = None,
-    n_plans: int = 10,
-    runs: int = 1000,
-    budget: float = 90.0,
-    progress: bool = False,
-    executor: Executor | None = None,
+    settings: ExperimentSettings | None = None,
 ) -> Path:
     """Candidates before and after chance-constrained refinement, validated by Monte Carlo (the same
     seed for both versions of a plan: common random numbers)."""
-    check_executor(executor)
+    seed, scene, n_plans, runs, budget, progress, executor = _resolve(settings, "refinement")
     scene = scene or Scene.default()
     sim = Simulator(scene)
     plans = _plans(scene, sim, n_plans, budget, seed, progress)
@@ -988,6 +1013,7 @@ def suite_scene(
     that sensor's experiment (each with its ``loop``). ``settings``: seed, n_plans, runs, budget,
     seeds, loops, accuracy_sensors (and open_loop_choice, how the open loop chose its plans, recorded)."""
     s = settings
+    common = ExperimentSettings(s["seed"], scene, s["n_plans"], s["runs"], s["budget"], progress, executor)
     t0 = time.perf_counter()
     sim = Simulator(scene)
     data: dict[str, Any] = {
@@ -1002,14 +1028,8 @@ def suite_scene(
     for sensor_name in SUITE_SENSORS:
         deformation(
             out / f"deformation-{sensor_name}",
-            s["seed"],
-            scene,
-            s["n_plans"],
-            s["runs"],
-            s["budget"],
-            progress,
+            common,
             seeds=s["seeds"],
-            executor=executor,
             sensor=sensor_name,
             loops=s["loops"],
             open_loop_validations=open_loop,
@@ -1020,14 +1040,8 @@ def suite_scene(
     try:
         accuracy(
             out / "accuracy",
-            s["seed"],
-            s["n_plans"],
-            s["runs"],
-            s["budget"],
-            progress,
-            scene=scene,
+            common,
             noise_models=("persistent",),
-            executor=executor,
             sensors=s["accuracy_sensors"],
         )
         acc = _read_json(out / "accuracy" / "result.json")
@@ -1173,14 +1187,9 @@ def _suite_rows(
 
 def suite(
     out: Path,
-    seed: int = 0,
-    scene: Scene | None = None,
-    n_plans: int = 3,
-    runs: int = 200,
-    budget: float = 15.0,
-    progress: bool = False,
+    settings: ExperimentSettings | None = None,
+    *,
     seeds: int = 2,
-    executor: Executor | None = None,
     scenes: Sequence[Scene] | None = None,
     loops: Sequence[Loop] = ("closed", "open"),
 ) -> Path:
@@ -1189,10 +1198,10 @@ def suite(
     instead), one folder per scene. Resumable: a scene whose ``result.json`` is complete for these
     settings is kept, not recomputed; the combined ``report.md``, ``result.json`` and ``suite.png``
     (one panel per loop) are written at the end."""
+    seed, scene, n_plans, runs, budget, progress, executor = _resolve(settings, "suite")
     from ..output import plots
     from ..tissue.scene import suite_scene_names
 
-    check_executor(executor)
     loops = _check_loops(loops)
     if scenes is not None and scene is not None:
         raise ValueError("scenes: give scene or scenes, not both")
@@ -1210,7 +1219,7 @@ def suite(
         raise ValueError(f"scenes: names must be distinct (they name the folders), got {names}")
     integer("seeds", seeds, minimum=1)
     # open_loop_choice: scenes run when the open loop reused the closed loop's plan are not kept.
-    settings = {
+    recorded = {
         "seed": int(seed),
         "n_plans": int(n_plans),
         "runs": int(runs),
@@ -1221,7 +1230,7 @@ def suite(
         "accuracy_sensors": list(SUITE_SENSORS),
     }
     out.mkdir(parents=True, exist_ok=True)
-    results, kept = _suite_scenes(out, todo, settings, progress, executor)
+    results, kept = _suite_scenes(out, todo, recorded, progress, executor)
     runs_of = [seed + k for k in range(seeds)]
     series, panels = _suite_series(results, loops, runs_of)
     rows, acc_rows, overall = _suite_rows(results, loops, runs_of)
@@ -1263,7 +1272,7 @@ def suite(
         )
     data = {
         "experiment": "suite",
-        "settings": settings,
+        "settings": recorded,
         "scenes": names,
         "kept": kept,
         "truncated_overall": overall,
@@ -1307,6 +1316,7 @@ def run_experiment(
     numbers."""
     if name not in EXPERIMENTS:
         raise ValueError(f"name: unknown experiment {name!r}; choose from {', '.join(EXPERIMENTS)}")
+    sizes = {k: options.pop(k) for k in ("n_plans", "runs", "budget") if k in options}
     for key, value in options.items():
         if key == "loops":
             if name not in LOOP_EXPERIMENTS:
@@ -1314,18 +1324,15 @@ def run_experiment(
                     f"loops: only for the {' and '.join(LOOP_EXPERIMENTS)} experiments, not {name!r}"
                 )
             _check_loops(value)
-            continue
-        if key == "sensors":
+        elif key == "sensors":
             if name not in SENSOR_EXPERIMENTS:
                 raise ValueError(
                     f"sensors: only for the {' and '.join(SENSOR_EXPERIMENTS)} experiment, not {name!r}"
                 )
-            continue  # checked by the experiment before any work
-        if key not in ("n_plans", "runs", "budget"):
+            # checked by the experiment before any work
+        else:
             raise ValueError(f"{key}: not an experiment option")
-        if not value > 0:
-            raise ValueError(f"{key}: must be > 0, got {value!r}")
-    check_executor(executor)
+    settings = ExperimentSettings(seed, scene, progress=progress, executor=executor, **sizes)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    return EXPERIMENTS[name](out, seed=seed, progress=progress, scene=scene, executor=executor, **options)
+    return EXPERIMENTS[name](out, settings, **options)
