@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from needle_py import Scene, Simulator
+from needle_py.estimation.probability import LinearGaussianLoop, ProbabilityResult, success_probability_linear
 from needle_py.planning.planner import Plan
 from needle_py.tissue.scene import Obstacle
 from needle_py.validation.montecarlo import MonteCarloResult, monte_carlo
@@ -190,3 +191,11 @@ def linear_loop_rate(pc: Any, scene: Scene, plan: Plan, n: int, seed: int) -> tu
     ok &= scene.target.contains(prev)
     rate = float(ok.mean())
     return rate, float(np.sqrt(max(rate * (1 - rate), 1.0 / n) / n))
+
+
+def estimate_from_arrays(
+    F: Any, G: Any, Q: Any, R0: Any, constraints: Any, y0: Any = None, n_x: Any = None, **options: Any
+) -> ProbabilityResult:
+    """The generic estimator called with the loop's arrays as keywords (the fuzz and bad-input cases
+    draw them one by one)."""
+    return success_probability_linear(LinearGaussianLoop(F, G, Q, R0, y0, n_x), constraints, **options)

@@ -18,6 +18,7 @@ from needle_py.estimation.constraints import (
     needle_success_probability,
     target_mass,
 )
+from needle_py.estimation.probability import LinearGaussianLoop
 from needle_py.tissue.scene import Scene
 
 
@@ -316,9 +317,15 @@ def test_needle_probability_agrees_with_monte_carlo_on_a_linear_toy_needle():
     # the stage tips stay 4+ mm from it.
     scene, plan, F, G, Q, R0 = toy_system(square(34.0, 40.6, 2.0, 3.4))
     mc, se = _monte_carlo(scene, plan, F, G, Q, R0, 10**5)
-    swept = needle_success_probability(F, G, Q, R0, scene, plan, n_x=2)
-    four = needle_success_probability(F, G, Q, R0, scene, plan, n_x=2, points_per_segment=4, sweep=False)
-    one = needle_success_probability(F, G, Q, R0, scene, plan, n_x=2, points_per_segment=1, sweep=False)
+    swept = needle_success_probability(LinearGaussianLoop(F, G, Q, R0, n_x=2), NeedleConstraints(scene, plan))
+    four = needle_success_probability(
+        LinearGaussianLoop(F, G, Q, R0, n_x=2),
+        NeedleConstraints(scene, plan, points_per_segment=4, sweep=False),
+    )
+    one = needle_success_probability(
+        LinearGaussianLoop(F, G, Q, R0, n_x=2),
+        NeedleConstraints(scene, plan, points_per_segment=1, sweep=False),
+    )
     print(
         f"\nMonte Carlo {mc:.4f} ± {se:.4f}; truncated, swept {swept.probability:.4f}, 4 points "
         f"{four.probability:.4f}, 1 point {one.probability:.4f}"
@@ -339,8 +346,12 @@ def test_a_cut_passing_a_corner_between_the_points_is_covered_by_the_sweep():
     diamond = np.array([[36.25, 40.6], [36.25 + h, 40.6 + h], [36.25, 40.6 + 2 * h], [36.25 - h, 40.6 + h]])
     scene, plan, F, G, Q, R0 = toy_system(diamond)
     mc, se = _monte_carlo(scene, plan, F, G, Q, R0, 10**5, convex=True)
-    swept = needle_success_probability(F, G, Q, R0, scene, plan, n_x=2).probability
-    points = needle_success_probability(F, G, Q, R0, scene, plan, n_x=2, sweep=False).probability
+    swept = needle_success_probability(
+        LinearGaussianLoop(F, G, Q, R0, n_x=2), NeedleConstraints(scene, plan)
+    ).probability
+    points = needle_success_probability(
+        LinearGaussianLoop(F, G, Q, R0, n_x=2), NeedleConstraints(scene, plan, sweep=False)
+    ).probability
     print(f"\nMonte Carlo {mc:.4f} ± {se:.4f}; truncated, swept {swept:.4f}, points {points:.4f}")
     assert -0.03 < swept - mc <= 3 * se
     assert points - mc > 0.1

@@ -30,8 +30,8 @@ from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 from hypothesis.extra import numpy as hnp  # noqa: E402
 
+from mc_cases import estimate_from_arrays  # noqa: E402
 from needle_py import Scene, Simulator, _core  # noqa: E402
-from needle_py.estimation.probability import success_probability_linear  # noqa: E402
 from needle_py.planning.planner import Plan  # noqa: E402
 from needle_py.tissue.fem import mesh_polygon, solve_static  # noqa: E402
 
@@ -604,7 +604,7 @@ def closed_loops(draw: Any) -> dict[str, Any]:
 @fuzz(EXAMPLES["estimator"])
 @given(closed_loops())
 def test_generic_estimator(args: dict[str, Any]) -> None:
-    result = outcome("success_probability_linear", lambda: success_probability_linear(**args))
+    result = outcome("success_probability_linear", lambda: estimate_from_arrays(**args))
     if result is not None:
         assert 0.0 <= result.probability <= 1.0
         assert_finite(

@@ -21,7 +21,7 @@ import needle_py
 from needle_py import Scene, Simulator, _core
 from needle_py.apps.cli import main
 from needle_py.estimation.linearization import linearize
-from needle_py.estimation.probability import success_probability_linear
+from needle_py.estimation.probability import LinearGaussianLoop, success_probability_linear
 from needle_py.planning.planner import Plan
 from needle_py.tissue.fem import mesh_polygon, solve_static
 from needle_py.tissue.scene import MAX_MESH_NODES
@@ -108,10 +108,12 @@ def test_estimator_overflow_is_a_runtime_error_not_a_probability_with_nan_moment
     constraints = [(np.array([[1.0, 0.0]]), np.array([1.0]))] * (T + 1)
     for method in ("truncated", "boole", "lqgmp"):
         with pytest.raises(RuntimeError, match=r"stage 1: .*not finite"):
-            success_probability_linear(F, G, np.eye(N), np.eye(N), constraints, method=method)
+            success_probability_linear(
+                LinearGaussianLoop(F, G, np.eye(N), np.eye(N)), constraints, method=method
+            )
     with pytest.raises(RuntimeError, match=r"G Q Gᵀ is not finite"):
         success_probability_linear(
-            np.tile(np.eye(N), (T, 1, 1)), 1e200 * G, np.eye(N), np.eye(N), constraints
+            LinearGaussianLoop(np.tile(np.eye(N), (T, 1, 1)), 1e200 * G, np.eye(N), np.eye(N)), constraints
         )
 
 

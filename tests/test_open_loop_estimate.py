@@ -18,10 +18,15 @@ import pytest
 
 from mc_cases import colliding_scene, two_cysts_case
 from needle_py import Scene, Simulator
-from needle_py.estimation.constraints import needle_success_probability, plan_success_probability
+from needle_py.estimation.constraints import (
+    NeedleConstraints,
+    needle_success_probability,
+    plan_success_probability,
+)
 from needle_py.estimation.controller import design_controller
 from needle_py.estimation.linearization import linearize
 from needle_py.estimation.lqgmp import closed_loop_of
+from needle_py.estimation.probability import LinearGaussianLoop
 from needle_py.planning.planner import PlannerSettings, plan_candidates
 from needle_py.validation.montecarlo import monte_carlo
 from stats import Z_POWER, Z_TEST, mean_error_bounds, rate_se
@@ -62,7 +67,9 @@ def test_the_closed_loop_estimate_is_unchanged() -> None:
     _, Q, R0 = pc.closed_loop()
     for m in METHODS:
         old = needle_success_probability(
-            before.F, before.G, Q, R0, scene, pc.x_nominal, n_x=before.n, method=m
+            LinearGaussianLoop(before.F, before.G, Q, R0, n_x=before.n),
+            NeedleConstraints(scene, pc.x_nominal),
+            method=m,
         )
         for new in (
             plan_success_probability(pc, scene, m),

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from scipy.stats import norm, truncnorm
 
-from needle_py.estimation.probability import success_probability_linear, truncated_moments
+from mc_cases import estimate_from_arrays
+from needle_py.estimation.probability import LinearGaussianLoop, success_probability_linear, truncated_moments
 from stats import rate_tolerance
 
 METHODS = ("truncated", "boole", "lqgmp")
@@ -100,7 +101,8 @@ def compare_with_monte_carlo(name, F, G, Q, R0, constraints, n_x, dof, **kw):
     p_mc, half = monte_carlo(F, G, Q, R0, constraints, n_x, target=mc_target)
     err = {}
     for method in METHODS:
-        res = success_probability_linear(F, G, Q, R0, constraints, method=method, n_x=n_x, dof=dof, **kw)
+        loop = LinearGaussianLoop(F, G, Q, R0, n_x=n_x)
+        res = success_probability_linear(loop, constraints, method=method, dof=dof, **kw)
         assert 0.0 <= res.probability <= 1.0
         err[method] = res.probability - p_mc
     print(
@@ -122,7 +124,8 @@ def half_planes(normal):
 def test_truncated_moments_match_scipy_truncnorm(alpha: float) -> None:
     mean, sd, b = 0.7, 1.9, 0.7 + alpha * 1.9
     res = success_probability_linear(
-        np.zeros((0, 1, 1)), np.zeros((0, 1, 1)), np.eye(1), [[sd**2]], [([[1.0]], [b])], y0=[mean], n_x=1
+        LinearGaussianLoop(np.zeros((0, 1, 1)), np.zeros((0, 1, 1)), np.eye(1), [[sd**2]], y0=[mean], n_x=1),
+        [([[1.0]], [b])],
     )
     ref = truncnorm(-np.inf, alpha, loc=mean, scale=sd)
     assert res.conditional_means[0, 0] == pytest.approx(ref.mean(), rel=1e-10, abs=1e-12)
@@ -155,7 +158,7 @@ def test_one_half_plane_update_matches_rejection_sampling_and_closed_form() -> N
     a, b = np.array([0.8, -0.6]), 0.5
     swap = np.block([[np.zeros((2, 2)), np.eye(2)], [np.eye(2), np.zeros((2, 2))]])
     res = success_probability_linear(
-        swap[None], np.zeros((1, 4, 1)), np.eye(1), R0, [([a], [b]), None], y0=y0
+        LinearGaussianLoop(swap[None], np.zeros((1, 4, 1)), np.eye(1), R0, y0=y0), [([a], [b]), None]
     )
 
     # Closed form: the joint is Gaussian given s = ãᵀŷ, so E[ŷ|s ≤ b] and Cov follow from the
@@ -257,8 +260,8 @@ def test_target_mass_multiplies_the_estimate_and_matches_monte_carlo() -> None:
         sd = np.sqrt(cov[0, 0])
         return norm.cdf((c - mean[0]) / sd) - norm.cdf((-c - mean[0]) / sd)
 
-    with_target = success_probability_linear(F, G, Q, R0, constraints, n_x=1, target=mass)
-    without = success_probability_linear(F, G, Q, R0, constraints, n_x=1)
+    with_target = success_probability_linear(LinearGaussianLoop(F, G, Q, R0, n_x=1), constraints, target=mass)
+    without = success_probability_linear(LinearGaussianLoop(F, G, Q, R0, n_x=1), constraints)
     final = mass(without.conditional_means[T], without.conditional_covs[T])
     assert with_target.target_factor == pytest.approx(final, rel=1e-12)
     assert with_target.probability == pytest.approx(without.probability * final, rel=1e-12)
@@ -280,8 +283,8 @@ def test_callable_constraints_see_the_current_distribution_and_equal_the_list_fo
 
     for method in METHODS:
         seen.clear()
-        by_list = success_probability_linear(F, G, Q, R0, listed, method=method)
-        by_fn = success_probability_linear(F, G, Q, R0, build, method=method)
+        by_list = success_probability_linear(LinearGaussianLoop(F, G, Q, R0), listed, method=method)
+        by_fn = success_probability_linear(LinearGaussianLoop(F, G, Q, R0), build, method=method)
         assert by_fn.probability == by_list.probability
         np.testing.assert_array_equal(by_fn.conditional_covs, by_list.conditional_covs)
         assert seen == [(t, (4,), (4, 4)) for t in range(T + 1)]
@@ -298,8 +301,8 @@ def test_35_stages_of_an_8d_joint_are_estimated_reproducibly_and_boole_is_below_
     constraints = [(np.array([n, -n, [1.0, 0.0, 0.0, 0.0]]), np.array([0.6, 0.6, 0.8]))] * (T + 1)
     p = {}
     for method in METHODS:
-        first = success_probability_linear(F, G, Q, R0, constraints, method=method)
-        again = success_probability_linear(F, G, Q, R0, constraints, method=method)
+        first = success_probability_linear(LinearGaussianLoop(F, G, Q, R0), constraints, method=method)
+        again = success_probability_linear(LinearGaussianLoop(F, G, Q, R0), constraints, method=method)
         assert first.probability == again.probability and first.time_s > 0
         p[method] = first.probability
     assert p["boole"] <= p["truncated"]
@@ -320,14 +323,24 @@ def test_without_noise_the_probability_is_exactly_what_the_nominal_says(method: 
     T = 5
     F, G, Q, R0, y0 = deterministic_line(T, 0.3)
     inside = [([[1.0], [-1.0]], [0.5, 0.5])] * (T + 1)
-    assert success_probability_linear(F, G, Q, R0, inside, y0=y0, n_x=1, method=method).probability == 1.0
+    assert (
+        success_probability_linear(
+            LinearGaussianLoop(F, G, Q, R0, y0=y0, n_x=1), inside, method=method
+        ).probability
+        == 1.0
+    )
     outside = inside[:3] + [([[1.0]], [0.2])] + inside[4:]
-    res = success_probability_linear(F, G, Q, R0, outside, y0=y0, n_x=1, method=method)
+    res = success_probability_linear(LinearGaussianLoop(F, G, Q, R0, y0=y0, n_x=1), outside, method=method)
     assert res.probability == 0.0
     assert res.stage_factors[3] == 0.0
     # On the boundary counts as inside (aᵀx ≤ b).
     edge = [([[1.0]], [0.3])] + [None] * T
-    assert success_probability_linear(F, G, Q, R0, edge, y0=y0, n_x=1, method=method).probability == 1.0
+    assert (
+        success_probability_linear(
+            LinearGaussianLoop(F, G, Q, R0, y0=y0, n_x=1), edge, method=method
+        ).probability
+        == 1.0
+    )
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -338,18 +351,30 @@ def test_no_variance_along_the_constraint_decides_by_the_nominal(method: str) ->
     y0 = np.array([0.2, 0.0, 0.0, 0.0])
     ok = [([[1.0, 0.0]], [0.5])] * 3
     bad = [([[1.0, 0.0]], [0.1])] * 3
-    assert success_probability_linear(F, G, np.eye(1), R0, ok, y0=y0, method=method).probability == 1.0
-    assert success_probability_linear(F, G, np.eye(1), R0, bad, y0=y0, method=method).probability == 0.0
+    assert (
+        success_probability_linear(
+            LinearGaussianLoop(F, G, np.eye(1), R0, y0=y0), ok, method=method
+        ).probability
+        == 1.0
+    )
+    assert (
+        success_probability_linear(
+            LinearGaussianLoop(F, G, np.eye(1), R0, y0=y0), bad, method=method
+        ).probability
+        == 0.0
+    )
 
 
 @pytest.mark.parametrize("method", METHODS)
 def test_no_constraints_give_probability_one_or_the_target_mass(method: str) -> None:
     F, G, Q, R0 = random_walk(2, 0.04, 0.09, 10)
     empty = [None] * 5 + [(np.zeros((0, 2)), np.zeros(0))] * 6
-    res = success_probability_linear(F, G, Q, R0, empty, method=method)
+    res = success_probability_linear(LinearGaussianLoop(F, G, Q, R0), empty, method=method)
     assert res.probability == 1.0
     np.testing.assert_array_equal(res.stage_factors, np.ones(11))
-    res = success_probability_linear(F, G, Q, R0, empty, method=method, target=lambda m, c: 0.37)
+    res = success_probability_linear(
+        LinearGaussianLoop(F, G, Q, R0), empty, method=method, target=lambda m, c: 0.37
+    )
     assert res.probability == pytest.approx(0.37, abs=1e-15)
 
 
@@ -358,7 +383,7 @@ def test_forty_sigmas_outside_gives_zero_not_nan(method: str) -> None:
     F, G, Q, R0 = random_walk(1, 0.04, 0.09, 3)
     R0[0, 0] = 1.0
     constraints = [([[1.0]], [-40.0])] + [([[1.0], [-1.0]], [1.0, 1.0])] * 3
-    res = success_probability_linear(F, G, Q, R0, constraints, n_x=1, method=method)
+    res = success_probability_linear(LinearGaussianLoop(F, G, Q, R0, n_x=1), constraints, method=method)
     assert res.probability == 0.0
     assert np.all(np.isfinite(res.stage_factors))
     assert np.all(np.isfinite(res.conditional_means)) and np.all(np.isfinite(res.conditional_covs))
@@ -372,7 +397,9 @@ def test_overlapping_walls_keep_the_covariance_positive_semi_definite() -> None:
     # Both walls at the mean: the summed update alone would remove 127% of the variance.
     R0 = np.diag([1.0, 0.0])
     F, G = np.zeros((0, 2, 2)), np.zeros((0, 2, 1))
-    res = success_probability_linear(F, G, np.eye(1), R0, [([[1.0], [-1.0]], [0.0, 0.0])], n_x=1)
+    res = success_probability_linear(
+        LinearGaussianLoop(F, G, np.eye(1), R0, n_x=1), [([[1.0], [-1.0]], [0.0, 0.0])]
+    )
     var = res.conditional_covs[0, 0, 0]
     assert var >= 0.0 and np.isfinite(res.conditional_means[0, 0])
     assert res.probability == pytest.approx(0.25)  # the product of the two factors, as published
@@ -384,11 +411,13 @@ def test_boole_option_bounds_each_stage_and_the_boole_method_sums_all_stages() -
     R0 = np.diag([1.0, 0.0])
     cons = [([[1.0], [-1.0]], [1.0, 1.5]), ([[1.0]], [2.0])]
     miss0, miss1 = norm.sf(1.0) + norm.sf(1.5), norm.sf(2.0)
-    per_stage = success_probability_linear(F, G, np.eye(1), R0, cons, n_x=1, boole=True)
+    per_stage = success_probability_linear(LinearGaussianLoop(F, G, np.eye(1), R0, n_x=1), cons, boole=True)
     assert per_stage.stage_factors[0] == pytest.approx(1 - miss0, rel=1e-12)
-    product = success_probability_linear(F, G, np.eye(1), R0, cons, n_x=1)
+    product = success_probability_linear(LinearGaussianLoop(F, G, np.eye(1), R0, n_x=1), cons)
     assert product.stage_factors[0] == pytest.approx(norm.cdf(1.0) * norm.cdf(1.5), rel=1e-12)
-    unconditional = success_probability_linear(F, G, np.eye(1), R0, cons, n_x=1, method="boole")
+    unconditional = success_probability_linear(
+        LinearGaussianLoop(F, G, np.eye(1), R0, n_x=1), cons, method="boole"
+    )
     assert unconditional.probability == pytest.approx(1 - miss0 - miss1, rel=1e-12)
 
 
@@ -419,4 +448,4 @@ def bad_input_cases():
 @pytest.mark.parametrize("name, kwargs", list(bad_input_cases()))
 def test_bad_input_raises_value_error_naming_the_argument(name: str, kwargs: dict) -> None:
     with pytest.raises(ValueError, match=f"^{name}"):
-        success_probability_linear(**kwargs)
+        estimate_from_arrays(**kwargs)

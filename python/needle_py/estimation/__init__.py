@@ -61,6 +61,7 @@ from .lqgmp import (
 )
 from .probability import (
     ConstraintFn,
+    LinearGaussianLoop,
     ProbabilityResult,
     TargetMass,
     success_probability_linear,
@@ -74,6 +75,7 @@ __all__ = [
     "ConstraintFn",
     "Covariances",
     "KalmanGains",
+    "LinearGaussianLoop",
     "LinearModel",
     "Linearization",
     "LqgController",

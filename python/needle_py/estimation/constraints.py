@@ -48,7 +48,7 @@ from .._util.choices import Loop, Method
 from ..contract import check_system
 from ..tissue.scene import Scene, Target
 from .controller import PlanController
-from .probability import ProbabilityResult, TargetMass, success_probability_linear
+from .probability import LinearGaussianLoop, ProbabilityResult, TargetMass, success_probability_linear
 
 #: Tails beyond this many standard deviations are left out of the disc integral (mass < 1e-32).
 _TAIL_SIGMAS = 12.0
@@ -124,6 +124,7 @@ class NeedleConstraints:
         max_sigma = real_number("max_sigma", max_sigma)
         if max_sigma <= 0:
             raise ValueError(f"max_sigma: must be > 0 (got {max_sigma:g})")
+        self.scene = scene
         self.path = np.ascontiguousarray(reduced[:, :2])
         self.points_per_segment = int(points_per_segment)
         self.max_sigma = max_sigma
@@ -305,18 +306,10 @@ def gaussian_mass_in_polygon(mean: Any, cov: Any, polygon: Any) -> float:
 
 
 def needle_success_probability(
-    F: Any,
-    G: Any,
-    Q: Any,
-    R0: Any,
-    scene: Scene,
-    plan_reduced: Any,
-    n_x: int | None = None,
+    loop: LinearGaussianLoop,
+    constraints: NeedleConstraints,
     method: Method = "truncated",
-    points_per_segment: int = 4,
-    max_sigma: float = 3.5,
-    sweep: bool = True,
-    y0: Any = None,
+    *,
     target: bool = True,
     boole: bool = False,
     dof: int = 2,
@@ -326,15 +319,12 @@ def needle_success_probability(
 
     Parameters
     ----------
-    F, G, Q, R0, y0, n_x, method, boole, dof
+    loop, method, boole, dof
         As in :func:`~needle_py.estimation.probability.success_probability_linear`; the true-state deviation
         x̄ = ŷ[:n_x] has the tip position in its first two entries.
-    scene : Scene
-        Obstacles, tissue and target.
-    plan_reduced : (T+1, 4)
-        Nominal reduced states of the plan, T = len(F).
-    points_per_segment, max_sigma, sweep
-        As in :class:`NeedleConstraints`.
+    constraints : NeedleConstraints
+        The scene's obstacles, tissue and target around the plan's nominal reduced states, T + 1 of
+        them for the loop's T stages.
     target : bool
         Whether the final target mass multiplies the probability.
 
@@ -342,16 +332,16 @@ def needle_success_probability(
     -------
     ProbabilityResult
     """
-    constraints = NeedleConstraints(scene, plan_reduced, points_per_segment, max_sigma, sweep)
+    if not isinstance(constraints, NeedleConstraints):
+        raise ValueError(f"constraints: expected NeedleConstraints, got {type(constraints).__name__}")
+    F = loop.F if isinstance(loop, LinearGaussianLoop) else None
     T = np.shape(F)[0] if np.ndim(F) == 3 else None
     if T is not None and T != constraints.n_stages:
         raise ValueError(
             f"plan_reduced: expected T+1 = {T + 1} states to match F, got {constraints.n_stages + 1}"
         )
-    mass = target_mass(scene, constraints.path[-1]) if target else None
-    return success_probability_linear(
-        F, G, Q, R0, constraints, y0=y0, method=method, target=mass, n_x=n_x, boole=boole, dof=dof
-    )
+    mass = target_mass(constraints.scene, constraints.path[-1]) if target else None
+    return success_probability_linear(loop, constraints, method, mass, boole, dof)
 
 
 def plan_success_probability(
@@ -364,7 +354,8 @@ def plan_success_probability(
     """Probability that a plan's closed loop avoids the scene's obstacles, stays in the tissue and
     ends in the target (model §7): :func:`needle_success_probability` on
     :meth:`PlanController.closed_loop <needle_py.estimation.controller.PlanController.closed_loop>` around the
-    plan's nominal states; ``options`` go to it.
+    plan's nominal states; ``options``: ``points_per_segment``, ``max_sigma`` and ``sweep`` for
+    :class:`NeedleConstraints`, the rest (``target``, ``boole``, ``dof``) for it.
 
     ``loop="open"``: the same estimate for the plan executed without feedback, the controller's
     linear model with zero gains (:meth:`~needle_py.estimation.controller.PlanController.closed_loop`), as
@@ -381,19 +372,23 @@ def plan_success_probability(
         check_system(scene)
         x = controller.x_nominal
         return success_probability_linear(
-            joint.F,
-            joint.G,
-            Q,
-            R0,
+            LinearGaussianLoop(joint.F, joint.G, Q, R0, n_x=joint.n),
             _on_reduced(scene.stage_constraints(x), x.shape[1], joint.n),
             method=method,
             target=_mass_on_reduced(scene.goal_mass(x[-1]), x.shape[1]),
-            n_x=joint.n,
             **options,
         )
+    geometry = {k: options.pop(k) for k in _GEOMETRY_OPTIONS if k in options}
     return needle_success_probability(
-        joint.F, joint.G, Q, R0, scene, controller.x_nominal, n_x=joint.n, method=method, **options
+        LinearGaussianLoop(joint.F, joint.G, Q, R0, n_x=joint.n),
+        NeedleConstraints(scene, controller.x_nominal, **geometry),
+        method,
+        **options,
     )
+
+
+#: The options of :class:`NeedleConstraints` that :func:`plan_success_probability` passes it.
+_GEOMETRY_OPTIONS = ("points_per_segment", "max_sigma", "sweep")
 
 
 def _on_reduced(constraints: Any, n_x: int, n: int) -> Any:

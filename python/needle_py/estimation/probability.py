@@ -1,7 +1,7 @@
 """Probability of success of a closed-loop plan (model §7), generic part.
 
-The closed loop is given as plain arrays, as LQG-MP produces them (model §6): the joint vector
-ŷ = (x̄, x̂) of the true-state deviation and its estimate, of size N = 2n,
+The closed loop is given as plain arrays in a :class:`LinearGaussianLoop`, as LQG-MP produces them
+(model §6): the joint vector ŷ = (x̄, x̂) of the true-state deviation and its estimate, of size N = 2n,
 
     ŷ_t = F_t ŷ_{t−1} + G_t w_t,   w_t ~ N(0, Q_t),   ŷ_0 ~ N(y0, R0),
 
@@ -100,16 +100,41 @@ class ProbabilityResult:
     target_factor: float = 1.0
 
 
+@dataclass(frozen=True, eq=False)
+class LinearGaussianLoop:
+    """A linear-Gaussian closed loop as the estimators take it: ŷ_t = F_t ŷ_{t−1} + G_t w_t with
+    w_t ~ N(0, Q_t) and ŷ_0 ~ N(y0, R0) (model §6), whose first ``n_x`` entries are the true-state
+    deviation x̄ the constraints act on. The arrays are checked when an estimator reads them.
+
+    Attributes
+    ----------
+    F : (T, N, N)
+        Joint transition, N = 2n for ŷ = (x̄, x̂).
+    G : (T, N, q)
+        Joint noise input.
+    Q : (q, q) or (T, q, q)
+        Noise covariance, symmetric PSD (model §6: Q = diag(M, N)).
+    R0 : (N, N)
+        Initial joint covariance, symmetric PSD, typically diag(P_0, 0).
+    y0 : (N,), optional
+        Initial joint mean; zeros by default (the deviation from the nominal plan).
+    n_x : int, optional
+        Size of the true-state part x̄ = ŷ[:n_x]; N // 2 by default (N must then be even).
+    """
+
+    F: Any
+    G: Any
+    Q: Any
+    R0: Any
+    y0: Any = None
+    n_x: int | None = None
+
+
 def success_probability_linear(
-    F: Any,
-    G: Any,
-    Q: Any,
-    R0: Any,
+    loop: LinearGaussianLoop,
     constraints: Sequence[StageConstraints] | ConstraintFn,
-    y0: Any = None,
     method: Method = "truncated",
     target: TargetMass | None = None,
-    n_x: int | None = None,
     boole: bool = False,
     dof: int = 2,
 ) -> ProbabilityResult:
@@ -117,30 +142,20 @@ def success_probability_linear(
 
     Parameters
     ----------
-    F : (T, N, N)
-        Joint transition, ŷ_t = F_t ŷ_{t−1} + G_t w_t (model §6), N = 2n for ŷ = (x̄, x̂).
-    G : (T, N, q)
-        Joint noise input.
-    Q : (q, q) or (T, q, q)
-        Noise covariance, symmetric PSD (model §6: Q = diag(M, N)).
-    R0 : (N, N)
-        Initial joint covariance, symmetric PSD, typically diag(P_0, 0).
+    loop : LinearGaussianLoop
+        The closed loop: F, G, Q, R0, and optionally y0 and n_x.
     constraints : sequence of T+1 ``(a (k_t, n_x), b (k_t,))`` or None, or a callable
         Stage t (t = 0 is the initial state, constraints there are allowed) succeeds when
         ``a @ x̄_t <= b`` row-wise; k_t may be 0. A callable ``constraints(t, mean, cov)`` is called
         at each stage with the mean (n_x,) and covariance (n_x, n_x) of x̄_t *before* that stage's
         truncation (conditioned on success up to t−1 for ``"truncated"``, a priori otherwise) and
         returns the pair or None.
-    y0 : (N,), optional
-        Initial joint mean; zeros by default (the deviation from the nominal plan).
     method : {"truncated", "boole", "lqgmp"}
         Estimate, see the module docstring.
     target : callable, optional
         ``target(mean (n_x,), cov (n_x, n_x)) -> float``: Gaussian mass of the final distribution of
         x̄_T (conditional for ``"truncated"``) inside the target region, integrated by the caller.
         It multiplies the probability (``"boole"``: its miss probability joins the sum).
-    n_x : int, optional
-        Size of the true-state part x̄ = ŷ[:n_x]; N // 2 by default (N must then be even).
     boole : bool
         ``"truncated"`` only: stage factor 1 − Σ_i (1 − Φ(α_i)) instead of Π_i Φ(α_i).
     dof : int
@@ -175,8 +190,10 @@ def success_probability_linear(
     """
     t_start = time.perf_counter()
     check_choice("method", method, METHODS)
-    loop = _closed_loop(F, G, Q, R0, y0, n_x)
-    n_x, T = loop.n_x, loop.T
+    if not isinstance(loop, LinearGaussianLoop):
+        raise ValueError(f"loop: expected a LinearGaussianLoop(F, G, Q, R0), got {type(loop).__name__}")
+    checked = _closed_loop(loop.F, loop.G, loop.Q, loop.R0, loop.y0, loop.n_x)
+    n_x, T = checked.n_x, checked.T
     if method == "lqgmp":
         integer("dof", dof, minimum=1)
     if target is not None and not callable(target):
@@ -190,7 +207,7 @@ def success_probability_linear(
     else:
         score_stage = partial(_lqgmp_stage, dof=dof)
 
-    y, R = loop.y0.copy(), loop.R0.copy()
+    y, R = checked.y0.copy(), checked.R0.copy()
     factors = np.ones(T + 1)
     means = np.empty((T + 1, n_x))
     covs = np.empty((T + 1, n_x, n_x))
@@ -198,8 +215,8 @@ def success_probability_linear(
     for t in range(T + 1):
         if t:  # model §6: ŷ_t = F_t ŷ_{t−1}, R_t = F_t R_{t−1} F_tᵀ + G_t Q_t G_tᵀ
             with np.errstate(over="ignore", invalid="ignore"):  # checked just below
-                y = loop.F[t - 1] @ y
-                R = loop.F[t - 1] @ R @ loop.F[t - 1].T + loop.GQG[t - 1]
+                y = checked.F[t - 1] @ y
+                R = checked.F[t - 1] @ R @ checked.F[t - 1].T + checked.GQG[t - 1]
             R = 0.5 * (R + R.T)
             _check_moments(t, "propagated", y, R)
         a, b = stage_constraints(t, y, R)
