@@ -19,13 +19,13 @@ from needle_py.refinement.sequential_convex import (
     ChanceConstraints,
     RefinementResult,
     RefinementSettings,
+    StepProblem,
     control_bounds,
     control_sensitivities,
     nominal_outcome,
     refine,
     solve_step,
     step_programme,
-    target_terms,
 )
 from needle_py.tissue.scene import Target
 from needle_py.validation.montecarlo import monte_carlo
@@ -67,7 +67,7 @@ def one_halfplane(normal, offset, sigma, stage=1, fraction=1.0) -> ChanceConstra
 
 
 def toy_step(constraints, target, trust_radius=10.0, bound=1.0, regularization=0.0, **kw):
-    return solve_step(
+    problem = StepProblem(
         TOY_G,
         constraints,
         target,
@@ -77,6 +77,9 @@ def toy_step(constraints, target, trust_radius=10.0, bound=1.0, regularization=0
         -bound * np.ones((2, 2)),
         bound * np.ones((2, 2)),
         trust_radius,
+    )
+    return solve_step(
+        problem,
         regularization=regularization,
         **kw,
     )
@@ -135,9 +138,8 @@ def test_socp_agrees_with_slsqp_on_a_random_linear_system() -> None:
     target = Target(center=np.array([1.5, -0.5]), radius=0.8)
     cov = np.array([[0.09, 0.02], [0.02, 0.04]])
     lo, hi, rho, scale = -0.6 * np.ones((T, 2)), 0.7 * np.ones((T, 2)), 0.9, np.array([1.0, 0.5])
-    sol = solve_step(
-        G, cc, target, np.zeros(2), cov, np.zeros((T, 2)), lo, hi, rho, scale, regularization=0.0
-    )
+    problem = StepProblem(G, cc, target, np.zeros(2), cov, np.zeros((T, 2)), lo, hi, rho, scale)
+    sol = solve_step(problem, regularization=0.0)
     assert sol.status == "Solved"
 
     sigma_T = math.sqrt(np.linalg.eigvalsh(cov)[-1])
@@ -180,8 +182,8 @@ def test_no_correction_at_the_current_margin_is_feasible(target: Target) -> None
     T, k = 3, 4
     G, cc = _random_step_problem(8, T, k)
     u = np.zeros((T, 2))
-    terms = target_terms(target, np.zeros(2), np.array([[0.09, 0.02], [0.02, 0.04]]))
-    prog = step_programme(G, cc, terms, u, u - 0.6, u + 0.7, 0.9, np.ones(2 * T), 6.0, 1e-3)
+    cov = np.array([[0.09, 0.02], [0.02, 0.04]])
+    prog = step_programme(StepProblem(G, cc, target, np.zeros(2), cov, u, u - 0.6, u + 0.7, 0.9), 6.0, 1e-3)
     assert prog.n_constraints == k
     z = np.r_[np.zeros(2 * T), prog.current_margin]
     slack = prog.b - prog.A @ z
@@ -235,7 +237,7 @@ def test_bad_inputs_name_the_field() -> None:
     with pytest.raises(ValueError, match="trust_radius"):
         toy_step(ChanceConstraints.empty(), target, trust_radius=0.0)
     with pytest.raises(ValueError, match="lower, upper"):
-        solve_step(
+        StepProblem(
             TOY_G,
             ChanceConstraints.empty(),
             target,

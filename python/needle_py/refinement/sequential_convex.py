@@ -549,20 +549,88 @@ def _trust_region_cone(
     return trust, np.r_[radius, np.zeros(n_u)]
 
 
-def step_programme(
-    G: NDArray[np.float64],
-    constraints: ChanceConstraints,
-    target: DiscTarget | PolygonTarget,
-    controls: NDArray[np.float64],
-    lower: NDArray[np.float64],
-    upper: NDArray[np.float64],
-    trust_radius: float,
-    weights: NDArray[np.float64],
-    max_margin: float,
-    regularization: float,
-) -> StepProgramme:
-    """Assemble the sub-problem from its constraints, target, bounds and trust region (inputs as
-    :func:`solve_step` checks them; ``weights`` (T·m,) is the diagonal of D)."""
+@dataclass(frozen=True, eq=False)
+class StepProblem:
+    """One chance-constrained sub-problem (module docs, step 3) around the current controls, checked
+    when made (ValueError naming the field).
+
+    Attributes
+    ----------
+    G : (T+1, n, T·m), n ≥ 2
+        :func:`control_sensitivities`; rows 0, 1 are the tip position.
+    constraints : ChanceConstraints
+        Obstacle and tissue half-planes with their a-priori means and spreads.
+    target : Target
+        A disc or a convex polygon.
+    final_tip : (2,)
+        x*_T[:2] + μ_T[:2]: the a-priori mean of the final tip, mm.
+    final_cov : (2, 2)
+        Σ_T[:2, :2], its a-priori covariance.
+    controls, lower, upper : (T, m)
+        Current controls u* and the bounds of u* + Δu (``lower <= controls <= upper``).
+    trust_radius : float
+        ρ > 0 of ‖D Δu‖₂ ≤ ρ, D = diag(1/scale) per control.
+    scale : (m,)
+        Natural size of each control (the half-range of δ, 1 for c), > 0.
+    """
+
+    G: Any
+    constraints: ChanceConstraints
+    target: Target
+    final_tip: Any
+    final_cov: Any
+    controls: Any
+    lower: Any
+    upper: Any
+    trust_radius: float
+    scale: Any = (1.0, 1.0)
+
+    def __post_init__(self) -> None:
+        u = float_array("controls", self.controls, (None, None))
+        T, m = u.shape
+        G = float_array("G", self.G, (T + 1, None, T * m))
+        if G.shape[1] < 2:
+            raise ValueError(f"G: expected at least 2 state rows (the tip position), got {G.shape[1]}")
+        if not isinstance(self.constraints, ChanceConstraints):
+            got = type(self.constraints).__name__
+            raise ValueError(f"constraints: expected ChanceConstraints, got {got}")  # noqa: TRY004
+        if not isinstance(self.target, Target):
+            raise ValueError(f"target: expected a Target, got {type(self.target).__name__}")  # noqa: TRY004
+        lo = float_array("lower", self.lower, (T, m))
+        hi = float_array("upper", self.upper, (T, m))
+        if (lo > u + 1e-12).any() or (hi < u - 1e-12).any():
+            raise ValueError("lower, upper: must bracket the current controls")
+        rho = real_number("trust_radius", self.trust_radius)
+        if rho <= 0:
+            raise ValueError(f"trust_radius: must be > 0 (got {rho:g})")
+        sc = float_array("scale", self.scale, (m,))
+        if (sc <= 0).any():
+            raise ValueError("scale: must be > 0")
+        if self.constraints.size and int(np.max(self.constraints.stage)) > T:
+            raise ValueError(f"constraints.stage: stages go up to T = {T}")
+        tip = float_array("final_tip", self.final_tip, (2,))
+        cov = float_array("final_cov", self.final_cov, (2, 2))
+        # A frozen dataclass keeps the checked arrays in place of what it was given.
+        for name, value in zip(
+            ("G", "final_tip", "final_cov", "controls", "lower", "upper", "trust_radius", "scale"),
+            (G, tip, cov, u, lo, hi, rho, sc),
+            strict=True,
+        ):
+            object.__setattr__(self, name, value)
+
+    @property
+    def weights(self) -> NDArray[np.float64]:
+        """The diagonal of D, (T·m,): 1/scale per control, stage by stage."""
+        return np.tile(1.0 / self.scale, self.controls.shape[0])
+
+
+def step_programme(problem: StepProblem, max_margin: float, regularization: float) -> StepProgramme:
+    """Assemble ``problem``'s programme from its constraints, target, bounds and trust region, the
+    margin capped at ``max_margin`` and the step's norm weighted by ``regularization`` (as
+    :func:`solve_step` checks them)."""
+    G, constraints, controls = problem.G, problem.constraints, problem.controls
+    lower, upper, weights = problem.lower, problem.upper, problem.weights
+    target = target_terms(problem.target, problem.final_tip, problem.final_cov)
     n_u = controls.size
     GT = G[-1, :2, :]
     rows: list[NDArray[np.float64]] = []
@@ -584,7 +652,7 @@ def step_programme(
         blocks.append(soc)
         b_parts.append(h)
         cones.append(clarabel.SecondOrderConeT(3))
-    trust, h = _trust_region_cone(weights, trust_radius)
+    trust, h = _trust_region_cone(weights, problem.trust_radius)
     blocks.append(trust)
     b_parts.append(h)
     cones.append(clarabel.SecondOrderConeT(n_u + 1))
@@ -616,16 +684,7 @@ def _clarabel_settings(settings: dict[str, Any] | None) -> Any:
 
 
 def solve_step(
-    G: Any,
-    constraints: ChanceConstraints,
-    target: Target,
-    final_tip: Any,
-    final_cov: Any,
-    controls: Any,
-    lower: Any,
-    upper: Any,
-    trust_radius: float,
-    scale: Any = (1.0, 1.0),
+    problem: StepProblem,
     max_margin: float = 6.0,
     regularization: float = 1e-3,
     settings: dict[str, Any] | None = None,
@@ -634,22 +693,8 @@ def solve_step(
 
     Parameters
     ----------
-    G : (T+1, n, T·m), n ≥ 2
-        :func:`control_sensitivities`; rows 0, 1 are the tip position.
-    constraints : ChanceConstraints
-        Obstacle and tissue half-planes with their a-priori means and spreads.
-    target : Target
-        A disc or a convex polygon.
-    final_tip : (2,)
-        x*_T[:2] + μ_T[:2]: the a-priori mean of the final tip, mm.
-    final_cov : (2, 2)
-        Σ_T[:2, :2], its a-priori covariance.
-    controls, lower, upper : (T, m)
-        Current controls u* and the bounds of u* + Δu (``lower <= controls <= upper``).
-    trust_radius : float
-        ρ > 0 of ‖D Δu‖₂ ≤ ρ, D = diag(1/scale) per control.
-    scale : (m,)
-        Natural size of each control (the half-range of δ, 1 for c), > 0.
+    problem : StepProblem
+        The sensitivities, constraints, target, final distribution, controls, bounds and trust region.
     max_margin : float
         Cap k_max on the margin, > 0, so that the programme stays bounded when nothing limits it.
     regularization : float
@@ -662,40 +707,18 @@ def solve_step(
     -------
     StepSolution
     """
-    u = float_array("controls", controls, (None, None))
-    T, m = u.shape
-    n_u = T * m
-    G = float_array("G", G, (T + 1, None, n_u))
-    if G.shape[1] < 2:
-        raise ValueError(f"G: expected at least 2 state rows (the tip position), got {G.shape[1]}")
-    if not isinstance(constraints, ChanceConstraints):
-        got = type(constraints).__name__
-        raise ValueError(f"constraints: expected ChanceConstraints, got {got}")  # noqa: TRY004
-    if not isinstance(target, Target):
-        raise ValueError(f"target: expected a Target, got {type(target).__name__}")  # noqa: TRY004
-    tip = float_array("final_tip", final_tip, (2,))
-    cov_T = float_array("final_cov", final_cov, (2, 2))
-    lo = float_array("lower", lower, (T, m))
-    hi = float_array("upper", upper, (T, m))
-    if (lo > u + 1e-12).any() or (hi < u - 1e-12).any():
-        raise ValueError("lower, upper: must bracket the current controls")
-    rho = real_number("trust_radius", trust_radius)
-    if rho <= 0:
-        raise ValueError(f"trust_radius: must be > 0 (got {rho:g})")
-    sc = float_array("scale", scale, (m,))
-    if (sc <= 0).any():
-        raise ValueError("scale: must be > 0")
+    if not isinstance(problem, StepProblem):
+        raise ValueError(f"problem: expected a StepProblem, got {type(problem).__name__}")
     k_max = real_number("max_margin", max_margin)
     if k_max <= 0:
         raise ValueError(f"max_margin: must be > 0 (got {k_max:g})")
     eps = real_number("regularization", regularization)
     if eps < 0:
         raise ValueError(f"regularization: must be >= 0 (got {eps:g})")
-    if constraints.size and int(np.max(constraints.stage)) > T:
-        raise ValueError(f"constraints.stage: stages go up to T = {T}")
-    terms = target_terms(target, tip, cov_T)
-    d = np.tile(1.0 / sc, T)  # D
-    prog = step_programme(G, constraints, terms, u, lo, hi, rho, d, k_max, eps)
+    u, lo, hi, d = problem.controls, problem.lower, problem.upper, problem.weights
+    T, m = u.shape
+    n_u = T * m
+    prog = step_programme(problem, k_max, eps)
     opts = _clarabel_settings(settings)
 
     sol = clarabel.DefaultSolver(prog.P, prog.q, prog.A, prog.b, prog.cones, opts).solve()
@@ -1023,7 +1046,7 @@ def _propose(
     cc = chance_constraints(
         scene, plan.reduced, ap.mean, ap.cov, settings.points_per_segment, settings.reach_sigma
     )
-    return solve_step(
+    problem = StepProblem(
         G,
         cc,
         scene.target,
@@ -1034,10 +1057,8 @@ def _propose(
         upper,
         radius,
         region.scale,
-        settings.max_margin,
-        settings.regularization,
-        settings.solver_settings,
     )
+    return solve_step(problem, settings.max_margin, settings.regularization, settings.solver_settings)
 
 
 def _iteration(
