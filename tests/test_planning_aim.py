@@ -14,7 +14,14 @@ import pytest
 from needle_py import Scene, Simulator
 from needle_py._util.geometry import distance_to_boundary, pole_of_inaccessibility
 from needle_py.planning import planner as planning
-from needle_py.planning.planner import Plan, PlannerSettings, RrtPlanner, aim_inside_target, plan_candidates
+from needle_py.planning.planner import (
+    ControlRanges,
+    Plan,
+    PlannerSettings,
+    RrtPlanner,
+    aim_inside_target,
+    plan_candidates,
+)
 from needle_py.tissue.scene import Target
 
 #: An L of arm width 1: its deepest point is (a, a) with a = √2 (1 − a), equally far from the two outer
@@ -60,8 +67,7 @@ def case(request):
     planner = RrtPlanner(sim, PlannerSettings(3, 120.0))
     found = plan_candidates(scene, PlannerSettings(3, 120.0, aim_inside=False), seed=0, simulator=sim)
     rim = found.plans
-    ranges = (planner.insertion_range, planner.max_command, planner.max_stages)
-    deep = [aim_inside_target(sim, p, *ranges) for p in rim]
+    deep = [aim_inside_target(sim, p, planner.ranges) for p in rim]
     kept = plan_candidates(scene, PlannerSettings(3, 120.0, aim_inside=True), seed=0, simulator=sim)
     assert (kept.status, kept.iterations, kept.tree_size) == (found.status, found.iterations, found.tree_size)
     return scene, sim, planner, rim, deep, kept
@@ -156,9 +162,7 @@ def test_planner_deepens_the_plans_it_found_and_reproduces_by_seed(case) -> None
             aim_inside_target(
                 sim,
                 p,
-                fresh.insertion_range,
-                fresh.max_command,
-                fresh.max_stages,
+                fresh.ranges,
                 distinct_from=expected,
                 min_path_distance=1.0,
                 band=fresh.band,
@@ -180,9 +184,7 @@ def test_deepening_keeps_away_from_the_plans_given(case) -> None:
     again = aim_inside_target(
         sim,
         rim[0],
-        planner.insertion_range,
-        planner.max_command,
-        planner.max_stages,
+        planner.ranges,
         distinct_from=[deep[0]],
         min_path_distance=1.0,
     )
@@ -210,7 +212,7 @@ def test_rigid_plans_deepen_in_the_rigid_model(scene: Scene) -> None:
     rim = plan_candidates(
         scene, PlannerSettings(1, 120.0, aim_inside=False), seed=1, simulator=rigid, rigid=True
     ).plans[0]
-    deep = aim_inside_target(rigid, rim, planner.insertion_range, planner.max_command, planner.max_stages)
+    deep = aim_inside_target(rigid, rim, planner.ranges)
     assert deep.rigid and deep.states[-1].success
     assert float(scene.target.margin(deep.path[-1])) > float(scene.target.margin(rim.path[-1]))
     np.testing.assert_array_equal(Plan.from_controls(rigid, deep.controls).reduced, deep.reduced)
@@ -219,9 +221,9 @@ def test_rigid_plans_deepen_in_the_rigid_model(scene: Scene) -> None:
 def test_a_plan_at_max_stages_only_changes_within_them(case) -> None:
     _, sim, planner, rim, _, _ = case
     p = rim[0]
-    deep = aim_inside_target(sim, p, planner.insertion_range, planner.max_command, p.n_stages, tail_stages=0)
+    deep = aim_inside_target(sim, p, planner.ranges._replace(max_stages=p.n_stages), tail_stages=0)
     assert deep is p  # no stage may be added and none replaced
-    shorter = aim_inside_target(sim, p, planner.insertion_range, planner.max_command, p.n_stages)
+    shorter = aim_inside_target(sim, p, planner.ranges._replace(max_stages=p.n_stages))
     assert shorter.n_stages <= p.n_stages
 
 
@@ -237,21 +239,16 @@ def test_a_plan_at_max_stages_only_changes_within_them(case) -> None:
 )
 def test_bad_arguments_are_value_errors(case, change, match) -> None:
     _, sim, planner, rim, _, _ = case
-    args = {
-        "insertion_range": planner.insertion_range,
-        "max_command": planner.max_command,
-        "max_stages": planner.max_stages,
-        "tail_stages": 2,
-        **change,
-    }
+    args = {"tail_stages": 2, **change}
+    ranges = planner.ranges._replace(**{k: args.pop(k) for k in ControlRanges._fields if k in args})
     with pytest.raises(ValueError, match=match):
-        aim_inside_target(sim, rim[0], **args)
+        aim_inside_target(sim, rim[0], ranges, **args)
 
 
 def test_a_plan_that_is_not_a_success_is_refused(case) -> None:
     _, sim, planner, rim, _, _ = case
     short = Plan.from_controls(sim, rim[0].controls[:-1])
     with pytest.raises(ValueError, match="plan: its final state is not a success"):
-        aim_inside_target(sim, short, planner.insertion_range, planner.max_command, planner.max_stages)
+        aim_inside_target(sim, short, planner.ranges)
     with pytest.raises(ValueError, match="aim_inside"):
         PlannerSettings(1, 1.0, aim_inside="yes")  # type: ignore[arg-type]

@@ -16,6 +16,7 @@ search with its :class:`PlannerSettings`; :func:`plan_system` plans a System wit
 from .planner import (
     AIM_TAIL_STAGES,
     PLANS_FORMAT,
+    ControlRanges,
     Plan,
     PlannerSettings,
     PlanningResult,
@@ -35,6 +36,7 @@ from .planner import (
 __all__ = [
     "AIM_TAIL_STAGES",
     "PLANS_FORMAT",
+    "ControlRanges",
     "Plan",
     "PlannerSettings",
     "PlanningResult",

@@ -21,7 +21,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -319,6 +319,11 @@ class RrtPlanner:
             else None
         )
 
+    @property
+    def ranges(self) -> ControlRanges:
+        """The insertion range, largest command and most stages of this planner's plans."""
+        return ControlRanges(self.insertion_range, self.max_command, self.max_stages)
+
     def search(self, seed: int) -> TreeSearch:
         """The core's search for these settings, from the initial state, seeded by ``seed``."""
         s = self.settings
@@ -374,9 +379,7 @@ class RrtPlanner:
                     aim_inside_target(
                         self.sim,
                         plan,
-                        self.insertion_range,
-                        self.max_command,
-                        self.max_stages,
+                        self.ranges,
                         distinct_from=deepened,
                         min_path_distance=s.min_path_distance,
                         band=self.band,
@@ -475,12 +478,19 @@ def replay(plan: Plan, sim: Simulator) -> list[State]:
 AIM_TAIL_STAGES = 10
 
 
+class ControlRanges(NamedTuple):
+    """The controls a plan may use (:attr:`RrtPlanner.ranges`): each stage's insertion length
+    within ``insertion_range`` (mm), ``|c|`` at most ``max_command``, at most ``max_stages`` stages."""
+
+    insertion_range: tuple[float, float]
+    max_command: float
+    max_stages: int
+
+
 def aim_inside_target(
     sim: Simulator,
     plan: Plan,
-    insertion_range: tuple[float, float],
-    max_command: float,
-    max_stages: int,
+    ranges: ControlRanges,
     tail_stages: int = AIM_TAIL_STAGES,
     distinct_from: Sequence[Plan] = (),
     min_path_distance: float = 0.0,
@@ -508,12 +518,9 @@ def aim_inside_target(
         The model ``plan`` was made in (rigid plans deepen in the rigid model).
     plan : Plan
         A plan whose final state is a success, with full (not growing-band) states.
-    insertion_range : (float, float)
-        Insertion lengths allowed, mm (:attr:`RrtPlanner.insertion_range`).
-    max_command : float
-        Largest ``|c|`` allowed (:attr:`RrtPlanner.max_command`).
-    max_stages : int
-        Stages the returned plan may have at most.
+    ranges : ControlRanges
+        Insertion lengths (mm) and the largest ``|c|`` allowed, and the stages the returned plan may
+        have at most (the planner's, :attr:`RrtPlanner.ranges`).
     tail_stages : int
         Final stages of ``plan`` that may be replaced, >= 0 (0 only adds stages after its end).
     distinct_from : sequence of Plan
@@ -529,6 +536,7 @@ def aim_inside_target(
     Plan
         Final margin >= ``plan``'s, a success, replayed with full steps; controls within the ranges.
     """
+    insertion_range, max_command, max_stages = ranges
     lo, hi = _check_aim(sim, plan, insertion_range, max_command, max_stages, tail_stages, min_path_distance)
     deepening = _Deepening(sim, plan, (lo, hi), max_command, distinct_from, min_path_distance, band)
     best: _Tail = (plan.n_stages, [], [])
