@@ -156,7 +156,7 @@ class LinearModel:
     P0 : (n, n)
         Covariance of the initial state deviation x̄_0 (its mean is 0).
     n_x : int
-        How many leading state components are the physical state; the rest (n − n_x) are
+        How many leading state components are the physical state, 1 … n; the rest (n − n_x) are
         augmented parameters (the persistent model's s_p).
     """
 
@@ -170,6 +170,10 @@ class LinearModel:
     P0: Array
     n_x: int
 
+    def __post_init__(self) -> None:
+        # The arrays are checked by check_linear_model; n_x also changes by dataclasses.replace.
+        integer("n_x", self.n_x, minimum=1, maximum=self.n)
+
     @property
     def stages(self) -> int:
         """T, the number of stages."""
@@ -181,10 +185,9 @@ class LinearModel:
         return int(self.A.shape[1])
 
 
-def check_linear_model(
-    A: Any, B: Any, V: Any, H: Any, W: Any, M: Any, N: Any, P0: Any, n_x: int | None = None
-) -> LinearModel:
-    """Validate the arrays of a linear model and return them as a :class:`LinearModel`.
+def check_linear_model(A: Any, B: Any, V: Any, H: Any, W: Any, M: Any, N: Any, P0: Any) -> LinearModel:
+    """Validate the arrays of a linear model and return them as a :class:`LinearModel` whose state
+    is all physical (``n_x = n``; an augmented model sets ``n_x`` with ``dataclasses.replace``).
 
     Shapes as in :class:`LinearModel`; additionally M may be (q, q), N (r, r) and W (p, r), the same
     at every stage; W may be None (identity) and B None (no controls, for the filter alone).
@@ -211,10 +214,7 @@ def check_linear_model(
     N = _per_stage("N", N, T + 1, r, r, psd="semi")
     P0 = float_array("P0", P0, (n, n))
     _symmetric_psd("P0", P0[None])
-    if n_x is None:
-        n_x = n
-    integer("n_x", n_x, minimum=1, maximum=n)
-    return LinearModel(A=A, B=B, V=V, H=H, W=W, M=M, N=N, P0=P0, n_x=int(n_x))
+    return LinearModel(A=A, B=B, V=V, H=H, W=W, M=M, N=N, P0=P0, n_x=n)
 
 
 # ---------------------------------------------------------------------------------------------

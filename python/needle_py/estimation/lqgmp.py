@@ -15,6 +15,7 @@ update that closes stage t observes x̄_t.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -393,7 +394,7 @@ def per_stage_model(lin: UncertainLinearization) -> LinearModel:
     else:
         W = np.concatenate([lin.W, lin.Hs], axis=2)
         N = np.stack([scipy.linalg.block_diag(lin.cov_imaging[t], lin.cov_sp) for t in range(lin.stages + 1)])
-    return check_linear_model(lin.A, lin.B, V, lin.H, W, M, N, lin.P0, n_x=lin.n)
+    return dataclasses.replace(check_linear_model(lin.A, lin.B, V, lin.H, W, M, N, lin.P0), n_x=lin.n)
 
 
 def persistent_model(lin: UncertainLinearization) -> LinearModel:
@@ -425,4 +426,4 @@ def persistent_model(lin: UncertainLinearization) -> LinearModel:
     Hs = np.zeros((T + 1, p, n_p)) if lin.Hs is None else lin.Hs
     H = np.concatenate([lin.H, Hs], axis=2)
     P0 = scipy.linalg.block_diag(lin.P0, lin.cov_sp)
-    return check_linear_model(A, B, V, H, lin.W, lin.cov_sa, lin.cov_imaging, P0, n_x=n)
+    return dataclasses.replace(check_linear_model(A, B, V, H, lin.W, lin.cov_sa, lin.cov_imaging, P0), n_x=n)
