@@ -13,7 +13,7 @@ from pathlib import Path
 COMMAND_NAMES = ("needle-plan", "-m")
 
 try:
-    from .. import _core  # noqa: F401
+    import needle_py._core  # noqa: F401
 except ValueError as err:
     if sys.argv and Path(sys.argv[0]).name in COMMAND_NAMES:
         print(f"needle-plan: error: {err}", file=sys.stderr)

@@ -14,7 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from .. import _core
+import needle_py._core as _core
+
 from .._util.choices import LOOPS, SENSORS
 from ..tissue.scene import Scene
 

@@ -30,7 +30,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .. import _core
+import needle_py._core as _core
+
 from .._util.choices import SENSORS, SOLVERS, Sensor, Solver, check_choice
 from .._util.parallel import run_tasks
 from ..contract import (

@@ -21,7 +21,8 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from .. import _core
+import needle_py._core as _core
+
 from .._util.choices import NOISE_MODELS, SENSORS, check_choice
 from .._util.geometry import points_in_polygon
 from ..contract import (

@@ -46,7 +46,8 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from .. import _core
+import needle_py._core as _core
+
 from .._util import geometry as geo
 from .._util.arrays import integer
 from .._util.extras import require

@@ -10,7 +10,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .. import _core
+import needle_py._core as _core
+
 from .._util.arrays import float_array, index_array, real_number
 
 

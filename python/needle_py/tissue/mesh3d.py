@@ -34,7 +34,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .. import _core
+import needle_py._core as _core
+
 from .._util.arrays import float_array, real_number
 from .anatomy import _TAG_KEYS, _read_meshio, _require
 

@@ -26,7 +26,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .. import _core
+import needle_py._core as _core
+
 from .._util import geometry as geo
 from .._util import toml
 from .._util.files import write_text

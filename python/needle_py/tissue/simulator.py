@@ -16,7 +16,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .. import _core
+import needle_py._core as _core
+
 from .._util.arrays import float_array, index_array, integer, real_number, seed_of
 from .._util.choices import NOISE_MODELS, SENSORS, Sensor, check_choice
 from .anatomy import TissueMesh, orient_triangles, read_mesh
