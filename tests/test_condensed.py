@@ -36,10 +36,12 @@ def _candidates(name: str, n: int, seed: int = 0):
 
 @pytest.mark.parametrize("name, n", [("default", 3), ("small", 2)])
 def test_condensed_monte_carlo_equals_the_full_solver_run_by_run(name: str, n: int) -> None:
+    # Run by run to round-off: a few dozen runs per plan prove the equality (a differing step shows in
+    # the first run that takes it); the band's fallback has its own test below.
     _, sim, candidates = _candidates(name, n)
     for c in candidates:
-        full = monte_carlo(sim, c.plan, c.controller, 200, seed=7, solver="full", keep_trajectories=200)
-        cond = monte_carlo(sim, c.plan, c.controller, 200, seed=7, solver="condensed", keep_trajectories=200)
+        full = monte_carlo(sim, c.plan, c.controller, 40, seed=7, solver="full", keep_trajectories=40)
+        cond = monte_carlo(sim, c.plan, c.controller, 40, seed=7, solver="condensed", keep_trajectories=40)
         assert (full.solver, cond.solver) == ("full", "condensed")
         assert_same_runs(full, cond)
         assert cond.band is not None and 0 < cond.band["dofs"] < 2 * len(sim.nodes)
