@@ -3,6 +3,7 @@ documented field of result.json, the ranking check, and user errors (exit 2, not
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -13,10 +14,11 @@ import pytest
 
 from needle_py import Scene, Simulator
 from needle_py.apps.cli import main
+from needle_py.certification import CertificationSettings, certify
 from needle_py.output.report import FIGURES, save_pipeline_result
 from needle_py.pipeline import EvaluationSettings, PipelineSettings
 from needle_py.pipeline.results import CANDIDATE_FIELDS, RESULT_FIELDS
-from needle_py.pipeline.workflow import evaluate_plans, plan_under_uncertainty
+from needle_py.pipeline.workflow import choose, evaluate_plans, plan_under_uncertainty
 from needle_py.planning.planner import Plan
 
 
@@ -307,3 +309,115 @@ def test_cli_run_with_refinement(tmp_path, capsys) -> None:
     # Same seed, same tree: the wall-clock budget may stop one planning earlier, leaving a prefix.
     for refined, original in zip(data["candidates"], plain.candidates, strict=False):
         assert refined["estimate"] >= original.probability - 1e-12
+
+
+# -- certificates (issue 30): the pipeline's stage, the choice by the certified lower bound, result.json
+
+#: A loose, cheap certificate: ±6 points, batches of 100, at most 400 runs.
+CHEAP_CERTIFICATE = CertificationSettings(
+    half_width=0.06, batch_size=100, max_runs=400, linear_samples=5000, min_failures=2
+)
+
+
+@pytest.fixture(scope="module")
+def certified(small, small_sim):
+    return plan_under_uncertainty(
+        small,
+        PipelineSettings(
+            n_candidates=3,
+            time_budget_s=30,
+            seed=0,
+            mc_runs=0,
+            certify=CHEAP_CERTIFICATE,
+            certify_top=2,
+            choose_by="certified_lower",
+        ),
+        simulator=small_sim,
+    )
+
+
+def test_the_certificate_in_result_json_is_certify_called_directly(certified, small_sim, tmp_path) -> None:
+    save_pipeline_result(certified, tmp_path, figures=False)
+    data = json.loads((tmp_path / "result.json").read_text())
+    recorded = [c for c in data["candidates"] if c["certificate"] is not None]
+    by_estimate = sorted(certified.candidates, key=lambda c: -c.probability)
+    assert [c["index"] for c in recorded] == sorted(c.index for c in by_estimate[:2])
+    entry = data["candidates"][data["chosen"]]
+    c = certified.best
+    # The run's seed 0 seeds the Monte Carlo, and the certificate, with seed + 1.
+    direct = certify(small_sim, c.plan, c.controller, dataclasses.replace(CHEAP_CERTIFICATE, seed=1))
+    cert = entry["certificate"]
+    assert cert["estimate"] == direct.estimate and cert["interval"] == list(direct.interval)
+    assert cert["runs"] == direct.runs and cert["ended"] == direct.ended
+    assert cert["variance_reduction"] == direct.variance_reduction
+    assert cert["effective_sample_size"] == direct.effective_sample_size
+    assert cert["method"] == "importance_control_variate" and cert["settings"]["seed"] == 1
+    assert cert["statement"] == direct.statement()
+    assert data["settings"]["choose_by"] == "certified_lower" and data["settings"]["certify"]["seed"] == 1
+    # --config repeats the certificate: the recorded settings read back to the same.
+    assert (
+        PipelineSettings.from_record(data["settings"]).certify
+        == certified.candidates[recorded[0]["index"]].certificate.settings
+    )
+    report = (tmp_path / "report.md").read_text()
+    best = certified.best.certificate
+    assert f"Certified: {best.statement()}" in report and f"{best.runs} simulator runs" in report
+    assert ("requested half-width ±0.06 reached" in report) == (best.ended == "reached")
+    assert "Chosen by the highest certified lower bound among the 2 certified candidates" in report
+
+
+def test_choose_by_certified_lower_picks_the_highest_lower_bound(certified) -> None:
+    certs = [c for c in certified.candidates if c.certificate is not None]
+    assert certified.chosen == max(certs, key=lambda c: c.certificate.lower).index
+    # The estimate's favourite given the lowest bound: the lower-bound rule must leave it.
+    top, other = sorted(certs, key=lambda c: -c.probability)
+    low = dataclasses.replace(top.certificate, interval=(other.certificate.lower - 0.1, 1.0))
+    candidates = list(certified.candidates)
+    candidates[top.index] = dataclasses.replace(top, certificate=low)
+    assert choose(candidates, "certified_lower") == other.index
+    assert choose(candidates, "estimate") == top.index
+
+
+def test_summary_shows_the_chosen_plans_certificate(certified, capsys) -> None:
+    from needle_py.apps.cli import _summary
+
+    _summary(certified)
+    out = capsys.readouterr().out
+    cert = certified.best.certificate
+    assert f"certified: {cert.statement()}, {cert.estimate:.3f}" in out
+    assert "chosen by the highest certified lower bound" in out
+
+
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        ({"certify_top": 0}, "certify_top"),
+        ({"choose_by": "luck"}, "choose_by"),
+        ({"choose_by": "certified_lower"}, "certify"),
+        (
+            {"choose_by": "certified_lower", "certify": CertificationSettings(), "certify_top": 1},
+            "certify_top",
+        ),
+        ({"certify": 0.01}, "certify"),
+        ({"certify": CertificationSettings(half_width=0)}, "half_width"),
+        ({"certify": CertificationSettings(max_runs=100)}, "max_runs"),
+    ],
+)
+def test_bad_certification_options_name_the_field(kwargs, field) -> None:
+    with pytest.raises(ValueError, match=f"^{field}:"):
+        PipelineSettings(**kwargs)
+    with pytest.raises(ValueError, match=f"^{field}:"):
+        EvaluationSettings(**kwargs)
+
+
+def test_a_system_run_refuses_certify() -> None:
+    from needle_py.pipeline import SystemPipelineSettings
+    from system_cases import STRAIGHT, PointRobot
+
+    with pytest.raises(ValueError, match="^certify: only for the needle"):
+        SystemPipelineSettings(certify=CertificationSettings())
+    robot = PointRobot()
+    with pytest.raises(ValueError, match="^certify: only for the needle"):
+        evaluate_plans(
+            robot, [Plan.from_controls(robot, STRAIGHT)], EvaluationSettings(certify=CertificationSettings())
+        )

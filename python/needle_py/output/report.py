@@ -9,6 +9,7 @@ registered with :func:`register_system_figure` (the manipulation scenario's is
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import shlex
@@ -19,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from .._util.files import write_text
+from ..certification.certify import CertificationResult
 from ..pipeline.results import Candidate, PipelineResult
 from ..planning.planner import PLANS_FORMAT, Plan, save_plans, write_plans
 from ..systems.manipulation import ManipulationSimulator
@@ -83,6 +85,62 @@ def validation_dict(mc: MonteCarloResult | None, needle: bool = True) -> dict[st
     }
 
 
+def certificate_dict(cert: CertificationResult | None) -> dict[str, Any] | None:
+    """A certificate as ``result.json`` records it (:data:`~needle_py.pipeline.results.CANDIDATE_FIELDS`)."""
+    if cert is None:
+        return None
+    vrf = cert.variance_reduction
+    return {
+        "estimate": cert.estimate,
+        "interval": list(cert.interval),
+        "standard_error": cert.standard_error,
+        "runs": cert.runs,
+        "batches": cert.batches,
+        "ended": cert.ended,
+        "method": cert.method,
+        "variance_reduction": vrf if math.isfinite(vrf) else None,
+        "effective_sample_size": cert.effective_sample_size,
+        "control_mean": cert.control_mean,
+        "confidence": cert.confidence,
+        "statement": cert.statement(),
+        "settings": dataclasses.asdict(cert.settings),
+    }
+
+
+def certificate_line(cert: CertificationResult) -> str:
+    """The certificate in words: "success ≥ p at 95%", the interval, the runs and how it ended."""
+    s = cert.settings
+    asked = (
+        f"±{s.half_width:g}"
+        if s.half_width is not None
+        else f"±{s.relative_width:g} of the failure probability"
+    )
+    reached = (
+        f"the requested half-width {asked} reached"
+        if cert.ended == "reached"
+        else f"**the run budget ({s.max_runs}) ran out before the requested half-width {asked}**"
+    )
+    return (
+        f"Certified: {cert.statement()} (estimate {cert.estimate:.3f} "
+        f"[{cert.interval[0]:.3f}, {cert.interval[1]:.3f}], {cert.runs} simulator runs, `{cert.method}`, "
+        f"variance reduction {cert.variance_reduction:.1f}x; {reached})."
+    )
+
+
+def choice_line(result: PipelineResult) -> str:
+    """Which rule chose the plan."""
+    if result.settings.get("choose_by") != "certified_lower":
+        return "Chosen by the highest estimated probability of success."
+    bounds = sorted(
+        ((c.certificate.lower, c.index) for c in result.candidates if c.certificate is not None), reverse=True
+    )
+    listed = ", ".join(f"#{i} ≥ {lower:.3f}" for lower, i in bounds)
+    return (
+        f"Chosen by the highest certified lower bound among the {len(bounds)} certified candidates "
+        f"({listed})."
+    )
+
+
 def candidate_dict(c: Candidate, needle: bool = True) -> dict[str, Any]:
     return {
         "index": c.index,
@@ -96,6 +154,7 @@ def candidate_dict(c: Candidate, needle: bool = True) -> dict[str, Any]:
         "lqgmp": c.baselines.get("lqgmp"),
         "linearisation_s": c.linearisation_s,
         "validation": validation_dict(c.validation, needle),
+        "certificate": certificate_dict(c.certificate),
     }
 
 
@@ -222,6 +281,16 @@ def report_markdown(result: PipelineResult, files: dict[str, Path]) -> str:
         f"Monte-Carlo runs each (`{s['mc_mode']}` {'tissue ' if needle else ''}parameters)."
         if s["mc_runs"]
         else "3. No validation.",
+        *(
+            [
+                f"4. The {s['certify_top']} best-estimated candidates certified by simulator runs on "
+                f"chosen draws (`{s['certify']['method']}`), until the "
+                f"{100 * s['certify']['confidence']:g}% interval reached the requested width or the "
+                "run budget ran out."
+            ]
+            if s.get("certify")
+            else []
+        ),
         "",
         "## Timings",
         "",
@@ -253,6 +322,9 @@ def report_markdown(result: PipelineResult, files: dict[str, Path]) -> str:
             f"Candidate #{best.index}: {best.plan.n_stages} stages, estimated probability of success "
             f"{best.probability:.3f}, validated {_fmt_interval(best.validation)}."
         )
+        if best.certificate is not None:
+            lines.append(certificate_line(best.certificate))
+        lines.append(choice_line(result))
         if best.validation is not None:
             k = best.validation.counts
             lines.append(

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from .._util.provenance import provenance
+from ..certification.certify import CertificationResult
 from ..contract import System
 from ..estimation.controller import PlanController
 from ..estimation.probability import ProbabilityResult
@@ -35,10 +36,11 @@ RESULT_FIELDS: dict[str, str] = {
     "rigid_planning, refined, solver (these three null for a System), aim_inside for a needle scene, "
     "planner (max_iterations, max_stages, n_controls, min_final_distance, ... of the search)",
     "timings_s": "wall time per phase: planning, linearisation, design, estimation (truncated), baselines "
-    "(Boole and LQG-MP estimates), validation, total",
+    "(Boole and LQG-MP estimates), certification, validation, total",
     "planning": "status (found / partial / no_plan), message, plans, tree_size, iterations, time_to_first_s",
     "candidates": "one entry per candidate plan, in the planner's order",
-    "chosen": "index of the chosen plan (highest estimated probability), or null without plans",
+    "chosen": "index of the chosen plan, or null without plans: the highest estimated probability, or "
+    "with settings.choose_by = certified_lower the highest certified lower bound among the certified",
     "ranking": "consistent (bool): the chosen plan's validated rate is at least every other validated "
     "candidate's within the 95% intervals; message: the same in words",
 }
@@ -57,12 +59,18 @@ CANDIDATE_FIELDS: dict[str, str] = {
     "exited, missed), mode, seed, solver (condensed / full), fallbacks (runs that left the "
     "condensed band and finished with full steps), band (dofs, nodes, nbytes, margin, radius); "
     "solver, fallbacks and band are null for a System",
+    "certificate": "null, or estimate, interval (at confidence), standard_error, runs, batches, ended "
+    "(reached: the requested width; budget: the run budget ran out first), method, "
+    "variance_reduction (against plain Monte Carlo on as many runs; null when the estimate's "
+    "variance is 0), effective_sample_size, control_mean (null without the control variate), "
+    "confidence, statement (success >= p at 95%), settings (the CertificationSettings as run)",
 }
 
 
 @dataclass(frozen=True)
 class Candidate:
-    """One candidate plan with its controller, estimates and (if validated) Monte-Carlo result."""
+    """One candidate plan with its controller, estimates, (if validated) Monte-Carlo result and (if
+    certified) certificate."""
 
     index: int
     plan: Plan
@@ -71,6 +79,7 @@ class Candidate:
     baselines: dict[str, float]
     linearisation_s: float
     validation: MonteCarloResult | None = field(default=None, repr=False)
+    certificate: CertificationResult | None = field(default=None, repr=False)
 
     @property
     def probability(self) -> float:
@@ -86,7 +95,8 @@ class PipelineResult:
     scene : Scene, or a System's ``scene`` attribute (None without one)
     candidates : list of Candidate
     chosen : int or None
-        Index into ``candidates`` of the plan with the highest estimated probability.
+        Index into ``candidates`` of the chosen plan: the highest estimated probability, or the
+        highest certified lower bound (``settings["choose_by"]``).
     planning : PlanningResult
     timings : dict
         Wall time per phase, s (keys as in :data:`RESULT_FIELDS`).

@@ -31,6 +31,7 @@ from .._util.choices import (
     Solver,
     check_choice,
 )
+from ..certification.certify import CertificationSettings
 from ..planning.planner import PlannerSettings, SystemPlannerSettings
 from ..refinement.sequential_convex import RefinementSettings
 from ..validation.montecarlo import MAX_RUNS
@@ -41,6 +42,11 @@ def _flag(name: str, value: Any) -> None:
         raise ValueError(f"{name}: must be True or False, got {value!r}")
 
 
+#: How the chosen plan is chosen: the highest truncated estimate, or the highest certified lower
+#: bound among the certified candidates.
+CHOICE_RULES = ("estimate", "certified_lower")
+
+
 @dataclass(frozen=True, kw_only=True)
 class _Estimation:
     """The options every entry point shares (documented by each subclass)."""
@@ -49,12 +55,41 @@ class _Estimation:
     mc_runs: int = 2000
     mc_mode: NoiseModel = "persistent"
     progress: bool = False
+    certify: CertificationSettings | None = None
+    certify_top: int = 1
+    choose_by: str = "estimate"
 
     def __post_init__(self) -> None:
         check_choice("noise_model", self.noise_model, NOISE_MODELS)
         check_choice("mc_mode", self.mc_mode, NOISE_MODELS)
         integer("mc_runs", self.mc_runs, minimum=0, maximum=MAX_RUNS)
         _flag("progress", self.progress)
+        if self.certify is not None and not isinstance(self.certify, CertificationSettings):
+            raise ValueError(
+                f"certify: expected CertificationSettings or None, got {type(self.certify).__name__}"
+            )
+        integer("certify_top", self.certify_top, minimum=1)
+        check_choice("choose_by", self.choose_by, CHOICE_RULES)
+        if self.choose_by == "certified_lower":
+            if self.certify is None:
+                raise ValueError("certify: choose_by='certified_lower' needs CertificationSettings")
+            if self.certify_top < 2:
+                raise ValueError(
+                    "certify_top: choose_by='certified_lower' chooses among the certified candidates; "
+                    f"certify at least 2, got {self.certify_top}"
+                )
+
+    def _resolve_certify(self, seed: int, solver: Solver | None) -> None:
+        """``certify`` as the candidates are certified with: seeded by ``seed``, its draws of s_p by
+        ``mc_mode`` and (needle) its tissue solve by ``solver``, so that each has one home; checked."""
+        if self.certify is not None:
+            resolved = replace(
+                self.certify,
+                seed=seed,
+                mode=self.mc_mode,
+                solver=self.certify.solver if solver is None else solver,
+            )
+            object.__setattr__(self, "certify", resolved.checked())
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -81,6 +116,8 @@ class EvaluationSettings(_Estimation):
         (model §11; equal to round-off); given for a System, a ValueError.
     progress : bool
         Show progress bars on stderr.
+    certify, certify_top, choose_by
+        As in :class:`PipelineSettings` (``certify`` seeded by ``seed``); needle only.
     """
 
     sensor: str | None = None
@@ -95,6 +132,7 @@ class EvaluationSettings(_Estimation):
         seed_of(self.seed)
         if self.solver is not None:
             check_choice("solver", self.solver, SOLVERS)
+        self._resolve_certify(self.seed, self.solver)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -131,6 +169,9 @@ class _Pipeline(_Estimation):
             seed=self.seed + 1,
             solver=solver,
             progress=self.progress,
+            certify=self.certify,
+            certify_top=self.certify_top,
+            choose_by=self.choose_by,
         )
 
 
@@ -172,6 +213,18 @@ class PipelineSettings(_Pipeline):
         model); None: no refinement.
     progress : bool
         Show progress bars (the planner's too) on stderr.
+    certify : CertificationSettings, optional
+        Certify the ``certify_top`` best-estimated candidates with
+        :func:`~needle_py.certification.certify` (an unbiased estimate with its interval, from
+        simulator runs in batches until the interval is as narrow as asked or the run budget ends);
+        its ``seed``, ``mode`` and ``solver`` are replaced by ``seed + 1`` (the Monte Carlo's),
+        ``mc_mode`` and ``solver``. None: no certificates.
+    certify_top : int
+        How many of the best-estimated candidates to certify, >= 1 (default 1: the chosen plan).
+    choose_by : {"estimate", "certified_lower"}
+        Choose the plan with the highest truncated estimate, or among the certified candidates the
+        one with the highest certified lower bound (needs ``certify``; with ``certify_top`` > 1 it
+        can choose another plan than the estimate would).
     planner : PlannerSettings, optional
         The RRT's other options (None: :class:`~needle_py.planning.planner.PlannerSettings`' defaults).
         Its ``n_plans``, ``time_budget_s``, ``aim_inside`` and ``progress`` are replaced by the fields
@@ -192,6 +245,7 @@ class PipelineSettings(_Pipeline):
         check_choice("solver", self.solver, SOLVERS)
         _flag("rigid_planning", self.rigid_planning)
         _flag("aim_inside", self.aim_inside)
+        self._resolve_certify(self.seed + 1, self.solver)
         if self.refinement is not None and not isinstance(self.refinement, RefinementSettings):
             raise ValueError(
                 f"refinement: expected RefinementSettings or None, got {type(self.refinement).__name__}"
@@ -223,7 +277,12 @@ class PipelineSettings(_Pipeline):
             if key not in fields | {"refined"}:
                 raise ValueError(f"settings.{key}: not a setting of {cls.__name__}")
         given = {k: v for k, v in record.items() if k in fields}
-        for key, kind in (("planner", PlannerSettings), ("refinement", RefinementSettings)):
+        tables: tuple[tuple[str, type], ...] = (
+            ("planner", PlannerSettings),
+            ("refinement", RefinementSettings),
+            ("certify", CertificationSettings),
+        )
+        for key, kind in tables:
             table = given.get(key)
             if table is not None:
                 if not isinstance(table, Mapping):
@@ -261,6 +320,9 @@ class SystemPipelineSettings(_Pipeline):
         The RRT's settings (None: ``SystemPlannerSettings()``); its ``n_plans`` and ``time_budget_s``
         are replaced by ``n_candidates`` and ``time_budget_s``, so that each has one home. After
         construction ``planner`` is the settings the search runs with.
+    certify
+        Not yet for a System (the certificate's linear closed loop is the needle's): given, a
+        ValueError naming it.
     """
 
     planner: SystemPlannerSettings | None = None
@@ -268,12 +330,21 @@ class SystemPipelineSettings(_Pipeline):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.certify is not None:
+            raise ValueError(SYSTEM_CERTIFY)
         planner = self.planner
         if planner is not None and not isinstance(planner, SystemPlannerSettings):
             raise ValueError(f"planner: expected SystemPlannerSettings, got {type(planner).__name__}")
         base = planner if planner is not None else SystemPlannerSettings()
         resolved = replace(base, n_plans=self.n_candidates, time_budget_s=self.time_budget_s)
         object.__setattr__(self, "planner", resolved)
+
+
+#: Why a System's run refuses ``certify``.
+SYSTEM_CERTIFY = (
+    "certify: only for the needle simulator (the certificate's linear closed loop is the needle's; "
+    "a System is validated by plain Monte Carlo)"
+)
 
 
 def foreign_field(settings: _Pipeline, expected: type[_Pipeline]) -> str:

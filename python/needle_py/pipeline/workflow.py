@@ -12,7 +12,7 @@ import time
 import warnings
 from collections.abc import Sequence
 from concurrent.futures import Executor
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from typing import Any
 
 import numpy as np
@@ -20,6 +20,7 @@ import numpy as np
 from .._util.choices import DEFAULT_SENSOR, SENSORS, Method, NoiseModel, Sensor, check_choice
 from .._util.parallel import check_executor
 from .._util.progress import progress_iter
+from ..certification.certify import certify
 from ..contract import System, check_system
 from ..estimation.constraints import plan_success_probability
 from ..estimation.controller import PlanController, design_controller
@@ -31,7 +32,14 @@ from ..tissue.scene import Scene
 from ..tissue.simulator import SMALL_DISPLACEMENT_LIMIT, Simulator
 from ..validation.montecarlo import MonteCarloRequest, monte_carlo_many
 from .results import Candidate, PipelineResult
-from .settings import EvaluationSettings, PipelineSettings, SystemPipelineSettings, foreign_field
+from .settings import (
+    CHOICE_RULES,
+    SYSTEM_CERTIFY,
+    EvaluationSettings,
+    PipelineSettings,
+    SystemPipelineSettings,
+    foreign_field,
+)
 
 
 def assess_plan(
@@ -257,6 +265,8 @@ def evaluate_plans(
         for name, given in (("model_simulator", model_simulator), ("solver", settings.solver)):
             if given is not None:
                 raise ValueError(_NEEDLE_ONLY.format(name=name))
+        if settings.certify is not None:
+            raise ValueError(SYSTEM_CERTIFY)
         check_system(sim)
         sensor = _system_sensor(sim, settings.sensor)
         solver = None
@@ -315,12 +325,19 @@ def evaluate_plans(
             )
         )
 
-    chosen = None
-    if candidates:
-        chosen = max(range(len(candidates)), key=lambda i: (candidates[i].probability, -i))
+    by_estimate = sorted(range(len(candidates)), key=lambda i: (-candidates[i].probability, i))
+    t0 = time.perf_counter()
+    if settings.certify is not None:
+        assert isinstance(sim, Simulator)  # a System's certify is refused above
+        _certify_candidates(sim, candidates, by_estimate[: settings.certify_top], settings, executor)
+    timings["certification"] = time.perf_counter() - t0
+    chosen = choose(candidates, settings.choose_by)
     t0 = time.perf_counter()
     if mc_runs > 0 and candidates:
-        order = sorted(range(len(candidates)), key=lambda i: (-candidates[i].probability, i))[:validate_top]
+        # The chosen plan and the best-estimated others (the same as the best-estimated when the
+        # estimate chooses).
+        order = [i for i in [chosen, *by_estimate] if i is not None]
+        order = list(dict.fromkeys(order))[:validate_top]
         if progress:
             print(
                 "validating "
@@ -341,14 +358,44 @@ def evaluate_plans(
             for i in order
         ]
         for i, mc in zip(order, monte_carlo_many(requests, executor, progress), strict=True):
-            c = candidates[i]
-            candidates[i] = Candidate(
-                c.index, c.plan, c.controller, c.estimate, c.baselines, c.linearisation_s, mc
-            )
+            candidates[i] = replace(candidates[i], validation=mc)
     timings["validation"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
     scene = sim.scene if isinstance(sim, Simulator) else getattr(sim, "scene", None)
     return PipelineResult(scene, candidates, chosen, planning, timings, recorded, sim)
+
+
+def _certify_candidates(
+    sim: Simulator,
+    candidates: list[Candidate],
+    order: Sequence[int],
+    settings: EvaluationSettings,
+    executor: Executor | None,
+) -> None:
+    """Certify ``candidates[i]`` for i in ``order`` with ``settings.certify``, in place."""
+    assert settings.certify is not None
+    for i in order:
+        c = candidates[i]
+        if settings.progress:
+            print(f"certifying candidate #{i} (estimate {c.probability:.3f})")
+        candidates[i] = replace(c, certificate=certify(sim, c.plan, c.controller, settings.certify, executor))
+
+
+def choose(candidates: Sequence[Candidate], rule: str = "estimate") -> int | None:
+    """Index of the chosen candidate: the highest truncated estimate (``"estimate"``), or the highest
+    certified lower bound among the certified ones (``"certified_lower"``, ties to the higher
+    estimate); the first on ties; None without candidates (or, by the lower bound, without a
+    certified one)."""
+    check_choice("choose_by", rule, CHOICE_RULES)
+    if rule == "estimate":
+        pool = list(range(len(candidates)))
+        key = [(c.probability, c.probability) for c in candidates]
+    else:
+        pool = [i for i, c in enumerate(candidates) if c.certificate is not None]
+        key = [
+            (c.certificate.lower if c.certificate is not None else -1.0, c.probability) for c in candidates
+        ]
+    return max(pool, key=lambda i: (*key[i], -i)) if pool else None
 
 
 def _check_system_plans(system: Any, plans: Sequence[Plan]) -> None:
