@@ -391,3 +391,63 @@ def test_run_needs_a_scene_or_a_readable_config(tmp_path, capsys) -> None:
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and needle in err, err
         assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "command, given, expected",
+    [
+        (["demo"], [], (0.02, 20000, 1, "estimate")),  # demo certifies the chosen plan by default
+        (["demo"], ["--no-certify"], None),
+        (["run", "small"], [], None),
+        (
+            ["run", "small"],
+            [
+                "--certify",
+                "0.03",
+                "--certify-runs",
+                "500",
+                "--certify-top",
+                "2",
+                "--choose-by",
+                "certified_lower",
+            ],
+            (0.03, 500, 2, "certified_lower"),
+        ),
+    ],
+)
+def test_certify_switches_reach_the_pipeline(command, given, expected, tmp_path, monkeypatch) -> None:
+    seen = {}
+
+    def stand_in(scene, settings, **kwargs):
+        seen["settings"] = settings
+        raise _Stop
+
+    monkeypatch.setattr(pipeline, "plan_under_uncertainty", stand_in)
+    with pytest.raises(_Stop):
+        main([*command, *given, "--seed", "4", "--out", str(tmp_path / "o")])
+    s = seen["settings"]
+    if expected is None:
+        assert s.certify is None and s.choose_by == "estimate"
+        return
+    assert (s.certify.half_width, s.certify.max_runs, s.certify_top, s.choose_by) == expected
+    assert s.certify.seed == 5  # the run's Monte-Carlo seed, seed + 1
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["run", "small", "--certify", "0"], "--certify: the half-width must be in (0, 1)"),
+        (["demo", "--certify", "nan"], "--certify: the half-width must be in (0, 1)"),
+        (["run", "small", "--certify-runs", "500"], "--certify-runs: only with --certify"),
+        (["run", "small", "--certify", "0.02", "--certify-runs", "1"], "--certify-runs: must be >= 2"),
+        (["run", "small", "--certify", "0.02", "--certify-runs", "100"], "max_runs"),
+        (["run", "small", "--choose-by", "certified_lower"], "certify:"),
+        (["run", "manipulation", "--certify", "0.02"], "--certify: only for needle scenes"),
+    ],
+)
+def test_bad_certify_switches_exit_2_before_any_work(args, message, tmp_path, capsys) -> None:
+    out = tmp_path / "o"
+    assert main([*args, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and "\n" not in err
+    assert not out.exists()

@@ -224,6 +224,15 @@ def _summary(result: Any) -> None:
             else ""
         )
     )
+    cert = best.certificate
+    if cert is not None:
+        print(
+            f"certified: {cert.statement()}, {cert.estimate:.3f} [{cert.interval[0]:.3f}, "
+            f"{cert.interval[1]:.3f}] over {cert.runs} simulator runs"
+            + ("" if cert.ended == "reached" else " (run budget spent before the requested width)")
+        )
+    if result.settings.get("choose_by") == "certified_lower":
+        print("chosen by the highest certified lower bound")
     consistent, message = result.ranking()
     print(("ranking: " if consistent else "WARNING: ") + message)
 
@@ -290,6 +299,27 @@ def _shared_switches(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
+def _certify_switches(args: argparse.Namespace, base: Any = None) -> dict[str, Any]:
+    """``certify``, ``certify_top`` and ``choose_by`` of the needle's settings from --certify,
+    --certify-runs, --certify-top and --choose-by; without --certify, ``base``'s certificate (the
+    recorded one of --config) or none."""
+    from ..certification.certify import CertificationSettings
+
+    recorded = None if base is None else base.certify
+    if args.certify is not None and not (math.isfinite(args.certify) and 0 < args.certify < 1):
+        raise UserError(f"--certify: the half-width must be in (0, 1), got {args.certify:g}")
+    if args.certify is None:
+        if args.certify_runs is not None and recorded is None:
+            raise UserError("--certify-runs: only with --certify HALF_WIDTH")
+        certify = recorded
+    else:
+        certify = dataclasses.replace(recorded or CertificationSettings(), half_width=args.certify)
+        certify = dataclasses.replace(certify, relative_width=None)
+    if certify is not None and args.certify_runs is not None:
+        certify = dataclasses.replace(certify, max_runs=args.certify_runs)
+    return {"certify": certify, "certify_top": args.certify_top, "choose_by": args.choose_by}
+
+
 def _pipeline_settings(args: argparse.Namespace) -> Any:
     """The :class:`~needle_py.pipeline.settings.PipelineSettings` of the switches; those not given
     (None) keep the settings' defaults."""
@@ -321,6 +351,7 @@ def _pipeline_settings(args: argparse.Namespace) -> Any:
         planner=planner,
         refinement=refinement,
         **_shared_switches(args),
+        **_certify_switches(args, base),
         **{k: v for k, v in given.items() if v is not None},
     )
 
@@ -356,6 +387,8 @@ _CONFIG_SWITCHES = {
     "solver": "solver",
     "aim_inside": "aim_inside",
     "rigid": "rigid_planning",
+    "certify_top": "certify_top",
+    "choose_by": "choose_by",
 }
 
 
@@ -454,6 +487,8 @@ def _run_manipulation(scene: Any, args: argparse.Namespace) -> int:
         ("--refine", args.refine),
         ("--solver", args.solver is not None),
         (aim, args.aim_inside is not None),
+        ("--certify", args.certify is not None),
+        ("--choose-by", args.choose_by != "estimate"),
     ):
         if given:
             raise UserError(f"{option}: only for needle scenes, not for the manipulation scenario")
@@ -504,7 +539,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     except (OSError, KeyError) as err:
         raise UserError(f"{args.plans}: cannot read plans ({err})") from None
     with _executor(args) as executor:
-        settings = EvaluationSettings(sensor=args.sensor, solver=args.solver, **_shared_switches(args))
+        settings = EvaluationSettings(
+            sensor=args.sensor, solver=args.solver, **_shared_switches(args), **_certify_switches(args)
+        )
         result = evaluate_plans(sim, plans, settings, executor=executor)
     _summary(result)
     _save(_with_command(result, args), out)
@@ -806,6 +843,51 @@ def _pipeline_options(p: argparse.ArgumentParser, runs: int = 2000, top: int | N
     )
 
 
+#: ``demo``'s certificate of the chosen plan when --certify is not given: ±2 points at 95%.
+DEMO_CERTIFY = 0.02
+
+
+def _certify_options(p: argparse.ArgumentParser, default: float | None = None) -> None:
+    from ..certification.certify import CertificationSettings
+    from ..pipeline.settings import CHOICE_RULES
+
+    p.add_argument(
+        "--certify",
+        type=float,
+        default=default,
+        metavar="HALF_WIDTH",
+        help="certify the best-estimated candidates' success probability to a 95%% interval of this "
+        "half-width (0.01: ±1 point) by simulator runs on chosen draws"
+        + (f" (default {default:g}; --no-certify: none)" if default is not None else ""),
+    )
+    if default is not None:
+        p.add_argument(
+            "--no-certify", dest="certify", action="store_const", const=None, help="no certificate"
+        )
+    p.add_argument(
+        "--certify-runs",
+        type=int,
+        default=None,
+        metavar="MAX",
+        help=f"simulator runs a certificate may use at most (default {CertificationSettings.max_runs})",
+    )
+    p.add_argument(
+        "--certify-top",
+        type=int,
+        default=1,
+        metavar="N",
+        help="certify the N best-estimated candidates (default 1: the chosen plan)",
+    )
+    p.add_argument(
+        "--choose-by",
+        choices=CHOICE_RULES,
+        default=CHOICE_RULES[0],
+        metavar="RULE",
+        help="choose the plan by its estimate (default) or, among the certified, by the certified "
+        "lower bound: certified_lower (needs --certify and --certify-top >= 2)",
+    )
+
+
 def _names(
     option: str, text: str, experiment: str, choices: tuple[str, ...], takers: tuple[str, ...]
 ) -> list[str]:
@@ -921,6 +1003,7 @@ def build_parser(run_defaults: dict[str, Any] | None = None) -> argparse.Argumen
     )
     _planning_options(demo)
     _pipeline_options(demo)
+    _certify_options(demo, DEMO_CERTIFY)
     _cluster_options(demo)
     demo.add_argument("--out", default="out/demo", help="output directory (default out/demo)")
     demo.set_defaults(func=cmd_demo)
@@ -942,6 +1025,7 @@ def build_parser(run_defaults: dict[str, Any] | None = None) -> argparse.Argumen
     )
     _planning_options(run)
     _pipeline_options(run)
+    _certify_options(run)
     _cluster_options(run)
     run.add_argument("--out", default="out/run", help="output directory (default out/run)")
     run.set_defaults(func=cmd_run, **(run_defaults or {}))
@@ -971,6 +1055,7 @@ def build_parser(run_defaults: dict[str, Any] | None = None) -> argparse.Argumen
     )
     ev.add_argument("--scene", dest="scene_option", help=argparse.SUPPRESS)  # before the positional
     _pipeline_options(ev, top=None)
+    _certify_options(ev)
     _cluster_options(ev)
     ev.add_argument("--out", default="out/evaluate", help="output directory (default out/evaluate)")
     ev.set_defaults(func=cmd_evaluate)
@@ -1085,6 +1170,8 @@ _COUNTS = (
     ("--runs", "runs", 0),
     ("--top", "top", 1),
     ("--max-iterations", "max_iterations", 1),
+    ("--certify-runs", "certify_runs", 2),
+    ("--certify-top", "certify_top", 1),
 )
 
 
