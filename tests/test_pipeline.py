@@ -384,7 +384,7 @@ def test_summary_shows_the_chosen_plans_certificate(certified, capsys) -> None:
     _summary(certified)
     out = capsys.readouterr().out
     cert = certified.best.certificate
-    assert f"certified: {cert.statement()}, {cert.estimate:.3f}" in out
+    assert f"certified: {cert.statement()}, interval [{cert.interval[0]:.3f}" in out
     assert "chosen by the highest certified lower bound" in out
 
 

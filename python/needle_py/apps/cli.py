@@ -227,7 +227,7 @@ def _summary(result: Any) -> None:
     cert = best.certificate
     if cert is not None:
         print(
-            f"certified: {cert.statement()}, {cert.estimate:.3f} [{cert.interval[0]:.3f}, "
+            f"certified: {cert.statement()}, interval [{cert.interval[0]:.3f}, "
             f"{cert.interval[1]:.3f}] over {cert.runs} simulator runs"
             + ("" if cert.ended == "reached" else " (run budget spent before the requested width)")
         )

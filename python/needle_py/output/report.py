@@ -120,10 +120,10 @@ def certificate_line(cert: CertificationResult) -> str:
         if cert.ended == "reached"
         else f"**the run budget ({s.max_runs}) ran out before the requested half-width {asked}**"
     )
+    # The interval, not the estimate: unbiased, the estimate may leave [0, 1] (the interval is clipped).
     return (
-        f"Certified: {cert.statement()} (estimate {cert.estimate:.3f} "
-        f"[{cert.interval[0]:.3f}, {cert.interval[1]:.3f}], {cert.runs} simulator runs, `{cert.method}`, "
-        f"variance reduction {cert.variance_reduction:.1f}x; {reached})."
+        f"Certified: {cert.statement()} (interval [{cert.interval[0]:.3f}, {cert.interval[1]:.3f}], "
+        f"{cert.runs} simulator runs, `{cert.method}`; {reached})."
     )
 
 
