@@ -135,3 +135,27 @@ def test_accuracy_figure_on_a_fixed_set_of_candidates() -> None:
     assert np.all(np.abs(e_lin) <= LINEAR_PER_PLAN + 3.29 * np.array(ses_lin))
     assert mae_lin <= bound_lin
     assert lo <= e_lin.mean() <= hi
+
+
+def test_an_iteration_budget_plans_the_same_on_a_slow_machine(tmp_path, monkeypatch) -> None:
+    """``max_iterations`` without ``budget``: no wall-time limit, so a seed's experiment plans the
+    same on a machine 10,000 times slower (a clock that runs that fast); the CLI switch reaches it.
+    Small scene, seed 3: 250 expansions find one plan."""
+    from needle_py.planning import planner as planning
+
+    def records(name: str) -> dict:
+        run_experiment(
+            "selection", tmp_path / name, seed=3, scene=Scene.builtin("small"), n_plans=3, runs=10,
+            max_iterations=250,
+        )  # fmt: skip
+        return json.loads((tmp_path / name / "result.json").read_text())["records"]
+
+    reference = records("fast")
+    real = planning.time.perf_counter
+    monkeypatch.setattr(planning.time, "perf_counter", lambda: 1e4 * real())
+    slow = records("slow")
+    monkeypatch.undo()
+    assert slow == reference and reference["shortest"]["length_mm"] > 0
+    assert main(["experiment", "selection", "small", "--max-iterations", "0", "--out", str(tmp_path / "x")]) == 2
+    with pytest.raises(ValueError, match="max_iterations"):
+        run_experiment("selection", tmp_path / "bad", max_iterations=1.5)

@@ -528,6 +528,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
             ("n_plans", args.n_plans),
             ("runs", args.runs),
             ("budget", args.budget),
+            ("max_iterations", args.max_iterations),
             ("loops", args.loops),
             ("sensors", args.sensors),
         )
@@ -988,7 +989,17 @@ def build_parser(run_defaults: dict[str, Any] | None = None) -> argparse.Argumen
         "--runs", type=int, default=None, help="Monte-Carlo runs per plan (default: the experiment's)"
     )
     ex.add_argument(
-        "--budget", type=float, default=None, help="planner time budget, s (default: the experiment's)"
+        "--budget",
+        type=float,
+        default=None,
+        help="planner wall-time budget per run, s (default: the experiment's; none with --max-iterations alone)",
+    )
+    ex.add_argument(
+        "--max-iterations",
+        type=int,
+        default=None,
+        metavar="N",
+        help="planner expansions per run at most; without --budget no wall-time limit (reproducible plans)",
     )
     ex.add_argument(
         "--loops",

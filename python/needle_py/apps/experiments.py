@@ -48,9 +48,10 @@ class Run(NamedTuple):
     scene: Scene | None
     n_plans: int
     runs: int
-    budget: float
+    budget: float | None
     progress: bool
     executor: Executor | None
+    max_iterations: int | None
 
 
 @dataclass(frozen=True)
@@ -58,8 +59,10 @@ class ExperimentSettings:
     """What every experiment takes: the planner and Monte-Carlo seed (``seed`` plans, ``seed + 1``
     validates), the scene (None: the experiment's default, the default scene for most), the number of
     candidate plans, Monte-Carlo runs per plan and the planner's wall-time budget in seconds per run
-    (None: the experiment's own default, :data:`DEFAULT_SIZES`), a progress bar, and the executor its
-    Monte Carlos run on (this process when None; any ``concurrent.futures.Executor``, the same numbers).
+    (None: the experiment's own default, :data:`DEFAULT_SIZES`), a progress bar, the executor its
+    Monte Carlos run on (this process when None; any ``concurrent.futures.Executor``, the same numbers)
+    and the planner's iteration budget per run (``max_iterations``; given without ``budget``, the
+    search has no wall-time limit, so that a seed plans the same on any machine).
     """
 
     seed: int = 0
@@ -69,10 +72,11 @@ class ExperimentSettings:
     budget: float | None = None
     progress: bool = False
     executor: Executor | None = None
+    max_iterations: int | None = None
 
     def __post_init__(self) -> None:
         seed_of(self.seed)
-        for name in ("n_plans", "runs"):
+        for name in ("n_plans", "runs", "max_iterations"):
             if getattr(self, name) is not None:
                 integer(name, getattr(self, name), minimum=1)
         if self.budget is not None and not real_number("budget", self.budget) > 0:
@@ -100,25 +104,34 @@ def _resolve(settings: ExperimentSettings | None, experiment: str) -> Run:
     """``settings`` (default: all defaults) with ``experiment``'s defaults for what was left None."""
     s = settings or ExperimentSettings()
     n_plans, runs, budget = DEFAULT_SIZES[experiment]
+    iterations = None if s.max_iterations is None else int(s.max_iterations)
     return Run(
         int(s.seed),
         s.scene,
         n_plans if s.n_plans is None else int(s.n_plans),
         runs if s.runs is None else int(s.runs),
-        budget if s.budget is None else float(s.budget),
+        (None if iterations is not None else budget) if s.budget is None else float(s.budget),
         bool(s.progress),
         s.executor,
+        iterations,
     )
 
 
-def _plans(
-    scene: Scene, sim: Simulator, n_plans: int, budget: float, seed: int, progress: bool
-) -> list[Plan]:
-    settings = PlannerSettings(n_plans, budget, progress=progress)
-    plans = plan_candidates(scene, settings, seed=seed, simulator=sim).plans
-    if not plans:
-        raise ValueError(f"scene {scene.name!r}: the planner found no plan in {budget:.0f} s")
-    return plans
+def _budget_text(run: Run) -> str:
+    wall = "no wall-time limit" if run.budget is None else f"budget {run.budget:g} s"
+    return wall if run.max_iterations is None else f"{wall} and {run.max_iterations} iterations"
+
+
+def _planner(run: Run) -> PlannerSettings:
+    """The planner's settings of an experiment run."""
+    return PlannerSettings(run.n_plans, run.budget, max_iterations=run.max_iterations, progress=run.progress)
+
+
+def _plans(scene: Scene, sim: Simulator, run: Run) -> list[Plan]:
+    result = plan_candidates(scene, _planner(run), seed=run.seed, simulator=sim)
+    if not result.plans:
+        raise ValueError(f"scene {scene.name!r}: the planner found no plan ({result.message})")
+    return result.plans
 
 
 def evaluate_row(
@@ -199,7 +212,8 @@ def accuracy(
     ``runs``) for each of the per-stage controller's two Monte Carlos. The Monte Carlos run on
     ``executor`` (this process when None) with the same results.
     """
-    seed, scene, n_plans, runs, budget, progress, executor = _resolve(settings, "accuracy")
+    run = _resolve(settings, "accuracy")
+    seed, scene, n_plans, runs, budget, progress, executor, _ = run
     from ..output import plots
 
     sensors = tuple(sensors)
@@ -211,7 +225,7 @@ def accuracy(
     out.mkdir(parents=True, exist_ok=True)
     sim = Simulator(scene)
     t0 = time.perf_counter()
-    plans = _plans(scene, sim, n_plans, budget, seed, progress)
+    plans = _plans(scene, sim, run)
     rows: list[dict[str, Any]] = []
     controls = [p.controls.tolist() for p in plans]
     bar = progress_bar(
@@ -405,7 +419,8 @@ def deformation(
     open-loop validations by plan and Monte-Carlo seed, so that another sensor's experiment choosing
     the same plan reuses its open loop.
     """
-    seed, scene, n_plans, runs, budget, progress, executor = _resolve(settings, "deformation")
+    run = _resolve(settings, "deformation")
+    seed, scene, n_plans, runs, budget, progress, executor, _ = run
     loops = _check_loops(loops)
     scene = scene or Scene.default()
     sim = Simulator(scene)
@@ -417,6 +432,7 @@ def deformation(
             pipeline = PipelineSettings(
                 n_candidates=n_plans,
                 time_budget_s=budget,
+                planner=_planner(run),
                 seed=seed + k,
                 mc_runs=runs if closed else 0,
                 validate_top=1 if closed else 0,
@@ -599,11 +615,18 @@ def selection(
     settings: ExperimentSettings | None = None,
 ) -> Path:
     """The highest-estimate candidate versus the shortest one (fewest mm inserted, first found on ties)."""
-    seed, scene, n_plans, runs, budget, progress, executor = _resolve(settings, "selection")
+    run = _resolve(settings, "selection")
+    seed, scene, n_plans, runs, budget, progress, executor, _ = run
     scene = scene or Scene.default()
     sim = Simulator(scene)
     pipeline = PipelineSettings(
-        n_candidates=n_plans, time_budget_s=budget, seed=seed, mc_runs=0, validate_top=0, progress=progress
+        n_candidates=n_plans,
+        time_budget_s=budget,
+        planner=_planner(run),
+        seed=seed,
+        mc_runs=0,
+        validate_top=0,
+        progress=progress,
     )
     r = plan_under_uncertainty(scene, pipeline, simulator=sim)
     if not r.candidates:
@@ -661,7 +684,8 @@ def softness(
     factors: Sequence[float] = (4.0, 2.0, 1.0, 0.5, 0.25),
 ) -> Path:
     """The estimator's error and the linear model's spread as Young's modulus goes stiff → soft."""
-    seed, scene, n_plans, runs, budget, progress, executor = _resolve(settings, "softness")
+    run = _resolve(settings, "softness")
+    seed, scene, n_plans, runs, budget, progress, executor, _ = run
     from ..output import plots
 
     base = scene or Scene.default()
@@ -670,7 +694,7 @@ def softness(
     for f in factors:
         scene = base.replace_tissue(youngs_modulus=e0 * f)
         sim = Simulator(scene)
-        planner = PlannerSettings(n_plans, budget, progress=progress)
+        planner = _planner(run)
         plans = plan_candidates(scene, planner, seed=seed, simulator=sim).plans
         rows = [
             evaluate_row(sim, p, "persistent", ("persistent",), runs, seed + 1, executor=executor)
@@ -751,10 +775,11 @@ def sensor(
     settings: ExperimentSettings | None = None,
 ) -> Path:
     """Tissue-frame versus world-frame imaging: validated success and estimator error."""
-    seed, scene, n_plans, runs, budget, progress, executor = _resolve(settings, "sensor")
+    run = _resolve(settings, "sensor")
+    seed, scene, n_plans, runs, budget, progress, executor, _ = run
     scene = scene or Scene.default()
     sim = Simulator(scene)
-    plans = _plans(scene, sim, n_plans, budget, seed, progress)
+    plans = _plans(scene, sim, run)
     rows = []
     for i, p in enumerate(plans):
         for s in ("tissue", "world"):
@@ -933,10 +958,11 @@ def refinement(
 ) -> Path:
     """Candidates before and after chance-constrained refinement, validated by Monte Carlo (the same
     seed for both versions of a plan: common random numbers)."""
-    seed, scene, n_plans, runs, budget, progress, executor = _resolve(settings, "refinement")
+    run = _resolve(settings, "refinement")
+    seed, scene, n_plans, runs, budget, progress, executor, _ = run
     scene = scene or Scene.default()
     sim = Simulator(scene)
-    plans = _plans(scene, sim, n_plans, budget, seed, progress)
+    plans = _plans(scene, sim, run)
     rows = [
         r.as_dict()
         for r in refinement_experiment(sim, plans, runs, seed + 1, progress=progress, executor=executor)
@@ -1013,7 +1039,9 @@ def suite_scene(
     that sensor's experiment (each with its ``loop``). ``settings``: seed, n_plans, runs, budget,
     seeds, loops, accuracy_sensors (and open_loop_choice, how the open loop chose its plans, recorded)."""
     s = settings
-    common = ExperimentSettings(s["seed"], scene, s["n_plans"], s["runs"], s["budget"], progress, executor)
+    common = ExperimentSettings(
+        s["seed"], scene, s["n_plans"], s["runs"], s["budget"], progress, executor, s.get("max_iterations")
+    )
     t0 = time.perf_counter()
     sim = Simulator(scene)
     data: dict[str, Any] = {
@@ -1198,7 +1226,8 @@ def suite(
     instead), one folder per scene. Resumable: a scene whose ``result.json`` is complete for these
     settings is kept, not recomputed; the combined ``report.md``, ``result.json`` and ``suite.png``
     (one panel per loop) are written at the end."""
-    seed, scene, n_plans, runs, budget, progress, executor = _resolve(settings, "suite")
+    run = _resolve(settings, "suite")
+    seed, scene, n_plans, runs, budget, progress, executor, _ = run
     from ..output import plots
     from ..tissue.scene import suite_scene_names
 
@@ -1223,12 +1252,14 @@ def suite(
         "seed": int(seed),
         "n_plans": int(n_plans),
         "runs": int(runs),
-        "budget": float(budget),
+        "budget": budget,
         "seeds": int(seeds),
         "loops": list(loops),
         "open_loop_choice": "open-loop estimate",
         "accuracy_sensors": list(SUITE_SENSORS),
     }
+    if run.max_iterations is not None:  # absent otherwise, so that earlier scenes are still kept
+        recorded["max_iterations"] = run.max_iterations
     out.mkdir(parents=True, exist_ok=True)
     results, kept = _suite_scenes(out, todo, recorded, progress, executor)
     runs_of = [seed + k for k in range(seeds)]
@@ -1243,7 +1274,7 @@ def suite(
     )
     lines = [
         f"{len(todo)} scenes; per scene and sensor, {seeds} planner seed(s) from {seed}, {n_plans} candidates per "
-        f"run with budget {budget:g} s, the highest-estimate plan of each model validated by {runs} runs in the "
+        f"run with {_budget_text(run)}, the highest-estimate plan of each model validated by {runs} runs in the "
         f"deforming tissue in {' and '.join(f'{x} loop' for x in loops)} (open loop: the nominal controls alone of "
         "the plan with the highest open-loop estimate, validated once for a plan both sensors chose); the accuracy rows are "
         f"{n_plans} candidates (planner seed {seed}), persistent model, each sensor's controller, {runs} Monte-Carlo "
@@ -1310,13 +1341,14 @@ def run_experiment(
     **options: Any,
 ) -> Path:
     """Run experiment ``name`` (a key of :data:`EXPERIMENTS`) into ``out`` on ``scene`` (default: the
-    default scene); returns the report path. ``options``: n_plans, runs, budget, and loops for
+    default scene); returns the report path. ``options``: n_plans, runs, budget, max_iterations
+    (:class:`ExperimentSettings`), and loops for
     :data:`LOOP_EXPERIMENTS`. The Monte Carlos run on ``executor`` (any
     ``concurrent.futures.Executor``, e.g. a Dask cluster's; this process when None), with the same
     numbers."""
     if name not in EXPERIMENTS:
         raise ValueError(f"name: unknown experiment {name!r}; choose from {', '.join(EXPERIMENTS)}")
-    sizes = {k: options.pop(k) for k in ("n_plans", "runs", "budget") if k in options}
+    sizes = {k: options.pop(k) for k in ("n_plans", "runs", "budget", "max_iterations") if k in options}
     for key, value in options.items():
         if key == "loops":
             if name not in LOOP_EXPERIMENTS:
