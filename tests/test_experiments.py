@@ -145,9 +145,14 @@ def test_an_iteration_budget_plans_the_same_on_a_slow_machine(tmp_path, monkeypa
 
     def records(name: str) -> dict:
         run_experiment(
-            "selection", tmp_path / name, seed=3, scene=Scene.builtin("small"), n_plans=3, runs=10,
+            "selection",
+            tmp_path / name,
+            seed=3,
+            scene=Scene.builtin("small"),
+            n_plans=3,
+            runs=10,
             max_iterations=250,
-        )  # fmt: skip
+        )
         return json.loads((tmp_path / name / "result.json").read_text())["records"]
 
     reference = records("fast")
@@ -156,6 +161,8 @@ def test_an_iteration_budget_plans_the_same_on_a_slow_machine(tmp_path, monkeypa
     slow = records("slow")
     monkeypatch.undo()
     assert slow == reference and reference["shortest"]["length_mm"] > 0
-    assert main(["experiment", "selection", "small", "--max-iterations", "0", "--out", str(tmp_path / "x")]) == 2
+    assert (
+        main(["experiment", "selection", "small", "--max-iterations", "0", "--out", str(tmp_path / "x")]) == 2
+    )
     with pytest.raises(ValueError, match="max_iterations"):
         run_experiment("selection", tmp_path / "bad", max_iterations=1.5)
