@@ -358,6 +358,66 @@ def test_too_many_triangles_are_refused_from_the_count(tmp_path, monkeypatch) ->
         anatomy.read_mesh(tmp_path / "m.vtu")
 
 
+@pytest.mark.parametrize(
+    ("name", "write", "old", "new", "what"),
+    [
+        (
+            "m.msh",
+            {"file_format": "gmsh22", "binary": False},
+            b"$Nodes\n25\n",
+            b"$Nodes\n502681\n",
+            "502,681 points",
+        ),
+        (
+            "m.msh",
+            {"file_format": "gmsh", "binary": False},
+            b"$Nodes\n1 25 ",
+            b"$Nodes\n1 502681 ",
+            "502,681 points",
+        ),
+        ("m.vtu", {}, b'NumberOfPoints="25"', b'NumberOfPoints="502681"', "502,681 points"),
+        ("m.vtk", {"binary": False}, b"\nPOINTS 25 ", b"\nPOINTS 502681 ", "502,681 points"),
+        (
+            "m.msh",
+            {"file_format": "gmsh22", "binary": False},
+            b"$Elements\n32\n",
+            b"$Elements\n9000000\n",
+            "9,000,000 cells",
+        ),
+    ],
+)
+def test_a_mesh_file_declaring_too_much_is_refused_before_meshio_reads_it(
+    tmp_path, monkeypatch, name, write, old, new, what
+) -> None:
+    from needle_py.tissue import anatomy
+
+    nodes, tris = _square_mesh()
+    meshio.Mesh(np.c_[nodes, np.zeros(len(nodes))], [("triangle", tris)]).write(tmp_path / name, **write)
+    data = (tmp_path / name).read_bytes()
+    assert data.count(old) == 1
+    (tmp_path / name).write_bytes(data.replace(old, new))
+    monkeypatch.setattr(
+        meshio, "read", lambda *a, **k: pytest.fail("meshio read a file refused by its header")
+    )
+    with pytest.raises(
+        ValueError, match=f"^mesh: {name} declares {what} \\(limit [0-9,]+, (_core|anatomy)\\.MAX_"
+    ):
+        anatomy.read_mesh(tmp_path / name)
+
+
+def test_a_mesh_file_above_the_size_limit_is_refused_unread(tmp_path, monkeypatch) -> None:
+    from needle_py.tissue import anatomy
+
+    nodes, tris = _square_mesh()
+    _write(tmp_path / "m.vtu", nodes, tris)
+    monkeypatch.setattr(anatomy, "MAX_MESH_FILE_BYTES", 100)
+    monkeypatch.setattr(meshio, "read", lambda *a, **k: pytest.fail("meshio read a file above the limit"))
+    with pytest.raises(
+        ValueError, match=r"^mesh: m.vtu is [0-9,]+ bytes, above the limit of 100 \(anatomy.MAX_MESH"
+    ):
+        anatomy.read_mesh(tmp_path / "m.vtu")
+
+
 # -- 5. sizes bounded before the work
 
 

@@ -37,6 +37,8 @@ from __future__ import annotations
 import contextlib
 import io
 import math
+import mmap
+import re
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -65,6 +67,13 @@ MAX_COORDINATE = 1e6
 MAX_LABEL_PIXELS = 2048 * 2048
 #: Halvings of the simplification tolerance tried before an outline is used as traced.
 _MAX_HALVINGS = 12
+#: Largest mesh file read, bytes: meshio parses a whole file before anything can be counted, and a
+#: file of the core's limits (``_core.MAX_NODES`` points, ``_core.MAX_TETRAHEDRA`` cells) in ASCII
+#: gmsh is under 100 MB.
+MAX_MESH_FILE_BYTES = 256 * 2**20
+#: Largest number of cells a mesh file may declare (every type counted: tetrahedra or triangles and
+#: the boundary triangles, lines and vertices written with them), checked from its header.
+MAX_MESH_FILE_CELLS = 2 * _core.MAX_TETRAHEDRA
 
 
 def _require(module: str) -> Any:
@@ -808,6 +817,7 @@ def _read_meshio(meshio: Any, path: Path) -> Any:
     if meshio cannot read it."""
     if not path.is_file():
         raise FileNotFoundError(f"mesh file not found: {path}")
+    _check_declared_size(path)
     said = io.StringIO()
     try:
         # meshio prints to the terminal and ends the process (sys.exit) on some corrupt files: what it
@@ -820,6 +830,66 @@ def _read_meshio(meshio: Any, path: Path) -> Any:
             (text or f"meshio exited with status {err.code}") if isinstance(err, SystemExit) else str(err)
         )
         raise ValueError(f"mesh: cannot read {path} ({detail})") from None
+
+
+def _check_declared_size(path: Path) -> None:
+    """Refuse a mesh file too large to read before meshio parses it: its size in bytes
+    (:data:`MAX_MESH_FILE_BYTES`), then the points and cells its header declares (gmsh ``$Nodes`` /
+    ``$Elements``, VTK ``POINTS`` / ``CELLS``, VTU ``NumberOfPoints`` / ``NumberOfCells``) against
+    ``_core.MAX_NODES`` and :data:`MAX_MESH_FILE_CELLS`. A format without such counts is bounded by
+    its size alone."""
+    size = path.stat().st_size
+    if size > MAX_MESH_FILE_BYTES:
+        raise ValueError(
+            f"mesh: {path.name} is {size:,} bytes, above the limit of {MAX_MESH_FILE_BYTES:,} "
+            "(anatomy.MAX_MESH_FILE_BYTES)"
+        )
+    if size == 0:
+        return
+    with path.open("rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
+        points, cells = _declared_counts(data, path.suffix.lower())
+    for count, what, limit, name in (
+        (points, "points", _core.MAX_NODES, "_core.MAX_NODES"),
+        (cells, "cells", MAX_MESH_FILE_CELLS, "anatomy.MAX_MESH_FILE_CELLS"),
+    ):
+        if count > limit:
+            raise ValueError(
+                f"mesh: {path.name} declares {count:,} {what} (limit {limit:,}, {name}); "
+                "refused before reading"
+            )
+
+
+def _declared_counts(data: Any, suffix: str) -> tuple[int, int]:
+    """(points, cells) a mesh file's header declares, 0 where it declares none."""
+    if suffix in (".vtu", ".vtk"):
+        keys = (b"NumberOfPoints", b"NumberOfCells") if suffix == ".vtu" else (b"POINTS", b"CELLS")
+        form = rb'%s="\s*(\d+)' if suffix == ".vtu" else rb"(?m)^%s[ \t]+(\d+)"
+        points, cells = (sum(int(n) for n in re.findall(form % key, data)) for key in keys)
+        return points, cells
+    if suffix != ".msh":
+        return 0, 0
+    form = re.search(rb"\$MeshFormat\r?\n\s*(\d+)(?:\.\d+)?[ \t]+(\d+)[ \t]+(\d+)", data)
+    if form is None:
+        return 0, 0
+    version, binary, word = (int(g) for g in form.groups())
+    counts = []
+    for section in (b"$Nodes", b"$Elements"):
+        at = data.find(section + b"\n", form.end())
+        if at < 0:
+            counts.append(0)
+            continue
+        at += len(section) + 1
+        if version >= 4 and binary and word in (4, 8):
+            # gmsh 4 binary: numEntityBlocks, numNodes/numElements as size_t
+            raw = data[at : at + 2 * word]
+            counts.append(int.from_bytes(raw[word:], "little") if len(raw) == 2 * word else 0)
+            continue
+        line = re.match(rb"[ \t]*(\d+)(?:[ \t]+(\d+))?", data[at : at + 200])
+        if line is None:
+            counts.append(0)
+        else:  # gmsh 2: the count; gmsh 4 ASCII: numEntityBlocks then the count
+            counts.append(int(line.group(2) if version >= 4 and line.group(2) else line.group(1)))
+    return counts[0], counts[1]
 
 
 def _triangle_blocks(mesh: Any, name: str) -> list[int]:
