@@ -663,6 +663,33 @@ def test_a_huge_rayon_thread_count_is_one_line_from_the_command(tmp_path) -> Non
         assert r.stderr.strip().splitlines() == [r.stderr.strip()] and "RAYON_NUM_THREADS" in r.stderr
 
 
+@pytest.mark.parametrize("value", ["3000", "abc", "-1", "1e3", "4 threads"])
+def test_a_bad_rayon_thread_count_set_after_import_is_refused_before_the_pool_starts(
+    scene, monkeypatch, value: str
+) -> None:
+    """The library path: set after import (rayon's pool starts at the first parallel call and would
+    spawn 3,000 threads there, or ignore "abc"), it is refused when a Simulator is made."""
+    from needle_py import Simulator
+
+    monkeypatch.setenv("RAYON_NUM_THREADS", value)
+    with pytest.raises(
+        ValueError, match=r"^RAYON_NUM_THREADS: must be a thread count from 0 \(all cores\) to 256"
+    ):
+        Simulator(scene)
+
+
+def test_an_unparsable_rayon_thread_count_is_refused_at_import(monkeypatch) -> None:
+    import importlib
+
+    from needle_py._util import startup
+
+    monkeypatch.setenv("RAYON_NUM_THREADS", "abc")
+    with pytest.raises(ValueError, match="^RAYON_NUM_THREADS: must be a thread count"):
+        importlib.reload(startup)
+    monkeypatch.setenv("RAYON_NUM_THREADS", "0")  # rayon's "all cores"
+    importlib.reload(startup)
+
+
 def test_a_300_character_out_name_is_one_line(tmp_path, capsys) -> None:
     from needle_py.apps.cli import main
 

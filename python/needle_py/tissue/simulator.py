@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 from .. import _core
 from .._util.arrays import float_array, index_array, integer, real_number, seed_of
 from .._util.choices import NOISE_MODELS, SENSORS, Sensor, check_choice
+from .._util.startup import check_thread_count
 from .anatomy import TissueMesh, orient_triangles, read_mesh
 from .scene import Scene
 
@@ -70,6 +71,7 @@ class Simulator:
         if not isinstance(scene, Scene):
             raise ValueError(f"scene: expected a Scene, got {type(scene).__name__}")
         self.scene = scene
+        check_thread_count()  # the variable may have been set after import; the pool starts later
         if mesh is None:
             mesh = scene.tissue.mesh
         self._core = _core.Simulator(scene, rigid=bool(rigid), mesh=self._mesh_arrays(mesh))
