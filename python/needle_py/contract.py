@@ -25,6 +25,8 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
+from ._util.sealed import Sealed
+
 #: Constraint rows of one stage on the deviation x̄_t ~ N(mean, cov): (a (k, n_x), b (k,)) meaning
 #: ``a @ x̄_t <= b`` is safe, or None when nothing is within reach.
 StageConstraints = Callable[
@@ -35,7 +37,7 @@ GoalMass = Callable[[NDArray[np.float64], NDArray[np.float64]], float]
 
 
 @dataclass(frozen=True)
-class ParameterModel:
+class ParameterModel(Sealed):
     """The uncertain parameters s = (s_p, s_a) and their distribution.
 
     Attributes
@@ -117,7 +119,7 @@ class ParameterModel:
 
 
 @dataclass(frozen=True)
-class Outcome:
+class Outcome(Sealed):
     """What a state says about the task: ``collided`` (with an obstacle, which one in
     ``obstacle``, −1 if none), ``exited`` (left the workspace), ``reached`` (in the goal region).
     A run succeeds when its final state is ``reached`` and no state on the way ``collided`` or
@@ -130,7 +132,7 @@ class Outcome:
 
 
 @dataclass(frozen=True)
-class FiniteDifferenceSteps:
+class FiniteDifferenceSteps(Sealed):
     """Central finite-difference half-widths of x (n_x,) and u (n_u,); those of s are in
     :attr:`ParameterModel.fd_steps`."""
 
@@ -139,7 +141,7 @@ class FiniteDifferenceSteps:
 
 
 @dataclass(frozen=True)
-class Noise:
+class Noise(Sealed):
     """The non-parametric uncertainty: the initial reduced state's covariance ``P0`` (n_x, n_x)
     and the imaging noise of each sensor, ``imaging[sensor]`` (n_z, n_z)."""
 
@@ -148,7 +150,7 @@ class Noise:
 
 
 @dataclass(frozen=True)
-class RunDraws:
+class RunDraws(Sealed):
     """Every random number one closed-loop Monte-Carlo run uses (model §8).
 
     Attributes
@@ -510,7 +512,12 @@ def _check_members(system: Any) -> None:
         raise ValueError("system.draw_run: must be a method")
     for name in ("state_names", "control_names", "sensors"):
         names = getattr(system, name)
-        if isinstance(names, str) or not all(isinstance(n, str) for n in names) or not len(names):
+        if (
+            isinstance(names, str)
+            or not isinstance(names, (tuple, list))
+            or not all(isinstance(n, str) for n in names)
+            or not names
+        ):
             raise ValueError(f"system.{name}: expected a non-empty sequence of names")
 
 

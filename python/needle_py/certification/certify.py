@@ -43,6 +43,7 @@ from scipy.special import logsumexp, ndtri
 from .._util.arrays import integer, real_number
 from .._util.choices import NOISE_MODELS, SOLVERS, NoiseModel, Solver, check_choice
 from .._util.parallel import check_executor, run_tasks
+from .._util.sealed import Sealed
 from ..estimation.controller import PlanController
 from ..planning.planner import Plan
 from ..tissue.simulator import Simulator
@@ -63,7 +64,7 @@ _LINEAR_CHUNK = 16384
 
 
 @dataclass(frozen=True)
-class CertificationSettings:
+class CertificationSettings(Sealed):
     """What :func:`certify` is asked for.
 
     Attributes
@@ -154,7 +155,7 @@ class CertificationSettings:
 
 
 @dataclass(frozen=True)
-class MixtureProposal:
+class MixtureProposal(Sealed):
     """q = α₀ φ + Σ_k α_k φ(· − ξ*_k) on R^d (φ the standard normal density).
 
     Attributes
@@ -224,7 +225,7 @@ def mixture_proposal(
 
 
 @dataclass(frozen=True)
-class CertificationResult:
+class CertificationResult(Sealed):
     """A certified success probability.
 
     Attributes

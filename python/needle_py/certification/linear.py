@@ -41,6 +41,7 @@ from scipy.special import ndtr
 
 from .._util import geometry as geo
 from .._util.choices import NOISE_MODELS, NoiseModel, check_choice
+from .._util.sealed import Sealed
 from ..estimation.constraints import NeedleConstraints
 from ..estimation.controller import PlanController, covariances
 from ..planning.planner import Plan
@@ -57,7 +58,7 @@ _CUT_POINTS = (0.25, 0.5, 0.75, 1.0)
 
 
 @dataclass(frozen=True)
-class DesignPoint:
+class DesignPoint(Sealed):
     """The most likely failing ξ of one half-plane of the linear model.
 
     Attributes
@@ -79,7 +80,7 @@ class DesignPoint:
 
 
 @dataclass(frozen=True)
-class LinearClosedLoop:
+class LinearClosedLoop(Sealed):
     """A plan's linear closed loop on the simulator's standard normals (module docstring).
 
     Attributes

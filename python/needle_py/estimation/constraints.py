@@ -45,6 +45,7 @@ from .._core import ObstacleGeometry
 from .._util import geometry as geo
 from .._util.arrays import float_array, integer, real_number
 from .._util.choices import Loop, Method
+from .._util.sealed import Sealed
 from ..contract import check_system
 from ..tissue.scene import Scene, Target
 from .controller import PlanController
@@ -57,7 +58,7 @@ _QUAD_EPSABS = 1e-12
 
 
 @dataclass(frozen=True)
-class StageHalfPlanes:
+class StageHalfPlanes(Sealed):
     """The constraints of one stage on the tip-position deviation x̄_t[:2].
 
     Attributes

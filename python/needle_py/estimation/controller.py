@@ -23,6 +23,7 @@ import scipy.linalg
 from numpy.typing import NDArray
 
 from .._util.choices import LOOPS, NOISE_MODELS, Loop, NoiseModel, check_choice
+from .._util.sealed import Sealed
 from ..contract import check_system, observation_size
 from ..tissue.scene import Scene
 from .linearization import Linearization
@@ -46,7 +47,7 @@ def plan_id(controls: NDArray[np.float64], reduced: NDArray[np.float64]) -> str:
 
 
 @dataclass(frozen=True)
-class Covariances:
+class Covariances(Sealed):
     """The scene's uncertainty as covariances (model §3), in the linear model's variables.
 
     sp : (4, 4), of s_p = (ln E, ν, ln μ_f, ln F_c); sa : (2, 2), of (e_δ, e_κ);
@@ -103,7 +104,7 @@ def _covariances_of(lin: Linearization, uncertainty: Any) -> Covariances:
 
 
 @dataclass(frozen=True)
-class WorldObservation:
+class WorldObservation(Sealed):
     """The world sensor's observation model fitted to whole-rollout responses (see
     :func:`world_observation`).
 
@@ -182,7 +183,7 @@ def uncertain_linearization(lin: Linearization, scene: Scene | Any) -> Uncertain
 
 
 @dataclass(frozen=True)
-class PlanController:
+class PlanController(Sealed):
     """A plan's LQG controller (which holds the linear model it was designed on).
 
     Attributes

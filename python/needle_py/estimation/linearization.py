@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 from .. import _core
 from .._util.choices import SENSORS, SOLVERS, Sensor, Solver, check_choice
 from .._util.parallel import run_tasks
+from .._util.sealed import Sealed
 from ..contract import (
     check_system,
     checked_observation,
@@ -51,7 +52,7 @@ ACTUATION_NAMES: tuple[str, ...] = tuple(_core.ACTUATION_NAMES)
 
 
 @dataclass(frozen=True)
-class Linearization:
+class Linearization(Sealed):
     """The linear model of one plan.
 
     Attributes

@@ -30,6 +30,7 @@ import scipy.linalg
 from numpy.typing import NDArray
 
 from .._util.arrays import float_array, integer, real_number
+from .._util.sealed import Sealed
 
 Array = NDArray[np.float64]
 
@@ -130,7 +131,7 @@ def _require_finite(name: str, value: Array) -> Array:
 
 
 @dataclass(frozen=True)
-class LinearModel:
+class LinearModel(Sealed):
     """A time-varying linear(ised) model with Gaussian noise, in the layout of this module.
 
     Built by :func:`check_linear_model` (which validates the arrays), e.g. through
@@ -222,7 +223,7 @@ def check_linear_model(
 
 
 @dataclass(frozen=True)
-class LqrGains:
+class LqrGains(Sealed):
     """Finite-horizon LQR solution.
 
     Attributes
@@ -294,7 +295,7 @@ def lqr_gains(A: Any, B: Any, C: Any, D: Any) -> LqrGains:
 
 
 @dataclass(frozen=True)
-class KalmanGains:
+class KalmanGains(Sealed):
     """Time-varying Kalman filter gains and error covariances.
 
     Attributes
@@ -476,7 +477,7 @@ def tissue_cost(
 
 
 @dataclass(frozen=True)
-class LqgController:
+class LqgController(Sealed):
     """An LQG controller for one plan: the model it was designed for and its gains.
 
     ū_t = L_t x̂_t, with x̂ from the Kalman filter x̂⁻_t = A_t x̂_{t-1} + B_t ū_{t-1},

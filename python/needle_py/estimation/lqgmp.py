@@ -23,6 +23,7 @@ import scipy.linalg
 from numpy.typing import NDArray
 
 from .._util.arrays import float_array
+from .._util.sealed import Sealed
 from .lqg import (
     LinearModel,
     LqgController,
@@ -44,7 +45,7 @@ Array = NDArray[np.float64]
 
 
 @dataclass(frozen=True)
-class ClosedLoop:
+class ClosedLoop(Sealed):
     """The joint (true state, estimate) dynamics under LQG feedback (model §6).
 
     y_t = (x̄_t, x̂_t) evolves as y_t = F_t y_{t-1} + G_t (m_t, n_t) for t = 1..T.
@@ -148,7 +149,7 @@ def closed_loop_of(controller: LqgController) -> ClosedLoop:
 
 
 @dataclass(frozen=True)
-class APriori:
+class APriori(Sealed):
     """A-priori (before execution) distributions of the closed loop, stages 0..T.
 
     Attributes
@@ -260,7 +261,7 @@ def apriori_of(controller: LqgController, ybar0: Any = None) -> APriori:
 
 
 @dataclass(frozen=True)
-class UncertainLinearization:
+class UncertainLinearization(Sealed):
     """A plan's linearisation with the covariances of its uncertainty: what both noise models are
     built from (model §5, §6).
 

@@ -47,6 +47,7 @@ from scipy.special import gammainc, log_ndtr, ndtr
 
 from .._util.arrays import float_array, integer
 from .._util.choices import METHODS, Method, check_choice
+from .._util.sealed import Sealed
 
 #: ``(a (k, n_x), b (k,))`` or None for a stage without constraints.
 StageConstraints = tuple[Any, Any] | None
@@ -67,7 +68,7 @@ _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
 @dataclass(frozen=True)
-class ProbabilityResult:
+class ProbabilityResult(Sealed):
     """Estimated probability of success of a closed-loop plan.
 
     Attributes
@@ -181,6 +182,8 @@ def success_probability_linear(
         integer("dof", dof, minimum=1)
     if target is not None and not callable(target):
         raise ValueError("target: expected a callable mass(mean, cov) or None")
+    if not isinstance(boole, (bool, np.bool_)):
+        raise ValueError(f"boole: expected a bool, got {type(boole).__name__}")
     stage_constraints = _constraint_source(constraints, T, n_x)
     score_stage: Callable[..., _StageScore]
     if method == "truncated":

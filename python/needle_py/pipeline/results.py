@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from .._util.sealed import Sealed
 from ..contract import System
 from ..estimation.controller import PlanController
 from ..estimation.probability import ProbabilityResult
@@ -57,7 +58,7 @@ CANDIDATE_FIELDS: dict[str, str] = {
 
 
 @dataclass(frozen=True)
-class Candidate:
+class Candidate(Sealed):
     """One candidate plan with its controller, estimates and (if validated) Monte-Carlo result."""
 
     index: int
@@ -74,7 +75,7 @@ class Candidate:
 
 
 @dataclass(frozen=True)
-class PipelineResult:
+class PipelineResult(Sealed):
     """Everything a run produced, enough to inspect it or run it again.
 
     Attributes

@@ -30,6 +30,7 @@ from .._util.choices import (
     Solver,
     check_choice,
 )
+from .._util.sealed import Sealed
 from ..planning.planner import PlannerSettings, SystemPlannerSettings
 from ..refinement.sequential_convex import RefinementSettings
 from ..validation.montecarlo import MAX_RUNS
@@ -41,7 +42,7 @@ def _flag(name: str, value: Any) -> None:
 
 
 @dataclass(frozen=True, kw_only=True)
-class _Estimation:
+class _Estimation(Sealed):
     """The options every entry point shares (documented by each subclass)."""
 
     noise_model: NoiseModel = "persistent"

@@ -32,7 +32,7 @@ from .._util.choices import SOLVERS, Solver, check_choice
 from .._util.files import atomic_path
 from .._util.geometry import distance_to_boundary
 from .._util.progress import progress_bar
-from .._util.sealed import sealed, unsealed
+from .._util.sealed import Sealed, sealed, unsealed
 from ..contract import check_system, checked_outcome, checked_reduced, checked_step, checked_vector
 from ..tissue.scene import Scene
 from ..tissue.simulator import Simulator, State
@@ -130,7 +130,7 @@ def restored_plan(data: bytes, digest: str) -> Plan:
 
 
 @dataclass(frozen=True)
-class PlanningResult:
+class PlanningResult(Sealed):
     """What a planning run produced and how it ended.
 
     Attributes
@@ -179,7 +179,7 @@ def path_distance(a: NDArray[np.float64], b: NDArray[np.float64], samples: int =
 
 
 @dataclass(frozen=True)
-class PlannerSettings:
+class PlannerSettings(Sealed):
     """What an RRT planning run is asked for, besides the scene and the simulator.
 
     Attributes
@@ -744,7 +744,7 @@ def load_plans(path: str | Path, sim: Simulator) -> list[Plan]:
 
 
 @dataclass(frozen=True)
-class SystemPlannerSettings:
+class SystemPlannerSettings(Sealed):
     """What :func:`plan_system` is asked for.
 
     Attributes

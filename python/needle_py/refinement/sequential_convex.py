@@ -66,6 +66,7 @@ from numpy.typing import NDArray
 from .._util import geometry as geo
 from .._util.arrays import float_array, integer, real_number
 from .._util.choices import NOISE_MODELS, SOLVERS, NoiseModel, Solver, check_choice
+from .._util.sealed import Sealed
 from ..estimation.constraints import NeedleConstraints, plan_success_probability
 from ..estimation.controller import PlanController, design_controller
 from ..estimation.linearization import linearize
@@ -118,7 +119,7 @@ def control_sensitivities(A: Any, B: Any) -> NDArray[np.float64]:
 
 
 @dataclass(frozen=True)
-class ChanceConstraints:
+class ChanceConstraints(Sealed):
     """The linearised obstacle and tissue constraints of one refinement sub-problem.
 
     Constraint i reads aᵢᵀ x̄ ≤ bᵢ on the tip-position deviation at the point a fraction sᵢ
@@ -293,7 +294,7 @@ def trust_region_numbers(
 
 
 @dataclass(frozen=True)
-class TrustRegion:
+class TrustRegion(Sealed):
     """The trust region ‖D Δu‖₂ ≤ ρ of the sub-problems and the rules by which ρ changes (module
     docs, steps 3 and 4).
 
@@ -364,7 +365,7 @@ class TrustRegion:
 
 
 @dataclass(frozen=True)
-class StepSolution:
+class StepSolution(Sealed):
     """What one refinement sub-problem returned.
 
     Attributes
@@ -406,7 +407,7 @@ class StepSolution:
 
 
 @dataclass(frozen=True)
-class DiscTarget:
+class DiscTarget(Sealed):
     """A disc target in the programme's terms: ‖d − centre‖ ≤ radius − σ k on the final
     deviation d, a second-order cone.
 
@@ -430,7 +431,7 @@ class DiscTarget:
 
 
 @dataclass(frozen=True)
-class PolygonTarget:
+class PolygonTarget(Sealed):
     """A convex polygon target in the programme's terms: nᵢᵀd + σᵢ k ≤ eᵢ per edge on the final
     deviation d.
 
@@ -480,7 +481,7 @@ def _is_convex(poly: NDArray[np.float64]) -> bool:
 
 
 @dataclass(frozen=True)
-class StepProgramme:
+class StepProgramme(Sealed):
     """One refinement sub-problem in clarabel's form: minimise ½zᵀPz + qᵀz subject to
     Az + s = b, s ∈ cones, over z = (Δu (T·m), k) (module docs, step 3).
 
@@ -807,7 +808,7 @@ def _verify(
 
 
 @dataclass(frozen=True)
-class RefinementIteration:
+class RefinementIteration(Sealed):
     """One iteration of :func:`refine`.
 
     Attributes
@@ -867,7 +868,7 @@ class RefinementIteration:
 
 
 @dataclass(frozen=True)
-class RefinementResult:
+class RefinementResult(Sealed):
     """The refined plan and the history of the sequential convex programme.
 
     Attributes
@@ -930,7 +931,7 @@ class RefinementResult:
 
 
 @dataclass(frozen=True, kw_only=True)
-class RefinementSettings:
+class RefinementSettings(Sealed):
     """What :func:`refine` is asked for (every option has its default here), checked.
 
     Attributes

@@ -39,7 +39,7 @@ from .._util import toml
 from .._util.arrays import float_array, integer
 from .._util.extras import require
 from .._util.files import write_text
-from .._util.sealed import sealed, unsealed
+from .._util.sealed import Sealed, sealed, unsealed
 from ..contract import FiniteDifferenceSteps, GoalMass, Noise, Outcome, ParameterModel, StageConstraints
 
 FloatArray = NDArray[np.float64]
@@ -116,7 +116,7 @@ def _number(value: Any, name: str) -> float:
 
 
 @dataclass(frozen=True)
-class ManipulationScene:
+class ManipulationScene(Sealed):
     """A planar manipulation problem, validated at construction (every bad value raises
     ``ValueError`` naming the field). Lengths mm, moduli MPa; points in reference coordinates.
 

@@ -52,6 +52,7 @@ from .. import _core
 from .._util import geometry as geo
 from .._util.arrays import integer
 from .._util.extras import require
+from .._util.sealed import Sealed
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -84,7 +85,7 @@ def _require(module: str) -> Any:
 
 
 @dataclass(frozen=True)
-class LabelSlice:
+class LabelSlice(Sealed):
     """One 2-D slice of a label volume, placed in the scene plane.
 
     Attributes
@@ -377,7 +378,7 @@ class Outline(NamedTuple):
 
 
 @dataclass(frozen=True)
-class LabelOutlines:
+class LabelOutlines(Sealed):
     """The polygons a label image gives (:func:`outlines_from_labels`), what
     :meth:`needle_py.tissue.scene.Scene.from_labels` makes a scene of.
 
@@ -674,7 +675,7 @@ def _boundary_loops(nodes: FloatArray, triangles: IntArray, what: str) -> list[F
 
 
 @dataclass(frozen=True)
-class TissueMesh:
+class TissueMesh(Sealed):
     """A triangle mesh read from a file, ready for :class:`needle_py.tissue.simulator.Simulator`.
 
     Attributes
@@ -868,13 +869,13 @@ def _declared_counts(data: Any, suffix: str) -> tuple[int, int]:
         return points, cells
     if suffix != ".msh":
         return 0, 0
-    form = re.search(rb"\$MeshFormat\r?\n\s*(\d+)(?:\.\d+)?[ \t]+(\d+)[ \t]+(\d+)", data)
-    if form is None:
+    header = re.search(rb"\$MeshFormat\r?\n\s*(\d+)(?:\.\d+)?[ \t]+(\d+)[ \t]+(\d+)", data)
+    if header is None:
         return 0, 0
-    version, binary, word = (int(g) for g in form.groups())
+    version, binary, word = (int(g) for g in header.groups())
     counts = []
     for section in (b"$Nodes", b"$Elements"):
-        at = data.find(section + b"\n", form.end())
+        at = data.find(section + b"\n", header.end())
         if at < 0:
             counts.append(0)
             continue

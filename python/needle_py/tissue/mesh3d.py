@@ -36,6 +36,7 @@ from numpy.typing import NDArray
 
 from .. import _core
 from .._util.arrays import float_array, real_number
+from .._util.sealed import Sealed
 from .anatomy import _TAG_KEYS, _read_meshio, _require
 
 FloatArray = NDArray[np.float64]
@@ -47,7 +48,7 @@ MAX_GRID_CELLS = 10 * _core.MAX_NODES
 
 
 @dataclass(frozen=True)
-class TetraMesh:
+class TetraMesh(Sealed):
     """A tetrahedral mesh, mm, with a label per tetrahedron.
 
     Attributes
@@ -184,7 +185,7 @@ def box_mesh(lo: Any, hi: Any, element_size: float) -> TetraMesh:
 
 
 @dataclass(frozen=True)
-class LabelVolume:
+class LabelVolume(Sealed):
     """A binary mask on its own grid.
 
     Attributes
@@ -334,7 +335,7 @@ def _largest_body(occupied: NDArray[np.bool_], name: str) -> NDArray[np.bool_]:
 
 
 @dataclass(frozen=True)
-class Surface:
+class Surface(Sealed):
     """A closed triangulated surface, RAS mm, its triangles counter-clockwise seen from outside.
 
     Attributes

@@ -30,6 +30,7 @@ from .. import _core
 from .._util import geometry as geo
 from .._util import toml
 from .._util.files import write_text
+from .._util.sealed import Sealed
 from .anatomy import LabelOutlines, TissueMesh, outlines_from_labels
 
 FloatArray = NDArray[np.float64]
@@ -180,7 +181,7 @@ def _key(value: Any) -> Any:
     return value
 
 
-class _Value:
+class _Value(Sealed):
     """Equality and hashing by value for frozen dataclasses that hold numpy arrays."""
 
     def _key(self) -> tuple[Any, ...]:

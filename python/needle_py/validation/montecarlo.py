@@ -32,6 +32,7 @@ from .._util.arrays import integer, real_number, seed_of
 from .._util.choices import LOOPS, NOISE_MODELS, SENSORS, SOLVERS, Loop, NoiseModel, Solver, check_choice
 from .._util.parallel import check_executor, run_tasks
 from .._util.progress import progress_bar
+from .._util.sealed import Sealed
 from ..contract import (
     check_system,
     checked_observation,
@@ -63,7 +64,7 @@ def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tup
 
 
 @dataclass(frozen=True)
-class MonteCarloResult:
+class MonteCarloResult(Sealed):
     """Outcomes of closed- or open-loop runs of one plan.
 
     Attributes
@@ -115,7 +116,7 @@ class MonteCarloResult:
 
 
 @dataclass(frozen=True)
-class MonteCarloRequest:
+class MonteCarloRequest(Sealed):
     """One plan's validation, the arguments of :func:`monte_carlo`; a list of them runs as one set
     of tasks in :func:`monte_carlo_many`. ``sim`` may be any :class:`~needle_py.contract.System`
     (runs over its ``step`` in Python, :func:`run_system_chunk`; ``solver`` and ``band_width`` are
