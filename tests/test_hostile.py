@@ -717,3 +717,39 @@ def test_an_output_name_that_is_a_directory_is_found_before_any_file(tmp_path, c
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "report.md: is a directory" in err[0], err
     assert sorted(p.name for p in out.iterdir()) == ["report.md"]
+
+
+# -- found by the fuzzing (tests/test_fuzz.py)
+
+
+@pytest.mark.parametrize("value", [None, 3, {"x": 1}])
+def test_a_system_whose_names_are_not_a_sequence_is_named(value) -> None:
+    from needle_py.contract import check_system
+
+    robot = PointRobot()
+    robot.state_names = value
+    with pytest.raises(ValueError, match="^system.state_names: expected a non-empty sequence of names"):
+        check_system(robot)
+
+
+def test_a_non_bool_boole_flag_is_named() -> None:
+    from needle_py.estimation.probability import success_probability_linear
+
+    F, G = np.tile(np.eye(2), (2, 1, 1)), np.zeros((2, 2, 1))
+    with pytest.raises(ValueError, match="^boole: expected a bool, got ndarray"):
+        success_probability_linear(F, G, np.eye(1), np.eye(2), [None] * 3, n_x=1, boole=np.array([]))
+
+
+def test_a_pickled_setting_with_an_edited_number_is_refused() -> None:
+    """Every public value class is sealed (needle_py._util.sealed.Sealed): an edited n_candidates in a
+    PipelineSettings pickle was loaded as a different setting."""
+    import pickle
+
+    from needle_py import PipelineSettings
+
+    data = pickle.dumps(PipelineSettings(n_candidates=4))
+    edited = bytearray(data)
+    edited[len(data) // 2] ^= 1  # inside the payload
+    with pytest.raises(ValueError, match="^PipelineSettings: the pickle is corrupted or was edited"):
+        pickle.loads(bytes(edited))
+    assert pickle.loads(data) == PipelineSettings(n_candidates=4)
