@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from pathlib import Path
 
 import matplotlib.image as mpimg
 import numpy as np
@@ -234,21 +235,35 @@ def test_cli_malformed_and_invalid_scenes_exit_2_and_write_nothing(tmp_path, cap
         assert not out.exists()  # the directory it created is removed again
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root can write anywhere")
+def _denied_directory(tmp_path: Path) -> Path:
+    """A directory in which this process may not create anything: a read-only one for a normal
+    user; for root (as CI runs), who may write anywhere chmod allows, sysfs, where mkdir is refused
+    to everyone (EPERM)."""
+    if os.geteuid() != 0:
+        locked = tmp_path / "locked"
+        locked.mkdir()
+        locked.chmod(0o500)
+        return locked
+    return Path("/sys")
+
+
 def test_cli_unwritable_output_directory_exits_2_before_any_work(tmp_path, capsys) -> None:
-    locked = tmp_path / "locked"
-    locked.mkdir()
-    locked.chmod(0o500)
+    denied = _denied_directory(tmp_path)
     try:
+        with pytest.raises(PermissionError):  # the location really refuses, for this user
+            (denied / "needle-probe").mkdir()
         t0 = time.perf_counter()
-        assert main(["run", "small", "--out", str(locked / "sub")]) == 2
-        assert main(["run", "small", "--out", str(locked)]) == 2
+        assert main(["run", "small", "--out", str(denied / "needle-out")]) == 2
+        assert main(["run", "small", "--out", str(denied / "needle-out" / "sub")]) == 2
         assert time.perf_counter() - t0 < 5
         err = capsys.readouterr().err
-        assert "locked" in err
-        assert list(locked.iterdir()) == []
+        assert err.count(str(denied / "needle-out")) == 2 and (
+            "Permission denied" in err or "not permitted" in err
+        ), err
+        assert not (denied / "needle-out").exists()
     finally:
-        locked.chmod(0o700)
+        if denied != Path("/sys"):
+            denied.chmod(0o700)
 
 
 def test_cli_output_path_under_a_file_exits_2_before_any_work(tmp_path, capsys) -> None:
