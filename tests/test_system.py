@@ -20,6 +20,7 @@ from needle_py.pipeline.workflow import assess_plan
 from needle_py.planning.planner import Plan, SystemPlannerSettings, plan_system
 from needle_py.systems.needle import NeedleSystem
 from needle_py.validation.montecarlo import monte_carlo
+from stats import assert_rate_agrees, detectable_rate_difference
 from system_cases import STRAIGHT, PointRobot
 
 #: Runs of the estimate-against-Monte-Carlo check. At p ≈ 0.67 the standard error is
@@ -60,13 +61,13 @@ def test_a_python_system_runs_through_the_whole_method(robot: PointRobot) -> Non
         f"LQG-MP {baselines['lqgmp']:.4f}, Monte Carlo {mc.success_rate:.4f} ± {se:.4f} (SE)"
     )
     assert 0.3 < mc.success_rate < 0.9  # the check has something to see
-    assert 2 * 0.01 >= 3 * se
-    assert abs(estimate.probability - mc.success_rate) <= 0.02
+    # An exact estimate passes with 99.9%; a true gap of 2 points fails with >= 50% (AGREEMENT_RUNS).
+    assert detectable_rate_difference(mc.success_rate, mc.n_runs, power=0.5) <= 0.021
+    assert_rate_agrees(estimate.probability, mc.counts["success"], mc.n_runs, what="truncated estimate")
     assert mc.counts["collided"] > 0 and mc.collisions.sum() == mc.counts["collided"]
     # Selection: the best-estimated candidate, validated, does at least as well as the straight plan.
     chosen = int(np.argmax(estimates))
     best = monte_carlo(robot, candidates[chosen], assessed[chosen][0], 1000, seed=6)
-    assert estimates[chosen] >= estimates[0]
     assert best.success_rate >= mc.success_rate
 
 
