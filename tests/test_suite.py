@@ -5,6 +5,7 @@ and shows the deformation experiment in closed and open loop."""
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +27,10 @@ def test_the_suite_is_the_shipped_suite_files_in_a_fixed_order() -> None:
     names = suite_scene_names()
     assert len(names) >= 6 and len(set(names)) == len(names)
     assert sorted(names) == [n for n in builtin_scene_names() if n.startswith("suite-")]
-    assert suite_scene_names() == names
+    # The order is the one docs/experiments.md's suite table documents (and reports follow).
+    docs = (Path(__file__).parents[1] / "docs" / "experiments.md").read_text(encoding="utf-8")
+    table = re.findall(r"^\| `(suite-[\w-]+)` \| [\d,]+ \|", docs, flags=re.MULTILINE)
+    assert names == table, (names, table)
 
 
 def test_every_suite_scene_says_what_it_tests() -> None:
