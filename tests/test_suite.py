@@ -227,11 +227,17 @@ def test_suite_shows_both_loops_and_validates_a_plan_in_open_loop_once(tmp_path,
     ]
     assert sorted(opened) == sorted(distinct)
     report = (out / "report.md").read_text()
+    nodes = _small_nodes()
     assert (
-        "| small | 670 | closed, tissue imaging |" in report
-        and "| small | 670 | closed, world imaging |" in report
+        f"| small | {nodes} | closed, tissue imaging |" in report
+        and f"| small | {nodes} | closed, world imaging |" in report
     )
-    assert "| small | 670 | open (" in report
+    assert f"| small | {nodes} | open (" in report
+
+
+def _small_nodes() -> str:
+    """The small scene's node count as the report writes it (from its mesh, not a remembered figure)."""
+    return f"{len(Simulator(Scene.builtin('small')).nodes):,}"
 
 
 def test_deformation_closed_loop_records_do_not_depend_on_the_open_loop(tmp_path) -> None:
@@ -326,5 +332,8 @@ def test_the_suite_command_writes_both_loops(tmp_path, capsys) -> None:
     data = json.loads((out / "result.json").read_text())
     assert data["settings"]["loops"] == ["closed", "open"] and data["scenes"] == ["small"]
     report = (out / "report.md").read_text()
-    assert report.count("| small | 670 | closed, ") == 4 and "| small | 670 | open (" in report  # 2 seeds
+    nodes = _small_nodes()
+    assert (
+        report.count(f"| small | {nodes} | closed, ") == 4 and f"| small | {nodes} | open (" in report
+    )  # 2 seeds
     assert (out / "suite.png").is_file()
