@@ -733,11 +733,11 @@ def test_a_system_whose_names_are_not_a_sequence_is_named(value) -> None:
 
 
 def test_a_non_bool_boole_flag_is_named() -> None:
-    from needle_py.estimation.probability import success_probability_linear
+    from mc_cases import estimate_from_arrays
 
     F, G = np.tile(np.eye(2), (2, 1, 1)), np.zeros((2, 2, 1))
     with pytest.raises(ValueError, match="^boole: expected a bool, got ndarray"):
-        success_probability_linear(F, G, np.eye(1), np.eye(2), [None] * 3, n_x=1, boole=np.array([]))
+        estimate_from_arrays(F, G, np.eye(1), np.eye(2), [None] * 3, n_x=1, boole=np.array([]))
 
 
 def test_a_pickled_setting_with_an_edited_number_is_refused() -> None:

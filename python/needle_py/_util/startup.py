@@ -27,7 +27,7 @@ def check_thread_count() -> None:
     value = os.environ.get("RAYON_NUM_THREADS", "").strip()
     if not value:
         return
-    from .. import _core
+    import needle_py._core as _core
 
     if not (value.isascii() and value.isdigit() and len(value) <= 6 and int(value) <= _core.MAX_THREADS):
         raise ValueError(
@@ -37,7 +37,7 @@ def check_thread_count() -> None:
 
 
 try:
-    from .. import _core  # noqa: F401
+    import needle_py._core  # noqa: F401
 
     check_thread_count()
 except ValueError as err:
