@@ -1191,6 +1191,7 @@ def public_objects(small: Any) -> dict[type, Any]:
 
     from needle_py.contract import Outcome, default_draw_run
     from needle_py.estimation.linearization import linearize
+    from needle_py.estimation.probability import LinearGaussianLoop
     from needle_py.systems.manipulation import ManipulationState
     from needle_py.tissue.anatomy import outlines_from_labels
     from system_cases import PointRobot
@@ -1210,6 +1211,14 @@ def public_objects(small: Any) -> dict[type, Any]:
         0,
     )
     walk([outlines_from_labels(labels, 1.0, tissue=1, target=3)], 0)
+    walk(
+        [
+            LinearGaussianLoop(
+                np.tile(np.eye(2), (2, 1, 1)), np.zeros((2, 2, 1)), np.eye(1), np.eye(2), None, 1
+            )
+        ],
+        0,
+    )
     walk(
         [ManipulationState(np.linspace(0, 1, 6), np.zeros(2), np.ones(2), np.ones((1, 2)), np.ones(2), 2)], 0
     )
@@ -1262,6 +1271,8 @@ NOT_VALUES = {
 #: not built by this test yet.
 NOT_BUILT = {
     "PlannerSettings",
+    "ControlRanges",
+    "StepProblem",
     "RefinementResult",
     "LabelSlice",
     "LabelVolume",

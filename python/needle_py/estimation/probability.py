@@ -102,7 +102,7 @@ class ProbabilityResult(Sealed):
 
 
 @dataclass(frozen=True, eq=False)
-class LinearGaussianLoop:
+class LinearGaussianLoop(Sealed):
     """A linear-Gaussian closed loop as the estimators take it: ŷ_t = F_t ŷ_{t−1} + G_t w_t with
     w_t ~ N(0, Q_t) and ŷ_0 ~ N(y0, R0) (model §6), whose first ``n_x`` entries are the true-state
     deviation x̄ the constraints act on. The arrays are checked when an estimator reads them.

@@ -551,7 +551,7 @@ def _trust_region_cone(
 
 
 @dataclass(frozen=True, eq=False)
-class StepProblem:
+class StepProblem(Sealed):
     """One chance-constrained sub-problem (module docs, step 3) around the current controls, checked
     when made (ValueError naming the field).
 
