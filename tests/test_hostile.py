@@ -358,6 +358,66 @@ def test_too_many_triangles_are_refused_from_the_count(tmp_path, monkeypatch) ->
         anatomy.read_mesh(tmp_path / "m.vtu")
 
 
+@pytest.mark.parametrize(
+    ("name", "write", "old", "new", "what"),
+    [
+        (
+            "m.msh",
+            {"file_format": "gmsh22", "binary": False},
+            b"$Nodes\n25\n",
+            b"$Nodes\n502681\n",
+            "502,681 points",
+        ),
+        (
+            "m.msh",
+            {"file_format": "gmsh", "binary": False},
+            b"$Nodes\n1 25 ",
+            b"$Nodes\n1 502681 ",
+            "502,681 points",
+        ),
+        ("m.vtu", {}, b'NumberOfPoints="25"', b'NumberOfPoints="502681"', "502,681 points"),
+        ("m.vtk", {"binary": False}, b"\nPOINTS 25 ", b"\nPOINTS 502681 ", "502,681 points"),
+        (
+            "m.msh",
+            {"file_format": "gmsh22", "binary": False},
+            b"$Elements\n32\n",
+            b"$Elements\n9000000\n",
+            "9,000,000 cells",
+        ),
+    ],
+)
+def test_a_mesh_file_declaring_too_much_is_refused_before_meshio_reads_it(
+    tmp_path, monkeypatch, name, write, old, new, what
+) -> None:
+    from needle_py.tissue import anatomy
+
+    nodes, tris = _square_mesh()
+    meshio.Mesh(np.c_[nodes, np.zeros(len(nodes))], [("triangle", tris)]).write(tmp_path / name, **write)
+    data = (tmp_path / name).read_bytes()
+    assert data.count(old) == 1
+    (tmp_path / name).write_bytes(data.replace(old, new))
+    monkeypatch.setattr(
+        meshio, "read", lambda *a, **k: pytest.fail("meshio read a file refused by its header")
+    )
+    with pytest.raises(
+        ValueError, match=f"^mesh: {name} declares {what} \\(limit [0-9,]+, (_core|anatomy)\\.MAX_"
+    ):
+        anatomy.read_mesh(tmp_path / name)
+
+
+def test_a_mesh_file_above_the_size_limit_is_refused_unread(tmp_path, monkeypatch) -> None:
+    from needle_py.tissue import anatomy
+
+    nodes, tris = _square_mesh()
+    _write(tmp_path / "m.vtu", nodes, tris)
+    monkeypatch.setattr(anatomy, "MAX_MESH_FILE_BYTES", 100)
+    monkeypatch.setattr(meshio, "read", lambda *a, **k: pytest.fail("meshio read a file above the limit"))
+    with pytest.raises(
+        ValueError, match=r"^mesh: m.vtu is [0-9,]+ bytes, above the limit of 100 \(anatomy.MAX_MESH"
+    ):
+        anatomy.read_mesh(tmp_path / "m.vtu")
+
+
 # -- 5. sizes bounded before the work
 
 
@@ -603,6 +663,33 @@ def test_a_huge_rayon_thread_count_is_one_line_from_the_command(tmp_path) -> Non
         assert r.stderr.strip().splitlines() == [r.stderr.strip()] and "RAYON_NUM_THREADS" in r.stderr
 
 
+@pytest.mark.parametrize("value", ["3000", "abc", "-1", "1e3", "4 threads"])
+def test_a_bad_rayon_thread_count_set_after_import_is_refused_before_the_pool_starts(
+    scene, monkeypatch, value: str
+) -> None:
+    """The library path: set after import (rayon's pool starts at the first parallel call and would
+    spawn 3,000 threads there, or ignore "abc"), it is refused when a Simulator is made."""
+    from needle_py import Simulator
+
+    monkeypatch.setenv("RAYON_NUM_THREADS", value)
+    with pytest.raises(
+        ValueError, match=r"^RAYON_NUM_THREADS: must be a thread count from 0 \(all cores\) to 256"
+    ):
+        Simulator(scene)
+
+
+def test_an_unparsable_rayon_thread_count_is_refused_at_import(monkeypatch) -> None:
+    import importlib
+
+    from needle_py._util import startup
+
+    monkeypatch.setenv("RAYON_NUM_THREADS", "abc")
+    with pytest.raises(ValueError, match="^RAYON_NUM_THREADS: must be a thread count"):
+        importlib.reload(startup)
+    monkeypatch.setenv("RAYON_NUM_THREADS", "0")  # rayon's "all cores"
+    importlib.reload(startup)
+
+
 def test_a_300_character_out_name_is_one_line(tmp_path, capsys) -> None:
     from needle_py.apps.cli import main
 
@@ -630,3 +717,39 @@ def test_an_output_name_that_is_a_directory_is_found_before_any_file(tmp_path, c
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "report.md: is a directory" in err[0], err
     assert sorted(p.name for p in out.iterdir()) == ["report.md"]
+
+
+# -- found by the fuzzing (tests/test_fuzz.py)
+
+
+@pytest.mark.parametrize("value", [None, 3, {"x": 1}])
+def test_a_system_whose_names_are_not_a_sequence_is_named(value) -> None:
+    from needle_py.contract import check_system
+
+    robot = PointRobot()
+    robot.state_names = value
+    with pytest.raises(ValueError, match="^system.state_names: expected a non-empty sequence of names"):
+        check_system(robot)
+
+
+def test_a_non_bool_boole_flag_is_named() -> None:
+    from mc_cases import estimate_from_arrays
+
+    F, G = np.tile(np.eye(2), (2, 1, 1)), np.zeros((2, 2, 1))
+    with pytest.raises(ValueError, match="^boole: expected a bool, got ndarray"):
+        estimate_from_arrays(F, G, np.eye(1), np.eye(2), [None] * 3, n_x=1, boole=np.array([]))
+
+
+def test_a_pickled_setting_with_an_edited_number_is_refused() -> None:
+    """Every public value class is sealed (needle_py._util.sealed.Sealed): an edited n_candidates in a
+    PipelineSettings pickle was loaded as a different setting."""
+    import pickle
+
+    from needle_py import PipelineSettings
+
+    data = pickle.dumps(PipelineSettings(n_candidates=4))
+    edited = bytearray(data)
+    edited[len(data) // 2] ^= 1  # inside the payload
+    with pytest.raises(ValueError, match="^PipelineSettings: the pickle is corrupted or was edited"):
+        pickle.loads(bytes(edited))
+    assert pickle.loads(data) == PipelineSettings(n_candidates=4)

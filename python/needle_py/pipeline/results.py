@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from .._util.provenance import provenance
+from .._util.sealed import Sealed
 from ..certification.certify import CertificationResult
 from ..contract import System
 from ..estimation.controller import PlanController
@@ -68,7 +69,7 @@ CANDIDATE_FIELDS: dict[str, str] = {
 
 
 @dataclass(frozen=True)
-class Candidate:
+class Candidate(Sealed):
     """One candidate plan with its controller, estimates, (if validated) Monte-Carlo result and (if
     certified) certificate."""
 
@@ -87,7 +88,7 @@ class Candidate:
 
 
 @dataclass(frozen=True)
-class PipelineResult:
+class PipelineResult(Sealed):
     """Everything a run produced, enough to inspect it or run it again.
 
     Attributes

@@ -31,6 +31,7 @@ from .._util.choices import (
     Solver,
     check_choice,
 )
+from .._util.sealed import Sealed
 from ..certification.certify import CertificationSettings
 from ..planning.planner import PlannerSettings, SystemPlannerSettings
 from ..refinement.sequential_convex import RefinementSettings
@@ -48,7 +49,7 @@ CHOICE_RULES = ("estimate", "certified_lower")
 
 
 @dataclass(frozen=True, kw_only=True)
-class _Estimation:
+class _Estimation(Sealed):
     """The options every entry point shares (documented by each subclass)."""
 
     noise_model: NoiseModel = "persistent"
