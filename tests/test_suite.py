@@ -51,12 +51,19 @@ def test_each_suite_scene_meshes_plans_and_runs_the_pipeline(name: str, sensor: 
     assert scene.name == name
     sim = Simulator(scene)
     assert 0 < len(sim.nodes) <= MAX_NODES
-    # Ends on the plan count (deterministic for the seed) unless the scene is unreachable, then the
-    # budget; mc_runs=50 validates the best candidate (sampling error ~7 points: a smoke test).
+    # Ends on the plan count (deterministic for the seed; an iteration budget, not a wall clock, so
+    # that a loaded machine plans the same: suite-angled, the slowest, needs 30,002) unless the scene
+    # is unreachable; mc_runs=50 validates the best candidate (sampling error ~7 points: a smoke test).
     r = plan_under_uncertainty(
         scene,
         PipelineSettings(
-            n_candidates=2, time_budget_s=30.0, seed=0, mc_runs=50, validate_top=1, sensor=sensor
+            n_candidates=2,
+            time_budget_s=None,
+            planner=PlannerSettings(2, None, max_iterations=60_000),
+            seed=0,
+            mc_runs=50,
+            validate_top=1,
+            sensor=sensor,
         ),
         simulator=sim,
     )
