@@ -705,3 +705,44 @@ def test_a_scene_file_naming_a_missing_mesh_is_refused(tmp_path) -> None:
     )
     with pytest.raises(ValueError, match=r"s.toml: tissue.mesh: no such file: .*slab.msh"):
         Scene.from_toml(path)
+
+
+# --- outlines the core meshes ---------------------------------------------------------------------------
+
+
+def _staircase_with_a_notch() -> np.ndarray:
+    """A side of slope 1/2 (a staircase, simplified to straight edges) with a notch: two edges of the
+    tissue outline on one slanted line, apart. At 0.7 mm pixels the core's exact segment test read
+    them as meeting ("tissue.polygon: is self-intersecting") from rounding noise."""
+    i, j = np.indices((16, 16))
+    lab = np.where(j * 2 <= i + 8, 1, 0)
+    lab[:, :2] = 1
+    rows = lab[7:9, :]
+    lab[7:9, :] = np.where(rows & (np.arange(16)[None, :] * 2 > 12), 0, rows)
+    lab[2:4, 2:4] = 2
+    return lab
+
+
+def test_a_label_scene_with_collinear_outline_edges_simulates() -> None:
+    scene = Scene.from_labels(
+        _staircase_with_a_notch(), 0.7, tissue=1, target=2, entry=(0.0, 1.4), heading=0.0
+    )
+    sim = Simulator(scene)  # refused by the core before outlines were put on an exact grid
+    assert len(sim.nodes) > 0
+
+
+def test_the_validator_refuses_what_the_core_refuses(monkeypatch) -> None:
+    """The same outline off the exact grid: the scene's check and the core's name the same two edges."""
+    from needle_py import _core
+    from needle_py.tissue import anatomy
+
+    with monkeypatch.context() as m:  # traced as before: off the grid, checked without the core's rule
+        m.setattr(anatomy, "_quantum", lambda *args: 0.0)
+        m.setattr(geo, "_core_false_meets", lambda *args: (np.zeros(0, np.int64),) * 2)
+        polygon = anatomy.outlines_from_labels(_staircase_with_a_notch(), 0.7, tissue=1, target=2).tissue
+    with pytest.raises(ValueError, match=r"is self-intersecting \(edges (\d+) and (\d+) meet\)") as core:
+        _core.mesh_polygon(np.ascontiguousarray(polygon), 100.0)
+    pair = geo.self_intersection(polygon)
+    assert pair is not None and f"edges {pair[0]} and {pair[1]} meet" in str(core.value)
+    with pytest.raises(ValueError, match=r"^tissue.polygon: self-intersecting"):
+        Scene.default().replace_tissue(polygon=polygon, fixed_edges=[0])

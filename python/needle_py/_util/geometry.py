@@ -154,12 +154,63 @@ def _box_overlapping_pairs(
     return np.concatenate(found_i).astype(np.int64), np.concatenate(found_j).astype(np.int64)
 
 
+def _core_false_meets(start: FloatArray, end: FloatArray) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Non-adjacent edge pairs ``(i, j)``, ``i < j``, on one slanted line but apart, that the core's
+    polygon check (parry's ``segments_intersection2d``, exact, in ``check_simple_polygon``) reports as
+    meeting: for such a pair its denominator is rounding noise but not zero, so s and t are noise and
+    may fall in [0, 1]. Its arithmetic is repeated here term for term, on the pairs of slanted edges
+    whose lines agree to 1e-9 (bucketed by angle and offset); axis-parallel lines give an exact zero
+    denominator, which the core handles exactly."""
+    n = len(start)
+    d = end - start
+    idx = np.flatnonzero((d[:, 0] != 0) & (d[:, 1] != 0))
+    none = np.zeros(0, dtype=np.int64)
+    if len(idx) < 2:
+        return none, none
+    u = d[idx] / np.hypot(d[idx, 0], d[idx, 1])[:, None]
+    u[u[:, 0] < 0] *= -1
+    angle = np.arctan2(u[:, 1], u[:, 0])
+    offset = u[:, 0] * start[idx, 1] - u[:, 1] * start[idx, 0]
+    keys = np.c_[np.floor(angle / 1e-9), np.floor(offset / (1e-9 * extent(start, end)))].astype(np.int64)
+    buckets: dict[tuple[int, int], list[int]] = {}
+    for k, key in zip(idx.tolist(), map(tuple, keys.tolist()), strict=True):
+        buckets.setdefault(key, []).append(k)
+    found = set()
+    for (qa, qo), members in buckets.items():
+        near = [
+            m
+            for da, do in ((0, 0), (0, 1), (1, -1), (1, 0), (1, 1))
+            for m in buckets.get((qa + da, qo + do), [])
+        ]
+        found.update((min(p, q), max(p, q)) for p in members for q in near if p != q)
+    if not found:
+        return none, none
+    i, j = np.array(sorted(found), dtype=np.int64).T
+    keep = (j - i >= 2) & ~((i == 0) & (j == n - 1))
+    i, j = i[keep], j[keep]
+    a, b, c, e = start[i], end[i], start[j], end[j]
+    denom = a[:, 0] * (e[:, 1] - c[:, 1]) + b[:, 0] * (c[:, 1] - e[:, 1]) + e[:, 0] * (b[:, 1] - a[:, 1])
+    denom = denom + c[:, 0] * (a[:, 1] - b[:, 1])
+    general = np.abs(denom) > np.finfo(float).eps  # the core's ulps_eq!(denom, 0.0) is the parallel case
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (
+            a[:, 0] * (e[:, 1] - c[:, 1]) + c[:, 0] * (a[:, 1] - e[:, 1]) + e[:, 0] * (c[:, 1] - a[:, 1])
+        ) / denom
+        t = (
+            -(a[:, 0] * (c[:, 1] - b[:, 1]) + b[:, 0] * (a[:, 1] - c[:, 1]) + c[:, 0] * (b[:, 1] - a[:, 1]))
+            / denom
+        )
+    meet = general & (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
+    return i[meet], j[meet]
+
+
 def self_intersection(polygon: FloatArray) -> tuple[int, int] | None:
     """First pair of edges ``(i, j)``, ``i < j``, that make ``polygon (n, 2)`` non-simple, or None.
 
     Non-adjacent edges must not share any point; adjacent edges must not overlap (fold back on each
     other). Coincident consecutive vertices are not detected here. Only edges whose bounding boxes
-    overlap are tested (:func:`_box_overlapping_pairs`), so memory stays O(n).
+    overlap are tested (:func:`_box_overlapping_pairs`), so memory stays O(n). Pairs the core would
+    also refuse are reported (:func:`_core_false_meets`): what this accepts, the simulator meshes.
     """
     n = len(polygon)
     start, end = edges(polygon)
@@ -171,9 +222,11 @@ def self_intersection(polygon: FloatArray) -> tuple[int, int] | None:
     for k in range(0, len(i), PAIR_CHUNK):
         sl = slice(k, k + PAIR_CHUNK)
         hits[sl] = _segments_meet(start[i[sl]], end[i[sl]], start[j[sl]], end[j[sl]], tol, False)
-    if hits.any():
-        bad = np.lexsort((j[hits], i[hits]))[0]
-        return int(i[hits][bad]), int(j[hits][bad])
+    ci, cj = _core_false_meets(start, end)
+    i, j = np.concatenate([i[hits], ci]), np.concatenate([j[hits], cj])
+    if len(i):
+        bad = np.lexsort((j, i))[0]
+        return int(i[bad]), int(j[bad])
     # Adjacent edges meet at their shared vertex only, unless they are collinear and turn back.
     d = end - start
     d_next = np.roll(d, -1, axis=0)

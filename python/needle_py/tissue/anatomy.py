@@ -277,9 +277,22 @@ def _trace(
     if len(contours) != 1:  # a connected component with its holes filled has one outline
         raise RuntimeError(f"marching squares found {len(contours)} outlines of one region")
     ring = origin + (contours[0][:-1] - 1.0) * spacing  # the contour is closed: its last point repeats
+    quantum = _quantum(origin, spacing, mask.shape)
+    if quantum > 0:
+        ring = np.round(ring / quantum) * quantum
     keep = np.hypot(*(ring - np.roll(ring, 1, axis=0)).T) > 0
     ring = ring[keep]
     return ring if geo.signed_area(ring) > 0 else ring[::-1].copy()
+
+
+def _quantum(origin: FloatArray, spacing: FloatArray, shape: tuple[int, ...]) -> float:
+    """The grid outline vertices are rounded to, mm: a power of two with coordinates of 20 bits, on
+    which the core's segment test (products and sums of 4 products of coordinates) is exact, so
+    that collinear edges are seen as collinear and not as crossing through rounding
+    (``geometry._core_false_meets``). 0 (no rounding) if that grid is not fine against the pixels."""
+    far = float(np.abs(np.vstack([origin, origin + np.asarray(shape[:2]) * spacing])).max())
+    quantum = 2.0 ** (math.ceil(math.log2(max(far, 1e-300))) - 20)
+    return quantum if quantum <= float(spacing.min()) / 64 else 0.0
 
 
 def _simplify(ring: FloatArray, tolerance: float) -> FloatArray:
@@ -345,9 +358,12 @@ def _resolve(tissue: _Outline, inner: list[_Outline]) -> tuple[FloatArray, list[
         loose = [
             o for o in ([tissue] if tissue_bad else []) + [inner[i] for i in sorted(bad)] if o.tolerance > 0
         ]
-        if not loose:  # the traced rings never conflict: this is a bug here, not in the input
+        if not loose:  # possible only off the exact grid (_quantum 0: coordinates far from 0 for the pixels)
             names = ", ".join([tissue.name] * tissue_bad + [inner[i].name for i in sorted(bad)])
-            raise RuntimeError(f"traced outlines in conflict: {names}")
+            raise ValueError(
+                f"labels: the traced outlines of {names} are not simple polygons the simulator can take "
+                "(their coordinates are too far from 0 for the pixel size: move the origin nearer)"
+            )
         for o in loose:
             o.tighten()
 
