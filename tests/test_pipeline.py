@@ -308,3 +308,23 @@ def test_cli_run_with_refinement(tmp_path, capsys) -> None:
     # Same seed, same tree: the wall-clock budget may stop one planning earlier, leaving a prefix.
     for refined, original in zip(data["candidates"], plain.candidates, strict=False):
         assert refined["estimate"] >= original.probability - 1e-12
+
+
+def test_a_run_that_found_nothing_says_so_plainly(result) -> None:
+    """No plan: ranking() is not (True, ...), the report says nothing was validated and why, and has
+    no empty candidates table under a "validated by N runs" line."""
+    from dataclasses import replace
+
+    from needle_py.output.report import report_markdown
+
+    planning = replace(result.planning, plans=[], status="no_plan", message="no plan found within the budget")
+    empty = replace(result, candidates=[], chosen=None, planning=planning)
+    assert empty.best is None and empty.validated == []
+    assert empty.ranking() == (False, "no plan was validated: no plan found within the budget")
+    text = report_markdown(empty, {})
+    assert "3. **No plan was validated**: no plan found within the budget." in text
+    assert "validated by" not in text and "| # |" not in text
+    one = replace(
+        result, candidates=[c if c is result.best else replace(c, validation=None) for c in result.candidates]
+    )
+    assert "3. The 1 best-estimated candidate validated by 200 closed-loop" in report_markdown(one, {})

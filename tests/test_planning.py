@@ -263,3 +263,34 @@ def test_the_core_search_refuses_bad_input_by_name(scene: Scene, sim: Simulator)
     other = Simulator(Scene.builtin("small"))
     with pytest.raises(ValueError, match="different simulator"):
         TreeSearch(sim._core, 0, **good, band=other.planner_band(2**20))
+
+
+# -- a target out of reach is said before the budget is spent
+
+
+def test_reach_lower_bound_is_the_dubins_length_to_a_point() -> None:
+    """Ahead: the distance; on the turning circle's far side: half its circumference, either side;
+    behind, far: about πr plus the distance (arc, then the tangent back)."""
+    from needle_py.planning.planner import reach_lower_bound
+
+    r = 60.0
+    got = reach_lower_bound((5.0, -3.0), 0.5, 1 / r, [(5.0 + 100 * np.cos(0.5), -3.0 + 100 * np.sin(0.5))])
+    assert got[0] == pytest.approx(100.0)
+    side = reach_lower_bound((0.0, 0.0), 0.0, 1 / r, [(0.0, 2 * r), (0.0, -2 * r), (-1e4, 0.0)])
+    assert side[:2] == pytest.approx([np.pi * r, np.pi * r])
+    assert side[2] == pytest.approx(np.pi * r + 1e4, rel=1e-3)
+
+
+def test_an_unreachable_target_is_refused_before_the_budget() -> None:
+    """A needle that barely bends (radius 10 m) cannot turn 40 mm aside within 30 mm of depth: a one-line
+    ValueError naming the target, the curvature and the longest insertion, in well under the budget."""
+    import time
+
+    scene = Scene.default().replace_needle(max_curvature=1e-4)
+    scene = Scene.from_dict({**scene.to_dict(), "target": {"center": [30.0, 75.0], "radius": 2.0}})
+    t0 = time.perf_counter()
+    with pytest.raises(
+        ValueError, match=r"^target: out of reach: .*curvature limit \(radius 10000 mm\).*max_stages"
+    ):
+        plan_candidates(scene, PlannerSettings(n_plans=1, time_budget_s=60.0), seed=0, rigid=True)
+    assert time.perf_counter() - t0 < 5.0

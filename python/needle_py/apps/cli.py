@@ -147,7 +147,7 @@ def _summary(result: Any) -> None:
         f"(planning {result.timings['planning']:.1f} s, validation {result.timings['validation']:.1f} s)"
     )
     if best is None:
-        print("no plan reached the target")
+        print(f"no plan reached the target ({result.planning.message}); nothing was validated")
         return
     v = best.validation
     print(

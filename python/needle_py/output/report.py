@@ -188,10 +188,7 @@ def report_markdown(result: PipelineResult, files: dict[str, Path]) -> str:
         planned,
         "2. Each candidate linearised by finite differences, given an LQG controller and its "
         "probability of success estimated with truncated Gaussians (Boole and LQG-MP as baselines).",
-        f"3. The {s['validate_top']} best-estimated candidates validated by {s['mc_runs']} closed-loop "
-        f"Monte-Carlo runs each (`{s['mc_mode']}` {'tissue ' if needle else ''}parameters)."
-        if s["mc_runs"]
-        else "3. No validation.",
+        _validation_line(result, needle),
         "",
         "## Timings",
         "",
@@ -201,11 +198,16 @@ def report_markdown(result: PipelineResult, files: dict[str, Path]) -> str:
         "",
         "## Candidates",
         "",
-        "| # | stages | length mm | estimate | ms | Boole | LQG-MP | Monte Carlo [95%] |"
-        if needle
-        else "| # | stages | estimate | ms | Boole | LQG-MP | Monte Carlo [95%] |",
-        "|---:|---:|---:|---:|---:|---:|---:|---|" if needle else "|---:|---:|---:|---:|---:|---:|---|",
     ]
+    if not result.candidates:
+        lines.append(f"None: {result.planning.message}.")
+    else:
+        lines += [
+            "| # | stages | length mm | estimate | ms | Boole | LQG-MP | Monte Carlo [95%] |"
+            if needle
+            else "| # | stages | estimate | ms | Boole | LQG-MP | Monte Carlo [95%] |",
+            "|---:|---:|---:|---:|---:|---:|---:|---|" if needle else "|---:|---:|---:|---:|---:|---:|---|",
+        ]
     for c in sorted(result.candidates, key=lambda c: -c.probability):
         mark = " **(chosen)**" if c.index == result.chosen else ""
         length = f" {c.plan.reduced[-1, 3]:.1f} |" if needle else ""
@@ -217,7 +219,9 @@ def report_markdown(result: PipelineResult, files: dict[str, Path]) -> str:
     lines += ["", "## Chosen plan", ""]
     best = result.best
     if best is None:
-        lines.append("No plan reached the target." if needle else "No plan reached the goal.")
+        lines.append(
+            f"No plan reached the {'target' if needle else 'goal'}: {result.planning.message}; nothing was validated."
+        )
     else:
         lines.append(
             f"Candidate #{best.index}: {best.plan.n_stages} stages, estimated probability of success "
@@ -258,6 +262,19 @@ def report_markdown(result: PipelineResult, files: dict[str, Path]) -> str:
         if key in files:
             lines += ["", f"### {title}", "", f"![{title}]({files[key].name})"]
     return "\n".join(lines) + "\n"
+
+
+def _validation_line(result: PipelineResult, needle: bool) -> str:
+    """Step 3 of "What was run": how many candidates were validated, said plainly when none was."""
+    s, n = result.settings, len(result.validated)
+    if not s["mc_runs"]:
+        return "3. No validation (no Monte-Carlo runs asked for)."
+    if n == 0:
+        return f"3. **No plan was validated**: {result.planning.message}."
+    return (
+        f"3. The {n} best-estimated candidate{'s' if n > 1 else ''} validated by {s['mc_runs']} closed-loop "
+        f"Monte-Carlo runs each (`{s['mc_mode']}` {'tissue ' if needle else ''}parameters)."
+    )
 
 
 def save_figures(result: PipelineResult, out: Path) -> dict[str, Path]:

@@ -119,13 +119,23 @@ class PipelineResult:
 
     @property
     def best(self) -> Candidate | None:
+        """The candidate with the highest estimated probability, or None when planning found no plan
+        (``planning.message`` says why): check it before reading ``best.probability``."""
         return None if self.chosen is None else self.candidates[self.chosen]
 
+    @property
+    def validated(self) -> list[Candidate]:
+        """The candidates validated by Monte Carlo (empty when none was: no plan, or ``mc_runs`` 0)."""
+        return [c for c in self.candidates if c.validation is not None]
+
     def ranking(self) -> tuple[bool, str]:
-        """Whether the estimate ranked the validated candidates right (within the intervals)."""
+        """Whether the estimate ranked the validated candidates right (within the intervals); False,
+        with the reason, when nothing was validated: there is no ranking to trust."""
         best = self.best
-        if best is None or best.validation is None:
-            return True, "no validated plan"
+        if best is None:
+            return False, f"no plan was validated: {self.planning.message}"
+        if best.validation is None:
+            return False, "no plan was validated (no Monte-Carlo runs)"
         lo = best.validation.interval[0]
         beaten = [
             c

@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .._core import PlannerBand, TreeSearch
+from .._util import geometry as geo
 from .._util.arrays import float_array, integer, seed_of
 from .._util.choices import SOLVERS, Solver, check_choice
 from .._util.files import atomic_path
@@ -340,6 +341,7 @@ class RrtPlanner:
         s = self.settings
         t0 = time.perf_counter()
         seed_of(seed)
+        self._check_reach()
         self._check_entry(self.sim.initial_state())
         search = self.search(seed)
         limit = s.max_iterations if s.max_iterations is not None else 2**63
@@ -413,6 +415,33 @@ class RrtPlanner:
         ``plans``'."""
         return all(path_distance(path, q.path) >= self.settings.min_path_distance for q in plans)
 
+    def _check_reach(self) -> None:
+        """A target no insertion of at most ``max_stages`` x δ_max can reach at the needle's curvature
+        limit (:func:`reach_lower_bound` of its outline), refused before the budget is spent. The
+        bound ignores the tissue and obstacles and is allowed a tenth of the tissue's diagonal for
+        deformation, so a target refused here is out of reach whatever the search does."""
+        scene = self.sim.scene
+        needle, target = scene.needle, scene.target
+        if target.polygon is not None:
+            outline = target.polygon
+        else:
+            angle = np.linspace(0.0, 2 * np.pi, 64, endpoint=False)
+            outline = target.centroid + (target.radius or 0.0) * np.c_[np.cos(angle), np.sin(angle)]
+        points = _densify(outline, 0.01 * geo.extent(outline))
+        need = reach_lower_bound(needle.entry, needle.heading, needle.max_curvature, points)
+        longest = self.max_stages * needle.insertion_max
+        slack = 0.1 * geo.extent(scene.tissue.polygon)
+        k = int(np.argmin(need))
+        if need[k] > longest + slack:
+            rel = points[k] - needle.entry
+            off = math.degrees(abs(math.remainder(math.atan2(rel[1], rel[0]) - needle.heading, 2 * math.pi)))
+            raise ValueError(
+                f"target: out of reach: its nearest point ({off:.0f}° off the heading) needs an insertion "
+                f"of at least {need[k]:.0f} mm at the curvature limit (radius {1 / needle.max_curvature:.0f} mm), "
+                f"more than the {longest:.0f} mm the planner inserts at most (max_stages {self.max_stages} "
+                f"x insertion_max {needle.insertion_max:g} mm)"
+            )
+
     def _check_entry(self, root: State) -> None:
         """A scene whose entry admits no first stage (every control collides or leaves the tissue)."""
         lo, hi = self.sim.scene.needle.insertion_min, self.sim.scene.needle.insertion_max
@@ -422,6 +451,72 @@ class RrtPlanner:
             raise ValueError(
                 "needle.entry: no reachable entry, every first stage collides or leaves the tissue"
             )
+
+
+def reach_lower_bound(entry: Any, heading: float, curvature: float, points: Any) -> NDArray[np.float64]:
+    """The shortest insertion, mm, that takes a tip at ``entry (2,)`` with ``heading`` (rad) to each
+    of ``points (k, 2)``, moving forward with curvature at most ``curvature`` (1/mm), final heading
+    free (Dubins to a point): the shortest path is an arc then the tangent (CS) or two arcs of
+    opposite turn (CC) of radius r = 1/κ (Bui, Souères, Boissonnat, Laumond, ICRA 1994); every
+    path of those kinds is tried and the shortest kept. Tissue and obstacles are ignored: it is a
+    lower bound on what the needle needs."""
+    p = np.asarray(points, dtype=np.float64) - np.asarray(entry, dtype=np.float64)
+    c, s = math.cos(heading), math.sin(heading)
+    x, y = p[:, 0] * c + p[:, 1] * s, -p[:, 0] * s + p[:, 1] * c
+    r = 1.0 / curvature
+    # Each family turning left first; the right-first ones are the same on the mirrored point.
+    return np.minimum.reduce(
+        [_arc_tangent(x, y, r), _arc_tangent(x, -y, r), _two_arcs(x, y, r), _two_arcs(x, -y, r)]
+    )
+
+
+def _turn(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Counter-clockwise angle from direction angle ``a`` to ``b``, in [0, 2π)."""
+    t = np.mod(b - a, 2 * np.pi)
+    return np.where(t > 2 * np.pi - 1e-9, 0.0, t)  # a full turn is a rounded zero
+
+
+def _arc_tangent(x: NDArray[np.float64], y: NDArray[np.float64], r: float) -> NDArray[np.float64]:
+    """Length of a left arc from the origin (heading +x) then its tangent to (x, y); inf inside the
+    left turning circle (centre (0, r)). The tangent leaves at arc angle θ with d sin(θ − β) = r."""
+    qx, qy = x, y - r
+    d = np.hypot(qx, qy)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        theta = _turn(np.zeros_like(d), np.arctan2(qy, qx) + np.arcsin(np.minimum(r / d, 1.0)))
+        return np.where(d >= r, r * theta + np.sqrt(np.maximum(d * d - r * r, 0.0)), np.inf)
+
+
+def _two_arcs(x: NDArray[np.float64], y: NDArray[np.float64], r: float) -> NDArray[np.float64]:
+    """Length of a left arc from the origin then a right arc ending at (x, y), the shorter of the two
+    such paths; inf where there is none. The second circle's centre is 2r from the first's, (0, r),
+    and r from the point; the switch is midway between the centres."""
+    cx, cy = x, y - r
+    d = np.hypot(cx, cy)
+    best = np.full(len(x), np.inf)
+    ok = (d >= r) & (d <= 3 * r) & (d > 0)
+    if not ok.any():
+        return best
+    d, cx, cy, px, py = d[ok], cx[ok], cy[ok], x[ok], y[ok]
+    a = (3 * r * r + d * d) / (2 * d)
+    h = np.sqrt(np.maximum(4 * r * r - a * a, 0.0))
+    for sign in (1.0, -1.0):
+        ox = a * cx / d - sign * h * cy / d  # second centre, from the first
+        oy = a * cy / d + sign * h * cx / d
+        first = _turn(np.full_like(d, -0.5 * np.pi), np.arctan2(oy, ox))
+        # Clockwise on the second circle, from the switch (towards the first centre) to the point.
+        second = _turn(np.arctan2(py - (oy + r), px - ox), np.arctan2(-oy, -ox))
+        best[ok] = np.minimum(best[ok], r * (first + second))
+    return best
+
+
+def _densify(polygon: NDArray[np.float64], step: float) -> NDArray[np.float64]:
+    """The polygon's vertices and points along its edges at most ``step`` apart, (k, 2)."""
+    start, end = geo.edges(polygon)
+    parts = []
+    for a, b in zip(start, end, strict=True):
+        n = max(1, math.ceil(float(np.hypot(*(b - a))) / step))
+        parts.append(a + np.linspace(0.0, 1.0, n, endpoint=False)[:, None] * (b - a))
+    return np.vstack(parts)
 
 
 def plan_candidates(
