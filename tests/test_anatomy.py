@@ -603,6 +603,23 @@ def test_from_labels_writes_the_scene_and_its_figure(tmp_path, capsys) -> None:
     scene = Scene.from_toml(out)
     assert scene.name == "knee" and len(scene.obstacles) == 3
     assert out.with_suffix(".png").read_bytes()[:4] == b"\x89PNG"
+    # What the image does not give is said, in the output and at the head of the file.
+    assert "tissue and needle properties are the default scene's (Young's modulus 0.04 MPa" in printed
+    assert out.read_text().startswith("# Outlines, entry and heading from the label image; the tissue's")
+
+
+def test_from_labels_heading_is_radians_or_explicitly_degrees(tmp_path, capsys) -> None:
+    source = _labels_file(tmp_path)
+    args = _from_labels_args(source, tmp_path / "s.toml")
+    at = args.index("--heading")
+    assert main(args[:at] + ["--heading-deg", "0"] + args[at + 2 :]) == 0
+    assert "heading 0 rad (0 deg)" in capsys.readouterr().out
+    assert main(args[:at] + ["--heading", "90"] + args[at + 2 :]) == 2
+    err = capsys.readouterr().err
+    assert (
+        "--heading: must be within [-π, π], headings are in radians (got 90; if 90 is degrees, that is 1.5708 rad)"
+        in err
+    )
 
 
 def test_from_labels_on_a_nifti_in_a_fresh_process(tmp_path) -> None:

@@ -522,3 +522,20 @@ def test_walled_target_is_unreachable() -> None:
     assert not list(feasible_paths(walled, n_stages=40))
     # Not for want of plans: without the wall the same search reaches the target.
     assert next(feasible_paths(walled, n_stages=40, obstacles=()), None) is not None
+
+
+def test_a_heading_beyond_pi_is_refused_as_radians_with_the_degrees_reading(tmp_path) -> None:
+    with pytest.raises(
+        ValueError,
+        match=r"^needle.heading: must be within \[-π, π\], headings are in radians \(got 45; if 45 is degrees, that is 0.785398 rad\)$",
+    ):
+        Scene.default().replace_needle(heading=45)
+    text = Scene.default().to_toml(tmp_path / "d.toml").read_text().replace("heading = 0.0", "heading = 90")
+    (tmp_path / "bad.toml").write_text(text)
+    with pytest.raises(
+        ValueError, match=r"needle.heading: .*radians \(got 90; if 90 is degrees, that is 1.5708 rad\)"
+    ):
+        Scene.from_toml(tmp_path / "bad.toml")
+    assert Scene.default().replace_needle(heading=math.pi / 2 - 0.1).needle.heading == math.pi / 2 - 0.1
+    with pytest.raises(ValueError, match=r"radians \(got 1000\)$"):
+        Scene.default().replace_needle(heading=1000)

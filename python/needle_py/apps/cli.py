@@ -430,6 +430,12 @@ def cmd_plan(args: argparse.Namespace) -> int:
     return 0 if result.plans else 1
 
 
+#: Heads a scene file `scene from-labels` writes: what it did not take from the image.
+_DEFAULTS_COPIED = (
+    "Outlines, entry and heading from the label image; the tissue's elasticity, element size,\n"
+    "the needle's properties and the uncertainty are the default scene's: edit them for your tissue."
+)
+
 #: Fields of the anatomy functions' messages and the options that give them.
 _LABEL_FIELDS = {
     "tissue": "--tissue",
@@ -552,7 +558,7 @@ def cmd_scene_from_labels(args: argparse.Namespace) -> int:
                 obstacles=obstacles,
                 target=_label_option(args.target, "--target"),
                 entry=entry,
-                heading=math.radians(args.heading),
+                heading=args.heading if args.heading_deg is None else math.radians(args.heading_deg),
                 tolerance=args.tolerance,
                 min_area=args.min_area,
                 name=args.name or out.stem,
@@ -568,7 +574,7 @@ def cmd_scene_from_labels(args: argparse.Namespace) -> int:
         print(f"needle-plan: warning: {w.message}", file=sys.stderr)
     try:
         save_labels_figure(figure, labels, spacing, origin, scene)
-        scene.to_toml(out)
+        scene.to_toml(out, _DEFAULTS_COPIED)
     except OSError as err:
         raise UserError(f"-o: cannot write {args.output}: {err.strerror or err}") from None
     t = scene.tissue
@@ -578,8 +584,13 @@ def cmd_scene_from_labels(args: argparse.Namespace) -> int:
         f"{len(scene.obstacles)} obstacle{'' if len(scene.obstacles) == 1 else 's'} ({', '.join(o.name for o in scene.obstacles) or 'none'}), "
         f"target {len(scene.target.polygon)} vertices"
     )
+    n = scene.needle
     print(
-        f"entry ({scene.needle.entry[0]:.2f}, {scene.needle.entry[1]:.2f}) mm, heading {args.heading:g} deg"
+        f"entry ({n.entry[0]:.2f}, {n.entry[1]:.2f}) mm, heading {n.heading:.6g} rad ({math.degrees(n.heading):.4g} deg)"
+    )
+    print(
+        f"tissue and needle properties are the default scene's (Young's modulus {scene.tissue.youngs_modulus:g} MPa, "
+        f"curvature radius {1 / n.max_curvature:.4g} mm, ...): edit {out.name} for your tissue"
     )
     print(f"scene: {out}")
     print(f"figure: {figure}")
@@ -810,9 +821,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     fl.add_argument("--target", required=True, help="label of the target (one region)")
     fl.add_argument("--entry", required=True, help="entry point X,Y, mm (moved onto the tissue outline)")
-    fl.add_argument(
-        "--heading", type=float, required=True, help="initial heading, degrees from +x counter-clockwise"
-    )
+    heading = fl.add_mutually_exclusive_group(required=True)
+    heading.add_argument("--heading", type=float, help="initial heading, rad from +x counter-clockwise")
+    heading.add_argument("--heading-deg", type=float, help="the initial heading in degrees instead")
     fl.add_argument(
         "--tolerance",
         type=float,

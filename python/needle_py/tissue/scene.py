@@ -81,6 +81,15 @@ def _real(
     return x
 
 
+def _heading(value: Any, path: str) -> float:
+    """An angle in radians within [-π, π]; a value that reads as degrees is refused with its radian value."""
+    x = _real(value, path)
+    if abs(x) > math.pi:
+        hint = f"; if {x:g} is degrees, that is {math.radians(x):.6g} rad" if abs(x) <= 360 else ""
+        raise ValueError(f"{path}: must be within [-π, π], headings are in radians (got {x:g}{hint})")
+    return x
+
+
 def _string(value: Any, path: str) -> str:
     if not isinstance(value, str) or not value:
         raise ValueError(f"{path}: must be a non-empty string (got {_describe(value)})")
@@ -295,7 +304,7 @@ class Needle(_Value):
 
     def __post_init__(self) -> None:
         _set(self, "entry", _point(self.entry, "needle.entry"))
-        _set(self, "heading", _real(self.heading, "needle.heading"))
+        _set(self, "heading", _heading(self.heading, "needle.heading"))
         _set(self, "max_curvature", _real(self.max_curvature, "needle.max_curvature", gt=0))
         lo = _real(self.insertion_min, "needle.insertion_min", gt=0)
         hi = _real(self.insertion_max, "needle.insertion_max", gt=0)
@@ -672,15 +681,17 @@ class Scene(_Value):
             "uncertainty": _plain(self.uncertainty),
         }
 
-    def to_toml(self, path: str | Path) -> Path:
+    def to_toml(self, path: str | Path, comment: str | None = None) -> Path:
         """Write the scene as a TOML file that :meth:`from_toml` reads back equal (floats in their
         shortest round-trip form), whole or not at all; ``tissue.mesh`` is written relative to the
-        file's directory. Returns the path."""
+        file's directory; ``comment`` heads the file, each of its lines as a ``#`` comment. Returns
+        the path."""
         path = Path(path)
         data = self.to_dict()
         if "mesh" in data["tissue"]:
             data["tissue"]["mesh"] = os.path.relpath(data["tissue"]["mesh"], os.path.abspath(path.parent))
-        lines = [f"name = {toml.toml_value(data['name'])}", ""]
+        lines = [f"# {line}".rstrip() for line in (comment.splitlines() if comment else [])]
+        lines += [f"name = {toml.toml_value(data['name'])}", ""]
         for key in ("tissue", "needle"):
             lines += [f"[{key}]", *(f"{k} = {toml.toml_value(v)}" for k, v in data[key].items()), ""]
         for obstacle in data["obstacles"]:
@@ -950,7 +961,7 @@ def _assemble(
         if key not in allowed:
             raise ValueError(f"{key}: unknown scene option (have {', '.join(allowed)})")
     entry = np.array(_point(entry, "entry"))
-    heading = _real(heading, "heading")
+    heading = _heading(heading, "heading")
     polygon, entry = _snap_entry(outlines.tissue, entry, snap)
     default = Scene.default()
     tissue_values = {k: options.get(k, getattr(default.tissue, k)) for k in _TISSUE_OPTIONS}
