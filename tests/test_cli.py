@@ -11,7 +11,7 @@ from needle_py.apps.cli import main
 def test_simulate_default_scene_writes_a_figure_and_reports_the_target(tmp_path, capsys) -> None:
     assert main(["simulate", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    assert "target moved" in out and "collided with 'vessel'" in out
+    assert "target moved" in out and "outcome: FAILURE: collided with 'vessel' in stage 18" in out
     moved = float(out.split("target moved ")[1].split()[0])
     assert moved > 2.0
     png = tmp_path / "simulation.png"
@@ -24,7 +24,7 @@ def test_simulate_given_controls(tmp_path, capsys) -> None:
     np.savetxt(controls, np.c_[np.full(34, 2.0), np.r_[[-1.0] * 8, [0.0] * 4, [1.0] * 22]], delimiter=",")
     assert main(["simulate", "--controls", str(controls), "--out", str(tmp_path / "o")]) == 0
     out = capsys.readouterr().out
-    assert "34 stages" in out and "reached" in out and "collided" not in out
+    assert "34 stages" in out and "outcome: SUCCESS: reached" in out and "collided" not in out
 
 
 @pytest.mark.parametrize(

@@ -394,11 +394,12 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         flags[flags.index("collided")] = f"collided with {obstacle!r} in stage {final.collision_stage}"
     clamped = sum(s.clamped for s in states[1:])
     print(
-        "outcome: "
+        f"outcome: {'SUCCESS' if final.success else 'FAILURE'}: "
         + (", ".join(flags) if flags else "no collision, target not reached")
         + (f"; {clamped} controls clamped to their bounds" if clamped else "")
     )
-    figure = save_simulation_figure(out / "simulation.png", sim, final)
+    hit = states[final.collision_stage].tip_pose[:2] if final.collision_stage is not None else None
+    figure = save_simulation_figure(out / "simulation.png", sim, final, collision=hit)
     print(f"figure: {figure}")
     return 0
 

@@ -250,12 +250,22 @@ def draw_world(ax: Axes, sim: Simulator, state: State, *, show_reference: bool =
 # --- the figures --------------------------------------------------------------------------------------
 
 
-def save_simulation_figure(path: str | Path, sim: Simulator, state: State, title: str = "") -> Path:
-    """Write a PNG of :func:`draw_world` at ``state`` (whole or not at all)."""
+def save_simulation_figure(
+    path: str | Path, sim: Simulator, state: State, title: str = "", collision: Any = None
+) -> Path:
+    """Write a PNG of :func:`draw_world` at ``state`` (whole or not at all); ``collision`` (2,), the
+    world tip where the needle first hit an obstacle, is marked with a red cross and the obstacle's name,
+    and the title says success or failure."""
 
     def draw(fig: Figure, ax: Axes) -> None:
         draw_world(ax, sim, state)
-        ax.set_title(title or f"{sim.scene.name}: stage {state.stage}, L = {state.inserted_length:.1f} mm")
+        if collision is not None and state.collision_obstacle is not None:
+            name = sim.scene.obstacles[state.collision_obstacle].name
+            ax.plot(*collision, "x", color="red", ms=12, mew=3, zorder=9, label=f"collision with {name!r}")
+        outcome = "success" if state.success else "failure"
+        ax.set_title(
+            title or f"{sim.scene.name}: stage {state.stage}, L = {state.inserted_length:.1f} mm: {outcome}"
+        )
         ax.legend(loc="upper left", fontsize=8, framealpha=0.9)
 
     return _figure(path, (9, 7.5), draw)
