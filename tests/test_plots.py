@@ -312,3 +312,29 @@ def test_a_failure_while_drawing_writes_nothing(sim, candidates, tmp_path, monke
     with pytest.raises(RuntimeError, match="drawing failed"):
         plots.save_candidates_figure(tmp_path / "c.png", sim, candidates, np.full(len(candidates), 0.5))
     assert_nothing_written(tmp_path)
+
+
+def test_estimate_vs_mc_names_the_methods_as_the_report_and_says_when_all_sit_at_one(
+    tmp_path, monkeypatch
+) -> None:
+    drawn: list = []
+    real = plots._save
+
+    def keep(fig, path):
+        drawn.append(
+            (
+                [t.get_text() for t in fig.axes[0].get_legend().get_texts()],
+                [t.get_text() for t in fig.axes[0].texts],
+            )
+        )
+        return real(fig, path)
+
+    monkeypatch.setattr(plots, "_save", keep)
+    ones = np.ones(3)
+    methods = {"truncated": ones, "boole": ones, "lqgmp": ones}
+    plots.save_estimate_vs_mc_figure(tmp_path / "a.png", ones, np.c_[ones * 0.98, ones], methods)
+    plots.save_estimate_vs_mc_figure(tmp_path / "b.png", ones * 0.5, np.c_[ones * 0.4, ones * 0.6], methods)
+    (legend, note), (_, none) = drawn
+    assert any(t.startswith("Boole (") for t in legend) and any(t.startswith("LQG-MP (") for t in legend)
+    assert not any(t.startswith(("boole", "lqgmp")) for t in legend)
+    assert note and "every one of the 3 validated plans sits at (1, 1)" in note[0] and none == []

@@ -9,6 +9,7 @@ input, so that a vertex placed on an edge in decimal TOML counts as on it.
 from __future__ import annotations
 
 import heapq
+import math
 
 import numpy as np
 from numpy.typing import NDArray
@@ -152,6 +153,13 @@ def _box_overlapping_pairs(
     if not found_i:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     return np.concatenate(found_i).astype(np.int64), np.concatenate(found_j).astype(np.int64)
+
+
+def exact_grid(bound: float) -> float:
+    """The power of two, mm, that gives coordinates up to ``bound`` mm 20 significant bits: on that
+    grid the core's segment test (sums of 4 products of coordinate differences) is exact, so edges
+    on one line are seen as collinear, not as crossing through rounding (:func:`_core_false_meets`)."""
+    return 2.0 ** (math.ceil(math.log2(max(bound, 1e-300))) - 20)
 
 
 def _core_false_meets(start: FloatArray, end: FloatArray) -> tuple[NDArray[np.int64], NDArray[np.int64]]:

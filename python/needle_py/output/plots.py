@@ -130,6 +130,14 @@ def _save(fig: Figure, path: str | Path) -> Path:
     return path
 
 
+#: How the estimation methods are written in legends, as in the report.
+METHOD_NAMES = {"boole": "Boole", "lqgmp": "LQG-MP"}
+
+
+def _method(name: str) -> str:
+    return METHOD_NAMES.get(name, name)
+
+
 def _figure(
     path: str | Path,
     figsize: tuple[float, float],
@@ -617,7 +625,7 @@ def save_estimate_vs_mc_figure(
                 mec="k",
                 mew=0.4,
                 zorder=3,
-                label=f"{name} (mean |error| {mae:.3f})",
+                label=f"{_method(name)} (mean |error| {mae:.3f})",
             )
             if best is not None:
                 ax.plot(
@@ -632,6 +640,17 @@ def save_estimate_vs_mc_figure(
                     zorder=4,
                     label="chosen plan" if j == 0 else None,
                 )
+        if (rates == 1).all() and all((est == 1).all() for est in series.values()):
+            ax.text(
+                0.5,
+                0.45,
+                f"every one of the {n} validated plans sits at (1, 1):\nestimate and Monte Carlo both 1, "
+                "nothing tells them apart",
+                ha="center",
+                va="center",
+                fontsize=9,
+                bbox={"fc": "white", "ec": "0.6"},
+            )
         ax.set_xlim(-0.02, 1.02)
         ax.set_ylim(-0.02, 1.02)
         ax.set_aspect("equal")
@@ -691,7 +710,7 @@ def save_series_figure(
             color = f"C{j}"
             if lo is not None and hi is not None:
                 ax.fill_between(xs[order], lo[order], hi[order], color=color, alpha=0.2, lw=0)
-            ax.plot(xs[order], y[order], color=color, marker="o", ms=4, lw=1.4, label=name)
+            ax.plot(xs[order], y[order], color=color, marker="o", ms=4, lw=1.4, label=_method(name))
         if logx:
             ax.set_xscale("log")
         ax.set_xlabel(xlabel)
@@ -773,7 +792,7 @@ def save_success_by_scene_figure(
                     ms=5,
                     capsize=2,
                     elinewidth=0.9,
-                    label=name,
+                    label=_method(name),
                 )
                 if missing.any():
                     ax.plot(

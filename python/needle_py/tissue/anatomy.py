@@ -286,12 +286,10 @@ def _trace(
 
 
 def _quantum(origin: FloatArray, spacing: FloatArray, shape: tuple[int, ...]) -> float:
-    """The grid outline vertices are rounded to, mm: a power of two with coordinates of 20 bits, on
-    which the core's segment test (products and sums of 4 products of coordinates) is exact, so
-    that collinear edges are seen as collinear and not as crossing through rounding
-    (``geometry._core_false_meets``). 0 (no rounding) if that grid is not fine against the pixels."""
+    """The grid outline vertices are rounded to, mm (:func:`~needle_py._util.geometry.exact_grid` of
+    the image's extent); 0 (no rounding) if that grid is not fine against the pixels."""
     far = float(np.abs(np.vstack([origin, origin + np.asarray(shape[:2]) * spacing])).max())
-    quantum = 2.0 ** (math.ceil(math.log2(max(far, 1e-300))) - 20)
+    quantum = geo.exact_grid(far)
     return quantum if quantum <= float(spacing.min()) / 64 else 0.0
 
 

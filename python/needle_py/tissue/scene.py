@@ -920,7 +920,9 @@ def _snap_entry(polygon: FloatArray, entry: FloatArray, snap: float) -> tuple[Fl
             f"entry: ({entry[0]:g}, {entry[1]:g}) is {gap[k]:.3g} mm from the tissue outline "
             f"(at most {snap:.3g} mm)"
         )
-    point = foot[k]
+    # On the outlines' exact grid (geo.exact_grid), so the core sees the split edge as the tracer made it.
+    quantum = geo.exact_grid(float(np.abs(polygon).max()))
+    point = np.round(foot[k] / quantum) * quantum
     close = 1e-6 * geo.extent(polygon)
     for v in (k, (k + 1) % len(polygon)):
         if np.hypot(*(polygon[v] - point)) <= close:
