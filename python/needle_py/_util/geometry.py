@@ -183,7 +183,7 @@ def _core_false_meets(start: FloatArray, end: FloatArray) -> tuple[NDArray[np.in
     buckets: dict[tuple[int, int], list[int]] = {}
     for k, key in zip(idx.tolist(), map(tuple, keys.tolist()), strict=True):
         buckets.setdefault(key, []).append(k)
-    found = set()
+    found: set[tuple[int, int]] = set()
     for (qa, qo), members in buckets.items():
         near = [
             m
