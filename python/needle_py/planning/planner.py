@@ -21,7 +21,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -187,9 +187,10 @@ class PlannerSettings:
     ----------
     n_plans : int
         Plans wanted, >= 1.
-    time_budget_s : float
+    time_budget_s : float, optional
         Wall-time budget, s, > 0. The run ends when ``n_plans`` are found, the budget or
-        ``max_iterations`` is spent.
+        ``max_iterations`` is spent. None: no wall-clock limit (then ``max_iterations`` is
+        required): the run does the same work on any machine, so a seed gives the same plans.
     max_iterations : int, optional
         Expansions attempted at most, >= 1.
     n_controls : int
@@ -241,7 +242,7 @@ class PlannerSettings:
     """
 
     n_plans: int
-    time_budget_s: float
+    time_budget_s: float | None
     max_iterations: int | None = None
     n_controls: int = 2
     goal_bias: float = 0.15
@@ -258,11 +259,15 @@ class PlannerSettings:
     def __post_init__(self) -> None:
         integer("n_plans", self.n_plans, minimum=1)
         budget = self.time_budget_s
-        if not isinstance(budget, (int, float)) or not math.isfinite(budget) or budget <= 0:
+        if budget is not None and (
+            not isinstance(budget, (int, float)) or not math.isfinite(budget) or budget <= 0
+        ):
             raise ValueError(f"time_budget_s: must be a positive number of seconds, got {budget!r}")
         for name in ("max_iterations", "max_stages"):
             if getattr(self, name) is not None:
                 integer(name, getattr(self, name), minimum=1)
+        if budget is None and self.max_iterations is None:
+            raise ValueError("time_budget_s: None (no wall-clock limit) needs max_iterations")
         if not 0.0 <= self.goal_bias <= 1.0:
             raise ValueError(f"goal_bias: must be in [0, 1], got {self.goal_bias!r}")
         if not (isinstance(self.control_margin, (int, float)) and 0.0 <= self.control_margin < 1.0):
@@ -320,6 +325,11 @@ class RrtPlanner:
             else None
         )
 
+    @property
+    def ranges(self) -> ControlRanges:
+        """The insertion range, largest command and most stages of this planner's plans."""
+        return ControlRanges(self.insertion_range, self.max_command, self.max_stages)
+
     def search(self, seed: int) -> TreeSearch:
         """The core's search for these settings, from the initial state, seeded by ``seed``."""
         s = self.settings
@@ -350,7 +360,8 @@ class RrtPlanner:
         bar = progress_bar(s.n_plans, "plans", "plan", s.progress)
         try:
             while len(plans) < s.n_plans and search.iterations < limit:
-                left = s.time_budget_s - (time.perf_counter() - t0)
+                budget = math.inf if s.time_budget_s is None else s.time_budget_s
+                left = budget - (time.perf_counter() - t0)
                 if left <= 0:
                     break
                 # In slices: Ctrl-C and the progress bar are served between them.
@@ -376,9 +387,7 @@ class RrtPlanner:
                     aim_inside_target(
                         self.sim,
                         plan,
-                        self.insertion_range,
-                        self.max_command,
-                        self.max_stages,
+                        self.ranges,
                         distinct_from=deepened,
                         min_path_distance=s.min_path_distance,
                         band=self.band,
@@ -570,12 +579,19 @@ def replay(plan: Plan, sim: Simulator) -> list[State]:
 AIM_TAIL_STAGES = 10
 
 
+class ControlRanges(NamedTuple):
+    """The controls a plan may use (:attr:`RrtPlanner.ranges`): each stage's insertion length
+    within ``insertion_range`` (mm), ``|c|`` at most ``max_command``, at most ``max_stages`` stages."""
+
+    insertion_range: tuple[float, float]
+    max_command: float
+    max_stages: int
+
+
 def aim_inside_target(
     sim: Simulator,
     plan: Plan,
-    insertion_range: tuple[float, float],
-    max_command: float,
-    max_stages: int,
+    ranges: ControlRanges,
     tail_stages: int = AIM_TAIL_STAGES,
     distinct_from: Sequence[Plan] = (),
     min_path_distance: float = 0.0,
@@ -603,12 +619,9 @@ def aim_inside_target(
         The model ``plan`` was made in (rigid plans deepen in the rigid model).
     plan : Plan
         A plan whose final state is a success, with full (not growing-band) states.
-    insertion_range : (float, float)
-        Insertion lengths allowed, mm (:attr:`RrtPlanner.insertion_range`).
-    max_command : float
-        Largest ``|c|`` allowed (:attr:`RrtPlanner.max_command`).
-    max_stages : int
-        Stages the returned plan may have at most.
+    ranges : ControlRanges
+        Insertion lengths (mm) and the largest ``|c|`` allowed, and the stages the returned plan may
+        have at most (the planner's, :attr:`RrtPlanner.ranges`).
     tail_stages : int
         Final stages of ``plan`` that may be replaced, >= 0 (0 only adds stages after its end).
     distinct_from : sequence of Plan
@@ -624,6 +637,7 @@ def aim_inside_target(
     Plan
         Final margin >= ``plan``'s, a success, replayed with full steps; controls within the ranges.
     """
+    insertion_range, max_command, max_stages = ranges
     lo, hi = _check_aim(sim, plan, insertion_range, max_command, max_stages, tail_stages, min_path_distance)
     deepening = _Deepening(sim, plan, (lo, hi), max_command, distinct_from, min_path_distance, band)
     best: _Tail = (plan.n_stages, [], [])
@@ -772,7 +786,8 @@ def save_plans(path: str | Path, plans: list[Plan], scene: Scene) -> Path:
     """Write plans to an ``.npz`` file (written whole or not at all).
 
     Format (version 1): ``meta`` is a JSON string with ``format``, ``scene_fingerprint``,
-    ``scene_name``, ``rigid`` and ``n_plans``; for each plan i, ``controls_i`` (T, 2) and
+    ``scene_name``, ``scene`` (:meth:`Scene.to_dict`, which :func:`plans_scene` rebuilds; files
+    written before it lack it), ``rigid`` and ``n_plans``; for each plan i, ``controls_i`` (T, 2) and
     ``reduced_i`` (T+1, 4). Full states are not stored: :func:`load_plans` re-simulates them, which
     is exact (the simulator is deterministic) and checked against ``reduced_i``.
     """
@@ -786,6 +801,7 @@ def save_plans(path: str | Path, plans: list[Plan], scene: Scene) -> Path:
         "format": PLANS_FORMAT,
         "scene_fingerprint": scene.fingerprint(),
         "scene_name": scene.name,
+        "scene": scene.to_dict(),
         "rigid": bool(rigid.pop()) if rigid else False,
         "n_plans": len(plans),
     }
@@ -805,13 +821,8 @@ def write_plans(path: Path, plans: Sequence[Plan], meta: dict[str, Any]) -> Path
     return path
 
 
-def load_plans(path: str | Path, sim: Simulator) -> list[Plan]:
-    """Read a plans file written by :func:`save_plans` for ``sim``'s scene and re-simulate each plan.
-
-    Raises ValueError if the file is not a plans file, belongs to another scene, or a replay does
-    not reproduce the stored nominal states.
-    """
-    path = Path(path)
+def _read_plans(path: Path) -> tuple[dict[str, Any], list[tuple[Any, Any]]]:
+    """A plans file's meta and its (controls, reduced) arrays, the format checked."""
     try:
         with np.load(path, allow_pickle=False) as data:
             meta = json.loads(str(data["meta"]))
@@ -822,6 +833,37 @@ def load_plans(path: str | Path, sim: Simulator) -> list[Plan]:
         raise ValueError(f"{path}: not a plans file ({err})") from None
     if meta.get("format") != PLANS_FORMAT:
         raise ValueError(f"{path}: plans format {meta.get('format')!r}, expected {PLANS_FORMAT}")
+    return meta, stored
+
+
+def plans_scene(path: str | Path) -> Scene:
+    """The scene a plans file was made for, rebuilt from the definition :func:`save_plans` records
+    and checked against its fingerprint; a ValueError naming ``scene`` when the file records only
+    the fingerprint (written before the definition was) and the scene is not the built-in one of
+    its name."""
+    path = Path(path)
+    meta, _ = _read_plans(path)
+    name, fingerprint = meta.get("scene_name"), meta.get("scene_fingerprint")
+    try:
+        if "scene" in meta:
+            scene = Scene.from_dict(meta["scene"], name=str(name))
+        else:
+            scene = Scene.builtin(str(name))
+    except ValueError:
+        scene = None
+    if scene is None or scene.fingerprint() != fingerprint:
+        raise ValueError(f"scene: {path} records scene {name!r} only by its fingerprint; give the scene file")
+    return scene
+
+
+def load_plans(path: str | Path, sim: Simulator) -> list[Plan]:
+    """Read a plans file written by :func:`save_plans` for ``sim``'s scene and re-simulate each plan.
+
+    Raises ValueError if the file is not a plans file, belongs to another scene, or a replay does
+    not reproduce the stored nominal states.
+    """
+    path = Path(path)
+    meta, stored = _read_plans(path)
     if meta["scene_fingerprint"] != sim.scene.fingerprint():
         raise ValueError(f"{path}: plans were made for scene {meta['scene_name']!r}, not for this scene")
     plans = []
