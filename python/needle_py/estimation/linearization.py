@@ -34,6 +34,7 @@ import needle_py._core as _core
 
 from .._util.choices import SENSORS, SOLVERS, Sensor, Solver, check_choice
 from .._util.parallel import run_tasks
+from .._util.sealed import Sealed
 from ..contract import (
     check_system,
     checked_observation,
@@ -52,7 +53,7 @@ ACTUATION_NAMES: tuple[str, ...] = tuple(_core.ACTUATION_NAMES)
 
 
 @dataclass(frozen=True)
-class Linearization:
+class Linearization(Sealed):
     """The linear model of one plan.
 
     Attributes
