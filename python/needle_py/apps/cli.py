@@ -213,7 +213,7 @@ def _summary(result: Any) -> None:
         f"(planning {result.timings['planning']:.1f} s, validation {result.timings['validation']:.1f} s)"
     )
     if best is None:
-        print("no plan reached the target")
+        print(f"no plan reached the target ({result.planning.message}); nothing was validated")
         return
     v = best.validation
     print(
@@ -573,11 +573,12 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         flags[flags.index("collided")] = f"collided with {obstacle!r} in stage {final.collision_stage}"
     clamped = sum(s.clamped for s in states[1:])
     print(
-        "outcome: "
+        f"outcome: {'SUCCESS' if final.success else 'FAILURE'}: "
         + (", ".join(flags) if flags else "no collision, target not reached")
         + (f"; {clamped} controls clamped to their bounds" if clamped else "")
     )
-    figure = save_simulation_figure(out / "simulation.png", sim, final)
+    hit = states[final.collision_stage].tip_pose[:2] if final.collision_stage is not None else None
+    figure = save_simulation_figure(out / "simulation.png", sim, final, collision=hit)
     print(f"figure: {figure}")
     return 0
 
@@ -610,6 +611,12 @@ def cmd_plan(args: argparse.Namespace) -> int:
         print(f"plans: {out}")
     return 0 if result.plans else 1
 
+
+#: Heads a scene file `scene from-labels` writes: what it did not take from the image.
+_DEFAULTS_COPIED = (
+    "Outlines, entry and heading from the label image; the tissue's elasticity, element size,\n"
+    "the needle's properties and the uncertainty are the default scene's: edit them for your tissue."
+)
 
 #: Fields of the anatomy functions' messages and the options that give them.
 _LABEL_FIELDS = {
@@ -733,7 +740,7 @@ def cmd_scene_from_labels(args: argparse.Namespace) -> int:
                 obstacles=obstacles,
                 target=_label_option(args.target, "--target"),
                 entry=entry,
-                heading=math.radians(args.heading),
+                heading=args.heading if args.heading_deg is None else math.radians(args.heading_deg),
                 tolerance=args.tolerance,
                 min_area=args.min_area,
                 name=args.name or out.stem,
@@ -749,7 +756,7 @@ def cmd_scene_from_labels(args: argparse.Namespace) -> int:
         print(f"needle-plan: warning: {w.message}", file=sys.stderr)
     try:
         save_labels_figure(figure, labels, spacing, origin, scene)
-        scene.to_toml(out)
+        scene.to_toml(out, _DEFAULTS_COPIED)
     except OSError as err:
         raise UserError(f"--output: cannot write {args.output}: {err.strerror or err}") from None
     t = scene.tissue
@@ -759,8 +766,13 @@ def cmd_scene_from_labels(args: argparse.Namespace) -> int:
         f"{len(scene.obstacles)} obstacle{'' if len(scene.obstacles) == 1 else 's'} ({', '.join(o.name for o in scene.obstacles) or 'none'}), "
         f"target {len(scene.target.polygon)} vertices"
     )
+    n = scene.needle
     print(
-        f"entry ({scene.needle.entry[0]:.2f}, {scene.needle.entry[1]:.2f}) mm, heading {args.heading:g} deg"
+        f"entry ({n.entry[0]:.2f}, {n.entry[1]:.2f}) mm, heading {n.heading:.6g} rad ({math.degrees(n.heading):.4g} deg)"
+    )
+    print(
+        f"tissue and needle properties are the default scene's (Young's modulus {scene.tissue.youngs_modulus:g} MPa, "
+        f"curvature radius {1 / n.max_curvature:.4g} mm, ...): edit {out.name} for your tissue"
     )
     print(f"scene: {out}")
     print(f"figure: {figure}")
@@ -1058,9 +1070,9 @@ def build_parser(run_defaults: dict[str, Any] | None = None) -> argparse.Argumen
     )
     fl.add_argument("--target", required=True, help="label of the target (one region)")
     fl.add_argument("--entry", required=True, help="entry point X,Y, mm (moved onto the tissue outline)")
-    fl.add_argument(
-        "--heading", type=float, required=True, help="initial heading, degrees from +x counter-clockwise"
-    )
+    heading = fl.add_mutually_exclusive_group(required=True)
+    heading.add_argument("--heading", type=float, help="initial heading, rad from +x counter-clockwise")
+    heading.add_argument("--heading-deg", type=float, help="the initial heading in degrees instead")
     fl.add_argument(
         "--tolerance",
         type=float,
