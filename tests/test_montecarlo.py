@@ -30,7 +30,7 @@ from needle_py import Scene, Simulator
 from needle_py.estimation.constraints import plan_success_probability
 from needle_py.estimation.controller import covariances, design_controller
 from needle_py.estimation.linearization import linearize
-from needle_py.planning.planner import Plan
+from needle_py.planning.planner import Plan, PlannerSettings, plan_candidates
 from needle_py.validation.montecarlo import monte_carlo, wilson_interval
 from stats import (
     Z_TEST,
@@ -485,18 +485,32 @@ def python_reference_loop(sim: Simulator, plan: Plan, pc, n: int, seed: int) -> 
     return ok / n, np.array(deviations)
 
 
-def test_success_rate_agrees_with_a_python_reference_loop(sim, plan, controller) -> None:
+@pytest.fixture(scope="module")
+def small_case() -> tuple[Simulator, Plan, object]:
+    """The small scene's first candidate (seed 0) and its persistent controller: a coarse mesh, so
+    that the Python loop over sim.step affords enough runs to be a sharp reference."""
+    scene = Scene.builtin("small")
+    sim = Simulator(scene)
+    plan = plan_candidates(scene, PlannerSettings(1, 120.0), seed=0, simulator=sim).plans[0]
+    return sim, plan, design_controller(linearize(sim, plan), scene, "persistent")
+
+
+def test_success_rate_agrees_with_a_python_reference_loop(small_case) -> None:
     """The Rust Monte Carlo and an independent Python loop over sim.step (its own random numbers):
-    success rates by a two-proportion z test at 0.1% (210 against 2,000 runs; at p ≈ 0.9 a difference
-    of 10 points is detected with 90% power, stats.runs_for_two_rates), and the final std of x, y
-    and L by the F interval of the two samples (a ratio off by 27% is detected with 90% power)."""
-    n, n_rust = 210, 2000
-    assert runs_for_two_rates(0.10, p=0.9, ratio=n_rust / n) <= n
+    success rates by a two-proportion z test at 0.1% (850 against 8,000 runs: at p ≈ 0.9 a difference
+    of 5 points is detected with 90% power, stats.runs_for_two_rates), and the final std of x, y
+    and L by the F interval of the two samples (a ratio off by 13% is detected with 90% power)."""
+    sim, plan, controller = small_case
+    n, n_rust = 850, 8000
+    assert runs_for_two_rates(0.05, p=0.9, ratio=n_rust / n) <= n
+    lo, hi = two_spread_ratio_interval(n, n_rust)
+    # 90% power against a ratio of 1.13: the F interval's upper end sits 1.28 of its own
+    # standard errors (on the log scale) below it.
+    assert math.log(1.13) - math.log(hi) >= 1.28 * (math.log(hi) / Z_TEST)
     ref, ref_dev = python_reference_loop(sim, plan, controller, n, seed=4)
     r = monte_carlo(sim, plan, controller, n_rust, seed=4)
     z = two_rate_z(round(ref * n), n, r.counts["success"], n_rust)
     ratio = ref_dev.std(axis=0, ddof=1)[[0, 1, 3]] / r.final_std[[0, 1, 3]]
-    lo, hi = two_spread_ratio_interval(n, n_rust)
     print(
         f"Rust {r.success_rate:.3f} (n={n_rust}) vs Python loop {ref:.3f} (n={n}): z = {z:.2f}; "
         f"final std ratio (x, y, L) {np.round(ratio, 3)} in [{lo:.3f}, {hi:.3f}]"
