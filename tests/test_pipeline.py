@@ -379,6 +379,7 @@ def test_the_certificate_in_result_json_is_certify_called_directly(certified, sm
     assert f"Certified: {best.statement()}" in report and f"{best.runs} simulator runs" in report
     assert ("requested half-width ±0.06 reached" in report) == (best.ended == "reached")
     assert "Chosen by the highest certified lower bound among the 2 certified candidates" in report
+    assert "4. The 2 best-estimated candidates certified by simulator runs" in report
 
 
 def test_choose_by_certified_lower_picks_the_highest_lower_bound(certified) -> None:
@@ -436,3 +437,23 @@ def test_a_system_run_refuses_certify() -> None:
         evaluate_plans(
             robot, [Plan.from_controls(robot, STRAIGHT)], EvaluationSettings(certify=CertificationSettings())
         )
+
+
+def test_a_run_that_found_nothing_says_so_plainly(result) -> None:
+    """No plan: ranking() is not (True, ...), the report says nothing was validated and why, and has
+    no empty candidates table under a "validated by N runs" line."""
+    from dataclasses import replace
+
+    from needle_py.output.report import report_markdown
+
+    planning = replace(result.planning, plans=[], status="no_plan", message="no plan found within the budget")
+    empty = replace(result, candidates=[], chosen=None, planning=planning)
+    assert empty.best is None and empty.validated == []
+    assert empty.ranking() == (False, "no plan was validated: no plan found within the budget")
+    text = report_markdown(empty, {})
+    assert "3. **No plan was validated**: no plan found within the budget." in text
+    assert "validated by" not in text and "| # |" not in text
+    one = replace(
+        result, candidates=[c if c is result.best else replace(c, validation=None) for c in result.candidates]
+    )
+    assert "3. The 1 best-estimated candidate validated by 200 closed-loop" in report_markdown(one, {})

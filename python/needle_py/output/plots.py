@@ -130,6 +130,14 @@ def _save(fig: Figure, path: str | Path) -> Path:
     return path
 
 
+#: How the estimation methods are written in legends, as in the report.
+METHOD_NAMES = {"boole": "Boole", "lqgmp": "LQG-MP"}
+
+
+def _method(name: str) -> str:
+    return METHOD_NAMES.get(name, name)
+
+
 def _figure(
     path: str | Path,
     figsize: tuple[float, float],
@@ -250,12 +258,22 @@ def draw_world(ax: Axes, sim: Simulator, state: State, *, show_reference: bool =
 # --- the figures --------------------------------------------------------------------------------------
 
 
-def save_simulation_figure(path: str | Path, sim: Simulator, state: State, title: str = "") -> Path:
-    """Write a PNG of :func:`draw_world` at ``state`` (whole or not at all)."""
+def save_simulation_figure(
+    path: str | Path, sim: Simulator, state: State, title: str = "", collision: Any = None
+) -> Path:
+    """Write a PNG of :func:`draw_world` at ``state`` (whole or not at all); ``collision`` (2,), the
+    world tip where the needle first hit an obstacle, is marked with a red cross and the obstacle's name,
+    and the title says success or failure."""
 
     def draw(fig: Figure, ax: Axes) -> None:
         draw_world(ax, sim, state)
-        ax.set_title(title or f"{sim.scene.name}: stage {state.stage}, L = {state.inserted_length:.1f} mm")
+        if collision is not None and state.collision_obstacle is not None:
+            name = sim.scene.obstacles[state.collision_obstacle].name
+            ax.plot(*collision, "x", color="red", ms=12, mew=3, zorder=9, label=f"collision with {name!r}")
+        outcome = "success" if state.success else "failure"
+        ax.set_title(
+            title or f"{sim.scene.name}: stage {state.stage}, L = {state.inserted_length:.1f} mm: {outcome}"
+        )
         ax.legend(loc="upper left", fontsize=8, framealpha=0.9)
 
     return _figure(path, (9, 7.5), draw)
@@ -607,7 +625,7 @@ def save_estimate_vs_mc_figure(
                 mec="k",
                 mew=0.4,
                 zorder=3,
-                label=f"{name} (mean |error| {mae:.3f})",
+                label=f"{_method(name)} (mean |error| {mae:.3f})",
             )
             if best is not None:
                 ax.plot(
@@ -622,6 +640,17 @@ def save_estimate_vs_mc_figure(
                     zorder=4,
                     label="chosen plan" if j == 0 else None,
                 )
+        if (rates == 1).all() and all((est == 1).all() for est in series.values()):
+            ax.text(
+                0.5,
+                0.45,
+                f"every one of the {n} validated plans sits at (1, 1):\nestimate and Monte Carlo both 1, "
+                "nothing tells them apart",
+                ha="center",
+                va="center",
+                fontsize=9,
+                bbox={"fc": "white", "ec": "0.6"},
+            )
         ax.set_xlim(-0.02, 1.02)
         ax.set_ylim(-0.02, 1.02)
         ax.set_aspect("equal")
@@ -681,7 +710,7 @@ def save_series_figure(
             color = f"C{j}"
             if lo is not None and hi is not None:
                 ax.fill_between(xs[order], lo[order], hi[order], color=color, alpha=0.2, lw=0)
-            ax.plot(xs[order], y[order], color=color, marker="o", ms=4, lw=1.4, label=name)
+            ax.plot(xs[order], y[order], color=color, marker="o", ms=4, lw=1.4, label=_method(name))
         if logx:
             ax.set_xscale("log")
         ax.set_xlabel(xlabel)
@@ -763,7 +792,7 @@ def save_success_by_scene_figure(
                     ms=5,
                     capsize=2,
                     elinewidth=0.9,
-                    label=name,
+                    label=_method(name),
                 )
                 if missing.any():
                     ax.plot(
