@@ -6,10 +6,14 @@ Each test here failed before its fix; the closing note of issue 16 lists the fau
 
 from __future__ import annotations
 
+import fcntl
 import os
+import pty
 import signal
+import struct
 import subprocess
 import sys
+import termios
 import threading
 import time
 from pathlib import Path
@@ -233,7 +237,7 @@ def test_a_failed_run_leaves_no_empty_directories(tmp_path, capsys) -> None:
     assert sorted(p.name for p in tmp_path.iterdir()) == ["u.txt"]
 
 
-def _cli(*args: str, cwd: Path) -> subprocess.Popen:
+def _cli(*args: str, cwd: Path, stderr: int = subprocess.PIPE) -> subprocess.Popen:
     """``needle-plan`` in a fresh process that imports the package under test (where this process
     found it), run outside the source tree so that an uncompiled checkout cannot shadow it."""
     here = str(Path(needle_py.__file__).resolve().parent.parent)
@@ -242,7 +246,7 @@ def _cli(*args: str, cwd: Path) -> subprocess.Popen:
         [sys.executable, "-m", "needle_py.apps.cli", *args],
         env=env,
         stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
+        stderr=stderr,
         text=True,
         cwd=cwd,
     )
@@ -259,6 +263,10 @@ def test_jobs_above_the_limit_is_refused_in_a_fresh_process(tmp_path) -> None:
 @pytest.mark.parametrize("jobs", ["1", str(_core.MAX_THREADS)])
 def test_ctrl_c_exits_130_promptly_at_any_thread_count(tmp_path, jobs) -> None:
     # More plans than the budget can find: 20 take ~5 s now, and the process must still be planning.
+    # Its stderr is a terminal, as a user's is, so that the planner's progress bar draws.
+    master, terminal = pty.openpty()
+    # A window size: tqdm draws nothing on a terminal 0 columns wide.
+    fcntl.ioctl(terminal, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))
     p = _cli(
         "plan",
         "-o",
@@ -270,17 +278,24 @@ def test_ctrl_c_exits_130_promptly_at_any_thread_count(tmp_path, jobs) -> None:
         "--jobs",
         jobs,
         cwd=tmp_path,
+        stderr=terminal,
     )
+    os.close(terminal)
     # Wait for the planner's progress bar (imported, meshed and planning) rather than a fixed time,
     # which a loaded machine can overrun.
     seen: list[str] = []
     planning = threading.Event()
 
     def read_stderr() -> None:
-        assert p.stderr is not None
-        while ch := p.stderr.read(1):
-            seen.append(ch)
-            if not planning.is_set() and "plans:" in "".join(seen[-64:]):
+        while True:
+            try:
+                chunk = os.read(master, 1024)
+            except OSError:  # the terminal's other end closed: the process ended
+                break
+            if not chunk:
+                break
+            seen.append(chunk.decode(errors="replace"))
+            if not planning.is_set() and "plans:" in "".join(seen)[-256:]:
                 planning.set()
 
     reader = threading.Thread(target=read_stderr, daemon=True)
@@ -295,6 +310,7 @@ def test_ctrl_c_exits_130_promptly_at_any_thread_count(tmp_path, jobs) -> None:
         if p.poll() is None:
             p.kill()
     reader.join(timeout=10)
+    os.close(master)
     err = "".join(seen)
     assert p.returncode == 130, err
     assert "interrupted" in err
