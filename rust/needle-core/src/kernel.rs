@@ -6,7 +6,7 @@ use crate::fem::displacement_gradient;
 use crate::state::MaterialPoint;
 use crate::tissue::Tissue;
 
-fn bump(r2_over_rc2: f64) -> f64 {
+pub(crate) fn bump(r2_over_rc2: f64) -> f64 {
     // C² compact bump (1 − r²/r_c²)³: loads and averages vary smoothly as the tip moves.
     let q = 1.0 - r2_over_rc2;
     if q > 0.0 {

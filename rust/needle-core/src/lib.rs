@@ -6,6 +6,7 @@
 //! ```text
 //! mesh, tet, fem → fem3 → tissue, kernel, loads → solver (the TissueSolver trait) → sim → condensed, growing
 //!   → linearize, montecarlo, planner
+//! tet, fem3, surface, needle3 → tissue3 → kernel3, loads3 → solver → state3 → sim3
 //! ```
 //!
 //! `mesh`, `fem` (the triangulation, and the elasticity operator of any P1 mesh: plane strain for
@@ -16,6 +17,11 @@
 //! band), the condensed solvers; `linearize`, `montecarlo` (work along a plan) and `planner` (the
 //! search). Beside them: `params`, `scene` (inputs), `state` (the full state, its outcome and
 //! codec), `needle` (the arc), `collision`, `convexify` (geometry).
+//!
+//! The 3-D simulator (model §14) has its own tissue, kernel, loads, state and step (`tissue3`,
+//! `kernel3`, `loads3`, `state3`, `sim3`), the tip in SO(3) (`needle3`) and closed material
+//! surfaces for its obstacles and target (`surface`, parry3d); it shares the elasticity operator,
+//! the load vector and the [`TissueSolver`] seam with the 2-D one.
 
 pub mod collision;
 pub mod condensed;
@@ -25,21 +31,28 @@ pub mod fem;
 pub mod fem3;
 pub mod growing;
 pub mod kernel;
+pub mod kernel3;
 pub mod linearize;
 pub mod loads;
+pub mod loads3;
 pub mod mesh;
 pub mod montecarlo;
 pub mod needle;
+pub mod needle3;
 pub mod observation;
 pub mod params;
 pub mod perturbation;
 pub mod planner;
 pub mod scene;
 pub mod sim;
+pub mod sim3;
 pub mod solver;
 pub mod state;
+pub mod state3;
+pub mod surface;
 pub mod tet;
 pub mod tissue;
+pub mod tissue3;
 
 pub use error::{CoreError, Result};
 pub use mesh::{MAX_NODES, MAX_TRIANGLES};

@@ -8,9 +8,9 @@ use crate::state::MaterialPoint;
 use crate::tissue::Tissue;
 
 /// Most quadrature pieces along one shaft segment.
-const MAX_QUADRATURE_PIECES: usize = 1 << 16;
+pub(crate) const MAX_QUADRATURE_PIECES: usize = 1 << 16;
 
-const GAUSS_2: [(f64, f64); 2] = [(0.211_324_865_405_187_1, 0.5), (0.788_675_134_594_812_9, 0.5)];
+pub(crate) const GAUSS_2: [(f64, f64); 2] = [(0.211_324_865_405_187_1, 0.5), (0.788_675_134_594_812_9, 0.5)];
 
 /// A load increment Δf over the free dofs, scaled by 1/E as the solve takes it (model §4 step 6:
 /// K is linear in E, so one factor of K̂(ν) serves every E). `sign` adds (+1) or removes (−1) a load.
@@ -32,7 +32,7 @@ pub struct Rhs {
 }
 
 impl Rhs {
-    fn add(&mut self, i: usize, v: f64) {
+    pub(crate) fn add(&mut self, i: usize, v: f64) {
         self.values[i] += v;
         self.touched.push(i);
     }

@@ -23,6 +23,25 @@ pub fn arc(p: Vec2, theta: f64, kappa: f64, length: f64) -> (Vec2, f64) {
     ([p[0] + chord * mid.cos(), p[1] + chord * mid.sin()], theta + turn)
 }
 
+/// Σ cut_i · |w_i − w_{i−1}| / |P_i − P_{i−1}| (model §4 step 2): the world length of a shaft
+/// whose material points are `material` and world points `world`, each cut's material arc length
+/// times the stretch of its chord, in 2-D or 3-D (`dist` the dimension's distance).
+pub(crate) fn stretched_length<P>(
+    material: &[P],
+    cuts: &[f64],
+    world: &[P],
+    dist: impl Fn(&P, &P) -> f64,
+) -> f64 {
+    let mut len = 0.0;
+    for i in 1..material.len() {
+        let chord = dist(&material[i], &material[i - 1]);
+        if chord > 0.0 {
+            len += cuts[i - 1] * dist(&world[i], &world[i - 1]) / chord;
+        }
+    }
+    len
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

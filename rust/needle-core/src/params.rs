@@ -214,3 +214,83 @@ impl Uncertainty {
         })
     }
 }
+
+/// Names of the 3-D needle's uncertain parameters (model §14), in array order: the persistent
+/// four, the relative insertion error and the curvature error's two components in the tip's
+/// normal plane (along R e1 and R e2, 1/mm).
+pub const PARAMETER_NAMES_3: [&str; 7] = [
+    "youngs_modulus",
+    "poisson_ratio",
+    "friction",
+    "cutting_force",
+    "insertion_error",
+    "curvature_error_1",
+    "curvature_error_2",
+];
+
+/// Actual values of the 3-D needle's uncertain parameters: those of the 2-D needle, whose
+/// `curvature_error` is the component along R e1, and the one along R e2. In 3-D the friction is a
+/// force per unit shaft length (N/mm) and the cutting force a force (N).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Parameters3 {
+    pub common: Parameters,
+    /// e_k2, 1/mm.
+    pub curvature_error_2: f64,
+}
+
+impl Parameters3 {
+    pub fn to_array(&self) -> [f64; 7] {
+        let a = self.common.to_array();
+        [a[0], a[1], a[2], a[3], a[4], a[5], self.curvature_error_2]
+    }
+
+    pub fn from_slice(s: &[f64]) -> Result<Self> {
+        if s.len() != 7 {
+            return Err(invalid(
+                "s",
+                format!(
+                    "expected {} parameters {:?}, got {}",
+                    7,
+                    PARAMETER_NAMES_3,
+                    s.len()
+                ),
+            ));
+        }
+        let p = Self {
+            common: Parameters {
+                youngs_modulus: s[0],
+                poisson_ratio: s[1],
+                friction: s[2],
+                cutting_force: s[3],
+                insertion_error: s[4],
+                curvature_error: s[5],
+            },
+            curvature_error_2: s[6],
+        };
+        p.validate()?;
+        Ok(p)
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        if !self.curvature_error_2.is_finite() {
+            return Err(invalid(
+                "s.curvature_error_2",
+                format!("must be finite, got {}", self.curvature_error_2),
+            ));
+        }
+        self.common.validate().map_err(|e| match e {
+            crate::CoreError::InvalidInput { field, message } if field == "s.curvature_error" => {
+                crate::CoreError::InvalidInput {
+                    field: "s.curvature_error_1".into(),
+                    message,
+                }
+            }
+            other => other,
+        })
+    }
+
+    /// (e_k1, e_k2), 1/mm.
+    pub fn curvature_error(&self) -> [f64; 2] {
+        [self.common.curvature_error, self.curvature_error_2]
+    }
+}

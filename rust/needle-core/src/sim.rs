@@ -673,17 +673,10 @@ impl Simulator {
     }
 }
 
-/// Σ cut_i · |w_i − w_{i−1}| / |P_i − P_{i−1}|: the world length of a shaft whose points are at
-/// `world`, each cut's material arc length times the stretch of its chord.
+/// The shaft's world length (`needle::stretched_length`) in 2-D.
 fn stretched_length(shaft: &[MaterialPoint], cuts: &[f64], world: &[Vec2]) -> f64 {
-    let mut len = 0.0;
-    for i in 1..shaft.len() {
-        let chord = norm(sub(shaft[i].pos, shaft[i - 1].pos));
-        if chord > 0.0 {
-            len += cuts[i - 1] * norm(sub(world[i], world[i - 1])) / chord;
-        }
-    }
-    len
+    let material: Vec<Vec2> = shaft.iter().map(|p| p.pos).collect();
+    crate::needle::stretched_length(&material, cuts, world, |a, b| norm(sub(*a, *b)))
 }
 
 /// A step whose result is not finite (a parameter or control that overflows the model, e.g. an E

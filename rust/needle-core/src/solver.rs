@@ -10,8 +10,9 @@
 //! the tissue's material frame in `D` dimensions, so a 3-D tissue implements it as `TissueSolver<3>`.
 
 use crate::error::{invalid, CoreError, Result};
-use crate::fem::Elasticity;
+use crate::fem::{ElasticMesh, Elasticity};
 use crate::loads::Rhs;
+use crate::mesh::Mesh;
 use crate::tissue::Tissue;
 
 /// One trajectory's solve of K̂(ν) ΔU = Δf (Δf scaled by 1/E, mm of displacement), D the
@@ -37,19 +38,33 @@ pub trait TissueSolver<const D: usize = 2> {
 /// One sparse solve with the cached factor of K̂(ν) per step: exact everywhere, the reference
 /// the condensed solvers equal to round-off. Holds no elasticity in rigid tissue, where no step
 /// solves.
-#[derive(Debug, Clone, Copy)]
-pub struct FullSolver<'a> {
-    elasticity: Option<&'a Elasticity>,
+#[derive(Debug)]
+pub struct FullSolver<'a, M: ElasticMesh = Mesh> {
+    elasticity: Option<&'a Elasticity<M>>,
 }
+
+// Derived, these would ask M: Clone; the solver holds a reference only.
+impl<M: ElasticMesh> Clone for FullSolver<'_, M> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+
+impl<M: ElasticMesh> Copy for FullSolver<'_, M> {}
 
 impl<'a> FullSolver<'a> {
     pub fn new(tissue: &'a Tissue) -> Self {
-        Self {
-            elasticity: tissue.elasticity(),
-        }
+        Self::of(tissue.elasticity())
+    }
+}
+
+impl<'a, M: ElasticMesh> FullSolver<'a, M> {
+    /// The full solve of an elasticity operator (`None`: rigid tissue).
+    pub fn of(elasticity: Option<&'a Elasticity<M>>) -> Self {
+        Self { elasticity }
     }
 
-    fn elasticity(&self) -> Result<&'a Elasticity> {
+    fn elasticity(&self) -> Result<&'a Elasticity<M>> {
         self.elasticity
             .ok_or_else(|| invalid("tissue", "rigid tissue has no elasticity to solve"))
     }
@@ -82,7 +97,7 @@ impl<'a> FullSolver<'a> {
     }
 }
 
-impl<const D: usize> TissueSolver<D> for FullSolver<'_> {
+impl<const D: usize, M: ElasticMesh> TissueSolver<D> for FullSolver<'_, M> {
     fn field_for(&mut self, _tip: [f64; D], _nu: f64) -> Result<Option<Vec<f64>>> {
         Ok(None)
     }

@@ -1,6 +1,6 @@
 //! The full simulator state y (model §4), what a user reads of it, and its binary codec.
 
-use crate::error::{invalid, Result};
+use crate::error::{invalid, CoreError, Result};
 use crate::mesh::{Mesh, Vec2};
 use crate::scene::fnv_bytes;
 use std::sync::Arc;
@@ -200,34 +200,14 @@ impl Snapshot {
                 .iter()
                 .flat_map(|p| [p[0].to_bits(), p[1].to_bits()]),
         );
-        let mut bytes = MAGIC.to_vec();
-        bytes.extend(w.iter().flat_map(|x| x.to_le_bytes()));
-        let sum = fnv_bytes(bytes.iter().copied());
-        bytes.extend(sum.to_le_bytes());
-        bytes
+        seal(MAGIC, &w)
     }
 
     /// Reads what [`encode`](Self::encode) wrote. Every length is checked against the data before
     /// anything is allocated, and the state's own invariants are checked after.
     pub fn decode(bytes: &[u8]) -> Result<Self> {
         let bad = |why: &str| invalid("state", format!("not a valid encoded needle state ({why})"));
-        if bytes.len() < MAGIC.len() + 8 * (HEADER_WORDS + 1)
-            || &bytes[..MAGIC.len()] != MAGIC
-            || !bytes.len().is_multiple_of(8)
-        {
-            return Err(bad("wrong length or magic"));
-        }
-        let (body, sum) = bytes.split_at(bytes.len() - 8);
-        if fnv_bytes(body.iter().copied()) != u64::from_le_bytes(sum.try_into().expect("8 bytes")) {
-            return Err(bad("checksum mismatch: the data is corrupted"));
-        }
-        let w: Vec<u64> = body[MAGIC.len()..]
-            .chunks_exact(8)
-            .map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes")))
-            .collect();
-        if w[0] != VERSION {
-            return Err(bad(&format!("codec version {} is not {VERSION}", w[0])));
-        }
+        let w = unseal(bytes, MAGIC, HEADER_WORDS, VERSION, bad)?;
         let f = f64::from_bits;
         let (n_nodes, n_u, n_s) = (w[8], w[9], w[10]);
         // 6 words per shaft point, one cut per point after the first, 2 world coordinates each.
@@ -298,6 +278,45 @@ impl Snapshot {
             outcome,
         })
     }
+}
+
+/// `magic` ‖ `words` (little-endian) ‖ an FNV-1a checksum over both: a corrupted or truncated
+/// encoding is rejected, never decoded into another state.
+pub(crate) fn seal(magic: &[u8; 8], words: &[u64]) -> Vec<u8> {
+    let mut bytes = magic.to_vec();
+    bytes.extend(words.iter().flat_map(|x| x.to_le_bytes()));
+    let sum = fnv_bytes(bytes.iter().copied());
+    bytes.extend(sum.to_le_bytes());
+    bytes
+}
+
+/// The words of what [`seal`] wrote, once its magic, length, checksum and version (the first
+/// word) are checked; `bad` makes the error.
+pub(crate) fn unseal(
+    bytes: &[u8],
+    magic: &[u8; 8],
+    header_words: usize,
+    version: u64,
+    bad: impl Fn(&str) -> CoreError,
+) -> Result<Vec<u64>> {
+    if bytes.len() < magic.len() + 8 * (header_words + 1)
+        || &bytes[..magic.len()] != magic
+        || !bytes.len().is_multiple_of(8)
+    {
+        return Err(bad("wrong length or magic"));
+    }
+    let (body, sum) = bytes.split_at(bytes.len() - 8);
+    if fnv_bytes(body.iter().copied()) != u64::from_le_bytes(sum.try_into().expect("8 bytes")) {
+        return Err(bad("checksum mismatch: the data is corrupted"));
+    }
+    let w: Vec<u64> = body[magic.len()..]
+        .chunks_exact(8)
+        .map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes")))
+        .collect();
+    if w[0] != version {
+        return Err(bad(&format!("codec version {} is not {version}", w[0])));
+    }
+    Ok(w)
 }
 
 impl State {

@@ -31,6 +31,12 @@ fn sub3(a: Vec3, b: Vec3) -> Vec3 {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
 }
 
+/// |a − b|, mm.
+pub fn distance(a: Vec3, b: Vec3) -> f64 {
+    let d = sub3(a, b);
+    (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()
+}
+
 /// det(p1 − p0, p2 − p0, p3 − p0) = 6 × the signed volume.
 pub fn six_signed_volume(p: [Vec3; 4]) -> f64 {
     let (a, b, c) = (sub3(p[1], p[0]), sub3(p[2], p[0]), sub3(p[3], p[0]));
