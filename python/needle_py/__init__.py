@@ -17,6 +17,8 @@ The whole method, on the default scene::
 
 from __future__ import annotations
 
+import logging
+
 from ._util import startup  # noqa: F401  (first: the core's import-time check, see there)
 from ._util.provenance import VERSION
 from .contract import Outcome, System, check_system
@@ -51,6 +53,9 @@ from .tissue import Scene, Simulator, State, load_label_slice, read_mesh, solve_
 from .validation import MonteCarloResult, monte_carlo
 
 __version__ = VERSION
+
+# A library's loggers say nothing until the application configures logging (the command line does).
+logging.getLogger(__name__).addHandler(logging.NullHandler())
 
 
 __all__ = [

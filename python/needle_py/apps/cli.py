@@ -1,4 +1,10 @@
-"""``needle-plan``: the command line. User errors exit with code 2 and a one-line message."""
+"""``needle-plan``: the command line. User errors exit with code 2 and a one-line message.
+
+A command prints its result (the chosen plan, the files written) on stdout; what it does on the way
+is logged through the package's module loggers, which :func:`console_logging` shows: INFO messages on
+stdout as plain lines, warnings and errors on stderr as ``needle-plan: warning: ...``; ``--quiet``
+keeps the errors and the result, ``-v`` adds the DEBUG messages (on stderr, with their logger).
+"""
 
 from __future__ import annotations
 
@@ -6,10 +12,12 @@ import argparse
 import dataclasses
 import difflib
 import json
+import logging
 import math
 import os
 import sys
 import tempfile
+import warnings
 from collections.abc import Iterable, Iterator, Sequence
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
@@ -21,6 +29,8 @@ import needle_py._core as _core
 
 from .._util.choices import LOOPS, SENSORS
 from ..tissue.scene import Scene
+
+log = logging.getLogger(__name__)
 
 
 class UserError(Exception):
@@ -92,10 +102,10 @@ def _scene_argument(args: argparse.Namespace) -> str | None:
         return args.scene
     if args.scene is not None:
         raise UserError("--scene: give the scene once, as the positional argument")
-    print(
-        f"needle-plan: warning: --scene is deprecated; give the scene as the positional argument "
-        f"(needle-plan {args.command} ... {old})",
-        file=sys.stderr,
+    log.warning(
+        "--scene is deprecated; give the scene as the positional argument (needle-plan %s ... %s)",
+        args.command,
+        old,
     )
     return str(old)
 
@@ -203,15 +213,19 @@ def _save(result: Any, out: Path) -> None:
     except OSError as err:
         raise UserError(f"cannot write into {out}: {err.strerror or err}") from None
     print(f"report: {files['report']}")
-    print("files: " + ", ".join(sorted(p.name for p in files.values())))
+    log.info("files: %s", ", ".join(sorted(p.name for p in files.values())))
 
 
 def _summary(result: Any) -> None:
     best = result.best
-    print(
-        f"{len(result.candidates)} candidates in {result.timings['total']:.1f} s "
-        f"(planning {result.timings['planning']:.1f} s, validation {result.timings['validation']:.1f} s)"
+    log.info(
+        "%d candidates in %.1f s (planning %.1f s, validation %.1f s)",
+        len(result.candidates),
+        result.timings["total"],
+        result.timings["planning"],
+        result.timings["validation"],
     )
+    log.debug("timings, s: %s", ", ".join(f"{k} {v:.2f}" for k, v in result.timings.items()))
     if best is None:
         print(f"no plan reached the target ({result.planning.message}); nothing was validated")
         return
@@ -295,7 +309,7 @@ def _shared_switches(args: argparse.Namespace) -> dict[str, Any]:
         "validate_top": args.top,
         "mc_mode": args.mc_mode,
         "seed": args.seed,
-        "progress": True,
+        "progress": not args.quiet,
     }
 
 
@@ -574,7 +588,13 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     try:
         with _executor(args) as executor:
             report = run_experiment(
-                args.name, out, seed=args.seed, progress=True, scene=scene, executor=executor, **options
+                args.name,
+                out,
+                seed=args.seed,
+                progress=not args.quiet,
+                scene=scene,
+                executor=executor,
+                **options,
             )
     except OSError as err:
         raise UserError(f"cannot write into {out}: {err.strerror or err}") from None
@@ -594,14 +614,22 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     final = states[-1]
     moved = sim.target_displacement(final)
     tip = final.tip_pose
-    print(
-        f"scene {scene.name!r}: {len(sim.nodes)} nodes, {len(controls)} stages, inserted {final.inserted_length:.1f} mm"
-        f"{' (rigid tissue)' if sim.rigid else ''}"
+    log.info(
+        "scene %r: %d nodes, %d stages, inserted %.1f mm%s",
+        scene.name,
+        len(sim.nodes),
+        len(controls),
+        final.inserted_length,
+        " (rigid tissue)" if sim.rigid else "",
     )
-    print(f"target moved {moved:.2f} mm in the world")
-    print(
-        f"tip: world ({tip[0]:.2f}, {tip[1]:.2f}) heading {math.degrees(tip[2]):.1f} deg; "
-        f"tissue frame ({final.tip_material[0]:.2f}, {final.tip_material[1]:.2f})"
+    log.info("target moved %.2f mm in the world", moved)
+    log.info(
+        "tip: world (%.2f, %.2f) heading %.1f deg; tissue frame (%.2f, %.2f)",
+        tip[0],
+        tip[1],
+        math.degrees(tip[2]),
+        final.tip_material[0],
+        final.tip_material[1],
     )
     flags = [name for name in ("collided", "exited", "reached") if getattr(final, name)]
     if final.collided:
@@ -627,7 +655,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
     out = _output_file(args.output, ".npz", "--output")
     aim = {} if args.aim_inside is None else {"aim_inside": args.aim_inside}
     settings = PlannerSettings(
-        args.n_plans, _time_budget(args), max_iterations=args.max_iterations, progress=True, **aim
+        args.n_plans, _time_budget(args), max_iterations=args.max_iterations, progress=not args.quiet, **aim
     )
     result = plan_candidates(scene, settings, seed=args.seed, rigid=args.rigid)
     print(
@@ -635,10 +663,15 @@ def cmd_plan(args: argparse.Namespace) -> int:
         f"in {result.trees} trees{'; rigid tissue' if args.rigid else ''})"
     )
     if result.time_to_first is not None:
-        print(f"first plan after {result.time_to_first:.2f} s")
+        log.info("first plan after %.2f s", result.time_to_first)
     for i, p in enumerate(result.plans):
-        print(
-            f"  plan {i}: {p.n_stages} stages, {p.length:.1f} mm, ends at ({p.path[-1, 0]:.2f}, {p.path[-1, 1]:.2f})"
+        log.info(
+            "  plan %d: %d stages, %.1f mm, ends at (%.2f, %.2f)",
+            i,
+            p.n_stages,
+            p.length,
+            p.path[-1, 0],
+            p.path[-1, 1],
         )
     if result.plans:
         try:
@@ -748,8 +781,6 @@ def _npy_labels(source: Path, args: argparse.Namespace) -> tuple[Any, Any, Any]:
 
 
 def cmd_scene_from_labels(args: argparse.Namespace) -> int:
-    import warnings
-
     from ..output.plots import save_labels_figure
 
     source = Path(args.file)
@@ -790,7 +821,7 @@ def cmd_scene_from_labels(args: argparse.Namespace) -> int:
             _LABEL_FIELDS[field] + message[len(field) :] if field in _LABEL_FIELDS else message
         ) from None
     for w in caught:
-        print(f"needle-plan: warning: {w.message}", file=sys.stderr)
+        log.warning("%s", w.message)
     try:
         save_labels_figure(figure, labels, spacing, origin, scene)
         scene.to_toml(out, _DEFAULTS_COPIED)
@@ -798,18 +829,30 @@ def cmd_scene_from_labels(args: argparse.Namespace) -> int:
         raise UserError(f"--output: cannot write {args.output}: {err.strerror or err}") from None
     t = scene.tissue
     assert scene.target.polygon is not None  # Scene.from_labels builds a polygon target
-    print(
-        f"scene {scene.name!r}: tissue {len(t.polygon)} vertices (fixed edges {', '.join(map(str, t.fixed_edges))}), "
-        f"{len(scene.obstacles)} obstacle{'' if len(scene.obstacles) == 1 else 's'} ({', '.join(o.name for o in scene.obstacles) or 'none'}), "
-        f"target {len(scene.target.polygon)} vertices"
+    log.info(
+        "scene %r: tissue %d vertices (fixed edges %s), %d obstacle%s (%s), target %d vertices",
+        scene.name,
+        len(t.polygon),
+        ", ".join(map(str, t.fixed_edges)),
+        len(scene.obstacles),
+        "" if len(scene.obstacles) == 1 else "s",
+        ", ".join(o.name for o in scene.obstacles) or "none",
+        len(scene.target.polygon),
     )
     n = scene.needle
-    print(
-        f"entry ({n.entry[0]:.2f}, {n.entry[1]:.2f}) mm, heading {n.heading:.6g} rad ({math.degrees(n.heading):.4g} deg)"
+    log.info(
+        "entry (%.2f, %.2f) mm, heading %.6g rad (%.4g deg)",
+        n.entry[0],
+        n.entry[1],
+        n.heading,
+        math.degrees(n.heading),
     )
-    print(
-        f"tissue and needle properties are the default scene's (Young's modulus {scene.tissue.youngs_modulus:g} MPa, "
-        f"curvature radius {1 / n.max_curvature:.4g} mm, ...): edit {out.name} for your tissue"
+    log.info(
+        "tissue and needle properties are the default scene's (Young's modulus %g MPa, curvature radius "
+        "%.4g mm, ...): edit %s for your tissue",
+        scene.tissue.youngs_modulus,
+        1 / n.max_curvature,
+        out.name,
     )
     print(f"scene: {out}")
     print(f"figure: {figure}")
@@ -980,6 +1023,19 @@ def _aim_option(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _verbosity_options(p: argparse.ArgumentParser) -> None:
+    group = p.add_mutually_exclusive_group()
+    group.add_argument(
+        "-q",
+        "--quiet",
+        action="store_true",
+        help="only errors and the result lines: no progress messages, warnings or bars",
+    )
+    group.add_argument(
+        "-v", "--verbose", action="store_true", help="debug messages too (on stderr, with their logger)"
+    )
+
+
 #: The top-level help's account of the conventions every command follows.
 CONVENTIONS = """\
 conventions:
@@ -992,6 +1048,9 @@ conventions:
   --seed N --max-iterations N   reproducible plans: an iteration budget without --budget
                      does the same work on any machine
   run --config DIR/result.json  repeats a run (switches given replace the recorded ones)
+  output     the result lines on stdout; progress messages on stdout, warnings and errors on
+             stderr; -q/--quiet keeps only errors and the result lines, -v/--verbose adds
+             debug messages
 """
 
 
@@ -1002,6 +1061,7 @@ def build_parser(run_defaults: dict[str, Any] | None = None) -> argparse.Argumen
     common = _Parser(add_help=False)
     common.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     common.add_argument("--jobs", type=int, default=None, help="worker threads (default: all cores)")
+    _verbosity_options(common)
     parser = _Parser(
         prog="needle-plan",
         description=__doc__,
@@ -1180,6 +1240,7 @@ def build_parser(run_defaults: dict[str, Any] | None = None) -> argparse.Argumen
         default="scene.toml",
         help="scene file to write (.toml; the figure goes beside it as .png)",
     )
+    _verbosity_options(fl)
     fl.set_defaults(func=cmd_scene_from_labels, seed=None, jobs=None)
     return parser
 
@@ -1239,15 +1300,76 @@ def _check_options(args: argparse.Namespace) -> None:
             raise UserError(f"--{err}") from None
 
 
+class _Console(logging.StreamHandler):  # type: ignore[type-arg]
+    """A handler writing to ``sys.stdout`` or ``sys.stderr`` as it is when a record comes (a
+    redirection or a test's capture made after the handler)."""
+
+    def __init__(self, stream_name: str, levels: Any, formatter: logging.Formatter) -> None:
+        super().__init__()
+        self._stream_name = stream_name
+        self.addFilter(lambda record: levels(record.levelno))
+        self.setFormatter(formatter)
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.stream = getattr(sys, self._stream_name)
+        super().emit(record)
+
+
+class _Prefixed(logging.Formatter):
+    """``needle-plan: warning: message``; a debug record names its logger too."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        who = f"{record.name}: " if record.levelno < logging.INFO else ""
+        return f"needle-plan: {record.levelname.lower()}: {who}{record.getMessage()}"
+
+
+def _log_warning(message: Any, category: Any, filename: str, lineno: int, *_: Any, **__: Any) -> None:
+    """``warnings.showwarning`` under the command: a warning is a log record (``--quiet`` hides it)."""
+    log.warning("%s", message)
+
+
+@contextmanager
+def console_logging(quiet: bool = False, verbose: bool = False) -> Iterator[None]:
+    """Show the package's log records for the ``with`` block: INFO on stdout as plain lines, the other
+    levels on stderr prefixed ``needle-plan: LEVEL:``; warnings (:mod:`warnings`) logged too. The
+    level is INFO, ERROR with ``quiet``, DEBUG with ``verbose``. The package logger is as it was
+    afterwards."""
+    root = logging.getLogger("needle_py")
+    handlers = [
+        _Console("stdout", lambda n: n == logging.INFO, logging.Formatter("%(message)s")),
+        _Console("stderr", lambda n: n != logging.INFO, _Prefixed()),
+    ]
+    before = root.level, root.propagate
+    root.setLevel(logging.ERROR if quiet else logging.DEBUG if verbose else logging.INFO)
+    root.propagate = False  # shown here once, not again by an application's own root handlers
+    for h in handlers:
+        root.addHandler(h)
+    try:
+        with warnings.catch_warnings():
+            warnings.showwarning = _log_warning
+            yield
+    finally:
+        for h in handlers:
+            root.removeHandler(h)
+        root.setLevel(before[0])
+        root.propagate = before[1]
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     words = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(words)
+    with console_logging(args.quiet, args.verbose):
+        return _main(words, args)
+
+
+def _main(words: list[str], args: argparse.Namespace) -> int:
     rc = 1
     try:
         if getattr(args, "config", None) is not None:
             # Again, the recorded settings as run's defaults: the switches given replace them.
             args = build_parser(_config_defaults(args.config)).parse_args(words)
         args.command_line = ["needle-plan", *words]
+        log.debug("command line: %s", " ".join(args.command_line))
         _check_options(args)
         if args.jobs is not None:
             # Read by rayon when its pool starts, which is at the first parallel call below.
@@ -1255,11 +1377,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         rc = args.func(args)
         return rc
     except (UserError, ValueError, FileNotFoundError) as err:
-        print(f"needle-plan: error: {err}", file=sys.stderr)
+        log.error("%s", err)
         rc = 2
         return rc
     except KeyboardInterrupt:
-        print("needle-plan: interrupted", file=sys.stderr)
+        print("needle-plan: interrupted", file=sys.stderr)  # not an error of the command's
         rc = 130
         return rc
     finally:

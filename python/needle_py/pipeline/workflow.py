@@ -3,11 +3,13 @@ its probability of success without sampling, choose the best, validate by closed
 
 ``plan_under_uncertainty(scene_or_system, ...)`` (a needle Scene, or any System of model §12) returns a
 :class:`~needle_py.pipeline.results.PipelineResult`; :func:`needle_py.output.report.save_pipeline_result` writes ``report.md``, ``result.json``, ``plans.npz`` and
-the figures. Every phase is timed; long phases show progress bars.
+the figures. Every phase is timed; long phases show progress bars. What a run does is logged to this
+module's logger: at INFO with ``progress`` (the command line shows it), at DEBUG without.
 """
 
 from __future__ import annotations
 
+import logging
 import time
 import warnings
 from collections.abc import Sequence
@@ -40,6 +42,13 @@ from .settings import (
     SystemPipelineSettings,
     foreign_field,
 )
+
+log = logging.getLogger(__name__)
+
+
+def _progress_level(progress: bool) -> int:
+    """The level of a run's progress messages: INFO when progress is shown, else DEBUG."""
+    return logging.INFO if progress else logging.DEBUG
 
 
 def assess_plan(
@@ -200,12 +209,14 @@ def _plan_system_under_uncertainty(
     sensor = _system_sensor(system, s.sensor)
     t_start = time.perf_counter()
     assert s.planner is not None  # resolved by SystemPipelineSettings
-    if s.progress:
-        wall = "" if s.time_budget_s is None else f", {s.time_budget_s:g} s"
-        print(
-            f"planning {s.n_candidates} candidates in {type(system).__name__} "
-            f"(budget {s.planner.max_iterations} expansions{wall})"
-        )
+    log.log(
+        _progress_level(s.progress),
+        "planning %d candidates in %s (budget %d expansions%s)",
+        s.n_candidates,
+        type(system).__name__,
+        s.planner.max_iterations,
+        "" if s.time_budget_s is None else f", {s.time_budget_s:g} s",
+    )
     planning = plan_system(system, s.planner, s.seed)
     t_planning = time.perf_counter() - t_start
     result = evaluate_plans(
@@ -338,11 +349,11 @@ def evaluate_plans(
         # estimate chooses).
         order = [i for i in [chosen, *by_estimate] if i is not None]
         order = list(dict.fromkeys(order))[:validate_top]
-        if progress:
-            print(
-                "validating "
-                + ", ".join(f"candidate #{i} (estimate {candidates[i].probability:.3f})" for i in order)
-            )
+        log.log(
+            _progress_level(progress),
+            "validating %s",
+            ", ".join(f"candidate #{i} (estimate {candidates[i].probability:.3f})" for i in order),
+        )
         backend = {"solver": solver} if needle else {"chunk": SYSTEM_CHUNK}
         requests = [
             MonteCarloRequest(
@@ -376,8 +387,9 @@ def _certify_candidates(
     assert settings.certify is not None
     for i in order:
         c = candidates[i]
-        if settings.progress:
-            print(f"certifying candidate #{i} (estimate {c.probability:.3f})")
+        log.log(
+            _progress_level(settings.progress), "certifying candidate #%d (estimate %.3f)", i, c.probability
+        )
         candidates[i] = replace(c, certificate=certify(sim, c.plan, c.controller, settings.certify, executor))
 
 

@@ -16,6 +16,7 @@ simulator and :class:`PlannerSettings` and solves it.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import time
 from collections.abc import Sequence
@@ -37,6 +38,8 @@ from .._util.sealed import Sealed, sealed, unsealed
 from ..contract import check_system, checked_outcome, checked_reduced, checked_step, checked_vector
 from ..tissue.scene import Scene
 from ..tissue.simulator import Simulator, State
+
+log = logging.getLogger(__name__)
 
 Status = Literal["found", "partial", "no_plan"]
 
@@ -402,6 +405,15 @@ class RrtPlanner:
             status, message = "partial", f"budget spent: found {len(plans)} of {s.n_plans} distinct plans"
         else:
             status, message = "no_plan", "no plan found within the budget"
+        log.debug(
+            "RRT, seed %d: %s after %d expansions in %.2f s (%d nodes in %d trees)",
+            seed,
+            message,
+            search.iterations,
+            elapsed,
+            search.tree_size,
+            search.trees,
+        )
         return PlanningResult(
             plans,
             status,

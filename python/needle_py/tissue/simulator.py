@@ -7,6 +7,7 @@ inputs and names things. States are immutable, picklable Rust objects.
 from __future__ import annotations
 
 import hashlib
+import logging
 import threading
 import warnings
 from collections.abc import Mapping, Sequence
@@ -23,6 +24,8 @@ from .._util.choices import NOISE_MODELS, SENSORS, Sensor, check_choice
 from .._util.startup import check_thread_count
 from .anatomy import TissueMesh, orient_triangles, read_mesh
 from .scene import Scene
+
+log = logging.getLogger(__name__)
 
 State = _core.State
 
@@ -78,6 +81,13 @@ class Simulator:
         self._core = _core.Simulator(scene, rigid=bool(rigid), mesh=self._mesh_arrays(mesh))
         self._bands: dict[tuple[str, float], Any] = {}
         self._given_mesh = mesh is not None
+        log.debug(
+            "simulator of scene %r: %d nodes, %d triangles%s",
+            scene.name,
+            len(self.nodes),
+            len(self.triangles),
+            ", rigid" if self.rigid else "",
+        )
 
     def __reduce__(
         self,

@@ -19,6 +19,7 @@ noise of run i of that sensor's closed loop with the same seed (common random nu
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Sequence
 from concurrent.futures import Executor
@@ -46,6 +47,8 @@ from ..contract import (
 from ..estimation.controller import PlanController, plan_id
 from ..planning.planner import Plan
 from ..tissue.simulator import DEFAULT_BAND_WIDTH, Simulator, State
+
+log = logging.getLogger(__name__)
 
 #: How the runs draw the persistent parameters (model §8).
 Mode = NoiseModel
@@ -484,6 +487,13 @@ def monte_carlo_many(
             raise ValueError(f"requests: expected MonteCarloRequest items, got {type(r).__name__}")
     chunks = [chunks_of(r) for r in requests]
     tasks = [c for cs in chunks for c in cs]
+    log.debug(
+        "Monte Carlo: %d plans, %d runs in %d tasks on %s",
+        len(requests),
+        sum(int(r.n_runs) for r in requests),
+        len(tasks),
+        "this process" if executor is None else type(executor).__name__,
+    )
     with progress_bar(sum(int(r.n_runs) for r in requests), "Monte Carlo", "run", progress) as bar:
         parts = run_tasks(run_chunk, tasks, executor, on_done=lambda i, _: bar.update(tasks[i].n_runs))
     out, at = [], 0
