@@ -518,6 +518,34 @@ def test_a_gmsh_file_loads_with_its_groups(tmp_path) -> None:
     assert np.allclose(sim.nodes[sim.fixed_nodes][:, 0], 50.0)
 
 
+def _reorientation_warnings(caught: list[warnings.WarningMessage]) -> list[str]:
+    return [str(w.message) for w in caught if "clockwise triangles" in str(w.message)]
+
+
+def test_a_mesh_files_reorientation_is_reported_once(tmp_path) -> None:
+    """Reading a mesh file, making a scene on it and simulators of that scene (which read its
+    ``tissue.mesh`` again) report the reoriented triangles once, even with every warning shown; the
+    file rewritten is reported again."""
+    path = tmp_path / "slab.msh"
+    flipped = _write_gmsh(path)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        mesh = read_mesh(path, obstacles=["vessel"], target="tumour")
+        scene = Scene.from_mesh(mesh, entry=(0.0, 20.0), heading=0.0)
+        Simulator(scene)
+        Simulator(scene, rigid=True)
+        Simulator(Scene.from_toml(scene.to_toml(tmp_path / "slab.toml")))
+    assert _reorientation_warnings(caught) == [
+        f"mesh: reoriented {flipped} clockwise triangles of 1000 in slab.msh"
+    ]
+    path.unlink()
+    _write_gmsh(path, extra_node=False)  # another file under the same name
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        Simulator(scene)
+    assert len(_reorientation_warnings(caught)) == 1
+
+
 @pytest.mark.parametrize(
     ("kind", "message"),
     [

@@ -734,14 +734,31 @@ class TissueMesh(Sealed):
 _TAG_KEYS = ("gmsh:physical", "CellEntityIds", "medit:ref", "gmsh:geometrical")
 
 
+#: Mesh files whose reoriented triangles were reported in this process, as (resolved path, size,
+#: modification time): a file is reported once however often it is read, and again when rewritten.
+_REORIENTATION_REPORTED: set[tuple[str, int, int]] = set()
+
+
+def _first_report(path: Path) -> bool:
+    """True the first time the reorientation of ``path``, as the file is now, is reported."""
+    stat = path.stat()
+    key = (str(path.resolve()), stat.st_size, stat.st_mtime_ns)
+    if key in _REORIENTATION_REPORTED:
+        return False
+    _REORIENTATION_REPORTED.add(key)
+    return True
+
+
 def read_mesh(
     path: str | Path, obstacles: Sequence[str | int] | None = None, target: str | int | None = None
 ) -> TissueMesh:
     """Read a 2-D triangle mesh with meshio (gmsh ``.msh``, ``.vtk``, ``.vtu``, ...).
 
     Triangles are kept and other cells of lower dimension (lines, vertices: gmsh's boundary groups)
-    ignored; clockwise triangles are reoriented, with a warning saying how many; nodes of no triangle are
-    dropped. Points may be 3-D if every z is 0.
+    ignored; clockwise triangles are reoriented, with a warning saying how many the first time the file
+    is read in the process (the simulator reads a scene's ``tissue.mesh`` again after
+    :meth:`~needle_py.tissue.scene.Scene.from_mesh` has read it); nodes of no triangle are dropped.
+    Points may be 3-D if every z is 0.
 
     Parameters
     ----------
@@ -786,7 +803,7 @@ def read_mesh(
             f"mesh: {path.name} has {len(nodes):,} nodes (limit {_core.MAX_NODES:,}, _core.MAX_NODES)"
         )
     triangles, reoriented = orient_triangles(nodes, renumber[triangles])
-    if reoriented:
+    if reoriented and _first_report(path):
         warnings.warn(
             f"mesh: reoriented {reoriented} clockwise triangles of {len(triangles)} in {path.name}",
             stacklevel=2,
