@@ -650,6 +650,32 @@ def test_from_labels_heading_is_radians_or_explicitly_degrees(tmp_path, capsys) 
     )
 
 
+def test_from_labels_figure_of_a_nifti_names_its_scanner_axes(tmp_path, capsys, monkeypatch) -> None:
+    """An axial slice's figure labels its axes R and A (mm), the RAS+ axes its scene coordinates are,
+    not the tissue frame; a .npy image, without orientation, keeps x and y."""
+    from needle_py.output import plots
+
+    labels: list[tuple[str, str]] = []
+    real = plots._save
+
+    def keep(fig, path):
+        labels.append((fig.axes[0].get_xlabel(), fig.axes[0].get_ylabel()))
+        return real(fig, path)
+
+    monkeypatch.setattr(plots, "_save", keep)
+    path = tmp_path / "labels.nii.gz"
+    nib.save(nib.Nifti1Image(_volume(), AFFINE), path)
+    nifti = ["scene", "from-labels", str(path), "--slice", "k:3", "--tissue", "1", "--obstacle", "2=vessel"]
+    assert (
+        main([*nifti, "--target", "3", "--entry=-20.2,0", "--heading", "0", "-o", str(tmp_path / "s.toml")])
+        == 0
+    )
+    assert main(_from_labels_args(_labels_file(tmp_path), tmp_path / "n.toml")) == 0
+    (rx, ay), (x, y) = labels
+    assert rx.startswith("R (mm") and ay.startswith("A (mm") and "tissue frame" not in rx + ay
+    assert x.startswith("x (mm") and y.startswith("y (mm")
+
+
 def test_from_labels_on_a_nifti_in_a_fresh_process(tmp_path) -> None:
     """The installed command on a NIfTI slice, outside the source tree."""
     path = tmp_path / "labels.nii.gz"

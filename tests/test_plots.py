@@ -338,3 +338,131 @@ def test_estimate_vs_mc_names_the_methods_as_the_report_and_says_when_all_sit_at
     assert any(t.startswith("Boole (") for t in legend) and any(t.startswith("LQG-MP (") for t in legend)
     assert not any(t.startswith(("boole", "lqgmp")) for t in legend)
     assert note and "every one of the 3 validated plans sits at (1, 1)" in note[0] and none == []
+
+
+# --- what the figures show: their artists, not their pixels ----------------------------------------
+
+
+def _snapshot(fig: Figure) -> list[dict]:
+    """Per axes of ``fig``: its texts (annotations too) with their drawing order, its lines, its
+    collections, axis labels and legend entries, read before the figure is cleared."""
+    out = []
+    for ax in fig.axes:
+        legend = ax.get_legend()
+        out.append(
+            {
+                "texts": [(t.get_text(), t.get_zorder()) for t in ax.texts],
+                "arrows": [t for t in ax.texts if getattr(t, "arrow_patch", None) is not None],
+                "lines": [(ln.get_label(), ln.get_marker(), ln.get_zorder()) for ln in ax.lines],
+                "collections": list(ax.collections),
+                "xlabel": ax.get_xlabel(),
+                "ylabel": ax.get_ylabel(),
+                "legend": [] if legend is None else [t.get_text() for t in legend.get_texts()],
+            }
+        )
+    return out
+
+
+@pytest.fixture
+def drawn(monkeypatch) -> list[list[dict]]:
+    """The :func:`_snapshot` of every figure saved in the test, in order."""
+    figures: list[list[dict]] = []
+    real = plots._save
+
+    def keep(fig, path):
+        figures.append(_snapshot(fig))
+        return real(fig, path)
+
+    monkeypatch.setattr(plots, "_save", keep)
+    return figures
+
+
+def _names_above_the_paths(ax: dict, scene) -> None:
+    names = {text: z for text, z in ax["texts"]}
+    drawn_under = max(z for label, _, z in ax["lines"])
+    for obstacle in scene.obstacles:
+        assert obstacle.name in names, (obstacle.name, names)
+        assert names[obstacle.name] > drawn_under, (obstacle.name, names[obstacle.name], drawn_under)
+
+
+def test_obstacle_names_lie_above_the_paths(
+    sim, scene, candidates, plan, tip_covs, trajectories, drawn, tmp_path
+):
+    plots.save_candidates_figure(tmp_path / "c.png", sim, candidates, np.linspace(0, 1, len(candidates)), 0)
+    plots.save_uncertainty_figure(tmp_path / "u.png", sim, plan.path, tip_covs, trajectories)
+    (candidates_ax, _colorbar), (overview, _zoom, _side) = drawn
+    _names_above_the_paths(candidates_ax, scene)
+    _names_above_the_paths(overview, scene)
+    assert max(z for _, z in overview["texts"]) > max(c.get_zorder() for c in overview["collections"])
+
+
+def test_a_2d_two_sigma_ellipse_holds_86_percent(sim, plan, tip_covs, drawn, tmp_path) -> None:
+    """The mass is the chi-squared law with 2 degrees of freedom (scipy) at k², and the figure says it:
+    on the overview, in its legend and a note, and in the zoom's title; the ellipses' edges are opaque,
+    so that the overview's few-pixel ellipses show."""
+    from matplotlib.collections import EllipseCollection
+    from scipy.stats import chi2
+
+    for k in (1.0, 2.0, 3.0):
+        assert plots.gaussian_ellipse_mass(k) == pytest.approx(chi2.cdf(k**2, 2), rel=1e-12)
+    assert (
+        plots.gaussian_ellipse_mass(2.0) == pytest.approx(1 - np.exp(-2.0))
+        and round(plots.gaussian_ellipse_mass(2.0), 4) == 0.8647
+    )
+    plots.save_uncertainty_figure(tmp_path / "u.png", sim, plan.path, tip_covs)
+    ((overview, zoom, _side),) = drawn
+    assert any("2σ tip ellipses" in t and "86% of the mass" in t for t in overview["legend"])
+    assert any("2σ ellipse of a 2-D Gaussian holds" in t and "86.5%" in t for t, _ in overview["texts"])
+    ellipses = [c for c in overview["collections"] if isinstance(c, EllipseCollection)]
+    assert len(ellipses) == 1 and np.all(ellipses[0].get_edgecolor()[:, 3] == 1.0)
+    assert np.all(ellipses[0].get_facecolor()[:, 3] < 0.5)  # the path and runs show through
+
+
+def test_scene_png_names_obstacles_and_target_and_marks_the_entry(sim, scene, plan, drawn, tmp_path):
+    state = plan.states[-1]
+    plots.save_deformed_figure(tmp_path / "scene.png", sim, state)
+    ((ax, _colorbar),) = drawn
+    texts = [t for t, _ in ax["texts"]]
+    assert {o.name for o in scene.obstacles} | {"target"} <= set(texts), texts
+    assert ("entry", "o", 5) in ax["lines"] and "entry" in ax["legend"]
+    # Two arrows: the initial heading from the (moved) entry, the tip's heading.
+    entry = sim.world_points(state, np.asarray(scene.needle.entry)[None])[0]
+    tails = [np.asarray(a.xyann, float) for a in ax["arrows"]]  # an arrow runs from xytext to xy
+    directions = [np.asarray(a.xy, float) - tail for a, tail in zip(ax["arrows"], tails, strict=True)]
+    assert len(ax["arrows"]) == 2
+    heading = np.array([np.cos(scene.needle.heading), np.sin(scene.needle.heading)])
+    assert any(
+        np.allclose(t, entry) and np.allclose(d / np.hypot(*d), heading)
+        for t, d in zip(tails, directions, strict=True)
+    ), (tails, directions)
+
+
+@pytest.mark.parametrize(
+    "axes, xlabel, ylabel",
+    [
+        (("x", "y"), "R (mm", "A (mm"),
+        (("x", "z"), "R (mm", "S (mm"),
+        (("y", "z"), "A (mm", "S (mm"),
+        (None, "x (mm, tissue frame)", "y (mm, tissue frame)"),
+    ],
+)
+def test_a_label_figure_names_the_scanner_axes_it_shows(axes, xlabel, ylabel, drawn, tmp_path) -> None:
+    from needle_py import Scene
+
+    scene = Scene.builtin("small")
+    labels = np.zeros((50, 40), dtype=np.int64)
+    plots.save_labels_figure(tmp_path / "l.png", labels, (1.0, 1.0), (0.0, 0.0), scene, axes=axes)
+    ((ax, _bar),) = drawn
+    assert ax["xlabel"].startswith(xlabel) and ax["ylabel"].startswith(ylabel), (ax["xlabel"], ax["ylabel"])
+    assert axes is None or "tissue frame" not in ax["xlabel"] + ax["ylabel"]
+
+
+def test_a_label_figure_refuses_axes_that_are_not_ras(tmp_path) -> None:
+    from needle_py import Scene
+
+    for bad in (("x",), ("x", "x"), ("i", "j")):
+        with pytest.raises(ValueError, match="axes: expected two of"):
+            plots.save_labels_figure(
+                tmp_path / "l.png", np.zeros((5, 4), int), (1, 1), (0, 0), Scene.builtin("small"), axes=bad
+            )
+    assert_nothing_written(tmp_path)

@@ -737,8 +737,8 @@ def _obstacle_labels(items: list[str]) -> dict[int, str]:
     return obstacles
 
 
-def _nifti_labels(source: Path, args: argparse.Namespace) -> tuple[Any, Any, Any]:
-    """The labels, spacing and origin of ``--slice AXIS:INDEX`` of a NIfTI volume."""
+def _nifti_labels(source: Path, args: argparse.Namespace) -> tuple[Any, Any, Any, tuple[str, str]]:
+    """The labels, spacing, origin and world (RAS+) axes of ``--slice AXIS:INDEX`` of a NIfTI volume."""
     from ..tissue.anatomy import load_label_slice
 
     if args.slice is None:
@@ -749,11 +749,11 @@ def _nifti_labels(source: Path, args: argparse.Namespace) -> tuple[Any, Any, Any
     if not sep:
         raise UserError(f"--slice: expected AXIS:INDEX (e.g. k:12), got {args.slice!r}")
     image = load_label_slice(source, axis, _label_option(index, "--slice"))
-    return image.labels, image.spacing, image.origin
+    return image.labels, image.spacing, image.origin, image.axes
 
 
-def _npy_labels(source: Path, args: argparse.Namespace) -> tuple[Any, Any, Any]:
-    """The labels of a 2-D ``.npy`` label image, with ``--spacing`` and ``--origin``."""
+def _npy_labels(source: Path, args: argparse.Namespace) -> tuple[Any, Any, Any, None]:
+    """The labels of a 2-D ``.npy`` label image, with ``--spacing`` and ``--origin`` (and no world axes)."""
     if args.slice is not None:
         raise UserError("--slice: a .npy file is one 2-D label image")
     if args.spacing is None:
@@ -777,7 +777,7 @@ def _npy_labels(source: Path, args: argparse.Namespace) -> tuple[Any, Any, Any]:
         else _numbers(args.spacing, "--spacing", 1) * 2
     )
     origin = _numbers(args.origin, "--origin", 2) if args.origin is not None else (0.0, 0.0)
-    return labels, spacing, origin
+    return labels, spacing, origin, None
 
 
 def cmd_scene_from_labels(args: argparse.Namespace) -> int:
@@ -799,7 +799,7 @@ def cmd_scene_from_labels(args: argparse.Namespace) -> int:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             reader = _nifti_labels if kind == "nifti" else _npy_labels
-            labels, spacing, origin = reader(source, args)
+            labels, spacing, origin, axes = reader(source, args)
             scene = Scene.from_labels(
                 labels,
                 spacing,
@@ -823,7 +823,7 @@ def cmd_scene_from_labels(args: argparse.Namespace) -> int:
     for w in caught:
         log.warning("%s", w.message)
     try:
-        save_labels_figure(figure, labels, spacing, origin, scene)
+        save_labels_figure(figure, labels, spacing, origin, scene, axes=axes)
         scene.to_toml(out, _DEFAULTS_COPIED)
     except OSError as err:
         raise UserError(f"--output: cannot write {args.output}: {err.strerror or err}") from None

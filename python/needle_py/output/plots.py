@@ -10,6 +10,7 @@ the tissue (material) frame, where the anatomy stands still; the world figures s
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -76,6 +77,52 @@ def _target_outline(scene: Scene) -> NDArray[np.float64]:
 def _obstacle_label(obstacle: Any) -> str:
     kind = getattr(obstacle, "kind", None)  # scenes may tag obstacles with a kind (vessel, bone, ...)
     return f"{obstacle.name} ({kind})" if kind and kind != obstacle.name else obstacle.name
+
+
+#: Drawing order of the names of obstacles and target: above the tip paths, ellipses and runs (4 to 7),
+#: so that no path hides a name.
+NAME_ZORDER = 8
+
+
+def _name_below(ax: Axes, polygon: NDArray[np.float64], text: str, color: str) -> None:
+    """``text`` centred under ``polygon``, above everything drawn on the scene, in a white halo that
+    keeps it legible over a path without hiding the path as a box would."""
+    from matplotlib.patheffects import withStroke
+
+    ax.annotate(
+        text,
+        (polygon[:, 0].mean(), polygon[:, 1].min()),
+        xytext=(0, -2),
+        textcoords="offset points",
+        ha="center",
+        va="top",
+        fontsize=8,
+        color=color,
+        zorder=NAME_ZORDER,
+        path_effects=[withStroke(linewidth=2.5, foreground="white")],
+    )
+
+
+def _draw_entry(ax: Axes, entry: NDArray[np.float64], heading: float, length: float) -> None:
+    """The needle's entry point and, ``length`` mm long, its initial heading."""
+    ax.plot(*entry, marker="o", ms=4, color=NEEDLE_COLOR, ls="none", zorder=5, label="entry")
+    ax.annotate(
+        "",
+        xy=entry + length * np.array([np.cos(heading), np.sin(heading)]),
+        xytext=(float(entry[0]), float(entry[1])),
+        arrowprops={"arrowstyle": "->", "color": NEEDLE_COLOR, "lw": 1.2},
+        zorder=5,
+    )
+
+
+#: The world (RAS+) axis a label slice's scene axis runs along, by its name in LabelSlice.axes.
+RAS_AXES = {"x": "R", "y": "A", "z": "S"}
+
+
+def gaussian_ellipse_mass(k_sigma: float) -> float:
+    """Probability mass of a 2-D Gaussian inside its ``k_sigma`` ellipse: 1 − exp(−k²/2) (the
+    chi-squared law with 2 degrees of freedom), 0.8647 for 2σ, not the 0.954 of a 1-D ±2σ interval."""
+    return float(-np.expm1(-0.5 * k_sigma**2))
 
 
 # --- input checks -------------------------------------------------------------------------------------
@@ -185,19 +232,7 @@ def draw_scene(ax: Axes, scene: Scene, *, names: bool = True, alpha: float = 0.3
         )
         ax.plot(*np.vstack([p, p[:1]]).T, color=OBSTACLE_COLOR, lw=0.8, zorder=3)
         if names:
-            # Below the polygon, so that paths crossing the middle do not hide the name.
-            ax.annotate(
-                _obstacle_label(obstacle),
-                (p[:, 0].mean(), p[:, 1].min()),
-                xytext=(0, -2),
-                textcoords="offset points",
-                ha="center",
-                va="top",
-                fontsize=8,
-                color="darkred",
-                zorder=3.5,
-                bbox=_LABEL_BOX,
-            )
+            _name_below(ax, p, _obstacle_label(obstacle), "darkred")
     ax.fill(
         *_target_outline(scene).T,
         color=TARGET_COLOR,
@@ -208,16 +243,24 @@ def draw_scene(ax: Axes, scene: Scene, *, names: bool = True, alpha: float = 0.3
         label="target",
     )
     needle = scene.needle
-    ax.plot(*needle.entry, marker="o", ms=4, color=NEEDLE_COLOR, ls="none", zorder=5, label="entry")
+    _draw_entry(ax, np.asarray(needle.entry), needle.heading, _arrow_length(scene))
     ax.set_aspect("equal")
     ax.set_xlabel("x (mm, tissue frame)")
     ax.set_ylabel("y (mm, tissue frame)")
     _scene_limits(ax, scene)
 
 
-def draw_world(ax: Axes, sim: Simulator, state: State, *, show_reference: bool = True) -> None:
+def _arrow_length(scene: Scene) -> float:
+    """Length of a heading arrow, mm: 6% of the tissue's larger side."""
+    return 0.06 * float(np.ptp(np.asarray(scene.tissue.polygon), axis=0).max())
+
+
+def draw_world(
+    ax: Axes, sim: Simulator, state: State, *, show_reference: bool = True, names: bool = True
+) -> None:
     """Draw the tissue as imaging sees it at ``state``: deformed mesh, obstacles and target moved
-    with the tissue, the needle, and (dashed) where the anatomy was at rest."""
+    with the tissue (named unless ``names`` is False), the needle's entry and initial heading, the
+    needle with its tip's heading, and (dashed) where the anatomy was at rest."""
     scene = sim.scene
     world = sim.deformed_nodes(state)
     ax.triplot(world[:, 0], world[:, 1], sim.triangles, color="0.75", lw=0.3, zorder=1)
@@ -229,17 +272,19 @@ def draw_world(ax: Axes, sim: Simulator, state: State, *, show_reference: bool =
         ring = _densify(np.asarray(obstacle.polygon))
         if show_reference:
             ax.plot(*ring.T, color=OBSTACLE_COLOR, lw=0.8, ls="--", alpha=0.6, zorder=3)
-        ax.fill(
-            *sim.world_points(state, ring).T,
-            color=OBSTACLE_COLOR,
-            alpha=0.45,
-            zorder=3,
-            label="obstacles" if i == 0 else None,
-        )
+        moved = sim.world_points(state, ring)
+        ax.fill(*moved.T, color=OBSTACLE_COLOR, alpha=0.45, zorder=3, label="obstacles" if i == 0 else None)
+        if names:
+            _name_below(ax, moved, _obstacle_label(obstacle), "darkred")
     ring = _target_outline(scene)
     if show_reference:
         ax.plot(*ring.T, color=TARGET_COLOR, lw=0.8, ls="--", alpha=0.7, zorder=3, label="at rest")
-    ax.fill(*sim.world_points(state, ring).T, color=TARGET_COLOR, alpha=0.7, zorder=3, label="target")
+    moved = sim.world_points(state, ring)
+    ax.fill(*moved.T, color=TARGET_COLOR, alpha=0.7, zorder=3, label="target")
+    if names:
+        _name_below(ax, moved, "target", "darkgreen")
+    entry = sim.world_points(state, np.asarray(scene.needle.entry)[None])[0]
+    _draw_entry(ax, entry, scene.needle.heading, _arrow_length(scene))
     shaft = state.shaft_world()
     ax.plot(*shaft.T, color=NEEDLE_COLOR, lw=1.8, zorder=4, label="needle")
     pose = state.tip_pose
@@ -469,8 +514,11 @@ def save_uncertainty_figure(
     half = max(4.0, 0.5 * float((hi - lo).max()) + 1.5)
     window = (0.5 * (lo + hi) - half, 0.5 * (lo + hi) + half)
 
+    mass = gaussian_ellipse_mass(k_sigma)
+
     def draw_paths(ax: Axes) -> None:
         from matplotlib.collections import EllipseCollection
+        from matplotlib.colors import to_rgba
 
         if runs is not None:
             for i, run in enumerate(runs):
@@ -482,6 +530,7 @@ def save_uncertainty_figure(
                     zorder=4,
                     label=f"Monte Carlo ({len(runs)} runs)" if i == 0 else None,
                 )
+        # Opaque edges over a light fill: on the overview an ellipse is a few pixels across.
         ax.add_collection(
             EllipseCollection(
                 widths,
@@ -490,14 +539,20 @@ def save_uncertainty_figure(
                 units="xy",
                 offsets=nominal,
                 offset_transform=ax.transData,
-                facecolors="tab:orange",
+                facecolors=to_rgba("tab:orange", 0.3),
                 edgecolors="darkorange",
-                alpha=0.3,
-                lw=0.6,
+                lw=0.9,
                 zorder=5,
             )
         )
-        ax.plot([], [], color="tab:orange", lw=6, alpha=0.5, label=f"{k_sigma:g}σ tip ellipses (a priori)")
+        ax.plot(
+            [],
+            [],
+            color="tab:orange",
+            lw=6,
+            alpha=0.5,
+            label=f"{k_sigma:g}σ tip ellipses (a priori, {mass:.0%} of the mass)",
+        )
         ax.plot(*nominal.T, color=NEEDLE_COLOR, lw=1.2, marker=".", ms=3, zorder=6, label="nominal tip path")
 
     def draw(fig: Figure, axes: Any) -> None:
@@ -508,6 +563,18 @@ def save_uncertainty_figure(
         draw_paths(ax)
         ax.add_patch(Rectangle(window[0], 2 * half, 2 * half, fill=False, ec="0.2", lw=0.8, ls=":", zorder=7))
         ax.legend(loc="upper left", fontsize=7, framealpha=0.9)
+        ax.text(
+            0.98,
+            0.02,
+            f"a {k_sigma:g}σ ellipse of a 2-D Gaussian holds 1 − e^(−{k_sigma**2 / 2:g}) = {mass:.1%} "
+            f"of its mass\n(a 1-D ±{k_sigma:g}σ interval: {math.erf(k_sigma / math.sqrt(2)):.1%})",
+            transform=ax.transAxes,
+            ha="right",
+            va="bottom",
+            fontsize=7,
+            bbox=_LABEL_BOX,
+            zorder=NAME_ZORDER,
+        )
         ax.set_title("tip paths over the scene (tissue frame)", fontsize=10)
 
         draw_scene(zoom, scene, names=False, alpha=0.3)
@@ -515,7 +582,7 @@ def save_uncertainty_figure(
         zoom.set_xlim(window[0][0], window[1][0])
         zoom.set_ylim(window[0][1], window[1][1])
         zoom.set_ylabel("")
-        zoom.set_title(f"near the end (dotted square), {k_sigma:g}σ ellipses", fontsize=10)
+        zoom.set_title(f"near the end (dotted square), {k_sigma:g}σ ellipses ({mass:.0%})", fontsize=10)
 
         band = k_sigma * sigma_across
         side.fill_between(
@@ -819,6 +886,7 @@ def save_labels_figure(
     origin: Any,
     scene: Scene,
     title: str = "",
+    axes: Sequence[str] | None = None,
 ) -> Path:
     """Write a PNG of a scene's outlines (:func:`draw_scene`) over the label image it was made from.
 
@@ -833,8 +901,15 @@ def save_labels_figure(
     origin : (2,)
         Centre of pixel ``[0, 0]``, mm.
     scene : Scene
+    title : str
+    axes : (str, str), optional
+        The world (NIfTI RAS+) axes image x and y run along, ``"x"``, ``"y"`` or ``"z"``
+        (:attr:`~needle_py.tissue.anatomy.LabelSlice.axes`): the figure's axes are then labelled
+        R, A or S (mm). None: an image without orientation, whose axes are the scene's x and y.
     """
     image = np.asarray(labels)
+    if axes is not None and (len(axes) != 2 or not set(axes) <= set(RAS_AXES) or axes[0] == axes[1]):
+        raise ValueError(f"axes: expected two of 'x', 'y', 'z' (LabelSlice.axes), got {axes!r}")
     if image.ndim != 2 or image.dtype.kind not in "iub":
         raise ValueError(
             f"labels: expected a 2-D integer image, got shape {image.shape}, dtype {image.dtype}"
@@ -862,6 +937,10 @@ def save_labels_figure(
         draw_scene(ax, scene)
         ax.set_xlim(lo[0], hi[0])
         ax.set_ylim(lo[1], hi[1])
+        if axes is not None:
+            # A slice's scene coordinates are its world coordinates (load_label_slice).
+            ax.set_xlabel(f"{RAS_AXES[axes[0]]} (mm, scanner RAS+ {axes[0]})")
+            ax.set_ylabel(f"{RAS_AXES[axes[1]]} (mm, scanner RAS+ {axes[1]})")
         bar = fig.colorbar(shown, ax=ax, shrink=0.8, ticks=np.arange(len(values)), label="label")
         bar.ax.set_yticklabels([str(v) for v in values])
         ax.set_title(title or f"{scene.name}: outlines over the labels", fontsize=10)
