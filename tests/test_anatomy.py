@@ -518,6 +518,34 @@ def test_a_gmsh_file_loads_with_its_groups(tmp_path) -> None:
     assert np.allclose(sim.nodes[sim.fixed_nodes][:, 0], 50.0)
 
 
+def _reorientation_warnings(caught: list[warnings.WarningMessage]) -> list[str]:
+    return [str(w.message) for w in caught if "clockwise triangles" in str(w.message)]
+
+
+def test_a_mesh_files_reorientation_is_reported_once(tmp_path) -> None:
+    """Reading a mesh file, making a scene on it and simulators of that scene (which read its
+    ``tissue.mesh`` again) report the reoriented triangles once, even with every warning shown; the
+    file rewritten is reported again."""
+    path = tmp_path / "slab.msh"
+    flipped = _write_gmsh(path)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        mesh = read_mesh(path, obstacles=["vessel"], target="tumour")
+        scene = Scene.from_mesh(mesh, entry=(0.0, 20.0), heading=0.0)
+        Simulator(scene)
+        Simulator(scene, rigid=True)
+        Simulator(Scene.from_toml(scene.to_toml(tmp_path / "slab.toml")))
+    assert _reorientation_warnings(caught) == [
+        f"mesh: reoriented {flipped} clockwise triangles of 1000 in slab.msh"
+    ]
+    path.unlink()
+    _write_gmsh(path, extra_node=False)  # another file under the same name
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        Simulator(scene)
+    assert len(_reorientation_warnings(caught)) == 1
+
+
 @pytest.mark.parametrize(
     ("kind", "message"),
     [
@@ -620,6 +648,32 @@ def test_from_labels_heading_is_radians_or_explicitly_degrees(tmp_path, capsys) 
         "--heading: must be within [-π, π], headings are in radians (got 90; if 90 is degrees, that is 1.5708 rad)"
         in err
     )
+
+
+def test_from_labels_figure_of_a_nifti_names_its_scanner_axes(tmp_path, capsys, monkeypatch) -> None:
+    """An axial slice's figure labels its axes R and A (mm), the RAS+ axes its scene coordinates are,
+    not the tissue frame; a .npy image, without orientation, keeps x and y."""
+    from needle_py.output import plots
+
+    labels: list[tuple[str, str]] = []
+    real = plots._save
+
+    def keep(fig, path):
+        labels.append((fig.axes[0].get_xlabel(), fig.axes[0].get_ylabel()))
+        return real(fig, path)
+
+    monkeypatch.setattr(plots, "_save", keep)
+    path = tmp_path / "labels.nii.gz"
+    nib.save(nib.Nifti1Image(_volume(), AFFINE), path)
+    nifti = ["scene", "from-labels", str(path), "--slice", "k:3", "--tissue", "1", "--obstacle", "2=vessel"]
+    assert (
+        main([*nifti, "--target", "3", "--entry=-20.2,0", "--heading", "0", "-o", str(tmp_path / "s.toml")])
+        == 0
+    )
+    assert main(_from_labels_args(_labels_file(tmp_path), tmp_path / "n.toml")) == 0
+    (rx, ay), (x, y) = labels
+    assert rx.startswith("R (mm") and ay.startswith("A (mm") and "tissue frame" not in rx + ay
+    assert x.startswith("x (mm") and y.startswith("y (mm")
 
 
 def test_from_labels_on_a_nifti_in_a_fresh_process(tmp_path) -> None:
