@@ -11,6 +11,8 @@ __all__ = [
     "solve_static_tetrahedra",
     "State",
     "Simulator",
+    "State3",
+    "Simulator3",
     "Linearization",
     "MonteCarloRuns",
     "Band",
@@ -18,6 +20,7 @@ __all__ = [
     "TreeSearch",
     "reachability",
     "PARAMETER_NAMES",
+    "PARAMETER_NAMES_3",
     "PERSISTENT_NAMES",
     "ACTUATION_NAMES",
     "UNCERTAINTY_NAMES",
@@ -31,6 +34,9 @@ __all__ = [
 ]
 
 PARAMETER_NAMES: list[str]
+PARAMETER_NAMES_3: list[str]
+"""The 3-D needle's parameters (model §14): the 2-D six with curvature_error split into its two
+components in the tip's normal plane."""
 """s = (E, ν, μ_f, F_c, e_δ, e_κ), in array order."""
 PERSISTENT_NAMES: list[str]
 """Columns of S and H^s: (ln E, ν, ln μ_f, ln F_c)."""
@@ -384,3 +390,93 @@ class ObstacleGeometry:
         """Same tuple; a x̄ <= b on the stage-t tip deviation, the obstacles swept along the cut
         (sweep=True) or convexified at points_per_segment points. Defaults: the core's
         DEFAULT_POINTS_PER_SEGMENT (4) and DEFAULT_MAX_SIGMA (3.5)."""
+
+
+@final
+class State3:
+    """A 3-D simulator state (model §14); immutable, picklable."""
+
+    @property
+    def stage(self) -> int: ...
+    @property
+    def inserted_length(self) -> float: ...
+    @property
+    def frame(self) -> NDArray[np.float64]:
+        """(3, 3): the tip frame in the tissue frame, columns e1 (bevel), e2, the tangent."""
+    @property
+    def tip_material(self) -> NDArray[np.float64]:
+        """(3,): tip in the tissue frame."""
+    @property
+    def tip_world(self) -> NDArray[np.float64]:
+        """(3,): the tip's world position."""
+    @property
+    def direction_world(self) -> NDArray[np.float64]:
+        """(3,): the channel's world direction at the tip."""
+    @property
+    def displacements(self) -> NDArray[np.float64]:
+        """(n_nodes, 3)."""
+    def shaft_material(self) -> NDArray[np.float64]:
+        """(k+1, 3)."""
+    def shaft_world(self) -> NDArray[np.float64]:
+        """(k+1, 3)."""
+    def cut_lengths(self) -> NDArray[np.float64]:
+        """(k,): material arc length of each cut."""
+    @property
+    def collided(self) -> bool: ...
+    @property
+    def collision_obstacle(self) -> int | None: ...
+    @property
+    def collision_stage(self) -> int | None: ...
+    @property
+    def exited(self) -> bool: ...
+    @property
+    def reached(self) -> bool: ...
+    @property
+    def in_target(self) -> bool: ...
+    @property
+    def success(self) -> bool: ...
+    @property
+    def control(self) -> tuple[float, float, float] | None: ...
+    @property
+    def clamped(self) -> bool: ...
+    @property
+    def simulator_id(self) -> int: ...
+    def __reduce__(self) -> tuple[Any, tuple[bytes]]: ...
+    @staticmethod
+    def _from_bytes(data: bytes) -> State3:
+        """Decodes a pickled state; ValueError if it is corrupted."""
+
+@final
+class Simulator3:
+    """The coupled 3-D tissue-needle simulator (model §14) on a tetrahedral mesh."""
+
+    def __new__(
+        cls,
+        nodes: NDArray[np.float64],
+        tetrahedra: NDArray[np.int64],
+        fixed_dofs: NDArray[np.int64],
+        config: dict[str, Any],
+        *,
+        rigid: bool = False,
+    ) -> Simulator3: ...
+    @property
+    def nodes(self) -> NDArray[np.float64]: ...
+    @property
+    def tetrahedra(self) -> NDArray[np.int64]: ...
+    @property
+    def fixed_dofs(self) -> NDArray[np.int64]: ...
+    @property
+    def rigid(self) -> bool: ...
+    @property
+    def id(self) -> int: ...
+    @property
+    def parameter_names(self) -> list[str]: ...
+    @property
+    def nominal(self) -> NDArray[np.float64]: ...
+    def initial_state(self) -> State3: ...
+    def step(self, state: State3, u: NDArray[np.float64], s: NDArray[np.float64] | None = None) -> State3: ...
+    def rollout(
+        self, state: State3, controls: NDArray[np.float64], s: NDArray[np.float64] | None = None
+    ) -> list[State3]: ...
+    def needle_world_length(self, state: State3) -> float: ...
+    def reduced(self, state: State3, nominal_frame: NDArray[np.float64]) -> NDArray[np.float64]: ...

@@ -17,6 +17,7 @@ mod geometry;
 mod planner;
 mod results;
 mod simulator;
+mod simulator3;
 mod state;
 
 /// rayon reads RAYON_NUM_THREADS when its pool first starts; an absurd count would try to spawn that
@@ -43,6 +44,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(fem::solve_static_tetrahedra, m)?)?;
     m.add_class::<state::State>()?;
     m.add_class::<simulator::Simulator>()?;
+    m.add_class::<simulator3::Simulator3>()?;
+    m.add_class::<simulator3::State3>()?;
     m.add_class::<results::Linearization>()?;
     m.add_class::<results::MonteCarloRuns>()?;
     m.add_class::<condensed::Band>()?;
@@ -50,6 +53,10 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<planner::TreeSearch>()?;
     m.add_function(wrap_pyfunction!(planner::reachability, m)?)?;
     m.add("PARAMETER_NAMES", PARAMETER_NAMES.to_vec())?;
+    m.add(
+        "PARAMETER_NAMES_3",
+        needle_core::params::PARAMETER_NAMES_3.to_vec(),
+    )?;
     m.add("PERSISTENT_NAMES", PERSISTENT_NAMES.to_vec())?;
     m.add("ACTUATION_NAMES", ACTUATION_NAMES.to_vec())?;
     m.add("UNCERTAINTY_NAMES", UNCERTAINTY_NAMES.to_vec())?;

@@ -1,0 +1,490 @@
+//! `_core.Simulator3` and `_core.State3`: the 3-D simulator (model §14) behind numpy arrays.
+//! Converts, releases the GIL, maps errors; the work is the core's.
+
+use crate::convert::{field_rows_to_py, index_rows_of, rows_of};
+use crate::errors::{to_py, value_error};
+use needle_core::needle3::Frame;
+use needle_core::params::{Parameters3, PARAMETER_NAMES_3};
+use needle_core::sim3::{NeedleConfig3, SceneConfig3};
+use needle_core::state3::Snapshot3;
+use needle_core::surface::{Surface, Target3};
+use needle_core::tet::{TetMesh, Vec3};
+use numpy::ndarray::Array2;
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
+use pyo3::prelude::*;
+use pyo3::types::{PyBytes, PyDict};
+use std::sync::Arc;
+
+fn item<'py>(d: &Bound<'py, PyDict>, name: &str, path: &str) -> PyResult<Bound<'py, PyAny>> {
+    d.get_item(name)?
+        .filter(|v| !v.is_none())
+        .ok_or_else(|| value_error(&format!("{path}{name}"), "missing"))
+}
+
+fn number(d: &Bound<'_, PyDict>, name: &str, path: &str) -> PyResult<f64> {
+    item(d, name, path)?
+        .extract::<f64>()
+        .map_err(|_| value_error(&format!("{path}{name}"), "expected a number"))
+}
+
+fn vec3(field: &str, obj: &Bound<'_, PyAny>) -> PyResult<Vec3> {
+    let v: Vec<f64> = obj
+        .extract()
+        .map_err(|_| value_error(field, "expected 3 numbers"))?;
+    v.try_into().map_err(|_| value_error(field, "expected 3 numbers"))
+}
+
+/// A surface from (vertices (k, 3) float64, triangles (t, 3) int64), unchecked until the core
+/// builds it.
+struct SurfaceArrays {
+    field: String,
+    vertices: Vec<Vec3>,
+    triangles: Vec<[usize; 3]>,
+}
+
+impl SurfaceArrays {
+    fn read(field: String, obj: &Bound<'_, PyAny>) -> PyResult<Self> {
+        let (v, t): (PyReadonlyArray2<f64>, PyReadonlyArray2<i64>) = obj.extract().map_err(|_| {
+            value_error(
+                &field,
+                "expected (vertices (k, 3) float64, triangles (t, 3) int64)",
+            )
+        })?;
+        let vertices = rows_of::<3>(&format!("{field}.vertices"), &v)?;
+        let triangles = index_rows_of::<3>(&format!("{field}.triangles"), &t, vertices.len())?;
+        Ok(Self {
+            field,
+            vertices,
+            triangles,
+        })
+    }
+
+    fn build(&self) -> needle_core::Result<Surface> {
+        Surface::new(&self.vertices, &self.triangles, &self.field)
+    }
+}
+
+enum TargetArrays {
+    Sphere(Vec3, f64),
+    Surface(SurfaceArrays),
+}
+
+/// What the constructor reads from its `config` dict before the core runs without the GIL.
+struct ConfigArrays {
+    needle: NeedleConfig3,
+    nominal: Parameters3,
+    obstacles: Vec<SurfaceArrays>,
+    target: TargetArrays,
+}
+
+impl ConfigArrays {
+    fn read(config: &Bound<'_, PyDict>) -> PyResult<Self> {
+        let frame: PyReadonlyArray2<f64> = item(config, "frame", "")?
+            .extract()
+            .map_err(|_| value_error("frame", "expected a (3, 3) float64 array"))?;
+        if frame.shape() != [3, 3] {
+            return Err(value_error(
+                "frame",
+                format!("expected shape (3, 3), got {:?}", frame.shape()),
+            ));
+        }
+        let f = frame.as_array();
+        let needle = NeedleConfig3 {
+            entry: vec3("entry", &item(config, "entry", "")?)?,
+            // Columns e1, e2, e3 as the array's columns.
+            frame: Frame::from_fn(|r, c| f[[r, c]]),
+            max_curvature: number(config, "max_curvature", "")?,
+            insertion_min: number(config, "insertion_min", "")?,
+            insertion_max: number(config, "insertion_max", "")?,
+            kernel_radius: number(config, "kernel_radius", "")?,
+        };
+        let nominal_dict = item(config, "nominal", "")?
+            .cast_into::<PyDict>()
+            .map_err(|_| value_error("nominal", "expected a dict of parameter values"))?;
+        let values: Vec<f64> = PARAMETER_NAMES_3
+            .iter()
+            .map(|n| number(&nominal_dict, n, "nominal."))
+            .collect::<PyResult<_>>()?;
+        let nominal = Parameters3::from_slice(&values).map_err(to_py)?;
+        let obstacles = item(config, "obstacles", "")?
+            .try_iter()?
+            .enumerate()
+            .map(|(i, o)| SurfaceArrays::read(format!("obstacles[{i}]"), &o?))
+            .collect::<PyResult<_>>()?;
+        let target = item(config, "target", "")?.cast_into::<PyDict>().map_err(|_| {
+            value_error(
+                "target",
+                "expected {'sphere': (center, radius)} or {'surface': (vertices, triangles)}",
+            )
+        })?;
+        let target = if let Some(s) = target.get_item("sphere")? {
+            let (c, r): (Bound<'_, PyAny>, f64) = s
+                .extract()
+                .map_err(|_| value_error("target.sphere", "expected (center (3,), radius)"))?;
+            TargetArrays::Sphere(vec3("target.sphere.center", &c)?, r)
+        } else if let Some(s) = target.get_item("surface")? {
+            TargetArrays::Surface(SurfaceArrays::read("target".into(), &s)?)
+        } else {
+            return Err(value_error("target", "expected a 'sphere' or a 'surface' entry"));
+        };
+        Ok(Self {
+            needle,
+            nominal,
+            obstacles,
+            target,
+        })
+    }
+
+    fn build(self) -> needle_core::Result<SceneConfig3> {
+        Ok(SceneConfig3 {
+            needle: self.needle,
+            nominal: self.nominal,
+            obstacles: self
+                .obstacles
+                .iter()
+                .map(SurfaceArrays::build)
+                .collect::<needle_core::Result<_>>()?,
+            target: match self.target {
+                TargetArrays::Sphere(center, radius) => Target3::Sphere { center, radius },
+                TargetArrays::Surface(s) => Target3::Surface(Box::new(s.build()?)),
+            },
+        })
+    }
+}
+
+/// The coupled 3-D tissue–needle simulator of one scene.
+#[pyclass(module = "needle_py._core", frozen)]
+pub(crate) struct Simulator3 {
+    inner: Arc<needle_core::sim3::Simulator3>,
+}
+
+impl Simulator3 {
+    fn params(&self, s: Option<PyReadonlyArray1<'_, f64>>) -> PyResult<Parameters3> {
+        match s {
+            None => Ok(self.inner.config().nominal),
+            Some(a) => Parameters3::from_slice(a.as_slice()?).map_err(to_py),
+        }
+    }
+
+    fn checked(&self, state: &State3) -> PyResult<()> {
+        self.inner.check_state(&state.inner.state).map_err(to_py)
+    }
+}
+
+#[pymethods]
+impl Simulator3 {
+    /// `nodes` (n, 3) mm, `tetrahedra` (m, 4), `fixed_dofs` (k,) node · 3 + component, `config` a
+    /// dict: entry (3,), frame (3, 3) with columns e1 (bevel), e2, e3 (insertion direction),
+    /// max_curvature, insertion_min, insertion_max, kernel_radius, nominal {name: value},
+    /// obstacles [(vertices, triangles)], target {'sphere': (center, radius)} or
+    /// {'surface': (vertices, triangles)}. Meshing checks, surfaces and the factorisation run
+    /// without the GIL.
+    #[new]
+    #[pyo3(signature = (nodes, tetrahedra, fixed_dofs, config, *, rigid=false))]
+    fn new(
+        py: Python<'_>,
+        nodes: PyReadonlyArray2<'_, f64>,
+        tetrahedra: PyReadonlyArray2<'_, i64>,
+        fixed_dofs: PyReadonlyArray1<'_, i64>,
+        config: &Bound<'_, PyDict>,
+        rigid: bool,
+    ) -> PyResult<Self> {
+        let points = rows_of::<3>("mesh.nodes", &nodes)?;
+        let tets = index_rows_of::<4>("mesh.tetrahedra", &tetrahedra, points.len())?;
+        let fixed: Vec<usize> = fixed_dofs
+            .as_array()
+            .iter()
+            .map(|&v| {
+                usize::try_from(v).map_err(|_| value_error("fixed_dofs", format!("dof {v} out of range")))
+            })
+            .collect::<PyResult<_>>()?;
+        let config = ConfigArrays::read(config)?;
+        let inner = py
+            .detach(|| {
+                let mesh = TetMesh::new(points, tets).map_err(|e| e.under("mesh"))?;
+                needle_core::sim3::Simulator3::new(config.build()?, mesh, fixed, rigid)
+            })
+            .map_err(to_py)?;
+        Ok(Self {
+            inner: Arc::new(inner),
+        })
+    }
+
+    /// Reference node positions (n, 3), mm.
+    #[getter]
+    fn nodes<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+        let n = &self.inner.tissue().mesh().nodes;
+        Array2::from_shape_fn((n.len(), 3), |(i, j)| n[i][j]).into_pyarray(py)
+    }
+    /// Tetrahedra (m, 4), positively oriented.
+    #[getter]
+    fn tetrahedra<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<i64>> {
+        let t = &self.inner.tissue().mesh().tetrahedra;
+        Array2::from_shape_fn((t.len(), 4), |(i, j)| t[i][j] as i64).into_pyarray(py)
+    }
+    /// The held dofs, node · 3 + component, ascending.
+    #[getter]
+    fn fixed_dofs<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<i64>> {
+        PyArray1::from_vec(
+            py,
+            self.inner
+                .tissue()
+                .fixed_dofs()
+                .iter()
+                .map(|&i| i as i64)
+                .collect(),
+        )
+    }
+    #[getter]
+    fn rigid(&self) -> bool {
+        self.inner.is_rigid()
+    }
+    #[getter]
+    fn id(&self) -> u64 {
+        self.inner.id()
+    }
+    #[getter]
+    fn parameter_names(&self) -> Vec<&'static str> {
+        PARAMETER_NAMES_3.to_vec()
+    }
+    #[getter]
+    fn nominal<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        PyArray1::from_slice(py, &self.inner.config().nominal.to_array())
+    }
+
+    fn initial_state(&self) -> State3 {
+        self.inner.snapshot(self.inner.initial_state(), None).into()
+    }
+
+    /// One stage with control u = (δ, c1, c2) and parameters s (7,), None for nominal.
+    #[pyo3(signature = (state, u, s=None))]
+    fn step(
+        &self,
+        py: Python<'_>,
+        state: &State3,
+        u: PyReadonlyArray1<'_, f64>,
+        s: Option<PyReadonlyArray1<'_, f64>>,
+    ) -> PyResult<State3> {
+        let s = self.params(s)?;
+        let u: [f64; 3] = u
+            .as_slice()?
+            .try_into()
+            .map_err(|_| value_error("u", "expected 3 values (delta, c1, c2)"))?;
+        self.checked(state)?;
+        let sim = &self.inner;
+        let y0 = &state.inner.state;
+        let (y, info) = py.detach(|| sim.step(y0, u, &s)).map_err(to_py)?;
+        Ok(sim.snapshot(y, Some(info)).into())
+    }
+
+    /// Runs controls (T, 3) with parameters (1, 7) for all stages or (T, 7) per stage; returns
+    /// the T + 1 states, `state` itself first.
+    #[pyo3(signature = (state, controls, s=None))]
+    fn rollout(
+        &self,
+        py: Python<'_>,
+        state: &State3,
+        controls: PyReadonlyArray2<'_, f64>,
+        s: Option<PyReadonlyArray2<'_, f64>>,
+    ) -> PyResult<Vec<State3>> {
+        let controls = rows_of::<3>("controls", &controls)?;
+        let schedule = match s {
+            None => vec![self.inner.config().nominal],
+            Some(a) => {
+                if a.shape()[1] != PARAMETER_NAMES_3.len() {
+                    return Err(value_error(
+                        "s",
+                        format!("expected shape (k, 7), got {:?}", a.shape()),
+                    ));
+                }
+                a.as_array()
+                    .rows()
+                    .into_iter()
+                    .map(|r| Parameters3::from_slice(&r.to_vec()).map_err(to_py))
+                    .collect::<PyResult<_>>()?
+            }
+        };
+        self.checked(state)?;
+        let sim = &self.inner;
+        let y0 = &state.inner.state;
+        let snaps = py
+            .detach(|| -> needle_core::Result<Vec<Snapshot3>> {
+                let (states, infos) = sim.rollout(y0, &controls, &schedule)?;
+                Ok(states
+                    .into_iter()
+                    .skip(1)
+                    .zip(infos)
+                    .map(|(y, i)| sim.snapshot(y, Some(i)))
+                    .collect())
+            })
+            .map_err(to_py)?;
+        Ok(std::iter::once(state.clone())
+            .chain(snaps.into_iter().map(State3::from))
+            .collect())
+    }
+
+    /// The shaft's world length under the state's field (mm): the inserted length for an
+    /// inextensible needle, up to what the next stage takes up.
+    fn needle_world_length(&self, state: &State3) -> PyResult<f64> {
+        self.checked(state)?;
+        Ok(self.inner.needle_world_length(&state.inner.state))
+    }
+
+    /// The reduced state x = (P_tip, ξ, L) (7,) against the frame `nominal_frame` (3, 3): ξ the
+    /// rotation vector with R = R* exp([ξ]×).
+    fn reduced<'py>(
+        &self,
+        py: Python<'py>,
+        state: &State3,
+        nominal_frame: PyReadonlyArray2<'py, f64>,
+    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        self.checked(state)?;
+        if nominal_frame.shape() != [3, 3] {
+            return Err(value_error("nominal_frame", "expected shape (3, 3)"));
+        }
+        let f = nominal_frame.as_array();
+        let r = Frame::from_fn(|i, j| f[[i, j]]);
+        Ok(PyArray1::from_slice(
+            py,
+            &self.inner.reduced(&state.inner.state, &r),
+        ))
+    }
+}
+
+/// A 3-D simulator state: immutable; its world quantities were computed when it was made.
+#[pyclass(module = "needle_py._core", frozen)]
+#[derive(Clone)]
+pub(crate) struct State3 {
+    inner: Snapshot3,
+}
+
+impl From<Snapshot3> for State3 {
+    fn from(inner: Snapshot3) -> Self {
+        Self { inner }
+    }
+}
+
+fn points3_to_py<'py>(py: Python<'py>, p: &[Vec3]) -> Bound<'py, PyArray2<f64>> {
+    Array2::from_shape_fn((p.len(), 3), |(i, j)| p[i][j]).into_pyarray(py)
+}
+
+#[pymethods]
+impl State3 {
+    #[getter]
+    fn stage(&self) -> usize {
+        self.inner.state.stage
+    }
+    /// Inserted length L, mm.
+    #[getter]
+    fn inserted_length(&self) -> f64 {
+        self.inner.state.inserted_length
+    }
+    /// The tip frame R (3, 3) in the material frame: columns e1 (bevel), e2, τ.
+    #[getter]
+    fn frame<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+        let r = &self.inner.state.frame;
+        Array2::from_shape_fn((3, 3), |(i, j)| r[(i, j)]).into_pyarray(py)
+    }
+    #[getter]
+    fn tip_material<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        PyArray1::from_slice(py, &self.inner.state.tip().pos)
+    }
+    /// φ(P_tip), mm.
+    #[getter]
+    fn tip_world<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        PyArray1::from_slice(py, &self.inner.tip_world)
+    }
+    /// The channel's world direction at the tip, F̄τ / |F̄τ|.
+    #[getter]
+    fn direction_world<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        PyArray1::from_slice(py, &self.inner.direction_world)
+    }
+    /// U (n, 3), mm; zeros in rigid mode.
+    #[getter]
+    fn displacements<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+        let u = &self.inner.state.displacements;
+        if u.is_empty() {
+            return Array2::<f64>::zeros((self.inner.n_nodes, 3)).into_pyarray(py);
+        }
+        field_rows_to_py(py, u, 3)
+    }
+    /// Shaft points P_0 … P_k in material coordinates, (k+1, 3).
+    fn shaft_material<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+        let p: Vec<Vec3> = self.inner.state.shaft.iter().map(|p| p.pos).collect();
+        points3_to_py(py, &p)
+    }
+    /// φ(P_0) … φ(P_k), (k+1, 3).
+    fn shaft_world<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+        points3_to_py(py, &self.inner.shaft_world)
+    }
+    /// Material arc length of each cut, (k,), mm.
+    fn cut_lengths<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        PyArray1::from_slice(py, &self.inner.state.cuts)
+    }
+    #[getter]
+    fn collided(&self) -> bool {
+        self.inner.outcome.collided
+    }
+    #[getter]
+    fn collision_obstacle(&self) -> Option<usize> {
+        self.inner.outcome.collision.map(|c| c.0)
+    }
+    #[getter]
+    fn collision_stage(&self) -> Option<usize> {
+        self.inner.outcome.collision.map(|c| c.1)
+    }
+    #[getter]
+    fn exited(&self) -> bool {
+        self.inner.outcome.exited
+    }
+    #[getter]
+    fn reached(&self) -> bool {
+        self.inner.outcome.reached
+    }
+    #[getter]
+    fn in_target(&self) -> bool {
+        self.inner.outcome.in_target
+    }
+    #[getter]
+    fn success(&self) -> bool {
+        self.inner.outcome.success()
+    }
+    /// The control (δ, c1, c2) the step that made this state applied, None for a start.
+    #[getter]
+    fn control(&self) -> Option<(f64, f64, f64)> {
+        self.inner
+            .step
+            .map(|s| (s.control[0], s.control[1], s.control[2]))
+    }
+    #[getter]
+    fn clamped(&self) -> bool {
+        self.inner.step.is_some_and(|s| s.clamped)
+    }
+    #[getter]
+    fn simulator_id(&self) -> u64 {
+        self.inner.state.sim_id
+    }
+    fn __eq__(&self, other: &Self) -> bool {
+        self.inner.state == other.inner.state
+    }
+    fn __repr__(&self) -> String {
+        let (y, o) = (&self.inner.state, &self.inner.outcome);
+        let p = y.tip().pos;
+        format!(
+            "State3(stage={}, L={:.3}, tip_material=({:.3}, {:.3}, {:.3}), collided={}, exited={}, reached={})",
+            y.stage, y.inserted_length, p[0], p[1], p[2], o.collided, o.exited, o.reached
+        )
+    }
+    fn __reduce__<'py>(&self, py: Python<'py>) -> PyResult<(Bound<'py, PyAny>, (Bound<'py, PyBytes>,))> {
+        let restore = py
+            .import("needle_py._core")?
+            .getattr("State3")?
+            .getattr("_from_bytes")?;
+        Ok((restore, (PyBytes::new(py, &self.inner.encode()),)))
+    }
+    /// Decodes a pickled state; a corrupted one is a `ValueError`.
+    #[staticmethod]
+    fn _from_bytes(data: &[u8]) -> PyResult<Self> {
+        Snapshot3::decode(data).map(Self::from).map_err(to_py)
+    }
+}
