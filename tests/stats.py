@@ -171,3 +171,28 @@ def mae_bound(claim_mae: float, claim_spread: float, ses: Sequence[float], z: fl
     noise = math.sqrt(2 / math.pi) * float(np.mean(ses))
     sd = math.sqrt(((1 - 2 / math.pi) * claim_spread**2 + float(np.mean(ses**2))) / k)
     return claim_mae + noise + z * sd
+
+
+# -- the estimator's documented accuracy -------------------------------------------------------------
+
+#: docs/experiments.md's figures for the truncated estimate against the simulator over planned
+#: candidates, in probability units, keyed by (sensor, noise model of controller and Monte Carlo):
+#: mean |error| ``mae``, standard deviation between plans ``spread`` and mean error ``bias``. Tissue
+#: sensor: the accuracy table (20 candidates x 10^4 runs), "persistent / persistent" 1.6 (2.3, +0.7)
+#: and "per-stage / per-stage" 1.8 (2.5, +1.1). World sensor: "The estimator across the suite" (60
+#: plans x 10^4 runs), MAE 2.5, bias +2.0, no spread stated: taken as MAE·√(π/2), that of a
+#: zero-mean Gaussian error with that MAE (with the bias 2.3 would do; the larger is the looser).
+ACCURACY_CLAIMS: dict[tuple[str, str], dict[str, float]] = {
+    ("tissue", "persistent"): dict(mae=0.016, spread=0.023, bias=0.007),
+    ("tissue", "per_stage"): dict(mae=0.018, spread=0.025, bias=0.011),
+    ("world", "persistent"): dict(mae=0.025, spread=0.025 * math.sqrt(math.pi / 2), bias=0.020),
+    ("world", "per_stage"): dict(mae=0.025, spread=0.025 * math.sqrt(math.pi / 2), bias=0.020),
+}
+#: Per plan, a claim allows |bias| + 2.58 spread: 99% of plans, reading it as a Gaussian error
+#: between plans (6.6 points for the tissue sensor, close to the table's largest error, 7.7).
+PER_PLAN_Z = 2.576
+
+
+def per_plan_allowance(claim: dict[str, float]) -> float:
+    """The error one plan's estimate may have under a claim of :data:`ACCURACY_CLAIMS`'s form."""
+    return abs(claim["bias"]) + PER_PLAN_Z * claim["spread"]

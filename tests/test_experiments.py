@@ -17,7 +17,7 @@ from needle_py.estimation.controller import design_controller
 from needle_py.estimation.linearization import linearize
 from needle_py.planning.planner import PlannerSettings, plan_candidates
 from needle_py.validation.montecarlo import monte_carlo
-from stats import mae_bound, mean_error_bounds, rate_se
+from stats import ACCURACY_CLAIMS, PER_PLAN_Z, Z_POWER, Z_TEST, mae_bound, mean_error_bounds, rate_se
 
 
 def test_error_statistics() -> None:
@@ -79,27 +79,33 @@ def test_bad_experiment_options_name_the_field(tmp_path) -> None:
     assert main(["experiment", "accuracy", "--runs", "0", "--out", str(tmp_path / "x")]) == 2
 
 
-# README, accuracy experiment: truncated MAE 2.1 points (spread 2.9) against the simulator over the
-# planner's candidates (seed 0), "about 1 point" of it the estimator against its own linear closed
-# loop. A per-plan allowance from an MAE m: the error of a Gaussian with mean |e| = m has sd
-# m·√(π/2), and 99% of plans lie within 2.58 of those.
-ACCURACY_MAE, ACCURACY_SPREAD = 0.021, 0.029
+# The accuracy table's persistent row (stats.ACCURACY_CLAIMS: MAE 1.6 points, spread 2.3, bias +0.7
+# against the simulator over the planner's candidates, seed 0); "about 1 point" of the error is the
+# estimator against its own linear closed loop (the independent study below the table). A per-plan
+# allowance from an MAE m: the error of a Gaussian with mean |e| = m has sd m·√(π/2), and 99% of
+# plans lie within 2.58 of those.
+ACCURACY = ACCURACY_CLAIMS[("tissue", "persistent")]
+ACCURACY_MAE, ACCURACY_SPREAD, ACCURACY_BIAS = ACCURACY["mae"], ACCURACY["spread"], ACCURACY["bias"]
 LINEAR_MAE = 0.010
-LINEAR_PER_PLAN = 2.576 * LINEAR_MAE * np.sqrt(np.pi / 2)
+LINEAR_PER_PLAN = PER_PLAN_Z * LINEAR_MAE * np.sqrt(np.pi / 2)
 
 
 @pytest.mark.slow
 def test_accuracy_figure_on_a_fixed_set_of_candidates() -> None:
     """The accuracy table's headline on a smaller fixed set: the planner's first 8 candidates of the
     default scene (seed 0, as `needle-plan experiment accuracy`; 3 of them collide in 40-45% of the
-    runs), persistent controller and Monte Carlo, 500 runs each (seed 1).
+    runs), persistent controller and Monte Carlo, 500 runs each (seed 1). The table's 20 x 10^4 runs
+    are beyond CI time; what is asserted is the bound the claim implies for 8 x 500, power stated.
 
-    - Against the simulator: the MAE over the 8 within the README's 2.1 points plus sampling
-      (stats.mae_bound, about 6.2 points here: the claim's plan-to-plan spread of 2.9 points over 8
-      plans, and the Monte-Carlo noise). Detectable: an MAE of about 7 points (measured 1.5).
+    - Against the simulator: the MAE over the 8 within the claimed 1.6 points plus sampling
+      (stats.mae_bound, about 5.0 points here: the claim's plan-to-plan spread of 2.3 points over 8
+      plans, and the Monte-Carlo noise), the mean error within the claimed +0.7 ± 3.29 sd
+      (stats.mean_error_bounds, sd ≈ 1.0 point: about [−2.5, +3.9]). Detectable with 90% power: an
+      MAE of about 6.0 points, a shift of the mean error by about 4.5 points (printed; measured: MAE
+      1.8, mean error +1.7).
     - Against the controller's own linear closed loop sampled 40,000 times with the true polygons
-      (se <= 0.25 points): per plan within 3.2 points (the README's "about 1 point" as above), the
-      MAE within 1 point plus sampling (about 2.1) and the mean error within ±1.5 points. A 3-point
+      (se <= 0.25 points): per plan within 3.2 points (the "about 1 point" as above), the MAE
+      within 1 point plus sampling (about 2.0) and the mean error within ±1.5 points. A 3-point
       bias added to the estimate fails all three (detectable bias with 90% power: 2.1 points).
     """
     scene = Scene.default()
@@ -123,15 +129,21 @@ def test_accuracy_figure_on_a_fixed_set_of_candidates() -> None:
     e_mc, e_lin = np.array(errors_mc), np.array(errors_lin)
     mae_mc, mae_lin = float(np.mean(np.abs(e_mc))), float(np.mean(np.abs(e_lin)))
     bound_mc = mae_bound(ACCURACY_MAE, ACCURACY_SPREAD, ses_mc)
+    lo_mc, hi_mc = mean_error_bounds(ACCURACY_BIAS, ACCURACY_SPREAD, ses_mc)
+    ms = float(np.mean(np.square(ses_mc)))
+    detectable_mae = bound_mc + Z_POWER * np.sqrt(((1 - 2 / np.pi) * ACCURACY_SPREAD**2 + ms) / len(plans))
+    detectable_shift = (Z_TEST + Z_POWER) * np.sqrt((ACCURACY_SPREAD**2 + ms) / len(plans))
     bound_lin = mae_bound(LINEAR_MAE, LINEAR_MAE * np.sqrt(np.pi / 2), ses_lin)
     lo, hi = mean_error_bounds(0.0, LINEAR_MAE * np.sqrt(np.pi / 2), ses_lin)
     print(
-        f"truncated vs simulator: MAE {100 * mae_mc:.2f} points (README 2.1; bound {100 * bound_mc:.2f}), "
-        f"bias {100 * e_mc.mean():+.2f}; vs linear loop: MAE {100 * mae_lin:.2f} (bound {100 * bound_lin:.2f}), "
+        f"truncated vs simulator: MAE {100 * mae_mc:.2f} points (claim 1.6; bound {100 * bound_mc:.2f}, "
+        f"detectable {100 * detectable_mae:.1f}), bias {100 * e_mc.mean():+.2f} (claim +0.7, allowed "
+        f"[{100 * lo_mc:+.2f}, {100 * hi_mc:+.2f}], detectable shift {100 * detectable_shift:.1f}); vs linear loop: MAE {100 * mae_lin:.2f} (bound {100 * bound_lin:.2f}), "
         f"bias {100 * e_lin.mean():+.2f} (allowed [{100 * lo:+.2f}, {100 * hi:+.2f}]), "
         f"largest {100 * np.abs(e_lin).max():.2f}"
     )
     assert mae_mc <= bound_mc
+    assert lo_mc <= e_mc.mean() <= hi_mc
     assert np.all(np.abs(e_lin) <= LINEAR_PER_PLAN + 3.29 * np.array(ses_lin))
     assert mae_lin <= bound_lin
     assert lo <= e_lin.mean() <= hi

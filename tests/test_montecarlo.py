@@ -33,11 +33,14 @@ from needle_py.estimation.linearization import linearize
 from needle_py.planning.planner import Plan, PlannerSettings, plan_candidates
 from needle_py.validation.montecarlo import monte_carlo, wilson_interval
 from stats import (
+    ACCURACY_CLAIMS,
+    Z_POWER,
     Z_TEST,
     assert_rate_agrees,
     assert_spread_ratio,
     mae_bound,
     mean_error_bounds,
+    per_plan_allowance,
     rate_se,
     runs_for_spread,
     runs_for_two_rates,
@@ -267,8 +270,8 @@ def world_spread_ratio(scene: Scene, n_runs: int) -> tuple[np.ndarray, np.ndarra
     return r.final_std[:2], predicted
 
 
-# README: "with the world sensor (0.97, 1.31)".
-WORLD_RATIO_CLAIM = (0.97, 1.31)
+# docs/verification.md: "with the world sensor (0.98, 1.30)" (docs/experiments.md: lateral 1.30x).
+WORLD_RATIO_CLAIM = (0.98, 1.30)
 
 
 def test_world_sensor_final_spread_against_lqgmp_without_obstacles(scene) -> None:
@@ -284,7 +287,7 @@ def test_world_sensor_final_spread_against_lqgmp_without_obstacles(scene) -> Non
     the spread matches on both axes (next test); here the lateral ratio is about 1.3 (1.1 on the
     interquartile range; 1.47 and 1.33 with the one-step H).
 
-    Checked against the README's figures (ratio 0.97 along, 1.31 across), each allowed 5% plus the χ²
+    Checked against the documented figures (ratio 0.98 along, 1.30 across), each allowed 5% plus the χ²
     interval of 1,000 runs (±7.4% at 0.1%): the lateral gap is a stated model error, not a free bound;
     a lateral ratio of 1.0 or of 1.5 fails."""
     measured, predicted = world_spread_ratio(scene.with_changes(obstacles=()), 1000)
@@ -313,18 +316,6 @@ def test_world_sensor_final_spread_matches_lqgmp_with_known_tissue(scene) -> Non
     assert_spread_ratio(measured, predicted, 600, 0.05, what="world sensor spread, known tissue")
 
 
-# The README's claims for the truncated estimate against Monte Carlo, in probability units: the
-# accuracy table (tissue sensor; MAE 2.1, spread 2.9, bias -0.4 persistent / +0.3 per-stage) and the
-# sensor experiment (world sensor: MAE 2.9; its spread taken as MAE·√(π/2), that of a Gaussian error).
-CLAIMS = {
-    ("tissue", "persistent"): dict(mae=0.021, spread=0.029, bias=-0.004),
-    ("tissue", "per_stage"): dict(mae=0.021, spread=0.029, bias=0.003),
-    ("world", "persistent"): dict(mae=0.029, spread=0.029 * math.sqrt(math.pi / 2), bias=0.0),
-    ("world", "per_stage"): dict(mae=0.029, spread=0.029 * math.sqrt(math.pi / 2), bias=0.0),
-}
-# Per plan, the claim allows |bias| + 2.58 spread (99% of plans, reading the claim as a Gaussian
-# error between plans: 7.9 points for the tissue sensor, close to the table's largest error 7.7).
-PER_PLAN_Z = 2.576
 COLLIDING_RUNS = 600
 
 
@@ -350,15 +341,19 @@ def test_estimate_agrees_with_monte_carlo_on_plans_that_collide_often() -> None:
     time (one or two cysts 0.2 mm from the nominal path, tests/mc_cases.py), both sensors, both noise
     models (controller and Monte Carlo alike): 12 comparisons, 7,200 runs.
 
-    Per plan: |estimate − rate| <= |bias| + 2.58 spread of the claim + 3.29 se (se <= 2.1 points).
-    Over the 12: the mean |error| within the claimed MAE plus sampling (stats.mae_bound: 6.8 points
-    here) and the mean signed error within the claimed bias ± 3.29 sd (stats.mean_error_bounds,
-    sd ≈ 1.1 points). Detectable with 90% power: a per-plan error of 17 points, an MAE of 7.4
-    points, a bias of 5.1 points. The claim's own plan-to-plan spread (2.9 points) is what limits
-    this: a 3-point bias is caught by the sharper comparison with the linear loop
-    (test_accuracy_figure_on_a_fixed_set_of_candidates). Measured (seed 3): MAE 3.7 points, mean
-    error −1.3: on these grazing plans the estimate is further off than on the planner's
-    candidates (2.1), within the claim's sampling allowance.
+    The claims (stats.ACCURACY_CLAIMS, docs/experiments.md) are over the planner's candidates with
+    10^4 runs each; these grazing plans are harder, and 12 x 600 runs cannot reproduce a 1.6-point
+    MAE: what is asserted is the bound the claims imply for them, with the power stated.
+
+    Per plan: |estimate − rate| <= |bias| + 2.58 spread of the claim + 3.29 se (se <= 2.0 points):
+    13-17 points. Over the 12: the mean |error| within the claimed MAE (2.1 on average over the
+    rows) plus sampling (stats.mae_bound: 6.2 points here) and the mean signed error within the
+    claimed bias (+1.45 on average) ± 3.29 sd (stats.mean_error_bounds, sd ≈ 1.0 point:
+    [−1.8, +4.7]). Detectable with 90% power (the printed figures): a per-plan error of 16-19
+    points, an MAE of 7.2 points, a shift of the mean error by 4.5 points. The claim's own
+    plan-to-plan spread (2.3-3.1 points) over 12 plans is what limits this; a 3-point bias is caught
+    by the sharper comparison with the linear loop (tests/test_experiments.py). Measured (seed 3):
+    MAE 5.3 points, mean error +1.6.
     """
     rows = colliding_rows(COLLIDING_RUNS)
     for row in rows:
@@ -369,9 +364,9 @@ def test_estimate_agrees_with_monte_carlo_on_plans_that_collide_often() -> None:
         )
     errors, ses = [], []
     for row in rows:
-        r, claim = row["mc"], CLAIMS[(row["sensor"], row["model"])]
+        r, claim = row["mc"], ACCURACY_CLAIMS[(row["sensor"], row["model"])]
         assert 0.25 <= r.success_rate <= 0.75 and r.counts["collided"] >= 0.2 * r.n_runs
-        allowance = abs(claim["bias"]) + PER_PLAN_Z * claim["spread"]
+        allowance = per_plan_allowance(claim)
         assert_rate_agrees(
             row["estimate"],
             r.counts["success"],
@@ -383,15 +378,22 @@ def test_estimate_agrees_with_monte_carlo_on_plans_that_collide_often() -> None:
         ses.append(rate_se(r.success_rate, r.n_runs))
     errors = np.array(errors)
     mae = float(np.mean(np.abs(errors)))
-    claim_mae = float(np.mean([CLAIMS[(r["sensor"], r["model"])]["mae"] for r in rows]))
-    claim_spread = float(np.mean([CLAIMS[(r["sensor"], r["model"])]["spread"] for r in rows]))
-    claim_bias = float(np.mean([CLAIMS[(r["sensor"], r["model"])]["bias"] for r in rows]))
+    claim_mae = float(np.mean([ACCURACY_CLAIMS[(r["sensor"], r["model"])]["mae"] for r in rows]))
+    claim_spread = float(np.mean([ACCURACY_CLAIMS[(r["sensor"], r["model"])]["spread"] for r in rows]))
+    claim_bias = float(np.mean([ACCURACY_CLAIMS[(r["sensor"], r["model"])]["bias"] for r in rows]))
     bound = mae_bound(claim_mae, claim_spread, ses)
     lo, hi = mean_error_bounds(claim_bias, claim_spread, ses)
+    # The power: the sd of the mean |error| and of the mean error over the 12 (stats.mae_bound's and
+    # stats.mean_error_bounds' own), Z_TEST + Z_POWER of them beyond the claim.
+    ms = float(np.mean(np.square(ses)))
+    sd_mae = math.sqrt(((1 - 2 / math.pi) * claim_spread**2 + ms) / len(rows))
+    sd_mean = math.sqrt((claim_spread**2 + ms) / len(rows))
     print(f"errors (points): {np.round(100 * errors, 1)}")
     print(
-        f"MAE {100 * mae:.2f} points (bound {100 * bound:.2f}), mean error {100 * errors.mean():+.2f} "
-        f"(allowed [{100 * lo:+.2f}, {100 * hi:+.2f}])"
+        f"MAE {100 * mae:.2f} points (claim {100 * claim_mae:.2f}, bound {100 * bound:.2f}, detectable "
+        f"{100 * (bound + Z_POWER * sd_mae):.1f}), mean error {100 * errors.mean():+.2f} (claim "
+        f"{100 * claim_bias:+.2f}, allowed [{100 * lo:+.2f}, {100 * hi:+.2f}], detectable shift "
+        f"{100 * (Z_TEST + Z_POWER) * sd_mean:.1f})"
     )
     assert mae <= bound
     assert lo <= errors.mean() <= hi

@@ -1,12 +1,14 @@
 """The open-loop estimate (issue 14): the closed-loop estimator on the controller's linear model with
 zero gains, against the open-loop Monte Carlo; ``loop="closed"`` as it was.
 
-The claim tested (README, "Open loop"): over the planner's candidates of the default scene (10) and
-of the six suite scenes (3 each), seed 0, 1,000 open-loop runs each (seed 1), the truncated open-loop
-estimate's error (estimate − Monte Carlo) had mean −2.6 points and standard deviation 3.0 points
-between plans (MAE 3.1, largest 9.5): conservative, because one half-plane per obstacle and stage
-excludes more than the obstacle once the open loop's spread is wide. The closed-loop estimate taken
-for the open loop was off by +39 points on average on the same plans.
+The claim tested (docs/experiments.md, "Open loop, estimated and chosen"): over the planner's
+candidates of the default scene (10) and of the six suite scenes (3 each), seed 0, 1,000 open-loop
+runs each (``scripts/open_loop_accuracy.py``), the truncated open-loop estimate's error (estimate −
+Monte Carlo) had mean −2.0 points and standard deviation 4.6 points between plans (MAE 4.0, largest
+−10.3): conservative, most likely because one half-plane per obstacle and stage excludes more than
+the obstacle once the open loop's spread is wide. The closed-loop estimate taken for the open loop
+was about 40 points too high on the same plans. Those 28 plans x 1,000 runs are beyond CI time; the
+tests below assert the bounds the claim implies for fewer plans, with their power.
 """
 
 from __future__ import annotations
@@ -29,13 +31,11 @@ from needle_py.estimation.lqgmp import closed_loop_of
 from needle_py.estimation.probability import LinearGaussianLoop
 from needle_py.planning.planner import PlannerSettings, plan_candidates
 from needle_py.validation.montecarlo import monte_carlo
-from stats import Z_POWER, Z_TEST, mean_error_bounds, rate_se
+from stats import PER_PLAN_Z, Z_POWER, Z_TEST, mean_error_bounds, rate_se
 
 METHODS = ("truncated", "boole", "lqgmp")
 #: The claim (module docstring): mean and between-plan standard deviation of estimate − Monte Carlo.
-CLAIM_BIAS, CLAIM_SPREAD = -0.026, 0.030
-#: Per plan, 99% of plans under the claim read as a Gaussian error between plans.
-PER_PLAN_Z = 2.576
+CLAIM_BIAS, CLAIM_SPREAD = -0.020, 0.046
 RUNS = 600
 MC_SEED = 7
 
@@ -116,13 +116,15 @@ def test_the_open_loop_estimate_agrees_with_the_open_loop_monte_carlo(capsys) ->
     plans: the default scene's first three candidates, the first suite scene's (suite-hexagon) first
     two, and the two-cyst plan.
 
-    - Per plan: estimate − rate within the claim's bias ± 2.58 spread ± 3.29 se (se <= 2.1 points):
-      [−10.3, +5.1] points plus sampling. Detectable with 90% power: one plan's error above about
-      +14 or below −20 points (± 4.57 se beyond the claim's range).
+    - Per plan: estimate − rate within the claim's bias ± 2.58 spread ± 3.29 se (se <= 2.0 points):
+      [−13.8, +9.8] points plus sampling. Detectable with 90% power: one plan's error above about
+      +19 or below −23 points (± 4.57 se beyond the claim's range).
     - Over the six: the mean error within the claim's bias ± 3.29 sd (stats.mean_error_bounds, sd
-      about 1.4 points: ±4.6 points). Detectable with 90% power: a shift of the mean error by 6.4
-      points (4.57 sd). Taking the closed-loop estimate for the open loop (the gains not zeroed)
-      shifts it by about 39 points; dropping P_0 from the open loop by about 10 (both caught).
+      about 2.0 points, the claim's 4.6-point spread over 6 plans: ±6.7 points). Detectable with
+      90% power: a shift of the mean error by 9.3 points (4.57 sd; printed). Taking the closed-loop
+      estimate for the open loop (the gains not zeroed) shifts it by about 40 points (caught);
+      dropping P_0 from the open loop by about 10, at the edge of that power. Measured: mean error
+      −4.5 points.
     """
     cases = [
         (f"{name} #{i}", scene, sim, plan, pc)
