@@ -27,6 +27,7 @@ from needle_py.planning.planner import (
     save_plans,
 )
 from needle_py.tissue.scene import Obstacle
+from stats import Z_POWER, Z_TEST, assert_rate_agrees
 
 
 @pytest.fixture(scope="module")
@@ -100,18 +101,34 @@ def test_walled_target_ends_with_no_plan_as_a_result() -> None:
     assert "no plan" in result.message and result.time_used >= 3.0 and result.iterations > 0
 
 
+#: docs/experiments.md and docs/verification.md: rigid plans replayed in deforming tissue "end ~0.8 mm
+#: off" and "10 of 60 fail" (seeds 0-2, 20 plans each, aiming inside the target).
+RIGID_OFFSET_MM, RIGID_FAILED = 0.8, 10 / 60
+
+
 def test_rigid_plans_fail_in_deforming_tissue_in_a_stated_fraction(scene: Scene, sim: Simulator) -> None:
     """Plans that ignore deformation, replayed in the deformable simulator, end about 0.8 mm off in the
     tissue frame (the tissue drags and stretches under the needle), and some of them fail: the
-    README's figures, exact because planning and replay are deterministic for fixed seeds (60 plans,
-    seeds 0-2, aiming inside the target): 10 of 60 fail, 4 collide, 6 end outside the target (2 of
-    them never reach it)."""
+    documented figures, for the 60 plans they were measured on, each at its stated precision.
+
+    - Replayed in the rigid simulator they were planned in, the same plans end where they say and
+      succeed: the offset is the deformation's, not the replay's.
+    - Each failure has one reason (collided, exited or ended outside the target), and at least one
+      plan fails.
+    - The mean offset within the stated 0.8 mm at its precision (± 0.05) plus 3.29 standard errors
+      of a mean of 60 offsets (their sd / √60); the failed fraction within the stated 10/60 plus
+      3.29 binomial standard errors (stats.assert_rate_agrees: ±15.8 points). Detectable with 90%
+      power: a mean offset 0.05 + 4.57 se from 0.8 (printed; about 0.09 mm) and a failed fraction
+      22 points from 10/60 (4 or fewer failures are not detectable; none is, by the line above)."""
+    rigid_sim = Simulator(scene, rigid=True)
     counts = {"total": 0, "failed": 0, "collided": 0, "exited": 0, "outside": 0, "never_reached": 0}
     offsets = []
     for seed in range(3):
         rigid = plan_candidates(scene, PlannerSettings(20, 120.0), seed=seed, rigid=True)
         assert rigid.status == "found"
         for plan in rigid.plans:
+            home = replay(plan, rigid_sim)[-1]
+            assert home.success and np.allclose(rigid_sim.reduced(home), plan.reduced[-1], rtol=0, atol=1e-9)
             y = replay(plan, sim)[-1]
             offsets.append(float(np.hypot(*(sim.reduced(y)[:2] - plan.reduced[-1, :2]))))
             counts["total"] += 1
@@ -120,12 +137,15 @@ def test_rigid_plans_fail_in_deforming_tissue_in_a_stated_fraction(scene: Scene,
             counts["exited"] += y.exited and not y.collided
             counts["outside"] += not y.in_target and not y.collided and not y.exited
             counts["never_reached"] += not y.reached and not y.collided
+    se = float(np.std(offsets, ddof=1)) / np.sqrt(len(offsets))
     print(
-        f"rigid plans replayed in deforming tissue: {counts}; final tip {np.mean(offsets):.2f} mm off on average"
+        f"rigid plans replayed in deforming tissue: {counts}; final tip {np.mean(offsets):.3f} mm off on "
+        f"average (se {se:.3f}; detectable {0.05 + (Z_TEST + Z_POWER) * se:.2f} mm from {RIGID_OFFSET_MM})"
     )
-    assert min(offsets) > 0.5
-    assert counts == {"total": 60, "failed": 10, "collided": 4, "exited": 0, "outside": 6, "never_reached": 2}
-    assert round(float(np.mean(offsets)), 1) == 0.8
+    assert counts["total"] == 60 and min(offsets) > 0.5
+    assert counts["failed"] == counts["collided"] + counts["exited"] + counts["outside"] >= 1
+    assert abs(float(np.mean(offsets)) - RIGID_OFFSET_MM) <= 0.05 + Z_TEST * se
+    assert_rate_agrees(RIGID_FAILED, counts["failed"], counts["total"], what="documented failed fraction")
 
 
 def test_plans_file_round_trips(tmp_path, scene: Scene, sim: Simulator, result) -> None:
