@@ -16,11 +16,14 @@ import pytest
 from needle_py import Scene, Simulator
 from needle_py.apps.cli import main
 from needle_py.certification import CertificationSettings, certify
+from needle_py.estimation.constraints import plan_success_probability
+from needle_py.estimation.controller import plan_id
 from needle_py.output.report import FIGURES, save_pipeline_result
 from needle_py.pipeline import EvaluationSettings, PipelineSettings
 from needle_py.pipeline.results import CANDIDATE_FIELDS, RESULT_FIELDS
 from needle_py.pipeline.workflow import choose, evaluate_plans, plan_under_uncertainty
 from needle_py.planning.planner import Plan
+from stats import ACCURACY_CLAIMS, assert_rate_agrees, per_plan_allowance
 
 
 @pytest.fixture(scope="module")
@@ -42,20 +45,40 @@ def result(small, small_sim):
     )
 
 
-def test_pipeline_chooses_the_highest_estimate_and_validates_the_top_candidates(result) -> None:
+def test_pipeline_chooses_the_highest_estimate_and_validates_the_top_candidates(result, small) -> None:
     assert len(result.candidates) == 4
     best = result.best
     assert best.probability == max(c.probability for c in result.candidates)
     validated = [c for c in result.candidates if c.validation is not None]
     assert len(validated) == 2 and best in validated
     assert best.validation.n_runs == 200 and len(best.validation.trajectories) == 50
+    # Each candidate's estimate and baselines are its own controller's, recomputed here from the
+    # estimator itself (a plan mixed up with another's controller, or an estimate of the wrong
+    # method, fails).
+    sensor = result.settings["sensor"]
     for c in result.candidates:
-        assert (
-            0.0 <= c.probability <= 1.0 and c.estimate.time_s > 0 and set(c.baselines) == {"boole", "lqgmp"}
+        assert c.controller.plan_id == plan_id(c.plan.controls, c.plan.reduced)
+        assert c.controller.n_stages == c.plan.n_stages and c.controller.sensor == sensor
+        assert c.probability == plan_success_probability(c.controller, small).probability
+        assert c.baselines == {
+            m: plan_success_probability(c.controller, small, m).probability for m in ("boole", "lqgmp")
+        }
+        assert c.estimate.time_s > 0
+    # The validated candidates' estimates agree with their 200 runs within the documented per-plan
+    # error of the sensor's estimate (stats.ACCURACY_CLAIMS; 10 points for the default world sensor)
+    # plus 3.29 se (2-3 points each): 17-20 points. Detectable with 90% power: an estimate 20-23
+    # points off (one for another plan, or the success rate taken for the collision rate).
+    for c in validated:
+        v = c.validation
+        assert sum(v.counts.values()) == v.n_runs and v.counts["success"] == int(v.success.sum())
+        allowance = per_plan_allowance(ACCURACY_CLAIMS[(sensor, "persistent")])
+        assert_rate_agrees(
+            c.probability, v.counts["success"], v.n_runs, allowance, what=f"candidate {c.index}"
         )
-        assert c.controller.plan_id and c.controller.n_stages == c.plan.n_stages
-    assert set(result.timings) >= {"planning", "linearisation", "design", "estimation", "validation", "total"}
-    assert result.timings["total"] >= result.timings["planning"] + result.timings["validation"] - 1e-6
+    # The stages run one after another, so the total is at least the sum of their times.
+    stages = ("planning", "linearisation", "design", "estimation", "baselines", "certification", "validation")
+    assert set(result.timings) == {*stages, "total"}
+    assert result.timings["total"] >= sum(result.timings[k] for k in stages) - 1e-6
     print("timings:", {k: round(v, 2) for k, v in result.timings.items()})
     print(
         "estimate vs Monte Carlo:", [(round(c.probability, 3), c.validation.success_rate) for c in validated]

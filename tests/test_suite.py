@@ -14,11 +14,13 @@ import pytest
 
 from needle_py import Scene, Simulator
 from needle_py.apps import experiments
+from needle_py.estimation.controller import plan_id
 from needle_py.pipeline import PipelineSettings
 from needle_py.pipeline.workflow import plan_under_uncertainty, warn_beyond_small_displacement
 from needle_py.planning.planner import Plan, PlannerSettings, plan_candidates
 from needle_py.tissue.scene import builtin_scene_names, suite_scene_names
 from needle_py.tissue.simulator import SMALL_DISPLACEMENT_LIMIT
+from stats import ACCURACY_CLAIMS, assert_rate_agrees, per_plan_allowance
 
 #: The bound the suite promises (issue 14: planning stays seconds).
 MAX_NODES = 4000
@@ -70,9 +72,23 @@ def test_each_suite_scene_meshes_plans_and_runs_the_pipeline(name: str, sensor: 
     assert r.candidates, f"{name}: the planner found no plan ({r.planning.message})"
     assert r.planning.status == "found", f"{name}: {r.planning.message}"
     best = r.best
-    assert best is not None and 0.0 <= best.probability <= 1.0
-    assert best.validation is not None and best.validation.n_runs == 50
+    assert best is not None and best.probability == max(c.probability for c in r.candidates)
     assert r.settings["sensor"] == sensor
+    # Each candidate's plan, replayed here from its controls, is the plan it says (its stored end)
+    # and reaches the target nominally; its estimate is its own controller's.
+    for c in r.candidates:
+        end = sim.rollout(sim.initial_state(), c.plan.controls)[-1]
+        assert end.success and np.array_equal(sim.reduced(end), c.plan.reduced[-1]), name
+        assert c.controller.plan_id == plan_id(c.plan.controls, c.plan.reduced), name
+    # The validation's counts partition its runs, and the estimate agrees with it within the
+    # documented per-plan error of its sensor's estimate (stats.ACCURACY_CLAIMS) plus 3.29 standard
+    # errors of 50 runs (up to 7 points): about 30 points, so this catches an estimate of another
+    # plan or one off by half, not the accuracy figure (50 runs cannot).
+    v = best.validation
+    assert v is not None and v.n_runs == 50 and sum(v.counts.values()) == 50
+    assert v.counts["success"] == int(v.success.sum()) == round(v.success_rate * 50)
+    claim = ACCURACY_CLAIMS[(sensor, "persistent")]
+    assert_rate_agrees(best.probability, v.counts["success"], 50, per_plan_allowance(claim), what=name)
     # Within the linear-elastic model's range, or the suite measures the model, not the method.
     assert max(sim.displacement_fraction(c.plan.states[-1]) for c in r.candidates) <= SMALL_DISPLACEMENT_LIMIT
 
