@@ -10,8 +10,12 @@ import sys
 import warnings
 from pathlib import Path
 
+# The anatomy extra is part of the test extra: a missing one is an error here, not a skipped module.
+import meshio
+import nibabel as nib
 import numpy as np
 import pytest
+import skimage  # noqa: F401 - scikit-image, imported where used
 
 import needle_py
 from needle_py._util import geometry as geo
@@ -24,11 +28,6 @@ from needle_py.tissue.anatomy import (
 from needle_py.tissue.fem import solve_static
 from needle_py.tissue.scene import Scene
 from needle_py.tissue.simulator import Simulator
-
-nib = pytest.importorskip("nibabel")
-meshio = pytest.importorskip("meshio")
-pytest.importorskip("skimage")
-
 
 # --- a synthetic label image with analytic outlines -----------------------------------------------------
 
@@ -370,11 +369,15 @@ def _anatomical_labels(tmp_path: Path) -> Path:
     return path
 
 
-@pytest.mark.skipif(not ANATOMICAL.is_file(), reason="nibabel's test data is not installed")
 def test_a_segmented_mri_slice_plans_end_to_end(tmp_path) -> None:
+    """The only end-to-end test on a real image: it does not skip. nibabel's wheels ship the image
+    (nibabel/tests/data); without it this fails, naming the file."""
     from needle_py.pipeline import PipelineSettings
     from needle_py.pipeline.workflow import plan_under_uncertainty
 
+    assert ANATOMICAL.is_file(), (
+        f"{ANATOMICAL}: nibabel's sample MRI is missing (reinstall nibabel from its wheel)"
+    )
     s = load_label_slice(_anatomical_labels(tmp_path), "k", 12)
     assert s.axes == ("x", "y") and np.allclose(s.spacing, 2.0)
     assert np.allclose(s.origin, [-32.0, -40.0])  # LAS: voxel i = 32 is the leftmost, world x = -32
