@@ -1,4 +1,29 @@
-"""Fixtures shared by the test modules: the default scene and its simulator, built once."""
+"""Fixtures shared by the test modules: the default scene and its simulator, built once.
+
+Issue 27's planted faults, each planted once in a copy of the package and seen failing:
+
+=========================================================  =================================================
+fault                                                      failing test
+=========================================================  =================================================
+estimate x 1.04 (probability.success_probability_linear)   test_probability.py: 27 tests, e.g.
+                                                           test_one_half_plane_update_matches_rejection_...
+target mass with its covariance halved                     test_probability.py::test_target_mass_multiplies_
+                                                           the_estimate_and_matches_monte_carlo
+generic filter using the previous observation              test_system.py::test_generic_monte_carlo_
+                                                           reproduces_the_rust_runs (both cases)
+imaging noise omitted from the generic loop                the same
+inclusion's stiffness ignored (manipulation FEM)           test_manipulation.py::test_the_inclusion_is_as_
+                                                           stiff_as_heterogeneous_linear_elasticity
+mu and lambda swapped (manipulation FEM)                   test_manipulation.py: the small/large gripper
+                                                           motion tests and the inclusion test
+a per-stage draw reusing stage 0's: default draws          test_system.py::test_default_per_stage_draws_
+                                                           are_new_every_stage
+  the core's draws (its Python wrapper)                    test_system.py::test_the_needle_draws_are_the_
+                                                           cores, test_generic_monte_carlo_... [per_stage]
+NaN runs from the core's Monte Carlo instead of its error  test_hardening.py::test_a_monte_carlo_whose_
+  (its Python wrapper)                                     feedback_overflows_is_a_runtime_error
+=========================================================  =================================================
+"""
 
 from __future__ import annotations
 

@@ -104,6 +104,27 @@ def test_a_step_that_overflows_is_a_runtime_error(sim: Simulator) -> None:
         sim.step(y, [2.0, 0.0], {"youngs_modulus": 5e-324})
 
 
+def test_a_monte_carlo_whose_feedback_overflows_is_a_runtime_error() -> None:
+    """Finite gains of 1e300 overflow the filter within a few stages: the core's Monte Carlo says so,
+    a RuntimeError naming the stage, with full steps and on the condensed band, instead of runs
+    whose deviations are NaN (model §8; fails with the core's error replaced by NaN runs)."""
+    import dataclasses
+
+    from needle_py.estimation.controller import design_controller
+    from needle_py.validation.montecarlo import monte_carlo
+
+    scene = Scene.builtin("small")
+    sim = Simulator(scene)
+    plan = Plan.from_controls(sim, np.c_[np.full(13, 2.6), np.r_[[0.6] * 6, [-0.2] * 7]])
+    pc = design_controller(linearize(sim, plan), scene, "persistent")
+    assert np.isfinite(monte_carlo(sim, plan, pc, 4, seed=0).final_deviation).all()
+    c = pc.controller
+    bad = dataclasses.replace(pc, controller=dataclasses.replace(c, K=np.asarray(c.K) * 1e300))
+    for solver in ("full", "condensed"):
+        with pytest.raises(RuntimeError, match=r"^monte_carlo: .* stage \d+ is not finite"):
+            monte_carlo(sim, plan, bad, 4, seed=0, solver=solver)
+
+
 def test_estimator_overflow_is_a_runtime_error_not_a_probability_with_nan_moments() -> None:
     # Finite inputs: F = 1e200 I squares to 1e400 in the covariance after one stage.
     N, T = 4, 3

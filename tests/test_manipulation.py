@@ -59,6 +59,29 @@ def _linear_reference(sim: ManipulationSimulator, gripper: np.ndarray) -> np.nda
     return skfem.solve(*skfem.condense(K, np.zeros(t.basis.N), x=x, D=t.dirichlet))
 
 
+def _heterogeneous_reference(sim: ManipulationSimulator, gripper: np.ndarray, ratio: float) -> np.ndarray:
+    """Linear elasticity with the stiffness field built here: scikit-fem's Lamé constants of (E, ν),
+    times ``ratio`` at the quadrature points inside the scene's lesion disc, assembled as
+    ∫ s (2μ ε(u):ε(v) + λ tr ε(u) tr ε(v)) with skfem's helpers, on the same mesh and boundary."""
+    from skfem.helpers import ddot, sym_grad, trace
+    from skfem.models.elasticity import lame_parameters
+
+    t, sc = sim.tissue, sim.scene
+    lam, mu = lame_parameters(sc.youngs_modulus, sc.poisson_ratio)
+    (cx, cy), r = sc.lesion, sc.lesion_radius
+
+    @skfem.BilinearForm
+    def elasticity(u, v, w):
+        s = np.where((w.x[0] - cx) ** 2 + (w.x[1] - cy) ** 2 <= r**2, ratio, 1.0)
+        eu, ev = sym_grad(u), sym_grad(v)
+        return s * (2 * mu * ddot(eu, ev) + lam * trace(eu) * trace(ev))
+
+    K = elasticity.assemble(t.basis)
+    x = np.zeros(t.basis.N)
+    x[t.gripper_dofs[:, 0]], x[t.gripper_dofs[:, 1]] = gripper
+    return skfem.solve(*skfem.condense(K, np.zeros(t.basis.N), x=x, D=t.dirichlet))
+
+
 def _departure(sim: ManipulationSimulator, amplitude: float) -> tuple[float, float]:
     """(‖u_neo-Hookean − u_linear‖ / ‖u_linear‖, the linear solution's largest displacement gradient)."""
     g = amplitude * np.array([-0.6, 0.8])
@@ -81,6 +104,29 @@ def test_small_gripper_motions_agree_with_linear_elasticity(homogeneous: Manipul
     )
     assert rel_1 <= eps_1 and rel_2 <= eps_2
     assert rel_2 / rel_1 == pytest.approx(2.0, rel=0.05)
+
+
+def test_the_inclusion_is_as_stiff_as_heterogeneous_linear_elasticity(sim: ManipulationSimulator) -> None:
+    """The lesion disc's Lamé constants are ``lesion_stiffness_ratio`` (3) times the tissue's: the
+    FEM's linearisation (its tangent at u = 0) against linear elasticity with that stiffness field
+    built in the test (_heterogeneous_reference) to round-off, 1e-9 of the largest displacement;
+    the inclusion changes that solution by about 1%, 10^7 times that (so ignoring it fails);
+    and a small neo-Hookean step is the heterogeneous solution plus O(ε), as without inclusion."""
+    ratio, nu = sim.scene.lesion_stiffness_ratio, sim.scene.poisson_ratio
+    g = np.array([-0.03, 0.04])
+    reference = _heterogeneous_reference(sim, g, ratio)
+    linear = sim.tissue.linear_displacement(g, ratio, nu)
+    assert np.abs(linear - reference).max() <= 1e-9 * np.abs(reference).max()
+    soft = _heterogeneous_reference(sim, g, 1.0)
+    change = np.linalg.norm(reference - soft) / np.linalg.norm(reference)
+    y = sim.step(sim.initial_state(), g, _nominal(sim))
+    rel = float(np.linalg.norm(y.displacement - reference) / np.linalg.norm(reference))
+    strain = float(np.abs(sim.tissue.basis.interpolate(reference).grad).max())
+    print(
+        f"\ninclusion changes the linear solution by {100 * change:.1f} %; step vs it {rel:.2e} (ε_max {strain:.1e})"
+    )
+    assert change > 1e-3
+    assert rel <= strain
 
 
 def test_large_gripper_motions_depart_from_linear_elasticity(homogeneous: ManipulationSimulator) -> None:

@@ -20,7 +20,7 @@ from needle_py.pipeline.workflow import assess_plan
 from needle_py.planning.planner import Plan, SystemPlannerSettings, plan_system
 from needle_py.systems.needle import NeedleSystem
 from needle_py.validation.montecarlo import monte_carlo
-from stats import assert_rate_agrees, detectable_rate_difference
+from stats import Z_TEST, assert_rate_agrees, assert_spread_ratio, detectable_rate_difference
 from system_cases import STRAIGHT, PointRobot
 
 #: Runs of the estimate-against-Monte-Carlo check. At p ≈ 0.67 the standard error is
@@ -185,6 +185,24 @@ def test_default_draws_are_keyed_by_seed_and_run(robot: PointRobot) -> None:
         [default_draw_run(robot, 3, i, 1, "persistent", "position").parameters[0, 0] for i in range(2000)]
     )
     assert abs(gains.std() - 0.05) < 0.05 * 4 / math.sqrt(2 * 2000)  # 4 SE of a std estimate
+
+
+def test_default_per_stage_draws_are_new_every_stage(robot: PointRobot) -> None:
+    """Mode "per_stage": the persistent parameter (ln g) is drawn again every stage, independently
+    of the others, with the system's spread; stage 0 and the initial error are the persistent
+    mode's (the same stream). Over 1,000 runs of 4 stages: each stage's std of ln g within the χ²
+    interval of 0.05 (stats.assert_spread_ratio, ±7.5%) and each pair of stages' correlation within
+    3.29/√1000 = 0.10 of 0 (detects a correlation of 0.14 with 90% power; a stage reusing stage
+    0's draw has correlation 1)."""
+    n, T = 1000, 4
+    draws = [default_draw_run(robot, 5, i, T, "per_stage", "position") for i in range(n)]
+    log_gain = np.log([d.parameters[:, 0] for d in draws])  # (n, T)
+    assert_spread_ratio(log_gain.std(axis=0, ddof=1), np.full(T, 0.05), n, what="per-stage ln g")
+    r = np.corrcoef(log_gain.T)[np.triu_indices(T, 1)]
+    assert np.all(np.abs(r) <= Z_TEST / math.sqrt(n)), f"correlations between stages {np.round(r, 3)}"
+    persistent = default_draw_run(robot, 5, 0, T, "persistent", "position")
+    np.testing.assert_array_equal(draws[0].parameters[0], persistent.parameters[0])
+    np.testing.assert_array_equal(draws[0].initial, persistent.initial)
 
 
 # -- bad input to the contract: ValueError naming the method
