@@ -180,12 +180,17 @@ def linear_loop_rate(pc: Any, scene: Scene, plan: Plan, n: int, seed: int) -> tu
     lo, hi = np.min(scene.tissue.polygon, axis=0), np.max(scene.tissue.polygon, axis=0)
     ok = np.ones(n, dtype=bool)
     prev = plan.reduced[0, :2] + y[:, :2]
+    boxes = [(np.min(o.polygon, axis=0), np.max(o.polygon, axis=0), o.polygon) for o in scene.obstacles]
     for t in range(1, plan.n_stages + 1):
         w = rng.standard_normal((n, Q.shape[-1])) @ sqrt_psd(Q[t - 1]).T
         y = y @ F[t - 1].T + w @ G[t - 1].T
         p = plan.reduced[t, :2] + y[:, :2]
-        for obstacle in scene.obstacles:
-            ok &= ~_segments_hit_convex(prev, p, obstacle.polygon)
+        for box_lo, box_hi, polygon in boxes:
+            # Only a cut whose bounding box meets the obstacle's can meet it (exact, and most are far).
+            near = np.flatnonzero(
+                ok & (np.minimum(prev, p) <= box_hi).all(axis=1) & (np.maximum(prev, p) >= box_lo).all(axis=1)
+            )
+            ok[near] &= ~_segments_hit_convex(prev[near], p[near], polygon)
         ok &= ((p > lo) & (p < hi)).all(axis=1)
         prev = p
     ok &= scene.target.contains(prev)
