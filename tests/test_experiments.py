@@ -105,8 +105,10 @@ def test_accuracy_figure_on_a_fixed_set_of_candidates() -> None:
       1.8, mean error +1.7).
     - Against the controller's own linear closed loop sampled 40,000 times with the true polygons
       (se <= 0.25 points): per plan within 3.2 points (the "about 1 point" as above), the MAE
-      within 1 point plus sampling (about 2.0) and the mean error within ±1.5 points. A 3-point
-      bias added to the estimate fails all three (detectable bias with 90% power: 2.1 points).
+      within 1 point plus sampling (about 2.0) and the mean error within ±1.5 points (detectable
+      bias with 90% power: 2.1 points). Three of the 8 estimates sit at 0.99-1.0, where a bias
+      clipped to [0, 1] cannot show: 3 points added to the estimate and clipped moved the mean
+      error to +1.2 here and passed (tests/test_probability.py's exact checks catch it).
     """
     scene = Scene.default()
     sim = Simulator(scene)

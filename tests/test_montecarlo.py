@@ -351,8 +351,8 @@ def test_estimate_agrees_with_monte_carlo_on_plans_that_collide_often() -> None:
     claimed bias (+1.45 on average) ± 3.29 sd (stats.mean_error_bounds, sd ≈ 1.0 point:
     [−1.8, +4.7]). Detectable with 90% power (the printed figures): a per-plan error of 16-19
     points, an MAE of 7.2 points, a shift of the mean error by 4.5 points. The claim's own
-    plan-to-plan spread (2.3-3.1 points) over 12 plans is what limits this; a 3-point bias is caught
-    by the sharper comparison with the linear loop (tests/test_experiments.py). Measured (seed 3):
+    plan-to-plan spread (2.3-3.1 points) over 12 plans is what limits this; a bias of the
+    estimator itself is caught by tests/test_probability.py's exact checks. Measured (seed 3):
     MAE 5.3 points, mean error +1.6.
     """
     rows = colliding_rows(COLLIDING_RUNS)

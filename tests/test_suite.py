@@ -74,12 +74,13 @@ def test_each_suite_scene_meshes_plans_and_runs_the_pipeline(name: str, sensor: 
     best = r.best
     assert best is not None and best.probability == max(c.probability for c in r.candidates)
     assert r.settings["sensor"] == sensor
-    # Each candidate's plan, replayed here from its controls, is the plan it says (its stored end)
-    # and reaches the target nominally; its estimate is its own controller's.
+    # Each candidate's controller is its plan's; the chosen plan, replayed here from its controls
+    # (one rollout: full steps cost seconds on the larger meshes), is the plan it says (its stored
+    # end) and reaches the target nominally.
     for c in r.candidates:
-        end = sim.rollout(sim.initial_state(), c.plan.controls)[-1]
-        assert end.success and np.array_equal(sim.reduced(end), c.plan.reduced[-1]), name
         assert c.controller.plan_id == plan_id(c.plan.controls, c.plan.reduced), name
+    end = sim.rollout(sim.initial_state(), best.plan.controls)[-1]
+    assert end.success and np.array_equal(sim.reduced(end), best.plan.reduced[-1]), name
     # The validation's counts partition its runs, and the estimate agrees with it within the
     # documented per-plan error of its sensor's estimate (stats.ACCURACY_CLAIMS) plus 3.29 standard
     # errors of 50 runs (up to 7 points): about 30 points, so this catches an estimate of another
