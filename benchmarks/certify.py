@@ -24,6 +24,10 @@ from needle_py.estimation.linearization import linearize
 from needle_py.planning.planner import PlannerSettings, plan_candidates
 
 
+def _vrf(vrf: float | None) -> str:
+    return f"{vrf:>6.2f}" if vrf is not None else f"{'--':>6}"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--plans", type=int, default=5)
@@ -50,7 +54,8 @@ def main() -> None:
             dt = time.perf_counter() - t0
             z2 = s.z**2
             plain = z2 * c.estimate * (1 - c.estimate) / h**2
-            runs = plain / c.variance_reduction
+            # No factor when every run succeeded (p̂ ≥ 1): the runs it took are what it needs at most.
+            runs = plain / c.variance_reduction if c.variance_reduction is not None else float(c.runs)
             if method == methods[0]:
                 needed["plain"].append(plain)
                 print(
@@ -58,7 +63,7 @@ def main() -> None:
                 )
             needed[method].append(runs)
             print(
-                f"{i:>4} {method:>27} {c.estimate:>7.4f} {c.half_width:>7.4f} {c.variance_reduction:>6.2f} "
+                f"{i:>4} {method:>27} {c.estimate:>7.4f} {c.half_width:>7.4f} {_vrf(c.variance_reduction)} "
                 f"{c.effective_sample_size:>6.0f} {runs:>8.0f} {dt:>6.1f}"
             )
         print(f"{i:>4} {'truncated estimate':>27} {p_trunc:>7.4f}")

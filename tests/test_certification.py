@@ -27,6 +27,7 @@ from needle_py.certification import (
     certify,
     linear_closed_loop,
 )
+from needle_py.certification.certify import LINEAR_SHARE, variance_reduction
 from needle_py.contract import draw_size
 from needle_py.estimation.constraints import plan_success_probability
 from needle_py.estimation.controller import design_controller
@@ -247,3 +248,34 @@ def test_weights_that_overflow_are_refused_not_returned() -> None:
     safe = MixtureProposal(np.array([[50.0, 0.0, 0.0]]), np.array([0.25, 0.75]))
     xi = np.random.default_rng(0).standard_normal((1000, d)) * 10
     assert np.all(safe.log_weights(xi) <= math.log(4) + 1e-12)
+
+
+# -- what a certificate reports
+
+
+def test_no_variance_reduction_factor_when_every_run_succeeded() -> None:
+    """p̂ ≥ 1 (or ≤ 0) estimates plain Monte Carlo's variance as 0: the factor is None with the
+    reason, never a 0 that reads as "worse than plain Monte Carlo"."""
+    for estimate, failures in ((1.0, 0), (1.0004, 1), (0.0, 300)):
+        vrf, note = variance_reduction(estimate, 0.002, 300, failures)
+        assert vrf is None and "undefined" in note and f"{failures} of 300 runs failed" in note
+    vrf, note = variance_reduction(0.9, 0.01, 300, 30)
+    assert vrf == pytest.approx(0.9 * 0.1 / 300 / 0.01**2) and note == ""
+    assert variance_reduction(0.5, 0.0, 300, 150)[0] is None
+
+
+@pytest.mark.parametrize("half_width", [0.2, 0.001])
+def test_the_control_mean_takes_as_many_linear_runs_as_the_request_needs(half_width: float) -> None:
+    """Its standard error at most LINEAR_SHARE of the requested h/z: a loose request (±20 points,
+    p ≈ 0.5) takes the ≈ 0.25 (z/(0.1 h))² ≈ 2,400 runs that gives, not the 20,000 allowed; a tight
+    one (±0.1 point, which would need millions) takes all 20,000."""
+    _, sim, plan, pc = two_cysts_case()
+    s = _settings(method="control_variate", half_width=half_width, batch_size=20, max_runs=20)
+    c = certify(sim, plan, pc, s)
+    wanted = LINEAR_SHARE * half_width / s.z
+    if half_width == 0.2:
+        assert 1000 < c.linear_samples < 5000, c.linear_samples
+        # It meets the share, and not by much more than it needs (se ∝ 1/√m).
+        assert 0.9 * wanted < c.control_mean_se <= wanted, (c.control_mean_se, wanted)
+    else:
+        assert c.linear_samples == s.linear_samples and c.control_mean_se > wanted

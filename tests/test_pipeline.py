@@ -457,3 +457,31 @@ def test_a_run_that_found_nothing_says_so_plainly(result) -> None:
         result, candidates=[c if c is result.best else replace(c, validation=None) for c in result.candidates]
     )
     assert "3. The 1 best-estimated candidate validated by 200 closed-loop" in report_markdown(one, {})
+
+
+def test_the_validation_line_names_a_plan_the_lower_bound_chose(result) -> None:
+    """When ``choose_by="certified_lower"`` chose a plan the estimate ranks low, it is validated
+    first: step 3 says so instead of calling the validated plans "the best-estimated"."""
+    from dataclasses import replace
+
+    from needle_py.output.report import report_markdown
+
+    by_estimate = sorted(result.candidates, key=lambda c: -c.probability)
+    top, low = by_estimate[0], by_estimate[-1]
+    assert len(by_estimate) >= 3 and top.validation is not None
+    candidates = list(result.candidates)
+    for c in result.candidates:
+        keep = c.index in (top.index, low.index)
+        candidates[c.index] = replace(c, validation=top.validation if keep else None)
+    lowered = replace(
+        result,
+        candidates=candidates,
+        chosen=low.index,
+        settings={**result.settings, "choose_by": "certified_lower"},
+    )
+    text = report_markdown(lowered, {})
+    assert (
+        f"3. The chosen candidate (#{low.index}, by its certified lower bound) and the 1 best-estimated "
+        "other validated by 200 closed-loop" in text
+    )
+    assert "best-estimated candidates validated" not in text

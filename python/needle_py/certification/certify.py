@@ -7,8 +7,13 @@ drawn from a proposal q; f_i is its success, g_i the success of the linear close
 ξ_i (:mod:`needle_py.certification.linear`) and w_i = φ(ξ_i)/q(ξ_i) its likelihood ratio. Batch k's
 runs give h_i = w_i f_i − β_k (w_i g_i − μ̂_g) and the estimate is the mean of all h:
 
-* μ̂_g = E_φ[g] from ``linear_samples`` cheap linear runs on their own draws (from the same
-  proposal, weighted), independent of the simulator runs; its variance joins the interval's;
+* μ̂_g = E_φ[g] from cheap linear runs on their own draws (from the same proposal, weighted),
+  independent of the simulator runs; its variance joins the interval's. As many as make its
+  standard error at most :data:`LINEAR_SHARE` (a tenth) of the requested one, h/z (h the asked
+  half-width; for a relative width, that fraction of the linear loop's own failure probability),
+  judged on the linear runs' measured variance after each chunk (at least ``_LINEAR_FIRST``, at
+  most ``linear_samples``): its variance then adds at most 1% (β̄ ≤ 1) to the estimate's, the
+  half-width 0.5%, and a loose request does not pay for a tight one's mean;
 * β_k = Cov(wf, wg)/Var(wg) over the batches before k (β_0 = 1, the linear loop taken at its
   word), so that β_k is independent of batch k's runs and the estimate is exactly unbiased: no
   in-sample fit;
@@ -61,6 +66,10 @@ CERTIFICATION_METHODS: tuple[CertificationMethod, ...] = (
 _LINEAR_STREAM = 2**62
 #: Linear samples drawn at once.
 _LINEAR_CHUNK = 16384
+#: The first chunk of linear samples, whose variance sizes the rest.
+_LINEAR_FIRST = 1000
+#: The control variate mean's standard error, at most this fraction of the requested standard error.
+LINEAR_SHARE = 0.1
 
 
 @dataclass(frozen=True)
@@ -84,7 +93,8 @@ class CertificationSettings(Sealed):
     method : {"plain", "control_variate", "importance", "importance_control_variate"}
     seed : int
     linear_samples : int
-        Linear runs for the control variate's mean, ≥ 1000.
+        At most this many linear runs for the control variate's mean, ≥ 1000 (fewer when the
+        request is loose: module docstring).
     defensive : float
         α₀, the nominal density's share of the mixture, in (0, 1].
     max_components : int
@@ -241,13 +251,20 @@ class CertificationResult(Sealed):
     method : str
     ended : {"reached", "budget"}
         The interval reached the request, or the run budget ran out first.
-    variance_reduction : float
-        Plain Monte Carlo's variance on as many runs, p̂(1 − p̂)/N, over the estimate's.
+    variance_reduction : float or None
+        Plain Monte Carlo's variance on as many runs, p̂(1 − p̂)/N, over the estimate's; None when
+        that ratio says nothing (``variance_reduction_note`` says why): p̂ ≥ 1 or ≤ 0 (every run
+        succeeded, or none; plain Monte Carlo's variance is then estimated as 0, which would read as
+        a factor 0), or the estimate's variance 0.
+    variance_reduction_note : str
+        Why ``variance_reduction`` is None ("" when it is a number).
     effective_sample_size : float
         (Σw)²/Σw² of the importance weights (N without importance sampling).
     control_mean : float or None
         μ̂_g, the linear loop's success probability from the linear samples.
     control_mean_se : float
+    linear_samples : int
+        Linear runs μ̂_g was taken from (0 without the control variate).
     coefficients : (batches,)
         β_k of each batch.
     success, linear_success : (runs,) bool
@@ -266,7 +283,7 @@ class CertificationResult(Sealed):
     batches: int
     method: str
     ended: str
-    variance_reduction: float
+    variance_reduction: float | None
     effective_sample_size: float
     control_mean: float | None
     control_mean_se: float
@@ -277,6 +294,8 @@ class CertificationResult(Sealed):
     proposal: MixtureProposal = field(repr=False)
     confidence: float = 0.95
     settings: CertificationSettings = field(default_factory=CertificationSettings, repr=False)
+    variance_reduction_note: str = ""
+    linear_samples: int = 0
 
     @property
     def half_width(self) -> float:
@@ -330,7 +349,7 @@ def certify(
         if s.uses_importance
         else nominal_proposal(d)
     )
-    mu_g, mu_g_var = control_mean(linear, proposal, s) if s.uses_control_variate else (0.0, 0.0)
+    mu_g, mu_g_var, m = control_mean(linear, proposal, s) if s.uses_control_variate else (0.0, 0.0, 0)
     request = MonteCarloRequest(sim, plan, controller, s.batch_size, s.seed, s.mode, 0, s.chunk, s.solver)
     tally = _Tally()
     z = s.z
@@ -355,7 +374,9 @@ def certify(
         if runs >= s.max_runs:
             ended = "budget"
             break
-    return _result(tally, estimate, se, mu_g, mu_g_var, proposal, s, ended)
+    return dataclasses.replace(
+        _result(tally, estimate, se, mu_g, mu_g_var, proposal, s, ended), linear_samples=m
+    )
 
 
 def simulator_success(
@@ -373,22 +394,34 @@ def simulator_success(
 
 def control_mean(
     linear: LinearClosedLoop, proposal: MixtureProposal, s: CertificationSettings
-) -> tuple[float, float]:
-    """μ̂_g = mean of w g over ``s.linear_samples`` linear runs drawn from ``proposal`` on the linear
-    stream, and its variance."""
+) -> tuple[float, float, int]:
+    """μ̂_g = mean of w g over linear runs drawn from ``proposal`` on the linear stream, its
+    variance and the runs it took: as many as :func:`linear_samples_needed` asks of the runs so
+    far (at most ``s.linear_samples``)."""
     rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence((s.seed, _LINEAR_STREAM))))
     total = total2 = 0.0
-    left = s.linear_samples
-    while left > 0:
-        n = min(left, _LINEAR_CHUNK)
+    m, wanted = 0, _LINEAR_FIRST
+    while m < wanted:
+        n = min(wanted - m, _LINEAR_CHUNK)
         xi = proposal.sample(rng, n)
         wg = np.exp(proposal.log_weights(xi)) * linear.success(xi)
         total += float(wg.sum())
         total2 += float((wg**2).sum())
-        left -= n
-    m = s.linear_samples
-    mean = total / m
-    return mean, max(total2 / m - mean * mean, 0.0) / m
+        m += n
+        mean = total / m
+        variance = max(total2 / m - mean * mean, 0.0)
+        wanted = min(max(linear_samples_needed(variance, mean, s), _LINEAR_FIRST), s.linear_samples)
+    return mean, variance / m, m
+
+
+def linear_samples_needed(variance: float, mean: float, s: CertificationSettings) -> int:
+    """Linear runs whose mean has standard error ≤ :data:`LINEAR_SHARE` · h/z, for runs of
+    variance ``variance`` (of w g) and mean ``mean``: h the requested half-width, or for a relative
+    width that fraction of the linear loop's failure probability 1 − ``mean`` (module docstring)."""
+    h = s.half_width if s.half_width is not None else (s.relative_width or 0.0) * max(1.0 - mean, 0.0)
+    if not h > 0:
+        return s.linear_samples
+    return int(min(math.ceil(variance * (s.z / (LINEAR_SHARE * h)) ** 2), s.linear_samples))
 
 
 def _estimate(tally: _Tally, mu_g: float, mu_g_var: float) -> tuple[float, float]:
@@ -402,6 +435,18 @@ def _estimate(tally: _Tally, mu_g: float, mu_g_var: float) -> tuple[float, float
         var += len(h) * float(np.var(h, ddof=1))
     beta_bar = sum(len(f) * b for f, b in zip(tally.f, tally.beta, strict=True)) / N
     return total / N, math.sqrt(var / N**2 + beta_bar**2 * mu_g_var)
+
+
+def variance_reduction(estimate: float, se: float, runs: int, failures: int) -> tuple[float | None, str]:
+    """p̂(1 − p̂)/N over se², or None and why it says nothing (:class:`CertificationResult`)."""
+    if not 0 < estimate < 1:
+        return None, (
+            f"undefined: the estimate is {estimate:.4g} ({failures} of {runs} runs failed), so plain "
+            "Monte Carlo's variance p(1 − p)/N is estimated as 0 or less; the interval is the measure"
+        )
+    if not se > 0:
+        return None, "undefined: the estimate's variance is 0"
+    return estimate * (1 - estimate) / runs / se**2, ""
 
 
 def _result(
@@ -422,8 +467,7 @@ def _result(
         interval = wilson_interval(int(f.sum()), N, s.z)
     else:
         interval = (max(0.0, estimate - s.z * se), min(1.0, estimate + s.z * se))
-    p = min(max(estimate, 0.0), 1.0)
-    plain_var = p * (1 - p) / N
+    vrf, note = variance_reduction(estimate, se, N, N - int(f.sum()))
     return CertificationResult(
         estimate=estimate,
         interval=interval,
@@ -432,7 +476,8 @@ def _result(
         batches=len(tally.f),
         method=s.method,
         ended=ended,
-        variance_reduction=plain_var / se**2 if se > 0 else math.inf,
+        variance_reduction=vrf,
+        variance_reduction_note=note,
         effective_sample_size=float(w.sum() ** 2 / (w**2).sum()),
         control_mean=mu_g if s.uses_control_variate else None,
         control_mean_se=math.sqrt(mu_g_var),

@@ -89,7 +89,6 @@ def certificate_dict(cert: CertificationResult | None) -> dict[str, Any] | None:
     """A certificate as ``result.json`` records it (:data:`~needle_py.pipeline.results.CANDIDATE_FIELDS`)."""
     if cert is None:
         return None
-    vrf = cert.variance_reduction
     return {
         "estimate": cert.estimate,
         "interval": list(cert.interval),
@@ -98,7 +97,9 @@ def certificate_dict(cert: CertificationResult | None) -> dict[str, Any] | None:
         "batches": cert.batches,
         "ended": cert.ended,
         "method": cert.method,
-        "variance_reduction": vrf if math.isfinite(vrf) else None,
+        "variance_reduction": cert.variance_reduction,
+        "variance_reduction_note": cert.variance_reduction_note,
+        "linear_samples": cert.linear_samples,
         "effective_sample_size": cert.effective_sample_size,
         "control_mean": cert.control_mean,
         "confidence": cert.confidence,
@@ -378,8 +379,17 @@ def _validation_line(result: PipelineResult, needle: bool) -> str:
         return "3. No validation (no Monte-Carlo runs asked for)."
     if n == 0:
         return f"3. **No plan was validated**: {result.planning.message}."
+    by_estimate = sorted(result.candidates, key=lambda c: (-c.probability, c.index))
+    validated = {c.index for c in result.validated}
+    if validated == {c.index for c in by_estimate[:n]}:
+        which = f"The {n} best-estimated candidate{'s' if n > 1 else ''}"
+    else:  # the lower-bound rule chose a plan the estimate ranks lower: it is validated first
+        others = n - 1
+        which = f"The chosen candidate (#{result.chosen}, by its certified lower bound)" + (
+            f" and the {others} best-estimated other{'s' if others > 1 else ''}" if others else ""
+        )
     return (
-        f"3. The {n} best-estimated candidate{'s' if n > 1 else ''} validated by {s['mc_runs']} closed-loop "
+        f"3. {which} validated by {s['mc_runs']} closed-loop "
         f"Monte-Carlo runs each (`{s['mc_mode']}` {'tissue ' if needle else ''}parameters)."
     )
 

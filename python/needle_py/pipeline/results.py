@@ -62,8 +62,10 @@ CANDIDATE_FIELDS: dict[str, str] = {
     "solver, fallbacks and band are null for a System",
     "certificate": "null, or estimate, interval (at confidence), standard_error, runs, batches, ended "
     "(reached: the requested width; budget: the run budget ran out first), method, "
-    "variance_reduction (against plain Monte Carlo on as many runs; null when the estimate's "
-    "variance is 0), effective_sample_size, control_mean (null without the control variate), "
+    "variance_reduction (against plain Monte Carlo on as many runs; null when it says nothing: the "
+    "estimate >= 1 or <= 0, or its variance 0), variance_reduction_note (why it is null, else empty), "
+    "linear_samples (the linear runs of control_mean; 0 without the control variate), "
+    "effective_sample_size, control_mean (null without the control variate), "
     "confidence, statement (success >= p at 95%), settings (the CertificationSettings as run)",
 }
 
