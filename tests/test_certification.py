@@ -1,7 +1,7 @@
 """Certified probabilities: simulator runs on chosen draws equal the streams' runs exactly, the linear
 closed loop on the same draws has the controller's a-priori spread, the certified estimate is
-unbiased against plain Monte Carlo with its interval and covers it, the result does not depend on
-threads or chunking, and bad requests are refused."""
+unbiased against plain Monte Carlo with its interval and covers it, for the needle and for a System,
+the result does not depend on threads or chunking, and bad requests are refused."""
 
 from __future__ import annotations
 
@@ -279,3 +279,71 @@ def test_the_control_mean_takes_as_many_linear_runs_as_the_request_needs(half_wi
         assert 0.9 * wanted < c.control_mean_se <= wanted, (c.control_mean_se, wanted)
     else:
         assert c.linear_samples == s.linear_samples and c.control_mean_se > wanted
+
+
+# -- a System: the generic path
+
+#: Plain Monte-Carlo runs of the point robot's truth: at p ≈ 0.65 its standard error is 2.4 points.
+SYSTEM_TRUTH_RUNS = 400
+
+
+@functools.lru_cache(maxsize=None)
+def robot_case() -> tuple[PointRobot, Plan, Any]:
+    """The point robot's straight plan past the box (p ≈ 2/3), its persistent controller."""
+    from needle_py.pipeline.workflow import assess_plan
+
+    robot = PointRobot()
+    plan = Plan.from_controls(robot, STRAIGHT)
+    return robot, plan, assess_plan(robot, plan, sensor="position")[0]
+
+
+@functools.lru_cache(maxsize=None)
+def system_truth() -> float:
+    robot, plan, pc = robot_case()
+    return monte_carlo(robot, plan, pc, SYSTEM_TRUTH_RUNS, seed=1234).success_rate
+
+
+@functools.lru_cache(maxsize=None)
+def system_certified(method: str) -> Any:
+    robot, plan, pc = robot_case()
+    return certify(robot, plan, pc, _settings(method=method, linear_samples=5000))
+
+
+@pytest.mark.parametrize("method", ["control_variate", "importance_control_variate"])
+def test_a_systems_certificate_agrees_with_its_plain_monte_carlo(method: str) -> None:
+    """The System's own closed loop on chosen normals, its linear closed loop as the control variate:
+    unbiased against an independent plain Monte Carlo of the System (its default streams, another
+    seed), within Z_TEST standard errors of the difference. With se ≈ 1.0–1.4 points (certified,
+    300 runs) and 2.4 (truth) the tolerance is about 9 points and a bias of 12 fails with 90%
+    probability; the mixture's runs without their weights are 15–18 points off."""
+    c = system_certified(method)
+    p_mc = system_truth()
+    se_mc = math.sqrt(p_mc * (1 - p_mc) / SYSTEM_TRUTH_RUNS)
+    assert c.ended == "budget" and c.runs == CERTIFIED_RUNS and c.control_mean is not None
+    assert abs(c.estimate - p_mc) <= Z_TEST * math.hypot(c.standard_error, se_mc), (c, p_mc)
+    assert c.interval[0] <= c.estimate <= c.interval[1]
+    if method == "importance_control_variate":  # the proposal's centres are the System's rows
+        assert c.proposal.sources and all("row" in source for source in c.proposal.sources)
+
+
+def test_a_systems_linear_loop_runs_on_the_same_draws_as_its_simulator() -> None:
+    """g and f on the same normals: the linear loop agreed with the robot's runs on 97.7% of 300
+    (the box's face and the goal disc are nearly linear in the deviation); it must on at least 90%.
+    A linear loop that read the normals in another order than the System's default draws (say the
+    imaging noise for the actuation errors) has the same spread and mean but is independent of f
+    run by run, and agrees on ≈ p² + (1 − p)² ≈ 55% (a planted swap agreed on 48%)."""
+    c = system_certified("control_variate")
+    agreement = float(np.mean(c.success == c.linear_success))
+    assert agreement >= 0.9, agreement
+    assert c.variance_reduction is not None and c.variance_reduction > 2
+
+
+def test_a_system_with_its_own_draws_is_refused() -> None:
+    robot, plan, pc = robot_case()
+
+    class OwnDraws(PointRobot):
+        def draw_run(self, seed, run, n_stages, mode, sensor):  # type: ignore[no-untyped-def]
+            raise AssertionError("not called")
+
+    with pytest.raises(ValueError, match="draw_run"):
+        certify(OwnDraws(), plan, pc, _settings())

@@ -608,11 +608,8 @@ def draws_from_normals(system: Any, normals: Any, n_stages: int, mode: str, sens
     if xi.shape != (size,) or not np.all(np.isfinite(xi)):
         raise ValueError(f"normals: expected {size} finite standard normals per run, got shape {xi.shape}")
     theta0 = pm.coordinates(pm.nominal)
-    Lp = _cholesky(pm.cov_persistent)
-    La = _cholesky(pm.cov_actuation)
-    Lx = _cholesky(noise.P0)
+    Lp, La, Lx, Lz = draw_factors(system, sensor)
     N = np.asarray(noise.imaging[sensor], dtype=np.float64)
-    Lz = _cholesky(N)
     at = 0
 
     def take(k: int) -> NDArray[np.float64]:
@@ -637,6 +634,21 @@ def draws_from_normals(system: Any, normals: Any, n_stages: int, mode: str, sens
         margin = np.where(finite, 1e-3 * (b[:, 1] - b[:, 0]), 0.0)
         s = np.clip(s, b[:, 0] + margin, b[:, 1] - margin)
     return RunDraws(parameters=s, initial=initial, imaging=imaging)
+
+
+def draw_factors(
+    system: Any, sensor: str
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """The factors (L_p, L_a, L_0, L_N) with L Lᵀ = Cov θ_p, Cov θ_a, P0 and the imaging noise of
+    ``sensor``, by which :func:`draws_from_normals` maps a run's standard normals (the linear closed
+    loop of :mod:`needle_py.certification` maps them by the same)."""
+    pm, noise = system.parameter_model, system.noise
+    return (
+        _cholesky(pm.cov_persistent),
+        _cholesky(pm.cov_actuation),
+        _cholesky(noise.P0),
+        _cholesky(noise.imaging[sensor]),
+    )
 
 
 def _cholesky(c: Any) -> NDArray[np.float64]:

@@ -49,6 +49,7 @@ from .._util.arrays import integer, real_number
 from .._util.choices import NOISE_MODELS, SOLVERS, NoiseModel, Solver, check_choice
 from .._util.parallel import check_executor, run_tasks
 from .._util.sealed import Sealed
+from ..contract import System
 from ..estimation.controller import PlanController
 from ..planning.planner import Plan
 from ..tissue.simulator import Simulator
@@ -331,7 +332,7 @@ class _Tally:
 
 
 def certify(
-    sim: Simulator,
+    sim: Simulator | System,
     plan: Plan,
     controller: PlanController,
     settings: CertificationSettings | None = None,
@@ -339,7 +340,15 @@ def certify(
 ) -> CertificationResult:
     """Certify ``plan``'s success probability under ``controller`` in ``sim`` (module docstring):
     batches of simulator runs on chosen draws until the interval meets ``settings`` or the budget
-    runs out; the result says which."""
+    runs out; the result says which.
+
+    ``sim`` is the needle simulator or any :class:`~needle_py.contract.System` with the default
+    draws (no ``draw_run`` of its own): its runs go over its ``step`` on the chosen normals
+    (:func:`~needle_py.validation.montecarlo.run_system_chunk`), the control variate is its linear
+    closed loop (:func:`~needle_py.certification.linear.system_linear_closed_loop`) and the
+    proposal's design points are those of its stage constraints (its goal has none); ``solver`` does
+    not apply. Batch k draws from the stream a System's plain Monte Carlo with the same seed gives
+    its run k (PCG64 keyed by (seed, k)): compare with a Monte Carlo of another seed."""
     s = (settings if settings is not None else CertificationSettings()).checked()
     check_executor(executor)
     linear = linear_closed_loop(sim, plan, controller, s.mode)

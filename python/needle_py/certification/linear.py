@@ -28,6 +28,12 @@ outline). Since x̄_t = C_t ξ is linear in ξ, each half-plane fails on {ξ : (
 design point (the most likely failing ξ) is ξ* = β c/‖c‖, c = C_tᵀa, β = b/‖c‖, with probability
 Φ(−β) (first-order reliability, exact for a half-plane); the target's are those of its tangent
 half-planes at the directions where β is locally smallest.
+
+A :class:`~needle_py.contract.System` (:func:`system_linear_closed_loop`) has the same ξ layout in
+its own sizes (:func:`~needle_py.contract.draw_size`: θ_p, the initial error, per stage θ_p again,
+θ_a and the imaging noise), mapped by the Cholesky-like factors of its covariances instead of the
+needle's standard deviations; its success rule and half-planes are its ``stage_constraints`` rows on
+x̄_t and its ``goal_mass`` of the final point, and its goal gives no design points.
 """
 
 from __future__ import annotations
@@ -40,8 +46,10 @@ from numpy.typing import NDArray
 from scipy.special import ndtr
 
 from .._util import geometry as geo
+from .._util.arrays import float_array
 from .._util.choices import NOISE_MODELS, NoiseModel, check_choice
 from .._util.sealed import Sealed
+from ..contract import GoalMass, check_system, draw_factors, observation_size
 from ..estimation.constraints import NeedleConstraints
 from ..estimation.controller import PlanController, covariances
 from ..planning.planner import Plan
@@ -94,9 +102,12 @@ class LinearClosedLoop(Sealed):
         How the runs draw s_p (the ξ layout).
     n_z : int
     sd_sp, sd_sa, sd_x0, sd_imaging : arrays
-        Standard deviations mapping ξ to s̄_p (4,), s_a (2,), x̄_0 (3,) and the imaging noise (n_z,).
-    half_planes : list of (a (k, 2), b (k,), source (k,))
-        Stage t = 1 … T at index t − 1.
+        Factors mapping ξ to s̄_p (n_p,), s_a (n_a,), x̄_0's first k_0 entries and the imaging noise
+        (n_z,): each a vector of standard deviations (the needle's, independent: s̄_p = σ ξ, with
+        k_0 = 3, L fixed) or a square matrix L with L Lᵀ the covariance (a System's,
+        :func:`~needle_py.contract.draws_from_normals`: s̄_p = L ξ, k_0 = n_x).
+    half_planes : list of (a (k, observed), b (k,), source (k,))
+        Stage t = 1 … T at index t − 1, on x̄_t[:observed].
     x_final : (2,)
         The nominal final tip x*_T[:2].
     target : Target
@@ -107,6 +118,13 @@ class LinearClosedLoop(Sealed):
     observed_sp : bool
         The per-stage model's observation sees s̄_p through H^s (the world sensor): its noise
         carries the stage's s̄_p again, which the runs' ξ supply.
+    n_x : int
+        The physical state's size (the augmented state carries s̄_p after it).
+    observed : int
+        Entries of x̄_t the success rule reads: 2 (the needle's tip) or n_x (a System's).
+    goal : GoalMass or None
+        A System's goal mass around its nominal final state (its success rule below); None for the
+        needle, whose rule is the scene's geometry.
     """
 
     F: NDArray[np.float64] = field(repr=False)
@@ -125,6 +143,9 @@ class LinearClosedLoop(Sealed):
     path: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 2)), repr=False)
     obstacles: tuple[tuple[NDArray[np.float64], NDArray[np.float64]], ...] = field(default=(), repr=False)
     tissue: tuple[NDArray[np.float64], NDArray[np.float64]] | None = field(default=None, repr=False)
+    n_x: int = 4
+    observed: int = 2
+    goal: GoalMass | None = field(default=None, repr=False)
 
     @property
     def n_stages(self) -> int:
@@ -132,47 +153,57 @@ class LinearClosedLoop(Sealed):
 
     @property
     def size(self) -> int:
-        """d, the standard normals of one run (the core's ``draw_size``)."""
-        T = self.n_stages
-        return 7 + T * (2 + self.n_z) + (4 * max(T - 1, 0) if self.mode == "per_stage" else 0)
+        """d, the standard normals of one run (the core's ``draw_size``, a System's
+        :func:`~needle_py.contract.draw_size`)."""
+        T, n_p = self.n_stages, len(self.sd_sp)
+        redraws = n_p * max(T - 1, 0) if self.mode == "per_stage" else 0
+        return n_p + len(self.sd_x0) + T * (len(self.sd_sa) + self.n_z) + redraws
 
     def tip_deviations(self, xi: Any) -> NDArray[np.float64]:
-        """x̄_t[:2] of the linear runs driven by ``xi`` (N, d): (N, T, 2), stage t at index t − 1."""
+        """x̄_t[:observed] of the linear runs driven by ``xi`` (N, d): (N, T, observed), stage t at
+        index t − 1 (the needle's tip deviations, a System's reduced-state deviations)."""
         xi = np.asarray(xi, dtype=np.float64)
         if xi.ndim != 2 or xi.shape[1] != self.size:
             raise ValueError(f"xi: expected shape (N, {self.size}), got {xi.shape}")
-        out = np.empty((xi.shape[0], self.n_stages, 2))
+        out = np.empty((xi.shape[0], self.n_stages, self.observed))
         for at in range(0, xi.shape[0], _ROWS):
             out[at : at + _ROWS] = self._propagate(xi[at : at + _ROWS])
         return out
 
     def _propagate(self, xi: NDArray[np.float64]) -> NDArray[np.float64]:
-        T, n, n_z = self.n_stages, self.n, self.n_z
-        augmented = n > 4
+        T, n, n_z, n_x = self.n_stages, self.n, self.n_z, self.n_x
+        n_p, n_a, k0 = len(self.sd_sp), len(self.sd_sa), len(self.sd_x0)
+        augmented = n > n_x
         y = np.zeros((xi.shape[0], 2 * n))
-        y[:, :3] = xi[:, 4:7] * self.sd_x0
+        y[:, :k0] = _scaled(xi[:, n_p : n_p + k0], self.sd_x0)
         if augmented:
-            y[:, 4:8] = xi[:, 0:4] * self.sd_sp
-        tips = np.empty((xi.shape[0], T, 2))
-        at = 7
-        s_p = xi[:, 0:4]
+            y[:, n_x : n_x + n_p] = _scaled(xi[:, 0:n_p], self.sd_sp)
+        out = np.empty((xi.shape[0], T, self.observed))
+        at = n_p + k0
+        s_p = xi[:, 0:n_p]
         for t in range(T):
             if self.mode == "per_stage" and t > 0:
-                s_p = xi[:, at : at + 4]
-                at += 4
-            parts = [] if augmented else [s_p * self.sd_sp]
-            parts += [xi[:, at : at + 2] * self.sd_sa, xi[:, at + 2 : at + 2 + n_z] * self.sd_imaging]
+                s_p = xi[:, at : at + n_p]
+                at += n_p
+            parts = [] if augmented else [_scaled(s_p, self.sd_sp)]
+            parts += [
+                _scaled(xi[:, at : at + n_a], self.sd_sa),
+                _scaled(xi[:, at + n_a : at + n_a + n_z], self.sd_imaging),
+            ]
             if self.observed_sp:
-                parts.append(s_p * self.sd_sp)
-            at += 2 + n_z
+                parts.append(_scaled(s_p, self.sd_sp))
+            at += n_a + n_z
             y = y @ self.F[t].T + np.concatenate(parts, axis=1) @ self.G[t].T
-            tips[:, t] = y[:, :2]
-        return tips
+            out[:, t] = y[:, : self.observed]
+        return out
 
     def success(self, xi: Any) -> NDArray[np.bool_]:
         """The simulator's success rule on the linear runs driven by ``xi`` (N, d): (N,) bool
-        (module docstring)."""
+        (module docstring); a System's, every stage's constraint rows met and the final state in
+        the goal (:meth:`_system_success`)."""
         xi = np.asarray(xi, dtype=np.float64)
+        if self.goal is not None:
+            return self._system_success(xi)
         tips = self.path[1:] + self.tip_deviations(xi)  # (N, T, 2)
         N = len(xi)
         first = self.path[0] + xi[:, 4:6] * self.sd_x0[:2]
@@ -186,8 +217,28 @@ class LinearClosedLoop(Sealed):
             ok &= geo.points_inside_edges(tips.reshape(-1, 2), *self.tissue).reshape(N, -1).all(axis=1)
         return ok
 
+    def _system_success(self, xi: NDArray[np.float64]) -> NDArray[np.bool_]:
+        """A System's rule on the linear runs: a·x̄_t ≤ b for every row of every stage (its
+        ``stage_constraints`` around the a-priori distribution, the estimator's rows) and the final
+        x̄_T in its goal, read as the goal mass of the point x̄_T (a Gaussian of zero covariance)
+        ≥ 1/2."""
+        dev = self.tip_deviations(xi)  # (N, T, n_x)
+        ok = np.ones(len(xi), dtype=bool)
+        for t, (a, b, _) in enumerate(self.half_planes):
+            if len(a):
+                ok &= np.all(dev[:, t] @ a.T <= b, axis=1)
+        assert self.goal is not None
+        zero = np.zeros((self.n_x, self.n_x))
+        # One Python call per run: only for the runs the rows let through.
+        passed = np.flatnonzero(ok)
+        mass = np.array([self.goal(x, zero) for x in dev[passed, -1]], dtype=np.float64)
+        if not np.all(np.isfinite(mass)):
+            raise ValueError("system.goal_mass: returned NaN for a point (a zero covariance)")
+        ok[passed] = mass >= 0.5
+        return ok
+
     def tip_maps(self) -> NDArray[np.float64]:
-        """C_t, the linear maps ξ → x̄_t[:2]: (T, 2, d) (the runs of the unit vectors)."""
+        """C_t, the linear maps ξ → x̄_t[:observed]: (T, observed, d) (the runs of the unit vectors)."""
         return np.moveaxis(self.tip_deviations(np.eye(self.size)), 0, -1)
 
     def design_points(self) -> list[DesignPoint]:
@@ -196,9 +247,13 @@ class LinearClosedLoop(Sealed):
         points: list[DesignPoint] = []
         for t, (a, b, source) in enumerate(self.half_planes):
             for ai, bi, si in zip(a, b, source, strict=True):
-                what = "tissue" if si < 0 else f"obstacle {int(si)}"
+                if self.goal is not None:
+                    what = f"row {int(si)}"
+                else:
+                    what = "tissue" if si < 0 else f"obstacle {int(si)}"
                 points.extend(_half_plane_point(C[t].T @ ai, float(bi), f"stage {t + 1} {what}"))
-        points.extend(self._target_points(C[-1]))
+        if self.goal is None:  # a System's goal is a mass function, without a support function
+            points.extend(self._target_points(C[-1]))
         return sorted(points, key=lambda p: p.beta)
 
     def _target_points(self, C: NDArray[np.float64]) -> list[DesignPoint]:
@@ -234,6 +289,11 @@ def _inside(
     return out
 
 
+def _scaled(xi: NDArray[np.float64], factor: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rows of ξ (N, k) mapped by a vector of standard deviations (k,) or a factor L (k, k): ξ Lᵀ."""
+    return xi * factor if factor.ndim == 1 else xi @ factor.T
+
+
 def _half_plane_point(c: NDArray[np.float64], b: float, source: str) -> list[DesignPoint]:
     """The design point of {ξ : cᵀξ > b}, none when c = 0 (the half-plane never fails)."""
     norm = float(np.linalg.norm(c))
@@ -244,20 +304,21 @@ def _half_plane_point(c: NDArray[np.float64], b: float, source: str) -> list[Des
 
 
 def linear_closed_loop(
-    sim: Simulator, plan: Plan, controller: PlanController, mode: NoiseModel = "persistent"
+    sim: Simulator | Any, plan: Plan, controller: PlanController, mode: NoiseModel = "persistent"
 ) -> LinearClosedLoop:
     """The linear closed loop of ``plan`` under ``controller`` on the ξ of ``sim``'s runs in ``mode``.
 
     A persistent (augmented) controller carries s̄_p in its state, so it needs runs that draw s_p
     once (``mode="persistent"``); a per-stage controller takes s̄_p as stage noise and fits both.
+    ``sim`` may be any :class:`~needle_py.contract.System` (:func:`system_linear_closed_loop`).
     """
     check_choice("mode", mode, NOISE_MODELS)
-    if not isinstance(sim, Simulator):
-        raise ValueError(f"sim: the linear closed loop is the needle's, got {type(sim).__name__}")
     if not isinstance(controller, PlanController):
         raise ValueError(f"controller: expected a PlanController, got {type(controller).__name__}")
     if not isinstance(plan, Plan) or controller.n_stages != plan.n_stages:
         raise ValueError("plan: expected the Plan the controller was designed for")
+    if not isinstance(sim, Simulator):
+        return system_linear_closed_loop(sim, plan, controller, mode)
     joint, _, _ = controller.closed_loop("closed")
     n = joint.n
     if n > 4 and mode != "persistent":
@@ -291,4 +352,72 @@ def linear_closed_loop(
         path=np.ascontiguousarray(plan.reduced[:, :2], dtype=np.float64),
         obstacles=tuple(geo.edges(np.asarray(o.polygon, dtype=np.float64)) for o in scene.obstacles),
         tissue=geo.edges(np.asarray(scene.tissue.polygon, dtype=np.float64)),
+    )
+
+
+def system_linear_closed_loop(
+    system: Any, plan: Plan, controller: PlanController, mode: NoiseModel = "persistent"
+) -> LinearClosedLoop:
+    """The linear closed loop of a :class:`~needle_py.contract.System`'s plan on the standard normals
+    of its default draws (:func:`~needle_py.contract.draws_from_normals`, mapped by the same
+    factors, :func:`~needle_py.contract.draw_factors`): θ_p − θ*_p = L_p ξ, x̄_0 = L_0 ξ, per stage
+    θ_a − θ*_a = L_a ξ and the imaging noise L_N ξ, through the controller's joint closed loop.
+
+    Its success rule is the estimator's geometry of the system (model §7): at every stage the rows
+    a x̄_t ≤ b of ``system.stage_constraints`` around the a-priori distribution, and the final x̄_T
+    in the goal of ``system.goal_mass`` (asked for the mass of a point, a zero covariance). What it
+    leaves out: the clip of controls to their bounds and of parameters to theirs, and whatever of
+    the system is not linear; the control variate needs only correlation (module docstring).
+    """
+    check_system(system)
+    if getattr(system, "draw_run", None) is not None:
+        raise ValueError(
+            "system.draw_run: a system with its own draws cannot run on chosen normals (certify needs "
+            "the default draws of needle_py.contract.draws_from_normals)"
+        )
+    joint, _, _ = controller.closed_loop("closed")
+    n, n_x = joint.n, len(system.state_names)
+    pm = system.parameter_model
+    n_p, n_a = pm.n_persistent, pm.n_actuation
+    n_z = observation_size(system, controller.sensor)
+    if np.shape(plan.reduced) != (plan.n_stages + 1, n_x):
+        raise ValueError(f"plan: expected reduced states ({plan.n_stages + 1}, {n_x})")
+    augmented = n > n_x
+    if augmented and (n != n_x + n_p or mode != "persistent"):
+        raise ValueError("mode: a persistent (augmented) controller's linear loop needs mode='persistent'")
+    expected = (0 if augmented else n_p) + n_a + n_z
+    columns = joint.G.shape[2]
+    if columns not in (expected, expected + n_p) or (n_p == 0 and columns != expected):
+        raise ValueError(f"controller: its noise has {columns} columns, expected {expected}")
+    Lp, La, Lx, Lz = draw_factors(system, controller.sensor)
+    apriori = controller.apriori()
+    constraints = system.stage_constraints(np.asarray(plan.reduced, dtype=np.float64))
+    planes = []
+    for t in range(1, plan.n_stages + 1):
+        rows = constraints(t, apriori.mean[t, :n_x], apriori.cov[t, :n_x, :n_x])
+        if rows is None:
+            a, b = np.zeros((0, n_x)), np.zeros(0)
+        else:
+            a = float_array(f"system.stage_constraints({t}) a", rows[0], (None, n_x))
+            b = float_array(f"system.stage_constraints({t}) b", rows[1], (len(a),))
+        planes.append((a, b, np.arange(len(b))))
+    x_final = np.asarray(plan.reduced[-1], dtype=np.float64)
+    return LinearClosedLoop(
+        F=joint.F,
+        G=joint.G,
+        n=n,
+        mode=mode,
+        n_z=n_z,
+        sd_sp=Lp,
+        sd_sa=La,
+        sd_x0=Lx,
+        sd_imaging=Lz,
+        half_planes=planes,
+        x_final=x_final,
+        target=None,
+        observed_sp=n_p > 0 and columns == expected + n_p,
+        path=np.asarray(plan.reduced, dtype=np.float64),
+        n_x=n_x,
+        observed=n_x,
+        goal=system.goal_mass(x_final),
     )

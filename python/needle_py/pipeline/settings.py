@@ -322,8 +322,8 @@ class SystemPipelineSettings(_Pipeline):
         are replaced by ``n_candidates`` and ``time_budget_s``, so that each has one home. After
         construction ``planner`` is the settings the search runs with.
     certify
-        Not yet for a System (the certificate's linear closed loop is the needle's): given, a
-        ValueError naming it.
+        Not yet for a System's pipeline (:func:`~needle_py.certification.certify` takes its plans):
+        given, a ValueError naming it.
     """
 
     planner: SystemPlannerSettings | None = None
@@ -343,8 +343,8 @@ class SystemPipelineSettings(_Pipeline):
 
 #: Why a System's run refuses ``certify``.
 SYSTEM_CERTIFY = (
-    "certify: only for the needle simulator (the certificate's linear closed loop is the needle's; "
-    "a System is validated by plain Monte Carlo)"
+    "certify: not yet a stage of a System's pipeline (a System's plans are certified by calling "
+    "needle_py.certification.certify on them)"
 )
 
 
