@@ -32,14 +32,23 @@ Two counts, each with its allowance:
 
 One process; the runs use the core's threads. Deterministic for the seed.
 
-Measured on this 2-core machine (shared), ``--plans 20 --truth-runs 1500 --rare-truth-runs 6000
---max-runs 750 --half-width 0.03`` with scales down to 0.2, in 690 s: the interval covered the truth
-on 19 of 20 plans (a calibrated interval would on 17.6, given the truths' own error; ≥ 15.2 at
-one-sided 5%), and with the truth's error included on 20 of 20 (binomial allowance for 95%: ≥ 17).
-All 5 soft-tissue certificates spent their budget (the linear model is poor there: variance
-reduction 0.3–1.0, the truncated estimate up to 69 points optimistic) and covered; 3 of the 5 rare
-plans landed at a failure probability of 0.8–0.9%, 2 missed the aim (3% and 44%). Far fewer than
-the issue's ≥ 60 plans and ≥ 10⁵-run truths: a reduced study.
+Measured on this 2-core machine (shared), ``--truth-runs 1500 --rare-truth-runs 6000 --max-runs 750
+--half-width 0.03``:
+
+* ``--plans 20`` (seed 0, scales down to 0.2), 690 s: the interval covered the truth on 19 of 20
+  plans (a calibrated one would on 17.6 given the truths' own error, ≥ 15.2 at one-sided 5%), 20 of
+  20 with the truth's error included (binomial allowance for 95%: ≥ 17);
+* ``--plans 28 --seed 1``, 1346 s: 22 of 28 (24.4 expected, ≥ 21.6), 25 of 28 with the truth's error
+  (allowance ≥ 25): consistent, at the allowance's edge; the three misses (default, suite-stiff-passage,
+  small E/4) were 2.0–2.4 combined standard errors off;
+* both together, 48 plans: 41 cover (42.0 expected), 45 with the truth's error (allowance ≥ 43).
+
+The soft-tissue certificates spent their budget on 11 of 12 plans (the linear model is poor there:
+variance reduction 0.3–1.0, the truncated estimate up to 69 points optimistic) and covered on 11. Of
+the 12 rare plans 8 landed in 10⁻³–10⁻² (0.2–0.9%), the others at 1.6%, 3%, 32% and 44% (the last three
+missed the aim even by the truncated estimate; the first run's scales stopped at 0.2); with 6,000-run
+truths and 750-run certificates that tests little of the 10⁻³ regime. Far fewer than the issue's
+≥ 60 plans and ≥ 10⁵-run truths: a reduced study.
 """
 
 from __future__ import annotations
