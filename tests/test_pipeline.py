@@ -430,10 +430,10 @@ def test_a_system_run_refuses_certify() -> None:
     from needle_py.pipeline import SystemPipelineSettings
     from system_cases import STRAIGHT, PointRobot
 
-    with pytest.raises(ValueError, match="^certify: only for the needle"):
+    with pytest.raises(ValueError, match="^certify: not yet a stage of a System.s pipeline"):
         SystemPipelineSettings(certify=CertificationSettings())
     robot = PointRobot()
-    with pytest.raises(ValueError, match="^certify: only for the needle"):
+    with pytest.raises(ValueError, match="^certify: not yet a stage of a System.s pipeline"):
         evaluate_plans(
             robot, [Plan.from_controls(robot, STRAIGHT)], EvaluationSettings(certify=CertificationSettings())
         )
