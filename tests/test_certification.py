@@ -27,7 +27,7 @@ from needle_py.certification import (
     certify,
     linear_closed_loop,
 )
-from needle_py.certification.certify import LINEAR_SHARE, variance_reduction
+from needle_py.certification.certify import LINEAR_SHARE, linear_proposal, variance_reduction
 from needle_py.contract import draw_size
 from needle_py.estimation.constraints import plan_success_probability
 from needle_py.estimation.controller import design_controller
@@ -347,3 +347,29 @@ def test_a_system_with_its_own_draws_is_refused() -> None:
 
     with pytest.raises(ValueError, match="draw_run"):
         certify(OwnDraws(), plan, pc, _settings())
+
+
+class _HalfSpaceLoop:
+    """A stand-in linear loop on R^3 that fails where ξ_0 > b: all linear_proposal reads of one."""
+
+    size = 3
+
+    def __init__(self, b: float) -> None:
+        self.b = b
+
+    def success(self, xi: Any) -> Any:
+        return np.asarray(xi)[:, 0] <= self.b
+
+
+def test_the_control_mean_is_drawn_and_read_as_has_the_smallest_variance() -> None:
+    """A rare failure (ξ_0 > 3.5 on R^3, the mixture's shift at its design point): the mixture's
+    failures weighted, 1 − w (1 − g), have variance ≈ 1e-7 against φ's Φ(−3.5) ≈ 2e-4 and the
+    mixture's w g ≈ 1 (its runs near ξ* carry w ≈ 0, the others w ≈ 2); the complement is chosen.
+    An even failure (ξ_0 > 0, the mixture shifted far from it) leaves φ the best."""
+    s = CertificationSettings(seed=2)
+    mixture = MixtureProposal(np.array([[3.5, 0.0, 0.0]]), np.array([0.5, 0.5]))
+    chosen, complement = linear_proposal(_HalfSpaceLoop(3.5), mixture, s)  # type: ignore[arg-type]
+    assert chosen is mixture and complement
+    far = MixtureProposal(np.array([[0.0, 6.0, 0.0]]), np.array([0.5, 0.5]))
+    chosen, complement = linear_proposal(_HalfSpaceLoop(0.0), far, s)  # type: ignore[arg-type]
+    assert len(chosen.shifts) == 0 and not complement

@@ -7,12 +7,15 @@ drawn from a proposal q; f_i is its success, g_i the success of the linear close
 ξ_i (:mod:`needle_py.certification.linear`) and w_i = φ(ξ_i)/q(ξ_i) its likelihood ratio. Batch k's
 runs give h_i = w_i f_i − β_k (w_i g_i − μ̂_g) and the estimate is the mean of all h:
 
-* μ̂_g = E_φ[g] from cheap linear runs on their own draws (from the same proposal, weighted),
+* μ̂_g = E_φ[g] from cheap linear runs on their own draws (from φ, or from the same proposal as
+  w g or as 1 − w (1 − g), whichever a pilot of each says has the smallest variance:
+  :func:`linear_proposal`),
   independent of the simulator runs; its variance joins the interval's. As many as make its
   standard error at most :data:`LINEAR_SHARE` (a tenth) of the requested one, h/z (h the asked
   half-width; for a relative width, that fraction of the linear loop's own failure probability),
-  judged on the linear runs' measured variance after each chunk (at least ``_LINEAR_FIRST``, at
-  most ``linear_samples``): its variance then adds at most 1% (β̄ ≤ 1) to the estimate's, the
+  judged on the linear runs' measured variance after each chunk (taken as at least one failure's,
+  (1 − 1/m)/m, so that runs that saw no failure do not claim an exact mean; at least
+  ``_LINEAR_FIRST``, at most ``linear_samples``): its variance then adds at most 1% (β̄ ≤ 1) to the estimate's, the
   half-width 0.5%, and a loose request does not pay for a tight one's mean;
 * β_k = Cov(wf, wg)/Var(wg) over the batches before k (β_0 = 1, the linear loop taken at its
   word), so that β_k is independent of batch k's runs and the estimate is exactly unbiased: no
@@ -28,8 +31,8 @@ certificate also waits for ``min_failures`` failing simulator runs, so that se i
 failures, not assumed from their absence); ``"plain"`` reports the Wilson interval.
 
 Reproducibility. Batch k draws from numpy's PCG64 seeded by SeedSequence((seed, k)), the linear
-samples from SeedSequence((seed, ``_LINEAR_STREAM``)); the simulator runs each row in parallel, each
-deterministic, in chunks that are tasks of :func:`needle_py._util.parallel.run_tasks`: the result
+samples from SeedSequence((seed, ``_LINEAR_STREAM``)) (their pilots from ``_LINEAR_STREAM`` + 1
+and + 2); the simulator runs each row in parallel, each deterministic, in chunks that are tasks of :func:`needle_py._util.parallel.run_tasks`: the result
 is the same at any thread count, chunking or executor.
 """
 
@@ -404,23 +407,55 @@ def simulator_success(
 def control_mean(
     linear: LinearClosedLoop, proposal: MixtureProposal, s: CertificationSettings
 ) -> tuple[float, float, int]:
-    """μ̂_g = mean of w g over linear runs drawn from ``proposal`` on the linear stream, its
-    variance and the runs it took: as many as :func:`linear_samples_needed` asks of the runs so
-    far (at most ``s.linear_samples``)."""
+    """μ̂_g = mean of w g (or 1 − w (1 − g), or g from φ: :func:`linear_proposal`) over linear
+    runs on the linear stream, its variance and the runs it took: as many as
+    :func:`linear_samples_needed` asks of the runs so far (at most ``s.linear_samples``)."""
+    proposal, complement = linear_proposal(linear, proposal, s)
     rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence((s.seed, _LINEAR_STREAM))))
     total = total2 = 0.0
     m, wanted = 0, _LINEAR_FIRST
     while m < wanted:
         n = min(wanted - m, _LINEAR_CHUNK)
         xi = proposal.sample(rng, n)
-        wg = np.exp(proposal.log_weights(xi)) * linear.success(xi)
+        w, g = np.exp(proposal.log_weights(xi)), linear.success(xi)
+        wg = 1 - w * (1 - g) if complement else w * g
         total += float(wg.sum())
         total2 += float((wg**2).sum())
         m += n
         mean = total / m
-        variance = max(total2 / m - mean * mean, 0.0)
+        # Runs that saw no failure do not show a zero variance: at least one failure's is assumed.
+        variance = max(total2 / m - mean * mean, (1 - 1 / m) / m)
         wanted = min(max(linear_samples_needed(variance, mean, s), _LINEAR_FIRST), s.linear_samples)
     return mean, variance / m, m
+
+
+def linear_proposal(
+    linear: LinearClosedLoop, proposal: MixtureProposal, s: CertificationSettings
+) -> tuple[MixtureProposal, bool]:
+    """How the linear runs of μ̂_g are drawn and read: from φ (g), or from ``proposal`` as w g or as
+    1 − w (1 − g) (the complement: the failures weighted, which the mixture's runs at the design
+    points are for), whichever has the smallest variance on ``_LINEAR_FIRST`` pilot runs (their own
+    streams, then set aside, so that the choice does not bias the mean; φ's taken as at least that
+    of one failure among them, since they see none of a rare one). Near p = 1 the mixture's
+    w g has variance ≈ 1/α₀ − 1 where φ's g has p(1 − p) and the complement less still.
+    Returns (the proposal, whether to read the complement)."""
+    if not len(proposal.shifts):
+        return proposal, False
+    nominal = nominal_proposal(linear.size)
+    rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence((s.seed, _LINEAR_STREAM + 1))))
+    xi = proposal.sample(rng, _LINEAR_FIRST)
+    w, g = np.exp(proposal.log_weights(xi)), linear.success(xi)
+    rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence((s.seed, _LINEAR_STREAM + 2))))
+    g_nominal = linear.success(nominal.sample(rng, _LINEAR_FIRST))
+    # φ's pilot sees no failure of a rare one: its variance is taken as at least one failure's.
+    floor = (1 - 1 / _LINEAR_FIRST) / _LINEAR_FIRST
+    choices = [
+        (max(float(np.var(g_nominal)), floor), nominal, False),
+        (float(np.var(w * g)), proposal, False),
+        (float(np.var(w * (1 - g))), proposal, True),
+    ]
+    _, chosen, complement = min(choices, key=lambda c: c[0])
+    return chosen, complement
 
 
 def linear_samples_needed(variance: float, mean: float, s: CertificationSettings) -> int:
