@@ -33,7 +33,8 @@ Two counts, each with its allowance:
 One process; the runs use the core's threads. Deterministic for the seed.
 
 Measured on this 2-core machine (shared), ``--truth-runs 1500 --rare-truth-runs 6000 --max-runs 750
---half-width 0.03``:
+--half-width 0.03``, while the control variate's mean was still drawn from the mixture alone (since
+then from the density a pilot shows best, :func:`~needle_py.certification.certify.linear_proposal`):
 
 * ``--plans 20`` (seed 0, scales down to 0.2), 690 s: the interval covered the truth on 19 of 20
   plans (a calibrated one would on 17.6 given the truths' own error, ≥ 15.2 at one-sided 5%), 20 of
