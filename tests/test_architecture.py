@@ -50,7 +50,7 @@ MODULES = {
         "startup",
         "provenance",
     ],
-    "tissue": ["anatomy", "mesh3d", "scene", "fem", "simulator"],
+    "tissue": ["anatomy", "mesh3d", "scene", "scene3", "fem", "simulator"],
     "planning": ["planner"],
     "estimation": ["linearization", "lqg", "lqgmp", "controller", "probability", "constraints"],
     "systems": ["manipulation", "needle"],

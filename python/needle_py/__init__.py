@@ -49,7 +49,7 @@ from .planning import (
 )
 from .refinement import RefinementResult, RefinementSettings, refine
 from .systems import NeedleSystem
-from .tissue import Scene, Simulator, State, load_label_slice, read_mesh, solve_static
+from .tissue import Scene, Scene3, Simulator, State, load_label_slice, read_mesh, solve_static
 from .validation import MonteCarloResult, monte_carlo
 
 __version__ = VERSION
@@ -74,6 +74,7 @@ __all__ = [
     "RefinementResult",
     "RefinementSettings",
     "Scene",
+    "Scene3",
     "Simulator",
     "State",
     "System",

@@ -682,6 +682,66 @@ def cmd_plan(args: argparse.Namespace) -> int:
     return 0 if result.plans else 1
 
 
+#: Heads a scene file `scene from-medrad` writes.
+_MEDRAD_DEFAULTS = (
+    "Tissue, obstacles, target and start pose from a Med-RAD case (its masks referenced by path, not\n"
+    "copied); the elasticity, the needle's properties and the uncertainty are the built-in block3d\n"
+    "scene's: edit them for your tissue."
+)
+
+#: Fields of Scene3.from_medrad's messages and the options that give them.
+_MEDRAD_FIELDS = {
+    "case_dir": "CASE_DIR",
+    "target": "--target",
+    "start": "--start",
+    "region.radius": "--target-radius",
+    "tissue.element_size": "--element-size",
+    "tissue.region_of_interest": "--margin",
+}
+
+
+def cmd_scene_from_medrad(args: argparse.Namespace) -> int:
+    from ..tissue.scene3 import Scene3
+
+    out = _output_file(args.output, ".toml", "--output")
+    target: Any = (
+        _numbers(args.target, "--target", 3) if "," in args.target else _label_option(args.target, "--target")
+    )
+    try:
+        scene = Scene3.from_medrad(
+            args.case_dir,
+            target=target,
+            start=args.start,
+            target_radius=args.target_radius,
+            element_size=args.element_size,
+            region_of_interest=args.margin if args.margin > 0 else None,
+            name=args.name,
+        )
+    except ValueError as err:
+        message = str(err)
+        field = next(
+            (f for f in sorted(_MEDRAD_FIELDS, key=len, reverse=True) if message.startswith(f)), None
+        )
+        raise UserError(_MEDRAD_FIELDS[field] + message[len(field) :] if field else message) from None
+    try:
+        scene.to_toml(out, _MEDRAD_DEFAULTS)
+    except OSError as err:
+        raise UserError(f"--output: cannot write {args.output}: {err.strerror or err}") from None
+    n = scene.needle
+    log.info(
+        "scene %r: tissue %s, %d obstacle%s (%s), entry %s mm, insertion direction %s",
+        scene.name,
+        ", ".join(Path(m).name for m in scene.tissue.masks or ()),
+        len(scene.obstacles),
+        "" if len(scene.obstacles) == 1 else "s",
+        ", ".join(o.name for o in scene.obstacles) or "none",
+        np.round(n.start, 2).tolist(),
+        np.round(n.frame[:, 2], 4).tolist(),
+    )
+    print(f"scene: {out}")
+    return 0
+
+
 #: Heads a scene file `scene from-labels` writes: what it did not take from the image.
 _DEFAULTS_COPIED = (
     "Outlines, entry and heading from the label image; the tissue's elasticity, element size,\n"
@@ -1242,6 +1302,33 @@ def build_parser(run_defaults: dict[str, Any] | None = None) -> argparse.Argumen
     )
     _verbosity_options(fl)
     fl.set_defaults(func=cmd_scene_from_labels, seed=None, jobs=None)
+
+    fm = scene_sub.add_parser(
+        "from-medrad", help="a 3-D scene from a Med-RAD case directory (masks referenced, not copied)"
+    )
+    fm.add_argument(
+        "case_dir", metavar="CASE_DIR", help="a Med-RAD case folder (masks, target*.txt, *start*.txt)"
+    )
+    fm.add_argument(
+        "--target",
+        default="0",
+        help="index of the case's target (sorted by number) or a RAS point X,Y,Z mm (default 0)",
+    )
+    fm.add_argument("--start", type=int, default=0, help="index of the start pose (default 0)")
+    fm.add_argument(
+        "--target-radius", type=float, default=5.0, help="radius of the target sphere, mm (default 5)"
+    )
+    fm.add_argument("--element-size", type=float, default=4.0, help="tissue cube edge, mm (default 4)")
+    fm.add_argument(
+        "--margin",
+        type=float,
+        default=30.0,
+        help="region of interest: the corridor's box grown by this, mm (default 30; 0 or less: the whole organ)",
+    )
+    fm.add_argument("--name", default=None, help="scene name (default: from the case's folders)")
+    fm.add_argument("-o", "--output", default="scene.toml", help="scene file to write (.toml)")
+    _verbosity_options(fm)
+    fm.set_defaults(func=cmd_scene_from_medrad, seed=None, jobs=None)
     return parser
 
 

@@ -8,7 +8,8 @@ tissue coupled with the needle that steps it.
 >>> sim.reduced(y).shape  # (x, y, heading, L) in the tissue frame
 (4,)
 
-:class:`Scene` (``scene``) is plain validated data; :mod:`.anatomy` turns label images and mesh files
+:class:`Scene` (``scene``) is plain validated data, :class:`Scene3` (``scene3``) its 3-D
+counterpart up to the arrays the 3-D simulator takes; :mod:`.anatomy` turns label images and mesh files
 into its polygons and meshes; :mod:`.mesh3d` makes the tetrahedral meshes of a 3-D tissue (a box, label
 volumes, tetra files) and the closed surfaces of masks; :func:`solve_static` and :func:`mesh_polygon` (``fem``) are the
 finite-element solve on its own; :class:`Simulator` (``simulator``) is the Rust needle–tissue step
@@ -46,6 +47,15 @@ from .scene import (
     builtin_scene_names,
     suite_scene_names,
 )
+from .scene3 import (
+    Needle3,
+    Region3,
+    Scene3,
+    Tissue3,
+    builtin_scene3_names,
+    load_scene,
+    read_medrad_case,
+)
 from .simulator import (
     DEFAULT_BAND_WIDTH,
     PARAMETER_NAMES,
@@ -66,7 +76,11 @@ __all__ = [
     "Outline",
     "PARAMETER_NAMES",
     "SMALL_DISPLACEMENT_LIMIT",
+    "Needle3",
+    "Region3",
     "Scene",
+    "Scene3",
+    "Tissue3",
     "Simulator",
     "State",
     "Surface",
@@ -76,13 +90,16 @@ __all__ = [
     "TissueMesh",
     "Uncertainty",
     "box_mesh",
+    "builtin_scene3_names",
     "builtin_scene_names",
     "load_label_slice",
     "load_mask",
+    "load_scene",
     "mask_surface",
     "mesh_from_masks",
     "mesh_polygon",
     "outlines_from_labels",
+    "read_medrad_case",
     "read_mesh",
     "read_tetra_mesh",
     "restored_simulator",

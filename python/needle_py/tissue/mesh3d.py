@@ -24,6 +24,7 @@ that the stair-steps of the tissue mesh decide no collision.
 from __future__ import annotations
 
 import itertools
+import math
 import time
 import warnings
 from collections.abc import Sequence
@@ -46,6 +47,10 @@ IntArray = NDArray[np.int64]
 #: Largest grid of cubes looked at for a label-volume mesh (cells of its bounding box), before any
 #: cube is selected: the grid's arrays stay below a few hundred MB.
 MAX_GRID_CELLS = 10 * _core.MAX_NODES
+
+#: Largest mask read, in voxels, refused from its header before its data are read: Med-RAD's
+#: largest, the brain vessels' 742 x 744 x 485 at 0.5 mm, is 268 million.
+MAX_MASK_VOXELS = 300_000_000
 
 
 @dataclass(frozen=True)
@@ -232,8 +237,9 @@ def label_volume(mask: Any, affine: Any, name: str = "mask") -> LabelVolume:
     return LabelVolume(np.ascontiguousarray(data > 0), a, name)
 
 
-def load_mask(path: str | Path, name: str | None = None) -> LabelVolume:
-    """A NIfTI mask (``.nii``, ``.nii.gz``; > 0 inside) with its affine (nibabel ``img.affine``)."""
+def load_mask(path: str | Path, name: str | None = None, label: int | None = None) -> LabelVolume:
+    """A NIfTI mask (``.nii``, ``.nii.gz``; > 0 inside, or equal to ``label``) with its affine
+    (nibabel ``img.affine``); a volume of more than :data:`MAX_MASK_VOXELS` is refused from its header."""
     nib = _require("nibabel")
     path = Path(path)
     if not path.is_file():
@@ -242,10 +248,20 @@ def load_mask(path: str | Path, name: str | None = None) -> LabelVolume:
         img = nib.load(str(path))
     except Exception as err:
         raise ValueError(f"{path}: cannot read a NIfTI image ({err})") from None
-    data = np.asanyarray(img.dataobj)
+    voxels = math.prod(img.shape)
+    if voxels > MAX_MASK_VOXELS:
+        raise ValueError(
+            f"{path}: {voxels:,} voxels, above the limit of {MAX_MASK_VOXELS:,} (MAX_MASK_VOXELS)"
+        )
+    try:
+        data = np.asanyarray(img.dataobj)
+    except Exception as err:
+        raise ValueError(f"{path}: cannot read a NIfTI image ({err})") from None
     if data.ndim == 4 and data.shape[3] == 1:
         data = data[..., 0]
     shown = name or path.name.split(".")[0]
+    if label is not None:
+        data = np.asarray(data) == label
     return label_volume(data, img.affine, shown)
 
 

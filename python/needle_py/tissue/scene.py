@@ -307,21 +307,27 @@ class Needle(_Value):
     def __post_init__(self) -> None:
         _set(self, "entry", _point(self.entry, "needle.entry"))
         _set(self, "heading", _heading(self.heading, "needle.heading"))
-        _set(self, "max_curvature", _real(self.max_curvature, "needle.max_curvature", gt=0))
-        lo = _real(self.insertion_min, "needle.insertion_min", gt=0)
-        hi = _real(self.insertion_max, "needle.insertion_max", gt=0)
-        if lo > hi:
-            raise ValueError(f"needle.insertion_min: must be <= needle.insertion_max (got {lo:g} > {hi:g})")
-        _set(self, "insertion_min", lo)
-        _set(self, "insertion_max", hi)
-        _set(self, "friction", _real(self.friction, "needle.friction", ge=0))
-        _set(self, "cutting_force", _real(self.cutting_force, "needle.cutting_force", ge=0))
-        _set(self, "kernel_radius", _real(self.kernel_radius, "needle.kernel_radius", gt=0))
+        _check_actuation(self)
 
     @property
     def direction(self) -> FloatArray:
         """Unit vector ``(2,)`` of the initial heading."""
         return np.array([math.cos(self.heading), math.sin(self.heading)])
+
+
+def _check_actuation(needle: Any) -> None:
+    """The needle's curvature, insertion range, friction, cutting force and kernel radius (2-D and
+    3-D alike: only their units differ), converted in place."""
+    _set(needle, "max_curvature", _real(needle.max_curvature, "needle.max_curvature", gt=0))
+    lo = _real(needle.insertion_min, "needle.insertion_min", gt=0)
+    hi = _real(needle.insertion_max, "needle.insertion_max", gt=0)
+    if lo > hi:
+        raise ValueError(f"needle.insertion_min: must be <= needle.insertion_max (got {lo:g} > {hi:g})")
+    _set(needle, "insertion_min", lo)
+    _set(needle, "insertion_max", hi)
+    _set(needle, "friction", _real(needle.friction, "needle.friction", ge=0))
+    _set(needle, "cutting_force", _real(needle.cutting_force, "needle.cutting_force", ge=0))
+    _set(needle, "kernel_radius", _real(needle.kernel_radius, "needle.kernel_radius", gt=0))
 
 
 @dataclass(frozen=True, eq=False)
@@ -535,8 +541,15 @@ class Scene(_Value):
             data,
             "",
             required=("tissue", "needle", "target"),
-            allowed=("kind", "name", "tissue", "needle", "obstacles", "target", "uncertainty"),
+            allowed=("dimension", "kind", "name", "tissue", "needle", "obstacles", "target", "uncertainty"),
         )
+        dimension = data.get("dimension", 2)
+        if dimension == 3 and not isinstance(dimension, bool):
+            raise ValueError(
+                "dimension: 3 is a 3-D scene; read it with needle_py.tissue.load_scene or Scene3.from_toml"
+            )
+        if dimension != 2 or isinstance(dimension, bool):
+            raise ValueError(f"dimension: a 2-D scene has dimension = 2 or none (got {_describe(dimension)})")
         if data.get("kind", NEEDLE_KIND) != NEEDLE_KIND:
             raise ValueError(
                 f"kind: a needle scene has kind = {NEEDLE_KIND!r} or none (got {data['kind']!r})"
@@ -756,9 +769,14 @@ class Scene(_Value):
 
 
 def builtin_scene_names() -> list[str]:
-    """Names of the scenes shipped in ``needle_py/tissue/scenes``, sorted."""
+    """Names of the 2-D scenes shipped in ``needle_py/tissue/scenes``, sorted (the 3-D ones, with
+    ``dimension = 3``, are :func:`needle_py.tissue.scene3.builtin_scene3_names`)."""
     folder = resources.files("needle_py.tissue") / "scenes"
-    return sorted(p.name[: -len(".toml")] for p in folder.iterdir() if p.name.endswith(".toml"))
+    return sorted(
+        p.name[: -len(".toml")]
+        for p in folder.iterdir()
+        if p.name.endswith(".toml") and toml.loads(p.read_text()).get("dimension", 2) == 2
+    )
 
 
 def suite_scene_names() -> list[str]:
@@ -777,13 +795,14 @@ def suite_scene_names() -> list[str]:
 # --- helpers ------------------------------------------------------------------------------------------
 
 
-def _from_toml_bytes(data: bytes, label: str, stem: str, base: Path | None = None) -> Scene:
+def _from_toml_bytes(data: bytes, label: str, stem: str, base: Path | None = None, cls: Any = None) -> Any:
+    """The scene (a :class:`Scene`, or of ``cls``) of a TOML file's bytes, messages prefixed by ``label``."""
     try:
         document = toml.loads(data.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise ValueError(f"{label}: malformed TOML: {err}") from err
     try:
-        return Scene.from_dict(document, name=stem, base=base)
+        return (cls or Scene).from_dict(document, name=stem, base=base)
     except ValueError as err:
         raise ValueError(f"{label}: {err}") from err
 
@@ -1002,6 +1021,12 @@ def _fields(section: Any) -> dict[str, Any]:
 
 def restored_scene(data: Any, fingerprint: Any) -> Scene:
     """A pickled :class:`Scene`: its fingerprint checked, then validated as :meth:`Scene.from_dict` does."""
+    _check_pickled(data, fingerprint)
+    return Scene.from_dict(data, name=data["name"])
+
+
+def _check_pickled(data: Any, fingerprint: Any) -> None:
+    """ValueError unless ``data`` is a scene's data whose fingerprint is ``fingerprint``."""
     if not isinstance(data, dict) or not isinstance(data.get("name"), str):
         raise ValueError("scene: the pickle is corrupted or was edited (not a scene's data)")
     try:
@@ -1010,4 +1035,3 @@ def restored_scene(data: Any, fingerprint: Any) -> Scene:
         intact = False
     if not intact:
         raise ValueError("scene: the pickle is corrupted or was edited (its fingerprint does not match)")
-    return Scene.from_dict(data, name=data["name"])
