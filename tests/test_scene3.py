@@ -266,6 +266,8 @@ def test_far_side_of_a_box_is_its_far_face() -> None:
         ({}, 0, 40.0),
         ({"entry": [20.0, 30.0, 15.0], "direction": [0.0, -1.0, 0.0]}, 1, 0.0),
         ({"entry": [20.0, 15.0, 0.0], "direction": [0.1, 0.0, 1.0]}, 2, 30.0),
+        # Two faces within 60 degrees of the heading (x at 53, z at 37): the box holds the one nearer.
+        ({"entry": [10.0, 15.0, 0.0], "direction": [0.6, 0.0, 0.8]}, 2, 30.0),
     ):
         scene = box_scene(**needle)
         nodes, _, fixed, _ = scene.simulator_inputs()
@@ -432,6 +434,15 @@ def test_builtin_block_inputs_are_consistent() -> None:
     scene = block()
     nodes, tets, fixed, config = scene.simulator_inputs()
     assert nodes.dtype == np.float64 and tets.dtype == np.int64 and fixed.dtype == np.int64
+    assert set(config) == {"entry", "frame", "max_curvature", "insertion_min", "insertion_max", "kernel_radius",
+                           "nominal", "obstacles", "target", "rigid"}  # fmt: skip
+    assert (
+        config["entry"].shape == (3,)
+        and config["frame"].shape == (3, 3)
+        and config["frame"].dtype == np.float64
+    )
+    assert all(type(v) is float for v in config["nominal"].values())
+    assert scene.simulator_inputs(rigid=True)[3]["rigid"] is True
     assert nodes.shape == (21 * 16 * 16, 3) and tets.shape == (20 * 15 * 15 * 6, 4)
     lo, hi = nodes.min(0), nodes.max(0)
     assert np.allclose(lo, 0) and np.allclose(hi, [80, 60, 60])
