@@ -335,8 +335,8 @@ def write_case(root: Path, paired: bool = False) -> tuple[Path, np.ndarray, np.n
     a = affine(2.0, [-40.0, -40.0, -40.0])
     write_mask(case / "liver.nii.gz", ball((41, 41, 41), a, np.zeros(3), 30.0), a)
     write_mask(case / "nodule.nii.gz", ball((41, 41, 41), a, np.array([28.0, 0.0, 0.0]), 6.0), a)
-    b = affine(1.0, [-20.0, -5.0, -30.0])
-    vessel = np.zeros((10, 10, 60), bool)
+    b = affine(1.0, [-20.0, -5.0, -60.0])  # longer than the organ: cropped to the mesh's box
+    vessel = np.zeros((10, 10, 120), bool)
     vessel[3:7, 3:7, :] = True
     write_mask(case / "portalVein.nii.gz", vessel, b)
     target = np.array([28.0, 0.0, 0.0])
@@ -368,7 +368,13 @@ def test_from_medrad_on_a_synthetic_case(tmp_path) -> None:
     assert np.allclose(np.cross(entry - pose[:3, 3], frame[:, 2]), 0.0, atol=1e-9)
     assert 29.0 <= np.linalg.norm(entry) <= 30.5
     nodes, tets, fixed, config = scene.simulator_inputs()
-    assert len(tets) > 0 and len(fixed) > 0 and np.all(edge_counts(config["obstacles"][0][1]) == 2)
+    vertices, triangles = config["obstacles"][0]
+    assert len(tets) > 0 and len(fixed) > 0 and np.all(edge_counts(triangles) == 2)
+    # The vessel's surface is cut to the mesh's box grown by one element (4 mm), closed across it.
+    assert np.all(vertices[:, 2] >= nodes[:, 2].min() - 5.0) and np.all(
+        vertices[:, 2] <= nodes[:, 2].max() + 5.0
+    )
+    assert vertices[:, 2].max() - vertices[:, 2].min() > nodes[:, 2].max() - nodes[:, 2].min()
     # The nodule outside the organ's mask is tissue: the target's cube is meshed.
     assert np.linalg.norm(nodes - target, axis=1).min() < 4.0
     # Written as TOML referencing the masks by a path relative to the file, and read back equal.

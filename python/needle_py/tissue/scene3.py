@@ -917,27 +917,44 @@ def _stem(path: str | Path) -> str:
     return Path(path).name.split(".")[0]
 
 
+def _index_block(volume: LabelVolume, lo: FloatArray, hi: FloatArray) -> tuple[slice, ...] | None:
+    """The block of ``volume``'s voxels (slices) whose centres may lie in the RAS box [lo, hi], or None."""
+    corners = np.array(list(product(*zip(lo, hi, strict=True))))
+    to_index = np.linalg.inv(volume.affine)
+    ijk = corners @ to_index[:3, :3].T + to_index[:3, 3]
+    start = np.clip(np.floor(ijk.min(0)).astype(np.int64), 0, volume.mask.shape)
+    stop = np.clip(np.ceil(ijk.max(0)).astype(np.int64) + 1, 0, volume.mask.shape)
+    if np.any(stop <= start):
+        return None
+    return tuple(slice(int(a), int(b)) for a, b in zip(start, stop, strict=True))
+
+
 def _union(volumes: Sequence[LabelVolume]) -> LabelVolume:
     """The union of masks on the first one's grid (the others sampled at its voxel centres, nearest
     voxel, only in the block of its voxels that the other's box covers)."""
     first = volumes[0]
     mask = first.mask.copy()
-    to_index = np.linalg.inv(first.affine)
     for other in volumes[1:]:
-        lo, hi = other.world_bounds()
-        corners = np.array(list(product(*zip(lo, hi, strict=True))))
-        ijk = corners @ to_index[:3, :3].T + to_index[:3, 3]
-        start = np.clip(np.floor(ijk.min(0)).astype(np.int64), 0, mask.shape)
-        stop = np.clip(np.ceil(ijk.max(0)).astype(np.int64) + 1, 0, mask.shape)
-        if np.any(stop <= start):
+        block = _index_block(first, *other.world_bounds())
+        if block is None:
             continue
-        grid = np.stack(
-            np.meshgrid(*(np.arange(a, b) for a, b in zip(start, stop, strict=True)), indexing="ij"), -1
-        )
+        grid = np.stack(np.meshgrid(*(np.arange(b.start, b.stop) for b in block), indexing="ij"), -1)
         world = grid.reshape(-1, 3) @ first.affine[:3, :3].T + first.affine[:3, 3]
-        block = tuple(slice(a, b) for a, b in zip(start, stop, strict=True))
         mask[block] |= other.contains(world).reshape(grid.shape[:3])
     return LabelVolume(mask, first.affine, first.name)
+
+
+def _cropped(volume: LabelVolume, lo: FloatArray, hi: FloatArray) -> LabelVolume:
+    """``volume`` cut to the voxels of the box [lo, hi] (its affine moved to the block's corner), or
+    whole if none of its voxels is there: its surface is then that of the mask inside the box, closed
+    across the box's faces."""
+    block = _index_block(volume, lo, hi)
+    if block is None or not volume.mask[block].any():
+        return volume
+    corner = np.array([b.start for b in block], dtype=np.float64)
+    affine = volume.affine.copy()
+    affine[:3, 3] = volume.affine[:3, :3] @ corner + volume.affine[:3, 3]
+    return LabelVolume(np.ascontiguousarray(volume.mask[block]), affine, volume.name)
 
 
 def _overlaps(a: tuple[FloatArray, FloatArray], b: tuple[FloatArray, FloatArray]) -> bool:
@@ -1114,13 +1131,16 @@ class _Inputs:
             return _named(lambda: box_mesh(lo, hi, tissue.element_size))  # type: ignore[arg-type]
         return _named(lambda: mesh_from_masks(self.tissue_volume, tissue.element_size, (), self.roi))  # type: ignore[arg-type]
 
-    def surfaces(self) -> list[Surface]:
+    def surfaces(self, mesh: TetraMesh) -> list[Surface]:
+        """The obstacles' closed surfaces; a mask's only within the mesh's box grown by one element
+        (beyond it the needle has left the tissue), closed across the box's faces."""
+        grow = self.scene.tissue.element_size or 1.0
+        lo, hi = mesh.nodes.min(0) - grow, mesh.nodes.max(0) + grow
         out = []
         for i, obstacle in enumerate(self.scene.obstacles):
             if obstacle.kind == "mask":
-                out.append(
-                    mask_surface(self._region_volume(obstacle, f"obstacles[{i}]"), obstacle.surface_step)
-                )
+                volume = _cropped(self._region_volume(obstacle, f"obstacles[{i}]"), lo, hi)
+                out.append(mask_surface(volume, obstacle.surface_step))
             elif obstacle.kind == "surface":
                 assert obstacle.surface is not None
                 out.append(read_surface(obstacle.surface, f"obstacles[{i}].surface"))
@@ -1152,7 +1172,7 @@ class _Inputs:
             "insertion_max": n.insertion_max,
             "kernel_radius": n.kernel_radius,
             "nominal": nominal_parameters(scene),
-            "obstacles": [(s.vertices, s.faces) for s in self.surfaces()],
+            "obstacles": [(s.vertices, s.faces) for s in self.surfaces(mesh)],
             "target": target_config,
             "rigid": rigid,
         }
