@@ -5,6 +5,7 @@ kind of bad input, the held far side on a box and on the same box rotated, a Med
 from __future__ import annotations
 
 import math
+import pickle
 from pathlib import Path
 
 import numpy as np
@@ -88,6 +89,7 @@ def test_toml_round_trip(tmp_path) -> None:
     again = Scene3.from_toml(path)
     assert again == scene and again.fingerprint() == scene.fingerprint()
     assert load_scene(path) == scene
+    assert pickle.loads(pickle.dumps(scene)) == scene  # validated again on load
     # A pose needle and a mask obstacle (a path relative to the file) survive too.
     pose = np.eye(4)
     pose[:3, :3] = start_frame([1.0, 0.0, 0.0])
