@@ -10,7 +10,10 @@ same element size; the case folder (e.g. a Med-RAD checkout's ``Data/Liver/Patie
 absent. For each: the mesh time; ``solve_static`` with the far side held (mesh checks, assembly,
 symbolic and numeric Cholesky factorisation and one solve; median of 3); the same call on the 2-D
 default scene's mesh as the baseline run here; and the ratio of mesh + factorisation to the aim of 20 s
-for 50,000 tetrahedra.
+for 50,000 tetrahedra. Then the 3-D simulator on the block (``_core.Simulator3``, held on its far
+face, entered at the middle of the near one): its set-up (surfaces, buckets, factorisation), one
+pre-factored solve (median of 5), and a full step (median over a 10-stage rollout; a step solves twice:
+the implicit cut's probe and the increment), as a ratio to the solve; the aim is 1.5x.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from needle_py import Scene, Simulator
+from needle_py import Scene, Simulator, _core
 from needle_py.tissue.fem import solve_static
 from needle_py.tissue.mesh3d import TetraMesh, box_mesh, load_mask, mesh_from_masks
 
@@ -68,6 +71,49 @@ def report(name: str, mesh: TetraMesh, t_solve: float, t_2d: float) -> None:
     )
 
 
+def simulator_step(mesh: TetraMesh, h: float) -> None:
+    """Set-up, one pre-factored solve and a full step of the 3-D simulator on the block ``mesh``."""
+    hi = mesh.nodes.max(axis=0)
+    far = np.flatnonzero(mesh.nodes[:, 0] >= hi[0] - 1e-9)
+    fixed = np.sort(np.concatenate([3 * far, 3 * far + 1, 3 * far + 2])).astype(np.int64)
+    config = {
+        "entry": [0.0, hi[1] / 2, hi[2] / 2],
+        "frame": np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]),
+        "max_curvature": 1 / 60,
+        "insertion_min": 1.0,
+        "insertion_max": 5.0,
+        "kernel_radius": max(2.0, h),
+        "nominal": {
+            "youngs_modulus": 0.04,
+            "poisson_ratio": 0.45,
+            "friction": 0.002,
+            "cutting_force": 0.05,
+            "insertion_error": 0.0,
+            "curvature_error_1": 0.0,
+            "curvature_error_2": 0.0,
+        },
+        "obstacles": [],
+        "target": {"sphere": ([0.7 * hi[0], hi[1] / 2, hi[2] / 2], 3.0)},
+    }
+    t0 = time.perf_counter()
+    sim = _core.Simulator3(mesh.nodes, mesh.tetrahedra, fixed, config)
+    t_setup = time.perf_counter() - t0
+    forces = np.zeros_like(mesh.nodes)
+    forces[int(np.argmin(mesh.nodes[:, 0]))] = [0.1, 0.0, 0.0]
+    t_solve = median_time(lambda: sim.static_displacements(forces), repeats=5)
+    y = sim.initial_state()
+    steps = []
+    for _ in range(10):
+        t0 = time.perf_counter()
+        y = sim.step(y, np.array([4.0, 0.5, 0.2]))
+        steps.append(time.perf_counter() - t0)
+    t_step = statistics.median(steps)
+    print(
+        f"sim3     set-up {t_setup:6.2f} s  one solve {t_solve * 1e3:7.1f} ms  full step {t_step * 1e3:7.1f} ms "
+        f"= {t_step / t_solve:.2f}x the solve (aim 1.5x)"
+    )
+
+
 def liver_case(folder: Path, h: float) -> tuple[TetraMesh, np.ndarray]:
     target = np.loadtxt(folder / "target.txt").ravel()
     start = np.loadtxt(folder / "start1.txt").reshape(4, 4)
@@ -100,6 +146,7 @@ def main() -> None:
     t_block, u_block = solve_time(block, np.array([1.0, 0.0, 0.0]), h)
     report("block", block, t_block, t_2d)
     print(f"         max |u| {u_block:.3g} mm")
+    simulator_step(block, h)
 
     if args.liver and Path(args.liver, "liver.nii.gz").is_file():
         liver, heading = liver_case(Path(args.liver), h)

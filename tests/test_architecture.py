@@ -58,7 +58,7 @@ MODULES = {
     "certification": ["linear", "certify"],
     "refinement": ["sequential_convex"],
     "pipeline": ["results", "settings", "workflow"],
-    "output": ["plots", "report"],
+    "output": ["plots", "report", "vtk"],
     "apps": ["experiments", "cli"],
 }
 

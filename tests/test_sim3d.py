@@ -10,6 +10,7 @@ import pickle
 import re
 import subprocess
 import sys
+from typing import Any
 
 import numpy as np
 import pytest
@@ -238,3 +239,105 @@ def test_bad_steps_name_their_field() -> None:
     # Clamped: |c| onto the unit disc, δ into its bounds.
     z = sim.step(y, np.array([9.0, 3.0, 4.0]))
     assert z.clamped and np.allclose(z.control, (3.0, 0.6, 0.8))
+
+
+# --- the facade, its files and the command line ---------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def block3d() -> Any:
+    """The built-in 3-D scene's simulator (27,000 tetrahedra) and a 6-stage rollout on it."""
+    from needle_py.tissue import Scene3, Simulator3
+
+    sim = Simulator3(Scene3.builtin("block3d"))
+    return sim, sim.rollout(sim.initial_state(), [[4.0, 0.3, 0.6]] * 6)
+
+
+def test_sphere_surfaces_are_closed_outward_and_on_the_sphere() -> None:
+    from needle_py.tissue import sphere_surface
+
+    v, t = sphere_surface([1.0, 2.0, 3.0], 4.0)
+    assert len(t) == 320 and np.allclose(np.linalg.norm(v - [1.0, 2.0, 3.0], axis=1), 4.0)
+    edges = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1)
+    assert (np.unique(edges, axis=0, return_counts=True)[1] == 2).all(), "every edge in two triangles"
+    a, b, c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
+    volume = np.einsum("ij,ij->i", a - [1.0, 2.0, 3.0], np.cross(b - a, c - a)).sum() / 6
+    assert 0.95 * 4 / 3 * np.pi * 64 < volume < 4 / 3 * np.pi * 64, "outward, inscribed"
+
+
+def test_the_facade_reads_the_field_where_the_tissue_carried_it(block3d: Any) -> None:
+    """At a node φ(X) = X + U(X) exactly; the target's surface is the scene's sphere."""
+    sim, states = block3d
+    y = states[-1]
+    k = np.array([7, 1000, 4321])
+    assert np.allclose(sim.world_points(y, sim.nodes[k]), sim.nodes[k] + y.displacements[k], atol=1e-12)
+    assert np.abs(y.displacements).max() > 0.05, "the insertion moved the tissue"
+    centre, radius = sim.target_center, sim.target_radius
+    v, _ = sim.surfaces()[-1]
+    assert np.allclose(np.linalg.norm(v - centre, axis=1), radius)
+    assert len(sim.surfaces()) == 3  # two vessels and the target
+    with pytest.raises(ValueError, match="^u: "):
+        sim.step(y, [1.0, 0.0])
+    with pytest.raises(ValueError, match="^controls: "):
+        sim.rollout(y, [[1.0, 0.0]])
+
+
+def test_a_vtk_series_paraview_and_slicer_read(block3d: Any, tmp_path: Any) -> None:
+    meshio = pytest.importorskip("meshio")
+    from needle_py.output import write_vtk_series
+
+    sim, states = block3d
+    pvd = write_vtk_series(sim, states, tmp_path)
+    tissue = meshio.read(tmp_path / "insertion_tissue_0006.vtu")
+    u = states[-1].displacements
+    assert np.allclose(tissue.points, sim.nodes + u)
+    assert np.allclose(tissue.point_data["displacement_magnitude"], np.linalg.norm(u, axis=1))
+    assert (tissue.cells_dict["tetra"] == sim.tetrahedra).all()
+    needle = meshio.read(tmp_path / "insertion_needle_0006.vtu")
+    assert np.allclose(needle.points, states[-1].shaft_world()) and len(needle.cells_dict["line"]) == 6
+    surfaces = meshio.read(tmp_path / "insertion_surfaces_0006.vtu")
+    assert set(np.unique(surfaces.point_data["surface"])) == {0, 1, 2}
+    text = pvd.read_text()
+    assert text.count("<DataSet ") == 3 * len(states) and 'timestep="6"' in text
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")], "no temporary file left"
+
+
+def test_simulate_on_a_3d_scene_writes_its_series_and_figure(tmp_path: Any) -> None:
+    controls = tmp_path / "controls.txt"
+    np.savetxt(controls, [[4.0, 0.0, 0.8]] * 5)
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "needle_py",
+            "simulate",
+            "block3d",
+            "--rigid",
+            "--controls",
+            str(controls),
+            "--out",
+            str(tmp_path / "out"),
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert "outcome: " in run.stdout and (tmp_path / "out" / "vtk" / "insertion.pvd").is_file()
+    assert (tmp_path / "out" / "simulation.png").stat().st_size > 10_000
+    np.savetxt(controls, [[4.0, 0.0]] * 5)
+    bad = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "needle_py",
+            "simulate",
+            "block3d",
+            "--controls",
+            str(controls),
+            "--out",
+            str(tmp_path / "bad"),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert bad.returncode == 2 and "(insertion mm, c1, c2)" in bad.stderr

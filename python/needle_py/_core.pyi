@@ -478,5 +478,11 @@ class Simulator3:
     def rollout(
         self, state: State3, controls: NDArray[np.float64], s: NDArray[np.float64] | None = None
     ) -> list[State3]: ...
+    def static_displacements(
+        self, forces: NDArray[np.float64], s: NDArray[np.float64] | None = None
+    ) -> NDArray[np.float64]:
+        """(n, 3) under nodal forces (n, 3) with the cached factorisation."""
+    def world_points(self, state: State3, points: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(k, 3): material points (k, 3) where the state's field has carried them."""
     def needle_world_length(self, state: State3) -> float: ...
     def reduced(self, state: State3, nominal_frame: NDArray[np.float64]) -> NDArray[np.float64]: ...

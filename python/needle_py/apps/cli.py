@@ -110,7 +110,24 @@ def _scene_argument(args: argparse.Namespace) -> str | None:
     return str(old)
 
 
-def _load_controls(path_arg: str) -> np.ndarray:
+def _load_any_scene(arg: str | None) -> Any:
+    """A 2-D :class:`Scene` as :func:`_load_scene` reads it, or a :class:`Scene3` (a 3-D file,
+    ``dimension = 3``, or a built-in 3-D scene's name)."""
+    from ..tissue.scene3 import Scene3, builtin_scene3_names, load_scene
+
+    if (
+        arg is not None
+        and Path(arg).suffix != ".toml"
+        and not Path(arg).exists()
+        and arg in builtin_scene3_names()
+    ):
+        return Scene3.builtin(arg)
+    if arg is not None and Path(arg).is_file():
+        return load_scene(arg)
+    return _load_scene(arg)
+
+
+def _load_controls(path_arg: str, width: int = 2) -> np.ndarray:
     path = Path(path_arg)
     if not path.is_file():
         raise UserError(f"controls file not found: {path_arg}")
@@ -122,10 +139,9 @@ def _load_controls(path_arg: str) -> np.ndarray:
         )
     except Exception as err:
         raise UserError(f"{path_arg}: cannot read controls ({err})") from None
-    if controls.ndim != 2 or controls.shape[1] != 2 or len(controls) == 0:
-        raise UserError(
-            f"{path_arg}: controls must be T rows of (insertion mm, curvature command), got shape {controls.shape}"
-        )
+    if controls.ndim != 2 or controls.shape[1] != width or len(controls) == 0:
+        what = "(insertion mm, curvature command)" if width == 2 else "(insertion mm, c1, c2)"
+        raise UserError(f"{path_arg}: controls must be T rows of {what}, got shape {controls.shape}")
     return controls
 
 
@@ -604,9 +620,12 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     from ..output.plots import save_simulation_figure
+    from ..tissue.scene3 import Scene3
     from ..tissue.simulator import Simulator
 
-    scene = _load_scene(args.scene)
+    scene = _load_any_scene(args.scene)
+    if isinstance(scene, Scene3):
+        return _simulate3(scene, args)
     controls = _load_controls(args.controls) if args.controls else straight_insertion(scene)
     out = _output_dir(args.out)
     sim = Simulator(scene, rigid=args.rigid)
@@ -644,6 +663,49 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     )
     hit = states[final.collision_stage].tip_pose[:2] if final.collision_stage is not None else None
     figure = save_simulation_figure(out / "simulation.png", sim, final, collision=hit)
+    print(f"figure: {figure}")
+    return 0
+
+
+def _simulate3(scene: Any, args: argparse.Namespace) -> int:
+    """``simulate`` on a 3-D scene: the rollout, its outcome, a VTK time series and a figure."""
+    from ..output.plots import save_simulation3_figure
+    from ..output.vtk import write_vtk_series
+    from ..tissue.simulator import Simulator3
+
+    sim = Simulator3(scene, rigid=args.rigid)
+    if args.controls:
+        controls = _load_controls(args.controls, width=3)
+    else:
+        depth = float(np.dot(sim.target_center - sim.entry, sim.frame[:, 2])) + sim.target_radius
+        controls = np.tile([2.0, 0.0, 0.0], (max(1, math.ceil(depth / 2.0)), 1))
+    out = _output_dir(args.out)
+    states = sim.rollout(sim.initial_state(), controls)
+    final = states[-1]
+    log.info(
+        "scene %r: %d nodes, %d tetrahedra, %d stages, inserted %.1f mm%s",
+        scene.name,
+        len(sim.nodes),
+        len(sim.tetrahedra),
+        len(controls),
+        final.inserted_length,
+        " (rigid tissue)" if sim.rigid else "",
+    )
+    tip = final.tip_world
+    log.info("tip: world (%.2f, %.2f, %.2f) mm (RAS)", *tip)
+    flags = [name for name in ("collided", "exited", "reached") if getattr(final, name)]
+    if final.collided:
+        assert final.collision_obstacle is not None
+        flags[flags.index("collided")] = (
+            f"collided with obstacle {final.collision_obstacle} in stage {final.collision_stage}"
+        )
+    print(
+        f"outcome: {'SUCCESS' if final.success else 'FAILURE'}: "
+        + (", ".join(flags) if flags else "no collision, target not reached")
+    )
+    series = write_vtk_series(sim, states, out / "vtk")
+    print(f"vtk: {series}")
+    figure = save_simulation3_figure(out / "simulation.png", sim, states)
     print(f"figure: {figure}")
     return 0
 

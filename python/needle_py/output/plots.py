@@ -1051,3 +1051,76 @@ def save_manipulation_figure(
         ax.legend(loc="lower right", fontsize=7, framealpha=0.9)
 
     return _figure(path, (9, 6.6), draw)
+
+
+# --- 3-D ----------------------------------------------------------------------------------------------
+
+#: The three orthogonal views of a 3-D figure: (horizontal, vertical) coordinate and their RAS names.
+ORTHOGONAL_VIEWS = ((0, 1, "R (mm)", "A (mm)"), (0, 2, "R (mm)", "S (mm)"), (1, 2, "A (mm)", "S (mm)"))
+
+
+def save_simulation3_figure(path: str | Path, sim: Any, states: Sequence[Any], title: str = "") -> Path:
+    """Write a PNG of a 3-D insertion (``sim`` a :class:`~needle_py.tissue.simulator.Simulator3`,
+    ``states`` its rollout): three orthogonal views (axial R-A, coronal R-S, sagittal A-S) and a 3-D view
+    of the needle's world path, the tissue's extent at rest, the obstacles' and the target's surfaces
+    where the final field has carried them (their vertices, projected), the entry and, if any, the first
+    collision."""
+    final = states[-1]
+    nodes = np.asarray(sim.nodes, float)
+    lo, hi = nodes.min(axis=0), nodes.max(axis=0)
+    shaft = np.asarray(final.shaft_world(), float)
+    surfaces = [(sim.world_points(final, v), t) for v, t in sim.surfaces()]
+    n_obstacles = len(surfaces) - 1
+    hit = states[final.collision_stage + 1].tip_world if final.collision_stage is not None else None
+
+    def draw(fig: Figure, axes: Any) -> None:
+        for ax, (i, j, xlabel, ylabel) in zip(axes[:3], ORTHOGONAL_VIEWS, strict=True):
+            ax.add_patch(_box_patch(lo[[i, j]], hi[[i, j]]))
+            for k, (v, t) in enumerate(surfaces):
+                colour = "tab:orange" if k == n_obstacles else "tab:gray"
+                # The surface's triangles projected: overlapping fills make its silhouette.
+                ax.add_collection(
+                    PolyCollection(v[t][:, :, [i, j]], facecolor=colour, edgecolor="none", alpha=0.08)
+                )
+            ax.plot(shaft[:, i], shaft[:, j], "-", color="black", lw=1.8, label="needle")
+            ax.plot(shaft[0, i], shaft[0, j], "o", color="tab:green", ms=6, label="entry")
+            if hit is not None:
+                ax.plot(hit[i], hit[j], "x", color="red", ms=10, mew=2.5, label="collision")
+            ax.set_xlabel(xlabel)
+            ax.set_ylabel(ylabel)
+            ax.set_aspect("equal", adjustable="datalim")
+        axes[0].legend(loc="upper left", fontsize=7, framealpha=0.9)
+        ax3 = axes[3]
+        for k, (v, t) in enumerate(surfaces):
+            colour = "tab:orange" if k == n_obstacles else "tab:gray"
+            ax3.plot_trisurf(v[:, 0], v[:, 1], v[:, 2], triangles=t, color=colour, alpha=0.35, linewidth=0)
+        ax3.plot(shaft[:, 0], shaft[:, 1], shaft[:, 2], "-", color="black", lw=2)
+        ax3.set_xlabel("R")
+        ax3.set_ylabel("A")
+        ax3.set_zlabel("S")
+        ax3.set_box_aspect(tuple(np.maximum(hi - lo, 1e-9)))
+        outcome = "success" if final.success else "failure"
+        fig.suptitle(
+            title or f"{sim.scene.name}: stage {final.stage}, L = {final.inserted_length:.1f} mm: {outcome}"
+        )
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.collections import PolyCollection
+    from matplotlib.figure import Figure as _Figure
+
+    fig = _Figure(figsize=(12, 10), dpi=110, layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = [fig.add_subplot(2, 2, k + 1) for k in range(3)] + [fig.add_subplot(2, 2, 4, projection="3d")]
+    try:
+        draw(fig, axes)
+        return _save(fig, path)
+    finally:
+        fig.clear()
+
+
+def _box_patch(lo: NDArray[np.float64], hi: NDArray[np.float64]) -> Any:
+    from matplotlib.patches import Rectangle
+
+    return Rectangle(
+        tuple(lo), *(hi - lo), fill=False, ls="--", color="tab:blue", lw=1, label="tissue at rest"
+    )

@@ -61,8 +61,11 @@ from .simulator import (
     PARAMETER_NAMES,
     SMALL_DISPLACEMENT_LIMIT,
     Simulator,
+    Simulator3,
     State,
+    State3,
     restored_simulator,
+    sphere_surface,
 )
 
 __all__ = [
@@ -82,7 +85,9 @@ __all__ = [
     "Scene3",
     "Tissue3",
     "Simulator",
+    "Simulator3",
     "State",
+    "State3",
     "Surface",
     "Target",
     "TetraMesh",
@@ -103,6 +108,7 @@ __all__ = [
     "read_mesh",
     "read_tetra_mesh",
     "restored_simulator",
+    "sphere_surface",
     "solve_static",
     "suite_scene_names",
 ]

@@ -24,10 +24,13 @@ from .._util.choices import NOISE_MODELS, SENSORS, Sensor, check_choice
 from .._util.startup import check_thread_count
 from .anatomy import TissueMesh, orient_triangles, read_mesh
 from .scene import Scene
+from .scene3 import Scene3
 
 log = logging.getLogger(__name__)
 
 State = _core.State
+#: A state of the 3-D simulator (model §14): immutable, picklable.
+State3 = _core.State3
 
 #: How far (mm) a run's tip may stray from the nominal shaft before it leaves the condensed band
 #: and continues with full steps (model §11): about 9x the runs' final lateral spread on the default
@@ -437,3 +440,141 @@ def restored_simulator(scene: Scene, rigid: bool, mesh: tuple[Any, Any] | None) 
                 _RESTORED.pop(next(iter(_RESTORED)))
             _RESTORED[key] = Simulator(scene, rigid=rigid, mesh=mesh)
         return _RESTORED[key]
+
+
+def sphere_surface(
+    center: Any, radius: float, subdivisions: int = 2
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """A closed outward triangulation of a sphere: an icosahedron subdivided ``subdivisions`` times, its
+    vertices put on the sphere (320 triangles at 2)."""
+    t = (1 + 5**0.5) / 2
+    v = [[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t], [0, -1, -t], [0, 1, -t]]
+    v += [[t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]]
+    f = [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2]]
+    f += [[10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5]]
+    f += [[2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]]
+    points = [np.asarray(p, float) / np.linalg.norm(p) for p in v]
+    faces = f
+    for _ in range(subdivisions):
+        middle: dict[tuple[int, int], int] = {}
+        faces = [tri for a, b, c in faces for tri in _split_triangle(a, b, c, points, middle)]
+    return np.asarray(center, float) + radius * np.array(points), np.array(faces, np.int64)
+
+
+def _split_triangle(
+    a: int, b: int, c: int, points: list[NDArray[np.float64]], middle: dict[tuple[int, int], int]
+) -> list[list[int]]:
+    """The 4 triangles of (a, b, c) cut at its edges' midpoints, pushed onto the unit sphere (each
+    midpoint made once, shared with the neighbour across its edge)."""
+
+    def mid(i: int, j: int) -> int:
+        key = (min(i, j), max(i, j))
+        if key not in middle:
+            m = points[i] + points[j]
+            points.append(m / np.linalg.norm(m))
+            middle[key] = len(points) - 1
+        return middle[key]
+
+    ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
+    return [[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]
+
+
+class Simulator3:
+    """The coupled 3-D tissue-needle simulator of a :class:`~needle_py.tissue.scene3.Scene3` (model §14).
+
+    Parameters
+    ----------
+    scene : Scene3
+        The problem: its tissue is meshed, its far side held, its obstacles and target made closed
+        surfaces, and, unless ``rigid``, the stiffness factorised once.
+    rigid : bool
+        Switch deformation off (the kinematic setting).
+
+    Examples
+    --------
+    >>> sim = Simulator3(Scene3.builtin("block3d"), rigid=True)
+    >>> states = sim.rollout(sim.initial_state(), [[4.0, 0.0, 0.5]] * 5)
+    >>> round(states[-1].inserted_length, 6)
+    20.0
+    """
+
+    def __init__(self, scene: Scene3, rigid: bool = False) -> None:
+        if not isinstance(scene, Scene3):
+            raise ValueError(f"scene: expected a Scene3, got {type(scene).__name__}")
+        self.scene = scene
+        check_thread_count()
+        nodes, tetrahedra, fixed_dofs, config = scene.simulator_inputs(rigid=rigid)
+        config = {k: v for k, v in config.items() if k != "rigid"}
+        self._surfaces = [(np.asarray(v, float), np.asarray(t, np.int64)) for v, t in config["obstacles"]]
+        target = config["target"]
+        self._surfaces.append(sphere_surface(*target["sphere"]) if "sphere" in target else target["surface"])
+        self._core = _core.Simulator3(nodes, tetrahedra, fixed_dofs, config, rigid=bool(rigid))
+        self.entry = np.asarray(config["entry"], float)
+        self.frame = np.asarray(config["frame"], float)
+        v, t = self._surfaces[-1]
+        #: The target's centre and its radius (a surface's: the farthest vertex from its mean), mm.
+        self.target_center = np.asarray(target["sphere"][0], float) if "sphere" in target else v.mean(axis=0)
+        self.target_radius = float(
+            target["sphere"][1]
+            if "sphere" in target
+            else np.linalg.norm(v - self.target_center, axis=1).max()
+        )
+
+    @property
+    def nodes(self) -> NDArray[np.float64]:
+        """Reference node positions (n, 3), mm."""
+        return self._core.nodes
+
+    @property
+    def tetrahedra(self) -> NDArray[np.int64]:
+        """(m, 4), positively oriented."""
+        return self._core.tetrahedra
+
+    @property
+    def fixed_dofs(self) -> NDArray[np.int64]:
+        """The held dofs, node * 3 + component."""
+        return self._core.fixed_dofs
+
+    @property
+    def rigid(self) -> bool:
+        return self._core.rigid
+
+    @property
+    def parameter_names(self) -> list[str]:
+        return self._core.parameter_names
+
+    @property
+    def nominal(self) -> NDArray[np.float64]:
+        """The nominal parameters (7,) in :attr:`parameter_names` order."""
+        return self._core.nominal
+
+    def surfaces(self) -> list[tuple[NDArray[np.float64], NDArray[np.int64]]]:
+        """The obstacles' closed surfaces in scene order, then the target's (a sphere triangulated),
+        each (vertices (k, 3), triangles (t, 3)) in material coordinates."""
+        return list(self._surfaces)
+
+    def initial_state(self) -> State3:
+        return self._core.initial_state()
+
+    def step(self, state: State3, u: Any, s: Any = None) -> State3:
+        """One stage with control u = (δ mm, c1, c2), with c1² + c2² <= 1, and parameters s (7,) or None (nominal)."""
+        u_ = float_array("u", u, (3,))
+        s_ = None if s is None else float_array("s", s, (7,))
+        return self._core.step(state, u_, s_)
+
+    def rollout(self, state: State3, controls: Any, s: Any = None) -> list[State3]:
+        """The T + 1 states of controls (T, 3) from ``state`` (itself first); s (7,) for every stage,
+        (T, 7) per stage, or None (nominal)."""
+        c = np.asarray(controls, dtype=float)
+        if c.ndim != 2 or c.shape[1] != 3:
+            raise ValueError(f"controls: expected shape (T, 3), got {c.shape}")
+        rows = None if s is None else np.atleast_2d(np.asarray(s, dtype=float))
+        return self._core.rollout(state, c, rows)
+
+    def world_points(self, state: State3, points: Any) -> NDArray[np.float64]:
+        """Material points (k, 3) where the state's field has carried them, mm."""
+        p = np.atleast_2d(np.asarray(points, dtype=float))
+        return self._core.world_points(state, p)
+
+    def needle_world_length(self, state: State3) -> float:
+        return self._core.needle_world_length(state)

@@ -564,6 +564,15 @@ impl Simulator3 {
         Ok((states, infos))
     }
 
+    /// Static displacements (3n) under nodal forces (3n, N) with the cached factorisation: one
+    /// pre-factored sparse solve, the floor a step is measured against.
+    pub fn static_displacements(&self, forces: &[f64], s: &Parameters3) -> Result<Vec<f64>> {
+        match self.tissue.elasticity() {
+            Some(el) => el.solve(s.common.youngs_modulus, s.common.poisson_ratio, forces),
+            None => Err(invalid("simulator", "rigid mode has no elasticity")),
+        }
+    }
+
     /// How a state stands against the task (the one success rule, as in 2-D).
     pub fn outcome(&self, y: &State3) -> Outcome {
         Outcome {

@@ -323,6 +323,44 @@ impl Simulator3 {
             .collect())
     }
 
+    /// Static displacements (n, 3) under nodal forces (n, 3) with the cached factorisation.
+    #[pyo3(signature = (forces, s=None))]
+    fn static_displacements<'py>(
+        &self,
+        py: Python<'py>,
+        forces: PyReadonlyArray2<'py, f64>,
+        s: Option<PyReadonlyArray1<'py, f64>>,
+    ) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let s = self.params(s)?;
+        let f: Vec<f64> = rows_of::<3>("forces", &forces)?.into_iter().flatten().collect();
+        let sim = &self.inner;
+        let u = py.detach(|| sim.static_displacements(&f, &s)).map_err(to_py)?;
+        Ok(field_rows_to_py(py, &u, 3))
+    }
+
+    /// φ(X) = X + U(X) at material points (k, 3) under the state's field: where the tissue has
+    /// carried them (a point outside the tissue moves with the nearest boundary point).
+    fn world_points<'py>(
+        &self,
+        py: Python<'py>,
+        state: &State3,
+        points: PyReadonlyArray2<'py, f64>,
+    ) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        self.checked(state)?;
+        let points = rows_of::<3>("points", &points)?;
+        if let Some(i) = points.iter().position(|p| p.iter().any(|v| !v.is_finite())) {
+            return Err(value_error("points", format!("point {i} is not finite")));
+        }
+        let (sim, u) = (&self.inner, &state.inner.state.displacements);
+        let world: Vec<Vec3> = py.detach(|| {
+            points
+                .iter()
+                .map(|&p| sim.world(u, &sim.material_point(p)))
+                .collect()
+        });
+        Ok(points3_to_py(py, &world))
+    }
+
     /// The shaft's world length under the state's field (mm): the inserted length for an
     /// inextensible needle, up to what the next stage takes up.
     fn needle_world_length(&self, state: &State3) -> PyResult<f64> {
@@ -394,7 +432,7 @@ impl State3 {
     fn tip_world<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
         PyArray1::from_slice(py, &self.inner.tip_world)
     }
-    /// The channel's world direction at the tip, F̄τ / |F̄τ|.
+    /// The channel's world direction at the tip, F̄τ normalised to unit length.
     #[getter]
     fn direction_world<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
         PyArray1::from_slice(py, &self.inner.direction_world)

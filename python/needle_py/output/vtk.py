@@ -1,0 +1,90 @@
+"""A 3-D insertion as files ParaView and 3D Slicer open (model §14): per stage, the deformed tetrahedral
+mesh with its displacement, the needle's world polyline and the obstacles' and target's surfaces where
+the tissue has carried them, and a ParaView collection (``.pvd``) that plays them as a time series.
+
+Every file is written whole or not at all, and the collection last: a series cut short has no ``.pvd``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from needle_py._util.extras import require
+from needle_py._util.files import atomic_path, write_text
+
+
+def _write(
+    meshio: Any, path: Path, points: np.ndarray, cells: list[tuple[str, np.ndarray]], **data: Any
+) -> None:
+    with atomic_path(path) as tmp:
+        meshio.write(tmp, meshio.Mesh(points, cells, point_data=data or None), file_format="vtu")
+
+
+def write_vtk_series(sim: Any, states: Sequence[Any], directory: str | Path, stem: str = "insertion") -> Path:
+    """Write ``states`` (a rollout of the 3-D simulator ``sim``) into ``directory``; return the ``.pvd``.
+
+    Per stage ``k``: ``{stem}_tissue_{k:04d}.vtu`` (the mesh at φ = X + U with point data
+    ``displacement`` and ``displacement_magnitude``, mm), ``{stem}_needle_{k:04d}.vtu`` (the shaft
+    φ(P_0) … φ(P_k) as line cells) and ``{stem}_surfaces_{k:04d}.vtu`` (obstacles and target moved by
+    U, with a ``surface`` index per vertex: 0, 1, … for the obstacles, the last for the target).
+    """
+    meshio = require("meshio", "anatomy", "Writing VTK files")
+    if not states:
+        raise ValueError("states: expected at least one state")
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    nodes = np.asarray(sim.nodes, float)
+    tets = np.asarray(sim.tetrahedra, np.int64)
+    surfaces = sim.surfaces()
+    entries = []
+    for k, y in enumerate(states):
+        u = np.asarray(y.displacements, float)
+        _write(
+            meshio,
+            out / f"{stem}_tissue_{k:04d}.vtu",
+            nodes + u,
+            [("tetra", tets)],
+            displacement=u,
+            displacement_magnitude=np.linalg.norm(u, axis=1),
+        )
+        shaft = np.asarray(y.shaft_world(), float)
+        lines = (
+            np.column_stack([np.arange(len(shaft) - 1), np.arange(1, len(shaft))]) if len(shaft) > 1 else None
+        )
+        _write(
+            meshio,
+            out / f"{stem}_needle_{k:04d}.vtu",
+            shaft,
+            [("line", lines)] if lines is not None else [("vertex", np.zeros((1, 1), np.int64))],
+        )
+        if surfaces:
+            points, triangles, index, offset = [], [], [], 0
+            for i, (v, t) in enumerate(surfaces):
+                points.append(sim.world_points(y, v))
+                triangles.append(np.asarray(t, np.int64) + offset)
+                index.append(np.full(len(v), i, np.int64))
+                offset += len(v)
+            _write(
+                meshio,
+                out / f"{stem}_surfaces_{k:04d}.vtu",
+                np.concatenate(points),
+                [("triangle", np.concatenate(triangles))],
+                surface=np.concatenate(index),
+            )
+        parts = ["tissue", "needle"] + (["surfaces"] if surfaces else [])
+        entries += [
+            f'    <DataSet timestep="{k}" part="{p}" file="{stem}_{name}_{k:04d}.vtu"/>'
+            for p, name in enumerate(parts)
+        ]
+    pvd = out / f"{stem}.pvd"
+    write_text(
+        pvd,
+        '<?xml version="1.0"?>\n<VTKFile type="Collection" version="0.1">\n  <Collection>\n'
+        + "\n".join(entries)
+        + "\n  </Collection>\n</VTKFile>\n",
+    )
+    return pvd
