@@ -1211,6 +1211,11 @@ def public_objects(small: Any) -> dict[type, Any]:
         0,
     )
     walk([outlines_from_labels(labels, 1.0, tissue=1, target=3)], 0)
+    from needle_py.tissue import Scene3, Simulator3
+
+    scene3 = Scene3.builtin("block3d")
+    sim3 = Simulator3(scene3, rigid=True)
+    walk([scene3, sim3.rollout(sim3.initial_state(), [[4.0, 0.2, 0.3]] * 2)[-1]], 0)
     walk(
         [
             LinearGaussianLoop(
@@ -1256,6 +1261,7 @@ NOT_VALUES = {
     "System",
     "ConvergenceError",
     "Simulator",
+    "Simulator3",
     "ManipulationSimulator",
     "NeedleSystem",
     "RrtPlanner",
