@@ -13,7 +13,11 @@ default scene's mesh as the baseline run here; and the ratio of mesh + factorisa
 for 50,000 tetrahedra. Then the 3-D simulator on the block (``_core.Simulator3``, held on its far
 face, entered at the middle of the near one): its set-up (surfaces, buckets, factorisation), one
 pre-factored solve (median of 5), and a full step (median over a 10-stage rollout; a step solves twice:
-the implicit cut's probe and the increment), as a ratio to the solve; the aim is 1.5x.
+the implicit cut's probe and the increment), as a ratio to the solve; the aim is 1.5x. Last, the
+condensed band (model §11, §14) along a 40-stage plan of 2 mm stages: its set-up (|S| solves), |S| and
+its memory, and a 40-stage rollout on it with other parameters than the nominal (as a Monte Carlo run),
+against the same rollout in full steps: seconds per rollout and per step (aims 0.1 s and 1 ms), and
+the largest difference of their tips (round-off).
 """
 
 from __future__ import annotations
@@ -81,7 +85,9 @@ def simulator_step(mesh: TetraMesh, h: float) -> None:
         "frame": np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]),
         "max_curvature": 1 / 60,
         "insertion_min": 1.0,
-        "insertion_max": 5.0,
+        # The band reaches 2 insertion_max beyond a tip (the cut's fixed point reads there), so the
+        # bound is the plan's stage, not a larger one.
+        "insertion_max": 2.5,
         "kernel_radius": max(2.0, h),
         "nominal": {
             "youngs_modulus": 0.04,
@@ -105,12 +111,44 @@ def simulator_step(mesh: TetraMesh, h: float) -> None:
     steps = []
     for _ in range(10):
         t0 = time.perf_counter()
-        y = sim.step(y, np.array([4.0, 0.5, 0.2]))
+        y = sim.step(y, np.array([2.5, 0.5, 0.2]))
         steps.append(time.perf_counter() - t0)
     t_step = statistics.median(steps)
     print(
         f"sim3     set-up {t_setup:6.2f} s  one solve {t_solve * 1e3:7.1f} ms  full step {t_step * 1e3:7.1f} ms "
         f"= {t_step / t_solve:.2f}x the solve (aim 1.5x)"
+    )
+    condensed_rollout(sim)
+
+
+def condensed_rollout(sim: _core.Simulator3, stages: int = 40) -> None:
+    """The band along a 40-stage plan and a rollout on it against the full rollout."""
+    plan = np.tile([2.0, 0.4, -0.3], (stages, 1))  # 80 mm of the block's 100
+    y0 = sim.initial_state()
+    nominal = sim.rollout(y0, plan)
+    t0 = time.perf_counter()
+    band = sim.condensed_band(nominal[-1].shaft_material(), np.empty((0, 3)), 2.0)
+    t_band = time.perf_counter() - t0
+    s = sim.nominal.copy()
+    s[0] *= 1.1  # a stiffer tissue and curvature errors, as a Monte-Carlo run draws them
+    s[5:] = [2e-4, -3e-4]
+    controls = plan * [1.01, 0.98, 1.02]
+    t0 = time.perf_counter()
+    full = sim.rollout(y0, controls, s[None, :])
+    t_full = time.perf_counter() - t0
+    times = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        tips, _, fell_back = sim.condensed_rollout(y0, controls, band, s[None, :])
+        times.append(time.perf_counter() - t0)
+    t_cond = statistics.median(times)
+    gap = max(float(np.abs(np.asarray(y.tip_material) - t).max()) for y, t in zip(full, tips, strict=True))
+    print(
+        f"band     {stages}-stage plan: set-up {t_band:6.2f} s, |S| = {band.dofs} dofs ({band.nodes} nodes, "
+        f"radius {band.radius:.1f} mm), {band.nbytes / 2**20:.1f} MiB\n"
+        f"         rollout: condensed {t_cond * 1e3:7.1f} ms ({t_cond / stages * 1e3:.2f} ms a step; aims 100 ms, 1 ms) "
+        f"against full steps {t_full:6.2f} s = {t_full / t_cond:.0f}x; left the band: {fell_back}; "
+        f"largest tip difference {gap:.1e} mm"
     )
 
 

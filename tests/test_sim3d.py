@@ -166,21 +166,75 @@ def test_states_pickle_bit_for_bit_and_refuse_corruption_and_other_simulators() 
         block(h=6.0, rigid=True).step(y, np.array([2.0, 0.0, 0.0]))
 
 
+def rollout_and_band(s: _core.Simulator3) -> tuple[Any, bytes]:
+    """A full rollout's last state and the tips of a condensed rollout on the band around it (whose
+    compliance is solved in parallel blocks of columns)."""
+    controls = np.array([[3.0, 0.4, -0.3]] * 4)
+    y = s.rollout(s.initial_state(), controls)[-1]
+    band = s.condensed_band(y.shaft_material(), np.empty((0, 3)), 2.0)
+    tips, frames, _ = s.condensed_rollout(s.initial_state(), controls * [1.01, 1.0, 1.0], band)
+    return y, tips.tobytes() + frames.tobytes()
+
+
 def test_the_same_run_at_any_thread_count() -> None:
-    """One rollout, here and in a process whose pool has one thread: the same bytes."""
+    """One rollout and one on a condensed band, here and in a process whose pool has one thread: the
+    same bytes."""
     code = (
         "import pickle, sys, numpy as np; sys.path[:0] = [sys.argv[1]]; import test_sim3d as t; "
-        "s = t.block(h=6.0, rigid=False); "
-        "y = s.rollout(s.initial_state(), np.array([[3.0, 0.4, -0.3]] * 4))[-1]; "
-        "sys.stdout.buffer.write(pickle.dumps(y))"
+        "sys.stdout.buffer.write(pickle.dumps(t.rollout_and_band(t.block(h=6.0, rigid=False))))"
     )
-    here = block(h=6.0, rigid=False)
-    mine = pickle.dumps(here.rollout(here.initial_state(), np.array([[3.0, 0.4, -0.3]] * 4))[-1])
+    mine = pickle.dumps(rollout_and_band(block(h=6.0, rigid=False)))
     env = dict(os.environ, RAYON_NUM_THREADS="1")
     out = subprocess.run(
         [sys.executable, "-c", code, os.path.dirname(__file__)], env=env, capture_output=True, check=True
     ).stdout
     assert out == mine
+
+
+def test_a_condensed_rollout_is_the_full_one_run_by_run() -> None:
+    """On the band around a plan's shaft (model §11, §14) a rollout with other parameters and controls
+    than the plan's, as a Monte-Carlo run draws them, has the full rollout's tips and frames to
+    round-off; one that strays beyond the band's margin rebuilds its field and still equals it."""
+    sim = block(h=6.0, rigid=False)
+    plan = np.array([[3.0, 0.4, -0.3]] * 8)
+    y0 = sim.initial_state()
+    path = sim.rollout(y0, plan)[-1].shaft_material()
+    band = sim.condensed_band(path, np.empty((0, 3)), 2.0)
+    n_free = 3 * len(sim.nodes) - len(sim.fixed_dofs)
+    assert 0 < band.dofs < n_free
+    for k, (scale, error) in enumerate([(1.0, 0.0), (1.3, 3e-4), (0.7, -4e-4)]):
+        s = sim.nominal.copy()
+        s[0] *= scale
+        s[5:] = [error, -error]
+        controls = plan * [1.0 + 0.01 * k, 0.97, 1.02]
+        full = sim.rollout(y0, controls, s[None, :])
+        tips, frames, fell_back = sim.condensed_rollout(y0, controls, band, s[None, :])
+        assert not fell_back, k
+        moved = np.abs(full[-1].tip_world - full[-1].tip_material).max()
+        assert moved > 0.05, f"run {k}: the tissue moved the tip {moved:.3g} mm"
+        np.testing.assert_allclose(tips, [y.tip_material for y in full], rtol=0, atol=1e-10)
+        np.testing.assert_allclose(frames, [y.frame for y in full], rtol=0, atol=1e-10)
+    stray = np.array([[3.0, -1.0, 0.0]] * 8)
+    tips, _, fell_back = sim.condensed_rollout(y0, stray, band)
+    assert fell_back
+    np.testing.assert_allclose(tips, [y.tip_material for y in sim.rollout(y0, stray)], rtol=0, atol=1e-10)
+
+
+def test_a_condensed_band_refuses_bad_input_naming_its_field() -> None:
+    sim = block(h=10.0, rigid=False)
+    path = np.array([[0.0, 20.0, 20.0], [30.0, 20.0, 20.0]])
+    with pytest.raises(ValueError, match="band_width"):
+        sim.condensed_band(path, np.empty((0, 3)), 0.0)
+    with pytest.raises(ValueError, match="path"):
+        sim.condensed_band(path[:, :2], np.empty((0, 3)), 2.0)
+    with pytest.raises(ValueError, match="band.path"):
+        sim.condensed_band(np.full((1, 3), np.nan), np.empty((0, 3)), 2.0)
+    band = sim.condensed_band(path, np.empty((0, 3)), 2.0)
+    other = block(h=12.0, rigid=False)
+    with pytest.raises(ValueError, match="band: was set up for a different simulator"):
+        other.condensed_rollout(other.initial_state(), np.array([[3.0, 0.0, 0.0]]), band)
+    with pytest.raises(ValueError, match="rigid"):
+        block(h=10.0, rigid=True).condensed_band(path, np.empty((0, 3)), 2.0)
 
 
 def test_obstacles_and_the_target_are_read_from_their_surfaces() -> None:

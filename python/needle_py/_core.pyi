@@ -16,6 +16,7 @@ __all__ = [
     "Linearization",
     "MonteCarloRuns",
     "Band",
+    "Band3",
     "PlannerBand",
     "TreeSearch",
     "reachability",
@@ -184,6 +185,23 @@ class Linearization:
 @final
 class Band:
     """Condensed tissue along a plan (model §11)."""
+
+    @property
+    def dofs(self) -> int: ...
+    @property
+    def nodes(self) -> int: ...
+    @property
+    def nbytes(self) -> int: ...
+    @property
+    def margin(self) -> float: ...
+    @property
+    def radius(self) -> float: ...
+    @property
+    def poisson_ratio(self) -> float: ...
+
+@final
+class Band3:
+    """Condensed tetrahedral tissue along a 3-D plan (model §11, §14)."""
 
     @property
     def dofs(self) -> int: ...
@@ -478,6 +496,12 @@ class Simulator3:
     def rollout(
         self, state: State3, controls: NDArray[np.float64], s: NDArray[np.float64] | None = None
     ) -> list[State3]: ...
+    def condensed_band(self, path: NDArray[np.float64], extra: NDArray[np.float64], width: float) -> Band3:
+        """The band of half-width ``width`` mm around ``path`` (k, 3) plus the nodes near ``extra`` (m, 3)."""
+    def condensed_rollout(
+        self, state: State3, controls: NDArray[np.float64], band: Band3, s: NDArray[np.float64] | None = None
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], bool]:
+        """Tips (T+1, 3), frames (T+1, 3, 3) of a rollout on ``band`` and whether it left the band."""
     def static_displacements(
         self, forces: NDArray[np.float64], s: NDArray[np.float64] | None = None
     ) -> NDArray[np.float64]:

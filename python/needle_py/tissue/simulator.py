@@ -36,6 +36,16 @@ State3 = _core.State3
 #: and continues with full steps (model §11): about 9x the runs' final lateral spread on the default
 #: scene (0.35–0.45 mm); no run of the demo's validated plans leaves it (result.json: fallbacks 0).
 DEFAULT_BAND_WIDTH = 4.0
+
+
+def band_width(width: Any) -> float:
+    """A condensed band's half-width, mm: a finite number > 0."""
+    w = real_number("band_width", width)
+    if not w > 0:
+        raise ValueError(f"band_width: must be > 0 mm, got {w:g}")
+    return w
+
+
 #: Bands kept per simulator (each a dense ``|S|``² compliance, ~10–40 MB on the default scene).
 _MAX_BANDS = 4
 #: The largest nodal displacement, as a fraction of the tissue's smaller bounding-box side, within the
@@ -363,9 +373,7 @@ class Simulator:
         if self.rigid:
             return None
         path = float_array("path", path, (None, 2))
-        width = real_number("band_width", width)
-        if not width > 0:
-            raise ValueError(f"band_width: must be > 0 mm, got {width:g}")
+        width = band_width(width)
         key = (hashlib.sha256(np.ascontiguousarray(path).tobytes()).hexdigest(), width)
         if key not in self._bands:
             if len(self._bands) >= _MAX_BANDS:
@@ -570,6 +578,29 @@ class Simulator3:
             raise ValueError(f"controls: expected shape (T, 3), got {c.shape}")
         rows = None if s is None else np.atleast_2d(np.asarray(s, dtype=float))
         return self._core.rollout(state, c, rows)
+
+    def condensed_band(self, path: Any, width: float = DEFAULT_BAND_WIDTH) -> _core.Band3 | None:
+        """The condensed tissue (model §11, §14) around a nominal shaft ``path`` (k, 3), material
+        frame: the compliance between the dofs within reach of a tip that stays within ``width`` mm
+        of the path, and of the target centre. ``|S|`` solves, parallel; None in rigid tissue."""
+        if self.rigid:
+            return None
+        path_ = float_array("path", path, (None, 3))
+        return self._core.condensed_band(path_, self.target_center[None, :], band_width(width))
+
+    def condensed_rollout(
+        self, state: State3, controls: Any, band: _core.Band3, s: Any = None
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], bool]:
+        """:meth:`rollout` with the tissue solved on ``band`` (equal to it to round-off): the tips
+        (T+1, 3) and frames (T+1, 3, 3), material frame, ``state``'s first, and whether the run left
+        the band and finished with full steps. No states come back: a condensed field is exact on
+        the band alone."""
+        if not isinstance(band, _core.Band3):
+            raise ValueError(f"band: expected a Band3 of this simulator, got {type(band).__name__}")
+        c = float_array("controls", controls, (None, 3))
+        rows = None if s is None else np.atleast_2d(np.asarray(s, dtype=float))
+        tips, frames, fell_back = self._core.condensed_rollout(state, c, band, rows)
+        return tips, frames, bool(fell_back)
 
     def world_points(self, state: State3, points: Any) -> NDArray[np.float64]:
         """Material points (k, 3) where the state's field has carried them, mm."""

@@ -13,32 +13,86 @@
 //! ([`CondensedSolver`]) keeps the displacement field exact on S only, with the cumulative load
 //! since its start; when it would read outside the band (a tip further than the band's margin from
 //! the nominal shaft, another ν, a load outside S) it rebuilds the full field with one solve,
-//! U = U_0 + K̂⁻¹ F, and continues with full steps ([`TissueSolver::fell_back`]).
+//! U = U_0 + K̂⁻¹ F, and continues with full steps ([`TissueSolver::fell_back`]). The band is the
+//! same in the plane and in space (`D` = 2 or 3, model §14): only the nodes and their dofs per node
+//! differ, which each simulator hands over as a [`BandSource`].
 
 use crate::error::{invalid, CoreError, Result};
-use crate::fem::Elasticity;
+use crate::fem::{ElasticMesh, Elasticity};
 use crate::loads::Rhs;
-use crate::mesh::{norm, sub, Vec2};
+use crate::mesh::{norm, Mesh};
 use crate::sim::Simulator;
+use crate::sim3::Simulator3;
 use crate::solver::{probe_on_band, FullSolver, OnBandOrFull, TissueSolver};
+use crate::tet::TetMesh;
 use rayon::prelude::*;
 use std::sync::Arc;
 
 /// Columns solved together when the compliance is set up.
 const BLOCK: usize = 32;
 
+/// What a band needs of its simulator: the tissue's operator and nodes (material frame, `D`
+/// coordinates and dofs per node) and how far a step reads beyond its tip.
+#[derive(Debug)]
+pub struct BandSource<'a, const D: usize, M: ElasticMesh> {
+    pub id: u64,
+    /// `None` in rigid tissue.
+    pub elasticity: Option<&'a Elasticity<M>>,
+    pub nodes: &'a [[f64; D]],
+    pub kernel_radius: f64,
+    /// Largest centroid-to-vertex distance of an element, mm.
+    pub circumradius: f64,
+    pub insertion_max: f64,
+}
+
+/// A simulator whose trajectories can step on a band.
+pub trait BandSimulator<const D: usize> {
+    type Mesh: ElasticMesh;
+    fn band_source(&self) -> BandSource<'_, D, Self::Mesh>;
+}
+
+impl BandSimulator<2> for Simulator {
+    type Mesh = Mesh;
+    fn band_source(&self) -> BandSource<'_, 2, Mesh> {
+        let nd = &self.config().needle;
+        BandSource {
+            id: self.id(),
+            elasticity: self.elasticity(),
+            nodes: &self.mesh().nodes,
+            kernel_radius: nd.kernel_radius,
+            circumradius: self.tissue().max_circumradius(),
+            insertion_max: nd.insertion_max,
+        }
+    }
+}
+
+impl BandSimulator<3> for Simulator3 {
+    type Mesh = TetMesh;
+    fn band_source(&self) -> BandSource<'_, 3, TetMesh> {
+        let nd = &self.config().needle;
+        BandSource {
+            id: self.id(),
+            elasticity: self.tissue().elasticity(),
+            nodes: &self.tissue().mesh().nodes,
+            kernel_radius: nd.kernel_radius,
+            circumradius: self.tissue().max_circumradius(),
+            insertion_max: nd.insertion_max,
+        }
+    }
+}
+
 /// The dofs near a plan and their compliance C_SS for one ν.
 #[derive(Debug)]
-pub struct Band {
+pub struct Band<const D: usize = 2> {
     sim_id: u64,
     poisson_ratio: f64,
     /// The nominal shaft (material frame) the band surrounds.
-    path: Vec<Vec2>,
+    path: Vec<[f64; D]>,
     /// How far a trajectory's tip may stray from `path` before it leaves the band, mm.
     margin: f64,
     /// Distance from `path` within which nodes belong to the band, mm.
     radius: f64,
-    /// Global dof (2·node + component) and free-dof index of each band dof, in band order.
+    /// Global dof (D·node + component) and free-dof index of each band dof, in band order.
     global: Vec<usize>,
     /// Free-dof index → band index, `u32::MAX` outside the band.
     position: Vec<u32>,
@@ -46,41 +100,59 @@ pub struct Band {
     compliance: Vec<f64>,
 }
 
+/// |v|; in the plane as `mesh::norm` (hypot), so 2-D bands are what they were.
+fn length<const D: usize>(v: [f64; D]) -> f64 {
+    match v.as_slice() {
+        &[x, y] => norm([x, y]),
+        _ => v.iter().map(|x| x * x).sum::<f64>().sqrt(),
+    }
+}
+
+fn minus<const D: usize>(a: [f64; D], b: [f64; D]) -> [f64; D] {
+    std::array::from_fn(|c| a[c] - b[c])
+}
+
+/// Σ a_c b_c summed in component order.
+fn dot<const D: usize>(a: [f64; D], b: [f64; D]) -> f64 {
+    (1..D).fold(a[0] * b[0], |s, c| s + a[c] * b[c])
+}
+
 /// Distance from `p` to the polyline `path`.
-fn distance_to_path(path: &[Vec2], p: Vec2) -> f64 {
+fn distance_to_path<const D: usize>(path: &[[f64; D]], p: [f64; D]) -> f64 {
     if path.len() == 1 {
-        return norm(sub(p, path[0]));
+        return length(minus(p, path[0]));
     }
     path.windows(2)
         .map(|w| {
-            let (a, d) = (w[0], sub(w[1], w[0]));
-            let len2 = d[0] * d[0] + d[1] * d[1];
+            let (a, d) = (w[0], minus(w[1], w[0]));
+            let len2 = dot(d, d);
             let t = if len2 > 0.0 {
-                (((p[0] - a[0]) * d[0] + (p[1] - a[1]) * d[1]) / len2).clamp(0.0, 1.0)
+                (dot(minus(p, a), d) / len2).clamp(0.0, 1.0)
             } else {
                 0.0
             };
-            norm(sub(p, [a[0] + t * d[0], a[1] + t * d[1]]))
+            length(minus(p, std::array::from_fn(|c| a[c] + t * d[c])))
         })
         .fold(f64::INFINITY, f64::min)
 }
 
-impl Band {
+impl<const D: usize> Band<D> {
     /// The band of width `margin` around `path` (the nominal shaft, material frame) for Poisson
     /// ratio `poisson_ratio`, plus the nodes near `extra` points an observation reads (the target
     /// centre for the world sensor). Its node radius adds to `margin` the farther of what a step
     /// reads beyond a covered tip: the kernel (r_c and two element sizes) around the new tip, or the
     /// element around an iterate of the cut's fixed point, at most 2 δ_max ahead of the old tip
     /// (both tips are covered, so the two never add up).
-    pub fn new(
-        sim: &Simulator,
-        path: &[Vec2],
-        extra: &[Vec2],
+    pub fn new<S: BandSimulator<D>>(
+        sim: &S,
+        path: &[[f64; D]],
+        extra: &[[f64; D]],
         margin: f64,
         poisson_ratio: f64,
     ) -> Result<Self> {
-        let el = sim
-            .elasticity()
+        let src = sim.band_source();
+        let el = src
+            .elasticity
             .ok_or_else(|| invalid("band", "rigid tissue has no compliance to condense"))?;
         if !(margin.is_finite() && margin > 0.0) {
             return Err(invalid(
@@ -91,18 +163,17 @@ impl Band {
         if path.is_empty() || path.iter().flatten().any(|v| !v.is_finite()) {
             return Err(invalid("band.path", "needs at least one finite point"));
         }
-        let nd = &sim.config().needle;
-        let circumradius = sim.tissue().max_circumradius();
-        let reach = nd.kernel_radius + 2.0 * circumradius;
-        let radius = margin + reach.max(2.0 * nd.insertion_max + 2.0 * circumradius);
-        let mesh = sim.mesh();
-        let near =
-            |q: Vec2| distance_to_path(path, q) <= radius || extra.iter().any(|e| norm(sub(q, *e)) <= reach);
+        let circumradius = src.circumradius;
+        let reach = src.kernel_radius + 2.0 * circumradius;
+        let radius = margin + reach.max(2.0 * src.insertion_max + 2.0 * circumradius);
+        let near = |q: [f64; D]| {
+            distance_to_path(path, q) <= radius || extra.iter().any(|e| length(minus(q, *e)) <= reach)
+        };
         let free = el.free_index();
         let mut global = Vec::new();
-        for (i, &q) in mesh.nodes.iter().enumerate() {
+        for (i, &q) in src.nodes.iter().enumerate() {
             if near(q) {
-                global.extend((2 * i..2 * i + 2).filter(|&g| free[g] != usize::MAX));
+                global.extend((D * i..D * i + D).filter(|&g| free[g] != usize::MAX));
             }
         }
         let mut position = vec![u32::MAX; el.n_free()];
@@ -115,7 +186,7 @@ impl Band {
             &global.iter().map(|&g| free[g]).collect::<Vec<_>>(),
         )?;
         Ok(Self {
-            sim_id: sim.id(),
+            sim_id: src.id,
             poisson_ratio,
             path: path.to_vec(),
             margin,
@@ -126,7 +197,7 @@ impl Band {
         })
     }
 
-    /// The global dofs (2·node + component) of the band, in band order.
+    /// The global dofs (D·node + component) of the band, in band order.
     pub fn dofs(&self) -> &[usize] {
         &self.global
     }
@@ -157,21 +228,21 @@ impl Band {
         self.poisson_ratio
     }
 
-    /// Nodes in the band (a free node has both its dofs in it).
+    /// Nodes in the band (a free node has all its dofs in it).
     pub fn n_nodes(&self) -> usize {
-        self.global.len() / 2
+        self.global.len() / D
     }
 
     /// Rejects a band set up for another simulator.
-    pub fn check_simulator(&self, sim: &Simulator) -> Result<()> {
-        if self.sim_id != sim.id() {
+    pub fn check_simulator<S: BandSimulator<D>>(&self, sim: &S) -> Result<()> {
+        if self.sim_id != sim.band_source().id {
             return Err(invalid("band", "was set up for a different simulator"));
         }
         Ok(())
     }
 
     /// Whether a tip at `p` (material frame) reads only band dofs in its step.
-    pub fn covers(&self, p: Vec2) -> bool {
+    pub fn covers(&self, p: [f64; D]) -> bool {
         distance_to_path(&self.path, p) <= self.margin
     }
 
@@ -216,7 +287,7 @@ impl Band {
 
 /// C_SS: the band rows of K̂(ν)⁻¹ e_j for every band column j, solved in blocks of columns in
 /// parallel (each solve sequential, as everywhere inside rayon loops).
-fn compliance(el: &Elasticity, nu: f64, band_free: &[usize]) -> Result<Vec<f64>> {
+fn compliance<M: ElasticMesh>(el: &Elasticity<M>, nu: f64, band_free: &[usize]) -> Result<Vec<f64>> {
     let (n, n_free) = (band_free.len(), el.n_free());
     let blocks: Vec<Vec<f64>> = band_free
         .par_chunks(BLOCK)
@@ -243,22 +314,26 @@ fn compliance(el: &Elasticity, nu: f64, band_free: &[usize]) -> Result<Vec<f64>>
 /// A trajectory's solver on a plan's band (model §11): condensed while its tip stays within the
 /// band's margin at the band's ν, full solves once it leaves (or throughout, without a band).
 #[derive(Debug)]
-pub struct CondensedSolver<'a>(OnBandOrFull<'a, OnBand<'a>>);
+pub struct CondensedSolver<'a, const D: usize = 2, M: ElasticMesh = Mesh>(OnBandOrFull<'a, OnBand<'a, D>, M>);
 
 /// U exact on the band: U = base + K̂⁻¹ load there; `load` the cumulative scaled load since
 /// `base`, a full field valid everywhere.
 #[derive(Debug)]
-struct OnBand<'a> {
-    band: &'a Band,
+struct OnBand<'a, const D: usize> {
+    band: &'a Band<D>,
     base: Arc<Vec<f64>>,
     load: Vec<f64>,
 }
 
-impl<'a> CondensedSolver<'a> {
+impl<'a, const D: usize, M: ElasticMesh> CondensedSolver<'a, D, M> {
     /// Steps condensed on `band` (full ones without a band) from a state whose displacement field
     /// `base` is exact everywhere.
-    pub fn new(band: Option<&'a Band>, sim: &'a Simulator, base: Arc<Vec<f64>>) -> Result<Self> {
-        let full = FullSolver::new(sim.tissue());
+    pub fn new<S: BandSimulator<D, Mesh = M>>(
+        band: Option<&'a Band<D>>,
+        sim: &'a S,
+        base: Arc<Vec<f64>>,
+    ) -> Result<Self> {
+        let full = FullSolver::of(sim.band_source().elasticity);
         let on_band = match band {
             Some(band) => {
                 band.check_simulator(sim)?;
@@ -280,8 +355,8 @@ impl<'a> CondensedSolver<'a> {
     }
 }
 
-impl TissueSolver for CondensedSolver<'_> {
-    fn field_for(&mut self, tip: Vec2, nu: f64) -> Result<Option<Vec<f64>>> {
+impl<const D: usize, M: ElasticMesh> TissueSolver<D> for CondensedSolver<'_, D, M> {
+    fn field_for(&mut self, tip: [f64; D], nu: f64) -> Result<Option<Vec<f64>>> {
         match &self.0.on_band {
             Some(b) if !(b.band.covers(tip) && nu == b.band.poisson_ratio) => self.fall_back().map(Some),
             _ => Ok(None),

@@ -150,6 +150,13 @@ impl<S> Trajectory3<S> {
     }
 }
 
+impl<S: TissueSolver<3>> Trajectory3<S> {
+    /// Whether the trajectory left its band and continued with full solves.
+    pub fn fell_back(&self) -> bool {
+        self.solver.fell_back()
+    }
+}
+
 /// What the load increments of one stage share (as `sim::StageStart`).
 struct StageStart3<'a> {
     el: &'a Elasticity<TetMesh>,
@@ -545,6 +552,17 @@ impl Simulator3 {
         controls: &[[f64; 3]],
         s: &[Parameters3],
     ) -> Result<(Vec<State3>, Vec<StepInfo3>)> {
+        self.rollout_in(y, controls, s, &mut self.full_trajectory())
+    }
+
+    /// [`rollout`](Self::rollout) solved by the trajectory's solver (a condensed band's, say).
+    pub fn rollout_in<S: TissueSolver<3>>(
+        &self,
+        y: &State3,
+        controls: &[[f64; 3]],
+        s: &[Parameters3],
+        traj: &mut Trajectory3<S>,
+    ) -> Result<(Vec<State3>, Vec<StepInfo3>)> {
         if !(s.len() == 1 || s.len() == controls.len()) {
             return Err(invalid(
                 "s",
@@ -554,10 +572,8 @@ impl Simulator3 {
         let mut states = Vec::with_capacity(controls.len() + 1);
         let mut infos = Vec::with_capacity(controls.len());
         states.push(y.clone());
-        let mut traj = self.full_trajectory();
         for (t, &u) in controls.iter().enumerate() {
-            let (next, info) =
-                self.step_in(&states[t], u, &s[if s.len() == 1 { 0 } else { t }], &mut traj)?;
+            let (next, info) = self.step_in(&states[t], u, &s[if s.len() == 1 { 0 } else { t }], traj)?;
             states.push(next);
             infos.push(info);
         }
@@ -765,6 +781,68 @@ mod tests {
         assert!(fine < 0.05 * radius, "{fine} of {radius}");
         let order = (coarse / fine).log2();
         assert!(order > 1.8, "observed order {order} ({coarse} → {fine})");
+    }
+
+    #[test]
+    fn a_condensed_rollout_equals_the_full_one_on_its_band_run_by_run() {
+        use crate::condensed::{Band, CondensedSolver};
+        let sim = simulator(false, 5.0);
+        let plan = [[5.0, 0.5, 0.3]; 6];
+        let y0 = sim.initial_state();
+        let (nominal_states, _) = sim.rollout(&y0, &plan, &[nominal()]).unwrap();
+        let path: Vec<Vec3> = nominal_states[6].shaft.iter().map(|p| p.pos).collect();
+        let nu = nominal().common.poisson_ratio;
+        let band = Band::new(&sim, &path, &[], 3.0, nu).unwrap();
+        assert!(band.len() < 3 * sim.tissue().mesh().nodes.len());
+        // Runs with other parameters and controls than the plan's, as a Monte Carlo makes them.
+        for (i, (scale, k)) in [(1.0, 0.0), (1.2, 3e-4), (0.8, -4e-4)].into_iter().enumerate() {
+            let mut s = nominal();
+            s.common.youngs_modulus *= scale;
+            s.common.friction *= 2.0 - scale;
+            s.common.curvature_error = k;
+            s.curvature_error_2 = -k;
+            let controls: Vec<[f64; 3]> = plan
+                .iter()
+                .map(|u| [u[0] * (1.0 + 0.01 * i as f64), u[1] * 0.97, u[2] * 1.02])
+                .collect();
+            let (full, _) = sim.rollout(&y0, &controls, &[s]).unwrap();
+            let mut traj =
+                Trajectory3::new(CondensedSolver::new(Some(&band), &sim, y0.displacements.clone()).unwrap());
+            let (cond, _) = sim.rollout_in(&y0, &controls, &[s], &mut traj).unwrap();
+            assert!(!traj.fell_back(), "run {i} left its band");
+            let (a, b) = (&full[6], &cond[6]);
+            let scale = a.displacements.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            assert!(scale > 0.1, "the tissue moved {scale} mm");
+            for &g in band.dofs() {
+                assert!(
+                    (a.displacements[g] - b.displacements[g]).abs() <= 1e-12 * scale,
+                    "run {i} dof {g}"
+                );
+            }
+            for (p, q) in a.shaft.iter().zip(&b.shaft) {
+                assert!(dist(p.pos, q.pos) < 1e-10, "run {i}");
+            }
+            assert!((a.frame - b.frame).abs().max() < 1e-10);
+            assert_eq!(
+                (a.collided, a.exited, a.reached),
+                (b.collided, b.exited, b.reached)
+            );
+        }
+        // A run that strays beyond the margin rebuilds its field once and ends as the full run.
+        let stray = [[5.0, -1.0, 0.0]; 6];
+        let (full, _) = sim.rollout(&y0, &stray, &[nominal()]).unwrap();
+        let mut traj =
+            Trajectory3::new(CondensedSolver::new(Some(&band), &sim, y0.displacements.clone()).unwrap());
+        let (cond, _) = sim.rollout_in(&y0, &stray, &[nominal()], &mut traj).unwrap();
+        assert!(traj.fell_back());
+        let scale = full[6].displacements.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        for (a, b) in full[6].displacements.iter().zip(cond[6].displacements.iter()) {
+            assert!((a - b).abs() <= 1e-12 * scale);
+        }
+        // A band of another simulator (another mesh) is refused; states and bands carry its
+        // fingerprint, so an identical one is the same simulator.
+        let other = simulator(false, 6.0);
+        assert!(CondensedSolver::new(Some(&band), &other, y0.displacements.clone()).is_err());
     }
 
     #[test]

@@ -118,14 +118,14 @@ impl<const D: usize, M: ElasticMesh> TissueSolver<D> for FullSolver<'_, M> {
 /// What a condensed solver holds: the full solve it falls back to, its band's record `B` while
 /// the trajectory stays on the band (`None` once it solves in full), and whether it left.
 #[derive(Debug)]
-pub(crate) struct OnBandOrFull<'a, B> {
-    pub(crate) full: FullSolver<'a>,
+pub(crate) struct OnBandOrFull<'a, B, M: ElasticMesh = Mesh> {
+    pub(crate) full: FullSolver<'a, M>,
     pub(crate) on_band: Option<B>,
     fell_back: bool,
 }
 
-impl<'a, B> OnBandOrFull<'a, B> {
-    pub(crate) fn new(full: FullSolver<'a>, on_band: Option<B>) -> Self {
+impl<'a, B, M: ElasticMesh> OnBandOrFull<'a, B, M> {
+    pub(crate) fn new(full: FullSolver<'a, M>, on_band: Option<B>) -> Self {
         Self {
             full,
             on_band,

@@ -204,6 +204,8 @@ pub struct Tissue3 {
     fixed_dofs: Vec<usize>,
     kernel_radius: f64,
     quad_spacing: f64,
+    /// Largest centroid-to-vertex distance: how far a tetrahedron reaches beyond its centroid, mm.
+    max_circumradius: f64,
 }
 
 impl Tissue3 {
@@ -228,6 +230,15 @@ impl Tissue3 {
             }
         }
         let quad_spacing = 0.5 * edges / (6.0 * mesh.tetrahedra.len() as f64);
+        let max_circumradius = mesh
+            .tetrahedra
+            .iter()
+            .flat_map(|tet| {
+                let c: Vec3 =
+                    std::array::from_fn(|k| tet.iter().map(|&v| mesh.nodes[v][k]).sum::<f64>() / 4.0);
+                tet.map(|v| distance(mesh.nodes[v], c))
+            })
+            .fold(0.0, f64::max);
         Ok(Self {
             buckets: Buckets::new(&mesh),
             boundary: Boundary::new(&mesh)?,
@@ -237,6 +248,7 @@ impl Tissue3 {
             fixed_dofs,
             kernel_radius,
             quad_spacing,
+            max_circumradius,
         })
     }
 
@@ -271,6 +283,10 @@ impl Tissue3 {
 
     pub fn quad_spacing(&self) -> f64 {
         self.quad_spacing
+    }
+
+    pub fn max_circumradius(&self) -> f64 {
+        self.max_circumradius
     }
 
     /// Barycentric weights of `p` in tetrahedron `t`.

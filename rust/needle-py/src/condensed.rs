@@ -1,46 +1,54 @@
-//! `_core.Band`: the condensed tissue along a plan (model §11), set up once and shared by the
-//! runs and chunks that use it; `_core.PlannerBand`: the planner's growing band.
+//! `_core.Band` / `_core.Band3`: the condensed tissue along a plan (model §11, §14), set up once
+//! and shared by the runs and chunks that use it; `_core.PlannerBand`: the planner's growing band.
 
 use pyo3::prelude::*;
 use std::sync::Arc;
 
-#[pyclass(module = "needle_py._core", frozen)]
-pub(crate) struct Band {
-    pub(crate) inner: needle_core::condensed::Band,
+/// A band's Python class: `Band` in the plane, `Band3` in space, the same getters.
+macro_rules! band_class {
+    ($name:ident, $dim:literal) => {
+        #[pyclass(module = "needle_py._core", frozen)]
+        pub(crate) struct $name {
+            pub(crate) inner: needle_core::condensed::Band<$dim>,
+        }
+
+        #[pymethods]
+        impl $name {
+            /// |S|, the band's free dofs.
+            #[getter]
+            fn dofs(&self) -> usize {
+                self.inner.len()
+            }
+            /// Nodes with a dof in the band.
+            #[getter]
+            fn nodes(&self) -> usize {
+                self.inner.n_nodes()
+            }
+            /// Bytes of the compliance C_SS and the index maps.
+            #[getter]
+            fn nbytes(&self) -> usize {
+                self.inner.nbytes()
+            }
+            /// How far a tip may stray from the nominal shaft before its run takes full steps, mm.
+            #[getter]
+            fn margin(&self) -> f64 {
+                self.inner.margin()
+            }
+            /// Distance from the nominal shaft within which nodes belong to the band, mm.
+            #[getter]
+            fn radius(&self) -> f64 {
+                self.inner.radius()
+            }
+            #[getter]
+            fn poisson_ratio(&self) -> f64 {
+                self.inner.poisson_ratio()
+            }
+        }
+    };
 }
 
-#[pymethods]
-impl Band {
-    /// |S|, the band's free dofs.
-    #[getter]
-    fn dofs(&self) -> usize {
-        self.inner.len()
-    }
-    /// Nodes with a dof in the band.
-    #[getter]
-    fn nodes(&self) -> usize {
-        self.inner.n_nodes()
-    }
-    /// Bytes of the compliance C_SS and the index maps.
-    #[getter]
-    fn nbytes(&self) -> usize {
-        self.inner.nbytes()
-    }
-    /// How far a tip may stray from the nominal shaft before its run takes full steps, mm.
-    #[getter]
-    fn margin(&self) -> f64 {
-        self.inner.margin()
-    }
-    /// Distance from the nominal shaft within which nodes belong to the band, mm.
-    #[getter]
-    fn radius(&self) -> f64 {
-        self.inner.radius()
-    }
-    #[getter]
-    fn poisson_ratio(&self) -> f64 {
-        self.inner.poisson_ratio()
-    }
-}
+band_class!(Band, 2);
+band_class!(Band3, 3);
 
 #[pyclass(module = "needle_py._core", frozen)]
 pub(crate) struct PlannerBand {

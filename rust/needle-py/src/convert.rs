@@ -233,20 +233,25 @@ impl<'a, 'py> FromPyObject<'a, 'py> for Wrap<NoiseMode> {
 
 /// Parameter rows (k, 6) in [`PARAMETER_NAMES`] order, each validated.
 pub(crate) fn parameter_rows(a: &PyReadonlyArray2<'_, f64>) -> PyResult<Vec<Parameters>> {
-    if a.shape()[1] != PARAMETER_NAMES.len() {
+    parameter_rows_of(a, &PARAMETER_NAMES, Parameters::from_slice)
+}
+
+/// Rows (k, len(names)) of a parameter schedule, each read by `parse` (which names a bad value).
+pub(crate) fn parameter_rows_of<P>(
+    a: &PyReadonlyArray2<'_, f64>,
+    names: &[&str],
+    parse: fn(&[f64]) -> needle_core::Result<P>,
+) -> PyResult<Vec<P>> {
+    if a.shape()[1] != names.len() {
         return Err(value_error(
             "s",
-            format!(
-                "expected shape (k, {}), got {:?}",
-                PARAMETER_NAMES.len(),
-                a.shape()
-            ),
+            format!("expected shape (k, {}), got {:?}", names.len(), a.shape()),
         ));
     }
     a.as_array()
         .rows()
         .into_iter()
-        .map(|r| Parameters::from_slice(&r.to_vec()).map_err(to_py))
+        .map(|r| parse(&r.to_vec()).map_err(to_py))
         .collect()
 }
 

@@ -49,6 +49,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<results::Linearization>()?;
     m.add_class::<results::MonteCarloRuns>()?;
     m.add_class::<condensed::Band>()?;
+    m.add_class::<condensed::Band3>()?;
     m.add_class::<condensed::PlannerBand>()?;
     m.add_class::<planner::TreeSearch>()?;
     m.add_function(wrap_pyfunction!(planner::reachability, m)?)?;

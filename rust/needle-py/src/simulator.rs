@@ -235,7 +235,7 @@ impl Simulator {
             None => vec![self.inner.config().nominal],
             Some(a) => parameter_rows(&a)?,
         };
-        let (sim, band) = (&self.inner, &band.inner);
+        let (sim, band) = (&*self.inner, &band.inner);
         let y = self.checked(state)?;
         let (xs, fell_back) = py
             .detach(|| -> needle_core::error::Result<_> {
@@ -494,7 +494,7 @@ impl Simulator {
         width: f64,
     ) -> PyResult<Band> {
         let (path, extra) = (points_of("path", &path)?, points_of("extra", &extra)?);
-        let sim = &self.inner;
+        let sim = &*self.inner;
         let nu = sim.config().nominal.poisson_ratio;
         let inner = py
             .detach(|| needle_core::condensed::Band::new(sim, &path, &extra, width, nu))

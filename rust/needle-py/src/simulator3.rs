@@ -1,16 +1,20 @@
 //! `_core.Simulator3` and `_core.State3`: the 3-D simulator (model §14) behind numpy arrays.
 //! Converts, releases the GIL, maps errors; the work is the core's.
 
-use crate::convert::{field_rows_to_py, index_rows_of, rows_of};
+use crate::condensed::Band3;
+use crate::convert::{field_rows_to_py, index_rows_of, parameter_rows_of, rows_of};
 use crate::errors::{to_py, value_error};
+use needle_core::condensed::CondensedSolver;
 use needle_core::needle3::Frame;
 use needle_core::params::{Parameters3, PARAMETER_NAMES_3};
-use needle_core::sim3::{NeedleConfig3, SceneConfig3};
+use needle_core::sim3::{NeedleConfig3, SceneConfig3, Trajectory3};
 use needle_core::state3::Snapshot3;
 use needle_core::surface::{Surface, Target3};
 use needle_core::tet::{TetMesh, Vec3};
-use numpy::ndarray::Array2;
-use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
+use numpy::ndarray::{Array2, Array3};
+use numpy::{
+    IntoPyArray, PyArray1, PyArray2, PyArray3, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods,
+};
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict};
 use std::sync::Arc;
@@ -166,6 +170,14 @@ impl Simulator3 {
         }
     }
 
+    /// Parameter rows (1, 7) for every stage or (T, 7) per stage; the nominal row without.
+    fn schedule(&self, s: Option<PyReadonlyArray2<'_, f64>>) -> PyResult<Vec<Parameters3>> {
+        match s {
+            None => Ok(vec![self.inner.config().nominal]),
+            Some(a) => parameter_rows_of(&a, &PARAMETER_NAMES_3, Parameters3::from_slice),
+        }
+    }
+
     fn checked(&self, state: &State3) -> PyResult<()> {
         self.inner.check_state(&state.inner.state).map_err(to_py)
     }
@@ -288,22 +300,7 @@ impl Simulator3 {
         s: Option<PyReadonlyArray2<'_, f64>>,
     ) -> PyResult<Vec<State3>> {
         let controls = rows_of::<3>("controls", &controls)?;
-        let schedule = match s {
-            None => vec![self.inner.config().nominal],
-            Some(a) => {
-                if a.shape()[1] != PARAMETER_NAMES_3.len() {
-                    return Err(value_error(
-                        "s",
-                        format!("expected shape (k, 7), got {:?}", a.shape()),
-                    ));
-                }
-                a.as_array()
-                    .rows()
-                    .into_iter()
-                    .map(|r| Parameters3::from_slice(&r.to_vec()).map_err(to_py))
-                    .collect::<PyResult<_>>()?
-            }
-        };
+        let schedule = self.schedule(s)?;
         self.checked(state)?;
         let sim = &self.inner;
         let y0 = &state.inner.state;
@@ -321,6 +318,60 @@ impl Simulator3 {
         Ok(std::iter::once(state.clone())
             .chain(snaps.into_iter().map(State3::from))
             .collect())
+    }
+
+    /// The condensed band (model §11, §14) of half-width `width` mm around `path` (k, 3), the
+    /// nominal shaft in the material frame, plus the nodes near `extra` (m, 3) points, at the
+    /// nominal Poisson ratio: |S| solves, set up once for the runs along one plan.
+    fn condensed_band(
+        &self,
+        py: Python<'_>,
+        path: PyReadonlyArray2<'_, f64>,
+        extra: PyReadonlyArray2<'_, f64>,
+        width: f64,
+    ) -> PyResult<Band3> {
+        let (path, extra) = (rows_of::<3>("path", &path)?, rows_of::<3>("extra", &extra)?);
+        let sim = &*self.inner;
+        let nu = sim.config().nominal.common.poisson_ratio;
+        let inner = py
+            .detach(|| needle_core::condensed::Band::new(sim, &path, &extra, width, nu))
+            .map_err(to_py)?;
+        Ok(Band3 { inner })
+    }
+
+    /// A rollout on a condensed band: the tips (T + 1, 3) and frames (T + 1, 3, 3) in the
+    /// material frame, the start's first, and whether the run left the band (its steps then
+    /// solved in full). Equal to `rollout` to round-off; its fields are exact on the band only,
+    /// so it returns no states.
+    #[pyo3(signature = (state, controls, band, s=None))]
+    #[allow(clippy::type_complexity)]
+    fn condensed_rollout<'py>(
+        &self,
+        py: Python<'py>,
+        state: &State3,
+        controls: PyReadonlyArray2<'py, f64>,
+        band: PyRef<'py, Band3>,
+        s: Option<PyReadonlyArray2<'py, f64>>,
+    ) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray3<f64>>, bool)> {
+        let controls = rows_of::<3>("controls", &controls)?;
+        let schedule = self.schedule(s)?;
+        self.checked(state)?;
+        let (sim, band) = (&*self.inner, &band.inner);
+        let y0 = &state.inner.state;
+        let (tips, frames, fell_back) = py
+            .detach(|| -> needle_core::Result<_> {
+                let solver = CondensedSolver::new(Some(band), sim, y0.displacements.clone())?;
+                let mut traj = Trajectory3::new(solver);
+                let (states, _) = sim.rollout_in(y0, &controls, &schedule, &mut traj)?;
+                let tips: Vec<Vec3> = states.iter().map(|y| y.tip().pos).collect();
+                let frames: Vec<Frame> = states.iter().map(|y| y.frame).collect();
+                Ok((tips, frames, traj.fell_back()))
+            })
+            .map_err(to_py)?;
+        let n = tips.len();
+        let tips = Array2::from_shape_fn((n, 3), |(i, j)| tips[i][j]).into_pyarray(py);
+        let frames = Array3::from_shape_fn((n, 3, 3), |(i, r, c)| frames[i][(r, c)]).into_pyarray(py);
+        Ok((tips, frames, fell_back))
     }
 
     /// Static displacements (n, 3) under nodal forces (n, 3) with the cached factorisation.
