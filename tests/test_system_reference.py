@@ -312,27 +312,41 @@ def test_the_generic_monte_carlo_rate_is_the_hand_written_loops(both_loops: dict
 
 
 def test_the_generic_monte_carlo_states_are_the_hand_written_loops(both_loops: dict[str, Any]) -> None:
-    """Per stage t = 1 … T and coordinate, the mean of the state (two-sample z, se from both samples)
-    and its spread (the F interval of stats.two_spread_ratio_interval), at the 0.1% level for the
-    family of 4T comparisons (Bonferroni: z_B). Detectable with 90% power: a mean difference of
-    (z_B + Z_POWER) se (0.12 of the state's std) and a std ratio off 1 by about
-    (z_B + Z_POWER)/√(2 n₁ / (1 + 1/RATIO)) (9%)."""
+    """Per stage t = 1 … T the state's distribution in both loops: each coordinate's mean (two-sample z,
+    se from both samples), each coordinate's std (the F interval of stats.two_spread_ratio_interval)
+    and the x-y correlation (Fisher's atanh r, se √(1/(n₁−3) + 1/(n₂−3))), at the 0.1% level for the
+    family of 5T comparisons (Bonferroni: z_B = 4.26). Detectable with 90% power: a mean difference of
+    (z_B + Z_POWER) se (0.13 of the state's std), a std ratio off 1 by about
+    (z_B + Z_POWER) √(1/(2n₁) + 1/(2n₂)) (9%), a correlation difference of 0.13. The initial states:
+    x*_0 + N(0, P0) in the package's runs (stats.assert_spread_ratio)."""
     mc, states = both_loops["mc"], both_loops["states"]
     pkg = mc.trajectories
-    T = pkg.shape[1] - 1
-    z_b = float(st.norm.isf(0.001 / 2 / (4 * T)))
-    n1, n2 = len(pkg), len(states)
-    m1, m2 = pkg[:, 1:].mean(0), states[:, 1:].mean(0)
-    s1, s2 = pkg[:, 1:].std(0, ddof=1), states[:, 1:].std(0, ddof=1)
+    n1, n2, T = len(pkg), len(states), pkg.shape[1] - 1
+    z_b = float(st.norm.isf(0.001 / 2 / (5 * T)))
+    a, b = pkg[:, 1:], states[:, 1:]  # (n, T, 2)
+    m1, m2 = a.mean(0), b.mean(0)
+    s1, s2 = a.std(0, ddof=1), b.std(0, ddof=1)
     se = np.sqrt(s1**2 / n1 + s2**2 / n2)
     lo, hi = two_spread_ratio_interval(n1, n2, z_b)
-    print(f"mean gap / se: max {np.abs(m1 - m2).max() / se.min():.2f}; std ratios {np.round(s1 / s2, 3).T}")
+
+    def correlation(x: Array) -> Array:
+        return np.array([np.corrcoef(x[:, t].T)[0, 1] for t in range(T)])
+
+    r1, r2 = correlation(a), correlation(b)
+    fisher = np.abs(np.arctanh(r1) - np.arctanh(r2)) / math.sqrt(1 / (n1 - 3) + 1 / (n2 - 3))
+    print(
+        f"max mean gap {np.max(np.abs(m1 - m2) / se):.2f} se; std ratios in "
+        f"[{(s1 / s2).min():.3f}, {(s1 / s2).max():.3f}]; correlations {np.round(r1, 3)} vs "
+        f"{np.round(r2, 3)}, max Fisher z {fisher.max():.2f} (z_B {z_b:.2f})"
+    )
     assert np.all(np.abs(m1 - m2) <= z_b * se), f"stage means differ: {np.round((m1 - m2) / se, 2).T} se"
     assert np.all((lo <= s1 / s2) & (s1 / s2 <= hi)), (
         f"std ratios {np.round(s1 / s2, 3).T} outside [{lo:.3f}, {hi:.3f}]"
     )
-    # The initial states: x*_0 + N(0, P0) in both.
-    np.testing.assert_allclose(pkg[:, 0].std(0, ddof=1) / 0.03, 1, atol=Z_TEST / math.sqrt(2 * n1))
+    assert np.all(fisher <= z_b), (
+        f"x-y correlations {np.round(r1, 3)} (package), {np.round(r2, 3)} (reference)"
+    )
+    assert_spread_ratio(pkg[:, 0].std(0, ddof=1), [0.03, 0.03], n1, what="initial state")
 
 
 # -- 3. docs/systems.md's Drift: the numbers the page states ------------------------------------
@@ -382,15 +396,28 @@ def test_the_drift_example_gives_the_pages_figures(drift: dict[str, Any], index:
     system, plan = drift["system"], drift["plans"][index]
     pc, estimate, _, _ = assess_plan(system, plan, sensor="camera")
     mc = monte_carlo(system, plan, pc, 2000, seed=1)
-    print(f"plan {index}: estimate {estimate.probability:.4f}, Monte Carlo {mc.success_rate:.4f}")
-    assert abs(estimate.probability - drift["estimates"][index]) <= 0.0005 + 1e-12
-    assert abs(mc.success_rate - drift["rates"][index]) <= 0.0005 + 1e-12
     ok, _ = reference_closed_loop(
         system, plan, augmented_reference_gains(system, plan), RATIO * mc.n_runs, 20 + index, drift_task()
     )
     z = two_rate_z(mc.counts["success"], mc.n_runs, int(ok.sum()), ok.size)
-    print(f"  reference {ok.mean():.4f} (n={ok.size}), z = {z:.2f}")
-    assert z <= Z_TEST
+    page = (drift["estimates"][index], drift["rates"][index])
+    print(
+        f"plan {index}: estimate {estimate.probability:.4f}, Monte Carlo {mc.success_rate:.4f} (page {page}); "
+        f"reference {ok.mean():.4f} (n={ok.size}), z = {z:.2f}"
+    )
+    wrong = [
+        f"{what} {got:.4f}, the page {stated}"
+        for what, got, stated in (
+            ("estimate", estimate.probability, page[0]),
+            ("Monte Carlo", mc.success_rate, page[1]),
+        )
+        if abs(got - stated) > 0.0005 + 1e-12
+    ]
+    if z > Z_TEST:
+        wrong.append(
+            f"Monte Carlo {mc.success_rate:.4f} against the reference loop's {ok.mean():.4f}: z = {z:.2f}"
+        )
+    assert not wrong, f"Drift plan {index}: " + "; ".join(wrong)
 
 
 # -- 4. the default draws against the declared noise -------------------------------------------
