@@ -1,17 +1,19 @@
 """Independent references for the generic System paths (issue 27 item 2), on the point robot of
 tests/system_cases.py, p' = p + g (clip(u) + e) dt, observed as z = p + n.
 
-1. Its linearisation in closed form (A = B = V = H = I, S_t = u*_{t−1}, Φ_t = Σ u*, H^s = 0) and its LQG
-   gains from LQR / Kalman recursions written here (and python-control's dlqr / dlqe at steady
-   state), against what the package computes.
+1. Its linearisation in closed form (A = B = V = H = I, S_t = u*_{t−1}, Φ_t = Σ u*, H^s = 0; a sheared
+   variant with a non-symmetric A = I + F) and its LQG gains from LQR / Kalman recursions written here
+   (and python-control's dlqr / dlqe at steady state), against what the package computes.
 2. The package's generic closed-loop Monte Carlo against a closed loop written here in numpy from the
-   robot's equations (own draws): success rates by a two-proportion test, and the per-stage state means
-   and spreads.
-3. docs/systems.md's ``Drift`` example: the numbers the page states.
+   robot's equations (own draws): success rates by a two-proportion test, and the per-stage state means,
+   spreads and x-y correlations.
+3. docs/systems.md's ``Drift`` example: the figures the page states for its three RRT plans, and their
+   Monte Carlo against the numpy loop.
 4. The default draws: each component's mean and spread against the declared noise, persistent values
-   constant within a run and new across runs, per-stage draws uncorrelated across stages.
+   constant within a run and new across runs, every pair of a run's draws uncorrelated.
 
-Every statistical comparison goes through tests/stats.py and says what it can detect.
+Every statistical comparison goes through tests/stats.py and says what it can detect. The faults these
+tests were seen to catch are in conftest.py's table.
 """
 
 from __future__ import annotations
@@ -194,7 +196,8 @@ def test_far_from_the_horizon_the_gains_are_dlqr_and_dlqe() -> None:
     """The robot's per-stage model is time-invariant on the straight plan (A = B = V = H = I, S = u*):
     far from the end the LQR gain is python-control's dlqr and the last Kalman gain its dlqe (the
     Riccati recursions contract by about 0.01 and 0.1 per stage: 20 stages reach round-off). Closed
-    form besides: with C = I, D = 0.1 I the LQR cost-to-go is s I with s² − s − 0.1 = 0, L = −s/(s + 0.1) I."""
+    form besides: with C = I, D = 0.1 I the LQR cost-to-go is s I with s² − s − 0.1 = 0, L = −s/(s + 0.1) I.
+    To 1e-8 relative: the gains come from the package's finite differences (round-off 1e-10, as above)."""
     robot = PointRobot()
     plan = Plan.from_controls(robot, STRAIGHT)
     pc = design_controller(linearize(robot, plan, "position"), robot, "per_stage").controller
