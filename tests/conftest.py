@@ -24,20 +24,21 @@ NaN runs from the core's Monte Carlo instead of its error  test_hardening.py::te
   (its Python wrapper)                                     feedback_overflows_is_a_runtime_error
 generic filter using the previous observation, and         test_system_reference.py: the generic Monte
   imaging noise omitted from the generic loop (again)      Carlo's rate and states against the numpy
-                                                           loop, and the Drift figures (all 3 plans)
+                                                           loop (both modes), the Drift figures (3 plans)
 a per-stage actuation error or imaging noise reusing       test_system_reference.py: the draws
-  stage 0's (default draws)                                uncorrelated (both modes), the Monte Carlo
-                                                           states, the Drift figures; imaging: also the
+  stage 0's (default draws)                                uncorrelated and the Monte Carlo states (both
+                                                           modes), the Drift figures; actuation: also the
                                                            draws' declared means and spreads
-per-stage ln g reusing stage 0's (default draws)           test_system_reference.py: the draws' means and
-                                                           spreads and uncorrelated, [per_stage]
-B's sign flipped (generic finite differences)              test_system_reference.py: 12 of 16 tests (all
+per-stage ln g reusing stage 0's (default draws)           test_system_reference.py: the draws
+                                                           uncorrelated, the Monte Carlo states [per_stage]
+B's sign flipped (generic finite differences)              test_system_reference.py: 14 of 18 tests (all
                                                            but the draws')
 A transposed (generic finite differences)                  test_system_reference.py: the linearisation and
                                                            the gains of the sheared robot (the point
                                                            robot's A = I hides it)
 augmented A transposed (lqgmp.persistent_model)            test_system_reference.py: the gains [persistent],
-                                                           the Monte Carlo states, the Drift figures
+                                                           the Monte Carlo states [persistent], the Drift
+                                                           figures
 LQR cost-to-go with AᵀSBL's sign flipped (lqg), and        test_system_reference.py: the gains (4 cases),
   the Kalman prediction without process noise (lqg)        dlqr / dlqe, the Monte Carlo states, the Drift
                                                            figures

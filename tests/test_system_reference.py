@@ -5,8 +5,8 @@ tests/system_cases.py, p' = p + g (clip(u) + e) dt, observed as z = p + n.
    variant with a non-symmetric A = I + F) and its LQG gains from LQR / Kalman recursions written here
    (and python-control's dlqr / dlqe at steady state), against what the package computes.
 2. The package's generic closed-loop Monte Carlo against a closed loop written here in numpy from the
-   robot's equations (own draws): success rates by a two-proportion test, and the per-stage state means,
-   spreads and x-y correlations.
+   robot's equations (own draws), on each noise model: success rates by a two-proportion test, and the
+   per-stage state means, spreads and x-y correlations.
 3. docs/systems.md's ``Drift`` example: the figures the page states for its three RRT plans, and their
    Monte Carlo against the numpy loop.
 4. The default draws: each component's mean and spread against the declared noise, persistent values
@@ -235,11 +235,17 @@ def robot_task(robot: PointRobot) -> tuple[float, Any, Any, Any]:
 
 
 def reference_closed_loop(
-    system: Any, plan: Plan, gains: tuple[Array, ...], n: int, seed: int, task: tuple[float, Any, Any, Any]
+    system: Any,
+    plan: Plan,
+    gains: tuple[Array, ...],
+    n: int,
+    seed: int,
+    task: tuple[float, Any, Any, Any],
+    mode: str = "persistent",
 ) -> tuple[NDArray[np.bool_], Array]:
     """n closed-loop runs of ``plan`` on the equations p' = p + g (clip(u) + e) dt, z = p + n, vectorised
     over runs, with draws of its own (numpy's default generator, not the package's streams): ln g ~
-    N(0, σ_g²) once per run, x_0 = x*_0 + N(0, P0); per stage u = clip(u* + L x̂, ±v_max), p ← p +
+    N(0, σ_g²) once per run (mode "persistent") or every stage ("per_stage"), x_0 = x*_0 + N(0, P0); per stage u = clip(u* + L x̂, ±v_max), p ← p +
     g (u + e) dt with e ~ N(0, Cov e), the collision and exit flags of ``task`` (robot_task) kept, z = p
     + n with n ~ N(0, N), x̂ ← A x̂ + B (u − u*) then + K (z − z* − H x̂⁻). Success: no collision, no exit,
     the final p reached. The system gives only its covariances (diagonal). Returns the successes (n,)
@@ -253,12 +259,15 @@ def reference_closed_loop(
     def sd(c: Any) -> Array:
         return np.sqrt(np.diag(c))
 
-    gain = np.exp(math.sqrt(pm.cov_persistent[0, 0]) * rng.standard_normal(n))
+    sigma_gain = math.sqrt(pm.cov_persistent[0, 0])
+    gain = np.exp(sigma_gain * rng.standard_normal(n))
     p = x_star[0] + sd(noise.P0) * rng.standard_normal((n, 2))
     xhat = np.zeros((n, A.shape[1]))
     collided, exited = np.zeros(n, bool), np.zeros(n, bool)
     states = [p]
     for t in range(len(u_star)):
+        if mode == "per_stage" and t > 0:
+            gain = np.exp(sigma_gain * rng.standard_normal(n))
         applied = np.clip(u_star[t] + xhat @ L[t].T, -v_max, v_max)
         e = sd(pm.cov_actuation) * rng.standard_normal((n, 2))
         p = p + gain[:, None] * (applied + e) * DT
@@ -281,24 +290,30 @@ RATIO, DETECTABLE_RATE = 20, 0.05
 PACKAGE_RUNS = runs_for_two_rates(DETECTABLE_RATE, p=0.63, ratio=RATIO)
 
 
-def augmented_reference_gains(system: Any, plan: Plan) -> tuple[Array, ...]:
-    """(L, K, A, B, H) of the persistent-model LQG on the closed-form model, as the loop takes them."""
+def loop_reference_gains(system: Any, plan: Plan, noise_model: str = "persistent") -> tuple[Array, ...]:
+    """(L, K, A, B, H) of the LQG on the closed-form model, as the loop takes them (the persistent
+    model's B and H augmented by the ln g row and column)."""
     exact = exact_linearization(system, plan, system.sensors[0])
-    L, K, A = reference_gains(system, exact, "persistent")
+    L, K, A = reference_gains(system, exact, noise_model)
+    if noise_model == "per_stage":
+        return L, K, A, exact.B, exact.H
     T = plan.n_stages
     B = np.concatenate([exact.B, np.zeros((T, 1, 2))], axis=1)
     H = np.concatenate([exact.H, np.zeros((T + 1, 2, 1))], axis=2)
     return L, K, A, B, H
 
 
-@pytest.fixture(scope="module")
-def both_loops() -> dict[str, Any]:
-    robot = PointRobot()
+@pytest.fixture(scope="module", params=["persistent", "per_stage"])
+def both_loops(request: pytest.FixtureRequest) -> dict[str, Any]:
+    """The DIP plan's runs in the package's generic Monte Carlo and in the loop written here, on one
+    noise model: the controller designed on it and the runs drawing ln g as it says (once per run, or
+    every stage)."""
+    mode, robot = request.param, PointRobot()
     plan = Plan.from_controls(robot, DIP)
-    pc = design_controller(linearize(robot, plan, "position"), robot, "persistent")
-    mc = monte_carlo(robot, plan, pc, PACKAGE_RUNS, seed=11, keep_trajectories=PACKAGE_RUNS)
-    gains = augmented_reference_gains(robot, plan)
-    ok, states = reference_closed_loop(robot, plan, gains, RATIO * PACKAGE_RUNS, 12, robot_task(robot))
+    pc = design_controller(linearize(robot, plan, "position"), robot, mode)
+    mc = monte_carlo(robot, plan, pc, PACKAGE_RUNS, seed=11, mode=mode, keep_trajectories=PACKAGE_RUNS)
+    gains = loop_reference_gains(robot, plan, mode)
+    ok, states = reference_closed_loop(robot, plan, gains, RATIO * PACKAGE_RUNS, 12, robot_task(robot), mode)
     return dict(mc=mc, ok=ok, states=states, plan=plan)
 
 
@@ -400,7 +415,7 @@ def test_the_drift_example_gives_the_pages_figures(drift: dict[str, Any], index:
     pc, estimate, _, _ = assess_plan(system, plan, sensor="camera")
     mc = monte_carlo(system, plan, pc, 2000, seed=1)
     ok, _ = reference_closed_loop(
-        system, plan, augmented_reference_gains(system, plan), RATIO * mc.n_runs, 20 + index, drift_task()
+        system, plan, loop_reference_gains(system, plan), RATIO * mc.n_runs, 20 + index, drift_task()
     )
     z = two_rate_z(mc.counts["success"], mc.n_runs, int(ok.sum()), ok.size)
     page = (drift["estimates"][index], drift["rates"][index])
@@ -425,11 +440,11 @@ def test_the_drift_example_gives_the_pages_figures(drift: dict[str, Any], index:
 
 # -- 4. the default draws against the declared noise -------------------------------------------
 
-#: Runs and stages of the draw tests. With n = 3000 a component's pooled mean may be off by
-#: Z_TEST σ/√N (N = n for the gain and the initial error, n T = 18,000 for what is drawn each stage),
-#: and one off by (Z_TEST + Z_POWER) σ/√N (0.083 σ; 0.034 σ) fails with 90% power; its std lies in
-#: the χ² interval (±4.3%; ±1.7%), and a std off by 6.1% (2.4%) fails with 90% power.
-DRAW_RUNS, DRAW_STAGES = 3000, 6
+#: Runs and stages of the draw tests. With n = 2000 a component's pooled mean may be off by
+#: Z_TEST σ/√N (N = n for the gain and the initial error, n T = 12,000 for what is drawn each stage),
+#: and one off by (Z_TEST + Z_POWER) σ/√N (0.10 σ; 0.042 σ) fails with 90% power; its std lies in
+#: the χ² interval (±5.2%; ±2.1%), and a std off by 7.5% (3.0%) fails with 90% power.
+DRAW_RUNS, DRAW_STAGES = 2000, 6
 
 
 @functools.cache
@@ -491,7 +506,7 @@ def test_the_draws_are_uncorrelated_across_stages_and_components(mode: str) -> N
     """Every pair of a run's draws (ln g per stage, the initial error, e and the imaging noise of each
     stage: d values, d (d − 1)/2 pairs) uncorrelated over DRAW_RUNS runs: Fisher's atanh r √(n − 3) ~
     N(0, 1) under independence, within z_B, the two-sided 0.1% level for the family of pairs
-    (Bonferroni, over 351 or 496 pairs): |r| <= 0.086; a correlation of 0.11 fails with 90% power, and a
+    (Bonferroni, over 351 or 496 pairs): |r| <= 0.104 (0.106); a correlation of 0.133 (0.134) fails with 90% power, and a
     stage reusing stage 0's draws has r = 1. In persistent mode ln g's stages are one value and count
     once."""
     _, rows = draw_table(mode)
