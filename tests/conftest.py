@@ -27,6 +27,8 @@ NaN runs from the core's Monte Carlo instead of its error  test_hardening.py::te
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from needle_py import Scene, Simulator
@@ -40,3 +42,26 @@ def scene() -> Scene:
 @pytest.fixture(scope="session")
 def sim(scene: Scene) -> Simulator:
     return Simulator(scene)
+
+
+@pytest.fixture(scope="session")
+def small_suite(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[tuple[str, str, str]]]:
+    """``experiments.suite`` on tests/suite_cases.py's two small scenes, run once per test run: its
+    folder (tests read it and copy from it, never write to it) and the open-loop Monte Carlos the
+    experiments ran, as (scene name, loop, plan id) in call order."""
+    from needle_py.apps import experiments
+    from needle_py.estimation.controller import plan_id
+    from suite_cases import SEEDS, SETTINGS, two_small_scenes
+
+    out = tmp_path_factory.mktemp("small-suite") / "suite"
+    opened: list[tuple[str, str, str]] = []
+    real = experiments.monte_carlo
+
+    def recording(sim, plan, controller, *args, **kwargs):  # type: ignore[no-untyped-def]
+        opened.append((sim.scene.name, kwargs.get("loop"), plan_id(plan.controls, plan.reduced)))
+        return real(sim, plan, controller, *args, **kwargs)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(experiments, "monte_carlo", recording)
+        experiments.suite(out, SETTINGS, scenes=two_small_scenes(), seeds=SEEDS)
+    return out, opened

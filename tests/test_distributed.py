@@ -4,6 +4,7 @@ seeded by what they are, results are combined in run order)."""
 
 from __future__ import annotations
 
+import functools
 import json
 import multiprocessing
 import os
@@ -140,9 +141,20 @@ def small_plans():
     return sim, plan_candidates(scene, PlannerSettings(2, 20), seed=0, simulator=sim).plans
 
 
-def test_an_experiment_on_dask_gives_the_local_numbers(dask_cluster, tmp_path) -> None:
-    """The accuracy experiment (2 plans of the small scene, 1100 runs: 2 chunks per Monte Carlo,
-    12 tasks) writes the same numbers locally and on 2 workers."""
+#: The accuracy experiment's Monte Carlos split as 1100 runs are at the default chunk of 1024 (two
+#: chunks, the second short), at a size where equal numbers take seconds: a chunk of 25 over 40 runs.
+EXPERIMENT_RUNS, EXPERIMENT_CHUNK = 40, 25
+
+
+def test_an_experiment_on_dask_gives_the_local_numbers(dask_cluster, tmp_path, monkeypatch) -> None:
+    """The accuracy experiment (2 plans of the small scene, 40 runs in chunks of 25: 2 chunks per
+    Monte Carlo, 12 tasks) writes the same numbers locally and on 2 workers (equal numbers need few
+    runs: a chunk seeded or combined wrongly differs in its first run)."""
+    from needle_py.apps import experiments
+
+    monkeypatch.setattr(
+        experiments, "MonteCarloRequest", functools.partial(MonteCarloRequest, chunk=EXPERIMENT_CHUNK)
+    )
     written = {}
     for name, executor in (("local", None), ("dask", dask_cluster)):
         run_experiment(
@@ -151,21 +163,26 @@ def test_an_experiment_on_dask_gives_the_local_numbers(dask_cluster, tmp_path) -
             seed=0,
             scene=Scene.builtin("small"),
             n_plans=2,
-            runs=1100,
+            runs=EXPERIMENT_RUNS,
             budget=20,
             executor=executor,
         )
         written[name] = numbers(json.loads((tmp_path / name / "result.json").read_text()))
-    assert (
-        len(written["local"]["rows"]) == 4 and written["local"]["rows"][0]["mc_persistent"]["n_runs"] == 1100
-    )
+    rows = written["local"]["rows"]
+    assert len(rows) == 4 and rows[0]["mc_persistent"]["n_runs"] == EXPERIMENT_RUNS
     assert written["dask"] == written["local"]
 
 
-def test_the_pipeline_validation_on_dask_equals_the_local_one(dask_cluster, small_plans) -> None:
+def test_the_pipeline_validation_on_dask_equals_the_local_one(dask_cluster, small_plans, monkeypatch) -> None:
+    """As 1500 runs at the default chunk of 1024, two chunks per Monte Carlo (the chosen plan's 50
+    kept trajectories across both), at a size where equal numbers take seconds: 60 runs, chunks of 35."""
+    from needle_py.pipeline import workflow
+
+    monkeypatch.setattr(workflow, "MonteCarloRequest", functools.partial(MonteCarloRequest, chunk=35))
     sim, plans = small_plans
-    local = evaluate_plans(sim, plans, EvaluationSettings(mc_runs=1500, seed=3))
-    remote = evaluate_plans(sim, plans, EvaluationSettings(mc_runs=1500, seed=3), executor=dask_cluster)
+    local = evaluate_plans(sim, plans, EvaluationSettings(mc_runs=60, seed=3))
+    remote = evaluate_plans(sim, plans, EvaluationSettings(mc_runs=60, seed=3), executor=dask_cluster)
+    assert local.candidates[local.chosen].validation.n_runs == 60
     assert remote.chosen == local.chosen
     for a, b in zip(local.candidates, remote.candidates, strict=True):
         assert_same(everything(b.validation), everything(a.validation), f"candidate {a.index}")
@@ -252,34 +269,28 @@ def test_bad_cluster_options_exit_2_naming_the_option(argv, option, tmp_path, ca
 
 def test_the_command_line_on_local_workers_writes_the_local_numbers(tmp_path) -> None:
     """``needle-plan experiment selection --workers 2`` in a fresh process (outside the source tree,
-    importing the package under test) writes the result.json of the run without workers."""
+    importing the package under test: its workers must find it) writes the result.json of the run
+    without workers (this process's ``main``). The numbers are equal or not from the first run on,
+    so 40 runs per Monte Carlo say it (the chunks' seeding and order across workers: the tests
+    above, two chunks per Monte Carlo)."""
     here = str(Path(needle_py.__file__).resolve().parent.parent)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [here, os.environ.get("PYTHONPATH")]))}
-    written = {}
-    for name, extra in (("local", []), ("dask", ["--workers", "2"])):
-        args = [
-            "experiment",
-            "selection",
-            "small",
-            "--n-plans",
-            "2",
-            "--runs",
-            "1100",
-            "--budget",
-            "20",
-            "--out",
-            str(tmp_path / name),
-            *extra,
-        ]
-        p = subprocess.run(
-            [sys.executable, "-m", "needle_py.apps.cli", *args],
-            env=env,
-            cwd=tmp_path,
-            capture_output=True,
-            text=True,
-            timeout=120,
-        )
-        assert p.returncode == 0, p.stderr
-        written[name] = numbers(json.loads((tmp_path / name / "result.json").read_text()))
-    assert written["local"]["records"]["shortest"]["validation"]["n_runs"] == 1100
+    args = ["experiment", "selection", "small", "--n-plans", "2", "--runs", "40", "--budget", "20"]
+    assert main([*args, "--out", str(tmp_path / "local")]) == 0
+    cli = [
+        sys.executable,
+        "-m",
+        "needle_py.apps.cli",
+        *args,
+        "--out",
+        str(tmp_path / "dask"),
+        "--workers",
+        "2",
+    ]
+    p = subprocess.run(cli, env=env, cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    written = {
+        name: numbers(json.loads((tmp_path / name / "result.json").read_text())) for name in ("local", "dask")
+    }
+    assert written["local"]["records"]["shortest"]["validation"]["n_runs"] == 40
     assert written["dask"] == written["local"]

@@ -178,29 +178,32 @@ def test_the_deformation_experiments_open_loop_chooses_by_the_open_loop_estimate
     assert "| plan (closed loop's) |" in path.read_text()
 
 
-def test_a_suite_scene_from_before_the_open_loop_choice_is_recomputed(tmp_path, monkeypatch) -> None:
+def test_a_suite_scene_from_before_the_open_loop_choice_is_recomputed(
+    tmp_path, monkeypatch, small_suite
+) -> None:
     """A finished scene whose open loop reused the closed loop's plans (no ``open_loop_choice`` in its
     settings) is not kept."""
     import json
+    import shutil
 
-    from needle_py import Scene
     from needle_py.apps import experiments
+    from suite_cases import SEEDS, SETTINGS, finished_results, record_scenes, two_small_scenes
 
-    small = Scene.builtin("small")
-    settings = experiments.ExperimentSettings(n_plans=1, runs=10, budget=20.0)
-    options = {"scenes": [small], "seeds": 1}
+    small = two_small_scenes()[0]
+    settings = SETTINGS
+    options = {"scenes": [small], "seeds": SEEDS}
+    # The small scene finished by the suite run once per test run (tests/conftest.py, these
+    # settings): kept, as it is current.
+    shutil.copytree(small_suite[0] / "small", tmp_path / "small")
+    calls: list[str] = []
+    record_scenes(monkeypatch, calls)
     experiments.suite(tmp_path, settings, **options)
+    assert calls == []
     stored = tmp_path / "small" / "result.json"
     data = json.loads(stored.read_text())
     assert data["settings"]["open_loop_choice"] == "open-loop estimate"
     del data["settings"]["open_loop_choice"]
     stored.write_text(json.dumps(data))
-    calls: list[str] = []
-    real = experiments.suite_scene
-    monkeypatch.setattr(
-        experiments,
-        "suite_scene",
-        lambda out, scene, *a, **k: calls.append(scene.name) or real(out, scene, *a, **k),
-    )
+    record_scenes(monkeypatch, calls, finished_results(tmp_path, [small]))
     experiments.suite(tmp_path, settings, **options)
     assert calls == ["small"]

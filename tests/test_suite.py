@@ -21,6 +21,7 @@ from needle_py.planning.planner import Plan, PlannerSettings, plan_candidates
 from needle_py.tissue.scene import builtin_scene_names, suite_scene_names
 from needle_py.tissue.simulator import SMALL_DISPLACEMENT_LIMIT
 from stats import ACCURACY_CLAIMS, assert_rate_agrees, per_plan_allowance
+from suite_cases import SEEDS, SETTINGS, finished_results, numbers, record_scenes, two_small_scenes
 
 #: The bound the suite promises (issue 14: planning stays seconds).
 MAX_NODES = 4000
@@ -137,40 +138,20 @@ def test_an_unreachable_target_is_reported_not_hidden() -> None:
     assert not r.candidates and r.best is None and r.planning.status == "no_plan"
 
 
-def _two_small_scenes() -> list[Scene]:
-    small = Scene.builtin("small")
-    return [small, small.replace_tissue(youngs_modulus=0.02).with_changes(name="small-soft")]
-
-
-_SETTINGS = experiments.ExperimentSettings(n_plans=1, runs=20, budget=20.0)
-
-
-def _numbers(out: Path) -> list:
-    """The per-scene results of a suite report without what differs between runs (times, kept)."""
-    data = json.loads((out / "result.json").read_text())
-    results = data["results"]
-    for r in results:
-        r.pop("time_s")
-        for row in r["accuracy"]["rows"]:
-            for key in [k for k in row if k.endswith("_ms") or k.endswith("_s")]:
-                row.pop(key)
-        for s in r["accuracy"]["summary"]:
-            s.pop("ms")
-    return [results, data["truncated_overall"]]
-
-
-def test_suite_resumes_keeping_finished_scenes(tmp_path, monkeypatch) -> None:
-    scenes = _two_small_scenes()
-    whole = experiments.suite(tmp_path / "whole", _SETTINGS, scenes=scenes, seeds=1)
-    assert whole.is_file() and (tmp_path / "whole" / "suite.png").is_file()
+def test_suite_resumes_keeping_finished_scenes(tmp_path, monkeypatch, small_suite) -> None:
+    scenes = two_small_scenes()
+    # The whole suite, uninterrupted: run once per test run (tests/conftest.py, the same settings).
+    whole_dir, _ = small_suite
+    whole = whole_dir / "report.md"
+    assert whole.is_file() and (whole_dir / "suite.png").is_file()
     # The accuracy rows with each sensor's controller, and the suite's MAE per sensor.
-    rows = json.loads((tmp_path / "whole" / "small" / "result.json").read_text())["accuracy"]["rows"]
+    rows = json.loads((whole_dir / "small" / "result.json").read_text())["accuracy"]["rows"]
     assert sorted(r["sensor"] for r in rows) == sorted(experiments.SUITE_SENSORS)
     text = whole.read_text()
     assert all(f"Over the suite, {x} sensor: truncated MAE" in text for x in experiments.SUITE_SENSORS)
 
     calls: list[str] = []
-    real_accuracy, real_scene = experiments.accuracy, experiments.suite_scene
+    real_accuracy = experiments.accuracy
 
     def interrupted(out, settings, **kwargs):
         calls.append(settings.scene.name)
@@ -182,7 +163,7 @@ def test_suite_resumes_keeping_finished_scenes(tmp_path, monkeypatch) -> None:
     out = tmp_path / "resumed"
     monkeypatch.setattr(experiments, "accuracy", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        experiments.suite(out, _SETTINGS, scenes=scenes, seeds=1)
+        experiments.suite(out, SETTINGS, scenes=scenes, seeds=SEEDS)
     monkeypatch.setattr(experiments, "accuracy", real_accuracy)
     assert (out / "small-soft" / "deformation-world" / "result.json").is_file()
     assert calls == ["small", "small-soft"]
@@ -190,36 +171,25 @@ def test_suite_resumes_keeping_finished_scenes(tmp_path, monkeypatch) -> None:
     assert not (out / "small-soft" / "result.json").exists() and not (out / "report.md").exists()
 
     calls.clear()
-    monkeypatch.setattr(
-        experiments,
-        "suite_scene",
-        lambda out, scene, *a, **k: calls.append(scene.name) or real_scene(out, scene, *a, **k),
-    )
-    experiments.suite(out, _SETTINGS, scenes=scenes, seeds=1)
+    record_scenes(monkeypatch, calls)
+    experiments.suite(out, SETTINGS, scenes=scenes, seeds=SEEDS)
     assert calls == ["small-soft"]  # the finished scene was kept, not recomputed
     assert json.loads((out / "result.json").read_text())["kept"] == ["small"]
-    assert _numbers(out) == _numbers(tmp_path / "whole")
+    assert numbers(out) == numbers(whole_dir)
 
-    # Other settings are another experiment: nothing is kept.
+    # Other settings are another experiment: nothing is kept (which scenes are recomputed is asked,
+    # not their numbers a fourth time: suite_cases.record_scenes).
     calls.clear()
-    experiments.suite(out, dataclasses.replace(_SETTINGS, runs=21), scenes=scenes, seeds=1)
+    record_scenes(monkeypatch, calls, finished_results(whole_dir, scenes))
+    experiments.suite(out, dataclasses.replace(SETTINGS, runs=21), scenes=scenes, seeds=SEEDS)
     assert calls == ["small", "small-soft"]
 
 
-def test_suite_shows_both_loops_and_validates_a_plan_in_open_loop_once(tmp_path, monkeypatch) -> None:
-    opened: list[str] = []
-    real = experiments.monte_carlo
-
-    def counting(sim, plan, controller, *args, **kwargs):
-        from needle_py.estimation.controller import plan_id
-
-        assert kwargs["loop"] == "open"
-        opened.append(plan_id(plan.controls, plan.reduced))
-        return real(sim, plan, controller, *args, **kwargs)
-
-    monkeypatch.setattr(experiments, "monte_carlo", counting)
-    out = tmp_path / "suite"
-    experiments.suite(out, _SETTINGS, scenes=_two_small_scenes()[:1], seeds=1)
+def test_suite_shows_both_loops_and_validates_a_plan_in_open_loop_once(small_suite) -> None:
+    # The suite run once per test run (tests/conftest.py), with experiments.monte_carlo recorded.
+    out, calls = small_suite
+    assert {loop for _, loop, _ in calls} == {"open"}
+    opened = [plan for scene_name, _, plan in calls if scene_name == "small"]
     data = json.loads((out / "small" / "result.json").read_text())
     assert data["settings"]["loops"] == ["closed", "open"]
     by = {
@@ -294,9 +264,9 @@ def test_deformation_closed_loop_records_do_not_depend_on_the_open_loop(tmp_path
 def test_suite_refuses_bad_scene_lists(tmp_path) -> None:
     small = Scene.builtin("small")
     with pytest.raises(ValueError, match="scenes: names must be distinct"):
-        experiments.suite(tmp_path, _SETTINGS, scenes=[small, small], seeds=1)
+        experiments.suite(tmp_path, SETTINGS, scenes=[small, small], seeds=1)
     with pytest.raises(ValueError, match="seeds"):
-        experiments.suite(tmp_path, _SETTINGS, scenes=[small], seeds=0)
+        experiments.suite(tmp_path, SETTINGS, scenes=[small], seeds=0)
 
 
 def test_success_by_scene_figure_checks_its_series(tmp_path) -> None:
