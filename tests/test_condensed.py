@@ -175,8 +175,17 @@ def _planned(name: str, n: int, solver: str, band_bytes: int = 256 * 2**20):
     return sim, planner, planner.solve(0)
 
 
+@functools.lru_cache(maxsize=None)
+def _planned_full(name: str, n: int):
+    """The full-step planner's result, planned once per module (the same seed and settings give the
+    same search): both bounds on the small scene's band are compared with the same full-step plans."""
+    return _planned(name, n, "full")[2]
+
+
+# The small scene with 6 plans under both bounds (the 1 MiB band stops growing early, and the rest of
+# the larger tree is expanded with full steps), the default scene with 3.
 @pytest.mark.parametrize(
-    "name, n, band_bytes", [("small", 6, 256 * 2**20), ("default", 3, 256 * 2**20), ("small", 4, 2**20)]
+    "name, n, band_bytes", [("small", 6, 256 * 2**20), ("default", 3, 256 * 2**20), ("small", 6, 2**20)]
 )
 def test_the_planner_on_its_growing_band_makes_the_full_step_planners_plans(
     name: str, n: int, band_bytes: int
@@ -185,7 +194,7 @@ def test_the_planner_on_its_growing_band_makes_the_full_step_planners_plans(
     round-off flipped would move a control by the scale of the controls, ~0.1, and grow another
     tree); the kept plans are replayed with full steps. With a 1 MiB bound the band stops growing
     early and the rest of the tree is expanded with full steps, still the same plans."""
-    _, _, full = _planned(name, n, "full")
+    full = _planned_full(name, n)
     sim, planner, cond = _planned(name, n, "condensed", band_bytes)
     assert (cond.tree_size, cond.iterations, len(cond.plans)) == (
         full.tree_size,
