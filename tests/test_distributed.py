@@ -28,9 +28,9 @@ from needle_py.estimation.controller import design_controller
 from needle_py.estimation.linearization import linearize
 from needle_py.pipeline import EvaluationSettings
 from needle_py.pipeline.workflow import evaluate_plans
-from needle_py.planning.planner import PlannerSettings, plan_candidates
 from needle_py.tissue.simulator import restored_simulator
 from needle_py.validation.montecarlo import MonteCarloRequest, monte_carlo, monte_carlo_many
+from planned import first_candidates
 
 #: Chunks of 7 over 40 runs: 6 tasks, the last one short; 3 trajectories kept from the first chunk.
 RUNS, CHUNK, KEEP, SEED = 40, 7, 3, 5
@@ -136,9 +136,8 @@ def dask_cluster():
 
 @pytest.fixture(scope="module")
 def small_plans():
-    scene = Scene.builtin("small")
-    sim = Simulator(scene)
-    return sim, plan_candidates(scene, PlannerSettings(2, 20), seed=0, simulator=sim).plans
+    _, sim, plans = first_candidates("small", 2)  # planned once per test run (tests/planned.py)
+    return sim, plans
 
 
 #: The accuracy experiment's Monte Carlos split as 1100 runs are at the default chunk of 1024 (two

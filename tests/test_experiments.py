@@ -4,19 +4,20 @@ and result.json; the error statistics are the usual ones."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from mc_cases import linear_loop_rate
-from needle_py import Scene, Simulator
+from needle_py import Scene
 from needle_py.apps.cli import main
 from needle_py.apps.experiments import EXPERIMENTS, error_stats, run_experiment
 from needle_py.estimation.constraints import plan_success_probability
 from needle_py.estimation.controller import design_controller
 from needle_py.estimation.linearization import linearize
-from needle_py.planning.planner import PlannerSettings, plan_candidates
 from needle_py.validation.montecarlo import monte_carlo
+from planned import first_candidates
 from stats import ACCURACY_CLAIMS, PER_PLAN_Z, Z_POWER, Z_TEST, mae_bound, mean_error_bounds, rate_se
 
 
@@ -28,11 +29,27 @@ def test_error_statistics() -> None:
     assert s["spread"] == pytest.approx(np.std([0.1, -0.1, 0.0], ddof=1))
 
 
+@pytest.fixture(scope="module")
+def experiment_report(tmp_path_factory):
+    """Each experiment's report on the small scene (seed 0, 2 plans, 30 runs), run once per module
+    in a folder of its own: the tests below read what it wrote."""
+    done: dict[str, Path] = {}
+
+    def report(name: str) -> Path:
+        if name not in done:
+            out = tmp_path_factory.mktemp(name)
+            done[name] = run_experiment(
+                name, out, seed=0, scene=Scene.builtin("small"), n_plans=2, runs=30, budget=20
+            )
+        return done[name]
+
+    return report
+
+
 @pytest.mark.parametrize("name", sorted(EXPERIMENTS))
-def test_each_experiment_writes_its_report(name, tmp_path) -> None:
-    report = run_experiment(
-        name, tmp_path, seed=0, scene=Scene.builtin("small"), n_plans=2, runs=30, budget=20
-    )
+def test_each_experiment_writes_its_report(name, experiment_report) -> None:
+    report = experiment_report(name)
+    tmp_path = report.parent
     text = report.read_text()
     assert text.startswith("# ") and "|" in text
     data = json.loads((tmp_path / "result.json").read_text())
@@ -43,8 +60,8 @@ def test_each_experiment_writes_its_report(name, tmp_path) -> None:
             assert (tmp_path / line.split("(")[1].rstrip(")")).is_file()
 
 
-def test_accuracy_table_has_every_method_and_noise_model(tmp_path) -> None:
-    run_experiment("accuracy", tmp_path, scene=Scene.builtin("small"), n_plans=2, runs=30, budget=20)
+def test_accuracy_table_has_every_method_and_noise_model(experiment_report) -> None:
+    tmp_path = experiment_report("accuracy").parent
     summary = json.loads((tmp_path / "result.json").read_text())["summary"]
     combos = {(r["noise_model"], r["mc_mode"], r["method"]) for r in summary}
     assert combos == {
@@ -110,9 +127,7 @@ def test_accuracy_figure_on_a_fixed_set_of_candidates() -> None:
       clipped to [0, 1] cannot show: 3 points added to the estimate and clipped moved the mean
       error to +1.2 here and passed (tests/test_probability.py's exact checks catch it).
     """
-    scene = Scene.default()
-    sim = Simulator(scene)
-    plans = plan_candidates(scene, PlannerSettings(8, 120.0), seed=0, simulator=sim).plans
+    scene, sim, plans = first_candidates("default", 8)  # planned once per test run
     assert len(plans) == 8
     errors_mc, ses_mc, errors_lin, ses_lin = [], [], [], []
     for i, plan in enumerate(plans):

@@ -30,8 +30,9 @@ from needle_py import Scene, Simulator
 from needle_py.estimation.constraints import plan_success_probability
 from needle_py.estimation.controller import covariances, design_controller
 from needle_py.estimation.linearization import linearize
-from needle_py.planning.planner import Plan, PlannerSettings, plan_candidates
+from needle_py.planning.planner import Plan
 from needle_py.validation.montecarlo import monte_carlo, wilson_interval
+from planned import first_candidates
 from stats import (
     ACCURACY_CLAIMS,
     Z_POWER,
@@ -491,10 +492,8 @@ def python_reference_loop(sim: Simulator, plan: Plan, pc, n: int, seed: int) -> 
 def small_case() -> tuple[Simulator, Plan, object]:
     """The small scene's first candidate (seed 0) and its persistent controller: a coarse mesh, so
     that the Python loop over sim.step affords enough runs to be a sharp reference."""
-    scene = Scene.builtin("small")
-    sim = Simulator(scene)
-    plan = plan_candidates(scene, PlannerSettings(1, 120.0), seed=0, simulator=sim).plans[0]
-    return sim, plan, design_controller(linearize(sim, plan), scene, "persistent")
+    scene, sim, plans = first_candidates("small", 1)  # planned once per test run (tests/planned.py)
+    return sim, plans[0], design_controller(linearize(sim, plans[0]), scene, "persistent")
 
 
 def test_success_rate_agrees_with_a_python_reference_loop(small_case) -> None:

@@ -19,7 +19,6 @@ import numpy as np
 import pytest
 
 from mc_cases import colliding_scene, two_cysts_case
-from needle_py import Scene, Simulator
 from needle_py.estimation.constraints import (
     NeedleConstraints,
     needle_success_probability,
@@ -29,8 +28,8 @@ from needle_py.estimation.controller import design_controller
 from needle_py.estimation.linearization import linearize
 from needle_py.estimation.lqgmp import closed_loop_of
 from needle_py.estimation.probability import LinearGaussianLoop
-from needle_py.planning.planner import PlannerSettings, plan_candidates
 from needle_py.validation.montecarlo import monte_carlo
+from planned import first_candidates
 from stats import PER_PLAN_Z, Z_POWER, Z_TEST, mean_error_bounds, rate_se
 
 METHODS = ("truncated", "boole", "lqgmp")
@@ -49,10 +48,7 @@ def _two_cysts():
 def _candidates(name: str, n: int):
     """The planner's first ``n`` candidates of a scene (seed 0, ends on the plan count), each with
     its persistent controller (tissue sensor)."""
-    scene = Scene.default() if name == "default" else Scene.builtin(name)
-    sim = Simulator(scene)
-    plans = plan_candidates(scene, PlannerSettings(n, 120.0), seed=0, simulator=sim).plans
-    assert len(plans) == n
+    scene, sim, plans = first_candidates(name, n)  # planned once per test run (tests/planned.py)
     return scene, sim, [(p, design_controller(linearize(sim, p), scene, "persistent")) for p in plans]
 
 
