@@ -1,5 +1,5 @@
 //! Mesh convergence of a straight insertion: displacement of a point near the target.
-#[path = "../tests/common.rs"]
+#[path = "../tests/common/mod.rs"]
 mod common;
 use common::prototype_scene;
 use needle_core::Simulator;

@@ -1,5 +1,5 @@
 //! Cross-check against the prototype figures of model §4; prints them.
-#[path = "../tests/common.rs"]
+#[path = "../tests/common/mod.rs"]
 mod common;
 use common::{prototype_scene, s_curve};
 use needle_core::Simulator;

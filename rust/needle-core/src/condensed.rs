@@ -28,7 +28,7 @@ use crate::tet::TetMesh;
 use rayon::prelude::*;
 use std::sync::Arc;
 
-/// Columns solved together when the compliance is set up.
+/// Columns solved together when the compliance is set up (128 in 3-D measured no faster).
 const BLOCK: usize = 32;
 
 /// What a band needs of its simulator: the tissue's operator and nodes (material frame, `D`

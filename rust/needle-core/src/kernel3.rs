@@ -3,6 +3,7 @@
 //! more singular in 3-D than in 2-D). The counterpart of `kernel`.
 
 use crate::kernel::bump;
+use crate::tet::distance;
 use crate::tissue3::{MaterialPoint3, Tissue3};
 use nalgebra::{Matrix3, Vector3};
 
@@ -72,6 +73,13 @@ impl Kernel3 {
         let mut total = 0.0;
         for &t in &near {
             let v = mesh.tetrahedra[t].map(|i| mesh.nodes[i]);
+            // The boxes near p hold about twice the ball's tetrahedra: one whose centroid ball
+            // lies beyond r_c has bump 0 at every point (skipping it changes no bit).
+            let c: [f64; 3] = std::array::from_fn(|k| 0.25 * (v[0][k] + v[1][k] + v[2][k] + v[3][k]));
+            let reach = v.iter().map(|x| distance(*x, c)).fold(0.0, f64::max);
+            if distance(c, p.pos) - reach > rc * (1.0 + 1e-9) {
+                continue;
+            }
             let mut e = KernelEntry3 {
                 element: t,
                 weight: 0.0,
