@@ -99,8 +99,9 @@ def _plans(scene: Scene, sim: Simulator, n: int, seed: int, iterations: int | No
     return list(plan_candidates(scene, settings, seed=seed, simulator=sim).plans)
 
 
-def cases(family: str, count: int, seed: int) -> Iterator[Case]:
-    """``count`` plans of ``family`` (module docstring); fewer if its planner finds fewer."""
+def cases(family: str, count: int, seed: int, rare_aim: float = RARE_AIM) -> Iterator[Case]:
+    """``count`` plans of ``family`` (module docstring); fewer if its planner finds fewer. The rare
+    set scales its uncertainty down until the truncated failure probability is at most ``rare_aim``."""
     if count <= 0:
         return
     if family == "default":
@@ -138,7 +139,7 @@ def cases(family: str, count: int, seed: int) -> Iterator[Case]:
                 # The same controls in the same tissue (only the uncertainty differs): the same path.
                 here = rebase(plan, sim)
                 pc = design_controller(linearize(sim, here, sensor), scene)
-                aimed = 1 - plan_success_probability(pc, scene).probability <= RARE_AIM
+                aimed = 1 - plan_success_probability(pc, scene).probability <= rare_aim
                 if aimed:
                     break
             missed = "" if aimed else " (aim missed)"
