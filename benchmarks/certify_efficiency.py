@@ -10,9 +10,14 @@ the first candidate of each suite scene in turn) are certified by
 linear control variate) to ``half_width=0.01`` at 95%, on at most ``--max-runs`` simulator runs in
 batches of 250. Per plan: the runs it used (and whether it reached the width), its variance-reduction
 factor VRF against plain Monte Carlo on as many runs, plain Monte Carlo's runs for ±1 point
-z² p̂ (1 − p̂)/h² with p̂ the certified estimate, and the VRF-implied runs, that over VRF. The
+z² p̂ (1 − p̂)/h² with p̂ the certified estimate, and the VRF-implied runs, that over VRF; beside them (``plain W``, ``ratio W``) the fewest
+runs whose Wilson interval, plain Monte Carlo's own, is that narrow at p̂: the same away from 0 and
+1, but about z²/(2h) ≈ 190 runs where the formula says none (p̂ ≈ 1). The
 certified runs are those used where the width was reached, the larger of those used and the
-VRF-implied ones where the budget ran out. Aim: median plain/certified ≥ 10x.
+VRF-implied ones where the budget ran out. Aim: median plain/certified ≥ 10x. Beside them, what
+limits the control variate: the share of the certificate's runs on which the linear closed loop's
+outcome is the simulator's (``agree%``) and the runs the simulator failed and the linear loop passed
+(``miss``); and the linear runs its mean took (``linear``).
 
 Part 2, rare failures. The small scene's candidates with every uncertainty scaled down until the
 truncated failure probability is at most ``--rare-aim`` (``certify_coverage.cases("rare")``), certified
@@ -42,9 +47,27 @@ from certify_coverage import Case, cases
 from needle_py.certification import CertificationSettings, certify
 from needle_py.estimation.controller import design_controller
 from needle_py.estimation.linearization import linearize
+from needle_py.validation.montecarlo import wilson_interval
 
 HALF_WIDTH = 0.01
 RELATIVE_WIDTH = 0.15
+
+
+def wilson_runs(p: float, h: float, z: float) -> int:
+    """The fewest plain Monte Carlo runs whose Wilson interval at success rate ``p`` has half-width
+    at most ``h``: z² p (1 − p)/h² for p away from 0 and 1, about z²/(2h) at p = 1."""
+
+    def half(n: int) -> float:
+        lo, hi = wilson_interval(round(p * n), n, z)
+        return 0.5 * (hi - lo)
+
+    lo, hi = 1, 2
+    while half(hi) > h:
+        lo, hi = hi, 2 * hi
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        lo, hi = (mid, hi) if half(mid) > h else (lo, mid)
+    return hi
 
 
 def _row(case: Case, settings: CertificationSettings) -> dict[str, Any]:
@@ -61,7 +84,8 @@ def _row(case: Case, settings: CertificationSettings) -> dict[str, Any]:
         plain = z2 * (1 - q) / (q * RELATIVE_WIDTH**2) if q > 0 else float("nan")
     vrf = c.variance_reduction
     implied = plain / vrf if vrf else float("nan")
-    certified = float(c.runs) if c.ended == "reached" else max(float(c.runs), implied)
+    certified = float(c.runs) if c.ended == "reached" or not vrf else max(float(c.runs), implied)
+    wilson = wilson_runs(p, settings.half_width, settings.z) if settings.half_width is not None else plain
     return {
         "plan": case.label,
         "p": p,
@@ -74,7 +98,12 @@ def _row(case: Case, settings: CertificationSettings) -> dict[str, Any]:
         "implied": implied,
         "certified": certified,
         "ratio": plain / certified if vrf else float("nan"),
+        "wilson": wilson,
+        "ratio_wilson": wilson / certified,
         "linear": c.linear_samples,
+        # The linear loop's fit: its outcome the simulator's on this share of the runs (proposal's draws).
+        "agree": float((c.success == c.linear_success).mean()),
+        "sim_only": int((~c.success & c.linear_success).sum()),
         "seconds": time.perf_counter() - t0,
     }
 
@@ -82,10 +111,11 @@ def _row(case: Case, settings: CertificationSettings) -> dict[str, Any]:
 def _print_row(r: dict[str, Any], rare: bool) -> None:
     vrf = f"{r['vrf']:7.1f}" if r["vrf"] else f"{'--':>7}"
     p = f"{1 - r['p']:9.2e}" if rare else f"{r['p']:9.4f}"
-    extra = f" {r['plain_cv']:>8.0f}" if rare else ""
+    extra = f" {r['plain_cv']:>8.0f}" if rare else f" {r['wilson']:>8.0f}"
     print(
         f"{r['plan']:>36} {p} {r['half']:7.4f} {r['runs']:>6} {r['ended']:>7} {vrf} {r['plain']:>8.0f}{extra} "
-        f"{r['implied']:>8.0f} {r['certified']:>8.0f} {r['ratio']:>7.1f} {r['linear']:>7} {r['seconds']:>5.0f}",
+        f"{r['implied']:>8.0f} {r['certified']:>8.0f} {r['ratio']:>7.1f} {r['ratio_wilson']:>7.1f} {r['linear']:>7} "
+        f"{100 * r['agree']:>6.1f} {r['sim_only']:>5} {r['seconds']:>5.0f}",
         flush=True,
     )
 
@@ -106,6 +136,12 @@ def _summary(name: str, rows: list[dict[str, Any]], aim: float) -> None:
     low = [r for r in usable if r["ratio"] < aim]
     if low:
         print(f"  below the aim on {len(low)}: " + "; ".join(f"{r['plan']} {r['ratio']:.1f}x" for r in low))
+    if name.startswith("part 1"):
+        wilson = statistics.median(r["ratio_wilson"] for r in rows)
+        print(
+            f"  against plain Monte Carlo's own (Wilson) interval, every plan: median {wilson:.1f}x "
+            f"(aim >= {aim:g}x {'met' if wilson >= aim else 'MISSED'})"
+        )
     skipped = [r["plan"] for r in rows if not r["vrf"]]
     if skipped:
         print(f"  no VRF (every run succeeded): {', '.join(skipped)}")
@@ -133,11 +169,12 @@ def main() -> None:
     def head(p: str, extra: str = "") -> str:
         return (
             f"{'plan':>36} {p:>9} {'±95%':>7} {'runs':>6} {'ended':>7} {'VRF':>7} {'plain':>8}{extra} "
-            f"{'implied':>8} {'cert.':>8} {'ratio':>7} {'linear':>7} {'s':>5}"
+            f"{'implied':>8} {'cert.':>8} {'ratio':>7} {'ratio W':>7} {'linear':>7} "
+            f"{'agree%':>6} {'miss':>5} {'s':>5}"
         )
 
     print(f"\nPart 1: runs for ±{HALF_WIDTH:g} at 95% (p = success probability)")
-    print(head("p"))
+    print(head("p", f" {'plain W':>8}"))
     part1: list[dict[str, Any]] = []
     for family, count in (("default", args.default_plans), ("suite", args.suite_plans)):
         for case in cases(family, count, args.seed):
