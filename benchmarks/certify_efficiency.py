@@ -1,8 +1,9 @@
 """Simulator runs a certificate needs against plain Monte Carlo, side by side in one run (issue 30,
 item 3).
 
-    python benchmarks/certify_efficiency.py [--default-plans 3] [--suite-plans 6] [--rare-plans 4]
-                                            [--max-runs 4000] [--rare-max-runs 6000] [--seed 0]
+    python benchmarks/certify_efficiency.py [--default-plans 3] [--suite-plans 12] [--rare-plans 10]
+                                            [--rare-aim 5e-3] [--max-runs 5000] [--rare-max-runs 6000]
+                                            [--seed 0]
 
 Part 1, ±1 point. The default scene's candidates and the suite's plans (``certify_coverage.cases``:
 the first candidate of each suite scene in turn) are certified by
@@ -26,7 +27,9 @@ Plain Monte Carlo's runs for ±15% of q at 95% are z² (1 − q̂)/(q̂ 0.15²) 
 for a 15% coefficient of variation, the issue's "about 44,000 runs", (1 − q̂)/(q̂ 0.15²) (z = 1).
 Both need the same standard error up to the factor z², so the ratio plain/certified is one number for
 both (the certificate's VRF-implied runs scale by z² too; its runs used by about that, apart from
-the batch of 250 and its ``min_failures``). Aim: median ≥ 20x.
+the batch of 250 and its ``min_failures``). Aim: median ≥ 20x, over the plans whose certified q is
+at most 10⁻² and over those in 10⁻³–10⁻² (a plan the scaling left at a larger q is named and left
+out; ``ratio W`` is ``ratio`` here).
 
 Plain Monte Carlo is not run: its variance on N runs is p(1 − p)/N exactly, here at the certified
 estimate (unbiased). One process, one seed; the runs use the core's threads.
@@ -51,6 +54,10 @@ from needle_py.validation.montecarlo import wilson_interval
 
 HALF_WIDTH = 0.01
 RELATIVE_WIDTH = 0.15
+#: Part 2's medians: the plans whose certified failure probability is at most this, and those in
+#: the band near 10⁻³ the issue asks about.
+RARE_HIGH = 1e-2
+RARE_BAND = (1e-3, 1e-2)
 
 
 def wilson_runs(p: float, h: float, z: float) -> int:
@@ -150,10 +157,10 @@ def _summary(name: str, rows: list[dict[str, Any]], aim: float) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--default-plans", type=int, default=3)
-    parser.add_argument("--suite-plans", type=int, default=6, help="the suite's scenes in turn")
-    parser.add_argument("--rare-plans", type=int, default=4)
-    parser.add_argument("--rare-aim", type=float, default=3e-3)
-    parser.add_argument("--max-runs", type=int, default=4000)
+    parser.add_argument("--suite-plans", type=int, default=12, help="the suite's scenes in turn")
+    parser.add_argument("--rare-plans", type=int, default=10)
+    parser.add_argument("--rare-aim", type=float, default=5e-3)
+    parser.add_argument("--max-runs", type=int, default=5000)
     parser.add_argument("--rare-max-runs", type=int, default=6000)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
@@ -191,7 +198,16 @@ def main() -> None:
         _print_row(part2[-1], rare=True)
     print()
     _summary(f"part 1 (±{HALF_WIDTH:g})", part1, 10.0)
-    _summary(f"part 2 (±{RELATIVE_WIDTH:.0%} of q)", part2, 20.0)
+    rare_rows = [r for r in part2 if 1 - r["p"] <= RARE_HIGH]
+    _summary(f"part 2 (±{RELATIVE_WIDTH:.0%} of q), q <= {RARE_HIGH:g}", rare_rows, 20.0)
+    _summary(
+        f"part 2, q in {RARE_BAND[0]:g}-{RARE_BAND[1]:g}",
+        [r for r in part2 if RARE_BAND[0] <= 1 - r["p"] <= RARE_BAND[1]],
+        20.0,
+    )
+    left = [f"{r['plan']} (q = {1 - r['p']:.3g})" for r in part2 if 1 - r["p"] > RARE_HIGH]
+    if left:
+        print(f"  not rare, left out of part 2's medians: {', '.join(left)}")
     print(f"wall time {time.perf_counter() - t_start:.0f} s")
 
 
