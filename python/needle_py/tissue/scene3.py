@@ -74,19 +74,7 @@ IntArray = NDArray[np.int64]
 
 #: The nominal parameters of the 3-D simulator, in its order: E (MPa), ν, friction (N/mm), cutting
 #: force (N), the relative insertion error and the two components of the curvature error (1/mm).
-#: The core's ``PARAMETER_NAMES_3`` once its binding exports it.
-PARAMETER_NAMES_3D: tuple[str, ...] = tuple(
-    getattr(_core, "PARAMETER_NAMES_3", None)
-    or (
-        "youngs_modulus",
-        "poisson_ratio",
-        "friction",
-        "cutting_force",
-        "insertion_error",
-        "curvature_error_1",
-        "curvature_error_2",
-    )
-)
+PARAMETER_NAMES_3D: tuple[str, ...] = tuple(_core.PARAMETER_NAMES_3)
 
 #: A held face's outward normal is within this angle of the insertion direction (the 2-D rule's 60°).
 HOLD_ANGLE = math.radians(60.0)
