@@ -51,7 +51,7 @@ MODULES = {
         "provenance",
     ],
     "tissue": ["anatomy", "mesh3d", "scene", "scene3", "fem", "simulator"],
-    "planning": ["planner"],
+    "planning": ["planner", "planner3"],
     "estimation": ["linearization", "lqg", "lqgmp", "controller", "probability", "constraints"],
     "systems": ["manipulation", "needle"],
     "validation": ["montecarlo"],

@@ -19,6 +19,7 @@ __all__ = [
     "Band3",
     "PlannerBand",
     "TreeSearch",
+    "TreeSearch3",
     "reachability",
     "PARAMETER_NAMES",
     "PARAMETER_NAMES_3",
@@ -285,6 +286,35 @@ class TreeSearch:
     @property
     def tree_size(self) -> int: ...
 
+@final
+class TreeSearch3:
+    """The planner's search in 3-D (needle-core ``planner3``), full steps, resumable."""
+
+    def __new__(
+        cls,
+        simulator: Simulator3,
+        seed: int,
+        *,
+        n_controls: int,
+        goal_bias: float,
+        n_candidates: int,
+        max_tree_iterations: int,
+        insertion_range: tuple[float, float],
+        max_command: float,
+        max_stages: int,
+    ) -> TreeSearch3: ...
+    def run(self, max_iterations: int, seconds: float) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        """Until a plan (controls (T, 3), tip path (T+1, 3)), ``max_iterations`` in all, or ``seconds``."""
+    def new_tree(self) -> None: ...
+    @property
+    def iterations(self) -> int: ...
+    @property
+    def trees(self) -> int: ...
+    @property
+    def steps(self) -> int: ...
+    @property
+    def tree_size(self) -> int: ...
+
 def reachability(
     positions: NDArray[np.float64], headings: NDArray[np.float64], sample: tuple[float, float]
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -493,6 +523,8 @@ class Simulator3:
     def nominal(self) -> NDArray[np.float64]: ...
     def initial_state(self) -> State3: ...
     def step(self, state: State3, u: NDArray[np.float64], s: NDArray[np.float64] | None = None) -> State3: ...
+    def expand(self, state: State3, controls: NDArray[np.float64], s: NDArray[np.float64] | None = None) -> list[State3]:
+        """One stage from ``state`` for each control (k, 3), in parallel."""
     def rollout(
         self, state: State3, controls: NDArray[np.float64], s: NDArray[np.float64] | None = None
     ) -> list[State3]: ...

@@ -10,7 +10,8 @@ A :class:`Plan` holds the nominal controls (T, 2) and the T + 1 states they reac
 :class:`PlanningResult` says how the search ended (:class:`Status`). :class:`RrtPlanner` is the
 search with its :class:`PlannerSettings`; :func:`plan_system` plans a System with
 :class:`SystemPlannerSettings`. Plans are saved and loaded with :func:`save_plans` and
-:func:`load_plans` (``plans.npz``).
+:func:`load_plans` (``plans.npz``). In 3-D, :func:`plan_candidates3` and :class:`RrtPlanner3`
+plan :class:`Plan3` (controls (T, 3)) through a :class:`~needle_py.tissue.Simulator3`.
 """
 
 from .planner import (
@@ -32,21 +33,25 @@ from .planner import (
     save_plans,
     write_plans,
 )
+from .planner3 import Plan3, RrtPlanner3, plan_candidates3
 
 __all__ = [
     "AIM_TAIL_STAGES",
     "PLANS_FORMAT",
     "ControlRanges",
     "Plan",
+    "Plan3",
     "PlannerSettings",
     "PlanningResult",
     "RrtPlanner",
+    "RrtPlanner3",
     "Status",
     "SystemPlannerSettings",
     "aim_inside_target",
     "load_plans",
     "path_distance",
     "plan_candidates",
+    "plan_candidates3",
     "plan_system",
     "replay",
     "save_plans",

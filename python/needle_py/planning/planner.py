@@ -19,7 +19,7 @@ import json
 import logging
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
@@ -171,15 +171,19 @@ class PlanningResult(Sealed):
 
 
 def path_distance(a: NDArray[np.float64], b: NDArray[np.float64], samples: int = 64) -> float:
-    """Distance between two tip paths (k, 2): the largest gap between points at equal fractions of
-    arc length (a discrete Fréchet-like distance that ignores how the stages are split), mm."""
+    """Distance between two tip paths (k, 2) or (k, 3): the largest gap between points at equal
+    fractions of arc length (a discrete Fréchet-like distance that ignores how the stages are
+    split), mm."""
+
+    def lengths(d: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.hypot(d[:, 0], d[:, 1]) if d.shape[1] == 2 else np.linalg.norm(d, axis=1)
 
     def resample(p: NDArray[np.float64]) -> NDArray[np.float64]:
-        s = np.r_[0.0, np.cumsum(np.hypot(*np.diff(p, axis=0).T))]
+        s = np.r_[0.0, np.cumsum(lengths(np.diff(p, axis=0)))]
         t = np.linspace(0.0, s[-1], samples)
-        return np.c_[np.interp(t, s, p[:, 0]), np.interp(t, s, p[:, 1])]
+        return np.stack([np.interp(t, s, p[:, k]) for k in range(p.shape[1])], axis=1)
 
-    return float(np.hypot(*(resample(a) - resample(b)).T).max())
+    return float(lengths(resample(a) - resample(b)).max())
 
 
 @dataclass(frozen=True)
@@ -314,14 +318,10 @@ class RrtPlanner:
         self.sim = sim
         self.settings = settings
         needle, target = sim.scene.needle, sim.scene.target
-        half = 0.5 * (needle.insertion_max - needle.insertion_min) * (1.0 - settings.control_margin)
-        mid = 0.5 * (needle.insertion_max + needle.insertion_min)
-        self.insertion_range = (mid - half, mid + half)
-        self.max_command = 1.0 - settings.control_margin
-        self.curvature_limit = self.max_command * needle.max_curvature
         depth = float(np.hypot(*(target.centroid - needle.entry))) + (target.radius or 0.0)
-        default_stages = 2 * math.ceil(depth / self.insertion_range[0])
-        self.max_stages = settings.max_stages if settings.max_stages is not None else default_stages
+        ranges = control_ranges(needle, settings, depth)
+        self.insertion_range, self.max_command, self.max_stages = ranges
+        self.curvature_limit = self.max_command * needle.max_curvature
         self.band = (
             sim.planner_band(settings.band_bytes)
             if settings.solver == "condensed" and not sim.rigid
@@ -335,18 +335,7 @@ class RrtPlanner:
 
     def search(self, seed: int) -> TreeSearch:
         """The core's search for these settings, from the initial state, seeded by ``seed``."""
-        s = self.settings
-        return self.sim.tree_search(
-            seed,
-            self.band,
-            n_controls=s.n_controls,
-            goal_bias=s.goal_bias,
-            n_candidates=s.n_candidates,
-            max_tree_iterations=s.max_tree_iterations,
-            insertion_range=self.insertion_range,
-            max_command=self.max_command,
-            max_stages=self.max_stages,
-        )
+        return self.sim.tree_search(seed, self.band, **search_options(self.settings, self.ranges))
 
     def solve(self, seed: int) -> PlanningResult:
         """Plan up to ``settings.n_plans`` distinct plans; equal seeds give equal plans whenever the
@@ -357,31 +346,7 @@ class RrtPlanner:
         self._check_reach()
         self._check_entry(self.sim.initial_state())
         search = self.search(seed)
-        limit = s.max_iterations if s.max_iterations is not None else 2**63
-        plans: list[Plan] = []
-        time_to_first = None
-        bar = progress_bar(s.n_plans, "plans", "plan", s.progress)
-        try:
-            while len(plans) < s.n_plans and search.iterations < limit:
-                budget = math.inf if s.time_budget_s is None else s.time_budget_s
-                left = budget - (time.perf_counter() - t0)
-                if left <= 0:
-                    break
-                # In slices: Ctrl-C and the progress bar are served between them.
-                found = search.run(limit, min(left, SEARCH_SLICE_S))
-                if found is None:
-                    continue
-                controls, path = found
-                if self.is_distinct(path, plans):
-                    plans.append(self.exact_plan(controls))
-                    # The next plan grows from a fresh tree, so it is not this branch again; a
-                    # duplicate leaves the tree to find another way in.
-                    search.new_tree()
-                    if time_to_first is None:
-                        time_to_first = time.perf_counter() - t0
-                    bar.update(1)
-        finally:
-            bar.close()
+        plans, time_to_first = search_plans(search, s, t0, self.exact_plan, self.is_distinct)
         if s.aim_inside:
             # After the search, not in it: see the settings' aim_inside.
             deepened: list[Plan] = []
@@ -397,34 +362,7 @@ class RrtPlanner:
                     )
                 )
             plans = deepened
-        elapsed = time.perf_counter() - t0
-        status: Status
-        if len(plans) >= s.n_plans:
-            status, message = "found", f"found {len(plans)} distinct plans"
-        elif plans:
-            status, message = "partial", f"budget spent: found {len(plans)} of {s.n_plans} distinct plans"
-        else:
-            status, message = "no_plan", "no plan found within the budget"
-        log.debug(
-            "RRT, seed %d: %s after %d expansions in %.2f s (%d nodes in %d trees)",
-            seed,
-            message,
-            search.iterations,
-            elapsed,
-            search.tree_size,
-            search.trees,
-        )
-        return PlanningResult(
-            plans,
-            status,
-            search.tree_size,
-            search.trees,
-            search.iterations,
-            elapsed,
-            time_to_first,
-            message,
-            search.steps,
-        )
+        return planning_result(plans, search, s, seed, t0, time_to_first)
 
     def exact_plan(self, controls: NDArray[np.float64]) -> Plan:
         """The plan of ``controls`` (T, 2) as kept: replayed with full steps (a plan found on the
@@ -538,6 +476,111 @@ def _densify(polygon: NDArray[np.float64], step: float) -> NDArray[np.float64]:
         n = max(1, math.ceil(float(np.hypot(*(b - a))) / step))
         parts.append(a + np.linspace(0.0, 1.0, n, endpoint=False)[:, None] * (b - a))
     return np.vstack(parts)
+
+
+def control_ranges(needle: Any, settings: PlannerSettings, depth: float) -> ControlRanges:
+    """The controls an RRT's plans use (:class:`ControlRanges`) for a ``needle`` (its insertion
+    range and curvature) and a target ``depth`` mm from the entry (its far side): ``control_margin``
+    of each half-range left free, and at most ``settings.max_stages`` stages (default twice the
+    stages of the shortest insertion that reach that depth)."""
+    half = 0.5 * (needle.insertion_max - needle.insertion_min) * (1.0 - settings.control_margin)
+    mid = 0.5 * (needle.insertion_max + needle.insertion_min)
+    insertion_range = (mid - half, mid + half)
+    default_stages = 2 * math.ceil(depth / insertion_range[0])
+    max_stages = settings.max_stages if settings.max_stages is not None else default_stages
+    return ControlRanges(insertion_range, 1.0 - settings.control_margin, max_stages)
+
+
+def search_options(settings: PlannerSettings, ranges: ControlRanges) -> dict[str, Any]:
+    """The core search's keywords (``TreeSearch``, ``TreeSearch3``) for ``settings`` and ``ranges``."""
+    return {
+        "n_controls": settings.n_controls,
+        "goal_bias": settings.goal_bias,
+        "n_candidates": settings.n_candidates,
+        "max_tree_iterations": settings.max_tree_iterations,
+        "insertion_range": ranges.insertion_range,
+        "max_command": ranges.max_command,
+        "max_stages": ranges.max_stages,
+    }
+
+
+def search_plans(
+    search: Any,
+    settings: PlannerSettings,
+    t0: float,
+    exact_plan: Callable[[NDArray[np.float64]], Any],
+    is_distinct: Callable[[NDArray[np.float64], list[Any]], bool],
+) -> tuple[list[Any], float | None]:
+    """Runs a core search (``TreeSearch`` or ``TreeSearch3``) until ``settings.n_plans`` distinct
+    plans, its iterations or its time budget (counted from ``t0``) are spent: each plan found is
+    kept, as ``exact_plan`` makes it from its controls, if ``is_distinct`` from those kept; then a
+    fresh tree. The plans, and the time to the first."""
+    s = settings
+    limit = s.max_iterations if s.max_iterations is not None else 2**63
+    plans: list[Any] = []
+    time_to_first = None
+    bar = progress_bar(s.n_plans, "plans", "plan", s.progress)
+    try:
+        while len(plans) < s.n_plans and search.iterations < limit:
+            budget = math.inf if s.time_budget_s is None else s.time_budget_s
+            left = budget - (time.perf_counter() - t0)
+            if left <= 0:
+                break
+            # In slices: Ctrl-C and the progress bar are served between them.
+            found = search.run(limit, min(left, SEARCH_SLICE_S))
+            if found is None:
+                continue
+            controls, path = found
+            if is_distinct(path, plans):
+                plans.append(exact_plan(controls))
+                # The next plan grows from a fresh tree, so it is not this branch again; a
+                # duplicate leaves the tree to find another way in.
+                search.new_tree()
+                if time_to_first is None:
+                    time_to_first = time.perf_counter() - t0
+                bar.update(1)
+    finally:
+        bar.close()
+    return plans, time_to_first
+
+
+def planning_result(
+    plans: list[Any],
+    search: Any,
+    settings: PlannerSettings,
+    seed: int,
+    t0: float,
+    time_to_first: float | None,
+) -> PlanningResult:
+    """The :class:`PlanningResult` of a search that kept ``plans``."""
+    elapsed = time.perf_counter() - t0
+    status: Status
+    if len(plans) >= settings.n_plans:
+        status, message = "found", f"found {len(plans)} distinct plans"
+    elif plans:
+        status, message = "partial", f"budget spent: found {len(plans)} of {settings.n_plans} distinct plans"
+    else:
+        status, message = "no_plan", "no plan found within the budget"
+    log.debug(
+        "RRT, seed %d: %s after %d expansions in %.2f s (%d nodes in %d trees)",
+        seed,
+        message,
+        search.iterations,
+        elapsed,
+        search.tree_size,
+        search.trees,
+    )
+    return PlanningResult(
+        plans,
+        status,
+        search.tree_size,
+        search.trees,
+        search.iterations,
+        elapsed,
+        time_to_first,
+        message,
+        search.steps,
+    )
 
 
 def plan_candidates(

@@ -579,6 +579,20 @@ class Simulator3:
         rows = None if s is None else np.atleast_2d(np.asarray(s, dtype=float))
         return self._core.rollout(state, c, rows)
 
+    def expand(self, state: State3, controls: Any, s: Any = None) -> list[State3]:
+        """One stage from ``state`` under each control (k, 3), in parallel: k states (a planner's
+        expansion)."""
+        c = float_array("controls", controls, (None, 3))
+        s_ = None if s is None else float_array("s", s, (7,))
+        return self._core.expand(state, c, s_)
+
+    def tree_search(self, seed: int, **options: Any) -> _core.TreeSearch3:
+        """The core's RRT search in 3-D from the initial state (``_core.TreeSearch3``, model §9),
+        seeded by ``seed`` (an integer >= 0), with full steps; ``options`` as for
+        :meth:`Simulator.tree_search` (no band), as
+        :class:`~needle_py.planning.planner3.RrtPlanner3` derives them."""
+        return _core.TreeSearch3(self._core, seed_of(seed), **options)
+
     def condensed_band(self, path: Any, width: float = DEFAULT_BAND_WIDTH) -> _core.Band3 | None:
         """The condensed tissue (model §11, §14) around a nominal shaft ``path`` (k, 3), material
         frame: the compliance between the dofs within reach of a tip that stays within ``width`` mm

@@ -6,7 +6,7 @@
 //! ```text
 //! mesh, tet, fem → fem3 → tissue, kernel, loads → solver (the TissueSolver trait) → sim → condensed, growing
 //!   → linearize, montecarlo, planner
-//! tet, fem3, surface, needle3 → tissue3 → kernel3, loads3 → solver → state3 → sim3
+//! tet, fem3, surface, needle3 → tissue3 → kernel3, loads3 → solver → state3 → sim3 → planner3
 //! ```
 //!
 //! `mesh`, `fem` (the triangulation, and the elasticity operator of any P1 mesh: plane strain for
@@ -21,7 +21,8 @@
 //! The 3-D simulator (model §14) has its own tissue, kernel, loads, state and step (`tissue3`,
 //! `kernel3`, `loads3`, `state3`, `sim3`), the tip in SO(3) (`needle3`) and closed material
 //! surfaces for its obstacles and target (`surface`, parry3d); it shares the elasticity operator,
-//! the load vector and the [`TissueSolver`] seam with the 2-D one.
+//! the load vector and the [`TissueSolver`] seam with the 2-D one, and the planner's search
+//! (`planner3`: the 3-D simulator as a `planner::SearchSpace`).
 
 pub mod collision;
 pub mod condensed;
@@ -43,6 +44,7 @@ pub mod observation;
 pub mod params;
 pub mod perturbation;
 pub mod planner;
+pub mod planner3;
 pub mod scene;
 pub mod sim;
 pub mod sim3;

@@ -10,6 +10,10 @@
 //! extending while the sample stays reachable and gets closer ("connect"). A child that meets the
 //! success rule ends the search with its plan. Equal seeds give equal trees at any thread count
 //! (expansions are deterministic, and a growing band grows only between them).
+//!
+//! The search is written once, over a [`SearchSpace`]: what a dimension's simulator samples, how
+//! its tip reaches a sample and how a node is expanded. [`PlanarSpace`] is the 2-D simulator's
+//! ([`TreeSearch`]); `planner3::VolumeSpace` the 3-D one's.
 
 use crate::collision::{Polygon, Target};
 use crate::error::{invalid, Result};
@@ -109,53 +113,235 @@ impl SearchSettings {
     }
 }
 
+/// What the search needs of a simulator: its states, controls and tip positions, how a tip
+/// reaches a sample, what it samples, and how a node is expanded. Random draws come from the
+/// search's own stream, in the order the search asks for them.
+pub trait SearchSpace: std::fmt::Debug {
+    type State: Clone + std::fmt::Debug;
+    type Control: Copy + std::fmt::Debug;
+    type Point: Copy + std::fmt::Debug;
+    /// A state made ready for expansions (on a growing band), kept by its node.
+    type Prepared: std::fmt::Debug;
+
+    fn root(&self) -> Self::State;
+    fn tip(&self, y: &Self::State) -> Self::Point;
+    fn stage(&self, y: &Self::State) -> usize;
+    /// |a − b|².
+    fn squared_distance(&self, a: Self::Point, b: Self::Point) -> f64;
+    /// |a − b|.
+    fn distance(&self, a: Self::Point, b: Self::Point) -> f64;
+    /// The tip's distance to `sample` and the curvature of the arc that leaves it tangentially
+    /// through `sample` (its magnitude is compared with the limit; infinite behind the tip).
+    fn reachability(&self, y: &Self::State, sample: Self::Point) -> (f64, f64);
+    /// κ_max, 1/mm.
+    fn max_curvature(&self) -> f64;
+    /// Uniform in the tissue.
+    fn sample_tissue(&self, rng: &mut ChaCha8Rng) -> Self::Point;
+    /// Uniform in the target.
+    fn sample_target(&self, rng: &mut ChaCha8Rng) -> Self::Point;
+    /// A control uniform within the plans' ranges.
+    fn random_control(&self, settings: &SearchSettings, rng: &mut ChaCha8Rng) -> Self::Control;
+    /// The control that steers from `y` along the arc of `reach` towards `sample`, within the
+    /// plans' ranges.
+    fn steering_control(
+        &self,
+        settings: &SearchSettings,
+        y: &Self::State,
+        reach: Reach,
+        sample: Self::Point,
+    ) -> Self::Control;
+    /// Whether expansions can be prepared ([`prepare`](Self::prepare) may return Some).
+    fn prepares(&self) -> bool;
+    /// `y` made ready for expansions, or None where that cannot be done (full steps then).
+    fn prepare(&self, y: &Self::State) -> Result<Option<Self::Prepared>>;
+    /// The children of `y` under `controls`, from its preparation when it has one.
+    fn expand(
+        &self,
+        y: &Self::State,
+        prepared: Option<&Self::Prepared>,
+        controls: &[Self::Control],
+    ) -> Result<Vec<Self::State>>;
+    /// Collided or out of the tissue: not a node.
+    fn blocked(&self, y: &Self::State) -> bool;
+    /// Meets the success rule.
+    fn success(&self, y: &Self::State) -> bool;
+}
+
+/// The 2-D simulator as a search space, expanding on its growing band when it has one.
+#[derive(Debug)]
+pub struct PlanarSpace {
+    sim: Arc<Simulator>,
+    band: Option<Arc<GrowingBand>>,
+    nominal: Parameters,
+    tissue: Polygon,
+    bbox: [Vec2; 2],
+    /// The target polygon's box, sampled from by rejection (unused for a disc).
+    target_box: [Vec2; 2],
+}
+
+impl PlanarSpace {
+    pub fn new(sim: Arc<Simulator>, band: Option<Arc<GrowingBand>>) -> Result<Self> {
+        if let Some(b) = &band {
+            b.check_simulator(&sim)?;
+        }
+        let tissue = sim.config().tissue.clone();
+        let target_box = match &sim.config().target {
+            Target::Disc { .. } => [[0.0; 2]; 2],
+            Target::Polygon(poly) => bounding_box(&poly.vertices()),
+        };
+        Ok(Self {
+            nominal: sim.config().nominal,
+            bbox: bounding_box(&tissue),
+            tissue: Polygon::new(&tissue),
+            target_box,
+            sim,
+            band,
+        })
+    }
+}
+
+impl SearchSpace for PlanarSpace {
+    type State = State;
+    type Control = [f64; 2];
+    type Point = Vec2;
+    type Prepared = Prepared;
+
+    fn root(&self) -> State {
+        self.sim.initial_state()
+    }
+
+    fn tip(&self, y: &State) -> Vec2 {
+        y.tip().pos
+    }
+
+    fn stage(&self, y: &State) -> usize {
+        y.stage
+    }
+
+    fn squared_distance(&self, p: Vec2, q: Vec2) -> f64 {
+        (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)
+    }
+
+    fn distance(&self, p: Vec2, q: Vec2) -> f64 {
+        (p[0] - q[0]).hypot(p[1] - q[1])
+    }
+
+    fn reachability(&self, y: &State, sample: Vec2) -> (f64, f64) {
+        reachability(y.tip().pos, y.heading, sample)
+    }
+
+    fn max_curvature(&self) -> f64 {
+        self.sim.config().needle.max_curvature
+    }
+
+    /// Rejection from the tissue's bounding box.
+    fn sample_tissue(&self, rng: &mut ChaCha8Rng) -> Vec2 {
+        let [lo, hi] = self.bbox;
+        loop {
+            let p = [rng.random_range(lo[0]..=hi[0]), rng.random_range(lo[1]..=hi[1])];
+            if self.tissue.contains(p) {
+                return p;
+            }
+        }
+    }
+
+    fn sample_target(&self, rng: &mut ChaCha8Rng) -> Vec2 {
+        match &self.sim.config().target {
+            Target::Disc { center, radius } => {
+                let r = radius * rng.random::<f64>().sqrt();
+                let a = rng.random_range(0.0..2.0 * PI);
+                [center[0] + r * a.cos(), center[1] + r * a.sin()]
+            }
+            Target::Polygon(poly) => {
+                let [lo, hi] = self.target_box;
+                loop {
+                    let p = [rng.random_range(lo[0]..=hi[0]), rng.random_range(lo[1]..=hi[1])];
+                    if poly.contains(p) {
+                        return p;
+                    }
+                }
+            }
+        }
+    }
+
+    fn random_control(&self, settings: &SearchSettings, rng: &mut ChaCha8Rng) -> [f64; 2] {
+        let ([lo, hi], m) = (settings.insertion_range, settings.max_command);
+        [rng.random_range(lo..=hi), rng.random_range(-m..=m)]
+    }
+
+    fn steering_control(&self, settings: &SearchSettings, _: &State, reach: Reach, _: Vec2) -> [f64; 2] {
+        let ([lo, hi], m) = (settings.insertion_range, settings.max_command);
+        // sin α, α the bearing off the heading; the arc is taken as d·sin α / sin(sin α), which
+        // is d·α/sin α to O(α⁴) (kept: the 2-D planner's plans depend on it).
+        let half_turn = 0.5 * reach.curvature * reach.distance;
+        let arc = if half_turn.abs() < 1e-9 {
+            reach.distance
+        } else {
+            reach.distance * half_turn / half_turn.sin()
+        };
+        let command = reach.curvature / self.max_curvature();
+        [arc.clamp(lo, hi), command.clamp(-m, m)]
+    }
+
+    fn prepares(&self) -> bool {
+        self.band.is_some()
+    }
+
+    fn prepare(&self, y: &State) -> Result<Option<Prepared>> {
+        match &self.band {
+            Some(band) => band.prepare(&self.sim, y),
+            None => Ok(None),
+        }
+    }
+
+    fn expand(&self, y: &State, prepared: Option<&Prepared>, controls: &[[f64; 2]]) -> Result<Vec<State>> {
+        let children = match (prepared, &self.band) {
+            (Some(prepared), Some(band)) => {
+                band.expand_prepared(&self.sim, prepared, controls, &self.nominal)?
+            }
+            // Full steps: without a band, or from the rebuilt field where the band cannot cover.
+            _ => {
+                let y = self.sim.exact_state(y)?;
+                self.sim.expand_states(&y, controls, &self.nominal)?
+            }
+        };
+        Ok(children.into_iter().map(|(y, _)| y).collect())
+    }
+
+    fn blocked(&self, y: &State) -> bool {
+        y.collided || y.exited
+    }
+
+    fn success(&self, y: &State) -> bool {
+        self.sim.outcome(y).success()
+    }
+}
+
 /// A tree node: a state, the control that made it from its parent, and that parent.
 #[derive(Debug)]
-struct Node {
-    state: State,
-    control: [f64; 2],
+struct Node<S: SearchSpace> {
+    state: S::State,
+    /// None at the root.
+    control: Option<S::Control>,
     /// None at the root.
     parent: Option<usize>,
     /// The state made ready for expansions on the growing band, once it has been expanded there: a
     /// node is often expanded again (towards other samples), and the band only grows, so the
     /// same preparation serves every time.
-    prepared: Option<Arc<Prepared>>,
+    prepared: Option<Arc<S::Prepared>>,
 }
 
 /// The node to extend towards a sample: its index, its tip's distance to the sample and the
-/// curvature of the arc through it ([`reachability`]).
+/// curvature of the arc through it ([`SearchSpace::reachability`]).
 #[derive(Debug, Clone, Copy)]
-struct Reach {
-    node: usize,
-    distance: f64,
-    curvature: f64,
+pub struct Reach {
+    pub node: usize,
+    pub distance: f64,
+    pub curvature: f64,
 }
 
-/// One planning run's search, resumable: [`run`](Self::run) returns at a plan or at its budget and
-/// continues from there when called again.
-#[derive(Debug)]
-pub struct TreeSearch {
-    sim: Arc<Simulator>,
-    band: Option<Arc<GrowingBand>>,
-    settings: SearchSettings,
-    nominal: Parameters,
-    rng: ChaCha8Rng,
-    root: State,
-    tissue: Polygon,
-    bbox: [Vec2; 2],
-    /// The target polygon's box, sampled from by rejection (unused for a disc).
-    target_box: [Vec2; 2],
-    tree: Vec<Node>,
-    tree_iterations: u64,
-    iterations: u64,
-    trees: u64,
-    /// Simulator steps taken (children of every expansion).
-    steps: u64,
-    /// Nodes of the trees already abandoned.
-    old_nodes: u64,
-    /// Scratch for the nearest-candidate query: (squared distance, node).
-    scratch: Vec<(f64, usize)>,
-}
+/// The 2-D planner's search.
+pub type TreeSearch = Search<PlanarSpace>;
 
 impl TreeSearch {
     /// A search from `sim`'s initial state, expanding on `band` (a growing condensed band of `sim`)
@@ -167,24 +353,39 @@ impl TreeSearch {
         seed: u64,
     ) -> Result<Self> {
         settings.validate()?;
-        if let Some(b) = &band {
-            b.check_simulator(&sim)?;
-        }
-        let tissue = sim.config().tissue.clone();
-        let target_box = match &sim.config().target {
-            Target::Disc { .. } => [[0.0; 2]; 2],
-            Target::Polygon(poly) => bounding_box(&poly.vertices()),
-        };
+        Search::in_space(PlanarSpace::new(sim, band)?, settings, seed)
+    }
+}
+
+/// One planning run's search, resumable: [`run`](Self::run) returns at a plan or at its budget and
+/// continues from there when called again.
+#[derive(Debug)]
+pub struct Search<S: SearchSpace> {
+    space: S,
+    settings: SearchSettings,
+    rng: ChaCha8Rng,
+    root: S::State,
+    tree: Vec<Node<S>>,
+    tree_iterations: u64,
+    iterations: u64,
+    trees: u64,
+    /// Simulator steps taken (children of every expansion).
+    steps: u64,
+    /// Nodes of the trees already abandoned.
+    old_nodes: u64,
+    /// Scratch for the nearest-candidate query: (squared distance, node).
+    scratch: Vec<(f64, usize)>,
+}
+
+impl<S: SearchSpace> Search<S> {
+    /// A search in `space` from its root, seeded by `seed`.
+    pub fn in_space(space: S, settings: SearchSettings, seed: u64) -> Result<Self> {
+        settings.validate()?;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(PLANNER_STREAM);
         Ok(Self {
-            nominal: sim.config().nominal,
-            root: sim.initial_state(),
-            bbox: bounding_box(&tissue),
-            tissue: Polygon::new(&tissue),
-            target_box,
-            sim,
-            band,
+            root: space.root(),
+            space,
             settings,
             rng,
             tree: Vec::new(),
@@ -195,6 +396,10 @@ impl TreeSearch {
             old_nodes: 0,
             scratch: Vec::new(),
         })
+    }
+
+    pub fn space(&self) -> &S {
+        &self.space
     }
 
     /// Iterations attempted so far.
@@ -217,10 +422,14 @@ impl TreeSearch {
         self.old_nodes + self.tree.len() as u64
     }
 
-    /// Iterates until a child meets the success rule (its plan's controls, (T, 2), returned; the
-    /// tree goes on growing from there unless [`new_tree`](Self::new_tree) is called), until
-    /// `max_iterations` iterations in all, or until `deadline` (None).
-    pub fn run(&mut self, max_iterations: u64, deadline: Instant) -> Result<Option<FoundPlan>> {
+    /// Iterates until a child meets the success rule (its plan returned; the tree goes on growing
+    /// from there unless [`new_tree`](Self::new_tree) is called), until `max_iterations`
+    /// iterations in all, or until `deadline`.
+    pub fn run(
+        &mut self,
+        max_iterations: u64,
+        deadline: Instant,
+    ) -> Result<Option<FoundPlan<S::Control, S::Point>>> {
         while self.iterations < max_iterations && Instant::now() < deadline {
             if self.tree.is_empty() || self.tree_iterations >= self.settings.max_tree_iterations {
                 self.old_nodes += self.tree.len() as u64;
@@ -228,7 +437,7 @@ impl TreeSearch {
                 self.tree.clear();
                 self.tree.push(Node {
                     state: self.root.clone(),
-                    control: [0.0; 2],
+                    control: None,
                     parent: None,
                     prepared: None,
                 });
@@ -254,43 +463,12 @@ impl TreeSearch {
     }
 
     /// A tip position: with probability `goal_bias` uniform in the target, else uniform in the
-    /// tissue (rejection from the bounding box); and whether it was drawn from the target.
-    fn sample_tip(&mut self) -> (Vec2, bool) {
+    /// tissue; and whether it was drawn from the target.
+    fn sample_tip(&mut self) -> (S::Point, bool) {
         if self.rng.random::<f64>() < self.settings.goal_bias {
-            return (self.sample_target(), true);
+            return (self.space.sample_target(&mut self.rng), true);
         }
-        let [lo, hi] = self.bbox;
-        loop {
-            let p = [
-                self.rng.random_range(lo[0]..=hi[0]),
-                self.rng.random_range(lo[1]..=hi[1]),
-            ];
-            if self.tissue.contains(p) {
-                return (p, false);
-            }
-        }
-    }
-
-    fn sample_target(&mut self) -> Vec2 {
-        match &self.sim.config().target {
-            Target::Disc { center, radius } => {
-                let r = radius * self.rng.random::<f64>().sqrt();
-                let a = self.rng.random_range(0.0..2.0 * PI);
-                [center[0] + r * a.cos(), center[1] + r * a.sin()]
-            }
-            Target::Polygon(poly) => {
-                let [lo, hi] = self.target_box;
-                loop {
-                    let p = [
-                        self.rng.random_range(lo[0]..=hi[0]),
-                        self.rng.random_range(lo[1]..=hi[1]),
-                    ];
-                    if poly.contains(p) {
-                        return p;
-                    }
-                }
-            }
-        }
+        (self.space.sample_tissue(&mut self.rng), false)
     }
 
     /// Among the `n_candidates` nodes nearest to `sample` and the tree's frontier (its newest
@@ -298,16 +476,19 @@ impl TreeSearch {
     /// reaches it with curvature within the plans' limit. The frontier keeps the growth going
     /// where it just went: without it, dead ends near the target (a branch against an obstacle)
     /// stay the nearest nodes and the tree stalls (measured: 2-4x the iterations per plan).
-    fn nearest_reachable(&mut self, sample: Vec2) -> Option<Reach> {
+    fn nearest_reachable(&mut self, sample: S::Point) -> Option<Reach> {
         let limit = self.curvature_limit();
         let n = self.tree.len();
         // The frontier: the newest quarter of the tree (at least 32 nodes), always candidates.
         let newest = n.saturating_sub((n / 4).max(32));
         self.scratch.clear();
-        self.scratch.extend(self.tree.iter().enumerate().map(|(i, node)| {
-            let p = node.state.tip().pos;
-            ((p[0] - sample[0]).powi(2) + (p[1] - sample[1]).powi(2), i)
-        }));
+        let space = &self.space;
+        self.scratch.extend(
+            self.tree
+                .iter()
+                .enumerate()
+                .map(|(i, node)| (space.squared_distance(space.tip(&node.state), sample), i)),
+        );
         let by_distance = |a: &(f64, usize), b: &(f64, usize)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
         let older = &mut self.scratch[..newest];
         let k = self.settings.n_candidates.min(older.len());
@@ -319,8 +500,8 @@ impl TreeSearch {
         candidates.sort_unstable_by(by_distance);
         candidates.iter().find_map(|&(_, i)| {
             let y = &self.tree[i].state;
-            let (distance, curvature) = reachability(y.tip().pos, y.heading, sample);
-            (curvature.abs() <= limit && y.stage < self.settings.max_stages).then_some(Reach {
+            let (distance, curvature) = space.reachability(y, sample);
+            (curvature.abs() <= limit && space.stage(y) < self.settings.max_stages).then_some(Reach {
                 node: i,
                 distance,
                 curvature,
@@ -329,69 +510,53 @@ impl TreeSearch {
     }
 
     fn curvature_limit(&self) -> f64 {
-        self.settings.max_command * self.sim.config().needle.max_curvature
+        self.settings.max_command * self.space.max_curvature()
     }
 
     /// `n_controls` controls within the plans' ranges: first the one that steers along the arc of
-    /// `reach` (its length clipped to the insertion range), then random ones.
-    fn sample_controls(&mut self, reach: Reach) -> Vec<[f64; 2]> {
-        let ([lo, hi], m) = (self.settings.insertion_range, self.settings.max_command);
-        let mut controls: Vec<[f64; 2]> = (0..self.settings.n_controls)
-            .map(|_| [self.rng.random_range(lo..=hi), self.rng.random_range(-m..=m)])
+    /// `reach`, then random ones (drawn for all `n_controls`, the first then replaced).
+    fn sample_controls(&mut self, reach: Reach, sample: S::Point) -> Vec<S::Control> {
+        let mut controls: Vec<S::Control> = (0..self.settings.n_controls)
+            .map(|_| self.space.random_control(&self.settings, &mut self.rng))
             .collect();
-        let half_turn = 0.5 * reach.curvature * reach.distance; // = α, the bearing off the heading
-        let arc = if half_turn.abs() < 1e-9 {
-            reach.distance
-        } else {
-            reach.distance * half_turn / half_turn.sin()
-        };
-        let command = reach.curvature / self.sim.config().needle.max_curvature;
-        controls[0] = [arc.clamp(lo, hi), command.clamp(-m, m)];
+        controls[0] =
+            self.space
+                .steering_control(&self.settings, &self.tree[reach.node].state, reach, sample);
         controls
     }
 
     /// Steps node `reach.node` by [`sample_controls`](Self::sample_controls) in one batched
     /// expansion; the collision-free child whose tip is nearest `sample` (not added), or None.
-    fn extend(&mut self, reach: Reach, sample: Vec2) -> Result<Option<Node>> {
-        let controls = self.sample_controls(reach);
-        let children = match self.prepared(reach.node)? {
-            Some(prepared) => self
-                .band
-                .as_ref()
-                .expect("prepared on the band")
-                .expand_prepared(&self.sim, &prepared, &controls, &self.nominal)?,
-            // Full steps: without a band, or from the rebuilt field where the band cannot cover.
-            None => {
-                let y = self.sim.exact_state(&self.tree[reach.node].state)?;
-                self.sim.expand_states(&y, &controls, &self.nominal)?
-            }
-        };
+    fn extend(&mut self, reach: Reach, sample: S::Point) -> Result<Option<Node<S>>> {
+        let controls = self.sample_controls(reach, sample);
+        let prepared = self.prepared(reach.node)?;
+        let children = self
+            .space
+            .expand(&self.tree[reach.node].state, prepared.as_deref(), &controls)?;
         self.steps += controls.len() as u64;
-        let gap = |y: &State| {
-            let p = y.tip().pos;
-            (p[0] - sample[0]).hypot(p[1] - sample[1])
-        };
+        let space = &self.space;
+        let gap = |y: &S::State| space.distance(space.tip(y), sample);
         let best = children
             .into_iter()
-            .map(|(y, _)| y)
             .zip(controls)
-            .filter(|(y, _)| !(y.collided || y.exited))
+            .filter(|(y, _)| !space.blocked(y))
             .min_by(|a, b| gap(&a.0).total_cmp(&gap(&b.0)));
         Ok(best.map(|(state, control)| Node {
             state,
-            control,
+            control: Some(control),
             parent: Some(reach.node),
             prepared: None,
         }))
     }
 
-    /// Node `i` made ready for an expansion on the band (kept for the next time); None without a
-    /// band or where it cannot cover the node (tried again next time: other nodes may have
-    /// grown the band meanwhile).
-    fn prepared(&mut self, i: usize) -> Result<Option<Arc<Prepared>>> {
-        let Some(band) = &self.band else { return Ok(None) };
+    /// Node `i` made ready for an expansion (kept for the next time); None where the space
+    /// cannot prepare it (tried again next time: other nodes may have grown the band meanwhile).
+    fn prepared(&mut self, i: usize) -> Result<Option<Arc<S::Prepared>>> {
+        if !self.space.prepares() {
+            return Ok(None);
+        }
         if self.tree[i].prepared.is_none() {
-            self.tree[i].prepared = band.prepare(&self.sim, &self.tree[i].state)?.map(Arc::new);
+            self.tree[i].prepared = self.space.prepare(&self.tree[i].state)?.map(Arc::new);
         }
         Ok(self.tree[i].prepared.clone())
     }
@@ -399,21 +564,26 @@ impl TreeSearch {
     /// Extends towards a tissue sample once; towards a target sample keeps extending while it stays
     /// reachable and gets closer, so that a branch that gets close also gets in. A child that
     /// succeeds (not added) ends it with its plan.
-    fn connect(&mut self, mut reach: Reach, sample: Vec2, in_target: bool) -> Result<Option<FoundPlan>> {
+    fn connect(
+        &mut self,
+        mut reach: Reach,
+        sample: S::Point,
+        in_target: bool,
+    ) -> Result<Option<FoundPlan<S::Control, S::Point>>> {
         let limit = self.curvature_limit();
         for _ in 0..if in_target { self.settings.max_stages } else { 1 } {
             let Some(node) = self.extend(reach, sample)? else {
                 return Ok(None);
             };
-            if self.sim.outcome(&node.state).success() {
+            if self.space.success(&node.state) {
                 return Ok(Some(self.plan_to(&node)));
             }
-            let (stage, tip, heading) = (node.state.stage, node.state.tip().pos, node.state.heading);
+            let stage = self.space.stage(&node.state);
+            let (distance, curvature) = self.space.reachability(&node.state, sample);
             self.tree.push(node);
             if stage >= self.settings.max_stages {
                 return Ok(None);
             }
-            let (distance, curvature) = reachability(tip, heading, sample);
             if curvature.is_nan() || curvature.abs() > limit || distance >= reach.distance {
                 return Ok(None);
             }
@@ -427,15 +597,15 @@ impl TreeSearch {
     }
 
     /// The plan from the root to `node`.
-    fn plan_to(&self, node: &Node) -> FoundPlan {
-        let (mut controls, mut path) = (vec![node.control], vec![node.state.tip().pos]);
+    fn plan_to(&self, node: &Node<S>) -> FoundPlan<S::Control, S::Point> {
+        let mut controls = Vec::new();
+        let mut path = vec![self.space.tip(&node.state)];
+        controls.extend(node.control);
         let mut at = node.parent;
         while let Some(i) = at {
             let n = &self.tree[i];
-            path.push(n.state.tip().pos);
-            if n.parent.is_some() {
-                controls.push(n.control);
-            }
+            path.push(self.space.tip(&n.state));
+            controls.extend(n.control);
             at = n.parent;
         }
         controls.reverse();
@@ -446,9 +616,9 @@ impl TreeSearch {
 
 /// A plan the search found: its controls (T) and its nominal tip path (T+1), tissue frame.
 #[derive(Debug, Clone, PartialEq)]
-pub struct FoundPlan {
-    pub controls: Vec<[f64; 2]>,
-    pub path: Vec<Vec2>,
+pub struct FoundPlan<C = [f64; 2], P = Vec2> {
+    pub controls: Vec<C>,
+    pub path: Vec<P>,
 }
 
 #[cfg(test)]

@@ -580,6 +580,19 @@ impl Simulator3 {
         Ok((states, infos))
     }
 
+    /// The children of `y` under each control (a planner's expansion), stepped in parallel with
+    /// full solves (each sequential, so the children do not depend on the thread count).
+    pub fn expand_states(
+        &self,
+        y: &State3,
+        controls: &[[f64; 3]],
+        s: &Parameters3,
+    ) -> Result<Vec<(State3, StepInfo3)>> {
+        use rayon::prelude::*;
+        self.check_state(y)?;
+        controls.par_iter().map(|&u| self.step(y, u, s)).collect()
+    }
+
     /// Static displacements (3n) under nodal forces (3n, N) with the cached factorisation: one
     /// pre-factored sparse solve, the floor a step is measured against.
     pub fn static_displacements(&self, forces: &[f64], s: &Parameters3) -> Result<Vec<f64>> {
@@ -653,14 +666,14 @@ fn check_step_finite(y: &State3) -> Result<()> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::needle3::{frame_from, v3};
     use crate::params::Parameters;
     use crate::tissue3::tests::block;
     use nalgebra::Vector3;
 
-    fn nominal() -> Parameters3 {
+    pub(crate) fn nominal() -> Parameters3 {
         Parameters3 {
             common: Parameters {
                 youngs_modulus: 0.05,
@@ -676,6 +689,11 @@ mod tests {
 
     /// A 60 × 40 × 40 mm block entered at the middle of its x = 0 face along +x.
     fn simulator(rigid: bool, h: f64) -> Simulator3 {
+        simulator_with(rigid, h, vec![])
+    }
+
+    /// [`simulator`] with obstacles.
+    pub(crate) fn simulator_with(rigid: bool, h: f64, obstacles: Vec<Surface>) -> Simulator3 {
         let mesh = block([60.0, 40.0, 40.0], h);
         // Held on its far face x = 60.
         let fixed: Vec<usize> = mesh
@@ -695,7 +713,7 @@ mod tests {
                 kernel_radius: 3.0,
             },
             nominal: nominal(),
-            obstacles: vec![],
+            obstacles,
             target: Target3::Sphere {
                 center: [45.0, 20.0, 20.0],
                 radius: 4.0,

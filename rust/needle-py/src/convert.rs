@@ -256,7 +256,12 @@ pub(crate) fn parameter_rows_of<P>(
 }
 
 pub(crate) fn points_to_py<'py>(py: Python<'py>, p: &[Vec2]) -> Bound<'py, PyArray2<f64>> {
-    Array2::from_shape_fn((p.len(), 2), |(i, j)| p[i][j]).into_pyarray(py)
+    rows_to_py(py, p)
+}
+
+/// Rows of N as (k, N).
+pub(crate) fn rows_to_py<'py, const N: usize>(py: Python<'py>, p: &[[f64; N]]) -> Bound<'py, PyArray2<f64>> {
+    Array2::from_shape_fn((p.len(), N), |(i, j)| p[i][j]).into_pyarray(py)
 }
 
 /// A flat interleaved field (x0, y0, x1, …) as (n, 2).

@@ -52,6 +52,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<condensed::Band3>()?;
     m.add_class::<condensed::PlannerBand>()?;
     m.add_class::<planner::TreeSearch>()?;
+    m.add_class::<planner::TreeSearch3>()?;
     m.add_function(wrap_pyfunction!(planner::reachability, m)?)?;
     m.add("PARAMETER_NAMES", PARAMETER_NAMES.to_vec())?;
     m.add(

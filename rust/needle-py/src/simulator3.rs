@@ -163,6 +163,10 @@ pub(crate) struct Simulator3 {
 }
 
 impl Simulator3 {
+    pub(crate) fn core(&self) -> &Arc<needle_core::sim3::Simulator3> {
+        &self.inner
+    }
+
     fn params(&self, s: Option<PyReadonlyArray1<'_, f64>>) -> PyResult<Parameters3> {
         match s {
             None => Ok(self.inner.config().nominal),
@@ -287,6 +291,32 @@ impl Simulator3 {
         let y0 = &state.inner.state;
         let (y, info) = py.detach(|| sim.step(y0, u, &s)).map_err(to_py)?;
         Ok(sim.snapshot(y, Some(info)).into())
+    }
+
+    /// One step from `state` for each of k candidate controls (k, 3), in parallel; k states.
+    #[pyo3(signature = (state, controls, s=None))]
+    fn expand(
+        &self,
+        py: Python<'_>,
+        state: &State3,
+        controls: PyReadonlyArray2<'_, f64>,
+        s: Option<PyReadonlyArray1<'_, f64>>,
+    ) -> PyResult<Vec<State3>> {
+        let s = self.params(s)?;
+        let controls = rows_of::<3>("controls", &controls)?;
+        self.checked(state)?;
+        let sim = &self.inner;
+        let y = &state.inner.state;
+        let snaps = py
+            .detach(|| -> needle_core::Result<Vec<Snapshot3>> {
+                Ok(sim
+                    .expand_states(y, &controls, &s)?
+                    .into_iter()
+                    .map(|(y, i)| sim.snapshot(y, Some(i)))
+                    .collect())
+            })
+            .map_err(to_py)?;
+        Ok(snaps.into_iter().map(State3::from).collect())
     }
 
     /// Runs controls (T, 3) with parameters (1, 7) for all stages or (T, 7) per stage; returns

@@ -1,0 +1,184 @@
+"""The RRT planner in 3-D (model §9 with the tip of model §14): candidate plans through a
+tetrahedral tissue, with the core's search (``_core.TreeSearch3``).
+
+The search is the 2-D one's, written once in the core over the dimension: goal-biased tip samples
+in the tissue or the target, the nearest node that reaches a sample inside the curvature-bounded
+cone (the arc leaving the tip tangentially through the sample bends at most ``max_command`` κ_max),
+a batch of controls (δ, c1, c2) — the one along that arc, the rest uniform in δ and on the disc
+``|c| <= max_command`` — and the collision-free child nearest the sample. Expansions take full
+steps (the 3-D growing band is not built yet: in deforming tissue every child costs one sparse
+solve); a plan is kept, replayed with full steps (the same states, bit for bit), if its tip path is
+at least ``min_path_distance`` from those kept. Aiming inside the target is not built in 3-D.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .._core import State3, TreeSearch3
+from .._util.arrays import float_array, seed_of
+from .._util.sealed import sealed, unsealed
+from ..tissue.scene3 import Scene3
+from ..tissue.simulator import Simulator3
+from .planner import (
+    ControlRanges,
+    PlannerSettings,
+    PlanningResult,
+    control_ranges,
+    path_distance,
+    planning_result,
+    search_options,
+    search_plans,
+)
+
+
+@dataclass(frozen=True)
+class Plan3:
+    """A nominal 3-D plan: controls and the states they produce from the initial state.
+
+    Attributes
+    ----------
+    controls : (T, 3)
+        (δ mm, c1, c2) per stage, ``c1² + c2² <= 1``.
+    states : list of T+1 State3
+        The full simulator states.
+    rigid : bool
+        Planned with deformation switched off.
+    """
+
+    controls: NDArray[np.float64]
+    states: list[State3] = field(repr=False)
+    rigid: bool = False
+
+    @classmethod
+    def from_controls(cls, sim: Simulator3, controls: Any) -> Plan3:
+        """The plan of running ``controls`` (T, 3) from the initial state of ``sim``."""
+        c = float_array("controls", controls, (None, 3))
+        return cls(c, sim.rollout(sim.initial_state(), c), sim.rigid)
+
+    def __reduce__(self) -> tuple[Any, tuple[bytes, str]]:
+        """Pickled sealed, as :class:`~needle_py.planning.planner.Plan`."""
+        return restored_plan3, sealed((self.controls, list(self.states), self.rigid))
+
+    @property
+    def n_stages(self) -> int:
+        return len(self.controls)
+
+    @property
+    def path(self) -> NDArray[np.float64]:
+        """Tip positions in the tissue frame, (T+1, 3)."""
+        return np.array([s.tip_material for s in self.states])
+
+    @property
+    def frames(self) -> NDArray[np.float64]:
+        """Tip frames in the tissue frame, (T+1, 3, 3), columns e1 (bevel), e2, the tangent."""
+        return np.array([s.frame for s in self.states])
+
+    @property
+    def length(self) -> float:
+        """Total inserted length, mm."""
+        return float(self.states[-1].inserted_length)
+
+
+def restored_plan3(data: bytes, digest: str) -> Plan3:
+    """A pickled :class:`Plan3`, its checksum and shapes checked."""
+    controls, states, rigid = unsealed("plan", data, digest)
+    controls = float_array("plan.controls", controls, (None, 3))
+    T = len(controls)
+    if not isinstance(states, list) or len(states) != T + 1 or not all(isinstance(s, State3) for s in states):
+        raise ValueError(f"plan.states: expected {T + 1} 3-D states for {T} controls")
+    if [s.stage for s in states] != list(range(T + 1)):
+        raise ValueError("plan.states: not the states of stages 0 … T in order")
+    return Plan3(controls, states, bool(rigid))
+
+
+class RrtPlanner3:
+    """The reachability-guided RRT through the 3-D simulator (see the module).
+
+    Parameters
+    ----------
+    sim : Simulator3
+        The forward model; plans are rigid iff ``sim.rigid``.
+    settings : PlannerSettings
+        As in 2-D; ``max_command`` bounds ``|c|`` on the disc. ``solver`` and ``band_bytes`` have
+        no effect yet (full steps), and ``aim_inside`` must be False.
+
+    Attributes
+    ----------
+    ranges : ControlRanges
+        The insertion range, largest ``|c|`` and most stages of the plans.
+    """
+
+    def __init__(self, sim: Simulator3, settings: PlannerSettings) -> None:
+        if not isinstance(sim, Simulator3):
+            raise ValueError(f"sim: expected a Simulator3, got {type(sim).__name__}")
+        if not isinstance(settings, PlannerSettings):
+            raise ValueError(f"settings: expected PlannerSettings, got {type(settings).__name__}")
+        if settings.aim_inside:
+            raise ValueError("aim_inside: not built in 3-D yet; set PlannerSettings(aim_inside=False)")
+        self.sim = sim
+        self.settings = settings
+        depth = float(np.linalg.norm(sim.target_center - sim.entry)) + sim.target_radius
+        self.ranges: ControlRanges = control_ranges(sim.scene.needle, settings, depth)
+
+    def search(self, seed: int) -> TreeSearch3:
+        """The core's search for these settings, from the initial state, seeded by ``seed``."""
+        return self.sim.tree_search(seed, **search_options(self.settings, self.ranges))
+
+    def solve(self, seed: int) -> PlanningResult:
+        """Plan up to ``settings.n_plans`` distinct plans (a :class:`PlanningResult` of
+        :class:`Plan3`); equal seeds give equal plans whenever the run ends on the plan count or on
+        ``max_iterations``."""
+        t0 = time.perf_counter()
+        seed = seed_of(seed)
+        self._check_entry()
+        search = self.search(seed)
+        plans, time_to_first = search_plans(search, self.settings, t0, self.exact_plan, self.is_distinct)
+        return planning_result(plans, search, self.settings, seed, t0, time_to_first)
+
+    def exact_plan(self, controls: NDArray[np.float64]) -> Plan3:
+        return Plan3.from_controls(self.sim, controls)
+
+    def is_distinct(self, path: NDArray[np.float64], plans: list[Plan3]) -> bool:
+        """Whether the tip path ``path`` (k, 3) is at least ``min_path_distance`` from every one of
+        ``plans``'."""
+        return all(path_distance(path, q.path) >= self.settings.min_path_distance for q in plans)
+
+    def _check_entry(self) -> None:
+        """A scene whose entry admits no first stage (every control of a grid over the insertion
+        range and the disc collides or leaves the tissue), refused before the budget is spent."""
+        needle = self.sim.scene.needle
+        angle = np.linspace(0.0, 2 * np.pi, 8, endpoint=False)
+        disc = np.r_[[[0.0, 0.0]], np.c_[np.cos(angle), np.sin(angle)]]
+        controls = np.vstack(
+            [np.c_[np.full(len(disc), d), disc] for d in (needle.insertion_min, needle.insertion_max)]
+        )
+        if all(c.collided or c.exited for c in self.sim.expand(self.sim.initial_state(), controls)):
+            raise ValueError(
+                "needle.entry: no reachable entry, every first stage collides or leaves the tissue"
+            )
+
+
+def plan_candidates3(
+    scene: Scene3,
+    settings: PlannerSettings,
+    *,
+    seed: int,
+    simulator: Simulator3 | None = None,
+    rigid: bool = False,
+) -> PlanningResult:
+    """Plan up to ``settings.n_plans`` distinct 3-D plans from the entry into the target: an
+    :class:`RrtPlanner3`, solved once (the 3-D counterpart of
+    :func:`~needle_py.planning.planner.plan_candidates`; ``rigid`` plans kinematically, as UNC's
+    planners do)."""
+    if not isinstance(scene, Scene3):
+        raise ValueError(f"scene: expected a Scene3, got {type(scene).__name__}")
+    sim = simulator if simulator is not None else Simulator3(scene, rigid=rigid)
+    if sim.scene.fingerprint() != scene.fingerprint() or sim.rigid != rigid:
+        raise ValueError("simulator: was built for another scene or another rigid mode")
+    return RrtPlanner3(sim, settings).solve(seed)

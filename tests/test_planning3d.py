@@ -1,0 +1,129 @@
+"""The RRT planner in 3-D (issue 29 item 1): plans through the built-in block that reach the target
+round its vessels, replay bit for bit, keep the curvature bound, are distinct, and come out the same
+for a seed at any thread count."""
+
+from __future__ import annotations
+
+import os
+import pickle
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from needle_py.planning import PlannerSettings, path_distance
+from needle_py.planning.planner3 import Plan3, RrtPlanner3, plan_candidates3
+from needle_py.tissue import Scene
+from needle_py.tissue.scene3 import Scene3
+from needle_py.tissue.simulator import Simulator3
+
+SETTINGS = PlannerSettings(
+    n_plans=3, time_budget_s=None, max_iterations=6000, max_tree_iterations=1000, aim_inside=False
+)
+
+
+@pytest.fixture(scope="module")
+def scene() -> Scene3:
+    return Scene3.builtin("block3d")
+
+
+def coarse_block() -> Scene3:
+    """The built-in block in 10 mm cubes (1,728 tetrahedra): deforming, and cheap to step fully."""
+    d = Scene3.builtin("block3d").to_dict()
+    d["tissue"]["element_size"] = 10.0
+    return Scene3.from_dict(d)
+
+
+@pytest.fixture(scope="module")
+def rigid_plans(scene: Scene3):
+    sim = Simulator3(scene, rigid=True)
+    return sim, plan_candidates3(scene, SETTINGS, seed=0, simulator=sim, rigid=True)
+
+
+@pytest.fixture(scope="module")
+def elastic_plans():
+    scene = coarse_block()
+    sim = Simulator3(scene)
+    return sim, plan_candidates3(scene, SETTINGS, seed=1, simulator=sim)
+
+
+def _turn_per_mm(plan: Plan3) -> np.ndarray:
+    """Each stage's turn of the tangent over its insertion: the curvature of its arc, 1/mm."""
+    tangents = plan.frames[:, :, 2]
+    cos = np.clip(np.einsum("ij,ij->i", tangents[:-1], tangents[1:]), -1.0, 1.0)
+    return np.arccos(cos) / plan.controls[:, 0]
+
+
+@pytest.mark.parametrize("which", ["rigid_plans", "elastic_plans"])
+def test_plans_reach_the_target_round_the_vessels_and_replay_bit_for_bit(which, request, scene):
+    sim, result = request.getfixturevalue(which)
+    assert result.status == "found", result.message
+    planner = RrtPlanner3(sim, SETTINGS)
+    (lo, hi), m, max_stages = planner.ranges
+    for plan in result.plans:
+        end = plan.states[-1]
+        assert end.success and not any(s.collided or s.exited for s in plan.states)
+        again = sim.rollout(sim.initial_state(), plan.controls)
+        np.testing.assert_array_equal(np.array([s.tip_material for s in again]), plan.path)
+        assert np.all((plan.controls[:, 0] >= lo) & (plan.controls[:, 0] <= hi))
+        assert np.all(np.hypot(plan.controls[:, 1], plan.controls[:, 2]) <= m + 1e-12)
+        assert plan.n_stages <= max_stages
+        # The straight line from the entry to the target crosses vessel-a (the scene's comment):
+        # a plan that reaches the target went round it.
+        assert np.abs(plan.path[:, 1:] - sim.entry[1:]).max() > 3.0
+    for i, a in enumerate(result.plans):
+        for b in result.plans[:i]:
+            assert path_distance(a.path, b.path) >= SETTINGS.min_path_distance
+    if which == "rigid_plans":
+        # Rigid tissue: material = world, each stage a circular arc bending max_command κ_max at most.
+        limit = m * scene.needle.max_curvature
+        assert _turn_per_mm(result.plans[0]).max() <= limit * (1 + 1e-9)
+
+
+def test_a_seed_gives_the_same_plans_at_any_thread_count(scene):
+    script = (
+        "import numpy as np, sys\n"
+        "from needle_py.planning.planner3 import plan_candidates3\n"
+        "from test_planning3d import SETTINGS, coarse_block\n"
+        "from dataclasses import replace\n"
+        "r = plan_candidates3(coarse_block(), replace(SETTINGS, n_plans=1), seed=2)\n"
+        "sys.stdout.write(repr([p.controls.tolist() for p in r.plans]) + repr(r.iterations))\n"
+    )
+    out = {}
+    for threads in ("1", "2"):
+        env = {
+            **os.environ,
+            "RAYON_NUM_THREADS": threads,
+            "PYTHONPATH": os.pathsep.join([os.path.dirname(__file__), os.environ.get("PYTHONPATH", "")]),
+        }
+        out[threads] = subprocess.run(
+            [sys.executable, "-c", script], env=env, check=True, capture_output=True, text=True
+        ).stdout
+    assert out["1"] == out["2"] and out["1"].startswith("[[")
+
+
+def test_plans_pickle_sealed(rigid_plans):
+    _, result = rigid_plans
+    plan = result.plans[0]
+    back = pickle.loads(pickle.dumps(plan))
+    np.testing.assert_array_equal(back.controls, plan.controls)
+    np.testing.assert_array_equal(back.path, plan.path)
+    data = bytearray(pickle.dumps(plan))
+    data[len(data) // 2] ^= 0x01
+    with pytest.raises(ValueError, match="plan"):
+        pickle.loads(bytes(data))
+
+
+def test_bad_requests_name_their_field(scene, rigid_plans):
+    sim, _ = rigid_plans
+    with pytest.raises(ValueError, match="aim_inside"):
+        RrtPlanner3(sim, PlannerSettings(n_plans=1, time_budget_s=5.0))
+    with pytest.raises(ValueError, match="scene"):
+        plan_candidates3(Scene.builtin("small"), SETTINGS, seed=0)
+    with pytest.raises(ValueError, match="simulator"):
+        plan_candidates3(scene, SETTINGS, seed=0, simulator=sim, rigid=False)
+    with pytest.raises(ValueError, match="seed"):
+        plan_candidates3(scene, SETTINGS, seed=-1, simulator=sim, rigid=True)
+    with pytest.raises(ValueError, match="controls"):
+        sim.expand(sim.initial_state(), np.zeros((2, 2)))
