@@ -127,3 +127,70 @@ def test_bad_requests_name_their_field(scene, rigid_plans):
         plan_candidates3(scene, SETTINGS, seed=-1, simulator=sim, rigid=True)
     with pytest.raises(ValueError, match="controls"):
         sim.expand(sim.initial_state(), np.zeros((2, 2)))
+
+
+def test_plans_files_round_trip_and_refuse_edits(tmp_path, scene, rigid_plans):
+    from needle_py.planning import load_plans
+    from needle_py.planning.planner3 import load_plans3, save_plans3
+    from needle_py.tissue import Simulator
+
+    sim, result = rigid_plans
+    path = save_plans3(tmp_path / "plans.npz", result.plans, scene)
+    back = load_plans3(path, sim)
+    assert len(back) == len(result.plans)
+    for a, b in zip(back, result.plans, strict=True):
+        np.testing.assert_array_equal(a.controls, b.controls)
+        np.testing.assert_array_equal(a.reduced, b.reduced)
+    # The reduced state's frame part: ξ = 0 at the entry, L the inserted length.
+    plan = result.plans[0]
+    np.testing.assert_array_equal(plan.reduced[0, 3:6], 0.0)
+    np.testing.assert_allclose(plan.reduced[-1, 6], plan.controls[:, 0].sum(), rtol=1e-12)
+    with np.load(path) as data:
+        arrays = dict(data)
+    arrays["controls_0"] = arrays["controls_0"] + 1e-3
+    edited = tmp_path / "edited.npz"
+    np.savez(edited, **arrays)
+    with pytest.raises(ValueError, match="does not replay"):
+        load_plans3(edited, sim)
+    with pytest.raises(ValueError):
+        load_plans(path, Simulator(Scene.builtin("small")))
+    with pytest.raises(ValueError, match="another|scene"):
+        load_plans3(path, Simulator3(coarse_block(), rigid=True))
+
+
+def test_plans_leave_as_slicer_curves_and_vtk(tmp_path, rigid_plans):
+    import json
+
+    import meshio
+
+    from needle_py.output.vtk import write_markups_curve, write_plans_vtk
+
+    _, result = rigid_plans
+    paths = [p.path for p in result.plans]
+    curve = json.loads(write_markups_curve(tmp_path / "p.mrk.json", paths[0], "plan0").read_text())
+    (markup,) = curve["markups"]
+    assert markup["type"] == "Curve" and markup["coordinateSystem"] == "RAS"
+    np.testing.assert_array_equal([c["position"] for c in markup["controlPoints"]], paths[0])
+    mesh = meshio.read(write_plans_vtk(tmp_path / "plans.vtu", paths))
+    np.testing.assert_array_equal(mesh.points, np.concatenate(paths))
+    assert len(mesh.cells_dict["line"]) == sum(len(p) - 1 for p in paths)
+    np.testing.assert_array_equal(np.bincount(mesh.point_data["plan"]), [len(p) for p in paths])
+    with pytest.raises(ValueError, match="path"):
+        write_markups_curve(tmp_path / "p.json", paths[0])
+    with pytest.raises(ValueError, match="points"):
+        write_markups_curve(tmp_path / "q.mrk.json", paths[0][:1])
+    assert not (tmp_path / "q.mrk.json").exists()
+
+
+def test_the_plan_command_plans_a_3d_scene(tmp_path):
+    from needle_py.apps import cli
+
+    out = tmp_path / "plans.npz"
+    args = ["plan", "block3d", "--rigid", "-q", "-o", str(out), "--n-plans", "2", "--max-iterations", "6000"]
+    assert cli.main(args) == 0
+    assert out.is_file() and (tmp_path / "plans.vtu").is_file()
+    assert sorted(p.name for p in tmp_path.glob("*.mrk.json")) == [
+        "plans_plan0.mrk.json",
+        "plans_plan1.mrk.json",
+    ]
+    assert cli.main([*args, "--aim-inside"]) == 2

@@ -21,7 +21,7 @@ import warnings
 from collections.abc import Iterable, Iterator, Sequence
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any, NoReturn, cast
 
 import numpy as np
 
@@ -712,9 +712,12 @@ def _simulate3(scene: Any, args: argparse.Namespace) -> int:
 
 def cmd_plan(args: argparse.Namespace) -> int:
     from ..planning.planner import PlannerSettings, plan_candidates, save_plans
+    from ..tissue.scene3 import Scene3
 
-    scene = _load_scene(args.scene)
+    scene = _load_any_scene(args.scene)
     out = _output_file(args.output, ".npz", "--output")
+    if isinstance(scene, Scene3):
+        return _plan3(scene, args, out)
     aim = {} if args.aim_inside is None else {"aim_inside": args.aim_inside}
     settings = PlannerSettings(
         args.n_plans, _time_budget(args), max_iterations=args.max_iterations, progress=not args.quiet, **aim
@@ -742,6 +745,52 @@ def cmd_plan(args: argparse.Namespace) -> int:
             raise UserError(f"--output: cannot write {args.output}: {err.strerror or err}") from None
         print(f"plans: {out}")
     return 0 if result.plans else 1
+
+
+def _plan3(scene: Any, args: argparse.Namespace, out: Path) -> int:
+    """``plan`` on a 3-D scene: the plans file, the tip paths as VTK and each plan as a 3D Slicer
+    markups curve (RAS mm, the material frame: the images' coordinates) beside it."""
+    from ..output.vtk import write_markups_curve, write_plans_vtk
+    from ..planning.planner import PlannerSettings
+    from ..planning.planner3 import Plan3, plan_candidates3, save_plans3
+
+    if args.aim_inside:
+        raise UserError("--aim-inside: not built in 3-D yet (plans end where the tip enters the target)")
+    settings = PlannerSettings(
+        args.n_plans,
+        _time_budget(args),
+        max_iterations=args.max_iterations,
+        progress=not args.quiet,
+        aim_inside=False,
+    )
+    result = plan_candidates3(scene, settings, seed=args.seed, rigid=args.rigid)
+    plans = cast(list[Plan3], result.plans)
+    print(
+        f"{result.message} in {result.time_used:.1f} s ({result.iterations} expansions, {result.steps} steps, "
+        f"{result.tree_size} nodes in {result.trees} trees{'; rigid tissue' if args.rigid else ''})"
+    )
+    if result.time_to_first is not None:
+        log.info("first plan after %.2f s", result.time_to_first)
+    for i, p in enumerate(plans):
+        log.info(
+            "  plan %d: %d stages, %.1f mm, ends at (%.2f, %.2f, %.2f)", i, p.n_stages, p.length, *p.path[-1]
+        )
+    if not plans:
+        return 1
+    try:
+        save_plans3(out, plans, scene)
+        vtk = write_plans_vtk(out.with_suffix(".vtu"), [p.path for p in plans])
+        curves = [
+            write_markups_curve(out.with_name(f"{out.stem}_plan{i}.mrk.json"), p.path, f"plan{i}")
+            for i, p in enumerate(plans)
+        ]
+    except OSError as err:
+        raise UserError(f"--output: cannot write beside {args.output}: {err.strerror or err}") from None
+    print(
+        f"plans: {out}\nvtk: {vtk}\nSlicer curves: {curves[0]}"
+        + (f" … ({len(curves)})" if len(curves) > 1 else "")
+    )
+    return 0
 
 
 #: Heads a scene file `scene from-medrad` writes.

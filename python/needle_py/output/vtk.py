@@ -3,18 +3,30 @@ mesh with its displacement, the needle's world polyline and the obstacles' and t
 the tissue has carried them, and a ParaView collection (``.pvd``) that plays them as a time series.
 
 Every file is written whole or not at all, and the collection last: a series cut short has no ``.pvd``.
+
+Plans leave as a VTK file of their tip paths (:func:`write_plans_vtk`) and as 3D Slicer markups curves
+(:func:`write_markups_curve`, ``.mrk.json`` in RAS millimetres), which Slicer shows over the images
+the scene was made from.
 """
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from needle_py._util.arrays import float_array
 from needle_py._util.extras import require
 from needle_py._util.files import atomic_path, write_text
+
+#: The markups file schema the curves follow (3D Slicer's).
+MARKUPS_SCHEMA = (
+    "https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups/Resources/Schema/"
+    "markups-schema-v1.0.3.json#"
+)
 
 
 def _write(
@@ -88,3 +100,53 @@ def write_vtk_series(sim: Any, states: Sequence[Any], directory: str | Path, ste
         + "\n  </Collection>\n</VTKFile>\n",
     )
     return pvd
+
+
+def write_markups_curve(path: str | Path, points: Any, name: str = "plan") -> Path:
+    """A 3D Slicer markups curve (``.mrk.json``) through ``points`` (k, 3), RAS mm, named ``name``;
+    written whole or not at all."""
+    path = Path(path)
+    if not path.name.endswith(".mrk.json"):
+        raise ValueError(f"path: markups files end in .mrk.json, got {path.name}")
+    p = float_array("points", points, (None, 3))
+    if len(p) < 2:
+        raise ValueError(f"points: a curve needs at least 2 points, got {len(p)}")
+    markup = {
+        "type": "Curve",
+        "name": str(name),
+        "coordinateSystem": "RAS",
+        "coordinateUnits": "mm",
+        "controlPoints": [
+            {
+                "id": str(i + 1),
+                "label": f"{name}-{i + 1}",
+                "position": q.tolist(),
+                "positionStatus": "defined",
+            }
+            for i, q in enumerate(p)
+        ],
+    }
+    write_text(path, json.dumps({"@schema": MARKUPS_SCHEMA, "markups": [markup]}, indent=2) + "\n")
+    return path
+
+
+def write_plans_vtk(path: str | Path, paths: Sequence[Any]) -> Path:
+    """The tip paths of plans (each (T+1, 3), mm) as one ``.vtu`` of line cells with a ``plan`` index
+    per point; written whole or not at all."""
+    meshio = require("meshio", "anatomy", "Writing VTK files")
+    path = Path(path)
+    if path.suffix != ".vtu":
+        raise ValueError(f"path: expected a .vtu file, got {path.name}")
+    if not paths:
+        raise ValueError("paths: expected at least one plan")
+    points, lines, index, offset = [], [], [], 0
+    for i, q in enumerate(paths):
+        q = float_array(f"paths[{i}]", q, (None, 3))
+        points.append(q)
+        lines.append(np.column_stack([np.arange(len(q) - 1), np.arange(1, len(q))]) + offset)
+        index.append(np.full(len(q), i, np.int64))
+        offset += len(q)
+    _write(
+        meshio, path, np.concatenate(points), [("line", np.concatenate(lines))], plan=np.concatenate(index)
+    )
+    return path

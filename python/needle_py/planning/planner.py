@@ -846,24 +846,29 @@ def save_plans(path: str | Path, plans: list[Plan], scene: Scene) -> Path:
     ``reduced_i`` (T+1, 4). Full states are not stored: :func:`load_plans` re-simulates them, which
     is exact (the simulator is deterministic) and checked against ``reduced_i``.
     """
-    path = Path(path)
+    return write_plans(Path(path), plans, plans_meta(Path(path), plans, scene))
+
+
+def plans_meta(path: Path, plans: Sequence[Any], scene: Any, **extra: Any) -> dict[str, Any]:
+    """A plans file's ``meta`` (:func:`save_plans`) for ``plans`` of ``scene``, the file name and
+    the plans' tissue model checked."""
     if path.suffix != ".npz":
         raise ValueError(f"path: plans files end in .npz, got {path.name}")
     rigid = {p.rigid for p in plans}
     if len(rigid) > 1:
         raise ValueError("plans: mixes rigid and deformable plans")
-    meta = {
+    return {
         "format": PLANS_FORMAT,
+        **extra,
         "scene_fingerprint": scene.fingerprint(),
         "scene_name": scene.name,
         "scene": scene.to_dict(),
         "rigid": bool(rigid.pop()) if rigid else False,
         "n_plans": len(plans),
     }
-    return write_plans(path, plans, meta)
 
 
-def write_plans(path: Path, plans: Sequence[Plan], meta: dict[str, Any]) -> Path:
+def write_plans(path: Path, plans: Sequence[Any], meta: dict[str, Any]) -> Path:
     """The plans file: ``meta`` as a JSON string, then ``controls_i`` and ``reduced_i`` of each plan,
     written whole or not at all (the layout :func:`save_plans` documents)."""
     arrays: dict[str, Any] = {"meta": np.array(json.dumps(meta))}
@@ -876,7 +881,7 @@ def write_plans(path: Path, plans: Sequence[Plan], meta: dict[str, Any]) -> Path
     return path
 
 
-def _read_plans(path: Path) -> tuple[dict[str, Any], list[tuple[Any, Any]]]:
+def read_plans(path: Path) -> tuple[dict[str, Any], list[tuple[Any, Any]]]:
     """A plans file's meta and its (controls, reduced) arrays, the format checked."""
     try:
         with np.load(path, allow_pickle=False) as data:
@@ -897,7 +902,7 @@ def plans_scene(path: str | Path) -> Scene:
     the fingerprint (written before the definition was) and the scene is not the built-in one of
     its name."""
     path = Path(path)
-    meta, _ = _read_plans(path)
+    meta, _ = read_plans(path)
     name, fingerprint = meta.get("scene_name"), meta.get("scene_fingerprint")
     try:
         if "scene" in meta:
@@ -918,7 +923,7 @@ def load_plans(path: str | Path, sim: Simulator) -> list[Plan]:
     not reproduce the stored nominal states.
     """
     path = Path(path)
-    meta, stored = _read_plans(path)
+    meta, stored = read_plans(path)
     if meta["scene_fingerprint"] != sim.scene.fingerprint():
         raise ValueError(f"{path}: plans were made for scene {meta['scene_name']!r}, not for this scene")
     plans = []

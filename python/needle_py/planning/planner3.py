@@ -15,10 +15,12 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
 
 from .._core import State3, TreeSearch3
 from .._util.arrays import float_array, seed_of
@@ -32,8 +34,11 @@ from .planner import (
     control_ranges,
     path_distance,
     planning_result,
+    plans_meta,
+    read_plans,
     search_options,
     search_plans,
+    write_plans,
 )
 
 
@@ -83,6 +88,15 @@ class Plan3:
     def length(self) -> float:
         """Total inserted length, mm."""
         return float(self.states[-1].inserted_length)
+
+    @property
+    def reduced(self) -> NDArray[np.float64]:
+        """(T+1, 7): x_t = (P, ξ, L) of model §14 with ξ the rotation vector of the tip frame
+        against the entry frame (R_t = R_0 exp([ξ]×)), tissue frame."""
+        frames = self.frames
+        xi = Rotation.from_matrix(np.einsum("ji,tjk->tik", frames[0], frames)).as_rotvec()
+        lengths = np.array([s.inserted_length for s in self.states])
+        return np.column_stack([self.path, xi, lengths])
 
 
 def restored_plan3(data: bytes, digest: str) -> Plan3:
@@ -182,3 +196,29 @@ def plan_candidates3(
     if sim.scene.fingerprint() != scene.fingerprint() or sim.rigid != rigid:
         raise ValueError("simulator: was built for another scene or another rigid mode")
     return RrtPlanner3(sim, settings).solve(seed)
+
+
+def save_plans3(path: str | Path, plans: list[Plan3], scene: Scene3) -> Path:
+    """Write 3-D plans to an ``.npz`` file (written whole or not at all), the layout of
+    :func:`~needle_py.planning.planner.save_plans` with ``dimension`` 3 in ``meta``, ``scene``
+    :meth:`Scene3.to_dict`, ``controls_i`` (T, 3) and ``reduced_i`` (T+1, 7) (:attr:`Plan3.reduced`)."""
+    return write_plans(Path(path), plans, plans_meta(Path(path), plans, scene, dimension=3))
+
+
+def load_plans3(path: str | Path, sim: Simulator3) -> list[Plan3]:
+    """Read a file of :func:`save_plans3` for ``sim``'s scene and re-simulate each plan; a
+    ValueError if it is not a 3-D plans file, belongs to another scene, or a replay in the tissue
+    model it was planned in does not reproduce its stored states bit for bit."""
+    path = Path(path)
+    meta, stored = read_plans(path)
+    if meta.get("dimension") != 3:
+        raise ValueError(f"{path}: not a 3-D plans file")
+    if meta["scene_fingerprint"] != sim.scene.fingerprint():
+        raise ValueError(f"{path}: plans were made for scene {meta['scene_name']!r}, not for this scene")
+    plans = []
+    for i, (controls, reduced) in enumerate(stored):
+        plan = Plan3.from_controls(sim, float_array(f"controls_{i}", controls, (None, 3)))
+        if sim.rigid == meta["rigid"] and not np.array_equal(plan.reduced, reduced):
+            raise ValueError(f"{path}: plan {i} does not replay to its stored states")
+        plans.append(plan)
+    return plans

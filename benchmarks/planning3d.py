@@ -1,0 +1,91 @@
+"""The RRT planner in 3-D (issue 29 item 1): time to the first plan and to ten distinct plans, in rigid
+tissue (the kinematic setting of UNC's planners, the baseline run here) and in deforming tissue, on the
+built-in block and on a Med-RAD liver case, side by side in one run.
+
+    python benchmarks/planning3d.py [--liver CASE_DIR] [--plans 10] [--seeds 3] [--budget 60]
+
+The liver case (a Med-RAD checkout's ``Data/Liver/Patient1``) is given by ``--liver`` or
+``NEEDLE_MEDRAD_LIVER`` and skipped if absent; its scene is ``Scene3.from_medrad`` with its defaults
+(4 mm cubes cropped 30 mm around the corridor). Per scene and tissue model, over ``--seeds`` seeds:
+the simulator's set-up, the median time to the first plan and to ``--plans`` distinct plans (a run that
+spends ``--budget`` s first counts as not reaching it), iterations and simulator steps per plan, and the
+deforming planner's times as ratios to the rigid one's. Aims (liver, deforming, 2 cores): first plan
+<= 2 s, ten plans <= 20 s. Expansions take full steps in 3-D (no growing band yet), so a deforming
+plan costs its steps' sparse solves.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+from pathlib import Path
+
+from needle_py.planning import PlannerSettings
+from needle_py.planning.planner3 import plan_candidates3
+from needle_py.tissue.scene3 import Scene3
+from needle_py.tissue.simulator import Simulator3
+
+AIM_FIRST_S, AIM_TEN_S = 2.0, 20.0
+
+
+def measure(scene: Scene3, rigid: bool, plans: int, seeds: int, budget: float) -> dict[str, float]:
+    t0 = time.perf_counter()
+    sim = Simulator3(scene, rigid=rigid)
+    setup = time.perf_counter() - t0
+    firsts, alls, iterations, steps, found = [], [], [], [], []
+    for seed in range(seeds):
+        s = PlannerSettings(n_plans=plans, time_budget_s=budget, aim_inside=False, max_tree_iterations=1000)
+        r = plan_candidates3(scene, s, seed=seed, simulator=sim, rigid=rigid)
+        firsts.append(r.time_to_first if r.time_to_first is not None else float("inf"))
+        alls.append(r.time_used if len(r.plans) >= plans else float("inf"))
+        found.append(len(r.plans))
+        iterations.append(r.iterations / max(len(r.plans), 1))
+        steps.append(r.steps / max(len(r.plans), 1))
+    return {
+        "tets": len(sim.tetrahedra),
+        "setup": setup,
+        "first": statistics.median(firsts),
+        "all": statistics.median(alls),
+        "found": min(found),
+        "iterations": statistics.median(iterations),
+        "steps": statistics.median(steps),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--liver", default=os.environ.get("NEEDLE_MEDRAD_LIVER"))
+    ap.add_argument("--plans", type=int, default=10)
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--budget", type=float, default=60.0)
+    a = ap.parse_args()
+    scenes = {"block3d": Scene3.builtin("block3d")}
+    if a.liver and Path(a.liver).is_dir():
+        scenes["liver"] = Scene3.from_medrad(a.liver)
+    else:
+        print("liver: skipped (no --liver or NEEDLE_MEDRAD_LIVER)")
+    print(f"{a.plans} plans wanted, {a.seeds} seeds, budget {a.budget:g} s, medians over seeds")
+    header = "scene     tissue   tets    set-up  first    ten     found  iter/plan  steps/plan"
+    print(header)
+    for name, scene in scenes.items():
+        rows = {}
+        for rigid in (True, False):
+            m = measure(scene, rigid, a.plans, a.seeds, a.budget)
+            rows[rigid] = m
+            print(
+                f"{name:9} {'rigid' if rigid else 'deform':7} {m['tets']:7d} {m['setup']:6.2f}s "
+                f"{m['first']:6.2f}s {m['all']:7.2f}s {m['found']:5d} {m['iterations']:9.0f} {m['steps']:10.0f}"
+            )
+        r, d = rows[True], rows[False]
+        print(
+            f"  deforming / rigid: first {d['first'] / r['first']:.0f}x, ten {d['all'] / r['all']:.0f}x; "
+            f"deforming aims: first {d['first']:.2f} s against {AIM_FIRST_S:g} s "
+            f"({'met' if d['first'] <= AIM_FIRST_S else 'missed'}), ten {d['all']:.2f} s against "
+            f"{AIM_TEN_S:g} s ({'met' if d['all'] <= AIM_TEN_S else 'missed'})"
+        )
+
+
+if __name__ == "__main__":
+    main()
