@@ -188,7 +188,7 @@ def test_the_plan_command_plans_a_3d_scene(tmp_path):
     out = tmp_path / "plans.npz"
     args = ["plan", "block3d", "--rigid", "-q", "-o", str(out), "--n-plans", "2", "--max-iterations", "6000"]
     assert cli.main(args) == 0
-    assert out.is_file() and (tmp_path / "plans.vtu").is_file()
+    assert out.is_file() and (tmp_path / "plans.vtu").is_file() and (tmp_path / "plans.png").stat().st_size > 0
     assert sorted(p.name for p in tmp_path.glob("*.mrk.json")) == [
         "plans_plan0.mrk.json",
         "plans_plan1.mrk.json",

@@ -750,9 +750,11 @@ def cmd_plan(args: argparse.Namespace) -> int:
 def _plan3(scene: Any, args: argparse.Namespace, out: Path) -> int:
     """``plan`` on a 3-D scene: the plans file, the tip paths as VTK and each plan as a 3D Slicer
     markups curve (RAS mm, the material frame: the images' coordinates) beside it."""
+    from ..output.plots import save_plans3_figure
     from ..output.vtk import write_markups_curve, write_plans_vtk
     from ..planning.planner import PlannerSettings
     from ..planning.planner3 import Plan3, plan_candidates3, save_plans3
+    from ..tissue.simulator import Simulator3
 
     if args.aim_inside:
         raise UserError("--aim-inside: not built in 3-D yet (plans end where the tip enters the target)")
@@ -763,7 +765,8 @@ def _plan3(scene: Any, args: argparse.Namespace, out: Path) -> int:
         progress=not args.quiet,
         aim_inside=False,
     )
-    result = plan_candidates3(scene, settings, seed=args.seed, rigid=args.rigid)
+    sim = Simulator3(scene, rigid=args.rigid)
+    result = plan_candidates3(scene, settings, seed=args.seed, simulator=sim, rigid=args.rigid)
     plans = cast(list[Plan3], result.plans)
     print(
         f"{result.message} in {result.time_used:.1f} s ({result.iterations} expansions, {result.steps} steps, "
@@ -784,11 +787,13 @@ def _plan3(scene: Any, args: argparse.Namespace, out: Path) -> int:
             write_markups_curve(out.with_name(f"{out.stem}_plan{i}.mrk.json"), p.path, f"plan{i}")
             for i, p in enumerate(plans)
         ]
+        figure = save_plans3_figure(out.with_suffix(".png"), sim, [p.path for p in plans])
     except OSError as err:
         raise UserError(f"--output: cannot write beside {args.output}: {err.strerror or err}") from None
     print(
         f"plans: {out}\nvtk: {vtk}\nSlicer curves: {curves[0]}"
         + (f" … ({len(curves)})" if len(curves) > 1 else "")
+        + f"\nfigure: {figure}"
     )
     return 0
 

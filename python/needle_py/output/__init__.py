@@ -6,7 +6,7 @@ insertion as a VTK time series (:mod:`.vtk`)::
 """
 
 from .report import FIGURES, register_system_figure, result_dict, save_experiment_report, save_pipeline_result
-from .vtk import write_vtk_series
+from .vtk import write_markups_curve, write_plans_vtk, write_vtk_series
 
 __all__ = [
     "FIGURES",
@@ -14,5 +14,7 @@ __all__ = [
     "result_dict",
     "save_experiment_report",
     "save_pipeline_result",
+    "write_markups_curve",
+    "write_plans_vtk",
     "write_vtk_series",
 ]

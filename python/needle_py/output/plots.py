@@ -1066,12 +1066,54 @@ def save_simulation3_figure(path: str | Path, sim: Any, states: Sequence[Any], t
     where the final field has carried them (their vertices, projected), the entry and, if any, the first
     collision."""
     final = states[-1]
-    nodes = np.asarray(sim.nodes, float)
-    lo, hi = nodes.min(axis=0), nodes.max(axis=0)
     shaft = np.asarray(final.shaft_world(), float)
     surfaces = [(sim.world_points(final, v), t) for v, t in sim.surfaces()]
-    n_obstacles = len(surfaces) - 1
     hit = states[final.collision_stage + 1].tip_world if final.collision_stage is not None else None
+    marks = [(shaft[0], {"marker": "o", "color": "tab:green", "ms": 6, "label": "entry"})]
+    if hit is not None:
+        marks.append(
+            (np.asarray(hit), {"marker": "x", "color": "red", "ms": 10, "mew": 2.5, "label": "collision"})
+        )
+    outcome = "success" if final.success else "failure"
+    return _views3(
+        path,
+        sim,
+        surfaces,
+        [(shaft, {"color": "black", "lw": 1.8, "label": "needle"})],
+        marks,
+        title or f"{sim.scene.name}: stage {final.stage}, L = {final.inserted_length:.1f} mm: {outcome}",
+    )
+
+
+def save_plans3_figure(path: str | Path, sim: Any, paths: Sequence[Any], title: str = "") -> Path:
+    """Write a PNG of 3-D candidate plans (``paths`` their nominal tip paths, (T+1, 3) each, tissue
+    frame) in the orthogonal and 3-D views of :func:`save_simulation3_figure`, over the tissue's extent
+    and the obstacles' and target's surfaces at rest, the first plan drawn heaviest."""
+    colours = [f"C{k % 10}" for k in range(len(paths))]
+    lines = [
+        (
+            np.asarray(p, float),
+            {"color": c, "lw": 2.2 if k == 0 else 1.0, "label": f"plan {k}" if k < 5 else None},
+        )
+        for k, (p, c) in enumerate(zip(paths, colours, strict=True))
+    ]
+    marks = [(np.asarray(sim.entry, float), {"marker": "o", "color": "tab:green", "ms": 6, "label": "entry"})]
+    return _views3(path, sim, sim.surfaces(), lines, marks, title or f"{sim.scene.name}: {len(paths)} plans")
+
+
+def _views3(
+    path: str | Path,
+    sim: Any,
+    surfaces: Sequence[tuple[Any, Any]],
+    lines: Sequence[tuple[NDArray[np.float64], dict[str, Any]]],
+    marks: Sequence[tuple[NDArray[np.float64], dict[str, Any]]],
+    title: str,
+) -> Path:
+    """Three orthogonal views and a 3-D view of polylines and marked points over the tissue's extent
+    at rest and the surfaces (obstacles grey, the last, the target, orange)."""
+    nodes = np.asarray(sim.nodes, float)
+    lo, hi = nodes.min(axis=0), nodes.max(axis=0)
+    n_obstacles = len(surfaces) - 1
 
     def draw(fig: Figure, axes: Any) -> None:
         for ax, (i, j, xlabel, ylabel) in zip(axes[:3], ORTHOGONAL_VIEWS, strict=True):
@@ -1080,12 +1122,17 @@ def save_simulation3_figure(path: str | Path, sim: Any, states: Sequence[Any], t
                 colour = "tab:orange" if k == n_obstacles else "tab:gray"
                 # The surface's triangles projected: overlapping fills make its silhouette.
                 ax.add_collection(
-                    PolyCollection(v[t][:, :, [i, j]], facecolor=colour, edgecolor="none", alpha=0.08)
+                    PolyCollection(
+                        np.asarray(v)[np.asarray(t)][:, :, [i, j]],
+                        facecolor=colour,
+                        edgecolor="none",
+                        alpha=0.08,
+                    )
                 )
-            ax.plot(shaft[:, i], shaft[:, j], "-", color="black", lw=1.8, label="needle")
-            ax.plot(shaft[0, i], shaft[0, j], "o", color="tab:green", ms=6, label="entry")
-            if hit is not None:
-                ax.plot(hit[i], hit[j], "x", color="red", ms=10, mew=2.5, label="collision")
+            for points, style in lines:
+                ax.plot(points[:, i], points[:, j], "-", **style)
+            for point, style in marks:
+                ax.plot(point[i], point[j], linestyle="none", **style)
             ax.set_xlabel(xlabel)
             ax.set_ylabel(ylabel)
             ax.set_aspect("equal", adjustable="datalim")
@@ -1093,16 +1140,15 @@ def save_simulation3_figure(path: str | Path, sim: Any, states: Sequence[Any], t
         ax3 = axes[3]
         for k, (v, t) in enumerate(surfaces):
             colour = "tab:orange" if k == n_obstacles else "tab:gray"
+            v = np.asarray(v)
             ax3.plot_trisurf(v[:, 0], v[:, 1], v[:, 2], triangles=t, color=colour, alpha=0.35, linewidth=0)
-        ax3.plot(shaft[:, 0], shaft[:, 1], shaft[:, 2], "-", color="black", lw=2)
+        for points, style in lines:
+            ax3.plot(points[:, 0], points[:, 1], points[:, 2], "-", color=style["color"], lw=style["lw"])
         ax3.set_xlabel("R")
         ax3.set_ylabel("A")
         ax3.set_zlabel("S")
         ax3.set_box_aspect(tuple(np.maximum(hi - lo, 1e-9)))
-        outcome = "success" if final.success else "failure"
-        fig.suptitle(
-            title or f"{sim.scene.name}: stage {final.stage}, L = {final.inserted_length:.1f} mm: {outcome}"
-        )
+        fig.suptitle(title)
 
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.collections import PolyCollection
