@@ -8,6 +8,7 @@ import os
 import pickle
 import subprocess
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -127,6 +128,11 @@ def test_bad_requests_name_their_field(scene, rigid_plans):
         plan_candidates3(scene, SETTINGS, seed=-1, simulator=sim, rigid=True)
     with pytest.raises(ValueError, match="controls"):
         sim.expand(sim.initial_state(), np.zeros((2, 2)))
+    # The target's nearest point 61 mm away: out of reach of 10 stages of at most 4 mm (the block's diagonal 117 mm
+    # allows 11.7 mm more), refused before the search; 30 stages reach it.
+    with pytest.raises(ValueError, match="target: out of reach"):
+        RrtPlanner3(sim, replace(SETTINGS, max_stages=10)).solve(0)
+    assert RrtPlanner3(sim, replace(SETTINGS, max_stages=30, n_plans=1)).solve(0).plans
 
 
 def test_plans_files_round_trip_and_refuse_edits(tmp_path, scene, rigid_plans):
@@ -188,7 +194,9 @@ def test_the_plan_command_plans_a_3d_scene(tmp_path):
     out = tmp_path / "plans.npz"
     args = ["plan", "block3d", "--rigid", "-q", "-o", str(out), "--n-plans", "2", "--max-iterations", "6000"]
     assert cli.main(args) == 0
-    assert out.is_file() and (tmp_path / "plans.vtu").is_file() and (tmp_path / "plans.png").stat().st_size > 0
+    assert (
+        out.is_file() and (tmp_path / "plans.vtu").is_file() and (tmp_path / "plans.png").stat().st_size > 0
+    )
     assert sorted(p.name for p in tmp_path.glob("*.mrk.json")) == [
         "plans_plan0.mrk.json",
         "plans_plan1.mrk.json",

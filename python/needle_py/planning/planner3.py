@@ -150,6 +150,7 @@ class RrtPlanner3:
         ``max_iterations``."""
         t0 = time.perf_counter()
         seed = seed_of(seed)
+        self._check_reach()
         self._check_entry()
         search = self.search(seed)
         plans, time_to_first = search_plans(search, self.settings, t0, self.exact_plan, self.is_distinct)
@@ -162,6 +163,27 @@ class RrtPlanner3:
         """Whether the tip path ``path`` (k, 3) is at least ``min_path_distance`` from every one of
         ``plans``'."""
         return all(path_distance(path, q.path) >= self.settings.min_path_distance for q in plans)
+
+    def _check_reach(self) -> None:
+        """A target no insertion of at most ``max_stages`` x δ_max can reach, refused before the
+        budget is spent: every path to a target point is at least as long as the straight line to
+        it, and one to a point behind the entry plane turns its tangent by 90° or more, which takes
+        at least π / (2 κ_max). Allowed a tenth of the tissue's diagonal for deformation."""
+        needle = self.sim.scene.needle
+        points = self.sim.surfaces()[-1][0] - self.sim.entry
+        ahead = points @ self.sim.frame[:, 2]
+        turn = np.where(ahead > 0.0, 0.0, 0.5 * np.pi / needle.max_curvature)
+        need = np.maximum(np.linalg.norm(points, axis=1), turn)
+        nodes = np.asarray(self.sim.nodes)
+        longest = self.ranges.max_stages * needle.insertion_max
+        slack = 0.1 * float(np.linalg.norm(nodes.max(axis=0) - nodes.min(axis=0)))
+        k = int(np.argmin(need))
+        if need[k] > longest + slack:
+            raise ValueError(
+                f"target: out of reach: its nearest point needs an insertion of at least {need[k]:.0f} mm, more "
+                f"than the {longest:.0f} mm the planner inserts at most (max_stages {self.ranges.max_stages} "
+                f"x insertion_max {needle.insertion_max:g} mm)"
+            )
 
     def _check_entry(self) -> None:
         """A scene whose entry admits no first stage (every control of a grid over the insertion
