@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from scipy.special import ndtr, ndtri
 
 import needle_py
 from mc_cases import two_cysts_case
@@ -26,8 +27,10 @@ from needle_py.certification import (
     MixtureProposal,
     certify,
     linear_closed_loop,
+    mixture_proposal,
 )
-from needle_py.certification.certify import LINEAR_SHARE, linear_proposal, variance_reduction
+from needle_py.certification.certify import LINEAR_SHARE, certify_runs, linear_proposal, variance_reduction
+from needle_py.certification.linear import DesignPoint
 from needle_py.contract import draw_size
 from needle_py.estimation.constraints import plan_success_probability
 from needle_py.estimation.controller import design_controller
@@ -132,6 +135,7 @@ def _settings(**changes: Any) -> CertificationSettings:
     base = CertificationSettings(
         half_width=0.001,
         batch_size=CERTIFIED_RUNS // 2,
+        first_batch=CERTIFIED_RUNS // 2,
         max_runs=CERTIFIED_RUNS,
         seed=3,
         linear_samples=20_000,
@@ -190,9 +194,13 @@ def _fields(c: Any) -> dict[str, Any]:
 
 def test_same_result_at_any_chunking_and_thread_count(tmp_path: Path) -> None:
     _, sim, plan, pc = two_cysts_case()
-    settings = _settings(method="importance_control_variate", batch_size=30, max_runs=60, linear_samples=5000)
+    # Four first batches of 15 and one of 30: the schedule of both sizes.
+    settings = _settings(
+        method="importance_control_variate", batch_size=30, first_batch=15, max_runs=90, linear_samples=5000
+    )
     here = _fields(certify(sim, plan, pc, settings))
     chunked = _fields(certify(sim, plan, pc, dataclasses.replace(settings, chunk=7)))
+    assert int(here["batches"]) == 5  # the schedule ran: 15, 15, 15, 15, 30
     for key in here:
         np.testing.assert_array_equal(chunked[key], here[key], err_msg=key)
     script = textwrap.dedent(
@@ -203,8 +211,8 @@ def test_same_result_at_any_chunking_and_thread_count(tmp_path: Path) -> None:
         from mc_cases import two_cysts_case
         from needle_py.certification import CertificationSettings, certify
         _, sim, plan, pc = two_cysts_case()
-        s = CertificationSettings(half_width=0.001, batch_size=30, max_runs=60, seed=3, linear_samples=5000,
-                                  method="importance_control_variate", chunk=25)
+        s = CertificationSettings(half_width=0.001, batch_size=30, first_batch=15, max_runs=90, seed=3,
+                                  linear_samples=5000, method="importance_control_variate", chunk=25)
         c = certify(sim, plan, pc, s)
         np.savez(sys.argv[1], origin=np.array(needle_py.__file__), **{
             k: np.asarray(getattr(c, k)) for k in c.__dataclass_fields__ if k not in ("proposal", "settings")})
@@ -227,7 +235,10 @@ def test_same_result_at_any_chunking_and_thread_count(tmp_path: Path) -> None:
         ({"half_width": -0.01}, "half_width: must be > 0"),
         ({"half_width": None, "relative_width": 0.0}, "relative_width: must be > 0"),
         ({"half_width": None}, "give exactly one"),
+        ({"half_width": float("nan")}, "half_width: expected a finite number"),
         ({"max_runs": 100}, "less than one batch"),
+        ({"first_batch": 1}, "first_batch"),
+        ({"first_batch": 50, "max_runs": 40}, r"max_runs: the budget \(40\) is less than one batch \(50\)"),
         ({"defensive": 0.0}, "defensive"),
         ({"method": "magic"}, "method"),
         ({"confidence": 1.0}, "confidence"),
@@ -248,6 +259,79 @@ def test_weights_that_overflow_are_refused_not_returned() -> None:
     safe = MixtureProposal(np.array([[50.0, 0.0, 0.0]]), np.array([0.25, 0.75]))
     xi = np.random.default_rng(0).standard_normal((1000, d)) * 10
     assert np.all(safe.log_weights(xi) <= math.log(4) + 1e-12)
+
+
+class _MissedRegion:
+    """A stand-in plan on R^3 whose success probability is known exactly: its linear loop fails where
+    ξ_0 > b (its one design point, at which the mixture puts half its draws), its simulator there and
+    also where ξ_1 > b_1, a failure region the linear loop misses (as the linear loop of small #4
+    passed 621 of the runs the simulator failed: docs/benchmarks.md). p = Φ(b) Φ(b_1)."""
+
+    size = 3
+
+    def __init__(self, fail: float = 0.01, missed: float = 0.003, shift: float | None = None) -> None:
+        self.b, self.b1 = float(ndtri(1 - fail)), float(ndtri(1 - missed))
+        self.shift = self.b if shift is None else shift
+        self.truth = (1 - fail) * (1 - missed)
+
+    def success(self, xi: Any) -> Any:
+        return np.asarray(xi)[:, 0] <= self.b
+
+    def simulate(self, xi: Any) -> Any:
+        xi = np.asarray(xi)
+        return (xi[:, 0] <= self.b) & (xi[:, 1] <= self.b1)
+
+    def design_points(self) -> list[DesignPoint]:
+        xi = np.array([self.shift, 0.0, 0.0])
+        return [DesignPoint(xi, self.shift, float(ndtr(-self.shift)), "stage 1 obstacle 0")]
+
+
+#: Certificates of the stand-in in the coverage test.
+COVERAGE_SEEDS = 300
+
+
+def test_small_first_batches_stop_early_and_the_interval_still_covers() -> None:
+    """A plan near p = 1 (0.987) whose linear loop misses a failure region of probability 0.003:
+    at ±1 point the certificate's runs rarely see a run in it, so their estimated variance is often
+    0 (h departs from its mean only where the simulator and the linear loop disagree). The 95%
+    interval must cover the exact truth on at least 95% of COVERAGE_SEEDS certificates, less
+    Z_TEST binomial standard errors (300 seeds: ≥ 90.9%; a rule that covers 88.7% fails with 90%
+    probability). Without the variance floor the certificate stops at the first look with an
+    interval of ±z se(μ̂_g) (±0.1 point) and covered 33% (400 seeds); with it, 100%. And it stops
+    before the 500 runs of the earlier two batches of 250, which plain Monte Carlo's 189–750 runs
+    at p̂ ≥ 0.98 undercut (docs/benchmarks.md): at 400 runs with none seen (272 ŵ, ŵ ≈ 1.3)."""
+    case = _MissedRegion()
+    covered, runs = 0, []
+    for seed in range(COVERAGE_SEEDS):
+        c = certify_runs(case, case.simulate, CertificationSettings(seed=seed))  # type: ignore[arg-type]
+        covered += c.interval[0] <= case.truth <= c.interval[1]
+        runs.append(c.runs)
+        assert c.half_width <= 0.01 or c.ended == "budget"
+    se = math.sqrt(0.95 * 0.05 / COVERAGE_SEEDS)
+    assert covered / COVERAGE_SEEDS >= 0.95 - Z_TEST * se, (covered, runs)
+    assert np.median(runs) < 500, runs
+
+
+def test_a_certificate_whose_runs_all_agree_does_not_claim_the_linear_means_precision() -> None:
+    """Runs that all agree with the linear loop (the missed region made rare, 1e-6) have a sample
+    variance of 0: the interval must still be at least the floor's, z² ŵ/(√2 N) (module docstring),
+    not ±z se(μ̂_g), a tenth of the request."""
+    case = _MissedRegion(missed=1e-6)
+    c = certify_runs(case, case.simulate, CertificationSettings(seed=0))  # type: ignore[arg-type]
+    assert np.array_equal(c.success, c.linear_success)  # none disagreed: s² = 0
+    rms_w = math.sqrt(float(np.exp(2 * c.log_weights).mean()))
+    z = c.settings.z
+    assert c.half_width >= z * z * rms_w / (math.sqrt(2) * c.runs) > 10 * z * c.control_mean_se
+
+
+def test_a_design_point_too_far_out_to_matter_is_left_out_not_a_nan() -> None:
+    """A design point at β = 10^200 (Φ(−β) = 0 in floating point): its mixture weight would be 0/0
+    and its shift overflow every weight. It is left out (the proposal is φ), and the certificate is
+    a number from finite weights, not numpy's "Probabilities contain NaN"."""
+    case = _MissedRegion(shift=1e200)
+    assert len(mixture_proposal(case.design_points(), 3, 0.5, 6).shifts) == 0
+    c = certify_runs(case, case.simulate, CertificationSettings(seed=0))  # type: ignore[arg-type]
+    assert np.all(c.log_weights == 0) and 0 <= c.lower <= c.estimate
 
 
 # -- what a certificate reports

@@ -439,7 +439,7 @@ def test_summary_shows_the_chosen_plans_certificate(certified, capsys) -> None:
         ),
         ({"certify": 0.01}, "certify"),
         ({"certify": CertificationSettings(half_width=0)}, "half_width"),
-        ({"certify": CertificationSettings(max_runs=100)}, "max_runs"),
+        ({"certify": CertificationSettings(max_runs=50)}, "max_runs"),
     ],
 )
 def test_bad_certification_options_name_the_field(kwargs, field) -> None:

@@ -25,10 +25,30 @@ runs give h_i = w_i f_i − β_k (w_i g_i − μ̂_g) and the estimate is the me
   constraints and target (``"importance"``, ``"importance_control_variate"``), so that
   w = 1/(α₀ + Σ α_k exp(ξ*_kᵀξ − ‖ξ*_k‖²/2)) ≤ 1/α₀: bounded.
 
-The variance of the estimate is Σ_k n_k s²_k / N² + β̄² Var(μ̂_g) (s²_k the sample variance of h in
-batch k, β̄ the run-weighted mean of β_k) and the interval estimate ± z·se (the central limit; a
-certificate also waits for ``min_failures`` failing simulator runs, so that se is measured on
-failures, not assumed from their absence); ``"plain"`` reports the Wilson interval.
+The variance of the estimate is V_runs + β̄² Var(μ̂_g), V_runs = max(Σ_k n_k s²_k / N², c z² ŵ²/N²)
+(s²_k the sample variance of h in batch k, β̄ the run-weighted mean of β_k, the floor below) and the
+interval estimate ± z·se (the central limit; a certificate also waits for ``min_failures`` failing
+simulator runs, so that se is measured on failures, not assumed from their absence); ``"plain"``
+reports the Wilson interval.
+
+Stopping. The interval is looked at after every batch from the second on, and the runs stop when
+its half-width reaches the request. The first :data:`FIRST_BATCHES` batches have ``first_batch``
+runs (100), the later ones ``batch_size`` (250): a plan near p = 1, for which plain Monte Carlo
+needs a few hundred runs, can stop after 200, 300 or 400. A sequential stop on an estimated variance
+stops preferentially where the variance is underestimated: h departs from its mean only on the runs
+whose simulator and linear outcomes disagree (with β = 1), and runs that have seen none have
+s² = 0, so that an interval of ±z·se(μ̂_g) (a tenth of the request) would end the certificate at the
+first look, however much failure probability the linear loop misses. The floor c z² ŵ²/N²
+(:data:`FLOOR_RUNS` c = 1/2: Agresti–Coull's z²/2 pseudo-failures; ŵ = max(1, |β̄|) rms(w), how far
+a disagreement at a typical weight moves h) is the variance of z²/2 such runs among the N: with none
+seen the half-width is at least z² ŵ/(√2 N), and ±1 point at 95% needs at least 272 ŵ runs (plain
+Monte Carlo's Wilson interval, at p̂ = 1, 189). It fades as 1/N² against the runs' own 1/N once
+disagreements are seen. Measured on a stand-in whose linear loop misses a failure region of
+probability 0.003 (the test of it, 400 seeds): the interval covered the exact truth on 100% with
+the floor and 33% without it (a median of 200 runs: the first look); where the
+missed region is larger (0.01, 0.02) and is seen, but as a few runs of large weight, coverage
+was 93% and 89% with the floor, 88% and 90% with the earlier rule (batches of 250 from the second,
+no floor): the heavier such a tail, the more runs its variance needs to be measured.
 
 Reproducibility. Batch k draws from numpy's PCG64 seeded by SeedSequence((seed, k)), the linear
 samples from SeedSequence((seed, ``_LINEAR_STREAM``)) (their pilots from ``_LINEAR_STREAM`` + 1
@@ -40,6 +60,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from typing import Literal
@@ -74,6 +95,10 @@ _LINEAR_CHUNK = 16384
 _LINEAR_FIRST = 1000
 #: The control variate mean's standard error, at most this fraction of the requested standard error.
 LINEAR_SHARE = 0.1
+#: Batches of ``first_batch`` runs before those of ``batch_size``.
+FIRST_BATCHES = 4
+#: Runs of the variance floor, in units of z² (1/2: Agresti–Coull's z²/2 pseudo-failures).
+FLOOR_RUNS = 0.5
 
 
 @dataclass(frozen=True)
@@ -89,9 +114,13 @@ class CertificationSettings(Sealed):
         Or stop when the half-width is at most this fraction of the failure probability 1 − p
         (rare failures), > 0. Exactly one of the two.
     batch_size : int
-        Simulator runs per batch, ≥ 2.
+        Simulator runs per batch after the first two, ≥ 2.
+    first_batch : int
+        Simulator runs of each of the first :data:`FIRST_BATCHES` batches, ≥ 2 (at most
+        ``batch_size``): the first look at the interval comes after two of them (module docstring,
+        Stopping).
     max_runs : int
-        Run budget, ≥ batch_size.
+        Run budget, at least the first batch.
     confidence : float
         Of the interval, in (0, 1).
     method : {"plain", "control_variate", "importance", "importance_control_variate"}
@@ -115,6 +144,7 @@ class CertificationSettings(Sealed):
     half_width: float | None = 0.01
     relative_width: float | None = None
     batch_size: int = 250
+    first_batch: int = 100
     max_runs: int = 20000
     confidence: float = 0.95
     method: CertificationMethod = "importance_control_variate"
@@ -135,7 +165,9 @@ class CertificationSettings(Sealed):
             value = getattr(self, name)
             if value is not None and not real_number(name, value) > 0:
                 raise ValueError(f"{name}: must be > 0, got {value:g}")
-        batch = integer("batch_size", self.batch_size, minimum=2)
+        integer("batch_size", self.batch_size, minimum=2)
+        integer("first_batch", self.first_batch, minimum=2)
+        batch = self.batch_runs(0)
         runs = integer("max_runs", self.max_runs, minimum=1)
         if runs < batch:
             raise ValueError(f"max_runs: the budget ({runs}) is less than one batch ({batch})")
@@ -154,6 +186,11 @@ class CertificationSettings(Sealed):
         integer("min_failures", self.min_failures, minimum=0)
         integer("chunk", self.chunk, minimum=1)
         return self
+
+    def batch_runs(self, k: int) -> int:
+        """Simulator runs of batch k (before the budget): ``first_batch`` for the first
+        :data:`FIRST_BATCHES` (at most ``batch_size``), ``batch_size`` after them."""
+        return min(self.first_batch, self.batch_size) if k < FIRST_BATCHES else self.batch_size
 
     @property
     def z(self) -> float:
@@ -221,11 +258,12 @@ def mixture_proposal(
     points: list[DesignPoint], d: int, defensive: float, max_components: int
 ) -> MixtureProposal:
     """The defensive mixture around the ``max_components`` most likely design points whose nominal
-    run passes (β > 0), near-duplicates (cosine > 0.99) merged; α_k ∝ Φ(−β_k) on the 1 − α₀ left.
-    Just φ when no design point qualifies."""
+    run passes (β > 0) and whose failure probability Φ(−β) is not 0 in floating point (β < 38: one
+    further out carries no weight, and its α would be 0/0), near-duplicates (cosine > 0.99) merged;
+    α_k ∝ Φ(−β_k) on the 1 − α₀ left. Just φ when no design point qualifies."""
     chosen: list[DesignPoint] = []
     for p in sorted(points, key=lambda p: p.beta):
-        if not p.beta > 0 or len(chosen) >= max_components:
+        if not p.beta > 0 or not p.probability > 0 or len(chosen) >= max_components:
             continue
         u = p.xi / p.beta
         if any(float(u @ (c.xi / c.beta)) > 0.99 for c in chosen):
@@ -355,6 +393,20 @@ def certify(
     s = (settings if settings is not None else CertificationSettings()).checked()
     check_executor(executor)
     linear = linear_closed_loop(sim, plan, controller, s.mode)
+    request = MonteCarloRequest(sim, plan, controller, s.batch_size, s.seed, s.mode, 0, s.chunk, s.solver)
+    return certify_runs(linear, lambda xi: simulator_success(request, xi, executor), s)
+
+
+def certify_runs(
+    linear: LinearClosedLoop,
+    simulate: Callable[[NDArray[np.float64]], NDArray[np.bool_]],
+    settings: CertificationSettings,
+) -> CertificationResult:
+    """:func:`certify` on a linear closed loop and a simulator given as ``simulate`` (rows of ξ
+    (n, d) to the simulator's success (n,)): the proposal, the control variate's mean and the
+    batches until the interval meets ``settings`` or the budget runs out. :func:`certify` passes
+    the plan's; a test may pass a stand-in whose success probability is known exactly."""
+    s = settings.checked()
     d = linear.size
     proposal = (
         mixture_proposal(linear.design_points(), d, s.defensive, s.max_components)
@@ -362,21 +414,21 @@ def certify(
         else nominal_proposal(d)
     )
     mu_g, mu_g_var, m = control_mean(linear, proposal, s) if s.uses_control_variate else (0.0, 0.0, 0)
-    request = MonteCarloRequest(sim, plan, controller, s.batch_size, s.seed, s.mode, 0, s.chunk, s.solver)
     tally = _Tally()
     z = s.z
+    runs = 0
     while True:
         k = len(tally.f)
         rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence((s.seed, k))))
-        n = min(s.batch_size, s.max_runs - k * s.batch_size)
+        n = min(s.batch_runs(k), s.max_runs - runs)
         xi = proposal.sample(rng, n)
         logw = proposal.log_weights(xi)
         tally.beta.append(tally.coefficient() if s.uses_control_variate else 0.0)
-        tally.f.append(simulator_success(request, xi, executor).astype(np.float64))
+        tally.f.append(np.asarray(simulate(xi), dtype=np.float64))
         tally.g.append(linear.success(xi).astype(np.float64))
         tally.logw.append(logw)
-        estimate, se = _estimate(tally, mu_g, mu_g_var)
-        runs = sum(len(f) for f in tally.f)
+        estimate, se = _estimate(tally, mu_g, mu_g_var, z)
+        runs += n
         failures = runs - int(sum(f.sum() for f in tally.f))
         half = z * se
         wanted = s.half_width if s.half_width is not None else (s.relative_width or 0.0) * (1 - estimate)
@@ -468,8 +520,9 @@ def linear_samples_needed(variance: float, mean: float, s: CertificationSettings
     return int(min(math.ceil(variance * (s.z / (LINEAR_SHARE * h)) ** 2), s.linear_samples))
 
 
-def _estimate(tally: _Tally, mu_g: float, mu_g_var: float) -> tuple[float, float]:
-    """The estimate and its standard error (module docstring)."""
+def _estimate(tally: _Tally, mu_g: float, mu_g_var: float, z: float) -> tuple[float, float]:
+    """The estimate and its standard error (module docstring), the simulator runs' share of the
+    variance at least :func:`variance_floor`'s."""
     N = sum(len(f) for f in tally.f)
     total, var = 0.0, 0.0
     for f, g, logw, beta in zip(tally.f, tally.g, tally.logw, tally.beta, strict=True):
@@ -478,7 +531,17 @@ def _estimate(tally: _Tally, mu_g: float, mu_g_var: float) -> tuple[float, float
         total += float(h.sum())
         var += len(h) * float(np.var(h, ddof=1))
     beta_bar = sum(len(f) * b for f, b in zip(tally.f, tally.beta, strict=True)) / N
-    return total / N, math.sqrt(var / N**2 + beta_bar**2 * mu_g_var)
+    runs_var = max(var / N**2, variance_floor(tally, beta_bar, z))
+    return total / N, math.sqrt(runs_var + beta_bar**2 * mu_g_var)
+
+
+def variance_floor(tally: _Tally, beta_bar: float, z: float) -> float:
+    """The least variance the simulator runs' mean is given: that of :data:`FLOOR_RUNS` · z² of the
+    N runs (z²/2, Agresti–Coull's pseudo-failures) departing from the rest by ŵ = max(1, |β̄|)
+    rms(w) (a run whose simulator and linear outcomes disagree moves h by w or β w),
+    c z² ŵ²/N² (module docstring, Stopping)."""
+    w2 = np.exp(2 * np.concatenate(tally.logw))
+    return FLOOR_RUNS * z * z * max(1.0, abs(beta_bar)) ** 2 * float(w2.mean()) / len(w2) ** 2
 
 
 def variance_reduction(estimate: float, se: float, runs: int, failures: int) -> tuple[float | None, str]:
