@@ -312,6 +312,44 @@ def test_small_first_batches_stop_early_and_the_interval_still_covers() -> None:
     assert np.median(runs) < 500, runs
 
 
+class _TiltedBoundary(_MissedRegion):
+    """The stand-in with the simulator's boundary tilted against the linear loop's, ξ_0 + 0.3 ξ_2 ≤ b:
+    they disagree near the design point, where the mixture draws half its runs, so that those runs'
+    weights matter to the control variate's correction. p = Φ(b/√1.09)."""
+
+    def __init__(self, fail: float = 0.05) -> None:
+        super().__init__(fail=fail)
+        self.truth = float(ndtr(self.b / math.sqrt(1.09)))
+
+    def simulate(self, xi: Any) -> Any:
+        xi = np.asarray(xi)
+        return xi[:, 0] + 0.3 * xi[:, 2] <= self.b
+
+
+#: Certificates of the tilted stand-in in the unbiasedness test, 200 runs each.
+UNBIASED_SEEDS = 100
+
+
+def test_the_default_certificate_is_unbiased_where_the_weights_matter() -> None:
+    """The default method (importance sampling with the control variate) on the tilted stand-in
+    (p = 0.942): the mean of UNBIASED_SEEDS certificates of 200 runs each (10,000 linear samples)
+    against the exact truth, within Z_TEST standard errors of that mean (se 0.08 point from the
+    estimates' spread of 0.78 point; a bias of 0.36 point fails with 90% probability). With the
+    weights left uncorrected (w = 1 on the mixture's draws) the mean was 1.3 points low (8 se): the
+    control variate hides most of that bias, and the two-cyst agreement test catches it only without
+    the control variate (its ``importance`` case)."""
+    case = _TiltedBoundary()
+    settings = CertificationSettings(half_width=1e-6, max_runs=200, linear_samples=10_000)
+    estimates = np.array(
+        [
+            certify_runs(case, case.simulate, dataclasses.replace(settings, seed=seed)).estimate  # type: ignore[arg-type]
+            for seed in range(UNBIASED_SEEDS)
+        ]
+    )
+    se = estimates.std(ddof=1) / math.sqrt(UNBIASED_SEEDS)
+    assert abs(estimates.mean() - case.truth) <= Z_TEST * se, (estimates.mean(), case.truth, se)
+
+
 def test_a_certificate_whose_runs_all_agree_does_not_claim_the_linear_means_precision() -> None:
     """Runs that all agree with the linear loop (the missed region made rare, 1e-6) have a sample
     variance of 0: the interval must still be at least the floor's, z² ŵ/(√2 N) (module docstring),
