@@ -9,7 +9,7 @@ Part 1, ±1 point. The default scene's candidates and the suite's plans (``certi
 the first candidate of each suite scene in turn) are certified by
 :func:`needle_py.certification.certify` with its default method (importance sampling with the
 linear control variate) to ``half_width=0.01`` at 95%, on at most ``--max-runs`` simulator runs in
-batches of 250. Per plan: the runs it used (and whether it reached the width), its variance-reduction
+four batches of 100, then of 250 (the first look after 200). Per plan: the runs it used (and whether it reached the width), its variance-reduction
 factor VRF against plain Monte Carlo on as many runs, plain Monte Carlo's runs for ±1 point
 z² p̂ (1 − p̂)/h² with p̂ the certified estimate, and the VRF-implied runs, that over VRF; beside them (``plain W``, ``ratio W``) the fewest
 runs whose Wilson interval, plain Monte Carlo's own, is that narrow at p̂: the same away from 0 and
@@ -27,7 +27,7 @@ Plain Monte Carlo's runs for ±15% of q at 95% are z² (1 − q̂)/(q̂ 0.15²) 
 for a 15% coefficient of variation, the issue's "about 44,000 runs", (1 − q̂)/(q̂ 0.15²) (z = 1).
 Both need the same standard error up to the factor z², so the ratio plain/certified is one number for
 both (the certificate's VRF-implied runs scale by z² too; its runs used by about that, apart from
-the batch of 250 and its ``min_failures``). Aim: median ≥ 20x, over the plans whose certified q is
+the batches and its ``min_failures``). Aim: median ≥ 20x, over the plans whose certified q is
 at most 10⁻² and over those in 10⁻³–10⁻² (a plan the scaling left at a larger q is named and left
 out; ``ratio W`` is ``ratio`` here).
 

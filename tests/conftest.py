@@ -43,6 +43,29 @@ LQR cost-to-go with AᵀSBL's sign flipped (lqg), and        test_system_referen
   the Kalman prediction without process noise (lqg)        dlqr / dlqe, the Monte Carlo states, the Drift
                                                            figures
 =========================================================  =================================================
+
+Issue 30's (certified probabilities, needle_py.certification.certify), each planted once in the
+worktree and seen failing (test_certification.py):
+
+=========================================================  =================================================
+fault                                                      failing test
+=========================================================  =================================================
+importance weights left uncorrected (log_weights 0: a      test_certified_estimate_agrees_with_plain_monte_
+  biased proposal)                                         carlo[importance] (not [importance_control_
+                                                           variate]: the control variate hides it),
+                                                           test_the_default_certificate_is_unbiased_where_
+                                                           the_weights_matter, test_every_batch_draws_anew,
+                                                           and two more
+the control variate's mean taken from the truncated        test_the_control_variates_mean_is_the_linear_
+  estimate instead of the linear samples                   loops_not_the_estimators
+draws reused across batches (every batch seeded by         test_every_batch_draws_anew (only it: the
+  (seed, 0))                                               coverage and agreement tests pass)
+stopping on a zero variance (the pseudo-runs removed,     test_small_first_batches_stop_early_and_the_
+  FLOOR_RUNS = 0)                                          interval_still_covers (94 of 300 covered),
+                                                           test_a_certificate_whose_runs_all_agree_...
+pseudo-runs never replaced by the disagreements seen (a    test_a_rare_failure_is_not_held_to_the_pseudo_
+  fixed floor)                                             runs
+=========================================================  =================================================
 """
 
 from __future__ import annotations

@@ -296,10 +296,11 @@ def test_small_first_batches_stop_early_and_the_interval_still_covers() -> None:
     0 (h departs from its mean only where the simulator and the linear loop disagree). The 95%
     interval must cover the exact truth on at least 95% of COVERAGE_SEEDS certificates, less
     Z_TEST binomial standard errors (300 seeds: ≥ 90.9%; a rule that covers 88.7% fails with 90%
-    probability). Without the variance floor the certificate stops at the first look with an
-    interval of ±z se(μ̂_g) (±0.1 point) and covered 33% (400 seeds); with it, 100%. And it stops
-    before the 500 runs of the earlier two batches of 250, which plain Monte Carlo's 189–750 runs
-    at p̂ ≥ 0.98 undercut (docs/benchmarks.md): at 400 runs with none seen (272 ŵ, ŵ ≈ 1.3)."""
+    probability). Without the pseudo-runs (module docstring, Stopping) the certificate stops at the
+    first look with an interval of ±z se(μ̂_g) (±0.1 point) and covered 31% (94 of 300); with
+    them, 99.8% (400 seeds). And it stops before the 500 runs of the earlier two batches of 250,
+    which plain Monte Carlo's 189–750 runs at p̂ ≥ 0.98 undercut (docs/benchmarks.md): at 400 runs
+    with none seen (272 ŵ, ŵ ≈ 1.3)."""
     case = _MissedRegion()
     covered, runs = 0, []
     for seed in range(COVERAGE_SEEDS):
@@ -360,6 +361,19 @@ def test_a_certificate_whose_runs_all_agree_does_not_claim_the_linear_means_prec
     rms_w = math.sqrt(float(np.exp(2 * c.log_weights).mean()))
     z = c.settings.z
     assert c.half_width >= z * z * rms_w / (math.sqrt(2) * c.runs) > 10 * z * c.control_mean_se
+
+
+def test_a_rare_failure_is_not_held_to_the_pseudo_runs() -> None:
+    """A rare failure (the tilted stand-in at q = 2.9e-3) to ±15% of q: its runs near the design point
+    disagree often, at small weights, so the pseudo-runs are replaced within the first batch and the
+    certificate reaches the width (2,400 runs, the median of 50 seeds, at most 3,400; plain Monte
+    Carlo needs z²(1 − q)/(0.15² q) = 58,000). Pseudo-runs kept whatever was seen (a floor of
+    z²/2 runs at the rms weight) would need about 8,600 runs and end on the budget of 6,000."""
+    case = _TiltedBoundary(fail=0.002)
+    settings = CertificationSettings(seed=0, half_width=None, relative_width=0.15, max_runs=6000)
+    c = certify_runs(case, case.simulate, settings)  # type: ignore[arg-type]
+    assert c.ended == "reached", c
+    assert c.interval[0] <= case.truth <= c.interval[1]
 
 
 def test_a_design_point_too_far_out_to_matter_is_left_out_not_a_nan() -> None:

@@ -449,12 +449,19 @@ def test_bad_certification_options_name_the_field(kwargs, field) -> None:
         EvaluationSettings(**kwargs)
 
 
-def test_a_system_run_refuses_certify() -> None:
-    from needle_py.pipeline import SystemPipelineSettings
+def test_a_system_run_refuses_certify(monkeypatch) -> None:
+    """A System's run with certify is a ValueError naming it, before any work: the settings refuse
+    when made, and evaluate_plans before it assesses (linearises) a plan."""
+    from needle_py.pipeline import SystemPipelineSettings, workflow
     from system_cases import STRAIGHT, PointRobot
 
     with pytest.raises(ValueError, match="^certify: not yet a stage of a System.s pipeline"):
         SystemPipelineSettings(certify=CertificationSettings())
+
+    def no_work(*args, **kwargs):  # type: ignore[no-untyped-def]
+        raise AssertionError("assessed a plan before refusing certify")
+
+    monkeypatch.setattr(workflow, "assess_plan", no_work)
     robot = PointRobot()
     with pytest.raises(ValueError, match="^certify: not yet a stage of a System.s pipeline"):
         evaluate_plans(

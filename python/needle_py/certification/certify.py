@@ -25,11 +25,11 @@ runs give h_i = w_i f_i − β_k (w_i g_i − μ̂_g) and the estimate is the me
   constraints and target (``"importance"``, ``"importance_control_variate"``), so that
   w = 1/(α₀ + Σ α_k exp(ξ*_kᵀξ − ‖ξ*_k‖²/2)) ≤ 1/α₀: bounded.
 
-The variance of the estimate is V_runs + β̄² Var(μ̂_g), V_runs = max(Σ_k n_k s²_k / N², c z² ŵ²/N²)
-(s²_k the sample variance of h in batch k, β̄ the run-weighted mean of β_k, the floor below) and the
-interval estimate ± z·se (the central limit; a certificate also waits for ``min_failures`` failing
-simulator runs, so that se is measured on failures, not assumed from their absence); ``"plain"``
-reports the Wilson interval.
+The variance of the estimate is V_runs + β̄² Var(μ̂_g), V_runs = Σ_k n_k s²_k / N² plus the
+pseudo-runs' below (s²_k the sample variance of h in batch k, β̄ the run-weighted mean of β_k) and
+the interval estimate ± z·se (the central limit; a certificate also waits for ``min_failures``
+failing simulator runs, so that se is measured on failures, not assumed from their absence);
+``"plain"`` reports the Wilson interval.
 
 Stopping. The interval is looked at after every batch from the second on, and the runs stop when
 its half-width reaches the request. The first :data:`FIRST_BATCHES` batches have ``first_batch``
@@ -38,17 +38,22 @@ needs a few hundred runs, can stop after 200, 300 or 400. A sequential stop on a
 stops preferentially where the variance is underestimated: h departs from its mean only on the runs
 whose simulator and linear outcomes disagree (with β = 1), and runs that have seen none have
 s² = 0, so that an interval of ±z·se(μ̂_g) (a tenth of the request) would end the certificate at the
-first look, however much failure probability the linear loop misses. The floor c z² ŵ²/N²
-(:data:`FLOOR_RUNS` c = 1/2: Agresti–Coull's z²/2 pseudo-failures; ŵ = max(1, |β̄|) rms(w), how far
-a disagreement at a typical weight moves h) is the variance of z²/2 such runs among the N: with none
-seen the half-width is at least z² ŵ/(√2 N), and ±1 point at 95% needs at least 272 ŵ runs (plain
-Monte Carlo's Wilson interval, at p̂ = 1, 189). It fades as 1/N² against the runs' own 1/N once
-disagreements are seen. Measured on a stand-in whose linear loop misses a failure region of
-probability 0.003 (the test of it, 400 seeds): the interval covered the exact truth on 100% with
-the floor and 33% without it (a median of 200 runs: the first look); where the
-missed region is larger (0.01, 0.02) and is seen, but as a few runs of large weight, coverage
-was 93% and 89% with the floor, 88% and 90% with the earlier rule (batches of 250 from the second,
-no floor): the heavier such a tail, the more runs its variance needs to be measured.
+first look, however much failure probability the linear loop misses. So, as Agresti–Coull add z²/2
+pseudo-failures to a binomial count, the variance counts c z² pseudo-runs (:data:`FLOOR_RUNS`
+c = 1/2) that depart from the rest by ŵ = max(1, |β̄|) rms(w) (how far a disagreement at a typical
+weight moves h), each replaced by a real one as it is seen: (c z² − D)₊ ŵ²/N² with D the runs that
+disagreed (without the control variate, that failed). With none seen the half-width is at least
+z² ŵ/(√2 N), and ±1 point at 95% needs at least 272 ŵ runs (plain Monte Carlo's Wilson interval,
+at p̂ = 1, 189); after two disagreements the variance is the runs' own, so that a rare failure
+probability, whose runs near the design points disagree often at small weights, is not held to
+that. Measured on stand-ins with an exact truth, 400 seeds each, at ±1 point: where the linear loop
+misses a failure region of probability 0.003, the interval covered the truth on 99.8% (33% without
+the pseudo-runs, with a median of 200 runs, the first look; the test of it); where the simulator's
+boundary is tilted against the linear loop's (ξ_0 + 0.1 ξ_2 ≤ b at p = 0.99: they disagree near the
+design point), 95.8% at a median of 200 runs. Where the missed region is larger (0.01, 0.02) and is seen, but as a few
+runs of large weight, coverage was 85% and 84%, against 88% and 90% with the earlier rule
+(batches of 250, the first look after 500 runs, no pseudo-runs): the heavier such a tail, the more
+runs its variance needs to be measured, and a stop on an estimated variance cannot know it.
 
 Reproducibility. Batch k draws from numpy's PCG64 seeded by SeedSequence((seed, k)), the linear
 samples from SeedSequence((seed, ``_LINEAR_STREAM``)) (their pilots from ``_LINEAR_STREAM`` + 1
@@ -97,7 +102,7 @@ _LINEAR_FIRST = 1000
 LINEAR_SHARE = 0.1
 #: Batches of ``first_batch`` runs before those of ``batch_size``.
 FIRST_BATCHES = 4
-#: Runs of the variance floor, in units of z² (1/2: Agresti–Coull's z²/2 pseudo-failures).
+#: Pseudo-runs of the variance, in units of z² (1/2: Agresti–Coull's z²/2 pseudo-failures).
 FLOOR_RUNS = 0.5
 
 
@@ -427,7 +432,7 @@ def certify_runs(
         tally.f.append(np.asarray(simulate(xi), dtype=np.float64))
         tally.g.append(linear.success(xi).astype(np.float64))
         tally.logw.append(logw)
-        estimate, se = _estimate(tally, mu_g, mu_g_var, z)
+        estimate, se = _estimate(tally, mu_g, mu_g_var, z, s.uses_control_variate)
         runs += n
         failures = runs - int(sum(f.sum() for f in tally.f))
         half = z * se
@@ -520,9 +525,11 @@ def linear_samples_needed(variance: float, mean: float, s: CertificationSettings
     return int(min(math.ceil(variance * (s.z / (LINEAR_SHARE * h)) ** 2), s.linear_samples))
 
 
-def _estimate(tally: _Tally, mu_g: float, mu_g_var: float, z: float) -> tuple[float, float]:
+def _estimate(
+    tally: _Tally, mu_g: float, mu_g_var: float, z: float, control_variate: bool
+) -> tuple[float, float]:
     """The estimate and its standard error (module docstring), the simulator runs' share of the
-    variance at least :func:`variance_floor`'s."""
+    variance with :func:`pseudo_variance` added."""
     N = sum(len(f) for f in tally.f)
     total, var = 0.0, 0.0
     for f, g, logw, beta in zip(tally.f, tally.g, tally.logw, tally.beta, strict=True):
@@ -531,17 +538,22 @@ def _estimate(tally: _Tally, mu_g: float, mu_g_var: float, z: float) -> tuple[fl
         total += float(h.sum())
         var += len(h) * float(np.var(h, ddof=1))
     beta_bar = sum(len(f) * b for f, b in zip(tally.f, tally.beta, strict=True)) / N
-    runs_var = max(var / N**2, variance_floor(tally, beta_bar, z))
+    runs_var = var / N**2 + pseudo_variance(tally, beta_bar, z, control_variate)
     return total / N, math.sqrt(runs_var + beta_bar**2 * mu_g_var)
 
 
-def variance_floor(tally: _Tally, beta_bar: float, z: float) -> float:
-    """The least variance the simulator runs' mean is given: that of :data:`FLOOR_RUNS` · z² of the
-    N runs (z²/2, Agresti–Coull's pseudo-failures) departing from the rest by ŵ = max(1, |β̄|)
-    rms(w) (a run whose simulator and linear outcomes disagree moves h by w or β w),
-    c z² ŵ²/N² (module docstring, Stopping)."""
+def pseudo_variance(tally: _Tally, beta_bar: float, z: float, control_variate: bool) -> float:
+    """The variance of the pseudo-runs (module docstring, Stopping): (c z² − D)₊ ŵ²/N², c =
+    :data:`FLOOR_RUNS`, D the runs seen on which h departs from the rest (the simulator and the
+    linear loop disagree; without the control variate, the simulator fails), ŵ = max(1, |β̄|)
+    rms(w) (such a run moves h by w or β w)."""
+    f = np.concatenate(tally.f)
+    seen = int(np.sum(f != np.concatenate(tally.g))) if control_variate else int(np.sum(f == 0))
+    missing = FLOOR_RUNS * z * z - seen
+    if missing <= 0:
+        return 0.0
     w2 = np.exp(2 * np.concatenate(tally.logw))
-    return FLOOR_RUNS * z * z * max(1.0, abs(beta_bar)) ** 2 * float(w2.mean()) / len(w2) ** 2
+    return missing * max(1.0, abs(beta_bar)) ** 2 * float(w2.mean()) / len(w2) ** 2
 
 
 def variance_reduction(estimate: float, se: float, runs: int, failures: int) -> tuple[float | None, str]:
