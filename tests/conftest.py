@@ -61,10 +61,12 @@ the control variate's mean taken from the truncated        test_the_control_vari
 draws reused across batches (every batch seeded by         test_every_batch_draws_anew (only it: the
   (seed, 0))                                               coverage and agreement tests pass)
 stopping on a zero variance (the pseudo-runs removed,     test_small_first_batches_stop_early_and_the_
-  FLOOR_RUNS = 0)                                          interval_still_covers (94 of 300 covered),
+  FLOOR_RUNS = 0)                                          interval_still_covers (157 of 300 covered),
                                                            test_a_certificate_whose_runs_all_agree_...
-pseudo-runs never replaced by the disagreements seen (a    test_a_rare_failure_is_not_held_to_the_pseudo_
-  fixed floor)                                             runs
+pseudo-runs never replaced by the disagreements seen       test_a_rare_failure_is_not_held_to_the_pseudo_
+  (for a relative width: a fixed floor)                    runs
+pseudo-runs replaced by the disagreements seen for a       test_small_first_batches_stop_early_and_the_
+  half-width too                                           interval_still_covers (168 of 300 covered)
 =========================================================  =================================================
 """
 

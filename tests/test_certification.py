@@ -263,23 +263,26 @@ def test_weights_that_overflow_are_refused_not_returned() -> None:
 
 class _MissedRegion:
     """A stand-in plan on R^3 whose success probability is known exactly: its linear loop fails where
-    ξ_0 > b (its one design point, at which the mixture puts half its draws), its simulator there and
-    also where ξ_1 > b_1, a failure region the linear loop misses (as the linear loop of small #4
-    passed 621 of the runs the simulator failed: docs/benchmarks.md). p = Φ(b) Φ(b_1)."""
+    ξ_0 > b (its one design point, at which the mixture puts half its draws); its simulator where
+    ξ_0 + t ξ_2 > b (``tilt`` t: the two disagree near the design point, at small weights) and also
+    where ξ_1 > b_1, a failure region the linear loop misses (as the linear loop of small #4 passed
+    621 of the runs the simulator failed: docs/benchmarks.md). p = Φ(b/√(1 + t²)) Φ(b_1)."""
 
     size = 3
 
-    def __init__(self, fail: float = 0.01, missed: float = 0.003, shift: float | None = None) -> None:
-        self.b, self.b1 = float(ndtri(1 - fail)), float(ndtri(1 - missed))
+    def __init__(
+        self, fail: float = 0.01, missed: float = 0.003, tilt: float = 0.0, shift: float | None = None
+    ) -> None:
+        self.b, self.b1, self.tilt = float(ndtri(1 - fail)), float(ndtri(1 - missed)), tilt
         self.shift = self.b if shift is None else shift
-        self.truth = (1 - fail) * (1 - missed)
+        self.truth = float(ndtr(self.b / math.sqrt(1 + tilt**2))) * (1 - missed)
 
     def success(self, xi: Any) -> Any:
         return np.asarray(xi)[:, 0] <= self.b
 
     def simulate(self, xi: Any) -> Any:
         xi = np.asarray(xi)
-        return (xi[:, 0] <= self.b) & (xi[:, 1] <= self.b1)
+        return (xi[:, 0] + self.tilt * xi[:, 2] <= self.b) & (xi[:, 1] <= self.b1)
 
     def design_points(self) -> list[DesignPoint]:
         xi = np.array([self.shift, 0.0, 0.0])
@@ -291,17 +294,17 @@ COVERAGE_SEEDS = 300
 
 
 def test_small_first_batches_stop_early_and_the_interval_still_covers() -> None:
-    """A plan near p = 1 (0.987) whose linear loop misses a failure region of probability 0.003:
-    at ±1 point the certificate's runs rarely see a run in it, so their estimated variance is often
-    0 (h departs from its mean only where the simulator and the linear loop disagree). The 95%
-    interval must cover the exact truth on at least 95% of COVERAGE_SEEDS certificates, less
-    Z_TEST binomial standard errors (300 seeds: ≥ 90.9%; a rule that covers 88.7% fails with 90%
-    probability). Without the pseudo-runs (module docstring, Stopping) the certificate stops at the
-    first look with an interval of ±z se(μ̂_g) (±0.1 point) and covered 31% (94 of 300); with
-    them, 99.8% (400 seeds). And it stops before the 500 runs of the earlier two batches of 250,
-    which plain Monte Carlo's 189–750 runs at p̂ ≥ 0.98 undercut (docs/benchmarks.md): at 400 runs
-    with none seen (272 ŵ, ŵ ≈ 1.3)."""
-    case = _MissedRegion()
+    """A plan near p = 1 (0.987) whose linear loop misses a failure region of probability 0.003 and
+    whose simulator's boundary is tilted against the linear loop's (tilt 0.1): at ±1 point the
+    certificate's runs rarely see a run in the missed region, so their estimated variance is often
+    0 or only that of the disagreements near the design point, at small weights. The 95% interval
+    must cover the exact truth on at least 95% of COVERAGE_SEEDS certificates, less Z_TEST binomial
+    standard errors (300 seeds: ≥ 90.9%; a rule that covers 88.7% fails with 90% probability).
+    Covered: 100%; without the pseudo-runs (module docstring, Stopping) 157 of 300, with them
+    replaced by the disagreements seen (as for a relative width) 168. And it stops before the 500
+    runs of the earlier two batches of 250, which plain Monte Carlo's 189–750 runs at p̂ ≥ 0.98
+    undercut (docs/benchmarks.md): at 400 runs (272 ŵ, ŵ ≈ 1.3)."""
+    case = _MissedRegion(tilt=0.1)
     covered, runs = 0, []
     for seed in range(COVERAGE_SEEDS):
         c = certify_runs(case, case.simulate, CertificationSettings(seed=seed))  # type: ignore[arg-type]
@@ -313,21 +316,7 @@ def test_small_first_batches_stop_early_and_the_interval_still_covers() -> None:
     assert np.median(runs) < 500, runs
 
 
-class _TiltedBoundary(_MissedRegion):
-    """The stand-in with the simulator's boundary tilted against the linear loop's, ξ_0 + 0.3 ξ_2 ≤ b:
-    they disagree near the design point, where the mixture draws half its runs, so that those runs'
-    weights matter to the control variate's correction. p = Φ(b/√1.09)."""
-
-    def __init__(self, fail: float = 0.05) -> None:
-        super().__init__(fail=fail)
-        self.truth = float(ndtr(self.b / math.sqrt(1.09)))
-
-    def simulate(self, xi: Any) -> Any:
-        xi = np.asarray(xi)
-        return xi[:, 0] + 0.3 * xi[:, 2] <= self.b
-
-
-#: Certificates of the tilted stand-in in the unbiasedness test, 200 runs each.
+#: Certificates of the stand-in in the unbiasedness test, 200 runs each.
 UNBIASED_SEEDS = 100
 
 
@@ -339,7 +328,7 @@ def test_the_default_certificate_is_unbiased_where_the_weights_matter() -> None:
     weights left uncorrected (w = 1 on the mixture's draws) the mean was 1.3 points low (8 se): the
     control variate hides most of that bias, and the two-cyst agreement test catches it only without
     the control variate (its ``importance`` case)."""
-    case = _TiltedBoundary()
+    case = _MissedRegion(fail=0.05, missed=0.0, tilt=0.3)
     settings = CertificationSettings(half_width=1e-6, max_runs=200, linear_samples=10_000)
     estimates = np.array(
         [
@@ -369,7 +358,7 @@ def test_a_rare_failure_is_not_held_to_the_pseudo_runs() -> None:
     certificate reaches the width (2,400 runs, the median of 50 seeds, at most 3,400; plain Monte
     Carlo needs z²(1 − q)/(0.15² q) = 58,000). Pseudo-runs kept whatever was seen (a floor of
     z²/2 runs at the rms weight) would need about 8,600 runs and end on the budget of 6,000."""
-    case = _TiltedBoundary(fail=0.002)
+    case = _MissedRegion(fail=0.002, missed=0.0, tilt=0.3)
     settings = CertificationSettings(seed=0, half_width=None, relative_width=0.15, max_runs=6000)
     c = certify_runs(case, case.simulate, settings)  # type: ignore[arg-type]
     assert c.ended == "reached", c

@@ -40,20 +40,32 @@ whose simulator and linear outcomes disagree (with β = 1), and runs that have s
 s² = 0, so that an interval of ±z·se(μ̂_g) (a tenth of the request) would end the certificate at the
 first look, however much failure probability the linear loop misses. So, as Agresti–Coull add z²/2
 pseudo-failures to a binomial count, the variance counts c z² pseudo-runs (:data:`FLOOR_RUNS`
-c = 1/2) that depart from the rest by ŵ = max(1, |β̄|) rms(w) (how far a disagreement at a typical
-weight moves h), each replaced by a real one as it is seen: (c z² − D)₊ ŵ²/N² with D the runs that
-disagreed (without the control variate, that failed). With none seen the half-width is at least
-z² ŵ/(√2 N), and ±1 point at 95% needs at least 272 ŵ runs (plain Monte Carlo's Wilson interval,
-at p̂ = 1, 189); after two disagreements the variance is the runs' own, so that a rare failure
-probability, whose runs near the design points disagree often at small weights, is not held to
-that. Measured on stand-ins with an exact truth, 400 seeds each, at ±1 point: where the linear loop
-misses a failure region of probability 0.003, the interval covered the truth on 99.8% (33% without
-the pseudo-runs, with a median of 200 runs, the first look; the test of it); where the simulator's
-boundary is tilted against the linear loop's (ξ_0 + 0.1 ξ_2 ≤ b at p = 0.99: they disagree near the
-design point), 95.8% at a median of 200 runs. Where the missed region is larger (0.01, 0.02) and is seen, but as a few
-runs of large weight, coverage was 85% and 84%, against 88% and 90% with the earlier rule
-(batches of 250, the first look after 500 runs, no pseudo-runs): the heavier such a tail, the more
-runs its variance needs to be measured, and a stop on an estimated variance cannot know it.
+c = 1/2) departing from the rest by ŵ = max(1, |β̄|) rms(w) (how far a disagreement at a typical
+weight moves h), v = c z² ŵ²/N² (:func:`pseudo_variance`):
+
+* for a half-width, V_runs is at least v: with no disagreement seen the half-width is at least
+  z² ŵ/(√2 N), and ±1 point at 95% needs at least 272 ŵ runs (plain Monte Carlo's Wilson interval,
+  at p̂ = 1, 189). The disagreements seen do not lift it: those near the design points carry small
+  weights, and a plan whose runs saw only those claimed ±0.04 point at p̂ = 0.9998 from 200 runs
+  where 500 and 650 runs said 0.996 and 0.994 (suite-soft-edge, seed 0, of the efficiency
+  benchmark);
+* for a relative width (a rare failure, ±15% of q = 10⁻³ asks for a standard error of 1.5·10⁻⁴)
+  that floor would ask for about z² ŵ/(√2 · 0.15 q) runs, more than plain Monte Carlo's: the
+  pseudo-runs are replaced by the disagreements seen, (1 − D/(c z²))₊ v added, D the runs that
+  disagreed (without the control variate, that failed). Such a certificate trusts that the
+  linear loop's design points hold the failures; the runs cannot rule out a missed region of
+  probability below about 3/(α₀ N).
+
+Measured on stand-ins with an exact truth (400 seeds each, ±1 point at 95%): where the linear loop
+misses a failure region of probability 0.003, the interval covered the truth on 100% (33% without
+the pseudo-runs, with a median of 200 runs, the first look), stopping at 400 runs; with the
+simulator's boundary also tilted against the linear loop's (ξ_0 + 0.1 ξ_2: they disagree near the
+design point at small weights; the test, 300 seeds) 100%, 52% without the pseudo-runs and 56% with
+them replaced by the disagreements seen; where the missed region is larger (0.01, 0.02) and is
+seen, but as a few runs of large weight, 92.8% and 88.5%, against 88.3% and 89.8% with the earlier
+rule (batches of 250, the first look after 500 runs, no pseudo-runs): the heavier such a tail, the
+more runs its variance needs to be measured, and a stop on an estimated variance cannot know it. To ±15% of q = 2.9·10⁻³ (50 seeds,
+the simulator's boundary tilted against the linear loop's), 100% at a median of 2,400 runs.
 
 Reproducibility. Batch k draws from numpy's PCG64 seeded by SeedSequence((seed, k)), the linear
 samples from SeedSequence((seed, ``_LINEAR_STREAM``)) (their pilots from ``_LINEAR_STREAM`` + 1
@@ -432,7 +444,7 @@ def certify_runs(
         tally.f.append(np.asarray(simulate(xi), dtype=np.float64))
         tally.g.append(linear.success(xi).astype(np.float64))
         tally.logw.append(logw)
-        estimate, se = _estimate(tally, mu_g, mu_g_var, z, s.uses_control_variate)
+        estimate, se = _estimate(tally, mu_g, mu_g_var, z, s)
         runs += n
         failures = runs - int(sum(f.sum() for f in tally.f))
         half = z * se
@@ -526,10 +538,10 @@ def linear_samples_needed(variance: float, mean: float, s: CertificationSettings
 
 
 def _estimate(
-    tally: _Tally, mu_g: float, mu_g_var: float, z: float, control_variate: bool
+    tally: _Tally, mu_g: float, mu_g_var: float, z: float, s: CertificationSettings
 ) -> tuple[float, float]:
     """The estimate and its standard error (module docstring), the simulator runs' share of the
-    variance with :func:`pseudo_variance` added."""
+    variance with :func:`pseudo_variance`."""
     N = sum(len(f) for f in tally.f)
     total, var = 0.0, 0.0
     for f, g, logw, beta in zip(tally.f, tally.g, tally.logw, tally.beta, strict=True):
@@ -538,22 +550,25 @@ def _estimate(
         total += float(h.sum())
         var += len(h) * float(np.var(h, ddof=1))
     beta_bar = sum(len(f) * b for f, b in zip(tally.f, tally.beta, strict=True)) / N
-    runs_var = var / N**2 + pseudo_variance(tally, beta_bar, z, control_variate)
+    runs_var = pseudo_variance(var / N**2, tally, beta_bar, z, s)
     return total / N, math.sqrt(runs_var + beta_bar**2 * mu_g_var)
 
 
-def pseudo_variance(tally: _Tally, beta_bar: float, z: float, control_variate: bool) -> float:
-    """The variance of the pseudo-runs (module docstring, Stopping): (c z² − D)₊ ŵ²/N², c =
-    :data:`FLOOR_RUNS`, D the runs seen on which h departs from the rest (the simulator and the
-    linear loop disagree; without the control variate, the simulator fails), ŵ = max(1, |β̄|)
-    rms(w) (such a run moves h by w or β w)."""
-    f = np.concatenate(tally.f)
-    seen = int(np.sum(f != np.concatenate(tally.g))) if control_variate else int(np.sum(f == 0))
-    missing = FLOOR_RUNS * z * z - seen
-    if missing <= 0:
-        return 0.0
+def pseudo_variance(
+    runs_var: float, tally: _Tally, beta_bar: float, z: float, s: CertificationSettings
+) -> float:
+    """The runs' variance ``runs_var`` with the pseudo-runs' (module docstring, Stopping): c z² of
+    them (c = :data:`FLOOR_RUNS`) departing by ŵ = max(1, |β̄|) rms(w) (such a run moves h by w or
+    β w), v = c z² ŵ²/N². For a half-width, max(runs_var, v); for a relative width, runs_var +
+    (1 − D/(c z²))₊ v, D the runs seen on which h departs from the rest (the simulator and the
+    linear loop disagree; without the control variate, the simulator fails)."""
     w2 = np.exp(2 * np.concatenate(tally.logw))
-    return missing * max(1.0, abs(beta_bar)) ** 2 * float(w2.mean()) / len(w2) ** 2
+    v = FLOOR_RUNS * z * z * max(1.0, abs(beta_bar)) ** 2 * float(w2.mean()) / len(w2) ** 2
+    if s.half_width is not None:
+        return max(runs_var, v)
+    f = np.concatenate(tally.f)
+    seen = int(np.sum(f != np.concatenate(tally.g))) if s.uses_control_variate else int(np.sum(f == 0))
+    return runs_var + max(0.0, 1 - seen / (FLOOR_RUNS * z * z)) * v
 
 
 def variance_reduction(estimate: float, se: float, runs: int, failures: int) -> tuple[float | None, str]:
