@@ -18,6 +18,7 @@ follows F(n₁−1, n₂−1) under equal variances (:func:`two_spread_ratio_int
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Sequence
 
 import numpy as np
@@ -28,6 +29,18 @@ Z_TEST = float(_st.norm.ppf(1 - 0.001 / 2))
 #: One-sided 90% power.
 POWER = 0.9
 Z_POWER = float(_st.norm.ppf(POWER))
+
+
+#: ``NEEDLE_TEST_FULL=1`` runs the tests whose CI run counts fall short of their claim's precision
+#: with the run counts that reach it (minutes each, not in CI); each such test says what it changes.
+FULL_PRECISION = os.environ.get("NEEDLE_TEST_FULL", "") == "1"
+
+
+def detectable_spread_ratio(n: int, allowance: float = 0.0, z: float = Z_TEST, power: float = POWER) -> float:
+    """The std ratio error (s/σ = 1 + this) that fails :func:`assert_spread_ratio` over n runs with
+    probability ``power``: the inverse of :func:`runs_for_spread`."""
+    zz = z + float(_st.norm.ppf(power))
+    return (1 + allowance) * math.exp(zz / math.sqrt(2 * (n - 1))) - 1
 
 
 def rate_se(p: float, n: int) -> float:
@@ -171,6 +184,26 @@ def mae_bound(claim_mae: float, claim_spread: float, ses: Sequence[float], z: fl
     noise = math.sqrt(2 / math.pi) * float(np.mean(ses))
     sd = math.sqrt(((1 - 2 / math.pi) * claim_spread**2 + float(np.mean(ses**2))) / k)
     return claim_mae + noise + z * sd
+
+
+def detectable_mae(
+    claim_mae: float, claim_spread: float, ses: Sequence[float], z: float = Z_TEST, power: float = POWER
+) -> float:
+    """The mean |error| over k plans that exceeds :func:`mae_bound` with probability ``power``: the
+    bound plus ``Z_POWER`` standard deviations of a mean of k |errors| (the same sd as the bound's)."""
+    ses = np.asarray(ses, dtype=float)
+    sd = math.sqrt(((1 - 2 / math.pi) * claim_spread**2 + float(np.mean(ses**2))) / len(ses))
+    return mae_bound(claim_mae, claim_spread, ses, z) + float(_st.norm.ppf(power)) * sd
+
+
+def detectable_mean_shift(
+    claim_spread: float, ses: Sequence[float], z: float = Z_TEST, power: float = POWER
+) -> float:
+    """The shift of the mean signed error over k plans from the claimed bias that leaves
+    :func:`mean_error_bounds` with probability ``power``: (z + Z_POWER) sd of the mean."""
+    ses = np.asarray(ses, dtype=float)
+    sd = math.sqrt((claim_spread**2 + float(np.mean(ses**2))) / len(ses))
+    return (z + float(_st.norm.ppf(power))) * sd
 
 
 # -- the estimator's documented accuracy -------------------------------------------------------------

@@ -17,8 +17,17 @@ from needle_py.estimation.constraints import plan_success_probability
 from needle_py.estimation.controller import design_controller
 from needle_py.estimation.linearization import linearize
 from needle_py.validation.montecarlo import monte_carlo
-from planned import first_candidates
-from stats import ACCURACY_CLAIMS, PER_PLAN_Z, Z_POWER, Z_TEST, mae_bound, mean_error_bounds, rate_se
+from planned import first_candidates, first_controllers
+from stats import (
+    ACCURACY_CLAIMS,
+    PER_PLAN_Z,
+    Z_TEST,
+    detectable_mae,
+    detectable_mean_shift,
+    mae_bound,
+    mean_error_bounds,
+    rate_se,
+)
 
 
 def test_error_statistics() -> None:
@@ -117,9 +126,13 @@ def test_accuracy_figure_on_a_fixed_set_of_candidates() -> None:
     - Against the simulator: the MAE over the 8 within the claimed 1.6 points plus sampling
       (stats.mae_bound, about 5.0 points here: the claim's plan-to-plan spread of 2.3 points over 8
       plans, and the Monte-Carlo noise), the mean error within the claimed +0.7 ± 3.29 sd
-      (stats.mean_error_bounds, sd ≈ 1.0 point: about [−2.5, +3.9]). Detectable with 90% power: an
-      MAE of about 6.0 points, a shift of the mean error by about 4.5 points (printed; measured: MAE
-      1.8, mean error +1.7).
+      (stats.mean_error_bounds, sd ≈ 1.0 point: about [−2.5, +3.9]). Detectable with 90% power
+      (stats.detectable_mae, stats.detectable_mean_shift; printed): an MAE of about 6.0 points, 3.7
+      times the claim, and a shift of the mean error by about 4.5 points (measured: MAE 1.8, mean
+      error +1.7). Not affordable here: most of the gap is the claim's own plan-to-plan spread over 8
+      plans (2.3/√8), so more runs per plan barely help, and each further default-scene candidate
+      costs a plan, a linearisation and its runs. The table's figure at its precision is
+      ``needle-plan experiment accuracy --seed 0`` (20 candidates x 10^4 runs, 11-27 min).
     - Against the controller's own linear closed loop sampled 40,000 times with the true polygons
       (se <= 0.25 points): per plan within 3.2 points (the "about 1 point" as above), the MAE
       within 1 point plus sampling (about 2.0) and the mean error within ±1.5 points (detectable
@@ -130,8 +143,7 @@ def test_accuracy_figure_on_a_fixed_set_of_candidates() -> None:
     scene, sim, plans = first_candidates("default", 8)  # planned once per test run
     assert len(plans) == 8
     errors_mc, ses_mc, errors_lin, ses_lin = [], [], [], []
-    for i, plan in enumerate(plans):
-        pc = design_controller(linearize(sim, plan), scene, "persistent")
+    for i, (plan, pc) in enumerate(zip(plans, first_controllers("default", 8), strict=True)):
         estimate = plan_success_probability(pc, scene).probability
         linear, se_lin = linear_loop_rate(pc, scene, plan, 40_000, seed=i)
         mc = monte_carlo(sim, plan, pc, 500, seed=1)
@@ -147,21 +159,21 @@ def test_accuracy_figure_on_a_fixed_set_of_candidates() -> None:
     mae_mc, mae_lin = float(np.mean(np.abs(e_mc))), float(np.mean(np.abs(e_lin)))
     bound_mc = mae_bound(ACCURACY_MAE, ACCURACY_SPREAD, ses_mc)
     lo_mc, hi_mc = mean_error_bounds(ACCURACY_BIAS, ACCURACY_SPREAD, ses_mc)
-    ms = float(np.mean(np.square(ses_mc)))
-    detectable_mae = bound_mc + Z_POWER * np.sqrt(((1 - 2 / np.pi) * ACCURACY_SPREAD**2 + ms) / len(plans))
-    detectable_shift = (Z_TEST + Z_POWER) * np.sqrt((ACCURACY_SPREAD**2 + ms) / len(plans))
+    mae_detectable = detectable_mae(ACCURACY_MAE, ACCURACY_SPREAD, ses_mc)
+    shift_detectable = detectable_mean_shift(ACCURACY_SPREAD, ses_mc)
     bound_lin = mae_bound(LINEAR_MAE, LINEAR_MAE * np.sqrt(np.pi / 2), ses_lin)
     lo, hi = mean_error_bounds(0.0, LINEAR_MAE * np.sqrt(np.pi / 2), ses_lin)
     print(
         f"truncated vs simulator: MAE {100 * mae_mc:.2f} points (claim 1.6; bound {100 * bound_mc:.2f}, "
-        f"detectable {100 * detectable_mae:.1f}), bias {100 * e_mc.mean():+.2f} (claim +0.7, allowed "
-        f"[{100 * lo_mc:+.2f}, {100 * hi_mc:+.2f}], detectable shift {100 * detectable_shift:.1f}); vs linear loop: MAE {100 * mae_lin:.2f} (bound {100 * bound_lin:.2f}), "
-        f"bias {100 * e_lin.mean():+.2f} (allowed [{100 * lo:+.2f}, {100 * hi:+.2f}]), "
+        f"detectable {100 * mae_detectable:.1f}), bias {100 * e_mc.mean():+.2f} (claim +0.7, allowed "
+        f"[{100 * lo_mc:+.2f}, {100 * hi_mc:+.2f}], detectable shift {100 * shift_detectable:.1f}); vs linear loop: MAE {100 * mae_lin:.2f} (bound {100 * bound_lin:.2f}), "
+        f"bias {100 * e_lin.mean():+.2f} (allowed [{100 * lo:+.2f}, {100 * hi:+.2f}], detectable shift "
+        f"{100 * detectable_mean_shift(LINEAR_MAE * np.sqrt(np.pi / 2), ses_lin):.1f}), "
         f"largest {100 * np.abs(e_lin).max():.2f}"
     )
     assert mae_mc <= bound_mc
     assert lo_mc <= e_mc.mean() <= hi_mc
-    assert np.all(np.abs(e_lin) <= LINEAR_PER_PLAN + 3.29 * np.array(ses_lin))
+    assert np.all(np.abs(e_lin) <= LINEAR_PER_PLAN + Z_TEST * np.array(ses_lin))
     assert mae_lin <= bound_lin
     assert lo <= e_lin.mean() <= hi
 
@@ -195,3 +207,74 @@ def test_an_iteration_budget_plans_the_same_on_a_slow_machine(tmp_path, monkeypa
     )
     with pytest.raises(ValueError, match="max_iterations"):
         run_experiment("selection", tmp_path / "bad", max_iterations=1.5)
+
+
+# docs/experiments.md, the deformation experiment on the default scene (`needle-plan experiment
+# deformation --n-plans 8 --runs 2000`, tissue-frame imaging), open loop: planning with the deformation
+# model validates "8-9 points" better than planning rigid (seed 0: 0.702 against 0.615), "the rigid
+# model's own open-loop estimate is 13-16 points too high while the deformation model's is within
+# 1-1.3".
+DEFORMATION_GAIN = (0.08, 0.09)
+RIGID_EXCESS = (0.13, 0.16)
+DEFORMABLE_ERROR = 0.013
+#: Open-loop runs per chosen plan: at 1,500 a gain of 0 fails with 90% power (2,000, the docs', would
+#: reproduce their rates to the run, for 15 s more).
+DEFORMATION_RUNS = 1500
+
+
+@pytest.mark.slow
+def test_open_loop_the_deformation_model_plans_better_than_the_rigid_one() -> None:
+    """The deformation experiment's open loop on the default scene, planner seed 0 (one of the docs'
+    two seeds), done as `experiments.deformation` does it, on tests/planned.py's shared candidates:
+    each model's 8 candidates (planned in its own tissue model), their persistent tissue-frame
+    controllers designed in that model, the plan with the highest open-loop estimate, validated by
+    DEFORMATION_RUNS open-loop runs in the deforming tissue (seed 1, the experiment's, both plans).
+    Each figure within its stated range plus Z_TEST standard errors (stats.rate_se; the gain's se as
+    two independent rates', an overstatement under the common seed):
+
+    - the gain, deformable − rigid validated success, within 8-9 points ± Z_TEST se (se ≈ 1.7
+      points): a gain of 0 (planning rigid costs nothing open loop) fails with 90% power;
+    - the rigid model's own estimate minus its validation within 13-16 points + Z_TEST se
+      (stats.assert_rate_agrees about 14.5, allowance 1.5): an excess 5.7 points outside the range
+      fails with 90% power;
+    - the deformation model's estimate within 1.3 points of its validation + Z_TEST se: detectable,
+      an error of 6.6 points.
+
+    The docs' second seed would double the cost; `needle-plan experiment deformation --n-plans 8
+    --runs 2000` gives both seeds at the docs' runs."""
+    from needle_py import Simulator
+    from needle_py.pipeline.workflow import rebase
+    from needle_py.planning.planner import PlannerSettings, plan_candidates
+    from stats import assert_rate_agrees, detectable_rate_difference
+
+    scene, sim, plans = first_candidates("default", 8)  # planned once per test run
+    rigid_sim = Simulator(scene, rigid=True)
+    rigid = plan_candidates(scene, PlannerSettings(8, 120.0), seed=0, simulator=rigid_sim, rigid=True)
+    assert rigid.status == "found" and len(rigid.plans) == 8
+    candidates = {
+        "deformable": list(zip(plans, first_controllers("default", 8), strict=True)),
+        "rigid": [(p, design_controller(linearize(rigid_sim, p), scene, "persistent")) for p in rigid.plans],
+    }
+    chosen = {}
+    for model, pairs in candidates.items():
+        estimates = [plan_success_probability(pc, scene, loop="open").probability for _, pc in pairs]
+        best = max(range(len(estimates)), key=lambda i: (estimates[i], -i))
+        plan = pairs[best][0] if model == "deformable" else rebase(pairs[best][0], sim)  # as the pipeline
+        mc = monte_carlo(sim, plan, None, DEFORMATION_RUNS, 1, loop="open")
+        chosen[model] = (estimates[best], int(mc.counts["success"]))
+    n = DEFORMATION_RUNS
+    (est_d, k_d), (est_r, k_r) = chosen["deformable"], chosen["rigid"]
+    rate_d, rate_r = k_d / n, k_r / n
+    gain = rate_d - rate_r
+    se_gain = float(np.hypot(rate_se(rate_d, n), rate_se(rate_r, n)))
+    print(
+        f"open loop, seed 0: deformable estimate {est_d:.3f} / validated {rate_d:.4f}, rigid {est_r:.3f} / "
+        f"{rate_r:.4f}; gain {100 * gain:+.1f} points (se {100 * se_gain:.1f}); rigid excess "
+        f"{100 * (est_r - rate_r):+.1f} (detectable off the range by {100 * detectable_rate_difference(rate_r, n):.1f}), "
+        f"deformable error {100 * (est_d - rate_d):+.1f} (detectable "
+        f"{100 * detectable_rate_difference(rate_d, n, DEFORMABLE_ERROR):.1f})"
+    )
+    assert DEFORMATION_GAIN[0] - Z_TEST * se_gain <= gain <= DEFORMATION_GAIN[1] + Z_TEST * se_gain, gain
+    centre, half = (RIGID_EXCESS[0] + RIGID_EXCESS[1]) / 2, (RIGID_EXCESS[1] - RIGID_EXCESS[0]) / 2
+    assert_rate_agrees(est_r - centre, k_r, n, half, what="rigid estimate less the stated excess")
+    assert_rate_agrees(est_d, k_d, n, DEFORMABLE_ERROR, what="deformable open-loop estimate")

@@ -442,11 +442,15 @@ def test_the_figure_is_written_and_reads_back(sim: ManipulationSimulator, tmp_pa
 
 
 def test_the_generic_pipeline_estimates_a_plan_as_its_monte_carlo_says(sim: ManipulationSimulator) -> None:
-    """plan → linearise → LQG → estimate → Monte Carlo on the manipulation system. The issue's claim is
-    ≤ 3 points between the truncated estimate and Monte Carlo; with 240 runs the rate's standard error
-    is σ = √(p(1 − p)/240) (≤ 3.2 points), so the test allows 3 points + 3.3 σ: it catches an estimate
-    about 10 points off (the README's table: 1.4 points mean over 8 plans at 1,000 runs). The runs are
-    identical at 1 and 2 process workers."""
+    """plan → linearise → LQG → estimate → Monte Carlo on the manipulation system, one two-stage plan.
+    The claim (docs/systems.md) is a truncated estimate within 1.38 points of 1,000 runs on average
+    over 8 candidates, largest error 4.0: the test allows the issue's 3 points per plan plus
+    Z_TEST standard errors of 240 runs (stats.assert_rate_agrees; se ≈ 2.3 points at 85%).
+    Detectable with 90% power (stats.detectable_rate_difference, printed): an estimate about 13.5
+    points off, ten times the claimed MAE. At the claim's precision this needs the 8 x 1,000 runs of
+    docs/systems.md's table (its "Reproduce" recipe, about 6 min with 2 workers), beyond CI time:
+    a step is ~11 ms and a run two stages of Newton solves, so even 1,000 runs of this one plan
+    (detectable 8.2 points) would add ~30 s. The runs are identical at 1 and 2 process workers."""
     from concurrent.futures import ProcessPoolExecutor
 
     from needle_py.estimation.constraints import plan_success_probability
@@ -454,18 +458,19 @@ def test_the_generic_pipeline_estimates_a_plan_as_its_monte_carlo_says(sim: Mani
     from needle_py.estimation.linearization import linearize
     from needle_py.planning.planner import Plan
     from needle_py.validation.montecarlo import monte_carlo
+    from stats import assert_rate_agrees, detectable_rate_difference, rate_se
 
     plan = Plan.from_controls(sim, [[-2.0, 4.0], [-1.0, 3.3]])
     pc = design_controller(linearize(sim, plan, sensor="image"), sim, "persistent")
     estimate = plan_success_probability(pc, sim).probability
-    n = 240
+    n, allowance = 240, 0.03
     mc = monte_carlo(sim, plan, pc, n, seed=3, chunk=60)
-    sd = np.sqrt(max(mc.success_rate * (1 - mc.success_rate), 0.05) / n)
     print(
         f"\nmanipulation plan: truncated estimate {100 * estimate:.1f} %, Monte Carlo {100 * mc.success_rate:.1f} % "
-        f"of {n} (σ {100 * sd:.1f} points)"
+        f"of {n} (se {100 * rate_se(mc.success_rate, n):.1f} points; detectable with 90% power "
+        f"{100 * detectable_rate_difference(mc.success_rate, n, allowance):.1f} points)"
     )
-    assert abs(estimate - mc.success_rate) <= 0.03 + 3.3 * sd
+    assert_rate_agrees(estimate, int(np.sum(mc.success)), n, allowance, what="manipulation estimate")
     with ProcessPoolExecutor(2) as pool:
         two = monte_carlo(sim, plan, pc, 8, seed=3, chunk=4, executor=pool)
     one = monte_carlo(sim, plan, pc, 8, seed=3, chunk=8)

@@ -35,10 +35,14 @@ from needle_py.validation.montecarlo import monte_carlo, wilson_interval
 from planned import first_candidates
 from stats import (
     ACCURACY_CLAIMS,
+    FULL_PRECISION,
     Z_POWER,
     Z_TEST,
     assert_rate_agrees,
     assert_spread_ratio,
+    detectable_mae,
+    detectable_mean_shift,
+    detectable_spread_ratio,
     mae_bound,
     mean_error_bounds,
     per_plan_allowance,
@@ -191,16 +195,17 @@ def test_without_noise_every_run_is_the_nominal_replay(scene) -> None:
     assert np.abs(c.final_deviation).max() <= 1e-9 and c.success_rate == 1.0 and c.fallbacks == 0
 
 
-SPREAD_RUNS = 1500
-# README: "without obstacles its final tip spread is within 5% of the LQG-MP prediction with the
-# tissue sensor".
+# docs/verification.md: "without obstacles its final tip spread is within 5% of the LQG-MP prediction
+# with the tissue sensor". 1,500 runs per noise model (CI) detect a 14% spread error with 90% power;
+# NEEDLE_TEST_FULL=1 (stats.FULL_PRECISION) runs 13,172, which detect 8%.
 SPREAD_CLAIM = 0.05
+SPREAD_RUNS = runs_for_spread(0.08, SPREAD_CLAIM) if FULL_PRECISION else 1500
 
 
 @pytest.fixture(scope="module")
 def open_loop_spreads(scene):
     """Tissue sensor, no obstacles, the gentle plan: per noise model, the controller designed on it,
-    1,500 Monte-Carlo runs in the same mode; the final std of x and LQG-MP's prediction of it."""
+    SPREAD_RUNS Monte-Carlo runs in the same mode; the final std of x and LQG-MP's prediction of it."""
     open_scene = scene.with_changes(obstacles=())
     sim = Simulator(open_scene)
     plan = Plan.from_controls(sim, GENTLE)
@@ -218,9 +223,12 @@ def open_loop_spreads(scene):
 def test_final_spread_matches_lqgmp_without_obstacles(open_loop_spreads, model) -> None:
     """Gentle curvature commands (|c| <= 0.3: at |c| = 0.9 clamping cuts corrections and the spread is
     35% above LQG-MP's), tissue sensor, no obstacles, both noise models (controller and Monte Carlo
-    alike): the final std of the tip (x, y) over 1,500 runs is within the README's 5% of LQG-MP's
+    alike): the final std of the tip (x, y) over 1,500 runs is within the docs' 5% of LQG-MP's
     a-priori prediction plus the χ² interval (±6% at 0.1%): allowed ratio [0.89, 1.11]. Detectable
-    with 90% power: a ratio off by 15% (stats.runs_for_spread).
+    with 90% power (stats.detectable_spread_ratio, printed): a ratio off by 14%, not the claim's 5%
+    (4,831 runs would detect 10%, three times this test's 30 s). At the claim's precision:
+    ``NEEDLE_TEST_FULL=1 pytest tests/test_montecarlo.py -k final_spread_matches`` (13,172 runs per
+    model, nine times the CI run: detects 8%, allowed [0.93, 1.07]).
 
     Not claimed, and printed only: the inserted length L, whose final std is 14% above LQG-MP's
     (persistent) and 2.2x it (per-stage tissue): the per-stage model misses how a stage's own E,
@@ -230,7 +238,9 @@ def test_final_spread_matches_lqgmp_without_obstacles(open_loop_spreads, model) 
         f"{model}: final std (x, y, L): Monte Carlo {np.round(measured[[0, 1, 3]], 3)} mm, LQG-MP "
         f"{np.round(predicted[[0, 1, 3]], 3)} mm, ratio {np.round(measured[[0, 1, 3]] / predicted[[0, 1, 3]], 3)}"
     )
-    assert runs_for_spread(0.15, SPREAD_CLAIM) <= SPREAD_RUNS
+    detectable = detectable_spread_ratio(SPREAD_RUNS, SPREAD_CLAIM)
+    print(f"{SPREAD_RUNS} runs: a spread error of {detectable:.1%} is detected with 90% power")
+    assert detectable <= (0.08 if FULL_PRECISION else 0.15)
     assert_spread_ratio(
         measured[:2], predicted[:2], SPREAD_RUNS, SPREAD_CLAIM, what=f"{model} final tip spread"
     )
@@ -346,7 +356,7 @@ def test_estimate_agrees_with_monte_carlo_on_plans_that_collide_often() -> None:
     10^4 runs each; these grazing plans are harder, and 12 x 600 runs cannot reproduce a 1.6-point
     MAE: what is asserted is the bound the claims imply for them, with the power stated.
 
-    Per plan: |estimate − rate| <= |bias| + 2.58 spread of the claim + 3.29 se (se <= 2.0 points):
+    Per plan: |estimate − rate| <= |bias| + 2.58 spread of the claim + Z_TEST se (se <= 2.0 points):
     13-17 points. Over the 12: the mean |error| within the claimed MAE (2.1 on average over the
     rows) plus sampling (stats.mae_bound: 6.2 points here) and the mean signed error within the
     claimed bias (+1.45 on average) ± 3.29 sd (stats.mean_error_bounds, sd ≈ 1.0 point:
@@ -354,7 +364,10 @@ def test_estimate_agrees_with_monte_carlo_on_plans_that_collide_often() -> None:
     points, an MAE of 7.2 points, a shift of the mean error by 4.5 points. The claim's own
     plan-to-plan spread (2.3-3.1 points) over 12 plans is what limits this; a bias of the
     estimator itself is caught by tests/test_probability.py's exact checks. Measured (seed 3):
-    MAE 5.3 points, mean error +1.6.
+    MAE 5.3 points, mean error +1.6 (docs/verification.md's figures). More runs barely help (at
+    2,400 a plan, four times these 40 s, the detectable MAE is still about 5 points); the claimed
+    1.6-2.5 points at their precision are the planner's candidates', ``needle-plan experiment
+    accuracy --seed 0 --sensors tissue,world`` (20 x 10^4 runs each).
     """
     rows = colliding_rows(COLLIDING_RUNS)
     for row in rows:
@@ -384,17 +397,14 @@ def test_estimate_agrees_with_monte_carlo_on_plans_that_collide_often() -> None:
     claim_bias = float(np.mean([ACCURACY_CLAIMS[(r["sensor"], r["model"])]["bias"] for r in rows]))
     bound = mae_bound(claim_mae, claim_spread, ses)
     lo, hi = mean_error_bounds(claim_bias, claim_spread, ses)
-    # The power: the sd of the mean |error| and of the mean error over the 12 (stats.mae_bound's and
-    # stats.mean_error_bounds' own), Z_TEST + Z_POWER of them beyond the claim.
-    ms = float(np.mean(np.square(ses)))
-    sd_mae = math.sqrt(((1 - 2 / math.pi) * claim_spread**2 + ms) / len(rows))
-    sd_mean = math.sqrt((claim_spread**2 + ms) / len(rows))
+    # The power (stats.detectable_mae, stats.detectable_mean_shift): Z_TEST + Z_POWER sd of the mean
+    # |error| and of the mean error over the 12 beyond the claim.
     print(f"errors (points): {np.round(100 * errors, 1)}")
     print(
         f"MAE {100 * mae:.2f} points (claim {100 * claim_mae:.2f}, bound {100 * bound:.2f}, detectable "
-        f"{100 * (bound + Z_POWER * sd_mae):.1f}), mean error {100 * errors.mean():+.2f} (claim "
+        f"{100 * detectable_mae(claim_mae, claim_spread, ses):.1f}), mean error {100 * errors.mean():+.2f} (claim "
         f"{100 * claim_bias:+.2f}, allowed [{100 * lo:+.2f}, {100 * hi:+.2f}], detectable shift "
-        f"{100 * (Z_TEST + Z_POWER) * sd_mean:.1f})"
+        f"{100 * detectable_mean_shift(claim_spread, ses):.1f})"
     )
     assert mae <= bound
     assert lo <= errors.mean() <= hi
@@ -505,9 +515,9 @@ def test_success_rate_agrees_with_a_python_reference_loop(small_case) -> None:
     n, n_rust = 850, 8000
     assert runs_for_two_rates(0.05, p=0.9, ratio=n_rust / n) <= n
     lo, hi = two_spread_ratio_interval(n, n_rust)
-    # 90% power against a ratio of 1.13: the F interval's upper end sits 1.28 of its own
+    # 90% power against a ratio of 1.13: the F interval's upper end sits Z_POWER of its own
     # standard errors (on the log scale) below it.
-    assert math.log(1.13) - math.log(hi) >= 1.28 * (math.log(hi) / Z_TEST)
+    assert math.log(1.13) - math.log(hi) >= Z_POWER * (math.log(hi) / Z_TEST)
     ref, ref_dev = python_reference_loop(sim, plan, controller, n, seed=4)
     r = monte_carlo(sim, plan, controller, n_rust, seed=4)
     z = two_rate_z(round(ref * n), n, r.counts["success"], n_rust)
