@@ -370,10 +370,12 @@ def test_the_generic_monte_carlo_states_are_the_hand_written_loops(both_loops: d
 # -- 3. docs/systems.md's Drift: the numbers the page states ------------------------------------
 
 SYSTEMS_PAGE = Path(__file__).resolve().parents[1] / "docs" / "systems.md"
-#: The page's sentence with the Drift plans' figures (rounded to 3 decimals).
+#: The page's sentence with the Drift plans' figures: the estimates to 3 decimals, the Monte-Carlo
+#: seed, and the rates of 2,000 runs to 4 (exact: k/2000).
 DRIFT_FIGURES = re.compile(
     r"`plan_system\(Drift\(\), SystemPlannerSettings\(n_plans=3, max_iterations=2000\), seed=0\)`\s+"
-    r"estimate ([\d.]+), ([\d.]+) and ([\d.]+), and 2,000 runs each give ([\d.]+), ([\d.]+) and ([\d.]+)\."
+    r"estimate ([\d.]+), ([\d.]+) and ([\d.]+), and 2,000 runs each \(`monte_carlo` as above, seed (\d+)\) "
+    r"give ([\d.]+),\s+([\d.]+) and ([\d.]+)\."
 )
 
 
@@ -388,9 +390,10 @@ def drift() -> dict[str, Any]:
     figures = DRIFT_FIGURES.search(SYSTEMS_PAGE.read_text())
     assert figures is not None, "docs/systems.md: the sentence with the Drift plans' figures moved"
     values = [float(v) for v in figures.groups()]
+    estimates, seed, rates = values[:3], int(values[3]), values[4:]
     planning = plan_system(system, SystemPlannerSettings(n_plans=3, max_iterations=2000), seed=0)
     assert planning.status == "found" and len(planning.plans) == 3
-    return dict(system=system, plans=planning.plans, estimates=values[:3], rates=values[3:])
+    return dict(system=system, plans=planning.plans, estimates=estimates, seed=seed, rates=rates)
 
 
 def drift_task() -> tuple[float, Any, Any, Any]:
@@ -407,13 +410,13 @@ def drift_task() -> tuple[float, Any, Any, Any]:
 @pytest.mark.parametrize("index", [0, 1, 2])
 def test_the_drift_example_gives_the_pages_figures(drift: dict[str, Any], index: int) -> None:
     """Plan ``index`` of the page's plan_system call: its truncated estimate and its 2,000-run Monte
-    Carlo (seed 1, the page's block's; the sentence itself names no seed) are the page's figures to
-    their 3 decimals (within half a unit of the last: 1751/2000 = 0.8755 is printed 0.876); and that
+    Carlo (the seed the sentence names, 1 as in the page's block) are the page's figures: the
+    estimate to its 3 decimals (within half a unit of the last), the rate exactly (k/2000 has 4); and that
     Monte Carlo agrees with RATIO x 2,000 runs of the closed loop written here (two-proportion z at
     the 0.1% level: detects a gap of 3.4 points at p = 0.88, 5.2 at p = 0.54, with 90% power)."""
     system, plan = drift["system"], drift["plans"][index]
     pc, estimate, _, _ = assess_plan(system, plan, sensor="camera")
-    mc = monte_carlo(system, plan, pc, 2000, seed=1)
+    mc = monte_carlo(system, plan, pc, 2000, seed=drift["seed"])
     ok, _ = reference_closed_loop(
         system, plan, loop_reference_gains(system, plan), RATIO * mc.n_runs, 20 + index, drift_task()
     )
@@ -425,11 +428,11 @@ def test_the_drift_example_gives_the_pages_figures(drift: dict[str, Any], index:
     )
     wrong = [
         f"{what} {got:.4f}, the page {stated}"
-        for what, got, stated in (
-            ("estimate", estimate.probability, page[0]),
-            ("Monte Carlo", mc.success_rate, page[1]),
+        for what, got, stated, half_unit in (
+            ("estimate", estimate.probability, page[0], 0.0005),
+            ("Monte Carlo", mc.success_rate, page[1], 0.0),
         )
-        if abs(got - stated) > 0.0005 + 1e-12
+        if abs(got - stated) > half_unit + 1e-12
     ]
     if z > Z_TEST:
         wrong.append(
