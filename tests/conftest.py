@@ -42,7 +42,19 @@ augmented A transposed (lqgmp.persistent_model)            test_system_reference
 LQR cost-to-go with AᵀSBL's sign flipped (lqg), and        test_system_reference.py: the gains (4 cases),
   the Kalman prediction without process noise (lqg)        dlqr / dlqe, the Monte Carlo states, the Drift
                                                            figures
+the open-loop estimate computed on the closed loop         test_experiments.py::test_open_loop_the_
+  (constraints.plan_success_probability)                   deformation_model_plans_better_than_the_rigid_one
+a search cut by its time budget (tests/planned.py, a       first_candidates' own assertion (planned.py), in
+  0.05 s budget)                                           every test that plans through it
+the Drift page's 0.7195 rounded to 0.7200 (docs/systems)   test_system_reference.py::test_the_drift_example_
+                                                           gives_the_pages_figures[2]
 =========================================================  =================================================
+
+Below the stated power of the tests that compare one plan with its Monte Carlo (computed from their
+printed figures, not planted): the estimate x 1.04 on the manipulation plan (82.3% to 85.6% against
+85.0% of 240 runs; detectable 13.5 points, test_manipulation.py) and on the deformation test's
+deformable plan (0.715 to 0.744 against 0.712 of 1,500 runs; detectable 6.6 points);
+test_probability.py catches it (above).
 """
 
 from __future__ import annotations

@@ -20,6 +20,7 @@ from needle_py.estimation.constraints import (
 )
 from needle_py.estimation.probability import LinearGaussianLoop
 from needle_py.tissue.scene import Scene
+from stats import Z_TEST, assert_rate_agrees, detectable_rate_difference
 
 
 def square(x0: float, y0: float, w: float, h: float | None = None) -> np.ndarray:
@@ -179,6 +180,9 @@ def test_disc_mass_of_a_centred_isotropic_gaussian_is_the_rayleigh_cdf(sigma, r)
 
 
 def test_target_masses_agree_with_monte_carlo():
+    """Disc and (non-convex) polygon masses against 10^6 samples: the exact mass within Z_TEST
+    standard errors of the hit rate (stats.assert_rate_agrees, no allowance: the same quantity);
+    a mass 0.23 points off (stats.detectable_rate_difference at p = 0.5) fails with 90% power."""
     rng = np.random.default_rng(1)
     mu, cov = np.array([0.7, -0.4]), np.array([[0.8, 0.3], [0.3, 0.25]])
     x = rng.multivariate_normal(mu, cov, 10**6)
@@ -189,9 +193,8 @@ def test_target_masses_agree_with_monte_carlo():
         (gaussian_mass_in_polygon(mu, cov, poly), Path(poly).contains_points(x)),
         (gaussian_mass_in_polygon(mu, cov, poly[::-1]), Path(poly).contains_points(x)),
     ):
-        p = hits.mean()
-        se = np.sqrt(p * (1 - p) / len(x))
-        assert abs(mass - p) < 3 * se, (mass, p, se)
+        assert detectable_rate_difference(0.5, len(x)) <= 0.0023
+        assert_rate_agrees(mass, int(hits.sum()), len(x), what="target mass")
 
 
 def test_polygon_mass_of_a_quadrant_and_of_a_huge_square():
@@ -330,8 +333,10 @@ def test_needle_probability_agrees_with_monte_carlo_on_a_linear_toy_needle():
         f"\nMonte Carlo {mc:.4f} ± {se:.4f}; truncated, swept {swept.probability:.4f}, 4 points "
         f"{four.probability:.4f}, 1 point {one.probability:.4f}"
     )
+    # Each within a stated 2 points of the Monte Carlo + Z_TEST se (se ≈ 0.15 points at 10^5 runs:
+    # an estimate 2.7 points off fails with 90% power), and closer than the one-point rule.
     for p in (swept, four):
-        assert abs(p.probability - mc) < 0.02
+        assert_rate_agrees(p.probability, round(mc * 10**5), 10**5, 0.02, what="needle toy estimate")
         assert abs(p.probability - mc) < abs(one.probability - mc)
     assert 0.3 < mc < 0.9  # the obstacle and the target both matter
 
@@ -353,7 +358,9 @@ def test_a_cut_passing_a_corner_between_the_points_is_covered_by_the_sweep():
         LinearGaussianLoop(F, G, Q, R0, n_x=2), NeedleConstraints(scene, plan, sweep=False)
     ).probability
     print(f"\nMonte Carlo {mc:.4f} ± {se:.4f}; truncated, swept {swept:.4f}, points {points:.4f}")
-    assert -0.03 < swept - mc <= 3 * se
+    # docs/verification.md: "at most 3 points below a 10⁵-run Monte Carlo and not above it", each
+    # side + Z_TEST se (se ≈ 0.15 points).
+    assert -0.03 - Z_TEST * se <= swept - mc <= Z_TEST * se
     assert points - mc > 0.1
 
 
