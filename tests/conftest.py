@@ -44,6 +44,8 @@ LQR cost-to-go with AᵀSBL's sign flipped (lqg), and        test_system_referen
                                                            figures
 the open-loop estimate computed on the closed loop         test_experiments.py::test_open_loop_the_
   (constraints.plan_success_probability)                   deformation_model_plans_better_than_the_rigid_one
+target mass with its covariance halved (constraints.       the same (rigid excess 24.2 points, deformable
+  target_mass)                                             error 19.4)
 a search cut by its time budget (tests/planned.py, a       first_candidates' own assertion (planned.py), in
   0.05 s budget)                                           every test that plans through it
 the Drift page's 0.7195 rounded to 0.7200 (docs/systems)   test_system_reference.py::test_the_drift_example_
