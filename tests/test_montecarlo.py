@@ -228,7 +228,8 @@ def test_final_spread_matches_lqgmp_without_obstacles(open_loop_spreads, model) 
     with 90% power (stats.detectable_spread_ratio, printed): a ratio off by 14%, not the claim's 5%
     (4,831 runs would detect 10%, three times this test's 30 s). At the claim's precision:
     ``NEEDLE_TEST_FULL=1 pytest tests/test_montecarlo.py -k final_spread_matches`` (13,172 runs per
-    model, nine times the CI run: detects 8%, allowed [0.93, 1.07]).
+    model, nine times the CI run: detects 8%, allowed [0.93, 1.07]; measured (x, y) 0.981, 0.999
+    persistent and 1.049, 1.005 per-stage, 416 s under a load of 5 on 2 cores).
 
     Not claimed, and printed only: the inserted length L, whose final std is 14% above LQG-MP's
     (persistent) and 2.2x it (per-stage tissue): the per-stage model misses how a stage's own E,
