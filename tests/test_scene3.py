@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 import pickle
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -385,6 +386,16 @@ def test_from_medrad_on_a_synthetic_case(tmp_path) -> None:
     text = scene.to_toml(out / "case.toml").read_text()
     assert '"../Liver/Patient9/liver.nii.gz"' in text
     assert Scene3.from_toml(out / "case.toml") == scene
+
+
+def test_a_whole_organ_scene_warns_that_it_is_held_on_a_cap(tmp_path) -> None:
+    case, _, _ = write_case(tmp_path)
+    with pytest.warns(UserWarning, match="region_of_interest: None meshes the whole organ"):
+        scene = Scene3.from_medrad(case, element_size=4.0, region_of_interest=None)
+    assert scene.tissue.region_of_interest is None
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        Scene3.from_medrad(case, element_size=4.0)
 
 
 def test_from_medrad_pairs_targets_and_starts(tmp_path) -> None:

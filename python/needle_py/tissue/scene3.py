@@ -28,6 +28,7 @@ import dataclasses
 import math
 import os
 import tomllib
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from importlib import resources
@@ -579,6 +580,15 @@ class Scene3(_Value):
         moved = np.array(pose)
         moved[:3, 3] = entry
         uncertainty = options.pop("uncertainty", {})
+        if region_of_interest is None:
+            warnings.warn(
+                "region_of_interest: None meshes the whole organ and holds it only on its far side along the "
+                "insertion, a small cap: the organ can swing about it (Med-RAD liver Patient1: the target "
+                "moved 138 mm under one straight insertion, against 0.19 mm cropped 30 mm and 3.5 mm with "
+                "fixed_band 60); crop it (region_of_interest) or hold more of it (fixed_band, mm)",
+                UserWarning,
+                stacklevel=2,
+            )
         tissue = Tissue3(
             masks=tuple(str(m) for m in tissue_masks),
             element_size=element_size,
