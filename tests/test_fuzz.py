@@ -1215,7 +1215,10 @@ def public_objects(small: Any) -> dict[type, Any]:
 
     scene3 = Scene3.builtin("block3d")
     sim3 = Simulator3(scene3, rigid=True)
+    from needle_py.planning import Plan3
+
     walk([scene3, sim3.rollout(sim3.initial_state(), [[4.0, 0.2, 0.3]] * 2)[-1]], 0)
+    walk([Plan3.from_controls(sim3, [[4.0, 0.2, 0.3]] * 2)], 0)
     walk(
         [
             LinearGaussianLoop(
@@ -1265,6 +1268,7 @@ NOT_VALUES = {
     "ManipulationSimulator",
     "NeedleSystem",
     "RrtPlanner",
+    "RrtPlanner3",
     "NeedleConstraints",
     "QuadraticCost",
     "Outline",
