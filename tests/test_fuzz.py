@@ -1267,6 +1267,8 @@ NOT_VALUES = {
     "Simulator3",
     "ManipulationSimulator",
     "NeedleSystem",
+    "NeedleSystem3",
+    "NeedleConstraints3",
     "RrtPlanner",
     "RrtPlanner3",
     "NeedleConstraints",

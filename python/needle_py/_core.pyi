@@ -542,3 +542,13 @@ class Simulator3:
         """(k, 3): material points (k, 3) where the state's field has carried them."""
     def needle_world_length(self, state: State3) -> float: ...
     def reduced(self, state: State3, nominal_frame: NDArray[np.float64]) -> NDArray[np.float64]: ...
+    def with_reduced(
+        self,
+        state: State3,
+        x: NDArray[np.float64],
+        nominal_frame: NDArray[np.float64],
+        s: NDArray[np.float64] | None = None,
+    ) -> State3: ...
+    def regions_at(
+        self, points: NDArray[np.float64]
+    ) -> tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.bool_]]: ...

@@ -179,8 +179,8 @@ class System(Protocol):
     check what each method returns (:func:`checked_reduced`, :func:`checked_observation`, ...),
     so a wrong shape or a NaN is a ``ValueError`` naming the method, never a wrong result.
 
-    Two members are optional (:data:`OPTIONAL_MEMBERS`), read through :func:`history_sensors`
-    and :func:`draw_run`:
+    Three members are optional (:data:`OPTIONAL_MEMBERS`), read through :func:`history_sensors`,
+    :func:`draw_run` and :func:`clamped_control`:
 
     ``history_sensors : tuple[str, ...]``
         The sensors whose noise-free observation is *not* a function of x alone (the needle's
@@ -192,6 +192,10 @@ class System(Protocol):
         (:func:`default_draw_run`): numpy's PCG64 keyed by (seed, run), θ Gaussian around the
         nominal coordinates. The needle overrides it with the Rust core's ChaCha draws, so that the
         generic Monte Carlo reproduces the Rust one run for run.
+    ``clamp_control(u) -> u``
+        The control :meth:`step` applies for a requested u, when the admissible controls are not
+        the box of :meth:`control_bounds` (the 3-D needle's curvature vector lies on a disc). The
+        closed loop's filter is told the control that was applied. Default: u clipped to the box.
     """
 
     #: Names of the reduced-state coordinates, (n_x,), and of the controls, (n_u,).
@@ -290,7 +294,7 @@ REQUIRED_METHODS: tuple[str, ...] = (
     "propose",
 )
 #: Members a system may have; see :class:`System`.
-OPTIONAL_MEMBERS: tuple[str, ...] = ("history_sensors", "draw_run")
+OPTIONAL_MEMBERS: tuple[str, ...] = ("history_sensors", "draw_run", "clamp_control")
 
 
 def checked_vector(method: str, value: Any, n: int, what: str = "x") -> NDArray[np.float64]:
@@ -658,6 +662,20 @@ def _cholesky(c: Any) -> NDArray[np.float64]:
         return np.zeros((0, 0))
     w, v = np.linalg.eigh(0.5 * (c + c.T))
     return v * np.sqrt(np.clip(w, 0.0, None))
+
+
+def clamped_control(system: Any, u: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The control ``system.step`` applies for u (n_u,): ``system.clamp_control(u)`` if it has one
+    (checked: finite, of u's shape, within the box of ``control_bounds``), else u clipped to that box."""
+    low, high = (np.asarray(b, dtype=np.float64) for b in system.control_bounds())
+    own = getattr(system, "clamp_control", None)
+    if own is None:
+        return np.clip(u, low, high)
+    applied = checked_vector("clamp_control", own(np.array(u, dtype=np.float64)), len(u), "u")
+    span = np.maximum(np.abs(low), np.abs(high))
+    if np.any(applied < low - 1e-12 * span) or np.any(applied > high + 1e-12 * span):
+        raise ValueError("system.clamp_control: returned a control outside control_bounds()")
+    return applied
 
 
 def draw_run(system: Any, seed: int, run: int, n_stages: int, mode: str, sensor: str) -> RunDraws:

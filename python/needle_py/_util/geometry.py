@@ -351,3 +351,65 @@ def pole_of_inaccessibility(polygon: FloatArray, tolerance: float | None = None)
         h /= 2
         push(np.array([(x - h, y - h), (x + h, y - h), (x - h, y + h), (x + h, y + h)]), h)
     return np.asarray(best, dtype=np.float64)
+
+
+# --- triangles in 3-D ----------------------------------------------------------------------------------
+
+
+def closest_points_on_triangles(p: FloatArray, a: FloatArray, b: FloatArray, c: FloatArray) -> FloatArray:
+    """The point of each triangle (a_i, b_i, c_i) (m, 3 each) nearest to p (3,), (m, 3).
+
+    Ericson, *Real-Time Collision Detection* (2005) §5.1.5: the Voronoi region of p among the
+    triangle's vertices, edges and face decides the feature; vectorised over the triangles.
+    """
+    ab, ac, ap = b - a, c - a, p - a
+    d1 = np.einsum("ij,ij->i", ab, ap)
+    d2 = np.einsum("ij,ij->i", ac, ap)
+    bp = p - b
+    d3 = np.einsum("ij,ij->i", ab, bp)
+    d4 = np.einsum("ij,ij->i", ac, bp)
+    cp = p - c
+    d5 = np.einsum("ij,ij->i", ab, cp)
+    d6 = np.einsum("ij,ij->i", ac, cp)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        denom = va + vb + vc
+        v = np.where(denom != 0, vb / denom, 0.0)
+        w = np.where(denom != 0, vc / denom, 0.0)
+        out = a + ab * v[:, None] + ac * w[:, None]  # inside the face
+        # Edges (the order below gives vertices precedence over edges, as the regions nest).
+        t_ab = np.where(d1 - d3 != 0, d1 / (d1 - d3), 0.0)
+        on = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+        out[on] = (a + ab * t_ab[:, None])[on]
+        t_ac = np.where(d2 - d6 != 0, d2 / (d2 - d6), 0.0)
+        on = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+        out[on] = (a + ac * t_ac[:, None])[on]
+        t_bc = np.where((d4 - d3) + (d5 - d6) != 0, (d4 - d3) / ((d4 - d3) + (d5 - d6)), 0.0)
+        on = (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)
+        out[on] = (b + (c - b) * t_bc[:, None])[on]
+    on = (d1 <= 0) & (d2 <= 0)
+    out[on] = a[on]
+    on = (d3 >= 0) & (d4 <= d3)
+    out[on] = b[on]
+    on = (d6 >= 0) & (d5 <= d6)
+    out[on] = c[on]
+    return out
+
+
+def boundary_faces(tetrahedra: NDArray[np.int64], nodes: FloatArray) -> NDArray[np.int64]:
+    """The faces of a tetrahedral mesh that belong to one tetrahedron only, (f, 3), each ordered
+    counter-clockwise seen from outside (its normal points away from the tetrahedron's fourth node)."""
+    tets = np.asarray(tetrahedra, dtype=np.int64)
+    local = np.array([[1, 2, 3, 0], [0, 3, 2, 1], [0, 1, 3, 2], [0, 2, 1, 3]])
+    faces = tets[:, local].reshape(-1, 4)  # (a, b, c, opposite)
+    key = np.sort(faces[:, :3], axis=1)
+    _, index, counts = np.unique(key, axis=0, return_index=True, return_counts=True)
+    once = faces[index[counts == 1]]
+    p = np.asarray(nodes, dtype=np.float64)
+    a, b, c, d = (p[once[:, k]] for k in range(4))
+    inward = np.einsum("ij,ij->i", np.cross(b - a, c - a), d - a) > 0
+    tri = once[:, :3].copy()
+    tri[inward] = tri[inward][:, [0, 2, 1]]
+    return tri

@@ -118,13 +118,7 @@ class NeedleConstraints:
         if not isinstance(scene, Scene):
             # ValueError like every other bad argument here (STYLE: one error type per layer).
             raise ValueError(f"scene: expected a Scene, got {type(scene).__name__}")  # noqa: TRY004
-        reduced = float_array("plan_reduced", plan_reduced, (None, 4))
-        if reduced.shape[0] < 1:
-            raise ValueError("plan_reduced: expected at least one state")
-        integer("points_per_segment", points_per_segment, minimum=1)
-        max_sigma = real_number("max_sigma", max_sigma)
-        if max_sigma <= 0:
-            raise ValueError(f"max_sigma: must be > 0 (got {max_sigma:g})")
+        reduced, max_sigma = checked_geometry_options(plan_reduced, 4, points_per_segment, max_sigma)
         self.scene = scene
         self.path = np.ascontiguousarray(reduced[:, :2])
         self.points_per_segment = int(points_per_segment)
@@ -185,6 +179,21 @@ class NeedleConstraints:
         a = np.zeros((planes.b.size, np.shape(mean)[0]))
         a[:, :2] = planes.a
         return a, planes.b
+
+
+def checked_geometry_options(
+    plan_reduced: Any, n_x: int, points_per_segment: Any, max_sigma: Any
+) -> tuple[NDArray[np.float64], float]:
+    """The nominal states (T+1, n_x) and ``max_sigma`` of a constraint builder, checked with
+    ``points_per_segment`` (each a ValueError naming it)."""
+    reduced = float_array("plan_reduced", plan_reduced, (None, n_x))
+    if reduced.shape[0] < 1:
+        raise ValueError("plan_reduced: expected at least one state")
+    integer("points_per_segment", points_per_segment, minimum=1)
+    sigma = real_number("max_sigma", max_sigma)
+    if sigma <= 0:
+        raise ValueError(f"max_sigma: must be > 0 (got {sigma:g})")
+    return reduced, sigma
 
 
 def target_mass(scene: Scene | Target, x_final_nominal: Any) -> TargetMass:

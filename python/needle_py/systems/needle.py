@@ -17,6 +17,7 @@ generic Monte Carlo reproduces the Rust one run for run.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -46,6 +47,15 @@ CONTROL_NAMES = ("insertion", "curvature")
 _FD = _core.FD_STEPS
 _X_STEPS = (_FD["position"], _FD["position"], _FD["heading"], _FD["length"])
 _U_STEPS = (_FD["insertion"], _FD["curvature"])
+
+
+def needle_outcome(y: Any) -> Outcome:
+    """A needle state's outcome by the core's rule (2-D or 3-D): collided and exited are sticky,
+    reached is "in the target now"."""
+    o = y.collision_obstacle
+    return Outcome(
+        collided=y.collided, exited=y.exited, reached=y.in_target, obstacle=-1 if o is None else int(o)
+    )
 
 
 class NeedleSystem:
@@ -133,11 +143,7 @@ class NeedleSystem:
         return self.sim.observe(y, check_choice("sensor", sensor, SENSORS))
 
     def outcome(self, y: State) -> Outcome:
-        """The core's rule: collided and exited are sticky, reached is "in the target now"."""
-        o = y.collision_obstacle
-        return Outcome(
-            collided=y.collided, exited=y.exited, reached=y.in_target, obstacle=-1 if o is None else int(o)
-        )
+        return needle_outcome(y)
 
     # -- uncertainty and limits
 

@@ -432,6 +432,7 @@ _RESTORED: dict[tuple[str, str, bool, str], Simulator] = {}
 _RESTORED_LOCK = threading.Lock()
 #: Restored simulators kept per process (each holds a factorisation and up to _MAX_BANDS bands).
 _MAX_RESTORED = 4
+_RESTORED3: dict[tuple[str, str, bool], Simulator3] = {}
 
 
 def restored_simulator(scene: Scene, rigid: bool, mesh: tuple[Any, Any] | None) -> Simulator:
@@ -448,6 +449,18 @@ def restored_simulator(scene: Scene, rigid: bool, mesh: tuple[Any, Any] | None) 
                 _RESTORED.pop(next(iter(_RESTORED)))
             _RESTORED[key] = Simulator(scene, rigid=rigid, mesh=mesh)
         return _RESTORED[key]
+
+
+def restored_simulator3(scene: Scene3, rigid: bool) -> Simulator3:
+    """The 3-D simulator of (scene, rigid) in this process, built on first use: how a pickled
+    :class:`Simulator3` is restored."""
+    key = (scene.fingerprint(), scene.name, bool(rigid))
+    with _RESTORED_LOCK:
+        if key not in _RESTORED3:
+            if len(_RESTORED3) >= _MAX_RESTORED:
+                _RESTORED3.pop(next(iter(_RESTORED3)))
+            _RESTORED3[key] = Simulator3(scene, rigid=rigid)
+        return _RESTORED3[key]
 
 
 def sphere_surface(
@@ -522,11 +535,22 @@ class Simulator3:
         v, t = self._surfaces[-1]
         #: The target's centre and its radius (a surface's: the farthest vertex from its mean), mm.
         self.target_center = np.asarray(target["sphere"][0], float) if "sphere" in target else v.mean(axis=0)
+        #: The target sphere (centre (3,), radius) when the target is one, else None (a surface).
+        self.target_sphere: tuple[NDArray[np.float64], float] | None = (
+            (np.asarray(target["sphere"][0], float), float(target["sphere"][1]))
+            if "sphere" in target
+            else None
+        )
         self.target_radius = float(
             target["sphere"][1]
             if "sphere" in target
             else np.linalg.norm(v - self.target_center, axis=1).max()
         )
+
+    def __reduce__(self) -> tuple[Any, tuple[Scene3, bool]]:
+        """Pickled as (scene, rigid): a worker process rebuilds it once (:func:`restored_simulator3`)
+        and accepts its states there, the simulator's id being a hash of its inputs."""
+        return restored_simulator3, (self.scene, self.rigid)
 
     @property
     def nodes(self) -> NDArray[np.float64]:
@@ -615,6 +639,27 @@ class Simulator3:
         rows = None if s is None else np.atleast_2d(np.asarray(s, dtype=float))
         tips, frames, fell_back = self._core.condensed_rollout(state, c, band, rows)
         return tips, frames, bool(fell_back)
+
+    def reduced(self, state: State3, nominal_frame: Any = None) -> NDArray[np.float64]:
+        """x = (P_tip, ξ, L) (7,), material frame: ξ the rotation vector with R = R* exp([ξ]×) against
+        ``nominal_frame`` (3, 3) (default the entry frame)."""
+        frame = self.frame if nominal_frame is None else float_array("nominal_frame", nominal_frame, (3, 3))
+        return self._core.reduced(state, np.ascontiguousarray(frame))
+
+    def with_reduced(self, state: State3, x: Any, nominal_frame: Any = None, s: Any = None) -> State3:
+        """``state`` with its reduced state replaced by x (7,) in the chart of :meth:`reduced`: the tip
+        moved, the frame turned, L changed, the slack kept and (deforming) the tip's loads moved with it
+        by one solve (model §14)."""
+        frame = self.frame if nominal_frame is None else float_array("nominal_frame", nominal_frame, (3, 3))
+        x_ = float_array("x", x, (7,))
+        s_ = None if s is None else float_array("s", s, (7,))
+        return self._core.with_reduced(state, x_, np.ascontiguousarray(frame), s_)
+
+    def regions_at(self, points: Any) -> tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.bool_]]:
+        """Which regions hold material points (k, 3): (in the tissue (k,), in each obstacle (k,
+        n_obstacles), in the target (k,)), the simulator's own queries."""
+        p = float_array("points", points, (None, 3))
+        return self._core.regions_at(np.ascontiguousarray(p))
 
     def world_points(self, state: State3, points: Any) -> NDArray[np.float64]:
         """Material points (k, 3) where the state's field has carried them, mm."""

@@ -40,6 +40,7 @@ from ..contract import (
     checked_outcome,
     checked_reduced,
     checked_step,
+    clamped_control,
     draw_run,
     draws_from_normals,
     observation_size,
@@ -251,7 +252,7 @@ def run_chunk(chunk: RunChunk) -> ChunkRuns:
 def run_system_chunk(chunk: RunChunk) -> ChunkRuns:
     """The closed-loop runs of a chunk over the system's ``step`` (model §8, as the core runs
     them): run i draws everything from :func:`~needle_py.contract.draw_run` (seed, i), starts at
-    ``with_reduced(y*_0, x*_0 + initial)``, and per stage applies u = clip(u*_t + L_t x̂, bounds),
+    ``with_reduced(y*_0, x*_0 + initial)``, and per stage applies u = u*_t + L_t x̂ clamped to the admissible controls (:func:`~needle_py.contract.clamped_control`),
     steps with that stage's parameters, observes with the stage's imaging noise and updates x̂
     with the applied control. A run steps on to T after a collision or an exit (so that every run
     has a final deviation) and fails by the first state that collided or exited; it succeeds when
@@ -263,7 +264,6 @@ def run_system_chunk(chunk: RunChunk) -> ChunkRuns:
     L, K, A, B, H = chunk.gains
     n, n_z = A.shape[1], H.shape[1]
     n_x = chunk.reduced.shape[1]
-    low, high = (np.asarray(b, dtype=np.float64) for b in system.control_bounds())
     x_star_T = chunk.reduced[-1]
     cols: dict[str, list[Any]] = {k: [] for k in _RUN_COLUMNS}
     if chunk.normals is not None and getattr(system, "draw_run", None) is not None:
@@ -283,7 +283,7 @@ def run_system_chunk(chunk: RunChunk) -> ChunkRuns:
                 raise ValueError(
                     f"monte_carlo: the feedback control of stage {t + 1} is not finite (controller gains overflow)"
                 )
-            applied = np.clip(u, low, high)
+            applied = clamped_control(system, u)
             y, x = checked_step(system, y, applied, d.parameters[t])
             prior = A[t] @ xhat + B[t] @ (applied - chunk.controls[t])
             z = checked_observation(system, y, chunk.sensor, n_z)

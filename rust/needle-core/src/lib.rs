@@ -43,6 +43,7 @@ pub mod needle3;
 pub mod observation;
 pub mod params;
 pub mod perturbation;
+pub mod perturbation3;
 pub mod planner;
 pub mod planner3;
 pub mod scene;

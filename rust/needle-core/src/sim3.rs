@@ -142,6 +142,10 @@ impl<S> Trajectory3<S> {
         &self.solver
     }
 
+    pub(crate) fn solver_mut(&mut self) -> &mut S {
+        &mut self.solver
+    }
+
     fn kernel_at(&mut self, tissue: &Tissue3, p: &MaterialPoint3) -> Kernel3 {
         match self.last_kernel.take() {
             Some((q, k)) if q == *p => k,
@@ -611,6 +615,16 @@ impl Simulator3 {
             in_target: self.config.target.contains(y.tip().pos),
             reached: y.reached,
         }
+    }
+
+    /// Which regions hold material point `p`: the tissue (a tip outside it has exited), each
+    /// obstacle in scene order, the target (the queries the step's flags use).
+    pub fn regions_at(&self, p: Vec3) -> (bool, Vec<bool>, bool) {
+        (
+            self.material_point(p).inside(),
+            self.config.obstacles.iter().map(|o| o.contains(p)).collect(),
+            self.config.target.contains(p),
+        )
     }
 
     /// The world direction of the channel at the tip, F̄τ / |F̄τ|.

@@ -449,6 +449,59 @@ impl Simulator3 {
         Ok(self.inner.needle_world_length(&state.inner.state))
     }
 
+    /// The state with its reduced state replaced by x = (P_tip, ξ, L) (7,) against the frame
+    /// `nominal_frame` (3, 3), in tissue with parameters s (7,) or nominal.
+    #[pyo3(signature = (state, x, nominal_frame, s=None))]
+    fn with_reduced(
+        &self,
+        py: Python<'_>,
+        state: &State3,
+        x: PyReadonlyArray1<'_, f64>,
+        nominal_frame: PyReadonlyArray2<'_, f64>,
+        s: Option<PyReadonlyArray1<'_, f64>>,
+    ) -> PyResult<State3> {
+        self.checked(state)?;
+        let s = self.params(s)?;
+        let x: [f64; 7] = x
+            .as_slice()?
+            .try_into()
+            .map_err(|_| value_error("x", "expected 7 values (P_tip, xi, L)"))?;
+        let r = frame_of(&nominal_frame)?;
+        let sim = &self.inner;
+        let y0 = &state.inner.state;
+        let y = py.detach(|| sim.with_reduced(y0, x, &r, &s)).map_err(to_py)?;
+        Ok(sim.snapshot(y, None).into())
+    }
+
+    /// Which regions hold material points (k, 3): (tissue (k,), obstacles (k, n_obstacles),
+    /// target (k,)), booleans.
+    #[allow(clippy::type_complexity)]
+    fn regions_at<'py>(
+        &self,
+        py: Python<'py>,
+        points: PyReadonlyArray2<'py, f64>,
+    ) -> PyResult<(
+        Bound<'py, PyArray1<bool>>,
+        Bound<'py, PyArray2<bool>>,
+        Bound<'py, PyArray1<bool>>,
+    )> {
+        let points = rows_of::<3>("points", &points)?;
+        if let Some(i) = points.iter().position(|p| p.iter().any(|v| !v.is_finite())) {
+            return Err(value_error("points", format!("point {i} is not finite")));
+        }
+        let sim = &self.inner;
+        let n_obstacles = sim.config().obstacles.len();
+        let found: Vec<_> = py.detach(|| points.iter().map(|&p| sim.regions_at(p)).collect());
+        let tissue: Vec<bool> = found.iter().map(|f| f.0).collect();
+        let target: Vec<bool> = found.iter().map(|f| f.2).collect();
+        let obstacles = Array2::from_shape_fn((found.len(), n_obstacles), |(i, j)| found[i].1[j]);
+        Ok((
+            PyArray1::from_vec(py, tissue),
+            obstacles.into_pyarray(py),
+            PyArray1::from_vec(py, target),
+        ))
+    }
+
     /// The reduced state x = (P_tip, ξ, L) (7,) against the frame `nominal_frame` (3, 3): ξ the
     /// rotation vector with R = R* exp([ξ]×).
     fn reduced<'py>(
@@ -458,16 +511,24 @@ impl Simulator3 {
         nominal_frame: PyReadonlyArray2<'py, f64>,
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
         self.checked(state)?;
-        if nominal_frame.shape() != [3, 3] {
-            return Err(value_error("nominal_frame", "expected shape (3, 3)"));
-        }
-        let f = nominal_frame.as_array();
-        let r = Frame::from_fn(|i, j| f[[i, j]]);
+        let r = frame_of(&nominal_frame)?;
         Ok(PyArray1::from_slice(
             py,
             &self.inner.reduced(&state.inner.state, &r),
         ))
     }
+}
+
+/// A (3, 3) frame array as a matrix, finite.
+fn frame_of(a: &PyReadonlyArray2<'_, f64>) -> PyResult<Frame> {
+    if a.shape() != [3, 3] {
+        return Err(value_error("nominal_frame", "expected shape (3, 3)"));
+    }
+    let f = a.as_array();
+    if f.iter().any(|v| !v.is_finite()) {
+        return Err(value_error("nominal_frame", "not finite"));
+    }
+    Ok(Frame::from_fn(|i, j| f[[i, j]]))
 }
 
 /// A 3-D simulator state: immutable; its world quantities were computed when it was made.

@@ -1,0 +1,255 @@
+"""Needle-specific inputs of the success probability in 3-D (model §7, §14): per-stage half-spaces from
+the obstacle surfaces and the tissue boundary, and the target's Gaussian mass.
+
+:class:`NeedleConstraints3` is the ``constraints(t, mean, cov)`` callable of
+:func:`needle_py.estimation.probability.success_probability_linear` for x = (P_tip, ξ, L). It is the
+points rule of model §7 in 3-D (Patil, van den Berg, Alterovitz, ICRA 2012): at ``points_per_segment``
+points of each nominal cut, shifted by the current mean deviation of the tip, each obstacle's nearest
+point *in the metric of the tip's covariance* (the nearest point after whitening by the Cholesky factor
+L of Σ_PP) gives the half-space tangent to the covariance ellipsoid's level set there; per obstacle the
+most constraining one (fewest standard deviations) is kept. The tissue boundary is checked at the
+stage's end point only (the simulator flags an exit when the new tip is outside the mesh), its half-space
+keeping the tip inside. As in 2-D the deviation is taken to be the same all along the cut, stage 0 has no
+constraint and geometry farther than ``max_sigma`` standard deviations is ignored. A cut between the
+points can clip an obstacle the points do not see; 2-D measured this as the points rule's excess over
+the swept rule (3.8 against 0.6 points on ``suite-angled``), and the 3-D sweep is not built yet.
+
+:func:`target_mass3` integrates the mass of the final tip's Gaussian inside the target: exactly for a
+sphere (:func:`gaussian_mass_in_ball`, a quadrature along one eigen-axis of the disc masses of the
+other two); for a surface (a mask's region) by a fixed scrambled-Sobol
+rule of :data:`TARGET_QMC_POINTS` points whose containment the simulator decides (randomised quasi-Monte
+Carlo, error about 1e-3 for a target the size of the spread, measured against the sphere formula).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.integrate import quad
+from scipy.special import ndtr, ndtri
+from scipy.stats import qmc
+
+from .._util.arrays import float_array, integer, real_number
+from .._util.geometry import boundary_faces, closest_points_on_triangles
+from ..tissue.simulator import Simulator3
+from .constraints import checked_geometry_options, gaussian_mass_in_disc
+from .probability import TargetMass
+
+#: Points of the quasi-Monte-Carlo rule of a surface target's mass (2^12).
+TARGET_QMC_POINTS = 4096
+#: Absolute accuracy asked of the ball quadrature, and the tails beyond this many standard deviations
+#: left out of it (mass < 1e-32).
+_QUAD_EPSABS = 1e-10
+_TAIL_SIGMAS = 12.0
+
+
+class NeedleConstraints3:
+    """``constraints(t, mean, cov)`` of a 3-D plan (module docs).
+
+    Parameters
+    ----------
+    sim : Simulator3
+        The obstacles' closed surfaces, the tissue mesh (whose boundary faces bound it) and the
+        containment queries, material frame, mm.
+    plan_reduced : (T+1, 7)
+        Nominal reduced states x*_t = (P_tip, ξ, L) of the plan.
+    points_per_segment : int
+        Points per cut at which the obstacles are checked, >= 1, the end point included.
+    max_sigma : float
+        Geometry farther than this many standard deviations is ignored, > 0.
+
+    Notes
+    -----
+    Called with the stage t, the mean (n_x,) and covariance (n_x, n_x) of x̄_t it returns ``(a (k,
+    n_x), b (k,))`` with the position block in the first three columns, or None when nothing is
+    within reach (always at t = 0).
+    """
+
+    def __init__(
+        self, sim: Simulator3, plan_reduced: Any, points_per_segment: int = 4, max_sigma: float = 3.5
+    ):
+        if not isinstance(sim, Simulator3):
+            raise ValueError(f"sim: expected a Simulator3, got {type(sim).__name__}")  # noqa: TRY004
+        reduced, max_sigma = checked_geometry_options(plan_reduced, 7, points_per_segment, max_sigma)
+        self.sim = sim
+        self.path = reduced[:, :3].copy()
+        self.points_per_segment = int(points_per_segment)
+        self.max_sigma = max_sigma
+        # Each surface as its triangles' corners, and a bounding sphere per triangle for culling.
+        self._obstacles = [_Triangles(v, f) for v, f in sim.surfaces()[:-1]]
+        self._boundary = _Triangles(sim.nodes, boundary_faces(sim.tetrahedra, sim.nodes))
+
+    @property
+    def n_stages(self) -> int:
+        return self.path.shape[0] - 1
+
+    def __call__(
+        self, t: int, mean: NDArray[np.float64], cov: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        integer("t", t, minimum=0, maximum=self.n_stages)
+        mean = np.asarray(mean, dtype=np.float64)
+        cov = np.asarray(cov, dtype=np.float64)
+        if mean.ndim != 1 or mean.shape[0] < 3 or cov.shape != (mean.shape[0], mean.shape[0]):
+            raise ValueError(
+                f"mean, cov: expected shapes (n_x,), (n_x, n_x) with n_x >= 3, got {mean.shape}, {cov.shape}"
+            )
+        if t == 0:
+            return None
+        sigma = 0.5 * (cov[:3, :3] + cov[:3, :3].T)
+        try:
+            chol = np.asarray(np.linalg.cholesky(sigma), dtype=np.float64)
+        except np.linalg.LinAlgError:
+            raise ValueError(f"cov: the tip-position block of stage {t} is not positive definite") from None
+        reach = self.max_sigma * math.sqrt(float(np.linalg.eigvalsh(sigma)[-1]))
+        n = self.points_per_segment
+        start, end = self.path[t - 1], self.path[t]
+        points = start + np.outer(np.arange(1, n + 1) / n, end - start) + mean[:3]
+        _, inside_obstacle, _ = self.sim.regions_at(points)
+        rows: list[tuple[NDArray[np.float64], float]] = []
+        for j, obstacle in enumerate(self._obstacles):
+            best: tuple[float, NDArray[np.float64]] | None = None
+            for k, p in enumerate(points):
+                found = obstacle.half_space(p, chol, reach, bool(inside_obstacle[k, j]))
+                if found is not None and (best is None or found[0] < best[0]):
+                    best = found
+            if best is not None and best[0] <= self.max_sigma:
+                rows.append(_deviation_row(best, chol, mean))
+        in_tissue = bool(self.sim.regions_at(points[-1:])[0][0])
+        # The boundary bounds the tissue from the inside: its safe side is the tip's side when inside.
+        found = self._boundary.half_space(points[-1], chol, reach, not in_tissue)
+        if found is not None and found[0] <= self.max_sigma:
+            rows.append(_deviation_row(found, chol, mean))
+        if not rows:
+            return None
+        a = np.zeros((len(rows), mean.shape[0]))
+        a[:, :3] = np.array([r[0] for r in rows])
+        return a, np.array([r[1] for r in rows])
+
+
+def _deviation_row(
+    found: tuple[float, NDArray[np.float64]], chol: NDArray[np.float64], mean: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], float]:
+    """The half-space n·w <= d in the whitened frame w = L⁻¹(x̄_P − mean) as a row a·x̄_P <= b."""
+    d, normal = found
+    a = np.asarray(np.linalg.solve(chol.T, normal), dtype=np.float64)
+    return a, float(d + a @ mean[:3])
+
+
+class _Triangles:
+    """A surface's triangles as corner arrays, with per-triangle bounding spheres for culling."""
+
+    def __init__(self, vertices: Any, faces: Any) -> None:
+        v = np.asarray(vertices, dtype=np.float64)
+        f = np.asarray(faces, dtype=np.int64)
+        self.a, self.b, self.c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+        self.center = (self.a + self.b + self.c) / 3.0
+        self.radius = np.sqrt(
+            np.max([((q - self.center) ** 2).sum(axis=1) for q in (self.a, self.b, self.c)], axis=0)
+        )
+
+    def half_space(
+        self, p: NDArray[np.float64], chol: NDArray[np.float64], reach: float, inside: bool
+    ) -> tuple[float, NDArray[np.float64]] | None:
+        """(signed standard deviations d, unit normal n) of the half-space n·w <= d tangent to the
+        surface's Mahalanobis-nearest point to p in the whitened frame w = L⁻¹(q − p); d < 0 when p is
+        on the wrong side (``inside``). None when no triangle is within ``reach`` mm."""
+        near = np.linalg.norm(self.center - p, axis=1) - self.radius <= reach
+        if not near.any():
+            return None
+        whiten = lambda q: np.linalg.solve(chol, (q - p).T).T  # noqa: E731
+        q = closest_points_on_triangles(
+            np.zeros(3), whiten(self.a[near]), whiten(self.b[near]), whiten(self.c[near])
+        )
+        dist2 = (q * q).sum(axis=1)
+        i = int(np.argmin(dist2))
+        d = math.sqrt(float(dist2[i]))
+        if d == 0.0:
+            return None
+        normal = q[i] / d
+        return (-d, -normal) if inside else (d, normal)
+
+
+def target_mass3(sim: Simulator3, x_final_nominal: Any) -> TargetMass:
+    """``mass(mean, cov)``: Gaussian mass of the final tip N(x*_T[:3] + mean[:3], cov[:3, :3]) in the
+    simulator's target (a sphere exactly, a surface by the quasi-Monte-Carlo rule; module docs)."""
+    if not isinstance(sim, Simulator3):
+        raise ValueError(f"sim: expected a Simulator3, got {type(sim).__name__}")  # noqa: TRY004
+    x = np.asarray(x_final_nominal, dtype=np.float64)
+    if x.ndim != 1 or x.shape[0] < 3 or not np.isfinite(x[:3]).all():
+        raise ValueError(f"x_final_nominal: expected a finite state (n,) with n >= 3, got shape {x.shape}")
+    p_nominal = x[:3].copy()
+    sphere = sim.target_sphere
+    normals = None if sphere is not None else _qmc_normals(TARGET_QMC_POINTS)
+
+    def mass(mean: NDArray[np.float64], cov: NDArray[np.float64]) -> float:
+        mu = p_nominal + np.asarray(mean, dtype=np.float64)[:3]
+        sigma = np.asarray(cov, dtype=np.float64)[:3, :3]
+        if sphere is not None:
+            return gaussian_mass_in_ball(mu, sigma, sphere[0], sphere[1])
+        assert normals is not None
+        try:
+            chol = np.linalg.cholesky(0.5 * (sigma + sigma.T))
+        except np.linalg.LinAlgError:
+            raise ValueError("cov: the final tip-position block is not positive definite") from None
+        return float(np.mean(sim.regions_at(mu + normals @ chol.T)[2]))
+
+    return mass
+
+
+def _qmc_normals(n: int) -> NDArray[np.float64]:
+    """n standard normal points (n, 3) of a scrambled Sobol sequence with a fixed seed."""
+    u = qmc.Sobol(d=3, scramble=True, seed=20121).random(n)
+    return ndtri(np.clip(u, 1e-12, 1.0 - 1e-12))
+
+
+def gaussian_mass_in_ball(mean: Any, cov: Any, center: Any, radius: float) -> float:
+    """P(‖p − center‖ <= radius) for p ~ N(mean (3,), cov (3, 3)).
+
+    In the eigenframe of cov the ball stays a ball and the coordinates are independent: with the
+    first axis that of the largest variance s₁²,
+
+        P = ∫ φ((x − ν₁)/s₁)/s₁ · D(√(r² − x²)) dx,
+
+    D(h) the mass of the other two coordinates' Gaussian in the disc of radius h
+    (:func:`~needle_py.estimation.constraints.gaussian_mass_in_disc`, itself one quadrature to 1e-12).
+    x = r sin u removes the square-root end points and the range is cut to ν₁ ± 12 s₁; adaptive
+    quadrature (scipy.integrate.quad) to 1e-10. A zero variance is allowed.
+    """
+    mu = float_array("mean", mean, (3,))
+    sigma = float_array("cov", cov, (3, 3))
+    c = float_array("center", center, (3,))
+    r = real_number("radius", radius)
+    if r <= 0:
+        raise ValueError(f"radius: must be > 0 (got {r:g})")
+    lam, vecs = np.linalg.eigh(0.5 * (sigma + sigma.T))
+    if lam[-1] <= 0 or lam[0] < -1e-9 * lam[-1]:
+        raise ValueError("cov: not positive semi-definite with a positive variance")
+    lam = np.maximum(lam[::-1], 0.0)  # the largest first
+    nu = vecs[:, ::-1].T @ (mu - c)
+    s1 = math.sqrt(float(lam[0]))
+    rest = np.diag(lam[1:])
+    if lam[1] <= 1e-24 * lam[0]:  # all mass on a line
+        return float(ndtr((r - nu[0]) / s1) - ndtr((-r - nu[0]) / s1)) if nu[1:] @ nu[1:] <= r * r else 0.0
+    lo = math.asin(max(-1.0, min(1.0, (nu[0] - _TAIL_SIGMAS * s1) / r)))
+    hi = math.asin(max(-1.0, min(1.0, (nu[0] + _TAIL_SIGMAS * s1) / r)))
+    if hi <= lo:
+        return 0.0
+    norm = 1.0 / (s1 * math.sqrt(2.0 * math.pi))
+
+    def integrand(u: float) -> float:
+        x, h = r * math.sin(u), r * math.cos(u)
+        if h <= 0.0:
+            return 0.0
+        return (
+            norm
+            * math.exp(-0.5 * ((x - nu[0]) / s1) ** 2)
+            * gaussian_mass_in_disc(nu[1:], rest, (0.0, 0.0), h)
+            * h
+        )
+
+    points = [u for u in (math.asin(max(-1.0, min(1.0, nu[0] / r))),) if lo < u < hi]
+    value, _ = quad(integrand, lo, hi, epsabs=_QUAD_EPSABS, epsrel=1e-10, limit=200, points=points or None)
+    return min(1.0, max(0.0, value))

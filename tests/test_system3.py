@@ -1,0 +1,313 @@
+"""The whole method in 3-D through the system contract (issue 29 items 2-4): the 3-D needle as a
+System, its estimator geometry (nearest points in the covariance's metric, the tissue boundary, the
+target's Gaussian mass) against independent references, the estimate against closed-loop Monte Carlo,
+and a rotation of the whole scene leaving the estimates unchanged."""
+
+from __future__ import annotations
+
+import math
+import pickle
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+from scipy.stats import ncx2
+
+from needle_py._util.geometry import boundary_faces, closest_points_on_triangles
+from needle_py.contract import check_system, clamped_control
+from needle_py.estimation.constraints3 import (
+    NeedleConstraints3,
+    gaussian_mass_in_ball,
+    target_mass3,
+)
+from needle_py.estimation.linearization import finite_differences
+from needle_py.pipeline.settings import EvaluationSettings
+from needle_py.pipeline.workflow import evaluate_plans
+from needle_py.planning import PlannerSettings
+from needle_py.planning.planner import Plan
+from needle_py.planning.planner3 import plan_candidates3
+from needle_py.systems.needle3 import NeedleSystem3
+from needle_py.tissue.mesh3d import box_mesh
+from needle_py.tissue.scene3 import Scene3
+from needle_py.tissue.simulator import Simulator3
+from stats import FULL_PRECISION, assert_rate_agrees, detectable_mae, mae_bound, rate_se
+
+SETTINGS = PlannerSettings(
+    n_plans=3, time_budget_s=None, max_iterations=6000, max_tree_iterations=1000, aim_inside=False
+)
+
+
+@pytest.fixture(scope="module")
+def rigid() -> tuple[NeedleSystem3, list[Plan]]:
+    scene = Scene3.builtin("block3d")
+    sim = Simulator3(scene, rigid=True)
+    system = NeedleSystem3(sim)
+    found = plan_candidates3(scene, SETTINGS, seed=1, simulator=sim, rigid=True)
+    return system, [Plan.from_controls(system, p.controls) for p in found.plans]
+
+
+# -- geometry against brute force and closed forms ---------------------------------------------------
+
+
+def test_closest_points_on_triangles_match_dense_sampling():
+    rng = np.random.default_rng(0)
+    a, b, c = (rng.normal(size=(200, 3)) for _ in range(3))
+    p = rng.normal(size=3) * 2.0
+    q = closest_points_on_triangles(p, a, b, c)
+    # On the triangle: barycentric coordinates in [0, 1].
+    for i in range(200):
+        m = np.column_stack([b[i] - a[i], c[i] - a[i]])
+        v, w = np.linalg.lstsq(m, q[i] - a[i], rcond=None)[0]
+        assert v >= -1e-9 and w >= -1e-9 and v + w <= 1 + 1e-9
+        assert np.linalg.norm(a[i] + m @ [v, w] - q[i]) < 1e-9
+    # Nearest: no point of a dense barycentric grid is closer (a 1/60 grid is within 2% of the edge).
+    g = np.array([(i / 60, j / 60) for i in range(61) for j in range(61 - i)])
+    samples = a[:, None, :] + g[None, :, :1] * (b - a)[:, None, :] + g[None, :, 1:] * (c - a)[:, None, :]
+    brute = np.linalg.norm(samples - p, axis=2).min(axis=1)
+    mine = np.linalg.norm(q - p, axis=1)
+    assert np.all(mine <= brute + 1e-12)
+    assert np.all(brute - mine <= 0.05 * np.linalg.norm(b - a, axis=1).clip(1.0))
+
+
+def test_boundary_faces_close_the_box_outward():
+    mesh = box_mesh([0, 0, 0], [8, 6, 4], 2.0)
+    faces = boundary_faces(mesh.tetrahedra, mesh.nodes)
+    # Each cube face on the surface is two triangles: 2 (4·3 + 4·2 + 3·2) · 2.
+    assert len(faces) == 2 * 2 * (4 * 3 + 4 * 2 + 3 * 2)
+    a, b, c = (mesh.nodes[faces[:, k]] for k in range(3))
+    volume = np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0
+    assert volume == pytest.approx(8 * 6 * 4, rel=1e-12)
+
+
+@pytest.mark.parametrize("sigma, offset", [(0.5, 0.0), (0.7, 1.5), (2.0, 5.0)])
+def test_ball_mass_is_the_noncentral_chi_square_for_an_isotropic_gaussian(sigma, offset):
+    mean = np.array([1.0, 2.0, 3.0]) + offset * np.array([0.6, 0.0, 0.8])
+    got = gaussian_mass_in_ball(mean, sigma**2 * np.eye(3), [1.0, 2.0, 3.0], 2.5)
+    want = (
+        ncx2.cdf(2.5**2 / sigma**2, 3, offset**2 / sigma**2)
+        if offset
+        else ncx2.cdf(2.5**2 / sigma**2, 3, 1e-300)
+    )
+    assert got == pytest.approx(want, abs=1e-8)
+
+
+def test_ball_mass_of_an_elongated_gaussian_matches_monte_carlo():
+    rng = np.random.default_rng(3)
+    q = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    cov = q @ np.diag([0.04, 1.0, 6.0]) @ q.T
+    mean, center, radius = np.array([0.5, -0.3, 1.0]), np.zeros(3), 2.0
+    n = 400_000
+    draws = rng.multivariate_normal(mean, cov, size=n)
+    mc = np.mean(np.linalg.norm(draws - center, axis=1) <= radius)
+    got = gaussian_mass_in_ball(mean, cov, center, radius)
+    # 5 standard errors of the Monte-Carlo rate (se 8e-4): a wrong eigenframe is off by > 0.02.
+    assert abs(got - mc) <= 5 * rate_se(mc, n)
+    # A degenerate direction (zero variance) is allowed: the mass of a disc's slice.
+    flat = gaussian_mass_in_ball([0.0, 0.0, 1.0], np.diag([1.0, 1.0, 0.0]), [0, 0, 0], 2.0)
+    assert flat == pytest.approx(1.0 - math.exp(-0.5 * 3.0), abs=1e-8)
+
+
+def test_constraints_take_the_nearest_point_in_the_covariance_metric(rigid):
+    system, plans = rigid
+    plan = plans[0]
+    constraints = NeedleConstraints3(system.sim, plan.reduced, points_per_segment=1)
+    rng = np.random.default_rng(5)
+    vertices, faces = system.sim.surfaces()[0]
+    for t in range(1, plan.n_stages + 1, 2):
+        q = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        cov = np.zeros((7, 7))
+        cov[:3, :3] = q @ np.diag([0.3, 1.0, 4.0]) @ q.T
+        cov[3:, 3:] = 1e-4 * np.eye(4)
+        rows = constraints(t, np.zeros(7), cov)
+        p = plan.reduced[t, :3]
+        # Reference: per triangle, the smallest Mahalanobis distance as a constrained minimisation
+        # over its barycentric coordinates (SLSQP), independent of the whitening and Ericson's regions.
+        inv = np.linalg.inv(cov[:3, :3])
+        a, b, c = (vertices[faces[:, k]] for k in range(3))
+        best = np.inf
+        reach = 5.0 * math.sqrt(np.linalg.eigvalsh(cov[:3, :3])[-1])
+        for i in range(len(faces)):
+            corners = np.array([a[i], b[i], c[i]])
+            if (
+                np.linalg.norm(corners - p, axis=1).min()
+                > reach + np.linalg.norm(corners - corners[0], axis=1).max()
+            ):
+                continue  # beyond 5 sds (a vertex-based bound): cannot be the nearest within 3.5
+            best = min(best, _mahalanobis_to_triangle(a[i], b[i], c[i], p, inv))
+        brute = math.sqrt(best)
+        if brute > constraints.max_sigma + 0.2:
+            continue
+        assert rows is not None
+        a_rows, b_rows = rows
+        # Standard deviations to each half-space: b / sqrt(aᵀΣa); the obstacle's is the brute force's.
+        sds = b_rows / np.sqrt(np.einsum("ij,jk,ik->i", a_rows[:, :3], cov[:3, :3], a_rows[:, :3]))
+        assert np.min(np.abs(sds - brute)) < 1e-5 * max(brute, 1.0)
+        # The half-space is tangent there: its boundary touches the surface, and p is on its safe side.
+        assert np.all(b_rows > 0)
+
+
+def _mahalanobis_to_triangle(a, b, c, p, inv) -> float:
+    """min over the triangle (a, b, c) of (q − p)ᵀ inv (q − p), by SLSQP on its barycentric coordinates."""
+    m = np.column_stack([b - a, c - a])
+
+    def f(vw):
+        d = a + m @ vw - p
+        return float(d @ inv @ d)
+
+    res = minimize(
+        f, [1 / 3, 1 / 3], method="SLSQP", bounds=[(0, 1), (0, 1)],
+        constraints=[{"type": "ineq", "fun": lambda vw: 1.0 - vw[0] - vw[1]}],
+        options={"ftol": 1e-14, "maxiter": 200},
+    )  # fmt: skip
+    return float(res.fun)
+
+
+def test_the_tissue_boundary_bounds_a_tip_near_it(rigid):
+    system, plans = rigid
+    plan = plans[0]
+    constraints = NeedleConstraints3(system.sim, plan.reduced)
+    cov = np.diag([1.5**2] * 3 + [1e-4] * 4)
+    # The first stage's tip is a few mm inside the entry face x = 0: a half-space x >= 0, at x/σ sds.
+    rows = constraints(1, np.zeros(7), cov)
+    assert rows is not None
+    a, b = rows
+    sds = b / np.sqrt(np.einsum("ij,jk,ik->i", a, cov, a))
+    x = plan.reduced[1, 0]
+    assert np.min(np.abs(sds - x / 1.5)) < 1e-6
+    assert rows[0].shape[1] == 7
+
+
+def test_the_surface_target_rule_matches_the_sphere_formula():
+    scene = Scene3.builtin("block3d")
+    sim = Simulator3(scene, rigid=True)
+    x = np.r_[sim.target_center + [1.0, 2.0, 0.5], np.zeros(4)]
+    cov = np.diag([1.5, 0.8, 2.0, 1e-4, 1e-4, 1e-4, 1e-4])
+    exact = target_mass3(sim, x)(np.zeros(7), cov)
+    sphere, sim.target_sphere = sim.target_sphere, None  # the same sphere, as a triangulated surface
+    try:
+        approx = target_mass3(sim, x)(np.zeros(7), cov)
+    finally:
+        sim.target_sphere = sphere
+    # The rule's 4,096 scrambled-Sobol points (error ~1e-3) on the triangulated sphere (its volume
+    # 1-2% short of the ball's): within 0.02.
+    assert abs(approx - exact) < 0.02
+    assert 0.1 < exact < 0.9
+
+
+# -- the system and its linearisation -----------------------------------------------------------------
+
+
+def test_the_3d_needle_passes_the_system_checks_and_its_chart_round_trips(rigid):
+    system, plans = rigid
+    check_system(system)
+    y = plans[0].states[6]
+    x = system.reduced(y)
+    moved = x + np.r_[0.01, -0.02, 0.03, 1e-3, -2e-3, 5e-4, 0.01]
+    np.testing.assert_allclose(system.reduced(system.with_reduced(y, moved)), moved, atol=1e-12)
+    # A control beyond the curvature disc is scaled onto it; the filter is told what was applied.
+    applied = clamped_control(system, np.array([9.0, 0.9, 0.9]))
+    np.testing.assert_allclose(applied, [4.0, 0.9 / math.hypot(0.9, 0.9), 0.9 / math.hypot(0.9, 0.9)])
+    stepped = system.step(y, np.array([9.0, 0.9, 0.9]), system.parameter_model.nominal)
+    np.testing.assert_allclose(stepped.control, applied)
+    with pytest.raises(ValueError, match="x"):
+        system.with_reduced(y, np.r_[x[:3], 4.0, 0.0, 0.0, x[6]])
+
+
+def test_the_system_pickles_as_what_rebuilds_it(rigid):
+    system, plans = rigid
+    restored = pickle.loads(pickle.dumps(system))
+    # The restored simulator accepts the original's states and steps them alike.
+    y = plans[0].states[3]
+    u, s0 = plans[0].controls[3], system.parameter_model.nominal
+    np.testing.assert_array_equal(
+        restored.reduced(restored.step(y, u, s0)), system.reduced(system.step(y, u, s0))
+    )
+
+
+def test_the_jacobians_match_a_hand_differenced_step(rigid):
+    system, plans = rigid
+    plan = plans[1]
+    lin = finite_differences(system, plan, "tissue")
+    s0 = system.parameter_model.nominal
+    t = 8
+    y = plan.states[t]
+    x = system.reduced(y)
+    u = plan.controls[t]
+    for j, h in [(0, 1e-2), (4, 1e-3), (5, 1e-3)]:  # tip x, a heading axis, the roll
+        e = np.zeros(7)
+        e[j] = h
+        plus = system.reduced(system.step(system.with_reduced(y, x + e), u, s0))
+        minus = system.reduced(system.step(system.with_reduced(y, x - e), u, s0))
+        np.testing.assert_allclose(lin.A[t][:, j], (plus - minus) / (2 * h), atol=1e-5)
+    e = np.array([0.0, 1e-3, 0.0])  # the first curvature command
+    plus = system.reduced(system.step(y, u + e, s0))
+    minus = system.reduced(system.step(y, u - e, s0))
+    np.testing.assert_allclose(lin.B[t][:, 1], (plus - minus) / 2e-3, atol=1e-5)
+    # The kinematics: a roll turns the curvature's direction, moving the next tip sideways.
+    assert np.abs(lin.A[t][:3, 5]).max() > 1e-3
+
+
+# -- the estimate against the closed loop ------------------------------------------------------------
+
+
+def test_the_3d_estimate_agrees_with_closed_loop_monte_carlo(rigid):
+    system, plans = rigid
+    runs = 2000 if FULL_PRECISION else 400
+    result = evaluate_plans(system, plans, EvaluationSettings(mc_runs=runs, validate_top=None, seed=2))
+    est = np.array([c.probability for c in result.candidates])
+    mc = np.array([c.validation.success_rate for c in result.candidates])
+    # The claim (issue 29): a truncated MAE of 3 points. The bound is the claim plus what the rates'
+    # noise adds; it fails a mean error of detectable_mae nine times in ten: about 12 points with
+    # CI's 400 runs a plan, 6 with NEEDLE_TEST_FULL=1's 2,000.
+    ses = [rate_se(p, runs) for p in mc]
+    mae = float(np.mean(np.abs(est - mc)))
+    assert mae <= mae_bound(0.03, 0.03, ses), (est, mc)
+    # Each plan within 5 points beyond its Monte-Carlo error: a filter told the box-clipped control
+    # instead of the one the disc allows (a planted fault) puts one of these plans 17 points off.
+    for e, c in zip(est, result.candidates, strict=True):
+        assert_rate_agrees(e, int(c.validation.counts["success"]), runs, allowance=0.05)
+    assert detectable_mae(0.03, 0.03, ses) < (0.08 if FULL_PRECISION else 0.15)
+    assert est.min() < 0.9  # the plans differ: one passes close to a vessel or the target's edge
+    for c in result.candidates:
+        assert c.validation.final_deviation.shape == (runs, 7)
+
+
+def _rotated(scene: Scene3) -> Scene3:
+    """The scene turned by 120° about (1, 1, 1): (x, y, z) -> (z, x, y), a box onto a box."""
+    q = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    d = scene.to_dict()
+    turn = lambda v: (q @ np.asarray(v, float)).tolist()  # noqa: E731
+    d["tissue"]["lo"], d["tissue"]["hi"] = turn(d["tissue"]["lo"]), turn(d["tissue"]["hi"])
+    for key in ("entry", "direction", "bevel"):
+        d["needle"][key] = turn(d["needle"][key])
+    for o in d["obstacles"]:
+        o["cylinder"] = [turn(p) for p in o["cylinder"]]
+    d["target"]["center"] = turn(d["target"]["center"])
+    d["name"] = scene.name + "-turned"
+    return Scene3.from_dict(d)
+
+
+def test_a_rotation_of_the_whole_scene_leaves_the_estimates_unchanged(rigid):
+    system, plans = rigid
+    turned = NeedleSystem3(Simulator3(_rotated(system.sim.scene), rigid=True))
+    q = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    settings = EvaluationSettings(mc_runs=300, validate_top=1, seed=4)
+    here = evaluate_plans(system, plans, settings)
+    there_plans = [Plan.from_controls(turned, p.controls) for p in plans]
+    for p, r in zip(plans, there_plans, strict=True):
+        np.testing.assert_allclose(r.reduced[:, :3], p.reduced[:, :3] @ q.T, atol=1e-9)
+        np.testing.assert_allclose(r.reduced[:, 3:], p.reduced[:, 3:], atol=1e-9)
+    there = evaluate_plans(turned, there_plans, settings)
+    for a, b in zip(here.candidates, there.candidates, strict=True):
+        assert b.probability == pytest.approx(a.probability, abs=1e-6)
+        for m in a.baselines:
+            assert b.baselines[m] == pytest.approx(a.baselines[m], abs=1e-6)
+    # The runs differ (the draws are in world axes), their rates only by the Monte-Carlo error.
+    for a, b in zip(here.candidates, there.candidates, strict=True):
+        va, vb = a.validation, b.validation
+        if va is None:
+            assert vb is None
+            continue
+        assert abs(va.success_rate - vb.success_rate) <= 4 * math.hypot(
+            rate_se(va.success_rate, 300), rate_se(vb.success_rate, 300)
+        )
