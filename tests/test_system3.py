@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import pickle
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -30,6 +31,7 @@ from needle_py.systems.needle3 import NeedleSystem3
 from needle_py.tissue.mesh3d import box_mesh
 from needle_py.tissue.scene3 import Scene3
 from needle_py.tissue.simulator import Simulator3
+from needle_py.validation.montecarlo import MonteCarloRequest, chunks_of, run_chunk, run_system_chunk
 from stats import FULL_PRECISION, assert_rate_agrees, detectable_mae, mae_bound, rate_se
 
 SETTINGS = PlannerSettings(
@@ -245,6 +247,41 @@ def test_the_jacobians_match_a_hand_differenced_step(rigid):
     np.testing.assert_allclose(lin.B[t][:, 1], (plus - minus) / 2e-3, atol=1e-5)
     # The kinematics: a roll turns the curvature's direction, moving the next tip sideways.
     assert np.abs(lin.A[t][:3, 5]).max() > 1e-3
+
+
+# -- the core's closed loop against the generic one, run by run ----------------------------------------
+
+
+def _coarse_block() -> Scene3:
+    """The built-in block in 10 mm cubes: deforming, and cheap to step fully."""
+    d = Scene3.builtin("block3d").to_dict()
+    d["tissue"]["element_size"] = 10.0
+    return Scene3.from_dict(d)
+
+
+@pytest.mark.parametrize("deforming", [False, True])
+def test_the_cores_runs_are_the_generic_runs_run_by_run(deforming, rigid):
+    if deforming:
+        scene = _coarse_block()
+        system = NeedleSystem3(Simulator3(scene))
+        found = plan_candidates3(scene, replace(SETTINGS, n_plans=1), seed=1, simulator=system.sim)
+        plans = [Plan.from_controls(system, found.plans[0].controls)]
+    else:
+        system, plans = rigid[0], rigid[1][:1]
+    candidate = evaluate_plans(system, plans, EvaluationSettings(mc_runs=0, sensor="world")).candidates[0]
+    for solver in ("full", "condensed"):
+        request = MonteCarloRequest(
+            system, candidate.plan, candidate.controller, 12, 5, keep_trajectories=3, solver=solver
+        )
+        (chunk,) = chunks_of(request)
+        core, generic = run_chunk(chunk), run_system_chunk(chunk)
+        assert (core.band is not None) == (deforming and solver == "condensed")
+        for name, column in core.columns.items():
+            if column.dtype.kind == "f":
+                np.testing.assert_allclose(column, generic.columns[name], atol=1e-9, err_msg=name)
+            else:
+                np.testing.assert_array_equal(column, generic.columns[name], err_msg=name)
+        assert 0 < core.columns["success"].sum() or core.columns["collided"].any()
 
 
 # -- the estimate against the closed loop ------------------------------------------------------------

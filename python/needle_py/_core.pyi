@@ -552,3 +552,36 @@ class Simulator3:
     def regions_at(
         self, points: NDArray[np.float64]
     ) -> tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.bool_]]: ...
+    def observe(self, state: State3, sensor: str) -> NDArray[np.float64]: ...
+    def monte_carlo(
+        self,
+        start: State3,
+        x_nominal: NDArray[np.float64],
+        z_nominal: NDArray[np.float64],
+        controls: NDArray[np.float64],
+        L: NDArray[np.float64],
+        K: NDArray[np.float64],
+        A: NDArray[np.float64],
+        B: NDArray[np.float64],
+        H: NDArray[np.float64],
+        *,
+        chart: NDArray[np.float64],
+        uncertainty: NDArray[np.float64],
+        mode: str,
+        sensor: str,
+        seed: int,
+        first_run: int,
+        n_runs: int,
+        keep_trajectories: int,
+        band: Band3 | None = None,
+    ) -> MonteCarloRuns: ...
+    def monte_carlo_draws(
+        self,
+        *,
+        seed: int,
+        run: int,
+        n_stages: int,
+        mode: str,
+        sensor: str,
+        uncertainty: NDArray[np.float64],
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]: ...

@@ -32,7 +32,7 @@ from ..planning.planner import Plan, PlanningResult, plan_candidates, plan_syste
 from ..refinement.sequential_convex import refine
 from ..tissue.scene import Scene
 from ..tissue.simulator import SMALL_DISPLACEMENT_LIMIT, Simulator
-from ..validation.montecarlo import MonteCarloRequest, monte_carlo_many
+from ..validation.montecarlo import MonteCarloRequest, monte_carlo_many, runs_in_core
 from .results import Candidate, PipelineResult
 from .settings import (
     CHOICE_RULES,
@@ -354,7 +354,7 @@ def evaluate_plans(
             "validating %s",
             ", ".join(f"candidate #{i} (estimate {candidates[i].probability:.3f})" for i in order),
         )
-        backend = {"solver": solver} if needle else {"chunk": SYSTEM_CHUNK}
+        backend = {"solver": solver} if needle else {} if runs_in_core(sim) else {"chunk": SYSTEM_CHUNK}
         requests = [
             MonteCarloRequest(
                 sim,

@@ -21,6 +21,10 @@ scene's (its ``sigma_curvature`` for each curvature error, ``initial_heading`` f
 Sensors: ``tissue`` sees the tip in material coordinates (3,); ``world`` sees φ(P_tip) and the target's
 imaged centre φ(c) (6,), whose image depends on the deformation the whole shaft made (a history sensor:
 the design fits its H to the whole-rollout responses, as in 2-D).
+
+Its Monte-Carlo runs go to the core (``needle_core::montecarlo3``: parallel, on a condensed band in
+deforming tissue) with the core's ChaCha draws (:meth:`NeedleSystem3.draw_run`), so the generic Monte
+Carlo over :meth:`step` is the same runs, slowly: the two are checked run by run.
 """
 
 from __future__ import annotations
@@ -33,7 +37,15 @@ from numpy.typing import NDArray
 import needle_py._core as _core
 
 from .._util.choices import check_choice
-from ..contract import FiniteDifferenceSteps, GoalMass, Noise, Outcome, ParameterModel, StageConstraints
+from ..contract import (
+    FiniteDifferenceSteps,
+    GoalMass,
+    Noise,
+    Outcome,
+    ParameterModel,
+    RunDraws,
+    StageConstraints,
+)
 from ..estimation.constraints3 import NeedleConstraints3, target_mass3
 from ..tissue.scene3 import PARAMETER_NAMES_3D
 from ..tissue.simulator import Simulator3, State3
@@ -137,9 +149,7 @@ class NeedleSystem3:
         return self.sim.with_reduced(y, x)
 
     def observe(self, y: State3, sensor: str) -> NDArray[np.float64]:
-        if check_choice("sensor", sensor, SENSORS_3D) == "tissue":
-            return np.array(y.tip_material)
-        return np.r_[y.tip_world, self.sim.world_points(y, self.sim.target_center[None, :])[0]]
+        return self.sim.observe(y, check_choice("sensor", sensor, SENSORS_3D))
 
     def outcome(self, y: State3) -> Outcome:
         return needle_outcome(y)
@@ -170,6 +180,12 @@ class NeedleSystem3:
     @property
     def fd_steps(self) -> FiniteDifferenceSteps:
         return self._steps
+
+    def draw_run(self, seed: int, run: int, n_stages: int, mode: str, sensor: str) -> RunDraws:
+        """The core's ChaCha draws of run ``run`` (``needle_core::montecarlo3::draw_run3``), so that
+        the generic Monte Carlo reproduces the core's run for run."""
+        s, initial, imaging = self.sim.monte_carlo_draws(seed, run, n_stages, mode, sensor)
+        return RunDraws(parameters=s, initial=np.r_[initial, 0.0], imaging=imaging)
 
     # -- the estimator's geometry (model §7, §14)
 

@@ -451,6 +451,14 @@ def restored_simulator(scene: Scene, rigid: bool, mesh: tuple[Any, Any] | None) 
         return _RESTORED[key]
 
 
+def _volume_centroid(vertices: NDArray[np.float64], triangles: NDArray[np.int64]) -> NDArray[np.float64]:
+    """The centroid of the volume a closed outward surface encloses (the core's ``Surface::centroid``):
+    the volume-weighted centroids of the tetrahedra each triangle makes with the origin."""
+    a, b, c = (vertices[triangles[:, k]] for k in range(3))
+    volume = np.einsum("ij,ij->i", a, np.cross(b, c)) / 6.0
+    return np.asarray((volume[:, None] * (a + b + c) / 4.0).sum(axis=0) / volume.sum(), dtype=np.float64)
+
+
 def restored_simulator3(scene: Scene3, rigid: bool) -> Simulator3:
     """The 3-D simulator of (scene, rigid) in this process, built on first use: how a pickled
     :class:`Simulator3` is restored."""
@@ -530,11 +538,17 @@ class Simulator3:
         target = config["target"]
         self._surfaces.append(sphere_surface(*target["sphere"]) if "sphere" in target else target["surface"])
         self._core = _core.Simulator3(nodes, tetrahedra, fixed_dofs, config, rigid=bool(rigid))
+        self._bands: dict[tuple[str, float], Any] = {}
+        self._uncertainty = np.array(
+            [float(getattr(scene.uncertainty, name)) for name in _core.UNCERTAINTY_NAMES], dtype=np.float64
+        )
         self.entry = np.asarray(config["entry"], float)
         self.frame = np.asarray(config["frame"], float)
         v, t = self._surfaces[-1]
         #: The target's centre and its radius (a surface's: the farthest vertex from its mean), mm.
-        self.target_center = np.asarray(target["sphere"][0], float) if "sphere" in target else v.mean(axis=0)
+        self.target_center = (
+            np.asarray(target["sphere"][0], float) if "sphere" in target else _volume_centroid(v, t)
+        )
         #: The target sphere (centre (3,), radius) when the target is one, else None (a surface).
         self.target_sphere: tuple[NDArray[np.float64], float] | None = (
             (np.asarray(target["sphere"][0], float), float(target["sphere"][1]))
@@ -620,11 +634,55 @@ class Simulator3:
     def condensed_band(self, path: Any, width: float = DEFAULT_BAND_WIDTH) -> _core.Band3 | None:
         """The condensed tissue (model §11, §14) around a nominal shaft ``path`` (k, 3), material
         frame: the compliance between the dofs within reach of a tip that stays within ``width`` mm
-        of the path, and of the target centre. ``|S|`` solves, parallel; None in rigid tissue."""
+        of the path, and of the target centre. ``|S|`` solves, parallel, once per (path, width) on
+        this simulator (cached); None in rigid tissue."""
         if self.rigid:
             return None
         path_ = float_array("path", path, (None, 3))
-        return self._core.condensed_band(path_, self.target_center[None, :], band_width(width))
+        width = band_width(width)
+        key = (hashlib.sha256(np.ascontiguousarray(path_).tobytes()).hexdigest(), width)
+        if key not in self._bands:
+            if len(self._bands) >= _MAX_BANDS:
+                self._bands.pop(next(iter(self._bands)))
+            self._bands[key] = self._core.condensed_band(path_, self.target_center[None, :], width)
+        return self._bands[key]
+
+    def observe(self, state: State3, sensor: str = "tissue") -> NDArray[np.float64]:
+        """The noise-free observation (model §14): ``"tissue"`` the tip in material coordinates (3,),
+        ``"world"`` the images of the tip and of the target centre (6,)."""
+        return self._core.observe(state, check_choice("sensor", sensor, SENSORS))
+
+    def monte_carlo(
+        self,
+        start: State3,
+        nominal: tuple[Any, Any, Any],
+        gains: tuple[Any, ...],
+        band: _core.Band3 | None,
+        **options: Any,
+    ) -> _core.MonteCarloRuns:
+        """The core's closed-loop runs of a 3-D plan (model §8, §14), in parallel: ``nominal`` = (x*
+        (T+1, 7) in the entry frame's chart, z* (T+1, n_z), u* (T, 3)), ``gains`` = (L, K, A, B, H),
+        on ``band`` or with full steps; ``options``: ``mode``, ``sensor``, ``seed``, ``first_run``,
+        ``n_runs``, ``keep_trajectories``. The draws come from the scene's uncertainty."""
+        x, z, u = (np.ascontiguousarray(a, dtype=np.float64) for a in nominal)
+        return self._core.monte_carlo(
+            start, x, z, u, *gains, chart=np.ascontiguousarray(self.frame), uncertainty=self._uncertainty,
+            band=band, **options,
+        )  # fmt: skip
+
+    def monte_carlo_draws(
+        self, seed: int, run: int, n_stages: int, mode: str, sensor: str
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """The draws of run ``run`` of the stream keyed by ``seed``, exactly as :meth:`monte_carlo`
+        makes them: (s (T, 7), initial error of (P_tip, ξ) (6,), imaging (T, n_z))."""
+        return self._core.monte_carlo_draws(
+            seed=seed_of(seed),
+            run=int(run),
+            n_stages=int(n_stages),
+            mode=check_choice("mode", mode, NOISE_MODELS),
+            sensor=check_choice("sensor", sensor, SENSORS),
+            uncertainty=self._uncertainty,
+        )
 
     def condensed_rollout(
         self, state: State3, controls: Any, band: _core.Band3, s: Any = None

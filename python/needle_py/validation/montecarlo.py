@@ -47,6 +47,7 @@ from ..contract import (
 )
 from ..estimation.controller import PlanController, plan_id
 from ..planning.planner import Plan
+from ..systems.needle3 import NeedleSystem3
 from ..tissue.simulator import DEFAULT_BAND_WIDTH, Simulator, State
 
 log = logging.getLogger(__name__)
@@ -215,12 +216,19 @@ class ChunkRuns:
     band: dict[str, float] | None
 
 
+def runs_in_core(sim: Any) -> bool:
+    """Whether ``sim``'s runs go to the core: the needle simulators (2-D, and the 3-D needle's
+    System); any other System runs over its ``step``."""
+    return isinstance(sim, (Simulator, NeedleSystem3))
+
+
 def run_chunk(chunk: RunChunk) -> ChunkRuns:
     """Run one chunk in the core (its runs in parallel on the process's threads), or, for a
     System, over its ``step`` (:func:`run_system_chunk`)."""
-    if not isinstance(chunk.sim, Simulator):
+    if not runs_in_core(chunk.sim) or (isinstance(chunk.sim, NeedleSystem3) and chunk.normals is not None):
         return run_system_chunk(chunk)
-    sim = chunk.sim
+    # The 2-D and 3-D simulators take the same arguments.
+    sim: Any = chunk.sim.sim if isinstance(chunk.sim, NeedleSystem3) else chunk.sim
     band = None if chunk.band_path is None else sim.condensed_band(chunk.band_path, chunk.band_width)
     args = (chunk.start, (chunk.reduced, chunk.z_nominal, chunk.controls), chunk.gains, band)
     common: dict[str, Any] = {
@@ -352,8 +360,8 @@ def chunks_of(r: MonteCarloRequest) -> list[RunChunk]:
     else:
         sensor, gains = _open_loop_gains(sim, plan)
     band_path, width = None, real_number("band_width", r.band_width)
-    if needle:
-        if r.solver == "condensed" and not sim.rigid:
+    if runs_in_core(sim):
+        if r.solver == "condensed" and not (sim.sim if isinstance(sim, NeedleSystem3) else sim).rigid:
             if not width > 0:
                 raise ValueError(f"band_width: must be > 0 mm, got {width:g}")
             band_path = np.ascontiguousarray(plan.states[-1].shaft_material(), dtype=np.float64)

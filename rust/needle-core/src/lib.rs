@@ -38,6 +38,7 @@ pub mod loads;
 pub mod loads3;
 pub mod mesh;
 pub mod montecarlo;
+pub mod montecarlo3;
 pub mod needle;
 pub mod needle3;
 pub mod observation;

@@ -78,21 +78,21 @@ pub struct RunRange {
     pub keep_trajectories: u64,
 }
 
-/// One run's outcome.
+/// One run's outcome; N the reduced state's size (4 in 2-D, 7 in 3-D).
 #[derive(Debug, Clone, PartialEq)]
-pub struct RunOutcome {
+pub struct RunOutcome<const N: usize = 4> {
     pub outcome: Outcome,
     /// x_T − x*_T.
-    pub final_deviation: [f64; 4],
+    pub final_deviation: [f64; N],
     /// The reduced states x_0 … x_T, when kept.
-    pub trajectory: Option<Vec<[f64; 4]>>,
+    pub trajectory: Option<Vec<[f64; N]>>,
     /// The run left the band and finished with full steps.
     pub fell_back: bool,
 }
 
 /// The outcomes of a range of runs, a column each (what the bindings hand to numpy).
 #[derive(Debug, Clone, PartialEq, Default)]
-pub struct RunTable {
+pub struct RunTable<const N: usize = 4> {
     pub success: Vec<bool>,
     pub collided: Vec<bool>,
     pub exited: Vec<bool>,
@@ -100,15 +100,15 @@ pub struct RunTable {
     /// Obstacle and stage of the first collision, −1 without one.
     pub collision_obstacle: Vec<i64>,
     pub collision_stage: Vec<i64>,
-    pub final_deviation: Vec<[f64; 4]>,
+    pub final_deviation: Vec<[f64; N]>,
     /// The kept trajectories, in run order.
-    pub trajectories: Vec<Vec<[f64; 4]>>,
+    pub trajectories: Vec<Vec<[f64; N]>>,
     /// Runs that left the condensed band and finished with full steps.
     pub fell_back: Vec<bool>,
 }
 
-impl RunTable {
-    fn from_runs(runs: Vec<RunOutcome>) -> Self {
+impl<const N: usize> RunTable<N> {
+    pub(crate) fn from_runs(runs: Vec<RunOutcome<N>>) -> Self {
         let mut t = RunTable::default();
         for r in runs {
             let o = r.outcome;
@@ -133,7 +133,11 @@ fn normal(rng: &mut ChaCha8Rng) -> f64 {
 }
 
 /// s_p from four standard normals (ln E, ν, ln μ_f, ln F_c), in that order.
-fn persistent_from(nominal: &Parameters, u: &Uncertainty, next: &mut impl FnMut() -> f64) -> Parameters {
+pub(crate) fn persistent_from(
+    nominal: &Parameters,
+    u: &Uncertainty,
+    next: &mut impl FnMut() -> f64,
+) -> Parameters {
     let mut s = *nominal;
     s.youngs_modulus *= (u.log_sigma_youngs_modulus * next()).exp();
     // ν stays inside the admissible range however wide its spread.
@@ -159,21 +163,37 @@ pub struct RunDraws {
 /// How many standard normals one run consumes (the layout of [`RunDraws`]):
 /// 4 + 3 + T (2 + n_z), plus 4 (T − 1) under [`NoiseMode::PerStage`].
 pub fn draw_size(n_stages: usize, mode: NoiseMode, n_z: usize) -> usize {
+    draw_count(n_stages, mode, 3, 2, n_z)
+}
+
+/// The normals of a run's layout: s_p (4), the initial pose error (`n_pose`), per stage the actuation
+/// errors (`n_actuation`) and the imaging noise (`n_z`), and s_p again per stage after the first
+/// under [`NoiseMode::PerStage`].
+pub(crate) fn draw_count(
+    n_stages: usize,
+    mode: NoiseMode,
+    n_pose: usize,
+    n_actuation: usize,
+    n_z: usize,
+) -> usize {
     let redraws = match mode {
         NoiseMode::PerStage => 4 * n_stages.saturating_sub(1),
         NoiseMode::Persistent => 0,
     };
-    4 + 3 + n_stages * (2 + n_z) + redraws
+    4 + n_pose + n_stages * (n_actuation + n_z) + redraws
 }
 
 /// The standard normals of run `run` of the stream keyed by `seed`, in the order
 /// [`draws_from_normals`] reads them ([`draw_size`] of them).
 pub fn run_normals(seed: u64, run: u64, n_stages: usize, mode: NoiseMode, n_z: usize) -> Vec<f64> {
+    stream_normals(seed, run, draw_size(n_stages, mode, n_z))
+}
+
+/// The first `count` standard normals of stream `run` of the ChaCha generator keyed by `seed`.
+pub(crate) fn stream_normals(seed: u64, run: u64, count: usize) -> Vec<f64> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     rng.set_stream(run);
-    (0..draw_size(n_stages, mode, n_z))
-        .map(|_| normal(&mut rng))
-        .collect()
+    (0..count).map(|_| normal(&mut rng)).collect()
 }
 
 /// The normals of runs `first .. first + count` of the stream keyed by `seed`, row after row
@@ -280,7 +300,7 @@ fn check_plan(sim: &Simulator, plan: &ClosedLoopPlan<'_>) -> Result<()> {
         b.check_simulator(sim)?;
     }
     let t_len = controls.len();
-    let (n, p) = (controller.n, controller.p);
+    let p = controller.p;
     if x_nominal.len() != t_len + 1 || z_nominal.len() != t_len + 1 {
         return Err(invalid(
             "plan",
@@ -293,11 +313,19 @@ fn check_plan(sim: &Simulator, plan: &ClosedLoopPlan<'_>) -> Result<()> {
             format!("observation size {p} does not match the sensor"),
         ));
     }
+    check_controller(controller, t_len, N_U, 4)?;
+    sim.check_state(start)
+}
+
+/// The controller's arrays fit T = `t_len` stages, `n_u` controls and a state of at least `n_x`
+/// (the reduced state, more when augmented), and are finite.
+pub(crate) fn check_controller(controller: &Controller, t_len: usize, n_u: usize, n_x: usize) -> Result<()> {
+    let (n, p) = (controller.n, controller.p);
     let sizes = [
-        (&controller.l, t_len * N_U * n, "L"),
+        (&controller.l, t_len * n_u * n, "L"),
         (&controller.k, t_len * n * p, "K"),
         (&controller.a, t_len * n * n, "A"),
-        (&controller.b, t_len * n * N_U, "B"),
+        (&controller.b, t_len * n * n_u, "B"),
         (&controller.h, (t_len + 1) * p * n, "H"),
     ];
     for (v, len, name) in sizes {
@@ -312,16 +340,16 @@ fn check_plan(sim: &Simulator, plan: &ClosedLoopPlan<'_>) -> Result<()> {
         }
         check_finite(&format!("controller.{name}"), v)?;
     }
-    if n < 4 {
+    if n < n_x {
         return Err(invalid(
             "controller",
-            format!("state size {n} is smaller than the reduced state (4)"),
+            format!("state size {n} is smaller than the reduced state ({n_x})"),
         ));
     }
-    sim.check_state(start)
+    Ok(())
 }
 
-fn check_count(count: usize) -> Result<()> {
+pub(crate) fn check_count(count: usize) -> Result<()> {
     if count > MAX_RUNS_PER_CALL {
         return Err(invalid(
             "n_runs",

@@ -288,12 +288,3 @@ where
 {
     Array3::from_shape_fn((m.len(), rows, cols), |(t, i, j)| m[t][(i, j)]).into_pyarray(py)
 }
-
-/// (k, T+1, 4) trajectories.
-pub(crate) fn trajectories_to_py<'py>(
-    py: Python<'py>,
-    tr: &[Vec<[f64; 4]>],
-    t1: usize,
-) -> Bound<'py, PyArray3<f64>> {
-    Array3::from_shape_fn((tr.len(), t1, 4), |(i, t, j)| tr[i][t][j]).into_pyarray(py)
-}

@@ -1,11 +1,11 @@
 //! Typed results of the long core calls, as numpy arrays on demand.
 
-use crate::convert::{matrices_to_py, trajectories_to_py};
+use crate::convert::matrices_to_py;
 use needle_core::linearize::{Linearization as CoreLinearization, N_U, N_X};
 use needle_core::montecarlo::RunTable;
 use needle_core::observation::Sensor;
 use needle_core::params::{N_ACTUATION, N_PERSISTENT};
-use numpy::ndarray::Array2;
+use numpy::ndarray::{Array2, Array3};
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyArray3};
 use pyo3::prelude::*;
 
@@ -96,55 +96,80 @@ impl Linearization {
     }
 }
 
-/// Outcomes of a range of Monte-Carlo runs, one entry per run.
+/// Outcomes of a range of Monte-Carlo runs, one entry per run, of a reduced state of n_x entries
+/// (4 in 2-D, 7 in 3-D).
 #[pyclass(module = "needle_py._core", frozen)]
 pub(crate) struct MonteCarloRuns {
-    pub(crate) table: RunTable,
-    pub(crate) stages: usize,
+    success: Vec<bool>,
+    collided: Vec<bool>,
+    exited: Vec<bool>,
+    in_target: Vec<bool>,
+    collision_obstacle: Vec<i64>,
+    collision_stage: Vec<i64>,
+    fell_back: Vec<bool>,
+    final_deviation: Array2<f64>,
+    trajectories: Array3<f64>,
+}
+
+impl MonteCarloRuns {
+    pub(crate) fn new<const N: usize>(table: RunTable<N>, stages: usize) -> Self {
+        let d = &table.final_deviation;
+        let tr = &table.trajectories;
+        Self {
+            final_deviation: Array2::from_shape_fn((d.len(), N), |(i, j)| d[i][j]),
+            trajectories: Array3::from_shape_fn((tr.len(), stages + 1, N), |(i, t, j)| tr[i][t][j]),
+            success: table.success,
+            collided: table.collided,
+            exited: table.exited,
+            in_target: table.in_target,
+            collision_obstacle: table.collision_obstacle,
+            collision_stage: table.collision_stage,
+            fell_back: table.fell_back,
+        }
+    }
 }
 
 #[pymethods]
 impl MonteCarloRuns {
     #[getter]
     fn success<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<bool>> {
-        PyArray1::from_slice(py, &self.table.success)
+        PyArray1::from_slice(py, &self.success)
     }
     #[getter]
     fn collided<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<bool>> {
-        PyArray1::from_slice(py, &self.table.collided)
+        PyArray1::from_slice(py, &self.collided)
     }
     #[getter]
     fn exited<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<bool>> {
-        PyArray1::from_slice(py, &self.table.exited)
+        PyArray1::from_slice(py, &self.exited)
     }
     #[getter]
     fn in_target<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<bool>> {
-        PyArray1::from_slice(py, &self.table.in_target)
+        PyArray1::from_slice(py, &self.in_target)
     }
     /// First obstacle hit, −1 without a collision.
     #[getter]
     fn collision_obstacle<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<i64>> {
-        PyArray1::from_slice(py, &self.table.collision_obstacle)
+        PyArray1::from_slice(py, &self.collision_obstacle)
     }
     /// Stage of the first collision, −1 without one.
     #[getter]
     fn collision_stage<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<i64>> {
-        PyArray1::from_slice(py, &self.table.collision_stage)
+        PyArray1::from_slice(py, &self.collision_stage)
     }
-    /// (n, 4): x_T − x*_T.
+    /// (n, n_x): x_T − x*_T.
     #[getter]
     fn final_deviation<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
-        let d = &self.table.final_deviation;
-        Array2::from_shape_fn((d.len(), 4), |(i, j)| d[i][j]).into_pyarray(py)
+        self.final_deviation.clone().into_pyarray(py)
     }
     /// Runs that left the condensed band and finished with full steps.
     #[getter]
     fn fell_back<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<bool>> {
-        PyArray1::from_slice(py, &self.table.fell_back)
+        PyArray1::from_slice(py, &self.fell_back)
     }
-    /// (k, T+1, 4): the kept runs' reduced states.
+    /// (k, T+1, n_x): the kept runs' reduced states.
     #[getter]
     fn trajectories<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray3<f64>> {
-        trajectories_to_py(py, &self.table.trajectories, self.stages + 1)
+        self.trajectories.clone().into_pyarray(py)
     }
 }

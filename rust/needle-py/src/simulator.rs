@@ -366,10 +366,7 @@ impl Simulator {
         let table = py
             .detach(|| monte_carlo(sim, &plan, mode.0, &runs))
             .map_err(to_py)?;
-        Ok(MonteCarloRuns {
-            table,
-            stages: inputs.controls.len(),
-        })
+        Ok(MonteCarloRuns::new(table, inputs.controls.len()))
     }
 
     /// The closed-loop runs of [`monte_carlo`](Self::monte_carlo) driven by chosen standard
@@ -411,10 +408,7 @@ impl Simulator {
         let table = py
             .detach(|| monte_carlo_on_normals(sim, &plan, mode.0, &xi, keep_trajectories))
             .map_err(to_py)?;
-        Ok(MonteCarloRuns {
-            table,
-            stages: inputs.controls.len(),
-        })
+        Ok(MonteCarloRuns::new(table, inputs.controls.len()))
     }
 
     /// The standard normals of runs first_run .. first_run + n_runs of the streams keyed by

@@ -2,18 +2,23 @@
 //! Converts, releases the GIL, maps errors; the work is the core's.
 
 use crate::condensed::Band3;
-use crate::convert::{field_rows_to_py, index_rows_of, parameter_rows_of, rows_of};
+use crate::convert::{field_rows_to_py, index_rows_of, parameter_rows_of, rows_of, Wrap};
 use crate::errors::{to_py, value_error};
+use crate::results::MonteCarloRuns;
 use needle_core::condensed::CondensedSolver;
+use needle_core::montecarlo::{Controller, NoiseMode, RunRange};
+use needle_core::montecarlo3::{draw_run3, monte_carlo3, observation_size3, ClosedLoopPlan3};
 use needle_core::needle3::Frame;
-use needle_core::params::{Parameters3, PARAMETER_NAMES_3};
+use needle_core::observation::Sensor;
+use needle_core::params::{Parameters3, Uncertainty, PARAMETER_NAMES_3};
 use needle_core::sim3::{NeedleConfig3, SceneConfig3, Trajectory3};
 use needle_core::state3::Snapshot3;
 use needle_core::surface::{Surface, Target3};
 use needle_core::tet::{TetMesh, Vec3};
 use numpy::ndarray::{Array2, Array3};
 use numpy::{
-    IntoPyArray, PyArray1, PyArray2, PyArray3, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods,
+    IntoPyArray, PyArray1, PyArray2, PyArray3, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3,
+    PyUntypedArrayMethods,
 };
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict};
@@ -449,6 +454,132 @@ impl Simulator3 {
         Ok(self.inner.needle_world_length(&state.inner.state))
     }
 
+    /// The noise-free observation of `sensor` ("tissue": the tip (3,); "world": the images of the
+    /// tip and of the target centre (6,)).
+    fn observe<'py>(
+        &self,
+        py: Python<'py>,
+        state: &State3,
+        sensor: Wrap<Sensor>,
+    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        self.checked(state)?;
+        Ok(PyArray1::from_vec(
+            py,
+            self.inner.observe(&state.inner.state, sensor.0),
+        ))
+    }
+
+    /// Closed-loop runs first_run .. first_run + n_runs of a plan (model §8 in 3-D), in parallel,
+    /// on a condensed `band` or with full steps: the nominal states (T+1, 7) in the chart of
+    /// `chart` (3, 3), observations (T+1, n_z), controls (T, 3), the gains L (T, 3, n), K (T, n,
+    /// n_z), A (T, n, n), B (T, n, 3), H (T+1, n_z, n); `uncertainty` (9,) in UNCERTAINTY_NAMES
+    /// order, drawn from by the streams keyed by `seed`.
+    #[pyo3(signature = (start, x_nominal, z_nominal, controls, L, K, A, B, H, *, chart, uncertainty, mode, sensor, seed, first_run, n_runs, keep_trajectories, band=None))]
+    #[allow(clippy::too_many_arguments, non_snake_case)]
+    fn monte_carlo(
+        &self,
+        py: Python<'_>,
+        start: &State3,
+        x_nominal: PyReadonlyArray2<'_, f64>,
+        z_nominal: PyReadonlyArray2<'_, f64>,
+        controls: PyReadonlyArray2<'_, f64>,
+        L: PyReadonlyArray3<'_, f64>,
+        K: PyReadonlyArray3<'_, f64>,
+        A: PyReadonlyArray3<'_, f64>,
+        B: PyReadonlyArray3<'_, f64>,
+        H: PyReadonlyArray3<'_, f64>,
+        chart: PyReadonlyArray2<'_, f64>,
+        uncertainty: PyReadonlyArray1<'_, f64>,
+        mode: Wrap<NoiseMode>,
+        sensor: Wrap<Sensor>,
+        seed: u64,
+        first_run: u64,
+        n_runs: usize,
+        keep_trajectories: u64,
+        band: Option<PyRef<'_, Band3>>,
+    ) -> PyResult<MonteCarloRuns> {
+        self.checked(start)?;
+        let x_nominal = rows_of::<7>("x_nominal", &x_nominal)?;
+        let z_nominal: Vec<Vec<f64>> = z_nominal
+            .as_array()
+            .rows()
+            .into_iter()
+            .map(|r| r.to_vec())
+            .collect();
+        let controls = rows_of::<3>("controls", &controls)?;
+        let flat = |a: &PyReadonlyArray3<'_, f64>| -> Vec<f64> { a.as_array().iter().copied().collect() };
+        let controller = Controller {
+            n: A.shape()[1],
+            p: H.shape()[1],
+            l: flat(&L),
+            k: flat(&K),
+            a: flat(&A),
+            b: flat(&B),
+            h: flat(&H),
+        };
+        let chart = frame_of(&chart, "chart")?;
+        let uncertainty = uncertainty_of(&uncertainty)?;
+        let plan = ClosedLoopPlan3 {
+            start: &start.inner.state,
+            chart: &chart,
+            x_nominal: &x_nominal,
+            z_nominal: &z_nominal,
+            controls: &controls,
+            controller: &controller,
+            sensor: sensor.0,
+            band: band.as_ref().map(|b| &b.inner),
+        };
+        let runs = RunRange {
+            seed,
+            first: first_run,
+            count: n_runs,
+            keep_trajectories,
+        };
+        let sim = &*self.inner;
+        let table = py
+            .detach(|| monte_carlo3(sim, &plan, &uncertainty, mode.0, &runs))
+            .map_err(to_py)?;
+        Ok(MonteCarloRuns::new(table, controls.len()))
+    }
+
+    /// The random draws of 3-D Monte-Carlo run `run` of the stream keyed by `seed`, exactly as
+    /// [`monte_carlo`] makes them: (s (T, 7), initial (6,) error of (P_tip, ξ), imaging (T, n_z)).
+    #[pyo3(signature = (*, seed, run, n_stages, mode, sensor, uncertainty))]
+    #[allow(clippy::type_complexity, clippy::too_many_arguments)]
+    fn monte_carlo_draws<'py>(
+        &self,
+        py: Python<'py>,
+        seed: u64,
+        run: u64,
+        n_stages: usize,
+        mode: Wrap<NoiseMode>,
+        sensor: Wrap<Sensor>,
+        uncertainty: PyReadonlyArray1<'_, f64>,
+    ) -> PyResult<(
+        Bound<'py, PyArray2<f64>>,
+        Bound<'py, PyArray1<f64>>,
+        Bound<'py, PyArray2<f64>>,
+    )> {
+        let uncertainty = uncertainty_of(&uncertainty)?;
+        let n_z = observation_size3(sensor.0);
+        let d = draw_run3(
+            &self.inner.config().nominal,
+            &uncertainty,
+            seed,
+            run,
+            n_stages,
+            mode.0,
+            n_z,
+        );
+        let s = Array2::from_shape_fn((n_stages, 7), |(t, j)| d.parameters[t].to_array()[j]);
+        let imaging = Array2::from_shape_fn((n_stages, n_z), |(t, j)| d.imaging[t][j]);
+        Ok((
+            s.into_pyarray(py),
+            PyArray1::from_slice(py, &d.initial),
+            imaging.into_pyarray(py),
+        ))
+    }
+
     /// The state with its reduced state replaced by x = (P_tip, ξ, L) (7,) against the frame
     /// `nominal_frame` (3, 3), in tissue with parameters s (7,) or nominal.
     #[pyo3(signature = (state, x, nominal_frame, s=None))]
@@ -466,7 +597,7 @@ impl Simulator3 {
             .as_slice()?
             .try_into()
             .map_err(|_| value_error("x", "expected 7 values (P_tip, xi, L)"))?;
-        let r = frame_of(&nominal_frame)?;
+        let r = frame_of(&nominal_frame, "nominal_frame")?;
         let sim = &self.inner;
         let y0 = &state.inner.state;
         let y = py.detach(|| sim.with_reduced(y0, x, &r, &s)).map_err(to_py)?;
@@ -511,7 +642,7 @@ impl Simulator3 {
         nominal_frame: PyReadonlyArray2<'py, f64>,
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
         self.checked(state)?;
-        let r = frame_of(&nominal_frame)?;
+        let r = frame_of(&nominal_frame, "nominal_frame")?;
         Ok(PyArray1::from_slice(
             py,
             &self.inner.reduced(&state.inner.state, &r),
@@ -519,16 +650,25 @@ impl Simulator3 {
     }
 }
 
-/// A (3, 3) frame array as a matrix, finite.
-fn frame_of(a: &PyReadonlyArray2<'_, f64>) -> PyResult<Frame> {
+/// A (3, 3) frame array as a matrix, finite; `field` names it in errors.
+fn frame_of(a: &PyReadonlyArray2<'_, f64>, field: &str) -> PyResult<Frame> {
     if a.shape() != [3, 3] {
-        return Err(value_error("nominal_frame", "expected shape (3, 3)"));
+        return Err(value_error(field, "expected shape (3, 3)"));
     }
     let f = a.as_array();
     if f.iter().any(|v| !v.is_finite()) {
-        return Err(value_error("nominal_frame", "not finite"));
+        return Err(value_error(field, "not finite"));
     }
     Ok(Frame::from_fn(|i, j| f[[i, j]]))
+}
+
+/// The uncertainty (9,) in `UNCERTAINTY_NAMES` order, each spread finite and >= 0.
+fn uncertainty_of(a: &PyReadonlyArray1<'_, f64>) -> PyResult<Uncertainty> {
+    let v: [f64; 9] = a
+        .as_slice()?
+        .try_into()
+        .map_err(|_| value_error("uncertainty", "expected 9 values in UNCERTAINTY_NAMES order"))?;
+    Uncertainty::from_array(v).map_err(to_py)
 }
 
 /// A 3-D simulator state: immutable; its world quantities were computed when it was made.
