@@ -66,7 +66,7 @@ MODULES = {
     "certification": ["linear", "certify"],
     "refinement": ["sequential_convex"],
     "pipeline": ["results", "settings", "workflow"],
-    "output": ["plots", "report", "vtk"],
+    "output": ["plots", "vtk", "report"],
     "apps": ["experiments", "cli"],
 }
 

@@ -386,8 +386,83 @@ def _pipeline_settings(args: argparse.Namespace) -> Any:
     )
 
 
+#: ``demo``'s defaults on a 3-D scene, where its 2-D ones would take long: (option, attribute, value).
+DEMO3_DEFAULTS = (("--n-plans", "n_plans", 4), ("--runs", "runs", 300), ("--budget", "budget", 20.0))
+
+
+def _given(args: argparse.Namespace, option: str) -> bool:
+    """Whether ``option`` is on the command line (``--option VALUE`` or ``--option=VALUE``)."""
+    return any(w == option or w.startswith(option + "=") for w in args.command_line[2:])
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
-    return _run_pipeline(Scene.default(), args)
+    from ..tissue.scene3 import Scene3
+
+    scene = Scene.default() if args.demo_scene is None else _load_any_scene(args.demo_scene)
+    if not isinstance(scene, Scene3):
+        if args.deforming:
+            raise UserError(_DEFORMING_2D)
+        return _run_pipeline(scene, args)
+    for option, name, value in DEMO3_DEFAULTS:
+        if not _given(args, option) and not (option == "--budget" and args.max_iterations is not None):
+            setattr(args, name, value)
+    if not _given(args, "--certify"):
+        args.certify = None  # demo's default certificate is the 2-D pipeline's
+    return _run_needle3(scene, args)
+
+
+#: What --deforming says for a 2-D scene.
+_DEFORMING_2D = "--deforming: only for 3-D scenes (a 2-D run is in deforming tissue unless --rigid)"
+
+
+def _refuse3(args: argparse.Namespace) -> None:
+    """The options a 3-D run does not take, each named in a UserError."""
+    for option, given in (
+        ("--refine", args.refine),
+        ("--solver", args.solver is not None),
+        ("--aim-inside", bool(args.aim_inside)),
+        ("--certify", args.certify is not None),
+        ("--certify-runs", args.certify_runs is not None),
+        ("--choose-by", args.choose_by != "estimate"),
+        ("--sensor image", args.sensor == "image"),
+    ):
+        if given:
+            raise UserError(f"{option}: not for 3-D scenes yet (the 3-D method runs on the generic paths)")
+    if args.rigid and args.deforming:
+        raise UserError("--deforming: give --rigid or --deforming, not both")
+
+
+def _planner3_settings(args: argparse.Namespace) -> Any:
+    """The 3-D RRT's :class:`~needle_py.planning.planner.PlannerSettings` of the switches."""
+    from ..planning.planner import PlannerSettings
+
+    return PlannerSettings(
+        args.n_plans,
+        _time_budget(args),
+        max_iterations=args.max_iterations,
+        progress=not args.quiet,
+        aim_inside=False,
+    )
+
+
+def _run_needle3(scene: Any, args: argparse.Namespace) -> int:
+    """The method on a 3-D scene (:func:`~needle_py.pipeline.workflow.plan_under_uncertainty3`): in
+    rigid kinematic tissue unless --deforming."""
+    from ..pipeline.settings import EvaluationSettings
+    from ..pipeline.workflow import plan_under_uncertainty3
+
+    _refuse3(args)
+    out = _output_dir(args.out, pipeline=True)
+    if args.deforming:
+        log.warning("--deforming: estimation and validation in deforming 3-D tissue are slow today")
+    evaluation = EvaluationSettings(sensor=args.sensor, **_shared_switches(args))
+    with _executor(args) as executor:
+        result = plan_under_uncertainty3(
+            scene, _planner3_settings(args), evaluation, deforming=args.deforming, executor=executor
+        )
+    _summary(result)
+    _save(_with_command(result, args), out)
+    return 0 if result.candidates else 1
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -396,12 +471,21 @@ def cmd_run(args: argparse.Namespace) -> int:
         if config_scene is None:
             raise UserError("SCENE: give a scene (a TOML file or a built-in name) or --config RESULT_JSON")
         return _run_pipeline(config_scene, args)
+    from ..tissue.scene3 import Scene3
+
     manipulation = _load_manipulation(args.scene)
     if manipulation is not None:
         if config_scene is not None:
             raise UserError("--config: only for needle scenes, not for the manipulation scenario")
         return _run_manipulation(manipulation, args)
-    return _run_pipeline(_load_scene(args.scene), args)
+    scene = _load_any_scene(args.scene)
+    if isinstance(scene, Scene3):
+        if config_scene is not None:
+            raise UserError("--config: only for 2-D needle scenes, not for a 3-D one yet")
+        return _run_needle3(scene, args)
+    if args.deforming:
+        raise UserError(_DEFORMING_2D)
+    return _run_pipeline(scene, args)
 
 
 #: ``run``'s switches and the recorded settings (``result.json``'s ``settings``) they set.
@@ -519,6 +603,7 @@ def _run_manipulation(scene: Any, args: argparse.Namespace) -> int:
         (aim, args.aim_inside is not None),
         ("--certify", args.certify is not None),
         ("--choose-by", args.choose_by != "estimate"),
+        ("--deforming", args.deforming),
     ):
         if given:
             raise UserError(f"{option}: only for needle scenes, not for the manipulation scenario")
@@ -752,19 +837,12 @@ def _plan3(scene: Any, args: argparse.Namespace, out: Path) -> int:
     markups curve (RAS mm, the material frame: the images' coordinates) beside it."""
     from ..output.plots import save_plans3_figure
     from ..output.vtk import write_markups_curve, write_plans_vtk
-    from ..planning.planner import PlannerSettings
     from ..planning.planner3 import Plan3, plan_candidates3, save_plans3
     from ..tissue.simulator import Simulator3
 
     if args.aim_inside:
         raise UserError("--aim-inside: not built in 3-D yet (plans end where the tip enters the target)")
-    settings = PlannerSettings(
-        args.n_plans,
-        _time_budget(args),
-        max_iterations=args.max_iterations,
-        progress=not args.quiet,
-        aim_inside=False,
-    )
+    settings = _planner3_settings(args)
     sim = Simulator3(scene, rigid=args.rigid)
     result = plan_candidates3(scene, settings, seed=args.seed, simulator=sim, rigid=args.rigid)
     plans = cast(list[Plan3], result.plans)
@@ -1180,7 +1258,16 @@ def _planning_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--n-plans", type=int, default=20, help="candidate plans wanted (default 20)")
     _budget_options(p)
     p.add_argument(
-        "--rigid", action="store_true", help="plan and estimate ignoring deformation (the baseline)"
+        "--rigid",
+        action="store_true",
+        help="plan and estimate ignoring deformation (the baseline); a 3-D scene is run in rigid "
+        "kinematic tissue anyway unless --deforming",
+    )
+    p.add_argument(
+        "--deforming",
+        action="store_true",
+        help="3-D scenes: estimate and validate in the deforming tissue (the plans are made in rigid "
+        "tissue); slow today (tens of seconds a plan, about a second a Monte-Carlo run)",
     )
     p.add_argument(
         "--refine", action="store_true", help="refine every candidate by chance-constrained SCP (clarabel)"
@@ -1248,7 +1335,18 @@ def build_parser(run_defaults: dict[str, Any] | None = None) -> argparse.Argumen
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
 
     demo = sub.add_parser(
-        "demo", parents=[common], help="the whole pipeline on the default scene (a few minutes)"
+        "demo",
+        parents=[common],
+        help="the whole pipeline on the default scene (a few minutes) or on a built-in 3-D scene",
+    )
+    demo.add_argument(
+        "--scene",
+        dest="demo_scene",
+        default=None,
+        metavar="SCENE",
+        help="a scene instead of the default one; on a 3-D scene (e.g. block3d) the defaults are "
+        + ", ".join(f"{o} {v:g}" for o, _, v in DEMO3_DEFAULTS)
+        + " and no certificate (about a minute on 2 cores)",
     )
     _planning_options(demo)
     _pipeline_options(demo)

@@ -1101,6 +1101,172 @@ def save_plans3_figure(path: str | Path, sim: Any, paths: Sequence[Any], title: 
     return _views3(path, sim, sim.surfaces(), lines, marks, title or f"{sim.scene.name}: {len(paths)} plans")
 
 
+def save_candidates3_figure(
+    path: str | Path,
+    sim: Any,
+    paths: Sequence[Any],
+    probabilities: Any,
+    chosen: int | None = None,
+    title: str = "",
+) -> Path:
+    """Write a PNG of 3-D candidate plans in the orthogonal and 3-D views of
+    :func:`save_simulation3_figure`, each tip path coloured by its estimated probability of success,
+    the chosen one thick and outlined (the 3-D counterpart of :func:`save_candidates_figure`).
+
+    Parameters
+    ----------
+    path : str or Path
+    sim : Simulator3
+    paths : sequence of (T_i+1, 3)
+        Nominal tip paths, tissue frame (``plan.reduced[:, :3]``), mm.
+    probabilities : (n,)
+        Estimated probability of success of each candidate, in [0, 1].
+    chosen : int, optional
+        Index of the chosen candidate.
+    """
+    tips = [float_array(f"paths[{i}]", p, (None, 3)) for i, p in enumerate(paths)]
+    if not tips:
+        raise ValueError("paths: no candidate paths")
+    prob = _probabilities("probabilities", probabilities, len(tips))
+    best = _index("chosen", chosen, len(tips))
+    from matplotlib.colors import Normalize
+
+    cmap, norm = _cmap(PROBABILITY_CMAP), Normalize(0.0, 1.0)
+    lines = [
+        (tips[i], {"color": cmap(norm(prob[i])), "lw": 1.2, "alpha": 0.9})
+        for i in np.argsort(prob, kind="stable")  # the most promising on top
+        if i != best
+    ]
+    if best is not None:
+        lines += [
+            (tips[best], {"color": "black", "lw": 4.4}),
+            (
+                tips[best],
+                {
+                    "color": cmap(norm(prob[best])),
+                    "lw": 2.6,
+                    "label": f"chosen #{best}, P = {prob[best]:.2f}",
+                },
+            ),
+        ]
+
+    def colorbar(fig: Figure, axes: Any) -> None:
+        from matplotlib.cm import ScalarMappable
+
+        fig.colorbar(
+            ScalarMappable(norm, cmap), ax=axes, shrink=0.6, label="estimated probability of success"
+        )
+
+    return _views3(
+        path,
+        sim,
+        sim.surfaces(),
+        lines,
+        [(np.asarray(sim.entry, float), {"marker": "o", "color": "tab:green", "ms": 6, "label": "entry"})],
+        title or f"{sim.scene.name}: {len(tips)} candidate plans (tip paths, tissue frame)",
+        decorate=colorbar,
+    )
+
+
+def save_uncertainty3_figure(
+    path: str | Path,
+    sim: Any,
+    path_nominal: Any,
+    tip_covs: Any,
+    trajectories: Any = None,
+    k_sigma: float = 2.0,
+    title: str = "",
+) -> Path:
+    """Write a PNG of a 3-D plan's tip uncertainty in the orthogonal and 3-D views of
+    :func:`save_simulation3_figure`: the nominal tip path, in each orthogonal view the ``k_sigma``
+    ellipses of the tip's marginal in that view's plane at every stage (the projection of the
+    a-priori distribution, so a projected Monte-Carlo run stays inside with the ellipse's mass), and
+    the Monte-Carlo tip trajectories.
+
+    Parameters
+    ----------
+    path : str or Path
+    sim : Simulator3
+    path_nominal : (T+1, 3)
+        Nominal tip path, tissue frame, mm.
+    tip_covs : (T+1, 3, 3)
+        A-priori covariance of the tip deviation at each stage (``apriori().cov[:, :3, :3]``), mm².
+    trajectories : (k, T+1, >=3), optional
+        Monte-Carlo runs' reduced states (``MonteCarloResult.trajectories``), their first three
+        columns the tip.
+    k_sigma : float
+        Ellipse size in standard deviations, > 0.
+    """
+    nominal = float_array("path_nominal", path_nominal, (None, 3))
+    n = len(nominal)
+    covs = float_array("tip_covs", tip_covs, (n, 3, 3))
+    k_sigma = real_number("k_sigma", k_sigma)
+    if k_sigma <= 0:
+        raise ValueError(f"k_sigma: must be > 0 (got {k_sigma:g})")
+    runs = None if trajectories is None else float_array("trajectories", trajectories, (None, n, None))
+    if runs is not None and runs.shape[2] < 3:
+        raise ValueError(f"trajectories: expected shape (k, {n}, >= 3), got {runs.shape}")
+    lines = (
+        []
+        if runs is None
+        else [
+            (
+                run[:, :3],
+                {
+                    "color": "tab:blue",
+                    "lw": 0.6,
+                    "alpha": 0.4,
+                    "label": None if i else f"{len(runs)} Monte-Carlo runs",
+                },
+            )
+            for i, run in enumerate(runs)
+        ]
+    )
+    lines.append((nominal, {"color": "black", "lw": 1.8, "label": "nominal tip path"}))
+    mass = gaussian_ellipse_mass(k_sigma)
+
+    def ellipses(fig: Figure, axes: Any) -> None:
+        from matplotlib.collections import EllipseCollection
+
+        for ax, (i, j, _, _) in zip(axes[:3], ORTHOGONAL_VIEWS, strict=True):
+            widths, heights, angles = _ellipse_axes(covs[:, [i, j]][:, :, [i, j]], k_sigma)
+            ax.add_collection(
+                EllipseCollection(
+                    widths,
+                    heights,
+                    angles,
+                    units="xy",
+                    offsets=nominal[:, [i, j]],
+                    offset_transform=ax.transData,
+                    facecolor="tab:red",
+                    edgecolor="tab:red",
+                    alpha=0.3,
+                    zorder=3,
+                )
+            )
+
+    return _views3(
+        path,
+        sim,
+        sim.surfaces(),
+        lines,
+        [(np.asarray(sim.entry, float), {"marker": "o", "color": "tab:green", "ms": 6, "label": "entry"})],
+        (title or f"{sim.scene.name}: tip uncertainty of the plan")
+        + f"\nred: the {k_sigma:g}σ ellipses of the tip's a-priori marginal in each view ({mass:.0%} of it)",
+        decorate=ellipses,
+    )
+
+
+def save_needle_system3_figure(
+    path: str | Path, system: Any, state: Any, title: str = "", path_states: Sequence[Any] = ()
+) -> Path:
+    """``scene.png`` of a :class:`~needle_py.systems.needle3.NeedleSystem3` run (the hook of
+    :func:`needle_py.output.report.register_system_figure`): :func:`save_simulation3_figure` of the
+    chosen plan's states (``path_states``, ending at ``state``)."""
+    states = list(path_states) or [state]
+    return save_simulation3_figure(path, system.sim, states, title)
+
+
 def _views3(
     path: str | Path,
     sim: Any,
@@ -1108,9 +1274,11 @@ def _views3(
     lines: Sequence[tuple[NDArray[np.float64], dict[str, Any]]],
     marks: Sequence[tuple[NDArray[np.float64], dict[str, Any]]],
     title: str,
+    decorate: Callable[[Figure, Any], None] | None = None,
 ) -> Path:
     """Three orthogonal views and a 3-D view of polylines and marked points over the tissue's extent
-    at rest and the surfaces (obstacles grey, the last, the target, orange)."""
+    at rest and the surfaces (obstacles grey, the last, the target, orange); ``decorate(fig, axes)``
+    adds to them last (the orthogonal views ``axes[:3]``, the 3-D view ``axes[3]``)."""
     nodes = np.asarray(sim.nodes, float)
     lo, hi = nodes.min(axis=0), nodes.max(axis=0)
     n_obstacles = len(surfaces) - 1
@@ -1143,12 +1311,22 @@ def _views3(
             v = np.asarray(v)
             ax3.plot_trisurf(v[:, 0], v[:, 1], v[:, 2], triangles=t, color=colour, alpha=0.35, linewidth=0)
         for points, style in lines:
-            ax3.plot(points[:, 0], points[:, 1], points[:, 2], "-", color=style["color"], lw=style["lw"])
+            ax3.plot(
+                points[:, 0],
+                points[:, 1],
+                points[:, 2],
+                "-",
+                color=style["color"],
+                lw=style["lw"],
+                alpha=style.get("alpha", 1.0),
+            )
         ax3.set_xlabel("R")
         ax3.set_ylabel("A")
         ax3.set_zlabel("S")
         ax3.set_box_aspect(tuple(np.maximum(hi - lo, 1e-9)))
         fig.suptitle(title)
+        if decorate is not None:
+            decorate(fig, axes)
 
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.collections import PolyCollection

@@ -5,6 +5,9 @@ A run of a :class:`~needle_py.contract.System` (model §12) writes the same file
 fields and figures: ``estimate_vs_mc.png``, and ``scene.png`` when the system's class has a figure
 registered with :func:`register_system_figure` (the manipulation scenario's is
 :func:`needle_py.output.plots.save_manipulation_figure`): the final state of the chosen plan with its path.
+A 3-D needle run (:class:`~needle_py.systems.needle3.NeedleSystem3`) also draws ``candidates.png`` and
+``uncertainty.png`` in orthogonal views and a 3-D view, and writes the chosen plan with its uncertainty
+tube (``chosen_tube.vtu``) and as a 3D Slicer markups curve (``chosen.mrk.json``), :data:`FILES3`.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ import dataclasses
 import json
 import math
 import shlex
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -24,6 +28,7 @@ from ..certification.certify import CertificationResult
 from ..pipeline.results import Candidate, PipelineResult
 from ..planning.planner import PLANS_FORMAT, Plan, save_plans, write_plans
 from ..systems.manipulation import ManipulationSimulator
+from ..systems.needle3 import NeedleSystem3
 from ..tissue.scene import Scene
 from ..tissue.simulator import SMALL_DISPLACEMENT_LIMIT, Simulator
 from ..validation.montecarlo import MonteCarloResult
@@ -35,8 +40,15 @@ FIGURES = {
     "estimate_vs_mc": "estimate_vs_mc.png",
 }
 
+#: What a 3-D needle run (:class:`~needle_py.systems.needle3.NeedleSystem3`) writes besides: the chosen
+#: plan's tip path with its uncertainty tube (:func:`~needle_py.output.vtk.write_tube_vtk`, ParaView
+#: and 3D Slicer) and the path as a 3D Slicer markups curve (RAS mm).
+FILES3 = {"tube": "chosen_tube.vtu", "curve": "chosen.mrk.json"}
+#: The tube's size in standard deviations, in the VTK file and the uncertainty figure.
+TUBE_SIGMA = 2.0
+
 #: Every file :func:`save_pipeline_result` may write into its directory.
-PIPELINE_FILES = ("plans.npz", *FIGURES.values(), "result.json", "report.md")
+PIPELINE_FILES = ("plans.npz", *FIGURES.values(), *FILES3.values(), "result.json", "report.md")
 
 
 def check_output_names(out: str | Path, names: Sequence[str] = PIPELINE_FILES) -> None:
@@ -65,7 +77,11 @@ def system_figure(system: Any) -> SystemFigure | None:
     """The figure registered for ``system``'s class or its nearest base, else None."""
     from . import plots  # matplotlib, only when drawing
 
-    figures = {ManipulationSimulator: plots.save_manipulation_figure, **_SYSTEM_FIGURES}
+    figures = {
+        ManipulationSimulator: plots.save_manipulation_figure,
+        NeedleSystem3: plots.save_needle_system3_figure,
+        **_SYSTEM_FIGURES,
+    }
     return next((figures[c] for c in type(system).__mro__ if c in figures), None)
 
 
@@ -262,10 +278,11 @@ def report_markdown(result: PipelineResult, files: dict[str, Path]) -> str:
             f"System `{type(system).__name__}`"
             f"{f', scene fingerprint `{fingerprint[:16]}`' if fingerprint else ''}: "
             f"{len(system.state_names)} reduced states, {len(system.control_names)} controls. "
-            f"Seed {s['seed']}; noise model `{s['noise_model']}`, `{s['sensor']}` sensor."
+            f"Seed {s['seed']}; noise model `{s['noise_model']}`, `{s['sensor']}` sensor"
+            + (f"; estimated and validated in {s['tissue']} tissue." if s.get("tissue") else ".")
         )
         planned = (
-            f"1. RRT over the system contract (`plan_system`): {result.planning.message} "
+            f"1. {s.get('planned_by') or 'RRT over the system contract (`plan_system`)'}: {result.planning.message} "
             f"({result.planning.tree_size} nodes, {result.planning.iterations} expansions)."
         )
     lines = [
@@ -321,12 +338,13 @@ def report_markdown(result: PipelineResult, files: dict[str, Path]) -> str:
         if best.certificate is not None:
             lines.append(certificate_line(best.certificate))
         lines.append(choice_line(result))
+        in_tissue = needle or isinstance(sim, NeedleSystem3)
         if best.validation is not None:
             k = best.validation.counts
             lines.append(
                 f"Outcomes over {best.validation.n_runs} runs: {k['success']} success, {k['collided']} "
-                f"collided, {k['exited']} {'left the tissue' if needle else 'left the workspace'}, "
-                f"{k['missed']} missed the {'target' if needle else 'goal'}."
+                f"collided, {k['exited']} {'left the tissue' if in_tissue else 'left the workspace'}, "
+                f"{k['missed']} missed the {'target' if in_tissue else 'goal'}."
             )
         if isinstance(sim, Simulator) and not s["rigid_planning"] and best.plan.states:
             moved = sim.displacement_fraction(best.plan.states[-1])
@@ -346,17 +364,31 @@ def report_markdown(result: PipelineResult, files: dict[str, Path]) -> str:
             ]
         lines += ["", f"Ranking: {message}." if consistent else f"**Ranking: {message}.**"]
     lines += ["", *_provenance_lines(result)]
-    if files:
-        lines += ["", "## Files", "", *[f"- `{p.name}`" for p in files.values()], "- `result.json`"]
+    lines += _files_lines(files)
     for key, title in (
         ("scene", "Deformed tissue at the end of the chosen plan" if needle else "End of the chosen plan"),
         ("candidates", "Candidates coloured by estimated probability"),
-        ("uncertainty", "Chosen plan: 2σ tip ellipses and Monte-Carlo trajectories"),
+        ("uncertainty", f"Chosen plan: {TUBE_SIGMA:g}σ tip ellipses and Monte-Carlo trajectories"),
         ("estimate_vs_mc", "Estimate versus Monte Carlo"),
     ):
         if key in files:
             lines += ["", f"### {title}", "", f"![{title}]({files[key].name})"]
     return "\n".join(lines) + "\n"
+
+
+def _files_lines(files: dict[str, Path]) -> list[str]:
+    """The report's list of the files written, with what the 3-D tube holds."""
+    if not files:
+        return []
+    lines = ["", "## Files", "", *[f"- `{p.name}`" for p in files.values()], "- `result.json`"]
+    if "tube" in files:
+        lines += [
+            "",
+            f"`{files['tube'].name}` (ParaView, 3D Slicer) holds the chosen plan's tip path and its "
+            f"uncertainty tube: at each stage the {TUBE_SIGMA:g}σ ellipse of the tip's a-priori marginal "
+            "in the plane normal to the path.",
+        ]
+    return lines
 
 
 def _certification_lines(result: PipelineResult) -> list[str]:
@@ -437,6 +469,8 @@ def save_figures(result: PipelineResult, out: Path) -> dict[str, Path]:
                 f"(estimate {best.probability:.3f})",
                 path_states=best.plan.states,
             )
+        if isinstance(sim, NeedleSystem3):
+            files.update(_figures3(result, out))
     validations = [(c, c.validation) for c in result.candidates if c.validation is not None]
     validated = [c for c, _ in validations]
     if validated:
@@ -453,6 +487,55 @@ def save_figures(result: PipelineResult, out: Path) -> dict[str, Path]:
             if any(c.index == result.chosen for c in validated)
             else None,
         )
+    return files
+
+
+def _figures3(result: PipelineResult, out: Path) -> dict[str, Path]:
+    """``candidates.png`` and ``uncertainty.png`` of a 3-D needle run: the candidates coloured by their
+    estimate, the chosen plan's tube and Monte-Carlo runs, in orthogonal views and a 3-D view."""
+    from . import plots
+
+    best = result.best
+    assert best is not None and isinstance(result.simulator, NeedleSystem3)
+    sim = result.simulator.sim
+    traj = best.validation.trajectories if best.validation is not None else None
+    return {
+        "candidates": plots.save_candidates3_figure(
+            out / FIGURES["candidates"],
+            sim,
+            [c.plan.reduced[:, :3] for c in result.candidates],
+            [c.probability for c in result.candidates],
+            chosen=result.chosen,
+        ),
+        "uncertainty": plots.save_uncertainty3_figure(
+            out / FIGURES["uncertainty"],
+            sim,
+            best.plan.reduced[:, :3],
+            best.controller.apriori().cov[:, :3, :3],
+            trajectories=traj if traj is not None and len(traj) else None,
+            k_sigma=TUBE_SIGMA,
+            title=f"{sim.scene.name}: plan #{best.index}, estimate {best.probability:.3f}, and its "
+            "Monte-Carlo runs",
+        ),
+    }
+
+
+def save_files3(result: PipelineResult, out: Path) -> dict[str, Path]:
+    """The files of :data:`FILES3` for a 3-D needle run with a chosen plan (else none): the tube of the
+    :data:`TUBE_SIGMA` rings of the tip's a-priori covariance across the path, and the curve."""
+    from .vtk import write_markups_curve, write_tube_vtk
+
+    best = result.best
+    if best is None or not isinstance(result.simulator, NeedleSystem3):
+        return {}
+    tip = best.plan.reduced[:, :3]
+    files = {"curve": write_markups_curve(out / FILES3["curve"], tip, f"plan{best.index}")}
+    try:
+        files["tube"] = write_tube_vtk(
+            out / FILES3["tube"], tip, best.controller.apriori().cov[:, :3, :3], k_sigma=TUBE_SIGMA
+        )
+    except ImportError as err:  # meshio is an extra: the run's other files stand without it
+        warnings.warn(f"{FILES3['tube']} not written: {err}", stacklevel=2)
     return files
 
 
@@ -492,6 +575,7 @@ def save_pipeline_result(result: PipelineResult, out: str | Path, figures: bool 
             if result.needle
             else save_system_plans(out / "plans.npz", plans, result)
         )
+    files.update(save_files3(result, out))
     if figures:
         files.update(save_figures(result, out))
     data = result_dict(result)

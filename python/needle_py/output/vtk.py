@@ -4,7 +4,8 @@ the tissue has carried them, and a ParaView collection (``.pvd``) that plays the
 
 Every file is written whole or not at all, and the collection last: a series cut short has no ``.pvd``.
 
-Plans leave as a VTK file of their tip paths (:func:`write_plans_vtk`) and as 3D Slicer markups curves
+Plans leave as a VTK file of their tip paths (:func:`write_plans_vtk`), a chosen plan with its uncertainty
+tube (:func:`write_tube_vtk`), and as 3D Slicer markups curves
 (:func:`write_markups_curve`, ``.mrk.json`` in RAS millimetres), which Slicer shows over the images
 the scene was made from.
 """
@@ -12,6 +13,7 @@ the scene was made from.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -148,5 +150,71 @@ def write_plans_vtk(path: str | Path, paths: Sequence[Any]) -> Path:
         offset += len(q)
     _write(
         meshio, path, np.concatenate(points), [("line", np.concatenate(lines))], plan=np.concatenate(index)
+    )
+    return path
+
+
+def tube_rings(path: Any, covs: Any, k_sigma: float = 2.0, n_ring: int = 24) -> np.ndarray:
+    """The rings of a plan's uncertainty tube, (T+1, n_ring, 3) mm: at stage t, the ``k_sigma`` ellipse
+    of the tip deviation's marginal in the plane normal to the path at ``path[t]``.
+
+    With N_t (3, 2) an orthonormal basis of that plane (the tangent by central differences) and
+    C_t = N_tᵀ Σ_t N_t = V diag(λ) Vᵀ, the ring is P_t + k N_t V diag(√λ) (cos θ, sin θ) at n_ring angles
+    θ: its support in each direction v of the plane is k √(vᵀ Σ_t v), the k-sigma bound of the deviation
+    across the path. A zero covariance gives a ring of one point.
+
+    Parameters
+    ----------
+    path : (T+1, 3)
+        Nominal tip path, mm.
+    covs : (T+1, 3, 3)
+        Covariance of the tip deviation at each stage (``apriori().cov[:, :3, :3]``), mm².
+    """
+    p = float_array("path", path, (None, 3))
+    n = len(p)
+    sigma = float_array("covs", covs, (n, 3, 3))
+    if not (math.isfinite(k_sigma) and k_sigma > 0):
+        raise ValueError(f"k_sigma: must be > 0, got {k_sigma!r}")
+    if n_ring < 3:
+        raise ValueError(f"n_ring: must be >= 3, got {n_ring!r}")
+    tangent = np.gradient(p, axis=0) if n > 1 else np.array([[1.0, 0.0, 0.0]])
+    norm = np.linalg.norm(tangent, axis=1)
+    tangent = np.where(norm[:, None] > 0, tangent / np.where(norm > 0, norm, 1.0)[:, None], [1.0, 0.0, 0.0])
+    # A first normal: the tangent crossed with the axis it is least along; the second completes the frame.
+    axis = np.eye(3)[np.argmin(np.abs(tangent), axis=1)]
+    n1 = np.cross(tangent, axis)
+    n1 /= np.linalg.norm(n1, axis=1)[:, None]
+    basis = np.stack([n1, np.cross(tangent, n1)], axis=2)  # (T+1, 3, 2)
+    marginal = np.einsum("tia,tij,tjb->tab", basis, 0.5 * (sigma + np.swapaxes(sigma, 1, 2)), basis)
+    values, vectors = np.linalg.eigh(marginal)
+    scale = vectors * np.sqrt(np.clip(values, 0.0, None))[:, None, :]  # V diag(√λ)
+    theta = 2 * np.pi * np.arange(n_ring) / n_ring
+    circle = np.stack([np.cos(theta), np.sin(theta)])  # (2, n_ring)
+    return p[:, None, :] + k_sigma * np.einsum("tia,tab,bk->tki", basis, scale, circle)
+
+
+def write_tube_vtk(path: str | Path, centre: Any, covs: Any, k_sigma: float = 2.0, n_ring: int = 24) -> Path:
+    """The nominal tip path and its uncertainty tube (:func:`tube_rings`) as one ``.vtu``: the path's
+    T+1 points first (line cells), then the rings' (T+1)·n_ring points, consecutive rings joined by quad
+    cells; point data ``stage`` and ``part`` (0 the path, 1 the tube). Written whole or not at all."""
+    meshio = require("meshio", "anatomy", "Writing VTK files")
+    path = Path(path)
+    if path.suffix != ".vtu":
+        raise ValueError(f"path: expected a .vtu file, got {path.name}")
+    rings = tube_rings(centre, covs, k_sigma, n_ring)
+    n = len(rings)
+    if n < 2:
+        raise ValueError(f"centre: a tube needs at least 2 points, got {n}")
+    line = np.column_stack([np.arange(n - 1), np.arange(1, n)])
+    at = n + np.arange(n * n_ring).reshape(n, n_ring)  # the index of ring t's point k
+    nxt = np.roll(at, -1, axis=1)
+    quads = np.stack([at[:-1], nxt[:-1], nxt[1:], at[1:]], axis=2).reshape(-1, 4)
+    _write(
+        meshio,
+        path,
+        np.concatenate([np.asarray(centre, float), rings.reshape(-1, 3)]),
+        [("line", line), ("quad", quads)],
+        stage=np.concatenate([np.arange(n), np.repeat(np.arange(n), n_ring)]),
+        part=np.concatenate([np.zeros(n, np.int64), np.ones(n * n_ring, np.int64)]),
     )
     return path

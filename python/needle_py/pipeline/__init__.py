@@ -4,7 +4,8 @@ estimate its probability of success, choose the best and validate it by closed-l
     result = plan_under_uncertainty(Scene.default(), PipelineSettings(seed=0))   # PipelineResult
     result.best.probability, result.best.validation
 
-:func:`evaluate_plans` runs the same stages on plans made elsewhere; :class:`PipelineResult` and its
+:func:`plan_under_uncertainty3` runs the method on a 3-D needle scene (a ``Scene3``, through the 3-D
+needle as a System); :func:`evaluate_plans` runs the same stages on plans made elsewhere; :class:`PipelineResult` and its
 :class:`Candidate` rows are what a run produced (``results``).
 """
 
@@ -14,6 +15,7 @@ from .workflow import (
     assess_plan,
     evaluate_plans,
     plan_under_uncertainty,
+    plan_under_uncertainty3,
     rebase,
     warn_beyond_small_displacement,
 )
@@ -29,6 +31,7 @@ __all__ = [
     "assess_plan",
     "evaluate_plans",
     "plan_under_uncertainty",
+    "plan_under_uncertainty3",
     "rebase",
     "warn_beyond_small_displacement",
 ]

@@ -28,9 +28,10 @@ from ..estimation.constraints import plan_success_probability
 from ..estimation.controller import PlanController, design_controller
 from ..estimation.linearization import linearize
 from ..estimation.probability import ProbabilityResult
-from ..planning.planner import Plan, PlanningResult, plan_candidates, plan_system
+from ..planning.planner import Plan, PlannerSettings, PlanningResult, plan_candidates, plan_system
 from ..refinement.sequential_convex import refine
 from ..tissue.scene import Scene
+from ..tissue.scene3 import Scene3
 from ..tissue.simulator import SMALL_DISPLACEMENT_LIMIT, Simulator
 from ..validation.montecarlo import MonteCarloRequest, monte_carlo_many
 from .results import Candidate, PipelineResult
@@ -182,6 +183,73 @@ def _plan_needle_under_uncertainty(
     result.settings.update({**asdict(s), "refined": s.refinement is not None})
     if not s.rigid_planning:
         warn_beyond_small_displacement(sim, plans)
+    return result
+
+
+#: How a 3-D run's candidates are planned, as its report says.
+PLANNED_BY_3D = "RRT in rigid tissue (`plan_candidates3`, kinematic, as UNC's planners)"
+
+
+def plan_under_uncertainty3(
+    scene: Scene3,
+    planner: PlannerSettings,
+    evaluation: EvaluationSettings | None = None,
+    *,
+    deforming: bool = False,
+    executor: Executor | None = None,
+) -> PipelineResult:
+    """The method on a 3-D needle scene (model §14): candidates planned by
+    :func:`~needle_py.planning.planner3.plan_candidates3` in rigid tissue, then :func:`evaluate_plans`
+    on the 3-D needle as a System (:class:`~needle_py.systems.needle3.NeedleSystem3`).
+
+    Parameters
+    ----------
+    scene : Scene3
+    planner : PlannerSettings
+        The 3-D RRT's settings, ``aim_inside=False`` (it is not built in 3-D: True is a ValueError
+        naming it). Seeded by ``evaluation.seed``.
+    evaluation : EvaluationSettings, optional
+        Estimation and validation (None: its defaults); a System's: ``solver`` and ``certify`` are
+        ValueErrors naming them.
+    deforming : bool
+        Estimate and validate in the deforming tissue (the plans' controls replayed there, so their
+        nominal paths are the deformed ones); else in the rigid kinematic tissue they were planned in.
+        The deforming generic paths are slow today (a linearisation takes tens of seconds per plan,
+        a Monte-Carlo run about a second, on block3d).
+    executor : concurrent.futures.Executor, optional
+        As in :func:`evaluate_plans`.
+    """
+    from ..planning.planner3 import plan_candidates3
+    from ..systems.needle3 import NeedleSystem3
+    from ..tissue.simulator import Simulator3
+
+    if not isinstance(scene, Scene3):
+        raise ValueError(f"scene: expected a Scene3, got {type(scene).__name__}")
+    if not isinstance(planner, PlannerSettings):
+        raise ValueError(f"planner: expected PlannerSettings, got {type(planner).__name__}")
+    if planner.aim_inside:
+        raise ValueError(
+            "planner.aim_inside: not built in 3-D yet (plans end where the tip enters the target)"
+        )
+    evaluation = EvaluationSettings() if evaluation is None else evaluation
+    if not isinstance(evaluation, EvaluationSettings):
+        raise ValueError(f"evaluation: expected EvaluationSettings, got {type(evaluation).__name__}")
+    t_start = time.perf_counter()
+    rigid_sim = Simulator3(scene, rigid=True)
+    planning = plan_candidates3(scene, planner, seed=evaluation.seed, simulator=rigid_sim, rigid=True)
+    system = NeedleSystem3(Simulator3(scene, rigid=False) if deforming else rigid_sim)
+    plans = [Plan.from_controls(system, p.controls) for p in planning.plans]
+    t_planning = time.perf_counter() - t_start
+    result = evaluate_plans(system, plans, evaluation, planning=planning, executor=executor)
+    result.timings["planning"] = t_planning
+    result.timings["total"] = time.perf_counter() - t_start
+    result.settings.update(
+        {
+            "planner": asdict(planner),
+            "planned_by": PLANNED_BY_3D,
+            "tissue": "deforming" if deforming else "rigid",
+        }
+    )
     return result
 
 

@@ -66,10 +66,10 @@ class NeedleSystem3:
         Of the estimator's :class:`~needle_py.estimation.constraints3.NeedleConstraints3`.
     """
 
-    state_names = STATE_NAMES_3D
-    control_names = CONTROL_NAMES_3D
-    sensors = SENSORS_3D
-    history_sensors = ("world",)
+    state_names: tuple[str, ...] = STATE_NAMES_3D
+    control_names: tuple[str, ...] = CONTROL_NAMES_3D
+    sensors: tuple[str, ...] = SENSORS_3D
+    history_sensors: tuple[str, ...] = ("world",)
 
     def __init__(
         self,
