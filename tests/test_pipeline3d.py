@@ -180,3 +180,20 @@ def test_demo_on_a_3d_scene_takes_its_small_defaults(monkeypatch) -> None:
     assert (small.n_plans, small.runs, small.budget, small.certify) == (4, 300, 20.0, None)
     # Given options stand; --max-iterations alone keeps the search free of a wall-time budget.
     assert (given.n_plans, given.runs, given.budget, given.max_iterations) == (4, 50, None, 100)
+
+
+@pytest.mark.parametrize("options, deforming", [([], False), (["--rigid"], False), (["--deforming"], True)])
+def test_a_3d_run_is_in_rigid_tissue_unless_deforming(options, deforming, tmp_path, monkeypatch) -> None:
+    import needle_py.pipeline.workflow as workflow
+
+    seen = []
+
+    def stop(scene, planner, evaluation, *, deforming, executor):
+        seen.append((planner, evaluation, deforming))
+        raise KeyboardInterrupt  # the run stops here, before any planning
+
+    monkeypatch.setattr(workflow, "plan_under_uncertainty3", stop)
+    assert main(["run", "block3d", *options, "--n-plans", "2", "--runs", "7", "--out", str(tmp_path)]) == 130
+    ((planner, evaluation, given),) = seen
+    assert given is deforming
+    assert (planner.n_plans, planner.aim_inside, evaluation.mc_runs) == (2, False, 7)
