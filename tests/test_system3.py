@@ -348,3 +348,16 @@ def test_a_rotation_of_the_whole_scene_leaves_the_estimates_unchanged(rigid):
         assert abs(va.success_rate - vb.success_rate) <= 4 * math.hypot(
             rate_se(va.success_rate, 300), rate_se(vb.success_rate, 300)
         )
+
+
+def test_lqgmp_scores_the_tip_in_three_dimensions(rigid):
+    """LQG-MP's χ score counts the workspace's degrees of freedom: 3 for the tip in 3-D."""
+    system, plans = rigid
+    from needle_py.estimation.constraints import plan_success_probability
+    from needle_py.pipeline.workflow import assess_plan
+
+    controller, _, baselines, _ = assess_plan(system, plans[2], sensor="tissue")
+    three = plan_success_probability(controller, system, method="lqgmp", dof=3).probability
+    two = plan_success_probability(controller, system, method="lqgmp", dof=2).probability
+    assert baselines["lqgmp"] == pytest.approx(three, abs=1e-12)
+    assert three < two - 1e-3  # a third dimension to stray in: a lower score

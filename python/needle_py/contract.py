@@ -179,8 +179,8 @@ class System(Protocol):
     check what each method returns (:func:`checked_reduced`, :func:`checked_observation`, ...),
     so a wrong shape or a NaN is a ``ValueError`` naming the method, never a wrong result.
 
-    Three members are optional (:data:`OPTIONAL_MEMBERS`), read through :func:`history_sensors`,
-    :func:`draw_run` and :func:`clamped_control`:
+    Four members are optional (:data:`OPTIONAL_MEMBERS`), read through :func:`history_sensors`,
+    :func:`draw_run`, :func:`clamped_control` and :func:`workspace_dimension`:
 
     ``history_sensors : tuple[str, ...]``
         The sensors whose noise-free observation is *not* a function of x alone (the needle's
@@ -196,6 +196,9 @@ class System(Protocol):
         The control :meth:`step` applies for a requested u, when the admissible controls are not
         the box of :meth:`control_bounds` (the 3-D needle's curvature vector lies on a disc). The
         closed loop's filter is told the control that was applied. Default: u clipped to the box.
+    ``workspace_dimension : int``
+        The dimension of the space the constraints bound (the tip's position: 3 for the 3-D needle),
+        the degrees of freedom of LQG-MP's χ score. Default 2.
     """
 
     #: Names of the reduced-state coordinates, (n_x,), and of the controls, (n_u,).
@@ -294,7 +297,7 @@ REQUIRED_METHODS: tuple[str, ...] = (
     "propose",
 )
 #: Members a system may have; see :class:`System`.
-OPTIONAL_MEMBERS: tuple[str, ...] = ("history_sensors", "draw_run", "clamp_control")
+OPTIONAL_MEMBERS: tuple[str, ...] = ("history_sensors", "draw_run", "clamp_control", "workspace_dimension")
 
 
 def checked_vector(method: str, value: Any, n: int, what: str = "x") -> NDArray[np.float64]:
@@ -662,6 +665,14 @@ def _cholesky(c: Any) -> NDArray[np.float64]:
         return np.zeros((0, 0))
     w, v = np.linalg.eigh(0.5 * (c + c.T))
     return v * np.sqrt(np.clip(w, 0.0, None))
+
+
+def workspace_dimension(system: Any) -> int:
+    """``system.workspace_dimension`` (an int >= 1) if it has one, else 2."""
+    d = getattr(system, "workspace_dimension", 2)
+    if isinstance(d, (bool, np.bool_)) or not isinstance(d, (int, np.integer)) or d < 1:
+        raise ValueError(f"system.workspace_dimension: expected an int >= 1, got {d!r}")
+    return int(d)
 
 
 def clamped_control(system: Any, u: NDArray[np.float64]) -> NDArray[np.float64]:

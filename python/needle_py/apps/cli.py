@@ -454,7 +454,7 @@ def _run_needle3(scene: Any, args: argparse.Namespace) -> int:
     _refuse3(args)
     out = _output_dir(args.out, pipeline=True)
     if args.deforming:
-        log.warning("--deforming: estimation and validation in deforming 3-D tissue are slow today")
+        log.warning("--deforming: each plan's linearisation in deforming 3-D tissue takes tens of seconds")
     evaluation = EvaluationSettings(sensor=args.sensor, **_shared_switches(args))
     with _executor(args) as executor:
         result = plan_under_uncertainty3(
@@ -1267,7 +1267,7 @@ def _planning_options(p: argparse.ArgumentParser) -> None:
         "--deforming",
         action="store_true",
         help="3-D scenes: estimate and validate in the deforming tissue (the plans are made in rigid "
-        "tissue); slow today (tens of seconds a plan, about a second a Monte-Carlo run)",
+        "tissue); its linearisation takes tens of seconds a plan, its Monte Carlo runs in the core",
     )
     p.add_argument(
         "--refine", action="store_true", help="refine every candidate by chance-constrained SCP (clarabel)"

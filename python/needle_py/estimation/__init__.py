@@ -24,6 +24,7 @@ from .constraints import (
     plan_success_probability,
     target_mass,
 )
+from .constraints3 import NeedleConstraints3, gaussian_mass_in_ball, target_mass3
 from .controller import (
     Covariances,
     PlanController,
@@ -81,6 +82,7 @@ __all__ = [
     "LqgController",
     "LqrGains",
     "NeedleConstraints",
+    "NeedleConstraints3",
     "PERSISTENT_NAMES",
     "PlanController",
     "ProbabilityResult",
@@ -98,6 +100,7 @@ __all__ = [
     "design_controller",
     "design_lqg",
     "finite_differences",
+    "gaussian_mass_in_ball",
     "gaussian_mass_in_disc",
     "gaussian_mass_in_polygon",
     "kalman_gains",
@@ -111,6 +114,7 @@ __all__ = [
     "success_probability_linear",
     "system_covariances",
     "target_mass",
+    "target_mass3",
     "tissue_cost",
     "truncated_moments",
     "uncertain_linearization",

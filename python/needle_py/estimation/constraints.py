@@ -46,7 +46,7 @@ from .._util import geometry as geo
 from .._util.arrays import float_array, integer, real_number
 from .._util.choices import Loop, Method
 from .._util.sealed import Sealed
-from ..contract import check_system
+from ..contract import check_system, workspace_dimension
 from ..tissue.scene import Scene, Target
 from .controller import PlanController
 from .probability import LinearGaussianLoop, ProbabilityResult, TargetMass, success_probability_linear
@@ -381,6 +381,7 @@ def plan_success_probability(
     if not isinstance(scene, Scene):
         check_system(scene)
         x = controller.x_nominal
+        options.setdefault("dof", workspace_dimension(scene))
         return success_probability_linear(
             LinearGaussianLoop(joint.F, joint.G, Q, R0, n_x=joint.n),
             _on_reduced(scene.stage_constraints(x), x.shape[1], joint.n),

@@ -1,7 +1,9 @@
 """Systems that implement the contract (:mod:`needle_py.contract`) on the generic Python paths.
 
 :class:`NeedleSystem` (``needle``) wraps the needle simulator through the Python API, the worked
-example of the contract and the check of the Rust fast paths; :class:`ManipulationSimulator`
+example of the contract and the check of the Rust fast paths, and :class:`NeedleSystem3` (``needle3``)
+the 3-D needle, through which the method runs in 3-D (its Monte Carlo in the core);
+:class:`ManipulationSimulator`
 (``manipulation``, with scikit-fem: ``pip install ".[manipulation]"``) is the paper's second scenario,
 a planar tissue slice pushed so that a lesion meets a biopsy needle, from a
 :class:`ManipulationScene`.
@@ -9,6 +11,7 @@ a planar tissue slice pushed so that a lesion meets a biopsy needle, from a
 
 from .manipulation import ConvergenceError, ManipulationScene, ManipulationSimulator, ManipulationState
 from .needle import NeedleSystem
+from .needle3 import NeedleSystem3
 
 __all__ = [
     "ConvergenceError",
@@ -16,4 +19,5 @@ __all__ = [
     "ManipulationSimulator",
     "ManipulationState",
     "NeedleSystem",
+    "NeedleSystem3",
 ]

@@ -82,6 +82,8 @@ class NeedleSystem3:
     control_names: tuple[str, ...] = CONTROL_NAMES_3D
     sensors: tuple[str, ...] = SENSORS_3D
     history_sensors: tuple[str, ...] = ("world",)
+    #: The tip moves in 3-D: LQG-MP's χ score has three degrees of freedom.
+    workspace_dimension = 3
 
     def __init__(
         self,
