@@ -47,10 +47,10 @@ def citations() -> list[tuple[str, int, int]]:
     return found
 
 
-def test_the_model_has_its_fourteen_sections_with_their_headings() -> None:
+def test_the_model_has_its_fifteen_sections_with_their_headings() -> None:
     text = MODEL.read_text()
-    assert sections() == set(range(1, 15))
-    for n in range(1, 15):
+    assert sections() == set(range(1, 16))
+    for n in range(1, 16):
         assert re.search(rf"^\(sec-{n}\)=\n## {n}\. \S", text, re.M), (
             f"section {n}: anchor without its heading"
         )
