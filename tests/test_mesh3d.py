@@ -12,6 +12,7 @@ import pytest
 
 from needle_py import _core
 from needle_py.tissue.mesh3d import (
+    LabelVolume,
     box_mesh,
     cubes_to_tetrahedra,
     label_volume,
@@ -193,6 +194,35 @@ def test_mask_surface_is_closed_outward_and_in_world_millimetres(masks) -> None:
         assert s.volume() > 0 and abs(s.volume() - exact) < 0.1 * exact
         r = np.sqrt((((s.vertices - centre) / radii) ** 2).sum(axis=1))
         assert np.all(np.abs(r - 1) < 1.5 * voxel / radii.min())
+
+
+def _edge_counts(faces: np.ndarray) -> np.ndarray:
+    edges = np.sort(np.vstack([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    return np.unique(edges, axis=0, return_counts=True)[1]
+
+
+@pytest.mark.parametrize("touch", ["edge", "corner", "random"])
+def test_mask_surface_is_manifold_where_voxels_touch_only_diagonally(touch) -> None:
+    """Voxels that share only an edge or a corner put marching cubes at level 1/2 exactly on its
+    ambiguous saddles, where scikit-image's Lewiner tables returned edges of four faces (9 of 350,000
+    on the Med-RAD brain case's vessels; 6 on the first of these random masks): the surface must be
+    closed and manifold there too."""
+    masks = []
+    if touch == "edge":
+        m = np.zeros((6, 6, 6), bool)
+        m[1:3, 1:3, 1:5] = m[3:5, 3:5, 1:5] = True
+        masks.append(m)
+    elif touch == "corner":
+        m = np.zeros((6, 6, 6), bool)
+        m[1:3, 1:3, 1:3] = m[3:5, 3:5, 3:5] = True
+        masks.append(m)
+    else:
+        rng = np.random.default_rng(0)
+        masks += [rng.random((5, 5, 5)) < 0.35 for _ in range(20)]
+    for m in masks:
+        s = mask_surface(LabelVolume(m, np.diag([0.5, 0.5, 0.5, 1.0]), "touching"))
+        assert np.all(_edge_counts(s.faces) == 2), "closed and manifold"
+        assert s.volume() > 0
 
 
 # --- files --------------------------------------------------------------------------------------------

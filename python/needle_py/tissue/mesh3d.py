@@ -372,8 +372,16 @@ class Surface(Sealed):
         return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
 
 
+#: The iso-level of a mask's marching cubes, just below 1/2: on a binary mask the saddles of the
+#: trilinear interpolant lie exactly at 1/2, where scikit-image's Lewiner tables can leave edges of four
+#: faces (voxels touching only along an edge or a corner, as in real vessel masks); below it such
+#: voxels are joined, and the surface is manifold. The vertices move by 0.001 voxel.
+SURFACE_LEVEL = 0.499
+
+
 def mask_surface(volume: LabelVolume, step_size: int = 1) -> Surface:
-    """The closed boundary of a mask at its own resolution: marching cubes (scikit-image, level 1/2) on
+    """The closed boundary of a mask at its own resolution: marching cubes (scikit-image, level
+    :data:`SURFACE_LEVEL`) on
     the mask padded with one voxel of background, so that a mask touching its volume's border is closed
     too; vertices mapped by the affine to RAS mm; faces turned outward whatever the affine's handedness.
     ``step_size`` > 1 coarsens the surface (voxels skipped per step)."""
@@ -382,7 +390,7 @@ def mask_surface(volume: LabelVolume, step_size: int = 1) -> Surface:
         raise ValueError(f"{volume.name}: the mask is empty")
     padded = np.pad(volume.mask, 1).astype(np.float32)
     verts, faces, _, _ = measure.marching_cubes(
-        padded, level=0.5, step_size=step_size, allow_degenerate=False
+        padded, level=SURFACE_LEVEL, step_size=step_size, allow_degenerate=False
     )
     ijk = verts.astype(np.float64) - 1.0
     world = ijk @ volume.affine[:3, :3].T + volume.affine[:3, 3]
