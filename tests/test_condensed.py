@@ -272,3 +272,40 @@ def test_the_planners_band_gives_the_same_plans_at_any_thread_count(tmp_path) ->
         )
         out.append(np.load(path))
     np.testing.assert_array_equal(out[0], out[1])
+
+
+def test_the_band_cache_builds_once_and_drops_the_least_recently_used(monkeypatch):
+    """Threads asking for one band at once build it once (a liver band is ~20 s and ~340 MB); beyond
+    the byte budget the least recently used band goes, the one just used stays."""
+    import threading
+    import time
+    from types import SimpleNamespace
+
+    from needle_py.tissue import simulator as simulator_module
+
+    cache = simulator_module._BandCache()
+    built = []
+
+    def build(name):
+        def make():
+            built.append(name)
+            time.sleep(0.05)
+            return SimpleNamespace(nbytes=40, name=name)
+
+        return make
+
+    path = {k: np.full((2, 2), float(k)) for k in range(4)}
+    threads = [threading.Thread(target=cache.get, args=(path[0], 4.0, build(0))) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert built == [0]
+    monkeypatch.setattr(simulator_module, "BAND_CACHE_BYTES", 100)  # room for two bands of 40
+    cache.get(path[1], 4.0, build(1))
+    cache.get(path[0], 4.0, build(0))  # used again: now the most recent
+    cache.get(path[2], 4.0, build(2))  # over budget: band 1 goes
+    assert built == [0, 1, 2]
+    assert cache.get(path[0], 4.0, build(0)).name == 0 and built == [0, 1, 2]
+    cache.get(path[1], 4.0, build(1))
+    assert built == [0, 1, 2, 1]

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import os
 import threading
 import warnings
 from collections.abc import Mapping, Sequence
@@ -46,8 +47,58 @@ def band_width(width: Any) -> float:
     return w
 
 
-#: Bands kept per simulator (each a dense ``|S|``² compliance, ~10–40 MB on the default scene).
-_MAX_BANDS = 4
+def _band_budget() -> int:
+    """4 GiB, or a quarter of the machine's memory if that is less."""
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, OSError, ValueError):
+        total = 16 * 2**30
+    return int(min(4 * 2**30, total // 4))
+
+
+#: Memory the bands kept per simulator may hold, bytes (each a dense ``|S|``² compliance: ~10–40 MB on
+#: the default scene, ~340 MB a plan on a Med-RAD liver), so that a 3-D run's ten candidates keep
+#: theirs from estimation to validation; the least recently used go first, the newest always stays.
+BAND_CACHE_BYTES = _band_budget()
+
+
+class _BandCache:
+    """A simulator's condensed bands by (path hash, width), the least recently used dropped beyond
+    :data:`BAND_CACHE_BYTES`; a band asked for by several threads at once is built once."""
+
+    def __init__(self) -> None:
+        self._kept: dict[tuple[str, float], Any] = {}
+        self._building: dict[tuple[str, float], threading.Lock] = {}
+        self._lock = threading.Lock()
+
+    def get(self, path: NDArray[np.float64], width: float, build: Any) -> Any:
+        key = (hashlib.sha256(np.ascontiguousarray(path).tobytes()).hexdigest(), width)
+        while True:
+            with self._lock:
+                if key in self._kept:
+                    band = self._kept.pop(key)
+                    self._kept[key] = band  # the most recently used last
+                    return band
+                pending = self._building.get(key)
+                if pending is None:
+                    pending = self._building[key] = threading.Lock()
+                    pending.acquire()
+                    break
+            with pending:  # another thread builds it: wait, then look again
+                pass
+        try:
+            band = build()
+            with self._lock:
+                self._kept[key] = band
+                while len(self._kept) > 1 and sum(b.nbytes for b in self._kept.values()) > BAND_CACHE_BYTES:
+                    self._kept.pop(next(iter(self._kept)))
+            return band
+        finally:
+            with self._lock:
+                del self._building[key]
+            pending.release()
+
+
 #: The largest nodal displacement, as a fraction of the tissue's smaller bounding-box side, within the
 #: small-strain model's range: model §4's prototype left the linear range when a point moved 24 mm in
 #: its 80 mm slice (0.30). The first `suite-soft-edge` (held at one edge, the path along its free
@@ -92,7 +143,7 @@ class Simulator:
         if mesh is None:
             mesh = scene.tissue.mesh
         self._core = _core.Simulator(scene, rigid=bool(rigid), mesh=self._mesh_arrays(mesh))
-        self._bands: dict[tuple[str, float], Any] = {}
+        self._bands = _BandCache()
         self._given_mesh = mesh is not None
         log.debug(
             "simulator of scene %r: %d nodes, %d triangles%s",
@@ -374,13 +425,8 @@ class Simulator:
             return None
         path = float_array("path", path, (None, 2))
         width = band_width(width)
-        key = (hashlib.sha256(np.ascontiguousarray(path).tobytes()).hexdigest(), width)
-        if key not in self._bands:
-            if len(self._bands) >= _MAX_BANDS:
-                self._bands.pop(next(iter(self._bands)))
-            centre = np.asarray(self.scene.target.centroid, dtype=np.float64)[None, :]
-            self._bands[key] = self._core.condensed_band(path, centre, width)
-        return self._bands[key]
+        centre = np.asarray(self.scene.target.centroid, dtype=np.float64)[None, :]
+        return self._bands.get(path, width, lambda: self._core.condensed_band(path, centre, width))
 
     # -- what the rest of the pipeline reads
 
@@ -430,7 +476,7 @@ class Simulator:
 #: many tasks of one scene meshes and factorises it once (and keeps its condensed bands).
 _RESTORED: dict[tuple[str, str, bool, str], Simulator] = {}
 _RESTORED_LOCK = threading.Lock()
-#: Restored simulators kept per process (each holds a factorisation and up to _MAX_BANDS bands).
+#: Restored simulators kept per process (each holds a factorisation and its bands, up to BAND_CACHE_BYTES).
 _MAX_RESTORED = 4
 _RESTORED3: dict[tuple[str, str, bool], Simulator3] = {}
 
@@ -538,7 +584,7 @@ class Simulator3:
         target = config["target"]
         self._surfaces.append(sphere_surface(*target["sphere"]) if "sphere" in target else target["surface"])
         self._core = _core.Simulator3(nodes, tetrahedra, fixed_dofs, config, rigid=bool(rigid))
-        self._bands: dict[tuple[str, float], Any] = {}
+        self._bands = _BandCache()
         self._uncertainty = np.array(
             [float(getattr(scene.uncertainty, name)) for name in _core.UNCERTAINTY_NAMES], dtype=np.float64
         )
@@ -640,12 +686,9 @@ class Simulator3:
             return None
         path_ = float_array("path", path, (None, 3))
         width = band_width(width)
-        key = (hashlib.sha256(np.ascontiguousarray(path_).tobytes()).hexdigest(), width)
-        if key not in self._bands:
-            if len(self._bands) >= _MAX_BANDS:
-                self._bands.pop(next(iter(self._bands)))
-            self._bands[key] = self._core.condensed_band(path_, self.target_center[None, :], width)
-        return self._bands[key]
+        return self._bands.get(
+            path_, width, lambda: self._core.condensed_band(path_, self.target_center[None, :], width)
+        )
 
     def observe(self, state: State3, sensor: str = "tissue") -> NDArray[np.float64]:
         """The noise-free observation (model §14): ``"tissue"`` the tip in material coordinates (3,),
@@ -697,6 +740,17 @@ class Simulator3:
         rows = None if s is None else np.atleast_2d(np.asarray(s, dtype=float))
         tips, frames, fell_back = self._core.condensed_rollout(state, c, band, rows)
         return tips, frames, bool(fell_back)
+
+    def linearize(
+        self, states: Sequence[Any], controls: Any, sensor: str, band: _core.Band3 | None = None
+    ) -> _core.Linearization:
+        """Model §5's finite differences around a plan's T+1 states and T controls, ξ in the entry
+        frame's chart (:meth:`reduced`), in the core: in parallel, GIL released, on ``band``
+        (condensed, equal to full solves to round-off) or with full solves."""
+        if band is not None and not isinstance(band, _core.Band3):
+            raise ValueError(f"band: expected a Band3 of this simulator, got {type(band).__name__}")
+        c = float_array("controls", controls, (None, 3))
+        return self._core.linearize(list(states), c, np.ascontiguousarray(self.frame), sensor, band)
 
     def reduced(self, state: State3, nominal_frame: Any = None) -> NDArray[np.float64]:
         """x = (P_tip, ξ, L) (7,), material frame: ξ the rotation vector with R = R* exp([ξ]×) against
