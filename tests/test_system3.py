@@ -21,7 +21,7 @@ from needle_py.estimation.constraints3 import (
     gaussian_mass_in_ball,
     target_mass3,
 )
-from needle_py.estimation.linearization import finite_differences
+from needle_py.estimation.linearization import finite_differences, linearize
 from needle_py.pipeline.settings import EvaluationSettings
 from needle_py.pipeline.workflow import evaluate_plans
 from needle_py.planning import PlannerSettings
@@ -249,7 +249,48 @@ def test_the_jacobians_match_a_hand_differenced_step(rigid):
     assert np.abs(lin.A[t][:3, 5]).max() > 1e-3
 
 
-# -- the core's closed loop against the generic one, run by run ----------------------------------------
+# -- the core's linearisation and closed loop against the generic ones --------------------------------
+
+
+@pytest.mark.parametrize("deforming", [False, True])
+def test_the_cores_linearisation_is_the_generic_finite_differences(deforming, rigid):
+    """NeedleSystem3.linearize (needle_core::linearize3, on the plan's band in deforming tissue)
+    against finite_differences over NeedleSystem3.step, matrix by matrix: both difference the same
+    steps, so they agree to the differences' round-off (measured 1e-8); a wrong column, a
+    sign, a parameter or a chart off by a stage is O(1e-3) or more."""
+    if deforming:
+        scene = _coarse_block()
+        system = NeedleSystem3(Simulator3(scene))
+        found = plan_candidates3(scene, replace(SETTINGS, n_plans=1), seed=1, simulator=system.sim)
+        plan = Plan.from_controls(system, found.plans[0].controls[:8])
+    else:
+        system, plan = rigid[0], rigid[1][0]
+    for sensor in ("tissue", "world"):
+        core = linearize(system, plan, sensor)
+        generic = finite_differences(system, plan, sensor)
+        names = ["A", "B", "V", "S", "Phi", "H", "Hs", "Psi"] + (
+            ["Gamma", "Omega"] if sensor == "world" else []
+        )
+        for name in names:
+            a, b = getattr(core, name), getattr(generic, name)
+            assert a.shape == b.shape, name
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-7, err_msg=f"{sensor} {name}")
+        assert core.sensor == sensor
+        if deforming:  # the tissue's parameters move the tip: Φ is compared where it is not zero
+            assert np.abs(core.Phi[:, :3, 0]).max() > 1e-3
+
+
+def test_a_systems_own_linearisation_is_checked(rigid, monkeypatch):
+    """The contract's optional linearize is held to the system's shapes: a wrong one is a ValueError
+    naming the matrix, not a controller of the wrong size later."""
+    system, plans = rigid
+    good = linearize(system, plans[0], "tissue")
+    monkeypatch.setattr(system, "linearize", lambda plan, sensor: replace(good, A=good.A[:, :6, :6]))
+    with pytest.raises(ValueError, match=r"system.linearize: A has shape"):
+        linearize(system, plans[0], "tissue")
+    monkeypatch.setattr(system, "linearize", lambda plan, sensor: good)
+    with pytest.raises(ValueError, match="sensor"):
+        linearize(system, plans[0], "world")
 
 
 def _coarse_block() -> Scene3:

@@ -146,7 +146,8 @@ class State:
 
 @final
 class Linearization:
-    """The linear model of one plan (model §5); stage t = 1 … T at index t − 1."""
+    """The linear model of one plan (model §5; §14 in 3-D); stage t = 1 … T at index t − 1. In 2-D
+    n_x = 4, n_u = n_a = 2; in 3-D n_x = 7, n_u = n_a = 3."""
 
     @property
     def sensor(self) -> str: ...
@@ -154,22 +155,22 @@ class Linearization:
     def stages(self) -> int: ...
     @property
     def A(self) -> NDArray[np.float64]:
-        """(T, 4, 4)."""
+        """(T, n_x, n_x)."""
     @property
     def B(self) -> NDArray[np.float64]:
-        """(T, 4, 2)."""
+        """(T, n_x, n_u)."""
     @property
     def V(self) -> NDArray[np.float64]:
-        """(T, 4, 2): response to (e_δ, e_κ) of the stage."""
+        """(T, n_x, n_a): response to the stage's actuation errors."""
     @property
     def S(self) -> NDArray[np.float64]:
-        """(T, 4, 4): response to s_p."""
+        """(T, n_x, 4): response to s_p."""
     @property
     def Phi(self) -> NDArray[np.float64]:
-        """(T+1, 4, 4): ∂x_t/∂s_p from whole rollouts."""
+        """(T+1, n_x, 4): ∂x_t/∂s_p from whole rollouts."""
     @property
     def H(self) -> NDArray[np.float64]:
-        """(T+1, n_z, 4)."""
+        """(T+1, n_z, n_x)."""
     @property
     def Hs(self) -> NDArray[np.float64]:
         """(T+1, n_z, 4): Ψ − HΦ."""
@@ -178,10 +179,10 @@ class Linearization:
         """(T+1, n_z, 4): ∂z_t/∂s_p from whole rollouts."""
     @property
     def Gamma(self) -> NDArray[np.float64] | None:
-        """World sensor: (T+1, 4 + 2T, 4); None for the tissue sensor."""
+        """World sensor: (T+1, n_x + n_a T, n_x); None for the tissue sensor."""
     @property
     def Omega(self) -> NDArray[np.float64] | None:
-        """World sensor: (T+1, 4 + 2T, 4); None for the tissue sensor."""
+        """World sensor: (T+1, n_x + n_a T, n_z); None for the tissue sensor."""
 
 @final
 class Band:
@@ -534,6 +535,15 @@ class Simulator3:
         self, state: State3, controls: NDArray[np.float64], band: Band3, s: NDArray[np.float64] | None = None
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], bool]:
         """Tips (T+1, 3), frames (T+1, 3, 3) of a rollout on ``band`` and whether it left the band."""
+    def linearize(
+        self,
+        states: list[State3],
+        controls: NDArray[np.float64],
+        chart: NDArray[np.float64],
+        sensor: str,
+        band: Band3 | None = None,
+    ) -> Linearization:
+        """The linear model around a plan's T+1 states and T controls, ξ against ``chart`` (model §14)."""
     def static_displacements(
         self, forces: NDArray[np.float64], s: NDArray[np.float64] | None = None
     ) -> NDArray[np.float64]:

@@ -179,8 +179,9 @@ class System(Protocol):
     check what each method returns (:func:`checked_reduced`, :func:`checked_observation`, ...),
     so a wrong shape or a NaN is a ``ValueError`` naming the method, never a wrong result.
 
-    Four members are optional (:data:`OPTIONAL_MEMBERS`), read through :func:`history_sensors`,
-    :func:`draw_run`, :func:`clamped_control` and :func:`workspace_dimension`:
+    Five members are optional (:data:`OPTIONAL_MEMBERS`), read through :func:`history_sensors`,
+    :func:`draw_run`, :func:`clamped_control`, :func:`workspace_dimension` and
+    :func:`~needle_py.estimation.linearization.linearize`:
 
     ``history_sensors : tuple[str, ...]``
         The sensors whose noise-free observation is *not* a function of x alone (the needle's
@@ -199,6 +200,10 @@ class System(Protocol):
     ``workspace_dimension : int``
         The dimension of the space the constraints bound (the tip's position: 3 for the 3-D needle),
         the degrees of freedom of LQG-MP's χ score. Default 2.
+    ``linearize(plan, sensor) -> Linearization``
+        The system's own computation of model §5's scheme around ``plan``, the same matrices as
+        :func:`~needle_py.estimation.linearization.finite_differences` (the 3-D needle's runs in the
+        core, in parallel, on a condensed band). Default: :func:`finite_differences`.
     """
 
     #: Names of the reduced-state coordinates, (n_x,), and of the controls, (n_u,).
@@ -297,7 +302,13 @@ REQUIRED_METHODS: tuple[str, ...] = (
     "propose",
 )
 #: Members a system may have; see :class:`System`.
-OPTIONAL_MEMBERS: tuple[str, ...] = ("history_sensors", "draw_run", "clamp_control", "workspace_dimension")
+OPTIONAL_MEMBERS: tuple[str, ...] = (
+    "history_sensors",
+    "draw_run",
+    "clamp_control",
+    "workspace_dimension",
+    "linearize",
+)
 
 
 def checked_vector(method: str, value: Any, n: int, what: str = "x") -> NDArray[np.float64]:

@@ -121,8 +121,10 @@ def linearize(
     A :class:`~needle_py.tissue.simulator.Simulator` is linearised in Rust: (2·4 + 2·2 + 2·2) steps per
     stage plus 2·4 whole rollouts, in parallel, GIL released; the world sensor adds 2·4 rollouts
     and, per stage t, 2·2 rollouts from y*_{t−1} (about 2 T (T + 1) more steps). Any other
-    :class:`~needle_py.contract.System` goes through :func:`finite_differences` (``solver``,
-    ``band_width`` and ``band`` are the needle's and do not apply), its tasks on ``executor`` if given.
+    :class:`~needle_py.contract.System` goes through its own ``linearize(plan, sensor)`` if it has one
+    (the contract's optional member: the 3-D needle's runs in the core) or :func:`finite_differences`
+    (``solver``, ``band_width`` and ``band`` are the 2-D needle's and do not apply), its tasks on
+    ``executor`` if given.
 
     ``solver="condensed"`` steps the needle's tissue on ``band`` (:meth:`Simulator.condensed_band`; by
     default the band of ``band_width`` mm around this plan's shaft): a refinement keeps the band of
@@ -134,7 +136,19 @@ def linearize(
     set-up cost more than its ~16 T steps saved, and it linearised full).
     """
     if not isinstance(sim, Simulator):
-        return finite_differences(sim, plan, sensor, executor)
+        own = getattr(sim, "linearize", None)
+        if own is None:
+            return finite_differences(sim, plan, sensor, executor)
+        check_system(sim)
+        if not isinstance(plan, Plan):
+            raise ValueError(f"plan: expected a Plan, got {type(plan).__name__}")
+        if not callable(own):
+            raise ValueError("system.linearize: expected a method linearize(plan, sensor)")
+        lin = own(plan, sensor)
+        if not isinstance(lin, Linearization):
+            raise ValueError(f"system.linearize: expected a Linearization, got {type(lin).__name__}")
+        _check_shapes(lin, sim, plan, sensor)
+        return lin
     solver = "condensed" if solver is None else solver
     check_choice("solver", solver, SOLVERS)
     if len(plan.states) != plan.n_stages + 1:
@@ -144,7 +158,11 @@ def linearize(
     elif band is None:
         band = sim.condensed_band(plan.states[-1].shaft_material(), band_width)
     sensor = check_choice("sensor", sensor, SENSORS)  # as sim.linearize would, typed for Linearization
-    core = sim.linearize(plan.states, plan.controls, sensor, band)
+    return from_core(sim.linearize(plan.states, plan.controls, sensor, band), plan)
+
+
+def from_core(core: _core.Linearization, plan: Plan) -> Linearization:
+    """The core's linearisation of ``plan`` (2-D or 3-D) as a :class:`Linearization`."""
     n_z = core.H.shape[1]
     return Linearization(
         A=core.A,
@@ -155,7 +173,7 @@ def linearize(
         H=core.H,
         Hs=core.Hs,
         W=np.eye(n_z),
-        sensor=sensor,
+        sensor=core.sensor,  # type: ignore[arg-type]
         x_nominal=np.asarray(plan.reduced, dtype=np.float64),
         u_nominal=np.asarray(plan.controls, dtype=np.float64),
         Psi=core.Psi,
@@ -307,13 +325,39 @@ def finite_differences(
         Gamma=Gamma,
         Omega=Omega,
     )
+    _check_finite(lin, "linearize")
+    return lin
+
+
+def _check_finite(lin: Linearization, where: str) -> None:
     for name in ("A", "B", "V", "S", "Phi", "H", "Hs", "Psi", "Gamma", "Omega"):
         value = getattr(lin, name)
         if value is not None and not np.all(np.isfinite(value)):
             raise ValueError(
-                f"linearize: {name} is not finite (system.step or system.observe returned a non-smooth response)"
+                f"{where}: {name} is not finite (system.step or system.observe returned a non-smooth response)"
             )
-    return lin
+
+
+def _check_shapes(lin: Linearization, system: Any, plan: Plan, sensor: str) -> None:
+    """A System's own linearisation of ``plan`` has the shapes of the system and the sensor, finite."""
+    if lin.sensor != sensor:
+        raise ValueError(f"system.linearize: linearised for sensor {lin.sensor!r}, asked for {sensor!r}")
+    pm = system.parameter_model
+    T, n_x, n_u = plan.n_stages, len(system.state_names), len(system.control_names)
+    n_z, n_p, n_a = observation_size(system, sensor), pm.n_persistent, pm.n_actuation
+    for name, shape in (
+        ("A", (T, n_x, n_x)),
+        ("B", (T, n_x, n_u)),
+        ("V", (T, n_x, n_a)),
+        ("S", (T, n_x, n_p)),
+        ("Phi", (T + 1, n_x, n_p)),
+        ("H", (T + 1, n_z, n_x)),
+        ("Hs", (T + 1, n_z, n_p)),
+    ):
+        got = np.shape(getattr(lin, name))
+        if got != shape:
+            raise ValueError(f"system.linearize: {name} has shape {got}, expected {shape}")
+    _check_finite(lin, "system.linearize")
 
 
 def _noise_responses(

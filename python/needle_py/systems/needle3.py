@@ -24,7 +24,9 @@ the design fits its H to the whole-rollout responses, as in 2-D).
 
 Its Monte-Carlo runs go to the core (``needle_core::montecarlo3``: parallel, on a condensed band in
 deforming tissue) with the core's ChaCha draws (:meth:`NeedleSystem3.draw_run`), so the generic Monte
-Carlo over :meth:`step` is the same runs, slowly: the two are checked run by run.
+Carlo over :meth:`step` is the same runs, slowly: the two are checked run by run. So does its
+linearisation (:meth:`NeedleSystem3.linearize`, ``needle_core::linearize3``), checked against the
+generic finite differences.
 """
 
 from __future__ import annotations
@@ -47,8 +49,10 @@ from ..contract import (
     StageConstraints,
 )
 from ..estimation.constraints3 import NeedleConstraints3, target_mass3
+from ..estimation.linearization import Linearization, from_core
+from ..planning.planner import Plan
 from ..tissue.scene3 import PARAMETER_NAMES_3D
-from ..tissue.simulator import Simulator3, State3
+from ..tissue.simulator import DEFAULT_BAND_WIDTH, Simulator3, State3
 from .needle import needle_outcome
 
 #: Reduced state and controls of the 3-D needle (model §14).
@@ -188,6 +192,21 @@ class NeedleSystem3:
         the generic Monte Carlo reproduces the core's run for run."""
         s, initial, imaging = self.sim.monte_carlo_draws(seed, run, n_stages, mode, sensor)
         return RunDraws(parameters=s, initial=np.r_[initial, 0.0], imaging=imaging)
+
+    def linearize(self, plan: Plan, sensor: str) -> Linearization:
+        """Model §5's finite differences around ``plan`` in the core (``needle_core::linearize3``,
+        the contract's optional ``linearize``): the matrices
+        :func:`~needle_py.estimation.linearization.finite_differences` computes over :meth:`step`
+        (checked equal to 1e-7), in parallel and, in deforming tissue, on the plan's condensed band,
+        the one its Monte Carlo solves on. Its steps are unclamped, as the 2-D core's, so the model
+        holds on both sides of a control bound; the generic differences clamp, and the two agree
+        for controls further than a difference step (1e-3 mm, 1e-4) from the bounds, as the
+        planners' margins keep them."""
+        sensor = check_choice("sensor", sensor, SENSORS_3D)
+        if len(plan.states) != plan.n_stages + 1:
+            raise ValueError("plan: needs its T+1 stored states")
+        band = self.sim.condensed_band(plan.states[-1].shaft_material(), DEFAULT_BAND_WIDTH)
+        return from_core(self.sim.linearize(plan.states, plan.controls, sensor, band), plan)
 
     # -- the estimator's geometry (model §7, §14)
 

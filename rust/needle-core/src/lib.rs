@@ -6,7 +6,8 @@
 //! ```text
 //! mesh, tet, fem → fem3 → tissue, kernel, loads → solver (the TissueSolver trait) → sim → condensed, growing
 //!   → linearize, montecarlo, planner
-//! tet, fem3, surface, needle3 → tissue3 → kernel3, loads3 → solver → state3 → sim3 → planner3
+//! tet, fem3, surface, needle3 → tissue3 → kernel3, loads3 → solver → state3 → sim3 → planner3,
+//!   montecarlo3 → linearize3
 //! ```
 //!
 //! `mesh`, `fem` (the triangulation, and the elasticity operator of any P1 mesh: plane strain for
@@ -34,6 +35,7 @@ pub mod growing;
 pub mod kernel;
 pub mod kernel3;
 pub mod linearize;
+pub mod linearize3;
 pub mod loads;
 pub mod loads3;
 pub mod mesh;

@@ -103,7 +103,7 @@ impl Steps {
     }
 
     /// Steps of the persistent parameters in [`crate::params::PERSISTENT_NAMES`] order.
-    fn persistent(&self) -> [f64; N_P] {
+    pub(crate) fn persistent(&self) -> [f64; N_P] {
         [
             self.log_parameter,
             self.poisson_ratio,
@@ -190,6 +190,23 @@ fn difference(plus: [f64; N_X], minus: [f64; N_X], width: f64) -> StateVec {
     (StateVec::from(plus) - StateVec::from(minus)) / width
 }
 
+/// A plan to linearise: at least one stage, and a state before and after each.
+pub(crate) fn check_plan_lengths(n_controls: usize, n_states: usize) -> Result<()> {
+    if n_controls == 0 {
+        return Err(invalid("plan", "has no stages"));
+    }
+    if n_states != n_controls + 1 {
+        return Err(invalid(
+            "plan.states",
+            format!(
+                "expected {} states for {n_controls} controls, got {n_states}",
+                n_controls + 1
+            ),
+        ));
+    }
+    Ok(())
+}
+
 /// Linearises `sim` around the plan with full states `states` (T+1, the first the initial state)
 /// and controls `controls` (T) at parameters `nominal` (s_a = 0 taken around its nominal value).
 ///
@@ -206,20 +223,7 @@ pub fn linearize(
     band: Option<&Band>,
 ) -> Result<Linearization> {
     let t_len = controls.len();
-    if t_len == 0 {
-        return Err(invalid("plan", "has no stages"));
-    }
-    if states.len() != t_len + 1 {
-        return Err(invalid(
-            "plan.states",
-            format!(
-                "expected {} states for {} controls, got {}",
-                t_len + 1,
-                t_len,
-                states.len()
-            ),
-        ));
-    }
+    check_plan_lengths(t_len, states.len())?;
     for y in states {
         sim.check_state(y)?;
     }
@@ -385,7 +389,7 @@ fn observation_jacobian(solve: &Solve<'_>, y: &State, sensor: Sensor, steps: &St
 /// in ν grow like powers of 1/(0.5 − ν): a step that is a fixed fraction d/10 of that distance
 /// keeps the central difference's relative error near (h/d)² ≈ 1%, where the one-sided
 /// difference with the nominal step (h₊ = d/2, h₋ = 1e-4 at ν = 0.4999) was 9% off.
-fn persistent_sides(nominal: &Parameters, j: usize, h: f64) -> (f64, f64) {
+pub(crate) fn persistent_sides(nominal: &Parameters, j: usize, h: f64) -> (f64, f64) {
     if j != 1 {
         return (h, h);
     }

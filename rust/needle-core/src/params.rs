@@ -289,6 +289,24 @@ impl Parameters3 {
         })
     }
 
+    /// s with its persistent part moved by `eps` along coordinate `j`, as in 2-D.
+    pub fn with_persistent_step(&self, j: usize, eps: f64) -> Self {
+        Self {
+            common: self.common.with_persistent_step(j, eps),
+            ..*self
+        }
+    }
+
+    /// s with actuation error `j` of (e_δ, e_k1, e_k2) moved by `eps`.
+    pub fn with_actuation_step(&self, j: usize, eps: f64) -> Self {
+        let mut p = *self;
+        match j {
+            0 | 1 => p.common = self.common.with_actuation_step(j, eps),
+            _ => p.curvature_error_2 += eps,
+        }
+        p
+    }
+
     /// (e_k1, e_k2), 1/mm.
     pub fn curvature_error(&self) -> [f64; 2] {
         [self.common.curvature_error, self.curvature_error_2]

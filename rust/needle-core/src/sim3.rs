@@ -325,6 +325,17 @@ impl Simulator3 {
         self.step_with(y, u, s, false, &mut self.full_trajectory())
     }
 
+    /// [`step_unclamped`](Self::step_unclamped) solved by the trajectory's solver.
+    pub fn step_unclamped_in<S: TissueSolver<3>>(
+        &self,
+        y: &State3,
+        u: [f64; 3],
+        s: &Parameters3,
+        tissue: &mut Trajectory3<S>,
+    ) -> Result<(State3, StepInfo3)> {
+        self.step_with(y, u, s, false, tissue)
+    }
+
     /// [`step`](Self::step) solved by the trajectory's solver.
     pub fn step_in<S: TissueSolver<3>>(
         &self,

@@ -1,24 +1,79 @@
 //! Typed results of the long core calls, as numpy arrays on demand.
 
 use crate::convert::matrices_to_py;
-use needle_core::linearize::{Linearization as CoreLinearization, N_U, N_X};
+use needle_core::linearize::Linearization as CoreLinearization;
+use needle_core::linearize3::Linearization3;
 use needle_core::montecarlo::RunTable;
+use needle_core::nalgebra::{DMatrix, Dim, Matrix, RawStorage};
 use needle_core::observation::Sensor;
-use needle_core::params::{N_ACTUATION, N_PERSISTENT};
 use numpy::ndarray::{Array2, Array3};
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyArray3};
 use pyo3::prelude::*;
 
-/// The linear model of one plan (model §5); stage t = 1 … T at index t − 1, times t at t.
+/// The linear model of one plan (model §5; §14 in 3-D); stage t = 1 … T at index t − 1, times t
+/// at t. Held as dynamic matrices so that one class serves both dimensions.
 #[pyclass(module = "needle_py._core", frozen)]
 pub(crate) struct Linearization {
-    inner: CoreLinearization,
+    sensor: Sensor,
+    a: Vec<DMatrix<f64>>,
+    b: Vec<DMatrix<f64>>,
+    v: Vec<DMatrix<f64>>,
+    s: Vec<DMatrix<f64>>,
+    phi: Vec<DMatrix<f64>>,
+    h: Vec<DMatrix<f64>>,
+    hs: Vec<DMatrix<f64>>,
+    psi: Vec<DMatrix<f64>>,
+    gamma: Vec<DMatrix<f64>>,
+    omega: Vec<DMatrix<f64>>,
+}
+
+/// Fixed-size matrices as dynamic ones.
+fn dynamic<R: Dim, C: Dim, S: RawStorage<f64, R, C>>(ms: &[Matrix<f64, R, C, S>]) -> Vec<DMatrix<f64>> {
+    ms.iter()
+        .map(|m| DMatrix::from_fn(m.nrows(), m.ncols(), |i, j| m[(i, j)]))
+        .collect()
 }
 
 impl From<CoreLinearization> for Linearization {
-    fn from(inner: CoreLinearization) -> Self {
-        Self { inner }
+    fn from(l: CoreLinearization) -> Self {
+        Self {
+            sensor: l.sensor,
+            a: dynamic(&l.a),
+            b: dynamic(&l.b),
+            v: dynamic(&l.v),
+            s: dynamic(&l.s),
+            phi: dynamic(&l.phi),
+            h: l.h,
+            hs: l.hs,
+            psi: l.psi,
+            gamma: l.gamma,
+            omega: l.omega,
+        }
     }
+}
+
+impl From<Linearization3> for Linearization {
+    fn from(l: Linearization3) -> Self {
+        Self {
+            sensor: l.sensor,
+            a: l.a,
+            b: l.b,
+            v: l.v,
+            s: l.s,
+            phi: l.phi,
+            h: l.h,
+            hs: l.hs,
+            psi: l.psi,
+            gamma: l.gamma,
+            omega: l.omega,
+        }
+    }
+}
+
+/// A (T, rows, cols) array of equally shaped matrices.
+fn stacked<'py>(py: Python<'py>, ms: &[DMatrix<f64>]) -> Bound<'py, PyArray3<f64>> {
+    let (r, c) = ms.first().map_or((0, 0), |m| m.shape());
+    matrices_to_py(py, ms, r, c)
 }
 
 #[pymethods]
@@ -26,7 +81,7 @@ impl From<CoreLinearization> for Linearization {
 impl Linearization {
     #[getter]
     fn sensor(&self) -> &'static str {
-        match self.inner.sensor {
+        match self.sensor {
             Sensor::Tissue => "tissue",
             Sensor::World => "world",
         }
@@ -34,65 +89,58 @@ impl Linearization {
     /// T.
     #[getter]
     fn stages(&self) -> usize {
-        self.inner.stages()
+        self.a.len()
     }
-    /// (T, 4, 4).
+    /// (T, n_x, n_x).
     #[getter]
     fn A<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray3<f64>> {
-        matrices_to_py(py, &self.inner.a, N_X, N_X)
+        stacked(py, &self.a)
     }
-    /// (T, 4, 2).
+    /// (T, n_x, n_u).
     #[getter]
     fn B<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray3<f64>> {
-        matrices_to_py(py, &self.inner.b, N_X, N_U)
+        stacked(py, &self.b)
     }
-    /// (T, 4, 2): response to the stage's (e_δ, e_κ).
+    /// (T, n_x, n_a): response to the stage's actuation errors.
     #[getter]
     fn V<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray3<f64>> {
-        matrices_to_py(py, &self.inner.v, N_X, N_ACTUATION)
+        stacked(py, &self.v)
     }
-    /// (T, 4, 4): response to s_p = (ln E, ν, ln μ_f, ln F_c).
+    /// (T, n_x, 4): response to s_p = (ln E, ν, ln μ_f, ln F_c).
     #[getter]
     fn S<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray3<f64>> {
-        matrices_to_py(py, &self.inner.s, N_X, N_PERSISTENT)
+        stacked(py, &self.s)
     }
-    /// (T+1, 4, 4): ∂x_t/∂s_p from whole rollouts.
+    /// (T+1, n_x, 4): ∂x_t/∂s_p from whole rollouts.
     #[getter]
     fn Phi<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray3<f64>> {
-        matrices_to_py(py, &self.inner.phi, N_X, N_PERSISTENT)
+        stacked(py, &self.phi)
     }
-    /// (T+1, n_z, 4).
+    /// (T+1, n_z, n_x).
     #[getter]
     fn H<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray3<f64>> {
-        matrices_to_py(py, &self.inner.h, self.inner.sensor.dimension(), N_X)
+        stacked(py, &self.h)
     }
     /// (T+1, n_z, 4): Ψ − HΦ.
     #[getter]
     fn Hs<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray3<f64>> {
-        matrices_to_py(py, &self.inner.hs, self.inner.sensor.dimension(), N_PERSISTENT)
+        stacked(py, &self.hs)
     }
     /// (T+1, n_z, 4): ∂z_t/∂s_p from whole rollouts.
     #[getter]
     fn Psi<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray3<f64>> {
-        matrices_to_py(py, &self.inner.psi, self.inner.sensor.dimension(), N_PERSISTENT)
+        stacked(py, &self.psi)
     }
-    /// World sensor: (T+1, 4 + 2T, 4), ∂x_t/∂w for every noise source; None for the tissue sensor.
+    /// World sensor: (T+1, n_x + n_a T, n_x), ∂x_t/∂w for every noise source; None for the tissue
+    /// sensor.
     #[getter]
     fn Gamma<'py>(&self, py: Python<'py>) -> Option<Bound<'py, PyArray3<f64>>> {
-        (!self.inner.gamma.is_empty())
-            .then(|| matrices_to_py(py, &self.inner.gamma, self.inner.n_sources(), N_X))
+        (!self.gamma.is_empty()).then(|| stacked(py, &self.gamma))
     }
-    /// World sensor: (T+1, 4 + 2T, n_z), ∂z_t/∂w; None for the tissue sensor.
+    /// World sensor: (T+1, n_x + n_a T, n_z), ∂z_t/∂w; None for the tissue sensor.
     #[getter]
     fn Omega<'py>(&self, py: Python<'py>) -> Option<Bound<'py, PyArray3<f64>>> {
-        (!self.inner.omega.is_empty()).then(|| {
-            matrices_to_py(
-                py,
-                &self.inner.omega,
-                self.inner.n_sources(),
-                self.inner.sensor.dimension(),
-            )
-        })
+        (!self.omega.is_empty()).then(|| stacked(py, &self.omega))
     }
 }
 

@@ -4,8 +4,10 @@
 use crate::condensed::Band3;
 use crate::convert::{field_rows_to_py, index_rows_of, parameter_rows_of, rows_of, Wrap};
 use crate::errors::{to_py, value_error};
-use crate::results::MonteCarloRuns;
+use crate::results::{Linearization, MonteCarloRuns};
 use needle_core::condensed::CondensedSolver;
+use needle_core::linearize::Steps;
+use needle_core::linearize3::linearize3;
 use needle_core::montecarlo::{Controller, NoiseMode, RunRange};
 use needle_core::montecarlo3::{draw_run3, monte_carlo3, observation_size3, ClosedLoopPlan3};
 use needle_core::needle3::Frame;
@@ -407,6 +409,32 @@ impl Simulator3 {
         let tips = Array2::from_shape_fn((n, 3), |(i, j)| tips[i][j]).into_pyarray(py);
         let frames = Array3::from_shape_fn((n, 3, 3), |(i, r, c)| frames[i][(r, c)]).into_pyarray(py);
         Ok((tips, frames, fell_back))
+    }
+
+    /// Linearisation around a plan's T+1 states and T controls (model §14), ξ against `chart`
+    /// (3, 3), at the scene's nominal parameters; on `band` (condensed) or with full solves. GIL
+    /// released; parallel.
+    #[pyo3(signature = (states, controls, chart, sensor, band=None))]
+    fn linearize(
+        &self,
+        py: Python<'_>,
+        states: Vec<PyRef<'_, State3>>,
+        controls: PyReadonlyArray2<'_, f64>,
+        chart: PyReadonlyArray2<'_, f64>,
+        sensor: Wrap<Sensor>,
+        band: Option<PyRef<'_, Band3>>,
+    ) -> PyResult<Linearization> {
+        let controls = rows_of::<3>("controls", &controls)?;
+        let chart = frame_of(&chart, "chart")?;
+        let states: Vec<needle_core::state3::State3> = states
+            .iter()
+            .map(|st| self.checked(st).map(|()| st.inner.state.clone()))
+            .collect::<PyResult<_>>()?;
+        let (sim, band) = (&*self.inner, band.as_ref().map(|b| &b.inner));
+        let lin = py
+            .detach(|| linearize3(sim, &states, &controls, &chart, sensor.0, &Steps::default(), band))
+            .map_err(to_py)?;
+        Ok(Linearization::from(lin))
     }
 
     /// Static displacements (n, 3) under nodal forces (n, 3) with the cached factorisation.
