@@ -67,7 +67,7 @@ MODULES = {
     "refinement": ["sequential_convex"],
     "pipeline": ["results", "settings", "workflow"],
     "output": ["plots", "vtk", "report"],
-    "apps": ["experiments", "cli"],
+    "apps": ["medrad", "experiments", "cli"],
 }
 
 

@@ -683,6 +683,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
             ("max_iterations", args.max_iterations),
             ("loops", args.loops),
             ("sensors", args.sensors),
+            ("data", args.data),
         )
         if v is not None
     }
@@ -1411,7 +1412,8 @@ def build_parser(run_defaults: dict[str, Any] | None = None) -> argparse.Argumen
         "experiment", parents=[common], help="one of the paper's experiments, with its own report"
     )
     ex.add_argument(
-        "name", help="accuracy, deformation, selection, noise-model, softness, sensor, refinement or suite"
+        "name",
+        help="accuracy, deformation, selection, noise-model, softness, sensor, refinement, suite or medrad",
     )
     ex.add_argument("scene", nargs="?", help="scene TOML file or built-in name (default: the default scene)")
     ex.add_argument("--scene", dest="scene_option", help=argparse.SUPPRESS)  # before the positional
@@ -1443,8 +1445,15 @@ def build_parser(run_defaults: dict[str, Any] | None = None) -> argparse.Argumen
         "--sensors",
         default=None,
         metavar="SENSOR[,SENSOR]",
-        help="accuracy only: the controllers' imaging, tissue and/or world, comma-separated, one table "
-        "each (default tissue, the paper's tables; the run commands' --sensor defaults to world)",
+        help="accuracy and medrad only: the controllers' imaging, tissue and/or world, comma-separated, one "
+        "table each (default: accuracy tissue, the paper's tables; medrad both; the run commands' --sensor "
+        "defaults to world)",
+    )
+    ex.add_argument(
+        "--data",
+        default=None,
+        metavar="DIR",
+        help="medrad only: a Med-RAD directory (Data/ of a checkout, or any folder of case folders)",
     )
     ex.add_argument("--out", default=None, help="output directory (default out/experiment-NAME)")
     _cluster_options(ex)

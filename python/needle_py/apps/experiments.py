@@ -12,6 +12,8 @@ into a directory (``needle-plan experiment NAME``).
 - ``refinement``: candidates before and after chance-constrained refinement.
 - ``suite``: ``deformation`` (both sensors, closed and open loop) and the ``accuracy`` rows on each
   scene of the suite, resumable scene by scene.
+- ``medrad``: the method in 3-D on every case of a Med-RAD directory (``data``), deformation-aware
+  against rigid-tissue choice (:mod:`needle_py.apps.medrad`).
 """
 
 from __future__ import annotations
@@ -39,6 +41,8 @@ from ..refinement.sequential_convex import RefinementSettings, control_scale, re
 from ..tissue.scene import Scene
 from ..tissue.simulator import Simulator
 from ..validation.montecarlo import LOOPS, Loop, Mode, MonteCarloRequest, monte_carlo, monte_carlo_many
+from .medrad import MedradRun
+from .medrad import medrad as medrad_run
 
 
 class Run(NamedTuple):
@@ -97,6 +101,7 @@ DEFAULT_SIZES: dict[str, tuple[int, int, float]] = {
     "sensor": (8, 2000, 90.0),
     "refinement": (10, 1000, 90.0),
     "suite": (3, 200, 15.0),
+    "medrad": (10, 2000, 30.0),
 }
 
 
@@ -1313,6 +1318,36 @@ def suite(
     return save_experiment_report(out, "Scene suite: deformation and accuracy scene by scene", lines, data)
 
 
+def medrad(
+    out: Path,
+    settings: ExperimentSettings | None = None,
+    *,
+    data: str | Path | None = None,
+    sensors: Sequence[str] = ("tissue", "world"),
+) -> Path:
+    """:func:`needle_py.apps.medrad.medrad` on the Med-RAD directory ``data`` with the sizes of
+    ``settings`` (its scene must be None: the cases are the scenes)."""
+    run = _resolve(settings, "medrad")
+    if data is None:
+        raise ValueError("data: the medrad experiment needs a Med-RAD directory (--data DIR)")
+    if run.scene is not None:
+        raise ValueError("scene: the medrad experiment plans on the cases of --data, not on a scene")
+    return medrad_run(
+        out,
+        data,
+        MedradRun(
+            n_plans=run.n_plans,
+            runs=run.runs,
+            budget=run.budget,
+            max_iterations=run.max_iterations,
+            sensors=tuple(sensors),
+            seed=run.seed,
+            progress=run.progress,
+            executor=run.executor,
+        ),
+    )
+
+
 EXPERIMENTS: dict[str, Callable[..., Path]] = {
     "accuracy": accuracy,
     "deformation": deformation,
@@ -1322,13 +1357,16 @@ EXPERIMENTS: dict[str, Callable[..., Path]] = {
     "sensor": sensor,
     "refinement": refinement,
     "suite": suite,
+    "medrad": medrad,
 }
 
 
 #: The experiments that take ``loops`` (closed and/or open loop).
 LOOP_EXPERIMENTS: tuple[str, ...] = ("deformation", "suite")
 #: The experiments that take ``sensors`` (the controllers' imaging, one table each).
-SENSOR_EXPERIMENTS: tuple[str, ...] = ("accuracy",)
+SENSOR_EXPERIMENTS: tuple[str, ...] = ("accuracy", "medrad")
+#: The experiments that take ``data`` (a directory of cases).
+DATA_EXPERIMENTS: tuple[str, ...] = ("medrad",)
 
 
 def run_experiment(
@@ -1362,6 +1400,11 @@ def run_experiment(
                     f"sensors: only for the {' and '.join(SENSOR_EXPERIMENTS)} experiment, not {name!r}"
                 )
             # checked by the experiment before any work
+        elif key == "data":
+            if name not in DATA_EXPERIMENTS:
+                raise ValueError(
+                    f"data: only for the {' and '.join(DATA_EXPERIMENTS)} experiment, not {name!r}"
+                )
         else:
             raise ValueError(f"{key}: not an experiment option")
     settings = ExperimentSettings(seed, scene, progress=progress, executor=executor, **sizes)

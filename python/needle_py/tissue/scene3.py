@@ -1305,15 +1305,23 @@ class MedradCase:
         else:
             point = _vector(target, "target")
             number = None
-        paired = sorted(k for k in self.starts if k[0] is not None and k[0] == number)
-        poses = paired or sorted((k for k in self.starts if k[0] is None), key=lambda k: k[1])
-        if not poses:
-            poses = sorted(self.starts, key=lambda k: (k[0] or 0, k[1]))
+        poses = self._poses(number)
         if isinstance(start, bool) or not isinstance(start, (int, np.integer)) or not 0 <= start < len(poses):
             raise ValueError(
                 f"start: must be an index in [0, {len(poses) - 1}] of {len(poses)} start poses (got {start!r})"
             )
         return point, self.starts[poses[int(start)]]
+
+    def _poses(self, number: int | None) -> list[tuple[int | None, int]]:
+        """The start poses of target ``number`` (None: a target given as a point): those paired with
+        it, else the unpaired ones, else all."""
+        paired = sorted(k for k in self.starts if k[0] is not None and k[0] == number)
+        poses = paired or sorted((k for k in self.starts if k[0] is None), key=lambda k: k[1])
+        return poses or sorted(self.starts, key=lambda k: (k[0] or 0, k[1]))
+
+    def pairs(self) -> list[tuple[int, int]]:
+        """Every (target, start) index pair :meth:`choose` takes, targets in number order."""
+        return [(i, j) for i, n in enumerate(sorted(self.targets)) for j in range(len(self._poses(n)))]
 
 
 def _numbers(path: Path, count: int, field: str) -> FloatArray:
