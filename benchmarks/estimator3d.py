@@ -6,10 +6,10 @@ interval, on the built-in block and on Med-RAD cases, rigid and deforming tissue
 
 Each scene: ``--plans`` candidates from the 3-D RRT (seed 1, rigid planning), each estimated and validated
 by ``--runs`` runs (seed 0, persistent parameters, the tissue sensor) in rigid tissue; then the first
-``--deforming-plans`` of them replayed, estimated and validated in deforming tissue (the Monte Carlo in
-the core on a condensed band; the linearisation on the generic Python paths, the slow part). A case
-directory (``Data/Liver/Patient1`` of a Med-RAD checkout, or ``NEEDLE_MEDRAD_CASES``, ``:``-separated) is
-read by ``Scene3.from_medrad`` with its defaults. Prints per plan and per scene the MAE (points) of each
+``--deforming-plans`` of them replayed, estimated and validated in deforming tissue (the linearisation
+and Monte Carlo in the core on each plan's condensed band, whose set-up is the slow part). A case
+directory (``Data/Liver/Patient1`` of a Med-RAD checkout, ``DIR@J`` for its start pose J, or
+``NEEDLE_MEDRAD_CASES``, ``:``-separated) is read by ``Scene3.from_medrad`` with its defaults. Prints per plan and per scene the MAE (points) of each
 estimator and the times; the claim is a truncated MAE <= 3 points.
 """
 
@@ -39,8 +39,11 @@ def table(label: str, system: NeedleSystem3, plans: list[Plan], runs: int, senso
     wall = time.perf_counter() - t0
     rows = []
     print(f"\n{label}: {len(plans)} plans x {runs} runs, sensor {sensor}")
+    # The truncated estimate is its stages' factor (no collision, no exit) times the target's mass:
+    # beside each, the Monte Carlo's survival and its in-target rate among the survivors.
     print(
         "plan  stages  truncated  boole   lqgmp   Monte Carlo [95%]        failures (collided/exited/missed)"
+        "   stages' factor / MC survival   target factor / MC in target | survived"
     )
     for c in result.candidates:
         v = c.validation
@@ -48,10 +51,13 @@ def table(label: str, system: NeedleSystem3, plans: list[Plan], runs: int, senso
         lo, hi = v.interval
         rows.append((c.probability, c.baselines["boole"], c.baselines["lqgmp"], v.success_rate))
         counts = v.counts
+        survived = v.n_runs - counts["collided"] - counts["exited"]
         print(
             f"{c.index:4d}  {c.plan.n_stages:6d}  {c.probability:9.3f}  {c.baselines['boole']:6.3f}  "
             f"{c.baselines['lqgmp']:6.3f}  {v.success_rate:6.3f} [{lo:.3f}, {hi:.3f}]    "
             f"{counts['collided']}/{counts['exited']}/{counts['missed']}"
+            f"   {np.prod(c.estimate.stage_factors):.3f} / {survived / v.n_runs:.3f}"
+            f"   {c.estimate.target_factor:.3f} / {counts['success'] / max(survived, 1):.3f}"
         )
     a = np.array(rows)
     mae = 100 * np.abs(a[:, :3] - a[:, 3:4]).mean(axis=0)
@@ -75,13 +81,19 @@ def main() -> None:
     ap.add_argument("--budget", type=float, default=120.0)
     args = ap.parse_args()
     scenes = [("block3d", Scene3.builtin("block3d"))]
-    scenes += [(case, Scene3.from_medrad(case)) for case in args.case]
+    for case in args.case:  # DIR, or DIR@J for the case's start pose J
+        folder, _, start = case.partition("@")
+        scenes.append((case, Scene3.from_medrad(folder, start=int(start or 0))))
     settings = PlannerSettings(
         n_plans=args.plans, time_budget_s=args.budget, aim_inside=False, max_tree_iterations=1000
     )
     for name, scene in scenes:
         rigid = Simulator3(scene, rigid=True)
-        found = plan_candidates3(scene, settings, seed=1, simulator=rigid, rigid=True)
+        try:
+            found = plan_candidates3(scene, settings, seed=1, simulator=rigid, rigid=True)
+        except ValueError as err:
+            print(f"\n== {name}: {len(rigid.tetrahedra):,} tetrahedra, no plan: {err}")
+            continue
         print(
             f"\n== {name}: {len(rigid.tetrahedra):,} tetrahedra, {len(found.plans)} plans in {found.time_used:.1f} s"
         )

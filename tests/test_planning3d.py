@@ -202,3 +202,17 @@ def test_the_plan_command_plans_a_3d_scene(tmp_path):
         "plans_plan1.mrk.json",
     ]
     assert cli.main([*args, "--aim-inside"]) == 2
+
+
+def test_an_entry_inside_an_obstacle_is_refused_naming_it():
+    """As on the Med-RAD lung case's first two start poses, whose entries lie 0.25 mm inside the
+    bronchial tree: no first stage is free, and the error says why."""
+    d = Scene3.builtin("block3d").to_dict()
+    d["tissue"]["element_size"] = 10.0
+    d["needle"]["entry"] = [5.0, 30.0, 30.0]  # inside the block, as a Med-RAD entry moved onto the organ
+    d["obstacles"].append(
+        {"name": "at-entry", "cylinder": [[5.0, 30.0, 20.0], [5.0, 30.0, 40.0]], "radius": 2.0}
+    )
+    scene = Scene3.from_dict(d)
+    with pytest.raises(ValueError, match="the entry lies inside obstacle 'at-entry'"):
+        plan_candidates3(scene, SETTINGS, seed=0, simulator=Simulator3(scene, rigid=True), rigid=True)

@@ -194,9 +194,13 @@ class RrtPlanner3:
         controls = np.vstack(
             [np.c_[np.full(len(disc), d), disc] for d in (needle.insertion_min, needle.insertion_max)]
         )
-        if all(c.collided or c.exited for c in self.sim.expand(self.sim.initial_state(), controls)):
+        children = self.sim.expand(self.sim.initial_state(), controls)
+        if all(c.collided or c.exited for c in children):
+            _, inside, _ = self.sim.regions_at(np.asarray(self.sim.entry, dtype=np.float64)[None, :])
+            names = [o.name for o, hit in zip(self.sim.scene.obstacles, inside[0], strict=True) if hit]
+            why = f": the entry lies inside obstacle {', '.join(map(repr, names))}" if names else ""
             raise ValueError(
-                "needle.entry: no reachable entry, every first stage collides or leaves the tissue"
+                f"needle.entry: no reachable entry, every first stage collides or leaves the tissue{why}"
             )
 
 
