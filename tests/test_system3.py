@@ -402,3 +402,28 @@ def test_lqgmp_scores_the_tip_in_three_dimensions(rigid):
     two = plan_success_probability(controller, system, method="lqgmp", dof=2).probability
     assert baselines["lqgmp"] == pytest.approx(three, abs=1e-12)
     assert three < two - 1e-3  # a third dimension to stray in: a lower score
+
+
+def test_a_start_whose_spread_reaches_an_obstacle_counts_its_collisions():
+    """A vessel 0.1 mm beside the entry (σ = 0.3 mm per axis): about 37% of the starts lie inside it
+    and their first cut collides, as on the Med-RAD lung case's starts beside the bronchial tree.
+    The estimate counts them at stage 0; without that check (a planted fault) it read 0.93 where
+    Monte Carlo gave 0.56 on the lung, and here about 1.0 against about 0.6."""
+    d = Scene3.builtin("block3d").to_dict()
+    d["needle"]["entry"] = [5.0, 30.0, 30.0]
+    d["obstacles"] = [{"name": "beside", "cylinder": [[5.0, 33.1, 20.0], [5.0, 33.1, 40.0]], "radius": 3.0}]
+    scene = Scene3.from_dict(d)
+    sim = Simulator3(scene, rigid=True)
+    system = NeedleSystem3(sim)
+    found = plan_candidates3(scene, replace(SETTINGS, n_plans=1), seed=1, simulator=sim, rigid=True)
+    plans = [Plan.from_controls(system, found.plans[0].controls)]
+    runs = 1000
+    result = evaluate_plans(system, plans, EvaluationSettings(mc_runs=runs, seed=4))
+    c = result.candidates[0]
+    first = float(c.estimate.stage_factors[0])
+    survived = 1.0 - c.validation.counts["collided"] / runs
+    assert 0.5 < first < 0.75, first  # Φ(0.1 / 0.3) = 0.63 of the starts outside the vessel
+    assert c.validation.counts["collided"] > 0.25 * runs
+    # The stage factors against the runs' survival: the same 5 points' allowance as the estimate's test.
+    assert_rate_agrees(float(np.prod(c.estimate.stage_factors)), round(survived * runs), runs, allowance=0.05)
+    assert_rate_agrees(c.probability, int(c.validation.counts["success"]), runs, allowance=0.05)

@@ -9,8 +9,11 @@ point *in the metric of the tip's covariance* (the nearest point after whitening
 L of Σ_PP) gives the half-space tangent to the covariance ellipsoid's level set there; per obstacle the
 most constraining one (fewest standard deviations) is kept. The tissue boundary is checked at the
 stage's end point only (the simulator flags an exit when the new tip is outside the mesh), its half-space
-keeping the tip inside. As in 2-D the deviation is taken to be the same all along the cut, stage 0 has no
-constraint and geometry farther than ``max_sigma`` standard deviations is ignored. A cut between the
+keeping the tip inside. As in 2-D the deviation is taken to be the same all along the cut, and geometry
+farther than ``max_sigma`` standard deviations is ignored. Unlike 2-D, stage 0 checks the obstacles at the
+start: a Med-RAD lung entry lies 0.25–0.5 mm from the bronchial tree, and the start's spread puts it
+inside in 44% of the runs, whose first cut then collides (without it the estimate was 0.93 where Monte
+Carlo gave 0.56). A cut between the
 points can clip an obstacle the points do not see; 2-D measured this as the points rule's excess over
 the swept rule (3.8 against 0.6 points on ``suite-angled``), and the 3-D sweep is not built yet.
 
@@ -65,7 +68,7 @@ class NeedleConstraints3:
     -----
     Called with the stage t, the mean (n_x,) and covariance (n_x, n_x) of x̄_t it returns ``(a (k,
     n_x), b (k,))`` with the position block in the first three columns, or None when nothing is
-    within reach (always at t = 0).
+    within reach (at t = 0 only the obstacles at the start are checked).
     """
 
     def __init__(
@@ -96,17 +99,22 @@ class NeedleConstraints3:
             raise ValueError(
                 f"mean, cov: expected shapes (n_x,), (n_x, n_x) with n_x >= 3, got {mean.shape}, {cov.shape}"
             )
-        if t == 0:
-            return None
         sigma = 0.5 * (cov[:3, :3] + cov[:3, :3].T)
         try:
             chol = np.asarray(np.linalg.cholesky(sigma), dtype=np.float64)
         except np.linalg.LinAlgError:
+            if t == 0:  # a start without spread: the planner refuses an entry inside an obstacle
+                return None
             raise ValueError(f"cov: the tip-position block of stage {t} is not positive definite") from None
         reach = self.max_sigma * math.sqrt(float(np.linalg.eigvalsh(sigma)[-1]))
         n = self.points_per_segment
-        start, end = self.path[t - 1], self.path[t]
-        points = start + np.outer(np.arange(1, n + 1) / n, end - start) + mean[:3]
+        if t == 0:
+            # The start itself: its spread can put it inside an obstacle next to the entry, and the
+            # first cut, which begins there, collides (no stage before it checks the point).
+            points = self.path[:1] + mean[:3]
+        else:
+            start, end = self.path[t - 1], self.path[t]
+            points = start + np.outer(np.arange(1, n + 1) / n, end - start) + mean[:3]
         _, inside_obstacle, _ = self.sim.regions_at(points)
         rows: list[tuple[NDArray[np.float64], float]] = []
         for j, obstacle in enumerate(self._obstacles):
@@ -117,16 +125,25 @@ class NeedleConstraints3:
                     best = found
             if best is not None and best[0] <= self.max_sigma:
                 rows.append(_deviation_row(best, chol, mean))
+        if t == 0:  # the entry is on the tissue's boundary: the simulator checks only new tips for exits
+            return _rows(rows, mean.shape[0])
         in_tissue = bool(self.sim.regions_at(points[-1:])[0][0])
         # The boundary bounds the tissue from the inside: its safe side is the tip's side when inside.
         found = self._boundary.half_space(points[-1], chol, reach, not in_tissue)
         if found is not None and found[0] <= self.max_sigma:
             rows.append(_deviation_row(found, chol, mean))
-        if not rows:
-            return None
-        a = np.zeros((len(rows), mean.shape[0]))
-        a[:, :3] = np.array([r[0] for r in rows])
-        return a, np.array([r[1] for r in rows])
+        return _rows(rows, mean.shape[0])
+
+
+def _rows(
+    rows: list[tuple[NDArray[np.float64], float]], n_x: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+    """The half-spaces a x̄ <= b of ``rows`` on the position block of x̄ (n_x,), None without any."""
+    if not rows:
+        return None
+    a = np.zeros((len(rows), n_x))
+    a[:, :3] = np.array([r[0] for r in rows])
+    return a, np.array([r[1] for r in rows])
 
 
 def _deviation_row(
