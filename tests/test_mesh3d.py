@@ -162,6 +162,33 @@ def test_region_of_interest_crops_the_mesh_and_an_empty_one_is_refused(masks) ->
         mesh_from_masks(tissue, 1.5, region_of_interest=(TISSUE_CENTRE + 100, TISSUE_CENTRE + 110))
 
 
+def _on_mesh(m, p: np.ndarray) -> bool:
+    """Whether point p (3,) lies in a tetrahedron of m (barycentric coordinates all >= 0)."""
+    a = m.nodes[m.tetrahedra]
+    T = np.stack([a[:, 1] - a[:, 0], a[:, 2] - a[:, 0], a[:, 3] - a[:, 0]], axis=-1)
+    lam = np.linalg.solve(T, (p - a[:, 0])[..., None])[..., 0]
+    return bool(np.any((lam >= -1e-12).all(axis=1) & (lam.sum(axis=1) <= 1 + 1e-12)))
+
+
+def test_mesh_from_masks_meshes_the_cube_of_an_included_point() -> None:
+    """A point of the mask whose cube's centre lies outside it (an entry on the organ's surface, as a
+    Med-RAD liver start's was) is on the mesh once included; a point outside the mask is not."""
+    ball = np.linalg.norm(np.indices((40, 40, 40)).T + 0.5 - 20.0, axis=-1).T <= 15.0
+    tissue = LabelVolume(ball, np.eye(4), "ball")
+    plain = mesh_from_masks(tissue, 4.0)
+    voxels = np.argwhere(ball).astype(float)
+    off = [
+        p for p in voxels[np.argsort(-np.linalg.norm(voxels - 19.5, axis=1))][:200] if not _on_mesh(plain, p)
+    ]
+    assert off, "some voxel of the mask's surface is off the plain mesh"
+    point = off[0]
+    outside = np.array([0.0, 0.0, 0.0])
+    assert tissue.contains(point[None])[0] and not tissue.contains(outside[None])[0]
+    included = mesh_from_masks(tissue, 4.0, include=np.vstack([point, outside]))
+    assert _on_mesh(included, point) and not _on_mesh(included, outside)
+    assert len(included.tetrahedra) == len(plain.tetrahedra) + 6  # one cube more
+
+
 def test_mesh_from_masks_solves_held_on_one_side() -> None:
     """A synthetic slab mask meshed and solved: the mesh is usable as it comes (no reoriented or flat
     tetrahedra, one body)."""

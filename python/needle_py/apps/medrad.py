@@ -12,6 +12,7 @@ refused, no plan found) is recorded with its reason and the run goes on.
 
 from __future__ import annotations
 
+import os
 import time
 import traceback
 from concurrent.futures import Executor
@@ -47,7 +48,15 @@ def medrad_cases(data: str | Path) -> list[Path]:
         organ = any(n.removesuffix(".gz").removesuffix(".nii") in MEDRAD_ORGANS for n in names)
         return organ and any(n.startswith("target") and n.endswith(".txt") for n in names)
 
-    cases = sorted(d for d in [root, *root.rglob("*")] if d.is_dir() and is_case(d))
+    folders, seen = [], set()
+    for top, dirs, _ in os.walk(root, followlinks=True):  # a checkout linked in is read too
+        real = os.path.realpath(top)
+        if real in seen:  # a link back up the tree
+            dirs.clear()
+            continue
+        seen.add(real)
+        folders.append(Path(top))
+    cases = sorted(d for d in folders if is_case(d))
     if not cases:
         raise ValueError(
             f"data: no Med-RAD case under {root} (a case folder holds an organ mask "

@@ -214,8 +214,8 @@ def plan_under_uncertainty3(
     deforming : bool
         Estimate and validate in the deforming tissue (the plans' controls replayed there, so their
         nominal paths are the deformed ones); else in the rigid kinematic tissue they were planned in.
-        Its Monte Carlo runs in the core on a condensed band; its linearisation is the generic
-        finite differences with full solves, the slow part (about 43 s a plan on block3d).
+        Its linearisation and Monte Carlo run in the core on each plan's condensed band, whose set-up
+        (one solve per band dof) is the slow part: about 20 s a plan on a Med-RAD liver case.
     executor : concurrent.futures.Executor, optional
         As in :func:`evaluate_plans`.
     """

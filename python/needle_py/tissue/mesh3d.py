@@ -270,6 +270,7 @@ def mesh_from_masks(
     element_size: float,
     regions: Sequence[LabelVolume] = (),
     region_of_interest: tuple[Any, Any] | None = None,
+    include: Any = None,
 ) -> TetraMesh:
     """The tissue of a mask in cubes of ``element_size`` (mm, RAS axes) split into tetrahedra.
 
@@ -283,6 +284,10 @@ def mesh_from_masks(
         Masks whose tetrahedra are labelled 1, 2, ... (by cube centre; the first that contains it).
     region_of_interest : (lo (3,), hi (3,)), optional
         RAS box, mm, to crop the mesh to.
+    include : (k, 3), optional
+        Points in the mask whose cubes are meshed whatever their centres (the needle's entry: on the
+        mask's surface, its cube's centre can lie outside it, and the entry then off the mesh; a
+        Med-RAD liver start did).
 
     Raises
     ------
@@ -312,6 +317,12 @@ def mesh_from_masks(
     spacing = np.full(3, h)
     centres = lo + (np.argwhere(np.ones(tuple(counts), bool)) + 0.5) * h
     occupied = tissue.contains(centres).reshape(tuple(counts))
+    if include is not None:
+        points = float_array("include", include, (None, 3))
+        points = points[tissue.contains(points)]
+        cell = np.floor((points - lo) / h).astype(np.int64)
+        cell = cell[np.all((cell >= 0) & (cell < counts), axis=1)]
+        occupied[tuple(cell.T)] = True
     occupied = _largest_body(occupied, tissue.name)
     if not occupied.any():
         where = "element_size" if region_of_interest is None else "region_of_interest"

@@ -1127,7 +1127,8 @@ class _Inputs:
             if self.roi is not None:
                 lo, hi = np.maximum(lo, self.roi[0]), np.minimum(hi, self.roi[1])
             return _named(lambda: box_mesh(lo, hi, tissue.element_size))  # type: ignore[arg-type]
-        return _named(lambda: mesh_from_masks(self.tissue_volume, tissue.element_size, (), self.roi))  # type: ignore[arg-type]
+        entry = np.asarray(self.scene.needle.start, dtype=np.float64)[None, :]
+        return _named(lambda: mesh_from_masks(self.tissue_volume, tissue.element_size, (), self.roi, entry))  # type: ignore[arg-type]
 
     def surfaces(self, mesh: TetraMesh) -> list[Surface]:
         """The obstacles' closed surfaces; a mask's only within the mesh's box grown by one element
