@@ -48,13 +48,13 @@ def test_every_pair_of_every_case_is_found(data, tmp_path):
     assert read_medrad_case(cases[1]).pairs() == [(0, 0), (1, 0), (1, 1)]
     assert read_medrad_case(cases[0]).pairs() == [(0, 0)]
     assert medrad_cases(cases[1]) == [cases[1]]  # a case folder itself
-    (tmp_path / "linked").mkdir()
-    (tmp_path / "linked" / "Liver").symlink_to(data / "Liver")  # a checkout linked in is read through
-    assert [c.name for c in medrad_cases(tmp_path / "linked")] == ["Patient8", "Patient9"]
     with pytest.raises(ValueError, match="data: no Med-RAD case"):
         medrad_cases(tmp_path)
     with pytest.raises(ValueError, match="data: not a directory"):
         medrad_cases(tmp_path / "missing")
+    (tmp_path / "linked").mkdir()
+    (tmp_path / "linked" / "Liver").symlink_to(data / "Liver")  # a checkout linked in is read through
+    assert [c.name for c in medrad_cases(tmp_path / "linked")] == ["Patient8", "Patient9"]
     with pytest.raises(ValueError, match="sensors"):
         MedradRun(sensors=("tissue", "tissue"))
     with pytest.raises(ValueError, match="n_plans"):
