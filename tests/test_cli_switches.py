@@ -28,7 +28,7 @@ class _Stop(Exception):
         (["experiment", "accuracy", "--loops", "open"], "only for the deformation and suite experiments"),
         (["experiment", "accuracy", "--sensors", "tissue,camera"], "'camera'"),
         (["experiment", "accuracy", "--sensors", "world,world"], "a sensor is named twice"),
-        (["experiment", "suite", "--sensors", "world"], "only for the accuracy experiment"),
+        (["experiment", "suite", "--sensors", "world"], "only for the accuracy and medrad experiments"),
     ],
 )
 def test_bad_list_switches_are_one_line_naming_the_option_before_any_work(

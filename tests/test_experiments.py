@@ -12,7 +12,7 @@ import pytest
 from mc_cases import linear_loop_rate
 from needle_py import Scene
 from needle_py.apps.cli import main
-from needle_py.apps.experiments import EXPERIMENTS, error_stats, run_experiment
+from needle_py.apps.experiments import DATA_EXPERIMENTS, EXPERIMENTS, error_stats, run_experiment
 from needle_py.estimation.constraints import plan_success_probability
 from needle_py.estimation.controller import design_controller
 from needle_py.estimation.linearization import linearize
@@ -55,7 +55,8 @@ def experiment_report(tmp_path_factory):
     return report
 
 
-@pytest.mark.parametrize("name", sorted(EXPERIMENTS))
+# The experiments on a scene; medrad reads a directory of cases instead (tests/test_medrad.py).
+@pytest.mark.parametrize("name", sorted(set(EXPERIMENTS) - set(DATA_EXPERIMENTS)))
 def test_each_experiment_writes_its_report(name, experiment_report) -> None:
     report = experiment_report(name)
     tmp_path = report.parent

@@ -317,6 +317,9 @@ def mesh_from_masks(
     spacing = np.full(3, h)
     centres = lo + (np.argwhere(np.ones(tuple(counts), bool)) + 0.5) * h
     occupied = tissue.contains(centres).reshape(tuple(counts))
+    if not occupied.any():
+        where = "element_size" if region_of_interest is None else "region_of_interest"
+        raise ValueError(f"{where}: no cube of {h} mm has its centre in the tissue {tissue.name!r}")
     if include is not None:
         points = float_array("include", include, (None, 3))
         points = points[tissue.contains(points)]
@@ -324,9 +327,6 @@ def mesh_from_masks(
         cell = cell[np.all((cell >= 0) & (cell < counts), axis=1)]
         occupied[tuple(cell.T)] = True
     occupied = _largest_body(occupied, tissue.name)
-    if not occupied.any():
-        where = "element_size" if region_of_interest is None else "region_of_interest"
-        raise ValueError(f"{where}: no cube of {h} mm has its centre in the tissue {tissue.name!r}")
     cubes = np.argwhere(occupied)
     corners = np.unique(
         (cubes[:, None, :] + np.array(list(itertools.product((0, 1), repeat=3)))).reshape(-1, 3), axis=0
