@@ -1,6 +1,6 @@
 """The RRT planner in 3-D (issue 29 item 1): plans through the built-in block that reach the target
-round its vessels, replay bit for bit, keep the curvature bound, are distinct, and come out the same
-for a seed at any thread count."""
+round its vessels, replay bit for bit, keep the curvature bound, are distinct, come out the same
+for a seed at any thread count, and are the same on the growing band as with full steps."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from needle_py.planning import PlannerSettings, path_distance
 from needle_py.planning.planner3 import Plan3, RrtPlanner3, plan_candidates3
 from needle_py.tissue import Scene
 from needle_py.tissue.scene3 import Scene3
-from needle_py.tissue.simulator import Simulator3
+from needle_py.tissue.simulator import BAND_CACHE_BYTES, Simulator3
 
 SETTINGS = PlannerSettings(
     n_plans=3, time_budget_s=None, max_iterations=6000, max_tree_iterations=1000, aim_inside=False
@@ -80,6 +80,30 @@ def test_plans_reach_the_target_round_the_vessels_and_replay_bit_for_bit(which, 
         # Rigid tissue: material = world, each stage a circular arc bending max_command κ_max at most.
         limit = m * scene.needle.max_curvature
         assert _turn_per_mm(result.plans[0]).max() <= limit * (1 + 1e-9)
+
+
+def test_on_the_growing_band_the_planner_finds_the_full_steps_plans(elastic_plans):
+    """Deforming tissue: the expansions on the growing band (the default) are the full steps to
+    round-off, so the search grows the same trees and keeps the same plans; the band stays within
+    its bound."""
+    sim, on_band = elastic_plans
+    full = plan_candidates3(coarse_block(), replace(SETTINGS, solver="full"), seed=1)
+    assert (on_band.iterations, on_band.tree_size, on_band.steps) == (
+        full.iterations,
+        full.tree_size,
+        full.steps,
+    )
+    assert len(on_band.plans) == len(full.plans) > 0
+    for p, q in zip(on_band.plans, full.plans, strict=True):
+        np.testing.assert_allclose(p.controls, q.controls, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(p.path, q.path, rtol=0, atol=1e-9)
+    planner = RrtPlanner3(sim, SETTINGS)
+    assert planner.band is not None and planner.band.max_bytes == BAND_CACHE_BYTES
+    planner.solve(1)
+    assert 0 < planner.band.nbytes <= BAND_CACHE_BYTES
+    assert RrtPlanner3(sim, replace(SETTINGS, solver="full")).band is None
+    with pytest.raises(ValueError, match="band"):
+        sim.tree_search(0, band="not a band")
 
 
 def test_a_seed_gives_the_same_plans_at_any_thread_count(scene):

@@ -18,6 +18,7 @@ __all__ = [
     "Band",
     "Band3",
     "PlannerBand",
+    "PlannerBand3",
     "TreeSearch",
     "TreeSearch3",
     "reachability",
@@ -228,6 +229,21 @@ class PlannerBand:
     def nbytes(self) -> int: ...
     @property
     def max_bytes(self) -> int: ...
+    @property
+    def radius(self) -> float: ...
+
+@final
+class PlannerBand3:
+    """A 3-D planner's growing band (model §11, §14)."""
+
+    @property
+    def dofs(self) -> int: ...
+    @property
+    def nbytes(self) -> int: ...
+    @property
+    def max_bytes(self) -> int: ...
+    @property
+    def radius(self) -> float: ...
 
 @final
 class MonteCarloRuns:
@@ -289,7 +305,7 @@ class TreeSearch:
 
 @final
 class TreeSearch3:
-    """The planner's search in 3-D (needle-core ``planner3``), full steps, resumable."""
+    """The planner's search in 3-D (needle-core ``planner3``), on a growing band or with full steps, resumable."""
 
     def __new__(
         cls,
@@ -303,6 +319,7 @@ class TreeSearch3:
         insertion_range: tuple[float, float],
         max_command: float,
         max_stages: int,
+        band: PlannerBand3 | None = None,
     ) -> TreeSearch3: ...
     def run(self, max_iterations: int, seconds: float) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
         """Until a plan (controls (T, 3), tip path (T+1, 3)), ``max_iterations`` in all, or ``seconds``."""
@@ -529,6 +546,7 @@ class Simulator3:
     def rollout(
         self, state: State3, controls: NDArray[np.float64], s: NDArray[np.float64] | None = None
     ) -> list[State3]: ...
+    def planner_band(self, max_bytes: int) -> PlannerBand3: ...
     def condensed_band(self, path: NDArray[np.float64], extra: NDArray[np.float64], width: float) -> Band3:
         """The band of half-width ``width`` mm around ``path`` (k, 3) plus the nodes near ``extra`` (m, 3)."""
     def condensed_rollout(

@@ -5,10 +5,12 @@ The search is the 2-D one's, written once in the core over the dimension: goal-b
 in the tissue or the target, the nearest node that reaches a sample inside the curvature-bounded
 cone (the arc leaving the tip tangentially through the sample bends at most ``max_command`` κ_max),
 a batch of controls (δ, c1, c2) — the one along that arc, the rest uniform in δ and on the disc
-``|c| <= max_command`` — and the collision-free child nearest the sample. Expansions take full
-steps (the 3-D growing band is not built yet: in deforming tissue every child costs one sparse
-solve); a plan is kept, replayed with full steps (the same states, bit for bit), if its tip path is
-at least ``min_path_distance`` from those kept. Aiming inside the target is not built in 3-D.
+``|c| <= max_command`` — and the collision-free child nearest the sample. In deforming tissue the
+expansions step on the growing band of model §11 (``solver="condensed"``, the default: the dofs
+within reach of an expanded tip join it, each compliance column solved once, at most
+``band_bytes`` of it), the same as full steps to round-off; a plan is kept, replayed with full
+steps, if its tip path is at least ``min_path_distance`` from those kept. Aiming inside the target
+is not built in 3-D.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from .._core import State3, TreeSearch3
 from .._util.arrays import float_array, seed_of
 from .._util.sealed import sealed, unsealed
 from ..tissue.scene3 import Scene3
-from ..tissue.simulator import Simulator3
+from ..tissue.simulator import BAND_CACHE_BYTES, Simulator3
 from .planner import (
     ControlRanges,
     PlannerSettings,
@@ -119,13 +121,15 @@ class RrtPlanner3:
     sim : Simulator3
         The forward model; plans are rigid iff ``sim.rigid``.
     settings : PlannerSettings
-        As in 2-D; ``max_command`` bounds ``|c|`` on the disc. ``solver`` and ``band_bytes`` have
-        no effect yet (full steps), and ``aim_inside`` must be False.
+        As in 2-D; ``max_command`` bounds ``|c|`` on the disc, ``solver`` and ``band_bytes`` choose
+        the growing band or full steps, and ``aim_inside`` must be False.
 
     Attributes
     ----------
     ranges : ControlRanges
         The insertion range, largest ``|c|`` and most stages of the plans.
+    band : PlannerBand3 or None
+        The growing band the expansions step on (None in rigid tissue or with ``solver="full"``).
     """
 
     def __init__(self, sim: Simulator3, settings: PlannerSettings) -> None:
@@ -139,10 +143,12 @@ class RrtPlanner3:
         self.settings = settings
         depth = float(np.linalg.norm(sim.target_center - sim.entry)) + sim.target_radius
         self.ranges: ControlRanges = control_ranges(sim.scene.needle, settings, depth)
+        band_bytes = BAND_CACHE_BYTES if settings.band_bytes is None else settings.band_bytes
+        self.band = sim.planner_band(band_bytes) if settings.solver == "condensed" and not sim.rigid else None
 
     def search(self, seed: int) -> TreeSearch3:
         """The core's search for these settings, from the initial state, seeded by ``seed``."""
-        return self.sim.tree_search(seed, **search_options(self.settings, self.ranges))
+        return self.sim.tree_search(seed, self.band, **search_options(self.settings, self.ranges))
 
     def solve(self, seed: int) -> PlanningResult:
         """Plan up to ``settings.n_plans`` distinct plans (a :class:`PlanningResult` of

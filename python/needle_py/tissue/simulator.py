@@ -61,6 +61,9 @@ def _band_budget() -> int:
 #: theirs from estimation to validation; the least recently used go first, the newest always stays.
 BAND_CACHE_BYTES = _band_budget()
 
+#: A 2-D planner's growing band's default memory bound, bytes (a 3-D one's is :data:`BAND_CACHE_BYTES`).
+PLANAR_BAND_BYTES = 256 * 2**20
+
 
 class _BandCache:
     """A simulator's condensed bands by (path hash, width), the least recently used dropped beyond
@@ -305,7 +308,7 @@ class Simulator:
             state, float_array("controls", controls, (None, 2)), self.parameters(s), band
         )
 
-    def planner_band(self, max_bytes: int = 256 * 2**20) -> Any:
+    def planner_band(self, max_bytes: int = PLANAR_BAND_BYTES) -> Any:
         """An empty band that grows with a planner's explored region (model §11): a node's
         expansion first takes in the dofs within reach of its tip, each compliance column solved
         once and shared by every node; at most ``max_bytes`` of compliance (then nodes it does not
@@ -670,12 +673,24 @@ class Simulator3:
         s_ = None if s is None else float_array("s", s, (7,))
         return self._core.expand(state, c, s_)
 
-    def tree_search(self, seed: int, **options: Any) -> _core.TreeSearch3:
+    def planner_band(self, max_bytes: int = BAND_CACHE_BYTES) -> _core.PlannerBand3 | None:
+        """An empty band that grows with a 3-D planner's explored region (model §11, §14), as
+        :meth:`Simulator.planner_band`: at most ``max_bytes`` of compliance (the default
+        :data:`BAND_CACHE_BYTES`: a 3-D tree's band is large). None in rigid tissue."""
+        max_bytes = integer("max_bytes", max_bytes, minimum=0)
+        return None if self.rigid else self._core.planner_band(max_bytes)
+
+    def tree_search(self, seed: int, band: Any = None, **options: Any) -> _core.TreeSearch3:
         """The core's RRT search in 3-D from the initial state (``_core.TreeSearch3``, model §9),
-        seeded by ``seed`` (an integer >= 0), with full steps; ``options`` as for
-        :meth:`Simulator.tree_search` (no band), as
+        seeded by ``seed`` (an integer >= 0), expanding on a planner ``band`` (:meth:`planner_band`)
+        or with full steps (None); ``options`` as for :meth:`Simulator.tree_search`, as
         :class:`~needle_py.planning.planner3.RrtPlanner3` derives them."""
-        return _core.TreeSearch3(self._core, seed_of(seed), **options)
+        seed = seed_of(seed)
+        if band is not None and not isinstance(band, _core.PlannerBand3):
+            raise ValueError(
+                f"band: expected a 3-D planner band of this simulator, got {type(band).__name__}"
+            )
+        return _core.TreeSearch3(self._core, seed, band=band, **options)
 
     def condensed_band(self, path: Any, width: float = DEFAULT_BAND_WIDTH) -> _core.Band3 | None:
         """The condensed tissue (model §11, §14) around a nominal shaft ``path`` (k, 3), material

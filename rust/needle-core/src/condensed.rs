@@ -43,6 +43,8 @@ pub struct BandSource<'a, const D: usize, M: ElasticMesh> {
     /// Largest centroid-to-vertex distance of an element, mm.
     pub circumradius: f64,
     pub insertion_max: f64,
+    /// The nominal ν, whose compliance a growing band holds.
+    pub poisson_ratio: f64,
 }
 
 /// A simulator whose trajectories can step on a band.
@@ -62,6 +64,7 @@ impl BandSimulator<2> for Simulator {
             kernel_radius: nd.kernel_radius,
             circumradius: self.tissue().max_circumradius(),
             insertion_max: nd.insertion_max,
+            poisson_ratio: self.config().nominal.poisson_ratio,
         }
     }
 }
@@ -77,6 +80,7 @@ impl BandSimulator<3> for Simulator3 {
             kernel_radius: nd.kernel_radius,
             circumradius: self.tissue().max_circumradius(),
             insertion_max: nd.insertion_max,
+            poisson_ratio: self.config().nominal.common.poisson_ratio,
         }
     }
 }
@@ -101,7 +105,7 @@ pub struct Band<const D: usize = 2> {
 }
 
 /// |v|; in the plane as `mesh::norm` (hypot), so 2-D bands are what they were.
-fn length<const D: usize>(v: [f64; D]) -> f64 {
+pub(crate) fn length<const D: usize>(v: [f64; D]) -> f64 {
     match v.as_slice() {
         &[x, y] => norm([x, y]),
         _ => v.iter().map(|x| x * x).sum::<f64>().sqrt(),

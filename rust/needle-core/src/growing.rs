@@ -15,19 +15,27 @@
 //! depend on the thread count; and when it would exceed its memory bound it stops growing and the
 //! nodes it does not cover are expanded with full steps (exact either way).
 //!
-//! Entry points: [`GrowingBand::expand`] (a node's children as snapshots), or
+//! The band is the same in the plane and in space (`D` = 2 or 3, model §14): what it needs of a
+//! simulator's states and steps is a [`GrowingHost`], which both simulators are.
+//!
+//! Entry points: [`GrowingBand::expand`] (a node's children as snapshots, 2-D), or
 //! [`GrowingBand::prepare`] then [`GrowingBand::expand_prepared`] for a planner that keeps the
 //! preparation; a child's step is solved by a [`GrowingSolver`].
 
+use crate::condensed::{length, BandSimulator, BandSource};
 use crate::error::{invalid, CoreError, Result};
+use crate::fem::{ElasticMesh, Elasticity};
 use crate::kernel::Kernel;
+use crate::kernel3::Kernel3;
 use crate::loads::Rhs;
-use crate::mesh::{norm, sub, Vec2};
-use crate::params::Parameters;
+use crate::params::{Parameters, Parameters3};
 use crate::sim::{Simulator, Trajectory};
+use crate::sim3::{Simulator3, Trajectory3};
 use crate::solver::{probe_on_band, FullSolver, OnBandOrFull, TissueSolver};
 use crate::state::{Partial, Snapshot, State, StepInfo};
+use crate::state3::{State3, StepInfo3};
 use rayon::prelude::*;
+use std::borrow::Cow;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, RwLock, RwLockReadGuard};
 
@@ -37,14 +45,54 @@ static NEXT_ID: AtomicU64 = AtomicU64::new(1);
 const BLOCK: usize = 16;
 
 /// |q − p| <= r without a square root.
-fn within(q: Vec2, p: Vec2, r: f64) -> bool {
-    let d = sub(q, p);
-    d[0] * d[0] + d[1] * d[1] <= r * r
+fn within<const D: usize>(q: [f64; D], p: [f64; D], r: f64) -> bool {
+    let d2 = (1..D).fold((q[0] - p[0]) * (q[0] - p[0]), |s, c| {
+        s + (q[c] - p[c]) * (q[c] - p[c])
+    });
+    d2 <= r * r
 }
 
-/// The growing band of one simulator for the nominal ν.
+/// What a growing band needs of a simulator besides its [`BandSource`]: its states' fields, tips
+/// and shafts, the kernel around a tip, full children, and one step from a prepared parent solved
+/// by a [`GrowingSolver`].
+pub trait GrowingHost<const D: usize>: BandSimulator<D> + Sync {
+    type State: Clone + Send + Sync + std::fmt::Debug;
+    type Info: Send;
+    type Control: Copy + Sync;
+    type Params: Sync;
+    type Kernel: Clone + Send + Sync + std::fmt::Debug;
+
+    fn tip_position(y: &Self::State) -> [f64; D];
+    fn partial(y: &Self::State) -> Option<&Arc<Partial>>;
+    fn displacements(y: &Self::State) -> &Arc<Vec<f64>>;
+    /// Replaces the state's field and its partial record.
+    fn set_field(y: &mut Self::State, u: Arc<Vec<f64>>, partial: Option<Arc<Partial>>);
+    /// Nodes of the elements that hold the state's shaft points inside the tissue.
+    fn shaft_nodes(&self, y: &Self::State) -> Vec<usize>;
+    fn tip_kernel(&self, y: &Self::State) -> Self::Kernel;
+    /// The state with its field exact everywhere (a partial one rebuilt with one solve).
+    fn exact<'a>(&self, y: &'a Self::State) -> Result<Cow<'a, Self::State>>;
+    /// The children of an exact state with full steps.
+    fn full_children(
+        &self,
+        y: &Self::State,
+        controls: &[Self::Control],
+        s: &Self::Params,
+    ) -> Result<Vec<(Self::State, Self::Info)>>;
+    /// One step from `prepared` under `u`, solved by `solver`, its first kernel the parent's; the
+    /// child carries the solver's partial record.
+    fn step_on_band(
+        &self,
+        prepared: &Prepared<Self::State, Self::Kernel>,
+        u: Self::Control,
+        s: &Self::Params,
+        solver: GrowingSolver<'_, D, Self::Mesh>,
+    ) -> Result<(Self::State, Self::Info)>;
+}
+
+/// The growing band of one simulator for the nominal ν, in `D` dimensions.
 #[derive(Debug)]
-pub struct GrowingBand {
+pub struct GrowingBand<const D: usize = 2> {
     id: u64,
     sim_id: u64,
     poisson_ratio: f64,
@@ -62,7 +110,7 @@ pub struct GrowingBand {
 pub struct BandDofs {
     /// Band index → free dof.
     free: Vec<usize>,
-    /// Band index → global dof (2·node + component).
+    /// Band index → global dof (D·node + component).
     global: Vec<usize>,
     /// Free dof → band index, `u32::MAX` outside the band.
     position: Vec<u32>,
@@ -70,23 +118,29 @@ pub struct BandDofs {
     columns: Vec<Vec<f64>>,
 }
 
-impl GrowingBand {
+fn elasticity_of<'a, const D: usize, M: ElasticMesh>(
+    source: &BandSource<'a, D, M>,
+) -> Result<&'a Elasticity<M>> {
+    source
+        .elasticity
+        .ok_or_else(|| invalid("band", "rigid tissue has no compliance to condense"))
+}
+
+impl<const D: usize> GrowingBand<D> {
     /// An empty band for `sim`'s nominal ν, bounded to `max_bytes` of compliance.
-    pub fn new(sim: &Simulator, max_bytes: usize) -> Result<Self> {
-        let el = sim
-            .elasticity()
-            .ok_or_else(|| invalid("band", "rigid tissue has no compliance to condense"))?;
-        let nd = &sim.config().needle;
+    pub fn new<S: BandSimulator<D>>(sim: &S, max_bytes: usize) -> Result<Self> {
+        let source = sim.band_source();
+        let el = elasticity_of(&source)?;
         // A tip moves at most δ_max(1 + e_δ)/stretch: 1.06 δ_max measured on the default scene; a
         // step beyond this bound is taken with a full solve (exact either way).
-        let max_move = 1.5 * nd.insertion_max;
+        let max_move = 1.5 * source.insertion_max;
         Ok(Self {
             id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
-            sim_id: sim.id(),
-            poisson_ratio: sim.config().nominal.poisson_ratio,
+            sim_id: source.id,
+            poisson_ratio: source.poisson_ratio,
             // The kernel and two element sizes around the new tip (Band's reach), which lies within
             // max_move of the old one, and a further insertion for the cut's fixed-point iterates.
-            radius: nd.kernel_radius + 2.0 * sim.tissue().max_circumradius() + max_move + nd.insertion_max,
+            radius: source.kernel_radius + 2.0 * source.circumradius + max_move + source.insertion_max,
             max_move,
             max_bytes,
             dofs: RwLock::new(BandDofs {
@@ -106,6 +160,11 @@ impl GrowingBand {
 
     pub fn max_move(&self) -> f64 {
         self.max_move
+    }
+
+    /// Nodes within this distance of a tip join the band before a step from it, mm.
+    pub fn radius(&self) -> f64 {
+        self.radius
     }
 
     pub fn max_bytes(&self) -> usize {
@@ -131,8 +190,8 @@ impl GrowingBand {
         self.dofs.read().unwrap_or_else(|e| e.into_inner())
     }
 
-    pub fn check_simulator(&self, sim: &Simulator) -> Result<()> {
-        if self.sim_id != sim.id() {
+    pub fn check_simulator<S: BandSimulator<D>>(&self, sim: &S) -> Result<()> {
+        if self.sim_id != sim.band_source().id {
             return Err(invalid("band", "was set up for a different simulator"));
         }
         Ok(())
@@ -142,19 +201,17 @@ impl GrowingBand {
     /// columns (in parallel, each solve sequential and so the same whichever thread runs it), and
     /// returns the free dofs near `tip` (what a step from there reads and [`BandDofs::prepared`]
     /// fills in). None when taking them in would exceed the memory bound: the band is left as it was.
-    pub fn cover(&self, sim: &Simulator, tip: Vec2) -> Result<Option<Vec<usize>>> {
+    pub fn cover<S: BandSimulator<D>>(&self, sim: &S, tip: [f64; D]) -> Result<Option<Vec<usize>>> {
         self.check_simulator(sim)?;
-        let el = sim
-            .elasticity()
-            .ok_or_else(|| invalid("band", "rigid tissue has no compliance to condense"))?;
+        let source = sim.band_source();
+        let el = elasticity_of(&source)?;
         let free_index = el.free_index();
-        let near: Vec<(usize, usize)> = sim
-            .mesh()
+        let near: Vec<(usize, usize)> = source
             .nodes
             .iter()
             .enumerate()
             .filter(|(_, &q)| within(q, tip, self.radius))
-            .flat_map(|(i, _)| (2 * i..2 * i + 2).map(|g| (free_index[g], g)))
+            .flat_map(|(i, _)| (D * i..D * i + D).map(|g| (free_index[g], g)))
             .filter(|&(f, _)| f != usize::MAX)
             .collect();
         let new: Vec<(usize, usize)> = {
@@ -226,18 +283,91 @@ impl GrowingBand {
     /// ([`cover`](Self::cover)) and the parent prepared ([`BandDofs::prepared`]). None when the
     /// band cannot cover it (its memory bound): it is expanded with full steps instead. The same
     /// node prepared again gives the same parent (the band only grows), so a planner may keep it.
-    pub fn prepare(&self, sim: &Simulator, y: &State) -> Result<Option<Prepared>> {
-        let Some(near) = self.cover(sim, y.tip().pos)? else {
+    pub fn prepare<H: GrowingHost<D>>(
+        &self,
+        sim: &H,
+        y: &H::State,
+    ) -> Result<Option<Prepared<H::State, H::Kernel>>> {
+        let Some(near) = self.cover(sim, H::tip_position(y))? else {
             return Ok(None);
         };
         self.read().prepared(self, sim, y, &near).map(Some)
     }
 
-    /// [`Simulator::expand`] on this band (model §11): the band first takes in what a step from `y`
-    /// reads (sequentially, so that the children do not depend on the thread count), then the
-    /// children step on it and come out partial states, their pending increments added to what a
-    /// user reads. A node the band cannot cover (its memory bound) is expanded with full steps
-    /// from its rebuilt field.
+    /// The children of `y` under `controls` on this band (model §11): the band first takes in
+    /// what a step from `y` reads (sequentially, so that the children do not depend on the thread
+    /// count), then the children step on it and come out partial states, their increments
+    /// pending. A node the band cannot cover (its memory bound) is expanded with full steps from
+    /// its rebuilt field.
+    pub fn expand_states<H: GrowingHost<D>>(
+        &self,
+        sim: &H,
+        y: &H::State,
+        controls: &[H::Control],
+        s: &H::Params,
+    ) -> Result<Vec<(H::State, H::Info)>> {
+        self.check_simulator(sim)?;
+        match self.prepare(sim, y)? {
+            Some(prepared) => self.expand_prepared(sim, &prepared, controls, s),
+            None => sim.full_children(&*sim.exact(y)?, controls, s),
+        }
+    }
+
+    /// One step from the prepared parent for each of `controls` (each as the simulator's
+    /// `step_in` on this band); the children are partial states of this band. In sequence: a
+    /// child's step on the band is tens of microseconds in 2-D, and handing the children to a
+    /// second thread cost more than it saved (default scene, 20 plans at 2 threads: 4.6–5.4 s in
+    /// parallel, 3.3–4.4 s in sequence).
+    pub fn expand_prepared<H: GrowingHost<D>>(
+        &self,
+        sim: &H,
+        prepared: &Prepared<H::State, H::Kernel>,
+        controls: &[H::Control],
+        s: &H::Params,
+    ) -> Result<Vec<(H::State, H::Info)>> {
+        self.check_simulator(sim)?;
+        let dofs = self.read();
+        let source = sim.band_source();
+        controls
+            .iter()
+            .map(|&u| {
+                let solver =
+                    GrowingSolver::new(self, &dofs, prepared, H::tip_position(&prepared.parent), &source);
+                sim.step_on_band(prepared, u, s, solver)
+            })
+            .collect()
+    }
+}
+
+/// A planner node's preparation on `band` ([`GrowingBand::prepare`]); None without a band.
+pub fn prepare_node<const D: usize, H: GrowingHost<D>>(
+    sim: &H,
+    band: Option<&GrowingBand<D>>,
+    y: &H::State,
+) -> Result<Option<Prepared<H::State, H::Kernel>>> {
+    band.map_or(Ok(None), |band| band.prepare(sim, y))
+}
+
+/// A planner node's children under `controls`: on `band` from its preparation, or with full
+/// steps from its rebuilt field (without a band, or where the band could not cover the node).
+pub fn expand_node<const D: usize, H: GrowingHost<D>>(
+    sim: &H,
+    band: Option<&GrowingBand<D>>,
+    y: &H::State,
+    prepared: Option<&Prepared<H::State, H::Kernel>>,
+    controls: &[H::Control],
+    s: &H::Params,
+) -> Result<Vec<H::State>> {
+    let children = match (prepared, band) {
+        (Some(prepared), Some(band)) => band.expand_prepared(sim, prepared, controls, s)?,
+        _ => sim.full_children(&*sim.exact(y)?, controls, s)?,
+    };
+    Ok(children.into_iter().map(|(y, _)| y).collect())
+}
+
+impl GrowingBand<2> {
+    /// [`Simulator::expand`] on this band ([`expand_states`](Self::expand_states)), the children
+    /// with what a user reads of them: their pending increments added.
     pub fn expand(
         &self,
         sim: &Simulator,
@@ -248,57 +378,148 @@ impl GrowingBand {
         let mut children = self.expand_states(sim, y, controls, s)?;
         // What a user reads of a child (its world pose) needs its pending increment.
         let dofs = self.read();
-        children.iter_mut().for_each(|(child, _)| dofs.settle(child));
+        children
+            .iter_mut()
+            .for_each(|(child, _)| dofs.settle::<2, Simulator>(child));
         sim.snapshots(children)
     }
+}
 
-    /// The children of [`expand`](Self::expand), without what a user reads of them.
-    pub fn expand_states(
+impl GrowingHost<2> for Simulator {
+    type State = State;
+    type Info = StepInfo;
+    type Control = [f64; 2];
+    type Params = Parameters;
+    type Kernel = Kernel;
+
+    fn tip_position(y: &State) -> [f64; 2] {
+        y.tip().pos
+    }
+
+    fn partial(y: &State) -> Option<&Arc<Partial>> {
+        y.partial.as_ref()
+    }
+
+    fn displacements(y: &State) -> &Arc<Vec<f64>> {
+        &y.displacements
+    }
+
+    fn set_field(y: &mut State, u: Arc<Vec<f64>>, partial: Option<Arc<Partial>>) {
+        y.displacements = u;
+        y.partial = partial;
+    }
+
+    fn shaft_nodes(&self, y: &State) -> Vec<usize> {
+        let mesh = self.mesh();
+        y.shaft
+            .iter()
+            .filter(|p| p.inside())
+            .flat_map(|p| mesh.triangles[p.element as usize])
+            .collect()
+    }
+
+    fn tip_kernel(&self, y: &State) -> Kernel {
+        Kernel::around(self.tissue(), y.tip())
+    }
+
+    fn exact<'a>(&self, y: &'a State) -> Result<Cow<'a, State>> {
+        self.exact_state(y)
+    }
+
+    fn full_children(
         &self,
-        sim: &Simulator,
         y: &State,
         controls: &[[f64; 2]],
         s: &Parameters,
     ) -> Result<Vec<(State, StepInfo)>> {
-        self.check_simulator(sim)?;
-        match self.prepare(sim, y)? {
-            Some(prepared) => self.expand_prepared(sim, &prepared, controls, s),
-            None => sim.expand_states(&*sim.exact_state(y)?, controls, s),
-        }
+        self.expand_states(y, controls, s)
     }
 
-    /// One step from the prepared parent for each of `controls` (each as [`Simulator::step_in`] on
-    /// this band); the children are partial states of this band. In sequence: a child's step on the
-    /// band is tens of microseconds, and handing the children to a second thread cost more than it
-    /// saved (default scene, 20 plans at 2 threads: 4.6–5.4 s in parallel, 3.3–4.4 s in sequence).
-    pub fn expand_prepared(
+    fn step_on_band(
         &self,
-        sim: &Simulator,
-        prepared: &Prepared,
-        controls: &[[f64; 2]],
+        prepared: &Prepared<State, Kernel>,
+        u: [f64; 2],
         s: &Parameters,
-    ) -> Result<Vec<(State, StepInfo)>> {
-        self.check_simulator(sim)?;
-        let dofs = self.read();
-        controls
+        solver: GrowingSolver<'_, 2, crate::mesh::Mesh>,
+    ) -> Result<(State, StepInfo)> {
+        let tip = *prepared.parent.tip();
+        let mut tissue = Trajectory::starting_at(solver, tip, prepared.tip_kernel.clone());
+        let (mut child, info) = self.step_in(&prepared.parent, u, s, &mut tissue)?;
+        child.partial = tissue.solver().partial().map(Arc::new);
+        Ok((child, info))
+    }
+}
+
+impl GrowingHost<3> for Simulator3 {
+    type State = State3;
+    type Info = StepInfo3;
+    type Control = [f64; 3];
+    type Params = Parameters3;
+    type Kernel = Kernel3;
+
+    fn tip_position(y: &State3) -> [f64; 3] {
+        y.tip().pos
+    }
+
+    fn partial(y: &State3) -> Option<&Arc<Partial>> {
+        y.partial.as_ref()
+    }
+
+    fn displacements(y: &State3) -> &Arc<Vec<f64>> {
+        &y.displacements
+    }
+
+    fn set_field(y: &mut State3, u: Arc<Vec<f64>>, partial: Option<Arc<Partial>>) {
+        y.displacements = u;
+        y.partial = partial;
+    }
+
+    fn shaft_nodes(&self, y: &State3) -> Vec<usize> {
+        let mesh = self.tissue().mesh();
+        y.shaft
             .iter()
-            .map(|&u| {
-                let solver = GrowingSolver::new(self, &dofs, prepared, sim);
-                let tip = *prepared.parent.tip();
-                let mut tissue = Trajectory::starting_at(solver, tip, prepared.tip_kernel.clone());
-                let (mut child, info) = sim.step_in(&prepared.parent, u, s, &mut tissue)?;
-                child.partial = tissue.solver().partial().map(Arc::new);
-                Ok((child, info))
-            })
+            .filter(|p| p.inside())
+            .flat_map(|p| mesh.tetrahedra[p.element as usize])
             .collect()
+    }
+
+    fn tip_kernel(&self, y: &State3) -> Kernel3 {
+        Kernel3::around(self.tissue(), y.tip())
+    }
+
+    fn exact<'a>(&self, y: &'a State3) -> Result<Cow<'a, State3>> {
+        self.exact_state(y)
+    }
+
+    fn full_children(
+        &self,
+        y: &State3,
+        controls: &[[f64; 3]],
+        s: &Parameters3,
+    ) -> Result<Vec<(State3, StepInfo3)>> {
+        self.expand_states(y, controls, s)
+    }
+
+    fn step_on_band(
+        &self,
+        prepared: &Prepared<State3, Kernel3>,
+        u: [f64; 3],
+        s: &Parameters3,
+        solver: GrowingSolver<'_, 3, crate::tet::TetMesh>,
+    ) -> Result<(State3, StepInfo3)> {
+        let tip = *prepared.parent.tip();
+        let mut tissue = Trajectory3::starting_at(solver, tip, prepared.tip_kernel.clone());
+        let (mut child, info) = self.step_in(&prepared.parent, u, s, &mut tissue)?;
+        child.partial = tissue.solver().partial().map(Arc::new);
+        Ok((child, info))
     }
 }
 
 /// A parent made ready for an expansion on the band ([`BandDofs::prepared`]).
 #[derive(Debug)]
-pub struct Prepared {
+pub struct Prepared<Y, K> {
     /// The parent with its field exact wherever the step reads (not itself partial).
-    pub parent: State,
+    pub parent: Y,
     pub base: Arc<Vec<f64>>,
     /// Its cumulative load since `base` as (free dof, value), sorted by dof, shared by its children.
     pub load: Arc<Vec<(u32, f64)>>,
@@ -306,7 +527,7 @@ pub struct Prepared {
     /// elements holding its shaft's points (all that a step from a child may read).
     pub exact: Arc<Vec<u32>>,
     /// The kernel around the parent's tip, which every child's step reads (computed once).
-    pub(crate) tip_kernel: Kernel,
+    pub(crate) tip_kernel: K,
 }
 
 /// A child's cumulative load since its base: its parent's (shared) and its own step's increment,
@@ -394,14 +615,12 @@ impl BandDofs {
 
     /// Band indices of the dofs of the elements that hold `y`'s shaft points (what the shaft's
     /// world length reads); every one was near a tip expanded before, so in the band.
-    fn shaft_positions(&self, sim: &Simulator, y: &State) -> Vec<u32> {
-        let free_index = sim.elasticity().map_or(&[][..], |el| el.free_index());
-        let mesh = sim.mesh();
-        y.shaft
-            .iter()
-            .filter(|p| p.inside())
-            .flat_map(|p| mesh.triangles[p.element as usize])
-            .flat_map(|n| [2 * n, 2 * n + 1])
+    fn shaft_positions<const D: usize, H: GrowingHost<D>>(&self, sim: &H, y: &H::State) -> Vec<u32> {
+        let source = sim.band_source();
+        let free_index = source.elasticity.map_or(&[][..], |el| el.free_index());
+        sim.shaft_nodes(y)
+            .into_iter()
+            .flat_map(|n| D * n..D * n + D)
             .map(|g| free_index[g])
             .filter(|&f| f != usize::MAX && self.contains(f))
             .map(|f| self.position[f])
@@ -414,23 +633,23 @@ impl BandDofs {
     /// pending increment is added where its children read it, and its dofs that are read but not
     /// yet exact are filled in from its load, U_d = base_d + Σ_j C_{d,j} F_j, each row summed in
     /// one order.
-    pub fn prepared(
+    pub fn prepared<const D: usize, H: GrowingHost<D>>(
         &self,
-        band: &GrowingBand,
-        sim: &Simulator,
-        y: &State,
+        band: &GrowingBand<D>,
+        sim: &H,
+        y: &H::State,
         near: &[usize],
-    ) -> Result<Prepared> {
+    ) -> Result<Prepared<H::State, H::Kernel>> {
         let mut exact: Vec<u32> = near.iter().map(|&f| self.position[f]).collect();
         exact.extend(self.shaft_positions(sim, y));
         exact.sort_unstable();
         exact.dedup();
         let exact = Arc::new(exact);
-        let tip_kernel = Kernel::around(sim.tissue(), y.tip());
-        let Some(p) = &y.partial else {
+        let tip_kernel = sim.tip_kernel(y);
+        let Some(p) = H::partial(y) else {
             return Ok(Prepared {
                 parent: y.clone(),
-                base: y.displacements.clone(),
+                base: H::displacements(y).clone(),
                 load: Arc::new(Vec::new()),
                 exact,
                 tip_kernel,
@@ -459,7 +678,7 @@ impl BandDofs {
             self.column_sums(&p.pending, &settle),
             self.column_sums(&at, &fill),
         );
-        let mut u = y.displacements.as_ref().clone();
+        let mut u = H::displacements(y).as_ref().clone();
         for (&b, d) in settle.iter().zip(du) {
             u[self.global[b as usize]] += d;
         }
@@ -467,13 +686,13 @@ impl BandDofs {
             let g = self.global[b as usize];
             u[g] = p.base[g] + f;
         }
+        let (base, load) = (p.base.clone(), Arc::new(p.load.clone()));
         let mut parent = y.clone();
-        parent.displacements = Arc::new(u);
-        parent.partial = None;
+        H::set_field(&mut parent, Arc::new(u), None);
         Ok(Prepared {
             parent,
-            base: p.base.clone(),
-            load: Arc::new(p.load.clone()),
+            base,
+            load,
             exact,
             tip_kernel,
         })
@@ -525,23 +744,22 @@ impl BandDofs {
     }
 
     /// A partial state of this band brought up to date: its pending increment added to its field.
-    pub fn settle(&self, y: &mut State) {
-        let Some(p) = &y.partial else { return };
+    pub fn settle<const D: usize, H: GrowingHost<D>>(&self, y: &mut H::State) {
+        let Some(p) = H::partial(y) else { return };
         if p.pending.is_empty() {
             return;
         }
-        let mut u = y.displacements.as_ref().clone();
+        let mut u = H::displacements(y).as_ref().clone();
         self.add_increment(&mut u, &p.pending, &p.exact);
-        y.displacements = Arc::new(u);
         let mut settled = p.as_ref().clone();
         settled.pending.clear();
-        y.partial = Some(Arc::new(settled));
+        H::set_field(y, Arc::new(u), Some(Arc::new(settled)));
     }
 
     /// The partial record of a child made on this band from `base` with cumulative `load`.
-    fn partial(
+    fn partial<const D: usize>(
         &self,
-        band: &GrowingBand,
+        band: &GrowingBand<D>,
         base: &Arc<Vec<f64>>,
         load: &ChildLoad,
         exact: &Arc<Vec<u32>>,
@@ -563,35 +781,41 @@ impl BandDofs {
 /// child is expanded; most never are); a tip that moves too far, another ν or a load off the band
 /// rebuilds the full field and solves in full.
 #[derive(Debug)]
-pub struct GrowingSolver<'a>(OnBandOrFull<'a, ChildStep<'a>>);
+pub struct GrowingSolver<'a, const D: usize, M: ElasticMesh>(OnBandOrFull<'a, ChildStep<'a, D>, M>);
 
 /// A child's step on the band from a tip at `tip`: `load` its cumulative load since `base`,
 /// `pending` the step's increment (band index, value) on `exact`.
 #[derive(Debug)]
-struct ChildStep<'a> {
-    band: &'a GrowingBand,
+struct ChildStep<'a, const D: usize> {
+    band: &'a GrowingBand<D>,
     dofs: &'a BandDofs,
     base: Arc<Vec<f64>>,
     load: ChildLoad,
-    tip: Vec2,
+    tip: [f64; D],
     exact: Arc<Vec<u32>>,
     pending: Vec<(u32, f64)>,
 }
 
-impl<'a> GrowingSolver<'a> {
-    /// A child's step from `prepared` ([`BandDofs::prepared`]) on `band`, whose dofs `dofs` are
-    /// held for the step.
-    pub fn new(band: &'a GrowingBand, dofs: &'a BandDofs, prepared: &Prepared, sim: &'a Simulator) -> Self {
+impl<'a, const D: usize, M: ElasticMesh> GrowingSolver<'a, D, M> {
+    /// A child's step from `prepared` ([`BandDofs::prepared`]), whose parent's tip is at `tip`, on
+    /// `band`, whose dofs `dofs` are held for the step.
+    pub fn new<Y, K>(
+        band: &'a GrowingBand<D>,
+        dofs: &'a BandDofs,
+        prepared: &Prepared<Y, K>,
+        tip: [f64; D],
+        source: &BandSource<'a, D, M>,
+    ) -> Self {
         let child = ChildStep {
             band,
             dofs,
             base: prepared.base.clone(),
             load: ChildLoad::new(prepared.load.clone()),
-            tip: prepared.parent.tip().pos,
+            tip,
             exact: prepared.exact.clone(),
             pending: Vec::new(),
         };
-        Self(OnBandOrFull::new(FullSolver::new(sim.tissue()), Some(child)))
+        Self(OnBandOrFull::new(FullSolver::of(source.elasticity), Some(child)))
     }
 
     /// The partial record of the state the step made; `None` when it solved in full.
@@ -608,10 +832,13 @@ impl<'a> GrowingSolver<'a> {
     }
 }
 
-impl TissueSolver for GrowingSolver<'_> {
-    fn field_for(&mut self, tip: Vec2, nu: f64) -> Result<Option<Vec<f64>>> {
+impl<const D: usize, M: ElasticMesh> TissueSolver<D> for GrowingSolver<'_, D, M> {
+    fn field_for(&mut self, tip: [f64; D], nu: f64) -> Result<Option<Vec<f64>>> {
         match &self.0.on_band {
-            Some(c) if !(norm(sub(tip, c.tip)) <= c.band.max_move() && nu == c.band.poisson_ratio()) => {
+            Some(c)
+                if !(length::<D>(std::array::from_fn(|k| tip[k] - c.tip[k])) <= c.band.max_move()
+                    && nu == c.band.poisson_ratio()) =>
+            {
                 self.fall_back().map(Some)
             }
             _ => Ok(None),

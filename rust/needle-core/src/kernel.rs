@@ -64,7 +64,7 @@ static KERNEL_RULE: std::sync::LazyLock<Vec<([f64; 3], f64)>> = std::sync::LazyL
 /// The kernel around one material point: what its triangles contribute. Computed once per point
 /// and step, and read for both F̄ and the cutting load.
 #[derive(Debug, Clone, Default)]
-pub(crate) struct Kernel {
+pub struct Kernel {
     pub(crate) entries: Vec<KernelEntry>,
 }
 

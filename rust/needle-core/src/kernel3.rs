@@ -56,7 +56,7 @@ static KERNEL_RULE_3: std::sync::LazyLock<Vec<([f64; 4], f64)>> = std::sync::Laz
 
 /// The kernel around one material point.
 #[derive(Debug, Clone, Default)]
-pub(crate) struct Kernel3 {
+pub struct Kernel3 {
     pub(crate) entries: Vec<KernelEntry3>,
 }
 

@@ -17,7 +17,8 @@
 
 use crate::collision::{Polygon, Target};
 use crate::error::{invalid, Result};
-use crate::growing::{GrowingBand, Prepared};
+use crate::growing::{expand_node, prepare_node, GrowingBand, Prepared};
+use crate::kernel::Kernel;
 use crate::mesh::{bounding_box, Vec2};
 use crate::params::Parameters;
 use crate::sim::Simulator;
@@ -182,7 +183,7 @@ pub struct PlanarSpace {
 impl PlanarSpace {
     pub fn new(sim: Arc<Simulator>, band: Option<Arc<GrowingBand>>) -> Result<Self> {
         if let Some(b) = &band {
-            b.check_simulator(&sim)?;
+            b.check_simulator(&*sim)?;
         }
         let tissue = sim.config().tissue.clone();
         let target_box = match &sim.config().target {
@@ -204,7 +205,7 @@ impl SearchSpace for PlanarSpace {
     type State = State;
     type Control = [f64; 2];
     type Point = Vec2;
-    type Prepared = Prepared;
+    type Prepared = Prepared<State, Kernel>;
 
     fn root(&self) -> State {
         self.sim.initial_state()
@@ -287,25 +288,24 @@ impl SearchSpace for PlanarSpace {
         self.band.is_some()
     }
 
-    fn prepare(&self, y: &State) -> Result<Option<Prepared>> {
-        match &self.band {
-            Some(band) => band.prepare(&self.sim, y),
-            None => Ok(None),
-        }
+    fn prepare(&self, y: &State) -> Result<Option<Prepared<State, Kernel>>> {
+        prepare_node(&*self.sim, self.band.as_deref(), y)
     }
 
-    fn expand(&self, y: &State, prepared: Option<&Prepared>, controls: &[[f64; 2]]) -> Result<Vec<State>> {
-        let children = match (prepared, &self.band) {
-            (Some(prepared), Some(band)) => {
-                band.expand_prepared(&self.sim, prepared, controls, &self.nominal)?
-            }
-            // Full steps: without a band, or from the rebuilt field where the band cannot cover.
-            _ => {
-                let y = self.sim.exact_state(y)?;
-                self.sim.expand_states(&y, controls, &self.nominal)?
-            }
-        };
-        Ok(children.into_iter().map(|(y, _)| y).collect())
+    fn expand(
+        &self,
+        y: &State,
+        prepared: Option<&Prepared<State, Kernel>>,
+        controls: &[[f64; 2]],
+    ) -> Result<Vec<State>> {
+        expand_node(
+            &*self.sim,
+            self.band.as_deref(),
+            y,
+            prepared,
+            controls,
+            &self.nominal,
+        )
     }
 
     fn blocked(&self, y: &State) -> bool {

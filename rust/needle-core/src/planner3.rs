@@ -4,9 +4,12 @@
 //! A tip at P with tangent τ reaches a sample q along a circular arc iff q lies in front of it and
 //! the arc's curvature 2 sin α / |q − P| (α the angle between τ and q − P) is within the limit: the
 //! curvature-bounded reachable cone. The arc lies in the plane of τ and q − P, so the steering
-//! control points the curvature vector along the component of q − P normal to τ.
+//! control points the curvature vector along the component of q − P normal to τ. In deforming
+//! tissue the nodes expand on a growing band (`growing`, the same as in 2-D) when one is given.
 
 use crate::error::Result;
+use crate::growing::{expand_node, prepare_node, GrowingBand, Prepared};
+use crate::kernel3::Kernel3;
 use crate::needle3::{v3, Frame};
 use crate::params::Parameters3;
 use crate::planner::{FoundPlan, Reach, Search, SearchSettings, SearchSpace};
@@ -57,10 +60,11 @@ pub fn steering3(frame: &Frame, offset: Vec3, distance: f64, curvature: f64, max
     [arc, c * local.x, c * local.y]
 }
 
-/// The 3-D simulator as a search space, expanding with full steps.
+/// The 3-D simulator as a search space, expanding on its growing band when it has one.
 #[derive(Debug)]
 pub struct VolumeSpace {
     sim: Arc<Simulator3>,
+    band: Option<Arc<GrowingBand<3>>>,
     nominal: Parameters3,
     bbox: [Vec3; 2],
     /// The target surface's box, sampled from by rejection (unused for a sphere).
@@ -87,17 +91,21 @@ fn uniform_in(rng: &mut ChaCha8Rng, [lo, hi]: [Vec3; 2]) -> Vec3 {
 }
 
 impl VolumeSpace {
-    pub fn new(sim: Arc<Simulator3>) -> Self {
+    pub fn new(sim: Arc<Simulator3>, band: Option<Arc<GrowingBand<3>>>) -> Result<Self> {
+        if let Some(b) = &band {
+            b.check_simulator(&*sim)?;
+        }
         let target_box = match &sim.config().target {
             Target3::Sphere { .. } => [[0.0; 3]; 2],
             Target3::Surface(s) => box_of(&s.vertices()),
         };
-        Self {
+        Ok(Self {
             nominal: sim.config().nominal,
             bbox: box_of(&sim.tissue().mesh().nodes),
             target_box,
             sim,
-        }
+            band,
+        })
     }
 
     pub fn simulator(&self) -> &Arc<Simulator3> {
@@ -109,7 +117,7 @@ impl SearchSpace for VolumeSpace {
     type State = State3;
     type Control = [f64; 3];
     type Point = Vec3;
-    type Prepared = ();
+    type Prepared = Prepared<State3, Kernel3>;
 
     fn root(&self) -> State3 {
         self.sim.initial_state()
@@ -204,20 +212,27 @@ impl SearchSpace for VolumeSpace {
     }
 
     fn prepares(&self) -> bool {
-        false
+        self.band.is_some()
     }
 
-    fn prepare(&self, _: &State3) -> Result<Option<()>> {
-        Ok(None)
+    fn prepare(&self, y: &State3) -> Result<Option<Prepared<State3, Kernel3>>> {
+        prepare_node(&*self.sim, self.band.as_deref(), y)
     }
 
-    fn expand(&self, y: &State3, _: Option<&()>, controls: &[[f64; 3]]) -> Result<Vec<State3>> {
-        Ok(self
-            .sim
-            .expand_states(y, controls, &self.nominal)?
-            .into_iter()
-            .map(|(y, _)| y)
-            .collect())
+    fn expand(
+        &self,
+        y: &State3,
+        prepared: Option<&Prepared<State3, Kernel3>>,
+        controls: &[[f64; 3]],
+    ) -> Result<Vec<State3>> {
+        expand_node(
+            &*self.sim,
+            self.band.as_deref(),
+            y,
+            prepared,
+            controls,
+            &self.nominal,
+        )
     }
 
     fn blocked(&self, y: &State3) -> bool {
@@ -236,9 +251,16 @@ pub type TreeSearch3 = Search<VolumeSpace>;
 pub type FoundPlan3 = FoundPlan<[f64; 3], Vec3>;
 
 impl TreeSearch3 {
-    /// A search from `sim`'s initial state with full steps, seeded by `seed`.
-    pub fn new(sim: Arc<Simulator3>, settings: SearchSettings, seed: u64) -> Result<Self> {
-        Search::in_space(VolumeSpace::new(sim), settings, seed)
+    /// A search from `sim`'s initial state, expanding on `band` (a growing condensed band of `sim`)
+    /// or with full steps, seeded by `seed`.
+    pub fn new(
+        sim: Arc<Simulator3>,
+        band: Option<Arc<GrowingBand<3>>>,
+        settings: SearchSettings,
+        seed: u64,
+    ) -> Result<Self> {
+        settings.validate()?;
+        Search::in_space(VolumeSpace::new(sim, band)?, settings, seed)
     }
 }
 
@@ -249,6 +271,7 @@ mod tests {
     use crate::sim3::tests::simulator_with;
     use crate::surface::tests::cuboid;
     use crate::surface::Surface;
+    use crate::tet::distance as dist3;
     use nalgebra::Matrix3;
     use std::time::{Duration, Instant};
 
@@ -275,7 +298,7 @@ mod tests {
     }
 
     fn plan(sim: &Arc<Simulator3>, seed: u64) -> FoundPlan3 {
-        let mut search = TreeSearch3::new(sim.clone(), settings(), seed).unwrap();
+        let mut search = TreeSearch3::new(sim.clone(), None, settings(), seed).unwrap();
         let far = Instant::now() + Duration::from_secs(600);
         search
             .run(3_000, far)
@@ -324,6 +347,96 @@ mod tests {
         let b = two.install(|| plan(&sim, 11));
         assert_eq!(a, b);
         assert_ne!(a, two.install(|| plan(&sim, 12)), "another seed, another plan");
+    }
+
+    /// A search's plan, tree size and steps, on `band` or with full steps.
+    fn search_on(
+        sim: &Arc<Simulator3>,
+        band: Option<Arc<GrowingBand<3>>>,
+        seed: u64,
+    ) -> (FoundPlan3, u64, u64) {
+        let mut search = TreeSearch3::new(sim.clone(), band, settings(), seed).unwrap();
+        let far = Instant::now() + Duration::from_secs(600);
+        let found = search
+            .run(3_000, far)
+            .unwrap()
+            .expect("a plan within 3,000 iterations");
+        (found, search.tree_size(), search.steps())
+    }
+
+    #[test]
+    fn on_a_growing_band_the_search_finds_the_full_steps_plan_at_any_thread_count() {
+        let sim = blocked(false, 5.0);
+        let (full, size, steps) = search_on(&sim, None, 3);
+        let unbounded = Arc::new(GrowingBand::new(&*sim, 1 << 30).unwrap());
+        let _ = search_on(&sim, Some(unbounded.clone()), 3);
+        // Unbounded, and bounded to what the root's expansion takes in, so that the band stops
+        // growing after it (the nodes it does not cover take full steps).
+        let first = GrowingBand::new(&*sim, 1 << 30).unwrap();
+        first.prepare(&*sim, &sim.initial_state()).unwrap();
+        let half = 8 * first.len().pow(2);
+        for max_bytes in [1 << 30, half] {
+            let band = Arc::new(GrowingBand::new(&*sim, max_bytes).unwrap());
+            let (on_band, size_b, steps_b) = search_on(&sim, Some(band.clone()), 3);
+            assert_eq!(
+                (size_b, steps_b),
+                (size, steps),
+                "bound {max_bytes}: another tree"
+            );
+            assert!(
+                !band.is_empty() && band.nbytes() <= max_bytes,
+                "bound {max_bytes}: {} B",
+                band.nbytes()
+            );
+            if max_bytes == half {
+                assert!(
+                    band.len() < unbounded.len(),
+                    "{} dofs: the bound did not stop it",
+                    band.len()
+                );
+            }
+            assert_eq!(on_band.controls.len(), full.controls.len());
+            for (a, b) in on_band.controls.iter().zip(&full.controls) {
+                assert!((0..3).all(|k| (a[k] - b[k]).abs() <= 1e-9), "{a:?} against {b:?}");
+            }
+            for (a, b) in on_band.path.iter().zip(&full.path) {
+                assert!(dist3(*a, *b) <= 1e-9, "{a:?} against {b:?}");
+            }
+        }
+        let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+        let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+        let at = |pool: &rayon::ThreadPool| {
+            pool.install(|| search_on(&sim, Some(Arc::new(GrowingBand::new(&*sim, 1 << 30).unwrap())), 5).0)
+        };
+        assert_eq!(at(&one), at(&two));
+    }
+
+    #[test]
+    fn a_partial_state_is_refused_where_its_whole_field_is_read_and_rebuilds_exactly() {
+        let sim = blocked(false, 5.0);
+        let band = GrowingBand::new(&*sim, 1 << 30).unwrap();
+        let s = sim.config().nominal;
+        let controls = [[4.0, 0.3, -0.2], [5.0, -0.4, 0.1]];
+        let (mut y_full, mut y_band) = (sim.initial_state(), sim.initial_state());
+        for _ in 0..4 {
+            let full = sim.expand_states(&y_full, &controls, &s).unwrap();
+            let on_band = band.expand_states(&*sim, &y_band, &controls, &s).unwrap();
+            for ((a, _), (b, _)) in full.iter().zip(&on_band) {
+                assert!(b.partial.is_some());
+                assert!(dist3(a.tip().pos, b.tip().pos) <= 1e-9);
+                let rebuilt = sim.exact_state(b).unwrap();
+                let worst = a
+                    .displacements
+                    .iter()
+                    .zip(rebuilt.displacements.iter())
+                    .map(|(p, q)| (p - q).abs())
+                    .fold(0.0, f64::max);
+                assert!(worst <= 1e-12, "field {worst} mm apart");
+            }
+            (y_full, y_band) = (full[0].0.clone(), on_band[0].0.clone());
+        }
+        let err = sim.step(&y_band, [3.0, 0.0, 0.0], &s).unwrap_err().to_string();
+        assert!(err.contains("partial"), "{err}");
     }
 
     #[test]

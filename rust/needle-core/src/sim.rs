@@ -248,12 +248,9 @@ impl Simulator {
         let el = self
             .elasticity()
             .ok_or_else(|| invalid("state", "a partial state of rigid tissue"))?;
-        let mut load = vec![0.0; el.n_free()];
-        for &(j, v) in &p.load {
-            load[j as usize] = v;
-        }
         let mut full = y.clone();
-        full.displacements = Arc::new(el.add_solution(p.poisson_ratio, load, &p.base)?);
+        full.displacements =
+            Arc::new(el.add_solution(p.poisson_ratio, p.dense_load(el.n_free()), &p.base)?);
         full.partial = None;
         Ok(std::borrow::Cow::Owned(full))
     }

@@ -138,6 +138,14 @@ impl<S> Trajectory3<S> {
         }
     }
 
+    /// A trajectory whose first step starts from tip `tip` with its kernel already computed.
+    pub(crate) fn starting_at(solver: S, tip: MaterialPoint3, kernel: Kernel3) -> Self {
+        Self {
+            solver,
+            last_kernel: Some((tip, kernel)),
+        }
+    }
+
     pub fn solver(&self) -> &S {
         &self.solver
     }
@@ -261,11 +269,44 @@ impl Simulator3 {
             collision: None,
             exited: false,
             reached: self.config.target.contains(entry.pos),
+            partial: None,
         }
     }
 
-    /// Rejects a state made by another simulator, or one whose indices do not fit this one.
+    /// Rejects a state made by another simulator, or one whose indices do not fit this one, and
+    /// a planner's partial state (whose field must be rebuilt first, [`exact_state`](Self::exact_state)).
     pub fn check_state(&self, y: &State3) -> Result<()> {
+        self.check_fits(y)?;
+        if y.partial.is_some() {
+            return Err(invalid(
+                "state",
+                "is a planner's partial state: rebuild its field first (Simulator3::exact_state)",
+            ));
+        }
+        Ok(())
+    }
+
+    /// `y` with its field exact everywhere: a planner's partial state rebuilt with one solve,
+    /// U = base + K̂(ν)⁻¹ load (model §11); any other state as it is.
+    pub fn exact_state<'a>(&self, y: &'a State3) -> Result<std::borrow::Cow<'a, State3>> {
+        self.check_fits(y)?;
+        let Some(p) = &y.partial else {
+            return Ok(std::borrow::Cow::Borrowed(y));
+        };
+        let el = self
+            .tissue
+            .elasticity()
+            .ok_or_else(|| invalid("state", "a partial state of rigid tissue"))?;
+        let mut full = y.clone();
+        full.displacements =
+            Arc::new(el.add_solution(p.poisson_ratio, p.dense_load(el.n_free()), &p.base)?);
+        full.partial = None;
+        Ok(std::borrow::Cow::Owned(full))
+    }
+
+    /// Rejects a state made by another simulator, or one whose indices do not fit this one; a
+    /// partial state passes (what only reads the shaft, the flags or the reduced state may take it).
+    pub fn check_fits(&self, y: &State3) -> Result<()> {
         if y.sim_id != self.id {
             return Err(invalid(
                 "state",
@@ -528,6 +569,7 @@ impl Simulator3 {
             collision: y.collision,
             exited: y.exited || !new_tip.inside(),
             reached: y.reached || self.config.target.contains(p_new),
+            partial: None,
         };
         next.shaft.extend_from_slice(&y.shaft);
         next.shaft.push(new_tip);

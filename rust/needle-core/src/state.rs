@@ -84,6 +84,17 @@ pub struct Partial {
     pub load: Vec<(u32, f64)>,
 }
 
+impl Partial {
+    /// The cumulative load over all `n_free` free dofs (the full field is base + K̂⁻¹ of it).
+    pub fn dense_load(&self, n_free: usize) -> Vec<f64> {
+        let mut load = vec![0.0; n_free];
+        for &(j, v) in &self.load {
+            load[j as usize] = v;
+        }
+        load
+    }
+}
+
 impl State {
     pub fn tip(&self) -> &MaterialPoint {
         self.shaft.last().expect("a state always has its entry point")

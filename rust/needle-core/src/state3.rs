@@ -3,7 +3,7 @@
 
 use crate::error::{invalid, Result};
 use crate::needle3::{is_rotation, Frame};
-use crate::state::{seal, unseal, Outcome};
+use crate::state::{seal, unseal, Outcome, Partial};
 use crate::tet::Vec3;
 use crate::tissue3::MaterialPoint3;
 use std::sync::Arc;
@@ -29,6 +29,9 @@ pub struct State3 {
     pub collision: Option<(usize, usize)>,
     pub exited: bool,
     pub reached: bool,
+    /// Set on a planner's state whose field is exact only on a growing band (model §11), as in
+    /// 2-D: the core steps it only on that band and rebuilds the full field for anything else.
+    pub partial: Option<Arc<Partial>>,
 }
 
 impl State3 {
@@ -99,6 +102,10 @@ const WORDS_PER_POINT: u64 = 12;
 impl Snapshot3 {
     /// Little-endian encoding with a magic, a version and an FNV-1a checksum over everything.
     pub fn encode(&self) -> Vec<u8> {
+        debug_assert!(
+            self.state.partial.is_none(),
+            "a partial state's field is not all there to encode"
+        );
         let y = &self.state;
         let flags = y.collided as u64
             | (y.exited as u64) << 1
@@ -191,6 +198,7 @@ impl Snapshot3 {
             exited: flags & 2 != 0,
             reached: flags & 4 != 0,
             collision: (flags & 8 != 0).then_some((w[5] as usize, w[6] as usize)),
+            partial: None,
         };
         let n_nodes = usize::try_from(n_nodes).map_err(|_| bad("node count out of range"))?;
         if !(n_u == 0 || Some(n_u) == n_nodes.checked_mul(3)) {

@@ -1,5 +1,6 @@
 //! `_core.Band` / `_core.Band3`: the condensed tissue along a plan (model §11, §14), set up once
-//! and shared by the runs and chunks that use it; `_core.PlannerBand`: the planner's growing band.
+//! and shared by the runs and chunks that use it; `_core.PlannerBand` / `_core.PlannerBand3`: the
+//! planner's growing band.
 
 use pyo3::prelude::*;
 use std::sync::Arc;
@@ -50,26 +51,39 @@ macro_rules! band_class {
 band_class!(Band, 2);
 band_class!(Band3, 3);
 
-#[pyclass(module = "needle_py._core", frozen)]
-pub(crate) struct PlannerBand {
-    pub(crate) inner: Arc<needle_core::growing::GrowingBand>,
+/// A growing band's Python class: `PlannerBand` in the plane, `PlannerBand3` in space.
+macro_rules! planner_band_class {
+    ($name:ident, $dim:literal) => {
+        #[pyclass(module = "needle_py._core", frozen)]
+        pub(crate) struct $name {
+            pub(crate) inner: Arc<needle_core::growing::GrowingBand<$dim>>,
+        }
+
+        #[pymethods]
+        impl $name {
+            /// |S| now, the band's free dofs.
+            #[getter]
+            fn dofs(&self) -> usize {
+                self.inner.len()
+            }
+            /// Bytes of its compliance now.
+            #[getter]
+            fn nbytes(&self) -> usize {
+                self.inner.nbytes()
+            }
+            /// The bound on `nbytes`: beyond it the band stops growing and uncovered nodes take full steps.
+            #[getter]
+            fn max_bytes(&self) -> usize {
+                self.inner.max_bytes()
+            }
+            /// Nodes within this distance of a tip join the band before a step from it, mm.
+            #[getter]
+            fn radius(&self) -> f64 {
+                self.inner.radius()
+            }
+        }
+    };
 }
 
-#[pymethods]
-impl PlannerBand {
-    /// |S| now, the band's free dofs.
-    #[getter]
-    fn dofs(&self) -> usize {
-        self.inner.len()
-    }
-    /// Bytes of its compliance now.
-    #[getter]
-    fn nbytes(&self) -> usize {
-        self.inner.nbytes()
-    }
-    /// The bound on `nbytes`: beyond it the band stops growing and uncovered nodes take full steps.
-    #[getter]
-    fn max_bytes(&self) -> usize {
-        self.inner.max_bytes()
-    }
-}
+planner_band_class!(PlannerBand, 2);
+planner_band_class!(PlannerBand3, 3);

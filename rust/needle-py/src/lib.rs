@@ -51,6 +51,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<condensed::Band>()?;
     m.add_class::<condensed::Band3>()?;
     m.add_class::<condensed::PlannerBand>()?;
+    m.add_class::<condensed::PlannerBand3>()?;
     m.add_class::<planner::TreeSearch>()?;
     m.add_class::<planner::TreeSearch3>()?;
     m.add_function(wrap_pyfunction!(planner::reachability, m)?)?;

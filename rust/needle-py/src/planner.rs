@@ -1,7 +1,7 @@
 //! `_core.TreeSearch` / `_core.TreeSearch3`: the planner's search (needle-core `planner`,
 //! `planner3`), resumable, GIL released.
 
-use crate::condensed::PlannerBand;
+use crate::condensed::{PlannerBand, PlannerBand3};
 use crate::convert::rows_to_py;
 use crate::errors::to_py;
 use crate::simulator::Simulator;
@@ -133,10 +133,10 @@ search_class!(
     needle_core::planner3::TreeSearch3,
     "(T, 3) as (δ, c1, c2) and nominal tip path (T+1, 3)",
     {
-        /// The 3-D search with full steps; the same settings as `TreeSearch`, `max_command` the
-        /// radius of the disc |c| the plans use.
+        /// The 3-D search, on a growing `band` or with full steps; the same settings as
+        /// `TreeSearch`, `max_command` the radius of the disc |c| the plans use.
         #[new]
-        #[pyo3(signature = (simulator, seed, *, n_controls, goal_bias, n_candidates, max_tree_iterations, insertion_range, max_command, max_stages))]
+        #[pyo3(signature = (simulator, seed, *, n_controls, goal_bias, n_candidates, max_tree_iterations, insertion_range, max_command, max_stages, band=None))]
         #[allow(clippy::too_many_arguments)]
         fn new(
             simulator: PyRef<'_, Simulator3>,
@@ -148,6 +148,7 @@ search_class!(
             insertion_range: [f64; 2],
             max_command: f64,
             max_stages: usize,
+            band: Option<PyRef<'_, PlannerBand3>>,
         ) -> PyResult<Self> {
             let settings = SearchSettings {
                 n_controls,
@@ -158,8 +159,10 @@ search_class!(
                 max_command,
                 max_stages,
             };
-            let inner = needle_core::planner3::TreeSearch3::new(simulator.core().clone(), settings, seed)
-                .map_err(to_py)?;
+            let band = band.map(|b| b.inner.clone());
+            let inner =
+                needle_core::planner3::TreeSearch3::new(simulator.core().clone(), band, settings, seed)
+                    .map_err(to_py)?;
             Ok(Self {
                 inner: Mutex::new(inner),
             })

@@ -498,7 +498,7 @@ impl Simulator {
 
     /// An empty growing band for planning (model §11) with at most `max_bytes` of compliance.
     fn planner_band(&self, max_bytes: usize) -> PyResult<PlannerBand> {
-        let inner = needle_core::growing::GrowingBand::new(&self.inner, max_bytes).map_err(to_py)?;
+        let inner = needle_core::growing::GrowingBand::new(&*self.inner, max_bytes).map_err(to_py)?;
         Ok(PlannerBand {
             inner: Arc::new(inner),
         })

@@ -1,7 +1,7 @@
 //! `_core.Simulator3` and `_core.State3`: the 3-D simulator (model §14) behind numpy arrays.
 //! Converts, releases the GIL, maps errors; the work is the core's.
 
-use crate::condensed::Band3;
+use crate::condensed::{Band3, PlannerBand3};
 use crate::convert::{field_rows_to_py, index_rows_of, parameter_rows_of, rows_of, Wrap};
 use crate::errors::{to_py, value_error};
 use crate::results::{Linearization, MonteCarloRuns};
@@ -374,6 +374,14 @@ impl Simulator3 {
             .detach(|| needle_core::condensed::Band::new(sim, &path, &extra, width, nu))
             .map_err(to_py)?;
         Ok(Band3 { inner })
+    }
+
+    /// An empty growing band for planning (model §11) with at most `max_bytes` of compliance.
+    fn planner_band(&self, max_bytes: usize) -> PyResult<PlannerBand3> {
+        let inner = needle_core::growing::GrowingBand::new(&*self.inner, max_bytes).map_err(to_py)?;
+        Ok(PlannerBand3 {
+            inner: Arc::new(inner),
+        })
     }
 
     /// A rollout on a condensed band: the tips (T + 1, 3) and frames (T + 1, 3, 3) in the
