@@ -17,7 +17,8 @@ the implicit cut's probe and the increment), as a ratio to the solve; the aim is
 condensed band (model §11, §14) along a 40-stage plan of 2 mm stages: its set-up (|S| solves), |S| and
 its memory, and a 40-stage rollout on it with other parameters than the nominal (as a Monte Carlo run),
 against the same rollout in full steps: seconds per rollout and per step (aims 0.1 s and 1 ms), and
-the largest difference of their tips (round-off).
+the largest difference of their tips (round-off). With ``--liver`` the simulator and band rows are
+repeated on the case's scene (``Scene3.from_medrad``'s defaults), the plan as deep as its target.
 """
 
 from __future__ import annotations
@@ -33,6 +34,8 @@ import numpy as np
 from needle_py import Scene, Simulator, _core
 from needle_py.tissue.fem import solve_static
 from needle_py.tissue.mesh3d import TetraMesh, box_mesh, load_mask, mesh_from_masks
+from needle_py.tissue.scene3 import Scene3
+from needle_py.tissue.simulator import Simulator3
 
 AIM_SECONDS = 20.0
 
@@ -75,8 +78,8 @@ def report(name: str, mesh: TetraMesh, t_solve: float, t_2d: float) -> None:
     )
 
 
-def simulator_step(mesh: TetraMesh, h: float) -> None:
-    """Set-up, one pre-factored solve and a full step of the 3-D simulator on the block ``mesh``."""
+def block_simulator(mesh: TetraMesh, h: float) -> tuple[_core.Simulator3, float]:
+    """The 3-D simulator on the block ``mesh``, held on its far face, and its set-up time."""
     hi = mesh.nodes.max(axis=0)
     far = np.flatnonzero(mesh.nodes[:, 0] >= hi[0] - 1e-9)
     fixed = np.sort(np.concatenate([3 * far, 3 * far + 1, 3 * far + 2])).astype(np.int64)
@@ -103,27 +106,35 @@ def simulator_step(mesh: TetraMesh, h: float) -> None:
     }
     t0 = time.perf_counter()
     sim = _core.Simulator3(mesh.nodes, mesh.tetrahedra, fixed, config)
-    t_setup = time.perf_counter() - t0
-    forces = np.zeros_like(mesh.nodes)
-    forces[int(np.argmin(mesh.nodes[:, 0]))] = [0.1, 0.0, 0.0]
+    return sim, time.perf_counter() - t0
+
+
+def simulator_step(
+    name: str, sim: _core.Simulator3, t_setup: float, stages: int, command: tuple[float, float]
+) -> None:
+    """One pre-factored solve and a full step of the 3-D simulator ``sim``, then its condensed band
+    along a plan of ``stages`` stages of 2 mm at curvature command ``command``."""
+    forces = np.zeros_like(sim.nodes)
+    entry = sim.initial_state().tip_material
+    forces[int(np.argmin(np.linalg.norm(sim.nodes - entry, axis=1)))] = [0.1, 0.0, 0.0]
     t_solve = median_time(lambda: sim.static_displacements(forces), repeats=5)
     y = sim.initial_state()
     steps = []
     for _ in range(10):
         t0 = time.perf_counter()
-        y = sim.step(y, np.array([2.5, 0.5, 0.2]))
+        y = sim.step(y, np.array([2.0, 0.5, 0.2]))
         steps.append(time.perf_counter() - t0)
     t_step = statistics.median(steps)
     print(
-        f"sim3     set-up {t_setup:6.2f} s  one solve {t_solve * 1e3:7.1f} ms  full step {t_step * 1e3:7.1f} ms "
+        f"{name:8s} set-up {t_setup:6.2f} s  one solve {t_solve * 1e3:7.1f} ms  full step {t_step * 1e3:7.1f} ms "
         f"= {t_step / t_solve:.2f}x the solve (aim 1.5x)"
     )
-    condensed_rollout(sim)
+    condensed_rollout(sim, stages, command)
 
 
-def condensed_rollout(sim: _core.Simulator3, stages: int = 40) -> None:
-    """The band along a 40-stage plan and a rollout on it against the full rollout."""
-    plan = np.tile([2.0, 0.4, -0.3], (stages, 1))  # 80 mm of the block's 100
+def condensed_rollout(sim: _core.Simulator3, stages: int, command: tuple[float, float]) -> None:
+    """The band along a plan of ``stages`` stages and a rollout on it against the full rollout."""
+    plan = np.tile([2.0, *command], (stages, 1))
     y0 = sim.initial_state()
     nominal = sim.rollout(y0, plan)
     t0 = time.perf_counter()
@@ -132,7 +143,9 @@ def condensed_rollout(sim: _core.Simulator3, stages: int = 40) -> None:
     s = sim.nominal.copy()
     s[0] *= 1.1  # a stiffer tissue and curvature errors, as a Monte-Carlo run draws them
     s[5:] = [2e-4, -3e-4]
-    controls = plan * [1.01, 0.98, 1.02]
+    # Curvature commands off the plan; the depth as planned (a 1% deeper run ends 2 mm past the
+    # nominal end, beyond the band's margin, on the 98 mm liver plan: its last step then solves in full).
+    controls = plan * [1.0, 0.98, 1.02]
     t0 = time.perf_counter()
     full = sim.rollout(y0, controls, s[None, :])
     t_full = time.perf_counter() - t0
@@ -162,6 +175,17 @@ def liver_case(folder: Path, h: float) -> tuple[TetraMesh, np.ndarray]:
     return mesh, heading
 
 
+def liver_simulator(folder: Path) -> tuple[_core.Simulator3, float, int]:
+    """The 3-D simulator of the case's scene (``Scene3.from_medrad`` with its defaults: 4 mm cubes
+    cropped 30 mm around the corridor), its set-up time, and the 2 mm stages that reach the target's
+    depth."""
+    scene = Scene3.from_medrad(folder)
+    t0 = time.perf_counter()
+    sim = Simulator3(scene)
+    depth = float(np.linalg.norm(sim.target_center - sim.entry))
+    return sim._core, time.perf_counter() - t0, max(1, int(depth // 2.0))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--liver", default=os.environ.get("NEEDLE_MEDRAD_LIVER"))
@@ -184,7 +208,8 @@ def main() -> None:
     t_block, u_block = solve_time(block, np.array([1.0, 0.0, 0.0]), h)
     report("block", block, t_block, t_2d)
     print(f"         max |u| {u_block:.3g} mm")
-    simulator_step(block, h)
+    block_sim, t_setup = block_simulator(block, h)
+    simulator_step("sim3", block_sim, t_setup, 40, (0.4, -0.3))  # 80 mm of the block's 100
 
     if args.liver and Path(args.liver, "liver.nii.gz").is_file():
         liver, heading = liver_case(Path(args.liver), h)
@@ -194,6 +219,12 @@ def main() -> None:
             f"         max |u| {u_liver:.3g} mm; liver / block per tetrahedron "
             f"{(t_liver / liver.n_tetrahedra) / (t_block / block.n_tetrahedra):.2f}"
         )
+        liver_sim, t_setup, stages = liver_simulator(Path(args.liver))
+        print(
+            f"liver    the case's scene: {len(liver_sim.nodes):,} nodes, {stages} stages of 2 mm to the target's depth"
+        )
+        # Nearly straight: the crop leaves 30 mm around the corridor, and a turning plan leaves it.
+        simulator_step("sim3", liver_sim, t_setup, stages, (0.1, -0.05))
     else:
         print("liver    skipped (no --liver CASE_DIR or NEEDLE_MEDRAD_LIVER with liver.nii.gz)")
 
