@@ -41,8 +41,17 @@ use std::sync::{Arc, RwLock, RwLockReadGuard};
 
 static NEXT_ID: AtomicU64 = AtomicU64::new(1);
 
-/// Columns solved together when the band grows.
-const BLOCK: usize = 16;
+/// Columns solved together when the band grows: 16 in the plane (a growth takes in ~20 dofs), 64 in
+/// space, where growths take in hundreds (block3d's deforming planner: first plan 9.7 and 7.4 s
+/// against 12.4 and 9.7 s with 16, seeds 0 and 1; 128 was no faster and leaves a growth below 128
+/// dofs to one thread).
+const fn block_columns(dimension: usize) -> usize {
+    if dimension == 3 {
+        64
+    } else {
+        16
+    }
+}
 
 /// |q − p| <= r without a square root.
 fn within<const D: usize>(q: [f64; D], p: [f64; D], r: f64) -> bool {
@@ -230,10 +239,10 @@ impl<const D: usize> GrowingBand<D> {
             return Ok(None);
         }
         let n_free = el.n_free();
-        // Blocks of the new dofs in their (deterministic) order, of near-equal sizes up to BLOCK
-        // (a growth takes in ~20 dofs: two blocks of ten, not 16 and 4): the same solves whatever
-        // the thread count.
-        let block = new.len().div_ceil(new.len().div_ceil(BLOCK));
+        // Blocks of the new dofs in their (deterministic) order, of near-equal sizes up to
+        // `block_columns` (a 2-D growth of ~20 dofs: two blocks of ten, not 16 and 4): the same
+        // solves whatever the thread count.
+        let block = new.len().div_ceil(new.len().div_ceil(block_columns(D)));
         let solved: Vec<Vec<f64>> = new
             .par_chunks(block)
             .map(|block| {
