@@ -13,7 +13,9 @@ planner runs, seeded; the sensor alternates tissue / world):
 * ``rare``: the small scene's candidates with every uncertainty scaled down (:data:`RARE_SCALES`)
   until the truncated estimate puts the failure probability at or below 10⁻² (the truth says where
   it landed; "aim missed" when even the smallest scale does not); certified to
-  ``--relative-width`` of the failure probability instead of ``--half-width``.
+  ``--relative-width`` of the failure probability instead of ``--half-width``;
+* ``block3d``: candidates of the built-in 3-D block in rigid tissue (the 3-D needle as a System,
+  its runs in the core on the chosen normals), not in the default ``--families``.
 
 Per plan: the certificate (``--max-runs`` budget, batches of 250, seed ``--seed``) and a plain
 Monte Carlo of ``--truth-runs`` runs (``--rare-truth-runs`` for the rare set) on the core's own
@@ -71,12 +73,16 @@ from needle_py.certification import CertificationSettings, certify
 from needle_py.estimation.constraints import plan_success_probability
 from needle_py.estimation.controller import design_controller
 from needle_py.estimation.linearization import linearize
-from needle_py.pipeline.workflow import rebase
+from needle_py.pipeline.workflow import assess_plan, rebase
 from needle_py.planning.planner import Plan, PlannerSettings, plan_candidates
+from needle_py.planning.planner3 import plan_candidates3
+from needle_py.systems.needle3 import NeedleSystem3
 from needle_py.tissue.scene import suite_scene_names
+from needle_py.tissue.scene3 import Scene3
+from needle_py.tissue.simulator import Simulator3
 from needle_py.validation.montecarlo import monte_carlo
 
-FAMILIES = ("default", "suite", "soft", "rare")
+FAMILIES = ("default", "suite", "soft", "rare", "block3d")
 SENSORS = ("tissue", "world")
 #: Scale factors of the rare set's uncertainty, tried from the largest down.
 RARE_SCALES = (0.6, 0.5, 0.4, 0.33, 0.25, 0.2, 0.15, 0.1)
@@ -88,10 +94,20 @@ RARE_AIM = 1e-2
 class Case:
     family: str
     label: str
-    scene: Scene
-    sim: Simulator
+    scene: Scene | Scene3
+    sim: Simulator | NeedleSystem3
     plan: Plan
     sensor: str
+
+
+def controller_and_estimate(case: Case) -> tuple[Any, float]:
+    """The plan's controller and its truncated estimate (a System's, the 3-D needle's, as the
+    pipeline assesses it)."""
+    if isinstance(case.sim, Simulator):
+        pc = design_controller(linearize(case.sim, case.plan, case.sensor), case.scene)
+        return pc, plan_success_probability(pc, case.scene).probability
+    pc, estimate, _, _ = assess_plan(case.sim, case.plan, sensor=case.sensor, baselines=())
+    return pc, estimate.probability
 
 
 def _plans(scene: Scene, sim: Simulator, n: int, seed: int, iterations: int | None = None) -> list[Plan]:
@@ -127,25 +143,45 @@ def cases(family: str, count: int, seed: int, rare_aim: float = RARE_AIM) -> Ite
         for i, plan in enumerate(_plans(scene, sim, count, seed)):
             yield Case(family, f"small E/4 #{i}", scene, sim, plan, SENSORS[i % 2])
     elif family == "rare":
-        small = Scene.builtin("small")
-        for i, plan in enumerate(_plans(small, Simulator(small), count, seed + 1)):
-            sensor = SENSORS[i % 2]
-            for scale in RARE_SCALES:
-                u = small.uncertainty
-                # Every field of the uncertainty is a standard deviation.
-                sigmas = {f.name: scale * getattr(u, f.name) for f in dataclasses.fields(u)}
-                scene = small.replace_uncertainty(**sigmas)
-                sim = Simulator(scene)
-                # The same controls in the same tissue (only the uncertainty differs): the same path.
-                here = rebase(plan, sim)
-                pc = design_controller(linearize(sim, here, sensor), scene)
-                aimed = 1 - plan_success_probability(pc, scene).probability <= rare_aim
-                if aimed:
-                    break
-            missed = "" if aimed else " (aim missed)"
-            yield Case(family, f"small #{i} noise x{scale:g}{missed}", scene, sim, here, sensor)
+        yield from _rare_cases(count, seed, rare_aim)
+    elif family == "block3d":
+        yield from _block3d_cases(count, seed)
     else:
         raise ValueError(f"family: one of {FAMILIES}, got {family!r}")
+
+
+def _rare_cases(count: int, seed: int, rare_aim: float) -> Iterator[Case]:
+    """The small scene's candidates (planned with seed + 1), each with its uncertainty scaled down
+    until the truncated failure probability is at most ``rare_aim``."""
+    small = Scene.builtin("small")
+    for i, plan in enumerate(_plans(small, Simulator(small), count, seed + 1)):
+        sensor = SENSORS[i % 2]
+        for scale in RARE_SCALES:
+            u = small.uncertainty
+            # Every field of the uncertainty is a standard deviation.
+            sigmas = {f.name: scale * getattr(u, f.name) for f in dataclasses.fields(u)}
+            scene = small.replace_uncertainty(**sigmas)
+            sim = Simulator(scene)
+            # The same controls in the same tissue (only the uncertainty differs): the same path.
+            here = rebase(plan, sim)
+            pc = design_controller(linearize(sim, here, sensor), scene)
+            aimed = 1 - plan_success_probability(pc, scene).probability <= rare_aim
+            if aimed:
+                break
+        missed = "" if aimed else " (aim missed)"
+        yield Case("rare", f"small #{i} noise x{scale:g}{missed}", scene, sim, here, sensor)
+
+
+def _block3d_cases(count: int, seed: int) -> Iterator[Case]:
+    """The 3-D block's candidates in rigid tissue, planned with seed + 1."""
+    scene3 = Scene3.builtin("block3d")
+    rigid = Simulator3(scene3, rigid=True)
+    system = NeedleSystem3(rigid)
+    settings = PlannerSettings(count, None, max_iterations=20_000, max_tree_iterations=1000, aim_inside=False)
+    found = plan_candidates3(scene3, settings, seed=seed + 1, simulator=rigid, rigid=True)
+    for i, p in enumerate(found.plans):
+        plan = Plan.from_controls(system, p.controls)
+        yield Case("block3d", f"block3d rigid #{i}", scene3, system, plan, SENSORS[i % 2])
 
 
 def cover_probability(se_c: float, se_t: float, z: float) -> float:
@@ -171,7 +207,7 @@ def main() -> None:
     parser.add_argument("--half-width", type=float, default=0.02)
     parser.add_argument("--relative-width", type=float, default=0.3)
     parser.add_argument("--max-runs", type=int, default=2000)
-    parser.add_argument("--families", default=",".join(FAMILIES))
+    parser.add_argument("--families", default=",".join(FAMILIES[:4]))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=None, help="write the per-plan rows as JSON here")
     args = parser.parse_args()
@@ -194,8 +230,7 @@ def main() -> None:
     for family, count in zip(families, per, strict=True):
         for case in cases(family, count, args.seed):
             t0 = time.perf_counter()
-            pc = design_controller(linearize(case.sim, case.plan, case.sensor), case.scene)
-            trunc = plan_success_probability(pc, case.scene).probability
+            pc, trunc = controller_and_estimate(case)
             settings = (
                 dataclasses.replace(base, half_width=None, relative_width=args.relative_width)
                 if family == "rare"

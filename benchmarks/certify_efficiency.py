@@ -1,12 +1,14 @@
 """Simulator runs a certificate needs against plain Monte Carlo, side by side in one run (issue 30,
 item 3).
 
-    python benchmarks/certify_efficiency.py [--default-plans 3] [--suite-plans 12] [--rare-plans 10]
+    python benchmarks/certify_efficiency.py [--default-plans 3] [--suite-plans 12] [--block3d-plans 0]
+                                            [--rare-plans 10]
                                             [--rare-aim 5e-3] [--max-runs 5000] [--rare-max-runs 6000]
                                             [--seed 0]
 
 Part 1, ±1 point. The default scene's candidates and the suite's plans (``certify_coverage.cases``:
-the first candidate of each suite scene in turn) are certified by
+the first candidate of each suite scene in turn), and with ``--block3d-plans`` the 3-D block's (rigid
+tissue, the 3-D needle as a System), are certified by
 :func:`needle_py.certification.certify` with its default method (importance sampling with the
 linear control variate) to ``half_width=0.01`` at 95%, on at most ``--max-runs`` simulator runs in
 four batches of 100, then of 250 (the first look after 200). Per plan: the runs it used (and whether it reached the width), its variance-reduction
@@ -45,11 +47,9 @@ import statistics
 import time
 from typing import Any
 
-from certify_coverage import Case, cases
+from certify_coverage import Case, cases, controller_and_estimate
 
 from needle_py.certification import CertificationSettings, certify
-from needle_py.estimation.controller import design_controller
-from needle_py.estimation.linearization import linearize
 from needle_py.validation.montecarlo import wilson_interval
 
 HALF_WIDTH = 0.01
@@ -80,7 +80,7 @@ def wilson_runs(p: float, h: float, z: float) -> int:
 def _row(case: Case, settings: CertificationSettings) -> dict[str, Any]:
     """Certify ``case``'s plan with ``settings``; the runs it used and plain Monte Carlo's."""
     t0 = time.perf_counter()
-    pc = design_controller(linearize(case.sim, case.plan, case.sensor), case.scene)
+    pc, _ = controller_and_estimate(case)
     c = certify(case.sim, case.plan, pc, settings)
     p = c.estimate
     q = 1 - p
@@ -158,6 +158,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--default-plans", type=int, default=3)
     parser.add_argument("--suite-plans", type=int, default=12, help="the suite's scenes in turn")
+    parser.add_argument("--block3d-plans", type=int, default=0, help="3-D: the built-in block, rigid")
     parser.add_argument("--rare-plans", type=int, default=10)
     parser.add_argument("--rare-aim", type=float, default=5e-3)
     parser.add_argument("--max-runs", type=int, default=5000)
@@ -183,7 +184,8 @@ def main() -> None:
     print(f"\nPart 1: runs for ±{HALF_WIDTH:g} at 95% (p = success probability)")
     print(head("p", f" {'plain W':>8}"))
     part1: list[dict[str, Any]] = []
-    for family, count in (("default", args.default_plans), ("suite", args.suite_plans)):
+    families = (("default", args.default_plans), ("suite", args.suite_plans), ("block3d", args.block3d_plans))
+    for family, count in families:
         for case in cases(family, count, args.seed):
             part1.append(_row(case, base))
             _print_row(part1[-1], rare=False)

@@ -75,6 +75,18 @@ pseudo-runs never replaced by the disagreements seen       test_a_rare_failure_i
   (for a relative width: a fixed floor)                    runs
 pseudo-runs replaced by the disagreements seen for a       test_small_first_batches_stop_early_and_the_
   half-width too                                           interval_still_covers (168 of 300 covered)
+3-D runs on chosen normals driven by twice the normals     test_system3.py::test_a_3d_certificate_agrees_
+  (validation.montecarlo.run_chunk)                        with_plain_monte_carlo (0.254 against 0.467),
+                                                           test_the_3d_linear_loop_agrees_... (73.8%)
+the 3-D linear loop reading the initial error's            test_system3.py::test_the_3d_linear_loop_agrees_
+  position normals for its heading (NeedleSystem3.         with_the_simulator_run_by_run (73.7% against
+  draw_factors' L_0 columns permuted)                      the 90% asked; the certificate stays unbiased)
+NeedleSystem3.draws_from_normals on twice the normals      test_system3.py: the core's runs against the
+                                                           generic runs (both), the draw factors (both)
+the core's 3-D runs on normals keeping one trajectory too  cargo: montecarlo3::runs_on_the_streams_normals_
+  few                                                      are_the_streams_runs
+a System's own normals map doubling the normals            test_certification.py::test_a_system_that_maps_
+                                                           normals_itself_... (its own assertion)
 =========================================================  =================================================
 
 Below the stated power of the tests that compare one plan with its Monte Carlo (computed from their

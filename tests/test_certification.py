@@ -31,7 +31,12 @@ from needle_py.certification import (
 )
 from needle_py.certification.certify import LINEAR_SHARE, certify_runs, linear_proposal, variance_reduction
 from needle_py.certification.linear import DesignPoint
-from needle_py.contract import draw_size
+from needle_py.contract import (
+    default_draw_factors,
+    default_draw_run,
+    default_draws_from_normals,
+    draw_size,
+)
 from needle_py.estimation.constraints import plan_success_probability
 from needle_py.estimation.controller import design_controller
 from needle_py.estimation.linearization import linearize
@@ -470,8 +475,70 @@ def test_a_system_with_its_own_draws_is_refused() -> None:
         def draw_run(self, seed, run, n_stages, mode, sensor):  # type: ignore[no-untyped-def]
             raise AssertionError("not called")
 
-    with pytest.raises(ValueError, match="draw_run"):
+    with pytest.raises(ValueError, match="^system.draw_run: .* draws_from_normals and draw_factors"):
         certify(OwnDraws(), plan, pc, _settings())
+
+
+class _OwnDrawsAndMap(PointRobot):
+    """The point robot with draws and a normals map of its own: the default ones, so that its
+    runs, linear loop and certificate must be the plain robot's exactly; ``scale`` plants a fault."""
+
+    def __init__(self, scale: float = 1.0) -> None:
+        super().__init__()
+        self.scale = scale
+
+    def draw_run(self, seed, run, n_stages, mode, sensor):  # type: ignore[no-untyped-def]
+        return default_draw_run(self, seed, run, n_stages, mode, sensor)
+
+    def draws_from_normals(self, normals, n_stages, mode, sensor):  # type: ignore[no-untyped-def]
+        return default_draws_from_normals(self, self.scale * normals, n_stages, mode, sensor)
+
+    def draw_factors(self, sensor):  # type: ignore[no-untyped-def]
+        return default_draw_factors(self, sensor)
+
+
+def test_a_system_that_maps_normals_itself_is_certified_through_its_map() -> None:
+    """A System with its own draw_run is certified when it gives draws_from_normals and
+    draw_factors (the contract's optional pair, as the 3-D needle does): the default draws given as
+    its own give the plain robot's certificate bit for bit; the same map with the normals doubled
+    (a planted fault) does not."""
+    robot, plan, pc = robot_case()
+    plain = certify(robot, plan, pc, _settings(method="control_variate", linear_samples=5000))
+    own = certify(_OwnDrawsAndMap(), plan, pc, _settings(method="control_variate", linear_samples=5000))
+    assert (own.estimate, own.standard_error, own.runs) == (plain.estimate, plain.standard_error, plain.runs)
+    np.testing.assert_array_equal(own.success, plain.success)
+    doubled = certify(
+        _OwnDrawsAndMap(2.0), plan, pc, _settings(method="control_variate", linear_samples=5000)
+    )
+    assert not np.array_equal(doubled.success, plain.success)
+
+
+class _OnlyMap(PointRobot):
+    def draws_from_normals(self, normals, n_stages, mode, sensor):  # type: ignore[no-untyped-def]
+        raise AssertionError("not called")
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ("only_map", "^system.draws_from_normals, system.draw_factors: give both or neither"),
+        ("bad_factor", "^system.draw_factors: L_a L_aᵀ is not the covariance it factors"),
+        ("bad_shape", r"^system.draw_factors: L_0 must have shape \(2, k_0 <= 2\)"),
+    ],
+)
+def test_a_systems_own_normals_map_is_checked(change: str, message: str) -> None:
+    _, plan, pc = robot_case()
+    system: Any = _OnlyMap() if change == "only_map" else _OwnDrawsAndMap()
+    if change != "only_map":
+        good = default_draw_factors(system, "position")
+        bad = list(good)
+        if change == "bad_factor":
+            bad[1] = 2 * good[1]
+        else:
+            bad[2] = good[2][:1]
+        system.draw_factors = lambda sensor: tuple(bad)
+    with pytest.raises(ValueError, match=message):
+        certify(system, plan, pc, _settings())
 
 
 class _HalfSpaceLoop:

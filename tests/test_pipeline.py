@@ -449,21 +449,40 @@ def test_bad_certification_options_name_the_field(kwargs, field) -> None:
         EvaluationSettings(**kwargs)
 
 
-def test_a_system_run_refuses_certify(monkeypatch) -> None:
-    """A System's run with certify is a ValueError naming it, before any work: the settings refuse
-    when made, and evaluate_plans before it assesses (linearises) a plan."""
-    from needle_py.pipeline import SystemPipelineSettings, workflow
+def test_a_system_run_certifies_its_best_estimated_plan() -> None:
+    """certify is a stage of a System's pipeline: the settings seed it by seed + 1, and
+    evaluate_plans certifies the best-estimated candidate exactly as certify() on it does."""
+    from needle_py.certification import certify
+    from needle_py.pipeline import SystemPipelineSettings
     from system_cases import STRAIGHT, PointRobot
 
-    with pytest.raises(ValueError, match="^certify: not yet a stage of a System.s pipeline"):
-        SystemPipelineSettings(certify=CertificationSettings())
+    asked = CertificationSettings(half_width=0.05, linear_samples=5000)
+    assert SystemPipelineSettings(certify=asked, seed=6).certify.seed == 7
+    robot = PointRobot()
+    settings = EvaluationSettings(mc_runs=0, seed=4, certify=asked)
+    (c,) = evaluate_plans(robot, [Plan.from_controls(robot, STRAIGHT)], settings).candidates
+    assert c.certificate is not None and c.certificate.settings.seed == 4
+    direct = certify(robot, c.plan, c.controller, settings.certify)
+    assert (c.certificate.estimate, c.certificate.runs) == (direct.estimate, direct.runs)
+    assert c.certificate.ended == "reached" and c.certificate.half_width <= 0.05
+
+
+def test_a_system_run_refuses_certify_where_its_runs_cannot_take_chosen_draws(monkeypatch) -> None:
+    """A System with its own draw_run and no normals map: certify is a ValueError naming it, before
+    evaluate_plans assesses (linearises) a plan."""
+    from needle_py.pipeline import workflow
+    from system_cases import STRAIGHT, PointRobot
+
+    class OwnDraws(PointRobot):
+        def draw_run(self, seed, run, n_stages, mode, sensor):  # type: ignore[no-untyped-def]
+            raise AssertionError("not called")
 
     def no_work(*args, **kwargs):  # type: ignore[no-untyped-def]
         raise AssertionError("assessed a plan before refusing certify")
 
     monkeypatch.setattr(workflow, "assess_plan", no_work)
-    robot = PointRobot()
-    with pytest.raises(ValueError, match="^certify: not yet a stage of a System.s pipeline"):
+    robot = OwnDraws()
+    with pytest.raises(ValueError, match="^certify: this System's runs cannot be driven by chosen"):
         evaluate_plans(
             robot, [Plan.from_controls(robot, STRAIGHT)], EvaluationSettings(certify=CertificationSettings())
         )

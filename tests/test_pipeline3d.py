@@ -21,8 +21,10 @@ from needle_py.tissue.scene3 import Scene3
 
 meshio = pytest.importorskip("meshio")
 
-#: A short rigid run on block3d: 3 plans (found by seed 1 within 6000 expansions), 60 runs of the 2 best.
+#: A short rigid run on block3d: 3 plans (found by seed 1 within 6000 expansions), 60 runs of the 2
+#: best, the chosen one certified to ±5 points.
 RUN = ["--n-plans", "3", "--max-iterations", "6000", "--seed", "1", "--runs", "60", "--top", "2", "-q"]
+RUN += ["--certify", "0.05"]
 
 
 @pytest.fixture(scope="module")
@@ -80,6 +82,11 @@ def test_result_json_is_what_the_report_says(run3) -> None:
     assert best["estimate"] == max(c["estimate"] for c in data["candidates"])
     assert f"Candidate #{data['chosen']}: {best['stages']} stages" in report
     assert f"over 60 runs: {best['validation']['counts']['success']} success" in report
+    # The chosen plan's certificate: the interval the report states, as wide as asked.
+    cert = best["certificate"]
+    assert [c["certificate"] is None for c in data["candidates"]].count(False) == 1
+    assert cert["ended"] == "reached" and 0.5 * (cert["interval"][1] - cert["interval"][0]) <= 0.05
+    assert f"Certified: success ≥ {cert['interval'][0]:.3f} at 95%" in report
 
 
 def test_markups_curve_is_the_chosen_plan_in_ras(run3) -> None:
@@ -149,10 +156,8 @@ def test_tube_rings_are_the_k_sigma_ellipse_across_the_path() -> None:
     "options, named",
     [
         (["--refine"], "--refine"),
-        (["--certify", "0.05"], "--certify"),
         (["--solver", "full"], "--solver"),
         (["--aim-inside"], "--aim-inside"),
-        (["--choose-by", "certified_lower"], "--choose-by"),
         (["--sensor", "image"], "--sensor image"),
         (["--rigid", "--deforming"], "--deforming"),
     ],
@@ -177,7 +182,8 @@ def test_demo_on_a_3d_scene_takes_its_small_defaults(monkeypatch) -> None:
     assert main(["demo", "--scene", "block3d", "--runs", "50", "--max-iterations", "100"]) == 0
     (scene, small), (_, given) = seen
     assert isinstance(scene, Scene3) and scene.name == "block3d"
-    assert (small.n_plans, small.runs, small.budget, small.certify) == (4, 300, 20.0, None)
+    # The chosen plan certified to ±2 points, as in 2-D.
+    assert (small.n_plans, small.runs, small.budget, small.certify) == (4, 300, 20.0, 0.02)
     # Given options stand; --max-iterations alone keeps the search free of a wall-time budget.
     assert (given.n_plans, given.runs, given.budget, given.max_iterations) == (4, 50, None, 100)
 
@@ -197,3 +203,36 @@ def test_a_3d_run_is_in_rigid_tissue_unless_deforming(options, deforming, tmp_pa
     ((planner, evaluation, given),) = seen
     assert given is deforming
     assert (planner.n_plans, planner.aim_inside, evaluation.mc_runs) == (2, False, 7)
+    assert evaluation.certify is None
+
+
+def test_a_3d_runs_certify_switches_reach_its_evaluation(tmp_path, monkeypatch) -> None:
+    import needle_py.pipeline.workflow as workflow
+
+    seen = []
+
+    def stop(scene, planner, evaluation, *, deforming, executor):
+        seen.append(evaluation)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(workflow, "plan_under_uncertainty3", stop)
+    switches = [
+        "--certify",
+        "0.03",
+        "--certify-runs",
+        "600",
+        "--certify-top",
+        "2",
+        "--choose-by",
+        "certified_lower",
+    ]
+    assert main(["run", "block3d", *switches, "--seed", "4", "--out", str(tmp_path)]) == 130
+    (evaluation,) = seen
+    c = evaluation.certify
+    assert (c.half_width, c.max_runs, evaluation.certify_top, evaluation.choose_by) == (
+        0.03,
+        600,
+        2,
+        "certified_lower",
+    )
+    assert c.seed == evaluation.seed

@@ -1,7 +1,8 @@
 """The whole method in 3-D through the system contract (issue 29 items 2-4): the 3-D needle as a
 System, its estimator geometry (nearest points in the covariance's metric, the tissue boundary, the
 target's Gaussian mass) against independent references, the estimate against closed-loop Monte Carlo,
-and a rotation of the whole scene leaving the estimates unchanged."""
+a rotation of the whole scene leaving the estimates unchanged, and certified estimates (the core's
+runs on chosen normals, the linear loop on the same normals) against plain Monte Carlo."""
 
 from __future__ import annotations
 
@@ -15,7 +16,8 @@ from scipy.optimize import minimize
 from scipy.stats import ncx2
 
 from needle_py._util.geometry import boundary_faces, closest_points_on_triangles
-from needle_py.contract import check_system, clamped_control
+from needle_py.certification import CertificationSettings, certify
+from needle_py.contract import check_system, clamped_control, draw_factors, draw_size
 from needle_py.estimation.constraints3 import (
     NeedleConstraints3,
     gaussian_mass_in_ball,
@@ -32,7 +34,7 @@ from needle_py.tissue.mesh3d import box_mesh
 from needle_py.tissue.scene3 import Scene3
 from needle_py.tissue.simulator import Simulator3
 from needle_py.validation.montecarlo import MonteCarloRequest, chunks_of, run_chunk, run_system_chunk
-from stats import FULL_PRECISION, assert_rate_agrees, detectable_mae, mae_bound, rate_se
+from stats import FULL_PRECISION, Z_POWER, Z_TEST, assert_rate_agrees, detectable_mae, mae_bound, rate_se
 
 SETTINGS = PlannerSettings(
     n_plans=3, time_budget_s=None, max_iterations=6000, max_tree_iterations=1000, aim_inside=False
@@ -310,11 +312,17 @@ def test_the_cores_runs_are_the_generic_runs_run_by_run(deforming, rigid):
     else:
         system, plans = rigid[0], rigid[1][:1]
     candidate = evaluate_plans(system, plans, EvaluationSettings(mc_runs=0, sensor="world")).candidates[0]
-    for solver in ("full", "condensed"):
+    # The streams' runs, then runs on chosen normals (certification's, the core's map of them against
+    # the system's draws_from_normals over step).
+    normals = np.random.default_rng(3).standard_normal(
+        (12, draw_size(system, candidate.plan.n_stages, "persistent", "world"))
+    )
+    for solver, chosen in (("full", None), ("condensed", None), ("condensed", normals)):
         request = MonteCarloRequest(
             system, candidate.plan, candidate.controller, 12, 5, keep_trajectories=3, solver=solver
         )
         (chunk,) = chunks_of(request)
+        chunk = replace(chunk, normals=chosen)
         core, generic = run_chunk(chunk), run_system_chunk(chunk)
         assert (core.band is not None) == (deforming and solver == "condensed")
         for name, column in core.columns.items():
@@ -427,3 +435,87 @@ def test_a_start_whose_spread_reaches_an_obstacle_counts_its_collisions():
     # The stage factors against the runs' survival: the same 5 points' allowance as the estimate's test.
     assert_rate_agrees(float(np.prod(c.estimate.stage_factors)), round(survived * runs), runs, allowance=0.05)
     assert_rate_agrees(c.probability, int(c.validation.counts["success"]), runs, allowance=0.05)
+
+
+# -- certification in 3-D (issue 30 item 5) -------------------------------------------------------
+
+
+@pytest.mark.parametrize("mode", ["persistent", "per_stage"])
+def test_the_3d_draw_factors_are_the_cores_map_of_the_normals(mode, rigid):
+    """draws_from_normals (the core's map) against draw_factors (what the linear loop maps the same
+    normals by), segment by segment of the layout written out here: s_p (4), the initial error of
+    (P, ξ) (6; the inserted length none), then per stage s_p again (per_stage), s_a (3), imaging (n_z)."""
+    system, plans = rigid
+    T, pm = plans[0].n_stages, system.parameter_model
+    for sensor, n_z in (("tissue", 3), ("world", 6)):
+        Lp, La, L0, LN = draw_factors(system, sensor)
+        d = draw_size(system, T, mode, sensor)
+        assert d == 4 + 6 + T * (3 + n_z) + (4 * (T - 1) if mode == "per_stage" else 0)
+        xi = 0.5 * np.random.default_rng(4).standard_normal(d)  # ν stays far inside its clip
+        draws = system.draws_from_normals(xi, T, mode, sensor)
+        theta = pm.coordinates(draws.parameters)
+        nominal = pm.coordinates(pm.nominal)
+        np.testing.assert_allclose(draws.initial, L0 @ xi[4:10], rtol=1e-12, atol=1e-15)
+        at, s_p = 10, xi[:4]
+        for t in range(T):
+            if mode == "per_stage" and t > 0:
+                s_p, at = xi[at : at + 4], at + 4
+            np.testing.assert_allclose(theta[t, :4], nominal[:4] + Lp @ s_p, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(
+                theta[t, 4:], nominal[4:] + La @ xi[at : at + 3], rtol=1e-12, atol=1e-15
+            )
+            np.testing.assert_allclose(
+                draws.imaging[t], LN @ xi[at + 3 : at + 3 + n_z], rtol=1e-12, atol=1e-15
+            )
+            at += 3 + n_z
+        assert at == d
+
+
+@pytest.fixture(scope="module")
+def certified3(rigid):
+    """The first block3d plan's certificate (a fixed budget of 600 runs) and a plain Monte Carlo of
+    2,000 runs of another seed: (certificate, the plain rate, its runs)."""
+    system, plans = rigid
+    runs = 2000
+    c = evaluate_plans(system, plans[:1], EvaluationSettings(mc_runs=runs, seed=11)).candidates[0]
+    settings = CertificationSettings(half_width=1e-4, max_runs=600, seed=3, linear_samples=20000)
+    return certify(system, c.plan, c.controller, settings), c.validation.success_rate, runs
+
+
+def test_the_3d_linear_loop_agrees_with_the_simulator_run_by_run(certified3):
+    """g and f on the same normals: the 3-D linear loop agreed with the simulator's runs on 94.5% of
+    600 (p ≈ 0.77); it must on at least 90%. A linear loop that read the initial error's normals in
+    another order (position for heading) agreed on 81%."""
+    cert, _, _ = certified3
+    agreement = float(np.mean(cert.success == cert.linear_success))
+    assert agreement >= 0.9, agreement
+    assert cert.variance_reduction is not None and cert.variance_reduction > 2
+
+
+def test_a_3d_certificate_agrees_with_plain_monte_carlo(certified3):
+    """The core's runs on chosen normals (mixture proposal, linear control variate) unbiased against
+    an independent plain Monte Carlo of 2,000 runs: |difference| within Z_TEST standard errors of it.
+    With se ≈ 1.0 point (certified, 600 runs) and 0.95 (plain) the tolerance is 4.5 points and a
+    bias of 6.4 fails nine times in ten; draws_from_normals with σ doubled puts it 14 points off."""
+    cert, p_mc, runs = certified3
+    se_mc = math.sqrt(p_mc * (1 - p_mc) / runs)
+    tolerance = Z_TEST * math.hypot(cert.standard_error, se_mc)
+    assert cert.ended == "budget" and cert.runs == 600
+    assert abs(cert.estimate - p_mc) <= tolerance, (cert.estimate, p_mc, tolerance)
+    print(f"certified {cert.estimate:.4f} ± {cert.standard_error:.4f}, plain {p_mc:.4f} ± {se_mc:.4f}")
+    assert (Z_TEST + Z_POWER) * math.hypot(cert.standard_error, se_mc) < 0.08
+    assert cert.interval[0] <= cert.estimate <= cert.interval[1]
+    assert cert.proposal.sources  # the mixture is centred at the 3-D stage constraints' design points
+
+
+def test_a_3d_run_certifies_its_chosen_plan_as_a_pipeline_stage(rigid):
+    """evaluate_plans on the 3-D needle (a System) with ``certify``: the best-estimated candidate
+    certified, the others not; the certificate's interval as wide as asked."""
+    system, plans = rigid
+    settings = EvaluationSettings(mc_runs=0, certify=CertificationSettings(half_width=0.05, seed=2))
+    result = evaluate_plans(system, plans, settings)
+    best = max(range(len(plans)), key=lambda i: result.candidates[i].probability)
+    certified = [i for i, c in enumerate(result.candidates) if c.certificate is not None]
+    assert certified == [best]
+    cert = result.candidates[best].certificate
+    assert cert.ended == "reached" and cert.half_width <= 0.05 and cert.settings.seed == 1

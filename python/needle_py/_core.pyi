@@ -603,6 +603,30 @@ class Simulator3:
         keep_trajectories: int,
         band: Band3 | None = None,
     ) -> MonteCarloRuns: ...
+    def monte_carlo_on_normals(
+        self,
+        start: State3,
+        x_nominal: NDArray[np.float64],
+        z_nominal: NDArray[np.float64],
+        controls: NDArray[np.float64],
+        L: NDArray[np.float64],
+        K: NDArray[np.float64],
+        A: NDArray[np.float64],
+        B: NDArray[np.float64],
+        H: NDArray[np.float64],
+        *,
+        chart: NDArray[np.float64],
+        uncertainty: NDArray[np.float64],
+        mode: str,
+        sensor: str,
+        normals: NDArray[np.float64],
+        keep_trajectories: int,
+        band: Band3 | None = None,
+    ) -> MonteCarloRuns:
+        """monte_carlo's runs on chosen standard normals (n_runs, d), a row per run."""
+    @staticmethod
+    def monte_carlo_draw_size(n_stages: int, mode: str, sensor: str) -> int:
+        """d, the standard normals one 3-D run consumes: 4 + 6 + T (3 + n_z), plus 4 (T − 1) per stage."""
     def monte_carlo_draws(
         self,
         *,
@@ -613,3 +637,13 @@ class Simulator3:
         sensor: str,
         uncertainty: NDArray[np.float64],
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]: ...
+    def monte_carlo_draws_from_normals(
+        self,
+        normals: NDArray[np.float64],
+        *,
+        n_stages: int,
+        mode: str,
+        sensor: str,
+        uncertainty: NDArray[np.float64],
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """The draws monte_carlo_on_normals makes from one row of standard normals (d,)."""

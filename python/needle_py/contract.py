@@ -179,9 +179,9 @@ class System(Protocol):
     check what each method returns (:func:`checked_reduced`, :func:`checked_observation`, ...),
     so a wrong shape or a NaN is a ``ValueError`` naming the method, never a wrong result.
 
-    Five members are optional (:data:`OPTIONAL_MEMBERS`), read through :func:`history_sensors`,
-    :func:`draw_run`, :func:`clamped_control`, :func:`workspace_dimension` and
-    :func:`~needle_py.estimation.linearization.linearize`:
+    Seven members are optional (:data:`OPTIONAL_MEMBERS`), read through :func:`history_sensors`,
+    :func:`draw_run`, :func:`draws_from_normals`, :func:`draw_factors`, :func:`clamped_control`,
+    :func:`workspace_dimension` and :func:`~needle_py.estimation.linearization.linearize`:
 
     ``history_sensors : tuple[str, ...]``
         The sensors whose noise-free observation is *not* a function of x alone (the needle's
@@ -193,6 +193,15 @@ class System(Protocol):
         (:func:`default_draw_run`): numpy's PCG64 keyed by (seed, run), θ Gaussian around the
         nominal coordinates. The needle overrides it with the Rust core's ChaCha draws, so that the
         generic Monte Carlo reproduces the Rust one run for run.
+    ``draws_from_normals(normals, n_stages, mode, sensor) -> RunDraws`` and ``draw_factors(sensor)``
+        A system with its own ``draw_run`` gives these two to be run on chosen standard normals
+        (certification's importance sampling and control variate, :mod:`needle_py.certification`):
+        its draws from one row of :func:`draw_size` normals, in the default layout (θ_p, the initial
+        error, per stage θ_p again in mode ``"per_stage"``, θ_a and the imaging noise), and the
+        linear factors (L_p (n_p, n_p), L_a (n_a, n_a), L_0 (n_x, k_0), L_N (n_z, n_z)) by which
+        they map those normals to the coordinates' deviations (L_0's k_0 ≤ n_x columns are the
+        initial error's normals: the 3-D needle's inserted length has none). Default: the map of
+        the default draws (Cholesky-like factors of the covariances, k_0 = n_x).
     ``clamp_control(u) -> u``
         The control :meth:`step` applies for a requested u, when the admissible controls are not
         the box of :meth:`control_bounds` (the 3-D needle's curvature vector lies on a disc). The
@@ -305,6 +314,8 @@ REQUIRED_METHODS: tuple[str, ...] = (
 OPTIONAL_MEMBERS: tuple[str, ...] = (
     "history_sensors",
     "draw_run",
+    "draws_from_normals",
+    "draw_factors",
     "clamp_control",
     "workspace_dimension",
     "linearize",
@@ -526,8 +537,11 @@ def _check_members(system: Any) -> None:
     for name in REQUIRED_METHODS:
         if not callable(getattr(system, name, None)):
             raise ValueError(f"system: has no method {name!r} (see needle_py.contract.System)")
-    if "draw_run" in dir(system) and not callable(system.draw_run):
-        raise ValueError("system.draw_run: must be a method")
+    for name in ("draw_run", "draws_from_normals", "draw_factors"):
+        if name in dir(system) and not callable(getattr(system, name)):
+            raise ValueError(f"system.{name}: must be a method")
+    if ("draws_from_normals" in dir(system)) != ("draw_factors" in dir(system)):
+        raise ValueError("system.draws_from_normals, system.draw_factors: give both or neither")
     for name in ("state_names", "control_names", "sensors"):
         names = getattr(system, name)
         if (
@@ -608,25 +622,67 @@ def default_draw_run(system: Any, seed: int, run: int, n_stages: int, mode: str,
 def draw_size(system: Any, n_stages: int, mode: str, sensor: str) -> int:
     """How many standard normals one run of the default draws consumes: n_p + n_x + T (n_a + n_z),
     plus n_p (T − 1) in mode ``"per_stage"``."""
+    k0 = draw_factors(system, sensor)[2].shape[1] if runs_on_own_normals(system) else len(system.noise.P0)
+    return _layout_size(system, k0, n_stages, mode, sensor)
+
+
+def _layout_size(system: Any, k0: int, n_stages: int, mode: str, sensor: str) -> int:
+    """The normals of one run whose initial error takes k0 of them: n_p + k0 + T (n_a + n_z), plus
+    n_p (T − 1) in mode ``"per_stage"``."""
     pm = system.parameter_model
     n_p, n_a, n_z = pm.n_persistent, pm.n_actuation, observation_size(system, sensor)
     redraws = n_p * max(n_stages - 1, 0) if mode == "per_stage" else 0
-    return n_p + len(system.noise.P0) + n_stages * (n_a + n_z) + redraws
+    return n_p + k0 + n_stages * (n_a + n_z) + redraws
+
+
+def runs_on_own_normals(system: Any) -> bool:
+    """Whether ``system`` maps standard normals to its draws itself (its own ``draws_from_normals``
+    and ``draw_factors``)."""
+    return getattr(system, "draws_from_normals", None) is not None
+
+
+def runs_on_normals(system: Any) -> bool:
+    """Whether ``system``'s runs can be driven by chosen standard normals: its draws are the
+    default ones, or it maps normals itself (:func:`runs_on_own_normals`)."""
+    return getattr(system, "draw_run", None) is None or runs_on_own_normals(system)
+
+
+def check_runs_on_normals(system: Any) -> None:
+    """A ValueError naming ``system.draw_run`` unless :func:`runs_on_normals`."""
+    if not runs_on_normals(system):
+        raise ValueError(
+            "system.draw_run: a system with its own draws runs on chosen normals only if it also "
+            "gives draws_from_normals and draw_factors (see needle_py.contract.System)"
+        )
 
 
 def draws_from_normals(system: Any, normals: Any, n_stages: int, mode: str, sensor: str) -> RunDraws:
-    """The default draws of a run from its standard normals ξ (:func:`draw_size` of them), in order:
-    θ_p = θ*_p + L_p ξ (again every stage after the first in mode ``"per_stage"``), the initial
-    error L_0 ξ (L_0 L_0ᵀ = P0), then per stage θ_a = θ*_a + L_a ξ and the imaging noise L_N ξ.
-    Values of bounded parameters are clipped into their bounds' inner 99.8%."""
-    pm, noise = system.parameter_model, system.noise
-    n_p, n_a = pm.n_persistent, pm.n_actuation
+    """The draws of a run from its standard normals ξ (:func:`draw_size` of them): the system's own
+    ``draws_from_normals`` (checked), else :func:`default_draws_from_normals`."""
     xi = np.asarray(normals, dtype=np.float64)
     size = draw_size(system, n_stages, mode, sensor)
     if xi.shape != (size,) or not np.all(np.isfinite(xi)):
         raise ValueError(f"normals: expected {size} finite standard normals per run, got shape {xi.shape}")
+    if runs_on_own_normals(system):
+        check_runs_on_normals(system)
+        return checked_draws(system, system.draws_from_normals(xi, n_stages, mode, sensor), n_stages, sensor)
+    return default_draws_from_normals(system, xi, n_stages, mode, sensor)
+
+
+def default_draws_from_normals(system: Any, normals: Any, n_stages: int, mode: str, sensor: str) -> RunDraws:
+    """The default draws of a run from its standard normals ξ (:func:`draw_size` of them), in order:
+    θ_p = θ*_p + L_p ξ (again every stage after the first in mode ``"per_stage"``), the initial
+    error L_0 ξ (L_0 L_0ᵀ = P0), then per stage θ_a = θ*_a + L_a ξ and the imaging noise L_N ξ, the
+    factors :func:`default_draw_factors`. Values of bounded parameters are clipped into their bounds'
+    inner 99.8%."""
+    pm, noise = system.parameter_model, system.noise
+    n_p, n_a = pm.n_persistent, pm.n_actuation
+    xi = np.asarray(normals, dtype=np.float64)
+    size = _layout_size(system, len(noise.P0), n_stages, mode, sensor)
+    if xi.shape != (size,) or not np.all(np.isfinite(xi)):
+        raise ValueError(f"normals: expected {size} finite standard normals per run, got shape {xi.shape}")
     theta0 = pm.coordinates(pm.nominal)
-    Lp, La, Lx, Lz = draw_factors(system, sensor)
+    Lp, La, Lx, Lz = default_draw_factors(system, sensor)
     N = np.asarray(noise.imaging[sensor], dtype=np.float64)
     at = 0
 
@@ -659,7 +715,40 @@ def draw_factors(
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """The factors (L_p, L_a, L_0, L_N) with L Lᵀ = Cov θ_p, Cov θ_a, P0 and the imaging noise of
     ``sensor``, by which :func:`draws_from_normals` maps a run's standard normals (the linear closed
-    loop of :mod:`needle_py.certification` maps them by the same)."""
+    loop of :mod:`needle_py.certification` maps them by the same); a system's own ``draw_factors``
+    (checked: L_0 (n_x, k_0), k_0 ≤ n_x, the others square, each L Lᵀ the covariance it factors)."""
+    pm, noise = system.parameter_model, system.noise
+    own = getattr(system, "draw_factors", None)
+    if own is not None:
+        factors = own(sensor)
+        if not isinstance(factors, tuple) or len(factors) != 4:
+            raise ValueError("system.draw_factors: expected (L_p, L_a, L_0, L_N)")
+        n_x = len(noise.P0)
+        L0 = np.asarray(factors[2], dtype=np.float64)
+        if L0.ndim != 2 or L0.shape[0] != n_x or L0.shape[1] > n_x:
+            raise ValueError(f"system.draw_factors: L_0 must have shape ({n_x}, k_0 <= {n_x})")
+        out = []
+        for name, L, cov in zip(
+            ("L_p", "L_a", "L_0", "L_N"),
+            factors,
+            (pm.cov_persistent, pm.cov_actuation, noise.P0, noise.imaging[sensor]),
+            strict=True,
+        ):
+            cov = np.asarray(cov, dtype=np.float64)
+            shape = L0.shape if name == "L_0" else cov.shape
+            L = checked_matrix("draw_factors", L, shape, name)
+            if not np.allclose(L @ L.T, cov, rtol=1e-12, atol=1e-15):
+                raise ValueError(f"system.draw_factors: {name} {name}ᵀ is not the covariance it factors")
+            out.append(L)
+        return out[0], out[1], out[2], out[3]
+    return default_draw_factors(system, sensor)
+
+
+def default_draw_factors(
+    system: Any, sensor: str
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """The factors of the default draws: Cholesky-like factors (:func:`_cholesky`) of Cov θ_p,
+    Cov θ_a, P0 and the imaging noise of ``sensor``."""
     pm, noise = system.parameter_model, system.noise
     return (
         _cholesky(pm.cov_persistent),
@@ -709,11 +798,19 @@ def draw_run(system: Any, seed: int, run: int, n_stages: int, mode: str, sensor:
         if own is not None
         else default_draw_run(system, seed, run, n_stages, mode, sensor)
     )
+    return checked_draws(system, d, n_stages, sensor, "draw_run")
+
+
+def checked_draws(
+    system: Any, d: Any, n_stages: int, sensor: str, method: str = "draws_from_normals"
+) -> RunDraws:
+    """What ``system.<method>`` returned, as RunDraws of the stated shapes, finite, else a
+    ValueError naming it."""
     if not isinstance(d, RunDraws):
-        raise ValueError(f"system.draw_run: returned {type(d).__name__}, expected RunDraws")
+        raise ValueError(f"system.{method}: returned {type(d).__name__}, expected RunDraws")
     n_s, n_x, n_z = len(system.parameter_model.names), n_x_of(system), observation_size(system, sensor)
     return RunDraws(
-        parameters=checked_matrix("draw_run", d.parameters, (n_stages, n_s), "parameters"),
-        initial=checked_vector("draw_run", d.initial, n_x, "initial"),
-        imaging=checked_matrix("draw_run", d.imaging, (n_stages, n_z), "imaging"),
+        parameters=checked_matrix(method, d.parameters, (n_stages, n_s), "parameters"),
+        initial=checked_vector(method, d.initial, n_x, "initial"),
+        imaging=checked_matrix(method, d.imaging, (n_stages, n_z), "imaging"),
     )

@@ -406,8 +406,6 @@ def cmd_demo(args: argparse.Namespace) -> int:
     for option, name, value in DEMO3_DEFAULTS:
         if not _given(args, option) and not (option == "--budget" and args.max_iterations is not None):
             setattr(args, name, value)
-    if not _given(args, "--certify"):
-        args.certify = None  # demo's default certificate is the 2-D pipeline's
     return _run_needle3(scene, args)
 
 
@@ -421,9 +419,6 @@ def _refuse3(args: argparse.Namespace) -> None:
         ("--refine", args.refine),
         ("--solver", args.solver is not None),
         ("--aim-inside", bool(args.aim_inside)),
-        ("--certify", args.certify is not None),
-        ("--certify-runs", args.certify_runs is not None),
-        ("--choose-by", args.choose_by != "estimate"),
         ("--sensor image", args.sensor == "image"),
     ):
         if given:
@@ -455,7 +450,7 @@ def _run_needle3(scene: Any, args: argparse.Namespace) -> int:
     out = _output_dir(args.out, pipeline=True)
     if args.deforming:
         log.warning("--deforming: each plan's linearisation in deforming 3-D tissue takes tens of seconds")
-    evaluation = EvaluationSettings(sensor=args.sensor, **_shared_switches(args))
+    evaluation = EvaluationSettings(sensor=args.sensor, **_shared_switches(args), **_certify_switches(args))
     with _executor(args) as executor:
         result = plan_under_uncertainty3(
             scene, _planner3_settings(args), evaluation, deforming=args.deforming, executor=executor

@@ -49,7 +49,7 @@ from .._util import geometry as geo
 from .._util.arrays import float_array
 from .._util.choices import NOISE_MODELS, NoiseModel, check_choice
 from .._util.sealed import Sealed
-from ..contract import GoalMass, check_system, draw_factors, observation_size
+from ..contract import GoalMass, check_runs_on_normals, check_system, draw_factors, observation_size
 from ..estimation.constraints import NeedleConstraints
 from ..estimation.controller import PlanController, covariances
 from ..planning.planner import Plan
@@ -102,10 +102,11 @@ class LinearClosedLoop(Sealed):
         How the runs draw s_p (the ξ layout).
     n_z : int
     sd_sp, sd_sa, sd_x0, sd_imaging : arrays
-        Factors mapping ξ to s̄_p (n_p,), s_a (n_a,), x̄_0's first k_0 entries and the imaging noise
-        (n_z,): each a vector of standard deviations (the needle's, independent: s̄_p = σ ξ, with
-        k_0 = 3, L fixed) or a square matrix L with L Lᵀ the covariance (a System's,
-        :func:`~needle_py.contract.draws_from_normals`: s̄_p = L ξ, k_0 = n_x).
+        Factors mapping ξ to s̄_p (n_p,), s_a (n_a,), x̄_0's first entries and the imaging noise
+        (n_z,): each a vector of standard deviations (the needle's, independent: s̄_p = σ ξ, x̄_0's
+        first 3 from 3 normals, L fixed) or a matrix L with L Lᵀ the covariance (a System's,
+        :func:`~needle_py.contract.draws_from_normals`: s̄_p = L ξ; ``sd_x0`` (n_x, k_0), x̄_0
+        from k_0 normals).
     half_planes : list of (a (k, observed), b (k,), source (k,))
         Stage t = 1 … T at index t − 1, on x̄_t[:observed].
     x_final : (2,)
@@ -157,7 +158,7 @@ class LinearClosedLoop(Sealed):
         :func:`~needle_py.contract.draw_size`)."""
         T, n_p = self.n_stages, len(self.sd_sp)
         redraws = n_p * max(T - 1, 0) if self.mode == "per_stage" else 0
-        return n_p + len(self.sd_x0) + T * (len(self.sd_sa) + self.n_z) + redraws
+        return n_p + self.sd_x0.shape[-1] + T * (len(self.sd_sa) + self.n_z) + redraws
 
     def tip_deviations(self, xi: Any) -> NDArray[np.float64]:
         """x̄_t[:observed] of the linear runs driven by ``xi`` (N, d): (N, T, observed), stage t at
@@ -172,10 +173,11 @@ class LinearClosedLoop(Sealed):
 
     def _propagate(self, xi: NDArray[np.float64]) -> NDArray[np.float64]:
         T, n, n_z, n_x = self.n_stages, self.n, self.n_z, self.n_x
-        n_p, n_a, k0 = len(self.sd_sp), len(self.sd_sa), len(self.sd_x0)
+        n_p, n_a = len(self.sd_sp), len(self.sd_sa)
+        rows, k0 = len(self.sd_x0), self.sd_x0.shape[-1]  # x̄_0's entries set, from k0 normals
         augmented = n > n_x
         y = np.zeros((xi.shape[0], 2 * n))
-        y[:, :k0] = _scaled(xi[:, n_p : n_p + k0], self.sd_x0)
+        y[:, :rows] = _scaled(xi[:, n_p : n_p + k0], self.sd_x0)
         if augmented:
             y[:, n_x : n_x + n_p] = _scaled(xi[:, 0:n_p], self.sd_sp)
         out = np.empty((xi.shape[0], T, self.observed))
@@ -359,9 +361,10 @@ def system_linear_closed_loop(
     system: Any, plan: Plan, controller: PlanController, mode: NoiseModel = "persistent"
 ) -> LinearClosedLoop:
     """The linear closed loop of a :class:`~needle_py.contract.System`'s plan on the standard normals
-    of its default draws (:func:`~needle_py.contract.draws_from_normals`, mapped by the same
-    factors, :func:`~needle_py.contract.draw_factors`): θ_p − θ*_p = L_p ξ, x̄_0 = L_0 ξ, per stage
-    θ_a − θ*_a = L_a ξ and the imaging noise L_N ξ, through the controller's joint closed loop.
+    of its draws (:func:`~needle_py.contract.draws_from_normals`, mapped by the same factors,
+    :func:`~needle_py.contract.draw_factors`, the system's own when it has them): θ_p − θ*_p = L_p ξ,
+    x̄_0 = L_0 ξ, per stage θ_a − θ*_a = L_a ξ and the imaging noise L_N ξ, through the
+    controller's joint closed loop.
 
     Its success rule is the estimator's geometry of the system (model §7): at every stage the rows
     a x̄_t ≤ b of ``system.stage_constraints`` around the a-priori distribution, and the final x̄_T
@@ -370,11 +373,7 @@ def system_linear_closed_loop(
     the system is not linear; the control variate needs only correlation (module docstring).
     """
     check_system(system)
-    if getattr(system, "draw_run", None) is not None:
-        raise ValueError(
-            "system.draw_run: a system with its own draws cannot run on chosen normals (certify needs "
-            "the default draws of needle_py.contract.draws_from_normals)"
-        )
+    check_runs_on_normals(system)
     joint, _, _ = controller.closed_loop("closed")
     n, n_x = joint.n, len(system.state_names)
     pm = system.parameter_model

@@ -191,7 +191,8 @@ class _Triangles:
 
 def target_mass3(sim: Simulator3, x_final_nominal: Any) -> TargetMass:
     """``mass(mean, cov)``: Gaussian mass of the final tip N(x*_T[:3] + mean[:3], cov[:3, :3]) in the
-    simulator's target (a sphere exactly, a surface by the quasi-Monte-Carlo rule; module docs)."""
+    simulator's target (a sphere exactly, a surface by the quasi-Monte-Carlo rule; module docs); for
+    a zero covariance 1 or 0, whether the point is inside."""
     if not isinstance(sim, Simulator3):
         raise ValueError(f"sim: expected a Simulator3, got {type(sim).__name__}")  # noqa: TRY004
     x = np.asarray(x_final_nominal, dtype=np.float64)
@@ -204,6 +205,10 @@ def target_mass3(sim: Simulator3, x_final_nominal: Any) -> TargetMass:
     def mass(mean: NDArray[np.float64], cov: NDArray[np.float64]) -> float:
         mu = p_nominal + np.asarray(mean, dtype=np.float64)[:3]
         sigma = np.asarray(cov, dtype=np.float64)[:3, :3]
+        if not np.any(sigma):  # a point: the linear loop's success rule asks whether it is inside
+            if sphere is not None:
+                return float(np.linalg.norm(mu - np.asarray(sphere[0])) <= sphere[1])
+            return float(sim.regions_at(mu[None, :])[2][0])
         if sphere is not None:
             return gaussian_mass_in_ball(mu, sigma, sphere[0], sphere[1])
         assert normals is not None

@@ -118,7 +118,8 @@ class EvaluationSettings(_Estimation):
     progress : bool
         Show progress bars on stderr.
     certify, certify_top, choose_by
-        As in :class:`PipelineSettings` (``certify`` seeded by ``seed``); needle only.
+        As in :class:`PipelineSettings` (``certify`` seeded by ``seed``); for a System as in
+        :class:`SystemPipelineSettings`.
     """
 
     sensor: str | None = None
@@ -321,9 +322,11 @@ class SystemPipelineSettings(_Pipeline):
         The RRT's settings (None: ``SystemPlannerSettings()``); its ``n_plans`` and ``time_budget_s``
         are replaced by ``n_candidates`` and ``time_budget_s``, so that each has one home. After
         construction ``planner`` is the settings the search runs with.
-    certify
-        Not yet for a System's pipeline (:func:`~needle_py.certification.certify` takes its plans):
-        given, a ValueError naming it.
+    certify, certify_top, choose_by
+        As in :class:`PipelineSettings` (``certify`` seeded by ``seed + 1``; its ``solver`` does not
+        apply). A System with its own ``draw_run`` is certified only if it maps standard normals
+        itself (``draws_from_normals`` and ``draw_factors``, :class:`~needle_py.contract.System`);
+        else a ValueError naming ``certify`` when run.
     """
 
     planner: SystemPlannerSettings | None = None
@@ -331,21 +334,13 @@ class SystemPipelineSettings(_Pipeline):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.certify is not None:
-            raise ValueError(SYSTEM_CERTIFY)
+        self._resolve_certify(self.seed + 1, None)
         planner = self.planner
         if planner is not None and not isinstance(planner, SystemPlannerSettings):
             raise ValueError(f"planner: expected SystemPlannerSettings, got {type(planner).__name__}")
         base = planner if planner is not None else SystemPlannerSettings()
         resolved = replace(base, n_plans=self.n_candidates, time_budget_s=self.time_budget_s)
         object.__setattr__(self, "planner", resolved)
-
-
-#: Why a System's run refuses ``certify``.
-SYSTEM_CERTIFY = (
-    "certify: not yet a stage of a System's pipeline (a System's plans are certified by calling "
-    "needle_py.certification.certify on them)"
-)
 
 
 def foreign_field(settings: _Pipeline, expected: type[_Pipeline]) -> str:

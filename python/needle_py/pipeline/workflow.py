@@ -23,7 +23,7 @@ from .._util.choices import DEFAULT_SENSOR, SENSORS, Method, NoiseModel, Sensor,
 from .._util.parallel import check_executor
 from .._util.progress import progress_iter
 from ..certification.certify import certify
-from ..contract import System, check_system
+from ..contract import System, check_runs_on_normals, check_system
 from ..estimation.constraints import plan_success_probability
 from ..estimation.controller import PlanController, design_controller
 from ..estimation.linearization import linearize
@@ -37,7 +37,6 @@ from ..validation.montecarlo import MonteCarloRequest, monte_carlo_many, runs_in
 from .results import Candidate, PipelineResult
 from .settings import (
     CHOICE_RULES,
-    SYSTEM_CERTIFY,
     EvaluationSettings,
     PipelineSettings,
     SystemPipelineSettings,
@@ -304,6 +303,9 @@ def _system_sensor(system: Any, sensor: str | None) -> str:
     return check_choice("sensor", sensor, sensors)
 
 
+#: Why a System's run refuses ``certify`` (followed by the reason).
+SYSTEM_CERTIFY = "certify: this System's runs cannot be driven by chosen standard normals: "
+
 #: Runs per Monte-Carlo task of a System: its runs step in Python (ms each), so short tasks keep the
 #: workers balanced and the progress bar moving; the results do not depend on it.
 SYSTEM_CHUNK = 64
@@ -344,9 +346,12 @@ def evaluate_plans(
         for name, given in (("model_simulator", model_simulator), ("solver", settings.solver)):
             if given is not None:
                 raise ValueError(_NEEDLE_ONLY.format(name=name))
-        if settings.certify is not None:
-            raise ValueError(SYSTEM_CERTIFY)
         check_system(sim)
+        if settings.certify is not None:
+            try:
+                check_runs_on_normals(sim)
+            except ValueError as err:
+                raise ValueError(SYSTEM_CERTIFY + str(err)) from None
         sensor = _system_sensor(sim, settings.sensor)
         solver = None
         _check_system_plans(sim, plans)
@@ -407,7 +412,6 @@ def evaluate_plans(
     by_estimate = sorted(range(len(candidates)), key=lambda i: (-candidates[i].probability, i))
     t0 = time.perf_counter()
     if settings.certify is not None:
-        assert isinstance(sim, Simulator)  # a System's certify is refused above
         _certify_candidates(sim, candidates, by_estimate[: settings.certify_top], settings, executor)
     timings["certification"] = time.perf_counter() - t0
     chosen = choose(candidates, settings.choose_by)
@@ -445,7 +449,7 @@ def evaluate_plans(
 
 
 def _certify_candidates(
-    sim: Simulator,
+    sim: Simulator | System,
     candidates: list[Candidate],
     order: Sequence[int],
     settings: EvaluationSettings,

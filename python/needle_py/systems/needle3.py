@@ -193,6 +193,31 @@ class NeedleSystem3:
         s, initial, imaging = self.sim.monte_carlo_draws(seed, run, n_stages, mode, sensor)
         return RunDraws(parameters=s, initial=np.r_[initial, 0.0], imaging=imaging)
 
+    def draws_from_normals(
+        self, normals: NDArray[np.float64], n_stages: int, mode: str, sensor: str
+    ) -> RunDraws:
+        """The core's draws from one row of standard normals (``needle_core::montecarlo3::
+        draws_from_normals3``), the map :meth:`draw_run` applies to its stream's: the runs of
+        certification's chosen normals, in the core or over :meth:`step`, the same."""
+        s, initial, imaging = self.sim.monte_carlo_draws_from_normals(normals, n_stages, mode, sensor)
+        return RunDraws(parameters=s, initial=np.r_[initial, 0.0], imaging=imaging)
+
+    def draw_factors(
+        self, sensor: str
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """The core's map of a run's normals, linear in the coordinates: each is σ times its normal
+        (s_p's in (ln E, ν, ln μ_f, ln F_c), ν clipped to its range only beyond it), the initial
+        error of (P_tip, ξ) six normals and the inserted length none (L_0 (7, 6))."""
+        pm, noise = self._parameters, self._noise
+        L0 = np.sqrt(np.diag(noise.P0))[:, None] * np.eye(7, 6)
+        n_z = 3 if check_choice("sensor", sensor, SENSORS_3D) == "tissue" else 6
+        return (
+            np.diag(np.sqrt(np.diag(pm.cov_persistent))),
+            np.diag(np.sqrt(np.diag(pm.cov_actuation))),
+            L0,
+            np.sqrt(noise.imaging[sensor][0, 0]) * np.eye(n_z),
+        )
+
     def linearize(self, plan: Plan, sensor: str) -> Linearization:
         """Model §5's finite differences around ``plan`` in the core (``needle_core::linearize3``,
         the contract's optional ``linearize``): the matrices

@@ -722,11 +722,50 @@ class Simulator3:
         (T+1, 7) in the entry frame's chart, z* (T+1, n_z), u* (T, 3)), ``gains`` = (L, K, A, B, H),
         on ``band`` or with full steps; ``options``: ``mode``, ``sensor``, ``seed``, ``first_run``,
         ``n_runs``, ``keep_trajectories``. The draws come from the scene's uncertainty."""
+        return self._closed_loop(self._core.monte_carlo, start, nominal, gains, band, options)
+
+    def monte_carlo_on_normals(
+        self,
+        start: State3,
+        nominal: tuple[Any, Any, Any],
+        gains: tuple[Any, ...],
+        band: _core.Band3 | None,
+        **options: Any,
+    ) -> _core.MonteCarloRuns:
+        """:meth:`monte_carlo`'s runs driven by chosen standard normals: ``options`` are ``mode``,
+        ``sensor``, ``normals`` (n_runs, d) a row per run in the streams' layout
+        (:meth:`monte_carlo_draw_size`), ``keep_trajectories`` (the first rows'). Row i gives the
+        run :meth:`monte_carlo` makes from a stream whose normals are that row, exactly."""
+        return self._closed_loop(self._core.monte_carlo_on_normals, start, nominal, gains, band, options)
+
+    def _closed_loop(
+        self,
+        runs: Any,
+        start: State3,
+        nominal: tuple[Any, Any, Any],
+        gains: tuple[Any, ...],
+        band: _core.Band3 | None,
+        options: dict[str, Any],
+    ) -> _core.MonteCarloRuns:
+        """The core's closed-loop ``runs`` (a method of the core simulator) of a plan, in the entry
+        frame's chart and the scene's uncertainty."""
         x, z, u = (np.ascontiguousarray(a, dtype=np.float64) for a in nominal)
-        return self._core.monte_carlo(
+        return runs(  # type: ignore[no-any-return]
             start, x, z, u, *gains, chart=np.ascontiguousarray(self.frame), uncertainty=self._uncertainty,
             band=band, **options,
         )  # fmt: skip
+
+    @staticmethod
+    def monte_carlo_draw_size(n_stages: int, mode: str, sensor: str) -> int:
+        """d, how many standard normals one 3-D run of ``n_stages`` stages consumes, in the order the
+        core reads them: s_p (ln E, ν, ln μ_f, ln F_c), the initial error of (P_tip, ξ) (6), then per
+        stage s_p again (mode ``"per_stage"``, after the first stage), s_a (e_δ, e_κ1, e_κ2) and the
+        imaging noise (n_z: 3 tissue, 6 world)."""
+        check_choice("mode", mode, NOISE_MODELS)
+        check_choice("sensor", sensor, SENSORS)
+        return int(
+            _core.Simulator3.monte_carlo_draw_size(integer("n_stages", n_stages, minimum=0), mode, sensor)
+        )
 
     def monte_carlo_draws(
         self, seed: int, run: int, n_stages: int, mode: str, sensor: str
@@ -740,6 +779,18 @@ class Simulator3:
             mode=check_choice("mode", mode, NOISE_MODELS),
             sensor=check_choice("sensor", sensor, SENSORS),
             uncertainty=self._uncertainty,
+        )
+
+    def monte_carlo_draws_from_normals(
+        self, normals: Any, n_stages: int, mode: str, sensor: str
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """The draws :meth:`monte_carlo_on_normals` makes from one row of standard normals (d,), as
+        :meth:`monte_carlo_draws` returns them."""
+        T = integer("n_stages", n_stages, minimum=0)
+        d = self.monte_carlo_draw_size(T, mode, sensor)
+        xi = float_array("normals", normals, (d,))
+        return self._core.monte_carlo_draws_from_normals(
+            np.ascontiguousarray(xi), n_stages=T, mode=mode, sensor=sensor, uncertainty=self._uncertainty
         )
 
     def condensed_rollout(

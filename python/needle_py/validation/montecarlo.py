@@ -35,6 +35,7 @@ from .._util.parallel import check_executor, run_tasks
 from .._util.progress import progress_bar
 from .._util.sealed import Sealed
 from ..contract import (
+    check_runs_on_normals,
     check_system,
     checked_observation,
     checked_outcome,
@@ -225,7 +226,7 @@ def runs_in_core(sim: Any) -> bool:
 def run_chunk(chunk: RunChunk) -> ChunkRuns:
     """Run one chunk in the core (its runs in parallel on the process's threads), or, for a
     System, over its ``step`` (:func:`run_system_chunk`)."""
-    if not runs_in_core(chunk.sim) or (isinstance(chunk.sim, NeedleSystem3) and chunk.normals is not None):
+    if not runs_in_core(chunk.sim):
         return run_system_chunk(chunk)
     # The 2-D and 3-D simulators take the same arguments.
     sim: Any = chunk.sim.sim if isinstance(chunk.sim, NeedleSystem3) else chunk.sim
@@ -266,7 +267,8 @@ def run_system_chunk(chunk: RunChunk) -> ChunkRuns:
     has a final deviation) and fails by the first state that collided or exited; it succeeds when
     no state did and the final one reached the goal. Open loop is this loop with all gains zero.
     With ``chunk.normals``, row i's draws are :func:`~needle_py.contract.draws_from_normals` of it
-    (the system's default draws; a system with its own ``draw_run`` cannot be driven so)."""
+    (a system with its own ``draw_run`` is driven so only if it maps normals itself:
+    :func:`~needle_py.contract.runs_on_normals`)."""
     system: Any = chunk.sim  # a System: run_chunk sends the needle's chunks to the core
     T = len(chunk.controls)
     L, K, A, B, H = chunk.gains
@@ -274,8 +276,8 @@ def run_system_chunk(chunk: RunChunk) -> ChunkRuns:
     n_x = chunk.reduced.shape[1]
     x_star_T = chunk.reduced[-1]
     cols: dict[str, list[Any]] = {k: [] for k in _RUN_COLUMNS}
-    if chunk.normals is not None and getattr(system, "draw_run", None) is not None:
-        raise ValueError("system.draw_run: a system with its own draws cannot run on chosen normals")
+    if chunk.normals is not None:
+        check_runs_on_normals(system)
     for i, run in enumerate(range(chunk.first_run, chunk.first_run + chunk.n_runs)):
         d = _draws_of_run(system, chunk, i, T)
         y = system.with_reduced(chunk.start, chunk.reduced[0] + d.initial)

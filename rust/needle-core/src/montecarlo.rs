@@ -501,16 +501,7 @@ pub fn monte_carlo_on_normals(
     let config = sim.config();
     let (t_len, p) = (plan.controls.len(), plan.controller.p);
     let size = draw_size(t_len, mode, p);
-    if !normals.len().is_multiple_of(size) {
-        return Err(invalid(
-            "normals",
-            format!(
-                "expected rows of {size} standard normals (T = {t_len}, n_z = {p}), got {} values",
-                normals.len()
-            ),
-        ));
-    }
-    check_count(normals.len() / size)?;
+    check_normal_rows(normals, size, t_len, p)?;
     let outcomes = normals
         .par_chunks(size)
         .enumerate()
@@ -520,4 +511,19 @@ pub fn monte_carlo_on_normals(
         })
         .collect::<Result<Vec<_>>>()?;
     Ok(RunTable::from_runs(outcomes))
+}
+
+/// Chosen normals as whole rows of `size` (one run each, T = `t_len`, n_z = `p`), a run count
+/// [`check_count`] allows.
+pub(crate) fn check_normal_rows(normals: &[f64], size: usize, t_len: usize, p: usize) -> Result<()> {
+    if !normals.len().is_multiple_of(size) {
+        return Err(invalid(
+            "normals",
+            format!(
+                "expected rows of {size} standard normals (T = {t_len}, n_z = {p}), got {} values",
+                normals.len()
+            ),
+        ));
+    }
+    check_count(normals.len() / size)
 }

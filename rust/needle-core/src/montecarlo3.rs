@@ -6,8 +6,8 @@
 use crate::condensed::{Band, CondensedSolver};
 use crate::error::{check_finite, invalid, CoreError, Result};
 use crate::montecarlo::{
-    check_controller, check_count, draw_count, persistent_from, stream_normals, Controller, NoiseMode,
-    RunOutcome, RunRange, RunTable,
+    check_controller, check_count, check_normal_rows, draw_count, persistent_from, stream_normals,
+    Controller, NoiseMode, RunOutcome, RunRange, RunTable,
 };
 use crate::needle3::Frame;
 use crate::observation::Sensor;
@@ -285,6 +285,34 @@ pub fn monte_carlo3(
     Ok(RunTable::from_runs(outcomes))
 }
 
+/// The runs of [`monte_carlo3`] driven by chosen standard normals, a row of [`draw_size3`] per
+/// run: row i gives the run `monte_carlo3` makes from a stream whose normals are that row (the
+/// runs of importance sampling and control variates). Keeps the trajectories of the first
+/// `keep_trajectories` rows.
+pub fn monte_carlo3_on_normals(
+    sim: &Simulator3,
+    plan: &ClosedLoopPlan3<'_>,
+    uncertainty: &Uncertainty,
+    mode: NoiseMode,
+    normals: &[f64],
+    keep_trajectories: usize,
+) -> Result<RunTable<N_X3>> {
+    check_plan3(sim, plan)?;
+    let (t_len, p) = (plan.controls.len(), plan.controller.p);
+    let size = draw_size3(t_len, mode, p);
+    check_normal_rows(normals, size, t_len, p)?;
+    let nominal = sim.config().nominal;
+    let outcomes = normals
+        .par_chunks(size)
+        .enumerate()
+        .map(|(i, xi)| {
+            let draws = draws_from_normals3(&nominal, uncertainty, xi, t_len, mode, p)?;
+            run_closed_loop3(sim, plan, &draws, i < keep_trajectories)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok(RunTable::from_runs(outcomes))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -325,7 +353,8 @@ mod tests {
         }
     }
 
-    fn run_table(rigid: bool, band: bool, threads: usize) -> RunTable<N_X3> {
+    /// `f` on a plan of six stages in tissue rigid or deforming, on a band or with full steps.
+    fn with_plan<R>(rigid: bool, band: bool, f: impl FnOnce(&Simulator3, &ClosedLoopPlan3<'_>) -> R) -> R {
         let sim = simulator_with(rigid, 10.0, vec![]);
         let controls = [[5.0, 0.4, 0.2]; 6];
         let y0 = sim.initial_state();
@@ -346,18 +375,45 @@ mod tests {
             sensor: Sensor::Tissue,
             band: band.as_ref(),
         };
-        let runs = RunRange {
-            seed: 7,
-            first: 3,
-            count: 12,
-            keep_trajectories: 5,
-        };
+        f(&sim, &plan)
+    }
+
+    const RUNS: RunRange = RunRange {
+        seed: 7,
+        first: 3,
+        count: 12,
+        keep_trajectories: 5,
+    };
+
+    fn run_table(rigid: bool, band: bool, threads: usize) -> RunTable<N_X3> {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .build()
             .unwrap();
-        pool.install(|| monte_carlo3(&sim, &plan, &Uncertainty::default(), NoiseMode::Persistent, &runs))
-            .unwrap()
+        with_plan(rigid, band, |sim, plan| {
+            pool.install(|| monte_carlo3(sim, plan, &Uncertainty::default(), NoiseMode::Persistent, &RUNS))
+                .unwrap()
+        })
+    }
+
+    #[test]
+    fn runs_on_the_streams_normals_are_the_streams_runs() {
+        with_plan(false, true, |sim, plan| {
+            let (u, mode) = (Uncertainty::default(), NoiseMode::PerStage);
+            let streams = monte_carlo3(sim, plan, &u, mode, &RUNS).unwrap();
+            let first = RUNS.first;
+            let normals: Vec<f64> = (first..first + RUNS.count as u64)
+                .flat_map(|r| run_normals3(RUNS.seed, r, 6, mode, 3))
+                .collect();
+            // Runs 3 and 4 keep their trajectories (below 5): rows 0 and 1.
+            let rows = monte_carlo3_on_normals(sim, plan, &u, mode, &normals, 2).unwrap();
+            assert_eq!(rows, streams);
+            assert_ne!(
+                rows.final_deviation[0], rows.final_deviation[1],
+                "the draws moved no run"
+            );
+            assert!(monte_carlo3_on_normals(sim, plan, &u, mode, &normals[1..], 0).is_err());
+        })
     }
 
     #[test]

@@ -9,7 +9,10 @@ use needle_core::condensed::CondensedSolver;
 use needle_core::linearize::Steps;
 use needle_core::linearize3::linearize3;
 use needle_core::montecarlo::{Controller, NoiseMode, RunRange};
-use needle_core::montecarlo3::{draw_run3, monte_carlo3, observation_size3, ClosedLoopPlan3};
+use needle_core::montecarlo3::{
+    draw_run3, draw_size3, draws_from_normals3, monte_carlo3, monte_carlo3_on_normals, observation_size3,
+    ClosedLoopPlan3, RunDraws3,
+};
 use needle_core::needle3::Frame;
 use needle_core::observation::Sensor;
 use needle_core::params::{Parameters3, Uncertainty, PARAMETER_NAMES_3};
@@ -535,36 +538,9 @@ impl Simulator3 {
         band: Option<PyRef<'_, Band3>>,
     ) -> PyResult<MonteCarloRuns> {
         self.checked(start)?;
-        let x_nominal = rows_of::<7>("x_nominal", &x_nominal)?;
-        let z_nominal: Vec<Vec<f64>> = z_nominal
-            .as_array()
-            .rows()
-            .into_iter()
-            .map(|r| r.to_vec())
-            .collect();
-        let controls = rows_of::<3>("controls", &controls)?;
-        let flat = |a: &PyReadonlyArray3<'_, f64>| -> Vec<f64> { a.as_array().iter().copied().collect() };
-        let controller = Controller {
-            n: A.shape()[1],
-            p: H.shape()[1],
-            l: flat(&L),
-            k: flat(&K),
-            a: flat(&A),
-            b: flat(&B),
-            h: flat(&H),
-        };
-        let chart = frame_of(&chart, "chart")?;
+        let inputs = PlanInputs3::new(&x_nominal, &z_nominal, &controls, [&L, &K, &A, &B, &H], &chart)?;
         let uncertainty = uncertainty_of(&uncertainty)?;
-        let plan = ClosedLoopPlan3 {
-            start: &start.inner.state,
-            chart: &chart,
-            x_nominal: &x_nominal,
-            z_nominal: &z_nominal,
-            controls: &controls,
-            controller: &controller,
-            sensor: sensor.0,
-            band: band.as_ref().map(|b| &b.inner),
-        };
+        let plan = inputs.plan(&start.inner.state, sensor.0, band.as_ref().map(|b| &b.inner));
         let runs = RunRange {
             seed,
             first: first_run,
@@ -575,7 +551,59 @@ impl Simulator3 {
         let table = py
             .detach(|| monte_carlo3(sim, &plan, &uncertainty, mode.0, &runs))
             .map_err(to_py)?;
-        Ok(MonteCarloRuns::new(table, controls.len()))
+        Ok(MonteCarloRuns::new(table, inputs.controls.len()))
+    }
+
+    /// The closed-loop runs of [`monte_carlo`](Self::monte_carlo) driven by chosen standard
+    /// normals (n_runs, d), a row per run in the streams' layout (d = 4 + 6 + T (3 + n_z), plus
+    /// 4 (T − 1) per stage): row i gives the run `monte_carlo` makes from a stream whose normals
+    /// are that row. Keeps the trajectories of the first `keep_trajectories` rows.
+    #[pyo3(signature = (start, x_nominal, z_nominal, controls, L, K, A, B, H, *, chart, uncertainty, mode, sensor, normals, keep_trajectories, band=None))]
+    #[allow(clippy::too_many_arguments, non_snake_case)]
+    fn monte_carlo_on_normals(
+        &self,
+        py: Python<'_>,
+        start: &State3,
+        x_nominal: PyReadonlyArray2<'_, f64>,
+        z_nominal: PyReadonlyArray2<'_, f64>,
+        controls: PyReadonlyArray2<'_, f64>,
+        L: PyReadonlyArray3<'_, f64>,
+        K: PyReadonlyArray3<'_, f64>,
+        A: PyReadonlyArray3<'_, f64>,
+        B: PyReadonlyArray3<'_, f64>,
+        H: PyReadonlyArray3<'_, f64>,
+        chart: PyReadonlyArray2<'_, f64>,
+        uncertainty: PyReadonlyArray1<'_, f64>,
+        mode: Wrap<NoiseMode>,
+        sensor: Wrap<Sensor>,
+        normals: PyReadonlyArray2<'_, f64>,
+        keep_trajectories: usize,
+        band: Option<PyRef<'_, Band3>>,
+    ) -> PyResult<MonteCarloRuns> {
+        self.checked(start)?;
+        let inputs = PlanInputs3::new(&x_nominal, &z_nominal, &controls, [&L, &K, &A, &B, &H], &chart)?;
+        let uncertainty = uncertainty_of(&uncertainty)?;
+        let size = draw_size3(inputs.controls.len(), mode.0, observation_size3(sensor.0));
+        if normals.shape()[1] != size {
+            return Err(value_error(
+                "normals",
+                format!("expected shape (n_runs, {size}), got {:?}", normals.shape()),
+            ));
+        }
+        let xi: Vec<f64> = normals.as_array().iter().copied().collect();
+        let plan = inputs.plan(&start.inner.state, sensor.0, band.as_ref().map(|b| &b.inner));
+        let sim = &*self.inner;
+        let table = py
+            .detach(|| monte_carlo3_on_normals(sim, &plan, &uncertainty, mode.0, &xi, keep_trajectories))
+            .map_err(to_py)?;
+        Ok(MonteCarloRuns::new(table, inputs.controls.len()))
+    }
+
+    /// How many standard normals one 3-D run of `n_stages` stages consumes (the `d` of
+    /// `monte_carlo_on_normals`): 4 + 6 + T (3 + n_z), plus 4 (T − 1) per stage.
+    #[staticmethod]
+    fn monte_carlo_draw_size(n_stages: usize, mode: Wrap<NoiseMode>, sensor: Wrap<Sensor>) -> usize {
+        draw_size3(n_stages, mode.0, observation_size3(sensor.0))
     }
 
     /// The random draws of 3-D Monte-Carlo run `run` of the stream keyed by `seed`, exactly as
@@ -591,29 +619,32 @@ impl Simulator3 {
         mode: Wrap<NoiseMode>,
         sensor: Wrap<Sensor>,
         uncertainty: PyReadonlyArray1<'_, f64>,
-    ) -> PyResult<(
-        Bound<'py, PyArray2<f64>>,
-        Bound<'py, PyArray1<f64>>,
-        Bound<'py, PyArray2<f64>>,
-    )> {
+    ) -> PyResult<DrawArrays<'py>> {
         let uncertainty = uncertainty_of(&uncertainty)?;
         let n_z = observation_size3(sensor.0);
-        let d = draw_run3(
-            &self.inner.config().nominal,
-            &uncertainty,
-            seed,
-            run,
-            n_stages,
-            mode.0,
-            n_z,
-        );
-        let s = Array2::from_shape_fn((n_stages, 7), |(t, j)| d.parameters[t].to_array()[j]);
-        let imaging = Array2::from_shape_fn((n_stages, n_z), |(t, j)| d.imaging[t][j]);
-        Ok((
-            s.into_pyarray(py),
-            PyArray1::from_slice(py, &d.initial),
-            imaging.into_pyarray(py),
-        ))
+        let nominal = &self.inner.config().nominal;
+        let d = draw_run3(nominal, &uncertainty, seed, run, n_stages, mode.0, n_z);
+        Ok(draw_arrays(py, &d, n_stages, n_z))
+    }
+
+    /// The draws of [`monte_carlo_on_normals`](Self::monte_carlo_on_normals) from one row of
+    /// standard normals (d,), as [`monte_carlo_draws`](Self::monte_carlo_draws) returns them.
+    #[pyo3(signature = (normals, *, n_stages, mode, sensor, uncertainty))]
+    fn monte_carlo_draws_from_normals<'py>(
+        &self,
+        py: Python<'py>,
+        normals: PyReadonlyArray1<'_, f64>,
+        n_stages: usize,
+        mode: Wrap<NoiseMode>,
+        sensor: Wrap<Sensor>,
+        uncertainty: PyReadonlyArray1<'_, f64>,
+    ) -> PyResult<DrawArrays<'py>> {
+        let uncertainty = uncertainty_of(&uncertainty)?;
+        let n_z = observation_size3(sensor.0);
+        let nominal = &self.inner.config().nominal;
+        let d = draws_from_normals3(nominal, &uncertainty, normals.as_slice()?, n_stages, mode.0, n_z)
+            .map_err(to_py)?;
+        Ok(draw_arrays(py, &d, n_stages, n_z))
     }
 
     /// The state with its reduced state replaced by x = (P_tip, ξ, L) (7,) against the frame
@@ -687,6 +718,82 @@ impl Simulator3 {
 }
 
 /// A (3, 3) frame array as a matrix, finite; `field` names it in errors.
+/// A 3-D run's draws as numpy arrays: (s (T, 7), initial (6,), imaging (T, n_z)).
+type DrawArrays<'py> = (
+    Bound<'py, PyArray2<f64>>,
+    Bound<'py, PyArray1<f64>>,
+    Bound<'py, PyArray2<f64>>,
+);
+
+fn draw_arrays<'py>(py: Python<'py>, d: &RunDraws3, n_stages: usize, n_z: usize) -> DrawArrays<'py> {
+    let s = Array2::from_shape_fn((n_stages, 7), |(t, j)| d.parameters[t].to_array()[j]);
+    let imaging = Array2::from_shape_fn((n_stages, n_z), |(t, j)| d.imaging[t][j]);
+    (
+        s.into_pyarray(py),
+        PyArray1::from_slice(py, &d.initial),
+        imaging.into_pyarray(py),
+    )
+}
+
+/// A 3-D plan's arrays for the closed loop, converted once.
+struct PlanInputs3 {
+    x_nominal: Vec<[f64; 7]>,
+    z_nominal: Vec<Vec<f64>>,
+    controls: Vec<[f64; 3]>,
+    controller: Controller,
+    chart: Frame,
+}
+
+impl PlanInputs3 {
+    fn new(
+        x_nominal: &PyReadonlyArray2<'_, f64>,
+        z_nominal: &PyReadonlyArray2<'_, f64>,
+        controls: &PyReadonlyArray2<'_, f64>,
+        [l, k, a, b, h]: [&PyReadonlyArray3<'_, f64>; 5],
+        chart: &PyReadonlyArray2<'_, f64>,
+    ) -> PyResult<Self> {
+        let flat = |m: &PyReadonlyArray3<'_, f64>| -> Vec<f64> { m.as_array().iter().copied().collect() };
+        Ok(PlanInputs3 {
+            x_nominal: rows_of::<7>("x_nominal", x_nominal)?,
+            z_nominal: z_nominal
+                .as_array()
+                .rows()
+                .into_iter()
+                .map(|r| r.to_vec())
+                .collect(),
+            controls: rows_of::<3>("controls", controls)?,
+            controller: Controller {
+                n: a.shape()[1],
+                p: h.shape()[1],
+                l: flat(l),
+                k: flat(k),
+                a: flat(a),
+                b: flat(b),
+                h: flat(h),
+            },
+            chart: frame_of(chart, "chart")?,
+        })
+    }
+
+    fn plan<'a>(
+        &'a self,
+        start: &'a needle_core::state3::State3,
+        sensor: Sensor,
+        band: Option<&'a needle_core::condensed::Band<3>>,
+    ) -> ClosedLoopPlan3<'a> {
+        ClosedLoopPlan3 {
+            start,
+            chart: &self.chart,
+            x_nominal: &self.x_nominal,
+            z_nominal: &self.z_nominal,
+            controls: &self.controls,
+            controller: &self.controller,
+            sensor,
+            band,
+        }
+    }
+}
+
 fn frame_of(a: &PyReadonlyArray2<'_, f64>, field: &str) -> PyResult<Frame> {
     if a.shape() != [3, 3] {
         return Err(value_error(field, "expected shape (3, 3)"));
