@@ -77,6 +77,31 @@ pseudo-runs replaced by the disagreements seen for a       test_small_first_batc
   half-width too                                           interval_still_covers (168 of 300 covered)
 =========================================================  =================================================
 
+Issue 29's (the 3-D needle's LQG gains against python-control), each planted once in the worktree and
+seen failing (test_system3.py::test_the_lqg_gains_of_a_straight_insertion_are_dlqr_and_dlqe):
+
+=========================================================  =================================================
+fault                                                      failing cases
+=========================================================  =================================================
+weights on ξ2 and ξ3 swapped (TRACKING_WEIGHTS_3D)         all 4, the LQR gains (0.58 relative)
+control weights on δ and c1 swapped (CONTROL_WEIGHTS_3D)   all 4, the LQR gains (0.48)
+B's curvature columns swapped (controller.uncertain_       all 4, the LQR gains
+  linearization)
+B's sign flipped (the same)                                all 4, the LQR gains (2)
+process noise mapped through B instead of V (the same)     all 4, the Kalman gains (0.98)
+the cost on the augmented parameters instead of x          [*-persistent], the LQR gains
+  (controller.design_controller)
+the world sensor's fitted H with its tip and target rows   [world-*], the Kalman gains
+  swapped (controller.uncertain_linearization)
+the tissue sensor's H with the tip's y and z swapped       [tissue-*], the Kalman gains
+  (the same)
+the core linearised for the other sensor (NeedleSystem3.   all 4, by the contract's own check in linearize
+  linearize)                                               (a ValueError naming the sensor)
+=========================================================  =================================================
+
+V's two curvature columns swapped was planted too and passes, rightly: both curvature errors have the same
+variance, so V M Vᵀ, all the filter sees, is unchanged.
+
 Below the stated power of the tests that compare one plan with its Monte Carlo (computed from their
 printed figures, not planted): the estimate x 1.04 on the manipulation plan (82.3% to 85.6% against
 85.0% of 240 runs; detectable 13.5 points, test_manipulation.py) and on the deformation test's

@@ -1,7 +1,8 @@
 """The whole method in 3-D through the system contract (issue 29 items 2-4): the 3-D needle as a
 System, its estimator geometry (nearest points in the covariance's metric, the tissue boundary, the
-target's Gaussian mass) against independent references, the estimate against closed-loop Monte Carlo,
-and a rotation of the whole scene leaving the estimates unchanged."""
+target's Gaussian mass) against independent references, its LQG gains against python-control's dlqr /
+dlqe, the estimate against closed-loop Monte Carlo, and a rotation of the whole scene leaving the
+estimates unchanged."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import math
 import pickle
 from dataclasses import replace
 
+import control
 import numpy as np
 import pytest
 from scipy.optimize import minimize
@@ -21,6 +23,7 @@ from needle_py.estimation.constraints3 import (
     gaussian_mass_in_ball,
     target_mass3,
 )
+from needle_py.estimation.controller import design_controller
 from needle_py.estimation.linearization import finite_differences, linearize
 from needle_py.pipeline.settings import EvaluationSettings
 from needle_py.pipeline.workflow import evaluate_plans
@@ -323,6 +326,133 @@ def test_the_cores_runs_are_the_generic_runs_run_by_run(deforming, rigid):
             else:
                 np.testing.assert_array_equal(column, generic.columns[name], err_msg=name)
         assert 0 < core.columns["success"].sum() or core.columns["collided"].any()
+
+
+# -- the LQG gains against python-control -----------------------------------------------------------
+
+#: A straight insertion: 100 stages of 4 mm, far enough for both Riccati recursions to converge.
+STRAIGHT_STAGES, STRAIGHT_DELTA = 100, 4.0
+
+
+@pytest.fixture(scope="module")
+def straight() -> tuple[NeedleSystem3, Plan]:
+    """A straight insertion along x in a rigid 420 mm bar, the bevel turned 30° about the axis so that
+    the tip frame's normal plane is no pair of world axes: its stage matrices are the same at every stage
+    (the first's A also cuts the slack in L)."""
+    d = Scene3.builtin("block3d").to_dict()
+    length, turn = STRAIGHT_STAGES * STRAIGHT_DELTA, math.radians(30.0)
+    d["name"] = "straight-bar"
+    d["tissue"].update(lo=[0.0, 0.0, 0.0], hi=[length + 20.0, 20.0, 20.0], element_size=10.0)
+    d["needle"].update(
+        entry=[0.0, 10.0, 10.0], direction=[1.0, 0.0, 0.0], bevel=[0.0, math.cos(turn), math.sin(turn)]
+    )
+    d["obstacles"] = []
+    d["target"]["center"] = [length, 10.0, 10.0]
+    system = NeedleSystem3(Simulator3(Scene3.from_dict(d), rigid=True))
+    controls = np.tile([STRAIGHT_DELTA, 0.0, 0.0], (STRAIGHT_STAGES, 1))
+    return system, Plan.from_controls(system, controls)
+
+
+def _straight_stage(scene: Scene3, delta: float, sensor: str) -> tuple[np.ndarray, ...]:
+    """A, B, V (one stage after the first) and H of a straight insertion in rigid tissue, by hand.
+
+    With the entry frame R₀ = [b₁ b₂ τ] (τ the direction, b₁ the bevel's part normal to it) and k the
+    curvature's frame coordinates, model §14's arc at k = 0 and §15's chart R = R₀ exp([ξ]×) give to
+    first order P' = P + δ R₀ (e₃ + ξ × e₃) + δ²/2 (k₁ b₁ + k₂ b₂), ξ' = ξ + δ e₃ × k, L' = L + δ; with
+    δ = u₀ (1 + e_δ) and k = κ_max (u₁, u₂) + (e_κ1, e_κ2). The tissue sensor sees P, the world one
+    φ(P) = P and the target's image, which nothing moves.
+    """
+    tau = np.array(scene.needle.direction, dtype=np.float64) / np.linalg.norm(scene.needle.direction)
+    b1 = np.array(scene.needle.bevel, dtype=np.float64)
+    b1 -= (b1 @ tau) * tau
+    b1 /= np.linalg.norm(b1)
+    r0 = np.column_stack([b1, np.cross(tau, b1), tau])
+    kappa = scene.needle.max_curvature
+    cross_e3 = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])  # ξ × e₃ = −[e₃]× ξ
+    A = np.eye(7)
+    A[:3, 3:6] = -delta * r0 @ cross_e3
+    B = np.zeros((7, 3))
+    B[:3, 0], B[6, 0] = tau, 1.0
+    B[:3, 1:] = kappa * delta**2 / 2 * r0[:, :2]
+    B[3:6, 1] = kappa * delta * np.array([0.0, 1.0, 0.0])  # e₃ × e₁ = e₂
+    B[3:6, 2] = -kappa * delta * np.array([1.0, 0.0, 0.0])  # e₃ × e₂ = −e₁
+    V = np.column_stack([delta * B[:, 0], B[:, 1:] / kappa])
+    H = np.eye(3, 7) if sensor == "tissue" else np.vstack([np.eye(3, 7), np.zeros((3, 7))])
+    return A, B, V, H
+
+
+@pytest.mark.parametrize("noise_model", ["per_stage", "persistent"])
+@pytest.mark.parametrize("sensor", ["tissue", "world"])
+def test_the_lqg_gains_of_a_straight_insertion_are_dlqr_and_dlqe(straight, sensor, noise_model):
+    """The 3-D needle's LQR and Kalman gains, as the pipeline designs them on its own linearisation
+    (linearize, then design_controller with the system's cost and covariances), against python-control's
+    dlqr / dlqe on the stage matrices written by hand (_straight_stage) and the weights and noise model
+    §15 states, on a straight insertion in rigid tissue, which is time-invariant after its first stage.
+
+    dlqr / dlqe are defined on w = (P, ξ₁, ξ₂) only: the roll ξ₃ is neither steered, weighed nor seen,
+    and L is steered but neither weighed nor seen, so the full 7-state has no stabilising DARE solution.
+    The rest is what the recursions give exactly. A's columns of ξ₃ and L (after the first stage) are
+    their unit vectors (a roll turns no curvature when there is none), so w's rows are closed and with C
+    zero on ξ₃, L and the parameters, S_T is zero on their rows, hence BᵀSA and the gain's columns on
+    them, hence every S_t: the LQR gains are dlqr's on w and zero on the rest. On the filter's side ξ₃
+    has no noise, no coupling and a diagonal P₀: its gain row is zero and its variance stays P₀'s; L − τᵀP
+    is constant (δ and e_δ move both alike), so L's gain row tends to τᵀ times the tip's as the filter
+    forgets the start, by (1 − K_ττ)^T ≈ 0.67^100; the parameters (persistent) do nothing in rigid
+    tissue (S = 0): zero gains, their prior kept.
+
+    The package's matrices are central differences, off the hand-written ones by their truncation (the
+    rotation's curvature over the step): 3e-9 of A and B, 2.4e-8 of V, measured; the gains then differ
+    by at most 3e-8 relative (measured), held to 1e-6, and ξ₃'s variance, through A's 1 − 2.6e-9 on its
+    diagonal squared over 100 stages, by 5e-7, held to 5e-6. The planted faults of conftest.py's issue 29
+    table moved the gains by 0.48 to 2 relative.
+    """
+    system, plan = straight
+    scene, u = system.scene, system.scene.uncertainty
+    A, B, V, H = _straight_stage(scene, STRAIGHT_DELTA, sensor)
+    lin = linearize(system, plan, sensor)
+    for name, ref, got in (("A", A, lin.A[1:]), ("B", B, lin.B), ("V", V, lin.V), ("H", H, lin.H[1:])):
+        scale = 1e-7 * np.abs(ref).max()
+        np.testing.assert_allclose(got, np.broadcast_to(ref, got.shape), rtol=0, atol=scale, err_msg=name)
+    pc = design_controller(lin, system, noise_model).controller
+    n = 7 if noise_model == "per_stage" else 11
+    T, p = STRAIGHT_STAGES, H.shape[0]
+    assert pc.L.shape == (T, 3, n) and pc.K.shape == (T, n, p)
+    w, tol = slice(0, 5), 1e-6
+    # LQR: model §15's weights, 1/mm² on the tip, 100/rad² on ξ₁, ξ₂; 1/mm² on δ, 0.1 on each curvature.
+    C, D = np.diag([1.0, 1.0, 1.0, 100.0, 100.0]), np.diag([1.0, 0.1, 0.1])
+    K_lqr, S_lqr, _ = control.dlqr(A[w, w], B[w], C, D)
+    far = T // 2  # the first half's gains have converged to round-off (the slowest pole is 0.66)
+    L_far, S_far = pc.L[:far, :, w], pc.cost_to_go[1 : far + 1, w, w]
+    np.testing.assert_allclose(
+        L_far, np.broadcast_to(-K_lqr, L_far.shape), rtol=0, atol=tol * np.abs(K_lqr).max()
+    )
+    np.testing.assert_allclose(
+        S_far, np.broadcast_to(S_lqr, S_far.shape), rtol=0, atol=tol * np.abs(S_lqr).max()
+    )
+    assert np.abs(pc.L[1:, :, 5:]).max() <= tol * np.abs(K_lqr).max()
+    assert np.abs(pc.cost_to_go[1:, 5:, :]).max() <= tol * np.abs(S_lqr).max()
+    # Kalman: dlqe's predictor gain A K and a-priori covariance X, whose update gives P_post (the last
+    # stage's: the filter's slowest pole is 0.84, its covariance converges by 0.84² a stage).
+    M = np.diag([u.sigma_insertion, u.sigma_curvature, u.sigma_curvature]) ** 2
+    N = u.imaging_noise**2 * np.eye(p)
+    L_dlqe, X, _ = control.dlqe(A[w, w], V[w], H[:, w], M, N)
+    K, P = pc.K[-1], pc.P_post[-1]
+    np.testing.assert_allclose(A[w, w] @ K[w], L_dlqe, rtol=0, atol=tol * np.abs(L_dlqe).max())
+    post = X - X @ H[:, w].T @ np.linalg.solve(H[:, w] @ X @ H[:, w].T + N, H[:, w] @ X)
+    np.testing.assert_allclose(P[w, w], post, rtol=0, atol=tol * np.abs(post).max())
+    tiny = tol * np.abs(K[w]).max()
+    assert np.abs(K[5]).max() <= tiny and np.abs(K[7:]).max(initial=0.0) <= tiny
+    assert P[5, 5] == pytest.approx(u.initial_heading**2, rel=5e-6)
+    assert np.abs(np.delete(P[5], 5)).max() <= tol * P[5, 5]
+    np.testing.assert_allclose(K[6], B[:3, 0] @ K[:3], rtol=0, atol=tiny)  # B[:3, 0] = τ
+    if noise_model == "persistent":
+        sp = [
+            u.log_sigma_youngs_modulus,
+            u.sigma_poisson_ratio,
+            u.log_sigma_friction,
+            u.log_sigma_cutting_force,
+        ]
+        np.testing.assert_allclose(P[7:, 7:], np.diag(sp) ** 2, rtol=1e-12, atol=0)
 
 
 # -- the estimate against the closed loop ------------------------------------------------------------
