@@ -45,7 +45,7 @@ def test_run_writes_every_promised_file(run3) -> None:
     for name in FIGURES.values():
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert data["system"] == "NeedleSystem3" and data["scene"]["name"] == "block3d"
-    assert data["settings"]["tissue"] == "rigid" and data["settings"]["planner"]["aim_inside"] is False
+    assert data["settings"]["tissue"] == "rigid" and data["settings"]["planner"]["aim_inside"] is True
     assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temporary left
 
 
@@ -151,7 +151,6 @@ def test_tube_rings_are_the_k_sigma_ellipse_across_the_path() -> None:
         (["--refine"], "--refine"),
         (["--certify", "0.05"], "--certify"),
         (["--solver", "full"], "--solver"),
-        (["--aim-inside"], "--aim-inside"),
         (["--choose-by", "certified_lower"], "--choose-by"),
         (["--sensor", "image"], "--sensor image"),
         (["--rigid", "--deforming"], "--deforming"),
@@ -196,4 +195,4 @@ def test_a_3d_run_is_in_rigid_tissue_unless_deforming(options, deforming, tmp_pa
     assert main(["run", "block3d", *options, "--n-plans", "2", "--runs", "7", "--out", str(tmp_path)]) == 130
     ((planner, evaluation, given),) = seen
     assert given is deforming
-    assert (planner.n_plans, planner.aim_inside, evaluation.mc_runs) == (2, False, 7)
+    assert (planner.n_plans, planner.aim_inside, evaluation.mc_runs) == (2, True, 7)

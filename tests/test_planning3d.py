@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from needle_py.planning import PlannerSettings, path_distance
-from needle_py.planning.planner3 import Plan3, RrtPlanner3, plan_candidates3
+from needle_py.planning.planner3 import Plan3, RrtPlanner3, load_plans3, plan_candidates3
 from needle_py.tissue import Scene
 from needle_py.tissue.scene3 import Scene3
 from needle_py.tissue.simulator import BAND_CACHE_BYTES, Simulator3
@@ -142,8 +142,6 @@ def test_plans_pickle_sealed(rigid_plans):
 
 def test_bad_requests_name_their_field(scene, rigid_plans):
     sim, _ = rigid_plans
-    with pytest.raises(ValueError, match="aim_inside"):
-        RrtPlanner3(sim, PlannerSettings(n_plans=1, time_budget_s=5.0))
     with pytest.raises(ValueError, match="scene"):
         plan_candidates3(Scene.builtin("small"), SETTINGS, seed=0)
     with pytest.raises(ValueError, match="simulator"):
@@ -161,7 +159,7 @@ def test_bad_requests_name_their_field(scene, rigid_plans):
 
 def test_plans_files_round_trip_and_refuse_edits(tmp_path, scene, rigid_plans):
     from needle_py.planning import load_plans
-    from needle_py.planning.planner3 import load_plans3, save_plans3
+    from needle_py.planning.planner3 import save_plans3
     from needle_py.tissue import Simulator
 
     sim, result = rigid_plans
@@ -225,7 +223,14 @@ def test_the_plan_command_plans_a_3d_scene(tmp_path):
         "plans_plan0.mrk.json",
         "plans_plan1.mrk.json",
     ]
-    assert cli.main([*args, "--aim-inside"]) == 2
+    # Deepened into the target by default (PlannerSettings.aim_inside), as in 2-D; --no-aim-inside stops
+    # the plans at the rim.
+    sim = Simulator3(Scene3.builtin("block3d"), rigid=True)
+    deep = load_plans3(out, sim)
+    assert cli.main([*args, "--no-aim-inside"]) == 0
+    rim = load_plans3(out, sim)
+    margins = [[float(sim.target_margin(p.path[-1])[0]) for p in plans] for plans in (rim, deep)]
+    assert all(d >= r for r, d in zip(*margins, strict=True)) and sum(margins[1]) > sum(margins[0])
 
 
 def test_an_entry_inside_an_obstacle_is_refused_naming_it():

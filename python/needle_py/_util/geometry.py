@@ -357,7 +357,7 @@ def pole_of_inaccessibility(polygon: FloatArray, tolerance: float | None = None)
 
 
 def closest_points_on_triangles(p: FloatArray, a: FloatArray, b: FloatArray, c: FloatArray) -> FloatArray:
-    """The point of each triangle (a_i, b_i, c_i) (m, 3 each) nearest to p (3,), (m, 3).
+    """The point of each triangle (a_i, b_i, c_i) (m, 3 each) nearest to p (3,), or to p_i (m, 3), (m, 3).
 
     Ericson, *Real-Time Collision Detection* (2005) §5.1.5: the Voronoi region of p among the
     triangle's vertices, edges and face decides the feature; vectorised over the triangles.
@@ -413,3 +413,44 @@ def boundary_faces(tetrahedra: NDArray[np.int64], nodes: FloatArray) -> NDArray[
     tri = once[:, :3].copy()
     tri[inward] = tri[inward][:, [0, 2, 1]]
     return tri
+
+
+class TriangleSurface:
+    """A triangle surface's corners, for the distance of points to it (:meth:`distance`).
+
+    Parameters
+    ----------
+    vertices : (n, 3)
+    triangles : (m, 3)
+        Vertex indices, m >= 1.
+    """
+
+    def __init__(self, vertices: FloatArray, triangles: NDArray[np.int64]) -> None:
+        from scipy.spatial import cKDTree
+
+        v = np.asarray(vertices, dtype=np.float64)
+        t = np.asarray(triangles, dtype=np.int64)
+        if t.ndim != 2 or t.shape[1] != 3 or len(t) == 0:
+            raise ValueError(f"triangles: expected (m, 3) with m >= 1, got shape {t.shape}")
+        self.a, self.b, self.c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
+        centre = (self.a + self.b + self.c) / 3.0
+        self.reach = float(
+            np.sqrt(max(((q - centre) ** 2).sum(axis=1).max() for q in (self.a, self.b, self.c)))
+        )
+        self.tree = cKDTree(centre)
+
+    def distance(self, points: FloatArray) -> FloatArray:
+        """Distance ``(k,)`` from each of ``points (k, 3)`` to the nearest point of the surface, mm.
+
+        Exact: a triangle's centroid lies on it, so the nearest centroid's distance d₀ bounds the
+        answer, and only triangles whose centroid is within d₀ plus the largest centroid-to-corner
+        distance can be nearer; of those :func:`closest_points_on_triangles` finds the nearest."""
+        p = np.atleast_2d(np.asarray(points, dtype=np.float64))
+        bound, _ = self.tree.query(p)
+        near = self.tree.query_ball_point(p, bound + self.reach)
+        counts = np.array([len(n) for n in near])
+        tri = np.concatenate(near).astype(np.int64)
+        q = np.repeat(p, counts, axis=0)  # every (point, nearby triangle) pair in one batch
+        gap = closest_points_on_triangles(q, self.a[tri], self.b[tri], self.c[tri]) - q
+        starts = np.r_[0, np.cumsum(counts)[:-1]]
+        return np.asarray(np.sqrt(np.minimum.reduceat((gap * gap).sum(axis=1), starts)), dtype=np.float64)

@@ -420,7 +420,6 @@ def _refuse3(args: argparse.Namespace) -> None:
     for option, given in (
         ("--refine", args.refine),
         ("--solver", args.solver is not None),
-        ("--aim-inside", bool(args.aim_inside)),
         ("--certify", args.certify is not None),
         ("--certify-runs", args.certify_runs is not None),
         ("--choose-by", args.choose_by != "estimate"),
@@ -441,7 +440,7 @@ def _planner3_settings(args: argparse.Namespace) -> Any:
         _time_budget(args),
         max_iterations=args.max_iterations,
         progress=not args.quiet,
-        aim_inside=False,
+        **({} if args.aim_inside is None else {"aim_inside": args.aim_inside}),
     )
 
 
@@ -841,8 +840,6 @@ def _plan3(scene: Any, args: argparse.Namespace, out: Path) -> int:
     from ..planning.planner3 import Plan3, plan_candidates3, save_plans3
     from ..tissue.simulator import Simulator3
 
-    if args.aim_inside:
-        raise UserError("--aim-inside: not built in 3-D yet (plans end where the tip enters the target)")
     settings = _planner3_settings(args)
     sim = Simulator3(scene, rigid=args.rigid)
     result = plan_candidates3(scene, settings, seed=args.seed, simulator=sim, rigid=args.rigid)

@@ -206,8 +206,9 @@ def plan_under_uncertainty3(
     ----------
     scene : Scene3
     planner : PlannerSettings
-        The 3-D RRT's settings, ``aim_inside=False`` (it is not built in 3-D: True is a ValueError
-        naming it). Seeded by ``evaluation.seed``.
+        The 3-D RRT's settings (with ``aim_inside``, the default, the plans are deepened into the
+        target in the rigid tissue they are planned in: :func:`~needle_py.planning.planner3.aim_inside_target3`).
+        Seeded by ``evaluation.seed``.
     evaluation : EvaluationSettings, optional
         Estimation and validation (None: its defaults); a System's: ``solver`` and ``certify`` are
         ValueErrors naming them.
@@ -227,10 +228,6 @@ def plan_under_uncertainty3(
         raise ValueError(f"scene: expected a Scene3, got {type(scene).__name__}")
     if not isinstance(planner, PlannerSettings):
         raise ValueError(f"planner: expected PlannerSettings, got {type(planner).__name__}")
-    if planner.aim_inside:
-        raise ValueError(
-            "planner.aim_inside: not built in 3-D yet (plans end where the tip enters the target)"
-        )
     evaluation = EvaluationSettings() if evaluation is None else evaluation
     if not isinstance(evaluation, EvaluationSettings):
         raise ValueError(f"evaluation: expected EvaluationSettings, got {type(evaluation).__name__}")

@@ -11,7 +11,8 @@ A :class:`Plan` holds the nominal controls (T, 2) and the T + 1 states they reac
 search with its :class:`PlannerSettings`; :func:`plan_system` plans a System with
 :class:`SystemPlannerSettings`. Plans are saved and loaded with :func:`save_plans` and
 :func:`load_plans` (``plans.npz``). In 3-D, :func:`plan_candidates3` and :class:`RrtPlanner3`
-plan :class:`Plan3` (controls (T, 3)) through a :class:`~needle_py.tissue.Simulator3`.
+plan :class:`Plan3` (controls (T, 3)) through a :class:`~needle_py.tissue.Simulator3`, and
+:func:`aim_inside_target3` deepens them as :func:`aim_inside_target` does in 2-D.
 """
 
 from .planner import (
@@ -33,7 +34,7 @@ from .planner import (
     save_plans,
     write_plans,
 )
-from .planner3 import Plan3, RrtPlanner3, plan_candidates3
+from .planner3 import Plan3, RrtPlanner3, aim_inside_target3, plan_candidates3
 
 __all__ = [
     "AIM_TAIL_STAGES",
@@ -48,6 +49,7 @@ __all__ = [
     "Status",
     "SystemPlannerSettings",
     "aim_inside_target",
+    "aim_inside_target3",
     "load_plans",
     "path_distance",
     "plan_candidates",

@@ -349,20 +349,17 @@ class RrtPlanner:
         search = self.search(seed)
         plans, time_to_first = search_plans(search, s, t0, self.exact_plan, self.is_distinct)
         if s.aim_inside:
-            # After the search, not in it: see the settings' aim_inside.
-            deepened: list[Plan] = []
-            for plan in plans:
-                deepened.append(
-                    aim_inside_target(
-                        self.sim,
-                        plan,
-                        self.ranges,
-                        distinct_from=deepened,
-                        min_path_distance=s.min_path_distance,
-                        band=self.band,
-                    )
-                )
-            plans = deepened
+            plans = deepened_in_turn(
+                plans,
+                lambda plan, kept: aim_inside_target(
+                    self.sim,
+                    plan,
+                    self.ranges,
+                    distinct_from=kept,
+                    min_path_distance=s.min_path_distance,
+                    band=self.band,
+                ),
+            )
         return planning_result(plans, search, s, seed, t0, time_to_first)
 
     def exact_plan(self, controls: NDArray[np.float64]) -> Plan:
@@ -545,6 +542,16 @@ def search_plans(
     return plans, time_to_first
 
 
+def deepened_in_turn(plans: list[Any], deepen: Callable[[Any, list[Any]], Any]) -> list[Any]:
+    """The plans found, each deepened into the target by ``deepen(plan, kept)`` in the order found,
+    kept apart from the deepened plans before it; after the search, not in it (see
+    :attr:`PlannerSettings.aim_inside`)."""
+    kept: list[Any] = []
+    for plan in plans:
+        kept.append(deepen(plan, kept))
+    return kept
+
+
 def planning_result(
     plans: list[Any],
     search: Any,
@@ -694,15 +701,12 @@ def aim_inside_target(
         Final margin >= ``plan``'s, a success, replayed with full steps; controls within the ranges.
     """
     insertion_range, max_command, max_stages = ranges
-    lo, hi = _check_aim(sim, plan, insertion_range, max_command, max_stages, tail_stages, min_path_distance)
-    deepening = _Deepening(sim, plan, (lo, hi), max_command, distinct_from, min_path_distance, band)
-    best: _Tail = (plan.n_stages, [], [])
-    best_margin = deepening.margin(plan.states[-1])
-    for k in range(min(tail_stages, plan.n_stages - 1) + 1):
-        best_margin, best = deepening.grow(plan.n_stages - k, max_stages, best_margin, best)
-    keep, tail_controls, tail_states = best
-    if not tail_states:
+    lo, hi = check_aim(sim, plan, insertion_range, max_command, max_stages, tail_stages, min_path_distance)
+    deepening = _PlanarDeepening(sim, plan, (lo, hi), max_command, distinct_from, min_path_distance, band)
+    tail = deepening.best_tail(max_stages, tail_stages)
+    if tail is None:
         return plan
+    keep, tail_controls, tail_states = tail
     controls = np.vstack([plan.controls[:keep], *tail_controls])
     if band is not None:
         return Plan.from_controls(sim, controls)
@@ -710,16 +714,17 @@ def aim_inside_target(
     return Plan(controls, np.array([sim.reduced(s) for s in states]), states, sim.rigid)
 
 
-def _check_aim(
-    sim: Simulator,
-    plan: Plan,
+def check_aim(
+    sim: Any,
+    plan: Any,
     insertion_range: tuple[float, float],
     max_command: float,
     max_stages: int,
     tail_stages: int,
     min_path_distance: float,
 ) -> tuple[float, float]:
-    """:func:`aim_inside_target`'s arguments checked; the insertion range as floats."""
+    """The arguments of :func:`aim_inside_target` (and of its 3-D form) checked; the insertion range
+    as floats."""
     needle = sim.scene.needle
     lo, hi = (float(v) for v in insertion_range)
     if not needle.insertion_min <= lo <= hi <= needle.insertion_max:
@@ -735,7 +740,7 @@ def _check_aim(
     final = plan.states[-1]
     if plan.rigid != sim.rigid:
         raise ValueError("plan: made in another rigid mode than sim")
-    if final.is_partial:
+    if getattr(final, "is_partial", False):
         raise ValueError(
             "plan: holds growing-band states; replay it with full steps first (RrtPlanner.exact_plan)"
         )
@@ -747,79 +752,106 @@ def _check_aim(
 
 
 #: The best deepening found so far: (stages of the plan kept, tail controls, tail states).
-_Tail = tuple[int, list[NDArray[np.float64]], list[State]]
+Tail = tuple[int, list[NDArray[np.float64]], list[Any]]
 
 
-class _Deepening:
-    """What :func:`aim_inside_target` measures and tries along one plan (its arguments checked)."""
+def tangent_arc(distance: float, angle: float, max_curvature: float, longest: float) -> tuple[float, float]:
+    """The arc that leaves a tip tangentially and passes through a point ``distance`` mm away at
+    ``angle`` rad from its tangent (signed in 2-D, >= 0 in 3-D): (curvature 2 sin α / d, length
+    d α / sin α); a point behind the tip (``|angle|`` >= π/2) or at it gets a turn towards it as hard as
+    allowed, (±``max_curvature``, ``longest``)."""
+    if abs(angle) < math.pi / 2 and distance > 0:
+        arc = distance if abs(angle) < 1e-9 else distance * angle / math.sin(angle)
+        return 2.0 * math.sin(angle) / distance, arc
+    return math.copysign(max_curvature, angle), longest
+
+
+def aim_lengths(lo: float, hi: float, arc: float) -> NDArray[np.float64]:
+    """The insertion lengths a deepening stage tries: the ends and middle of [lo, hi] and ``arc``
+    clipped to it."""
+    return np.unique([lo, 0.5 * (lo + hi), hi, float(np.clip(arc, lo, hi))])
+
+
+class Deepening:
+    """What :func:`aim_inside_target` (and its 3-D form) measures and tries along one plan, its
+    arguments checked (:func:`check_aim`); a dimension supplies :meth:`margin`, :meth:`tip`,
+    :meth:`controls_from`, :meth:`expand` and :meth:`wall_distance`."""
 
     def __init__(
         self,
-        sim: Simulator,
-        plan: Plan,
+        sim: Any,
+        plan: Any,
         insertion_range: tuple[float, float],
         max_command: float,
-        distinct_from: Sequence[Plan],
+        distinct_from: Sequence[Any],
         min_path_distance: float,
-        band: PlannerBand | None,
     ) -> None:
-        self.sim, self.plan, self.band = sim, plan, band
+        self.sim, self.plan = sim, plan
         self.lo, self.hi = insertion_range
         self.max_command = max_command
         self.distinct_from, self.min_path_distance = distinct_from, min_path_distance
-        self.target = sim.scene.target
-        self.aim = np.asarray(self.target.deepest_point, dtype=np.float64)
         self.kappa = sim.scene.needle.max_curvature
-        self.walls = [np.asarray(o.polygon) for o in sim.scene.obstacles] + [
-            np.asarray(sim.scene.tissue.polygon)
-        ]
+        #: The clearance of the plan's stages after its first k, by k.
+        self.replaced_clearance: dict[int, float] = {}
 
-    def margin(self, state: State) -> float:
-        return float(self.target.margin(self.sim.reduced(state)[:2]))
+    def margin(self, state: Any) -> float:
+        """The tip's signed distance inside the target, mm."""
+        raise NotImplementedError
 
-    def controls_from(self, state: State) -> NDArray[np.float64]:
-        """The arc to ``aim`` (its length and command clipped to the ranges) with a grid around it."""
-        lo, hi, max_command, kappa = self.lo, self.hi, self.max_command, self.kappa
-        x = self.sim.reduced(state)
-        delta = self.aim - x[:2]
-        d = float(np.hypot(*delta))
-        alpha = math.remainder(math.atan2(delta[1], delta[0]) - x[2], 2 * math.pi)
-        if abs(alpha) < math.pi / 2 and d > 0:
-            curvature = 2.0 * math.sin(alpha) / d  # the arc leaving the tip tangentially through aim
-            arc = d if abs(alpha) < 1e-9 else d * alpha / math.sin(alpha)
-        else:  # aim behind the tip: turn towards it as hard as allowed
-            curvature, arc = math.copysign(kappa, alpha), hi
-        command = float(np.clip(curvature / kappa, -max_command, max_command))
-        lengths = np.unique([lo, 0.5 * (lo + hi), hi, float(np.clip(arc, lo, hi))])
-        commands = np.unique([command, *np.linspace(-max_command, max_command, 5)])
-        return np.array([(length, c) for length in lengths for c in commands])
+    def tip(self, state: Any) -> NDArray[np.float64]:
+        """The tip's position, tissue frame."""
+        raise NotImplementedError
+
+    def controls_from(self, state: Any) -> NDArray[np.float64]:
+        """The controls tried from ``state``: the arc to the target's deepest point (its length and
+        command clipped to the ranges) with a grid around it."""
+        raise NotImplementedError
+
+    def expand(self, state: Any, controls: NDArray[np.float64]) -> list[Any]:
+        """One stage from ``state`` under each control, batched."""
+        raise NotImplementedError
+
+    def wall_distance(self, points: NDArray[np.float64]) -> float:
+        """Nearest approach of ``points`` to an obstacle or the tissue boundary, mm."""
+        raise NotImplementedError
 
     def clearance(self, path: NDArray[np.float64]) -> float:
-        """Nearest approach of the tip path (k, 2), at stage ends and chord midpoints, to an obstacle or
-        the tissue boundary, mm."""
-        points = np.vstack([path, 0.5 * (path[1:] + path[:-1])])
-        return min(float(distance_to_boundary(points, w).min()) for w in self.walls)
+        """Nearest approach of the tip path, at stage ends and chord midpoints, to an obstacle or the
+        tissue boundary, mm."""
+        return self.wall_distance(np.vstack([path, 0.5 * (path[1:] + path[:-1])]))
 
-    def eligible(self, keep: int, tail: list[State]) -> bool:
+    def best_tail(self, max_stages: int, tail_stages: int) -> Tail | None:
+        """The deepest tail (the docs of :func:`aim_inside_target`) over k = 0 … ``tail_stages``
+        stages replaced; None when none is strictly deeper than the plan."""
+        plan = self.plan
+        best: Tail = (plan.n_stages, [], [])
+        best_margin = self.margin(plan.states[-1])
+        for k in range(min(tail_stages, plan.n_stages - 1) + 1):
+            best_margin, best = self.grow(plan.n_stages - k, max_stages, best_margin, best)
+        return best if best[2] else None
+
+    def eligible(self, keep: int, tail: list[Any]) -> bool:
         """The tail keeps at least the clearance of the stages it replaces (a tail turned hard at
         the target could otherwise cut past an obstacle the plan steered round: collision-free in
         the nominal run, likelier to collide in closed loop) and the plan stays distinct."""
         plan = self.plan
-        path = np.vstack([plan.path[: keep + 1], [self.sim.reduced(s)[:2] for s in tail]])
-        if self.clearance(path[keep:]) < self.clearance(plan.path[keep:]):
+        path = np.vstack([plan.path[: keep + 1], [self.tip(s) for s in tail]])
+        if keep not in self.replaced_clearance:
+            self.replaced_clearance[keep] = self.clearance(plan.path[keep:])
+        if self.clearance(path[keep:]) < self.replaced_clearance[keep]:
             return False
         return all(path_distance(path, q.path) >= self.min_path_distance for q in self.distinct_from)
 
-    def grow(self, keep: int, max_stages: int, best_margin: float, best: _Tail) -> tuple[float, _Tail]:
+    def grow(self, keep: int, max_stages: int, best_margin: float, best: Tail) -> tuple[float, Tail]:
         """Regrow the plan after its first ``keep`` stages greedily (the docs of
         :func:`aim_inside_target`); the best (margin, tail) of those met and ``best``."""
         state = self.plan.states[keep]
         current = self.margin(state)
         tail_controls: list[NDArray[np.float64]] = []
-        tail_states: list[State] = []
+        tail_states: list[Any] = []
         while keep + len(tail_controls) < max_stages:
             controls = self.controls_from(state)
-            children = self.sim.expand(state, controls, band=self.band)
+            children = self.expand(state, controls)
             free = [j for j, c in enumerate(children) if not (c.collided or c.exited)]
             if not free:
                 break
@@ -833,6 +865,51 @@ class _Deepening:
             if state.success and current > best_margin and self.eligible(keep, tail_states):
                 best_margin, best = current, (keep, list(tail_controls), list(tail_states))
         return best_margin, best
+
+
+class _PlanarDeepening(Deepening):
+    """The 2-D :class:`Deepening`: the tip and heading of the reduced state, the target's
+    :meth:`~needle_py.tissue.scene.Target.margin`, the obstacles' and the tissue's polygons."""
+
+    def __init__(
+        self,
+        sim: Simulator,
+        plan: Plan,
+        insertion_range: tuple[float, float],
+        max_command: float,
+        distinct_from: Sequence[Plan],
+        min_path_distance: float,
+        band: PlannerBand | None,
+    ) -> None:
+        super().__init__(sim, plan, insertion_range, max_command, distinct_from, min_path_distance)
+        self.band = band
+        self.target = sim.scene.target
+        self.aim = np.asarray(self.target.deepest_point, dtype=np.float64)
+        self.walls = [np.asarray(o.polygon) for o in sim.scene.obstacles] + [
+            np.asarray(sim.scene.tissue.polygon)
+        ]
+
+    def margin(self, state: State) -> float:
+        return float(self.target.margin(self.sim.reduced(state)[:2]))
+
+    def tip(self, state: State) -> NDArray[np.float64]:
+        return np.asarray(self.sim.reduced(state)[:2], dtype=np.float64)
+
+    def expand(self, state: State, controls: NDArray[np.float64]) -> list[State]:
+        return list(self.sim.expand(state, controls, band=self.band))
+
+    def controls_from(self, state: State) -> NDArray[np.float64]:
+        x = self.sim.reduced(state)
+        delta = self.aim - x[:2]
+        alpha = math.remainder(math.atan2(delta[1], delta[0]) - x[2], 2 * math.pi)
+        curvature, arc = tangent_arc(float(np.hypot(*delta)), alpha, self.kappa, self.hi)
+        m = self.max_command
+        command = float(np.clip(curvature / self.kappa, -m, m))
+        commands = np.unique([command, *np.linspace(-m, m, 5)])
+        return np.array([(length, c) for length in aim_lengths(self.lo, self.hi, arc) for c in commands])
+
+    def wall_distance(self, points: NDArray[np.float64]) -> float:
+        return min(float(distance_to_boundary(points, w).min()) for w in self.walls)
 
 
 # -- plans files ----------------------------------------------------------------------------------

@@ -9,13 +9,17 @@ a batch of controls (δ, c1, c2) — the one along that arc, the rest uniform in
 expansions step on the growing band of model §11 (``solver="condensed"``, the default: the dofs
 within reach of an expanded tip join it, each compliance column solved once, at most
 ``band_bytes`` of it), the same as full steps to round-off; a plan is kept, replayed with full
-steps, if its tip path is at least ``min_path_distance`` from those kept. Aiming inside the target
-is not built in 3-D.
+steps, if its tip path is at least ``min_path_distance`` from those kept. With
+``PlannerSettings.aim_inside`` (the default) the plans kept then end deeper inside the target
+(:func:`aim_inside_target3`, the 2-D deepening with the 3-D tip, target and walls) instead of at its
+rim.
 """
 
 from __future__ import annotations
 
+import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,16 +34,22 @@ from .._util.sealed import sealed, unsealed
 from ..tissue.scene3 import Scene3
 from ..tissue.simulator import BAND_CACHE_BYTES, Simulator3
 from .planner import (
+    AIM_TAIL_STAGES,
     ControlRanges,
+    Deepening,
     PlannerSettings,
     PlanningResult,
+    aim_lengths,
+    check_aim,
     control_ranges,
+    deepened_in_turn,
     path_distance,
     planning_result,
     plans_meta,
     read_plans,
     search_options,
     search_plans,
+    tangent_arc,
     write_plans,
 )
 
@@ -122,7 +132,8 @@ class RrtPlanner3:
         The forward model; plans are rigid iff ``sim.rigid``.
     settings : PlannerSettings
         As in 2-D; ``max_command`` bounds ``|c|`` on the disc, ``solver`` and ``band_bytes`` choose
-        the growing band or full steps, and ``aim_inside`` must be False.
+        the growing band or full steps for the search, and ``aim_inside`` deepens the plans found
+        (:func:`aim_inside_target3`, with full steps).
 
     Attributes
     ----------
@@ -137,8 +148,6 @@ class RrtPlanner3:
             raise ValueError(f"sim: expected a Simulator3, got {type(sim).__name__}")
         if not isinstance(settings, PlannerSettings):
             raise ValueError(f"settings: expected PlannerSettings, got {type(settings).__name__}")
-        if settings.aim_inside:
-            raise ValueError("aim_inside: not built in 3-D yet; set PlannerSettings(aim_inside=False)")
         self.sim = sim
         self.settings = settings
         depth = float(np.linalg.norm(sim.target_center - sim.entry)) + sim.target_radius
@@ -159,8 +168,16 @@ class RrtPlanner3:
         self._check_reach()
         self._check_entry()
         search = self.search(seed)
-        plans, time_to_first = search_plans(search, self.settings, t0, self.exact_plan, self.is_distinct)
-        return planning_result(plans, search, self.settings, seed, t0, time_to_first)
+        s = self.settings
+        plans, time_to_first = search_plans(search, s, t0, self.exact_plan, self.is_distinct)
+        if s.aim_inside:
+            plans = deepened_in_turn(
+                plans,
+                lambda plan, kept: aim_inside_target3(
+                    self.sim, plan, self.ranges, distinct_from=kept, min_path_distance=s.min_path_distance
+                ),
+            )
+        return planning_result(plans, search, s, seed, t0, time_to_first)
 
     def exact_plan(self, controls: NDArray[np.float64]) -> Plan3:
         return Plan3.from_controls(self.sim, controls)
@@ -208,6 +225,119 @@ class RrtPlanner3:
             raise ValueError(
                 f"needle.entry: no reachable entry, every first stage collides or leaves the tissue{why}"
             )
+
+
+def aim_inside_target3(
+    sim: Simulator3,
+    plan: Plan3,
+    ranges: ControlRanges,
+    tail_stages: int = AIM_TAIL_STAGES,
+    distinct_from: Sequence[Plan3] = (),
+    min_path_distance: float = 0.0,
+) -> Plan3:
+    """``plan`` with its final tip moved deeper into the target, within the planner's control ranges:
+    :func:`~needle_py.planning.planner.aim_inside_target` in 3-D.
+
+    The same greedy regrowth of the plan's last k = 0 … ``tail_stages`` stages, one batched step
+    (:meth:`Simulator3.expand`) per stage, with the 3-D tip: from each state it tries the exact arc
+    to the target's deepest point (:attr:`Simulator3.target_deepest_point`) — leaving the tip
+    tangentially, its curvature vector along the aim's offset normal to the tangent, in the tip
+    frame's (e1, e2) as the core's steering does, ``|c|`` clipped to ``max_command`` — and a grid of
+    lengths × commands on the disc (none, and ``max_command`` in six directions starting at the aim's);
+    the margin is :meth:`Simulator3.target_margin`, and the clearance kept is to the obstacles'
+    surfaces and the tissue mesh's boundary (:meth:`Simulator3.wall_distance`). The result is the deepest success met that comes no nearer
+    those than the stages it replaces and stays ``min_path_distance`` from ``distinct_from``; ``plan``
+    itself unless one is strictly deeper. No random draws. In deforming tissue the tails are tried with
+    full steps (the growing band is the search's alone in 3-D): a few seconds a plan on a coarse block.
+
+    Parameters
+    ----------
+    sim : Simulator3
+        The model ``plan`` was made in.
+    plan : Plan3
+        A plan whose final state is a success.
+    ranges : ControlRanges
+        The planner's (:attr:`RrtPlanner3.ranges`).
+    tail_stages, distinct_from, min_path_distance
+        As in 2-D.
+
+    Returns
+    -------
+    Plan3
+        Final margin >= ``plan``'s, a success; its states those of :meth:`Simulator3.rollout` of its
+        controls; controls within the ranges.
+    """
+    if not isinstance(sim, Simulator3):
+        raise ValueError(f"sim: expected a Simulator3, got {type(sim).__name__}")
+    if not isinstance(plan, Plan3):
+        raise ValueError(f"plan: expected a Plan3, got {type(plan).__name__}")
+    insertion_range, max_command, max_stages = ranges
+    lo, hi = check_aim(sim, plan, insertion_range, max_command, max_stages, tail_stages, min_path_distance)
+    deepening = _VolumeDeepening(sim, plan, (lo, hi), max_command, distinct_from, min_path_distance)
+    tail = deepening.best_tail(max_stages, tail_stages)
+    if tail is None:
+        return plan
+    keep, tail_controls, tail_states = tail
+    controls = np.vstack([plan.controls[:keep], *tail_controls])
+    return Plan3(controls, [*plan.states[: keep + 1], *tail_states], sim.rigid)
+
+
+#: Directions on the disc at ``max_command`` that a 3-D deepening stage tries, the first the aim's.
+AIM_DIRECTIONS_3D = 6
+
+
+class _VolumeDeepening(Deepening):
+    """The 3-D :class:`~needle_py.planning.planner.Deepening` (the docs of :func:`aim_inside_target3`)."""
+
+    sim: Simulator3
+
+    def __init__(
+        self,
+        sim: Simulator3,
+        plan: Plan3,
+        insertion_range: tuple[float, float],
+        max_command: float,
+        distinct_from: Sequence[Plan3],
+        min_path_distance: float,
+    ) -> None:
+        super().__init__(sim, plan, insertion_range, max_command, distinct_from, min_path_distance)
+        self.aim = sim.target_deepest_point
+
+    def margin(self, state: State3) -> float:
+        return float(self.sim.target_margin(state.tip_material)[0])
+
+    def tip(self, state: State3) -> NDArray[np.float64]:
+        return np.asarray(state.tip_material, dtype=np.float64)
+
+    def expand(self, state: State3, controls: NDArray[np.float64]) -> list[State3]:
+        return self.sim.expand(state, controls)
+
+    def controls_from(self, state: State3) -> NDArray[np.float64]:
+        frame = np.asarray(state.frame)
+        w = self.aim - state.tip_material
+        along = float(frame[:, 2] @ w)
+        lateral = frame[:, :2].T @ w  # the aim's offset normal to the tangent, in (e1, e2)
+        sideways = float(np.hypot(*lateral))
+        curvature, arc = tangent_arc(
+            float(np.linalg.norm(w)), math.atan2(sideways, along), self.kappa, self.hi
+        )
+        bearing = math.atan2(lateral[1], lateral[0]) if sideways > 0 else 0.0
+        m = self.max_command
+        r = min(abs(curvature) / self.kappa, m)
+        angles = bearing + 2 * np.pi * np.arange(AIM_DIRECTIONS_3D) / AIM_DIRECTIONS_3D
+        commands = np.vstack(
+            [
+                [r * math.cos(bearing), r * math.sin(bearing)],
+                [0.0, 0.0],
+                m * np.c_[np.cos(angles), np.sin(angles)],
+            ]
+        )
+        commands = np.unique(commands, axis=0)
+        lengths = aim_lengths(self.lo, self.hi, arc)
+        return np.array([(length, c1, c2) for length in lengths for c1, c2 in commands])
+
+    def wall_distance(self, points: NDArray[np.float64]) -> float:
+        return float(self.sim.wall_distance(points).min())
 
 
 def plan_candidates3(

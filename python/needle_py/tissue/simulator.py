@@ -7,6 +7,7 @@ inputs and names things. States are immutable, picklable Rust objects.
 from __future__ import annotations
 
 import hashlib
+import itertools
 import logging
 import os
 import threading
@@ -22,6 +23,7 @@ import needle_py._core as _core
 
 from .._util.arrays import float_array, index_array, integer, real_number, seed_of
 from .._util.choices import NOISE_MODELS, SENSORS, Sensor, check_choice
+from .._util.geometry import TriangleSurface, boundary_faces
 from .._util.startup import check_thread_count
 from .anatomy import TissueMesh, orient_triangles, read_mesh
 from .scene import Scene
@@ -37,6 +39,13 @@ State3 = _core.State3
 #: and continues with full steps (model §11): about 9x the runs' final lateral spread on the default
 #: scene (0.35–0.45 mm); no run of the demo's validated plans leaves it (result.json: fallbacks 0).
 DEFAULT_BAND_WIDTH = 4.0
+
+
+#: Grid cells along a surface target's longest side in which :attr:`Simulator3.target_deepest_point`
+#: samples its containment (0.25 mm cells on an 8 mm nodule), and the deepest cells of the distance
+#: transform whose exact margins are compared.
+DEEPEST_POINT_CELLS = 32
+DEEPEST_POINT_CANDIDATES = 16
 
 
 def band_width(width: Any) -> float:
@@ -609,6 +618,9 @@ class Simulator3:
             if "sphere" in target
             else np.linalg.norm(v - self.target_center, axis=1).max()
         )
+        self._target_distance: TriangleSurface | None = None
+        self._walls: list[TriangleSurface] | None = None
+        self._deepest: NDArray[np.float64] | None = None
 
     def __reduce__(self) -> tuple[Any, tuple[Scene3, bool]]:
         """Pickled as (scene, rigid): a worker process rebuilds it once (:func:`restored_simulator3`)
@@ -787,6 +799,77 @@ class Simulator3:
         n_obstacles), in the target (k,)), the simulator's own queries."""
         p = float_array("points", points, (None, 3))
         return self._core.regions_at(np.ascontiguousarray(p))
+
+    def target_margin(self, points: Any) -> NDArray[np.float64]:
+        """The signed distance of material points (k, 3) inside the target, (k,) mm: positive inside,
+        negative outside, the 3-D form of :meth:`~needle_py.tissue.scene.Target.margin`. A sphere's
+        r − ‖p − c‖; a surface's (a mask's marching-cubes surface, a surface file) distance to its
+        triangles (:class:`~needle_py._util.geometry.TriangleSurface`), signed by the simulator's own
+        containment (:meth:`regions_at`), so that a point is inside exactly when the core's success rule
+        says the tip is in the target."""
+        p = float_array("points", np.atleast_2d(np.asarray(points, dtype=float)), (None, 3))
+        if self.target_sphere is not None:
+            centre, radius = self.target_sphere
+            return np.asarray(radius - np.linalg.norm(p - centre, axis=1), dtype=np.float64)
+        if self._target_distance is None:
+            self._target_distance = TriangleSurface(*self._surfaces[-1])
+        d = self._target_distance.distance(p)
+        return np.where(self.regions_at(p)[2], d, -d)
+
+    def wall_distance(self, points: Any) -> NDArray[np.float64]:
+        """Distance (k,) of material points (k, 3) to the nearest obstacle surface or boundary face of
+        the tissue mesh, mm (unsigned: a point inside an obstacle has collided)."""
+        p = float_array("points", np.atleast_2d(np.asarray(points, dtype=float)), (None, 3))
+        if self._walls is None:
+            nodes = np.asarray(self.nodes)
+            walls = [TriangleSurface(v, t) for v, t in self._surfaces[:-1]]
+            self._walls = [*walls, TriangleSurface(nodes, boundary_faces(self.tetrahedra, nodes))]
+        return np.asarray(np.min([wall.distance(p) for wall in self._walls], axis=0), dtype=np.float64)
+
+    @property
+    def target_deepest_point(self) -> NDArray[np.float64]:
+        """The target's point farthest inside it (3,), material frame, mm: a sphere's centre; a
+        surface's from a distance transform of the simulator's containment sampled on a grid of
+        :data:`DEEPEST_POINT_CELLS` cells along the surface's longest side (the deepest of its
+        deepest cells by exact margin), then a compass search on the exact margin (26 directions,
+        the step halved from half a cell to 1/64 of one): on an L of 4 mm arms, 2 mm deep less 2 µm."""
+        if self._deepest is None:
+            if self.target_sphere is not None:
+                self._deepest = np.array(self.target_sphere[0], dtype=np.float64)
+            else:
+                self._deepest = self._surface_deepest_point()
+            self._deepest.flags.writeable = False
+        return self._deepest
+
+    def _surface_deepest_point(self) -> NDArray[np.float64]:
+        from scipy.ndimage import distance_transform_edt
+
+        vertices = self._surfaces[-1][0]
+        lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+        h = float((hi - lo).max()) / DEEPEST_POINT_CELLS
+        axes = [np.arange(a - h, b + 1.5 * h, h) for a, b in zip(lo, hi, strict=True)]  # a cell outside
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+        inside = self.regions_at(grid.reshape(-1, 3))[2].reshape(grid.shape[:3])
+        if not inside.any():
+            raise ValueError("target: no point of a grid over its surface is inside it")
+        depth = distance_transform_edt(inside, sampling=h).reshape(-1)
+        best = np.argsort(depth, kind="stable")[::-1][:DEEPEST_POINT_CANDIDATES]
+        points = grid.reshape(-1, 3)[best]
+        margins = self.target_margin(points)
+        point, margin = points[int(np.argmax(margins))], float(margins.max())
+        # Then a compass search on the exact margin, the step halved down to 1/64 of a cell: a grid
+        # point lies up to half a cell off a ridge of equal depth (an arm's axis), which only diagonal
+        # moves climb where two or three faces are equally near.
+        moves = np.array([m for m in itertools.product((-1.0, 0.0, 1.0), repeat=3) if any(m)])
+        step = 0.5 * h
+        while step > h / 64:
+            trial = point + step * moves
+            depth = self.target_margin(trial)
+            if depth.max() > margin:
+                point, margin = trial[int(np.argmax(depth))], float(depth.max())
+            else:
+                step *= 0.5
+        return np.array(point, dtype=np.float64)
 
     def world_points(self, state: State3, points: Any) -> NDArray[np.float64]:
         """Material points (k, 3) where the state's field has carried them, mm."""
