@@ -80,13 +80,18 @@ def test_deepened_plans_end_deeper_and_stay_valid(case) -> None:
         _check_valid(sim, planner, p)
 
 
-def _wall_clearance(path: np.ndarray) -> float:
-    """Nearest approach of a tip path's stage ends and chord midpoints to block3d's two vessels (the
-    exact finite cylinders) and its box's faces, mm."""
+#: block3d's vessels, (end, end, radius) mm, and a third one through its target's centre.
+VESSELS = [([30, 34, 8], [30, 34, 52], 3.0), ([48, 8, 22], [48, 52, 22], 2.5)]
+THROUGH_TARGET = ([64, 40, 8], [64, 40, 52], 1.0)
+
+
+def _wall_clearance(path: np.ndarray, vessels=tuple(VESSELS)) -> float:
+    """Nearest approach of a tip path's stage ends and chord midpoints to the vessels (the exact
+    finite cylinders) and block3d's box faces, mm."""
     points = np.vstack([path, 0.5 * (path[1:] + path[:-1])])
     box = np.minimum(points, np.array([80.0, 60.0, 60.0]) - points).min()
     gaps = [box]
-    for a, b, r in (([30, 34, 8], [30, 34, 52], 3.0), ([48, 8, 22], [48, 52, 22], 2.5)):
+    for a, b, r in vessels:
         a, b = np.array(a, float), np.array(b, float)
         axis = (b - a) / np.linalg.norm(b - a)
         t = (points - a) @ axis
@@ -96,15 +101,40 @@ def _wall_clearance(path: np.ndarray) -> float:
     return float(min(gaps))
 
 
-def test_deepened_tails_come_no_nearer_the_walls_than_what_they_replace(case) -> None:
-    _, _, rim, deep, _ = case
-    for r, d in zip(rim.plans, deep, strict=True):
+def _check_clearance(rim: list[Plan3], deep: list[Plan3], vessels=tuple(VESSELS)) -> None:
+    for r, d in zip(rim, deep, strict=True):
         same = [np.array_equal(a, b) for a, b in zip(r.controls, d.controls, strict=False)]
         keep = same.index(False) if False in same else min(r.n_stages, d.n_stages)
-        print(f"kept {keep} of {r.n_stages} stages; clearance {_wall_clearance(r.path[keep:]):.2f} -> "
-              f"{_wall_clearance(d.path[keep:]):.2f} mm")  # fmt: skip
+        before, after = _wall_clearance(r.path[keep:], vessels), _wall_clearance(d.path[keep:], vessels)
+        print(f"kept {keep} of {r.n_stages} stages; clearance {before:.2f} -> {after:.2f} mm")
         # The simulator's cylinders have 32 flat sides: 3 mm x (1 - cos(π/32)) = 0.014 mm inside the exact ones.
-        assert _wall_clearance(d.path[keep:]) >= _wall_clearance(r.path[keep:]) - 0.015
+        assert after >= before - 0.015
+
+
+def test_deepened_tails_come_no_nearer_the_walls_than_what_they_replace(case) -> None:
+    _, _, rim, deep, _ = case
+    _check_clearance(rim.plans, deep)
+
+
+def test_beside_a_vessel_through_the_target_the_tails_keep_their_clearance_and_go_round_it() -> None:
+    """A third vessel (1 mm radius) through the target's centre, the deepest point inside it: the tails
+    that aim there collide or cut nearer it than the stages they replace, so the deepening keeps only
+    collision-free tails no nearer any vessel, and still ends some plans deeper."""
+    d = Scene3.builtin("block3d").to_dict()
+    d["obstacles"].append(
+        {"name": "through-target", "cylinder": THROUGH_TARGET[:2], "radius": THROUGH_TARGET[2]}
+    )
+    scene = Scene3.from_dict(d)
+    sim = Simulator3(scene, rigid=True)
+    planner = RrtPlanner3(sim, SETTINGS)
+    rim = plan_candidates3(scene, SETTINGS, seed=0, simulator=sim, rigid=True).plans
+    deep = [aim_inside_target3(sim, p, planner.ranges) for p in rim]
+    before, after = np.array([_margin(sim, p) for p in rim]), np.array([_margin(sim, p) for p in deep])
+    print("vessel through the target: margins before", before.round(2), "after", after.round(2))
+    assert np.all(after >= before) and np.sum(after - before) > 1.0
+    for p in deep:
+        _check_valid(sim, planner, p)
+    _check_clearance(rim, deep, (*VESSELS, THROUGH_TARGET))
 
 
 def test_planner_deepens_the_plans_it_found_in_turn_and_reproduces(case, block) -> None:
