@@ -248,7 +248,8 @@ def aim_inside_target3(
     surfaces and the tissue mesh's boundary (:meth:`Simulator3.wall_distance`). The result is the deepest success met that comes no nearer
     those than the stages it replaces and stays ``min_path_distance`` from ``distinct_from``; ``plan``
     itself unless one is strictly deeper. No random draws. In deforming tissue the tails are tried with
-    full steps (the growing band is the search's alone in 3-D): a few seconds a plan on a coarse block.
+    full steps (the growing band is the search's alone in 3-D): 2.5 s a plan on the block in 10 mm
+    cubes, 48 s on ``block3d`` (after a 13 s search).
 
     Parameters
     ----------
