@@ -186,6 +186,12 @@ def test_deforming_plans_deepen_in_the_deforming_model() -> None:
     _check_valid(sim, planner, deep)
 
 
+@pytest.fixture(scope="module")
+def l_target(tmp_path_factory) -> Simulator3:
+    """The rigid simulator of :func:`_l_shaped_target`."""
+    return Simulator3(_l_shaped_target(tmp_path_factory.mktemp("l_target")), rigid=True)
+
+
 def _l_shaped_target(tmp_path) -> Scene3:
     """block3d with its sphere replaced by an L of 1 mm voxels (arms 12 x 4 x 4 mm along x and y, their
     voxel centres from (60, 36, 32)) about the sphere's place."""
@@ -201,11 +207,11 @@ def _l_shaped_target(tmp_path) -> Scene3:
     return Scene3.from_dict(d)
 
 
-def test_mask_target_margin_against_a_brute_force_reference(tmp_path) -> None:
+def test_mask_target_margin_against_a_brute_force_reference(l_target) -> None:
     """The distance to a mask target's surface against the nearest of points sampled densely on every
     one of its triangles (at most the sampling's spacing above the exact distance, never below), signed by
     containment; the deepest point as deep as the deepest of a brute-force grid."""
-    sim = Simulator3(_l_shaped_target(tmp_path), rigid=True)
+    sim = l_target
     vertices, triangles = sim.surfaces()[-1]
     a, b, c = (vertices[triangles[:, k]] for k in range(3))
     n = 12
@@ -239,6 +245,18 @@ def test_mask_target_margin_against_a_brute_force_reference(tmp_path) -> None:
     # The compass search ends at steps of 1/64 of a cell (0.375 mm here).
     cell = float((vertices.max(axis=0) - vertices.min(axis=0)).max()) / DEEPEST_POINT_CELLS
     assert sim.target_margin(deepest)[0] >= best - cell / 32
+
+
+def test_plans_into_a_mask_target_deepen_towards_its_deepest_point(l_target) -> None:
+    """The L's plans end at its rim (within 0.2 mm of it) and deepen by more than half its arms'
+    2 mm, each a success within the ranges."""
+    sim = l_target
+    planner = RrtPlanner3(sim, replace(SETTINGS, n_plans=1))
+    rim = planner.solve(0).plans[0]
+    deep = aim_inside_target3(sim, rim, planner.ranges)
+    print(f"L target, seed 0: margin {_margin(sim, rim):.2f} -> {_margin(sim, deep):.2f} mm")
+    assert _margin(sim, rim) < 0.2 and _margin(sim, deep) > 1.0
+    _check_valid(sim, planner, deep)
 
 
 def test_bad_arguments_are_value_errors(case) -> None:
