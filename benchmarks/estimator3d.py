@@ -3,6 +3,7 @@ estimate, the Boole and LQG-MP baselines and the rate of closed-loop runs in the
 interval, on the built-in block and on Med-RAD cases, rigid and deforming tissue.
 
     python benchmarks/estimator3d.py [--case DIR ...] [--plans 20] [--runs 2000] [--deforming-plans 3]
+                                     [--per-obstacle K,...]
 
 Each scene: ``--plans`` candidates from the 3-D RRT (seed 1, rigid planning), each estimated and validated
 by ``--runs`` runs (seed 0, persistent parameters, the tissue sensor) in rigid tissue; then the first
@@ -10,7 +11,8 @@ by ``--runs`` runs (seed 0, persistent parameters, the tissue sensor) in rigid t
 and Monte Carlo in the core on each plan's condensed band, whose set-up is the slow part). A case
 directory (``Data/Liver/Patient1`` of a Med-RAD checkout, ``DIR@J`` for its start pose J, or
 ``NEEDLE_MEDRAD_CASES``, ``:``-separated) is read by ``Scene3.from_medrad`` with its defaults. Prints per plan and per scene the MAE (points) of each
-estimator and the times; the claim is a truncated MAE <= 3 points.
+estimator and the times; the claim is a truncated MAE <= 3 points. ``--per-obstacle`` estimates the
+same plans again with up to K half-spaces per obstacle and stage (the Monte Carlo run once).
 """
 
 from __future__ import annotations
@@ -31,7 +33,9 @@ from needle_py.tissue.scene3 import Scene3
 from needle_py.tissue.simulator import Simulator3
 
 
-def table(label: str, system: NeedleSystem3, plans: list[Plan], runs: int, sensor: str) -> None:
+def table(
+    label: str, system: NeedleSystem3, plans: list[Plan], runs: int, sensor: str, per_obstacle: list[int]
+) -> None:
     t0 = time.perf_counter()
     result = evaluate_plans(
         system, plans, EvaluationSettings(mc_runs=runs, validate_top=None, seed=0, sensor=sensor)
@@ -68,6 +72,20 @@ def table(label: str, system: NeedleSystem3, plans: list[Plan], runs: int, senso
         f"wall {wall:.1f} s (linearisation {t['linearisation']:.1f}, estimation {t['estimation']:.1f}, "
         f"baselines {t['baselines']:.1f}, validation {t['validation']:.1f})"
     )
+    # The same plans and runs, the estimator with up to k half-spaces per obstacle and stage.
+    rates = a[:, 3]
+    for k in per_obstacle:
+        other = NeedleSystem3(system.sim, per_obstacle=k)
+        again = evaluate_plans(
+            other,
+            [Plan.from_controls(other, c.plan.controls) for c in result.candidates],
+            EvaluationSettings(mc_runs=0, seed=0, sensor=sensor),
+        )
+        est = np.array([c.probability for c in again.candidates])
+        print(
+            f"  {k} half-spaces per obstacle: truncated MAE {100 * np.abs(est - rates).mean():.1f} "
+            f"(bias {100 * (est - rates).mean():+.1f}), largest {100 * np.abs(est - rates).max():.1f}"
+        )
 
 
 def main() -> None:
@@ -79,7 +97,13 @@ def main() -> None:
     ap.add_argument("--deforming-plans", type=int, default=3)
     ap.add_argument("--sensor", default="tissue")
     ap.add_argument("--budget", type=float, default=120.0)
+    ap.add_argument(
+        "--per-obstacle",
+        default="",
+        help="also estimate the same plans with up to K half-spaces per obstacle, e.g. 2,3",
+    )
     args = ap.parse_args()
+    per_obstacle = [int(k) for k in args.per_obstacle.split(",") if k]
     scenes = [("block3d", Scene3.builtin("block3d"))]
     for case in args.case:  # DIR, or DIR@J for the case's start pose J
         folder, _, start = case.partition("@")
@@ -106,13 +130,21 @@ def main() -> None:
             [Plan.from_controls(system, p.controls) for p in found.plans],
             args.runs,
             args.sensor,
+            per_obstacle,
         )
         if args.deforming_plans:
             t0 = time.perf_counter()
             elastic = NeedleSystem3(Simulator3(scene))
             setup = time.perf_counter() - t0
             plans = [Plan.from_controls(elastic, p.controls) for p in found.plans[: args.deforming_plans]]
-            table(f"{name}, deforming tissue (set-up {setup:.1f} s)", elastic, plans, args.runs, args.sensor)
+            table(
+                f"{name}, deforming tissue (set-up {setup:.1f} s)",
+                elastic,
+                plans,
+                args.runs,
+                args.sensor,
+                per_obstacle,
+            )
 
 
 if __name__ == "__main__":

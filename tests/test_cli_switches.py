@@ -433,6 +433,29 @@ def test_certify_switches_reach_the_pipeline(command, given, expected, tmp_path,
     assert s.certify.seed == 5  # the run's Monte-Carlo seed, seed + 1
 
 
+def test_the_manipulation_runs_certify_switches_reach_its_settings(tmp_path, monkeypatch) -> None:
+    """The manipulation scenario is a System with the default draws: its run certifies as the
+    needle's does (SystemPipelineSettings seeds the certificate by seed + 1)."""
+    pytest.importorskip("skfem", reason="scikit-fem (the 'manipulation' extra) is not installed")
+    seen = {}
+
+    def stand_in(system, settings, **kwargs):
+        seen["settings"] = settings
+        raise _Stop
+
+    monkeypatch.setattr(pipeline, "plan_under_uncertainty", stand_in)
+    switches = ["--certify", "0.05", "--certify-top", "2", "--choose-by", "certified_lower", "--seed", "4"]
+    with pytest.raises(_Stop):
+        main(["run", "manipulation", *switches, "--out", str(tmp_path / "o")])
+    s = seen["settings"]
+    assert (s.certify.half_width, s.certify_top, s.choose_by, s.certify.seed) == (
+        0.05,
+        2,
+        "certified_lower",
+        5,
+    )
+
+
 @pytest.mark.parametrize(
     "args, message",
     [
@@ -442,7 +465,7 @@ def test_certify_switches_reach_the_pipeline(command, given, expected, tmp_path,
         (["run", "small", "--certify", "0.02", "--certify-runs", "1"], "--certify-runs: must be >= 2"),
         (["run", "small", "--certify", "0.02", "--certify-runs", "50"], "max_runs"),
         (["run", "small", "--choose-by", "certified_lower"], "certify:"),
-        (["run", "manipulation", "--certify", "0.02"], "--certify: only for needle scenes"),
+        (["run", "manipulation", "--certify", "0"], "--certify: the half-width must be in (0, 1)"),
     ],
 )
 def test_bad_certify_switches_exit_2_before_any_work(args, message, tmp_path, capsys) -> None:

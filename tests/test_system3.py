@@ -169,6 +169,64 @@ def _mahalanobis_to_triangle(a, b, c, p, inv) -> float:
     return float(res.fun)
 
 
+def _box(lo, hi):
+    """A box's corners (8, 3) and outward triangles (12, 3)."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    v = np.array([[(lo, hi)[i & 1][0], (lo, hi)[i >> 1 & 1][1], (lo, hi)[i >> 2 & 1][2]] for i in range(8)])
+    f = [[0, 2, 1], [1, 2, 3], [4, 5, 6], [5, 7, 6], [0, 1, 4], [1, 5, 4]]
+    f += [[2, 6, 3], [3, 6, 7], [0, 4, 2], [2, 4, 6], [1, 3, 5], [3, 7, 5]]
+    return v, np.array(f)
+
+
+def test_a_branching_obstacle_bounds_the_tip_on_each_branch(tmp_path):
+    """One obstacle of two slabs 2 mm either side of the tip (a branching surface, as a bronchial
+    tree): with one half-space per obstacle the estimator sees one slab and misses the other's
+    collisions (9 points here); with up to two, the two half-spaces bound the tip between the slabs,
+    the set the simulator calls free on the same 200,000 samples of the tip's Gaussian."""
+    meshio = pytest.importorskip("meshio")
+    va, fa = _box([25, 32, 15], [55, 40, 45])
+    vb, fb = _box([25, 20, 15], [55, 28, 45])
+    meshio.write(
+        tmp_path / "tree.obj", meshio.Mesh(np.vstack([va, vb]), [("triangle", np.vstack([fa, fb + 8]))])
+    )
+    d = Scene3.builtin("block3d").to_dict()
+    d["obstacles"] = [{"name": "tree", "surface": str(tmp_path / "tree.obj")}]
+    sim = Simulator3(Scene3.from_dict(d), rigid=True)
+    path = np.zeros((2, 7))
+    path[:, :3] = [[0.0, 30.0, 30.0], [40.0, 30.0, 30.0]]
+    sigma = 1.5
+    cov = np.zeros((7, 7))
+    cov[:3, :3] = sigma**2 * np.eye(3)
+    x = path[1, :3] + sigma * np.random.default_rng(0).standard_normal((200_000, 3))
+    free = ~sim.regions_at(x)[1].any(axis=1)
+    for k, expected_rows in ((1, 1), (2, 2), (3, 2)):
+        a, b = NeedleConstraints3(sim, path, points_per_segment=1, per_obstacle=k)(1, np.zeros(7), cov)
+        assert len(b) == expected_rows
+        np.testing.assert_allclose(b, 2.0 / sigma, rtol=1e-9)  # the slabs 2 mm away, in units of σ
+        inside_rows = np.all((x - path[1, :3]) @ a[:, :3].T <= b, axis=1)  # a x̄ <= b, x̄ the deviation
+        if k == 1:
+            assert inside_rows.mean() - free.mean() > 0.08  # the other slab's collisions missed
+        else:
+            assert np.mean(inside_rows == free) > 0.999
+
+
+def test_a_convex_obstacle_gives_one_half_space_however_many_are_allowed(rigid):
+    """The block's vessels are convex: a second half-space per obstacle finds nothing on the safe side
+    of the first, at every stage of every plan, so the rows are those of one per obstacle."""
+    system, plans = rigid
+    for c in evaluate_plans(system, plans, EvaluationSettings(mc_runs=0)).candidates:
+        plan, apriori = c.plan, c.controller.apriori()
+        one = NeedleConstraints3(system.sim, plan.reduced)
+        three = NeedleConstraints3(system.sim, plan.reduced, per_obstacle=3)
+        for t in range(plan.n_stages + 1):
+            mean, cov = apriori.mean[t, :7], apriori.cov[t, :7, :7]
+            r1, r3 = one(t, mean, cov), three(t, mean, cov)
+            assert (r1 is None) == (r3 is None)
+            if r1 is not None:
+                np.testing.assert_array_equal(r3[0], r1[0])
+                np.testing.assert_array_equal(r3[1], r1[1])
+
+
 def test_the_tissue_boundary_bounds_a_tip_near_it(rigid):
     system, plans = rigid
     plan = plans[0]

@@ -595,12 +595,11 @@ def _run_manipulation(scene: Any, args: argparse.Namespace) -> int:
         ("--refine", args.refine),
         ("--solver", args.solver is not None),
         (aim, args.aim_inside is not None),
-        ("--certify", args.certify is not None),
-        ("--choose-by", args.choose_by != "estimate"),
         ("--deforming", args.deforming),
     ):
         if given:
             raise UserError(f"{option}: only for needle scenes, not for the manipulation scenario")
+    certify = _certify_switches(args)
     try:
         system = ManipulationSimulator(scene)
     except ImportError as err:
@@ -616,6 +615,7 @@ def _run_manipulation(scene: Any, args: argparse.Namespace) -> int:
             sensor=args.sensor,
             planner=SystemPlannerSettings(**options),
             **_shared_switches(args),
+            **certify,
         )
         result = plan_under_uncertainty(system, settings, executor=executor)
     _summary(result)

@@ -41,6 +41,9 @@ from ..tissue.simulator import Simulator3
 from .constraints import checked_geometry_options, gaussian_mass_in_disc
 from .probability import TargetMass
 
+#: A triangle whose nearest point lies within this many standard deviations of a half-space's plane
+#: (or beyond it) is bounded by it: no further half-space of the same obstacle for it.
+COVERED_SIGMA = 0.1
 #: Points of the quasi-Monte-Carlo rule of a surface target's mass (2^12).
 TARGET_QMC_POINTS = 4096
 #: Absolute accuracy asked of the ball quadrature, and the tails beyond this many standard deviations
@@ -63,6 +66,10 @@ class NeedleConstraints3:
         Points per cut at which the obstacles are checked, >= 1, the end point included.
     max_sigma : float
         Geometry farther than this many standard deviations is ignored, > 0.
+    per_obstacle : int
+        Half-spaces per obstacle and stage at most, >= 1, at the cut's point nearest to it
+        (:meth:`_Triangles.half_spaces`: more than one only where a non-convex surface has parts on
+        the safe side of the first).
 
     Notes
     -----
@@ -72,11 +79,17 @@ class NeedleConstraints3:
     """
 
     def __init__(
-        self, sim: Simulator3, plan_reduced: Any, points_per_segment: int = 4, max_sigma: float = 3.5
+        self,
+        sim: Simulator3,
+        plan_reduced: Any,
+        points_per_segment: int = 4,
+        max_sigma: float = 3.5,
+        per_obstacle: int = 1,
     ):
         if not isinstance(sim, Simulator3):
             raise ValueError(f"sim: expected a Simulator3, got {type(sim).__name__}")  # noqa: TRY004
         reduced, max_sigma = checked_geometry_options(plan_reduced, 7, points_per_segment, max_sigma)
+        self.per_obstacle = integer("per_obstacle", per_obstacle, minimum=1)
         self.sim = sim
         self.path = reduced[:, :3].copy()
         self.points_per_segment = int(points_per_segment)
@@ -118,20 +131,19 @@ class NeedleConstraints3:
         _, inside_obstacle, _ = self.sim.regions_at(points)
         rows: list[tuple[NDArray[np.float64], float]] = []
         for j, obstacle in enumerate(self._obstacles):
-            best: tuple[float, NDArray[np.float64]] | None = None
+            best: list[tuple[float, NDArray[np.float64]]] = []
             for k, p in enumerate(points):
-                found = obstacle.half_space(p, chol, reach, bool(inside_obstacle[k, j]))
-                if found is not None and (best is None or found[0] < best[0]):
+                found = obstacle.half_spaces(p, chol, reach, bool(inside_obstacle[k, j]), self.per_obstacle)
+                if found and (not best or found[0][0] < best[0][0]):
                     best = found
-            if best is not None and best[0] <= self.max_sigma:
-                rows.append(_deviation_row(best, chol, mean))
+            rows.extend(_deviation_row(h, chol, mean) for h in best if h[0] <= self.max_sigma)
         if t == 0:  # the entry is on the tissue's boundary: the simulator checks only new tips for exits
             return _rows(rows, mean.shape[0])
         in_tissue = bool(self.sim.regions_at(points[-1:])[0][0])
         # The boundary bounds the tissue from the inside: its safe side is the tip's side when inside.
-        found = self._boundary.half_space(points[-1], chol, reach, not in_tissue)
-        if found is not None and found[0] <= self.max_sigma:
-            rows.append(_deviation_row(found, chol, mean))
+        wall = self._boundary.half_space(points[-1], chol, reach, not in_tissue)
+        if wall is not None and wall[0] <= self.max_sigma:
+            rows.append(_deviation_row(wall, chol, mean))
         return _rows(rows, mean.shape[0])
 
 
@@ -173,20 +185,38 @@ class _Triangles:
         """(signed standard deviations d, unit normal n) of the half-space n·w <= d tangent to the
         surface's Mahalanobis-nearest point to p in the whitened frame w = L⁻¹(q − p); d < 0 when p is
         on the wrong side (``inside``). None when no triangle is within ``reach`` mm."""
+        found = self.half_spaces(p, chol, reach, inside, 1)
+        return found[0] if found else None
+
+    def half_spaces(
+        self, p: NDArray[np.float64], chol: NDArray[np.float64], reach: float, inside: bool, count: int
+    ) -> list[tuple[float, NDArray[np.float64]]]:
+        """Up to ``count`` half-spaces of :meth:`half_space`'s form, nearest first: the first at the
+        Mahalanobis-nearest point, each next one at the nearest point of the triangles still on the
+        safe side of every half-space so far (by more than :data:`COVERED_SIGMA`), so that the
+        branches of a non-convex surface (a bronchial or vascular tree) each bound the tip; a convex
+        surface lies wholly beyond its first and gives one. Inside (d < 0): the first alone."""
         near = np.linalg.norm(self.center - p, axis=1) - self.radius <= reach
         if not near.any():
-            return None
+            return []
         whiten = lambda q: np.linalg.solve(chol, (q - p).T).T  # noqa: E731
         q = closest_points_on_triangles(
             np.zeros(3), whiten(self.a[near]), whiten(self.b[near]), whiten(self.c[near])
         )
-        dist2 = (q * q).sum(axis=1)
-        i = int(np.argmin(dist2))
-        d = math.sqrt(float(dist2[i]))
-        if d == 0.0:
-            return None
-        normal = q[i] / d
-        return (-d, -normal) if inside else (d, normal)
+        dist = np.sqrt((q * q).sum(axis=1))
+        out: list[tuple[float, NDArray[np.float64]]] = []
+        open_ = np.ones(len(q), dtype=bool)
+        while len(out) < count and open_.any():
+            i = int(np.argmin(np.where(open_, dist, np.inf)))
+            d = float(dist[i])
+            if d == 0.0:
+                break
+            normal = q[i] / d
+            if inside:
+                return [(-d, -normal)]
+            out.append((d, normal))
+            open_ &= q @ normal < d - COVERED_SIGMA
+        return out
 
 
 def target_mass3(sim: Simulator3, x_final_nominal: Any) -> TargetMass:
