@@ -620,8 +620,9 @@ def default_draw_run(system: Any, seed: int, run: int, n_stages: int, mode: str,
 
 
 def draw_size(system: Any, n_stages: int, mode: str, sensor: str) -> int:
-    """How many standard normals one run of the default draws consumes: n_p + n_x + T (n_a + n_z),
-    plus n_p (T − 1) in mode ``"per_stage"``."""
+    """How many standard normals one run consumes: n_p + k_0 + T (n_a + n_z), plus n_p (T − 1) in
+    mode ``"per_stage"``; k_0 = n_x for the default draws, the columns of L_0 for a system that maps
+    normals itself (:func:`draw_factors`)."""
     k0 = draw_factors(system, sensor)[2].shape[1] if runs_on_own_normals(system) else len(system.noise.P0)
     return _layout_size(system, k0, n_stages, mode, sensor)
 
