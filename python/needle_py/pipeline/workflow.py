@@ -23,7 +23,7 @@ from .._util.choices import DEFAULT_SENSOR, SENSORS, Method, NoiseModel, Sensor,
 from .._util.parallel import check_executor
 from .._util.progress import progress_iter
 from ..certification.certify import certify
-from ..contract import System, check_runs_on_normals, check_system
+from ..contract import System, check_system, runs_on_normals
 from ..estimation.constraints import plan_success_probability
 from ..estimation.controller import PlanController, design_controller
 from ..estimation.linearization import linearize
@@ -209,8 +209,8 @@ def plan_under_uncertainty3(
         target in the rigid tissue they are planned in: :func:`~needle_py.planning.planner3.aim_inside_target3`).
         Seeded by ``evaluation.seed``.
     evaluation : EvaluationSettings, optional
-        Estimation and validation (None: its defaults); a System's: ``solver`` and ``certify`` are
-        ValueErrors naming them.
+        Estimation and validation (None: its defaults); a System's: ``solver`` is a ValueError
+        naming it, ``certify`` runs in the core on chosen normals (model §15).
     deforming : bool
         Estimate and validate in the deforming tissue (the plans' controls replayed there, so their
         nominal paths are the deformed ones); else in the rigid kinematic tissue they were planned in.
@@ -300,8 +300,11 @@ def _system_sensor(system: Any, sensor: str | None) -> str:
     return check_choice("sensor", sensor, sensors)
 
 
-#: Why a System's run refuses ``certify`` (followed by the reason).
-SYSTEM_CERTIFY = "certify: this System's runs cannot be driven by chosen standard normals: "
+#: Why a System's run refuses ``certify``.
+SYSTEM_CERTIFY = (
+    "certify: this System's runs cannot be driven by chosen standard normals: it has its own draw_run "
+    "without draws_from_normals and draw_factors (see needle_py.contract.System)"
+)
 
 #: Runs per Monte-Carlo task of a System: its runs step in Python (ms each), so short tasks keep the
 #: workers balanced and the progress bar moving; the results do not depend on it.
@@ -344,11 +347,8 @@ def evaluate_plans(
             if given is not None:
                 raise ValueError(_NEEDLE_ONLY.format(name=name))
         check_system(sim)
-        if settings.certify is not None:
-            try:
-                check_runs_on_normals(sim)
-            except ValueError as err:
-                raise ValueError(SYSTEM_CERTIFY + str(err)) from None
+        if settings.certify is not None and not runs_on_normals(sim):
+            raise ValueError(SYSTEM_CERTIFY)
         sensor = _system_sensor(sim, settings.sensor)
         solver = None
         _check_system_plans(sim, plans)
