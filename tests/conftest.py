@@ -7,6 +7,9 @@ fault                                                      failing test
 =========================================================  =================================================
 estimate x 1.04 (probability.success_probability_linear)   test_probability.py: 27 tests, e.g.
                                                            test_one_half_plane_update_matches_rejection_...
+                                                           and test_experiments.py::test_the_accuracy_
+                                                           table_on_24_candidates (mean error +2.64,
+                                                           allowed up to +2.33)
 target mass with its covariance halved                     test_probability.py::test_target_mass_multiplies_
                                                            the_estimate_and_matches_monte_carlo
 generic filter using the previous observation              test_system.py::test_generic_monte_carlo_
@@ -15,7 +18,8 @@ imaging noise omitted from the generic loop                the same
 inclusion's stiffness ignored (manipulation FEM)           test_manipulation.py::test_the_inclusion_is_as_
                                                            stiff_as_heterogeneous_linear_elasticity
 mu and lambda swapped (manipulation FEM)                   test_manipulation.py: the small/large gripper
-                                                           motion tests and the inclusion test
+                                                           motion tests, the inclusion test and the
+                                                           affine patch's closed-form stress (all 3 F)
 a per-stage draw reusing stage 0's: default draws          test_system.py::test_default_per_stage_draws_
                                                            are_new_every_stage
   the core's draws (its Python wrapper)                    test_system.py::test_the_needle_draws_are_the_

@@ -18,6 +18,10 @@ from needle_py.estimation.controller import PlanController, design_controller
 from needle_py.estimation.linearization import linearize
 from needle_py.planning.planner import Plan, PlannerSettings, plan_candidates
 
+#: Plans of a scene planned at the first request, the most any test asks for (the accuracy check's
+#: 24 on the default scene), so a later, larger request does not plan it again.
+PLAN_AT_LEAST = {"default": 24}
+
 _PLANNED: dict[str, tuple[Scene, Simulator, list[Plan]]] = {}
 _CONTROLLERS: dict[str, list[PlanController]] = {}
 
@@ -26,15 +30,16 @@ def first_candidates(name: str, n: int) -> tuple[Scene, Simulator, list[Plan]]:
     """The scene (``"default"``: :meth:`Scene.default`, else the built-in of that name), its
     simulator and the planner's first ``n`` plans of it."""
     if name not in _PLANNED or len(_PLANNED[name][2]) < n:
+        n_ask = max(n, PLAN_AT_LEAST.get(name, 0))
         scene = Scene.default() if name == "default" else Scene.builtin(name)
         sim = Simulator(scene)
-        result = plan_candidates(scene, PlannerSettings(n, 120.0), seed=0, simulator=sim)
+        result = plan_candidates(scene, PlannerSettings(n_ask, 120.0), seed=0, simulator=sim)
         plans = result.plans
         # The sharing above holds only for a search that ended on the plan count: one cut by the
         # 120 s budget (a slow or loaded machine) found other, fewer plans, and a test would check
         # fewer than it says. Fail loudly instead.
-        assert result.status == "found" and len(plans) == n, (
-            f"{name}: {len(plans)} of the {n} plans asked for in {result.time_used:.0f} s of the 120 s "
+        assert result.status == "found" and len(plans) == n_ask, (
+            f"{name}: {len(plans)} of the {n_ask} plans asked for in {result.time_used:.0f} s of the 120 s "
             f"budget ({result.status}: {result.message}); the tests need the search to end on the count"
         )
         _PLANNED[name] = (scene, sim, plans)

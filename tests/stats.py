@@ -186,6 +186,17 @@ def mae_bound(claim_mae: float, claim_spread: float, ses: Sequence[float], z: fl
     return claim_mae + noise + z * sd
 
 
+def mae_range(
+    claim_mae: float, claim_spread: float, ses: Sequence[float], z: float = Z_TEST
+) -> tuple[float, float]:
+    """Two-sided range of the mean |error| over k plans consistent with a claimed MAE: below, the
+    claim less z standard deviations of a mean of k |errors| (the noise only adds to |e|); above,
+    :func:`mae_bound`."""
+    ses = np.asarray(ses, dtype=float)
+    sd = math.sqrt(((1 - 2 / math.pi) * claim_spread**2 + float(np.mean(ses**2))) / len(ses))
+    return claim_mae - z * sd, mae_bound(claim_mae, claim_spread, ses, z)
+
+
 def detectable_mae(
     claim_mae: float, claim_spread: float, ses: Sequence[float], z: float = Z_TEST, power: float = POWER
 ) -> float:
@@ -221,6 +232,9 @@ ACCURACY_CLAIMS: dict[tuple[str, str], dict[str, float]] = {
     ("world", "persistent"): dict(mae=0.025, spread=0.025 * math.sqrt(math.pi / 2), bias=0.020),
     ("world", "per_stage"): dict(mae=0.025, spread=0.025 * math.sqrt(math.pi / 2), bias=0.020),
 }
+#: docs/experiments.md's accuracy table, the baselines' MAE against the simulator on the same plans
+#: (persistent controller and Monte Carlo, tissue-frame imaging): Boole 10.7, LQG-MP 20.1 points.
+BASELINE_CLAIMS: dict[str, float] = {"boole": 0.107, "lqgmp": 0.201}
 #: Per plan, a claim allows |bias| + 2.58 spread: 99% of plans, reading it as a Gaussian error
 #: between plans (6.6 points for the tissue sensor, close to the table's largest error, 7.7).
 PER_PLAN_Z = 2.576

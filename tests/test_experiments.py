@@ -20,11 +20,13 @@ from needle_py.validation.montecarlo import monte_carlo
 from planned import first_candidates, first_controllers
 from stats import (
     ACCURACY_CLAIMS,
+    BASELINE_CLAIMS,
     PER_PLAN_Z,
     Z_TEST,
     detectable_mae,
     detectable_mean_shift,
     mae_bound,
+    mae_range,
     mean_error_bounds,
     rate_se,
 )
@@ -107,73 +109,106 @@ def test_bad_experiment_options_name_the_field(tmp_path) -> None:
 
 
 # The accuracy table's persistent row (stats.ACCURACY_CLAIMS: MAE 1.6 points, spread 2.3, bias +0.7
-# against the simulator over the planner's candidates, seed 0); "about 1 point" of the error is the
-# estimator against its own linear closed loop (the independent study below the table). A per-plan
-# allowance from an MAE m: the error of a Gaussian with mean |e| = m has sd m·√(π/2), and 99% of
-# plans lie within 2.58 of those.
+# against the simulator over the planner's candidates, seed 0; stats.BASELINE_CLAIMS: Boole 10.7,
+# LQG-MP 20.1); "about 1 point" of the error is the estimator against its own linear closed loop (the
+# independent study below the table). A per-plan allowance from an MAE m: the error of a Gaussian
+# with mean |e| = m has sd m·√(π/2), and 99% of plans lie within 2.58 of those.
 ACCURACY = ACCURACY_CLAIMS[("tissue", "persistent")]
 ACCURACY_MAE, ACCURACY_SPREAD, ACCURACY_BIAS = ACCURACY["mae"], ACCURACY["spread"], ACCURACY["bias"]
 LINEAR_MAE = 0.010
 LINEAR_PER_PLAN = PER_PLAN_Z * LINEAR_MAE * np.sqrt(np.pi / 2)
+#: Candidates and closed-loop runs of the accuracy check: 24 x 2,000 detect a 2.4-point shift of
+#: the mean error with 90% power (issue 27), asserted from the measured standard errors.
+ACCURACY_PLANS, ACCURACY_RUNS = 24, 2000
+DETECTABLE_SHIFT = 0.024
 
 
 @pytest.mark.slow
-def test_accuracy_figure_on_a_fixed_set_of_candidates() -> None:
-    """The accuracy table's headline on a smaller fixed set: the planner's first 8 candidates of the
-    default scene (seed 0, as `needle-plan experiment accuracy`; 3 of them collide in 40-45% of the
-    runs), persistent controller and Monte Carlo, 500 runs each (seed 1). The table's 20 x 10^4 runs
-    are beyond CI time; what is asserted is the bound the claim implies for 8 x 500, power stated.
+def test_the_accuracy_table_on_24_candidates() -> None:
+    """The accuracy table's persistent row at its precision: the planner's first 24 candidates of the
+    default scene (seed 0, as `needle-plan experiment accuracy`, whose 20 are the first 20 of these),
+    persistent controller and Monte Carlo, tissue-frame imaging, 2,000 closed-loop runs each (seed 1,
+    not the table's), and the three estimates of each plan against the same runs.
 
-    - Against the simulator: the MAE over the 8 within the claimed 1.6 points plus sampling
-      (stats.mae_bound, about 5.0 points here: the claim's plan-to-plan spread of 2.3 points over 8
-      plans, and the Monte-Carlo noise), the mean error within the claimed +0.7 ± 3.29 sd
-      (stats.mean_error_bounds, sd ≈ 1.0 point: about [−2.5, +3.9]). Detectable with 90% power
-      (stats.detectable_mae, stats.detectable_mean_shift; printed): an MAE of about 6.0 points, 3.7
-      times the claim, and a shift of the mean error by about 4.5 points (measured: MAE 1.8, mean
-      error +1.7). Not affordable here: most of the gap is the claim's own plan-to-plan spread over 8
-      plans (2.3/√8), so more runs per plan barely help, and each further default-scene candidate
-      costs a plan, a linearisation and its runs. The table's figure at its precision is
-      ``needle-plan experiment accuracy --seed 0`` (20 candidates x 10^4 runs, 11-27 min).
-    - Against the controller's own linear closed loop sampled 40,000 times with the true polygons
-      (se <= 0.25 points): per plan within 3.2 points (the "about 1 point" as above), the MAE
-      within 1 point plus sampling (about 2.0) and the mean error within ±1.5 points (detectable
-      bias with 90% power: 2.1 points). Three of the 8 estimates sit at 0.99-1.0, where a bias
-      clipped to [0, 1] cannot show: 3 points added to the estimate and clipped moved the mean
-      error to +1.2 here and passed (tests/test_probability.py's exact checks catch it).
-    """
+    - Truncated: the MAE within the claimed 1.6 points plus sampling (stats.mae_bound: the claim's
+      plan-to-plan spread of 2.3 points over 24 plans and the Monte-Carlo noise, about 3.4 points),
+      the mean signed error within the claimed +0.7 ± 3.29 sd (stats.mean_error_bounds, about ±1.7).
+      Power (asserted, from the measured standard errors): a shift of the mean error by 2.4 points
+      fails with 90% (stats.detectable_mean_shift), and an MAE of about 4.2 points (printed).
+    - Boole and LQG-MP (stats.BASELINE_CLAIMS: 10.7 and 20.1 points, no spread stated, taken as
+      MAE·√(π/2)): each MAE within its claim ± what 24 plans and the runs allow, on both sides, so
+      a baseline that got better or worse than the table says fails (wide, for want of a stated
+      spread: about [5, 17] and [10, 31]); and the truncated MAE below each.
+
+    Measured (seed 1, on a machine shared with a benchmark, 2.5 min with the planning): truncated MAE
+    1.52 points (bound 3.21, detectable 3.6), mean error +0.67 (allowed [−0.93, +2.33], detectable
+    shift 2.27); Boole 12.3 (mean error −11.1), LQG-MP 21.5 (−20.5). Both baselines are pessimistic
+    on most plans, but their errors are too heavy-tailed (sd 17 points for Boole) for 24 plans to
+    assert it beyond Z_TEST."""
+    scene, sim, plans = first_candidates("default", ACCURACY_PLANS)  # planned once per test run
+    controllers = first_controllers("default", ACCURACY_PLANS)
+    errors: dict[str, list[float]] = {m: [] for m in ("truncated", "boole", "lqgmp")}
+    ses: list[float] = []
+    for plan, pc in zip(plans, controllers, strict=True):
+        mc = monte_carlo(sim, plan, pc, ACCURACY_RUNS, seed=1)
+        for method, e in errors.items():
+            e.append(plan_success_probability(pc, scene, method=method).probability - mc.success_rate)
+        ses.append(rate_se(mc.success_rate, mc.n_runs))
+    e = {m: np.array(v) for m, v in errors.items()}
+    mae = {m: float(np.mean(np.abs(v))) for m, v in e.items()}
+    bound = mae_bound(ACCURACY_MAE, ACCURACY_SPREAD, ses)
+    lo, hi = mean_error_bounds(ACCURACY_BIAS, ACCURACY_SPREAD, ses)
+    shift = detectable_mean_shift(ACCURACY_SPREAD, ses)
+    line = (
+        f"truncated MAE {100 * mae['truncated']:.2f} points (claim 1.6, bound {100 * bound:.2f}, detectable "
+        f"{100 * detectable_mae(ACCURACY_MAE, ACCURACY_SPREAD, ses):.1f}), mean error "
+        f"{100 * e['truncated'].mean():+.2f} (claim +0.7, allowed [{100 * lo:+.2f}, {100 * hi:+.2f}], detectable "
+        f"shift {100 * shift:.2f})"
+    )
+    for method in ("boole", "lqgmp"):
+        claim = BASELINE_CLAIMS[method]
+        b_lo, b_hi = mae_range(claim, claim * np.sqrt(np.pi / 2), ses)
+        line += f"; {method} MAE {100 * mae[method]:.1f} (claim {100 * claim:.1f}, allowed [{100 * b_lo:.1f}, {100 * b_hi:.1f}]), mean error {100 * e[method].mean():+.1f}"
+    print(line)
+    assert len(plans) == ACCURACY_PLANS
+    assert shift <= DETECTABLE_SHIFT
+    assert mae["truncated"] <= bound
+    assert lo <= e["truncated"].mean() <= hi
+    for method in ("boole", "lqgmp"):
+        claim = BASELINE_CLAIMS[method]
+        b_lo, b_hi = mae_range(claim, claim * np.sqrt(np.pi / 2), ses)
+        assert b_lo <= mae[method] <= b_hi, method
+        assert mae["truncated"] < mae[method], method
+
+
+@pytest.mark.slow
+def test_the_estimate_against_its_own_linear_closed_loop() -> None:
+    """The split of the accuracy table's error: the truncated estimate against the controller's own
+    linear closed loop sampled 40,000 times with the true polygons (se <= 0.25 points) on the
+    planner's first 8 candidates of the default scene (3 of them collide in 40-45% of the runs): per
+    plan within 3.2 points (the "about 1 point" read as a Gaussian error, 2.58 sd), the MAE within 1
+    point plus sampling (about 2.0) and the mean error within ±1.5 points (detectable bias with 90%
+    power: 2.1 points). Three of the 8 estimates sit at 0.99-1.0, where a bias clipped to [0, 1]
+    cannot show: 3 points added to the estimate and clipped moved the mean error to +1.2 here and
+    passed (tests/test_probability.py's exact checks catch it)."""
     scene, sim, plans = first_candidates("default", 8)  # planned once per test run
-    assert len(plans) == 8
-    errors_mc, ses_mc, errors_lin, ses_lin = [], [], [], []
+    errors_lin, ses_lin = [], []
     for i, (plan, pc) in enumerate(zip(plans, first_controllers("default", 8), strict=True)):
         estimate = plan_success_probability(pc, scene).probability
         linear, se_lin = linear_loop_rate(pc, scene, plan, 40_000, seed=i)
-        mc = monte_carlo(sim, plan, pc, 500, seed=1)
-        print(
-            f"plan {i}: estimate {estimate:.4f}, linear loop {linear:.4f} ± {se_lin:.4f}, Monte Carlo "
-            f"{mc.success_rate:.3f} [{mc.interval[0]:.3f}, {mc.interval[1]:.3f}] {mc.counts}"
-        )
-        errors_mc.append(estimate - mc.success_rate)
-        ses_mc.append(rate_se(mc.success_rate, mc.n_runs))
+        print(f"plan {i}: estimate {estimate:.4f}, linear loop {linear:.4f} ± {se_lin:.4f}")
         errors_lin.append(estimate - linear)
         ses_lin.append(se_lin)
-    e_mc, e_lin = np.array(errors_mc), np.array(errors_lin)
-    mae_mc, mae_lin = float(np.mean(np.abs(e_mc))), float(np.mean(np.abs(e_lin)))
-    bound_mc = mae_bound(ACCURACY_MAE, ACCURACY_SPREAD, ses_mc)
-    lo_mc, hi_mc = mean_error_bounds(ACCURACY_BIAS, ACCURACY_SPREAD, ses_mc)
-    mae_detectable = detectable_mae(ACCURACY_MAE, ACCURACY_SPREAD, ses_mc)
-    shift_detectable = detectable_mean_shift(ACCURACY_SPREAD, ses_mc)
+    e_lin = np.array(errors_lin)
+    mae_lin = float(np.mean(np.abs(e_lin)))
     bound_lin = mae_bound(LINEAR_MAE, LINEAR_MAE * np.sqrt(np.pi / 2), ses_lin)
     lo, hi = mean_error_bounds(0.0, LINEAR_MAE * np.sqrt(np.pi / 2), ses_lin)
     print(
-        f"truncated vs simulator: MAE {100 * mae_mc:.2f} points (claim 1.6; bound {100 * bound_mc:.2f}, "
-        f"detectable {100 * mae_detectable:.1f}), bias {100 * e_mc.mean():+.2f} (claim +0.7, allowed "
-        f"[{100 * lo_mc:+.2f}, {100 * hi_mc:+.2f}], detectable shift {100 * shift_detectable:.1f}); vs linear loop: MAE {100 * mae_lin:.2f} (bound {100 * bound_lin:.2f}), "
-        f"bias {100 * e_lin.mean():+.2f} (allowed [{100 * lo:+.2f}, {100 * hi:+.2f}], detectable shift "
+        f"vs linear loop: MAE {100 * mae_lin:.2f} (bound {100 * bound_lin:.2f}), bias {100 * e_lin.mean():+.2f} "
+        f"(allowed [{100 * lo:+.2f}, {100 * hi:+.2f}], detectable shift "
         f"{100 * detectable_mean_shift(LINEAR_MAE * np.sqrt(np.pi / 2), ses_lin):.1f}), "
         f"largest {100 * np.abs(e_lin).max():.2f}"
     )
-    assert mae_mc <= bound_mc
-    assert lo_mc <= e_mc.mean() <= hi_mc
     assert np.all(np.abs(e_lin) <= LINEAR_PER_PLAN + Z_TEST * np.array(ses_lin))
     assert mae_lin <= bound_lin
     assert lo <= e_lin.mean() <= hi

@@ -180,6 +180,65 @@ def test_the_tangent_is_the_derivative_of_the_residual(sim: ManipulationSimulato
     assert np.abs(Kd - fd).max() <= 1e-7 * np.abs(Kd).max()
 
 
+#: Affine deformation gradients of the patch test: simple shear, a plane-strain stretch, and a
+#: general F (rotation, stretch and shear together, J = 1.12).
+AFFINE_GRADIENTS = {
+    "simple shear": np.array([[1.0, 0.3], [0.0, 1.0]]),
+    "stretch": np.array([[1.25, 0.0], [0.0, 1.0]]),
+    "general": np.array([[1.1, 0.25], [-0.15, 0.98]]),
+}
+
+
+@pytest.mark.parametrize("name", list(AFFINE_GRADIENTS))
+def test_an_affine_patch_carries_the_closed_form_neo_hookean_stress(
+    sim: ManipulationSimulator, name: str
+) -> None:
+    """The patch test at finite strain. Every boundary node of the homogeneous slice (stiffness ratio
+    1) held on u = (F − I) X: the equilibrium is that affine field, which P1 elements represent
+    exactly, so (a) its residual vanishes at the free dofs to round-off (1e-12 of the boundary
+    reactions), (b) Newton on the FEM's residual and tangent from u = 0 reaches it to 1e-10 of its
+    size, and (c) the stress at every quadrature point is the closed form's Cauchy stress
+    σ = μ/J (B − I) + λ ln J / J I (B = F Fᵀ; simple shear: σ₁₂ = μγ, σ₁₁ = μγ², σ₂₂ = 0; plane
+    stretch a: σ₂₂ = λ ln a / a), written in B, not the FEM's P = μ (F − F⁻ᵀ) + λ ln J F⁻ᵀ, to 1e-12.
+    μ and λ swapped fails (c) for all three (their σ differ by order μ)."""
+    t = sim.tissue
+    nu = sim.scene.poisson_ratio
+    F = AFFINE_GRADIENTS[name]
+    X = t.nodes
+    u_exact = np.zeros(t.basis.N)
+    u_exact[t.node_dofs] = X @ (F - np.eye(2)).T
+    boundary = t.node_dofs[t.mesh.boundary_nodes()].ravel()
+    free = np.setdiff1d(np.arange(t.basis.N), boundary)
+
+    r = t.residual_vector(u_exact, 1.0, nu)
+    assert np.abs(r[free]).max() <= 1e-12 * np.abs(r[boundary]).max()
+
+    u = np.zeros(t.basis.N)
+    for _ in range(20):
+        du = np.zeros(t.basis.N)
+        du[boundary] = u_exact[boundary] - u[boundary]
+        K, r = t.tangent_matrix(u, 1.0, nu), t.residual_vector(u, 1.0, nu)
+        u = u + skfem.solve(*skfem.condense(K, -r, x=du, D=boundary))
+        if np.abs(u - u_exact).max() <= 1e-13 * np.abs(u_exact).max():
+            break
+    assert np.abs(u - u_exact).max() <= 1e-10 * np.abs(u_exact).max()
+
+    E = sim.scene.youngs_modulus
+    mu, lam = E / (2 * (1 + nu)), E * nu / ((1 + nu) * (1 - 2 * nu))
+    J = np.linalg.det(F)
+    cauchy = mu / J * (F @ F.T - np.eye(2)) + lam * np.log(J) / J * np.eye(2)
+    if name == "simple shear":
+        gamma = F[0, 1]
+        assert cauchy == pytest.approx(
+            np.array([[mu * gamma**2, mu * gamma], [mu * gamma, 0.0]]), abs=1e-12 * E
+        )
+    if name == "stretch":
+        assert cauchy[1, 1] == pytest.approx(lam * np.log(F[0, 0]) / F[0, 0], rel=1e-12)
+    P = t.kinematics(u_exact, 1.0, nu)["P"]  # (2, 2, n_tri, n_qp)
+    sigma = np.einsum("abeq,cb->aceq", P, F) / J
+    assert np.abs(sigma - cauchy[:, :, None, None]).max() <= 1e-12 * np.abs(cauchy).max()
+
+
 # --- Newton ------------------------------------------------------------------------------------------
 
 

@@ -2,7 +2,7 @@
 target, by hand on a disc, a rectangle and an L whose centroid lies outside it; deepened plans end
 at least as deep as the planner's own, stay successes within the control ranges and ``max_stages``,
 replay bit-identically, and reproduce by seed; ``aim_inside=False`` keeps the plans that end where
-the tip first enters the target."""
+the tip first enters the target; on the default scene the deepened plans gain what the docs say."""
 
 from __future__ import annotations
 
@@ -252,3 +252,51 @@ def test_a_plan_that_is_not_a_success_is_refused(case) -> None:
         aim_inside_target(sim, short, planner.ranges)
     with pytest.raises(ValueError, match="aim_inside"):
         PlannerSettings(1, 1.0, aim_inside="yes")  # type: ignore[arg-type]
+
+
+#: docs/experiments.md ("Plans that aim inside the target"): on the default scene the planner's first
+#: 8 plans (seed 0) deepened validate +15.6 points better than the same plans stopped at the rim
+#: (2,000 closed-loop runs each with common random numbers, seed 1, tissue-frame imaging, persistent).
+DEFAULT_SCENE_GAIN = 0.156
+STUDY_RUNS = 2000
+#: Runs per plan here (seed 2, not the study's): the paired gain's se is about 0.5 points.
+GAIN_RUNS = 500
+
+
+@pytest.mark.slow
+def test_aiming_inside_gains_what_the_docs_say_on_the_default_scene() -> None:
+    """The aim-inside gain on the default scene: tests/planned.py's deepened candidates against the
+    planner's rim plans of the same seed (aim_inside=False, the same search before the deepening),
+    each with its persistent tissue-frame controller, GAIN_RUNS closed-loop runs of each pair on the
+    same seed (common random numbers, so the paired difference carries little of each rate's noise).
+    The mean gain over the 8 within DEFAULT_SCENE_GAIN ± Z_TEST sd, the sd combining this run's
+    paired se and the study's (scaled from it to STUDY_RUNS): a gain off the docs' by about 2.6
+    points (printed: (Z_TEST + Z_POWER) sd) fails with 90% power, and no gain at all certainly. Each
+    plan's change no worse than −Z_TEST of its se (the docs: none worse)."""
+    from needle_py.estimation.controller import design_controller
+    from needle_py.estimation.linearization import linearize
+    from needle_py.validation.montecarlo import monte_carlo
+    from planned import first_candidates, first_controllers
+    from stats import Z_POWER, Z_TEST
+
+    scene, sim, deep = first_candidates("default", 8)  # planned once per test run
+    rim = plan_candidates(scene, PlannerSettings(8, 120.0, aim_inside=False), seed=0, simulator=sim)
+    assert rim.status == "found" and len(rim.plans) == 8
+    gains, variances = [], []
+    for a, b, cb in zip(rim.plans, deep, first_controllers("default", 8), strict=True):
+        ca = design_controller(linearize(sim, a), scene, "persistent")
+        d = monte_carlo(sim, b, cb, GAIN_RUNS, seed=2).success.astype(float) - monte_carlo(
+            sim, a, ca, GAIN_RUNS, seed=2
+        ).success.astype(float)
+        gains.append(d.mean())
+        variances.append(d.var(ddof=1) / GAIN_RUNS)
+        assert d.mean() >= -Z_TEST * math.sqrt(variances[-1]), f"plan {len(gains) - 1} got worse"
+    gain = float(np.mean(gains))
+    se = math.sqrt(sum(variances)) / len(gains)
+    sd = se * math.sqrt(1 + GAIN_RUNS / STUDY_RUNS)
+    print(
+        f"\naim inside, default scene: gain {100 * gain:+.1f} points (docs {100 * DEFAULT_SCENE_GAIN:+.1f}; "
+        f"sd {100 * sd:.2f}, detectable off by {100 * (Z_TEST + Z_POWER) * sd:.1f}); per plan "
+        f"{np.round(100 * np.array(gains), 1)}"
+    )
+    assert abs(gain - DEFAULT_SCENE_GAIN) <= Z_TEST * sd
