@@ -194,7 +194,12 @@ def test_every_batch_draws_anew() -> None:
 
 
 def _fields(c: Any) -> dict[str, Any]:
-    return {k: np.asarray(getattr(c, k)) for k in c.__dataclass_fields__ if k not in ("proposal", "settings")}
+    # failure_bound as NaN when None: npz holds no None.
+    return {
+        k: np.asarray(np.nan if getattr(c, k) is None else getattr(c, k))
+        for k in c.__dataclass_fields__
+        if k not in ("proposal", "settings")
+    }
 
 
 def test_same_result_at_any_chunking_and_thread_count(tmp_path: Path) -> None:
@@ -220,7 +225,8 @@ def test_same_result_at_any_chunking_and_thread_count(tmp_path: Path) -> None:
                                   linear_samples=5000, method="importance_control_variate", chunk=25)
         c = certify(sim, plan, pc, s)
         np.savez(sys.argv[1], origin=np.array(needle_py.__file__), **{
-            k: np.asarray(getattr(c, k)) for k in c.__dataclass_fields__ if k not in ("proposal", "settings")})
+            k: np.asarray(np.nan if getattr(c, k) is None else getattr(c, k))
+            for k in c.__dataclass_fields__ if k not in ("proposal", "settings")})
         """
     )
     out = tmp_path / "one_thread.npz"
@@ -378,6 +384,90 @@ def test_a_design_point_too_far_out_to_matter_is_left_out_not_a_nan() -> None:
     assert len(mixture_proposal(case.design_points(), 3, 0.5, 6).shifts) == 0
     c = certify_runs(case, case.simulate, CertificationSettings(seed=0))  # type: ignore[arg-type]
     assert np.all(c.log_weights == 0) and 0 <= c.lower <= c.estimate
+
+
+class _NeverFailsLinearly:
+    """A stand-in whose linear loop never fails (no design point unless ``design_at``: then one at
+    that β, where the linear loop fails beyond it) and whose simulator fails with probability
+    ``missed`` in a region the linear loop does not see (ξ_1 > Φ⁻¹(1 − missed)): a plan near p = 1."""
+
+    size = 3
+
+    def __init__(self, missed: float = 0.0, design_at: float | None = None) -> None:
+        self.b1 = math.inf if missed == 0 else float(ndtri(1 - missed))
+        self.design_at = design_at
+        self.truth = 1 - missed
+
+    def success(self, xi: Any) -> Any:
+        xi = np.asarray(xi)
+        return np.ones(len(xi), dtype=bool) if self.design_at is None else xi[:, 0] <= self.design_at
+
+    def simulate(self, xi: Any) -> Any:
+        return np.asarray(xi)[:, 1] <= self.b1
+
+    def design_points(self) -> list[DesignPoint]:
+        if self.design_at is None:
+            return []
+        xi = np.array([self.design_at, 0.0, 0.0])
+        return [DesignPoint(xi, self.design_at, float(ndtr(-self.design_at)), "stage 1 obstacle 0")]
+
+
+def _first_look_within(settings: CertificationSettings, share: float) -> tuple[int, float]:
+    """The runs at the first look (from the second batch on) where no failure's exact bound,
+    1 − α^(1/N) over ``share`` with α = (1 − confidence)/min_failures, is within twice the
+    half-width, and that bound: written from the module docs' rule, not read from the code."""
+    alpha = (1 - settings.confidence) / settings.min_failures
+    runs = 0
+    for k in range(1000):
+        runs += settings.batch_runs(k)
+        bound = (1 - alpha ** (1 / runs)) / share
+        if k >= 1 and bound / 2 <= settings.half_width:
+            return runs, bound
+    raise AssertionError("no look meets the request")
+
+
+@pytest.mark.parametrize("design_at", [None, 2.5])
+def test_a_plan_that_never_fails_stops_on_the_exact_bound(design_at: float | None) -> None:
+    """No run fails: before ``min_failures`` failures the certificate cannot measure a variance, and
+    used to spend its whole budget (a refined 3-D plan: 20,000 runs). The exact bound (module docs,
+    "Few failures") ends it at the first look where 1 − α^(1/N), over α₀ = 0.5 when the proposal has a
+    design point, is within twice the half-width: 200 runs (the first look) for ±5 points with or
+    without a design point, 300 for ±1 point without and 650 with one; the interval is [1 − bound, 1]. Faults: the bound without α₀
+    (the mixture's runs are not the nominal density's) stops the design-point cases early; the old
+    rule spends the budget."""
+    case = _NeverFailsLinearly(design_at=design_at)
+    share = 1.0 if design_at is None else 0.5
+    for half_width in (0.05, 0.01):
+        settings = CertificationSettings(seed=0, half_width=half_width, max_runs=5000)
+        c = certify_runs(case, case.simulate, settings)  # type: ignore[arg-type]
+        runs, bound = _first_look_within(settings, share)
+        assert c.ended == "reached" and c.runs == runs, (c.runs, runs)
+        assert c.failure_bound == pytest.approx(bound, rel=1e-9)
+        assert c.interval == pytest.approx((1 - bound, 1.0)) and c.half_width <= half_width
+        assert c.statement() == f"success ≥ {1 - bound:.3f} at 95%"
+
+
+#: Certificates of the stand-in whose failures the linear loop misses entirely.
+EXACT_BOUND_SEEDS = 400
+
+
+def test_the_exact_bound_covers_a_failure_the_linear_loop_never_sees() -> None:
+    """A plan whose simulator fails 3% of the time where the linear loop sees nothing (no design
+    point, β = 1: the control variate is the constant 1), certified to ±5 points: the runs stop on the
+    exact bound with fewer than ``min_failures`` failures (at 200 runs, one failure expected in six),
+    and the interval [1 − bound, 1] covers the truth 0.97 on at least 95% less Z_TEST binomial
+    standard errors of EXACT_BOUND_SEEDS certificates (≥ 91.4%). It misses only when no run of 200
+    failed (0.97^200 = 0.2%). Fault: the Clopper–Pearson lower bound taken for the upper (an interval
+    [0.99997, 1] at no failure) covers 0 of them."""
+    case = _NeverFailsLinearly(missed=0.03)
+    covered, bounded = 0, 0
+    for seed in range(EXACT_BOUND_SEEDS):
+        c = certify_runs(case, case.simulate, CertificationSettings(seed=seed, half_width=0.05))  # type: ignore[arg-type]
+        covered += c.interval[0] <= case.truth <= c.interval[1]
+        bounded += c.failure_bound is not None
+    se = math.sqrt(0.95 * 0.05 / EXACT_BOUND_SEEDS)
+    assert covered / EXACT_BOUND_SEEDS >= 0.95 - Z_TEST * se, covered
+    assert bounded >= EXACT_BOUND_SEEDS // 2, bounded  # the exact bound is what ended most
 
 
 # -- what a certificate reports

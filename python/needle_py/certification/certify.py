@@ -67,6 +67,19 @@ rule (batches of 250, the first look after 500 runs, no pseudo-runs): the heavie
 more runs its variance needs to be measured, and a stop on an estimated variance cannot know it. To ±15% of q = 2.9·10⁻³ (50 seeds,
 the simulator's boundary tilted against the linear loop's), 100% at a median of 2,400 runs.
 
+Few failures. A certificate waits for ``min_failures`` failing runs, which a plan near p = 1 may
+never give (a refined plan with no failure in 20,000 runs spent the whole budget). Before that, a
+half-width request is also met by an exact bound that assumes nothing of the variance
+(:func:`few_failures_bound`): the runs come from q ≥ α₀ φ (α₀ = 1 without importance sampling), so
+the nominal failure probability is at most P_q(fail)/α₀, and P_q(fail) ≤ the Clopper–Pearson upper
+bound of k failures in N runs at level (1 − confidence)/``min_failures``. The interval is then
+[1 − bound, 1], reported as ``failure_bound``, once bound/2 reaches the half-width. Its coverage is
+exact: for each k < ``min_failures`` the look at which k failures would stop the runs is fixed in
+advance (batches are of fixed sizes and the bound falls with N), and there P(K ≤ k) is at most the
+level whenever the failure probability exceeds the bound; the union over k spends 1 − confidence.
+With no failure the bound is (1 − 0.005^(1/N))/α₀: ±5 points at 95% are met at the first look (200
+runs), ±1 point at 300 runs without design points and at 650 with them (α₀ = 0.5).
+
 Reproducibility. Batch k draws from numpy's PCG64 seeded by SeedSequence((seed, k)), the linear
 samples from SeedSequence((seed, ``_LINEAR_STREAM``)) (their pilots from ``_LINEAR_STREAM`` + 1
 and + 2); the simulator runs each row in parallel, each deterministic, in chunks that are tasks of :func:`needle_py._util.parallel.run_tasks`: the result
@@ -84,6 +97,7 @@ from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy import stats
 from scipy.special import logsumexp, ndtri
 
 from .._util.arrays import integer, real_number
@@ -333,6 +347,9 @@ class CertificationResult(Sealed):
     proposal : MixtureProposal
     confidence : float
     settings : CertificationSettings
+    failure_bound : float or None
+        The exact bound on the failure probability the interval [1 − bound, 1] is, when the runs
+        stopped on few failures (module docs, "Few failures"); None: the interval is estimate ± z·se.
     """
 
     estimate: float
@@ -355,6 +372,7 @@ class CertificationResult(Sealed):
     settings: CertificationSettings = field(default_factory=CertificationSettings, repr=False)
     variance_reduction_note: str = ""
     linear_samples: int = 0
+    failure_bound: float | None = None
 
     @property
     def half_width(self) -> float:
@@ -434,6 +452,7 @@ def certify_runs(
     tally = _Tally()
     z = s.z
     runs = 0
+    bound: float | None = None
     while True:
         k = len(tally.f)
         rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence((s.seed, k))))
@@ -452,12 +471,32 @@ def certify_runs(
         if k >= 1 and failures >= s.min_failures and half <= wanted:
             ended = "reached"
             break
+        if k >= 1 and failures < s.min_failures and s.half_width is not None:
+            bound = few_failures_bound(failures, runs, s, proposal)
+            if 0.5 * bound <= s.half_width:
+                ended = "reached"
+                break
+            bound = None
         if runs >= s.max_runs:
             ended = "budget"
             break
-    return dataclasses.replace(
-        _result(tally, estimate, se, mu_g, mu_g_var, proposal, s, ended), linear_samples=m
-    )
+    result = _result(tally, estimate, se, mu_g, mu_g_var, proposal, s, ended)
+    if bound is not None:
+        result = dataclasses.replace(result, interval=(min(1.0 - bound, estimate), 1.0), failure_bound=bound)
+    return dataclasses.replace(result, linear_samples=m)
+
+
+def few_failures_bound(
+    failures: int, runs: int, s: CertificationSettings, proposal: MixtureProposal
+) -> float:
+    """An upper bound on the nominal failure probability from ``failures`` failing runs of ``runs``
+    drawn from ``proposal`` (module docs, "Few failures"): the one-sided Clopper–Pearson bound at
+    level (1 − confidence)/``min_failures`` on the proposal's failure rate, over α₀, the nominal
+    density's share of the proposal (1 without design points), at most 1."""
+    alpha = (1.0 - s.confidence) / max(s.min_failures, 1)
+    share = s.defensive if len(proposal.shifts) else 1.0
+    upper = 1.0 if failures >= runs else float(stats.beta.ppf(1.0 - alpha, failures + 1, runs - failures))
+    return min(1.0, upper / share)
 
 
 def simulator_success(

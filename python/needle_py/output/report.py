@@ -116,6 +116,7 @@ def certificate_dict(cert: CertificationResult | None) -> dict[str, Any] | None:
         "variance_reduction": cert.variance_reduction,
         "variance_reduction_note": cert.variance_reduction_note,
         "linear_samples": cert.linear_samples,
+        "failure_bound": cert.failure_bound,
         "effective_sample_size": cert.effective_sample_size,
         "control_mean": cert.control_mean,
         "confidence": cert.confidence,
@@ -132,8 +133,13 @@ def certificate_line(cert: CertificationResult) -> str:
         if s.half_width is not None
         else f"±{s.relative_width:g} of the failure probability"
     )
+    exact = (
+        f" by the exact bound of {int((~cert.success).sum())} failing runs"
+        if cert.failure_bound is not None
+        else ""
+    )
     reached = (
-        f"the requested half-width {asked} reached"
+        f"the requested half-width {asked} reached{exact}"
         if cert.ended == "reached"
         else f"**the run budget ({s.max_runs}) ran out before the requested half-width {asked}**"
     )
@@ -279,7 +285,8 @@ def report_markdown(result: PipelineResult, files: dict[str, Path]) -> str:
             f"{f', scene fingerprint `{fingerprint[:16]}`' if fingerprint else ''}: "
             f"{len(system.state_names)} reduced states, {len(system.control_names)} controls. "
             f"Seed {s['seed']}; noise model `{s['noise_model']}`, `{s['sensor']}` sensor"
-            + (f"; estimated and validated in {s['tissue']} tissue." if s.get("tissue") else ".")
+            + (f"; estimated and validated in {s['tissue']} tissue" if s.get("tissue") else "")
+            + ("; candidates refined (chance-constrained SCP)." if s.get("refined") else ".")
         )
         planned = (
             f"1. {s.get('planned_by') or 'RRT over the system contract (`plan_system`)'}: {result.planning.message} "

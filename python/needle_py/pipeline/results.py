@@ -34,7 +34,8 @@ RESULT_FIELDS: dict[str, str] = {
     "SystemPipelineSettings (EvaluationSettings for evaluate_plans), planner (the RRT's settings as run) "
     "and refinement nested, the sensor and validate_top as resolved, plus refined; the keys readers use: "
     "n_candidates, time_budget_s, seed, noise_model, sensor, mc_runs, validate_top, mc_mode, "
-    "rigid_planning, refined, solver (these three null for a System), aim_inside for a needle scene, "
+    "rigid_planning, refined, solver (these three null for a System; refined true or false for the 3-D "
+    "needle), aim_inside for a needle scene, "
     "planner (max_iterations, max_stages, n_controls, min_final_distance, ... of the search)",
     "timings_s": "wall time per phase: planning, linearisation, design, estimation (truncated), baselines "
     "(Boole and LQG-MP estimates), certification, validation, total",
@@ -65,6 +66,8 @@ CANDIDATE_FIELDS: dict[str, str] = {
     "variance_reduction (against plain Monte Carlo on as many runs; null when it says nothing: the "
     "estimate >= 1 or <= 0, or its variance 0), variance_reduction_note (why it is null, else empty), "
     "linear_samples (the linear runs of control_mean; 0 without the control variate), "
+    "failure_bound (null, or the exact bound on the failure probability the interval [1 - bound, 1] "
+    "is when the runs stopped on few failures), "
     "effective_sample_size, control_mean (null without the control variate), "
     "confidence, statement (success >= p at 95%), settings (the CertificationSettings as run)",
 }
