@@ -64,7 +64,7 @@ MODULES = {
     "systems": ["manipulation", "needle", "needle3"],
     "validation": ["montecarlo"],
     "certification": ["linear", "certify"],
-    "refinement": ["sequential_convex"],
+    "refinement": ["sequential_convex", "sequential_convex3"],
     "pipeline": ["results", "settings", "workflow"],
     "output": ["plots", "vtk", "report"],
     "apps": ["medrad", "experiments", "cli"],

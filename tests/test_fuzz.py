@@ -1304,6 +1304,7 @@ NOT_BUILT = {
     "LinearClosedLoop",
     "MixtureProposal",
     "ChanceConstraints",
+    "Ball",
     "DiscTarget",
     "PolygonTarget",
     "RefinementIteration",

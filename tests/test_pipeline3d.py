@@ -21,10 +21,10 @@ from needle_py.tissue.scene3 import Scene3
 
 meshio = pytest.importorskip("meshio")
 
-#: A short rigid run on block3d: 3 plans (found by seed 1 within 6000 expansions), 60 runs of the 2
-#: best, the chosen one certified to ±5 points.
+#: A short rigid run on block3d: 3 plans (found by seed 1 within 6000 expansions), each refined, 60 runs
+#: of the 2 best, the chosen one certified to ±5 points.
 RUN = ["--n-plans", "3", "--max-iterations", "6000", "--seed", "1", "--runs", "60", "--top", "2", "-q"]
-RUN += ["--certify", "0.05"]
+RUN += ["--certify", "0.05", "--refine"]
 
 
 @pytest.fixture(scope="module")
@@ -48,6 +48,7 @@ def test_run_writes_every_promised_file(run3) -> None:
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert data["system"] == "NeedleSystem3" and data["scene"]["name"] == "block3d"
     assert data["settings"]["tissue"] == "rigid" and data["settings"]["planner"]["aim_inside"] is True
+    assert data["settings"]["refined"] is True
     assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temporary left
 
 
@@ -81,6 +82,7 @@ def test_result_json_is_what_the_report_says(run3) -> None:
     best = data["candidates"][data["chosen"]]
     assert best["estimate"] == max(c["estimate"] for c in data["candidates"])
     assert f"Candidate #{data['chosen']}: {best['stages']} stages" in report
+    assert "; candidates refined (chance-constrained SCP)." in report
     assert f"over 60 runs: {best['validation']['counts']['success']} success" in report
     # The chosen plan's certificate: the interval the report states, as wide as asked.
     cert = best["certificate"]
@@ -155,7 +157,6 @@ def test_tube_rings_are_the_k_sigma_ellipse_across_the_path() -> None:
 @pytest.mark.parametrize(
     "options, named",
     [
-        (["--refine"], "--refine"),
         (["--solver", "full"], "--solver"),
         (["--sensor", "image"], "--sensor image"),
         (["--rigid", "--deforming"], "--deforming"),
@@ -193,7 +194,7 @@ def test_a_3d_run_is_in_rigid_tissue_unless_deforming(options, deforming, tmp_pa
 
     seen = []
 
-    def stop(scene, planner, evaluation, *, deforming, executor):
+    def stop(scene, planner, evaluation, *, deforming, refinement, executor):
         seen.append((planner, evaluation, deforming))
         raise KeyboardInterrupt  # the run stops here, before any planning
 
@@ -210,7 +211,7 @@ def test_a_3d_runs_certify_switches_reach_its_evaluation(tmp_path, monkeypatch) 
 
     seen = []
 
-    def stop(scene, planner, evaluation, *, deforming, executor):
+    def stop(scene, planner, evaluation, *, deforming, refinement, executor):
         seen.append(evaluation)
         raise KeyboardInterrupt
 

@@ -416,7 +416,6 @@ _DEFORMING_2D = "--deforming: only for 3-D scenes (a 2-D run is in deforming tis
 def _refuse3(args: argparse.Namespace) -> None:
     """The options a 3-D run does not take, each named in a UserError."""
     for option, given in (
-        ("--refine", args.refine),
         ("--solver", args.solver is not None),
         ("--sensor image", args.sensor == "image"),
     ):
@@ -444,15 +443,22 @@ def _run_needle3(scene: Any, args: argparse.Namespace) -> int:
     rigid kinematic tissue unless --deforming."""
     from ..pipeline.settings import EvaluationSettings
     from ..pipeline.workflow import plan_under_uncertainty3
+    from ..refinement.sequential_convex import RefinementSettings
 
     _refuse3(args)
     out = _output_dir(args.out, pipeline=True)
     if args.deforming:
         log.warning("--deforming: each plan's linearisation in deforming 3-D tissue takes tens of seconds")
     evaluation = EvaluationSettings(sensor=args.sensor, **_shared_switches(args), **_certify_switches(args))
+    refinement = RefinementSettings() if args.refine else None
     with _executor(args) as executor:
         result = plan_under_uncertainty3(
-            scene, _planner3_settings(args), evaluation, deforming=args.deforming, executor=executor
+            scene,
+            _planner3_settings(args),
+            evaluation,
+            deforming=args.deforming,
+            refinement=refinement,
+            executor=executor,
         )
     _summary(result)
     _save(_with_command(result, args), out)

@@ -105,6 +105,17 @@ class NeedleConstraints3:
     def __call__(
         self, t: int, mean: NDArray[np.float64], cov: NDArray[np.float64]
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        mean = np.asarray(mean, dtype=np.float64)
+        found = self.half_spaces(t, mean, cov)
+        return _rows([(a, b) for a, b, _, _ in found], mean.shape[0])
+
+    def half_spaces(
+        self, t: int, mean: NDArray[np.float64], cov: NDArray[np.float64]
+    ) -> list[tuple[NDArray[np.float64], float, float, int]]:
+        """The half-spaces of stage t as (a (3,), b, fraction, source): a·x̄_P <= b on the tip's
+        position deviation, at the point a fraction along the cut (1: the stage's end; 0 at t = 0,
+        the start), from obstacle ``source`` (−1: the tissue boundary). What ``self(t, mean, cov)``
+        returns as rows, with where each comes from (the refinement moves each point with the cut)."""
         integer("t", t, minimum=0, maximum=self.n_stages)
         mean = np.asarray(mean, dtype=np.float64)
         cov = np.asarray(cov, dtype=np.float64)
@@ -117,7 +128,7 @@ class NeedleConstraints3:
             chol = np.asarray(np.linalg.cholesky(sigma), dtype=np.float64)
         except np.linalg.LinAlgError:
             if t == 0:  # a start without spread: the planner refuses an entry inside an obstacle
-                return None
+                return []
             raise ValueError(f"cov: the tip-position block of stage {t} is not positive definite") from None
         reach = self.max_sigma * math.sqrt(float(np.linalg.eigvalsh(sigma)[-1]))
         n = self.points_per_segment
@@ -125,26 +136,33 @@ class NeedleConstraints3:
             # The start itself: its spread can put it inside an obstacle next to the entry, and the
             # first cut, which begins there, collides (no stage before it checks the point).
             points = self.path[:1] + mean[:3]
+            fractions = np.zeros(1)
         else:
             start, end = self.path[t - 1], self.path[t]
-            points = start + np.outer(np.arange(1, n + 1) / n, end - start) + mean[:3]
+            fractions = np.arange(1, n + 1) / n
+            points = start + np.outer(fractions, end - start) + mean[:3]
         _, inside_obstacle, _ = self.sim.regions_at(points)
-        rows: list[tuple[NDArray[np.float64], float]] = []
+        rows: list[tuple[NDArray[np.float64], float, float, int]] = []
         for j, obstacle in enumerate(self._obstacles):
             best: list[tuple[float, NDArray[np.float64]]] = []
+            at = 0
             for k, p in enumerate(points):
                 found = obstacle.half_spaces(p, chol, reach, bool(inside_obstacle[k, j]), self.per_obstacle)
                 if found and (not best or found[0][0] < best[0][0]):
-                    best = found
-            rows.extend(_deviation_row(h, chol, mean) for h in best if h[0] <= self.max_sigma)
+                    best, at = found, k
+            rows.extend(
+                (*_deviation_row(h, chol, mean), float(fractions[at]), j)
+                for h in best
+                if h[0] <= self.max_sigma
+            )
         if t == 0:  # the entry is on the tissue's boundary: the simulator checks only new tips for exits
-            return _rows(rows, mean.shape[0])
+            return rows
         in_tissue = bool(self.sim.regions_at(points[-1:])[0][0])
         # The boundary bounds the tissue from the inside: its safe side is the tip's side when inside.
         wall = self._boundary.half_space(points[-1], chol, reach, not in_tissue)
         if wall is not None and wall[0] <= self.max_sigma:
-            rows.append(_deviation_row(wall, chol, mean))
-        return _rows(rows, mean.shape[0])
+            rows.append((*_deviation_row(wall, chol, mean), 1.0, -1))
+        return rows
 
 
 def _rows(

@@ -29,7 +29,8 @@ from ..estimation.controller import PlanController, design_controller
 from ..estimation.linearization import linearize
 from ..estimation.probability import ProbabilityResult
 from ..planning.planner import Plan, PlannerSettings, PlanningResult, plan_candidates, plan_system
-from ..refinement.sequential_convex import refine
+from ..refinement.sequential_convex import RefinementSettings, refine
+from ..refinement.sequential_convex3 import refine3
 from ..tissue.scene import Scene
 from ..tissue.scene3 import Scene3
 from ..tissue.simulator import SMALL_DISPLACEMENT_LIMIT, Simulator
@@ -195,6 +196,7 @@ def plan_under_uncertainty3(
     evaluation: EvaluationSettings | None = None,
     *,
     deforming: bool = False,
+    refinement: RefinementSettings | None = None,
     executor: Executor | None = None,
 ) -> PipelineResult:
     """The method on a 3-D needle scene (model §14): candidates planned by
@@ -216,6 +218,10 @@ def plan_under_uncertainty3(
         nominal paths are the deformed ones); else in the rigid kinematic tissue they were planned in.
         Its linearisation and Monte Carlo run in the core on each plan's condensed band, whose set-up
         (one solve per band dof) is the slow part: about 20 s a plan on a Med-RAD liver case.
+    refinement : RefinementSettings, optional
+        Refine every candidate (:func:`~needle_py.refinement.sequential_convex3.refine3` with these
+        settings and ``evaluation.sensor``) in the tissue it is evaluated in, before the evaluation;
+        None: no refinement.
     executor : concurrent.futures.Executor, optional
         As in :func:`evaluate_plans`.
     """
@@ -230,11 +236,17 @@ def plan_under_uncertainty3(
     evaluation = EvaluationSettings() if evaluation is None else evaluation
     if not isinstance(evaluation, EvaluationSettings):
         raise ValueError(f"evaluation: expected EvaluationSettings, got {type(evaluation).__name__}")
+    if refinement is not None and not isinstance(refinement, RefinementSettings):
+        raise ValueError(f"refinement: expected RefinementSettings or None, got {type(refinement).__name__}")
     t_start = time.perf_counter()
     rigid_sim = Simulator3(scene, rigid=True)
     planning = plan_candidates3(scene, planner, seed=evaluation.seed, simulator=rigid_sim, rigid=True)
     system = NeedleSystem3(Simulator3(scene, rigid=False) if deforming else rigid_sim)
     plans = [Plan.from_controls(system, p.controls) for p in planning.plans]
+    if refinement is not None:
+        plans = [
+            refine3(p, system, refinement, _system_sensor(system, evaluation.sensor)).plan for p in plans
+        ]
     t_planning = time.perf_counter() - t_start
     result = evaluate_plans(system, plans, evaluation, planning=planning, executor=executor)
     result.timings["planning"] = t_planning
@@ -244,6 +256,7 @@ def plan_under_uncertainty3(
             "planner": asdict(planner),
             "planned_by": PLANNED_BY_3D,
             "tissue": "deforming" if deforming else "rigid",
+            "refined": refinement is not None,
         }
     )
     return result

@@ -122,8 +122,8 @@ def control_sensitivities(A: Any, B: Any) -> NDArray[np.float64]:
 class ChanceConstraints(Sealed):
     """The linearised obstacle and tissue constraints of one refinement sub-problem.
 
-    Constraint i reads aᵢᵀ x̄ ≤ bᵢ on the tip-position deviation at the point a fraction sᵢ
-    along the cut of stage tᵢ, and is asked to hold with a margin of k σᵢ.
+    Constraint i reads aᵢᵀ x̄ ≤ bᵢ on the tip-position deviation (2-D, or 3-D for the 3-D needle) at
+    the point a fraction sᵢ along the cut of stage tᵢ, and is asked to hold with a margin of k σᵢ.
 
     Attributes
     ----------
@@ -131,7 +131,7 @@ class ChanceConstraints(Sealed):
         Stage tᵢ ≥ 1 of the cut.
     fraction : (k,)
         sᵢ ∈ (0, 1]: 0 is the tip of stage t−1, 1 that of stage t.
-    normal : (k, 2)
+    normal : (k, d), d = 2 or 3
         Unit normals aᵢ, pointing into the excluded region.
     offset : (k,)
         bᵢ, mm, on the deviation (as :meth:`NeedleConstraints.stage` returns it).
@@ -155,10 +155,13 @@ class ChanceConstraints(Sealed):
         if np.ndim(self.offset) != 1:
             raise ValueError(f"offset: expected shape (k,), got {np.shape(self.offset)}")
         k = np.shape(self.offset)[0]
+        d = np.shape(self.normal)[1] if np.ndim(self.normal) == 2 else 2
+        if d not in (2, 3):
+            raise ValueError(f"normal: expected shape (k, 2) or (k, 3), got {np.shape(self.normal)}")
         shapes = {
             "stage": (k,),
             "fraction": (k,),
-            "normal": (k, 2),
+            "normal": (k, d),
             "offset": (k,),
             "sigma": (k,),
             "mean": (k,),
@@ -179,15 +182,20 @@ class ChanceConstraints(Sealed):
     def size(self) -> int:
         return int(np.shape(self.offset)[0])
 
+    @property
+    def dim(self) -> int:
+        """d: the dimension of the tip deviation the normals act on."""
+        return int(np.shape(self.normal)[1])
+
     def margins(self) -> NDArray[np.float64]:
         """(b − aᵀμ)/σ of each constraint at Δu = 0, in standard deviations."""
         return (np.asarray(self.offset) - np.asarray(self.mean)) / np.asarray(self.sigma)
 
     @classmethod
-    def empty(cls) -> ChanceConstraints:
+    def empty(cls, dim: int = 2) -> ChanceConstraints:
         z = np.zeros(0)
         zi = np.zeros(0, dtype=np.int64)
-        return cls(zi, z, np.zeros((0, 2)), z, z, z, zi)
+        return cls(zi, z, np.zeros((0, dim)), z, z, z, zi)
 
 
 def chance_constraints(
@@ -408,12 +416,12 @@ class StepSolution(Sealed):
 
 @dataclass(frozen=True)
 class DiscTarget(Sealed):
-    """A disc target in the programme's terms: ‖d − centre‖ ≤ radius − σ k on the final
-    deviation d, a second-order cone.
+    """A disc target (a ball in 3-D) in the programme's terms: ‖d − centre‖ ≤ radius − σ k on the
+    final deviation d, a second-order cone.
 
     Attributes
     ----------
-    centre : (2,)
+    centre : (2,) or (3,)
         c − x̄: the disc's centre relative to the a-priori mean x̄ of the final tip, mm.
     radius : float
         r, mm.
@@ -427,7 +435,7 @@ class DiscTarget(Sealed):
 
     def margin(self) -> float:
         """k at Δu = 0."""
-        return (self.radius - float(np.hypot(*self.centre))) / max(self.sigma, 1e-300)
+        return (self.radius - float(np.linalg.norm(self.centre))) / max(self.sigma, 1e-300)
 
 
 @dataclass(frozen=True)
@@ -454,13 +462,38 @@ class PolygonTarget(Sealed):
         return float((self.offset / np.maximum(self.sigma, 1e-300)).min())
 
 
+@dataclass(frozen=True)
+class Ball(Sealed):
+    """A 3-D target region as the programme sees it: a ball (a sphere target, or the ball inscribed
+    in a surface target at its deepest point, :func:`~needle_py.refinement.sequential_convex3.target_ball`).
+
+    Attributes
+    ----------
+    centre : (3,)
+        mm, material frame.
+    radius : float
+        > 0, mm.
+    """
+
+    centre: NDArray[np.float64]
+    radius: float
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "centre", float_array("centre", self.centre, (3,)))
+        radius = real_number("radius", self.radius)
+        if not radius > 0:
+            raise ValueError(f"radius: must be > 0 mm, got {radius:g}")
+        object.__setattr__(self, "radius", radius)
+
+
 def target_terms(
-    target: Target, tip: NDArray[np.float64], cov: NDArray[np.float64]
+    target: Target | Ball, tip: NDArray[np.float64], cov: NDArray[np.float64]
 ) -> DiscTarget | PolygonTarget:
-    """The target in the programme's terms for a final tip at ``tip`` (2,) with spread ``cov`` (2, 2)."""
-    if target.is_disc:
+    """The target in the programme's terms for a final tip at ``tip`` (d,) with spread ``cov``
+    (d, d): d = 2 for a scene's Target, 3 for a Ball."""
+    if isinstance(target, Ball) or target.is_disc:
         sigma = math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (cov + cov.T))[-1]), 0.0))
-        centre = np.asarray(target.center, dtype=np.float64)
+        centre = np.asarray(target.centre if isinstance(target, Ball) else target.center, dtype=np.float64)
         return DiscTarget(centre - tip, float(target.radius), sigma)  # type: ignore[arg-type]
     poly = np.asarray(target.polygon, dtype=np.float64)
     if not _is_convex(poly):
@@ -495,7 +528,8 @@ class StepProgramme(Sealed):
     b : (rows,)
     cones : list of clarabel cones
         In the order of A's rows: the linear rows (obstacles and tissue, a polygon target, control
-        bounds, k ≤ k_max), a disc target's cone, the trust region's cone.
+        bounds, k ≤ k_max), a disc (ball) target's cone, the 3-D curvature discs' cones, the trust
+        region's cone.
     current_margin : float
         k at Δu = 0, which with Δu = 0 is always feasible.
     n_constraints : int
@@ -515,9 +549,9 @@ def _chance_rows(
     c: ChanceConstraints, G: NDArray[np.float64]
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """aᵀ((1 − s) G_{t−1} + s G_t) Δu + σ k ≤ b − aᵀμ per obstacle and tissue constraint."""
-    t = np.asarray(c.stage)
+    t, d = np.asarray(c.stage), c.dim
     s = np.asarray(c.fraction)[:, None]
-    Gs = (1.0 - s)[:, :, None] * G[t - 1, :2, :] + s[:, :, None] * G[t, :2, :]  # (k, 2, n_u)
+    Gs = (1.0 - s)[:, :, None] * G[t - 1, :d, :] + s[:, :, None] * G[t, :d, :]  # (k, d, n_u)
     rows = np.c_[np.einsum("ki,kin->kn", np.asarray(c.normal), Gs), np.asarray(c.sigma)]
     return rows, np.asarray(c.offset) - np.asarray(c.mean)
 
@@ -532,12 +566,25 @@ def _bound_rows(
 
 
 def _disc_cone(disc: DiscTarget, GT: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """(r − σ_T k, G_T Δu − (c − tip)) ∈ SOC(3)."""
-    n_u = GT.shape[1]
-    soc = np.zeros((3, n_u + 1))
+    """(r − σ_T k, G_T Δu − (c − tip)) ∈ SOC(d + 1)."""
+    d, n_u = GT.shape
+    soc = np.zeros((d + 1, n_u + 1))
     soc[0, n_u] = disc.sigma
     soc[1:, :n_u] = -GT
     return soc, np.r_[disc.radius, -disc.centre]
+
+
+def _curvature_cones(
+    controls: NDArray[np.float64], radius: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(r_t, c_t + Δc_t) ∈ SOC(3) per stage: the 3-D curvature (controls' columns 1, 2) in its disc."""
+    T, m = controls.shape
+    rows = np.zeros((3 * T, T * m + 1))
+    rhs = np.zeros(3 * T)
+    for t in range(T):
+        rows[3 * t + 1, t * m + 1] = rows[3 * t + 2, t * m + 2] = -1.0
+        rhs[3 * t : 3 * t + 3] = radius[t], controls[t, 1], controls[t, 2]
+    return rows, rhs
 
 
 def _trust_region_cone(
@@ -557,27 +604,30 @@ class StepProblem(Sealed):
 
     Attributes
     ----------
-    G : (T+1, n, T·m), n ≥ 2
-        :func:`control_sensitivities`; rows 0, 1 are the tip position.
+    G : (T+1, n, T·m), n ≥ d
+        :func:`control_sensitivities`; rows 0 … d−1 are the tip position (d = 2, or 3 for a Ball).
     constraints : ChanceConstraints
-        Obstacle and tissue half-planes with their a-priori means and spreads.
-    target : Target
-        A disc or a convex polygon.
-    final_tip : (2,)
-        x*_T[:2] + μ_T[:2]: the a-priori mean of the final tip, mm.
-    final_cov : (2, 2)
-        Σ_T[:2, :2], its a-priori covariance.
+        Obstacle and tissue half-planes (half-spaces in 3-D) with their a-priori means and spreads.
+    target : Target or Ball
+        A disc or a convex polygon; a :class:`Ball` in 3-D.
+    final_tip : (d,)
+        x*_T[:d] + μ_T[:d]: the a-priori mean of the final tip, mm.
+    final_cov : (d, d)
+        Σ_T[:d, :d], its a-priori covariance.
     controls, lower, upper : (T, m)
         Current controls u* and the bounds of u* + Δu (``lower <= controls <= upper``).
     trust_radius : float
         ρ > 0 of ‖D Δu‖₂ ≤ ρ, D = diag(1/scale) per control.
     scale : (m,)
         Natural size of each control (the half-range of δ, 1 for c), > 0.
+    curvature_radius : (T,) or None
+        The 3-D needle's curvature disc: ‖(u_t1, u_t2) + Δ‖ ≤ r_t per stage (m = 3; each r_t at
+        least the current ‖(u_t1, u_t2)‖, so Δu = 0 stays feasible); None in 2-D.
     """
 
     G: Any
     constraints: ChanceConstraints
-    target: Target
+    target: Target | Ball
     final_tip: Any
     final_cov: Any
     controls: Any
@@ -585,18 +635,22 @@ class StepProblem(Sealed):
     upper: Any
     trust_radius: float
     scale: Any = (1.0, 1.0)
+    curvature_radius: Any = None
 
     def __post_init__(self) -> None:
         u = float_array("controls", self.controls, (None, None))
         T, m = u.shape
+        if not isinstance(self.target, (Target, Ball)):
+            raise ValueError(f"target: expected a Target or a Ball, got {type(self.target).__name__}")  # noqa: TRY004
+        d = self.dim
         G = float_array("G", self.G, (T + 1, None, T * m))
-        if G.shape[1] < 2:
-            raise ValueError(f"G: expected at least 2 state rows (the tip position), got {G.shape[1]}")
+        if G.shape[1] < d:
+            raise ValueError(f"G: expected at least {d} state rows (the tip position), got {G.shape[1]}")
         if not isinstance(self.constraints, ChanceConstraints):
             got = type(self.constraints).__name__
             raise ValueError(f"constraints: expected ChanceConstraints, got {got}")  # noqa: TRY004
-        if not isinstance(self.target, Target):
-            raise ValueError(f"target: expected a Target, got {type(self.target).__name__}")  # noqa: TRY004
+        if self.constraints.size and self.constraints.dim != d:
+            raise ValueError(f"constraints: normals of dimension {self.constraints.dim}, the target's is {d}")
         lo = float_array("lower", self.lower, (T, m))
         hi = float_array("upper", self.upper, (T, m))
         if (lo > u + 1e-12).any() or (hi < u - 1e-12).any():
@@ -609,15 +663,37 @@ class StepProblem(Sealed):
             raise ValueError("scale: must be > 0")
         if self.constraints.size and int(np.max(self.constraints.stage)) > T:
             raise ValueError(f"constraints.stage: stages go up to T = {T}")
-        tip = float_array("final_tip", self.final_tip, (2,))
-        cov = float_array("final_cov", self.final_cov, (2, 2))
+        tip = float_array("final_tip", self.final_tip, (d,))
+        cov = float_array("final_cov", self.final_cov, (d, d))
+        curvature = None
+        if self.curvature_radius is not None:
+            if m != 3:
+                raise ValueError(f"curvature_radius: only for controls (δ, c1, c2), m = 3, got m = {m}")
+            curvature = float_array("curvature_radius", self.curvature_radius, (T,))
+            if (curvature < np.hypot(u[:, 1], u[:, 2]) - 1e-12).any():
+                raise ValueError("curvature_radius: must be at least each stage's current |c|")
         # A frozen dataclass keeps the checked arrays in place of what it was given.
         for name, value in zip(
-            ("G", "final_tip", "final_cov", "controls", "lower", "upper", "trust_radius", "scale"),
-            (G, tip, cov, u, lo, hi, rho, sc),
+            (
+                "G",
+                "final_tip",
+                "final_cov",
+                "controls",
+                "lower",
+                "upper",
+                "trust_radius",
+                "scale",
+                "curvature_radius",
+            ),
+            (G, tip, cov, u, lo, hi, rho, sc, curvature),
             strict=True,
         ):
             object.__setattr__(self, name, value)
+
+    @property
+    def dim(self) -> int:
+        """d: 3 for a Ball target, else 2."""
+        return 3 if isinstance(self.target, Ball) else 2
 
     @property
     def weights(self) -> NDArray[np.float64]:
@@ -633,7 +709,7 @@ def step_programme(problem: StepProblem, max_margin: float, regularization: floa
     lower, upper, weights = problem.lower, problem.upper, problem.weights
     target = target_terms(problem.target, problem.final_tip, problem.final_cov)
     n_u = controls.size
-    GT = G[-1, :2, :]
+    GT = G[-1, : problem.dim, :]
     rows: list[NDArray[np.float64]] = []
     rhs: list[NDArray[np.float64]] = []
     if constraints.size:
@@ -652,7 +728,12 @@ def step_programme(problem: StepProblem, max_margin: float, regularization: floa
         soc, h = _disc_cone(target, GT)
         blocks.append(soc)
         b_parts.append(h)
-        cones.append(clarabel.SecondOrderConeT(3))
+        cones.append(clarabel.SecondOrderConeT(GT.shape[0] + 1))
+    if problem.curvature_radius is not None:
+        soc, h = _curvature_cones(controls, problem.curvature_radius)
+        blocks.append(soc)
+        b_parts.append(h)
+        cones.extend(clarabel.SecondOrderConeT(3) for _ in range(controls.shape[0]))
     trust, h = _trust_region_cone(weights, problem.trust_radius)
     blocks.append(trust)
     b_parts.append(h)
@@ -861,7 +942,7 @@ class RefinementIteration(Sealed):
         Wall times: the candidate's linearisation; building and solving the programme (including
         the chance constraints of the current plan); the rollout; controller design, a-priori
         distributions and the estimate.
-    controls : (T, 2) or None
+    controls : (T, m) or None
         The candidate's controls u* + Δu (None when nothing was rolled out).
     clarabel_s : float
         clarabel's own solve time (part of ``solve_s``).
@@ -1121,15 +1202,9 @@ def refine(plan: Plan, sim: Simulator, settings: RefinementSettings | None = Non
     RefinementResult
     """
     t_start = time.perf_counter()
-    if not isinstance(plan, Plan):
-        raise ValueError(f"plan: expected a Plan, got {type(plan).__name__}")  # noqa: TRY004
     if not isinstance(sim, Simulator):
         raise ValueError(f"sim: expected a Simulator, got {type(sim).__name__}")  # noqa: TRY004
-    if len(plan.states) != plan.n_stages + 1 or plan.n_stages < 1:
-        raise ValueError("plan: needs at least one stage and its T+1 stored states")
-    settings = RefinementSettings() if settings is None else settings
-    if not isinstance(settings, RefinementSettings):
-        raise ValueError(f"settings: expected RefinementSettings, got {type(settings).__name__}")
+    settings = checked_request(plan, settings)
     scene = sim.scene
     region = TrustRegion.of(settings, scene)
 
@@ -1139,7 +1214,44 @@ def refine(plan: Plan, sim: Simulator, settings: RefinementSettings | None = Non
         else sim.condensed_band(plan.states[-1].shaft_material(), settings.band_width)
     )
     current = _assess(sim, plan, linearize(sim, plan, solver=settings.solver, band=band), settings)
-    initial = current
+    lower, upper = control_bounds(scene, plan.controls, settings.control_margin)
+
+    def propose(it: _Iterate, rho: float) -> StepSolution:
+        return _propose(scene, it, rho, region, lower, upper, settings)
+
+    def verify(it: _Iterate, step: StepSolution) -> _Verification:
+        return _verify(sim, it, step, settings, band)
+
+    return sequential_convex(current, settings, region, propose, verify, t_start)
+
+
+def checked_request(plan: Any, settings: RefinementSettings | None) -> RefinementSettings:
+    """The plan and settings of a refinement, checked (a ValueError naming the field); the settings,
+    ``RefinementSettings()`` for None."""
+    if not isinstance(plan, Plan):
+        raise ValueError(f"plan: expected a Plan, got {type(plan).__name__}")  # noqa: TRY004
+    if len(plan.states) != plan.n_stages + 1 or plan.n_stages < 1:
+        raise ValueError("plan: needs at least one stage and its T+1 stored states")
+    settings = RefinementSettings() if settings is None else settings
+    if not isinstance(settings, RefinementSettings):
+        raise ValueError(f"settings: expected RefinementSettings, got {type(settings).__name__}")
+    return settings
+
+
+def sequential_convex(
+    initial: _Iterate,
+    settings: RefinementSettings,
+    region: TrustRegion,
+    propose: Any,
+    verify: Any,
+    t_start: float,
+) -> RefinementResult:
+    """The iteration of :func:`refine` (module docs, steps 3 and 4) from the assessed ``initial``
+    plan: ``propose(current, rho)`` solves the sub-problem around the current plan, ``verify(current,
+    step)`` rolls its correction out and assesses it; the trust region grows on an accepted step
+    and shrinks on a rejected one. The 3-D needle's refinement runs the same iteration on its own
+    sub-problems (:mod:`.sequential_convex3`)."""
+    current = initial
     setup_s = time.perf_counter() - t_start
     history: list[RefinementIteration] = []
 
@@ -1159,10 +1271,9 @@ def refine(plan: Plan, sim: Simulator, settings: RefinementSettings | None = Non
         )
 
     rho = region.radius
-    lower, upper = control_bounds(scene, plan.controls, settings.control_margin)
     for index in range(settings.max_iterations):
         t0 = time.perf_counter()
-        step = _propose(scene, current, rho, region, lower, upper, settings)
+        step = propose(current, rho)
         t_solve = time.perf_counter() - t0
 
         if not step.usable:
@@ -1172,7 +1283,7 @@ def refine(plan: Plan, sim: Simulator, settings: RefinementSettings | None = Non
             history.append(_iteration(index, rho, step, t_solve, None, current.probability))
             return result("converged", f"converged after {index} iterations: zero step (linear optimum)")
 
-        check = _verify(sim, current, step, settings, band)
+        check = verify(current, step)
         # Acceptance (module docs, step 4): a successful rollout whose estimate improves.
         if check.assessed is not None and check.assessed.probability > current.probability:
             gain = check.assessed.probability - current.probability

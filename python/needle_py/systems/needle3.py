@@ -220,7 +220,7 @@ class NeedleSystem3:
             np.sqrt(noise.imaging[sensor][0, 0]) * np.eye(n_z),
         )
 
-    def linearize(self, plan: Plan, sensor: str) -> Linearization:
+    def linearize(self, plan: Plan, sensor: str, band: _core.Band3 | None = None) -> Linearization:
         """Model §5's finite differences around ``plan`` in the core (``needle_core::linearize3``,
         the contract's optional ``linearize``): the matrices
         :func:`~needle_py.estimation.linearization.finite_differences` computes over :meth:`step`
@@ -228,11 +228,16 @@ class NeedleSystem3:
         the one its Monte Carlo solves on. Its steps are unclamped, as the 2-D core's, so the model
         holds on both sides of a control bound; the generic differences clamp, and the two agree
         for controls further than a difference step (1e-3 mm, 1e-4) from the bounds, as the
-        planners' margins keep them."""
+        planners' margins keep them.
+
+        ``band``: another plan's band to solve on (the refinement keeps its starting plan's across
+        its steps, as in 2-D); a run that leaves it falls back to full solves, so the matrices are
+        the same to round-off. None: this plan's own."""
         sensor = check_choice("sensor", sensor, SENSORS_3D)
         if len(plan.states) != plan.n_stages + 1:
             raise ValueError("plan: needs its T+1 stored states")
-        band = self.sim.condensed_band(plan.states[-1].shaft_material(), DEFAULT_BAND_WIDTH)
+        if band is None:
+            band = self.sim.condensed_band(plan.states[-1].shaft_material(), DEFAULT_BAND_WIDTH)
         return from_core(self.sim.linearize(plan.states, plan.controls, sensor, band), plan)
 
     # -- the estimator's geometry (model §7, §14)
