@@ -4,10 +4,11 @@ and each validated before and after by closed-loop Monte Carlo on the same seed.
 estimate before and after, the status, the time and the two validated rates.
 
     .venv/bin/python scripts/refine_study3d.py [--case DIR] [--plans 6] [--runs 2000] [--seed 1]
-                                              [--aim-inside] [--deforming]
+                                              [--budget S] [--aim-inside] [--deforming]
 
 Planned in rigid tissue (as ``needle-plan run`` plans 3-D scenes); refined and validated in rigid
-tissue unless ``--deforming``. Without ``--aim-inside`` the plans stop at the target's rim.
+tissue unless ``--deforming``. Without ``--aim-inside`` the plans stop at the target's rim. The search
+ends on 20,000 expansions (the same plans on any machine), or with ``--budget`` on that many seconds.
 """
 
 from __future__ import annotations
@@ -30,14 +31,21 @@ def main() -> None:
     parser.add_argument("--plans", type=int, default=6)
     parser.add_argument("--runs", type=int, default=2000)
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument(
+        "--budget", type=float, default=None, help="seconds of search (default: 20,000 expansions)"
+    )
     parser.add_argument("--aim-inside", action="store_true")
     parser.add_argument("--deforming", action="store_true")
     args = parser.parse_args()
     scene = Scene3.from_medrad(args.case) if args.case else Scene3.builtin("block3d")
     rigid = Simulator3(scene, rigid=True)
     system = NeedleSystem3(Simulator3(scene, rigid=False) if args.deforming else rigid)
-    settings = PlannerSettings(
-        args.plans, None, max_iterations=20_000, max_tree_iterations=1000, aim_inside=args.aim_inside
+    settings = (
+        PlannerSettings(
+            args.plans, None, max_iterations=20_000, max_tree_iterations=1000, aim_inside=args.aim_inside
+        )
+        if args.budget is None
+        else PlannerSettings(args.plans, args.budget, aim_inside=args.aim_inside)
     )
     found = plan_candidates3(scene, settings, seed=args.seed, simulator=rigid, rigid=True)
     print(f"{scene.name}: {len(rigid.tetrahedra)} tetrahedra, {len(found.plans)} plans ({found.message})")

@@ -20,6 +20,8 @@ inclusion's stiffness ignored (manipulation FEM)           test_manipulation.py:
 mu and lambda swapped (manipulation FEM)                   test_manipulation.py: the small/large gripper
                                                            motion tests, the inclusion test and the
                                                            affine patch's closed-form stress (all 3 F)
+aim_inside_target returning the plan unchanged             test_planning_aim.py::test_aiming_inside_gains_
+                                                           what_the_docs_say_on_the_default_scene (+0.0)
 a per-stage draw reusing stage 0's: default draws          test_system.py::test_default_per_stage_draws_
                                                            are_new_every_stage
   the core's draws (its Python wrapper)                    test_system.py::test_the_needle_draws_are_the_
