@@ -696,6 +696,52 @@ def test_a_3d_certificate_agrees_with_plain_monte_carlo(certified3):
     assert cert.proposal.sources  # the mixture is centred at the 3-D stage constraints' design points
 
 
+def test_the_3d_targets_design_point_is_the_most_likely_miss(rigid):
+    """The goal's design point from its support function (NeedleSystem3.goal_support, a sphere): on
+    each block3d plan the linear loop's final tip at ξ* lies on the target's sphere (to 1e-6 mm: the
+    nearest miss touches it), and no ξ of norm 0.999 β* in 20,000 directions misses (the nearest of
+    the linear loop's misses, FORM's design point). The grid's unrefined direction put the tip
+    0.016 mm beyond the sphere on the first plan; the support function's radius taken negative gives
+    a negative β."""
+    from needle_py.certification.linear import linear_closed_loop
+
+    system, plans = rigid
+    centre, radius = system.sim.target_sphere
+    rng = np.random.default_rng(4)
+    for plan in plans:
+        pc = design_controller(linearize(system, plan, sensor="tissue"), system)
+        loop = linear_closed_loop(system, plan, pc)
+        (point,) = [p for p in loop.design_points() if p.source == "target"]
+        C = loop.tip_maps()[-1][:3]
+        tip = loop.x_final[:3] + C @ point.xi
+        assert np.linalg.norm(tip - centre) == pytest.approx(radius, abs=1e-6)
+        assert np.linalg.norm(point.xi) == pytest.approx(point.beta, rel=1e-12)
+        xi = rng.normal(size=(20_000, loop.size))
+        xi *= 0.999 * point.beta / np.linalg.norm(xi, axis=1)[:, None]
+        tips = loop.x_final[:3] + xi @ C.T
+        assert (np.linalg.norm(tips - centre, axis=1) <= radius).all()
+
+
+def test_a_goal_support_of_the_wrong_shape_is_named(rigid):
+    from needle_py.certification.linear import linear_closed_loop
+    from needle_py.contract import goal_support
+
+    system, plans = rigid
+
+    class Bad(NeedleSystem3):
+        def goal_support(self, directions):
+            return np.zeros((len(directions), 2))
+
+    bad = Bad(system.sim)
+    with pytest.raises(
+        ValueError, match=r"system.goal_support: returned h of shape \(4, 2\), expected \(4,\)"
+    ):
+        goal_support(bad, np.eye(4, 3))
+    pc = design_controller(linearize(bad, plans[0], sensor="tissue"), bad)
+    with pytest.raises(ValueError, match="system.goal_support"):
+        linear_closed_loop(bad, plans[0], pc).design_points()
+
+
 def test_a_3d_run_certifies_its_chosen_plan_as_a_pipeline_stage(rigid):
     """evaluate_plans on the 3-D needle (a System) with ``certify``: the best-estimated candidate
     certified, the others not; the certificate's interval as wide as asked."""

@@ -179,9 +179,10 @@ class System(Protocol):
     check what each method returns (:func:`checked_reduced`, :func:`checked_observation`, ...),
     so a wrong shape or a NaN is a ``ValueError`` naming the method, never a wrong result.
 
-    Seven members are optional (:data:`OPTIONAL_MEMBERS`), read through :func:`history_sensors`,
+    Eight members are optional (:data:`OPTIONAL_MEMBERS`), read through :func:`history_sensors`,
     :func:`draw_run`, :func:`draws_from_normals`, :func:`draw_factors`, :func:`clamped_control`,
-    :func:`workspace_dimension` and :func:`~needle_py.estimation.linearization.linearize`:
+    :func:`workspace_dimension`, :func:`goal_support` and
+    :func:`~needle_py.estimation.linearization.linearize`:
 
     ``history_sensors : tuple[str, ...]``
         The sensors whose noise-free observation is *not* a function of x alone (the needle's
@@ -209,6 +210,12 @@ class System(Protocol):
     ``workspace_dimension : int``
         The dimension of the space the constraints bound (the tip's position: 3 for the 3-D needle),
         the degrees of freedom of LQG-MP's χ score. Default 2.
+    ``goal_support(directions) -> h``
+        The support function h(u) = max over the goal region of uᵀp, (k,), for unit directions u
+        (k, d) over the first d = ``workspace_dimension`` reduced coordinates (of the region's convex
+        hull where it is not convex). Certification's proposal takes the goal's design points from
+        its tangent half-planes (:mod:`needle_py.certification`), so that runs that miss the goal
+        are drawn where the linear loop misses it. Default: none (the goal gives no design points).
     ``linearize(plan, sensor) -> Linearization``
         The system's own computation of model §5's scheme around ``plan``, the same matrices as
         :func:`~needle_py.estimation.linearization.finite_differences` (the 3-D needle's runs in the
@@ -318,6 +325,7 @@ OPTIONAL_MEMBERS: tuple[str, ...] = (
     "draw_factors",
     "clamp_control",
     "workspace_dimension",
+    "goal_support",
     "linearize",
 )
 
@@ -537,7 +545,7 @@ def _check_members(system: Any) -> None:
     for name in REQUIRED_METHODS:
         if not callable(getattr(system, name, None)):
             raise ValueError(f"system: has no method {name!r} (see needle_py.contract.System)")
-    for name in ("draw_run", "draws_from_normals", "draw_factors"):
+    for name in ("draw_run", "draws_from_normals", "draw_factors", "goal_support"):
         if name in dir(system) and not callable(getattr(system, name)):
             raise ValueError(f"system.{name}: must be a method")
     if ("draws_from_normals" in dir(system)) != ("draw_factors" in dir(system)):
@@ -774,6 +782,16 @@ def workspace_dimension(system: Any) -> int:
     if isinstance(d, (bool, np.bool_)) or not isinstance(d, (int, np.integer)) or d < 1:
         raise ValueError(f"system.workspace_dimension: expected an int >= 1, got {d!r}")
     return int(d)
+
+
+def goal_support(system: Any, directions: NDArray[np.float64]) -> NDArray[np.float64] | None:
+    """``system.goal_support(directions)`` checked, a finite (k,) for unit directions (k, d), d =
+    :func:`workspace_dimension`; None when the system has none."""
+    support = getattr(system, "goal_support", None)
+    if support is None:
+        return None
+    u = np.asarray(directions, dtype=np.float64)
+    return checked_matrix("goal_support", support(u), (len(u),), "h")
 
 
 def clamped_control(system: Any, u: NDArray[np.float64]) -> NDArray[np.float64]:

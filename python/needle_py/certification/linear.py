@@ -33,7 +33,11 @@ A :class:`~needle_py.contract.System` (:func:`system_linear_closed_loop`) has th
 its own sizes (:func:`~needle_py.contract.draw_size`: θ_p, the initial error, per stage θ_p again,
 θ_a and the imaging noise), mapped by the Cholesky-like factors of its covariances instead of the
 needle's standard deviations; its success rule and half-planes are its ``stage_constraints`` rows on
-x̄_t and its ``goal_mass`` of the final point, and its goal gives no design points.
+x̄_t and its ``goal_mass`` of the final point. Its goal gives design points when the system states
+its support function (the contract's optional ``goal_support``, the 3-D needle's target): the
+tangent half-planes at :data:`GOAL_DIRECTIONS_3D` directions (a Fibonacci sphere in 3-D, the
+needle's circle in 2-D) where β is smallest among the nearest directions (6 in 3-D, 2 in 2-D), each
+refined on the sphere by Nelder–Mead (the grid's spacing alone left β 3–5% high on block3d plans).
 """
 
 from __future__ import annotations
@@ -43,13 +47,22 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.optimize import minimize
 from scipy.special import ndtr
 
 from .._util import geometry as geo
 from .._util.arrays import float_array
 from .._util.choices import NOISE_MODELS, NoiseModel, check_choice
 from .._util.sealed import Sealed
-from ..contract import GoalMass, check_runs_on_normals, check_system, draw_factors, observation_size
+from ..contract import (
+    GoalMass,
+    check_runs_on_normals,
+    check_system,
+    draw_factors,
+    goal_support,
+    observation_size,
+    workspace_dimension,
+)
 from ..estimation.constraints import NeedleConstraints
 from ..estimation.controller import PlanController, covariances
 from ..planning.planner import Plan
@@ -58,6 +71,10 @@ from ..tissue.simulator import Simulator
 
 #: Directions of the target's tangent half-planes searched for design points.
 _TARGET_DIRECTIONS = 32
+#: Directions of a 3-D goal's tangent half-planes (a Fibonacci sphere), and the nearest ones a
+#: local minimum of β is taken over.
+GOAL_DIRECTIONS_3D = 256
+_GOAL_NEIGHBOURS_3D = 6
 #: Rows of ξ propagated at once: small enough that numpy's matrix products stay single-threaded
 #: (threaded BLAS on these (rows, 2n) products was 10x slower on a shared 2-core machine).
 _ROWS = 1024
@@ -126,6 +143,10 @@ class LinearClosedLoop(Sealed):
     goal : GoalMass or None
         A System's goal mass around its nominal final state (its success rule below); None for the
         needle, whose rule is the scene's geometry.
+    goal_support : callable or None
+        A System's goal support function h(u) on (k, d) unit directions (the contract's
+        ``goal_support``, checked), whose tangent half-planes give the goal's design points; None:
+        the goal gives none (the needle's target is ``target``).
     """
 
     F: NDArray[np.float64] = field(repr=False)
@@ -147,6 +168,7 @@ class LinearClosedLoop(Sealed):
     n_x: int = 4
     observed: int = 2
     goal: GoalMass | None = field(default=None, repr=False)
+    goal_support: Any = field(default=None, repr=False)
 
     @property
     def n_stages(self) -> int:
@@ -254,9 +276,40 @@ class LinearClosedLoop(Sealed):
                 else:
                     what = "tissue" if si < 0 else f"obstacle {int(si)}"
                 points.extend(_half_plane_point(C[t].T @ ai, float(bi), f"stage {t + 1} {what}"))
-        if self.goal is None:  # a System's goal is a mass function, without a support function
+        if self.goal is None:
             points.extend(self._target_points(C[-1]))
+        elif self.goal_support is not None:  # else a System's goal is a mass function alone
+            points.extend(self._goal_points(C[-1]))
         return sorted(points, key=lambda p: p.beta)
+
+    def _goal_points(self, C: NDArray[np.float64]) -> list[DesignPoint]:
+        """A System's goal as :meth:`_target_points` takes the needle's: the tangent half-planes
+        uᵀp ≤ h(u) of its support function over the first d state coordinates, at the directions
+        where β is smallest among their nearest ones (module docs)."""
+        d = int(self.goal_support.dimension)
+        x, Cd = self.x_final[:d], C[:d]
+
+        def beta_of(
+            u: NDArray[np.float64],
+        ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+            b = self.goal_support(u) - u @ x
+            c = u @ Cd
+            return b / np.maximum(np.linalg.norm(c, axis=1), np.finfo(float).tiny), b, c
+
+        u = goal_directions(d)
+        beta, _, _ = beta_of(u)
+        out: list[DesignPoint] = []
+        for k in local_minima(u, beta):
+            # The grid's direction refined on the sphere (its spacing left β a few % high).
+            best = minimize(
+                lambda v: float(beta_of(v[None, :] / np.linalg.norm(v))[0][0]),
+                u[k],
+                method="Nelder-Mead",
+                options={"xatol": 1e-7, "fatol": 1e-10, "maxiter": 400},
+            ).x
+            _, b, c = beta_of(best[None, :] / np.linalg.norm(best))
+            out.extend(_half_plane_point(c[0], float(b[0]), "target"))
+        return out
 
     def _target_points(self, C: NDArray[np.float64]) -> list[DesignPoint]:
         """The tangent half-planes uᵀp ≤ h(u) − uᵀx*_T of the target (h its support function)
@@ -276,6 +329,29 @@ class LinearClosedLoop(Sealed):
         for k in np.flatnonzero(local):
             out.extend(_half_plane_point(c[k], float(b[k]), "target"))
         return out
+
+
+def goal_directions(d: int) -> NDArray[np.float64]:
+    """Unit directions (k, d) of a goal's tangent half-planes: the needle's 32 on the circle in 2-D,
+    :data:`GOAL_DIRECTIONS_3D` on a Fibonacci sphere in 3-D."""
+    if d == 2:
+        angles = np.linspace(0.0, 2 * np.pi, _TARGET_DIRECTIONS, endpoint=False)
+        return np.c_[np.cos(angles), np.sin(angles)]
+    if d != 3:
+        raise ValueError(f"goal_support: design points of a goal in 2 or 3 dimensions, got {d}")
+    i = np.arange(GOAL_DIRECTIONS_3D) + 0.5
+    z = 1.0 - 2.0 * i / GOAL_DIRECTIONS_3D
+    phi = np.pi * (1.0 + 5**0.5) * i
+    r = np.sqrt(1.0 - z * z)
+    return np.c_[r * np.cos(phi), r * np.sin(phi), z]
+
+
+def local_minima(u: NDArray[np.float64], beta: NDArray[np.float64]) -> NDArray[np.int64]:
+    """The directions whose β is at most that of each of their nearest directions (2 in 2-D, the
+    circle's neighbours; :data:`_GOAL_NEIGHBOURS_3D` in 3-D)."""
+    k = 2 if u.shape[1] == 2 else _GOAL_NEIGHBOURS_3D
+    nearest = np.argsort(-(u @ u.T), axis=1)[:, 1 : k + 1]
+    return np.flatnonzero((beta[:, None] <= beta[nearest]).all(axis=1))
 
 
 def _inside(
@@ -419,4 +495,17 @@ def system_linear_closed_loop(
         n_x=n_x,
         observed=n_x,
         goal=system.goal_mass(x_final),
+        goal_support=_GoalSupport(system) if getattr(system, "goal_support", None) is not None else None,
     )
+
+
+class _GoalSupport:
+    """A System's ``goal_support``, checked on every call, with the dimension it is over."""
+
+    def __init__(self, system: Any) -> None:
+        self.system, self.dimension = system, workspace_dimension(system)
+
+    def __call__(self, u: NDArray[np.float64]) -> NDArray[np.float64]:
+        h = goal_support(self.system, u)
+        assert h is not None
+        return h

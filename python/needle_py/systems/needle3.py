@@ -250,6 +250,16 @@ class NeedleSystem3:
     def goal_mass(self, x_final_nominal: NDArray[np.float64]) -> GoalMass:
         return target_mass3(self.sim, x_final_nominal)
 
+    def goal_support(self, directions: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The target's support function over the tip (the contract's optional ``goal_support``): a
+        sphere's uᵀc + r, a surface's largest uᵀv over its vertices (its convex hull's)."""
+        u = np.asarray(directions, dtype=np.float64)
+        sphere = self.sim.target_sphere
+        if sphere is not None:
+            return u @ np.asarray(sphere[0], dtype=np.float64) + float(sphere[1])
+        vertices = np.asarray(self.sim.surfaces()[-1][0], dtype=np.float64)
+        return np.asarray((u @ vertices.T).max(axis=1), dtype=np.float64)
+
     def tracking_cost(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         return np.diag(TRACKING_WEIGHTS_3D), np.diag(CONTROL_WEIGHTS_3D)
 
