@@ -107,7 +107,7 @@ def control_bounds3(
     system: NeedleSystem3, controls: Any, control_margin: float = 0.2
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """(lower (T, 3), upper (T, 3), curvature radius (T,)) of the refined controls: the planner's rule
-    (model §9) in 3-D, δ in the middle (1 − margin) of [δ_min, δ_max] and |c| <= 1 − margin (the box
+    (model §9) in 3-D, δ in the middle (1 − margin) of [δ_min, δ_max] and ‖c‖ ≤ 1 − margin (the box
     on c1, c2 is the disc's, which bounds them); a current control outside widens its bound to itself,
     so the current plan is always feasible."""
     u = float_array("controls", controls, (None, 3))
