@@ -48,7 +48,7 @@ def test_run_writes_every_promised_file(run3) -> None:
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert data["system"] == "NeedleSystem3" and data["scene"]["name"] == "block3d"
     assert data["settings"]["tissue"] == "rigid" and data["settings"]["planner"]["aim_inside"] is True
-    assert data["settings"]["refined"] is True
+    assert data["settings"]["refined"] is True and data["timings_s"]["refinement"] > 0
     assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temporary left
 
 

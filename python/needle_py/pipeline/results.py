@@ -38,7 +38,8 @@ RESULT_FIELDS: dict[str, str] = {
     "needle), aim_inside for a needle scene, "
     "planner (max_iterations, max_stages, n_controls, min_final_distance, ... of the search)",
     "timings_s": "wall time per phase: planning, linearisation, design, estimation (truncated), baselines "
-    "(Boole and LQG-MP estimates), certification, validation, total",
+    "(Boole and LQG-MP estimates), certification, validation, total; refinement for a refined 3-D run "
+    "(a 2-D run's refinement is in planning)",
     "planning": "status (found / partial / no_plan), message, plans, tree_size, iterations, time_to_first_s",
     "candidates": "one entry per candidate plan, in the planner's order",
     "chosen": "index of the chosen plan, or null without plans: the highest estimated probability, or "

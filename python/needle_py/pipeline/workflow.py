@@ -243,13 +243,18 @@ def plan_under_uncertainty3(
     planning = plan_candidates3(scene, planner, seed=evaluation.seed, simulator=rigid_sim, rigid=True)
     system = NeedleSystem3(Simulator3(scene, rigid=False) if deforming else rigid_sim)
     plans = [Plan.from_controls(system, p.controls) for p in planning.plans]
-    if refinement is not None:
-        plans = [
-            refine3(p, system, refinement, _system_sensor(system, evaluation.sensor)).plan for p in plans
-        ]
     t_planning = time.perf_counter() - t_start
+    if refinement is not None:
+        sensor = _system_sensor(system, evaluation.sensor)
+        plans = [
+            refine3(p, system, refinement, sensor).plan
+            for p in progress_iter(plans, "refining", "plan", evaluation.progress)
+        ]
+    t_refinement = time.perf_counter() - t_start - t_planning
     result = evaluate_plans(system, plans, evaluation, planning=planning, executor=executor)
     result.timings["planning"] = t_planning
+    if refinement is not None:
+        result.timings["refinement"] = t_refinement
     result.timings["total"] = time.perf_counter() - t_start
     result.settings.update(
         {
