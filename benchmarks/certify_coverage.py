@@ -11,11 +11,13 @@ planner runs, seeded; the sensor alternates tissue / world):
 * ``suite``: the first candidate of each suite scene in turn (planned on an iteration budget);
 * ``soft``: candidates of the small scene at E/4 (a soft tissue, where the linear model is poor);
 * ``rare``: the small scene's candidates with every uncertainty scaled down (:data:`RARE_SCALES`)
-  until the truncated estimate puts the failure probability at or below 10⁻² (the truth says where
+  until the truncated estimate puts the failure probability at or below 3·10⁻³ (the truth says where
   it landed; "aim missed" when even the smallest scale does not); certified to
   ``--relative-width`` of the failure probability instead of ``--half-width``;
 * ``block3d``: candidates of the built-in 3-D block in rigid tissue (the 3-D needle as a System,
   its runs in the core on the chosen normals), not in the default ``--families``.
+
+The rare set aims at 3·10⁻³ (:data:`RARE_AIM`; 10⁻² before, whose plans landed near 10⁻²).
 
 Per plan: the certificate (``--max-runs`` budget, batches of 250, seed ``--seed``) and a plain
 Monte Carlo of ``--truth-runs`` runs (``--rare-truth-runs`` for the rare set) on the core's own
@@ -34,24 +36,12 @@ Two counts, each with its allowance:
 
 One process; the runs use the core's threads. Deterministic for the seed.
 
-Measured on this 2-core machine (shared), ``--truth-runs 1500 --rare-truth-runs 6000 --max-runs 750
---half-width 0.03``, while the control variate's mean was still drawn from the mixture alone (since
-then from the density a pilot shows best, :func:`~needle_py.certification.certify.linear_proposal`):
-
-* ``--plans 20`` (seed 0, scales down to 0.2), 690 s: the interval covered the truth on 19 of 20
-  plans (a calibrated one would on 17.6 given the truths' own error, ≥ 15.2 at one-sided 5%), 20 of
-  20 with the truth's error included (binomial allowance for 95%: ≥ 17);
-* ``--plans 28 --seed 1``, 1346 s: 22 of 28 (24.4 expected, ≥ 21.6), 25 of 28 with the truth's error
-  (allowance ≥ 25): consistent, at the allowance's edge; the three misses (default, suite-stiff-passage,
-  small E/4) were 2.0–2.4 combined standard errors off;
-* both together, 48 plans: 41 cover (42.0 expected), 45 with the truth's error (allowance ≥ 43).
-
-The soft-tissue certificates spent their budget on 11 of 12 plans (the linear model is poor there:
-variance reduction 0.3–1.0, the truncated estimate up to 69 points optimistic) and covered on 11. Of
-the 12 rare plans 8 landed in 10⁻³–10⁻² (0.2–0.9%), the others at 1.6%, 3%, 32% and 44% (the last three
-missed the aim even by the truncated estimate; the first run's scales stopped at 0.2); with 6,000-run
-truths and 750-run certificates that tests little of the 10⁻³ regime. Far fewer than the issue's
-≥ 60 plans and ≥ 10⁵-run truths: a reduced study.
+Measured (docs/benchmarks.md, "Certificate coverage"): ``--plans 75 --families
+default,suite,soft,rare,block3d``, 1,810 s on 2 shared cores: 68 plans (the planners found 11 soft
+and 12 rare of the 15 asked), the interval covered its truth on 64 (63.2 expected of a calibrated
+one, given the truths' error; ≥ 59.8 at one-sided 5%), 66 with the truth's error included (binomial
+allowance for 95%: ≥ 61). Earlier reduced studies (truths of 1,500–6,000 runs, 750-run budgets)
+covered 41 of 48.
 """
 
 from __future__ import annotations
@@ -87,7 +77,7 @@ SENSORS = ("tissue", "world")
 #: Scale factors of the rare set's uncertainty, tried from the largest down.
 RARE_SCALES = (0.6, 0.5, 0.4, 0.33, 0.25, 0.2, 0.15, 0.1)
 #: The rare set aims at a failure probability at most this (by the truncated estimate).
-RARE_AIM = 1e-2
+RARE_AIM = 3e-3
 
 
 @dataclass(frozen=True)
