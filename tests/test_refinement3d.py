@@ -79,6 +79,37 @@ def test_the_chance_constraints_are_the_estimators_half_spaces(system, rim, refi
     assert set(np.asarray(cc.source)) <= set(range(-1, len(system.sim.surfaces()) - 1))
 
 
+def test_each_half_space_carries_the_cut_point_it_was_found_at(system, rim, refined) -> None:
+    """An obstacle's half-space of stage t is taken at the cut point nearest the obstacle in the
+    covariance's metric: its margin (b − a·μ)/σ is that point's Mahalanobis distance to the surface,
+    the smallest over the cut's points, and its fraction names that point. Checked against each
+    point's own distance (the surface's whitened nearest point); a fraction recorded as the stage's end
+    whatever the point fails it."""
+    ap = refined.initial_controller.apriori()
+    nc = NeedleConstraints3(system.sim, rim.reduced, 4, 10.0)
+    checked = 0
+    for t in range(1, rim.n_stages + 1):
+        mean, cov = ap.mean[t], ap.cov[t]
+        chol = np.linalg.cholesky(0.5 * (cov[:3, :3] + cov[:3, :3].T))
+        reach = 10.0 * np.sqrt(np.linalg.eigvalsh(cov[:3, :3])[-1])
+        start, end = rim.reduced[t - 1, :3], rim.reduced[t, :3]
+        for a, b, fraction, source in nc.half_spaces(t, mean, cov):
+            if source < 0:
+                continue
+            sigma = np.sqrt(a @ cov[:3, :3] @ a)
+            margin = (b - a @ mean[:3]) / sigma
+            distances = []
+            for s in (0.25, 0.5, 0.75, 1.0):
+                found = nc._obstacles[source].half_spaces(
+                    start + s * (end - start) + mean[:3], chol, reach, False, 1
+                )
+                distances.append(found[0][0] if found else np.inf)
+            assert margin == pytest.approx(min(distances), rel=1e-9)
+            assert distances[int(round(4 * fraction)) - 1] == pytest.approx(margin, rel=1e-9)
+            checked += 1
+    assert checked >= 3
+
+
 def test_the_linear_model_of_a_correction_predicts_the_rolled_out_cut(system, rim) -> None:
     """x̄ ≈ ((1 − s) G_{t−1} + s G_t) Δu at a fraction s along each cut (what the chance rows
     constrain) against the same point of the cut rolled out with the corrected controls: the error
