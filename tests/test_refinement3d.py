@@ -211,7 +211,7 @@ def test_a_refined_plan_succeeds_more_often_in_monte_carlo(system, rim, refined)
 def test_refine3_rejects_bad_arguments(system, rim) -> None:
     with pytest.raises(ValueError, match="system: expected a NeedleSystem3"):
         refine3(rim, Simulator(Scene.builtin("small")))  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="solver, band_width"):
+    with pytest.raises(ValueError, match="solver: a 3-D plan"):
         refine3(rim, system, RefinementSettings(solver="full"))
     with pytest.raises(ValueError, match="sensor"):
         refine3(rim, system, sensor="image")

@@ -472,18 +472,16 @@ def certify_runs(
             ended = "reached"
             break
         if k >= 1 and failures < s.min_failures and s.half_width is not None:
-            bound = few_failures_bound(failures, runs, s, proposal)
-            if 0.5 * bound <= s.half_width:
-                ended = "reached"
+            exact = few_failures_bound(failures, runs, s, proposal)
+            if 0.5 * exact <= s.half_width:
+                ended, bound = "reached", exact
                 break
-            bound = None
         if runs >= s.max_runs:
             ended = "budget"
             break
-    result = _result(tally, estimate, se, mu_g, mu_g_var, proposal, s, ended)
-    if bound is not None:
-        result = dataclasses.replace(result, interval=(min(1.0 - bound, estimate), 1.0), failure_bound=bound)
-    return dataclasses.replace(result, linear_samples=m)
+    return dataclasses.replace(
+        _result(tally, estimate, se, mu_g, mu_g_var, proposal, s, ended, bound), linear_samples=m
+    )
 
 
 def few_failures_bound(
@@ -631,12 +629,15 @@ def _result(
     proposal: MixtureProposal,
     s: CertificationSettings,
     ended: str,
+    failure_bound: float | None = None,
 ) -> CertificationResult:
     f = np.concatenate(tally.f)
     logw = np.concatenate(tally.logw)
     N = len(f)
     w = np.exp(logw)
-    if s.method == "plain":
+    if failure_bound is not None:  # stopped on few failures: the exact bound (module docs)
+        interval = (min(1.0 - failure_bound, estimate), 1.0)
+    elif s.method == "plain":
         interval = wilson_interval(int(f.sum()), N, s.z)
     else:
         interval = (max(0.0, estimate - s.z * se), min(1.0, estimate + s.z * se))
@@ -661,4 +662,5 @@ def _result(
         proposal=proposal,
         confidence=s.confidence,
         settings=s,
+        failure_bound=failure_bound,
     )

@@ -314,8 +314,7 @@ class LinearClosedLoop(Sealed):
     def _target_points(self, C: NDArray[np.float64]) -> list[DesignPoint]:
         """The tangent half-planes uᵀp ≤ h(u) − uᵀx*_T of the target (h its support function)
         at the directions where β is locally smallest."""
-        angles = np.linspace(0.0, 2 * np.pi, _TARGET_DIRECTIONS, endpoint=False)
-        u = np.c_[np.cos(angles), np.sin(angles)]
+        u = goal_directions(2)
         if self.target.is_disc:
             support = u @ np.asarray(self.target.center) + float(self.target.radius)
         else:
@@ -324,9 +323,8 @@ class LinearClosedLoop(Sealed):
         c = u @ C  # (k, d)
         norm = np.linalg.norm(c, axis=1)
         beta = b / np.maximum(norm, np.finfo(float).tiny)
-        local = (beta <= np.roll(beta, 1)) & (beta <= np.roll(beta, -1))
         out: list[DesignPoint] = []
-        for k in np.flatnonzero(local):
+        for k in local_minima(u, beta):
             out.extend(_half_plane_point(c[k], float(b[k]), "target"))
         return out
 

@@ -257,20 +257,27 @@ def control_bounds(
     itself, so that the current plan is always feasible.
     """
     u = float_array("controls", controls, (None, 2))
-    margin = real_number("control_margin", control_margin)
-    if not 0.0 <= margin < 1.0:
-        raise ValueError(f"control_margin: must be in [0, 1), got {margin:g}")
-    nd = scene.needle
-    mid = 0.5 * (nd.insertion_max + nd.insertion_min)
-    half = 0.5 * (nd.insertion_max - nd.insertion_min) * (1 - margin)
-    lo = np.broadcast_to([mid - half, -(1 - margin)], u.shape)
-    hi = np.broadcast_to([mid + half, 1 - margin], u.shape)
+    (d_lo, d_hi), margin = insertion_band(scene.needle, control_margin)
+    lo = np.broadcast_to([d_lo, -(1 - margin)], u.shape)
+    hi = np.broadcast_to([d_hi, 1 - margin], u.shape)
     return np.minimum(lo, u), np.maximum(hi, u)
 
 
-def control_scale(scene: Scene) -> NDArray[np.float64]:
+def insertion_band(needle: Any, control_margin: float) -> tuple[tuple[float, float], float]:
+    """((lower, upper) of δ, the margin checked): the middle (1 − margin) of a needle's
+    [δ_min, δ_max], the planner's rule (model §9) in 2-D and 3-D."""
+    margin = real_number("control_margin", control_margin)
+    if not 0.0 <= margin < 1.0:
+        raise ValueError(f"control_margin: must be in [0, 1), got {margin:g}")
+    mid = 0.5 * (needle.insertion_max + needle.insertion_min)
+    half = 0.5 * (needle.insertion_max - needle.insertion_min) * (1 - margin)
+    return (mid - half, mid + half), margin
+
+
+def control_scale(scene: Any) -> NDArray[np.float64]:
     """(2,): the natural size of each control, by which the trust region scales it: the half-range
-    of [δ_min, δ_max] for δ (mm) and 1 for c."""
+    of [δ_min, δ_max] for δ (mm) and 1 for c (a 3-D scene's needle: the same for δ, and c has two
+    components, :func:`~needle_py.refinement.sequential_convex3.control_scale3`)."""
     nd = scene.needle
     return np.array([0.5 * (nd.insertion_max - nd.insertion_min), 1.0])
 
@@ -861,10 +868,12 @@ class _Iterate:
     probability: float
 
 
-def _assess(sim: Simulator, plan: Plan, lin: Any, settings: RefinementSettings) -> _Iterate:
-    pc = design_controller(lin, sim.scene, settings.noise_model)
+def _assess(model: Any, plan: Plan, lin: Any, settings: RefinementSettings) -> _Iterate:
+    """The plan's controller, a-priori distributions and estimate in ``model``: the needle's Scene,
+    or a System (the 3-D needle)."""
+    pc = design_controller(lin, model, settings.noise_model)
     ap = pc.apriori()
-    p = plan_success_probability(pc, sim.scene, "truncated", **settings.estimate_options).probability
+    p = plan_success_probability(pc, model, "truncated", **settings.estimate_options).probability
     return _Iterate(plan, lin, pc, ap, float(p))
 
 
@@ -902,7 +911,7 @@ def _verify(
     lin = linearize(sim, candidate, solver=settings.solver, band=band)
     t_lin = time.perf_counter() - t0
     t0 = time.perf_counter()
-    assessed = _assess(sim, candidate, lin, settings)
+    assessed = _assess(sim.scene, candidate, lin, settings)
     t_est = time.perf_counter() - t0
     return _Verification(candidate, outcome, assessed, t_roll, t_lin, t_est)
 
@@ -1213,7 +1222,7 @@ def refine(plan: Plan, sim: Simulator, settings: RefinementSettings | None = Non
         if settings.solver == "full"
         else sim.condensed_band(plan.states[-1].shaft_material(), settings.band_width)
     )
-    current = _assess(sim, plan, linearize(sim, plan, solver=settings.solver, band=band), settings)
+    current = _assess(sim.scene, plan, linearize(sim, plan, solver=settings.solver, band=band), settings)
     lower, upper = control_bounds(scene, plan.controls, settings.control_margin)
 
     def propose(it: _Iterate, rho: float) -> StepSolution:

@@ -31,14 +31,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .._util.arrays import float_array, real_number
+from .._util.arrays import float_array
 from .._util.choices import check_choice
-from ..estimation.constraints import plan_success_probability
 from ..estimation.constraints3 import NeedleConstraints3
-from ..estimation.controller import design_controller
 from ..planning.planner import Plan
 from ..systems.needle3 import SENSORS_3D, NeedleSystem3
-from ..tissue.simulator import DEFAULT_BAND_WIDTH, Simulator3
+from ..tissue.simulator import Simulator3
 from .sequential_convex import (
     Ball,
     ChanceConstraints,
@@ -47,10 +45,13 @@ from .sequential_convex import (
     StepProblem,
     StepSolution,
     TrustRegion,
+    _assess,
     _Iterate,
     _Verification,
     checked_request,
+    control_scale,
     control_sensitivities,
+    insertion_band,
     sequential_convex,
     solve_step,
 )
@@ -72,19 +73,21 @@ def chance_constraints3(constraints: NeedleConstraints3, mean: Any, cov: Any) ->
     T = constraints.n_stages
     mean = float_array("mean", mean, (T + 1, None))
     cov = float_array("cov", cov, (T + 1, mean.shape[1], mean.shape[1]))
-    rows: list[tuple[int, float, NDArray[np.float64], float, float, float, int]] = []
-    for t in range(1, T + 1):
-        S = cov[t, :3, :3]
-        for a, b, fraction, source in constraints.half_spaces(t, mean[t], cov[t]):
-            norm = float(np.linalg.norm(a))
-            n = a / norm
-            rows.append((t, fraction, n, b / norm, float(np.sqrt(n @ S @ n)), float(n @ mean[t, :3]), source))
+    rows = [(t, *h) for t in range(1, T + 1) for h in constraints.half_spaces(t, mean[t], cov[t])]
     if not rows:
         return ChanceConstraints.empty(3)
-    c = list(zip(*rows, strict=True))
-    f = [np.array(c[i], dtype=np.float64) for i in range(1, 6)]
+    t = np.array([r[0] for r in rows], dtype=np.int64)
+    a = np.array([r[1] for r in rows])
+    norm = np.linalg.norm(a, axis=1)
+    n = a / norm[:, None]
     return ChanceConstraints(
-        np.array(c[0], dtype=np.int64), f[0], f[1], f[2], f[3], f[4], np.array(c[6], dtype=np.int64)
+        stage=t,
+        fraction=np.array([r[3] for r in rows]),
+        normal=n,
+        offset=np.array([r[2] for r in rows]) / norm,
+        sigma=np.sqrt(np.einsum("ki,kij,kj->k", n, cov[t, :3, :3], n)),
+        mean=np.einsum("ki,ki->k", n, mean[t, :3]),
+        source=np.array([r[4] for r in rows], dtype=np.int64),
     )
 
 
@@ -111,22 +114,16 @@ def control_bounds3(
     on c1, c2 is the disc's, which bounds them); a current control outside widens its bound to itself,
     so the current plan is always feasible."""
     u = float_array("controls", controls, (None, 3))
-    margin = real_number("control_margin", control_margin)
-    if not 0.0 <= margin < 1.0:
-        raise ValueError(f"control_margin: must be in [0, 1), got {margin:g}")
-    nd = system.scene.needle
-    mid = 0.5 * (nd.insertion_max + nd.insertion_min)
-    half = 0.5 * (nd.insertion_max - nd.insertion_min) * (1 - margin)
+    (d_lo, d_hi), margin = insertion_band(system.scene.needle, control_margin)
     radius = np.maximum(1 - margin, np.hypot(u[:, 1], u[:, 2]))
-    lo = np.minimum(np.c_[np.full(len(u), mid - half), -radius, -radius], u)
-    hi = np.maximum(np.c_[np.full(len(u), mid + half), radius, radius], u)
+    lo = np.minimum(np.c_[np.full(len(u), d_lo), -radius, -radius], u)
+    hi = np.maximum(np.c_[np.full(len(u), d_hi), radius, radius], u)
     return lo, hi, radius
 
 
 def control_scale3(system: NeedleSystem3) -> NDArray[np.float64]:
     """(3,): the natural size of each control for the trust region: δ's half-range, 1 for c1, c2."""
-    nd = system.scene.needle
-    return np.array([0.5 * (nd.insertion_max - nd.insertion_min), 1.0, 1.0])
+    return np.r_[control_scale(system.scene), 1.0]
 
 
 def nominal_outcome3(system: NeedleSystem3, plan: Plan) -> str:
@@ -138,12 +135,6 @@ def nominal_outcome3(system: NeedleSystem3, plan: Plan) -> str:
     if any(o.exited for o in outcomes):
         return "exited"
     return "ok" if outcomes[-1].reached else "missed"
-
-
-def _assess3(system: NeedleSystem3, plan: Plan, lin: Any, settings: RefinementSettings) -> _Iterate:
-    pc = design_controller(lin, system, settings.noise_model)
-    p = plan_success_probability(pc, system, "truncated", **settings.estimate_options).probability
-    return _Iterate(plan, lin, pc, pc.apriori(), float(p))
 
 
 def refine3(
@@ -161,9 +152,8 @@ def refine3(
     system : NeedleSystem3
         The 3-D needle, rigid or deforming, whose estimator judges each step.
     settings : RefinementSettings, optional
-        As for :func:`~needle_py.refinement.sequential_convex.refine`; ``solver`` and ``band_width``
-        are the System's own here (the core's linearisation on the plan's condensed band), so only
-        their defaults are taken.
+        As for :func:`~needle_py.refinement.sequential_convex.refine`; ``solver`` only
+        ``"condensed"`` (the core's linearisation on the starting plan's band of ``band_width``).
     sensor : {"tissue", "world"}
         Of the controller designed for each plan.
 
@@ -178,10 +168,10 @@ def refine3(
     if plan.controls.shape[1:] != (3,):
         raise ValueError(f"plan: expected controls (T, 3) of the 3-D needle, got {plan.controls.shape}")
     sensor = check_choice("sensor", sensor, SENSORS_3D)
-    if settings.solver != "condensed" or settings.band_width != DEFAULT_BAND_WIDTH:
+    if settings.solver != "condensed":
         raise ValueError(
-            "solver, band_width: a 3-D plan is linearised by its System (the core, on the plan's condensed "
-            "band); leave them at their defaults"
+            "solver: a 3-D plan is linearised by its System (the core, on the starting plan's condensed "
+            "band); only 'condensed'"
         )
     s = settings
     region = TrustRegion(
@@ -190,7 +180,7 @@ def refine3(
     ball = target_ball(system.sim)
     lower, upper, radius = control_bounds3(system, plan.controls, s.control_margin)
     # The starting plan's band, kept across the steps (None in rigid tissue).
-    band = system.sim.condensed_band(plan.states[-1].shaft_material(), DEFAULT_BAND_WIDTH)
+    band = system.sim.condensed_band(plan.states[-1].shaft_material(), s.band_width)
 
     def propose(current: _Iterate, rho: float) -> StepSolution:
         p, ap = current.plan, current.apriori
@@ -225,8 +215,8 @@ def refine3(
         lin = system.linearize(candidate, sensor, band)
         t_lin = time.perf_counter() - t0
         t0 = time.perf_counter()
-        assessed = _assess3(system, candidate, lin, s)
+        assessed = _assess(system, candidate, lin, s)
         return _Verification(candidate, outcome, assessed, t_roll, t_lin, time.perf_counter() - t0)
 
-    initial = _assess3(system, plan, system.linearize(plan, sensor, band), s)
+    initial = _assess(system, plan, system.linearize(plan, sensor, band), s)
     return sequential_convex(initial, s, region, propose, verify, t_start)
