@@ -120,6 +120,18 @@ the core linearised for the other sensor (NeedleSystem3.   all 4, by the contrac
 V's two curvature columns swapped was planted too and passes, rightly: both curvature errors have the same
 variance, so V M Vᵀ, all the filter sees, is unchanged.
 
+Issue 29's planner in a coarsened tissue (test_planning_coarsened3d.py), each planted in a copy:
+
+=========================================================  =================================================
+fault                                                      failing test
+=========================================================  =================================================
+coarse cubes kept only where all their cubes are tissue    test_a_coarsened_mesh_covers_the_tissue_..., and
+  (mesh3d._coarsened)                                      test_the_coarsened_tissue_ends_where_the_...
+the scene's mesh not passed as the domain (Simulator3)     test_the_coarsened_tissue_ends_where_the_...
+every replay kept (RrtPlanner3.exact_plan)                 test_a_plan_failing_in_the_scenes_tissue_...
+no fresh tree after a refused plan (planner.search_plans)  test_a_plan_failing_in_the_scenes_tissue_...
+=========================================================  =================================================
+
 Below the stated power of the tests that compare one plan with its Monte Carlo (computed from their
 printed figures, not planted): the estimate x 1.04 on the manipulation plan (82.3% to 85.6% against
 85.0% of 240 runs; detectable 13.5 points, test_manipulation.py) and on the deformation test's

@@ -524,6 +524,7 @@ class Simulator3:
         config: dict[str, Any],
         *,
         rigid: bool = False,
+        domain: tuple[NDArray[np.float64], NDArray[np.int64]] | None = None,
     ) -> Simulator3: ...
     @property
     def nodes(self) -> NDArray[np.float64]: ...

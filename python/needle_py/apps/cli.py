@@ -804,6 +804,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
     out = _output_file(args.output, ".npz", "--output")
     if isinstance(scene, Scene3):
         return _plan3(scene, args, out)
+    if args.coarsening != 1:
+        raise UserError("--coarsening: only for 3-D scenes (a 2-D tissue is a triangulation, not cubes)")
     aim = {} if args.aim_inside is None else {"aim_inside": args.aim_inside}
     settings = PlannerSettings(
         args.n_plans, _time_budget(args), max_iterations=args.max_iterations, progress=not args.quiet, **aim
@@ -841,7 +843,7 @@ def _plan3(scene: Any, args: argparse.Namespace, out: Path) -> int:
     from ..planning.planner3 import Plan3, plan_candidates3, save_plans3
     from ..tissue.simulator import Simulator3
 
-    settings = _planner3_settings(args)
+    settings = dataclasses.replace(_planner3_settings(args), coarsening=args.coarsening)
     sim = Simulator3(scene, rigid=args.rigid)
     result = plan_candidates3(scene, settings, seed=args.seed, simulator=sim, rigid=args.rigid)
     plans = cast(list[Plan3], result.plans)
@@ -1388,6 +1390,15 @@ def build_parser(run_defaults: dict[str, Any] | None = None) -> argparse.Argumen
     plan.add_argument("--n-plans", type=int, default=20, help="distinct plans wanted (default 20)")
     _budget_options(plan)
     plan.add_argument("--rigid", action="store_true", help="plan ignoring deformation (the baseline)")
+    plan.add_argument(
+        "--coarsening",
+        type=int,
+        default=1,
+        metavar="K",
+        help="3-D deforming tissue in cubes: search in cubes K times larger, each plan replayed and "
+        "checked in the scene's own tissue (PlannerSettings.coarsening; default 1; 3 on a Med-RAD liver: "
+        "first plan in seconds, not minutes)",
+    )
     _aim_option(plan)
     plan.set_defaults(func=cmd_plan)
 

@@ -157,6 +157,9 @@ class PlanningResult(Sealed):
         Wall time until the first plan, s.
     message : str
         How it ended, in words.
+    rejected : int
+        Plans the search found in its coarsened tissue that failed when replayed in the scene's
+        (:attr:`PlannerSettings.coarsening`; 0 otherwise).
     """
 
     plans: list[Plan]
@@ -168,6 +171,7 @@ class PlanningResult(Sealed):
     time_to_first: float | None
     message: str
     steps: int
+    rejected: int = 0
 
 
 def path_distance(a: NDArray[np.float64], b: NDArray[np.float64], samples: int = 64) -> float:
@@ -249,6 +253,16 @@ class PlannerSettings(Sealed):
         against 8 in 73 s). On by default: on the default scene and six suite scenes (8 plans each,
         2,000 closed-loop runs) it raised the validated success by 7 points on average, paired
         [+4.6, +9.5]; False keeps plans that end where the tip first enters the target, at its rim.
+    coarsening : int
+        3-D, deforming tissue meshed in cubes (a box or masks): the search solves the tissue on
+        cubes this many times larger, covering the scene's
+        (:meth:`~needle_py.tissue.scene3.Scene3.tissue_mesh`), while the tissue still ends where
+        the scene's mesh does; the growing band's columns are far cheaper there. Every plan it
+        finds is replayed in the scene's own tissue with full steps and kept only if it succeeds
+        there (:attr:`PlanningResult.rejected` counts the others). Med-RAD liver Patient1 at 3:
+        first plan 2.5 s and ten in 22.5 s, replays included, against 91.8 s and 171.6 s at 1
+        (model §9). 1 (the default): the search steps in the scene's tissue. Ignored in rigid
+        tissue, which solves nothing; refused in 2-D.
     """
 
     n_plans: int
@@ -265,6 +279,7 @@ class PlannerSettings(Sealed):
     solver: Solver = "condensed"
     band_bytes: int | None = None
     aim_inside: bool = True
+    coarsening: int = 1
 
     def __post_init__(self) -> None:
         integer("n_plans", self.n_plans, minimum=1)
@@ -291,6 +306,7 @@ class PlannerSettings(Sealed):
             raise ValueError(f"progress: must be True or False, got {self.progress!r}")
         if not isinstance(self.aim_inside, (bool, np.bool_)):
             raise ValueError(f"aim_inside: must be True or False, got {self.aim_inside!r}")
+        integer("coarsening", self.coarsening, minimum=1)
 
 
 class RrtPlanner:
@@ -319,6 +335,10 @@ class RrtPlanner:
     """
 
     def __init__(self, sim: Simulator, settings: PlannerSettings) -> None:
+        if settings.coarsening != 1:
+            raise ValueError(
+                f"coarsening: 3-D only (the plane's tissue is a triangulation, not cubes), got {settings.coarsening}"
+            )
         self.sim = sim
         self.settings = settings
         needle, target = sim.scene.needle, sim.scene.target
@@ -347,7 +367,7 @@ class RrtPlanner:
         self._check_reach()
         self._check_entry(self.sim.initial_state())
         search = self.search(seed)
-        plans, time_to_first = search_plans(search, s, t0, self.exact_plan, self.is_distinct)
+        plans, time_to_first, _ = search_plans(search, s, t0, self.exact_plan, self.is_distinct)
         if s.aim_inside:
             plans = deepened_in_turn(
                 plans,
@@ -508,15 +528,18 @@ def search_plans(
     t0: float,
     exact_plan: Callable[[NDArray[np.float64]], Any],
     is_distinct: Callable[[NDArray[np.float64], list[Any]], bool],
-) -> tuple[list[Any], float | None]:
+) -> tuple[list[Any], float | None, int]:
     """Runs a core search (``TreeSearch`` or ``TreeSearch3``) until ``settings.n_plans`` distinct
     plans, its iterations or its time budget (counted from ``t0``) are spent: each plan found is
     kept, as ``exact_plan`` makes it from its controls, if ``is_distinct`` from those kept; then a
-    fresh tree. The plans, and the time to the first."""
+    fresh tree. ``exact_plan`` returns None for a plan that fails where it is replayed (a search in
+    a coarsened tissue): a fresh tree too, since this one's next plans would share the failing
+    branch. The plans, the time to the first, and how many were refused so."""
     s = settings
     limit = s.max_iterations if s.max_iterations is not None else 2**63
     plans: list[Any] = []
     time_to_first = None
+    rejected = 0
     bar = progress_bar(s.n_plans, "plans", "plan", s.progress)
     try:
         while len(plans) < s.n_plans and search.iterations < limit:
@@ -530,7 +553,12 @@ def search_plans(
                 continue
             controls, path = found
             if is_distinct(path, plans):
-                plans.append(exact_plan(controls))
+                plan = exact_plan(controls)
+                if plan is None:
+                    rejected += 1
+                    search.new_tree()
+                    continue
+                plans.append(plan)
                 # The next plan grows from a fresh tree, so it is not this branch again; a
                 # duplicate leaves the tree to find another way in.
                 search.new_tree()
@@ -539,7 +567,7 @@ def search_plans(
                 bar.update(1)
     finally:
         bar.close()
-    return plans, time_to_first
+    return plans, time_to_first, rejected
 
 
 def deepened_in_turn(plans: list[Any], deepen: Callable[[Any, list[Any]], Any]) -> list[Any]:
@@ -559,8 +587,9 @@ def planning_result(
     seed: int,
     t0: float,
     time_to_first: float | None,
+    rejected: int = 0,
 ) -> PlanningResult:
-    """The :class:`PlanningResult` of a search that kept ``plans``."""
+    """The :class:`PlanningResult` of a search that kept ``plans`` (and refused ``rejected``)."""
     elapsed = time.perf_counter() - t0
     status: Status
     if len(plans) >= settings.n_plans:
@@ -569,6 +598,8 @@ def planning_result(
         status, message = "partial", f"budget spent: found {len(plans)} of {settings.n_plans} distinct plans"
     else:
         status, message = "no_plan", "no plan found within the budget"
+    if rejected:
+        message += f" ({rejected} found in the coarsened tissue failed in the scene's)"
     log.debug(
         "RRT, seed %d: %s after %d expansions in %.2f s (%d nodes in %d trees)",
         seed,
@@ -588,6 +619,7 @@ def planning_result(
         time_to_first,
         message,
         search.steps,
+        rejected,
     )
 
 

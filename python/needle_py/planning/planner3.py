@@ -10,6 +10,9 @@ expansions step on the growing band of model §11 (``solver="condensed"``, the d
 within reach of an expanded tip join it, each compliance column solved once, at most
 ``band_bytes`` of it), the same as full steps to round-off; a plan is kept, replayed with full
 steps, if its tip path is at least ``min_path_distance`` from those kept. With
+``PlannerSettings.coarsening`` above 1 the search runs in the tissue meshed in larger cubes (inside
+the scene's) and each plan is replayed in the scene's own tissue and kept only if it succeeds there.
+With
 ``PlannerSettings.aim_inside`` (the default) the plans kept then end deeper inside the target
 (:func:`aim_inside_target3`, the 2-D deepening with the 3-D tip, target and walls) instead of at its
 rim.
@@ -152,12 +155,19 @@ class RrtPlanner3:
         self.settings = settings
         depth = float(np.linalg.norm(sim.target_center - sim.entry)) + sim.target_radius
         self.ranges: ControlRanges = control_ranges(sim.scene.needle, settings, depth)
+        #: The simulator the search steps in: ``sim`` itself, or its tissue coarsened
+        #: (``settings.coarsening``, deforming tissue only).
+        self.search_sim = sim if sim.rigid else sim.coarsened(settings.coarsening)
         band_bytes = BAND_CACHE_BYTES if settings.band_bytes is None else settings.band_bytes
-        self.band = sim.planner_band(band_bytes) if settings.solver == "condensed" and not sim.rigid else None
+        self.band = (
+            self.search_sim.planner_band(band_bytes)
+            if settings.solver == "condensed" and not sim.rigid
+            else None
+        )
 
     def search(self, seed: int) -> TreeSearch3:
         """The core's search for these settings, from the initial state, seeded by ``seed``."""
-        return self.sim.tree_search(seed, self.band, **search_options(self.settings, self.ranges))
+        return self.search_sim.tree_search(seed, self.band, **search_options(self.settings, self.ranges))
 
     def solve(self, seed: int) -> PlanningResult:
         """Plan up to ``settings.n_plans`` distinct plans (a :class:`PlanningResult` of
@@ -166,10 +176,12 @@ class RrtPlanner3:
         t0 = time.perf_counter()
         seed = seed_of(seed)
         self._check_reach()
-        self._check_entry()
+        self._check_entry(self.sim)
+        if self.search_sim is not self.sim:
+            self._check_entry(self.search_sim)
         search = self.search(seed)
         s = self.settings
-        plans, time_to_first = search_plans(search, s, t0, self.exact_plan, self.is_distinct)
+        plans, time_to_first, rejected = search_plans(search, s, t0, self.exact_plan, self.is_distinct)
         if s.aim_inside:
             plans = deepened_in_turn(
                 plans,
@@ -177,10 +189,16 @@ class RrtPlanner3:
                     self.sim, plan, self.ranges, distinct_from=kept, min_path_distance=s.min_path_distance
                 ),
             )
-        return planning_result(plans, search, s, seed, t0, time_to_first)
+        return planning_result(plans, search, s, seed, t0, time_to_first, rejected)
 
-    def exact_plan(self, controls: NDArray[np.float64]) -> Plan3:
-        return Plan3.from_controls(self.sim, controls)
+    def exact_plan(self, controls: NDArray[np.float64]) -> Plan3 | None:
+        """The plan of ``controls`` replayed in the scene's tissue with full steps; None when the
+        search ran in a coarsened tissue and the replay fails (collides, leaves the tissue or misses
+        the target)."""
+        plan = Plan3.from_controls(self.sim, controls)
+        if self.search_sim is not self.sim and not plan.states[-1].success:
+            return None
+        return plan
 
     def is_distinct(self, path: NDArray[np.float64], plans: list[Plan3]) -> bool:
         """Whether the tip path ``path`` (k, 3) is at least ``min_path_distance`` from every one of
@@ -208,19 +226,25 @@ class RrtPlanner3:
                 f"x insertion_max {needle.insertion_max:g} mm)"
             )
 
-    def _check_entry(self) -> None:
-        """A scene whose entry admits no first stage (every control of a grid over the insertion
-        range and the disc collides or leaves the tissue), refused before the budget is spent."""
-        needle = self.sim.scene.needle
+    def _check_entry(self, sim: Simulator3) -> None:
+        """A scene whose entry admits no first stage in ``sim`` (every control of a grid over the
+        insertion range and the disc collides or leaves the tissue), refused before the budget is
+        spent."""
+        needle = sim.scene.needle
         angle = np.linspace(0.0, 2 * np.pi, 8, endpoint=False)
         disc = np.r_[[[0.0, 0.0]], np.c_[np.cos(angle), np.sin(angle)]]
         controls = np.vstack(
             [np.c_[np.full(len(disc), d), disc] for d in (needle.insertion_min, needle.insertion_max)]
         )
-        children = self.sim.expand(self.sim.initial_state(), controls)
+        children = sim.expand(sim.initial_state(), controls)
         if all(c.collided or c.exited for c in children):
-            _, inside, _ = self.sim.regions_at(np.asarray(self.sim.entry, dtype=np.float64)[None, :])
-            names = [o.name for o, hit in zip(self.sim.scene.obstacles, inside[0], strict=True) if hit]
+            if sim is not self.sim:
+                raise ValueError(
+                    f"coarsening: every first stage collides or leaves the tissue meshed in cubes "
+                    f"{sim.coarsening} times larger (the entry lies too near its edge); use a smaller one"
+                )
+            _, inside, _ = sim.regions_at(np.asarray(sim.entry, dtype=np.float64)[None, :])
+            names = [o.name for o, hit in zip(sim.scene.obstacles, inside[0], strict=True) if hit]
             why = f": the entry lies inside obstacle {', '.join(map(repr, names))}" if names else ""
             raise ValueError(
                 f"needle.entry: no reachable entry, every first stage collides or leaves the tissue{why}"

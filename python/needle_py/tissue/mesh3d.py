@@ -37,7 +37,7 @@ from numpy.typing import NDArray
 
 import needle_py._core as _core
 
-from .._util.arrays import float_array, real_number
+from .._util.arrays import float_array, integer, real_number
 from .._util.sealed import Sealed
 from .anatomy import _TAG_KEYS, _read_meshio, _require
 
@@ -271,6 +271,7 @@ def mesh_from_masks(
     regions: Sequence[LabelVolume] = (),
     region_of_interest: tuple[Any, Any] | None = None,
     include: Any = None,
+    coarsening: int = 1,
 ) -> TetraMesh:
     """The tissue of a mask in cubes of ``element_size`` (mm, RAS axes) split into tetrahedra.
 
@@ -288,6 +289,10 @@ def mesh_from_masks(
         Points in the mask whose cubes are meshed whatever their centres (the needle's entry: on the
         mask's surface, its cube's centre can lie outside it, and the entry then off the mesh; a
         Med-RAD liver start did).
+    coarsening : int
+        Cubes ``coarsening`` times larger, each made of ``coarsening``³ cubes of ``element_size`` on
+        the same grid and kept wherever one of them is, so that the coarse mesh covers the fine one:
+        a planner's tissue (model §9, "In three dimensions"). 1: the mesh itself.
 
     Raises
     ------
@@ -299,6 +304,7 @@ def mesh_from_masks(
     h = real_number("element_size", element_size)
     if h <= 0:
         raise ValueError(f"element_size: must be positive, got {h}")
+    factor = integer("coarsening", coarsening, minimum=1)
     lo, hi = tissue.world_bounds()
     if region_of_interest is not None:
         r_lo = float_array("region_of_interest", region_of_interest[0], (3,))
@@ -314,25 +320,30 @@ def mesh_from_masks(
             f"element_size: too small: the tissue's box holds {int(np.prod(counts)):,} cubes of {h} mm, "
             f"more than {MAX_GRID_CELLS:,}"
         )
-    spacing = np.full(3, h)
     centres = lo + (np.argwhere(np.ones(tuple(counts), bool)) + 0.5) * h
     occupied = tissue.contains(centres).reshape(tuple(counts))
     if not occupied.any():
         where = "element_size" if region_of_interest is None else "region_of_interest"
         raise ValueError(f"{where}: no cube of {h} mm has its centre in the tissue {tissue.name!r}")
-    if include is not None:
-        points = float_array("include", include, (None, 3))
-        points = points[tissue.contains(points)]
+    points = np.zeros((0, 3)) if include is None else float_array("include", include, (None, 3))
+    points = points[tissue.contains(points)]
+
+    def include_points(occupied: NDArray[np.bool_], h: float) -> None:
         cell = np.floor((points - lo) / h).astype(np.int64)
-        cell = cell[np.all((cell >= 0) & (cell < counts), axis=1)]
+        cell = cell[np.all((cell >= 0) & (cell < occupied.shape), axis=1)]
         occupied[tuple(cell.T)] = True
+
+    include_points(occupied, h)
     occupied = _largest_body(occupied, tissue.name)
+    if factor > 1:
+        occupied = _coarsened(occupied, factor)
+        h = factor * h
     cubes = np.argwhere(occupied)
     corners = np.unique(
         (cubes[:, None, :] + np.array(list(itertools.product((0, 1), repeat=3)))).reshape(-1, 3), axis=0
     )
     _check_size(len(corners), h)
-    nodes, tets, cube = cubes_to_tetrahedra(occupied, lo, spacing)
+    nodes, tets, cube = cubes_to_tetrahedra(occupied, lo, np.full(3, h))
     cube_labels = np.zeros(len(cubes), np.int64)
     cube_centres = lo + (cubes + 0.5) * h
     for k, region in enumerate(regions, start=1):
@@ -340,6 +351,15 @@ def mesh_from_masks(
         cube_labels[free] = np.where(region.contains(cube_centres[free]), k, 0)
     groups = {tissue.name: 0} | {r.name: k for k, r in enumerate(regions, start=1)}
     return TetraMesh(nodes, tets, cube_labels[cube], groups, time.perf_counter() - start)
+
+
+def _coarsened(occupied: NDArray[np.bool_], k: int) -> NDArray[np.bool_]:
+    """Cubes of k x k x k cubes, occupied where one of theirs is (the grid padded with empty cubes)."""
+    shape = -(-np.array(occupied.shape) // k) * k
+    padded = np.zeros(tuple(shape), bool)
+    padded[tuple(slice(0, n) for n in occupied.shape)] = occupied
+    blocks = padded.reshape(shape[0] // k, k, shape[1] // k, k, shape[2] // k, k)
+    return np.asarray(blocks.any(axis=(1, 3, 5)), dtype=bool)
 
 
 def _largest_body(occupied: NDArray[np.bool_], name: str) -> NDArray[np.bool_]:

@@ -42,6 +42,7 @@ from numpy.typing import NDArray
 import needle_py._core as _core
 
 from .._util import toml
+from .._util.arrays import integer
 from .._util.files import write_text
 from .anatomy import _read_meshio, _require
 from .mesh3d import (
@@ -665,13 +666,19 @@ class Scene3(_Value):
         """The needle's start frame (3, 3): columns e1 (bevel), e2 = e3 × e1, e3 (insertion)."""
         return self.needle.frame
 
-    def tissue_mesh(self) -> TetraMesh:
+    def tissue_mesh(self, coarsening: int = 1) -> TetraMesh:
         """The tetrahedral mesh of the tissue (a box, the masks' cubes cropped to the region of interest,
-        or the mesh file), after the checks against the files."""
-        return _Inputs(self).mesh()
+        or the mesh file), after the checks against the files; with ``coarsening`` > 1 in cubes that
+        many times larger, covering it (:func:`~needle_py.tissue.mesh3d.mesh_from_masks`; a box's
+        is the same box), a planner's tissue."""
+        return _Inputs(self).mesh(coarsening)
 
-    def simulator_inputs(self, rigid: bool = False) -> tuple[FloatArray, IntArray, IntArray, dict[str, Any]]:
-        """What the 3-D simulator takes: ``(nodes, tetrahedra, fixed_dofs, config)``.
+    def simulator_inputs(
+        self, rigid: bool = False, coarsening: int = 1
+    ) -> tuple[FloatArray, IntArray, IntArray, dict[str, Any]]:
+        """What the 3-D simulator takes: ``(nodes, tetrahedra, fixed_dofs, config)``, its tissue meshed
+        as :meth:`tissue_mesh` with ``coarsening``; above 1 ``config["domain"]`` is the scene's own
+        mesh (nodes, tetrahedra), where the tissue ends.
 
         Returns
         -------
@@ -694,9 +701,10 @@ class Scene3(_Value):
         ValueError
             Naming the field: a mask whose grid does not meet the tissue, the entry not on or in the
             tissue or heading out of it, the target outside the tissue, an empty region of interest,
-            a mesh beyond the size limits, nothing held.
+            a mesh beyond the size limits, nothing held; ``coarsening`` not a positive integer, or
+            above 1 with a tissue read from a mesh file.
         """
-        return _Inputs(self).all(rigid=bool(rigid))
+        return _Inputs(self).all(rigid=bool(rigid), coarsening=coarsening)
 
 
 def builtin_scene3_names() -> list[str]:
@@ -1117,18 +1125,33 @@ class _Inputs:
             return surface
         return mask_surface(self._region_volume(target, "target"), step_size=target.surface_step)
 
-    def mesh(self) -> TetraMesh:
+    def mesh(self, coarsening: int = 1) -> TetraMesh:
         tissue = self.scene.tissue
+        factor = integer("coarsening", coarsening, minimum=1)
         if self.tet_mesh is not None:
+            if factor > 1:
+                raise ValueError(
+                    f"coarsening: a tissue read from a mesh file is not made of cubes to merge (got {factor}); "
+                    "use 1"
+                )
             return self.tet_mesh
         assert tissue.element_size is not None
         if tissue.kind == "box":
             lo, hi = np.asarray(tissue.lo), np.asarray(tissue.hi)
             if self.roi is not None:
                 lo, hi = np.maximum(lo, self.roi[0]), np.minimum(hi, self.roi[1])
-            return _named(lambda: box_mesh(lo, hi, tissue.element_size))  # type: ignore[arg-type]
+            return _named(lambda: box_mesh(lo, hi, factor * tissue.element_size))  # type: ignore[operator]
         entry = np.asarray(self.scene.needle.start, dtype=np.float64)[None, :]
-        return _named(lambda: mesh_from_masks(self.tissue_volume, tissue.element_size, (), self.roi, entry))  # type: ignore[arg-type]
+        return _named(
+            lambda: mesh_from_masks(
+                self.tissue_volume,
+                tissue.element_size,  # type: ignore[arg-type]
+                (),
+                self.roi,
+                entry,
+                coarsening=factor,
+            )
+        )
 
     def surfaces(self, mesh: TetraMesh) -> list[Surface]:
         """The obstacles' closed surfaces; a mask's only within the mesh's box grown by one element
@@ -1148,9 +1171,9 @@ class _Inputs:
                 out.append(cylinder_surface(obstacle.cylinder[0], obstacle.cylinder[1], obstacle.radius))
         return out
 
-    def all(self, rigid: bool) -> tuple[FloatArray, IntArray, IntArray, dict[str, Any]]:
+    def all(self, rigid: bool, coarsening: int = 1) -> tuple[FloatArray, IntArray, IntArray, dict[str, Any]]:
         scene = self.scene
-        mesh = self.mesh()
+        mesh = self.mesh(coarsening)
         nodes = held_far_side(
             mesh, scene.needle.frame[:, 2], scene.tissue.fixed_band, box=scene.tissue.kind == "box"
         )
@@ -1175,6 +1198,12 @@ class _Inputs:
             "target": target_config,
             "rigid": rigid,
         }
+        if coarsening != 1:
+            fine = self.mesh()
+            config["domain"] = (
+                np.ascontiguousarray(fine.nodes, np.float64),
+                np.ascontiguousarray(fine.tetrahedra, np.int64),
+            )
         return (
             np.ascontiguousarray(mesh.nodes, np.float64),
             np.ascontiguousarray(mesh.tetrahedra, np.int64),

@@ -490,7 +490,7 @@ _RESTORED: dict[tuple[str, str, bool, str], Simulator] = {}
 _RESTORED_LOCK = threading.Lock()
 #: Restored simulators kept per process (each holds a factorisation and its bands, up to BAND_CACHE_BYTES).
 _MAX_RESTORED = 4
-_RESTORED3: dict[tuple[str, str, bool], Simulator3] = {}
+_RESTORED3: dict[tuple[str, str, bool, int], Simulator3] = {}
 
 
 def restored_simulator(scene: Scene, rigid: bool, mesh: tuple[Any, Any] | None) -> Simulator:
@@ -517,15 +517,15 @@ def _volume_centroid(vertices: NDArray[np.float64], triangles: NDArray[np.int64]
     return np.asarray((volume[:, None] * (a + b + c) / 4.0).sum(axis=0) / volume.sum(), dtype=np.float64)
 
 
-def restored_simulator3(scene: Scene3, rigid: bool) -> Simulator3:
-    """The 3-D simulator of (scene, rigid) in this process, built on first use: how a pickled
-    :class:`Simulator3` is restored."""
-    key = (scene.fingerprint(), scene.name, bool(rigid))
+def restored_simulator3(scene: Scene3, rigid: bool, coarsening: int = 1) -> Simulator3:
+    """The 3-D simulator of (scene, rigid, coarsening) in this process, built on first use: how a
+    pickled :class:`Simulator3` is restored."""
+    key = (scene.fingerprint(), scene.name, bool(rigid), int(coarsening))
     with _RESTORED_LOCK:
         if key not in _RESTORED3:
             if len(_RESTORED3) >= _MAX_RESTORED:
                 _RESTORED3.pop(next(iter(_RESTORED3)))
-            _RESTORED3[key] = Simulator3(scene, rigid=rigid)
+            _RESTORED3[key] = Simulator3(scene, rigid=rigid, coarsening=coarsening)
         return _RESTORED3[key]
 
 
@@ -576,6 +576,11 @@ class Simulator3:
         surfaces, and, unless ``rigid``, the stiffness factorised once.
     rigid : bool
         Switch deformation off (the kinematic setting).
+    coarsening : int
+        Solve the tissue on cubes this many times larger, covering the scene's
+        (:meth:`~needle_py.tissue.scene3.Scene3.tissue_mesh`), the tissue still ending where the
+        scene's mesh does (a tip beyond it has exited): a planner's tissue
+        (:attr:`~needle_py.planning.PlannerSettings.coarsening`). 1: the scene's mesh.
 
     Examples
     --------
@@ -585,17 +590,20 @@ class Simulator3:
     20.0
     """
 
-    def __init__(self, scene: Scene3, rigid: bool = False) -> None:
+    def __init__(self, scene: Scene3, rigid: bool = False, coarsening: int = 1) -> None:
         if not isinstance(scene, Scene3):
             raise ValueError(f"scene: expected a Scene3, got {type(scene).__name__}")
         self.scene = scene
+        #: The tissue's cubes merged by this factor (1: the scene's mesh).
+        self.coarsening = integer("coarsening", coarsening, minimum=1)
         check_thread_count()
-        nodes, tetrahedra, fixed_dofs, config = scene.simulator_inputs(rigid=rigid)
-        config = {k: v for k, v in config.items() if k != "rigid"}
+        nodes, tetrahedra, fixed_dofs, config = scene.simulator_inputs(rigid=rigid, coarsening=coarsening)
+        domain = config.get("domain")
+        config = {k: v for k, v in config.items() if k not in ("rigid", "domain")}
         self._surfaces = [(np.asarray(v, float), np.asarray(t, np.int64)) for v, t in config["obstacles"]]
         target = config["target"]
         self._surfaces.append(sphere_surface(*target["sphere"]) if "sphere" in target else target["surface"])
-        self._core = _core.Simulator3(nodes, tetrahedra, fixed_dofs, config, rigid=bool(rigid))
+        self._core = _core.Simulator3(nodes, tetrahedra, fixed_dofs, config, rigid=bool(rigid), domain=domain)
         self._bands = _BandCache()
         self._uncertainty = np.array(
             [float(getattr(scene.uncertainty, name)) for name in _core.UNCERTAINTY_NAMES], dtype=np.float64
@@ -622,10 +630,18 @@ class Simulator3:
         self._walls: list[TriangleSurface] | None = None
         self._deepest: NDArray[np.float64] | None = None
 
-    def __reduce__(self) -> tuple[Any, tuple[Scene3, bool]]:
-        """Pickled as (scene, rigid): a worker process rebuilds it once (:func:`restored_simulator3`)
-        and accepts its states there, the simulator's id being a hash of its inputs."""
-        return restored_simulator3, (self.scene, self.rigid)
+    def __reduce__(self) -> tuple[Any, tuple[Scene3, bool, int]]:
+        """Pickled as (scene, rigid, coarsening): a worker process rebuilds it once
+        (:func:`restored_simulator3`) and accepts its states there, the simulator's id being a hash
+        of its inputs."""
+        return restored_simulator3, (self.scene, self.rigid, self.coarsening)
+
+    def coarsened(self, coarsening: int) -> Simulator3:
+        """This scene's simulator in the same tissue model, its cubes merged by ``coarsening``
+        (itself at 1)."""
+        if integer("coarsening", coarsening, minimum=1) == self.coarsening:
+            return self
+        return Simulator3(self.scene, rigid=self.rigid, coarsening=coarsening)
 
     @property
     def nodes(self) -> NDArray[np.float64]:

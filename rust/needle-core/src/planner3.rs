@@ -151,7 +151,7 @@ impl SearchSpace for VolumeSpace {
     fn sample_tissue(&self, rng: &mut ChaCha8Rng) -> Vec3 {
         loop {
             let p = uniform_in(rng, self.bbox);
-            if self.sim.material_point(p).inside() {
+            if self.sim.holds(&self.sim.material_point(p)) {
                 return p;
             }
         }

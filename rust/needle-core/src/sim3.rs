@@ -186,6 +186,8 @@ struct StageStart3<'a> {
 pub struct Simulator3 {
     config: SceneConfig3,
     tissue: Tissue3,
+    /// Where the tissue is, when not the mesh's extent ([`within`](Simulator3::within)).
+    domain: Option<Tissue3>,
     id: u64,
 }
 
@@ -231,7 +233,42 @@ impl Simulator3 {
             id: fnv(words),
             config,
             tissue,
+            domain: None,
         })
+    }
+
+    /// This simulator with the tissue's extent taken from `domain` rather than from its mesh: a
+    /// tip outside `domain` has exited, and samples and regions are judged by it. A planner's
+    /// coarsened tissue (model §9): the field is solved on the coarse mesh, which must cover the
+    /// domain so that it can be read wherever the tip may be, and the tissue ends where the
+    /// scene's does.
+    pub fn within(mut self, domain: TetMesh) -> Result<Self> {
+        let mut words = vec![self.id, domain.nodes.len() as u64, domain.tetrahedra.len() as u64];
+        words.extend(domain.nodes.iter().flatten().map(|x| x.to_bits()));
+        words.extend(domain.tetrahedra.iter().flatten().map(|&v| v as u64));
+        let domain = Tissue3::new(
+            Arc::new(domain),
+            Vec::new(),
+            true,
+            self.config.needle.kernel_radius,
+        )
+        .map_err(|e| e.under("domain"))?;
+        if !domain.material_point(self.config.needle.entry).inside() {
+            return Err(invalid("domain", "does not hold the needle's entry"));
+        }
+        self.id = fnv(words);
+        self.domain = Some(domain);
+        Ok(self)
+    }
+
+    /// Whether material point `p` (located on the mesh) lies in the tissue: on the mesh, and in
+    /// the domain if there is one.
+    pub fn holds(&self, p: &MaterialPoint3) -> bool {
+        p.inside()
+            && self
+                .domain
+                .as_ref()
+                .is_none_or(|d| d.material_point(p.pos).inside())
     }
 
     pub fn config(&self) -> &SceneConfig3 {
@@ -567,7 +604,7 @@ impl Simulator3 {
             stage: y.stage + 1,
             collided: y.collided,
             collision: y.collision,
-            exited: y.exited || !new_tip.inside(),
+            exited: y.exited || !self.holds(&new_tip),
             reached: y.reached || self.config.target.contains(p_new),
             partial: None,
         };
@@ -674,7 +711,7 @@ impl Simulator3 {
     /// obstacle in scene order, the target (the queries the step's flags use).
     pub fn regions_at(&self, p: Vec3) -> (bool, Vec<bool>, bool) {
         (
-            self.material_point(p).inside(),
+            self.holds(&self.material_point(p)),
             self.config.obstacles.iter().map(|o| o.contains(p)).collect(),
             self.config.target.contains(p),
         )

@@ -206,7 +206,7 @@ impl Simulator3 {
     /// {'surface': (vertices, triangles)}. Meshing checks, surfaces and the factorisation run
     /// without the GIL.
     #[new]
-    #[pyo3(signature = (nodes, tetrahedra, fixed_dofs, config, *, rigid=false))]
+    #[pyo3(signature = (nodes, tetrahedra, fixed_dofs, config, *, rigid=false, domain=None))]
     fn new(
         py: Python<'_>,
         nodes: PyReadonlyArray2<'_, f64>,
@@ -214,9 +214,18 @@ impl Simulator3 {
         fixed_dofs: PyReadonlyArray1<'_, i64>,
         config: &Bound<'_, PyDict>,
         rigid: bool,
+        domain: Option<(PyReadonlyArray2<'_, f64>, PyReadonlyArray2<'_, i64>)>,
     ) -> PyResult<Self> {
         let points = rows_of::<3>("mesh.nodes", &nodes)?;
         let tets = index_rows_of::<4>("mesh.tetrahedra", &tetrahedra, points.len())?;
+        let domain = match &domain {
+            Some((n, t)) => {
+                let n = rows_of::<3>("domain.nodes", n)?;
+                let t = index_rows_of::<4>("domain.tetrahedra", t, n.len())?;
+                Some((n, t))
+            }
+            None => None,
+        };
         let fixed: Vec<usize> = fixed_dofs
             .as_array()
             .iter()
@@ -228,7 +237,11 @@ impl Simulator3 {
         let inner = py
             .detach(|| {
                 let mesh = TetMesh::new(points, tets).map_err(|e| e.under("mesh"))?;
-                needle_core::sim3::Simulator3::new(config.build()?, mesh, fixed, rigid)
+                let sim = needle_core::sim3::Simulator3::new(config.build()?, mesh, fixed, rigid)?;
+                match domain {
+                    Some((n, t)) => sim.within(TetMesh::new(n, t).map_err(|e| e.under("domain"))?),
+                    None => Ok(sim),
+                }
             })
             .map_err(to_py)?;
         Ok(Self {
