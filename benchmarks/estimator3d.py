@@ -12,7 +12,8 @@ and Monte Carlo in the core on each plan's condensed band, whose set-up is the s
 directory (``Data/Liver/Patient1`` of a Med-RAD checkout, ``DIR@J`` for its start pose J, or
 ``NEEDLE_MEDRAD_CASES``, ``:``-separated) is read by ``Scene3.from_medrad`` with its defaults. Prints per plan and per scene the MAE (points) of each
 estimator and the times; the claim is a truncated MAE <= 3 points. ``--per-obstacle`` estimates the
-same plans again with up to K half-spaces per obstacle and stage (the Monte Carlo run once).
+same plans again with up to K half-spaces per obstacle and stage, and every scene's with the points rule
+instead of the swept one (the Monte Carlo run once).
 """
 
 from __future__ import annotations
@@ -72,10 +73,13 @@ def table(
         f"wall {wall:.1f} s (linearisation {t['linearisation']:.1f}, estimation {t['estimation']:.1f}, "
         f"baselines {t['baselines']:.1f}, validation {t['validation']:.1f})"
     )
-    # The same plans and runs, the estimator with up to k half-spaces per obstacle and stage.
+    # The same plans and runs: the estimator with the points rule (model §7) instead of the swept one,
+    # and with up to k half-spaces per obstacle and stage.
     rates = a[:, 3]
-    for k in per_obstacle:
-        other = NeedleSystem3(system.sim, per_obstacle=k)
+    variants = [("the points rule", {"sweep": False})]
+    variants += [(f"{k} half-spaces per obstacle", {"per_obstacle": k}) for k in per_obstacle]
+    for name, options in variants:
+        other = NeedleSystem3(system.sim, **options)  # type: ignore[arg-type]
         again = evaluate_plans(
             other,
             [Plan.from_controls(other, c.plan.controls) for c in result.candidates],
@@ -83,7 +87,7 @@ def table(
         )
         est = np.array([c.probability for c in again.candidates])
         print(
-            f"  {k} half-spaces per obstacle: truncated MAE {100 * np.abs(est - rates).mean():.1f} "
+            f"  {name}: truncated MAE {100 * np.abs(est - rates).mean():.1f} "
             f"(bias {100 * (est - rates).mean():+.1f}), largest {100 * np.abs(est - rates).max():.1f}"
         )
 

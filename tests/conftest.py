@@ -132,6 +132,17 @@ every replay kept (RrtPlanner3.exact_plan)                 test_a_plan_failing_i
 no fresh tree after a refused plan (planner.search_plans)  test_a_plan_failing_in_the_scenes_tissue_...
 =========================================================  =================================================
 
+Issue 29's swept rule in 3-D and the start's mass (test_swept3d.py), each planted in a copy:
+
+=========================================================  =================================================
+fault                                                      failing test
+=========================================================  =================================================
+a segment's pair with the triangles' edges left out        test_closest_pairs_of_a_segment_and_triangles_...
+  (geometry.closest_pairs_segment_triangles)               and test_a_cut_that_passes_..._points[True]
+the sweep switched off (NeedleConstraints3)                test_a_cut_that_passes_..._points[True]
+the start's mass left to the tangent (_with_start_mass)    test_the_start_beside_a_branching_obstacle_...
+=========================================================  =================================================
+
 Below the stated power of the tests that compare one plan with its Monte Carlo (computed from their
 printed figures, not planted): the estimate x 1.04 on the manipulation plan (82.3% to 85.6% against
 85.0% of 240 runs; detectable 13.5 points, test_manipulation.py) and on the deformation test's

@@ -398,6 +398,72 @@ def closest_points_on_triangles(p: FloatArray, a: FloatArray, b: FloatArray, c: 
     return out
 
 
+def closest_pairs_segment_triangles(
+    p: FloatArray, q: FloatArray, a: FloatArray, b: FloatArray, c: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The closest pair between the segment [p, q] (3,) each and each triangle (a_i, b_i, c_i)
+    (m, 3 each): the points x_i on the segment and y_i on the triangle, (m, 3) each, and x_i's
+    fraction along the segment (m,).
+
+    Without an intersection the pair is an end of the segment against the triangle or a point of
+    the segment against one of its edges (a segment parallel to the face attains its distance at an
+    end too), so the nearest of those five candidates; where the segment crosses the triangle both
+    points are the crossing (distance 0). Ericson, *Real-Time Collision Detection* (2005) §5.1.5,
+    §5.1.9, and Möller–Trumbore for the crossing; vectorised over the triangles.
+    """
+    p, q = np.asarray(p, np.float64), np.asarray(q, np.float64)
+    m = len(a)
+    d1 = q - p
+    seg_len2 = float(d1 @ d1)
+    cands_x, cands_y, cands_s = [], [], []
+    for end, s_end in ((p, 0.0), (q, 1.0)):
+        cands_y.append(closest_points_on_triangles(end, a, b, c))
+        cands_x.append(np.broadcast_to(end, (m, 3)))
+        cands_s.append(np.full(m, s_end))
+    for e0, e1 in ((a, b), (b, c), (c, a)):
+        d2 = e1 - e0
+        r = p - e0
+        e = np.einsum("ij,ij->i", d2, d2)
+        f = np.einsum("ij,ij->i", d2, r)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            if seg_len2 <= 1e-300:
+                s = np.zeros(m)
+                t = np.clip(np.where(e > 0, f / e, 0.0), 0.0, 1.0)
+            else:
+                cc = r @ d1
+                bb = d2 @ d1
+                denom = seg_len2 * e - bb * bb
+                s = np.clip(np.where(denom > 0, (bb * f - cc * e) / denom, 0.0), 0.0, 1.0)
+                t = np.where(e > 0, (bb * s + f) / e, 0.0)
+                low, high = t < 0.0, t > 1.0
+                s = np.where(low, np.clip(-cc / seg_len2, 0.0, 1.0), s)
+                s = np.where(high, np.clip((bb - cc) / seg_len2, 0.0, 1.0), s)
+                t = np.clip(t, 0.0, 1.0)
+        cands_x.append(p + np.outer(s, d1))
+        cands_y.append(e0 + d2 * t[:, None])
+        cands_s.append(s)
+    xs, ys, ss = np.stack(cands_x), np.stack(cands_y), np.stack(cands_s)
+    best = np.argmin(((xs - ys) ** 2).sum(axis=2), axis=0)
+    rows = np.arange(m)
+    x, y, frac = xs[best, rows], ys[best, rows], ss[best, rows]
+    # The segment through the triangle (Möller–Trumbore): the crossing is the pair, at distance 0.
+    ab, ac = b - a, c - a
+    h = np.cross(d1, ac)
+    det = np.einsum("ij,ij->i", ab, h)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = np.where(det != 0.0, 1.0 / det, 0.0)
+        tv = p - a
+        u = inv * np.einsum("ij,ij->i", tv, h)
+        qv = np.cross(tv, ab)
+        v = inv * (qv @ d1)
+        w = inv * np.einsum("ij,ij->i", ac, qv)
+    cross = (det != 0.0) & (u >= 0) & (v >= 0) & (u + v <= 1) & (w >= 0) & (w <= 1)
+    if cross.any():
+        hit = p + np.outer(w[cross], d1)
+        x[cross], y[cross], frac[cross] = hit, hit, w[cross]
+    return x, y, frac
+
+
 def boundary_faces(tetrahedra: NDArray[np.int64], nodes: FloatArray) -> NDArray[np.int64]:
     """The faces of a tetrahedral mesh that belong to one tetrahedron only, (f, 3), each ordered
     counter-clockwise seen from outside (its normal points away from the tetrahedron's fourth node)."""

@@ -2,8 +2,13 @@
 the obstacle surfaces and the tissue boundary, and the target's Gaussian mass.
 
 :class:`NeedleConstraints3` is the ``constraints(t, mean, cov)`` callable of
-:func:`needle_py.estimation.probability.success_probability_linear` for x = (P_tip, ξ, L). It is the
-points rule of model §7 in 3-D (Patil, van den Berg, Alterovitz, ICRA 2012): at ``points_per_segment``
+:func:`needle_py.estimation.probability.success_probability_linear` for x = (P_tip, ξ, L). With
+``sweep=True`` (the default) each obstacle is swept along the stage's cut (model §7, "Covering the
+cut", in 3-D): the cut behind the tip, from ``1/points_per_segment`` of it to its end and rigidly
+shifted with the tip, touches the obstacle exactly when the tip's deviation lies in the obstacle swept
+back along it, and the half-space is tangent to that set at its nearest point to the mean (in the
+covariance's metric: the closest pair of the whitened cut and surface). An obstacle the mean-shifted cut
+touches, and stage 0, keep the points rule: the points rule of model §7 in 3-D (Patil, van den Berg, Alterovitz, ICRA 2012): at ``points_per_segment``
 points of each nominal cut, shifted by the current mean deviation of the tip, each obstacle's nearest
 point *in the metric of the tip's covariance* (the nearest point after whitening by the Cholesky factor
 L of Σ_PP) gives the half-space tangent to the covariance ellipsoid's level set there; per obstacle the
@@ -13,9 +18,9 @@ keeping the tip inside. As in 2-D the deviation is taken to be the same all alon
 farther than ``max_sigma`` standard deviations is ignored. Unlike 2-D, stage 0 checks the obstacles at the
 start: a Med-RAD lung entry lies 0.25–0.5 mm from the bronchial tree, and the start's spread puts it
 inside in 44% of the runs, whose first cut then collides (without it the estimate was 0.93 where Monte
-Carlo gave 0.56). A cut between the
-points can clip an obstacle the points do not see; 2-D measured this as the points rule's excess over
-the swept rule (3.8 against 0.6 points on ``suite-angled``), and the 3-D sweep is not built yet.
+Carlo gave 0.56). With the points rule alone a cut between the points can clip an obstacle the points
+do not see (a toy cut 1 mm below a box between two points: stage factor 0.987 against 0.843 of shifted
+cuts that miss it; swept 0.841).
 
 :func:`target_mass3` integrates the mass of the final tip's Gaussian inside the target: exactly for a
 sphere (:func:`gaussian_mass_in_ball`, a quadrature along one eigen-axis of the disc masses of the
@@ -36,7 +41,7 @@ from scipy.special import ndtr, ndtri
 from scipy.stats import qmc
 
 from .._util.arrays import float_array, integer, real_number
-from .._util.geometry import boundary_faces, closest_points_on_triangles
+from .._util.geometry import boundary_faces, closest_pairs_segment_triangles, closest_points_on_triangles
 from ..tissue.simulator import Simulator3
 from .constraints import checked_geometry_options, gaussian_mass_in_disc
 from .probability import TargetMass
@@ -70,6 +75,12 @@ class NeedleConstraints3:
         Half-spaces per obstacle and stage at most, >= 1, at the cut's point nearest to it
         (:meth:`_Triangles.half_spaces`: more than one only where a non-convex surface has parts on
         the safe side of the first).
+    sweep : bool
+        The swept rule (model §7, "Covering the cut"): each obstacle swept along the stage's cut
+        from ``1/points_per_segment`` of it to its end, its half-space tangent at the nearest point
+        of the swept obstacle to the tip, i.e. at the Mahalanobis-closest pair of the mean-shifted
+        cut and the obstacle; an obstacle that the mean-shifted cut touches falls back to the points
+        rule. False: the points rule alone.
 
     Notes
     -----
@@ -85,11 +96,15 @@ class NeedleConstraints3:
         points_per_segment: int = 4,
         max_sigma: float = 3.5,
         per_obstacle: int = 1,
+        sweep: bool = True,
     ):
         if not isinstance(sim, Simulator3):
             raise ValueError(f"sim: expected a Simulator3, got {type(sim).__name__}")  # noqa: TRY004
         reduced, max_sigma = checked_geometry_options(plan_reduced, 7, points_per_segment, max_sigma)
         self.per_obstacle = integer("per_obstacle", per_obstacle, minimum=1)
+        if not isinstance(sweep, (bool, np.bool_)):
+            raise ValueError(f"sweep: expected True or False, got {sweep!r}")
+        self.sweep = bool(sweep)
         self.sim = sim
         self.path = reduced[:, :3].copy()
         self.points_per_segment = int(points_per_segment)
@@ -143,16 +158,25 @@ class NeedleConstraints3:
             points = start + np.outer(fractions, end - start) + mean[:3]
         _, inside_obstacle, _ = self.sim.regions_at(points)
         rows: list[tuple[NDArray[np.float64], float, float, int]] = []
+        # The swept part of the cut, from the tip back to 1/n of it (the first 1/n is the previous
+        # stage's: swept from 0 it would count that stage's contact again).
+        back = None if t == 0 or not self.sweep else -(1.0 - 1.0 / n) * (self.path[t] - self.path[t - 1])
+        start_inside: NDArray[np.bool_] | None = None
         for j, obstacle in enumerate(self._obstacles):
-            best: list[tuple[float, NDArray[np.float64]]] = []
-            at = 0
-            for k, p in enumerate(points):
-                found = obstacle.half_spaces(p, chol, reach, bool(inside_obstacle[k, j]), self.per_obstacle)
-                if found and (not best or found[0][0] < best[0][0]):
-                    best, at = found, k
+            swept = None
+            if back is not None and not inside_obstacle[:, j].any():
+                swept = obstacle.swept_half_spaces(points[-1], back, chol, reach, self.per_obstacle)
+            if swept is not None:
+                found = [((d, normal), 1.0 - lam * (1.0 - 1.0 / n)) for d, normal, lam in swept]
+            else:  # the points rule: at t = 0, without the sweep, or where the mean's cut touches it
+                found = self._points_rule(obstacle, points, fractions, inside_obstacle[:, j], chol, reach)
+            if t == 0 and found:
+                if start_inside is None:
+                    start_inside = self.sim.regions_at(points[0] + _START_NORMALS @ chol.T)[1]
+                found = _with_start_mass(found, start_inside[:, j])
             rows.extend(
-                (*_deviation_row(h, chol, mean), float(fractions[at]), j)
-                for h in best
+                (*_deviation_row(h, chol, mean), fraction, j)
+                for h, fraction in found
                 if h[0] <= self.max_sigma
             )
         if t == 0:  # the entry is on the tissue's boundary: the simulator checks only new tips for exits
@@ -163,6 +187,39 @@ class NeedleConstraints3:
         if wall is not None and wall[0] <= self.max_sigma:
             rows.append((*_deviation_row(wall, chol, mean), 1.0, -1))
         return rows
+
+    def _points_rule(
+        self,
+        obstacle: _Triangles,
+        points: NDArray[np.float64],
+        fractions: NDArray[np.float64],
+        inside: NDArray[np.bool_],
+        chol: NDArray[np.float64],
+        reach: float,
+    ) -> list[tuple[tuple[float, NDArray[np.float64]], float]]:
+        """The obstacle's half-spaces at the point of ``points`` where they constrain most, each with
+        that point's fraction along the cut."""
+        best: list[tuple[float, NDArray[np.float64]]] = []
+        at = 0
+        for k, p in enumerate(points):
+            here = obstacle.half_spaces(p, chol, reach, bool(inside[k]), self.per_obstacle)
+            if here and (not best or here[0][0] < best[0][0]):
+                best, at = here, k
+        return [(h, float(fractions[at])) for h in best]
+
+
+def _with_start_mass(
+    found: list[tuple[tuple[float, NDArray[np.float64]], float]], hit: NDArray[np.bool_]
+) -> list[tuple[tuple[float, NDArray[np.float64]], float]]:
+    """The start's half-space of an obstacle with the start's mass inside it, exactly (``hit``: which
+    quasi-Monte-Carlo starts the simulator finds inside): one tangent half-space misjudges a
+    branching surface beside the entry (a lung's bronchial tree: 0.374 for 0.425 of starts inside).
+    The row keeps its normal and takes the offset whose Gaussian mass is the share outside; none
+    inside leaves it as it is (below the rule's resolution)."""
+    if not hit.any():
+        return found
+    free = min(max(1.0 - float(hit.mean()), 0.5 / len(hit)), 1.0 - 0.5 / len(hit))
+    return [((float(ndtri(free)), found[0][0][1]), 0.0)]
 
 
 def _rows(
@@ -236,6 +293,45 @@ class _Triangles:
             open_ &= q @ normal < d - COVERED_SIGMA
         return out
 
+    def swept_half_spaces(
+        self,
+        p: NDArray[np.float64],
+        back: NDArray[np.float64],
+        chol: NDArray[np.float64],
+        reach: float,
+        count: int,
+    ) -> list[tuple[float, NDArray[np.float64], float]] | None:
+        """Up to ``count`` half-spaces n·w <= d of the surface swept along the segment from p to
+        p + ``back`` (the cut behind the tip, rigidly shifted with it): a tip deviation w makes that
+        segment touch the surface exactly when it lies in the swept surface, whose nearest point to
+        p is y − x for the Mahalanobis-closest pair of segment point x and surface point y. Each as
+        (d, n, λ) with x = p + λ back; chosen as :meth:`half_spaces` chooses. None when the segment
+        touches the surface (no tangent: the caller falls back to the points rule)."""
+        ax = np.asarray(back, dtype=np.float64)
+        length2 = float(ax @ ax)
+        rel = self.center - p
+        lam = np.clip(rel @ ax / length2, 0.0, 1.0) if length2 > 0 else np.zeros(len(rel))
+        near = np.linalg.norm(rel - lam[:, None] * ax, axis=1) - self.radius <= reach
+        if not near.any():
+            return []
+        whiten = lambda q: np.linalg.solve(chol, (q - p).T).T  # noqa: E731
+        end = np.asarray(np.linalg.solve(chol, ax), dtype=np.float64)
+        x, y, frac = closest_pairs_segment_triangles(
+            np.zeros(3), end, whiten(self.a[near]), whiten(self.b[near]), whiten(self.c[near])
+        )
+        z = y - x
+        dist = np.sqrt((z * z).sum(axis=1))
+        if dist.min() == 0.0:
+            return None
+        out: list[tuple[float, NDArray[np.float64], float]] = []
+        open_ = np.ones(len(z), dtype=bool)
+        while len(out) < count and open_.any():
+            i = int(np.argmin(np.where(open_, dist, np.inf)))
+            normal = z[i] / dist[i]
+            out.append((float(dist[i]), normal, float(frac[i])))
+            open_ &= z @ normal < dist[i] - COVERED_SIGMA
+        return out
+
 
 def target_mass3(sim: Simulator3, x_final_nominal: Any) -> TargetMass:
     """``mass(mean, cov)``: Gaussian mass of the final tip N(x*_T[:3] + mean[:3], cov[:3, :3]) in the
@@ -273,6 +369,10 @@ def _qmc_normals(n: int) -> NDArray[np.float64]:
     """n standard normal points (n, 3) of a scrambled Sobol sequence with a fixed seed."""
     u = qmc.Sobol(d=3, scramble=True, seed=20121).random(n)
     return ndtri(np.clip(u, 1e-12, 1.0 - 1e-12))
+
+
+#: The quasi-Monte-Carlo normals of the start's mass inside an obstacle (stage 0).
+_START_NORMALS = _qmc_normals(TARGET_QMC_POINTS)
 
 
 def gaussian_mass_in_ball(mean: Any, cov: Any, center: Any, radius: float) -> float:

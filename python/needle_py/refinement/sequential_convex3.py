@@ -186,7 +186,7 @@ def refine3(
         p, ap = current.plan, current.apriori
         G = control_sensitivities(current.linearization.A, current.linearization.B)
         nc = NeedleConstraints3(
-            system.sim, p.reduced, s.points_per_segment, s.reach_sigma, system.per_obstacle
+            system.sim, p.reduced, s.points_per_segment, s.reach_sigma, system.per_obstacle, system.sweep
         )
         problem = StepProblem(
             G,

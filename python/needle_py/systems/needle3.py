@@ -78,7 +78,7 @@ class NeedleSystem3:
         Probability that :meth:`sample` draws inside the target.
     control_margin : float
         Fraction of each control's half-range :meth:`propose` leaves free at both bounds.
-    points_per_segment, max_sigma, per_obstacle
+    points_per_segment, max_sigma, per_obstacle, sweep
         Of the estimator's :class:`~needle_py.estimation.constraints3.NeedleConstraints3`.
     """
 
@@ -97,6 +97,7 @@ class NeedleSystem3:
         points_per_segment: int = 4,
         max_sigma: float = 3.5,
         per_obstacle: int = 1,
+        sweep: bool = True,
     ) -> None:
         if not isinstance(sim, Simulator3):
             raise ValueError(f"sim: expected a Simulator3, got {type(sim).__name__}")
@@ -107,7 +108,7 @@ class NeedleSystem3:
         self.sim, self.scene = sim, sim.scene
         self.goal_bias, self.control_margin = float(goal_bias), float(control_margin)
         self.points_per_segment, self.max_sigma = points_per_segment, max_sigma
-        self.per_obstacle = per_obstacle
+        self.per_obstacle, self.sweep = per_obstacle, sweep
         u = sim.scene.uncertainty
         self._parameters = ParameterModel(
             names=PARAMETER_NAMES_3D,
@@ -244,7 +245,7 @@ class NeedleSystem3:
 
     def stage_constraints(self, x_nominal: NDArray[np.float64]) -> StageConstraints:
         return NeedleConstraints3(
-            self.sim, x_nominal, self.points_per_segment, self.max_sigma, self.per_obstacle
+            self.sim, x_nominal, self.points_per_segment, self.max_sigma, self.per_obstacle, self.sweep
         )
 
     def goal_mass(self, x_final_nominal: NDArray[np.float64]) -> GoalMass:
