@@ -1347,7 +1347,7 @@ def build_parser(run_defaults: dict[str, Any] | None = None) -> argparse.Argumen
         metavar="SCENE",
         help="a scene instead of the default one; on a 3-D scene (e.g. block3d) the defaults are "
         + ", ".join(f"{o} {v:g}" for o, _, v in DEMO3_DEFAULTS)
-        + " and the certificate ±2 points (about 8 s on 2 cores)",
+        + " and the certificate ±2 points (about 9 s on 2 cores)",
     )
     _planning_options(demo)
     _pipeline_options(demo)

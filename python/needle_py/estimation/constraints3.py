@@ -172,7 +172,7 @@ class NeedleConstraints3:
                 found = self._points_rule(obstacle, points, fractions, inside_obstacle[:, j], chol, reach)
             if t == 0 and found:
                 if start_inside is None:
-                    start_inside = self.sim.regions_at(points[0] + _START_NORMALS @ chol.T)[1]
+                    start_inside = self.sim.regions_at(points[0] + _QMC_NORMALS @ chol.T)[1]
                 found = _with_start_mass(found, start_inside[:, j])
             rows.extend(
                 (*_deviation_row(h, chol, mean), fraction, j)
@@ -274,24 +274,19 @@ class _Triangles:
         near = np.linalg.norm(self.center - p, axis=1) - self.radius <= reach
         if not near.any():
             return []
-        whiten = lambda q: np.linalg.solve(chol, (q - p).T).T  # noqa: E731
-        q = closest_points_on_triangles(
-            np.zeros(3), whiten(self.a[near]), whiten(self.b[near]), whiten(self.c[near])
-        )
+        q = closest_points_on_triangles(np.zeros(3), *self._whitened(p, chol, near))
         dist = np.sqrt((q * q).sum(axis=1))
-        out: list[tuple[float, NDArray[np.float64]]] = []
-        open_ = np.ones(len(q), dtype=bool)
-        while len(out) < count and open_.any():
-            i = int(np.argmin(np.where(open_, dist, np.inf)))
-            d = float(dist[i])
-            if d == 0.0:
-                break
-            normal = q[i] / d
-            if inside:
-                return [(-d, -normal)]
-            out.append((d, normal))
-            open_ &= q @ normal < d - COVERED_SIGMA
-        return out
+        if inside:
+            return [(-d, -normal) for d, normal, _ in _nearest_first(q, dist, 1)]
+        return [(d, normal) for d, normal, _ in _nearest_first(q, dist, count)]
+
+    def _whitened(
+        self, p: NDArray[np.float64], chol: NDArray[np.float64], near: NDArray[np.bool_]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """The ``near`` triangles' corners in the whitened frame w = L⁻¹(q − p)."""
+        return tuple(  # type: ignore[return-value]
+            np.linalg.solve(chol, (corner[near] - p).T).T for corner in (self.a, self.b, self.c)
+        )
 
     def swept_half_spaces(
         self,
@@ -314,23 +309,32 @@ class _Triangles:
         near = np.linalg.norm(rel - lam[:, None] * ax, axis=1) - self.radius <= reach
         if not near.any():
             return []
-        whiten = lambda q: np.linalg.solve(chol, (q - p).T).T  # noqa: E731
         end = np.asarray(np.linalg.solve(chol, ax), dtype=np.float64)
-        x, y, frac = closest_pairs_segment_triangles(
-            np.zeros(3), end, whiten(self.a[near]), whiten(self.b[near]), whiten(self.c[near])
-        )
+        x, y, frac = closest_pairs_segment_triangles(np.zeros(3), end, *self._whitened(p, chol, near))
         z = y - x
         dist = np.sqrt((z * z).sum(axis=1))
         if dist.min() == 0.0:
             return None
-        out: list[tuple[float, NDArray[np.float64], float]] = []
-        open_ = np.ones(len(z), dtype=bool)
-        while len(out) < count and open_.any():
-            i = int(np.argmin(np.where(open_, dist, np.inf)))
-            normal = z[i] / dist[i]
-            out.append((float(dist[i]), normal, float(frac[i])))
-            open_ &= z @ normal < dist[i] - COVERED_SIGMA
-        return out
+        return [(d, normal, float(frac[i])) for d, normal, i in _nearest_first(z, dist, count)]
+
+
+def _nearest_first(
+    z: NDArray[np.float64], dist: NDArray[np.float64], count: int
+) -> list[tuple[float, NDArray[np.float64], int]]:
+    """Up to ``count`` (d, unit normal, index) of the whitened points ``z`` (their norms ``dist``),
+    nearest first, each next one the nearest still on the safe side of every half-space n·w <= d so
+    far by more than :data:`COVERED_SIGMA`; none from a point at the mean."""
+    out: list[tuple[float, NDArray[np.float64], int]] = []
+    open_ = np.ones(len(z), dtype=bool)
+    while len(out) < count and open_.any():
+        i = int(np.argmin(np.where(open_, dist, np.inf)))
+        d = float(dist[i])
+        if d == 0.0:
+            break
+        normal = z[i] / d
+        out.append((d, normal, i))
+        open_ &= z @ normal < d - COVERED_SIGMA
+    return out
 
 
 def target_mass3(sim: Simulator3, x_final_nominal: Any) -> TargetMass:
@@ -344,7 +348,7 @@ def target_mass3(sim: Simulator3, x_final_nominal: Any) -> TargetMass:
         raise ValueError(f"x_final_nominal: expected a finite state (n,) with n >= 3, got shape {x.shape}")
     p_nominal = x[:3].copy()
     sphere = sim.target_sphere
-    normals = None if sphere is not None else _qmc_normals(TARGET_QMC_POINTS)
+    normals = None if sphere is not None else _QMC_NORMALS
 
     def mass(mean: NDArray[np.float64], cov: NDArray[np.float64]) -> float:
         mu = p_nominal + np.asarray(mean, dtype=np.float64)[:3]
@@ -371,8 +375,10 @@ def _qmc_normals(n: int) -> NDArray[np.float64]:
     return ndtri(np.clip(u, 1e-12, 1.0 - 1e-12))
 
 
-#: The quasi-Monte-Carlo normals of the start's mass inside an obstacle (stage 0).
-_START_NORMALS = _qmc_normals(TARGET_QMC_POINTS)
+#: The quasi-Monte-Carlo normals of a surface target's mass and of the start's mass inside an
+#: obstacle (stage 0), made once.
+_QMC_NORMALS = _qmc_normals(TARGET_QMC_POINTS)
+_QMC_NORMALS.setflags(write=False)
 
 
 def gaussian_mass_in_ball(mean: Any, cov: Any, center: Any, radius: float) -> float:

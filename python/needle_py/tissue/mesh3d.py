@@ -325,15 +325,12 @@ def mesh_from_masks(
     if not occupied.any():
         where = "element_size" if region_of_interest is None else "region_of_interest"
         raise ValueError(f"{where}: no cube of {h} mm has its centre in the tissue {tissue.name!r}")
-    points = np.zeros((0, 3)) if include is None else float_array("include", include, (None, 3))
-    points = points[tissue.contains(points)]
-
-    def include_points(occupied: NDArray[np.bool_], h: float) -> None:
+    if include is not None:
+        points = float_array("include", include, (None, 3))
+        points = points[tissue.contains(points)]
         cell = np.floor((points - lo) / h).astype(np.int64)
-        cell = cell[np.all((cell >= 0) & (cell < occupied.shape), axis=1)]
+        cell = cell[np.all((cell >= 0) & (cell < counts), axis=1)]
         occupied[tuple(cell.T)] = True
-
-    include_points(occupied, h)
     occupied = _largest_body(occupied, tissue.name)
     if factor > 1:
         occupied = _coarsened(occupied, factor)
